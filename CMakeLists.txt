@@ -1,0 +1,63 @@
+cmake_minimum_required(VERSION 3.18)
+project(revisit VERSION 0.1.0 LANGUAGES CXX)
+
+set(CMAKE_CXX_STANDARD 17)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_POSITION_INDEPENDENT_CODE ON)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE Release)
+endif()
+
+option(REVISIT_BUILD_TRAINER "Build revisit-train (needs LibTorch and ONNX)" ON)
+option(REVISIT_BUILD_TESTS "Build the GoogleTest suites" ON)
+
+find_package(Threads REQUIRED)
+find_package(Boost 1.74 REQUIRED)
+find_package(OpenSSL REQUIRED)
+find_package(OpenCV 4 REQUIRED COMPONENTS core imgproc imgcodecs dnn)
+find_package(flann REQUIRED)
+find_package(SQLite3 REQUIRED)
+find_package(nlohmann_json 3 REQUIRED)
+find_package(CLI11 REQUIRED)
+find_package(spdlog REQUIRED)
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(LZ4 REQUIRED IMPORTED_TARGET liblz4)
+
+# Where the shipped model lives; compiled into revisitd as its default, resolved relative
+# to the executable so that running from the repository root or the build tree both work.
+set(REVISIT_SOURCE_DIR "${CMAKE_CURRENT_SOURCE_DIR}")
+
+add_compile_options(-Wall -Wextra -Wno-unused-parameter)
+
+# Module order follows the data flow: proto -> storage -> index -> inference -> server;
+# client sits on proto only.
+add_subdirectory(proto)
+add_subdirectory(storage)
+add_subdirectory(index)
+add_subdirectory(inference)
+add_subdirectory(server)
+add_subdirectory(client)
+add_subdirectory(eval)
+
+if(REVISIT_BUILD_TRAINER)
+  find_package(Torch QUIET)
+  find_package(ONNX QUIET)
+  find_package(Protobuf QUIET)
+  if(Torch_FOUND AND ONNX_FOUND)
+    add_subdirectory(train)
+  else()
+    message(WARNING "LibTorch or ONNX not found: revisit-train is not built")
+    set(REVISIT_BUILD_TRAINER OFF)
+  endif()
+endif()
+
+if(REVISIT_BUILD_TESTS)
+  enable_testing()
+  find_package(GTest REQUIRED)
+  add_subdirectory(tests)
+endif()
+
+find_package(benchmark QUIET)
+if(benchmark_FOUND)
+  add_subdirectory(bench)
+endif()

@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# Installs every system package Revisit needs to build, run, train and test (Debian 12).
+# Safe to run repeatedly. Runs apt-get as root (or through sudo when not root).
+set -euo pipefail
+
+PACKAGES=(
+  build-essential cmake pkg-config git
+  libboost-dev libboost-system-dev    # Boost.Asio: the server's and client's networking
+  libssl-dev                          # OpenSSL: SHA-256 model identity and index checksums (TLS next)
+  libopencv-dev                       # OpenCV: image decoding (imgcodecs) and inference (dnn)
+  libflann-dev liblz4-dev             # FLANN randomized k-d forest (its headers need lz4)
+  libsqlite3-dev sqlite3              # SQLite: the embedded map database
+  nlohmann-json3-dev                  # JSON protocol headers, sidecars, CLI output
+  libeigen3-dev                       # linear algebra used by the evaluator
+  libcli11-dev                        # command-line and config-file parsing
+  libspdlog-dev libfmt-dev            # logging and formatting
+  libgtest-dev libbenchmark-dev       # tests and benchmarks
+  libtorch-dev                        # trainer (LibTorch, CPU)
+  libonnx-dev libprotobuf-dev protobuf-compiler  # trainer's ONNX export
+  gnuplot-nox                         # evaluator plots
+)
+
+SUDO=""
+if [ "$(id -u)" -ne 0 ]; then SUDO="sudo"; fi
+
+missing=()
+for p in "${PACKAGES[@]}"; do
+  dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+  echo "setup: installing ${missing[*]}" >&2
+  $SUDO apt-get update
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y --no-install-recommends "${missing[@]}"
+else
+  echo "setup: all system packages present" >&2
+fi

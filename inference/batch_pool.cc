@@ -1,0 +1,98 @@
+#include "inference/batch_pool.h"
+
+#include <chrono>
+
+#include <opencv2/core/utility.hpp>
+
+namespace revisit::inference {
+
+BatchPool::BatchPool(const ModelFiles& files, const BatchPoolOptions& options) : options_(options) {
+  if (options_.workers < 1) options_.workers = 1;
+  if (options_.max_batch < 1) options_.max_batch = 1;
+  if (options_.dnn_threads > 0) cv::setNumThreads(options_.dnn_threads);
+  for (int i = 0; i < options_.workers; ++i) describers_.push_back(std::make_unique<Describer>(files));
+  spec_ = describers_.front()->spec();
+  for (auto& d : describers_) threads_.emplace_back([this, p = d.get()] { WorkerLoop(p); });
+}
+
+BatchPool::~BatchPool() { Stop(); }
+
+bool BatchPool::Submit(std::vector<float> input, Callback done) {
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (stopping_ || queue_.size() >= options_.queue_capacity) {
+      ++rejected_;
+      return false;
+    }
+    queue_.push_back(Item{std::move(input), std::move(done)});
+  }
+  cv_.notify_one();
+  return true;
+}
+
+void BatchPool::Stop() {
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (stopping_ && threads_.empty()) return;
+    stopping_ = true;
+  }
+  cv_.notify_all();
+  for (auto& t : threads_)
+    if (t.joinable()) t.join();
+  threads_.clear();
+}
+
+BatchPoolStats BatchPool::stats() const {
+  BatchPoolStats s;
+  s.images = images_;
+  s.batches = batches_;
+  s.rejected = rejected_;
+  s.failures = failures_;
+  std::lock_guard<std::mutex> lock(mu_);
+  s.queued = queue_.size();
+  return s;
+}
+
+void BatchPool::WorkerLoop(Describer* describer) {
+  const size_t max_batch = static_cast<size_t>(options_.max_batch);
+  for (;;) {
+    std::vector<Item> batch;
+    {
+      std::unique_lock<std::mutex> lock(mu_);
+      cv_.wait(lock, [&] { return stopping_ || !queue_.empty(); });
+      if (queue_.empty()) return;  // stopping and drained
+      // Give other connections a moment to add to this batch.
+      auto deadline = std::chrono::steady_clock::now() + std::chrono::milliseconds(options_.max_wait_ms);
+      while (!stopping_ && queue_.size() < max_batch &&
+             cv_.wait_until(lock, deadline) != std::cv_status::timeout) {
+      }
+      while (!queue_.empty() && batch.size() < max_batch) {
+        batch.push_back(std::move(queue_.front()));
+        queue_.pop_front();
+      }
+    }
+    std::vector<const float*> inputs;
+    for (auto& item : batch) inputs.push_back(item.input.data());
+    cv::Mat out;
+    std::string error;
+    try {
+      out = describer->Describe(inputs);
+    } catch (const std::exception& e) {
+      error = std::string("inference failed: ") + e.what();
+    }
+    ++batches_;
+    const int dim = spec_.descriptor_dim;
+    for (size_t i = 0; i < batch.size(); ++i) {
+      if (error.empty()) {
+        ++images_;
+        const float* row = out.ptr<float>(static_cast<int>(i));
+        batch[i].done(true, std::vector<float>(row, row + dim), "");
+      } else {
+        ++failures_;
+        batch[i].done(false, {}, error);
+      }
+    }
+  }
+}
+
+}  // namespace revisit::inference

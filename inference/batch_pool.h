@@ -1,0 +1,79 @@
+// BatchPool: inference workers that batch preprocessed inputs from all connections.
+//
+// Submit() puts one input on a bounded queue and returns at once. Each worker waits for a
+// first input, then up to max_wait_ms for more (or until max_batch are queued), runs one
+// forward pass and calls every completion callback on the worker thread. A full queue is
+// reported to the caller (Submit returns false) so that it can answer "overloaded" instead of
+// growing memory without bound.
+#pragma once
+
+#include <atomic>
+#include <condition_variable>
+#include <deque>
+#include <functional>
+#include <mutex>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "inference/describer.h"
+
+namespace revisit::inference {
+
+struct BatchPoolOptions {
+  int workers = 1;               // inference threads, each with its own network copy
+  int max_batch = 16;            // images per forward pass
+  int max_wait_ms = 2;           // how long a worker waits to fill a batch after the first input
+  size_t queue_capacity = 256;   // queued inputs before Submit refuses
+  int dnn_threads = 0;           // cv::setNumThreads for OpenCV's own parallelism; 0 = leave
+};
+
+struct BatchPoolStats {
+  uint64_t images = 0;     // inputs described
+  uint64_t batches = 0;    // forward passes
+  uint64_t rejected = 0;   // Submit calls refused because the queue was full
+  uint64_t failures = 0;   // inputs whose forward pass threw
+  size_t queued = 0;       // inputs waiting now
+};
+
+class BatchPool {
+ public:
+  // ok=false: `error` says why and `descriptor` is empty.
+  using Callback = std::function<void(bool ok, std::vector<float> descriptor, const std::string& error)>;
+
+  // Loads `workers` copies of the model; throws on a bad model (see Describer).
+  BatchPool(const ModelFiles& files, const BatchPoolOptions& options);
+  ~BatchPool();
+  BatchPool(const BatchPool&) = delete;
+  BatchPool& operator=(const BatchPool&) = delete;
+
+  const ModelSpec& spec() const { return spec_; }
+
+  // input must hold spec().InputFloats() floats. Returns false (and does not call `done`) when
+  // the queue is full or the pool is stopped.
+  bool Submit(std::vector<float> input, Callback done);
+
+  // Finishes queued inputs, then joins the workers. Idempotent.
+  void Stop();
+
+  BatchPoolStats stats() const;
+
+ private:
+  struct Item {
+    std::vector<float> input;
+    Callback done;
+  };
+  void WorkerLoop(Describer* describer);
+
+  BatchPoolOptions options_;
+  ModelSpec spec_;
+  std::vector<std::unique_ptr<Describer>> describers_;
+  std::vector<std::thread> threads_;
+  mutable std::mutex mu_;
+  std::condition_variable cv_;
+  std::deque<Item> queue_;
+  bool stopping_ = false;
+  std::atomic<uint64_t> images_{0}, batches_{0}, rejected_{0}, failures_{0};
+};
+
+}  // namespace revisit::inference

@@ -1,0 +1,102 @@
+#include "inference/describer.h"
+
+#include <fstream>
+#include <iomanip>
+#include <sstream>
+#include <stdexcept>
+
+#include <openssl/evp.h>
+
+namespace revisit::inference {
+
+namespace {
+std::string DirOf(const std::string& path) {
+  auto slash = path.find_last_of('/');
+  return slash == std::string::npos ? std::string(".") : path.substr(0, slash);
+}
+bool EndsWith(const std::string& s, const std::string& suffix) {
+  return s.size() >= suffix.size() && s.compare(s.size() - suffix.size(), suffix.size(), suffix) == 0;
+}
+}  // namespace
+
+Describer::Describer(const ModelFiles& files) {
+  const std::string sidecar = files.sidecar_path.empty() ? SidecarPathFor(files.model_path) : files.sidecar_path;
+  spec_ = ModelSpec::Load(sidecar);
+  if (!std::ifstream(files.model_path)) throw std::runtime_error("cannot open model file " + files.model_path);
+  try {
+    if (EndsWith(files.model_path, ".caffemodel")) {
+      if (spec_.prototxt.empty()) throw std::runtime_error("sidecar of a Caffe model must name its \"prototxt\"");
+      std::string proto = spec_.prototxt[0] == '/' ? spec_.prototxt : DirOf(sidecar) + "/" + spec_.prototxt;
+      net_ = cv::dnn::readNetFromCaffe(proto, files.model_path);
+    } else {
+      net_ = cv::dnn::readNet(files.model_path);
+    }
+  } catch (const cv::Exception& e) {
+    throw std::runtime_error("OpenCV dnn cannot load " + files.model_path + ": " + e.what());
+  }
+  if (net_.empty()) throw std::runtime_error("OpenCV dnn loaded an empty network from " + files.model_path);
+  net_.setPreferableBackend(cv::dnn::DNN_BACKEND_OPENCV);
+  net_.setPreferableTarget(cv::dnn::DNN_TARGET_CPU);
+  if (!spec_.output_layer.empty() && net_.getLayerId(spec_.output_layer) < 0) {
+    throw std::runtime_error("model " + files.model_path + " has no layer '" + spec_.output_layer +
+                             "' named as output by " + sidecar);
+  }
+  std::vector<float> zero(spec_.InputFloats(), 0.0f);
+  cv::Mat out;
+  try {
+    out = Describe({zero.data()});
+  } catch (const cv::Exception& e) {
+    throw std::runtime_error("model " + files.model_path + " does not accept the " +
+                             std::to_string(spec_.input_width) + "x" + std::to_string(spec_.input_height) +
+                             " input its sidecar states: " + e.what());
+  }
+}
+
+cv::Mat Describer::Describe(const std::vector<const float*>& inputs) {
+  const int n = static_cast<int>(inputs.size());
+  const int sizes[4] = {n, 3, spec_.input_height, spec_.input_width};
+  cv::Mat blob(4, sizes, CV_32F);
+  const size_t per = spec_.InputFloats();
+  for (int i = 0; i < n; ++i) std::copy(inputs[i], inputs[i] + per, blob.ptr<float>() + i * per);
+  net_.setInput(blob);
+  cv::Mat out = spec_.output_layer.empty() ? net_.forward() : net_.forward(spec_.output_layer);
+  if (out.total() != static_cast<size_t>(n) * spec_.descriptor_dim) {
+    throw std::runtime_error("model output has " + std::to_string(out.total() / std::max(n, 1)) +
+                             " floats per image but its sidecar states descriptor dim " +
+                             std::to_string(spec_.descriptor_dim));
+  }
+  cv::Mat result = out.reshape(1, n).clone();
+  if (spec_.l2_normalize)
+    for (int i = 0; i < n; ++i) L2Normalize(result.ptr<float>(i), spec_.descriptor_dim);
+  return result;
+}
+
+std::vector<float> Describer::DescribeImage(const cv::Mat& image) {
+  std::vector<float> input(spec_.InputFloats());
+  Preprocess(image, spec_, input.data());
+  cv::Mat d = Describe({input.data()});
+  return std::vector<float>(d.ptr<float>(), d.ptr<float>() + spec_.descriptor_dim);
+}
+
+std::string ModelIdentity(const ModelFiles& files, const ModelSpec& spec) {
+  EVP_MD_CTX* ctx = EVP_MD_CTX_new();
+  EVP_DigestInit_ex(ctx, EVP_sha256(), nullptr);
+  std::ifstream in(files.model_path, std::ios::binary);
+  std::vector<char> buf(1 << 16);
+  while (in) {
+    in.read(buf.data(), buf.size());
+    if (in.gcount() > 0) EVP_DigestUpdate(ctx, buf.data(), static_cast<size_t>(in.gcount()));
+  }
+  nlohmann::json prep = spec.ToJson();
+  std::string fields = prep["input"].dump() + prep["output"].dump();
+  EVP_DigestUpdate(ctx, fields.data(), fields.size());
+  unsigned char md[EVP_MAX_MD_SIZE];
+  unsigned int len = 0;
+  EVP_DigestFinal_ex(ctx, md, &len);
+  EVP_MD_CTX_free(ctx);
+  std::ostringstream hex;
+  for (unsigned int i = 0; i < len; ++i) hex << std::hex << std::setw(2) << std::setfill('0') << int(md[i]);
+  return hex.str();
+}
+
+}  // namespace revisit::inference

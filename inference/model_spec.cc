@@ -1,0 +1,130 @@
+#include "inference/model_spec.h"
+
+#include <cmath>
+#include <fstream>
+#include <stdexcept>
+
+#include <opencv2/imgproc.hpp>
+
+namespace revisit::inference {
+
+namespace {
+template <typename T>
+T Field(const nlohmann::json& j, const char* key, T fallback) {
+  if (!j.contains(key)) return fallback;
+  try {
+    return j.at(key).get<T>();
+  } catch (const nlohmann::json::exception& e) {
+    throw std::runtime_error(std::string("model sidecar: field '") + key + "' has the wrong type");
+  }
+}
+}  // namespace
+
+ModelSpec ModelSpec::FromJson(const nlohmann::json& j) {
+  if (!j.is_object()) throw std::runtime_error("model sidecar: not a JSON object");
+  ModelSpec s;
+  s.architecture = Field<std::string>(j, "architecture", "unknown");
+  const nlohmann::json input = j.value("input", nlohmann::json::object());
+  s.input_width = Field<int>(input, "width", 0);
+  s.input_height = Field<int>(input, "height", 0);
+  s.channel_order = Field<std::string>(input, "channel_order", "BGR");
+  if (input.contains("mean")) {
+    auto m = input.at("mean");
+    if (!m.is_array() || m.size() != 3) throw std::runtime_error("model sidecar: input.mean must be 3 numbers");
+    for (int i = 0; i < 3; ++i) s.mean[i] = m[i].get<float>();
+  }
+  s.scale = Field<float>(input, "scale", 1.0f);
+  const nlohmann::json output = j.value("output", nlohmann::json::object());
+  s.output_layer = Field<std::string>(output, "layer", "");
+  s.descriptor_dim = Field<int>(output, "dim", 0);
+  s.l2_normalize = Field<bool>(output, "l2_normalize", true);
+  s.prototxt = Field<std::string>(j, "prototxt", "");
+  if (s.input_width <= 0 || s.input_height <= 0)
+    throw std::runtime_error("model sidecar: input.width and input.height must be positive");
+  if (s.channel_order != "BGR" && s.channel_order != "RGB")
+    throw std::runtime_error("model sidecar: input.channel_order must be \"BGR\" or \"RGB\"");
+  if (s.descriptor_dim <= 0) throw std::runtime_error("model sidecar: output.dim must be positive");
+  s.extra = j;
+  return s;
+}
+
+ModelSpec ModelSpec::Load(const std::string& sidecar_path) {
+  std::ifstream in(sidecar_path);
+  if (!in) throw std::runtime_error("cannot open model sidecar " + sidecar_path);
+  nlohmann::json j;
+  try {
+    in >> j;
+  } catch (const nlohmann::json::exception& e) {
+    throw std::runtime_error("model sidecar " + sidecar_path + " is not valid JSON: " + e.what());
+  }
+  return FromJson(j);
+}
+
+nlohmann::json ModelSpec::ToJson() const {
+  nlohmann::json j = extra.is_object() ? extra : nlohmann::json::object();
+  j["architecture"] = architecture;
+  j["input"] = {{"width", input_width},
+                {"height", input_height},
+                {"channel_order", channel_order},
+                {"mean", {mean[0], mean[1], mean[2]}},
+                {"scale", scale}};
+  j["output"] = {{"layer", output_layer}, {"dim", descriptor_dim}, {"l2_normalize", l2_normalize}};
+  if (!prototxt.empty()) j["prototxt"] = prototxt;
+  return j;
+}
+
+std::string SidecarPathFor(const std::string& model_path) {
+  auto slash = model_path.find_last_of('/');
+  auto dot = model_path.find_last_of('.');
+  if (dot == std::string::npos || (slash != std::string::npos && dot < slash)) return model_path + ".json";
+  return model_path.substr(0, dot) + ".json";
+}
+
+void PreprocessResized(const cv::Mat& bgr, const ModelSpec& spec, float* out) {
+  const int w = spec.input_width, h = spec.input_height;
+  const size_t plane = static_cast<size_t>(w) * h;
+  const bool rgb = spec.channel_order == "RGB";
+  for (int y = 0; y < h; ++y) {
+    const uint8_t* row = bgr.ptr<uint8_t>(y);
+    for (int x = 0; x < w; ++x) {
+      for (int c = 0; c < 3; ++c) {
+        const int src = rgb ? 2 - c : c;  // plane c of the network input
+        out[c * plane + static_cast<size_t>(y) * w + x] = (row[3 * x + src] - spec.mean[c]) * spec.scale;
+      }
+    }
+  }
+}
+
+void Preprocess(const cv::Mat& image, const ModelSpec& spec, float* out) {
+  if (image.empty()) throw std::invalid_argument("empty image");
+  cv::Mat bgr;
+  if (image.channels() == 1) {
+    cv::cvtColor(image, bgr, cv::COLOR_GRAY2BGR);
+  } else if (image.channels() == 4) {
+    cv::cvtColor(image, bgr, cv::COLOR_BGRA2BGR);
+  } else if (image.channels() == 3) {
+    bgr = image;
+  } else {
+    throw std::invalid_argument("unsupported channel count " + std::to_string(image.channels()));
+  }
+  if (bgr.depth() != CV_8U) {
+    cv::Mat converted;
+    bgr.convertTo(converted, CV_8U, bgr.depth() == CV_16U ? 1.0 / 256 : 1.0);
+    bgr = converted;
+  }
+  cv::Mat resized;
+  const bool shrink = bgr.cols > spec.input_width;
+  cv::resize(bgr, resized, cv::Size(spec.input_width, spec.input_height), 0, 0,
+             shrink ? cv::INTER_AREA : cv::INTER_LINEAR);
+  PreprocessResized(resized, spec, out);
+}
+
+void L2Normalize(float* v, int n) {
+  double s = 0;
+  for (int i = 0; i < n; ++i) s += static_cast<double>(v[i]) * v[i];
+  if (s <= 0) return;
+  const float inv = static_cast<float>(1.0 / std::sqrt(s));
+  for (int i = 0; i < n; ++i) v[i] *= inv;
+}
+
+}  // namespace revisit::inference

@@ -1,0 +1,50 @@
+// ModelSpec: what the JSON sidecar beside a model file says about it, and the one
+// preprocessing routine shared by the server, the trainer and the evaluator (so that a
+// descriptor is computed the same way everywhere).
+#pragma once
+
+#include <array>
+#include <string>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
+
+namespace revisit::inference {
+
+struct ModelSpec {
+  std::string architecture;             // free-form name, e.g. "squeezenet_fire5"
+  int input_width = 160;                // pixels
+  int input_height = 120;               // pixels
+  std::string channel_order = "BGR";    // "BGR" or "RGB": order of the input planes
+  std::array<float, 3> mean{0, 0, 0};   // subtracted per plane, in channel_order, 0..255 units
+  float scale = 1.0f;                   // multiplied after mean subtraction
+  std::string output_layer;             // empty: the network's default output
+  int descriptor_dim = 128;             // floats per descriptor
+  bool l2_normalize = true;             // the server L2-normalises network outputs
+  std::string prototxt;                 // Caffe models only: deploy file, relative to sidecar
+  nlohmann::json extra;                 // everything else (training data, validation figures)
+
+  // Parses a sidecar; throws std::runtime_error naming the bad field.
+  static ModelSpec FromJson(const nlohmann::json& j);
+  static ModelSpec Load(const std::string& sidecar_path);
+  nlohmann::json ToJson() const;
+
+  size_t InputFloats() const { return 3u * input_width * input_height; }
+};
+
+// "models/default.onnx" -> "models/default.json".
+std::string SidecarPathFor(const std::string& model_path);
+
+// Resizes, reorders channels, subtracts the mean and scales `image` (8-bit, 1, 3 or 4
+// channels, BGR as OpenCV decodes it) into `out` (size InputFloats(), CHW layout).
+void Preprocess(const cv::Mat& image, const ModelSpec& spec, float* out);
+
+// Same, for an image already at input size and 3-channel BGR 8-bit (used by the trainer after
+// its own augmentation).
+void PreprocessResized(const cv::Mat& bgr, const ModelSpec& spec, float* out);
+
+// In-place L2 normalisation of `n` floats; leaves an all-zero vector untouched.
+void L2Normalize(float* v, int n);
+
+}  // namespace revisit::inference

@@ -1,0 +1,6 @@
+include(GoogleTest)
+if(REVISIT_BUILD_TRAINER)
+  add_executable(train_test train_test.cc)
+  target_link_libraries(train_test PRIVATE revisit::train GTest::gtest_main)
+  gtest_discover_tests(train_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60)
+endif()

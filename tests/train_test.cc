@@ -1,0 +1,118 @@
+// Trainer: LibTorch and OpenCV dnn (reading the exported ONNX) must compute the same function,
+// Caffe weights must land in the layers of the same name, and the loss must behave as written.
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+
+#include <gtest/gtest.h>
+#include <opencv2/dnn.hpp>
+
+#include "inference/describer.h"
+#include "train/net.h"
+#include "train/onnx_export.h"
+#include "train/trainer.h"
+
+namespace fs = std::filesystem;
+using namespace revisit::train;
+
+namespace {
+
+fs::path TempDir() {
+  fs::path p = fs::temp_directory_path() / ("revisit_train_test_" + std::to_string(::getpid()));
+  fs::create_directories(p);
+  return p;
+}
+
+void ExpectOpenCvMatchesTorch(const std::string& arch_name) {
+  torch::manual_seed(7);
+  DescriptorNet net(MakeArchitecture(arch_name, 128));
+  {
+    // Non-zero biases so that a dropped bias would be noticed.
+    torch::NoGradGuard g;
+    for (auto& p : net.parameters()) if (p.dim() == 1) p.uniform_(-0.1, 0.1);
+  }
+  const fs::path onnx = TempDir() / (arch_name + ".onnx");
+  ExportModel(net, onnx.string(), {{"test", true}});
+  revisit::inference::Describer describer({onnx.string(), ""});
+  EXPECT_EQ(describer.spec().descriptor_dim, 128);
+  const auto& spec = net.arch().spec;
+  torch::Tensor x = torch::randn({3, 3, spec.input_height, spec.input_width}) * 50;
+  torch::Tensor expected;
+  {
+    torch::NoGradGuard g;
+    expected = net.Embed(x);
+  }
+  std::vector<const float*> inputs;
+  for (int i = 0; i < 3; ++i) inputs.push_back(x[i].contiguous().data_ptr<float>());
+  std::vector<torch::Tensor> keep;
+  for (int i = 0; i < 3; ++i) keep.push_back(x[i].contiguous());
+  inputs.clear();
+  for (auto& k : keep) inputs.push_back(k.data_ptr<float>());
+  cv::Mat got = describer.Describe(inputs);
+  ASSERT_EQ(got.rows, 3);
+  ASSERT_EQ(got.cols, 128);
+  double max_diff = 0;
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 128; ++j)
+      max_diff = std::max(max_diff, std::abs(double(got.at<float>(i, j)) - expected[i][j].item<double>()));
+  EXPECT_LT(max_diff, 1e-4) << arch_name;
+}
+
+}  // namespace
+
+TEST(Architecture, caffenet4_has_the_papers_layers_and_shapes) {
+  auto shapes = ParamShapes(MakeArchitecture("caffenet4"));
+  ASSERT_EQ(shapes.size(), 5u);
+  EXPECT_EQ(shapes[0].name, "conv1");
+  EXPECT_EQ(shapes[0].weight, (std::vector<int64_t>{96, 3, 11, 11}));
+  EXPECT_EQ(shapes[1].weight, (std::vector<int64_t>{256, 48, 5, 5}));  // group 2
+  EXPECT_EQ(shapes[3].weight, (std::vector<int64_t>{384, 192, 3, 3}));  // conv4, group 2
+  // 120x160 -> conv1 28x38 -> pool 14x19 -> pool 7x9 (Caffe rounds up)
+  EXPECT_EQ(shapes[4].weight, (std::vector<int64_t>{128, 384 * 7 * 9}));
+}
+
+TEST(Architecture, caffe_pooling_rounds_up) {
+  EXPECT_EQ(CaffePoolOut(28, 3, 2), 14);
+  EXPECT_EQ(CaffePoolOut(38, 3, 2), 19);
+  EXPECT_EQ(CaffePoolOut(57, 3, 2), 28);
+  EXPECT_THROW(MakeArchitecture("vgg16"), std::invalid_argument);
+}
+
+TEST(OnnxExport, opencv_matches_libtorch_caffenet4) { ExpectOpenCvMatchesTorch("caffenet4"); }
+TEST(OnnxExport, opencv_matches_libtorch_squeezenet_fire5) { ExpectOpenCvMatchesTorch("squeezenet_fire5"); }
+TEST(OnnxExport, opencv_matches_libtorch_squeezenet_fire9) { ExpectOpenCvMatchesTorch("squeezenet_fire9"); }
+
+TEST(CaffeInit, weights_land_in_layers_of_the_same_name) {
+  // Build a small Caffe model whose weights we know, by writing a prototxt and a caffemodel
+  // from OpenCV... OpenCV cannot write caffemodels, so use the pretrained SqueezeNet when the
+  // shared folder is there and check a few values against OpenCV's own reading.
+  const char* root = std::getenv("REVISIT_SHARED");
+  fs::path dir = fs::path(root ? root : "../shared") / "models/squeezenet_v1.0";
+  if (!fs::exists(dir / "squeezenet_v1.0.caffemodel")) GTEST_SKIP() << "no pretrained SqueezeNet at " << dir;
+  DescriptorNet net(MakeArchitecture("squeezenet_fire5"));
+  auto loaded = LoadCaffe(net, (dir / "deploy.prototxt").string(), (dir / "squeezenet_v1.0.caffemodel").string());
+  EXPECT_EQ(loaded.size(), 1u + 4 * 3);  // conv1 + fire2..5 x 3 convolutions; fc stays new
+  cv::dnn::Net caffe = cv::dnn::readNetFromCaffe((dir / "deploy.prototxt").string(), (dir / "squeezenet_v1.0.caffemodel").string());
+  for (const std::string name : {"conv1", "fire3/conv3x3_2", "fire5/conv1x1_1"}) {
+    cv::Mat w = caffe.getParam(name, 0), b = caffe.getParam(name, 1);
+    torch::Tensor tw = net.weight(name).flatten();
+    EXPECT_FLOAT_EQ(tw[0].item<float>(), w.ptr<float>()[0]) << name;
+    EXPECT_FLOAT_EQ(tw[tw.numel() - 1].item<float>(), w.ptr<float>()[w.total() - 1]) << name;
+    EXPECT_FLOAT_EQ(net.bias(name)[3].item<float>(), b.ptr<float>()[3]) << name;
+  }
+}
+
+TEST(RatioLoss, zero_when_negative_far_and_positive_close) {
+  torch::Tensor a = torch::zeros({1, 2}), p = torch::zeros({1, 2}), n = torch::tensor({{3.0f, 0.0f}});
+  auto [loss, active] = RatioLoss(a, p, n, torch::Tensor(), 1.0f);
+  EXPECT_NEAR(loss.item<float>(), 0.0f, 1e-6);
+  EXPECT_EQ(active, 0.0);
+}
+
+TEST(RatioLoss, matches_the_papers_formula) {
+  // d(a,p) = 1, d(a,n) = 1: 1 - 1/(1+1) = 0.5
+  torch::Tensor a = torch::zeros({1, 2}), p = torch::tensor({{1.0f, 0.0f}}), n = torch::tensor({{0.0f, 1.0f}});
+  auto [loss, active] = RatioLoss(a, p, n, torch::Tensor(), 1.0f);
+  EXPECT_NEAR(loss.item<float>(), 0.5f, 1e-5);
+  EXPECT_EQ(active, 1.0);
+}

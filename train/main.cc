@@ -1,0 +1,126 @@
+// revisit-train: trains a descriptor network with triplets and exports ONNX + sidecar.
+#include <unistd.h>
+
+#include <chrono>
+#include <cstdio>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+
+#include <CLI/CLI.hpp>
+
+#include "train/net.h"
+#include "train/onnx_export.h"
+#include "train/trainer.h"
+
+namespace fs = std::filesystem;
+using namespace revisit::train;
+
+// OpenBLAS threads fight LibTorch's, and glibc's malloc returns large blocks to the OS after
+// every step (mmap/munmap per batch tensor): both are set before the process starts, so the
+// tool re-executes itself once with them in place.
+static void EnsureEnvironment(char** argv) {
+  if (std::getenv("REVISIT_TRAIN_ENV")) return;
+  setenv("REVISIT_TRAIN_ENV", "1", 1);
+  setenv("OPENBLAS_NUM_THREADS", "1", 0);
+  setenv("OMP_NUM_THREADS", "1", 0);
+  if (!std::getenv("GLIBC_TUNABLES"))
+    setenv("GLIBC_TUNABLES", "glibc.malloc.mmap_threshold=1073741824:glibc.malloc.trim_threshold=1073741824", 1);
+  execv("/proc/self/exe", argv);  // on failure, carry on in this process
+}
+
+int main(int argc, char** argv) {
+  EnsureEnvironment(argv);
+  CLI::App app{"revisit-train: train an appearance-invariant place descriptor with triplets (ratio loss), "
+               "then export it as ONNX plus the JSON sidecar revisitd reads."};
+  std::string data_path, arch_name = "caffenet4", out = "models/default.onnx", prototxt, caffemodel;
+  int dim = 128, threads = 0;
+  bool resume = false;
+  TrainOptions o;
+  app.add_option("--data", data_path, "training data config (JSON; see train/README.md)")->required()->check(CLI::ExistingFile);
+  app.add_option("--arch", arch_name, "architecture: caffenet4 (the paper's) or squeezenet_fire2..9")->capture_default_str();
+  app.add_option("--dim", dim, "descriptor dimension")->capture_default_str();
+  app.add_option("--init-prototxt", prototxt, "Caffe deploy.prototxt to initialise from (layers matched by name)");
+  app.add_option("--init-caffemodel", caffemodel, "Caffe .caffemodel with the pretrained weights");
+  app.add_option("--iterations", o.iterations, "optimiser steps")->capture_default_str();
+  app.add_option("--batch", o.batch, "triplets per step")->capture_default_str();
+  app.add_option("--lr", o.lr, "global learning rate")->capture_default_str();
+  app.add_option("--trunk-lr-mult", o.trunk_lr_mult, "learning-rate multiplier of the pretrained layers; 0 freezes them")->capture_default_str();
+  app.add_option("--weight-decay", o.weight_decay, "lambda of lambda*||w||^2")->capture_default_str();
+  app.add_option("--margin", o.margin, "beta of the ratio loss")->capture_default_str();
+  app.add_option("--optimizer", o.optimizer, "sgd (momentum 0.9) or adam")->check(CLI::IsMember({"sgd", "adam"}))->capture_default_str();
+  app.add_option("--batch-negatives", o.batch_negatives, "use every other-place image of a batch as a negative (true/false)")->capture_default_str();
+  app.add_option("--aug-photometric", o.augment.photometric, "photometric augmentation strength (0 = off)")->capture_default_str();
+  app.add_option("--aug-geometric", o.augment.geometric, "geometric augmentation strength (0 = off)")->capture_default_str();
+  app.add_option("--seed", o.seed, "random seed (initialisation, sampling, augmentation)")->capture_default_str();
+  app.add_option("--threads", threads, "LibTorch threads (0 = all cores)")->capture_default_str();
+  app.add_option("--log-every", o.log_every, "steps between progress lines")->capture_default_str();
+  app.add_option("--val-every", o.val_every, "steps between validations (0 = at the end only)")->capture_default_str();
+  app.add_option("--checkpoint-every", o.checkpoint_every, "steps between checkpoints")->capture_default_str();
+  app.add_option("--run-dir", o.run_dir, "folder for checkpoints")->capture_default_str();
+  app.add_flag("--resume", resume, "continue from the checkpoint in --run-dir");
+  app.add_option("--out", out, "ONNX file to write; the sidecar goes beside it with .json")->capture_default_str();
+  CLI11_PARSE(app, argc, argv);
+
+  try {
+    torch::set_num_threads(threads > 0 ? threads : static_cast<int>(std::thread::hardware_concurrency()));
+    torch::manual_seed(o.seed);
+    Architecture arch = MakeArchitecture(arch_name, dim);
+    nlohmann::json config;
+    {
+      std::ifstream in(data_path);
+      try {
+        in >> config;
+      } catch (const std::exception& e) {
+        throw std::runtime_error(data_path + " is not valid JSON: " + e.what());
+      }
+    }
+    // Validate everything before spending time.
+    DataSet data = ReadDataConfig(config, fs::path(data_path).parent_path().string());
+    size_t n_images = 0;
+    for (auto& r : data.routes)
+      for (auto& t : r.traversals) n_images += t.files.size();
+    std::fprintf(stderr, "data: %zu routes, %zu images; loading...\n", data.routes.size(), n_images);
+    const int store_w = arch.spec.input_width * 11 / 10, store_h = arch.spec.input_height * 11 / 10;
+    LoadImages(data, store_w, store_h);
+    DescriptorNet net(arch);
+    std::vector<std::string> loaded;
+    if (!caffemodel.empty()) {
+      if (prototxt.empty()) throw std::runtime_error("--init-caffemodel needs --init-prototxt");
+      loaded = LoadCaffe(net, prototxt, caffemodel);
+      if (loaded.empty()) throw std::runtime_error("no layer of " + caffemodel + " matches architecture " + arch_name);
+      std::fprintf(stderr, "initialised %zu layers from %s\n", loaded.size(), caffemodel.c_str());
+    }
+    const auto t0 = std::chrono::steady_clock::now();
+    std::vector<ValidationResult> untrained;
+    if (!resume) untrained = Validate(net, data);
+    auto val = Train(net, data, o, resume);
+    const double minutes = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() / 60;
+    nlohmann::json extra = {
+        {"trained_by", "revisit-train"},
+        {"training",
+         {{"data", config},
+          {"init", caffemodel.empty() ? "random" : fs::path(caffemodel).filename().string()},
+          {"layers_initialised", loaded},
+          {"iterations", o.iterations},
+          {"batch_triplets", o.batch},
+          {"lr", o.lr},
+          {"trunk_lr_mult", o.trunk_lr_mult},
+          {"weight_decay", o.weight_decay},
+          {"margin", o.margin},
+          {"optimizer", o.optimizer},
+          {"batch_negatives", o.batch_negatives},
+          {"augment", {{"photometric", o.augment.photometric}, {"geometric", o.augment.geometric}}},
+          {"seed", o.seed},
+          {"minutes", minutes}}},
+        {"validation", ValidationJson(val)},
+        {"validation_untrained", ValidationJson(untrained)}};
+    if (fs::path(out).has_parent_path()) fs::create_directories(fs::path(out).parent_path());
+    ExportModel(net, out, extra);
+    std::fprintf(stderr, "wrote %s and %s\n", out.c_str(), revisit::inference::SidecarPathFor(out).c_str());
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "revisit-train: error: %s\n", e.what());
+    return 1;
+  }
+  return 0;
+}

@@ -1,0 +1,215 @@
+#include "train/trainer.h"
+
+#include <chrono>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+
+#include <opencv2/imgcodecs.hpp>
+
+#include "inference/model_spec.h"
+
+namespace revisit::train {
+
+namespace fs = std::filesystem;
+
+std::pair<torch::Tensor, double> RatioLoss(const torch::Tensor& a, const torch::Tensor& p, const torch::Tensor& n,
+                                           const torch::Tensor& mask, float margin) {
+  auto dist = [](const torch::Tensor& x, const torch::Tensor& y) {
+    return torch::sqrt((x - y).pow(2).sum(-1) + 1e-12);  // eps: finite gradient at d = 0
+  };
+  torch::Tensor dp = dist(a, p);                                    // [B]
+  torch::Tensor dn = n.dim() == 3 ? dist(a.unsqueeze(1), n) : dist(a, n).unsqueeze(1);  // [B, K]
+  torch::Tensor cost = torch::relu(1.0 - dn / (margin + dp.unsqueeze(1)));
+  torch::Tensor m = mask.defined() && mask.numel() > 0 ? mask.to(torch::kFloat32) : torch::ones_like(cost);
+  const double valid = m.sum().item<double>();
+  torch::Tensor loss = (cost * m).sum() / std::max(valid, 1.0);
+  const double active = ((cost > 0).to(torch::kFloat32) * m).sum().item<double>() / std::max(valid, 1.0);
+  return {loss, active};
+}
+
+namespace {
+
+torch::Tensor Inputs(const std::vector<std::vector<float>>& inputs, const inference::ModelSpec& s) {
+  torch::Tensor t = torch::empty({static_cast<int64_t>(inputs.size()), 3, s.input_height, s.input_width});
+  for (size_t i = 0; i < inputs.size(); ++i)
+    std::memcpy(t[i].data_ptr<float>(), inputs[i].data(), s.InputFloats() * sizeof(float));
+  return t;
+}
+
+torch::Tensor EmbedFiles(DescriptorNet& net, const std::vector<std::string>& files) {
+  const auto& spec = net.arch().spec;
+  std::vector<torch::Tensor> parts;
+  torch::NoGradGuard no_grad;
+  for (size_t b = 0; b < files.size(); b += 32) {
+    std::vector<std::vector<float>> inputs;
+    for (size_t i = b; i < std::min(files.size(), b + 32); ++i) {
+      cv::Mat img = cv::imread(files[i], cv::IMREAD_COLOR);
+      if (img.empty()) throw std::runtime_error("cannot read " + files[i]);
+      inputs.emplace_back(spec.InputFloats());
+      inference::Preprocess(img, spec, inputs.back().data());
+    }
+    parts.push_back(net.Embed(Inputs(inputs, spec)));
+  }
+  return torch::cat(parts, 0);
+}
+
+std::string Duration(double s) {
+  char buf[32];
+  if (s >= 3600) std::snprintf(buf, sizeof buf, "%dh%02dm", int(s / 3600), int(s / 60) % 60);
+  else std::snprintf(buf, sizeof buf, "%dm%02ds", int(s / 60), int(s) % 60);
+  return buf;
+}
+
+}  // namespace
+
+std::vector<ValidationResult> Validate(DescriptorNet& net, const DataSet& data) {
+  std::vector<ValidationResult> out;
+  for (const auto& route : data.routes) {
+    if (route.val_end <= route.val_begin) continue;
+    for (auto [ri, qi] : route.validation_pairs) {
+      const auto& ref = route.traversals[ri];
+      const auto& qry = route.traversals[qi];
+      std::vector<std::string> rf(ref.files.begin() + route.val_begin, ref.files.begin() + route.val_end);
+      std::vector<std::string> qf(qry.files.begin() + route.val_begin, qry.files.begin() + route.val_end);
+      torch::Tensor r = EmbedFiles(net, rf), q = EmbedFiles(net, qf);
+      torch::Tensor best = torch::cdist(q, r).argmin(1);
+      ValidationResult v{route.name, ref.name, qry.name, static_cast<int>(qf.size()), 0};
+      int correct = 0;
+      for (int i = 0; i < v.queries; ++i) {
+        int j = best[i].item<int>();
+        if (cv::norm(qry.positions[route.val_begin + i] - ref.positions[route.val_begin + j]) <= route.positive_radius)
+          ++correct;
+      }
+      v.recall_at_1 = v.queries ? double(correct) / v.queries : 0;
+      out.push_back(v);
+    }
+  }
+  return out;
+}
+
+nlohmann::json ValidationJson(const std::vector<ValidationResult>& results) {
+  nlohmann::json j = nlohmann::json::array();
+  for (const auto& v : results)
+    j.push_back({{"route", v.route}, {"reference", v.reference}, {"query", v.query}, {"queries", v.queries},
+                 {"recall_at_1", v.recall_at_1}});
+  return j;
+}
+
+static void PrintValidation(const std::vector<ValidationResult>& v, int it) {
+  double sum = 0;
+  for (const auto& r : v) {
+    std::fprintf(stderr, "  val it %d  %s %s->%s  R@1 %.3f (%d queries)\n", it, r.route.c_str(), r.reference.c_str(),
+                 r.query.c_str(), r.recall_at_1, r.queries);
+    sum += r.recall_at_1;
+  }
+  if (!v.empty()) std::fprintf(stderr, "  val it %d  mean R@1 %.3f\n", it, sum / v.size());
+}
+
+std::vector<ValidationResult> Train(DescriptorNet& net, const DataSet& data, const TrainOptions& o, bool resume) {
+  const auto& spec = net.arch().spec;
+  const bool frozen = o.trunk_lr_mult <= 0;
+  net.set_freeze_trunk(frozen);
+  std::vector<torch::optim::OptimizerParamGroup> groups;
+  auto make_options = [&](float lr) -> std::unique_ptr<torch::optim::OptimizerOptions> {
+    // weight_decay adds wd*w to the gradient: the gradient of lambda*||w||^2 is 2*lambda*w.
+    if (o.optimizer == "adam") return std::make_unique<torch::optim::AdamOptions>(torch::optim::AdamOptions(lr).weight_decay(2 * o.weight_decay));
+    return std::make_unique<torch::optim::SGDOptions>(torch::optim::SGDOptions(lr).momentum(0.9).weight_decay(2 * o.weight_decay));
+  };
+  if (!frozen) groups.emplace_back(net.TrunkParameters(), make_options(o.lr * o.trunk_lr_mult));
+  else for (auto& t : net.TrunkParameters()) t.set_requires_grad(false);
+  groups.emplace_back(net.HeadParameters(), make_options(o.lr));
+  std::unique_ptr<torch::optim::Optimizer> opt;
+  if (o.optimizer == "adam") opt = std::make_unique<torch::optim::Adam>(groups, torch::optim::AdamOptions(o.lr));
+  else if (o.optimizer == "sgd") opt = std::make_unique<torch::optim::SGD>(groups, torch::optim::SGDOptions(o.lr));
+  else throw std::invalid_argument("optimizer must be sgd or adam");
+
+  fs::create_directories(o.run_dir);
+  const std::string ck_model = o.run_dir + "/checkpoint.pt", ck_opt = o.run_dir + "/optimizer.pt",
+                    ck_state = o.run_dir + "/state.json";
+  int start = 0;
+  if (resume && fs::exists(ck_state)) {
+    torch::serialize::InputArchive am, ao;
+    am.load_from(ck_model);
+    net.load(am);
+    ao.load_from(ck_opt);
+    opt->load(ao);
+    nlohmann::json st;
+    std::ifstream(ck_state) >> st;
+    start = st.at("iteration").get<int>();
+    std::fprintf(stderr, "resumed from %s at iteration %d\n", o.run_dir.c_str(), start);
+  }
+  auto checkpoint = [&](int it) {
+    torch::serialize::OutputArchive am, ao;
+    net.save(am);
+    am.save_to(ck_model + ".tmp");
+    opt->save(ao);
+    ao.save_to(ck_opt + ".tmp");
+    fs::rename(ck_model + ".tmp", ck_model);
+    fs::rename(ck_opt + ".tmp", ck_opt);
+    std::ofstream(ck_state) << nlohmann::json{{"iteration", it}, {"seed", o.seed}}.dump() << "\n";
+  };
+
+  std::vector<ValidationResult> last;
+  if (start == 0 && o.val_every > 0) PrintValidation(last = Validate(net, data), 0);
+  const auto t0 = std::chrono::steady_clock::now();
+  double loss_acc = 0, active_acc = 0;
+  int acc_n = 0;
+  const int B = o.batch;
+  for (int it = start + 1; it <= o.iterations; ++it) {
+    // Per-step generator: a resumed run samples exactly what an uninterrupted one would.
+    std::mt19937 rng(static_cast<uint32_t>(o.seed * 1000003u + it));
+    std::vector<Triplet> ts;
+    std::vector<std::vector<float>> inputs(3 * B, std::vector<float>(spec.InputFloats()));
+    struct Ref { int r, t, i; };
+    std::vector<Ref> refs(3 * B);
+    for (int b = 0; b < B; ++b) {
+      Triplet t = SampleTriplet(data, rng);
+      ts.push_back(t);
+      const auto& route = data.routes[t.route];
+      const Ref rr[3] = {{t.route, t.anchor_traversal, t.anchor},
+                         {t.route, t.positive_traversal, t.positive},
+                         {t.route, t.negative_traversal, t.negative}};
+      for (int k = 0; k < 3; ++k) {
+        refs[k * B + b] = rr[k];
+        cv::Mat img = Augment(route.traversals[rr[k].t].images[rr[k].i], spec.input_width, spec.input_height, o.augment, rng);
+        inference::PreprocessResized(img, spec, inputs[k * B + b].data());
+      }
+    }
+    torch::Tensor e = net.Embed(Inputs(inputs, spec));
+    torch::Tensor a = e.slice(0, 0, B), p = e.slice(0, B, 2 * B), n = e.slice(0, 2 * B, 3 * B);
+    std::pair<torch::Tensor, double> lr;
+    if (o.batch_negatives) {
+      // Every image of the batch that shows another place than anchor b is a negative for b.
+      torch::Tensor mask = torch::zeros({B, 3 * B});
+      auto ma = mask.accessor<float, 2>();
+      for (int b = 0; b < B; ++b)
+        for (int k = 0; k < 3 * B; ++k)
+          ma[b][k] = IsNegative(data, refs[b].r, refs[b].t, refs[b].i, refs[k].r, refs[k].t, refs[k].i) ? 1.f : 0.f;
+      lr = RatioLoss(a, p, e.unsqueeze(0).expand({B, 3 * B, e.size(1)}), mask, o.margin);
+    } else {
+      lr = RatioLoss(a, p, n, torch::Tensor(), o.margin);
+    }
+    opt->zero_grad();
+    lr.first.backward();
+    opt->step();
+    loss_acc += lr.first.item<double>();
+    active_acc += lr.second;
+    ++acc_n;
+    if (it % o.log_every == 0 || it == o.iterations) {
+      double el = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+      double ips = (it - start) / el;
+      std::fprintf(stderr, "it %d/%d  %.2f it/s  %.0f triplets/s  loss %.4f  active %.2f  ETA %s\n", it, o.iterations,
+                   ips, ips * B, loss_acc / acc_n, active_acc / acc_n, Duration((o.iterations - it) / ips).c_str());
+      loss_acc = active_acc = 0;
+      acc_n = 0;
+    }
+    if (o.checkpoint_every > 0 && it % o.checkpoint_every == 0) checkpoint(it);
+    if (o.val_every > 0 && it % o.val_every == 0 && it != o.iterations) PrintValidation(last = Validate(net, data), it);
+  }
+  checkpoint(o.iterations);
+  PrintValidation(last = Validate(net, data), o.iterations);
+  return last;
+}
+
+}  // namespace revisit::train
