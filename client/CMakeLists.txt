@@ -1,1 +1,8 @@
-# (filled in below)
+# The client library: small public header (revisit_client.h), links only proto and Boost.
+add_library(revisit_client revisit_client.cc)
+add_library(revisit::client ALIAS revisit_client)
+target_include_directories(revisit_client PUBLIC ${PROJECT_SOURCE_DIR})
+target_link_libraries(revisit_client PUBLIC nlohmann_json::nlohmann_json PRIVATE revisit::proto Boost::boost Threads::Threads)
+
+add_executable(revisit cli/main.cc)
+target_link_libraries(revisit PRIVATE revisit::client CLI11::CLI11)

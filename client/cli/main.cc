@@ -1,0 +1,303 @@
+// revisit: command-line client of revisitd.
+#include <unistd.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cstdio>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <iostream>
+#include <sstream>
+
+#include <CLI/CLI.hpp>
+
+#include "client/revisit_client.h"
+
+namespace fs = std::filesystem;
+using revisit::client::Client;
+using revisit::client::ClientError;
+
+namespace {
+
+std::string ReadFile(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) throw ClientError("file_error", "cannot read " + path);
+  std::ostringstream ss;
+  ss << in.rdbuf();
+  return ss.str();
+}
+
+bool IsImage(const fs::path& p) {
+  static const char* kExt[] = {".jpg", ".jpeg", ".png", ".bmp", ".ppm", ".pgm", ".tif", ".tiff", ".webp"};
+  std::string e = p.extension().string();
+  std::transform(e.begin(), e.end(), e.begin(), ::tolower);
+  return std::find_if(std::begin(kExt), std::end(kExt), [&](const char* x) { return e == x; }) != std::end(kExt);
+}
+
+// Metadata CSV: a header with "name" and any other columns; "timestamp" becomes the place's
+// timestamp, every other column goes into meta (numbers as numbers).
+std::map<std::string, nlohmann::json> ReadMeta(const std::string& path) {
+  std::map<std::string, nlohmann::json> out;
+  std::ifstream in(path);
+  if (!in) throw ClientError("file_error", "cannot read metadata file " + path);
+  auto split = [](const std::string& line) {
+    std::vector<std::string> v;
+    std::stringstream ss(line);
+    std::string c;
+    while (std::getline(ss, c, ',')) {
+      c.erase(0, c.find_first_not_of(" \t\r"));
+      c.erase(c.find_last_not_of(" \t\r") + 1);
+      v.push_back(c);
+    }
+    return v;
+  };
+  std::string line;
+  if (!std::getline(in, line)) throw ClientError("file_error", path + " is empty");
+  auto cols = split(line);
+  auto name_col = std::find(cols.begin(), cols.end(), "name");
+  if (name_col == cols.end()) throw ClientError("file_error", path + ": header has no 'name' column");
+  const size_t ni = name_col - cols.begin();
+  int lineno = 1;
+  while (std::getline(in, line)) {
+    ++lineno;
+    if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
+    auto v = split(line);
+    if (v.size() != cols.size())
+      throw ClientError("file_error", path + ":" + std::to_string(lineno) + ": has " + std::to_string(v.size()) +
+                                          " fields, the header has " + std::to_string(cols.size()));
+    nlohmann::json row = nlohmann::json::object();
+    for (size_t i = 0; i < cols.size(); ++i) {
+      if (i == ni) continue;
+      char* end = nullptr;
+      double d = std::strtod(v[i].c_str(), &end);
+      if (!v[i].empty() && end && *end == '\0') row[cols[i]] = d;
+      else row[cols[i]] = v[i];
+    }
+    out[v[ni]] = row;
+  }
+  return out;
+}
+
+void PrintTable(const std::string& query, const std::vector<revisit::client::Candidate>& cands) {
+  std::printf("%s\n", query.c_str());
+  if (cands.empty()) std::printf("  (no candidates)\n");
+  else std::printf("  %4s  %-10s  %-16s  %6s  %-24s  %s\n", "rank", "distance", "traversal", "seq", "name", "place_id");
+  for (size_t i = 0; i < cands.size(); ++i)
+    std::printf("  %4zu  %-10.4f  %-16s  %6lld  %-24s  %lld\n", i + 1, cands[i].distance, cands[i].traversal.c_str(),
+                static_cast<long long>(cands[i].seq), cands[i].name.c_str(), static_cast<long long>(cands[i].place_id));
+}
+
+nlohmann::ordered_json CandidatesJson(const std::vector<revisit::client::Candidate>& cands) {
+  nlohmann::ordered_json arr = nlohmann::ordered_json::array();
+  for (const auto& c : cands) {
+    nlohmann::ordered_json j = {{"name", c.name}, {"traversal", c.traversal}, {"place_id", c.place_id},
+                        {"seq", c.seq},   {"distance", c.distance},   {"meta", c.meta}};
+    if (c.timestamp) j["timestamp"] = *c.timestamp;
+    arr.push_back(j);
+  }
+  return arr;
+}
+
+class Progress {
+ public:
+  Progress(size_t total, bool enabled) : total_(total), enabled_(enabled && isatty(STDERR_FILENO)) {}
+  void Update(size_t done) {
+    if (!enabled_) return;
+    const double el = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0_).count();
+    const double rate = el > 0 ? done / el : 0;
+    const int width = 30, filled = total_ ? static_cast<int>(width * done / total_) : width;
+    std::fprintf(stderr, "\r[%s%s] %zu/%zu  %.1f img/s  ETA %.0fs   ", std::string(filled, '#').c_str(),
+                 std::string(width - filled, ' ').c_str(), done, total_, rate, rate > 0 ? (total_ - done) / rate : 0.0);
+    if (done == total_) std::fprintf(stderr, "\n");
+  }
+
+ private:
+  size_t total_;
+  bool enabled_;
+  std::chrono::steady_clock::time_point t0_ = std::chrono::steady_clock::now();
+};
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  CLI::App app{"revisit: client for the Revisit place-map server (revisitd). Create maps, upload reference "
+               "traversals, query with images for ranked revisit candidates."};
+  app.require_subcommand(1);
+  const char* env = std::getenv("REVISIT_SERVER");
+  std::string server = env && *env ? env : "127.0.0.1:" + std::to_string(7878);
+  app.add_option("--server", server, "revisitd address HOST:PORT (default: $REVISIT_SERVER, else 127.0.0.1:7878)")
+      ->capture_default_str();
+
+  auto* map_cmd = app.add_subcommand("map", "create, list, inspect and delete maps");
+  map_cmd->require_subcommand(1);
+  std::string map_name;
+  auto* map_create = map_cmd->add_subcommand("create", "create an empty map");
+  map_create->add_option("NAME", map_name, "map name (A-Z a-z 0-9 _ . -)")->required();
+  auto* map_list = map_cmd->add_subcommand("list", "list maps with their place counts");
+  bool json_out = false;
+  map_list->add_flag("--json", json_out, "print JSON");
+  auto* map_info = map_cmd->add_subcommand("info", "show a map's places, traversals, model and index state (JSON)");
+  map_info->add_option("NAME", map_name, "map name")->required();
+  auto* map_delete = map_cmd->add_subcommand("delete", "delete a map and everything in it");
+  map_delete->add_option("NAME", map_name, "map name")->required();
+
+  auto* upload = app.add_subcommand("upload", "upload a folder of images as one traversal, in file-name order");
+  std::string traversal, meta_path, folder;
+  bool quiet = false;
+  int window = 16;
+  upload->add_option("--map", map_name, "map to upload into")->required();
+  upload->add_option("--traversal", traversal, "traversal name (e.g. day1)")->required();
+  upload->add_option("--meta", meta_path, "CSV with a 'name' column and optional timestamp, x, y, z, yaw, lat, lon, ...")
+      ->check(CLI::ExistingFile);
+  upload->add_flag("--quiet", quiet, "no progress bar");
+  upload->add_option("--window", window, "uploads in flight at once")->capture_default_str();
+  upload->add_option("FOLDER", folder, "folder of images")->required()->check(CLI::ExistingDirectory);
+
+  auto* query = app.add_subcommand("query", "query a map with images; prints ranked candidates per image");
+  std::vector<std::string> inputs, exclude;
+  int k = 10;
+  double max_distance = -1;
+  bool by_descriptor = false;
+  query->add_option("--map", map_name, "map to query")->required();
+  query->add_option("-k", k, "candidates per query")->capture_default_str();
+  query->add_flag("--json", json_out, "one JSON object per line, in argument order");
+  query->add_option("--exclude", exclude, "skip places of this traversal (repeatable)");
+  query->add_option("--max-distance", max_distance, "drop candidates farther than this descriptor distance");
+  query->add_flag("--descriptor", by_descriptor, "arguments are text files of descriptor floats, not images");
+  query->add_option("INPUTS", inputs, "query images (or descriptor files with --descriptor)")->required();
+
+  auto* describe = app.add_subcommand("describe", "print an image's descriptor");
+  std::string image;
+  describe->add_option("IMAGE", image, "image file")->required()->check(CLI::ExistingFile);
+  describe->add_flag("--json", json_out, "print a JSON array");
+
+  auto* stats = app.add_subcommand("stats", "print the server's counters (JSON)");
+
+  CLI11_PARSE(app, argc, argv);
+
+  try {
+    auto [host, port] = revisit::client::ParseServerAddress(server);
+    Client c(host, port);
+    if (map_create->parsed()) {
+      c.CreateMap(map_name);
+      std::printf("created map %s\n", map_name.c_str());
+    } else if (map_list->parsed()) {
+      auto maps = c.ListMaps();
+      if (json_out) {
+        std::printf("%s\n", maps.dump().c_str());
+      } else {
+        std::printf("%-24s %10s %11s  %s\n", "map", "places", "traversals", "model");
+        for (const auto& m : maps)
+          std::printf("%-24s %10lld %11lld  %s\n", m["name"].get<std::string>().c_str(), m["places"].get<long long>(),
+                      m["traversals"].get<long long>(), m["model_compatible"].get<bool>() ? "ok" : "MISMATCH");
+      }
+    } else if (map_info->parsed()) {
+      std::printf("%s\n", c.MapInfo(map_name).dump(2).c_str());
+    } else if (map_delete->parsed()) {
+      c.DeleteMap(map_name);
+      std::printf("deleted map %s\n", map_name.c_str());
+    } else if (upload->parsed()) {
+      std::vector<fs::path> files;
+      for (const auto& e : fs::directory_iterator(folder))
+        if (e.is_regular_file() && IsImage(e.path())) files.push_back(e.path());
+      std::sort(files.begin(), files.end());
+      if (files.empty()) throw ClientError("file_error", "no images in " + folder);
+      std::map<std::string, nlohmann::json> meta;
+      if (!meta_path.empty()) meta = ReadMeta(meta_path);
+      Progress progress(files.size(), !quiet);
+      size_t done = 0, failed = 0;
+      c.UploadMany(
+          map_name, files.size(),
+          [&](size_t i) {
+            revisit::client::PlaceUpload p;
+            p.traversal = traversal;
+            p.name = files[i].filename().string();
+            p.seq = static_cast<int64_t>(i);
+            p.image = ReadFile(files[i].string());
+            auto it = meta.find(p.name);
+            if (it != meta.end()) {
+              p.meta = it->second;
+              if (p.meta.contains("timestamp") && p.meta["timestamp"].is_number()) {
+                p.timestamp = p.meta["timestamp"].get<double>();
+                p.meta.erase("timestamp");
+              }
+            }
+            return p;
+          },
+          [&](size_t i, const revisit::client::UploadResult& r) {
+            ++done;
+            if (!r.ok) {
+              ++failed;
+              std::fprintf(stderr, "\n%s: %s: %s\n", files[i].filename().c_str(), r.error_code.c_str(),
+                           r.error_message.c_str());
+            }
+            progress.Update(done);
+          },
+          window);
+      std::fprintf(stderr, "uploaded %zu of %zu images to %s/%s\n", done - failed, files.size(), map_name.c_str(),
+                   traversal.c_str());
+      if (failed) return 3;
+    } else if (query->parsed()) {
+      revisit::client::QueryOptions o;
+      o.k = k;
+      o.exclude_traversals = exclude;
+      o.max_distance = static_cast<float>(max_distance);
+      std::vector<revisit::client::QueryResult> results;
+      if (by_descriptor) {
+        for (const auto& f : inputs) {
+          std::istringstream ss(ReadFile(f));
+          std::vector<float> d;
+          float v;
+          while (ss >> v) d.push_back(v);
+          revisit::client::QueryResult r;
+          try {
+            r.candidates = c.QueryDescriptor(map_name, d, o);
+            r.ok = true;
+          } catch (const ClientError& e) {
+            if (e.code() == "connection_lost") throw;
+            r.error_code = e.code();
+            r.error_message = e.what();
+          }
+          results.push_back(std::move(r));
+        }
+      } else {
+        for (const auto& f : inputs)
+          if (!fs::is_regular_file(f)) throw ClientError("file_error", "no such image file " + f);
+        results = c.QueryMany(map_name, inputs.size(), [&](size_t i) { return ReadFile(inputs[i]); }, o);
+      }
+      int status = 0;
+      for (size_t i = 0; i < inputs.size(); ++i) {
+        const std::string base = fs::path(inputs[i]).filename().string();
+        const auto& r = results[i];
+        if (!r.ok) {
+          std::fprintf(stderr, "error: %s: %s: %s\n", base.c_str(), r.error_code.c_str(), r.error_message.c_str());
+          if (json_out)
+            std::printf("%s\n", nlohmann::json{{"query", base}, {"error", {{"code", r.error_code}, {"message", r.error_message}}}}.dump().c_str());
+          status = 1;
+          continue;
+        }
+        if (json_out) std::printf("%s\n", nlohmann::ordered_json{{"query", base}, {"candidates", CandidatesJson(r.candidates)}}.dump().c_str());
+        else PrintTable(base, r.candidates);
+      }
+      std::fflush(stdout);
+      return status;
+    } else if (describe->parsed()) {
+      auto d = c.Describe(ReadFile(image));
+      if (json_out) {
+        std::printf("%s\n", nlohmann::json(d).dump().c_str());
+      } else {
+        for (size_t i = 0; i < d.size(); ++i) std::printf("%.7g%c", d[i], i + 1 == d.size() ? '\n' : ' ');
+      }
+    } else if (stats->parsed()) {
+      std::printf("%s\n", c.Stats().dump(2).c_str());
+    }
+  } catch (const ClientError& e) {
+    std::fprintf(stderr, "error: %s: %s\n", e.code().c_str(), e.what());
+    return 1;
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "error: %s\n", e.what());
+    return 1;
+  }
+  return 0;
+}

@@ -1,0 +1,243 @@
+#include "client/revisit_client.h"
+
+#include <map>
+
+#include <boost/asio.hpp>
+
+#include "proto/frame.h"
+#include "proto/messages.h"
+
+namespace revisit::client {
+
+namespace asio = boost::asio;
+using proto::MessageType;
+
+struct Client::Impl {
+  asio::io_context io;
+  asio::ip::tcp::socket socket{io};
+  proto::FrameDecoder decoder{1u << 30};  // the server bounds what it sends
+  uint32_t next_id = 1;
+
+  uint32_t Send(uint8_t type, const nlohmann::json& header, const std::string& body) {
+    proto::Frame f;
+    f.type = type;
+    f.request_id = next_id++;
+    f.header = header.dump();
+    f.body = body;
+    std::string bytes = proto::EncodeFrame(f);
+    boost::system::error_code ec;
+    asio::write(socket, asio::buffer(bytes), ec);
+    if (ec) throw ClientError("connection_lost", "cannot send to server: " + ec.message());
+    return f.request_id;
+  }
+
+  proto::Frame Receive() {
+    for (;;) {
+      proto::DecodeResult r = decoder.Next();
+      if (r.status == proto::DecodeStatus::kFrame) return std::move(r.frame);
+      if (r.status == proto::DecodeStatus::kError) throw ClientError("protocol_error", "bad frame from server: " + r.error_message);
+      char buf[65536];
+      boost::system::error_code ec;
+      size_t n = socket.read_some(asio::buffer(buf), ec);
+      if (ec) throw ClientError("connection_lost", "server closed the connection: " + ec.message());
+      decoder.Append(buf, n);
+    }
+  }
+};
+
+namespace {
+
+bool IsError(const proto::Frame& f) { return f.type == static_cast<uint8_t>(MessageType::kError); }
+
+nlohmann::json HeaderOf(const proto::Frame& f) {
+  if (f.header.empty()) return nlohmann::json::object();
+  auto j = nlohmann::json::parse(f.header, nullptr, false);
+  if (j.is_discarded()) throw ClientError("protocol_error", "server sent a header that is not JSON");
+  return j;
+}
+
+std::pair<std::string, std::string> ErrorOf(const proto::Frame& f) {
+  auto h = HeaderOf(f);
+  return {h.value("code", "internal"), h.value("message", "unknown error")};
+}
+
+nlohmann::json QueryHeader(const std::string& map, const QueryOptions& o) {
+  nlohmann::json h = {{"map", map}, {"k", o.k}};
+  if (!o.exclude_traversals.empty()) h["exclude_traversals"] = o.exclude_traversals;
+  if (o.max_distance >= 0) h["max_distance"] = o.max_distance;
+  return h;
+}
+
+std::vector<Candidate> Candidates(const nlohmann::json& h) {
+  std::vector<Candidate> out;
+  for (const auto& c : h.value("candidates", nlohmann::json::array())) {
+    Candidate x;
+    x.place_id = c.value("place_id", int64_t(0));
+    x.name = c.value("name", "");
+    x.traversal = c.value("traversal", "");
+    x.seq = c.value("seq", int64_t(0));
+    x.distance = c.value("distance", 0.0f);
+    if (c.contains("timestamp")) x.timestamp = c["timestamp"].get<double>();
+    x.meta = c.value("meta", nlohmann::json::object());
+    out.push_back(std::move(x));
+  }
+  return out;
+}
+
+nlohmann::json UploadHeader(const std::string& map, const PlaceUpload& p) {
+  nlohmann::json h = {{"map", map}, {"traversal", p.traversal}, {"name", p.name}, {"meta", p.meta}};
+  if (p.seq >= 0) h["seq"] = p.seq;
+  if (p.timestamp) h["timestamp"] = *p.timestamp;
+  return h;
+}
+
+}  // namespace
+
+Client::Client(const std::string& host, uint16_t port) : impl_(std::make_unique<Impl>()) {
+  boost::system::error_code ec;
+  asio::ip::tcp::resolver resolver(impl_->io);
+  auto endpoints = resolver.resolve(host, std::to_string(port), ec);
+  if (!ec) asio::connect(impl_->socket, endpoints, ec);
+  if (ec) throw ClientError("connection_failed", "cannot connect to " + host + ":" + std::to_string(port) + ": " + ec.message());
+  impl_->socket.set_option(asio::ip::tcp::no_delay(true), ec);
+}
+
+Client::~Client() = default;
+Client::Client(Client&&) noexcept = default;
+Client& Client::operator=(Client&&) noexcept = default;
+
+std::pair<nlohmann::json, std::string> Client::Call(uint8_t type, const nlohmann::json& header, const std::string& body) {
+  const uint32_t id = impl_->Send(type, header, body);
+  for (;;) {
+    proto::Frame f = impl_->Receive();
+    if (f.request_id != id && !(IsError(f) && f.request_id == 0)) continue;  // stale answer
+    if (IsError(f)) {
+      auto [code, message] = ErrorOf(f);
+      throw ClientError(code, message);
+    }
+    return {HeaderOf(f), std::move(f.body)};
+  }
+}
+
+nlohmann::json Client::Hello(const std::string& client_name) {
+  return Call(uint8_t(MessageType::kHello), {{"client", client_name}, {"protocol", proto::kVersion}}).first;
+}
+void Client::CreateMap(const std::string& map) { Call(uint8_t(MessageType::kCreateMap), {{"map", map}}); }
+void Client::DeleteMap(const std::string& map) { Call(uint8_t(MessageType::kDeleteMap), {{"map", map}}); }
+nlohmann::json Client::ListMaps() { return Call(uint8_t(MessageType::kListMaps), nlohmann::json::object()).first["maps"]; }
+nlohmann::json Client::MapInfo(const std::string& map) { return Call(uint8_t(MessageType::kMapInfo), {{"map", map}}).first; }
+nlohmann::json Client::Stats() { return Call(uint8_t(MessageType::kStats), nlohmann::json::object()).first; }
+
+UploadResult Client::Upload(const std::string& map, const PlaceUpload& p) {
+  auto h = Call(uint8_t(MessageType::kUpload), UploadHeader(map, p), p.image).first;
+  return UploadResult{true, h.value("place_id", int64_t(0)), h.value("seq", int64_t(0)), "", ""};
+}
+
+void Client::UploadMany(const std::string& map, size_t count, const std::function<PlaceUpload(size_t)>& next,
+                        const std::function<void(size_t, const UploadResult&)>& done, int window) {
+  std::map<uint32_t, size_t> pending;
+  size_t sent = 0;
+  while (sent < count || !pending.empty()) {
+    while (sent < count && static_cast<int>(pending.size()) < std::max(1, window)) {
+      PlaceUpload p = next(sent);
+      pending[impl_->Send(uint8_t(MessageType::kUpload), UploadHeader(map, p), p.image)] = sent;
+      ++sent;
+    }
+    proto::Frame f = impl_->Receive();
+    auto it = pending.find(f.request_id);
+    if (it == pending.end()) {
+      if (IsError(f)) {
+        auto [code, message] = ErrorOf(f);
+        throw ClientError(code, message);
+      }
+      continue;
+    }
+    UploadResult r;
+    if (IsError(f)) {
+      std::tie(r.error_code, r.error_message) = ErrorOf(f);
+    } else {
+      auto h = HeaderOf(f);
+      r = UploadResult{true, h.value("place_id", int64_t(0)), h.value("seq", int64_t(0)), "", ""};
+    }
+    const size_t i = it->second;
+    pending.erase(it);
+    done(i, r);
+  }
+}
+
+std::vector<Candidate> Client::Query(const std::string& map, const std::string& image, const QueryOptions& o) {
+  return Candidates(Call(uint8_t(MessageType::kQuery), QueryHeader(map, o), image).first);
+}
+
+std::vector<Candidate> Client::QueryDescriptor(const std::string& map, const std::vector<float>& d, const QueryOptions& o) {
+  nlohmann::json h = QueryHeader(map, o);
+  h["descriptor"] = true;
+  return Candidates(Call(uint8_t(MessageType::kQuery), h, proto::EncodeDescriptor(d)).first);
+}
+
+std::vector<QueryResult> Client::QueryMany(const std::string& map, size_t count,
+                                           const std::function<std::string(size_t)>& image, const QueryOptions& o,
+                                           int window) {
+  std::vector<QueryResult> out(count);
+  std::map<uint32_t, size_t> pending;
+  size_t sent = 0;
+  const nlohmann::json h = QueryHeader(map, o);
+  while (sent < count || !pending.empty()) {
+    while (sent < count && static_cast<int>(pending.size()) < std::max(1, window)) {
+      pending[impl_->Send(uint8_t(MessageType::kQuery), h, image(sent))] = sent;
+      ++sent;
+    }
+    proto::Frame f = impl_->Receive();
+    auto it = pending.find(f.request_id);
+    if (it == pending.end()) {
+      if (IsError(f)) {
+        auto [code, message] = ErrorOf(f);
+        throw ClientError(code, message);
+      }
+      continue;
+    }
+    QueryResult& r = out[it->second];
+    pending.erase(it);
+    if (IsError(f)) {
+      std::tie(r.error_code, r.error_message) = ErrorOf(f);
+    } else {
+      r.ok = true;
+      r.candidates = Candidates(HeaderOf(f));
+    }
+  }
+  return out;
+}
+
+std::vector<float> Client::Describe(const std::string& image) {
+  auto [h, body] = Call(uint8_t(MessageType::kDescribe), nlohmann::json::object(), image);
+  std::vector<float> d;
+  if (!proto::DecodeDescriptor(body, &d)) throw ClientError("protocol_error", "descriptor body has a bad length");
+  return d;
+}
+
+std::pair<std::string, uint16_t> ParseServerAddress(const std::string& address) {
+  auto bad = [&] { return ClientError("bad_request", "bad server address '" + address + "' (want HOST:PORT)"); };
+  std::string host = address, port_text;
+  const auto bracket = address.find(']');
+  const auto colon = address.rfind(':');
+  if (colon != std::string::npos && (bracket == std::string::npos || colon > bracket)) {
+    host = address.substr(0, colon);
+    port_text = address.substr(colon + 1);
+  }
+  if (host.size() > 2 && host.front() == '[' && host.back() == ']') host = host.substr(1, host.size() - 2);
+  uint16_t port = proto::kDefaultPort;
+  if (!port_text.empty()) {
+    try {
+      size_t used = 0;
+      int p = std::stoi(port_text, &used);
+      if (used != port_text.size() || p <= 0 || p > 65535) throw bad();
+      port = static_cast<uint16_t>(p);
+    } catch (...) {
+      throw bad();
+    }
+  }
+  if (host.empty()) throw bad();
+  return {host, port};
+}
+
+}  // namespace revisit::client

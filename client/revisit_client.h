@@ -1,0 +1,115 @@
+// Revisit client library: a blocking connection to revisitd.
+//
+//   revisit::client::Client c("127.0.0.1", 7878);
+//   c.CreateMap("campus");
+//   c.Upload("campus", {.traversal = "day1", .name = "img0.jpg", .image = bytes});
+//   auto candidates = c.Query("campus", query_bytes, {.k = 10});
+//
+// Every failure throws ClientError with the server's stable error code (see PROTOCOL.md) or a
+// client-side code ("connection_failed", "connection_lost", "protocol_error"). A Client is
+// not thread-safe: use one per thread (connections are cheap).
+#pragma once
+
+#include <cstdint>
+#include <functional>
+#include <memory>
+#include <optional>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+
+namespace revisit::client {
+
+class ClientError : public std::runtime_error {
+ public:
+  ClientError(std::string code, const std::string& message) : std::runtime_error(message), code_(std::move(code)) {}
+  const std::string& code() const { return code_; }
+
+ private:
+  std::string code_;
+};
+
+struct Candidate {
+  int64_t place_id = 0;
+  std::string name;       // the uploaded image's file name
+  std::string traversal;
+  int64_t seq = 0;        // position in its traversal
+  float distance = 0;     // Euclidean descriptor distance: smaller is more similar
+  std::optional<double> timestamp;
+  nlohmann::json meta;    // pose / GPS / anything given at upload
+};
+
+struct QueryOptions {
+  int k = 10;                                   // candidates wanted (at most)
+  std::vector<std::string> exclude_traversals;  // skip places of these traversals
+  float max_distance = -1;                      // drop candidates farther than this; < 0 = no cut-off
+};
+
+struct PlaceUpload {
+  std::string traversal;
+  std::string name;
+  int64_t seq = -1;  // < 0: the server assigns the next seq of the traversal
+  std::optional<double> timestamp;
+  nlohmann::json meta = nlohmann::json::object();
+  std::string image;  // encoded image bytes (JPEG, PNG, ...)
+};
+
+struct UploadResult {
+  bool ok = false;
+  int64_t place_id = 0;
+  int64_t seq = 0;
+  std::string error_code, error_message;  // when !ok
+};
+
+struct QueryResult {
+  bool ok = false;
+  std::vector<Candidate> candidates;
+  std::string error_code, error_message;  // when !ok
+};
+
+class Client {
+ public:
+  // Connects (TCP). Throws ClientError("connection_failed", ...).
+  Client(const std::string& host, uint16_t port);
+  ~Client();
+  Client(Client&&) noexcept;
+  Client& operator=(Client&&) noexcept;
+
+  nlohmann::json Hello(const std::string& client_name = "revisit-client");
+  void CreateMap(const std::string& map);
+  void DeleteMap(const std::string& map);
+  nlohmann::json ListMaps();                    // [{name, places, traversals, model_compatible}]
+  nlohmann::json MapInfo(const std::string& map);
+  nlohmann::json Stats();
+
+  UploadResult Upload(const std::string& map, const PlaceUpload& place);  // throws on error
+  // Uploads `count` places produced by `next(i)` with up to `window` requests in flight.
+  // `done(i, result)` is called for each as its answer arrives (any order). Per-place failures
+  // are reported there, not thrown; connection failures throw.
+  void UploadMany(const std::string& map, size_t count, const std::function<PlaceUpload(size_t)>& next,
+                  const std::function<void(size_t, const UploadResult&)>& done, int window = 16);
+
+  std::vector<Candidate> Query(const std::string& map, const std::string& image, const QueryOptions& options = {});
+  std::vector<Candidate> QueryDescriptor(const std::string& map, const std::vector<float>& descriptor,
+                                         const QueryOptions& options = {});
+  // Pipelined queries; results in input order, per-query failures inside QueryResult.
+  std::vector<QueryResult> QueryMany(const std::string& map, size_t count, const std::function<std::string(size_t)>& image,
+                                     const QueryOptions& options = {}, int window = 16);
+
+  std::vector<float> Describe(const std::string& image);
+
+  // Low level: sends a raw request and waits for its answer. Returns {header JSON, body};
+  // throws ClientError on an error frame.
+  std::pair<nlohmann::json, std::string> Call(uint8_t type, const nlohmann::json& header, const std::string& body = {});
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+};
+
+// Parses "HOST:PORT" (or "HOST", default port). Throws ClientError("bad_request") otherwise.
+std::pair<std::string, uint16_t> ParseServerAddress(const std::string& address);
+
+}  // namespace revisit::client

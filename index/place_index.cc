@@ -1,0 +1,217 @@
+#include "index/place_index.h"
+
+#include <unistd.h>
+
+#include <cmath>
+#include <cstdio>
+#include <cstring>
+#include <fstream>
+#include <sstream>
+#include <stdexcept>
+
+#include <flann/flann.hpp>
+#include <openssl/evp.h>
+
+namespace revisit::index {
+
+namespace {
+
+constexpr char kTag[4] = {'R', 'V', 'K', 'D'};
+constexpr uint32_t kFormatVersion = 1;
+constexpr size_t kHashSize = 32;
+constexpr size_t kBlobHeader = 4 + 4 + 4 + 8 + kHashSize + kHashSize;
+
+class Sha256 {
+ public:
+  Sha256() : ctx_(EVP_MD_CTX_new()) { EVP_DigestInit_ex(ctx_, EVP_sha256(), nullptr); }
+  ~Sha256() { EVP_MD_CTX_free(ctx_); }
+  void Update(const void* p, size_t n) { EVP_DigestUpdate(ctx_, p, n); }
+  std::string Final() {
+    unsigned char md[EVP_MAX_MD_SIZE];
+    unsigned int len = 0;
+    EVP_DigestFinal_ex(ctx_, md, &len);
+    return std::string(reinterpret_cast<char*>(md), len);
+  }
+
+ private:
+  EVP_MD_CTX* ctx_;
+};
+
+template <typename T>
+void Put(std::string& s, T v) {
+  s.append(reinterpret_cast<const char*>(&v), sizeof v);  // host order: blobs stay on the host that wrote them
+}
+template <typename T>
+T Get(const char* p) {
+  T v;
+  std::memcpy(&v, p, sizeof v);
+  return v;
+}
+
+// FLANN serialises to FILE*; a temporary file is the simplest portable bridge to a BLOB.
+struct TempFile {
+  std::string path;
+  TempFile() {
+    char tmpl[] = "/tmp/revisit-index-XXXXXX";
+    int fd = mkstemp(tmpl);
+    if (fd < 0) throw std::runtime_error("cannot create a temporary file for the index");
+    ::close(fd);
+    path = tmpl;
+  }
+  ~TempFile() { std::remove(path.c_str()); }
+};
+
+}  // namespace
+
+PlaceIndex::PlaceIndex(int dim, IndexOptions options) : dim_(dim), options_(options) {}
+PlaceIndex::~PlaceIndex() = default;
+
+size_t PlaceIndex::size() const {
+  std::shared_lock<std::shared_mutex> lock(mu_);
+  return ids_.size();
+}
+
+void PlaceIndex::ResetLocked() {
+  index_.reset();
+  chunks_.clear();
+  ids_.clear();
+  rows_.clear();
+}
+
+void PlaceIndex::Build(const std::vector<int64_t>& ids, const float* rows, size_t n) {
+  std::unique_lock<std::shared_mutex> lock(mu_);
+  ResetLocked();
+  if (n == 0) return;
+  chunks_.emplace_back(rows, rows + n * dim_);
+  float* base = chunks_.back().data();
+  for (size_t i = 0; i < n; ++i) rows_.push_back(base + i * dim_);
+  ids_ = ids;
+  flann::Matrix<float> m(base, n, dim_);
+  index_ = std::make_unique<FlannIndex>(m, flann::KDTreeIndexParams(options_.trees));
+  index_->buildIndex();
+}
+
+void PlaceIndex::Add(int64_t id, const float* row) {
+  std::unique_lock<std::shared_mutex> lock(mu_);
+  chunks_.emplace_back(row, row + dim_);
+  float* p = chunks_.back().data();
+  flann::Matrix<float> m(p, 1, dim_);
+  if (!index_) {
+    index_ = std::make_unique<FlannIndex>(m, flann::KDTreeIndexParams(options_.trees));
+    index_->buildIndex();
+  } else {
+    index_->addPoints(m, 2.0f);  // rebuild the trees when the map has doubled since the last build
+  }
+  ids_.push_back(id);
+  rows_.push_back(p);
+}
+
+std::vector<Neighbor> PlaceIndex::Search(const float* query, int k, const std::function<bool(int64_t)>& keep,
+                                         float max_distance, int checks_override) const {
+  std::shared_lock<std::shared_mutex> lock(mu_);
+  std::vector<Neighbor> out;
+  if (!index_ || k <= 0) return out;
+  const size_t total = ids_.size();
+  // Ask for more than k when a filter may drop some; widen until enough survive or all seen.
+  size_t want = std::min(total, static_cast<size_t>(k) * (keep ? 4 : 1));
+  const int checks = checks_override != 0 ? checks_override : options_.checks;
+  flann::SearchParams params(checks < 0 ? flann::FLANN_CHECKS_UNLIMITED : checks);
+  params.sorted = true;
+  for (;;) {
+    std::vector<size_t> idx(want);
+    std::vector<float> dist(want);
+    flann::Matrix<float> q(const_cast<float*>(query), 1, dim_);
+    flann::Matrix<size_t> mi(idx.data(), 1, want);
+    flann::Matrix<float> md(dist.data(), 1, want);
+    int found = index_->knnSearch(q, mi, md, want, params);
+    out.clear();
+    for (int i = 0; i < found && static_cast<int>(out.size()) < k; ++i) {
+      if (idx[i] >= total) continue;
+      const float d = std::sqrt(std::max(0.0f, dist[i]));  // FLANN's L2 is squared
+      if (max_distance >= 0 && d > max_distance) break;
+      const int64_t id = ids_[idx[i]];
+      if (keep && !keep(id)) continue;
+      out.push_back({id, d});
+    }
+    const bool cut_by_distance = found > 0 && max_distance >= 0 && std::sqrt(std::max(0.0f, dist[found - 1])) > max_distance;
+    if (static_cast<int>(out.size()) >= k || want >= total || cut_by_distance) break;
+    want = std::min(total, want * 4);
+  }
+  return out;
+}
+
+std::string PlaceIndex::ContentHash(const std::vector<int64_t>& ids, const float* rows, size_t n, int dim) {
+  Sha256 h;
+  h.Update(ids.data(), ids.size() * sizeof(int64_t));
+  h.Update(rows, n * dim * sizeof(float));
+  return h.Final();
+}
+
+std::string PlaceIndex::Serialize() const {
+  std::shared_lock<std::shared_mutex> lock(mu_);
+  std::string payload;
+  if (index_) {
+    TempFile tmp;
+    index_->save(tmp.path);
+    std::ifstream in(tmp.path, std::ios::binary);
+    std::ostringstream ss;
+    ss << in.rdbuf();
+    payload = ss.str();
+  }
+  Sha256 content;
+  content.Update(ids_.data(), ids_.size() * sizeof(int64_t));
+  for (const float* r : rows_) content.Update(r, dim_ * sizeof(float));
+  Sha256 ph;
+  ph.Update(payload.data(), payload.size());
+  std::string blob(kTag, 4);
+  Put<uint32_t>(blob, kFormatVersion);
+  Put<uint32_t>(blob, static_cast<uint32_t>(dim_));
+  Put<uint64_t>(blob, ids_.size());
+  blob += content.Final();
+  blob += ph.Final();
+  blob += payload;
+  return blob;
+}
+
+bool PlaceIndex::Load(const std::string& blob, const std::vector<int64_t>& ids, const float* rows, size_t n,
+                      std::string* why) {
+  auto fail = [&](const std::string& reason) {
+    *why = reason;
+    std::unique_lock<std::shared_mutex> lock(mu_);
+    ResetLocked();
+    return false;
+  };
+  if (blob.size() < kBlobHeader || std::memcmp(blob.data(), kTag, 4) != 0) return fail("not a Revisit index blob");
+  const char* p = blob.data() + 4;
+  if (Get<uint32_t>(p) != kFormatVersion) return fail("index format version " + std::to_string(Get<uint32_t>(p)) + " is not " + std::to_string(kFormatVersion));
+  if (Get<uint32_t>(p + 4) != static_cast<uint32_t>(dim_)) return fail("index dimension differs from the map's");
+  if (Get<uint64_t>(p + 8) != n) return fail("index covers " + std::to_string(Get<uint64_t>(p + 8)) + " places, the map has " + std::to_string(n));
+  const std::string content(p + 16, kHashSize), payload_hash(p + 16 + kHashSize, kHashSize);
+  if (content != ContentHash(ids, rows, n, dim_)) return fail("index was built over other descriptors");
+  const std::string payload = blob.substr(kBlobHeader);
+  Sha256 ph;
+  ph.Update(payload.data(), payload.size());
+  if (ph.Final() != payload_hash) return fail("index payload checksum mismatch (corrupt blob)");
+  std::unique_lock<std::shared_mutex> lock(mu_);
+  ResetLocked();
+  if (n == 0) return true;
+  chunks_.emplace_back(rows, rows + n * dim_);
+  float* base = chunks_.back().data();
+  for (size_t i = 0; i < n; ++i) rows_.push_back(base + i * dim_);
+  ids_ = ids;
+  try {
+    TempFile tmp;
+    {
+      std::ofstream out(tmp.path, std::ios::binary);
+      out.write(payload.data(), static_cast<std::streamsize>(payload.size()));
+    }
+    flann::Matrix<float> m(base, n, dim_);
+    index_ = std::make_unique<FlannIndex>(m, flann::SavedIndexParams(tmp.path));
+  } catch (const std::exception& e) {
+    lock.unlock();
+    return fail(std::string("FLANN cannot read the saved index: ") + e.what());
+  }
+  return true;
+}
+
+}  // namespace revisit::index

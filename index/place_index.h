@@ -1,0 +1,80 @@
+// PlaceIndex: a FLANN randomized k-d forest over one map's descriptors.
+//
+// FLANN keeps raw pointers into the rows it indexes, so the index owns its rows in chunks that
+// never move. Queries take a shared lock and run concurrently; Add takes the exclusive lock for
+// the short time FLANN needs to insert into its trees (it rebuilds when the map has doubled).
+//
+// Persisted form (Serialize/Load): "RVKD" tag, format version, dim, row count, SHA-256 of the
+// ids and descriptor rows it was built over, SHA-256 of the FLANN payload, then the payload.
+// Load() refuses a blob whose tag, version, dim, count or either checksum does not match, so a
+// stale or foreign blob is rebuilt instead of trusted.
+#pragma once
+
+#include <cstdint>
+#include <deque>
+#include <functional>
+#include <memory>
+#include <mutex>
+#include <shared_mutex>
+#include <string>
+#include <vector>
+
+namespace flann {
+template <class T> struct L2;
+template <class D> class Index;
+}  // namespace flann
+
+namespace revisit::index {
+
+struct IndexOptions {
+  int trees = 4;     // randomized k-d trees in the forest
+  int checks = 256;  // leaves visited per query; -1 = unlimited (exact)
+};
+
+struct Neighbor {
+  int64_t id;      // place id
+  float distance;  // Euclidean (not squared)
+};
+
+class PlaceIndex {
+ public:
+  PlaceIndex(int dim, IndexOptions options);
+  ~PlaceIndex();
+  PlaceIndex(const PlaceIndex&) = delete;
+  PlaceIndex& operator=(const PlaceIndex&) = delete;
+
+  int dim() const { return dim_; }
+  size_t size() const;
+
+  // Replaces the contents with n rows (n * dim floats) and their ids.
+  void Build(const std::vector<int64_t>& ids, const float* rows, size_t n);
+  // Adds one row; searchable when this returns.
+  void Add(int64_t id, const float* row);
+
+  // The k nearest rows for which `keep(id)` is true (all when keep is empty), nearest first,
+  // at most `max_distance` away (negative = no limit). checks < 0 uses the option's value.
+  std::vector<Neighbor> Search(const float* query, int k, const std::function<bool(int64_t)>& keep = {},
+                               float max_distance = -1, int checks_override = 0) const;
+
+  // Hash identifying (ids, rows) as built: what a persisted blob must match.
+  static std::string ContentHash(const std::vector<int64_t>& ids, const float* rows, size_t n, int dim);
+
+  std::string Serialize() const;
+  // Loads a blob built over exactly (ids, rows); returns false (and leaves the index empty)
+  // with `why` set when the blob is stale, foreign or corrupt.
+  bool Load(const std::string& blob, const std::vector<int64_t>& ids, const float* rows, size_t n, std::string* why);
+
+ private:
+  using FlannIndex = flann::Index<flann::L2<float>>;
+  void ResetLocked();
+
+  const int dim_;
+  const IndexOptions options_;
+  mutable std::shared_mutex mu_;
+  std::unique_ptr<FlannIndex> index_;
+  std::deque<std::vector<float>> chunks_;  // row storage FLANN points into; never moves
+  std::vector<int64_t> ids_;               // FLANN point number -> place id
+  std::vector<const float*> rows_;         // FLANN point number -> row
+};
+
+}  // namespace revisit::index

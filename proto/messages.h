@@ -1,0 +1,77 @@
+// Message types, error codes and the JSON/body conventions of the Revisit protocol.
+// Shared by server and client; every message and field is documented in proto/PROTOCOL.md.
+#pragma once
+
+#include <cstdint>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+
+#include "proto/frame.h"
+
+namespace revisit::proto {
+
+enum class MessageType : uint8_t {
+  kHello = 0x01,
+  kCreateMap = 0x02,
+  kListMaps = 0x03,
+  kMapInfo = 0x04,
+  kDeleteMap = 0x05,
+  kUpload = 0x06,
+  kQuery = 0x07,
+  kDescribe = 0x08,
+  kStats = 0x09,
+  kError = 0x7F,  // only ever sent by the server
+};
+
+// A successful response has the request's type with this bit set; failures are kError.
+inline constexpr uint8_t kResponseBit = 0x80;
+
+const char* MessageName(uint8_t type);  // "query", ...; "unknown" for others
+
+// Stable error code strings (the "code" field of an error frame).
+namespace errc {
+inline constexpr const char* kBadMagic = "bad_magic";                   // framing: connection closed
+inline constexpr const char* kUnsupportedVersion = "unsupported_version";  // framing: closed
+inline constexpr const char* kFrameTooLarge = "frame_too_large";        // framing: closed
+inline constexpr const char* kBadRequest = "bad_request";               // bad JSON, missing/invalid field
+inline constexpr const char* kUnknownMessage = "unknown_message";       // unknown message type
+inline constexpr const char* kUnknownMap = "unknown_map";
+inline constexpr const char* kMapExists = "map_exists";
+inline constexpr const char* kBadImage = "bad_image";                   // body does not decode as an image
+inline constexpr const char* kBadDescriptor = "bad_descriptor";         // wrong length or non-finite
+inline constexpr const char* kModelMismatch = "model_mismatch";         // map made by another model
+inline constexpr const char* kOverloaded = "overloaded";                // inference queue full: retry later
+inline constexpr const char* kShuttingDown = "shutting_down";
+inline constexpr const char* kUnauthorized = "unauthorized";            // reserved: missing/bad token
+inline constexpr const char* kForbidden = "forbidden";                  // reserved: no right on this map
+inline constexpr const char* kStorage = "storage_error";                // database failure; nothing half-written
+inline constexpr const char* kInternal = "internal";
+}  // namespace errc
+
+// A request-level failure, carried as an error frame.
+struct Error {
+  std::string code;
+  std::string message;
+};
+
+Frame MakeResponse(const Frame& request, const nlohmann::json& header, std::string body = {});
+Frame MakeError(uint32_t request_id, const std::string& code, const std::string& message);
+
+// Parses a frame's JSON header; an empty header is {}. Returns nullopt and fills `error`
+// (bad_request) when it is not a JSON object.
+std::optional<nlohmann::json> ParseHeader(const Frame& frame, Error* error);
+
+// Descriptor bodies: little-endian IEEE-754 float32, tightly packed.
+std::string EncodeDescriptor(const std::vector<float>& d);
+// Returns false when the size is not a multiple of 4.
+bool DecodeDescriptor(const std::string& body, std::vector<float>* out);
+
+// Valid map and traversal names: 1..64 chars of [A-Za-z0-9_.-], not starting with '.' or '-'.
+bool IsValidName(const std::string& name);
+
+inline constexpr uint16_t kDefaultPort = 7878;
+
+}  // namespace revisit::proto

@@ -1,0 +1,98 @@
+#include "server/connection.h"
+
+#include "proto/messages.h"
+
+namespace revisit::server {
+
+namespace asio = boost::asio;
+
+Connection::Connection(asio::ip::tcp::socket socket, RequestHandler* handler, const ServerOptions& options)
+    : socket_(std::move(socket)),
+      strand_(asio::make_strand(socket_.get_executor())),
+      handler_(handler),
+      max_inflight_(options.max_inflight_per_connection),
+      decoder_(options.max_frame_bytes) {}
+
+void Connection::Start() {
+  handler_->CountConnection(+1);
+  asio::dispatch(strand_, [self = shared_from_this()] { self->Read(); });
+}
+
+void Connection::Close() {
+  asio::dispatch(strand_, [self = shared_from_this()] {
+    if (self->closing_) return;
+    self->closing_ = true;
+    boost::system::error_code ec;
+    self->socket_.shutdown(asio::ip::tcp::socket::shutdown_both, ec);
+    self->socket_.close(ec);
+    self->handler_->CountConnection(-1);
+  });
+}
+
+void Connection::Read() {
+  if (closing_ || reading_ || close_after_write_ || inflight_ >= max_inflight_) return;
+  reading_ = true;
+  socket_.async_read_some(asio::buffer(buf_),
+                          asio::bind_executor(strand_, [self = shared_from_this()](const boost::system::error_code& ec,
+                                                                                   size_t n) { self->OnRead(ec, n); }));
+}
+
+void Connection::OnRead(const boost::system::error_code& ec, size_t n) {
+  reading_ = false;
+  if (ec) {
+    // Peer closed or reset: responses still being computed are dropped when they arrive.
+    if (out_.empty()) Close();
+    else close_after_write_ = true;
+    return;
+  }
+  decoder_.Append(buf_.data(), n);
+  ProcessBuffered();
+  Read();
+}
+
+void Connection::ProcessBuffered() {
+  while (!closing_ && !close_after_write_ && inflight_ < max_inflight_) {
+    proto::DecodeResult r = decoder_.Next();
+    if (r.status == proto::DecodeStatus::kNeedMore) return;
+    if (r.status == proto::DecodeStatus::kError) {
+      handler_->CountFramingError(r.error_code);
+      Send(proto::EncodeFrame(proto::MakeError(r.request_id, r.error_code, r.error_message + "; closing connection")), true);
+      return;
+    }
+    ++inflight_;
+    std::weak_ptr<Connection> weak = shared_from_this();
+    handler_->Handle(std::move(r.frame), [weak, this](proto::Frame response) {
+      auto self = weak.lock();
+      if (!self) return;
+      std::string bytes = proto::EncodeFrame(response);
+      asio::dispatch(strand_, [self, bytes = std::move(bytes)]() mutable {
+        --self->inflight_;
+        self->Send(std::move(bytes), false);
+        self->ProcessBuffered();  // frames held back by the in-flight limit
+        self->Read();
+      });
+    });
+  }
+}
+
+void Connection::Send(std::string bytes, bool close_after) {
+  if (closing_) return;
+  out_.push_back(std::move(bytes));
+  if (close_after) close_after_write_ = true;
+  Write();
+}
+
+void Connection::Write() {
+  if (writing_ || out_.empty() || closing_) return;
+  writing_ = true;
+  asio::async_write(socket_, asio::buffer(out_.front()),
+                    asio::bind_executor(strand_, [self = shared_from_this()](const boost::system::error_code& ec, size_t) {
+                      self->writing_ = false;
+                      self->out_.pop_front();
+                      if (ec) return self->Close();
+                      if (self->out_.empty() && self->close_after_write_) return self->Close();
+                      self->Write();
+                    }));
+}
+
+}  // namespace revisit::server

@@ -1,0 +1,43 @@
+// Connection: one client socket. Reads frames with the incremental decoder, hands each request
+// to the RequestHandler and writes responses in completion order (they carry request ids).
+// Broken framing gets one error frame, then the connection closes; nothing a connection does
+// can stall another.
+#pragma once
+
+#include <deque>
+#include <memory>
+#include <string>
+
+#include <boost/asio.hpp>
+
+#include "proto/frame.h"
+#include "server/request_handler.h"
+
+namespace revisit::server {
+
+class Connection : public std::enable_shared_from_this<Connection> {
+ public:
+  Connection(boost::asio::ip::tcp::socket socket, RequestHandler* handler, const ServerOptions& options);
+  void Start();
+  // Closes the socket (from any thread).
+  void Close();
+
+ private:
+  void Read();
+  void OnRead(const boost::system::error_code& ec, size_t n);
+  void ProcessBuffered();
+  void Send(std::string bytes, bool close_after);
+  void Write();
+
+  boost::asio::ip::tcp::socket socket_;
+  boost::asio::strand<boost::asio::any_io_executor> strand_;
+  RequestHandler* handler_;
+  const int max_inflight_;
+  proto::FrameDecoder decoder_;
+  std::array<char, 65536> buf_;
+  std::deque<std::string> out_;
+  bool writing_ = false, reading_ = false, closing_ = false, close_after_write_ = false;
+  int inflight_ = 0;
+};
+
+}  // namespace revisit::server

@@ -1,0 +1,88 @@
+// revisitd: the Revisit place-map server.
+#include <unistd.h>
+
+#include <cstdio>
+#include <filesystem>
+
+#include <CLI/CLI.hpp>
+#include <spdlog/sinks/stdout_color_sinks.h>
+#include <spdlog/spdlog.h>
+
+#include "server/server.h"
+
+namespace fs = std::filesystem;
+
+// "models/default.onnx" from the working directory (the repository root), else beside the
+// executable's tree (build/server/revisitd -> ../../models, installed bin/ -> ../share/revisit).
+static std::string DefaultModel() {
+  const std::string rel = "models/default.onnx";
+  if (fs::exists(rel)) return rel;
+  std::error_code ec;
+  fs::path exe = fs::read_symlink("/proc/self/exe", ec).parent_path();
+  for (const fs::path& p : {exe / "../.." / rel, exe / "../share/revisit" / rel})
+    if (fs::exists(p)) return p.lexically_normal().string();
+  return rel;
+}
+
+static bool ParseListen(const std::string& s, std::string* host, uint16_t* port) {
+  auto colon = s.rfind(':');
+  if (colon == std::string::npos) return false;
+  *host = s.substr(0, colon);
+  if (host->size() > 2 && host->front() == '[' && host->back() == ']') *host = host->substr(1, host->size() - 2);
+  try {
+    int p = std::stoi(s.substr(colon + 1));
+    if (p < 0 || p > 65535) return false;
+    *port = static_cast<uint16_t>(p);
+  } catch (...) {
+    return false;
+  }
+  return !host->empty();
+}
+
+int main(int argc, char** argv) {
+  revisit::server::ServerOptions o;
+  std::string listen = "127.0.0.1:" + std::to_string(revisit::proto::kDefaultPort), log_level = "info";
+  o.model_path = DefaultModel();
+  CLI::App app{"revisitd: the Revisit place-map server. Holds maps of places (images described by a CNN into "
+               "descriptors, indexed in a FLANN k-d forest, stored in SQLite) and answers uploads and queries over "
+               "the Revisit protocol (proto/PROTOCOL.md)."};
+  app.set_config("--config", "", "TOML config file; its keys are these options' long names (command-line flags win)");
+  app.add_option("--listen", listen, "HOST:PORT to listen on (port 0 = any free port)")->capture_default_str();
+  app.add_option("--db", o.db_path, "SQLite database file (created with its folder if missing)")->capture_default_str();
+  app.add_option("--model", o.model_path, "model file (.onnx, or .caffemodel); its JSON sidecar sits beside it")->capture_default_str();
+  app.add_option("--io-threads", o.io_threads, "socket I/O threads")->capture_default_str();
+  app.add_option("--work-threads", o.work_threads, "threads for image decoding, storage and index work")->capture_default_str();
+  app.add_option("--inference-workers", o.inference.workers, "inference threads, each with its own network")->capture_default_str();
+  app.add_option("--max-batch", o.inference.max_batch, "images per forward pass")->capture_default_str();
+  app.add_option("--max-wait-ms", o.inference.max_wait_ms, "ms a worker waits to fill a batch")->capture_default_str();
+  app.add_option("--queue-capacity", o.inference.queue_capacity, "queued images before requests get 'overloaded'")->capture_default_str();
+  app.add_option("--dnn-threads", o.inference.dnn_threads, "OpenCV threads per forward pass (0 = OpenCV's default)")->capture_default_str();
+  app.add_option("--max-frame-bytes", o.max_frame_bytes, "largest accepted frame; larger ones close the connection")->capture_default_str();
+  app.add_option("--max-inflight", o.max_inflight_per_connection, "requests in flight per connection before reading pauses")->capture_default_str();
+  app.add_option("--max-k", o.max_k, "largest k a query may ask for")->capture_default_str();
+  app.add_option("--trees", o.index.trees, "randomized k-d trees per map")->capture_default_str();
+  app.add_option("--checks", o.index.checks, "leaves checked per query (-1 = exact search)")->capture_default_str();
+  app.add_option("--index-save-interval", o.index_save_interval_s, "seconds between saves of changed indexes (0 = only at exit)")->capture_default_str();
+  app.add_option("--shutdown-grace-ms", o.shutdown_grace_ms, "ms in-flight requests get to finish at shutdown")->capture_default_str();
+  app.add_option("--log-level", log_level, "trace, debug, info, warn, error")->capture_default_str();
+  CLI11_PARSE(app, argc, argv);
+
+  auto logger = spdlog::stderr_color_mt("revisitd");
+  spdlog::set_default_logger(logger);
+  spdlog::set_level(spdlog::level::from_str(log_level));
+  if (!ParseListen(listen, &o.host, &o.port)) {
+    spdlog::error("--listen must be HOST:PORT, got '{}'", listen);
+    return 2;
+  }
+  try {
+    revisit::server::Server server(o);
+    server.Start();
+    spdlog::info("listening on {}:{}", o.host, server.port());
+    server.Wait(/*handle_signals=*/true);
+    spdlog::info("stopped");
+  } catch (const std::exception& e) {
+    spdlog::error("{}", e.what());
+    return 1;
+  }
+  return 0;
+}

@@ -1,0 +1,274 @@
+#include "server/map_registry.h"
+
+#include <algorithm>
+#include <set>
+
+namespace revisit::server {
+
+using proto::Error;
+namespace errc = proto::errc;
+
+namespace {
+Error FromStorage(const storage::Status& s) {
+  if (s.code == "not_found") return {errc::kUnknownMap, s.message};
+  if (s.code == "exists") return {errc::kMapExists, s.message};
+  return {errc::kStorage, s.message};
+}
+
+}  // namespace
+
+nlohmann::json PlaceJson(const storage::PlaceRow& p) {
+  nlohmann::json meta = nlohmann::json::parse(p.meta_json, nullptr, false);
+  if (meta.is_discarded()) meta = nlohmann::json::object();
+  nlohmann::json j = {{"place_id", p.id}, {"traversal", p.traversal}, {"seq", p.seq}, {"name", p.name}, {"meta", meta}};
+  if (p.timestamp) j["timestamp"] = *p.timestamp;
+  return j;
+}
+
+MapRegistry::MapRegistry(storage::Database* db, std::string model_identity, int dim, index::IndexOptions index_options,
+                         std::function<void(const std::string&)> log)
+    : db_(db), model_identity_(std::move(model_identity)), dim_(dim), index_options_(index_options), log_(std::move(log)) {}
+
+bool MapRegistry::LoadAll(std::string* error) {
+  for (const auto& row : db_->ListMaps())
+    if (!LoadMap(row, error)) return false;
+  return true;
+}
+
+bool MapRegistry::LoadMap(const storage::MapRow& row, std::string* error) {
+  auto m = std::make_shared<MapState>();
+  m->row = row;
+  m->compatible = row.model_identity == model_identity_ && row.dim == dim_;
+  m->index = std::make_unique<index::PlaceIndex>(row.dim, index_options_);
+  std::vector<storage::PlaceRow> places;
+  std::vector<float> rows;
+  storage::Status s = db_->LoadPlaces(row.id, &places, &rows, row.dim);
+  if (!s.ok) {
+    *error = "map '" + row.name + "': " + s.message;
+    return false;
+  }
+  std::vector<int64_t> ids;
+  for (auto& p : places) {
+    ids.push_back(p.id);
+    auto& next = m->next_seq[p.traversal];
+    next = std::max(next, p.seq + 1);
+    m->places.emplace(p.id, std::move(p));
+  }
+  if (!m->compatible) {
+    log_("map '" + row.name + "' was made by another model (" + row.model_identity.substr(0, 12) +
+         "…, this server runs " + model_identity_.substr(0, 12) +
+         "…): it stays stored but refuses uploads and queries (model_mismatch) until served by its own model");
+    m->index_state = "not loaded: model mismatch";
+  } else {
+    storage::IndexBlob blob;
+    storage::Status bs = db_->LoadIndexBlob(row.id, &blob);
+    std::string why;
+    if (bs.ok && m->index->Load(blob.data, ids, rows.data(), ids.size(), &why)) {
+      m->index_state = "loaded";
+    } else {
+      if (!bs.ok) why = bs.code == "not_found" ? "no saved index" : bs.message;
+      m->index->Build(ids, rows.data(), ids.size());
+      m->index_state = "rebuilt (" + why + ")";
+      ++m->index_rebuilds;
+      log_("map '" + row.name + "': index rebuilt from " + std::to_string(ids.size()) + " stored descriptors (" + why + ")");
+      m->dirty = true;
+      SaveIndex(*m);
+    }
+  }
+  std::unique_lock<std::shared_mutex> lock(mu_);
+  maps_[row.name] = std::move(m);
+  return true;
+}
+
+std::shared_ptr<MapRegistry::MapState> MapRegistry::Find(const std::string& name, Error* error, bool need_compatible) {
+  std::shared_lock<std::shared_mutex> lock(mu_);
+  auto it = maps_.find(name);
+  if (it == maps_.end()) {
+    *error = {errc::kUnknownMap, "no map named '" + name + "'"};
+    return nullptr;
+  }
+  if (need_compatible && !it->second->compatible) {
+    *error = {errc::kModelMismatch, "map '" + name + "' was made by another model (" +
+                                        it->second->row.model_identity.substr(0, 12) +
+                                        "…); serve it with that model or delete and re-upload it"};
+    return nullptr;
+  }
+  return it->second;
+}
+
+bool MapRegistry::Create(const std::string& name, Error* error) {
+  if (!proto::IsValidName(name)) {
+    *error = {errc::kBadRequest, "invalid map name '" + name + "' (1-64 characters of A-Z a-z 0-9 _ . -)"};
+    return false;
+  }
+  storage::MapRow row;
+  storage::Status s = db_->CreateMap(name, model_identity_, dim_, &row);
+  if (!s.ok) {
+    *error = FromStorage(s);
+    return false;
+  }
+  auto m = std::make_shared<MapState>();
+  m->row = row;
+  m->index = std::make_unique<index::PlaceIndex>(dim_, index_options_);
+  m->index_state = "empty";
+  std::unique_lock<std::shared_mutex> lock(mu_);
+  maps_[name] = std::move(m);
+  return true;
+}
+
+bool MapRegistry::Delete(const std::string& name, Error* error) {
+  std::unique_lock<std::shared_mutex> lock(mu_);
+  auto it = maps_.find(name);
+  if (it == maps_.end()) {
+    *error = {errc::kUnknownMap, "no map named '" + name + "'"};
+    return false;
+  }
+  std::lock_guard<std::mutex> w(it->second->write_mu);  // no upload half-way through
+  storage::Status s = db_->DeleteMap(name);
+  if (!s.ok) {
+    *error = FromStorage(s);
+    return false;
+  }
+  maps_.erase(it);
+  return true;
+}
+
+size_t MapRegistry::map_count() {
+  std::shared_lock<std::shared_mutex> lock(mu_);
+  return maps_.size();
+}
+
+nlohmann::json MapRegistry::List() {
+  std::shared_lock<std::shared_mutex> lock(mu_);
+  nlohmann::json maps = nlohmann::json::array();
+  for (auto& [name, m] : maps_) {
+    std::shared_lock<std::shared_mutex> ml(m->mu);
+    std::set<std::string> travs;
+    for (auto& [t, n] : m->next_seq) travs.insert(t);
+    maps.push_back({{"name", name}, {"places", m->places.size()}, {"traversals", travs.size()},
+                    {"model_compatible", m->compatible}});
+  }
+  return maps;
+}
+
+bool MapRegistry::Info(const std::string& name, nlohmann::json* out, Error* error) {
+  auto m = Find(name, error, false);
+  if (!m) return false;
+  nlohmann::json travs = nlohmann::json::array();
+  for (const auto& t : db_->Traversals(m->row.id)) travs.push_back({{"name", t.name}, {"places", t.places}});
+  std::shared_lock<std::shared_mutex> ml(m->mu);
+  *out = {{"name", name},
+          {"places", m->places.size()},
+          {"traversals", travs},
+          {"created_at", m->row.created_at},
+          {"model", {{"identity", m->row.model_identity}, {"dim", m->row.dim}, {"compatible", m->compatible}}},
+          {"index",
+           {{"type", "flann_kdtree_forest"},
+            {"trees", index_options_.trees},
+            {"checks", index_options_.checks},
+            {"points", m->index->size()},
+            {"state", m->index_state},
+            {"unsaved_changes", m->dirty.load()}}}};
+  return true;
+}
+
+bool MapRegistry::CheckUsable(const std::string& name, Error* error) { return Find(name, error, true) != nullptr; }
+
+bool MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, const std::vector<float>& descriptor,
+                           storage::PlaceRow* stored, Error* error) {
+  auto m = Find(map, error, true);
+  if (!m) return false;
+  if (static_cast<int>(descriptor.size()) != m->row.dim) {
+    *error = {errc::kBadDescriptor, "descriptor has " + std::to_string(descriptor.size()) + " floats, map '" + map +
+                                        "' holds " + std::to_string(m->row.dim)};
+    return false;
+  }
+  if (!proto::IsValidName(place.traversal)) {
+    *error = {errc::kBadRequest, "invalid traversal name '" + place.traversal + "'"};
+    return false;
+  }
+  std::lock_guard<std::mutex> w(m->write_mu);
+  {
+    std::shared_lock<std::shared_mutex> lock(mu_);
+    if (!maps_.count(map) || maps_.at(map) != m) {
+      *error = {errc::kUnknownMap, "map '" + map + "' was deleted"};
+      return false;
+    }
+  }
+  place.map_id = m->row.id;
+  if (place.seq < 0) {
+    std::shared_lock<std::shared_mutex> ml(m->mu);
+    auto it = m->next_seq.find(place.traversal);
+    place.seq = it == m->next_seq.end() ? 0 : it->second;
+  }
+  storage::Status s = db_->AddPlace(&place, descriptor.data(), m->row.dim);
+  if (!s.ok) {
+    *error = FromStorage(s);
+    return false;
+  }
+  m->index->Add(place.id, descriptor.data());
+  {
+    std::unique_lock<std::shared_mutex> ml(m->mu);
+    auto& next = m->next_seq[place.traversal];
+    next = std::max(next, place.seq + 1);
+    m->places[place.id] = place;
+  }
+  m->dirty = true;
+  *stored = place;
+  return true;
+}
+
+bool MapRegistry::Query(const std::string& map, const std::vector<float>& descriptor, const QuerySpec& spec,
+                        std::vector<Candidate>* out, Error* error) {
+  auto m = Find(map, error, true);
+  if (!m) return false;
+  if (static_cast<int>(descriptor.size()) != m->row.dim) {
+    *error = {errc::kBadDescriptor, "descriptor has " + std::to_string(descriptor.size()) + " floats, map '" + map +
+                                        "' holds " + std::to_string(m->row.dim)};
+    return false;
+  }
+  // The map's shared lock is held for the whole search: the filter reads its place table.
+  std::shared_lock<std::shared_mutex> ml(m->mu);
+  std::function<bool(int64_t)> keep;
+  std::set<std::string> excluded(spec.exclude_traversals.begin(), spec.exclude_traversals.end());
+  if (!excluded.empty()) {
+    keep = [&](int64_t id) {
+      auto it = m->places.find(id);
+      return it != m->places.end() && !excluded.count(it->second.traversal);
+    };
+  }
+  std::vector<index::Neighbor> nn = m->index->Search(descriptor.data(), spec.k, keep, spec.max_distance);
+  out->clear();
+  for (const auto& n : nn) {
+    auto it = m->places.find(n.id);
+    if (it != m->places.end()) out->push_back({it->second, n.distance});
+  }
+  return true;
+}
+
+bool MapRegistry::SaveIndex(MapState& m) {
+  if (!m.compatible || !m.dirty.exchange(false)) return false;
+  storage::Status s = db_->SaveIndexBlob(m.row.id, m.index->Serialize());
+  if (!s.ok) {
+    m.dirty = true;
+    log_("map '" + m.row.name + "': cannot save index: " + s.message);
+    return false;
+  }
+  return true;
+}
+
+int MapRegistry::SaveDirtyIndexes() {
+  std::vector<std::shared_ptr<MapState>> all;
+  {
+    std::shared_lock<std::shared_mutex> lock(mu_);
+    for (auto& [n, m] : maps_) all.push_back(m);
+  }
+  int saved = 0;
+  for (auto& m : all) {
+    std::lock_guard<std::mutex> w(m->write_mu);  // index rows and stored rows agree while saving
+    saved += SaveIndex(*m) ? 1 : 0;
+  }
+  return saved;
+}
+
+}  // namespace revisit::server

@@ -1,0 +1,90 @@
+// MapRegistry: the maps a server holds — storage rows, search index and place metadata —
+// and the only code that writes to the database. Thread-safe.
+#pragma once
+
+#include <atomic>
+#include <map>
+#include <memory>
+#include <mutex>
+#include <shared_mutex>
+#include <string>
+#include <unordered_map>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+
+#include "index/place_index.h"
+#include "proto/messages.h"
+#include "storage/database.h"
+
+namespace revisit::server {
+
+struct Candidate {
+  storage::PlaceRow place;
+  float distance;
+};
+
+struct QuerySpec {
+  int k = 10;                                   // candidates wanted
+  std::vector<std::string> exclude_traversals;  // places of these traversals are skipped
+  float max_distance = -1;                      // < 0: no cut-off
+};
+
+// A place as it appears in responses: place_id, traversal, seq, name, meta, timestamp.
+nlohmann::json PlaceJson(const storage::PlaceRow& place);
+
+class MapRegistry {
+ public:
+  // `log` receives one line per notable event (index rebuilt, map made by another model).
+  MapRegistry(storage::Database* db, std::string model_identity, int dim, index::IndexOptions index_options,
+              std::function<void(const std::string&)> log);
+
+  // Loads every map and its index (rebuilding stale or missing indexes). Returns false on a
+  // storage failure (message in *error).
+  bool LoadAll(std::string* error);
+
+  // All return false and fill *error (code + message) on failure.
+  bool Create(const std::string& name, proto::Error* error);
+  bool Delete(const std::string& name, proto::Error* error);
+  nlohmann::json List();
+  bool Info(const std::string& name, nlohmann::json* out, proto::Error* error);
+  // Checks that a map exists and is usable with this model (before any inference is spent).
+  bool CheckUsable(const std::string& name, proto::Error* error);
+  // Stores a place (committed before returning) and makes it searchable. seq < 0: next in traversal.
+  bool AddPlace(const std::string& map, storage::PlaceRow place, const std::vector<float>& descriptor,
+                storage::PlaceRow* stored, proto::Error* error);
+  bool Query(const std::string& map, const std::vector<float>& descriptor, const QuerySpec& spec,
+             std::vector<Candidate>* out, proto::Error* error);
+
+  // Writes the index of every map changed since its last save. Returns maps saved.
+  int SaveDirtyIndexes();
+
+  size_t map_count();
+
+ private:
+  struct MapState {
+    storage::MapRow row;
+    bool compatible = true;  // made by the running model
+    std::unique_ptr<index::PlaceIndex> index;
+    std::shared_mutex mu;  // guards places and traversal seq counters
+    std::unordered_map<int64_t, storage::PlaceRow> places;
+    std::map<std::string, int64_t> next_seq;
+    std::mutex write_mu;  // one writer per map at a time: keeps index order == place id order
+    std::atomic<bool> dirty{false};
+    std::atomic<uint64_t> index_rebuilds{0};
+    std::string index_state;  // "loaded", "rebuilt: <why>", "empty"
+  };
+  std::shared_ptr<MapState> Find(const std::string& name, proto::Error* error, bool need_compatible);
+  bool LoadMap(const storage::MapRow& row, std::string* error);
+  bool SaveIndex(MapState& m);
+
+  storage::Database* db_;
+  const std::string model_identity_;
+  const int dim_;
+  const index::IndexOptions index_options_;
+  std::function<void(const std::string&)> log_;
+  std::shared_mutex mu_;
+  std::map<std::string, std::shared_ptr<MapState>> maps_;
+};
+
+}  // namespace revisit::server

@@ -1,0 +1,31 @@
+// ServerOptions: everything revisitd can be told, with defaults and units.
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <string>
+
+#include "index/place_index.h"
+#include "inference/batch_pool.h"
+#include "proto/frame.h"
+#include "proto/messages.h"
+
+namespace revisit::server {
+
+struct ServerOptions {
+  std::string host = "127.0.0.1";         // address to listen on ("0.0.0.0" for all)
+  uint16_t port = proto::kDefaultPort;    // 0 = any free port (see Server::port())
+  std::string db_path = "data/revisit.db";  // SQLite file, created with its folder if missing
+  std::string model_path;                 // ONNX (or .caffemodel) with a JSON sidecar beside it
+  int io_threads = 2;                     // threads running socket I/O
+  int work_threads = 2;                   // threads decoding images and touching storage/index
+  inference::BatchPoolOptions inference;  // workers, max_batch, max_wait_ms, queue capacity
+  size_t max_frame_bytes = proto::kDefaultMaxFrameBytes;  // larger frames close the connection
+  int max_inflight_per_connection = 64;   // a connection stops being read beyond this many
+  int max_k = 1000;                       // largest k a query may ask for
+  index::IndexOptions index;              // trees, checks
+  int index_save_interval_s = 30;         // changed indexes are persisted this often (and at exit)
+  int shutdown_grace_ms = 10000;          // in-flight requests get this long to finish at shutdown
+};
+
+}  // namespace revisit::server

@@ -1,0 +1,293 @@
+#include "server/request_handler.h"
+
+#include <cmath>
+#include <thread>
+
+#include <boost/asio/post.hpp>
+#include <opencv2/imgcodecs.hpp>
+
+#include "inference/model_spec.h"
+
+namespace revisit::server {
+
+using proto::Frame;
+using proto::MessageType;
+namespace errc = proto::errc;
+
+namespace {
+
+// Typed field access: returns false and names the field on a missing or mistyped value.
+template <typename T>
+bool Required(const nlohmann::json& h, const char* key, T* out, std::string* why) {
+  auto it = h.find(key);
+  if (it == h.end()) {
+    *why = std::string("missing field '") + key + "'";
+    return false;
+  }
+  try {
+    *out = it->get<T>();
+  } catch (const nlohmann::json::exception&) {
+    *why = std::string("field '") + key + "' has the wrong type";
+    return false;
+  }
+  return true;
+}
+
+template <typename T>
+bool Optional(const nlohmann::json& h, const char* key, T* out, std::string* why) {
+  auto it = h.find(key);
+  if (it == h.end() || it->is_null()) return true;
+  return Required(h, key, out, why);
+}
+
+}  // namespace
+
+RequestHandler::RequestHandler(const ServerOptions& options, MapRegistry* registry, inference::BatchPool* pool,
+                               std::string model_identity)
+    : options_(options),
+      registry_(registry),
+      pool_(pool),
+      model_identity_(std::move(model_identity)),
+      work_(static_cast<size_t>(std::max(1, options.work_threads))) {}
+
+RequestHandler::~RequestHandler() { StopWorkers(); }
+
+void RequestHandler::StopWorkers() { work_.join(); }
+
+void RequestHandler::CountConnection(int delta) {
+  connections_ += delta;
+  if (delta > 0) connections_total_ += delta;
+}
+
+void RequestHandler::CountFramingError(const std::string& code) {
+  std::lock_guard<std::mutex> lock(stats_mu_);
+  ++errors_[code];
+}
+
+void RequestHandler::Finish(const Frame& request, Reply& reply, Frame response) {
+  if (response.type == static_cast<uint8_t>(MessageType::kError)) {
+    auto h = nlohmann::json::parse(response.header, nullptr, false);
+    std::lock_guard<std::mutex> lock(stats_mu_);
+    ++errors_[h.is_object() ? h.value("code", "?") : "?"];
+  }
+  reply(std::move(response));
+  --inflight_;
+}
+
+void RequestHandler::Fail(const Frame& request, Reply& reply, const std::string& code, const std::string& message) {
+  Finish(request, reply, proto::MakeError(request.request_id, code, message));
+}
+
+int RequestHandler::Drain(int grace_ms) {
+  draining_ = true;
+  auto deadline = std::chrono::steady_clock::now() + std::chrono::milliseconds(grace_ms);
+  while (inflight_ > 0 && std::chrono::steady_clock::now() < deadline)
+    std::this_thread::sleep_for(std::chrono::milliseconds(5));
+  return inflight_;
+}
+
+void RequestHandler::Handle(Frame request, Reply reply) {
+  ++inflight_;
+  {
+    std::lock_guard<std::mutex> lock(stats_mu_);
+    ++requests_[proto::MessageName(request.type)];
+  }
+  if (draining_) return Fail(request, reply, errc::kShuttingDown, "server is shutting down");
+  proto::Error perr;
+  auto parsed = proto::ParseHeader(request, &perr);
+  if (!parsed) return Fail(request, reply, perr.code, perr.message);
+  nlohmann::json h = std::move(*parsed);
+  std::string why;
+  const auto type = static_cast<MessageType>(request.type);
+  switch (type) {
+    case MessageType::kHello: {
+      int version = proto::kVersion;
+      if (!Optional(h, "protocol", &version, &why)) return Fail(request, reply, errc::kBadRequest, why);
+      // Authentication is not enabled in this build: a token, if sent, is accepted and ignored.
+      const auto& spec = pool_->spec();
+      return Finish(request, reply,
+                    proto::MakeResponse(request, {{"server", "revisitd"},
+                                                  {"server_version", "0.1.0"},
+                                                  {"protocol", proto::kVersion},
+                                                  {"auth", "none"},
+                                                  {"max_frame_bytes", options_.max_frame_bytes},
+                                                  {"model",
+                                                   {{"identity", model_identity_},
+                                                    {"architecture", spec.architecture},
+                                                    {"dim", spec.descriptor_dim},
+                                                    {"input_width", spec.input_width},
+                                                    {"input_height", spec.input_height}}}}));
+    }
+    case MessageType::kCreateMap:
+    case MessageType::kDeleteMap:
+    case MessageType::kMapInfo: {
+      std::string map;
+      if (!Required(h, "map", &map, &why)) return Fail(request, reply, errc::kBadRequest, why);
+      boost::asio::post(work_, [this, request = std::move(request), reply = std::move(reply), map, type]() mutable {
+        proto::Error e;
+        nlohmann::json info;
+        bool ok = type == MessageType::kCreateMap   ? registry_->Create(map, &e)
+                  : type == MessageType::kDeleteMap ? registry_->Delete(map, &e)
+                                                    : registry_->Info(map, &info, &e);
+        if (!ok) return Fail(request, reply, e.code, e.message);
+        if (type == MessageType::kCreateMap) info = {{"map", map}, {"created", true}};
+        if (type == MessageType::kDeleteMap) info = {{"map", map}, {"deleted", true}};
+        Finish(request, reply, proto::MakeResponse(request, info));
+      });
+      return;
+    }
+    case MessageType::kListMaps:
+      boost::asio::post(work_, [this, request = std::move(request), reply = std::move(reply)]() mutable {
+        Finish(request, reply, proto::MakeResponse(request, {{"maps", registry_->List()}}));
+      });
+      return;
+    case MessageType::kStats:
+      return Finish(request, reply, proto::MakeResponse(request, Stats()));
+    case MessageType::kUpload:
+      return HandleUpload(std::move(request), std::move(h), std::move(reply));
+    case MessageType::kQuery:
+      return HandleQuery(std::move(request), std::move(h), std::move(reply));
+    case MessageType::kDescribe:
+      return HandleDescribe(std::move(request), std::move(reply));
+    default:
+      return Fail(request, reply, errc::kUnknownMessage,
+                  "unknown message type 0x" + [&] {
+                    char b[8];
+                    std::snprintf(b, sizeof b, "%02x", request.type);
+                    return std::string(b);
+                  }());
+  }
+}
+
+void RequestHandler::DescribeThen(Frame request, Reply reply, std::function<void(std::vector<float>, Reply)> then) {
+  if (request.body.empty()) return Fail(request, reply, errc::kBadImage, "body is empty: send the encoded image bytes");
+  boost::asio::post(work_, [this, request = std::move(request), reply = std::move(reply), then = std::move(then)]() mutable {
+    cv::Mat image;
+    try {
+      cv::Mat raw(1, static_cast<int>(request.body.size()), CV_8U, request.body.data());
+      image = cv::imdecode(raw, cv::IMREAD_COLOR);
+    } catch (const cv::Exception&) {
+    }
+    if (image.empty() || image.cols < 8 || image.rows < 8)
+      return Fail(request, reply, errc::kBadImage,
+                  image.empty() ? "body does not decode as an image (JPEG, PNG, BMP, PPM, TIFF, WebP)"
+                                : "image is smaller than 8x8 pixels");
+    std::vector<float> input(pool_->spec().InputFloats());
+    inference::Preprocess(image, pool_->spec(), input.data());
+    auto shared_reply = std::make_shared<Reply>(std::move(reply));
+    auto shared_req = std::make_shared<Frame>(std::move(request));
+    bool queued = pool_->Submit(std::move(input), [this, shared_reply, shared_req, then](bool ok, std::vector<float> d,
+                                                                                       const std::string& err) {
+      boost::asio::post(work_, [this, shared_reply, shared_req, then, ok, d = std::move(d), err]() mutable {
+        if (!ok) return Fail(*shared_req, *shared_reply, errc::kInternal, err);
+        then(std::move(d), std::move(*shared_reply));
+      });
+    });
+    if (!queued)
+      Fail(*shared_req, *shared_reply, errc::kOverloaded, "inference queue is full; retry later");
+  });
+}
+
+void RequestHandler::HandleUpload(Frame request, nlohmann::json h, Reply reply) {
+  std::string why, map, traversal, name;
+  int64_t seq = -1;
+  double timestamp = NAN;
+  if (!Required(h, "map", &map, &why) || !Required(h, "traversal", &traversal, &why) ||
+      !Optional(h, "name", &name, &why) || !Optional(h, "seq", &seq, &why) || !Optional(h, "timestamp", &timestamp, &why))
+    return Fail(request, reply, errc::kBadRequest, why);
+  nlohmann::json meta = h.value("meta", nlohmann::json::object());
+  if (!meta.is_object()) return Fail(request, reply, errc::kBadRequest, "field 'meta' must be a JSON object");
+  if (!proto::IsValidName(traversal))
+    return Fail(request, reply, errc::kBadRequest, "invalid traversal name '" + traversal + "' (1-64 of A-Z a-z 0-9 _ . -)");
+  if (h.contains("seq") && seq < 0) return Fail(request, reply, errc::kBadRequest, "field 'seq' must be >= 0");
+  proto::Error e;
+  if (!registry_->CheckUsable(map, &e)) return Fail(request, reply, e.code, e.message);
+  storage::PlaceRow place;
+  place.traversal = traversal;
+  place.seq = seq;
+  place.name = name;
+  if (!std::isnan(timestamp)) place.timestamp = timestamp;
+  place.meta_json = meta.dump();
+  const Frame req_copy_header{request.type, request.flags, request.request_id, {}, {}};
+  DescribeThen(std::move(request), std::move(reply),
+               [this, req_copy_header, map, place](std::vector<float> d, Reply reply) mutable {
+                 proto::Error e;
+                 storage::PlaceRow stored;
+                 if (!registry_->AddPlace(map, place, d, &stored, &e)) return Fail(req_copy_header, reply, e.code, e.message);
+                 Finish(req_copy_header, reply, proto::MakeResponse(req_copy_header, PlaceJson(stored)));
+               });
+}
+
+void RequestHandler::HandleQuery(Frame request, nlohmann::json h, Reply reply) {
+  std::string why, map;
+  QuerySpec spec;
+  bool by_descriptor = false;
+  double max_distance = -1;
+  if (!Required(h, "map", &map, &why) || !Optional(h, "k", &spec.k, &why) ||
+      !Optional(h, "exclude_traversals", &spec.exclude_traversals, &why) ||
+      !Optional(h, "max_distance", &max_distance, &why) || !Optional(h, "descriptor", &by_descriptor, &why))
+    return Fail(request, reply, errc::kBadRequest, why);
+  if (spec.k < 1 || spec.k > options_.max_k)
+    return Fail(request, reply, errc::kBadRequest, "k must be between 1 and " + std::to_string(options_.max_k));
+  spec.max_distance = static_cast<float>(max_distance);
+  proto::Error e;
+  if (!registry_->CheckUsable(map, &e)) return Fail(request, reply, e.code, e.message);
+  auto search = [this, map, spec](const Frame& req, std::vector<float> d, Reply& reply) {
+    proto::Error e;
+    std::vector<Candidate> found;
+    if (!registry_->Query(map, d, spec, &found, &e)) return Fail(req, reply, e.code, e.message);
+    nlohmann::json cands = nlohmann::json::array();
+    for (const auto& c : found) {
+      nlohmann::json j = PlaceJson(c.place);
+      j["distance"] = c.distance;
+      cands.push_back(std::move(j));
+    }
+    Finish(req, reply, proto::MakeResponse(req, {{"map", map}, {"candidates", cands}}));
+  };
+  if (by_descriptor) {
+    std::vector<float> d;
+    if (!proto::DecodeDescriptor(request.body, &d))
+      return Fail(request, reply, errc::kBadDescriptor, "descriptor body length is not a multiple of 4 bytes");
+    for (float v : d)
+      if (!std::isfinite(v)) return Fail(request, reply, errc::kBadDescriptor, "descriptor holds a non-finite value");
+    boost::asio::post(work_, [request = std::move(request), reply = std::move(reply), d = std::move(d), search]() mutable {
+      search(request, std::move(d), reply);
+    });
+    return;
+  }
+  const Frame header_only{request.type, request.flags, request.request_id, {}, {}};
+  DescribeThen(std::move(request), std::move(reply), [header_only, search](std::vector<float> d, Reply reply) {
+    search(header_only, std::move(d), reply);
+  });
+}
+
+void RequestHandler::HandleDescribe(Frame request, Reply reply) {
+  const Frame header_only{request.type, request.flags, request.request_id, {}, {}};
+  DescribeThen(std::move(request), std::move(reply), [this, header_only](std::vector<float> d, Reply reply) {
+    const int dim = static_cast<int>(d.size());
+    Finish(header_only, reply, proto::MakeResponse(header_only, {{"dim", dim}}, proto::EncodeDescriptor(d)));
+  });
+}
+
+nlohmann::json RequestHandler::Stats() {
+  auto ps = pool_->stats();
+  nlohmann::json j;
+  {
+    std::lock_guard<std::mutex> lock(stats_mu_);
+    j["requests"] = requests_;
+    j["errors"] = errors_;
+  }
+  j["uptime_s"] = std::chrono::duration<double>(std::chrono::steady_clock::now() - started_).count();
+  j["connections"] = {{"open", connections_.load()}, {"total", connections_total_.load()}};
+  j["inflight"] = inflight_.load() - 1;  // not counting this stats request
+  j["inference"] = {{"images", ps.images},   {"batches", ps.batches},
+                    {"mean_batch", ps.batches ? double(ps.images) / ps.batches : 0.0},
+                    {"queued", ps.queued},   {"rejected_overloaded", ps.rejected},
+                    {"failures", ps.failures}, {"workers", options_.inference.workers},
+                    {"max_batch", options_.inference.max_batch}};
+  j["maps"] = registry_->map_count();
+  j["model"] = model_identity_;
+  return j;
+}
+
+}  // namespace revisit::server

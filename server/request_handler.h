@@ -1,0 +1,66 @@
+// RequestHandler: turns one request frame into one response frame. Never throws; every
+// failure becomes an error frame with a stable code. Image decoding, storage and index work
+// run on the work pool, inference on the batch pool, so I/O threads never block.
+#pragma once
+
+#include <atomic>
+#include <chrono>
+#include <functional>
+#include <map>
+#include <memory>
+#include <mutex>
+
+#include <boost/asio/thread_pool.hpp>
+#include <nlohmann/json.hpp>
+
+#include "inference/batch_pool.h"
+#include "proto/messages.h"
+#include "server/map_registry.h"
+#include "server/options.h"
+
+namespace revisit::server {
+
+class RequestHandler {
+ public:
+  using Reply = std::function<void(proto::Frame)>;
+
+  RequestHandler(const ServerOptions& options, MapRegistry* registry, inference::BatchPool* pool,
+                 std::string model_identity);
+  ~RequestHandler();
+
+  // `reply` is called exactly once, from any thread.
+  void Handle(proto::Frame request, Reply reply);
+
+  // From now on new requests get shutting_down. Waits up to grace_ms for in-flight ones.
+  // Returns the number still in flight when it gave up.
+  int Drain(int grace_ms);
+  void StopWorkers();
+
+  void CountConnection(int delta);
+  void CountFramingError(const std::string& code);
+
+ private:
+  void Finish(const proto::Frame& request, Reply& reply, proto::Frame response);
+  void Fail(const proto::Frame& request, Reply& reply, const std::string& code, const std::string& message);
+  void HandleUpload(proto::Frame request, nlohmann::json header, Reply reply);
+  void HandleQuery(proto::Frame request, nlohmann::json header, Reply reply);
+  void HandleDescribe(proto::Frame request, Reply reply);
+  // Decodes and preprocesses an image on the work pool, then describes it on the batch pool;
+  // `then` runs on the work pool with the descriptor.
+  void DescribeThen(proto::Frame request, Reply reply, std::function<void(std::vector<float>, Reply)> then);
+  nlohmann::json Stats();
+
+  const ServerOptions options_;
+  MapRegistry* registry_;
+  inference::BatchPool* pool_;
+  const std::string model_identity_;
+  boost::asio::thread_pool work_;
+  std::atomic<bool> draining_{false};
+  std::atomic<int> inflight_{0};
+  const std::chrono::steady_clock::time_point started_ = std::chrono::steady_clock::now();
+  std::mutex stats_mu_;
+  std::map<std::string, uint64_t> requests_, errors_;
+  std::atomic<int64_t> connections_{0}, connections_total_{0};
+};
+
+}  // namespace revisit::server

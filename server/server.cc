@@ -1,0 +1,151 @@
+#include "server/server.h"
+
+#include <filesystem>
+
+#include <spdlog/spdlog.h>
+
+#include "server/connection.h"
+
+namespace revisit::server {
+
+namespace asio = boost::asio;
+namespace fs = std::filesystem;
+
+Server::Server(ServerOptions options) : options_(std::move(options)) {}
+
+Server::~Server() {
+  Stop();
+  Shutdown();
+}
+
+void Server::Start() {
+  if (options_.model_path.empty()) throw std::runtime_error("no model given (--model)");
+  inference::ModelFiles files{options_.model_path, ""};
+  pool_ = std::make_unique<inference::BatchPool>(files, options_.inference);
+  const auto& spec = pool_->spec();
+  const std::string identity = inference::ModelIdentity(files, spec);
+  spdlog::info("model {} ({}, {}x{} -> {}-d, identity {}…)", options_.model_path, spec.architecture, spec.input_width,
+               spec.input_height, spec.descriptor_dim, identity.substr(0, 12));
+
+  if (options_.db_path != ":memory:") {
+    fs::path parent = fs::path(options_.db_path).parent_path();
+    std::error_code ec;
+    if (!parent.empty()) fs::create_directories(parent, ec);
+  }
+  storage::Status st;
+  db_ = storage::Database::Open(options_.db_path, &st);
+  if (!db_) throw std::runtime_error(st.message);
+  registry_ = std::make_unique<MapRegistry>(db_.get(), identity, spec.descriptor_dim, options_.index,
+                                            [](const std::string& m) { spdlog::warn("{}", m); });
+  std::string error;
+  if (!registry_->LoadAll(&error)) throw std::runtime_error("cannot load maps from " + options_.db_path + ": " + error);
+  spdlog::info("database {} ({} maps)", options_.db_path, registry_->map_count());
+  handler_ = std::make_unique<RequestHandler>(options_, registry_.get(), pool_.get(), identity);
+
+  boost::system::error_code ec;
+  auto address = asio::ip::make_address(options_.host, ec);
+  if (ec) throw std::runtime_error("invalid listen address '" + options_.host + "'");
+  asio::ip::tcp::endpoint ep(address, options_.port);
+  acceptor_.open(ep.protocol(), ec);
+  if (!ec) acceptor_.set_option(asio::ip::tcp::acceptor::reuse_address(true), ec);
+  if (!ec) acceptor_.bind(ep, ec);
+  if (!ec) acceptor_.listen(asio::socket_base::max_listen_connections, ec);
+  if (ec) throw std::runtime_error("cannot listen on " + options_.host + ":" + std::to_string(options_.port) + ": " + ec.message());
+  port_ = acceptor_.local_endpoint().port();
+  guard_ = std::make_unique<asio::executor_work_guard<asio::io_context::executor_type>>(io_.get_executor());
+  Accept();
+  if (options_.index_save_interval_s > 0) {
+    // Persists changed indexes periodically, off the I/O threads (serialising takes a while).
+    saver_ = std::thread([this] {
+      std::unique_lock<std::mutex> lock(stop_mu_);
+      while (!stop_cv_.wait_for(lock, std::chrono::seconds(options_.index_save_interval_s),
+                                [this] { return stop_requested_; })) {
+        lock.unlock();
+        int n = registry_->SaveDirtyIndexes();
+        if (n > 0) spdlog::debug("saved {} index(es)", n);
+        lock.lock();
+      }
+    });
+  }
+  for (int i = 0; i < std::max(1, options_.io_threads); ++i) threads_.emplace_back([this] { io_.run(); });
+}
+
+void Server::Accept() {
+  acceptor_.async_accept(asio::make_strand(io_), [this](const boost::system::error_code& ec, asio::ip::tcp::socket s) {
+    if (ec) {
+      if (ec == asio::error::operation_aborted || !acceptor_.is_open()) return;
+      spdlog::warn("accept failed: {}", ec.message());
+    } else {
+      boost::system::error_code nd;
+      s.set_option(asio::ip::tcp::no_delay(true), nd);
+      auto c = std::make_shared<Connection>(std::move(s), handler_.get(), options_);
+      {
+        std::lock_guard<std::mutex> lock(conn_mu_);
+        connections_.erase(std::remove_if(connections_.begin(), connections_.end(), [](auto& w) { return w.expired(); }),
+                           connections_.end());
+        connections_.push_back(c);
+      }
+      c->Start();
+    }
+    Accept();
+  });
+}
+
+void Server::Stop() {
+  std::lock_guard<std::mutex> lock(stop_mu_);
+  stop_requested_ = true;
+  stop_cv_.notify_all();
+}
+
+void Server::Wait(bool handle_signals) {
+  std::unique_ptr<asio::signal_set> signals;
+  if (handle_signals) {
+    signals = std::make_unique<asio::signal_set>(io_, SIGINT, SIGTERM);
+    signals->async_wait([this](const boost::system::error_code& ec, int sig) {
+      if (!ec) {
+        spdlog::info("signal {}: shutting down", sig);
+        Stop();
+      }
+    });
+  }
+  {
+    std::unique_lock<std::mutex> lock(stop_mu_);
+    stop_cv_.wait(lock, [this] { return stop_requested_; });
+  }
+  if (signals) {
+    boost::system::error_code ec;
+    signals->cancel(ec);
+  }
+  Shutdown();
+}
+
+void Server::Shutdown() {
+  if (shut_down_ || !handler_) return;
+  Stop();
+  shut_down_ = true;
+  asio::post(io_, [this] {
+    boost::system::error_code ec;
+    acceptor_.close(ec);
+  });
+  if (saver_.joinable()) saver_.join();
+  const int left = handler_->Drain(options_.shutdown_grace_ms);
+  if (left > 0) spdlog::warn("{} request(s) still in flight after the grace period", left);
+  pool_->Stop();
+  handler_->StopWorkers();
+  const int saved = registry_->SaveDirtyIndexes();
+  db_->Checkpoint();
+  spdlog::info("saved {} index(es); database flushed", saved);
+  {
+    std::lock_guard<std::mutex> lock(conn_mu_);
+    for (auto& w : connections_)
+      if (auto c = w.lock()) c->Close();
+  }
+  guard_.reset();
+  // Let the closes and the last writes run, then stop.
+  asio::post(io_, [this] { io_.stop(); });
+  for (auto& t : threads_)
+    if (t.joinable()) t.join();
+  threads_.clear();
+}
+
+}  // namespace revisit::server

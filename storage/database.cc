@@ -1,0 +1,308 @@
+#include "storage/database.h"
+
+#include <sqlite3.h>
+
+#include <chrono>
+
+namespace revisit::storage {
+
+namespace {
+
+double Now() {
+  return std::chrono::duration<double>(std::chrono::system_clock::now().time_since_epoch()).count();
+}
+
+// RAII prepared statement.
+class Stmt {
+ public:
+  Stmt(sqlite3* db, const char* sql) : db_(db) { rc_ = sqlite3_prepare_v2(db, sql, -1, &s_, nullptr); }
+  ~Stmt() { sqlite3_finalize(s_); }
+  bool ok() const { return rc_ == SQLITE_OK; }
+  Stmt& Bind(int i, int64_t v) { sqlite3_bind_int64(s_, i, v); return *this; }
+  Stmt& Bind(int i, double v) { sqlite3_bind_double(s_, i, v); return *this; }
+  Stmt& Bind(int i, const std::string& v) { sqlite3_bind_text(s_, i, v.data(), int(v.size()), SQLITE_TRANSIENT); return *this; }
+  Stmt& BindBlob(int i, const void* p, size_t n) { sqlite3_bind_blob(s_, i, p, int(n), SQLITE_TRANSIENT); return *this; }
+  Stmt& BindNull(int i) { sqlite3_bind_null(s_, i); return *this; }
+  int Step() { return rc_ = sqlite3_step(s_); }
+  int64_t Int(int c) { return sqlite3_column_int64(s_, c); }
+  double Double(int c) { return sqlite3_column_double(s_, c); }
+  bool IsNull(int c) { return sqlite3_column_type(s_, c) == SQLITE_NULL; }
+  std::string Text(int c) {
+    auto p = reinterpret_cast<const char*>(sqlite3_column_text(s_, c));
+    return p ? std::string(p, sqlite3_column_bytes(s_, c)) : std::string();
+  }
+  std::string Blob(int c) {
+    auto p = static_cast<const char*>(sqlite3_column_blob(s_, c));
+    return p ? std::string(p, sqlite3_column_bytes(s_, c)) : std::string();
+  }
+  Status Error(const std::string& what) {
+    return Status::Error("storage_error", what + ": " + sqlite3_errmsg(db_));
+  }
+
+ private:
+  sqlite3* db_;
+  sqlite3_stmt* s_ = nullptr;
+  int rc_;
+};
+
+// Rolls back unless committed: a failure midway leaves nothing half-written.
+class Transaction {
+ public:
+  explicit Transaction(sqlite3* db) : db_(db) { ok_ = sqlite3_exec(db, "BEGIN IMMEDIATE", nullptr, nullptr, nullptr) == SQLITE_OK; }
+  ~Transaction() {
+    if (ok_ && !done_) sqlite3_exec(db_, "ROLLBACK", nullptr, nullptr, nullptr);
+  }
+  bool ok() const { return ok_; }
+  bool Commit() {
+    done_ = true;
+    return sqlite3_exec(db_, "COMMIT", nullptr, nullptr, nullptr) == SQLITE_OK;
+  }
+
+ private:
+  sqlite3* db_;
+  bool ok_ = false, done_ = false;
+};
+
+const char* kSchemaV1 = R"sql(
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS maps (
+  id INTEGER PRIMARY KEY,
+  name TEXT NOT NULL UNIQUE,
+  model_identity TEXT NOT NULL,
+  dim INTEGER NOT NULL,
+  created_at REAL NOT NULL);
+CREATE TABLE IF NOT EXISTS traversals (
+  id INTEGER PRIMARY KEY,
+  map_id INTEGER NOT NULL REFERENCES maps(id) ON DELETE CASCADE,
+  name TEXT NOT NULL,
+  UNIQUE (map_id, name));
+CREATE TABLE IF NOT EXISTS places (
+  id INTEGER PRIMARY KEY,
+  map_id INTEGER NOT NULL REFERENCES maps(id) ON DELETE CASCADE,
+  traversal_id INTEGER NOT NULL REFERENCES traversals(id) ON DELETE CASCADE,
+  seq INTEGER NOT NULL,
+  name TEXT NOT NULL,
+  timestamp REAL,
+  meta TEXT NOT NULL DEFAULT '{}');
+CREATE INDEX IF NOT EXISTS places_by_map ON places(map_id, id);
+CREATE TABLE IF NOT EXISTS descriptors (
+  place_id INTEGER PRIMARY KEY REFERENCES places(id) ON DELETE CASCADE,
+  data BLOB NOT NULL);
+CREATE TABLE IF NOT EXISTS index_blobs (
+  map_id INTEGER PRIMARY KEY REFERENCES maps(id) ON DELETE CASCADE,
+  data BLOB NOT NULL,
+  saved_at REAL NOT NULL);
+)sql";
+
+}  // namespace
+
+std::unique_ptr<Database> Database::Open(const std::string& path, Status* status) {
+  sqlite3* db = nullptr;
+  int rc = sqlite3_open_v2(path.c_str(), &db, SQLITE_OPEN_READWRITE | SQLITE_OPEN_CREATE | SQLITE_OPEN_FULLMUTEX, nullptr);
+  if (rc != SQLITE_OK) {
+    *status = Status::Error("storage_error", "cannot open database " + path + ": " + (db ? sqlite3_errmsg(db) : "out of memory"));
+    sqlite3_close(db);
+    return nullptr;
+  }
+  sqlite3_busy_timeout(db, 5000);
+  std::unique_ptr<Database> d(new Database(db));
+  for (const char* pragma : {"PRAGMA journal_mode=WAL", "PRAGMA synchronous=FULL", "PRAGMA foreign_keys=ON"}) {
+    Status s = d->Exec(pragma);
+    if (!s.ok) {
+      *status = Status::Error("storage_error", "database " + path + " is unusable: " + s.message);
+      return nullptr;
+    }
+  }
+  *status = d->Migrate();
+  if (!status->ok) return nullptr;
+  return d;
+}
+
+Database::~Database() { sqlite3_close(db_); }
+
+Status Database::Exec(const char* sql) {
+  char* err = nullptr;
+  if (sqlite3_exec(db_, sql, nullptr, nullptr, &err) != SQLITE_OK) {
+    std::string m = err ? err : sqlite3_errmsg(db_);
+    sqlite3_free(err);
+    return Status::Error("storage_error", m);
+  }
+  return Status::Ok();
+}
+
+Status Database::ExecForTest(const std::string& sql) {
+  std::lock_guard<std::mutex> lock(mu_);
+  return Exec(sql.c_str());
+}
+
+Status Database::Migrate() {
+  std::lock_guard<std::mutex> lock(mu_);
+  Transaction tx(db_);
+  if (!tx.ok()) return Status::Error("storage_error", std::string("cannot start migration: ") + sqlite3_errmsg(db_));
+  Status s = Exec(kSchemaV1);
+  if (!s.ok) return s;
+  int version = 0;
+  {
+    Stmt q(db_, "SELECT value FROM meta WHERE key = 'schema_version'");
+    if (q.Step() == SQLITE_ROW) version = std::stoi(q.Text(0));
+  }
+  if (version > kSchemaVersion)
+    return Status::Error("storage_error", "database schema version " + std::to_string(version) +
+                                              " is newer than this build supports (" + std::to_string(kSchemaVersion) + ")");
+  if (version < kSchemaVersion) {
+    // Version 0 -> 1: the tables above. Later versions add their steps here, in order.
+    Stmt up(db_, "INSERT OR REPLACE INTO meta(key, value) VALUES ('schema_version', ?)");
+    up.Bind(1, std::to_string(kSchemaVersion));
+    if (up.Step() != SQLITE_DONE) return up.Error("cannot record schema version");
+  }
+  if (!tx.Commit()) return Status::Error("storage_error", std::string("migration commit failed: ") + sqlite3_errmsg(db_));
+  return Status::Ok();
+}
+
+Status Database::CreateMap(const std::string& name, const std::string& model_identity, int dim, MapRow* out) {
+  std::lock_guard<std::mutex> lock(mu_);
+  Stmt s(db_, "INSERT INTO maps(name, model_identity, dim, created_at) VALUES (?, ?, ?, ?)");
+  const double now = Now();
+  s.Bind(1, name).Bind(2, model_identity).Bind(3, int64_t(dim)).Bind(4, now);
+  int rc = s.Step();
+  if (rc == SQLITE_CONSTRAINT) return Status::Error("exists", "map '" + name + "' already exists");
+  if (rc != SQLITE_DONE) return s.Error("cannot create map");
+  if (out) *out = MapRow{sqlite3_last_insert_rowid(db_), name, model_identity, dim, now};
+  return Status::Ok();
+}
+
+std::vector<MapRow> Database::ListMaps() {
+  std::lock_guard<std::mutex> lock(mu_);
+  std::vector<MapRow> out;
+  Stmt s(db_, "SELECT id, name, model_identity, dim, created_at FROM maps ORDER BY name");
+  while (s.Step() == SQLITE_ROW) out.push_back({s.Int(0), s.Text(1), s.Text(2), int(s.Int(3)), s.Double(4)});
+  return out;
+}
+
+Status Database::GetMap(const std::string& name, MapRow* out) {
+  std::lock_guard<std::mutex> lock(mu_);
+  Stmt s(db_, "SELECT id, name, model_identity, dim, created_at FROM maps WHERE name = ?");
+  s.Bind(1, name);
+  if (s.Step() != SQLITE_ROW) return Status::Error("not_found", "no map named '" + name + "'");
+  *out = {s.Int(0), s.Text(1), s.Text(2), int(s.Int(3)), s.Double(4)};
+  return Status::Ok();
+}
+
+Status Database::DeleteMap(const std::string& name) {
+  std::lock_guard<std::mutex> lock(mu_);
+  Transaction tx(db_);
+  if (!tx.ok()) return Status::Error("storage_error", std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
+  Stmt s(db_, "DELETE FROM maps WHERE name = ?");
+  s.Bind(1, name);
+  if (s.Step() != SQLITE_DONE) return s.Error("cannot delete map");
+  if (sqlite3_changes(db_) == 0) return Status::Error("not_found", "no map named '" + name + "'");
+  if (!tx.Commit()) return Status::Error("storage_error", std::string("commit failed: ") + sqlite3_errmsg(db_));
+  return Status::Ok();
+}
+
+Status Database::AddPlace(PlaceRow* place, const float* descriptor, int dim) {
+  std::lock_guard<std::mutex> lock(mu_);
+  Transaction tx(db_);
+  if (!tx.ok()) return Status::Error("storage_error", std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
+  int64_t traversal_id = 0;
+  {
+    Stmt ins(db_, "INSERT OR IGNORE INTO traversals(map_id, name) VALUES (?, ?)");
+    ins.Bind(1, place->map_id).Bind(2, place->traversal);
+    if (ins.Step() != SQLITE_DONE) return ins.Error("cannot create traversal");
+    Stmt q(db_, "SELECT id FROM traversals WHERE map_id = ? AND name = ?");
+    q.Bind(1, place->map_id).Bind(2, place->traversal);
+    if (q.Step() != SQLITE_ROW) return q.Error("traversal vanished");
+    traversal_id = q.Int(0);
+  }
+  {
+    Stmt ins(db_, "INSERT INTO places(map_id, traversal_id, seq, name, timestamp, meta) VALUES (?, ?, ?, ?, ?, ?)");
+    ins.Bind(1, place->map_id).Bind(2, traversal_id).Bind(3, place->seq).Bind(4, place->name);
+    if (place->timestamp) ins.Bind(5, *place->timestamp); else ins.BindNull(5);
+    ins.Bind(6, place->meta_json);
+    if (ins.Step() != SQLITE_DONE) return ins.Error("cannot insert place");
+    place->id = sqlite3_last_insert_rowid(db_);
+  }
+  {
+    Stmt ins(db_, "INSERT INTO descriptors(place_id, data) VALUES (?, ?)");
+    ins.Bind(1, place->id).BindBlob(2, descriptor, sizeof(float) * size_t(dim));
+    if (ins.Step() != SQLITE_DONE) return ins.Error("cannot insert descriptor");
+  }
+  if (!tx.Commit()) return Status::Error("storage_error", std::string("commit failed: ") + sqlite3_errmsg(db_));
+  return Status::Ok();
+}
+
+Status Database::LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::vector<float>* descriptors, int dim) {
+  std::lock_guard<std::mutex> lock(mu_);
+  places->clear();
+  descriptors->clear();
+  Stmt s(db_,
+         "SELECT p.id, t.name, p.seq, p.name, p.timestamp, p.meta, d.data FROM places p "
+         "JOIN traversals t ON t.id = p.traversal_id JOIN descriptors d ON d.place_id = p.id "
+         "WHERE p.map_id = ? ORDER BY p.id");
+  s.Bind(1, map_id);
+  int rc;
+  while ((rc = s.Step()) == SQLITE_ROW) {
+    PlaceRow p;
+    p.id = s.Int(0);
+    p.map_id = map_id;
+    p.traversal = s.Text(1);
+    p.seq = s.Int(2);
+    p.name = s.Text(3);
+    if (!s.IsNull(4)) p.timestamp = s.Double(4);
+    p.meta_json = s.Text(5);
+    std::string blob = s.Blob(6);
+    if (blob.size() != sizeof(float) * size_t(dim))
+      return Status::Error("storage_error", "descriptor of place " + std::to_string(p.id) + " has " +
+                                                std::to_string(blob.size()) + " bytes, expected " + std::to_string(4 * dim));
+    const float* f = reinterpret_cast<const float*>(blob.data());
+    descriptors->insert(descriptors->end(), f, f + dim);
+    places->push_back(std::move(p));
+  }
+  if (rc != SQLITE_DONE) return s.Error("cannot read places");
+  return Status::Ok();
+}
+
+std::vector<TraversalCount> Database::Traversals(int64_t map_id) {
+  std::lock_guard<std::mutex> lock(mu_);
+  std::vector<TraversalCount> out;
+  Stmt s(db_, "SELECT t.name, COUNT(p.id) FROM traversals t LEFT JOIN places p ON p.traversal_id = t.id "
+              "WHERE t.map_id = ? GROUP BY t.id ORDER BY t.id");
+  s.Bind(1, map_id);
+  while (s.Step() == SQLITE_ROW) out.push_back({s.Text(0), s.Int(1)});
+  return out;
+}
+
+int64_t Database::MaxSeq(int64_t map_id, const std::string& traversal) {
+  std::lock_guard<std::mutex> lock(mu_);
+  Stmt s(db_, "SELECT MAX(p.seq) FROM places p JOIN traversals t ON t.id = p.traversal_id WHERE t.map_id = ? AND t.name = ?");
+  s.Bind(1, map_id).Bind(2, traversal);
+  if (s.Step() != SQLITE_ROW || s.IsNull(0)) return -1;
+  return s.Int(0);
+}
+
+Status Database::SaveIndexBlob(int64_t map_id, const std::string& blob) {
+  std::lock_guard<std::mutex> lock(mu_);
+  Stmt s(db_, "INSERT OR REPLACE INTO index_blobs(map_id, data, saved_at) VALUES (?, ?, ?)");
+  s.Bind(1, map_id).BindBlob(2, blob.data(), blob.size()).Bind(3, Now());
+  if (s.Step() != SQLITE_DONE) return s.Error("cannot save index");
+  return Status::Ok();
+}
+
+Status Database::LoadIndexBlob(int64_t map_id, IndexBlob* out) {
+  std::lock_guard<std::mutex> lock(mu_);
+  Stmt s(db_, "SELECT data, saved_at FROM index_blobs WHERE map_id = ?");
+  s.Bind(1, map_id);
+  int rc = s.Step();
+  if (rc == SQLITE_DONE) return Status::Error("not_found", "no saved index");
+  if (rc != SQLITE_ROW) return s.Error("cannot read index");
+  out->data = s.Blob(0);
+  out->saved_at = s.Double(1);
+  return Status::Ok();
+}
+
+void Database::Checkpoint() {
+  std::lock_guard<std::mutex> lock(mu_);
+  sqlite3_wal_checkpoint_v2(db_, nullptr, SQLITE_CHECKPOINT_TRUNCATE, nullptr, nullptr);
+}
+
+}  // namespace revisit::storage

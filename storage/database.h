@@ -1,0 +1,103 @@
+// Database: the SQLite file that holds every map (WAL mode, versioned schema).
+//
+// Tables: meta (schema version), maps (name, model identity, descriptor dim), traversals,
+// places (name, seq, timestamp, metadata JSON), descriptors (float32 BLOB per place) and
+// index_blobs (a map's persisted search index). A place and its descriptor are written in one
+// transaction, committed (synchronous=FULL) before the upload is acknowledged.
+//
+// Thread-safety: all methods may be called from any thread; they are serialised internally.
+// Failures of normal running (locked, disk full, corrupt file) come back as Status values.
+#pragma once
+
+#include <cstdint>
+#include <memory>
+#include <mutex>
+#include <optional>
+#include <string>
+#include <vector>
+
+struct sqlite3;
+
+namespace revisit::storage {
+
+struct Status {
+  bool ok = true;
+  std::string code;     // "", "not_found", "exists", "storage_error", "bad_request"
+  std::string message;
+  static Status Ok() { return {}; }
+  static Status Error(std::string code, std::string message) { return {false, std::move(code), std::move(message)}; }
+};
+
+struct MapRow {
+  int64_t id = 0;
+  std::string name;
+  std::string model_identity;  // hex SHA-256 of the model that made the map's descriptors
+  int dim = 0;                 // floats per descriptor
+  double created_at = 0;       // Unix seconds
+};
+
+struct PlaceRow {
+  int64_t id = 0;
+  int64_t map_id = 0;
+  std::string traversal;
+  int64_t seq = 0;
+  std::string name;
+  std::optional<double> timestamp;
+  std::string meta_json = "{}";  // free-form metadata (pose, GPS, ...)
+};
+
+struct TraversalCount {
+  std::string name;
+  int64_t places = 0;
+};
+
+struct IndexBlob {
+  std::string data;
+  double saved_at = 0;
+};
+
+class Database {
+ public:
+  static constexpr int kSchemaVersion = 1;
+
+  // Opens (creating if needed) the database at `path` (":memory:" for tests). Fails when the
+  // file is not a SQLite database or has a newer schema than this build knows.
+  static std::unique_ptr<Database> Open(const std::string& path, Status* status);
+  ~Database();
+  Database(const Database&) = delete;
+  Database& operator=(const Database&) = delete;
+
+  Status CreateMap(const std::string& name, const std::string& model_identity, int dim, MapRow* out);
+  std::vector<MapRow> ListMaps();
+  Status GetMap(const std::string& name, MapRow* out);
+  // Deletes the map with its traversals, places, descriptors and index blob.
+  Status DeleteMap(const std::string& name);
+
+  // Inserts a place and its descriptor (dim floats) atomically; creates the traversal on first use.
+  Status AddPlace(PlaceRow* place, const float* descriptor, int dim);
+  // Places of a map in insertion order (place id ascending) and their descriptors, row by row.
+  Status LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::vector<float>* descriptors, int dim);
+  std::vector<TraversalCount> Traversals(int64_t map_id);
+  // Highest seq in a traversal, or -1 when it has no places.
+  int64_t MaxSeq(int64_t map_id, const std::string& traversal);
+
+  Status SaveIndexBlob(int64_t map_id, const std::string& blob);
+  // not_found when the map has no saved index.
+  Status LoadIndexBlob(int64_t map_id, IndexBlob* out);
+
+  // Runs a WAL checkpoint so the main file holds everything (used at clean shutdown).
+  void Checkpoint();
+
+  // For tests: runs `sql` as-is.
+  Status ExecForTest(const std::string& sql);
+
+ private:
+  explicit Database(sqlite3* db) : db_(db) {}
+  Status Exec(const char* sql);
+  Status Migrate();
+
+  std::mutex mu_;
+  sqlite3* db_;
+};
+
+}  // namespace revisit::storage
