@@ -1,4 +1,23 @@
 include(GoogleTest)
+
+# One test binary per library, as STYLE.md asks.
+add_executable(proto_test proto_test.cc)
+target_link_libraries(proto_test PRIVATE revisit::proto GTest::gtest_main)
+gtest_discover_tests(proto_test)
+
+add_executable(storage_test storage_test.cc)
+target_link_libraries(storage_test PRIVATE revisit::storage GTest::gtest_main)
+gtest_discover_tests(storage_test)
+
+add_executable(index_test index_test.cc)
+target_link_libraries(index_test PRIVATE revisit::index GTest::gtest_main)
+gtest_discover_tests(index_test)
+
+add_executable(server_test server_test.cc)
+target_link_libraries(server_test PRIVATE revisit::server revisit::client GTest::gtest_main)
+target_compile_definitions(server_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+gtest_discover_tests(server_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
+
 if(REVISIT_BUILD_TRAINER)
   add_executable(train_test train_test.cc)
   target_link_libraries(train_test PRIVATE revisit::train GTest::gtest_main)

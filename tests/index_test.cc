@@ -1,0 +1,139 @@
+// PlaceIndex: FLANN forest against exact search, incremental adds, persistence checks.
+#include <random>
+
+#include <gtest/gtest.h>
+
+#include "index/place_index.h"
+
+using namespace revisit::index;
+
+namespace {
+std::vector<float> RandomRows(size_t n, int dim, uint32_t seed) {
+  std::mt19937 rng(seed);
+  std::normal_distribution<float> g;
+  std::vector<float> v(n * dim);
+  for (auto& x : v) x = g(rng);
+  return v;
+}
+std::vector<std::pair<float, int64_t>> Exact(const std::vector<float>& rows, const std::vector<int64_t>& ids,
+                                             const float* q, int dim) {
+  std::vector<std::pair<float, int64_t>> d;
+  for (size_t i = 0; i < ids.size(); ++i) {
+    double s = 0;
+    for (int j = 0; j < dim; ++j) s += (rows[i * dim + j] - q[j]) * (rows[i * dim + j] - q[j]);
+    d.push_back({float(std::sqrt(s)), ids[i]});
+  }
+  std::sort(d.begin(), d.end());
+  return d;
+}
+}  // namespace
+
+TEST(PlaceIndex, matches_exact_search_with_unlimited_checks) {
+  const int dim = 32, n = 500, k = 10;
+  auto rows = RandomRows(n, dim, 1);
+  std::vector<int64_t> ids(n);
+  for (int i = 0; i < n; ++i) ids[i] = 1000 + i * 3;
+  PlaceIndex index(dim, {4, -1});
+  index.Build(ids, rows.data(), n);
+  auto queries = RandomRows(20, dim, 2);
+  for (int q = 0; q < 20; ++q) {
+    auto got = index.Search(&queries[q * dim], k);
+    auto want = Exact(rows, ids, &queries[q * dim], dim);
+    ASSERT_EQ(got.size(), size_t(k));
+    for (int i = 0; i < k; ++i) {
+      EXPECT_EQ(got[i].id, want[i].second) << "query " << q << " rank " << i;
+      EXPECT_NEAR(got[i].distance, want[i].first, 1e-3);
+    }
+  }
+}
+
+TEST(PlaceIndex, incremental_adds_are_searchable_and_exact) {
+  const int dim = 16, n = 300;
+  auto rows = RandomRows(n, dim, 5);
+  std::vector<int64_t> ids;
+  PlaceIndex index(dim, {2, -1});
+  for (int i = 0; i < n; ++i) {
+    index.Add(i + 1, &rows[i * dim]);
+    ids.push_back(i + 1);
+    // A row just added is its own nearest neighbour at distance 0.
+    auto self = index.Search(&rows[i * dim], 1);
+    ASSERT_EQ(self.size(), 1u);
+    ASSERT_EQ(self[0].id, i + 1);
+    EXPECT_NEAR(self[0].distance, 0.0f, 1e-5);
+  }
+  EXPECT_EQ(index.size(), size_t(n));
+  auto q = RandomRows(1, dim, 9);
+  auto got = index.Search(q.data(), 5);
+  auto want = Exact(rows, ids, q.data(), dim);
+  for (int i = 0; i < 5; ++i) EXPECT_EQ(got[i].id, want[i].second);
+}
+
+TEST(PlaceIndex, filter_and_distance_cutoff) {
+  const int dim = 8, n = 100;
+  auto rows = RandomRows(n, dim, 3);
+  std::vector<int64_t> ids(n);
+  for (int i = 0; i < n; ++i) ids[i] = i;
+  PlaceIndex index(dim, {4, -1});
+  index.Build(ids, rows.data(), n);
+  auto got = index.Search(&rows[0], 10, [](int64_t id) { return id % 2 == 1; });
+  ASSERT_EQ(got.size(), 10u);
+  for (auto& g : got) EXPECT_EQ(g.id % 2, 1);
+  auto want = Exact(rows, ids, &rows[0], dim);
+  auto near = index.Search(&rows[0], 50, {}, want[3].first + 1e-4f);
+  EXPECT_EQ(near.size(), 4u);
+  EXPECT_TRUE(index.Search(&rows[0], 0).empty());
+  PlaceIndex empty(dim, {});
+  EXPECT_TRUE(empty.Search(&rows[0], 5).empty());
+}
+
+TEST(PlaceIndex, saved_blob_loads_and_gives_identical_answers) {
+  const int dim = 24, n = 400;
+  auto rows = RandomRows(n, dim, 7);
+  std::vector<int64_t> ids(n);
+  for (int i = 0; i < n; ++i) ids[i] = i + 10;
+  PlaceIndex a(dim, {4, 64});
+  a.Build(ids, rows.data(), n);
+  std::string blob = a.Serialize();
+  PlaceIndex b(dim, {4, 64});
+  std::string why;
+  ASSERT_TRUE(b.Load(blob, ids, rows.data(), n, &why)) << why;
+  auto q = RandomRows(10, dim, 8);
+  for (int i = 0; i < 10; ++i) {
+    auto ra = a.Search(&q[i * dim], 8), rb = b.Search(&q[i * dim], 8);
+    ASSERT_EQ(ra.size(), rb.size());
+    for (size_t j = 0; j < ra.size(); ++j) EXPECT_EQ(ra[j].id, rb[j].id);
+  }
+}
+
+TEST(PlaceIndex, stale_or_corrupt_blob_is_refused) {
+  const int dim = 8, n = 50;
+  auto rows = RandomRows(n, dim, 4);
+  std::vector<int64_t> ids(n);
+  for (int i = 0; i < n; ++i) ids[i] = i;
+  PlaceIndex a(dim, {2, -1});
+  a.Build(ids, rows.data(), n);
+  const std::string blob = a.Serialize();
+  PlaceIndex b(dim, {2, -1});
+  std::string why;
+  // One more place stored than indexed.
+  auto more = rows;
+  more.insert(more.end(), rows.begin(), rows.begin() + dim);
+  auto more_ids = ids;
+  more_ids.push_back(99);
+  EXPECT_FALSE(b.Load(blob, more_ids, more.data(), n + 1, &why));
+  EXPECT_NE(why.find("covers"), std::string::npos);
+  // Same count, other descriptors.
+  auto changed = rows;
+  changed[5] += 1;
+  EXPECT_FALSE(b.Load(blob, ids, changed.data(), n, &why));
+  EXPECT_NE(why.find("other descriptors"), std::string::npos);
+  // Flipped payload byte.
+  std::string corrupt = blob;
+  corrupt[corrupt.size() - 10] ^= 0x5a;
+  EXPECT_FALSE(b.Load(corrupt, ids, rows.data(), n, &why));
+  EXPECT_NE(why.find("checksum"), std::string::npos);
+  // Foreign blob.
+  EXPECT_FALSE(b.Load("not an index", ids, rows.data(), n, &why));
+  EXPECT_EQ(b.size(), 0u);
+  EXPECT_TRUE(b.Load(blob, ids, rows.data(), n, &why)) << why;
+}

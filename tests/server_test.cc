@@ -1,0 +1,392 @@
+// Integration over loopback: a real revisitd (port 0, temporary SQLite file, the shipped model)
+// driven by the real client library and by raw sockets.
+#include <unistd.h>
+
+#include <filesystem>
+#include <fstream>
+#include <random>
+#include <thread>
+
+#include <boost/asio.hpp>
+#include <gtest/gtest.h>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+#include <sqlite3.h>
+
+#include "client/revisit_client.h"
+#include "proto/frame.h"
+#include "proto/messages.h"
+#include "server/server.h"
+
+namespace fs = std::filesystem;
+using revisit::client::Client;
+using revisit::client::ClientError;
+using revisit::server::Server;
+using revisit::server::ServerOptions;
+
+namespace {
+
+// A synthetic "place": random shapes on a random gradient, deterministic per seed.
+cv::Mat PlaceImage(int seed) {
+  std::mt19937 rng(seed * 7919 + 13);
+  std::uniform_int_distribution<int> c(0, 255), x(0, 319), y(0, 239), r(5, 60);
+  cv::Mat img(240, 320, CV_8UC3);
+  cv::Scalar a(c(rng), c(rng), c(rng)), b(c(rng), c(rng), c(rng));
+  for (int row = 0; row < 240; ++row) img.row(row).setTo(a * (1 - row / 240.0) + b * (row / 240.0));
+  for (int i = 0; i < 18; ++i) {
+    cv::Scalar col(c(rng), c(rng), c(rng));
+    switch (rng() % 3) {
+      case 0: cv::rectangle(img, {x(rng), y(rng)}, {x(rng), y(rng)}, col, cv::FILLED); break;
+      case 1: cv::circle(img, {x(rng), y(rng)}, r(rng), col, cv::FILLED); break;
+      default: cv::line(img, {x(rng), y(rng)}, {x(rng), y(rng)}, col, 1 + rng() % 6); break;
+    }
+  }
+  return img;
+}
+
+// The same place seen again: other exposure, sensor noise, a small shift.
+cv::Mat Revisit(const cv::Mat& img, int seed) {
+  cv::Mat out;
+  img.convertTo(out, -1, 0.8, 12);
+  cv::Mat m = (cv::Mat_<double>(2, 3) << 1, 0, 3, 0, 1, -2);
+  cv::warpAffine(out, out, m, out.size(), cv::INTER_LINEAR, cv::BORDER_REFLECT);
+  cv::Mat noise(out.size(), CV_16SC3);
+  cv::RNG rng(seed);
+  rng.fill(noise, cv::RNG::NORMAL, 0, 6);
+  out.convertTo(out, CV_16SC3);
+  out += noise;
+  out.convertTo(out, CV_8UC3);
+  return out;
+}
+
+std::string Jpeg(const cv::Mat& img) {
+  std::vector<uchar> buf;
+  cv::imencode(".jpg", img, buf, {cv::IMWRITE_JPEG_QUALITY, 90});
+  return std::string(buf.begin(), buf.end());
+}
+
+class ServerTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    dir_ = fs::temp_directory_path() / ("revisit_server_" + std::to_string(::getpid()) + "_" +
+                                        ::testing::UnitTest::GetInstance()->current_test_info()->name());
+    fs::remove_all(dir_);
+    fs::create_directories(dir_);
+    options_.host = "127.0.0.1";
+    options_.port = 0;
+    options_.db_path = (dir_ / "revisit.db").string();
+    options_.model_path = std::string(REVISIT_SOURCE_DIR) + "/models/default.onnx";
+    options_.index.checks = -1;
+    options_.index_save_interval_s = 0;
+  }
+  void TearDown() override {
+    StopServer();
+    fs::remove_all(dir_);
+  }
+  void StartServer() {
+    server_ = std::make_unique<Server>(options_);
+    server_->Start();
+    port_ = server_->port();
+    waiter_ = std::thread([this] { server_->Wait(false); });
+  }
+  void StopServer() {
+    if (!server_) return;
+    server_->Stop();
+    waiter_.join();
+    server_.reset();
+  }
+  Client Connect() { return Client("127.0.0.1", port_); }
+
+  // Uploads `n` synthetic places as traversal `t`; returns place ids by seq.
+  void UploadPlaces(Client& c, const std::string& map, const std::string& t, int n, int seed0 = 0) {
+    int failures = 0;
+    c.UploadMany(
+        map, n,
+        [&](size_t i) {
+          revisit::client::PlaceUpload p;
+          p.traversal = t;
+          p.name = "place" + std::to_string(i) + ".jpg";
+          p.seq = static_cast<int64_t>(i);
+          p.meta = {{"x", double(i)}, {"y", 0.5}};
+          p.image = Jpeg(PlaceImage(seed0 + static_cast<int>(i)));
+          return p;
+        },
+        [&](size_t, const revisit::client::UploadResult& r) { failures += r.ok ? 0 : 1; });
+    ASSERT_EQ(failures, 0);
+  }
+
+  fs::path dir_;
+  ServerOptions options_;
+  std::unique_ptr<Server> server_;
+  std::thread waiter_;
+  uint16_t port_ = 0;
+};
+
+}  // namespace
+
+TEST_F(ServerTest, perturbed_revisits_rank_their_place_first) {
+  StartServer();
+  Client c = Connect();
+  auto hello = c.Hello();
+  EXPECT_EQ(hello["model"]["dim"], 128);
+  c.CreateMap("campus");
+  UploadPlaces(c, "campus", "day1", 40);
+  auto info = c.MapInfo("campus");
+  EXPECT_EQ(info["places"], 40);
+  EXPECT_EQ(info["traversals"][0]["name"], "day1");
+  for (int i = 0; i < 40; i += 4) {
+    auto cands = c.Query("campus", Jpeg(Revisit(PlaceImage(i), i)), {5});
+    ASSERT_EQ(cands.size(), 5u);
+    EXPECT_EQ(cands[0].seq, i) << "query for place " << i;
+    EXPECT_EQ(cands[0].name, "place" + std::to_string(i) + ".jpg");
+    EXPECT_EQ(cands[0].traversal, "day1");
+    EXPECT_DOUBLE_EQ(cands[0].meta["x"].get<double>(), i);
+    for (size_t j = 1; j < cands.size(); ++j) EXPECT_LE(cands[j - 1].distance, cands[j].distance);
+  }
+}
+
+TEST_F(ServerTest, exclusion_cutoff_and_query_by_descriptor) {
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("m");
+  UploadPlaces(c, "m", "ref", 12);
+  UploadPlaces(c, "m", "live", 12);  // same images again, as a robot's own current run
+  const std::string q = Jpeg(Revisit(PlaceImage(3), 3));
+  auto all = c.Query("m", q, {4});
+  auto only_ref = c.Query("m", q, {4, {"live"}});
+  for (const auto& x : only_ref) EXPECT_EQ(x.traversal, "ref");
+  EXPECT_EQ(only_ref[0].seq, 3);
+  auto close = c.Query("m", q, {10, {}, all[0].distance + 1e-4f});
+  EXPECT_GE(close.size(), 1u);
+  for (const auto& x : close) EXPECT_LE(x.distance, all[0].distance + 1e-4f);
+  auto d = c.Describe(q);
+  ASSERT_EQ(d.size(), 128u);
+  auto by_d = c.QueryDescriptor("m", d, {4});
+  ASSERT_EQ(by_d.size(), all.size());
+  for (size_t i = 0; i < all.size(); ++i) {
+    EXPECT_EQ(by_d[i].place_id, all[i].place_id);
+    EXPECT_NEAR(by_d[i].distance, all[i].distance, 1e-5);
+  }
+  try {
+    c.QueryDescriptor("m", std::vector<float>(17, 0.1f));
+    FAIL() << "wrong length accepted";
+  } catch (const ClientError& e) {
+    EXPECT_EQ(e.code(), "bad_descriptor");
+  }
+}
+
+TEST_F(ServerTest, typed_errors_keep_the_connection_usable) {
+  StartServer();
+  Client c = Connect();
+  auto expect_code = [&](const std::string& code, auto&& fn) {
+    try {
+      fn();
+      ADD_FAILURE() << "expected " << code;
+    } catch (const ClientError& e) {
+      EXPECT_EQ(e.code(), code) << e.what();
+    }
+  };
+  expect_code("unknown_map", [&] { c.Query("nope", Jpeg(PlaceImage(1))); });
+  c.CreateMap("m");
+  expect_code("map_exists", [&] { c.CreateMap("m"); });
+  expect_code("bad_request", [&] { c.CreateMap("bad name!"); });
+  expect_code("bad_image", [&] { c.Query("m", "definitely not an image"); });
+  std::string truncated = Jpeg(PlaceImage(2)).substr(0, 200);
+  expect_code("bad_image", [&] { c.Upload("m", {"t", "x.jpg", -1, {}, nlohmann::json::object(), truncated}); });
+  expect_code("bad_request", [&] { c.Call(uint8_t(revisit::proto::MessageType::kQuery), {{"k", 3}}, "x"); });
+  expect_code("bad_request", [&] { c.Query("m", Jpeg(PlaceImage(1)), {0}); });
+  expect_code("unknown_message", [&] { c.Call(0x42, nlohmann::json::object()); });
+  // Bad JSON inside a well-formed frame.
+  {
+    boost::asio::io_context io;
+    boost::asio::ip::tcp::socket s(io);
+    s.connect({boost::asio::ip::make_address("127.0.0.1"), port_});
+    revisit::proto::Frame f;
+    f.type = uint8_t(revisit::proto::MessageType::kListMaps);
+    f.request_id = 5;
+    f.header = "{broken";
+    std::string bytes = revisit::proto::EncodeFrame(f);
+    f.header = "{}";
+    f.request_id = 6;
+    bytes += revisit::proto::EncodeFrame(f);
+    boost::asio::write(s, boost::asio::buffer(bytes));
+    revisit::proto::FrameDecoder d;
+    std::vector<revisit::proto::Frame> got;
+    while (got.size() < 2) {
+      char buf[4096];
+      size_t n = s.read_some(boost::asio::buffer(buf));
+      d.Append(buf, n);
+      for (revisit::proto::DecodeResult r; (r = d.Next()).status == revisit::proto::DecodeStatus::kFrame;)
+        got.push_back(r.frame);
+    }
+    std::sort(got.begin(), got.end(), [](auto& a, auto& b) { return a.request_id < b.request_id; });
+    EXPECT_EQ(got[0].type, uint8_t(revisit::proto::MessageType::kError));
+    EXPECT_EQ(nlohmann::json::parse(got[0].header)["code"], "bad_request");
+    EXPECT_EQ(got[1].type, uint8_t(revisit::proto::MessageType::kListMaps) | revisit::proto::kResponseBit);
+  }
+  // After all that, the same connection still works and nothing was stored.
+  EXPECT_EQ(c.MapInfo("m")["places"], 0);
+}
+
+TEST_F(ServerTest, garbage_from_one_client_while_others_are_served) {
+  StartServer();
+  {
+    Client c = Connect();
+    c.CreateMap("m");
+    UploadPlaces(c, "m", "t", 10);
+  }
+  std::atomic<int> correct{0};
+  std::vector<std::thread> clients;
+  for (int t = 0; t < 4; ++t) {
+    clients.emplace_back([&, t] {
+      Client c = Connect();
+      for (int i = 0; i < 10; ++i) {
+        int place = (i + t) % 10;
+        auto r = c.Query("m", Jpeg(Revisit(PlaceImage(place), 100 + i)), {3});
+        if (!r.empty() && r[0].seq == place) ++correct;
+      }
+    });
+  }
+  // Meanwhile: garbage, then a frame over the size limit.
+  for (int attempt = 0; attempt < 2; ++attempt) {
+    boost::asio::io_context io;
+    boost::asio::ip::tcp::socket s(io);
+    s.connect({boost::asio::ip::make_address("127.0.0.1"), port_});
+    std::string junk = attempt == 0 ? std::string("GET / HTTP/1.1\r\nHost: x\r\n\r\n") : [] {
+      revisit::proto::Frame f;
+      f.type = 6;
+      f.request_id = 9;
+      f.body = std::string(64, 'x');
+      std::string b = revisit::proto::EncodeFrame(f);
+      b[16] = char(0x7f);  // claims a ~2 GiB body
+      return b;
+    }();
+    boost::asio::write(s, boost::asio::buffer(junk));
+    revisit::proto::FrameDecoder d;
+    std::string all;
+    boost::system::error_code ec;
+    char buf[4096];
+    for (;;) {
+      size_t n = s.read_some(boost::asio::buffer(buf), ec);
+      if (ec) break;  // the server closes after its error frame
+      d.Append(buf, n);
+    }
+    auto r = d.Next();
+    ASSERT_EQ(r.status, revisit::proto::DecodeStatus::kFrame);
+    auto h = nlohmann::json::parse(r.frame.header);
+    EXPECT_EQ(h["code"], attempt == 0 ? "bad_magic" : "frame_too_large");
+    EXPECT_EQ(ec, boost::asio::error::eof);
+  }
+  for (auto& t : clients) t.join();
+  EXPECT_EQ(correct, 40);
+  Client c = Connect();
+  EXPECT_EQ(c.MapInfo("m")["places"], 10);
+  auto stats = c.Stats();
+  EXPECT_GE(stats["errors"]["bad_magic"].get<int>(), 1);
+  EXPECT_GE(stats["inference"]["images"].get<int>(), 50);
+}
+
+TEST_F(ServerTest, restart_on_same_database_gives_identical_answers) {
+  options_.index.checks = 32;  // approximate search: answers must still be reproducible
+  StartServer();
+  std::vector<std::vector<revisit::client::Candidate>> before;
+  std::vector<std::string> queries;
+  for (int i = 0; i < 30; i += 3) queries.push_back(Jpeg(Revisit(PlaceImage(i), i)));
+  {
+    Client c = Connect();
+    c.CreateMap("m");
+    UploadPlaces(c, "m", "day", 30);
+    for (auto& q : queries) before.push_back(c.Query("m", q, {10}));
+  }
+  StopServer();
+  StartServer();
+  Client c = Connect();
+  auto info = c.MapInfo("m");
+  EXPECT_EQ(info["places"], 30);
+  EXPECT_EQ(info["index"]["state"], "loaded");
+  for (size_t i = 0; i < queries.size(); ++i) {
+    auto after = c.Query("m", queries[i], {10});
+    ASSERT_EQ(after.size(), before[i].size());
+    for (size_t j = 0; j < after.size(); ++j) {
+      EXPECT_EQ(after[j].place_id, before[i][j].place_id);
+      EXPECT_FLOAT_EQ(after[j].distance, before[i][j].distance);
+    }
+  }
+}
+
+TEST_F(ServerTest, stale_index_is_rebuilt_and_foreign_model_maps_refused) {
+  StartServer();
+  {
+    Client c = Connect();
+    c.CreateMap("a");
+    c.CreateMap("b");
+    UploadPlaces(c, "a", "t", 8);
+    UploadPlaces(c, "b", "t", 3);
+  }
+  StopServer();
+  // Simulate a crash after more uploads (index blob older than the places), and a map made by
+  // some other model.
+  sqlite3* db;
+  ASSERT_EQ(sqlite3_open(options_.db_path.c_str(), &db), SQLITE_OK);
+  ASSERT_EQ(sqlite3_exec(db, "DELETE FROM places WHERE id = (SELECT MAX(id) FROM places WHERE map_id = (SELECT id FROM maps WHERE name='a'))", nullptr, nullptr, nullptr), SQLITE_OK);
+  ASSERT_EQ(sqlite3_exec(db, "UPDATE maps SET model_identity='0123456789abcdef' WHERE name='b'", nullptr, nullptr, nullptr), SQLITE_OK);
+  sqlite3_close(db);
+  StartServer();
+  Client c = Connect();
+  auto info = c.MapInfo("a");
+  EXPECT_EQ(info["places"], 7);
+  EXPECT_NE(info["index"]["state"].get<std::string>().find("rebuilt"), std::string::npos);
+  auto r = c.Query("a", Jpeg(Revisit(PlaceImage(2), 2)), {3});
+  EXPECT_EQ(r[0].seq, 2);
+  try {
+    c.Query("b", Jpeg(PlaceImage(1)));
+    FAIL() << "query on a foreign-model map was answered";
+  } catch (const ClientError& e) {
+    EXPECT_EQ(e.code(), "model_mismatch");
+  }
+  EXPECT_FALSE(c.MapInfo("b")["model"]["compatible"].get<bool>());
+  c.DeleteMap("b");  // an operator can still clean it up
+  EXPECT_EQ(c.ListMaps().size(), 1u);
+}
+
+TEST_F(ServerTest, full_queue_answers_overloaded_and_keeps_serving) {
+  options_.inference.queue_capacity = 1;
+  options_.inference.workers = 1;
+  options_.inference.max_batch = 1;
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("m");
+  UploadPlaces(c, "m", "t", 2);
+  const std::string img = Jpeg(PlaceImage(1));
+  auto results = c.QueryMany("m", 60, [&](size_t) { return img; }, {1}, 60);
+  int ok = 0, overloaded = 0;
+  for (auto& r : results) {
+    if (r.ok) ++ok;
+    else if (r.error_code == "overloaded") ++overloaded;
+  }
+  EXPECT_EQ(ok + overloaded, 60);
+  EXPECT_GT(overloaded, 0);
+  EXPECT_GT(ok, 0);
+  EXPECT_EQ(c.Query("m", img, {1})[0].seq, 1);
+}
+
+TEST(ServerStart, refuses_a_model_whose_sidecar_disagrees) {
+  fs::path dir = fs::temp_directory_path() / ("revisit_badmodel_" + std::to_string(::getpid()));
+  fs::create_directories(dir);
+  fs::copy_file(std::string(REVISIT_SOURCE_DIR) + "/models/default.onnx", dir / "m.onnx", fs::copy_options::overwrite_existing);
+  nlohmann::json side = nlohmann::json::parse(std::ifstream(std::string(REVISIT_SOURCE_DIR) + "/models/default.json"));
+  side["output"]["dim"] = 64;
+  std::ofstream(dir / "m.json") << side.dump();
+  ServerOptions o;
+  o.port = 0;
+  o.db_path = (dir / "x.db").string();
+  o.model_path = (dir / "m.onnx").string();
+  Server s(o);
+  try {
+    s.Start();
+    FAIL() << "started with a sidecar that disagrees with its model";
+  } catch (const std::runtime_error& e) {
+    EXPECT_NE(std::string(e.what()).find("descriptor dim 64"), std::string::npos) << e.what();
+  }
+  fs::remove_all(dir);
+}

@@ -1,0 +1,172 @@
+// Storage: real SQLite files in a temporary folder.
+#include <unistd.h>
+
+#include <filesystem>
+#include <fstream>
+
+#include <gtest/gtest.h>
+#include <sqlite3.h>
+
+#include "storage/database.h"
+
+namespace fs = std::filesystem;
+using namespace revisit::storage;
+
+class StorageTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    dir_ = fs::temp_directory_path() / ("revisit_storage_" + std::to_string(::getpid()) + "_" +
+                                        ::testing::UnitTest::GetInstance()->current_test_info()->name());
+    fs::remove_all(dir_);
+    fs::create_directories(dir_);
+    path_ = (dir_ / "maps.db").string();
+  }
+  void TearDown() override { fs::remove_all(dir_); }
+  std::unique_ptr<Database> Open() {
+    Status s;
+    auto db = Database::Open(path_, &s);
+    EXPECT_TRUE(s.ok) << s.message;
+    return db;
+  }
+  fs::path dir_;
+  std::string path_;
+};
+
+TEST_F(StorageTest, creates_schema_in_wal_mode) {
+  auto db = Open();
+  ASSERT_TRUE(db);
+  sqlite3* raw;
+  ASSERT_EQ(sqlite3_open(path_.c_str(), &raw), SQLITE_OK);
+  sqlite3_stmt* st;
+  sqlite3_prepare_v2(raw, "PRAGMA journal_mode", -1, &st, nullptr);
+  ASSERT_EQ(sqlite3_step(st), SQLITE_ROW);
+  EXPECT_STREQ(reinterpret_cast<const char*>(sqlite3_column_text(st, 0)), "wal");
+  sqlite3_finalize(st);
+  sqlite3_prepare_v2(raw, "SELECT value FROM meta WHERE key='schema_version'", -1, &st, nullptr);
+  ASSERT_EQ(sqlite3_step(st), SQLITE_ROW);
+  EXPECT_EQ(std::stoi(reinterpret_cast<const char*>(sqlite3_column_text(st, 0))), Database::kSchemaVersion);
+  sqlite3_finalize(st);
+  sqlite3_close(raw);
+}
+
+TEST_F(StorageTest, places_and_descriptors_round_trip_across_reopen) {
+  std::vector<float> d1(128), d2(128);
+  for (int i = 0; i < 128; ++i) d1[i] = i * 0.5f, d2[i] = -i * 0.25f;
+  int64_t map_id;
+  {
+    auto db = Open();
+    MapRow m;
+    ASSERT_TRUE(db->CreateMap("campus", "model-abc", 128, &m).ok);
+    map_id = m.id;
+    EXPECT_EQ(db->CreateMap("campus", "model-abc", 128, nullptr).code, "exists");
+    PlaceRow p;
+    p.map_id = m.id, p.traversal = "day1", p.seq = 0, p.name = "a.jpg", p.timestamp = 12.5, p.meta_json = R"({"x":1})";
+    ASSERT_TRUE(db->AddPlace(&p, d1.data(), 128).ok);
+    PlaceRow q;
+    q.map_id = m.id, q.traversal = "night", q.seq = 3, q.name = "b.jpg";
+    ASSERT_TRUE(db->AddPlace(&q, d2.data(), 128).ok);
+    EXPECT_GT(q.id, p.id);
+  }
+  auto db = Open();
+  MapRow m;
+  ASSERT_TRUE(db->GetMap("campus", &m).ok);
+  EXPECT_EQ(m.id, map_id);
+  EXPECT_EQ(m.model_identity, "model-abc");
+  std::vector<PlaceRow> places;
+  std::vector<float> rows;
+  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 128).ok);
+  ASSERT_EQ(places.size(), 2u);
+  EXPECT_EQ(places[0].name, "a.jpg");
+  EXPECT_EQ(places[0].traversal, "day1");
+  ASSERT_TRUE(places[0].timestamp.has_value());
+  EXPECT_DOUBLE_EQ(*places[0].timestamp, 12.5);
+  EXPECT_EQ(places[0].meta_json, R"({"x":1})");
+  EXPECT_FALSE(places[1].timestamp.has_value());
+  EXPECT_EQ(places[1].seq, 3);
+  EXPECT_EQ(std::vector<float>(rows.begin(), rows.begin() + 128), d1);
+  EXPECT_EQ(std::vector<float>(rows.begin() + 128, rows.end()), d2);
+  auto travs = db->Traversals(m.id);
+  ASSERT_EQ(travs.size(), 2u);
+  EXPECT_EQ(db->MaxSeq(m.id, "night"), 3);
+  EXPECT_EQ(db->MaxSeq(m.id, "nope"), -1);
+}
+
+TEST_F(StorageTest, index_blob_save_and_load) {
+  auto db = Open();
+  MapRow m;
+  ASSERT_TRUE(db->CreateMap("m", "id", 4, &m).ok);
+  IndexBlob blob;
+  EXPECT_EQ(db->LoadIndexBlob(m.id, &blob).code, "not_found");
+  std::string data("RVKD\0\x01binary", 12);
+  ASSERT_TRUE(db->SaveIndexBlob(m.id, data).ok);
+  ASSERT_TRUE(db->LoadIndexBlob(m.id, &blob).ok);
+  EXPECT_EQ(blob.data, data);
+}
+
+TEST_F(StorageTest, delete_map_removes_everything) {
+  auto db = Open();
+  MapRow m;
+  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
+  float d[2] = {1, 2};
+  PlaceRow p;
+  p.map_id = m.id, p.traversal = "t", p.name = "x";
+  ASSERT_TRUE(db->AddPlace(&p, d, 2).ok);
+  ASSERT_TRUE(db->SaveIndexBlob(m.id, "blob").ok);
+  ASSERT_TRUE(db->DeleteMap("m").ok);
+  EXPECT_EQ(db->DeleteMap("m").code, "not_found");
+  EXPECT_TRUE(db->ListMaps().empty());
+  std::vector<PlaceRow> places;
+  std::vector<float> rows;
+  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 2).ok);
+  EXPECT_TRUE(places.empty());
+}
+
+TEST_F(StorageTest, interrupted_transaction_leaves_database_consistent) {
+  auto db = Open();
+  MapRow m;
+  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
+  float d[2] = {1, 2};
+  PlaceRow ok;
+  ok.map_id = m.id, ok.traversal = "t", ok.name = "kept";
+  ASSERT_TRUE(db->AddPlace(&ok, d, 2).ok);
+  // Make the descriptor insert fail after the place row was written: the whole upload must
+  // roll back, leaving no place without a descriptor.
+  ASSERT_TRUE(db->ExecForTest("CREATE TRIGGER fail_desc BEFORE INSERT ON descriptors "
+                              "BEGIN SELECT RAISE(ABORT, 'disk full (simulated)'); END;").ok);
+  PlaceRow bad;
+  bad.map_id = m.id, bad.traversal = "t2", bad.name = "lost";
+  Status s = db->AddPlace(&bad, d, 2);
+  EXPECT_FALSE(s.ok);
+  EXPECT_EQ(s.code, "storage_error");
+  EXPECT_NE(s.message.find("disk full"), std::string::npos);
+  ASSERT_TRUE(db->ExecForTest("DROP TRIGGER fail_desc").ok);
+  db.reset();
+  auto again = Open();
+  std::vector<PlaceRow> places;
+  std::vector<float> rows;
+  ASSERT_TRUE(again->LoadPlaces(m.id, &places, &rows, 2).ok);
+  ASSERT_EQ(places.size(), 1u);
+  EXPECT_EQ(places[0].name, "kept");
+  EXPECT_EQ(again->Traversals(m.id).size(), 1u);  // the half-made traversal rolled back too
+}
+
+TEST_F(StorageTest, refuses_a_file_that_is_not_sqlite) {
+  {
+    std::ofstream f(path_);
+    f << "this is not a database, just text that is long enough to have a header......";
+  }
+  Status s;
+  auto db = Database::Open(path_, &s);
+  EXPECT_FALSE(db);
+  EXPECT_EQ(s.code, "storage_error");
+}
+
+TEST_F(StorageTest, refuses_a_newer_schema) {
+  {
+    auto db = Open();
+    ASSERT_TRUE(db->ExecForTest("UPDATE meta SET value='99' WHERE key='schema_version'").ok);
+  }
+  Status s;
+  EXPECT_FALSE(Database::Open(path_, &s));
+  EXPECT_NE(s.message.find("newer"), std::string::npos);
+}
