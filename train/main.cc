@@ -37,7 +37,7 @@ int main(int argc, char** argv) {
   int dim = 128, threads = 0;
   bool resume = false;
   TrainOptions o;
-  app.add_option("--data", data_path, "training data config (JSON; see train/README.md)")->required()->check(CLI::ExistingFile);
+  app.add_option("--data", data_path, "training data config (JSON; see README.md, \"The model and how to retrain it\")")->required()->check(CLI::ExistingFile);
   app.add_option("--arch", arch_name, "architecture: caffenet4 (the paper's) or squeezenet_fire2..9")->capture_default_str();
   app.add_option("--dim", dim, "descriptor dimension")->capture_default_str();
   app.add_option("--init-prototxt", prototxt, "Caffe deploy.prototxt to initialise from (layers matched by name)");
