@@ -31,6 +31,12 @@ struct Client::Impl {
     return f.request_id;
   }
 
+  // Keeps up to `window` requests in flight: send(i) sends item i and returns its request id;
+  // answer(i, frame) receives its response. An error frame that answers no pending request
+  // (e.g. a framing error, id 0) ends the pipeline with a throw.
+  void Pipeline(size_t count, int window, const std::function<uint32_t(size_t)>& send,
+                const std::function<void(size_t, const proto::Frame&)>& answer);
+
   proto::Frame Receive() {
     for (;;) {
       proto::DecodeResult r = decoder.Next();
@@ -93,6 +99,30 @@ nlohmann::json UploadHeader(const std::string& map, const PlaceUpload& p) {
 
 }  // namespace
 
+void Client::Impl::Pipeline(size_t count, int window, const std::function<uint32_t(size_t)>& send,
+                            const std::function<void(size_t, const proto::Frame&)>& answer) {
+  std::map<uint32_t, size_t> pending;
+  size_t sent = 0;
+  while (sent < count || !pending.empty()) {
+    while (sent < count && static_cast<int>(pending.size()) < std::max(1, window)) {
+      pending[send(sent)] = sent;
+      ++sent;
+    }
+    proto::Frame f = Receive();
+    auto it = pending.find(f.request_id);
+    if (it == pending.end()) {
+      if (IsError(f)) {
+        auto [code, message] = ErrorOf(f);
+        throw ClientError(code, message);
+      }
+      continue;  // stale answer
+    }
+    const size_t i = it->second;
+    pending.erase(it);
+    answer(i, f);
+  }
+}
+
 Client::Client(const std::string& host, uint16_t port) : impl_(std::make_unique<Impl>()) {
   boost::system::error_code ec;
   asio::ip::tcp::resolver resolver(impl_->io);
@@ -135,34 +165,22 @@ UploadResult Client::Upload(const std::string& map, const PlaceUpload& p) {
 
 void Client::UploadMany(const std::string& map, size_t count, const std::function<PlaceUpload(size_t)>& next,
                         const std::function<void(size_t, const UploadResult&)>& done, int window) {
-  std::map<uint32_t, size_t> pending;
-  size_t sent = 0;
-  while (sent < count || !pending.empty()) {
-    while (sent < count && static_cast<int>(pending.size()) < std::max(1, window)) {
-      PlaceUpload p = next(sent);
-      pending[impl_->Send(uint8_t(MessageType::kUpload), UploadHeader(map, p), p.image)] = sent;
-      ++sent;
-    }
-    proto::Frame f = impl_->Receive();
-    auto it = pending.find(f.request_id);
-    if (it == pending.end()) {
-      if (IsError(f)) {
-        auto [code, message] = ErrorOf(f);
-        throw ClientError(code, message);
-      }
-      continue;
-    }
-    UploadResult r;
-    if (IsError(f)) {
-      std::tie(r.error_code, r.error_message) = ErrorOf(f);
-    } else {
-      auto h = HeaderOf(f);
-      r = UploadResult{true, h.value("place_id", int64_t(0)), h.value("seq", int64_t(0)), "", ""};
-    }
-    const size_t i = it->second;
-    pending.erase(it);
-    done(i, r);
-  }
+  impl_->Pipeline(
+      count, window,
+      [&](size_t i) {
+        PlaceUpload p = next(i);
+        return impl_->Send(uint8_t(MessageType::kUpload), UploadHeader(map, p), p.image);
+      },
+      [&](size_t i, const proto::Frame& f) {
+        UploadResult r;
+        if (IsError(f)) {
+          std::tie(r.error_code, r.error_message) = ErrorOf(f);
+        } else {
+          auto h = HeaderOf(f);
+          r = UploadResult{true, h.value("place_id", int64_t(0)), h.value("seq", int64_t(0)), "", ""};
+        }
+        done(i, r);
+      });
 }
 
 std::vector<Candidate> Client::Query(const std::string& map, const std::string& image, const QueryOptions& o) {
@@ -179,32 +197,18 @@ std::vector<QueryResult> Client::QueryMany(const std::string& map, size_t count,
                                            const std::function<std::string(size_t)>& image, const QueryOptions& o,
                                            int window) {
   std::vector<QueryResult> out(count);
-  std::map<uint32_t, size_t> pending;
-  size_t sent = 0;
   const nlohmann::json h = QueryHeader(map, o);
-  while (sent < count || !pending.empty()) {
-    while (sent < count && static_cast<int>(pending.size()) < std::max(1, window)) {
-      pending[impl_->Send(uint8_t(MessageType::kQuery), h, image(sent))] = sent;
-      ++sent;
-    }
-    proto::Frame f = impl_->Receive();
-    auto it = pending.find(f.request_id);
-    if (it == pending.end()) {
-      if (IsError(f)) {
-        auto [code, message] = ErrorOf(f);
-        throw ClientError(code, message);
-      }
-      continue;
-    }
-    QueryResult& r = out[it->second];
-    pending.erase(it);
-    if (IsError(f)) {
-      std::tie(r.error_code, r.error_message) = ErrorOf(f);
-    } else {
-      r.ok = true;
-      r.candidates = Candidates(HeaderOf(f));
-    }
-  }
+  impl_->Pipeline(
+      count, window, [&](size_t i) { return impl_->Send(uint8_t(MessageType::kQuery), h, image(i)); },
+      [&](size_t i, const proto::Frame& f) {
+        QueryResult& r = out[i];
+        if (IsError(f)) {
+          std::tie(r.error_code, r.error_message) = ErrorOf(f);
+        } else {
+          r.ok = true;
+          r.candidates = Candidates(HeaderOf(f));
+        }
+      });
   return out;
 }
 

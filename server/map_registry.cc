@@ -69,7 +69,6 @@ bool MapRegistry::LoadMap(const storage::MapRow& row, std::string* error) {
       if (!bs.ok) why = bs.code == "not_found" ? "no saved index" : bs.message;
       m->index->Build(ids, rows.data(), ids.size());
       m->index_state = "rebuilt (" + why + ")";
-      ++m->index_rebuilds;
       log_("map '" + row.name + "': index rebuilt from " + std::to_string(ids.size()) + " stored descriptors (" + why + ")");
       m->dirty = true;
       SaveIndex(*m);
@@ -143,9 +142,8 @@ nlohmann::json MapRegistry::List() {
   nlohmann::json maps = nlohmann::json::array();
   for (auto& [name, m] : maps_) {
     std::shared_lock<std::shared_mutex> ml(m->mu);
-    std::set<std::string> travs;
-    for (auto& [t, n] : m->next_seq) travs.insert(t);
-    maps.push_back({{"name", name}, {"places", m->places.size()}, {"traversals", travs.size()},
+    // next_seq has one entry per traversal that holds places.
+    maps.push_back({{"name", name}, {"places", m->places.size()}, {"traversals", m->next_seq.size()},
                     {"model_compatible", m->compatible}});
   }
   return maps;

@@ -71,7 +71,6 @@ class MapRegistry {
     std::map<std::string, int64_t> next_seq;
     std::mutex write_mu;  // one writer per map at a time: keeps index order == place id order
     std::atomic<bool> dirty{false};
-    std::atomic<uint64_t> index_rebuilds{0};
     std::string index_state;  // "loaded", "rebuilt: <why>", "empty"
   };
   std::shared_ptr<MapState> Find(const std::string& name, proto::Error* error, bool need_compatible);

@@ -15,6 +15,12 @@ std::vector<float> RandomRows(size_t n, int dim, uint32_t seed) {
   for (auto& x : v) x = g(rng);
   return v;
 }
+// first, first + step, ... (n ids)
+std::vector<int64_t> Ids(size_t n, int64_t first = 0, int64_t step = 1) {
+  std::vector<int64_t> ids(n);
+  for (size_t i = 0; i < n; ++i) ids[i] = first + static_cast<int64_t>(i) * step;
+  return ids;
+}
 std::vector<std::pair<float, int64_t>> Exact(const std::vector<float>& rows, const std::vector<int64_t>& ids,
                                              const float* q, int dim) {
   std::vector<std::pair<float, int64_t>> d;
@@ -31,8 +37,7 @@ std::vector<std::pair<float, int64_t>> Exact(const std::vector<float>& rows, con
 TEST(PlaceIndex, matches_exact_search_with_unlimited_checks) {
   const int dim = 32, n = 500, k = 10;
   auto rows = RandomRows(n, dim, 1);
-  std::vector<int64_t> ids(n);
-  for (int i = 0; i < n; ++i) ids[i] = 1000 + i * 3;
+  const std::vector<int64_t> ids = Ids(n, 1000, 3);
   PlaceIndex index(dim, {4, -1});
   index.Build(ids, rows.data(), n);
   auto queries = RandomRows(20, dim, 2);
@@ -71,8 +76,7 @@ TEST(PlaceIndex, incremental_adds_are_searchable_and_exact) {
 TEST(PlaceIndex, filter_and_distance_cutoff) {
   const int dim = 8, n = 100;
   auto rows = RandomRows(n, dim, 3);
-  std::vector<int64_t> ids(n);
-  for (int i = 0; i < n; ++i) ids[i] = i;
+  const std::vector<int64_t> ids = Ids(n);
   PlaceIndex index(dim, {4, -1});
   index.Build(ids, rows.data(), n);
   auto got = index.Search(&rows[0], 10, [](int64_t id) { return id % 2 == 1; });
@@ -89,8 +93,7 @@ TEST(PlaceIndex, filter_and_distance_cutoff) {
 TEST(PlaceIndex, saved_blob_loads_and_gives_identical_answers) {
   const int dim = 24, n = 400;
   auto rows = RandomRows(n, dim, 7);
-  std::vector<int64_t> ids(n);
-  for (int i = 0; i < n; ++i) ids[i] = i + 10;
+  const std::vector<int64_t> ids = Ids(n, 10);
   PlaceIndex a(dim, {4, 64});
   a.Build(ids, rows.data(), n);
   std::string blob = a.Serialize();
@@ -108,8 +111,7 @@ TEST(PlaceIndex, saved_blob_loads_and_gives_identical_answers) {
 TEST(PlaceIndex, stale_or_corrupt_blob_is_refused) {
   const int dim = 8, n = 50;
   auto rows = RandomRows(n, dim, 4);
-  std::vector<int64_t> ids(n);
-  for (int i = 0; i < n; ++i) ids[i] = i;
+  const std::vector<int64_t> ids = Ids(n);
   PlaceIndex a(dim, {2, -1});
   a.Build(ids, rows.data(), n);
   const std::string blob = a.Serialize();

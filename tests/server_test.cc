@@ -17,6 +17,7 @@
 #include "proto/frame.h"
 #include "proto/messages.h"
 #include "server/server.h"
+#include "tests/test_util.h"
 
 namespace fs = std::filesystem;
 using revisit::client::Client;
@@ -68,10 +69,7 @@ std::string Jpeg(const cv::Mat& img) {
 class ServerTest : public ::testing::Test {
  protected:
   void SetUp() override {
-    dir_ = fs::temp_directory_path() / ("revisit_server_" + std::to_string(::getpid()) + "_" +
-                                        ::testing::UnitTest::GetInstance()->current_test_info()->name());
-    fs::remove_all(dir_);
-    fs::create_directories(dir_);
+    dir_ = revisit::testing::FreshTempDir("revisit_server");
     options_.host = "127.0.0.1";
     options_.port = 0;
     options_.db_path = (dir_ / "revisit.db").string();
@@ -371,8 +369,7 @@ TEST_F(ServerTest, full_queue_answers_overloaded_and_keeps_serving) {
 }
 
 TEST(ServerStart, refuses_a_model_whose_sidecar_disagrees) {
-  fs::path dir = fs::temp_directory_path() / ("revisit_badmodel_" + std::to_string(::getpid()));
-  fs::create_directories(dir);
+  fs::path dir = revisit::testing::FreshTempDir("revisit_badmodel");
   fs::copy_file(std::string(REVISIT_SOURCE_DIR) + "/models/default.onnx", dir / "m.onnx", fs::copy_options::overwrite_existing);
   nlohmann::json side = nlohmann::json::parse(std::ifstream(std::string(REVISIT_SOURCE_DIR) + "/models/default.json"));
   side["output"]["dim"] = 64;

@@ -8,6 +8,7 @@
 #include <sqlite3.h>
 
 #include "storage/database.h"
+#include "tests/test_util.h"
 
 namespace fs = std::filesystem;
 using namespace revisit::storage;
@@ -15,10 +16,7 @@ using namespace revisit::storage;
 class StorageTest : public ::testing::Test {
  protected:
   void SetUp() override {
-    dir_ = fs::temp_directory_path() / ("revisit_storage_" + std::to_string(::getpid()) + "_" +
-                                        ::testing::UnitTest::GetInstance()->current_test_info()->name());
-    fs::remove_all(dir_);
-    fs::create_directories(dir_);
+    dir_ = revisit::testing::FreshTempDir("revisit_storage");
     path_ = (dir_ / "maps.db").string();
   }
   void TearDown() override { fs::remove_all(dir_); }
@@ -27,6 +25,16 @@ class StorageTest : public ::testing::Test {
     auto db = Database::Open(path_, &s);
     EXPECT_TRUE(s.ok) << s.message;
     return db;
+  }
+  // A map "m" of 2-float descriptors holding one place named `place_name`.
+  MapRow MapWithOnePlace(Database& db, const std::string& place_name) {
+    MapRow m;
+    EXPECT_TRUE(db.CreateMap("m", "id", 2, &m).ok);
+    const float d[2] = {1, 2};
+    PlaceRow p;
+    p.map_id = m.id, p.traversal = "t", p.name = place_name;
+    EXPECT_TRUE(db.AddPlace(&p, d, 2).ok);
+    return m;
   }
   fs::path dir_;
   std::string path_;
@@ -105,12 +113,7 @@ TEST_F(StorageTest, index_blob_save_and_load) {
 
 TEST_F(StorageTest, delete_map_removes_everything) {
   auto db = Open();
-  MapRow m;
-  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
-  float d[2] = {1, 2};
-  PlaceRow p;
-  p.map_id = m.id, p.traversal = "t", p.name = "x";
-  ASSERT_TRUE(db->AddPlace(&p, d, 2).ok);
+  MapRow m = MapWithOnePlace(*db, "x");
   ASSERT_TRUE(db->SaveIndexBlob(m.id, "blob").ok);
   ASSERT_TRUE(db->DeleteMap("m").ok);
   EXPECT_EQ(db->DeleteMap("m").code, "not_found");
@@ -123,12 +126,8 @@ TEST_F(StorageTest, delete_map_removes_everything) {
 
 TEST_F(StorageTest, interrupted_transaction_leaves_database_consistent) {
   auto db = Open();
-  MapRow m;
-  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
-  float d[2] = {1, 2};
-  PlaceRow ok;
-  ok.map_id = m.id, ok.traversal = "t", ok.name = "kept";
-  ASSERT_TRUE(db->AddPlace(&ok, d, 2).ok);
+  MapRow m = MapWithOnePlace(*db, "kept");
+  const float d[2] = {1, 2};
   // Make the descriptor insert fail after the place row was written: the whole upload must
   // roll back, leaving no place without a descriptor.
   ASSERT_TRUE(db->ExecForTest("CREATE TRIGGER fail_desc BEFORE INSERT ON descriptors "

@@ -11,17 +11,12 @@
 #include "train/net.h"
 #include "train/onnx_export.h"
 #include "train/trainer.h"
+#include "tests/test_util.h"
 
 namespace fs = std::filesystem;
 using namespace revisit::train;
 
 namespace {
-
-fs::path TempDir() {
-  fs::path p = fs::temp_directory_path() / ("revisit_train_test_" + std::to_string(::getpid()));
-  fs::create_directories(p);
-  return p;
-}
 
 void ExpectOpenCvMatchesTorch(const std::string& arch_name) {
   torch::manual_seed(7);
@@ -31,7 +26,7 @@ void ExpectOpenCvMatchesTorch(const std::string& arch_name) {
     torch::NoGradGuard g;
     for (auto& p : net.parameters()) if (p.dim() == 1) p.uniform_(-0.1, 0.1);
   }
-  const fs::path onnx = TempDir() / (arch_name + ".onnx");
+  const fs::path onnx = revisit::testing::FreshTempDir("revisit_train") / (arch_name + ".onnx");
   ExportModel(net, onnx.string(), {{"test", true}});
   revisit::inference::Describer describer({onnx.string(), ""});
   EXPECT_EQ(describer.spec().descriptor_dim, 128);
@@ -42,12 +37,9 @@ void ExpectOpenCvMatchesTorch(const std::string& arch_name) {
     torch::NoGradGuard g;
     expected = net.Embed(x);
   }
+  x = x.contiguous();
   std::vector<const float*> inputs;
-  for (int i = 0; i < 3; ++i) inputs.push_back(x[i].contiguous().data_ptr<float>());
-  std::vector<torch::Tensor> keep;
-  for (int i = 0; i < 3; ++i) keep.push_back(x[i].contiguous());
-  inputs.clear();
-  for (auto& k : keep) inputs.push_back(k.data_ptr<float>());
+  for (int i = 0; i < 3; ++i) inputs.push_back(x.data_ptr<float>() + i * x[0].numel());
   cv::Mat got = describer.Describe(inputs);
   ASSERT_EQ(got.rows, 3);
   ASSERT_EQ(got.cols, 128);
@@ -83,9 +75,8 @@ TEST(OnnxExport, opencv_matches_libtorch_squeezenet_fire5) { ExpectOpenCvMatches
 TEST(OnnxExport, opencv_matches_libtorch_squeezenet_fire9) { ExpectOpenCvMatchesTorch("squeezenet_fire9"); }
 
 TEST(CaffeInit, weights_land_in_layers_of_the_same_name) {
-  // Build a small Caffe model whose weights we know, by writing a prototxt and a caffemodel
-  // from OpenCV... OpenCV cannot write caffemodels, so use the pretrained SqueezeNet when the
-  // shared folder is there and check a few values against OpenCV's own reading.
+  // OpenCV cannot write a caffemodel, so this uses the pretrained SqueezeNet when ../shared is
+  // there (REVISIT_SHARED overrides) and checks values against OpenCV's own reading of it.
   const char* root = std::getenv("REVISIT_SHARED");
   fs::path dir = fs::path(root ? root : "../shared") / "models/squeezenet_v1.0";
   if (!fs::exists(dir / "squeezenet_v1.0.caffemodel")) GTEST_SKIP() << "no pretrained SqueezeNet at " << dir;

@@ -45,8 +45,8 @@ struct Architecture {
 // + fc to dim). Throws std::invalid_argument for any other name.
 Architecture MakeArchitecture(const std::string& name, int dim = 128, int width = 160, int height = 120);
 
-// Every learnable layer in order, with shapes worked out from the input size. Also returns
-// the flattened feature length entering the fc layer through `fc_in` when non-null.
+// Every learnable layer in order, with shapes worked out from the input size (the fc layer's
+// input length is the flattened size of the last feature map).
 std::vector<ParamShape> ParamShapes(const Architecture& arch);
 
 // Caffe's pooling output size (rounds up, last window must start inside the input).

@@ -159,13 +159,11 @@ std::vector<ValidationResult> Train(DescriptorNet& net, const DataSet& data, con
   for (int it = start + 1; it <= o.iterations; ++it) {
     // Per-step generator: a resumed run samples exactly what an uninterrupted one would.
     std::mt19937 rng(static_cast<uint32_t>(o.seed * 1000003u + it));
-    std::vector<Triplet> ts;
     std::vector<std::vector<float>> inputs(3 * B, std::vector<float>(spec.InputFloats()));
     struct Ref { int r, t, i; };
     std::vector<Ref> refs(3 * B);
     for (int b = 0; b < B; ++b) {
       Triplet t = SampleTriplet(data, rng);
-      ts.push_back(t);
       const auto& route = data.routes[t.route];
       const Ref rr[3] = {{t.route, t.anchor_traversal, t.anchor},
                          {t.route, t.positive_traversal, t.positive},
