@@ -354,7 +354,8 @@ TEST_F(ServerTest, full_queue_answers_overloaded_and_keeps_serving) {
   StartServer();
   Client c = Connect();
   c.CreateMap("m");
-  UploadPlaces(c, "m", "t", 2);
+  // One at a time: with a queue of one, pipelined uploads could themselves be refused.
+  for (int i = 0; i < 2; ++i) c.Upload("m", {"t", "place" + std::to_string(i) + ".jpg", i, {}, nlohmann::json::object(), Jpeg(PlaceImage(i))});
   const std::string img = Jpeg(PlaceImage(1));
   auto results = c.QueryMany("m", 60, [&](size_t) { return img; }, {1}, 60);
   int ok = 0, overloaded = 0;
