@@ -20,6 +20,8 @@ find_package(SQLite3 REQUIRED)
 find_package(nlohmann_json 3 REQUIRED)
 find_package(CLI11 REQUIRED)
 find_package(spdlog REQUIRED)
+find_package(fmt REQUIRED)
+find_package(Eigen3 3.3 REQUIRED NO_MODULE)
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(LZ4 REQUIRED IMPORTED_TARGET liblz4)
 
@@ -30,13 +32,14 @@ set(REVISIT_SOURCE_DIR "${CMAKE_CURRENT_SOURCE_DIR}")
 add_compile_options(-Wall -Wextra -Wno-unused-parameter)
 
 # Module order follows the data flow: proto -> storage -> index -> inference -> server;
-# client sits on proto only.
+# client sits on proto only; the evaluator on inference and client.
 add_subdirectory(proto)
 add_subdirectory(storage)
 add_subdirectory(index)
 add_subdirectory(inference)
 add_subdirectory(server)
 add_subdirectory(client)
+add_subdirectory(eval)
 
 if(REVISIT_BUILD_TRAINER)
   find_package(Torch QUIET)

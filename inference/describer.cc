@@ -22,33 +22,45 @@ bool EndsWith(const std::string& s, const std::string& suffix) {
 Describer::Describer(const ModelFiles& files) {
   const std::string sidecar = files.sidecar_path.empty() ? SidecarPathFor(files.model_path) : files.sidecar_path;
   spec_ = ModelSpec::Load(sidecar);
-  if (!std::ifstream(files.model_path)) throw std::runtime_error("cannot open model file " + files.model_path);
+  Load(files.model_path, DirOf(sidecar), sidecar);
+}
+
+Describer::Describer(const std::string& model_path, const ModelSpec& spec) : spec_(spec) {
+  Load(model_path, DirOf(model_path), "the caller");
+}
+
+void Describer::Load(const std::string& model_path, const std::string& prototxt_dir, const std::string& described_by) {
+  if (!std::ifstream(model_path)) throw std::runtime_error("cannot open model file " + model_path);
   try {
-    if (EndsWith(files.model_path, ".caffemodel")) {
-      if (spec_.prototxt.empty()) throw std::runtime_error("sidecar of a Caffe model must name its \"prototxt\"");
-      std::string proto = spec_.prototxt[0] == '/' ? spec_.prototxt : DirOf(sidecar) + "/" + spec_.prototxt;
-      net_ = cv::dnn::readNetFromCaffe(proto, files.model_path);
+    if (EndsWith(model_path, ".caffemodel")) {
+      if (spec_.prototxt.empty()) throw std::runtime_error("a Caffe model needs its \"prototxt\" (deploy file)");
+      std::string proto = spec_.prototxt[0] == '/' ? spec_.prototxt : prototxt_dir + "/" + spec_.prototxt;
+      net_ = cv::dnn::readNetFromCaffe(proto, model_path);
     } else {
-      net_ = cv::dnn::readNet(files.model_path);
+      net_ = cv::dnn::readNet(model_path);
     }
   } catch (const cv::Exception& e) {
-    throw std::runtime_error("OpenCV dnn cannot load " + files.model_path + ": " + e.what());
+    throw std::runtime_error("OpenCV dnn cannot load " + model_path + ": " + e.what());
   }
-  if (net_.empty()) throw std::runtime_error("OpenCV dnn loaded an empty network from " + files.model_path);
+  if (net_.empty()) throw std::runtime_error("OpenCV dnn loaded an empty network from " + model_path);
   net_.setPreferableBackend(cv::dnn::DNN_BACKEND_OPENCV);
   net_.setPreferableTarget(cv::dnn::DNN_TARGET_CPU);
   if (!spec_.output_layer.empty() && net_.getLayerId(spec_.output_layer) < 0) {
-    throw std::runtime_error("model " + files.model_path + " has no layer '" + spec_.output_layer +
-                             "' named as output by " + sidecar);
+    throw std::runtime_error("model " + model_path + " has no layer '" + spec_.output_layer + "' named as output by " +
+                             described_by);
   }
   std::vector<float> zero(spec_.InputFloats(), 0.0f);
-  cv::Mat out;
   try {
-    out = Describe({zero.data()});
+    if (spec_.descriptor_dim <= 0) {
+      net_.setInput(cv::Mat(std::vector<int>{1, 3, spec_.input_height, spec_.input_width}, CV_32F, zero.data()));
+      cv::Mat out = spec_.output_layer.empty() ? net_.forward() : net_.forward(spec_.output_layer);
+      spec_.descriptor_dim = static_cast<int>(out.total());
+    }
+    Describe({zero.data()});
   } catch (const cv::Exception& e) {
-    throw std::runtime_error("model " + files.model_path + " does not accept the " +
-                             std::to_string(spec_.input_width) + "x" + std::to_string(spec_.input_height) +
-                             " input its sidecar states: " + e.what());
+    throw std::runtime_error("model " + model_path + " does not accept the " + std::to_string(spec_.input_width) +
+                             "x" + std::to_string(spec_.input_height) + " input " + described_by +
+                             " states: " + e.what());
   }
 }
 

@@ -22,6 +22,11 @@ class Describer {
   // give exactly descriptor_dim floats. Throws std::runtime_error with a clear message.
   explicit Describer(const ModelFiles& files);
 
+  // A network described by `spec` instead of a sidecar (e.g. an ImageNet model read for its
+  // intermediate features). A Caffe model needs `spec.prototxt` (absolute, or relative to the
+  // model's folder). spec.descriptor_dim = 0 takes the named layer's output size, flattened.
+  Describer(const std::string& model_path, const ModelSpec& spec);
+
   const ModelSpec& spec() const { return spec_; }
 
   // inputs: n pointers to InputFloats() floats each (CHW). Returns n x dim CV_32F, L2-normalised
@@ -32,6 +37,8 @@ class Describer {
   std::vector<float> DescribeImage(const cv::Mat& image);
 
  private:
+  void Load(const std::string& model_path, const std::string& prototxt_dir, const std::string& described_by);
+
   ModelSpec spec_;
   cv::dnn::Net net_;
 };

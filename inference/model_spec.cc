@@ -1,6 +1,7 @@
 #include "inference/model_spec.h"
 
 #include <cmath>
+#include <filesystem>
 #include <fstream>
 #include <stdexcept>
 
@@ -78,6 +79,17 @@ std::string SidecarPathFor(const std::string& model_path) {
   auto dot = model_path.find_last_of('.');
   if (dot == std::string::npos || (slash != std::string::npos && dot < slash)) return model_path + ".json";
   return model_path.substr(0, dot) + ".json";
+}
+
+std::string DefaultModelPath() {
+  namespace fs = std::filesystem;
+  const std::string rel = "models/default.onnx";
+  if (fs::exists(rel)) return rel;
+  std::error_code ec;
+  fs::path exe = fs::read_symlink("/proc/self/exe", ec).parent_path();
+  for (const fs::path& p : {exe / "../.." / rel, exe / "../share/revisit" / rel})
+    if (fs::exists(p)) return p.lexically_normal().string();
+  return rel;
 }
 
 void PreprocessResized(const cv::Mat& bgr, const ModelSpec& spec, float* out) {

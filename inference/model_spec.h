@@ -36,6 +36,11 @@ struct ModelSpec {
 // "models/default.onnx" -> "models/default.json".
 std::string SidecarPathFor(const std::string& model_path);
 
+// Where the shipped default model is: "models/default.onnx" from the working directory (the
+// repository root), else beside the executable's tree (build/<dir>/<exe> -> ../../models,
+// installed bin/ -> ../share/revisit/models). Falls back to the relative path.
+std::string DefaultModelPath();
+
 // Resizes, reorders channels, subtracts the mean and scales `image` (8-bit, 1, 3 or 4
 // channels, BGR as OpenCV decodes it) into `out` (size InputFloats(), CHW layout).
 void Preprocess(const cv::Mat& image, const ModelSpec& spec, float* out);

@@ -2,27 +2,13 @@
 #include <unistd.h>
 
 #include <cstdio>
-#include <filesystem>
 
 #include <CLI/CLI.hpp>
 #include <spdlog/sinks/stdout_color_sinks.h>
 #include <spdlog/spdlog.h>
 
+#include "inference/model_spec.h"
 #include "server/server.h"
-
-namespace fs = std::filesystem;
-
-// "models/default.onnx" from the working directory (the repository root), else beside the
-// executable's tree (build/server/revisitd -> ../../models, installed bin/ -> ../share/revisit).
-static std::string DefaultModel() {
-  const std::string rel = "models/default.onnx";
-  if (fs::exists(rel)) return rel;
-  std::error_code ec;
-  fs::path exe = fs::read_symlink("/proc/self/exe", ec).parent_path();
-  for (const fs::path& p : {exe / "../.." / rel, exe / "../share/revisit" / rel})
-    if (fs::exists(p)) return p.lexically_normal().string();
-  return rel;
-}
 
 static bool ParseListen(const std::string& s, std::string* host, uint16_t* port) {
   auto colon = s.rfind(':');
@@ -42,7 +28,7 @@ static bool ParseListen(const std::string& s, std::string* host, uint16_t* port)
 int main(int argc, char** argv) {
   revisit::server::ServerOptions o;
   std::string listen = "127.0.0.1:" + std::to_string(revisit::proto::kDefaultPort), log_level = "info";
-  o.model_path = DefaultModel();
+  o.model_path = revisit::inference::DefaultModelPath();
   CLI::App app{"revisitd: the Revisit place-map server. Holds maps of places (images described by a CNN into "
                "descriptors, indexed in a FLANN k-d forest, stored in SQLite) and answers uploads and queries over "
                "the Revisit protocol (proto/PROTOCOL.md)."};

@@ -11,88 +11,17 @@
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
+#include "inference/traversal.h"
+
 namespace revisit::train {
 
 namespace fs = std::filesystem;
 
 namespace {
 
-bool IsImageFile(const fs::path& p) {
-  std::string ext = p.extension().string();
-  std::transform(ext.begin(), ext.end(), ext.begin(), ::tolower);
-  return ext == ".jpg" || ext == ".jpeg" || ext == ".png" || ext == ".bmp" || ext == ".ppm" || ext == ".pgm" ||
-         ext == ".tif" || ext == ".tiff" || ext == ".webp";
-}
-
 std::string Resolve(const std::string& path, const std::string& base) {
   if (path.empty() || path[0] == '/') return path;
   return (fs::path(base) / path).lexically_normal().string();
-}
-
-// CSV with a header naming `name` and either x,y or lat,lon columns.
-std::vector<cv::Point2d> ReadPositions(const std::string& csv, const std::vector<std::string>& files,
-                                       std::vector<std::string>& problems) {
-  std::ifstream in(csv);
-  if (!in) {
-    problems.push_back("cannot open positions file " + csv);
-    return {};
-  }
-  std::string line;
-  std::getline(in, line);
-  std::vector<std::string> cols;
-  {
-    std::stringstream ss(line);
-    std::string c;
-    while (std::getline(ss, c, ',')) {
-      c.erase(std::remove_if(c.begin(), c.end(), ::isspace), c.end());
-      cols.push_back(c);
-    }
-  }
-  auto col = [&](const std::string& n) {
-    auto it = std::find(cols.begin(), cols.end(), n);
-    return it == cols.end() ? -1 : static_cast<int>(it - cols.begin());
-  };
-  int ci_name = col("name"), cx = col("x"), cy = col("y"), clat = col("lat"), clon = col("lon");
-  bool geo = cx < 0 && clat >= 0 && clon >= 0;
-  if (ci_name < 0 || (!geo && (cx < 0 || cy < 0))) {
-    problems.push_back(csv + ": header must have 'name' and 'x,y' (metres) or 'lat,lon' (degrees)");
-    return {};
-  }
-  std::map<std::string, cv::Point2d> by_name;
-  double lat0 = NAN;
-  int lineno = 1;
-  while (std::getline(in, line)) {
-    ++lineno;
-    if (line.empty()) continue;
-    std::vector<std::string> v;
-    std::stringstream ss(line);
-    std::string c;
-    while (std::getline(ss, c, ',')) v.push_back(c);
-    try {
-      if (geo) {
-        double lat = std::stod(v.at(clat)), lon = std::stod(v.at(clon));
-        if (std::isnan(lat0)) lat0 = lat;
-        // Equirectangular metres: fine at the scale of a place radius.
-        const double r = 6371000.0, k = M_PI / 180.0;
-        by_name[v.at(ci_name)] = {lon * k * r * std::cos(lat0 * k), lat * k * r};
-      } else {
-        by_name[v.at(ci_name)] = {std::stod(v.at(cx)), std::stod(v.at(cy))};
-      }
-    } catch (...) {
-      problems.push_back(csv + ":" + std::to_string(lineno) + ": not a valid row");
-    }
-  }
-  std::vector<cv::Point2d> out;
-  for (const auto& f : files) {
-    auto it = by_name.find(fs::path(f).filename().string());
-    if (it == by_name.end()) {
-      problems.push_back(csv + " has no position for " + fs::path(f).filename().string());
-      out.push_back({0, 0});
-    } else {
-      out.push_back(it->second);
-    }
-  }
-  return out;
 }
 
 std::pair<int, int> Range(const nlohmann::json& r, const char* key, int n) {
@@ -135,9 +64,7 @@ DataSet ReadDataConfig(const nlohmann::json& config, const std::string& base_dir
         route.traversals.push_back(trav);
         continue;
       }
-      for (const auto& e : fs::directory_iterator(trav.dir))
-        if (e.is_regular_file() && IsImageFile(e.path())) trav.files.push_back(e.path().string());
-      std::sort(trav.files.begin(), trav.files.end());
+      trav.files = inference::ListImages(trav.dir);
       if (trav.files.empty()) problems.push_back(route.name + ": no images in " + trav.dir);
       if (aligned) {
         for (size_t i = 0; i < trav.files.size(); ++i) trav.positions.push_back({double(i), 0});
@@ -146,7 +73,7 @@ DataSet ReadDataConfig(const nlohmann::json& config, const std::string& base_dir
         if (!pj.is_array() || pj.size() != tj.size()) {
           problems.push_back(route.name + ": \"positions\" must list one CSV per traversal");
         } else {
-          trav.positions = ReadPositions(Resolve(pj[t].get<std::string>(), root), trav.files, problems);
+          trav.positions = inference::ReadPositions(Resolve(pj[t].get<std::string>(), root), trav.files, problems);
         }
       }
       route.traversals.push_back(std::move(trav));

@@ -1,0 +1,181 @@
+// revisit-eval: scores place-recognition methods on a reference and a query traversal and
+// writes metrics.json, plots and a self-contained HTML report.
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+
+#include <CLI/CLI.hpp>
+#include <opencv2/core/utility.hpp>
+#include <spdlog/spdlog.h>
+
+#include "eval/methods.h"
+#include "eval/metrics.h"
+#include "eval/report.h"
+#include "inference/traversal.h"
+
+namespace fs = std::filesystem;
+using namespace revisit;
+
+namespace {
+
+// "BEGIN:END" -> [begin, end) of the file-name order.
+std::pair<long, long> ParseRange(const std::string& s) {
+  const auto c = s.find(':');
+  if (c == std::string::npos) throw std::runtime_error("--range must be BEGIN:END, e.g. 70:100");
+  try {
+    return {std::stol(s.substr(0, c)), std::stol(s.substr(c + 1))};
+  } catch (const std::exception&) {
+    throw std::runtime_error("--range must be BEGIN:END, e.g. 70:100");
+  }
+}
+
+std::vector<eval::Position> Positions(const std::string& csv, const std::vector<std::string>& files) {
+  std::vector<std::string> problems;
+  auto pts = inference::ReadPositions(csv, files, problems);
+  if (!problems.empty()) {
+    std::string msg;
+    for (const auto& p : problems) msg += "\n  " + p;
+    throw std::runtime_error("positions file problems:" + msg);
+  }
+  std::vector<eval::Position> out;
+  for (const auto& p : pts) out.push_back({p.x, p.y});
+  return out;
+}
+
+// Compares metrics.json with a thresholds file {"thresholds": {METHOD: {METRIC: MIN}}};
+// returns the number of failures.
+int Check(const nlohmann::json& metrics, const std::string& path) {
+  std::ifstream in(path);
+  if (!in) throw std::runtime_error("cannot open thresholds file " + path);
+  const auto t = nlohmann::json::parse(in);
+  int failures = 0;
+  for (const auto& [method, limits] : t.at("thresholds").items()) {
+    if (!metrics["methods"].contains(method)) {
+      std::fprintf(stderr, "check: method '%s' named in %s was not evaluated\n", method.c_str(), path.c_str());
+      ++failures;
+      continue;
+    }
+    for (const auto& [metric, min] : limits.items()) {
+      const auto& v = metrics["methods"][method][metric];
+      const bool ok = v.is_number() && v.get<double>() >= min.get<double>();
+      std::fprintf(stderr, "check: %s %s = %s (minimum %.3f) %s\n", method.c_str(), metric.c_str(), v.dump().c_str(),
+                   min.get<double>(), ok ? "ok" : "FAILED");
+      failures += ok ? 0 : 1;
+    }
+  }
+  return failures;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  CLI::App app{
+      "revisit-eval: score place-recognition methods on a reference and a query traversal (folders of images in "
+      "file-name order). Writes metrics.json, PNG plots and report.html (self-contained) into --out."};
+  std::string reference, query, out, range, server, map, map_traversal, check;
+  std::vector<std::string> method_specs, poses;
+  int tolerance = 2;
+  double radius = 25;
+  eval::RunOptions run;
+  eval::ReportOptions report;
+  bool no_plots = false;
+  std::string imagenet_size = "160x120";
+  app.add_option("--reference", reference, "reference traversal folder")->required()->check(CLI::ExistingDirectory);
+  app.add_option("--query", query, "query traversal folder")->required()->check(CLI::ExistingDirectory);
+  app.add_option("--out", out, "output folder (created)")->required();
+  app.add_option("--method", method_specs,
+                 "method to score, repeatable, [LABEL=]KIND: shipped | model:PATH | pixels | imagenet:PATH:LAYER | "
+                 "results:FILE.jsonl | descriptors:REF.jsonl:QUERY.jsonl (default: shipped and pixels)");
+  app.add_option("--tolerance", tolerance, "alignment ground truth: query i matches references i±tolerance")
+      ->default_val(2)->check(CLI::NonNegativeNumber);
+  app.add_option("--gt-poses", poses, "position ground truth instead: REF.csv QUERY.csv (name,x,y or name,lat,lon)")
+      ->expected(2);
+  app.add_option("--radius", radius, "with --gt-poses: same place within this many metres")->default_val(25);
+  app.add_option("--range", range, "use only frames BEGIN:END (file-name order) of both traversals, e.g. 70:100");
+  app.add_option("--server", server, "also score a running server's map: HOST:PORT (needs --map)");
+  app.add_option("--map", map, "the server map holding the reference traversal");
+  app.add_option("--map-traversal", map_traversal, "only count that map's places of this traversal");
+  app.add_option("--threads", run.threads, "OpenCV threads for 'all threads' timings (0 = every core)")->default_val(0);
+  app.add_option("--batch", run.batch, "images per forward pass")->default_val(16)->check(CLI::PositiveNumber);
+  app.add_option("--imagenet-size", imagenet_size, "input WIDTHxHEIGHT for imagenet: methods")->default_val("160x120");
+  app.add_option("--examples", report.examples, "example queries per method in the report")->default_val(6);
+  app.add_flag("--no-plots", no_plots, "write metrics.json only");
+  app.add_option("--check", check,
+                 "thresholds file {\"thresholds\": {METHOD: {METRIC: MIN}}}: exit 4 when a metric is below its minimum");
+  CLI11_PARSE(app, argc, argv);
+  report.plots = !no_plots;
+
+  try {
+    if (std::sscanf(imagenet_size.c_str(), "%dx%d", &run.imagenet_width, &run.imagenet_height) != 2 ||
+        run.imagenet_width <= 0 || run.imagenet_height <= 0)
+      throw std::runtime_error("--imagenet-size must be WIDTHxHEIGHT, e.g. 160x120");
+    if (server.empty() != map.empty()) throw std::runtime_error("--server and --map go together");
+    if (method_specs.empty() && server.empty()) method_specs = {"shipped", "pixels"};
+
+    eval::EvalContext c;
+    c.reference = {reference, inference::ListImages(reference)};
+    c.query = {query, inference::ListImages(query)};
+    for (auto* t : {&c.reference, &c.query})
+      if (t->files.empty()) throw std::runtime_error("no images in " + t->dir);
+    c.description = {{"reference", reference}, {"query", query}};
+    if (!range.empty()) {
+      auto [b, e] = ParseRange(range);
+      for (auto* t : {&c.reference, &c.query}) {
+        if (b < 0 || e <= b || e > static_cast<long>(t->files.size()))
+          throw std::runtime_error("--range " + range + " is outside " + t->dir + " (" + std::to_string(t->files.size()) +
+                                   " images)");
+        t->files = std::vector<std::string>(t->files.begin() + b, t->files.begin() + e);
+      }
+      c.description["range"] = {b, e};
+    }
+    if (poses.empty()) {
+      if (c.reference.files.size() != c.query.files.size())
+        throw std::runtime_error("alignment ground truth needs equal lengths, but " + reference + " has " +
+                                 std::to_string(c.reference.files.size()) + " images and " + query + " has " +
+                                 std::to_string(c.query.files.size()) + " (use --gt-poses for unaligned traversals)");
+      c.gt = eval::AlignedGroundTruth(c.reference.files.size(), c.query.files.size(), tolerance);
+      c.description["ground_truth"] = "alignment";
+      c.description["tolerance"] = tolerance;
+    } else {
+      c.gt = eval::PositionGroundTruth(Positions(poses[0], c.reference.files), Positions(poses[1], c.query.files), radius);
+      c.description["ground_truth"] = "positions";
+      c.description["radius"] = radius;
+    }
+    c.description["num_references"] = c.reference.files.size();
+    c.description["num_queries"] = c.query.files.size();
+    // Every image is decoded once up front so that a corrupt file stops the run before any
+    // method spends time.
+    for (const auto* t : {&c.reference, &c.query})
+      for (const auto& f : t->files) eval::ReadImage(f);
+
+    std::vector<std::unique_ptr<eval::Method>> methods;
+    for (const auto& s : method_specs) methods.push_back(eval::MakeMethod(s, run));
+    if (!server.empty()) methods.push_back(eval::MakeServerMethod(server, map, map_traversal));
+    for (size_t i = 0; i < methods.size(); ++i)
+      for (size_t j = 0; j < i; ++j)
+        if (methods[i]->label() == methods[j]->label())
+          throw std::runtime_error("two methods are labelled '" + methods[i]->label() + "': write LABEL=SPEC");
+
+    std::vector<eval::MethodResult> results;
+    for (auto& m : methods) {
+      spdlog::info("{}: describing {} reference and {} query images", m->label(), c.reference.files.size(),
+                   c.query.files.size());
+      results.push_back(m->Run(c.reference, c.query, run));
+      const auto mm = eval::MethodMetrics(results.back(), c.gt);
+      spdlog::info("{}: R@1 {}  R@5 {}  AUC-PR {}  ({} ms/image)", m->label(), mm["R@1"].dump(), mm["R@5"].dump(),
+                   mm["AUC-PR"].dump(), mm["ms_per_image"].dump());
+    }
+    const auto written = eval::WriteReport(out, results, c, report);
+    for (const auto& w : written)
+      if (fs::path(w).extension() != ".png") std::printf("%s\n", w.c_str());
+    if (!check.empty()) {
+      const int failures = Check(eval::MetricsJson(results, c), check);
+      if (failures) return 4;
+    }
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "revisit-eval: %s\n", e.what());
+    return 1;
+  }
+  return 0;
+}

@@ -1,0 +1,459 @@
+#include "eval/methods.h"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <filesystem>
+#include <fstream>
+#include <map>
+#include <sstream>
+#include <stdexcept>
+
+#include <Eigen/Core>
+#include <nlohmann/json.hpp>
+#include <opencv2/core/utility.hpp>
+#include <opencv2/dnn.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include "client/revisit_client.h"
+#include "inference/describer.h"
+#include "inference/model_spec.h"
+
+namespace revisit::eval {
+
+namespace fs = std::filesystem;
+
+namespace {
+
+using Clock = std::chrono::steady_clock;
+
+double MsSince(Clock::time_point t0) {
+  return std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
+}
+
+std::string BaseName(const std::string& path) { return fs::path(path).filename().string(); }
+
+int Threads(const RunOptions& o) { return o.threads > 0 ? o.threads : cv::getNumberOfCPUs(); }
+
+// A method that turns every image into a fixed-length vector and compares them exhaustively.
+class DescriptorMethod : public Method {
+ public:
+  MethodResult Run(const TraversalSet& reference, const TraversalSet& query, const RunOptions& options) override {
+    MethodResult r;
+    r.label = label_;
+    r.spec = spec_;
+    r.descriptor_dim = Dim();
+    r.threads = Threads(options);
+    cv::setNumThreads(r.threads);
+    double ms = 0;
+    // One untimed pass first: the first forward pass allocates and would count as slow.
+    EmbedAll({query.files.front()}, 1, &ms);
+    ms = 0;
+    std::vector<float> refs = EmbedAll(reference.files, options.batch, &ms);
+    std::vector<float> queries = EmbedAll(query.files, options.batch, &ms);
+    r.ms_per_image = ms / static_cast<double>(reference.files.size() + query.files.size());
+
+    const size_t timed = std::min<size_t>(static_cast<size_t>(std::max(options.timing_images, 1)), query.files.size());
+    cv::setNumThreads(1);
+    double ms1 = 0;
+    EmbedAll({query.files.begin(), query.files.begin() + static_cast<long>(timed)}, options.batch, &ms1);
+    cv::setNumThreads(r.threads);
+    r.ms_per_image_1_thread = ms1 / static_cast<double>(timed);
+
+    auto t0 = Clock::now();
+    r.distances = Sad() ? SadMatrix(refs, queries, r.descriptor_dim) : EuclideanMatrix(refs, queries, r.descriptor_dim);
+    r.rankings = RankFromMatrix(r.distances, reference.files.size(), query.files.size(), options.keep);
+    r.ms_per_query = MsSince(t0) / static_cast<double>(query.files.size());
+    r.note = "describe: preprocessing + forward in batches of " + std::to_string(options.batch) +
+             " (decoding excluded); 1-thread time over " + std::to_string(timed) +
+             " query images; search: exhaustive " + (Sad() ? "SAD" : "Euclidean") + " distances to every reference";
+    return r;
+  }
+
+ protected:
+  virtual int Dim() const = 0;
+  virtual bool Sad() const { return false; }
+  // Writes images.size() x Dim() floats.
+  virtual void Embed(const std::vector<cv::Mat>& images, float* out) = 0;
+
+ private:
+  std::vector<float> EmbedAll(const std::vector<std::string>& files, int batch, double* ms) {
+    std::vector<float> out(files.size() * static_cast<size_t>(Dim()));
+    for (size_t i = 0; i < files.size(); i += static_cast<size_t>(batch)) {
+      std::vector<cv::Mat> images;
+      for (size_t j = i; j < std::min(files.size(), i + static_cast<size_t>(batch)); ++j)
+        images.push_back(ReadImage(files[j]));
+      auto t0 = Clock::now();
+      Embed(images, out.data() + i * static_cast<size_t>(Dim()));
+      *ms += MsSince(t0);
+    }
+    return out;
+  }
+};
+
+class NetworkMethod : public DescriptorMethod {
+ public:
+  NetworkMethod(std::string label, std::string spec, std::unique_ptr<inference::Describer> d) : d_(std::move(d)) {
+    label_ = std::move(label);
+    spec_ = std::move(spec);
+  }
+
+ protected:
+  int Dim() const override { return d_->spec().descriptor_dim; }
+  void Embed(const std::vector<cv::Mat>& images, float* out) override {
+    const size_t per = d_->spec().InputFloats();
+    std::vector<float> inputs(per * images.size());
+    std::vector<const float*> ptrs;
+    for (size_t i = 0; i < images.size(); ++i) {
+      inference::Preprocess(images[i], d_->spec(), inputs.data() + i * per);
+      ptrs.push_back(inputs.data() + i * per);
+    }
+    cv::Mat d = d_->Describe(ptrs);
+    std::copy(d.ptr<float>(), d.ptr<float>() + d.total(), out);
+  }
+
+ private:
+  std::unique_ptr<inference::Describer> d_;
+};
+
+class PixelsMethod : public DescriptorMethod {
+ public:
+  PixelsMethod(std::string label, std::string spec) {
+    label_ = std::move(label);
+    spec_ = std::move(spec);
+  }
+
+ protected:
+  int Dim() const override { return 64 * 32; }
+  bool Sad() const override { return true; }
+  void Embed(const std::vector<cv::Mat>& images, float* out) override {
+    for (size_t i = 0; i < images.size(); ++i) {
+      std::vector<float> d = PixelDescriptor(images[i]);
+      std::copy(d.begin(), d.end(), out + i * d.size());
+    }
+  }
+};
+
+// Descriptors computed elsewhere: name -> vector, per traversal.
+class DescriptorFilesMethod : public Method {
+ public:
+  DescriptorFilesMethod(std::string label, std::string spec, const std::string& ref_file, const std::string& query_file)
+      : refs_(Read(ref_file)), queries_(Read(query_file)) {
+    label_ = std::move(label);
+    spec_ = std::move(spec);
+  }
+  MethodResult Run(const TraversalSet& reference, const TraversalSet& query, const RunOptions& options) override {
+    MethodResult r;
+    r.label = label_;
+    r.spec = spec_;
+    r.descriptor_dim = dim_;
+    std::vector<float> R = Gather(refs_, reference.files, "reference"), Q = Gather(queries_, query.files, "query");
+    auto t0 = Clock::now();
+    r.distances = EuclideanMatrix(R, Q, dim_);
+    r.rankings = RankFromMatrix(r.distances, reference.files.size(), query.files.size(), options.keep);
+    r.ms_per_query = MsSince(t0) / static_cast<double>(query.files.size());
+    r.note = "descriptors read from files; search: exhaustive Euclidean distances";
+    return r;
+  }
+
+ private:
+  std::map<std::string, std::vector<float>> Read(const std::string& file) {
+    std::ifstream in(file);
+    if (!in) throw std::runtime_error("cannot open descriptor file " + file);
+    std::map<std::string, std::vector<float>> out;
+    std::string line;
+    int lineno = 0;
+    while (std::getline(in, line)) {
+      ++lineno;
+      if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
+      try {
+        auto j = nlohmann::json::parse(line);
+        auto v = j.at("descriptor").get<std::vector<float>>();
+        if (dim_ == 0) dim_ = static_cast<int>(v.size());
+        if (static_cast<int>(v.size()) != dim_ || v.empty())
+          throw std::runtime_error("descriptor has " + std::to_string(v.size()) + " floats, expected " +
+                                   std::to_string(dim_));
+        out[j.at("name").get<std::string>()] = std::move(v);
+      } catch (const std::exception& e) {
+        throw std::runtime_error(file + ":" + std::to_string(lineno) + ": " + e.what());
+      }
+    }
+    return out;
+  }
+  std::vector<float> Gather(const std::map<std::string, std::vector<float>>& m, const std::vector<std::string>& files,
+                            const char* what) {
+    std::vector<float> out;
+    for (const auto& f : files) {
+      auto it = m.find(BaseName(f));
+      if (it == m.end()) throw std::runtime_error(spec_ + ": no descriptor for " + what + " image " + BaseName(f));
+      out.insert(out.end(), it->second.begin(), it->second.end());
+    }
+    return out;
+  }
+  int dim_ = 0;
+  std::map<std::string, std::vector<float>> refs_, queries_;
+};
+
+// Maps candidate names onto reference indices; -1 for a name not among the references.
+std::vector<Ranking> RankingsFromNames(const std::vector<std::vector<std::pair<std::string, float>>>& named,
+                                       const TraversalSet& reference, size_t keep) {
+  std::map<std::string, int> index;
+  for (size_t i = 0; i < reference.files.size(); ++i) index[BaseName(reference.files[i])] = static_cast<int>(i);
+  std::vector<Ranking> out(named.size());
+  for (size_t q = 0; q < named.size(); ++q)
+    for (size_t i = 0; i < std::min(keep, named[q].size()); ++i) {
+      auto it = index.find(named[q][i].first);
+      out[q].push_back({it == index.end() ? -1 : it->second, named[q][i].second});
+    }
+  return out;
+}
+
+class ResultsFileMethod : public Method {
+ public:
+  ResultsFileMethod(std::string label, std::string spec, const std::string& file) {
+    label_ = std::move(label);
+    spec_ = std::move(spec);
+    std::ifstream in(file);
+    if (!in) throw std::runtime_error("cannot open results file " + file);
+    std::string line;
+    int lineno = 0;
+    while (std::getline(in, line)) {
+      ++lineno;
+      if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
+      try {
+        auto j = nlohmann::json::parse(line);
+        std::vector<std::pair<std::string, float>> cands;
+        if (j.contains("candidates"))
+          for (const auto& c : j.at("candidates")) cands.push_back({c.at("name").get<std::string>(), c.at("distance").get<float>()});
+        // A line with "error" (as `revisit query --json` prints for a failed query) leaves
+        // that query with no candidates: a miss.
+        by_query_[j.at("query").get<std::string>()] = std::move(cands);
+      } catch (const std::exception& e) {
+        throw std::runtime_error(file + ":" + std::to_string(lineno) + ": " + e.what());
+      }
+    }
+  }
+  MethodResult Run(const TraversalSet& reference, const TraversalSet& query, const RunOptions& options) override {
+    MethodResult r;
+    r.label = label_;
+    r.spec = spec_;
+    std::vector<std::vector<std::pair<std::string, float>>> named(query.files.size());
+    size_t missing = 0;
+    for (size_t q = 0; q < query.files.size(); ++q) {
+      auto it = by_query_.find(BaseName(query.files[q]));
+      if (it == by_query_.end()) {
+        ++missing;
+      } else {
+        named[q] = it->second;
+      }
+    }
+    r.rankings = RankingsFromNames(named, reference, options.keep);
+    r.note = "ranked results read from a file";
+    if (missing) r.note += "; " + std::to_string(missing) + " queries had no line (counted as misses)";
+    return r;
+  }
+
+ private:
+  std::map<std::string, std::vector<std::pair<std::string, float>>> by_query_;
+};
+
+class ServerMethod : public Method {
+ public:
+  ServerMethod(const std::string& address, const std::string& map, const std::string& traversal)
+      : map_(map), traversal_(traversal) {
+    label_ = "server:" + map;
+    spec_ = "server " + address + " map " + map;
+    auto [host, port] = client::ParseServerAddress(address);
+    client_ = std::make_unique<client::Client>(host, port);
+    auto info = client_->MapInfo(map);  // throws unknown_map before any work
+    if (info.contains("model")) dim_ = info["model"].value("dim", 0);
+  }
+  MethodResult Run(const TraversalSet& reference, const TraversalSet& query, const RunOptions& options) override {
+    MethodResult r;
+    r.label = label_;
+    r.spec = spec_;
+    r.descriptor_dim = dim_;
+    client::QueryOptions qo;
+    qo.k = static_cast<int>(options.keep);
+    auto read = [&](size_t i) {
+      std::ifstream in(query.files[i], std::ios::binary);
+      return std::string(std::istreambuf_iterator<char>(in), {});
+    };
+    auto t0 = Clock::now();
+    auto results = client_->QueryMany(map_, query.files.size(), read, qo, 1);
+    r.ms_per_query = MsSince(t0) / static_cast<double>(query.files.size());
+    std::vector<std::vector<std::pair<std::string, float>>> named(results.size());
+    size_t failed = 0;
+    for (size_t q = 0; q < results.size(); ++q) {
+      if (!results[q].ok) {
+        ++failed;
+        continue;
+      }
+      for (const auto& c : results[q].candidates)
+        if (traversal_.empty() || c.traversal == traversal_) named[q].push_back({c.name, c.distance});
+    }
+    r.rankings = RankingsFromNames(named, reference, options.keep);
+    r.note = "queried one at a time through the protocol; ms per query is the round trip (decode, describe, search)";
+    if (failed) r.note += "; " + std::to_string(failed) + " queries failed (counted as misses)";
+    return r;
+  }
+
+ private:
+  std::string map_, traversal_;
+  int dim_ = 0;
+  std::unique_ptr<client::Client> client_;
+};
+
+std::string LayerList(const std::string& model_path, const std::string& prototxt) {
+  try {
+    cv::dnn::Net net = prototxt.empty() ? cv::dnn::readNet(model_path) : cv::dnn::readNetFromCaffe(prototxt, model_path);
+    std::string s;
+    for (const auto& n : net.getLayerNames()) s += (s.empty() ? "" : ", ") + n;
+    return s;
+  } catch (const cv::Exception&) {
+    return "(cannot list)";
+  }
+}
+
+std::unique_ptr<Method> MakeImageNet(const std::string& label, const std::string& spec, const std::string& args,
+                                     const RunOptions& options) {
+  const auto colon = args.rfind(':');
+  if (colon == std::string::npos || colon + 1 == args.size())
+    throw std::runtime_error("method '" + spec + "': write imagenet:PATH:LAYER (which layer's output to use)");
+  const std::string path = args.substr(0, colon), layer = args.substr(colon + 1);
+  if (!fs::exists(path)) throw std::runtime_error("method '" + spec + "': no model file " + path);
+  inference::ModelSpec ms;
+  const bool caffe = fs::path(path).extension() == ".caffemodel";
+  std::string prototxt;
+  if (caffe) {
+    for (const auto& p : {fs::path(path).replace_extension(".prototxt"), fs::path(path).parent_path() / "deploy.prototxt"})
+      if (fs::exists(p)) prototxt = fs::absolute(p).string();
+    if (prototxt.empty())
+      throw std::runtime_error("method '" + spec + "': no deploy.prototxt or " +
+                               fs::path(path).replace_extension(".prototxt").string() + " beside the caffemodel");
+  }
+  const std::string sidecar = inference::SidecarPathFor(path);
+  if (fs::exists(sidecar)) {
+    ms = inference::ModelSpec::Load(sidecar);
+  } else if (caffe) {  // the CaffeNet / SqueezeNet convention
+    ms.channel_order = "BGR";
+    ms.mean = {104, 117, 123};
+    ms.scale = 1.0f;
+  } else {  // the MobileNet (TensorFlow) convention
+    ms.channel_order = "RGB";
+    ms.mean = {128, 128, 128};
+    ms.scale = 1.0f / 128;
+  }
+  ms.architecture = "imagenet:" + layer;
+  ms.input_width = options.imagenet_width;
+  ms.input_height = options.imagenet_height;
+  ms.output_layer = layer;
+  ms.descriptor_dim = 0;
+  ms.l2_normalize = true;
+  ms.prototxt = prototxt;
+  try {
+    return std::make_unique<NetworkMethod>(label, spec, std::make_unique<inference::Describer>(path, ms));
+  } catch (const std::runtime_error& e) {
+    std::string msg = std::string("method '") + spec + "': " + e.what();
+    if (msg.find("has no layer") != std::string::npos) msg += "; its layers: " + LayerList(path, prototxt);
+    throw std::runtime_error(msg);
+  }
+}
+
+}  // namespace
+
+cv::Mat ReadImage(const std::string& path) {
+  cv::Mat m = cv::imread(path, cv::IMREAD_COLOR);
+  if (m.empty()) throw std::runtime_error("cannot decode image " + path);
+  return m;
+}
+
+std::vector<float> PixelDescriptor(const cv::Mat& image) {
+  constexpr int kW = 64, kH = 32, kPatch = 8;
+  cv::Mat gray, small;
+  if (image.channels() == 3) cv::cvtColor(image, gray, cv::COLOR_BGR2GRAY);
+  else if (image.channels() == 4) cv::cvtColor(image, gray, cv::COLOR_BGRA2GRAY);
+  else gray = image;
+  cv::resize(gray, small, cv::Size(kW, kH), 0, 0, cv::INTER_AREA);
+  small.convertTo(small, CV_32F);
+  std::vector<float> out(kW * kH);
+  for (int py = 0; py < kH; py += kPatch)
+    for (int px = 0; px < kW; px += kPatch) {
+      cv::Mat patch = small(cv::Rect(px, py, kPatch, kPatch));
+      cv::Scalar mean, dev;
+      cv::meanStdDev(patch, mean, dev);
+      for (int y = 0; y < kPatch; ++y)
+        for (int x = 0; x < kPatch; ++x) {
+          const float v = patch.at<float>(y, x);
+          out[(py + y) * kW + px + x] = dev[0] > 1e-6 ? static_cast<float>((v - mean[0]) / dev[0]) : 0.0f;
+        }
+    }
+  return out;
+}
+
+std::vector<float> EuclideanMatrix(const std::vector<float>& refs, const std::vector<float>& queries, int dim) {
+  using RowMat = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+  const long nr = static_cast<long>(refs.size() / dim), nq = static_cast<long>(queries.size() / dim);
+  Eigen::Map<const RowMat> R(refs.data(), nr, dim), Q(queries.data(), nq, dim);
+  RowMat D = -2.0f * R * Q.transpose();
+  D.colwise() += R.rowwise().squaredNorm();
+  D.rowwise() += Q.rowwise().squaredNorm().transpose();
+  std::vector<float> out(static_cast<size_t>(nr * nq));
+  for (long i = 0; i < nr * nq; ++i) out[static_cast<size_t>(i)] = std::sqrt(std::max(0.0f, D.data()[i]));
+  return out;
+}
+
+std::vector<float> SadMatrix(const std::vector<float>& refs, const std::vector<float>& queries, int dim) {
+  const size_t nr = refs.size() / dim, nq = queries.size() / dim;
+  std::vector<float> out(nr * nq);
+  cv::parallel_for_(cv::Range(0, static_cast<int>(nr)), [&](const cv::Range& range) {
+    for (int r = range.start; r < range.end; ++r) {
+      const float* a = refs.data() + static_cast<size_t>(r) * dim;
+      for (size_t q = 0; q < nq; ++q) {
+        const float* b = queries.data() + q * dim;
+        float s = 0;
+        for (int i = 0; i < dim; ++i) s += std::fabs(a[i] - b[i]);
+        out[static_cast<size_t>(r) * nq + q] = s / static_cast<float>(dim);
+      }
+    }
+  });
+  return out;
+}
+
+std::unique_ptr<Method> MakeMethod(const std::string& spec_in, const RunOptions& options) {
+  std::string label = spec_in, spec = spec_in;
+  const auto eq = spec_in.find('=');
+  if (eq != std::string::npos && eq > 0 && spec_in.find(':') > eq) {
+    label = spec_in.substr(0, eq);
+    spec = spec_in.substr(eq + 1);
+  }
+  const auto colon = spec.find(':');
+  const std::string kind = spec.substr(0, colon), args = colon == std::string::npos ? "" : spec.substr(colon + 1);
+  auto model = [&](const std::string& path) -> std::unique_ptr<Method> {
+    try {
+      return std::make_unique<NetworkMethod>(label, spec, std::make_unique<inference::Describer>(inference::ModelFiles{path, ""}));
+    } catch (const std::runtime_error& e) {
+      throw std::runtime_error("method '" + spec + "': " + e.what());
+    }
+  };
+  if (kind == "shipped" && args.empty()) return model(inference::DefaultModelPath());
+  if (kind == "model" && !args.empty()) return model(args);
+  if (kind == "pixels" && args.empty()) return std::make_unique<PixelsMethod>(label, spec);
+  if (kind == "imagenet") return MakeImageNet(label, spec, args, options);
+  if (kind == "results" && !args.empty()) return std::make_unique<ResultsFileMethod>(label, spec, args);
+  if (kind == "descriptors") {
+    const auto c = args.find(':');
+    if (c == std::string::npos) throw std::runtime_error("method '" + spec + "': write descriptors:REF.jsonl:QUERY.jsonl");
+    return std::make_unique<DescriptorFilesMethod>(label, spec, args.substr(0, c), args.substr(c + 1));
+  }
+  throw std::runtime_error("unknown method '" + spec_in +
+                           "': use shipped, model:PATH, pixels, imagenet:PATH:LAYER, results:FILE or "
+                           "descriptors:REF:QUERY (optionally LABEL=...)");
+}
+
+std::unique_ptr<Method> MakeServerMethod(const std::string& address, const std::string& map, const std::string& traversal) {
+  return std::make_unique<ServerMethod>(address, map, traversal);
+}
+
+}  // namespace revisit::eval

@@ -1,0 +1,85 @@
+// The methods revisit-eval compares, each run on the same reference and query images.
+//
+// A method spec is "[LABEL=]KIND[:ARGS]"; the label (default: the spec itself) names the
+// method in metrics.json and the report:
+//   shipped                  the default Revisit model (models/default.onnx + sidecar)
+//   model:PATH               any Revisit model file with its JSON sidecar
+//   pixels                   SeqSLAM-style raw pixels: grayscale 64x32, patch-normalised, SAD
+//   imagenet:PATH:LAYER      generic features: LAYER of a Caffe (.caffemodel, deploy.prototxt
+//                            beside it) or ONNX model, flattened and L2-normalised
+//   results:FILE             ranked results from elsewhere, JSON lines
+//                            {"query": NAME, "candidates": [{"name", "distance"}, ...]}
+//                            (what `revisit query --json` prints)
+//   descriptors:REF:QUERY    descriptors from elsewhere, two JSON-lines files of
+//                            {"name": NAME, "descriptor": [floats]}; Euclidean distance
+// and, from --server/--map, a running server's map queried through the protocol.
+#pragma once
+
+#include <cstdint>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include <opencv2/core.hpp>
+
+#include "eval/metrics.h"
+
+namespace revisit::eval {
+
+struct TraversalSet {
+  std::string dir;
+  std::vector<std::string> files;  // full paths, file-name order, after any --range cut
+};
+
+struct RunOptions {
+  int threads = 0;          // OpenCV threads for "all threads"; 0 = every core
+  int batch = 16;           // images per forward pass
+  int timing_images = 64;   // images described again on one thread to time it
+  size_t keep = 20;         // candidates kept per query (covers R@20 and k=10 curves)
+  int imagenet_width = 160, imagenet_height = 120;  // input size for imagenet: methods
+};
+
+struct MethodResult {
+  std::string label, spec;
+  int descriptor_dim = 0;            // floats (or pixels) per image; 0 when unknown
+  std::vector<float> distances;      // num_references x num_queries; empty for ranked-only methods
+  std::vector<Ranking> rankings;     // per query, best first; ref = -1: not a reference image
+  double ms_per_image = -1;          // describe, all threads (preprocessing + forward); < 0 unknown
+  double ms_per_image_1_thread = -1;
+  int threads = 0;
+  double ms_per_query = -1;          // search: exhaustive distances + ranking (server: round trip)
+  std::string note;                  // how the numbers were obtained, for the report
+};
+
+class Method {
+ public:
+  virtual ~Method() = default;
+  const std::string& label() const { return label_; }
+  const std::string& spec() const { return spec_; }
+  virtual MethodResult Run(const TraversalSet& reference, const TraversalSet& query, const RunOptions& options) = 0;
+
+ protected:
+  std::string label_, spec_;
+};
+
+// Parses a spec (see above). Loads models and files eagerly so that a bad spec fails before
+// any time is spent. Throws std::runtime_error with a message naming the spec.
+std::unique_ptr<Method> MakeMethod(const std::string& spec, const RunOptions& options);
+
+// A running server's map; candidates map back to reference images by file name (and by
+// traversal name when `traversal` is not empty).
+std::unique_ptr<Method> MakeServerMethod(const std::string& address, const std::string& map,
+                                         const std::string& traversal);
+
+// The raw-pixel descriptor of one image: 64x32 grayscale, each 8x8 patch scaled to zero mean
+// and unit deviation (a flat patch becomes zeros). Exposed for tests.
+std::vector<float> PixelDescriptor(const cv::Mat& image);
+
+// Exhaustive distances, num_references x num_queries (row-major, as RankFromMatrix wants).
+std::vector<float> EuclideanMatrix(const std::vector<float>& refs, const std::vector<float>& queries, int dim);
+std::vector<float> SadMatrix(const std::vector<float>& refs, const std::vector<float>& queries, int dim);
+
+// Reads an image or throws naming the file.
+cv::Mat ReadImage(const std::string& path);
+
+}  // namespace revisit::eval
