@@ -65,8 +65,7 @@ class DescriptorMethod : public Method {
     r.distances = Sad() ? SadMatrix(refs, queries, r.descriptor_dim) : EuclideanMatrix(refs, queries, r.descriptor_dim);
     r.rankings = RankFromMatrix(r.distances, reference.files.size(), query.files.size(), options.keep);
     r.ms_per_query = MsSince(t0) / static_cast<double>(query.files.size());
-    r.note = "describe: preprocessing + forward in batches of " + std::to_string(options.batch) +
-             " (decoding excluded); 1-thread time over " + std::to_string(timed) +
+    r.note = "describe: " + Describes(options) + " (decoding excluded); 1-thread time over " + std::to_string(timed) +
              " query images; search: exhaustive " + (Sad() ? "SAD" : "Euclidean") + " distances to every reference";
     return r;
   }
@@ -74,6 +73,7 @@ class DescriptorMethod : public Method {
  protected:
   virtual int Dim() const = 0;
   virtual bool Sad() const { return false; }
+  virtual std::string Describes(const RunOptions& o) const = 0;  // for the report's note
   // Writes images.size() x Dim() floats.
   virtual void Embed(const std::vector<cv::Mat>& images, float* out) = 0;
 
@@ -101,6 +101,9 @@ class NetworkMethod : public DescriptorMethod {
 
  protected:
   int Dim() const override { return d_->spec().descriptor_dim; }
+  std::string Describes(const RunOptions& o) const override {
+    return "preprocessing + forward pass in batches of " + std::to_string(o.batch);
+  }
   void Embed(const std::vector<cv::Mat>& images, float* out) override {
     const size_t per = d_->spec().InputFloats();
     std::vector<float> inputs(per * images.size());
@@ -127,6 +130,7 @@ class PixelsMethod : public DescriptorMethod {
  protected:
   int Dim() const override { return 64 * 32; }
   bool Sad() const override { return true; }
+  std::string Describes(const RunOptions&) const override { return "grayscale, 64x32, 8x8 patch normalisation"; }
   void Embed(const std::vector<cv::Mat>& images, float* out) override {
     for (size_t i = 0; i < images.size(); ++i) {
       std::vector<float> d = PixelDescriptor(images[i]);
@@ -375,8 +379,8 @@ std::vector<float> PixelDescriptor(const cv::Mat& image) {
   if (image.channels() == 3) cv::cvtColor(image, gray, cv::COLOR_BGR2GRAY);
   else if (image.channels() == 4) cv::cvtColor(image, gray, cv::COLOR_BGRA2GRAY);
   else gray = image;
+  gray.convertTo(gray, CV_32F);  // resize in float: no rounding before normalisation
   cv::resize(gray, small, cv::Size(kW, kH), 0, 0, cv::INTER_AREA);
-  small.convertTo(small, CV_32F);
   std::vector<float> out(kW * kH);
   for (int py = 0; py < kH; py += kPatch)
     for (int px = 0; px < kW; px += kPatch) {

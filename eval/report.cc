@@ -301,7 +301,8 @@ std::vector<std::string> WriteReport(const std::string& out_dir, const std::vect
     << HtmlEscape(c.description.value("ground_truth", std::string("?")));
   if (c.description.contains("tolerance")) h << ", tolerance ±" << c.description["tolerance"].dump() << " frames";
   if (c.description.contains("radius")) h << ", radius " << c.description["radius"].dump() << " m";
-  if (c.description.contains("range")) h << ", frames " << HtmlEscape(c.description["range"].dump());
+  if (c.description.contains("range"))
+    h << ", frames " << c.description["range"][0].get<long>() << "–" << c.description["range"][1].get<long>() - 1;
   h << ".</p>\n";
   if (!plot.ok) h << "<p class=\"note\">Plots missing: " << HtmlEscape(plot.error) << "</p>\n";
   h << "<h2>Metrics</h2>\n<table><tr><th>method</th><th>R@1</th><th>R@5</th><th>R@10</th><th>R@20</th><th>AUC-PR</th>"

@@ -115,7 +115,10 @@ std::vector<Neighbor> PlaceIndex::Search(const float* query, int k, const std::f
   // Ask for more than k when a filter may drop some; widen until enough survive or all seen.
   size_t want = std::min(total, static_cast<size_t>(k) * (keep ? 4 : 1));
   const int checks = checks_override != 0 ? checks_override : options_.checks;
-  flann::SearchParams params(checks < 0 ? flann::FLANN_CHECKS_UNLIMITED : checks);
+  // Exact search asks for as many checks as there are rows rather than FLANN's "unlimited":
+  // the result is the same (every row can be visited, branches are pruned only when they
+  // cannot hold a closer row) and FLANN does not print a warning per query for forests.
+  flann::SearchParams params(checks < 0 ? static_cast<int>(std::max<size_t>(total, 1)) : checks);
   params.sorted = true;
   for (;;) {
     std::vector<size_t> idx(want);

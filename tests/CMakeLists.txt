@@ -23,3 +23,14 @@ if(REVISIT_BUILD_TRAINER)
   target_link_libraries(train_test PRIVATE revisit::train GTest::gtest_main)
   gtest_discover_tests(train_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60)
 endif()
+
+add_executable(eval_test eval_test.cc)
+target_link_libraries(eval_test PRIVATE revisit::eval revisit::server revisit::client GTest::gtest_main)
+target_compile_definitions(eval_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+gtest_discover_tests(eval_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
+
+# Quality gate: the shipped model on held-out development pairings of ../shared/datasets;
+# skipped (exit 77) where the datasets are absent. Minimums live in eval/quality/*.json.
+add_test(NAME eval_quality_gate
+         COMMAND ${PROJECT_SOURCE_DIR}/eval/quality_check.sh $<TARGET_FILE:revisit-eval> ${CMAKE_BINARY_DIR}/quality)
+set_tests_properties(eval_quality_gate PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 600)

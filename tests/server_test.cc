@@ -17,6 +17,7 @@
 #include "proto/frame.h"
 #include "proto/messages.h"
 #include "server/server.h"
+#include "tests/synthetic_images.h"
 #include "tests/test_util.h"
 
 namespace fs = std::filesystem;
@@ -25,46 +26,11 @@ using revisit::client::ClientError;
 using revisit::server::Server;
 using revisit::server::ServerOptions;
 
+using revisit::testing::Jpeg;
+using revisit::testing::PlaceImage;
+using revisit::testing::Revisit;
+
 namespace {
-
-// A synthetic "place": random shapes on a random gradient, deterministic per seed.
-cv::Mat PlaceImage(int seed) {
-  std::mt19937 rng(seed * 7919 + 13);
-  std::uniform_int_distribution<int> c(0, 255), x(0, 319), y(0, 239), r(5, 60);
-  cv::Mat img(240, 320, CV_8UC3);
-  cv::Scalar a(c(rng), c(rng), c(rng)), b(c(rng), c(rng), c(rng));
-  for (int row = 0; row < 240; ++row) img.row(row).setTo(a * (1 - row / 240.0) + b * (row / 240.0));
-  for (int i = 0; i < 18; ++i) {
-    cv::Scalar col(c(rng), c(rng), c(rng));
-    switch (rng() % 3) {
-      case 0: cv::rectangle(img, {x(rng), y(rng)}, {x(rng), y(rng)}, col, cv::FILLED); break;
-      case 1: cv::circle(img, {x(rng), y(rng)}, r(rng), col, cv::FILLED); break;
-      default: cv::line(img, {x(rng), y(rng)}, {x(rng), y(rng)}, col, 1 + rng() % 6); break;
-    }
-  }
-  return img;
-}
-
-// The same place seen again: other exposure, sensor noise, a small shift.
-cv::Mat Revisit(const cv::Mat& img, int seed) {
-  cv::Mat out;
-  img.convertTo(out, -1, 0.8, 12);
-  cv::Mat m = (cv::Mat_<double>(2, 3) << 1, 0, 3, 0, 1, -2);
-  cv::warpAffine(out, out, m, out.size(), cv::INTER_LINEAR, cv::BORDER_REFLECT);
-  cv::Mat noise(out.size(), CV_16SC3);
-  cv::RNG rng(seed);
-  rng.fill(noise, cv::RNG::NORMAL, 0, 6);
-  out.convertTo(out, CV_16SC3);
-  out += noise;
-  out.convertTo(out, CV_8UC3);
-  return out;
-}
-
-std::string Jpeg(const cv::Mat& img) {
-  std::vector<uchar> buf;
-  cv::imencode(".jpg", img, buf, {cv::IMWRITE_JPEG_QUALITY, 90});
-  return std::string(buf.begin(), buf.end());
-}
 
 class ServerTest : public ::testing::Test {
  protected:
