@@ -4,10 +4,14 @@
 #include <filesystem>
 #include <fstream>
 
+#include <set>
+
 #include <gtest/gtest.h>
+#include <onnx/onnx_pb.h>
 #include <opencv2/dnn.hpp>
 
 #include "inference/describer.h"
+#include "train/frozen_trunk.h"
 #include "train/net.h"
 #include "train/onnx_export.h"
 #include "train/trainer.h"
@@ -106,4 +110,89 @@ TEST(RatioLoss, matches_the_papers_formula) {
   auto [loss, active] = RatioLoss(a, p, n, torch::Tensor(), 1.0f);
   EXPECT_NEAR(loss.item<float>(), 0.5f, 1e-5);
   EXPECT_EQ(active, 1.0);
+}
+
+TEST(FrozenTrunk, exported_trunk_plus_head_matches_opencv_trunk_features_through_libtorch_head) {
+  // A small ONNX "ImageNet trunk" made here: SqueezeNet fire5 with random weights, read up to
+  // fire3/concat (so the export must drop fire4, fire5 and the fc).
+  torch::manual_seed(11);
+  DescriptorNet trunk_net(MakeArchitecture("squeezenet_fire5", 128));
+  const fs::path dir = revisit::testing::FreshTempDir("revisit_frozen");
+  const std::string trunk_path = (dir / "trunk.onnx").string();
+  ExportOnnx(trunk_net, trunk_path);
+  FrozenTrunk trunk;
+  trunk.onnx_path = trunk_path;
+  trunk.layer = "onnx_node!fire3/concat";  // OpenCV prefixes every ONNX layer name
+  trunk.input = trunk_net.arch().spec;
+
+  revisit::inference::ModelSpec feat_spec = trunk.input;
+  feat_spec.output_layer = trunk.layer;
+  feat_spec.descriptor_dim = 0;
+  feat_spec.l2_normalize = true;
+  revisit::inference::Describer features(trunk_path, feat_spec);
+  const int64_t f = features.spec().descriptor_dim;
+  ASSERT_GT(f, 1000);
+
+  LinearHead head{torch::randn({16, f}) * 0.05, torch::randn({16}) * 0.1};
+  const std::string out = (dir / "model.onnx").string();
+  ExportFrozenTrunkModel(trunk, head, out, {{"test", true}});
+  revisit::inference::Describer model({out, ""});
+  ASSERT_EQ(model.spec().descriptor_dim, 16);
+  {
+    // Later layers and their weights are gone; the head is there.
+    onnx::ModelProto m;
+    std::ifstream in(out, std::ios::binary);
+    ASSERT_TRUE(m.ParseFromIstream(&in));
+    for (const auto& n : m.graph().node()) EXPECT_EQ(n.name().rfind("fire4", 0), std::string::npos) << n.name();
+    std::set<std::string> inits;
+    for (const auto& t : m.graph().initializer()) inits.insert(t.name());
+    EXPECT_TRUE(inits.count("fire3/conv3x3_2/W"));
+    EXPECT_FALSE(inits.count("fire5/conv3x3_2/W"));
+    EXPECT_TRUE(inits.count("revisit_head/W"));
+  }
+
+  torch::Tensor x = (torch::randn({3, 3, trunk.input.input_height, trunk.input.input_width}) * 50).contiguous();
+  std::vector<const float*> inputs;
+  for (int i = 0; i < 3; ++i) inputs.push_back(x.data_ptr<float>() + i * x[0].numel());
+  cv::Mat feats = features.Describe(inputs), got = model.Describe(inputs);
+  torch::Tensor ft = torch::from_blob(feats.ptr<float>(), {3, f}).clone();
+  torch::Tensor expected = torch::nn::functional::normalize(head.Apply(ft), torch::nn::functional::NormalizeFuncOptions().dim(1));
+  double max_diff = 0;
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 16; ++j)
+      max_diff = std::max(max_diff, std::abs(double(got.at<float>(i, j)) - expected[i][j].item<double>()));
+  EXPECT_LT(max_diff, 1e-4);
+  EXPECT_THROW(ExportTruncatedWithHead(trunk_path, "no_such_tensor", head.weight, head.bias, (dir / "x.onnx").string()),
+               std::runtime_error);
+}
+
+TEST(FrozenTrunk, pca_head_finds_the_principal_directions_and_centres_the_data) {
+  // 200 training rows in 10-d: large spread along e0, medium along e1, small noise elsewhere,
+  // around a non-zero mean.
+  DataSet data;
+  RouteData route;
+  route.traversals.resize(2);
+  route.train_begin = 0;
+  route.train_end = 100;
+  data.routes.push_back(route);
+  FeatureCache cache;
+  torch::manual_seed(3);
+  torch::Tensor X = torch::randn({200, 10}) * 0.01;
+  X.select(1, 0) += torch::randn({200}) * 3;
+  X.select(1, 1) += torch::randn({200}) * 1;
+  X += torch::arange(10).to(torch::kFloat32) * 0.5;
+  cache.features = X;
+  for (int t = 0; t < 2; ++t)
+    for (int i = 0; i < 100; ++i) cache.rows[{0, t, i}] = t * 100 + i;
+  LinearHead h = PcaHead(cache, data, 2, 0.0f);
+  ASSERT_EQ(h.weight.size(0), 2);
+  EXPECT_GT(std::abs(h.weight[0][0].item<double>()), 0.99);
+  EXPECT_GT(std::abs(h.weight[1][1].item<double>()), 0.99);
+  torch::Tensor centred = h.Apply(X).mean(0);
+  EXPECT_LT(centred.abs().max().item<double>(), 1e-3);
+  // Whitening scales the second direction up relative to the first (by about 3x at power 0.5).
+  LinearHead w = PcaHead(cache, data, 2, 0.5f);
+  const double ratio = w.weight[1].norm().item<double>() / w.weight[0].norm().item<double>();
+  EXPECT_GT(ratio, 2.0);
+  EXPECT_LT(ratio, 4.5);
 }

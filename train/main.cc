@@ -2,6 +2,7 @@
 #include <unistd.h>
 
 #include <chrono>
+#include <cmath>
 #include <cstdio>
 #include <cstdlib>
 #include <filesystem>
@@ -9,6 +10,7 @@
 
 #include <CLI/CLI.hpp>
 
+#include "train/frozen_trunk.h"
 #include "train/net.h"
 #include "train/onnx_export.h"
 #include "train/trainer.h"
@@ -35,8 +37,10 @@ int main(int argc, char** argv) {
                "then export it as ONNX plus the JSON sidecar revisitd reads."};
   std::string data_path, arch_name = "caffenet4", out = "models/default.onnx", prototxt, caffemodel;
   int dim = 128, threads = 0;
-  bool resume = false;
+  bool resume = false, keep_best = false;
   TrainOptions o;
+  std::string trunk_onnx, trunk_layer = "onnx_node!t120", head_init = "pca";
+  float whiten = 0.5f;
   app.add_option("--data", data_path, "training data config (JSON; see README.md, \"The model and how to retrain it\")")->required()->check(CLI::ExistingFile);
   app.add_option("--arch", arch_name, "architecture: caffenet4 (the paper's) or squeezenet_fire2..9")->capture_default_str();
   app.add_option("--dim", dim, "descriptor dimension")->capture_default_str();
@@ -59,6 +63,15 @@ int main(int argc, char** argv) {
   app.add_option("--checkpoint-every", o.checkpoint_every, "steps between checkpoints")->capture_default_str();
   app.add_option("--run-dir", o.run_dir, "folder for checkpoints")->capture_default_str();
   app.add_flag("--resume", resume, "continue from the checkpoint in --run-dir");
+  app.add_option("--trunk-onnx", trunk_onnx,
+                 "frozen-trunk mode: an ImageNet ONNX model (MobileNet v2 convention: RGB, (x-128)/128) whose "
+                 "--trunk-layer output feeds a trained head; --arch and --init-* are then unused");
+  app.add_option("--trunk-layer", trunk_layer, "frozen-trunk mode: the trunk's output layer (OpenCV name)")->capture_default_str();
+  app.add_option("--head-init", head_init, "frozen-trunk mode: pca (principal directions of the training features) or random")
+      ->check(CLI::IsMember({"pca", "random"}))->capture_default_str();
+  app.add_option("--whiten", whiten, "frozen-trunk mode, pca init: eigenvalue^-POWER scaling (0 = plain PCA, 0.5 = whitening)")
+      ->capture_default_str();
+  app.add_flag("--keep-best", keep_best, "frozen-trunk mode: export the head with the best validation R@1 seen");
   app.add_option("--out", out, "ONNX file to write; the sidecar goes beside it with .json")->capture_default_str();
   CLI11_PARSE(app, argc, argv);
 
@@ -81,6 +94,51 @@ int main(int argc, char** argv) {
     for (auto& r : data.routes)
       for (auto& t : r.traversals) n_images += t.files.size();
     std::fprintf(stderr, "data: %zu routes, %zu images; loading...\n", data.routes.size(), n_images);
+    if (!trunk_onnx.empty()) {
+      const auto t0 = std::chrono::steady_clock::now();
+      FrozenTrunk trunk = MobileNetTrunk(trunk_onnx, trunk_layer);
+      FeatureCache cache = ComputeFeatures(trunk, data, o.run_dir);
+      const int64_t f = cache.features.size(1);
+      LinearHead head;
+      if (head_init == "pca") {
+        head = PcaHead(cache, data, dim, whiten);
+      } else {
+        const double bound = 1.0 / std::sqrt(static_cast<double>(f));
+        head = {torch::rand({dim, f}) * 2 * bound - bound, torch::rand({dim}) * 2 * bound - bound};
+      }
+      auto untrained = ValidateHead(head, cache, data);
+      auto val = TrainHead(head, cache, data, o, keep_best);
+      const double minutes = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() / 60;
+      nlohmann::json extra = {
+          {"trained_by", "revisit-train"},
+          {"architecture_detail", "frozen " + fs::path(trunk_onnx).filename().string() + " up to " + trunk_layer +
+                                      " (" + std::to_string(f) + " features), L2-normalised, fc to " + std::to_string(dim)},
+          {"training",
+           {{"data", config},
+            {"mode", "frozen_trunk"},
+            {"trunk", fs::path(trunk_onnx).filename().string()},
+            {"trunk_layer", trunk_layer},
+            {"head_init", head_init},
+            {"whiten", whiten},
+            {"keep_best", keep_best},
+            {"iterations", o.iterations},
+            {"batch_triplets", o.batch},
+            {"lr", o.lr},
+            {"weight_decay", o.weight_decay},
+            {"margin", o.margin},
+            {"optimizer", o.optimizer},
+            {"batch_negatives", o.batch_negatives},
+            {"augment", "none (features are computed once)"},
+            {"seed", o.seed},
+            {"minutes", minutes}}},
+          {"validation", ValidationJson(val)},
+          {"validation_head_init", ValidationJson(untrained)}};
+      trunk.input.architecture = "frozen_onnx_trunk:" + fs::path(trunk_onnx).stem().string() + ":" + trunk_layer;
+      if (fs::path(out).has_parent_path()) fs::create_directories(fs::path(out).parent_path());
+      ExportFrozenTrunkModel(trunk, head, out, extra);
+      std::fprintf(stderr, "wrote %s and %s\n", out.c_str(), revisit::inference::SidecarPathFor(out).c_str());
+      return 0;
+    }
     const int store_w = arch.spec.input_width * 11 / 10, store_h = arch.spec.input_height * 11 / 10;
     LoadImages(data, store_w, store_h);
     DescriptorNet net(arch);

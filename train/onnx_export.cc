@@ -1,6 +1,7 @@
 #include "train/onnx_export.h"
 
 #include <fstream>
+#include <set>
 #include <stdexcept>
 
 #include <onnx/onnx_pb.h>
@@ -161,9 +162,63 @@ void ExportOnnx(DescriptorNet& net, const std::string& path) {
   if (!out || !model.SerializeToOstream(&out)) throw std::runtime_error("cannot write ONNX file " + path);
 }
 
-void ExportModel(DescriptorNet& net, const std::string& onnx_path, const nlohmann::json& extra) {
-  ExportOnnx(net, onnx_path);
-  inference::ModelSpec spec = net.arch().spec;
+void ExportTruncatedWithHead(const std::string& trunk_path, const std::string& layer, const torch::Tensor& weight,
+                             const torch::Tensor& bias, const std::string& path) {
+  onnx::ModelProto model;
+  {
+    std::ifstream in(trunk_path, std::ios::binary);
+    if (!in || !model.ParseFromIstream(&in)) throw std::runtime_error("cannot read ONNX file " + trunk_path);
+  }
+  // OpenCV names an unnamed ONNX node "onnx_node!<its output>".
+  const std::string prefix = "onnx_node!";
+  std::string tensor = layer.rfind(prefix, 0) == 0 ? layer.substr(prefix.size()) : layer;
+  onnx::GraphProto* g = model.mutable_graph();
+  for (const auto& n : g->node())
+    if (n.name() == layer && n.output_size() > 0) tensor = n.output(0);
+  // Keep only the nodes the layer's output depends on (walking the graph backwards).
+  std::set<std::string> needed{tensor};
+  std::vector<bool> keep(static_cast<size_t>(g->node_size()), false);
+  bool found = false;
+  for (int i = g->node_size() - 1; i >= 0; --i) {
+    const auto& n = g->node(i);
+    bool produces = false;
+    for (const auto& o : n.output()) produces |= needed.count(o) > 0;
+    if (!produces) continue;
+    keep[static_cast<size_t>(i)] = true;
+    for (const auto& o : n.output()) found |= o == tensor;
+    for (const auto& in : n.input()) needed.insert(in);
+  }
+  if (!found) throw std::runtime_error(trunk_path + " has no tensor or node named '" + layer + "'");
+  onnx::GraphProto kept;
+  kept.set_name(g->name() + "_revisit");
+  for (int i = 0; i < g->node_size(); ++i)
+    if (keep[static_cast<size_t>(i)]) *kept.add_node() = g->node(i);
+  for (const auto& t : g->initializer())
+    if (needed.count(t.name())) *kept.add_initializer() = t;
+  for (const auto& in : g->input())
+    if (needed.count(in.name())) *kept.add_input() = in;
+  GraphWriter w(&kept);
+  onnx::NodeProto* flat = w.Node("Flatten", {tensor}, "revisit_flatten", "revisit_flatten");
+  GraphWriter::Int(flat, "axis", 1);
+  // L2 normalisation as ReduceL2 + Div: OpenCV 4.6 has no LpNormalization layer, but its ONNX
+  // importer fuses this pair into its own Normalize layer.
+  onnx::NodeProto* l2 = w.Node("ReduceL2", {"revisit_flatten"}, "revisit_norm", "revisit_norm");
+  GraphWriter::Ints(l2, "axes", {1});
+  GraphWriter::Int(l2, "keepdims", 1);
+  w.Node("Div", {"revisit_flatten", "revisit_norm"}, "revisit_l2", "revisit_l2");
+  w.Initializer("revisit_head/W", weight);
+  w.Initializer("revisit_head/B", bias);
+  onnx::NodeProto* fc = w.Node("Gemm", {"revisit_l2", "revisit_head/W", "revisit_head/B"}, "descriptor", "revisit_head");
+  GraphWriter::Int(fc, "transB", 1);
+  ValueInfo(kept.add_output(), "descriptor", {weight.size(0)});
+  *g = kept;
+  model.set_producer_name("revisit-train");
+  std::ofstream out(path, std::ios::binary | std::ios::trunc);
+  if (!out || !model.SerializeToOstream(&out)) throw std::runtime_error("cannot write ONNX file " + path);
+}
+
+void WriteSidecar(const inference::ModelSpec& spec_in, const std::string& onnx_path, const nlohmann::json& extra) {
+  inference::ModelSpec spec = spec_in;
   spec.output_layer = "";
   spec.extra = extra;
   nlohmann::json j = spec.ToJson();
@@ -173,6 +228,11 @@ void ExportModel(DescriptorNet& net, const std::string& onnx_path, const nlohman
   std::ofstream out(sidecar, std::ios::trunc);
   if (!out) throw std::runtime_error("cannot write sidecar " + sidecar);
   out << j.dump(2) << "\n";
+}
+
+void ExportModel(DescriptorNet& net, const std::string& onnx_path, const nlohmann::json& extra) {
+  ExportOnnx(net, onnx_path);
+  WriteSidecar(net.arch().spec, onnx_path, extra);
 }
 
 }  // namespace revisit::train

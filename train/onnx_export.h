@@ -6,6 +6,7 @@
 
 #include <nlohmann/json.hpp>
 
+#include "inference/model_spec.h"
 #include "train/net.h"
 
 namespace revisit::train {
@@ -17,5 +18,14 @@ void ExportOnnx(DescriptorNet& net, const std::string& path);
 // Writes ExportOnnx's file plus `<path without extension>.json` from net.arch().spec merged
 // with `extra` (training data, settings, validation figures).
 void ExportModel(DescriptorNet& net, const std::string& onnx_path, const nlohmann::json& extra);
+
+// Copies the nodes of the ONNX model `trunk_path` that `layer` (a tensor name, a node name, or
+// OpenCV's "onnx_node!<tensor>") depends on, and appends Flatten -> L2 normalisation ->
+// Gemm(weight [dim, F], bias [dim]) with output "descriptor". The opset stays the trunk's.
+void ExportTruncatedWithHead(const std::string& trunk_path, const std::string& layer, const torch::Tensor& weight,
+                             const torch::Tensor& bias, const std::string& path);
+
+// The JSON sidecar of `onnx_path`: `spec` (output layer cleared) merged with `extra`.
+void WriteSidecar(const inference::ModelSpec& spec, const std::string& onnx_path, const nlohmann::json& extra);
 
 }  // namespace revisit::train

@@ -1,0 +1,285 @@
+#include "train/frozen_trunk.h"
+
+#include <chrono>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <random>
+#include <stdexcept>
+
+#include <opencv2/imgcodecs.hpp>
+
+#include "inference/describer.h"
+#include "train/onnx_export.h"
+
+namespace revisit::train {
+
+namespace F = torch::nn::functional;
+namespace fs = std::filesystem;
+
+FrozenTrunk MobileNetTrunk(const std::string& onnx_path, const std::string& layer) {
+  FrozenTrunk t;
+  t.onnx_path = onnx_path;
+  t.layer = layer;
+  t.input.architecture = "frozen_onnx_trunk";
+  t.input.input_width = 160;
+  t.input.input_height = 120;
+  t.input.channel_order = "RGB";
+  t.input.mean = {128, 128, 128};
+  t.input.scale = 1.0f / 128;
+  return t;
+}
+
+FeatureCache ComputeFeatures(const FrozenTrunk& trunk, const DataSet& data, const std::string& cache_dir, int batch) {
+  inference::ModelSpec spec = trunk.input;
+  spec.output_layer = trunk.layer;
+  spec.descriptor_dim = 0;  // whatever the layer gives, flattened
+  spec.l2_normalize = true;
+  inference::Describer describer(trunk.onnx_path, spec);
+  const int dim = describer.spec().descriptor_dim;
+
+  struct Item {
+    int r, t, i;
+    const std::string* file;
+  };
+  std::vector<Item> items;
+  for (size_t r = 0; r < data.routes.size(); ++r) {
+    const auto& route = data.routes[r];
+    for (size_t t = 0; t < route.traversals.size(); ++t)
+      for (int i = 0; i < static_cast<int>(route.traversals[t].files.size()); ++i)
+        if ((i >= route.train_begin && i < route.train_end) || (i >= route.val_begin && i < route.val_end))
+          items.push_back({static_cast<int>(r), static_cast<int>(t), i, &route.traversals[t].files[static_cast<size_t>(i)]});
+  }
+  FeatureCache cache;
+  for (size_t k = 0; k < items.size(); ++k) cache.rows[{items[k].r, items[k].t, items[k].i}] = static_cast<int64_t>(k);
+  // Reuse features computed before for the same trunk, layer, input and images.
+  nlohmann::json key = {{"trunk", fs::absolute(trunk.onnx_path).string()}, {"layer", trunk.layer},
+                        {"input", spec.ToJson()["input"]}, {"dim", dim}};
+  for (const auto& it : items) key["files"].push_back(*it.file);
+  const std::string key_path = cache_dir + "/features.json", tensor_path = cache_dir + "/features.pt";
+  if (!cache_dir.empty() && fs::exists(key_path) && fs::exists(tensor_path)) {
+    nlohmann::json old;
+    std::ifstream(key_path) >> old;
+    if (old == key) {
+      torch::load(cache.features, tensor_path);
+      std::fprintf(stderr, "features: %zu images (%d-d) reused from %s\n", items.size(), dim, tensor_path.c_str());
+      return cache;
+    }
+  }
+  cache.features = torch::empty({static_cast<int64_t>(items.size()), dim});
+  const auto t0 = std::chrono::steady_clock::now();
+  const size_t per = spec.InputFloats();
+  for (size_t b = 0; b < items.size(); b += static_cast<size_t>(batch)) {
+    const size_t n = std::min(items.size() - b, static_cast<size_t>(batch));
+    std::vector<float> inputs(per * n);
+    std::vector<const float*> ptrs;
+    for (size_t k = 0; k < n; ++k) {
+      cv::Mat img = cv::imread(*items[b + k].file, cv::IMREAD_COLOR);
+      if (img.empty()) throw std::runtime_error("cannot read " + *items[b + k].file);
+      inference::Preprocess(img, describer.spec(), inputs.data() + k * per);
+      ptrs.push_back(inputs.data() + k * per);
+    }
+    cv::Mat d = describer.Describe(ptrs);
+    std::memcpy(cache.features[static_cast<int64_t>(b)].data_ptr<float>(), d.ptr<float>(), d.total() * sizeof(float));
+    if ((b / batch) % 50 == 0 || b + n == items.size()) {
+      const double s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+      std::fprintf(stderr, "features: %zu/%zu images (%d-d), %.1f images/s\n", b + n, items.size(), dim, (b + n) / s);
+    }
+  }
+  if (!cache_dir.empty()) {
+    fs::create_directories(cache_dir);
+    torch::save(cache.features, tensor_path);
+    std::ofstream(key_path) << key.dump() << "\n";
+  }
+  return cache;
+}
+
+LinearHead PcaHead(const FeatureCache& cache, const DataSet& data, int dim, float whiten_power) {
+  // Training rows with per-row weights: every route counts as much as its "weight" says,
+  // however many images it has.
+  std::vector<int64_t> idx;
+  std::vector<float> w;
+  double total_weight = 0;
+  for (size_t r = 0; r < data.routes.size(); ++r) {
+    const auto& route = data.routes[r];
+    std::vector<int64_t> rows;
+    for (size_t t = 0; t < route.traversals.size(); ++t)
+      for (int i = route.train_begin; i < route.train_end; ++i)
+        rows.push_back(cache.Row(static_cast<int>(r), static_cast<int>(t), i));
+    for (int64_t row : rows) {
+      idx.push_back(row);
+      w.push_back(static_cast<float>(route.weight / rows.size()));
+    }
+    total_weight += route.weight;
+  }
+  torch::Tensor X = cache.features.index_select(0, torch::tensor(idx));
+  torch::Tensor W = torch::tensor(w).unsqueeze(1) / total_weight;  // [N, 1], sums to 1
+  torch::Tensor mean = (X * W).sum(0);
+  torch::Tensor Xw = (X - mean) * W.sqrt();  // covariance = Xw^T Xw
+  const int64_t f = X.size(1);
+  if (dim > f) throw std::invalid_argument("descriptor dim exceeds the trunk's feature size");
+  // Randomised subspace iteration for the top `dim` eigenvectors (a dense eigendecomposition
+  // of the F x F covariance takes minutes on two cores; this takes seconds).
+  const int64_t k = std::min<int64_t>(f, dim + 64);
+  torch::manual_seed(12345);
+  torch::Tensor Q = std::get<0>(torch::linalg_qr(torch::randn({f, k})));
+  for (int i = 0; i < 8; ++i) Q = std::get<0>(torch::linalg_qr(Xw.t().mm(Xw.mm(Q))));
+  torch::Tensor Y = Xw.mm(Q);
+  auto [evals_k, evecs_k] = torch::linalg_eigh(Y.t().mm(Y), "L");  // ascending
+  torch::Tensor top = Q.mm(evecs_k).slice(1, k - dim, k).flip({1}).t();  // [dim, F], largest first
+  torch::Tensor lambda = evals_k.slice(0, k - dim, k).flip({0}).clamp_min(evals_k.max().item<double>() * 1e-9);
+  const double total_var = Xw.pow(2).sum().item<double>();
+  torch::Tensor scale = lambda.pow(-whiten_power);
+  scale = scale / scale[0];  // keep the first component's scale: only the relative weights matter
+  LinearHead h;
+  h.weight = (top * scale.unsqueeze(1)).contiguous();
+  h.bias = (-h.weight.mv(mean)).contiguous();
+  const double kept = lambda.sum().item<double>() / total_var;
+  std::fprintf(stderr, "pca head: %d of %lld directions keep %.1f%% of the training variance; whitening power %.2f\n",
+               dim, static_cast<long long>(f), 100 * kept, whiten_power);
+  return h;
+}
+
+namespace {
+
+torch::Tensor Describe(const LinearHead& head, const torch::Tensor& x) { return F::normalize(head.Apply(x), F::NormalizeFuncOptions().dim(1)); }
+
+double Mean(const std::vector<ValidationResult>& v) {
+  double s = 0;
+  for (const auto& r : v) s += r.recall_at_1;
+  return v.empty() ? 0 : s / v.size();
+}
+
+void Print(const std::vector<ValidationResult>& v, int it) {
+  for (const auto& r : v)
+    std::fprintf(stderr, "  val it %d  %s %s->%s  R@1 %.3f (%d queries)\n", it, r.route.c_str(), r.reference.c_str(),
+                 r.query.c_str(), r.recall_at_1, r.queries);
+  std::fprintf(stderr, "  val it %d  mean R@1 %.3f\n", it, Mean(v));
+}
+
+}  // namespace
+
+std::vector<ValidationResult> ValidateHead(const LinearHead& head, const FeatureCache& cache, const DataSet& data) {
+  torch::NoGradGuard no_grad;
+  std::vector<ValidationResult> out;
+  for (size_t r = 0; r < data.routes.size(); ++r) {
+    const auto& route = data.routes[r];
+    if (route.val_end <= route.val_begin) continue;
+    for (auto [ri, qi] : route.validation_pairs) {
+      std::vector<int64_t> rr, qq;
+      for (int i = route.val_begin; i < route.val_end; ++i) {
+        rr.push_back(cache.Row(static_cast<int>(r), ri, i));
+        qq.push_back(cache.Row(static_cast<int>(r), qi, i));
+      }
+      torch::Tensor R = Describe(head, cache.features.index_select(0, torch::tensor(rr)));
+      torch::Tensor Q = Describe(head, cache.features.index_select(0, torch::tensor(qq)));
+      torch::Tensor best = torch::cdist(Q, R).argmin(1);
+      const auto& ref = route.traversals[static_cast<size_t>(ri)];
+      const auto& qry = route.traversals[static_cast<size_t>(qi)];
+      ValidationResult v{route.name, ref.name, qry.name, static_cast<int>(qq.size()), 0};
+      int correct = 0;
+      for (int i = 0; i < v.queries; ++i) {
+        const int j = best[i].item<int>();
+        if (cv::norm(qry.positions[route.val_begin + i] - ref.positions[route.val_begin + j]) <= route.positive_radius)
+          ++correct;
+      }
+      v.recall_at_1 = v.queries ? static_cast<double>(correct) / v.queries : 0;
+      out.push_back(v);
+    }
+  }
+  return out;
+}
+
+std::vector<ValidationResult> TrainHead(LinearHead& head, const FeatureCache& cache, const DataSet& data,
+                                        const TrainOptions& o, bool keep_best) {
+  torch::Tensor W = head.weight.clone().set_requires_grad(true), b = head.bias.clone().set_requires_grad(true);
+  std::unique_ptr<torch::optim::Optimizer> opt;
+  // weight_decay adds wd*w to the gradient: the gradient of lambda*||w||^2 is 2*lambda*w.
+  if (o.optimizer == "adam")
+    opt = std::make_unique<torch::optim::Adam>(std::vector<torch::Tensor>{W, b},
+                                               torch::optim::AdamOptions(o.lr).weight_decay(2 * o.weight_decay));
+  else
+    opt = std::make_unique<torch::optim::SGD>(std::vector<torch::Tensor>{W, b},
+                                              torch::optim::SGDOptions(o.lr).momentum(0.9).weight_decay(2 * o.weight_decay));
+  auto current = [&] { return LinearHead{W.detach().clone(), b.detach().clone()}; };
+  std::vector<ValidationResult> best_val = ValidateHead(head, cache, data);
+  Print(best_val, 0);
+  LinearHead best = head;
+  double best_mean = Mean(best_val);
+  const int B = o.batch;
+  const auto t0 = std::chrono::steady_clock::now();
+  double loss_acc = 0, active_acc = 0;
+  int acc_n = 0;
+  std::vector<ValidationResult> last = best_val;
+  for (int it = 1; it <= o.iterations; ++it) {
+    std::mt19937 rng(static_cast<uint32_t>(o.seed * 1000003u + it));
+    struct Ref {
+      int r, t, i;
+    };
+    std::vector<Ref> refs(3 * B);
+    std::vector<int64_t> rows(3 * B);
+    for (int k = 0; k < B; ++k) {
+      Triplet t = SampleTriplet(data, rng);
+      const Ref rr[3] = {{t.route, t.anchor_traversal, t.anchor}, {t.route, t.positive_traversal, t.positive},
+                         {t.route, t.negative_traversal, t.negative}};
+      for (int j = 0; j < 3; ++j) {
+        refs[j * B + k] = rr[j];
+        rows[j * B + k] = cache.Row(rr[j].r, rr[j].t, rr[j].i);
+      }
+    }
+    torch::Tensor x = cache.features.index_select(0, torch::tensor(rows));
+    torch::Tensor e = F::normalize(torch::addmm(b, x, W.t()), F::NormalizeFuncOptions().dim(1));
+    torch::Tensor a = e.slice(0, 0, B), p = e.slice(0, B, 2 * B), n = e.slice(0, 2 * B, 3 * B);
+    std::pair<torch::Tensor, double> lr;
+    if (o.batch_negatives) {
+      torch::Tensor mask = torch::zeros({B, 3 * B});
+      auto ma = mask.accessor<float, 2>();
+      for (int k = 0; k < B; ++k)
+        for (int j = 0; j < 3 * B; ++j)
+          ma[k][j] = IsNegative(data, refs[k].r, refs[k].t, refs[k].i, refs[j].r, refs[j].t, refs[j].i) ? 1.f : 0.f;
+      lr = RatioLoss(a, p, e.unsqueeze(0).expand({B, 3 * B, e.size(1)}), mask, o.margin);
+    } else {
+      lr = RatioLoss(a, p, n, torch::Tensor(), o.margin);
+    }
+    opt->zero_grad();
+    lr.first.backward();
+    opt->step();
+    loss_acc += lr.first.item<double>();
+    active_acc += lr.second;
+    ++acc_n;
+    if (it % o.log_every == 0 || it == o.iterations) {
+      const double el = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+      std::fprintf(stderr, "it %d/%d  %.0f it/s  loss %.4f  active %.2f\n", it, o.iterations, it / el, loss_acc / acc_n,
+                   active_acc / acc_n);
+      loss_acc = active_acc = 0;
+      acc_n = 0;
+    }
+    if ((o.val_every > 0 && it % o.val_every == 0) || it == o.iterations) {
+      last = ValidateHead(current(), cache, data);
+      Print(last, it);
+      if (Mean(last) > best_mean) {
+        best_mean = Mean(last);
+        best_val = last;
+        best = current();
+      }
+    }
+  }
+  if (keep_best) {
+    head = best;
+    std::fprintf(stderr, "keeping the head with the best mean validation R@1: %.3f\n", best_mean);
+    return best_val;
+  }
+  head = current();
+  return last;
+}
+
+void ExportFrozenTrunkModel(const FrozenTrunk& trunk, const LinearHead& head, const std::string& onnx_path,
+                            const nlohmann::json& extra) {
+  ExportTruncatedWithHead(trunk.onnx_path, trunk.layer, head.weight, head.bias, onnx_path);
+  inference::ModelSpec spec = trunk.input;
+  spec.descriptor_dim = static_cast<int>(head.weight.size(0));
+  spec.l2_normalize = true;
+  WriteSidecar(spec, onnx_path, extra);
+}
+
+}  // namespace revisit::train

@@ -1,0 +1,76 @@
+// Frozen ONNX trunk + trained 128-d head.
+//
+// For an ImageNet model that LibTorch cannot load (an ONNX file such as MobileNet v2), the
+// trunk stays frozen and runs in OpenCV dnn exactly as revisitd will run it: its features for
+// every training and validation image are computed once, and only the head is trained with the
+// paper's ratio loss on those cached features. The head is Flatten -> L2 normalisation -> fc;
+// it starts from the (optionally whitened) principal directions of the training features, the
+// classic compression of CNN features for retrieval, so training refines a good projection
+// instead of a random one. The export keeps the trunk's ONNX nodes up to the chosen layer and
+// appends the head, so the shipped file is one ONNX model with its sidecar.
+#pragma once
+
+#include <map>
+#include <string>
+#include <tuple>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+#include <torch/torch.h>
+
+#include "inference/model_spec.h"
+#include "train/dataset.h"
+#include "train/trainer.h"
+
+namespace revisit::train {
+
+struct FrozenTrunk {
+  std::string onnx_path;       // ImageNet model
+  std::string layer;           // OpenCV layer name of the trunk's output, e.g. "onnx_node!t120"
+  inference::ModelSpec input;  // preprocessing and input size (output fields unused)
+};
+
+// The MobileNet v2 convention (RGB, (x - 128) / 128) at the paper's 160x120 input.
+FrozenTrunk MobileNetTrunk(const std::string& onnx_path, const std::string& layer);
+
+struct FeatureCache {
+  torch::Tensor features;  // [N, F], each row L2-normalised
+  std::map<std::tuple<int, int, int>, int64_t> rows;  // (route, traversal, frame) -> row
+
+  // Throws std::out_of_range for an image outside the training and validation ranges.
+  int64_t Row(int route, int traversal, int frame) const { return rows.at({route, traversal, frame}); }
+};
+
+// Features of every image in the training and validation ranges of `data`. With a non-empty
+// `cache_dir` they are saved there (features.pt + features.json naming trunk, layer, input and
+// files) and reused by a later run whose trunk, layer, input and files are the same.
+FeatureCache ComputeFeatures(const FrozenTrunk& trunk, const DataSet& data, const std::string& cache_dir,
+                             int batch = 16);
+
+struct LinearHead {
+  torch::Tensor weight;  // [dim, F]
+  torch::Tensor bias;    // [dim]
+  torch::Tensor Apply(const torch::Tensor& x) const { return torch::addmm(bias, x, weight.t()); }
+};
+
+// Principal directions of the training rows (each route weighted equally, scaled by its
+// "weight"), scaled by eigenvalue^-whiten_power (0 = plain PCA, 0.5 = full whitening), with the
+// bias that centres the data.
+LinearHead PcaHead(const FeatureCache& cache, const DataSet& data, int dim, float whiten_power);
+
+// Recall@1 on every validation pair, from the cached features (the same rule as Validate).
+std::vector<ValidationResult> ValidateHead(const LinearHead& head, const FeatureCache& cache, const DataSet& data);
+
+// Trains the head in place with the ratio loss (options: iterations, batch, lr, weight_decay,
+// margin, optimizer, batch_negatives, seed, log_every, val_every). Keeps the head with the best
+// mean validation Recall@1 seen (checked every val_every steps) when keep_best is set. Returns
+// the validation of the head it leaves.
+std::vector<ValidationResult> TrainHead(LinearHead& head, const FeatureCache& cache, const DataSet& data,
+                                        const TrainOptions& options, bool keep_best);
+
+// Writes trunk (up to `trunk.layer`) + head as one ONNX file, and its sidecar. The output is
+// "descriptor" [N, dim]; the sidecar states l2_normalize.
+void ExportFrozenTrunkModel(const FrozenTrunk& trunk, const LinearHead& head, const std::string& onnx_path,
+                            const nlohmann::json& extra);
+
+}  // namespace revisit::train
