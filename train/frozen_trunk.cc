@@ -8,6 +8,7 @@
 #include <stdexcept>
 
 #include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
 
 #include "inference/describer.h"
 #include "train/onnx_export.h"
@@ -30,7 +31,8 @@ FrozenTrunk MobileNetTrunk(const std::string& onnx_path, const std::string& laye
   return t;
 }
 
-FeatureCache ComputeFeatures(const FrozenTrunk& trunk, const DataSet& data, const std::string& cache_dir, int batch) {
+FeatureCache ComputeFeatures(const FrozenTrunk& trunk, const DataSet& data, const std::string& cache_dir, int copies,
+                             const AugmentOptions& augment, uint64_t seed, int batch) {
   inference::ModelSpec spec = trunk.input;
   spec.output_layer = trunk.layer;
   spec.descriptor_dim = 0;  // whatever the layer gives, flattened
@@ -41,20 +43,29 @@ FeatureCache ComputeFeatures(const FrozenTrunk& trunk, const DataSet& data, cons
   struct Item {
     int r, t, i;
     const std::string* file;
+    int copy;  // 0 = the image itself, 1.. = augmented copies
   };
   std::vector<Item> items;
   for (size_t r = 0; r < data.routes.size(); ++r) {
     const auto& route = data.routes[r];
     for (size_t t = 0; t < route.traversals.size(); ++t)
-      for (int i = 0; i < static_cast<int>(route.traversals[t].files.size()); ++i)
-        if ((i >= route.train_begin && i < route.train_end) || (i >= route.val_begin && i < route.val_end))
-          items.push_back({static_cast<int>(r), static_cast<int>(t), i, &route.traversals[t].files[static_cast<size_t>(i)]});
+      for (int i = 0; i < static_cast<int>(route.traversals[t].files.size()); ++i) {
+        const bool train = i >= route.train_begin && i < route.train_end;
+        if (!train && !(i >= route.val_begin && i < route.val_end)) continue;
+        for (int c = 0; c <= (train ? copies : 0); ++c)
+          items.push_back({static_cast<int>(r), static_cast<int>(t), i, &route.traversals[t].files[static_cast<size_t>(i)], c});
+      }
   }
   FeatureCache cache;
-  for (size_t k = 0; k < items.size(); ++k) cache.rows[{items[k].r, items[k].t, items[k].i}] = static_cast<int64_t>(k);
+  for (size_t k = 0; k < items.size(); ++k) {
+    const auto key = std::make_tuple(items[k].r, items[k].t, items[k].i);
+    if (items[k].copy == 0) cache.rows[key] = static_cast<int64_t>(k);
+    else cache.copies[key].push_back(static_cast<int64_t>(k));
+  }
   // Reuse features computed before for the same trunk, layer, input and images.
   nlohmann::json key = {{"trunk", fs::absolute(trunk.onnx_path).string()}, {"layer", trunk.layer},
-                        {"input", spec.ToJson()["input"]}, {"dim", dim}};
+                        {"input", spec.ToJson()["input"]}, {"dim", dim}, {"copies", copies}, {"seed", seed},
+                        {"augment", {augment.photometric, augment.geometric}}};
   for (const auto& it : items) key["files"].push_back(*it.file);
   const std::string key_path = cache_dir + "/features.json", tensor_path = cache_dir + "/features.pt";
   if (!cache_dir.empty() && fs::exists(key_path) && fs::exists(tensor_path)) {
@@ -74,9 +85,19 @@ FeatureCache ComputeFeatures(const FrozenTrunk& trunk, const DataSet& data, cons
     std::vector<float> inputs(per * n);
     std::vector<const float*> ptrs;
     for (size_t k = 0; k < n; ++k) {
-      cv::Mat img = cv::imread(*items[b + k].file, cv::IMREAD_COLOR);
-      if (img.empty()) throw std::runtime_error("cannot read " + *items[b + k].file);
-      inference::Preprocess(img, describer.spec(), inputs.data() + k * per);
+      const Item& it = items[b + k];
+      cv::Mat img = cv::imread(*it.file, cv::IMREAD_COLOR);
+      if (img.empty()) throw std::runtime_error("cannot read " + *it.file);
+      if (it.copy == 0) {
+        inference::Preprocess(img, describer.spec(), inputs.data() + k * per);
+      } else {
+        // Deterministic per image and copy, so that a cache rebuilt later holds the same rows.
+        std::mt19937 rng(static_cast<uint32_t>(seed * 7919u + (b + k) * 104729u));
+        cv::Mat stored;
+        cv::resize(img, stored, cv::Size(spec.input_width * 11 / 10, spec.input_height * 11 / 10), 0, 0, cv::INTER_AREA);
+        inference::PreprocessResized(Augment(stored, spec.input_width, spec.input_height, augment, rng), describer.spec(),
+                                     inputs.data() + k * per);
+      }
       ptrs.push_back(inputs.data() + k * per);
     }
     cv::Mat d = describer.Describe(ptrs);
@@ -143,6 +164,14 @@ LinearHead PcaHead(const FeatureCache& cache, const DataSet& data, int dim, floa
 namespace {
 
 torch::Tensor Describe(const LinearHead& head, const torch::Tensor& x) { return F::normalize(head.Apply(x), F::NormalizeFuncOptions().dim(1)); }
+
+// The image or one of its augmented copies, uniformly.
+int64_t SampleRow(const FeatureCache& cache, int r, int t, int i, std::mt19937& rng) {
+  auto it = cache.copies.find({r, t, i});
+  if (it == cache.copies.end() || it->second.empty()) return cache.Row(r, t, i);
+  const size_t pick = std::uniform_int_distribution<size_t>(0, it->second.size())(rng);
+  return pick == 0 ? cache.Row(r, t, i) : it->second[pick - 1];
+}
 
 double Mean(const std::vector<ValidationResult>& v) {
   double s = 0;
@@ -224,7 +253,7 @@ std::vector<ValidationResult> TrainHead(LinearHead& head, const FeatureCache& ca
                          {t.route, t.negative_traversal, t.negative}};
       for (int j = 0; j < 3; ++j) {
         refs[j * B + k] = rr[j];
-        rows[j * B + k] = cache.Row(rr[j].r, rr[j].t, rr[j].i);
+        rows[j * B + k] = SampleRow(cache, rr[j].r, rr[j].t, rr[j].i, rng);
       }
     }
     torch::Tensor x = cache.features.index_select(0, torch::tensor(rows));

@@ -36,6 +36,9 @@ FrozenTrunk MobileNetTrunk(const std::string& onnx_path, const std::string& laye
 struct FeatureCache {
   torch::Tensor features;  // [N, F], each row L2-normalised
   std::map<std::tuple<int, int, int>, int64_t> rows;  // (route, traversal, frame) -> row
+  // Rows of augmented copies of training images (same key); training samples among the image
+  // and its copies, validation and PCA use the image itself.
+  std::map<std::tuple<int, int, int>, std::vector<int64_t>> copies;
 
   // Throws std::out_of_range for an image outside the training and validation ranges.
   int64_t Row(int route, int traversal, int frame) const { return rows.at({route, traversal, frame}); }
@@ -44,8 +47,10 @@ struct FeatureCache {
 // Features of every image in the training and validation ranges of `data`. With a non-empty
 // `cache_dir` they are saved there (features.pt + features.json naming trunk, layer, input and
 // files) and reused by a later run whose trunk, layer, input and files are the same.
+// `copies` augmented versions (train/augment.h, seeded by `seed`) of every training image are
+// described too.
 FeatureCache ComputeFeatures(const FrozenTrunk& trunk, const DataSet& data, const std::string& cache_dir,
-                             int batch = 16);
+                             int copies = 0, const AugmentOptions& augment = {}, uint64_t seed = 1, int batch = 16);
 
 struct LinearHead {
   torch::Tensor weight;  // [dim, F]

@@ -41,8 +41,9 @@ int main(int argc, char** argv) {
   TrainOptions o;
   std::string trunk_onnx, trunk_layer = "onnx_node!t120", head_init = "pca";
   float whiten = 0.5f;
+  int pca_dims = 0, aug_copies = 0;
   app.add_option("--data", data_path, "training data config (JSON; see README.md, \"The model and how to retrain it\")")->required()->check(CLI::ExistingFile);
-  app.add_option("--arch", arch_name, "architecture: caffenet4 (the paper's) or squeezenet_fire2..9")->capture_default_str();
+  app.add_option("--arch", arch_name, "architecture: caffenet4 (the paper's) or squeezenet_fire2..9 (for an ONNX trunk see --trunk-onnx)")->capture_default_str();
   app.add_option("--dim", dim, "descriptor dimension")->capture_default_str();
   app.add_option("--init-prototxt", prototxt, "Caffe deploy.prototxt to initialise from (layers matched by name)");
   app.add_option("--init-caffemodel", caffemodel, "Caffe .caffemodel with the pretrained weights");
@@ -67,10 +68,16 @@ int main(int argc, char** argv) {
                  "frozen-trunk mode: an ImageNet ONNX model (MobileNet v2 convention: RGB, (x-128)/128) whose "
                  "--trunk-layer output feeds a trained head; --arch and --init-* are then unused");
   app.add_option("--trunk-layer", trunk_layer, "frozen-trunk mode: the trunk's output layer (OpenCV name)")->capture_default_str();
-  app.add_option("--head-init", head_init, "frozen-trunk mode: pca (principal directions of the training features) or random")
+  app.add_option("--head-init", head_init, "frozen-trunk mode without --pca-dims: pca (principal directions of the training features) or random")
       ->check(CLI::IsMember({"pca", "random"}))->capture_default_str();
   app.add_option("--whiten", whiten, "frozen-trunk mode, pca init: eigenvalue^-POWER scaling (0 = plain PCA, 0.5 = whitening)")
       ->capture_default_str();
+  app.add_option("--pca-dims", pca_dims,
+                 "frozen-trunk mode: train a --dim x N map on the top N principal directions instead of a full head "
+                 "(0 = full head)")->capture_default_str();
+  app.add_option("--aug-copies", aug_copies,
+                 "frozen-trunk mode: augmented copies of each training image to describe and sample from "
+                 "(--aug-photometric/--aug-geometric set their strength)")->capture_default_str();
   app.add_flag("--keep-best", keep_best, "frozen-trunk mode: export the head with the best validation R@1 seen");
   app.add_option("--out", out, "ONNX file to write; the sidecar goes beside it with .json")->capture_default_str();
   CLI11_PARSE(app, argc, argv);
@@ -97,17 +104,30 @@ int main(int argc, char** argv) {
     if (!trunk_onnx.empty()) {
       const auto t0 = std::chrono::steady_clock::now();
       FrozenTrunk trunk = MobileNetTrunk(trunk_onnx, trunk_layer);
-      FeatureCache cache = ComputeFeatures(trunk, data, o.run_dir);
+      FeatureCache cache = ComputeFeatures(trunk, data, o.run_dir, aug_copies, o.augment, o.seed);
       const int64_t f = cache.features.size(1);
       LinearHead head;
-      if (head_init == "pca") {
-        head = PcaHead(cache, data, dim, whiten);
+      std::vector<ValidationResult> untrained, val;
+      if (pca_dims > 0) {
+        // Train a dim x pca_dims map on the fixed principal subspace (far fewer parameters than
+        // a full dim x F head), starting from "keep the first dim directions".
+        if (pca_dims < dim) throw std::runtime_error("--pca-dims must be at least --dim");
+        LinearHead basis = PcaHead(cache, data, pca_dims, whiten);
+        FeatureCache projected{basis.Apply(cache.features).detach(), cache.rows, cache.copies};
+        LinearHead map{torch::eye(dim, pca_dims), torch::zeros({dim})};
+        untrained = ValidateHead(map, projected, data);
+        val = TrainHead(map, projected, data, o, keep_best);
+        head = {map.weight.mm(basis.weight), map.weight.mv(basis.bias) + map.bias};
       } else {
-        const double bound = 1.0 / std::sqrt(static_cast<double>(f));
-        head = {torch::rand({dim, f}) * 2 * bound - bound, torch::rand({dim}) * 2 * bound - bound};
+        if (head_init == "pca") {
+          head = PcaHead(cache, data, dim, whiten);
+        } else {
+          const double bound = 1.0 / std::sqrt(static_cast<double>(f));
+          head = {torch::rand({dim, f}) * 2 * bound - bound, torch::rand({dim}) * 2 * bound - bound};
+        }
+        untrained = ValidateHead(head, cache, data);
+        val = TrainHead(head, cache, data, o, keep_best);
       }
-      auto untrained = ValidateHead(head, cache, data);
-      auto val = TrainHead(head, cache, data, o, keep_best);
       const double minutes = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() / 60;
       nlohmann::json extra = {
           {"trained_by", "revisit-train"},
@@ -118,7 +138,8 @@ int main(int argc, char** argv) {
             {"mode", "frozen_trunk"},
             {"trunk", fs::path(trunk_onnx).filename().string()},
             {"trunk_layer", trunk_layer},
-            {"head_init", head_init},
+            {"head_init", pca_dims > 0 ? std::string("pca subspace + trained map") : head_init},
+            {"pca_dims", pca_dims},
             {"whiten", whiten},
             {"keep_best", keep_best},
             {"iterations", o.iterations},
@@ -128,7 +149,10 @@ int main(int argc, char** argv) {
             {"margin", o.margin},
             {"optimizer", o.optimizer},
             {"batch_negatives", o.batch_negatives},
-            {"augment", "none (features are computed once)"},
+            {"augment", aug_copies == 0 ? nlohmann::json("none")
+                                        : nlohmann::json({{"copies", aug_copies},
+                                                          {"photometric", o.augment.photometric},
+                                                          {"geometric", o.augment.geometric}})},
             {"seed", o.seed},
             {"minutes", minutes}}},
           {"validation", ValidationJson(val)},
