@@ -1,5 +1,9 @@
 #include "client/revisit_client.h"
 
+#include <chrono>
+#include <random>
+#include <thread>
+
 #include <map>
 
 #include <boost/asio.hpp>
@@ -17,6 +21,8 @@ struct Client::Impl {
   asio::ip::tcp::socket socket{io};
   proto::FrameDecoder decoder{1u << 30};  // the server bounds what it sends
   uint32_t next_id = 1;
+  int overload_retries = 8;  // resends of a request answered "overloaded", with backoff
+  std::minstd_rand jitter{std::random_device{}()};
 
   uint32_t Send(uint8_t type, const nlohmann::json& header, const std::string& body) {
     proto::Frame f;
@@ -101,12 +107,27 @@ nlohmann::json UploadHeader(const std::string& map, const PlaceUpload& p) {
 
 void Client::Impl::Pipeline(size_t count, int window, const std::function<uint32_t(size_t)>& send,
                             const std::function<void(size_t, const proto::Frame&)>& answer) {
+  using Clock = std::chrono::steady_clock;
   std::map<uint32_t, size_t> pending;
+  std::map<size_t, int> attempts;                      // item -> resends so far
+  std::multimap<Clock::time_point, size_t> retry_at;   // items to resend, by when
   size_t sent = 0;
-  while (sent < count || !pending.empty()) {
-    while (sent < count && static_cast<int>(pending.size()) < std::max(1, window)) {
-      pending[send(sent)] = sent;
-      ++sent;
+  while (sent < count || !pending.empty() || !retry_at.empty()) {
+    while (static_cast<int>(pending.size()) < std::max(1, window)) {
+      if (!retry_at.empty() && retry_at.begin()->first <= Clock::now()) {
+        const size_t i = retry_at.begin()->second;
+        retry_at.erase(retry_at.begin());
+        pending[send(i)] = i;
+      } else if (sent < count) {
+        pending[send(sent)] = sent;
+        ++sent;
+      } else {
+        break;
+      }
+    }
+    if (pending.empty()) {  // only resends are left, none due yet
+      std::this_thread::sleep_until(retry_at.begin()->first);
+      continue;
     }
     proto::Frame f = Receive();
     auto it = pending.find(f.request_id);
@@ -119,9 +140,21 @@ void Client::Impl::Pipeline(size_t count, int window, const std::function<uint32
     }
     const size_t i = it->second;
     pending.erase(it);
+    // A full server queue refused the request before doing anything: resend it later
+    // (5 ms, 10 ms, ... up to 640 ms apart) instead of reporting a failure.
+    if (IsError(f) && ErrorOf(f).first == "overloaded" && attempts[i] < overload_retries) {
+      const int n = attempts[i]++;
+      // Jitter (50-100% of the step) so that requests refused together do not return together.
+      const double step = 5 << std::min(n, 7);
+      const double ms = step * std::uniform_real_distribution<double>(0.5, 1.0)(jitter);
+      retry_at.emplace(Clock::now() + std::chrono::microseconds(static_cast<int64_t>(ms * 1000)), i);
+      continue;
+    }
     answer(i, f);
   }
 }
+
+void Client::SetOverloadRetries(int retries) { impl_->overload_retries = std::max(0, retries); }
 
 Client::Client(const std::string& host, uint16_t port) : impl_(std::make_unique<Impl>()) {
   boost::system::error_code ec;

@@ -85,6 +85,12 @@ class Client {
   nlohmann::json Stats();
 
   UploadResult Upload(const std::string& map, const PlaceUpload& place);  // throws on error
+  // UploadMany and QueryMany resend a request that the server refused with "overloaded"
+  // (its inference queue was full, nothing was done) up to `retries` times, waiting about 5 ms,
+  // 10 ms, ... 640 ms between tries (each wait 50-100% of that, at random, so that refused
+  // requests spread out); only then is "overloaded" reported. Default 8; 0 = never.
+  void SetOverloadRetries(int retries);
+
   // Uploads `count` places produced by `next(i)` with up to `window` requests in flight.
   // `done(i, result)` is called for each as its answer arrives (any order). Per-place failures
   // are reported there, not thrown; connection failures throw.

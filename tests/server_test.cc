@@ -323,6 +323,7 @@ TEST_F(ServerTest, full_queue_answers_overloaded_and_keeps_serving) {
   // One at a time: with a queue of one, pipelined uploads could themselves be refused.
   for (int i = 0; i < 2; ++i) c.Upload("m", {"t", "place" + std::to_string(i) + ".jpg", i, {}, nlohmann::json::object(), Jpeg(PlaceImage(i))});
   const std::string img = Jpeg(PlaceImage(1));
+  c.SetOverloadRetries(0);  // see every refusal
   auto results = c.QueryMany("m", 60, [&](size_t) { return img; }, {1}, 60);
   int ok = 0, overloaded = 0;
   for (auto& r : results) {
@@ -333,6 +334,34 @@ TEST_F(ServerTest, full_queue_answers_overloaded_and_keeps_serving) {
   EXPECT_GT(overloaded, 0);
   EXPECT_GT(ok, 0);
   EXPECT_EQ(c.Query("m", img, {1})[0].seq, 1);
+}
+
+TEST_F(ServerTest, client_resends_overloaded_requests_until_they_are_served) {
+  options_.inference.queue_capacity = 1;
+  options_.inference.workers = 1;
+  options_.inference.max_batch = 1;
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("m");
+  // 20 pipelined uploads into a one-slot queue: the server refuses most of them at first, and
+  // the client's resends must get every one stored exactly once.
+  int failures = 0;
+  c.UploadMany(
+      "m", 20,
+      [&](size_t i) {
+        return revisit::client::PlaceUpload{"t", "p" + std::to_string(i) + ".jpg", static_cast<int64_t>(i), {},
+                                            nlohmann::json::object(), Jpeg(PlaceImage(static_cast<int>(i)))};
+      },
+      [&](size_t, const revisit::client::UploadResult& r) { failures += r.ok ? 0 : 1; }, 20);
+  EXPECT_EQ(failures, 0);
+  EXPECT_EQ(c.MapInfo("m")["places"], 20);
+  const std::string img = Jpeg(PlaceImage(7));
+  auto results = c.QueryMany("m", 30, [&](size_t) { return img; }, {1}, 30);
+  for (auto& r : results) {
+    ASSERT_TRUE(r.ok) << r.error_code;
+    EXPECT_EQ(r.candidates[0].seq, 7);
+  }
+  EXPECT_GT(c.Stats()["inference"]["rejected_overloaded"].get<int>(), 0);  // the queue did refuse some
 }
 
 TEST(ServerStart, refuses_a_model_whose_sidecar_disagrees) {

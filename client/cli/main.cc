@@ -128,6 +128,10 @@ int main(int argc, char** argv) {
   std::string server = env && *env ? env : "127.0.0.1:" + std::to_string(7878);
   app.add_option("--server", server, "revisitd address HOST:PORT (default: $REVISIT_SERVER, else 127.0.0.1:7878)")
       ->capture_default_str();
+  int overload_retries = 8;
+  app.add_option("--overload-retries", overload_retries,
+                 "resend an upload or query the server refused as overloaded up to N times, with backoff (0 = never)")
+      ->capture_default_str()->check(CLI::NonNegativeNumber);
 
   auto* map_cmd = app.add_subcommand("map", "create, list, inspect and delete maps");
   map_cmd->require_subcommand(1);
@@ -179,6 +183,7 @@ int main(int argc, char** argv) {
   try {
     auto [host, port] = revisit::client::ParseServerAddress(server);
     Client c(host, port);
+    c.SetOverloadRetries(overload_retries);
     if (map_create->parsed()) {
       c.CreateMap(map_name);
       std::printf("created map %s\n", map_name.c_str());
