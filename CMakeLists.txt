@@ -53,6 +53,11 @@ if(REVISIT_BUILD_TRAINER)
   endif()
 endif()
 
+find_package(benchmark QUIET)
+if(benchmark_FOUND)
+  add_subdirectory(bench)
+endif()
+
 if(REVISIT_BUILD_TESTS)
   enable_testing()
   find_package(GTest REQUIRED)

@@ -1,0 +1,157 @@
+// Throughput of the shipped model, raw and through the server, measured side by side in one
+// process so that their ratio means something on a small, noisy machine:
+//   BM_RawForward     preprocessed 160x120 inputs through OpenCV dnn in batches of 16: the
+//                     ceiling (images/s)
+//   BM_DecodeForward  the same, plus JPEG decoding and preprocessing (what the server must do)
+//   BM_ServerQuery    JPEG queries to revisitd over loopback, pipelined 16 deep (queries/s)
+//   BM_ServerUpload   JPEG uploads, pipelined 16 deep (places/s, each committed to SQLite)
+// Run: ./build/bench/revisit-bench --benchmark_repetitions=5 --benchmark_report_aggregates_only=true
+// and compare the medians' rates (see README, "Benchmarks").
+#include <unistd.h>
+
+#include <filesystem>
+#include <memory>
+#include <thread>
+
+#include <benchmark/benchmark.h>
+#include <opencv2/core/utility.hpp>
+#include <opencv2/imgcodecs.hpp>
+
+#include "client/revisit_client.h"
+#include "inference/describer.h"
+#include "inference/model_spec.h"
+#include "server/server.h"
+#include "tests/synthetic_images.h"
+
+namespace fs = std::filesystem;
+using revisit::testing::Jpeg;
+using revisit::testing::PlaceImage;
+
+namespace {
+
+constexpr int kBatch = 16;
+
+std::vector<std::string> Images(int n) {
+  std::vector<std::string> out;
+  for (int i = 0; i < n; ++i) {
+    cv::Mat img;
+    cv::resize(PlaceImage(i), img, cv::Size(640, 480));
+    out.push_back(Jpeg(img));
+  }
+  return out;
+}
+
+const std::vector<std::string>& Jpegs() {
+  static const std::vector<std::string> images = Images(64);
+  return images;
+}
+
+// One server for the whole run: port 0, a fresh database, the shipped model.
+struct BenchServer {
+  fs::path dir = fs::temp_directory_path() / ("revisit_bench_" + std::to_string(::getpid()));
+  std::unique_ptr<revisit::server::Server> server;
+  std::thread waiter;
+  BenchServer() {
+    fs::remove_all(dir);
+    fs::create_directories(dir);
+    revisit::server::ServerOptions o;
+    o.host = "127.0.0.1";
+    o.port = 0;
+    o.db_path = (dir / "bench.db").string();
+    o.model_path = revisit::inference::DefaultModelPath();
+    o.index_save_interval_s = 0;
+    server = std::make_unique<revisit::server::Server>(o);
+    server->Start();
+    waiter = std::thread([this] { server->Wait(false); });
+    revisit::client::Client c("127.0.0.1", server->port());
+    c.CreateMap("bench");
+    c.UploadMany(
+        "bench", 200,
+        [&](size_t i) {
+          return revisit::client::PlaceUpload{"ref", "p" + std::to_string(i) + ".jpg", -1, {}, nlohmann::json::object(),
+                                              Jpegs()[i % Jpegs().size()]};
+        },
+        [](size_t, const revisit::client::UploadResult&) {});
+  }
+  ~BenchServer() {
+    server->Stop();
+    waiter.join();
+    server.reset();
+    fs::remove_all(dir);
+  }
+};
+
+BenchServer& Server() {
+  static BenchServer s;
+  return s;
+}
+
+void BM_RawForward(benchmark::State& state) {
+  revisit::inference::Describer d({revisit::inference::DefaultModelPath(), ""});
+  const size_t per = d.spec().InputFloats();
+  std::vector<float> inputs(per * kBatch);
+  for (int i = 0; i < kBatch; ++i) {
+    cv::Mat img = cv::imdecode(cv::Mat(1, static_cast<int>(Jpegs()[i].size()), CV_8U, const_cast<char*>(Jpegs()[i].data())),
+                               cv::IMREAD_COLOR);
+    revisit::inference::Preprocess(img, d.spec(), inputs.data() + i * per);
+  }
+  std::vector<const float*> ptrs;
+  for (int i = 0; i < kBatch; ++i) ptrs.push_back(inputs.data() + i * per);
+  for (auto _ : state) benchmark::DoNotOptimize(d.Describe(ptrs));
+  state.SetItemsProcessed(state.iterations() * kBatch);
+}
+
+void BM_DecodeForward(benchmark::State& state) {
+  revisit::inference::Describer d({revisit::inference::DefaultModelPath(), ""});
+  const size_t per = d.spec().InputFloats();
+  std::vector<float> inputs(per * kBatch);
+  std::vector<const float*> ptrs;
+  for (int i = 0; i < kBatch; ++i) ptrs.push_back(inputs.data() + i * per);
+  size_t next = 0;
+  for (auto _ : state) {
+    for (int i = 0; i < kBatch; ++i, ++next) {
+      const std::string& j = Jpegs()[next % Jpegs().size()];
+      cv::Mat img = cv::imdecode(cv::Mat(1, static_cast<int>(j.size()), CV_8U, const_cast<char*>(j.data())), cv::IMREAD_COLOR);
+      revisit::inference::Preprocess(img, d.spec(), inputs.data() + i * per);
+    }
+    benchmark::DoNotOptimize(d.Describe(ptrs));
+  }
+  state.SetItemsProcessed(state.iterations() * kBatch);
+}
+
+void BM_ServerQuery(benchmark::State& state) {
+  revisit::client::Client c("127.0.0.1", Server().server->port());
+  size_t failed = 0;
+  revisit::client::QueryOptions options;
+  options.k = 10;
+  for (auto _ : state) {
+    auto r = c.QueryMany("bench", 64, [](size_t i) { return Jpegs()[i]; }, options, kBatch);
+    for (const auto& q : r) failed += q.ok ? 0 : 1;
+  }
+  state.SetItemsProcessed(state.iterations() * 64);
+  state.counters["failed"] = static_cast<double>(failed);
+}
+
+void BM_ServerUpload(benchmark::State& state) {
+  revisit::client::Client c("127.0.0.1", Server().server->port());
+  size_t failed = 0;
+  for (auto _ : state) {
+    c.UploadMany(
+        "bench", 64,
+        [](size_t i) {
+          return revisit::client::PlaceUpload{"up", "u.jpg", -1, {}, nlohmann::json::object(), Jpegs()[i]};
+        },
+        [&](size_t, const revisit::client::UploadResult& r) { failed += r.ok ? 0 : 1; }, kBatch);
+  }
+  state.SetItemsProcessed(state.iterations() * 64);
+  state.counters["failed"] = static_cast<double>(failed);
+}
+
+}  // namespace
+
+BENCHMARK(BM_RawForward)->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK(BM_DecodeForward)->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK(BM_ServerQuery)->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK(BM_ServerUpload)->Unit(benchmark::kMillisecond)->UseRealTime();
+
+BENCHMARK_MAIN();
