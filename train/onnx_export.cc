@@ -200,8 +200,8 @@ void ExportTruncatedWithHead(const std::string& trunk_path, const std::string& l
   GraphWriter w(&kept);
   onnx::NodeProto* flat = w.Node("Flatten", {tensor}, "revisit_flatten", "revisit_flatten");
   GraphWriter::Int(flat, "axis", 1);
-  // L2 normalisation as ReduceL2 + Div: OpenCV 4.6 has no LpNormalization layer, but its ONNX
-  // importer fuses this pair into its own Normalize layer.
+  // L2 normalisation as ReduceL2 + Div: OpenCV 4.6 has no LpNormalization layer but reads this
+  // pair (tests/train_test.cc checks its output against LibTorch).
   onnx::NodeProto* l2 = w.Node("ReduceL2", {"revisit_flatten"}, "revisit_norm", "revisit_norm");
   GraphWriter::Ints(l2, "axes", {1});
   GraphWriter::Int(l2, "keepdims", 1);
