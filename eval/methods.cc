@@ -5,6 +5,7 @@
 #include <cmath>
 #include <filesystem>
 #include <fstream>
+#include <functional>
 #include <map>
 #include <sstream>
 #include <stdexcept>
@@ -35,6 +36,25 @@ double MsSince(Clock::time_point t0) {
 std::string BaseName(const std::string& path) { return fs::path(path).filename().string(); }
 
 int Threads(const RunOptions& o) { return o.threads > 0 ? o.threads : cv::getNumberOfCPUs(); }
+
+// Calls `each` with every non-blank line of a JSON-lines file, parsed; an error names the file
+// and line.
+void ForEachJsonLine(const std::string& file, const std::string& what,
+                     const std::function<void(const nlohmann::json&)>& each) {
+  std::ifstream in(file);
+  if (!in) throw std::runtime_error("cannot open " + what + " file " + file);
+  std::string line;
+  int lineno = 0;
+  while (std::getline(in, line)) {
+    ++lineno;
+    if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
+    try {
+      each(nlohmann::json::parse(line));
+    } catch (const std::exception& e) {
+      throw std::runtime_error(file + ":" + std::to_string(lineno) + ": " + e.what());
+    }
+  }
+}
 
 // A method that turns every image into a fixed-length vector and compares them exhaustively.
 class DescriptorMethod : public Method {
@@ -163,26 +183,14 @@ class DescriptorFilesMethod : public Method {
 
  private:
   std::map<std::string, std::vector<float>> Read(const std::string& file) {
-    std::ifstream in(file);
-    if (!in) throw std::runtime_error("cannot open descriptor file " + file);
     std::map<std::string, std::vector<float>> out;
-    std::string line;
-    int lineno = 0;
-    while (std::getline(in, line)) {
-      ++lineno;
-      if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
-      try {
-        auto j = nlohmann::json::parse(line);
-        auto v = j.at("descriptor").get<std::vector<float>>();
-        if (dim_ == 0) dim_ = static_cast<int>(v.size());
-        if (static_cast<int>(v.size()) != dim_ || v.empty())
-          throw std::runtime_error("descriptor has " + std::to_string(v.size()) + " floats, expected " +
-                                   std::to_string(dim_));
-        out[j.at("name").get<std::string>()] = std::move(v);
-      } catch (const std::exception& e) {
-        throw std::runtime_error(file + ":" + std::to_string(lineno) + ": " + e.what());
-      }
-    }
+    ForEachJsonLine(file, "descriptor", [&](const nlohmann::json& j) {
+      auto v = j.at("descriptor").get<std::vector<float>>();
+      if (dim_ == 0) dim_ = static_cast<int>(v.size());
+      if (static_cast<int>(v.size()) != dim_ || v.empty())
+        throw std::runtime_error("descriptor has " + std::to_string(v.size()) + " floats, expected " + std::to_string(dim_));
+      out[j.at("name").get<std::string>()] = std::move(v);
+    });
     return out;
   }
   std::vector<float> Gather(const std::map<std::string, std::vector<float>>& m, const std::vector<std::string>& files,
@@ -218,25 +226,15 @@ class ResultsFileMethod : public Method {
   ResultsFileMethod(std::string label, std::string spec, const std::string& file) {
     label_ = std::move(label);
     spec_ = std::move(spec);
-    std::ifstream in(file);
-    if (!in) throw std::runtime_error("cannot open results file " + file);
-    std::string line;
-    int lineno = 0;
-    while (std::getline(in, line)) {
-      ++lineno;
-      if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
-      try {
-        auto j = nlohmann::json::parse(line);
-        std::vector<std::pair<std::string, float>> cands;
-        if (j.contains("candidates"))
-          for (const auto& c : j.at("candidates")) cands.push_back({c.at("name").get<std::string>(), c.at("distance").get<float>()});
-        // A line with "error" (as `revisit query --json` prints for a failed query) leaves
-        // that query with no candidates: a miss.
-        by_query_[j.at("query").get<std::string>()] = std::move(cands);
-      } catch (const std::exception& e) {
-        throw std::runtime_error(file + ":" + std::to_string(lineno) + ": " + e.what());
-      }
-    }
+    ForEachJsonLine(file, "results", [&](const nlohmann::json& j) {
+      std::vector<std::pair<std::string, float>> cands;
+      if (j.contains("candidates"))
+        for (const auto& cand : j.at("candidates"))
+          cands.push_back({cand.at("name").get<std::string>(), cand.at("distance").get<float>()});
+      // A line with "error" (as `revisit query --json` prints for a failed query) leaves that
+      // query with no candidates: a miss.
+      by_query_[j.at("query").get<std::string>()] = std::move(cands);
+    });
   }
   MethodResult Run(const TraversalSet& reference, const TraversalSet& query, const RunOptions& options) override {
     MethodResult r;

@@ -60,6 +60,16 @@ class ServerTest : public ::testing::Test {
     server_.reset();
   }
   Client Connect() { return Client("127.0.0.1", port_); }
+  // A server whose inference queue holds one image, one at a time, and a client with map "m".
+  Client StartWithOneSlotQueue() {
+    options_.inference.queue_capacity = 1;
+    options_.inference.workers = 1;
+    options_.inference.max_batch = 1;
+    StartServer();
+    Client c = Connect();
+    c.CreateMap("m");
+    return c;
+  }
 
   // Uploads `n` synthetic places as traversal `t`; returns place ids by seq.
   void UploadPlaces(Client& c, const std::string& map, const std::string& t, int n, int seed0 = 0) {
@@ -314,12 +324,7 @@ TEST_F(ServerTest, stale_index_is_rebuilt_and_foreign_model_maps_refused) {
 }
 
 TEST_F(ServerTest, full_queue_answers_overloaded_and_keeps_serving) {
-  options_.inference.queue_capacity = 1;
-  options_.inference.workers = 1;
-  options_.inference.max_batch = 1;
-  StartServer();
-  Client c = Connect();
-  c.CreateMap("m");
+  Client c = StartWithOneSlotQueue();
   // One at a time: with a queue of one, pipelined uploads could themselves be refused.
   for (int i = 0; i < 2; ++i) c.Upload("m", {"t", "place" + std::to_string(i) + ".jpg", i, {}, nlohmann::json::object(), Jpeg(PlaceImage(i))});
   const std::string img = Jpeg(PlaceImage(1));
@@ -337,12 +342,7 @@ TEST_F(ServerTest, full_queue_answers_overloaded_and_keeps_serving) {
 }
 
 TEST_F(ServerTest, client_resends_overloaded_requests_until_they_are_served) {
-  options_.inference.queue_capacity = 1;
-  options_.inference.workers = 1;
-  options_.inference.max_batch = 1;
-  StartServer();
-  Client c = Connect();
-  c.CreateMap("m");
+  Client c = StartWithOneSlotQueue();
   // 20 pipelined uploads into a one-slot queue: the server refuses most of them at first, and
   // the client's resends must get every one stored exactly once.
   int failures = 0;

@@ -242,34 +242,20 @@ std::vector<ValidationResult> TrainHead(LinearHead& head, const FeatureCache& ca
   std::vector<ValidationResult> last = best_val;
   for (int it = 1; it <= o.iterations; ++it) {
     std::mt19937 rng(static_cast<uint32_t>(o.seed * 1000003u + it));
-    struct Ref {
-      int r, t, i;
-    };
-    std::vector<Ref> refs(3 * B);
+    std::vector<ImageRef> refs(3 * B);
     std::vector<int64_t> rows(3 * B);
     for (int k = 0; k < B; ++k) {
       Triplet t = SampleTriplet(data, rng);
-      const Ref rr[3] = {{t.route, t.anchor_traversal, t.anchor}, {t.route, t.positive_traversal, t.positive},
-                         {t.route, t.negative_traversal, t.negative}};
+      const ImageRef rr[3] = {{t.route, t.anchor_traversal, t.anchor}, {t.route, t.positive_traversal, t.positive},
+                              {t.route, t.negative_traversal, t.negative}};
       for (int j = 0; j < 3; ++j) {
         refs[j * B + k] = rr[j];
-        rows[j * B + k] = SampleRow(cache, rr[j].r, rr[j].t, rr[j].i, rng);
+        rows[j * B + k] = SampleRow(cache, rr[j].route, rr[j].traversal, rr[j].frame, rng);
       }
     }
     torch::Tensor x = cache.features.index_select(0, torch::tensor(rows));
     torch::Tensor e = F::normalize(torch::addmm(b, x, W.t()), F::NormalizeFuncOptions().dim(1));
-    torch::Tensor a = e.slice(0, 0, B), p = e.slice(0, B, 2 * B), n = e.slice(0, 2 * B, 3 * B);
-    std::pair<torch::Tensor, double> lr;
-    if (o.batch_negatives) {
-      torch::Tensor mask = torch::zeros({B, 3 * B});
-      auto ma = mask.accessor<float, 2>();
-      for (int k = 0; k < B; ++k)
-        for (int j = 0; j < 3 * B; ++j)
-          ma[k][j] = IsNegative(data, refs[k].r, refs[k].t, refs[k].i, refs[j].r, refs[j].t, refs[j].i) ? 1.f : 0.f;
-      lr = RatioLoss(a, p, e.unsqueeze(0).expand({B, 3 * B, e.size(1)}), mask, o.margin);
-    } else {
-      lr = RatioLoss(a, p, n, torch::Tensor(), o.margin);
-    }
+    std::pair<torch::Tensor, double> lr = BatchLoss(data, refs, e, o.batch_negatives, o.margin);
     opt->zero_grad();
     lr.first.backward();
     opt->step();

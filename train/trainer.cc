@@ -28,6 +28,22 @@ std::pair<torch::Tensor, double> RatioLoss(const torch::Tensor& a, const torch::
   return {loss, active};
 }
 
+std::pair<torch::Tensor, double> BatchLoss(const DataSet& data, const std::vector<ImageRef>& refs, const torch::Tensor& e,
+                                           bool batch_negatives, float margin) {
+  const int B = static_cast<int>(refs.size() / 3);
+  torch::Tensor a = e.slice(0, 0, B), p = e.slice(0, B, 2 * B), n = e.slice(0, 2 * B, 3 * B);
+  if (!batch_negatives) return RatioLoss(a, p, n, torch::Tensor(), margin);
+  torch::Tensor mask = torch::zeros({B, 3 * B});
+  auto ma = mask.accessor<float, 2>();
+  for (int b = 0; b < B; ++b)
+    for (int k = 0; k < 3 * B; ++k)
+      ma[b][k] = IsNegative(data, refs[b].route, refs[b].traversal, refs[b].frame, refs[k].route, refs[k].traversal,
+                            refs[k].frame)
+                     ? 1.f
+                     : 0.f;
+  return RatioLoss(a, p, e.unsqueeze(0).expand({B, 3 * B, e.size(1)}), mask, margin);
+}
+
 namespace {
 
 torch::Tensor Inputs(const std::vector<std::vector<float>>& inputs, const inference::ModelSpec& s) {
@@ -160,34 +176,21 @@ std::vector<ValidationResult> Train(DescriptorNet& net, const DataSet& data, con
     // Per-step generator: a resumed run samples exactly what an uninterrupted one would.
     std::mt19937 rng(static_cast<uint32_t>(o.seed * 1000003u + it));
     std::vector<std::vector<float>> inputs(3 * B, std::vector<float>(spec.InputFloats()));
-    struct Ref { int r, t, i; };
-    std::vector<Ref> refs(3 * B);
+    std::vector<ImageRef> refs(3 * B);
     for (int b = 0; b < B; ++b) {
       Triplet t = SampleTriplet(data, rng);
       const auto& route = data.routes[t.route];
-      const Ref rr[3] = {{t.route, t.anchor_traversal, t.anchor},
-                         {t.route, t.positive_traversal, t.positive},
-                         {t.route, t.negative_traversal, t.negative}};
+      const ImageRef rr[3] = {{t.route, t.anchor_traversal, t.anchor},
+                              {t.route, t.positive_traversal, t.positive},
+                              {t.route, t.negative_traversal, t.negative}};
       for (int k = 0; k < 3; ++k) {
         refs[k * B + b] = rr[k];
-        cv::Mat img = Augment(route.traversals[rr[k].t].images[rr[k].i], spec.input_width, spec.input_height, o.augment, rng);
+        cv::Mat img = Augment(route.traversals[rr[k].traversal].images[rr[k].frame], spec.input_width, spec.input_height, o.augment, rng);
         inference::PreprocessResized(img, spec, inputs[k * B + b].data());
       }
     }
     torch::Tensor e = net.Embed(Inputs(inputs, spec));
-    torch::Tensor a = e.slice(0, 0, B), p = e.slice(0, B, 2 * B), n = e.slice(0, 2 * B, 3 * B);
-    std::pair<torch::Tensor, double> lr;
-    if (o.batch_negatives) {
-      // Every image of the batch that shows another place than anchor b is a negative for b.
-      torch::Tensor mask = torch::zeros({B, 3 * B});
-      auto ma = mask.accessor<float, 2>();
-      for (int b = 0; b < B; ++b)
-        for (int k = 0; k < 3 * B; ++k)
-          ma[b][k] = IsNegative(data, refs[b].r, refs[b].t, refs[b].i, refs[k].r, refs[k].t, refs[k].i) ? 1.f : 0.f;
-      lr = RatioLoss(a, p, e.unsqueeze(0).expand({B, 3 * B, e.size(1)}), mask, o.margin);
-    } else {
-      lr = RatioLoss(a, p, n, torch::Tensor(), o.margin);
-    }
+    std::pair<torch::Tensor, double> lr = BatchLoss(data, refs, e, o.batch_negatives, o.margin);
     opt->zero_grad();
     lr.first.backward();
     opt->step();

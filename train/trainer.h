@@ -36,6 +36,17 @@ struct TrainOptions {
 std::pair<torch::Tensor, double> RatioLoss(const torch::Tensor& a, const torch::Tensor& p, const torch::Tensor& n,
                                            const torch::Tensor& mask, float margin);
 
+// One image of a training batch: route, traversal and frame.
+struct ImageRef {
+  int route, traversal, frame;
+};
+
+// The loss of one batch of embeddings e = [anchors; positives; negatives] (3B x D, rows in the
+// order of `refs`). With batch_negatives, every image of the batch that shows another place than
+// anchor b is a negative for b; otherwise only the sampled one.
+std::pair<torch::Tensor, double> BatchLoss(const DataSet& data, const std::vector<ImageRef>& refs, const torch::Tensor& e,
+                                           bool batch_negatives, float margin);
+
 struct ValidationResult {
   std::string route, reference, query;
   int queries = 0;
