@@ -166,11 +166,12 @@ int main(int argc, char** argv) {
       spdlog::info("{}: R@1 {}  R@5 {}  AUC-PR {}  ({} ms/image)", m->label(), mm["R@1"].dump(), mm["R@5"].dump(),
                    mm["AUC-PR"].dump(), mm["ms_per_image"].dump());
     }
-    const auto written = eval::WriteReport(out, results, c, report);
+    const nlohmann::json metrics = eval::MetricsJson(results, c);
+    const auto written = eval::WriteReport(out, results, c, metrics, report);
     for (const auto& w : written)
       if (fs::path(w).extension() != ".png") std::printf("%s\n", w.c_str());
     if (!check.empty()) {
-      const int failures = Check(eval::MetricsJson(results, c), check);
+      const int failures = Check(metrics, check);
       if (failures) return 4;
     }
   } catch (const std::exception& e) {

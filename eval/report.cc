@@ -201,9 +201,8 @@ nlohmann::json MetricsJson(const std::vector<MethodResult>& results, const EvalC
 }
 
 std::vector<std::string> WriteReport(const std::string& out_dir, const std::vector<MethodResult>& results,
-                                     const EvalContext& c, const ReportOptions& options) {
+                                     const EvalContext& c, const nlohmann::json& metrics, const ReportOptions& options) {
   fs::create_directories(out_dir + "/data");
-  const nlohmann::json metrics = MetricsJson(results, c);
   WriteFile(out_dir + "/metrics.json", metrics.dump(2) + "\n");
   std::vector<std::string> written{out_dir + "/metrics.json"};
   const size_t nr = c.reference.files.size(), nq = c.query.files.size();

@@ -35,7 +35,9 @@ struct ReportOptions {
 // be redrawn) and report.html into `out_dir` (created). Returns the paths written. Throws
 // std::runtime_error when a file cannot be written; a missing gnuplot only skips the plots
 // (with a note in the report).
+// `metrics` is MetricsJson(results, context).
 std::vector<std::string> WriteReport(const std::string& out_dir, const std::vector<MethodResult>& results,
-                                     const EvalContext& context, const ReportOptions& options);
+                                     const EvalContext& context, const nlohmann::json& metrics,
+                                     const ReportOptions& options);
 
 }  // namespace revisit::eval

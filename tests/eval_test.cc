@@ -17,6 +17,7 @@
 #include "inference/traversal.h"
 #include "server/server.h"
 #include "tests/synthetic_images.h"
+#include "tests/test_server.h"
 #include "tests/test_util.h"
 
 namespace fs = std::filesystem;
@@ -263,7 +264,7 @@ TEST_F(EvalRun, shipped_model_and_pixels_find_synthetic_revisits_and_report_is_s
     EXPECT_GT(r.ms_per_image_1_thread, 0) << r.label;
     EXPECT_GT(r.ms_per_query, 0) << r.label;
   }
-  auto written = WriteReport((dir_ / "out").string(), results, ctx_, {});
+  auto written = WriteReport((dir_ / "out").string(), results, ctx_, MetricsJson(results, ctx_), {});
   auto metrics = nlohmann::json::parse(std::ifstream(dir_ / "out" / "metrics.json"));
   for (const char* key : {"R@1", "R@5", "R@10", "R@20", "AUC-PR", "R@100P", "descriptor_dim", "ms_per_image"})
     EXPECT_TRUE(metrics["methods"]["shipped"].contains(key)) << key;
@@ -331,14 +332,7 @@ TEST_F(EvalRun, descriptor_files_are_compared_by_euclidean_distance) {
 }
 
 TEST_F(EvalRun, a_running_server_map_scores_like_the_same_model_locally) {
-  revisit::server::ServerOptions so;
-  so.host = "127.0.0.1";
-  so.port = 0;
-  so.db_path = (dir_ / "revisit.db").string();
-  so.model_path = std::string(REVISIT_SOURCE_DIR) + "/models/default.onnx";
-  so.index.checks = -1;
-  so.index_save_interval_s = 0;
-  revisit::server::Server server(so);
+  revisit::server::Server server(revisit::testing::LoopbackServerOptions(dir_));
   server.Start();
   std::thread waiter([&] { server.Wait(false); });
   {

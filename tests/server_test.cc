@@ -18,6 +18,7 @@
 #include "proto/messages.h"
 #include "server/server.h"
 #include "tests/synthetic_images.h"
+#include "tests/test_server.h"
 #include "tests/test_util.h"
 
 namespace fs = std::filesystem;
@@ -36,12 +37,7 @@ class ServerTest : public ::testing::Test {
  protected:
   void SetUp() override {
     dir_ = revisit::testing::FreshTempDir("revisit_server");
-    options_.host = "127.0.0.1";
-    options_.port = 0;
-    options_.db_path = (dir_ / "revisit.db").string();
-    options_.model_path = std::string(REVISIT_SOURCE_DIR) + "/models/default.onnx";
-    options_.index.checks = -1;
-    options_.index_save_interval_s = 0;
+    options_ = revisit::testing::LoopbackServerOptions(dir_);
   }
   void TearDown() override {
     StopServer();

@@ -236,9 +236,7 @@ std::vector<ValidationResult> TrainHead(LinearHead& head, const FeatureCache& ca
   LinearHead best = head;
   double best_mean = Mean(best_val);
   const int B = o.batch;
-  const auto t0 = std::chrono::steady_clock::now();
-  double loss_acc = 0, active_acc = 0;
-  int acc_n = 0;
+  StepLog log(o, 0);
   std::vector<ValidationResult> last = best_val;
   for (int it = 1; it <= o.iterations; ++it) {
     std::mt19937 rng(static_cast<uint32_t>(o.seed * 1000003u + it));
@@ -256,19 +254,7 @@ std::vector<ValidationResult> TrainHead(LinearHead& head, const FeatureCache& ca
     torch::Tensor x = cache.features.index_select(0, torch::tensor(rows));
     torch::Tensor e = F::normalize(torch::addmm(b, x, W.t()), F::NormalizeFuncOptions().dim(1));
     std::pair<torch::Tensor, double> lr = BatchLoss(data, refs, e, o.batch_negatives, o.margin);
-    opt->zero_grad();
-    lr.first.backward();
-    opt->step();
-    loss_acc += lr.first.item<double>();
-    active_acc += lr.second;
-    ++acc_n;
-    if (it % o.log_every == 0 || it == o.iterations) {
-      const double el = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-      std::fprintf(stderr, "it %d/%d  %.0f it/s  loss %.4f  active %.2f\n", it, o.iterations, it / el, loss_acc / acc_n,
-                   active_acc / acc_n);
-      loss_acc = active_acc = 0;
-      acc_n = 0;
-    }
+    log.Step(*opt, lr, it);
     if ((o.val_every > 0 && it % o.val_every == 0) || it == o.iterations) {
       last = ValidateHead(current(), cache, data);
       Print(last, it);

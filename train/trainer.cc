@@ -45,6 +45,34 @@ std::pair<torch::Tensor, double> BatchLoss(const DataSet& data, const std::vecto
 }
 
 namespace {
+std::string Duration(double s) {
+  char buf[32];
+  if (s >= 3600) std::snprintf(buf, sizeof buf, "%dh%02dm", int(s / 3600), int(s / 60) % 60);
+  else std::snprintf(buf, sizeof buf, "%dm%02ds", int(s / 60), int(s) % 60);
+  return buf;
+}
+}  // namespace
+
+StepLog::StepLog(const TrainOptions& options, int start_iteration) : o_(options), start_(start_iteration) {}
+
+void StepLog::Step(torch::optim::Optimizer& opt, const std::pair<torch::Tensor, double>& loss, int it) {
+  opt.zero_grad();
+  loss.first.backward();
+  opt.step();
+  loss_ += loss.first.item<double>();
+  active_ += loss.second;
+  ++n_;
+  if (it % o_.log_every == 0 || it == o_.iterations) {
+    const double el = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0_).count();
+    const double ips = (it - start_) / el;
+    std::fprintf(stderr, "it %d/%d  %.2f it/s  %.0f triplets/s  loss %.4f  active %.2f  ETA %s\n", it, o_.iterations,
+                 ips, ips * o_.batch, loss_ / n_, active_ / n_, Duration((o_.iterations - it) / ips).c_str());
+    loss_ = active_ = 0;
+    n_ = 0;
+  }
+}
+
+namespace {
 
 torch::Tensor Inputs(const std::vector<std::vector<float>>& inputs, const inference::ModelSpec& s) {
   torch::Tensor t = torch::empty({static_cast<int64_t>(inputs.size()), 3, s.input_height, s.input_width});
@@ -68,13 +96,6 @@ torch::Tensor EmbedFiles(DescriptorNet& net, const std::vector<std::string>& fil
     parts.push_back(net.Embed(Inputs(inputs, spec)));
   }
   return torch::cat(parts, 0);
-}
-
-std::string Duration(double s) {
-  char buf[32];
-  if (s >= 3600) std::snprintf(buf, sizeof buf, "%dh%02dm", int(s / 3600), int(s / 60) % 60);
-  else std::snprintf(buf, sizeof buf, "%dm%02ds", int(s / 60), int(s) % 60);
-  return buf;
 }
 
 }  // namespace
@@ -168,9 +189,7 @@ std::vector<ValidationResult> Train(DescriptorNet& net, const DataSet& data, con
 
   std::vector<ValidationResult> last;
   if (start == 0 && o.val_every > 0) PrintValidation(last = Validate(net, data), 0);
-  const auto t0 = std::chrono::steady_clock::now();
-  double loss_acc = 0, active_acc = 0;
-  int acc_n = 0;
+  StepLog log(o, start);
   const int B = o.batch;
   for (int it = start + 1; it <= o.iterations; ++it) {
     // Per-step generator: a resumed run samples exactly what an uninterrupted one would.
@@ -191,20 +210,7 @@ std::vector<ValidationResult> Train(DescriptorNet& net, const DataSet& data, con
     }
     torch::Tensor e = net.Embed(Inputs(inputs, spec));
     std::pair<torch::Tensor, double> lr = BatchLoss(data, refs, e, o.batch_negatives, o.margin);
-    opt->zero_grad();
-    lr.first.backward();
-    opt->step();
-    loss_acc += lr.first.item<double>();
-    active_acc += lr.second;
-    ++acc_n;
-    if (it % o.log_every == 0 || it == o.iterations) {
-      double el = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-      double ips = (it - start) / el;
-      std::fprintf(stderr, "it %d/%d  %.2f it/s  %.0f triplets/s  loss %.4f  active %.2f  ETA %s\n", it, o.iterations,
-                   ips, ips * B, loss_acc / acc_n, active_acc / acc_n, Duration((o.iterations - it) / ips).c_str());
-      loss_acc = active_acc = 0;
-      acc_n = 0;
-    }
+    log.Step(*opt, lr, it);
     if (o.checkpoint_every > 0 && it % o.checkpoint_every == 0) checkpoint(it);
     if (o.val_every > 0 && it % o.val_every == 0 && it != o.iterations) PrintValidation(last = Validate(net, data), it);
   }

@@ -2,6 +2,7 @@
 // Recall@1, checkpoints and export.
 #pragma once
 
+#include <chrono>
 #include <string>
 #include <vector>
 
@@ -46,6 +47,21 @@ struct ImageRef {
 // anchor b is a negative for b; otherwise only the sampled one.
 std::pair<torch::Tensor, double> BatchLoss(const DataSet& data, const std::vector<ImageRef>& refs, const torch::Tensor& e,
                                            bool batch_negatives, float margin);
+
+// The progress line of a training loop: steps/s, triplets/s, mean loss and active fraction
+// since the last line, ETA. Step() applies the optimiser to one batch's loss.
+class StepLog {
+ public:
+  StepLog(const TrainOptions& options, int start_iteration);
+  void Step(torch::optim::Optimizer& opt, const std::pair<torch::Tensor, double>& loss, int iteration);
+
+ private:
+  const TrainOptions& o_;
+  int start_;
+  std::chrono::steady_clock::time_point t0_ = std::chrono::steady_clock::now();
+  double loss_ = 0, active_ = 0;
+  int n_ = 0;
+};
 
 struct ValidationResult {
   std::string route, reference, query;
