@@ -1,7 +1,10 @@
 // Throughput of the shipped model, raw and through the server, measured side by side in one
 // process so that their ratio means something on a small, noisy machine:
 //   BM_RawForward     preprocessed 160x120 inputs through OpenCV dnn in batches of 16: the
-//                     ceiling (images/s)
+//                     ceiling (images/s), on 2 and on 1 OpenCV threads
+//   BM_PaperForward   the same for the paper's network (caffenet4: CaffeNet conv1-conv4 + fc to
+//                     128, exported by the trainer; random weights, which do not change its
+//                     cost): the yardstick the shipped model's cost is held to
 //   BM_DecodeForward  the same, plus JPEG decoding and preprocessing (what the server must do)
 //   BM_ServerQuery    JPEG queries to revisitd over loopback, pipelined 16 deep (queries/s)
 //   BM_ServerUpload   JPEG uploads, pipelined 16 deep (places/s, each committed to SQLite)
@@ -22,6 +25,8 @@
 #include "inference/model_spec.h"
 #include "server/server.h"
 #include "tests/synthetic_images.h"
+#include "train/net.h"
+#include "train/onnx_export.h"
 
 namespace fs = std::filesystem;
 using revisit::testing::Jpeg;
@@ -86,8 +91,28 @@ BenchServer& Server() {
   return s;
 }
 
-void BM_RawForward(benchmark::State& state) {
-  revisit::inference::Describer d({revisit::inference::DefaultModelPath(), ""});
+// The paper's network as an ONNX file with its sidecar, written once per run.
+const std::string& PaperModelPath() {
+  static const std::string path = [] {
+    const fs::path p = fs::temp_directory_path() / ("revisit_bench_caffenet4_" + std::to_string(::getpid()) + ".onnx");
+    torch::manual_seed(1);
+    revisit::train::DescriptorNet net(revisit::train::MakeArchitecture("caffenet4"));
+    revisit::train::ExportModel(net, p.string(), nlohmann::json::object());
+    std::atexit([] {
+      const fs::path q = fs::temp_directory_path() / ("revisit_bench_caffenet4_" + std::to_string(::getpid()));
+      fs::remove(q.string() + ".onnx");
+      fs::remove(q.string() + ".json");
+    });
+    return p.string();
+  }();
+  return path;
+}
+
+// state.range(0): OpenCV threads for this benchmark (restored afterwards).
+void RawForward(benchmark::State& state, const std::string& model_path) {
+  const int threads_before = cv::getNumThreads();
+  cv::setNumThreads(static_cast<int>(state.range(0)));
+  revisit::inference::Describer d({model_path, ""});
   const size_t per = d.spec().InputFloats();
   std::vector<float> inputs(per * kBatch);
   for (int i = 0; i < kBatch; ++i) {
@@ -99,7 +124,11 @@ void BM_RawForward(benchmark::State& state) {
   for (int i = 0; i < kBatch; ++i) ptrs.push_back(inputs.data() + i * per);
   for (auto _ : state) benchmark::DoNotOptimize(d.Describe(ptrs));
   state.SetItemsProcessed(state.iterations() * kBatch);
+  cv::setNumThreads(threads_before);
 }
+
+void BM_RawForward(benchmark::State& state) { RawForward(state, revisit::inference::DefaultModelPath()); }
+void BM_PaperForward(benchmark::State& state) { RawForward(state, PaperModelPath()); }
 
 void BM_DecodeForward(benchmark::State& state) {
   revisit::inference::Describer d({revisit::inference::DefaultModelPath(), ""});
@@ -149,7 +178,8 @@ void BM_ServerUpload(benchmark::State& state) {
 
 }  // namespace
 
-BENCHMARK(BM_RawForward)->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK(BM_RawForward)->ArgName("threads")->Arg(2)->Arg(1)->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK(BM_PaperForward)->ArgName("threads")->Arg(2)->Arg(1)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_DecodeForward)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_ServerQuery)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_ServerUpload)->Unit(benchmark::kMillisecond)->UseRealTime();

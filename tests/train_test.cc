@@ -164,6 +164,32 @@ TEST(FrozenTrunk, exported_trunk_plus_head_matches_opencv_trunk_features_through
   EXPECT_LT(max_diff, 1e-4);
   EXPECT_THROW(ExportTruncatedWithHead(trunk_path, "no_such_tensor", head.weight, head.bias, (dir / "x.onnx").string()),
                std::runtime_error);
+
+  // With pooling: OpenCV's AveragePool in the exported file matches LibTorch's pooling of the
+  // unpooled features (what the trainer trains on).
+  const std::vector<int64_t> shape = TrunkOutputShape(trunk);
+  ASSERT_EQ(shape.size(), 3u);
+  ASSERT_EQ(shape[0] * shape[1] * shape[2], f);
+  auto divisor = [](int64_t n) { for (int d = 2; d <= n; ++d) if (n % d == 0) return d; return 1; };
+  trunk.pool_h = divisor(shape[1]);
+  trunk.pool_w = divisor(shape[2]);
+  ASSERT_GT(trunk.pool_h * trunk.pool_w, 1);
+  torch::Tensor pooled = PoolFeatures(ft, shape, trunk);
+  ASSERT_EQ(pooled.size(1), f / (trunk.pool_h * trunk.pool_w));
+  LinearHead pooled_head{torch::randn({16, pooled.size(1)}) * 0.05, torch::randn({16}) * 0.1};
+  const std::string pooled_out = (dir / "pooled.onnx").string();
+  ExportFrozenTrunkModel(trunk, pooled_head, pooled_out, {{"test", true}});
+  cv::Mat got_pooled = revisit::inference::Describer({pooled_out, ""}).Describe(inputs);
+  torch::Tensor expected_pooled =
+      torch::nn::functional::normalize(pooled_head.Apply(pooled), torch::nn::functional::NormalizeFuncOptions().dim(1));
+  max_diff = 0;
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 16; ++j)
+      max_diff = std::max(max_diff, std::abs(double(got_pooled.at<float>(i, j)) - expected_pooled[i][j].item<double>()));
+  EXPECT_LT(max_diff, 1e-4);
+  // Windows that do not tile the map are refused.
+  trunk.pool_w = static_cast<int>(shape[2]) + 1;
+  EXPECT_THROW(PoolFeatures(ft, shape, trunk), std::invalid_argument);
 }
 
 TEST(FrozenTrunk, pca_head_finds_the_principal_directions_and_centres_the_data) {

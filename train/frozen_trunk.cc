@@ -7,6 +7,7 @@
 #include <random>
 #include <stdexcept>
 
+#include <opencv2/dnn.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
@@ -29,6 +30,28 @@ FrozenTrunk MobileNetTrunk(const std::string& onnx_path, const std::string& laye
   t.input.mean = {128, 128, 128};
   t.input.scale = 1.0f / 128;
   return t;
+}
+
+std::vector<int64_t> TrunkOutputShape(const FrozenTrunk& trunk) {
+  cv::dnn::Net net = cv::dnn::readNet(trunk.onnx_path);
+  const int size[] = {1, 3, trunk.input.input_height, trunk.input.input_width};
+  net.setInput(cv::Mat(4, size, CV_32F, cv::Scalar(0)));
+  cv::Mat out = net.forward(trunk.layer);
+  if (out.dims != 4) throw std::runtime_error(trunk.layer + " is not a C x H x W feature map (pooling needs one)");
+  return {out.size[1], out.size[2], out.size[3]};
+}
+
+torch::Tensor PoolFeatures(const torch::Tensor& features, const std::vector<int64_t>& shape, const FrozenTrunk& trunk) {
+  if (trunk.pool_h == 1 && trunk.pool_w == 1) return features;
+  if (shape.size() != 3 || shape[0] * shape[1] * shape[2] != features.size(1))
+    throw std::invalid_argument("trunk feature shape does not match the cached features");
+  if (trunk.pool_h < 1 || trunk.pool_w < 1 || shape[1] % trunk.pool_h != 0 || shape[2] % trunk.pool_w != 0)
+    throw std::invalid_argument("pooling " + std::to_string(trunk.pool_h) + "x" + std::to_string(trunk.pool_w) +
+                                " does not tile the trunk's " + std::to_string(shape[1]) + "x" +
+                                std::to_string(shape[2]) + " feature map");
+  torch::Tensor x = features.view({features.size(0), shape[0], shape[1], shape[2]});
+  x = F::avg_pool2d(x, F::AvgPool2dFuncOptions({trunk.pool_h, trunk.pool_w}));
+  return F::normalize(x.flatten(1), F::NormalizeFuncOptions().dim(1)).contiguous();
 }
 
 FeatureCache ComputeFeatures(const FrozenTrunk& trunk, const DataSet& data, const std::string& cache_dir, int copies,
@@ -276,7 +299,7 @@ std::vector<ValidationResult> TrainHead(LinearHead& head, const FeatureCache& ca
 
 void ExportFrozenTrunkModel(const FrozenTrunk& trunk, const LinearHead& head, const std::string& onnx_path,
                             const nlohmann::json& extra) {
-  ExportTruncatedWithHead(trunk.onnx_path, trunk.layer, head.weight, head.bias, onnx_path);
+  ExportTruncatedWithHead(trunk.onnx_path, trunk.layer, head.weight, head.bias, onnx_path, trunk.pool_h, trunk.pool_w);
   inference::ModelSpec spec = trunk.input;
   spec.descriptor_dim = static_cast<int>(head.weight.size(0));
   spec.l2_normalize = true;

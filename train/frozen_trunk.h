@@ -3,7 +3,8 @@
 // For an ImageNet model that LibTorch cannot load (an ONNX file such as MobileNet v2), the
 // trunk stays frozen and runs in OpenCV dnn exactly as revisitd will run it: its features for
 // every training and validation image are computed once, and only the head is trained with the
-// paper's ratio loss on those cached features. The head is Flatten -> L2 normalisation -> fc;
+// paper's ratio loss on those cached features. The head is [average pooling ->] Flatten -> L2
+// normalisation -> fc;
 // it starts from the (optionally whitened) principal directions of the training features, the
 // classic compression of CNN features for retrieval, so training refines a good projection
 // instead of a random one. The export keeps the trunk's ONNX nodes up to the chosen layer and
@@ -28,7 +29,19 @@ struct FrozenTrunk {
   std::string onnx_path;       // ImageNet model
   std::string layer;           // OpenCV layer name of the trunk's output, e.g. "onnx_node!t120"
   inference::ModelSpec input;  // preprocessing and input size (output fields unused)
+  // Average pooling of the layer's C x H x W output before the head, in non-overlapping
+  // pool_h x pool_w windows (1 x 1 = none). Pooling along the width makes the descriptor
+  // tolerate lateral shifts of the view.
+  int pool_h = 1, pool_w = 1;
 };
+
+// The trunk layer's output shape {C, H, W} for one image (one forward pass in OpenCV dnn).
+std::vector<int64_t> TrunkOutputShape(const FrozenTrunk& trunk);
+
+// Rows of unpooled, L2-normalised trunk features ([N, C*H*W], `shape` = {C, H, W}) average-pooled
+// as `trunk` says and L2-normalised again: what the exported model computes. Throws
+// std::invalid_argument when the windows do not tile H x W exactly.
+torch::Tensor PoolFeatures(const torch::Tensor& features, const std::vector<int64_t>& shape, const FrozenTrunk& trunk);
 
 // The MobileNet v2 convention (RGB, (x - 128) / 128) at the paper's 160x120 input.
 FrozenTrunk MobileNetTrunk(const std::string& onnx_path, const std::string& layer);
@@ -73,7 +86,7 @@ std::vector<ValidationResult> ValidateHead(const LinearHead& head, const Feature
 std::vector<ValidationResult> TrainHead(LinearHead& head, const FeatureCache& cache, const DataSet& data,
                                         const TrainOptions& options, bool keep_best);
 
-// Writes trunk (up to `trunk.layer`) + head as one ONNX file, and its sidecar. The output is
+// Writes trunk (up to `trunk.layer`) [+ its pooling] + head as one ONNX file, and its sidecar. The output is
 // "descriptor" [N, dim]; the sidecar states l2_normalize.
 void ExportFrozenTrunkModel(const FrozenTrunk& trunk, const LinearHead& head, const std::string& onnx_path,
                             const nlohmann::json& extra);

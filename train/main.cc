@@ -42,6 +42,7 @@ int main(int argc, char** argv) {
   std::string trunk_onnx, trunk_layer = "onnx_node!t120", head_init = "pca";
   float whiten = 0.5f;
   int pca_dims = 0, aug_copies = 0;
+  std::string trunk_pool = "1x1";
   app.add_option("--data", data_path, "training data config (JSON; see README.md, \"The model and how to retrain it\")")->required()->check(CLI::ExistingFile);
   app.add_option("--arch", arch_name, "architecture: caffenet4 (the paper's) or squeezenet_fire2..9 (for an ONNX trunk see --trunk-onnx)")->capture_default_str();
   app.add_option("--dim", dim, "descriptor dimension")->capture_default_str();
@@ -68,6 +69,17 @@ int main(int argc, char** argv) {
                  "frozen-trunk mode: an ImageNet ONNX model (MobileNet v2 convention: RGB, (x-128)/128) whose "
                  "--trunk-layer output feeds a trained head; --arch and --init-* are then unused");
   app.add_option("--trunk-layer", trunk_layer, "frozen-trunk mode: the trunk's output layer (OpenCV name)")->capture_default_str();
+  app.add_option("--trunk-pool", trunk_pool,
+                 "frozen-trunk mode: average-pool the layer's output in HxW windows before the head (1x2 halves "
+                 "the width: tolerance to lateral shifts)")
+      ->check([](const std::string& v) {
+        int h = 0, w = 0;
+        char x = 0;
+        return std::sscanf(v.c_str(), "%d%c%d", &h, &x, &w) == 3 && x == 'x' && h >= 1 && w >= 1
+                   ? std::string()
+                   : "expected HxW with H, W >= 1, e.g. 1x2";
+      })
+      ->capture_default_str();
   app.add_option("--head-init", head_init, "frozen-trunk mode without --pca-dims: pca (principal directions of the training features) or random")
       ->check(CLI::IsMember({"pca", "random"}))->capture_default_str();
   app.add_option("--whiten", whiten, "frozen-trunk mode, pca init: eigenvalue^-POWER scaling (0 = plain PCA, 0.5 = whitening)")
@@ -104,7 +116,13 @@ int main(int argc, char** argv) {
     if (!trunk_onnx.empty()) {
       const auto t0 = std::chrono::steady_clock::now();
       FrozenTrunk trunk = MobileNetTrunk(trunk_onnx, trunk_layer);
+      char x = 0;
+      std::sscanf(trunk_pool.c_str(), "%d%c%d", &trunk.pool_h, &x, &trunk.pool_w);
+      // Pooling is checked against the layer's shape before the features are computed.
+      const std::vector<int64_t> shape = TrunkOutputShape(trunk);
+      PoolFeatures(torch::zeros({1, shape[0] * shape[1] * shape[2]}), shape, trunk);
       FeatureCache cache = ComputeFeatures(trunk, data, o.run_dir, aug_copies, o.augment, o.seed);
+      cache.features = PoolFeatures(cache.features, shape, trunk);  // the cache itself stays unpooled
       const int64_t f = cache.features.size(1);
       LinearHead head;
       std::vector<ValidationResult> untrained, val;
@@ -132,12 +150,14 @@ int main(int argc, char** argv) {
       nlohmann::json extra = {
           {"trained_by", "revisit-train"},
           {"architecture_detail", "frozen " + fs::path(trunk_onnx).filename().string() + " up to " + trunk_layer +
-                                      " (" + std::to_string(f) + " features), L2-normalised, fc to " + std::to_string(dim)},
+                                      (trunk_pool == "1x1" ? std::string() : ", average-pooled " + trunk_pool) + " (" +
+                                      std::to_string(f) + " features), L2-normalised, fc to " + std::to_string(dim)},
           {"training",
            {{"data", config},
             {"mode", "frozen_trunk"},
             {"trunk", fs::path(trunk_onnx).filename().string()},
             {"trunk_layer", trunk_layer},
+            {"trunk_pool", {trunk.pool_h, trunk.pool_w}},
             {"head_init", pca_dims > 0 ? std::string("pca subspace + trained map") : head_init},
             {"pca_dims", pca_dims},
             {"whiten", whiten},
@@ -157,7 +177,8 @@ int main(int argc, char** argv) {
             {"minutes", minutes}}},
           {"validation", ValidationJson(val)},
           {"validation_head_init", ValidationJson(untrained)}};
-      trunk.input.architecture = "frozen_onnx_trunk:" + fs::path(trunk_onnx).stem().string() + ":" + trunk_layer;
+      trunk.input.architecture = "frozen_onnx_trunk:" + fs::path(trunk_onnx).stem().string() + ":" + trunk_layer +
+                                 (trunk_pool == "1x1" ? std::string() : ":avgpool" + trunk_pool);
       if (fs::path(out).has_parent_path()) fs::create_directories(fs::path(out).parent_path());
       ExportFrozenTrunkModel(trunk, head, out, extra);
       std::fprintf(stderr, "wrote %s and %s\n", out.c_str(), revisit::inference::SidecarPathFor(out).c_str());

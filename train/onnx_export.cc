@@ -163,7 +163,7 @@ void ExportOnnx(DescriptorNet& net, const std::string& path) {
 }
 
 void ExportTruncatedWithHead(const std::string& trunk_path, const std::string& layer, const torch::Tensor& weight,
-                             const torch::Tensor& bias, const std::string& path) {
+                             const torch::Tensor& bias, const std::string& path, int pool_h, int pool_w) {
   onnx::ModelProto model;
   {
     std::ifstream in(trunk_path, std::ios::binary);
@@ -198,6 +198,12 @@ void ExportTruncatedWithHead(const std::string& trunk_path, const std::string& l
   for (const auto& in : g->input())
     if (needed.count(in.name())) *kept.add_input() = in;
   GraphWriter w(&kept);
+  if (pool_h > 1 || pool_w > 1) {
+    onnx::NodeProto* pool = w.Node("AveragePool", {tensor}, "revisit_pool", "revisit_pool");
+    GraphWriter::Ints(pool, "kernel_shape", {pool_h, pool_w});
+    GraphWriter::Ints(pool, "strides", {pool_h, pool_w});
+    tensor = "revisit_pool";
+  }
   onnx::NodeProto* flat = w.Node("Flatten", {tensor}, "revisit_flatten", "revisit_flatten");
   GraphWriter::Int(flat, "axis", 1);
   // L2 normalisation as ReduceL2 + Div: OpenCV 4.6 has no LpNormalization layer but reads this

@@ -20,10 +20,11 @@ void ExportOnnx(DescriptorNet& net, const std::string& path);
 void ExportModel(DescriptorNet& net, const std::string& onnx_path, const nlohmann::json& extra);
 
 // Copies the nodes of the ONNX model `trunk_path` that `layer` (a tensor name, a node name, or
-// OpenCV's "onnx_node!<tensor>") depends on, and appends Flatten -> L2 normalisation ->
-// Gemm(weight [dim, F], bias [dim]) with output "descriptor". The opset stays the trunk's.
+// OpenCV's "onnx_node!<tensor>") depends on, and appends [AveragePool pool_h x pool_w, stride
+// = window, when either is > 1 ->] Flatten -> L2 normalisation -> Gemm(weight [dim, F], bias
+// [dim]) with output "descriptor". The opset stays the trunk's.
 void ExportTruncatedWithHead(const std::string& trunk_path, const std::string& layer, const torch::Tensor& weight,
-                             const torch::Tensor& bias, const std::string& path);
+                             const torch::Tensor& bias, const std::string& path, int pool_h = 1, int pool_w = 1);
 
 // The JSON sidecar of `onnx_path`: `spec` (output layer cleared) merged with `extra`.
 void WriteSidecar(const inference::ModelSpec& spec, const std::string& onnx_path, const nlohmann::json& extra);
