@@ -91,19 +91,21 @@ BenchServer& Server() {
   return s;
 }
 
-// The paper's network as an ONNX file with its sidecar, written once per run.
+// The paper's network as an ONNX file with its sidecar, written once per run and removed at exit.
+std::string PaperModelStem() {
+  return (fs::temp_directory_path() / ("revisit_bench_caffenet4_" + std::to_string(::getpid()))).string();
+}
+
 const std::string& PaperModelPath() {
   static const std::string path = [] {
-    const fs::path p = fs::temp_directory_path() / ("revisit_bench_caffenet4_" + std::to_string(::getpid()) + ".onnx");
     torch::manual_seed(1);
     revisit::train::DescriptorNet net(revisit::train::MakeArchitecture("caffenet4"));
-    revisit::train::ExportModel(net, p.string(), nlohmann::json::object());
+    revisit::train::ExportModel(net, PaperModelStem() + ".onnx", nlohmann::json::object());
     std::atexit([] {
-      const fs::path q = fs::temp_directory_path() / ("revisit_bench_caffenet4_" + std::to_string(::getpid()));
-      fs::remove(q.string() + ".onnx");
-      fs::remove(q.string() + ".json");
+      fs::remove(PaperModelStem() + ".onnx");
+      fs::remove(PaperModelStem() + ".json");
     });
-    return p.string();
+    return PaperModelStem() + ".onnx";
   }();
   return path;
 }

@@ -41,14 +41,19 @@ std::vector<int64_t> TrunkOutputShape(const FrozenTrunk& trunk) {
   return {out.size[1], out.size[2], out.size[3]};
 }
 
-torch::Tensor PoolFeatures(const torch::Tensor& features, const std::vector<int64_t>& shape, const FrozenTrunk& trunk) {
-  if (trunk.pool_h == 1 && trunk.pool_w == 1) return features;
-  if (shape.size() != 3 || shape[0] * shape[1] * shape[2] != features.size(1))
-    throw std::invalid_argument("trunk feature shape does not match the cached features");
+void CheckPooling(const std::vector<int64_t>& shape, const FrozenTrunk& trunk) {
+  if (shape.size() != 3) throw std::invalid_argument("trunk feature shape must be {C, H, W}");
   if (trunk.pool_h < 1 || trunk.pool_w < 1 || shape[1] % trunk.pool_h != 0 || shape[2] % trunk.pool_w != 0)
     throw std::invalid_argument("pooling " + std::to_string(trunk.pool_h) + "x" + std::to_string(trunk.pool_w) +
                                 " does not tile the trunk's " + std::to_string(shape[1]) + "x" +
                                 std::to_string(shape[2]) + " feature map");
+}
+
+torch::Tensor PoolFeatures(const torch::Tensor& features, const std::vector<int64_t>& shape, const FrozenTrunk& trunk) {
+  CheckPooling(shape, trunk);
+  if (trunk.pool_h == 1 && trunk.pool_w == 1) return features;
+  if (shape[0] * shape[1] * shape[2] != features.size(1))
+    throw std::invalid_argument("trunk feature shape does not match the cached features");
   torch::Tensor x = features.view({features.size(0), shape[0], shape[1], shape[2]});
   x = F::avg_pool2d(x, F::AvgPool2dFuncOptions({trunk.pool_h, trunk.pool_w}));
   return F::normalize(x.flatten(1), F::NormalizeFuncOptions().dim(1)).contiguous();

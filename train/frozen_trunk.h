@@ -38,9 +38,12 @@ struct FrozenTrunk {
 // The trunk layer's output shape {C, H, W} for one image (one forward pass in OpenCV dnn).
 std::vector<int64_t> TrunkOutputShape(const FrozenTrunk& trunk);
 
+// Throws std::invalid_argument unless trunk's pooling windows tile the {C, H, W} map exactly.
+void CheckPooling(const std::vector<int64_t>& shape, const FrozenTrunk& trunk);
+
 // Rows of unpooled, L2-normalised trunk features ([N, C*H*W], `shape` = {C, H, W}) average-pooled
 // as `trunk` says and L2-normalised again: what the exported model computes. Throws
-// std::invalid_argument when the windows do not tile H x W exactly.
+// std::invalid_argument when the windows do not tile H x W exactly (CheckPooling).
 torch::Tensor PoolFeatures(const torch::Tensor& features, const std::vector<int64_t>& shape, const FrozenTrunk& trunk);
 
 // The MobileNet v2 convention (RGB, (x - 128) / 128) at the paper's 160x120 input.

@@ -119,10 +119,13 @@ int main(int argc, char** argv) {
       char x = 0;
       std::sscanf(trunk_pool.c_str(), "%d%c%d", &trunk.pool_h, &x, &trunk.pool_w);
       // Pooling is checked against the layer's shape before the features are computed.
-      const std::vector<int64_t> shape = TrunkOutputShape(trunk);
-      PoolFeatures(torch::zeros({1, shape[0] * shape[1] * shape[2]}), shape, trunk);
+      std::vector<int64_t> shape;
+      if (trunk.pool_h * trunk.pool_w > 1) {
+        shape = TrunkOutputShape(trunk);
+        CheckPooling(shape, trunk);
+      }
       FeatureCache cache = ComputeFeatures(trunk, data, o.run_dir, aug_copies, o.augment, o.seed);
-      cache.features = PoolFeatures(cache.features, shape, trunk);  // the cache itself stays unpooled
+      if (!shape.empty()) cache.features = PoolFeatures(cache.features, shape, trunk);  // the cache stays unpooled
       const int64_t f = cache.features.size(1);
       LinearHead head;
       std::vector<ValidationResult> untrained, val;
