@@ -31,6 +31,12 @@ static void EnsureEnvironment(char** argv) {
   execv("/proc/self/exe", argv);  // on failure, carry on in this process
 }
 
+// "HxW" with H, W >= 1 (the --trunk-pool syntax).
+static bool ParsePool(const std::string& v, int* h, int* w) {
+  char x = 0, rest = 0;
+  return std::sscanf(v.c_str(), "%d%c%d%c", h, &x, w, &rest) == 3 && x == 'x' && *h >= 1 && *w >= 1;
+}
+
 int main(int argc, char** argv) {
   EnsureEnvironment(argv);
   CLI::App app{"revisit-train: train an appearance-invariant place descriptor with triplets (ratio loss), "
@@ -74,10 +80,7 @@ int main(int argc, char** argv) {
                  "the width: tolerance to lateral shifts)")
       ->check([](const std::string& v) {
         int h = 0, w = 0;
-        char x = 0;
-        return std::sscanf(v.c_str(), "%d%c%d", &h, &x, &w) == 3 && x == 'x' && h >= 1 && w >= 1
-                   ? std::string()
-                   : "expected HxW with H, W >= 1, e.g. 1x2";
+        return ParsePool(v, &h, &w) ? std::string() : "expected HxW with H, W >= 1, e.g. 1x2";
       })
       ->capture_default_str();
   app.add_option("--head-init", head_init, "frozen-trunk mode without --pca-dims: pca (principal directions of the training features) or random")
@@ -116,11 +119,11 @@ int main(int argc, char** argv) {
     if (!trunk_onnx.empty()) {
       const auto t0 = std::chrono::steady_clock::now();
       FrozenTrunk trunk = MobileNetTrunk(trunk_onnx, trunk_layer);
-      char x = 0;
-      std::sscanf(trunk_pool.c_str(), "%d%c%d", &trunk.pool_h, &x, &trunk.pool_w);
+      ParsePool(trunk_pool, &trunk.pool_h, &trunk.pool_w);
+      const bool pooled = trunk.pool_h * trunk.pool_w > 1;
       // Pooling is checked against the layer's shape before the features are computed.
       std::vector<int64_t> shape;
-      if (trunk.pool_h * trunk.pool_w > 1) {
+      if (pooled) {
         shape = TrunkOutputShape(trunk);
         CheckPooling(shape, trunk);
       }
@@ -153,7 +156,7 @@ int main(int argc, char** argv) {
       nlohmann::json extra = {
           {"trained_by", "revisit-train"},
           {"architecture_detail", "frozen " + fs::path(trunk_onnx).filename().string() + " up to " + trunk_layer +
-                                      (trunk_pool == "1x1" ? std::string() : ", average-pooled " + trunk_pool) + " (" +
+                                      (pooled ? ", average-pooled " + trunk_pool : std::string()) + " (" +
                                       std::to_string(f) + " features), L2-normalised, fc to " + std::to_string(dim)},
           {"training",
            {{"data", config},
@@ -181,7 +184,7 @@ int main(int argc, char** argv) {
           {"validation", ValidationJson(val)},
           {"validation_head_init", ValidationJson(untrained)}};
       trunk.input.architecture = "frozen_onnx_trunk:" + fs::path(trunk_onnx).stem().string() + ":" + trunk_layer +
-                                 (trunk_pool == "1x1" ? std::string() : ":avgpool" + trunk_pool);
+                                 (pooled ? ":avgpool" + trunk_pool : std::string());
       if (fs::path(out).has_parent_path()) fs::create_directories(fs::path(out).parent_path());
       ExportFrozenTrunkModel(trunk, head, out, extra);
       std::fprintf(stderr, "wrote %s and %s\n", out.c_str(), revisit::inference::SidecarPathFor(out).c_str());
