@@ -38,6 +38,7 @@ inline constexpr const char* kUnsupportedVersion = "unsupported_version";  // fr
 inline constexpr const char* kFrameTooLarge = "frame_too_large";        // framing: closed
 inline constexpr const char* kBadRequest = "bad_request";               // bad JSON, missing/invalid field
 inline constexpr const char* kUnknownMessage = "unknown_message";       // unknown message type
+inline constexpr const char* kUnsupportedProtocol = "unsupported_protocol";  // hello asks for another protocol
 inline constexpr const char* kUnknownMap = "unknown_map";
 inline constexpr const char* kMapExists = "map_exists";
 inline constexpr const char* kBadImage = "bad_image";                   // body does not decode as an image

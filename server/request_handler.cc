@@ -103,6 +103,10 @@ void RequestHandler::Handle(Frame request, Reply reply) {
     case MessageType::kHello: {
       int version = proto::kVersion;
       if (!Optional(h, "protocol", &version, &why)) return Fail(request, reply, errc::kBadRequest, why);
+      if (version != proto::kVersion)
+        return Fail(request, reply, errc::kUnsupportedProtocol,
+                    "protocol " + std::to_string(version) + " is not supported; this server speaks protocol " +
+                        std::to_string(proto::kVersion));
       // Authentication is not enabled in this build: a token, if sent, is accepted and ignored.
       const auto& spec = pool_->spec();
       return Finish(request, reply,

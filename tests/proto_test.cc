@@ -145,7 +145,9 @@ TEST(FrameDecoder, random_garbage_never_crashes) {
     for (auto& c : junk) c = char(rng());
     if (trial % 2 && junk.size() >= 5) std::memcpy(junk.data(), "RVST\x01", 5);  // valid prefix, random rest
     DecodeResult r = DecodeFrame(junk.data(), junk.size(), 4096);
-    if (r.status == DecodeStatus::kFrame) EXPECT_LE(r.consumed, junk.size());
+    if (r.status == DecodeStatus::kFrame) {
+      EXPECT_LE(r.consumed, junk.size());
+    }
   }
 }
 

@@ -99,6 +99,14 @@ TEST_F(ServerTest, perturbed_revisits_rank_their_place_first) {
   Client c = Connect();
   auto hello = c.Hello();
   EXPECT_EQ(hello["model"]["dim"], 128);
+  EXPECT_EQ(hello["protocol"], 1);
+  // A client asking for another protocol is told so, and the connection stays usable.
+  try {
+    c.Call(uint8_t(revisit::proto::MessageType::kHello), {{"client", "future"}, {"protocol", 2}});
+    ADD_FAILURE() << "protocol 2 accepted";
+  } catch (const revisit::client::ClientError& e) {
+    EXPECT_EQ(e.code(), "unsupported_protocol");
+  }
   c.CreateMap("campus");
   UploadPlaces(c, "campus", "day1", 40);
   auto info = c.MapInfo("campus");
