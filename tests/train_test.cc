@@ -13,6 +13,7 @@
 #include "inference/describer.h"
 #include "train/frozen_trunk.h"
 #include "train/net.h"
+#include "train/onnx_blocks.h"
 #include "train/onnx_export.h"
 #include "train/trainer.h"
 #include "tests/test_util.h"
@@ -221,4 +222,184 @@ TEST(FrozenTrunk, pca_head_finds_the_principal_directions_and_centres_the_data) 
   const double ratio = w.weight[1].norm().item<double>() / w.weight[0].norm().item<double>();
   EXPECT_GT(ratio, 2.0);
   EXPECT_LT(ratio, 4.5);
+}
+
+namespace {
+
+// A MobileNet-like ONNX model written here: stem conv -> Clip -> [1x1 expand -> Clip ->
+// depthwise 3x3 (auto_pad SAME_UPPER, stride 1) -> Clip -> 1x1 project -> Add] -> depthwise
+// 3x3 stride 2 with asymmetric pads -> MaxPool -> 1x1 conv. Tensors: "stem" (after the first
+// Clip), "block" (after the Add), "down", "pooled", "out".
+std::string WriteBlockModel(const fs::path& dir) {
+  onnx::ModelProto model;
+  model.set_ir_version(6);
+  auto* opset = model.add_opset_import();
+  opset->set_domain("");
+  opset->set_version(10);
+  onnx::GraphProto* g = model.mutable_graph();
+  g->set_name("blocks");
+  auto value = [](onnx::ValueInfoProto* v, const std::string& name, std::vector<int64_t> dims) {
+    v->set_name(name);
+    auto* tt = v->mutable_type()->mutable_tensor_type();
+    tt->set_elem_type(onnx::TensorProto::FLOAT);
+    for (int64_t d : dims) tt->mutable_shape()->add_dim()->set_dim_value(d);
+  };
+  value(g->add_input(), "data", {1, 3, 24, 32});
+  auto init = [&](const std::string& name, const torch::Tensor& t) {
+    onnx::TensorProto* p = g->add_initializer();
+    p->set_name(name);
+    p->set_data_type(onnx::TensorProto::FLOAT);
+    for (int64_t d : t.sizes()) p->add_dims(d);
+    torch::Tensor c = t.contiguous();
+    p->set_raw_data(c.data_ptr<float>(), c.numel() * sizeof(float));
+  };
+  auto node = [&](const std::string& op, std::vector<std::string> in, const std::string& out) {
+    onnx::NodeProto* n = g->add_node();
+    n->set_op_type(op);
+    for (auto& i : in) n->add_input(i);
+    n->add_output(out);
+    return n;
+  };
+  auto ints = [](onnx::NodeProto* n, const std::string& name, std::vector<int64_t> v) {
+    auto* a = n->add_attribute();
+    a->set_name(name);
+    a->set_type(onnx::AttributeProto::INTS);
+    for (int64_t x : v) a->add_ints(x);
+  };
+  auto attr_int = [](onnx::NodeProto* n, const std::string& name, int64_t v) {
+    auto* a = n->add_attribute();
+    a->set_name(name);
+    a->set_type(onnx::AttributeProto::INT);
+    a->set_i(v);
+  };
+  auto attr_float = [](onnx::NodeProto* n, const std::string& name, float v) {
+    auto* a = n->add_attribute();
+    a->set_name(name);
+    a->set_type(onnx::AttributeProto::FLOAT);
+    a->set_f(v);
+  };
+  auto attr_str = [](onnx::NodeProto* n, const std::string& name, const std::string& v) {
+    auto* a = n->add_attribute();
+    a->set_name(name);
+    a->set_type(onnx::AttributeProto::STRING);
+    a->set_s(v);
+  };
+  auto conv = [&](const std::string& name, const std::string& in, int64_t cin, int64_t cout, int64_t k, int64_t group) {
+    init(name + "/W", torch::randn({cout, cin / group, k, k}) * (1.0 / std::sqrt(double(cin / group * k * k))));
+    init(name + "/B", torch::randn({cout}) * 0.1);
+    onnx::NodeProto* n = node("Conv", {in, name + "/W", name + "/B"}, name);
+    ints(n, "kernel_shape", {k, k});
+    attr_int(n, "group", group);
+    return n;
+  };
+  auto clip = [&](const std::string& in, const std::string& out) {
+    onnx::NodeProto* n = node("Clip", {in}, out);
+    attr_float(n, "min", 0.0f);
+    attr_float(n, "max", 6.0f);
+  };
+  torch::manual_seed(21);
+  ints(conv("stem_conv", "data", 3, 8, 3, 1), "pads", {1, 1, 1, 1});
+  clip("stem_conv", "stem");
+  conv("expand", "stem", 8, 24, 1, 1);
+  clip("expand", "expand_relu");
+  attr_str(conv("dw", "expand_relu", 24, 24, 3, 24), "auto_pad", "SAME_UPPER");
+  clip("dw", "dw_relu");
+  conv("project", "dw_relu", 24, 8, 1, 1);
+  node("Add", {"project", "stem"}, "block");
+  onnx::NodeProto* down = conv("down", "block", 8, 8, 3, 8);
+  ints(down, "strides", {2, 2});
+  ints(down, "pads", {0, 0, 1, 1});
+  onnx::NodeProto* pool = node("MaxPool", {"down"}, "pooled");
+  ints(pool, "kernel_shape", {2, 2});
+  ints(pool, "strides", {2, 2});
+  conv("out_conv", "pooled", 8, 4, 1, 1);
+  value(g->add_output(), "out_conv", {1, 4, 3, 4});
+  const std::string path = (dir / "blocks.onnx").string();
+  std::ofstream out(path, std::ios::binary);
+  EXPECT_TRUE(model.SerializeToOstream(&out));
+  return path;
+}
+
+// `layer`'s output; fusion is off so that a Clip fused into its Conv stays a layer of its own.
+cv::Mat OpenCvTensor(cv::dnn::Net& net, const torch::Tensor& x, const std::string& layer) {
+  net.enableFusion(false);
+  std::vector<int> size(x.sizes().begin(), x.sizes().end());
+  net.setInput(cv::Mat(static_cast<int>(size.size()), size.data(), CV_32F, x.data_ptr<float>()).clone());
+  return net.forward(layer).clone();
+}
+
+torch::Tensor ToTorch(const cv::Mat& m) {
+  std::vector<int64_t> size(m.size.p, m.size.p + m.dims);
+  return torch::from_blob(const_cast<float*>(m.ptr<float>()), size).clone();
+}
+
+}  // namespace
+
+TEST(OnnxBlocks, libtorch_runs_the_nodes_between_two_tensors_as_opencv_does) {
+  const fs::path dir = revisit::testing::FreshTempDir("revisit_blocks");
+  const std::string path = WriteBlockModel(dir);
+  cv::dnn::Net net = cv::dnn::readNet(path);
+  torch::manual_seed(5);
+  torch::Tensor x = torch::randn({1, 3, 24, 32}).contiguous();
+  // OpenCV 4.6 calls these unnamed nodes "onnx_node_output_0!<tensor>"; OnnxBlocks takes that,
+  // "onnx_node!<tensor>" (how it calls MobileNet v2's nodes) and bare tensor names.
+  torch::Tensor stem = ToTorch(OpenCvTensor(net, x, "onnx_node_output_0!stem"));
+  torch::Tensor down = ToTorch(OpenCvTensor(net, x, "onnx_node_output_0!down"));
+  OnnxBlocks blocks(path, "onnx_node!stem", "down");
+  EXPECT_EQ(blocks.Describe(), "Conv Clip Conv Clip Conv Add Conv");
+  EXPECT_EQ(blocks.Parameters().size(), 8u);  // four convolutions, weight and bias each
+  torch::Tensor got = blocks.Forward(stem);
+  ASSERT_EQ(got.sizes(), down.sizes());
+  EXPECT_LT((got - down).abs().max().item<double>(), 1e-4);
+
+  // Gradients reach every weight; SetWeights restores saved values.
+  const auto saved = blocks.Weights();
+  blocks.SetRequiresGrad(true);
+  blocks.Forward(stem).pow(2).sum().backward();
+  for (const auto& p : blocks.Parameters()) {
+    ASSERT_TRUE(p.grad().defined());
+    EXPECT_GT(p.grad().abs().sum().item<double>(), 0);
+  }
+  {
+    torch::NoGradGuard g;
+    for (auto& p : blocks.Parameters()) p.add_(0.05);
+  }
+  blocks.SetRequiresGrad(false);
+  EXPECT_GT((blocks.Forward(stem) - down).abs().max().item<double>(), 1e-3);
+  blocks.SetWeights(saved);
+  EXPECT_LT((blocks.Forward(stem) - down).abs().max().item<double>(), 1e-4);
+
+  // Unsupported or ill-posed stretches are refused before any training.
+  EXPECT_THROW(OnnxBlocks(path, "stem", "out_conv"), std::runtime_error);  // MaxPool in between
+  EXPECT_THROW(OnnxBlocks(path, "block", "stem"), std::runtime_error);     // stem does not depend on block
+  EXPECT_THROW(OnnxBlocks(path, "expand_relu", "block"), std::runtime_error);  // the Add also needs "stem"
+  EXPECT_THROW(OnnxBlocks(path, "stem", "no_such_tensor"), std::runtime_error);
+}
+
+TEST(OnnxBlocks, export_writes_the_tuned_weights_back_into_the_trunk) {
+  const fs::path dir = revisit::testing::FreshTempDir("revisit_blocks_export");
+  const std::string path = WriteBlockModel(dir);
+  cv::dnn::Net net = cv::dnn::readNet(path);
+  torch::manual_seed(6);
+  torch::Tensor x = torch::randn({2, 3, 24, 32}).contiguous();
+  torch::Tensor stem = ToTorch(OpenCvTensor(net, x, "onnx_node_output_0!stem"));
+  OnnxBlocks blocks(path, "stem", "block");
+  {
+    torch::NoGradGuard g;
+    for (auto& p : blocks.Parameters()) p.mul_(1.5).add_(0.02);  // "fine-tuned"
+  }
+  LinearHead head{torch::randn({6, 8 * 24 * 16}) * 0.05, torch::randn({6}) * 0.1};
+  const std::string out = (dir / "tuned.onnx").string();
+  ExportTruncatedWithHead(path, "block", head.weight, head.bias, out, 1, 2, blocks.Weights());
+  cv::dnn::Net tuned = cv::dnn::readNet(out);
+  torch::Tensor got = ToTorch(OpenCvTensor(tuned, x, "descriptor"));
+  torch::Tensor y = torch::nn::functional::avg_pool2d(blocks.Forward(stem), torch::nn::functional::AvgPool2dFuncOptions({1, 2}));
+  y = torch::nn::functional::normalize(y.flatten(1), torch::nn::functional::NormalizeFuncOptions().dim(1));
+  EXPECT_LT((got - head.Apply(y)).abs().max().item<double>(), 1e-4);
+  // A replacement of the wrong shape, or for a weight the layer does not need, is refused.
+  auto bad = blocks.Weights();
+  bad.begin()->second = torch::zeros({1});
+  EXPECT_THROW(ExportTruncatedWithHead(path, "block", head.weight, head.bias, out, 1, 2, bad), std::runtime_error);
+  EXPECT_THROW(ExportTruncatedWithHead(path, "block", head.weight, head.bias, out, 1, 2, {{"out_conv/W", torch::zeros({4, 8, 1, 1})}}),
+               std::runtime_error);
 }

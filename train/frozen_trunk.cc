@@ -4,6 +4,7 @@
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+#include <functional>
 #include <random>
 #include <stdexcept>
 
@@ -32,12 +33,13 @@ FrozenTrunk MobileNetTrunk(const std::string& onnx_path, const std::string& laye
   return t;
 }
 
-std::vector<int64_t> TrunkOutputShape(const FrozenTrunk& trunk) {
+std::vector<int64_t> TrunkOutputShape(const FrozenTrunk& trunk, const std::string& layer_in) {
+  const std::string& layer = layer_in.empty() ? trunk.layer : layer_in;
   cv::dnn::Net net = cv::dnn::readNet(trunk.onnx_path);
   const int size[] = {1, 3, trunk.input.input_height, trunk.input.input_width};
   net.setInput(cv::Mat(4, size, CV_32F, cv::Scalar(0)));
-  cv::Mat out = net.forward(trunk.layer);
-  if (out.dims != 4) throw std::runtime_error(trunk.layer + " is not a C x H x W feature map (pooling needs one)");
+  cv::Mat out = net.forward(layer);
+  if (out.dims != 4) throw std::runtime_error(layer + " is not a C x H x W feature map");
   return {out.size[1], out.size[2], out.size[3]};
 }
 
@@ -62,9 +64,10 @@ torch::Tensor PoolFeatures(const torch::Tensor& features, const std::vector<int6
 FeatureCache ComputeFeatures(const FrozenTrunk& trunk, const DataSet& data, const std::string& cache_dir, int copies,
                              const AugmentOptions& augment, uint64_t seed, int batch) {
   inference::ModelSpec spec = trunk.input;
-  spec.output_layer = trunk.layer;
+  const bool raw = !trunk.tune_from.empty();  // fine-tuning: the raw tensor the trained nodes start from
+  spec.output_layer = raw ? trunk.tune_from : trunk.layer;
   spec.descriptor_dim = 0;  // whatever the layer gives, flattened
-  spec.l2_normalize = true;
+  spec.l2_normalize = !raw;
   inference::Describer describer(trunk.onnx_path, spec);
   const int dim = describer.spec().descriptor_dim;
 
@@ -91,7 +94,8 @@ FeatureCache ComputeFeatures(const FrozenTrunk& trunk, const DataSet& data, cons
     else cache.copies[key].push_back(static_cast<int64_t>(k));
   }
   // Reuse features computed before for the same trunk, layer, input and images.
-  nlohmann::json key = {{"trunk", fs::absolute(trunk.onnx_path).string()}, {"layer", trunk.layer},
+  nlohmann::json key = {{"trunk", fs::absolute(trunk.onnx_path).string()}, {"layer", spec.output_layer},
+                        {"l2_normalize", spec.l2_normalize},
                         {"input", spec.ToJson()["input"]}, {"dim", dim}, {"copies", copies}, {"seed", seed},
                         {"augment", {augment.photometric, augment.geometric}}};
   for (const auto& it : items) key["files"].push_back(*it.file);
@@ -216,7 +220,26 @@ void Print(const std::vector<ValidationResult>& v, int it) {
 
 }  // namespace
 
-std::vector<ValidationResult> ValidateHead(const LinearHead& head, const FeatureCache& cache, const DataSet& data) {
+torch::Tensor TunedStretch::Features(const torch::Tensor& raw_rows) const {
+  torch::Tensor x = blocks->Forward(raw_rows.view({raw_rows.size(0), from_shape[0], from_shape[1], from_shape[2]}));
+  if (trunk.pool_h * trunk.pool_w > 1) x = F::avg_pool2d(x, F::AvgPool2dFuncOptions({trunk.pool_h, trunk.pool_w}));
+  x = F::normalize(x.flatten(1), F::NormalizeFuncOptions().dim(1));
+  return basis.weight.defined() ? basis.Apply(x) : x;
+}
+
+torch::Tensor TunedStretch::AllFeatures(const FeatureCache& cache) const {
+  torch::NoGradGuard no_grad;
+  std::vector<torch::Tensor> parts;
+  for (int64_t b = 0; b < cache.features.size(0); b += 256)
+    parts.push_back(Features(cache.features.slice(0, b, std::min(b + 256, cache.features.size(0)))));
+  return torch::cat(parts);
+}
+
+namespace {
+
+// Recall@1 of every validation pair; `describe` maps cache rows to descriptors.
+std::vector<ValidationResult> ValidateRows(const std::function<torch::Tensor(const torch::Tensor&)>& describe,
+                                           const FeatureCache& cache, const DataSet& data) {
   torch::NoGradGuard no_grad;
   std::vector<ValidationResult> out;
   for (size_t r = 0; r < data.routes.size(); ++r) {
@@ -228,8 +251,7 @@ std::vector<ValidationResult> ValidateHead(const LinearHead& head, const Feature
         rr.push_back(cache.Row(static_cast<int>(r), ri, i));
         qq.push_back(cache.Row(static_cast<int>(r), qi, i));
       }
-      torch::Tensor R = Describe(head, cache.features.index_select(0, torch::tensor(rr)));
-      torch::Tensor Q = Describe(head, cache.features.index_select(0, torch::tensor(qq)));
+      torch::Tensor R = describe(torch::tensor(rr)), Q = describe(torch::tensor(qq));
       torch::Tensor best = torch::cdist(Q, R).argmin(1);
       const auto& ref = route.traversals[static_cast<size_t>(ri)];
       const auto& qry = route.traversals[static_cast<size_t>(qi)];
@@ -247,21 +269,46 @@ std::vector<ValidationResult> ValidateHead(const LinearHead& head, const Feature
   return out;
 }
 
+}  // namespace
+
+std::vector<ValidationResult> ValidateHead(const LinearHead& head, const FeatureCache& cache, const DataSet& data) {
+  return ValidateRows([&](const torch::Tensor& rows) { return Describe(head, cache.features.index_select(0, rows)); },
+                      cache, data);
+}
+
 std::vector<ValidationResult> TrainHead(LinearHead& head, const FeatureCache& cache, const DataSet& data,
-                                        const TrainOptions& o, bool keep_best) {
+                                        const TrainOptions& o, bool keep_best, TunedStretch* tuned) {
   torch::Tensor W = head.weight.clone().set_requires_grad(true), b = head.bias.clone().set_requires_grad(true);
+  // Rows of the cache -> the head's input: cached features, or the tuned stretch's output.
+  auto inputs = [&](const torch::Tensor& rows) {
+    torch::Tensor x = cache.features.index_select(0, rows);
+    return tuned ? tuned->Features(x) : x;
+  };
+  auto validate = [&](const LinearHead& h) {
+    return ValidateRows([&](const torch::Tensor& rows) { return Describe(h, inputs(rows)); }, cache, data);
+  };
+  std::vector<torch::optim::OptimizerParamGroup> groups;
+  groups.emplace_back(std::vector<torch::Tensor>{W, b});
+  if (tuned) {
+    tuned->blocks->SetRequiresGrad(true);
+    groups.emplace_back(tuned->blocks->Parameters());
+  }
+  const double trunk_lr = o.lr * o.trunk_lr_mult;
   std::unique_ptr<torch::optim::Optimizer> opt;
   // weight_decay adds wd*w to the gradient: the gradient of lambda*||w||^2 is 2*lambda*w.
-  if (o.optimizer == "adam")
-    opt = std::make_unique<torch::optim::Adam>(std::vector<torch::Tensor>{W, b},
-                                               torch::optim::AdamOptions(o.lr).weight_decay(2 * o.weight_decay));
-  else
-    opt = std::make_unique<torch::optim::SGD>(std::vector<torch::Tensor>{W, b},
-                                              torch::optim::SGDOptions(o.lr).momentum(0.9).weight_decay(2 * o.weight_decay));
+  if (o.optimizer == "adam") {
+    opt = std::make_unique<torch::optim::Adam>(groups, torch::optim::AdamOptions(o.lr).weight_decay(2 * o.weight_decay));
+    if (tuned) static_cast<torch::optim::AdamOptions&>(opt->param_groups()[1].options()).lr(trunk_lr);
+  } else {
+    opt = std::make_unique<torch::optim::SGD>(groups, torch::optim::SGDOptions(o.lr).momentum(0.9).weight_decay(2 * o.weight_decay));
+    if (tuned) static_cast<torch::optim::SGDOptions&>(opt->param_groups()[1].options()).lr(trunk_lr);
+  }
   auto current = [&] { return LinearHead{W.detach().clone(), b.detach().clone()}; };
-  std::vector<ValidationResult> best_val = ValidateHead(head, cache, data);
+  std::vector<ValidationResult> best_val = validate(head);
   Print(best_val, 0);
   LinearHead best = head;
+  std::map<std::string, torch::Tensor> best_blocks;
+  if (tuned) best_blocks = tuned->blocks->Weights();
   double best_mean = Mean(best_val);
   const int B = o.batch;
   StepLog log(o, 0);
@@ -279,22 +326,25 @@ std::vector<ValidationResult> TrainHead(LinearHead& head, const FeatureCache& ca
         rows[j * B + k] = SampleRow(cache, rr[j].route, rr[j].traversal, rr[j].frame, rng);
       }
     }
-    torch::Tensor x = cache.features.index_select(0, torch::tensor(rows));
+    torch::Tensor x = inputs(torch::tensor(rows));
     torch::Tensor e = F::normalize(torch::addmm(b, x, W.t()), F::NormalizeFuncOptions().dim(1));
     std::pair<torch::Tensor, double> lr = BatchLoss(data, refs, e, o.batch_negatives, o.margin);
     log.Step(*opt, lr, it);
     if ((o.val_every > 0 && it % o.val_every == 0) || it == o.iterations) {
-      last = ValidateHead(current(), cache, data);
+      last = validate(current());
       Print(last, it);
       if (Mean(last) > best_mean) {
         best_mean = Mean(last);
         best_val = last;
         best = current();
+        if (tuned) best_blocks = tuned->blocks->Weights();
       }
     }
   }
+  if (tuned) tuned->blocks->SetRequiresGrad(false);
   if (keep_best) {
     head = best;
+    if (tuned) tuned->blocks->SetWeights(best_blocks);
     std::fprintf(stderr, "keeping the head with the best mean validation R@1: %.3f\n", best_mean);
     return best_val;
   }
@@ -303,8 +353,9 @@ std::vector<ValidationResult> TrainHead(LinearHead& head, const FeatureCache& ca
 }
 
 void ExportFrozenTrunkModel(const FrozenTrunk& trunk, const LinearHead& head, const std::string& onnx_path,
-                            const nlohmann::json& extra) {
-  ExportTruncatedWithHead(trunk.onnx_path, trunk.layer, head.weight, head.bias, onnx_path, trunk.pool_h, trunk.pool_w);
+                            const nlohmann::json& extra, const std::map<std::string, torch::Tensor>& tuned_weights) {
+  ExportTruncatedWithHead(trunk.onnx_path, trunk.layer, head.weight, head.bias, onnx_path, trunk.pool_h, trunk.pool_w,
+                          tuned_weights);
   inference::ModelSpec spec = trunk.input;
   spec.descriptor_dim = static_cast<int>(head.weight.size(0));
   spec.l2_normalize = true;

@@ -21,6 +21,7 @@
 
 #include "inference/model_spec.h"
 #include "train/dataset.h"
+#include "train/onnx_blocks.h"
 #include "train/trainer.h"
 
 namespace revisit::train {
@@ -33,10 +34,14 @@ struct FrozenTrunk {
   // pool_h x pool_w windows (1 x 1 = none). Pooling along the width makes the descriptor
   // tolerate lateral shifts of the view.
   int pool_h = 1, pool_w = 1;
+  // Fine-tuning: a tensor before `layer` (e.g. "onnx_node!t113"). When set, the cache holds
+  // this tensor's raw output and the trunk's nodes from here to `layer` are trained (OnnxBlocks).
+  std::string tune_from;
 };
 
-// The trunk layer's output shape {C, H, W} for one image (one forward pass in OpenCV dnn).
-std::vector<int64_t> TrunkOutputShape(const FrozenTrunk& trunk);
+// The output shape {C, H, W} of `layer` (default: the trunk layer) for one image (one forward
+// pass in OpenCV dnn).
+std::vector<int64_t> TrunkOutputShape(const FrozenTrunk& trunk, const std::string& layer = "");
 
 // Throws std::invalid_argument unless trunk's pooling windows tile the {C, H, W} map exactly.
 void CheckPooling(const std::vector<int64_t>& shape, const FrozenTrunk& trunk);
@@ -60,7 +65,8 @@ struct FeatureCache {
   int64_t Row(int route, int traversal, int frame) const { return rows.at({route, traversal, frame}); }
 };
 
-// Features of every image in the training and validation ranges of `data`. With a non-empty
+// Features of every image in the training and validation ranges of `data`: the trunk layer's
+// output L2-normalised, or with tune_from set, that tensor's raw output. With a non-empty
 // `cache_dir` they are saved there (features.pt + features.json naming trunk, layer, input and
 // files) and reused by a later run whose trunk, layer, input and files are the same.
 // `copies` augmented versions (train/augment.h, seeded by `seed`) of every training image are
@@ -82,16 +88,32 @@ LinearHead PcaHead(const FeatureCache& cache, const DataSet& data, int dim, floa
 // Recall@1 on every validation pair, from the cached features (the same rule as Validate).
 std::vector<ValidationResult> ValidateHead(const LinearHead& head, const FeatureCache& cache, const DataSet& data);
 
+// The trained stretch of a fine-tuned trunk between the cache and the head: cached raw rows of
+// blocks->from() (shape {C, H, W}) run through `blocks`, are pooled as `trunk` says,
+// L2-normalised and projected by the fixed `basis` (the PCA subspace).
+struct TunedStretch {
+  OnnxBlocks* blocks = nullptr;
+  std::vector<int64_t> from_shape, to_shape;
+  FrozenTrunk trunk;
+  LinearHead basis;
+  torch::Tensor Features(const torch::Tensor& raw_rows) const;
+  // Features of every row of `cache`, in batches, without gradients.
+  torch::Tensor AllFeatures(const FeatureCache& cache) const;
+};
+
 // Trains the head in place with the ratio loss (options: iterations, batch, lr, weight_decay,
 // margin, optimizer, batch_negatives, seed, log_every, val_every). Keeps the head with the best
 // mean validation Recall@1 seen (checked every val_every steps) when keep_best is set. Returns
-// the validation of the head it leaves.
+// the validation of the head it leaves. With `tuned`, `cache` holds raw rows of
+// tuned->blocks->from() and the blocks' weights train too, at trunk_lr_mult x lr (kept with the
+// best head).
 std::vector<ValidationResult> TrainHead(LinearHead& head, const FeatureCache& cache, const DataSet& data,
-                                        const TrainOptions& options, bool keep_best);
+                                        const TrainOptions& options, bool keep_best, TunedStretch* tuned = nullptr);
 
 // Writes trunk (up to `trunk.layer`) [+ its pooling] + head as one ONNX file, and its sidecar. The output is
-// "descriptor" [N, dim]; the sidecar states l2_normalize.
+// "descriptor" [N, dim]; the sidecar states l2_normalize. `tuned_weights` replace trunk
+// initializers of the same names (OnnxBlocks::Weights()).
 void ExportFrozenTrunkModel(const FrozenTrunk& trunk, const LinearHead& head, const std::string& onnx_path,
-                            const nlohmann::json& extra);
+                            const nlohmann::json& extra, const std::map<std::string, torch::Tensor>& tuned_weights = {});
 
 }  // namespace revisit::train

@@ -48,7 +48,7 @@ int main(int argc, char** argv) {
   std::string trunk_onnx, trunk_layer = "onnx_node!t120", head_init = "pca";
   float whiten = 0.5f;
   int pca_dims = 0, aug_copies = 0;
-  std::string trunk_pool = "1x1";
+  std::string trunk_pool = "1x1", tune_from;
   app.add_option("--data", data_path, "training data config (JSON; see README.md, \"The model and how to retrain it\")")->required()->check(CLI::ExistingFile);
   app.add_option("--arch", arch_name, "architecture: caffenet4 (the paper's) or squeezenet_fire2..9 (for an ONNX trunk see --trunk-onnx)")->capture_default_str();
   app.add_option("--dim", dim, "descriptor dimension")->capture_default_str();
@@ -83,6 +83,9 @@ int main(int argc, char** argv) {
         return ParsePool(v, &h, &w) ? std::string() : "expected HxW with H, W >= 1, e.g. 1x2";
       })
       ->capture_default_str();
+  app.add_option("--tune-from", tune_from,
+                 "frozen-trunk mode with --pca-dims: fine-tune the trunk's nodes after this tensor (e.g. "
+                 "'onnx_node!t113') up to --trunk-layer, at --trunk-lr-mult x --lr; features are cached here");
   app.add_option("--head-init", head_init, "frozen-trunk mode without --pca-dims: pca (principal directions of the training features) or random")
       ->check(CLI::IsMember({"pca", "random"}))->capture_default_str();
   app.add_option("--whiten", whiten, "frozen-trunk mode, pca init: eigenvalue^-POWER scaling (0 = plain PCA, 0.5 = whitening)")
@@ -121,41 +124,66 @@ int main(int argc, char** argv) {
       FrozenTrunk trunk = MobileNetTrunk(trunk_onnx, trunk_layer);
       ParsePool(trunk_pool, &trunk.pool_h, &trunk.pool_w);
       const bool pooled = trunk.pool_h * trunk.pool_w > 1;
-      // Pooling is checked against the layer's shape before the features are computed.
+      trunk.tune_from = tune_from;
+      if (!tune_from.empty() && pca_dims <= 0) throw std::runtime_error("--tune-from needs --pca-dims");
+      // Pooling and the nodes to fine-tune are checked before the features are computed.
       std::vector<int64_t> shape;
-      if (pooled) {
+      if (pooled || !tune_from.empty()) {
         shape = TrunkOutputShape(trunk);
         CheckPooling(shape, trunk);
       }
+      std::unique_ptr<OnnxBlocks> blocks;
+      TunedStretch tuned;
+      if (!tune_from.empty()) {
+        blocks = std::make_unique<OnnxBlocks>(trunk_onnx, tune_from, trunk_layer);
+        tuned = {blocks.get(), TrunkOutputShape(trunk, tune_from), shape, trunk, {}};
+        std::fprintf(stderr, "fine-tuning %zu nodes (%s) from %s to %s, %lld weights, at %g x lr\n", blocks->size(),
+                     blocks->Describe().c_str(), tune_from.c_str(), trunk_layer.c_str(),
+                     static_cast<long long>([&] { int64_t n = 0; for (auto& p : blocks->Parameters()) n += p.numel(); return n; }()),
+                     o.trunk_lr_mult);
+      }
       FeatureCache cache = ComputeFeatures(trunk, data, o.run_dir, aug_copies, o.augment, o.seed);
-      if (!shape.empty()) cache.features = PoolFeatures(cache.features, shape, trunk);  // the cache stays unpooled
-      const int64_t f = cache.features.size(1);
+      // The cache stays unpooled (and with --tune-from, raw at that tensor); `at_layer` holds
+      // what the head sees.
+      FeatureCache at_layer = cache;
+      if (blocks) at_layer.features = tuned.AllFeatures(cache);
+      else if (pooled) at_layer.features = PoolFeatures(cache.features, shape, trunk);
+      const int64_t f = at_layer.features.size(1);
       LinearHead head;
       std::vector<ValidationResult> untrained, val;
-      if (pca_dims > 0) {
+      if (blocks) {
+        // As with --pca-dims below, but the subspace stays fixed while the nodes before it train.
+        if (pca_dims < dim) throw std::runtime_error("--pca-dims must be at least --dim");
+        tuned.basis = PcaHead(at_layer, data, pca_dims, whiten);
+        LinearHead map{torch::eye(dim, pca_dims), torch::zeros({dim})};
+        untrained = ValidateHead(map, FeatureCache{tuned.basis.Apply(at_layer.features).detach(), cache.rows, cache.copies}, data);
+        val = TrainHead(map, cache, data, o, keep_best, &tuned);
+        head = {map.weight.mm(tuned.basis.weight), map.weight.mv(tuned.basis.bias) + map.bias};
+      } else if (pca_dims > 0) {
         // Train a dim x pca_dims map on the fixed principal subspace (far fewer parameters than
         // a full dim x F head), starting from "keep the first dim directions".
         if (pca_dims < dim) throw std::runtime_error("--pca-dims must be at least --dim");
-        LinearHead basis = PcaHead(cache, data, pca_dims, whiten);
-        FeatureCache projected{basis.Apply(cache.features).detach(), cache.rows, cache.copies};
+        LinearHead basis = PcaHead(at_layer, data, pca_dims, whiten);
+        FeatureCache projected{basis.Apply(at_layer.features).detach(), cache.rows, cache.copies};
         LinearHead map{torch::eye(dim, pca_dims), torch::zeros({dim})};
         untrained = ValidateHead(map, projected, data);
         val = TrainHead(map, projected, data, o, keep_best);
         head = {map.weight.mm(basis.weight), map.weight.mv(basis.bias) + map.bias};
       } else {
         if (head_init == "pca") {
-          head = PcaHead(cache, data, dim, whiten);
+          head = PcaHead(at_layer, data, dim, whiten);
         } else {
           const double bound = 1.0 / std::sqrt(static_cast<double>(f));
           head = {torch::rand({dim, f}) * 2 * bound - bound, torch::rand({dim}) * 2 * bound - bound};
         }
-        untrained = ValidateHead(head, cache, data);
-        val = TrainHead(head, cache, data, o, keep_best);
+        untrained = ValidateHead(head, at_layer, data);
+        val = TrainHead(head, at_layer, data, o, keep_best);
       }
       const double minutes = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() / 60;
       nlohmann::json extra = {
           {"trained_by", "revisit-train"},
-          {"architecture_detail", "frozen " + fs::path(trunk_onnx).filename().string() + " up to " + trunk_layer +
+          {"architecture_detail", std::string(blocks ? "" : "frozen ") + fs::path(trunk_onnx).filename().string() +
+                                      (blocks ? " fine-tuned after " + tune_from : std::string()) + " up to " + trunk_layer +
                                       (pooled ? ", average-pooled " + trunk_pool : std::string()) + " (" +
                                       std::to_string(f) + " features), L2-normalised, fc to " + std::to_string(dim)},
           {"training",
@@ -164,6 +192,8 @@ int main(int argc, char** argv) {
             {"trunk", fs::path(trunk_onnx).filename().string()},
             {"trunk_layer", trunk_layer},
             {"trunk_pool", {trunk.pool_h, trunk.pool_w}},
+            {"tune_from", tune_from.empty() ? nlohmann::json(nullptr) : nlohmann::json(tune_from)},
+            {"trunk_lr_mult", tune_from.empty() ? nlohmann::json(nullptr) : nlohmann::json(o.trunk_lr_mult)},
             {"head_init", pca_dims > 0 ? std::string("pca subspace + trained map") : head_init},
             {"pca_dims", pca_dims},
             {"whiten", whiten},
@@ -186,7 +216,7 @@ int main(int argc, char** argv) {
       trunk.input.architecture = "frozen_onnx_trunk:" + fs::path(trunk_onnx).stem().string() + ":" + trunk_layer +
                                  (pooled ? ":avgpool" + trunk_pool : std::string());
       if (fs::path(out).has_parent_path()) fs::create_directories(fs::path(out).parent_path());
-      ExportFrozenTrunkModel(trunk, head, out, extra);
+      ExportFrozenTrunkModel(trunk, head, out, extra, blocks ? blocks->Weights() : std::map<std::string, torch::Tensor>{});
       std::fprintf(stderr, "wrote %s and %s\n", out.c_str(), revisit::inference::SidecarPathFor(out).c_str());
       return 0;
     }

@@ -1,12 +1,14 @@
 #include "train/onnx_export.h"
 
 #include <fstream>
+#include <map>
 #include <set>
 #include <stdexcept>
 
 #include <onnx/onnx_pb.h>
 
 #include "inference/model_spec.h"
+#include "train/onnx_blocks.h"
 
 namespace revisit::train {
 
@@ -163,18 +165,15 @@ void ExportOnnx(DescriptorNet& net, const std::string& path) {
 }
 
 void ExportTruncatedWithHead(const std::string& trunk_path, const std::string& layer, const torch::Tensor& weight,
-                             const torch::Tensor& bias, const std::string& path, int pool_h, int pool_w) {
+                             const torch::Tensor& bias, const std::string& path, int pool_h, int pool_w,
+                             const std::map<std::string, torch::Tensor>& replace) {
   onnx::ModelProto model;
   {
     std::ifstream in(trunk_path, std::ios::binary);
     if (!in || !model.ParseFromIstream(&in)) throw std::runtime_error("cannot read ONNX file " + trunk_path);
   }
-  // OpenCV names an unnamed ONNX node "onnx_node!<its output>".
-  const std::string prefix = "onnx_node!";
-  std::string tensor = layer.rfind(prefix, 0) == 0 ? layer.substr(prefix.size()) : layer;
   onnx::GraphProto* g = model.mutable_graph();
-  for (const auto& n : g->node())
-    if (n.name() == layer && n.output_size() > 0) tensor = n.output(0);
+  std::string tensor = OnnxTensorName(*g, trunk_path, layer);
   // Keep only the nodes the layer's output depends on (walking the graph backwards).
   std::set<std::string> needed{tensor};
   std::vector<bool> keep(static_cast<size_t>(g->node_size()), false);
@@ -193,8 +192,22 @@ void ExportTruncatedWithHead(const std::string& trunk_path, const std::string& l
   kept.set_name(g->name() + "_revisit");
   for (int i = 0; i < g->node_size(); ++i)
     if (keep[static_cast<size_t>(i)]) *kept.add_node() = g->node(i);
-  for (const auto& t : g->initializer())
-    if (needed.count(t.name())) *kept.add_initializer() = t;
+  size_t replaced = 0;
+  for (const auto& t : g->initializer()) {
+    if (!needed.count(t.name())) continue;
+    onnx::TensorProto* init = kept.add_initializer();
+    *init = t;
+    auto it = replace.find(t.name());
+    if (it == replace.end()) continue;
+    torch::Tensor v = it->second.detach().contiguous().to(torch::kFloat32);
+    if (std::vector<int64_t>(t.dims().begin(), t.dims().end()) != v.sizes().vec())
+      throw std::runtime_error("new value of initializer " + t.name() + " has the wrong shape");
+    init->clear_float_data();
+    init->set_data_type(onnx::TensorProto::FLOAT);
+    init->set_raw_data(v.data_ptr<float>(), v.numel() * sizeof(float));
+    ++replaced;
+  }
+  if (replaced != replace.size()) throw std::runtime_error("some replaced weights are not initializers the layer needs");
   for (const auto& in : g->input())
     if (needed.count(in.name())) *kept.add_input() = in;
   GraphWriter w(&kept);

@@ -2,6 +2,7 @@
 // protobuf classes (LibTorch's C++ API has no ONNX exporter), and its JSON sidecar.
 #pragma once
 
+#include <map>
 #include <string>
 
 #include <nlohmann/json.hpp>
@@ -22,9 +23,11 @@ void ExportModel(DescriptorNet& net, const std::string& onnx_path, const nlohman
 // Copies the nodes of the ONNX model `trunk_path` that `layer` (a tensor name, a node name, or
 // OpenCV's "onnx_node!<tensor>") depends on, and appends [AveragePool pool_h x pool_w, stride
 // = window, when either is > 1 ->] Flatten -> L2 normalisation -> Gemm(weight [dim, F], bias
-// [dim]) with output "descriptor". The opset stays the trunk's.
+// [dim]) with output "descriptor". The opset stays the trunk's. `replace` gives new values for
+// some of the trunk's initializers (fine-tuned weights, same shapes; throws otherwise).
 void ExportTruncatedWithHead(const std::string& trunk_path, const std::string& layer, const torch::Tensor& weight,
-                             const torch::Tensor& bias, const std::string& path, int pool_h = 1, int pool_w = 1);
+                             const torch::Tensor& bias, const std::string& path, int pool_h = 1, int pool_w = 1,
+                             const std::map<std::string, torch::Tensor>& replace = {});
 
 // The JSON sidecar of `onnx_path`: `spec` (output layer cleared) merged with `extra`.
 void WriteSidecar(const inference::ModelSpec& spec, const std::string& onnx_path, const nlohmann::json& extra);
