@@ -30,6 +30,7 @@ pkg_check_modules(LZ4 REQUIRED IMPORTED_TARGET liblz4)
 set(REVISIT_SOURCE_DIR "${CMAKE_CURRENT_SOURCE_DIR}")
 
 add_compile_options(-Wall -Wextra -Wno-unused-parameter)
+include(GNUInstallDirs)
 
 # Module order follows the data flow: proto -> storage -> index -> inference -> server;
 # client sits on proto only; the evaluator on inference and client.
@@ -57,6 +58,24 @@ find_package(benchmark QUIET)
 if(benchmark_FOUND)
   add_subdirectory(bench)
 endif()
+
+# `cmake --install build [--prefix P]`: the programs, the shipped model where revisitd looks
+# for it (P/share/revisit/models), and the client library as a CMake package:
+# find_package(Revisit) then link revisit::client (client/example shows it).
+install(TARGETS revisitd revisit revisit-eval RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
+if(REVISIT_BUILD_TRAINER)
+  install(TARGETS revisit-train RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
+endif()
+install(FILES models/default.onnx models/default.json DESTINATION ${CMAKE_INSTALL_DATADIR}/revisit/models)
+install(TARGETS revisit_client revisit_proto EXPORT RevisitTargets ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR})
+install(FILES client/revisit_client.h DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}/revisit/client)
+install(EXPORT RevisitTargets NAMESPACE revisit:: DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/Revisit)
+include(CMakePackageConfigHelpers)
+configure_package_config_file(deploy/RevisitConfig.cmake.in ${CMAKE_BINARY_DIR}/RevisitConfig.cmake
+                              INSTALL_DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/Revisit)
+write_basic_package_version_file(${CMAKE_BINARY_DIR}/RevisitConfigVersion.cmake COMPATIBILITY SameMajorVersion)
+install(FILES ${CMAKE_BINARY_DIR}/RevisitConfig.cmake ${CMAKE_BINARY_DIR}/RevisitConfigVersion.cmake
+        DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/Revisit)
 
 if(REVISIT_BUILD_TESTS)
   enable_testing()

@@ -36,3 +36,7 @@ gtest_discover_tests(eval_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY
 add_test(NAME eval_quality_gate
          COMMAND ${PROJECT_SOURCE_DIR}/eval/quality_check.sh $<TARGET_FILE:revisit-eval> ${CMAKE_BINARY_DIR}/quality)
 set_tests_properties(eval_quality_gate PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 600)
+
+# The install tree and the client library's CMake package, used from outside the source tree.
+add_test(NAME install_and_link_client COMMAND ${PROJECT_SOURCE_DIR}/tests/install_test.sh ${CMAKE_BINARY_DIR})
+set_tests_properties(install_and_link_client PROPERTIES TIMEOUT 300)

@@ -293,15 +293,18 @@ std::vector<ValidationResult> TrainHead(LinearHead& head, const FeatureCache& ca
     tuned->blocks->SetRequiresGrad(true);
     groups.emplace_back(tuned->blocks->Parameters());
   }
+  // The pretrained weights train at trunk_lr_mult x lr and are not decayed: decay pulls them
+  // toward zero, not toward the pretrained values (at Adam 1e-4 that wrecked Nordland in 1500
+  // steps).
   const double trunk_lr = o.lr * o.trunk_lr_mult;
   std::unique_ptr<torch::optim::Optimizer> opt;
   // weight_decay adds wd*w to the gradient: the gradient of lambda*||w||^2 is 2*lambda*w.
   if (o.optimizer == "adam") {
     opt = std::make_unique<torch::optim::Adam>(groups, torch::optim::AdamOptions(o.lr).weight_decay(2 * o.weight_decay));
-    if (tuned) static_cast<torch::optim::AdamOptions&>(opt->param_groups()[1].options()).lr(trunk_lr);
+    if (tuned) static_cast<torch::optim::AdamOptions&>(opt->param_groups()[1].options()).lr(trunk_lr).weight_decay(0);
   } else {
     opt = std::make_unique<torch::optim::SGD>(groups, torch::optim::SGDOptions(o.lr).momentum(0.9).weight_decay(2 * o.weight_decay));
-    if (tuned) static_cast<torch::optim::SGDOptions&>(opt->param_groups()[1].options()).lr(trunk_lr);
+    if (tuned) static_cast<torch::optim::SGDOptions&>(opt->param_groups()[1].options()).lr(trunk_lr).weight_decay(0);
   }
   auto current = [&] { return LinearHead{W.detach().clone(), b.detach().clone()}; };
   std::vector<ValidationResult> best_val = validate(head);

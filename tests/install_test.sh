@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# Install test: `cmake --install` into a temporary prefix, build client/example against the
+# installed CMake package (find_package(Revisit), revisit::client), start the installed revisitd
+# from outside the source tree (so it must find the installed model in share/revisit/models) and
+# let the example talk to it.
+# Usage: tests/install_test.sh BUILD_DIR
+set -euo pipefail
+root="$(cd "$(dirname "$0")/.." && pwd)"
+build="$(cd "${1:?usage: $0 BUILD_DIR}" && pwd)"
+tmp="$(mktemp -d)"
+server=""
+cleanup() { [ -n "$server" ] && kill "$server" 2>/dev/null; wait 2>/dev/null; rm -rf "$tmp"; }
+trap cleanup EXIT
+cmake --install "$build" --prefix "$tmp/prefix" >"$tmp/install.log"
+for f in bin/revisitd bin/revisit share/revisit/models/default.onnx share/revisit/models/default.json \
+         include/revisit/client/revisit_client.h lib/cmake/Revisit/RevisitConfig.cmake; do
+  [ -e "$tmp/prefix/$f" ] || { echo "not installed: $f" >&2; exit 1; }
+done
+cmake -S "$root/client/example" -B "$tmp/example" -DCMAKE_PREFIX_PATH="$tmp/prefix" >"$tmp/example.log"
+cmake --build "$tmp/example" >>"$tmp/example.log" || { cat "$tmp/example.log" >&2; exit 1; }
+cd "$tmp"  # not the source tree: the model must come from the prefix
+"$tmp/prefix/bin/revisitd" --listen 127.0.0.1:0 --db "$tmp/db/revisit.db" >"$tmp/server.log" 2>&1 &
+server=$!
+port=""
+for _ in $(seq 1 100); do
+  port="$(sed -n 's/.*listening on 127.0.0.1:\([0-9]*\).*/\1/p' "$tmp/server.log")"
+  [ -n "$port" ] && break
+  kill -0 "$server" 2>/dev/null || { cat "$tmp/server.log" >&2; exit 1; }
+  sleep 0.1
+done
+[ -n "$port" ] || { echo "revisitd did not start" >&2; cat "$tmp/server.log" >&2; exit 1; }
+out="$("$tmp/example/revisit-hello" 127.0.0.1 "$port")"
+echo "$out"
+grep -q '"server":"revisitd"' <<<"$out"
+grep -q '"dim":128' <<<"$out"
+grep -q '^\[\]$' <<<"$out"  # a fresh database has no maps
+echo "install test passed"
