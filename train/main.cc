@@ -188,7 +188,7 @@ int main(int argc, char** argv) {
                                       std::to_string(f) + " features), L2-normalised, fc to " + std::to_string(dim)},
           {"training",
            {{"data", config},
-            {"mode", "frozen_trunk"},
+            {"mode", blocks ? "tuned_trunk" : "frozen_trunk"},
             {"trunk", fs::path(trunk_onnx).filename().string()},
             {"trunk_layer", trunk_layer},
             {"trunk_pool", {trunk.pool_h, trunk.pool_w}},
@@ -213,8 +213,10 @@ int main(int argc, char** argv) {
             {"minutes", minutes}}},
           {"validation", ValidationJson(val)},
           {"validation_head_init", ValidationJson(untrained)}};
-      trunk.input.architecture = "frozen_onnx_trunk:" + fs::path(trunk_onnx).stem().string() + ":" + trunk_layer +
-                                 (pooled ? ":avgpool" + trunk_pool : std::string());
+      trunk.input.architecture = std::string(blocks ? "tuned_onnx_trunk:" : "frozen_onnx_trunk:") +
+                                 fs::path(trunk_onnx).stem().string() + ":" + trunk_layer +
+                                 (pooled ? ":avgpool" + trunk_pool : std::string()) +
+                                 (blocks ? ":tuned_after:" + tune_from : std::string());
       if (fs::path(out).has_parent_path()) fs::create_directories(fs::path(out).parent_path());
       ExportFrozenTrunkModel(trunk, head, out, extra, blocks ? blocks->Weights() : std::map<std::string, torch::Tensor>{});
       std::fprintf(stderr, "wrote %s and %s\n", out.c_str(), revisit::inference::SidecarPathFor(out).c_str());
