@@ -348,6 +348,7 @@ TEST(OnnxBlocks, libtorch_runs_the_nodes_between_two_tensors_as_opencv_does) {
   OnnxBlocks blocks(path, "onnx_node!stem", "down");
   EXPECT_EQ(blocks.Describe(), "Conv Clip Conv Clip Conv Add Conv");
   EXPECT_EQ(blocks.Parameters().size(), 8u);  // four convolutions, weight and bias each
+  EXPECT_EQ(blocks.WeightCount(), (24 * 8 + 24) + (24 * 9 + 24) + (8 * 24 + 8) + (8 * 9 + 8));
   torch::Tensor got = blocks.Forward(stem);
   ASSERT_EQ(got.sizes(), down.sizes());
   EXPECT_LT((got - down).abs().max().item<double>(), 1e-4);

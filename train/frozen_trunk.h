@@ -93,7 +93,7 @@ std::vector<ValidationResult> ValidateHead(const LinearHead& head, const Feature
 // L2-normalised and projected by the fixed `basis` (the PCA subspace).
 struct TunedStretch {
   OnnxBlocks* blocks = nullptr;
-  std::vector<int64_t> from_shape, to_shape;
+  std::vector<int64_t> from_shape;  // {C, H, W} of blocks->from()
   FrozenTrunk trunk;
   LinearHead basis;
   torch::Tensor Features(const torch::Tensor& raw_rows) const;

@@ -136,11 +136,10 @@ int main(int argc, char** argv) {
       TunedStretch tuned;
       if (!tune_from.empty()) {
         blocks = std::make_unique<OnnxBlocks>(trunk_onnx, tune_from, trunk_layer);
-        tuned = {blocks.get(), TrunkOutputShape(trunk, tune_from), shape, trunk, {}};
+        tuned = {blocks.get(), TrunkOutputShape(trunk, tune_from), trunk, {}};
         std::fprintf(stderr, "fine-tuning %zu nodes (%s) from %s to %s, %lld weights, at %g x lr\n", blocks->size(),
                      blocks->Describe().c_str(), tune_from.c_str(), trunk_layer.c_str(),
-                     static_cast<long long>([&] { int64_t n = 0; for (auto& p : blocks->Parameters()) n += p.numel(); return n; }()),
-                     o.trunk_lr_mult);
+                     static_cast<long long>(blocks->WeightCount()), o.trunk_lr_mult);
       }
       FeatureCache cache = ComputeFeatures(trunk, data, o.run_dir, aug_copies, o.augment, o.seed);
       // The cache stays unpooled (and with --tune-from, raw at that tensor); `at_layer` holds

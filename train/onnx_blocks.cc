@@ -218,6 +218,12 @@ void OnnxBlocks::SetRequiresGrad(bool on) {
   for (auto& [name, t] : weights_) t.set_requires_grad(on);
 }
 
+int64_t OnnxBlocks::WeightCount() const {
+  int64_t n = 0;
+  for (const auto& [name, t] : weights_) n += t.numel();
+  return n;
+}
+
 std::string OnnxBlocks::Describe() const {
   std::string s;
   for (const auto& n : nodes_) s += (s.empty() ? "" : " ") + n.op;

@@ -41,6 +41,7 @@ class OnnxBlocks {
   // Copies `w` (as Weights() returns) into the weights, in place.
   void SetWeights(const std::map<std::string, torch::Tensor>& w);
   void SetRequiresGrad(bool on);
+  int64_t WeightCount() const;  // scalars in all weights
 
   const std::string& from() const { return from_; }
   const std::string& to() const { return to_; }
