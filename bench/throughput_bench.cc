@@ -8,12 +8,17 @@
 //   BM_DecodeForward  the same, plus JPEG decoding and preprocessing (what the server must do)
 //   BM_ServerQuery    JPEG queries to revisitd over loopback, pipelined 16 deep (queries/s)
 //   BM_ServerUpload   JPEG uploads, pipelined 16 deep (places/s, each committed to SQLite)
+//   BM_IndexSearch    k = 10 search of one map's FLANN forest at 10k and 100k places (route-like
+//                     synthetic 128-d descriptors), server settings (4 trees, 256 checks) vs exact;
+//                     counter top1_exact: how often the approximate top hit is the exact one
 // Run: ./build/bench/revisit-bench --benchmark_repetitions=5 --benchmark_report_aggregates_only=true
 // and compare the medians' rates (see README, "Benchmarks").
 #include <unistd.h>
 
 #include <filesystem>
+#include <map>
 #include <memory>
+#include <random>
 #include <thread>
 
 #include <benchmark/benchmark.h>
@@ -21,6 +26,7 @@
 #include <opencv2/imgcodecs.hpp>
 
 #include "client/revisit_client.h"
+#include "index/place_index.h"
 #include "inference/describer.h"
 #include "inference/model_spec.h"
 #include "server/server.h"
@@ -180,10 +186,84 @@ void BM_ServerUpload(benchmark::State& state) {
 
 }  // namespace
 
+// A map of n places along random-walk routes of 500 places each (neighbouring places of a
+// route look alike, as along a drive), unit-norm 128-d like the model's descriptors, and 256
+// queries: stored places plus noise, with their exact nearest place.
+struct SearchData {
+  static constexpr int kDim = 128;
+  std::vector<float> rows, queries;
+  std::vector<int64_t> ids, exact_top1;
+};
+
+const SearchData& Searchable(size_t n) {
+  static std::map<size_t, SearchData> cache;
+  auto it = cache.find(n);
+  if (it != cache.end()) return it->second;
+  SearchData& d = cache[n];
+  const int dim = SearchData::kDim;
+  std::mt19937 rng(17);
+  std::normal_distribution<float> g(0.0f, 1.0f);
+  auto normalise = [dim](float* v) {
+    double s = 0;
+    for (int j = 0; j < dim; ++j) s += double(v[j]) * v[j];
+    const float inv = static_cast<float>(1.0 / std::sqrt(s));
+    for (int j = 0; j < dim; ++j) v[j] *= inv;
+  };
+  d.rows.resize(n * dim);
+  std::vector<float> walk(dim);
+  for (size_t i = 0; i < n; ++i) {
+    for (int j = 0; j < dim; ++j) walk[j] = i % 500 == 0 ? g(rng) : walk[j] + 0.15f * g(rng);
+    std::copy(walk.begin(), walk.end(), d.rows.begin() + static_cast<std::ptrdiff_t>(i * dim));
+    normalise(&d.rows[i * dim]);
+    d.ids.push_back(static_cast<int64_t>(i));
+  }
+  const int nq = 256;
+  d.queries.resize(static_cast<size_t>(nq) * dim);
+  for (int q = 0; q < nq; ++q) {
+    const size_t src = std::uniform_int_distribution<size_t>(0, n - 1)(rng);
+    float* v = &d.queries[static_cast<size_t>(q) * dim];
+    for (int j = 0; j < dim; ++j) v[j] = d.rows[src * dim + j] + 0.03f * g(rng);
+    normalise(v);
+    double best = 1e30;
+    int64_t arg = -1;
+    for (size_t i = 0; i < n; ++i) {
+      double s = 0;
+      for (int j = 0; j < dim; ++j) {
+        const double e = double(v[j]) - d.rows[i * dim + j];
+        s += e * e;
+      }
+      if (s < best) best = s, arg = static_cast<int64_t>(i);
+    }
+    d.exact_top1.push_back(arg);
+  }
+  return d;
+}
+
+void BM_IndexSearch(benchmark::State& state) {
+  const size_t n = static_cast<size_t>(state.range(0));
+  const int checks = static_cast<int>(state.range(1));
+  const SearchData& d = Searchable(n);
+  revisit::index::PlaceIndex index(SearchData::kDim, {4, checks});
+  index.Build(d.ids, d.rows.data(), n);
+  const size_t nq = d.exact_top1.size();
+  size_t agree = 0, done = 0;
+  for (auto _ : state) {
+    for (size_t q = 0; q < nq; ++q) {
+      auto hits = index.Search(&d.queries[q * SearchData::kDim], 10);
+      agree += !hits.empty() && hits[0].id == d.exact_top1[q];
+    }
+    done += nq;
+  }
+  state.SetItemsProcessed(static_cast<int64_t>(done));
+  state.counters["top1_exact"] = done ? static_cast<double>(agree) / done : 0;
+}
+
 BENCHMARK(BM_RawForward)->ArgName("threads")->Arg(2)->Arg(1)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_PaperForward)->ArgName("threads")->Arg(2)->Arg(1)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_DecodeForward)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_ServerQuery)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_ServerUpload)->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK(BM_IndexSearch)->ArgNames({"places", "checks"})->Args({10000, 256})->Args({10000, -1})
+    ->Args({100000, 256})->Args({100000, -1})->Unit(benchmark::kMillisecond)->UseRealTime();
 
 BENCHMARK_MAIN();

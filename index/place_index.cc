@@ -2,6 +2,8 @@
 
 #include <unistd.h>
 
+#include <algorithm>
+
 #include <cmath>
 #include <cstdio>
 #include <cstring>
@@ -115,10 +117,30 @@ std::vector<Neighbor> PlaceIndex::Search(const float* query, int k, const std::f
   // Ask for more than k when a filter may drop some; widen until enough survive or all seen.
   size_t want = std::min(total, static_cast<size_t>(k) * (keep ? 4 : 1));
   const int checks = checks_override != 0 ? checks_override : options_.checks;
-  // Exact search asks for as many checks as there are rows rather than FLANN's "unlimited":
-  // the result is the same (every row can be visited, branches are pruned only when they
-  // cannot hold a closer row) and FLANN does not print a warning per query for forests.
-  flann::SearchParams params(checks < 0 ? static_cast<int>(std::max<size_t>(total, 1)) : checks);
+  if (checks < 0) {
+    // Exact search is a linear scan of the rows: FLANN's forest with unlimited checks walks every
+    // leaf of every tree through its heaps, about 14x slower than this at 100k places
+    // (revisit-bench, BM_IndexSearch). Ties go to the earlier row.
+    std::vector<std::pair<float, size_t>> hits;
+    hits.reserve(keep ? 0 : total);
+    for (size_t i = 0; i < total; ++i) {
+      const float* r = rows_[i];
+      float s = 0;
+      for (int j = 0; j < dim_; ++j) {
+        const float e = query[j] - r[j];
+        s += e * e;
+      }
+      const float d = std::sqrt(s);
+      if (max_distance >= 0 && d > max_distance) continue;
+      if (keep && !keep(ids_[i])) continue;
+      hits.emplace_back(d, i);
+    }
+    const size_t m = std::min(hits.size(), static_cast<size_t>(k));
+    std::partial_sort(hits.begin(), hits.begin() + static_cast<std::ptrdiff_t>(m), hits.end());
+    for (size_t i = 0; i < m; ++i) out.push_back({ids_[hits[i].second], hits[i].first});
+    return out;
+  }
+  flann::SearchParams params(checks);
   params.sorted = true;
   for (;;) {
     std::vector<size_t> idx(want);

@@ -50,21 +50,36 @@ TEST(PlaceIndex, matches_exact_search_with_unlimited_checks) {
       EXPECT_NEAR(got[i].distance, want[i].first, 1e-3);
     }
   }
+  // The forest itself (approximate, 256 checks over 500 rows) finds the exact top hit for
+  // nearly every query.
+  PlaceIndex forest(dim, {4, 256});
+  forest.Build(ids, rows.data(), n);
+  int agree = 0;
+  for (int q = 0; q < 20; ++q) {
+    auto got = forest.Search(&queries[q * dim], k);
+    ASSERT_FALSE(got.empty());
+    agree += got[0].id == Exact(rows, ids, &queries[q * dim], dim)[0].second;
+  }
+  EXPECT_GE(agree, 18);
 }
 
 TEST(PlaceIndex, incremental_adds_are_searchable_and_exact) {
   const int dim = 16, n = 300;
   auto rows = RandomRows(n, dim, 5);
   std::vector<int64_t> ids;
-  PlaceIndex index(dim, {2, -1});
+  PlaceIndex index(dim, {2, -1}), forest(dim, {2, 32});
   for (int i = 0; i < n; ++i) {
     index.Add(i + 1, &rows[i * dim]);
+    forest.Add(i + 1, &rows[i * dim]);
     ids.push_back(i + 1);
-    // A row just added is its own nearest neighbour at distance 0.
-    auto self = index.Search(&rows[i * dim], 1);
-    ASSERT_EQ(self.size(), 1u);
-    ASSERT_EQ(self[0].id, i + 1);
-    EXPECT_NEAR(self[0].distance, 0.0f, 1e-5);
+    // A row just added is its own nearest neighbour at distance 0, exactly and in the forest
+    // (it lies in the leaf the query descends to).
+    for (const PlaceIndex* idx : {&index, &forest}) {
+      auto self = idx->Search(&rows[i * dim], 1);
+      ASSERT_EQ(self.size(), 1u);
+      ASSERT_EQ(self[0].id, i + 1);
+      EXPECT_NEAR(self[0].distance, 0.0f, 1e-5);
+    }
   }
   EXPECT_EQ(index.size(), size_t(n));
   auto q = RandomRows(1, dim, 9);
