@@ -90,7 +90,8 @@ std::vector<ValidationResult> ValidateHead(const LinearHead& head, const Feature
 
 // The trained stretch of a fine-tuned trunk between the cache and the head: cached raw rows of
 // blocks->from() (shape {C, H, W}) run through `blocks`, are pooled as `trunk` says,
-// L2-normalised and projected by the fixed `basis` (the PCA subspace).
+// L2-normalised and projected by the fixed `basis` (the PCA subspace; no projection while
+// `basis` is empty, which is how the subspace is fitted).
 struct TunedStretch {
   OnnxBlocks* blocks = nullptr;
   std::vector<int64_t> from_shape;  // {C, H, W} of blocks->from()

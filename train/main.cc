@@ -150,15 +150,7 @@ int main(int argc, char** argv) {
       const int64_t f = at_layer.features.size(1);
       LinearHead head;
       std::vector<ValidationResult> untrained, val;
-      if (blocks) {
-        // As with --pca-dims below, but the subspace stays fixed while the nodes before it train.
-        if (pca_dims < dim) throw std::runtime_error("--pca-dims must be at least --dim");
-        tuned.basis = PcaHead(at_layer, data, pca_dims, whiten);
-        LinearHead map{torch::eye(dim, pca_dims), torch::zeros({dim})};
-        untrained = ValidateHead(map, FeatureCache{tuned.basis.Apply(at_layer.features).detach(), cache.rows, cache.copies}, data);
-        val = TrainHead(map, cache, data, o, keep_best, &tuned);
-        head = {map.weight.mm(tuned.basis.weight), map.weight.mv(tuned.basis.bias) + map.bias};
-      } else if (pca_dims > 0) {
+      if (pca_dims > 0) {
         // Train a dim x pca_dims map on the fixed principal subspace (far fewer parameters than
         // a full dim x F head), starting from "keep the first dim directions".
         if (pca_dims < dim) throw std::runtime_error("--pca-dims must be at least --dim");
@@ -166,7 +158,13 @@ int main(int argc, char** argv) {
         FeatureCache projected{basis.Apply(at_layer.features).detach(), cache.rows, cache.copies};
         LinearHead map{torch::eye(dim, pca_dims), torch::zeros({dim})};
         untrained = ValidateHead(map, projected, data);
-        val = TrainHead(map, projected, data, o, keep_best);
+        if (blocks) {
+          // The subspace stays fixed while the nodes before it train on the raw cache.
+          tuned.basis = basis;
+          val = TrainHead(map, cache, data, o, keep_best, &tuned);
+        } else {
+          val = TrainHead(map, projected, data, o, keep_best);
+        }
         head = {map.weight.mm(basis.weight), map.weight.mv(basis.bias) + map.bias};
       } else {
         if (head_init == "pca") {
@@ -191,8 +189,8 @@ int main(int argc, char** argv) {
             {"trunk", fs::path(trunk_onnx).filename().string()},
             {"trunk_layer", trunk_layer},
             {"trunk_pool", {trunk.pool_h, trunk.pool_w}},
-            {"tune_from", tune_from.empty() ? nlohmann::json(nullptr) : nlohmann::json(tune_from)},
-            {"trunk_lr_mult", tune_from.empty() ? nlohmann::json(nullptr) : nlohmann::json(o.trunk_lr_mult)},
+            {"tune_from", blocks ? nlohmann::json(tune_from) : nlohmann::json(nullptr)},
+            {"trunk_lr_mult", blocks ? nlohmann::json(o.trunk_lr_mult) : nlohmann::json(nullptr)},
             {"head_init", pca_dims > 0 ? std::string("pca subspace + trained map") : head_init},
             {"pca_dims", pca_dims},
             {"whiten", whiten},
