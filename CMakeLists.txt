@@ -33,7 +33,9 @@ add_compile_options(-Wall -Wextra -Wno-unused-parameter)
 include(GNUInstallDirs)
 
 # Module order follows the data flow: proto -> storage -> index -> inference -> server;
-# client sits on proto only; the evaluator on inference and client.
+# client sits on proto only; the evaluator on inference and client. common (hashing) sits
+# under index, inference and server.
+add_subdirectory(common)
 add_subdirectory(proto)
 add_subdirectory(storage)
 add_subdirectory(index)

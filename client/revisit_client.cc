@@ -103,6 +103,15 @@ nlohmann::json UploadHeader(const std::string& map, const PlaceUpload& p) {
   return h;
 }
 
+UploadResult UploadResultOf(const nlohmann::json& h) {
+  UploadResult r;
+  r.ok = true;
+  r.place_id = h.value("place_id", int64_t(0));
+  r.seq = h.value("seq", int64_t(0));
+  r.duplicate = h.value("duplicate", false);
+  return r;
+}
+
 }  // namespace
 
 void Client::Impl::Pipeline(size_t count, int window, const std::function<uint32_t(size_t)>& send,
@@ -192,8 +201,7 @@ nlohmann::json Client::MapInfo(const std::string& map) { return Call(uint8_t(Mes
 nlohmann::json Client::Stats() { return Call(uint8_t(MessageType::kStats), nlohmann::json::object()).first; }
 
 UploadResult Client::Upload(const std::string& map, const PlaceUpload& p) {
-  auto h = Call(uint8_t(MessageType::kUpload), UploadHeader(map, p), p.image).first;
-  return UploadResult{true, h.value("place_id", int64_t(0)), h.value("seq", int64_t(0)), "", ""};
+  return UploadResultOf(Call(uint8_t(MessageType::kUpload), UploadHeader(map, p), p.image).first);
 }
 
 void Client::UploadMany(const std::string& map, size_t count, const std::function<PlaceUpload(size_t)>& next,
@@ -209,8 +217,7 @@ void Client::UploadMany(const std::string& map, size_t count, const std::functio
         if (IsError(f)) {
           std::tie(r.error_code, r.error_message) = ErrorOf(f);
         } else {
-          auto h = HeaderOf(f);
-          r = UploadResult{true, h.value("place_id", int64_t(0)), h.value("seq", int64_t(0)), "", ""};
+          r = UploadResultOf(HeaderOf(f));
         }
         done(i, r);
       });

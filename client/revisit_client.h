@@ -50,7 +50,7 @@ struct QueryOptions {
 struct PlaceUpload {
   std::string traversal;
   std::string name;
-  int64_t seq = -1;  // < 0: the server assigns the next seq of the traversal
+  int64_t seq = -1;  // < 0: the server assigns the next seq of the traversal; >= 0 makes a retry safe
   std::optional<double> timestamp;
   nlohmann::json meta = nlohmann::json::object();
   std::string image;  // encoded image bytes (JPEG, PNG, ...)
@@ -60,6 +60,9 @@ struct UploadResult {
   bool ok = false;
   int64_t place_id = 0;
   int64_t seq = 0;
+  // The traversal already held this seq with the same image bytes (a retry): nothing new was
+  // stored and place_id is the place stored before.
+  bool duplicate = false;
   std::string error_code, error_message;  // when !ok
 };
 

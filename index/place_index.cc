@@ -11,7 +11,8 @@
 #include <stdexcept>
 
 #include <flann/flann.hpp>
-#include <openssl/evp.h>
+
+#include "common/sha256.h"
 
 namespace revisit::index {
 
@@ -21,22 +22,6 @@ constexpr char kTag[4] = {'R', 'V', 'K', 'D'};
 constexpr uint32_t kFormatVersion = 1;
 constexpr size_t kHashSize = 32;
 constexpr size_t kBlobHeader = 4 + 4 + 4 + 8 + kHashSize + kHashSize;
-
-class Sha256 {
- public:
-  Sha256() : ctx_(EVP_MD_CTX_new()) { EVP_DigestInit_ex(ctx_, EVP_sha256(), nullptr); }
-  ~Sha256() { EVP_MD_CTX_free(ctx_); }
-  void Update(const void* p, size_t n) { EVP_DigestUpdate(ctx_, p, n); }
-  std::string Final() {
-    unsigned char md[EVP_MAX_MD_SIZE];
-    unsigned int len = 0;
-    EVP_DigestFinal_ex(ctx_, md, &len);
-    return std::string(reinterpret_cast<char*>(md), len);
-  }
-
- private:
-  EVP_MD_CTX* ctx_;
-};
 
 template <typename T>
 void Put(std::string& s, T v) {

@@ -1,11 +1,9 @@
 #include "inference/describer.h"
 
 #include <fstream>
-#include <iomanip>
-#include <sstream>
 #include <stdexcept>
 
-#include <openssl/evp.h>
+#include "common/sha256.h"
 
 namespace revisit::inference {
 
@@ -91,24 +89,16 @@ std::vector<float> Describer::DescribeImage(const cv::Mat& image) {
 }
 
 std::string ModelIdentity(const ModelFiles& files, const ModelSpec& spec) {
-  EVP_MD_CTX* ctx = EVP_MD_CTX_new();
-  EVP_DigestInit_ex(ctx, EVP_sha256(), nullptr);
+  Sha256 h;
   std::ifstream in(files.model_path, std::ios::binary);
   std::vector<char> buf(1 << 16);
   while (in) {
     in.read(buf.data(), buf.size());
-    if (in.gcount() > 0) EVP_DigestUpdate(ctx, buf.data(), static_cast<size_t>(in.gcount()));
+    if (in.gcount() > 0) h.Update(buf.data(), static_cast<size_t>(in.gcount()));
   }
   nlohmann::json prep = spec.ToJson();
-  std::string fields = prep["input"].dump() + prep["output"].dump();
-  EVP_DigestUpdate(ctx, fields.data(), fields.size());
-  unsigned char md[EVP_MAX_MD_SIZE];
-  unsigned int len = 0;
-  EVP_DigestFinal_ex(ctx, md, &len);
-  EVP_MD_CTX_free(ctx);
-  std::ostringstream hex;
-  for (unsigned int i = 0; i < len; ++i) hex << std::hex << std::setw(2) << std::setfill('0') << int(md[i]);
-  return hex.str();
+  h.Update(prep["input"].dump() + prep["output"].dump());
+  return Hex(h.Final());
 }
 
 }  // namespace revisit::inference

@@ -41,6 +41,7 @@ inline constexpr const char* kUnknownMessage = "unknown_message";       // unkno
 inline constexpr const char* kUnsupportedProtocol = "unsupported_protocol";  // hello asks for another protocol
 inline constexpr const char* kUnknownMap = "unknown_map";
 inline constexpr const char* kMapExists = "map_exists";
+inline constexpr const char* kPlaceExists = "place_exists";             // upload: seq taken by another image
 inline constexpr const char* kBadImage = "bad_image";                   // body does not decode as an image
 inline constexpr const char* kBadDescriptor = "bad_descriptor";         // wrong length or non-finite
 inline constexpr const char* kModelMismatch = "model_mismatch";         // map made by another model

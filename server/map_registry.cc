@@ -52,6 +52,7 @@ bool MapRegistry::LoadMap(const storage::MapRow& row, std::string* error) {
     ids.push_back(p.id);
     auto& next = m->next_seq[p.traversal];
     next = std::max(next, p.seq + 1);
+    m->by_seq.emplace(std::make_pair(p.traversal, p.seq), p.id);
     m->places.emplace(p.id, std::move(p));
   }
   if (!m->compatible) {
@@ -172,8 +173,37 @@ bool MapRegistry::Info(const std::string& name, nlohmann::json* out, Error* erro
 
 bool MapRegistry::CheckUsable(const std::string& name, Error* error) { return Find(name, error, true) != nullptr; }
 
+bool MapRegistry::CheckRetryLocked(MapState& m, const std::string& map, const storage::PlaceRow& place,
+                                   storage::PlaceRow* stored, bool* duplicate, Error* error) {
+  *duplicate = false;
+  if (place.seq < 0) return true;
+  std::shared_lock<std::shared_mutex> ml(m.mu);
+  auto it = m.by_seq.find({place.traversal, place.seq});
+  if (it == m.by_seq.end()) return true;
+  const storage::PlaceRow& there = m.places.at(it->second);
+  if (!there.image_sha256.empty() && there.image_sha256 == place.image_sha256) {
+    *duplicate = true;
+    *stored = there;
+    return true;
+  }
+  const std::string where = "traversal '" + place.traversal + "' of map '" + map + "' already has seq " +
+                            std::to_string(place.seq) + " (place " + std::to_string(there.id) + ", '" + there.name + "')";
+  *error = {errc::kPlaceExists, there.image_sha256.empty()
+                                    ? where + ", stored without an image hash, so a retry cannot be recognised"
+                                    : where + " from another image; upload this one under another seq"};
+  return false;
+}
+
+bool MapRegistry::CheckRetry(const std::string& map, const storage::PlaceRow& place, storage::PlaceRow* stored,
+                             bool* duplicate, Error* error) {
+  auto m = Find(map, error, true);
+  if (!m) return false;
+  return CheckRetryLocked(*m, map, place, stored, duplicate, error);
+}
+
 bool MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, const std::vector<float>& descriptor,
-                           storage::PlaceRow* stored, Error* error) {
+                           storage::PlaceRow* stored, bool* duplicate, Error* error) {
+  *duplicate = false;
   auto m = Find(map, error, true);
   if (!m) return false;
   if (static_cast<int>(descriptor.size()) != m->row.dim) {
@@ -194,6 +224,9 @@ bool MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, cons
     }
   }
   place.map_id = m->row.id;
+  // Under write_mu: no other upload to this map can store the same seq in between.
+  if (!CheckRetryLocked(*m, map, place, stored, duplicate, error)) return false;
+  if (*duplicate) return true;
   if (place.seq < 0) {
     std::shared_lock<std::shared_mutex> ml(m->mu);
     auto it = m->next_seq.find(place.traversal);
@@ -209,6 +242,7 @@ bool MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, cons
     std::unique_lock<std::shared_mutex> ml(m->mu);
     auto& next = m->next_seq[place.traversal];
     next = std::max(next, place.seq + 1);
+    m->by_seq.emplace(std::make_pair(place.traversal, place.seq), place.id);
     m->places[place.id] = place;
   }
   m->dirty = true;

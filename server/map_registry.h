@@ -50,9 +50,17 @@ class MapRegistry {
   bool Info(const std::string& name, nlohmann::json* out, proto::Error* error);
   // Checks that a map exists and is usable with this model (before any inference is spent).
   bool CheckUsable(const std::string& name, proto::Error* error);
+  // An upload with a seq (>= 0) names its place: the same traversal, seq and image bytes
+  // (place.image_sha256) again is a retry. Before inference: true with *duplicate set and
+  // *stored filled when the place is already stored; false with place_exists when that seq
+  // holds another image (or one stored without a hash, which cannot be compared).
+  bool CheckRetry(const std::string& map, const storage::PlaceRow& place, storage::PlaceRow* stored, bool* duplicate,
+                  proto::Error* error);
   // Stores a place (committed before returning) and makes it searchable. seq < 0: next in traversal.
+  // Checks again as CheckRetry does (a concurrent upload of the same place): a duplicate is not
+  // stored again, *stored is the place already there and *duplicate is set.
   bool AddPlace(const std::string& map, storage::PlaceRow place, const std::vector<float>& descriptor,
-                storage::PlaceRow* stored, proto::Error* error);
+                storage::PlaceRow* stored, bool* duplicate, proto::Error* error);
   bool Query(const std::string& map, const std::vector<float>& descriptor, const QuerySpec& spec,
              std::vector<Candidate>* out, proto::Error* error);
 
@@ -69,6 +77,7 @@ class MapRegistry {
     std::shared_mutex mu;  // guards places and traversal seq counters
     std::unordered_map<int64_t, storage::PlaceRow> places;
     std::map<std::string, int64_t> next_seq;
+    std::map<std::pair<std::string, int64_t>, int64_t> by_seq;  // (traversal, seq) -> first place id
     std::mutex write_mu;  // one writer per map at a time: keeps index order == place id order
     std::atomic<bool> dirty{false};
     std::string index_state;  // "loaded", "rebuilt: <why>", "empty"
@@ -76,6 +85,9 @@ class MapRegistry {
   std::shared_ptr<MapState> Find(const std::string& name, proto::Error* error, bool need_compatible);
   bool LoadMap(const storage::MapRow& row, std::string* error);
   bool SaveIndex(MapState& m);
+  // CheckRetry's rule on a found map; takes m.mu shared.
+  bool CheckRetryLocked(MapState& m, const std::string& map, const storage::PlaceRow& place, storage::PlaceRow* stored,
+                        bool* duplicate, proto::Error* error);
 
   storage::Database* db_;
   const std::string model_identity_;

@@ -6,6 +6,7 @@
 #include <boost/asio/post.hpp>
 #include <opencv2/imgcodecs.hpp>
 
+#include "common/sha256.h"
 #include "inference/model_spec.h"
 
 namespace revisit::server {
@@ -212,13 +213,26 @@ void RequestHandler::HandleUpload(Frame request, nlohmann::json h, Reply reply) 
   place.name = name;
   if (!std::isnan(timestamp)) place.timestamp = timestamp;
   place.meta_json = meta.dump();
+  place.image_sha256 = Sha256Hex(request.body);
+  auto respond = [this](const Frame& req, Reply& reply, const storage::PlaceRow& stored, bool duplicate) {
+    nlohmann::json j = PlaceJson(stored);
+    j["duplicate"] = duplicate;
+    Finish(req, reply, proto::MakeResponse(req, j));
+  };
+  // A retry of a stored place is answered without inference.
+  storage::PlaceRow stored;
+  bool duplicate = false;
+  if (!registry_->CheckRetry(map, place, &stored, &duplicate, &e)) return Fail(request, reply, e.code, e.message);
+  if (duplicate) return respond(request, reply, stored, true);
   const Frame req_copy_header{request.type, request.flags, request.request_id, {}, {}};
   DescribeThen(std::move(request), std::move(reply),
-               [this, req_copy_header, map, place](std::vector<float> d, Reply reply) mutable {
+               [this, req_copy_header, map, place, respond](std::vector<float> d, Reply reply) mutable {
                  proto::Error e;
                  storage::PlaceRow stored;
-                 if (!registry_->AddPlace(map, place, d, &stored, &e)) return Fail(req_copy_header, reply, e.code, e.message);
-                 Finish(req_copy_header, reply, proto::MakeResponse(req_copy_header, PlaceJson(stored)));
+                 bool duplicate = false;
+                 if (!registry_->AddPlace(map, place, d, &stored, &duplicate, &e))
+                   return Fail(req_copy_header, reply, e.code, e.message);
+                 respond(req_copy_header, reply, stored, duplicate);
                });
 }
 

@@ -63,7 +63,7 @@ class Transaction {
   bool ok_ = false, done_ = false;
 };
 
-const char* kSchemaV1 = R"sql(
+const char* kSchema = R"sql(
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS maps (
   id INTEGER PRIMARY KEY,
@@ -83,7 +83,8 @@ CREATE TABLE IF NOT EXISTS places (
   seq INTEGER NOT NULL,
   name TEXT NOT NULL,
   timestamp REAL,
-  meta TEXT NOT NULL DEFAULT '{}');
+  meta TEXT NOT NULL DEFAULT '{}',
+  image_sha256 TEXT);
 CREATE INDEX IF NOT EXISTS places_by_map ON places(map_id, id);
 CREATE TABLE IF NOT EXISTS descriptors (
   place_id INTEGER PRIMARY KEY REFERENCES places(id) ON DELETE CASCADE,
@@ -139,7 +140,7 @@ Status Database::Migrate() {
   std::lock_guard<std::mutex> lock(mu_);
   Transaction tx(db_);
   if (!tx.ok()) return Status::Error("storage_error", std::string("cannot start migration: ") + sqlite3_errmsg(db_));
-  Status s = Exec(kSchemaV1);
+  Status s = Exec(kSchema);
   if (!s.ok) return s;
   int version = 0;
   {
@@ -150,7 +151,18 @@ Status Database::Migrate() {
     return Status::Error("storage_error", "database schema version " + std::to_string(version) +
                                               " is newer than this build supports (" + std::to_string(kSchemaVersion) + ")");
   if (version < kSchemaVersion) {
-    // Version 0 -> 1: the tables above. Later versions add their steps here, in order.
+    // Version 0 -> 1: the tables above (a new file gets them at once). Later steps, in order:
+    // 1 -> 2: places remember the SHA-256 of their image (an upload retried under the same
+    // traversal and seq is recognised); places stored before have none.
+    bool has_hash = false;
+    {
+      Stmt cols(db_, "SELECT 1 FROM pragma_table_info('places') WHERE name = 'image_sha256'");
+      has_hash = cols.Step() == SQLITE_ROW;
+    }
+    if (!has_hash) {
+      Status add = Exec("ALTER TABLE places ADD COLUMN image_sha256 TEXT");
+      if (!add.ok) return add;
+    }
     Stmt up(db_, "INSERT OR REPLACE INTO meta(key, value) VALUES ('schema_version', ?)");
     up.Bind(1, std::to_string(kSchemaVersion));
     if (up.Step() != SQLITE_DONE) return up.Error("cannot record schema version");
@@ -215,10 +227,12 @@ Status Database::AddPlace(PlaceRow* place, const float* descriptor, int dim) {
     traversal_id = q.Int(0);
   }
   {
-    Stmt ins(db_, "INSERT INTO places(map_id, traversal_id, seq, name, timestamp, meta) VALUES (?, ?, ?, ?, ?, ?)");
+    Stmt ins(db_,
+             "INSERT INTO places(map_id, traversal_id, seq, name, timestamp, meta, image_sha256) VALUES (?, ?, ?, ?, ?, ?, ?)");
     ins.Bind(1, place->map_id).Bind(2, traversal_id).Bind(3, place->seq).Bind(4, place->name);
     if (place->timestamp) ins.Bind(5, *place->timestamp); else ins.BindNull(5);
     ins.Bind(6, place->meta_json);
+    if (place->image_sha256.empty()) ins.BindNull(7); else ins.Bind(7, place->image_sha256);
     if (ins.Step() != SQLITE_DONE) return ins.Error("cannot insert place");
     place->id = sqlite3_last_insert_rowid(db_);
   }
@@ -236,7 +250,7 @@ Status Database::LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::
   places->clear();
   descriptors->clear();
   Stmt s(db_,
-         "SELECT p.id, t.name, p.seq, p.name, p.timestamp, p.meta, d.data FROM places p "
+         "SELECT p.id, t.name, p.seq, p.name, p.timestamp, p.meta, d.data, p.image_sha256 FROM places p "
          "JOIN traversals t ON t.id = p.traversal_id JOIN descriptors d ON d.place_id = p.id "
          "WHERE p.map_id = ? ORDER BY p.id");
   s.Bind(1, map_id);
@@ -250,6 +264,7 @@ Status Database::LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::
     p.name = s.Text(3);
     if (!s.IsNull(4)) p.timestamp = s.Double(4);
     p.meta_json = s.Text(5);
+    if (!s.IsNull(7)) p.image_sha256 = s.Text(7);
     std::string blob = s.Blob(6);
     if (blob.size() != sizeof(float) * size_t(dim))
       return Status::Error("storage_error", "descriptor of place " + std::to_string(p.id) + " has " +

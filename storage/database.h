@@ -1,7 +1,7 @@
 // Database: the SQLite file that holds every map (WAL mode, versioned schema).
 //
 // Tables: meta (schema version), maps (name, model identity, descriptor dim), traversals,
-// places (name, seq, timestamp, metadata JSON), descriptors (float32 BLOB per place) and
+// places (name, seq, timestamp, metadata JSON, image SHA-256), descriptors (float32 BLOB per place) and
 // index_blobs (a map's persisted search index). A place and its descriptor are written in one
 // transaction, committed (synchronous=FULL) before the upload is acknowledged.
 //
@@ -44,6 +44,7 @@ struct PlaceRow {
   std::string name;
   std::optional<double> timestamp;
   std::string meta_json = "{}";  // free-form metadata (pose, GPS, ...)
+  std::string image_sha256;      // hex SHA-256 of the uploaded image's bytes; empty for places stored before schema 2
 };
 
 struct TraversalCount {
@@ -58,7 +59,7 @@ struct IndexBlob {
 
 class Database {
  public:
-  static constexpr int kSchemaVersion = 1;
+  static constexpr int kSchemaVersion = 2;
 
   // Opens (creating if needed) the database at `path` (":memory:" for tests). Fails when the
   // file is not a SQLite database or has a newer schema than this build knows.

@@ -292,6 +292,69 @@ TEST_F(ServerTest, restart_on_same_database_gives_identical_answers) {
   }
 }
 
+TEST_F(ServerTest, retried_uploads_are_recognised_and_taken_seqs_refused) {
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("m");
+  UploadPlaces(c, "m", "day", 10);
+  std::vector<int64_t> ids(10);
+  for (const auto& cand : c.Query("m", Jpeg(PlaceImage(0)), {10})) ids[cand.seq] = cand.place_id;
+  const int64_t described = c.Stats()["inference"]["images"];
+  // An interrupted upload rerun: seqs 0-9 again with the same bytes, then 10-14 new.
+  std::vector<revisit::client::UploadResult> results(15);
+  c.UploadMany(
+      "m", 15,
+      [&](size_t i) {
+        return revisit::client::PlaceUpload{"day", "place" + std::to_string(i) + ".jpg", static_cast<int64_t>(i), {},
+                                            nlohmann::json::object(), Jpeg(PlaceImage(static_cast<int>(i)))};
+      },
+      [&](size_t i, const revisit::client::UploadResult& r) { results[i] = r; });
+  for (size_t i = 0; i < 15; ++i) {
+    ASSERT_TRUE(results[i].ok) << i << ": " << results[i].error_message;
+    EXPECT_EQ(results[i].duplicate, i < 10) << i;
+    EXPECT_EQ(results[i].seq, static_cast<int64_t>(i));
+    if (i < 10) {
+      EXPECT_EQ(results[i].place_id, ids[i]) << i;
+    }
+  }
+  EXPECT_EQ(c.MapInfo("m")["places"], 15);
+  EXPECT_EQ(c.Stats()["inference"]["images"], described + 5);  // retries skip inference
+  // Another image under a taken seq is refused, and nothing changes.
+  try {
+    c.Upload("m", {"day", "other.jpg", 3, {}, nlohmann::json::object(), Jpeg(PlaceImage(77))});
+    ADD_FAILURE() << "expected place_exists";
+  } catch (const ClientError& e) {
+    EXPECT_EQ(e.code(), "place_exists");
+    EXPECT_NE(std::string(e.what()).find("seq 3"), std::string::npos) << e.what();
+  }
+  EXPECT_EQ(c.MapInfo("m")["places"], 15);
+  // The same seq in another traversal is another place.
+  EXPECT_FALSE(c.Upload("m", {"night", "n3.jpg", 3, {}, nlohmann::json::object(), Jpeg(PlaceImage(3))}).duplicate);
+  // Two copies of one new upload in flight at once store one place.
+  std::vector<revisit::client::UploadResult> twins(2);
+  c.UploadMany(
+      "m", 2,
+      [&](size_t) { return revisit::client::PlaceUpload{"day", "p20.jpg", 20, {}, nlohmann::json::object(), Jpeg(PlaceImage(20))}; },
+      [&](size_t i, const revisit::client::UploadResult& r) { twins[i] = r; });
+  ASSERT_TRUE(twins[0].ok && twins[1].ok);
+  EXPECT_EQ(twins[0].place_id, twins[1].place_id);
+  EXPECT_EQ(int(twins[0].duplicate) + int(twins[1].duplicate), 1);
+  EXPECT_EQ(c.MapInfo("m")["places"], 17);
+  // Without a seq there is nothing to recognise a retry by: a new place each time.
+  auto a = c.Upload("m", {"day", "free.jpg", -1, {}, nlohmann::json::object(), Jpeg(PlaceImage(30))});
+  auto b = c.Upload("m", {"day", "free.jpg", -1, {}, nlohmann::json::object(), Jpeg(PlaceImage(30))});
+  EXPECT_FALSE(a.duplicate || b.duplicate);
+  EXPECT_EQ(b.seq, a.seq + 1);
+  // The hashes are stored: after a restart a retry is still recognised.
+  StopServer();
+  StartServer();
+  Client d = Connect();
+  auto again = d.Upload("m", {"day", "place4.jpg", 4, {}, nlohmann::json::object(), Jpeg(PlaceImage(4))});
+  EXPECT_TRUE(again.duplicate);
+  EXPECT_EQ(again.place_id, ids[4]);
+  EXPECT_EQ(d.MapInfo("m")["places"], 19);
+}
+
 TEST_F(ServerTest, stale_index_is_rebuilt_and_foreign_model_maps_refused) {
   StartServer();
   {

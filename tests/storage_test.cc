@@ -69,6 +69,7 @@ TEST_F(StorageTest, places_and_descriptors_round_trip_across_reopen) {
     EXPECT_EQ(db->CreateMap("campus", "model-abc", 128, nullptr).code, "exists");
     PlaceRow p;
     p.map_id = m.id, p.traversal = "day1", p.seq = 0, p.name = "a.jpg", p.timestamp = 12.5, p.meta_json = R"({"x":1})";
+    p.image_sha256 = "ab12";
     ASSERT_TRUE(db->AddPlace(&p, d1.data(), 128).ok);
     PlaceRow q;
     q.map_id = m.id, q.traversal = "night", q.seq = 3, q.name = "b.jpg";
@@ -89,8 +90,10 @@ TEST_F(StorageTest, places_and_descriptors_round_trip_across_reopen) {
   ASSERT_TRUE(places[0].timestamp.has_value());
   EXPECT_DOUBLE_EQ(*places[0].timestamp, 12.5);
   EXPECT_EQ(places[0].meta_json, R"({"x":1})");
+  EXPECT_EQ(places[0].image_sha256, "ab12");
   EXPECT_FALSE(places[1].timestamp.has_value());
   EXPECT_EQ(places[1].seq, 3);
+  EXPECT_EQ(places[1].image_sha256, "");
   EXPECT_EQ(std::vector<float>(rows.begin(), rows.begin() + 128), d1);
   EXPECT_EQ(std::vector<float>(rows.begin() + 128, rows.end()), d2);
   auto travs = db->Traversals(m.id);
@@ -168,4 +171,60 @@ TEST_F(StorageTest, refuses_a_newer_schema) {
   Status s;
   EXPECT_FALSE(Database::Open(path_, &s));
   EXPECT_NE(s.message.find("newer"), std::string::npos);
+}
+
+TEST_F(StorageTest, migrates_a_version_1_file_and_keeps_its_places) {
+  // A file as a version-1 build wrote it: places without image hashes.
+  {
+    sqlite3* raw = nullptr;
+    ASSERT_EQ(sqlite3_open(path_.c_str(), &raw), SQLITE_OK);
+    const char* v1 = R"sql(
+      CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+      INSERT INTO meta VALUES ('schema_version', '1');
+      CREATE TABLE maps (id INTEGER PRIMARY KEY, name TEXT NOT NULL UNIQUE, model_identity TEXT NOT NULL,
+                         dim INTEGER NOT NULL, created_at REAL NOT NULL);
+      CREATE TABLE traversals (id INTEGER PRIMARY KEY, map_id INTEGER NOT NULL REFERENCES maps(id) ON DELETE CASCADE,
+                               name TEXT NOT NULL, UNIQUE (map_id, name));
+      CREATE TABLE places (id INTEGER PRIMARY KEY, map_id INTEGER NOT NULL REFERENCES maps(id) ON DELETE CASCADE,
+                           traversal_id INTEGER NOT NULL REFERENCES traversals(id) ON DELETE CASCADE,
+                           seq INTEGER NOT NULL, name TEXT NOT NULL, timestamp REAL, meta TEXT NOT NULL DEFAULT '{}');
+      CREATE TABLE descriptors (place_id INTEGER PRIMARY KEY REFERENCES places(id) ON DELETE CASCADE, data BLOB NOT NULL);
+      CREATE TABLE index_blobs (map_id INTEGER PRIMARY KEY REFERENCES maps(id) ON DELETE CASCADE, data BLOB NOT NULL,
+                                saved_at REAL NOT NULL);
+      INSERT INTO maps VALUES (1, 'old', 'id', 2, 0);
+      INSERT INTO traversals VALUES (1, 1, 't');
+      INSERT INTO places VALUES (1, 1, 1, 0, 'old.jpg', NULL, '{}');
+      INSERT INTO descriptors VALUES (1, x'0000803f00000040');
+    )sql";
+    ASSERT_EQ(sqlite3_exec(raw, v1, nullptr, nullptr, nullptr), SQLITE_OK) << sqlite3_errmsg(raw);
+    sqlite3_close(raw);
+  }
+  {
+    auto db = Open();
+    ASSERT_TRUE(db);
+    MapRow m;
+    ASSERT_TRUE(db->GetMap("old", &m).ok);
+    PlaceRow p;
+    p.map_id = m.id, p.traversal = "t", p.seq = 1, p.name = "new.jpg", p.image_sha256 = "cd34";
+    const float d[2] = {3, 4};
+    ASSERT_TRUE(db->AddPlace(&p, d, 2).ok);
+  }
+  auto db = Open();
+  std::vector<PlaceRow> places;
+  std::vector<float> rows;
+  ASSERT_TRUE(db->LoadPlaces(1, &places, &rows, 2).ok);
+  ASSERT_EQ(places.size(), 2u);
+  EXPECT_EQ(places[0].name, "old.jpg");
+  EXPECT_EQ(places[0].image_sha256, "");
+  EXPECT_EQ(places[1].image_sha256, "cd34");
+  EXPECT_EQ(rows, (std::vector<float>{1, 2, 3, 4}));
+  sqlite3* raw = nullptr;
+  ASSERT_EQ(sqlite3_open(path_.c_str(), &raw), SQLITE_OK);
+  sqlite3_stmt* st = nullptr;
+  ASSERT_EQ(sqlite3_prepare_v2(raw, "SELECT value FROM meta WHERE key = 'schema_version'", -1, &st, nullptr), SQLITE_OK);
+  ASSERT_EQ(sqlite3_step(st), SQLITE_ROW);
+  EXPECT_EQ(std::string(reinterpret_cast<const char*>(sqlite3_column_text(st, 0))),
+            std::to_string(Database::kSchemaVersion));
+  sqlite3_finalize(st);
+  sqlite3_close(raw);
 }

@@ -146,16 +146,23 @@ int main(int argc, char** argv) {
   auto* map_delete = map_cmd->add_subcommand("delete", "delete a map and everything in it");
   map_delete->add_option("NAME", map_name, "map name")->required();
 
-  auto* upload = app.add_subcommand("upload", "upload a folder of images as one traversal, in file-name order");
+  auto* upload = app.add_subcommand(
+      "upload",
+      "upload a folder of images as one traversal, in file-name order: the i-th file gets seq FIRST_SEQ + i. "
+      "Rerunning an interrupted upload is safe: images the traversal already holds under the same seq are "
+      "recognised by their bytes and not stored again; a different image under a taken seq fails with place_exists");
   std::string traversal, meta_path, folder;
   bool quiet = false;
   int window = 16;
+  int64_t first_seq = 0;
   upload->add_option("--map", map_name, "map to upload into")->required();
   upload->add_option("--traversal", traversal, "traversal name (e.g. day1)")->required();
   upload->add_option("--meta", meta_path, "CSV with a 'name' column and optional timestamp, x, y, z, yaw, lat, lon, ...")
       ->check(CLI::ExistingFile);
   upload->add_flag("--quiet", quiet, "no progress bar");
   upload->add_option("--window", window, "uploads in flight at once")->capture_default_str();
+  upload->add_option("--first-seq", first_seq, "seq of the first file (to add a second folder after a traversal's last place)")
+      ->capture_default_str()->check(CLI::NonNegativeNumber);
   upload->add_option("FOLDER", folder, "folder of images")->required()->check(CLI::ExistingDirectory);
 
   auto* query = app.add_subcommand("query", "query a map with images; prints ranked candidates per image");
@@ -211,14 +218,14 @@ int main(int argc, char** argv) {
       std::map<std::string, nlohmann::json> meta;
       if (!meta_path.empty()) meta = ReadMeta(meta_path);
       Progress progress(files.size(), !quiet);
-      size_t done = 0, failed = 0;
+      size_t done = 0, failed = 0, already = 0;
       c.UploadMany(
           map_name, files.size(),
           [&](size_t i) {
             revisit::client::PlaceUpload p;
             p.traversal = traversal;
             p.name = files[i].filename().string();
-            p.seq = static_cast<int64_t>(i);
+            p.seq = first_seq + static_cast<int64_t>(i);
             p.image = ReadFile(files[i].string());
             auto it = meta.find(p.name);
             if (it != meta.end()) {
@@ -232,6 +239,7 @@ int main(int argc, char** argv) {
           },
           [&](size_t i, const revisit::client::UploadResult& r) {
             ++done;
+            if (r.ok && r.duplicate) ++already;
             if (!r.ok) {
               ++failed;
               std::fprintf(stderr, "\n%s: %s: %s\n", files[i].filename().c_str(), r.error_code.c_str(),
@@ -240,8 +248,8 @@ int main(int argc, char** argv) {
             progress.Update(done);
           },
           window);
-      std::fprintf(stderr, "uploaded %zu of %zu images to %s/%s\n", done - failed, files.size(), map_name.c_str(),
-                   traversal.c_str());
+      std::fprintf(stderr, "uploaded %zu of %zu images to %s/%s (%zu new, %zu already stored from an earlier run)\n",
+                   done - failed, files.size(), map_name.c_str(), traversal.c_str(), done - failed - already, already);
       if (failed) return 3;
     } else if (query->parsed()) {
       revisit::client::QueryOptions o;
