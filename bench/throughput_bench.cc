@@ -258,6 +258,30 @@ void BM_IndexSearch(benchmark::State& state) {
   state.counters["top1_exact"] = done ? static_cast<double>(agree) / done : 0;
 }
 
+// Persisting one map's index as the server does every --index-save-interval while it changes
+// (Serialize), and checking and loading it at start (Load). bytes: the blob's size.
+void BM_IndexSave(benchmark::State& state) {
+  const size_t n = static_cast<size_t>(state.range(0));
+  const SearchData& d = Searchable(n);
+  revisit::index::PlaceIndex index(SearchData::kDim, {4, 256});
+  index.Build(d.ids, d.rows.data(), n);
+  size_t bytes = 0;
+  for (auto _ : state) bytes = index.Serialize().size();
+  state.counters["bytes"] = static_cast<double>(bytes);
+}
+
+void BM_IndexLoad(benchmark::State& state) {
+  const size_t n = static_cast<size_t>(state.range(0));
+  const SearchData& d = Searchable(n);
+  revisit::index::PlaceIndex built(SearchData::kDim, {4, 256});
+  built.Build(d.ids, d.rows.data(), n);
+  const std::string blob = built.Serialize();
+  revisit::index::PlaceIndex index(SearchData::kDim, {4, 256});
+  std::string why;
+  for (auto _ : state)
+    if (!index.Load(blob, d.ids, d.rows.data(), n, &why)) state.SkipWithError(why.c_str());
+}
+
 BENCHMARK(BM_RawForward)->ArgName("threads")->Arg(2)->Arg(1)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_PaperForward)->ArgName("threads")->Arg(2)->Arg(1)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_DecodeForward)->Unit(benchmark::kMillisecond)->UseRealTime();
@@ -265,5 +289,7 @@ BENCHMARK(BM_ServerQuery)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_ServerUpload)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_IndexSearch)->ArgNames({"places", "checks"})->Args({10000, 256})->Args({10000, -1})
     ->Args({100000, 256})->Args({100000, -1})->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK(BM_IndexSave)->ArgName("places")->Arg(10000)->Arg(100000)->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK(BM_IndexLoad)->ArgName("places")->Arg(10000)->Arg(100000)->Unit(benchmark::kMillisecond)->UseRealTime();
 
 BENCHMARK_MAIN();
