@@ -239,12 +239,19 @@ const SearchData& Searchable(size_t n) {
   return d;
 }
 
-void BM_IndexSearch(benchmark::State& state) {
+// A forest (4 trees, as the server builds) over the first state.range(0) places of Searchable.
+std::unique_ptr<revisit::index::PlaceIndex> BuiltIndex(const benchmark::State& state, int checks = 256) {
   const size_t n = static_cast<size_t>(state.range(0));
-  const int checks = static_cast<int>(state.range(1));
   const SearchData& d = Searchable(n);
-  revisit::index::PlaceIndex index(SearchData::kDim, {4, checks});
-  index.Build(d.ids, d.rows.data(), n);
+  auto index = std::make_unique<revisit::index::PlaceIndex>(SearchData::kDim, revisit::index::IndexOptions{4, checks});
+  index->Build(d.ids, d.rows.data(), n);
+  return index;
+}
+
+void BM_IndexSearch(benchmark::State& state) {
+  const SearchData& d = Searchable(static_cast<size_t>(state.range(0)));
+  const auto built = BuiltIndex(state, static_cast<int>(state.range(1)));
+  const revisit::index::PlaceIndex& index = *built;
   const size_t nq = d.exact_top1.size();
   size_t agree = 0, done = 0;
   for (auto _ : state) {
@@ -261,25 +268,30 @@ void BM_IndexSearch(benchmark::State& state) {
 // Persisting one map's index as the server does every --index-save-interval while it changes
 // (Serialize), and checking and loading it at start (Load). bytes: the blob's size.
 void BM_IndexSave(benchmark::State& state) {
-  const size_t n = static_cast<size_t>(state.range(0));
-  const SearchData& d = Searchable(n);
-  revisit::index::PlaceIndex index(SearchData::kDim, {4, 256});
-  index.Build(d.ids, d.rows.data(), n);
+  const auto index = BuiltIndex(state);
   size_t bytes = 0;
-  for (auto _ : state) bytes = index.Serialize().size();
+  for (auto _ : state) bytes = index->Serialize().size();
   state.counters["bytes"] = static_cast<double>(bytes);
 }
 
 void BM_IndexLoad(benchmark::State& state) {
   const size_t n = static_cast<size_t>(state.range(0));
   const SearchData& d = Searchable(n);
-  revisit::index::PlaceIndex built(SearchData::kDim, {4, 256});
-  built.Build(d.ids, d.rows.data(), n);
-  const std::string blob = built.Serialize();
+  const std::string blob = BuiltIndex(state)->Serialize();
   revisit::index::PlaceIndex index(SearchData::kDim, {4, 256});
   std::string why;
   for (auto _ : state)
     if (!index.Load(blob, d.ids, d.rows.data(), n, &why)) state.SkipWithError(why.c_str());
+}
+
+// Deleting one place: the forest is rebuilt over the remaining rows.
+void BM_IndexRemove(benchmark::State& state) {
+  const auto index = BuiltIndex(state);
+  int64_t next = 0;
+  for (auto _ : state) {
+    const int64_t victim = next++;
+    index->Remove([victim](int64_t id) { return id == victim; });
+  }
 }
 
 BENCHMARK(BM_RawForward)->ArgName("threads")->Arg(2)->Arg(1)->Unit(benchmark::kMillisecond)->UseRealTime();
@@ -291,5 +303,6 @@ BENCHMARK(BM_IndexSearch)->ArgNames({"places", "checks"})->Args({10000, 256})->A
     ->Args({100000, 256})->Args({100000, -1})->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_IndexSave)->ArgName("places")->Arg(10000)->Arg(100000)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_IndexLoad)->ArgName("places")->Arg(10000)->Arg(100000)->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK(BM_IndexRemove)->ArgName("places")->Arg(10000)->Arg(100000)->Unit(benchmark::kMillisecond)->UseRealTime();
 
 BENCHMARK_MAIN();

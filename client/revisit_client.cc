@@ -200,6 +200,12 @@ nlohmann::json Client::ListMaps() { return Call(uint8_t(MessageType::kListMaps),
 nlohmann::json Client::MapInfo(const std::string& map) { return Call(uint8_t(MessageType::kMapInfo), {{"map", map}}).first; }
 nlohmann::json Client::Stats() { return Call(uint8_t(MessageType::kStats), nlohmann::json::object()).first; }
 
+int64_t Client::DeletePlaces(const std::string& map, const std::string& traversal, std::optional<int64_t> seq) {
+  nlohmann::json h = {{"map", map}, {"traversal", traversal}};
+  if (seq) h["seq"] = *seq;
+  return Call(uint8_t(MessageType::kDeletePlaces), h).first.value("deleted", int64_t(0));
+}
+
 UploadResult Client::Upload(const std::string& map, const PlaceUpload& p) {
   return UploadResultOf(Call(uint8_t(MessageType::kUpload), UploadHeader(map, p), p.image).first);
 }

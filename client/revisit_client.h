@@ -88,6 +88,8 @@ class Client {
   nlohmann::json Stats();
 
   UploadResult Upload(const std::string& map, const PlaceUpload& place);  // throws on error
+  // Deletes a traversal's places: all of them, or the one(s) at `seq`. Returns how many.
+  int64_t DeletePlaces(const std::string& map, const std::string& traversal, std::optional<int64_t> seq = std::nullopt);
   // UploadMany and QueryMany resend a request that the server refused with "overloaded"
   // (its inference queue was full, nothing was done) up to `retries` times, waiting about 5 ms,
   // 10 ms, ... 640 ms between tries (each wait 50-100% of that, at random, so that refused

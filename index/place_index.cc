@@ -65,19 +65,57 @@ void PlaceIndex::ResetLocked() {
 }
 
 void PlaceIndex::Build(const std::vector<int64_t>& ids, const float* rows, size_t n) {
+  std::lock_guard<std::mutex> writer(write_mu_);
+  Contents c = MakeContents(ids, rows, n);
   std::unique_lock<std::shared_mutex> lock(mu_);
-  ResetLocked();
-  if (n == 0) return;
-  chunks_.emplace_back(rows, rows + n * dim_);
-  float* base = chunks_.back().data();
-  for (size_t i = 0; i < n; ++i) rows_.push_back(base + i * dim_);
-  ids_ = ids;
+  SwapIn(c);
+}
+
+PlaceIndex::Contents PlaceIndex::MakeContents(const std::vector<int64_t>& ids, const float* rows, size_t n) const {
+  Contents c;
+  if (n == 0) return c;
+  c.chunks.emplace_back(rows, rows + n * dim_);
+  float* base = c.chunks.back().data();
+  for (size_t i = 0; i < n; ++i) c.rows.push_back(base + i * dim_);
+  c.ids = ids;
   flann::Matrix<float> m(base, n, dim_);
-  index_ = std::make_unique<FlannIndex>(m, flann::KDTreeIndexParams(options_.trees));
-  index_->buildIndex();
+  c.index = std::make_unique<FlannIndex>(m, flann::KDTreeIndexParams(options_.trees));
+  c.index->buildIndex();
+  return c;
+}
+
+void PlaceIndex::SwapIn(Contents& c) {
+  index_ = std::move(c.index);
+  chunks_ = std::move(c.chunks);
+  ids_ = std::move(c.ids);
+  rows_ = std::move(c.rows);
+}
+
+size_t PlaceIndex::Remove(const std::function<bool(int64_t)>& drop) {
+  std::lock_guard<std::mutex> writer(write_mu_);  // no Add or Build in between
+  std::vector<int64_t> ids;
+  std::vector<float> rows;
+  size_t before = 0;
+  {
+    std::shared_lock<std::shared_mutex> lock(mu_);
+    before = ids_.size();
+    for (size_t i = 0; i < ids_.size(); ++i) {
+      if (drop(ids_[i])) continue;
+      ids.push_back(ids_[i]);
+      rows.insert(rows.end(), rows_[i], rows_[i] + dim_);
+    }
+  }
+  const size_t removed = before - ids.size();
+  if (removed == 0) return 0;
+  // The new forest is built while queries still search the old one.
+  Contents c = MakeContents(ids, rows.data(), ids.size());
+  std::unique_lock<std::shared_mutex> lock(mu_);
+  SwapIn(c);
+  return removed;
 }
 
 void PlaceIndex::Add(int64_t id, const float* row) {
+  std::lock_guard<std::mutex> writer(write_mu_);
   std::unique_lock<std::shared_mutex> lock(mu_);
   chunks_.emplace_back(row, row + dim_);
   float* p = chunks_.back().data();
@@ -184,6 +222,7 @@ std::string PlaceIndex::Serialize() const {
 
 bool PlaceIndex::Load(const std::string& blob, const std::vector<int64_t>& ids, const float* rows, size_t n,
                       std::string* why) {
+  std::lock_guard<std::mutex> writer(write_mu_);
   auto fail = [&](const std::string& reason) {
     *why = reason;
     std::unique_lock<std::shared_mutex> lock(mu_);

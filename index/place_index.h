@@ -3,6 +3,8 @@
 // FLANN keeps raw pointers into the rows it indexes, so the index owns its rows in chunks that
 // never move. Queries take a shared lock and run concurrently; Add takes the exclusive lock for
 // the short time FLANN needs to insert into its trees (it rebuilds when the map has doubled).
+// Remove builds a new forest over the remaining rows while queries still search the old one,
+// then swaps it in.
 //
 // Persisted form (Serialize/Load): "RVKD" tag, format version, dim, row count, SHA-256 of the
 // ids and descriptor rows it was built over, SHA-256 of the FLANN payload, then the payload.
@@ -50,6 +52,9 @@ class PlaceIndex {
   void Build(const std::vector<int64_t>& ids, const float* rows, size_t n);
   // Adds one row; searchable when this returns.
   void Add(int64_t id, const float* row);
+  // Removes the rows whose id `drop` selects, keeping the others in their order, and rebuilds
+  // the forest over them (FLANN cannot delete from its trees). Returns the rows removed.
+  size_t Remove(const std::function<bool(int64_t)>& drop);
 
   // The k nearest rows for which `keep(id)` is true (all when keep is empty), nearest first,
   // at most `max_distance` away (negative = no limit). checks < 0 uses the option's value.
@@ -66,10 +71,20 @@ class PlaceIndex {
 
  private:
   using FlannIndex = flann::Index<flann::L2<float>>;
+  // Everything a search reads, built aside and swapped in under the exclusive lock.
+  struct Contents {
+    std::unique_ptr<FlannIndex> index;
+    std::deque<std::vector<float>> chunks;
+    std::vector<int64_t> ids;
+    std::vector<const float*> rows;
+  };
+  Contents MakeContents(const std::vector<int64_t>& ids, const float* rows, size_t n) const;
+  void SwapIn(Contents& c);
   void ResetLocked();
 
   const int dim_;
   const IndexOptions options_;
+  std::mutex write_mu_;  // one writer (Build, Add, Remove, Load) at a time
   mutable std::shared_mutex mu_;
   std::unique_ptr<FlannIndex> index_;
   std::deque<std::vector<float>> chunks_;  // row storage FLANN points into; never moves

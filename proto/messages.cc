@@ -15,6 +15,7 @@ const char* MessageName(uint8_t type) {
     case MessageType::kQuery: return "query";
     case MessageType::kDescribe: return "describe";
     case MessageType::kStats: return "stats";
+    case MessageType::kDeletePlaces: return "delete_places";
     case MessageType::kError: return "error";
   }
   return "unknown";

@@ -23,6 +23,7 @@ enum class MessageType : uint8_t {
   kQuery = 0x07,
   kDescribe = 0x08,
   kStats = 0x09,
+  kDeletePlaces = 0x0A,
   kError = 0x7F,  // only ever sent by the server
 };
 
@@ -42,6 +43,7 @@ inline constexpr const char* kUnsupportedProtocol = "unsupported_protocol";  // 
 inline constexpr const char* kUnknownMap = "unknown_map";
 inline constexpr const char* kMapExists = "map_exists";
 inline constexpr const char* kPlaceExists = "place_exists";             // upload: seq taken by another image
+inline constexpr const char* kUnknownPlace = "unknown_place";           // delete_places: no such traversal / seq
 inline constexpr const char* kBadImage = "bad_image";                   // body does not decode as an image
 inline constexpr const char* kBadDescriptor = "bad_descriptor";         // wrong length or non-finite
 inline constexpr const char* kModelMismatch = "model_mismatch";         // map made by another model

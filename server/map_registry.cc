@@ -26,7 +26,7 @@ nlohmann::json PlaceJson(const storage::PlaceRow& p) {
 }
 
 MapRegistry::MapRegistry(storage::Database* db, std::string model_identity, int dim, index::IndexOptions index_options,
-                         std::function<void(const std::string&)> log)
+                         std::function<void(LogLevel, const std::string&)> log)
     : db_(db), model_identity_(std::move(model_identity)), dim_(dim), index_options_(index_options), log_(std::move(log)) {}
 
 bool MapRegistry::LoadAll(std::string* error) {
@@ -56,7 +56,7 @@ bool MapRegistry::LoadMap(const storage::MapRow& row, std::string* error) {
     m->places.emplace(p.id, std::move(p));
   }
   if (!m->compatible) {
-    log_("map '" + row.name + "' was made by another model (" + row.model_identity.substr(0, 12) +
+    log_(LogLevel::kWarning, "map '" + row.name + "' was made by another model (" + row.model_identity.substr(0, 12) +
          "…, this server runs " + model_identity_.substr(0, 12) +
          "…): it stays stored but refuses uploads and queries (model_mismatch) until served by its own model");
     m->index_state = "not loaded: model mismatch";
@@ -70,7 +70,8 @@ bool MapRegistry::LoadMap(const storage::MapRow& row, std::string* error) {
       if (!bs.ok) why = bs.code == "not_found" ? "no saved index" : bs.message;
       m->index->Build(ids, rows.data(), ids.size());
       m->index_state = "rebuilt (" + why + ")";
-      log_("map '" + row.name + "': index rebuilt from " + std::to_string(ids.size()) + " stored descriptors (" + why + ")");
+      log_(LogLevel::kWarning, "map '" + row.name + "': index rebuilt from " + std::to_string(ids.size()) +
+                                   " stored descriptors (" + why + ")");
       m->dirty = true;
       SaveIndex(*m);
     }
@@ -250,6 +251,42 @@ bool MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, cons
   return true;
 }
 
+bool MapRegistry::DeletePlaces(const std::string& map, const std::string& traversal, std::optional<int64_t> seq,
+                               int64_t* deleted, Error* error) {
+  auto m = Find(map, error, false);
+  if (!m) return false;
+  std::lock_guard<std::mutex> w(m->write_mu);
+  std::vector<int64_t> ids;
+  storage::Status s = db_->DeletePlaces(m->row.id, traversal, seq, &ids);
+  if (!s.ok) {
+    *error = s.code == "not_found" ? Error{errc::kUnknownPlace, "map '" + map + "': " + s.message} : FromStorage(s);
+    return false;
+  }
+  const std::set<int64_t> gone(ids.begin(), ids.end());
+  m->index->Remove([&](int64_t id) { return gone.count(id) > 0; });
+  {
+    std::unique_lock<std::shared_mutex> ml(m->mu);
+    for (int64_t id : ids) {
+      auto it = m->places.find(id);
+      if (it == m->places.end()) continue;
+      auto bs = m->by_seq.find({it->second.traversal, it->second.seq});
+      if (bs != m->by_seq.end() && bs->second == id) m->by_seq.erase(bs);
+      m->places.erase(it);
+    }
+    // The traversal's next seq follows its last remaining place.
+    int64_t next = -1;
+    for (const auto& [id, p] : m->places)
+      if (p.traversal == traversal) next = std::max(next, p.seq + 1);
+    if (next < 0) m->next_seq.erase(traversal);
+    else m->next_seq[traversal] = next;
+  }
+  m->dirty = true;
+  *deleted = static_cast<int64_t>(ids.size());
+  log_(LogLevel::kInfo, "map '" + map + "': deleted " + std::to_string(ids.size()) + " place(s) of traversal '" + traversal + "'" +
+       (seq ? " at seq " + std::to_string(*seq) : std::string()));
+  return true;
+}
+
 bool MapRegistry::Query(const std::string& map, const std::vector<float>& descriptor, const QuerySpec& spec,
                         std::vector<Candidate>* out, Error* error) {
   auto m = Find(map, error, true);
@@ -283,7 +320,7 @@ bool MapRegistry::SaveIndex(MapState& m) {
   storage::Status s = db_->SaveIndexBlob(m.row.id, m.index->Serialize());
   if (!s.ok) {
     m.dirty = true;
-    log_("map '" + m.row.name + "': cannot save index: " + s.message);
+    log_(LogLevel::kWarning, "map '" + m.row.name + "': cannot save index: " + s.message);
     return false;
   }
   return true;

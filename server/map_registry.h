@@ -6,6 +6,7 @@
 #include <map>
 #include <memory>
 #include <mutex>
+#include <optional>
 #include <shared_mutex>
 #include <string>
 #include <unordered_map>
@@ -33,11 +34,14 @@ struct QuerySpec {
 // A place as it appears in responses: place_id, traversal, seq, name, meta, timestamp.
 nlohmann::json PlaceJson(const storage::PlaceRow& place);
 
+enum class LogLevel { kInfo, kWarning };
+
 class MapRegistry {
  public:
-  // `log` receives one line per notable event (index rebuilt, map made by another model).
+  // `log` receives one line per notable event: warnings (index rebuilt, map made by another
+  // model, a failed save) and operator actions (places deleted, at info level).
   MapRegistry(storage::Database* db, std::string model_identity, int dim, index::IndexOptions index_options,
-              std::function<void(const std::string&)> log);
+              std::function<void(LogLevel, const std::string&)> log);
 
   // Loads every map and its index (rebuilding stale or missing indexes). Returns false on a
   // storage failure (message in *error).
@@ -61,6 +65,10 @@ class MapRegistry {
   // stored again, *stored is the place already there and *duplicate is set.
   bool AddPlace(const std::string& map, storage::PlaceRow place, const std::vector<float>& descriptor,
                 storage::PlaceRow* stored, bool* duplicate, proto::Error* error);
+  // Deletes a traversal's places (all, or those at `seq`) from the database and the index.
+  // *deleted: how many. unknown_place when the traversal or seq does not exist.
+  bool DeletePlaces(const std::string& map, const std::string& traversal, std::optional<int64_t> seq,
+                    int64_t* deleted, proto::Error* error);
   bool Query(const std::string& map, const std::vector<float>& descriptor, const QuerySpec& spec,
              std::vector<Candidate>* out, proto::Error* error);
 
@@ -93,7 +101,7 @@ class MapRegistry {
   const std::string model_identity_;
   const int dim_;
   const index::IndexOptions index_options_;
-  std::function<void(const std::string&)> log_;
+  std::function<void(LogLevel, const std::string&)> log_;
   std::shared_mutex mu_;
   std::map<std::string, std::shared_ptr<MapState>> maps_;
 };

@@ -1,6 +1,7 @@
 #include "server/request_handler.h"
 
 #include <cmath>
+#include <optional>
 #include <thread>
 
 #include <boost/asio/post.hpp>
@@ -138,6 +139,23 @@ void RequestHandler::Handle(Frame request, Reply reply) {
         if (type == MessageType::kCreateMap) info = {{"map", map}, {"created", true}};
         if (type == MessageType::kDeleteMap) info = {{"map", map}, {"deleted", true}};
         Finish(request, reply, proto::MakeResponse(request, info));
+      });
+      return;
+    }
+    case MessageType::kDeletePlaces: {
+      std::string map, traversal;
+      int64_t seq = -1;
+      if (!Required(h, "map", &map, &why) || !Required(h, "traversal", &traversal, &why) ||
+          !Optional(h, "seq", &seq, &why))
+        return Fail(request, reply, errc::kBadRequest, why);
+      if (h.contains("seq") && seq < 0) return Fail(request, reply, errc::kBadRequest, "field 'seq' must be >= 0");
+      std::optional<int64_t> which;
+      if (h.contains("seq")) which = seq;
+      boost::asio::post(work_, [this, request = std::move(request), reply = std::move(reply), map, traversal, which]() mutable {
+        proto::Error e;
+        int64_t deleted = 0;
+        if (!registry_->DeletePlaces(map, traversal, which, &deleted, &e)) return Fail(request, reply, e.code, e.message);
+        Finish(request, reply, proto::MakeResponse(request, {{"map", map}, {"traversal", traversal}, {"deleted", deleted}}));
       });
       return;
     }

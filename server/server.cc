@@ -36,7 +36,10 @@ void Server::Start() {
   db_ = storage::Database::Open(options_.db_path, &st);
   if (!db_) throw std::runtime_error(st.message);
   registry_ = std::make_unique<MapRegistry>(db_.get(), identity, spec.descriptor_dim, options_.index,
-                                            [](const std::string& m) { spdlog::warn("{}", m); });
+                                            [](LogLevel level, const std::string& m) {
+                                              if (level == LogLevel::kWarning) spdlog::warn("{}", m);
+                                              else spdlog::info("{}", m);
+                                            });
   std::string error;
   if (!registry_->LoadAll(&error)) throw std::runtime_error("cannot load maps from " + options_.db_path + ": " + error);
   spdlog::info("database {} ({} maps)", options_.db_path, registry_->map_count());

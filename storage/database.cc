@@ -277,6 +277,43 @@ Status Database::LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::
   return Status::Ok();
 }
 
+Status Database::DeletePlaces(int64_t map_id, const std::string& traversal, std::optional<int64_t> seq,
+                              std::vector<int64_t>* deleted) {
+  std::lock_guard<std::mutex> lock(mu_);
+  deleted->clear();
+  Transaction tx(db_);
+  if (!tx.ok()) return Status::Error("storage_error", std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
+  int64_t traversal_id = 0;
+  {
+    Stmt q(db_, "SELECT id FROM traversals WHERE map_id = ? AND name = ?");
+    q.Bind(1, map_id).Bind(2, traversal);
+    if (q.Step() != SQLITE_ROW) return Status::Error("not_found", "no traversal named '" + traversal + "'");
+    traversal_id = q.Int(0);
+  }
+  {
+    Stmt q(db_, seq ? "SELECT id FROM places WHERE traversal_id = ? AND seq = ? ORDER BY id"
+                    : "SELECT id FROM places WHERE traversal_id = ? ORDER BY id");
+    q.Bind(1, traversal_id);
+    if (seq) q.Bind(2, *seq);
+    while (q.Step() == SQLITE_ROW) deleted->push_back(q.Int(0));
+  }
+  if (deleted->empty() && seq)
+    return Status::Error("not_found", "traversal '" + traversal + "' has no place at seq " + std::to_string(*seq));
+  {
+    Stmt d(db_, seq ? "DELETE FROM places WHERE traversal_id = ? AND seq = ?" : "DELETE FROM places WHERE traversal_id = ?");
+    d.Bind(1, traversal_id);
+    if (seq) d.Bind(2, *seq);
+    if (d.Step() != SQLITE_DONE) return d.Error("cannot delete places");
+  }
+  {
+    Stmt d(db_, "DELETE FROM traversals WHERE id = ? AND NOT EXISTS (SELECT 1 FROM places WHERE traversal_id = ?)");
+    d.Bind(1, traversal_id).Bind(2, traversal_id);
+    if (d.Step() != SQLITE_DONE) return d.Error("cannot delete traversal");
+  }
+  if (!tx.Commit()) return Status::Error("storage_error", std::string("commit failed: ") + sqlite3_errmsg(db_));
+  return Status::Ok();
+}
+
 std::vector<TraversalCount> Database::Traversals(int64_t map_id) {
   std::lock_guard<std::mutex> lock(mu_);
   std::vector<TraversalCount> out;

@@ -78,6 +78,11 @@ class Database {
   Status AddPlace(PlaceRow* place, const float* descriptor, int dim);
   // Places of a map in insertion order (place id ascending) and their descriptors, row by row.
   Status LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::vector<float>* descriptors, int dim);
+  // Deletes the places of one traversal: all of them, or those at `seq` (an older file may hold
+  // more than one place per seq), with their descriptors, in one transaction. A traversal left
+  // empty is deleted too. *deleted receives their ids. Status "not_found" when nothing matched.
+  Status DeletePlaces(int64_t map_id, const std::string& traversal, std::optional<int64_t> seq,
+                      std::vector<int64_t>* deleted);
   std::vector<TraversalCount> Traversals(int64_t map_id);
   // Highest seq in a traversal, or -1 when it has no places.
   int64_t MaxSeq(int64_t map_id, const std::string& traversal);

@@ -1,5 +1,7 @@
 // PlaceIndex: FLANN forest against exact search, incremental adds, persistence checks.
+#include <atomic>
 #include <random>
+#include <thread>
 
 #include <gtest/gtest.h>
 
@@ -103,6 +105,69 @@ TEST(PlaceIndex, filter_and_distance_cutoff) {
   EXPECT_TRUE(index.Search(&rows[0], 0).empty());
   PlaceIndex empty(dim, {});
   EXPECT_TRUE(empty.Search(&rows[0], 5).empty());
+}
+
+TEST(PlaceIndex, removed_rows_are_gone_and_the_rest_still_found) {
+  const int dim = 16, n = 300;
+  auto rows = RandomRows(n, dim, 11);
+  const std::vector<int64_t> ids = Ids(n, 1);
+  PlaceIndex index(dim, {4, 256});
+  for (int i = 0; i < n; ++i) index.Add(ids[i], &rows[i * dim]);
+  auto drop = [](int64_t id) { return id % 3 == 0; };
+  EXPECT_EQ(index.Remove(drop), size_t(n / 3));
+  EXPECT_EQ(index.size(), size_t(n - n / 3));
+  EXPECT_EQ(index.Remove(drop), 0u);
+  std::vector<int64_t> kept_ids;
+  std::vector<float> kept_rows;
+  for (int i = 0; i < n; ++i) {
+    auto hits = index.Search(&rows[i * dim], 1);
+    ASSERT_EQ(hits.size(), 1u);
+    if (drop(ids[i])) {
+      EXPECT_NE(hits[0].id, ids[i]);  // no longer there
+    } else {
+      EXPECT_EQ(hits[0].id, ids[i]);
+      kept_ids.push_back(ids[i]);
+      kept_rows.insert(kept_rows.end(), &rows[i * dim], &rows[i * dim] + dim);
+    }
+  }
+  // What is left is exactly what a fresh build over the kept rows covers, in the same order:
+  // a saved blob of it loads against the kept (ids, rows).
+  PlaceIndex reloaded(dim, {4, 256});
+  std::string why;
+  EXPECT_TRUE(reloaded.Load(index.Serialize(), kept_ids, kept_rows.data(), kept_ids.size(), &why)) << why;
+  index.Remove([](int64_t) { return true; });
+  EXPECT_EQ(index.size(), 0u);
+  EXPECT_TRUE(index.Search(&rows[0], 3).empty());
+  index.Add(7, &rows[0]);
+  EXPECT_EQ(index.Search(&rows[0], 1).at(0).id, 7);
+}
+
+TEST(PlaceIndex, searches_run_while_rows_are_removed_and_added) {
+  const int dim = 16, n = 2000;
+  auto rows = RandomRows(n, dim, 21);
+  const std::vector<int64_t> ids = Ids(n);
+  PlaceIndex index(dim, {4, 64});
+  index.Build(ids, rows.data(), n);
+  std::atomic<bool> stop{false};
+  std::atomic<int> searches{0}, bad{0};
+  std::thread reader([&] {
+    for (int q = 0; !stop; q = (q + 1) % n) {
+      auto hits = index.Search(&rows[q * dim], 5);
+      if (hits.empty()) ++bad;
+      for (const auto& h : hits)
+        if (h.id < 0 || h.id >= 2 * n) ++bad;
+      ++searches;
+    }
+  });
+  for (int round = 0; round < 10; ++round) {
+    index.Remove([round](int64_t id) { return id % 10 == round; });
+    index.Add(n + round, &rows[round * dim]);
+  }
+  stop = true;
+  reader.join();
+  EXPECT_EQ(bad, 0);
+  EXPECT_GT(searches, 0);
+  EXPECT_EQ(index.size(), 10u);  // every original row removed in some round; the 10 added stay
 }
 
 TEST(PlaceIndex, saved_blob_loads_and_gives_identical_answers) {

@@ -355,6 +355,57 @@ TEST_F(ServerTest, retried_uploads_are_recognised_and_taken_seqs_refused) {
   EXPECT_EQ(d.MapInfo("m")["places"], 19);
 }
 
+TEST_F(ServerTest, deleted_places_are_gone_from_answers_and_stay_gone_after_restart) {
+  StartServer();
+  std::vector<revisit::client::Candidate> before;
+  const std::string probe = Jpeg(Revisit(PlaceImage(3), 3));
+  {
+    Client c = Connect();
+    c.CreateMap("m");
+    UploadPlaces(c, "m", "day", 10);
+    UploadPlaces(c, "m", "night", 5, 100);
+    auto hits = c.Query("m", probe, {1});
+    ASSERT_EQ(hits.at(0).traversal, "day");
+    ASSERT_EQ(hits.at(0).seq, 3);
+    EXPECT_EQ(c.DeletePlaces("m", "day", 3), 1);
+    for (const auto& cand : c.Query("m", probe, {20})) EXPECT_FALSE(cand.traversal == "day" && cand.seq == 3);
+    // The seq is free again: another image may take it.
+    auto again = c.Upload("m", {"day", "new3.jpg", 3, {}, nlohmann::json::object(), Jpeg(PlaceImage(55))});
+    EXPECT_FALSE(again.duplicate);
+    EXPECT_EQ(c.DeletePlaces("m", "night"), 5);
+    auto info = c.MapInfo("m");
+    EXPECT_EQ(info["places"], 10);
+    ASSERT_EQ(info["traversals"].size(), 1u);
+    EXPECT_EQ(info["traversals"][0]["name"], "day");
+    auto expect_code = [&](const std::string& code, const std::function<void()>& f) {
+      try {
+        f();
+        ADD_FAILURE() << "expected " << code;
+      } catch (const ClientError& e) {
+        EXPECT_EQ(e.code(), code) << e.what();
+      }
+    };
+    expect_code("unknown_place", [&] { c.DeletePlaces("m", "day", 99); });
+    expect_code("unknown_place", [&] { c.DeletePlaces("m", "night"); });
+    expect_code("unknown_map", [&] { c.DeletePlaces("nope", "day"); });
+    expect_code("bad_request", [&] { c.DeletePlaces("m", "day", -2); });
+    EXPECT_EQ(c.MapInfo("m")["places"], 10);
+    before = c.Query("m", probe, {10});
+    // A new upload without a seq follows the traversal's last place.
+    EXPECT_EQ(c.Upload("m", {"day", "tail.jpg", -1, {}, nlohmann::json::object(), Jpeg(PlaceImage(56))}).seq, 10);
+    EXPECT_EQ(c.DeletePlaces("m", "day", 10), 1);
+  }
+  StopServer();
+  StartServer();
+  Client c = Connect();
+  auto info = c.MapInfo("m");
+  EXPECT_EQ(info["places"], 10);
+  EXPECT_EQ(info["index"]["state"], "loaded");
+  auto after = c.Query("m", probe, {10});
+  ASSERT_EQ(after.size(), before.size());
+  for (size_t i = 0; i < after.size(); ++i) EXPECT_EQ(after[i].place_id, before[i].place_id);
+}
+
 TEST_F(ServerTest, stale_index_is_rebuilt_and_foreign_model_maps_refused) {
   StartServer();
   {

@@ -102,6 +102,44 @@ TEST_F(StorageTest, places_and_descriptors_round_trip_across_reopen) {
   EXPECT_EQ(db->MaxSeq(m.id, "nope"), -1);
 }
 
+TEST_F(StorageTest, delete_places_by_seq_or_traversal) {
+  auto db = Open();
+  MapRow m;
+  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
+  const float d[2] = {1, 2};
+  for (const char* t : {"a", "b"})
+    for (int64_t seq = 0; seq < 3; ++seq) {
+      PlaceRow p;
+      p.map_id = m.id, p.traversal = t, p.seq = seq, p.name = std::string(t) + std::to_string(seq);
+      ASSERT_TRUE(db->AddPlace(&p, d, 2).ok);
+    }
+  std::vector<int64_t> gone;
+  ASSERT_TRUE(db->DeletePlaces(m.id, "a", 1, &gone).ok);
+  ASSERT_EQ(gone.size(), 1u);
+  EXPECT_EQ(db->DeletePlaces(m.id, "a", 1, &gone).code, "not_found");
+  EXPECT_EQ(db->DeletePlaces(m.id, "nope", std::nullopt, &gone).code, "not_found");
+  ASSERT_TRUE(db->DeletePlaces(m.id, "b", std::nullopt, &gone).ok);
+  EXPECT_EQ(gone.size(), 3u);
+  std::vector<PlaceRow> places;
+  std::vector<float> rows;
+  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 2).ok);
+  ASSERT_EQ(places.size(), 2u);
+  EXPECT_EQ(places[0].name, "a0");
+  EXPECT_EQ(places[1].name, "a2");
+  EXPECT_EQ(rows.size(), 4u);
+  auto travs = db->Traversals(m.id);
+  ASSERT_EQ(travs.size(), 1u);  // "b" went with its last place
+  EXPECT_EQ(travs[0].name, "a");
+  sqlite3* raw = nullptr;
+  ASSERT_EQ(sqlite3_open(path_.c_str(), &raw), SQLITE_OK);
+  sqlite3_stmt* st = nullptr;
+  ASSERT_EQ(sqlite3_prepare_v2(raw, "SELECT COUNT(*) FROM descriptors", -1, &st, nullptr), SQLITE_OK);
+  ASSERT_EQ(sqlite3_step(st), SQLITE_ROW);
+  EXPECT_EQ(sqlite3_column_int(st, 0), 2);  // the deleted places' descriptors are gone too
+  sqlite3_finalize(st);
+  sqlite3_close(raw);
+}
+
 TEST_F(StorageTest, index_blob_save_and_load) {
   auto db = Open();
   MapRow m;

@@ -165,6 +165,12 @@ int main(int argc, char** argv) {
       ->capture_default_str()->check(CLI::NonNegativeNumber);
   upload->add_option("FOLDER", folder, "folder of images")->required()->check(CLI::ExistingDirectory);
 
+  auto* del = app.add_subcommand("delete", "delete a traversal's places from a map: all of them, or the one at --seq");
+  std::optional<int64_t> delete_seq;
+  del->add_option("--map", map_name, "map to delete from")->required();
+  del->add_option("--traversal", traversal, "traversal whose places go")->required();
+  del->add_option("--seq", delete_seq, "only the place at this seq")->check(CLI::NonNegativeNumber);
+
   auto* query = app.add_subcommand("query", "query a map with images; prints ranked candidates per image");
   std::vector<std::string> inputs, exclude;
   int k = 10;
@@ -251,6 +257,10 @@ int main(int argc, char** argv) {
       std::fprintf(stderr, "uploaded %zu of %zu images to %s/%s (%zu new, %zu already stored from an earlier run)\n",
                    done - failed, files.size(), map_name.c_str(), traversal.c_str(), done - failed - already, already);
       if (failed) return 3;
+    } else if (del->parsed()) {
+      const int64_t n = c.DeletePlaces(map_name, traversal, delete_seq);
+      std::printf("deleted %lld place%s of %s/%s\n", static_cast<long long>(n), n == 1 ? "" : "s", map_name.c_str(),
+                  traversal.c_str());
     } else if (query->parsed()) {
       revisit::client::QueryOptions o;
       o.k = k;
