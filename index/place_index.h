@@ -53,7 +53,9 @@ class PlaceIndex {
   // Adds one row; searchable when this returns.
   void Add(int64_t id, const float* row);
   // Removes the rows whose id `drop` selects, keeping the others in their order, and rebuilds
-  // the forest over them (FLANN cannot delete from its trees). Returns the rows removed.
+  // the forest over them. (FLANN's own removePoint only hides a point; a rebuild keeps the rows,
+  // the ids and the persisted form describing exactly the remaining places.) Returns the rows
+  // removed.
   size_t Remove(const std::function<bool(int64_t)>& drop);
 
   // The k nearest rows for which `keep(id)` is true (all when keep is empty), nearest first,

@@ -172,6 +172,14 @@ bool MapRegistry::Info(const std::string& name, nlohmann::json* out, Error* erro
   return true;
 }
 
+bool MapRegistry::StillListed(const std::string& map, const std::shared_ptr<MapState>& m, Error* error) {
+  std::shared_lock<std::shared_mutex> lock(mu_);
+  auto it = maps_.find(map);
+  if (it != maps_.end() && it->second == m) return true;
+  *error = {errc::kUnknownMap, "map '" + map + "' was deleted"};
+  return false;
+}
+
 bool MapRegistry::CheckUsable(const std::string& name, Error* error) { return Find(name, error, true) != nullptr; }
 
 bool MapRegistry::CheckRetryLocked(MapState& m, const std::string& map, const storage::PlaceRow& place,
@@ -217,13 +225,7 @@ bool MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, cons
     return false;
   }
   std::lock_guard<std::mutex> w(m->write_mu);
-  {
-    std::shared_lock<std::shared_mutex> lock(mu_);
-    if (!maps_.count(map) || maps_.at(map) != m) {
-      *error = {errc::kUnknownMap, "map '" + map + "' was deleted"};
-      return false;
-    }
-  }
+  if (!StillListed(map, m, error)) return false;
   place.map_id = m->row.id;
   // Under write_mu: no other upload to this map can store the same seq in between.
   if (!CheckRetryLocked(*m, map, place, stored, duplicate, error)) return false;
@@ -256,6 +258,7 @@ bool MapRegistry::DeletePlaces(const std::string& map, const std::string& traver
   auto m = Find(map, error, false);
   if (!m) return false;
   std::lock_guard<std::mutex> w(m->write_mu);
+  if (!StillListed(map, m, error)) return false;
   std::vector<int64_t> ids;
   storage::Status s = db_->DeletePlaces(m->row.id, traversal, seq, &ids);
   if (!s.ok) {

@@ -93,6 +93,8 @@ class MapRegistry {
   std::shared_ptr<MapState> Find(const std::string& name, proto::Error* error, bool need_compatible);
   bool LoadMap(const storage::MapRow& row, std::string* error);
   bool SaveIndex(MapState& m);
+  // False (unknown_map) when `m` is no longer the map listed under `map` (deleted meanwhile).
+  bool StillListed(const std::string& map, const std::shared_ptr<MapState>& m, proto::Error* error);
   // CheckRetry's rule on a found map; takes m.mu shared.
   bool CheckRetryLocked(MapState& m, const std::string& map, const storage::PlaceRow& place, storage::PlaceRow* stored,
                         bool* duplicate, proto::Error* error);
