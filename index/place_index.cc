@@ -10,6 +10,7 @@
 #include <sstream>
 #include <stdexcept>
 
+#include <Eigen/Core>
 #include <flann/flann.hpp>
 
 #include "common/sha256.h"
@@ -145,14 +146,10 @@ std::vector<Neighbor> PlaceIndex::Search(const float* query, int k, const std::f
     // (revisit-bench, BM_IndexSearch). Ties go to the earlier row.
     std::vector<std::pair<float, size_t>> hits;
     hits.reserve(keep ? 0 : total);
+    const Eigen::Map<const Eigen::VectorXf> q(query, dim_);
     for (size_t i = 0; i < total; ++i) {
-      const float* r = rows_[i];
-      float s = 0;
-      for (int j = 0; j < dim_; ++j) {
-        const float e = query[j] - r[j];
-        s += e * e;
-      }
-      const float d = std::sqrt(s);
+      // Eigen vectorises the sum; a plain loop may not reorder float additions.
+      const float d = std::sqrt((Eigen::Map<const Eigen::VectorXf>(rows_[i], dim_) - q).squaredNorm());
       if (max_distance >= 0 && d > max_distance) continue;
       if (keep && !keep(ids_[i])) continue;
       hits.emplace_back(d, i);
