@@ -4,13 +4,16 @@
 //                     ceiling (images/s), on 2 and on 1 OpenCV threads
 //   BM_PaperForward   the same for the paper's network (caffenet4: CaffeNet conv1-conv4 + fc to
 //                     128, exported by the trainer; random weights, which do not change its
-//                     cost): the yardstick the shipped model's cost is held to
+//                     cost): the yardstick the shipped model's cost is held to (built only
+//                     with the trainer, REVISIT_BUILD_TRAINER)
 //   BM_DecodeForward  the same, plus JPEG decoding and preprocessing (what the server must do)
 //   BM_ServerQuery    JPEG queries to revisitd over loopback, pipelined 16 deep (queries/s)
 //   BM_ServerUpload   JPEG uploads, pipelined 16 deep (places/s, each committed to SQLite)
 //   BM_IndexSearch    k = 10 search of one map's FLANN forest at 10k and 100k places (route-like
 //                     synthetic 128-d descriptors), server settings (4 trees, 256 checks) vs exact;
 //                     counter top1_exact: how often the approximate top hit is the exact one
+//   BM_IndexSave/Load persisting a map's forest (Serialize, bytes) and loading it at start
+//   BM_IndexRemove    deleting one place (the forest is rebuilt over the rest)
 // Run: ./build/bench/revisit-bench --benchmark_repetitions=5 --benchmark_report_aggregates_only=true
 // and compare the medians' rates (see README, "Benchmarks").
 #include <unistd.h>
@@ -31,8 +34,10 @@
 #include "inference/model_spec.h"
 #include "server/server.h"
 #include "tests/synthetic_images.h"
+#ifdef REVISIT_BENCH_PAPER_NETWORK
 #include "train/net.h"
 #include "train/onnx_export.h"
+#endif
 
 namespace fs = std::filesystem;
 using revisit::testing::Jpeg;
@@ -97,6 +102,7 @@ BenchServer& Server() {
   return s;
 }
 
+#ifdef REVISIT_BENCH_PAPER_NETWORK
 // The paper's network as an ONNX file with its sidecar, written once per run and removed at exit.
 std::string PaperModelStem() {
   return (fs::temp_directory_path() / ("revisit_bench_caffenet4_" + std::to_string(::getpid()))).string();
@@ -115,6 +121,7 @@ const std::string& PaperModelPath() {
   }();
   return path;
 }
+#endif
 
 // state.range(0): OpenCV threads for this benchmark (restored afterwards).
 void RawForward(benchmark::State& state, const std::string& model_path) {
@@ -136,7 +143,9 @@ void RawForward(benchmark::State& state, const std::string& model_path) {
 }
 
 void BM_RawForward(benchmark::State& state) { RawForward(state, revisit::inference::DefaultModelPath()); }
+#ifdef REVISIT_BENCH_PAPER_NETWORK
 void BM_PaperForward(benchmark::State& state) { RawForward(state, PaperModelPath()); }
+#endif
 
 void BM_DecodeForward(benchmark::State& state) {
   revisit::inference::Describer d({revisit::inference::DefaultModelPath(), ""});
@@ -295,7 +304,9 @@ void BM_IndexRemove(benchmark::State& state) {
 }
 
 BENCHMARK(BM_RawForward)->ArgName("threads")->Arg(2)->Arg(1)->Unit(benchmark::kMillisecond)->UseRealTime();
+#ifdef REVISIT_BENCH_PAPER_NETWORK
 BENCHMARK(BM_PaperForward)->ArgName("threads")->Arg(2)->Arg(1)->Unit(benchmark::kMillisecond)->UseRealTime();
+#endif
 BENCHMARK(BM_DecodeForward)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_ServerQuery)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_ServerUpload)->Unit(benchmark::kMillisecond)->UseRealTime();

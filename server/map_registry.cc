@@ -1,6 +1,7 @@
 #include "server/map_registry.h"
 
 #include <algorithm>
+#include <cmath>
 #include <set>
 
 namespace revisit::server {
@@ -183,23 +184,49 @@ bool MapRegistry::StillListed(const std::string& map, const std::shared_ptr<MapS
 bool MapRegistry::CheckUsable(const std::string& name, Error* error) { return Find(name, error, true) != nullptr; }
 
 bool MapRegistry::CheckRetryLocked(MapState& m, const std::string& map, const storage::PlaceRow& place,
-                                   storage::PlaceRow* stored, bool* duplicate, Error* error) {
+                                   storage::PlaceRow* stored, bool* duplicate, Error* error,
+                                   const std::vector<float>* descriptor) {
   *duplicate = false;
   if (place.seq < 0) return true;
-  std::shared_lock<std::shared_mutex> ml(m.mu);
-  auto it = m.by_seq.find({place.traversal, place.seq});
-  if (it == m.by_seq.end()) return true;
-  const storage::PlaceRow& there = m.places.at(it->second);
-  if (!there.image_sha256.empty() && there.image_sha256 == place.image_sha256) {
+  storage::PlaceRow there;
+  {
+    std::shared_lock<std::shared_mutex> ml(m.mu);
+    auto it = m.by_seq.find({place.traversal, place.seq});
+    if (it == m.by_seq.end()) return true;
+    there = m.places.at(it->second);
+  }
+  const std::string where = "traversal '" + place.traversal + "' of map '" + map + "' already has seq " +
+                            std::to_string(place.seq) + " (place " + std::to_string(there.id) + ", '" + there.name + "')";
+  if (there.image_sha256.empty()) {
+    // Stored before image hashes were kept: the same bytes give the same descriptor (the map's
+    // model is the running one), so the retry is recognised once it has been described.
+    if (!descriptor) return true;
+    std::vector<float> old;
+    storage::Status s = db_->GetDescriptor(there.id, m.row.dim, &old);
+    if (!s.ok) {
+      *error = FromStorage(s);
+      return false;
+    }
+    float diff = 0;
+    for (size_t i = 0; i < old.size() && i < descriptor->size(); ++i) diff = std::max(diff, std::abs(old[i] - (*descriptor)[i]));
+    if (old.size() != descriptor->size() || diff > kSameDescriptor) {
+      *error = {errc::kPlaceExists, where + " from another image (its descriptor differs); upload this one under another seq"};
+      return false;
+    }
+    if (db_->SetImageHash(there.id, place.image_sha256).ok) {  // later retries need no inference
+      std::unique_lock<std::shared_mutex> ml(m.mu);
+      m.places[there.id].image_sha256 = place.image_sha256;
+    }
     *duplicate = true;
     *stored = there;
     return true;
   }
-  const std::string where = "traversal '" + place.traversal + "' of map '" + map + "' already has seq " +
-                            std::to_string(place.seq) + " (place " + std::to_string(there.id) + ", '" + there.name + "')";
-  *error = {errc::kPlaceExists, there.image_sha256.empty()
-                                    ? where + ", stored without an image hash, so a retry cannot be recognised"
-                                    : where + " from another image; upload this one under another seq"};
+  if (there.image_sha256 == place.image_sha256) {
+    *duplicate = true;
+    *stored = there;
+    return true;
+  }
+  *error = {errc::kPlaceExists, where + " from another image; upload this one under another seq"};
   return false;
 }
 
@@ -228,7 +255,7 @@ bool MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, cons
   if (!StillListed(map, m, error)) return false;
   place.map_id = m->row.id;
   // Under write_mu: no other upload to this map can store the same seq in between.
-  if (!CheckRetryLocked(*m, map, place, stored, duplicate, error)) return false;
+  if (!CheckRetryLocked(*m, map, place, stored, duplicate, error, &descriptor)) return false;
   if (*duplicate) return true;
   if (place.seq < 0) {
     std::shared_lock<std::shared_mutex> ml(m->mu);

@@ -57,7 +57,8 @@ class MapRegistry {
   // An upload with a seq (>= 0) names its place: the same traversal, seq and image bytes
   // (place.image_sha256) again is a retry. Before inference: true with *duplicate set and
   // *stored filled when the place is already stored; false with place_exists when that seq
-  // holds another image (or one stored without a hash, which cannot be compared).
+  // holds another image. A place stored without a hash (schema 1) is compared by descriptor
+  // in AddPlace instead.
   bool CheckRetry(const std::string& map, const storage::PlaceRow& place, storage::PlaceRow* stored, bool* duplicate,
                   proto::Error* error);
   // Stores a place (committed before returning) and makes it searchable. seq < 0: next in traversal.
@@ -95,9 +96,12 @@ class MapRegistry {
   bool SaveIndex(MapState& m);
   // False (unknown_map) when `m` is no longer the map listed under `map` (deleted meanwhile).
   bool StillListed(const std::string& map, const std::shared_ptr<MapState>& m, proto::Error* error);
-  // CheckRetry's rule on a found map; takes m.mu shared.
+  // CheckRetry's rule on a found map (takes m.mu). A place stored without a hash is compared
+  // by `descriptor` (the retry's, once described): within kSameDescriptor on every component it
+  // is the same image, and its hash is recorded. Without `descriptor` such a place passes.
   bool CheckRetryLocked(MapState& m, const std::string& map, const storage::PlaceRow& place, storage::PlaceRow* stored,
-                        bool* duplicate, proto::Error* error);
+                        bool* duplicate, proto::Error* error, const std::vector<float>* descriptor = nullptr);
+  static constexpr float kSameDescriptor = 1e-4f;
 
   storage::Database* db_;
   const std::string model_identity_;

@@ -314,6 +314,30 @@ Status Database::DeletePlaces(int64_t map_id, const std::string& traversal, std:
   return Status::Ok();
 }
 
+Status Database::GetDescriptor(int64_t place_id, int dim, std::vector<float>* out) {
+  std::lock_guard<std::mutex> lock(mu_);
+  Stmt s(db_, "SELECT data FROM descriptors WHERE place_id = ?");
+  s.Bind(1, place_id);
+  const int rc = s.Step();
+  if (rc == SQLITE_DONE) return Status::Error("not_found", "no descriptor for place " + std::to_string(place_id));
+  if (rc != SQLITE_ROW) return s.Error("cannot read descriptor");
+  const std::string blob = s.Blob(0);
+  if (blob.size() != sizeof(float) * size_t(dim))
+    return Status::Error("storage_error", "descriptor of place " + std::to_string(place_id) + " has " +
+                                              std::to_string(blob.size()) + " bytes, expected " + std::to_string(4 * dim));
+  const float* f = reinterpret_cast<const float*>(blob.data());
+  out->assign(f, f + dim);
+  return Status::Ok();
+}
+
+Status Database::SetImageHash(int64_t place_id, const std::string& image_sha256) {
+  std::lock_guard<std::mutex> lock(mu_);
+  Stmt s(db_, "UPDATE places SET image_sha256 = ? WHERE id = ? AND image_sha256 IS NULL");
+  s.Bind(1, image_sha256).Bind(2, place_id);
+  if (s.Step() != SQLITE_DONE) return s.Error("cannot record image hash");
+  return Status::Ok();
+}
+
 std::vector<TraversalCount> Database::Traversals(int64_t map_id) {
   std::lock_guard<std::mutex> lock(mu_);
   std::vector<TraversalCount> out;

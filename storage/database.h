@@ -83,6 +83,10 @@ class Database {
   // empty is deleted too. *deleted receives their ids. Status "not_found" when nothing matched.
   Status DeletePlaces(int64_t map_id, const std::string& traversal, std::optional<int64_t> seq,
                       std::vector<int64_t>* deleted);
+  // One place's descriptor (dim floats).
+  Status GetDescriptor(int64_t place_id, int dim, std::vector<float>* out);
+  // Records the image hash of a place stored without one (before schema 2).
+  Status SetImageHash(int64_t place_id, const std::string& image_sha256);
   std::vector<TraversalCount> Traversals(int64_t map_id);
   // Highest seq in a traversal, or -1 when it has no places.
   int64_t MaxSeq(int64_t map_id, const std::string& traversal);

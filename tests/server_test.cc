@@ -355,6 +355,40 @@ TEST_F(ServerTest, retried_uploads_are_recognised_and_taken_seqs_refused) {
   EXPECT_EQ(d.MapInfo("m")["places"], 19);
 }
 
+TEST_F(ServerTest, places_stored_before_image_hashes_are_recognised_by_their_descriptor) {
+  StartServer();
+  {
+    Client c = Connect();
+    c.CreateMap("m");
+    UploadPlaces(c, "m", "day", 4);
+  }
+  StopServer();
+  {
+    // As a schema-1 database left them: no image hashes.
+    sqlite3* db = nullptr;
+    ASSERT_EQ(sqlite3_open(options_.db_path.c_str(), &db), SQLITE_OK);
+    ASSERT_EQ(sqlite3_exec(db, "UPDATE places SET image_sha256 = NULL", nullptr, nullptr, nullptr), SQLITE_OK);
+    sqlite3_close(db);
+  }
+  StartServer();
+  Client c = Connect();
+  const int64_t described = c.Stats()["inference"]["images"];
+  auto first = c.Upload("m", {"day", "place2.jpg", 2, {}, nlohmann::json::object(), Jpeg(PlaceImage(2))});
+  EXPECT_TRUE(first.duplicate);
+  EXPECT_EQ(c.Stats()["inference"]["images"], described + 1);  // described once to compare
+  auto second = c.Upload("m", {"day", "place2.jpg", 2, {}, nlohmann::json::object(), Jpeg(PlaceImage(2))});
+  EXPECT_TRUE(second.duplicate);
+  EXPECT_EQ(second.place_id, first.place_id);
+  EXPECT_EQ(c.Stats()["inference"]["images"], described + 1);  // its hash is known now
+  try {
+    c.Upload("m", {"day", "other.jpg", 1, {}, nlohmann::json::object(), Jpeg(PlaceImage(9))});
+    ADD_FAILURE() << "expected place_exists";
+  } catch (const ClientError& e) {
+    EXPECT_EQ(e.code(), "place_exists") << e.what();
+  }
+  EXPECT_EQ(c.MapInfo("m")["places"], 4);
+}
+
 TEST_F(ServerTest, deleted_places_are_gone_from_answers_and_stay_gone_after_restart) {
   StartServer();
   std::vector<revisit::client::Candidate> before;
