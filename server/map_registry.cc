@@ -183,7 +183,7 @@ bool MapRegistry::StillListed(const std::string& map, const std::shared_ptr<MapS
 
 bool MapRegistry::CheckUsable(const std::string& name, Error* error) { return Find(name, error, true) != nullptr; }
 
-bool MapRegistry::CheckRetryLocked(MapState& m, const std::string& map, const storage::PlaceRow& place,
+bool MapRegistry::CheckRetryIn(MapState& m, const std::string& map, const storage::PlaceRow& place,
                                    storage::PlaceRow* stored, bool* duplicate, Error* error,
                                    const std::vector<float>* descriptor) {
   *duplicate = false;
@@ -234,7 +234,7 @@ bool MapRegistry::CheckRetry(const std::string& map, const storage::PlaceRow& pl
                              bool* duplicate, Error* error) {
   auto m = Find(map, error, true);
   if (!m) return false;
-  return CheckRetryLocked(*m, map, place, stored, duplicate, error);
+  return CheckRetryIn(*m, map, place, stored, duplicate, error);
 }
 
 bool MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, const std::vector<float>& descriptor,
@@ -255,7 +255,7 @@ bool MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, cons
   if (!StillListed(map, m, error)) return false;
   place.map_id = m->row.id;
   // Under write_mu: no other upload to this map can store the same seq in between.
-  if (!CheckRetryLocked(*m, map, place, stored, duplicate, error, &descriptor)) return false;
+  if (!CheckRetryIn(*m, map, place, stored, duplicate, error, &descriptor)) return false;
   if (*duplicate) return true;
   if (place.seq < 0) {
     std::shared_lock<std::shared_mutex> ml(m->mu);

@@ -99,7 +99,7 @@ class MapRegistry {
   // CheckRetry's rule on a found map (takes m.mu). A place stored without a hash is compared
   // by `descriptor` (the retry's, once described): within kSameDescriptor on every component it
   // is the same image, and its hash is recorded. Without `descriptor` such a place passes.
-  bool CheckRetryLocked(MapState& m, const std::string& map, const storage::PlaceRow& place, storage::PlaceRow* stored,
+  bool CheckRetryIn(MapState& m, const std::string& map, const storage::PlaceRow& place, storage::PlaceRow* stored,
                         bool* duplicate, proto::Error* error, const std::vector<float>* descriptor = nullptr);
   static constexpr float kSameDescriptor = 1e-4f;
 

@@ -4,6 +4,7 @@
 
 #include <filesystem>
 #include <fstream>
+#include <functional>
 #include <random>
 #include <thread>
 
@@ -32,6 +33,18 @@ using revisit::testing::PlaceImage;
 using revisit::testing::Revisit;
 
 namespace {
+
+// Runs `fn`, which must throw ClientError with `code`. Returns the error's message.
+std::string ExpectCode(const std::string& code, const std::function<void()>& fn) {
+  try {
+    fn();
+    ADD_FAILURE() << "expected " << code;
+  } catch (const ClientError& e) {
+    EXPECT_EQ(e.code(), code) << e.what();
+    return e.what();
+  }
+  return "";
+}
 
 class ServerTest : public ::testing::Test {
  protected:
@@ -156,24 +169,16 @@ TEST_F(ServerTest, exclusion_cutoff_and_query_by_descriptor) {
 TEST_F(ServerTest, typed_errors_keep_the_connection_usable) {
   StartServer();
   Client c = Connect();
-  auto expect_code = [&](const std::string& code, auto&& fn) {
-    try {
-      fn();
-      ADD_FAILURE() << "expected " << code;
-    } catch (const ClientError& e) {
-      EXPECT_EQ(e.code(), code) << e.what();
-    }
-  };
-  expect_code("unknown_map", [&] { c.Query("nope", Jpeg(PlaceImage(1))); });
+  ExpectCode("unknown_map", [&] { c.Query("nope", Jpeg(PlaceImage(1))); });
   c.CreateMap("m");
-  expect_code("map_exists", [&] { c.CreateMap("m"); });
-  expect_code("bad_request", [&] { c.CreateMap("bad name!"); });
-  expect_code("bad_image", [&] { c.Query("m", "definitely not an image"); });
+  ExpectCode("map_exists", [&] { c.CreateMap("m"); });
+  ExpectCode("bad_request", [&] { c.CreateMap("bad name!"); });
+  ExpectCode("bad_image", [&] { c.Query("m", "definitely not an image"); });
   std::string truncated = Jpeg(PlaceImage(2)).substr(0, 200);
-  expect_code("bad_image", [&] { c.Upload("m", {"t", "x.jpg", -1, {}, nlohmann::json::object(), truncated}); });
-  expect_code("bad_request", [&] { c.Call(uint8_t(revisit::proto::MessageType::kQuery), {{"k", 3}}, "x"); });
-  expect_code("bad_request", [&] { c.Query("m", Jpeg(PlaceImage(1)), {0}); });
-  expect_code("unknown_message", [&] { c.Call(0x42, nlohmann::json::object()); });
+  ExpectCode("bad_image", [&] { c.Upload("m", {"t", "x.jpg", -1, {}, nlohmann::json::object(), truncated}); });
+  ExpectCode("bad_request", [&] { c.Call(uint8_t(revisit::proto::MessageType::kQuery), {{"k", 3}}, "x"); });
+  ExpectCode("bad_request", [&] { c.Query("m", Jpeg(PlaceImage(1)), {0}); });
+  ExpectCode("unknown_message", [&] { c.Call(0x42, nlohmann::json::object()); });
   // Bad JSON inside a well-formed frame.
   {
     boost::asio::io_context io;
@@ -320,13 +325,9 @@ TEST_F(ServerTest, retried_uploads_are_recognised_and_taken_seqs_refused) {
   EXPECT_EQ(c.MapInfo("m")["places"], 15);
   EXPECT_EQ(c.Stats()["inference"]["images"], described + 5);  // retries skip inference
   // Another image under a taken seq is refused, and nothing changes.
-  try {
-    c.Upload("m", {"day", "other.jpg", 3, {}, nlohmann::json::object(), Jpeg(PlaceImage(77))});
-    ADD_FAILURE() << "expected place_exists";
-  } catch (const ClientError& e) {
-    EXPECT_EQ(e.code(), "place_exists");
-    EXPECT_NE(std::string(e.what()).find("seq 3"), std::string::npos) << e.what();
-  }
+  const std::string why =
+      ExpectCode("place_exists", [&] { c.Upload("m", {"day", "other.jpg", 3, {}, nlohmann::json::object(), Jpeg(PlaceImage(77))}); });
+  EXPECT_NE(why.find("seq 3"), std::string::npos) << why;
   EXPECT_EQ(c.MapInfo("m")["places"], 15);
   // The same seq in another traversal is another place.
   EXPECT_FALSE(c.Upload("m", {"night", "n3.jpg", 3, {}, nlohmann::json::object(), Jpeg(PlaceImage(3))}).duplicate);
@@ -380,12 +381,7 @@ TEST_F(ServerTest, places_stored_before_image_hashes_are_recognised_by_their_des
   EXPECT_TRUE(second.duplicate);
   EXPECT_EQ(second.place_id, first.place_id);
   EXPECT_EQ(c.Stats()["inference"]["images"], described + 1);  // its hash is known now
-  try {
-    c.Upload("m", {"day", "other.jpg", 1, {}, nlohmann::json::object(), Jpeg(PlaceImage(9))});
-    ADD_FAILURE() << "expected place_exists";
-  } catch (const ClientError& e) {
-    EXPECT_EQ(e.code(), "place_exists") << e.what();
-  }
+  ExpectCode("place_exists", [&] { c.Upload("m", {"day", "other.jpg", 1, {}, nlohmann::json::object(), Jpeg(PlaceImage(9))}); });
   EXPECT_EQ(c.MapInfo("m")["places"], 4);
 }
 
@@ -411,18 +407,10 @@ TEST_F(ServerTest, deleted_places_are_gone_from_answers_and_stay_gone_after_rest
     EXPECT_EQ(info["places"], 10);
     ASSERT_EQ(info["traversals"].size(), 1u);
     EXPECT_EQ(info["traversals"][0]["name"], "day");
-    auto expect_code = [&](const std::string& code, const std::function<void()>& f) {
-      try {
-        f();
-        ADD_FAILURE() << "expected " << code;
-      } catch (const ClientError& e) {
-        EXPECT_EQ(e.code(), code) << e.what();
-      }
-    };
-    expect_code("unknown_place", [&] { c.DeletePlaces("m", "day", 99); });
-    expect_code("unknown_place", [&] { c.DeletePlaces("m", "night"); });
-    expect_code("unknown_map", [&] { c.DeletePlaces("nope", "day"); });
-    expect_code("bad_request", [&] { c.DeletePlaces("m", "day", -2); });
+    ExpectCode("unknown_place", [&] { c.DeletePlaces("m", "day", 99); });
+    ExpectCode("unknown_place", [&] { c.DeletePlaces("m", "night"); });
+    ExpectCode("unknown_map", [&] { c.DeletePlaces("nope", "day"); });
+    ExpectCode("bad_request", [&] { c.DeletePlaces("m", "day", -2); });
     EXPECT_EQ(c.MapInfo("m")["places"], 10);
     before = c.Query("m", probe, {10});
     // A new upload without a seq follows the traversal's last place.
