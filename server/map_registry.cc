@@ -156,7 +156,8 @@ bool MapRegistry::Info(const std::string& name, nlohmann::json* out, Error* erro
   auto m = Find(name, error, false);
   if (!m) return false;
   nlohmann::json travs = nlohmann::json::array();
-  for (const auto& t : db_->Traversals(m->row.id)) travs.push_back({{"name", t.name}, {"places", t.places}});
+  for (const auto& t : db_->Traversals(m->row.id))
+    travs.push_back({{"name", t.name}, {"places", t.places}, {"first_seq", t.first_seq}, {"last_seq", t.last_seq}});
   std::shared_lock<std::shared_mutex> ml(m->mu);
   *out = {{"name", name},
           {"places", m->places.size()},

@@ -341,10 +341,11 @@ Status Database::SetImageHash(int64_t place_id, const std::string& image_sha256)
 std::vector<TraversalCount> Database::Traversals(int64_t map_id) {
   std::lock_guard<std::mutex> lock(mu_);
   std::vector<TraversalCount> out;
-  Stmt s(db_, "SELECT t.name, COUNT(p.id) FROM traversals t LEFT JOIN places p ON p.traversal_id = t.id "
+  Stmt s(db_, "SELECT t.name, COUNT(p.id), MIN(p.seq), MAX(p.seq) FROM traversals t LEFT JOIN places p ON p.traversal_id = t.id "
               "WHERE t.map_id = ? GROUP BY t.id ORDER BY t.id");
   s.Bind(1, map_id);
-  while (s.Step() == SQLITE_ROW) out.push_back({s.Text(0), s.Int(1)});
+  while (s.Step() == SQLITE_ROW)
+    out.push_back({s.Text(0), s.Int(1), s.IsNull(2) ? -1 : s.Int(2), s.IsNull(3) ? -1 : s.Int(3)});
   return out;
 }
 

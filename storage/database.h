@@ -50,6 +50,7 @@ struct PlaceRow {
 struct TraversalCount {
   std::string name;
   int64_t places = 0;
+  int64_t first_seq = -1, last_seq = -1;  // -1 when it has no places
 };
 
 struct IndexBlob {

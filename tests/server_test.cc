@@ -407,6 +407,8 @@ TEST_F(ServerTest, deleted_places_are_gone_from_answers_and_stay_gone_after_rest
     EXPECT_EQ(info["places"], 10);
     ASSERT_EQ(info["traversals"].size(), 1u);
     EXPECT_EQ(info["traversals"][0]["name"], "day");
+    EXPECT_EQ(info["traversals"][0]["first_seq"], 0);
+    EXPECT_EQ(info["traversals"][0]["last_seq"], 9);
     ExpectCode("unknown_place", [&] { c.DeletePlaces("m", "day", 99); });
     ExpectCode("unknown_place", [&] { c.DeletePlaces("m", "night"); });
     ExpectCode("unknown_map", [&] { c.DeletePlaces("nope", "day"); });

@@ -130,6 +130,9 @@ TEST_F(StorageTest, delete_places_by_seq_or_traversal) {
   auto travs = db->Traversals(m.id);
   ASSERT_EQ(travs.size(), 1u);  // "b" went with its last place
   EXPECT_EQ(travs[0].name, "a");
+  EXPECT_EQ(travs[0].places, 2);
+  EXPECT_EQ(travs[0].first_seq, 0);
+  EXPECT_EQ(travs[0].last_seq, 2);
   sqlite3* raw = nullptr;
   ASSERT_EQ(sqlite3_open(path_.c_str(), &raw), SQLITE_OK);
   sqlite3_stmt* st = nullptr;
