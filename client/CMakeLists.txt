@@ -1,10 +1,10 @@
-# The client library: small public header (revisit_client.h), links only proto and Boost.
+# The client library: small public header (revisit_client.h), links only proto, Boost and OpenSSL (TLS).
 add_library(revisit_client revisit_client.cc)
 add_library(revisit::client ALIAS revisit_client)
 target_include_directories(revisit_client PUBLIC $<BUILD_INTERFACE:${PROJECT_SOURCE_DIR}>
                                                  $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}/revisit>)
 set_target_properties(revisit_client PROPERTIES EXPORT_NAME client)
-target_link_libraries(revisit_client PUBLIC nlohmann_json::nlohmann_json PRIVATE revisit::proto Boost::boost Threads::Threads)
+target_link_libraries(revisit_client PUBLIC nlohmann_json::nlohmann_json PRIVATE revisit::proto Boost::boost OpenSSL::SSL OpenSSL::Crypto Threads::Threads)
 
 add_executable(revisit cli/main.cc)
 target_link_libraries(revisit PRIVATE revisit::client CLI11::CLI11)

@@ -7,6 +7,7 @@
 #include <map>
 
 #include <boost/asio.hpp>
+#include <boost/asio/ssl.hpp>
 
 #include "proto/frame.h"
 #include "proto/messages.h"
@@ -19,6 +20,12 @@ using proto::MessageType;
 struct Client::Impl {
   asio::io_context io;
   asio::ip::tcp::socket socket{io};
+  std::unique_ptr<asio::ssl::context> tls_context;
+  std::unique_ptr<asio::ssl::stream<asio::ip::tcp::socket&>> tls;  // over `socket`, when TLS
+  template <class F>
+  auto WithStream(F&& f) {
+    return tls ? f(*tls) : f(socket);
+  }
   proto::FrameDecoder decoder{1u << 30};  // the server bounds what it sends
   uint32_t next_id = 1;
   int overload_retries = 8;  // resends of a request answered "overloaded", with backoff
@@ -32,7 +39,7 @@ struct Client::Impl {
     f.body = body;
     std::string bytes = proto::EncodeFrame(f);
     boost::system::error_code ec;
-    asio::write(socket, asio::buffer(bytes), ec);
+    WithStream([&](auto& stream) { return asio::write(stream, asio::buffer(bytes), ec); });
     if (ec) throw ClientError("connection_lost", "cannot send to server: " + ec.message());
     return f.request_id;
   }
@@ -50,8 +57,10 @@ struct Client::Impl {
       if (r.status == proto::DecodeStatus::kError) throw ClientError("protocol_error", "bad frame from server: " + r.error_message);
       char buf[65536];
       boost::system::error_code ec;
-      size_t n = socket.read_some(asio::buffer(buf), ec);
-      if (ec) throw ClientError("connection_lost", "server closed the connection: " + ec.message());
+      size_t n = WithStream([&](auto& stream) { return stream.read_some(asio::buffer(buf), ec); });
+      if (ec)
+        throw ClientError("connection_lost", "server closed the connection: " + ec.message() +
+                                                 (tls ? "" : " (a server that serves TLS closes plain connections: connect with TLS)"));
       decoder.Append(buf, n);
     }
   }
@@ -165,13 +174,30 @@ void Client::Impl::Pipeline(size_t count, int window, const std::function<uint32
 
 void Client::SetOverloadRetries(int retries) { impl_->overload_retries = std::max(0, retries); }
 
-Client::Client(const std::string& host, uint16_t port) : impl_(std::make_unique<Impl>()) {
+Client::Client(const std::string& host, uint16_t port, const TlsOptions& tls) : impl_(std::make_unique<Impl>()) {
+  const std::string where = host + ":" + std::to_string(port);
   boost::system::error_code ec;
   asio::ip::tcp::resolver resolver(impl_->io);
   auto endpoints = resolver.resolve(host, std::to_string(port), ec);
   if (!ec) asio::connect(impl_->socket, endpoints, ec);
-  if (ec) throw ClientError("connection_failed", "cannot connect to " + host + ":" + std::to_string(port) + ": " + ec.message());
+  if (ec) throw ClientError("connection_failed", "cannot connect to " + where + ": " + ec.message());
   impl_->socket.set_option(asio::ip::tcp::no_delay(true), ec);
+  if (!tls.enabled) return;
+  namespace ssl = asio::ssl;
+  impl_->tls_context = std::make_unique<ssl::context>(ssl::context::tls_client);
+  auto& ctx = *impl_->tls_context;
+  ctx.set_options(ssl::context::default_workarounds | ssl::context::no_sslv2 | ssl::context::no_sslv3 |
+                  ssl::context::no_tlsv1 | ssl::context::no_tlsv1_1);
+  if (tls.ca_file.empty()) ctx.set_default_verify_paths(ec);
+  else ctx.load_verify_file(tls.ca_file, ec);
+  if (ec) throw ClientError("connection_failed", "cannot load TLS CA certificates " + tls.ca_file + ": " + ec.message());
+  ctx.set_verify_mode(ssl::verify_peer);
+  const std::string name = tls.server_name.empty() ? host : tls.server_name;
+  ctx.set_verify_callback(ssl::host_name_verification(name));
+  impl_->tls = std::make_unique<ssl::stream<asio::ip::tcp::socket&>>(impl_->socket, ctx);
+  SSL_set_tlsext_host_name(impl_->tls->native_handle(), name.c_str());  // SNI
+  impl_->tls->handshake(ssl::stream_base::client, ec);
+  if (ec) throw ClientError("connection_failed", "TLS handshake with " + where + " failed: " + ec.message());
 }
 
 Client::~Client() = default;

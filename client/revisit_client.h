@@ -72,10 +72,20 @@ struct QueryResult {
   std::string error_code, error_message;  // when !ok
 };
 
+// TLS for a server started with --tls-cert/--tls-key. The server's certificate is verified
+// against `ca_file` (PEM; empty = the system's trusted CAs) and must name `host` (or
+// `server_name` when set).
+struct TlsOptions {
+  bool enabled = false;
+  std::string ca_file;
+  std::string server_name;
+};
+
 class Client {
  public:
-  // Connects (TCP). Throws ClientError("connection_failed", ...).
-  Client(const std::string& host, uint16_t port);
+  // Connects (TCP, and TLS when tls.enabled). Throws ClientError("connection_failed", ...),
+  // also when the TLS handshake or the certificate check fails.
+  Client(const std::string& host, uint16_t port, const TlsOptions& tls = {});
   ~Client();
   Client(Client&&) noexcept;
   Client& operator=(Client&&) noexcept;

@@ -6,7 +6,7 @@ set -euo pipefail
 PACKAGES=(
   build-essential cmake pkg-config git
   libboost-dev libboost-system-dev    # Boost.Asio: the server's and client's networking
-  libssl-dev                          # OpenSSL: SHA-256 model identity and index checksums (TLS next)
+  libssl-dev                          # OpenSSL: TLS; SHA-256 of the model, index and uploaded images
   libopencv-dev                       # OpenCV: image decoding (imgcodecs) and inference (dnn)
   libflann-dev liblz4-dev             # FLANN randomized k-d forest (its headers need lz4)
   libsqlite3-dev sqlite3              # SQLite: the embedded map database

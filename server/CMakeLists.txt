@@ -2,7 +2,7 @@ add_library(revisit_server map_registry.cc request_handler.cc connection.cc serv
 add_library(revisit::server ALIAS revisit_server)
 target_include_directories(revisit_server PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(revisit_server PUBLIC revisit::proto revisit::storage revisit::index revisit::inference revisit::common
-                      Boost::boost spdlog::spdlog Threads::Threads)
+                      Boost::boost OpenSSL::SSL OpenSSL::Crypto spdlog::spdlog Threads::Threads)
 
 add_executable(revisitd main.cc)
 target_link_libraries(revisitd PRIVATE revisit::server CLI11::CLI11)

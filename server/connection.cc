@@ -1,21 +1,37 @@
 #include "server/connection.h"
 
+#include <spdlog/spdlog.h>
+
 #include "proto/messages.h"
 
 namespace revisit::server {
 
 namespace asio = boost::asio;
 
-Connection::Connection(asio::ip::tcp::socket socket, RequestHandler* handler, const ServerOptions& options)
+Connection::Connection(asio::ip::tcp::socket socket, RequestHandler* handler, const ServerOptions& options,
+                       asio::ssl::context* tls)
     : socket_(std::move(socket)),
       strand_(asio::make_strand(socket_.get_executor())),
       handler_(handler),
       max_inflight_(options.max_inflight_per_connection),
-      decoder_(options.max_frame_bytes) {}
+      decoder_(options.max_frame_bytes) {
+  if (tls) tls_ = std::make_unique<asio::ssl::stream<asio::ip::tcp::socket>>(std::move(socket_), *tls);
+}
 
 void Connection::Start() {
   handler_->CountConnection(+1);
-  asio::dispatch(strand_, [self = shared_from_this()] { self->Read(); });
+  asio::dispatch(strand_, [self = shared_from_this()] {
+    if (!self->tls_) return self->Read();
+    self->tls_->async_handshake(asio::ssl::stream_base::server,
+                                asio::bind_executor(self->strand_, [self](const boost::system::error_code& ec) {
+                                  if (ec) {
+                                    // Not a TLS client (or a bad one): nothing to answer in.
+                                    spdlog::debug("TLS handshake failed: {}", ec.message());
+                                    return self->Close();
+                                  }
+                                  self->Read();
+                                }));
+  });
 }
 
 void Connection::Close() {
@@ -23,8 +39,9 @@ void Connection::Close() {
     if (self->closing_) return;
     self->closing_ = true;
     boost::system::error_code ec;
-    self->socket_.shutdown(asio::ip::tcp::socket::shutdown_both, ec);
-    self->socket_.close(ec);
+    auto& tcp = self->tls_ ? self->tls_->next_layer() : self->socket_;
+    tcp.shutdown(asio::ip::tcp::socket::shutdown_both, ec);
+    tcp.close(ec);
     self->handler_->CountConnection(-1);
   });
 }
@@ -32,9 +49,11 @@ void Connection::Close() {
 void Connection::Read() {
   if (closing_ || reading_ || close_after_write_ || inflight_ >= max_inflight_) return;
   reading_ = true;
-  socket_.async_read_some(asio::buffer(buf_),
-                          asio::bind_executor(strand_, [self = shared_from_this()](const boost::system::error_code& ec,
-                                                                                   size_t n) { self->OnRead(ec, n); }));
+  WithStream([this](auto& stream) {
+    stream.async_read_some(asio::buffer(buf_),
+                           asio::bind_executor(strand_, [self = shared_from_this()](const boost::system::error_code& ec,
+                                                                                    size_t n) { self->OnRead(ec, n); }));
+  });
 }
 
 void Connection::OnRead(const boost::system::error_code& ec, size_t n) {
@@ -85,14 +104,16 @@ void Connection::Send(std::string bytes, bool close_after) {
 void Connection::Write() {
   if (writing_ || out_.empty() || closing_) return;
   writing_ = true;
-  asio::async_write(socket_, asio::buffer(out_.front()),
-                    asio::bind_executor(strand_, [self = shared_from_this()](const boost::system::error_code& ec, size_t) {
-                      self->writing_ = false;
-                      self->out_.pop_front();
-                      if (ec) return self->Close();
-                      if (self->out_.empty() && self->close_after_write_) return self->Close();
-                      self->Write();
-                    }));
+  WithStream([this](auto& stream) {
+    asio::async_write(stream, asio::buffer(out_.front()),
+                      asio::bind_executor(strand_, [self = shared_from_this()](const boost::system::error_code& ec, size_t) {
+                        self->writing_ = false;
+                        self->out_.pop_front();
+                        if (ec) return self->Close();
+                        if (self->out_.empty() && self->close_after_write_) return self->Close();
+                        self->Write();
+                      }));
+  });
 }
 
 }  // namespace revisit::server

@@ -1,7 +1,8 @@
 // Connection: one client socket. Reads frames with the incremental decoder, hands each request
 // to the RequestHandler and writes responses in completion order (they carry request ids).
 // Broken framing gets one error frame, then the connection closes; nothing a connection does
-// can stall another.
+// can stall another. With a TLS context the connection first completes a TLS handshake and
+// then carries the same frames inside TLS.
 #pragma once
 
 #include <deque>
@@ -9,6 +10,7 @@
 #include <string>
 
 #include <boost/asio.hpp>
+#include <boost/asio/ssl.hpp>
 
 #include "proto/frame.h"
 #include "server/request_handler.h"
@@ -17,7 +19,9 @@ namespace revisit::server {
 
 class Connection : public std::enable_shared_from_this<Connection> {
  public:
-  Connection(boost::asio::ip::tcp::socket socket, RequestHandler* handler, const ServerOptions& options);
+  // `tls`: the server's TLS context, or null for plain TCP.
+  Connection(boost::asio::ip::tcp::socket socket, RequestHandler* handler, const ServerOptions& options,
+             boost::asio::ssl::context* tls = nullptr);
   void Start();
   // Closes the socket (from any thread).
   void Close();
@@ -28,8 +32,15 @@ class Connection : public std::enable_shared_from_this<Connection> {
   void ProcessBuffered();
   void Send(std::string bytes, bool close_after);
   void Write();
+  // Calls f with the stream frames travel on: the TLS stream, or the plain socket.
+  template <class F>
+  void WithStream(F&& f) {
+    if (tls_) f(*tls_);
+    else f(socket_);
+  }
 
-  boost::asio::ip::tcp::socket socket_;
+  boost::asio::ip::tcp::socket socket_;  // plain TCP, or moved into tls_
+  std::unique_ptr<boost::asio::ssl::stream<boost::asio::ip::tcp::socket>> tls_;
   boost::asio::strand<boost::asio::any_io_executor> strand_;
   RequestHandler* handler_;
   const int max_inflight_;

@@ -50,6 +50,8 @@ int main(int argc, char** argv) {
   app.add_option("--checks", o.index.checks, "leaves checked per query (-1 = exact search)")->capture_default_str();
   app.add_option("--index-save-interval", o.index_save_interval_s, "seconds between saves of changed indexes (0 = only at exit)")->capture_default_str();
   app.add_option("--shutdown-grace-ms", o.shutdown_grace_ms, "ms in-flight requests get to finish at shutdown")->capture_default_str();
+  app.add_option("--tls-cert", o.tls_cert, "PEM certificate chain: serve TLS only (needs --tls-key)")->check(CLI::ExistingFile);
+  app.add_option("--tls-key", o.tls_key, "PEM private key of --tls-cert")->check(CLI::ExistingFile);
   app.add_option("--log-level", log_level, "trace, debug, info, warn, error")->capture_default_str();
   CLI11_PARSE(app, argc, argv);
 
@@ -63,7 +65,7 @@ int main(int argc, char** argv) {
   try {
     revisit::server::Server server(o);
     server.Start();
-    spdlog::info("listening on {}:{}", o.host, server.port());
+    spdlog::info("listening on {}:{}{}", o.host, server.port(), o.tls_cert.empty() ? "" : " (TLS)");
     server.Wait(/*handle_signals=*/true);
     spdlog::info("stopped");
   } catch (const std::exception& e) {

@@ -26,6 +26,8 @@ struct ServerOptions {
   index::IndexOptions index;              // trees, checks
   int index_save_interval_s = 30;         // changed indexes are persisted this often (and at exit)
   int shutdown_grace_ms = 10000;          // in-flight requests get this long to finish at shutdown
+  // TLS: with both set, every connection is TLS (PEM certificate chain and private key files).
+  std::string tls_cert, tls_key;
 };
 
 }  // namespace revisit::server

@@ -20,6 +20,19 @@ Server::~Server() {
 
 void Server::Start() {
   if (options_.model_path.empty()) throw std::runtime_error("no model given (--model)");
+  if (options_.tls_cert.empty() != options_.tls_key.empty())
+    throw std::runtime_error("TLS needs both a certificate (--tls-cert) and its private key (--tls-key)");
+  if (!options_.tls_cert.empty()) {
+    namespace ssl = asio::ssl;
+    tls_ = std::make_unique<ssl::context>(ssl::context::tls_server);
+    tls_->set_options(ssl::context::default_workarounds | ssl::context::no_sslv2 | ssl::context::no_sslv3 |
+                      ssl::context::no_tlsv1 | ssl::context::no_tlsv1_1);
+    boost::system::error_code ec;
+    tls_->use_certificate_chain_file(options_.tls_cert, ec);
+    if (ec) throw std::runtime_error("cannot use TLS certificate " + options_.tls_cert + ": " + ec.message());
+    tls_->use_private_key_file(options_.tls_key, ssl::context::pem, ec);
+    if (ec) throw std::runtime_error("cannot use TLS private key " + options_.tls_key + ": " + ec.message());
+  }
   inference::ModelFiles files{options_.model_path, ""};
   pool_ = std::make_unique<inference::BatchPool>(files, options_.inference);
   const auto& spec = pool_->spec();
@@ -81,7 +94,7 @@ void Server::Accept() {
     } else {
       boost::system::error_code nd;
       s.set_option(asio::ip::tcp::no_delay(true), nd);
-      auto c = std::make_shared<Connection>(std::move(s), handler_.get(), options_);
+      auto c = std::make_shared<Connection>(std::move(s), handler_.get(), options_, tls_.get());
       {
         std::lock_guard<std::mutex> lock(conn_mu_);
         connections_.erase(std::remove_if(connections_.begin(), connections_.end(), [](auto& w) { return w.expired(); }),

@@ -11,6 +11,7 @@
 #include <vector>
 
 #include <boost/asio.hpp>
+#include <boost/asio/ssl.hpp>
 
 #include "inference/batch_pool.h"
 #include "server/map_registry.h"
@@ -41,6 +42,7 @@ class Server {
   void Shutdown();
 
   ServerOptions options_;
+  std::unique_ptr<boost::asio::ssl::context> tls_;  // set when the options name a certificate
   std::unique_ptr<storage::Database> db_;
   std::unique_ptr<inference::BatchPool> pool_;
   std::unique_ptr<MapRegistry> registry_;

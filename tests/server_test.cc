@@ -12,6 +12,9 @@
 #include <gtest/gtest.h>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
+#include <openssl/evp.h>
+#include <openssl/pem.h>
+#include <openssl/x509v3.h>
 #include <sqlite3.h>
 
 #include "client/revisit_client.h"
@@ -44,6 +47,36 @@ std::string ExpectCode(const std::string& code, const std::function<void()>& fn)
     return e.what();
   }
   return "";
+}
+
+// A self-signed certificate for localhost and 127.0.0.1 (valid for an hour) and its key, as
+// PEM files in `dir`.
+void WriteSelfSignedCertificate(const fs::path& dir, std::string* cert_path, std::string* key_path) {
+  EVP_PKEY* key = EVP_RSA_gen(2048);
+  ASSERT_NE(key, nullptr);
+  X509* x = X509_new();
+  X509_set_version(x, 2);
+  ASN1_INTEGER_set(X509_get_serialNumber(x), 1);
+  X509_gmtime_adj(X509_getm_notBefore(x), -60);
+  X509_gmtime_adj(X509_getm_notAfter(x), 3600);
+  X509_set_pubkey(x, key);
+  X509_NAME* name = X509_get_subject_name(x);
+  X509_NAME_add_entry_by_txt(name, "CN", MBSTRING_ASC, reinterpret_cast<const unsigned char*>("localhost"), -1, -1, 0);
+  X509_set_issuer_name(x, name);
+  X509_EXTENSION* san = X509V3_EXT_conf_nid(nullptr, nullptr, NID_subject_alt_name, "DNS:localhost,IP:127.0.0.1");
+  X509_add_ext(x, san, -1);
+  X509_EXTENSION_free(san);
+  ASSERT_GT(X509_sign(x, key, EVP_sha256()), 0);
+  *cert_path = (dir / "cert.pem").string();
+  *key_path = (dir / "key.pem").string();
+  FILE* f = std::fopen(cert_path->c_str(), "w");
+  PEM_write_X509(f, x);
+  std::fclose(f);
+  f = std::fopen(key_path->c_str(), "w");
+  PEM_write_PrivateKey(f, key, nullptr, nullptr, 0, nullptr, nullptr);
+  std::fclose(f);
+  X509_free(x);
+  EVP_PKEY_free(key);
 }
 
 class ServerTest : public ::testing::Test {
@@ -428,6 +461,48 @@ TEST_F(ServerTest, deleted_places_are_gone_from_answers_and_stay_gone_after_rest
   auto after = c.Query("m", probe, {10});
   ASSERT_EQ(after.size(), before.size());
   for (size_t i = 0; i < after.size(); ++i) EXPECT_EQ(after[i].place_id, before[i].place_id);
+}
+
+TEST_F(ServerTest, tls_connections_verify_the_server_and_carry_every_message) {
+  std::string cert, key;
+  WriteSelfSignedCertificate(dir_, &cert, &key);
+  options_.tls_cert = cert;
+  options_.tls_key = key;
+  StartServer();
+  const revisit::client::TlsOptions trusted{true, cert, ""};
+  Client c("127.0.0.1", port_, trusted);
+  EXPECT_EQ(c.Hello()["server"], "revisitd");
+  c.CreateMap("m");
+  UploadPlaces(c, "m", "day", 6);
+  auto hits = c.Query("m", Jpeg(Revisit(PlaceImage(4), 4)), {3});
+  ASSERT_FALSE(hits.empty());
+  EXPECT_EQ(hits[0].seq, 4);
+  // A certificate the client does not trust, or one for another name, is refused.
+  ExpectCode("connection_failed", [&] { Client("127.0.0.1", port_, {true, "", ""}); });
+  ExpectCode("connection_failed", [&] { Client("127.0.0.1", port_, {true, cert, "elsewhere.example"}); });
+  // A plain-TCP client gets nothing it can read; the TLS clients are served on.
+  ExpectCode("connection_lost", [&] {
+    Client plain("127.0.0.1", port_);
+    plain.ListMaps();
+  });
+  EXPECT_EQ(c.MapInfo("m")["places"], 6);
+  Client d("localhost", port_, trusted);  // the name in the certificate
+  EXPECT_EQ(d.ListMaps().size(), 1u);
+}
+
+TEST(ServerStart, refuses_half_a_tls_setup_and_unreadable_certificates) {
+  auto dir = revisit::testing::FreshTempDir("revisit_tls_start");
+  ServerOptions o = revisit::testing::LoopbackServerOptions(dir);
+  o.tls_cert = (dir / "missing.pem").string();
+  EXPECT_THROW(Server(o).Start(), std::runtime_error);  // no key
+  o.tls_key = (dir / "missing-key.pem").string();
+  try {
+    Server(o).Start();
+    ADD_FAILURE() << "started without a certificate file";
+  } catch (const std::runtime_error& e) {
+    EXPECT_NE(std::string(e.what()).find("certificate"), std::string::npos) << e.what();
+  }
+  fs::remove_all(dir);
 }
 
 TEST_F(ServerTest, stale_index_is_rebuilt_and_foreign_model_maps_refused) {

@@ -133,6 +133,13 @@ int main(int argc, char** argv) {
                  "resend an upload or query the server refused as overloaded up to N times, with backoff (0 = never)")
       ->capture_default_str()->check(CLI::NonNegativeNumber);
 
+  revisit::client::TlsOptions tls;
+  app.add_flag("--tls", tls.enabled, "connect with TLS (a revisitd started with --tls-cert/--tls-key)");
+  app.add_option("--tls-ca", tls.ca_file, "PEM file of the CA(s) to verify the server's certificate with "
+                                           "(implies --tls; default: the system's trusted CAs)")
+      ->check(CLI::ExistingFile);
+  app.add_option("--tls-name", tls.server_name, "name the server's certificate must carry (default: the --server host)");
+
   auto* map_cmd = app.add_subcommand("map", "create, list, inspect and delete maps");
   map_cmd->require_subcommand(1);
   std::string map_name;
@@ -195,7 +202,8 @@ int main(int argc, char** argv) {
 
   try {
     auto [host, port] = revisit::client::ParseServerAddress(server);
-    Client c(host, port);
+    if (!tls.ca_file.empty() || !tls.server_name.empty()) tls.enabled = true;
+    Client c(host, port, tls);
     c.SetOverloadRetries(overload_retries);
     if (map_create->parsed()) {
       c.CreateMap(map_name);
