@@ -12,6 +12,8 @@ Connection::Connection(asio::ip::tcp::socket socket, RequestHandler* handler, co
                        asio::ssl::context* tls)
     : socket_(std::move(socket)),
       strand_(asio::make_strand(socket_.get_executor())),
+      handshake_deadline_(strand_),
+      handshake_timeout_ms_(options.tls_handshake_timeout_ms),
       handler_(handler),
       max_inflight_(options.max_inflight_per_connection),
       decoder_(options.max_frame_bytes) {
@@ -22,8 +24,16 @@ void Connection::Start() {
   handler_->CountConnection(+1);
   asio::dispatch(strand_, [self = shared_from_this()] {
     if (!self->tls_) return self->Read();
+    // A client that connects and never completes the handshake does not hold the connection.
+    self->handshake_deadline_.expires_after(std::chrono::milliseconds(self->handshake_timeout_ms_));
+    self->handshake_deadline_.async_wait([self](const boost::system::error_code& ec) {
+      if (ec) return;  // cancelled: the handshake finished first
+      spdlog::debug("TLS handshake not finished in {} ms: closing", self->handshake_timeout_ms_);
+      self->Close();
+    });
     self->tls_->async_handshake(asio::ssl::stream_base::server,
                                 asio::bind_executor(self->strand_, [self](const boost::system::error_code& ec) {
+                                  self->handshake_deadline_.cancel();
                                   if (ec) {
                                     // Not a TLS client (or a bad one): nothing to answer in.
                                     spdlog::debug("TLS handshake failed: {}", ec.message());

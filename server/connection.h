@@ -42,6 +42,8 @@ class Connection : public std::enable_shared_from_this<Connection> {
   boost::asio::ip::tcp::socket socket_;  // plain TCP, or moved into tls_
   std::unique_ptr<boost::asio::ssl::stream<boost::asio::ip::tcp::socket>> tls_;
   boost::asio::strand<boost::asio::any_io_executor> strand_;
+  boost::asio::steady_timer handshake_deadline_;  // TLS only: drops a client slow to handshake
+  const int handshake_timeout_ms_;
   RequestHandler* handler_;
   const int max_inflight_;
   proto::FrameDecoder decoder_;

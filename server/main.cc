@@ -52,6 +52,8 @@ int main(int argc, char** argv) {
   app.add_option("--shutdown-grace-ms", o.shutdown_grace_ms, "ms in-flight requests get to finish at shutdown")->capture_default_str();
   app.add_option("--tls-cert", o.tls_cert, "PEM certificate chain: serve TLS only (needs --tls-key)")->check(CLI::ExistingFile);
   app.add_option("--tls-key", o.tls_key, "PEM private key of --tls-cert")->check(CLI::ExistingFile);
+  app.add_option("--tls-handshake-timeout-ms", o.tls_handshake_timeout_ms,
+                 "ms a client gets to finish its TLS handshake before it is dropped")->capture_default_str();
   app.add_option("--log-level", log_level, "trace, debug, info, warn, error")->capture_default_str();
   CLI11_PARSE(app, argc, argv);
 

@@ -28,6 +28,7 @@ struct ServerOptions {
   int shutdown_grace_ms = 10000;          // in-flight requests get this long to finish at shutdown
   // TLS: with both set, every connection is TLS (PEM certificate chain and private key files).
   std::string tls_cert, tls_key;
+  int tls_handshake_timeout_ms = 10000;   // a client that has not finished its TLS handshake by then is dropped
 };
 
 }  // namespace revisit::server

@@ -468,7 +468,20 @@ TEST_F(ServerTest, tls_connections_verify_the_server_and_carry_every_message) {
   WriteSelfSignedCertificate(dir_, &cert, &key);
   options_.tls_cert = cert;
   options_.tls_key = key;
+  options_.tls_handshake_timeout_ms = 300;
   StartServer();
+  {
+    // A client that connects and never starts a handshake is dropped after the timeout.
+    boost::asio::io_context io;
+    boost::asio::ip::tcp::socket idle(io);
+    idle.connect({boost::asio::ip::make_address("127.0.0.1"), port_});
+    timeval limit{10, 0};  // far beyond the timeout: without the drop, the read times out instead
+    setsockopt(idle.native_handle(), SOL_SOCKET, SO_RCVTIMEO, &limit, sizeof limit);
+    char byte;
+    boost::system::error_code ec;
+    idle.read_some(boost::asio::buffer(&byte, 1), ec);
+    EXPECT_EQ(ec, boost::asio::error::eof) << ec.message();
+  }
   const revisit::client::TlsOptions trusted{true, cert, ""};
   Client c("127.0.0.1", port_, trusted);
   EXPECT_EQ(c.Hello()["server"], "revisitd");
