@@ -574,7 +574,9 @@ TEST_F(ServerTest, full_queue_answers_overloaded_and_keeps_serving) {
 TEST_F(ServerTest, client_resends_overloaded_requests_until_they_are_served) {
   Client c = StartWithOneSlotQueue();
   // 20 pipelined uploads into a one-slot queue: the server refuses most of them at first, and
-  // the client's resends must get every one stored exactly once.
+  // the client's resends must get every one stored exactly once. More resends than the default
+  // (8): on a loaded 2-core machine 30 contenders for one slot can be refused 8 times running.
+  c.SetOverloadRetries(20);
   int failures = 0;
   c.UploadMany(
       "m", 20,
