@@ -85,6 +85,7 @@ std::pair<std::string, std::string> ErrorOf(const proto::Frame& f) {
 nlohmann::json QueryHeader(const std::string& map, const QueryOptions& o) {
   nlohmann::json h = {{"map", map}, {"k", o.k}};
   if (!o.exclude_traversals.empty()) h["exclude_traversals"] = o.exclude_traversals;
+  if (!o.traversals.empty()) h["traversals"] = o.traversals;
   if (o.max_distance >= 0) h["max_distance"] = o.max_distance;
   return h;
 }
@@ -100,6 +101,9 @@ std::vector<Candidate> Candidates(const nlohmann::json& h) {
     x.distance = c.value("distance", 0.0f);
     if (c.contains("timestamp")) x.timestamp = c["timestamp"].get<double>();
     x.meta = c.value("meta", nlohmann::json::object());
+    if (c.contains("sequence_score")) x.sequence_score = c["sequence_score"].get<float>();
+    if (c.contains("velocity")) x.velocity = c["velocity"].get<float>();
+    x.frames_matched = c.value("frames_matched", 0);
     out.push_back(std::move(x));
   }
   return out;
@@ -314,6 +318,57 @@ std::pair<std::string, uint16_t> ParseServerAddress(const std::string& address) 
   }
   if (host.empty()) throw bad();
   return {host, port};
+}
+
+SequenceResult Client::QuerySequence(const std::string& map, const std::vector<SequenceFrame>& frames,
+                                     const SequenceOptions& o) {
+  nlohmann::json list = nlohmann::json::array();
+  std::string body;
+  for (const auto& f : frames) {
+    const std::string bytes = f.descriptor.empty() ? f.image : proto::EncodeDescriptor(f.descriptor);
+    list.push_back({{"type", f.descriptor.empty() ? "image" : "descriptor"}, {"bytes", bytes.size()}});
+    body += bytes;
+  }
+  nlohmann::json h = {{"map", map}, {"k", o.k}, {"velocity", {o.min_velocity, o.max_velocity}}, {"frames", list}};
+  if (!o.exclude_traversals.empty()) h["exclude_traversals"] = o.exclude_traversals;
+  if (!o.traversals.empty()) h["traversals"] = o.traversals;
+  SequenceResult r;
+  impl_->Pipeline(
+      1, 1, [&](size_t) { return impl_->Send(uint8_t(MessageType::kQuerySequence), h, body); },
+      [&](size_t, const proto::Frame& f) {
+        if (IsError(f)) {
+          auto [code, message] = ErrorOf(f);
+          throw ClientError(code, message);
+        }
+        const nlohmann::json rh = HeaderOf(f);
+        r.candidates = Candidates(rh);
+        std::vector<float> all;
+        const int dim = rh.value("dim", 0);
+        if (!proto::DecodeDescriptor(f.body, &all) || dim <= 0 || all.size() != frames.size() * static_cast<size_t>(dim))
+          throw ClientError("protocol_error", "query_sequence answer does not carry one descriptor per frame");
+        for (size_t i = 0; i < frames.size(); ++i)
+          r.descriptors.emplace_back(all.begin() + i * dim, all.begin() + (i + 1) * dim);
+      });
+  return r;
+}
+
+SequenceWindow::SequenceWindow(Client& client, std::string map, int frames, SequenceOptions options)
+    : client_(client), map_(std::move(map)), frames_(std::max(1, frames)), options_(std::move(options)) {}
+
+std::vector<Candidate> SequenceWindow::Push(const std::string& image) { return PushFrame({image, {}}); }
+
+std::vector<Candidate> SequenceWindow::PushDescriptor(const std::vector<float>& descriptor) {
+  return PushFrame({{}, descriptor});
+}
+
+std::vector<Candidate> SequenceWindow::PushFrame(SequenceFrame frame) {
+  std::vector<SequenceFrame> window;
+  for (const auto& d : past_) window.push_back({{}, d});
+  window.push_back(std::move(frame));
+  SequenceResult r = client_.QuerySequence(map_, window, options_);
+  past_.push_back(std::move(r.descriptors.back()));
+  if (static_cast<int>(past_.size()) > frames_ - 1) past_.erase(past_.begin());
+  return std::move(r.candidates);
 }
 
 }  // namespace revisit::client

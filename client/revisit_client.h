@@ -39,12 +39,38 @@ struct Candidate {
   float distance = 0;     // Euclidean descriptor distance: smaller is more similar
   std::optional<double> timestamp;
   nlohmann::json meta;    // pose / GPS / anything given at upload
+  // Sequence queries only: the mean z-scored distance along the best path ending here (lower is
+  // better; what ranked the candidate), that path's velocity in places per frame, and how many
+  // of the window's frames found a place on it.
+  std::optional<float> sequence_score;
+  std::optional<float> velocity;
+  int frames_matched = 0;
 };
 
 struct QueryOptions {
   int k = 10;                                   // candidates wanted (at most)
   std::vector<std::string> exclude_traversals;  // skip places of these traversals
   float max_distance = -1;                      // drop candidates farther than this; < 0 = no cut-off
+  std::vector<std::string> traversals;          // only places of these traversals (empty = all)
+};
+
+struct SequenceOptions {
+  int k = 10;                                   // candidates wanted (at most)
+  std::vector<std::string> exclude_traversals;  // skip places of these traversals
+  std::vector<std::string> traversals;          // only places of these traversals (empty = all)
+  double min_velocity = 0.5, max_velocity = 2.0;  // places of the map per frame, 0 <= min <= max <= 4
+};
+
+// One frame of a sequence query: an encoded image, or a descriptor the server returned for it
+// earlier (then no image is sent and no inference is spent on it).
+struct SequenceFrame {
+  std::string image;
+  std::vector<float> descriptor;  // used when not empty
+};
+
+struct SequenceResult {
+  std::vector<Candidate> candidates;            // for the newest frame, best sequence score first
+  std::vector<std::vector<float>> descriptors;  // every frame's descriptor, oldest first
 };
 
 struct PlaceUpload {
@@ -121,6 +147,12 @@ class Client {
 
   std::vector<float> Describe(const std::string& image);
 
+  // Sequence query: `frames` oldest first (at most the server's --max-sequence, default 32),
+  // matched along the map's traversals; candidates are places for the newest frame. A request
+  // the server refused as overloaded is resent as QueryMany does.
+  SequenceResult QuerySequence(const std::string& map, const std::vector<SequenceFrame>& frames,
+                               const SequenceOptions& options = {});
+
   // Low level: sends a raw request and waits for its answer. Returns {header JSON, body};
   // throws ClientError on an error frame.
   std::pair<nlohmann::json, std::string> Call(uint8_t type, const nlohmann::json& header, const std::string& body = {});
@@ -128,6 +160,33 @@ class Client {
  private:
   struct Impl;
   std::unique_ptr<Impl> impl_;
+};
+
+// The rolling window of a robot's frames: each Push queries with the last `frames` frames
+// ending at the new one (fewer until that many were pushed), sending only the new image and
+// the descriptors the server returned for the earlier ones, so that each frame is uploaded and
+// described once.
+//
+//   revisit::client::SequenceWindow w(client, "campus", 5);
+//   for (;;) { auto candidates = w.Push(camera.NextJpeg()); ... }
+class SequenceWindow {
+ public:
+  SequenceWindow(Client& client, std::string map, int frames, SequenceOptions options = {});
+  // Queries with the window ending at this image; the frame joins the window only when the
+  // query succeeds (a ClientError leaves the window as it was).
+  std::vector<Candidate> Push(const std::string& image);
+  // The same with a descriptor (e.g. from Describe) instead of an image.
+  std::vector<Candidate> PushDescriptor(const std::vector<float>& descriptor);
+  void Clear() { past_.clear(); }
+  size_t size() const { return past_.size(); }  // earlier frames kept (at most frames - 1)
+
+ private:
+  std::vector<Candidate> PushFrame(SequenceFrame frame);
+  Client& client_;
+  const std::string map_;
+  const int frames_;
+  const SequenceOptions options_;
+  std::vector<std::vector<float>> past_;  // oldest first
 };
 
 // Parses "HOST:PORT" (or "HOST", default port). Throws ClientError("bad_request") otherwise.

@@ -184,6 +184,35 @@ std::vector<Neighbor> PlaceIndex::Search(const float* query, int k, const std::f
   return out;
 }
 
+void PlaceIndex::DistancesTo(const float* query, const std::vector<int64_t>& ids, float* out) const {
+  std::shared_lock<std::shared_mutex> lock(mu_);
+  const Eigen::Map<const Eigen::VectorXf> q(query, dim_);
+  for (size_t i = 0; i < ids.size(); ++i) {
+    auto it = std::lower_bound(ids_.begin(), ids_.end(), ids[i]);
+    if (it == ids_.end() || *it != ids[i]) {
+      out[i] = NAN;
+      continue;
+    }
+    const float* row = rows_[static_cast<size_t>(it - ids_.begin())];
+    out[i] = std::sqrt((Eigen::Map<const Eigen::VectorXf>(row, dim_) - q).squaredNorm());
+  }
+}
+
+std::vector<float> PlaceIndex::SampleDistances(const float* query, size_t max_rows) const {
+  std::shared_lock<std::shared_mutex> lock(mu_);
+  std::vector<float> out;
+  const size_t total = rows_.size();
+  const size_t n = std::min(total, max_rows);
+  if (n == 0) return out;
+  out.reserve(n);
+  const Eigen::Map<const Eigen::VectorXf> q(query, dim_);
+  for (size_t j = 0; j < n; ++j) {
+    const float* row = rows_[j * total / n];
+    out.push_back(std::sqrt((Eigen::Map<const Eigen::VectorXf>(row, dim_) - q).squaredNorm()));
+  }
+  return out;
+}
+
 std::string PlaceIndex::ContentHash(const std::vector<int64_t>& ids, const float* rows, size_t n, int dim) {
   Sha256 h;
   h.Update(ids.data(), ids.size() * sizeof(int64_t));

@@ -63,6 +63,14 @@ class PlaceIndex {
   std::vector<Neighbor> Search(const float* query, int k, const std::function<bool(int64_t)>& keep = {},
                                float max_distance = -1, int checks_override = 0) const;
 
+  // Euclidean distances from `query` to the rows of `ids`, written to out[0..ids.size()); NaN
+  // for an id the index does not hold. Rows are kept in ascending place-id order (places are
+  // added in id order and Remove keeps the order), so each id is found by binary search.
+  void DistancesTo(const float* query, const std::vector<int64_t>& ids, float* out) const;
+  // Distances from `query` to at most `max_rows` rows spread evenly over the index (every row
+  // when it holds no more): a sample of how far typical places are, for normalising.
+  std::vector<float> SampleDistances(const float* query, size_t max_rows) const;
+
   // Hash identifying (ids, rows) as built: what a persisted blob must match.
   static std::string ContentHash(const std::vector<int64_t>& ids, const float* rows, size_t n, int dim);
 

@@ -16,6 +16,7 @@ const char* MessageName(uint8_t type) {
     case MessageType::kDescribe: return "describe";
     case MessageType::kStats: return "stats";
     case MessageType::kDeletePlaces: return "delete_places";
+    case MessageType::kQuerySequence: return "query_sequence";
     case MessageType::kError: return "error";
   }
   return "unknown";

@@ -24,6 +24,7 @@ enum class MessageType : uint8_t {
   kDescribe = 0x08,
   kStats = 0x09,
   kDeletePlaces = 0x0A,
+  kQuerySequence = 0x0B,
   kError = 0x7F,  // only ever sent by the server
 };
 

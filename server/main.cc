@@ -46,6 +46,11 @@ int main(int argc, char** argv) {
   app.add_option("--max-frame-bytes", o.max_frame_bytes, "largest accepted frame; larger ones close the connection")->capture_default_str();
   app.add_option("--max-inflight", o.max_inflight_per_connection, "requests in flight per connection before reading pauses")->capture_default_str();
   app.add_option("--max-k", o.max_k, "largest k a query may ask for")->capture_default_str();
+  app.add_option("--max-sequence", o.max_sequence, "most frames one sequence query may carry")
+      ->capture_default_str()->check(CLI::PositiveNumber);
+  app.add_option("--sequence-shortlist", o.sequence_shortlist,
+                 "nearest places per frame (128-d index) whose neighbourhoods a sequence query aligns over")
+      ->capture_default_str()->check(CLI::PositiveNumber);
   app.add_option("--trees", o.index.trees, "randomized k-d trees per map")->capture_default_str();
   app.add_option("--checks", o.index.checks, "leaves checked per query (-1 = exact search)")->capture_default_str();
   app.add_option("--index-save-interval", o.index_save_interval_s, "seconds between saves of changed indexes (0 = only at exit)")->capture_default_str();

@@ -4,6 +4,8 @@
 #include <cmath>
 #include <set>
 
+#include "index/sequence.h"
+
 namespace revisit::server {
 
 using proto::Error;
@@ -243,11 +245,7 @@ bool MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, cons
   *duplicate = false;
   auto m = Find(map, error, true);
   if (!m) return false;
-  if (static_cast<int>(descriptor.size()) != m->row.dim) {
-    *error = {errc::kBadDescriptor, "descriptor has " + std::to_string(descriptor.size()) + " floats, map '" + map +
-                                        "' holds " + std::to_string(m->row.dim)};
-    return false;
-  }
+  if (!CheckDim(*m, map, descriptor.size(), error)) return false;
   if (!proto::IsValidName(place.traversal)) {
     *error = {errc::kBadRequest, "invalid traversal name '" + place.traversal + "'"};
     return false;
@@ -318,31 +316,122 @@ bool MapRegistry::DeletePlaces(const std::string& map, const std::string& traver
   return true;
 }
 
+std::function<bool(int64_t)> MapRegistry::TraversalFilter(const MapState& m, const std::vector<std::string>& exclude,
+                                                         const std::vector<std::string>& only) {
+  if (exclude.empty() && only.empty()) return {};
+  // Called with m.mu held (shared) for as long as the filter is used.
+  return [&m, excluded = std::set<std::string>(exclude.begin(), exclude.end()),
+          included = std::set<std::string>(only.begin(), only.end())](int64_t id) {
+    auto it = m.places.find(id);
+    if (it == m.places.end()) return false;
+    const std::string& t = it->second.traversal;
+    return !excluded.count(t) && (included.empty() || included.count(t));
+  };
+}
+
+bool MapRegistry::CheckDim(const MapState& m, const std::string& map, size_t size, Error* error) {
+  if (static_cast<int>(size) == m.row.dim) return true;
+  *error = {errc::kBadDescriptor,
+            "descriptor has " + std::to_string(size) + " floats, map '" + map + "' holds " + std::to_string(m.row.dim)};
+  return false;
+}
+
 bool MapRegistry::Query(const std::string& map, const std::vector<float>& descriptor, const QuerySpec& spec,
                         std::vector<Candidate>* out, Error* error) {
   auto m = Find(map, error, true);
   if (!m) return false;
-  if (static_cast<int>(descriptor.size()) != m->row.dim) {
-    *error = {errc::kBadDescriptor, "descriptor has " + std::to_string(descriptor.size()) + " floats, map '" + map +
-                                        "' holds " + std::to_string(m->row.dim)};
-    return false;
-  }
+  if (!CheckDim(*m, map, descriptor.size(), error)) return false;
   // The map's shared lock is held for the whole search: the filter reads its place table.
   std::shared_lock<std::shared_mutex> ml(m->mu);
-  std::function<bool(int64_t)> keep;
-  std::set<std::string> excluded(spec.exclude_traversals.begin(), spec.exclude_traversals.end());
-  if (!excluded.empty()) {
-    keep = [&](int64_t id) {
-      auto it = m->places.find(id);
-      return it != m->places.end() && !excluded.count(it->second.traversal);
-    };
-  }
+  const auto keep = TraversalFilter(*m, spec.exclude_traversals, spec.traversals);
   std::vector<index::Neighbor> nn = m->index->Search(descriptor.data(), spec.k, keep, spec.max_distance);
   out->clear();
   for (const auto& n : nn) {
     auto it = m->places.find(n.id);
     if (it != m->places.end()) out->push_back({it->second, n.distance});
   }
+  return true;
+}
+
+bool MapRegistry::QuerySequence(const std::string& map, const std::vector<std::vector<float>>& frames,
+                                const SequenceSpec& spec, std::vector<SequenceCandidate>* out, Error* error) {
+  auto m = Find(map, error, true);
+  if (!m) return false;
+  for (const auto& f : frames)
+    if (!CheckDim(*m, map, f.size(), error)) return false;
+  out->clear();
+  const int n = static_cast<int>(frames.size());
+  if (n == 0) return true;
+  std::shared_lock<std::shared_mutex> ml(m->mu);
+  const auto keep = TraversalFilter(*m, spec.exclude_traversals, spec.traversals);
+  const std::vector<double> velocities = index::VelocityGrid(n, spec.min_velocity, spec.max_velocity);
+  // Slots between a frame's place and the window's end at the fastest velocity, plus one for
+  // a deleted place next to the path.
+  const int64_t reach = static_cast<int64_t>(std::ceil(spec.max_velocity * (n - 1))) + 1;
+
+  // Each frame is normalised against its distances to a sample of the map's places.
+  std::vector<float> mean(n), deviation(n);
+  for (int f = 0; f < n; ++f)
+    index::MeanDeviation(m->index->SampleDistances(frames[f].data(), kNormalisationSample), &mean[f], &deviation[f]);
+
+  // Seeds: the frames' nearest places, by traversal. A frame's place at seq s puts the window's
+  // end in [s, s + reach] (velocities are >= 0).
+  std::map<std::string, std::vector<int64_t>> seeds;
+  for (int f = 0; f < n; ++f)
+    for (const auto& nb : m->index->Search(frames[f].data(), spec.shortlist, keep)) {
+      auto it = m->places.find(nb.id);
+      if (it != m->places.end()) seeds[it->second.traversal].push_back(it->second.seq);
+    }
+
+  std::vector<index::SequenceMatch> matches;
+  std::vector<float> z, raw;
+  for (auto& [traversal, seqs] : seeds) {
+    std::sort(seqs.begin(), seqs.end());
+    const int64_t first_seq = m->by_seq.lower_bound({traversal, INT64_MIN})->first.second;
+    size_t i = 0;
+    while (i < seqs.size()) {
+      // Merge overlapping end ranges into [a, b].
+      const int64_t a = seqs[i];
+      int64_t b = seqs[i] + reach;
+      while (++i < seqs.size() && seqs[i] <= b + 1) b = std::max(b, seqs[i] + reach);
+      // The span reaches back far enough that no path from an end in [a, b] leaves it inside
+      // the traversal.
+      const int64_t lo = std::max(first_seq, a - reach);
+      const int slots = static_cast<int>(b - lo + 1);
+      std::vector<int64_t> ids, id_of_slot(slots, -1);
+      std::vector<int> slot_of;
+      for (auto it = m->by_seq.lower_bound({traversal, lo});
+           it != m->by_seq.end() && it->first.first == traversal && it->first.second <= b; ++it) {
+        ids.push_back(it->second);
+        slot_of.push_back(static_cast<int>(it->first.second - lo));
+        id_of_slot[slot_of.back()] = it->second;
+      }
+      z.assign(static_cast<size_t>(n) * slots, NAN);
+      raw.assign(ids.size(), NAN);
+      std::vector<float> newest(slots, NAN);
+      for (int f = 0; f < n; ++f) {
+        m->index->DistancesTo(frames[f].data(), ids, raw.data());
+        for (size_t j = 0; j < ids.size(); ++j) {
+          z[static_cast<size_t>(f) * slots + slot_of[j]] = (raw[j] - mean[f]) / deviation[f];
+          if (f == n - 1) newest[slot_of[j]] = raw[j];
+        }
+      }
+      matches.clear();
+      index::ScoreSequenceEnds(z, n, slots, static_cast<int>(a - lo), slots, velocities, &matches);
+      for (const auto& mt : matches) {
+        const int64_t id = id_of_slot[mt.end_slot];
+        auto it = m->places.find(id);
+        if (it == m->places.end() || (keep && !keep(id))) continue;
+        out->push_back({it->second, newest[mt.end_slot], mt.score, mt.velocity, mt.frames_matched});
+      }
+    }
+  }
+  std::sort(out->begin(), out->end(), [](const SequenceCandidate& x, const SequenceCandidate& y) {
+    if (x.score != y.score) return x.score < y.score;
+    if (x.distance != y.distance) return x.distance < y.distance;
+    return x.place.id < y.place.id;
+  });
+  if (out->size() > static_cast<size_t>(spec.k)) out->resize(static_cast<size_t>(spec.k));
   return true;
 }
 

@@ -3,6 +3,7 @@
 #pragma once
 
 #include <atomic>
+#include <functional>
 #include <map>
 #include <memory>
 #include <mutex>
@@ -29,6 +30,24 @@ struct QuerySpec {
   int k = 10;                                   // candidates wanted
   std::vector<std::string> exclude_traversals;  // places of these traversals are skipped
   float max_distance = -1;                      // < 0: no cut-off
+  std::vector<std::string> traversals;          // only places of these traversals (empty: all)
+};
+
+struct SequenceSpec {
+  int k = 10;                                   // candidates wanted
+  std::vector<std::string> exclude_traversals;  // places of these traversals are skipped
+  std::vector<std::string> traversals;          // only places of these traversals (empty: all)
+  double min_velocity = 0.5, max_velocity = 2.0;  // places per frame, 0 <= min <= max
+  int shortlist = 50;  // nearest places per frame whose neighbourhoods are aligned
+};
+
+// A place matched as the end of a sequence: the newest frame's place.
+struct SequenceCandidate {
+  storage::PlaceRow place;
+  float distance = 0;      // the newest frame's Euclidean descriptor distance to it
+  float score = 0;         // mean z-scored distance along the best path (lower is better)
+  float velocity = 1;      // places per frame of that path
+  int frames_matched = 0;  // frames of the window that found a place on that path
 };
 
 // A place as it appears in responses: place_id, traversal, seq, name, meta, timestamp.
@@ -72,6 +91,13 @@ class MapRegistry {
                     int64_t* deleted, proto::Error* error);
   bool Query(const std::string& map, const std::vector<float>& descriptor, const QuerySpec& spec,
              std::vector<Candidate>* out, proto::Error* error);
+  // Sequence query (SeqSLAM-style): `frames` oldest first. Each frame's `shortlist` nearest
+  // places seed the neighbourhoods (per traversal, along seq) where the window can end; every
+  // place there is scored as the newest frame's place by the best straight path over the
+  // velocity range through the frames' z-scored distances (index/sequence.h), normalised
+  // against a sample of the map's places. Best score first, at most k.
+  bool QuerySequence(const std::string& map, const std::vector<std::vector<float>>& frames, const SequenceSpec& spec,
+                     std::vector<SequenceCandidate>* out, proto::Error* error);
 
   // Writes the index of every map changed since its last save. Returns maps saved.
   int SaveDirtyIndexes();
@@ -91,6 +117,10 @@ class MapRegistry {
     std::atomic<bool> dirty{false};
     std::string index_state;  // "loaded", "rebuilt: <why>", "empty"
   };
+  // Which places a query may return (empty when every place may be).
+  static std::function<bool(int64_t)> TraversalFilter(const MapState& m, const std::vector<std::string>& exclude,
+                                                      const std::vector<std::string>& only);
+  bool CheckDim(const MapState& m, const std::string& map, size_t size, proto::Error* error);
   std::shared_ptr<MapState> Find(const std::string& name, proto::Error* error, bool need_compatible);
   bool LoadMap(const storage::MapRow& row, std::string* error);
   bool SaveIndex(MapState& m);
@@ -102,6 +132,8 @@ class MapRegistry {
   bool CheckRetryIn(MapState& m, const std::string& map, const storage::PlaceRow& place, storage::PlaceRow* stored,
                         bool* duplicate, proto::Error* error, const std::vector<float>* descriptor = nullptr);
   static constexpr float kSameDescriptor = 1e-4f;
+  // Places a sequence frame's distances are normalised against (all of a smaller map).
+  static constexpr size_t kNormalisationSample = 4096;
 
   storage::Database* db_;
   const std::string model_identity_;

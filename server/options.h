@@ -23,6 +23,8 @@ struct ServerOptions {
   size_t max_frame_bytes = proto::kDefaultMaxFrameBytes;  // larger frames close the connection
   int max_inflight_per_connection = 64;   // a connection stops being read beyond this many
   int max_k = 1000;                       // largest k a query may ask for
+  int max_sequence = 32;                  // most frames one query_sequence may carry
+  int sequence_shortlist = 50;            // nearest places per frame that seed a sequence's alignment
   index::IndexOptions index;              // trees, checks
   int index_save_interval_s = 30;         // changed indexes are persisted this often (and at exit)
   int shutdown_grace_ms = 10000;          // in-flight requests get this long to finish at shutdown

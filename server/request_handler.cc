@@ -18,6 +18,9 @@ namespace errc = proto::errc;
 
 namespace {
 
+// Fastest sequence velocity a query may ask for, in places per frame.
+constexpr double kMaxVelocity = 4;
+
 // Typed field access: returns false and names the field on a missing or mistyped value.
 template <typename T>
 bool Required(const nlohmann::json& h, const char* key, T* out, std::string* why) {
@@ -172,6 +175,8 @@ void RequestHandler::Handle(Frame request, Reply reply) {
       return HandleQuery(std::move(request), std::move(h), std::move(reply));
     case MessageType::kDescribe:
       return HandleDescribe(std::move(request), std::move(reply));
+    case MessageType::kQuerySequence:
+      return HandleQuerySequence(std::move(request), std::move(h), std::move(reply));
     default:
       return Fail(request, reply, errc::kUnknownMessage,
                   "unknown message type 0x" + [&] {
@@ -182,33 +187,73 @@ void RequestHandler::Handle(Frame request, Reply reply) {
   }
 }
 
-void RequestHandler::DescribeThen(Frame request, Reply reply, std::function<void(std::vector<float>, Reply)> then) {
-  if (request.body.empty()) return Fail(request, reply, errc::kBadImage, "body is empty: send the encoded image bytes");
-  boost::asio::post(work_, [this, request = std::move(request), reply = std::move(reply), then = std::move(then)]() mutable {
-    cv::Mat image;
-    try {
-      cv::Mat raw(1, static_cast<int>(request.body.size()), CV_8U, request.body.data());
-      image = cv::imdecode(raw, cv::IMREAD_COLOR);
-    } catch (const cv::Exception&) {
+void RequestHandler::DescribeImages(Frame request, Reply reply, std::vector<Slice> slices, DescribedThen then) {
+  for (const auto& sl : slices)
+    if (sl.size == 0) return Fail(request, reply, errc::kBadImage, "body is empty: send the encoded image bytes");
+  boost::asio::post(work_, [this, request = std::move(request), reply = std::move(reply), slices = std::move(slices),
+                            then = std::move(then)]() mutable {
+    const bool one = slices.size() == 1;
+    std::vector<std::vector<float>> inputs;
+    for (size_t i = 0; i < slices.size(); ++i) {
+      cv::Mat image;
+      try {
+        cv::Mat raw(1, static_cast<int>(slices[i].size), CV_8U, request.body.data() + slices[i].offset);
+        image = cv::imdecode(raw, cv::IMREAD_COLOR);
+      } catch (const cv::Exception&) {
+      }
+      if (image.empty() || image.cols < 8 || image.rows < 8)
+        return Fail(request, reply, errc::kBadImage,
+                    (one ? std::string() : "frame " + std::to_string(i) + ": ") +
+                        (image.empty() ? "body does not decode as an image (JPEG, PNG, BMP, PPM, TIFF, WebP)"
+                                       : "image is smaller than 8x8 pixels"));
+      inputs.emplace_back(pool_->spec().InputFloats());
+      inference::Preprocess(image, pool_->spec(), inputs.back().data());
     }
-    if (image.empty() || image.cols < 8 || image.rows < 8)
-      return Fail(request, reply, errc::kBadImage,
-                  image.empty() ? "body does not decode as an image (JPEG, PNG, BMP, PPM, TIFF, WebP)"
-                                : "image is smaller than 8x8 pixels");
-    std::vector<float> input(pool_->spec().InputFloats());
-    inference::Preprocess(image, pool_->spec(), input.data());
-    auto shared_reply = std::make_shared<Reply>(std::move(reply));
-    auto shared_req = std::make_shared<Frame>(std::move(request));
-    bool queued = pool_->Submit(std::move(input), [this, shared_reply, shared_req, then](bool ok, std::vector<float> d,
-                                                                                       const std::string& err) {
-      boost::asio::post(work_, [this, shared_reply, shared_req, then, ok, d = std::move(d), err]() mutable {
-        if (!ok) return Fail(*shared_req, *shared_reply, errc::kInternal, err);
-        then(std::move(d), std::move(*shared_reply));
+    // Every image is submitted; the last answer (or refusal) finishes the request.
+    struct Gather {
+      Frame header_only;
+      Reply reply;
+      DescribedThen then;
+      std::mutex mu;
+      std::vector<std::vector<float>> out;
+      size_t left = 0;
+      std::string code, message;  // the first failure
+    };
+    auto g = std::make_shared<Gather>();
+    g->header_only = Frame{request.type, request.flags, request.request_id, {}, {}};
+    g->reply = std::move(reply);
+    g->then = std::move(then);
+    g->out.resize(inputs.size());
+    g->left = inputs.size();
+    auto done = [this, g](size_t i, const char* code, const std::string& message, std::vector<float> d) {
+      bool last = false;
+      {
+        std::lock_guard<std::mutex> lock(g->mu);
+        if (code && g->code.empty()) g->code = code, g->message = message;
+        if (!code) g->out[i] = std::move(d);
+        last = --g->left == 0;
+      }
+      if (!last) return;
+      boost::asio::post(work_, [this, g]() {
+        if (!g->code.empty()) return Fail(g->header_only, g->reply, g->code, g->message);
+        g->then(std::move(g->out), std::move(g->reply));
       });
-    });
-    if (!queued)
-      Fail(*shared_req, *shared_reply, errc::kOverloaded, "inference queue is full; retry later");
+    };
+    for (size_t i = 0; i < inputs.size(); ++i) {
+      bool queued = pool_->Submit(std::move(inputs[i]), [done, i](bool ok, std::vector<float> d, const std::string& err) {
+        done(i, ok ? nullptr : errc::kInternal, err, std::move(d));
+      });
+      if (!queued) done(i, errc::kOverloaded, "inference queue is full; retry later", {});
+    }
   });
+}
+
+void RequestHandler::DescribeThen(Frame request, Reply reply, std::function<void(std::vector<float>, Reply)> then) {
+  std::vector<Slice> whole{{0, request.body.size()}};
+  DescribeImages(std::move(request), std::move(reply), std::move(whole),
+                 [then = std::move(then)](std::vector<std::vector<float>> d, Reply reply) {
+                   then(std::move(d.front()), std::move(reply));
+                 });
 }
 
 void RequestHandler::HandleUpload(Frame request, nlohmann::json h, Reply reply) {
@@ -261,6 +306,7 @@ void RequestHandler::HandleQuery(Frame request, nlohmann::json h, Reply reply) {
   double max_distance = -1;
   if (!Required(h, "map", &map, &why) || !Optional(h, "k", &spec.k, &why) ||
       !Optional(h, "exclude_traversals", &spec.exclude_traversals, &why) ||
+      !Optional(h, "traversals", &spec.traversals, &why) ||
       !Optional(h, "max_distance", &max_distance, &why) || !Optional(h, "descriptor", &by_descriptor, &why))
     return Fail(request, reply, errc::kBadRequest, why);
   if (spec.k < 1 || spec.k > options_.max_k)
@@ -303,6 +349,106 @@ void RequestHandler::HandleDescribe(Frame request, Reply reply) {
     const int dim = static_cast<int>(d.size());
     Finish(header_only, reply, proto::MakeResponse(header_only, {{"dim", dim}}, proto::EncodeDescriptor(d)));
   });
+}
+
+void RequestHandler::HandleQuerySequence(Frame request, nlohmann::json h, Reply reply) {
+  std::string why, map;
+  SequenceSpec spec;
+  spec.shortlist = options_.sequence_shortlist;
+  std::vector<double> velocity{spec.min_velocity, spec.max_velocity};
+  nlohmann::json frames;
+  if (!Required(h, "map", &map, &why) || !Optional(h, "k", &spec.k, &why) ||
+      !Optional(h, "exclude_traversals", &spec.exclude_traversals, &why) ||
+      !Optional(h, "traversals", &spec.traversals, &why) || !Optional(h, "velocity", &velocity, &why) ||
+      !Required(h, "frames", &frames, &why))
+    return Fail(request, reply, errc::kBadRequest, why);
+  if (spec.k < 1 || spec.k > options_.max_k)
+    return Fail(request, reply, errc::kBadRequest, "k must be between 1 and " + std::to_string(options_.max_k));
+  if (velocity.size() != 2 || !std::isfinite(velocity[0]) || !std::isfinite(velocity[1]) || velocity[0] < 0 ||
+      velocity[0] > velocity[1] || velocity[1] > kMaxVelocity)
+    return Fail(request, reply, errc::kBadRequest,
+                "field 'velocity' must be [min, max] places per frame with 0 <= min <= max <= " +
+                    std::to_string(static_cast<int>(kMaxVelocity)));
+  spec.min_velocity = velocity[0];
+  spec.max_velocity = velocity[1];
+  if (!frames.is_array() || frames.empty() || static_cast<int>(frames.size()) > options_.max_sequence)
+    return Fail(request, reply, errc::kBadRequest,
+                "field 'frames' must list 1 to " + std::to_string(options_.max_sequence) + " frames, oldest first");
+  // The body holds the frames back to back: encoded images, or descriptors returned earlier.
+  std::vector<Slice> images;
+  std::vector<std::optional<std::vector<float>>> given(frames.size());
+  size_t offset = 0;
+  for (size_t i = 0; i < frames.size(); ++i) {
+    const auto& f = frames[i];
+    const std::string where = "frame " + std::to_string(i) + ": ";
+    std::string type;
+    int64_t bytes = -1;
+    if (!f.is_object() || !Required(f, "type", &type, &why) || !Required(f, "bytes", &bytes, &why))
+      return Fail(request, reply, errc::kBadRequest, where + (f.is_object() ? why : "must be an object {type, bytes}"));
+    if (type != "image" && type != "descriptor")
+      return Fail(request, reply, errc::kBadRequest, where + "type must be \"image\" or \"descriptor\"");
+    if (bytes < 0 || static_cast<uint64_t>(bytes) > request.body.size() - offset)
+      return Fail(request, reply, errc::kBadRequest,
+                  where + "'bytes' runs past the body (" + std::to_string(request.body.size()) + " bytes)");
+    const Slice slice{offset, static_cast<size_t>(bytes)};
+    offset += slice.size;
+    if (type == "image") {
+      images.push_back(slice);
+      continue;
+    }
+    std::vector<float> d;
+    if (!proto::DecodeDescriptor(request.body.substr(slice.offset, slice.size), &d) || d.empty())
+      return Fail(request, reply, errc::kBadDescriptor, where + "descriptor length is not a positive multiple of 4 bytes");
+    for (float v : d)
+      if (!std::isfinite(v)) return Fail(request, reply, errc::kBadDescriptor, where + "descriptor holds a non-finite value");
+    given[i] = std::move(d);
+  }
+  if (offset != request.body.size())
+    return Fail(request, reply, errc::kBadRequest,
+                "the frames' bytes add up to " + std::to_string(offset) + ", the body has " +
+                    std::to_string(request.body.size()));
+  proto::Error e;
+  if (!registry_->CheckUsable(map, &e)) return Fail(request, reply, e.code, e.message);
+  auto search = [this, map, spec, given = std::move(given)](const Frame& req, std::vector<std::vector<float>> described,
+                                                          Reply& reply) {
+    std::vector<std::vector<float>> window;
+    size_t next_described = 0;
+    for (const auto& g : given) window.push_back(g ? *g : std::move(described[next_described++]));
+    proto::Error e;
+    std::vector<SequenceCandidate> found;
+    if (!registry_->QuerySequence(map, window, spec, &found, &e)) return Fail(req, reply, e.code, e.message);
+    nlohmann::json cands = nlohmann::json::array();
+    for (const auto& c : found) {
+      nlohmann::json j = PlaceJson(c.place);
+      j["distance"] = c.distance;
+      j["sequence_score"] = c.score;
+      j["velocity"] = c.velocity;
+      j["frames_matched"] = c.frames_matched;
+      cands.push_back(std::move(j));
+    }
+    std::vector<float> all;
+    for (const auto& d : window) all.insert(all.end(), d.begin(), d.end());
+    const int dim = static_cast<int>(window.front().size());
+    Finish(req, reply,
+           proto::MakeResponse(req,
+                               {{"map", map},
+                                {"frames", window.size()},
+                                {"dim", dim},
+                                {"velocity", {spec.min_velocity, spec.max_velocity}},
+                                {"candidates", cands}},
+                               proto::EncodeDescriptor(all)));
+  };
+  if (images.empty()) {
+    boost::asio::post(work_, [request = std::move(request), reply = std::move(reply), search]() mutable {
+      search(request, {}, reply);
+    });
+    return;
+  }
+  const Frame header_only{request.type, request.flags, request.request_id, {}, {}};
+  DescribeImages(std::move(request), std::move(reply), std::move(images),
+                 [header_only, search](std::vector<std::vector<float>> d, Reply reply) {
+                   search(header_only, std::move(d), reply);
+                 });
 }
 
 nlohmann::json RequestHandler::Stats() {

@@ -45,8 +45,18 @@ class RequestHandler {
   void HandleUpload(proto::Frame request, nlohmann::json header, Reply reply);
   void HandleQuery(proto::Frame request, nlohmann::json header, Reply reply);
   void HandleDescribe(proto::Frame request, Reply reply);
-  // Decodes and preprocesses an image on the work pool, then describes it on the batch pool;
-  // `then` runs on the work pool with the descriptor.
+  void HandleQuerySequence(proto::Frame request, nlohmann::json header, Reply reply);
+  // A byte range [offset, offset + size) of a request's body.
+  struct Slice {
+    size_t offset = 0, size = 0;
+  };
+  // Decodes and preprocesses the images in `slices` of the request's body on the work pool,
+  // then describes them on the batch pool; `then` runs on the work pool with their descriptors,
+  // in slice order. Any image that does not decode fails the request (bad_image) before
+  // inference; a full queue fails it with overloaded.
+  using DescribedThen = std::function<void(std::vector<std::vector<float>>, Reply)>;
+  void DescribeImages(proto::Frame request, Reply reply, std::vector<Slice> slices, DescribedThen then);
+  // The whole body as one image; `then` gets its descriptor.
   void DescribeThen(proto::Frame request, Reply reply, std::function<void(std::vector<float>, Reply)> then);
   nlohmann::json Stats();
 

@@ -1,11 +1,15 @@
-// PlaceIndex: FLANN forest against exact search, incremental adds, persistence checks.
+// PlaceIndex: FLANN forest against exact search, incremental adds, persistence checks; sequence
+// alignment (index/sequence.h) on hand-made distance tables.
+#include <algorithm>
 #include <atomic>
+#include <cmath>
 #include <random>
 #include <thread>
 
 #include <gtest/gtest.h>
 
 #include "index/place_index.h"
+#include "index/sequence.h"
 
 using namespace revisit::index;
 
@@ -218,4 +222,132 @@ TEST(PlaceIndex, stale_or_corrupt_blob_is_refused) {
   EXPECT_FALSE(b.Load("not an index", ids, rows.data(), n, &why));
   EXPECT_EQ(b.size(), 0u);
   EXPECT_TRUE(b.Load(blob, ids, rows.data(), n, &why)) << why;
+}
+
+TEST(PlaceIndex, distances_to_chosen_rows_and_a_sample_match_a_direct_computation) {
+  const int dim = 8;
+  auto rows = RandomRows(50, dim, 3);
+  auto ids = Ids(50, 10, 3);
+  PlaceIndex index(dim, {});
+  index.Build(ids, rows.data(), ids.size());
+  auto q = RandomRows(1, dim, 4);
+  auto exact = [&](size_t i) {
+    double s = 0;
+    for (int j = 0; j < dim; ++j) s += (rows[i * dim + j] - q[j]) * (rows[i * dim + j] - q[j]);
+    return std::sqrt(s);
+  };
+  std::vector<int64_t> want = {ids[7], 11 /* not held */, ids[0], ids[49]};
+  std::vector<float> out(want.size());
+  index.DistancesTo(q.data(), want, out.data());
+  EXPECT_NEAR(out[0], exact(7), 1e-5);
+  EXPECT_TRUE(std::isnan(out[1]));
+  EXPECT_NEAR(out[2], exact(0), 1e-5);
+  EXPECT_NEAR(out[3], exact(49), 1e-5);
+  // All rows when the sample asks for more; evenly spread otherwise.
+  auto all = index.SampleDistances(q.data(), 1000);
+  ASSERT_EQ(all.size(), 50u);
+  for (size_t i = 0; i < 50; ++i) EXPECT_NEAR(all[i], exact(i), 1e-5);
+  auto some = index.SampleDistances(q.data(), 10);
+  ASSERT_EQ(some.size(), 10u);
+  for (size_t j = 0; j < 10; ++j) EXPECT_NEAR(some[j], exact(j * 5), 1e-5);
+}
+
+TEST(Sequence, velocity_grid_steps_one_place_at_the_oldest_frame_and_keeps_the_ends) {
+  EXPECT_EQ(VelocityGrid(1, 0.5, 2), std::vector<double>{1.0});
+  const auto v = VelocityGrid(5, 0.5, 2);  // steps of 1/4
+  ASSERT_EQ(v.size(), 7u);
+  for (size_t i = 0; i < v.size(); ++i) EXPECT_NEAR(v[i], 0.5 + 0.25 * i, 1e-12);
+  // An end off the grid is added, and so is 1.0.
+  const auto w = VelocityGrid(4, 0.9, 1.5);  // 0.9, 1.2333, then 1.5; 1.0 added
+  ASSERT_EQ(w.size(), 4u);
+  EXPECT_NEAR(w[0], 0.9, 1e-12);
+  EXPECT_NEAR(w[1], 1.0, 1e-12);
+  EXPECT_NEAR(w[3], 1.5, 1e-12);
+  EXPECT_EQ(VelocityGrid(3, 2, 2), std::vector<double>{2.0});
+  EXPECT_LE(VelocityGrid(32, 0, 4, 64).size(), 65u);  // capped: coarser steps
+}
+
+namespace {
+// frames x slots table of "far" (1.0) with "near" (-1.0) cells where frame f sits at slot
+// path[f]; path[f] < 0 leaves the frame far everywhere.
+std::vector<float> Table(int frames, int slots, const std::vector<int>& path) {
+  std::vector<float> z(static_cast<size_t>(frames) * slots, 1.0f);
+  for (int f = 0; f < frames; ++f)
+    if (path[f] >= 0) z[static_cast<size_t>(f) * slots + path[f]] = -1.0f;
+  return z;
+}
+const SequenceMatch& Best(const std::vector<SequenceMatch>& m) {
+  return *std::min_element(m.begin(), m.end(), [](const auto& a, const auto& b) { return a.score < b.score; });
+}
+}  // namespace
+
+TEST(Sequence, best_end_and_velocity_of_a_straight_path) {
+  const int frames = 5, slots = 30;
+  const auto grid = VelocityGrid(frames, 0.5, 2);
+  std::vector<SequenceMatch> out;
+  // At one place per frame: frames at 10..14, end 14.
+  ScoreSequenceEnds(Table(frames, slots, {10, 11, 12, 13, 14}), frames, slots, 0, slots, grid, &out);
+  ASSERT_EQ(out.size(), static_cast<size_t>(slots));
+  EXPECT_EQ(Best(out).end_slot, 14);
+  EXPECT_FLOAT_EQ(Best(out).velocity, 1.0f);
+  EXPECT_FLOAT_EQ(Best(out).score, -1.0f);
+  EXPECT_EQ(Best(out).frames_matched, 5);
+  // Two places per frame.
+  out.clear();
+  ScoreSequenceEnds(Table(frames, slots, {4, 6, 8, 10, 12}), frames, slots, 0, slots, grid, &out);
+  EXPECT_EQ(Best(out).end_slot, 12);
+  EXPECT_FLOAT_EQ(Best(out).velocity, 2.0f);
+  // Half a place per frame (rounded slots 10, 11 (10.5 rounds up), 11, 12 (11.5), 12).
+  out.clear();
+  ScoreSequenceEnds(Table(frames, slots, {10, 11, 11, 12, 12}), frames, slots, 0, slots, grid, &out);
+  EXPECT_EQ(Best(out).end_slot, 12);
+  EXPECT_FLOAT_EQ(Best(out).velocity, 0.5f);
+  EXPECT_FLOAT_EQ(Best(out).score, -1.0f);
+  // The newest frame alone is wrong (far at 14): the path still wins over any single cell.
+  out.clear();
+  auto z = Table(frames, slots, {10, 11, 12, 13, -1});
+  z[4 * slots + 25] = -1.0f;  // the newest frame's own best is elsewhere
+  ScoreSequenceEnds(z, frames, slots, 0, slots, grid, &out);
+  EXPECT_EQ(Best(out).end_slot, 14);
+  EXPECT_NEAR(Best(out).score, (-4.0 + 1.0) / 5, 1e-6);
+}
+
+TEST(Sequence, gaps_span_ends_and_empty_ends) {
+  const int frames = 5, slots = 30;
+  const auto grid = VelocityGrid(frames, 0.5, 2);
+  std::vector<SequenceMatch> out;
+  // Slot 12 holds no place (deleted): frame 2 takes a neighbour, and no end is scored there.
+  auto z = Table(frames, slots, {10, 11, -1, 13, 14});
+  for (int f = 0; f < frames; ++f) z[f * slots + 12] = NAN;
+  z[2 * slots + 11] = -1.0f;  // frame 2 looks like its neighbour place
+  ScoreSequenceEnds(z, frames, slots, 0, slots, grid, &out);
+  EXPECT_EQ(out.size(), static_cast<size_t>(slots - 1));
+  for (const auto& m : out) EXPECT_NE(m.end_slot, 12);
+  EXPECT_EQ(Best(out).end_slot, 14);
+  EXPECT_EQ(Best(out).frames_matched, 5);
+  EXPECT_FLOAT_EQ(Best(out).score, -1.0f);
+  // A window longer than what the span holds before its end: frames before slot 0 are left out.
+  out.clear();
+  ScoreSequenceEnds(Table(frames, slots, {-1, -1, 0, 1, 2}), frames, slots, 0, 3, grid, &out);
+  ASSERT_EQ(out.size(), 3u);
+  EXPECT_EQ(Best(out).end_slot, 2);
+  EXPECT_EQ(Best(out).frames_matched, 3);
+  EXPECT_FLOAT_EQ(Best(out).score, -1.0f);
+  // Ends are only scored in [end_begin, end_end).
+  out.clear();
+  ScoreSequenceEnds(Table(frames, slots, {10, 11, 12, 13, 14}), frames, slots, 20, 25, grid, &out);
+  ASSERT_EQ(out.size(), 5u);
+  for (const auto& m : out) EXPECT_GE(m.end_slot, 20);
+}
+
+TEST(Sequence, mean_and_deviation_normalise_and_never_divide_by_zero) {
+  float m = 0, d = 0;
+  MeanDeviation({1, 2, 3, 4}, &m, &d);
+  EXPECT_FLOAT_EQ(m, 2.5f);
+  EXPECT_NEAR(d, std::sqrt(5.0 / 3.0), 1e-6);
+  MeanDeviation({2, 2, 2}, &m, &d);
+  EXPECT_FLOAT_EQ(d, 1.0f);
+  MeanDeviation({}, &m, &d);
+  EXPECT_FLOAT_EQ(m, 0.0f);
+  EXPECT_FLOAT_EQ(d, 1.0f);
 }

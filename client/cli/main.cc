@@ -81,11 +81,23 @@ std::map<std::string, nlohmann::json> ReadMeta(const std::string& path) {
 
 void PrintTable(const std::string& query, const std::vector<revisit::client::Candidate>& cands) {
   std::printf("%s\n", query.c_str());
+  // Sequence results carry their score and velocity: two more columns.
+  const bool seq = !cands.empty() && cands[0].sequence_score.has_value();
   if (cands.empty()) std::printf("  (no candidates)\n");
+  else if (seq)
+    std::printf("  %4s  %-10s  %-9s  %-8s  %-16s  %6s  %-24s  %s\n", "rank", "seq_score", "velocity", "distance",
+                "traversal", "seq", "name", "place_id");
   else std::printf("  %4s  %-10s  %-16s  %6s  %-24s  %s\n", "rank", "distance", "traversal", "seq", "name", "place_id");
-  for (size_t i = 0; i < cands.size(); ++i)
-    std::printf("  %4zu  %-10.4f  %-16s  %6lld  %-24s  %lld\n", i + 1, cands[i].distance, cands[i].traversal.c_str(),
-                static_cast<long long>(cands[i].seq), cands[i].name.c_str(), static_cast<long long>(cands[i].place_id));
+  for (size_t i = 0; i < cands.size(); ++i) {
+    const auto& c = cands[i];
+    if (seq)
+      std::printf("  %4zu  %-10.4f  %-9.2f  %-8.4f  %-16s  %6lld  %-24s  %lld\n", i + 1, c.sequence_score.value_or(0),
+                  c.velocity.value_or(0), c.distance, c.traversal.c_str(), static_cast<long long>(c.seq), c.name.c_str(),
+                  static_cast<long long>(c.place_id));
+    else
+      std::printf("  %4zu  %-10.4f  %-16s  %6lld  %-24s  %lld\n", i + 1, c.distance, c.traversal.c_str(),
+                  static_cast<long long>(c.seq), c.name.c_str(), static_cast<long long>(c.place_id));
+  }
 }
 
 nlohmann::ordered_json CandidatesJson(const std::vector<revisit::client::Candidate>& cands) {
@@ -94,6 +106,11 @@ nlohmann::ordered_json CandidatesJson(const std::vector<revisit::client::Candida
     nlohmann::ordered_json j = {{"name", c.name}, {"traversal", c.traversal}, {"place_id", c.place_id},
                         {"seq", c.seq},   {"distance", c.distance},   {"meta", c.meta}};
     if (c.timestamp) j["timestamp"] = *c.timestamp;
+    if (c.sequence_score) {
+      j["sequence_score"] = *c.sequence_score;
+      j["velocity"] = c.velocity.value_or(0);
+      j["frames_matched"] = c.frames_matched;
+    }
     arr.push_back(j);
   }
   return arr;
@@ -183,11 +200,21 @@ int main(int argc, char** argv) {
   int k = 10;
   double max_distance = -1;
   bool by_descriptor = false;
+  int sequence = 0;
+  std::vector<std::string> only;
+  std::vector<double> velocity{0.5, 2.0};
   query->add_option("--map", map_name, "map to query")->required();
   query->add_option("-k", k, "candidates per query")->capture_default_str();
   query->add_flag("--json", json_out, "one JSON object per line, in argument order");
   query->add_option("--exclude", exclude, "skip places of this traversal (repeatable)");
-  query->add_option("--max-distance", max_distance, "drop candidates farther than this descriptor distance");
+  query->add_option("--traversal", only, "only places of this traversal (repeatable)");
+  query->add_option("--max-distance", max_distance, "drop candidates farther than this descriptor distance (not with --sequence)");
+  query->add_option("--sequence", sequence,
+                    "treat the inputs as one ordered stream: each result is for the window of the last N inputs ending "
+                    "at that one (fewer for the first N-1), matched along the map's traversals")
+      ->check(CLI::Range(1, 1000));
+  query->add_option("--velocity", velocity, "with --sequence: MIN MAX places of the map per input frame")
+      ->expected(2)->capture_default_str();
   query->add_flag("--descriptor", by_descriptor, "arguments are text files of descriptor floats, not images");
   query->add_option("INPUTS", inputs, "query images (or descriptor files with --descriptor)")->required();
 
@@ -273,17 +300,44 @@ int main(int argc, char** argv) {
       revisit::client::QueryOptions o;
       o.k = k;
       o.exclude_traversals = exclude;
+      o.traversals = only;
       o.max_distance = static_cast<float>(max_distance);
       std::vector<revisit::client::QueryResult> results;
-      if (by_descriptor) {
+      auto read_descriptor = [](const std::string& f) {
+        std::istringstream ss(ReadFile(f));
+        std::vector<float> d;
+        float v;
+        while (ss >> v) d.push_back(v);
+        return d;
+      };
+      for (const auto& f : inputs)
+        if (!fs::is_regular_file(f)) throw ClientError("file_error", "no such file " + f);
+      if (sequence > 0) {
+        if (max_distance >= 0) throw ClientError("bad_request", "--max-distance does not apply to --sequence");
+        revisit::client::SequenceOptions so;
+        so.k = k;
+        so.exclude_traversals = exclude;
+        so.traversals = only;
+        so.min_velocity = velocity[0];
+        so.max_velocity = velocity[1];
+        revisit::client::SequenceWindow w(c, map_name, sequence, so);
         for (const auto& f : inputs) {
-          std::istringstream ss(ReadFile(f));
-          std::vector<float> d;
-          float v;
-          while (ss >> v) d.push_back(v);
           revisit::client::QueryResult r;
           try {
-            r.candidates = c.QueryDescriptor(map_name, d, o);
+            r.candidates = by_descriptor ? w.PushDescriptor(read_descriptor(f)) : w.Push(ReadFile(f));
+            r.ok = true;
+          } catch (const ClientError& e) {
+            if (e.code() == "connection_lost") throw;
+            r.error_code = e.code();
+            r.error_message = e.what();
+          }
+          results.push_back(std::move(r));
+        }
+      } else if (by_descriptor) {
+        for (const auto& f : inputs) {
+          revisit::client::QueryResult r;
+          try {
+            r.candidates = c.QueryDescriptor(map_name, read_descriptor(f), o);
             r.ok = true;
           } catch (const ClientError& e) {
             if (e.code() == "connection_lost") throw;
@@ -293,8 +347,6 @@ int main(int argc, char** argv) {
           results.push_back(std::move(r));
         }
       } else {
-        for (const auto& f : inputs)
-          if (!fs::is_regular_file(f)) throw ClientError("file_error", "no such image file " + f);
         results = c.QueryMany(map_name, inputs.size(), [&](size_t i) { return ReadFile(inputs[i]); }, o);
       }
       int status = 0;
