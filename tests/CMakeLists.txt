@@ -15,7 +15,8 @@ gtest_discover_tests(index_test)
 
 add_executable(server_test server_test.cc)
 target_link_libraries(server_test PRIVATE revisit::server revisit::client GTest::gtest_main)
-target_compile_definitions(server_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+target_compile_definitions(server_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}" REVISIT_CLI="$<TARGET_FILE:revisit>")
+add_dependencies(server_test revisit)
 # The tests brace-initialise option structs with their leading fields only.
 target_compile_options(server_test PRIVATE -Wno-missing-field-initializers)
 gtest_discover_tests(server_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)

@@ -615,3 +615,202 @@ TEST(ServerStart, refuses_a_model_whose_sidecar_disagrees) {
   }
   fs::remove_all(dir);
 }
+
+namespace {
+// An occluded camera: a flat grey frame that looks like no place in particular.
+std::string Occluded() { return Jpeg(cv::Mat(240, 320, CV_8UC3, cv::Scalar(128, 128, 128))); }
+
+std::vector<revisit::client::SequenceFrame> Images(const std::vector<std::string>& images) {
+  std::vector<revisit::client::SequenceFrame> f;
+  for (const auto& i : images) f.push_back({i, {}});
+  return f;
+}
+
+std::vector<std::string> Revisits(const std::vector<int>& places) {
+  std::vector<std::string> out;
+  for (int p : places) out.push_back(Jpeg(Revisit(PlaceImage(p), p + 1000)));
+  return out;
+}
+}  // namespace
+
+TEST_F(ServerTest, sequence_query_finds_the_place_an_occluded_newest_frame_cannot) {
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("m");
+  UploadPlaces(c, "m", "ref", 30);
+  auto stream = Revisits({12, 13, 14, 15});
+  stream.push_back(Occluded());  // the robot is at place 16, but its camera sees nothing
+  // The single frame cannot know where it is.
+  const auto single = c.Query("m", stream.back(), {1});
+  ASSERT_EQ(single.size(), 1u);
+  EXPECT_NE(single[0].seq, 16) << "premise: a flat grey frame alone does not find place 16";
+  const auto r = c.QuerySequence("m", Images(stream), {.k = 5});
+  ASSERT_EQ(r.candidates.size(), 5u);
+  EXPECT_EQ(r.candidates[0].traversal, "ref");
+  EXPECT_EQ(r.candidates[0].seq, 16);
+  EXPECT_FLOAT_EQ(r.candidates[0].velocity.value(), 1.0f);
+  EXPECT_EQ(r.candidates[0].frames_matched, 5);
+  EXPECT_EQ(r.candidates[0].name, "place16.jpg");
+  EXPECT_DOUBLE_EQ(r.candidates[0].meta["x"].get<double>(), 16);
+  for (size_t i = 1; i < r.candidates.size(); ++i)
+    EXPECT_LE(r.candidates[i - 1].sequence_score.value(), r.candidates[i].sequence_score.value());
+  // Every frame's descriptor comes back, the same as describe gives, and `distance` is the
+  // newest frame's own distance to the candidate.
+  ASSERT_EQ(r.descriptors.size(), 5u);
+  for (size_t i = 0; i < stream.size(); ++i) {
+    const auto d = c.Describe(stream[i]);
+    ASSERT_EQ(r.descriptors[i].size(), d.size());
+    for (size_t j = 0; j < d.size(); ++j) EXPECT_NEAR(r.descriptors[i][j], d[j], 1e-5);
+  }
+  const auto newest = c.QueryDescriptor("m", r.descriptors.back(), {.k = 30});
+  for (const auto& n : newest)
+    if (n.seq == 16) EXPECT_NEAR(n.distance, r.candidates[0].distance, 1e-4);
+  // Earlier frames sent as the descriptors returned: the same answer, with one image described.
+  std::vector<revisit::client::SequenceFrame> reuse;
+  for (size_t i = 0; i + 1 < stream.size(); ++i) reuse.push_back({{}, r.descriptors[i]});
+  reuse.push_back({stream.back(), {}});
+  const auto images_before = c.Stats()["inference"]["images"].get<int64_t>();
+  const auto again = c.QuerySequence("m", reuse, {.k = 5});
+  EXPECT_EQ(c.Stats()["inference"]["images"].get<int64_t>(), images_before + 1);
+  ASSERT_EQ(again.candidates.size(), r.candidates.size());
+  for (size_t i = 0; i < r.candidates.size(); ++i) {
+    EXPECT_EQ(again.candidates[i].place_id, r.candidates[i].place_id);
+    EXPECT_NEAR(again.candidates[i].sequence_score.value(), r.candidates[i].sequence_score.value(), 1e-5);
+  }
+}
+
+TEST_F(ServerTest, sequence_window_describes_each_frame_once_and_follows_speed_gaps_and_ends) {
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("m");
+  UploadPlaces(c, "m", "ref", 40);
+  UploadPlaces(c, "m", "other", 40, 500);
+  // A robot driving at one place per frame, through a rolling window of 5.
+  revisit::client::SequenceWindow w(c, "m", 5, {.k = 3, .traversals = {"ref"}});
+  const auto images_before = c.Stats()["inference"]["images"].get<int64_t>();
+  const auto frames = Revisits({20, 21, 22, 23, 24, 25, 26});
+  std::vector<revisit::client::Candidate> last;
+  for (const auto& f : frames) last = w.Push(f);
+  EXPECT_EQ(c.Stats()["inference"]["images"].get<int64_t>(), images_before + 7);
+  EXPECT_EQ(w.size(), 4u);
+  ASSERT_FALSE(last.empty());
+  EXPECT_EQ(last[0].seq, 26);
+  EXPECT_EQ(last[0].frames_matched, 5);
+  for (const auto& x : last) EXPECT_EQ(x.traversal, "ref");
+  // A failed push (an image that does not decode) leaves the window as it was.
+  ExpectCode("bad_image", [&] { w.Push("not an image"); });
+  EXPECT_EQ(w.size(), 4u);
+
+  // Twice as fast: every other place.
+  auto fast = c.QuerySequence("m", Images(Revisits({10, 12, 14, 16, 18})), {.k = 1, .exclude_traversals = {"other"}});
+  ASSERT_EQ(fast.candidates.size(), 1u);
+  EXPECT_EQ(fast.candidates[0].seq, 18);
+  EXPECT_FLOAT_EQ(fast.candidates[0].velocity.value(), 2.0f);
+  // ... unless the velocity range forbids it.
+  auto slow = c.QuerySequence("m", Images(Revisits({10, 12, 14, 16, 18})),
+                              {.k = 1, .traversals = {"ref"}, .min_velocity = 0.5, .max_velocity = 1.0});
+  ASSERT_EQ(slow.candidates.size(), 1u);
+  EXPECT_LE(slow.candidates[0].velocity.value(), 1.0f);
+
+  // A deleted place on the path: the frame that saw it takes a neighbour.
+  ASSERT_EQ(c.DeletePlaces("m", "ref", 32), 1);
+  auto gap = c.QuerySequence("m", Images(Revisits({30, 31, 32, 33, 34})), {.k = 1, .traversals = {"ref"}});
+  ASSERT_EQ(gap.candidates.size(), 1u);
+  EXPECT_EQ(gap.candidates[0].seq, 34);
+  EXPECT_EQ(gap.candidates[0].frames_matched, 5);
+
+  // The robot came from somewhere the map has never been: frames before the traversal's
+  // first place are left out of the path.
+  auto start = c.QuerySequence("m", Images({Jpeg(PlaceImage(900)), Jpeg(PlaceImage(901)), Revisits({0})[0],
+                                            Revisits({1})[0], Revisits({2})[0]}),
+                               {.k = 1, .traversals = {"ref"}});
+  ASSERT_EQ(start.candidates.size(), 1u);
+  EXPECT_EQ(start.candidates[0].seq, 2);
+  EXPECT_EQ(start.candidates[0].frames_matched, 3);
+
+  // A window longer than a whole traversal.
+  c.CreateMap("short");
+  UploadPlaces(c, "short", "t", 3);
+  auto longer = c.QuerySequence("short", Images(Revisits({0, 0, 0, 1, 1, 1, 2, 2})), {.k = 3});
+  ASSERT_EQ(longer.candidates.size(), 3u);
+  EXPECT_EQ(longer.candidates[0].seq, 2);
+}
+
+TEST_F(ServerTest, malformed_sequence_queries_get_typed_errors_and_the_connection_stays_usable) {
+  options_.max_sequence = 4;
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("m");
+  UploadPlaces(c, "m", "ref", 6);
+  const std::string img = Jpeg(PlaceImage(1));
+  const auto type = uint8_t(revisit::proto::MessageType::kQuerySequence);
+  auto frames1 = nlohmann::json::array({{{"type", "image"}, {"bytes", img.size()}}});
+  ExpectCode("bad_request", [&] { c.Call(type, {{"map", "m"}}, img); });                          // no frames
+  ExpectCode("bad_request", [&] { c.Call(type, {{"map", "m"}, {"frames", nlohmann::json::array()}}); });
+  ExpectCode("bad_request", [&] { c.Call(type, {{"map", "m"}, {"frames", frames1}}, img + "x"); });  // bytes short
+  ExpectCode("bad_request", [&] { c.Call(type, {{"map", "m"}, {"frames", frames1}}, img.substr(1)); });  // past body
+  ExpectCode("bad_request", [&] {
+    c.Call(type, {{"map", "m"}, {"frames", {{{"type", "video"}, {"bytes", img.size()}}}}}, img);
+  });
+  ExpectCode("bad_request", [&] { c.Call(type, {{"map", "m"}, {"frames", {{{"type", "image"}}}}}, img); });
+  ExpectCode("bad_request", [&] { c.Call(type, {{"map", "m"}, {"frames", {7}}}, img); });
+  for (auto v : {nlohmann::json{2.0, 1.0}, nlohmann::json{-1.0, 1.0}, nlohmann::json{0.5, 9.0}, nlohmann::json{1.0}})
+    ExpectCode("bad_request", [&] { c.Call(type, {{"map", "m"}, {"velocity", v}, {"frames", frames1}}, img); });
+  ExpectCode("bad_request", [&] { c.Call(type, {{"map", "m"}, {"k", 0}, {"frames", frames1}}, img); });
+  // More frames than --max-sequence.
+  ExpectCode("bad_request", [&] { c.QuerySequence("m", Images({img, img, img, img, img})); });
+  ExpectCode("unknown_map", [&] { c.QuerySequence("nope", Images({img})); });
+  // One bad image among good ones is named.
+  const std::string msg = ExpectCode("bad_image", [&] { c.QuerySequence("m", Images({img, "garbage", img})); });
+  EXPECT_NE(msg.find("frame 1"), std::string::npos) << msg;
+  // Descriptors of the wrong size or with NaN.
+  ExpectCode("bad_descriptor", [&] { c.QuerySequence("m", {{{}, std::vector<float>(64, 0.1f)}, {img, {}}}); });
+  std::vector<float> nan(128, 0.1f);
+  nan[5] = NAN;
+  ExpectCode("bad_descriptor", [&] { c.QuerySequence("m", {{{}, nan}, {img, {}}}); });
+  // Still serving.
+  auto ok = c.QuerySequence("m", Images({Jpeg(Revisit(PlaceImage(2), 2)), Jpeg(Revisit(PlaceImage(3), 3))}), {.k = 2});
+  ASSERT_EQ(ok.candidates.size(), 2u);
+  EXPECT_EQ(ok.candidates[0].seq, 3);
+}
+
+TEST_F(ServerTest, cli_sequence_query_prints_one_result_per_image_in_argument_order) {
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("m");
+  UploadPlaces(c, "m", "ref", 20);
+  std::vector<std::string> files;
+  for (int p = 5; p <= 10; ++p) {
+    files.push_back((dir_ / ("frame" + std::to_string(p) + ".jpg")).string());
+    std::ofstream(files.back(), std::ios::binary) << Jpeg(Revisit(PlaceImage(p), p + 1000));
+  }
+  std::string cmd = std::string(REVISIT_CLI) + " --server 127.0.0.1:" + std::to_string(port_) +
+                    " query --map m -k 2 --sequence 3 --json";
+  for (const auto& f : files) cmd += " " + f;
+  FILE* out = popen(cmd.c_str(), "r");
+  ASSERT_NE(out, nullptr);
+  std::vector<nlohmann::json> lines;
+  char buf[65536];
+  while (std::fgets(buf, sizeof buf, out)) lines.push_back(nlohmann::json::parse(buf));
+  EXPECT_EQ(pclose(out), 0);
+  ASSERT_EQ(lines.size(), files.size());
+  for (size_t i = 0; i < lines.size(); ++i) {
+    EXPECT_EQ(lines[i]["query"], fs::path(files[i]).filename().string());
+    const auto& best = lines[i]["candidates"].at(0);
+    EXPECT_EQ(best["seq"], 5 + static_cast<int>(i));
+    EXPECT_TRUE(best["sequence_score"].is_number());
+    EXPECT_TRUE(best["velocity"].is_number());
+    EXPECT_EQ(best["frames_matched"], std::min<int>(static_cast<int>(i) + 1, 3));  // fewer for the first two
+  }
+  // The table shows the sequence columns.
+  out = popen((std::string(REVISIT_CLI) + " --server 127.0.0.1:" + std::to_string(port_) +
+               " query --map m --sequence 2 " + files[0] + " " + files[1])
+                  .c_str(),
+              "r");
+  ASSERT_NE(out, nullptr);
+  std::string table;
+  while (std::fgets(buf, sizeof buf, out)) table += buf;
+  EXPECT_EQ(pclose(out), 0);
+  EXPECT_NE(table.find("seq_score"), std::string::npos) << table;
+  EXPECT_NE(table.find("velocity"), std::string::npos) << table;
+}
