@@ -14,6 +14,13 @@
 //                     counter top1_exact: how often the approximate top hit is the exact one
 //   BM_IndexSave/Load persisting a map's forest (Serialize, bytes) and loading it at start
 //   BM_IndexRemove    deleting one place (the forest is rebuilt over the rest)
+//   BM_MapQuery       one query at a time to revisitd over loopback on a map of 10k / 100k
+//                     route-like places (the SearchData descriptors, 500-place traversals),
+//                     server settings: a single JPEG query (frames = 1) beside a sequence query
+//                     (frames = 5, 10) of earlier frames' descriptors plus the new JPEG, as
+//                     SequenceWindow sends it (one forward pass each); ms per query is the server
+//                     time plus a loopback round trip. by_descriptor = 1: every frame a descriptor,
+//                     no inference, so the alignment's own cost shows
 // Run: ./build/bench/revisit-bench --benchmark_repetitions=5 --benchmark_report_aggregates_only=true
 // and compare the medians' rates (see README, "Benchmarks").
 #include <unistd.h>
@@ -30,6 +37,7 @@
 
 #include "client/revisit_client.h"
 #include "index/place_index.h"
+#include "storage/database.h"
 #include "inference/describer.h"
 #include "inference/model_spec.h"
 #include "server/server.h"
@@ -303,6 +311,96 @@ void BM_IndexRemove(benchmark::State& state) {
   }
 }
 
+// A revisitd whose map "big" holds the first n places of Searchable(n) as traversals of 500
+// places (route0, route1, ...), written straight into its database (in /dev/shm where there is
+// one, so that 100k commits take seconds) before the server starts and loads it.
+struct BigMapServer {
+  fs::path dir;
+  std::unique_ptr<revisit::server::Server> server;
+  std::thread waiter;
+  explicit BigMapServer(size_t n) {
+    const fs::path base = fs::exists("/dev/shm") ? fs::path("/dev/shm") : fs::temp_directory_path();
+    dir = base / ("revisit_bench_map_" + std::to_string(::getpid()) + "_" + std::to_string(n));
+    fs::remove_all(dir);
+    fs::create_directories(dir);
+    const std::string db_path = (dir / "bench.db").string();
+    {
+      revisit::client::Client c("127.0.0.1", Server().server->port());
+      const std::string identity = c.Hello()["model"]["identity"];
+      revisit::storage::Status st;
+      auto db = revisit::storage::Database::Open(db_path, &st);
+      if (!db) throw std::runtime_error(st.message);
+      revisit::storage::MapRow map;
+      st = db->CreateMap("big", identity, SearchData::kDim, &map);
+      if (!st.ok) throw std::runtime_error(st.message);
+      const SearchData& d = Searchable(n);
+      for (size_t i = 0; i < n; ++i) {
+        revisit::storage::PlaceRow p;
+        p.map_id = map.id;
+        p.traversal = "route" + std::to_string(i / 500);
+        p.seq = static_cast<int64_t>(i % 500);
+        p.name = "p" + std::to_string(i) + ".jpg";
+        st = db->AddPlace(&p, &d.rows[i * SearchData::kDim], SearchData::kDim);
+        if (!st.ok) throw std::runtime_error(st.message);
+      }
+    }
+    revisit::server::ServerOptions o;
+    o.host = "127.0.0.1";
+    o.port = 0;
+    o.db_path = db_path;
+    o.model_path = revisit::inference::DefaultModelPath();
+    o.index_save_interval_s = 0;
+    server = std::make_unique<revisit::server::Server>(o);
+    server->Start();
+    waiter = std::thread([this] { server->Wait(false); });
+  }
+  ~BigMapServer() {
+    server->Stop();
+    waiter.join();
+    server.reset();
+    fs::remove_all(dir);
+  }
+};
+
+BigMapServer& BigMap(size_t n) {
+  static std::map<size_t, std::unique_ptr<BigMapServer>> servers;
+  auto& s = servers[n];
+  if (!s) s = std::make_unique<BigMapServer>(n);
+  return *s;
+}
+
+void BM_MapQuery(benchmark::State& state) {
+  const size_t n = static_cast<size_t>(state.range(0));
+  const int frames = static_cast<int>(state.range(1));
+  const bool by_descriptor = state.range(2) != 0;
+  BigMapServer& big = BigMap(n);
+  const SearchData& d = Searchable(n);
+  revisit::client::Client c("127.0.0.1", big.server->port());
+  // Earlier frames: consecutive places of one route, as a robot driving along it sees them.
+  auto window = [&](size_t q) {
+    std::vector<revisit::client::SequenceFrame> w;
+    const size_t start = (q * 997) % (n - frames);
+    for (int f = 0; f < frames; ++f) {
+      const float* row = &d.rows[(start + f) * SearchData::kDim];
+      w.push_back({{}, std::vector<float>(row, row + SearchData::kDim)});
+    }
+    if (!by_descriptor) w.back() = {Jpegs()[q % Jpegs().size()], {}};
+    return w;
+  };
+  size_t q = 0;
+  for (auto _ : state) {
+    ++q;
+    if (frames == 1 && by_descriptor) {
+      benchmark::DoNotOptimize(c.QueryDescriptor("big", window(q)[0].descriptor, {10}));
+    } else if (frames == 1) {
+      benchmark::DoNotOptimize(c.Query("big", Jpegs()[q % Jpegs().size()], {10}));
+    } else {
+      benchmark::DoNotOptimize(c.QuerySequence("big", window(q), {.k = 10}));
+    }
+  }
+  state.SetItemsProcessed(state.iterations());
+}
+
 BENCHMARK(BM_RawForward)->ArgName("threads")->Arg(2)->Arg(1)->Unit(benchmark::kMillisecond)->UseRealTime();
 #ifdef REVISIT_BENCH_PAPER_NETWORK
 BENCHMARK(BM_PaperForward)->ArgName("threads")->Arg(2)->Arg(1)->Unit(benchmark::kMillisecond)->UseRealTime();
@@ -315,5 +413,8 @@ BENCHMARK(BM_IndexSearch)->ArgNames({"places", "checks"})->Args({10000, 256})->A
 BENCHMARK(BM_IndexSave)->ArgName("places")->Arg(10000)->Arg(100000)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_IndexLoad)->ArgName("places")->Arg(10000)->Arg(100000)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_IndexRemove)->ArgName("places")->Arg(10000)->Arg(100000)->Unit(benchmark::kMillisecond)->UseRealTime();
+
+BENCHMARK(BM_MapQuery)->ArgNames({"places", "frames", "by_descriptor"})
+    ->ArgsProduct({{10000, 100000}, {1, 5, 10}, {0, 1}})->Unit(benchmark::kMillisecond)->UseRealTime();
 
 BENCHMARK_MAIN();

@@ -4,7 +4,7 @@ add_library(revisit_eval metrics.cc methods.cc report.cc)
 add_library(revisit::eval ALIAS revisit_eval)
 target_include_directories(revisit_eval PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(revisit_eval PUBLIC revisit::inference revisit::client Eigen3::Eigen fmt::fmt
-                      PRIVATE OpenSSL::Crypto)
+                      PRIVATE revisit::index OpenSSL::Crypto)
 
 add_executable(revisit-eval main.cc)
 target_link_libraries(revisit-eval PRIVATE revisit::eval CLI11::CLI11 spdlog::spdlog)

@@ -81,6 +81,8 @@ int main(int argc, char** argv) {
   eval::ReportOptions report;
   bool no_plots = false;
   std::string imagenet_size = "160x120";
+  eval::SequenceSettings sequence;
+  std::vector<double> velocity{sequence.min_velocity, sequence.max_velocity};
   app.add_option("--reference", reference, "reference traversal folder")->required()->check(CLI::ExistingDirectory);
   app.add_option("--query", query, "query traversal folder")->required()->check(CLI::ExistingDirectory);
   app.add_option("--out", out, "output folder (created)")->required();
@@ -96,6 +98,12 @@ int main(int argc, char** argv) {
   app.add_option("--server", server, "also score a running server's map: HOST:PORT (needs --map)");
   app.add_option("--map", map, "the server map holding the reference traversal");
   app.add_option("--map-traversal", map_traversal, "only count that map's places of this traversal");
+  app.add_option("--sequence", sequence.frames,
+                 "also score every method on sequences of N query frames (query i with queries i-N+1..i, as "
+                 "`revisit query --sequence N` does), labelled METHOD+seqN")
+      ->check(CLI::Range(1, 1000));
+  app.add_option("--velocity", velocity, "with --sequence: MIN MAX reference frames per query frame")
+      ->expected(2)->capture_default_str();
   app.add_option("--threads", run.threads, "OpenCV threads for 'all threads' timings (0 = every core)")->default_val(0);
   app.add_option("--batch", run.batch, "images per forward pass")->default_val(16)->check(CLI::PositiveNumber);
   app.add_option("--imagenet-size", imagenet_size, "input WIDTHxHEIGHT for imagenet: methods")->default_val("160x120");
@@ -151,7 +159,14 @@ int main(int argc, char** argv) {
 
     std::vector<std::unique_ptr<eval::Method>> methods;
     for (const auto& s : method_specs) methods.push_back(eval::MakeMethod(s, run));
+    sequence.min_velocity = velocity[0];
+    sequence.max_velocity = velocity[1];
+    if (sequence.min_velocity < 0 || sequence.min_velocity > sequence.max_velocity)
+      throw std::runtime_error("--velocity must be MIN MAX with 0 <= MIN <= MAX");
+    if (sequence.frames > 0) c.description["sequence"] = {{"frames", sequence.frames}, {"velocity", velocity}};
     if (!server.empty()) methods.push_back(eval::MakeServerMethod(server, map, map_traversal));
+    if (!server.empty() && sequence.frames > 0)
+      methods.push_back(eval::MakeServerMethod(server, map, map_traversal, sequence));
     for (size_t i = 0; i < methods.size(); ++i)
       for (size_t j = 0; j < i; ++j)
         if (methods[i]->label() == methods[j]->label())
@@ -162,9 +177,17 @@ int main(int argc, char** argv) {
       spdlog::info("{}: describing {} reference and {} query images", m->label(), c.reference.files.size(),
                    c.query.files.size());
       results.push_back(m->Run(c.reference, c.query, run));
-      const auto mm = eval::MethodMetrics(results.back(), c.gt);
-      spdlog::info("{}: R@1 {}  R@5 {}  AUC-PR {}  ({} ms/image)", m->label(), mm["R@1"].dump(), mm["R@5"].dump(),
-                   mm["AUC-PR"].dump(), mm["ms_per_image"].dump());
+      // Matrix methods are also scored as sequences; the server's sequence queries are a method of their own.
+      if (sequence.frames > 0 && !results.back().distances.empty())
+        results.push_back(eval::SequenceResult(results.back(), c.reference.files.size(), c.query.files.size(), sequence,
+                                               run.keep));
+      else if (sequence.frames > 0 && m->spec().rfind("server ", 0) != 0)
+        spdlog::warn("{}: ranked elsewhere, without a distance matrix: not scored as sequences", m->label());
+    }
+    for (const auto& r : results) {
+      const auto mm = eval::MethodMetrics(r, c.gt);
+      spdlog::info("{}: R@1 {}  R@5 {}  R@20 {}  AUC-PR {}  ({} ms/image)", r.label, mm["R@1"].dump(), mm["R@5"].dump(),
+                   mm.value("R@20", nlohmann::json()).dump(), mm["AUC-PR"].dump(), mm["ms_per_image"].dump());
     }
     const nlohmann::json metrics = eval::MetricsJson(results, c);
     const auto written = eval::WriteReport(out, results, c, metrics, report);

@@ -11,6 +11,7 @@
 #include <stdexcept>
 
 #include <Eigen/Core>
+#include <fmt/format.h>
 #include <nlohmann/json.hpp>
 #include <opencv2/core/utility.hpp>
 #include <opencv2/dnn.hpp>
@@ -18,6 +19,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "client/revisit_client.h"
+#include "index/sequence.h"
 #include "inference/describer.h"
 #include "inference/model_spec.h"
 
@@ -262,10 +264,12 @@ class ResultsFileMethod : public Method {
 
 class ServerMethod : public Method {
  public:
-  ServerMethod(const std::string& address, const std::string& map, const std::string& traversal)
-      : map_(map), traversal_(traversal) {
-    label_ = "server:" + map;
-    spec_ = "server " + address + " map " + map;
+  ServerMethod(const std::string& address, const std::string& map, const std::string& traversal,
+               const SequenceSettings& sequence)
+      : map_(map), traversal_(traversal), sequence_(sequence) {
+    label_ = "server:" + map + (sequence.frames > 0 ? "+seq" + std::to_string(sequence.frames) : "");
+    spec_ = "server " + address + " map " + map +
+            (sequence.frames > 0 ? " sequence " + std::to_string(sequence.frames) : "");
     auto [host, port] = client::ParseServerAddress(address);
     client_ = std::make_unique<client::Client>(host, port);
     auto info = client_->MapInfo(map);  // throws unknown_map before any work
@@ -283,7 +287,27 @@ class ServerMethod : public Method {
       return std::string(std::istreambuf_iterator<char>(in), {});
     };
     auto t0 = Clock::now();
-    auto results = client_->QueryMany(map_, query.files.size(), read, qo, 1);
+    std::vector<client::QueryResult> results;
+    if (sequence_.frames > 0) {
+      client::SequenceOptions so;
+      so.k = qo.k;
+      so.min_velocity = sequence_.min_velocity;
+      so.max_velocity = sequence_.max_velocity;
+      client::SequenceWindow window(*client_, map_, sequence_.frames, so);
+      for (size_t i = 0; i < query.files.size(); ++i) {
+        client::QueryResult q;
+        try {
+          q.candidates = window.Push(read(i));
+          q.ok = true;
+        } catch (const client::ClientError& e) {
+          if (e.code() == "connection_lost") throw;
+          q.error_code = e.code();
+        }
+        results.push_back(std::move(q));
+      }
+    } else {
+      results = client_->QueryMany(map_, query.files.size(), read, qo, 1);
+    }
     r.ms_per_query = MsSince(t0) / static_cast<double>(query.files.size());
     std::vector<std::vector<std::pair<std::string, float>>> named(results.size());
     size_t failed = 0;
@@ -293,16 +317,22 @@ class ServerMethod : public Method {
         continue;
       }
       for (const auto& c : results[q].candidates)
-        if (traversal_.empty() || c.traversal == traversal_) named[q].push_back({c.name, c.distance});
+        if (traversal_.empty() || c.traversal == traversal_)
+          named[q].push_back({c.name, c.sequence_score ? *c.sequence_score : c.distance});
     }
     r.rankings = RankingsFromNames(named, reference, options.keep);
     r.note = "queried one at a time through the protocol; ms per query is the round trip (decode, describe, search)";
+    if (sequence_.frames > 0)
+      r.note += "; sequence queries of " + std::to_string(sequence_.frames) + " frames (velocity " +
+                fmt::format("{}-{}", sequence_.min_velocity, sequence_.max_velocity) +
+                "), distances are the server's sequence scores";
     if (failed) r.note += "; " + std::to_string(failed) + " queries failed (counted as misses)";
     return r;
   }
 
  private:
   std::string map_, traversal_;
+  SequenceSettings sequence_;
   int dim_ = 0;
   std::unique_ptr<client::Client> client_;
 };
@@ -454,8 +484,50 @@ std::unique_ptr<Method> MakeMethod(const std::string& spec_in, const RunOptions&
                            "descriptors:REF:QUERY (optionally LABEL=...)");
 }
 
-std::unique_ptr<Method> MakeServerMethod(const std::string& address, const std::string& map, const std::string& traversal) {
-  return std::make_unique<ServerMethod>(address, map, traversal);
+std::unique_ptr<Method> MakeServerMethod(const std::string& address, const std::string& map, const std::string& traversal,
+                                         const SequenceSettings& sequence) {
+  return std::make_unique<ServerMethod>(address, map, traversal, sequence);
+}
+
+MethodResult SequenceResult(const MethodResult& single, size_t num_references, size_t num_queries,
+                            const SequenceSettings& sequence, size_t keep) {
+  if (single.distances.size() != num_references * num_queries)
+    throw std::runtime_error("method '" + single.label + "' has no distance matrix to score sequences on");
+  MethodResult r = single;
+  r.label = single.label + "+seq" + std::to_string(sequence.frames);
+  r.spec = single.spec + " (sequence " + std::to_string(sequence.frames) + ")";
+  r.distances.clear();
+  r.rankings.assign(num_queries, {});
+  const int slots = static_cast<int>(num_references);
+  // Each query's z-scored column, computed once.
+  std::vector<float> z(num_queries * num_references);
+  for (size_t q = 0; q < num_queries; ++q) {
+    std::vector<float> col(num_references);
+    for (size_t ref = 0; ref < num_references; ++ref) col[ref] = single.distances[ref * num_queries + q];
+    float mean = 0, deviation = 1;
+    index::MeanDeviation(col, &mean, &deviation);
+    for (size_t ref = 0; ref < num_references; ++ref) z[q * num_references + ref] = (col[ref] - mean) / deviation;
+  }
+  auto t0 = Clock::now();
+  std::vector<index::SequenceMatch> matches;
+  for (size_t q = 0; q < num_queries; ++q) {
+    const size_t first = q + 1 >= static_cast<size_t>(sequence.frames) ? q + 1 - sequence.frames : 0;
+    const int frames = static_cast<int>(q - first + 1);
+    const std::vector<float> window(z.begin() + first * num_references, z.begin() + (q + 1) * num_references);
+    matches.clear();
+    index::ScoreSequenceEnds(window, frames, slots, 0, slots,
+                             index::VelocityGrid(frames, sequence.min_velocity, sequence.max_velocity), &matches);
+    std::sort(matches.begin(), matches.end(), [](const auto& a, const auto& b) {
+      return a.score < b.score || (a.score == b.score && a.end_slot < b.end_slot);
+    });
+    for (size_t i = 0; i < matches.size() && i < keep; ++i) r.rankings[q].push_back({matches[i].end_slot, matches[i].score});
+  }
+  const double ms = MsSince(t0) / std::max<size_t>(1, num_queries);
+  r.ms_per_query = single.ms_per_query >= 0 ? single.ms_per_query + ms : ms;
+  r.note = (single.note.empty() ? "" : single.note + "; ") + "scored as sequences of " + std::to_string(sequence.frames) +
+           " frames (velocity " + fmt::format("{}-{}", sequence.min_velocity, sequence.max_velocity) +
+           ") on its distance matrix; distances are sequence scores (mean z-scored distance along the best path)";
+  return r;
 }
 
 }  // namespace revisit::eval

@@ -66,10 +66,26 @@ class Method {
 // any time is spent. Throws std::runtime_error with a message naming the spec.
 std::unique_ptr<Method> MakeMethod(const std::string& spec, const RunOptions& options);
 
+struct SequenceSettings {
+  int frames = 0;  // window length; 0 = single images
+  double min_velocity = 0.5, max_velocity = 2.0;  // places (reference frames) per query frame
+};
+
 // A running server's map; candidates map back to reference images by file name (and by
-// traversal name when `traversal` is not empty).
+// traversal name when `traversal` is not empty). With sequence.frames > 0 the queries are the
+// server's sequence queries: query i with the window of queries i-frames+1 .. i, through the
+// client library's SequenceWindow (one image uploaded per query).
 std::unique_ptr<Method> MakeServerMethod(const std::string& address, const std::string& map,
-                                         const std::string& traversal);
+                                         const std::string& traversal, const SequenceSettings& sequence = {});
+
+// The same method scored on sequences: query i is the window of queries i-frames+1 .. i (fewer
+// for the first), aligned along the references' file order as the server does
+// (index/sequence.h): each frame's distances z-scored over all references, every reference
+// scored as the window's end by its best path over the velocity range. Candidates' distances
+// are the sequence scores (lower is better). Needs the method's distance matrix; labelled
+// LABEL+seqN.
+MethodResult SequenceResult(const MethodResult& single, size_t num_references, size_t num_queries,
+                            const SequenceSettings& sequence, size_t keep);
 
 // The raw-pixel descriptor of one image: 64x32 grayscale, each 8x8 patch scaled to zero mean
 // and unit deviation (a flat patch becomes zeros). Exposed for tests.

@@ -37,8 +37,8 @@ void ScoreSequenceEnds(const std::vector<float>& z, int frames, int slots, int e
       for (int f = 0; f < frames; ++f) {
         const double t = e - v * (newest - f);
         const int r = static_cast<int>(std::lround(t));
-        float value = NAN;
-        if (r >= 0 && r < slots) value = at(f, r);
+        if (r < 0 || r >= slots) continue;  // before the traversal's first place (or past the span)
+        float value = at(f, r);
         if (std::isnan(value)) {
           // A gap: the nearer neighbour first (ties towards the older place).
           const int first = t <= r ? r - 1 : r + 1, second = t <= r ? r + 1 : r - 1;
@@ -49,7 +49,9 @@ void ScoreSequenceEnds(const std::vector<float>& z, int frames, int slots, int e
         sum += value;
         ++n;
       }
-      const float score = static_cast<float>(sum / n);  // n >= 1: the newest frame is at e
+      // A frame without a place counts as a typical place (z = 0): a path that leaves the span
+      // is not scored on fewer, noisier frames, which would let short paths win by chance.
+      const float score = static_cast<float>(sum / frames);
       const bool better = !have || score < best.score ||
                           (score == best.score && std::abs(v - 1.0) < std::abs(best.velocity - 1.0));
       if (better) {

@@ -20,18 +20,20 @@ std::vector<double> VelocityGrid(int frames, double min_velocity, double max_vel
 
 struct SequenceMatch {
   int end_slot = 0;        // slot of the place the newest frame is matched to
-  float score = 0;         // mean normalised distance along the best path (lower is better)
+  float score = 0;         // mean normalised distance over the frames along the best path (lower is better)
   float velocity = 1;      // places per frame of that path
-  int frames_matched = 0;  // frames that found a place on that path
+  int frames_matched = 0;  // frames that found a place on that path (the others count as 0)
 };
 
 // `z`: frames x slots, row f = frame f (0 = oldest, frames - 1 = newest), NaN in empty
 // slots. Scores every end slot in [end_begin, end_end) that holds a place, appending one match
 // each to *out. Frame f of a path ending at e at velocity v sits at slot e - v (frames - 1 - f),
 // rounded; where that slot is empty (a deleted place) the nearer neighbour within one slot is
-// used; a frame whose slot falls outside [0, slots) or finds no place is left out of that path
-// (the span starts at the traversal's first place, or far enough before end_begin that no path
-// leaves it inside the traversal). Ties between velocities go to the one nearest 1.
+// used. A frame whose slot falls outside [0, slots) or finds no place counts as a typical place
+// (0) in the path's mean (the span starts at the traversal's first place, or far enough before
+// end_begin that no path leaves it inside the traversal): a path is always the mean over all
+// frames, so a short one cannot win on fewer, noisier values. Ties between velocities go to the
+// one nearest 1.
 void ScoreSequenceEnds(const std::vector<float>& z, int frames, int slots, int end_begin, int end_end,
                        const std::vector<double>& velocities, std::vector<SequenceMatch>* out);
 

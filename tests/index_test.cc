@@ -326,13 +326,15 @@ TEST(Sequence, gaps_span_ends_and_empty_ends) {
   EXPECT_EQ(Best(out).end_slot, 14);
   EXPECT_EQ(Best(out).frames_matched, 5);
   EXPECT_FLOAT_EQ(Best(out).score, -1.0f);
-  // A window longer than what the span holds before its end: frames before slot 0 are left out.
+  // A window longer than what the span holds before its end: frames before slot 0 find no
+  // place and count as a typical one (0).
   out.clear();
   ScoreSequenceEnds(Table(frames, slots, {-1, -1, 0, 1, 2}), frames, slots, 0, 3, grid, &out);
   ASSERT_EQ(out.size(), 3u);
   EXPECT_EQ(Best(out).end_slot, 2);
+  EXPECT_FLOAT_EQ(Best(out).velocity, 1.0f);
   EXPECT_EQ(Best(out).frames_matched, 3);
-  EXPECT_FLOAT_EQ(Best(out).score, -1.0f);
+  EXPECT_FLOAT_EQ(Best(out).score, -3.0f / 5);
   // Ends are only scored in [end_begin, end_end).
   out.clear();
   ScoreSequenceEnds(Table(frames, slots, {10, 11, 12, 13, 14}), frames, slots, 20, 25, grid, &out);
