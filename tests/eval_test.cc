@@ -363,6 +363,52 @@ TEST_F(EvalRun, a_running_server_map_scores_like_the_same_model_locally) {
   // Candidates of another traversal are left out when --map-traversal names one.
   MethodResult other = MakeServerMethod(address, "synthetic", "other")->Run(ctx_.reference, ctx_.query, options_);
   EXPECT_DOUBLE_EQ(RecallAtK(other.rankings, ctx_.gt, 1), 0.0);
+  // Sequences through the server's query_sequence score as the local matrix does: the same ends
+  // and the same sequence scores (on a map this small the server normalises over every place,
+  // as the evaluator does, and every place is in each frame's shortlist).
+  const SequenceSettings seq{4, 0.5, 2.0};
+  MethodResult remote_seq = MakeServerMethod(address, "synthetic", "ref", seq)->Run(ctx_.reference, ctx_.query, options_);
+  MethodResult local_seq = SequenceResult(local, kPlaces, kPlaces, seq, options_.keep);
+  EXPECT_EQ(remote_seq.label, "server:synthetic+seq4");
+  EXPECT_EQ(local_seq.label, "shipped+seq4");
+  ASSERT_EQ(remote_seq.rankings.size(), local_seq.rankings.size());
+  for (size_t q = 0; q < local_seq.rankings.size(); ++q) {
+    ASSERT_FALSE(remote_seq.rankings[q].empty());
+    EXPECT_EQ(remote_seq.rankings[q][0].ref, local_seq.rankings[q][0].ref) << "query " << q;
+    EXPECT_NEAR(remote_seq.rankings[q][0].distance, local_seq.rankings[q][0].distance, 1e-3) << "query " << q;
+  }
   server.Stop();
   waiter.join();
+}
+
+TEST(EvalSequence, a_matrix_method_scored_as_sequences_recovers_a_confused_query) {
+  // 20 references and 20 queries along one route: query i is 0.2 from reference i and 1 + |i-j|/10
+  // from the others, except query 12, whose nearest reference is 3.
+  const size_t n = 20;
+  MethodResult single;
+  single.label = "x";
+  single.spec = "hand-made";
+  single.ms_per_query = 0.5;
+  single.distances.resize(n * n);
+  for (size_t r = 0; r < n; ++r)
+    for (size_t q = 0; q < n; ++q)
+      single.distances[r * n + q] = r == q ? 0.2f : 1.0f + std::abs(static_cast<float>(r) - q) / 10;
+  single.distances[12 * n + 12] = 1.5f;
+  single.distances[3 * n + 12] = 0.1f;
+  single.rankings = RankFromMatrix(single.distances, n, n, 5);
+  ASSERT_EQ(single.rankings[12][0].ref, 3);
+  const MethodResult seq = SequenceResult(single, n, n, {4, 0.5, 2.0}, 5);
+  EXPECT_EQ(seq.label, "x+seq4");
+  EXPECT_TRUE(seq.distances.empty());
+  EXPECT_GE(seq.ms_per_query, 0.5);
+  ASSERT_EQ(seq.rankings.size(), n);
+  EXPECT_EQ(seq.rankings[12][0].ref, 12);
+  for (size_t q = 0; q < n; ++q) {
+    ASSERT_EQ(seq.rankings[q].size(), 5u);
+    EXPECT_EQ(seq.rankings[q][0].ref, static_cast<int>(q)) << "query " << q;
+    for (size_t i = 1; i < 5; ++i) EXPECT_LE(seq.rankings[q][i - 1].distance, seq.rankings[q][i].distance);
+  }
+  MethodResult ranked_only = single;
+  ranked_only.distances.clear();
+  EXPECT_THROW(SequenceResult(ranked_only, n, n, {4, 0.5, 2.0}, 5), std::runtime_error);
 }
