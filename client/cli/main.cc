@@ -211,7 +211,8 @@ int main(int argc, char** argv) {
   query->add_option("--max-distance", max_distance, "drop candidates farther than this descriptor distance (not with --sequence)");
   query->add_option("--sequence", sequence,
                     "treat the inputs as one ordered stream: each result is for the window of the last N inputs ending "
-                    "at that one (fewer for the first N-1), matched along the map's traversals")
+                    "at that one (fewer for the first N-1), matched along the map's traversals (N at most the server's "
+                    "--max-sequence, default 32)")
       ->check(CLI::Range(1, 1000));
   query->add_option("--velocity", velocity, "with --sequence: MIN MAX places of the map per input frame")
       ->expected(2)->capture_default_str();
