@@ -1,6 +1,10 @@
 #include "index/place_index.h"
 
+#include <sys/mman.h>
+#include <sys/stat.h>
 #include <unistd.h>
+
+#include <cerrno>
 
 #include <algorithm>
 #include <cmath>
@@ -35,17 +39,37 @@ T Get(const char* p) {
   return v;
 }
 
-// FLANN serialises to FILE*; a temporary file is the simplest portable bridge to a BLOB.
-struct TempFile {
+// FLANN saves and loads by file name only. An anonymous in-memory file (memfd), opened by FLANN
+// through /proc/self/fd, bridges it to a BLOB without touching any folder (no /tmp).
+struct MemFile {
+  int fd = -1;
   std::string path;
-  TempFile() {
-    char tmpl[] = "/tmp/revisit-index-XXXXXX";
-    int fd = mkstemp(tmpl);
-    if (fd < 0) throw std::runtime_error("cannot create a temporary file for the index");
-    ::close(fd);
-    path = tmpl;
+  MemFile() {
+    fd = static_cast<int>(::memfd_create("revisit-index", MFD_CLOEXEC));
+    if (fd < 0) throw std::runtime_error(std::string("cannot create an in-memory file for the index: ") + std::strerror(errno));
+    path = "/proc/self/fd/" + std::to_string(fd);
   }
-  ~TempFile() { std::remove(path.c_str()); }
+  ~MemFile() { ::close(fd); }
+  void Write(const std::string& bytes) const {
+    size_t done = 0;
+    while (done < bytes.size()) {
+      const ssize_t n = ::pwrite(fd, bytes.data() + done, bytes.size() - done, static_cast<off_t>(done));
+      if (n <= 0) throw std::runtime_error("cannot write the index to memory");
+      done += static_cast<size_t>(n);
+    }
+  }
+  std::string Read() const {
+    struct stat st {};
+    if (::fstat(fd, &st) != 0) throw std::runtime_error("cannot read the index back from memory");
+    std::string out(static_cast<size_t>(st.st_size), '\0');
+    size_t done = 0;
+    while (done < out.size()) {
+      const ssize_t n = ::pread(fd, &out[done], out.size() - done, static_cast<off_t>(done));
+      if (n <= 0) throw std::runtime_error("cannot read the index back from memory");
+      done += static_cast<size_t>(n);
+    }
+    return out;
+  }
 };
 
 }  // namespace
@@ -224,12 +248,9 @@ std::string PlaceIndex::Serialize() const {
   std::shared_lock<std::shared_mutex> lock(mu_);
   std::string payload;
   if (index_) {
-    TempFile tmp;
-    index_->save(tmp.path);
-    std::ifstream in(tmp.path, std::ios::binary);
-    std::ostringstream ss;
-    ss << in.rdbuf();
-    payload = ss.str();
+    MemFile mem;
+    index_->save(mem.path);
+    payload = mem.Read();
   }
   Sha256 content;
   content.Update(ids_.data(), ids_.size() * sizeof(int64_t));
@@ -274,13 +295,10 @@ bool PlaceIndex::Load(const std::string& blob, const std::vector<int64_t>& ids, 
   for (size_t i = 0; i < n; ++i) rows_.push_back(base + i * dim_);
   ids_ = ids;
   try {
-    TempFile tmp;
-    {
-      std::ofstream out(tmp.path, std::ios::binary);
-      out.write(payload.data(), static_cast<std::streamsize>(payload.size()));
-    }
+    MemFile mem;
+    mem.Write(payload);
     flann::Matrix<float> m(base, n, dim_);
-    index_ = std::make_unique<FlannIndex>(m, flann::SavedIndexParams(tmp.path));
+    index_ = std::make_unique<FlannIndex>(m, flann::SavedIndexParams(mem.path));
   } catch (const std::exception& e) {
     lock.unlock();
     return fail(std::string("FLANN cannot read the saved index: ") + e.what());

@@ -74,6 +74,7 @@ class PlaceIndex {
   // Hash identifying (ids, rows) as built: what a persisted blob must match.
   static std::string ContentHash(const std::vector<int64_t>& ids, const float* rows, size_t n, int dim);
 
+  // Throws std::runtime_error when the in-memory file FLANN writes through cannot be made.
   std::string Serialize() const;
   // Loads a blob built over exactly (ids, rows); returns false (and leaves the index empty)
   // with `why` set when the blob is stale, foreign or corrupt.

@@ -13,22 +13,32 @@ Connection::Connection(asio::ip::tcp::socket socket, RequestHandler* handler, co
     : socket_(std::move(socket)),
       strand_(asio::make_strand(socket_.get_executor())),
       handshake_deadline_(strand_),
-      handshake_timeout_ms_(options.tls_handshake_timeout_ms),
+      deadline_(strand_),
+      retry_read_(strand_),
+      options_(options),
       handler_(handler),
-      max_inflight_(options.max_inflight_per_connection),
       decoder_(options.max_frame_bytes) {
   if (tls) tls_ = std::make_unique<asio::ssl::stream<asio::ip::tcp::socket>>(std::move(socket_), *tls);
+  handler_->CountConnection(+1);
+}
+
+Connection::~Connection() {
+  handler_->AddBuffered(-held_);
+  handler_->CountConnection(-1);
 }
 
 void Connection::Start() {
-  handler_->CountConnection(+1);
   asio::dispatch(strand_, [self = shared_from_this()] {
-    if (!self->tls_) return self->Read();
+    if (!self->tls_) {
+      self->Read();
+      self->ArmDeadline();
+      return;
+    }
     // A client that connects and never completes the handshake does not hold the connection.
-    self->handshake_deadline_.expires_after(std::chrono::milliseconds(self->handshake_timeout_ms_));
+    self->handshake_deadline_.expires_after(std::chrono::milliseconds(self->options_.tls_handshake_timeout_ms));
     self->handshake_deadline_.async_wait([self](const boost::system::error_code& ec) {
       if (ec) return;  // cancelled: the handshake finished first
-      spdlog::debug("TLS handshake not finished in {} ms: closing", self->handshake_timeout_ms_);
+      spdlog::debug("TLS handshake not finished in {} ms: closing", self->options_.tls_handshake_timeout_ms);
       self->Close();
     });
     self->tls_->async_handshake(asio::ssl::stream_base::server,
@@ -39,7 +49,9 @@ void Connection::Start() {
                                     spdlog::debug("TLS handshake failed: {}", ec.message());
                                     return self->Close();
                                   }
+                                  self->last_activity_ = Clock::now();
                                   self->Read();
+                                  self->ArmDeadline();
                                 }));
   });
 }
@@ -49,15 +61,36 @@ void Connection::Close() {
     if (self->closing_) return;
     self->closing_ = true;
     boost::system::error_code ec;
+    self->deadline_.cancel();
+    self->retry_read_.cancel();
+    self->handshake_deadline_.cancel();
     auto& tcp = self->tls_ ? self->tls_->next_layer() : self->socket_;
     tcp.shutdown(asio::ip::tcp::socket::shutdown_both, ec);
     tcp.close(ec);
-    self->handler_->CountConnection(-1);
   });
 }
 
+void Connection::UpdateHeld() {
+  const int64_t now = static_cast<int64_t>(decoder_.buffered()) + inflight_bytes_;
+  handler_->AddBuffered(now - held_);
+  held_ = now;
+}
+
 void Connection::Read() {
-  if (closing_ || reading_ || close_after_write_ || inflight_ >= max_inflight_) return;
+  if (closing_ || reading_ || close_after_write_ || peer_closed_) return;
+  if (inflight_ >= options_.max_inflight_per_connection) return;  // a reply re-arms the read
+  if (out_bytes_ > options_.max_queued_reply_bytes) return;       // a finished write re-arms it
+  if (handler_->buffered_bytes() > static_cast<int64_t>(options_.max_buffered_bytes)) {
+    // The server holds too many request bytes: look again shortly (nothing else would wake us).
+    if (retry_pending_) return;
+    retry_pending_ = true;
+    retry_read_.expires_after(std::chrono::milliseconds(10));
+    retry_read_.async_wait(asio::bind_executor(strand_, [self = shared_from_this()](const boost::system::error_code& ec) {
+      self->retry_pending_ = false;
+      if (!ec) self->Read();
+    }));
+    return;
+  }
   reading_ = true;
   WithStream([this](auto& stream) {
     stream.async_read_some(asio::buffer(buf_),
@@ -68,37 +101,49 @@ void Connection::Read() {
 
 void Connection::OnRead(const boost::system::error_code& ec, size_t n) {
   reading_ = false;
+  if (closing_) return;
   if (ec) {
-    // Peer closed or reset: responses still being computed are dropped when they arrive.
-    if (out_.empty()) Close();
-    else close_after_write_ = true;
+    // End of stream (a half-close, or the peer went away): what it sent is still answered.
+    peer_closed_ = true;
+    CloseIfDone();
     return;
   }
+  if (decoder_.buffered() == 0) frame_started_ = Clock::now();
+  last_activity_ = Clock::now();
   decoder_.Append(buf_.data(), n);
   ProcessBuffered();
+  UpdateHeld();
   Read();
+  ArmDeadline();
 }
 
 void Connection::ProcessBuffered() {
-  while (!closing_ && !close_after_write_ && inflight_ < max_inflight_) {
+  while (!closing_ && !close_after_write_ && inflight_ < options_.max_inflight_per_connection) {
     proto::DecodeResult r = decoder_.Next();
-    if (r.status == proto::DecodeStatus::kNeedMore) return;
+    if (r.status == proto::DecodeStatus::kNeedMore) break;
     if (r.status == proto::DecodeStatus::kError) {
       handler_->CountFramingError(r.error_code);
       Send(proto::EncodeFrame(proto::MakeError(r.request_id, r.error_code, r.error_message + "; closing connection")), true);
-      return;
+      break;
     }
+    // The next frame (if any bytes of it are here) started now.
+    frame_started_ = Clock::now();
     ++inflight_;
-    std::weak_ptr<Connection> weak = shared_from_this();
-    handler_->Handle(std::move(r.frame), [weak, this](proto::Frame response) {
-      auto self = weak.lock();
-      if (!self) return;
-      std::string bytes = proto::EncodeFrame(response);
-      asio::dispatch(strand_, [self, bytes = std::move(bytes)]() mutable {
+    const int64_t bytes = static_cast<int64_t>(r.frame.header.size() + r.frame.body.size() + proto::kFrameHeaderSize);
+    inflight_bytes_ += bytes;
+    // The reply holds the connection: it lives until every answer is written or dropped.
+    handler_->Handle(std::move(r.frame), [self = shared_from_this(), bytes](proto::Frame response) {
+      std::string encoded = proto::EncodeFrame(response);
+      asio::dispatch(self->strand_, [self, bytes, encoded = std::move(encoded)]() mutable {
         --self->inflight_;
-        self->Send(std::move(bytes), false);
+        self->inflight_bytes_ -= bytes;
+        self->last_activity_ = Clock::now();
+        self->Send(std::move(encoded), false);
         self->ProcessBuffered();  // frames held back by the in-flight limit
+        self->UpdateHeld();
         self->Read();
+        self->CloseIfDone();
+        self->ArmDeadline();
       });
     });
   }
@@ -106,6 +151,7 @@ void Connection::ProcessBuffered() {
 
 void Connection::Send(std::string bytes, bool close_after) {
   if (closing_) return;
+  out_bytes_ += bytes.size();
   out_.push_back(std::move(bytes));
   if (close_after) close_after_write_ = true;
   Write();
@@ -114,16 +160,59 @@ void Connection::Send(std::string bytes, bool close_after) {
 void Connection::Write() {
   if (writing_ || out_.empty() || closing_) return;
   writing_ = true;
+  write_started_ = Clock::now();
   WithStream([this](auto& stream) {
     asio::async_write(stream, asio::buffer(out_.front()),
                       asio::bind_executor(strand_, [self = shared_from_this()](const boost::system::error_code& ec, size_t) {
                         self->writing_ = false;
+                        self->out_bytes_ -= self->out_.front().size();
                         self->out_.pop_front();
                         if (ec) return self->Close();
+                        self->last_activity_ = Clock::now();
                         if (self->out_.empty() && self->close_after_write_) return self->Close();
                         self->Write();
+                        self->Read();  // below the reply bound again
+                        self->CloseIfDone();
+                        self->ArmDeadline();
                       }));
   });
+}
+
+void Connection::CloseIfDone() {
+  if (peer_closed_ && inflight_ == 0 && out_.empty() && !writing_) {
+    // Frames the client sent whole before closing were handled; a partial one never will be.
+    if (decoder_.buffered() > 0) spdlog::debug("client closed in the middle of a frame");
+    Close();
+  }
+}
+
+void Connection::ArmDeadline() {
+  if (closing_) return;
+  Clock::time_point when = Clock::time_point::max();
+  const char* why = nullptr;
+  if (writing_) {
+    when = write_started_ + std::chrono::seconds(options_.idle_timeout_s);
+    why = "a reply was not taken by the client";
+  } else if (decoder_.buffered() > 0 && !reading_) {
+    // Reading is paused (in-flight or buffer limits): the server is the one waiting.
+  } else if (decoder_.buffered() > 0) {
+    when = frame_started_ + std::chrono::milliseconds(options_.frame_timeout_ms);
+    why = "a frame was not completed in time";
+  } else if (inflight_ == 0 && out_.empty()) {
+    when = last_activity_ + std::chrono::seconds(options_.idle_timeout_s);
+    why = "idle";
+  }
+  if (!why) {
+    deadline_.cancel();
+    return;
+  }
+  deadline_.expires_at(when);
+  deadline_.async_wait(asio::bind_executor(strand_, [self = shared_from_this(), why](const boost::system::error_code& ec) {
+    if (ec || self->closing_) return;  // re-armed or cancelled
+    if (Clock::now() < self->deadline_.expiry()) return;
+    spdlog::info("closing a connection: {}", why);
+    self->Close();
+  }));
 }
 
 }  // namespace revisit::server

@@ -3,8 +3,18 @@
 // Broken framing gets one error frame, then the connection closes; nothing a connection does
 // can stall another. With a TLS context the connection first completes a TLS handshake and
 // then carries the same frames inside TLS.
+//
+// Bounded: the connection stops reading (and so lets TCP push back on the client) while it has
+// --max-inflight requests in flight, while its queued replies exceed --max-queued-reply-bytes,
+// or while the server's buffered request bytes exceed --max-buffered-bytes (then it looks again
+// every few milliseconds). It is closed when a started frame is not complete within
+// --frame-timeout-ms, when it has been idle (nothing in flight, nothing to write) for
+// --idle-timeout-s, or when a reply has not been taken by the client within --idle-timeout-s.
+// A client that half-closes still gets the replies to everything it sent; the connection closes
+// once they are written. The object lives until its last reply is written or dropped.
 #pragma once
 
+#include <chrono>
 #include <deque>
 #include <memory>
 #include <string>
@@ -22,16 +32,25 @@ class Connection : public std::enable_shared_from_this<Connection> {
   // `tls`: the server's TLS context, or null for plain TCP.
   Connection(boost::asio::ip::tcp::socket socket, RequestHandler* handler, const ServerOptions& options,
              boost::asio::ssl::context* tls = nullptr);
+  ~Connection();
   void Start();
   // Closes the socket (from any thread).
   void Close();
 
  private:
+  using Clock = std::chrono::steady_clock;
   void Read();
   void OnRead(const boost::system::error_code& ec, size_t n);
   void ProcessBuffered();
   void Send(std::string bytes, bool close_after);
   void Write();
+  // Closes once everything owed to a half-closed client is written.
+  void CloseIfDone();
+  // The next deadline that applies now (frame completion, idle, a write not taken), armed on
+  // deadline_; on expiry the connection is closed with a log line saying which.
+  void ArmDeadline();
+  // Brings this connection's share of the server's buffered-request budget up to date.
+  void UpdateHeld();
   // Calls f with the stream frames travel on: the TLS stream, or the plain socket.
   template <class F>
   void WithStream(F&& f) {
@@ -43,14 +62,21 @@ class Connection : public std::enable_shared_from_this<Connection> {
   std::unique_ptr<boost::asio::ssl::stream<boost::asio::ip::tcp::socket>> tls_;
   boost::asio::strand<boost::asio::any_io_executor> strand_;
   boost::asio::steady_timer handshake_deadline_;  // TLS only: drops a client slow to handshake
-  const int handshake_timeout_ms_;
+  boost::asio::steady_timer deadline_;            // frame, idle and write timeouts
+  boost::asio::steady_timer retry_read_;          // the server's buffer budget was full
+  const ServerOptions& options_;
   RequestHandler* handler_;
-  const int max_inflight_;
   proto::FrameDecoder decoder_;
   std::array<char, 65536> buf_;
   std::deque<std::string> out_;
+  size_t out_bytes_ = 0;        // bytes in out_
+  int64_t held_ = 0;            // bytes counted against the server's budget
+  int64_t inflight_bytes_ = 0;  // bytes of requests being handled
   bool writing_ = false, reading_ = false, closing_ = false, close_after_write_ = false;
+  bool peer_closed_ = false;  // the client half-closed (or the read side failed)
+  bool retry_pending_ = false;
   int inflight_ = 0;
+  Clock::time_point frame_started_{}, last_activity_ = Clock::now(), write_started_{};
 };
 
 }  // namespace revisit::server

@@ -46,6 +46,17 @@ int main(int argc, char** argv) {
   app.add_option("--max-frame-bytes", o.max_frame_bytes, "largest accepted frame; larger ones close the connection")->capture_default_str();
   app.add_option("--max-inflight", o.max_inflight_per_connection, "requests in flight per connection before reading pauses")->capture_default_str();
   app.add_option("--max-k", o.max_k, "largest k a query may ask for")->capture_default_str();
+  app.add_option("--max-queued-reply-bytes", o.max_queued_reply_bytes,
+                 "a connection stops being read while its unsent replies exceed this many bytes")->capture_default_str();
+  app.add_option("--max-buffered-bytes", o.max_buffered_bytes,
+                 "every connection stops reading while the server holds this many bytes of requests")->capture_default_str();
+  app.add_option("--max-connections", o.max_connections, "open connections; more are refused with overloaded")
+      ->capture_default_str()->check(CLI::PositiveNumber);
+  app.add_option("--idle-timeout-s", o.idle_timeout_s,
+                 "close a connection idle this long (nothing in flight), or whose reply the client has not taken")
+      ->capture_default_str()->check(CLI::PositiveNumber);
+  app.add_option("--frame-timeout-ms", o.frame_timeout_ms, "close a connection whose started frame is not complete by then")
+      ->capture_default_str()->check(CLI::PositiveNumber);
   app.add_option("--max-sequence", o.max_sequence, "most frames one sequence query may carry")
       ->capture_default_str()->check(CLI::PositiveNumber);
   app.add_option("--sequence-shortlist", o.sequence_shortlist,

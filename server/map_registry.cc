@@ -121,19 +121,19 @@ bool MapRegistry::Create(const std::string& name, Error* error) {
 }
 
 bool MapRegistry::Delete(const std::string& name, Error* error) {
-  std::unique_lock<std::shared_mutex> lock(mu_);
-  auto it = maps_.find(name);
-  if (it == maps_.end()) {
-    *error = {errc::kUnknownMap, "no map named '" + name + "'"};
-    return false;
-  }
-  std::lock_guard<std::mutex> w(it->second->write_mu);  // no upload half-way through
+  auto m = Find(name, error, false);
+  if (!m) return false;
+  std::lock_guard<std::mutex> w(m->write_mu);  // no upload half-way through (lock order: write_mu, then mu_)
+  if (!StillListed(name, m, error)) return false;
   storage::Status s = db_->DeleteMap(name);
   if (!s.ok) {
     *error = FromStorage(s);
     return false;
   }
-  maps_.erase(it);
+  m->deleted = true;
+  std::unique_lock<std::shared_mutex> lock(mu_);
+  auto it = maps_.find(name);
+  if (it != maps_.end() && it->second == m) maps_.erase(it);
   return true;
 }
 
@@ -177,9 +177,7 @@ bool MapRegistry::Info(const std::string& name, nlohmann::json* out, Error* erro
 }
 
 bool MapRegistry::StillListed(const std::string& map, const std::shared_ptr<MapState>& m, Error* error) {
-  std::shared_lock<std::shared_mutex> lock(mu_);
-  auto it = maps_.find(map);
-  if (it != maps_.end() && it->second == m) return true;
+  if (!m->deleted) return true;
   *error = {errc::kUnknownMap, "map '" + map + "' was deleted"};
   return false;
 }
@@ -437,7 +435,15 @@ bool MapRegistry::QuerySequence(const std::string& map, const std::vector<std::v
 
 bool MapRegistry::SaveIndex(MapState& m) {
   if (!m.compatible || !m.dirty.exchange(false)) return false;
-  storage::Status s = db_->SaveIndexBlob(m.row.id, m.index->Serialize());
+  std::string blob;
+  try {
+    blob = m.index->Serialize();
+  } catch (const std::exception& e) {
+    m.dirty = true;
+    log_(LogLevel::kWarning, "map '" + m.row.name + "': cannot serialise index: " + e.what());
+    return false;
+  }
+  storage::Status s = db_->SaveIndexBlob(m.row.id, blob);
   if (!s.ok) {
     m.dirty = true;
     log_(LogLevel::kWarning, "map '" + m.row.name + "': cannot save index: " + s.message);
@@ -455,6 +461,7 @@ int MapRegistry::SaveDirtyIndexes() {
   int saved = 0;
   for (auto& m : all) {
     std::lock_guard<std::mutex> w(m->write_mu);  // index rows and stored rows agree while saving
+    if (m->deleted) continue;
     saved += SaveIndex(*m) ? 1 : 0;
   }
   return saved;

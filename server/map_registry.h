@@ -1,5 +1,13 @@
 // MapRegistry: the maps a server holds — storage rows, search index and place metadata —
 // and the only code that writes to the database. Thread-safe.
+//
+// Lock order (a thread holding one may take only those after it):
+//   1. MapState::write_mu  one writer per map (upload, delete of places or of the map, index save)
+//   2. mu_                 the name -> map table; held only to look up, insert or erase, never
+//                          across SQLite or index work, never while waiting for a map's lock
+//   3. MapState::mu        a map's place tables (shared for queries, unique for short updates)
+// A deleted map is flagged (MapState::deleted, under its write_mu) before it leaves the table, so a
+// writer that found it earlier sees the flag once it holds write_mu.
 #pragma once
 
 #include <atomic>
@@ -115,6 +123,7 @@ class MapRegistry {
     std::map<std::pair<std::string, int64_t>, int64_t> by_seq;  // (traversal, seq) -> first place id
     std::mutex write_mu;  // one writer per map at a time: keeps index order == place id order
     std::atomic<bool> dirty{false};
+    std::atomic<bool> deleted{false};  // set under write_mu when the map is deleted
     std::string index_state;  // "loaded", "rebuilt: <why>", "empty"
   };
   // Which places a query may return (empty when every place may be).
@@ -124,7 +133,7 @@ class MapRegistry {
   std::shared_ptr<MapState> Find(const std::string& name, proto::Error* error, bool need_compatible);
   bool LoadMap(const storage::MapRow& row, std::string* error);
   bool SaveIndex(MapState& m);
-  // False (unknown_map) when `m` is no longer the map listed under `map` (deleted meanwhile).
+  // False (unknown_map) when `m` was deleted meanwhile. Called with m->write_mu held.
   bool StillListed(const std::string& map, const std::shared_ptr<MapState>& m, proto::Error* error);
   // CheckRetry's rule on a found map (takes m.mu). A place stored without a hash is compared
   // by `descriptor` (the retry's, once described): within kSameDescriptor on every component it

@@ -22,6 +22,11 @@ struct ServerOptions {
   inference::BatchPoolOptions inference;  // workers, max_batch, max_wait_ms, queue capacity
   size_t max_frame_bytes = proto::kDefaultMaxFrameBytes;  // larger frames close the connection
   int max_inflight_per_connection = 64;   // a connection stops being read beyond this many
+  size_t max_queued_reply_bytes = 16u << 20;  // ... and while its unsent replies exceed this
+  size_t max_buffered_bytes = 1u << 30;   // every connection stops reading while the server holds this many request bytes
+  int max_connections = 1024;             // more are refused (overloaded) and closed
+  int idle_timeout_s = 300;               // a connection with nothing in flight (or a reply not taken) is closed after this
+  int frame_timeout_ms = 30000;           // a frame started must be complete within this
   int max_k = 1000;                       // largest k a query may ask for
   int max_sequence = 32;                  // most frames one query_sequence may carry
   int sequence_shortlist = 50;            // nearest places per frame that seed a sequence's alignment

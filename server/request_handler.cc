@@ -76,11 +76,23 @@ void RequestHandler::Finish(const Frame& request, Reply& reply, Frame response) 
     ++errors_[h.is_object() ? h.value("code", "?") : "?"];
   }
   reply(std::move(response));
+  reply = nullptr;  // answered: a later failure must not answer again
   --inflight_;
 }
 
 void RequestHandler::Fail(const Frame& request, Reply& reply, const std::string& code, const std::string& message) {
   Finish(request, reply, proto::MakeError(request.request_id, code, message));
+}
+
+void RequestHandler::OnWorkPool(Frame request, Reply reply, std::function<void(Frame&, Reply&)> task) {
+  boost::asio::post(work_, [this, request = std::move(request), reply = std::move(reply), task = std::move(task)]() mutable {
+    try {
+      task(request, reply);
+    } catch (const std::exception& e) {
+      // Whatever threw (allocation, a library), the request is answered and the pool lives on.
+      if (reply) Fail(request, reply, errc::kInternal, std::string("internal error: ") + e.what());
+    }
+  });
 }
 
 int RequestHandler::Drain(int grace_ms) {
@@ -93,6 +105,16 @@ int RequestHandler::Drain(int grace_ms) {
 
 void RequestHandler::Handle(Frame request, Reply reply) {
   ++inflight_;
+  const Frame header_only{request.type, request.flags, request.request_id, {}, {}};
+  try {
+    Dispatch(std::move(request), reply);
+  } catch (const std::exception& e) {
+    // Nothing a request does may take an I/O thread down with it.
+    if (reply) Fail(header_only, reply, errc::kInternal, std::string("internal error: ") + e.what());
+  }
+}
+
+void RequestHandler::Dispatch(Frame request, Reply& reply) {
   {
     std::lock_guard<std::mutex> lock(stats_mu_);
     ++requests_[proto::MessageName(request.type)];
@@ -132,7 +154,7 @@ void RequestHandler::Handle(Frame request, Reply reply) {
     case MessageType::kMapInfo: {
       std::string map;
       if (!Required(h, "map", &map, &why)) return Fail(request, reply, errc::kBadRequest, why);
-      boost::asio::post(work_, [this, request = std::move(request), reply = std::move(reply), map, type]() mutable {
+      OnWorkPool(std::move(request), std::move(reply), [this, map, type](Frame& request, Reply& reply) {
         proto::Error e;
         nlohmann::json info;
         bool ok = type == MessageType::kCreateMap   ? registry_->Create(map, &e)
@@ -154,7 +176,7 @@ void RequestHandler::Handle(Frame request, Reply reply) {
       if (h.contains("seq") && seq < 0) return Fail(request, reply, errc::kBadRequest, "field 'seq' must be >= 0");
       std::optional<int64_t> which;
       if (h.contains("seq")) which = seq;
-      boost::asio::post(work_, [this, request = std::move(request), reply = std::move(reply), map, traversal, which]() mutable {
+      OnWorkPool(std::move(request), std::move(reply), [this, map, traversal, which](Frame& request, Reply& reply) {
         proto::Error e;
         int64_t deleted = 0;
         if (!registry_->DeletePlaces(map, traversal, which, &deleted, &e)) return Fail(request, reply, e.code, e.message);
@@ -163,7 +185,7 @@ void RequestHandler::Handle(Frame request, Reply reply) {
       return;
     }
     case MessageType::kListMaps:
-      boost::asio::post(work_, [this, request = std::move(request), reply = std::move(reply)]() mutable {
+      OnWorkPool(std::move(request), std::move(reply), [this](Frame& request, Reply& reply) {
         Finish(request, reply, proto::MakeResponse(request, {{"maps", registry_->List()}}));
       });
       return;
@@ -190,8 +212,8 @@ void RequestHandler::Handle(Frame request, Reply reply) {
 void RequestHandler::DescribeImages(Frame request, Reply reply, std::vector<Slice> slices, DescribedThen then) {
   for (const auto& sl : slices)
     if (sl.size == 0) return Fail(request, reply, errc::kBadImage, "body is empty: send the encoded image bytes");
-  boost::asio::post(work_, [this, request = std::move(request), reply = std::move(reply), slices = std::move(slices),
-                            then = std::move(then)]() mutable {
+  OnWorkPool(std::move(request), std::move(reply), [this, slices = std::move(slices), then = std::move(then)](
+                                                        Frame& request, Reply& reply) {
     const bool one = slices.size() == 1;
     std::vector<std::vector<float>> inputs;
     for (size_t i = 0; i < slices.size(); ++i) {
@@ -235,8 +257,12 @@ void RequestHandler::DescribeImages(Frame request, Reply reply, std::vector<Slic
       }
       if (!last) return;
       boost::asio::post(work_, [this, g]() {
-        if (!g->code.empty()) return Fail(g->header_only, g->reply, g->code, g->message);
-        g->then(std::move(g->out), std::move(g->reply));
+        try {
+          if (!g->code.empty()) return Fail(g->header_only, g->reply, g->code, g->message);
+          g->then(std::move(g->out), g->reply);
+        } catch (const std::exception& e) {
+          if (g->reply) Fail(g->header_only, g->reply, errc::kInternal, std::string("internal error: ") + e.what());
+        }
       });
     };
     for (size_t i = 0; i < inputs.size(); ++i) {
@@ -248,11 +274,11 @@ void RequestHandler::DescribeImages(Frame request, Reply reply, std::vector<Slic
   });
 }
 
-void RequestHandler::DescribeThen(Frame request, Reply reply, std::function<void(std::vector<float>, Reply)> then) {
+void RequestHandler::DescribeThen(Frame request, Reply reply, std::function<void(std::vector<float>, Reply&)> then) {
   std::vector<Slice> whole{{0, request.body.size()}};
   DescribeImages(std::move(request), std::move(reply), std::move(whole),
-                 [then = std::move(then)](std::vector<std::vector<float>> d, Reply reply) {
-                   then(std::move(d.front()), std::move(reply));
+                 [then = std::move(then)](std::vector<std::vector<float>> d, Reply& reply) {
+                   then(std::move(d.front()), reply);
                  });
 }
 
@@ -289,7 +315,7 @@ void RequestHandler::HandleUpload(Frame request, nlohmann::json h, Reply reply) 
   if (duplicate) return respond(request, reply, stored, true);
   const Frame req_copy_header{request.type, request.flags, request.request_id, {}, {}};
   DescribeThen(std::move(request), std::move(reply),
-               [this, req_copy_header, map, place, respond](std::vector<float> d, Reply reply) mutable {
+               [this, req_copy_header, map, place, respond](std::vector<float> d, Reply& reply) mutable {
                  proto::Error e;
                  storage::PlaceRow stored;
                  bool duplicate = false;
@@ -332,20 +358,20 @@ void RequestHandler::HandleQuery(Frame request, nlohmann::json h, Reply reply) {
       return Fail(request, reply, errc::kBadDescriptor, "descriptor body length is not a multiple of 4 bytes");
     for (float v : d)
       if (!std::isfinite(v)) return Fail(request, reply, errc::kBadDescriptor, "descriptor holds a non-finite value");
-    boost::asio::post(work_, [request = std::move(request), reply = std::move(reply), d = std::move(d), search]() mutable {
+    OnWorkPool(std::move(request), std::move(reply), [d = std::move(d), search](Frame& request, Reply& reply) mutable {
       search(request, std::move(d), reply);
     });
     return;
   }
   const Frame header_only{request.type, request.flags, request.request_id, {}, {}};
-  DescribeThen(std::move(request), std::move(reply), [header_only, search](std::vector<float> d, Reply reply) {
+  DescribeThen(std::move(request), std::move(reply), [header_only, search](std::vector<float> d, Reply& reply) {
     search(header_only, std::move(d), reply);
   });
 }
 
 void RequestHandler::HandleDescribe(Frame request, Reply reply) {
   const Frame header_only{request.type, request.flags, request.request_id, {}, {}};
-  DescribeThen(std::move(request), std::move(reply), [this, header_only](std::vector<float> d, Reply reply) {
+  DescribeThen(std::move(request), std::move(reply), [this, header_only](std::vector<float> d, Reply& reply) {
     const int dim = static_cast<int>(d.size());
     Finish(header_only, reply, proto::MakeResponse(header_only, {{"dim", dim}}, proto::EncodeDescriptor(d)));
   });
@@ -439,14 +465,14 @@ void RequestHandler::HandleQuerySequence(Frame request, nlohmann::json h, Reply 
                                proto::EncodeDescriptor(all)));
   };
   if (images.empty()) {
-    boost::asio::post(work_, [request = std::move(request), reply = std::move(reply), search]() mutable {
+    OnWorkPool(std::move(request), std::move(reply), [search](Frame& request, Reply& reply) {
       search(request, {}, reply);
     });
     return;
   }
   const Frame header_only{request.type, request.flags, request.request_id, {}, {}};
   DescribeImages(std::move(request), std::move(reply), std::move(images),
-                 [header_only, search](std::vector<std::vector<float>> d, Reply reply) {
+                 [header_only, search](std::vector<std::vector<float>> d, Reply& reply) {
                    search(header_only, std::move(d), reply);
                  });
 }
@@ -461,6 +487,7 @@ nlohmann::json RequestHandler::Stats() {
   }
   j["uptime_s"] = std::chrono::duration<double>(std::chrono::steady_clock::now() - started_).count();
   j["connections"] = {{"open", connections_.load()}, {"total", connections_total_.load()}};
+  j["buffered_request_bytes"] = buffered_bytes_.load();
   j["inflight"] = inflight_.load() - 1;  // not counting this stats request
   j["inference"] = {{"images", ps.images},   {"batches", ps.batches},
                     {"mean_batch", ps.batches ? double(ps.images) / ps.batches : 0.0},

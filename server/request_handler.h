@@ -37,9 +37,14 @@ class RequestHandler {
   void StopWorkers();
 
   void CountConnection(int delta);
+  int64_t open_connections() const { return connections_.load(); }
+  // Request bytes held by connections (partial frames and requests in flight), server-wide.
+  void AddBuffered(int64_t delta) { buffered_bytes_ += delta; }
+  int64_t buffered_bytes() const { return buffered_bytes_.load(); }
   void CountFramingError(const std::string& code);
 
  private:
+  void Dispatch(proto::Frame request, Reply& reply);
   void Finish(const proto::Frame& request, Reply& reply, proto::Frame response);
   void Fail(const proto::Frame& request, Reply& reply, const std::string& code, const std::string& message);
   void HandleUpload(proto::Frame request, nlohmann::json header, Reply reply);
@@ -54,10 +59,13 @@ class RequestHandler {
   // then describes them on the batch pool; `then` runs on the work pool with their descriptors,
   // in slice order. Any image that does not decode fails the request (bad_image) before
   // inference; a full queue fails it with overloaded.
-  using DescribedThen = std::function<void(std::vector<std::vector<float>>, Reply)>;
+  using DescribedThen = std::function<void(std::vector<std::vector<float>>, Reply&)>;
   void DescribeImages(proto::Frame request, Reply reply, std::vector<Slice> slices, DescribedThen then);
   // The whole body as one image; `then` gets its descriptor.
-  void DescribeThen(proto::Frame request, Reply reply, std::function<void(std::vector<float>, Reply)> then);
+  void DescribeThen(proto::Frame request, Reply reply, std::function<void(std::vector<float>, Reply&)> then);
+  // Runs `task` on the work pool; an exception it throws answers the request with `internal`
+  // (unless it was answered already).
+  void OnWorkPool(proto::Frame request, Reply reply, std::function<void(proto::Frame&, Reply&)> task);
   nlohmann::json Stats();
 
   const ServerOptions options_;
@@ -71,6 +79,7 @@ class RequestHandler {
   std::mutex stats_mu_;
   std::map<std::string, uint64_t> requests_, errors_;
   std::atomic<int64_t> connections_{0}, connections_total_{0};
+  std::atomic<int64_t> buffered_bytes_{0};
 };
 
 }  // namespace revisit::server

@@ -77,8 +77,12 @@ void Server::Start() {
       while (!stop_cv_.wait_for(lock, std::chrono::seconds(options_.index_save_interval_s),
                                 [this] { return stop_requested_; })) {
         lock.unlock();
-        int n = registry_->SaveDirtyIndexes();
-        if (n > 0) spdlog::debug("saved {} index(es)", n);
+        try {
+          int n = registry_->SaveDirtyIndexes();
+          if (n > 0) spdlog::debug("saved {} index(es)", n);
+        } catch (const std::exception& e) {
+          spdlog::error("saving indexes failed: {} (retried at the next interval)", e.what());
+        }
         lock.lock();
       }
     });
@@ -90,7 +94,32 @@ void Server::Accept() {
   acceptor_.async_accept(asio::make_strand(io_), [this](const boost::system::error_code& ec, asio::ip::tcp::socket s) {
     if (ec) {
       if (ec == asio::error::operation_aborted || !acceptor_.is_open()) return;
-      spdlog::warn("accept failed: {}", ec.message());
+      // Out of file descriptors (or another accept failure): the pending connection stays in the
+      // backlog, so accepting again at once would spin. Back off 10 ms .. 1 s, one log line each.
+      accept_backoff_ms_ = std::min(1000, std::max(10, accept_backoff_ms_ * 2));
+      spdlog::warn("accept failed: {}; retrying in {} ms", ec.message(), accept_backoff_ms_);
+      accept_retry_.expires_after(std::chrono::milliseconds(accept_backoff_ms_));
+      accept_retry_.async_wait([this](const boost::system::error_code& e) {
+        if (!e) Accept();
+      });
+      return;
+    }
+    accept_backoff_ms_ = 0;
+    if (handler_->open_connections() >= options_.max_connections) {
+      // Refused in the protocol's terms where the client can read them (plain TCP), then closed.
+      spdlog::warn("refusing a connection: {} open (--max-connections)", handler_->open_connections());
+      handler_->CountFramingError(proto::errc::kOverloaded);
+      if (!tls_) {
+        auto sock = std::make_shared<asio::ip::tcp::socket>(std::move(s));
+        auto bytes = std::make_shared<std::string>(proto::EncodeFrame(proto::MakeError(
+            0, proto::errc::kOverloaded,
+            "too many connections (" + std::to_string(options_.max_connections) + "); try again later")));
+        asio::async_write(*sock, asio::buffer(*bytes), [sock, bytes](const boost::system::error_code&, size_t) {
+          boost::system::error_code ignored;
+          sock->shutdown(asio::ip::tcp::socket::shutdown_both, ignored);
+          sock->close(ignored);
+        });
+      }
     } else {
       boost::system::error_code nd;
       s.set_option(asio::ip::tcp::no_delay(true), nd);
@@ -142,6 +171,7 @@ void Server::Shutdown() {
   asio::post(io_, [this] {
     boost::system::error_code ec;
     acceptor_.close(ec);
+    accept_retry_.cancel();
   });
   if (saver_.joinable()) saver_.join();
   const int left = handler_->Drain(options_.shutdown_grace_ms);

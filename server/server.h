@@ -50,6 +50,8 @@ class Server {
   boost::asio::io_context io_;
   std::unique_ptr<boost::asio::executor_work_guard<boost::asio::io_context::executor_type>> guard_;
   boost::asio::ip::tcp::acceptor acceptor_{io_};
+  boost::asio::steady_timer accept_retry_{io_};  // accept failed (e.g. EMFILE): try again later
+  int accept_backoff_ms_ = 0;
   std::thread saver_;
   std::vector<std::thread> threads_;
   std::mutex conn_mu_;
