@@ -1,5 +1,6 @@
 #include "proto/messages.h"
 
+#include <algorithm>
 #include <cstring>
 
 namespace revisit::proto {
@@ -39,8 +40,38 @@ Frame MakeError(uint32_t request_id, const std::string& code, const std::string&
   return f;
 }
 
-std::optional<nlohmann::json> ParseHeader(const Frame& frame, Error* error) {
+int JsonDepth(const std::string& text, int stop_above) {
+  int depth = 0, deepest = 0;
+  bool in_string = false, escaped = false;
+  for (char c : text) {
+    if (in_string) {
+      if (escaped) escaped = false;
+      else if (c == '\\') escaped = true;
+      else if (c == '"') in_string = false;
+      continue;
+    }
+    if (c == '"') in_string = true;
+    else if (c == '{' || c == '[') {
+      deepest = std::max(deepest, ++depth);
+      if (deepest > stop_above) return deepest;
+    } else if (c == '}' || c == ']') {
+      --depth;
+    }
+  }
+  return deepest;
+}
+
+std::optional<nlohmann::json> ParseHeader(const Frame& frame, Error* error, const HeaderLimits& limits) {
   if (frame.header.empty()) return nlohmann::json::object();
+  if (frame.header.size() > limits.max_bytes) {
+    *error = {errc::kBadRequest, "header is " + std::to_string(frame.header.size()) + " bytes; the limit is " +
+                                     std::to_string(limits.max_bytes)};
+    return std::nullopt;
+  }
+  if (JsonDepth(frame.header, limits.max_depth) > limits.max_depth) {
+    *error = {errc::kBadRequest, "header nests deeper than " + std::to_string(limits.max_depth) + " levels"};
+    return std::nullopt;
+  }
   nlohmann::json j = nlohmann::json::parse(frame.header, nullptr, /*allow_exceptions=*/false);
   if (j.is_discarded()) {
     *error = {errc::kBadRequest, "header is not valid JSON"};
@@ -71,6 +102,17 @@ bool DecodeDescriptor(const std::string& body, std::vector<float>* out) {
     uint32_t v = uint32_t(u[4 * i]) | (uint32_t(u[4 * i + 1]) << 8) | (uint32_t(u[4 * i + 2]) << 16) |
                  (uint32_t(u[4 * i + 3]) << 24);
     std::memcpy(&(*out)[i], &v, 4);
+  }
+  return true;
+}
+
+bool IsValidPlaceName(const std::string& name) {
+  if (name.size() > kMaxPlaceNameBytes) return false;
+  for (size_t i = 0; i < name.size(); ++i) {
+    const auto c = static_cast<unsigned char>(name[i]);
+    if (c < 0x20 || c == 0x7F) return false;
+    // C1 controls U+0080..U+009F are C2 80..C2 9F in UTF-8 (the parser has checked the rest).
+    if (c == 0xC2 && i + 1 < name.size() && static_cast<unsigned char>(name[i + 1]) <= 0x9F) return false;
   }
   return true;
 }

@@ -65,9 +65,21 @@ struct Error {
 Frame MakeResponse(const Frame& request, const nlohmann::json& header, std::string body = {});
 Frame MakeError(uint32_t request_id, const std::string& code, const std::string& message);
 
+// Bounds on a request's JSON header, checked before it is parsed (nothing deep is ever built,
+// copied or printed).
+struct HeaderLimits {
+  size_t max_bytes = 64u << 10;  // header length
+  int max_depth = 32;            // nesting of objects and arrays
+};
+
 // Parses a frame's JSON header; an empty header is {}. Returns nullopt and fills `error`
-// (bad_request) when it is not a JSON object.
-std::optional<nlohmann::json> ParseHeader(const Frame& frame, Error* error);
+// (bad_request) when it is longer or nests deeper than `limits`, is not JSON, or is not an
+// object.
+std::optional<nlohmann::json> ParseHeader(const Frame& frame, Error* error, const HeaderLimits& limits = {});
+
+// Nesting depth of the arrays and objects in JSON text (strings skipped), scanning no further
+// than `stop_above`: returns a value > stop_above as soon as it is exceeded.
+int JsonDepth(const std::string& text, int stop_above);
 
 // Descriptor bodies: little-endian IEEE-754 float32, tightly packed.
 std::string EncodeDescriptor(const std::vector<float>& d);
@@ -76,6 +88,15 @@ bool DecodeDescriptor(const std::string& body, std::vector<float>* out);
 
 // Valid map and traversal names: 1..64 chars of [A-Za-z0-9_.-], not starting with '.' or '-'.
 bool IsValidName(const std::string& name);
+
+// Valid place names (the uploaded image's file name): at most kMaxPlaceNameBytes bytes of
+// UTF-8 without control characters (C0, DEL, C1), so that they print safely.
+inline constexpr size_t kMaxPlaceNameBytes = 256;
+bool IsValidPlaceName(const std::string& name);
+
+// Largest seq a client may name: 2^53, exact in a double (JSON readers in other languages), and
+// far from overflowing when the server counts on from it.
+inline constexpr int64_t kMaxSeq = int64_t(1) << 53;
 
 inline constexpr uint16_t kDefaultPort = 7878;
 

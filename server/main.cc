@@ -46,6 +46,10 @@ int main(int argc, char** argv) {
   app.add_option("--max-frame-bytes", o.max_frame_bytes, "largest accepted frame; larger ones close the connection")->capture_default_str();
   app.add_option("--max-inflight", o.max_inflight_per_connection, "requests in flight per connection before reading pauses")->capture_default_str();
   app.add_option("--max-k", o.max_k, "largest k a query may ask for")->capture_default_str();
+  app.add_option("--max-header-bytes", o.max_header_bytes, "largest JSON header of a request")->capture_default_str();
+  app.add_option("--max-json-depth", o.max_json_depth, "deepest nesting of a request's JSON header")
+      ->capture_default_str()->check(CLI::PositiveNumber);
+  app.add_option("--max-meta-bytes", o.max_meta_bytes, "largest upload 'meta' object, as JSON")->capture_default_str();
   app.add_option("--max-queued-reply-bytes", o.max_queued_reply_bytes,
                  "a connection stops being read while its unsent replies exceed this many bytes")->capture_default_str();
   app.add_option("--max-buffered-bytes", o.max_buffered_bytes,

@@ -15,6 +15,7 @@ namespace {
 Error FromStorage(const storage::Status& s) {
   if (s.code == "not_found") return {errc::kUnknownMap, s.message};
   if (s.code == "exists") return {errc::kMapExists, s.message};
+  if (s.code == "seq_taken") return {errc::kPlaceExists, s.message};
   return {errc::kStorage, s.message};
 }
 

@@ -28,6 +28,9 @@ struct ServerOptions {
   int idle_timeout_s = 300;               // a connection with nothing in flight (or a reply not taken) is closed after this
   int frame_timeout_ms = 30000;           // a frame started must be complete within this
   int max_k = 1000;                       // largest k a query may ask for
+  size_t max_header_bytes = 64u << 10;    // a request's JSON header
+  int max_json_depth = 32;                // nesting of a request's JSON header
+  size_t max_meta_bytes = 4096;           // an upload's meta, as JSON
   int max_sequence = 32;                  // most frames one query_sequence may carry
   int sequence_shortlist = 50;            // nearest places per frame that seed a sequence's alignment
   index::IndexOptions index;              // trees, checks

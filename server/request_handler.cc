@@ -1,6 +1,8 @@
 #include "server/request_handler.h"
 
 #include <cmath>
+#include <limits>
+#include <type_traits>
 #include <optional>
 #include <thread>
 
@@ -22,6 +24,8 @@ namespace {
 constexpr double kMaxVelocity = 4;
 
 // Typed field access: returns false and names the field on a missing or mistyped value.
+// Integers must be JSON integers within the type's range (never floats or booleans), booleans
+// JSON booleans, floating-point fields finite numbers.
 template <typename T>
 bool Required(const nlohmann::json& h, const char* key, T* out, std::string* why) {
   auto it = h.find(key);
@@ -29,8 +33,26 @@ bool Required(const nlohmann::json& h, const char* key, T* out, std::string* why
     *why = std::string("missing field '") + key + "'";
     return false;
   }
+  const nlohmann::json& v = *it;
+  auto wrong = [&](const char* what) {
+    *why = std::string("field '") + key + "' must be " + what;
+    return false;
+  };
+  if constexpr (std::is_same_v<T, bool>) {
+    if (!v.is_boolean()) return wrong("true or false");
+  } else if constexpr (std::is_integral_v<T>) {
+    if (!v.is_number_integer()) return wrong("an integer");
+    const bool in_range =
+        v.is_number_unsigned()
+            ? v.get<uint64_t>() <= static_cast<uint64_t>(std::numeric_limits<T>::max())
+            : std::is_signed_v<T> && v.get<int64_t>() >= static_cast<int64_t>(std::numeric_limits<T>::min()) &&
+                  v.get<int64_t>() <= static_cast<int64_t>(std::numeric_limits<T>::max());
+    if (!in_range) return wrong("an integer in range");
+  } else if constexpr (std::is_floating_point_v<T>) {
+    if (!v.is_number() || !std::isfinite(v.get<double>())) return wrong("a finite number");
+  }
   try {
-    *out = it->get<T>();
+    *out = v.get<T>();
   } catch (const nlohmann::json::exception&) {
     *why = std::string("field '") + key + "' has the wrong type";
     return false;
@@ -121,7 +143,7 @@ void RequestHandler::Dispatch(Frame request, Reply& reply) {
   }
   if (draining_) return Fail(request, reply, errc::kShuttingDown, "server is shutting down");
   proto::Error perr;
-  auto parsed = proto::ParseHeader(request, &perr);
+  auto parsed = proto::ParseHeader(request, &perr, {options_.max_header_bytes, options_.max_json_depth});
   if (!parsed) return Fail(request, reply, perr.code, perr.message);
   nlohmann::json h = std::move(*parsed);
   std::string why;
@@ -289,11 +311,22 @@ void RequestHandler::HandleUpload(Frame request, nlohmann::json h, Reply reply) 
   if (!Required(h, "map", &map, &why) || !Required(h, "traversal", &traversal, &why) ||
       !Optional(h, "name", &name, &why) || !Optional(h, "seq", &seq, &why) || !Optional(h, "timestamp", &timestamp, &why))
     return Fail(request, reply, errc::kBadRequest, why);
-  nlohmann::json meta = h.value("meta", nlohmann::json::object());
-  if (!meta.is_object()) return Fail(request, reply, errc::kBadRequest, "field 'meta' must be a JSON object");
+  auto meta_it = h.find("meta");
+  if (meta_it != h.end() && !meta_it->is_null() && !meta_it->is_object())
+    return Fail(request, reply, errc::kBadRequest, "field 'meta' must be a JSON object");
+  const std::string meta_json = meta_it == h.end() || meta_it->is_null() ? "{}" : meta_it->dump();
+  if (meta_json.size() > options_.max_meta_bytes)
+    return Fail(request, reply, errc::kBadRequest,
+                "field 'meta' is " + std::to_string(meta_json.size()) + " bytes as JSON; the limit is " +
+                    std::to_string(options_.max_meta_bytes));
   if (!proto::IsValidName(traversal))
-    return Fail(request, reply, errc::kBadRequest, "invalid traversal name '" + traversal + "' (1-64 of A-Z a-z 0-9 _ . -)");
-  if (h.contains("seq") && seq < 0) return Fail(request, reply, errc::kBadRequest, "field 'seq' must be >= 0");
+    return Fail(request, reply, errc::kBadRequest, "invalid traversal name (1-64 of A-Z a-z 0-9 _ . -)");
+  if (!proto::IsValidPlaceName(name))
+    return Fail(request, reply, errc::kBadRequest,
+                "invalid place name: at most " + std::to_string(proto::kMaxPlaceNameBytes) +
+                    " bytes of UTF-8 without control characters");
+  if (h.contains("seq") && (seq < 0 || seq > proto::kMaxSeq))
+    return Fail(request, reply, errc::kBadRequest, "field 'seq' must be between 0 and 2^53");
   proto::Error e;
   if (!registry_->CheckUsable(map, &e)) return Fail(request, reply, e.code, e.message);
   storage::PlaceRow place;
@@ -301,7 +334,7 @@ void RequestHandler::HandleUpload(Frame request, nlohmann::json h, Reply reply) 
   place.seq = seq;
   place.name = name;
   if (!std::isnan(timestamp)) place.timestamp = timestamp;
-  place.meta_json = meta.dump();
+  place.meta_json = meta_json;
   place.image_sha256 = Sha256Hex(request.body);
   auto respond = [this](const Frame& req, Reply& reply, const storage::PlaceRow& stored, bool duplicate) {
     nlohmann::json j = PlaceJson(stored);

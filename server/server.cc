@@ -1,5 +1,11 @@
 #include "server/server.h"
 
+#include <fcntl.h>
+#include <sys/file.h>
+#include <unistd.h>
+
+#include <cerrno>
+#include <cstring>
 #include <filesystem>
 
 #include <spdlog/spdlog.h>
@@ -16,6 +22,9 @@ Server::Server(ServerOptions options) : options_(std::move(options)) {}
 Server::~Server() {
   Stop();
   Shutdown();
+  registry_.reset();
+  db_.reset();
+  if (lock_fd_ >= 0) ::close(lock_fd_);  // after the database is closed: the next server may take it
 }
 
 void Server::Start() {
@@ -45,9 +54,30 @@ void Server::Start() {
     std::error_code ec;
     if (!parent.empty()) fs::create_directories(parent, ec);
   }
+  if (options_.db_path != ":memory:") {
+    // One process per database: a second revisitd on the same file would hand out the same
+    // seqs. The lock is on a file beside it (SQLite's own POSIX locks on the database file do
+    // not survive another descriptor of that file being closed), and the kernel drops it when
+    // the process dies.
+    const std::string lock_path = options_.db_path + ".lock";
+    lock_fd_ = ::open(lock_path.c_str(), O_RDWR | O_CREAT | O_CLOEXEC, 0644);
+    if (lock_fd_ < 0) throw std::runtime_error("cannot open lock file " + lock_path + ": " + std::strerror(errno));
+    if (::flock(lock_fd_, LOCK_EX | LOCK_NB) != 0) {
+      const int err = errno;
+      ::close(lock_fd_);
+      lock_fd_ = -1;
+      if (err == EWOULDBLOCK)
+        throw std::runtime_error("database " + options_.db_path + " is already served by another revisitd (" + lock_path +
+                                 " is locked); stop it first, or give this one another --db");
+      throw std::runtime_error("cannot lock " + lock_path + ": " + std::strerror(err));
+    }
+  }
   storage::Status st;
   db_ = storage::Database::Open(options_.db_path, &st);
   if (!db_) throw std::runtime_error(st.message);
+  if (db_->migrated_duplicates() > 0)
+    spdlog::warn("schema 3: {} place(s) shared a seq with an earlier place of their traversal; they were moved to "
+                 "the end of it (see map info)", db_->migrated_duplicates());
   registry_ = std::make_unique<MapRegistry>(db_.get(), identity, spec.descriptor_dim, options_.index,
                                             [](LogLevel level, const std::string& m) {
                                               if (level == LogLevel::kWarning) spdlog::warn("{}", m);

@@ -57,6 +57,7 @@ class Server {
   std::mutex conn_mu_;
   std::vector<std::weak_ptr<Connection>> connections_;
   uint16_t port_ = 0;
+  int lock_fd_ = -1;  // flock held on <db>.lock while this server runs
   std::mutex stop_mu_;
   std::condition_variable stop_cv_;
   bool stop_requested_ = false, shut_down_ = false;

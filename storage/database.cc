@@ -163,6 +163,24 @@ Status Database::Migrate() {
       Status add = Exec("ALTER TABLE places ADD COLUMN image_sha256 TEXT");
       if (!add.ok) return add;
     }
+    // 2 -> 3: one place per (traversal, seq), enforced by a unique index. Two servers on one
+    // file (possible before the server locked it) could store two places under one seq: the
+    // later ones move to the end of their traversal (nothing is deleted) before the index is made.
+    {
+      Stmt dups(db_,
+                "SELECT p.id, p.traversal_id FROM places p WHERE EXISTS (SELECT 1 FROM places q WHERE "
+                "q.traversal_id = p.traversal_id AND q.seq = p.seq AND q.id < p.id) ORDER BY p.id");
+      std::vector<std::pair<int64_t, int64_t>> moved;
+      while (dups.Step() == SQLITE_ROW) moved.emplace_back(dups.Int(0), dups.Int(1));
+      for (const auto& [id, traversal] : moved) {
+        Stmt up(db_, "UPDATE places SET seq = (SELECT MAX(seq) + 1 FROM places WHERE traversal_id = ?) WHERE id = ?");
+        up.Bind(1, traversal).Bind(2, id);
+        if (up.Step() != SQLITE_DONE) return up.Error("cannot renumber a duplicate seq");
+      }
+      migrated_duplicates_ = static_cast<int64_t>(moved.size());
+    }
+    Status unique = Exec("CREATE UNIQUE INDEX IF NOT EXISTS places_one_per_seq ON places(traversal_id, seq)");
+    if (!unique.ok) return unique;
     Stmt up(db_, "INSERT OR REPLACE INTO meta(key, value) VALUES ('schema_version', ?)");
     up.Bind(1, std::to_string(kSchemaVersion));
     if (up.Step() != SQLITE_DONE) return up.Error("cannot record schema version");
@@ -233,7 +251,10 @@ Status Database::AddPlace(PlaceRow* place, const float* descriptor, int dim) {
     if (place->timestamp) ins.Bind(5, *place->timestamp); else ins.BindNull(5);
     ins.Bind(6, place->meta_json);
     if (place->image_sha256.empty()) ins.BindNull(7); else ins.Bind(7, place->image_sha256);
-    if (ins.Step() != SQLITE_DONE) return ins.Error("cannot insert place");
+    const int rc = ins.Step();
+    if (rc == SQLITE_CONSTRAINT)
+      return Status::Error("seq_taken", "traversal '" + place->traversal + "' already has seq " + std::to_string(place->seq));
+    if (rc != SQLITE_DONE) return ins.Error("cannot insert place");
     place->id = sqlite3_last_insert_rowid(db_);
   }
   {

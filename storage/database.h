@@ -60,7 +60,7 @@ struct IndexBlob {
 
 class Database {
  public:
-  static constexpr int kSchemaVersion = 2;
+  static constexpr int kSchemaVersion = 3;
 
   // Opens (creating if needed) the database at `path` (":memory:" for tests). Fails when the
   // file is not a SQLite database or has a newer schema than this build knows.
@@ -99,6 +99,10 @@ class Database {
   // Runs a WAL checkpoint so the main file holds everything (used at clean shutdown).
   void Checkpoint();
 
+  // Places the last migration to schema 3 moved to the end of their traversal because another
+  // place already held their seq (0 for most files).
+  int64_t migrated_duplicates() const { return migrated_duplicates_; }
+
   // For tests: runs `sql` as-is.
   Status ExecForTest(const std::string& sql);
 
@@ -109,6 +113,7 @@ class Database {
 
   std::mutex mu_;
   sqlite3* db_;
+  int64_t migrated_duplicates_ = 0;
 };
 
 }  // namespace revisit::storage
