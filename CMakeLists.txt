@@ -24,6 +24,9 @@ find_package(fmt REQUIRED)
 find_package(Eigen3 3.3 REQUIRED NO_MODULE)
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(LZ4 REQUIRED IMPORTED_TARGET liblz4)
+# Image headers read before decoding (inference/image_header.h).
+pkg_check_modules(JPEG REQUIRED IMPORTED_TARGET libjpeg)
+pkg_check_modules(WEBP REQUIRED IMPORTED_TARGET libwebp)
 
 # Where the shipped model lives; compiled into revisitd as its default, resolved relative
 # to the executable so that running from the repository root or the build tree both work.

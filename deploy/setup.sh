@@ -8,6 +8,7 @@ PACKAGES=(
   libboost-dev libboost-system-dev    # Boost.Asio: the server's and client's networking
   libssl-dev                          # OpenSSL: TLS; SHA-256 of the model, index and uploaded images
   libopencv-dev                       # OpenCV: image decoding (imgcodecs) and inference (dnn)
+  libjpeg62-turbo-dev libwebp-dev     # image headers read before decoding (size limits)
   libflann-dev liblz4-dev             # FLANN randomized k-d forest (its headers need lz4)
   libsqlite3-dev sqlite3              # SQLite: the embedded map database
   nlohmann-json3-dev                  # JSON protocol headers, sidecars, CLI output

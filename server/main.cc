@@ -49,6 +49,9 @@ int main(int argc, char** argv) {
   app.add_option("--max-header-bytes", o.max_header_bytes, "largest JSON header of a request")->capture_default_str();
   app.add_option("--max-json-depth", o.max_json_depth, "deepest nesting of a request's JSON header")
       ->capture_default_str()->check(CLI::PositiveNumber);
+  app.add_option("--max-image-pixels", o.max_image_pixels,
+                 "largest image (width x height, read from its header before decoding) an upload or query may send")
+      ->capture_default_str()->check(CLI::PositiveNumber);
   app.add_option("--max-meta-bytes", o.max_meta_bytes, "largest upload 'meta' object, as JSON")->capture_default_str();
   app.add_option("--max-queued-reply-bytes", o.max_queued_reply_bytes,
                  "a connection stops being read while its unsent replies exceed this many bytes")->capture_default_str();

@@ -31,6 +31,7 @@ struct ServerOptions {
   size_t max_header_bytes = 64u << 10;    // a request's JSON header
   int max_json_depth = 32;                // nesting of a request's JSON header
   size_t max_meta_bytes = 4096;           // an upload's meta, as JSON
+  int64_t max_image_pixels = 16'000'000;  // width x height read from an image's header before decoding
   int max_sequence = 32;                  // most frames one query_sequence may carry
   int sequence_shortlist = 50;            // nearest places per frame that seed a sequence's alignment
   index::IndexOptions index;              // trees, checks

@@ -10,6 +10,7 @@
 #include <opencv2/imgcodecs.hpp>
 
 #include "common/sha256.h"
+#include "inference/image_header.h"
 #include "inference/model_spec.h"
 
 namespace revisit::server {
@@ -239,6 +240,16 @@ void RequestHandler::DescribeImages(Frame request, Reply reply, std::vector<Slic
     const bool one = slices.size() == 1;
     std::vector<std::vector<float>> inputs;
     for (size_t i = 0; i < slices.size(); ++i) {
+      const std::string frame = one ? std::string() : "frame " + std::to_string(i) + ": ";
+      // Format and size from the header first: nothing is allocated for an image too large.
+      inference::ImageHeader header;
+      std::string why;
+      if (!inference::InspectImage(request.body.data() + slices[i].offset, slices[i].size, &header, &why))
+        return Fail(request, reply, errc::kBadImage, frame + "body is " + why);
+      if (header.width * header.height > options_.max_image_pixels)
+        return Fail(request, reply, errc::kBadImage,
+                    frame + "image is " + std::to_string(header.width) + "x" + std::to_string(header.height) +
+                        " pixels; the limit is " + std::to_string(options_.max_image_pixels) + " (--max-image-pixels)");
       cv::Mat image;
       try {
         cv::Mat raw(1, static_cast<int>(slices[i].size), CV_8U, request.body.data() + slices[i].offset);
@@ -247,9 +258,9 @@ void RequestHandler::DescribeImages(Frame request, Reply reply, std::vector<Slic
       }
       if (image.empty() || image.cols < 8 || image.rows < 8)
         return Fail(request, reply, errc::kBadImage,
-                    (one ? std::string() : "frame " + std::to_string(i) + ": ") +
-                        (image.empty() ? "body does not decode as an image (JPEG, PNG, BMP, PPM, TIFF, WebP)"
-                                       : "image is smaller than 8x8 pixels"));
+                    frame + (image.empty() ? std::string("body does not decode as an image (") +
+                                                 inference::kAcceptedImageFormats + ")"
+                                           : std::string("image is smaller than 8x8 pixels")));
       inputs.emplace_back(pool_->spec().InputFloats());
       inference::Preprocess(image, pool_->spec(), inputs.back().data());
     }

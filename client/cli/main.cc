@@ -79,8 +79,26 @@ std::map<std::string, nlohmann::json> ReadMeta(const std::string& path) {
   return out;
 }
 
+// Text from the server (or a file name) made safe for a terminal: control characters (C0, DEL
+// and C1, which start escape sequences) are written as \xNN. --json output is exact instead.
+std::string Printable(const std::string& s) {
+  std::string out;
+  for (size_t i = 0; i < s.size(); ++i) {
+    const auto c = static_cast<unsigned char>(s[i]);
+    const bool c1 = c == 0xC2 && i + 1 < s.size() && static_cast<unsigned char>(s[i + 1]) <= 0x9F;
+    if (c >= 0x20 && c != 0x7F && !c1) {
+      out += s[i];
+      continue;
+    }
+    char b[8];
+    std::snprintf(b, sizeof b, "\\x%02x", c1 ? static_cast<unsigned char>(s[++i]) : c);
+    out += c1 ? std::string("\\xc2") + b : std::string(b);
+  }
+  return out;
+}
+
 void PrintTable(const std::string& query, const std::vector<revisit::client::Candidate>& cands) {
-  std::printf("%s\n", query.c_str());
+  std::printf("%s\n", Printable(query).c_str());
   // Sequence results carry their score and velocity: two more columns.
   const bool seq = !cands.empty() && cands[0].sequence_score.has_value();
   if (cands.empty()) std::printf("  (no candidates)\n");
@@ -92,11 +110,11 @@ void PrintTable(const std::string& query, const std::vector<revisit::client::Can
     const auto& c = cands[i];
     if (seq)
       std::printf("  %4zu  %-10.4f  %-9.2f  %-8.4f  %-16s  %6lld  %-24s  %lld\n", i + 1, c.sequence_score.value_or(0),
-                  c.velocity.value_or(0), c.distance, c.traversal.c_str(), static_cast<long long>(c.seq), c.name.c_str(),
-                  static_cast<long long>(c.place_id));
+                  c.velocity.value_or(0), c.distance, Printable(c.traversal).c_str(), static_cast<long long>(c.seq),
+                  Printable(c.name).c_str(), static_cast<long long>(c.place_id));
     else
-      std::printf("  %4zu  %-10.4f  %-16s  %6lld  %-24s  %lld\n", i + 1, c.distance, c.traversal.c_str(),
-                  static_cast<long long>(c.seq), c.name.c_str(), static_cast<long long>(c.place_id));
+      std::printf("  %4zu  %-10.4f  %-16s  %6lld  %-24s  %lld\n", i + 1, c.distance, Printable(c.traversal).c_str(),
+                  static_cast<long long>(c.seq), Printable(c.name).c_str(), static_cast<long long>(c.place_id));
   }
 }
 
@@ -243,7 +261,7 @@ int main(int argc, char** argv) {
       } else {
         std::printf("%-24s %10s %11s  %s\n", "map", "places", "traversals", "model");
         for (const auto& m : maps)
-          std::printf("%-24s %10lld %11lld  %s\n", m["name"].get<std::string>().c_str(), m["places"].get<long long>(),
+          std::printf("%-24s %10lld %11lld  %s\n", Printable(m["name"].get<std::string>()).c_str(), m["places"].get<long long>(),
                       m["traversals"].get<long long>(), m["model_compatible"].get<bool>() ? "ok" : "MISMATCH");
       }
     } else if (map_info->parsed()) {
@@ -284,8 +302,8 @@ int main(int argc, char** argv) {
             if (r.ok && r.duplicate) ++already;
             if (!r.ok) {
               ++failed;
-              std::fprintf(stderr, "\n%s: %s: %s\n", files[i].filename().c_str(), r.error_code.c_str(),
-                           r.error_message.c_str());
+              std::fprintf(stderr, "\n%s: %s: %s\n", Printable(files[i].filename().string()).c_str(), Printable(r.error_code).c_str(),
+                           Printable(r.error_message).c_str());
             }
             progress.Update(done);
           },
@@ -355,7 +373,7 @@ int main(int argc, char** argv) {
         const std::string base = fs::path(inputs[i]).filename().string();
         const auto& r = results[i];
         if (!r.ok) {
-          std::fprintf(stderr, "error: %s: %s: %s\n", base.c_str(), r.error_code.c_str(), r.error_message.c_str());
+          std::fprintf(stderr, "error: %s: %s: %s\n", Printable(base).c_str(), Printable(r.error_code).c_str(), Printable(r.error_message).c_str());
           if (json_out)
             std::printf("%s\n", nlohmann::json{{"query", base}, {"error", {{"code", r.error_code}, {"message", r.error_message}}}}.dump().c_str());
           status = 1;
@@ -377,7 +395,7 @@ int main(int argc, char** argv) {
       std::printf("%s\n", c.Stats().dump(2).c_str());
     }
   } catch (const ClientError& e) {
-    std::fprintf(stderr, "error: %s: %s\n", e.code().c_str(), e.what());
+    std::fprintf(stderr, "error: %s: %s\n", Printable(e.code()).c_str(), Printable(e.what()).c_str());
     return 1;
   } catch (const std::exception& e) {
     std::fprintf(stderr, "error: %s\n", e.what());
