@@ -29,6 +29,7 @@ struct Client::Impl {
   proto::FrameDecoder decoder{1u << 30};  // the server bounds what it sends
   uint32_t next_id = 1;
   int overload_retries = 8;  // resends of a request answered "overloaded", with backoff
+  std::string token;         // sent in every hello
   std::minstd_rand jitter{std::random_device{}()};
 
   uint32_t Send(uint8_t type, const nlohmann::json& header, const std::string& body) {
@@ -178,7 +179,14 @@ void Client::Impl::Pipeline(size_t count, int window, const std::function<uint32
 
 void Client::SetOverloadRetries(int retries) { impl_->overload_retries = std::max(0, retries); }
 
-Client::Client(const std::string& host, uint16_t port, const TlsOptions& tls) : impl_(std::make_unique<Impl>()) {
+Client::Client(const std::string& host, uint16_t port, const TlsOptions& tls, const std::string& token)
+    : impl_(std::make_unique<Impl>()) {
+  Connect(host, port, tls);
+  impl_->token = token;
+  if (!token.empty()) Hello();
+}
+
+void Client::Connect(const std::string& host, uint16_t port, const TlsOptions& tls) {
   const std::string where = host + ":" + std::to_string(port);
   boost::system::error_code ec;
   asio::ip::tcp::resolver resolver(impl_->io);
@@ -222,7 +230,9 @@ std::pair<nlohmann::json, std::string> Client::Call(uint8_t type, const nlohmann
 }
 
 nlohmann::json Client::Hello(const std::string& client_name) {
-  return Call(uint8_t(MessageType::kHello), {{"client", client_name}, {"protocol", proto::kVersion}}).first;
+  nlohmann::json h = {{"client", client_name}, {"protocol", proto::kVersion}};
+  if (!impl_->token.empty()) h["token"] = impl_->token;
+  return Call(uint8_t(MessageType::kHello), h).first;
 }
 void Client::CreateMap(const std::string& map) { Call(uint8_t(MessageType::kCreateMap), {{"map", map}}); }
 void Client::DeleteMap(const std::string& map) { Call(uint8_t(MessageType::kDeleteMap), {{"map", map}}); }

@@ -110,12 +110,15 @@ struct TlsOptions {
 class Client {
  public:
   // Connects (TCP, and TLS when tls.enabled). Throws ClientError("connection_failed", ...),
-  // also when the TLS handshake or the certificate check fails.
-  Client(const std::string& host, uint16_t port, const TlsOptions& tls = {});
+  // also when the TLS handshake or the certificate check fails. With a `token` (for a server
+  // started with --auth-file) the connection says hello with it at once, and throws the
+  // server's "unauthorized" when it is refused.
+  Client(const std::string& host, uint16_t port, const TlsOptions& tls = {}, const std::string& token = {});
   ~Client();
   Client(Client&&) noexcept;
   Client& operator=(Client&&) noexcept;
 
+  // Sends hello (with the connection's token, if any). Returns the server's answer.
   nlohmann::json Hello(const std::string& client_name = "revisit-client");
   void CreateMap(const std::string& map);
   void DeleteMap(const std::string& map);
@@ -158,6 +161,7 @@ class Client {
   std::pair<nlohmann::json, std::string> Call(uint8_t type, const nlohmann::json& header, const std::string& body = {});
 
  private:
+  void Connect(const std::string& host, uint16_t port, const TlsOptions& tls);
   struct Impl;
   std::unique_ptr<Impl> impl_;
 };

@@ -14,6 +14,7 @@ PACKAGES=(
   nlohmann-json3-dev                  # JSON protocol headers, sidecars, CLI output
   libeigen3-dev                       # linear algebra used by the evaluator
   libcli11-dev                        # command-line and config-file parsing
+  libtomlplusplus-dev                 # the auth file (TOML [[token]] tables)
   libspdlog-dev libfmt-dev            # logging and formatting
   libgtest-dev libbenchmark-dev       # tests and benchmarks
   libtorch-dev                        # trainer (LibTorch, CPU)

@@ -1,8 +1,9 @@
-add_library(revisit_server map_registry.cc request_handler.cc connection.cc server.cc)
+add_library(revisit_server map_registry.cc request_handler.cc connection.cc server.cc auth.cc)
 add_library(revisit::server ALIAS revisit_server)
 target_include_directories(revisit_server PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(revisit_server PUBLIC revisit::proto revisit::storage revisit::index revisit::inference revisit::common
-                      Boost::boost OpenSSL::SSL OpenSSL::Crypto spdlog::spdlog Threads::Threads)
+                      Boost::boost OpenSSL::SSL OpenSSL::Crypto spdlog::spdlog Threads::Threads
+                      PRIVATE tomlplusplus::tomlplusplus)
 
 add_executable(revisitd main.cc)
 target_link_libraries(revisitd PRIVATE revisit::server CLI11::CLI11)

@@ -132,7 +132,7 @@ void Connection::ProcessBuffered() {
     const int64_t bytes = static_cast<int64_t>(r.frame.header.size() + r.frame.body.size() + proto::kFrameHeaderSize);
     inflight_bytes_ += bytes;
     // The reply holds the connection: it lives until every answer is written or dropped.
-    handler_->Handle(std::move(r.frame), [self = shared_from_this(), bytes](proto::Frame response) {
+    handler_->Handle(std::move(r.frame), &session_, [self = shared_from_this(), bytes](proto::Frame response) {
       std::string encoded = proto::EncodeFrame(response);
       asio::dispatch(self->strand_, [self, bytes, encoded = std::move(encoded)]() mutable {
         --self->inflight_;

@@ -67,6 +67,7 @@ class Connection : public std::enable_shared_from_this<Connection> {
   const ServerOptions& options_;
   RequestHandler* handler_;
   proto::FrameDecoder decoder_;
+  Session session_;  // touched only on strand_ (Handle reads and updates it synchronously)
   std::array<char, 65536> buf_;
   std::deque<std::string> out_;
   size_t out_bytes_ = 0;        // bytes in out_

@@ -77,6 +77,12 @@ int main(int argc, char** argv) {
   app.add_option("--tls-key", o.tls_key, "PEM private key of --tls-cert")->check(CLI::ExistingFile);
   app.add_option("--tls-handshake-timeout-ms", o.tls_handshake_timeout_ms,
                  "ms a client gets to finish its TLS handshake before it is dropped")->capture_default_str();
+  app.add_option("--auth-file", o.auth_file,
+                 "TOML file of [[token]] entries (name, sha256, role, maps); every client must then say hello with a "
+                 "token; reloaded on SIGHUP (see README, Security)")
+      ->check(CLI::ExistingFile);
+  app.add_flag("--insecure-no-auth", o.insecure_no_auth,
+               "allow listening on a non-loopback address without --auth-file (anyone who connects can change any map)");
   app.add_option("--log-level", log_level, "trace, debug, info, warn, error")->capture_default_str();
   CLI11_PARSE(app, argc, argv);
 

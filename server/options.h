@@ -39,7 +39,11 @@ struct ServerOptions {
   int shutdown_grace_ms = 10000;          // in-flight requests get this long to finish at shutdown
   // TLS: with both set, every connection is TLS (PEM certificate chain and private key files).
   std::string tls_cert, tls_key;
-  int tls_handshake_timeout_ms = 10000;   // a client that has not finished its TLS handshake by then is dropped
+  int tls_handshake_timeout_ms = 10000;
+  // Tokens and per-map rights (server/auth.h); reloaded on SIGHUP. Without one, revisitd
+  // listens only on loopback addresses unless insecure_no_auth is set.
+  std::string auth_file;
+  bool insecure_no_auth = false;   // a client that has not finished its TLS handshake by then is dropped
 };
 
 }  // namespace revisit::server

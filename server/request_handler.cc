@@ -7,6 +7,7 @@
 #include <thread>
 
 #include <boost/asio/post.hpp>
+#include <spdlog/spdlog.h>
 #include <opencv2/imgcodecs.hpp>
 
 #include "common/sha256.h"
@@ -126,18 +127,71 @@ int RequestHandler::Drain(int grace_ms) {
   return inflight_;
 }
 
-void RequestHandler::Handle(Frame request, Reply reply) {
+void RequestHandler::SetAuth(std::shared_ptr<const AuthTable> table) {
+  std::lock_guard<std::mutex> lock(auth_mu_);
+  auth_ = std::move(table);
+}
+
+bool RequestHandler::Authorize(const Frame& request, Session* session, const nlohmann::json& h, Reply& reply,
+                               std::string* who) {
+  std::shared_ptr<const AuthTable> table;
+  {
+    std::lock_guard<std::mutex> lock(auth_mu_);
+    table = auth_;
+  }
+  if (!table) {
+    *who = "(no auth)";
+    return true;
+  }
+  const auto type = static_cast<MessageType>(request.type);
+  if (type == MessageType::kHello) return true;  // hello authenticates (below)
+  // A reloaded table: the session's token is looked up again (it may have been revoked).
+  if (session->table != table) {
+    session->principal = session->token.empty() ? nullptr : table->Find(session->token);
+    session->table = table;
+  }
+  if (!session->principal) {
+    spdlog::warn("unauthorized {} (no valid token on this connection)", proto::MessageName(request.type));
+    Fail(request, reply, errc::kUnauthorized, "this server needs a token: send hello with \"token\" first");
+    return false;
+  }
+  const Principal& p = *session->principal;
+  *who = p.name;
+  Role needed = Role::kRead;
+  switch (type) {
+    case MessageType::kCreateMap:
+    case MessageType::kDeleteMap: needed = Role::kAdmin; break;
+    case MessageType::kUpload:
+    case MessageType::kDeletePlaces: needed = Role::kWrite; break;
+    default: break;
+  }
+  std::string map;
+  auto it = h.find("map");
+  if (it != h.end() && it->is_string()) map = it->get<std::string>();
+  const bool map_request = type != MessageType::kListMaps && type != MessageType::kStats &&
+                           type != MessageType::kDescribe;
+  if (map_request && map.empty()) return true;  // the handler refuses the missing field itself
+  if (Allows(p, needed, map_request ? map : std::string())) return true;
+  spdlog::warn("forbidden: token '{}' ({}) may not send {}{}", p.name, RoleName(p.role), proto::MessageName(request.type),
+               map_request ? " on map '" + map + "'" : std::string());
+  Fail(request, reply, errc::kForbidden,
+       std::string("token '") + p.name + "' (" + RoleName(p.role) + ") may not send " +
+           proto::MessageName(request.type) + (map_request ? " on map '" + map + "'" : std::string()));
+  return false;
+}
+
+void RequestHandler::Handle(Frame request, Session* session, Reply reply) {
   ++inflight_;
   const Frame header_only{request.type, request.flags, request.request_id, {}, {}};
   try {
-    Dispatch(std::move(request), reply);
+    Dispatch(std::move(request), session, reply);
   } catch (const std::exception& e) {
     // Nothing a request does may take an I/O thread down with it.
     if (reply) Fail(header_only, reply, errc::kInternal, std::string("internal error: ") + e.what());
   }
 }
 
-void RequestHandler::Dispatch(Frame request, Reply& reply) {
+void RequestHandler::Dispatch(Frame request, Session* session, Reply& reply) {
   {
     std::lock_guard<std::mutex> lock(stats_mu_);
     ++requests_[proto::MessageName(request.type)];
@@ -147,7 +201,8 @@ void RequestHandler::Dispatch(Frame request, Reply& reply) {
   auto parsed = proto::ParseHeader(request, &perr, {options_.max_header_bytes, options_.max_json_depth});
   if (!parsed) return Fail(request, reply, perr.code, perr.message);
   nlohmann::json h = std::move(*parsed);
-  std::string why;
+  std::string why, who;
+  if (!Authorize(request, session, h, reply, &who)) return;
   const auto type = static_cast<MessageType>(request.type);
   switch (type) {
     case MessageType::kHello: {
@@ -157,13 +212,33 @@ void RequestHandler::Dispatch(Frame request, Reply& reply) {
         return Fail(request, reply, errc::kUnsupportedProtocol,
                     "protocol " + std::to_string(version) + " is not supported; this server speaks protocol " +
                         std::to_string(proto::kVersion));
-      // Authentication is not enabled in this build: a token, if sent, is accepted and ignored.
+      std::shared_ptr<const AuthTable> table;
+      {
+        std::lock_guard<std::mutex> lock(auth_mu_);
+        table = auth_;
+      }
+      std::string token;
+      if (!Optional(h, "token", &token, &why)) return Fail(request, reply, errc::kBadRequest, why);
+      nlohmann::json auth_info = "none";
+      if (table) {
+        // Without an auth file a token is accepted and ignored.
+        auto p = token.empty() ? nullptr : table->Find(token);
+        if (!p) {
+          spdlog::warn("unauthorized hello: {}", token.empty() ? "no token" : "unknown token");
+          return Fail(request, reply, errc::kUnauthorized, token.empty() ? "this server needs a token in hello"
+                                                                         : "the token is not valid here");
+        }
+        session->token = token;
+        session->table = table;
+        session->principal = p;
+        auth_info = "token";
+      }
       const auto& spec = pool_->spec();
       return Finish(request, reply,
                     proto::MakeResponse(request, {{"server", "revisitd"},
                                                   {"server_version", "0.1.0"},
                                                   {"protocol", proto::kVersion},
-                                                  {"auth", "none"},
+                                                  {"auth", auth_info},
                                                   {"max_frame_bytes", options_.max_frame_bytes},
                                                   {"model",
                                                    {{"identity", model_identity_},
@@ -177,13 +252,15 @@ void RequestHandler::Dispatch(Frame request, Reply& reply) {
     case MessageType::kMapInfo: {
       std::string map;
       if (!Required(h, "map", &map, &why)) return Fail(request, reply, errc::kBadRequest, why);
-      OnWorkPool(std::move(request), std::move(reply), [this, map, type](Frame& request, Reply& reply) {
+      OnWorkPool(std::move(request), std::move(reply), [this, map, type, who](Frame& request, Reply& reply) {
         proto::Error e;
         nlohmann::json info;
         bool ok = type == MessageType::kCreateMap   ? registry_->Create(map, &e)
                   : type == MessageType::kDeleteMap ? registry_->Delete(map, &e)
                                                     : registry_->Info(map, &info, &e);
         if (!ok) return Fail(request, reply, e.code, e.message);
+        if (type != MessageType::kMapInfo)
+          spdlog::info("map '{}' {} (token {})", map, type == MessageType::kCreateMap ? "created" : "deleted", who);
         if (type == MessageType::kCreateMap) info = {{"map", map}, {"created", true}};
         if (type == MessageType::kDeleteMap) info = {{"map", map}, {"deleted", true}};
         Finish(request, reply, proto::MakeResponse(request, info));
@@ -199,17 +276,26 @@ void RequestHandler::Dispatch(Frame request, Reply& reply) {
       if (h.contains("seq") && seq < 0) return Fail(request, reply, errc::kBadRequest, "field 'seq' must be >= 0");
       std::optional<int64_t> which;
       if (h.contains("seq")) which = seq;
-      OnWorkPool(std::move(request), std::move(reply), [this, map, traversal, which](Frame& request, Reply& reply) {
+      OnWorkPool(std::move(request), std::move(reply), [this, map, traversal, which, who](Frame& request, Reply& reply) {
         proto::Error e;
         int64_t deleted = 0;
         if (!registry_->DeletePlaces(map, traversal, which, &deleted, &e)) return Fail(request, reply, e.code, e.message);
+        spdlog::info("map '{}': delete_places of traversal '{}'{} by token {}", map, traversal,
+                     which ? " seq " + std::to_string(*which) : std::string(), who);
         Finish(request, reply, proto::MakeResponse(request, {{"map", map}, {"traversal", traversal}, {"deleted", deleted}}));
       });
       return;
     }
     case MessageType::kListMaps:
-      OnWorkPool(std::move(request), std::move(reply), [this](Frame& request, Reply& reply) {
-        Finish(request, reply, proto::MakeResponse(request, {{"maps", registry_->List()}}));
+      OnWorkPool(std::move(request), std::move(reply), [this, principal = session->principal](Frame& request, Reply& reply) {
+        nlohmann::json maps = registry_->List();
+        if (principal) {  // with authentication: the token's maps only
+          nlohmann::json mine = nlohmann::json::array();
+          for (auto& m : maps)
+            if (principal->CanSee(m["name"].get<std::string>())) mine.push_back(std::move(m));
+          maps = std::move(mine);
+        }
+        Finish(request, reply, proto::MakeResponse(request, {{"maps", maps}}));
       });
       return;
     case MessageType::kStats:

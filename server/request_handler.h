@@ -15,10 +15,18 @@
 
 #include "inference/batch_pool.h"
 #include "proto/messages.h"
+#include "server/auth.h"
 #include "server/map_registry.h"
 #include "server/options.h"
 
 namespace revisit::server {
+
+// What one connection has proven: the token presented in its hello (with an auth file).
+struct Session {
+  std::string token;                              // as sent in hello; empty before
+  std::shared_ptr<const AuthTable> table;         // the table `principal` was found in
+  std::shared_ptr<const Principal> principal;     // null: not (or no longer) authenticated
+};
 
 class RequestHandler {
  public:
@@ -28,8 +36,13 @@ class RequestHandler {
                  std::string model_identity);
   ~RequestHandler();
 
-  // `reply` is called exactly once, from any thread.
-  void Handle(proto::Frame request, Reply reply);
+  // `reply` is called exactly once, from any thread. `session` is the connection's; it is read
+  // and updated (hello) synchronously, on the caller's thread.
+  void Handle(proto::Frame request, Session* session, Reply reply);
+
+  // The tokens and rights in force (null: no authentication). Safe to call while serving
+  // (SIGHUP): sessions look their token up again in the new table.
+  void SetAuth(std::shared_ptr<const AuthTable> table);
 
   // From now on new requests get shutting_down. Waits up to grace_ms for in-flight ones.
   // Returns the number still in flight when it gave up.
@@ -44,7 +57,10 @@ class RequestHandler {
   void CountFramingError(const std::string& code);
 
  private:
-  void Dispatch(proto::Frame request, Reply& reply);
+  void Dispatch(proto::Frame request, Session* session, Reply& reply);
+  // With authentication: false after answering unauthorized/forbidden (logged with the token's
+  // name) when the session may not send this request. *who names the session for logs.
+  bool Authorize(const proto::Frame& request, Session* session, const nlohmann::json& h, Reply& reply, std::string* who);
   void Finish(const proto::Frame& request, Reply& reply, proto::Frame response);
   void Fail(const proto::Frame& request, Reply& reply, const std::string& code, const std::string& message);
   void HandleUpload(proto::Frame request, nlohmann::json header, Reply reply);
@@ -72,6 +88,8 @@ class RequestHandler {
   MapRegistry* registry_;
   inference::BatchPool* pool_;
   const std::string model_identity_;
+  std::mutex auth_mu_;
+  std::shared_ptr<const AuthTable> auth_;
   boost::asio::thread_pool work_;
   std::atomic<bool> draining_{false};
   std::atomic<int> inflight_{0};

@@ -87,10 +87,23 @@ void Server::Start() {
   if (!registry_->LoadAll(&error)) throw std::runtime_error("cannot load maps from " + options_.db_path + ": " + error);
   spdlog::info("database {} ({} maps)", options_.db_path, registry_->map_count());
   handler_ = std::make_unique<RequestHandler>(options_, registry_.get(), pool_.get(), identity);
+  if (!options_.auth_file.empty()) {
+    auto table = AuthTable::Load(options_.auth_file);
+    spdlog::info("authentication: {} token(s) from {}", table->size(), options_.auth_file);
+    handler_->SetAuth(std::move(table));
+  }
 
   boost::system::error_code ec;
   auto address = asio::ip::make_address(options_.host, ec);
   if (ec) throw std::runtime_error("invalid listen address '" + options_.host + "'");
+  if (options_.auth_file.empty() && !address.is_loopback()) {
+    if (!options_.insecure_no_auth)
+      throw std::runtime_error("refusing to listen on " + options_.host +
+                               " without authentication: give --auth-file (see README, Security), or "
+                               "--insecure-no-auth to let anyone on the network change every map");
+    spdlog::warn("listening on {} without authentication (--insecure-no-auth): anyone who can connect may delete maps",
+                 options_.host);
+  }
   asio::ip::tcp::endpoint ep(address, options_.port);
   acceptor_.open(ep.protocol(), ec);
   if (!ec) acceptor_.set_option(asio::ip::tcp::acceptor::reuse_address(true), ec);
@@ -172,9 +185,33 @@ void Server::Stop() {
   stop_cv_.notify_all();
 }
 
+void Server::ReloadAuth() {
+  if (options_.auth_file.empty()) {
+    spdlog::info("SIGHUP: no --auth-file to reload");
+    return;
+  }
+  try {
+    auto table = AuthTable::Load(options_.auth_file);
+    spdlog::info("auth file reloaded: {} token(s) from {}", table->size(), options_.auth_file);
+    handler_->SetAuth(std::move(table));
+  } catch (const std::exception& e) {
+    spdlog::error("auth file not reloaded, the previous tokens stay in force: {}", e.what());
+  }
+}
+
+void Server::WaitForHangup() {
+  hangup_->async_wait([this](const boost::system::error_code& ec, int) {
+    if (ec) return;
+    ReloadAuth();
+    WaitForHangup();
+  });
+}
+
 void Server::Wait(bool handle_signals) {
   std::unique_ptr<asio::signal_set> signals;
   if (handle_signals) {
+    hangup_ = std::make_unique<asio::signal_set>(io_, SIGHUP);
+    WaitForHangup();
     signals = std::make_unique<asio::signal_set>(io_, SIGINT, SIGTERM);
     signals->async_wait([this](const boost::system::error_code& ec, int sig) {
       if (!ec) {
@@ -190,6 +227,7 @@ void Server::Wait(bool handle_signals) {
   if (signals) {
     boost::system::error_code ec;
     signals->cancel(ec);
+    hangup_->cancel(ec);
   }
   Shutdown();
 }

@@ -36,10 +36,14 @@ class Server {
   void Wait(bool handle_signals);
   // Requests shutdown from any thread.
   void Stop();
+  // Reads --auth-file again (what SIGHUP does): new tokens and rights apply to the next request
+  // of every connection; a file that does not parse leaves the previous ones in force.
+  void ReloadAuth();
 
  private:
   void Accept();
   void Shutdown();
+  void WaitForHangup();
 
   ServerOptions options_;
   std::unique_ptr<boost::asio::ssl::context> tls_;  // set when the options name a certificate
@@ -50,7 +54,8 @@ class Server {
   boost::asio::io_context io_;
   std::unique_ptr<boost::asio::executor_work_guard<boost::asio::io_context::executor_type>> guard_;
   boost::asio::ip::tcp::acceptor acceptor_{io_};
-  boost::asio::steady_timer accept_retry_{io_};  // accept failed (e.g. EMFILE): try again later
+  boost::asio::steady_timer accept_retry_{io_};
+  std::unique_ptr<boost::asio::signal_set> hangup_;  // SIGHUP: reload the auth file  // accept failed (e.g. EMFILE): try again later
   int accept_backoff_ms_ = 0;
   std::thread saver_;
   std::vector<std::thread> threads_;

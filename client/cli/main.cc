@@ -11,8 +11,10 @@
 #include <sstream>
 
 #include <CLI/CLI.hpp>
+#include <openssl/rand.h>
 
 #include "client/revisit_client.h"
+#include "common/sha256.h"
 
 namespace fs = std::filesystem;
 using revisit::client::Client;
@@ -134,6 +136,13 @@ nlohmann::ordered_json CandidatesJson(const std::vector<revisit::client::Candida
   return arr;
 }
 
+// A fresh token: 32 bytes from OpenSSL's CSPRNG, as 64 hex digits.
+std::string NewToken() {
+  unsigned char raw[32];
+  if (RAND_bytes(raw, sizeof raw) != 1) throw ClientError("internal", "OpenSSL could not produce random bytes");
+  return revisit::Hex(std::string(reinterpret_cast<char*>(raw), sizeof raw));
+}
+
 class Progress {
  public:
   Progress(size_t total, bool enabled) : total_(total), enabled_(enabled && isatty(STDERR_FILENO)) {}
@@ -244,12 +253,43 @@ int main(int argc, char** argv) {
 
   auto* stats = app.add_subcommand("stats", "print the server's counters (JSON)");
 
+  auto* token_cmd = app.add_subcommand("token", "make tokens for a revisitd started with --auth-file");
+  token_cmd->require_subcommand(1);
+  auto* token_new = token_cmd->add_subcommand(
+      "new", "print a fresh random token (256 bits) and the [[token]] entry to add to the server's auth file "
+             "(which keeps only its SHA-256); connects to nothing");
+  std::string token_name, token_role = "read";
+  std::vector<std::string> token_maps;
+  token_new->add_option("--name", token_name, "who holds it (shown in the server's logs)")->required();
+  token_new->add_option("--role", token_role, "read (query), write (also upload, delete places) or admin (everything)")
+      ->capture_default_str()->check(CLI::IsMember({"read", "write", "admin"}));
+  token_new->add_option("--map", token_maps, "a map it may use (repeatable), or '*' for every map")->required();
+
+  std::string token, token_file;
+  if (const char* t = std::getenv("REVISIT_TOKEN")) token = t;
+  app.add_option("--token", token, "token for a server with --auth-file (default: $REVISIT_TOKEN)");
+  app.add_option("--token-file", token_file, "read the token from this file (first line)")->check(CLI::ExistingFile);
+
   CLI11_PARSE(app, argc, argv);
 
   try {
+    if (token_new->parsed()) {
+      const std::string t = NewToken();
+      nlohmann::json maps = token_maps;
+      std::printf("token: %s\n\n# add to the server's auth file, then reload it (kill -HUP):\n[[token]]\nname = %s\n"
+                  "sha256 = \"%s\"\nrole = \"%s\"\nmaps = %s\n",
+                  t.c_str(), nlohmann::json(token_name).dump().c_str(), revisit::Sha256Hex(t).c_str(), token_role.c_str(),
+                  maps.dump().c_str());
+      return 0;
+    }
+    if (!token_file.empty()) {
+      std::istringstream lines(ReadFile(token_file));
+      std::getline(lines, token);
+      while (!token.empty() && (token.back() == '\r' || token.back() == ' ')) token.pop_back();
+    }
     auto [host, port] = revisit::client::ParseServerAddress(server);
     if (!tls.ca_file.empty() || !tls.server_name.empty()) tls.enabled = true;
-    Client c(host, port, tls);
+    Client c(host, port, tls, token);
     c.SetOverloadRetries(overload_retries);
     if (map_create->parsed()) {
       c.CreateMap(map_name);
