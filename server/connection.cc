@@ -24,6 +24,7 @@ Connection::Connection(asio::ip::tcp::socket socket, RequestHandler* handler, co
 
 Connection::~Connection() {
   handler_->AddBuffered(-held_);
+  handler_->AddQueuedReplies(-static_cast<int64_t>(out_bytes_));
   handler_->CountConnection(-1);
 }
 
@@ -118,7 +119,8 @@ void Connection::OnRead(const boost::system::error_code& ec, size_t n) {
 }
 
 void Connection::ProcessBuffered() {
-  while (!closing_ && !close_after_write_ && inflight_ < options_.max_inflight_per_connection) {
+  while (!closing_ && !close_after_write_ && inflight_ < options_.max_inflight_per_connection &&
+         out_bytes_ <= options_.max_queued_reply_bytes) {
     proto::DecodeResult r = decoder_.Next();
     if (r.status == proto::DecodeStatus::kNeedMore) break;
     if (r.status == proto::DecodeStatus::kError) {
@@ -152,6 +154,7 @@ void Connection::ProcessBuffered() {
 void Connection::Send(std::string bytes, bool close_after) {
   if (closing_) return;
   out_bytes_ += bytes.size();
+  handler_->AddQueuedReplies(static_cast<int64_t>(bytes.size()));
   out_.push_back(std::move(bytes));
   if (close_after) close_after_write_ = true;
   Write();
@@ -166,12 +169,15 @@ void Connection::Write() {
                       asio::bind_executor(strand_, [self = shared_from_this()](const boost::system::error_code& ec, size_t) {
                         self->writing_ = false;
                         self->out_bytes_ -= self->out_.front().size();
+                        self->handler_->AddQueuedReplies(-static_cast<int64_t>(self->out_.front().size()));
                         self->out_.pop_front();
                         if (ec) return self->Close();
                         self->last_activity_ = Clock::now();
                         if (self->out_.empty() && self->close_after_write_) return self->Close();
                         self->Write();
-                        self->Read();  // below the reply bound again
+                        self->ProcessBuffered();  // below the reply bound again
+                        self->UpdateHeld();
+                        self->Read();
                         self->CloseIfDone();
                         self->ArmDeadline();
                       }));

@@ -618,6 +618,7 @@ nlohmann::json RequestHandler::Stats() {
   j["uptime_s"] = std::chrono::duration<double>(std::chrono::steady_clock::now() - started_).count();
   j["connections"] = {{"open", connections_.load()}, {"total", connections_total_.load()}};
   j["buffered_request_bytes"] = buffered_bytes_.load();
+  j["queued_reply_bytes"] = queued_reply_bytes_.load();
   j["inflight"] = inflight_.load() - 1;  // not counting this stats request
   j["inference"] = {{"images", ps.images},   {"batches", ps.batches},
                     {"mean_batch", ps.batches ? double(ps.images) / ps.batches : 0.0},

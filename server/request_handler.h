@@ -54,6 +54,8 @@ class RequestHandler {
   // Request bytes held by connections (partial frames and requests in flight), server-wide.
   void AddBuffered(int64_t delta) { buffered_bytes_ += delta; }
   int64_t buffered_bytes() const { return buffered_bytes_.load(); }
+  // Reply bytes queued on connections and not yet written, server-wide (for stats).
+  void AddQueuedReplies(int64_t delta) { queued_reply_bytes_ += delta; }
   void CountFramingError(const std::string& code);
 
  private:
@@ -97,7 +99,7 @@ class RequestHandler {
   std::mutex stats_mu_;
   std::map<std::string, uint64_t> requests_, errors_;
   std::atomic<int64_t> connections_{0}, connections_total_{0};
-  std::atomic<int64_t> buffered_bytes_{0};
+  std::atomic<int64_t> buffered_bytes_{0}, queued_reply_bytes_{0};
 };
 
 }  // namespace revisit::server

@@ -21,6 +21,12 @@ add_dependencies(server_test revisit)
 target_compile_options(server_test PRIVATE -Wno-missing-field-initializers)
 gtest_discover_tests(server_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
 
+add_executable(hardening_test hardening_test.cc)
+target_link_libraries(hardening_test PRIVATE revisit::server revisit::client GTest::gtest_main)
+target_compile_definitions(hardening_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+target_compile_options(hardening_test PRIVATE -Wno-missing-field-initializers)
+gtest_discover_tests(hardening_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
+
 if(REVISIT_BUILD_TRAINER)
   add_executable(train_test train_test.cc)
   target_link_libraries(train_test PRIVATE revisit::train GTest::gtest_main)

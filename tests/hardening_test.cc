@@ -1,0 +1,512 @@
+// Regression tests for revisitd under hostile or careless clients, over loopback: one test per
+// attack that once crashed, hung or exhausted the server, named after what it guards. A real
+// server (port 0, temporary database, the shipped model), raw sockets where the client library
+// would refuse to misbehave.
+#include <sys/resource.h>
+#include <sys/socket.h>
+
+#include <chrono>
+#include <filesystem>
+#include <fstream>
+#include <future>
+#include <thread>
+
+#include <boost/asio.hpp>
+#include <gtest/gtest.h>
+
+#include "client/revisit_client.h"
+#include "common/sha256.h"
+#include "proto/frame.h"
+#include "proto/messages.h"
+#include "server/server.h"
+#include "tests/synthetic_images.h"
+#include "tests/test_server.h"
+#include "tests/test_util.h"
+
+namespace fs = std::filesystem;
+namespace asio = boost::asio;
+using revisit::client::Client;
+using revisit::client::ClientError;
+using revisit::proto::MessageType;
+using revisit::server::Server;
+using revisit::testing::Jpeg;
+using revisit::testing::PlaceImage;
+using Clock = std::chrono::steady_clock;
+
+namespace {
+
+std::string CodeOf(const std::function<void()>& fn) {
+  try {
+    fn();
+  } catch (const ClientError& e) {
+    return e.code();
+  }
+  return "ok";
+}
+
+std::string Frame(MessageType type, uint32_t id, const std::string& header, const std::string& body = {}) {
+  revisit::proto::Frame f;
+  f.type = static_cast<uint8_t>(type);
+  f.request_id = id;
+  f.header = header;
+  f.body = body;
+  return revisit::proto::EncodeFrame(f);
+}
+
+// A raw connection to the server.
+struct Raw {
+  asio::io_context io;
+  asio::ip::tcp::socket s{io};
+  revisit::proto::FrameDecoder decoder{1u << 30};
+  explicit Raw(uint16_t port) { s.connect({asio::ip::make_address("127.0.0.1"), port}); }
+  void Send(const std::string& bytes) { asio::write(s, asio::buffer(bytes)); }
+  // Reads frames until `n` arrived or the server closed; returns them.
+  std::vector<revisit::proto::Frame> Read(size_t n) {
+    std::vector<revisit::proto::Frame> out;
+    char buf[65536];
+    while (out.size() < n) {
+      auto r = decoder.Next();
+      if (r.status == revisit::proto::DecodeStatus::kFrame) {
+        out.push_back(std::move(r.frame));
+        continue;
+      }
+      boost::system::error_code ec;
+      size_t got = s.read_some(asio::buffer(buf), ec);
+      if (ec) break;
+      decoder.Append(buf, got);
+    }
+    return out;
+  }
+  // True when the server closes the connection within `limit`.
+  bool ClosedWithin(std::chrono::milliseconds limit) {
+    s.non_blocking(true);
+    const auto end = Clock::now() + limit;
+    char buf[4096];
+    while (Clock::now() < end) {
+      boost::system::error_code ec;
+      s.read_some(asio::buffer(buf), ec);
+      if (ec == asio::error::would_block) {
+        std::this_thread::sleep_for(std::chrono::milliseconds(20));
+        continue;
+      }
+      if (ec) return true;
+    }
+    return false;
+  }
+};
+
+std::string CodeOfFrame(const revisit::proto::Frame& f) {
+  if (f.type != static_cast<uint8_t>(MessageType::kError)) return "ok";
+  return nlohmann::json::parse(f.header).value("code", "?");
+}
+
+class Hardening : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    dir_ = revisit::testing::FreshTempDir("revisit_hardening");
+    options_ = revisit::testing::LoopbackServerOptions(dir_);
+  }
+  void TearDown() override {
+    StopServer();
+    fs::remove_all(dir_);
+  }
+  void StartServer() {
+    server_ = std::make_unique<Server>(options_);
+    server_->Start();
+    port_ = server_->port();
+    waiter_ = std::thread([this] { server_->Wait(false); });
+  }
+  void StopServer() {
+    if (!server_) return;
+    server_->Stop();
+    waiter_.join();
+    server_.reset();
+  }
+  Client Connect(const std::string& token = {}) { return Client("127.0.0.1", port_, {}, token); }
+  nlohmann::json Stats() { return Connect().Stats(); }
+
+  fs::path dir_;
+  revisit::server::ServerOptions options_;
+  std::unique_ptr<Server> server_;
+  std::thread waiter_;
+  uint16_t port_ = 0;
+};
+
+}  // namespace
+
+TEST_F(Hardening, deeply_nested_or_huge_json_headers_are_refused_before_parsing) {
+  StartServer();
+  Raw raw(port_);
+  // 100,000 levels (200 kB) once killed the server; 5,000 levels fit the size limit but not the depth.
+  const std::string deep = "{\"map\":\"m\",\"meta\":" + std::string(100000, '[') + std::string(100000, ']') + "}";
+  const std::string deep_small = "{\"map\":\"m\",\"meta\":" + std::string(5000, '[') + std::string(5000, ']') + "}";
+  raw.Send(Frame(MessageType::kUpload, 1, deep, "x") + Frame(MessageType::kUpload, 2, deep_small, "x"));
+  auto replies = raw.Read(2);
+  ASSERT_EQ(replies.size(), 2u);
+  for (const auto& r : replies) EXPECT_EQ(CodeOfFrame(r), "bad_request") << r.header;
+  EXPECT_NE(replies[0].header.find("limit"), std::string::npos) << replies[0].header;
+  EXPECT_NE(replies[1].header.find("deeper"), std::string::npos) << replies[1].header;
+  EXPECT_EQ(Stats()["errors"]["bad_request"], 2);
+}
+
+TEST_F(Hardening, delete_map_while_uploads_are_pipelined_never_deadlocks) {
+  options_.work_threads = 4;
+  StartServer();
+  for (int round = 0; round < 3; ++round) {
+    Connect().CreateMap("m");
+    auto uploads = std::async(std::launch::async, [&] {
+      Client c = Connect();
+      int ok = 0, gone = 0;
+      c.UploadMany(
+          "m", 120,
+          [](size_t i) {
+            return revisit::client::PlaceUpload{"t", "p.jpg", static_cast<int64_t>(i), {}, nlohmann::json::object(),
+                                                Jpeg(PlaceImage(static_cast<int>(i % 7)))};
+          },
+          [&](size_t, const revisit::client::UploadResult& r) { (r.ok ? ok : gone) += 1; }, 32);
+      return ok + gone;
+    });
+    std::this_thread::sleep_for(std::chrono::milliseconds(40 * round + 20));
+    Connect().DeleteMap("m");
+    // Every upload is answered (stored before the delete, or unknown_map after it) and the
+    // server keeps answering.
+    ASSERT_EQ(uploads.wait_for(std::chrono::seconds(60)), std::future_status::ready) << "round " << round;
+    EXPECT_EQ(uploads.get(), 120);
+    EXPECT_EQ(CodeOf([&] { Connect().MapInfo("m"); }), "unknown_map");
+  }
+}
+
+TEST_F(Hardening, a_header_that_claims_a_huge_image_is_refused_before_decoding) {
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("m");
+  // A real 16x16 JPEG whose frame header (SOF0) is made to claim 30000 x 30000 pixels: under a
+  // kilobyte that once made the server allocate gigabytes.
+  std::string bomb = Jpeg(cv::Mat(16, 16, CV_8UC3, cv::Scalar(90, 120, 150)));
+  const size_t sof = bomb.find("\xFF\xC0");
+  ASSERT_NE(sof, std::string::npos);
+  for (size_t at : {sof + 5, sof + 7}) {
+    bomb[at] = static_cast<char>(30000 >> 8);
+    bomb[at + 1] = static_cast<char>(30000 & 0xFF);
+  }
+  ASSERT_LT(bomb.size(), 1024u);
+  std::string message;
+  try {
+    c.Upload("m", {"t", "bomb.jpg", 0, {}, nlohmann::json::object(), bomb});
+    ADD_FAILURE() << "stored";
+  } catch (const ClientError& e) {
+    EXPECT_EQ(e.code(), "bad_image");
+    message = e.what();
+  }
+  EXPECT_NE(message.find("30000x30000"), std::string::npos) << message;
+  EXPECT_EQ(c.MapInfo("m")["places"], 0);
+  EXPECT_EQ(CodeOf([&] { c.Describe(bomb); }), "bad_image");
+  // TIFF and other formats are not accepted; a plain image still is.
+  std::vector<uchar> tiff;
+  cv::imencode(".tiff", PlaceImage(1), tiff);
+  EXPECT_EQ(CodeOf([&] { c.Describe(std::string(tiff.begin(), tiff.end())); }), "bad_image");
+  EXPECT_EQ(c.Describe(Jpeg(PlaceImage(1))).size(), 128u);
+}
+
+TEST_F(Hardening, stalled_frames_and_idle_connections_are_closed) {
+  options_.frame_timeout_ms = 300;
+  options_.idle_timeout_s = 1;
+  StartServer();
+  // A frame that declares 1 MiB and sends 1000 bytes of it, then nothing.
+  Raw partial(port_);
+  revisit::proto::Frame f;
+  f.type = static_cast<uint8_t>(MessageType::kDescribe);
+  f.body = std::string(1 << 20, 'x');
+  partial.Send(revisit::proto::EncodeFrame(f).substr(0, 1020));
+  Raw idle(port_);
+  EXPECT_TRUE(partial.ClosedWithin(std::chrono::seconds(5)));
+  EXPECT_TRUE(idle.ClosedWithin(std::chrono::seconds(5)));
+  // A client that keeps talking is not idle.
+  Client c = Connect();
+  for (int i = 0; i < 4; ++i) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(400));
+    EXPECT_NO_THROW(c.Stats());
+  }
+  EXPECT_EQ(Stats()["buffered_request_bytes"], 0);
+}
+
+TEST_F(Hardening, buffered_request_bytes_stay_within_the_server_budget) {
+  options_.max_buffered_bytes = 8u << 20;
+  options_.inference.queue_capacity = 1024;
+  StartServer();
+  Connect().CreateMap("m");
+  // Two connections, each pipelining 24 queries of 2 MiB (a JPEG padded with trailing bytes).
+  std::string padded = Jpeg(PlaceImage(3));
+  padded.resize(2u << 20, '\0');
+  std::atomic<bool> done{false};
+  int64_t peak = 0;
+  std::thread watch([&] {
+    Client w = Connect();
+    while (!done) {
+      peak = std::max<int64_t>(peak, w.Stats()["buffered_request_bytes"].get<int64_t>());
+      std::this_thread::sleep_for(std::chrono::milliseconds(2));
+    }
+  });
+  std::vector<std::thread> senders;
+  std::atomic<int> answered{0};
+  for (int t = 0; t < 2; ++t)
+    senders.emplace_back([&] {
+      Raw raw(port_);
+      std::string all;
+      for (uint32_t i = 1; i <= 24; ++i)
+        all += Frame(MessageType::kQuery, i, "{\"map\":\"m\",\"k\":1}", padded);
+      std::thread writer([&] { raw.Send(all); });
+      answered += static_cast<int>(raw.Read(24).size());
+      writer.join();
+    });
+  for (auto& s : senders) s.join();
+  done = true;
+  watch.join();
+  EXPECT_EQ(answered, 48);
+  // Over by at most one read (64 KiB) per connection, plus the frame a connection had decoded.
+  EXPECT_LE(peak, int64_t(8u << 20) + 2 * (65536 + (2 << 20) + 64)) << "peak " << peak;
+  EXPECT_GT(peak, 0);
+  EXPECT_EQ(Stats()["buffered_request_bytes"], 0);
+}
+
+TEST_F(Hardening, a_client_that_never_reads_its_replies_holds_bounded_memory) {
+  options_.max_queued_reply_bytes = 256u << 10;
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("m");
+  c.UploadMany(
+      "m", 100,
+      [](size_t i) {
+        return revisit::client::PlaceUpload{"t", "p.jpg", static_cast<int64_t>(i), {},
+                                            {{"pad", std::string(3000, 'x')}}, Jpeg(PlaceImage(static_cast<int>(i)))};
+      },
+      [](size_t, const revisit::client::UploadResult& r) { ASSERT_TRUE(r.ok); }, 16);
+  const auto d = c.Describe(Jpeg(PlaceImage(5)));
+  // 20,000 queries of k = 100 (about 330 kB of reply each), written and never read.
+  Raw raw(port_);
+  std::string one = Frame(MessageType::kQuery, 1, "{\"map\":\"m\",\"k\":100,\"descriptor\":true}",
+                          revisit::proto::EncodeDescriptor(d));
+  raw.s.non_blocking(true);
+  size_t sent = 0;
+  const auto end = Clock::now() + std::chrono::seconds(3);
+  std::string all;
+  for (int i = 0; i < 20000; ++i) all += one;
+  while (sent < all.size() && Clock::now() < end) {
+    boost::system::error_code ec;
+    sent += raw.s.write_some(asio::buffer(all.data() + sent, all.size() - sent), ec);
+    if (ec == asio::error::would_block) std::this_thread::sleep_for(std::chrono::milliseconds(5));
+  }
+  std::this_thread::sleep_for(std::chrono::milliseconds(500));
+  // The server stopped reading: far from all were taken, and its queued replies are near the
+  // bound, plus what the requests in flight when it crossed it produced (64 x 330 kB).
+  EXPECT_LT(sent, all.size());
+  const int64_t queued = Stats()["queued_reply_bytes"].get<int64_t>();
+  EXPECT_LE(queued, int64_t(256u << 10) + 64 * 400000) << queued;
+}
+
+TEST_F(Hardening, pipelined_requests_beyond_the_inflight_limit_all_get_replies) {
+  options_.max_inflight_per_connection = 16;
+  StartServer();
+  const int64_t open_before = Stats()["connections"]["open"].get<int64_t>();
+  {
+    Raw raw(port_);
+    std::string all;
+    for (uint32_t i = 1; i <= 200; ++i) all += Frame(MessageType::kDescribe, i, "", Jpeg(PlaceImage(int(i % 5))));
+    std::thread writer([&] { raw.Send(all); });
+    auto replies = raw.Read(200);
+    writer.join();
+    ASSERT_EQ(replies.size(), 200u);
+    std::set<uint32_t> ids;
+    for (const auto& r : replies) {
+      EXPECT_EQ(CodeOfFrame(r), "ok");
+      ids.insert(r.request_id);
+    }
+    EXPECT_EQ(ids.size(), 200u);
+  }
+  // The closed connection is counted out again.
+  int64_t open = -1;
+  for (int i = 0; i < 100 && open != open_before; ++i) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));
+    open = Stats()["connections"]["open"].get<int64_t>();
+  }
+  EXPECT_EQ(open, open_before);
+}
+
+TEST_F(Hardening, a_half_closed_client_still_gets_every_reply) {
+  StartServer();
+  Connect().CreateMap("m");
+  Raw raw(port_);
+  std::string all;
+  for (uint32_t i = 1; i <= 5; ++i)
+    all += Frame(MessageType::kUpload, i, nlohmann::json{{"map", "m"}, {"traversal", "t"}, {"seq", i}}.dump(),
+                 Jpeg(PlaceImage(int(i))));
+  raw.Send(all);
+  raw.s.shutdown(asio::ip::tcp::socket::shutdown_send);
+  auto replies = raw.Read(5);
+  ASSERT_EQ(replies.size(), 5u);
+  for (const auto& r : replies) EXPECT_EQ(CodeOfFrame(r), "ok") << r.header;
+  EXPECT_TRUE(raw.ClosedWithin(std::chrono::seconds(5)));
+  EXPECT_EQ(Connect().MapInfo("m")["places"], 5);
+}
+
+TEST_F(Hardening, names_meta_and_control_characters_are_bounded) {
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("m");
+  const std::string img = Jpeg(PlaceImage(2));
+  auto upload = [&](const std::string& name, nlohmann::json meta) {
+    return CodeOf([&] { c.Upload("m", {"t", name, -1, {}, meta, img}); });
+  };
+  EXPECT_EQ(upload(std::string(300, 'a'), nlohmann::json::object()), "bad_request");
+  EXPECT_EQ(upload(std::string("evil\x1b[2Jname"), nlohmann::json::object()), "bad_request");
+  EXPECT_EQ(upload(std::string("nul\0name", 8), nlohmann::json::object()), "bad_request");
+  EXPECT_EQ(upload("c1\xc2\x9bname", nlohmann::json::object()), "bad_request");
+  EXPECT_EQ(upload("ok.jpg", {{"pad", std::string(5000, 'x')}}), "bad_request");
+  EXPECT_EQ(upload(std::string(256, 'a'), {{"pose", {1, 2, 3}}}), "ok");
+  EXPECT_EQ(upload("straße 7 ✓.jpg", nlohmann::json::object()), "ok");
+  EXPECT_EQ(c.MapInfo("m")["places"], 2);
+}
+
+TEST_F(Hardening, integers_must_be_json_integers_in_range) {
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("m");
+  const std::string img = Jpeg(PlaceImage(2));
+  const auto q = uint8_t(MessageType::kQuery);
+  const auto up = uint8_t(MessageType::kUpload);
+  for (nlohmann::json k : {nlohmann::json(4294967297ULL), nlohmann::json(2.9), nlohmann::json(true), nlohmann::json(-1)})
+    EXPECT_EQ(CodeOf([&] { c.Call(q, {{"map", "m"}, {"k", k}}, img); }), "bad_request") << k;
+  for (nlohmann::json seq : {nlohmann::json(1.5), nlohmann::json(9223372036854775807LL), nlohmann::json("3")})
+    EXPECT_EQ(CodeOf([&] { c.Call(up, {{"map", "m"}, {"traversal", "t"}, {"seq", seq}}, img); }), "bad_request") << seq;
+  EXPECT_EQ(CodeOf([&] { c.Call(up, {{"map", "m"}, {"traversal", "t"}, {"timestamp", "noon"}}, img); }), "bad_request");
+  EXPECT_EQ(CodeOf([&] { c.Call(up, {{"map", "m"}, {"traversal", "t"}, {"seq", 9007199254740992LL}}, img); }), "ok");
+  EXPECT_EQ(c.MapInfo("m")["places"], 1);
+}
+
+TEST_F(Hardening, connections_beyond_the_limit_are_refused_with_overloaded) {
+  options_.max_connections = 3;
+  StartServer();
+  std::vector<std::unique_ptr<Raw>> held;
+  for (int i = 0; i < 3; ++i) held.push_back(std::make_unique<Raw>(port_));
+  std::this_thread::sleep_for(std::chrono::milliseconds(100));
+  Raw extra(port_);
+  auto r = extra.Read(1);
+  ASSERT_EQ(r.size(), 1u);
+  EXPECT_EQ(CodeOfFrame(r[0]), "overloaded");
+  EXPECT_TRUE(extra.ClosedWithin(std::chrono::seconds(5)));
+  held.clear();
+  std::this_thread::sleep_for(std::chrono::milliseconds(200));
+  EXPECT_NO_THROW(Stats());
+}
+
+TEST_F(Hardening, running_out_of_file_descriptors_backs_off_instead_of_spinning) {
+  StartServer();
+  rlimit old{};
+  ASSERT_EQ(getrlimit(RLIMIT_NOFILE, &old), 0);
+  size_t open_fds = 0;
+  for (const auto& e : fs::directory_iterator("/proc/self/fd")) (void)e, ++open_fds;
+  rlimit tight = old;
+  tight.rlim_cur = open_fds + 12;
+  ASSERT_EQ(setrlimit(RLIMIT_NOFILE, &tight), 0);
+  std::vector<std::unique_ptr<Raw>> clients;
+  for (int i = 0; i < 20; ++i) {
+    try {
+      clients.push_back(std::make_unique<Raw>(port_));
+    } catch (const std::exception&) {  // the test's own sockets run out too
+    }
+  }
+  rusage before{}, after{};
+  getrusage(RUSAGE_SELF, &before);
+  std::this_thread::sleep_for(std::chrono::seconds(1));
+  getrusage(RUSAGE_SELF, &after);
+  auto cpu = [](const rusage& u) { return u.ru_utime.tv_sec + u.ru_stime.tv_sec + (u.ru_utime.tv_usec + u.ru_stime.tv_usec) / 1e6; };
+  const double used = cpu(after) - cpu(before);
+  clients.clear();
+  ASSERT_EQ(setrlimit(RLIMIT_NOFILE, &old), 0);
+  EXPECT_LT(used, 0.5) << "CPU seconds in one second of EMFILE";
+  // Once descriptors are free again the server accepts as before.
+  std::this_thread::sleep_for(std::chrono::milliseconds(1200));
+  EXPECT_NO_THROW(Stats());
+}
+
+TEST_F(Hardening, a_second_server_on_the_same_database_refuses_to_start) {
+  StartServer();
+  Server second(options_);
+  try {
+    second.Start();
+    ADD_FAILURE() << "two servers on one database";
+  } catch (const std::runtime_error& e) {
+    EXPECT_NE(std::string(e.what()).find("already served"), std::string::npos) << e.what();
+  }
+  StopServer();
+  Server third(options_);
+  EXPECT_NO_THROW(third.Start());
+  third.Stop();
+  third.Wait(false);
+}
+
+TEST_F(Hardening, tokens_grant_rights_per_map_and_a_reload_revokes_them) {
+  const std::string reader = "read-token-0123456789", writer = "write-token-0123456789", admin = "admin-token-01234";
+  auto entry = [](const std::string& name, const std::string& token, const std::string& role, const std::string& maps) {
+    return "[[token]]\nname = \"" + name + "\"\nsha256 = \"" + revisit::Sha256Hex(token) + "\"\nrole = \"" + role +
+           "\"\nmaps = " + maps + "\n";
+  };
+  const fs::path auth = dir_ / "auth.toml";
+  std::ofstream(auth) << entry("viewer", reader, "read", "[\"campus\"]") << entry("robot7", writer, "write", "[\"campus\"]")
+                      << entry("ops", admin, "admin", "[\"*\"]");
+  options_.auth_file = auth.string();
+  StartServer();
+  const std::string img = Jpeg(PlaceImage(4));
+  // Nothing without a token, and not with a wrong one.
+  {
+    Client anon = Connect();
+    EXPECT_EQ(CodeOf([&] { anon.ListMaps(); }), "unauthorized");
+    EXPECT_EQ(CodeOf([&] { anon.DeleteMap("campus"); }), "unauthorized");
+    EXPECT_EQ(CodeOf([&] { Connect("not-a-token"); }), "unauthorized");
+  }
+  Client ops = Connect(admin);
+  EXPECT_EQ(ops.Hello()["auth"], "token");
+  ops.CreateMap("campus");
+  ops.CreateMap("lab");
+  Client robot = Connect(writer);
+  EXPECT_EQ(robot.Upload("campus", {"t", "a.jpg", 0, {}, nlohmann::json::object(), img}).seq, 0);
+  EXPECT_EQ(CodeOf([&] { robot.Upload("lab", {"t", "a.jpg", 0, {}, nlohmann::json::object(), img}); }), "forbidden");
+  EXPECT_EQ(CodeOf([&] { robot.DeleteMap("campus"); }), "forbidden");
+  EXPECT_EQ(CodeOf([&] { robot.CreateMap("mine"); }), "forbidden");
+  Client viewer = Connect(reader);
+  EXPECT_EQ(viewer.Query("campus", img, {1}).size(), 1u);
+  EXPECT_EQ(CodeOf([&] { viewer.Query("lab", img, {1}); }), "forbidden");
+  EXPECT_EQ(CodeOf([&] { viewer.Upload("campus", {"t", "b.jpg", 1, {}, nlohmann::json::object(), img}); }), "forbidden");
+  EXPECT_EQ(CodeOf([&] { viewer.DeletePlaces("campus", "t"); }), "forbidden");
+  auto maps = viewer.ListMaps();
+  ASSERT_EQ(maps.size(), 1u);
+  EXPECT_EQ(maps[0]["name"], "campus");
+  EXPECT_EQ(ops.ListMaps().size(), 2u);
+  // The writer's token is removed and the file reloaded: its open connection loses its rights.
+  std::ofstream(auth) << entry("viewer", reader, "read", "[\"campus\"]") << entry("ops", admin, "admin", "[\"*\"]");
+  server_->ReloadAuth();
+  EXPECT_EQ(CodeOf([&] { robot.Upload("campus", {"t", "c.jpg", 2, {}, nlohmann::json::object(), img}); }), "unauthorized");
+  EXPECT_EQ(viewer.Query("campus", img, {1}).size(), 1u);
+  // A broken file leaves the tokens in force.
+  std::ofstream(auth) << "[[token]\nname = ";
+  server_->ReloadAuth();
+  EXPECT_EQ(ops.ListMaps().size(), 2u);
+  EXPECT_EQ(ops.MapInfo("campus")["places"], 1);
+}
+
+TEST(HardeningStart, no_authentication_means_loopback_only) {
+  const fs::path dir = revisit::testing::FreshTempDir("revisit_hardening_start");
+  auto o = revisit::testing::LoopbackServerOptions(dir);
+  o.host = "0.0.0.0";
+  Server s(o);
+  try {
+    s.Start();
+    ADD_FAILURE() << "listened on 0.0.0.0 without authentication";
+  } catch (const std::runtime_error& e) {
+    EXPECT_NE(std::string(e.what()).find("--auth-file"), std::string::npos) << e.what();
+  }
+  o.auth_file = (dir / "missing.toml").string();
+  Server t(o);
+  EXPECT_THROW(t.Start(), std::runtime_error);
+  fs::remove_all(dir);
+}
