@@ -20,6 +20,7 @@ PACKAGES=(
   libtorch-dev                        # trainer (LibTorch, CPU)
   libonnx-dev libprotobuf-dev protobuf-compiler  # trainer's ONNX export
   gnuplot-nox                         # evaluator plots
+  clang libclang-rt-14-dev            # the libFuzzer target with ASan/UBSan (fuzz/run.sh)
 )
 
 SUDO=""

@@ -44,6 +44,11 @@ add_test(NAME eval_quality_gate
          COMMAND ${PROJECT_SOURCE_DIR}/eval/quality_check.sh $<TARGET_FILE:revisit-eval> ${CMAKE_BINARY_DIR}/quality)
 set_tests_properties(eval_quality_gate PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 600)
 
+# A short libFuzzer run (ASan + UBSan) over the frame decoder, header parsing and image headers;
+# skipped (77) without clang. fuzz/run.sh SECONDS runs it for longer.
+add_test(NAME fuzz_requests_smoke COMMAND ${PROJECT_SOURCE_DIR}/fuzz/run.sh 15 ${CMAKE_BINARY_DIR}/fuzz)
+set_tests_properties(fuzz_requests_smoke PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 300)
+
 # The install tree and the client library's CMake package, used from outside the source tree.
 add_test(NAME install_and_link_client COMMAND ${PROJECT_SOURCE_DIR}/tests/install_test.sh ${CMAKE_BINARY_DIR})
 set_tests_properties(install_and_link_client PROPERTIES TIMEOUT 300)

@@ -3,6 +3,7 @@
 
 #include <filesystem>
 #include <fstream>
+#include <set>
 
 #include <gtest/gtest.h>
 #include <sqlite3.h>
@@ -268,4 +269,41 @@ TEST_F(StorageTest, migrates_a_version_1_file_and_keeps_its_places) {
             std::to_string(Database::kSchemaVersion));
   sqlite3_finalize(st);
   sqlite3_close(raw);
+}
+
+TEST_F(StorageTest, schema_3_keeps_one_place_per_seq_and_moves_older_duplicates_to_the_end) {
+  // A schema-2 file where two servers stored seq 0 and seq 1 of one traversal twice.
+  {
+    auto db = Open();
+    MapRow m = MapWithOnePlace(*db, "a.jpg");  // seq 0
+    const float d[2] = {5, 6};
+    PlaceRow p;
+    p.map_id = m.id, p.traversal = "t", p.seq = 1, p.name = "b.jpg";
+    ASSERT_TRUE(db->AddPlace(&p, d, 2).ok);
+    ASSERT_TRUE(db->ExecForTest("DROP INDEX places_one_per_seq").ok);
+    ASSERT_TRUE(db->ExecForTest("UPDATE meta SET value='2' WHERE key='schema_version'").ok);
+    ASSERT_TRUE(db->ExecForTest("INSERT INTO places(map_id, traversal_id, seq, name, meta) SELECT map_id, traversal_id, "
+                                "seq, 'dup-' || name, meta FROM places").ok);
+    ASSERT_TRUE(db->ExecForTest("INSERT INTO descriptors SELECT p.id, x'0000803f00000040' FROM places p WHERE p.name LIKE "
+                                "'dup-%'").ok);
+  }
+  auto db = Open();
+  ASSERT_TRUE(db);
+  EXPECT_EQ(db->migrated_duplicates(), 2);
+  std::vector<PlaceRow> places;
+  std::vector<float> rows;
+  ASSERT_TRUE(db->LoadPlaces(1, &places, &rows, 2).ok);
+  ASSERT_EQ(places.size(), 4u);  // nothing lost
+  std::set<int64_t> seqs;
+  for (const auto& p : places) seqs.insert(p.seq);
+  EXPECT_EQ(seqs, (std::set<int64_t>{0, 1, 2, 3}));
+  EXPECT_EQ(places[0].seq, 0);  // the first place of a seq keeps it
+  EXPECT_EQ(places[1].seq, 1);
+  // From now on the schema refuses a second place under a taken seq.
+  PlaceRow again;
+  again.map_id = 1, again.traversal = "t", again.seq = 1, again.name = "c.jpg";
+  const float d[2] = {0, 0};
+  Status s = db->AddPlace(&again, d, 2);
+  EXPECT_FALSE(s.ok);
+  EXPECT_EQ(s.code, "seq_taken");
 }

@@ -1,0 +1,52 @@
+// libFuzzer target for what a client controls before any model or database is touched: the
+// frame decoder (fed in pieces, as a socket delivers them), the JSON header checks and parser,
+// descriptor bodies, names, and the image header reader that gates decoding. Built with clang
+// and AddressSanitizer + UndefinedBehaviorSanitizer by fuzz/run.sh.
+#include <cstddef>
+#include <cstdint>
+#include <string>
+#include <vector>
+
+#include "inference/image_header.h"
+#include "proto/frame.h"
+#include "proto/messages.h"
+
+extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
+  if (size == 0) return 0;
+  // The first byte picks how the stream is split into reads.
+  const size_t chunk = 1 + data[0] % 64;
+  const char* bytes = reinterpret_cast<const char*>(data + 1);
+  const size_t n = size - 1;
+  revisit::proto::FrameDecoder decoder(1u << 20);
+  for (size_t off = 0; off < n; off += chunk) {
+    decoder.Append(bytes + off, std::min(chunk, n - off));
+    for (;;) {
+      revisit::proto::DecodeResult r = decoder.Next();
+      if (r.status != revisit::proto::DecodeStatus::kFrame) break;
+      revisit::proto::Error error;
+      auto header = revisit::proto::ParseHeader(r.frame, &error, {4096, 16});
+      if (header) {
+        // What the handler reads from a header: names and a few typed fields.
+        for (const char* key : {"map", "traversal", "name"}) {
+          auto it = header->find(key);
+          if (it != header->end() && it->is_string()) {
+            revisit::proto::IsValidName(it->get<std::string>());
+            revisit::proto::IsValidPlaceName(it->get<std::string>());
+          }
+        }
+        (void)header->dump();  // what a reply or a log line would do with it
+      }
+      std::vector<float> d;
+      revisit::proto::DecodeDescriptor(r.frame.body, &d);
+      revisit::inference::ImageHeader info;
+      std::string why;
+      revisit::inference::InspectImage(r.frame.body.data(), r.frame.body.size(), &info, &why);
+      revisit::proto::EncodeFrame(r.frame);
+    }
+  }
+  // Any bytes at all as an image body.
+  revisit::inference::ImageHeader info;
+  std::string why;
+  revisit::inference::InspectImage(bytes, n, &info, &why);
+  return 0;
+}
