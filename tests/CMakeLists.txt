@@ -44,6 +44,15 @@ add_test(NAME eval_quality_gate
          COMMAND ${PROJECT_SOURCE_DIR}/eval/quality_check.sh $<TARGET_FILE:revisit-eval> ${CMAKE_BINARY_DIR}/quality)
 set_tests_properties(eval_quality_gate PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 600)
 
+# kill -9 during pipelined uploads, then restart: nothing acknowledged is lost, the file passes
+# PRAGMA integrity_check, the index agrees with the database (tests/crash_test.cc). ctest runs 4
+# trials; `build/tests/revisit-crash-test build/server/revisitd models/default.onnx 20` runs more.
+add_executable(revisit-crash-test crash_test.cc)
+target_link_libraries(revisit-crash-test PRIVATE revisit::client SQLite::SQLite3 ${OpenCV_LIBS})
+add_test(NAME crash_kill9_during_uploads
+         COMMAND revisit-crash-test $<TARGET_FILE:revisitd> ${PROJECT_SOURCE_DIR}/models/default.onnx 4)
+set_tests_properties(crash_kill9_during_uploads PROPERTIES TIMEOUT 300)
+
 # A short libFuzzer run (ASan + UBSan) over the frame decoder, header parsing and image headers;
 # skipped (77) without clang. fuzz/run.sh SECONDS runs it for longer.
 add_test(NAME fuzz_requests_smoke COMMAND ${PROJECT_SOURCE_DIR}/fuzz/run.sh 15 ${CMAKE_BINARY_DIR}/fuzz)
