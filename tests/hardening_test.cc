@@ -100,36 +100,9 @@ std::string CodeOfFrame(const revisit::proto::Frame& f) {
   return nlohmann::json::parse(f.header).value("code", "?");
 }
 
-class Hardening : public ::testing::Test {
+class Hardening : public revisit::testing::LoopbackServerTest {
  protected:
-  void SetUp() override {
-    dir_ = revisit::testing::FreshTempDir("revisit_hardening");
-    options_ = revisit::testing::LoopbackServerOptions(dir_);
-  }
-  void TearDown() override {
-    StopServer();
-    fs::remove_all(dir_);
-  }
-  void StartServer() {
-    server_ = std::make_unique<Server>(options_);
-    server_->Start();
-    port_ = server_->port();
-    waiter_ = std::thread([this] { server_->Wait(false); });
-  }
-  void StopServer() {
-    if (!server_) return;
-    server_->Stop();
-    waiter_.join();
-    server_.reset();
-  }
-  Client Connect(const std::string& token = {}) { return Client("127.0.0.1", port_, {}, token); }
   nlohmann::json Stats() { return Connect().Stats(); }
-
-  fs::path dir_;
-  revisit::server::ServerOptions options_;
-  std::unique_ptr<Server> server_;
-  std::thread waiter_;
-  uint16_t port_ = 0;
 };
 
 }  // namespace

@@ -79,29 +79,8 @@ void WriteSelfSignedCertificate(const fs::path& dir, std::string* cert_path, std
   EVP_PKEY_free(key);
 }
 
-class ServerTest : public ::testing::Test {
+class ServerTest : public revisit::testing::LoopbackServerTest {
  protected:
-  void SetUp() override {
-    dir_ = revisit::testing::FreshTempDir("revisit_server");
-    options_ = revisit::testing::LoopbackServerOptions(dir_);
-  }
-  void TearDown() override {
-    StopServer();
-    fs::remove_all(dir_);
-  }
-  void StartServer() {
-    server_ = std::make_unique<Server>(options_);
-    server_->Start();
-    port_ = server_->port();
-    waiter_ = std::thread([this] { server_->Wait(false); });
-  }
-  void StopServer() {
-    if (!server_) return;
-    server_->Stop();
-    waiter_.join();
-    server_.reset();
-  }
-  Client Connect() { return Client("127.0.0.1", port_); }
   // A server whose inference queue holds one image, one at a time, and a client with map "m".
   Client StartWithOneSlotQueue() {
     options_.inference.queue_capacity = 1;
@@ -131,11 +110,6 @@ class ServerTest : public ::testing::Test {
     ASSERT_EQ(failures, 0);
   }
 
-  fs::path dir_;
-  ServerOptions options_;
-  std::unique_ptr<Server> server_;
-  std::thread waiter_;
-  uint16_t port_ = 0;
 };
 
 }  // namespace

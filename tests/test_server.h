@@ -1,11 +1,18 @@
-// Server options for tests that run a real revisitd in-process: loopback, port 0, a database in
+// Server options and a fixture for tests that run a real revisitd in-process: loopback, port 0, a database in
 // `dir`, the shipped model, exact index search and no periodic index saves.
 #pragma once
 
 #include <filesystem>
+#include <memory>
 #include <string>
+#include <thread>
 
+#include <gtest/gtest.h>
+
+#include "client/revisit_client.h"
 #include "server/options.h"
+#include "server/server.h"
+#include "tests/test_util.h"
 
 namespace revisit::testing {
 
@@ -19,5 +26,38 @@ inline server::ServerOptions LoopbackServerOptions(const std::filesystem::path& 
   o.index_save_interval_s = 0;
   return o;
 }
+
+// A fixture with a server of its own: options_ as LoopbackServerOptions gives them (a test may
+// change them before StartServer), a fresh folder, and the server stopped at the end.
+class LoopbackServerTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    dir_ = FreshTempDir("revisit_server");
+    options_ = LoopbackServerOptions(dir_);
+  }
+  void TearDown() override {
+    StopServer();
+    std::filesystem::remove_all(dir_);
+  }
+  void StartServer() {
+    server_ = std::make_unique<server::Server>(options_);
+    server_->Start();
+    port_ = server_->port();
+    waiter_ = std::thread([this] { server_->Wait(false); });
+  }
+  void StopServer() {
+    if (!server_) return;
+    server_->Stop();
+    waiter_.join();
+    server_.reset();
+  }
+  client::Client Connect(const std::string& token = {}) { return client::Client("127.0.0.1", port_, {}, token); }
+
+  std::filesystem::path dir_;
+  server::ServerOptions options_;
+  std::unique_ptr<server::Server> server_;
+  std::thread waiter_;
+  uint16_t port_ = 0;
+};
 
 }  // namespace revisit::testing

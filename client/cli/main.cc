@@ -7,6 +7,7 @@
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
+#include <functional>
 #include <iostream>
 #include <sstream>
 
@@ -141,6 +142,20 @@ std::string NewToken() {
   unsigned char raw[32];
   if (RAND_bytes(raw, sizeof raw) != 1) throw ClientError("internal", "OpenSSL could not produce random bytes");
   return revisit::Hex(std::string(reinterpret_cast<char*>(raw), sizeof raw));
+}
+
+// One query's answer, or the server's error for it (a lost connection ends the command).
+revisit::client::QueryResult OneQuery(const std::function<std::vector<revisit::client::Candidate>()>& query) {
+  revisit::client::QueryResult r;
+  try {
+    r.candidates = query();
+    r.ok = true;
+  } catch (const ClientError& e) {
+    if (e.code() == "connection_lost") throw;
+    r.error_code = e.code();
+    r.error_message = e.what();
+  }
+  return r;
 }
 
 class Progress {
@@ -380,31 +395,11 @@ int main(int argc, char** argv) {
         so.min_velocity = velocity[0];
         so.max_velocity = velocity[1];
         revisit::client::SequenceWindow w(c, map_name, sequence, so);
-        for (const auto& f : inputs) {
-          revisit::client::QueryResult r;
-          try {
-            r.candidates = by_descriptor ? w.PushDescriptor(read_descriptor(f)) : w.Push(ReadFile(f));
-            r.ok = true;
-          } catch (const ClientError& e) {
-            if (e.code() == "connection_lost") throw;
-            r.error_code = e.code();
-            r.error_message = e.what();
-          }
-          results.push_back(std::move(r));
-        }
+        for (const auto& f : inputs)
+          results.push_back(OneQuery([&] { return by_descriptor ? w.PushDescriptor(read_descriptor(f)) : w.Push(ReadFile(f)); }));
       } else if (by_descriptor) {
-        for (const auto& f : inputs) {
-          revisit::client::QueryResult r;
-          try {
-            r.candidates = c.QueryDescriptor(map_name, read_descriptor(f), o);
-            r.ok = true;
-          } catch (const ClientError& e) {
-            if (e.code() == "connection_lost") throw;
-            r.error_code = e.code();
-            r.error_message = e.what();
-          }
-          results.push_back(std::move(r));
-        }
+        for (const auto& f : inputs)
+          results.push_back(OneQuery([&] { return c.QueryDescriptor(map_name, read_descriptor(f), o); }));
       } else {
         results = c.QueryMany(map_name, inputs.size(), [&](size_t i) { return ReadFile(inputs[i]); }, o);
       }
