@@ -2,7 +2,7 @@
 // check that nothing acknowledged was lost. Per trial:
 //   1. start revisitd (the real binary) on the same database and a free port;
 //   2. upload synthetic images under seqs continuing the traversal, 16 in flight, recording
-//      every acknowledged seq; SIGKILL the server after a random 50-600 ms;
+//      every acknowledged seq; SIGKILL the server after a random 50-1500 ms;
 //   3. restart it and check: every acknowledged seq is stored with the same image (a resend is
 //      answered duplicate=true), the index holds exactly the stored places and finds a stored
 //      image as its own nearest place;
@@ -118,7 +118,7 @@ int main(int argc, char** argv) {
     }
     std::mutex mu;
     std::set<int64_t> acked;
-    const int delay_ms = std::uniform_int_distribution<int>(50, 600)(rng);
+    const int delay_ms = std::uniform_int_distribution<int>(50, 1500)(rng);
     std::thread killer([&] {
       std::this_thread::sleep_for(std::chrono::milliseconds(delay_ms));
       kill(server.pid, SIGKILL);
