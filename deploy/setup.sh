@@ -21,6 +21,7 @@ PACKAGES=(
   libonnx-dev libprotobuf-dev protobuf-compiler  # trainer's ONNX export
   gnuplot-nox                         # evaluator plots
   clang libclang-rt-14-dev            # the libFuzzer target with ASan/UBSan (fuzz/run.sh)
+  python3-pytest python3-pip python3-setuptools python3-wheel  # the Python client's install and tests
 )
 
 SUDO=""

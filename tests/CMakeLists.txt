@@ -53,6 +53,11 @@ add_test(NAME crash_kill9_during_uploads
          COMMAND revisit-crash-test $<TARGET_FILE:revisitd> ${PROJECT_SOURCE_DIR}/models/default.onnx 4)
 set_tests_properties(crash_kill9_during_uploads PROPERTIES TIMEOUT 300)
 
+# The Python client (client/python), installed with pip into the build tree and tested with
+# pytest against the real revisitd; skipped (77) without python3-pytest/pip/wheel.
+add_test(NAME python_client COMMAND ${PROJECT_SOURCE_DIR}/client/python/run_tests.sh ${CMAKE_BINARY_DIR})
+set_tests_properties(python_client PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 300)
+
 # A short libFuzzer run (ASan + UBSan) over the frame decoder, header parsing and image headers;
 # skipped (77) without clang. fuzz/run.sh SECONDS runs it for longer.
 add_test(NAME fuzz_requests_smoke COMMAND ${PROJECT_SOURCE_DIR}/fuzz/run.sh 15 ${CMAKE_BINARY_DIR}/fuzz)

@@ -1,0 +1,129 @@
+"""The Python client against a real revisitd over loopback (see conftest.py)."""
+
+import itertools
+
+import pytest
+
+import revisit
+import hashlib
+
+from conftest import Revisitd, place_image
+
+_names = itertools.count()
+
+
+def fresh_map(client):
+    name = f"m{next(_names)}"
+    client.create_map(name)
+    return name
+
+
+def test_upload_and_query_rank_the_revisited_place_first(server):
+    with revisit.Client(server) as c:
+        hello = c.hello()
+        assert hello["protocol"] == 1 and hello["model"]["dim"] == 128 and hello["auth"] == "none"
+        m = fresh_map(c)
+        for seq in range(12):
+            r = c.upload(m, "day", place_image(seq), name=f"p{seq}.png", seq=seq, meta={"x": float(seq)})
+            assert r["seq"] == seq and r["duplicate"] is False
+        assert c.map_info(m)["places"] == 12
+        assert any(x["name"] == m for x in c.list_maps())
+        for seq in (0, 5, 11):
+            cands = c.query(m, place_image(seq, noise=seq + 1), k=3)
+            assert len(cands) == 3
+            assert cands[0]["seq"] == seq and cands[0]["name"] == f"p{seq}.png" and cands[0]["meta"]["x"] == seq
+            assert set(cands[0]) >= {"name", "traversal", "place_id", "seq", "distance", "meta"}
+            assert cands[0]["distance"] <= cands[1]["distance"] <= cands[2]["distance"]
+        # By descriptor: the same answer as by image.
+        d = c.describe(place_image(5, noise=6))
+        assert len(d) == 128
+        assert c.query_descriptor(m, d, k=3)[0]["seq"] == 5
+
+
+def test_pipelined_uploads_report_progress_and_are_retry_safe(server):
+    with revisit.Client(server) as c:
+        m = fresh_map(c)
+        places = [{"traversal": "t", "image": place_image(100 + i), "name": f"{i}.png", "seq": i} for i in range(20)]
+        seen = []
+        results = c.upload_many(m, places, window=8, progress=lambda done, total, r: seen.append((done, total)))
+        assert all(r.ok for r in results) and [r["seq"] for r in results] == list(range(20))
+        assert seen[-1] == (20, 20) and len(seen) == 20
+        again = c.upload_many(m, places)
+        assert all(r["duplicate"] for r in again)
+        assert c.map_info(m)["places"] == 20
+        # Another image under a taken seq is refused, and that one result carries the error.
+        mixed = c.upload_many(m, [{"traversal": "t", "image": place_image(999), "seq": 3}, places[4]])
+        assert isinstance(mixed[0]["error"], revisit.PlaceExists) and mixed[1]["duplicate"]
+        assert c.delete_places(m, "t", seq=3) == 1
+        assert c.map_info(m)["places"] == 19
+
+
+def test_each_protocol_error_is_its_own_exception_class(server):
+    with revisit.Client(server) as c:
+        with pytest.raises(revisit.UnknownMap) as e:
+            c.query("no_such_map", place_image(1))
+        assert e.value.code == "unknown_map" and isinstance(e.value, revisit.RevisitError)
+        m = fresh_map(c)
+        with pytest.raises(revisit.MapExists):
+            c.create_map(m)
+        with pytest.raises(revisit.BadImage):
+            c.upload(m, "t", b"not an image")
+        with pytest.raises(revisit.BadRequest):
+            c.query(m, place_image(1), k=0)
+        with pytest.raises(revisit.BadDescriptor):
+            c.query_descriptor(m, [0.1] * 64)
+        with pytest.raises(revisit.UnknownPlace):
+            c.delete_places(m, "nope")
+        assert c.stats()["errors"]["unknown_map"] >= 1  # and the connection still works
+    with pytest.raises(revisit.ConnectionFailed):
+        revisit.Client("127.0.0.1:1")
+    assert revisit.error_class("overloaded") is revisit.Overloaded
+
+
+def test_sequence_window_sends_each_frame_once(server):
+    with revisit.Client(server) as c:
+        m = fresh_map(c)
+        c.upload_many(m, [{"traversal": "ref", "image": place_image(200 + i), "seq": i} for i in range(25)])
+        images_before = c.stats()["inference"]["images"]
+        w = revisit.SequenceWindow(c, m, frames=4, k=3)
+        for i in range(8, 14):
+            cands = w.push(place_image(200 + i, noise=i))
+        assert c.stats()["inference"]["images"] == images_before + 6
+        assert len(w) == 3
+        assert cands[0]["seq"] == 13 and cands[0]["frames_matched"] == 4
+        assert {"sequence_score", "velocity", "distance"} <= set(cands[0])
+        with pytest.raises(revisit.BadImage):
+            w.push(b"garbage")
+        assert len(w) == 3
+        cands, descriptors = c.query_sequence(m, [place_image(210, noise=1), place_image(211, noise=2)], k=1)
+        assert cands[0]["seq"] == 11 and len(descriptors) == 2 and len(descriptors[0]) == 128
+
+
+def test_descriptors_as_numpy_arrays_when_numpy_is_there(server):
+    numpy = pytest.importorskip("numpy")
+    with revisit.Client(server) as c:
+        d = c.describe(place_image(3), as_array=True)
+        assert isinstance(d, numpy.ndarray) and d.shape == (128,)
+
+
+def test_tokens_are_sent_in_hello_and_rights_are_enforced(tmp_path):
+    def entry(name, token, role):
+        sha = hashlib.sha256(token.encode()).hexdigest()
+        return f'[[token]]\nname = "{name}"\nsha256 = "{sha}"\nrole = "{role}"\nmaps = ["*"]\n'
+
+    (tmp_path / "auth.toml").write_text(entry("ops", "admin-secret", "admin") + entry("cam", "read-secret", "read"))
+    d = Revisitd(tmp_path, ["--auth-file", str(tmp_path / "auth.toml")])
+    try:
+        with pytest.raises(revisit.Unauthorized):
+            revisit.Client(d.address).list_maps()
+        with pytest.raises(revisit.Unauthorized):
+            revisit.Client(d.address, token="wrong")
+        with revisit.Client(d.address, token="admin-secret") as ops:
+            assert ops.hello()["auth"] == "token"
+            ops.create_map("campus")
+        with revisit.Client(d.address, token="read-secret") as cam:
+            assert [m["name"] for m in cam.list_maps()] == ["campus"]
+            with pytest.raises(revisit.Forbidden):
+                cam.upload("campus", "t", place_image(1))
+    finally:
+        d.stop()
