@@ -73,6 +73,19 @@ if(REVISIT_BUILD_TRAINER)
   install(TARGETS revisit-train RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
 endif()
 install(FILES models/default.onnx models/default.json DESTINATION ${CMAKE_INSTALL_DATADIR}/revisit/models)
+# The systemd service, its user, and the example configuration it reads (deploy/).
+# The unit names installed paths, so it is written at install time (`--prefix` is known then).
+install(CODE "
+  set(REVISIT_BIN_DIR \"\${CMAKE_INSTALL_PREFIX}/${CMAKE_INSTALL_BINDIR}\")
+  set(REVISIT_CONFIG_DIR \"\${CMAKE_INSTALL_PREFIX}/${CMAKE_INSTALL_SYSCONFDIR}/revisit\")
+  set(REVISIT_DOC_DIR \"\${CMAKE_INSTALL_PREFIX}/${CMAKE_INSTALL_DOCDIR}\")
+  configure_file(\"${PROJECT_SOURCE_DIR}/deploy/revisitd.service.in\"
+                 \"\$ENV{DESTDIR}\${CMAKE_INSTALL_PREFIX}/lib/systemd/system/revisitd.service\" @ONLY)
+  message(STATUS \"Installing: \$ENV{DESTDIR}\${CMAKE_INSTALL_PREFIX}/lib/systemd/system/revisitd.service\")
+")
+install(FILES deploy/revisit.sysusers DESTINATION lib/sysusers.d RENAME revisit.conf)
+install(FILES deploy/revisitd.service.toml DESTINATION ${CMAKE_INSTALL_SYSCONFDIR}/revisit RENAME revisitd.toml)
+install(FILES README.md DESTINATION ${CMAKE_INSTALL_DOCDIR})
 install(TARGETS revisit_client revisit_proto EXPORT RevisitTargets ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR})
 install(FILES client/revisit_client.h DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}/revisit/client)
 install(EXPORT RevisitTargets NAMESPACE revisit:: DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/Revisit)

@@ -13,13 +13,25 @@ cleanup() { [ -n "$server" ] && kill "$server" 2>/dev/null; wait 2>/dev/null; rm
 trap cleanup EXIT
 cmake --install "$build" --prefix "$tmp/prefix" >"$tmp/install.log"
 for f in bin/revisitd bin/revisit share/revisit/models/default.onnx share/revisit/models/default.json \
-         include/revisit/client/revisit_client.h lib/cmake/Revisit/RevisitConfig.cmake; do
+         include/revisit/client/revisit_client.h lib/cmake/Revisit/RevisitConfig.cmake \
+         lib/systemd/system/revisitd.service lib/sysusers.d/revisit.conf etc/revisit/revisitd.toml; do
   [ -e "$tmp/prefix/$f" ] || { echo "not installed: $f" >&2; exit 1; }
 done
+# The systemd unit names the installed binary and config, and systemd accepts it.
+grep -q "^ExecStart=$tmp/prefix/bin/revisitd --config $tmp/prefix/etc/revisit/revisitd.toml " \
+  "$tmp/prefix/lib/systemd/system/revisitd.service"
+if command -v systemd-analyze >/dev/null; then
+  systemd-analyze verify "$tmp/prefix/lib/systemd/system/revisitd.service"
+  echo "systemd-analyze verify: ok"
+else
+  echo "systemd-analyze not here: unit not verified"
+fi
 cmake -S "$root/client/example" -B "$tmp/example" -DCMAKE_PREFIX_PATH="$tmp/prefix" >"$tmp/example.log"
 cmake --build "$tmp/example" >>"$tmp/example.log" || { cat "$tmp/example.log" >&2; exit 1; }
 cd "$tmp"  # not the source tree: the model must come from the prefix
-"$tmp/prefix/bin/revisitd" --listen 127.0.0.1:0 --db "$tmp/db/revisit.db" >"$tmp/server.log" 2>&1 &
+# With the installed configuration, as the service starts it (the command line wins over it).
+"$tmp/prefix/bin/revisitd" --config "$tmp/prefix/etc/revisit/revisitd.toml" --listen 127.0.0.1:0 \
+  --db "$tmp/db/revisit.db" >"$tmp/server.log" 2>&1 &
 server=$!
 port=""
 for _ in $(seq 1 100); do
