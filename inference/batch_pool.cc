@@ -6,7 +6,8 @@
 
 namespace revisit::inference {
 
-BatchPool::BatchPool(const ModelFiles& files, const BatchPoolOptions& options) : options_(options) {
+BatchPool::BatchPool(const ModelFiles& files, const BatchPoolOptions& options)
+    : options_(options), batch_sizes_(static_cast<size_t>(std::max(1, options.max_batch)) + 1) {
   if (options_.workers < 1) options_.workers = 1;
   if (options_.max_batch < 1) options_.max_batch = 1;
   if (options_.dnn_threads > 0) cv::setNumThreads(options_.dnn_threads);
@@ -48,6 +49,7 @@ BatchPoolStats BatchPool::stats() const {
   s.batches = batches_;
   s.rejected = rejected_;
   s.failures = failures_;
+  for (const auto& n : batch_sizes_) s.batch_sizes.push_back(n.load());
   std::lock_guard<std::mutex> lock(mu_);
   s.queued = queue_.size();
   return s;
@@ -81,6 +83,7 @@ void BatchPool::WorkerLoop(Describer* describer) {
       error = std::string("inference failed: ") + e.what();
     }
     ++batches_;
+    if (batch.size() < batch_sizes_.size()) ++batch_sizes_[batch.size()];
     const int dim = spec_.descriptor_dim;
     for (size_t i = 0; i < batch.size(); ++i) {
       if (error.empty()) {

@@ -34,6 +34,7 @@ struct BatchPoolStats {
   uint64_t rejected = 0;   // Submit calls refused because the queue was full
   uint64_t failures = 0;   // inputs whose forward pass threw
   size_t queued = 0;       // inputs waiting now
+  std::vector<uint64_t> batch_sizes;  // [n] = forward passes of n images (n = 1 .. max_batch)
 };
 
 class BatchPool {
@@ -74,6 +75,7 @@ class BatchPool {
   std::deque<Item> queue_;
   bool stopping_ = false;
   std::atomic<uint64_t> images_{0}, batches_{0}, rejected_{0}, failures_{0};
+  std::vector<std::atomic<uint64_t>> batch_sizes_;  // max_batch + 1 entries
 };
 
 }  // namespace revisit::inference

@@ -83,6 +83,10 @@ int main(int argc, char** argv) {
       ->check(CLI::ExistingFile);
   app.add_flag("--insecure-no-auth", o.insecure_no_auth,
                "allow listening on a non-loopback address without --auth-file (anyone who connects can change any map)");
+  std::string http;
+  app.add_option("--http", http,
+                 "HOST:PORT to serve /metrics (Prometheus), /healthz and /readyz on (off by default; no authentication, "
+                 "keep it on loopback or a monitoring network)");
   app.add_option("--log-level", log_level, "trace, debug, info, warn, error")->capture_default_str();
   CLI11_PARSE(app, argc, argv);
 
@@ -91,6 +95,10 @@ int main(int argc, char** argv) {
   spdlog::set_level(spdlog::level::from_str(log_level));
   if (!ParseListen(listen, &o.host, &o.port)) {
     spdlog::error("--listen must be HOST:PORT, got '{}'", listen);
+    return 2;
+  }
+  if (!http.empty() && !ParseListen(http, &o.http_host, &o.http_port)) {
+    spdlog::error("--http must be HOST:PORT, got '{}'", http);
     return 2;
   }
   try {

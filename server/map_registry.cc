@@ -138,6 +138,20 @@ bool MapRegistry::Delete(const std::string& name, Error* error) {
   return true;
 }
 
+std::vector<MapRegistry::MapSummary> MapRegistry::Summaries() {
+  std::vector<std::shared_ptr<MapState>> all;
+  {
+    std::shared_lock<std::shared_mutex> lock(mu_);
+    for (auto& [n, m] : maps_) all.push_back(m);
+  }
+  std::vector<MapSummary> out;
+  for (auto& m : all) {
+    std::shared_lock<std::shared_mutex> ml(m->mu);
+    out.push_back({m->row.name, m->places.size(), m->index->size(), m->compatible, m->dirty.load()});
+  }
+  return out;
+}
+
 size_t MapRegistry::map_count() {
   std::shared_lock<std::shared_mutex> lock(mu_);
   return maps_.size();

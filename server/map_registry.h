@@ -112,6 +112,14 @@ class MapRegistry {
 
   size_t map_count();
 
+  struct MapSummary {
+    std::string name;
+    size_t places = 0, index_points = 0;
+    bool compatible = true, unsaved_changes = false;
+  };
+  // Every map's counts, for metrics.
+  std::vector<MapSummary> Summaries();
+
  private:
   struct MapState {
     storage::MapRow row;

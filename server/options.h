@@ -43,7 +43,10 @@ struct ServerOptions {
   // Tokens and per-map rights (server/auth.h); reloaded on SIGHUP. Without one, revisitd
   // listens only on loopback addresses unless insecure_no_auth is set.
   std::string auth_file;
-  bool insecure_no_auth = false;   // a client that has not finished its TLS handshake by then is dropped
+  bool insecure_no_auth = false;
+  // Monitoring over HTTP (server/http_endpoint.h): /metrics, /healthz, /readyz. Off when empty.
+  std::string http_host;
+  uint16_t http_port = 0;  // 0 = any free port (see Server::http_port())   // a client that has not finished its TLS handshake by then is dropped
 };
 
 }  // namespace revisit::server

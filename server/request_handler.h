@@ -49,6 +49,11 @@ class RequestHandler {
   int Drain(int grace_ms);
   void StopWorkers();
 
+  // Prometheus text exposition of every counter (the /metrics page; names in the README).
+  std::string PrometheusText();
+  // Ready to serve: model and database loaded (they are, once a handler exists) and not draining.
+  bool Ready(std::string* why) const;
+
   void CountConnection(int delta);
   int64_t open_connections() const { return connections_.load(); }
   // Request bytes held by connections (partial frames and requests in flight), server-wide.
@@ -98,6 +103,14 @@ class RequestHandler {
   const std::chrono::steady_clock::time_point started_ = std::chrono::steady_clock::now();
   std::mutex stats_mu_;
   std::map<std::string, uint64_t> requests_, errors_;
+  // Request latency by message type (from arrival to reply), Prometheus buckets in seconds.
+  struct Latency {
+    std::vector<uint64_t> buckets;  // cumulative counts are made when printed
+    double sum = 0;
+    uint64_t count = 0;
+  };
+  std::map<std::string, Latency> latency_;
+  void Observe(const std::string& type, double seconds);
   std::atomic<int64_t> connections_{0}, connections_total_{0};
   std::atomic<int64_t> buffered_bytes_{0}, queued_reply_bytes_{0};
 };

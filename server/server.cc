@@ -111,6 +111,13 @@ void Server::Start() {
   if (!ec) acceptor_.listen(asio::socket_base::max_listen_connections, ec);
   if (ec) throw std::runtime_error("cannot listen on " + options_.host + ":" + std::to_string(options_.port) + ": " + ec.message());
   port_ = acceptor_.local_endpoint().port();
+  if (!options_.http_host.empty()) {
+    http_ = std::make_unique<HttpEndpoint>(
+        io_, options_.http_host, options_.http_port,
+        HttpEndpoint::Handlers{[this] { return handler_->PrometheusText(); },
+                               [this](std::string* why) { return handler_->Ready(why); }});
+    spdlog::info("monitoring on http://{}:{} (/metrics, /healthz, /readyz)", options_.http_host, http_->port());
+  }
   guard_ = std::make_unique<asio::executor_work_guard<asio::io_context::executor_type>>(io_.get_executor());
   Accept();
   if (options_.index_save_interval_s > 0) {
@@ -185,6 +192,8 @@ void Server::Stop() {
   stop_cv_.notify_all();
 }
 
+uint16_t Server::http_port() const { return http_ ? http_->port() : 0; }
+
 void Server::ReloadAuth() {
   if (options_.auth_file.empty()) {
     spdlog::info("SIGHUP: no --auth-file to reload");
@@ -241,6 +250,7 @@ void Server::Shutdown() {
     acceptor_.close(ec);
     accept_retry_.cancel();
   });
+  if (http_) http_->Close();
   if (saver_.joinable()) saver_.join();
   const int left = handler_->Drain(options_.shutdown_grace_ms);
   if (left > 0) spdlog::warn("{} request(s) still in flight after the grace period", left);

@@ -14,6 +14,7 @@
 #include <boost/asio/ssl.hpp>
 
 #include "inference/batch_pool.h"
+#include "server/http_endpoint.h"
 #include "server/map_registry.h"
 #include "server/options.h"
 #include "server/request_handler.h"
@@ -32,6 +33,7 @@ class Server {
   // std::runtime_error with a message fit for an operator on any failure.
   void Start();
   uint16_t port() const { return port_; }
+  uint16_t http_port() const;  // 0 without --http
   // Blocks until Stop() or (when enabled) SIGINT/SIGTERM, then shuts down in order.
   void Wait(bool handle_signals);
   // Requests shutdown from any thread.
@@ -55,7 +57,8 @@ class Server {
   std::unique_ptr<boost::asio::executor_work_guard<boost::asio::io_context::executor_type>> guard_;
   boost::asio::ip::tcp::acceptor acceptor_{io_};
   boost::asio::steady_timer accept_retry_{io_};
-  std::unique_ptr<boost::asio::signal_set> hangup_;  // SIGHUP: reload the auth file  // accept failed (e.g. EMFILE): try again later
+  std::unique_ptr<boost::asio::signal_set> hangup_;  // SIGHUP: reload the auth file
+  std::unique_ptr<HttpEndpoint> http_;  // accept failed (e.g. EMFILE): try again later
   int accept_backoff_ms_ = 0;
   std::thread saver_;
   std::vector<std::thread> threads_;

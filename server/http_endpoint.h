@@ -1,0 +1,39 @@
+// HttpEndpoint: revisitd --http HOST:PORT, for monitoring (Boost.Beast, plain HTTP/1.1):
+//   GET /metrics   Prometheus text format (RequestHandler::PrometheusText)
+//   GET /healthz   200 "ok" while the process serves
+//   GET /readyz    200 "ready" once the model and database are loaded and the server is not
+//                  stopping; 503 with the reason otherwise
+// Anything else is 404 (405 for another method). Requests are bounded (8 KiB of headers, no
+// body, 10 s to arrive); connections may be kept alive. It carries no authentication: bind it
+// to loopback or a monitoring network.
+#pragma once
+
+#include <functional>
+#include <memory>
+#include <optional>
+#include <string>
+
+#include <boost/asio.hpp>
+
+namespace revisit::server {
+
+class HttpEndpoint {
+ public:
+  struct Handlers {
+    std::function<std::string()> metrics;
+    std::function<bool(std::string* why)> ready;
+  };
+  // Binds and listens (throws std::runtime_error on failure); serves on `io`'s threads.
+  HttpEndpoint(boost::asio::io_context& io, const std::string& host, uint16_t port, Handlers handlers);
+  uint16_t port() const { return port_; }
+  void Close();
+
+ private:
+  void Accept();
+  boost::asio::ip::tcp::acceptor acceptor_;
+  boost::asio::steady_timer retry_;
+  std::shared_ptr<const Handlers> handlers_;
+  uint16_t port_ = 0;
+};
+
+}  // namespace revisit::server
