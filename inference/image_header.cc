@@ -49,9 +49,10 @@ bool PnmSize(const unsigned char* data, size_t size, ImageHeader* out) {
   int64_t v[2] = {0, 0};
   for (int k = 0; k < 2; ++k) {
     for (;;) {
-      while (i < size && std::strchr(" \t\r\n", data[i])) ++i;
+      while (i < size && data[i] != 0 && std::strchr(" \t\r\n\v\f", data[i])) ++i;
       if (i < size && data[i] == '#') {
-        while (i < size && data[i] != '\n') ++i;
+        // As OpenCV reads it: a comment ends at a carriage return or a line feed.
+        while (i < size && data[i] != '\n' && data[i] != '\r') ++i;
         continue;
       }
       break;

@@ -86,9 +86,16 @@ DecodeResult FrameDecoder::Next() {
     offset_ = 0;
   } else if (r.status == DecodeStatus::kFrame) {
     offset_ += r.consumed;
-    // Compact once the consumed prefix dominates, so the buffer does not grow forever.
-    if (offset_ > 65536 && offset_ * 2 > buffer_.size()) {
+    if (offset_ == buffer_.size()) {
+      // Drained: give a large buffer's memory back, so an idle connection that once sent a big
+      // frame does not keep it.
+      buffer_.clear();
+      if (buffer_.capacity() > 65536) std::string().swap(buffer_);
+      offset_ = 0;
+    } else if (offset_ > 65536 && offset_ * 2 > buffer_.size()) {
+      // Compact once the consumed prefix dominates, so the buffer does not grow forever.
       buffer_.erase(0, offset_);
+      buffer_.shrink_to_fit();
       offset_ = 0;
     }
   }

@@ -63,6 +63,8 @@ class FrameDecoder {
   void Append(const char* data, size_t size) { buffer_.append(data, size); }
   DecodeResult Next();
   size_t buffered() const { return buffer_.size() - offset_; }
+  // Frames longer than this are refused from now on (e.g. raised once a client authenticated).
+  void set_max_frame_bytes(size_t n) { max_frame_bytes_ = n; }
 
  private:
   size_t max_frame_bytes_;

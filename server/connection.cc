@@ -20,6 +20,9 @@ Connection::Connection(asio::ip::tcp::socket socket, RequestHandler* handler, co
       decoder_(options.max_frame_bytes) {
   if (tls) tls_ = std::make_unique<asio::ssl::stream<asio::ip::tcp::socket>>(std::move(socket_), *tls);
   handler_->CountConnection(+1);
+  // With authentication, frames before a successful hello are small: an unauthenticated client
+  // cannot make the server hold large frames.
+  if (handler_->auth_enabled()) decoder_.set_max_frame_bytes(std::min(options.max_frame_bytes, kPreAuthFrameBytes));
 }
 
 Connection::~Connection() {
@@ -79,19 +82,28 @@ void Connection::UpdateHeld() {
 
 void Connection::Read() {
   if (closing_ || reading_ || close_after_write_ || peer_closed_) return;
-  if (inflight_ >= options_.max_inflight_per_connection) return;  // a reply re-arms the read
-  if (out_bytes_ > options_.max_queued_reply_bytes) return;       // a finished write re-arms it
+  // Paused: a reply or a finished write re-arms the read.
+  if (inflight_ >= options_.max_inflight_per_connection || out_bytes_ > options_.max_queued_reply_bytes) {
+    paused_ = true;
+    return;
+  }
   if (handler_->buffered_bytes() > static_cast<int64_t>(options_.max_buffered_bytes)) {
     // The server holds too many request bytes: look again shortly (nothing else would wake us).
+    paused_ = true;
     if (retry_pending_) return;
     retry_pending_ = true;
     retry_read_.expires_after(std::chrono::milliseconds(10));
     retry_read_.async_wait(asio::bind_executor(strand_, [self = shared_from_this()](const boost::system::error_code& ec) {
       self->retry_pending_ = false;
-      if (!ec) self->Read();
+      if (ec) return;
+      self->Read();
+      self->ArmDeadline();
     }));
     return;
   }
+  // The client was made to wait: a frame it had started gets its full time from now.
+  if (paused_ && decoder_.buffered() > 0) frame_started_ = Clock::now();
+  paused_ = false;
   reading_ = true;
   WithStream([this](auto& stream) {
     stream.async_read_some(asio::buffer(buf_),
@@ -134,6 +146,7 @@ void Connection::ProcessBuffered() {
     const int64_t bytes = static_cast<int64_t>(r.frame.header.size() + r.frame.body.size() + proto::kFrameHeaderSize);
     inflight_bytes_ += bytes;
     // The reply holds the connection: it lives until every answer is written or dropped.
+    const bool authenticated_before = session_.principal != nullptr;
     handler_->Handle(std::move(r.frame), &session_, [self = shared_from_this(), bytes](proto::Frame response) {
       std::string encoded = proto::EncodeFrame(response);
       asio::dispatch(self->strand_, [self, bytes, encoded = std::move(encoded)]() mutable {
@@ -148,6 +161,8 @@ void Connection::ProcessBuffered() {
         self->ArmDeadline();
       });
     });
+    // hello runs synchronously: once it authenticated, full-size frames are accepted.
+    if (!authenticated_before && session_.principal) decoder_.set_max_frame_bytes(options_.max_frame_bytes);
   }
 }
 
@@ -199,14 +214,22 @@ void Connection::ArmDeadline() {
   if (writing_) {
     when = write_started_ + std::chrono::seconds(options_.idle_timeout_s);
     why = "a reply was not taken by the client";
-  } else if (decoder_.buffered() > 0 && !reading_) {
-    // Reading is paused (in-flight or buffer limits): the server is the one waiting.
+  } else if (decoder_.buffered() > 0 && !reading_ && inflight_ > 0) {
+    // Reading is paused behind requests in flight: the server is the one working.
   } else if (decoder_.buffered() > 0) {
+    // Also while paused by the server-wide budget: a stalled partial frame must not hold it.
     when = frame_started_ + std::chrono::milliseconds(options_.frame_timeout_ms);
     why = "a frame was not completed in time";
   } else if (inflight_ == 0 && out_.empty()) {
     when = last_activity_ + std::chrono::seconds(options_.idle_timeout_s);
     why = "idle";
+  }
+  if (handler_->auth_enabled() && !session_.principal) {
+    const auto hello_by = connected_at_ + std::chrono::milliseconds(options_.hello_timeout_ms);
+    if (hello_by < when) {
+      when = hello_by;
+      why = "no valid hello in time";
+    }
   }
   if (!why) {
     deadline_.cancel();

@@ -76,8 +76,11 @@ class Connection : public std::enable_shared_from_this<Connection> {
   bool writing_ = false, reading_ = false, closing_ = false, close_after_write_ = false;
   bool peer_closed_ = false;  // the client half-closed (or the read side failed)
   bool retry_pending_ = false;
+  bool paused_ = false;  // reading stopped by a limit
+  static constexpr size_t kPreAuthFrameBytes = 64u << 10;
   int inflight_ = 0;
   Clock::time_point frame_started_{}, last_activity_ = Clock::now(), write_started_{};
+  const Clock::time_point connected_at_ = Clock::now();
 };
 
 }  // namespace revisit::server

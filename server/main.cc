@@ -81,6 +81,10 @@ int main(int argc, char** argv) {
                  "TOML file of [[token]] entries (name, sha256, role, maps); every client must then say hello with a "
                  "token; reloaded on SIGHUP (see README, Security)")
       ->check(CLI::ExistingFile);
+  app.add_option("--hello-timeout-ms", o.hello_timeout_ms,
+                 "with --auth-file: close a connection that has not said hello with a valid token by then "
+                 "(until then its frames are limited to 64 KiB)")
+      ->capture_default_str()->check(CLI::PositiveNumber);
   app.add_flag("--insecure-no-auth", o.insecure_no_auth,
                "allow listening on a non-loopback address without --auth-file (anyone who connects can change any map)");
   std::string http;

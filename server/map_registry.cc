@@ -388,13 +388,24 @@ bool MapRegistry::QuerySequence(const std::string& map, const std::vector<std::v
     index::MeanDeviation(m->index->SampleDistances(frames[f].data(), kNormalisationSample), &mean[f], &deviation[f]);
 
   // Seeds: the frames' nearest places, by traversal. A frame's place at seq s puts the window's
-  // end in [s, s + reach] (velocities are >= 0).
-  std::map<std::string, std::vector<int64_t>> seeds;
+  // end in [s, s + reach] (velocities are >= 0). The work is bounded: each seed adds up to
+  // reach + 1 ends, each scored at every velocity over every frame, so at most
+  // kMaxSequenceSteps / ((reach + 1) * velocities * frames) seeds are kept, the nearest first.
+  std::vector<std::pair<float, int64_t>> hits;  // (normalised distance, place id)
   for (int f = 0; f < n; ++f)
-    for (const auto& nb : m->index->Search(frames[f].data(), spec.shortlist, keep)) {
-      auto it = m->places.find(nb.id);
-      if (it != m->places.end()) seeds[it->second.traversal].push_back(it->second.seq);
-    }
+    for (const auto& nb : m->index->Search(frames[f].data(), spec.shortlist, keep))
+      hits.push_back({(nb.distance - mean[f]) / deviation[f], nb.id});
+  const double per_seed = double(reach + 1) * velocities.size() * n;
+  const size_t max_seeds = std::max<size_t>(8, static_cast<size_t>(kMaxSequenceSteps / per_seed));
+  if (hits.size() > max_seeds) {
+    std::partial_sort(hits.begin(), hits.begin() + static_cast<std::ptrdiff_t>(max_seeds), hits.end());
+    hits.resize(max_seeds);
+  }
+  std::map<std::string, std::vector<int64_t>> seeds;
+  for (const auto& [z, id] : hits) {
+    auto it = m->places.find(id);
+    if (it != m->places.end()) seeds[it->second.traversal].push_back(it->second.seq);
+  }
 
   std::vector<index::SequenceMatch> matches;
   std::vector<float> z, raw;

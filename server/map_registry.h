@@ -151,6 +151,8 @@ class MapRegistry {
   static constexpr float kSameDescriptor = 1e-4f;
   // Places a sequence frame's distances are normalised against (all of a smaller map).
   static constexpr size_t kNormalisationSample = 4096;
+  // Most (end, velocity, frame) steps one sequence query may score (about 0.1 s on one core).
+  static constexpr double kMaxSequenceSteps = 3e7;
 
   storage::Database* db_;
   const std::string model_identity_;

@@ -44,6 +44,8 @@ struct ServerOptions {
   // listens only on loopback addresses unless insecure_no_auth is set.
   std::string auth_file;
   bool insecure_no_auth = false;
+  int hello_timeout_ms = 10000;  // with auth_file: a connection not authenticated by then is closed
+                                 // (and until then, frames are limited to 64 KiB)
   // Monitoring over HTTP (server/http_endpoint.h): /metrics, /healthz, /readyz. Off when empty.
   std::string http_host;
   uint16_t http_port = 0;  // 0 = any free port (see Server::http_port())   // a client that has not finished its TLS handshake by then is dropped

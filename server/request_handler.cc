@@ -25,6 +25,8 @@ namespace {
 
 // Fastest sequence velocity a query may ask for, in places per frame.
 constexpr double kMaxVelocity = 4;
+// A request with several images (a sequence) may decode this many times --max-image-pixels.
+constexpr int64_t kMaxRequestPixelsFactor = 4;
 
 // Typed field access: returns false and names the field on a missing or mistyped value.
 // Integers must be JSON integers within the type's range (never floats or booleans), booleans
@@ -133,6 +135,11 @@ void RequestHandler::SetAuth(std::shared_ptr<const AuthTable> table) {
   auth_ = std::move(table);
 }
 
+bool RequestHandler::auth_enabled() {
+  std::lock_guard<std::mutex> lock(auth_mu_);
+  return auth_ != nullptr;
+}
+
 bool RequestHandler::Authorize(const Frame& request, Session* session, const nlohmann::json& h, Reply& reply,
                                std::string* who) {
   std::shared_ptr<const AuthTable> table;
@@ -171,13 +178,19 @@ bool RequestHandler::Authorize(const Frame& request, Session* session, const nlo
   if (it != h.end() && it->is_string()) map = it->get<std::string>();
   const bool map_request = type != MessageType::kListMaps && type != MessageType::kStats &&
                            type != MessageType::kDescribe;
-  if (map_request && map.empty()) return true;  // the handler refuses the missing field itself
-  if (Allows(p, needed, map_request ? map : std::string())) return true;
+  // The role first (whatever the map); then, for a map request with a map name, the map. A
+  // request without one is refused by its handler (bad_request).
+  const bool allowed = static_cast<int>(p.role) >= static_cast<int>(needed) &&
+                       (!map_request || map.empty() || Allows(p, needed, map));
+  if (allowed) return true;
+  // Only valid names reach the log and the message (no forged log lines).
+  const std::string where =
+      map_request && !map.empty() ? " on map '" + (proto::IsValidName(map) ? map : std::string("(invalid name)")) + "'" : "";
   spdlog::warn("forbidden: token '{}' ({}) may not send {}{}", p.name, RoleName(p.role), proto::MessageName(request.type),
-               map_request ? " on map '" + map + "'" : std::string());
+               where);
   Fail(request, reply, errc::kForbidden,
-       std::string("token '") + p.name + "' (" + RoleName(p.role) + ") may not send " +
-           proto::MessageName(request.type) + (map_request ? " on map '" + map + "'" : std::string()));
+       std::string("token '") + p.name + "' (" + RoleName(p.role) + ") may not send " + proto::MessageName(request.type) +
+           where);
   return false;
 }
 
@@ -390,9 +403,10 @@ void RequestHandler::Dispatch(Frame request, Session* session, Reply& reply) {
       if (!Required(h, "map", &map, &why) || !Required(h, "traversal", &traversal, &why) ||
           !Optional(h, "seq", &seq, &why))
         return Fail(request, reply, errc::kBadRequest, why);
-      if (h.contains("seq") && seq < 0) return Fail(request, reply, errc::kBadRequest, "field 'seq' must be >= 0");
+      const bool has_seq = h.contains("seq") && !h["seq"].is_null();
+      if (has_seq && seq < 0) return Fail(request, reply, errc::kBadRequest, "field 'seq' must be >= 0");
       std::optional<int64_t> which;
-      if (h.contains("seq")) which = seq;
+      if (has_seq) which = seq;
       OnWorkPool(std::move(request), std::move(reply), [this, map, traversal, which, who](Frame& request, Reply& reply) {
         proto::Error e;
         int64_t deleted = 0;
@@ -441,7 +455,11 @@ void RequestHandler::DescribeImages(Frame request, Reply reply, std::vector<Slic
   OnWorkPool(std::move(request), std::move(reply), [this, slices = std::move(slices), then = std::move(then)](
                                                         Frame& request, Reply& reply) {
     const bool one = slices.size() == 1;
+    // A full queue would refuse these anyway: say so before decoding anything.
+    if (pool_->stats().queued + slices.size() > options_.inference.queue_capacity)
+      return Fail(request, reply, errc::kOverloaded, "inference queue is full; retry later");
     std::vector<std::vector<float>> inputs;
+    int64_t pixels = 0;  // decoded by this request so far
     for (size_t i = 0; i < slices.size(); ++i) {
       const std::string frame = one ? std::string() : "frame " + std::to_string(i) + ": ";
       // Format and size from the header first: nothing is allocated for an image too large.
@@ -449,10 +467,17 @@ void RequestHandler::DescribeImages(Frame request, Reply reply, std::vector<Slic
       std::string why;
       if (!inference::InspectImage(request.body.data() + slices[i].offset, slices[i].size, &header, &why))
         return Fail(request, reply, errc::kBadImage, frame + "body is " + why);
-      if (header.width * header.height > options_.max_image_pixels)
+      // Each side is checked first, so that the product cannot overflow.
+      if (header.width > options_.max_image_pixels || header.height > options_.max_image_pixels ||
+          header.width * header.height > options_.max_image_pixels)
         return Fail(request, reply, errc::kBadImage,
                     frame + "image is " + std::to_string(header.width) + "x" + std::to_string(header.height) +
                         " pixels; the limit is " + std::to_string(options_.max_image_pixels) + " (--max-image-pixels)");
+      pixels += header.width * header.height;
+      if (pixels > kMaxRequestPixelsFactor * options_.max_image_pixels)
+        return Fail(request, reply, errc::kBadImage,
+                    frame + "the request's images add up to more than " + std::to_string(kMaxRequestPixelsFactor) +
+                        " x --max-image-pixels; send smaller frames");
       cv::Mat image;
       try {
         cv::Mat raw(1, static_cast<int>(slices[i].size), CV_8U, request.body.data() + slices[i].offset);
@@ -539,7 +564,8 @@ void RequestHandler::HandleUpload(Frame request, nlohmann::json h, Reply reply) 
     return Fail(request, reply, errc::kBadRequest,
                 "invalid place name: at most " + std::to_string(proto::kMaxPlaceNameBytes) +
                     " bytes of UTF-8 without control characters");
-  if (h.contains("seq") && (seq < 0 || seq > proto::kMaxSeq))
+  const bool has_seq = h.contains("seq") && !h["seq"].is_null();
+  if (has_seq && (seq < 0 || seq > proto::kMaxSeq))
     return Fail(request, reply, errc::kBadRequest, "field 'seq' must be between 0 and 2^53");
   proto::Error e;
   if (!registry_->CheckUsable(map, &e)) return Fail(request, reply, e.code, e.message);
@@ -584,6 +610,7 @@ void RequestHandler::HandleQuery(Frame request, nlohmann::json h, Reply reply) {
     return Fail(request, reply, errc::kBadRequest, why);
   if (spec.k < 1 || spec.k > options_.max_k)
     return Fail(request, reply, errc::kBadRequest, "k must be between 1 and " + std::to_string(options_.max_k));
+  if (max_distance > 1e30) max_distance = -1;  // farther than any distance: no cut-off
   spec.max_distance = static_cast<float>(max_distance);
   proto::Error e;
   if (!registry_->CheckUsable(map, &e)) return Fail(request, reply, e.code, e.message);
@@ -637,6 +664,11 @@ void RequestHandler::HandleQuerySequence(Frame request, nlohmann::json h, Reply 
     return Fail(request, reply, errc::kBadRequest, why);
   if (spec.k < 1 || spec.k > options_.max_k)
     return Fail(request, reply, errc::kBadRequest, "k must be between 1 and " + std::to_string(options_.max_k));
+  if (auto v = h.find("velocity"); v != h.end() && !v->is_null() &&
+                                  !(v->is_array() && std::all_of(v->begin(), v->end(), [](const auto& x) {
+                                      return x.is_number();
+                                    })))
+    return Fail(request, reply, errc::kBadRequest, "field 'velocity' must be [min, max], two numbers");
   if (velocity.size() != 2 || !std::isfinite(velocity[0]) || !std::isfinite(velocity[1]) || velocity[0] < 0 ||
       velocity[0] > velocity[1] || velocity[1] > kMaxVelocity)
     return Fail(request, reply, errc::kBadRequest,

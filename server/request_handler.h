@@ -43,6 +43,7 @@ class RequestHandler {
   // The tokens and rights in force (null: no authentication). Safe to call while serving
   // (SIGHUP): sessions look their token up again in the new table.
   void SetAuth(std::shared_ptr<const AuthTable> table);
+  bool auth_enabled();
 
   // From now on new requests get shutting_down. Waits up to grace_ms for in-flight ones.
   // Returns the number still in flight when it gave up.

@@ -174,6 +174,16 @@ TEST_F(Hardening, a_header_that_claims_a_huge_image_is_refused_before_decoding) 
   EXPECT_NE(message.find("30000x30000"), std::string::npos) << message;
   EXPECT_EQ(c.MapInfo("m")["places"], 0);
   EXPECT_EQ(CodeOf([&] { c.Describe(bomb); }), "bad_image");
+  // A PGM whose comment ends in a carriage return (as OpenCV reads it) cannot hide its size.
+  const std::string pgm = std::string("P5\n#\r30000 30000\n8 8\n255\n") + std::string(64, 'x');
+  message = "";
+  try {
+    c.Describe(pgm);
+  } catch (const ClientError& e) {
+    EXPECT_EQ(e.code(), "bad_image");
+    message = e.what();
+  }
+  EXPECT_NE(message.find("30000x30000"), std::string::npos) << message;
   // TIFF and other formats are not accepted; a plain image still is.
   std::vector<uchar> tiff;
   cv::imencode(".tiff", PlaceImage(1), tiff);
@@ -201,6 +211,40 @@ TEST_F(Hardening, stalled_frames_and_idle_connections_are_closed) {
     EXPECT_NO_THROW(c.Stats());
   }
   EXPECT_EQ(Stats()["buffered_request_bytes"], 0);
+}
+
+TEST_F(Hardening, stalled_frames_cannot_hold_the_server_budget) {
+  // Two stalled partial frames fill the budget; they are closed by the frame timeout even
+  // though reading paused, and the server serves again.
+  options_.max_buffered_bytes = 1u << 20;
+  options_.frame_timeout_ms = 500;
+  StartServer();
+  revisit::proto::Frame f;
+  f.type = static_cast<uint8_t>(MessageType::kDescribe);
+  f.body = std::string(4u << 20, 'x');
+  const std::string big = revisit::proto::EncodeFrame(f).substr(0, 1500000);
+  Raw a(port_), b(port_);
+  std::thread wa([&] {
+    boost::system::error_code ec;
+    asio::write(a.s, asio::buffer(big), ec);
+  });
+  std::thread wb([&] {
+    boost::system::error_code ec;
+    asio::write(b.s, asio::buffer(big), ec);
+  });
+  EXPECT_TRUE(a.ClosedWithin(std::chrono::seconds(10)));
+  EXPECT_TRUE(b.ClosedWithin(std::chrono::seconds(10)));
+  a.s.close();
+  b.s.close();
+  wa.join();
+  wb.join();
+  int64_t held = -1;
+  for (int i = 0; i < 100 && held != 0; ++i) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));
+    held = Stats()["buffered_request_bytes"].get<int64_t>();
+  }
+  EXPECT_EQ(held, 0);
+  EXPECT_EQ(Connect().Describe(Jpeg(PlaceImage(1))).size(), 128u);
 }
 
 TEST_F(Hardening, buffered_request_bytes_stay_within_the_server_budget) {
@@ -465,6 +509,51 @@ TEST_F(Hardening, tokens_grant_rights_per_map_and_a_reload_revokes_them) {
   server_->ReloadAuth();
   EXPECT_EQ(ops.ListMaps().size(), 2u);
   EXPECT_EQ(ops.MapInfo("campus")["places"], 1);
+}
+
+TEST_F(Hardening, before_a_valid_hello_frames_are_small_and_time_is_short) {
+  const std::string token = "hello-token-0123456789";
+  std::ofstream(dir_ / "auth.toml") << "[[token]]\nname = \"r\"\nsha256 = \"" << revisit::Sha256Hex(token)
+                                    << "\"\nrole = \"read\"\nmaps = [\"*\"]\n";
+  options_.auth_file = (dir_ / "auth.toml").string();
+  options_.hello_timeout_ms = 400;
+  StartServer();
+  const std::string img = Jpeg(PlaceImage(2)) + std::string(100000, '\0');  // trailing bytes: over 64 KiB
+  // Unauthenticated: a 100 kB frame is too large, and the connection is closed.
+  {
+    Raw raw(port_);
+    raw.Send(Frame(MessageType::kDescribe, 1, "", std::string(100000, 'x')));
+    auto r = raw.Read(1);
+    ASSERT_EQ(r.size(), 1u);
+    EXPECT_EQ(CodeOfFrame(r[0]), "frame_too_large");
+  }
+  // Saying nothing, or only failing hellos, ends the connection after --hello-timeout-ms.
+  Raw silent(port_);
+  EXPECT_TRUE(silent.ClosedWithin(std::chrono::seconds(5)));
+  // Once authenticated: full-size frames, and no hello deadline.
+  Client c = Connect(token);
+  std::this_thread::sleep_for(std::chrono::milliseconds(600));
+  EXPECT_EQ(c.Describe(img).size(), 128u);
+  // A read token cannot send an admin request even without naming a map.
+  EXPECT_EQ(CodeOf([&] { c.Call(uint8_t(MessageType::kCreateMap), nlohmann::json::object()); }), "forbidden");
+}
+
+TEST_F(Hardening, number_fields_refuse_booleans_and_absurd_values) {
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("m");
+  c.Upload("m", {"t", "a.jpg", 0, {}, nlohmann::json::object(), Jpeg(PlaceImage(1))});
+  const auto qs = uint8_t(MessageType::kQuerySequence);
+  const auto d = revisit::proto::EncodeDescriptor(c.Describe(Jpeg(PlaceImage(1))));
+  const nlohmann::json frames = nlohmann::json::array({{{"type", "descriptor"}, {"bytes", d.size()}}});
+  EXPECT_EQ(CodeOf([&] { c.Call(qs, {{"map", "m"}, {"velocity", {true, true}}, {"frames", frames}}, d); }), "bad_request");
+  EXPECT_EQ(CodeOf([&] { c.Call(qs, {{"map", "m"}, {"frames", frames}}, d); }), "ok");
+  // A null seq is no seq; an enormous max_distance is no cut-off.
+  EXPECT_EQ(CodeOf([&] {
+              c.Call(uint8_t(MessageType::kUpload), {{"map", "m"}, {"traversal", "t"}, {"seq", nullptr}}, Jpeg(PlaceImage(2)));
+            }),
+            "ok");
+  EXPECT_EQ(c.QueryDescriptor("m", c.Describe(Jpeg(PlaceImage(1))), {.k = 5, .max_distance = 1e38f}).size(), 2u);
 }
 
 TEST(HardeningStart, no_authentication_means_loopback_only) {
