@@ -127,3 +127,48 @@ def test_tokens_are_sent_in_hello_and_rights_are_enforced(tmp_path):
                 cam.upload("campus", "t", place_image(1))
     finally:
         d.stop()
+
+
+def test_metrics_and_health_over_http(tmp_path):
+    import re
+    import urllib.error
+    import urllib.request
+
+    d = Revisitd(tmp_path, ["--http", "127.0.0.1:0"])
+    try:
+        port = int(re.search(r"monitoring on http://127\.0\.0\.1:(\d+)", d.log_path.read_text()).group(1))
+        base = f"http://127.0.0.1:{port}"
+        assert urllib.request.urlopen(base + "/healthz").read() == b"ok\n"
+        assert urllib.request.urlopen(base + "/readyz").status == 200
+        with revisit.Client(d.address) as c:
+            c.create_map("campus")
+            c.upload("campus", "t", place_image(1), seq=0)
+            c.query("campus", place_image(1, noise=1))
+            with pytest.raises(revisit.UnknownMap):
+                c.query("nope", place_image(1))
+        r = urllib.request.urlopen(base + "/metrics")
+        assert r.headers["Content-Type"].startswith("text/plain; version=0.0.4")
+        text = r.read().decode()
+        samples = {}
+        for line in text.splitlines():
+            if line and not line.startswith("#"):
+                name, value = line.rsplit(" ", 1)
+                samples[name] = float(value)
+        assert samples['revisit_requests_total{type="query"}'] == 2
+        assert samples['revisit_errors_total{code="unknown_map"}'] == 1
+        assert samples['revisit_request_duration_seconds_count{type="upload"}'] == 1
+        assert samples['revisit_request_duration_seconds_bucket{type="query",le="+Inf"}'] == 2
+        assert samples['revisit_map_places{map="campus"}'] == 1
+        assert samples['revisit_map_index_points{map="campus"}'] == 1
+        # The upload and one query: the query on an unknown map is refused before inference.
+        assert samples["revisit_inference_images_total"] == 2
+        assert samples["revisit_maps"] == 1
+        # Every family is declared before its samples.
+        for name in samples:
+            family = re.sub(r"(_bucket|_sum|_count)?(\{.*)?$", "", name)
+            assert f"# TYPE {family} " in text or f"# TYPE {re.sub(r'{.*', '', name)} " in text, name
+        with pytest.raises(urllib.error.HTTPError) as e:
+            urllib.request.urlopen(base + "/nope")
+        assert e.value.code == 404
+    finally:
+        d.stop()
