@@ -83,8 +83,22 @@ std::pair<std::string, std::string> ErrorOf(const proto::Frame& f) {
   return {h.value("code", "internal"), h.value("message", "unknown error")};
 }
 
+template <class Options>
+void AddFilters(nlohmann::json& h, const Options& o) {
+  if (o.near) {
+    h["near"] = o.near->lat_lon ? nlohmann::json{{"lat", o.near->x}, {"lon", o.near->y}, {"radius", o.near->radius}}
+                                : nlohmann::json{{"x", o.near->x}, {"y", o.near->y}, {"radius", o.near->radius}};
+  }
+  if (o.time_from || o.time_to) {
+    h["time"] = nlohmann::json::object();
+    if (o.time_from) h["time"]["from"] = *o.time_from;
+    if (o.time_to) h["time"]["to"] = *o.time_to;
+  }
+}
+
 nlohmann::json QueryHeader(const std::string& map, const QueryOptions& o) {
   nlohmann::json h = {{"map", map}, {"k", o.k}};
+  AddFilters(h, o);
   if (!o.exclude_traversals.empty()) h["exclude_traversals"] = o.exclude_traversals;
   if (!o.traversals.empty()) h["traversals"] = o.traversals;
   if (o.max_distance >= 0) h["max_distance"] = o.max_distance;
@@ -342,6 +356,7 @@ SequenceResult Client::QuerySequence(const std::string& map, const std::vector<S
   nlohmann::json h = {{"map", map}, {"k", o.k}, {"velocity", {o.min_velocity, o.max_velocity}}, {"frames", list}};
   if (!o.exclude_traversals.empty()) h["exclude_traversals"] = o.exclude_traversals;
   if (!o.traversals.empty()) h["traversals"] = o.traversals;
+  AddFilters(h, o);
   SequenceResult r;
   impl_->Pipeline(
       1, 1, [&](size_t) { return impl_->Send(uint8_t(MessageType::kQuerySequence), h, body); },

@@ -47,11 +47,22 @@ struct Candidate {
   int frames_matched = 0;
 };
 
+// A position prior: only places whose upload meta puts them within `radius` metres of (x, y)
+// (meta "x", "y", metres) or, with lat_lon, of (x = lat, y = lon) (meta "lat", "lon", degrees).
+// Places without those fields are left out.
+struct NearFilter {
+  double x = 0, y = 0;
+  double radius = 0;
+  bool lat_lon = false;
+};
+
 struct QueryOptions {
   int k = 10;                                   // candidates wanted (at most)
   std::vector<std::string> exclude_traversals;  // skip places of these traversals
   float max_distance = -1;                      // drop candidates farther than this; < 0 = no cut-off
   std::vector<std::string> traversals;          // only places of these traversals (empty = all)
+  std::optional<NearFilter> near;               // only places near a point (applied inside the search)
+  std::optional<double> time_from, time_to;     // only places with a timestamp in [from, to] (Unix seconds)
 };
 
 struct SequenceOptions {
@@ -59,6 +70,8 @@ struct SequenceOptions {
   std::vector<std::string> exclude_traversals;  // skip places of these traversals
   std::vector<std::string> traversals;          // only places of these traversals (empty = all)
   double min_velocity = 0.5, max_velocity = 2.0;  // places of the map per frame, 0 <= min <= max <= 4
+  std::optional<NearFilter> near;               // as in QueryOptions
+  std::optional<double> time_from, time_to;
 };
 
 // One frame of a sequence query: an encoded image, or a descriptor the server returned for it

@@ -19,6 +19,31 @@ Error FromStorage(const storage::Status& s) {
   return {errc::kStorage, s.message};
 }
 
+PlacePosition PositionOf(const storage::PlaceRow& p) {
+  PlacePosition pos;
+  const auto meta = nlohmann::json::parse(p.meta_json, nullptr, false);
+  if (!meta.is_object()) return pos;
+  auto number = [&](const char* key) -> std::optional<double> {
+    auto it = meta.find(key);
+    if (it == meta.end() || !it->is_number()) return std::nullopt;
+    return it->get<double>();
+  };
+  pos.x = number("x");
+  pos.y = number("y");
+  pos.lat = number("lat");
+  pos.lon = number("lon");
+  return pos;
+}
+
+// Great-circle distance in metres (haversine, mean Earth radius).
+double Haversine(double lat1, double lon1, double lat2, double lon2) {
+  constexpr double kRad = M_PI / 180, kEarth = 6371008.8;
+  const double dlat = (lat2 - lat1) * kRad, dlon = (lon2 - lon1) * kRad;
+  const double h = std::sin(dlat / 2) * std::sin(dlat / 2) +
+                   std::cos(lat1 * kRad) * std::cos(lat2 * kRad) * std::sin(dlon / 2) * std::sin(dlon / 2);
+  return 2 * kEarth * std::asin(std::min(1.0, std::sqrt(h)));
+}
+
 }  // namespace
 
 nlohmann::json PlaceJson(const storage::PlaceRow& p) {
@@ -57,6 +82,7 @@ bool MapRegistry::LoadMap(const storage::MapRow& row, std::string* error) {
     auto& next = m->next_seq[p.traversal];
     next = std::max(next, p.seq + 1);
     m->by_seq.emplace(std::make_pair(p.traversal, p.seq), p.id);
+    m->positions[p.id] = PositionOf(p);
     m->places.emplace(p.id, std::move(p));
   }
   if (!m->compatible) {
@@ -286,6 +312,7 @@ bool MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, cons
     next = std::max(next, place.seq + 1);
     m->by_seq.emplace(std::make_pair(place.traversal, place.seq), place.id);
     m->places[place.id] = place;
+    m->positions[place.id] = PositionOf(place);
   }
   m->dirty = true;
   *stored = place;
@@ -314,6 +341,7 @@ bool MapRegistry::DeletePlaces(const std::string& map, const std::string& traver
       auto bs = m->by_seq.find({it->second.traversal, it->second.seq});
       if (bs != m->by_seq.end() && bs->second == id) m->by_seq.erase(bs);
       m->places.erase(it);
+      m->positions.erase(id);
     }
     // The traversal's next seq follows its last remaining place.
     int64_t next = -1;
@@ -329,16 +357,34 @@ bool MapRegistry::DeletePlaces(const std::string& map, const std::string& traver
   return true;
 }
 
-std::function<bool(int64_t)> MapRegistry::TraversalFilter(const MapState& m, const std::vector<std::string>& exclude,
-                                                         const std::vector<std::string>& only) {
-  if (exclude.empty() && only.empty()) return {};
+
+template <class Spec>
+std::function<bool(int64_t)> MapRegistry::PlaceFilter(const MapState& m, const Spec& spec) {
+  const auto& exclude = spec.exclude_traversals;
+  const auto& only = spec.traversals;
+  if (exclude.empty() && only.empty() && !spec.near && !spec.time_from && !spec.time_to) return {};
   // Called with m.mu held (shared) for as long as the filter is used.
   return [&m, excluded = std::set<std::string>(exclude.begin(), exclude.end()),
-          included = std::set<std::string>(only.begin(), only.end())](int64_t id) {
+          included = std::set<std::string>(only.begin(), only.end()), near = spec.near, from = spec.time_from,
+          to = spec.time_to](int64_t id) {
     auto it = m.places.find(id);
     if (it == m.places.end()) return false;
-    const std::string& t = it->second.traversal;
-    return !excluded.count(t) && (included.empty() || included.count(t));
+    const storage::PlaceRow& p = it->second;
+    if (excluded.count(p.traversal) || (!included.empty() && !included.count(p.traversal))) return false;
+    if (from || to) {
+      if (!p.timestamp || (from && *p.timestamp < *from) || (to && *p.timestamp > *to)) return false;
+    }
+    if (near) {
+      auto pos = m.positions.find(id);
+      if (pos == m.positions.end()) return false;
+      const auto& q = pos->second;
+      if (near->geographic) {
+        if (!q.lat || !q.lon || Haversine(near->a, near->b, *q.lat, *q.lon) > near->radius) return false;
+      } else {
+        if (!q.x || !q.y || std::hypot(*q.x - near->a, *q.y - near->b) > near->radius) return false;
+      }
+    }
+    return true;
   };
 }
 
@@ -356,7 +402,7 @@ bool MapRegistry::Query(const std::string& map, const std::vector<float>& descri
   if (!CheckDim(*m, map, descriptor.size(), error)) return false;
   // The map's shared lock is held for the whole search: the filter reads its place table.
   std::shared_lock<std::shared_mutex> ml(m->mu);
-  const auto keep = TraversalFilter(*m, spec.exclude_traversals, spec.traversals);
+  const auto keep = PlaceFilter(*m, spec);
   std::vector<index::Neighbor> nn = m->index->Search(descriptor.data(), spec.k, keep, spec.max_distance);
   out->clear();
   for (const auto& n : nn) {
@@ -376,7 +422,7 @@ bool MapRegistry::QuerySequence(const std::string& map, const std::vector<std::v
   const int n = static_cast<int>(frames.size());
   if (n == 0) return true;
   std::shared_lock<std::shared_mutex> ml(m->mu);
-  const auto keep = TraversalFilter(*m, spec.exclude_traversals, spec.traversals);
+  const auto keep = PlaceFilter(*m, spec);
   const std::vector<double> velocities = index::VelocityGrid(n, spec.min_velocity, spec.max_velocity);
   // Slots between a frame's place and the window's end at the fastest velocity, plus one for
   // a deleted place next to the path.

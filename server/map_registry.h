@@ -34,11 +34,27 @@ struct Candidate {
   float distance;
 };
 
+// A position prior: only places whose meta puts them within `radius` metres of a point, given
+// as x, y in metres (meta "x", "y") or as lat, lon in degrees (meta "lat", "lon"; great-circle
+// distance). Places without those meta fields are left out.
+struct NearFilter {
+  bool geographic = false;
+  double a = 0, b = 0;  // x and y, or lat and lon
+  double radius = 0;    // metres
+};
+
+// Coordinates from a place's meta (x, y in metres; lat, lon in degrees), for NearFilter.
+struct PlacePosition {
+  std::optional<double> x, y, lat, lon;
+};
+
 struct QuerySpec {
   int k = 10;                                   // candidates wanted
   std::vector<std::string> exclude_traversals;  // places of these traversals are skipped
   float max_distance = -1;                      // < 0: no cut-off
   std::vector<std::string> traversals;          // only places of these traversals (empty: all)
+  std::optional<NearFilter> near;               // only places near a point
+  std::optional<double> time_from, time_to;     // only places with a timestamp in [from, to]
 };
 
 struct SequenceSpec {
@@ -47,6 +63,8 @@ struct SequenceSpec {
   std::vector<std::string> traversals;          // only places of these traversals (empty: all)
   double min_velocity = 0.5, max_velocity = 2.0;  // places per frame, 0 <= min <= max
   int shortlist = 50;  // nearest places per frame whose neighbourhoods are aligned
+  std::optional<NearFilter> near;               // as in QuerySpec
+  std::optional<double> time_from, time_to;
 };
 
 // A place matched as the end of a sequence: the newest frame's place.
@@ -127,6 +145,7 @@ class MapRegistry {
     std::unique_ptr<index::PlaceIndex> index;
     std::shared_mutex mu;  // guards places and traversal seq counters
     std::unordered_map<int64_t, storage::PlaceRow> places;
+    std::unordered_map<int64_t, PlacePosition> positions;  // from each place's meta, read once
     std::map<std::string, int64_t> next_seq;
     std::map<std::pair<std::string, int64_t>, int64_t> by_seq;  // (traversal, seq) -> first place id
     std::mutex write_mu;  // one writer per map at a time: keeps index order == place id order
@@ -134,9 +153,10 @@ class MapRegistry {
     std::atomic<bool> deleted{false};  // set under write_mu when the map is deleted
     std::string index_state;  // "loaded", "rebuilt: <why>", "empty"
   };
-  // Which places a query may return (empty when every place may be).
-  static std::function<bool(int64_t)> TraversalFilter(const MapState& m, const std::vector<std::string>& exclude,
-                                                      const std::vector<std::string>& only);
+  // Which places a query may return (empty when every place may be): traversal lists, the
+  // position prior and the time window, applied inside the index search.
+  template <class Spec>
+  static std::function<bool(int64_t)> PlaceFilter(const MapState& m, const Spec& spec);
   bool CheckDim(const MapState& m, const std::string& map, size_t size, proto::Error* error);
   std::shared_ptr<MapState> Find(const std::string& name, proto::Error* error, bool need_compatible);
   bool LoadMap(const storage::MapRow& row, std::string* error);

@@ -72,6 +72,45 @@ bool Optional(const nlohmann::json& h, const char* key, T* out, std::string* why
   return Required(h, key, out, why);
 }
 
+// "near": {"x", "y", "radius"} or {"lat", "lon", "radius"}; "time": {"from", "to"} (either
+// bound may be left out). Shared by query and query_sequence.
+template <class Spec>
+bool ParseFilters(const nlohmann::json& h, Spec* spec, std::string* why) {
+  if (auto it = h.find("near"); it != h.end() && !it->is_null()) {
+    const nlohmann::json& n = *it;
+    NearFilter f;
+    if (!n.is_object()) {
+      *why = "field 'near' must be {x, y, radius} or {lat, lon, radius}";
+      return false;
+    }
+    f.geographic = n.contains("lat") || n.contains("lon");
+    if (!Required(n, f.geographic ? "lat" : "x", &f.a, why) || !Required(n, f.geographic ? "lon" : "y", &f.b, why) ||
+        !Required(n, "radius", &f.radius, why))
+      return false;
+    if (f.radius < 0 || (f.geographic && (std::abs(f.a) > 90 || std::abs(f.b) > 180))) {
+      *why = "field 'near': radius must be >= 0 metres, lat within ±90 and lon within ±180";
+      return false;
+    }
+    spec->near = f;
+  }
+  if (auto it = h.find("time"); it != h.end() && !it->is_null()) {
+    if (!it->is_object()) {
+      *why = "field 'time' must be {from, to} (Unix seconds; either may be left out)";
+      return false;
+    }
+    double v = 0;
+    if (it->contains("from")) {
+      if (!Required(*it, "from", &v, why)) return false;
+      spec->time_from = v;
+    }
+    if (it->contains("to")) {
+      if (!Required(*it, "to", &v, why)) return false;
+      spec->time_to = v;
+    }
+  }
+  return true;
+}
+
 }  // namespace
 
 RequestHandler::RequestHandler(const ServerOptions& options, MapRegistry* registry, inference::BatchPool* pool,
@@ -606,7 +645,8 @@ void RequestHandler::HandleQuery(Frame request, nlohmann::json h, Reply reply) {
   if (!Required(h, "map", &map, &why) || !Optional(h, "k", &spec.k, &why) ||
       !Optional(h, "exclude_traversals", &spec.exclude_traversals, &why) ||
       !Optional(h, "traversals", &spec.traversals, &why) ||
-      !Optional(h, "max_distance", &max_distance, &why) || !Optional(h, "descriptor", &by_descriptor, &why))
+      !Optional(h, "max_distance", &max_distance, &why) || !Optional(h, "descriptor", &by_descriptor, &why) ||
+      !ParseFilters(h, &spec, &why))
     return Fail(request, reply, errc::kBadRequest, why);
   if (spec.k < 1 || spec.k > options_.max_k)
     return Fail(request, reply, errc::kBadRequest, "k must be between 1 and " + std::to_string(options_.max_k));
@@ -660,7 +700,7 @@ void RequestHandler::HandleQuerySequence(Frame request, nlohmann::json h, Reply 
   if (!Required(h, "map", &map, &why) || !Optional(h, "k", &spec.k, &why) ||
       !Optional(h, "exclude_traversals", &spec.exclude_traversals, &why) ||
       !Optional(h, "traversals", &spec.traversals, &why) || !Optional(h, "velocity", &velocity, &why) ||
-      !Required(h, "frames", &frames, &why))
+      !Required(h, "frames", &frames, &why) || !ParseFilters(h, &spec, &why))
     return Fail(request, reply, errc::kBadRequest, why);
   if (spec.k < 1 || spec.k > options_.max_k)
     return Fail(request, reply, errc::kBadRequest, "k must be between 1 and " + std::to_string(options_.max_k));

@@ -788,3 +788,57 @@ TEST_F(ServerTest, cli_sequence_query_prints_one_result_per_image_in_argument_or
   EXPECT_NE(table.find("seq_score"), std::string::npos) << table;
   EXPECT_NE(table.find("velocity"), std::string::npos) << table;
 }
+
+TEST_F(ServerTest, position_and_time_filters_apply_inside_the_search) {
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("m");
+  UploadPlaces(c, "m", "ref", 20);  // meta x = seq, y = 0.5; no timestamps
+  // Places with GPS and capture times.
+  for (int i = 0; i < 6; ++i)
+    c.Upload("m", {"gps", "g" + std::to_string(i) + ".jpg", i, 1000.0 + 60 * i,
+                   {{"lat", 59.91 + 0.001 * i}, {"lon", 10.75}}, Jpeg(PlaceImage(300 + i))});
+  const std::string probe = Jpeg(Revisit(PlaceImage(3), 3));
+  // Near x = 15: the place the image shows (3) is outside, so the answer is its neighbours there.
+  revisit::client::QueryOptions near;
+  near.k = 10;
+  near.near = revisit::client::NearFilter{15, 0.5, 2.5, false};
+  const auto hits = c.Query("m", probe, near);
+  ASSERT_EQ(hits.size(), 5u);  // places 13..17, whatever their distance
+  for (const auto& h : hits) {
+    EXPECT_EQ(h.traversal, "ref");
+    EXPECT_NEAR(h.meta["x"].get<double>(), 15, 2.5);
+  }
+  // By latitude and longitude: 0.001 degrees of latitude is 111 m.
+  revisit::client::QueryOptions geo;
+  geo.k = 10;
+  geo.near = revisit::client::NearFilter{59.912, 10.75, 150, true};
+  const auto around = c.Query("m", probe, geo);
+  ASSERT_EQ(around.size(), 3u);  // g1, g2, g3
+  for (const auto& h : around) EXPECT_NEAR(h.meta["lat"].get<double>(), 59.912, 0.0011);
+  // A time window keeps only places captured in it (places without a timestamp are left out).
+  revisit::client::QueryOptions window;
+  window.k = 10;
+  window.time_from = 1060;
+  window.time_to = 1180;
+  const auto recent = c.Query("m", probe, window);
+  ASSERT_EQ(recent.size(), 3u);
+  for (const auto& h : recent) {
+    ASSERT_TRUE(h.timestamp);
+    EXPECT_GE(*h.timestamp, 1060);
+    EXPECT_LE(*h.timestamp, 1180);
+  }
+  // The same filters in a sequence query.
+  revisit::client::SequenceOptions so;
+  so.k = 3;
+  so.near = revisit::client::NearFilter{15, 0.5, 2.5, false};
+  const auto seq = c.QuerySequence("m", {{Jpeg(Revisit(PlaceImage(14), 1)), {}}, {Jpeg(Revisit(PlaceImage(15), 2)), {}}}, so);
+  ASSERT_FALSE(seq.candidates.empty());
+  for (const auto& h : seq.candidates) EXPECT_NEAR(h.meta["x"].get<double>(), 15, 2.5);
+  EXPECT_EQ(seq.candidates[0].seq, 15);
+  // Malformed filters are refused.
+  const auto q = uint8_t(revisit::proto::MessageType::kQuery);
+  ExpectCode("bad_request", [&] { c.Call(q, {{"map", "m"}, {"near", {{"x", 1}, {"radius", 2}}}}, probe); });
+  ExpectCode("bad_request", [&] { c.Call(q, {{"map", "m"}, {"near", {{"lat", 95}, {"lon", 0}, {"radius", 2}}}}, probe); });
+  ExpectCode("bad_request", [&] { c.Call(q, {{"map", "m"}, {"time", {{"from", "noon"}}}}, probe); });
+}

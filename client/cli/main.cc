@@ -9,6 +9,7 @@
 #include <fstream>
 #include <functional>
 #include <iostream>
+#include <optional>
 #include <sstream>
 
 #include <CLI/CLI.hpp>
@@ -250,6 +251,14 @@ int main(int argc, char** argv) {
   query->add_flag("--json", json_out, "one JSON object per line, in argument order");
   query->add_option("--exclude", exclude, "skip places of this traversal (repeatable)");
   query->add_option("--traversal", only, "only places of this traversal (repeatable)");
+  std::vector<double> near, near_latlon;
+  std::optional<double> after, before;
+  query->add_option("--near", near, "only places whose meta x, y lie within RADIUS metres of X Y")
+      ->expected(3)->type_name("X Y RADIUS");
+  query->add_option("--near-latlon", near_latlon, "only places whose meta lat, lon lie within RADIUS metres of LAT LON")
+      ->expected(3)->type_name("LAT LON RADIUS");
+  query->add_option("--after", after, "only places with a timestamp at or after this (Unix seconds)");
+  query->add_option("--before", before, "only places with a timestamp at or before this (Unix seconds)");
   query->add_option("--max-distance", max_distance, "drop candidates farther than this descriptor distance (not with --sequence)");
   query->add_option("--sequence", sequence,
                     "treat the inputs as one ordered stream: each result is for the window of the last N inputs ending "
@@ -376,6 +385,11 @@ int main(int argc, char** argv) {
       o.exclude_traversals = exclude;
       o.traversals = only;
       o.max_distance = static_cast<float>(max_distance);
+      if (!near.empty() && !near_latlon.empty()) throw ClientError("bad_request", "give --near or --near-latlon, not both");
+      if (!near.empty()) o.near = revisit::client::NearFilter{near[0], near[1], near[2], false};
+      if (!near_latlon.empty()) o.near = revisit::client::NearFilter{near_latlon[0], near_latlon[1], near_latlon[2], true};
+      o.time_from = after;
+      o.time_to = before;
       std::vector<revisit::client::QueryResult> results;
       auto read_descriptor = [](const std::string& f) {
         std::istringstream ss(ReadFile(f));
@@ -394,6 +408,9 @@ int main(int argc, char** argv) {
         so.traversals = only;
         so.min_velocity = velocity[0];
         so.max_velocity = velocity[1];
+        so.near = o.near;
+        so.time_from = o.time_from;
+        so.time_to = o.time_to;
         revisit::client::SequenceWindow w(c, map_name, sequence, so);
         for (const auto& f : inputs)
           results.push_back(OneQuery([&] { return by_descriptor ? w.PushDescriptor(read_descriptor(f)) : w.Push(ReadFile(f)); }));

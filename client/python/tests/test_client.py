@@ -58,6 +58,22 @@ def test_pipelined_uploads_report_progress_and_are_retry_safe(server):
         assert c.map_info(m)["places"] == 19
 
 
+def test_position_and_time_filters(server):
+    with revisit.Client(server) as c:
+        m = fresh_map(c)
+        c.upload_many(m, [{"traversal": "t", "image": place_image(400 + i), "seq": i, "timestamp": 100.0 * i,
+                           "meta": {"x": float(i), "y": 0.0, "lat": 48.0 + 0.001 * i, "lon": 11.0}} for i in range(10)])
+        probe = place_image(401, noise=3)
+        near = c.query(m, probe, k=10, near=(7, 0, 1.5))
+        assert sorted(x["seq"] for x in near) == [6, 7, 8]
+        geo = c.query(m, probe, k=10, near={"lat": 48.0, "lon": 11.0, "radius": 120})
+        assert sorted(x["seq"] for x in geo) == [0, 1]
+        recent = c.query(m, probe, k=10, time_window=(450, None))
+        assert sorted(x["seq"] for x in recent) == [5, 6, 7, 8, 9]
+        cands, _ = c.query_sequence(m, [probe], k=10, time_window=(None, 150))
+        assert sorted(x["seq"] for x in cands) == [0, 1]
+
+
 def test_each_protocol_error_is_its_own_exception_class(server):
     with revisit.Client(server) as c:
         with pytest.raises(revisit.UnknownMap) as e:
