@@ -22,7 +22,7 @@
 //                     time plus a loopback round trip. by_descriptor = 1: every frame a descriptor,
 //                     no inference, so the alignment's own cost shows
 // Run: ./build/bench/revisit-bench --benchmark_repetitions=5 --benchmark_report_aggregates_only=true
-// and compare the medians' rates (see README, "Benchmarks").
+// and compare the medians' rates (see docs/benchmarks.md).
 #include <unistd.h>
 
 #include <filesystem>

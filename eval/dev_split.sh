@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Scores methods on the four held-out development pairings of ../shared/datasets (the frames
 # the shipped model never trained on: Gardens Point 70-99, Nordland files 2000-2499) and
-# writes one report per pairing under OUT_DIR (default runs/dev). This produced the README's
+# writes one report per pairing under OUT_DIR (default runs/dev). This produced docs/evaluation.md's
 # development-split table.
 #
 # Usage: eval/dev_split.sh PATH/TO/revisit-eval [OUT_DIR] [-- extra revisit-eval args]

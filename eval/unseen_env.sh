@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The unseen-environment check of README ("On an environment it was not trained on"): trains a
+# The unseen-environment check of docs/model.md ("On an environment it was not trained on"): trains a
 # model with the shipped settings on Nordland only (train/data/nordland_only.json), then scores
 # it with revisit-eval on all 100 Gardens Point frames (a campus walk the model never saw: other
 # camera, city instead of railway, day/night instead of summer/winter) against generic

@@ -50,7 +50,7 @@ class RequestHandler {
   int Drain(int grace_ms);
   void StopWorkers();
 
-  // Prometheus text exposition of every counter (the /metrics page; names in the README).
+  // Prometheus text exposition of every counter (the /metrics page; names in docs/operations.md).
   std::string PrometheusText();
   // Ready to serve: model and database loaded (they are, once a handler exists) and not draining.
   bool Ready(std::string* why) const;

@@ -39,7 +39,7 @@ struct DataSet {
   nlohmann::json description;  // the config as read, for the sidecar's provenance
 };
 
-// Parses a data config (format: README.md, "The model and how to retrain it") and checks every folder, file count, alignment
+// Parses a data config (format: docs/model.md, "Data configs") and checks every folder, file count, alignment
 // claim and CSV before anything is loaded. Relative paths resolve against `base_dir`.
 // Throws std::runtime_error listing every problem found.
 DataSet ReadDataConfig(const nlohmann::json& config, const std::string& base_dir);

@@ -49,7 +49,7 @@ int main(int argc, char** argv) {
   float whiten = 0.5f;
   int pca_dims = 0, aug_copies = 0;
   std::string trunk_pool = "1x1", tune_from;
-  app.add_option("--data", data_path, "training data config (JSON; see README.md, \"The model and how to retrain it\")")->required()->check(CLI::ExistingFile);
+  app.add_option("--data", data_path, "training data config (JSON; see docs/model.md, \"Data configs\")")->required()->check(CLI::ExistingFile);
   app.add_option("--arch", arch_name, "architecture: caffenet4 (the paper's) or squeezenet_fire2..9 (for an ONNX trunk see --trunk-onnx)")->capture_default_str();
   app.add_option("--dim", dim, "descriptor dimension")->capture_default_str();
   app.add_option("--init-prototxt", prototxt, "Caffe deploy.prototxt to initialise from (layers matched by name)");
