@@ -248,7 +248,14 @@ nlohmann::json Client::Hello(const std::string& client_name) {
   if (!impl_->token.empty()) h["token"] = impl_->token;
   return Call(uint8_t(MessageType::kHello), h).first;
 }
-void Client::CreateMap(const std::string& map) { Call(uint8_t(MessageType::kCreateMap), {{"map", map}}); }
+void Client::CreateMap(const std::string& map, bool keep_images) {
+  nlohmann::json h = {{"map", map}};
+  if (keep_images) h["keep_images"] = true;
+  Call(uint8_t(MessageType::kCreateMap), h);
+}
+int64_t Client::RedescribeMap(const std::string& map) {
+  return Call(uint8_t(MessageType::kRedescribeMap), {{"map", map}}).first.value("total", int64_t(0));
+}
 void Client::DeleteMap(const std::string& map) { Call(uint8_t(MessageType::kDeleteMap), {{"map", map}}); }
 nlohmann::json Client::ListMaps() { return Call(uint8_t(MessageType::kListMaps), nlohmann::json::object()).first["maps"]; }
 nlohmann::json Client::MapInfo(const std::string& map) { return Call(uint8_t(MessageType::kMapInfo), {{"map", map}}).first; }

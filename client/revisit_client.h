@@ -133,7 +133,12 @@ class Client {
 
   // Sends hello (with the connection's token, if any). Returns the server's answer.
   nlohmann::json Hello(const std::string& client_name = "revisit-client");
-  void CreateMap(const std::string& map);
+  // keep_images: the server stores each upload's image too, so that RedescribeMap can move the
+  // map to another model later (costs the images' bytes; map info shows them).
+  void CreateMap(const std::string& map, bool keep_images = false);
+  // Starts re-describing a map that keeps images with the server's current model (in the
+  // background; progress in MapInfo's "redescribe"). Returns the number of images to describe.
+  int64_t RedescribeMap(const std::string& map);
   void DeleteMap(const std::string& map);
   nlohmann::json ListMaps();                    // [{name, places, traversals, model_compatible}]
   nlohmann::json MapInfo(const std::string& map);

@@ -18,6 +18,7 @@ const char* MessageName(uint8_t type) {
     case MessageType::kStats: return "stats";
     case MessageType::kDeletePlaces: return "delete_places";
     case MessageType::kQuerySequence: return "query_sequence";
+    case MessageType::kRedescribeMap: return "redescribe_map";
     case MessageType::kError: return "error";
   }
   return "unknown";

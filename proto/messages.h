@@ -25,6 +25,7 @@ enum class MessageType : uint8_t {
   kStats = 0x09,
   kDeletePlaces = 0x0A,
   kQuerySequence = 0x0B,
+  kRedescribeMap = 0x0C,
   kError = 0x7F,  // only ever sent by the server
 };
 

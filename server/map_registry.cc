@@ -127,13 +127,13 @@ std::shared_ptr<MapRegistry::MapState> MapRegistry::Find(const std::string& name
   return it->second;
 }
 
-bool MapRegistry::Create(const std::string& name, Error* error) {
+bool MapRegistry::Create(const std::string& name, Error* error, bool keep_images) {
   if (!proto::IsValidName(name)) {
     *error = {errc::kBadRequest, "invalid map name '" + name + "' (1-64 characters of A-Z a-z 0-9 _ . -)"};
     return false;
   }
   storage::MapRow row;
-  storage::Status s = db_->CreateMap(name, model_identity_, dim_, &row);
+  storage::Status s = db_->CreateMap(name, model_identity_, dim_, &row, keep_images);
   if (!s.ok) {
     *error = FromStorage(s);
     return false;
@@ -173,7 +173,7 @@ std::vector<MapRegistry::MapSummary> MapRegistry::Summaries() {
   std::vector<MapSummary> out;
   for (auto& m : all) {
     std::shared_lock<std::shared_mutex> ml(m->mu);
-    out.push_back({m->row.name, m->places.size(), m->index->size(), m->compatible, m->dirty.load()});
+    out.push_back({m->row.name, m->places.size(), m->index->size(), m->compatible.load(), m->dirty.load()});
   }
   return out;
 }
@@ -190,7 +190,7 @@ nlohmann::json MapRegistry::List() {
     std::shared_lock<std::shared_mutex> ml(m->mu);
     // next_seq has one entry per traversal that holds places.
     maps.push_back({{"name", name}, {"places", m->places.size()}, {"traversals", m->next_seq.size()},
-                    {"model_compatible", m->compatible}});
+                    {"model_compatible", m->compatible.load()}});
   }
   return maps;
 }
@@ -198,6 +198,8 @@ nlohmann::json MapRegistry::List() {
 bool MapRegistry::Info(const std::string& name, nlohmann::json* out, Error* error) {
   auto m = Find(name, error, false);
   if (!m) return false;
+  int64_t image_count = 0, image_bytes = 0;
+  if (m->row.keep_images) db_->ImageStats(m->row.id, &image_count, &image_bytes);
   nlohmann::json travs = nlohmann::json::array();
   for (const auto& t : db_->Traversals(m->row.id))
     travs.push_back({{"name", t.name}, {"places", t.places}, {"first_seq", t.first_seq}, {"last_seq", t.last_seq}});
@@ -206,7 +208,12 @@ bool MapRegistry::Info(const std::string& name, nlohmann::json* out, Error* erro
           {"places", m->places.size()},
           {"traversals", travs},
           {"created_at", m->row.created_at},
-          {"model", {{"identity", m->row.model_identity}, {"dim", m->row.dim}, {"compatible", m->compatible}}},
+          {"model", {{"identity", m->row.model_identity}, {"dim", m->row.dim}, {"compatible", m->compatible.load()}}},
+          {"images", {{"kept", m->row.keep_images}, {"count", image_count}, {"bytes", image_bytes}}},
+          {"redescribe",
+           {{"state", m->redescribe_state.empty() ? "never" : m->redescribe_state},
+            {"done", m->redescribe_done.load()},
+            {"total", m->redescribe_total.load()}}},
           {"index",
            {{"type", "flann_kdtree_forest"},
             {"trees", index_options_.trees},
@@ -221,6 +228,12 @@ bool MapRegistry::StillListed(const std::string& map, const std::shared_ptr<MapS
   if (!m->deleted) return true;
   *error = {errc::kUnknownMap, "map '" + map + "' was deleted"};
   return false;
+}
+
+bool MapRegistry::KeepsImages(const std::string& map) {
+  Error ignored;
+  auto m = Find(map, &ignored, false);
+  return m && m->row.keep_images;
 }
 
 bool MapRegistry::CheckUsable(const std::string& name, Error* error) { return Find(name, error, true) != nullptr; }
@@ -280,7 +293,7 @@ bool MapRegistry::CheckRetry(const std::string& map, const storage::PlaceRow& pl
 }
 
 bool MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, const std::vector<float>& descriptor,
-                           storage::PlaceRow* stored, bool* duplicate, Error* error) {
+                           storage::PlaceRow* stored, bool* duplicate, Error* error, const std::string* image) {
   *duplicate = false;
   auto m = Find(map, error, true);
   if (!m) return false;
@@ -300,7 +313,7 @@ bool MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, cons
     auto it = m->next_seq.find(place.traversal);
     place.seq = it == m->next_seq.end() ? 0 : it->second;
   }
-  storage::Status s = db_->AddPlace(&place, descriptor.data(), m->row.dim);
+  storage::Status s = db_->AddPlace(&place, descriptor.data(), m->row.dim, m->row.keep_images ? image : nullptr);
   if (!s.ok) {
     *error = FromStorage(s);
     return false;
@@ -537,6 +550,119 @@ int MapRegistry::SaveDirtyIndexes() {
     saved += SaveIndex(*m) ? 1 : 0;
   }
   return saved;
+}
+
+MapRegistry::~MapRegistry() { StopJobs(); }
+
+void MapRegistry::StopJobs() {
+  stopping_jobs_ = true;
+  std::vector<std::thread> jobs;
+  {
+    std::lock_guard<std::mutex> lock(jobs_mu_);
+    jobs.swap(jobs_);
+  }
+  for (auto& t : jobs)
+    if (t.joinable()) t.join();
+}
+
+bool MapRegistry::Redescribe(const std::string& map, DescribeFn describe, int64_t* total, Error* error) {
+  auto m = Find(map, error, false);
+  if (!m) return false;
+  if (!m->row.keep_images) {
+    *error = {errc::kBadRequest, "map '" + map + "' was not created with keep_images, so its images are gone; "
+                                 "re-upload its folders into a new map"};
+    return false;
+  }
+  if (m->compatible) {
+    *error = {errc::kBadRequest, "map '" + map + "' is already described by the running model"};
+    return false;
+  }
+  if (stopping_jobs_) {
+    *error = {errc::kShuttingDown, "server is shutting down"};
+    return false;
+  }
+  if (m->redescribing.exchange(true)) {
+    *error = {errc::kBadRequest, "map '" + map + "' is being re-described already (see map_info)"};
+    return false;
+  }
+  int64_t count = 0, bytes = 0;
+  storage::Status s = db_->ImageStats(m->row.id, &count, &bytes);
+  if (!s.ok) {
+    m->redescribing = false;
+    *error = FromStorage(s);
+    return false;
+  }
+  *total = count;
+  m->redescribe_total = count;
+  m->redescribe_done = 0;
+  {
+    std::unique_lock<std::shared_mutex> ml(m->mu);
+    m->redescribe_state = "running";
+  }
+  log_(LogLevel::kInfo, "map '" + map + "': re-describing " + std::to_string(count) + " kept images with the running model");
+  std::lock_guard<std::mutex> lock(jobs_mu_);
+  jobs_.emplace_back([this, m, describe = std::move(describe)] { RunRedescribe(m, describe); });
+  return true;
+}
+
+void MapRegistry::RunRedescribe(std::shared_ptr<MapState> m, DescribeFn describe) {
+  auto finish = [&](const std::string& state) {
+    {
+      std::unique_lock<std::shared_mutex> ml(m->mu);
+      m->redescribe_state = state;
+    }
+    m->redescribing = false;
+    log_(state == "done" ? LogLevel::kInfo : LogLevel::kWarning, "map '" + m->row.name + "': re-describe " + state);
+  };
+  std::vector<int64_t> ids;
+  std::vector<float> rows;
+  storage::Status s = db_->ForEachImage(m->row.id, [&](int64_t id, const std::string& image) {
+    if (stopping_jobs_ || m->deleted) return storage::Status::Error("stopped", "stopped");
+    std::vector<float> d;
+    std::string why;
+    if (!describe(image, &d, &why))
+      return storage::Status::Error("describe", "place " + std::to_string(id) + ": " + why);
+    if (static_cast<int>(d.size()) != dim_) return storage::Status::Error("describe", "descriptor of the wrong size");
+    ids.push_back(id);
+    rows.insert(rows.end(), d.begin(), d.end());
+    ++m->redescribe_done;
+    return storage::Status::Ok();
+  });
+  if (!s.ok) return finish(s.code == "stopped" ? "stopped: the server is shutting down or the map was deleted"
+                                               : "failed: " + s.message + " (nothing was changed)");
+  // The switch, with no writer in between: places deleted meanwhile are left out.
+  std::lock_guard<std::mutex> w(m->write_mu);
+  if (m->deleted) return finish("stopped: the map was deleted");
+  std::vector<int64_t> keep_ids;
+  std::vector<float> keep_rows;
+  {
+    std::shared_lock<std::shared_mutex> ml(m->mu);
+    for (size_t i = 0; i < ids.size(); ++i)
+      if (m->places.count(ids[i])) {
+        keep_ids.push_back(ids[i]);
+        keep_rows.insert(keep_rows.end(), rows.begin() + i * dim_, rows.begin() + (i + 1) * dim_);
+      }
+    if (keep_ids.size() != m->places.size()) return finish("failed: some places have no kept image (nothing was changed)");
+  }
+  s = db_->ReplaceDescriptors(m->row.id, model_identity_, dim_, keep_ids, keep_rows);
+  if (!s.ok) return finish("failed: " + s.message + " (nothing was changed)");
+  auto index = std::make_unique<index::PlaceIndex>(dim_, index_options_);
+  index->Build(keep_ids, keep_rows.data(), keep_ids.size());
+  {
+    // Lock order: write_mu (held), mu_, then the map's mu.
+    std::unique_lock<std::shared_mutex> table(mu_);
+    std::unique_lock<std::shared_mutex> ml(m->mu);
+    m->index = std::move(index);
+    m->row.model_identity = model_identity_;
+    m->row.dim = dim_;
+    m->index_state = "rebuilt (re-described by the running model)";
+    m->compatible = true;
+    m->redescribe_state = "done";
+  }
+  m->dirty = true;
+  m->redescribing = false;
+  log_(LogLevel::kInfo, "map '" + m->row.name + "': re-described " + std::to_string(keep_ids.size()) +
+                            " places; it is served by the running model now");
 }
 
 }  // namespace revisit::server

@@ -18,6 +18,7 @@
 #include <optional>
 #include <shared_mutex>
 #include <string>
+#include <thread>
 #include <unordered_map>
 #include <vector>
 
@@ -93,10 +94,14 @@ class MapRegistry {
   bool LoadAll(std::string* error);
 
   // All return false and fill *error (code + message) on failure.
-  bool Create(const std::string& name, proto::Error* error);
+  // keep_images: the map stores every upload's image with its place, so that Redescribe can
+  // move it to another model later.
+  bool Create(const std::string& name, proto::Error* error, bool keep_images = false);
   bool Delete(const std::string& name, proto::Error* error);
   nlohmann::json List();
   bool Info(const std::string& name, nlohmann::json* out, proto::Error* error);
+  // Whether the map stores its uploads' images (false for an unknown map).
+  bool KeepsImages(const std::string& map);
   // Checks that a map exists and is usable with this model (before any inference is spent).
   bool CheckUsable(const std::string& name, proto::Error* error);
   // An upload with a seq (>= 0) names its place: the same traversal, seq and image bytes
@@ -109,8 +114,21 @@ class MapRegistry {
   // Stores a place (committed before returning) and makes it searchable. seq < 0: next in traversal.
   // Checks again as CheckRetry does (a concurrent upload of the same place): a duplicate is not
   // stored again, *stored is the place already there and *duplicate is set.
+  // `image`: the uploaded bytes, stored with the place when the map keeps images.
   bool AddPlace(const std::string& map, storage::PlaceRow place, const std::vector<float>& descriptor,
-                storage::PlaceRow* stored, bool* duplicate, proto::Error* error);
+                storage::PlaceRow* stored, bool* duplicate, proto::Error* error, const std::string* image = nullptr);
+
+  // Describes a kept image with the running model (blocking; called on a job's own thread).
+  using DescribeFn = std::function<bool(const std::string& image, std::vector<float>* out, std::string* why)>;
+  // Starts moving a map that keeps images to the running model, in the background: every kept
+  // image is described again, then, in one transaction, the descriptors are replaced and the
+  // map records the running model; the index is rebuilt and the map becomes usable. Until the
+  // switch nothing changes (a map made by another model refuses queries and uploads as before).
+  // Progress and outcome are in Info ("redescribe"). *total: the images to describe.
+  bool Redescribe(const std::string& map, DescribeFn describe, int64_t* total, proto::Error* error);
+  // Stops running jobs (they give up; nothing is switched) and waits for them. Called at shutdown.
+  void StopJobs();
+  ~MapRegistry();
   // Deletes a traversal's places (all, or those at `seq`) from the database and the index.
   // *deleted: how many. unknown_place when the traversal or seq does not exist.
   bool DeletePlaces(const std::string& map, const std::string& traversal, std::optional<int64_t> seq,
@@ -141,7 +159,11 @@ class MapRegistry {
  private:
   struct MapState {
     storage::MapRow row;
-    bool compatible = true;  // made by the running model
+    std::atomic<bool> compatible{true};  // made by the running model (set under mu_ and this map's mu)
+    // A re-describe job (Redescribe): state text under `mu`, progress counters.
+    std::string redescribe_state;  // "" (never), "running", "done", "failed: ...", "stopped: ..."
+    std::atomic<int64_t> redescribe_done{0}, redescribe_total{0};
+    std::atomic<bool> redescribing{false};
     std::unique_ptr<index::PlaceIndex> index;
     std::shared_mutex mu;  // guards places and traversal seq counters
     std::unordered_map<int64_t, storage::PlaceRow> places;
@@ -181,6 +203,10 @@ class MapRegistry {
   std::function<void(LogLevel, const std::string&)> log_;
   std::shared_mutex mu_;
   std::map<std::string, std::shared_ptr<MapState>> maps_;
+  void RunRedescribe(std::shared_ptr<MapState> m, DescribeFn describe);
+  std::mutex jobs_mu_;
+  std::vector<std::thread> jobs_;
+  std::atomic<bool> stopping_jobs_{false};
 };
 
 }  // namespace revisit::server

@@ -3,6 +3,7 @@
 #include <cmath>
 #include <limits>
 #include <type_traits>
+#include <future>
 #include <optional>
 #include <thread>
 
@@ -207,7 +208,8 @@ bool RequestHandler::Authorize(const Frame& request, Session* session, const nlo
   Role needed = Role::kRead;
   switch (type) {
     case MessageType::kCreateMap:
-    case MessageType::kDeleteMap: needed = Role::kAdmin; break;
+    case MessageType::kDeleteMap:
+    case MessageType::kRedescribeMap: needed = Role::kAdmin; break;
     case MessageType::kUpload:
     case MessageType::kDeletePlaces: needed = Role::kWrite; break;
     default: break;
@@ -416,15 +418,32 @@ void RequestHandler::Dispatch(Frame request, Session* session, Reply& reply) {
                                                     {"input_width", spec.input_width},
                                                     {"input_height", spec.input_height}}}}));
     }
+    case MessageType::kRedescribeMap: {
+      std::string map;
+      if (!Required(h, "map", &map, &why)) return Fail(request, reply, errc::kBadRequest, why);
+      OnWorkPool(std::move(request), std::move(reply), [this, map, who](Frame& request, Reply& reply) {
+        proto::Error e;
+        int64_t total = 0;
+        if (!registry_->Redescribe(map, [this](const std::string& image, std::vector<float>* out, std::string* why) {
+              return DescribeBlocking(image, out, why);
+            }, &total, &e))
+          return Fail(request, reply, e.code, e.message);
+        spdlog::info("map '{}': re-describe started (token {})", map, who);
+        Finish(request, reply, proto::MakeResponse(request, {{"map", map}, {"started", true}, {"total", total}}));
+      });
+      return;
+    }
     case MessageType::kCreateMap:
     case MessageType::kDeleteMap:
     case MessageType::kMapInfo: {
       std::string map;
-      if (!Required(h, "map", &map, &why)) return Fail(request, reply, errc::kBadRequest, why);
-      OnWorkPool(std::move(request), std::move(reply), [this, map, type, who](Frame& request, Reply& reply) {
+      bool keep_images = false;
+      if (!Required(h, "map", &map, &why) || !Optional(h, "keep_images", &keep_images, &why))
+        return Fail(request, reply, errc::kBadRequest, why);
+      OnWorkPool(std::move(request), std::move(reply), [this, map, type, who, keep_images](Frame& request, Reply& reply) {
         proto::Error e;
         nlohmann::json info;
-        bool ok = type == MessageType::kCreateMap   ? registry_->Create(map, &e)
+        bool ok = type == MessageType::kCreateMap   ? registry_->Create(map, &e, keep_images)
                   : type == MessageType::kDeleteMap ? registry_->Delete(map, &e)
                                                     : registry_->Info(map, &info, &e);
         if (!ok) return Fail(request, reply, e.code, e.message);
@@ -574,6 +593,48 @@ void RequestHandler::DescribeImages(Frame request, Reply reply, std::vector<Slic
   });
 }
 
+bool RequestHandler::DescribeBlocking(const std::string& bytes, std::vector<float>* out, std::string* why) {
+  inference::ImageHeader header;
+  if (!inference::InspectImage(bytes.data(), bytes.size(), &header, why)) {
+    *why = "kept image is " + *why;
+    return false;
+  }
+  cv::Mat image;
+  try {
+    image = cv::imdecode(cv::Mat(1, static_cast<int>(bytes.size()), CV_8U, const_cast<char*>(bytes.data())),
+                         cv::IMREAD_COLOR);
+  } catch (const cv::Exception&) {
+  }
+  if (image.empty()) {
+    *why = "kept image does not decode";
+    return false;
+  }
+  std::vector<float> input(pool_->spec().InputFloats());
+  inference::Preprocess(image, pool_->spec(), input.data());
+  // Background work: wait for room in the queue rather than fail.
+  for (;;) {
+    if (draining_) {
+      *why = "server is shutting down";
+      return false;
+    }
+    auto result = std::make_shared<std::promise<std::pair<bool, std::vector<float>>>>();
+    auto done = result->get_future();
+    if (!pool_->Submit(input, [result](bool ok, std::vector<float> d, const std::string&) {
+          result->set_value({ok, std::move(d)});
+        })) {
+      std::this_thread::sleep_for(std::chrono::milliseconds(20));
+      continue;
+    }
+    auto [ok, d] = done.get();
+    if (!ok) {
+      *why = "inference failed";
+      return false;
+    }
+    *out = std::move(d);
+    return true;
+  }
+}
+
 void RequestHandler::DescribeThen(Frame request, Reply reply, std::function<void(std::vector<float>, Reply&)> then) {
   std::vector<Slice> whole{{0, request.body.size()}};
   DescribeImages(std::move(request), std::move(reply), std::move(whole),
@@ -626,12 +687,15 @@ void RequestHandler::HandleUpload(Frame request, nlohmann::json h, Reply reply) 
   if (!registry_->CheckRetry(map, place, &stored, &duplicate, &e)) return Fail(request, reply, e.code, e.message);
   if (duplicate) return respond(request, reply, stored, true);
   const Frame req_copy_header{request.type, request.flags, request.request_id, {}, {}};
+  // A map that keeps images stores the bytes with the place (one copy, only for such maps).
+  std::shared_ptr<const std::string> image;
+  if (registry_->KeepsImages(map)) image = std::make_shared<const std::string>(request.body);
   DescribeThen(std::move(request), std::move(reply),
-               [this, req_copy_header, map, place, respond](std::vector<float> d, Reply& reply) mutable {
+               [this, req_copy_header, map, place, respond, image](std::vector<float> d, Reply& reply) mutable {
                  proto::Error e;
                  storage::PlaceRow stored;
                  bool duplicate = false;
-                 if (!registry_->AddPlace(map, place, d, &stored, &duplicate, &e))
+                 if (!registry_->AddPlace(map, place, d, &stored, &duplicate, &e, image.get()))
                    return Fail(req_copy_header, reply, e.code, e.message);
                  respond(req_copy_header, reply, stored, duplicate);
                });

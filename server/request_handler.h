@@ -75,6 +75,8 @@ class RequestHandler {
   void HandleQuery(proto::Frame request, nlohmann::json header, Reply reply);
   void HandleDescribe(proto::Frame request, Reply reply);
   void HandleQuerySequence(proto::Frame request, nlohmann::json header, Reply reply);
+  // Describes one image and waits for it (for background jobs, never on I/O or work threads).
+  bool DescribeBlocking(const std::string& bytes, std::vector<float>* out, std::string* why);
   // A byte range [offset, offset + size) of a request's body.
   struct Slice {
     size_t offset = 0, size = 0;

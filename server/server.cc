@@ -254,6 +254,7 @@ void Server::Shutdown() {
   if (saver_.joinable()) saver_.join();
   const int left = handler_->Drain(options_.shutdown_grace_ms);
   if (left > 0) spdlog::warn("{} request(s) still in flight after the grace period", left);
+  registry_->StopJobs();  // re-describe jobs use the inference pool
   pool_->Stop();
   handler_->StopWorkers();
   const int saved = registry_->SaveDirtyIndexes();

@@ -89,6 +89,9 @@ CREATE INDEX IF NOT EXISTS places_by_map ON places(map_id, id);
 CREATE TABLE IF NOT EXISTS descriptors (
   place_id INTEGER PRIMARY KEY REFERENCES places(id) ON DELETE CASCADE,
   data BLOB NOT NULL);
+CREATE TABLE IF NOT EXISTS images (
+  place_id INTEGER PRIMARY KEY REFERENCES places(id) ON DELETE CASCADE,
+  data BLOB NOT NULL);
 CREATE TABLE IF NOT EXISTS index_blobs (
   map_id INTEGER PRIMARY KEY REFERENCES maps(id) ON DELETE CASCADE,
   data BLOB NOT NULL,
@@ -181,6 +184,17 @@ Status Database::Migrate() {
     }
     Status unique = Exec("CREATE UNIQUE INDEX IF NOT EXISTS places_one_per_seq ON places(traversal_id, seq)");
     if (!unique.ok) return unique;
+    // 3 -> 4: a map may keep its uploaded images (table images, made above) to be re-described
+    // by another model.
+    bool has_keep = false;
+    {
+      Stmt cols(db_, "SELECT 1 FROM pragma_table_info('maps') WHERE name = 'keep_images'");
+      has_keep = cols.Step() == SQLITE_ROW;
+    }
+    if (!has_keep) {
+      Status add = Exec("ALTER TABLE maps ADD COLUMN keep_images INTEGER NOT NULL DEFAULT 0");
+      if (!add.ok) return add;
+    }
     Stmt up(db_, "INSERT OR REPLACE INTO meta(key, value) VALUES ('schema_version', ?)");
     up.Bind(1, std::to_string(kSchemaVersion));
     if (up.Step() != SQLITE_DONE) return up.Error("cannot record schema version");
@@ -189,32 +203,34 @@ Status Database::Migrate() {
   return Status::Ok();
 }
 
-Status Database::CreateMap(const std::string& name, const std::string& model_identity, int dim, MapRow* out) {
+Status Database::CreateMap(const std::string& name, const std::string& model_identity, int dim, MapRow* out,
+                           bool keep_images) {
   std::lock_guard<std::mutex> lock(mu_);
-  Stmt s(db_, "INSERT INTO maps(name, model_identity, dim, created_at) VALUES (?, ?, ?, ?)");
+  Stmt s(db_, "INSERT INTO maps(name, model_identity, dim, created_at, keep_images) VALUES (?, ?, ?, ?, ?)");
   const double now = Now();
-  s.Bind(1, name).Bind(2, model_identity).Bind(3, int64_t(dim)).Bind(4, now);
+  s.Bind(1, name).Bind(2, model_identity).Bind(3, int64_t(dim)).Bind(4, now).Bind(5, int64_t(keep_images ? 1 : 0));
   int rc = s.Step();
   if (rc == SQLITE_CONSTRAINT) return Status::Error("exists", "map '" + name + "' already exists");
   if (rc != SQLITE_DONE) return s.Error("cannot create map");
-  if (out) *out = MapRow{sqlite3_last_insert_rowid(db_), name, model_identity, dim, now};
+  if (out) *out = MapRow{sqlite3_last_insert_rowid(db_), name, model_identity, dim, now, keep_images};
   return Status::Ok();
 }
 
 std::vector<MapRow> Database::ListMaps() {
   std::lock_guard<std::mutex> lock(mu_);
   std::vector<MapRow> out;
-  Stmt s(db_, "SELECT id, name, model_identity, dim, created_at FROM maps ORDER BY name");
-  while (s.Step() == SQLITE_ROW) out.push_back({s.Int(0), s.Text(1), s.Text(2), int(s.Int(3)), s.Double(4)});
+  Stmt s(db_, "SELECT id, name, model_identity, dim, created_at, keep_images FROM maps ORDER BY name");
+  while (s.Step() == SQLITE_ROW)
+    out.push_back({s.Int(0), s.Text(1), s.Text(2), int(s.Int(3)), s.Double(4), s.Int(5) != 0});
   return out;
 }
 
 Status Database::GetMap(const std::string& name, MapRow* out) {
   std::lock_guard<std::mutex> lock(mu_);
-  Stmt s(db_, "SELECT id, name, model_identity, dim, created_at FROM maps WHERE name = ?");
+  Stmt s(db_, "SELECT id, name, model_identity, dim, created_at, keep_images FROM maps WHERE name = ?");
   s.Bind(1, name);
   if (s.Step() != SQLITE_ROW) return Status::Error("not_found", "no map named '" + name + "'");
-  *out = {s.Int(0), s.Text(1), s.Text(2), int(s.Int(3)), s.Double(4)};
+  *out = {s.Int(0), s.Text(1), s.Text(2), int(s.Int(3)), s.Double(4), s.Int(5) != 0};
   return Status::Ok();
 }
 
@@ -230,7 +246,7 @@ Status Database::DeleteMap(const std::string& name) {
   return Status::Ok();
 }
 
-Status Database::AddPlace(PlaceRow* place, const float* descriptor, int dim) {
+Status Database::AddPlace(PlaceRow* place, const float* descriptor, int dim, const std::string* image) {
   std::lock_guard<std::mutex> lock(mu_);
   Transaction tx(db_);
   if (!tx.ok()) return Status::Error("storage_error", std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
@@ -261,6 +277,11 @@ Status Database::AddPlace(PlaceRow* place, const float* descriptor, int dim) {
     Stmt ins(db_, "INSERT INTO descriptors(place_id, data) VALUES (?, ?)");
     ins.Bind(1, place->id).BindBlob(2, descriptor, sizeof(float) * size_t(dim));
     if (ins.Step() != SQLITE_DONE) return ins.Error("cannot insert descriptor");
+  }
+  if (image) {
+    Stmt ins(db_, "INSERT INTO images(place_id, data) VALUES (?, ?)");
+    ins.Bind(1, place->id).BindBlob(2, image->data(), image->size());
+    if (ins.Step() != SQLITE_DONE) return ins.Error("cannot insert image");
   }
   if (!tx.Commit()) return Status::Error("storage_error", std::string("commit failed: ") + sqlite3_errmsg(db_));
   return Status::Ok();
@@ -401,6 +422,64 @@ Status Database::LoadIndexBlob(int64_t map_id, IndexBlob* out) {
 void Database::Checkpoint() {
   std::lock_guard<std::mutex> lock(mu_);
   sqlite3_wal_checkpoint_v2(db_, nullptr, SQLITE_CHECKPOINT_TRUNCATE, nullptr, nullptr);
+}
+
+Status Database::ImageStats(int64_t map_id, int64_t* count, int64_t* bytes) {
+  std::lock_guard<std::mutex> lock(mu_);
+  Stmt s(db_, "SELECT COUNT(*), COALESCE(SUM(LENGTH(i.data)), 0) FROM images i JOIN places p ON p.id = i.place_id "
+              "WHERE p.map_id = ?");
+  s.Bind(1, map_id);
+  if (s.Step() != SQLITE_ROW) return s.Error("cannot count images");
+  *count = s.Int(0);
+  *bytes = s.Int(1);
+  return Status::Ok();
+}
+
+Status Database::ForEachImage(int64_t map_id, const std::function<Status(int64_t, const std::string&)>& fn) {
+  // One image at a time under the lock: a map's images need not fit in memory together.
+  int64_t after = 0;
+  for (;;) {
+    int64_t id = 0;
+    std::string data;
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      Stmt s(db_, "SELECT i.place_id, i.data FROM images i JOIN places p ON p.id = i.place_id "
+                  "WHERE p.map_id = ? AND i.place_id > ? ORDER BY i.place_id LIMIT 1");
+      s.Bind(1, map_id).Bind(2, after);
+      const int rc = s.Step();
+      if (rc == SQLITE_DONE) return Status::Ok();
+      if (rc != SQLITE_ROW) return s.Error("cannot read an image");
+      id = s.Int(0);
+      data = s.Blob(1);
+    }
+    Status st = fn(id, data);
+    if (!st.ok) return st;
+    after = id;
+  }
+}
+
+Status Database::ReplaceDescriptors(int64_t map_id, const std::string& model_identity, int dim,
+                                    const std::vector<int64_t>& ids, const std::vector<float>& rows) {
+  std::lock_guard<std::mutex> lock(mu_);
+  Transaction tx(db_);
+  if (!tx.ok()) return Status::Error("storage_error", std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
+  for (size_t i = 0; i < ids.size(); ++i) {
+    Stmt up(db_, "UPDATE descriptors SET data = ? WHERE place_id = ?");
+    up.BindBlob(1, rows.data() + i * size_t(dim), sizeof(float) * size_t(dim)).Bind(2, ids[i]);
+    if (up.Step() != SQLITE_DONE) return up.Error("cannot replace a descriptor");
+  }
+  {
+    Stmt up(db_, "UPDATE maps SET model_identity = ?, dim = ? WHERE id = ?");
+    up.Bind(1, model_identity).Bind(2, int64_t(dim)).Bind(3, map_id);
+    if (up.Step() != SQLITE_DONE) return up.Error("cannot record the map's model");
+  }
+  {
+    Stmt del(db_, "DELETE FROM index_blobs WHERE map_id = ?");
+    del.Bind(1, map_id);
+    if (del.Step() != SQLITE_DONE) return del.Error("cannot drop the saved index");
+  }
+  if (!tx.Commit()) return Status::Error("storage_error", std::string("commit failed: ") + sqlite3_errmsg(db_));
+  return Status::Ok();
 }
 
 }  // namespace revisit::storage

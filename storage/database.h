@@ -11,6 +11,7 @@
 
 #include <cstdint>
 #include <memory>
+#include <functional>
 #include <mutex>
 #include <optional>
 #include <string>
@@ -34,6 +35,7 @@ struct MapRow {
   std::string model_identity;  // hex SHA-256 of the model that made the map's descriptors
   int dim = 0;                 // floats per descriptor
   double created_at = 0;       // Unix seconds
+  bool keep_images = false;    // every upload's image is stored too (schema 4), so the map can be re-described
 };
 
 struct PlaceRow {
@@ -60,7 +62,7 @@ struct IndexBlob {
 
 class Database {
  public:
-  static constexpr int kSchemaVersion = 3;
+  static constexpr int kSchemaVersion = 4;
 
   // Opens (creating if needed) the database at `path` (":memory:" for tests). Fails when the
   // file is not a SQLite database or has a newer schema than this build knows.
@@ -69,14 +71,24 @@ class Database {
   Database(const Database&) = delete;
   Database& operator=(const Database&) = delete;
 
-  Status CreateMap(const std::string& name, const std::string& model_identity, int dim, MapRow* out);
+  Status CreateMap(const std::string& name, const std::string& model_identity, int dim, MapRow* out,
+                   bool keep_images = false);
   std::vector<MapRow> ListMaps();
   Status GetMap(const std::string& name, MapRow* out);
   // Deletes the map with its traversals, places, descriptors and index blob.
   Status DeleteMap(const std::string& name);
 
   // Inserts a place and its descriptor (dim floats) atomically; creates the traversal on first use.
-  Status AddPlace(PlaceRow* place, const float* descriptor, int dim);
+  Status AddPlace(PlaceRow* place, const float* descriptor, int dim, const std::string* image = nullptr);
+  // Kept images of a map (keep_images): their count and total bytes.
+  Status ImageStats(int64_t map_id, int64_t* count, int64_t* bytes);
+  // Calls fn(place_id, image bytes) for each kept image of the map, in place-id order; stops
+  // (and returns fn's status) at the first failure.
+  Status ForEachImage(int64_t map_id, const std::function<Status(int64_t, const std::string&)>& fn);
+  // In one transaction: the descriptors of `ids` (rows: ids.size() x dim floats) replace the
+  // stored ones, the map records the model that made them, and its saved index is dropped.
+  Status ReplaceDescriptors(int64_t map_id, const std::string& model_identity, int dim, const std::vector<int64_t>& ids,
+                            const std::vector<float>& rows);
   // Places of a map in insertion order (place id ascending) and their descriptors, row by row.
   Status LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::vector<float>* descriptors, int dim);
   // Deletes the places of one traversal: all of them, or those at `seq` (an older file may hold

@@ -842,3 +842,58 @@ TEST_F(ServerTest, position_and_time_filters_apply_inside_the_search) {
   ExpectCode("bad_request", [&] { c.Call(q, {{"map", "m"}, {"near", {{"lat", 95}, {"lon", 0}, {"radius", 2}}}}, probe); });
   ExpectCode("bad_request", [&] { c.Call(q, {{"map", "m"}, {"time", {{"from", "noon"}}}}, probe); });
 }
+
+TEST_F(ServerTest, a_map_that_keeps_images_moves_to_a_new_model_without_re_uploading) {
+  StartServer();
+  {
+    Client c = Connect();
+    c.CreateMap("kept", /*keep_images=*/true);
+    c.CreateMap("plain");
+    UploadPlaces(c, "kept", "t", 12);
+    UploadPlaces(c, "plain", "t", 4);
+    auto info = c.MapInfo("kept");
+    EXPECT_TRUE(info["images"]["kept"].get<bool>());
+    EXPECT_EQ(info["images"]["count"], 12);
+    EXPECT_GT(info["images"]["bytes"].get<int64_t>(), 12 * 1000);
+    EXPECT_FALSE(c.MapInfo("plain")["images"]["kept"].get<bool>());
+    EXPECT_EQ(c.MapInfo("plain")["images"]["count"], 0);
+    ExpectCode("bad_request", [&] { c.RedescribeMap("kept"); });  // already the running model's
+  }
+  StopServer();
+  // The server now runs "another model": the maps' recorded identity no longer matches.
+  sqlite3* db;
+  ASSERT_EQ(sqlite3_open(options_.db_path.c_str(), &db), SQLITE_OK);
+  ASSERT_EQ(sqlite3_exec(db, "UPDATE maps SET model_identity='0123456789abcdef'", nullptr, nullptr, nullptr), SQLITE_OK);
+  ASSERT_EQ(sqlite3_exec(db, "UPDATE descriptors SET data = zeroblob(512)", nullptr, nullptr, nullptr), SQLITE_OK);
+  sqlite3_close(db);
+  StartServer();
+  Client c = Connect();
+  const std::string probe = Jpeg(Revisit(PlaceImage(5), 5));
+  ExpectCode("model_mismatch", [&] { c.Query("kept", probe); });
+  ExpectCode("bad_request", [&] { c.RedescribeMap("plain"); });  // its images are gone
+  EXPECT_EQ(c.RedescribeMap("kept"), 12);
+  std::string state;
+  for (int i = 0; i < 600; ++i) {
+    const auto r = c.MapInfo("kept")["redescribe"];
+    state = r["state"];
+    if (state != "running") break;
+    std::this_thread::sleep_for(std::chrono::milliseconds(50));
+  }
+  ASSERT_EQ(state, "done");
+  auto info = c.MapInfo("kept");
+  EXPECT_TRUE(info["model"]["compatible"].get<bool>());
+  EXPECT_EQ(info["redescribe"]["done"], 12);
+  EXPECT_EQ(info["index"]["points"], 12);
+  // The descriptors are real again (they were zeroed): the revisited place ranks first.
+  auto hits = c.Query("kept", probe, {3});
+  ASSERT_EQ(hits.size(), 3u);
+  EXPECT_EQ(hits[0].seq, 5);
+  EXPECT_EQ(c.Upload("kept", {"t", "new.jpg", 12, {}, nlohmann::json::object(), Jpeg(PlaceImage(40))}).seq, 12);
+  ExpectCode("model_mismatch", [&] { c.Query("plain", probe); });  // untouched
+  // And it stays so after a restart.
+  StopServer();
+  StartServer();
+  Client d = Connect();
+  EXPECT_TRUE(d.MapInfo("kept")["model"]["compatible"].get<bool>());
+  EXPECT_EQ(d.Query("kept", probe, {1}).at(0).seq, 5);
+}

@@ -11,6 +11,7 @@
 #include <iostream>
 #include <optional>
 #include <sstream>
+#include <thread>
 
 #include <CLI/CLI.hpp>
 #include <openssl/rand.h>
@@ -205,6 +206,15 @@ int main(int argc, char** argv) {
   std::string map_name;
   auto* map_create = map_cmd->add_subcommand("create", "create an empty map");
   map_create->add_option("NAME", map_name, "map name (A-Z a-z 0-9 _ . -)")->required();
+  bool keep_images = false;
+  map_create->add_flag("--keep-images", keep_images,
+                       "store every uploaded image too, so that 'map redescribe' can move the map to a new model");
+  auto* map_redescribe = map_cmd->add_subcommand(
+      "redescribe", "describe a map's kept images again with the server's current model (after a model upgrade); "
+                    "queries use the old descriptors until the switch");
+  map_redescribe->add_option("NAME", map_name, "map name")->required();
+  bool wait = false;
+  map_redescribe->add_flag("--wait", wait, "wait until it is done, showing progress");
   auto* map_list = map_cmd->add_subcommand("list", "list maps with their place counts");
   bool json_out = false;
   map_list->add_flag("--json", json_out, "print JSON");
@@ -316,8 +326,25 @@ int main(int argc, char** argv) {
     Client c(host, port, tls, token);
     c.SetOverloadRetries(overload_retries);
     if (map_create->parsed()) {
-      c.CreateMap(map_name);
-      std::printf("created map %s\n", map_name.c_str());
+      c.CreateMap(map_name, keep_images);
+      std::printf("created map %s%s\n", map_name.c_str(), keep_images ? " (keeps images)" : "");
+    } else if (map_redescribe->parsed()) {
+      const int64_t total = c.RedescribeMap(map_name);
+      std::printf("re-describing %lld images of %s\n", static_cast<long long>(total), map_name.c_str());
+      if (wait) {
+        Progress progress(static_cast<size_t>(total), true);
+        for (;;) {
+          const auto r = c.MapInfo(map_name)["redescribe"];
+          progress.Update(static_cast<size_t>(r["done"].get<int64_t>()));
+          const std::string state = r["state"];
+          if (state != "running") {
+            std::printf("%s: %s\n", map_name.c_str(), Printable(state).c_str());
+            if (state != "done") return 1;
+            break;
+          }
+          std::this_thread::sleep_for(std::chrono::milliseconds(250));
+        }
+      }
     } else if (map_list->parsed()) {
       auto maps = c.ListMaps();
       if (json_out) {

@@ -18,6 +18,7 @@ _RESPONSE_BIT = 0x80
 
 HELLO, CREATE_MAP, LIST_MAPS, MAP_INFO, DELETE_MAP = 0x01, 0x02, 0x03, 0x04, 0x05
 UPLOAD, QUERY, DESCRIBE, STATS, DELETE_PLACES, QUERY_SEQUENCE = 0x06, 0x07, 0x08, 0x09, 0x0A, 0x0B
+REDESCRIBE_MAP = 0x0C
 
 # Every stable code the server sends, then the client's own.
 _CODES = [
@@ -232,8 +233,18 @@ class Client:
             header["token"] = self._token
         return self.call(HELLO, header)[0]
 
-    def create_map(self, name: str) -> None:
-        self.call(CREATE_MAP, {"map": name})
+    def create_map(self, name: str, keep_images: bool = False) -> None:
+        """keep_images: the server stores each upload's image, so that redescribe_map can move
+        the map to another model later."""
+        h: Dict[str, Any] = {"map": name}
+        if keep_images:
+            h["keep_images"] = True
+        self.call(CREATE_MAP, h)
+
+    def redescribe_map(self, name: str) -> int:
+        """Starts re-describing a map's kept images with the server's current model (progress in
+        map_info(name)["redescribe"]). Returns the number of images to describe."""
+        return self.call(REDESCRIBE_MAP, {"map": name})[0]["total"]
 
     def delete_map(self, name: str) -> None:
         self.call(DELETE_MAP, {"map": name})

@@ -74,6 +74,17 @@ def test_position_and_time_filters(server):
         assert sorted(x["seq"] for x in cands) == [0, 1]
 
 
+def test_kept_images_are_counted_and_a_current_map_needs_no_redescribe(server):
+    with revisit.Client(server) as c:
+        m = f"k{next(_names)}"
+        c.create_map(m, keep_images=True)
+        c.upload(m, "t", place_image(7), seq=0)
+        info = c.map_info(m)
+        assert info["images"]["kept"] and info["images"]["count"] == 1 and info["images"]["bytes"] > 1000
+        with pytest.raises(revisit.BadRequest):
+            c.redescribe_map(m)  # already described by the running model
+
+
 def test_each_protocol_error_is_its_own_exception_class(server):
     with revisit.Client(server) as c:
         with pytest.raises(revisit.UnknownMap) as e:
