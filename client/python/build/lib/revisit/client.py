@@ -18,6 +18,7 @@ _RESPONSE_BIT = 0x80
 
 HELLO, CREATE_MAP, LIST_MAPS, MAP_INFO, DELETE_MAP = 0x01, 0x02, 0x03, 0x04, 0x05
 UPLOAD, QUERY, DESCRIBE, STATS, DELETE_PLACES, QUERY_SEQUENCE = 0x06, 0x07, 0x08, 0x09, 0x0A, 0x0B
+REDESCRIBE_MAP = 0x0C
 
 # Every stable code the server sends, then the client's own.
 _CODES = [
@@ -232,8 +233,18 @@ class Client:
             header["token"] = self._token
         return self.call(HELLO, header)[0]
 
-    def create_map(self, name: str) -> None:
-        self.call(CREATE_MAP, {"map": name})
+    def create_map(self, name: str, keep_images: bool = False) -> None:
+        """keep_images: the server stores each upload's image, so that redescribe_map can move
+        the map to another model later."""
+        h: Dict[str, Any] = {"map": name}
+        if keep_images:
+            h["keep_images"] = True
+        self.call(CREATE_MAP, h)
+
+    def redescribe_map(self, name: str) -> int:
+        """Starts re-describing a map's kept images with the server's current model (progress in
+        map_info(name)["redescribe"]). Returns the number of images to describe."""
+        return self.call(REDESCRIBE_MAP, {"map": name})[0]["total"]
 
     def delete_map(self, name: str) -> None:
         self.call(DELETE_MAP, {"map": name})
@@ -294,7 +305,22 @@ class Client:
         return self.call(DELETE_PLACES, h)[0]["deleted"]
 
     @staticmethod
-    def _query_header(map_name: str, k: int, exclude_traversals, traversals, max_distance) -> Dict[str, Any]:
+    def _filters(h: Dict[str, Any], near, time_window) -> Dict[str, Any]:
+        """near: (x, y, radius_m), or {"x", "y", "radius"} / {"lat", "lon", "radius"};
+        time_window: (from, to) in Unix seconds, either may be None."""
+        if near is not None:
+            h["near"] = dict(near) if isinstance(near, dict) else {"x": near[0], "y": near[1], "radius": near[2]}
+        if time_window is not None:
+            t = {}
+            if time_window[0] is not None:
+                t["from"] = time_window[0]
+            if time_window[1] is not None:
+                t["to"] = time_window[1]
+            h["time"] = t
+        return h
+
+    def _query_header(self, map_name: str, k: int, exclude_traversals, traversals, max_distance, near=None,
+                      time_window=None) -> Dict[str, Any]:
         h: Dict[str, Any] = {"map": map_name, "k": k}
         if exclude_traversals:
             h["exclude_traversals"] = list(exclude_traversals)
@@ -302,22 +328,25 @@ class Client:
             h["traversals"] = list(traversals)
         if max_distance is not None:
             h["max_distance"] = max_distance
-        return h
+        return self._filters(h, near, time_window)
 
     def query(self, map_name: str, image: bytes, k: int = 10, exclude_traversals: Iterable[str] = (),
-              traversals: Iterable[str] = (), max_distance: Optional[float] = None) -> List[Dict[str, Any]]:
+              traversals: Iterable[str] = (), max_distance: Optional[float] = None, near=None,
+              time_window=None) -> List[Dict[str, Any]]:
         """Ranked candidates, best first: dicts with name, traversal, place_id, seq, distance, meta
-        (and timestamp when set), the fields `revisit query --json` prints."""
-        result = self.query_many(map_name, [image], k, exclude_traversals, traversals, max_distance, window=1)[0]
+        (and timestamp when set), the fields `revisit query --json` prints. `near` and
+        `time_window` filter inside the search (see _filters)."""
+        result = self.query_many(map_name, [image], k, exclude_traversals, traversals, max_distance, window=1,
+                                 near=near, time_window=time_window)[0]
         if isinstance(result, RevisitError):
             raise result
         return result
 
     def query_many(self, map_name: str, images: Sequence[bytes], k: int = 10, exclude_traversals: Iterable[str] = (),
                    traversals: Iterable[str] = (), max_distance: Optional[float] = None,
-                   window: int = 16) -> List[Union[List[Dict[str, Any]], RevisitError]]:
+                   window: int = 16, near=None, time_window=None) -> List[Union[List[Dict[str, Any]], RevisitError]]:
         """Pipelined queries; per image its candidates or the RevisitError it got, in input order."""
-        h = self._query_header(map_name, k, exclude_traversals, traversals, max_distance)
+        h = self._query_header(map_name, k, exclude_traversals, traversals, max_distance, near, time_window)
         out: List[Any] = [None] * len(images)
 
         def answer(i, error, header, _b):
@@ -328,8 +357,8 @@ class Client:
 
     def query_descriptor(self, map_name: str, descriptor: Sequence[float], k: int = 10,
                          exclude_traversals: Iterable[str] = (), traversals: Iterable[str] = (),
-                         max_distance: Optional[float] = None) -> List[Dict[str, Any]]:
-        h = self._query_header(map_name, k, exclude_traversals, traversals, max_distance)
+                         max_distance: Optional[float] = None, near=None, time_window=None) -> List[Dict[str, Any]]:
+        h = self._query_header(map_name, k, exclude_traversals, traversals, max_distance, near, time_window)
         h["descriptor"] = True
         return self.call(QUERY, h, encode_descriptor(list(descriptor)))[0]["candidates"]
 
@@ -339,7 +368,8 @@ class Client:
 
     def query_sequence(self, map_name: str, frames: Sequence[Union[bytes, Sequence[float]]], k: int = 10,
                        velocity: Tuple[float, float] = (0.5, 2.0), exclude_traversals: Iterable[str] = (),
-                       traversals: Iterable[str] = ()) -> Tuple[List[Dict[str, Any]], List[List[float]]]:
+                       traversals: Iterable[str] = (), near=None,
+                       time_window=None) -> Tuple[List[Dict[str, Any]], List[List[float]]]:
         """Sequence query: frames oldest first, each encoded image bytes or a descriptor returned
         earlier. Returns (candidates for the newest frame, with sequence_score, velocity and
         frames_matched; every frame's descriptor, oldest first)."""
@@ -356,6 +386,7 @@ class Client:
             h["exclude_traversals"] = list(exclude_traversals)
         if traversals:
             h["traversals"] = list(traversals)
+        self._filters(h, near, time_window)
         out: List[Any] = [None]
 
         def answer(_i, error, header, b):
