@@ -6,3 +6,8 @@ if(REVISIT_BUILD_TRAINER)
   target_link_libraries(revisit-bench PRIVATE revisit::train)
   target_compile_definitions(revisit-bench PRIVATE REVISIT_BENCH_PAPER_NETWORK=1)
 endif()
+
+# revisit-load: many robots at once against a running server (not a benchmark of this build's
+# internals; it needs only the client library).
+add_executable(revisit-load load.cc)
+target_link_libraries(revisit-load PRIVATE revisit::client CLI11::CLI11)

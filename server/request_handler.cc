@@ -1,6 +1,9 @@
 #include "server/request_handler.h"
 
+#include <unistd.h>
+
 #include <cmath>
+#include <fstream>
 #include <limits>
 #include <type_traits>
 #include <future>
@@ -872,6 +875,12 @@ nlohmann::json RequestHandler::Stats() {
   j["connections"] = {{"open", connections_.load()}, {"total", connections_total_.load()}};
   j["buffered_request_bytes"] = buffered_bytes_.load();
   j["queued_reply_bytes"] = queued_reply_bytes_.load();
+  {
+    // Resident memory of the process (Linux /proc), for load tests and operators.
+    std::ifstream statm("/proc/self/statm");
+    long pages_total = 0, pages_resident = 0;
+    if (statm >> pages_total >> pages_resident) j["rss_bytes"] = int64_t(pages_resident) * sysconf(_SC_PAGESIZE);
+  }
   j["inflight"] = inflight_.load() - 1;  // not counting this stats request
   j["inference"] = {{"images", ps.images},   {"batches", ps.batches},
                     {"mean_batch", ps.batches ? double(ps.images) / ps.batches : 0.0},
