@@ -52,6 +52,9 @@ int main(int argc, char** argv) {
   app.add_option("--max-image-pixels", o.max_image_pixels,
                  "largest image (width x height, read from its header before decoding) an upload or query may send")
       ->capture_default_str()->check(CLI::PositiveNumber);
+  app.add_flag("--reduced-decode,!--full-decode", o.reduced_decode,
+               "decode JPEGs at least twice the network input's size at 1/2, 1/4 or 1/8 scale (libjpeg DCT scaling, "
+               "never below twice the input size; the default); --full-decode decodes every image in full");
   app.add_option("--max-meta-bytes", o.max_meta_bytes, "largest upload 'meta' object, as JSON")->capture_default_str();
   app.add_option("--max-queued-reply-bytes", o.max_queued_reply_bytes,
                  "a connection stops being read while its unsent replies exceed this many bytes")->capture_default_str();

@@ -32,6 +32,7 @@ struct ServerOptions {
   int max_json_depth = 32;                // nesting of a request's JSON header
   size_t max_meta_bytes = 4096;           // an upload's meta, as JSON
   int64_t max_image_pixels = 16'000'000;  // width x height read from an image's header before decoding
+  bool reduced_decode = true;             // decode large JPEGs at 1/2, 1/4 or 1/8 scale (never below twice the input size)
   int max_sequence = 32;                  // most frames one query_sequence may carry
   int sequence_shortlist = 50;            // nearest places per frame that seed a sequence's alignment
   index::IndexOptions index;              // trees, checks

@@ -539,10 +539,23 @@ void RequestHandler::DescribeImages(Frame request, Reply reply, std::vector<Slic
         return Fail(request, reply, errc::kBadImage,
                     frame + "the request's images add up to more than " + std::to_string(kMaxRequestPixelsFactor) +
                         " x --max-image-pixels; send smaller frames");
+      // A JPEG much larger than the network's input is decoded at 1/2, 1/4 or 1/8 scale by
+      // libjpeg itself (DCT scaling), never below twice the input size: far cheaper than a full
+      // decode, with the same Recall@1 (docs/benchmarks.md). Below 2x, Recall@1 dropped.
+      int flags = cv::IMREAD_COLOR;
+      if (options_.reduced_decode && header.format == "jpeg") {
+        const auto& spec = pool_->spec();
+        for (auto [f, flag] : {std::pair{8, cv::IMREAD_REDUCED_COLOR_8}, std::pair{4, cv::IMREAD_REDUCED_COLOR_4},
+                               std::pair{2, cv::IMREAD_REDUCED_COLOR_2}})
+          if (header.width / f >= 2 * spec.input_width && header.height / f >= 2 * spec.input_height) {
+            flags = flag;
+            break;
+          }
+      }
       cv::Mat image;
       try {
         cv::Mat raw(1, static_cast<int>(slices[i].size), CV_8U, request.body.data() + slices[i].offset);
-        image = cv::imdecode(raw, cv::IMREAD_COLOR);
+        image = cv::imdecode(raw, flags);
       } catch (const cv::Exception&) {
       }
       if (image.empty() || image.cols < 8 || image.rows < 8)

@@ -897,3 +897,25 @@ TEST_F(ServerTest, a_map_that_keeps_images_moves_to_a_new_model_without_re_uploa
   EXPECT_TRUE(d.MapInfo("kept")["model"]["compatible"].get<bool>());
   EXPECT_EQ(d.Query("kept", probe, {1}).at(0).seq, 5);
 }
+
+TEST_F(ServerTest, large_jpegs_are_decoded_at_reduced_scale_with_nearly_the_same_descriptor) {
+  // 1280x960 is eight times the 160x120 input: decoded at 1/4 (never below twice the input).
+  cv::Mat big;
+  cv::resize(PlaceImage(9), big, cv::Size(1280, 960), 0, 0, cv::INTER_CUBIC);
+  const std::string jpeg = Jpeg(big);
+  StartServer();
+  const auto reduced = Connect().Describe(jpeg);
+  const auto other_place = Connect().Describe(Jpeg(PlaceImage(10)));
+  StopServer();
+  options_.reduced_decode = false;
+  StartServer();
+  const auto full = Connect().Describe(jpeg);
+  ASSERT_EQ(reduced.size(), full.size());
+  double d = 0, between = 0;
+  for (size_t i = 0; i < full.size(); ++i) {
+    d += (reduced[i] - full[i]) * (reduced[i] - full[i]);
+    between += (full[i] - other_place[i]) * (full[i] - other_place[i]);
+  }
+  EXPECT_GT(d, 0) << "the reduced decode did not run";
+  EXPECT_LT(std::sqrt(d), 0.1 * std::sqrt(between)) << "reduced " << std::sqrt(d) << " vs another place " << std::sqrt(between);
+}
