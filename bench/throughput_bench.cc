@@ -7,7 +7,8 @@
 //                     cost): the yardstick the shipped model's cost is held to (built only
 //                     with the trainer, REVISIT_BUILD_TRAINER)
 //   BM_DecodeForward  the same, plus JPEG decoding and preprocessing (what the server must do)
-//   BM_ServerQuery    JPEG queries to revisitd over loopback, pipelined 16 deep (queries/s)
+//   BM_ServerQuery    JPEG queries to revisitd over loopback, pipelined 16 deep (queries/s), with
+//                     the default reduced JPEG decoding (1) and with --full-decode (0)
 //   BM_ServerUpload   JPEG uploads, pipelined 16 deep (places/s, each committed to SQLite)
 //   BM_IndexSearch    k = 10 search of one map's FLANN forest at 10k and 100k places (route-like
 //                     synthetic 128-d descriptors), server settings (4 trees, 256 checks) vs exact;
@@ -72,10 +73,11 @@ const std::vector<std::string>& Jpegs() {
 
 // One server for the whole run: port 0, a fresh database, the shipped model.
 struct BenchServer {
-  fs::path dir = fs::temp_directory_path() / ("revisit_bench_" + std::to_string(::getpid()));
+  fs::path dir;
   std::unique_ptr<revisit::server::Server> server;
   std::thread waiter;
-  BenchServer() {
+  explicit BenchServer(bool reduced_decode)
+      : dir(fs::temp_directory_path() / ("revisit_bench_" + std::to_string(::getpid()) + (reduced_decode ? "" : "_full"))) {
     fs::remove_all(dir);
     fs::create_directories(dir);
     revisit::server::ServerOptions o;
@@ -84,6 +86,7 @@ struct BenchServer {
     o.db_path = (dir / "bench.db").string();
     o.model_path = revisit::inference::DefaultModelPath();
     o.index_save_interval_s = 0;
+    o.reduced_decode = reduced_decode;
     server = std::make_unique<revisit::server::Server>(o);
     server->Start();
     waiter = std::thread([this] { server->Wait(false); });
@@ -105,8 +108,13 @@ struct BenchServer {
   }
 };
 
-BenchServer& Server() {
-  static BenchServer s;
+// The server as it runs by default (reduced JPEG decoding), and one that decodes in full.
+BenchServer& Server(bool reduced_decode = true) {
+  if (!reduced_decode) {
+    static BenchServer full(false);
+    return full;
+  }
+  static BenchServer s(true);
   return s;
 }
 
@@ -174,7 +182,7 @@ void BM_DecodeForward(benchmark::State& state) {
 }
 
 void BM_ServerQuery(benchmark::State& state) {
-  revisit::client::Client c("127.0.0.1", Server().server->port());
+  revisit::client::Client c("127.0.0.1", Server(state.range(0) != 0).server->port());
   size_t failed = 0;
   revisit::client::QueryOptions options;
   options.k = 10;
@@ -406,7 +414,7 @@ BENCHMARK(BM_RawForward)->ArgName("threads")->Arg(2)->Arg(1)->Unit(benchmark::kM
 BENCHMARK(BM_PaperForward)->ArgName("threads")->Arg(2)->Arg(1)->Unit(benchmark::kMillisecond)->UseRealTime();
 #endif
 BENCHMARK(BM_DecodeForward)->Unit(benchmark::kMillisecond)->UseRealTime();
-BENCHMARK(BM_ServerQuery)->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK(BM_ServerQuery)->ArgName("reduced_decode")->Arg(1)->Arg(0)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_ServerUpload)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_IndexSearch)->ArgNames({"places", "checks"})->Args({10000, 256})->Args({10000, -1})
     ->Args({100000, 256})->Args({100000, -1})->Unit(benchmark::kMillisecond)->UseRealTime();
