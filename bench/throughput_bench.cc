@@ -395,15 +395,19 @@ void BM_MapQuery(benchmark::State& state) {
     if (!by_descriptor) w.back() = {Jpegs()[q % Jpegs().size()], {}};
     return w;
   };
+  revisit::client::QueryOptions ten;
+  ten.k = 10;
+  revisit::client::SequenceOptions seq_ten;
+  seq_ten.k = 10;
   size_t q = 0;
   for (auto _ : state) {
     ++q;
     if (frames == 1 && by_descriptor) {
-      benchmark::DoNotOptimize(c.QueryDescriptor("big", window(q)[0].descriptor, {10}));
+      benchmark::DoNotOptimize(c.QueryDescriptor("big", window(q)[0].descriptor, ten));
     } else if (frames == 1) {
-      benchmark::DoNotOptimize(c.Query("big", Jpegs()[q % Jpegs().size()], {10}));
+      benchmark::DoNotOptimize(c.Query("big", Jpegs()[q % Jpegs().size()], ten));
     } else {
-      benchmark::DoNotOptimize(c.QuerySequence("big", window(q), {.k = 10}));
+      benchmark::DoNotOptimize(c.QuerySequence("big", window(q), seq_ten));
     }
   }
   state.SetItemsProcessed(state.iterations());

@@ -43,6 +43,11 @@ void BatchPool::Stop() {
   threads_.clear();
 }
 
+size_t BatchPool::queued() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  return queue_.size();
+}
+
 BatchPoolStats BatchPool::stats() const {
   BatchPoolStats s;
   s.images = images_;

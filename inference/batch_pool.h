@@ -58,6 +58,7 @@ class BatchPool {
   void Stop();
 
   BatchPoolStats stats() const;
+  size_t queued() const;  // inputs waiting now (cheaper than stats())
 
  private:
   struct Item {

@@ -17,12 +17,13 @@ Connection::Connection(asio::ip::tcp::socket socket, RequestHandler* handler, co
       retry_read_(strand_),
       options_(options),
       handler_(handler),
+      auth_required_(handler->auth_enabled()),
       decoder_(options.max_frame_bytes) {
   if (tls) tls_ = std::make_unique<asio::ssl::stream<asio::ip::tcp::socket>>(std::move(socket_), *tls);
   handler_->CountConnection(+1);
   // With authentication, frames before a successful hello are small: an unauthenticated client
   // cannot make the server hold large frames.
-  if (handler_->auth_enabled()) decoder_.set_max_frame_bytes(std::min(options.max_frame_bytes, kPreAuthFrameBytes));
+  if (auth_required_) decoder_.set_max_frame_bytes(std::min(options.max_frame_bytes, kPreAuthFrameBytes));
 }
 
 Connection::~Connection() {
@@ -224,7 +225,7 @@ void Connection::ArmDeadline() {
     when = last_activity_ + std::chrono::seconds(options_.idle_timeout_s);
     why = "idle";
   }
-  if (handler_->auth_enabled() && !session_.principal) {
+  if (auth_required_ && !session_.principal) {
     const auto hello_by = connected_at_ + std::chrono::milliseconds(options_.hello_timeout_ms);
     if (hello_by < when) {
       when = hello_by;

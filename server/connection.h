@@ -66,6 +66,7 @@ class Connection : public std::enable_shared_from_this<Connection> {
   boost::asio::steady_timer retry_read_;          // the server's buffer budget was full
   const ServerOptions& options_;
   RequestHandler* handler_;
+  const bool auth_required_;  // the server has an auth file (fixed for the server's life)
   proto::FrameDecoder decoder_;
   Session session_;  // touched only on strand_ (Handle reads and updates it synchronously)
   std::array<char, 65536> buf_;

@@ -173,7 +173,9 @@ std::vector<MapRegistry::MapSummary> MapRegistry::Summaries() {
   std::vector<MapSummary> out;
   for (auto& m : all) {
     std::shared_lock<std::shared_mutex> ml(m->mu);
-    out.push_back({m->row.name, m->places.size(), m->index->size(), m->compatible.load(), m->dirty.load()});
+    // next_seq has one entry per traversal that holds places.
+    out.push_back({m->row.name, m->places.size(), m->next_seq.size(), m->index->size(), m->compatible.load(),
+                   m->dirty.load()});
   }
   return out;
 }
@@ -184,14 +186,10 @@ size_t MapRegistry::map_count() {
 }
 
 nlohmann::json MapRegistry::List() {
-  std::shared_lock<std::shared_mutex> lock(mu_);
   nlohmann::json maps = nlohmann::json::array();
-  for (auto& [name, m] : maps_) {
-    std::shared_lock<std::shared_mutex> ml(m->mu);
-    // next_seq has one entry per traversal that holds places.
-    maps.push_back({{"name", name}, {"places", m->places.size()}, {"traversals", m->next_seq.size()},
-                    {"model_compatible", m->compatible.load()}});
-  }
+  for (const auto& s : Summaries())
+    maps.push_back({{"name", s.name}, {"places", s.places}, {"traversals", s.traversals},
+                    {"model_compatible", s.compatible}});
   return maps;
 }
 

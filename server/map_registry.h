@@ -150,10 +150,10 @@ class MapRegistry {
 
   struct MapSummary {
     std::string name;
-    size_t places = 0, index_points = 0;
+    size_t places = 0, traversals = 0, index_points = 0;
     bool compatible = true, unsaved_changes = false;
   };
-  // Every map's counts, for metrics.
+  // Every map's counts, in name order (list_maps, metrics).
   std::vector<MapSummary> Summaries();
 
  private:

@@ -2,6 +2,7 @@
 
 #include <unistd.h>
 
+#include <algorithm>
 #include <cmath>
 #include <fstream>
 #include <limits>
@@ -59,6 +60,11 @@ bool Required(const nlohmann::json& h, const char* key, T* out, std::string* why
     if (!in_range) return wrong("an integer in range");
   } else if constexpr (std::is_floating_point_v<T>) {
     if (!v.is_number() || !std::isfinite(v.get<double>())) return wrong("a finite number");
+  } else if constexpr (std::is_same_v<T, std::vector<double>>) {
+    if (!v.is_array() || !std::all_of(v.begin(), v.end(), [](const nlohmann::json& x) {
+          return x.is_number() && std::isfinite(x.get<double>());
+        }))
+      return wrong("an array of finite numbers");
   }
   try {
     *out = v.get<T>();
@@ -222,11 +228,9 @@ bool RequestHandler::Authorize(const Frame& request, Session* session, const nlo
   if (it != h.end() && it->is_string()) map = it->get<std::string>();
   const bool map_request = type != MessageType::kListMaps && type != MessageType::kStats &&
                            type != MessageType::kDescribe;
-  // The role first (whatever the map); then, for a map request with a map name, the map. A
-  // request without one is refused by its handler (bad_request).
-  const bool allowed = static_cast<int>(p.role) >= static_cast<int>(needed) &&
-                       (!map_request || map.empty() || Allows(p, needed, map));
-  if (allowed) return true;
+  // The role always; the map when the request names one (a map request without one is refused
+  // by its handler, bad_request).
+  if (Allows(p, needed, map_request ? map : std::string())) return true;
   // Only valid names reach the log and the message (no forged log lines).
   const std::string where =
       map_request && !map.empty() ? " on map '" + (proto::IsValidName(map) ? map : std::string("(invalid name)")) + "'" : "";
@@ -517,54 +521,25 @@ void RequestHandler::DescribeImages(Frame request, Reply reply, std::vector<Slic
                                                         Frame& request, Reply& reply) {
     const bool one = slices.size() == 1;
     // A full queue would refuse these anyway: say so before decoding anything.
-    if (pool_->stats().queued + slices.size() > options_.inference.queue_capacity)
+    if (pool_->queued() + slices.size() > options_.inference.queue_capacity)
       return Fail(request, reply, errc::kOverloaded, "inference queue is full; retry later");
     std::vector<std::vector<float>> inputs;
     int64_t pixels = 0;  // decoded by this request so far
     for (size_t i = 0; i < slices.size(); ++i) {
       const std::string frame = one ? std::string() : "frame " + std::to_string(i) + ": ";
-      // Format and size from the header first: nothing is allocated for an image too large.
+      const char* data = request.body.data() + slices[i].offset;
       inference::ImageHeader header;
       std::string why;
-      if (!inference::InspectImage(request.body.data() + slices[i].offset, slices[i].size, &header, &why))
-        return Fail(request, reply, errc::kBadImage, frame + "body is " + why);
-      // Each side is checked first, so that the product cannot overflow.
-      if (header.width > options_.max_image_pixels || header.height > options_.max_image_pixels ||
-          header.width * header.height > options_.max_image_pixels)
-        return Fail(request, reply, errc::kBadImage,
-                    frame + "image is " + std::to_string(header.width) + "x" + std::to_string(header.height) +
-                        " pixels; the limit is " + std::to_string(options_.max_image_pixels) + " (--max-image-pixels)");
+      if (!InspectWithinLimits(data, slices[i].size, &header, &why))
+        return Fail(request, reply, errc::kBadImage, frame + why);
       pixels += header.width * header.height;
       if (pixels > kMaxRequestPixelsFactor * options_.max_image_pixels)
         return Fail(request, reply, errc::kBadImage,
                     frame + "the request's images add up to more than " + std::to_string(kMaxRequestPixelsFactor) +
                         " x --max-image-pixels; send smaller frames");
-      // A JPEG much larger than the network's input is decoded at 1/2, 1/4 or 1/8 scale by
-      // libjpeg itself (DCT scaling), never below twice the input size: far cheaper than a full
-      // decode, with the same Recall@1 (docs/benchmarks.md). Below 2x, Recall@1 dropped.
-      int flags = cv::IMREAD_COLOR;
-      if (options_.reduced_decode && header.format == "jpeg") {
-        const auto& spec = pool_->spec();
-        for (auto [f, flag] : {std::pair{8, cv::IMREAD_REDUCED_COLOR_8}, std::pair{4, cv::IMREAD_REDUCED_COLOR_4},
-                               std::pair{2, cv::IMREAD_REDUCED_COLOR_2}})
-          if (header.width / f >= 2 * spec.input_width && header.height / f >= 2 * spec.input_height) {
-            flags = flag;
-            break;
-          }
-      }
-      cv::Mat image;
-      try {
-        cv::Mat raw(1, static_cast<int>(slices[i].size), CV_8U, request.body.data() + slices[i].offset);
-        image = cv::imdecode(raw, flags);
-      } catch (const cv::Exception&) {
-      }
-      if (image.empty() || image.cols < 8 || image.rows < 8)
-        return Fail(request, reply, errc::kBadImage,
-                    frame + (image.empty() ? std::string("body does not decode as an image (") +
-                                                 inference::kAcceptedImageFormats + ")"
-                                           : std::string("image is smaller than 8x8 pixels")));
-      inputs.emplace_back(pool_->spec().InputFloats());
-      inference::Preprocess(image, pool_->spec(), inputs.back().data());
+      inputs.emplace_back();
+      if (!DecodeForModel(data, slices[i].size, header, &inputs.back(), &why))
+        return Fail(request, reply, errc::kBadImage, frame + why);
     }
     // Every image is submitted; the last answer (or refusal) finishes the request.
     struct Gather {
@@ -609,24 +584,62 @@ void RequestHandler::DescribeImages(Frame request, Reply reply, std::vector<Slic
   });
 }
 
-bool RequestHandler::DescribeBlocking(const std::string& bytes, std::vector<float>* out, std::string* why) {
-  inference::ImageHeader header;
-  if (!inference::InspectImage(bytes.data(), bytes.size(), &header, why)) {
-    *why = "kept image is " + *why;
+bool RequestHandler::InspectWithinLimits(const char* data, size_t size, inference::ImageHeader* header,
+                                         std::string* why) const {
+  // Format and size from the header first: nothing is allocated for an image too large.
+  if (!inference::InspectImage(data, size, header, why)) {
+    *why = "body is " + *why;
     return false;
+  }
+  // Each side is checked first, so that the product cannot overflow.
+  if (header->width > options_.max_image_pixels || header->height > options_.max_image_pixels ||
+      header->width * header->height > options_.max_image_pixels) {
+    *why = "image is " + std::to_string(header->width) + "x" + std::to_string(header->height) +
+           " pixels; the limit is " + std::to_string(options_.max_image_pixels) + " (--max-image-pixels)";
+    return false;
+  }
+  return true;
+}
+
+bool RequestHandler::DecodeForModel(const char* data, size_t size, const inference::ImageHeader& header,
+                                    std::vector<float>* input, std::string* why) const {
+  // A JPEG much larger than the network's input is decoded at 1/2, 1/4 or 1/8 scale by
+  // libjpeg itself (DCT scaling), never below twice the input size: far cheaper than a full
+  // decode, with the same Recall@1 (docs/benchmarks.md). Below 2x, Recall@1 dropped.
+  const auto& spec = pool_->spec();
+  int flags = cv::IMREAD_COLOR;
+  if (options_.reduced_decode && header.format == "jpeg") {
+    for (auto [f, flag] : {std::pair{8, cv::IMREAD_REDUCED_COLOR_8}, std::pair{4, cv::IMREAD_REDUCED_COLOR_4},
+                           std::pair{2, cv::IMREAD_REDUCED_COLOR_2}})
+      if (header.width / f >= 2 * spec.input_width && header.height / f >= 2 * spec.input_height) {
+        flags = flag;
+        break;
+      }
   }
   cv::Mat image;
   try {
-    image = cv::imdecode(cv::Mat(1, static_cast<int>(bytes.size()), CV_8U, const_cast<char*>(bytes.data())),
-                         cv::IMREAD_COLOR);
+    image = cv::imdecode(cv::Mat(1, static_cast<int>(size), CV_8U, const_cast<char*>(data)), flags);
   } catch (const cv::Exception&) {
   }
-  if (image.empty()) {
-    *why = "kept image does not decode";
+  if (image.empty() || image.cols < 8 || image.rows < 8) {
+    *why = image.empty() ? std::string("body does not decode as an image (") + inference::kAcceptedImageFormats + ")"
+                         : std::string("image is smaller than 8x8 pixels");
     return false;
   }
-  std::vector<float> input(pool_->spec().InputFloats());
-  inference::Preprocess(image, pool_->spec(), input.data());
+  input->assign(spec.InputFloats(), 0.0f);
+  inference::Preprocess(image, spec, input->data());
+  return true;
+}
+
+bool RequestHandler::DescribeBlocking(const std::string& bytes, std::vector<float>* out, std::string* why) {
+  // The same checks and decoding as an upload's, so re-described descriptors match new uploads'.
+  inference::ImageHeader header;
+  std::vector<float> input;
+  if (!InspectWithinLimits(bytes.data(), bytes.size(), &header, why) ||
+      !DecodeForModel(bytes.data(), bytes.size(), header, &input, why)) {
+    *why = "kept image: " + *why;
+    return false;
+  }
   // Background work: wait for room in the queue rather than fail.
   for (;;) {
     if (draining_) {
@@ -784,13 +797,7 @@ void RequestHandler::HandleQuerySequence(Frame request, nlohmann::json h, Reply 
     return Fail(request, reply, errc::kBadRequest, why);
   if (spec.k < 1 || spec.k > options_.max_k)
     return Fail(request, reply, errc::kBadRequest, "k must be between 1 and " + std::to_string(options_.max_k));
-  if (auto v = h.find("velocity"); v != h.end() && !v->is_null() &&
-                                  !(v->is_array() && std::all_of(v->begin(), v->end(), [](const auto& x) {
-                                      return x.is_number();
-                                    })))
-    return Fail(request, reply, errc::kBadRequest, "field 'velocity' must be [min, max], two numbers");
-  if (velocity.size() != 2 || !std::isfinite(velocity[0]) || !std::isfinite(velocity[1]) || velocity[0] < 0 ||
-      velocity[0] > velocity[1] || velocity[1] > kMaxVelocity)
+  if (velocity.size() != 2 || velocity[0] < 0 || velocity[0] > velocity[1] || velocity[1] > kMaxVelocity)
     return Fail(request, reply, errc::kBadRequest,
                 "field 'velocity' must be [min, max] places per frame with 0 <= min <= max <= " +
                     std::to_string(static_cast<int>(kMaxVelocity)));

@@ -14,6 +14,7 @@
 #include <nlohmann/json.hpp>
 
 #include "inference/batch_pool.h"
+#include "inference/image_header.h"
 #include "proto/messages.h"
 #include "server/auth.h"
 #include "server/map_registry.h"
@@ -75,6 +76,11 @@ class RequestHandler {
   void HandleQuery(proto::Frame request, nlohmann::json header, Reply reply);
   void HandleDescribe(proto::Frame request, Reply reply);
   void HandleQuerySequence(proto::Frame request, nlohmann::json header, Reply reply);
+  // An image's header read within --max-image-pixels (false with *why for the client).
+  bool InspectWithinLimits(const char* data, size_t size, inference::ImageHeader* header, std::string* why) const;
+  // Decodes (at reduced scale where that is enough) and preprocesses into the network's input.
+  bool DecodeForModel(const char* data, size_t size, const inference::ImageHeader& header, std::vector<float>* input,
+                      std::string* why) const;
   // Describes one image and waits for it (for background jobs, never on I/O or work threads).
   bool DescribeBlocking(const std::string& bytes, std::vector<float>* out, std::string* why);
   // A byte range [offset, offset + size) of a request's body.

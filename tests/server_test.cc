@@ -638,7 +638,9 @@ TEST_F(ServerTest, sequence_query_finds_the_place_an_occluded_newest_frame_canno
   }
   const auto newest = c.QueryDescriptor("m", r.descriptors.back(), {.k = 30});
   for (const auto& n : newest)
-    if (n.seq == 16) EXPECT_NEAR(n.distance, r.candidates[0].distance, 1e-4);
+    if (n.seq == 16) {
+      EXPECT_NEAR(n.distance, r.candidates[0].distance, 1e-4);
+    }
   // Earlier frames sent as the descriptors returned: the same answer, with one image described.
   std::vector<revisit::client::SequenceFrame> reuse;
   for (size_t i = 0; i + 1 < stream.size(); ++i) reuse.push_back({{}, r.descriptors[i]});
