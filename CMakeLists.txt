@@ -28,6 +28,22 @@ pkg_check_modules(LZ4 REQUIRED IMPORTED_TARGET liblz4)
 # Image headers read before decoding (inference/image_header.h).
 pkg_check_modules(JPEG REQUIRED IMPORTED_TARGET libjpeg)
 pkg_check_modules(WEBP REQUIRED IMPORTED_TARGET libwebp)
+# The fast inference path (inference/xnn_network.h): XNNPACK with its thread pool, fed from
+# the ONNX file through libonnx's protobuf classes. Without them the build keeps OpenCV dnn alone.
+option(REVISIT_WITH_XNNPACK "Run ONNX models through XNNPACK where it supports them" ON)
+find_package(ONNX QUIET)
+find_package(Protobuf QUIET)
+find_path(XNNPACK_INCLUDE_DIR xnnpack.h)
+find_library(XNNPACK_LIBRARY XNNPACK)
+find_library(PTHREADPOOL_LIBRARY pthreadpool)
+if(REVISIT_WITH_XNNPACK AND ONNX_FOUND AND Protobuf_FOUND AND XNNPACK_INCLUDE_DIR AND XNNPACK_LIBRARY AND PTHREADPOOL_LIBRARY)
+  set(REVISIT_HAVE_XNNPACK ON)
+else()
+  set(REVISIT_HAVE_XNNPACK OFF)
+  if(REVISIT_WITH_XNNPACK)
+    message(WARNING "XNNPACK, pthreadpool or ONNX not found (deploy/setup.sh installs them): inference runs on OpenCV dnn only")
+  endif()
+endif()
 
 # Where the shipped model lives; compiled into revisitd as its default, resolved relative
 # to the executable so that running from the repository root or the build tree both work.
@@ -50,8 +66,6 @@ add_subdirectory(eval)
 
 if(REVISIT_BUILD_TRAINER)
   find_package(Torch QUIET)
-  find_package(ONNX QUIET)
-  find_package(Protobuf QUIET)
   if(Torch_FOUND AND ONNX_FOUND)
     add_subdirectory(train)
   else()

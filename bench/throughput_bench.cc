@@ -139,11 +139,17 @@ const std::string& PaperModelPath() {
 }
 #endif
 
-// state.range(0): OpenCV threads for this benchmark (restored afterwards).
+// state.range(0): threads for this benchmark (OpenCV's restored afterwards); state.range(1):
+// the engine, 0 = OpenCV dnn, 1 = XNNPACK. Counters for XNNPACK: max_diff, the largest
+// difference of a descriptor component from OpenCV's on the same inputs; gflops, the Conv and
+// Gemm work done per second.
 void RawForward(benchmark::State& state, const std::string& model_path) {
   const int threads_before = cv::getNumThreads();
   cv::setNumThreads(static_cast<int>(state.range(0)));
-  revisit::inference::Describer d({model_path, ""});
+  namespace inf = revisit::inference;
+  const bool xnnpack = state.range(1) != 0;
+  inf::Describer d({model_path, ""}, inf::DescriberOptions{xnnpack ? inf::Engine::kXnnpack : inf::Engine::kOpenCv,
+                                                           static_cast<int>(state.range(0))});
   const size_t per = d.spec().InputFloats();
   std::vector<float> inputs(per * kBatch);
   for (int i = 0; i < kBatch; ++i) {
@@ -155,6 +161,11 @@ void RawForward(benchmark::State& state, const std::string& model_path) {
   for (int i = 0; i < kBatch; ++i) ptrs.push_back(inputs.data() + i * per);
   for (auto _ : state) benchmark::DoNotOptimize(d.Describe(ptrs));
   state.SetItemsProcessed(state.iterations() * kBatch);
+  if (xnnpack) {
+    state.counters["max_diff"] = cv::norm(d.Describe(ptrs), d.DescribeWithOpenCv(ptrs), cv::NORM_INF);
+    state.counters["gflops"] = benchmark::Counter(2.0 * d.macs_per_image() * kBatch * 1e-9 * state.iterations(),
+                                                  benchmark::Counter::kIsRate);
+  }
   cv::setNumThreads(threads_before);
 }
 
@@ -413,9 +424,11 @@ void BM_MapQuery(benchmark::State& state) {
   state.SetItemsProcessed(state.iterations());
 }
 
-BENCHMARK(BM_RawForward)->ArgName("threads")->Arg(2)->Arg(1)->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK(BM_RawForward)->ArgNames({"threads", "xnnpack"})->ArgsProduct({{2, 1}, {0, 1}})
+    ->Unit(benchmark::kMillisecond)->UseRealTime();
 #ifdef REVISIT_BENCH_PAPER_NETWORK
-BENCHMARK(BM_PaperForward)->ArgName("threads")->Arg(2)->Arg(1)->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK(BM_PaperForward)->ArgNames({"threads", "xnnpack"})->Args({2, 0})->Args({1, 0})
+    ->Unit(benchmark::kMillisecond)->UseRealTime();
 #endif
 BENCHMARK(BM_DecodeForward)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_ServerQuery)->ArgName("reduced_decode")->Arg(1)->Arg(0)->Unit(benchmark::kMillisecond)->UseRealTime();

@@ -9,6 +9,7 @@ PACKAGES=(
   libssl-dev                          # OpenSSL: TLS; SHA-256 of the model, index and uploaded images
   libopencv-dev                       # OpenCV: image decoding (imgcodecs) and inference (dnn)
   libjpeg62-turbo-dev libwebp-dev     # image headers read before decoding (size limits)
+  libxnnpack-dev libpthreadpool-dev   # XNNPACK: the fast inference engine (about 3x OpenCV dnn)
   libflann-dev liblz4-dev             # FLANN randomized k-d forest (its headers need lz4)
   libsqlite3-dev sqlite3              # SQLite: the embedded map database
   nlohmann-json3-dev                  # JSON protocol headers, sidecars, CLI output
@@ -18,7 +19,7 @@ PACKAGES=(
   libspdlog-dev libfmt-dev            # logging and formatting
   libgtest-dev libbenchmark-dev       # tests and benchmarks
   libtorch-dev                        # trainer (LibTorch, CPU)
-  libonnx-dev libprotobuf-dev protobuf-compiler  # trainer's ONNX export
+  libonnx-dev libprotobuf-dev protobuf-compiler  # reading ONNX models for XNNPACK; trainer's ONNX export
   gnuplot-nox                         # evaluator plots
   clang libclang-rt-14-dev            # the libFuzzer target with ASan/UBSan (fuzz/run.sh)
   python3-pytest python3-pip python3-setuptools python3-wheel  # the Python client's install and tests

@@ -8,13 +8,23 @@ namespace revisit::inference {
 
 BatchPool::BatchPool(const ModelFiles& files, const BatchPoolOptions& options)
     : options_(options), batch_sizes_(static_cast<size_t>(std::max(1, options.max_batch)) + 1) {
-  if (options_.workers < 1) options_.workers = 1;
   if (options_.max_batch < 1) options_.max_batch = 1;
   if (options_.dnn_threads > 0) cv::setNumThreads(options_.dnn_threads);
-  for (int i = 0; i < options_.workers; ++i) describers_.push_back(std::make_unique<Describer>(files));
+  // XNNPACK's threads split one image's layers, which scales poorly on small inputs (one
+  // thread gave 806 images/s, two 928, docs/benchmarks.md): by default each worker runs one.
+  const DescriberOptions d{options_.engine, options_.dnn_threads > 0 ? options_.dnn_threads : 1};
+  describers_.push_back(std::make_unique<Describer>(files, d));
+  if (options_.workers < 1) {
+    const int cores = static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
+    options_.workers = describers_.front()->engine() == Engine::kXnnpack ? std::min(cores, 8) : 1;
+  }
+  while (static_cast<int>(describers_.size()) < options_.workers)
+    describers_.push_back(std::make_unique<Describer>(files, d));
   spec_ = describers_.front()->spec();
   for (auto& d : describers_) threads_.emplace_back([this, p = d.get()] { WorkerLoop(p); });
 }
+
+int BatchPool::workers() const { return options_.workers; }
 
 BatchPool::~BatchPool() { Stop(); }
 

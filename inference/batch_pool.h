@@ -21,11 +21,15 @@
 namespace revisit::inference {
 
 struct BatchPoolOptions {
-  int workers = 1;               // inference threads, each with its own network copy
+  int workers = 0;               // inference threads, each with its own network copy; 0 = one
+                                 // per core on XNNPACK (at most 8), one on OpenCV dnn (whose
+                                 // own threads use the cores)
   int max_batch = 16;            // images per forward pass
   int max_wait_ms = 2;           // how long a worker waits to fill a batch after the first input
   size_t queue_capacity = 256;   // queued inputs before Submit refuses
-  int dnn_threads = 0;           // cv::setNumThreads for OpenCV's own parallelism; 0 = leave
+  int dnn_threads = 0;           // threads per forward pass: cv::setNumThreads for OpenCV, the
+                                 // pool size for XNNPACK; 0 = leave OpenCV's, 1 for XNNPACK
+  Engine engine = Engine::kAuto; // which engine runs the network (see Describer)
 };
 
 struct BatchPoolStats {
@@ -49,6 +53,9 @@ class BatchPool {
   BatchPool& operator=(const BatchPool&) = delete;
 
   const ModelSpec& spec() const { return spec_; }
+  // The first worker's network: which engine it runs on, why not XNNPACK, its cost.
+  const Describer& describer() const { return *describers_.front(); }
+  int workers() const;  // inference threads (options.workers, or what 0 chose)
 
   // input must hold spec().InputFloats() floats. Returns false (and does not call `done`) when
   // the queue is full or the pool is stopped.

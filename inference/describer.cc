@@ -1,9 +1,17 @@
 #include "inference/describer.h"
 
+#include <algorithm>
+#include <cmath>
 #include <fstream>
 #include <stdexcept>
 
+#include <opencv2/core/utility.hpp>
+
 #include "common/sha256.h"
+#ifdef REVISIT_HAVE_XNNPACK
+#include "inference/onnx_graph.h"
+#include "inference/xnn_network.h"
+#endif
 
 namespace revisit::inference {
 
@@ -17,13 +25,36 @@ bool EndsWith(const std::string& s, const std::string& suffix) {
 }
 }  // namespace
 
-Describer::Describer(const ModelFiles& files) {
+Engine ParseEngine(const std::string& name) {
+  if (name == "auto") return Engine::kAuto;
+  if (name == "xnnpack") return Engine::kXnnpack;
+  if (name == "opencv") return Engine::kOpenCv;
+  throw std::invalid_argument("unknown inference engine '" + name + "' (auto, xnnpack or opencv)");
+}
+
+std::string EngineName(Engine engine) {
+  switch (engine) {
+    case Engine::kAuto: return "auto";
+    case Engine::kXnnpack: return "xnnpack";
+    case Engine::kOpenCv: return "opencv";
+  }
+  return "?";
+}
+
+#ifndef REVISIT_HAVE_XNNPACK
+class XnnNetwork {};  // built without XNNPACK: the pointer stays empty
+#endif
+
+Describer::~Describer() = default;
+
+Describer::Describer(const ModelFiles& files, const DescriberOptions& options) : options_(options) {
   const std::string sidecar = files.sidecar_path.empty() ? SidecarPathFor(files.model_path) : files.sidecar_path;
   spec_ = ModelSpec::Load(sidecar);
   Load(files.model_path, DirOf(sidecar), sidecar);
 }
 
-Describer::Describer(const std::string& model_path, const ModelSpec& spec) : spec_(spec) {
+Describer::Describer(const std::string& model_path, const ModelSpec& spec, const DescriberOptions& options)
+    : spec_(spec), options_(options) {
   Load(model_path, DirOf(model_path), "the caller");
 }
 
@@ -54,15 +85,74 @@ void Describer::Load(const std::string& model_path, const std::string& prototxt_
       cv::Mat out = spec_.output_layer.empty() ? net_.forward() : net_.forward(spec_.output_layer);
       spec_.descriptor_dim = static_cast<int>(out.total());
     }
-    Describe({zero.data()});
+    DescribeWithOpenCv({zero.data()});
   } catch (const cv::Exception& e) {
     throw std::runtime_error("model " + model_path + " does not accept the " + std::to_string(spec_.input_width) +
                              "x" + std::to_string(spec_.input_height) + " input " + described_by +
                              " states: " + e.what());
   }
+  if (options_.engine != Engine::kOpenCv) LoadXnnpack(model_path);
+}
+
+void Describer::LoadXnnpack(const std::string& model_path) {
+  const bool required = options_.engine == Engine::kXnnpack;
+#ifdef REVISIT_HAVE_XNNPACK
+  try {
+    if (!EndsWith(model_path, ".onnx")) throw std::runtime_error("XNNPACK runs ONNX models only");
+    const int threads = options_.threads > 0 ? options_.threads : cv::getNumThreads();
+    auto xnn = std::make_unique<XnnNetwork>(OnnxGraph::Read(model_path), spec_.output_layer, spec_.input_height,
+                                            spec_.input_width, threads);
+    if (xnn->output_floats() != static_cast<size_t>(spec_.descriptor_dim))
+      throw std::runtime_error("XNNPACK computes " + std::to_string(xnn->output_floats()) + " floats, OpenCV " +
+                               std::to_string(spec_.descriptor_dim));
+    // The same input through both engines: a smooth image with noise, in the preprocessed range.
+    std::vector<float> probe(spec_.InputFloats());
+    uint32_t state = 12345;
+    for (size_t i = 0; i < probe.size(); ++i) {
+      state = state * 1664525u + 1013904223u;
+      const float noise = static_cast<float>(state >> 8) / static_cast<float>(1u << 24) - 0.5f;
+      probe[i] = 0.6f * std::sin(0.05f * static_cast<float>(i % 997)) + 0.4f * noise;
+    }
+    const cv::Mat want = DescribeWithOpenCv({probe.data()});
+    cv::Mat got(1, spec_.descriptor_dim, CV_32F);
+    xnn->Forward({probe.data()}, got.ptr<float>());
+    got = Finish(got, 1);
+    double scale = 1.0;
+    if (!spec_.l2_normalize) cv::minMaxLoc(cv::abs(want), nullptr, &scale);
+    engine_difference_ = static_cast<float>(cv::norm(want, got, cv::NORM_INF) / std::max(scale, 1e-12));
+    if (!(engine_difference_ <= kEngineTolerance))
+      throw std::runtime_error("XNNPACK's output differs from OpenCV's by " + std::to_string(engine_difference_));
+    xnn_ = std::move(xnn);
+  } catch (const std::exception& e) {
+    if (required) throw std::runtime_error("engine xnnpack cannot run " + model_path + ": " + e.what());
+    fallback_reason_ = e.what();
+  }
+#else
+  if (required) throw std::runtime_error("this build has no XNNPACK (libxnnpack-dev was not found at configure time)");
+  fallback_reason_ = "this build has no XNNPACK";
+#endif
+}
+
+int64_t Describer::macs_per_image() const {
+#ifdef REVISIT_HAVE_XNNPACK
+  if (xnn_) return xnn_->macs_per_image();
+#endif
+  return 0;
 }
 
 cv::Mat Describer::Describe(const std::vector<const float*>& inputs) {
+#ifdef REVISIT_HAVE_XNNPACK
+  if (xnn_) {
+    const int n = static_cast<int>(inputs.size());
+    cv::Mat out(n, spec_.descriptor_dim, CV_32F);
+    xnn_->Forward(inputs, out.ptr<float>());
+    return Finish(out, n);
+  }
+#endif
+  return DescribeWithOpenCv(inputs);
+}
+
+cv::Mat Describer::DescribeWithOpenCv(const std::vector<const float*>& inputs) {
   const int n = static_cast<int>(inputs.size());
   const int sizes[4] = {n, 3, spec_.input_height, spec_.input_width};
   cv::Mat blob(4, sizes, CV_32F);
@@ -75,17 +165,13 @@ cv::Mat Describer::Describe(const std::vector<const float*>& inputs) {
                              " floats per image but its sidecar states descriptor dim " +
                              std::to_string(spec_.descriptor_dim));
   }
-  cv::Mat result = out.reshape(1, n).clone();
+  return Finish(out.reshape(1, n).clone(), n);
+}
+
+cv::Mat Describer::Finish(cv::Mat result, int n) {
   if (spec_.l2_normalize)
     for (int i = 0; i < n; ++i) L2Normalize(result.ptr<float>(i), spec_.descriptor_dim);
   return result;
-}
-
-std::vector<float> Describer::DescribeImage(const cv::Mat& image) {
-  std::vector<float> input(spec_.InputFloats());
-  Preprocess(image, spec_, input.data());
-  cv::Mat d = Describe({input.data()});
-  return std::vector<float>(d.ptr<float>(), d.ptr<float>() + spec_.descriptor_dim);
 }
 
 std::string ModelIdentity(const ModelFiles& files, const ModelSpec& spec) {

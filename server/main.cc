@@ -38,11 +38,17 @@ int main(int argc, char** argv) {
   app.add_option("--model", o.model_path, "model file (.onnx, or .caffemodel); its JSON sidecar sits beside it")->capture_default_str();
   app.add_option("--io-threads", o.io_threads, "socket I/O threads")->capture_default_str();
   app.add_option("--work-threads", o.work_threads, "threads for image decoding, storage and index work")->capture_default_str();
-  app.add_option("--inference-workers", o.inference.workers, "inference threads, each with its own network")->capture_default_str();
+  app.add_option("--inference-workers", o.inference.workers, "inference threads, each with its own network (0 = one per core on XNNPACK, one on OpenCV dnn)")->capture_default_str();
   app.add_option("--max-batch", o.inference.max_batch, "images per forward pass")->capture_default_str();
   app.add_option("--max-wait-ms", o.inference.max_wait_ms, "ms a worker waits to fill a batch")->capture_default_str();
   app.add_option("--queue-capacity", o.inference.queue_capacity, "queued images before requests get 'overloaded'")->capture_default_str();
-  app.add_option("--dnn-threads", o.inference.dnn_threads, "OpenCV threads per forward pass (0 = OpenCV's default)")->capture_default_str();
+  app.add_option("--dnn-threads", o.inference.dnn_threads,
+                 "threads per forward pass (0 = OpenCV's default on OpenCV dnn, 1 on XNNPACK)")->capture_default_str();
+  std::string engine = "auto";
+  app.add_option("--engine", engine,
+                 "inference engine: auto (XNNPACK where it runs the model and matches OpenCV dnn to 1e-4, else OpenCV "
+                 "dnn), xnnpack (or fail), opencv")
+      ->capture_default_str()->check(CLI::IsMember({"auto", "xnnpack", "opencv"}));
   app.add_option("--max-frame-bytes", o.max_frame_bytes, "largest accepted frame; larger ones close the connection")->capture_default_str();
   app.add_option("--max-inflight", o.max_inflight_per_connection, "requests in flight per connection before reading pauses")->capture_default_str();
   app.add_option("--max-k", o.max_k, "largest k a query may ask for")->capture_default_str();
@@ -96,6 +102,7 @@ int main(int argc, char** argv) {
                  "keep it on loopback or a monitoring network)");
   app.add_option("--log-level", log_level, "trace, debug, info, warn, error")->capture_default_str();
   CLI11_PARSE(app, argc, argv);
+  o.inference.engine = revisit::inference::ParseEngine(engine);
 
   auto logger = spdlog::stderr_color_mt("revisitd");
   spdlog::set_default_logger(logger);

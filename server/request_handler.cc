@@ -905,7 +905,8 @@ nlohmann::json RequestHandler::Stats() {
   j["inference"] = {{"images", ps.images},   {"batches", ps.batches},
                     {"mean_batch", ps.batches ? double(ps.images) / ps.batches : 0.0},
                     {"queued", ps.queued},   {"rejected_overloaded", ps.rejected},
-                    {"failures", ps.failures}, {"workers", options_.inference.workers},
+                    {"failures", ps.failures}, {"workers", pool_->workers()},
+                    {"engine", inference::EngineName(pool_->describer().engine())},
                     {"max_batch", options_.inference.max_batch}};
   j["maps"] = registry_->map_count();
   j["model"] = model_identity_;

@@ -48,6 +48,15 @@ void Server::Start() {
   const std::string identity = inference::ModelIdentity(files, spec);
   spdlog::info("model {} ({}, {}x{} -> {}-d, identity {}…)", options_.model_path, spec.architecture, spec.input_width,
                spec.input_height, spec.descriptor_dim, identity.substr(0, 12));
+  const inference::Describer& net = pool_->describer();
+  if (net.engine() == inference::Engine::kXnnpack)
+    spdlog::info("inference on XNNPACK: {} workers, {:.0f} MFLOP per image, within {:.1e} of OpenCV dnn",
+                 pool_->workers(), 2e-6 * static_cast<double>(net.macs_per_image()), net.engine_difference());
+  else if (!net.fallback_reason().empty())
+    spdlog::info("inference on OpenCV dnn ({} workers): XNNPACK not used: {}", pool_->workers(),
+                 net.fallback_reason());
+  else
+    spdlog::info("inference on OpenCV dnn ({} workers)", pool_->workers());
 
   if (options_.db_path != ":memory:") {
     fs::path parent = fs::path(options_.db_path).parent_path();

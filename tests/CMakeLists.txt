@@ -66,3 +66,11 @@ set_tests_properties(fuzz_requests_smoke PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 
 # The install tree and the client library's CMake package, used from outside the source tree.
 add_test(NAME install_and_link_client COMMAND ${PROJECT_SOURCE_DIR}/tests/install_test.sh ${CMAKE_BINARY_DIR})
 set_tests_properties(install_and_link_client PROPERTIES TIMEOUT 300)
+
+# The XNNPACK engine against OpenCV dnn (needs the fast path, and libonnx to write test graphs).
+if(REVISIT_HAVE_XNNPACK)
+  add_executable(inference_test inference_test.cc)
+  target_link_libraries(inference_test PRIVATE revisit::inference onnx_proto ${Protobuf_LIBRARIES} GTest::gtest_main)
+  target_compile_definitions(inference_test PRIVATE ONNX_NAMESPACE=onnx ONNX_ML=1)
+  gtest_discover_tests(inference_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60)
+endif()

@@ -68,7 +68,9 @@ FeatureCache ComputeFeatures(const FrozenTrunk& trunk, const DataSet& data, cons
   spec.output_layer = raw ? trunk.tune_from : trunk.layer;
   spec.descriptor_dim = 0;  // whatever the layer gives, flattened
   spec.l2_normalize = !raw;
-  inference::Describer describer(trunk.onnx_path, spec);
+  // OpenCV dnn, not XNNPACK: the cached features (and so the trained model) stay bit-identical
+  // to those of earlier runs; the engines differ by about 1e-6.
+  inference::Describer describer(trunk.onnx_path, spec, {inference::Engine::kOpenCv, 0});
   const int dim = describer.spec().descriptor_dim;
 
   struct Item {

@@ -1,0 +1,403 @@
+#include "inference/xnn_network.h"
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <map>
+#include <mutex>
+#include <set>
+#include <stdexcept>
+
+#include <opencv2/core.hpp>
+#include <pthreadpool.h>
+#include <xnnpack.h>
+
+namespace revisit::inference {
+
+namespace {
+
+constexpr float kInf = std::numeric_limits<float>::infinity();
+constexpr uint32_t kInputId = 0, kOutputId = 1;
+
+void Check(xnn_status s, const std::string& what) {
+  if (s != xnn_status_success) throw std::runtime_error("XNNPACK: " + what + " failed (status " + std::to_string(s) + ")");
+}
+
+void InitializeOnce() {
+  static std::once_flag once;
+  static xnn_status status = xnn_status_uninitialized;
+  std::call_once(once, [] { status = xnn_initialize(nullptr); });
+  if (status == xnn_status_unsupported_hardware) throw std::runtime_error("XNNPACK does not support this CPU");
+  Check(status, "xnn_initialize");
+}
+
+bool IsActivation(const std::string& op) { return op == "Clip" || op == "Relu"; }
+bool RunsInXnn(const std::string& op) { return op == "Conv" || op == "Add" || op == "AveragePool" || IsActivation(op); }
+bool RunsOnHost(const std::string& op) {
+  return op == "Flatten" || op == "ReduceL2" || op == "Div" || op == "Gemm" || IsActivation(op);
+}
+
+// Clip's bounds: attributes before opset 11, constant inputs after.
+std::pair<float, float> ActivationBounds(const OnnxGraph& g, const OnnxNode& n) {
+  if (n.op == "Relu") return {0.0f, kInf};
+  float lo = n.Float("min", -kInf), hi = n.Float("max", kInf);
+  for (size_t k = 1; k < std::min<size_t>(n.inputs.size(), 3); ++k) {
+    if (n.inputs[k].empty()) continue;
+    const OnnxTensor* t = g.Initializer(n.inputs[k]);
+    if (!t || t->data.size() != 1) throw std::runtime_error(n.Label() + ": bounds must be constant scalars");
+    (k == 1 ? lo : hi) = t->data[0];
+  }
+  return {lo, hi};
+}
+
+struct Nhwc {
+  int64_t h = 0, w = 0, c = 0;
+};
+
+}  // namespace
+
+XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height, int width, int threads)
+    : height_(height), width_(width) {
+  InitializeOnce();
+  if (g.input.empty()) throw std::runtime_error(g.path + " has no graph input");
+  const std::string out_name = output.empty() ? (g.outputs.empty() ? "" : g.outputs[0]) : g.TensorName(output);
+  if (out_name.empty()) throw std::runtime_error(g.path + " has no graph output");
+  const std::vector<size_t> order = g.NodesBetween(g.input, out_name);
+
+  // Which tensors each node's outputs feed, within the nodes that compute the output.
+  std::map<std::string, int> consumers;
+  for (size_t i : order)
+    for (const auto& in : g.nodes[i].inputs) ++consumers[in];
+
+  // Nodes up to the first one that XNNPACK cannot run (or that takes a 2-d tensor) go to XNNPACK;
+  // the rest must run on the host.
+  size_t split = 0;
+  while (split < order.size() && RunsInXnn(g.nodes[order[split]].op)) ++split;
+  if (split == 0) throw std::runtime_error(g.nodes[order[0]].Label() + " cannot run in XNNPACK");
+  std::set<std::string> xnn_tensors{g.input};
+  for (size_t k = 0; k < split; ++k)
+    for (const auto& o : g.nodes[order[k]].outputs) xnn_tensors.insert(o);
+  std::string boundary = out_name;
+  for (size_t k = split; k < order.size(); ++k) {
+    const OnnxNode& n = g.nodes[order[k]];
+    if (!RunsOnHost(n.op))
+      throw std::runtime_error(n.Label() + " is not supported by the XNNPACK path (after " +
+                               g.nodes[order[split - 1]].Label() + ")");
+    for (const auto& in : n.inputs) {
+      if (!xnn_tensors.count(in)) continue;
+      if (boundary != out_name && boundary != in)
+        throw std::runtime_error("the XNNPACK path needs one tensor between its two parts; " + n.Label() +
+                                 " reads a second one");
+      boundary = in;
+    }
+  }
+  if (split == order.size()) boundary = out_name;
+
+  xnn_subgraph_t sub = nullptr;
+  Check(xnn_create_subgraph(2, 0, &sub), "xnn_create_subgraph");
+  struct SubgraphDeleter {
+    xnn_subgraph_t s;
+    ~SubgraphDeleter() { xnn_delete_subgraph(s); }
+  } sub_guard{sub};
+
+  std::map<std::string, uint32_t> ids;
+  std::map<std::string, Nhwc> shapes;
+  auto define = [&](const std::string& name, const Nhwc& s) {
+    const size_t dims[4] = {1, static_cast<size_t>(s.h), static_cast<size_t>(s.w), static_cast<size_t>(s.c)};
+    const bool external = name == boundary;
+    uint32_t id = 0;
+    Check(xnn_define_tensor_value(sub, xnn_datatype_fp32, 4, dims, nullptr, external ? kOutputId : XNN_INVALID_VALUE_ID,
+                                  external ? XNN_VALUE_FLAG_EXTERNAL_OUTPUT : 0, &id),
+          "defining tensor " + name);
+    ids[name] = id;
+    shapes[name] = s;
+  };
+  auto constant = [&](std::vector<float> data, std::vector<size_t> dims) {
+    weights_.push_back(std::move(data));
+    uint32_t id = 0;
+    Check(xnn_define_tensor_value(sub, xnn_datatype_fp32, dims.size(), dims.data(), weights_.back().data(),
+                                  XNN_INVALID_VALUE_ID, 0, &id),
+          "defining a weight");
+    return id;
+  };
+  auto input_of = [&](const OnnxNode& n, size_t k) -> const Nhwc& {
+    if (k >= n.inputs.size() || !shapes.count(n.inputs[k]))
+      throw std::runtime_error(n.Label() + ": input " + std::to_string(k) + " is not a computed 4-d tensor");
+    return shapes.at(n.inputs[k]);
+  };
+
+  {
+    const size_t dims[4] = {1, static_cast<size_t>(height), static_cast<size_t>(width), 3};
+    uint32_t id = 0;
+    Check(xnn_define_tensor_value(sub, xnn_datatype_fp32, 4, dims, nullptr, kInputId, XNN_VALUE_FLAG_EXTERNAL_INPUT, &id),
+          "defining the input");
+    ids[g.input] = id;
+    shapes[g.input] = Nhwc{height, width, 3};
+  }
+
+  int convs = 0, fused = 0, adds = 0, pools = 0, clamps = 0;
+  std::set<size_t> skip;  // activations fused into the Conv before them
+  for (size_t k = 0; k < split; ++k) {
+    if (skip.count(k)) continue;
+    const OnnxNode& n = g.nodes[order[k]];
+    if (n.outputs.size() != 1) throw std::runtime_error(n.Label() + " has more than one output");
+    std::string result = n.outputs[0];
+    if (n.op == "Conv") {
+      const Nhwc& in = input_of(n, 0);
+      const OnnxTensor* w = n.inputs.size() > 1 ? g.Initializer(n.inputs[1]) : nullptr;
+      if (!w || w->dims.size() != 4) throw std::runtime_error(n.Label() + " has no 4-d float weight initializer");
+      const int64_t out_c = w->dims[0], group_in = w->dims[1], kh = w->dims[2], kw = w->dims[3];
+      const int64_t group = n.Int("group", 1);
+      if (group < 1 || group_in * group != in.c || out_c % group != 0)
+        throw std::runtime_error(n.Label() + ": weight shape does not match " + std::to_string(in.c) + " input channels");
+      const std::vector<int64_t> stride = n.Ints("strides", {1, 1}), dil = n.Ints("dilations", {1, 1});
+      const std::vector<int64_t> pads = ResolvePads(n, in.h, in.w, kh, kw);  // top, left, bottom, right
+      Nhwc out;
+      out.c = out_c;
+      out.h = (in.h + pads[0] + pads[2] - (dil[0] * (kh - 1) + 1)) / stride[0] + 1;
+      out.w = (in.w + pads[1] + pads[3] - (dil[1] * (kw - 1) + 1)) / stride[1] + 1;
+      if (out.h < 1 || out.w < 1) throw std::runtime_error(n.Label() + ": the input is too small for the kernel");
+      std::vector<float> bias(static_cast<size_t>(out_c), 0.0f);
+      if (n.inputs.size() > 2 && !n.inputs[2].empty()) {
+        const OnnxTensor* b = g.Initializer(n.inputs[2]);
+        if (!b || b->data.size() != bias.size()) throw std::runtime_error(n.Label() + " has no bias initializer of its size");
+        bias = b->data;
+      }
+      float lo = -kInf, hi = kInf;
+      // A Clip or Relu that alone reads this Conv's output runs inside the Conv.
+      if (k + 1 < split && result != boundary && consumers[result] == 1) {
+        const OnnxNode& next = g.nodes[order[k + 1]];
+        if (IsActivation(next.op) && next.inputs[0] == result) {
+          std::tie(lo, hi) = ActivationBounds(g, next);
+          result = next.outputs[0];
+          skip.insert(k + 1);
+          ++fused;
+        }
+      }
+      define(result, out);
+      const uint32_t bias_id = constant(std::move(bias), {static_cast<size_t>(out_c)});
+      const auto& W = w->data;
+      if (group > 1 && group == in.c && group_in == 1) {  // depthwise: filter [1, kh, kw, out_c]
+        std::vector<float> f(W.size());
+        for (int64_t o = 0; o < out_c; ++o)
+          for (int64_t y = 0; y < kh; ++y)
+            for (int64_t x = 0; x < kw; ++x) f[static_cast<size_t>((y * kw + x) * out_c + o)] = W[static_cast<size_t>((o * kh + y) * kw + x)];
+        const uint32_t f_id = constant(std::move(f), {1, static_cast<size_t>(kh), static_cast<size_t>(kw), static_cast<size_t>(out_c)});
+        Check(xnn_define_depthwise_convolution_2d(
+                  sub, static_cast<uint32_t>(pads[0]), static_cast<uint32_t>(pads[3]), static_cast<uint32_t>(pads[2]),
+                  static_cast<uint32_t>(pads[1]), static_cast<uint32_t>(kh), static_cast<uint32_t>(kw),
+                  static_cast<uint32_t>(stride[0]), static_cast<uint32_t>(stride[1]), static_cast<uint32_t>(dil[0]),
+                  static_cast<uint32_t>(dil[1]), static_cast<uint32_t>(out_c / in.c), static_cast<size_t>(in.c), lo, hi,
+                  ids.at(n.inputs[0]), f_id, bias_id, ids.at(result), 0),
+              n.Label());
+      } else {  // filter [out_c, kh, kw, group_in]
+        std::vector<float> f(W.size());
+        for (int64_t o = 0; o < out_c; ++o)
+          for (int64_t i = 0; i < group_in; ++i)
+            for (int64_t y = 0; y < kh; ++y)
+              for (int64_t x = 0; x < kw; ++x)
+                f[static_cast<size_t>(((o * kh + y) * kw + x) * group_in + i)] =
+                    W[static_cast<size_t>(((o * group_in + i) * kh + y) * kw + x)];
+        const uint32_t f_id = constant(std::move(f), {static_cast<size_t>(out_c), static_cast<size_t>(kh),
+                                                      static_cast<size_t>(kw), static_cast<size_t>(group_in)});
+        Check(xnn_define_convolution_2d(
+                  sub, static_cast<uint32_t>(pads[0]), static_cast<uint32_t>(pads[3]), static_cast<uint32_t>(pads[2]),
+                  static_cast<uint32_t>(pads[1]), static_cast<uint32_t>(kh), static_cast<uint32_t>(kw),
+                  static_cast<uint32_t>(stride[0]), static_cast<uint32_t>(stride[1]), static_cast<uint32_t>(dil[0]),
+                  static_cast<uint32_t>(dil[1]), static_cast<uint32_t>(group), static_cast<size_t>(group_in),
+                  static_cast<size_t>(out_c / group), lo, hi, ids.at(n.inputs[0]), f_id, bias_id, ids.at(result), 0),
+              n.Label());
+      }
+      macs_ += out.h * out.w * out_c * group_in * kh * kw;
+      ++convs;
+    } else if (IsActivation(n.op)) {
+      const Nhwc in = input_of(n, 0);
+      const auto [lo, hi] = ActivationBounds(g, n);
+      define(result, in);
+      Check(xnn_define_clamp(sub, lo, hi, ids.at(n.inputs[0]), ids.at(result), 0), n.Label());
+      ++clamps;
+    } else if (n.op == "Add") {
+      const Nhwc a = input_of(n, 0), b = input_of(n, 1);
+      if (a.h != b.h || a.w != b.w || a.c != b.c) throw std::runtime_error(n.Label() + ": broadcasting is not supported");
+      define(result, a);
+      Check(xnn_define_add2(sub, -kInf, kInf, ids.at(n.inputs[0]), ids.at(n.inputs[1]), ids.at(result), 0), n.Label());
+      ++adds;
+    } else {  // AveragePool
+      const Nhwc in = input_of(n, 0);
+      const std::vector<int64_t> kernel = n.Ints("kernel_shape", {});
+      const std::vector<int64_t> stride = n.Ints("strides", {1, 1});
+      if (kernel.size() != 2 || stride.size() != 2) throw std::runtime_error(n.Label() + " is not 2-d");
+      const std::vector<int64_t> pads = ResolvePads(n, in.h, in.w, kernel[0], kernel[1]);
+      if (std::any_of(pads.begin(), pads.end(), [](int64_t p) { return p != 0; }) || n.Int("ceil_mode", 0) != 0)
+        throw std::runtime_error(n.Label() + ": padding and ceil_mode are not supported");
+      Nhwc out{(in.h - kernel[0]) / stride[0] + 1, (in.w - kernel[1]) / stride[1] + 1, in.c};
+      if (out.h < 1 || out.w < 1) throw std::runtime_error(n.Label() + ": the input is smaller than the window");
+      define(result, out);
+      Check(xnn_define_average_pooling_2d(sub, 0, 0, 0, 0, static_cast<uint32_t>(kernel[0]), static_cast<uint32_t>(kernel[1]),
+                                          static_cast<uint32_t>(stride[0]), static_cast<uint32_t>(stride[1]), -kInf, kInf,
+                                          ids.at(n.inputs[0]), ids.at(result), 0),
+            n.Label());
+      ++pools;
+    }
+  }
+  if (!shapes.count(boundary)) throw std::runtime_error("the XNNPACK part does not compute '" + boundary + "'");
+  const Nhwc bs = shapes.at(boundary);
+  boundary_h_ = bs.h;
+  boundary_w_ = bs.w;
+  boundary_c_ = bs.c;
+  boundary_floats_ = static_cast<size_t>(bs.h * bs.w * bs.c);
+
+  // The host part, on [n, features] tensors in ONNX order.
+  std::map<std::string, int> slots{{boundary, 0}};
+  host_shapes_.push_back(HostShape{1, static_cast<int64_t>(boundary_floats_)});
+  bool flattened = split == order.size();  // a 4-d output is returned NCHW-flattened
+  std::string host_names;
+  for (size_t k = split; k < order.size(); ++k) {
+    const OnnxNode& n = g.nodes[order[k]];
+    auto slot_of = [&](size_t i) {
+      if (i >= n.inputs.size() || !slots.count(n.inputs[i]))
+        throw std::runtime_error(n.Label() + ": input " + std::to_string(i) + " is not computed before it");
+      return slots.at(n.inputs[i]);
+    };
+    HostOp op;
+    op.op = n.op;
+    op.in = slot_of(0);
+    HostShape shape = host_shapes_[static_cast<size_t>(op.in)];
+    if (!flattened && n.op != "Flatten") throw std::runtime_error(n.Label() + " on a 4-d tensor is not supported on the host");
+    if (n.op == "Flatten") {
+      if (n.Int("axis", 1) != 1) throw std::runtime_error(n.Label() + ": only axis 1 is supported");
+      flattened = true;
+    } else if (IsActivation(n.op)) {
+      std::tie(op.lo, op.hi) = ActivationBounds(g, n);
+    } else if (n.op == "ReduceL2") {
+      const std::vector<int64_t> axes = n.Ints("axes", {1});
+      if (axes.size() != 1 || (axes[0] != 1 && axes[0] != -1) || shape.rows_per_image != 1)
+        throw std::runtime_error(n.Label() + ": only a reduction over the features of a 2-d tensor is supported");
+      shape.cols = 1;  // keepdims or not, one value per row
+    } else if (n.op == "Div") {
+      if (const OnnxTensor* c = g.Initializer(n.inputs.size() > 1 ? n.inputs[1] : "")) {
+        if (c->data.size() != 1) throw std::runtime_error(n.Label() + ": only a scalar constant divisor is supported");
+        op.b = *c;
+      } else {
+        op.in2 = slot_of(1);
+        const HostShape& d = host_shapes_[static_cast<size_t>(op.in2)];
+        if (d.cols != 1 && d.cols != shape.cols) throw std::runtime_error(n.Label() + ": unsupported broadcast");
+      }
+    } else if (n.op == "Gemm") {
+      const OnnxTensor* b = g.Initializer(n.inputs.size() > 1 ? n.inputs[1] : "");
+      const OnnxTensor* c = n.inputs.size() > 2 && !n.inputs[2].empty() ? g.Initializer(n.inputs[2]) : nullptr;
+      op.trans_b = n.Int("transB", 0) != 0;
+      op.alpha = n.Float("alpha", 1.0f);
+      op.beta = n.Float("beta", 1.0f);
+      if (n.Int("transA", 0) != 0 || !b || b->dims.size() != 2)
+        throw std::runtime_error(n.Label() + ": needs a constant 2-d B and no transA");
+      const int64_t kdim = op.trans_b ? b->dims[1] : b->dims[0];
+      const int64_t ndim = op.trans_b ? b->dims[0] : b->dims[1];
+      if (kdim != shape.cols) throw std::runtime_error(n.Label() + ": B does not match " + std::to_string(shape.cols) + " inputs");
+      if (n.inputs.size() > 2 && !n.inputs[2].empty() && (!c || c->data.size() != static_cast<size_t>(ndim)))
+        throw std::runtime_error(n.Label() + ": only a constant bias of one value per output is supported");
+      op.b = *b;
+      if (c) op.c = *c;
+      macs_ += kdim * ndim;
+      shape.cols = ndim;
+    }
+    op.out = static_cast<int>(host_shapes_.size());
+    host_shapes_.push_back(shape);
+    slots[n.outputs[0]] = op.out;
+    host_ops_.push_back(op);
+    host_names += " " + n.op;
+  }
+  host_result_ = slots.at(out_name);
+  output_floats_ = static_cast<size_t>(host_shapes_[static_cast<size_t>(host_result_)].cols);
+  host_values_.resize(host_shapes_.size());
+
+  summary_ = std::to_string(convs) + " Conv (" + std::to_string(fused) + " with a fused activation), " +
+             std::to_string(adds) + " Add, " + std::to_string(pools) + " AveragePool";
+  if (clamps) summary_ += ", " + std::to_string(clamps) + " Clip/Relu";
+  if (!host_names.empty()) summary_ += "; host:" + host_names;
+
+  if (threads > 1) {
+    pool_ = pthreadpool_create(static_cast<size_t>(threads));
+    if (!pool_) throw std::runtime_error("cannot create a thread pool of " + std::to_string(threads));
+  }
+  xnn_runtime_t runtime = nullptr;
+  const xnn_status s = xnn_create_runtime_v2(sub, pool_, 0, &runtime);
+  if (s != xnn_status_success) {
+    if (pool_) pthreadpool_destroy(pool_);
+    pool_ = nullptr;
+    Check(s, "creating the runtime");
+  }
+  runtime_ = runtime;
+  input_.assign(static_cast<size_t>(height) * width * 3 + XNN_EXTRA_BYTES / sizeof(float), 0.0f);
+  boundary_.assign(boundary_floats_ + XNN_EXTRA_BYTES / sizeof(float), 0.0f);
+  const xnn_external_value ext[2] = {{kInputId, input_.data()}, {kOutputId, boundary_.data()}};
+  Check(xnn_setup_runtime(runtime_, 2, ext), "setting up the runtime");
+}
+
+XnnNetwork::~XnnNetwork() {
+  if (runtime_) xnn_delete_runtime(runtime_);
+  if (pool_) pthreadpool_destroy(pool_);
+}
+
+void XnnNetwork::Forward(const std::vector<const float*>& inputs, float* out) {
+  const int n = static_cast<int>(inputs.size());
+  const size_t plane = static_cast<size_t>(height_) * width_;
+  std::vector<float>& first = host_values_[0];
+  first.resize(static_cast<size_t>(n) * boundary_floats_);
+  for (int i = 0; i < n; ++i) {
+    const float* chw = inputs[static_cast<size_t>(i)];
+    for (size_t p = 0; p < plane; ++p)
+      for (size_t c = 0; c < 3; ++c) input_[p * 3 + c] = chw[c * plane + p];
+    Check(xnn_invoke_runtime(runtime_), "forward pass");
+    // NHWC -> NCHW, the order ONNX flattens in.
+    float* dst = first.data() + static_cast<size_t>(i) * boundary_floats_;
+    const size_t hw = static_cast<size_t>(boundary_h_ * boundary_w_), ch = static_cast<size_t>(boundary_c_);
+    for (size_t p = 0; p < hw; ++p)
+      for (size_t c = 0; c < ch; ++c) dst[c * hw + p] = boundary_[p * ch + c];
+  }
+  RunHost(n, out);
+}
+
+void XnnNetwork::RunHost(int n, float* out) {
+  for (const HostOp& op : host_ops_) {
+    const std::vector<float>& a = host_values_[static_cast<size_t>(op.in)];
+    const int64_t a_cols = host_shapes_[static_cast<size_t>(op.in)].cols;
+    const int64_t cols = host_shapes_[static_cast<size_t>(op.out)].cols;
+    std::vector<float>& y = host_values_[static_cast<size_t>(op.out)];
+    y.resize(static_cast<size_t>(n * cols));
+    if (op.op == "Flatten") {
+      y = a;
+    } else if (IsActivation(op.op)) {
+      for (size_t i = 0; i < y.size(); ++i) y[i] = std::min(std::max(a[i], op.lo), op.hi);
+    } else if (op.op == "ReduceL2") {
+      for (int r = 0; r < n; ++r) {
+        double s = 0;
+        for (int64_t j = 0; j < a_cols; ++j) s += static_cast<double>(a[static_cast<size_t>(r * a_cols + j)]) * a[static_cast<size_t>(r * a_cols + j)];
+        y[static_cast<size_t>(r)] = static_cast<float>(std::sqrt(s));
+      }
+    } else if (op.op == "Div") {
+      if (!op.b.data.empty()) {
+        for (size_t i = 0; i < y.size(); ++i) y[i] = a[i] / op.b.data[0];
+      } else {
+        const std::vector<float>& d = host_values_[static_cast<size_t>(op.in2)];
+        const int64_t d_cols = host_shapes_[static_cast<size_t>(op.in2)].cols;
+        for (int r = 0; r < n; ++r)
+          for (int64_t j = 0; j < cols; ++j)
+            y[static_cast<size_t>(r * cols + j)] = a[static_cast<size_t>(r * cols + j)] / d[static_cast<size_t>(r * d_cols + (d_cols == 1 ? 0 : j))];
+      }
+    } else {  // Gemm: y = alpha * a * B(^T) + beta * c
+      const cv::Mat A(n, static_cast<int>(a_cols), CV_32F, const_cast<float*>(a.data()));
+      const cv::Mat B(static_cast<int>(op.b.dims[0]), static_cast<int>(op.b.dims[1]), CV_32F,
+                      const_cast<float*>(op.b.data.data()));
+      cv::Mat Y(n, static_cast<int>(cols), CV_32F, y.data());
+      cv::gemm(A, B, op.alpha, cv::noArray(), 0.0, Y, op.trans_b ? cv::GEMM_2_T : 0);
+      if (!op.c.data.empty())
+        for (int r = 0; r < n; ++r)
+          for (int64_t j = 0; j < cols; ++j) y[static_cast<size_t>(r * cols + j)] += op.beta * op.c.data[static_cast<size_t>(j)];
+    }
+  }
+  const std::vector<float>& result = host_values_[static_cast<size_t>(host_result_)];
+  std::copy(result.begin(), result.begin() + static_cast<std::ptrdiff_t>(static_cast<size_t>(n) * output_floats_), out);
+}
+
+}  // namespace revisit::inference

@@ -1,0 +1,77 @@
+// XnnNetwork: a model's ONNX graph run by XNNPACK, the fast CPU path of the Describer.
+//
+// XNNPACK (the operator library under TFLite and PyTorch Mobile) runs convolutions in NHWC
+// with kernels tuned per instruction set. The nodes from the graph's input up to the requested
+// output that it can run (Conv, depthwise Conv, Clip/Relu fused into the Conv before them, Add,
+// AveragePool) become one XNNPACK subgraph; what follows on 2-d tensors (Flatten, ReduceL2,
+// Div, Gemm, Clip, Relu) is computed here on the whole batch. Anything else is refused by name
+// in the constructor, and the Describer keeps OpenCV dnn for that model.
+//
+// Not thread-safe: one network per inference worker, as for cv::dnn::Net.
+#pragma once
+
+#include <cstdint>
+#include <list>
+#include <string>
+#include <vector>
+
+#include "inference/onnx_graph.h"
+
+struct xnn_runtime;
+struct pthreadpool;
+
+namespace revisit::inference {
+
+class XnnNetwork {
+ public:
+  // Builds the network from `graph`'s input to tensor `output` ("" = the graph's first output)
+  // for a 3 x height x width input. `threads` > 1 parallelises each forward pass over a
+  // thread pool of that size. Throws std::runtime_error naming the first node XNNPACK cannot
+  // run here, or when XNNPACK does not support this CPU.
+  XnnNetwork(const OnnxGraph& graph, const std::string& output, int height, int width, int threads);
+  ~XnnNetwork();
+  XnnNetwork(const XnnNetwork&) = delete;
+  XnnNetwork& operator=(const XnnNetwork&) = delete;
+
+  // inputs: n pointers to 3 x height x width floats (CHW). out: n x output_floats() floats,
+  // each row the output tensor in ONNX (NCHW) order.
+  void Forward(const std::vector<const float*>& inputs, float* out);
+
+  size_t output_floats() const { return output_floats_; }
+  int64_t macs_per_image() const { return macs_; }  // multiply-accumulates of Conv and Gemm nodes
+  // e.g. "33 Conv (22 with a fused Clip), 6 Add, 1 AveragePool; host: Flatten ReduceL2 Div Gemm".
+  const std::string& summary() const { return summary_; }
+
+ private:
+  struct HostOp {
+    std::string op;
+    float lo = 0, hi = 0;               // Clip / Relu bounds
+    OnnxTensor b;                       // Gemm weight, Div constant (empty: none)
+    OnnxTensor c;                       // Gemm bias (empty: none)
+    bool trans_b = false;
+    float alpha = 1, beta = 1;
+    int in = 0, in2 = -1, out = 0;      // host tensor slots
+  };
+  struct HostShape {
+    int64_t rows_per_image = 1, cols = 0;  // 2-d tensors, [n * rows_per_image, cols]
+  };
+
+  void RunHost(int n, float* out);
+
+  int height_, width_;
+  int64_t macs_ = 0;
+  std::string summary_;
+  size_t boundary_floats_ = 0;   // floats of XNNPACK's output per image
+  int64_t boundary_c_ = 0, boundary_h_ = 0, boundary_w_ = 0;  // its NHWC shape (h = w = 1 for 2-d)
+  size_t output_floats_ = 0;
+  std::list<std::vector<float>> weights_;  // XNNPACK reads the static weights from here
+  std::vector<float> input_, boundary_;    // NHWC input, XNNPACK output of one image
+  std::vector<HostOp> host_ops_;
+  std::vector<HostShape> host_shapes_;     // per slot; slot 0 is XNNPACK's output, NCHW-flattened
+  std::vector<std::vector<float>> host_values_;
+  int host_result_ = 0;
+  pthreadpool* pool_ = nullptr;
+  xnn_runtime* runtime_ = nullptr;
+};
+
+}  // namespace revisit::inference

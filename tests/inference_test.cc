@@ -1,0 +1,291 @@
+// The inference engines: XNNPACK (inference/xnn_network.h) must give the descriptors OpenCV dnn
+// gives, on the shipped model and on a small graph with every layer form the fast path builds;
+// a model it cannot run stays on OpenCV dnn, and asking for XNNPACK then fails by name.
+#include <fstream>
+#include <random>
+#include <thread>
+
+#include <gtest/gtest.h>
+#include <onnx/onnx_pb.h>
+#include <opencv2/core/utility.hpp>
+
+#include "inference/batch_pool.h"
+#include "inference/describer.h"
+#include "inference/onnx_graph.h"
+#include "tests/synthetic_images.h"
+#include "tests/test_util.h"
+
+namespace revisit::inference {
+namespace {
+
+using revisit::testing::FreshTempDir;
+using revisit::testing::PlaceImage;
+
+std::vector<std::vector<float>> Inputs(const ModelSpec& spec, int n) {
+  std::vector<std::vector<float>> out;
+  for (int i = 0; i < n; ++i) {
+    out.emplace_back(spec.InputFloats());
+    Preprocess(PlaceImage(100 + i), spec, out.back().data());
+  }
+  return out;
+}
+
+std::vector<const float*> Pointers(const std::vector<std::vector<float>>& inputs) {
+  std::vector<const float*> p;
+  for (const auto& v : inputs) p.push_back(v.data());
+  return p;
+}
+
+TEST(Engines, shipped_model_runs_on_xnnpack_within_tolerance_of_opencv) {
+  Describer fast({DefaultModelPath(), ""}, {Engine::kXnnpack, 1});
+  Describer slow({DefaultModelPath(), ""}, {Engine::kOpenCv, 0});
+  ASSERT_EQ(fast.engine(), Engine::kXnnpack);
+  ASSERT_EQ(slow.engine(), Engine::kOpenCv);
+  EXPECT_LE(fast.engine_difference(), kEngineTolerance);
+  EXPECT_GT(fast.macs_per_image(), 10'000'000);  // MobileNet v2 to block 10 at 160x120: ~65M
+  const auto inputs = Inputs(fast.spec(), 6);
+  const cv::Mat a = fast.Describe(Pointers(inputs)), b = slow.Describe(Pointers(inputs));
+  ASSERT_EQ(a.rows, 6);
+  ASSERT_EQ(a.cols, fast.spec().descriptor_dim);
+  EXPECT_LE(cv::norm(a, b, cv::NORM_INF), kEngineTolerance);
+  // One image at a time gives the batch's rows.
+  const cv::Mat one = fast.Describe({inputs[3].data()});
+  EXPECT_LE(cv::norm(one.row(0), a.row(3), cv::NORM_INF), 1e-6);
+  // And different images different descriptors (the comparison above is not between constants).
+  EXPECT_GT(cv::norm(a.row(0), a.row(1)), 0.05);
+}
+
+TEST(Engines, intermediate_layer_is_flattened_in_onnx_order) {
+  // The generic features the evaluator compares against: block 9's output, 64 x 8 x 10.
+  ModelSpec spec = ModelSpec::Load(SidecarPathFor(DefaultModelPath()));
+  spec.output_layer = "onnx_node!t120";
+  spec.descriptor_dim = 0;
+  spec.l2_normalize = false;
+  Describer fast(DefaultModelPath(), spec, {Engine::kXnnpack, 2});
+  Describer slow(DefaultModelPath(), spec, {Engine::kOpenCv, 0});
+  ASSERT_EQ(fast.spec().descriptor_dim, 64 * 8 * 10);
+  const auto inputs = Inputs(spec, 2);
+  const cv::Mat a = fast.Describe(Pointers(inputs)), b = slow.Describe(Pointers(inputs));
+  double peak = 0;
+  cv::minMaxLoc(cv::abs(b), nullptr, &peak);
+  EXPECT_LE(cv::norm(a, b, cv::NORM_INF) / peak, kEngineTolerance);
+}
+
+// A small ONNX graph written here: every Conv form the fast path maps (stride 2 with
+// SAME_UPPER, grouped with dilation and asymmetric pads, depthwise with a multiplier), a Relu
+// fused into its Conv, a Clip that is not (its input has a second reader), Add, AveragePool,
+// then Flatten, ReduceL2, Div and Gemm on the host.
+class TestGraph {
+ public:
+  explicit TestGraph(int opset) {
+    model_.set_ir_version(7);
+    model_.add_opset_import()->set_version(opset);
+    auto* in = g()->add_input();
+    in->set_name("input");
+    auto* t = in->mutable_type()->mutable_tensor_type();
+    t->set_elem_type(onnx::TensorProto::FLOAT);
+    for (int d : {1, 3, 24, 32}) t->mutable_shape()->add_dim()->set_dim_value(d);
+  }
+  onnx::GraphProto* g() { return model_.mutable_graph(); }
+  void Weight(const std::string& name, std::vector<int64_t> dims) {
+    auto* w = g()->add_initializer();
+    w->set_name(name);
+    w->set_data_type(onnx::TensorProto::FLOAT);
+    int64_t n = 1;
+    for (int64_t d : dims) {
+      w->add_dims(d);
+      n *= d;
+    }
+    std::normal_distribution<float> dist(0.0f, 0.3f);
+    for (int64_t i = 0; i < n; ++i) w->add_float_data(dist(rng_));
+  }
+  onnx::NodeProto* Node(const std::string& op, std::vector<std::string> in, const std::string& out) {
+    auto* n = g()->add_node();
+    n->set_op_type(op);
+    n->set_name(out);
+    for (const auto& i : in) n->add_input(i);
+    n->add_output(out);
+    return n;
+  }
+  static void Ints(onnx::NodeProto* n, const std::string& key, std::vector<int64_t> v) {
+    auto* a = n->add_attribute();
+    a->set_name(key);
+    a->set_type(onnx::AttributeProto::INTS);
+    for (int64_t x : v) a->add_ints(x);
+  }
+  static void Int(onnx::NodeProto* n, const std::string& key, int64_t v) {
+    auto* a = n->add_attribute();
+    a->set_name(key);
+    a->set_type(onnx::AttributeProto::INT);
+    a->set_i(v);
+  }
+  static void Float(onnx::NodeProto* n, const std::string& key, float v) {
+    auto* a = n->add_attribute();
+    a->set_name(key);
+    a->set_type(onnx::AttributeProto::FLOAT);
+    a->set_f(v);
+  }
+  static void String(onnx::NodeProto* n, const std::string& key, const std::string& v) {
+    auto* a = n->add_attribute();
+    a->set_name(key);
+    a->set_type(onnx::AttributeProto::STRING);
+    a->set_s(v);
+  }
+  void Output(const std::string& name, std::vector<int64_t> dims) {
+    auto* o = g()->add_output();
+    o->set_name(name);
+    auto* t = o->mutable_type()->mutable_tensor_type();
+    t->set_elem_type(onnx::TensorProto::FLOAT);
+    for (int64_t d : dims) t->mutable_shape()->add_dim()->set_dim_value(d);
+  }
+  void Save(const std::string& path) {
+    std::ofstream out(path, std::ios::binary);
+    ASSERT_TRUE(model_.SerializeToOstream(&out));
+  }
+
+ private:
+  onnx::ModelProto model_;
+  std::mt19937 rng_{7};
+};
+
+// `extra_op` (e.g. "Sigmoid") is put after the pooling when given; `first_pad` is the first
+// Conv's auto_pad.
+std::string WriteTestGraph(const std::filesystem::path& dir, const std::string& extra_op = "",
+                           const std::string& first_pad = "SAME_UPPER") {
+  TestGraph t(10);
+  t.Weight("w1", {8, 3, 3, 3});
+  t.Weight("b1", {8});
+  auto* c1 = t.Node("Conv", {"input", "w1", "b1"}, "c1");
+  TestGraph::Ints(c1, "kernel_shape", {3, 3});
+  TestGraph::Ints(c1, "strides", {2, 2});
+  TestGraph::String(c1, "auto_pad", first_pad);
+  t.Node("Relu", {"c1"}, "r1");
+  t.Weight("w2", {8, 4, 3, 3});
+  t.Weight("b2", {8});
+  auto* c2 = t.Node("Conv", {"r1", "w2", "b2"}, "c2");
+  TestGraph::Ints(c2, "kernel_shape", {3, 3});
+  TestGraph::Int(c2, "group", 2);
+  TestGraph::Ints(c2, "dilations", {2, 2});
+  TestGraph::Ints(c2, "pads", {1, 0, 1, 2});
+  auto* clip = t.Node("Clip", {"c2"}, "d");
+  TestGraph::Float(clip, "min", 0.0f);
+  TestGraph::Float(clip, "max", 0.5f);
+  t.Node("Add", {"c2", "d"}, "e");
+  t.Weight("w3", {16, 1, 3, 3});
+  t.Weight("b3", {16});
+  auto* c3 = t.Node("Conv", {"e", "w3", "b3"}, "f");
+  TestGraph::Ints(c3, "kernel_shape", {3, 3});
+  TestGraph::Int(c3, "group", 8);
+  TestGraph::Ints(c3, "pads", {1, 1, 1, 1});
+  auto* pool = t.Node("AveragePool", {"f"}, "p");
+  TestGraph::Ints(pool, "kernel_shape", {2, 2});
+  TestGraph::Ints(pool, "strides", {2, 2});
+  std::string last = "p";
+  if (!extra_op.empty()) {
+    t.Node(extra_op, {"p"}, "x");
+    last = "x";
+  }
+  TestGraph::Int(t.Node("Flatten", {last}, "h"), "axis", 1);
+  auto* norm = t.Node("ReduceL2", {"h"}, "n");
+  TestGraph::Ints(norm, "axes", {1});
+  TestGraph::Int(norm, "keepdims", 1);
+  t.Node("Div", {"h", "n"}, "l2");
+  t.Weight("wf", {20, 16 * 5 * 7});
+  t.Weight("bf", {20});
+  TestGraph::Int(t.Node("Gemm", {"l2", "wf", "bf"}, "out"), "transB", 1);
+  t.Output("out", {1, 20});
+  const std::string path = (dir / ("graph_" + extra_op + first_pad + ".onnx")).string();
+  t.Save(path);
+  return path;
+}
+
+ModelSpec TestSpec() {
+  ModelSpec spec;
+  spec.input_width = 32;
+  spec.input_height = 24;
+  spec.descriptor_dim = 20;
+  spec.l2_normalize = false;
+  return spec;
+}
+
+TEST(Engines, every_supported_layer_form_matches_opencv) {
+  const auto dir = FreshTempDir("revisit_engines");
+  const std::string path = WriteTestGraph(dir);
+  Describer fast(path, TestSpec(), {Engine::kXnnpack, 2});
+  Describer slow(path, TestSpec(), {Engine::kOpenCv, 0});
+  ASSERT_EQ(fast.engine(), Engine::kXnnpack);
+  std::mt19937 rng(3);
+  std::uniform_real_distribution<float> u(-1.0f, 1.0f);
+  std::vector<std::vector<float>> inputs(3, std::vector<float>(TestSpec().InputFloats()));
+  for (auto& v : inputs)
+    for (float& x : v) x = u(rng);
+  const cv::Mat a = fast.Describe(Pointers(inputs)), b = slow.Describe(Pointers(inputs));
+  double peak = 0;
+  cv::minMaxLoc(cv::abs(b), nullptr, &peak);
+  ASSERT_GT(peak, 0.01);
+  EXPECT_LE(cv::norm(a, b, cv::NORM_INF) / peak, kEngineTolerance);
+  // Conv MACs: 12x16x8x27 + 10x14x8x36 + 10x14x16x9; Gemm 560x20.
+  EXPECT_EQ(fast.macs_per_image(), 12 * 16 * 8 * 27 + 10 * 14 * 8 * 36 + 10 * 14 * 16 * 9 + 560 * 20);
+}
+
+TEST(Engines, unsupported_layer_keeps_opencv_or_fails_by_name) {
+  const auto dir = FreshTempDir("revisit_engines");
+  const std::string path = WriteTestGraph(dir, "Sigmoid");
+  Describer automatic(path, TestSpec(), {Engine::kAuto, 1});
+  EXPECT_EQ(automatic.engine(), Engine::kOpenCv);
+  EXPECT_NE(automatic.fallback_reason().find("Sigmoid"), std::string::npos) << automatic.fallback_reason();
+  std::vector<float> input(TestSpec().InputFloats(), 0.25f);
+  EXPECT_EQ(automatic.Describe({input.data()}).cols, 20);
+  try {
+    Describer forced(path, TestSpec(), {Engine::kXnnpack, 1});
+    FAIL() << "engine xnnpack accepted a Sigmoid";
+  } catch (const std::runtime_error& e) {
+    EXPECT_NE(std::string(e.what()).find("Sigmoid"), std::string::npos) << e.what();
+  }
+  EXPECT_THROW(ParseEngine("tensorrt"), std::invalid_argument);
+  EXPECT_EQ(ParseEngine("xnnpack"), Engine::kXnnpack);
+}
+
+TEST(Engines, engines_that_disagree_keep_opencv) {
+  // ONNX puts SAME_LOWER's odd pixel of padding first; OpenCV 4.6 puts it last, as for
+  // SAME_UPPER. XNNPACK follows ONNX, so the load-time check sees different outputs, and the
+  // model stays on OpenCV dnn: descriptors of a map never depend on the engine.
+  const auto dir = FreshTempDir("revisit_engines");
+  const std::string path = WriteTestGraph(dir, "", "SAME_LOWER");
+  Describer automatic(path, TestSpec(), {Engine::kAuto, 1});
+  EXPECT_EQ(automatic.engine(), Engine::kOpenCv);
+  EXPECT_NE(automatic.fallback_reason().find("differs"), std::string::npos) << automatic.fallback_reason();
+  EXPECT_THROW(Describer(path, TestSpec(), {Engine::kXnnpack, 1}), std::runtime_error);
+}
+
+TEST(Engines, pool_runs_one_xnnpack_worker_per_core_by_default) {
+  BatchPoolOptions o;
+  o.max_batch = 4;
+  BatchPool pool({DefaultModelPath(), ""}, o);
+  EXPECT_EQ(pool.describer().engine(), Engine::kXnnpack);
+  EXPECT_EQ(pool.workers(), static_cast<int>(std::min(8u, std::max(1u, std::thread::hardware_concurrency()))));
+  o.engine = Engine::kOpenCv;
+  BatchPool opencv({DefaultModelPath(), ""}, o);
+  EXPECT_EQ(opencv.workers(), 1);
+}
+
+TEST(OnnxGraph, same_padding_puts_the_odd_pixel_where_onnx_says) {
+  OnnxNode n;
+  n.op = "Conv";
+  n.ints["strides"] = {2, 2};
+  n.strings["auto_pad"] = "SAME_UPPER";
+  // 7 wide, stride 2 -> 4 outputs; a 3-wide window needs (4-1)*2+3-7 = 2 pixels of padding.
+  EXPECT_EQ(ResolvePads(n, 8, 7, 3, 3), (std::vector<int64_t>{0, 1, 1, 1}));
+  n.strings["auto_pad"] = "SAME_LOWER";
+  // 8 high needs none; 7 wide with a 2-wide window needs 1, which SAME_LOWER puts first.
+  EXPECT_EQ(ResolvePads(n, 8, 7, 2, 2), (std::vector<int64_t>{0, 1, 0, 0}));
+  EXPECT_EQ(ResolvePads(n, 9, 9, 4, 4), (std::vector<int64_t>{2, 2, 1, 1}));
+  n.strings["auto_pad"] = "NOTSET";
+  n.ints["pads"] = {1, 2, 3, 4};
+  EXPECT_EQ(ResolvePads(n, 8, 8, 3, 3), (std::vector<int64_t>{1, 2, 3, 4}));
+  n.strings["auto_pad"] = "SOMETIMES";
+  EXPECT_THROW(ResolvePads(n, 8, 8, 3, 3), std::runtime_error);
+}
+
+}  // namespace
+}  // namespace revisit::inference
