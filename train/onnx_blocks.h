@@ -13,19 +13,12 @@
 
 #include <torch/torch.h>
 
-namespace onnx {
-class GraphProto;
-}
-
 namespace revisit::train {
-
-// The tensor of graph `g` (read from `path`) that `layer` names: a tensor name, a node name, or
-// OpenCV's layer name "onnx_node!<tensor>". Throws std::runtime_error when there is none.
-std::string OnnxTensorName(const onnx::GraphProto& g, const std::string& path, const std::string& layer);
 
 class OnnxBlocks {
  public:
-  // The nodes that `to` depends on, back to tensor `from` (both as OnnxTensorName accepts).
+  // The nodes that `to` depends on, back to tensor `from` (both as inference::OnnxGraph::TensorName
+  // accepts).
   // Supported: Conv (any kernel, stride, pads or auto_pad, group; dilation 1), Clip (attributes or
   // inputs), Relu, Add. Throws std::runtime_error naming an unsupported node, or when `to` does
   // not depend on `from` alone (apart from initializers).

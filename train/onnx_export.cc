@@ -8,6 +8,7 @@
 #include <onnx/onnx_pb.h>
 
 #include "inference/model_spec.h"
+#include "inference/onnx_graph.h"
 #include "train/onnx_blocks.h"
 
 namespace revisit::train {
@@ -173,7 +174,7 @@ void ExportTruncatedWithHead(const std::string& trunk_path, const std::string& l
     if (!in || !model.ParseFromIstream(&in)) throw std::runtime_error("cannot read ONNX file " + trunk_path);
   }
   onnx::GraphProto* g = model.mutable_graph();
-  std::string tensor = OnnxTensorName(*g, trunk_path, layer);
+  std::string tensor = inference::OnnxGraph::Read(trunk_path).TensorName(layer);
   // Keep only the nodes the layer's output depends on (walking the graph backwards).
   std::set<std::string> needed{tensor};
   std::vector<bool> keep(static_cast<size_t>(g->node_size()), false);
