@@ -11,3 +11,7 @@ endif()
 # internals; it needs only the client library).
 add_executable(revisit-load load.cc)
 target_link_libraries(revisit-load PRIVATE revisit::client CLI11::CLI11)
+
+# revisit-index-bench: one map's index at a million places (search, recall, save/load, start-up).
+add_executable(revisit-index-bench index_scale.cc)
+target_link_libraries(revisit-index-bench PRIVATE revisit::server CLI11::CLI11 fmt::fmt)

@@ -1,11 +1,14 @@
 // Throughput of the shipped model, raw and through the server, measured side by side in one
 // process so that their ratio means something on a small, noisy machine:
-//   BM_RawForward     preprocessed 160x120 inputs through OpenCV dnn in batches of 16: the
-//                     ceiling (images/s), on 2 and on 1 OpenCV threads
+//   BM_RawForward     preprocessed 160x120 inputs through one network in batches of 16
+//                     (images/s), on 2 and on 1 threads, OpenCV dnn (xnnpack = 0) beside XNNPACK
+//                     (1; counters: max_diff from OpenCV's descriptors, gflops of Conv + Gemm)
 //   BM_PaperForward   the same for the paper's network (caffenet4: CaffeNet conv1-conv4 + fc to
 //                     128, exported by the trainer; random weights, which do not change its
 //                     cost): the yardstick the shipped model's cost is held to (built only
 //                     with the trainer, REVISIT_BUILD_TRAINER)
+//   BM_PoolForward    the same through the inference pool with revisitd's defaults (xnnpack = 1:
+//                     one XNNPACK worker per core; 0: one OpenCV worker): the server's ceiling
 //   BM_DecodeForward  the same, plus JPEG decoding and preprocessing (what the server must do)
 //   BM_ServerQuery    JPEG queries to revisitd over loopback, pipelined 16 deep (queries/s), with
 //                     the default reduced JPEG decoding (1) and with --full-decode (0)
@@ -28,7 +31,9 @@
 
 #include <filesystem>
 #include <map>
+#include <condition_variable>
 #include <memory>
+#include <mutex>
 #include <random>
 #include <thread>
 
@@ -36,9 +41,11 @@
 #include <opencv2/core/utility.hpp>
 #include <opencv2/imgcodecs.hpp>
 
+#include "bench/route_descriptors.h"
 #include "client/revisit_client.h"
 #include "index/place_index.h"
 #include "storage/database.h"
+#include "inference/batch_pool.h"
 #include "inference/describer.h"
 #include "inference/model_spec.h"
 #include "server/server.h"
@@ -174,6 +181,38 @@ void BM_RawForward(benchmark::State& state) { RawForward(state, revisit::inferen
 void BM_PaperForward(benchmark::State& state) { RawForward(state, PaperModelPath()); }
 #endif
 
+// The inference pool as revisitd runs it (default options: one XNNPACK worker per core, or
+// one OpenCV worker), fed preprocessed inputs flat out: the ceiling the server is held to.
+void BM_PoolForward(benchmark::State& state) {
+  namespace inf = revisit::inference;
+  inf::BatchPoolOptions o;
+  o.engine = state.range(0) != 0 ? inf::Engine::kAuto : inf::Engine::kOpenCv;
+  inf::BatchPool pool({inf::DefaultModelPath(), ""}, o);
+  const size_t per = pool.spec().InputFloats();
+  std::vector<std::vector<float>> inputs(kBatch, std::vector<float>(per));
+  for (int i = 0; i < kBatch; ++i) {
+    cv::Mat img = cv::imdecode(cv::Mat(1, static_cast<int>(Jpegs()[i].size()), CV_8U, const_cast<char*>(Jpegs()[i].data())),
+                               cv::IMREAD_COLOR);
+    inf::Preprocess(img, pool.spec(), inputs[i].data());
+  }
+  constexpr int kPerIteration = 8 * kBatch;
+  std::mutex mu;
+  std::condition_variable cv;
+  for (auto _ : state) {
+    int left = kPerIteration;
+    for (int i = 0; i < kPerIteration; ++i) {
+      while (!pool.Submit(inputs[i % kBatch], [&](bool, std::vector<float>, const std::string&) {
+        std::lock_guard<std::mutex> lock(mu);
+        if (--left == 0) cv.notify_one();
+      })) std::this_thread::yield();
+    }
+    std::unique_lock<std::mutex> lock(mu);
+    cv.wait(lock, [&] { return left == 0; });
+  }
+  state.SetItemsProcessed(state.iterations() * kPerIteration);
+  state.counters["workers"] = pool.workers();
+}
+
 void BM_DecodeForward(benchmark::State& state) {
   revisit::inference::Describer d({revisit::inference::DefaultModelPath(), ""});
   const size_t per = d.spec().InputFloats();
@@ -222,13 +261,10 @@ void BM_ServerUpload(benchmark::State& state) {
 
 }  // namespace
 
-// A map of n places along random-walk routes of 500 places each (neighbouring places of a
-// route look alike, as along a drive), unit-norm 128-d like the model's descriptors, and 256
-// queries: stored places plus noise, with their exact nearest place.
-struct SearchData {
-  static constexpr int kDim = 128;
-  std::vector<float> rows, queries;
-  std::vector<int64_t> ids, exact_top1;
+// The route-like descriptors of bench/route_descriptors.h, 256 queries, with their exact
+// nearest place (the index's exact linear scan).
+struct SearchData : revisit::bench::RouteDescriptors {
+  std::vector<int64_t> exact_top1;
 };
 
 const SearchData& Searchable(size_t n) {
@@ -236,42 +272,11 @@ const SearchData& Searchable(size_t n) {
   auto it = cache.find(n);
   if (it != cache.end()) return it->second;
   SearchData& d = cache[n];
-  const int dim = SearchData::kDim;
-  std::mt19937 rng(17);
-  std::normal_distribution<float> g(0.0f, 1.0f);
-  auto normalise = [dim](float* v) {
-    double s = 0;
-    for (int j = 0; j < dim; ++j) s += double(v[j]) * v[j];
-    const float inv = static_cast<float>(1.0 / std::sqrt(s));
-    for (int j = 0; j < dim; ++j) v[j] *= inv;
-  };
-  d.rows.resize(n * dim);
-  std::vector<float> walk(dim);
-  for (size_t i = 0; i < n; ++i) {
-    for (int j = 0; j < dim; ++j) walk[j] = i % 500 == 0 ? g(rng) : walk[j] + 0.15f * g(rng);
-    std::copy(walk.begin(), walk.end(), d.rows.begin() + static_cast<std::ptrdiff_t>(i * dim));
-    normalise(&d.rows[i * dim]);
-    d.ids.push_back(static_cast<int64_t>(i));
-  }
-  const int nq = 256;
-  d.queries.resize(static_cast<size_t>(nq) * dim);
-  for (int q = 0; q < nq; ++q) {
-    const size_t src = std::uniform_int_distribution<size_t>(0, n - 1)(rng);
-    float* v = &d.queries[static_cast<size_t>(q) * dim];
-    for (int j = 0; j < dim; ++j) v[j] = d.rows[src * dim + j] + 0.03f * g(rng);
-    normalise(v);
-    double best = 1e30;
-    int64_t arg = -1;
-    for (size_t i = 0; i < n; ++i) {
-      double s = 0;
-      for (int j = 0; j < dim; ++j) {
-        const double e = double(v[j]) - d.rows[i * dim + j];
-        s += e * e;
-      }
-      if (s < best) best = s, arg = static_cast<int64_t>(i);
-    }
-    d.exact_top1.push_back(arg);
-  }
+  static_cast<revisit::bench::RouteDescriptors&>(d) = revisit::bench::MakeRouteDescriptors(n, 256);
+  revisit::index::PlaceIndex exact(SearchData::kDim, {1, -1});
+  exact.Build(d.ids, d.rows.data(), n);
+  for (size_t q = 0; q < d.sources.size(); ++q)
+    d.exact_top1.push_back(exact.Search(&d.queries[q * SearchData::kDim], 1).at(0).id);
   return d;
 }
 
@@ -331,8 +336,8 @@ void BM_IndexRemove(benchmark::State& state) {
 }
 
 // A revisitd whose map "big" holds the first n places of Searchable(n) as traversals of 500
-// places (route0, route1, ...), written straight into its database (in /dev/shm where there is
-// one, so that 100k commits take seconds) before the server starts and loads it.
+// places (route0, route1, ...), written straight into its database in bulk (in /dev/shm where
+// there is one) before the server starts and loads it.
 struct BigMapServer {
   fs::path dir;
   std::unique_ptr<revisit::server::Server> server;
@@ -346,22 +351,7 @@ struct BigMapServer {
     {
       revisit::client::Client c("127.0.0.1", Server().server->port());
       const std::string identity = c.Hello()["model"]["identity"];
-      revisit::storage::Status st;
-      auto db = revisit::storage::Database::Open(db_path, &st);
-      if (!db) throw std::runtime_error(st.message);
-      revisit::storage::MapRow map;
-      st = db->CreateMap("big", identity, SearchData::kDim, &map);
-      if (!st.ok) throw std::runtime_error(st.message);
-      const SearchData& d = Searchable(n);
-      for (size_t i = 0; i < n; ++i) {
-        revisit::storage::PlaceRow p;
-        p.map_id = map.id;
-        p.traversal = "route" + std::to_string(i / 500);
-        p.seq = static_cast<int64_t>(i % 500);
-        p.name = "p" + std::to_string(i) + ".jpg";
-        st = db->AddPlace(&p, &d.rows[i * SearchData::kDim], SearchData::kDim);
-        if (!st.ok) throw std::runtime_error(st.message);
-      }
+      revisit::bench::WriteRouteMap(db_path, identity, Searchable(n), n);
     }
     revisit::server::ServerOptions o;
     o.host = "127.0.0.1";
@@ -430,6 +420,7 @@ BENCHMARK(BM_RawForward)->ArgNames({"threads", "xnnpack"})->ArgsProduct({{2, 1},
 BENCHMARK(BM_PaperForward)->ArgNames({"threads", "xnnpack"})->Args({2, 0})->Args({1, 0})
     ->Unit(benchmark::kMillisecond)->UseRealTime();
 #endif
+BENCHMARK(BM_PoolForward)->ArgName("xnnpack")->Arg(1)->Arg(0)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_DecodeForward)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_ServerQuery)->ArgName("reduced_decode")->Arg(1)->Arg(0)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_ServerUpload)->Unit(benchmark::kMillisecond)->UseRealTime();

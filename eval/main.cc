@@ -106,12 +106,16 @@ int main(int argc, char** argv) {
       ->expected(2)->capture_default_str();
   app.add_option("--threads", run.threads, "OpenCV threads for 'all threads' timings (0 = every core)")->default_val(0);
   app.add_option("--batch", run.batch, "images per forward pass")->default_val(16)->check(CLI::PositiveNumber);
+  std::string engine = "auto";
+  app.add_option("--engine", engine, "inference engine for model and imagenet: methods (auto, xnnpack, opencv; as revisitd)")
+      ->capture_default_str()->check(CLI::IsMember({"auto", "xnnpack", "opencv"}));
   app.add_option("--imagenet-size", imagenet_size, "input WIDTHxHEIGHT for imagenet: methods")->default_val("160x120");
   app.add_option("--examples", report.examples, "example queries per method in the report")->default_val(6);
   app.add_flag("--no-plots", no_plots, "write metrics.json only");
   app.add_option("--check", check,
                  "thresholds file {\"thresholds\": {METHOD: {METRIC: MIN}}}: exit 4 when a metric is below its minimum");
   CLI11_PARSE(app, argc, argv);
+  run.engine = revisit::inference::ParseEngine(engine);
   report.plots = !no_plots;
 
   try {

@@ -385,7 +385,7 @@ std::unique_ptr<Method> MakeImageNet(const std::string& label, const std::string
   ms.l2_normalize = true;
   ms.prototxt = prototxt;
   try {
-    return std::make_unique<NetworkMethod>(label, spec, std::make_unique<inference::Describer>(path, ms));
+    return std::make_unique<NetworkMethod>(label, spec, std::make_unique<inference::Describer>(path, ms, inference::DescriberOptions{options.engine, options.threads}));
   } catch (const std::runtime_error& e) {
     std::string msg = std::string("method '") + spec + "': " + e.what();
     if (msg.find("has no layer") != std::string::npos) msg += "; its layers: " + LayerList(path, prototxt);
@@ -464,7 +464,7 @@ std::unique_ptr<Method> MakeMethod(const std::string& spec_in, const RunOptions&
   const std::string kind = spec.substr(0, colon), args = colon == std::string::npos ? "" : spec.substr(colon + 1);
   auto model = [&](const std::string& path) -> std::unique_ptr<Method> {
     try {
-      return std::make_unique<NetworkMethod>(label, spec, std::make_unique<inference::Describer>(inference::ModelFiles{path, ""}));
+      return std::make_unique<NetworkMethod>(label, spec, std::make_unique<inference::Describer>(inference::ModelFiles{path, ""}, inference::DescriberOptions{options.engine, options.threads}));
     } catch (const std::runtime_error& e) {
       throw std::runtime_error("method '" + spec + "': " + e.what());
     }

@@ -23,6 +23,7 @@
 #include <opencv2/core.hpp>
 
 #include "eval/metrics.h"
+#include "inference/describer.h"
 
 namespace revisit::eval {
 
@@ -37,6 +38,7 @@ struct RunOptions {
   int timing_images = 64;   // images described again on one thread to time it
   size_t keep = 20;         // candidates kept per query (covers R@20 and k=10 curves)
   int imagenet_width = 160, imagenet_height = 120;  // input size for imagenet: methods
+  inference::Engine engine = inference::Engine::kAuto;  // what runs the networks (as revisitd --engine)
 };
 
 struct MethodResult {

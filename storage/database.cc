@@ -250,6 +250,25 @@ Status Database::AddPlace(PlaceRow* place, const float* descriptor, int dim, con
   std::lock_guard<std::mutex> lock(mu_);
   Transaction tx(db_);
   if (!tx.ok()) return Status::Error("storage_error", std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
+  Status st = InsertPlaceLocked(place, descriptor, dim, image);
+  if (!st.ok) return st;
+  if (!tx.Commit()) return Status::Error("storage_error", std::string("commit failed: ") + sqlite3_errmsg(db_));
+  return Status::Ok();
+}
+
+Status Database::AddPlaces(std::vector<PlaceRow>* places, const float* descriptors, int dim) {
+  std::lock_guard<std::mutex> lock(mu_);
+  Transaction tx(db_);
+  if (!tx.ok()) return Status::Error("storage_error", std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
+  for (size_t i = 0; i < places->size(); ++i) {
+    Status st = InsertPlaceLocked(&(*places)[i], descriptors + i * static_cast<size_t>(dim), dim, nullptr);
+    if (!st.ok) return st;  // the transaction rolls back
+  }
+  if (!tx.Commit()) return Status::Error("storage_error", std::string("commit failed: ") + sqlite3_errmsg(db_));
+  return Status::Ok();
+}
+
+Status Database::InsertPlaceLocked(PlaceRow* place, const float* descriptor, int dim, const std::string* image) {
   int64_t traversal_id = 0;
   {
     Stmt ins(db_, "INSERT OR IGNORE INTO traversals(map_id, name) VALUES (?, ?)");
@@ -283,7 +302,6 @@ Status Database::AddPlace(PlaceRow* place, const float* descriptor, int dim, con
     ins.Bind(1, place->id).BindBlob(2, image->data(), image->size());
     if (ins.Step() != SQLITE_DONE) return ins.Error("cannot insert image");
   }
-  if (!tx.Commit()) return Status::Error("storage_error", std::string("commit failed: ") + sqlite3_errmsg(db_));
   return Status::Ok();
 }
 

@@ -80,6 +80,9 @@ class Database {
 
   // Inserts a place and its descriptor (dim floats) atomically; creates the traversal on first use.
   Status AddPlace(PlaceRow* place, const float* descriptor, int dim, const std::string* image = nullptr);
+  // Inserts places[i] with descriptors[i * dim ...] for every i in one transaction (all or
+  // none), setting their ids: a bulk import, one commit for the lot.
+  Status AddPlaces(std::vector<PlaceRow>* places, const float* descriptors, int dim);
   // Kept images of a map (keep_images): their count and total bytes.
   Status ImageStats(int64_t map_id, int64_t* count, int64_t* bytes);
   // Calls fn(place_id, image bytes) for each kept image of the map, in place-id order; stops
@@ -121,6 +124,7 @@ class Database {
  private:
   explicit Database(sqlite3* db) : db_(db) {}
   Status Exec(const char* sql);
+  Status InsertPlaceLocked(PlaceRow* place, const float* descriptor, int dim, const std::string* image);
   Status Migrate();
 
   std::mutex mu_;

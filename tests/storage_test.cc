@@ -103,6 +103,32 @@ TEST_F(StorageTest, places_and_descriptors_round_trip_across_reopen) {
   EXPECT_EQ(db->MaxSeq(m.id, "nope"), -1);
 }
 
+TEST_F(StorageTest, bulk_import_stores_all_places_or_none) {
+  auto db = Open();
+  MapRow m;
+  ASSERT_TRUE(db->CreateMap("bulk", "id", 2, &m).ok);
+  std::vector<PlaceRow> batch(3);
+  std::vector<float> rows = {0, 1, 2, 3, 4, 5};
+  for (size_t i = 0; i < batch.size(); ++i)
+    batch[i].map_id = m.id, batch[i].traversal = "t", batch[i].seq = static_cast<int64_t>(i), batch[i].name = "p";
+  ASSERT_TRUE(db->AddPlaces(&batch, rows.data(), 2).ok);
+  EXPECT_LT(batch[0].id, batch[1].id);
+  EXPECT_LT(batch[1].id, batch[2].id);
+  // A second batch whose last place takes a seq already stored: nothing of it is kept.
+  std::vector<PlaceRow> bad(2);
+  bad[0].map_id = m.id, bad[0].traversal = "t", bad[0].seq = 10, bad[0].name = "new";
+  bad[1].map_id = m.id, bad[1].traversal = "t", bad[1].seq = 1, bad[1].name = "clash";
+  const Status s = db->AddPlaces(&bad, rows.data(), 2);
+  EXPECT_FALSE(s.ok);
+  EXPECT_EQ(s.code, "seq_taken");
+  std::vector<PlaceRow> places;
+  std::vector<float> stored;
+  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &stored, 2).ok);
+  ASSERT_EQ(places.size(), 3u);
+  EXPECT_EQ(stored, rows);
+  EXPECT_EQ(db->MaxSeq(m.id, "t"), 2);
+}
+
 TEST_F(StorageTest, delete_places_by_seq_or_traversal) {
   auto db = Open();
   MapRow m;
