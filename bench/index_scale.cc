@@ -99,6 +99,9 @@ int main(int argc, char** argv) {
   app.add_option("--trees", trees, "forest sizes to build (comma-separated)")->delimiter(',')->capture_default_str();
   app.add_option("--checks", checks, "leaves checked per query, each measured (comma-separated)")->delimiter(',')->capture_default_str();
   app.add_flag("--startup", startup, "also time revisitd starting on a SQLite map of --places places");
+  bool startup_only = false, keep_db = false;
+  app.add_flag("--keep-db", keep_db, "leave the --startup database in place (its path is printed)");
+  app.add_flag("--startup-only", startup_only, "only that (no search sweep)");
   app.add_option("--startup-trees", startup_trees, "forest size of the --startup server")->capture_default_str();
   app.add_option("--json", json_path, "also write the results here");
   CLI11_PARSE(app, argc, argv);
@@ -111,8 +114,9 @@ int main(int argc, char** argv) {
              places * dim * sizeof(float) >> 20, queries);
 
   nlohmann::json out = {{"places", places}, {"queries", queries}, {"dim", dim}, {"cores", std::thread::hardware_concurrency()}};
+  if (startup_only) startup = true, trees.clear();
   std::vector<std::vector<int64_t>> exact;
-  {
+  if (!trees.empty()) {
     revisit::index::PlaceIndex scan(dim, {1, -1});
     scan.Build(d.ids, d.rows.data(), places);
     double s = 0;
@@ -177,7 +181,8 @@ int main(int argc, char** argv) {
                places, db_bytes >> 20, write_s, first, second, rss_second >> 20);
     out["startup"] = {{"db_bytes", db_bytes}, {"write_s", write_s}, {"first_start_s", first}, {"start_s", second},
                       {"rss_bytes", rss_second}, {"trees", startup_trees}};
-    fs::remove_all(dir);
+    if (keep_db) fmt::print("database kept: {}\n", db_path);
+    else fs::remove_all(dir);
   }
   if (!json_path.empty()) std::ofstream(json_path) << out.dump(2) << "\n";
   return 0;

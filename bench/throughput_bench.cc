@@ -7,6 +7,7 @@
 //                     128, exported by the trainer; random weights, which do not change its
 //                     cost): the yardstick the shipped model's cost is held to (built only
 //                     with the trainer, REVISIT_BUILD_TRAINER)
+//   BM_PeakFma        one core's measured fp32 FMA peak (GFLOP/s), for the fraction of peak
 //   BM_PoolForward    the same through the inference pool with revisitd's defaults (xnnpack = 1:
 //                     one XNNPACK worker per core; 0: one OpenCV worker): the server's ceiling
 //   BM_DecodeForward  the same, plus JPEG decoding and preprocessing (what the server must do)
@@ -211,6 +212,44 @@ void BM_PoolForward(benchmark::State& state) {
   }
   state.SetItemsProcessed(state.iterations() * kPerIteration);
   state.counters["workers"] = pool.workers();
+}
+
+// This core's fp32 multiply-add peak, measured: 16 independent FMA chains on registers of
+// AVX-512 (or AVX2 where the CPU has no AVX-512), so that the forward pass's GFLOP/s can be put
+// as a fraction of what one core can do (counter gflops).
+template <typename Vec, int kWidth>
+__attribute__((always_inline)) inline void FmaChains(Vec* acc, Vec a, Vec b, int64_t rounds) {
+  for (int64_t r = 0; r < rounds; ++r)
+    for (int k = 0; k < 16; ++k) acc[k] = acc[k] * a + b;
+}
+__attribute__((target("avx512f"))) double PeakAvx512(int64_t rounds) {
+  typedef float V __attribute__((vector_size(64)));
+  V acc[16], a, b;
+  for (int i = 0; i < 16; ++i) a[i] = 0.999f, b[i] = 0.001f;
+  for (auto& v : acc) v = a;
+  FmaChains<V, 16>(acc, a, b, rounds);
+  float sink = 0;
+  for (auto& v : acc) sink += v[0];
+  benchmark::DoNotOptimize(sink);
+  return 2.0 * 16 * 16 * static_cast<double>(rounds);
+}
+__attribute__((target("avx2,fma"))) double PeakAvx2(int64_t rounds) {
+  typedef float V __attribute__((vector_size(32)));
+  V acc[16], a, b;
+  for (int i = 0; i < 8; ++i) a[i] = 0.999f, b[i] = 0.001f;
+  for (auto& v : acc) v = a;
+  FmaChains<V, 8>(acc, a, b, rounds);
+  float sink = 0;
+  for (auto& v : acc) sink += v[0];
+  benchmark::DoNotOptimize(sink);
+  return 2.0 * 16 * 8 * static_cast<double>(rounds);
+}
+void BM_PeakFma(benchmark::State& state) {
+  const bool avx512 = __builtin_cpu_supports("avx512f");
+  double flops = 0;
+  for (auto _ : state) flops += avx512 ? PeakAvx512(1 << 22) : PeakAvx2(1 << 22);
+  state.counters["gflops"] = benchmark::Counter(flops * 1e-9, benchmark::Counter::kIsRate);
+  state.counters["avx512"] = avx512;
 }
 
 void BM_DecodeForward(benchmark::State& state) {
@@ -420,6 +459,7 @@ BENCHMARK(BM_RawForward)->ArgNames({"threads", "xnnpack"})->ArgsProduct({{2, 1},
 BENCHMARK(BM_PaperForward)->ArgNames({"threads", "xnnpack"})->Args({2, 0})->Args({1, 0})
     ->Unit(benchmark::kMillisecond)->UseRealTime();
 #endif
+BENCHMARK(BM_PeakFma)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_PoolForward)->ArgName("xnnpack")->Arg(1)->Arg(0)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_DecodeForward)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_ServerQuery)->ArgName("reduced_decode")->Arg(1)->Arg(0)->Unit(benchmark::kMillisecond)->UseRealTime();

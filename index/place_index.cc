@@ -7,6 +7,7 @@
 #include <cerrno>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstdio>
 #include <cstring>
@@ -50,10 +51,10 @@ struct MemFile {
     path = "/proc/self/fd/" + std::to_string(fd);
   }
   ~MemFile() { ::close(fd); }
-  void Write(const std::string& bytes) const {
+  void Write(const char* bytes, size_t size) const {
     size_t done = 0;
-    while (done < bytes.size()) {
-      const ssize_t n = ::pwrite(fd, bytes.data() + done, bytes.size() - done, static_cast<off_t>(done));
+    while (done < size) {
+      const ssize_t n = ::pwrite(fd, bytes + done, size - done, static_cast<off_t>(done));
       if (n <= 0) throw std::runtime_error("cannot write the index to memory");
       done += static_cast<size_t>(n);
     }
@@ -74,7 +75,12 @@ struct MemFile {
 
 }  // namespace
 
-PlaceIndex::PlaceIndex(int dim, IndexOptions options) : dim_(dim), options_(options) {}
+uint64_t PlaceIndex::NextGeneration() {
+  static std::atomic<uint64_t> counter{0};
+  return ++counter;
+}
+
+PlaceIndex::PlaceIndex(int dim, IndexOptions options) : dim_(dim), options_(options), generation_(NextGeneration()) {}
 PlaceIndex::~PlaceIndex() = default;
 
 size_t PlaceIndex::size() const {
@@ -87,19 +93,27 @@ void PlaceIndex::ResetLocked() {
   chunks_.clear();
   ids_.clear();
   rows_.clear();
+  built_rows_ = 0;
+  generation_ = NextGeneration();
 }
 
 void PlaceIndex::Build(const std::vector<int64_t>& ids, const float* rows, size_t n) {
+  Build(ids, std::vector<float>(rows, rows + n * static_cast<size_t>(dim_)));
+}
+
+void PlaceIndex::Build(const std::vector<int64_t>& ids, std::vector<float> rows) {
   std::lock_guard<std::mutex> writer(write_mu_);
-  Contents c = MakeContents(ids, rows, n);
+  Contents c = MakeContents(ids, std::move(rows));
   std::unique_lock<std::shared_mutex> lock(mu_);
   SwapIn(c);
 }
 
-PlaceIndex::Contents PlaceIndex::MakeContents(const std::vector<int64_t>& ids, const float* rows, size_t n) const {
+PlaceIndex::Contents PlaceIndex::MakeContents(const std::vector<int64_t>& ids, std::vector<float> rows) const {
   Contents c;
+  const size_t n = ids.size();
+  if (rows.size() != n * static_cast<size_t>(dim_)) throw std::invalid_argument("index rows do not match their ids");
   if (n == 0) return c;
-  c.chunks.emplace_back(rows, rows + n * dim_);
+  c.chunks.push_back(std::move(rows));
   float* base = c.chunks.back().data();
   for (size_t i = 0; i < n; ++i) c.rows.push_back(base + i * dim_);
   c.ids = ids;
@@ -114,6 +128,8 @@ void PlaceIndex::SwapIn(Contents& c) {
   chunks_ = std::move(c.chunks);
   ids_ = std::move(c.ids);
   rows_ = std::move(c.rows);
+  built_rows_ = ids_.size();
+  generation_ = NextGeneration();
 }
 
 size_t PlaceIndex::Remove(const std::function<bool(int64_t)>& drop) {
@@ -133,7 +149,7 @@ size_t PlaceIndex::Remove(const std::function<bool(int64_t)>& drop) {
   const size_t removed = before - ids.size();
   if (removed == 0) return 0;
   // The new forest is built while queries still search the old one.
-  Contents c = MakeContents(ids, rows.data(), ids.size());
+  Contents c = MakeContents(ids, std::move(rows));
   std::unique_lock<std::shared_mutex> lock(mu_);
   SwapIn(c);
   return removed;
@@ -141,6 +157,24 @@ size_t PlaceIndex::Remove(const std::function<bool(int64_t)>& drop) {
 
 void PlaceIndex::Add(int64_t id, const float* row) {
   std::lock_guard<std::mutex> writer(write_mu_);
+  if (index_ && ids_.size() + 1 > 2 * built_rows_) {
+    // The map has doubled since its forest was built: build a new one over every row, this one
+    // included, while queries still search the old one (at a million places this takes seconds).
+    std::vector<int64_t> ids;
+    std::vector<float> rows;
+    {
+      std::shared_lock<std::shared_mutex> lock(mu_);
+      ids = ids_;
+      rows.reserve((ids_.size() + 1) * static_cast<size_t>(dim_));
+      for (const float* r : rows_) rows.insert(rows.end(), r, r + dim_);
+    }
+    ids.push_back(id);
+    rows.insert(rows.end(), row, row + dim_);
+    Contents c = MakeContents(ids, std::move(rows));
+    std::unique_lock<std::shared_mutex> lock(mu_);
+    SwapIn(c);
+    return;
+  }
   std::unique_lock<std::shared_mutex> lock(mu_);
   chunks_.emplace_back(row, row + dim_);
   float* p = chunks_.back().data();
@@ -148,11 +182,18 @@ void PlaceIndex::Add(int64_t id, const float* row) {
   if (!index_) {
     index_ = std::make_unique<FlannIndex>(m, flann::KDTreeIndexParams(options_.trees));
     index_->buildIndex();
+    built_rows_ = 1;
+    generation_ = NextGeneration();
   } else {
-    index_->addPoints(m, 2.0f);  // rebuild the trees when the map has doubled since the last build
+    index_->addPoints(m, 0.0f);  // into the existing trees; rebuilt above when the map doubles
   }
   ids_.push_back(id);
   rows_.push_back(p);
+}
+
+uint64_t PlaceIndex::generation() const {
+  std::shared_lock<std::shared_mutex> lock(mu_);
+  return generation_;
 }
 
 std::vector<Neighbor> PlaceIndex::Search(const float* query, int k, const std::function<bool(int64_t)>& keep,
@@ -269,7 +310,16 @@ std::string PlaceIndex::Serialize() const {
 
 bool PlaceIndex::Load(const std::string& blob, const std::vector<int64_t>& ids, const float* rows, size_t n,
                       std::string* why) {
+  std::vector<float> copy(rows, rows + n * static_cast<size_t>(dim_));
+  return Load(blob, ids, &copy, why);
+}
+
+bool PlaceIndex::Load(const std::string& blob, const std::vector<int64_t>& ids, std::vector<float>* rows_in,
+                      std::string* why, size_t* saved_rows) {
   std::lock_guard<std::mutex> writer(write_mu_);
+  const size_t n = ids.size();
+  const float* rows = rows_in->data();
+  if (rows_in->size() != n * static_cast<size_t>(dim_)) throw std::invalid_argument("index rows do not match their ids");
   auto fail = [&](const std::string& reason) {
     *why = reason;
     std::unique_lock<std::shared_mutex> lock(mu_);
@@ -280,26 +330,38 @@ bool PlaceIndex::Load(const std::string& blob, const std::vector<int64_t>& ids, 
   const char* p = blob.data() + 4;
   if (Get<uint32_t>(p) != kFormatVersion) return fail("index format version " + std::to_string(Get<uint32_t>(p)) + " is not " + std::to_string(kFormatVersion));
   if (Get<uint32_t>(p + 4) != static_cast<uint32_t>(dim_)) return fail("index dimension differs from the map's");
-  if (Get<uint64_t>(p + 8) != n) return fail("index covers " + std::to_string(Get<uint64_t>(p + 8)) + " places, the map has " + std::to_string(n));
+  // The blob covers the first `saved` rows; rows added after it was saved are added to it here.
+  const size_t saved = Get<uint64_t>(p + 8);
+  if (saved_rows) *saved_rows = saved;
+  if (saved > n) return fail("index covers " + std::to_string(saved) + " places, the map has " + std::to_string(n));
   const std::string content(p + 16, kHashSize), payload_hash(p + 16 + kHashSize, kHashSize);
-  if (content != ContentHash(ids, rows, n, dim_)) return fail("index was built over other descriptors");
-  const std::string payload = blob.substr(kBlobHeader);
+  const std::vector<int64_t> saved_ids(ids.begin(), ids.begin() + static_cast<std::ptrdiff_t>(saved));
+  if (content != ContentHash(saved_ids, rows, saved, dim_)) return fail("index was built over other descriptors");
+  const char* payload = blob.data() + kBlobHeader;
+  const size_t payload_size = blob.size() - kBlobHeader;
   Sha256 ph;
-  ph.Update(payload.data(), payload.size());
+  ph.Update(payload, payload_size);
   if (ph.Final() != payload_hash) return fail("index payload checksum mismatch (corrupt blob)");
   std::unique_lock<std::shared_mutex> lock(mu_);
   ResetLocked();
-  if (n == 0) return true;
-  chunks_.emplace_back(rows, rows + n * dim_);
+  if (saved == 0) {
+    lock.unlock();
+    return n == 0 ? true : fail("index covers no places, the map has " + std::to_string(n));
+  }
+  chunks_.push_back(std::move(*rows_in));  // the caller's rows, not a copy (1M places: 512 MB)
+  rows_in->clear();
   float* base = chunks_.back().data();
   for (size_t i = 0; i < n; ++i) rows_.push_back(base + i * dim_);
   ids_ = ids;
   try {
     MemFile mem;
-    mem.Write(payload);
-    flann::Matrix<float> m(base, n, dim_);
+    mem.Write(payload, payload_size);
+    flann::Matrix<float> m(base, saved, dim_);
     index_ = std::make_unique<FlannIndex>(m, flann::SavedIndexParams(mem.path));
+    if (n > saved) index_->addPoints(flann::Matrix<float>(base + saved * dim_, n - saved, dim_), 0.0f);
+    built_rows_ = saved;
   } catch (const std::exception& e) {
+    *rows_in = std::move(chunks_.back());  // the caller rebuilds from them
     lock.unlock();
     return fail(std::string("FLANN cannot read the saved index: ") + e.what());
   }

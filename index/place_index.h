@@ -2,9 +2,9 @@
 //
 // FLANN keeps raw pointers into the rows it indexes, so the index owns its rows in chunks that
 // never move. Queries take a shared lock and run concurrently; Add takes the exclusive lock for
-// the short time FLANN needs to insert into its trees (it rebuilds when the map has doubled).
-// Remove builds a new forest over the remaining rows while queries still search the old one,
-// then swaps it in.
+// the short time FLANN needs to insert into its trees. When the map has doubled since the forest
+// was built, Add and Remove build a new forest aside while queries still search the old one,
+// then swap it in.
 //
 // Persisted form (Serialize/Load): "RVKD" tag, format version, dim, row count, SHA-256 of the
 // ids and descriptor rows it was built over, SHA-256 of the FLANN payload, then the payload.
@@ -50,6 +50,8 @@ class PlaceIndex {
 
   // Replaces the contents with n rows (n * dim floats) and their ids.
   void Build(const std::vector<int64_t>& ids, const float* rows, size_t n);
+  // The same, taking the rows (ids.size() * dim floats) instead of copying them.
+  void Build(const std::vector<int64_t>& ids, std::vector<float> rows);
   // Adds one row; searchable when this returns.
   void Add(int64_t id, const float* row);
   // Removes the rows whose id `drop` selects, keeping the others in their order, and rebuilds
@@ -59,7 +61,8 @@ class PlaceIndex {
   size_t Remove(const std::function<bool(int64_t)>& drop);
 
   // The k nearest rows for which `keep(id)` is true (all when keep is empty), nearest first,
-  // at most `max_distance` away (negative = no limit). checks < 0 uses the option's value.
+  // at most `max_distance` away (negative = no limit). checks_override: 0 uses the option's
+  // value, > 0 that many leaves, < 0 an exact linear scan.
   std::vector<Neighbor> Search(const float* query, int k, const std::function<bool(int64_t)>& keep = {},
                                float max_distance = -1, int checks_override = 0) const;
 
@@ -76,9 +79,20 @@ class PlaceIndex {
 
   // Throws std::runtime_error when the in-memory file FLANN writes through cannot be made.
   std::string Serialize() const;
-  // Loads a blob built over exactly (ids, rows); returns false (and leaves the index empty)
-  // with `why` set when the blob is stale, foreign or corrupt.
+  // Changes (to a value no other index has had) whenever the forest is built anew: Build, Load,
+  // Remove, and Add when the map has doubled since the last build. Between two changes the
+  // forest only gains rows at its end, so a blob saved at the first still loads with the rest
+  // added (see Load), and need not be saved again for every new place.
+  uint64_t generation() const;
+  // Loads a blob saved over the first m of these rows (m <= n; a map only grows at its end
+  // between rebuilds) and adds the other n - m to its trees; returns false (and leaves the index
+  // empty) with `why` set when the blob is stale, foreign or corrupt.
   bool Load(const std::string& blob, const std::vector<int64_t>& ids, const float* rows, size_t n, std::string* why);
+  // The same, taking *rows (ids.size() * dim floats, left empty) when it succeeds instead of
+  // copying them; on failure *rows is left as it was, to rebuild from.
+  // `saved_rows`, when given, is set to m.
+  bool Load(const std::string& blob, const std::vector<int64_t>& ids, std::vector<float>* rows, std::string* why,
+            size_t* saved_rows = nullptr);
 
  private:
   using FlannIndex = flann::Index<flann::L2<float>>;
@@ -89,9 +103,10 @@ class PlaceIndex {
     std::vector<int64_t> ids;
     std::vector<const float*> rows;
   };
-  Contents MakeContents(const std::vector<int64_t>& ids, const float* rows, size_t n) const;
+  Contents MakeContents(const std::vector<int64_t>& ids, std::vector<float> rows) const;
   void SwapIn(Contents& c);
   void ResetLocked();
+  static uint64_t NextGeneration();
 
   const int dim_;
   const IndexOptions options_;
@@ -101,6 +116,8 @@ class PlaceIndex {
   std::deque<std::vector<float>> chunks_;  // row storage FLANN points into; never moves
   std::vector<int64_t> ids_;               // FLANN point number -> place id
   std::vector<const float*> rows_;         // FLANN point number -> row
+  size_t built_rows_ = 0;                  // rows when the forest was last built (or loaded)
+  uint64_t generation_;                    // changes whenever the forest is built anew
 };
 
 }  // namespace revisit::index

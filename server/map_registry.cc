@@ -1,7 +1,9 @@
 #include "server/map_registry.h"
 
 #include <algorithm>
+#include <chrono>
 #include <cmath>
+#include <future>
 #include <set>
 
 #include "index/sequence.h"
@@ -65,6 +67,10 @@ bool MapRegistry::LoadAll(std::string* error) {
 }
 
 bool MapRegistry::LoadMap(const storage::MapRow& row, std::string* error) {
+  const auto started = std::chrono::steady_clock::now();
+  auto since = [](std::chrono::steady_clock::time_point t) {
+    return std::to_string(std::chrono::duration<double>(std::chrono::steady_clock::now() - t).count()).substr(0, 5);
+  };
   auto m = std::make_shared<MapState>();
   m->row = row;
   m->compatible = row.model_identity == model_identity_ && row.dim == dim_;
@@ -76,9 +82,33 @@ bool MapRegistry::LoadMap(const storage::MapRow& row, std::string* error) {
     *error = "map '" + row.name + "': " + s.message;
     return false;
   }
+  const std::string read_s = since(started);
   std::vector<int64_t> ids;
+  ids.reserve(places.size());
+  for (const auto& p : places) ids.push_back(p.id);
+  // The saved forest is checked and loaded on a second thread while this one builds the map's
+  // tables (about 1.9 s and 0.9 s at a million places, docs/benchmarks.md).
+  struct Loaded {
+    bool ok = false;
+    size_t saved_rows = 0;  // places the blob covered (the rest were added to it)
+    std::string why, seconds;
+  };
+  std::future<Loaded> loading;
+  if (m->compatible) {
+    loading = std::async(std::launch::async, [&] {
+      const auto t = std::chrono::steady_clock::now();
+      Loaded r;
+      storage::IndexBlob blob;
+      storage::Status bs = db_->LoadIndexBlob(row.id, &blob);
+      if (!bs.ok) r.why = bs.code == "not_found" ? "no saved index" : bs.message;
+      else r.ok = m->index->Load(blob.data, ids, &rows, &r.why, &r.saved_rows);
+      r.seconds = since(t);
+      return r;
+    });
+  }
+  m->places.reserve(places.size());
+  m->positions.reserve(places.size());
   for (auto& p : places) {
-    ids.push_back(p.id);
     auto& next = m->next_seq[p.traversal];
     next = std::max(next, p.seq + 1);
     m->by_seq.emplace(std::make_pair(p.traversal, p.seq), p.id);
@@ -91,17 +121,18 @@ bool MapRegistry::LoadMap(const storage::MapRow& row, std::string* error) {
          "…): it stays stored but refuses uploads and queries (model_mismatch) until served by its own model");
     m->index_state = "not loaded: model mismatch";
   } else {
-    storage::IndexBlob blob;
-    storage::Status bs = db_->LoadIndexBlob(row.id, &blob);
-    std::string why;
-    if (bs.ok && m->index->Load(blob.data, ids, rows.data(), ids.size(), &why)) {
+    const Loaded r = loading.get();
+    if (r.ok) {
       m->index_state = "loaded";
+      m->saved_generation = m->index->generation();
+      m->saved_rows = r.saved_rows;
+      log_(LogLevel::kInfo, "map '" + row.name + "': " + std::to_string(ids.size()) + " places read in " + read_s +
+                                " s, saved index loaded in " + r.seconds + " s (" + since(started) + " s in all)");
     } else {
-      if (!bs.ok) why = bs.code == "not_found" ? "no saved index" : bs.message;
-      m->index->Build(ids, rows.data(), ids.size());
-      m->index_state = "rebuilt (" + why + ")";
+      m->index->Build(ids, std::move(rows));
+      m->index_state = "rebuilt (" + r.why + ")";
       log_(LogLevel::kWarning, "map '" + row.name + "': index rebuilt from " + std::to_string(ids.size()) +
-                                   " stored descriptors (" + why + ")");
+                                   " stored descriptors (" + r.why + ")");
       m->dirty = true;
       SaveIndex(*m);
     }
@@ -518,6 +549,14 @@ bool MapRegistry::QuerySequence(const std::string& map, const std::vector<std::v
 
 bool MapRegistry::SaveIndex(MapState& m) {
   if (!m.compatible || !m.dirty.exchange(false)) return false;
+  // Saving a forest of a million places takes seconds (docs/benchmarks.md): when it has only
+  // gained places at its end since the saved blob, and not many, the blob is still good.
+  constexpr size_t kUnsavedTail = 1000;
+  const uint64_t generation = m.index->generation();
+  const size_t rows = m.index->size();
+  if (generation == m.saved_generation && rows >= m.saved_rows &&
+      rows - m.saved_rows <= std::max(kUnsavedTail, m.saved_rows / 10))
+    return false;
   std::string blob;
   try {
     blob = m.index->Serialize();
@@ -532,6 +571,8 @@ bool MapRegistry::SaveIndex(MapState& m) {
     log_(LogLevel::kWarning, "map '" + m.row.name + "': cannot save index: " + s.message);
     return false;
   }
+  m.saved_generation = generation;
+  m.saved_rows = rows;
   return true;
 }
 
@@ -645,7 +686,7 @@ void MapRegistry::RunRedescribe(std::shared_ptr<MapState> m, DescribeFn describe
   s = db_->ReplaceDescriptors(m->row.id, model_identity_, dim_, keep_ids, keep_rows);
   if (!s.ok) return finish("failed: " + s.message + " (nothing was changed)");
   auto index = std::make_unique<index::PlaceIndex>(dim_, index_options_);
-  index->Build(keep_ids, keep_rows.data(), keep_ids.size());
+  index->Build(keep_ids, std::move(keep_rows));
   {
     // Lock order: write_mu (held), mu_, then the map's mu.
     std::unique_lock<std::shared_mutex> table(mu_);

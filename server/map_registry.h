@@ -172,6 +172,11 @@ class MapRegistry {
     std::map<std::pair<std::string, int64_t>, int64_t> by_seq;  // (traversal, seq) -> first place id
     std::mutex write_mu;  // one writer per map at a time: keeps index order == place id order
     std::atomic<bool> dirty{false};
+    // What the saved index blob describes (under write_mu): the forest generation and the rows it
+    // covered. A forest that has only gained rows since is not saved again until they pass a tenth
+    // of the map: the blob loads with them added (PlaceIndex::Load).
+    uint64_t saved_generation = 0;
+    size_t saved_rows = 0;
     std::atomic<bool> deleted{false};  // set under write_mu when the map is deleted
     std::string index_state;  // "loaded", "rebuilt: <why>", "empty"
   };

@@ -1,8 +1,10 @@
 #include "storage/database.h"
 
 #include <sqlite3.h>
+#include <sys/mman.h>
 
 #include <chrono>
+#include <cstring>
 
 namespace revisit::storage {
 
@@ -31,6 +33,11 @@ class Stmt {
     auto p = reinterpret_cast<const char*>(sqlite3_column_text(s_, c));
     return p ? std::string(p, sqlite3_column_bytes(s_, c)) : std::string();
   }
+  // The column's bytes, valid until the next Step (no copy).
+  const void* BlobData(int c, size_t* size) {
+    *size = static_cast<size_t>(sqlite3_column_bytes(s_, c));
+    return sqlite3_column_blob(s_, c);
+  }
   std::string Blob(int c) {
     auto p = static_cast<const char*>(sqlite3_column_blob(s_, c));
     return p ? std::string(p, sqlite3_column_bytes(s_, c)) : std::string();
@@ -44,6 +51,16 @@ class Stmt {
   sqlite3_stmt* s_ = nullptr;
   int rc_;
 };
+
+// Asks Linux to back a large buffer with transparent huge pages where it is set to "madvise":
+// touching 512 MB of descriptors then faults 256 times instead of 131072 (a fifth of a
+// million-place map's start-up on a VM, docs/benchmarks.md). Harmless where it is not.
+void AdviseHugePages(void* data, size_t bytes) {
+  constexpr uintptr_t kHuge = 2u << 20;
+  const uintptr_t begin = (reinterpret_cast<uintptr_t>(data) + kHuge - 1) & ~(kHuge - 1);
+  const uintptr_t end = (reinterpret_cast<uintptr_t>(data) + bytes) & ~(kHuge - 1);
+  if (end > begin) ::madvise(reinterpret_cast<void*>(begin), end - begin, MADV_HUGEPAGE);
+}
 
 // Rolls back unless committed: a failure midway leaves nothing half-written.
 class Transaction {
@@ -309,6 +326,15 @@ Status Database::LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::
   std::lock_guard<std::mutex> lock(mu_);
   places->clear();
   descriptors->clear();
+  {
+    // Sized once: a million places are 512 MB of descriptors, too many to grow by copies.
+    Stmt count(db_, "SELECT COUNT(*) FROM places WHERE map_id = ?");
+    count.Bind(1, map_id);
+    if (count.Step() != SQLITE_ROW) return count.Error("cannot count places");
+    places->reserve(static_cast<size_t>(count.Int(0)));
+    descriptors->reserve(static_cast<size_t>(count.Int(0)) * static_cast<size_t>(dim));
+    AdviseHugePages(descriptors->data(), descriptors->capacity() * sizeof(float));
+  }
   Stmt s(db_,
          "SELECT p.id, t.name, p.seq, p.name, p.timestamp, p.meta, d.data, p.image_sha256 FROM places p "
          "JOIN traversals t ON t.id = p.traversal_id JOIN descriptors d ON d.place_id = p.id "
@@ -325,11 +351,12 @@ Status Database::LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::
     if (!s.IsNull(4)) p.timestamp = s.Double(4);
     p.meta_json = s.Text(5);
     if (!s.IsNull(7)) p.image_sha256 = s.Text(7);
-    std::string blob = s.Blob(6);
-    if (blob.size() != sizeof(float) * size_t(dim))
+    size_t bytes = 0;
+    const void* data = s.BlobData(6, &bytes);
+    if (bytes != sizeof(float) * size_t(dim) || !data)
       return Status::Error("storage_error", "descriptor of place " + std::to_string(p.id) + " has " +
-                                                std::to_string(blob.size()) + " bytes, expected " + std::to_string(4 * dim));
-    const float* f = reinterpret_cast<const float*>(blob.data());
+                                                std::to_string(bytes) + " bytes, expected " + std::to_string(4 * dim));
+    const float* f = static_cast<const float*>(data);
     descriptors->insert(descriptors->end(), f, f + dim);
     places->push_back(std::move(p));
   }

@@ -192,6 +192,49 @@ TEST(PlaceIndex, saved_blob_loads_and_gives_identical_answers) {
   }
 }
 
+TEST(PlaceIndex, blob_saved_before_later_places_loads_with_them_added) {
+  const int dim = 8, n = 300;
+  auto rows = RandomRows(n, dim, 9);
+  const std::vector<int64_t> ids = Ids(n);
+  PlaceIndex a(dim, {4, -1});
+  a.Build(std::vector<int64_t>(ids.begin(), ids.begin() + 200), rows.data(), 200);
+  const std::string blob = a.Serialize();
+  const uint64_t built = a.generation();
+  for (int i = 200; i < 300; ++i) a.Add(ids[i], &rows[i * dim]);
+  EXPECT_EQ(a.generation(), built);  // only rows at the end: the blob still describes the forest
+  PlaceIndex b(dim, {4, -1});
+  std::string why;
+  ASSERT_TRUE(b.Load(blob, ids, rows.data(), n, &why)) << why;
+  EXPECT_EQ(b.size(), static_cast<size_t>(n));
+  for (int i : {0, 199, 200, 250, 299}) EXPECT_EQ(b.Search(&rows[i * dim], 1).at(0).id, ids[i]) << i;
+  // The approximate forest finds the added rows too.
+  PlaceIndex c(dim, {4, 64});
+  ASSERT_TRUE(c.Load(blob, ids, rows.data(), n, &why)) << why;
+  int found = 0;
+  for (int i = 200; i < 300; ++i) found += c.Search(&rows[i * dim], 1).at(0).id == ids[i];
+  EXPECT_GE(found, 95);
+}
+
+TEST(PlaceIndex, forest_is_built_anew_when_the_map_doubles_or_loses_places) {
+  const int dim = 8, n = 90;
+  auto rows = RandomRows(n, dim, 10);
+  const std::vector<int64_t> ids = Ids(n);
+  PlaceIndex a(dim, {2, 64});
+  a.Build(std::vector<int64_t>(ids.begin(), ids.begin() + 40), rows.data(), 40);
+  uint64_t g = a.generation();
+  for (int i = 40; i < 80; ++i) a.Add(ids[i], &rows[i * dim]);
+  EXPECT_EQ(a.generation(), g);  // 80 = twice the 40 it was built over
+  a.Add(ids[80], &rows[80 * dim]);
+  EXPECT_NE(a.generation(), g);  // 81 > 2 x 40: rebuilt
+  EXPECT_EQ(a.size(), 81u);
+  for (int i : {0, 40, 80}) EXPECT_EQ(a.Search(&rows[i * dim], 1).at(0).id, ids[i]);
+  g = a.generation();
+  a.Remove([](int64_t id) { return id == 5; });
+  EXPECT_NE(a.generation(), g);
+  PlaceIndex other(dim, {2, 64});
+  EXPECT_NE(other.generation(), a.generation());  // no two indexes share one
+}
+
 TEST(PlaceIndex, stale_or_corrupt_blob_is_refused) {
   const int dim = 8, n = 50;
   auto rows = RandomRows(n, dim, 4);
@@ -201,13 +244,16 @@ TEST(PlaceIndex, stale_or_corrupt_blob_is_refused) {
   const std::string blob = a.Serialize();
   PlaceIndex b(dim, {2, -1});
   std::string why;
-  // One more place stored than indexed.
-  auto more = rows;
-  more.insert(more.end(), rows.begin(), rows.begin() + dim);
-  auto more_ids = ids;
-  more_ids.push_back(99);
-  EXPECT_FALSE(b.Load(blob, more_ids, more.data(), n + 1, &why));
+  // One place fewer stored than indexed (deleted after the save).
+  const std::vector<int64_t> fewer_ids(ids.begin(), ids.end() - 1);
+  EXPECT_FALSE(b.Load(blob, fewer_ids, rows.data(), n - 1, &why));
   EXPECT_NE(why.find("covers"), std::string::npos);
+  // A place deleted from the part the blob covers, another added at the end: same count.
+  auto shifted_ids = ids;
+  shifted_ids.erase(shifted_ids.begin() + 3);
+  shifted_ids.push_back(99);
+  EXPECT_FALSE(b.Load(blob, shifted_ids, rows.data(), n, &why));
+  EXPECT_NE(why.find("other descriptors"), std::string::npos);
   // Same count, other descriptors.
   auto changed = rows;
   changed[5] += 1;

@@ -527,6 +527,56 @@ TEST_F(ServerTest, stale_index_is_rebuilt_and_foreign_model_maps_refused) {
   EXPECT_EQ(c.ListMaps().size(), 1u);
 }
 
+TEST_F(ServerTest, places_added_after_the_saved_index_are_found_after_a_restart) {
+  // A map that has only gained a few places since its forest was saved is not saved again at
+  // shutdown (a million-place forest takes seconds to write): the saved blob loads at start
+  // with the newer places added to it, as a crash after those uploads would leave it.
+  StartServer();
+  {
+    Client c = Connect();
+    c.CreateMap("m");
+    UploadPlaces(c, "m", "day", 30);
+  }
+  StopServer();
+  auto saved_at = [&] {
+    sqlite3* db;
+    EXPECT_EQ(sqlite3_open(options_.db_path.c_str(), &db), SQLITE_OK);
+    sqlite3_stmt* st;
+    EXPECT_EQ(sqlite3_prepare_v2(db, "SELECT saved_at FROM index_blobs", -1, &st, nullptr), SQLITE_OK);
+    double at = sqlite3_step(st) == SQLITE_ROW ? sqlite3_column_double(st, 0) : -1;
+    sqlite3_finalize(st);
+    sqlite3_close(db);
+    return at;
+  };
+  const double first_save = saved_at();
+  ASSERT_GT(first_save, 0);
+  StartServer();
+  std::vector<revisit::client::Candidate> before;
+  {
+    Client c = Connect();
+    UploadPlaces(c, "m", "day2", 3, 200);
+    before = c.Query("m", Jpeg(Revisit(PlaceImage(201), 5)), {5});
+    ASSERT_FALSE(before.empty());
+    EXPECT_EQ(before[0].traversal, "day2");
+  }
+  StopServer();
+  EXPECT_EQ(saved_at(), first_save);  // not written again
+  StartServer();
+  Client c = Connect();
+  auto info = c.MapInfo("m");
+  EXPECT_EQ(info["places"], 33);
+  EXPECT_EQ(info["index"]["state"], "loaded");
+  for (int i = 0; i < 3; ++i) {
+    auto r = c.Query("m", Jpeg(Revisit(PlaceImage(200 + i), i)), {1});
+    ASSERT_EQ(r.size(), 1u);
+    EXPECT_EQ(r[0].traversal, "day2");
+    EXPECT_EQ(r[0].seq, i);
+  }
+  auto after = c.Query("m", Jpeg(Revisit(PlaceImage(201), 5)), {5});
+  ASSERT_EQ(after.size(), before.size());
+  for (size_t i = 0; i < after.size(); ++i) EXPECT_EQ(after[i].place_id, before[i].place_id);
+}
+
 TEST_F(ServerTest, full_queue_answers_overloaded_and_keeps_serving) {
   Client c = StartWithOneSlotQueue();
   // One at a time: with a queue of one, pipelined uploads could themselves be refused.
