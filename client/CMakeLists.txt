@@ -7,4 +7,4 @@ set_target_properties(revisit_client PROPERTIES EXPORT_NAME client)
 target_link_libraries(revisit_client PUBLIC nlohmann_json::nlohmann_json PRIVATE revisit::proto Boost::boost OpenSSL::SSL OpenSSL::Crypto Threads::Threads)
 
 add_executable(revisit cli/main.cc)
-target_link_libraries(revisit PRIVATE revisit::client revisit::common CLI11::CLI11 OpenSSL::Crypto)
+target_link_libraries(revisit PRIVATE revisit::client revisit::proto revisit::common CLI11::CLI11 OpenSSL::Crypto)

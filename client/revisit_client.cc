@@ -9,6 +9,7 @@
 #include <boost/asio.hpp>
 #include <boost/asio/ssl.hpp>
 
+#include "proto/address.h"
 #include "proto/frame.h"
 #include "proto/messages.h"
 
@@ -327,27 +328,10 @@ std::vector<float> Client::Describe(const std::string& image) {
 }
 
 std::pair<std::string, uint16_t> ParseServerAddress(const std::string& address) {
-  auto bad = [&] { return ClientError("bad_request", "bad server address '" + address + "' (want HOST:PORT)"); };
-  std::string host = address, port_text;
-  const auto bracket = address.find(']');
-  const auto colon = address.rfind(':');
-  if (colon != std::string::npos && (bracket == std::string::npos || colon > bracket)) {
-    host = address.substr(0, colon);
-    port_text = address.substr(colon + 1);
-  }
-  if (host.size() > 2 && host.front() == '[' && host.back() == ']') host = host.substr(1, host.size() - 2);
-  uint16_t port = proto::kDefaultPort;
-  if (!port_text.empty()) {
-    try {
-      size_t used = 0;
-      int p = std::stoi(port_text, &used);
-      if (used != port_text.size() || p <= 0 || p > 65535) throw bad();
-      port = static_cast<uint16_t>(p);
-    } catch (...) {
-      throw bad();
-    }
-  }
-  if (host.empty()) throw bad();
+  std::string host;
+  uint16_t port = 0;
+  if (!proto::ParseAddress(address, proto::kDefaultPort, /*allow_port_zero=*/false, &host, &port))
+    throw ClientError("bad_request", "bad server address '" + address + "' (want HOST:PORT)");
   return {host, port};
 }
 

@@ -1,4 +1,7 @@
-add_library(revisit_common sha256.cc)
+add_library(revisit_common sha256.cc image_files.cc csv.cc)
 add_library(revisit::common ALIAS revisit_common)
 target_include_directories(revisit_common PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(revisit_common PRIVATE OpenSSL::Crypto)
+# The version header, generated from the project's VERSION (common/version.h.in).
+configure_file(version.h.in ${PROJECT_BINARY_DIR}/generated/common/version.h @ONLY)
+target_include_directories(revisit_common PUBLIC ${PROJECT_BINARY_DIR}/generated)

@@ -126,8 +126,8 @@ int main(int argc, char** argv) {
     if (method_specs.empty() && server.empty()) method_specs = {"shipped", "pixels"};
 
     eval::EvalContext c;
-    c.reference = {reference, inference::ListImages(reference)};
-    c.query = {query, inference::ListImages(query)};
+    c.reference = {reference, ListImages(reference)};
+    c.query = {query, ListImages(query)};
     for (auto* t : {&c.reference, &c.query})
       if (t->files.empty()) throw std::runtime_error("no images in " + t->dir);
     c.description = {{"reference", reference}, {"query", query}};

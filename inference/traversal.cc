@@ -8,25 +8,11 @@
 #include <sstream>
 #include <stdexcept>
 
+#include "common/csv.h"
+
 namespace revisit::inference {
 
 namespace fs = std::filesystem;
-
-bool IsImageFile(const std::string& path) {
-  std::string ext = fs::path(path).extension().string();
-  std::transform(ext.begin(), ext.end(), ext.begin(), ::tolower);
-  return ext == ".jpg" || ext == ".jpeg" || ext == ".png" || ext == ".bmp" || ext == ".ppm" || ext == ".pgm" ||
-         ext == ".tif" || ext == ".tiff" || ext == ".webp";
-}
-
-std::vector<std::string> ListImages(const std::string& dir) {
-  if (!fs::is_directory(dir)) throw std::runtime_error("traversal folder " + dir + " does not exist");
-  std::vector<std::string> files;
-  for (const auto& e : fs::directory_iterator(dir))
-    if (e.is_regular_file() && IsImageFile(e.path().string())) files.push_back(e.path().string());
-  std::sort(files.begin(), files.end());
-  return files;
-}
 
 std::vector<cv::Point2d> ReadPositions(const std::string& csv, const std::vector<std::string>& files,
                                        std::vector<std::string>& problems) {
@@ -37,15 +23,7 @@ std::vector<cv::Point2d> ReadPositions(const std::string& csv, const std::vector
   }
   std::string line;
   std::getline(in, line);
-  std::vector<std::string> cols;
-  {
-    std::stringstream ss(line);
-    std::string c;
-    while (std::getline(ss, c, ',')) {
-      c.erase(std::remove_if(c.begin(), c.end(), ::isspace), c.end());
-      cols.push_back(c);
-    }
-  }
+  const std::vector<std::string> cols = SplitCsvLine(line);
   auto col = [&](const std::string& n) {
     auto it = std::find(cols.begin(), cols.end(), n);
     return it == cols.end() ? -1 : static_cast<int>(it - cols.begin());
@@ -61,11 +39,8 @@ std::vector<cv::Point2d> ReadPositions(const std::string& csv, const std::vector
   int lineno = 1;
   while (std::getline(in, line)) {
     ++lineno;
-    if (line.empty()) continue;
-    std::vector<std::string> v;
-    std::stringstream ss(line);
-    std::string c;
-    while (std::getline(ss, c, ',')) v.push_back(c);
+    if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
+    const std::vector<std::string> v = SplitCsvLine(line);
     try {
       if (geo) {
         double lat = std::stod(v.at(clat)), lon = std::stod(v.at(clon));

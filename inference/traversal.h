@@ -1,5 +1,5 @@
-// Traversals on disk: a folder of images in file-name order, optionally with a CSV of
-// positions. Shared by the trainer and the evaluator so that both read a folder the same way.
+// Traversals on disk: a folder of images in file-name order (common/image_files.h), optionally
+// with a CSV of positions. Shared by the trainer and the evaluator.
 #pragma once
 
 #include <string>
@@ -7,14 +7,9 @@
 
 #include <opencv2/core.hpp>
 
+#include "common/image_files.h"
+
 namespace revisit::inference {
-
-// True for the image extensions OpenCV's imgcodecs decodes here (case-insensitive).
-bool IsImageFile(const std::string& path);
-
-// Full paths of the image files directly in `dir`, sorted by file name. Throws
-// std::runtime_error when `dir` is not a folder. An empty result is not an error.
-std::vector<std::string> ListImages(const std::string& dir);
 
 // Reads a positions CSV whose header names `name` and either `x,y` (metres) or `lat,lon`
 // (degrees, projected equirectangularly to metres about the first row). Returns one position

@@ -7,23 +7,10 @@
 #include <spdlog/sinks/stdout_color_sinks.h>
 #include <spdlog/spdlog.h>
 
+#include "common/version.h"
 #include "inference/model_spec.h"
+#include "proto/address.h"
 #include "server/server.h"
-
-static bool ParseListen(const std::string& s, std::string* host, uint16_t* port) {
-  auto colon = s.rfind(':');
-  if (colon == std::string::npos) return false;
-  *host = s.substr(0, colon);
-  if (host->size() > 2 && host->front() == '[' && host->back() == ']') *host = host->substr(1, host->size() - 2);
-  try {
-    int p = std::stoi(s.substr(colon + 1));
-    if (p < 0 || p > 65535) return false;
-    *port = static_cast<uint16_t>(p);
-  } catch (...) {
-    return false;
-  }
-  return !host->empty();
-}
 
 int main(int argc, char** argv) {
   revisit::server::ServerOptions o;
@@ -32,6 +19,7 @@ int main(int argc, char** argv) {
   CLI::App app{"revisitd: the Revisit place-map server. Holds maps of places (images described by a CNN into "
                "descriptors, indexed in a FLANN k-d forest, stored in SQLite) and answers uploads and queries over "
                "the Revisit protocol (proto/PROTOCOL.md)."};
+  app.set_version_flag("--version", REVISIT_VERSION);
   app.set_config("--config", "", "TOML config file; its keys are these options' long names (command-line flags win)");
   app.add_option("--listen", listen, "HOST:PORT to listen on (port 0 = any free port)")->capture_default_str();
   app.add_option("--db", o.db_path, "SQLite database file (created with its folder if missing)")->capture_default_str();
@@ -107,11 +95,11 @@ int main(int argc, char** argv) {
   auto logger = spdlog::stderr_color_mt("revisitd");
   spdlog::set_default_logger(logger);
   spdlog::set_level(spdlog::level::from_str(log_level));
-  if (!ParseListen(listen, &o.host, &o.port)) {
+  if (!revisit::proto::ParseAddress(listen, std::nullopt, /*allow_port_zero=*/true, &o.host, &o.port)) {
     spdlog::error("--listen must be HOST:PORT, got '{}'", listen);
     return 2;
   }
-  if (!http.empty() && !ParseListen(http, &o.http_host, &o.http_port)) {
+  if (!http.empty() && !revisit::proto::ParseAddress(http, std::nullopt, /*allow_port_zero=*/true, &o.http_host, &o.http_port)) {
     spdlog::error("--http must be HOST:PORT, got '{}'", http);
     return 2;
   }

@@ -178,7 +178,7 @@ class MapRegistry {
     uint64_t saved_generation = 0;
     size_t saved_rows = 0;
     std::atomic<bool> deleted{false};  // set under write_mu when the map is deleted
-    std::string index_state;  // "loaded", "rebuilt: <why>", "empty"
+    std::string index_state;  // "loaded", "rebuilt (<why>)", "empty", "not loaded: model mismatch"
   };
   // Which places a query may return (empty when every place may be): traversal lists, the
   // position prior and the time window, applied inside the index search.

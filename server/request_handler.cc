@@ -17,6 +17,7 @@
 #include <opencv2/imgcodecs.hpp>
 
 #include "common/sha256.h"
+#include "common/version.h"
 #include "inference/image_header.h"
 #include "inference/model_spec.h"
 
@@ -414,7 +415,7 @@ void RequestHandler::Dispatch(Frame request, Session* session, Reply& reply) {
       const auto& spec = pool_->spec();
       return Finish(request, reply,
                     proto::MakeResponse(request, {{"server", "revisitd"},
-                                                  {"server_version", "0.1.0"},
+                                                  {"server_version", REVISIT_VERSION},
                                                   {"protocol", proto::kVersion},
                                                   {"auth", auth_info},
                                                   {"max_frame_bytes", options_.max_frame_bytes},

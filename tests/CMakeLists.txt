@@ -1,6 +1,10 @@
 include(GoogleTest)
 
 # One test binary per library, as STYLE.md asks.
+add_executable(common_test common_test.cc)
+target_link_libraries(common_test PRIVATE revisit::common GTest::gtest_main)
+gtest_discover_tests(common_test)
+
 add_executable(proto_test proto_test.cc)
 target_link_libraries(proto_test PRIVATE revisit::proto GTest::gtest_main)
 gtest_discover_tests(proto_test)

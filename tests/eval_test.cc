@@ -236,8 +236,8 @@ class EvalRun : public ::testing::Test {
       cv::imwrite((dir_ / "ref" / name).string(), place);
       cv::imwrite((dir_ / "qry" / name).string(), revisit::testing::Revisit(place, i));
     }
-    ctx_.reference = {(dir_ / "ref").string(), revisit::inference::ListImages((dir_ / "ref").string())};
-    ctx_.query = {(dir_ / "qry").string(), revisit::inference::ListImages((dir_ / "qry").string())};
+    ctx_.reference = {(dir_ / "ref").string(), revisit::ListImages((dir_ / "ref").string())};
+    ctx_.query = {(dir_ / "qry").string(), revisit::ListImages((dir_ / "qry").string())};
     ctx_.gt = AlignedGroundTruth(kPlaces, kPlaces, 0);
     ctx_.description = {{"reference", ctx_.reference.dir}, {"query", ctx_.query.dir}, {"tolerance", 0},
                         {"ground_truth", "alignment"}};

@@ -3,6 +3,7 @@
 
 #include <gtest/gtest.h>
 
+#include "proto/address.h"
 #include "proto/frame.h"
 #include "proto/messages.h"
 
@@ -192,4 +193,26 @@ TEST(Messages, names) {
   EXPECT_FALSE(IsValidName("-x"));
   EXPECT_FALSE(IsValidName("a b"));
   EXPECT_FALSE(IsValidName(std::string(65, 'a')));
+}
+
+TEST(Address, host_port_with_brackets_defaults_and_bad_ports) {
+  std::string host;
+  uint16_t port = 0;
+  ASSERT_TRUE(revisit::proto::ParseAddress("robot-hub:7000", std::nullopt, false, &host, &port));
+  EXPECT_EQ(host, "robot-hub");
+  EXPECT_EQ(port, 7000);
+  ASSERT_TRUE(revisit::proto::ParseAddress("[::1]:7878", std::nullopt, false, &host, &port));
+  EXPECT_EQ(host, "::1");
+  ASSERT_TRUE(revisit::proto::ParseAddress("[fe80::1]", uint16_t{7878}, false, &host, &port));
+  EXPECT_EQ(host, "fe80::1");
+  EXPECT_EQ(port, 7878);
+  ASSERT_TRUE(revisit::proto::ParseAddress("0.0.0.0:0", std::nullopt, true, &host, &port));
+  EXPECT_EQ(port, 0);
+  EXPECT_FALSE(revisit::proto::ParseAddress("0.0.0.0:0", std::nullopt, false, &host, &port));
+  EXPECT_FALSE(revisit::proto::ParseAddress("hub", std::nullopt, true, &host, &port));  // port needed
+  EXPECT_FALSE(revisit::proto::ParseAddress("hub:", uint16_t{7878}, false, &host, &port));
+  EXPECT_FALSE(revisit::proto::ParseAddress(":7878", std::nullopt, false, &host, &port));
+  EXPECT_FALSE(revisit::proto::ParseAddress("hub:65536", std::nullopt, false, &host, &port));
+  EXPECT_FALSE(revisit::proto::ParseAddress("hub:78x", std::nullopt, false, &host, &port));
+  EXPECT_FALSE(revisit::proto::ParseAddress("hub:-1", std::nullopt, false, &host, &port));
 }

@@ -64,7 +64,7 @@ DataSet ReadDataConfig(const nlohmann::json& config, const std::string& base_dir
         route.traversals.push_back(trav);
         continue;
       }
-      trav.files = inference::ListImages(trav.dir);
+      trav.files = ListImages(trav.dir);
       if (trav.files.empty()) problems.push_back(route.name + ": no images in " + trav.dir);
       if (aligned) {
         for (size_t i = 0; i < trav.files.size(); ++i) trav.positions.push_back({double(i), 0});

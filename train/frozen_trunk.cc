@@ -253,19 +253,7 @@ std::vector<ValidationResult> ValidateRows(const std::function<torch::Tensor(con
         rr.push_back(cache.Row(static_cast<int>(r), ri, i));
         qq.push_back(cache.Row(static_cast<int>(r), qi, i));
       }
-      torch::Tensor R = describe(torch::tensor(rr)), Q = describe(torch::tensor(qq));
-      torch::Tensor best = torch::cdist(Q, R).argmin(1);
-      const auto& ref = route.traversals[static_cast<size_t>(ri)];
-      const auto& qry = route.traversals[static_cast<size_t>(qi)];
-      ValidationResult v{route.name, ref.name, qry.name, static_cast<int>(qq.size()), 0};
-      int correct = 0;
-      for (int i = 0; i < v.queries; ++i) {
-        const int j = best[i].item<int>();
-        if (cv::norm(qry.positions[route.val_begin + i] - ref.positions[route.val_begin + j]) <= route.positive_radius)
-          ++correct;
-      }
-      v.recall_at_1 = v.queries ? static_cast<double>(correct) / v.queries : 0;
-      out.push_back(v);
+      out.push_back(ScoreValidationPair(route, ri, qi, describe(torch::tensor(qq)), describe(torch::tensor(rr))));
     }
   }
   return out;

@@ -109,20 +109,26 @@ std::vector<ValidationResult> Validate(DescriptorNet& net, const DataSet& data) 
       const auto& qry = route.traversals[qi];
       std::vector<std::string> rf(ref.files.begin() + route.val_begin, ref.files.begin() + route.val_end);
       std::vector<std::string> qf(qry.files.begin() + route.val_begin, qry.files.begin() + route.val_end);
-      torch::Tensor r = EmbedFiles(net, rf), q = EmbedFiles(net, qf);
-      torch::Tensor best = torch::cdist(q, r).argmin(1);
-      ValidationResult v{route.name, ref.name, qry.name, static_cast<int>(qf.size()), 0};
-      int correct = 0;
-      for (int i = 0; i < v.queries; ++i) {
-        int j = best[i].item<int>();
-        if (cv::norm(qry.positions[route.val_begin + i] - ref.positions[route.val_begin + j]) <= route.positive_radius)
-          ++correct;
-      }
-      v.recall_at_1 = v.queries ? double(correct) / v.queries : 0;
-      out.push_back(v);
+      out.push_back(ScoreValidationPair(route, ri, qi, EmbedFiles(net, qf), EmbedFiles(net, rf)));
     }
   }
   return out;
+}
+
+ValidationResult ScoreValidationPair(const RouteData& route, int ri, int qi, const torch::Tensor& queries,
+                                     const torch::Tensor& references) {
+  const auto& ref = route.traversals[static_cast<size_t>(ri)];
+  const auto& qry = route.traversals[static_cast<size_t>(qi)];
+  const torch::Tensor best = torch::cdist(queries, references).argmin(1);
+  ValidationResult v{route.name, ref.name, qry.name, static_cast<int>(queries.size(0)), 0};
+  int correct = 0;
+  for (int i = 0; i < v.queries; ++i) {
+    const int j = best[i].item<int>();
+    if (cv::norm(qry.positions[route.val_begin + i] - ref.positions[route.val_begin + j]) <= route.positive_radius)
+      ++correct;
+  }
+  v.recall_at_1 = v.queries ? static_cast<double>(correct) / v.queries : 0;
+  return v;
 }
 
 nlohmann::json ValidationJson(const std::vector<ValidationResult>& results) {

@@ -73,6 +73,12 @@ struct ValidationResult {
 // (inference::Preprocess + L2 normalisation).
 std::vector<ValidationResult> Validate(DescriptorNet& net, const DataSet& data);
 
+// Recall@1 of one validation pair of `route` (traversal indices ri, qi) from the descriptors of
+// its validation frames, one row per frame in order: each query's nearest reference counts when
+// it lies within the route's positive radius. Shared by Validate and the frozen-trunk mode.
+ValidationResult ScoreValidationPair(const RouteData& route, int ri, int qi, const torch::Tensor& queries,
+                                     const torch::Tensor& references);
+
 nlohmann::json ValidationJson(const std::vector<ValidationResult>& results);
 
 // Runs training; resumes from `run_dir` when it holds a checkpoint and `resume` is set.

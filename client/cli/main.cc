@@ -17,7 +17,11 @@
 #include <openssl/rand.h>
 
 #include "client/revisit_client.h"
+#include "common/csv.h"
+#include "common/image_files.h"
 #include "common/sha256.h"
+#include "common/version.h"
+#include "proto/messages.h"
 
 namespace fs = std::filesystem;
 using revisit::client::Client;
@@ -33,33 +37,15 @@ std::string ReadFile(const std::string& path) {
   return ss.str();
 }
 
-bool IsImage(const fs::path& p) {
-  static const char* kExt[] = {".jpg", ".jpeg", ".png", ".bmp", ".ppm", ".pgm", ".tif", ".tiff", ".webp"};
-  std::string e = p.extension().string();
-  std::transform(e.begin(), e.end(), e.begin(), ::tolower);
-  return std::find_if(std::begin(kExt), std::end(kExt), [&](const char* x) { return e == x; }) != std::end(kExt);
-}
-
 // Metadata CSV: a header with "name" and any other columns; "timestamp" becomes the place's
 // timestamp, every other column goes into meta (numbers as numbers).
 std::map<std::string, nlohmann::json> ReadMeta(const std::string& path) {
   std::map<std::string, nlohmann::json> out;
   std::ifstream in(path);
   if (!in) throw ClientError("file_error", "cannot read metadata file " + path);
-  auto split = [](const std::string& line) {
-    std::vector<std::string> v;
-    std::stringstream ss(line);
-    std::string c;
-    while (std::getline(ss, c, ',')) {
-      c.erase(0, c.find_first_not_of(" \t\r"));
-      c.erase(c.find_last_not_of(" \t\r") + 1);
-      v.push_back(c);
-    }
-    return v;
-  };
   std::string line;
   if (!std::getline(in, line)) throw ClientError("file_error", path + " is empty");
-  auto cols = split(line);
+  auto cols = revisit::SplitCsvLine(line);
   auto name_col = std::find(cols.begin(), cols.end(), "name");
   if (name_col == cols.end()) throw ClientError("file_error", path + ": header has no 'name' column");
   const size_t ni = name_col - cols.begin();
@@ -67,7 +53,7 @@ std::map<std::string, nlohmann::json> ReadMeta(const std::string& path) {
   while (std::getline(in, line)) {
     ++lineno;
     if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
-    auto v = split(line);
+    auto v = revisit::SplitCsvLine(line);
     if (v.size() != cols.size())
       throw ClientError("file_error", path + ":" + std::to_string(lineno) + ": has " + std::to_string(v.size()) +
                                           " fields, the header has " + std::to_string(cols.size()));
@@ -186,8 +172,10 @@ int main(int argc, char** argv) {
                "traversals, query with images for ranked revisit candidates."};
   app.require_subcommand(1);
   const char* env = std::getenv("REVISIT_SERVER");
-  std::string server = env && *env ? env : "127.0.0.1:" + std::to_string(7878);
-  app.add_option("--server", server, "revisitd address HOST:PORT (default: $REVISIT_SERVER, else 127.0.0.1:7878)")
+  const std::string default_server = "127.0.0.1:" + std::to_string(revisit::proto::kDefaultPort);
+  std::string server = env && *env ? env : default_server;
+  app.set_version_flag("--version", REVISIT_VERSION);
+  app.add_option("--server", server, "revisitd address HOST:PORT (default: $REVISIT_SERVER, else " + default_server + ")")
       ->capture_default_str();
   int overload_retries = 8;
   app.add_option("--overload-retries", overload_retries,
@@ -362,9 +350,7 @@ int main(int argc, char** argv) {
       std::printf("deleted map %s\n", map_name.c_str());
     } else if (upload->parsed()) {
       std::vector<fs::path> files;
-      for (const auto& e : fs::directory_iterator(folder))
-        if (e.is_regular_file() && IsImage(e.path())) files.push_back(e.path());
-      std::sort(files.begin(), files.end());
+      for (const auto& f : revisit::ListImages(folder)) files.push_back(f);
       if (files.empty()) throw ClientError("file_error", "no images in " + folder);
       std::map<std::string, nlohmann::json> meta;
       if (!meta_path.empty()) meta = ReadMeta(meta_path);

@@ -1,0 +1,43 @@
+// The small shared helpers: CSV lines, image folders, hashing.
+#include <fstream>
+
+#include <gtest/gtest.h>
+
+#include "common/csv.h"
+#include "common/image_files.h"
+#include "common/sha256.h"
+#include "tests/test_util.h"
+
+namespace revisit {
+namespace {
+
+TEST(Csv, fields_are_split_at_commas_and_trimmed) {
+  EXPECT_EQ(SplitCsvLine("name, x ,y\r"), (std::vector<std::string>{"name", "x", "y"}));
+  EXPECT_EQ(SplitCsvLine("a,,b,"), (std::vector<std::string>{"a", "", "b", ""}));
+  EXPECT_EQ(SplitCsvLine(""), (std::vector<std::string>{""}));
+  EXPECT_EQ(SplitCsvLine("\tImage001.jpg\t,1.5"), (std::vector<std::string>{"Image001.jpg", "1.5"}));
+}
+
+TEST(ImageFiles, folder_lists_the_formats_revisitd_decodes_in_name_order) {
+  const auto dir = revisit::testing::FreshTempDir("revisit_common");
+  for (const char* f : {"b.JPG", "a.png", "c.webp", "d.tif", "e.txt", "f.pgm"}) std::ofstream(dir / f) << "x";
+  std::filesystem::create_directories(dir / "sub.jpg");  // a folder, not a file
+  const auto files = ListImages(dir.string());
+  ASSERT_EQ(files.size(), 4u);
+  EXPECT_EQ(std::filesystem::path(files[0]).filename(), "a.png");
+  EXPECT_EQ(std::filesystem::path(files[1]).filename(), "b.JPG");
+  EXPECT_EQ(std::filesystem::path(files[2]).filename(), "c.webp");
+  EXPECT_EQ(std::filesystem::path(files[3]).filename(), "f.pgm");
+  EXPECT_FALSE(IsImageFile("scan.tiff"));  // revisitd refuses TIFF
+  EXPECT_THROW(ListImages((dir / "missing").string()), std::runtime_error);
+  std::filesystem::remove_all(dir);
+}
+
+TEST(Sha256, known_digest) {
+  Sha256 h;
+  h.Update("abc", 3);
+  EXPECT_EQ(Hex(h.Final()), "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad");
+}
+
+}  // namespace
+}  // namespace revisit
