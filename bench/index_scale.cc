@@ -138,10 +138,9 @@ int main(int argc, char** argv) {
     const std::string blob = index.Serialize();
     const double save_s = Seconds(t0);
     revisit::index::PlaceIndex loaded(dim, {t, 256});
-    std::string why;
     t0 = Clock::now();
-    if (!loaded.Load(blob, d.ids, d.rows.data(), places, &why)) {
-      std::cerr << "load failed: " << why << "\n";
+    if (const revisit::Status st = loaded.Load(blob, d.ids, d.rows.data(), places); !st.ok) {
+      std::cerr << "load failed: " << st.message << "\n";
       return 1;
     }
     const double load_s = Seconds(t0);

@@ -359,9 +359,10 @@ void BM_IndexLoad(benchmark::State& state) {
   const SearchData& d = Searchable(n);
   const std::string blob = BuiltIndex(state)->Serialize();
   revisit::index::PlaceIndex index(SearchData::kDim, {4, 256});
-  std::string why;
-  for (auto _ : state)
-    if (!index.Load(blob, d.ids, d.rows.data(), n, &why)) state.SkipWithError(why.c_str());
+  for (auto _ : state) {
+    const revisit::Status st = index.Load(blob, d.ids, d.rows.data(), n);
+    if (!st.ok) state.SkipWithError(st.message.c_str());
+  }
 }
 
 // Deleting one place: the forest is rebuilt over the remaining rows.

@@ -2,4 +2,4 @@ add_library(revisit_index place_index.cc sequence.cc)
 add_library(revisit::index ALIAS revisit_index)
 target_include_directories(revisit_index PUBLIC ${PROJECT_SOURCE_DIR})
 # FLANN's headers use lz4 but its CMake target does not carry it.
-target_link_libraries(revisit_index PUBLIC flann::flann_cpp PkgConfig::LZ4 PRIVATE revisit::common Eigen3::Eigen)
+target_link_libraries(revisit_index PUBLIC revisit::common flann::flann_cpp PkgConfig::LZ4 PRIVATE Eigen3::Eigen)

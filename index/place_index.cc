@@ -22,6 +22,9 @@
 
 namespace revisit::index {
 
+using revisit::Status;
+using revisit::StatusCode;
+
 namespace {
 
 constexpr char kTag[4] = {'R', 'V', 'K', 'D'};
@@ -308,23 +311,21 @@ std::string PlaceIndex::Serialize() const {
   return blob;
 }
 
-bool PlaceIndex::Load(const std::string& blob, const std::vector<int64_t>& ids, const float* rows, size_t n,
-                      std::string* why) {
+Status PlaceIndex::Load(const std::string& blob, const std::vector<int64_t>& ids, const float* rows, size_t n) {
   std::vector<float> copy(rows, rows + n * static_cast<size_t>(dim_));
-  return Load(blob, ids, &copy, why);
+  return Load(blob, ids, &copy);
 }
 
-bool PlaceIndex::Load(const std::string& blob, const std::vector<int64_t>& ids, std::vector<float>* rows_in,
-                      std::string* why, size_t* saved_rows) {
+Status PlaceIndex::Load(const std::string& blob, const std::vector<int64_t>& ids, std::vector<float>* rows_in,
+                        size_t* saved_rows) {
   std::lock_guard<std::mutex> writer(write_mu_);
   const size_t n = ids.size();
   const float* rows = rows_in->data();
   if (rows_in->size() != n * static_cast<size_t>(dim_)) throw std::invalid_argument("index rows do not match their ids");
   auto fail = [&](const std::string& reason) {
-    *why = reason;
     std::unique_lock<std::shared_mutex> lock(mu_);
     ResetLocked();
-    return false;
+    return Status::Error(StatusCode::kCorrupt, reason);
   };
   if (blob.size() < kBlobHeader || std::memcmp(blob.data(), kTag, 4) != 0) return fail("not a Revisit index blob");
   const char* p = blob.data() + 4;
@@ -346,7 +347,7 @@ bool PlaceIndex::Load(const std::string& blob, const std::vector<int64_t>& ids, 
   ResetLocked();
   if (saved == 0) {
     lock.unlock();
-    return n == 0 ? true : fail("index covers no places, the map has " + std::to_string(n));
+    return n == 0 ? Status::Ok() : fail("index covers no places, the map has " + std::to_string(n));
   }
   chunks_.push_back(std::move(*rows_in));  // the caller's rows, not a copy (1M places: 512 MB)
   rows_in->clear();
@@ -365,7 +366,7 @@ bool PlaceIndex::Load(const std::string& blob, const std::vector<int64_t>& ids, 
     lock.unlock();
     return fail(std::string("FLANN cannot read the saved index: ") + e.what());
   }
-  return true;
+  return Status::Ok();
 }
 
 }  // namespace revisit::index

@@ -21,6 +21,8 @@
 #include <string>
 #include <vector>
 
+#include "common/status.h"
+
 namespace flann {
 template <class T> struct L2;
 template <class D> class Index;
@@ -85,14 +87,14 @@ class PlaceIndex {
   // added (see Load), and need not be saved again for every new place.
   uint64_t generation() const;
   // Loads a blob saved over the first m of these rows (m <= n; a map only grows at its end
-  // between rebuilds) and adds the other n - m to its trees; returns false (and leaves the index
-  // empty) with `why` set when the blob is stale, foreign or corrupt.
-  bool Load(const std::string& blob, const std::vector<int64_t>& ids, const float* rows, size_t n, std::string* why);
+  // between rebuilds) and adds the other n - m to its trees. A blob that is stale, foreign or
+  // damaged gives StatusCode::kCorrupt, saying why, and leaves the index empty.
+  Status Load(const std::string& blob, const std::vector<int64_t>& ids, const float* rows, size_t n);
   // The same, taking *rows (ids.size() * dim floats, left empty) when it succeeds instead of
-  // copying them; on failure *rows is left as it was, to rebuild from.
-  // `saved_rows`, when given, is set to m.
-  bool Load(const std::string& blob, const std::vector<int64_t>& ids, std::vector<float>* rows, std::string* why,
-            size_t* saved_rows = nullptr);
+  // copying them; on failure *rows is left as it was, to rebuild from. `saved_rows`, when
+  // given, is set to m.
+  Status Load(const std::string& blob, const std::vector<int64_t>& ids, std::vector<float>* rows,
+              size_t* saved_rows = nullptr);
 
  private:
   using FlannIndex = flann::Index<flann::L2<float>>;

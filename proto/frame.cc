@@ -2,6 +2,8 @@
 
 #include <cstring>
 
+#include "proto/messages.h"
+
 namespace revisit::proto {
 
 namespace {
@@ -41,14 +43,14 @@ DecodeResult DecodeFrame(const char* data, size_t size, size_t max_frame_bytes) 
   for (size_t i = 0; i < 4 && i < size; ++i) {
     if (data[i] != kMagic[i]) {
       r.status = DecodeStatus::kError;
-      r.error_code = "bad_magic";
+      r.error_code = errc::kBadMagic;
       r.error_message = "frame does not start with the magic \"RVST\"";
       return r;
     }
   }
   if (size >= 5 && uint8_t(data[4]) != kVersion) {
     r.status = DecodeStatus::kError;
-    r.error_code = "unsupported_version";
+    r.error_code = errc::kUnsupportedVersion;
     r.error_message = "protocol version " + std::to_string(uint8_t(data[4])) + " is not supported (this server speaks " +
                       std::to_string(kVersion) + ")";
     return r;
@@ -60,7 +62,7 @@ DecodeResult DecodeFrame(const char* data, size_t size, size_t max_frame_bytes) 
   if (total > max_frame_bytes) {
     r.status = DecodeStatus::kError;
     r.request_id = request_id;
-    r.error_code = "frame_too_large";
+    r.error_code = errc::kFrameTooLarge;
     r.error_message = "frame of " + std::to_string(total) + " bytes exceeds the limit of " +
                       std::to_string(max_frame_bytes);
     return r;

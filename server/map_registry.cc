@@ -14,11 +14,20 @@ using proto::Error;
 namespace errc = proto::errc;
 
 namespace {
-Error FromStorage(const storage::Status& s) {
-  if (s.code == "not_found") return {errc::kUnknownMap, s.message};
-  if (s.code == "exists") return {errc::kMapExists, s.message};
-  if (s.code == "seq_taken") return {errc::kPlaceExists, s.message};
-  return {errc::kStorage, s.message};
+// The one table from Status codes to protocol error codes. kNotFound means an unknown map unless
+// the caller knows better (DeletePlaces: an unknown place).
+Error FromStatus(const Status& s) {
+  switch (s.code) {
+    case StatusCode::kNotFound: return {errc::kUnknownMap, s.message};
+    case StatusCode::kExists: return {errc::kMapExists, s.message};
+    case StatusCode::kSeqTaken: return {errc::kPlaceExists, s.message};
+    case StatusCode::kCancelled: return {errc::kShuttingDown, s.message};
+    case StatusCode::kStorageError: return {errc::kStorage, s.message};
+    case StatusCode::kOk:
+    case StatusCode::kCorrupt:
+    case StatusCode::kFailed: break;
+  }
+  return {errc::kInternal, s.message};
 }
 
 PlacePosition PositionOf(const storage::PlaceRow& p) {
@@ -100,8 +109,12 @@ bool MapRegistry::LoadMap(const storage::MapRow& row, std::string* error) {
       Loaded r;
       storage::IndexBlob blob;
       storage::Status bs = db_->LoadIndexBlob(row.id, &blob);
-      if (!bs.ok) r.why = bs.code == "not_found" ? "no saved index" : bs.message;
-      else r.ok = m->index->Load(blob.data, ids, &rows, &r.why, &r.saved_rows);
+      if (!bs.ok) r.why = bs.code == StatusCode::kNotFound ? "no saved index" : bs.message;
+      else {
+        const Status st = m->index->Load(blob.data, ids, &rows, &r.saved_rows);
+        r.ok = st.ok;
+        r.why = st.message;
+      }
       r.seconds = since(t);
       return r;
     });
@@ -166,7 +179,7 @@ bool MapRegistry::Create(const std::string& name, Error* error, bool keep_images
   storage::MapRow row;
   storage::Status s = db_->CreateMap(name, model_identity_, dim_, &row, keep_images);
   if (!s.ok) {
-    *error = FromStorage(s);
+    *error = FromStatus(s);
     return false;
   }
   auto m = std::make_shared<MapState>();
@@ -185,7 +198,7 @@ bool MapRegistry::Delete(const std::string& name, Error* error) {
   if (!StillListed(name, m, error)) return false;
   storage::Status s = db_->DeleteMap(name);
   if (!s.ok) {
-    *error = FromStorage(s);
+    *error = FromStatus(s);
     return false;
   }
   m->deleted = true;
@@ -288,7 +301,7 @@ bool MapRegistry::CheckRetryIn(MapState& m, const std::string& map, const storag
     std::vector<float> old;
     storage::Status s = db_->GetDescriptor(there.id, m.row.dim, &old);
     if (!s.ok) {
-      *error = FromStorage(s);
+      *error = FromStatus(s);
       return false;
     }
     float diff = 0;
@@ -344,7 +357,7 @@ bool MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, cons
   }
   storage::Status s = db_->AddPlace(&place, descriptor.data(), m->row.dim, m->row.keep_images ? image : nullptr);
   if (!s.ok) {
-    *error = FromStorage(s);
+    *error = FromStatus(s);
     return false;
   }
   m->index->Add(place.id, descriptor.data());
@@ -370,7 +383,7 @@ bool MapRegistry::DeletePlaces(const std::string& map, const std::string& traver
   std::vector<int64_t> ids;
   storage::Status s = db_->DeletePlaces(m->row.id, traversal, seq, &ids);
   if (!s.ok) {
-    *error = s.code == "not_found" ? Error{errc::kUnknownPlace, "map '" + map + "': " + s.message} : FromStorage(s);
+    *error = s.code == StatusCode::kNotFound ? Error{errc::kUnknownPlace, "map '" + map + "': " + s.message} : FromStatus(s);
     return false;
   }
   const std::set<int64_t> gone(ids.begin(), ids.end());
@@ -628,7 +641,7 @@ bool MapRegistry::Redescribe(const std::string& map, DescribeFn describe, int64_
   storage::Status s = db_->ImageStats(m->row.id, &count, &bytes);
   if (!s.ok) {
     m->redescribing = false;
-    *error = FromStorage(s);
+    *error = FromStatus(s);
     return false;
   }
   *total = count;
@@ -656,18 +669,18 @@ void MapRegistry::RunRedescribe(std::shared_ptr<MapState> m, DescribeFn describe
   std::vector<int64_t> ids;
   std::vector<float> rows;
   storage::Status s = db_->ForEachImage(m->row.id, [&](int64_t id, const std::string& image) {
-    if (stopping_jobs_ || m->deleted) return storage::Status::Error("stopped", "stopped");
+    if (stopping_jobs_ || m->deleted) return Status::Error(StatusCode::kCancelled, "stopped");
     std::vector<float> d;
     std::string why;
     if (!describe(image, &d, &why))
-      return storage::Status::Error("describe", "place " + std::to_string(id) + ": " + why);
-    if (static_cast<int>(d.size()) != dim_) return storage::Status::Error("describe", "descriptor of the wrong size");
+      return Status::Error(StatusCode::kFailed, "place " + std::to_string(id) + ": " + why);
+    if (static_cast<int>(d.size()) != dim_) return Status::Error(StatusCode::kFailed, "descriptor of the wrong size");
     ids.push_back(id);
     rows.insert(rows.end(), d.begin(), d.end());
     ++m->redescribe_done;
     return storage::Status::Ok();
   });
-  if (!s.ok) return finish(s.code == "stopped" ? "stopped: the server is shutting down or the map was deleted"
+  if (!s.ok) return finish(s.code == StatusCode::kCancelled ? "stopped: the server is shutting down or the map was deleted"
                                                : "failed: " + s.message + " (nothing was changed)");
   // The switch, with no writer in between: places deleted meanwhile are left out.
   std::lock_guard<std::mutex> w(m->write_mu);

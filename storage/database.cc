@@ -43,7 +43,7 @@ class Stmt {
     return p ? std::string(p, sqlite3_column_bytes(s_, c)) : std::string();
   }
   Status Error(const std::string& what) {
-    return Status::Error("storage_error", what + ": " + sqlite3_errmsg(db_));
+    return Status::Error(StatusCode::kStorageError, what + ": " + sqlite3_errmsg(db_));
   }
 
  private:
@@ -121,7 +121,7 @@ std::unique_ptr<Database> Database::Open(const std::string& path, Status* status
   sqlite3* db = nullptr;
   int rc = sqlite3_open_v2(path.c_str(), &db, SQLITE_OPEN_READWRITE | SQLITE_OPEN_CREATE | SQLITE_OPEN_FULLMUTEX, nullptr);
   if (rc != SQLITE_OK) {
-    *status = Status::Error("storage_error", "cannot open database " + path + ": " + (db ? sqlite3_errmsg(db) : "out of memory"));
+    *status = Status::Error(StatusCode::kStorageError, "cannot open database " + path + ": " + (db ? sqlite3_errmsg(db) : "out of memory"));
     sqlite3_close(db);
     return nullptr;
   }
@@ -130,7 +130,7 @@ std::unique_ptr<Database> Database::Open(const std::string& path, Status* status
   for (const char* pragma : {"PRAGMA journal_mode=WAL", "PRAGMA synchronous=FULL", "PRAGMA foreign_keys=ON"}) {
     Status s = d->Exec(pragma);
     if (!s.ok) {
-      *status = Status::Error("storage_error", "database " + path + " is unusable: " + s.message);
+      *status = Status::Error(StatusCode::kStorageError, "database " + path + " is unusable: " + s.message);
       return nullptr;
     }
   }
@@ -146,7 +146,7 @@ Status Database::Exec(const char* sql) {
   if (sqlite3_exec(db_, sql, nullptr, nullptr, &err) != SQLITE_OK) {
     std::string m = err ? err : sqlite3_errmsg(db_);
     sqlite3_free(err);
-    return Status::Error("storage_error", m);
+    return Status::Error(StatusCode::kStorageError, m);
   }
   return Status::Ok();
 }
@@ -159,7 +159,7 @@ Status Database::ExecForTest(const std::string& sql) {
 Status Database::Migrate() {
   std::lock_guard<std::mutex> lock(mu_);
   Transaction tx(db_);
-  if (!tx.ok()) return Status::Error("storage_error", std::string("cannot start migration: ") + sqlite3_errmsg(db_));
+  if (!tx.ok()) return Status::Error(StatusCode::kStorageError, std::string("cannot start migration: ") + sqlite3_errmsg(db_));
   Status s = Exec(kSchema);
   if (!s.ok) return s;
   int version = 0;
@@ -168,7 +168,7 @@ Status Database::Migrate() {
     if (q.Step() == SQLITE_ROW) version = std::stoi(q.Text(0));
   }
   if (version > kSchemaVersion)
-    return Status::Error("storage_error", "database schema version " + std::to_string(version) +
+    return Status::Error(StatusCode::kStorageError, "database schema version " + std::to_string(version) +
                                               " is newer than this build supports (" + std::to_string(kSchemaVersion) + ")");
   if (version < kSchemaVersion) {
     // Version 0 -> 1: the tables above (a new file gets them at once). Later steps, in order:
@@ -216,7 +216,7 @@ Status Database::Migrate() {
     up.Bind(1, std::to_string(kSchemaVersion));
     if (up.Step() != SQLITE_DONE) return up.Error("cannot record schema version");
   }
-  if (!tx.Commit()) return Status::Error("storage_error", std::string("migration commit failed: ") + sqlite3_errmsg(db_));
+  if (!tx.Commit()) return Status::Error(StatusCode::kStorageError, std::string("migration commit failed: ") + sqlite3_errmsg(db_));
   return Status::Ok();
 }
 
@@ -227,7 +227,7 @@ Status Database::CreateMap(const std::string& name, const std::string& model_ide
   const double now = Now();
   s.Bind(1, name).Bind(2, model_identity).Bind(3, int64_t(dim)).Bind(4, now).Bind(5, int64_t(keep_images ? 1 : 0));
   int rc = s.Step();
-  if (rc == SQLITE_CONSTRAINT) return Status::Error("exists", "map '" + name + "' already exists");
+  if (rc == SQLITE_CONSTRAINT) return Status::Error(StatusCode::kExists, "map '" + name + "' already exists");
   if (rc != SQLITE_DONE) return s.Error("cannot create map");
   if (out) *out = MapRow{sqlite3_last_insert_rowid(db_), name, model_identity, dim, now, keep_images};
   return Status::Ok();
@@ -246,7 +246,7 @@ Status Database::GetMap(const std::string& name, MapRow* out) {
   std::lock_guard<std::mutex> lock(mu_);
   Stmt s(db_, "SELECT id, name, model_identity, dim, created_at, keep_images FROM maps WHERE name = ?");
   s.Bind(1, name);
-  if (s.Step() != SQLITE_ROW) return Status::Error("not_found", "no map named '" + name + "'");
+  if (s.Step() != SQLITE_ROW) return Status::Error(StatusCode::kNotFound, "no map named '" + name + "'");
   *out = {s.Int(0), s.Text(1), s.Text(2), int(s.Int(3)), s.Double(4), s.Int(5) != 0};
   return Status::Ok();
 }
@@ -254,34 +254,34 @@ Status Database::GetMap(const std::string& name, MapRow* out) {
 Status Database::DeleteMap(const std::string& name) {
   std::lock_guard<std::mutex> lock(mu_);
   Transaction tx(db_);
-  if (!tx.ok()) return Status::Error("storage_error", std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
+  if (!tx.ok()) return Status::Error(StatusCode::kStorageError, std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
   Stmt s(db_, "DELETE FROM maps WHERE name = ?");
   s.Bind(1, name);
   if (s.Step() != SQLITE_DONE) return s.Error("cannot delete map");
-  if (sqlite3_changes(db_) == 0) return Status::Error("not_found", "no map named '" + name + "'");
-  if (!tx.Commit()) return Status::Error("storage_error", std::string("commit failed: ") + sqlite3_errmsg(db_));
+  if (sqlite3_changes(db_) == 0) return Status::Error(StatusCode::kNotFound, "no map named '" + name + "'");
+  if (!tx.Commit()) return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
   return Status::Ok();
 }
 
 Status Database::AddPlace(PlaceRow* place, const float* descriptor, int dim, const std::string* image) {
   std::lock_guard<std::mutex> lock(mu_);
   Transaction tx(db_);
-  if (!tx.ok()) return Status::Error("storage_error", std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
+  if (!tx.ok()) return Status::Error(StatusCode::kStorageError, std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
   Status st = InsertPlaceLocked(place, descriptor, dim, image);
   if (!st.ok) return st;
-  if (!tx.Commit()) return Status::Error("storage_error", std::string("commit failed: ") + sqlite3_errmsg(db_));
+  if (!tx.Commit()) return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
   return Status::Ok();
 }
 
 Status Database::AddPlaces(std::vector<PlaceRow>* places, const float* descriptors, int dim) {
   std::lock_guard<std::mutex> lock(mu_);
   Transaction tx(db_);
-  if (!tx.ok()) return Status::Error("storage_error", std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
+  if (!tx.ok()) return Status::Error(StatusCode::kStorageError, std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
   for (size_t i = 0; i < places->size(); ++i) {
     Status st = InsertPlaceLocked(&(*places)[i], descriptors + i * static_cast<size_t>(dim), dim, nullptr);
     if (!st.ok) return st;  // the transaction rolls back
   }
-  if (!tx.Commit()) return Status::Error("storage_error", std::string("commit failed: ") + sqlite3_errmsg(db_));
+  if (!tx.Commit()) return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
   return Status::Ok();
 }
 
@@ -305,7 +305,7 @@ Status Database::InsertPlaceLocked(PlaceRow* place, const float* descriptor, int
     if (place->image_sha256.empty()) ins.BindNull(7); else ins.Bind(7, place->image_sha256);
     const int rc = ins.Step();
     if (rc == SQLITE_CONSTRAINT)
-      return Status::Error("seq_taken", "traversal '" + place->traversal + "' already has seq " + std::to_string(place->seq));
+      return Status::Error(StatusCode::kSeqTaken, "traversal '" + place->traversal + "' already has seq " + std::to_string(place->seq));
     if (rc != SQLITE_DONE) return ins.Error("cannot insert place");
     place->id = sqlite3_last_insert_rowid(db_);
   }
@@ -354,7 +354,7 @@ Status Database::LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::
     size_t bytes = 0;
     const void* data = s.BlobData(6, &bytes);
     if (bytes != sizeof(float) * size_t(dim) || !data)
-      return Status::Error("storage_error", "descriptor of place " + std::to_string(p.id) + " has " +
+      return Status::Error(StatusCode::kStorageError, "descriptor of place " + std::to_string(p.id) + " has " +
                                                 std::to_string(bytes) + " bytes, expected " + std::to_string(4 * dim));
     const float* f = static_cast<const float*>(data);
     descriptors->insert(descriptors->end(), f, f + dim);
@@ -369,12 +369,12 @@ Status Database::DeletePlaces(int64_t map_id, const std::string& traversal, std:
   std::lock_guard<std::mutex> lock(mu_);
   deleted->clear();
   Transaction tx(db_);
-  if (!tx.ok()) return Status::Error("storage_error", std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
+  if (!tx.ok()) return Status::Error(StatusCode::kStorageError, std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
   int64_t traversal_id = 0;
   {
     Stmt q(db_, "SELECT id FROM traversals WHERE map_id = ? AND name = ?");
     q.Bind(1, map_id).Bind(2, traversal);
-    if (q.Step() != SQLITE_ROW) return Status::Error("not_found", "no traversal named '" + traversal + "'");
+    if (q.Step() != SQLITE_ROW) return Status::Error(StatusCode::kNotFound, "no traversal named '" + traversal + "'");
     traversal_id = q.Int(0);
   }
   {
@@ -385,7 +385,7 @@ Status Database::DeletePlaces(int64_t map_id, const std::string& traversal, std:
     while (q.Step() == SQLITE_ROW) deleted->push_back(q.Int(0));
   }
   if (deleted->empty() && seq)
-    return Status::Error("not_found", "traversal '" + traversal + "' has no place at seq " + std::to_string(*seq));
+    return Status::Error(StatusCode::kNotFound, "traversal '" + traversal + "' has no place at seq " + std::to_string(*seq));
   {
     Stmt d(db_, seq ? "DELETE FROM places WHERE traversal_id = ? AND seq = ?" : "DELETE FROM places WHERE traversal_id = ?");
     d.Bind(1, traversal_id);
@@ -397,7 +397,7 @@ Status Database::DeletePlaces(int64_t map_id, const std::string& traversal, std:
     d.Bind(1, traversal_id).Bind(2, traversal_id);
     if (d.Step() != SQLITE_DONE) return d.Error("cannot delete traversal");
   }
-  if (!tx.Commit()) return Status::Error("storage_error", std::string("commit failed: ") + sqlite3_errmsg(db_));
+  if (!tx.Commit()) return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
   return Status::Ok();
 }
 
@@ -406,11 +406,11 @@ Status Database::GetDescriptor(int64_t place_id, int dim, std::vector<float>* ou
   Stmt s(db_, "SELECT data FROM descriptors WHERE place_id = ?");
   s.Bind(1, place_id);
   const int rc = s.Step();
-  if (rc == SQLITE_DONE) return Status::Error("not_found", "no descriptor for place " + std::to_string(place_id));
+  if (rc == SQLITE_DONE) return Status::Error(StatusCode::kNotFound, "no descriptor for place " + std::to_string(place_id));
   if (rc != SQLITE_ROW) return s.Error("cannot read descriptor");
   const std::string blob = s.Blob(0);
   if (blob.size() != sizeof(float) * size_t(dim))
-    return Status::Error("storage_error", "descriptor of place " + std::to_string(place_id) + " has " +
+    return Status::Error(StatusCode::kStorageError, "descriptor of place " + std::to_string(place_id) + " has " +
                                               std::to_string(blob.size()) + " bytes, expected " + std::to_string(4 * dim));
   const float* f = reinterpret_cast<const float*>(blob.data());
   out->assign(f, f + dim);
@@ -457,7 +457,7 @@ Status Database::LoadIndexBlob(int64_t map_id, IndexBlob* out) {
   Stmt s(db_, "SELECT data, saved_at FROM index_blobs WHERE map_id = ?");
   s.Bind(1, map_id);
   int rc = s.Step();
-  if (rc == SQLITE_DONE) return Status::Error("not_found", "no saved index");
+  if (rc == SQLITE_DONE) return Status::Error(StatusCode::kNotFound, "no saved index");
   if (rc != SQLITE_ROW) return s.Error("cannot read index");
   out->data = s.Blob(0);
   out->saved_at = s.Double(1);
@@ -507,7 +507,7 @@ Status Database::ReplaceDescriptors(int64_t map_id, const std::string& model_ide
                                     const std::vector<int64_t>& ids, const std::vector<float>& rows) {
   std::lock_guard<std::mutex> lock(mu_);
   Transaction tx(db_);
-  if (!tx.ok()) return Status::Error("storage_error", std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
+  if (!tx.ok()) return Status::Error(StatusCode::kStorageError, std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
   for (size_t i = 0; i < ids.size(); ++i) {
     Stmt up(db_, "UPDATE descriptors SET data = ? WHERE place_id = ?");
     up.BindBlob(1, rows.data() + i * size_t(dim), sizeof(float) * size_t(dim)).Bind(2, ids[i]);
@@ -523,7 +523,7 @@ Status Database::ReplaceDescriptors(int64_t map_id, const std::string& model_ide
     del.Bind(1, map_id);
     if (del.Step() != SQLITE_DONE) return del.Error("cannot drop the saved index");
   }
-  if (!tx.Commit()) return Status::Error("storage_error", std::string("commit failed: ") + sqlite3_errmsg(db_));
+  if (!tx.Commit()) return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
   return Status::Ok();
 }
 

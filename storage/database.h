@@ -17,17 +17,16 @@
 #include <string>
 #include <vector>
 
+#include "common/status.h"
+
 struct sqlite3;
 
 namespace revisit::storage {
 
-struct Status {
-  bool ok = true;
-  std::string code;     // "", "not_found", "exists", "storage_error", "bad_request"
-  std::string message;
-  static Status Ok() { return {}; }
-  static Status Error(std::string code, std::string message) { return {false, std::move(code), std::move(message)}; }
-};
+// The project's one Status (common/status.h); storage returns kNotFound, kExists, kSeqTaken and
+// kStorageError.
+using revisit::Status;
+using revisit::StatusCode;
 
 struct MapRow {
   int64_t id = 0;

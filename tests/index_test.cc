@@ -137,8 +137,8 @@ TEST(PlaceIndex, removed_rows_are_gone_and_the_rest_still_found) {
   // What is left is exactly what a fresh build over the kept rows covers, in the same order:
   // a saved blob of it loads against the kept (ids, rows).
   PlaceIndex reloaded(dim, {4, 256});
-  std::string why;
-  EXPECT_TRUE(reloaded.Load(index.Serialize(), kept_ids, kept_rows.data(), kept_ids.size(), &why)) << why;
+  const revisit::Status loaded = reloaded.Load(index.Serialize(), kept_ids, kept_rows.data(), kept_ids.size());
+  EXPECT_TRUE(loaded.ok) << loaded.message;
   index.Remove([](int64_t) { return true; });
   EXPECT_EQ(index.size(), 0u);
   EXPECT_TRUE(index.Search(&rows[0], 3).empty());
@@ -182,8 +182,10 @@ TEST(PlaceIndex, saved_blob_loads_and_gives_identical_answers) {
   a.Build(ids, rows.data(), n);
   std::string blob = a.Serialize();
   PlaceIndex b(dim, {4, 64});
-  std::string why;
-  ASSERT_TRUE(b.Load(blob, ids, rows.data(), n, &why)) << why;
+  {
+    const revisit::Status st = b.Load(blob, ids, rows.data(), n);
+    ASSERT_TRUE(st.ok) << st.message;
+  }
   auto q = RandomRows(10, dim, 8);
   for (int i = 0; i < 10; ++i) {
     auto ra = a.Search(&q[i * dim], 8), rb = b.Search(&q[i * dim], 8);
@@ -203,13 +205,18 @@ TEST(PlaceIndex, blob_saved_before_later_places_loads_with_them_added) {
   for (int i = 200; i < 300; ++i) a.Add(ids[i], &rows[i * dim]);
   EXPECT_EQ(a.generation(), built);  // only rows at the end: the blob still describes the forest
   PlaceIndex b(dim, {4, -1});
-  std::string why;
-  ASSERT_TRUE(b.Load(blob, ids, rows.data(), n, &why)) << why;
+  {
+    const revisit::Status st = b.Load(blob, ids, rows.data(), n);
+    ASSERT_TRUE(st.ok) << st.message;
+  }
   EXPECT_EQ(b.size(), static_cast<size_t>(n));
   for (int i : {0, 199, 200, 250, 299}) EXPECT_EQ(b.Search(&rows[i * dim], 1).at(0).id, ids[i]) << i;
   // The approximate forest finds the added rows too.
   PlaceIndex c(dim, {4, 64});
-  ASSERT_TRUE(c.Load(blob, ids, rows.data(), n, &why)) << why;
+  {
+    const revisit::Status st = c.Load(blob, ids, rows.data(), n);
+    ASSERT_TRUE(st.ok) << st.message;
+  }
   int found = 0;
   for (int i = 200; i < 300; ++i) found += c.Search(&rows[i * dim], 1).at(0).id == ids[i];
   EXPECT_GE(found, 95);
@@ -235,6 +242,12 @@ TEST(PlaceIndex, forest_is_built_anew_when_the_map_doubles_or_loses_places) {
   EXPECT_NE(other.generation(), a.generation());  // no two indexes share one
 }
 
+void ExpectRefused(const revisit::Status& st, const std::string& why) {
+  EXPECT_FALSE(st.ok);
+  EXPECT_EQ(st.code, revisit::StatusCode::kCorrupt);
+  EXPECT_NE(st.message.find(why), std::string::npos) << st.message;
+}
+
 TEST(PlaceIndex, stale_or_corrupt_blob_is_refused) {
   const int dim = 8, n = 50;
   auto rows = RandomRows(n, dim, 4);
@@ -243,31 +256,29 @@ TEST(PlaceIndex, stale_or_corrupt_blob_is_refused) {
   a.Build(ids, rows.data(), n);
   const std::string blob = a.Serialize();
   PlaceIndex b(dim, {2, -1});
-  std::string why;
   // One place fewer stored than indexed (deleted after the save).
   const std::vector<int64_t> fewer_ids(ids.begin(), ids.end() - 1);
-  EXPECT_FALSE(b.Load(blob, fewer_ids, rows.data(), n - 1, &why));
-  EXPECT_NE(why.find("covers"), std::string::npos);
+  ExpectRefused(b.Load(blob, fewer_ids, rows.data(), n - 1), "covers");
   // A place deleted from the part the blob covers, another added at the end: same count.
   auto shifted_ids = ids;
   shifted_ids.erase(shifted_ids.begin() + 3);
   shifted_ids.push_back(99);
-  EXPECT_FALSE(b.Load(blob, shifted_ids, rows.data(), n, &why));
-  EXPECT_NE(why.find("other descriptors"), std::string::npos);
+  ExpectRefused(b.Load(blob, shifted_ids, rows.data(), n), "other descriptors");
   // Same count, other descriptors.
   auto changed = rows;
   changed[5] += 1;
-  EXPECT_FALSE(b.Load(blob, ids, changed.data(), n, &why));
-  EXPECT_NE(why.find("other descriptors"), std::string::npos);
+  ExpectRefused(b.Load(blob, ids, changed.data(), n), "other descriptors");
   // Flipped payload byte.
   std::string corrupt = blob;
   corrupt[corrupt.size() - 10] ^= 0x5a;
-  EXPECT_FALSE(b.Load(corrupt, ids, rows.data(), n, &why));
-  EXPECT_NE(why.find("checksum"), std::string::npos);
+  ExpectRefused(b.Load(corrupt, ids, rows.data(), n), "checksum");
   // Foreign blob.
-  EXPECT_FALSE(b.Load("not an index", ids, rows.data(), n, &why));
+  ExpectRefused(b.Load("not an index", ids, rows.data(), n), "");
   EXPECT_EQ(b.size(), 0u);
-  EXPECT_TRUE(b.Load(blob, ids, rows.data(), n, &why)) << why;
+  {
+    const revisit::Status st = b.Load(blob, ids, rows.data(), n);
+    EXPECT_TRUE(st.ok) << st.message;
+  }
 }
 
 TEST(PlaceIndex, distances_to_chosen_rows_and_a_sample_match_a_direct_computation) {

@@ -67,7 +67,7 @@ TEST_F(StorageTest, places_and_descriptors_round_trip_across_reopen) {
     MapRow m;
     ASSERT_TRUE(db->CreateMap("campus", "model-abc", 128, &m).ok);
     map_id = m.id;
-    EXPECT_EQ(db->CreateMap("campus", "model-abc", 128, nullptr).code, "exists");
+    EXPECT_EQ(db->CreateMap("campus", "model-abc", 128, nullptr).code, revisit::StatusCode::kExists);
     PlaceRow p;
     p.map_id = m.id, p.traversal = "day1", p.seq = 0, p.name = "a.jpg", p.timestamp = 12.5, p.meta_json = R"({"x":1})";
     p.image_sha256 = "ab12";
@@ -120,7 +120,7 @@ TEST_F(StorageTest, bulk_import_stores_all_places_or_none) {
   bad[1].map_id = m.id, bad[1].traversal = "t", bad[1].seq = 1, bad[1].name = "clash";
   const Status s = db->AddPlaces(&bad, rows.data(), 2);
   EXPECT_FALSE(s.ok);
-  EXPECT_EQ(s.code, "seq_taken");
+  EXPECT_EQ(s.code, revisit::StatusCode::kSeqTaken);
   std::vector<PlaceRow> places;
   std::vector<float> stored;
   ASSERT_TRUE(db->LoadPlaces(m.id, &places, &stored, 2).ok);
@@ -143,8 +143,8 @@ TEST_F(StorageTest, delete_places_by_seq_or_traversal) {
   std::vector<int64_t> gone;
   ASSERT_TRUE(db->DeletePlaces(m.id, "a", 1, &gone).ok);
   ASSERT_EQ(gone.size(), 1u);
-  EXPECT_EQ(db->DeletePlaces(m.id, "a", 1, &gone).code, "not_found");
-  EXPECT_EQ(db->DeletePlaces(m.id, "nope", std::nullopt, &gone).code, "not_found");
+  EXPECT_EQ(db->DeletePlaces(m.id, "a", 1, &gone).code, revisit::StatusCode::kNotFound);
+  EXPECT_EQ(db->DeletePlaces(m.id, "nope", std::nullopt, &gone).code, revisit::StatusCode::kNotFound);
   ASSERT_TRUE(db->DeletePlaces(m.id, "b", std::nullopt, &gone).ok);
   EXPECT_EQ(gone.size(), 3u);
   std::vector<PlaceRow> places;
@@ -175,7 +175,7 @@ TEST_F(StorageTest, index_blob_save_and_load) {
   MapRow m;
   ASSERT_TRUE(db->CreateMap("m", "id", 4, &m).ok);
   IndexBlob blob;
-  EXPECT_EQ(db->LoadIndexBlob(m.id, &blob).code, "not_found");
+  EXPECT_EQ(db->LoadIndexBlob(m.id, &blob).code, revisit::StatusCode::kNotFound);
   std::string data("RVKD\0\x01binary", 12);
   ASSERT_TRUE(db->SaveIndexBlob(m.id, data).ok);
   ASSERT_TRUE(db->LoadIndexBlob(m.id, &blob).ok);
@@ -187,7 +187,7 @@ TEST_F(StorageTest, delete_map_removes_everything) {
   MapRow m = MapWithOnePlace(*db, "x");
   ASSERT_TRUE(db->SaveIndexBlob(m.id, "blob").ok);
   ASSERT_TRUE(db->DeleteMap("m").ok);
-  EXPECT_EQ(db->DeleteMap("m").code, "not_found");
+  EXPECT_EQ(db->DeleteMap("m").code, revisit::StatusCode::kNotFound);
   EXPECT_TRUE(db->ListMaps().empty());
   std::vector<PlaceRow> places;
   std::vector<float> rows;
@@ -207,7 +207,7 @@ TEST_F(StorageTest, interrupted_transaction_leaves_database_consistent) {
   bad.map_id = m.id, bad.traversal = "t2", bad.name = "lost";
   Status s = db->AddPlace(&bad, d, 2);
   EXPECT_FALSE(s.ok);
-  EXPECT_EQ(s.code, "storage_error");
+  EXPECT_EQ(s.code, revisit::StatusCode::kStorageError);
   EXPECT_NE(s.message.find("disk full"), std::string::npos);
   ASSERT_TRUE(db->ExecForTest("DROP TRIGGER fail_desc").ok);
   db.reset();
@@ -228,7 +228,7 @@ TEST_F(StorageTest, refuses_a_file_that_is_not_sqlite) {
   Status s;
   auto db = Database::Open(path_, &s);
   EXPECT_FALSE(db);
-  EXPECT_EQ(s.code, "storage_error");
+  EXPECT_EQ(s.code, revisit::StatusCode::kStorageError);
 }
 
 TEST_F(StorageTest, refuses_a_newer_schema) {
@@ -331,5 +331,5 @@ TEST_F(StorageTest, schema_3_keeps_one_place_per_seq_and_moves_older_duplicates_
   const float d[2] = {0, 0};
   Status s = db->AddPlace(&again, d, 2);
   EXPECT_FALSE(s.ok);
-  EXPECT_EQ(s.code, "seq_taken");
+  EXPECT_EQ(s.code, revisit::StatusCode::kSeqTaken);
 }
