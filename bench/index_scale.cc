@@ -14,8 +14,8 @@
 #include <set>
 #include <thread>
 
-#include <CLI/CLI.hpp>
 #include <fmt/format.h>
+#include <CLI/CLI.hpp>
 #include <nlohmann/json.hpp>
 
 #include "bench/route_descriptors.h"
@@ -49,8 +49,8 @@ double RecallAt10(const std::vector<std::vector<int64_t>>& exact, const std::vec
   return sum / static_cast<double>(exact.size());
 }
 
-std::vector<std::vector<int64_t>> SearchAll(const revisit::index::PlaceIndex& index, const revisit::bench::RouteDescriptors& d,
-                                            int checks, double* seconds) {
+std::vector<std::vector<int64_t>> SearchAll(const revisit::index::PlaceIndex& index,
+                                            const revisit::bench::RouteDescriptors& d, int checks, double* seconds) {
   const size_t nq = d.sources.size();
   std::vector<std::vector<int64_t>> out(nq);
   const auto t0 = Clock::now();
@@ -92,12 +92,17 @@ int main(int argc, char** argv) {
   bool startup = false;
   int startup_trees = 4;
   std::string json_path;
-  CLI::App app{"revisit-index-bench: search speed, recall@10 against exact search, save/load time and memory of one "
-               "map's FLANN forest at a million places (synthetic route-like 128-d descriptors), one core"};
+  CLI::App app{
+      "revisit-index-bench: search speed, recall@10 against exact search, save/load time and memory of one "
+      "map's FLANN forest at a million places (synthetic route-like 128-d descriptors), one core"};
   app.add_option("--places", places, "places in the map")->capture_default_str()->check(CLI::Range(1000, 100000000));
-  app.add_option("--queries", queries, "queries (stored places plus noise)")->capture_default_str()->check(CLI::PositiveNumber);
+  app.add_option("--queries", queries, "queries (stored places plus noise)")
+      ->capture_default_str()
+      ->check(CLI::PositiveNumber);
   app.add_option("--trees", trees, "forest sizes to build (comma-separated)")->delimiter(',')->capture_default_str();
-  app.add_option("--checks", checks, "leaves checked per query, each measured (comma-separated)")->delimiter(',')->capture_default_str();
+  app.add_option("--checks", checks, "leaves checked per query, each measured (comma-separated)")
+      ->delimiter(',')
+      ->capture_default_str();
   app.add_flag("--startup", startup, "also time revisitd starting on a SQLite map of --places places");
   bool startup_only = false, keep_db = false;
   app.add_flag("--keep-db", keep_db, "leave the --startup database in place (its path is printed)");
@@ -113,7 +118,8 @@ int main(int argc, char** argv) {
   fmt::print("{} places x {}-d generated in {:.1f} s ({} MiB of descriptors); {} queries\n", places, dim, Seconds(t0),
              places * dim * sizeof(float) >> 20, queries);
 
-  nlohmann::json out = {{"places", places}, {"queries", queries}, {"dim", dim}, {"cores", std::thread::hardware_concurrency()}};
+  nlohmann::json out = {
+      {"places", places}, {"queries", queries}, {"dim", dim}, {"cores", std::thread::hardware_concurrency()}};
   if (startup_only) startup = true, trees.clear();
   std::vector<std::vector<int64_t>> exact;
   if (!trees.empty()) {
@@ -125,8 +131,8 @@ int main(int argc, char** argv) {
     out["exact_queries_per_s"] = queries / s;
   }
 
-  fmt::print("\n{:>5} {:>7} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10}\n", "trees", "checks", "build_s", "index_MiB", "save_s",
-             "blob_MiB", "load_s", "");
+  fmt::print("\n{:>5} {:>7} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10}\n", "trees", "checks", "build_s", "index_MiB",
+             "save_s", "blob_MiB", "load_s", "");
   for (int t : trees) {
     const int64_t before = RssBytes();
     revisit::index::PlaceIndex index(dim, {t, 256});
@@ -146,8 +152,8 @@ int main(int argc, char** argv) {
     const double load_s = Seconds(t0);
     fmt::print("{:>5} {:>7} {:>10.1f} {:>10} {:>10.2f} {:>10} {:>10.2f}\n", t, "", build_s, index_bytes >> 20, save_s,
                blob.size() >> 20, load_s);
-    nlohmann::json row = {{"trees", t},        {"build_s", build_s}, {"index_bytes", index_bytes}, {"save_s", save_s},
-                          {"blob_bytes", blob.size()}, {"load_s", load_s}};
+    nlohmann::json row = {{"trees", t},       {"build_s", build_s},        {"index_bytes", index_bytes},
+                          {"save_s", save_s}, {"blob_bytes", blob.size()}, {"load_s", load_s}};
     for (int c : checks) {
       double s = 0;
       const auto got = SearchAll(loaded, d, c, &s);
@@ -171,17 +177,20 @@ int main(int argc, char** argv) {
     revisit::bench::WriteRouteMap(db_path, identity, d, places);
     const double write_s = Seconds(t0);
     int64_t rss_first = 0, rss_second = 0;
-    const double first = TimeServerStart(db_path, startup_trees, 256, &rss_first);   // builds and saves the forest
-    const double second = TimeServerStart(db_path, startup_trees, 256, &rss_second); // loads it
+    const double first = TimeServerStart(db_path, startup_trees, 256, &rss_first);    // builds and saves the forest
+    const double second = TimeServerStart(db_path, startup_trees, 256, &rss_second);  // loads it
     const auto db_bytes = fs::file_size(db_path);
-    fmt::print("\nrevisitd on {} places ({} MiB SQLite file, written in {:.1f} s): start {:.1f} s without a saved "
-               "forest (builds and saves it), {:.1f} s with it; RSS after start {} MiB (this process, "
-               "descriptors of the benchmark included)\n",
-               places, db_bytes >> 20, write_s, first, second, rss_second >> 20);
-    out["startup"] = {{"db_bytes", db_bytes}, {"write_s", write_s}, {"first_start_s", first}, {"start_s", second},
-                      {"rss_bytes", rss_second}, {"trees", startup_trees}};
-    if (keep_db) fmt::print("database kept: {}\n", db_path);
-    else fs::remove_all(dir);
+    fmt::print(
+        "\nrevisitd on {} places ({} MiB SQLite file, written in {:.1f} s): start {:.1f} s without a saved "
+        "forest (builds and saves it), {:.1f} s with it; RSS after start {} MiB (this process, "
+        "descriptors of the benchmark included)\n",
+        places, db_bytes >> 20, write_s, first, second, rss_second >> 20);
+    out["startup"] = {{"db_bytes", db_bytes}, {"write_s", write_s},      {"first_start_s", first},
+                      {"start_s", second},    {"rss_bytes", rss_second}, {"trees", startup_trees}};
+    if (keep_db)
+      fmt::print("database kept: {}\n", db_path);
+    else
+      fs::remove_all(dir);
   }
   if (!json_path.empty()) std::ofstream(json_path) << out.dump(2) << "\n";
   return 0;

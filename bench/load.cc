@@ -56,20 +56,26 @@ std::string Read(const fs::path& p) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  CLI::App app{"revisit-load: N simulated robots against a running revisitd, each its own connection, one request at "
-               "a time; prints throughput, latency percentiles per request type, errors and the server's RSS"};
+  CLI::App app{
+      "revisit-load: N simulated robots against a running revisitd, each its own connection, one request at "
+      "a time; prints throughput, latency percentiles per request type, errors and the server's RSS"};
   std::string server = "127.0.0.1:7878", map, images, json_out, token;
   revisit::client::TlsOptions tls;
   int robots = 4, sequence = 0;
   double duration = 10, rate = 0, upload_fraction = 0.2;
   app.add_option("--server", server, "revisitd HOST:PORT")->capture_default_str();
   app.add_option("--map", map, "map to query (created if missing)")->required();
-  app.add_option("--images", images, "folder of images (JPEG/PNG) the robots send")->required()->check(CLI::ExistingDirectory);
-  app.add_option("--robots", robots, "simulated robots (connections)")->capture_default_str()->check(CLI::Range(1, 4096));
+  app.add_option("--images", images, "folder of images (JPEG/PNG) the robots send")
+      ->required()
+      ->check(CLI::ExistingDirectory);
+  app.add_option("--robots", robots, "simulated robots (connections)")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 4096));
   app.add_option("--duration", duration, "seconds to run")->capture_default_str()->check(CLI::Range(0.1, 3600.0));
   app.add_option("--rate", rate, "requests per second per robot (0 = flat out)")->capture_default_str();
   app.add_option("--upload-fraction", upload_fraction, "fraction of requests that are uploads")
-      ->capture_default_str()->check(CLI::Range(0.0, 1.0));
+      ->capture_default_str()
+      ->check(CLI::Range(0.0, 1.0));
   app.add_option("--sequence", sequence, "queries are sequence queries of this many frames (0 = single images)");
   app.add_option("--token", token, "token for a server with --auth-file");
   app.add_option("--tls-ca", tls.ca_file, "connect with TLS, verifying with this CA file");
@@ -98,8 +104,8 @@ int main(int argc, char** argv) {
       admin.UploadMany(
           map, frames.size(),
           [&](size_t i) {
-            return revisit::client::PlaceUpload{"ref", files[i].filename().string(), static_cast<int64_t>(i), {},
-                                                nlohmann::json::object(), frames[i]};
+            return revisit::client::PlaceUpload{"ref", files[i].filename().string(), static_cast<int64_t>(i),
+                                                {},    nlohmann::json::object(),     frames[i]};
           },
           [](size_t, const revisit::client::UploadResult&) {});
     }
@@ -108,7 +114,9 @@ int main(int argc, char** argv) {
     std::atomic<int> connect_failures{0};
     const auto start = Clock::now();
     const auto end = start + std::chrono::microseconds(static_cast<int64_t>(duration * 1e6));
-    const int64_t seq_base = std::chrono::duration_cast<std::chrono::seconds>(std::chrono::system_clock::now().time_since_epoch()).count() * 1000;
+    const int64_t seq_base =
+        std::chrono::duration_cast<std::chrono::seconds>(std::chrono::system_clock::now().time_since_epoch()).count() *
+        1000;
     std::vector<std::thread> threads;
     for (int r = 0; r < robots; ++r) {
       threads.emplace_back([&, r] {
@@ -147,7 +155,9 @@ int main(int argc, char** argv) {
               revisit::client::QueryOptions qo;
               c->Query(map, img, qo);
             }
-            results.Add(upload ? "upload" : sequence > 0 ? "query_sequence" : "query",
+            results.Add(upload         ? "upload"
+                        : sequence > 0 ? "query_sequence"
+                                       : "query",
                         std::chrono::duration<double, std::milli>(Clock::now() - t0).count());
           } catch (const revisit::client::ClientError& e) {
             results.Error(e.code());
@@ -159,20 +169,28 @@ int main(int argc, char** argv) {
     for (auto& t : threads) t.join();
     const double seconds = std::chrono::duration<double>(Clock::now() - start).count();
     const auto stats_after = admin.Stats();
-    nlohmann::json out = {{"robots", robots},       {"duration_s", seconds}, {"rate_per_robot", rate},
-                          {"upload_fraction", upload_fraction}, {"sequence", sequence}, {"images", frames.size()},
+    nlohmann::json out = {{"robots", robots},
+                          {"duration_s", seconds},
+                          {"rate_per_robot", rate},
+                          {"upload_fraction", upload_fraction},
+                          {"sequence", sequence},
+                          {"images", frames.size()},
                           {"connect_failures", connect_failures.load()}};
-    std::printf("%d robots, %.1f s, %s\n", robots, seconds, rate > 0 ? ("rate " + std::to_string(rate) + "/s each").c_str() : "flat out");
+    std::printf("%d robots, %.1f s, %s\n", robots, seconds,
+                rate > 0 ? ("rate " + std::to_string(rate) + "/s each").c_str() : "flat out");
     std::printf("  %-15s %8s %9s %8s %8s %8s %8s\n", "type", "count", "per s", "p50 ms", "p95 ms", "p99 ms", "max ms");
     for (const auto& [type, v] : results.ms) {
       const double p50 = Percentile(v, 0.5), p95 = Percentile(v, 0.95), p99 = Percentile(v, 0.99),
                    mx = *std::max_element(v.begin(), v.end());
-      std::printf("  %-15s %8zu %9.1f %8.1f %8.1f %8.1f %8.1f\n", type.c_str(), v.size(), v.size() / seconds, p50, p95, p99, mx);
-      out["requests"][type] = {{"count", v.size()}, {"per_s", v.size() / seconds}, {"p50_ms", p50},
-                               {"p95_ms", p95},     {"p99_ms", p99},           {"max_ms", mx}};
+      std::printf("  %-15s %8zu %9.1f %8.1f %8.1f %8.1f %8.1f\n", type.c_str(), v.size(), v.size() / seconds, p50, p95,
+                  p99, mx);
+      out["requests"][type] = {{"count", v.size()}, {"per_s", v.size() / seconds},
+                               {"p50_ms", p50},     {"p95_ms", p95},
+                               {"p99_ms", p99},     {"max_ms", mx}};
     }
     out["errors"] = results.errors;
-    for (const auto& [code, n] : results.errors) std::printf("  error %-20s %8llu\n", code.c_str(), static_cast<unsigned long long>(n));
+    for (const auto& [code, n] : results.errors)
+      std::printf("  error %-20s %8llu\n", code.c_str(), static_cast<unsigned long long>(n));
     if (stats_after.contains("rss_bytes")) {
       out["server_rss_bytes"] = stats_after["rss_bytes"];
       out["server_rss_bytes_before"] = stats_before.value("rss_bytes", int64_t(0));

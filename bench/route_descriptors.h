@@ -17,10 +17,10 @@ namespace revisit::bench {
 
 struct RouteDescriptors {
   static constexpr int kDim = 128;
-  std::vector<float> rows;     // n x kDim
-  std::vector<int64_t> ids;    // 0 .. n-1
-  std::vector<float> queries;  // nq x kDim
-  std::vector<size_t> sources; // the stored place each query was made from
+  std::vector<float> rows;      // n x kDim
+  std::vector<int64_t> ids;     // 0 .. n-1
+  std::vector<float> queries;   // nq x kDim
+  std::vector<size_t> sources;  // the stored place each query was made from
 };
 
 inline void NormaliseRow(float* v, int dim) {

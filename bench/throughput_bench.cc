@@ -30,9 +30,9 @@
 // and compare the medians' rates (see docs/benchmarks.md).
 #include <unistd.h>
 
+#include <condition_variable>
 #include <filesystem>
 #include <map>
-#include <condition_variable>
 #include <memory>
 #include <mutex>
 #include <random>
@@ -45,11 +45,11 @@
 #include "bench/route_descriptors.h"
 #include "client/revisit_client.h"
 #include "index/place_index.h"
-#include "storage/database.h"
 #include "inference/batch_pool.h"
 #include "inference/describer.h"
 #include "inference/model_spec.h"
 #include "server/server.h"
+#include "storage/database.h"
 #include "tests/synthetic_images.h"
 #ifdef REVISIT_BENCH_PAPER_NETWORK
 #include "train/net.h"
@@ -85,7 +85,8 @@ struct BenchServer {
   std::unique_ptr<revisit::server::Server> server;
   std::thread waiter;
   explicit BenchServer(bool reduced_decode)
-      : dir(fs::temp_directory_path() / ("revisit_bench_" + std::to_string(::getpid()) + (reduced_decode ? "" : "_full"))) {
+      : dir(fs::temp_directory_path() /
+            ("revisit_bench_" + std::to_string(::getpid()) + (reduced_decode ? "" : "_full"))) {
     fs::remove_all(dir);
     fs::create_directories(dir);
     revisit::server::ServerOptions o;
@@ -103,8 +104,8 @@ struct BenchServer {
     c.UploadMany(
         "bench", 200,
         [&](size_t i) {
-          return revisit::client::PlaceUpload{"ref", "p" + std::to_string(i) + ".jpg", -1, {}, nlohmann::json::object(),
-                                              Jpegs()[i % Jpegs().size()]};
+          return revisit::client::PlaceUpload{"ref", "p" + std::to_string(i) + ".jpg", -1,
+                                              {},    nlohmann::json::object(),         Jpegs()[i % Jpegs().size()]};
         },
         [](size_t, const revisit::client::UploadResult&) {});
   }
@@ -161,8 +162,8 @@ void RawForward(benchmark::State& state, const std::string& model_path) {
   const size_t per = d.spec().InputFloats();
   std::vector<float> inputs(per * kBatch);
   for (int i = 0; i < kBatch; ++i) {
-    cv::Mat img = cv::imdecode(cv::Mat(1, static_cast<int>(Jpegs()[i].size()), CV_8U, const_cast<char*>(Jpegs()[i].data())),
-                               cv::IMREAD_COLOR);
+    cv::Mat img = cv::imdecode(
+        cv::Mat(1, static_cast<int>(Jpegs()[i].size()), CV_8U, const_cast<char*>(Jpegs()[i].data())), cv::IMREAD_COLOR);
     revisit::inference::Preprocess(img, d.spec(), inputs.data() + i * per);
   }
   std::vector<const float*> ptrs;
@@ -171,8 +172,8 @@ void RawForward(benchmark::State& state, const std::string& model_path) {
   state.SetItemsProcessed(state.iterations() * kBatch);
   if (xnnpack) {
     state.counters["max_diff"] = cv::norm(d.Describe(ptrs), d.DescribeWithOpenCv(ptrs), cv::NORM_INF);
-    state.counters["gflops"] = benchmark::Counter(2.0 * d.macs_per_image() * kBatch * 1e-9 * state.iterations(),
-                                                  benchmark::Counter::kIsRate);
+    state.counters["gflops"] =
+        benchmark::Counter(2.0 * d.macs_per_image() * kBatch * 1e-9 * state.iterations(), benchmark::Counter::kIsRate);
   }
   cv::setNumThreads(threads_before);
 }
@@ -192,8 +193,8 @@ void BM_PoolForward(benchmark::State& state) {
   const size_t per = pool.spec().InputFloats();
   std::vector<std::vector<float>> inputs(kBatch, std::vector<float>(per));
   for (int i = 0; i < kBatch; ++i) {
-    cv::Mat img = cv::imdecode(cv::Mat(1, static_cast<int>(Jpegs()[i].size()), CV_8U, const_cast<char*>(Jpegs()[i].data())),
-                               cv::IMREAD_COLOR);
+    cv::Mat img = cv::imdecode(
+        cv::Mat(1, static_cast<int>(Jpegs()[i].size()), CV_8U, const_cast<char*>(Jpegs()[i].data())), cv::IMREAD_COLOR);
     inf::Preprocess(img, pool.spec(), inputs[i].data());
   }
   constexpr int kPerIteration = 8 * kBatch;
@@ -205,7 +206,8 @@ void BM_PoolForward(benchmark::State& state) {
       while (!pool.Submit(inputs[i % kBatch], [&](bool, std::vector<float>, const std::string&) {
         std::lock_guard<std::mutex> lock(mu);
         if (--left == 0) cv.notify_one();
-      })) std::this_thread::yield();
+      }))
+        std::this_thread::yield();
     }
     std::unique_lock<std::mutex> lock(mu);
     cv.wait(lock, [&] { return left == 0; });
@@ -262,7 +264,8 @@ void BM_DecodeForward(benchmark::State& state) {
   for (auto _ : state) {
     for (int i = 0; i < kBatch; ++i, ++next) {
       const std::string& j = Jpegs()[next % Jpegs().size()];
-      cv::Mat img = cv::imdecode(cv::Mat(1, static_cast<int>(j.size()), CV_8U, const_cast<char*>(j.data())), cv::IMREAD_COLOR);
+      cv::Mat img =
+          cv::imdecode(cv::Mat(1, static_cast<int>(j.size()), CV_8U, const_cast<char*>(j.data())), cv::IMREAD_COLOR);
       revisit::inference::Preprocess(img, d.spec(), inputs.data() + i * per);
     }
     benchmark::DoNotOptimize(d.Describe(ptrs));
@@ -276,7 +279,8 @@ void BM_ServerQuery(benchmark::State& state) {
   revisit::client::QueryOptions options;
   options.k = 10;
   for (auto _ : state) {
-    auto r = c.QueryMany("bench", 64, [](size_t i) { return Jpegs()[i]; }, options, kBatch);
+    auto r = c.QueryMany(
+        "bench", 64, [](size_t i) { return Jpegs()[i]; }, options, kBatch);
     for (const auto& q : r) failed += q.ok ? 0 : 1;
   }
   state.SetItemsProcessed(state.iterations() * 64);
@@ -454,24 +458,40 @@ void BM_MapQuery(benchmark::State& state) {
   state.SetItemsProcessed(state.iterations());
 }
 
-BENCHMARK(BM_RawForward)->ArgNames({"threads", "xnnpack"})->ArgsProduct({{2, 1}, {0, 1}})
-    ->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK(BM_RawForward)
+    ->ArgNames({"threads", "xnnpack"})
+    ->ArgsProduct({{2, 1}, {0, 1}})
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
 #ifdef REVISIT_BENCH_PAPER_NETWORK
-BENCHMARK(BM_PaperForward)->ArgNames({"threads", "xnnpack"})->Args({2, 0})->Args({1, 0})
-    ->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK(BM_PaperForward)
+    ->ArgNames({"threads", "xnnpack"})
+    ->Args({2, 0})
+    ->Args({1, 0})
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
 #endif
 BENCHMARK(BM_PeakFma)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_PoolForward)->ArgName("xnnpack")->Arg(1)->Arg(0)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_DecodeForward)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_ServerQuery)->ArgName("reduced_decode")->Arg(1)->Arg(0)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_ServerUpload)->Unit(benchmark::kMillisecond)->UseRealTime();
-BENCHMARK(BM_IndexSearch)->ArgNames({"places", "checks"})->Args({10000, 256})->Args({10000, -1})
-    ->Args({100000, 256})->Args({100000, -1})->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK(BM_IndexSearch)
+    ->ArgNames({"places", "checks"})
+    ->Args({10000, 256})
+    ->Args({10000, -1})
+    ->Args({100000, 256})
+    ->Args({100000, -1})
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
 BENCHMARK(BM_IndexSave)->ArgName("places")->Arg(10000)->Arg(100000)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_IndexLoad)->ArgName("places")->Arg(10000)->Arg(100000)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_IndexRemove)->ArgName("places")->Arg(10000)->Arg(100000)->Unit(benchmark::kMillisecond)->UseRealTime();
 
-BENCHMARK(BM_MapQuery)->ArgNames({"places", "frames", "by_descriptor"})
-    ->ArgsProduct({{10000, 100000}, {1, 5, 10}, {0, 1}})->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK(BM_MapQuery)
+    ->ArgNames({"places", "frames", "by_descriptor"})
+    ->ArgsProduct({{10000, 100000}, {1, 5, 10}, {0, 1}})
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
 
 BENCHMARK_MAIN();

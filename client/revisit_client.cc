@@ -56,13 +56,15 @@ struct Client::Impl {
     for (;;) {
       proto::DecodeResult r = decoder.Next();
       if (r.status == proto::DecodeStatus::kFrame) return std::move(r.frame);
-      if (r.status == proto::DecodeStatus::kError) throw ClientError("protocol_error", "bad frame from server: " + r.error_message);
+      if (r.status == proto::DecodeStatus::kError)
+        throw ClientError("protocol_error", "bad frame from server: " + r.error_message);
       char buf[65536];
       boost::system::error_code ec;
       size_t n = WithStream([&](auto& stream) { return stream.read_some(asio::buffer(buf), ec); });
       if (ec)
-        throw ClientError("connection_lost", "server closed the connection: " + ec.message() +
-                                                 (tls ? "" : " (a server that serves TLS closes plain connections: connect with TLS)"));
+        throw ClientError("connection_lost",
+                          "server closed the connection: " + ec.message() +
+                              (tls ? "" : " (a server that serves TLS closes plain connections: connect with TLS)"));
       decoder.Append(buf, n);
     }
   }
@@ -147,8 +149,8 @@ void Client::Impl::Pipeline(size_t count, int window, const std::function<uint32
                             const std::function<void(size_t, const proto::Frame&)>& answer) {
   using Clock = std::chrono::steady_clock;
   std::map<uint32_t, size_t> pending;
-  std::map<size_t, int> attempts;                      // item -> resends so far
-  std::multimap<Clock::time_point, size_t> retry_at;   // items to resend, by when
+  std::map<size_t, int> attempts;                     // item -> resends so far
+  std::multimap<Clock::time_point, size_t> retry_at;  // items to resend, by when
   size_t sent = 0;
   while (sent < count || !pending.empty() || !retry_at.empty()) {
     while (static_cast<int>(pending.size()) < std::max(1, window)) {
@@ -215,9 +217,12 @@ void Client::Connect(const std::string& host, uint16_t port, const TlsOptions& t
   auto& ctx = *impl_->tls_context;
   ctx.set_options(ssl::context::default_workarounds | ssl::context::no_sslv2 | ssl::context::no_sslv3 |
                   ssl::context::no_tlsv1 | ssl::context::no_tlsv1_1);
-  if (tls.ca_file.empty()) ctx.set_default_verify_paths(ec);
-  else ctx.load_verify_file(tls.ca_file, ec);
-  if (ec) throw ClientError("connection_failed", "cannot load TLS CA certificates " + tls.ca_file + ": " + ec.message());
+  if (tls.ca_file.empty())
+    ctx.set_default_verify_paths(ec);
+  else
+    ctx.load_verify_file(tls.ca_file, ec);
+  if (ec)
+    throw ClientError("connection_failed", "cannot load TLS CA certificates " + tls.ca_file + ": " + ec.message());
   ctx.set_verify_mode(ssl::verify_peer);
   const std::string name = tls.server_name.empty() ? host : tls.server_name;
   ctx.set_verify_callback(ssl::host_name_verification(name));
@@ -231,7 +236,8 @@ Client::~Client() = default;
 Client::Client(Client&&) noexcept = default;
 Client& Client::operator=(Client&&) noexcept = default;
 
-std::pair<nlohmann::json, std::string> Client::Call(uint8_t type, const nlohmann::json& header, const std::string& body) {
+std::pair<nlohmann::json, std::string> Client::Call(uint8_t type, const nlohmann::json& header,
+                                                    const std::string& body) {
   const uint32_t id = impl_->Send(type, header, body);
   for (;;) {
     proto::Frame f = impl_->Receive();
@@ -258,8 +264,12 @@ int64_t Client::RedescribeMap(const std::string& map) {
   return Call(uint8_t(MessageType::kRedescribeMap), {{"map", map}}).first.value("total", int64_t(0));
 }
 void Client::DeleteMap(const std::string& map) { Call(uint8_t(MessageType::kDeleteMap), {{"map", map}}); }
-nlohmann::json Client::ListMaps() { return Call(uint8_t(MessageType::kListMaps), nlohmann::json::object()).first["maps"]; }
-nlohmann::json Client::MapInfo(const std::string& map) { return Call(uint8_t(MessageType::kMapInfo), {{"map", map}}).first; }
+nlohmann::json Client::ListMaps() {
+  return Call(uint8_t(MessageType::kListMaps), nlohmann::json::object()).first["maps"];
+}
+nlohmann::json Client::MapInfo(const std::string& map) {
+  return Call(uint8_t(MessageType::kMapInfo), {{"map", map}}).first;
+}
 nlohmann::json Client::Stats() { return Call(uint8_t(MessageType::kStats), nlohmann::json::object()).first; }
 
 int64_t Client::DeletePlaces(const std::string& map, const std::string& traversal, std::optional<int64_t> seq) {
@@ -295,7 +305,8 @@ std::vector<Candidate> Client::Query(const std::string& map, const std::string& 
   return Candidates(Call(uint8_t(MessageType::kQuery), QueryHeader(map, o), image).first);
 }
 
-std::vector<Candidate> Client::QueryDescriptor(const std::string& map, const std::vector<float>& d, const QueryOptions& o) {
+std::vector<Candidate> Client::QueryDescriptor(const std::string& map, const std::vector<float>& d,
+                                               const QueryOptions& o) {
   nlohmann::json h = QueryHeader(map, o);
   h["descriptor"] = true;
   return Candidates(Call(uint8_t(MessageType::kQuery), h, proto::EncodeDescriptor(d)).first);
@@ -360,7 +371,8 @@ SequenceResult Client::QuerySequence(const std::string& map, const std::vector<S
         r.candidates = Candidates(rh);
         std::vector<float> all;
         const int dim = rh.value("dim", 0);
-        if (!proto::DecodeDescriptor(f.body, &all) || dim <= 0 || all.size() != frames.size() * static_cast<size_t>(dim))
+        if (!proto::DecodeDescriptor(f.body, &all) || dim <= 0 ||
+            all.size() != frames.size() * static_cast<size_t>(dim))
           throw ClientError("protocol_error", "query_sequence answer does not carry one descriptor per frame");
         for (size_t i = 0; i < frames.size(); ++i)
           r.descriptors.emplace_back(all.begin() + i * dim, all.begin() + (i + 1) * dim);

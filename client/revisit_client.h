@@ -33,12 +33,12 @@ class ClientError : public std::runtime_error {
 
 struct Candidate {
   int64_t place_id = 0;
-  std::string name;       // the uploaded image's file name
+  std::string name;  // the uploaded image's file name
   std::string traversal;
-  int64_t seq = 0;        // position in its traversal
-  float distance = 0;     // Euclidean descriptor distance: smaller is more similar
+  int64_t seq = 0;     // position in its traversal
+  float distance = 0;  // Euclidean descriptor distance: smaller is more similar
   std::optional<double> timestamp;
-  nlohmann::json meta;    // pose / GPS / anything given at upload
+  nlohmann::json meta;  // pose / GPS / anything given at upload
   // Sequence queries only: the mean z-scored distance along the best path ending here (lower is
   // better; what ranked the candidate), that path's velocity in places per frame, and how many
   // of the window's frames found a place on it.
@@ -66,11 +66,11 @@ struct QueryOptions {
 };
 
 struct SequenceOptions {
-  int k = 10;                                   // candidates wanted (at most)
-  std::vector<std::string> exclude_traversals;  // skip places of these traversals
-  std::vector<std::string> traversals;          // only places of these traversals (empty = all)
+  int k = 10;                                     // candidates wanted (at most)
+  std::vector<std::string> exclude_traversals;    // skip places of these traversals
+  std::vector<std::string> traversals;            // only places of these traversals (empty = all)
   double min_velocity = 0.5, max_velocity = 2.0;  // places of the map per frame, 0 <= min <= max <= 4
-  std::optional<NearFilter> near;               // as in QueryOptions
+  std::optional<NearFilter> near;                 // as in QueryOptions
   std::optional<double> time_from, time_to;
 };
 
@@ -140,7 +140,7 @@ class Client {
   // background; progress in MapInfo's "redescribe"). Returns the number of images to describe.
   int64_t RedescribeMap(const std::string& map);
   void DeleteMap(const std::string& map);
-  nlohmann::json ListMaps();                    // [{name, places, traversals, model_compatible}]
+  nlohmann::json ListMaps();  // [{name, places, traversals, model_compatible}]
   nlohmann::json MapInfo(const std::string& map);
   nlohmann::json Stats();
 
@@ -163,8 +163,9 @@ class Client {
   std::vector<Candidate> QueryDescriptor(const std::string& map, const std::vector<float>& descriptor,
                                          const QueryOptions& options = {});
   // Pipelined queries; results in input order, per-query failures inside QueryResult.
-  std::vector<QueryResult> QueryMany(const std::string& map, size_t count, const std::function<std::string(size_t)>& image,
-                                     const QueryOptions& options = {}, int window = 16);
+  std::vector<QueryResult> QueryMany(const std::string& map, size_t count,
+                                     const std::function<std::string(size_t)>& image, const QueryOptions& options = {},
+                                     int window = 16);
 
   std::vector<float> Describe(const std::string& image);
 

@@ -5,9 +5,9 @@
 #include <filesystem>
 #include <fstream>
 
+#include <spdlog/spdlog.h>
 #include <CLI/CLI.hpp>
 #include <opencv2/core/utility.hpp>
-#include <spdlog/spdlog.h>
 
 #include "eval/methods.h"
 #include "eval/metrics.h"
@@ -90,7 +90,8 @@ int main(int argc, char** argv) {
                  "method to score, repeatable, [LABEL=]KIND: shipped | model:PATH | pixels | imagenet:PATH:LAYER | "
                  "results:FILE.jsonl | descriptors:REF.jsonl:QUERY.jsonl (default: shipped and pixels)");
   app.add_option("--tolerance", tolerance, "alignment ground truth: query i matches references i±tolerance")
-      ->default_val(2)->check(CLI::NonNegativeNumber);
+      ->default_val(2)
+      ->check(CLI::NonNegativeNumber);
   app.add_option("--gt-poses", poses, "position ground truth instead: REF.csv QUERY.csv (name,x,y or name,lat,lon)")
       ->expected(2);
   app.add_option("--radius", radius, "with --gt-poses: same place within this many metres")->default_val(25);
@@ -103,17 +104,21 @@ int main(int argc, char** argv) {
                  "`revisit query --sequence N` does), labelled METHOD+seqN")
       ->check(CLI::Range(1, 1000));
   app.add_option("--velocity", velocity, "with --sequence: MIN MAX reference frames per query frame")
-      ->expected(2)->capture_default_str();
+      ->expected(2)
+      ->capture_default_str();
   app.add_option("--threads", run.threads, "OpenCV threads for 'all threads' timings (0 = every core)")->default_val(0);
   app.add_option("--batch", run.batch, "images per forward pass")->default_val(16)->check(CLI::PositiveNumber);
   std::string engine = "auto";
-  app.add_option("--engine", engine, "inference engine for model and imagenet: methods (auto, xnnpack, opencv; as revisitd)")
-      ->capture_default_str()->check(CLI::IsMember({"auto", "xnnpack", "opencv"}));
+  app.add_option("--engine", engine,
+                 "inference engine for model and imagenet: methods (auto, xnnpack, opencv; as revisitd)")
+      ->capture_default_str()
+      ->check(CLI::IsMember({"auto", "xnnpack", "opencv"}));
   app.add_option("--imagenet-size", imagenet_size, "input WIDTHxHEIGHT for imagenet: methods")->default_val("160x120");
   app.add_option("--examples", report.examples, "example queries per method in the report")->default_val(6);
   app.add_flag("--no-plots", no_plots, "write metrics.json only");
-  app.add_option("--check", check,
-                 "thresholds file {\"thresholds\": {METHOD: {METRIC: MIN}}}: exit 4 when a metric is below its minimum");
+  app.add_option(
+      "--check", check,
+      "thresholds file {\"thresholds\": {METHOD: {METRIC: MIN}}}: exit 4 when a metric is below its minimum");
   CLI11_PARSE(app, argc, argv);
   run.engine = revisit::inference::ParseEngine(engine);
   report.plots = !no_plots;
@@ -135,8 +140,8 @@ int main(int argc, char** argv) {
       auto [b, e] = ParseRange(range);
       for (auto* t : {&c.reference, &c.query}) {
         if (b < 0 || e <= b || e > static_cast<long>(t->files.size()))
-          throw std::runtime_error("--range " + range + " is outside " + t->dir + " (" + std::to_string(t->files.size()) +
-                                   " images)");
+          throw std::runtime_error("--range " + range + " is outside " + t->dir + " (" +
+                                   std::to_string(t->files.size()) + " images)");
         t->files = std::vector<std::string>(t->files.begin() + b, t->files.begin() + e);
       }
       c.description["range"] = {b, e};
@@ -150,7 +155,8 @@ int main(int argc, char** argv) {
       c.description["ground_truth"] = "alignment";
       c.description["tolerance"] = tolerance;
     } else {
-      c.gt = eval::PositionGroundTruth(Positions(poses[0], c.reference.files), Positions(poses[1], c.query.files), radius);
+      c.gt =
+          eval::PositionGroundTruth(Positions(poses[0], c.reference.files), Positions(poses[1], c.query.files), radius);
       c.description["ground_truth"] = "positions";
       c.description["radius"] = radius;
     }
@@ -183,8 +189,8 @@ int main(int argc, char** argv) {
       results.push_back(m->Run(c.reference, c.query, run));
       // Matrix methods are also scored as sequences; the server's sequence queries are a method of their own.
       if (sequence.frames > 0 && !results.back().distances.empty())
-        results.push_back(eval::SequenceResult(results.back(), c.reference.files.size(), c.query.files.size(), sequence,
-                                               run.keep));
+        results.push_back(
+            eval::SequenceResult(results.back(), c.reference.files.size(), c.query.files.size(), sequence, run.keep));
       else if (sequence.frames > 0 && m->spec().rfind("server ", 0) != 0)
         spdlog::warn("{}: ranked elsewhere, without a distance matrix: not scored as sequences", m->label());
     }

@@ -10,8 +10,8 @@
 #include <sstream>
 #include <stdexcept>
 
-#include <Eigen/Core>
 #include <fmt/format.h>
+#include <Eigen/Core>
 #include <nlohmann/json.hpp>
 #include <opencv2/core/utility.hpp>
 #include <opencv2/dnn.hpp>
@@ -31,9 +31,7 @@ namespace {
 
 using Clock = std::chrono::steady_clock;
 
-double MsSince(Clock::time_point t0) {
-  return std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
-}
+double MsSince(Clock::time_point t0) { return std::chrono::duration<double, std::milli>(Clock::now() - t0).count(); }
 
 std::string BaseName(const std::string& path) { return fs::path(path).filename().string(); }
 
@@ -190,7 +188,8 @@ class DescriptorFilesMethod : public Method {
       auto v = j.at("descriptor").get<std::vector<float>>();
       if (dim_ == 0) dim_ = static_cast<int>(v.size());
       if (static_cast<int>(v.size()) != dim_ || v.empty())
-        throw std::runtime_error("descriptor has " + std::to_string(v.size()) + " floats, expected " + std::to_string(dim_));
+        throw std::runtime_error("descriptor has " + std::to_string(v.size()) + " floats, expected " +
+                                 std::to_string(dim_));
       out[j.at("name").get<std::string>()] = std::move(v);
     });
     return out;
@@ -339,7 +338,8 @@ class ServerMethod : public Method {
 
 std::string LayerList(const std::string& model_path, const std::string& prototxt) {
   try {
-    cv::dnn::Net net = prototxt.empty() ? cv::dnn::readNet(model_path) : cv::dnn::readNetFromCaffe(prototxt, model_path);
+    cv::dnn::Net net =
+        prototxt.empty() ? cv::dnn::readNet(model_path) : cv::dnn::readNetFromCaffe(prototxt, model_path);
     std::string s;
     for (const auto& n : net.getLayerNames()) s += (s.empty() ? "" : ", ") + n;
     return s;
@@ -359,7 +359,8 @@ std::unique_ptr<Method> MakeImageNet(const std::string& label, const std::string
   const bool caffe = fs::path(path).extension() == ".caffemodel";
   std::string prototxt;
   if (caffe) {
-    for (const auto& p : {fs::path(path).replace_extension(".prototxt"), fs::path(path).parent_path() / "deploy.prototxt"})
+    for (const auto& p :
+         {fs::path(path).replace_extension(".prototxt"), fs::path(path).parent_path() / "deploy.prototxt"})
       if (fs::exists(p)) prototxt = fs::absolute(p).string();
     if (prototxt.empty())
       throw std::runtime_error("method '" + spec + "': no deploy.prototxt or " +
@@ -385,7 +386,9 @@ std::unique_ptr<Method> MakeImageNet(const std::string& label, const std::string
   ms.l2_normalize = true;
   ms.prototxt = prototxt;
   try {
-    return std::make_unique<NetworkMethod>(label, spec, std::make_unique<inference::Describer>(path, ms, inference::DescriberOptions{options.engine, options.threads}));
+    return std::make_unique<NetworkMethod>(
+        label, spec,
+        std::make_unique<inference::Describer>(path, ms, inference::DescriberOptions{options.engine, options.threads}));
   } catch (const std::runtime_error& e) {
     std::string msg = std::string("method '") + spec + "': " + e.what();
     if (msg.find("has no layer") != std::string::npos) msg += "; its layers: " + LayerList(path, prototxt);
@@ -404,9 +407,12 @@ cv::Mat ReadImage(const std::string& path) {
 std::vector<float> PixelDescriptor(const cv::Mat& image) {
   constexpr int kW = 64, kH = 32, kPatch = 8;
   cv::Mat gray, small;
-  if (image.channels() == 3) cv::cvtColor(image, gray, cv::COLOR_BGR2GRAY);
-  else if (image.channels() == 4) cv::cvtColor(image, gray, cv::COLOR_BGRA2GRAY);
-  else gray = image;
+  if (image.channels() == 3)
+    cv::cvtColor(image, gray, cv::COLOR_BGR2GRAY);
+  else if (image.channels() == 4)
+    cv::cvtColor(image, gray, cv::COLOR_BGRA2GRAY);
+  else
+    gray = image;
   gray.convertTo(gray, CV_32F);  // resize in float: no rounding before normalisation
   cv::resize(gray, small, cv::Size(kW, kH), 0, 0, cv::INTER_AREA);
   std::vector<float> out(kW * kH);
@@ -464,7 +470,10 @@ std::unique_ptr<Method> MakeMethod(const std::string& spec_in, const RunOptions&
   const std::string kind = spec.substr(0, colon), args = colon == std::string::npos ? "" : spec.substr(colon + 1);
   auto model = [&](const std::string& path) -> std::unique_ptr<Method> {
     try {
-      return std::make_unique<NetworkMethod>(label, spec, std::make_unique<inference::Describer>(inference::ModelFiles{path, ""}, inference::DescriberOptions{options.engine, options.threads}));
+      return std::make_unique<NetworkMethod>(
+          label, spec,
+          std::make_unique<inference::Describer>(inference::ModelFiles{path, ""},
+                                                 inference::DescriberOptions{options.engine, options.threads}));
     } catch (const std::runtime_error& e) {
       throw std::runtime_error("method '" + spec + "': " + e.what());
     }
@@ -476,7 +485,8 @@ std::unique_ptr<Method> MakeMethod(const std::string& spec_in, const RunOptions&
   if (kind == "results" && !args.empty()) return std::make_unique<ResultsFileMethod>(label, spec, args);
   if (kind == "descriptors") {
     const auto c = args.find(':');
-    if (c == std::string::npos) throw std::runtime_error("method '" + spec + "': write descriptors:REF.jsonl:QUERY.jsonl");
+    if (c == std::string::npos)
+      throw std::runtime_error("method '" + spec + "': write descriptors:REF.jsonl:QUERY.jsonl");
     return std::make_unique<DescriptorFilesMethod>(label, spec, args.substr(0, c), args.substr(c + 1));
   }
   throw std::runtime_error("unknown method '" + spec_in +
@@ -484,8 +494,8 @@ std::unique_ptr<Method> MakeMethod(const std::string& spec_in, const RunOptions&
                            "descriptors:REF:QUERY (optionally LABEL=...)");
 }
 
-std::unique_ptr<Method> MakeServerMethod(const std::string& address, const std::string& map, const std::string& traversal,
-                                         const SequenceSettings& sequence) {
+std::unique_ptr<Method> MakeServerMethod(const std::string& address, const std::string& map,
+                                         const std::string& traversal, const SequenceSettings& sequence) {
   return std::make_unique<ServerMethod>(address, map, traversal, sequence);
 }
 
@@ -520,12 +530,14 @@ MethodResult SequenceResult(const MethodResult& single, size_t num_references, s
     std::sort(matches.begin(), matches.end(), [](const auto& a, const auto& b) {
       return a.score < b.score || (a.score == b.score && a.end_slot < b.end_slot);
     });
-    for (size_t i = 0; i < matches.size() && i < keep; ++i) r.rankings[q].push_back({matches[i].end_slot, matches[i].score});
+    for (size_t i = 0; i < matches.size() && i < keep; ++i)
+      r.rankings[q].push_back({matches[i].end_slot, matches[i].score});
   }
   const double ms = MsSince(t0) / std::max<size_t>(1, num_queries);
   r.ms_per_query = single.ms_per_query >= 0 ? single.ms_per_query + ms : ms;
-  r.note = (single.note.empty() ? "" : single.note + "; ") + "scored as sequences of " + std::to_string(sequence.frames) +
-           " frames (velocity " + fmt::format("{}-{}", sequence.min_velocity, sequence.max_velocity) +
+  r.note = (single.note.empty() ? "" : single.note + "; ") + "scored as sequences of " +
+           std::to_string(sequence.frames) + " frames (velocity " +
+           fmt::format("{}-{}", sequence.min_velocity, sequence.max_velocity) +
            ") on its distance matrix; distances are sequence scores (mean z-scored distance along the best path)";
   return r;
 }

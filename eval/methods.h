@@ -33,24 +33,24 @@ struct TraversalSet {
 };
 
 struct RunOptions {
-  int threads = 0;          // OpenCV threads for "all threads"; 0 = every core
-  int batch = 16;           // images per forward pass
-  int timing_images = 64;   // images described again on one thread to time it
-  size_t keep = 20;         // candidates kept per query (covers R@20 and k=10 curves)
-  int imagenet_width = 160, imagenet_height = 120;  // input size for imagenet: methods
+  int threads = 0;                                      // OpenCV threads for "all threads"; 0 = every core
+  int batch = 16;                                       // images per forward pass
+  int timing_images = 64;                               // images described again on one thread to time it
+  size_t keep = 20;                                     // candidates kept per query (covers R@20 and k=10 curves)
+  int imagenet_width = 160, imagenet_height = 120;      // input size for imagenet: methods
   inference::Engine engine = inference::Engine::kAuto;  // what runs the networks (as revisitd --engine)
 };
 
 struct MethodResult {
   std::string label, spec;
-  int descriptor_dim = 0;            // floats (or pixels) per image; 0 when unknown
-  std::vector<float> distances;      // num_references x num_queries; empty for ranked-only methods
-  std::vector<Ranking> rankings;     // per query, best first; ref = -1: not a reference image
-  double ms_per_image = -1;          // describe, all threads (preprocessing + forward); < 0 unknown
+  int descriptor_dim = 0;         // floats (or pixels) per image; 0 when unknown
+  std::vector<float> distances;   // num_references x num_queries; empty for ranked-only methods
+  std::vector<Ranking> rankings;  // per query, best first; ref = -1: not a reference image
+  double ms_per_image = -1;       // describe, all threads (preprocessing + forward); < 0 unknown
   double ms_per_image_1_thread = -1;
   int threads = 0;
-  double ms_per_query = -1;          // search: exhaustive distances + ranking (server: round trip)
-  std::string note;                  // how the numbers were obtained, for the report
+  double ms_per_query = -1;  // search: exhaustive distances + ranking (server: round trip)
+  std::string note;          // how the numbers were obtained, for the report
 };
 
 class Method {
@@ -69,7 +69,7 @@ class Method {
 std::unique_ptr<Method> MakeMethod(const std::string& spec, const RunOptions& options);
 
 struct SequenceSettings {
-  int frames = 0;  // window length; 0 = single images
+  int frames = 0;                                 // window length; 0 = single images
   double min_velocity = 0.5, max_velocity = 2.0;  // places (reference frames) per query frame
 };
 

@@ -27,8 +27,8 @@
 namespace revisit::eval {
 
 struct Candidate {
-  int ref = 0;          // reference index
-  float distance = 0;   // smaller is more similar
+  int ref = 0;         // reference index
+  float distance = 0;  // smaller is more similar
 };
 using Ranking = std::vector<Candidate>;
 
@@ -65,7 +65,7 @@ struct PrPoint {
   double threshold, precision, recall;
 };
 std::vector<PrPoint> PrecisionRecallCurve(const std::vector<Ranking>& rankings, const GroundTruth& gt);
-double AucPr(const std::vector<PrPoint>& curve);          // 0 for an empty curve
+double AucPr(const std::vector<PrPoint>& curve);  // 0 for an empty curve
 double RecallAt100Precision(const std::vector<PrPoint>& curve);
 
 // ratio[d] for d = 0..max_d (max_d + 1 values). Queries whose diagonal is -1 are skipped.

@@ -10,9 +10,9 @@
 #include <stdexcept>
 
 #include <fmt/format.h>
+#include <openssl/evp.h>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
-#include <openssl/evp.h>
 
 namespace revisit::eval {
 
@@ -75,7 +75,8 @@ bool IsCorrect(const GroundTruth& gt, size_t q, int ref) {
 
 // Block-averaged (or block-max) matrix of at most side x side cells, written as gnuplot
 // "matrix" text: one line per reference block, one column per query block.
-void WriteMatrix(const std::string& path, const std::vector<float>& m, size_t nr, size_t nq, size_t side, bool use_max) {
+void WriteMatrix(const std::string& path, const std::vector<float>& m, size_t nr, size_t nq, size_t side,
+                 bool use_max) {
   const size_t br = (nr + side - 1) / side, bq = (nq + side - 1) / side;
   std::ostringstream os;
   for (size_t r0 = 0; r0 < nr; r0 += br) {
@@ -142,7 +143,8 @@ std::string WriteExamples(const std::string& path, const MethodResult& r, const 
   for (size_t q : spread(hits, static_cast<size_t>(examples) - pick.size())) pick.push_back(q);
   if (pick.empty()) return "";
   constexpr int kW = 200, kH = 150, kText = 22, kGap = 6;
-  cv::Mat strip(static_cast<int>(pick.size()) * (kH + kText + kGap), 4 * (kW + kGap), CV_8UC3, cv::Scalar(255, 255, 255));
+  cv::Mat strip(static_cast<int>(pick.size()) * (kH + kText + kGap), 4 * (kW + kGap), CV_8UC3,
+                cv::Scalar(255, 255, 255));
   auto tile = [&](const std::string& file, int row, int col, const std::string& caption, const cv::Scalar& frame) {
     cv::Mat img = ReadImage(file), small;
     cv::resize(img, small, cv::Size(kW - 8, kH - 8), 0, 0, cv::INTER_AREA);
@@ -155,14 +157,15 @@ std::string WriteExamples(const std::string& path, const MethodResult& r, const 
   for (size_t i = 0; i < pick.size(); ++i) {
     const size_t q = pick[i];
     const int row = static_cast<int>(i);
-    tile(c.query.files[q], row, 0, "query " + fs::path(c.query.files[q]).filename().string(), cv::Scalar(160, 160, 160));
+    tile(c.query.files[q], row, 0, "query " + fs::path(c.query.files[q]).filename().string(),
+         cv::Scalar(160, 160, 160));
     for (size_t k = 0; k < std::min<size_t>(3, r.rankings[q].size()); ++k) {
       const auto& cand = r.rankings[q][k];
       if (cand.ref < 0) continue;
       const bool ok = IsCorrect(c.gt, q, cand.ref);
       tile(c.reference.files[static_cast<size_t>(cand.ref)], row, static_cast<int>(k) + 1,
-           fmt::format("{}. {} d={:.3f}", k + 1, fs::path(c.reference.files[static_cast<size_t>(cand.ref)]).filename().string(),
-                       cand.distance),
+           fmt::format("{}. {} d={:.3f}", k + 1,
+                       fs::path(c.reference.files[static_cast<size_t>(cand.ref)]).filename().string(), cand.distance),
            ok ? cv::Scalar(40, 170, 40) : cv::Scalar(30, 30, 210));
     }
   }
@@ -186,7 +189,8 @@ nlohmann::json MethodMetrics(const MethodResult& r, const GroundTruth& gt) {
       {"ms_per_image_1_thread", Num(r.ms_per_image_1_thread)},
       {"threads", r.threads > 0 ? nlohmann::json(r.threads) : nlohmann::json(nullptr)},
       {"ms_per_query", Num(r.ms_per_query)},
-      {"inlier_ratio", {{"k5", InlierRatio(r.rankings, gt, 5, kMaxD)}, {"k10", InlierRatio(r.rankings, gt, 10, kMaxD)}}},
+      {"inlier_ratio",
+       {{"k5", InlierRatio(r.rankings, gt, 5, kMaxD)}, {"k10", InlierRatio(r.rankings, gt, 10, kMaxD)}}},
       {"spec", r.spec},
       {"note", r.note},
   };
@@ -201,7 +205,8 @@ nlohmann::json MetricsJson(const std::vector<MethodResult>& results, const EvalC
 }
 
 std::vector<std::string> WriteReport(const std::string& out_dir, const std::vector<MethodResult>& results,
-                                     const EvalContext& c, const nlohmann::json& metrics, const ReportOptions& options) {
+                                     const EvalContext& c, const nlohmann::json& metrics,
+                                     const ReportOptions& options) {
   fs::create_directories(out_dir + "/data");
   WriteFile(out_dir + "/metrics.json", metrics.dump(2) + "\n");
   std::vector<std::string> written{out_dir + "/metrics.json"};
@@ -248,10 +253,12 @@ std::vector<std::string> WriteReport(const std::string& out_dir, const std::vect
         written.push_back(ex);
       }
     }
-    std::string pr = "set title 'precision-recall (best match, distance threshold)'\nset xlabel 'recall'\n"
-                     "set ylabel 'precision'\nset xrange [0:1]\nset yrange [0:1.02]\nset key bottom left\nset grid\nplot ";
-    std::string in5 = "set xlabel 'd (frames from the diagonal)'\nset ylabel 'inlier ratio'\nset xrange [0:20]\n"
-                      "set yrange [0:1]\nset key bottom right\nset grid\n";
+    std::string pr =
+        "set title 'precision-recall (best match, distance threshold)'\nset xlabel 'recall'\n"
+        "set ylabel 'precision'\nset xrange [0:1]\nset yrange [0:1.02]\nset key bottom left\nset grid\nplot ";
+    std::string in5 =
+        "set xlabel 'd (frames from the diagonal)'\nset ylabel 'inlier ratio'\nset xrange [0:20]\n"
+        "set yrange [0:1]\nset key bottom right\nset grid\n";
     std::string in10 = in5;
     in5 += "set title 'inlier ratio of the k = 5 best candidates'\nplot ";
     in10 += "set title 'inlier ratio of the k = 10 best candidates'\nplot ";
@@ -263,9 +270,11 @@ std::vector<std::string> WriteReport(const std::string& out_dir, const std::vect
       WriteFile(out_dir + "/data/pr_" + slug + ".dat", prd.str().empty() ? "0 0\n" : prd.str());
       const auto m = metrics["methods"][r.label];
       for (int d = 0; d <= kMaxD; ++d)
-        ind << d << " " << m["inlier_ratio"]["k5"][d].get<double>() << " " << m["inlier_ratio"]["k10"][d].get<double>() << "\n";
+        ind << d << " " << m["inlier_ratio"]["k5"][d].get<double>() << " " << m["inlier_ratio"]["k10"][d].get<double>()
+            << "\n";
       WriteFile(out_dir + "/data/inlier_" + slug + ".dat", ind.str());
-      const std::string prf = GpQuote(out_dir + "/data/pr_" + slug + ".dat"), inf = GpQuote(out_dir + "/data/inlier_" + slug + ".dat");
+      const std::string prf = GpQuote(out_dir + "/data/pr_" + slug + ".dat"),
+                        inf = GpQuote(out_dir + "/data/inlier_" + slug + ".dat");
       pr += sep + prf + " using 1:2 with steps lw 2 title " + GpQuote(r.label);
       in5 += sep + inf + " using 1:2 with linespoints lw 2 title " + GpQuote(r.label);
       in10 += sep + inf + " using 1:3 with linespoints lw 2 title " + GpQuote(r.label);
@@ -296,8 +305,8 @@ std::vector<std::string> WriteReport(const std::string& out_dir, const std::vect
     << "figcaption{font-size:.9em;color:#555}code{background:#f3f3f3;padding:0 .2em}.note{color:#a33}\n"
     << "</style></head><body>\n<h1>Revisit place-recognition evaluation</h1>\n";
   h << "<p>Reference <code>" << HtmlEscape(c.reference.dir) << "</code> (" << nr << " images), query <code>"
-    << HtmlEscape(c.query.dir) << "</code> (" << nq << " images). Ground truth: "
-    << HtmlEscape(c.description.value("ground_truth", std::string("?")));
+    << HtmlEscape(c.query.dir) << "</code> (" << nq
+    << " images). Ground truth: " << HtmlEscape(c.description.value("ground_truth", std::string("?")));
   if (c.description.contains("tolerance")) h << ", tolerance ±" << c.description["tolerance"].dump() << " frames";
   if (c.description.contains("radius")) h << ", radius " << c.description["radius"].dump() << " m";
   if (c.description.contains("range"))
@@ -305,12 +314,14 @@ std::vector<std::string> WriteReport(const std::string& out_dir, const std::vect
   h << ".</p>\n";
   if (!plot.ok) h << "<p class=\"note\">Plots missing: " << HtmlEscape(plot.error) << "</p>\n";
   h << "<h2>Metrics</h2>\n<table><tr><th>method</th><th>R@1</th><th>R@5</th><th>R@10</th><th>R@20</th><th>AUC-PR</th>"
-    << "<th>R@100P</th><th>dim</th><th>ms/image (all threads)</th><th>ms/image (1 thread)</th><th>ms/query search</th></tr>\n";
+    << "<th>R@100P</th><th>dim</th><th>ms/image (all threads)</th><th>ms/image (1 thread)</th><th>ms/query "
+       "search</th></tr>\n";
   for (const auto& r : results) {
     const auto& m = metrics["methods"][r.label];
     h << "<tr><td>" << HtmlEscape(r.label) << "</td><td>" << cell(m["R@1"], "{:.3f}") << "</td><td>"
-      << cell(m["R@5"], "{:.3f}") << "</td><td>" << cell(m["R@10"], "{:.3f}") << "</td><td>" << cell(m["R@20"], "{:.3f}")
-      << "</td><td>" << cell(m["AUC-PR"], "{:.3f}") << "</td><td>" << cell(m["R@100P"], "{:.3f}") << "</td><td>"
+      << cell(m["R@5"], "{:.3f}") << "</td><td>" << cell(m["R@10"], "{:.3f}") << "</td><td>"
+      << cell(m["R@20"], "{:.3f}") << "</td><td>" << cell(m["AUC-PR"], "{:.3f}") << "</td><td>"
+      << cell(m["R@100P"], "{:.3f}") << "</td><td>"
       << (m["descriptor_dim"].is_null() ? "–" : m["descriptor_dim"].dump()) << "</td><td>"
       << cell(m["ms_per_image"], "{:.2f}") << "</td><td>" << cell(m["ms_per_image_1_thread"], "{:.2f}") << "</td><td>"
       << cell(m["ms_per_query"], "{:.3f}") << "</td></tr>\n";
@@ -325,13 +336,15 @@ std::vector<std::string> WriteReport(const std::string& out_dir, const std::vect
     if (figs.empty()) return;
     h << "<h2>" << title << "</h2>\n<p>" << text << "</p>\n<div class=\"row\">\n";
     for (const auto& [label, png] : figs)
-      h << "<figure>" << img(png, title + " " + label) << "<figcaption>" << HtmlEscape(label) << "</figcaption></figure>\n";
+      h << "<figure>" << img(png, title + " " + label) << "<figcaption>" << HtmlEscape(label)
+        << "</figcaption></figure>\n";
     h << "</div>\n";
   };
   std::vector<std::pair<std::string, std::string>> curves;
   if (!pr_png.empty()) curves.push_back({"precision-recall", pr_png});
-  figures(curves, "Precision-recall",
-          "Each query's best match is accepted when its distance is below a threshold; the curve sweeps the threshold.");
+  figures(
+      curves, "Precision-recall",
+      "Each query's best match is accepted when its distance is below a threshold; the curve sweeps the threshold.");
   curves.clear();
   if (!inlier5_png.empty()) curves.push_back({"k = 5", inlier5_png});
   if (!inlier10_png.empty()) curves.push_back({"k = 10", inlier10_png});

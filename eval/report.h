@@ -26,9 +26,9 @@ nlohmann::json MethodMetrics(const MethodResult& result, const GroundTruth& gt);
 nlohmann::json MetricsJson(const std::vector<MethodResult>& results, const EvalContext& context);
 
 struct ReportOptions {
-  int examples = 6;             // example queries per method in the strip
-  size_t max_matrix_side = 400; // heatmaps are block-averaged down to at most this many cells a side
-  bool plots = true;            // false: metrics.json only
+  int examples = 6;              // example queries per method in the strip
+  size_t max_matrix_side = 400;  // heatmaps are block-averaged down to at most this many cells a side
+  bool plots = true;             // false: metrics.json only
 };
 
 // Writes metrics.json, the PNGs (and the gnuplot data and scripts beside them, so a plot can

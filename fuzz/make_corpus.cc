@@ -47,15 +47,23 @@ int main(int argc, char** argv) {
     const std::string img(buf.begin(), buf.end());
     Write(dir, std::string("image") + ext, img);
     Write(dir, std::string("upload") + ext,
-          Frame(MessageType::kUpload, {{"map", "m"}, {"traversal", "t"}, {"name", "a.jpg"}, {"seq", 3},
-                                       {"meta", {{"x", 1.5}, {"tags", {"a", "b"}}}}}, img));
+          Frame(MessageType::kUpload,
+                {{"map", "m"},
+                 {"traversal", "t"},
+                 {"name", "a.jpg"},
+                 {"seq", 3},
+                 {"meta", {{"x", 1.5}, {"tags", {"a", "b"}}}}},
+                img));
   }
   Write(dir, "hello", Frame(MessageType::kHello, {{"client", "fuzz"}, {"protocol", 1}, {"token", "abc"}}));
-  Write(dir, "query", Frame(MessageType::kQuery, {{"map", "m"}, {"k", 5}, {"descriptor", true}, {"exclude_traversals", {"x"}}},
-                            revisit::proto::EncodeDescriptor(std::vector<float>(128, 0.1f))));
-  Write(dir, "sequence", Frame(MessageType::kQuerySequence,
-                               {{"map", "m"}, {"velocity", {0.5, 2.0}}, {"frames", {{{"type", "descriptor"}, {"bytes", 512}}}}},
-                               revisit::proto::EncodeDescriptor(std::vector<float>(128, 0.2f))));
-  Write(dir, "two_frames", Frame(MessageType::kStats, nlohmann::json::object()) + Frame(MessageType::kListMaps, nullptr));
+  Write(dir, "query",
+        Frame(MessageType::kQuery, {{"map", "m"}, {"k", 5}, {"descriptor", true}, {"exclude_traversals", {"x"}}},
+              revisit::proto::EncodeDescriptor(std::vector<float>(128, 0.1f))));
+  Write(dir, "sequence",
+        Frame(MessageType::kQuerySequence,
+              {{"map", "m"}, {"velocity", {0.5, 2.0}}, {"frames", {{{"type", "descriptor"}, {"bytes", 512}}}}},
+              revisit::proto::EncodeDescriptor(std::vector<float>(128, 0.2f))));
+  Write(dir, "two_frames",
+        Frame(MessageType::kStats, nlohmann::json::object()) + Frame(MessageType::kListMaps, nullptr));
   return 0;
 }

@@ -50,7 +50,8 @@ struct MemFile {
   std::string path;
   MemFile() {
     fd = static_cast<int>(::memfd_create("revisit-index", MFD_CLOEXEC));
-    if (fd < 0) throw std::runtime_error(std::string("cannot create an in-memory file for the index: ") + std::strerror(errno));
+    if (fd < 0)
+      throw std::runtime_error(std::string("cannot create an in-memory file for the index: ") + std::strerror(errno));
     path = "/proc/self/fd/" + std::to_string(fd);
   }
   ~MemFile() { ::close(fd); }
@@ -245,7 +246,8 @@ std::vector<Neighbor> PlaceIndex::Search(const float* query, int k, const std::f
       if (keep && !keep(id)) continue;
       out.push_back({id, d});
     }
-    const bool cut_by_distance = found > 0 && max_distance >= 0 && std::sqrt(std::max(0.0f, dist[found - 1])) > max_distance;
+    const bool cut_by_distance =
+        found > 0 && max_distance >= 0 && std::sqrt(std::max(0.0f, dist[found - 1])) > max_distance;
     if (static_cast<int>(out.size()) >= k || want >= total || cut_by_distance) break;
     want = std::min(total, want * 4);
   }
@@ -321,7 +323,8 @@ Status PlaceIndex::Load(const std::string& blob, const std::vector<int64_t>& ids
   std::lock_guard<std::mutex> writer(write_mu_);
   const size_t n = ids.size();
   const float* rows = rows_in->data();
-  if (rows_in->size() != n * static_cast<size_t>(dim_)) throw std::invalid_argument("index rows do not match their ids");
+  if (rows_in->size() != n * static_cast<size_t>(dim_))
+    throw std::invalid_argument("index rows do not match their ids");
   auto fail = [&](const std::string& reason) {
     std::unique_lock<std::shared_mutex> lock(mu_);
     ResetLocked();
@@ -329,7 +332,9 @@ Status PlaceIndex::Load(const std::string& blob, const std::vector<int64_t>& ids
   };
   if (blob.size() < kBlobHeader || std::memcmp(blob.data(), kTag, 4) != 0) return fail("not a Revisit index blob");
   const char* p = blob.data() + 4;
-  if (Get<uint32_t>(p) != kFormatVersion) return fail("index format version " + std::to_string(Get<uint32_t>(p)) + " is not " + std::to_string(kFormatVersion));
+  if (Get<uint32_t>(p) != kFormatVersion)
+    return fail("index format version " + std::to_string(Get<uint32_t>(p)) + " is not " +
+                std::to_string(kFormatVersion));
   if (Get<uint32_t>(p + 4) != static_cast<uint32_t>(dim_)) return fail("index dimension differs from the map's");
   // The blob covers the first `saved` rows; rows added after it was saved are added to it here.
   const size_t saved = Get<uint64_t>(p + 8);

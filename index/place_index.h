@@ -24,8 +24,10 @@
 #include "common/status.h"
 
 namespace flann {
-template <class T> struct L2;
-template <class D> class Index;
+template <class T>
+struct L2;
+template <class D>
+class Index;
 }  // namespace flann
 
 namespace revisit::index {

@@ -52,8 +52,8 @@ void ScoreSequenceEnds(const std::vector<float>& z, int frames, int slots, int e
       // A frame without a place counts as a typical place (z = 0): a path that leaves the span
       // is not scored on fewer, noisier frames, which would let short paths win by chance.
       const float score = static_cast<float>(sum / frames);
-      const bool better = !have || score < best.score ||
-                          (score == best.score && std::abs(v - 1.0) < std::abs(best.velocity - 1.0));
+      const bool better =
+          !have || score < best.score || (score == best.score && std::abs(v - 1.0) < std::abs(best.velocity - 1.0));
       if (better) {
         best = {e, score, static_cast<float>(v), n};
         have = true;

@@ -80,8 +80,7 @@ void BatchPool::WorkerLoop(Describer* describer) {
       if (queue_.empty()) return;  // stopping and drained
       // Give other connections a moment to add to this batch.
       auto deadline = std::chrono::steady_clock::now() + std::chrono::milliseconds(options_.max_wait_ms);
-      while (!stopping_ && queue_.size() < max_batch &&
-             cv_.wait_until(lock, deadline) != std::cv_status::timeout) {
+      while (!stopping_ && queue_.size() < max_batch && cv_.wait_until(lock, deadline) != std::cv_status::timeout) {
       }
       while (!queue_.empty() && batch.size() < max_batch) {
         batch.push_back(std::move(queue_.front()));

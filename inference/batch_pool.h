@@ -21,23 +21,23 @@
 namespace revisit::inference {
 
 struct BatchPoolOptions {
-  int workers = 0;               // inference threads, each with its own network copy; 0 = one
-                                 // per core on XNNPACK (at most 8), one on OpenCV dnn (whose
-                                 // own threads use the cores)
-  int max_batch = 16;            // images per forward pass
-  int max_wait_ms = 2;           // how long a worker waits to fill a batch after the first input
-  size_t queue_capacity = 256;   // queued inputs before Submit refuses
-  int dnn_threads = 0;           // threads per forward pass: cv::setNumThreads for OpenCV, the
-                                 // pool size for XNNPACK; 0 = leave OpenCV's, 1 for XNNPACK
-  Engine engine = Engine::kAuto; // which engine runs the network (see Describer)
+  int workers = 0;                // inference threads, each with its own network copy; 0 = one
+                                  // per core on XNNPACK (at most 8), one on OpenCV dnn (whose
+                                  // own threads use the cores)
+  int max_batch = 16;             // images per forward pass
+  int max_wait_ms = 2;            // how long a worker waits to fill a batch after the first input
+  size_t queue_capacity = 256;    // queued inputs before Submit refuses
+  int dnn_threads = 0;            // threads per forward pass: cv::setNumThreads for OpenCV, the
+                                  // pool size for XNNPACK; 0 = leave OpenCV's, 1 for XNNPACK
+  Engine engine = Engine::kAuto;  // which engine runs the network (see Describer)
 };
 
 struct BatchPoolStats {
-  uint64_t images = 0;     // inputs described
-  uint64_t batches = 0;    // forward passes
-  uint64_t rejected = 0;   // Submit calls refused because the queue was full
-  uint64_t failures = 0;   // inputs whose forward pass threw
-  size_t queued = 0;       // inputs waiting now
+  uint64_t images = 0;                // inputs described
+  uint64_t batches = 0;               // forward passes
+  uint64_t rejected = 0;              // Submit calls refused because the queue was full
+  uint64_t failures = 0;              // inputs whose forward pass threw
+  size_t queued = 0;                  // inputs waiting now
   std::vector<uint64_t> batch_sizes;  // [n] = forward passes of n images (n = 1 .. max_batch)
 };
 

@@ -87,9 +87,8 @@ void Describer::Load(const std::string& model_path, const std::string& prototxt_
     }
     DescribeWithOpenCv({zero.data()});
   } catch (const cv::Exception& e) {
-    throw std::runtime_error("model " + model_path + " does not accept the " + std::to_string(spec_.input_width) +
-                             "x" + std::to_string(spec_.input_height) + " input " + described_by +
-                             " states: " + e.what());
+    throw std::runtime_error("model " + model_path + " does not accept the " + std::to_string(spec_.input_width) + "x" +
+                             std::to_string(spec_.input_height) + " input " + described_by + " states: " + e.what());
   }
   if (options_.engine != Engine::kOpenCv) LoadXnnpack(model_path);
 }

@@ -11,7 +11,9 @@ namespace revisit::inference {
 
 namespace {
 
-uint32_t Be32(const unsigned char* p) { return uint32_t(p[0]) << 24 | uint32_t(p[1]) << 16 | uint32_t(p[2]) << 8 | p[3]; }
+uint32_t Be32(const unsigned char* p) {
+  return uint32_t(p[0]) << 24 | uint32_t(p[1]) << 16 | uint32_t(p[2]) << 8 | p[3];
+}
 int32_t Le32(const unsigned char* p) {
   return static_cast<int32_t>(uint32_t(p[0]) | uint32_t(p[1]) << 8 | uint32_t(p[2]) << 16 | uint32_t(p[3]) << 24);
 }
@@ -58,7 +60,8 @@ bool PnmSize(const unsigned char* data, size_t size, ImageHeader* out) {
       break;
     }
     if (i >= size || data[i] < '0' || data[i] > '9') return false;
-    while (i < size && data[i] >= '0' && data[i] <= '9' && v[k] < (int64_t(1) << 40)) v[k] = v[k] * 10 + (data[i++] - '0');
+    while (i < size && data[i] >= '0' && data[i] <= '9' && v[k] < (int64_t(1) << 40))
+      v[k] = v[k] * 10 + (data[i++] - '0');
   }
   out->width = v[0];
   out->height = v[1];

@@ -13,17 +13,17 @@
 namespace revisit::inference {
 
 struct ModelSpec {
-  std::string architecture;             // free-form name, e.g. "squeezenet_fire5"
-  int input_width = 160;                // pixels
-  int input_height = 120;               // pixels
-  std::string channel_order = "BGR";    // "BGR" or "RGB": order of the input planes
-  std::array<float, 3> mean{0, 0, 0};   // subtracted per plane, in channel_order, 0..255 units
-  float scale = 1.0f;                   // multiplied after mean subtraction
-  std::string output_layer;             // empty: the network's default output
-  int descriptor_dim = 128;             // floats per descriptor
-  bool l2_normalize = true;             // the server L2-normalises network outputs
-  std::string prototxt;                 // Caffe models only: deploy file, relative to sidecar
-  nlohmann::json extra;                 // everything else (training data, validation figures)
+  std::string architecture;            // free-form name, e.g. "squeezenet_fire5"
+  int input_width = 160;               // pixels
+  int input_height = 120;              // pixels
+  std::string channel_order = "BGR";   // "BGR" or "RGB": order of the input planes
+  std::array<float, 3> mean{0, 0, 0};  // subtracted per plane, in channel_order, 0..255 units
+  float scale = 1.0f;                  // multiplied after mean subtraction
+  std::string output_layer;            // empty: the network's default output
+  int descriptor_dim = 128;            // floats per descriptor
+  bool l2_normalize = true;            // the server L2-normalises network outputs
+  std::string prototxt;                // Caffe models only: deploy file, relative to sidecar
+  nlohmann::json extra;                // everything else (training data, validation figures)
 
   // Parses a sidecar; throws std::runtime_error naming the bad field.
   static ModelSpec FromJson(const nlohmann::json& j);

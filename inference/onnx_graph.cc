@@ -91,7 +91,8 @@ OnnxGraph OnnxGraph::Read(const std::string& path) {
 
 std::string OnnxGraph::TensorName(const std::string& layer) const {
   std::string bare = layer;
-  if (layer.rfind("onnx_node", 0) == 0 && layer.find('!') != std::string::npos) bare = layer.substr(layer.find('!') + 1);
+  if (layer.rfind("onnx_node", 0) == 0 && layer.find('!') != std::string::npos)
+    bare = layer.substr(layer.find('!') + 1);
   for (const auto& n : nodes) {
     if (n.name == layer && !n.outputs.empty()) return n.outputs[0];
     for (const auto& o : n.outputs)

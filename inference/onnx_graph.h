@@ -16,8 +16,8 @@ struct OnnxTensor {
 };
 
 struct OnnxNode {
-  std::string op;    // op_type, e.g. "Conv"
-  std::string name;  // may be empty
+  std::string op;                   // op_type, e.g. "Conv"
+  std::string name;                 // may be empty
   std::vector<std::string> inputs;  // "" for an omitted optional input
   std::vector<std::string> outputs;
   std::map<std::string, std::vector<int64_t>> ints;  // INT and INTS attributes

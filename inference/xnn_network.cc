@@ -8,9 +8,9 @@
 #include <set>
 #include <stdexcept>
 
-#include <opencv2/core.hpp>
 #include <pthreadpool.h>
 #include <xnnpack.h>
+#include <opencv2/core.hpp>
 
 namespace revisit::inference {
 
@@ -20,7 +20,8 @@ constexpr float kInf = std::numeric_limits<float>::infinity();
 constexpr uint32_t kInputId = 0, kOutputId = 1;
 
 void Check(xnn_status s, const std::string& what) {
-  if (s != xnn_status_success) throw std::runtime_error("XNNPACK: " + what + " failed (status " + std::to_string(s) + ")");
+  if (s != xnn_status_success)
+    throw std::runtime_error("XNNPACK: " + what + " failed (status " + std::to_string(s) + ")");
 }
 
 void InitializeOnce() {
@@ -129,8 +130,9 @@ XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height
   {
     const size_t dims[4] = {1, static_cast<size_t>(height), static_cast<size_t>(width), 3};
     uint32_t id = 0;
-    Check(xnn_define_tensor_value(sub, xnn_datatype_fp32, 4, dims, nullptr, kInputId, XNN_VALUE_FLAG_EXTERNAL_INPUT, &id),
-          "defining the input");
+    Check(
+        xnn_define_tensor_value(sub, xnn_datatype_fp32, 4, dims, nullptr, kInputId, XNN_VALUE_FLAG_EXTERNAL_INPUT, &id),
+        "defining the input");
     ids[g.input] = id;
     shapes[g.input] = Nhwc{height, width, 3};
   }
@@ -149,7 +151,8 @@ XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height
       const int64_t out_c = w->dims[0], group_in = w->dims[1], kh = w->dims[2], kw = w->dims[3];
       const int64_t group = n.Int("group", 1);
       if (group < 1 || group_in * group != in.c || out_c % group != 0)
-        throw std::runtime_error(n.Label() + ": weight shape does not match " + std::to_string(in.c) + " input channels");
+        throw std::runtime_error(n.Label() + ": weight shape does not match " + std::to_string(in.c) +
+                                 " input channels");
       const std::vector<int64_t> stride = n.Ints("strides", {1, 1}), dil = n.Ints("dilations", {1, 1});
       const std::vector<int64_t> pads = ResolvePads(n, in.h, in.w, kh, kw);  // top, left, bottom, right
       Nhwc out;
@@ -160,7 +163,8 @@ XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height
       std::vector<float> bias(static_cast<size_t>(out_c), 0.0f);
       if (n.inputs.size() > 2 && !n.inputs[2].empty()) {
         const OnnxTensor* b = g.Initializer(n.inputs[2]);
-        if (!b || b->data.size() != bias.size()) throw std::runtime_error(n.Label() + " has no bias initializer of its size");
+        if (!b || b->data.size() != bias.size())
+          throw std::runtime_error(n.Label() + " has no bias initializer of its size");
         bias = b->data;
       }
       float lo = -kInf, hi = kInf;
@@ -181,8 +185,10 @@ XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height
         std::vector<float> f(W.size());
         for (int64_t o = 0; o < out_c; ++o)
           for (int64_t y = 0; y < kh; ++y)
-            for (int64_t x = 0; x < kw; ++x) f[static_cast<size_t>((y * kw + x) * out_c + o)] = W[static_cast<size_t>((o * kh + y) * kw + x)];
-        const uint32_t f_id = constant(std::move(f), {1, static_cast<size_t>(kh), static_cast<size_t>(kw), static_cast<size_t>(out_c)});
+            for (int64_t x = 0; x < kw; ++x)
+              f[static_cast<size_t>((y * kw + x) * out_c + o)] = W[static_cast<size_t>((o * kh + y) * kw + x)];
+        const uint32_t f_id =
+            constant(std::move(f), {1, static_cast<size_t>(kh), static_cast<size_t>(kw), static_cast<size_t>(out_c)});
         Check(xnn_define_depthwise_convolution_2d(
                   sub, static_cast<uint32_t>(pads[0]), static_cast<uint32_t>(pads[3]), static_cast<uint32_t>(pads[2]),
                   static_cast<uint32_t>(pads[1]), static_cast<uint32_t>(kh), static_cast<uint32_t>(kw),
@@ -218,7 +224,8 @@ XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height
       ++clamps;
     } else if (n.op == "Add") {
       const Nhwc a = input_of(n, 0), b = input_of(n, 1);
-      if (a.h != b.h || a.w != b.w || a.c != b.c) throw std::runtime_error(n.Label() + ": broadcasting is not supported");
+      if (a.h != b.h || a.w != b.w || a.c != b.c)
+        throw std::runtime_error(n.Label() + ": broadcasting is not supported");
       define(result, a);
       Check(xnn_define_add2(sub, -kInf, kInf, ids.at(n.inputs[0]), ids.at(n.inputs[1]), ids.at(result), 0), n.Label());
       ++adds;
@@ -233,9 +240,10 @@ XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height
       Nhwc out{(in.h - kernel[0]) / stride[0] + 1, (in.w - kernel[1]) / stride[1] + 1, in.c};
       if (out.h < 1 || out.w < 1) throw std::runtime_error(n.Label() + ": the input is smaller than the window");
       define(result, out);
-      Check(xnn_define_average_pooling_2d(sub, 0, 0, 0, 0, static_cast<uint32_t>(kernel[0]), static_cast<uint32_t>(kernel[1]),
-                                          static_cast<uint32_t>(stride[0]), static_cast<uint32_t>(stride[1]), -kInf, kInf,
-                                          ids.at(n.inputs[0]), ids.at(result), 0),
+      Check(xnn_define_average_pooling_2d(sub, 0, 0, 0, 0, static_cast<uint32_t>(kernel[0]),
+                                          static_cast<uint32_t>(kernel[1]), static_cast<uint32_t>(stride[0]),
+                                          static_cast<uint32_t>(stride[1]), -kInf, kInf, ids.at(n.inputs[0]),
+                                          ids.at(result), 0),
             n.Label());
       ++pools;
     }
@@ -263,7 +271,8 @@ XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height
     op.op = n.op;
     op.in = slot_of(0);
     HostShape shape = host_shapes_[static_cast<size_t>(op.in)];
-    if (!flattened && n.op != "Flatten") throw std::runtime_error(n.Label() + " on a 4-d tensor is not supported on the host");
+    if (!flattened && n.op != "Flatten")
+      throw std::runtime_error(n.Label() + " on a 4-d tensor is not supported on the host");
     if (n.op == "Flatten") {
       if (n.Int("axis", 1) != 1) throw std::runtime_error(n.Label() + ": only axis 1 is supported");
       flattened = true;
@@ -293,7 +302,8 @@ XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height
         throw std::runtime_error(n.Label() + ": needs a constant 2-d B and no transA");
       const int64_t kdim = op.trans_b ? b->dims[1] : b->dims[0];
       const int64_t ndim = op.trans_b ? b->dims[0] : b->dims[1];
-      if (kdim != shape.cols) throw std::runtime_error(n.Label() + ": B does not match " + std::to_string(shape.cols) + " inputs");
+      if (kdim != shape.cols)
+        throw std::runtime_error(n.Label() + ": B does not match " + std::to_string(shape.cols) + " inputs");
       if (n.inputs.size() > 2 && !n.inputs[2].empty() && (!c || c->data.size() != static_cast<size_t>(ndim)))
         throw std::runtime_error(n.Label() + ": only a constant bias of one value per output is supported");
       op.b = *b;
@@ -372,7 +382,8 @@ void XnnNetwork::RunHost(int n, float* out) {
     } else if (op.op == "ReduceL2") {
       for (int r = 0; r < n; ++r) {
         double s = 0;
-        for (int64_t j = 0; j < a_cols; ++j) s += static_cast<double>(a[static_cast<size_t>(r * a_cols + j)]) * a[static_cast<size_t>(r * a_cols + j)];
+        for (int64_t j = 0; j < a_cols; ++j)
+          s += static_cast<double>(a[static_cast<size_t>(r * a_cols + j)]) * a[static_cast<size_t>(r * a_cols + j)];
         y[static_cast<size_t>(r)] = static_cast<float>(std::sqrt(s));
       }
     } else if (op.op == "Div") {
@@ -383,7 +394,8 @@ void XnnNetwork::RunHost(int n, float* out) {
         const int64_t d_cols = host_shapes_[static_cast<size_t>(op.in2)].cols;
         for (int r = 0; r < n; ++r)
           for (int64_t j = 0; j < cols; ++j)
-            y[static_cast<size_t>(r * cols + j)] = a[static_cast<size_t>(r * cols + j)] / d[static_cast<size_t>(r * d_cols + (d_cols == 1 ? 0 : j))];
+            y[static_cast<size_t>(r * cols + j)] =
+                a[static_cast<size_t>(r * cols + j)] / d[static_cast<size_t>(r * d_cols + (d_cols == 1 ? 0 : j))];
       }
     } else {  // Gemm: y = alpha * a * B(^T) + beta * c
       const cv::Mat A(n, static_cast<int>(a_cols), CV_32F, const_cast<float*>(a.data()));
@@ -393,7 +405,8 @@ void XnnNetwork::RunHost(int n, float* out) {
       cv::gemm(A, B, op.alpha, cv::noArray(), 0.0, Y, op.trans_b ? cv::GEMM_2_T : 0);
       if (!op.c.data.empty())
         for (int r = 0; r < n; ++r)
-          for (int64_t j = 0; j < cols; ++j) y[static_cast<size_t>(r * cols + j)] += op.beta * op.c.data[static_cast<size_t>(j)];
+          for (int64_t j = 0; j < cols; ++j)
+            y[static_cast<size_t>(r * cols + j)] += op.beta * op.c.data[static_cast<size_t>(j)];
     }
   }
   const std::vector<float>& result = host_values_[static_cast<size_t>(host_result_)];

@@ -45,12 +45,12 @@ class XnnNetwork {
  private:
   struct HostOp {
     std::string op;
-    float lo = 0, hi = 0;               // Clip / Relu bounds
-    OnnxTensor b;                       // Gemm weight, Div constant (empty: none)
-    OnnxTensor c;                       // Gemm bias (empty: none)
+    float lo = 0, hi = 0;  // Clip / Relu bounds
+    OnnxTensor b;          // Gemm weight, Div constant (empty: none)
+    OnnxTensor c;          // Gemm bias (empty: none)
     bool trans_b = false;
     float alpha = 1, beta = 1;
-    int in = 0, in2 = -1, out = 0;      // host tensor slots
+    int in = 0, in2 = -1, out = 0;  // host tensor slots
   };
   struct HostShape {
     int64_t rows_per_image = 1, cols = 0;  // 2-d tensors, [n * rows_per_image, cols]
@@ -61,13 +61,13 @@ class XnnNetwork {
   int height_, width_;
   int64_t macs_ = 0;
   std::string summary_;
-  size_t boundary_floats_ = 0;   // floats of XNNPACK's output per image
+  size_t boundary_floats_ = 0;                                // floats of XNNPACK's output per image
   int64_t boundary_c_ = 0, boundary_h_ = 0, boundary_w_ = 0;  // its NHWC shape (h = w = 1 for 2-d)
   size_t output_floats_ = 0;
   std::list<std::vector<float>> weights_;  // XNNPACK reads the static weights from here
   std::vector<float> input_, boundary_;    // NHWC input, XNNPACK output of one image
   std::vector<HostOp> host_ops_;
-  std::vector<HostShape> host_shapes_;     // per slot; slot 0 is XNNPACK's output, NCHW-flattened
+  std::vector<HostShape> host_shapes_;  // per slot; slot 0 is XNNPACK's output, NCHW-flattened
   std::vector<std::vector<float>> host_values_;
   int host_result_ = 0;
   pthreadpool* pool_ = nullptr;

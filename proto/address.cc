@@ -4,8 +4,8 @@
 
 namespace revisit::proto {
 
-bool ParseAddress(const std::string& text, std::optional<uint16_t> default_port, bool allow_port_zero, std::string* host,
-                  uint16_t* port) {
+bool ParseAddress(const std::string& text, std::optional<uint16_t> default_port, bool allow_port_zero,
+                  std::string* host, uint16_t* port) {
   std::string h = text, port_text;
   const auto bracket = text.find(']');
   const auto colon = text.rfind(':');

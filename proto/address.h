@@ -11,7 +11,7 @@ namespace revisit::proto {
 
 // False when `text` is not such an address: no host, a port that is not a whole number in
 // 1..65535 (0 too with allow_port_zero), or no port and no `default_port`.
-bool ParseAddress(const std::string& text, std::optional<uint16_t> default_port, bool allow_port_zero, std::string* host,
-                  uint16_t* port);
+bool ParseAddress(const std::string& text, std::optional<uint16_t> default_port, bool allow_port_zero,
+                  std::string* host, uint16_t* port);
 
 }  // namespace revisit::proto

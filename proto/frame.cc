@@ -51,8 +51,8 @@ DecodeResult DecodeFrame(const char* data, size_t size, size_t max_frame_bytes) 
   if (size >= 5 && uint8_t(data[4]) != kVersion) {
     r.status = DecodeStatus::kError;
     r.error_code = errc::kUnsupportedVersion;
-    r.error_message = "protocol version " + std::to_string(uint8_t(data[4])) + " is not supported (this server speaks " +
-                      std::to_string(kVersion) + ")";
+    r.error_message = "protocol version " + std::to_string(uint8_t(data[4])) +
+                      " is not supported (this server speaks " + std::to_string(kVersion) + ")";
     return r;
   }
   if (size < kFrameHeaderSize) return r;
@@ -63,8 +63,8 @@ DecodeResult DecodeFrame(const char* data, size_t size, size_t max_frame_bytes) 
     r.status = DecodeStatus::kError;
     r.request_id = request_id;
     r.error_code = errc::kFrameTooLarge;
-    r.error_message = "frame of " + std::to_string(total) + " bytes exceeds the limit of " +
-                      std::to_string(max_frame_bytes);
+    r.error_message =
+        "frame of " + std::to_string(total) + " bytes exceeds the limit of " + std::to_string(max_frame_bytes);
     return r;
   }
   if (size < total) return r;

@@ -36,24 +36,24 @@ const char* MessageName(uint8_t type);  // "query", ...; "unknown" for others
 
 // Stable error code strings (the "code" field of an error frame).
 namespace errc {
-inline constexpr const char* kBadMagic = "bad_magic";                   // framing: connection closed
-inline constexpr const char* kUnsupportedVersion = "unsupported_version";  // framing: closed
-inline constexpr const char* kFrameTooLarge = "frame_too_large";        // framing: closed
-inline constexpr const char* kBadRequest = "bad_request";               // bad JSON, missing/invalid field
-inline constexpr const char* kUnknownMessage = "unknown_message";       // unknown message type
+inline constexpr const char* kBadMagic = "bad_magic";                        // framing: connection closed
+inline constexpr const char* kUnsupportedVersion = "unsupported_version";    // framing: closed
+inline constexpr const char* kFrameTooLarge = "frame_too_large";             // framing: closed
+inline constexpr const char* kBadRequest = "bad_request";                    // bad JSON, missing/invalid field
+inline constexpr const char* kUnknownMessage = "unknown_message";            // unknown message type
 inline constexpr const char* kUnsupportedProtocol = "unsupported_protocol";  // hello asks for another protocol
 inline constexpr const char* kUnknownMap = "unknown_map";
 inline constexpr const char* kMapExists = "map_exists";
-inline constexpr const char* kPlaceExists = "place_exists";             // upload: seq taken by another image
-inline constexpr const char* kUnknownPlace = "unknown_place";           // delete_places: no such traversal / seq
-inline constexpr const char* kBadImage = "bad_image";                   // body does not decode as an image
-inline constexpr const char* kBadDescriptor = "bad_descriptor";         // wrong length or non-finite
-inline constexpr const char* kModelMismatch = "model_mismatch";         // map made by another model
-inline constexpr const char* kOverloaded = "overloaded";                // inference queue full: retry later
+inline constexpr const char* kPlaceExists = "place_exists";      // upload: seq taken by another image
+inline constexpr const char* kUnknownPlace = "unknown_place";    // delete_places: no such traversal / seq
+inline constexpr const char* kBadImage = "bad_image";            // body does not decode as an image
+inline constexpr const char* kBadDescriptor = "bad_descriptor";  // wrong length or non-finite
+inline constexpr const char* kModelMismatch = "model_mismatch";  // map made by another model
+inline constexpr const char* kOverloaded = "overloaded";         // inference queue full: retry later
 inline constexpr const char* kShuttingDown = "shutting_down";
-inline constexpr const char* kUnauthorized = "unauthorized";            // reserved: missing/bad token
-inline constexpr const char* kForbidden = "forbidden";                  // reserved: no right on this map
-inline constexpr const char* kStorage = "storage_error";                // database failure; nothing half-written
+inline constexpr const char* kUnauthorized = "unauthorized";  // reserved: missing/bad token
+inline constexpr const char* kForbidden = "forbidden";        // reserved: no right on this map
+inline constexpr const char* kStorage = "storage_error";      // database failure; nothing half-written
 inline constexpr const char* kInternal = "internal";
 }  // namespace errc
 

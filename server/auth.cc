@@ -50,12 +50,17 @@ std::shared_ptr<const AuthTable> AuthTable::Load(const std::string& path) {
     if (p->name.empty()) throw std::runtime_error(where + ": 'name' is missing");
     if (hex.size() != 64 || hex.find_first_not_of("0123456789abcdefABCDEF") != std::string::npos)
       throw std::runtime_error(where + " ('" + p->name + "'): 'sha256' must be 64 hex digits");
-    if (role == "read") p->role = Role::kRead;
-    else if (role == "write") p->role = Role::kWrite;
-    else if (role == "admin") p->role = Role::kAdmin;
-    else throw std::runtime_error(where + " ('" + p->name + "'): 'role' must be read, write or admin");
+    if (role == "read")
+      p->role = Role::kRead;
+    else if (role == "write")
+      p->role = Role::kWrite;
+    else if (role == "admin")
+      p->role = Role::kAdmin;
+    else
+      throw std::runtime_error(where + " ('" + p->name + "'): 'role' must be read, write or admin");
     const toml::array* maps = (*t)["maps"].as_array();
-    if (!maps || maps->empty()) throw std::runtime_error(where + " ('" + p->name + "'): 'maps' must list maps, or \"*\"");
+    if (!maps || maps->empty())
+      throw std::runtime_error(where + " ('" + p->name + "'): 'maps' must list maps, or \"*\"");
     for (const auto& m : *maps) {
       auto s = m.value<std::string>();
       if (!s) throw std::runtime_error(where + " ('" + p->name + "'): 'maps' must hold strings");

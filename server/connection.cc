@@ -94,12 +94,13 @@ void Connection::Read() {
     if (retry_pending_) return;
     retry_pending_ = true;
     retry_read_.expires_after(std::chrono::milliseconds(10));
-    retry_read_.async_wait(asio::bind_executor(strand_, [self = shared_from_this()](const boost::system::error_code& ec) {
-      self->retry_pending_ = false;
-      if (ec) return;
-      self->Read();
-      self->ArmDeadline();
-    }));
+    retry_read_.async_wait(
+        asio::bind_executor(strand_, [self = shared_from_this()](const boost::system::error_code& ec) {
+          self->retry_pending_ = false;
+          if (ec) return;
+          self->Read();
+          self->ArmDeadline();
+        }));
     return;
   }
   // The client was made to wait: a frame it had started gets its full time from now.
@@ -107,9 +108,9 @@ void Connection::Read() {
   paused_ = false;
   reading_ = true;
   WithStream([this](auto& stream) {
-    stream.async_read_some(asio::buffer(buf_),
-                           asio::bind_executor(strand_, [self = shared_from_this()](const boost::system::error_code& ec,
-                                                                                    size_t n) { self->OnRead(ec, n); }));
+    stream.async_read_some(asio::buffer(buf_), asio::bind_executor(strand_, [self = shared_from_this()](
+                                                                                const boost::system::error_code& ec,
+                                                                                size_t n) { self->OnRead(ec, n); }));
   });
 }
 
@@ -138,7 +139,8 @@ void Connection::ProcessBuffered() {
     if (r.status == proto::DecodeStatus::kNeedMore) break;
     if (r.status == proto::DecodeStatus::kError) {
       handler_->CountFramingError(r.error_code);
-      Send(proto::EncodeFrame(proto::MakeError(r.request_id, r.error_code, r.error_message + "; closing connection")), true);
+      Send(proto::EncodeFrame(proto::MakeError(r.request_id, r.error_code, r.error_message + "; closing connection")),
+           true);
       break;
     }
     // The next frame (if any bytes of it are here) started now.
@@ -181,22 +183,23 @@ void Connection::Write() {
   writing_ = true;
   write_started_ = Clock::now();
   WithStream([this](auto& stream) {
-    asio::async_write(stream, asio::buffer(out_.front()),
-                      asio::bind_executor(strand_, [self = shared_from_this()](const boost::system::error_code& ec, size_t) {
-                        self->writing_ = false;
-                        self->out_bytes_ -= self->out_.front().size();
-                        self->handler_->AddQueuedReplies(-static_cast<int64_t>(self->out_.front().size()));
-                        self->out_.pop_front();
-                        if (ec) return self->Close();
-                        self->last_activity_ = Clock::now();
-                        if (self->out_.empty() && self->close_after_write_) return self->Close();
-                        self->Write();
-                        self->ProcessBuffered();  // below the reply bound again
-                        self->UpdateHeld();
-                        self->Read();
-                        self->CloseIfDone();
-                        self->ArmDeadline();
-                      }));
+    asio::async_write(
+        stream, asio::buffer(out_.front()),
+        asio::bind_executor(strand_, [self = shared_from_this()](const boost::system::error_code& ec, size_t) {
+          self->writing_ = false;
+          self->out_bytes_ -= self->out_.front().size();
+          self->handler_->AddQueuedReplies(-static_cast<int64_t>(self->out_.front().size()));
+          self->out_.pop_front();
+          if (ec) return self->Close();
+          self->last_activity_ = Clock::now();
+          if (self->out_.empty() && self->close_after_write_) return self->Close();
+          self->Write();
+          self->ProcessBuffered();  // below the reply bound again
+          self->UpdateHeld();
+          self->Read();
+          self->CloseIfDone();
+          self->ArmDeadline();
+        }));
   });
 }
 
@@ -237,12 +240,13 @@ void Connection::ArmDeadline() {
     return;
   }
   deadline_.expires_at(when);
-  deadline_.async_wait(asio::bind_executor(strand_, [self = shared_from_this(), why](const boost::system::error_code& ec) {
-    if (ec || self->closing_) return;  // re-armed or cancelled
-    if (Clock::now() < self->deadline_.expiry()) return;
-    spdlog::info("closing a connection: {}", why);
-    self->Close();
-  }));
+  deadline_.async_wait(
+      asio::bind_executor(strand_, [self = shared_from_this(), why](const boost::system::error_code& ec) {
+        if (ec || self->closing_) return;  // re-armed or cancelled
+        if (Clock::now() < self->deadline_.expiry()) return;
+        spdlog::info("closing a connection: {}", why);
+        self->Close();
+      }));
 }
 
 }  // namespace revisit::server

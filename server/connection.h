@@ -54,8 +54,10 @@ class Connection : public std::enable_shared_from_this<Connection> {
   // Calls f with the stream frames travel on: the TLS stream, or the plain socket.
   template <class F>
   void WithStream(F&& f) {
-    if (tls_) f(*tls_);
-    else f(socket_);
+    if (tls_)
+      f(*tls_);
+    else
+      f(socket_);
   }
 
   boost::asio::ip::tcp::socket socket_;  // plain TCP, or moved into tls_

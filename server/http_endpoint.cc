@@ -2,9 +2,9 @@
 
 #include <chrono>
 
+#include <spdlog/spdlog.h>
 #include <boost/beast/core.hpp>
 #include <boost/beast/http.hpp>
-#include <spdlog/spdlog.h>
 
 namespace revisit::server {
 
@@ -57,7 +57,8 @@ class HttpSession : public std::enable_shared_from_this<HttpSession> {
       res->result(http::status::not_found);
       res->body() = "not found: /metrics, /healthz and /readyz are served\n";
     }
-    if (res->find(http::field::content_type) == res->end()) res->set(http::field::content_type, "text/plain; charset=utf-8");
+    if (res->find(http::field::content_type) == res->end())
+      res->set(http::field::content_type, "text/plain; charset=utf-8");
     res->prepare_payload();
     if (req.method() == http::verb::head) res->body().clear();
     stream_.expires_after(std::chrono::seconds(10));

@@ -3,9 +3,9 @@
 
 #include <cstdio>
 
-#include <CLI/CLI.hpp>
 #include <spdlog/sinks/stdout_color_sinks.h>
 #include <spdlog/spdlog.h>
+#include <CLI/CLI.hpp>
 
 #include "common/version.h"
 #include "inference/model_spec.h"
@@ -16,64 +16,90 @@ int main(int argc, char** argv) {
   revisit::server::ServerOptions o;
   std::string listen = "127.0.0.1:" + std::to_string(revisit::proto::kDefaultPort), log_level = "info";
   o.model_path = revisit::inference::DefaultModelPath();
-  CLI::App app{"revisitd: the Revisit place-map server. Holds maps of places (images described by a CNN into "
-               "descriptors, indexed in a FLANN k-d forest, stored in SQLite) and answers uploads and queries over "
-               "the Revisit protocol (proto/PROTOCOL.md)."};
+  CLI::App app{
+      "revisitd: the Revisit place-map server. Holds maps of places (images described by a CNN into "
+      "descriptors, indexed in a FLANN k-d forest, stored in SQLite) and answers uploads and queries over "
+      "the Revisit protocol (proto/PROTOCOL.md)."};
   app.set_version_flag("--version", REVISIT_VERSION);
   app.set_config("--config", "", "TOML config file; its keys are these options' long names (command-line flags win)");
   app.add_option("--listen", listen, "HOST:PORT to listen on (port 0 = any free port)")->capture_default_str();
   app.add_option("--db", o.db_path, "SQLite database file (created with its folder if missing)")->capture_default_str();
-  app.add_option("--model", o.model_path, "model file (.onnx, or .caffemodel); its JSON sidecar sits beside it")->capture_default_str();
+  app.add_option("--model", o.model_path, "model file (.onnx, or .caffemodel); its JSON sidecar sits beside it")
+      ->capture_default_str();
   app.add_option("--io-threads", o.io_threads, "socket I/O threads")->capture_default_str();
-  app.add_option("--work-threads", o.work_threads, "threads for image decoding, storage and index work")->capture_default_str();
-  app.add_option("--inference-workers", o.inference.workers, "inference threads, each with its own network (0 = one per core on XNNPACK, one on OpenCV dnn)")->capture_default_str();
+  app.add_option("--work-threads", o.work_threads, "threads for image decoding, storage and index work")
+      ->capture_default_str();
+  app.add_option("--inference-workers", o.inference.workers,
+                 "inference threads, each with its own network (0 = one per core on XNNPACK, one on OpenCV dnn)")
+      ->capture_default_str();
   app.add_option("--max-batch", o.inference.max_batch, "images per forward pass")->capture_default_str();
   app.add_option("--max-wait-ms", o.inference.max_wait_ms, "ms a worker waits to fill a batch")->capture_default_str();
-  app.add_option("--queue-capacity", o.inference.queue_capacity, "queued images before requests get 'overloaded'")->capture_default_str();
+  app.add_option("--queue-capacity", o.inference.queue_capacity, "queued images before requests get 'overloaded'")
+      ->capture_default_str();
   app.add_option("--dnn-threads", o.inference.dnn_threads,
-                 "threads per forward pass (0 = OpenCV's default on OpenCV dnn, 1 on XNNPACK)")->capture_default_str();
+                 "threads per forward pass (0 = OpenCV's default on OpenCV dnn, 1 on XNNPACK)")
+      ->capture_default_str();
   std::string engine = "auto";
   app.add_option("--engine", engine,
                  "inference engine: auto (XNNPACK where it runs the model and matches OpenCV dnn to 1e-4, else OpenCV "
                  "dnn), xnnpack (or fail), opencv")
-      ->capture_default_str()->check(CLI::IsMember({"auto", "xnnpack", "opencv"}));
-  app.add_option("--max-frame-bytes", o.max_frame_bytes, "largest accepted frame; larger ones close the connection")->capture_default_str();
-  app.add_option("--max-inflight", o.max_inflight_per_connection, "requests in flight per connection before reading pauses")->capture_default_str();
+      ->capture_default_str()
+      ->check(CLI::IsMember({"auto", "xnnpack", "opencv"}));
+  app.add_option("--max-frame-bytes", o.max_frame_bytes, "largest accepted frame; larger ones close the connection")
+      ->capture_default_str();
+  app.add_option("--max-inflight", o.max_inflight_per_connection,
+                 "requests in flight per connection before reading pauses")
+      ->capture_default_str();
   app.add_option("--max-k", o.max_k, "largest k a query may ask for")->capture_default_str();
   app.add_option("--max-header-bytes", o.max_header_bytes, "largest JSON header of a request")->capture_default_str();
   app.add_option("--max-json-depth", o.max_json_depth, "deepest nesting of a request's JSON header")
-      ->capture_default_str()->check(CLI::PositiveNumber);
+      ->capture_default_str()
+      ->check(CLI::PositiveNumber);
   app.add_option("--max-image-pixels", o.max_image_pixels,
                  "largest image (width x height, read from its header before decoding) an upload or query may send")
-      ->capture_default_str()->check(CLI::PositiveNumber);
+      ->capture_default_str()
+      ->check(CLI::PositiveNumber);
   app.add_flag("--reduced-decode,!--full-decode", o.reduced_decode,
                "decode JPEGs at least twice the network input's size at 1/2, 1/4 or 1/8 scale (libjpeg DCT scaling, "
                "never below twice the input size; the default); --full-decode decodes every image in full");
   app.add_option("--max-meta-bytes", o.max_meta_bytes, "largest upload 'meta' object, as JSON")->capture_default_str();
   app.add_option("--max-queued-reply-bytes", o.max_queued_reply_bytes,
-                 "a connection stops being read while its unsent replies exceed this many bytes")->capture_default_str();
+                 "a connection stops being read while its unsent replies exceed this many bytes")
+      ->capture_default_str();
   app.add_option("--max-buffered-bytes", o.max_buffered_bytes,
-                 "every connection stops reading while the server holds this many bytes of requests")->capture_default_str();
+                 "every connection stops reading while the server holds this many bytes of requests")
+      ->capture_default_str();
   app.add_option("--max-connections", o.max_connections, "open connections; more are refused with overloaded")
-      ->capture_default_str()->check(CLI::PositiveNumber);
+      ->capture_default_str()
+      ->check(CLI::PositiveNumber);
   app.add_option("--idle-timeout-s", o.idle_timeout_s,
                  "close a connection idle this long (nothing in flight), or whose reply the client has not taken")
-      ->capture_default_str()->check(CLI::PositiveNumber);
-  app.add_option("--frame-timeout-ms", o.frame_timeout_ms, "close a connection whose started frame is not complete by then")
-      ->capture_default_str()->check(CLI::PositiveNumber);
+      ->capture_default_str()
+      ->check(CLI::PositiveNumber);
+  app.add_option("--frame-timeout-ms", o.frame_timeout_ms,
+                 "close a connection whose started frame is not complete by then")
+      ->capture_default_str()
+      ->check(CLI::PositiveNumber);
   app.add_option("--max-sequence", o.max_sequence, "most frames one sequence query may carry")
-      ->capture_default_str()->check(CLI::PositiveNumber);
+      ->capture_default_str()
+      ->check(CLI::PositiveNumber);
   app.add_option("--sequence-shortlist", o.sequence_shortlist,
                  "nearest places per frame (128-d index) whose neighbourhoods a sequence query aligns over")
-      ->capture_default_str()->check(CLI::PositiveNumber);
+      ->capture_default_str()
+      ->check(CLI::PositiveNumber);
   app.add_option("--trees", o.index.trees, "randomized k-d trees per map")->capture_default_str();
   app.add_option("--checks", o.index.checks, "leaves checked per query (-1 = exact search)")->capture_default_str();
-  app.add_option("--index-save-interval", o.index_save_interval_s, "seconds between saves of changed indexes (0 = only at exit)")->capture_default_str();
-  app.add_option("--shutdown-grace-ms", o.shutdown_grace_ms, "ms in-flight requests get to finish at shutdown")->capture_default_str();
-  app.add_option("--tls-cert", o.tls_cert, "PEM certificate chain: serve TLS only (needs --tls-key)")->check(CLI::ExistingFile);
+  app.add_option("--index-save-interval", o.index_save_interval_s,
+                 "seconds between saves of changed indexes (0 = only at exit)")
+      ->capture_default_str();
+  app.add_option("--shutdown-grace-ms", o.shutdown_grace_ms, "ms in-flight requests get to finish at shutdown")
+      ->capture_default_str();
+  app.add_option("--tls-cert", o.tls_cert, "PEM certificate chain: serve TLS only (needs --tls-key)")
+      ->check(CLI::ExistingFile);
   app.add_option("--tls-key", o.tls_key, "PEM private key of --tls-cert")->check(CLI::ExistingFile);
   app.add_option("--tls-handshake-timeout-ms", o.tls_handshake_timeout_ms,
-                 "ms a client gets to finish its TLS handshake before it is dropped")->capture_default_str();
+                 "ms a client gets to finish its TLS handshake before it is dropped")
+      ->capture_default_str();
   app.add_option("--auth-file", o.auth_file,
                  "TOML file of [[token]] entries (name, sha256, role, maps); every client must then say hello with a "
                  "token; reloaded on SIGHUP (see README, Security)")
@@ -81,13 +107,16 @@ int main(int argc, char** argv) {
   app.add_option("--hello-timeout-ms", o.hello_timeout_ms,
                  "with --auth-file: close a connection that has not said hello with a valid token by then "
                  "(until then its frames are limited to 64 KiB)")
-      ->capture_default_str()->check(CLI::PositiveNumber);
-  app.add_flag("--insecure-no-auth", o.insecure_no_auth,
-               "allow listening on a non-loopback address without --auth-file (anyone who connects can change any map)");
+      ->capture_default_str()
+      ->check(CLI::PositiveNumber);
+  app.add_flag(
+      "--insecure-no-auth", o.insecure_no_auth,
+      "allow listening on a non-loopback address without --auth-file (anyone who connects can change any map)");
   std::string http;
-  app.add_option("--http", http,
-                 "HOST:PORT to serve /metrics (Prometheus), /healthz and /readyz on (off by default; no authentication, "
-                 "keep it on loopback or a monitoring network)");
+  app.add_option(
+      "--http", http,
+      "HOST:PORT to serve /metrics (Prometheus), /healthz and /readyz on (off by default; no authentication, "
+      "keep it on loopback or a monitoring network)");
   app.add_option("--log-level", log_level, "trace, debug, info, warn, error")->capture_default_str();
   CLI11_PARSE(app, argc, argv);
   o.inference.engine = revisit::inference::ParseEngine(engine);
@@ -99,7 +128,8 @@ int main(int argc, char** argv) {
     spdlog::error("--listen must be HOST:PORT, got '{}'", listen);
     return 2;
   }
-  if (!http.empty() && !revisit::proto::ParseAddress(http, std::nullopt, /*allow_port_zero=*/true, &o.http_host, &o.http_port)) {
+  if (!http.empty() &&
+      !revisit::proto::ParseAddress(http, std::nullopt, /*allow_port_zero=*/true, &o.http_host, &o.http_port)) {
     spdlog::error("--http must be HOST:PORT, got '{}'", http);
     return 2;
   }

@@ -67,7 +67,11 @@ nlohmann::json PlaceJson(const storage::PlaceRow& p) {
 
 MapRegistry::MapRegistry(storage::Database* db, std::string model_identity, int dim, index::IndexOptions index_options,
                          std::function<void(LogLevel, const std::string&)> log)
-    : db_(db), model_identity_(std::move(model_identity)), dim_(dim), index_options_(index_options), log_(std::move(log)) {}
+    : db_(db),
+      model_identity_(std::move(model_identity)),
+      dim_(dim),
+      index_options_(index_options),
+      log_(std::move(log)) {}
 
 bool MapRegistry::LoadAll(std::string* error) {
   for (const auto& row : db_->ListMaps())
@@ -109,7 +113,8 @@ bool MapRegistry::LoadMap(const storage::MapRow& row, std::string* error) {
       Loaded r;
       storage::IndexBlob blob;
       storage::Status bs = db_->LoadIndexBlob(row.id, &blob);
-      if (!bs.ok) r.why = bs.code == StatusCode::kNotFound ? "no saved index" : bs.message;
+      if (!bs.ok)
+        r.why = bs.code == StatusCode::kNotFound ? "no saved index" : bs.message;
       else {
         const Status st = m->index->Load(blob.data, ids, &rows, &r.saved_rows);
         r.ok = st.ok;
@@ -129,9 +134,10 @@ bool MapRegistry::LoadMap(const storage::MapRow& row, std::string* error) {
     m->places.emplace(p.id, std::move(p));
   }
   if (!m->compatible) {
-    log_(LogLevel::kWarning, "map '" + row.name + "' was made by another model (" + row.model_identity.substr(0, 12) +
-         "…, this server runs " + model_identity_.substr(0, 12) +
-         "…): it stays stored but refuses uploads and queries (model_mismatch) until served by its own model");
+    log_(LogLevel::kWarning,
+         "map '" + row.name + "' was made by another model (" + row.model_identity.substr(0, 12) +
+             "…, this server runs " + model_identity_.substr(0, 12) +
+             "…): it stays stored but refuses uploads and queries (model_mismatch) until served by its own model");
     m->index_state = "not loaded: model mismatch";
   } else {
     const Loaded r = loading.get();
@@ -218,8 +224,8 @@ std::vector<MapRegistry::MapSummary> MapRegistry::Summaries() {
   for (auto& m : all) {
     std::shared_lock<std::shared_mutex> ml(m->mu);
     // next_seq has one entry per traversal that holds places.
-    out.push_back({m->row.name, m->places.size(), m->next_seq.size(), m->index->size(), m->compatible.load(),
-                   m->dirty.load()});
+    out.push_back(
+        {m->row.name, m->places.size(), m->next_seq.size(), m->index->size(), m->compatible.load(), m->dirty.load()});
   }
   return out;
 }
@@ -232,8 +238,8 @@ size_t MapRegistry::map_count() {
 nlohmann::json MapRegistry::List() {
   nlohmann::json maps = nlohmann::json::array();
   for (const auto& s : Summaries())
-    maps.push_back({{"name", s.name}, {"places", s.places}, {"traversals", s.traversals},
-                    {"model_compatible", s.compatible}});
+    maps.push_back(
+        {{"name", s.name}, {"places", s.places}, {"traversals", s.traversals}, {"model_compatible", s.compatible}});
   return maps;
 }
 
@@ -281,8 +287,8 @@ bool MapRegistry::KeepsImages(const std::string& map) {
 bool MapRegistry::CheckUsable(const std::string& name, Error* error) { return Find(name, error, true) != nullptr; }
 
 bool MapRegistry::CheckRetryIn(MapState& m, const std::string& map, const storage::PlaceRow& place,
-                                   storage::PlaceRow* stored, bool* duplicate, Error* error,
-                                   const std::vector<float>* descriptor) {
+                               storage::PlaceRow* stored, bool* duplicate, Error* error,
+                               const std::vector<float>* descriptor) {
   *duplicate = false;
   if (place.seq < 0) return true;
   storage::PlaceRow there;
@@ -293,7 +299,8 @@ bool MapRegistry::CheckRetryIn(MapState& m, const std::string& map, const storag
     there = m.places.at(it->second);
   }
   const std::string where = "traversal '" + place.traversal + "' of map '" + map + "' already has seq " +
-                            std::to_string(place.seq) + " (place " + std::to_string(there.id) + ", '" + there.name + "')";
+                            std::to_string(place.seq) + " (place " + std::to_string(there.id) + ", '" + there.name +
+                            "')";
   if (there.image_sha256.empty()) {
     // Stored before image hashes were kept: the same bytes give the same descriptor (the map's
     // model is the running one), so the retry is recognised once it has been described.
@@ -305,9 +312,11 @@ bool MapRegistry::CheckRetryIn(MapState& m, const std::string& map, const storag
       return false;
     }
     float diff = 0;
-    for (size_t i = 0; i < old.size() && i < descriptor->size(); ++i) diff = std::max(diff, std::abs(old[i] - (*descriptor)[i]));
+    for (size_t i = 0; i < old.size() && i < descriptor->size(); ++i)
+      diff = std::max(diff, std::abs(old[i] - (*descriptor)[i]));
     if (old.size() != descriptor->size() || diff > kSameDescriptor) {
-      *error = {errc::kPlaceExists, where + " from another image (its descriptor differs); upload this one under another seq"};
+      *error = {errc::kPlaceExists,
+                where + " from another image (its descriptor differs); upload this one under another seq"};
       return false;
     }
     if (db_->SetImageHash(there.id, place.image_sha256).ok) {  // later retries need no inference
@@ -383,7 +392,8 @@ bool MapRegistry::DeletePlaces(const std::string& map, const std::string& traver
   std::vector<int64_t> ids;
   storage::Status s = db_->DeletePlaces(m->row.id, traversal, seq, &ids);
   if (!s.ok) {
-    *error = s.code == StatusCode::kNotFound ? Error{errc::kUnknownPlace, "map '" + map + "': " + s.message} : FromStatus(s);
+    *error =
+        s.code == StatusCode::kNotFound ? Error{errc::kUnknownPlace, "map '" + map + "': " + s.message} : FromStatus(s);
     return false;
   }
   const std::set<int64_t> gone(ids.begin(), ids.end());
@@ -402,16 +412,17 @@ bool MapRegistry::DeletePlaces(const std::string& map, const std::string& traver
     int64_t next = -1;
     for (const auto& [id, p] : m->places)
       if (p.traversal == traversal) next = std::max(next, p.seq + 1);
-    if (next < 0) m->next_seq.erase(traversal);
-    else m->next_seq[traversal] = next;
+    if (next < 0)
+      m->next_seq.erase(traversal);
+    else
+      m->next_seq[traversal] = next;
   }
   m->dirty = true;
   *deleted = static_cast<int64_t>(ids.size());
-  log_(LogLevel::kInfo, "map '" + map + "': deleted " + std::to_string(ids.size()) + " place(s) of traversal '" + traversal + "'" +
-       (seq ? " at seq " + std::to_string(*seq) : std::string()));
+  log_(LogLevel::kInfo, "map '" + map + "': deleted " + std::to_string(ids.size()) + " place(s) of traversal '" +
+                            traversal + "'" + (seq ? " at seq " + std::to_string(*seq) : std::string()));
   return true;
 }
-
 
 template <class Spec>
 std::function<bool(int64_t)> MapRegistry::PlaceFilter(const MapState& m, const Spec& spec) {
@@ -621,8 +632,9 @@ bool MapRegistry::Redescribe(const std::string& map, DescribeFn describe, int64_
   auto m = Find(map, error, false);
   if (!m) return false;
   if (!m->row.keep_images) {
-    *error = {errc::kBadRequest, "map '" + map + "' was not created with keep_images, so its images are gone; "
-                                 "re-upload its folders into a new map"};
+    *error = {errc::kBadRequest, "map '" + map +
+                                     "' was not created with keep_images, so its images are gone; "
+                                     "re-upload its folders into a new map"};
     return false;
   }
   if (m->compatible) {
@@ -651,7 +663,8 @@ bool MapRegistry::Redescribe(const std::string& map, DescribeFn describe, int64_
     std::unique_lock<std::shared_mutex> ml(m->mu);
     m->redescribe_state = "running";
   }
-  log_(LogLevel::kInfo, "map '" + map + "': re-describing " + std::to_string(count) + " kept images with the running model");
+  log_(LogLevel::kInfo,
+       "map '" + map + "': re-describing " + std::to_string(count) + " kept images with the running model");
   std::lock_guard<std::mutex> lock(jobs_mu_);
   jobs_.emplace_back([this, m, describe = std::move(describe)] { RunRedescribe(m, describe); });
   return true;
@@ -680,8 +693,9 @@ void MapRegistry::RunRedescribe(std::shared_ptr<MapState> m, DescribeFn describe
     ++m->redescribe_done;
     return storage::Status::Ok();
   });
-  if (!s.ok) return finish(s.code == StatusCode::kCancelled ? "stopped: the server is shutting down or the map was deleted"
-                                               : "failed: " + s.message + " (nothing was changed)");
+  if (!s.ok)
+    return finish(s.code == StatusCode::kCancelled ? "stopped: the server is shutting down or the map was deleted"
+                                                   : "failed: " + s.message + " (nothing was changed)");
   // The switch, with no writer in between: places deleted meanwhile are left out.
   std::lock_guard<std::mutex> w(m->write_mu);
   if (m->deleted) return finish("stopped: the map was deleted");
@@ -694,7 +708,8 @@ void MapRegistry::RunRedescribe(std::shared_ptr<MapState> m, DescribeFn describe
         keep_ids.push_back(ids[i]);
         keep_rows.insert(keep_rows.end(), rows.begin() + i * dim_, rows.begin() + (i + 1) * dim_);
       }
-    if (keep_ids.size() != m->places.size()) return finish("failed: some places have no kept image (nothing was changed)");
+    if (keep_ids.size() != m->places.size())
+      return finish("failed: some places have no kept image (nothing was changed)");
   }
   s = db_->ReplaceDescriptors(m->row.id, model_identity_, dim_, keep_ids, keep_rows);
   if (!s.ok) return finish("failed: " + s.message + " (nothing was changed)");

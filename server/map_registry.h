@@ -59,12 +59,12 @@ struct QuerySpec {
 };
 
 struct SequenceSpec {
-  int k = 10;                                   // candidates wanted
-  std::vector<std::string> exclude_traversals;  // places of these traversals are skipped
-  std::vector<std::string> traversals;          // only places of these traversals (empty: all)
+  int k = 10;                                     // candidates wanted
+  std::vector<std::string> exclude_traversals;    // places of these traversals are skipped
+  std::vector<std::string> traversals;            // only places of these traversals (empty: all)
   double min_velocity = 0.5, max_velocity = 2.0;  // places per frame, 0 <= min <= max
-  int shortlist = 50;  // nearest places per frame whose neighbourhoods are aligned
-  std::optional<NearFilter> near;               // as in QuerySpec
+  int shortlist = 50;                             // nearest places per frame whose neighbourhoods are aligned
+  std::optional<NearFilter> near;                 // as in QuerySpec
   std::optional<double> time_from, time_to;
 };
 
@@ -131,8 +131,8 @@ class MapRegistry {
   ~MapRegistry();
   // Deletes a traversal's places (all, or those at `seq`) from the database and the index.
   // *deleted: how many. unknown_place when the traversal or seq does not exist.
-  bool DeletePlaces(const std::string& map, const std::string& traversal, std::optional<int64_t> seq,
-                    int64_t* deleted, proto::Error* error);
+  bool DeletePlaces(const std::string& map, const std::string& traversal, std::optional<int64_t> seq, int64_t* deleted,
+                    proto::Error* error);
   bool Query(const std::string& map, const std::vector<float>& descriptor, const QuerySpec& spec,
              std::vector<Candidate>* out, proto::Error* error);
   // Sequence query (SeqSLAM-style): `frames` oldest first. Each frame's `shortlist` nearest
@@ -178,7 +178,7 @@ class MapRegistry {
     uint64_t saved_generation = 0;
     size_t saved_rows = 0;
     std::atomic<bool> deleted{false};  // set under write_mu when the map is deleted
-    std::string index_state;  // "loaded", "rebuilt (<why>)", "empty", "not loaded: model mismatch"
+    std::string index_state;           // "loaded", "rebuilt (<why>)", "empty", "not loaded: model mismatch"
   };
   // Which places a query may return (empty when every place may be): traversal lists, the
   // position prior and the time window, applied inside the index search.
@@ -194,7 +194,7 @@ class MapRegistry {
   // by `descriptor` (the retry's, once described): within kSameDescriptor on every component it
   // is the same image, and its hash is recorded. Without `descriptor` such a place passes.
   bool CheckRetryIn(MapState& m, const std::string& map, const storage::PlaceRow& place, storage::PlaceRow* stored,
-                        bool* duplicate, proto::Error* error, const std::vector<float>* descriptor = nullptr);
+                    bool* duplicate, proto::Error* error, const std::vector<float>* descriptor = nullptr);
   static constexpr float kSameDescriptor = 1e-4f;
   // Places a sequence frame's distances are normalised against (all of a smaller map).
   static constexpr size_t kNormalisationSample = 4096;

@@ -13,31 +13,32 @@
 namespace revisit::server {
 
 struct ServerOptions {
-  std::string host = "127.0.0.1";         // address to listen on ("0.0.0.0" for all)
-  uint16_t port = proto::kDefaultPort;    // 0 = any free port (see Server::port())
-  std::string db_path = "data/revisit.db";  // SQLite file, created with its folder if missing
-  std::string model_path;                 // ONNX (or .caffemodel) with a JSON sidecar beside it
-  int io_threads = 2;                     // threads running socket I/O
-  int work_threads = 2;                   // threads decoding images and touching storage/index
-  inference::BatchPoolOptions inference;  // workers, max_batch, max_wait_ms, queue capacity
+  std::string host = "127.0.0.1";                         // address to listen on ("0.0.0.0" for all)
+  uint16_t port = proto::kDefaultPort;                    // 0 = any free port (see Server::port())
+  std::string db_path = "data/revisit.db";                // SQLite file, created with its folder if missing
+  std::string model_path;                                 // ONNX (or .caffemodel) with a JSON sidecar beside it
+  int io_threads = 2;                                     // threads running socket I/O
+  int work_threads = 2;                                   // threads decoding images and touching storage/index
+  inference::BatchPoolOptions inference;                  // workers, max_batch, max_wait_ms, queue capacity
   size_t max_frame_bytes = proto::kDefaultMaxFrameBytes;  // larger frames close the connection
-  int max_inflight_per_connection = 64;   // a connection stops being read beyond this many
-  size_t max_queued_reply_bytes = 16u << 20;  // ... and while its unsent replies exceed this
-  size_t max_buffered_bytes = 1u << 30;   // every connection stops reading while the server holds this many request bytes
-  int max_connections = 1024;             // more are refused (overloaded) and closed
-  int idle_timeout_s = 300;               // a connection with nothing in flight (or a reply not taken) is closed after this
-  int frame_timeout_ms = 30000;           // a frame started must be complete within this
-  int max_k = 1000;                       // largest k a query may ask for
+  int max_inflight_per_connection = 64;                   // a connection stops being read beyond this many
+  size_t max_queued_reply_bytes = 16u << 20;              // ... and while its unsent replies exceed this
+  size_t max_buffered_bytes =
+      1u << 30;                  // every connection stops reading while the server holds this many request bytes
+  int max_connections = 1024;    // more are refused (overloaded) and closed
+  int idle_timeout_s = 300;      // a connection with nothing in flight (or a reply not taken) is closed after this
+  int frame_timeout_ms = 30000;  // a frame started must be complete within this
+  int max_k = 1000;              // largest k a query may ask for
   size_t max_header_bytes = 64u << 10;    // a request's JSON header
   int max_json_depth = 32;                // nesting of a request's JSON header
   size_t max_meta_bytes = 4096;           // an upload's meta, as JSON
   int64_t max_image_pixels = 16'000'000;  // width x height read from an image's header before decoding
-  bool reduced_decode = true;             // decode large JPEGs at 1/2, 1/4 or 1/8 scale (never below twice the input size)
-  int max_sequence = 32;                  // most frames one query_sequence may carry
-  int sequence_shortlist = 50;            // nearest places per frame that seed a sequence's alignment
-  index::IndexOptions index;              // trees, checks
-  int index_save_interval_s = 30;         // changed indexes are persisted this often (and at exit)
-  int shutdown_grace_ms = 10000;          // in-flight requests get this long to finish at shutdown
+  bool reduced_decode = true;      // decode large JPEGs at 1/2, 1/4 or 1/8 scale (never below twice the input size)
+  int max_sequence = 32;           // most frames one query_sequence may carry
+  int sequence_shortlist = 50;     // nearest places per frame that seed a sequence's alignment
+  index::IndexOptions index;       // trees, checks
+  int index_save_interval_s = 30;  // changed indexes are persisted this often (and at exit)
+  int shutdown_grace_ms = 10000;   // in-flight requests get this long to finish at shutdown
   // TLS: with both set, every connection is TLS (PEM certificate chain and private key files).
   std::string tls_cert, tls_key;
   int tls_handshake_timeout_ms = 10000;
@@ -49,7 +50,8 @@ struct ServerOptions {
                                  // (and until then, frames are limited to 64 KiB)
   // Monitoring over HTTP (server/http_endpoint.h): /metrics, /healthz, /readyz. Off when empty.
   std::string http_host;
-  uint16_t http_port = 0;  // 0 = any free port (see Server::http_port())   // a client that has not finished its TLS handshake by then is dropped
+  uint16_t http_port = 0;  // 0 = any free port (see Server::http_port())   // a client that has not finished its TLS
+                           // handshake by then is dropped
 };
 
 }  // namespace revisit::server

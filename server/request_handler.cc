@@ -5,15 +5,15 @@
 #include <algorithm>
 #include <cmath>
 #include <fstream>
-#include <limits>
-#include <type_traits>
 #include <future>
+#include <limits>
 #include <optional>
 #include <thread>
+#include <type_traits>
 
-#include <boost/asio/post.hpp>
 #include <fmt/format.h>
 #include <spdlog/spdlog.h>
+#include <boost/asio/post.hpp>
 #include <opencv2/imgcodecs.hpp>
 
 #include "common/sha256.h"
@@ -53,11 +53,11 @@ bool Required(const nlohmann::json& h, const char* key, T* out, std::string* why
     if (!v.is_boolean()) return wrong("true or false");
   } else if constexpr (std::is_integral_v<T>) {
     if (!v.is_number_integer()) return wrong("an integer");
-    const bool in_range =
-        v.is_number_unsigned()
-            ? v.get<uint64_t>() <= static_cast<uint64_t>(std::numeric_limits<T>::max())
-            : std::is_signed_v<T> && v.get<int64_t>() >= static_cast<int64_t>(std::numeric_limits<T>::min()) &&
-                  v.get<int64_t>() <= static_cast<int64_t>(std::numeric_limits<T>::max());
+    const bool in_range = v.is_number_unsigned()
+                              ? v.get<uint64_t>() <= static_cast<uint64_t>(std::numeric_limits<T>::max())
+                              : std::is_signed_v<T> &&
+                                    v.get<int64_t>() >= static_cast<int64_t>(std::numeric_limits<T>::min()) &&
+                                    v.get<int64_t>() <= static_cast<int64_t>(std::numeric_limits<T>::max());
     if (!in_range) return wrong("an integer in range");
   } else if constexpr (std::is_floating_point_v<T>) {
     if (!v.is_number() || !std::isfinite(v.get<double>())) return wrong("a finite number");
@@ -162,14 +162,15 @@ void RequestHandler::Fail(const Frame& request, Reply& reply, const std::string&
 }
 
 void RequestHandler::OnWorkPool(Frame request, Reply reply, std::function<void(Frame&, Reply&)> task) {
-  boost::asio::post(work_, [this, request = std::move(request), reply = std::move(reply), task = std::move(task)]() mutable {
-    try {
-      task(request, reply);
-    } catch (const std::exception& e) {
-      // Whatever threw (allocation, a library), the request is answered and the pool lives on.
-      if (reply) Fail(request, reply, errc::kInternal, std::string("internal error: ") + e.what());
-    }
-  });
+  boost::asio::post(work_,
+                    [this, request = std::move(request), reply = std::move(reply), task = std::move(task)]() mutable {
+                      try {
+                        task(request, reply);
+                      } catch (const std::exception& e) {
+                        // Whatever threw (allocation, a library), the request is answered and the pool lives on.
+                        if (reply) Fail(request, reply, errc::kInternal, std::string("internal error: ") + e.what());
+                      }
+                    });
 }
 
 int RequestHandler::Drain(int grace_ms) {
@@ -227,19 +228,20 @@ bool RequestHandler::Authorize(const Frame& request, Session* session, const nlo
   std::string map;
   auto it = h.find("map");
   if (it != h.end() && it->is_string()) map = it->get<std::string>();
-  const bool map_request = type != MessageType::kListMaps && type != MessageType::kStats &&
-                           type != MessageType::kDescribe;
+  const bool map_request =
+      type != MessageType::kListMaps && type != MessageType::kStats && type != MessageType::kDescribe;
   // The role always; the map when the request names one (a map request without one is refused
   // by its handler, bad_request).
   if (Allows(p, needed, map_request ? map : std::string())) return true;
   // Only valid names reach the log and the message (no forged log lines).
-  const std::string where =
-      map_request && !map.empty() ? " on map '" + (proto::IsValidName(map) ? map : std::string("(invalid name)")) + "'" : "";
-  spdlog::warn("forbidden: token '{}' ({}) may not send {}{}", p.name, RoleName(p.role), proto::MessageName(request.type),
-               where);
+  const std::string where = map_request && !map.empty()
+                                ? " on map '" + (proto::IsValidName(map) ? map : std::string("(invalid name)")) + "'"
+                                : "";
+  spdlog::warn("forbidden: token '{}' ({}) may not send {}{}", p.name, RoleName(p.role),
+               proto::MessageName(request.type), where);
   Fail(request, reply, errc::kForbidden,
-       std::string("token '") + p.name + "' (" + RoleName(p.role) + ") may not send " + proto::MessageName(request.type) +
-           where);
+       std::string("token '") + p.name + "' (" + RoleName(p.role) + ") may not send " +
+           proto::MessageName(request.type) + where);
   return false;
 }
 
@@ -294,13 +296,14 @@ std::string RequestHandler::PrometheusText() {
     for (const auto& [type, n] : requests_) sample("revisit_requests_total", label("type", type), double(n));
     family("revisit_errors_total", "counter", "Error replies (and framing errors), by error code.");
     for (const auto& [code, n] : errors_) sample("revisit_errors_total", label("code", code), double(n));
-    family("revisit_request_duration_seconds", "histogram", "Time from a request's arrival to its reply, by message type.");
+    family("revisit_request_duration_seconds", "histogram",
+           "Time from a request's arrival to its reply, by message type.");
     for (const auto& [type, l] : latency_) {
       uint64_t cumulative = 0;
       for (size_t i = 0; i < l.buckets.size(); ++i) {
         cumulative += l.buckets[i];
-        sample("revisit_request_duration_seconds_bucket", label("type", type) + "," + label("le", fmt::format("{}", kLatencyBounds[i])),
-               double(cumulative));
+        sample("revisit_request_duration_seconds_bucket",
+               label("type", type) + "," + label("le", fmt::format("{}", kLatencyBounds[i])), double(cumulative));
       }
       sample("revisit_request_duration_seconds_bucket", label("type", type) + ",le=\"+Inf\"", double(l.count));
       sample("revisit_request_duration_seconds_sum", label("type", type), l.sum);
@@ -323,7 +326,8 @@ std::string RequestHandler::PrometheusText() {
   sample("revisit_inference_batch_size_count", "", double(ps.batches));
   family("revisit_inference_queue_depth", "gauge", "Images waiting for inference.");
   sample("revisit_inference_queue_depth", "", double(ps.queued));
-  family("revisit_inference_rejected_total", "counter", "Images refused because the inference queue was full (overloaded).");
+  family("revisit_inference_rejected_total", "counter",
+         "Images refused because the inference queue was full (overloaded).");
   sample("revisit_inference_rejected_total", "", double(ps.rejected));
   family("revisit_inference_failures_total", "counter", "Images whose forward pass failed.");
   sample("revisit_inference_failures_total", "", double(ps.failures));
@@ -333,18 +337,21 @@ std::string RequestHandler::PrometheusText() {
   sample("revisit_connections_total", "", double(connections_total_.load()));
   family("revisit_inflight_requests", "gauge", "Requests being handled.");
   sample("revisit_inflight_requests", "", double(inflight_.load()));
-  family("revisit_buffered_request_bytes", "gauge", "Request bytes held by connections (partial frames and requests in flight).");
+  family("revisit_buffered_request_bytes", "gauge",
+         "Request bytes held by connections (partial frames and requests in flight).");
   sample("revisit_buffered_request_bytes", "", double(buffered_bytes_.load()));
   family("revisit_queued_reply_bytes", "gauge", "Reply bytes queued and not yet written.");
   sample("revisit_queued_reply_bytes", "", double(queued_reply_bytes_.load()));
   family("revisit_uptime_seconds", "gauge", "Seconds since the server started.");
-  sample("revisit_uptime_seconds", "", std::chrono::duration<double>(std::chrono::steady_clock::now() - started_).count());
+  sample("revisit_uptime_seconds", "",
+         std::chrono::duration<double>(std::chrono::steady_clock::now() - started_).count());
   const auto maps = registry_->Summaries();
   family("revisit_maps", "gauge", "Maps held.");
   sample("revisit_maps", "", double(maps.size()));
   family("revisit_map_places", "gauge", "Places stored, by map.");
   for (const auto& m : maps) sample("revisit_map_places", label("map", m.name), double(m.places));
-  family("revisit_map_index_points", "gauge", "Places in the map's search index (equal to its places when the index is current).");
+  family("revisit_map_index_points", "gauge",
+         "Places in the map's search index (equal to its places when the index is current).");
   for (const auto& m : maps) sample("revisit_map_index_points", label("map", m.name), double(m.index_points));
   family("revisit_map_index_unsaved", "gauge", "1 when the map's index has changes not yet saved.");
   for (const auto& m : maps) sample("revisit_map_index_unsaved", label("map", m.name), m.unsaved_changes ? 1 : 0);
@@ -404,8 +411,8 @@ void RequestHandler::Dispatch(Frame request, Session* session, Reply& reply) {
         auto p = token.empty() ? nullptr : table->Find(token);
         if (!p) {
           spdlog::warn("unauthorized hello: {}", token.empty() ? "no token" : "unknown token");
-          return Fail(request, reply, errc::kUnauthorized, token.empty() ? "this server needs a token in hello"
-                                                                         : "the token is not valid here");
+          return Fail(request, reply, errc::kUnauthorized,
+                      token.empty() ? "this server needs a token in hello" : "the token is not valid here");
         }
         session->token = token;
         session->table = table;
@@ -432,9 +439,12 @@ void RequestHandler::Dispatch(Frame request, Session* session, Reply& reply) {
       OnWorkPool(std::move(request), std::move(reply), [this, map, who](Frame& request, Reply& reply) {
         proto::Error e;
         int64_t total = 0;
-        if (!registry_->Redescribe(map, [this](const std::string& image, std::vector<float>* out, std::string* why) {
-              return DescribeBlocking(image, out, why);
-            }, &total, &e))
+        if (!registry_->Redescribe(
+                map,
+                [this](const std::string& image, std::vector<float>* out, std::string* why) {
+                  return DescribeBlocking(image, out, why);
+                },
+                &total, &e))
           return Fail(request, reply, e.code, e.message);
         spdlog::info("map '{}': re-describe started (token {})", map, who);
         Finish(request, reply, proto::MakeResponse(request, {{"map", map}, {"started", true}, {"total", total}}));
@@ -448,19 +458,20 @@ void RequestHandler::Dispatch(Frame request, Session* session, Reply& reply) {
       bool keep_images = false;
       if (!Required(h, "map", &map, &why) || !Optional(h, "keep_images", &keep_images, &why))
         return Fail(request, reply, errc::kBadRequest, why);
-      OnWorkPool(std::move(request), std::move(reply), [this, map, type, who, keep_images](Frame& request, Reply& reply) {
-        proto::Error e;
-        nlohmann::json info;
-        bool ok = type == MessageType::kCreateMap   ? registry_->Create(map, &e, keep_images)
-                  : type == MessageType::kDeleteMap ? registry_->Delete(map, &e)
-                                                    : registry_->Info(map, &info, &e);
-        if (!ok) return Fail(request, reply, e.code, e.message);
-        if (type != MessageType::kMapInfo)
-          spdlog::info("map '{}' {} (token {})", map, type == MessageType::kCreateMap ? "created" : "deleted", who);
-        if (type == MessageType::kCreateMap) info = {{"map", map}, {"created", true}};
-        if (type == MessageType::kDeleteMap) info = {{"map", map}, {"deleted", true}};
-        Finish(request, reply, proto::MakeResponse(request, info));
-      });
+      OnWorkPool(
+          std::move(request), std::move(reply), [this, map, type, who, keep_images](Frame& request, Reply& reply) {
+            proto::Error e;
+            nlohmann::json info;
+            bool ok = type == MessageType::kCreateMap   ? registry_->Create(map, &e, keep_images)
+                      : type == MessageType::kDeleteMap ? registry_->Delete(map, &e)
+                                                        : registry_->Info(map, &info, &e);
+            if (!ok) return Fail(request, reply, e.code, e.message);
+            if (type != MessageType::kMapInfo)
+              spdlog::info("map '{}' {} (token {})", map, type == MessageType::kCreateMap ? "created" : "deleted", who);
+            if (type == MessageType::kCreateMap) info = {{"map", map}, {"created", true}};
+            if (type == MessageType::kDeleteMap) info = {{"map", map}, {"deleted", true}};
+            Finish(request, reply, proto::MakeResponse(request, info));
+          });
       return;
     }
     case MessageType::kDeletePlaces: {
@@ -473,116 +484,117 @@ void RequestHandler::Dispatch(Frame request, Session* session, Reply& reply) {
       if (has_seq && seq < 0) return Fail(request, reply, errc::kBadRequest, "field 'seq' must be >= 0");
       std::optional<int64_t> which;
       if (has_seq) which = seq;
-      OnWorkPool(std::move(request), std::move(reply), [this, map, traversal, which, who](Frame& request, Reply& reply) {
-        proto::Error e;
-        int64_t deleted = 0;
-        if (!registry_->DeletePlaces(map, traversal, which, &deleted, &e)) return Fail(request, reply, e.code, e.message);
-        spdlog::info("map '{}': delete_places of traversal '{}'{} by token {}", map, traversal,
-                     which ? " seq " + std::to_string(*which) : std::string(), who);
-        Finish(request, reply, proto::MakeResponse(request, {{"map", map}, {"traversal", traversal}, {"deleted", deleted}}));
-      });
+      OnWorkPool(std::move(request), std::move(reply),
+                 [this, map, traversal, which, who](Frame& request, Reply& reply) {
+                   proto::Error e;
+                   int64_t deleted = 0;
+                   if (!registry_->DeletePlaces(map, traversal, which, &deleted, &e))
+                     return Fail(request, reply, e.code, e.message);
+                   spdlog::info("map '{}': delete_places of traversal '{}'{} by token {}", map, traversal,
+                                which ? " seq " + std::to_string(*which) : std::string(), who);
+                   Finish(request, reply,
+                          proto::MakeResponse(request, {{"map", map}, {"traversal", traversal}, {"deleted", deleted}}));
+                 });
       return;
     }
     case MessageType::kListMaps:
-      OnWorkPool(std::move(request), std::move(reply), [this, principal = session->principal](Frame& request, Reply& reply) {
-        nlohmann::json maps = registry_->List();
-        if (principal) {  // with authentication: the token's maps only
-          nlohmann::json mine = nlohmann::json::array();
-          for (auto& m : maps)
-            if (principal->CanSee(m["name"].get<std::string>())) mine.push_back(std::move(m));
-          maps = std::move(mine);
-        }
-        Finish(request, reply, proto::MakeResponse(request, {{"maps", maps}}));
-      });
+      OnWorkPool(std::move(request), std::move(reply),
+                 [this, principal = session->principal](Frame& request, Reply& reply) {
+                   nlohmann::json maps = registry_->List();
+                   if (principal) {  // with authentication: the token's maps only
+                     nlohmann::json mine = nlohmann::json::array();
+                     for (auto& m : maps)
+                       if (principal->CanSee(m["name"].get<std::string>())) mine.push_back(std::move(m));
+                     maps = std::move(mine);
+                   }
+                   Finish(request, reply, proto::MakeResponse(request, {{"maps", maps}}));
+                 });
       return;
-    case MessageType::kStats:
-      return Finish(request, reply, proto::MakeResponse(request, Stats()));
-    case MessageType::kUpload:
-      return HandleUpload(std::move(request), std::move(h), std::move(reply));
-    case MessageType::kQuery:
-      return HandleQuery(std::move(request), std::move(h), std::move(reply));
-    case MessageType::kDescribe:
-      return HandleDescribe(std::move(request), std::move(reply));
-    case MessageType::kQuerySequence:
-      return HandleQuerySequence(std::move(request), std::move(h), std::move(reply));
+    case MessageType::kStats: return Finish(request, reply, proto::MakeResponse(request, Stats()));
+    case MessageType::kUpload: return HandleUpload(std::move(request), std::move(h), std::move(reply));
+    case MessageType::kQuery: return HandleQuery(std::move(request), std::move(h), std::move(reply));
+    case MessageType::kDescribe: return HandleDescribe(std::move(request), std::move(reply));
+    case MessageType::kQuerySequence: return HandleQuerySequence(std::move(request), std::move(h), std::move(reply));
     default:
-      return Fail(request, reply, errc::kUnknownMessage,
-                  "unknown message type 0x" + [&] {
-                    char b[8];
-                    std::snprintf(b, sizeof b, "%02x", request.type);
-                    return std::string(b);
-                  }());
+      return Fail(
+          request, reply, errc::kUnknownMessage, "unknown message type 0x" + [&] {
+            char b[8];
+            std::snprintf(b, sizeof b, "%02x", request.type);
+            return std::string(b);
+          }());
   }
 }
 
 void RequestHandler::DescribeImages(Frame request, Reply reply, std::vector<Slice> slices, DescribedThen then) {
   for (const auto& sl : slices)
     if (sl.size == 0) return Fail(request, reply, errc::kBadImage, "body is empty: send the encoded image bytes");
-  OnWorkPool(std::move(request), std::move(reply), [this, slices = std::move(slices), then = std::move(then)](
-                                                        Frame& request, Reply& reply) {
-    const bool one = slices.size() == 1;
-    // A full queue would refuse these anyway: say so before decoding anything.
-    if (pool_->queued() + slices.size() > options_.inference.queue_capacity)
-      return Fail(request, reply, errc::kOverloaded, "inference queue is full; retry later");
-    std::vector<std::vector<float>> inputs;
-    int64_t pixels = 0;  // decoded by this request so far
-    for (size_t i = 0; i < slices.size(); ++i) {
-      const std::string frame = one ? std::string() : "frame " + std::to_string(i) + ": ";
-      const char* data = request.body.data() + slices[i].offset;
-      inference::ImageHeader header;
-      std::string why;
-      if (!InspectWithinLimits(data, slices[i].size, &header, &why))
-        return Fail(request, reply, errc::kBadImage, frame + why);
-      pixels += header.width * header.height;
-      if (pixels > kMaxRequestPixelsFactor * options_.max_image_pixels)
-        return Fail(request, reply, errc::kBadImage,
-                    frame + "the request's images add up to more than " + std::to_string(kMaxRequestPixelsFactor) +
-                        " x --max-image-pixels; send smaller frames");
-      inputs.emplace_back();
-      if (!DecodeForModel(data, slices[i].size, header, &inputs.back(), &why))
-        return Fail(request, reply, errc::kBadImage, frame + why);
-    }
-    // Every image is submitted; the last answer (or refusal) finishes the request.
-    struct Gather {
-      Frame header_only;
-      Reply reply;
-      DescribedThen then;
-      std::mutex mu;
-      std::vector<std::vector<float>> out;
-      size_t left = 0;
-      std::string code, message;  // the first failure
-    };
-    auto g = std::make_shared<Gather>();
-    g->header_only = Frame{request.type, request.flags, request.request_id, {}, {}};
-    g->reply = std::move(reply);
-    g->then = std::move(then);
-    g->out.resize(inputs.size());
-    g->left = inputs.size();
-    auto done = [this, g](size_t i, const char* code, const std::string& message, std::vector<float> d) {
-      bool last = false;
-      {
-        std::lock_guard<std::mutex> lock(g->mu);
-        if (code && g->code.empty()) g->code = code, g->message = message;
-        if (!code) g->out[i] = std::move(d);
-        last = --g->left == 0;
-      }
-      if (!last) return;
-      boost::asio::post(work_, [this, g]() {
-        try {
-          if (!g->code.empty()) return Fail(g->header_only, g->reply, g->code, g->message);
-          g->then(std::move(g->out), g->reply);
-        } catch (const std::exception& e) {
-          if (g->reply) Fail(g->header_only, g->reply, errc::kInternal, std::string("internal error: ") + e.what());
+  OnWorkPool(
+      std::move(request), std::move(reply),
+      [this, slices = std::move(slices), then = std::move(then)](Frame& request, Reply& reply) {
+        const bool one = slices.size() == 1;
+        // A full queue would refuse these anyway: say so before decoding anything.
+        if (pool_->queued() + slices.size() > options_.inference.queue_capacity)
+          return Fail(request, reply, errc::kOverloaded, "inference queue is full; retry later");
+        std::vector<std::vector<float>> inputs;
+        int64_t pixels = 0;  // decoded by this request so far
+        for (size_t i = 0; i < slices.size(); ++i) {
+          const std::string frame = one ? std::string() : "frame " + std::to_string(i) + ": ";
+          const char* data = request.body.data() + slices[i].offset;
+          inference::ImageHeader header;
+          std::string why;
+          if (!InspectWithinLimits(data, slices[i].size, &header, &why))
+            return Fail(request, reply, errc::kBadImage, frame + why);
+          pixels += header.width * header.height;
+          if (pixels > kMaxRequestPixelsFactor * options_.max_image_pixels)
+            return Fail(request, reply, errc::kBadImage,
+                        frame + "the request's images add up to more than " + std::to_string(kMaxRequestPixelsFactor) +
+                            " x --max-image-pixels; send smaller frames");
+          inputs.emplace_back();
+          if (!DecodeForModel(data, slices[i].size, header, &inputs.back(), &why))
+            return Fail(request, reply, errc::kBadImage, frame + why);
+        }
+        // Every image is submitted; the last answer (or refusal) finishes the request.
+        struct Gather {
+          Frame header_only;
+          Reply reply;
+          DescribedThen then;
+          std::mutex mu;
+          std::vector<std::vector<float>> out;
+          size_t left = 0;
+          std::string code, message;  // the first failure
+        };
+        auto g = std::make_shared<Gather>();
+        g->header_only = Frame{request.type, request.flags, request.request_id, {}, {}};
+        g->reply = std::move(reply);
+        g->then = std::move(then);
+        g->out.resize(inputs.size());
+        g->left = inputs.size();
+        auto done = [this, g](size_t i, const char* code, const std::string& message, std::vector<float> d) {
+          bool last = false;
+          {
+            std::lock_guard<std::mutex> lock(g->mu);
+            if (code && g->code.empty()) g->code = code, g->message = message;
+            if (!code) g->out[i] = std::move(d);
+            last = --g->left == 0;
+          }
+          if (!last) return;
+          boost::asio::post(work_, [this, g]() {
+            try {
+              if (!g->code.empty()) return Fail(g->header_only, g->reply, g->code, g->message);
+              g->then(std::move(g->out), g->reply);
+            } catch (const std::exception& e) {
+              if (g->reply) Fail(g->header_only, g->reply, errc::kInternal, std::string("internal error: ") + e.what());
+            }
+          });
+        };
+        for (size_t i = 0; i < inputs.size(); ++i) {
+          bool queued =
+              pool_->Submit(std::move(inputs[i]), [done, i](bool ok, std::vector<float> d, const std::string& err) {
+                done(i, ok ? nullptr : errc::kInternal, err, std::move(d));
+              });
+          if (!queued) done(i, errc::kOverloaded, "inference queue is full; retry later", {});
         }
       });
-    };
-    for (size_t i = 0; i < inputs.size(); ++i) {
-      bool queued = pool_->Submit(std::move(inputs[i]), [done, i](bool ok, std::vector<float> d, const std::string& err) {
-        done(i, ok ? nullptr : errc::kInternal, err, std::move(d));
-      });
-      if (!queued) done(i, errc::kOverloaded, "inference queue is full; retry later", {});
-    }
-  });
 }
 
 bool RequestHandler::InspectWithinLimits(const char* data, size_t size, inference::ImageHeader* header,
@@ -667,10 +679,9 @@ bool RequestHandler::DescribeBlocking(const std::string& bytes, std::vector<floa
 
 void RequestHandler::DescribeThen(Frame request, Reply reply, std::function<void(std::vector<float>, Reply&)> then) {
   std::vector<Slice> whole{{0, request.body.size()}};
-  DescribeImages(std::move(request), std::move(reply), std::move(whole),
-                 [then = std::move(then)](std::vector<std::vector<float>> d, Reply& reply) {
-                   then(std::move(d.front()), reply);
-                 });
+  DescribeImages(
+      std::move(request), std::move(reply), std::move(whole),
+      [then = std::move(then)](std::vector<std::vector<float>> d, Reply& reply) { then(std::move(d.front()), reply); });
 }
 
 void RequestHandler::HandleUpload(Frame request, nlohmann::json h, Reply reply) {
@@ -678,7 +689,8 @@ void RequestHandler::HandleUpload(Frame request, nlohmann::json h, Reply reply) 
   int64_t seq = -1;
   double timestamp = NAN;
   if (!Required(h, "map", &map, &why) || !Required(h, "traversal", &traversal, &why) ||
-      !Optional(h, "name", &name, &why) || !Optional(h, "seq", &seq, &why) || !Optional(h, "timestamp", &timestamp, &why))
+      !Optional(h, "name", &name, &why) || !Optional(h, "seq", &seq, &why) ||
+      !Optional(h, "timestamp", &timestamp, &why))
     return Fail(request, reply, errc::kBadRequest, why);
   auto meta_it = h.find("meta");
   if (meta_it != h.end() && !meta_it->is_null() && !meta_it->is_object())
@@ -738,9 +750,8 @@ void RequestHandler::HandleQuery(Frame request, nlohmann::json h, Reply reply) {
   double max_distance = -1;
   if (!Required(h, "map", &map, &why) || !Optional(h, "k", &spec.k, &why) ||
       !Optional(h, "exclude_traversals", &spec.exclude_traversals, &why) ||
-      !Optional(h, "traversals", &spec.traversals, &why) ||
-      !Optional(h, "max_distance", &max_distance, &why) || !Optional(h, "descriptor", &by_descriptor, &why) ||
-      !ParseFilters(h, &spec, &why))
+      !Optional(h, "traversals", &spec.traversals, &why) || !Optional(h, "max_distance", &max_distance, &why) ||
+      !Optional(h, "descriptor", &by_descriptor, &why) || !ParseFilters(h, &spec, &why))
     return Fail(request, reply, errc::kBadRequest, why);
   if (spec.k < 1 || spec.k > options_.max_k)
     return Fail(request, reply, errc::kBadRequest, "k must be between 1 and " + std::to_string(options_.max_k));
@@ -772,9 +783,8 @@ void RequestHandler::HandleQuery(Frame request, nlohmann::json h, Reply reply) {
     return;
   }
   const Frame header_only{request.type, request.flags, request.request_id, {}, {}};
-  DescribeThen(std::move(request), std::move(reply), [header_only, search](std::vector<float> d, Reply& reply) {
-    search(header_only, std::move(d), reply);
-  });
+  DescribeThen(std::move(request), std::move(reply),
+               [header_only, search](std::vector<float> d, Reply& reply) { search(header_only, std::move(d), reply); });
 }
 
 void RequestHandler::HandleDescribe(Frame request, Reply reply) {
@@ -831,9 +841,11 @@ void RequestHandler::HandleQuerySequence(Frame request, nlohmann::json h, Reply 
     }
     std::vector<float> d;
     if (!proto::DecodeDescriptor(request.body.substr(slice.offset, slice.size), &d) || d.empty())
-      return Fail(request, reply, errc::kBadDescriptor, where + "descriptor length is not a positive multiple of 4 bytes");
+      return Fail(request, reply, errc::kBadDescriptor,
+                  where + "descriptor length is not a positive multiple of 4 bytes");
     for (float v : d)
-      if (!std::isfinite(v)) return Fail(request, reply, errc::kBadDescriptor, where + "descriptor holds a non-finite value");
+      if (!std::isfinite(v))
+        return Fail(request, reply, errc::kBadDescriptor, where + "descriptor holds a non-finite value");
     given[i] = std::move(d);
   }
   if (offset != request.body.size())
@@ -843,7 +855,7 @@ void RequestHandler::HandleQuerySequence(Frame request, nlohmann::json h, Reply 
   proto::Error e;
   if (!registry_->CheckUsable(map, &e)) return Fail(request, reply, e.code, e.message);
   auto search = [this, map, spec, given = std::move(given)](const Frame& req, std::vector<std::vector<float>> described,
-                                                          Reply& reply) {
+                                                            Reply& reply) {
     std::vector<std::vector<float>> window;
     size_t next_described = 0;
     for (const auto& g : given) window.push_back(g ? *g : std::move(described[next_described++]));
@@ -872,9 +884,8 @@ void RequestHandler::HandleQuerySequence(Frame request, nlohmann::json h, Reply 
                                proto::EncodeDescriptor(all)));
   };
   if (images.empty()) {
-    OnWorkPool(std::move(request), std::move(reply), [search](Frame& request, Reply& reply) {
-      search(request, {}, reply);
-    });
+    OnWorkPool(std::move(request), std::move(reply),
+               [search](Frame& request, Reply& reply) { search(request, {}, reply); });
     return;
   }
   const Frame header_only{request.type, request.flags, request.request_id, {}, {}};
@@ -903,10 +914,13 @@ nlohmann::json RequestHandler::Stats() {
     if (statm >> pages_total >> pages_resident) j["rss_bytes"] = int64_t(pages_resident) * sysconf(_SC_PAGESIZE);
   }
   j["inflight"] = inflight_.load() - 1;  // not counting this stats request
-  j["inference"] = {{"images", ps.images},   {"batches", ps.batches},
+  j["inference"] = {{"images", ps.images},
+                    {"batches", ps.batches},
                     {"mean_batch", ps.batches ? double(ps.images) / ps.batches : 0.0},
-                    {"queued", ps.queued},   {"rejected_overloaded", ps.rejected},
-                    {"failures", ps.failures}, {"workers", pool_->workers()},
+                    {"queued", ps.queued},
+                    {"rejected_overloaded", ps.rejected},
+                    {"failures", ps.failures},
+                    {"workers", pool_->workers()},
                     {"engine", inference::EngineName(pool_->describer().engine())},
                     {"max_batch", options_.inference.max_batch}};
   j["maps"] = registry_->map_count();

@@ -24,9 +24,9 @@ namespace revisit::server {
 
 // What one connection has proven: the token presented in its hello (with an auth file).
 struct Session {
-  std::string token;                              // as sent in hello; empty before
-  std::shared_ptr<const AuthTable> table;         // the table `principal` was found in
-  std::shared_ptr<const Principal> principal;     // null: not (or no longer) authenticated
+  std::string token;                           // as sent in hello; empty before
+  std::shared_ptr<const AuthTable> table;      // the table `principal` was found in
+  std::shared_ptr<const Principal> principal;  // null: not (or no longer) authenticated
 };
 
 class RequestHandler {
@@ -69,7 +69,8 @@ class RequestHandler {
   void Dispatch(proto::Frame request, Session* session, Reply& reply);
   // With authentication: false after answering unauthorized/forbidden (logged with the token's
   // name) when the session may not send this request. *who names the session for logs.
-  bool Authorize(const proto::Frame& request, Session* session, const nlohmann::json& h, Reply& reply, std::string* who);
+  bool Authorize(const proto::Frame& request, Session* session, const nlohmann::json& h, Reply& reply,
+                 std::string* who);
   void Finish(const proto::Frame& request, Reply& reply, proto::Frame response);
   void Fail(const proto::Frame& request, Reply& reply, const std::string& code, const std::string& message);
   void HandleUpload(proto::Frame request, nlohmann::json header, Reply reply);

@@ -53,8 +53,7 @@ void Server::Start() {
     spdlog::info("inference on XNNPACK: {} workers, {:.0f} MFLOP per image, within {:.1e} of OpenCV dnn",
                  pool_->workers(), 2e-6 * static_cast<double>(net.macs_per_image()), net.engine_difference());
   else if (!net.fallback_reason().empty())
-    spdlog::info("inference on OpenCV dnn ({} workers): XNNPACK not used: {}", pool_->workers(),
-                 net.fallback_reason());
+    spdlog::info("inference on OpenCV dnn ({} workers): XNNPACK not used: {}", pool_->workers(), net.fallback_reason());
   else
     spdlog::info("inference on OpenCV dnn ({} workers)", pool_->workers());
 
@@ -76,8 +75,8 @@ void Server::Start() {
       ::close(lock_fd_);
       lock_fd_ = -1;
       if (err == EWOULDBLOCK)
-        throw std::runtime_error("database " + options_.db_path + " is already served by another revisitd (" + lock_path +
-                                 " is locked); stop it first, or give this one another --db");
+        throw std::runtime_error("database " + options_.db_path + " is already served by another revisitd (" +
+                                 lock_path + " is locked); stop it first, or give this one another --db");
       throw std::runtime_error("cannot lock " + lock_path + ": " + std::strerror(err));
     }
   }
@@ -85,12 +84,16 @@ void Server::Start() {
   db_ = storage::Database::Open(options_.db_path, &st);
   if (!db_) throw std::runtime_error(st.message);
   if (db_->migrated_duplicates() > 0)
-    spdlog::warn("schema 3: {} place(s) shared a seq with an earlier place of their traversal; they were moved to "
-                 "the end of it (see map info)", db_->migrated_duplicates());
+    spdlog::warn(
+        "schema 3: {} place(s) shared a seq with an earlier place of their traversal; they were moved to "
+        "the end of it (see map info)",
+        db_->migrated_duplicates());
   registry_ = std::make_unique<MapRegistry>(db_.get(), identity, spec.descriptor_dim, options_.index,
                                             [](LogLevel level, const std::string& m) {
-                                              if (level == LogLevel::kWarning) spdlog::warn("{}", m);
-                                              else spdlog::info("{}", m);
+                                              if (level == LogLevel::kWarning)
+                                                spdlog::warn("{}", m);
+                                              else
+                                                spdlog::info("{}", m);
                                             });
   std::string error;
   if (!registry_->LoadAll(&error)) throw std::runtime_error("cannot load maps from " + options_.db_path + ": " + error);
@@ -118,7 +121,9 @@ void Server::Start() {
   if (!ec) acceptor_.set_option(asio::ip::tcp::acceptor::reuse_address(true), ec);
   if (!ec) acceptor_.bind(ep, ec);
   if (!ec) acceptor_.listen(asio::socket_base::max_listen_connections, ec);
-  if (ec) throw std::runtime_error("cannot listen on " + options_.host + ":" + std::to_string(options_.port) + ": " + ec.message());
+  if (ec)
+    throw std::runtime_error("cannot listen on " + options_.host + ":" + std::to_string(options_.port) + ": " +
+                             ec.message());
   port_ = acceptor_.local_endpoint().port();
   if (!options_.http_host.empty()) {
     http_ = std::make_unique<HttpEndpoint>(
@@ -185,8 +190,9 @@ void Server::Accept() {
       auto c = std::make_shared<Connection>(std::move(s), handler_.get(), options_, tls_.get());
       {
         std::lock_guard<std::mutex> lock(conn_mu_);
-        connections_.erase(std::remove_if(connections_.begin(), connections_.end(), [](auto& w) { return w.expired(); }),
-                           connections_.end());
+        connections_.erase(
+            std::remove_if(connections_.begin(), connections_.end(), [](auto& w) { return w.expired(); }),
+            connections_.end());
         connections_.push_back(c);
       }
       c->Start();

@@ -10,9 +10,7 @@ namespace revisit::storage {
 
 namespace {
 
-double Now() {
-  return std::chrono::duration<double>(std::chrono::system_clock::now().time_since_epoch()).count();
-}
+double Now() { return std::chrono::duration<double>(std::chrono::system_clock::now().time_since_epoch()).count(); }
 
 // RAII prepared statement.
 class Stmt {
@@ -20,11 +18,26 @@ class Stmt {
   Stmt(sqlite3* db, const char* sql) : db_(db) { rc_ = sqlite3_prepare_v2(db, sql, -1, &s_, nullptr); }
   ~Stmt() { sqlite3_finalize(s_); }
   bool ok() const { return rc_ == SQLITE_OK; }
-  Stmt& Bind(int i, int64_t v) { sqlite3_bind_int64(s_, i, v); return *this; }
-  Stmt& Bind(int i, double v) { sqlite3_bind_double(s_, i, v); return *this; }
-  Stmt& Bind(int i, const std::string& v) { sqlite3_bind_text(s_, i, v.data(), int(v.size()), SQLITE_TRANSIENT); return *this; }
-  Stmt& BindBlob(int i, const void* p, size_t n) { sqlite3_bind_blob(s_, i, p, int(n), SQLITE_TRANSIENT); return *this; }
-  Stmt& BindNull(int i) { sqlite3_bind_null(s_, i); return *this; }
+  Stmt& Bind(int i, int64_t v) {
+    sqlite3_bind_int64(s_, i, v);
+    return *this;
+  }
+  Stmt& Bind(int i, double v) {
+    sqlite3_bind_double(s_, i, v);
+    return *this;
+  }
+  Stmt& Bind(int i, const std::string& v) {
+    sqlite3_bind_text(s_, i, v.data(), int(v.size()), SQLITE_TRANSIENT);
+    return *this;
+  }
+  Stmt& BindBlob(int i, const void* p, size_t n) {
+    sqlite3_bind_blob(s_, i, p, int(n), SQLITE_TRANSIENT);
+    return *this;
+  }
+  Stmt& BindNull(int i) {
+    sqlite3_bind_null(s_, i);
+    return *this;
+  }
   int Step() { return rc_ = sqlite3_step(s_); }
   int64_t Int(int c) { return sqlite3_column_int64(s_, c); }
   double Double(int c) { return sqlite3_column_double(s_, c); }
@@ -65,7 +78,9 @@ void AdviseHugePages(void* data, size_t bytes) {
 // Rolls back unless committed: a failure midway leaves nothing half-written.
 class Transaction {
  public:
-  explicit Transaction(sqlite3* db) : db_(db) { ok_ = sqlite3_exec(db, "BEGIN IMMEDIATE", nullptr, nullptr, nullptr) == SQLITE_OK; }
+  explicit Transaction(sqlite3* db) : db_(db) {
+    ok_ = sqlite3_exec(db, "BEGIN IMMEDIATE", nullptr, nullptr, nullptr) == SQLITE_OK;
+  }
   ~Transaction() {
     if (ok_ && !done_) sqlite3_exec(db_, "ROLLBACK", nullptr, nullptr, nullptr);
   }
@@ -119,9 +134,11 @@ CREATE TABLE IF NOT EXISTS index_blobs (
 
 std::unique_ptr<Database> Database::Open(const std::string& path, Status* status) {
   sqlite3* db = nullptr;
-  int rc = sqlite3_open_v2(path.c_str(), &db, SQLITE_OPEN_READWRITE | SQLITE_OPEN_CREATE | SQLITE_OPEN_FULLMUTEX, nullptr);
+  int rc =
+      sqlite3_open_v2(path.c_str(), &db, SQLITE_OPEN_READWRITE | SQLITE_OPEN_CREATE | SQLITE_OPEN_FULLMUTEX, nullptr);
   if (rc != SQLITE_OK) {
-    *status = Status::Error(StatusCode::kStorageError, "cannot open database " + path + ": " + (db ? sqlite3_errmsg(db) : "out of memory"));
+    *status = Status::Error(StatusCode::kStorageError,
+                            "cannot open database " + path + ": " + (db ? sqlite3_errmsg(db) : "out of memory"));
     sqlite3_close(db);
     return nullptr;
   }
@@ -159,7 +176,8 @@ Status Database::ExecForTest(const std::string& sql) {
 Status Database::Migrate() {
   std::lock_guard<std::mutex> lock(mu_);
   Transaction tx(db_);
-  if (!tx.ok()) return Status::Error(StatusCode::kStorageError, std::string("cannot start migration: ") + sqlite3_errmsg(db_));
+  if (!tx.ok())
+    return Status::Error(StatusCode::kStorageError, std::string("cannot start migration: ") + sqlite3_errmsg(db_));
   Status s = Exec(kSchema);
   if (!s.ok) return s;
   int version = 0;
@@ -169,7 +187,8 @@ Status Database::Migrate() {
   }
   if (version > kSchemaVersion)
     return Status::Error(StatusCode::kStorageError, "database schema version " + std::to_string(version) +
-                                              " is newer than this build supports (" + std::to_string(kSchemaVersion) + ")");
+                                                        " is newer than this build supports (" +
+                                                        std::to_string(kSchemaVersion) + ")");
   if (version < kSchemaVersion) {
     // Version 0 -> 1: the tables above (a new file gets them at once). Later steps, in order:
     // 1 -> 2: places remember the SHA-256 of their image (an upload retried under the same
@@ -216,7 +235,8 @@ Status Database::Migrate() {
     up.Bind(1, std::to_string(kSchemaVersion));
     if (up.Step() != SQLITE_DONE) return up.Error("cannot record schema version");
   }
-  if (!tx.Commit()) return Status::Error(StatusCode::kStorageError, std::string("migration commit failed: ") + sqlite3_errmsg(db_));
+  if (!tx.Commit())
+    return Status::Error(StatusCode::kStorageError, std::string("migration commit failed: ") + sqlite3_errmsg(db_));
   return Status::Ok();
 }
 
@@ -254,34 +274,40 @@ Status Database::GetMap(const std::string& name, MapRow* out) {
 Status Database::DeleteMap(const std::string& name) {
   std::lock_guard<std::mutex> lock(mu_);
   Transaction tx(db_);
-  if (!tx.ok()) return Status::Error(StatusCode::kStorageError, std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
+  if (!tx.ok())
+    return Status::Error(StatusCode::kStorageError, std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
   Stmt s(db_, "DELETE FROM maps WHERE name = ?");
   s.Bind(1, name);
   if (s.Step() != SQLITE_DONE) return s.Error("cannot delete map");
   if (sqlite3_changes(db_) == 0) return Status::Error(StatusCode::kNotFound, "no map named '" + name + "'");
-  if (!tx.Commit()) return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
+  if (!tx.Commit())
+    return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
   return Status::Ok();
 }
 
 Status Database::AddPlace(PlaceRow* place, const float* descriptor, int dim, const std::string* image) {
   std::lock_guard<std::mutex> lock(mu_);
   Transaction tx(db_);
-  if (!tx.ok()) return Status::Error(StatusCode::kStorageError, std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
+  if (!tx.ok())
+    return Status::Error(StatusCode::kStorageError, std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
   Status st = InsertPlaceLocked(place, descriptor, dim, image);
   if (!st.ok) return st;
-  if (!tx.Commit()) return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
+  if (!tx.Commit())
+    return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
   return Status::Ok();
 }
 
 Status Database::AddPlaces(std::vector<PlaceRow>* places, const float* descriptors, int dim) {
   std::lock_guard<std::mutex> lock(mu_);
   Transaction tx(db_);
-  if (!tx.ok()) return Status::Error(StatusCode::kStorageError, std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
+  if (!tx.ok())
+    return Status::Error(StatusCode::kStorageError, std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
   for (size_t i = 0; i < places->size(); ++i) {
     Status st = InsertPlaceLocked(&(*places)[i], descriptors + i * static_cast<size_t>(dim), dim, nullptr);
     if (!st.ok) return st;  // the transaction rolls back
   }
-  if (!tx.Commit()) return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
+  if (!tx.Commit())
+    return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
   return Status::Ok();
 }
 
@@ -298,14 +324,22 @@ Status Database::InsertPlaceLocked(PlaceRow* place, const float* descriptor, int
   }
   {
     Stmt ins(db_,
-             "INSERT INTO places(map_id, traversal_id, seq, name, timestamp, meta, image_sha256) VALUES (?, ?, ?, ?, ?, ?, ?)");
+             "INSERT INTO places(map_id, traversal_id, seq, name, timestamp, meta, image_sha256) VALUES (?, ?, ?, ?, "
+             "?, ?, ?)");
     ins.Bind(1, place->map_id).Bind(2, traversal_id).Bind(3, place->seq).Bind(4, place->name);
-    if (place->timestamp) ins.Bind(5, *place->timestamp); else ins.BindNull(5);
+    if (place->timestamp)
+      ins.Bind(5, *place->timestamp);
+    else
+      ins.BindNull(5);
     ins.Bind(6, place->meta_json);
-    if (place->image_sha256.empty()) ins.BindNull(7); else ins.Bind(7, place->image_sha256);
+    if (place->image_sha256.empty())
+      ins.BindNull(7);
+    else
+      ins.Bind(7, place->image_sha256);
     const int rc = ins.Step();
     if (rc == SQLITE_CONSTRAINT)
-      return Status::Error(StatusCode::kSeqTaken, "traversal '" + place->traversal + "' already has seq " + std::to_string(place->seq));
+      return Status::Error(StatusCode::kSeqTaken,
+                           "traversal '" + place->traversal + "' already has seq " + std::to_string(place->seq));
     if (rc != SQLITE_DONE) return ins.Error("cannot insert place");
     place->id = sqlite3_last_insert_rowid(db_);
   }
@@ -355,7 +389,8 @@ Status Database::LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::
     const void* data = s.BlobData(6, &bytes);
     if (bytes != sizeof(float) * size_t(dim) || !data)
       return Status::Error(StatusCode::kStorageError, "descriptor of place " + std::to_string(p.id) + " has " +
-                                                std::to_string(bytes) + " bytes, expected " + std::to_string(4 * dim));
+                                                          std::to_string(bytes) + " bytes, expected " +
+                                                          std::to_string(4 * dim));
     const float* f = static_cast<const float*>(data);
     descriptors->insert(descriptors->end(), f, f + dim);
     places->push_back(std::move(p));
@@ -369,7 +404,8 @@ Status Database::DeletePlaces(int64_t map_id, const std::string& traversal, std:
   std::lock_guard<std::mutex> lock(mu_);
   deleted->clear();
   Transaction tx(db_);
-  if (!tx.ok()) return Status::Error(StatusCode::kStorageError, std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
+  if (!tx.ok())
+    return Status::Error(StatusCode::kStorageError, std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
   int64_t traversal_id = 0;
   {
     Stmt q(db_, "SELECT id FROM traversals WHERE map_id = ? AND name = ?");
@@ -385,9 +421,11 @@ Status Database::DeletePlaces(int64_t map_id, const std::string& traversal, std:
     while (q.Step() == SQLITE_ROW) deleted->push_back(q.Int(0));
   }
   if (deleted->empty() && seq)
-    return Status::Error(StatusCode::kNotFound, "traversal '" + traversal + "' has no place at seq " + std::to_string(*seq));
+    return Status::Error(StatusCode::kNotFound,
+                         "traversal '" + traversal + "' has no place at seq " + std::to_string(*seq));
   {
-    Stmt d(db_, seq ? "DELETE FROM places WHERE traversal_id = ? AND seq = ?" : "DELETE FROM places WHERE traversal_id = ?");
+    Stmt d(db_,
+           seq ? "DELETE FROM places WHERE traversal_id = ? AND seq = ?" : "DELETE FROM places WHERE traversal_id = ?");
     d.Bind(1, traversal_id);
     if (seq) d.Bind(2, *seq);
     if (d.Step() != SQLITE_DONE) return d.Error("cannot delete places");
@@ -397,7 +435,8 @@ Status Database::DeletePlaces(int64_t map_id, const std::string& traversal, std:
     d.Bind(1, traversal_id).Bind(2, traversal_id);
     if (d.Step() != SQLITE_DONE) return d.Error("cannot delete traversal");
   }
-  if (!tx.Commit()) return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
+  if (!tx.Commit())
+    return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
   return Status::Ok();
 }
 
@@ -406,12 +445,14 @@ Status Database::GetDescriptor(int64_t place_id, int dim, std::vector<float>* ou
   Stmt s(db_, "SELECT data FROM descriptors WHERE place_id = ?");
   s.Bind(1, place_id);
   const int rc = s.Step();
-  if (rc == SQLITE_DONE) return Status::Error(StatusCode::kNotFound, "no descriptor for place " + std::to_string(place_id));
+  if (rc == SQLITE_DONE)
+    return Status::Error(StatusCode::kNotFound, "no descriptor for place " + std::to_string(place_id));
   if (rc != SQLITE_ROW) return s.Error("cannot read descriptor");
   const std::string blob = s.Blob(0);
   if (blob.size() != sizeof(float) * size_t(dim))
     return Status::Error(StatusCode::kStorageError, "descriptor of place " + std::to_string(place_id) + " has " +
-                                              std::to_string(blob.size()) + " bytes, expected " + std::to_string(4 * dim));
+                                                        std::to_string(blob.size()) + " bytes, expected " +
+                                                        std::to_string(4 * dim));
   const float* f = reinterpret_cast<const float*>(blob.data());
   out->assign(f, f + dim);
   return Status::Ok();
@@ -428,8 +469,10 @@ Status Database::SetImageHash(int64_t place_id, const std::string& image_sha256)
 std::vector<TraversalCount> Database::Traversals(int64_t map_id) {
   std::lock_guard<std::mutex> lock(mu_);
   std::vector<TraversalCount> out;
-  Stmt s(db_, "SELECT t.name, COUNT(p.id), MIN(p.seq), MAX(p.seq) FROM traversals t LEFT JOIN places p ON p.traversal_id = t.id "
-              "WHERE t.map_id = ? GROUP BY t.id ORDER BY t.id");
+  Stmt s(db_,
+         "SELECT t.name, COUNT(p.id), MIN(p.seq), MAX(p.seq) FROM traversals t LEFT JOIN places p ON p.traversal_id = "
+         "t.id "
+         "WHERE t.map_id = ? GROUP BY t.id ORDER BY t.id");
   s.Bind(1, map_id);
   while (s.Step() == SQLITE_ROW)
     out.push_back({s.Text(0), s.Int(1), s.IsNull(2) ? -1 : s.Int(2), s.IsNull(3) ? -1 : s.Int(3)});
@@ -438,7 +481,9 @@ std::vector<TraversalCount> Database::Traversals(int64_t map_id) {
 
 int64_t Database::MaxSeq(int64_t map_id, const std::string& traversal) {
   std::lock_guard<std::mutex> lock(mu_);
-  Stmt s(db_, "SELECT MAX(p.seq) FROM places p JOIN traversals t ON t.id = p.traversal_id WHERE t.map_id = ? AND t.name = ?");
+  Stmt s(
+      db_,
+      "SELECT MAX(p.seq) FROM places p JOIN traversals t ON t.id = p.traversal_id WHERE t.map_id = ? AND t.name = ?");
   s.Bind(1, map_id).Bind(2, traversal);
   if (s.Step() != SQLITE_ROW || s.IsNull(0)) return -1;
   return s.Int(0);
@@ -471,8 +516,9 @@ void Database::Checkpoint() {
 
 Status Database::ImageStats(int64_t map_id, int64_t* count, int64_t* bytes) {
   std::lock_guard<std::mutex> lock(mu_);
-  Stmt s(db_, "SELECT COUNT(*), COALESCE(SUM(LENGTH(i.data)), 0) FROM images i JOIN places p ON p.id = i.place_id "
-              "WHERE p.map_id = ?");
+  Stmt s(db_,
+         "SELECT COUNT(*), COALESCE(SUM(LENGTH(i.data)), 0) FROM images i JOIN places p ON p.id = i.place_id "
+         "WHERE p.map_id = ?");
   s.Bind(1, map_id);
   if (s.Step() != SQLITE_ROW) return s.Error("cannot count images");
   *count = s.Int(0);
@@ -488,8 +534,9 @@ Status Database::ForEachImage(int64_t map_id, const std::function<Status(int64_t
     std::string data;
     {
       std::lock_guard<std::mutex> lock(mu_);
-      Stmt s(db_, "SELECT i.place_id, i.data FROM images i JOIN places p ON p.id = i.place_id "
-                  "WHERE p.map_id = ? AND i.place_id > ? ORDER BY i.place_id LIMIT 1");
+      Stmt s(db_,
+             "SELECT i.place_id, i.data FROM images i JOIN places p ON p.id = i.place_id "
+             "WHERE p.map_id = ? AND i.place_id > ? ORDER BY i.place_id LIMIT 1");
       s.Bind(1, map_id).Bind(2, after);
       const int rc = s.Step();
       if (rc == SQLITE_DONE) return Status::Ok();
@@ -507,7 +554,8 @@ Status Database::ReplaceDescriptors(int64_t map_id, const std::string& model_ide
                                     const std::vector<int64_t>& ids, const std::vector<float>& rows) {
   std::lock_guard<std::mutex> lock(mu_);
   Transaction tx(db_);
-  if (!tx.ok()) return Status::Error(StatusCode::kStorageError, std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
+  if (!tx.ok())
+    return Status::Error(StatusCode::kStorageError, std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
   for (size_t i = 0; i < ids.size(); ++i) {
     Stmt up(db_, "UPDATE descriptors SET data = ? WHERE place_id = ?");
     up.BindBlob(1, rows.data() + i * size_t(dim), sizeof(float) * size_t(dim)).Bind(2, ids[i]);
@@ -523,7 +571,8 @@ Status Database::ReplaceDescriptors(int64_t map_id, const std::string& model_ide
     del.Bind(1, map_id);
     if (del.Step() != SQLITE_DONE) return del.Error("cannot drop the saved index");
   }
-  if (!tx.Commit()) return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
+  if (!tx.Commit())
+    return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
   return Status::Ok();
 }
 

@@ -16,9 +16,9 @@
 #include <unistd.h>
 
 #include <atomic>
-#include <cstring>
 #include <chrono>
 #include <cstdio>
+#include <cstring>
 #include <filesystem>
 #include <mutex>
 #include <random>
@@ -44,8 +44,9 @@ struct Child {
 // Starts revisitd on `db` with port 0 and reads the port from its log.
 Child Start(const std::string& bin, const std::string& model, const std::string& db, const std::string& log) {
   Child c;
-  std::vector<std::string> args = {bin, "--listen", "127.0.0.1:0", "--db", db, "--model", model,
-                                   "--index-save-interval", "1", "--log-level", "info"};
+  std::vector<std::string> args = {bin, "--listen",    "127.0.0.1:0", "--db",
+                                   db,  "--model",     model,         "--index-save-interval",
+                                   "1", "--log-level", "info"};
   std::vector<char*> argv;
   for (auto& a : args) argv.push_back(a.data());
   argv.push_back(nullptr);
@@ -53,7 +54,8 @@ Child Start(const std::string& bin, const std::string& model, const std::string&
   posix_spawn_file_actions_init(&fa);
   posix_spawn_file_actions_addopen(&fa, 1, log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
   posix_spawn_file_actions_adddup2(&fa, 1, 2);
-  if (posix_spawn(&c.pid, bin.c_str(), &fa, nullptr, argv.data(), environ) != 0) throw std::runtime_error("spawn failed");
+  if (posix_spawn(&c.pid, bin.c_str(), &fa, nullptr, argv.data(), environ) != 0)
+    throw std::runtime_error("spawn failed");
   posix_spawn_file_actions_destroy(&fa);
   for (int i = 0; i < 600 && c.port == 0; ++i) {
     std::this_thread::sleep_for(std::chrono::milliseconds(50));
@@ -78,14 +80,17 @@ void Stop(Child& c, int sig) {
   waitpid(c.pid, &status, 0);
 }
 
-std::string Image(int64_t seq) { return revisit::testing::Jpeg(revisit::testing::PlaceImage(static_cast<int>(seq) + 5000)); }
+std::string Image(int64_t seq) {
+  return revisit::testing::Jpeg(revisit::testing::PlaceImage(static_cast<int>(seq) + 5000));
+}
 
 std::string IntegrityCheck(const std::string& db) {
   sqlite3* raw = nullptr;
   if (sqlite3_open_v2(db.c_str(), &raw, SQLITE_OPEN_READONLY, nullptr) != SQLITE_OK) return "cannot open";
   sqlite3_stmt* st = nullptr;
   std::string result = "no result";
-  if (sqlite3_prepare_v2(raw, "PRAGMA integrity_check", -1, &st, nullptr) == SQLITE_OK && sqlite3_step(st) == SQLITE_ROW)
+  if (sqlite3_prepare_v2(raw, "PRAGMA integrity_check", -1, &st, nullptr) == SQLITE_OK &&
+      sqlite3_step(st) == SQLITE_ROW)
     result = reinterpret_cast<const char*>(sqlite3_column_text(st, 0));
   sqlite3_finalize(st);
   sqlite3_close(raw);
@@ -101,7 +106,8 @@ int main(int argc, char** argv) {
   }
   const std::string bin = argv[1], model = argv[2];
   const int trials = std::atoi(argv[3]);
-  const fs::path dir = argc > 4 ? fs::path(argv[4]) : fs::temp_directory_path() / ("revisit_crash_" + std::to_string(getpid()));
+  const fs::path dir =
+      argc > 4 ? fs::path(argv[4]) : fs::temp_directory_path() / ("revisit_crash_" + std::to_string(getpid()));
   fs::remove_all(dir);
   fs::create_directories(dir);
   const std::string db = (dir / "crash.db").string(), log = (dir / "revisitd.log").string();
@@ -129,7 +135,11 @@ int main(int argc, char** argv) {
       c.UploadMany(
           "m", 2000,
           [&](size_t i) {
-            return revisit::client::PlaceUpload{"t", "p.jpg", first + static_cast<int64_t>(i), {}, nlohmann::json::object(),
+            return revisit::client::PlaceUpload{"t",
+                                                "p.jpg",
+                                                first + static_cast<int64_t>(i),
+                                                {},
+                                                nlohmann::json::object(),
                                                 Image(first + static_cast<int64_t>(i))};
           },
           [&](size_t i, const revisit::client::UploadResult& r) {
@@ -182,15 +192,16 @@ int main(int argc, char** argv) {
     const std::string integrity = IntegrityCheck(db);
     const bool ok = lost == 0 && index_ok && integrity == "ok";
     failures += ok ? 0 : 1;
-    std::printf("trial %2d: killed after %3d ms, %4zu acknowledged (%zu in all), %lld places, index %lld points (%s), "
-                "lost %d, integrity %s%s\n",
-                trial, delay_ms, acked.size(), acked_all.size(), static_cast<long long>(places),
-                static_cast<long long>(points), state.c_str(), lost, integrity.c_str(), ok ? "" : "  FAILED");
+    std::printf(
+        "trial %2d: killed after %3d ms, %4zu acknowledged (%zu in all), %lld places, index %lld points (%s), "
+        "lost %d, integrity %s%s\n",
+        trial, delay_ms, acked.size(), acked_all.size(), static_cast<long long>(places), static_cast<long long>(points),
+        state.c_str(), lost, integrity.c_str(), ok ? "" : "  FAILED");
     std::fflush(stdout);
   }
   std::printf("%d passed, %d failed\n", trials - failures, failures);
-  std::printf("crash test: %d trials, %zu uploads acknowledged, every one found after restart: %s\n", trials, total_acked,
-              failures == 0 ? "yes" : "NO");
+  std::printf("crash test: %d trials, %zu uploads acknowledged, every one found after restart: %s\n", trials,
+              total_acked, failures == 0 ? "yes" : "NO");
   if (failures == 0) fs::remove_all(dir);
   return failures == 0 ? 0 : 1;
 }

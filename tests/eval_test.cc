@@ -75,8 +75,8 @@ TEST(EvalMetrics, recall_at_k_on_hand_made_rankings) {
 
 TEST(EvalMetrics, ranking_from_matrix_breaks_ties_by_smaller_reference) {
   // 3 references x 2 queries, row-major: distances[r * 2 + q].
-  std::vector<float> d = {0.5f, 0.2f,   //
-                          0.5f, 0.9f,   //
+  std::vector<float> d = {0.5f, 0.2f,  //
+                          0.5f, 0.9f,  //
                           0.1f, 0.2f};
   auto r = RankFromMatrix(d, 3, 2, 3);
   ASSERT_EQ(r[0].size(), 3u);
@@ -239,13 +239,15 @@ class EvalRun : public ::testing::Test {
     ctx_.reference = {(dir_ / "ref").string(), revisit::ListImages((dir_ / "ref").string())};
     ctx_.query = {(dir_ / "qry").string(), revisit::ListImages((dir_ / "qry").string())};
     ctx_.gt = AlignedGroundTruth(kPlaces, kPlaces, 0);
-    ctx_.description = {{"reference", ctx_.reference.dir}, {"query", ctx_.query.dir}, {"tolerance", 0},
-                        {"ground_truth", "alignment"}};
+    ctx_.description = {
+        {"reference", ctx_.reference.dir}, {"query", ctx_.query.dir}, {"tolerance", 0}, {"ground_truth", "alignment"}};
     options_.timing_images = 4;
   }
   void TearDown() override { fs::remove_all(dir_); }
 
-  MethodResult RunSpec(const std::string& spec) { return MakeMethod(spec, options_)->Run(ctx_.reference, ctx_.query, options_); }
+  MethodResult RunSpec(const std::string& spec) {
+    return MakeMethod(spec, options_)->Run(ctx_.reference, ctx_.query, options_);
+  }
 
   fs::path dir_;
   EvalContext ctx_;
@@ -367,7 +369,8 @@ TEST_F(EvalRun, a_running_server_map_scores_like_the_same_model_locally) {
   // and the same sequence scores (on a map this small the server normalises over every place,
   // as the evaluator does, and every place is in each frame's shortlist).
   const SequenceSettings seq{4, 0.5, 2.0};
-  MethodResult remote_seq = MakeServerMethod(address, "synthetic", "ref", seq)->Run(ctx_.reference, ctx_.query, options_);
+  MethodResult remote_seq =
+      MakeServerMethod(address, "synthetic", "ref", seq)->Run(ctx_.reference, ctx_.query, options_);
   MethodResult local_seq = SequenceResult(local, kPlaces, kPlaces, seq, options_.keep);
   EXPECT_EQ(remote_seq.label, "server:synthetic+seq4");
   EXPECT_EQ(local_seq.label, "shipped+seq4");

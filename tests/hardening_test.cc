@@ -11,8 +11,8 @@
 #include <future>
 #include <thread>
 
-#include <boost/asio.hpp>
 #include <gtest/gtest.h>
+#include <boost/asio.hpp>
 
 #include "client/revisit_client.h"
 #include "common/sha256.h"
@@ -133,7 +133,11 @@ TEST_F(Hardening, delete_map_while_uploads_are_pipelined_never_deadlocks) {
       c.UploadMany(
           "m", 120,
           [](size_t i) {
-            return revisit::client::PlaceUpload{"t", "p.jpg", static_cast<int64_t>(i), {}, nlohmann::json::object(),
+            return revisit::client::PlaceUpload{"t",
+                                                "p.jpg",
+                                                static_cast<int64_t>(i),
+                                                {},
+                                                nlohmann::json::object(),
                                                 Jpeg(PlaceImage(static_cast<int>(i % 7)))};
           },
           [&](size_t, const revisit::client::UploadResult& r) { (r.ok ? ok : gone) += 1; }, 32);
@@ -270,8 +274,7 @@ TEST_F(Hardening, buffered_request_bytes_stay_within_the_server_budget) {
     senders.emplace_back([&] {
       Raw raw(port_);
       std::string all;
-      for (uint32_t i = 1; i <= 24; ++i)
-        all += Frame(MessageType::kQuery, i, "{\"map\":\"m\",\"k\":1}", padded);
+      for (uint32_t i = 1; i <= 24; ++i) all += Frame(MessageType::kQuery, i, "{\"map\":\"m\",\"k\":1}", padded);
       std::thread writer([&] { raw.Send(all); });
       answered += static_cast<int>(raw.Read(24).size());
       writer.join();
@@ -294,8 +297,12 @@ TEST_F(Hardening, a_client_that_never_reads_its_replies_holds_bounded_memory) {
   c.UploadMany(
       "m", 100,
       [](size_t i) {
-        return revisit::client::PlaceUpload{"t", "p.jpg", static_cast<int64_t>(i), {},
-                                            {{"pad", std::string(3000, 'x')}}, Jpeg(PlaceImage(static_cast<int>(i)))};
+        return revisit::client::PlaceUpload{"t",
+                                            "p.jpg",
+                                            static_cast<int64_t>(i),
+                                            {},
+                                            {{"pad", std::string(3000, 'x')}},
+                                            Jpeg(PlaceImage(static_cast<int>(i)))};
       },
       [](size_t, const revisit::client::UploadResult& r) { ASSERT_TRUE(r.ok); }, 16);
   const auto d = c.Describe(Jpeg(PlaceImage(5)));
@@ -391,7 +398,8 @@ TEST_F(Hardening, integers_must_be_json_integers_in_range) {
   const std::string img = Jpeg(PlaceImage(2));
   const auto q = uint8_t(MessageType::kQuery);
   const auto up = uint8_t(MessageType::kUpload);
-  for (nlohmann::json k : {nlohmann::json(4294967297ULL), nlohmann::json(2.9), nlohmann::json(true), nlohmann::json(-1)})
+  for (nlohmann::json k :
+       {nlohmann::json(4294967297ULL), nlohmann::json(2.9), nlohmann::json(true), nlohmann::json(-1)})
     EXPECT_EQ(CodeOf([&] { c.Call(q, {{"map", "m"}, {"k", k}}, img); }), "bad_request") << k;
   for (nlohmann::json seq : {nlohmann::json(1.5), nlohmann::json(9223372036854775807LL), nlohmann::json("3")})
     EXPECT_EQ(CodeOf([&] { c.Call(up, {{"map", "m"}, {"traversal", "t"}, {"seq", seq}}, img); }), "bad_request") << seq;
@@ -436,7 +444,9 @@ TEST_F(Hardening, running_out_of_file_descriptors_backs_off_instead_of_spinning)
   getrusage(RUSAGE_SELF, &before);
   std::this_thread::sleep_for(std::chrono::seconds(1));
   getrusage(RUSAGE_SELF, &after);
-  auto cpu = [](const rusage& u) { return u.ru_utime.tv_sec + u.ru_stime.tv_sec + (u.ru_utime.tv_usec + u.ru_stime.tv_usec) / 1e6; };
+  auto cpu = [](const rusage& u) {
+    return u.ru_utime.tv_sec + u.ru_stime.tv_sec + (u.ru_utime.tv_usec + u.ru_stime.tv_usec) / 1e6;
+  };
   const double used = cpu(after) - cpu(before);
   clients.clear();
   ASSERT_EQ(setrlimit(RLIMIT_NOFILE, &old), 0);
@@ -469,8 +479,8 @@ TEST_F(Hardening, tokens_grant_rights_per_map_and_a_reload_revokes_them) {
            "\"\nmaps = " + maps + "\n";
   };
   const fs::path auth = dir_ / "auth.toml";
-  std::ofstream(auth) << entry("viewer", reader, "read", "[\"campus\"]") << entry("robot7", writer, "write", "[\"campus\"]")
-                      << entry("ops", admin, "admin", "[\"*\"]");
+  std::ofstream(auth) << entry("viewer", reader, "read", "[\"campus\"]")
+                      << entry("robot7", writer, "write", "[\"campus\"]") << entry("ops", admin, "admin", "[\"*\"]");
   options_.auth_file = auth.string();
   StartServer();
   const std::string img = Jpeg(PlaceImage(4));
@@ -493,7 +503,10 @@ TEST_F(Hardening, tokens_grant_rights_per_map_and_a_reload_revokes_them) {
   Client viewer = Connect(reader);
   EXPECT_EQ(viewer.Query("campus", img, {1}).size(), 1u);
   EXPECT_EQ(CodeOf([&] { viewer.Query("lab", img, {1}); }), "forbidden");
-  EXPECT_EQ(CodeOf([&] { viewer.Upload("campus", {"t", "b.jpg", 1, {}, nlohmann::json::object(), img}); }), "forbidden");
+  EXPECT_EQ(CodeOf([&] {
+              viewer.Upload("campus", {"t", "b.jpg", 1, {}, nlohmann::json::object(), img});
+            }),
+            "forbidden");
   EXPECT_EQ(CodeOf([&] { viewer.DeletePlaces("campus", "t"); }), "forbidden");
   auto maps = viewer.ListMaps();
   ASSERT_EQ(maps.size(), 1u);
@@ -502,7 +515,10 @@ TEST_F(Hardening, tokens_grant_rights_per_map_and_a_reload_revokes_them) {
   // The writer's token is removed and the file reloaded: its open connection loses its rights.
   std::ofstream(auth) << entry("viewer", reader, "read", "[\"campus\"]") << entry("ops", admin, "admin", "[\"*\"]");
   server_->ReloadAuth();
-  EXPECT_EQ(CodeOf([&] { robot.Upload("campus", {"t", "c.jpg", 2, {}, nlohmann::json::object(), img}); }), "unauthorized");
+  EXPECT_EQ(CodeOf([&] {
+              robot.Upload("campus", {"t", "c.jpg", 2, {}, nlohmann::json::object(), img});
+            }),
+            "unauthorized");
   EXPECT_EQ(viewer.Query("campus", img, {1}).size(), 1u);
   // A broken file leaves the tokens in force.
   std::ofstream(auth) << "[[token]\nname = ";
@@ -546,11 +562,15 @@ TEST_F(Hardening, number_fields_refuse_booleans_and_absurd_values) {
   const auto qs = uint8_t(MessageType::kQuerySequence);
   const auto d = revisit::proto::EncodeDescriptor(c.Describe(Jpeg(PlaceImage(1))));
   const nlohmann::json frames = nlohmann::json::array({{{"type", "descriptor"}, {"bytes", d.size()}}});
-  EXPECT_EQ(CodeOf([&] { c.Call(qs, {{"map", "m"}, {"velocity", {true, true}}, {"frames", frames}}, d); }), "bad_request");
+  EXPECT_EQ(CodeOf([&] {
+              c.Call(qs, {{"map", "m"}, {"velocity", {true, true}}, {"frames", frames}}, d);
+            }),
+            "bad_request");
   EXPECT_EQ(CodeOf([&] { c.Call(qs, {{"map", "m"}, {"frames", frames}}, d); }), "ok");
   // A null seq is no seq; an enormous max_distance is no cut-off.
   EXPECT_EQ(CodeOf([&] {
-              c.Call(uint8_t(MessageType::kUpload), {{"map", "m"}, {"traversal", "t"}, {"seq", nullptr}}, Jpeg(PlaceImage(2)));
+              c.Call(uint8_t(MessageType::kUpload), {{"map", "m"}, {"traversal", "t"}, {"seq", nullptr}},
+                     Jpeg(PlaceImage(2)));
             }),
             "ok");
   EXPECT_EQ(c.QueryDescriptor("m", c.Describe(Jpeg(PlaceImage(1))), {.k = 5, .max_distance = 1e38f}).size(), 2u);

@@ -28,13 +28,15 @@ void ExpectSame(const Frame& a, const Frame& b) {
 }  // namespace
 
 TEST(Frame, round_trips_every_message_type) {
-  const MessageType types[] = {MessageType::kHello, MessageType::kCreateMap, MessageType::kListMaps,
+  const MessageType types[] = {MessageType::kHello,   MessageType::kCreateMap, MessageType::kListMaps,
                                MessageType::kMapInfo, MessageType::kDeleteMap, MessageType::kUpload,
-                               MessageType::kQuery, MessageType::kDescribe, MessageType::kStats, MessageType::kError};
+                               MessageType::kQuery,   MessageType::kDescribe,  MessageType::kStats,
+                               MessageType::kError};
   uint32_t id = 1;
   for (MessageType t : types) {
     for (uint8_t bit : {uint8_t(0), kResponseBit}) {
-      Frame f = Sample(uint8_t(t) | bit, id++ * 0x01010101u, R"({"map":"campus","k":10})", std::string("\0\xff\x01", 3));
+      Frame f =
+          Sample(uint8_t(t) | bit, id++ * 0x01010101u, R"({"map":"campus","k":10})", std::string("\0\xff\x01", 3));
       std::string bytes = EncodeFrame(f);
       DecodeResult r = DecodeFrame(bytes.data(), bytes.size());
       ASSERT_EQ(r.status, DecodeStatus::kFrame) << MessageName(f.type);

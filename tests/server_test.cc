@@ -8,14 +8,14 @@
 #include <random>
 #include <thread>
 
-#include <boost/asio.hpp>
 #include <gtest/gtest.h>
-#include <opencv2/imgcodecs.hpp>
-#include <opencv2/imgproc.hpp>
 #include <openssl/evp.h>
 #include <openssl/pem.h>
 #include <openssl/x509v3.h>
 #include <sqlite3.h>
+#include <boost/asio.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
 
 #include "client/revisit_client.h"
 #include "proto/frame.h"
@@ -109,7 +109,6 @@ class ServerTest : public revisit::testing::LoopbackServerTest {
         [&](size_t, const revisit::client::UploadResult& r) { failures += r.ok ? 0 : 1; });
     ASSERT_EQ(failures, 0);
   }
-
 };
 
 }  // namespace
@@ -317,8 +316,12 @@ TEST_F(ServerTest, retried_uploads_are_recognised_and_taken_seqs_refused) {
   c.UploadMany(
       "m", 15,
       [&](size_t i) {
-        return revisit::client::PlaceUpload{"day", "place" + std::to_string(i) + ".jpg", static_cast<int64_t>(i), {},
-                                            nlohmann::json::object(), Jpeg(PlaceImage(static_cast<int>(i)))};
+        return revisit::client::PlaceUpload{"day",
+                                            "place" + std::to_string(i) + ".jpg",
+                                            static_cast<int64_t>(i),
+                                            {},
+                                            nlohmann::json::object(),
+                                            Jpeg(PlaceImage(static_cast<int>(i)))};
       },
       [&](size_t i, const revisit::client::UploadResult& r) { results[i] = r; });
   for (size_t i = 0; i < 15; ++i) {
@@ -332,8 +335,9 @@ TEST_F(ServerTest, retried_uploads_are_recognised_and_taken_seqs_refused) {
   EXPECT_EQ(c.MapInfo("m")["places"], 15);
   EXPECT_EQ(c.Stats()["inference"]["images"], described + 5);  // retries skip inference
   // Another image under a taken seq is refused, and nothing changes.
-  const std::string why =
-      ExpectCode("place_exists", [&] { c.Upload("m", {"day", "other.jpg", 3, {}, nlohmann::json::object(), Jpeg(PlaceImage(77))}); });
+  const std::string why = ExpectCode("place_exists", [&] {
+    c.Upload("m", {"day", "other.jpg", 3, {}, nlohmann::json::object(), Jpeg(PlaceImage(77))});
+  });
   EXPECT_NE(why.find("seq 3"), std::string::npos) << why;
   EXPECT_EQ(c.MapInfo("m")["places"], 15);
   // The same seq in another traversal is another place.
@@ -342,7 +346,9 @@ TEST_F(ServerTest, retried_uploads_are_recognised_and_taken_seqs_refused) {
   std::vector<revisit::client::UploadResult> twins(2);
   c.UploadMany(
       "m", 2,
-      [&](size_t) { return revisit::client::PlaceUpload{"day", "p20.jpg", 20, {}, nlohmann::json::object(), Jpeg(PlaceImage(20))}; },
+      [&](size_t) {
+        return revisit::client::PlaceUpload{"day", "p20.jpg", 20, {}, nlohmann::json::object(), Jpeg(PlaceImage(20))};
+      },
       [&](size_t i, const revisit::client::UploadResult& r) { twins[i] = r; });
   ASSERT_TRUE(twins[0].ok && twins[1].ok);
   EXPECT_EQ(twins[0].place_id, twins[1].place_id);
@@ -388,7 +394,9 @@ TEST_F(ServerTest, places_stored_before_image_hashes_are_recognised_by_their_des
   EXPECT_TRUE(second.duplicate);
   EXPECT_EQ(second.place_id, first.place_id);
   EXPECT_EQ(c.Stats()["inference"]["images"], described + 1);  // its hash is known now
-  ExpectCode("place_exists", [&] { c.Upload("m", {"day", "other.jpg", 1, {}, nlohmann::json::object(), Jpeg(PlaceImage(9))}); });
+  ExpectCode("place_exists", [&] {
+    c.Upload("m", {"day", "other.jpg", 1, {}, nlohmann::json::object(), Jpeg(PlaceImage(9))});
+  });
   EXPECT_EQ(c.MapInfo("m")["places"], 4);
 }
 
@@ -506,8 +514,14 @@ TEST_F(ServerTest, stale_index_is_rebuilt_and_foreign_model_maps_refused) {
   // some other model.
   sqlite3* db;
   ASSERT_EQ(sqlite3_open(options_.db_path.c_str(), &db), SQLITE_OK);
-  ASSERT_EQ(sqlite3_exec(db, "DELETE FROM places WHERE id = (SELECT MAX(id) FROM places WHERE map_id = (SELECT id FROM maps WHERE name='a'))", nullptr, nullptr, nullptr), SQLITE_OK);
-  ASSERT_EQ(sqlite3_exec(db, "UPDATE maps SET model_identity='0123456789abcdef' WHERE name='b'", nullptr, nullptr, nullptr), SQLITE_OK);
+  ASSERT_EQ(sqlite3_exec(db,
+                         "DELETE FROM places WHERE id = (SELECT MAX(id) FROM places WHERE map_id = (SELECT id FROM "
+                         "maps WHERE name='a'))",
+                         nullptr, nullptr, nullptr),
+            SQLITE_OK);
+  ASSERT_EQ(
+      sqlite3_exec(db, "UPDATE maps SET model_identity='0123456789abcdef' WHERE name='b'", nullptr, nullptr, nullptr),
+      SQLITE_OK);
   sqlite3_close(db);
   StartServer();
   Client c = Connect();
@@ -580,14 +594,18 @@ TEST_F(ServerTest, places_added_after_the_saved_index_are_found_after_a_restart)
 TEST_F(ServerTest, full_queue_answers_overloaded_and_keeps_serving) {
   Client c = StartWithOneSlotQueue();
   // One at a time: with a queue of one, pipelined uploads could themselves be refused.
-  for (int i = 0; i < 2; ++i) c.Upload("m", {"t", "place" + std::to_string(i) + ".jpg", i, {}, nlohmann::json::object(), Jpeg(PlaceImage(i))});
+  for (int i = 0; i < 2; ++i)
+    c.Upload("m", {"t", "place" + std::to_string(i) + ".jpg", i, {}, nlohmann::json::object(), Jpeg(PlaceImage(i))});
   const std::string img = Jpeg(PlaceImage(1));
   c.SetOverloadRetries(0);  // see every refusal
-  auto results = c.QueryMany("m", 60, [&](size_t) { return img; }, {1}, 60);
+  auto results = c.QueryMany(
+      "m", 60, [&](size_t) { return img; }, {1}, 60);
   int ok = 0, overloaded = 0;
   for (auto& r : results) {
-    if (r.ok) ++ok;
-    else if (r.error_code == "overloaded") ++overloaded;
+    if (r.ok)
+      ++ok;
+    else if (r.error_code == "overloaded")
+      ++overloaded;
   }
   EXPECT_EQ(ok + overloaded, 60);
   EXPECT_GT(overloaded, 0);
@@ -605,14 +623,16 @@ TEST_F(ServerTest, client_resends_overloaded_requests_until_they_are_served) {
   c.UploadMany(
       "m", 20,
       [&](size_t i) {
-        return revisit::client::PlaceUpload{"t", "p" + std::to_string(i) + ".jpg", static_cast<int64_t>(i), {},
-                                            nlohmann::json::object(), Jpeg(PlaceImage(static_cast<int>(i)))};
+        return revisit::client::PlaceUpload{
+            "t", "p" + std::to_string(i) + ".jpg", static_cast<int64_t>(i),
+            {},  nlohmann::json::object(),         Jpeg(PlaceImage(static_cast<int>(i)))};
       },
       [&](size_t, const revisit::client::UploadResult& r) { failures += r.ok ? 0 : 1; }, 20);
   EXPECT_EQ(failures, 0);
   EXPECT_EQ(c.MapInfo("m")["places"], 20);
   const std::string img = Jpeg(PlaceImage(7));
-  auto results = c.QueryMany("m", 30, [&](size_t) { return img; }, {1}, 30);
+  auto results = c.QueryMany(
+      "m", 30, [&](size_t) { return img; }, {1}, 30);
   for (auto& r : results) {
     ASSERT_TRUE(r.ok) << r.error_code;
     EXPECT_EQ(r.candidates[0].seq, 7);
@@ -622,7 +642,8 @@ TEST_F(ServerTest, client_resends_overloaded_requests_until_they_are_served) {
 
 TEST(ServerStart, refuses_a_model_whose_sidecar_disagrees) {
   fs::path dir = revisit::testing::FreshTempDir("revisit_badmodel");
-  fs::copy_file(std::string(REVISIT_SOURCE_DIR) + "/models/default.onnx", dir / "m.onnx", fs::copy_options::overwrite_existing);
+  fs::copy_file(std::string(REVISIT_SOURCE_DIR) + "/models/default.onnx", dir / "m.onnx",
+                fs::copy_options::overwrite_existing);
   nlohmann::json side = nlohmann::json::parse(std::ifstream(std::string(REVISIT_SOURCE_DIR) + "/models/default.json"));
   side["output"]["dim"] = 64;
   std::ofstream(dir / "m.json") << side.dump();
@@ -747,9 +768,9 @@ TEST_F(ServerTest, sequence_window_describes_each_frame_once_and_follows_speed_g
 
   // The robot came from somewhere the map has never been: frames before the traversal's
   // first place are left out of the path.
-  auto start = c.QuerySequence("m", Images({Jpeg(PlaceImage(900)), Jpeg(PlaceImage(901)), Revisits({0})[0],
-                                            Revisits({1})[0], Revisits({2})[0]}),
-                               {.k = 1, .traversals = {"ref"}});
+  auto start = c.QuerySequence(
+      "m", Images({Jpeg(PlaceImage(900)), Jpeg(PlaceImage(901)), Revisits({0})[0], Revisits({1})[0], Revisits({2})[0]}),
+      {.k = 1, .traversals = {"ref"}});
   ASSERT_EQ(start.candidates.size(), 1u);
   EXPECT_EQ(start.candidates[0].seq, 2);
   EXPECT_EQ(start.candidates[0].frames_matched, 3);
@@ -771,9 +792,9 @@ TEST_F(ServerTest, malformed_sequence_queries_get_typed_errors_and_the_connectio
   const std::string img = Jpeg(PlaceImage(1));
   const auto type = uint8_t(revisit::proto::MessageType::kQuerySequence);
   auto frames1 = nlohmann::json::array({{{"type", "image"}, {"bytes", img.size()}}});
-  ExpectCode("bad_request", [&] { c.Call(type, {{"map", "m"}}, img); });                          // no frames
+  ExpectCode("bad_request", [&] { c.Call(type, {{"map", "m"}}, img); });  // no frames
   ExpectCode("bad_request", [&] { c.Call(type, {{"map", "m"}, {"frames", nlohmann::json::array()}}); });
-  ExpectCode("bad_request", [&] { c.Call(type, {{"map", "m"}, {"frames", frames1}}, img + "x"); });  // bytes short
+  ExpectCode("bad_request", [&] { c.Call(type, {{"map", "m"}, {"frames", frames1}}, img + "x"); });      // bytes short
   ExpectCode("bad_request", [&] { c.Call(type, {{"map", "m"}, {"frames", frames1}}, img.substr(1)); });  // past body
   ExpectCode("bad_request", [&] {
     c.Call(type, {{"map", "m"}, {"frames", {{{"type", "video"}, {"bytes", img.size()}}}}}, img);
@@ -848,8 +869,12 @@ TEST_F(ServerTest, position_and_time_filters_apply_inside_the_search) {
   UploadPlaces(c, "m", "ref", 20);  // meta x = seq, y = 0.5; no timestamps
   // Places with GPS and capture times.
   for (int i = 0; i < 6; ++i)
-    c.Upload("m", {"gps", "g" + std::to_string(i) + ".jpg", i, 1000.0 + 60 * i,
-                   {{"lat", 59.91 + 0.001 * i}, {"lon", 10.75}}, Jpeg(PlaceImage(300 + i))});
+    c.Upload("m", {"gps",
+                   "g" + std::to_string(i) + ".jpg",
+                   i,
+                   1000.0 + 60 * i,
+                   {{"lat", 59.91 + 0.001 * i}, {"lon", 10.75}},
+                   Jpeg(PlaceImage(300 + i))});
   const std::string probe = Jpeg(Revisit(PlaceImage(3), 3));
   // Near x = 15: the place the image shows (3) is outside, so the answer is its neighbours there.
   revisit::client::QueryOptions near;
@@ -884,14 +909,17 @@ TEST_F(ServerTest, position_and_time_filters_apply_inside_the_search) {
   revisit::client::SequenceOptions so;
   so.k = 3;
   so.near = revisit::client::NearFilter{15, 0.5, 2.5, false};
-  const auto seq = c.QuerySequence("m", {{Jpeg(Revisit(PlaceImage(14), 1)), {}}, {Jpeg(Revisit(PlaceImage(15), 2)), {}}}, so);
+  const auto seq =
+      c.QuerySequence("m", {{Jpeg(Revisit(PlaceImage(14), 1)), {}}, {Jpeg(Revisit(PlaceImage(15), 2)), {}}}, so);
   ASSERT_FALSE(seq.candidates.empty());
   for (const auto& h : seq.candidates) EXPECT_NEAR(h.meta["x"].get<double>(), 15, 2.5);
   EXPECT_EQ(seq.candidates[0].seq, 15);
   // Malformed filters are refused.
   const auto q = uint8_t(revisit::proto::MessageType::kQuery);
   ExpectCode("bad_request", [&] { c.Call(q, {{"map", "m"}, {"near", {{"x", 1}, {"radius", 2}}}}, probe); });
-  ExpectCode("bad_request", [&] { c.Call(q, {{"map", "m"}, {"near", {{"lat", 95}, {"lon", 0}, {"radius", 2}}}}, probe); });
+  ExpectCode("bad_request", [&] {
+    c.Call(q, {{"map", "m"}, {"near", {{"lat", 95}, {"lon", 0}, {"radius", 2}}}}, probe);
+  });
   ExpectCode("bad_request", [&] { c.Call(q, {{"map", "m"}, {"time", {{"from", "noon"}}}}, probe); });
 }
 
@@ -915,7 +943,8 @@ TEST_F(ServerTest, a_map_that_keeps_images_moves_to_a_new_model_without_re_uploa
   // The server now runs "another model": the maps' recorded identity no longer matches.
   sqlite3* db;
   ASSERT_EQ(sqlite3_open(options_.db_path.c_str(), &db), SQLITE_OK);
-  ASSERT_EQ(sqlite3_exec(db, "UPDATE maps SET model_identity='0123456789abcdef'", nullptr, nullptr, nullptr), SQLITE_OK);
+  ASSERT_EQ(sqlite3_exec(db, "UPDATE maps SET model_identity='0123456789abcdef'", nullptr, nullptr, nullptr),
+            SQLITE_OK);
   ASSERT_EQ(sqlite3_exec(db, "UPDATE descriptors SET data = zeroblob(512)", nullptr, nullptr, nullptr), SQLITE_OK);
   sqlite3_close(db);
   StartServer();
@@ -969,5 +998,6 @@ TEST_F(ServerTest, large_jpegs_are_decoded_at_reduced_scale_with_nearly_the_same
     between += (full[i] - other_place[i]) * (full[i] - other_place[i]);
   }
   EXPECT_GT(d, 0) << "the reduced decode did not run";
-  EXPECT_LT(std::sqrt(d), 0.1 * std::sqrt(between)) << "reduced " << std::sqrt(d) << " vs another place " << std::sqrt(between);
+  EXPECT_LT(std::sqrt(d), 0.1 * std::sqrt(between))
+      << "reduced " << std::sqrt(d) << " vs another place " << std::sqrt(between);
 }

@@ -202,7 +202,8 @@ TEST_F(StorageTest, interrupted_transaction_leaves_database_consistent) {
   // Make the descriptor insert fail after the place row was written: the whole upload must
   // roll back, leaving no place without a descriptor.
   ASSERT_TRUE(db->ExecForTest("CREATE TRIGGER fail_desc BEFORE INSERT ON descriptors "
-                              "BEGIN SELECT RAISE(ABORT, 'disk full (simulated)'); END;").ok);
+                              "BEGIN SELECT RAISE(ABORT, 'disk full (simulated)'); END;")
+                  .ok);
   PlaceRow bad;
   bad.map_id = m.id, bad.traversal = "t2", bad.name = "lost";
   Status s = db->AddPlace(&bad, d, 2);
@@ -289,7 +290,8 @@ TEST_F(StorageTest, migrates_a_version_1_file_and_keeps_its_places) {
   sqlite3* raw = nullptr;
   ASSERT_EQ(sqlite3_open(path_.c_str(), &raw), SQLITE_OK);
   sqlite3_stmt* st = nullptr;
-  ASSERT_EQ(sqlite3_prepare_v2(raw, "SELECT value FROM meta WHERE key = 'schema_version'", -1, &st, nullptr), SQLITE_OK);
+  ASSERT_EQ(sqlite3_prepare_v2(raw, "SELECT value FROM meta WHERE key = 'schema_version'", -1, &st, nullptr),
+            SQLITE_OK);
   ASSERT_EQ(sqlite3_step(st), SQLITE_ROW);
   EXPECT_EQ(std::string(reinterpret_cast<const char*>(sqlite3_column_text(st, 0))),
             std::to_string(Database::kSchemaVersion));
@@ -308,10 +310,14 @@ TEST_F(StorageTest, schema_3_keeps_one_place_per_seq_and_moves_older_duplicates_
     ASSERT_TRUE(db->AddPlace(&p, d, 2).ok);
     ASSERT_TRUE(db->ExecForTest("DROP INDEX places_one_per_seq").ok);
     ASSERT_TRUE(db->ExecForTest("UPDATE meta SET value='2' WHERE key='schema_version'").ok);
-    ASSERT_TRUE(db->ExecForTest("INSERT INTO places(map_id, traversal_id, seq, name, meta) SELECT map_id, traversal_id, "
-                                "seq, 'dup-' || name, meta FROM places").ok);
-    ASSERT_TRUE(db->ExecForTest("INSERT INTO descriptors SELECT p.id, x'0000803f00000040' FROM places p WHERE p.name LIKE "
-                                "'dup-%'").ok);
+    ASSERT_TRUE(
+        db->ExecForTest("INSERT INTO places(map_id, traversal_id, seq, name, meta) SELECT map_id, traversal_id, "
+                        "seq, 'dup-' || name, meta FROM places")
+            .ok);
+    ASSERT_TRUE(
+        db->ExecForTest("INSERT INTO descriptors SELECT p.id, x'0000803f00000040' FROM places p WHERE p.name LIKE "
+                        "'dup-%'")
+            .ok);
   }
   auto db = Open();
   ASSERT_TRUE(db);

@@ -11,12 +11,12 @@
 #include <opencv2/dnn.hpp>
 
 #include "inference/describer.h"
+#include "tests/test_util.h"
 #include "train/frozen_trunk.h"
 #include "train/net.h"
 #include "train/onnx_blocks.h"
 #include "train/onnx_export.h"
 #include "train/trainer.h"
-#include "tests/test_util.h"
 
 namespace fs = std::filesystem;
 using namespace revisit::train;
@@ -29,7 +29,8 @@ void ExpectOpenCvMatchesTorch(const std::string& arch_name) {
   {
     // Non-zero biases so that a dropped bias would be noticed.
     torch::NoGradGuard g;
-    for (auto& p : net.parameters()) if (p.dim() == 1) p.uniform_(-0.1, 0.1);
+    for (auto& p : net.parameters())
+      if (p.dim() == 1) p.uniform_(-0.1, 0.1);
   }
   const fs::path onnx = revisit::testing::FreshTempDir("revisit_train") / (arch_name + ".onnx");
   ExportModel(net, onnx.string(), {{"test", true}});
@@ -62,7 +63,7 @@ TEST(Architecture, caffenet4_has_the_papers_layers_and_shapes) {
   ASSERT_EQ(shapes.size(), 5u);
   EXPECT_EQ(shapes[0].name, "conv1");
   EXPECT_EQ(shapes[0].weight, (std::vector<int64_t>{96, 3, 11, 11}));
-  EXPECT_EQ(shapes[1].weight, (std::vector<int64_t>{256, 48, 5, 5}));  // group 2
+  EXPECT_EQ(shapes[1].weight, (std::vector<int64_t>{256, 48, 5, 5}));   // group 2
   EXPECT_EQ(shapes[3].weight, (std::vector<int64_t>{384, 192, 3, 3}));  // conv4, group 2
   // 120x160 -> conv1 28x38 -> pool 14x19 -> pool 7x9 (Caffe rounds up)
   EXPECT_EQ(shapes[4].weight, (std::vector<int64_t>{128, 384 * 7 * 9}));
@@ -88,7 +89,8 @@ TEST(CaffeInit, weights_land_in_layers_of_the_same_name) {
   DescriptorNet net(MakeArchitecture("squeezenet_fire5"));
   auto loaded = LoadCaffe(net, (dir / "deploy.prototxt").string(), (dir / "squeezenet_v1.0.caffemodel").string());
   EXPECT_EQ(loaded.size(), 1u + 4 * 3);  // conv1 + fire2..5 x 3 convolutions; fc stays new
-  cv::dnn::Net caffe = cv::dnn::readNetFromCaffe((dir / "deploy.prototxt").string(), (dir / "squeezenet_v1.0.caffemodel").string());
+  cv::dnn::Net caffe =
+      cv::dnn::readNetFromCaffe((dir / "deploy.prototxt").string(), (dir / "squeezenet_v1.0.caffemodel").string());
   for (const std::string name : {"conv1", "fire3/conv3x3_2", "fire5/conv1x1_1"}) {
     cv::Mat w = caffe.getParam(name, 0), b = caffe.getParam(name, 1);
     torch::Tensor tw = net.weight(name).flatten();
@@ -157,7 +159,8 @@ TEST(FrozenTrunk, exported_trunk_plus_head_matches_opencv_trunk_features_through
   for (int i = 0; i < 3; ++i) inputs.push_back(x.data_ptr<float>() + i * x[0].numel());
   cv::Mat feats = features.Describe(inputs), got = model.Describe(inputs);
   torch::Tensor ft = torch::from_blob(feats.ptr<float>(), {3, f}).clone();
-  torch::Tensor expected = torch::nn::functional::normalize(head.Apply(ft), torch::nn::functional::NormalizeFuncOptions().dim(1));
+  torch::Tensor expected =
+      torch::nn::functional::normalize(head.Apply(ft), torch::nn::functional::NormalizeFuncOptions().dim(1));
   double max_diff = 0;
   for (int i = 0; i < 3; ++i)
     for (int j = 0; j < 16; ++j)
@@ -171,7 +174,11 @@ TEST(FrozenTrunk, exported_trunk_plus_head_matches_opencv_trunk_features_through
   const std::vector<int64_t> shape = TrunkOutputShape(trunk);
   ASSERT_EQ(shape.size(), 3u);
   ASSERT_EQ(shape[0] * shape[1] * shape[2], f);
-  auto divisor = [](int64_t n) { for (int d = 2; d <= n; ++d) if (n % d == 0) return d; return 1; };
+  auto divisor = [](int64_t n) {
+    for (int d = 2; d <= n; ++d)
+      if (n % d == 0) return d;
+    return 1;
+  };
   trunk.pool_h = divisor(shape[1]);
   trunk.pool_w = divisor(shape[2]);
   ASSERT_GT(trunk.pool_h * trunk.pool_w, 1);
@@ -186,7 +193,8 @@ TEST(FrozenTrunk, exported_trunk_plus_head_matches_opencv_trunk_features_through
   max_diff = 0;
   for (int i = 0; i < 3; ++i)
     for (int j = 0; j < 16; ++j)
-      max_diff = std::max(max_diff, std::abs(double(got_pooled.at<float>(i, j)) - expected_pooled[i][j].item<double>()));
+      max_diff =
+          std::max(max_diff, std::abs(double(got_pooled.at<float>(i, j)) - expected_pooled[i][j].item<double>()));
   EXPECT_LT(max_diff, 1e-4);
   // Windows that do not tile the map are refused.
   trunk.pool_w = static_cast<int>(shape[2]) + 1;
@@ -371,8 +379,8 @@ TEST(OnnxBlocks, libtorch_runs_the_nodes_between_two_tensors_as_opencv_does) {
   EXPECT_LT((blocks.Forward(stem) - down).abs().max().item<double>(), 1e-4);
 
   // Unsupported or ill-posed stretches are refused before any training.
-  EXPECT_THROW(OnnxBlocks(path, "stem", "out_conv"), std::runtime_error);  // MaxPool in between
-  EXPECT_THROW(OnnxBlocks(path, "block", "stem"), std::runtime_error);     // stem does not depend on block
+  EXPECT_THROW(OnnxBlocks(path, "stem", "out_conv"), std::runtime_error);      // MaxPool in between
+  EXPECT_THROW(OnnxBlocks(path, "block", "stem"), std::runtime_error);         // stem does not depend on block
   EXPECT_THROW(OnnxBlocks(path, "expand_relu", "block"), std::runtime_error);  // the Add also needs "stem"
   EXPECT_THROW(OnnxBlocks(path, "stem", "no_such_tensor"), std::runtime_error);
 }
@@ -394,13 +402,15 @@ TEST(OnnxBlocks, export_writes_the_tuned_weights_back_into_the_trunk) {
   ExportTruncatedWithHead(path, "block", head.weight, head.bias, out, 1, 2, blocks.Weights());
   cv::dnn::Net tuned = cv::dnn::readNet(out);
   torch::Tensor got = ToTorch(OpenCvTensor(tuned, x, "descriptor"));
-  torch::Tensor y = torch::nn::functional::avg_pool2d(blocks.Forward(stem), torch::nn::functional::AvgPool2dFuncOptions({1, 2}));
+  torch::Tensor y =
+      torch::nn::functional::avg_pool2d(blocks.Forward(stem), torch::nn::functional::AvgPool2dFuncOptions({1, 2}));
   y = torch::nn::functional::normalize(y.flatten(1), torch::nn::functional::NormalizeFuncOptions().dim(1));
   EXPECT_LT((got - head.Apply(y)).abs().max().item<double>(), 1e-4);
   // A replacement of the wrong shape, or for a weight the layer does not need, is refused.
   auto bad = blocks.Weights();
   bad.begin()->second = torch::zeros({1});
   EXPECT_THROW(ExportTruncatedWithHead(path, "block", head.weight, head.bias, out, 1, 2, bad), std::runtime_error);
-  EXPECT_THROW(ExportTruncatedWithHead(path, "block", head.weight, head.bias, out, 1, 2, {{"out_conv/W", torch::zeros({4, 8, 1, 1})}}),
+  EXPECT_THROW(ExportTruncatedWithHead(path, "block", head.weight, head.bias, out, 1, 2,
+                                       {{"out_conv/W", torch::zeros({4, 8, 1, 1})}}),
                std::runtime_error);
 }

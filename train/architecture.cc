@@ -49,10 +49,18 @@ Architecture MakeArchitecture(const std::string& name, int dim, int width, int h
   a.spec.descriptor_dim = dim;
   a.spec.l2_normalize = true;
   if (name == "caffenet4") {
-    a.ops = {Conv("conv1", 96, 11, 4), Relu(), Pool(3, 2), Lrn(),
-             Conv("conv2", 256, 5, 1, 2, 2), Relu(), Pool(3, 2), Lrn(),
-             Conv("conv3", 384, 3, 1, 1), Relu(),
-             Conv("conv4", 384, 3, 1, 1, 2), Relu()};
+    a.ops = {Conv("conv1", 96, 11, 4),
+             Relu(),
+             Pool(3, 2),
+             Lrn(),
+             Conv("conv2", 256, 5, 1, 2, 2),
+             Relu(),
+             Pool(3, 2),
+             Lrn(),
+             Conv("conv3", 384, 3, 1, 1),
+             Relu(),
+             Conv("conv4", 384, 3, 1, 1, 2),
+             Relu()};
   } else if (name.rfind("squeezenet_fire", 0) == 0) {
     int last = 0;
     try {
@@ -79,8 +87,8 @@ Architecture MakeArchitecture(const std::string& name, int dim, int width, int h
 std::vector<ParamShape> ParamShapes(const Architecture& arch) {
   std::vector<ParamShape> out;
   int c = 3, h = arch.spec.input_height, w = arch.spec.input_width;
-  auto conv = [&](const std::string& name, int cin, int cout, int k, int s, int p, int g, int ih, int iw,
-                  int* oh, int* ow) {
+  auto conv = [&](const std::string& name, int cin, int cout, int k, int s, int p, int g, int ih, int iw, int* oh,
+                  int* ow) {
     ParamShape ps;
     ps.name = name;
     ps.weight = {cout, cin / g, k, k};
@@ -119,8 +127,7 @@ std::vector<ParamShape> ParamShapes(const Architecture& arch) {
         c = op.out, h = 1, w = 1;
         break;
       }
-      default:
-        break;
+      default: break;
     }
     if (h <= 0 || w <= 0) throw std::invalid_argument("input too small for architecture " + arch.name);
   }

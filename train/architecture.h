@@ -27,7 +27,7 @@ struct Op {
 
 // One convolution's weights as they are named in Caffe and in the exported ONNX file.
 struct ParamShape {
-  std::string name;          // e.g. "conv2" or "fire3/conv1x1_1"
+  std::string name;             // e.g. "conv2" or "fire3/conv1x1_1"
   std::vector<int64_t> weight;  // OIHW, or [out, in] for fc
   int64_t bias = 0;
   bool trunk = true;

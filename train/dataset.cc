@@ -82,8 +82,9 @@ DataSet ReadDataConfig(const nlohmann::json& config, const std::string& base_dir
     if (aligned) {
       for (const auto& t : route.traversals)
         if (t.files.size() != n && !t.files.empty())
-          problems.push_back(route.name + ": alignment claimed but " + t.dir + " has " + std::to_string(t.files.size()) +
-                             " images and " + route.traversals[0].dir + " has " + std::to_string(n));
+          problems.push_back(route.name + ": alignment claimed but " + t.dir + " has " +
+                             std::to_string(t.files.size()) + " images and " + route.traversals[0].dir + " has " +
+                             std::to_string(n));
     }
     for (const auto& t : route.traversals) n = std::min(n, t.files.size());
     std::tie(route.train_begin, route.train_end) = Range(rj, "train", static_cast<int>(n));
@@ -173,8 +174,7 @@ Triplet SampleTriplet(const DataSet& data, std::mt19937& rng) {
     for (int k = 0; k < 100; ++k) {
       t.negative_traversal = pick_t(rng);
       t.negative = pick_i(rng);
-      if (IsNegative(data, t.route, t.anchor_traversal, t.anchor, t.route, t.negative_traversal, t.negative))
-        return t;
+      if (IsNegative(data, t.route, t.anchor_traversal, t.anchor, t.route, t.negative_traversal, t.negative)) return t;
     }
   }
   throw std::runtime_error("cannot sample a triplet: check the radii and train ranges");

@@ -17,20 +17,20 @@ namespace revisit::train {
 struct TraversalData {
   std::string name;
   std::string dir;
-  std::vector<std::string> files;       // full paths, file-name order
-  std::vector<cv::Point2d> positions;   // one per file (see above)
-  std::vector<cv::Mat> images;          // loaded, BGR 8-bit, at the stored size
-  std::vector<bool> blank;              // near-uniform frames (tunnels, lens caps): never anchors
+  std::vector<std::string> files;      // full paths, file-name order
+  std::vector<cv::Point2d> positions;  // one per file (see above)
+  std::vector<cv::Mat> images;         // loaded, BGR 8-bit, at the stored size
+  std::vector<bool> blank;             // near-uniform frames (tunnels, lens caps): never anchors
 };
 
 struct RouteData {
   std::string name;
   std::vector<TraversalData> traversals;
-  double positive_radius = 2;   // same place: position distance <= this
-  double negative_radius = 10;  // other place: position distance > this
-  int train_begin = 0, train_end = 0;  // index range used for training [begin, end)
-  int val_begin = 0, val_end = 0;      // index range held back for validation
-  double weight = 1.0;                 // sampling weight among routes
+  double positive_radius = 2;                         // same place: position distance <= this
+  double negative_radius = 10;                        // other place: position distance > this
+  int train_begin = 0, train_end = 0;                 // index range used for training [begin, end)
+  int val_begin = 0, val_end = 0;                     // index range held back for validation
+  double weight = 1.0;                                // sampling weight among routes
   std::vector<std::pair<int, int>> validation_pairs;  // (reference, query) traversal indices
 };
 

@@ -86,19 +86,26 @@ FeatureCache ComputeFeatures(const FrozenTrunk& trunk, const DataSet& data, cons
         const bool train = i >= route.train_begin && i < route.train_end;
         if (!train && !(i >= route.val_begin && i < route.val_end)) continue;
         for (int c = 0; c <= (train ? copies : 0); ++c)
-          items.push_back({static_cast<int>(r), static_cast<int>(t), i, &route.traversals[t].files[static_cast<size_t>(i)], c});
+          items.push_back(
+              {static_cast<int>(r), static_cast<int>(t), i, &route.traversals[t].files[static_cast<size_t>(i)], c});
       }
   }
   FeatureCache cache;
   for (size_t k = 0; k < items.size(); ++k) {
     const auto key = std::make_tuple(items[k].r, items[k].t, items[k].i);
-    if (items[k].copy == 0) cache.rows[key] = static_cast<int64_t>(k);
-    else cache.copies[key].push_back(static_cast<int64_t>(k));
+    if (items[k].copy == 0)
+      cache.rows[key] = static_cast<int64_t>(k);
+    else
+      cache.copies[key].push_back(static_cast<int64_t>(k));
   }
   // Reuse features computed before for the same trunk, layer, input and images.
-  nlohmann::json key = {{"trunk", fs::absolute(trunk.onnx_path).string()}, {"layer", spec.output_layer},
+  nlohmann::json key = {{"trunk", fs::absolute(trunk.onnx_path).string()},
+                        {"layer", spec.output_layer},
                         {"l2_normalize", spec.l2_normalize},
-                        {"input", spec.ToJson()["input"]}, {"dim", dim}, {"copies", copies}, {"seed", seed},
+                        {"input", spec.ToJson()["input"]},
+                        {"dim", dim},
+                        {"copies", copies},
+                        {"seed", seed},
                         {"augment", {augment.photometric, augment.geometric}}};
   for (const auto& it : items) key["files"].push_back(*it.file);
   const std::string key_path = cache_dir + "/features.json", tensor_path = cache_dir + "/features.pt";
@@ -128,9 +135,10 @@ FeatureCache ComputeFeatures(const FrozenTrunk& trunk, const DataSet& data, cons
         // Deterministic per image and copy, so that a cache rebuilt later holds the same rows.
         std::mt19937 rng(static_cast<uint32_t>(seed * 7919u + (b + k) * 104729u));
         cv::Mat stored;
-        cv::resize(img, stored, cv::Size(spec.input_width * 11 / 10, spec.input_height * 11 / 10), 0, 0, cv::INTER_AREA);
-        inference::PreprocessResized(Augment(stored, spec.input_width, spec.input_height, augment, rng), describer.spec(),
-                                     inputs.data() + k * per);
+        cv::resize(img, stored, cv::Size(spec.input_width * 11 / 10, spec.input_height * 11 / 10), 0, 0,
+                   cv::INTER_AREA);
+        inference::PreprocessResized(Augment(stored, spec.input_width, spec.input_height, augment, rng),
+                                     describer.spec(), inputs.data() + k * per);
       }
       ptrs.push_back(inputs.data() + k * per);
     }
@@ -180,7 +188,7 @@ LinearHead PcaHead(const FeatureCache& cache, const DataSet& data, int dim, floa
   torch::Tensor Q = std::get<0>(torch::linalg_qr(torch::randn({f, k})));
   for (int i = 0; i < 8; ++i) Q = std::get<0>(torch::linalg_qr(Xw.t().mm(Xw.mm(Q))));
   torch::Tensor Y = Xw.mm(Q);
-  auto [evals_k, evecs_k] = torch::linalg_eigh(Y.t().mm(Y), "L");  // ascending
+  auto [evals_k, evecs_k] = torch::linalg_eigh(Y.t().mm(Y), "L");        // ascending
   torch::Tensor top = Q.mm(evecs_k).slice(1, k - dim, k).flip({1}).t();  // [dim, F], largest first
   torch::Tensor lambda = evals_k.slice(0, k - dim, k).flip({0}).clamp_min(evals_k.max().item<double>() * 1e-9);
   const double total_var = Xw.pow(2).sum().item<double>();
@@ -197,7 +205,9 @@ LinearHead PcaHead(const FeatureCache& cache, const DataSet& data, int dim, floa
 
 namespace {
 
-torch::Tensor Describe(const LinearHead& head, const torch::Tensor& x) { return F::normalize(head.Apply(x), F::NormalizeFuncOptions().dim(1)); }
+torch::Tensor Describe(const LinearHead& head, const torch::Tensor& x) {
+  return F::normalize(head.Apply(x), F::NormalizeFuncOptions().dim(1));
+}
 
 // The image or one of its augmented copies, uniformly.
 int64_t SampleRow(const FeatureCache& cache, int r, int t, int i, std::mt19937& rng) {
@@ -290,10 +300,12 @@ std::vector<ValidationResult> TrainHead(LinearHead& head, const FeatureCache& ca
   std::unique_ptr<torch::optim::Optimizer> opt;
   // weight_decay adds wd*w to the gradient: the gradient of lambda*||w||^2 is 2*lambda*w.
   if (o.optimizer == "adam") {
-    opt = std::make_unique<torch::optim::Adam>(groups, torch::optim::AdamOptions(o.lr).weight_decay(2 * o.weight_decay));
+    opt =
+        std::make_unique<torch::optim::Adam>(groups, torch::optim::AdamOptions(o.lr).weight_decay(2 * o.weight_decay));
     if (tuned) static_cast<torch::optim::AdamOptions&>(opt->param_groups()[1].options()).lr(trunk_lr).weight_decay(0);
   } else {
-    opt = std::make_unique<torch::optim::SGD>(groups, torch::optim::SGDOptions(o.lr).momentum(0.9).weight_decay(2 * o.weight_decay));
+    opt = std::make_unique<torch::optim::SGD>(
+        groups, torch::optim::SGDOptions(o.lr).momentum(0.9).weight_decay(2 * o.weight_decay));
     if (tuned) static_cast<torch::optim::SGDOptions&>(opt->param_groups()[1].options()).lr(trunk_lr).weight_decay(0);
   }
   auto current = [&] { return LinearHead{W.detach().clone(), b.detach().clone()}; };
@@ -312,7 +324,8 @@ std::vector<ValidationResult> TrainHead(LinearHead& head, const FeatureCache& ca
     std::vector<int64_t> rows(3 * B);
     for (int k = 0; k < B; ++k) {
       Triplet t = SampleTriplet(data, rng);
-      const ImageRef rr[3] = {{t.route, t.anchor_traversal, t.anchor}, {t.route, t.positive_traversal, t.positive},
+      const ImageRef rr[3] = {{t.route, t.anchor_traversal, t.anchor},
+                              {t.route, t.positive_traversal, t.positive},
                               {t.route, t.negative_traversal, t.negative}};
       for (int j = 0; j < 3; ++j) {
         refs[j * B + k] = rr[j];

@@ -16,8 +16,8 @@
 #include <tuple>
 #include <vector>
 
-#include <nlohmann/json.hpp>
 #include <torch/torch.h>
+#include <nlohmann/json.hpp>
 
 #include "inference/model_spec.h"
 #include "train/dataset.h"
@@ -55,7 +55,7 @@ torch::Tensor PoolFeatures(const torch::Tensor& features, const std::vector<int6
 FrozenTrunk MobileNetTrunk(const std::string& onnx_path, const std::string& layer);
 
 struct FeatureCache {
-  torch::Tensor features;  // [N, F], each row L2-normalised
+  torch::Tensor features;                             // [N, F], each row L2-normalised
   std::map<std::tuple<int, int, int>, int64_t> rows;  // (route, traversal, frame) -> row
   // Rows of augmented copies of training images (same key); training samples among the image
   // and its copies, validation and PCA use the image itself.
@@ -115,6 +115,7 @@ std::vector<ValidationResult> TrainHead(LinearHead& head, const FeatureCache& ca
 // "descriptor" [N, dim]; the sidecar states l2_normalize. `tuned_weights` replace trunk
 // initializers of the same names (OnnxBlocks::Weights()).
 void ExportFrozenTrunkModel(const FrozenTrunk& trunk, const LinearHead& head, const std::string& onnx_path,
-                            const nlohmann::json& extra, const std::map<std::string, torch::Tensor>& tuned_weights = {});
+                            const nlohmann::json& extra,
+                            const std::map<std::string, torch::Tensor>& tuned_weights = {});
 
 }  // namespace revisit::train

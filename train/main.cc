@@ -39,8 +39,9 @@ static bool ParsePool(const std::string& v, int* h, int* w) {
 
 int main(int argc, char** argv) {
   EnsureEnvironment(argv);
-  CLI::App app{"revisit-train: train an appearance-invariant place descriptor with triplets (ratio loss), "
-               "then export it as ONNX plus the JSON sidecar revisitd reads."};
+  CLI::App app{
+      "revisit-train: train an appearance-invariant place descriptor with triplets (ratio loss), "
+      "then export it as ONNX plus the JSON sidecar revisitd reads."};
   std::string data_path, arch_name = "caffenet4", out = "models/default.onnx", prototxt, caffemodel;
   int dim = 128, threads = 0;
   bool resume = false, keep_best = false;
@@ -49,21 +50,33 @@ int main(int argc, char** argv) {
   float whiten = 0.5f;
   int pca_dims = 0, aug_copies = 0;
   std::string trunk_pool = "1x1", tune_from;
-  app.add_option("--data", data_path, "training data config (JSON; see docs/model.md, \"Data configs\")")->required()->check(CLI::ExistingFile);
-  app.add_option("--arch", arch_name, "architecture: caffenet4 (the paper's) or squeezenet_fire2..9 (for an ONNX trunk see --trunk-onnx)")->capture_default_str();
+  app.add_option("--data", data_path, "training data config (JSON; see docs/model.md, \"Data configs\")")
+      ->required()
+      ->check(CLI::ExistingFile);
+  app.add_option("--arch", arch_name,
+                 "architecture: caffenet4 (the paper's) or squeezenet_fire2..9 (for an ONNX trunk see --trunk-onnx)")
+      ->capture_default_str();
   app.add_option("--dim", dim, "descriptor dimension")->capture_default_str();
   app.add_option("--init-prototxt", prototxt, "Caffe deploy.prototxt to initialise from (layers matched by name)");
   app.add_option("--init-caffemodel", caffemodel, "Caffe .caffemodel with the pretrained weights");
   app.add_option("--iterations", o.iterations, "optimiser steps")->capture_default_str();
   app.add_option("--batch", o.batch, "triplets per step")->capture_default_str();
   app.add_option("--lr", o.lr, "global learning rate")->capture_default_str();
-  app.add_option("--trunk-lr-mult", o.trunk_lr_mult, "learning-rate multiplier of the pretrained layers; 0 freezes them")->capture_default_str();
+  app.add_option("--trunk-lr-mult", o.trunk_lr_mult,
+                 "learning-rate multiplier of the pretrained layers; 0 freezes them")
+      ->capture_default_str();
   app.add_option("--weight-decay", o.weight_decay, "lambda of lambda*||w||^2")->capture_default_str();
   app.add_option("--margin", o.margin, "beta of the ratio loss")->capture_default_str();
-  app.add_option("--optimizer", o.optimizer, "sgd (momentum 0.9) or adam")->check(CLI::IsMember({"sgd", "adam"}))->capture_default_str();
-  app.add_option("--batch-negatives", o.batch_negatives, "use every other-place image of a batch as a negative (true/false)")->capture_default_str();
-  app.add_option("--aug-photometric", o.augment.photometric, "photometric augmentation strength (0 = off)")->capture_default_str();
-  app.add_option("--aug-geometric", o.augment.geometric, "geometric augmentation strength (0 = off)")->capture_default_str();
+  app.add_option("--optimizer", o.optimizer, "sgd (momentum 0.9) or adam")
+      ->check(CLI::IsMember({"sgd", "adam"}))
+      ->capture_default_str();
+  app.add_option("--batch-negatives", o.batch_negatives,
+                 "use every other-place image of a batch as a negative (true/false)")
+      ->capture_default_str();
+  app.add_option("--aug-photometric", o.augment.photometric, "photometric augmentation strength (0 = off)")
+      ->capture_default_str();
+  app.add_option("--aug-geometric", o.augment.geometric, "geometric augmentation strength (0 = off)")
+      ->capture_default_str();
   app.add_option("--seed", o.seed, "random seed (initialisation, sampling, augmentation)")->capture_default_str();
   app.add_option("--threads", threads, "LibTorch threads (0 = all cores)")->capture_default_str();
   app.add_option("--log-every", o.log_every, "steps between progress lines")->capture_default_str();
@@ -74,7 +87,8 @@ int main(int argc, char** argv) {
   app.add_option("--trunk-onnx", trunk_onnx,
                  "frozen-trunk mode: an ImageNet ONNX model (MobileNet v2 convention: RGB, (x-128)/128) whose "
                  "--trunk-layer output feeds a trained head; --arch and --init-* are then unused");
-  app.add_option("--trunk-layer", trunk_layer, "frozen-trunk mode: the trunk's output layer (OpenCV name)")->capture_default_str();
+  app.add_option("--trunk-layer", trunk_layer, "frozen-trunk mode: the trunk's output layer (OpenCV name)")
+      ->capture_default_str();
   app.add_option("--trunk-pool", trunk_pool,
                  "frozen-trunk mode: average-pool the layer's output in HxW windows before the head (1x2 halves "
                  "the width: tolerance to lateral shifts)")
@@ -86,16 +100,21 @@ int main(int argc, char** argv) {
   app.add_option("--tune-from", tune_from,
                  "frozen-trunk mode with --pca-dims: fine-tune the trunk's nodes after this tensor (e.g. "
                  "'onnx_node!t113') up to --trunk-layer, at --trunk-lr-mult x --lr; features are cached here");
-  app.add_option("--head-init", head_init, "frozen-trunk mode without --pca-dims: pca (principal directions of the training features) or random")
-      ->check(CLI::IsMember({"pca", "random"}))->capture_default_str();
-  app.add_option("--whiten", whiten, "frozen-trunk mode, pca init: eigenvalue^-POWER scaling (0 = plain PCA, 0.5 = whitening)")
+  app.add_option("--head-init", head_init,
+                 "frozen-trunk mode without --pca-dims: pca (principal directions of the training features) or random")
+      ->check(CLI::IsMember({"pca", "random"}))
+      ->capture_default_str();
+  app.add_option("--whiten", whiten,
+                 "frozen-trunk mode, pca init: eigenvalue^-POWER scaling (0 = plain PCA, 0.5 = whitening)")
       ->capture_default_str();
   app.add_option("--pca-dims", pca_dims,
                  "frozen-trunk mode: train a --dim x N map on the top N principal directions instead of a full head "
-                 "(0 = full head)")->capture_default_str();
+                 "(0 = full head)")
+      ->capture_default_str();
   app.add_option("--aug-copies", aug_copies,
                  "frozen-trunk mode: augmented copies of each training image to describe and sample from "
-                 "(--aug-photometric/--aug-geometric set their strength)")->capture_default_str();
+                 "(--aug-photometric/--aug-geometric set their strength)")
+      ->capture_default_str();
   app.add_flag("--keep-best", keep_best, "frozen-trunk mode: export the head with the best validation R@1 seen");
   app.add_option("--out", out, "ONNX file to write; the sidecar goes beside it with .json")->capture_default_str();
   CLI11_PARSE(app, argc, argv);
@@ -145,8 +164,10 @@ int main(int argc, char** argv) {
       // The cache stays unpooled (and with --tune-from, raw at that tensor); `at_layer` holds
       // what the head sees.
       FeatureCache at_layer = cache;
-      if (blocks) at_layer.features = tuned.AllFeatures(cache);
-      else if (pooled) at_layer.features = PoolFeatures(cache.features, shape, trunk);
+      if (blocks)
+        at_layer.features = tuned.AllFeatures(cache);
+      else if (pooled)
+        at_layer.features = PoolFeatures(cache.features, shape, trunk);
       const int64_t f = at_layer.features.size(1);
       LinearHead head;
       std::vector<ValidationResult> untrained, val;
@@ -180,8 +201,8 @@ int main(int argc, char** argv) {
       nlohmann::json extra = {
           {"trained_by", "revisit-train"},
           {"architecture_detail", std::string(blocks ? "" : "frozen ") + fs::path(trunk_onnx).filename().string() +
-                                      (blocks ? " fine-tuned after " + tune_from : std::string()) + " up to " + trunk_layer +
-                                      (pooled ? ", average-pooled " + trunk_pool : std::string()) + " (" +
+                                      (blocks ? " fine-tuned after " + tune_from : std::string()) + " up to " +
+                                      trunk_layer + (pooled ? ", average-pooled " + trunk_pool : std::string()) + " (" +
                                       std::to_string(f) + " features), L2-normalised, fc to " + std::to_string(dim)},
           {"training",
            {{"data", config},
@@ -215,7 +236,8 @@ int main(int argc, char** argv) {
                                  (pooled ? ":avgpool" + trunk_pool : std::string()) +
                                  (blocks ? ":tuned_after:" + tune_from : std::string());
       if (fs::path(out).has_parent_path()) fs::create_directories(fs::path(out).parent_path());
-      ExportFrozenTrunkModel(trunk, head, out, extra, blocks ? blocks->Weights() : std::map<std::string, torch::Tensor>{});
+      ExportFrozenTrunkModel(trunk, head, out, extra,
+                             blocks ? blocks->Weights() : std::map<std::string, torch::Tensor>{});
       std::fprintf(stderr, "wrote %s and %s\n", out.c_str(), revisit::inference::SidecarPathFor(out).c_str());
       return 0;
     }
@@ -234,25 +256,24 @@ int main(int argc, char** argv) {
     if (!resume) untrained = Validate(net, data);
     auto val = Train(net, data, o, resume);
     const double minutes = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() / 60;
-    nlohmann::json extra = {
-        {"trained_by", "revisit-train"},
-        {"training",
-         {{"data", config},
-          {"init", caffemodel.empty() ? "random" : fs::path(caffemodel).filename().string()},
-          {"layers_initialised", loaded},
-          {"iterations", o.iterations},
-          {"batch_triplets", o.batch},
-          {"lr", o.lr},
-          {"trunk_lr_mult", o.trunk_lr_mult},
-          {"weight_decay", o.weight_decay},
-          {"margin", o.margin},
-          {"optimizer", o.optimizer},
-          {"batch_negatives", o.batch_negatives},
-          {"augment", {{"photometric", o.augment.photometric}, {"geometric", o.augment.geometric}}},
-          {"seed", o.seed},
-          {"minutes", minutes}}},
-        {"validation", ValidationJson(val)},
-        {"validation_untrained", ValidationJson(untrained)}};
+    nlohmann::json extra = {{"trained_by", "revisit-train"},
+                            {"training",
+                             {{"data", config},
+                              {"init", caffemodel.empty() ? "random" : fs::path(caffemodel).filename().string()},
+                              {"layers_initialised", loaded},
+                              {"iterations", o.iterations},
+                              {"batch_triplets", o.batch},
+                              {"lr", o.lr},
+                              {"trunk_lr_mult", o.trunk_lr_mult},
+                              {"weight_decay", o.weight_decay},
+                              {"margin", o.margin},
+                              {"optimizer", o.optimizer},
+                              {"batch_negatives", o.batch_negatives},
+                              {"augment", {{"photometric", o.augment.photometric}, {"geometric", o.augment.geometric}}},
+                              {"seed", o.seed},
+                              {"minutes", minutes}}},
+                            {"validation", ValidationJson(val)},
+                            {"validation_untrained", ValidationJson(untrained)}};
     if (fs::path(out).has_parent_path()) fs::create_directories(fs::path(out).parent_path());
     ExportModel(net, out, extra);
     std::fprintf(stderr, "wrote %s and %s\n", out.c_str(), revisit::inference::SidecarPathFor(out).c_str());

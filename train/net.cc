@@ -40,17 +40,14 @@ torch::Tensor DescriptorNet::forward(torch::Tensor x) {
   if (freeze_trunk_) guard = std::make_unique<torch::NoGradGuard>();
   for (const Op& op : arch_.ops) {
     switch (op.type) {
-      case OpType::kConv:
-        x = Conv(x, op.name, op.stride, op.pad, op.group);
-        break;
-      case OpType::kRelu:
-        x = torch::relu(x);
-        break;
+      case OpType::kConv: x = Conv(x, op.name, op.stride, op.pad, op.group); break;
+      case OpType::kRelu: x = torch::relu(x); break;
       case OpType::kMaxPool:
         x = F::max_pool2d(x, F::MaxPool2dFuncOptions(op.kernel).stride(op.stride).ceil_mode(true));
         break;
       case OpType::kLrn:
-        x = F::local_response_norm(x, F::LocalResponseNormFuncOptions(op.lrn_size).alpha(op.alpha).beta(op.beta).k(op.bias));
+        x = F::local_response_norm(
+            x, F::LocalResponseNormFuncOptions(op.lrn_size).alpha(op.alpha).beta(op.beta).k(op.bias));
         break;
       case OpType::kFire: {
         torch::Tensor s = torch::relu(Conv(x, op.name + "/conv1x1_1", 1, 0, 1));
@@ -63,9 +60,7 @@ torch::Tensor DescriptorNet::forward(torch::Tensor x) {
         x = x.flatten(1);
         guard.reset();  // the head always trains
         break;
-      case OpType::kFc:
-        x = F::linear(x, weights_.at(op.name), biases_.at(op.name));
-        break;
+      case OpType::kFc: x = F::linear(x, weights_.at(op.name), biases_.at(op.name)); break;
     }
   }
   return x;

@@ -20,8 +20,10 @@ class DescriptorNet : public torch::nn::Module {
   // x: [N, 3, H, W] preprocessed as arch().spec says. Returns the raw fc output [N, dim]
   // (not normalised); Embed() L2-normalises it as the server does.
   torch::Tensor forward(torch::Tensor x);
-  torch::Tensor Embed(torch::Tensor x) { return torch::nn::functional::normalize(forward(x),
-      torch::nn::functional::NormalizeFuncOptions().p(2).dim(1).eps(1e-12)); }
+  torch::Tensor Embed(torch::Tensor x) {
+    return torch::nn::functional::normalize(forward(x),
+                                            torch::nn::functional::NormalizeFuncOptions().p(2).dim(1).eps(1e-12));
+  }
 
   // Weight and bias of a layer by its Caffe name.
   torch::Tensor& weight(const std::string& layer) { return weights_.at(layer); }

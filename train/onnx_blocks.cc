@@ -33,17 +33,20 @@ OnnxBlocks::OnnxBlocks(const std::string& onnx_path, const std::string& from, co
     if (n.outputs.size() != 1) throw std::runtime_error(n.Label() + " has more than one output");
     node.out = n.outputs[0];
     if (node.op == "Conv") {
-      if (n.inputs.size() < 2 || !g.Initializer(n.inputs[1])) throw std::runtime_error(n.Label() + " has no weight initializer");
+      if (n.inputs.size() < 2 || !g.Initializer(n.inputs[1]))
+        throw std::runtime_error(n.Label() + " has no weight initializer");
       node.auto_pad = n.String("auto_pad", "NOTSET");
       if (node.auto_pad == "NOTSET") node.auto_pad.clear();
-      if (!node.auto_pad.empty() && node.auto_pad != "VALID" && node.auto_pad != "SAME_UPPER" && node.auto_pad != "SAME_LOWER")
+      if (!node.auto_pad.empty() && node.auto_pad != "VALID" && node.auto_pad != "SAME_UPPER" &&
+          node.auto_pad != "SAME_LOWER")
         throw std::runtime_error(n.Label() + ": auto_pad " + node.auto_pad + " is not supported");
       for (int64_t d : n.Ints("dilations", {1, 1}))
         if (d != 1) throw std::runtime_error(n.Label() + ": dilation is not supported");
       node.stride = n.Ints("strides", {1, 1});
       node.pads = n.Ints("pads", {0, 0, 0, 0});
       node.group = n.Int("group", 1);
-      if (node.stride.size() != 2 || node.pads.size() != 4) throw std::runtime_error(n.Label() + " is not a 2-d convolution");
+      if (node.stride.size() != 2 || node.pads.size() != 4)
+        throw std::runtime_error(n.Label() + " is not a 2-d convolution");
       node.in = {n.inputs[0], n.inputs[1]};
       if (n.inputs.size() > 2 && !n.inputs[2].empty()) {
         if (!g.Initializer(n.inputs[2])) throw std::runtime_error(n.Label() + " has no bias initializer");
@@ -81,7 +84,8 @@ OnnxBlocks::OnnxBlocks(const std::string& onnx_path, const std::string& from, co
     if (inside.count(i)) continue;
     for (const auto& in : g.nodes[i].inputs)
       if (weights_.count(in))
-        throw std::runtime_error("weight '" + in + "' is shared with " + g.nodes[i].Label() + " outside the trained nodes");
+        throw std::runtime_error("weight '" + in + "' is shared with " + g.nodes[i].Label() +
+                                 " outside the trained nodes");
   }
 }
 

@@ -108,12 +108,8 @@ void ExportOnnx(DescriptorNet& net, const std::string& path) {
   std::string x = "data";
   for (const Op& op : arch.ops) {
     switch (op.type) {
-      case OpType::kConv:
-        x = w.Conv(net, x, op.name, op.kernel, op.stride, op.pad, op.group);
-        break;
-      case OpType::kRelu:
-        x = w.Relu(x);
-        break;
+      case OpType::kConv: x = w.Conv(net, x, op.name, op.kernel, op.stride, op.pad, op.group); break;
+      case OpType::kRelu: x = w.Relu(x); break;
       case OpType::kMaxPool: {
         std::string y = w.Fresh("pool");
         onnx::NodeProto* n = w.Node("MaxPool", {x}, y, y);
@@ -208,7 +204,8 @@ void ExportTruncatedWithHead(const std::string& trunk_path, const std::string& l
     init->set_raw_data(v.data_ptr<float>(), v.numel() * sizeof(float));
     ++replaced;
   }
-  if (replaced != replace.size()) throw std::runtime_error("some replaced weights are not initializers the layer needs");
+  if (replaced != replace.size())
+    throw std::runtime_error("some replaced weights are not initializers the layer needs");
   for (const auto& in : g->input())
     if (needed.count(in.name())) *kept.add_input() = in;
   GraphWriter w(&kept);
@@ -228,7 +225,8 @@ void ExportTruncatedWithHead(const std::string& trunk_path, const std::string& l
   w.Node("Div", {"revisit_flatten", "revisit_norm"}, "revisit_l2", "revisit_l2");
   w.Initializer("revisit_head/W", weight);
   w.Initializer("revisit_head/B", bias);
-  onnx::NodeProto* fc = w.Node("Gemm", {"revisit_l2", "revisit_head/W", "revisit_head/B"}, "descriptor", "revisit_head");
+  onnx::NodeProto* fc =
+      w.Node("Gemm", {"revisit_l2", "revisit_head/W", "revisit_head/B"}, "descriptor", "revisit_head");
   GraphWriter::Int(fc, "transB", 1);
   ValueInfo(kept.add_output(), "descriptor", {weight.size(0)});
   *g = kept;

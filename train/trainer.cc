@@ -18,7 +18,7 @@ std::pair<torch::Tensor, double> RatioLoss(const torch::Tensor& a, const torch::
   auto dist = [](const torch::Tensor& x, const torch::Tensor& y) {
     return torch::sqrt((x - y).pow(2).sum(-1) + 1e-12);  // eps: finite gradient at d = 0
   };
-  torch::Tensor dp = dist(a, p);                                    // [B]
+  torch::Tensor dp = dist(a, p);                                                        // [B]
   torch::Tensor dn = n.dim() == 3 ? dist(a.unsqueeze(1), n) : dist(a, n).unsqueeze(1);  // [B, K]
   torch::Tensor cost = torch::relu(1.0 - dn / (margin + dp.unsqueeze(1)));
   torch::Tensor m = mask.defined() && mask.numel() > 0 ? mask.to(torch::kFloat32) : torch::ones_like(cost);
@@ -28,8 +28,8 @@ std::pair<torch::Tensor, double> RatioLoss(const torch::Tensor& a, const torch::
   return {loss, active};
 }
 
-std::pair<torch::Tensor, double> BatchLoss(const DataSet& data, const std::vector<ImageRef>& refs, const torch::Tensor& e,
-                                           bool batch_negatives, float margin) {
+std::pair<torch::Tensor, double> BatchLoss(const DataSet& data, const std::vector<ImageRef>& refs,
+                                           const torch::Tensor& e, bool batch_negatives, float margin) {
   const int B = static_cast<int>(refs.size() / 3);
   torch::Tensor a = e.slice(0, 0, B), p = e.slice(0, B, 2 * B), n = e.slice(0, 2 * B, 3 * B);
   if (!batch_negatives) return RatioLoss(a, p, n, torch::Tensor(), margin);
@@ -47,8 +47,10 @@ std::pair<torch::Tensor, double> BatchLoss(const DataSet& data, const std::vecto
 namespace {
 std::string Duration(double s) {
   char buf[32];
-  if (s >= 3600) std::snprintf(buf, sizeof buf, "%dh%02dm", int(s / 3600), int(s / 60) % 60);
-  else std::snprintf(buf, sizeof buf, "%dm%02ds", int(s / 60), int(s) % 60);
+  if (s >= 3600)
+    std::snprintf(buf, sizeof buf, "%dh%02dm", int(s / 3600), int(s / 60) % 60);
+  else
+    std::snprintf(buf, sizeof buf, "%dm%02ds", int(s / 60), int(s) % 60);
   return buf;
 }
 }  // namespace
@@ -134,7 +136,10 @@ ValidationResult ScoreValidationPair(const RouteData& route, int ri, int qi, con
 nlohmann::json ValidationJson(const std::vector<ValidationResult>& results) {
   nlohmann::json j = nlohmann::json::array();
   for (const auto& v : results)
-    j.push_back({{"route", v.route}, {"reference", v.reference}, {"query", v.query}, {"queries", v.queries},
+    j.push_back({{"route", v.route},
+                 {"reference", v.reference},
+                 {"query", v.query},
+                 {"queries", v.queries},
                  {"recall_at_1", v.recall_at_1}});
   return j;
 }
@@ -156,16 +161,24 @@ std::vector<ValidationResult> Train(DescriptorNet& net, const DataSet& data, con
   std::vector<torch::optim::OptimizerParamGroup> groups;
   auto make_options = [&](float lr) -> std::unique_ptr<torch::optim::OptimizerOptions> {
     // weight_decay adds wd*w to the gradient: the gradient of lambda*||w||^2 is 2*lambda*w.
-    if (o.optimizer == "adam") return std::make_unique<torch::optim::AdamOptions>(torch::optim::AdamOptions(lr).weight_decay(2 * o.weight_decay));
-    return std::make_unique<torch::optim::SGDOptions>(torch::optim::SGDOptions(lr).momentum(0.9).weight_decay(2 * o.weight_decay));
+    if (o.optimizer == "adam")
+      return std::make_unique<torch::optim::AdamOptions>(
+          torch::optim::AdamOptions(lr).weight_decay(2 * o.weight_decay));
+    return std::make_unique<torch::optim::SGDOptions>(
+        torch::optim::SGDOptions(lr).momentum(0.9).weight_decay(2 * o.weight_decay));
   };
-  if (!frozen) groups.emplace_back(net.TrunkParameters(), make_options(o.lr * o.trunk_lr_mult));
-  else for (auto& t : net.TrunkParameters()) t.set_requires_grad(false);
+  if (!frozen)
+    groups.emplace_back(net.TrunkParameters(), make_options(o.lr * o.trunk_lr_mult));
+  else
+    for (auto& t : net.TrunkParameters()) t.set_requires_grad(false);
   groups.emplace_back(net.HeadParameters(), make_options(o.lr));
   std::unique_ptr<torch::optim::Optimizer> opt;
-  if (o.optimizer == "adam") opt = std::make_unique<torch::optim::Adam>(groups, torch::optim::AdamOptions(o.lr));
-  else if (o.optimizer == "sgd") opt = std::make_unique<torch::optim::SGD>(groups, torch::optim::SGDOptions(o.lr));
-  else throw std::invalid_argument("optimizer must be sgd or adam");
+  if (o.optimizer == "adam")
+    opt = std::make_unique<torch::optim::Adam>(groups, torch::optim::AdamOptions(o.lr));
+  else if (o.optimizer == "sgd")
+    opt = std::make_unique<torch::optim::SGD>(groups, torch::optim::SGDOptions(o.lr));
+  else
+    throw std::invalid_argument("optimizer must be sgd or adam");
 
   fs::create_directories(o.run_dir);
   const std::string ck_model = o.run_dir + "/checkpoint.pt", ck_opt = o.run_dir + "/optimizer.pt",
@@ -210,7 +223,8 @@ std::vector<ValidationResult> Train(DescriptorNet& net, const DataSet& data, con
                               {t.route, t.negative_traversal, t.negative}};
       for (int k = 0; k < 3; ++k) {
         refs[k * B + b] = rr[k];
-        cv::Mat img = Augment(route.traversals[rr[k].traversal].images[rr[k].frame], spec.input_width, spec.input_height, o.augment, rng);
+        cv::Mat img = Augment(route.traversals[rr[k].traversal].images[rr[k].frame], spec.input_width,
+                              spec.input_height, o.augment, rng);
         inference::PreprocessResized(img, spec, inputs[k * B + b].data());
       }
     }

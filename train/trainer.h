@@ -15,18 +15,18 @@
 namespace revisit::train {
 
 struct TrainOptions {
-  int iterations = 40000;        // optimiser steps
-  int batch = 16;                // triplets per step
-  float lr = 0.001f;             // global learning rate (the paper's)
-  float trunk_lr_mult = 0.001f;  // pretrained layers' multiplier (paper: 1/1000); 0 freezes them
-  float weight_decay = 5e-4f;    // lambda in lambda*||w||^2
-  float margin = 1.0f;           // beta in the loss
-  std::string optimizer = "sgd"; // "sgd" (momentum 0.9, as Caffe) or "adam"
-  bool batch_negatives = true;   // also use every other-place image in the batch as a negative
-  uint64_t seed = 1;             // fixes initialisation, sampling and augmentation
-  int log_every = 20;            // steps between progress lines
-  int val_every = 500;           // steps between validations (0 = only at the end)
-  int checkpoint_every = 500;    // steps between checkpoints (0 = only at the end)
+  int iterations = 40000;                // optimiser steps
+  int batch = 16;                        // triplets per step
+  float lr = 0.001f;                     // global learning rate (the paper's)
+  float trunk_lr_mult = 0.001f;          // pretrained layers' multiplier (paper: 1/1000); 0 freezes them
+  float weight_decay = 5e-4f;            // lambda in lambda*||w||^2
+  float margin = 1.0f;                   // beta in the loss
+  std::string optimizer = "sgd";         // "sgd" (momentum 0.9, as Caffe) or "adam"
+  bool batch_negatives = true;           // also use every other-place image in the batch as a negative
+  uint64_t seed = 1;                     // fixes initialisation, sampling and augmentation
+  int log_every = 20;                    // steps between progress lines
+  int val_every = 500;                   // steps between validations (0 = only at the end)
+  int checkpoint_every = 500;            // steps between checkpoints (0 = only at the end)
   std::string run_dir = "runs/default";  // checkpoints and log
   AugmentOptions augment;
 };
@@ -45,8 +45,8 @@ struct ImageRef {
 // The loss of one batch of embeddings e = [anchors; positives; negatives] (3B x D, rows in the
 // order of `refs`). With batch_negatives, every image of the batch that shows another place than
 // anchor b is a negative for b; otherwise only the sampled one.
-std::pair<torch::Tensor, double> BatchLoss(const DataSet& data, const std::vector<ImageRef>& refs, const torch::Tensor& e,
-                                           bool batch_negatives, float margin);
+std::pair<torch::Tensor, double> BatchLoss(const DataSet& data, const std::vector<ImageRef>& refs,
+                                           const torch::Tensor& e, bool batch_negatives, float margin);
 
 // The progress line of a training loop: steps/s, triplets/s, mean loss and active fraction
 // since the last line, ETA. Step() applies the optimiser to one batch's loss.

@@ -13,8 +13,8 @@
 #include <sstream>
 #include <thread>
 
-#include <CLI/CLI.hpp>
 #include <openssl/rand.h>
+#include <CLI/CLI.hpp>
 
 #include "client/revisit_client.h"
 #include "common/csv.h"
@@ -62,8 +62,10 @@ std::map<std::string, nlohmann::json> ReadMeta(const std::string& path) {
       if (i == ni) continue;
       char* end = nullptr;
       double d = std::strtod(v[i].c_str(), &end);
-      if (!v[i].empty() && end && *end == '\0') row[cols[i]] = d;
-      else row[cols[i]] = v[i];
+      if (!v[i].empty() && end && *end == '\0')
+        row[cols[i]] = d;
+      else
+        row[cols[i]] = v[i];
     }
     out[v[ni]] = row;
   }
@@ -92,11 +94,13 @@ void PrintTable(const std::string& query, const std::vector<revisit::client::Can
   std::printf("%s\n", Printable(query).c_str());
   // Sequence results carry their score and velocity: two more columns.
   const bool seq = !cands.empty() && cands[0].sequence_score.has_value();
-  if (cands.empty()) std::printf("  (no candidates)\n");
+  if (cands.empty())
+    std::printf("  (no candidates)\n");
   else if (seq)
     std::printf("  %4s  %-10s  %-9s  %-8s  %-16s  %6s  %-24s  %s\n", "rank", "seq_score", "velocity", "distance",
                 "traversal", "seq", "name", "place_id");
-  else std::printf("  %4s  %-10s  %-16s  %6s  %-24s  %s\n", "rank", "distance", "traversal", "seq", "name", "place_id");
+  else
+    std::printf("  %4s  %-10s  %-16s  %6s  %-24s  %s\n", "rank", "distance", "traversal", "seq", "name", "place_id");
   for (size_t i = 0; i < cands.size(); ++i) {
     const auto& c = cands[i];
     if (seq)
@@ -113,7 +117,7 @@ nlohmann::ordered_json CandidatesJson(const std::vector<revisit::client::Candida
   nlohmann::ordered_json arr = nlohmann::ordered_json::array();
   for (const auto& c : cands) {
     nlohmann::ordered_json j = {{"name", c.name}, {"traversal", c.traversal}, {"place_id", c.place_id},
-                        {"seq", c.seq},   {"distance", c.distance},   {"meta", c.meta}};
+                                {"seq", c.seq},   {"distance", c.distance},   {"meta", c.meta}};
     if (c.timestamp) j["timestamp"] = *c.timestamp;
     if (c.sequence_score) {
       j["sequence_score"] = *c.sequence_score;
@@ -168,26 +172,31 @@ class Progress {
 }  // namespace
 
 int main(int argc, char** argv) {
-  CLI::App app{"revisit: client for the Revisit place-map server (revisitd). Create maps, upload reference "
-               "traversals, query with images for ranked revisit candidates."};
+  CLI::App app{
+      "revisit: client for the Revisit place-map server (revisitd). Create maps, upload reference "
+      "traversals, query with images for ranked revisit candidates."};
   app.require_subcommand(1);
   const char* env = std::getenv("REVISIT_SERVER");
   const std::string default_server = "127.0.0.1:" + std::to_string(revisit::proto::kDefaultPort);
   std::string server = env && *env ? env : default_server;
   app.set_version_flag("--version", REVISIT_VERSION);
-  app.add_option("--server", server, "revisitd address HOST:PORT (default: $REVISIT_SERVER, else " + default_server + ")")
+  app.add_option("--server", server,
+                 "revisitd address HOST:PORT (default: $REVISIT_SERVER, else " + default_server + ")")
       ->capture_default_str();
   int overload_retries = 8;
   app.add_option("--overload-retries", overload_retries,
                  "resend an upload or query the server refused as overloaded up to N times, with backoff (0 = never)")
-      ->capture_default_str()->check(CLI::NonNegativeNumber);
+      ->capture_default_str()
+      ->check(CLI::NonNegativeNumber);
 
   revisit::client::TlsOptions tls;
   app.add_flag("--tls", tls.enabled, "connect with TLS (a revisitd started with --tls-cert/--tls-key)");
-  app.add_option("--tls-ca", tls.ca_file, "PEM file of the CA(s) to verify the server's certificate with "
-                                           "(implies --tls; default: the system's trusted CAs)")
+  app.add_option("--tls-ca", tls.ca_file,
+                 "PEM file of the CA(s) to verify the server's certificate with "
+                 "(implies --tls; default: the system's trusted CAs)")
       ->check(CLI::ExistingFile);
-  app.add_option("--tls-name", tls.server_name, "name the server's certificate must carry (default: the --server host)");
+  app.add_option("--tls-name", tls.server_name,
+                 "name the server's certificate must carry (default: the --server host)");
 
   auto* map_cmd = app.add_subcommand("map", "create, list, inspect and delete maps");
   map_cmd->require_subcommand(1);
@@ -198,8 +207,9 @@ int main(int argc, char** argv) {
   map_create->add_flag("--keep-images", keep_images,
                        "store every uploaded image too, so that 'map redescribe' can move the map to a new model");
   auto* map_redescribe = map_cmd->add_subcommand(
-      "redescribe", "describe a map's kept images again with the server's current model (after a model upgrade); "
-                    "queries use the old descriptors until the switch");
+      "redescribe",
+      "describe a map's kept images again with the server's current model (after a model upgrade); "
+      "queries use the old descriptors until the switch");
   map_redescribe->add_option("NAME", map_name, "map name")->required();
   bool wait = false;
   map_redescribe->add_flag("--wait", wait, "wait until it is done, showing progress");
@@ -222,12 +232,16 @@ int main(int argc, char** argv) {
   int64_t first_seq = 0;
   upload->add_option("--map", map_name, "map to upload into")->required();
   upload->add_option("--traversal", traversal, "traversal name (e.g. day1)")->required();
-  upload->add_option("--meta", meta_path, "CSV with a 'name' column and optional timestamp, x, y, z, yaw, lat, lon, ...")
+  upload
+      ->add_option("--meta", meta_path, "CSV with a 'name' column and optional timestamp, x, y, z, yaw, lat, lon, ...")
       ->check(CLI::ExistingFile);
   upload->add_flag("--quiet", quiet, "no progress bar");
   upload->add_option("--window", window, "uploads in flight at once")->capture_default_str();
-  upload->add_option("--first-seq", first_seq, "seq of the first file (to add a second folder after a traversal's last place)")
-      ->capture_default_str()->check(CLI::NonNegativeNumber);
+  upload
+      ->add_option("--first-seq", first_seq,
+                   "seq of the first file (to add a second folder after a traversal's last place)")
+      ->capture_default_str()
+      ->check(CLI::NonNegativeNumber);
   upload->add_option("FOLDER", folder, "folder of images")->required()->check(CLI::ExistingDirectory);
 
   auto* del = app.add_subcommand("delete", "delete a traversal's places from a map: all of them, or the one at --seq");
@@ -252,19 +266,24 @@ int main(int argc, char** argv) {
   std::vector<double> near, near_latlon;
   std::optional<double> after, before;
   query->add_option("--near", near, "only places whose meta x, y lie within RADIUS metres of X Y")
-      ->expected(3)->type_name("X Y RADIUS");
+      ->expected(3)
+      ->type_name("X Y RADIUS");
   query->add_option("--near-latlon", near_latlon, "only places whose meta lat, lon lie within RADIUS metres of LAT LON")
-      ->expected(3)->type_name("LAT LON RADIUS");
+      ->expected(3)
+      ->type_name("LAT LON RADIUS");
   query->add_option("--after", after, "only places with a timestamp at or after this (Unix seconds)");
   query->add_option("--before", before, "only places with a timestamp at or before this (Unix seconds)");
-  query->add_option("--max-distance", max_distance, "drop candidates farther than this descriptor distance (not with --sequence)");
-  query->add_option("--sequence", sequence,
-                    "treat the inputs as one ordered stream: each result is for the window of the last N inputs ending "
-                    "at that one (fewer for the first N-1), matched along the map's traversals (N at most the server's "
-                    "--max-sequence, default 32)")
+  query->add_option("--max-distance", max_distance,
+                    "drop candidates farther than this descriptor distance (not with --sequence)");
+  query
+      ->add_option("--sequence", sequence,
+                   "treat the inputs as one ordered stream: each result is for the window of the last N inputs ending "
+                   "at that one (fewer for the first N-1), matched along the map's traversals (N at most the server's "
+                   "--max-sequence, default 32)")
       ->check(CLI::Range(1, 1000));
   query->add_option("--velocity", velocity, "with --sequence: MIN MAX places of the map per input frame")
-      ->expected(2)->capture_default_str();
+      ->expected(2)
+      ->capture_default_str();
   query->add_flag("--descriptor", by_descriptor, "arguments are text files of descriptor floats, not images");
   query->add_option("INPUTS", inputs, "query images (or descriptor files with --descriptor)")->required();
 
@@ -278,13 +297,15 @@ int main(int argc, char** argv) {
   auto* token_cmd = app.add_subcommand("token", "make tokens for a revisitd started with --auth-file");
   token_cmd->require_subcommand(1);
   auto* token_new = token_cmd->add_subcommand(
-      "new", "print a fresh random token (256 bits) and the [[token]] entry to add to the server's auth file "
-             "(which keeps only its SHA-256); connects to nothing");
+      "new",
+      "print a fresh random token (256 bits) and the [[token]] entry to add to the server's auth file "
+      "(which keeps only its SHA-256); connects to nothing");
   std::string token_name, token_role = "read";
   std::vector<std::string> token_maps;
   token_new->add_option("--name", token_name, "who holds it (shown in the server's logs)")->required();
   token_new->add_option("--role", token_role, "read (query), write (also upload, delete places) or admin (everything)")
-      ->capture_default_str()->check(CLI::IsMember({"read", "write", "admin"}));
+      ->capture_default_str()
+      ->check(CLI::IsMember({"read", "write", "admin"}));
   token_new->add_option("--map", token_maps, "a map it may use (repeatable), or '*' for every map")->required();
 
   std::string token, token_file;
@@ -298,10 +319,11 @@ int main(int argc, char** argv) {
     if (token_new->parsed()) {
       const std::string t = NewToken();
       nlohmann::json maps = token_maps;
-      std::printf("token: %s\n\n# add to the server's auth file, then reload it (kill -HUP):\n[[token]]\nname = %s\n"
-                  "sha256 = \"%s\"\nrole = \"%s\"\nmaps = %s\n",
-                  t.c_str(), nlohmann::json(token_name).dump().c_str(), revisit::Sha256Hex(t).c_str(), token_role.c_str(),
-                  maps.dump().c_str());
+      std::printf(
+          "token: %s\n\n# add to the server's auth file, then reload it (kill -HUP):\n[[token]]\nname = %s\n"
+          "sha256 = \"%s\"\nrole = \"%s\"\nmaps = %s\n",
+          t.c_str(), nlohmann::json(token_name).dump().c_str(), revisit::Sha256Hex(t).c_str(), token_role.c_str(),
+          maps.dump().c_str());
       return 0;
     }
     if (!token_file.empty()) {
@@ -340,8 +362,9 @@ int main(int argc, char** argv) {
       } else {
         std::printf("%-24s %10s %11s  %s\n", "map", "places", "traversals", "model");
         for (const auto& m : maps)
-          std::printf("%-24s %10lld %11lld  %s\n", Printable(m["name"].get<std::string>()).c_str(), m["places"].get<long long>(),
-                      m["traversals"].get<long long>(), m["model_compatible"].get<bool>() ? "ok" : "MISMATCH");
+          std::printf("%-24s %10lld %11lld  %s\n", Printable(m["name"].get<std::string>()).c_str(),
+                      m["places"].get<long long>(), m["traversals"].get<long long>(),
+                      m["model_compatible"].get<bool>() ? "ok" : "MISMATCH");
       }
     } else if (map_info->parsed()) {
       std::printf("%s\n", c.MapInfo(map_name).dump(2).c_str());
@@ -379,8 +402,8 @@ int main(int argc, char** argv) {
             if (r.ok && r.duplicate) ++already;
             if (!r.ok) {
               ++failed;
-              std::fprintf(stderr, "\n%s: %s: %s\n", Printable(files[i].filename().string()).c_str(), Printable(r.error_code).c_str(),
-                           Printable(r.error_message).c_str());
+              std::fprintf(stderr, "\n%s: %s: %s\n", Printable(files[i].filename().string()).c_str(),
+                           Printable(r.error_code).c_str(), Printable(r.error_message).c_str());
             }
             progress.Update(done);
           },
@@ -398,9 +421,11 @@ int main(int argc, char** argv) {
       o.exclude_traversals = exclude;
       o.traversals = only;
       o.max_distance = static_cast<float>(max_distance);
-      if (!near.empty() && !near_latlon.empty()) throw ClientError("bad_request", "give --near or --near-latlon, not both");
+      if (!near.empty() && !near_latlon.empty())
+        throw ClientError("bad_request", "give --near or --near-latlon, not both");
       if (!near.empty()) o.near = revisit::client::NearFilter{near[0], near[1], near[2], false};
-      if (!near_latlon.empty()) o.near = revisit::client::NearFilter{near_latlon[0], near_latlon[1], near_latlon[2], true};
+      if (!near_latlon.empty())
+        o.near = revisit::client::NearFilter{near_latlon[0], near_latlon[1], near_latlon[2], true};
       o.time_from = after;
       o.time_to = before;
       std::vector<revisit::client::QueryResult> results;
@@ -426,26 +451,36 @@ int main(int argc, char** argv) {
         so.time_to = o.time_to;
         revisit::client::SequenceWindow w(c, map_name, sequence, so);
         for (const auto& f : inputs)
-          results.push_back(OneQuery([&] { return by_descriptor ? w.PushDescriptor(read_descriptor(f)) : w.Push(ReadFile(f)); }));
+          results.push_back(
+              OneQuery([&] { return by_descriptor ? w.PushDescriptor(read_descriptor(f)) : w.Push(ReadFile(f)); }));
       } else if (by_descriptor) {
         for (const auto& f : inputs)
           results.push_back(OneQuery([&] { return c.QueryDescriptor(map_name, read_descriptor(f), o); }));
       } else {
-        results = c.QueryMany(map_name, inputs.size(), [&](size_t i) { return ReadFile(inputs[i]); }, o);
+        results = c.QueryMany(
+            map_name, inputs.size(), [&](size_t i) { return ReadFile(inputs[i]); }, o);
       }
       int status = 0;
       for (size_t i = 0; i < inputs.size(); ++i) {
         const std::string base = fs::path(inputs[i]).filename().string();
         const auto& r = results[i];
         if (!r.ok) {
-          std::fprintf(stderr, "error: %s: %s: %s\n", Printable(base).c_str(), Printable(r.error_code).c_str(), Printable(r.error_message).c_str());
+          std::fprintf(stderr, "error: %s: %s: %s\n", Printable(base).c_str(), Printable(r.error_code).c_str(),
+                       Printable(r.error_message).c_str());
           if (json_out)
-            std::printf("%s\n", nlohmann::json{{"query", base}, {"error", {{"code", r.error_code}, {"message", r.error_message}}}}.dump().c_str());
+            std::printf("%s\n", nlohmann::json{{"query", base},
+                                               {"error", {{"code", r.error_code}, {"message", r.error_message}}}}
+                                    .dump()
+                                    .c_str());
           status = 1;
           continue;
         }
-        if (json_out) std::printf("%s\n", nlohmann::ordered_json{{"query", base}, {"candidates", CandidatesJson(r.candidates)}}.dump().c_str());
-        else PrintTable(base, r.candidates);
+        if (json_out)
+          std::printf(
+              "%s\n",
+              nlohmann::ordered_json{{"query", base}, {"candidates", CandidatesJson(r.candidates)}}.dump().c_str());
+        else
+          PrintTable(base, r.candidates);
       }
       std::fflush(stdout);
       return status;
