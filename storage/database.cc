@@ -15,9 +15,10 @@ double Now() { return std::chrono::duration<double>(std::chrono::system_clock::n
 // RAII prepared statement.
 class Stmt {
  public:
-  Stmt(sqlite3* db, const char* sql) : db_(db) { rc_ = sqlite3_prepare_v2(db, sql, -1, &s_, nullptr); }
+  // A statement that does not prepare (a schema another program changed, no memory) makes
+  // Step return that failure, so that every caller's error path reports it.
+  Stmt(sqlite3* db, const char* sql) : db_(db) { prepare_rc_ = sqlite3_prepare_v2(db, sql, -1, &s_, nullptr); }
   ~Stmt() { sqlite3_finalize(s_); }
-  bool ok() const { return rc_ == SQLITE_OK; }
   Stmt& Bind(int i, int64_t v) {
     sqlite3_bind_int64(s_, i, v);
     return *this;
@@ -38,7 +39,7 @@ class Stmt {
     sqlite3_bind_null(s_, i);
     return *this;
   }
-  int Step() { return rc_ = sqlite3_step(s_); }
+  int Step() { return prepare_rc_ != SQLITE_OK ? prepare_rc_ : sqlite3_step(s_); }
   int64_t Int(int c) { return sqlite3_column_int64(s_, c); }
   double Double(int c) { return sqlite3_column_double(s_, c); }
   bool IsNull(int c) { return sqlite3_column_type(s_, c) == SQLITE_NULL; }
@@ -62,7 +63,7 @@ class Stmt {
  private:
   sqlite3* db_;
   sqlite3_stmt* s_ = nullptr;
-  int rc_;
+  int prepare_rc_ = SQLITE_OK;
 };
 
 // Asks Linux to back a large buffer with transparent huge pages where it is set to "madvise":
@@ -166,11 +167,6 @@ Status Database::Exec(const char* sql) {
     return Status::Error(StatusCode::kStorageError, m);
   }
   return Status::Ok();
-}
-
-Status Database::ExecForTest(const std::string& sql) {
-  std::lock_guard<std::mutex> lock(mu_);
-  return Exec(sql.c_str());
 }
 
 Status Database::Migrate() {
@@ -499,13 +495,12 @@ Status Database::SaveIndexBlob(int64_t map_id, const std::string& blob) {
 
 Status Database::LoadIndexBlob(int64_t map_id, IndexBlob* out) {
   std::lock_guard<std::mutex> lock(mu_);
-  Stmt s(db_, "SELECT data, saved_at FROM index_blobs WHERE map_id = ?");
+  Stmt s(db_, "SELECT data FROM index_blobs WHERE map_id = ?");
   s.Bind(1, map_id);
   int rc = s.Step();
   if (rc == SQLITE_DONE) return Status::Error(StatusCode::kNotFound, "no saved index");
   if (rc != SQLITE_ROW) return s.Error("cannot read index");
   out->data = s.Blob(0);
-  out->saved_at = s.Double(1);
   return Status::Ok();
 }
 

@@ -56,7 +56,6 @@ struct TraversalCount {
 
 struct IndexBlob {
   std::string data;
-  double saved_at = 0;
 };
 
 class Database {
@@ -116,9 +115,6 @@ class Database {
   // Places the last migration to schema 3 moved to the end of their traversal because another
   // place already held their seq (0 for most files).
   int64_t migrated_duplicates() const { return migrated_duplicates_; }
-
-  // For tests: runs `sql` as-is.
-  Status ExecForTest(const std::string& sql);
 
  private:
   explicit Database(sqlite3* db) : db_(db) {}

@@ -37,6 +37,15 @@ class StorageTest : public ::testing::Test {
     EXPECT_TRUE(db.AddPlace(&p, d, 2).ok);
     return m;
   }
+  // Runs `sql` on the file through a second connection, as another process would.
+  void ExecSql(const std::string& sql) {
+    sqlite3* db = nullptr;
+    ASSERT_EQ(sqlite3_open(path_.c_str(), &db), SQLITE_OK);
+    char* err = nullptr;
+    EXPECT_EQ(sqlite3_exec(db, sql.c_str(), nullptr, nullptr, &err), SQLITE_OK) << (err ? err : "");
+    sqlite3_free(err);
+    sqlite3_close(db);
+  }
   fs::path dir_;
   std::string path_;
 };
@@ -201,16 +210,15 @@ TEST_F(StorageTest, interrupted_transaction_leaves_database_consistent) {
   const float d[2] = {1, 2};
   // Make the descriptor insert fail after the place row was written: the whole upload must
   // roll back, leaving no place without a descriptor.
-  ASSERT_TRUE(db->ExecForTest("CREATE TRIGGER fail_desc BEFORE INSERT ON descriptors "
-                              "BEGIN SELECT RAISE(ABORT, 'disk full (simulated)'); END;")
-                  .ok);
+  ExecSql("CREATE TRIGGER fail_desc BEFORE INSERT ON descriptors "
+          "BEGIN SELECT RAISE(ABORT, 'disk full (simulated)'); END;");
   PlaceRow bad;
   bad.map_id = m.id, bad.traversal = "t2", bad.name = "lost";
   Status s = db->AddPlace(&bad, d, 2);
   EXPECT_FALSE(s.ok);
   EXPECT_EQ(s.code, revisit::StatusCode::kStorageError);
   EXPECT_NE(s.message.find("disk full"), std::string::npos);
-  ASSERT_TRUE(db->ExecForTest("DROP TRIGGER fail_desc").ok);
+  ExecSql("DROP TRIGGER fail_desc");
   db.reset();
   auto again = Open();
   std::vector<PlaceRow> places;
@@ -219,6 +227,18 @@ TEST_F(StorageTest, interrupted_transaction_leaves_database_consistent) {
   ASSERT_EQ(places.size(), 1u);
   EXPECT_EQ(places[0].name, "kept");
   EXPECT_EQ(again->Traversals(m.id).size(), 1u);  // the half-made traversal rolled back too
+}
+
+TEST_F(StorageTest, a_statement_that_does_not_prepare_is_reported) {
+  auto db = Open();
+  MapRow m = MapWithOnePlace(*db, "kept");
+  ExecSql("ALTER TABLE descriptors RENAME TO descriptors_elsewhere");  // another program's doing
+  std::vector<PlaceRow> places;
+  std::vector<float> rows;
+  const Status s = db->LoadPlaces(m.id, &places, &rows, 2);
+  EXPECT_FALSE(s.ok);
+  EXPECT_EQ(s.code, revisit::StatusCode::kStorageError);
+  EXPECT_NE(s.message.find("no such table"), std::string::npos) << s.message;
 }
 
 TEST_F(StorageTest, refuses_a_file_that_is_not_sqlite) {
@@ -233,10 +253,8 @@ TEST_F(StorageTest, refuses_a_file_that_is_not_sqlite) {
 }
 
 TEST_F(StorageTest, refuses_a_newer_schema) {
-  {
-    auto db = Open();
-    ASSERT_TRUE(db->ExecForTest("UPDATE meta SET value='99' WHERE key='schema_version'").ok);
-  }
+  Open().reset();
+  ExecSql("UPDATE meta SET value='99' WHERE key='schema_version'");
   Status s;
   EXPECT_FALSE(Database::Open(path_, &s));
   EXPECT_NE(s.message.find("newer"), std::string::npos);
@@ -308,17 +326,13 @@ TEST_F(StorageTest, schema_3_keeps_one_place_per_seq_and_moves_older_duplicates_
     PlaceRow p;
     p.map_id = m.id, p.traversal = "t", p.seq = 1, p.name = "b.jpg";
     ASSERT_TRUE(db->AddPlace(&p, d, 2).ok);
-    ASSERT_TRUE(db->ExecForTest("DROP INDEX places_one_per_seq").ok);
-    ASSERT_TRUE(db->ExecForTest("UPDATE meta SET value='2' WHERE key='schema_version'").ok);
-    ASSERT_TRUE(
-        db->ExecForTest("INSERT INTO places(map_id, traversal_id, seq, name, meta) SELECT map_id, traversal_id, "
-                        "seq, 'dup-' || name, meta FROM places")
-            .ok);
-    ASSERT_TRUE(
-        db->ExecForTest("INSERT INTO descriptors SELECT p.id, x'0000803f00000040' FROM places p WHERE p.name LIKE "
-                        "'dup-%'")
-            .ok);
   }
+  ExecSql("DROP INDEX places_one_per_seq");
+  ExecSql("UPDATE meta SET value='2' WHERE key='schema_version'");
+  ExecSql(
+      "INSERT INTO places(map_id, traversal_id, seq, name, meta) SELECT map_id, traversal_id, seq, 'dup-' || name, "
+      "meta FROM places");
+  ExecSql("INSERT INTO descriptors SELECT p.id, x'0000803f00000040' FROM places p WHERE p.name LIKE 'dup-%'");
   auto db = Open();
   ASSERT_TRUE(db);
   EXPECT_EQ(db->migrated_duplicates(), 2);
