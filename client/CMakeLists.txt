@@ -6,5 +6,6 @@ target_include_directories(revisit_client PUBLIC $<BUILD_INTERFACE:${PROJECT_SOU
 set_target_properties(revisit_client PROPERTIES EXPORT_NAME client)
 target_link_libraries(revisit_client PUBLIC nlohmann_json::nlohmann_json PRIVATE revisit::proto Boost::boost OpenSSL::SSL OpenSSL::Crypto Threads::Threads)
 
-add_executable(revisit cli/main.cc)
+add_executable(revisit cli/main.cc cli/cli.cc cli/map_commands.cc cli/place_commands.cc cli/query_commands.cc
+                       cli/admin_commands.cc)
 target_link_libraries(revisit PRIVATE revisit::client revisit::proto revisit::common CLI11::CLI11 OpenSSL::Crypto)

@@ -1,0 +1,145 @@
+#include "client/cli/cli.h"
+
+#include <unistd.h>
+
+#include <algorithm>
+#include <cstdio>
+#include <cstdlib>
+#include <fstream>
+#include <sstream>
+
+#include <openssl/rand.h>
+
+#include "common/csv.h"
+#include "common/sha256.h"
+
+namespace revisit::cli {
+
+std::string ReadFile(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) throw ClientError("file_error", "cannot read " + path);
+  std::ostringstream ss;
+  ss << in.rdbuf();
+  return ss.str();
+}
+
+std::map<std::string, nlohmann::json> ReadMeta(const std::string& path) {
+  std::map<std::string, nlohmann::json> out;
+  std::ifstream in(path);
+  if (!in) throw ClientError("file_error", "cannot read metadata file " + path);
+  std::string line;
+  if (!std::getline(in, line)) throw ClientError("file_error", path + " is empty");
+  auto cols = SplitCsvLine(line);
+  auto name_col = std::find(cols.begin(), cols.end(), "name");
+  if (name_col == cols.end()) throw ClientError("file_error", path + ": header has no 'name' column");
+  const size_t ni = name_col - cols.begin();
+  int lineno = 1;
+  while (std::getline(in, line)) {
+    ++lineno;
+    if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
+    auto v = SplitCsvLine(line);
+    if (v.size() != cols.size())
+      throw ClientError("file_error", path + ":" + std::to_string(lineno) + ": has " + std::to_string(v.size()) +
+                                          " fields, the header has " + std::to_string(cols.size()));
+    nlohmann::json row = nlohmann::json::object();
+    for (size_t i = 0; i < cols.size(); ++i) {
+      if (i == ni) continue;
+      char* end = nullptr;
+      double d = std::strtod(v[i].c_str(), &end);
+      if (!v[i].empty() && end && *end == '\0')
+        row[cols[i]] = d;
+      else
+        row[cols[i]] = v[i];
+    }
+    out[v[ni]] = row;
+  }
+  return out;
+}
+
+std::string Printable(const std::string& s) {
+  std::string out;
+  for (size_t i = 0; i < s.size(); ++i) {
+    const auto c = static_cast<unsigned char>(s[i]);
+    const bool c1 = c == 0xC2 && i + 1 < s.size() && static_cast<unsigned char>(s[i + 1]) <= 0x9F;
+    if (c >= 0x20 && c != 0x7F && !c1) {
+      out += s[i];
+      continue;
+    }
+    char b[8];
+    std::snprintf(b, sizeof b, "\\x%02x", c1 ? static_cast<unsigned char>(s[++i]) : c);
+    out += c1 ? std::string("\\xc2") + b : std::string(b);
+  }
+  return out;
+}
+
+void PrintTable(const std::string& query, const std::vector<client::Candidate>& cands) {
+  std::printf("%s\n", Printable(query).c_str());
+  // Sequence results carry their score and velocity: two more columns.
+  const bool seq = !cands.empty() && cands[0].sequence_score.has_value();
+  if (cands.empty())
+    std::printf("  (no candidates)\n");
+  else if (seq)
+    std::printf("  %4s  %-10s  %-9s  %-8s  %-16s  %6s  %-24s  %s\n", "rank", "seq_score", "velocity", "distance",
+                "traversal", "seq", "name", "place_id");
+  else
+    std::printf("  %4s  %-10s  %-16s  %6s  %-24s  %s\n", "rank", "distance", "traversal", "seq", "name", "place_id");
+  for (size_t i = 0; i < cands.size(); ++i) {
+    const auto& c = cands[i];
+    if (seq)
+      std::printf("  %4zu  %-10.4f  %-9.2f  %-8.4f  %-16s  %6lld  %-24s  %lld\n", i + 1, c.sequence_score.value_or(0),
+                  c.velocity.value_or(0), c.distance, Printable(c.traversal).c_str(), static_cast<long long>(c.seq),
+                  Printable(c.name).c_str(), static_cast<long long>(c.place_id));
+    else
+      std::printf("  %4zu  %-10.4f  %-16s  %6lld  %-24s  %lld\n", i + 1, c.distance, Printable(c.traversal).c_str(),
+                  static_cast<long long>(c.seq), Printable(c.name).c_str(), static_cast<long long>(c.place_id));
+  }
+}
+
+nlohmann::ordered_json CandidatesJson(const std::vector<client::Candidate>& cands) {
+  nlohmann::ordered_json arr = nlohmann::ordered_json::array();
+  for (const auto& c : cands) {
+    nlohmann::ordered_json j = {{"name", c.name}, {"traversal", c.traversal}, {"place_id", c.place_id},
+                                {"seq", c.seq},   {"distance", c.distance},   {"meta", c.meta}};
+    if (c.timestamp) j["timestamp"] = *c.timestamp;
+    if (c.sequence_score) {
+      j["sequence_score"] = *c.sequence_score;
+      j["velocity"] = c.velocity.value_or(0);
+      j["frames_matched"] = c.frames_matched;
+    }
+    arr.push_back(j);
+  }
+  return arr;
+}
+
+std::string NewToken() {
+  unsigned char raw[32];
+  if (RAND_bytes(raw, sizeof raw) != 1) throw ClientError("internal", "OpenSSL could not produce random bytes");
+  return Hex(std::string(reinterpret_cast<char*>(raw), sizeof raw));
+}
+
+client::QueryResult OneQuery(const std::function<std::vector<client::Candidate>()>& query) {
+  client::QueryResult r;
+  try {
+    r.candidates = query();
+    r.ok = true;
+  } catch (const ClientError& e) {
+    if (e.code() == "connection_lost") throw;
+    r.error_code = e.code();
+    r.error_message = e.what();
+  }
+  return r;
+}
+
+Progress::Progress(size_t total, bool enabled) : total_(total), enabled_(enabled && isatty(STDERR_FILENO)) {}
+
+void Progress::Update(size_t done) {
+  if (!enabled_) return;
+  const double el = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0_).count();
+  const double rate = el > 0 ? done / el : 0;
+  const int width = 30, filled = total_ ? static_cast<int>(width * done / total_) : width;
+  std::fprintf(stderr, "\r[%s%s] %zu/%zu  %.1f img/s  ETA %.0fs   ", std::string(filled, '#').c_str(),
+               std::string(width - filled, ' ').c_str(), done, total_, rate, rate > 0 ? (total_ - done) / rate : 0.0);
+  if (done == total_) std::fprintf(stderr, "\n");
+}
+
+}  // namespace revisit::cli

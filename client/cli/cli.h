@@ -1,0 +1,73 @@
+// The revisit CLI's parts: main.cc holds the options every subcommand shares (server, TLS,
+// token) and runs the parsed subcommand; each subcommand lives in its own file and registers
+// its options on the app. The helpers here are shared by them.
+#pragma once
+
+#include <chrono>
+#include <cstddef>
+#include <functional>
+#include <map>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include <CLI/CLI.hpp>
+#include <nlohmann/json.hpp>
+
+#include "client/revisit_client.h"
+
+namespace revisit::cli {
+
+using client::Client;
+using client::ClientError;
+
+// A subcommand. The Make* functions add it (and its options) to the app; main runs the one
+// that was parsed, with a connected client unless it needs none.
+class Command {
+ public:
+  virtual ~Command() = default;
+  virtual bool Parsed() const = 0;
+  virtual bool NeedsServer() const { return true; }
+  // Returns the process exit status. `client` is null when !NeedsServer().
+  virtual int Run(Client* client) = 0;
+};
+
+std::vector<std::unique_ptr<Command>> MakeMapCommands(CLI::App& app);  // map create / redescribe / list / info / delete
+std::vector<std::unique_ptr<Command>> MakePlaceCommands(CLI::App& app);  // upload, delete
+std::vector<std::unique_ptr<Command>> MakeQueryCommands(CLI::App& app);  // query, describe
+std::vector<std::unique_ptr<Command>> MakeAdminCommands(CLI::App& app);  // stats, token new
+
+// A file's bytes; ClientError("file_error") when it cannot be read.
+std::string ReadFile(const std::string& path);
+
+// Metadata CSV: a header with "name" and any other columns; "timestamp" becomes the place's
+// timestamp, every other column goes into meta (numbers as numbers).
+std::map<std::string, nlohmann::json> ReadMeta(const std::string& path);
+
+// Text from the server (or a file name) made safe for a terminal: control characters (C0, DEL
+// and C1, which start escape sequences) are written as \xNN. --json output is exact instead.
+std::string Printable(const std::string& s);
+
+// One query's candidates as a table, and as JSON.
+void PrintTable(const std::string& query, const std::vector<client::Candidate>& cands);
+nlohmann::ordered_json CandidatesJson(const std::vector<client::Candidate>& cands);
+
+// A fresh token: 32 bytes from OpenSSL's CSPRNG, as 64 hex digits.
+std::string NewToken();
+
+// One query's answer, or the server's error for it (a lost connection ends the command).
+client::QueryResult OneQuery(const std::function<std::vector<client::Candidate>()>& query);
+
+// A progress bar on stderr, when it is a terminal.
+class Progress {
+ public:
+  Progress(size_t total, bool enabled);
+  void Update(size_t done);
+
+ private:
+  size_t total_;
+  bool enabled_;
+  std::chrono::steady_clock::time_point t0_ = std::chrono::steady_clock::now();
+};
+
+}  // namespace revisit::cli

@@ -1,0 +1,138 @@
+// revisit map create | redescribe | list | info | delete
+#include <chrono>
+#include <cstdio>
+#include <thread>
+
+#include "client/cli/cli.h"
+
+namespace revisit::cli {
+
+namespace {
+
+class MapCreate : public Command {
+ public:
+  explicit MapCreate(CLI::App* map) : sub_(map->add_subcommand("create", "create an empty map")) {
+    sub_->add_option("NAME", name_, "map name (A-Z a-z 0-9 _ . -)")->required();
+    sub_->add_flag("--keep-images", keep_images_,
+                   "store every uploaded image too, so that 'map redescribe' can move the map to a new model");
+  }
+  bool Parsed() const override { return sub_->parsed(); }
+  int Run(Client* c) override {
+    c->CreateMap(name_, keep_images_);
+    std::printf("created map %s%s\n", name_.c_str(), keep_images_ ? " (keeps images)" : "");
+    return 0;
+  }
+
+ private:
+  CLI::App* sub_;
+  std::string name_;
+  bool keep_images_ = false;
+};
+
+class MapRedescribe : public Command {
+ public:
+  explicit MapRedescribe(CLI::App* map)
+      : sub_(map->add_subcommand("redescribe",
+                                 "describe a map's kept images again with the server's current model (after a model "
+                                 "upgrade); queries use the old descriptors until the switch")) {
+    sub_->add_option("NAME", name_, "map name")->required();
+    sub_->add_flag("--wait", wait_, "wait until it is done, showing progress");
+  }
+  bool Parsed() const override { return sub_->parsed(); }
+  int Run(Client* c) override {
+    const int64_t total = c->RedescribeMap(name_);
+    std::printf("re-describing %lld images of %s\n", static_cast<long long>(total), name_.c_str());
+    if (!wait_) return 0;
+    Progress progress(static_cast<size_t>(total), true);
+    for (;;) {
+      const auto r = c->MapInfo(name_)["redescribe"];
+      progress.Update(static_cast<size_t>(r["done"].get<int64_t>()));
+      const std::string state = r["state"];
+      if (state != "running") {
+        std::printf("%s: %s\n", name_.c_str(), Printable(state).c_str());
+        return state == "done" ? 0 : 1;
+      }
+      std::this_thread::sleep_for(std::chrono::milliseconds(250));
+    }
+  }
+
+ private:
+  CLI::App* sub_;
+  std::string name_;
+  bool wait_ = false;
+};
+
+class MapList : public Command {
+ public:
+  explicit MapList(CLI::App* map) : sub_(map->add_subcommand("list", "list maps with their place counts")) {
+    sub_->add_flag("--json", json_, "print JSON");
+  }
+  bool Parsed() const override { return sub_->parsed(); }
+  int Run(Client* c) override {
+    auto maps = c->ListMaps();
+    if (json_) {
+      std::printf("%s\n", maps.dump().c_str());
+      return 0;
+    }
+    std::printf("%-24s %10s %11s  %s\n", "map", "places", "traversals", "model");
+    for (const auto& m : maps)
+      std::printf("%-24s %10lld %11lld  %s\n", Printable(m["name"].get<std::string>()).c_str(),
+                  m["places"].get<long long>(), m["traversals"].get<long long>(),
+                  m["model_compatible"].get<bool>() ? "ok" : "MISMATCH");
+    return 0;
+  }
+
+ private:
+  CLI::App* sub_;
+  bool json_ = false;
+};
+
+class MapInfo : public Command {
+ public:
+  explicit MapInfo(CLI::App* map)
+      : sub_(map->add_subcommand("info", "show a map's places, traversals, model and index state (JSON)")) {
+    sub_->add_option("NAME", name_, "map name")->required();
+  }
+  bool Parsed() const override { return sub_->parsed(); }
+  int Run(Client* c) override {
+    std::printf("%s\n", c->MapInfo(name_).dump(2).c_str());
+    return 0;
+  }
+
+ private:
+  CLI::App* sub_;
+  std::string name_;
+};
+
+class MapDelete : public Command {
+ public:
+  explicit MapDelete(CLI::App* map) : sub_(map->add_subcommand("delete", "delete a map and everything in it")) {
+    sub_->add_option("NAME", name_, "map name")->required();
+  }
+  bool Parsed() const override { return sub_->parsed(); }
+  int Run(Client* c) override {
+    c->DeleteMap(name_);
+    std::printf("deleted map %s\n", name_.c_str());
+    return 0;
+  }
+
+ private:
+  CLI::App* sub_;
+  std::string name_;
+};
+
+}  // namespace
+
+std::vector<std::unique_ptr<Command>> MakeMapCommands(CLI::App& app) {
+  auto* map = app.add_subcommand("map", "create, list, inspect and delete maps");
+  map->require_subcommand(1);
+  std::vector<std::unique_ptr<Command>> out;
+  out.push_back(std::make_unique<MapCreate>(map));
+  out.push_back(std::make_unique<MapRedescribe>(map));
+  out.push_back(std::make_unique<MapList>(map));
+  out.push_back(std::make_unique<MapInfo>(map));
+  out.push_back(std::make_unique<MapDelete>(map));
+  return out;
+}
+
+}  // namespace revisit::cli

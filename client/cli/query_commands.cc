@@ -1,0 +1,164 @@
+// revisit query | describe
+#include <cstdio>
+#include <filesystem>
+#include <optional>
+#include <sstream>
+
+#include "client/cli/cli.h"
+
+namespace revisit::cli {
+
+namespace fs = std::filesystem;
+
+namespace {
+
+// A text file of descriptor floats.
+std::vector<float> ReadDescriptor(const std::string& path) {
+  std::istringstream ss(ReadFile(path));
+  std::vector<float> d;
+  float v;
+  while (ss >> v) d.push_back(v);
+  return d;
+}
+
+class Query : public Command {
+ public:
+  explicit Query(CLI::App& app)
+      : sub_(app.add_subcommand("query", "query a map with images; prints ranked candidates per image")) {
+    sub_->add_option("--map", map_, "map to query")->required();
+    sub_->add_option("-k", k_, "candidates per query")->capture_default_str();
+    sub_->add_flag("--json", json_, "one JSON object per line, in argument order");
+    sub_->add_option("--exclude", exclude_, "skip places of this traversal (repeatable)");
+    sub_->add_option("--traversal", only_, "only places of this traversal (repeatable)");
+    sub_->add_option("--near", near_, "only places whose meta x, y lie within RADIUS metres of X Y")
+        ->expected(3)
+        ->type_name("X Y RADIUS");
+    sub_->add_option("--near-latlon", near_latlon_,
+                     "only places whose meta lat, lon lie within RADIUS metres of LAT LON")
+        ->expected(3)
+        ->type_name("LAT LON RADIUS");
+    sub_->add_option("--after", after_, "only places with a timestamp at or after this (Unix seconds)");
+    sub_->add_option("--before", before_, "only places with a timestamp at or before this (Unix seconds)");
+    sub_->add_option("--max-distance", max_distance_,
+                     "drop candidates farther than this descriptor distance (not with --sequence)");
+    sub_->add_option("--sequence", sequence_,
+                     "treat the inputs as one ordered stream: each result is for the window of the last N inputs "
+                     "ending at that one (fewer for the first N-1), matched along the map's traversals (N at most the "
+                     "server's --max-sequence, default 32)")
+        ->check(CLI::Range(1, 1000));
+    sub_->add_option("--velocity", velocity_, "with --sequence: MIN MAX places of the map per input frame")
+        ->expected(2)
+        ->capture_default_str();
+    sub_->add_flag("--descriptor", by_descriptor_, "arguments are text files of descriptor floats, not images");
+    sub_->add_option("INPUTS", inputs_, "query images (or descriptor files with --descriptor)")->required();
+  }
+  bool Parsed() const override { return sub_->parsed(); }
+  int Run(Client* c) override {
+    client::QueryOptions o;
+    o.k = k_;
+    o.exclude_traversals = exclude_;
+    o.traversals = only_;
+    o.max_distance = static_cast<float>(max_distance_);
+    if (!near_.empty() && !near_latlon_.empty())
+      throw ClientError("bad_request", "give --near or --near-latlon, not both");
+    if (!near_.empty()) o.near = client::NearFilter{near_[0], near_[1], near_[2], false};
+    if (!near_latlon_.empty()) o.near = client::NearFilter{near_latlon_[0], near_latlon_[1], near_latlon_[2], true};
+    o.time_from = after_;
+    o.time_to = before_;
+    for (const auto& f : inputs_)
+      if (!fs::is_regular_file(f)) throw ClientError("file_error", "no such file " + f);
+    std::vector<client::QueryResult> results;
+    if (sequence_ > 0) {
+      if (max_distance_ >= 0) throw ClientError("bad_request", "--max-distance does not apply to --sequence");
+      client::SequenceOptions so;
+      so.k = k_;
+      so.exclude_traversals = exclude_;
+      so.traversals = only_;
+      so.min_velocity = velocity_[0];
+      so.max_velocity = velocity_[1];
+      so.near = o.near;
+      so.time_from = o.time_from;
+      so.time_to = o.time_to;
+      client::SequenceWindow w(*c, map_, sequence_, so);
+      for (const auto& f : inputs_)
+        results.push_back(
+            OneQuery([&] { return by_descriptor_ ? w.PushDescriptor(ReadDescriptor(f)) : w.Push(ReadFile(f)); }));
+    } else if (by_descriptor_) {
+      for (const auto& f : inputs_)
+        results.push_back(OneQuery([&] { return c->QueryDescriptor(map_, ReadDescriptor(f), o); }));
+    } else {
+      results = c->QueryMany(
+          map_, inputs_.size(), [&](size_t i) { return ReadFile(inputs_[i]); }, o);
+    }
+    int status = 0;
+    for (size_t i = 0; i < inputs_.size(); ++i) {
+      const std::string base = fs::path(inputs_[i]).filename().string();
+      const auto& r = results[i];
+      if (!r.ok) {
+        std::fprintf(stderr, "error: %s: %s: %s\n", Printable(base).c_str(), Printable(r.error_code).c_str(),
+                     Printable(r.error_message).c_str());
+        if (json_)
+          std::printf("%s\n",
+                      nlohmann::json{{"query", base}, {"error", {{"code", r.error_code}, {"message", r.error_message}}}}
+                          .dump()
+                          .c_str());
+        status = 1;
+        continue;
+      }
+      if (json_)
+        std::printf(
+            "%s\n",
+            nlohmann::ordered_json{{"query", base}, {"candidates", CandidatesJson(r.candidates)}}.dump().c_str());
+      else
+        PrintTable(base, r.candidates);
+    }
+    std::fflush(stdout);
+    return status;
+  }
+
+ private:
+  CLI::App* sub_;
+  std::string map_;
+  std::vector<std::string> inputs_, exclude_, only_;
+  int k_ = 10;
+  double max_distance_ = -1;
+  bool by_descriptor_ = false, json_ = false;
+  int sequence_ = 0;
+  std::vector<double> velocity_{0.5, 2.0};
+  std::vector<double> near_, near_latlon_;
+  std::optional<double> after_, before_;
+};
+
+class Describe : public Command {
+ public:
+  explicit Describe(CLI::App& app) : sub_(app.add_subcommand("describe", "print an image's descriptor")) {
+    sub_->add_option("IMAGE", image_, "image file")->required()->check(CLI::ExistingFile);
+    sub_->add_flag("--json", json_, "print a JSON array");
+  }
+  bool Parsed() const override { return sub_->parsed(); }
+  int Run(Client* c) override {
+    auto d = c->Describe(ReadFile(image_));
+    if (json_) {
+      std::printf("%s\n", nlohmann::json(d).dump().c_str());
+    } else {
+      for (size_t i = 0; i < d.size(); ++i) std::printf("%.7g%c", d[i], i + 1 == d.size() ? '\n' : ' ');
+    }
+    return 0;
+  }
+
+ private:
+  CLI::App* sub_;
+  std::string image_;
+  bool json_ = false;
+};
+
+}  // namespace
+
+std::vector<std::unique_ptr<Command>> MakeQueryCommands(CLI::App& app) {
+  std::vector<std::unique_ptr<Command>> out;
+  out.push_back(std::make_unique<Query>(app));
+  out.push_back(std::make_unique<Describe>(app));
+  return out;
+}
+
+}  // namespace revisit::cli
