@@ -9,6 +9,7 @@
 #include <boost/asio.hpp>
 #include <boost/asio/ssl.hpp>
 
+#include "client/raw_call.h"
 #include "proto/address.h"
 #include "proto/frame.h"
 #include "proto/messages.h"
@@ -235,6 +236,11 @@ void Client::Connect(const std::string& host, uint16_t port, const TlsOptions& t
 Client::~Client() = default;
 Client::Client(Client&&) noexcept = default;
 Client& Client::operator=(Client&&) noexcept = default;
+
+std::pair<nlohmann::json, std::string> RawCall(Client& client, uint8_t type, const nlohmann::json& header,
+                                               const std::string& body) {
+  return client.Call(type, header, body);
+}
 
 std::pair<nlohmann::json, std::string> Client::Call(uint8_t type, const nlohmann::json& header,
                                                     const std::string& body) {

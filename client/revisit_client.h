@@ -175,11 +175,11 @@ class Client {
   SequenceResult QuerySequence(const std::string& map, const std::vector<SequenceFrame>& frames,
                                const SequenceOptions& options = {});
 
-  // Low level: sends a raw request and waits for its answer. Returns {header JSON, body};
-  // throws ClientError on an error frame.
-  std::pair<nlohmann::json, std::string> Call(uint8_t type, const nlohmann::json& header, const std::string& body = {});
-
  private:
+  friend std::pair<nlohmann::json, std::string> RawCall(Client&, uint8_t, const nlohmann::json&, const std::string&);
+  // Sends one request and waits for its answer: {header JSON, body}; throws ClientError on an
+  // error frame. (client/raw_call.h lets tests send anything.)
+  std::pair<nlohmann::json, std::string> Call(uint8_t type, const nlohmann::json& header, const std::string& body = {});
   void Connect(const std::string& host, uint16_t port, const TlsOptions& tls);
   struct Impl;
   std::unique_ptr<Impl> impl_;

@@ -14,6 +14,7 @@
 #include <gtest/gtest.h>
 #include <boost/asio.hpp>
 
+#include "client/raw_call.h"
 #include "client/revisit_client.h"
 #include "common/sha256.h"
 #include "proto/frame.h"
@@ -400,11 +401,21 @@ TEST_F(Hardening, integers_must_be_json_integers_in_range) {
   const auto up = uint8_t(MessageType::kUpload);
   for (nlohmann::json k :
        {nlohmann::json(4294967297ULL), nlohmann::json(2.9), nlohmann::json(true), nlohmann::json(-1)})
-    EXPECT_EQ(CodeOf([&] { c.Call(q, {{"map", "m"}, {"k", k}}, img); }), "bad_request") << k;
+    EXPECT_EQ(CodeOf([&] { revisit::client::RawCall(c, q, {{"map", "m"}, {"k", k}}, img); }), "bad_request") << k;
   for (nlohmann::json seq : {nlohmann::json(1.5), nlohmann::json(9223372036854775807LL), nlohmann::json("3")})
-    EXPECT_EQ(CodeOf([&] { c.Call(up, {{"map", "m"}, {"traversal", "t"}, {"seq", seq}}, img); }), "bad_request") << seq;
-  EXPECT_EQ(CodeOf([&] { c.Call(up, {{"map", "m"}, {"traversal", "t"}, {"timestamp", "noon"}}, img); }), "bad_request");
-  EXPECT_EQ(CodeOf([&] { c.Call(up, {{"map", "m"}, {"traversal", "t"}, {"seq", 9007199254740992LL}}, img); }), "ok");
+    EXPECT_EQ(CodeOf([&] {
+                revisit::client::RawCall(c, up, {{"map", "m"}, {"traversal", "t"}, {"seq", seq}}, img);
+              }),
+              "bad_request")
+        << seq;
+  EXPECT_EQ(CodeOf([&] {
+              revisit::client::RawCall(c, up, {{"map", "m"}, {"traversal", "t"}, {"timestamp", "noon"}}, img);
+            }),
+            "bad_request");
+  EXPECT_EQ(CodeOf([&] {
+              revisit::client::RawCall(c, up, {{"map", "m"}, {"traversal", "t"}, {"seq", 9007199254740992LL}}, img);
+            }),
+            "ok");
   EXPECT_EQ(c.MapInfo("m")["places"], 1);
 }
 
@@ -551,7 +562,8 @@ TEST_F(Hardening, before_a_valid_hello_frames_are_small_and_time_is_short) {
   std::this_thread::sleep_for(std::chrono::milliseconds(600));
   EXPECT_EQ(c.Describe(img).size(), 128u);
   // A read token cannot send an admin request even without naming a map.
-  EXPECT_EQ(CodeOf([&] { c.Call(uint8_t(MessageType::kCreateMap), nlohmann::json::object()); }), "forbidden");
+  EXPECT_EQ(CodeOf([&] { revisit::client::RawCall(c, uint8_t(MessageType::kCreateMap), nlohmann::json::object()); }),
+            "forbidden");
 }
 
 TEST_F(Hardening, number_fields_refuse_booleans_and_absurd_values) {
@@ -563,14 +575,14 @@ TEST_F(Hardening, number_fields_refuse_booleans_and_absurd_values) {
   const auto d = revisit::proto::EncodeDescriptor(c.Describe(Jpeg(PlaceImage(1))));
   const nlohmann::json frames = nlohmann::json::array({{{"type", "descriptor"}, {"bytes", d.size()}}});
   EXPECT_EQ(CodeOf([&] {
-              c.Call(qs, {{"map", "m"}, {"velocity", {true, true}}, {"frames", frames}}, d);
+              revisit::client::RawCall(c, qs, {{"map", "m"}, {"velocity", {true, true}}, {"frames", frames}}, d);
             }),
             "bad_request");
-  EXPECT_EQ(CodeOf([&] { c.Call(qs, {{"map", "m"}, {"frames", frames}}, d); }), "ok");
+  EXPECT_EQ(CodeOf([&] { revisit::client::RawCall(c, qs, {{"map", "m"}, {"frames", frames}}, d); }), "ok");
   // A null seq is no seq; an enormous max_distance is no cut-off.
   EXPECT_EQ(CodeOf([&] {
-              c.Call(uint8_t(MessageType::kUpload), {{"map", "m"}, {"traversal", "t"}, {"seq", nullptr}},
-                     Jpeg(PlaceImage(2)));
+              revisit::client::RawCall(c, uint8_t(MessageType::kUpload),
+                                       {{"map", "m"}, {"traversal", "t"}, {"seq", nullptr}}, Jpeg(PlaceImage(2)));
             }),
             "ok");
   EXPECT_EQ(c.QueryDescriptor("m", c.Describe(Jpeg(PlaceImage(1))), {.k = 5, .max_distance = 1e38f}).size(), 2u);

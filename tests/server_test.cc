@@ -17,6 +17,7 @@
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
+#include "client/raw_call.h"
 #include "client/revisit_client.h"
 #include "proto/frame.h"
 #include "proto/messages.h"
@@ -121,7 +122,7 @@ TEST_F(ServerTest, perturbed_revisits_rank_their_place_first) {
   EXPECT_EQ(hello["protocol"], 1);
   // A client asking for another protocol is told so, and the connection stays usable.
   try {
-    c.Call(uint8_t(revisit::proto::MessageType::kHello), {{"client", "future"}, {"protocol", 2}});
+    revisit::client::RawCall(c, uint8_t(revisit::proto::MessageType::kHello), {{"client", "future"}, {"protocol", 2}});
     ADD_FAILURE() << "protocol 2 accepted";
   } catch (const revisit::client::ClientError& e) {
     EXPECT_EQ(e.code(), "unsupported_protocol");
@@ -182,9 +183,11 @@ TEST_F(ServerTest, typed_errors_keep_the_connection_usable) {
   ExpectCode("bad_image", [&] { c.Query("m", "definitely not an image"); });
   std::string truncated = Jpeg(PlaceImage(2)).substr(0, 200);
   ExpectCode("bad_image", [&] { c.Upload("m", {"t", "x.jpg", -1, {}, nlohmann::json::object(), truncated}); });
-  ExpectCode("bad_request", [&] { c.Call(uint8_t(revisit::proto::MessageType::kQuery), {{"k", 3}}, "x"); });
+  ExpectCode("bad_request", [&] {
+    revisit::client::RawCall(c, uint8_t(revisit::proto::MessageType::kQuery), {{"k", 3}}, "x");
+  });
   ExpectCode("bad_request", [&] { c.Query("m", Jpeg(PlaceImage(1)), {0}); });
-  ExpectCode("unknown_message", [&] { c.Call(0x42, nlohmann::json::object()); });
+  ExpectCode("unknown_message", [&] { revisit::client::RawCall(c, 0x42, nlohmann::json::object()); });
   // Bad JSON inside a well-formed frame.
   {
     boost::asio::io_context io;
@@ -792,18 +795,30 @@ TEST_F(ServerTest, malformed_sequence_queries_get_typed_errors_and_the_connectio
   const std::string img = Jpeg(PlaceImage(1));
   const auto type = uint8_t(revisit::proto::MessageType::kQuerySequence);
   auto frames1 = nlohmann::json::array({{{"type", "image"}, {"bytes", img.size()}}});
-  ExpectCode("bad_request", [&] { c.Call(type, {{"map", "m"}}, img); });  // no frames
-  ExpectCode("bad_request", [&] { c.Call(type, {{"map", "m"}, {"frames", nlohmann::json::array()}}); });
-  ExpectCode("bad_request", [&] { c.Call(type, {{"map", "m"}, {"frames", frames1}}, img + "x"); });      // bytes short
-  ExpectCode("bad_request", [&] { c.Call(type, {{"map", "m"}, {"frames", frames1}}, img.substr(1)); });  // past body
+  ExpectCode("bad_request", [&] { revisit::client::RawCall(c, type, {{"map", "m"}}, img); });  // no frames
   ExpectCode("bad_request", [&] {
-    c.Call(type, {{"map", "m"}, {"frames", {{{"type", "video"}, {"bytes", img.size()}}}}}, img);
+    revisit::client::RawCall(c, type, {{"map", "m"}, {"frames", nlohmann::json::array()}});
   });
-  ExpectCode("bad_request", [&] { c.Call(type, {{"map", "m"}, {"frames", {{{"type", "image"}}}}}, img); });
-  ExpectCode("bad_request", [&] { c.Call(type, {{"map", "m"}, {"frames", {7}}}, img); });
+  ExpectCode("bad_request", [&] {
+    revisit::client::RawCall(c, type, {{"map", "m"}, {"frames", frames1}}, img + "x");
+  });  // bytes short
+  ExpectCode("bad_request", [&] {
+    revisit::client::RawCall(c, type, {{"map", "m"}, {"frames", frames1}}, img.substr(1));
+  });  // past body
+  ExpectCode("bad_request", [&] {
+    revisit::client::RawCall(c, type, {{"map", "m"}, {"frames", {{{"type", "video"}, {"bytes", img.size()}}}}}, img);
+  });
+  ExpectCode("bad_request", [&] {
+    revisit::client::RawCall(c, type, {{"map", "m"}, {"frames", {{{"type", "image"}}}}}, img);
+  });
+  ExpectCode("bad_request", [&] { revisit::client::RawCall(c, type, {{"map", "m"}, {"frames", {7}}}, img); });
   for (auto v : {nlohmann::json{2.0, 1.0}, nlohmann::json{-1.0, 1.0}, nlohmann::json{0.5, 9.0}, nlohmann::json{1.0}})
-    ExpectCode("bad_request", [&] { c.Call(type, {{"map", "m"}, {"velocity", v}, {"frames", frames1}}, img); });
-  ExpectCode("bad_request", [&] { c.Call(type, {{"map", "m"}, {"k", 0}, {"frames", frames1}}, img); });
+    ExpectCode("bad_request", [&] {
+      revisit::client::RawCall(c, type, {{"map", "m"}, {"velocity", v}, {"frames", frames1}}, img);
+    });
+  ExpectCode("bad_request", [&] {
+    revisit::client::RawCall(c, type, {{"map", "m"}, {"k", 0}, {"frames", frames1}}, img);
+  });
   // More frames than --max-sequence.
   ExpectCode("bad_request", [&] { c.QuerySequence("m", Images({img, img, img, img, img})); });
   ExpectCode("unknown_map", [&] { c.QuerySequence("nope", Images({img})); });
@@ -916,11 +931,15 @@ TEST_F(ServerTest, position_and_time_filters_apply_inside_the_search) {
   EXPECT_EQ(seq.candidates[0].seq, 15);
   // Malformed filters are refused.
   const auto q = uint8_t(revisit::proto::MessageType::kQuery);
-  ExpectCode("bad_request", [&] { c.Call(q, {{"map", "m"}, {"near", {{"x", 1}, {"radius", 2}}}}, probe); });
   ExpectCode("bad_request", [&] {
-    c.Call(q, {{"map", "m"}, {"near", {{"lat", 95}, {"lon", 0}, {"radius", 2}}}}, probe);
+    revisit::client::RawCall(c, q, {{"map", "m"}, {"near", {{"x", 1}, {"radius", 2}}}}, probe);
   });
-  ExpectCode("bad_request", [&] { c.Call(q, {{"map", "m"}, {"time", {{"from", "noon"}}}}, probe); });
+  ExpectCode("bad_request", [&] {
+    revisit::client::RawCall(c, q, {{"map", "m"}, {"near", {{"lat", 95}, {"lon", 0}, {"radius", 2}}}}, probe);
+  });
+  ExpectCode("bad_request", [&] {
+    revisit::client::RawCall(c, q, {{"map", "m"}, {"time", {{"from", "noon"}}}}, probe);
+  });
 }
 
 TEST_F(ServerTest, a_map_that_keeps_images_moves_to_a_new_model_without_re_uploading) {
