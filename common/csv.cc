@@ -14,6 +14,8 @@ std::vector<std::string> SplitCsvLine(const std::string& line) {
     out.push_back(std::move(field));
     if (comma == std::string::npos) break;
     start = comma + 1;
+    // A comma at the very end closes the line (spreadsheets write rows like that).
+    if (line.find_first_not_of(" \t\r", start) == std::string::npos) break;
   }
   return out;
 }

@@ -1,6 +1,6 @@
 // One line of the project's CSV files (place metadata for uploads, positions for the trainer and
-// the evaluator): fields split at commas, spaces, tabs and a trailing CR trimmed from each.
-// No quoting: a field cannot hold a comma.
+// the evaluator): fields split at commas, spaces, tabs and a trailing CR trimmed from each; a
+// comma that ends the line adds no empty field. No quoting: a field cannot hold a comma.
 #pragma once
 
 #include <string>

@@ -28,9 +28,12 @@ using revisit::StatusCode;
 namespace {
 
 constexpr char kTag[4] = {'R', 'V', 'K', 'D'};
-constexpr uint32_t kFormatVersion = 1;
+// Version 2 adds the rows the forest was last built over (version 1 blobs load, taking their
+// row count for it).
+constexpr uint32_t kFormatVersion = 2;
 constexpr size_t kHashSize = 32;
-constexpr size_t kBlobHeader = 4 + 4 + 4 + 8 + kHashSize + kHashSize;
+constexpr size_t kBlobHeaderV1 = 4 + 4 + 4 + 8 + kHashSize + kHashSize;
+constexpr size_t kBlobHeader = kBlobHeaderV1 + 8;
 
 template <typename T>
 void Put(std::string& s, T v) {
@@ -307,6 +310,7 @@ std::string PlaceIndex::Serialize() const {
   Put<uint32_t>(blob, kFormatVersion);
   Put<uint32_t>(blob, static_cast<uint32_t>(dim_));
   Put<uint64_t>(blob, ids_.size());
+  Put<uint64_t>(blob, built_rows_);
   blob += content.Final();
   blob += ph.Final();
   blob += payload;
@@ -330,21 +334,30 @@ Status PlaceIndex::Load(const std::string& blob, const std::vector<int64_t>& ids
     ResetLocked();
     return Status::Error(StatusCode::kCorrupt, reason);
   };
-  if (blob.size() < kBlobHeader || std::memcmp(blob.data(), kTag, 4) != 0) return fail("not a Revisit index blob");
+  if (blob.size() < kBlobHeaderV1 || std::memcmp(blob.data(), kTag, 4) != 0) return fail("not a Revisit index blob");
   const char* p = blob.data() + 4;
-  if (Get<uint32_t>(p) != kFormatVersion)
-    return fail("index format version " + std::to_string(Get<uint32_t>(p)) + " is not " +
-                std::to_string(kFormatVersion));
+  const uint32_t version = Get<uint32_t>(p);
+  if (version != 1 && version != kFormatVersion)
+    return fail("index format version " + std::to_string(version) + " is not " + std::to_string(kFormatVersion));
+  const size_t header = version == 1 ? kBlobHeaderV1 : kBlobHeader;
+  if (blob.size() < header) return fail("index blob is truncated");
   if (Get<uint32_t>(p + 4) != static_cast<uint32_t>(dim_)) return fail("index dimension differs from the map's");
   // The blob covers the first `saved` rows; rows added after it was saved are added to it here.
   const size_t saved = Get<uint64_t>(p + 8);
   if (saved_rows) *saved_rows = saved;
   if (saved > n) return fail("index covers " + std::to_string(saved) + " places, the map has " + std::to_string(n));
-  const std::string content(p + 16, kHashSize), payload_hash(p + 16 + kHashSize, kHashSize);
+  const size_t built = version == 1 ? saved : Get<uint64_t>(p + 16);
+  if (built > saved) return fail("index blob is inconsistent (built over more rows than it holds)");
+  // Past twice the rows its forest was built over, the forest would have been built anew.
+  if (n > 2 * built)
+    return fail("the map has more than doubled since its forest was built (" + std::to_string(built) + " -> " +
+                std::to_string(n) + " places)");
+  const char* hashes = blob.data() + header - 2 * kHashSize;
+  const std::string content(hashes, kHashSize), payload_hash(hashes + kHashSize, kHashSize);
   const std::vector<int64_t> saved_ids(ids.begin(), ids.begin() + static_cast<std::ptrdiff_t>(saved));
   if (content != ContentHash(saved_ids, rows, saved, dim_)) return fail("index was built over other descriptors");
-  const char* payload = blob.data() + kBlobHeader;
-  const size_t payload_size = blob.size() - kBlobHeader;
+  const char* payload = blob.data() + header;
+  const size_t payload_size = blob.size() - header;
   Sha256 ph;
   ph.Update(payload, payload_size);
   if (ph.Final() != payload_hash) return fail("index payload checksum mismatch (corrupt blob)");
@@ -354,22 +367,24 @@ Status PlaceIndex::Load(const std::string& blob, const std::vector<int64_t>& ids
     lock.unlock();
     return n == 0 ? Status::Ok() : fail("index covers no places, the map has " + std::to_string(n));
   }
-  chunks_.push_back(std::move(*rows_in));  // the caller's rows, not a copy (1M places: 512 MB)
-  rows_in->clear();
-  float* base = chunks_.back().data();
-  for (size_t i = 0; i < n; ++i) rows_.push_back(base + i * dim_);
-  ids_ = ids;
   try {
+    chunks_.push_back(std::move(*rows_in));  // the caller's rows, not a copy (1M places: 512 MB)
+    rows_in->clear();
+    float* base = chunks_.back().data();
+    rows_.reserve(n);
+    for (size_t i = 0; i < n; ++i) rows_.push_back(base + i * dim_);
+    ids_ = ids;
     MemFile mem;
     mem.Write(payload, payload_size);
     flann::Matrix<float> m(base, saved, dim_);
     index_ = std::make_unique<FlannIndex>(m, flann::SavedIndexParams(mem.path));
     if (n > saved) index_->addPoints(flann::Matrix<float>(base + saved * dim_, n - saved, dim_), 0.0f);
-    built_rows_ = saved;
+    built_rows_ = built;
   } catch (const std::exception& e) {
-    *rows_in = std::move(chunks_.back());  // the caller rebuilds from them
-    lock.unlock();
-    return fail(std::string("FLANN cannot read the saved index: ") + e.what());
+    // Hand the rows back (the caller rebuilds from them) before anyone can search this state.
+    if (!chunks_.empty() && rows_in->empty()) *rows_in = std::move(chunks_.back());
+    ResetLocked();
+    return Status::Error(StatusCode::kCorrupt, std::string("FLANN cannot read the saved index: ") + e.what());
   }
   return Status::Ok();
 }

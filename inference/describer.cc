@@ -104,18 +104,26 @@ void Describer::LoadXnnpack(const std::string& model_path) {
     if (xnn->output_floats() != static_cast<size_t>(spec_.descriptor_dim))
       throw std::runtime_error("XNNPACK computes " + std::to_string(xnn->output_floats()) + " floats, OpenCV " +
                                std::to_string(spec_.descriptor_dim));
-    // The same input through both engines: a smooth image with noise, in the preprocessed range.
-    std::vector<float> probe(spec_.InputFloats());
-    uint32_t state = 12345;
-    for (size_t i = 0; i < probe.size(); ++i) {
-      state = state * 1664525u + 1013904223u;
-      const float noise = static_cast<float>(state >> 8) / static_cast<float>(1u << 24) - 0.5f;
-      probe[i] = 0.6f * std::sin(0.05f * static_cast<float>(i % 997)) + 0.4f * noise;
+    // The same inputs through both engines, as a batch of three: images (a gradient, stripes,
+    // noise; 0..255) through the model's own preprocessing, so that every value range its layers
+    // see (clip bounds included) is exercised, and the host part runs on several rows.
+    std::vector<std::vector<float>> probes(3, std::vector<float>(spec_.InputFloats()));
+    cv::RNG rng(12345);
+    for (int k = 0; k < 3; ++k) {
+      cv::Mat img(spec_.input_height * 2, spec_.input_width * 2, CV_8UC3);
+      for (int y = 0; y < img.rows; ++y)
+        for (int x = 0; x < img.cols; ++x) {
+          const int v = k == 0 ? 255 * x / img.cols : k == 1 ? ((x / 7 + y / 5) % 2) * 255 : rng.uniform(0, 256);
+          img.at<cv::Vec3b>(y, x) = cv::Vec3b(cv::saturate_cast<uchar>(v), cv::saturate_cast<uchar>(255 - v),
+                                              cv::saturate_cast<uchar>(y * 255 / img.rows));
+        }
+      Preprocess(img, spec_, probes[static_cast<size_t>(k)].data());
     }
-    const cv::Mat want = DescribeWithOpenCv({probe.data()});
-    cv::Mat got(1, spec_.descriptor_dim, CV_32F);
-    xnn->Forward({probe.data()}, got.ptr<float>());
-    got = Finish(got, 1);
+    const std::vector<const float*> ptrs{probes[0].data(), probes[1].data(), probes[2].data()};
+    const cv::Mat want = DescribeWithOpenCv(ptrs);
+    cv::Mat got(3, spec_.descriptor_dim, CV_32F);
+    xnn->Forward(ptrs, got.ptr<float>());
+    got = Finish(got, 3);
     double scale = 1.0;
     if (!spec_.l2_normalize) cv::minMaxLoc(cv::abs(want), nullptr, &scale);
     engine_difference_ = static_cast<float>(cv::norm(want, got, cv::NORM_INF) / std::max(scale, 1e-12));

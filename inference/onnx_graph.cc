@@ -135,6 +135,8 @@ std::vector<int64_t> ResolvePads(const OnnxNode& node, int64_t h, int64_t w, int
   const std::vector<int64_t> stride = node.Ints("strides", {1, 1});
   const std::vector<int64_t> dil = node.Ints("dilations", {1, 1});
   if (stride.size() != 2 || dil.size() != 2) throw std::runtime_error(node.Label() + " is not 2-d");
+  for (int64_t v : {stride[0], stride[1], dil[0], dil[1], kh, kw})
+    if (v < 1) throw std::runtime_error(node.Label() + ": strides, dilations and kernel must be at least 1");
   if (mode == "NOTSET") {
     std::vector<int64_t> pads = node.Ints("pads", {0, 0, 0, 0});
     if (pads.size() != 4) throw std::runtime_error(node.Label() + " is not 2-d");

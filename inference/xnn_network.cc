@@ -51,6 +51,17 @@ std::pair<float, float> ActivationBounds(const OnnxGraph& g, const OnnxNode& n) 
   return {lo, hi};
 }
 
+// A window's kernel, strides, dilations and pads as XNNPACK can take them: 2-d, kernel, stride
+// and dilation at least 1, pads not negative (anything else throws, so OpenCV runs the model).
+void CheckWindow(const OnnxNode& n, const std::vector<int64_t>& kernel, const std::vector<int64_t>& stride,
+                 const std::vector<int64_t>& dil, const std::vector<int64_t>& pads) {
+  auto all = [](const std::vector<int64_t>& v, size_t size, int64_t lo) {
+    return v.size() == size && std::all_of(v.begin(), v.end(), [&](int64_t x) { return x >= lo && x <= 1 << 16; });
+  };
+  if (!all(kernel, 2, 1) || !all(stride, 2, 1) || !all(dil, 2, 1) || !all(pads, 4, 0))
+    throw std::runtime_error(n.Label() + ": kernel, strides, dilations or pads out of range");
+}
+
 struct Nhwc {
   int64_t h = 0, w = 0, c = 0;
 };
@@ -155,6 +166,7 @@ XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height
                                  " input channels");
       const std::vector<int64_t> stride = n.Ints("strides", {1, 1}), dil = n.Ints("dilations", {1, 1});
       const std::vector<int64_t> pads = ResolvePads(n, in.h, in.w, kh, kw);  // top, left, bottom, right
+      CheckWindow(n, {kh, kw}, stride, dil, pads);
       Nhwc out;
       out.c = out_c;
       out.h = (in.h + pads[0] + pads[2] - (dil[0] * (kh - 1) + 1)) / stride[0] + 1;
@@ -235,8 +247,10 @@ XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height
       const std::vector<int64_t> stride = n.Ints("strides", {1, 1});
       if (kernel.size() != 2 || stride.size() != 2) throw std::runtime_error(n.Label() + " is not 2-d");
       const std::vector<int64_t> pads = ResolvePads(n, in.h, in.w, kernel[0], kernel[1]);
-      if (std::any_of(pads.begin(), pads.end(), [](int64_t p) { return p != 0; }) || n.Int("ceil_mode", 0) != 0)
-        throw std::runtime_error(n.Label() + ": padding and ceil_mode are not supported");
+      CheckWindow(n, kernel, stride, n.Ints("dilations", {1, 1}), pads);
+      if (std::any_of(pads.begin(), pads.end(), [](int64_t p) { return p != 0; }) || n.Int("ceil_mode", 0) != 0 ||
+          n.Ints("dilations", {1, 1}) != std::vector<int64_t>{1, 1})
+        throw std::runtime_error(n.Label() + ": padding, dilation and ceil_mode are not supported");
       Nhwc out{(in.h - kernel[0]) / stride[0] + 1, (in.w - kernel[1]) / stride[1] + 1, in.c};
       if (out.h < 1 || out.w < 1) throw std::runtime_error(n.Label() + ": the input is smaller than the window");
       define(result, out);
@@ -341,7 +355,14 @@ XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height
   input_.assign(static_cast<size_t>(height) * width * 3 + XNN_EXTRA_BYTES / sizeof(float), 0.0f);
   boundary_.assign(boundary_floats_ + XNN_EXTRA_BYTES / sizeof(float), 0.0f);
   const xnn_external_value ext[2] = {{kInputId, input_.data()}, {kOutputId, boundary_.data()}};
-  Check(xnn_setup_runtime(runtime_, 2, ext), "setting up the runtime");
+  const xnn_status setup = xnn_setup_runtime(runtime_, 2, ext);
+  if (setup != xnn_status_success) {
+    xnn_delete_runtime(runtime_);  // the destructor does not run for a constructor that throws
+    runtime_ = nullptr;
+    if (pool_) pthreadpool_destroy(pool_);
+    pool_ = nullptr;
+    Check(setup, "setting up the runtime");
+  }
 }
 
 XnnNetwork::~XnnNetwork() {

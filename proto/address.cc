@@ -14,7 +14,11 @@ bool ParseAddress(const std::string& text, std::optional<uint16_t> default_port,
     port_text = text.substr(colon + 1);
     if (port_text.empty()) return false;
   }
-  if (h.size() > 2 && h.front() == '[' && h.back() == ']') h = h.substr(1, h.size() - 2);
+  if (h.size() > 2 && h.front() == '[' && h.back() == ']') {
+    h = h.substr(1, h.size() - 2);
+  } else if (h.find_first_of(":[]") != std::string::npos) {
+    return false;  // an IPv6 host needs its brackets: "[::1]:7878"
+  }
   if (h.empty()) return false;
   if (port_text.empty()) {
     if (!default_port) return false;

@@ -145,6 +145,7 @@ bool MapRegistry::LoadMap(const storage::MapRow& row, std::string* error) {
       m->index_state = "loaded";
       m->saved_generation = m->index->generation();
       m->saved_rows = r.saved_rows;
+      if (ids.size() > r.saved_rows) m->dirty = true;  // places after the blob: SaveIndex decides
       log_(LogLevel::kInfo, "map '" + row.name + "': " + std::to_string(ids.size()) + " places read in " + read_s +
                                 " s, saved index loaded in " + r.seconds + " s (" + since(started) + " s in all)");
     } else {

@@ -86,9 +86,10 @@ class Transaction {
     if (ok_ && !done_) sqlite3_exec(db_, "ROLLBACK", nullptr, nullptr, nullptr);
   }
   bool ok() const { return ok_; }
+  // A COMMIT that fails (e.g. busy) leaves the transaction open: the destructor rolls it back.
   bool Commit() {
-    done_ = true;
-    return sqlite3_exec(db_, "COMMIT", nullptr, nullptr, nullptr) == SQLITE_OK;
+    done_ = sqlite3_exec(db_, "COMMIT", nullptr, nullptr, nullptr) == SQLITE_OK;
+    return done_;
   }
 
  private:
@@ -387,8 +388,10 @@ Status Database::LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::
       return Status::Error(StatusCode::kStorageError, "descriptor of place " + std::to_string(p.id) + " has " +
                                                           std::to_string(bytes) + " bytes, expected " +
                                                           std::to_string(4 * dim));
-    const float* f = static_cast<const float*>(data);
-    descriptors->insert(descriptors->end(), f, f + dim);
+    // SQLite's blob memory need not be float-aligned: copy bytes.
+    const size_t at = descriptors->size();
+    descriptors->resize(at + static_cast<size_t>(dim));
+    std::memcpy(descriptors->data() + at, data, bytes);
     places->push_back(std::move(p));
   }
   if (rc != SQLITE_DONE) return s.Error("cannot read places");
@@ -414,7 +417,12 @@ Status Database::DeletePlaces(int64_t map_id, const std::string& traversal, std:
                     : "SELECT id FROM places WHERE traversal_id = ? ORDER BY id");
     q.Bind(1, traversal_id);
     if (seq) q.Bind(2, *seq);
-    while (q.Step() == SQLITE_ROW) deleted->push_back(q.Int(0));
+    int rc;
+    while ((rc = q.Step()) == SQLITE_ROW) deleted->push_back(q.Int(0));
+    if (rc != SQLITE_DONE) {
+      deleted->clear();
+      return q.Error("cannot list the places to delete");  // nothing was deleted
+    }
   }
   if (deleted->empty() && seq)
     return Status::Error(StatusCode::kNotFound,

@@ -13,7 +13,8 @@ namespace {
 
 TEST(Csv, fields_are_split_at_commas_and_trimmed) {
   EXPECT_EQ(SplitCsvLine("name, x ,y\r"), (std::vector<std::string>{"name", "x", "y"}));
-  EXPECT_EQ(SplitCsvLine("a,,b,"), (std::vector<std::string>{"a", "", "b", ""}));
+  EXPECT_EQ(SplitCsvLine("a,,b"), (std::vector<std::string>{"a", "", "b"}));
+  EXPECT_EQ(SplitCsvLine("a,b,\r"), (std::vector<std::string>{"a", "b"}));  // a row ending in a comma
   EXPECT_EQ(SplitCsvLine(""), (std::vector<std::string>{""}));
   EXPECT_EQ(SplitCsvLine("\tImage001.jpg\t,1.5"), (std::vector<std::string>{"Image001.jpg", "1.5"}));
 }

@@ -194,6 +194,12 @@ TEST(PlaceIndex, saved_blob_loads_and_gives_identical_answers) {
   }
 }
 
+void ExpectRefused(const revisit::Status& st, const std::string& why) {
+  EXPECT_FALSE(st.ok);
+  EXPECT_EQ(st.code, revisit::StatusCode::kCorrupt);
+  EXPECT_NE(st.message.find(why), std::string::npos) << st.message;
+}
+
 TEST(PlaceIndex, blob_saved_before_later_places_loads_with_them_added) {
   const int dim = 8, n = 300;
   auto rows = RandomRows(n, dim, 9);
@@ -222,6 +228,28 @@ TEST(PlaceIndex, blob_saved_before_later_places_loads_with_them_added) {
   EXPECT_GE(found, 95);
 }
 
+TEST(PlaceIndex, blob_of_a_forest_the_map_has_outgrown_twice_is_stale) {
+  const int dim = 8, n = 100;
+  auto rows = RandomRows(n, dim, 12);
+  const std::vector<int64_t> ids = Ids(n);
+  PlaceIndex a(dim, {2, -1});
+  a.Build(std::vector<int64_t>(ids.begin(), ids.begin() + 30), rows.data(), 30);
+  for (int i = 30; i < 45; ++i) a.Add(ids[i], &rows[i * dim]);
+  const std::string blob = a.Serialize();  // 45 rows, forest built over 30
+  PlaceIndex b(dim, {2, -1});
+  // Up to twice the forest's 30 rows the blob loads with the rest added...
+  EXPECT_TRUE(b.Load(blob, std::vector<int64_t>(ids.begin(), ids.begin() + 60), rows.data(), 60).ok);
+  // ...beyond that the forest would have been rebuilt: the blob is refused, whatever it holds.
+  ExpectRefused(b.Load(blob, std::vector<int64_t>(ids.begin(), ids.begin() + 61), rows.data(), 61), "doubled");
+  // A version-1 blob (no build size: its row count stands for it) still loads.
+  std::string v1 = blob;
+  v1[4] = 1, v1[5] = v1[6] = v1[7] = 0;
+  v1.erase(20, 8);
+  const revisit::Status st = b.Load(v1, std::vector<int64_t>(ids.begin(), ids.begin() + 90), rows.data(), 90);
+  EXPECT_TRUE(st.ok) << st.message;
+  EXPECT_EQ(b.Search(&rows[80 * dim], 1).at(0).id, ids[80]);
+}
+
 TEST(PlaceIndex, forest_is_built_anew_when_the_map_doubles_or_loses_places) {
   const int dim = 8, n = 90;
   auto rows = RandomRows(n, dim, 10);
@@ -240,12 +268,6 @@ TEST(PlaceIndex, forest_is_built_anew_when_the_map_doubles_or_loses_places) {
   EXPECT_NE(a.generation(), g);
   PlaceIndex other(dim, {2, 64});
   EXPECT_NE(other.generation(), a.generation());  // no two indexes share one
-}
-
-void ExpectRefused(const revisit::Status& st, const std::string& why) {
-  EXPECT_FALSE(st.ok);
-  EXPECT_EQ(st.code, revisit::StatusCode::kCorrupt);
-  EXPECT_NE(st.message.find(why), std::string::npos) << st.message;
 }
 
 TEST(PlaceIndex, stale_or_corrupt_blob_is_refused) {

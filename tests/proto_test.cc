@@ -217,4 +217,7 @@ TEST(Address, host_port_with_brackets_defaults_and_bad_ports) {
   EXPECT_FALSE(revisit::proto::ParseAddress("hub:65536", std::nullopt, false, &host, &port));
   EXPECT_FALSE(revisit::proto::ParseAddress("hub:78x", std::nullopt, false, &host, &port));
   EXPECT_FALSE(revisit::proto::ParseAddress("hub:-1", std::nullopt, false, &host, &port));
+  EXPECT_FALSE(revisit::proto::ParseAddress("::1", uint16_t{7878}, false, &host, &port));  // brackets needed
+  EXPECT_FALSE(revisit::proto::ParseAddress("fe80::1:7878", std::nullopt, false, &host, &port));
+  EXPECT_FALSE(revisit::proto::ParseAddress("[::1:7878", std::nullopt, false, &host, &port));
 }

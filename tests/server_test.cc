@@ -552,7 +552,9 @@ TEST_F(ServerTest, places_added_after_the_saved_index_are_found_after_a_restart)
   {
     Client c = Connect();
     c.CreateMap("m");
-    UploadPlaces(c, "m", "day", 30);
+    // 20 places: the forest was last built at 15 (it is rebuilt as the map doubles: 1, 3, 7, 15),
+    // so 3 more stay within twice that and are added to it.
+    UploadPlaces(c, "m", "day", 20);
   }
   StopServer();
   auto saved_at = [&] {
@@ -581,7 +583,7 @@ TEST_F(ServerTest, places_added_after_the_saved_index_are_found_after_a_restart)
   StartServer();
   Client c = Connect();
   auto info = c.MapInfo("m");
-  EXPECT_EQ(info["places"], 33);
+  EXPECT_EQ(info["places"], 23);
   EXPECT_EQ(info["index"]["state"], "loaded");
   for (int i = 0; i < 3; ++i) {
     auto r = c.Query("m", Jpeg(Revisit(PlaceImage(200 + i), i)), {1});
