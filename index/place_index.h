@@ -6,10 +6,11 @@
 // was built, Add and Remove build a new forest aside while queries still search the old one,
 // then swap it in.
 //
-// Persisted form (Serialize/Load): "RVKD" tag, format version, dim, row count, SHA-256 of the
-// ids and descriptor rows it was built over, SHA-256 of the FLANN payload, then the payload.
-// Load() refuses a blob whose tag, version, dim, count or either checksum does not match, so a
-// stale or foreign blob is rebuilt instead of trusted.
+// Persisted form (Serialize/Load): "RVKD" tag, format version (2), dim, row count, the rows the
+// forest was last built over (format 2), SHA-256 of the ids and descriptor rows it holds, SHA-256
+// of the FLANN payload, then the payload. Load() refuses a blob whose tag, version, dim or either
+// checksum does not match, that holds more rows than the map, or that the map has more than
+// doubled past, so a stale or foreign blob is rebuilt instead of trusted.
 #pragma once
 
 #include <cstdint>
