@@ -1,6 +1,6 @@
 # The evaluator sits on inference (the same preprocessing and network code as the server) and
 # on the client library (to score a running server end to end).
-add_library(revisit_eval metrics.cc methods.cc report.cc)
+add_library(revisit_eval metrics.cc methods.cc report.cc setup.cc)
 add_library(revisit::eval ALIAS revisit_eval)
 target_include_directories(revisit_eval PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(revisit_eval PUBLIC revisit::inference revisit::client Eigen3::Eigen fmt::fmt

@@ -12,62 +12,10 @@
 #include "eval/methods.h"
 #include "eval/metrics.h"
 #include "eval/report.h"
-#include "inference/traversal.h"
+#include "eval/setup.h"
 
 namespace fs = std::filesystem;
 using namespace revisit;
-
-namespace {
-
-// "BEGIN:END" -> [begin, end) of the file-name order.
-std::pair<long, long> ParseRange(const std::string& s) {
-  const auto c = s.find(':');
-  if (c == std::string::npos) throw std::runtime_error("--range must be BEGIN:END, e.g. 70:100");
-  try {
-    return {std::stol(s.substr(0, c)), std::stol(s.substr(c + 1))};
-  } catch (const std::exception&) {
-    throw std::runtime_error("--range must be BEGIN:END, e.g. 70:100");
-  }
-}
-
-std::vector<eval::Position> Positions(const std::string& csv, const std::vector<std::string>& files) {
-  std::vector<std::string> problems;
-  auto pts = inference::ReadPositions(csv, files, problems);
-  if (!problems.empty()) {
-    std::string msg;
-    for (const auto& p : problems) msg += "\n  " + p;
-    throw std::runtime_error("positions file problems:" + msg);
-  }
-  std::vector<eval::Position> out;
-  for (const auto& p : pts) out.push_back({p.x, p.y});
-  return out;
-}
-
-// Compares metrics.json with a thresholds file {"thresholds": {METHOD: {METRIC: MIN}}};
-// returns the number of failures.
-int Check(const nlohmann::json& metrics, const std::string& path) {
-  std::ifstream in(path);
-  if (!in) throw std::runtime_error("cannot open thresholds file " + path);
-  const auto t = nlohmann::json::parse(in);
-  int failures = 0;
-  for (const auto& [method, limits] : t.at("thresholds").items()) {
-    if (!metrics["methods"].contains(method)) {
-      std::fprintf(stderr, "check: method '%s' named in %s was not evaluated\n", method.c_str(), path.c_str());
-      ++failures;
-      continue;
-    }
-    for (const auto& [metric, min] : limits.items()) {
-      const auto& v = metrics["methods"][method][metric];
-      const bool ok = v.is_number() && v.get<double>() >= min.get<double>();
-      std::fprintf(stderr, "check: %s %s = %s (minimum %.3f) %s\n", method.c_str(), metric.c_str(), v.dump().c_str(),
-                   min.get<double>(), ok ? "ok" : "FAILED");
-      failures += ok ? 0 : 1;
-    }
-  }
-  return failures;
-}
-
-}  // namespace
 
 int main(int argc, char** argv) {
   CLI::App app{
@@ -130,38 +78,7 @@ int main(int argc, char** argv) {
     if (server.empty() != map.empty()) throw std::runtime_error("--server and --map go together");
     if (method_specs.empty() && server.empty()) method_specs = {"shipped", "pixels"};
 
-    eval::EvalContext c;
-    c.reference = {reference, ListImages(reference)};
-    c.query = {query, ListImages(query)};
-    for (auto* t : {&c.reference, &c.query})
-      if (t->files.empty()) throw std::runtime_error("no images in " + t->dir);
-    c.description = {{"reference", reference}, {"query", query}};
-    if (!range.empty()) {
-      auto [b, e] = ParseRange(range);
-      for (auto* t : {&c.reference, &c.query}) {
-        if (b < 0 || e <= b || e > static_cast<long>(t->files.size()))
-          throw std::runtime_error("--range " + range + " is outside " + t->dir + " (" +
-                                   std::to_string(t->files.size()) + " images)");
-        t->files = std::vector<std::string>(t->files.begin() + b, t->files.begin() + e);
-      }
-      c.description["range"] = {b, e};
-    }
-    if (poses.empty()) {
-      if (c.reference.files.size() != c.query.files.size())
-        throw std::runtime_error("alignment ground truth needs equal lengths, but " + reference + " has " +
-                                 std::to_string(c.reference.files.size()) + " images and " + query + " has " +
-                                 std::to_string(c.query.files.size()) + " (use --gt-poses for unaligned traversals)");
-      c.gt = eval::AlignedGroundTruth(c.reference.files.size(), c.query.files.size(), tolerance);
-      c.description["ground_truth"] = "alignment";
-      c.description["tolerance"] = tolerance;
-    } else {
-      c.gt =
-          eval::PositionGroundTruth(Positions(poses[0], c.reference.files), Positions(poses[1], c.query.files), radius);
-      c.description["ground_truth"] = "positions";
-      c.description["radius"] = radius;
-    }
-    c.description["num_references"] = c.reference.files.size();
-    c.description["num_queries"] = c.query.files.size();
+    eval::EvalContext c = eval::MakeContext({reference, query, range, tolerance, poses, radius});
     // Every image is decoded once up front so that a corrupt file stops the run before any
     // method spends time.
     for (const auto* t : {&c.reference, &c.query})
@@ -204,7 +121,7 @@ int main(int argc, char** argv) {
     for (const auto& w : written)
       if (fs::path(w).extension() != ".png") std::printf("%s\n", w.c_str());
     if (!check.empty()) {
-      const int failures = Check(metrics, check);
+      const int failures = eval::CheckThresholds(metrics, check);
       if (failures) return 4;
     }
   } catch (const std::exception& e) {
