@@ -219,33 +219,23 @@ void BM_PoolForward(benchmark::State& state) {
 // This core's fp32 multiply-add peak, measured: 16 independent FMA chains on registers of
 // AVX-512 (or AVX2 where the CPU has no AVX-512), so that the forward pass's GFLOP/s can be put
 // as a fraction of what one core can do (counter gflops).
-template <typename Vec, int kWidth>
-__attribute__((always_inline)) inline void FmaChains(Vec* acc, Vec a, Vec b, int64_t rounds) {
+// The whole measurement, inlined into a function compiled for the instruction set of vector V.
+template <typename V, int kLanes>
+__attribute__((always_inline)) inline double FmaChains(int64_t rounds) {
+  V acc[16], a, b;
+  for (int i = 0; i < kLanes; ++i) a[i] = 0.999f, b[i] = 0.001f;
+  for (auto& v : acc) v = a;
   for (int64_t r = 0; r < rounds; ++r)
     for (int k = 0; k < 16; ++k) acc[k] = acc[k] * a + b;
-}
-__attribute__((target("avx512f"))) double PeakAvx512(int64_t rounds) {
-  typedef float V __attribute__((vector_size(64)));
-  V acc[16], a, b;
-  for (int i = 0; i < 16; ++i) a[i] = 0.999f, b[i] = 0.001f;
-  for (auto& v : acc) v = a;
-  FmaChains<V, 16>(acc, a, b, rounds);
   float sink = 0;
   for (auto& v : acc) sink += v[0];
   benchmark::DoNotOptimize(sink);
-  return 2.0 * 16 * 16 * static_cast<double>(rounds);
+  return 2.0 * 16 * kLanes * static_cast<double>(rounds);
 }
-__attribute__((target("avx2,fma"))) double PeakAvx2(int64_t rounds) {
-  typedef float V __attribute__((vector_size(32)));
-  V acc[16], a, b;
-  for (int i = 0; i < 8; ++i) a[i] = 0.999f, b[i] = 0.001f;
-  for (auto& v : acc) v = a;
-  FmaChains<V, 8>(acc, a, b, rounds);
-  float sink = 0;
-  for (auto& v : acc) sink += v[0];
-  benchmark::DoNotOptimize(sink);
-  return 2.0 * 16 * 8 * static_cast<double>(rounds);
-}
+typedef float Avx512Floats __attribute__((vector_size(64)));
+typedef float Avx2Floats __attribute__((vector_size(32)));
+__attribute__((target("avx512f"))) double PeakAvx512(int64_t rounds) { return FmaChains<Avx512Floats, 16>(rounds); }
+__attribute__((target("avx2,fma"))) double PeakAvx2(int64_t rounds) { return FmaChains<Avx2Floats, 8>(rounds); }
 void BM_PeakFma(benchmark::State& state) {
   const bool avx512 = __builtin_cpu_supports("avx512f");
   double flops = 0;

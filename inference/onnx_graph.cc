@@ -135,11 +135,15 @@ std::vector<int64_t> ResolvePads(const OnnxNode& node, int64_t h, int64_t w, int
   const std::vector<int64_t> stride = node.Ints("strides", {1, 1});
   const std::vector<int64_t> dil = node.Ints("dilations", {1, 1});
   if (stride.size() != 2 || dil.size() != 2) throw std::runtime_error(node.Label() + " is not 2-d");
+  constexpr int64_t kMax = 1 << 16;  // far beyond any real window; keeps every value an exact uint32
   for (int64_t v : {stride[0], stride[1], dil[0], dil[1], kh, kw})
-    if (v < 1) throw std::runtime_error(node.Label() + ": strides, dilations and kernel must be at least 1");
+    if (v < 1 || v > kMax)
+      throw std::runtime_error(node.Label() + ": strides, dilations and kernel must be in 1..65536");
   if (mode == "NOTSET") {
     std::vector<int64_t> pads = node.Ints("pads", {0, 0, 0, 0});
     if (pads.size() != 4) throw std::runtime_error(node.Label() + " is not 2-d");
+    for (int64_t p : pads)
+      if (p < 0 || p > kMax) throw std::runtime_error(node.Label() + ": pads must be in 0..65536");
     return pads;
   }
   if (mode == "VALID") return {0, 0, 0, 0};

@@ -57,7 +57,8 @@ struct OnnxGraph {
 // Padding {top, left, bottom, right} of a 2-d Conv or pooling node over an h x w input with a
 // kh x kw window: its "pads", or what "auto_pad" SAME_UPPER / SAME_LOWER / VALID implies
 // (SAME: output ceil(size / stride); the odd pixel at the end for UPPER, the start for LOWER).
-// Throws for an auto_pad value ONNX does not define.
+// Throws for an auto_pad value ONNX does not define, and for strides, dilations or a kernel
+// outside 1..65536 or pads outside 0..65536 (so that no caller divides by zero or truncates).
 std::vector<int64_t> ResolvePads(const OnnxNode& node, int64_t h, int64_t w, int64_t kh, int64_t kw);
 
 }  // namespace revisit::inference

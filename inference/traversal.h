@@ -7,8 +7,6 @@
 
 #include <opencv2/core.hpp>
 
-#include "common/image_files.h"
-
 namespace revisit::inference {
 
 // Reads a positions CSV whose header names `name` and either `x,y` (metres) or `lat,lon`

@@ -51,17 +51,6 @@ std::pair<float, float> ActivationBounds(const OnnxGraph& g, const OnnxNode& n) 
   return {lo, hi};
 }
 
-// A window's kernel, strides, dilations and pads as XNNPACK can take them: 2-d, kernel, stride
-// and dilation at least 1, pads not negative (anything else throws, so OpenCV runs the model).
-void CheckWindow(const OnnxNode& n, const std::vector<int64_t>& kernel, const std::vector<int64_t>& stride,
-                 const std::vector<int64_t>& dil, const std::vector<int64_t>& pads) {
-  auto all = [](const std::vector<int64_t>& v, size_t size, int64_t lo) {
-    return v.size() == size && std::all_of(v.begin(), v.end(), [&](int64_t x) { return x >= lo && x <= 1 << 16; });
-  };
-  if (!all(kernel, 2, 1) || !all(stride, 2, 1) || !all(dil, 2, 1) || !all(pads, 4, 0))
-    throw std::runtime_error(n.Label() + ": kernel, strides, dilations or pads out of range");
-}
-
 struct Nhwc {
   int64_t h = 0, w = 0, c = 0;
 };
@@ -166,7 +155,6 @@ XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height
                                  " input channels");
       const std::vector<int64_t> stride = n.Ints("strides", {1, 1}), dil = n.Ints("dilations", {1, 1});
       const std::vector<int64_t> pads = ResolvePads(n, in.h, in.w, kh, kw);  // top, left, bottom, right
-      CheckWindow(n, {kh, kw}, stride, dil, pads);
       Nhwc out;
       out.c = out_c;
       out.h = (in.h + pads[0] + pads[2] - (dil[0] * (kh - 1) + 1)) / stride[0] + 1;
@@ -247,7 +235,6 @@ XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height
       const std::vector<int64_t> stride = n.Ints("strides", {1, 1});
       if (kernel.size() != 2 || stride.size() != 2) throw std::runtime_error(n.Label() + " is not 2-d");
       const std::vector<int64_t> pads = ResolvePads(n, in.h, in.w, kernel[0], kernel[1]);
-      CheckWindow(n, kernel, stride, n.Ints("dilations", {1, 1}), pads);
       if (std::any_of(pads.begin(), pads.end(), [](int64_t p) { return p != 0; }) || n.Int("ceil_mode", 0) != 0 ||
           n.Ints("dilations", {1, 1}) != std::vector<int64_t>{1, 1})
         throw std::runtime_error(n.Label() + ": padding, dilation and ceil_mode are not supported");

@@ -14,6 +14,7 @@
 #include "eval/methods.h"
 #include "eval/metrics.h"
 #include "eval/report.h"
+#include "common/image_files.h"
 #include "inference/traversal.h"
 #include "server/server.h"
 #include "tests/synthetic_images.h"

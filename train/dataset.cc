@@ -11,6 +11,7 @@
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
+#include "common/image_files.h"
 #include "inference/traversal.h"
 
 namespace revisit::train {

@@ -35,18 +35,16 @@ OnnxBlocks::OnnxBlocks(const std::string& onnx_path, const std::string& from, co
     if (node.op == "Conv") {
       if (n.inputs.size() < 2 || !g.Initializer(n.inputs[1]))
         throw std::runtime_error(n.Label() + " has no weight initializer");
-      node.auto_pad = n.String("auto_pad", "NOTSET");
-      if (node.auto_pad == "NOTSET") node.auto_pad.clear();
-      if (!node.auto_pad.empty() && node.auto_pad != "VALID" && node.auto_pad != "SAME_UPPER" &&
-          node.auto_pad != "SAME_LOWER")
-        throw std::runtime_error(n.Label() + ": auto_pad " + node.auto_pad + " is not supported");
+      const std::string auto_pad = n.String("auto_pad", "NOTSET");
+      if (auto_pad != "NOTSET" && auto_pad != "VALID" && auto_pad != "SAME_UPPER" && auto_pad != "SAME_LOWER")
+        throw std::runtime_error(n.Label() + ": auto_pad " + auto_pad + " is not supported");
       for (int64_t d : n.Ints("dilations", {1, 1}))
         if (d != 1) throw std::runtime_error(n.Label() + ": dilation is not supported");
       node.stride = n.Ints("strides", {1, 1});
-      node.pads = n.Ints("pads", {0, 0, 0, 0});
       node.group = n.Int("group", 1);
-      if (node.stride.size() != 2 || node.pads.size() != 4)
+      if (node.stride.size() != 2 || n.Ints("pads", {0, 0, 0, 0}).size() != 4)
         throw std::runtime_error(n.Label() + " is not a 2-d convolution");
+      node.onnx = n;
       node.in = {n.inputs[0], n.inputs[1]};
       if (n.inputs.size() > 2 && !n.inputs[2].empty()) {
         if (!g.Initializer(n.inputs[2])) throw std::runtime_error(n.Label() + " has no bias initializer");
@@ -97,11 +95,7 @@ torch::Tensor OnnxBlocks::Forward(const torch::Tensor& x) const {
     if (n.op == "Conv") {
       torch::Tensor in = a;
       const torch::Tensor& w = weights_.at(n.in[1]);
-      inference::OnnxNode spec;  // the padding rule of the ONNX node this came from
-      spec.op = "Conv";
-      spec.ints = {{"strides", n.stride}, {"pads", n.pads}};
-      if (!n.auto_pad.empty()) spec.strings["auto_pad"] = n.auto_pad;
-      const std::vector<int64_t> pads = inference::ResolvePads(spec, a.size(2), a.size(3), w.size(2), w.size(3));
+      const std::vector<int64_t> pads = inference::ResolvePads(n.onnx, a.size(2), a.size(3), w.size(2), w.size(3));
       int64_t ph = pads[0], pw = pads[1];
       if (pads[0] != pads[2] || pads[1] != pads[3]) {  // asymmetric: pad explicitly
         in = F::pad(a, F::PadFuncOptions({pads[1], pads[3], pads[0], pads[2]}));

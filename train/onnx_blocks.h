@@ -13,6 +13,8 @@
 
 #include <torch/torch.h>
 
+#include "inference/onnx_graph.h"
+
 namespace revisit::train {
 
 class OnnxBlocks {
@@ -47,10 +49,10 @@ class OnnxBlocks {
     std::string op;
     std::vector<std::string> in;
     std::string out;
-    std::vector<int64_t> stride{1, 1}, pads{0, 0, 0, 0};
+    std::vector<int64_t> stride{1, 1};
     int64_t group = 1;
-    std::string auto_pad;  // "", "VALID", "SAME_UPPER" or "SAME_LOWER"
-    float lo = 0, hi = 0;  // Clip bounds
+    inference::OnnxNode onnx;  // Conv: the node as read (its pads or auto_pad, for ResolvePads)
+    float lo = 0, hi = 0;      // Clip bounds
   };
   std::string from_, to_;
   std::vector<Node> nodes_;
