@@ -203,7 +203,7 @@ void BM_PoolForward(benchmark::State& state) {
   for (auto _ : state) {
     int left = kPerIteration;
     for (int i = 0; i < kPerIteration; ++i) {
-      while (!pool.Submit(inputs[i % kBatch], [&](bool, std::vector<float>, const std::string&) {
+      while (!pool.Submit(inputs[i % kBatch], [&](bool, inf::Description, const std::string&) {
         std::lock_guard<std::mutex> lock(mu);
         if (--left == 0) cv.notify_one();
       }))

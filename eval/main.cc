@@ -22,7 +22,7 @@ int main(int argc, char** argv) {
       "revisit-eval: score place-recognition methods on a reference and a query traversal (folders of images in "
       "file-name order). Writes metrics.json, PNG plots and report.html (self-contained) into --out."};
   std::string reference, query, out, range, server, map, map_traversal, check;
-  std::vector<std::string> method_specs, poses;
+  std::vector<std::string> method_specs, poses, reranks;
   int tolerance = 2;
   double radius = 25;
   eval::RunOptions run;
@@ -54,6 +54,9 @@ int main(int argc, char** argv) {
   app.add_option("--velocity", velocity, "with --sequence: MIN MAX reference frames per query frame")
       ->expected(2)
       ->capture_default_str();
+  app.add_option("--rerank", reranks,
+                 "also score LABEL=BASE+SECOND:SHORTLIST:WEIGHT: method BASE's SHORTLIST nearest references re-ordered "
+                 "by (1-WEIGHT) z(BASE distance) + WEIGHT z(SECOND distance), as revisitd re-ranks (repeatable)");
   app.add_option("--threads", run.threads, "OpenCV threads for 'all threads' timings (0 = every core)")->default_val(0);
   app.add_option("--batch", run.batch, "images per forward pass")->default_val(16)->check(CLI::PositiveNumber);
   std::string engine = "auto";
@@ -111,10 +114,25 @@ int main(int argc, char** argv) {
       else if (sequence.frames > 0 && m->spec().rfind("server ", 0) != 0)
         spdlog::warn("{}: ranked elsewhere, without a distance matrix: not scored as sequences", m->label());
     }
+    for (const auto& spec : reranks) {
+      char label[128], base[128], second[128];
+      int shortlist = 0;
+      float weight = 0;
+      if (std::sscanf(spec.c_str(), "%127[^=]=%127[^+]+%127[^:]:%d:%f", label, base, second, &shortlist, &weight) != 5 ||
+          shortlist < 1 || weight < 0 || weight > 1)
+        throw std::runtime_error("--rerank '" + spec + "': write LABEL=BASE+SECOND:SHORTLIST:WEIGHT (WEIGHT 0..1)");
+      auto find = [&](const std::string& name) -> const eval::MethodResult& {
+        for (const auto& r : results)
+          if (r.label == name) return r;
+        throw std::runtime_error("--rerank '" + spec + "': no method labelled '" + name + "'");
+      };
+      results.push_back(eval::FusedResult(label, find(base), find(second), c.reference.files.size(),
+                                          c.query.files.size(), shortlist, weight, run.keep));
+    }
     for (const auto& r : results) {
       const auto mm = eval::MethodMetrics(r, c.gt);
-      spdlog::info("{}: R@1 {}  R@5 {}  R@20 {}  AUC-PR {}  ({} ms/image)", r.label, mm["R@1"].dump(), mm["R@5"].dump(),
-                   mm.value("R@20", nlohmann::json()).dump(), mm["AUC-PR"].dump(), mm["ms_per_image"].dump());
+      spdlog::info("{}: R@1 {}  R@5 {}  R@20 {}  R@50 {}  AUC-PR {}  ({} ms/image)", r.label, mm["R@1"].dump(), mm["R@5"].dump(),
+                   mm.value("R@20", nlohmann::json()).dump(), mm.value("R@50", nlohmann::json()).dump(), mm["AUC-PR"].dump(), mm["ms_per_image"].dump());
     }
     const nlohmann::json metrics = eval::MetricsJson(results, c);
     const auto written = eval::WriteReport(out, results, c, metrics, report);

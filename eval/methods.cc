@@ -19,6 +19,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "client/revisit_client.h"
+#include "index/rerank.h"
 #include "index/sequence.h"
 #include "inference/describer.h"
 #include "inference/model_spec.h"
@@ -497,6 +498,36 @@ std::unique_ptr<Method> MakeMethod(const std::string& spec_in, const RunOptions&
 std::unique_ptr<Method> MakeServerMethod(const std::string& address, const std::string& map,
                                          const std::string& traversal, const SequenceSettings& sequence) {
   return std::make_unique<ServerMethod>(address, map, traversal, sequence);
+}
+
+MethodResult FusedResult(const std::string& label, const MethodResult& base, const MethodResult& second,
+                         size_t num_references, size_t num_queries, int shortlist, float weight, size_t keep) {
+  for (const auto* m : {&base, &second})
+    if (m->distances.size() != num_references * num_queries)
+      throw std::runtime_error("method '" + m->label + "' has no distance matrix to re-rank with");
+  MethodResult r = base;
+  r.label = label;
+  r.spec = fmt::format("{} re-ranked by {} (shortlist {}, weight {})", base.label, second.label, shortlist, weight);
+  r.note = "re-ranked offline (index/rerank.h); times are the first stage's";
+  r.distances.clear();
+  const auto order = RankFromMatrix(base.distances, num_references, num_queries,
+                                    std::max(keep, static_cast<size_t>(std::max(shortlist, 0))));
+  r.rankings.assign(num_queries, {});
+  for (size_t q = 0; q < num_queries; ++q) {
+    const size_t n = std::min(order[q].size(), static_cast<size_t>(std::max(shortlist, 0)));
+    std::vector<float> first(n), other(n);
+    for (size_t i = 0; i < n; ++i) {
+      first[i] = order[q][i].distance;
+      other[i] = second.distances[static_cast<size_t>(order[q][i].ref) * num_queries + q];
+    }
+    const auto scores = index::FuseScores(first, other, weight);
+    std::vector<size_t> idx(n);
+    for (size_t i = 0; i < n; ++i) idx[i] = i;
+    std::stable_sort(idx.begin(), idx.end(), [&](size_t a, size_t b) { return scores[a] < scores[b]; });
+    for (size_t i = 0; i < n; ++i) r.rankings[q].push_back({order[q][idx[i]].ref, scores[idx[i]]});
+    for (size_t i = n; i < order[q].size() && r.rankings[q].size() < keep; ++i) r.rankings[q].push_back(order[q][i]);
+  }
+  return r;
 }
 
 MethodResult SequenceResult(const MethodResult& single, size_t num_references, size_t num_queries,

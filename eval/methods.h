@@ -36,7 +36,7 @@ struct RunOptions {
   int threads = 0;                                      // OpenCV threads for "all threads"; 0 = every core
   int batch = 16;                                       // images per forward pass
   int timing_images = 64;                               // images described again on one thread to time it
-  size_t keep = 20;                                     // candidates kept per query (covers R@20 and k=10 curves)
+  size_t keep = 50;                                     // candidates kept per query (covers R@50 and k=10 curves)
   int imagenet_width = 160, imagenet_height = 120;      // input size for imagenet: methods
   inference::Engine engine = inference::Engine::kAuto;  // what runs the networks (as revisitd --engine)
 };
@@ -88,6 +88,13 @@ std::unique_ptr<Method> MakeServerMethod(const std::string& address, const std::
 // LABEL+seqN.
 MethodResult SequenceResult(const MethodResult& single, size_t num_references, size_t num_queries,
                             const SequenceSettings& sequence, size_t keep);
+
+// `base` re-ranked by `second` (both with distance matrices over the same images), as the server
+// re-ranks (index/rerank.h): each query's `shortlist` nearest references by `base` re-ordered by
+// the fused score with `weight`; the references after the shortlist keep base's order. Candidates'
+// distances are the fused scores inside the shortlist. Labelled `label`.
+MethodResult FusedResult(const std::string& label, const MethodResult& base, const MethodResult& second,
+                         size_t num_references, size_t num_queries, int shortlist, float weight, size_t keep);
 
 // The raw-pixel descriptor of one image: 64x32 grayscale, each 8x8 patch scaled to zero mean
 // and unit deviation (a flat patch becomes zeros). Exposed for tests.

@@ -182,6 +182,7 @@ nlohmann::json MethodMetrics(const MethodResult& r, const GroundTruth& gt) {
       {"R@5", Num(RecallAtK(r.rankings, gt, 5))},
       {"R@10", Num(RecallAtK(r.rankings, gt, 10))},
       {"R@20", Num(RecallAtK(r.rankings, gt, 20))},
+      {"R@50", Num(RecallAtK(r.rankings, gt, 50))},
       {"AUC-PR", curve.empty() ? nlohmann::json(nullptr) : nlohmann::json(AucPr(curve))},
       {"R@100P", curve.empty() ? nlohmann::json(nullptr) : nlohmann::json(RecallAt100Precision(curve))},
       {"descriptor_dim", r.descriptor_dim > 0 ? nlohmann::json(r.descriptor_dim) : nlohmann::json(nullptr)},

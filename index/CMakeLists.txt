@@ -1,4 +1,4 @@
-add_library(revisit_index place_index.cc sequence.cc)
+add_library(revisit_index place_index.cc rerank.cc sequence.cc)
 add_library(revisit::index ALIAS revisit_index)
 target_include_directories(revisit_index PUBLIC ${PROJECT_SOURCE_DIR})
 # FLANN's headers use lz4 but its CMake target does not carry it.

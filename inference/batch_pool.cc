@@ -89,10 +89,10 @@ void BatchPool::WorkerLoop(Describer* describer) {
     }
     std::vector<const float*> inputs;
     for (auto& item : batch) inputs.push_back(item.input.data());
-    cv::Mat out;
+    cv::Mat out, rerank;
     std::string error;
     try {
-      out = describer->Describe(inputs);
+      out = describer->Describe(inputs, &rerank);
     } catch (const std::exception& e) {
       error = std::string("inference failed: ") + e.what();
     }
@@ -103,7 +103,13 @@ void BatchPool::WorkerLoop(Describer* describer) {
       if (error.empty()) {
         ++images_;
         const float* row = out.ptr<float>(static_cast<int>(i));
-        batch[i].done(true, std::vector<float>(row, row + dim), "");
+        Description d;
+        d.descriptor.assign(row, row + dim);
+        if (!rerank.empty()) {
+          const float* r = rerank.ptr<float>(static_cast<int>(i));
+          d.rerank.assign(r, r + rerank.cols);
+        }
+        batch[i].done(true, std::move(d), "");
       } else {
         ++failures_;
         batch[i].done(false, {}, error);

@@ -41,10 +41,16 @@ struct BatchPoolStats {
   std::vector<uint64_t> batch_sizes;  // [n] = forward passes of n images (n = 1 .. max_batch)
 };
 
+// What one forward pass gives for an image.
+struct Description {
+  std::vector<float> descriptor;  // spec().descriptor_dim floats
+  std::vector<float> rerank;      // spec().rerank->dim floats (L2-normalised); empty without a rerank block
+};
+
 class BatchPool {
  public:
-  // ok=false: `error` says why and `descriptor` is empty.
-  using Callback = std::function<void(bool ok, std::vector<float> descriptor, const std::string& error)>;
+  // ok=false: `error` says why and the description is empty.
+  using Callback = std::function<void(bool ok, Description description, const std::string& error)>;
 
   // Loads `workers` copies of the model; throws on a bad model (see Describer).
   BatchPool(const ModelFiles& files, const BatchPoolOptions& options);

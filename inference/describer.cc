@@ -78,6 +78,9 @@ void Describer::Load(const std::string& model_path, const std::string& prototxt_
     throw std::runtime_error("model " + model_path + " has no layer '" + spec_.output_layer + "' named as output by " +
                              described_by);
   }
+  if (spec_.rerank && net_.getLayerId(spec_.rerank->layer) < 0)
+    throw std::runtime_error("model " + model_path + " has no layer '" + spec_.rerank->layer +
+                             "' named as rerank.layer by " + described_by);
   std::vector<float> zero(spec_.InputFloats(), 0.0f);
   try {
     if (spec_.descriptor_dim <= 0) {
@@ -85,7 +88,8 @@ void Describer::Load(const std::string& model_path, const std::string& prototxt_
       cv::Mat out = spec_.output_layer.empty() ? net_.forward() : net_.forward(spec_.output_layer);
       spec_.descriptor_dim = static_cast<int>(out.total());
     }
-    DescribeWithOpenCv({zero.data()});
+    cv::Mat rerank;
+    DescribeWithOpenCv({zero.data()}, &rerank);
   } catch (const cv::Exception& e) {
     throw std::runtime_error("model " + model_path + " does not accept the " + std::to_string(spec_.input_width) + "x" +
                              std::to_string(spec_.input_height) + " input " + described_by + " states: " + e.what());
@@ -100,7 +104,10 @@ void Describer::LoadXnnpack(const std::string& model_path) {
     if (!EndsWith(model_path, ".onnx")) throw std::runtime_error("XNNPACK runs ONNX models only");
     const int threads = options_.threads > 0 ? options_.threads : cv::getNumThreads();
     auto xnn = std::make_unique<XnnNetwork>(OnnxGraph::Read(model_path), spec_.output_layer, spec_.input_height,
-                                            spec_.input_width, threads);
+                                            spec_.input_width, threads, spec_.rerank ? spec_.rerank->layer : "");
+    if (spec_.rerank && xnn->extra_floats() != static_cast<size_t>(spec_.rerank->dim))
+      throw std::runtime_error("XNNPACK computes " + std::to_string(xnn->extra_floats()) + " rerank floats, the sidecar " +
+                               std::to_string(spec_.rerank->dim));
     if (xnn->output_floats() != static_cast<size_t>(spec_.descriptor_dim))
       throw std::runtime_error("XNNPACK computes " + std::to_string(xnn->output_floats()) + " floats, OpenCV " +
                                std::to_string(spec_.descriptor_dim));
@@ -120,13 +127,20 @@ void Describer::LoadXnnpack(const std::string& model_path) {
       Preprocess(img, spec_, probes[static_cast<size_t>(k)].data());
     }
     const std::vector<const float*> ptrs{probes[0].data(), probes[1].data(), probes[2].data()};
-    const cv::Mat want = DescribeWithOpenCv(ptrs);
+    cv::Mat want_rerank;
+    const cv::Mat want = DescribeWithOpenCv(ptrs, &want_rerank);
     cv::Mat got(3, spec_.descriptor_dim, CV_32F);
-    xnn->Forward(ptrs, got.ptr<float>());
+    cv::Mat got_rerank(3, spec_.rerank ? spec_.rerank->dim : 1, CV_32F);
+    xnn->Forward(ptrs, got.ptr<float>(), spec_.rerank ? got_rerank.ptr<float>() : nullptr);
     got = Finish(got, 3);
     double scale = 1.0;
     if (!spec_.l2_normalize) cv::minMaxLoc(cv::abs(want), nullptr, &scale);
     engine_difference_ = static_cast<float>(cv::norm(want, got, cv::NORM_INF) / std::max(scale, 1e-12));
+    if (spec_.rerank) {
+      NormalizeRows(&got_rerank);
+      engine_difference_ =
+          std::max(engine_difference_, static_cast<float>(cv::norm(want_rerank, got_rerank, cv::NORM_INF)));
+    }
     if (!(engine_difference_ <= kEngineTolerance))
       throw std::runtime_error("XNNPACK's output differs from OpenCV's by " + std::to_string(engine_difference_));
     xnn_ = std::move(xnn);
@@ -147,26 +161,49 @@ int64_t Describer::macs_per_image() const {
   return 0;
 }
 
-cv::Mat Describer::Describe(const std::vector<const float*>& inputs) {
+cv::Mat Describer::Describe(const std::vector<const float*>& inputs, cv::Mat* rerank) {
 #ifdef REVISIT_HAVE_XNNPACK
   if (xnn_) {
     const int n = static_cast<int>(inputs.size());
     cv::Mat out(n, spec_.descriptor_dim, CV_32F);
-    xnn_->Forward(inputs, out.ptr<float>());
+    const bool second = rerank && spec_.rerank;
+    if (second) rerank->create(n, spec_.rerank->dim, CV_32F);
+    xnn_->Forward(inputs, out.ptr<float>(), second ? rerank->ptr<float>() : nullptr);
+    if (second) NormalizeRows(rerank);
+    else if (rerank) rerank->release();
     return Finish(out, n);
   }
 #endif
-  return DescribeWithOpenCv(inputs);
+  return DescribeWithOpenCv(inputs, rerank);
 }
 
-cv::Mat Describer::DescribeWithOpenCv(const std::vector<const float*>& inputs) {
+void Describer::NormalizeRows(cv::Mat* rows) {
+  for (int i = 0; i < rows->rows; ++i) L2Normalize(rows->ptr<float>(i), rows->cols);
+}
+
+cv::Mat Describer::DescribeWithOpenCv(const std::vector<const float*>& inputs, cv::Mat* rerank) {
   const int n = static_cast<int>(inputs.size());
   const int sizes[4] = {n, 3, spec_.input_height, spec_.input_width};
   cv::Mat blob(4, sizes, CV_32F);
   const size_t per = spec_.InputFloats();
   for (int i = 0; i < n; ++i) std::copy(inputs[i], inputs[i] + per, blob.ptr<float>() + i * per);
   net_.setInput(blob);
-  cv::Mat out = spec_.output_layer.empty() ? net_.forward() : net_.forward(spec_.output_layer);
+  cv::Mat out;
+  if (rerank && spec_.rerank) {
+    const std::string output = spec_.output_layer.empty() ? net_.getUnconnectedOutLayersNames().at(0) : spec_.output_layer;
+    std::vector<cv::Mat> outs;
+    net_.forward(outs, std::vector<cv::String>{output, spec_.rerank->layer});
+    out = outs.at(0);
+    if (outs.at(1).total() != static_cast<size_t>(n) * spec_.rerank->dim)
+      throw std::runtime_error("model layer " + spec_.rerank->layer + " has " +
+                               std::to_string(outs.at(1).total() / std::max(n, 1)) +
+                               " floats per image but its sidecar states rerank dim " + std::to_string(spec_.rerank->dim));
+    *rerank = outs.at(1).reshape(1, n).clone();
+    NormalizeRows(rerank);
+  } else {
+    if (rerank) rerank->release();
+    out = spec_.output_layer.empty() ? net_.forward() : net_.forward(spec_.output_layer);
+  }
   if (out.total() != static_cast<size_t>(n) * spec_.descriptor_dim) {
     throw std::runtime_error("model output has " + std::to_string(out.total() / std::max(n, 1)) +
                              " floats per image but its sidecar states descriptor dim " +

@@ -65,16 +65,19 @@ class Describer {
   int64_t macs_per_image() const;
 
   // inputs: n pointers to InputFloats() floats each (CHW). Returns n x dim CV_32F, L2-normalised
-  // when the sidecar says so.
-  cv::Mat Describe(const std::vector<const float*>& inputs);
+  // when the sidecar says so. With `rerank` (and a model whose sidecar has a rerank block), the
+  // second-stage tensor of the same forward pass too: n x rerank.dim CV_32F, each row flattened
+  // and L2-normalised. Without a rerank block *rerank is left empty.
+  cv::Mat Describe(const std::vector<const float*>& inputs, cv::Mat* rerank = nullptr);
 
   // The same on OpenCV dnn whatever the engine (the load-time check and the benchmarks).
-  cv::Mat DescribeWithOpenCv(const std::vector<const float*>& inputs);
+  cv::Mat DescribeWithOpenCv(const std::vector<const float*>& inputs, cv::Mat* rerank = nullptr);
 
  private:
   void Load(const std::string& model_path, const std::string& prototxt_dir, const std::string& described_by);
   void LoadXnnpack(const std::string& model_path);
   cv::Mat Finish(cv::Mat out, int n);
+  static void NormalizeRows(cv::Mat* rows);
 
   ModelSpec spec_;
   DescriberOptions options_;

@@ -45,6 +45,23 @@ ModelSpec ModelSpec::FromJson(const nlohmann::json& j) {
   if (s.channel_order != "BGR" && s.channel_order != "RGB")
     throw std::runtime_error("model sidecar: input.channel_order must be \"BGR\" or \"RGB\"");
   if (s.descriptor_dim <= 0) throw std::runtime_error("model sidecar: output.dim must be positive");
+  if (j.contains("rerank")) {
+    const nlohmann::json& r = j.at("rerank");
+    if (!r.is_object()) throw std::runtime_error("model sidecar: rerank must be an object");
+    RerankSpec rr;
+    rr.layer = Field<std::string>(r, "layer", "");
+    rr.dim = Field<int>(r, "dim", 0);
+    rr.shortlist = Field<int>(r, "shortlist", rr.shortlist);
+    rr.weight = Field<float>(r, "weight", rr.weight);
+    const std::string storage = Field<std::string>(r, "storage", "int8");
+    if (rr.layer.empty()) throw std::runtime_error("model sidecar: rerank.layer must name a layer");
+    if (rr.dim <= 0 || rr.dim > (1 << 20)) throw std::runtime_error("model sidecar: rerank.dim must be 1..1048576");
+    if (rr.shortlist < 1 || rr.shortlist > 1000)
+      throw std::runtime_error("model sidecar: rerank.shortlist must be 1..1000");
+    if (!(rr.weight >= 0 && rr.weight <= 1)) throw std::runtime_error("model sidecar: rerank.weight must be 0..1");
+    if (storage != "int8") throw std::runtime_error("model sidecar: rerank.storage must be \"int8\"");
+    s.rerank = rr;
+  }
   s.extra = j;
   return s;
 }
@@ -71,6 +88,17 @@ nlohmann::json ModelSpec::ToJson() const {
                 {"scale", scale}};
   j["output"] = {{"layer", output_layer}, {"dim", descriptor_dim}, {"l2_normalize", l2_normalize}};
   if (!prototxt.empty()) j["prototxt"] = prototxt;
+  if (rerank) {
+    nlohmann::json r = j.value("rerank", nlohmann::json::object());
+    r.update({{"layer", rerank->layer},
+              {"dim", rerank->dim},
+              {"shortlist", rerank->shortlist},
+              {"weight", rerank->weight},
+              {"storage", "int8"}});
+    j["rerank"] = r;
+  } else {
+    j.erase("rerank");
+  }
   return j;
 }
 

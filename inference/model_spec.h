@@ -4,6 +4,7 @@
 #pragma once
 
 #include <array>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -11,6 +12,17 @@
 #include <opencv2/core.hpp>
 
 namespace revisit::inference {
+
+// The second stage of re-ranked search (index/rerank.h): which tensor of the same forward pass
+// is kept for each place, and how the shortlist is re-ordered with it. Sidecar block "rerank"
+// (not part of the model identity: a map made without it keeps its descriptors and answers
+// single-stage).
+struct RerankSpec {
+  std::string layer;      // the tensor's layer name, as output.layer names one (e.g. "onnx_node!t126")
+  int dim = 0;            // floats it has per image (flattened, then L2-normalised)
+  int shortlist = 50;     // first-stage candidates re-ordered per query
+  float weight = 0.7f;    // share of the second stage's z-score in the fused score, 0..1
+};
 
 struct ModelSpec {
   std::string architecture;            // free-form name, e.g. "squeezenet_fire5"
@@ -23,6 +35,7 @@ struct ModelSpec {
   int descriptor_dim = 128;            // floats per descriptor
   bool l2_normalize = true;            // the server L2-normalises network outputs
   std::string prototxt;                // Caffe models only: deploy file, relative to sidecar
+  std::optional<RerankSpec> rerank;    // the second stage, when the model has one
   nlohmann::json extra;                // everything else (training data, validation figures)
 
   // Parses a sidecar; throws std::runtime_error naming the bad field.

@@ -17,7 +17,7 @@ namespace revisit::inference {
 namespace {
 
 constexpr float kInf = std::numeric_limits<float>::infinity();
-constexpr uint32_t kInputId = 0, kOutputId = 1;
+constexpr uint32_t kInputId = 0, kOutputId = 1, kExtraId = 2;
 
 void Check(xnn_status s, const std::string& what) {
   if (s != xnn_status_success)
@@ -57,7 +57,8 @@ struct Nhwc {
 
 }  // namespace
 
-XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height, int width, int threads)
+XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height, int width, int threads,
+                       const std::string& extra)
     : height_(height), width_(width) {
   InitializeOnce();
   if (g.input.empty()) throw std::runtime_error(g.path + " has no graph input");
@@ -93,9 +94,12 @@ XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height
     }
   }
   if (split == order.size()) boundary = out_name;
+  const std::string extra_name = extra.empty() ? "" : g.TensorName(extra);
+  // An extra tensor inside XNNPACK (other than the boundary) is a second external output.
+  const bool extra_in_xnn = !extra_name.empty() && extra_name != boundary && xnn_tensors.count(extra_name);
 
   xnn_subgraph_t sub = nullptr;
-  Check(xnn_create_subgraph(2, 0, &sub), "xnn_create_subgraph");
+  Check(xnn_create_subgraph(3, 0, &sub), "xnn_create_subgraph");
   struct SubgraphDeleter {
     xnn_subgraph_t s;
     ~SubgraphDeleter() { xnn_delete_subgraph(s); }
@@ -105,9 +109,11 @@ XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height
   std::map<std::string, Nhwc> shapes;
   auto define = [&](const std::string& name, const Nhwc& s) {
     const size_t dims[4] = {1, static_cast<size_t>(s.h), static_cast<size_t>(s.w), static_cast<size_t>(s.c)};
-    const bool external = name == boundary;
+    const bool is_extra = extra_in_xnn && name == extra_name;
+    const bool external = name == boundary || is_extra;
     uint32_t id = 0;
-    Check(xnn_define_tensor_value(sub, xnn_datatype_fp32, 4, dims, nullptr, external ? kOutputId : XNN_INVALID_VALUE_ID,
+    Check(xnn_define_tensor_value(sub, xnn_datatype_fp32, 4, dims, nullptr,
+                                  is_extra ? kExtraId : external ? kOutputId : XNN_INVALID_VALUE_ID,
                                   external ? XNN_VALUE_FLAG_EXTERNAL_OUTPUT : 0, &id),
           "defining tensor " + name);
     ids[name] = id;
@@ -319,6 +325,17 @@ XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height
     host_names += " " + n.op;
   }
   host_result_ = slots.at(out_name);
+  if (extra_in_xnn) {
+    const Nhwc& es = shapes.at(extra_name);
+    extra_c_ = es.c, extra_h_ = es.h, extra_w_ = es.w;
+    extra_floats_ = static_cast<size_t>(es.c * es.h * es.w);
+  } else if (!extra_name.empty()) {
+    if (!slots.count(extra_name))
+      throw std::runtime_error("tensor '" + extra + "' is not computed on the way to the output");
+    extra_slot_ = slots.at(extra_name);
+    extra_floats_ = static_cast<size_t>(host_shapes_[static_cast<size_t>(extra_slot_)].cols *
+                                        host_shapes_[static_cast<size_t>(extra_slot_)].rows_per_image);
+  }
   output_floats_ = static_cast<size_t>(host_shapes_[static_cast<size_t>(host_result_)].cols);
   host_values_.resize(host_shapes_.size());
 
@@ -341,8 +358,10 @@ XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height
   runtime_ = runtime;
   input_.assign(static_cast<size_t>(height) * width * 3 + XNN_EXTRA_BYTES / sizeof(float), 0.0f);
   boundary_.assign(boundary_floats_ + XNN_EXTRA_BYTES / sizeof(float), 0.0f);
-  const xnn_external_value ext[2] = {{kInputId, input_.data()}, {kOutputId, boundary_.data()}};
-  const xnn_status setup = xnn_setup_runtime(runtime_, 2, ext);
+  extra_.assign(extra_in_xnn ? extra_floats_ + XNN_EXTRA_BYTES / sizeof(float) : 0, 0.0f);
+  const xnn_external_value ext[3] = {
+      {kInputId, input_.data()}, {kOutputId, boundary_.data()}, {kExtraId, extra_.data()}};
+  const xnn_status setup = xnn_setup_runtime(runtime_, extra_in_xnn ? 3 : 2, ext);
   if (setup != xnn_status_success) {
     xnn_delete_runtime(runtime_);  // the destructor does not run for a constructor that throws
     runtime_ = nullptr;
@@ -357,7 +376,7 @@ XnnNetwork::~XnnNetwork() {
   if (pool_) pthreadpool_destroy(pool_);
 }
 
-void XnnNetwork::Forward(const std::vector<const float*>& inputs, float* out) {
+void XnnNetwork::Forward(const std::vector<const float*>& inputs, float* out, float* extra_out) {
   const int n = static_cast<int>(inputs.size());
   const size_t plane = static_cast<size_t>(height_) * width_;
   std::vector<float>& first = host_values_[0];
@@ -372,8 +391,18 @@ void XnnNetwork::Forward(const std::vector<const float*>& inputs, float* out) {
     const size_t hw = static_cast<size_t>(boundary_h_ * boundary_w_), ch = static_cast<size_t>(boundary_c_);
     for (size_t p = 0; p < hw; ++p)
       for (size_t c = 0; c < ch; ++c) dst[c * hw + p] = boundary_[p * ch + c];
+    if (extra_out && !extra_.empty()) {
+      float* e = extra_out + static_cast<size_t>(i) * extra_floats_;
+      const size_t ehw = static_cast<size_t>(extra_h_ * extra_w_), ech = static_cast<size_t>(extra_c_);
+      for (size_t p = 0; p < ehw; ++p)
+        for (size_t c = 0; c < ech; ++c) e[c * ehw + p] = extra_[p * ech + c];
+    }
   }
   RunHost(n, out);
+  if (extra_out && extra_slot_ >= 0) {
+    const std::vector<float>& v = host_values_[static_cast<size_t>(extra_slot_)];
+    std::copy(v.begin(), v.begin() + static_cast<std::ptrdiff_t>(static_cast<size_t>(n) * extra_floats_), extra_out);
+  }
 }
 
 void XnnNetwork::RunHost(int n, float* out) {

@@ -28,16 +28,21 @@ class XnnNetwork {
   // for a 3 x height x width input. `threads` > 1 parallelises each forward pass over a
   // thread pool of that size. Throws std::runtime_error naming the first node XNNPACK cannot
   // run here, or when XNNPACK does not support this CPU.
-  XnnNetwork(const OnnxGraph& graph, const std::string& output, int height, int width, int threads);
+  // `extra` ("" = none) names a second tensor returned by each forward pass (the second stage of
+  // re-ranked search): one that XNNPACK computes on the way to `output`, or a host tensor.
+  XnnNetwork(const OnnxGraph& graph, const std::string& output, int height, int width, int threads,
+             const std::string& extra = "");
   ~XnnNetwork();
   XnnNetwork(const XnnNetwork&) = delete;
   XnnNetwork& operator=(const XnnNetwork&) = delete;
 
   // inputs: n pointers to 3 x height x width floats (CHW). out: n x output_floats() floats,
   // each row the output tensor in ONNX (NCHW) order.
-  void Forward(const std::vector<const float*>& inputs, float* out);
+  // extra_out (with an extra tensor): n x extra_floats() floats, NCHW order, or null.
+  void Forward(const std::vector<const float*>& inputs, float* out, float* extra_out = nullptr);
 
   size_t output_floats() const { return output_floats_; }
+  size_t extra_floats() const { return extra_floats_; }
   int64_t macs_per_image() const { return macs_; }  // multiply-accumulates of Conv and Gemm nodes
   // e.g. "33 Conv (22 with a fused Clip), 6 Add, 1 AveragePool; host: Flatten ReduceL2 Div Gemm".
   const std::string& summary() const { return summary_; }
@@ -64,6 +69,11 @@ class XnnNetwork {
   size_t boundary_floats_ = 0;                                // floats of XNNPACK's output per image
   int64_t boundary_c_ = 0, boundary_h_ = 0, boundary_w_ = 0;  // its NHWC shape (h = w = 1 for 2-d)
   size_t output_floats_ = 0;
+  // The extra tensor: inside XNNPACK (its NHWC shape and buffer) or a host slot (extra_slot_ >= 0).
+  size_t extra_floats_ = 0;
+  int64_t extra_c_ = 0, extra_h_ = 0, extra_w_ = 0;
+  int extra_slot_ = -1;
+  std::vector<float> extra_;
   std::list<std::vector<float>> weights_;  // XNNPACK reads the static weights from here
   std::vector<float> input_, boundary_;    // NHWC input, XNNPACK output of one image
   std::vector<HostOp> host_ops_;

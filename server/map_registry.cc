@@ -66,12 +66,13 @@ nlohmann::json PlaceJson(const storage::PlaceRow& p) {
 }
 
 MapRegistry::MapRegistry(storage::Database* db, std::string model_identity, int dim, index::IndexOptions index_options,
-                         std::function<void(LogLevel, const std::string&)> log)
+                         std::function<void(LogLevel, const std::string&)> log, RerankSettings rerank)
     : db_(db),
       model_identity_(std::move(model_identity)),
       dim_(dim),
       index_options_(index_options),
-      log_(std::move(log)) {}
+      log_(std::move(log)),
+      rerank_(rerank) {}
 
 bool MapRegistry::LoadAll(std::string* error) {
   for (const auto& row : db_->ListMaps())
@@ -90,7 +91,9 @@ bool MapRegistry::LoadMap(const storage::MapRow& row, std::string* error) {
   m->index = std::make_unique<index::PlaceIndex>(row.dim, index_options_);
   std::vector<storage::PlaceRow> places;
   std::vector<float> rows;
-  storage::Status s = db_->LoadPlaces(row.id, &places, &rows, row.dim);
+  std::vector<std::string> rerank;  // each place's second-stage data (with a model that has a second stage)
+  const bool with_rerank = m->compatible && rerank_.dim > 0;
+  storage::Status s = db_->LoadPlaces(row.id, &places, &rows, row.dim, with_rerank ? &rerank : nullptr);
   if (!s.ok) {
     *error = "map '" + row.name + "': " + s.message;
     return false;
@@ -126,6 +129,19 @@ bool MapRegistry::LoadMap(const storage::MapRow& row, std::string* error) {
   }
   m->places.reserve(places.size());
   m->positions.reserve(places.size());
+  size_t unreadable = 0;  // rerank data of another size (a model whose second stage changed)
+  for (size_t i = 0; i < rerank.size(); ++i) {
+    if (rerank[i].empty()) continue;
+    index::QuantizedVector q;
+    if (index::Decode(rerank[i], static_cast<size_t>(rerank_.dim), &q))
+      m->rerank.emplace(places[i].id, std::move(q));
+    else
+      ++unreadable;
+    std::string().swap(rerank[i]);
+  }
+  if (unreadable)
+    log_(LogLevel::kWarning, "map '" + row.name + "': " + std::to_string(unreadable) +
+                                 " places have rerank data this model cannot read; their queries are single-stage");
   for (auto& p : places) {
     auto& next = m->next_seq[p.traversal];
     next = std::max(next, p.seq + 1);
@@ -259,6 +275,10 @@ bool MapRegistry::Info(const std::string& name, nlohmann::json* out, Error* erro
           {"created_at", m->row.created_at},
           {"model", {{"identity", m->row.model_identity}, {"dim", m->row.dim}, {"compatible", m->compatible.load()}}},
           {"images", {{"kept", m->row.keep_images}, {"count", image_count}, {"bytes", image_bytes}}},
+          {"rerank",
+           {{"places", m->rerank.size()},
+            {"dim", rerank_.dim},
+            {"bytes_per_place", rerank_.dim > 0 ? rerank_.dim + 4 : 0}}},
           {"redescribe",
            {{"state", m->redescribe_state.empty() ? "never" : m->redescribe_state},
             {"done", m->redescribe_done.load()},
@@ -345,7 +365,8 @@ bool MapRegistry::CheckRetry(const std::string& map, const storage::PlaceRow& pl
 }
 
 bool MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, const std::vector<float>& descriptor,
-                           storage::PlaceRow* stored, bool* duplicate, Error* error, const std::string* image) {
+                           storage::PlaceRow* stored, bool* duplicate, Error* error, const std::string* image,
+                           const std::vector<float>* rerank) {
   *duplicate = false;
   auto m = Find(map, error, true);
   if (!m) return false;
@@ -365,7 +386,14 @@ bool MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, cons
     auto it = m->next_seq.find(place.traversal);
     place.seq = it == m->next_seq.end() ? 0 : it->second;
   }
-  storage::Status s = db_->AddPlace(&place, descriptor.data(), m->row.dim, m->row.keep_images ? image : nullptr);
+  std::optional<index::QuantizedVector> second;
+  std::string second_bytes;
+  if (rerank_.dim > 0 && rerank && rerank->size() == static_cast<size_t>(rerank_.dim)) {
+    second = index::Quantize(rerank->data(), rerank->size());
+    second_bytes = index::Encode(*second);
+  }
+  storage::Status s = db_->AddPlace(&place, descriptor.data(), m->row.dim, m->row.keep_images ? image : nullptr,
+                                    second ? &second_bytes : nullptr);
   if (!s.ok) {
     *error = FromStatus(s);
     return false;
@@ -373,6 +401,7 @@ bool MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, cons
   m->index->Add(place.id, descriptor.data());
   {
     std::unique_lock<std::shared_mutex> ml(m->mu);
+    if (second) m->rerank[place.id] = std::move(*second);
     auto& next = m->next_seq[place.traversal];
     next = std::max(next, place.seq + 1);
     m->by_seq.emplace(std::make_pair(place.traversal, place.seq), place.id);
@@ -408,6 +437,7 @@ bool MapRegistry::DeletePlaces(const std::string& map, const std::string& traver
       if (bs != m->by_seq.end() && bs->second == id) m->by_seq.erase(bs);
       m->places.erase(it);
       m->positions.erase(id);
+      m->rerank.erase(id);
     }
     // The traversal's next seq follows its last remaining place.
     int64_t next = -1;
@@ -463,19 +493,44 @@ bool MapRegistry::CheckDim(const MapState& m, const std::string& map, size_t siz
 }
 
 bool MapRegistry::Query(const std::string& map, const std::vector<float>& descriptor, const QuerySpec& spec,
-                        std::vector<Candidate>* out, Error* error) {
+                        std::vector<Candidate>* out, Error* error, const std::vector<float>* rerank, bool* reranked) {
+  if (reranked) *reranked = false;
   auto m = Find(map, error, true);
   if (!m) return false;
   if (!CheckDim(*m, map, descriptor.size(), error)) return false;
   // The map's shared lock is held for the whole search: the filter reads its place table.
   std::shared_lock<std::shared_mutex> ml(m->mu);
+  const bool second = spec.rerank && rerank_.dim > 0 && rerank &&
+                      rerank->size() == static_cast<size_t>(rerank_.dim) && !m->rerank.empty();
+  const int shortlist = spec.shortlist > 0 ? spec.shortlist : rerank_.shortlist;
+  const int wanted = second ? std::max(spec.k, shortlist) : spec.k;
   const auto keep = PlaceFilter(*m, spec);
-  std::vector<index::Neighbor> nn = m->index->Search(descriptor.data(), spec.k, keep, spec.max_distance);
+  std::vector<index::Neighbor> nn = m->index->Search(descriptor.data(), wanted, keep, spec.max_distance);
   out->clear();
   for (const auto& n : nn) {
     auto it = m->places.find(n.id);
-    if (it != m->places.end()) out->push_back({it->second, n.distance});
+    if (it != m->places.end()) out->push_back({it->second, n.distance, n.distance});
   }
+  if (!second) return true;
+  // Re-ranked only when every shortlisted place has its second-stage vector (a map filled partly
+  // before the model had a second stage answers single-stage).
+  std::vector<float> first, other;
+  first.reserve(out->size());
+  other.reserve(out->size());
+  for (const auto& c : *out) {
+    auto it = m->rerank.find(c.place.id);
+    if (it == m->rerank.end()) {
+      if (out->size() > static_cast<size_t>(spec.k)) out->resize(static_cast<size_t>(spec.k));
+      return true;
+    }
+    first.push_back(c.distance);
+    other.push_back(index::Distance(rerank->data(), it->second));
+  }
+  const std::vector<float> scores = index::FuseScores(first, other, rerank_.weight);
+  for (size_t i = 0; i < out->size(); ++i) (*out)[i].score = scores[i];
+  std::stable_sort(out->begin(), out->end(), [](const Candidate& a, const Candidate& b) { return a.score < b.score; });
+  if (out->size() > static_cast<size_t>(spec.k)) out->resize(static_cast<size_t>(spec.k));
+  if (reranked) *reranked = true;
   return true;
 }
 
@@ -682,15 +737,19 @@ void MapRegistry::RunRedescribe(std::shared_ptr<MapState> m, DescribeFn describe
   };
   std::vector<int64_t> ids;
   std::vector<float> rows;
+  std::vector<index::QuantizedVector> seconds;  // per id; empty codes: none
   storage::Status s = db_->ForEachImage(m->row.id, [&](int64_t id, const std::string& image) {
     if (stopping_jobs_ || m->deleted) return Status::Error(StatusCode::kCancelled, "stopped");
-    std::vector<float> d;
+    std::vector<float> d, second;
     std::string why;
-    if (!describe(image, &d, &why))
+    if (!describe(image, &d, &second, &why))
       return Status::Error(StatusCode::kFailed, "place " + std::to_string(id) + ": " + why);
     if (static_cast<int>(d.size()) != dim_) return Status::Error(StatusCode::kFailed, "descriptor of the wrong size");
     ids.push_back(id);
     rows.insert(rows.end(), d.begin(), d.end());
+    seconds.push_back(rerank_.dim > 0 && second.size() == static_cast<size_t>(rerank_.dim)
+                          ? index::Quantize(second.data(), second.size())
+                          : index::QuantizedVector{});
     ++m->redescribe_done;
     return storage::Status::Ok();
   });
@@ -702,17 +761,21 @@ void MapRegistry::RunRedescribe(std::shared_ptr<MapState> m, DescribeFn describe
   if (m->deleted) return finish("stopped: the map was deleted");
   std::vector<int64_t> keep_ids;
   std::vector<float> keep_rows;
+  std::vector<std::string> keep_seconds;
+  std::unordered_map<int64_t, index::QuantizedVector> second_table;
   {
     std::shared_lock<std::shared_mutex> ml(m->mu);
     for (size_t i = 0; i < ids.size(); ++i)
       if (m->places.count(ids[i])) {
         keep_ids.push_back(ids[i]);
         keep_rows.insert(keep_rows.end(), rows.begin() + i * dim_, rows.begin() + (i + 1) * dim_);
+        keep_seconds.push_back(seconds[i].code.empty() ? std::string() : index::Encode(seconds[i]));
+        if (!seconds[i].code.empty()) second_table.emplace(ids[i], std::move(seconds[i]));
       }
     if (keep_ids.size() != m->places.size())
       return finish("failed: some places have no kept image (nothing was changed)");
   }
-  s = db_->ReplaceDescriptors(m->row.id, model_identity_, dim_, keep_ids, keep_rows);
+  s = db_->ReplaceDescriptors(m->row.id, model_identity_, dim_, keep_ids, keep_rows, &keep_seconds);
   if (!s.ok) return finish("failed: " + s.message + " (nothing was changed)");
   auto index = std::make_unique<index::PlaceIndex>(dim_, index_options_);
   index->Build(keep_ids, std::move(keep_rows));
@@ -721,6 +784,7 @@ void MapRegistry::RunRedescribe(std::shared_ptr<MapState> m, DescribeFn describe
     std::unique_lock<std::shared_mutex> table(mu_);
     std::unique_lock<std::shared_mutex> ml(m->mu);
     m->index = std::move(index);
+    m->rerank = std::move(second_table);
     m->row.model_identity = model_identity_;
     m->row.dim = dim_;
     m->index_state = "rebuilt (re-described by the running model)";

@@ -25,6 +25,7 @@
 #include <nlohmann/json.hpp>
 
 #include "index/place_index.h"
+#include "index/rerank.h"
 #include "proto/messages.h"
 #include "storage/database.h"
 
@@ -32,7 +33,15 @@ namespace revisit::server {
 
 struct Candidate {
   storage::PlaceRow place;
-  float distance;
+  float distance;  // Euclidean distance of the descriptors (the first stage)
+  float score;     // what ranked it: the fused re-ranking score (index/rerank.h), or `distance` single-stage
+};
+
+// The model's second stage (its sidecar's rerank block); dim 0: none, every query is single-stage.
+struct RerankSettings {
+  int dim = 0;           // floats per second-stage vector
+  int shortlist = 50;    // first-stage candidates re-ordered (default; a query may ask for another)
+  float weight = 0.7f;   // share of the second stage in the fused score
 };
 
 // A position prior: only places whose meta puts them within `radius` metres of a point, given
@@ -56,6 +65,8 @@ struct QuerySpec {
   std::vector<std::string> traversals;          // only places of these traversals (empty: all)
   std::optional<NearFilter> near;               // only places near a point
   std::optional<double> time_from, time_to;     // only places with a timestamp in [from, to]
+  bool rerank = true;                           // re-rank where the map and the query have second-stage data
+  int shortlist = 0;                            // first-stage candidates re-ranked; 0 = RerankSettings'
 };
 
 struct SequenceSpec {
@@ -87,7 +98,7 @@ class MapRegistry {
   // `log` receives one line per notable event: warnings (index rebuilt, map made by another
   // model, a failed save) and operator actions (places deleted, at info level).
   MapRegistry(storage::Database* db, std::string model_identity, int dim, index::IndexOptions index_options,
-              std::function<void(LogLevel, const std::string&)> log);
+              std::function<void(LogLevel, const std::string&)> log, RerankSettings rerank = {});
 
   // Loads every map and its index (rebuilding stale or missing indexes). Returns false on a
   // storage failure (message in *error).
@@ -114,12 +125,17 @@ class MapRegistry {
   // Stores a place (committed before returning) and makes it searchable. seq < 0: next in traversal.
   // Checks again as CheckRetry does (a concurrent upload of the same place): a duplicate is not
   // stored again, *stored is the place already there and *duplicate is set.
-  // `image`: the uploaded bytes, stored with the place when the map keeps images.
+  // `image`: the uploaded bytes, stored with the place when the map keeps images. `rerank`: the
+  // image's second-stage vector (RerankSettings::dim floats), stored int8 with the place in the
+  // same transaction; without it (or with a model without a second stage) the place has none.
   bool AddPlace(const std::string& map, storage::PlaceRow place, const std::vector<float>& descriptor,
-                storage::PlaceRow* stored, bool* duplicate, proto::Error* error, const std::string* image = nullptr);
+                storage::PlaceRow* stored, bool* duplicate, proto::Error* error, const std::string* image = nullptr,
+                const std::vector<float>* rerank = nullptr);
 
-  // Describes a kept image with the running model (blocking; called on a job's own thread).
-  using DescribeFn = std::function<bool(const std::string& image, std::vector<float>* out, std::string* why)>;
+  // Describes a kept image with the running model (blocking; called on a job's own thread): its
+  // descriptor, and its second-stage vector (empty without one).
+  using DescribeFn = std::function<bool(const std::string& image, std::vector<float>* out, std::vector<float>* rerank,
+                                        std::string* why)>;
   // Starts moving a map that keeps images to the running model, in the background: every kept
   // image is described again, then, in one transaction, the descriptors are replaced and the
   // map records the running model; the index is rebuilt and the map becomes usable. Until the
@@ -133,8 +149,13 @@ class MapRegistry {
   // *deleted: how many. unknown_place when the traversal or seq does not exist.
   bool DeletePlaces(const std::string& map, const std::string& traversal, std::optional<int64_t> seq, int64_t* deleted,
                     proto::Error* error);
+  // The k nearest places, best first. With spec.rerank, a model with a second stage, the query's
+  // second-stage vector `rerank` and a map whose shortlisted places all have theirs, the
+  // max(k, shortlist) nearest are re-ordered by the fused score (index/rerank.h) and *reranked
+  // is set; otherwise candidates are ordered by distance. max_distance cuts on the first stage.
   bool Query(const std::string& map, const std::vector<float>& descriptor, const QuerySpec& spec,
-             std::vector<Candidate>* out, proto::Error* error);
+             std::vector<Candidate>* out, proto::Error* error, const std::vector<float>* rerank = nullptr,
+             bool* reranked = nullptr);
   // Sequence query (SeqSLAM-style): `frames` oldest first. Each frame's `shortlist` nearest
   // places seed the neighbourhoods (per traversal, along seq) where the window can end; every
   // place there is scored as the newest frame's place by the best straight path over the
@@ -168,6 +189,7 @@ class MapRegistry {
     std::shared_mutex mu;  // guards places and traversal seq counters
     std::unordered_map<int64_t, storage::PlaceRow> places;
     std::unordered_map<int64_t, PlacePosition> positions;  // from each place's meta, read once
+    std::unordered_map<int64_t, index::QuantizedVector> rerank;  // second-stage vectors, where stored
     std::map<std::string, int64_t> next_seq;
     std::map<std::pair<std::string, int64_t>, int64_t> by_seq;  // (traversal, seq) -> first place id
     std::mutex write_mu;  // one writer per map at a time: keeps index order == place id order
@@ -206,6 +228,7 @@ class MapRegistry {
   const int dim_;
   const index::IndexOptions index_options_;
   std::function<void(LogLevel, const std::string&)> log_;
+  const RerankSettings rerank_;
   std::shared_mutex mu_;
   std::map<std::string, std::shared_ptr<MapState>> maps_;
   void RunRedescribe(std::shared_ptr<MapState> m, DescribeFn describe);

@@ -36,6 +36,8 @@ struct ServerOptions {
   bool reduced_decode = true;      // decode large JPEGs at 1/2, 1/4 or 1/8 scale (never below twice the input size)
   int max_sequence = 32;           // most frames one query_sequence may carry
   int sequence_shortlist = 50;     // nearest places per frame that seed a sequence's alignment
+  int shortlist = 0;               // first-stage candidates a query re-ranks; 0 = the model's sidecar value
+  float rerank_weight = -1;        // second stage's share of the fused score, 0..1; < 0 = the sidecar's
   index::IndexOptions index;       // trees, checks
   int index_save_interval_s = 30;  // changed indexes are persisted this often (and at exit)
   int shutdown_grace_ms = 10000;   // in-flight requests get this long to finish at shutdown

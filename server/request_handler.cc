@@ -441,8 +441,8 @@ void RequestHandler::Dispatch(Frame request, Session* session, Reply& reply) {
         int64_t total = 0;
         if (!registry_->Redescribe(
                 map,
-                [this](const std::string& image, std::vector<float>* out, std::string* why) {
-                  return DescribeBlocking(image, out, why);
+                [this](const std::string& image, std::vector<float>* out, std::vector<float>* rerank,
+                       std::string* why) { return DescribeBlocking(image, out, rerank, why);
                 },
                 &total, &e))
           return Fail(request, reply, e.code, e.message);
@@ -559,7 +559,7 @@ void RequestHandler::DescribeImages(Frame request, Reply reply, std::vector<Slic
           Reply reply;
           DescribedThen then;
           std::mutex mu;
-          std::vector<std::vector<float>> out;
+          std::vector<inference::Description> out;
           size_t left = 0;
           std::string code, message;  // the first failure
         };
@@ -569,7 +569,7 @@ void RequestHandler::DescribeImages(Frame request, Reply reply, std::vector<Slic
         g->then = std::move(then);
         g->out.resize(inputs.size());
         g->left = inputs.size();
-        auto done = [this, g](size_t i, const char* code, const std::string& message, std::vector<float> d) {
+        auto done = [this, g](size_t i, const char* code, const std::string& message, inference::Description d) {
           bool last = false;
           {
             std::lock_guard<std::mutex> lock(g->mu);
@@ -589,7 +589,7 @@ void RequestHandler::DescribeImages(Frame request, Reply reply, std::vector<Slic
         };
         for (size_t i = 0; i < inputs.size(); ++i) {
           bool queued =
-              pool_->Submit(std::move(inputs[i]), [done, i](bool ok, std::vector<float> d, const std::string& err) {
+              pool_->Submit(std::move(inputs[i]), [done, i](bool ok, inference::Description d, const std::string& err) {
                 done(i, ok ? nullptr : errc::kInternal, err, std::move(d));
               });
           if (!queued) done(i, errc::kOverloaded, "inference queue is full; retry later", {});
@@ -644,7 +644,8 @@ bool RequestHandler::DecodeForModel(const char* data, size_t size, const inferen
   return true;
 }
 
-bool RequestHandler::DescribeBlocking(const std::string& bytes, std::vector<float>* out, std::string* why) {
+bool RequestHandler::DescribeBlocking(const std::string& bytes, std::vector<float>* out, std::vector<float>* rerank,
+                                      std::string* why) {
   // The same checks and decoding as an upload's, so re-described descriptors match new uploads'.
   inference::ImageHeader header;
   std::vector<float> input;
@@ -659,9 +660,9 @@ bool RequestHandler::DescribeBlocking(const std::string& bytes, std::vector<floa
       *why = "server is shutting down";
       return false;
     }
-    auto result = std::make_shared<std::promise<std::pair<bool, std::vector<float>>>>();
+    auto result = std::make_shared<std::promise<std::pair<bool, inference::Description>>>();
     auto done = result->get_future();
-    if (!pool_->Submit(input, [result](bool ok, std::vector<float> d, const std::string&) {
+    if (!pool_->Submit(input, [result](bool ok, inference::Description d, const std::string&) {
           result->set_value({ok, std::move(d)});
         })) {
       std::this_thread::sleep_for(std::chrono::milliseconds(20));
@@ -672,16 +673,19 @@ bool RequestHandler::DescribeBlocking(const std::string& bytes, std::vector<floa
       *why = "inference failed";
       return false;
     }
-    *out = std::move(d);
+    *out = std::move(d.descriptor);
+    *rerank = std::move(d.rerank);
     return true;
   }
 }
 
-void RequestHandler::DescribeThen(Frame request, Reply reply, std::function<void(std::vector<float>, Reply&)> then) {
+void RequestHandler::DescribeThen(Frame request, Reply reply,
+                                  std::function<void(inference::Description, Reply&)> then) {
   std::vector<Slice> whole{{0, request.body.size()}};
-  DescribeImages(
-      std::move(request), std::move(reply), std::move(whole),
-      [then = std::move(then)](std::vector<std::vector<float>> d, Reply& reply) { then(std::move(d.front()), reply); });
+  DescribeImages(std::move(request), std::move(reply), std::move(whole),
+                 [then = std::move(then)](std::vector<inference::Description> d, Reply& reply) {
+                   then(std::move(d.front()), reply);
+                 });
 }
 
 void RequestHandler::HandleUpload(Frame request, nlohmann::json h, Reply reply) {
@@ -733,11 +737,11 @@ void RequestHandler::HandleUpload(Frame request, nlohmann::json h, Reply reply) 
   std::shared_ptr<const std::string> image;
   if (registry_->KeepsImages(map)) image = std::make_shared<const std::string>(request.body);
   DescribeThen(std::move(request), std::move(reply),
-               [this, req_copy_header, map, place, respond, image](std::vector<float> d, Reply& reply) mutable {
+               [this, req_copy_header, map, place, respond, image](inference::Description d, Reply& reply) mutable {
                  proto::Error e;
                  storage::PlaceRow stored;
                  bool duplicate = false;
-                 if (!registry_->AddPlace(map, place, d, &stored, &duplicate, &e, image.get()))
+                 if (!registry_->AddPlace(map, place, d.descriptor, &stored, &duplicate, &e, image.get(), &d.rerank))
                    return Fail(req_copy_header, reply, e.code, e.message);
                  respond(req_copy_header, reply, stored, duplicate);
                });
@@ -751,25 +755,32 @@ void RequestHandler::HandleQuery(Frame request, nlohmann::json h, Reply reply) {
   if (!Required(h, "map", &map, &why) || !Optional(h, "k", &spec.k, &why) ||
       !Optional(h, "exclude_traversals", &spec.exclude_traversals, &why) ||
       !Optional(h, "traversals", &spec.traversals, &why) || !Optional(h, "max_distance", &max_distance, &why) ||
-      !Optional(h, "descriptor", &by_descriptor, &why) || !ParseFilters(h, &spec, &why))
+      !Optional(h, "descriptor", &by_descriptor, &why) || !Optional(h, "rerank", &spec.rerank, &why) ||
+      !Optional(h, "shortlist", &spec.shortlist, &why) || !ParseFilters(h, &spec, &why))
     return Fail(request, reply, errc::kBadRequest, why);
   if (spec.k < 1 || spec.k > options_.max_k)
     return Fail(request, reply, errc::kBadRequest, "k must be between 1 and " + std::to_string(options_.max_k));
+  if (h.contains("shortlist") && (spec.shortlist < 1 || spec.shortlist > options_.max_k))
+    return Fail(request, reply, errc::kBadRequest,
+                "shortlist must be between 1 and " + std::to_string(options_.max_k));
   if (max_distance > 1e30) max_distance = -1;  // farther than any distance: no cut-off
   spec.max_distance = static_cast<float>(max_distance);
   proto::Error e;
   if (!registry_->CheckUsable(map, &e)) return Fail(request, reply, e.code, e.message);
-  auto search = [this, map, spec](const Frame& req, std::vector<float> d, Reply& reply) {
+  auto search = [this, map, spec](const Frame& req, inference::Description d, Reply& reply) {
     proto::Error e;
     std::vector<Candidate> found;
-    if (!registry_->Query(map, d, spec, &found, &e)) return Fail(req, reply, e.code, e.message);
+    bool reranked = false;
+    if (!registry_->Query(map, d.descriptor, spec, &found, &e, &d.rerank, &reranked))
+      return Fail(req, reply, e.code, e.message);
     nlohmann::json cands = nlohmann::json::array();
     for (const auto& c : found) {
       nlohmann::json j = PlaceJson(c.place);
       j["distance"] = c.distance;
+      j["score"] = c.score;
       cands.push_back(std::move(j));
     }
-    Finish(req, reply, proto::MakeResponse(req, {{"map", map}, {"candidates", cands}}));
+    Finish(req, reply, proto::MakeResponse(req, {{"map", map}, {"reranked", reranked}, {"candidates", cands}}));
   };
   if (by_descriptor) {
     std::vector<float> d;
@@ -778,20 +789,22 @@ void RequestHandler::HandleQuery(Frame request, nlohmann::json h, Reply reply) {
     for (float v : d)
       if (!std::isfinite(v)) return Fail(request, reply, errc::kBadDescriptor, "descriptor holds a non-finite value");
     OnWorkPool(std::move(request), std::move(reply), [d = std::move(d), search](Frame& request, Reply& reply) mutable {
-      search(request, std::move(d), reply);
+      search(request, inference::Description{std::move(d), {}}, reply);
     });
     return;
   }
   const Frame header_only{request.type, request.flags, request.request_id, {}, {}};
-  DescribeThen(std::move(request), std::move(reply),
-               [header_only, search](std::vector<float> d, Reply& reply) { search(header_only, std::move(d), reply); });
+  DescribeThen(std::move(request), std::move(reply), [header_only, search](inference::Description d, Reply& reply) {
+    search(header_only, std::move(d), reply);
+  });
 }
 
 void RequestHandler::HandleDescribe(Frame request, Reply reply) {
   const Frame header_only{request.type, request.flags, request.request_id, {}, {}};
-  DescribeThen(std::move(request), std::move(reply), [this, header_only](std::vector<float> d, Reply& reply) {
-    const int dim = static_cast<int>(d.size());
-    Finish(header_only, reply, proto::MakeResponse(header_only, {{"dim", dim}}, proto::EncodeDescriptor(d)));
+  DescribeThen(std::move(request), std::move(reply), [this, header_only](inference::Description d, Reply& reply) {
+    const int dim = static_cast<int>(d.descriptor.size());
+    Finish(header_only, reply,
+           proto::MakeResponse(header_only, {{"dim", dim}}, proto::EncodeDescriptor(d.descriptor)));
   });
 }
 
@@ -854,11 +867,12 @@ void RequestHandler::HandleQuerySequence(Frame request, nlohmann::json h, Reply 
                     std::to_string(request.body.size()));
   proto::Error e;
   if (!registry_->CheckUsable(map, &e)) return Fail(request, reply, e.code, e.message);
-  auto search = [this, map, spec, given = std::move(given)](const Frame& req, std::vector<std::vector<float>> described,
+  auto search = [this, map, spec, given = std::move(given)](const Frame& req,
+                                                            std::vector<inference::Description> described,
                                                             Reply& reply) {
     std::vector<std::vector<float>> window;
     size_t next_described = 0;
-    for (const auto& g : given) window.push_back(g ? *g : std::move(described[next_described++]));
+    for (const auto& g : given) window.push_back(g ? *g : std::move(described[next_described++].descriptor));
     proto::Error e;
     std::vector<SequenceCandidate> found;
     if (!registry_->QuerySequence(map, window, spec, &found, &e)) return Fail(req, reply, e.code, e.message);
@@ -890,7 +904,7 @@ void RequestHandler::HandleQuerySequence(Frame request, nlohmann::json h, Reply 
   }
   const Frame header_only{request.type, request.flags, request.request_id, {}, {}};
   DescribeImages(std::move(request), std::move(reply), std::move(images),
-                 [header_only, search](std::vector<std::vector<float>> d, Reply& reply) {
+                 [header_only, search](std::vector<inference::Description> d, Reply& reply) {
                    search(header_only, std::move(d), reply);
                  });
 }

@@ -83,19 +83,20 @@ class RequestHandler {
   bool DecodeForModel(const char* data, size_t size, const inference::ImageHeader& header, std::vector<float>* input,
                       std::string* why) const;
   // Describes one image and waits for it (for background jobs, never on I/O or work threads).
-  bool DescribeBlocking(const std::string& bytes, std::vector<float>* out, std::string* why);
+  bool DescribeBlocking(const std::string& bytes, std::vector<float>* out, std::vector<float>* rerank, std::string* why);
   // A byte range [offset, offset + size) of a request's body.
   struct Slice {
     size_t offset = 0, size = 0;
   };
   // Decodes and preprocesses the images in `slices` of the request's body on the work pool,
   // then describes them on the batch pool; `then` runs on the work pool with their descriptors,
-  // in slice order. Any image that does not decode fails the request (bad_image) before
-  // inference; a full queue fails it with overloaded.
-  using DescribedThen = std::function<void(std::vector<std::vector<float>>, Reply&)>;
+  // in slice order (each with its second-stage vector where the model has one). Any image that
+  // does not decode fails the request (bad_image) before inference; a full queue fails it with
+  // overloaded.
+  using DescribedThen = std::function<void(std::vector<inference::Description>, Reply&)>;
   void DescribeImages(proto::Frame request, Reply reply, std::vector<Slice> slices, DescribedThen then);
   // The whole body as one image; `then` gets its descriptor.
-  void DescribeThen(proto::Frame request, Reply reply, std::function<void(std::vector<float>, Reply&)> then);
+  void DescribeThen(proto::Frame request, Reply reply, std::function<void(inference::Description, Reply&)> then);
   // Runs `task` on the work pool; an exception it throws answers the request with `internal`
   // (unless it was answered already).
   void OnWorkPool(proto::Frame request, Reply reply, std::function<void(proto::Frame&, Reply&)> task);

@@ -88,13 +88,26 @@ void Server::Start() {
         "schema 3: {} place(s) shared a seq with an earlier place of their traversal; they were moved to "
         "the end of it (see map info)",
         db_->migrated_duplicates());
-  registry_ = std::make_unique<MapRegistry>(db_.get(), identity, spec.descriptor_dim, options_.index,
-                                            [](LogLevel level, const std::string& m) {
-                                              if (level == LogLevel::kWarning)
-                                                spdlog::warn("{}", m);
-                                              else
-                                                spdlog::info("{}", m);
-                                            });
+  // The model's second stage, with the operator's overrides.
+  RerankSettings rerank;
+  if (spec.rerank) {
+    rerank.dim = spec.rerank->dim;
+    rerank.shortlist = options_.shortlist > 0 ? options_.shortlist : spec.rerank->shortlist;
+    rerank.weight = options_.rerank_weight >= 0 ? options_.rerank_weight : spec.rerank->weight;
+    spdlog::info("re-ranking: second stage {} ({} floats, {} bytes per place), shortlist {}, weight {}",
+                 spec.rerank->layer, rerank.dim, rerank.dim + 4, rerank.shortlist, rerank.weight);
+  } else {
+    spdlog::info("re-ranking: off (the model's sidecar has no rerank block)");
+  }
+  registry_ = std::make_unique<MapRegistry>(
+      db_.get(), identity, spec.descriptor_dim, options_.index,
+      [](LogLevel level, const std::string& m) {
+        if (level == LogLevel::kWarning)
+          spdlog::warn("{}", m);
+        else
+          spdlog::info("{}", m);
+      },
+      rerank);
   std::string error;
   if (!registry_->LoadAll(&error)) throw std::runtime_error("cannot load maps from " + options_.db_path + ": " + error);
   spdlog::info("database {} ({} maps)", options_.db_path, registry_->map_count());

@@ -123,6 +123,9 @@ CREATE INDEX IF NOT EXISTS places_by_map ON places(map_id, id);
 CREATE TABLE IF NOT EXISTS descriptors (
   place_id INTEGER PRIMARY KEY REFERENCES places(id) ON DELETE CASCADE,
   data BLOB NOT NULL);
+CREATE TABLE IF NOT EXISTS rerank_data (
+  place_id INTEGER PRIMARY KEY REFERENCES places(id) ON DELETE CASCADE,
+  data BLOB NOT NULL);
 CREATE TABLE IF NOT EXISTS images (
   place_id INTEGER PRIMARY KEY REFERENCES places(id) ON DELETE CASCADE,
   data BLOB NOT NULL);
@@ -228,6 +231,8 @@ Status Database::Migrate() {
       Status add = Exec("ALTER TABLE maps ADD COLUMN keep_images INTEGER NOT NULL DEFAULT 0");
       if (!add.ok) return add;
     }
+    // 4 -> 5: places may carry second-stage (re-ranking) data, table rerank_data (made above);
+    // places stored before have none, and their maps answer single-stage.
     Stmt up(db_, "INSERT OR REPLACE INTO meta(key, value) VALUES ('schema_version', ?)");
     up.Bind(1, std::to_string(kSchemaVersion));
     if (up.Step() != SQLITE_DONE) return up.Error("cannot record schema version");
@@ -282,12 +287,13 @@ Status Database::DeleteMap(const std::string& name) {
   return Status::Ok();
 }
 
-Status Database::AddPlace(PlaceRow* place, const float* descriptor, int dim, const std::string* image) {
+Status Database::AddPlace(PlaceRow* place, const float* descriptor, int dim, const std::string* image,
+                          const std::string* rerank) {
   std::lock_guard<std::mutex> lock(mu_);
   Transaction tx(db_);
   if (!tx.ok())
     return Status::Error(StatusCode::kStorageError, std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
-  Status st = InsertPlaceLocked(place, descriptor, dim, image);
+  Status st = InsertPlaceLocked(place, descriptor, dim, image, rerank);
   if (!st.ok) return st;
   if (!tx.Commit())
     return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
@@ -300,7 +306,7 @@ Status Database::AddPlaces(std::vector<PlaceRow>* places, const float* descripto
   if (!tx.ok())
     return Status::Error(StatusCode::kStorageError, std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
   for (size_t i = 0; i < places->size(); ++i) {
-    Status st = InsertPlaceLocked(&(*places)[i], descriptors + i * static_cast<size_t>(dim), dim, nullptr);
+    Status st = InsertPlaceLocked(&(*places)[i], descriptors + i * static_cast<size_t>(dim), dim, nullptr, nullptr);
     if (!st.ok) return st;  // the transaction rolls back
   }
   if (!tx.Commit())
@@ -308,7 +314,8 @@ Status Database::AddPlaces(std::vector<PlaceRow>* places, const float* descripto
   return Status::Ok();
 }
 
-Status Database::InsertPlaceLocked(PlaceRow* place, const float* descriptor, int dim, const std::string* image) {
+Status Database::InsertPlaceLocked(PlaceRow* place, const float* descriptor, int dim, const std::string* image,
+                                   const std::string* rerank) {
   int64_t traversal_id = 0;
   {
     Stmt ins(db_, "INSERT OR IGNORE INTO traversals(map_id, name) VALUES (?, ?)");
@@ -350,13 +357,20 @@ Status Database::InsertPlaceLocked(PlaceRow* place, const float* descriptor, int
     ins.Bind(1, place->id).BindBlob(2, image->data(), image->size());
     if (ins.Step() != SQLITE_DONE) return ins.Error("cannot insert image");
   }
+  if (rerank) {
+    Stmt ins(db_, "INSERT INTO rerank_data(place_id, data) VALUES (?, ?)");
+    ins.Bind(1, place->id).BindBlob(2, rerank->data(), rerank->size());
+    if (ins.Step() != SQLITE_DONE) return ins.Error("cannot insert rerank data");
+  }
   return Status::Ok();
 }
 
-Status Database::LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::vector<float>* descriptors, int dim) {
+Status Database::LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::vector<float>* descriptors, int dim,
+                            std::vector<std::string>* rerank) {
   std::lock_guard<std::mutex> lock(mu_);
   places->clear();
   descriptors->clear();
+  if (rerank) rerank->clear();
   {
     // Sized once: a million places are 512 MB of descriptors, too many to grow by copies.
     Stmt count(db_, "SELECT COUNT(*) FROM places WHERE map_id = ?");
@@ -366,10 +380,12 @@ Status Database::LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::
     descriptors->reserve(static_cast<size_t>(count.Int(0)) * static_cast<size_t>(dim));
     AdviseHugePages(descriptors->data(), descriptors->capacity() * sizeof(float));
   }
-  Stmt s(db_,
-         "SELECT p.id, t.name, p.seq, p.name, p.timestamp, p.meta, d.data, p.image_sha256 FROM places p "
-         "JOIN traversals t ON t.id = p.traversal_id JOIN descriptors d ON d.place_id = p.id "
-         "WHERE p.map_id = ? ORDER BY p.id");
+  Stmt s(db_, rerank ? "SELECT p.id, t.name, p.seq, p.name, p.timestamp, p.meta, d.data, p.image_sha256, r.data "
+                       "FROM places p JOIN traversals t ON t.id = p.traversal_id JOIN descriptors d ON d.place_id = p.id "
+                       "LEFT JOIN rerank_data r ON r.place_id = p.id WHERE p.map_id = ? ORDER BY p.id"
+                     : "SELECT p.id, t.name, p.seq, p.name, p.timestamp, p.meta, d.data, p.image_sha256 FROM places p "
+                       "JOIN traversals t ON t.id = p.traversal_id JOIN descriptors d ON d.place_id = p.id "
+                       "WHERE p.map_id = ? ORDER BY p.id");
   s.Bind(1, map_id);
   int rc;
   while ((rc = s.Step()) == SQLITE_ROW) {
@@ -392,6 +408,7 @@ Status Database::LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::
     const size_t at = descriptors->size();
     descriptors->resize(at + static_cast<size_t>(dim));
     std::memcpy(descriptors->data() + at, data, bytes);
+    if (rerank) rerank->push_back(s.IsNull(8) ? std::string() : s.Blob(8));
     places->push_back(std::move(p));
   }
   if (rc != SQLITE_DONE) return s.Error("cannot read places");
@@ -554,15 +571,26 @@ Status Database::ForEachImage(int64_t map_id, const std::function<Status(int64_t
 }
 
 Status Database::ReplaceDescriptors(int64_t map_id, const std::string& model_identity, int dim,
-                                    const std::vector<int64_t>& ids, const std::vector<float>& rows) {
+                                    const std::vector<int64_t>& ids, const std::vector<float>& rows,
+                                    const std::vector<std::string>* rerank) {
   std::lock_guard<std::mutex> lock(mu_);
   Transaction tx(db_);
   if (!tx.ok())
     return Status::Error(StatusCode::kStorageError, std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
+  {
+    Stmt del(db_, "DELETE FROM rerank_data WHERE place_id IN (SELECT id FROM places WHERE map_id = ?)");
+    del.Bind(1, map_id);
+    if (del.Step() != SQLITE_DONE) return del.Error("cannot drop the rerank data");
+  }
   for (size_t i = 0; i < ids.size(); ++i) {
     Stmt up(db_, "UPDATE descriptors SET data = ? WHERE place_id = ?");
     up.BindBlob(1, rows.data() + i * size_t(dim), sizeof(float) * size_t(dim)).Bind(2, ids[i]);
     if (up.Step() != SQLITE_DONE) return up.Error("cannot replace a descriptor");
+    if (rerank && i < rerank->size() && !(*rerank)[i].empty()) {
+      Stmt ins(db_, "INSERT INTO rerank_data(place_id, data) VALUES (?, ?)");
+      ins.Bind(1, ids[i]).BindBlob(2, (*rerank)[i].data(), (*rerank)[i].size());
+      if (ins.Step() != SQLITE_DONE) return ins.Error("cannot store rerank data");
+    }
   }
   {
     Stmt up(db_, "UPDATE maps SET model_identity = ?, dim = ? WHERE id = ?");

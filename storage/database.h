@@ -1,9 +1,11 @@
 // Database: the SQLite file that holds every map (WAL mode, versioned schema).
 //
 // Tables: meta (schema version), maps (name, model identity, descriptor dim), traversals,
-// places (name, seq, timestamp, metadata JSON, image SHA-256), descriptors (float32 BLOB per place) and
-// index_blobs (a map's persisted search index). A place and its descriptor are written in one
-// transaction, committed (synchronous=FULL) before the upload is acknowledged.
+// places (name, seq, timestamp, metadata JSON, image SHA-256), descriptors (float32 BLOB per place),
+// rerank_data (the place's second-stage vector for re-ranked search, index/rerank.h's encoding),
+// images (kept uploads) and index_blobs (a map's persisted search index). A place, its
+// descriptor and its rerank data are written in one transaction, committed (synchronous=FULL)
+// before the upload is acknowledged.
 //
 // Thread-safety: all methods may be called from any thread; they are serialised internally.
 // Failures of normal running (locked, disk full, corrupt file) come back as Status values.
@@ -60,7 +62,7 @@ struct IndexBlob {
 
 class Database {
  public:
-  static constexpr int kSchemaVersion = 4;
+  static constexpr int kSchemaVersion = 5;
 
   // Opens (creating if needed) the database at `path` (":memory:" for tests). Fails when the
   // file is not a SQLite database or has a newer schema than this build knows.
@@ -76,8 +78,10 @@ class Database {
   // Deletes the map with its traversals, places, descriptors and index blob.
   Status DeleteMap(const std::string& name);
 
-  // Inserts a place and its descriptor (dim floats) atomically; creates the traversal on first use.
-  Status AddPlace(PlaceRow* place, const float* descriptor, int dim, const std::string* image = nullptr);
+  // Inserts a place and its descriptor (dim floats) atomically, with its kept image and its rerank
+  // data where given; creates the traversal on first use.
+  Status AddPlace(PlaceRow* place, const float* descriptor, int dim, const std::string* image = nullptr,
+                  const std::string* rerank = nullptr);
   // Inserts places[i] with descriptors[i * dim ...] for every i in one transaction (all or
   // none), setting their ids: a bulk import, one commit for the lot.
   Status AddPlaces(std::vector<PlaceRow>* places, const float* descriptors, int dim);
@@ -87,11 +91,15 @@ class Database {
   // (and returns fn's status) at the first failure.
   Status ForEachImage(int64_t map_id, const std::function<Status(int64_t, const std::string&)>& fn);
   // In one transaction: the descriptors of `ids` (rows: ids.size() x dim floats) replace the
-  // stored ones, the map records the model that made them, and its saved index is dropped.
+  // stored ones, the map records the model that made them, and its saved index is dropped. The
+  // map's rerank data is replaced by `rerank` (rerank[i] for ids[i]; an empty string or no
+  // `rerank`: none).
   Status ReplaceDescriptors(int64_t map_id, const std::string& model_identity, int dim, const std::vector<int64_t>& ids,
-                            const std::vector<float>& rows);
-  // Places of a map in insertion order (place id ascending) and their descriptors, row by row.
-  Status LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::vector<float>* descriptors, int dim);
+                            const std::vector<float>& rows, const std::vector<std::string>* rerank = nullptr);
+  // Places of a map in insertion order (place id ascending) and their descriptors, row by row;
+  // with `rerank`, each place's rerank data too (empty for a place without).
+  Status LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::vector<float>* descriptors, int dim,
+                    std::vector<std::string>* rerank = nullptr);
   // Deletes the places of one traversal: all of them, or those at `seq` (an older file may hold
   // more than one place per seq), with their descriptors, in one transaction. A traversal left
   // empty is deleted too. *deleted receives their ids. Status "not_found" when nothing matched.
@@ -119,7 +127,8 @@ class Database {
  private:
   explicit Database(sqlite3* db) : db_(db) {}
   Status Exec(const char* sql);
-  Status InsertPlaceLocked(PlaceRow* place, const float* descriptor, int dim, const std::string* image);
+  Status InsertPlaceLocked(PlaceRow* place, const float* descriptor, int dim, const std::string* image,
+                           const std::string* rerank);
   Status Migrate();
 
   std::mutex mu_;

@@ -1,0 +1,40 @@
+// Re-ranking: the second stage of a search. The 128-d index gives a shortlist; each candidate
+// also has a second-stage vector (the model's richer features of the same forward pass, e.g. the
+// pooled trunk features, see the sidecar's "rerank" block), stored compactly as int8 with one
+// scale per vector. The shortlist is re-ordered by a score that fuses both distances, each
+// z-scored over the shortlist so that neither's scale matters:
+//
+//   score = (1 - weight) * z(first-stage distance) + weight * z(second-stage distance)
+//
+// weight 0 keeps the first stage's order, 1 orders by the second stage alone. Lower is better.
+// Pure functions, no I/O; the server (MapRegistry::Query) and revisit-eval share them.
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <string>
+#include <vector>
+
+namespace revisit::index {
+
+// One vector quantised to int8: value i is approximately code[i] * scale.
+struct QuantizedVector {
+  float scale = 0;
+  std::vector<int8_t> code;
+};
+
+// Symmetric int8: scale = max |v| / 127 (0 for an all-zero vector, whose codes are all 0).
+QuantizedVector Quantize(const float* v, size_t n);
+// The stored form: 4 bytes of scale (little-endian float) then n codes. Bytes per place: n + 4.
+std::string Encode(const QuantizedVector& q);
+// False when `bytes` is not 4 + dim long.
+bool Decode(const std::string& bytes, size_t dim, QuantizedVector* out);
+
+// Euclidean distance between a float query and a quantised vector of the same length.
+float Distance(const float* query, const QuantizedVector& q);
+
+// Scores of a shortlist: first[i] and second[i] are candidate i's two distances. Returns one
+// score per candidate (see above). A list with fewer than 2 candidates scores 0.
+std::vector<float> FuseScores(const std::vector<float>& first, const std::vector<float>& second, float weight);
+
+}  // namespace revisit::index
