@@ -106,11 +106,14 @@ nlohmann::json QueryHeader(const std::string& map, const QueryOptions& o) {
   if (!o.exclude_traversals.empty()) h["exclude_traversals"] = o.exclude_traversals;
   if (!o.traversals.empty()) h["traversals"] = o.traversals;
   if (o.max_distance >= 0) h["max_distance"] = o.max_distance;
+  if (!o.rerank) h["rerank"] = false;
+  if (o.shortlist > 0) h["shortlist"] = o.shortlist;
   return h;
 }
 
 std::vector<Candidate> Candidates(const nlohmann::json& h) {
   std::vector<Candidate> out;
+  const bool reranked = h.value("reranked", false);
   for (const auto& c : h.value("candidates", nlohmann::json::array())) {
     Candidate x;
     x.place_id = c.value("place_id", int64_t(0));
@@ -118,6 +121,8 @@ std::vector<Candidate> Candidates(const nlohmann::json& h) {
     x.traversal = c.value("traversal", "");
     x.seq = c.value("seq", int64_t(0));
     x.distance = c.value("distance", 0.0f);
+    x.score = c.value("score", x.distance);
+    x.reranked = reranked;
     if (c.contains("timestamp")) x.timestamp = c["timestamp"].get<double>();
     x.meta = c.value("meta", nlohmann::json::object());
     if (c.contains("sequence_score")) x.sequence_score = c["sequence_score"].get<float>();

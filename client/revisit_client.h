@@ -37,6 +37,11 @@ struct Candidate {
   std::string traversal;
   int64_t seq = 0;     // position in its traversal
   float distance = 0;  // Euclidean descriptor distance: smaller is more similar
+  // What ranked it (lower is better): with `reranked`, the fused score of the two stages (the
+  // 128-d distance and the model's second stage, z-scored over the shortlist); otherwise the
+  // distance itself.
+  float score = 0;
+  bool reranked = false;  // the server re-ranked this query's shortlist (QueryOptions::rerank)
   std::optional<double> timestamp;
   nlohmann::json meta;  // pose / GPS / anything given at upload
   // Sequence queries only: the mean z-scored distance along the best path ending here (lower is
@@ -63,6 +68,8 @@ struct QueryOptions {
   std::vector<std::string> traversals;          // only places of these traversals (empty = all)
   std::optional<NearFilter> near;               // only places near a point (applied inside the search)
   std::optional<double> time_from, time_to;     // only places with a timestamp in [from, to] (Unix seconds)
+  bool rerank = true;  // re-rank the shortlist with the model's second stage where the map has it
+  int shortlist = 0;   // nearest places re-ranked; 0 = the server's default (--shortlist)
 };
 
 struct SequenceOptions {

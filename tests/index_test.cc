@@ -9,6 +9,7 @@
 #include <gtest/gtest.h>
 
 #include "index/place_index.h"
+#include "index/rerank.h"
 #include "index/sequence.h"
 
 using namespace revisit::index;
@@ -431,4 +432,53 @@ TEST(Sequence, mean_and_deviation_normalise_and_never_divide_by_zero) {
   MeanDeviation({}, &m, &d);
   EXPECT_FLOAT_EQ(m, 0.0f);
   EXPECT_FLOAT_EQ(d, 1.0f);
+}
+
+TEST(Rerank, int8_vectors_round_trip_within_half_a_step) {
+  const std::vector<float> v = RandomRows(1, 300, 7);
+  const QuantizedVector q = Quantize(v.data(), v.size());
+  float largest = 0;
+  for (float x : v) largest = std::max(largest, std::fabs(x));
+  EXPECT_FLOAT_EQ(q.scale, largest / 127);
+  const std::string bytes = Encode(q);
+  ASSERT_EQ(bytes.size(), 304u);
+  QuantizedVector back;
+  ASSERT_TRUE(Decode(bytes, 300, &back));
+  EXPECT_EQ(back.scale, q.scale);
+  for (size_t i = 0; i < v.size(); ++i) EXPECT_LE(std::fabs(back.code[i] * back.scale - v[i]), q.scale / 2 + 1e-6f);
+  // The distance to the float vector itself is the quantisation error only.
+  EXPECT_LT(Distance(v.data(), back), q.scale * std::sqrt(300.0f) / 2);
+  EXPECT_FALSE(Decode(bytes, 299, &back));
+  EXPECT_FALSE(Decode(bytes.substr(0, 100), 300, &back));
+  std::string negative = bytes;
+  negative[3] = static_cast<char>(0xff);  // sign bit of the scale
+  EXPECT_FALSE(Decode(negative, 300, &back));
+  const std::vector<float> zero(8, 0.0f);
+  const QuantizedVector z = Quantize(zero.data(), zero.size());
+  EXPECT_EQ(z.scale, 0);
+  EXPECT_EQ(Distance(zero.data(), z), 0);
+}
+
+TEST(Rerank, fused_scores_weigh_z_scores_not_raw_scales) {
+  const std::vector<float> first{0.1f, 0.2f, 0.3f, 0.4f};
+  const std::vector<float> second{40, 30, 20, 10};  // opposite order, another scale
+  auto order = [](const std::vector<float>& s) {
+    std::vector<int> o(s.size());
+    for (size_t i = 0; i < s.size(); ++i) o[i] = static_cast<int>(i);
+    std::stable_sort(o.begin(), o.end(), [&](int a, int b) { return s[a] < s[b]; });
+    return o;
+  };
+  EXPECT_EQ(order(FuseScores(first, second, 0)), (std::vector<int>{0, 1, 2, 3}));
+  EXPECT_EQ(order(FuseScores(first, second, 1)), (std::vector<int>{3, 2, 1, 0}));
+  // Equal weights of exactly opposite z-scores cancel, whatever the scales.
+  for (float s : FuseScores(first, second, 0.5f)) EXPECT_NEAR(s, 0, 1e-5);
+  // Scaling either stage's distances changes nothing.
+  std::vector<float> scaled = second;
+  for (auto& x : scaled) x *= 1000;
+  const auto a = FuseScores(first, second, 0.7f), b = FuseScores(first, scaled, 0.7f);
+  for (size_t i = 0; i < a.size(); ++i) EXPECT_NEAR(a[i], b[i], 1e-4);
+  // A second stage that singles out one candidate moves it to the front at weight 0.7.
+  const auto c = FuseScores(first, std::vector<float>{1, 1, 0.2f, 1}, 0.7f);
+  EXPECT_EQ(order(c)[0], 2);
+  EXPECT_EQ(FuseScores({0.5f}, {3}, 0.7f), std::vector<float>{0});
 }

@@ -55,12 +55,47 @@ TEST(Engines, shipped_model_runs_on_xnnpack_within_tolerance_of_opencv) {
   EXPECT_GT(cv::norm(a.row(0), a.row(1)), 0.05);
 }
 
+TEST(Engines, second_stage_comes_from_the_same_pass_on_both_engines) {
+  Describer fast({DefaultModelPath(), ""}, {Engine::kXnnpack, 1});
+  Describer slow({DefaultModelPath(), ""}, {Engine::kOpenCv, 0});
+  ASSERT_TRUE(fast.spec().rerank.has_value());
+  const int dim = fast.spec().rerank->dim;
+  EXPECT_EQ(dim, 96 * 8 * 10);  // block 10 before pooling
+  const auto inputs = Inputs(fast.spec(), 4);
+  cv::Mat ra, rb;
+  const cv::Mat a = fast.Describe(Pointers(inputs), &ra), b = slow.Describe(Pointers(inputs), &rb);
+  ASSERT_EQ(ra.rows, 4);
+  ASSERT_EQ(ra.cols, dim);
+  ASSERT_EQ(rb.size(), ra.size());
+  EXPECT_LE(cv::norm(ra, rb, cv::NORM_INF), kEngineTolerance);
+  for (int i = 0; i < 4; ++i) EXPECT_NEAR(cv::norm(ra.row(i)), 1.0, 1e-5);  // L2-normalised
+  EXPECT_GT(cv::norm(ra.row(0), ra.row(1)), 0.05);
+  // Asking for it leaves the descriptor as it was.
+  EXPECT_LE(cv::norm(a, fast.Describe(Pointers(inputs)), cv::NORM_INF), 1e-6);
+  EXPECT_LE(cv::norm(b, slow.Describe(Pointers(inputs)), cv::NORM_INF), 1e-6);
+  // It is block 10's own output: the same as that layer read as a descriptor.
+  ModelSpec spec = fast.spec();
+  spec.output_layer = "onnx_node!t126";
+  spec.descriptor_dim = 0;
+  spec.rerank.reset();
+  Describer layer(DefaultModelPath(), spec, {Engine::kOpenCv, 0});
+  EXPECT_LE(cv::norm(layer.Describe(Pointers(inputs)), rb, cv::NORM_INF), 1e-6);
+  // A model without a rerank block gives none.
+  ModelSpec plain = fast.spec();
+  plain.rerank.reset();
+  Describer single(DefaultModelPath(), plain, {Engine::kXnnpack, 1});
+  cv::Mat none(1, 1, CV_32F);
+  single.Describe(Pointers(inputs), &none);
+  EXPECT_TRUE(none.empty());
+}
+
 TEST(Engines, intermediate_layer_is_flattened_in_onnx_order) {
   // The generic features the evaluator compares against: block 9's output, 64 x 8 x 10.
   ModelSpec spec = ModelSpec::Load(SidecarPathFor(DefaultModelPath()));
   spec.output_layer = "onnx_node!t120";
   spec.descriptor_dim = 0;
   spec.l2_normalize = false;
+  spec.rerank.reset();  // block 10, the second stage, lies after this output
   Describer fast(DefaultModelPath(), spec, {Engine::kXnnpack, 2});
   Describer slow(DefaultModelPath(), spec, {Engine::kOpenCv, 0});
   ASSERT_EQ(fast.spec().descriptor_dim, 64 * 8 * 10);

@@ -139,7 +139,9 @@ TEST_F(ServerTest, perturbed_revisits_rank_their_place_first) {
     EXPECT_EQ(cands[0].name, "place" + std::to_string(i) + ".jpg");
     EXPECT_EQ(cands[0].traversal, "day1");
     EXPECT_DOUBLE_EQ(cands[0].meta["x"].get<double>(), i);
-    for (size_t j = 1; j < cands.size(); ++j) EXPECT_LE(cands[j - 1].distance, cands[j].distance);
+    // The shipped model re-ranks: candidates are sorted by the score that ranked them.
+    EXPECT_TRUE(cands[0].reranked);
+    for (size_t j = 1; j < cands.size(); ++j) EXPECT_LE(cands[j - 1].score, cands[j].score);
   }
 }
 
@@ -1021,4 +1023,94 @@ TEST_F(ServerTest, large_jpegs_are_decoded_at_reduced_scale_with_nearly_the_same
   EXPECT_GT(d, 0) << "the reduced decode did not run";
   EXPECT_LT(std::sqrt(d), 0.1 * std::sqrt(between))
       << "reduced " << std::sqrt(d) << " vs another place " << std::sqrt(between);
+}
+
+TEST_F(ServerTest, queries_re_rank_their_shortlist_where_the_map_has_second_stage_data) {
+  // A copy of the shipped model whose sidecar has no second stage: the same identity (same file,
+  // input and output), so its maps are served by the shipped model afterwards.
+  const fs::path model_dir = dir_ / "single_stage";
+  fs::create_directories(model_dir);
+  fs::copy_file(options_.model_path, model_dir / "m.onnx");
+  nlohmann::json side = nlohmann::json::parse(std::ifstream(std::string(REVISIT_SOURCE_DIR) + "/models/default.json"));
+  side.erase("rerank");
+  std::ofstream(model_dir / "m.json") << side.dump();
+  const std::string shipped = options_.model_path;
+  options_.model_path = (model_dir / "m.onnx").string();
+  StartServer();
+  {
+    Client c = Connect();
+    c.CreateMap("old");
+    UploadPlaces(c, "old", "t", 12);
+    auto r = c.Query("old", Jpeg(Revisit(PlaceImage(5), 5)), {3});
+    ASSERT_EQ(r.size(), 3u);
+    EXPECT_FALSE(r[0].reranked);
+    EXPECT_EQ(r[0].score, r[0].distance);
+    EXPECT_EQ(c.MapInfo("old")["rerank"]["dim"], 0);
+  }
+  StopServer();
+  options_.model_path = shipped;
+  StartServer();
+  Client c = Connect();
+  // The map made without second-stage data answers single-stage, and is not refused.
+  auto old = c.Query("old", Jpeg(Revisit(PlaceImage(5), 5)), {3});
+  EXPECT_EQ(old[0].seq, 5);
+  EXPECT_FALSE(old[0].reranked);
+  EXPECT_EQ(c.MapInfo("old")["rerank"]["places"], 0);
+
+  c.CreateMap("m");
+  UploadPlaces(c, "m", "t", 30);
+  auto info = c.MapInfo("m");
+  EXPECT_EQ(info["rerank"]["places"], 30);
+  EXPECT_EQ(info["rerank"]["dim"], 7680);
+  EXPECT_EQ(info["rerank"]["bytes_per_place"], 7684);
+  for (int i : {3, 17, 29}) {
+    const std::string q = Jpeg(Revisit(PlaceImage(i), i));
+    auto r = c.Query("m", q, {5});
+    ASSERT_EQ(r.size(), 5u);
+    EXPECT_TRUE(r[0].reranked);
+    EXPECT_EQ(r[0].seq, i);
+    for (size_t j = 1; j < r.size(); ++j) EXPECT_LE(r[j - 1].score, r[j].score);
+    // Single-stage on request: the nearest by distance, scores are the distances.
+    revisit::client::QueryOptions plain{5};
+    plain.rerank = false;
+    auto s = c.Query("m", q, plain);
+    ASSERT_EQ(s.size(), 5u);
+    EXPECT_FALSE(s[0].reranked);
+    EXPECT_EQ(s[0].seq, i);
+    for (size_t j = 0; j < s.size(); ++j) {
+      EXPECT_EQ(s[j].score, s[j].distance);
+      if (j) EXPECT_LE(s[j - 1].distance, s[j].distance);
+    }
+    // Re-ranking only re-orders: each candidate keeps its own 128-d distance.
+    for (const auto& x : r)
+      for (const auto& y : s)
+        if (x.place_id == y.place_id) EXPECT_FLOAT_EQ(x.distance, y.distance);
+    // A longer shortlist than k: still k candidates, drawn from the shortlist.
+    revisit::client::QueryOptions wide{2};
+    wide.shortlist = 20;
+    auto w = c.Query("m", q, wide);
+    ASSERT_EQ(w.size(), 2u);
+    EXPECT_TRUE(w[0].reranked);
+  }
+  // The second-stage data survives a restart (it is stored with the places).
+  StopServer();
+  StartServer();
+  Client c2 = Connect();
+  auto again = c2.Query("m", Jpeg(Revisit(PlaceImage(17), 17)), {5});
+  EXPECT_TRUE(again[0].reranked);
+  EXPECT_EQ(again[0].seq, 17);
+  EXPECT_EQ(c2.MapInfo("m")["rerank"]["places"], 30);
+  // Bad values are typed errors.
+  const uint8_t type = uint8_t(revisit::proto::MessageType::kQuery);
+  const std::string img = Jpeg(PlaceImage(1));
+  for (const nlohmann::json& bad : {nlohmann::json{{"map", "m"}, {"shortlist", 0}},
+                                    nlohmann::json{{"map", "m"}, {"shortlist", 100000}},
+                                    nlohmann::json{{"map", "m"}, {"rerank", "yes"}}}) {
+    try {
+      revisit::client::RawCall(c2, type, bad, img);
+      ADD_FAILURE() << bad.dump() << " was answered";
+    } catch (const ClientError& e) {
+      EXPECT_EQ(e.code(), "bad_request") << bad.dump();
+    }
+  }
 }

@@ -353,3 +353,43 @@ TEST_F(StorageTest, schema_3_keeps_one_place_per_seq_and_moves_older_duplicates_
   EXPECT_FALSE(s.ok);
   EXPECT_EQ(s.code, revisit::StatusCode::kSeqTaken);
 }
+
+TEST_F(StorageTest, rerank_data_is_stored_with_its_place_and_deleted_with_it) {
+  MapRow m;
+  {
+    auto db = Open();
+    ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
+    const float d[2] = {1, 2};
+    const std::string second("\x01\x02\x03\x04\x05\x06", 6);
+    for (int i = 0; i < 3; ++i) {
+      PlaceRow p;
+      p.map_id = m.id, p.traversal = i < 2 ? "a" : "b", p.seq = i, p.name = "p" + std::to_string(i);
+      // Place 1 has no second stage (as one stored by a model without one).
+      ASSERT_TRUE(db->AddPlace(&p, d, 2, nullptr, i == 1 ? nullptr : &second).ok);
+    }
+  }
+  auto db = Open();  // across a reopen
+  std::vector<PlaceRow> places;
+  std::vector<float> rows;
+  std::vector<std::string> rerank;
+  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 2, &rerank).ok);
+  ASSERT_EQ(rerank.size(), 3u);
+  EXPECT_EQ(rerank[0], std::string("\x01\x02\x03\x04\x05\x06", 6));
+  EXPECT_TRUE(rerank[1].empty());
+  EXPECT_EQ(rerank[2], rerank[0]);
+  std::vector<int64_t> deleted;
+  ASSERT_TRUE(db->DeletePlaces(m.id, "a", std::nullopt, &deleted).ok);
+  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 2, &rerank).ok);
+  ASSERT_EQ(rerank.size(), 1u);
+  EXPECT_EQ(places[0].name, "p2");
+  db.reset();
+  // The deleted places' rows are gone from the table itself, not only from the join.
+  sqlite3* raw;
+  ASSERT_EQ(sqlite3_open(path_.c_str(), &raw), SQLITE_OK);
+  sqlite3_stmt* st;
+  ASSERT_EQ(sqlite3_prepare_v2(raw, "SELECT COUNT(*) FROM rerank_data", -1, &st, nullptr), SQLITE_OK);
+  ASSERT_EQ(sqlite3_step(st), SQLITE_ROW);
+  EXPECT_EQ(sqlite3_column_int(st, 0), 1);
+  sqlite3_finalize(st);
+  sqlite3_close(raw);
+}

@@ -81,11 +81,18 @@ void PrintTable(const std::string& query, const std::vector<client::Candidate>& 
   else if (seq)
     std::printf("  %4s  %-10s  %-9s  %-8s  %-16s  %6s  %-24s  %s\n", "rank", "seq_score", "velocity", "distance",
                 "traversal", "seq", "name", "place_id");
+  else if (!cands.empty() && cands[0].reranked)
+    std::printf("  %4s  %-8s  %-10s  %-16s  %6s  %-24s  %s\n", "rank", "score", "distance", "traversal", "seq", "name",
+                "place_id");
   else
     std::printf("  %4s  %-10s  %-16s  %6s  %-24s  %s\n", "rank", "distance", "traversal", "seq", "name", "place_id");
   for (size_t i = 0; i < cands.size(); ++i) {
     const auto& c = cands[i];
-    if (seq)
+    if (!seq && c.reranked)
+      std::printf("  %4zu  %-8.3f  %-10.4f  %-16s  %6lld  %-24s  %lld\n", i + 1, c.score, c.distance,
+                  Printable(c.traversal).c_str(), static_cast<long long>(c.seq), Printable(c.name).c_str(),
+                  static_cast<long long>(c.place_id));
+    else if (seq)
       std::printf("  %4zu  %-10.4f  %-9.2f  %-8.4f  %-16s  %6lld  %-24s  %lld\n", i + 1, c.sequence_score.value_or(0),
                   c.velocity.value_or(0), c.distance, Printable(c.traversal).c_str(), static_cast<long long>(c.seq),
                   Printable(c.name).c_str(), static_cast<long long>(c.place_id));
@@ -101,6 +108,10 @@ nlohmann::ordered_json CandidatesJson(const std::vector<client::Candidate>& cand
     nlohmann::ordered_json j = {{"name", c.name}, {"traversal", c.traversal}, {"place_id", c.place_id},
                                 {"seq", c.seq},   {"distance", c.distance},   {"meta", c.meta}};
     if (c.timestamp) j["timestamp"] = *c.timestamp;
+    if (!c.sequence_score) {
+      j["score"] = c.score;
+      j["reranked"] = c.reranked;
+    }
     if (c.sequence_score) {
       j["sequence_score"] = *c.sequence_score;
       j["velocity"] = c.velocity.value_or(0);

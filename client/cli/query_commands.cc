@@ -41,6 +41,11 @@ class Query : public Command {
     sub_->add_option("--before", before_, "only places with a timestamp at or before this (Unix seconds)");
     sub_->add_option("--max-distance", max_distance_,
                      "drop candidates farther than this descriptor distance (not with --sequence)");
+    sub_->add_flag("--no-rerank", no_rerank_,
+                   "order by the 128-d descriptor distance alone (default: the server re-ranks its shortlist with the "
+                   "model's second stage where the map has it)");
+    sub_->add_option("--shortlist", shortlist_, "nearest places the server re-ranks (default: its --shortlist)")
+        ->check(CLI::Range(1, 1000));
     sub_->add_option("--sequence", sequence_,
                      "treat the inputs as one ordered stream: each result is for the window of the last N inputs "
                      "ending at that one (fewer for the first N-1), matched along the map's traversals (N at most the "
@@ -59,6 +64,8 @@ class Query : public Command {
     o.exclude_traversals = exclude_;
     o.traversals = only_;
     o.max_distance = static_cast<float>(max_distance_);
+    o.rerank = !no_rerank_;
+    o.shortlist = shortlist_;
     if (!near_.empty() && !near_latlon_.empty())
       throw ClientError("bad_request", "give --near or --near-latlon, not both");
     if (!near_.empty()) o.near = client::NearFilter{near_[0], near_[1], near_[2], false};
@@ -122,6 +129,8 @@ class Query : public Command {
   std::vector<std::string> inputs_, exclude_, only_;
   int k_ = 10;
   double max_distance_ = -1;
+  bool no_rerank_ = false;
+  int shortlist_ = 0;
   bool by_descriptor_ = false, json_ = false;
   int sequence_ = 0;
   std::vector<double> velocity_{0.5, 2.0};
