@@ -11,6 +11,7 @@
 #include <string>
 #include <vector>
 
+#include "index/rerank.h"
 #include "storage/database.h"
 
 namespace revisit::bench {
@@ -57,9 +58,11 @@ inline RouteDescriptors MakeRouteDescriptors(size_t n, int nq) {
 
 // A database file holding map "big" of the first n rows of `d` as traversals of 500 places
 // ("route0", "route1", ...), made for the model whose identity is `model_identity`: written in
-// bulk (one transaction per 50k places) instead of uploaded image by image.
+// bulk (one transaction per 50k places) instead of uploaded image by image. rerank_dim > 0: each
+// place also gets a random second-stage vector of that many int8 values (index/rerank.h's
+// encoding), as a model with a second stage stores; its values do not change its cost.
 inline void WriteRouteMap(const std::string& db_path, const std::string& model_identity, const RouteDescriptors& d,
-                          size_t n) {
+                          size_t n, int rerank_dim = 0) {
   storage::Status st;
   auto db = storage::Database::Open(db_path, &st);
   if (!db) throw std::runtime_error(st.message);
@@ -67,8 +70,17 @@ inline void WriteRouteMap(const std::string& db_path, const std::string& model_i
   st = db->CreateMap("big", model_identity, RouteDescriptors::kDim, &map);
   if (!st.ok) throw std::runtime_error(st.message);
   constexpr size_t kChunk = 50000;
+  std::mt19937 rng(23);
+  std::normal_distribution<float> g(0.0f, 1.0f);
+  std::vector<float> second(static_cast<size_t>(std::max(rerank_dim, 0)));
   for (size_t start = 0; start < n; start += kChunk) {
     std::vector<storage::PlaceRow> places(std::min(kChunk, n - start));
+    std::vector<std::string> rerank(rerank_dim > 0 ? places.size() : 0);
+    for (auto& r : rerank) {
+      for (auto& x : second) x = g(rng);
+      NormaliseRow(second.data(), rerank_dim);
+      r = index::Encode(index::Quantize(second.data(), second.size()));
+    }
     for (size_t k = 0; k < places.size(); ++k) {
       const size_t i = start + k;
       places[k].map_id = map.id;
@@ -76,7 +88,8 @@ inline void WriteRouteMap(const std::string& db_path, const std::string& model_i
       places[k].seq = static_cast<int64_t>(i % 500);
       places[k].name = "p" + std::to_string(i) + ".jpg";
     }
-    st = db->AddPlaces(&places, &d.rows[start * RouteDescriptors::kDim], RouteDescriptors::kDim);
+    st = db->AddPlaces(&places, &d.rows[start * RouteDescriptors::kDim], RouteDescriptors::kDim,
+                       rerank_dim > 0 ? &rerank : nullptr);
     if (!st.ok) throw std::runtime_error(st.message);
   }
 }

@@ -25,7 +25,11 @@
 //                     (frames = 5, 10) of earlier frames' descriptors plus the new JPEG, as
 //                     SequenceWindow sends it (one forward pass each); ms per query is the server
 //                     time plus a loopback round trip. by_descriptor = 1: every frame a descriptor,
-//                     no inference, so the alignment's own cost shows
+//                     no inference, so the alignment's own cost shows. Every place has the
+//                     shipped model's second stage: rerank = 1 is the default re-ranked single
+//                     query, 0 the same query single-stage; their difference is re-ranking's cost
+//   BM_RegistryQuery  the same map's search alone (MapRegistry::Query, no inference or socket),
+//                     single-stage (rerank = 0) and re-ranking its shortlist of 50 (1)
 // Run: ./build/bench/revisit-bench --benchmark_repetitions=5 --benchmark_report_aggregates_only=true
 // and compare the medians' rates (see docs/benchmarks.md).
 #include <unistd.h>
@@ -48,6 +52,7 @@
 #include "inference/batch_pool.h"
 #include "inference/describer.h"
 #include "inference/model_spec.h"
+#include "server/map_registry.h"
 #include "server/server.h"
 #include "storage/database.h"
 #include "tests/synthetic_images.h"
@@ -385,7 +390,10 @@ struct BigMapServer {
     {
       revisit::client::Client c("127.0.0.1", Server().server->port());
       const std::string identity = c.Hello()["model"]["identity"];
-      revisit::bench::WriteRouteMap(db_path, identity, Searchable(n), n);
+      // With the shipped model's second stage for every place, as its uploads store.
+      const auto spec = revisit::inference::ModelSpec::Load(
+          revisit::inference::SidecarPathFor(revisit::inference::DefaultModelPath()));
+      revisit::bench::WriteRouteMap(db_path, identity, Searchable(n), n, spec.rerank ? spec.rerank->dim : 0);
     }
     revisit::server::ServerOptions o;
     o.host = "127.0.0.1";
@@ -416,6 +424,7 @@ void BM_MapQuery(benchmark::State& state) {
   const size_t n = static_cast<size_t>(state.range(0));
   const int frames = static_cast<int>(state.range(1));
   const bool by_descriptor = state.range(2) != 0;
+  const bool rerank = state.range(3) != 0;
   BigMapServer& big = BigMap(n);
   const SearchData& d = Searchable(n);
   revisit::client::Client c("127.0.0.1", big.server->port());
@@ -432,6 +441,7 @@ void BM_MapQuery(benchmark::State& state) {
   };
   revisit::client::QueryOptions ten;
   ten.k = 10;
+  ten.rerank = rerank;
   revisit::client::SequenceOptions seq_ten;
   seq_ten.k = 10;
   size_t q = 0;
@@ -440,10 +450,73 @@ void BM_MapQuery(benchmark::State& state) {
     if (frames == 1 && by_descriptor) {
       benchmark::DoNotOptimize(c.QueryDescriptor("big", window(q)[0].descriptor, ten));
     } else if (frames == 1) {
-      benchmark::DoNotOptimize(c.Query("big", Jpegs()[q % Jpegs().size()], ten));
+      const auto found = c.Query("big", Jpegs()[q % Jpegs().size()], ten);
+      if (found.empty() || found[0].reranked != rerank) {
+        state.SkipWithError("the server did not answer as asked (reranked)");
+        break;
+      }
+      benchmark::DoNotOptimize(found);
     } else {
       benchmark::DoNotOptimize(c.QuerySequence("big", window(q), seq_ten));
     }
+  }
+  state.SetItemsProcessed(state.iterations());
+}
+
+// MapRegistry::Query alone on the same map as BM_MapQuery (its database, loaded again by a
+// registry of its own; no inference, no socket): the server time a query's search takes with and
+// without re-ranking its shortlist of 50 by the second stage. The query's second-stage vector is
+// a random unit vector of the shipped model's size.
+void BM_RegistryQuery(benchmark::State& state) {
+  const size_t n = static_cast<size_t>(state.range(0));
+  const bool rerank = state.range(1) != 0;
+  BigMapServer& big = BigMap(n);
+  static std::map<size_t, std::pair<std::unique_ptr<revisit::storage::Database>,
+                                    std::unique_ptr<revisit::server::MapRegistry>>>
+      registries;
+  const auto spec = revisit::inference::ModelSpec::Load(
+      revisit::inference::SidecarPathFor(revisit::inference::DefaultModelPath()));
+  if (!spec.rerank) {
+    state.SkipWithError("the shipped model has no second stage");
+    return;
+  }
+  auto& r = registries[n];
+  if (!r.second) {
+    revisit::storage::Status st;
+    r.first = revisit::storage::Database::Open((big.dir / "bench.db").string(), &st);
+    revisit::client::Client c("127.0.0.1", big.server->port());
+    const std::string identity = c.Hello()["model"]["identity"];
+    r.second = std::make_unique<revisit::server::MapRegistry>(
+        r.first.get(), identity, SearchData::kDim, revisit::index::IndexOptions{},
+        [](revisit::server::LogLevel, const std::string&) {},
+        revisit::server::RerankSettings{spec.rerank->dim, spec.rerank->shortlist, spec.rerank->weight});
+    std::string error;
+    if (!r.second->LoadAll(&error)) {
+      state.SkipWithError(error.c_str());
+      return;
+    }
+  }
+  const SearchData& d = Searchable(n);
+  std::mt19937 rng(5);
+  std::normal_distribution<float> g;
+  std::vector<float> second(static_cast<size_t>(spec.rerank->dim));
+  for (auto& x : second) x = g(rng);
+  revisit::bench::NormaliseRow(second.data(), spec.rerank->dim);
+  revisit::server::QuerySpec qs;
+  qs.k = 10;
+  qs.rerank = rerank;
+  std::vector<revisit::server::Candidate> out;
+  size_t q = 0;
+  for (auto _ : state) {
+    const float* row = &d.queries[(q++ % d.sources.size()) * SearchData::kDim];
+    revisit::proto::Error e;
+    bool reranked = false;
+    r.second->Query("big", std::vector<float>(row, row + SearchData::kDim), qs, &out, &e, &second, &reranked);
+    if (reranked != rerank) {
+      state.SkipWithError("not answered as asked (reranked)");
+      break;
+    }
+    benchmark::DoNotOptimize(out);
   }
   state.SetItemsProcessed(state.iterations());
 }
@@ -479,8 +552,16 @@ BENCHMARK(BM_IndexLoad)->ArgName("places")->Arg(10000)->Arg(100000)->Unit(benchm
 BENCHMARK(BM_IndexRemove)->ArgName("places")->Arg(10000)->Arg(100000)->Unit(benchmark::kMillisecond)->UseRealTime();
 
 BENCHMARK(BM_MapQuery)
-    ->ArgNames({"places", "frames", "by_descriptor"})
-    ->ArgsProduct({{10000, 100000}, {1, 5, 10}, {0, 1}})
+    ->ArgNames({"places", "frames", "by_descriptor", "rerank"})
+    ->ArgsProduct({{10000, 100000}, {1}, {0}, {1, 0}})
+    ->ArgsProduct({{10000, 100000}, {1, 5, 10}, {1}, {0}})
+    ->ArgsProduct({{10000, 100000}, {5, 10}, {0}, {0}})
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+
+BENCHMARK(BM_RegistryQuery)
+    ->ArgNames({"places", "rerank"})
+    ->ArgsProduct({{10000, 100000}, {0, 1}})
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
 

@@ -506,31 +506,34 @@ bool MapRegistry::Query(const std::string& map, const std::vector<float>& descri
   const int wanted = second ? std::max(spec.k, shortlist) : spec.k;
   const auto keep = PlaceFilter(*m, spec);
   std::vector<index::Neighbor> nn = m->index->Search(descriptor.data(), wanted, keep, spec.max_distance);
-  out->clear();
-  for (const auto& n : nn) {
-    auto it = m->places.find(n.id);
-    if (it != m->places.end()) out->push_back({it->second, n.distance, n.distance});
-  }
-  if (!second) return true;
-  // Re-ranked only when every shortlisted place has its second-stage vector (a map filled partly
-  // before the model had a second stage answers single-stage).
-  std::vector<float> first, other;
-  first.reserve(out->size());
-  other.reserve(out->size());
-  for (const auto& c : *out) {
-    auto it = m->rerank.find(c.place.id);
-    if (it == m->rerank.end()) {
-      if (out->size() > static_cast<size_t>(spec.k)) out->resize(static_cast<size_t>(spec.k));
-      return true;
+  std::vector<float> scores;
+  if (second) {
+    // Re-ranked only when every shortlisted place has its second-stage vector (a map filled
+    // partly before the model had a second stage answers single-stage).
+    std::vector<float> first, other;
+    first.reserve(nn.size());
+    other.reserve(nn.size());
+    for (const auto& n : nn) {
+      auto it = m->rerank.find(n.id);
+      if (it == m->rerank.end()) break;
+      first.push_back(n.distance);
+      other.push_back(index::Distance(rerank->data(), it->second));
     }
-    first.push_back(c.distance);
-    other.push_back(index::Distance(rerank->data(), it->second));
+    if (first.size() == nn.size() && nn.size() >= 2) scores = index::FuseScores(first, other, rerank_.weight);
   }
-  const std::vector<float> scores = index::FuseScores(first, other, rerank_.weight);
-  for (size_t i = 0; i < out->size(); ++i) (*out)[i].score = scores[i];
-  std::stable_sort(out->begin(), out->end(), [](const Candidate& a, const Candidate& b) { return a.score < b.score; });
-  if (out->size() > static_cast<size_t>(spec.k)) out->resize(static_cast<size_t>(spec.k));
-  if (reranked) *reranked = true;
+  // Best first by the score that ranks them; only the k kept become candidates.
+  std::vector<size_t> order(nn.size());
+  for (size_t i = 0; i < order.size(); ++i) order[i] = i;
+  if (!scores.empty())
+    std::stable_sort(order.begin(), order.end(), [&](size_t a, size_t b) { return scores[a] < scores[b]; });
+  out->clear();
+  for (size_t i : order) {
+    if (out->size() == static_cast<size_t>(spec.k)) break;
+    auto it = m->places.find(nn[i].id);
+    if (it != m->places.end())
+      out->push_back({it->second, nn[i].distance, scores.empty() ? nn[i].distance : scores[i]});
+  }
+  if (reranked) *reranked = !scores.empty();
   return true;
 }
 

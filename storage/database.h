@@ -82,9 +82,11 @@ class Database {
   // data where given; creates the traversal on first use.
   Status AddPlace(PlaceRow* place, const float* descriptor, int dim, const std::string* image = nullptr,
                   const std::string* rerank = nullptr);
-  // Inserts places[i] with descriptors[i * dim ...] for every i in one transaction (all or
-  // none), setting their ids: a bulk import, one commit for the lot.
-  Status AddPlaces(std::vector<PlaceRow>* places, const float* descriptors, int dim);
+  // Inserts places[i] with descriptors[i * dim ...] (and (*rerank)[i] where given and not
+  // empty) for every i in one transaction (all or none), setting their ids: a bulk import, one
+  // commit for the lot.
+  Status AddPlaces(std::vector<PlaceRow>* places, const float* descriptors, int dim,
+                   const std::vector<std::string>* rerank = nullptr);
   // Kept images of a map (keep_images): their count and total bytes.
   Status ImageStats(int64_t map_id, int64_t* count, int64_t* bytes);
   // Calls fn(place_id, image bytes) for each kept image of the map, in place-id order; stops

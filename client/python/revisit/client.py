@@ -320,8 +320,12 @@ class Client:
         return h
 
     def _query_header(self, map_name: str, k: int, exclude_traversals, traversals, max_distance, near=None,
-                      time_window=None) -> Dict[str, Any]:
+                      time_window=None, rerank: bool = True, shortlist: Optional[int] = None) -> Dict[str, Any]:
         h: Dict[str, Any] = {"map": map_name, "k": k}
+        if not rerank:
+            h["rerank"] = False
+        if shortlist is not None:
+            h["shortlist"] = shortlist
         if exclude_traversals:
             h["exclude_traversals"] = list(exclude_traversals)
         if traversals:
@@ -332,21 +336,24 @@ class Client:
 
     def query(self, map_name: str, image: bytes, k: int = 10, exclude_traversals: Iterable[str] = (),
               traversals: Iterable[str] = (), max_distance: Optional[float] = None, near=None,
-              time_window=None) -> List[Dict[str, Any]]:
-        """Ranked candidates, best first: dicts with name, traversal, place_id, seq, distance, meta
-        (and timestamp when set), the fields `revisit query --json` prints. `near` and
+              time_window=None, rerank: bool = True, shortlist: Optional[int] = None) -> List[Dict[str, Any]]:
+        """Ranked candidates, best first: dicts with name, traversal, place_id, seq, distance, score,
+        meta (and timestamp when set). `score` ranked them: the fused re-ranking score where the
+        server re-ranked its shortlist (the default, `rerank`), else the distance. `near` and
         `time_window` filter inside the search (see _filters)."""
         result = self.query_many(map_name, [image], k, exclude_traversals, traversals, max_distance, window=1,
-                                 near=near, time_window=time_window)[0]
+                                 near=near, time_window=time_window, rerank=rerank, shortlist=shortlist)[0]
         if isinstance(result, RevisitError):
             raise result
         return result
 
     def query_many(self, map_name: str, images: Sequence[bytes], k: int = 10, exclude_traversals: Iterable[str] = (),
                    traversals: Iterable[str] = (), max_distance: Optional[float] = None,
-                   window: int = 16, near=None, time_window=None) -> List[Union[List[Dict[str, Any]], RevisitError]]:
+                   window: int = 16, near=None, time_window=None, rerank: bool = True,
+                   shortlist: Optional[int] = None) -> List[Union[List[Dict[str, Any]], RevisitError]]:
         """Pipelined queries; per image its candidates or the RevisitError it got, in input order."""
-        h = self._query_header(map_name, k, exclude_traversals, traversals, max_distance, near, time_window)
+        h = self._query_header(map_name, k, exclude_traversals, traversals, max_distance, near, time_window, rerank,
+                               shortlist)
         out: List[Any] = [None] * len(images)
 
         def answer(i, error, header, _b):
