@@ -6,12 +6,18 @@
 // or a camera showing one colour) and frames identical to the previous one (a frozen camera)
 // are left out. Writes OUT/reference/ and OUT/query/ (symbolic links named CAMERA_FILE) and
 // OUT/reference.csv, OUT/query.csv (name,x,y).
+//
+// With --train N it also writes a training route for revisit-train: OUT/day/ and OUT/night/ with
+// N frames of every camera each (spread in time over its bright and its dark frames), so that
+// index i of both folders belongs to camera i / N, and OUT/day.csv, OUT/night.csv giving camera c
+// the position x = 100 c (a data config's train and validation ranges then split by camera).
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
 #include <string>
+#include <tuple>
 #include <vector>
 
 #include <CLI/CLI.hpp>
@@ -37,6 +43,7 @@ int main(int argc, char** argv) {
   std::string root, out;
   int per_camera = 3;
   double night_share = 0.25, day_share = 0.5;
+  int train_per_camera = 0;
   app.add_option("root", root, "the amos_webcams folder (one folder per camera)")->required()->check(CLI::ExistingDirectory);
   app.add_option("out", out, "output folder (created; its reference/ and query/ are replaced)")->required();
   app.add_option("--references", per_camera, "well-lit frames per camera, spread over its bright frames")
@@ -48,6 +55,9 @@ int main(int argc, char** argv) {
   app.add_option("--day", day_share, "share of each camera's frames, brightest first, references are drawn from")
       ->default_val(0.5)
       ->check(CLI::Range(0.01, 0.5));
+  app.add_option("--train", train_per_camera,
+                 "also write the training route OUT/day, OUT/night (+ .csv) with this many frames per camera each")
+      ->check(CLI::NonNegativeNumber);
   CLI11_PARSE(app, argc, argv);
   try {
     std::vector<fs::path> cameras;
@@ -62,6 +72,17 @@ int main(int argc, char** argv) {
     std::ofstream ref_csv(fs::path(out) / "reference.csv"), query_csv(fs::path(out) / "query.csv");
     ref_csv << "name,x,y\n";
     query_csv << "name,x,y\n";
+    std::ofstream day_csv, night_csv;
+    if (train_per_camera > 0) {
+      for (const char* sub : {"day", "night"}) {
+        fs::remove_all(fs::path(out) / sub);
+        fs::create_directories(fs::path(out) / sub);
+      }
+      day_csv.open(fs::path(out) / "day.csv");
+      night_csv.open(fs::path(out) / "night.csv");
+      day_csv << "name,x,y\n";
+      night_csv << "name,x,y\n";
+    }
     size_t skipped = 0, refs = 0, queries = 0;
     for (size_t c = 0; c < cameras.size(); ++c) {
       std::vector<Frame> frames;
@@ -100,6 +121,20 @@ int main(int argc, char** argv) {
         fs::create_symlink(fs::absolute(f.path), fs::path(out) / "query" / f.link);
         query_csv << f.link << "," << c << ",0\n";
         ++queries;
+      }
+      if (train_per_camera > 0) {
+        std::vector<Frame> dark(by_light.begin(), by_light.begin() + static_cast<long>(nights));
+        std::sort(dark.begin(), dark.end(), [](const Frame& a, const Frame& b) { return a.path < b.path; });
+        const size_t n = static_cast<size_t>(train_per_camera);
+        if (bright.size() < n || dark.size() < n)
+          throw std::runtime_error(cameras[c].string() + " has fewer than " + std::to_string(n) +
+                                   " bright or dark frames for --train");
+        for (const auto& [set, sub, csv] : {std::tuple{&bright, "day", &day_csv}, std::tuple{&dark, "night", &night_csv}})
+          for (size_t i = 0; i < n; ++i) {
+            const Frame& f = (*set)[(2 * i + 1) * set->size() / (2 * n)];
+            fs::create_symlink(fs::absolute(f.path), fs::path(out) / sub / f.link);
+            *csv << f.link << "," << 100 * c << ",0\n";
+          }
       }
     }
     std::printf("%zu cameras: %zu references, %zu queries (%zu flat or frozen frames left out)\n", cameras.size(),

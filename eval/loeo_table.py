@@ -1,43 +1,54 @@
 #!/usr/bin/env python3
-"""Leave-one-environment-out choice among methods scored by revisit-eval.
+"""Tables of leave-one-environment-out (and other) runs scored by revisit-eval.
 
-Input: a file of lines "ENVIRONMENT PATH/metrics.json" (several pairings may share an
-environment; an environment's figure is the mean R@1 of its pairings). For each environment E,
-the method with the best mean over the other environments is chosen, and its R@1 on E (which
-played no part in the choice) is reported. Prints every method's per-environment R@1, then the
-choices, as Markdown tables."""
+Input: a file of lines "ENVIRONMENT PAIRING PATH/metrics.json" (eval/loeo.sh and
+eval/rerank_select.sh write them). Methods of the same pairing from several files are merged;
+an environment's figure is the mean over its pairings. Prints, as Markdown, each method's figure
+per environment with the mean and the worst, for R@1 (and --metric others); with --choose, for
+each environment E the method with the best mean over the other environments, and its figure on
+E, which played no part in choosing it."""
+import argparse
 import collections
 import json
-import sys
 
 
-def main(path):
-    by_env = collections.OrderedDict()
-    for line in open(path):
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("runs")
+    ap.add_argument("--metric", action="append", help="metric(s) to tabulate (default R@1)")
+    ap.add_argument("--choose", action="store_true", help="also choose a method per left-out environment")
+    a = ap.parse_args()
+    pairs = collections.OrderedDict()  # env -> pairing -> method -> metrics
+    for line in open(a.runs):
         if not line.strip():
             continue
-        env, metrics = line.split()
-        methods = json.load(open(metrics))["methods"]
-        by_env.setdefault(env, []).append({name: m["R@1"] for name, m in methods.items()})
-    envs = list(by_env)
-    names = [n for n in by_env[envs[0]][0] if all(n in r for rs in by_env.values() for r in rs)]
-    score = {n: {e: sum(r[n] for r in by_env[e]) / len(by_env[e]) for e in envs} for n in names}
-    print("| method | " + " | ".join(envs) + " | mean | worst |")
-    print("|---" * (len(envs) + 3) + "|")
-    for n in names:
-        v = [score[n][e] for e in envs]
-        print(f"| {n} | " + " | ".join(f"{x:.3f}" for x in v) + f" | {sum(v) / len(v):.3f} | {min(v):.3f} |")
-    print()
-    print("| left out | chosen on the others | its R@1 left out | best possible left out |")
-    print("|---|---|---|---|")
+        env, pairing, path = line.split()
+        methods = json.load(open(path))["methods"]
+        pairs.setdefault(env, collections.OrderedDict()).setdefault(pairing, {}).update(methods)
+    envs = list(pairs)
+    names = []
     for e in envs:
-        others = [o for o in envs if o != e]
-        chosen = max(names, key=lambda n: (sum(score[n][o] for o in others), n))
-        best = max(score[n][e] for n in names)
-        print(f"| {e} | {chosen} | {score[chosen][e]:.3f} | {best:.3f} |")
+        for p in pairs[e].values():
+            names += [n for n in p if n not in names]
+    names = [n for n in names if all(n in p for e in envs for p in pairs[e].values())]
+    for metric in a.metric or ["R@1"]:
+        score = {n: {e: sum(p[n][metric] for p in pairs[e].values()) / len(pairs[e]) for e in envs} for n in names}
+        print(f"{metric}\n")
+        print("| method | " + " | ".join(envs) + " | mean | worst |")
+        print("|---" * (len(envs) + 3) + "|")
+        for n in names:
+            v = [score[n][e] for e in envs]
+            print(f"| {n} | " + " | ".join(f"{x:.3f}" for x in v) + f" | {sum(v) / len(v):.3f} | {min(v):.3f} |")
+        print()
+        if a.choose:
+            print("| left out | chosen on the others | its " + metric + " left out | best possible left out |")
+            print("|---|---|---|---|")
+            for e in envs:
+                others = [o for o in envs if o != e]
+                chosen = max(names, key=lambda n: (sum(score[n][o] for o in others), n))
+                print(f"| {e} | {chosen} | {score[chosen][e]:.3f} | {max(score[n][e] for n in names):.3f} |")
+            print()
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2:
-        sys.exit("usage: loeo_table.py RUNS.txt")
-    main(sys.argv[1])
+    main()

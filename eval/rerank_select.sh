@@ -24,13 +24,13 @@ for tensor in ${TENSORS:-t126 revisit_l2}; do
   done
 done
 gp="$data/gardens_point"
-run() {  # NAME ENV REFERENCE QUERY [args]
+run() {  # NAME ENV REFERENCE QUERY [args]: PAIRING ENVIRONMENT ...
   local name=$1 env=$2 ref=$3 qry=$4
   shift 4
   echo "== $name" >&2
   "$build/eval/revisit-eval" --reference "$ref" --query "$qry" --out "$out/$name" --no-plots "${methods[@]}" \
     "${reranks[@]}" "$@" >/dev/null
-  echo "$env $out/$name/metrics.json" >>"$out/runs.txt"
+  echo "$env $name $out/$name/metrics.json" >>"$out/runs.txt"
 }
 : >"$out/runs.txt"
 run gp_day_left-night_right gardens_point "$gp/day_left" "$gp/night_right" --tolerance 2
@@ -39,4 +39,4 @@ run gp_day_left-day_right gardens_point "$gp/day_left" "$gp/day_right" --toleran
 run nordland_summer-winter nordland "$data/nordland/summer" "$data/nordland/winter" --range 2000:2500 --tolerance 1
 run amos_day-night amos "$out/amos/reference" "$out/amos/query" \
   --gt-poses "$out/amos/reference.csv" "$out/amos/query.csv" --radius 0.5
-python3 "$root/eval/loeo_table.py" "$out/runs.txt"
+python3 "$root/eval/loeo_table.py" --choose "$out/runs.txt"

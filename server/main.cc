@@ -93,6 +93,9 @@ int main(int argc, char** argv) {
                  "model's sidecar value (0.7 for the shipped model)")
       ->capture_default_str()
       ->check(CLI::Range(-1.0, 1.0));
+  app.add_flag("--no-rerank", o.no_rerank,
+               "answer every query single-stage and keep no second-stage vectors in memory (saves 7.7 KB per place "
+               "with the shipped model; new places still store theirs, for a later start without this flag)");
   app.add_option("--sequence-shortlist", o.sequence_shortlist,
                  "nearest places per frame (128-d index) whose neighbourhoods a sequence query aligns over")
       ->capture_default_str()

@@ -92,7 +92,7 @@ bool MapRegistry::LoadMap(const storage::MapRow& row, std::string* error) {
   std::vector<storage::PlaceRow> places;
   std::vector<float> rows;
   std::vector<std::string> rerank;  // each place's second-stage data (with a model that has a second stage)
-  const bool with_rerank = m->compatible && rerank_.dim > 0;
+  const bool with_rerank = m->compatible && rerank_.dim > 0 && rerank_.serve;
   storage::Status s = db_->LoadPlaces(row.id, &places, &rows, row.dim, with_rerank ? &rerank : nullptr);
   if (!s.ok) {
     *error = "map '" + row.name + "': " + s.message;
@@ -401,7 +401,7 @@ bool MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, cons
   m->index->Add(place.id, descriptor.data());
   {
     std::unique_lock<std::shared_mutex> ml(m->mu);
-    if (second) m->rerank[place.id] = std::move(*second);
+    if (second && rerank_.serve) m->rerank[place.id] = std::move(*second);
     auto& next = m->next_seq[place.traversal];
     next = std::max(next, place.seq + 1);
     m->by_seq.emplace(std::make_pair(place.traversal, place.seq), place.id);
@@ -500,7 +500,7 @@ bool MapRegistry::Query(const std::string& map, const std::vector<float>& descri
   if (!CheckDim(*m, map, descriptor.size(), error)) return false;
   // The map's shared lock is held for the whole search: the filter reads its place table.
   std::shared_lock<std::shared_mutex> ml(m->mu);
-  const bool second = spec.rerank && rerank_.dim > 0 && rerank &&
+  const bool second = spec.rerank && rerank_.dim > 0 && rerank_.serve && rerank &&
                       rerank->size() == static_cast<size_t>(rerank_.dim) && !m->rerank.empty();
   const int shortlist = spec.shortlist > 0 ? spec.shortlist : rerank_.shortlist;
   const int wanted = second ? std::max(spec.k, shortlist) : spec.k;
@@ -773,7 +773,7 @@ void MapRegistry::RunRedescribe(std::shared_ptr<MapState> m, DescribeFn describe
         keep_ids.push_back(ids[i]);
         keep_rows.insert(keep_rows.end(), rows.begin() + i * dim_, rows.begin() + (i + 1) * dim_);
         keep_seconds.push_back(seconds[i].code.empty() ? std::string() : index::Encode(seconds[i]));
-        if (!seconds[i].code.empty()) second_table.emplace(ids[i], std::move(seconds[i]));
+        if (!seconds[i].code.empty() && rerank_.serve) second_table.emplace(ids[i], std::move(seconds[i]));
       }
     if (keep_ids.size() != m->places.size())
       return finish("failed: some places have no kept image (nothing was changed)");

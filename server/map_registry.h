@@ -42,6 +42,8 @@ struct RerankSettings {
   int dim = 0;           // floats per second-stage vector
   int shortlist = 50;    // first-stage candidates re-ordered (default; a query may ask for another)
   float weight = 0.7f;   // share of the second stage in the fused score
+  bool serve = true;     // false: second-stage vectors are stored with new places but not kept in
+                         // memory nor used (revisitd --no-rerank: saves 4 + dim bytes per place)
 };
 
 // A position prior: only places whose meta puts them within `radius` metres of a point, given

@@ -38,6 +38,7 @@ struct ServerOptions {
   int sequence_shortlist = 50;     // nearest places per frame that seed a sequence's alignment
   int shortlist = 0;               // first-stage candidates a query re-ranks; 0 = the model's sidecar value
   float rerank_weight = -1;        // second stage's share of the fused score, 0..1; < 0 = the sidecar's
+  bool no_rerank = false;          // answer single-stage and keep no second-stage vectors in memory
   index::IndexOptions index;       // trees, checks
   int index_save_interval_s = 30;  // changed indexes are persisted this often (and at exit)
   int shutdown_grace_ms = 10000;   // in-flight requests get this long to finish at shutdown

@@ -1100,6 +1100,24 @@ TEST_F(ServerTest, queries_re_rank_their_shortlist_where_the_map_has_second_stag
   EXPECT_TRUE(again[0].reranked);
   EXPECT_EQ(again[0].seq, 17);
   EXPECT_EQ(c2.MapInfo("m")["rerank"]["places"], 30);
+  {
+    // --no-rerank: single-stage and nothing in memory, but an upload still stores its vector.
+    StopServer();
+    options_.no_rerank = true;
+    StartServer();
+    Client c3 = Connect();
+    auto plain = c3.Query("m", Jpeg(Revisit(PlaceImage(17), 17)), {5});
+    EXPECT_FALSE(plain[0].reranked);
+    EXPECT_EQ(plain[0].seq, 17);
+    EXPECT_EQ(c3.MapInfo("m")["rerank"]["places"], 0);
+    UploadPlaces(c3, "m", "u", 2, 100);
+    StopServer();
+    options_.no_rerank = false;
+    StartServer();
+  }
+  c2 = Connect();
+  EXPECT_EQ(c2.MapInfo("m")["rerank"]["places"], 32);
+  EXPECT_TRUE(c2.Query("m", Jpeg(Revisit(PlaceImage(17), 17)), {5})[0].reranked);
   // Bad values are typed errors.
   const uint8_t type = uint8_t(revisit::proto::MessageType::kQuery);
   const std::string img = Jpeg(PlaceImage(1));

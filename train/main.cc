@@ -49,7 +49,9 @@ int main(int argc, char** argv) {
   std::string trunk_onnx, trunk_layer = "onnx_node!t120", head_init = "pca";
   float whiten = 0.5f;
   int pca_dims = 0, aug_copies = 0;
-  std::string trunk_pool = "1x1", tune_from;
+  std::string trunk_pool = "1x1", tune_from, rerank_layer;
+  int rerank_shortlist = 50;
+  float rerank_weight = 0.7f;
   app.add_option("--data", data_path, "training data config (JSON; see docs/model.md, \"Data configs\")")
       ->required()
       ->check(CLI::ExistingFile);
@@ -116,6 +118,15 @@ int main(int argc, char** argv) {
                  "(--aug-photometric/--aug-geometric set their strength)")
       ->capture_default_str();
   app.add_flag("--keep-best", keep_best, "frozen-trunk mode: export the head with the best validation R@1 seen");
+  app.add_option("--rerank-layer", rerank_layer,
+                 "frozen-trunk mode: give the model a second stage for re-ranked search, this tensor of its graph "
+                 "(e.g. the --trunk-layer, 'onnx_node!t126'; sidecar block rerank)");
+  app.add_option("--rerank-shortlist", rerank_shortlist, "with --rerank-layer: nearest places revisitd re-ranks")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 1000));
+  app.add_option("--rerank-weight", rerank_weight, "with --rerank-layer: the second stage's share of the fused score")
+      ->capture_default_str()
+      ->check(CLI::Range(0.0, 1.0));
   app.add_option("--out", out, "ONNX file to write; the sidecar goes beside it with .json")->capture_default_str();
   CLI11_PARSE(app, argc, argv);
 
@@ -238,6 +249,9 @@ int main(int argc, char** argv) {
       if (fs::path(out).has_parent_path()) fs::create_directories(fs::path(out).parent_path());
       ExportFrozenTrunkModel(trunk, head, out, extra,
                              blocks ? blocks->Weights() : std::map<std::string, torch::Tensor>{});
+      if (!rerank_layer.empty())
+        AddRerankToSidecar(out, rerank_layer, rerank_shortlist, rerank_weight,
+                           {{"what", rerank_layer + " of the exported graph, flattened and L2-normalised"}});
       std::fprintf(stderr, "wrote %s and %s\n", out.c_str(), revisit::inference::SidecarPathFor(out).c_str());
       return 0;
     }

@@ -7,6 +7,7 @@
 
 #include <onnx/onnx_pb.h>
 
+#include "inference/describer.h"
 #include "inference/model_spec.h"
 #include "inference/onnx_graph.h"
 #include "train/onnx_blocks.h"
@@ -243,6 +244,25 @@ void WriteSidecar(const inference::ModelSpec& spec_in, const std::string& onnx_p
   j["format"] = "revisit-model";
   j["format_version"] = 1;
   const std::string sidecar = inference::SidecarPathFor(onnx_path);
+  std::ofstream out(sidecar, std::ios::trunc);
+  if (!out) throw std::runtime_error("cannot write sidecar " + sidecar);
+  out << j.dump(2) << "\n";
+}
+
+void AddRerankToSidecar(const std::string& onnx_path, const std::string& layer, int shortlist, float weight,
+                        const nlohmann::json& provenance) {
+  const std::string sidecar = inference::SidecarPathFor(onnx_path);
+  inference::ModelSpec spec = inference::ModelSpec::Load(sidecar);
+  inference::ModelSpec probe = spec;
+  probe.output_layer = layer;
+  probe.descriptor_dim = 0;  // the layer's flattened size
+  probe.rerank.reset();
+  const int dim = inference::Describer(onnx_path, probe, {inference::Engine::kOpenCv, 1}).spec().descriptor_dim;
+  nlohmann::json j = spec.ToJson();
+  nlohmann::json r = provenance;
+  r.update({{"layer", layer}, {"dim", dim}, {"shortlist", shortlist}, {"weight", weight}, {"storage", "int8"}});
+  j["rerank"] = r;
+  inference::ModelSpec::FromJson(j);  // what revisitd will read must parse
   std::ofstream out(sidecar, std::ios::trunc);
   if (!out) throw std::runtime_error("cannot write sidecar " + sidecar);
   out << j.dump(2) << "\n";

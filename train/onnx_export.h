@@ -32,4 +32,10 @@ void ExportTruncatedWithHead(const std::string& trunk_path, const std::string& l
 // The JSON sidecar of `onnx_path`: `spec` (output layer cleared) merged with `extra`.
 void WriteSidecar(const inference::ModelSpec& spec, const std::string& onnx_path, const nlohmann::json& extra);
 
+// Gives an exported model a second stage for re-ranked search: tensor `layer` of its own graph
+// (its size read by running the model), with the shortlist and weight revisitd re-ranks with.
+// Rewrites the sidecar beside `onnx_path`; the model identity does not change.
+void AddRerankToSidecar(const std::string& onnx_path, const std::string& layer, int shortlist, float weight,
+                        const nlohmann::json& provenance);
+
 }  // namespace revisit::train
