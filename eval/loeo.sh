@@ -6,7 +6,9 @@
 # winter on files 2000-2499, the webcams' well-lit references against their dark frames (all 17
 # cameras, revisit-amos-split). Each model is scored single-stage (LABEL), by its own block-10
 # features alone (LABEL/block10, exhaustive) and re-ranked by them as revisitd re-ranks
-# (LABEL/SHORTLIST/WEIGHT for shortlists 50 and 100 and weights 0.5 to 1). Appends
+# (LABEL/SHORTLIST/WEIGHT for shortlists 50 and 100 and weights 0.5 to 1); on Gardens Point and
+# Nordland also as sequences of 5 frames (LABEL+seq5, LABEL/block10+seq5; a webcam's frames are
+# not a route). Appends
 # "ENV PAIRING metrics.json" lines to OUT/runs.txt for eval/loeo_table.py.
 #
 # Usage: eval/loeo.sh BUILD_DIR LABEL [-- revisit-train args of the setting]
@@ -47,12 +49,13 @@ for env in ${ENVS:-gardens_point nordland amos}; do
   case $env in
     gardens_point)
       gp="$data/gardens_point"
-      score gp_day_left-night_right "$gp/day_left" "$gp/night_right" --tolerance 2
-      score gp_day_right-night_right "$gp/day_right" "$gp/night_right" --tolerance 2
-      score gp_day_left-day_right "$gp/day_left" "$gp/day_right" --tolerance 2
+      score gp_day_left-night_right "$gp/day_left" "$gp/night_right" --tolerance 2 --sequence 5
+      score gp_day_right-night_right "$gp/day_right" "$gp/night_right" --tolerance 2 --sequence 5
+      score gp_day_left-day_right "$gp/day_left" "$gp/day_right" --tolerance 2 --sequence 5
       ;;
     nordland)
-      score nordland_summer-winter "$data/nordland/summer" "$data/nordland/winter" --range 2000:2500 --tolerance 1
+      score nordland_summer-winter "$data/nordland/summer" "$data/nordland/winter" --range 2000:2500 --tolerance 1 \
+        --sequence 5
       ;;
     amos)
       score amos_day-night "$root/runs/amos/reference" "$root/runs/amos/query" \

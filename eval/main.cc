@@ -35,7 +35,8 @@ int main(int argc, char** argv) {
   app.add_option("--query", query, "query traversal folder")->required()->check(CLI::ExistingDirectory);
   app.add_option("--out", out, "output folder (created)")->required();
   app.add_option("--method", method_specs,
-                 "method to score, repeatable, [LABEL=]KIND: shipped | model:PATH | pixels | imagenet:PATH:LAYER | "
+                 "method to score, repeatable, [LABEL=]KIND: shipped | model:PATH | reranked[:PATH] (searched as revisitd does, "
+                 "re-ranked by the sidecar's second stage) | pixels | imagenet:PATH:LAYER | "
                  "results:FILE.jsonl | descriptors:REF.jsonl:QUERY.jsonl (default: shipped and pixels)");
   app.add_option("--tolerance", tolerance, "alignment ground truth: query i matches references i±tolerance")
       ->default_val(2)

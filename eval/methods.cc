@@ -349,6 +349,85 @@ std::string LayerList(const std::string& model_path, const std::string& prototxt
   }
 }
 
+// A model with a second stage, searched as revisitd searches: exhaustive descriptor distances
+// give each query's shortlist (the sidecar's, or RerankOptions), which is re-ordered by the fused
+// score with the references' second-stage vectors quantised to int8 as the server stores them
+// (index/rerank.h). Ranked-only: sequences are scored on the single-stage method instead.
+class ReRankedMethod : public Method {
+ public:
+  ReRankedMethod(std::string label, std::string spec, std::unique_ptr<inference::Describer> d)
+      : d_(std::move(d)) {
+    label_ = std::move(label);
+    spec_ = std::move(spec);
+    if (!d_->spec().rerank) throw std::runtime_error("method '" + spec_ + "': the model's sidecar has no rerank block");
+  }
+  MethodResult Run(const TraversalSet& reference, const TraversalSet& query, const RunOptions& options) override {
+    const inference::RerankSpec& rr = *d_->spec().rerank;
+    MethodResult r;
+    r.label = label_;
+    r.spec = spec_;
+    r.descriptor_dim = d_->spec().descriptor_dim;
+    r.threads = Threads(options);
+    cv::setNumThreads(r.threads);
+    auto t0 = Clock::now();
+    std::vector<float> refs, queries, ref_second, query_second;
+    Describe(reference.files, options.batch, &refs, &ref_second);
+    Describe(query.files, options.batch, &queries, &query_second);
+    r.ms_per_image = MsSince(t0) / static_cast<double>(reference.files.size() + query.files.size());
+    std::vector<index::QuantizedVector> stored;
+    for (size_t i = 0; i < reference.files.size(); ++i)
+      stored.push_back(index::Quantize(&ref_second[i * static_cast<size_t>(rr.dim)], static_cast<size_t>(rr.dim)));
+    t0 = Clock::now();
+    const size_t nr = reference.files.size(), nq = query.files.size();
+    const std::vector<float> distances = EuclideanMatrix(refs, queries, r.descriptor_dim);
+    const size_t shortlist = static_cast<size_t>(std::max(rr.shortlist, 1));
+    const auto first = RankFromMatrix(distances, nr, nq, std::max(options.keep, shortlist));
+    r.rankings.assign(nq, {});
+    for (size_t q = 0; q < nq; ++q) {
+      const size_t n = std::min(first[q].size(), shortlist);
+      std::vector<float> d1(n), d2(n);
+      for (size_t i = 0; i < n; ++i) {
+        d1[i] = first[q][i].distance;
+        d2[i] = index::Distance(&query_second[q * static_cast<size_t>(rr.dim)], stored[static_cast<size_t>(first[q][i].ref)]);
+      }
+      const auto scores = index::FuseScores(d1, d2, rr.weight);
+      std::vector<size_t> order(n);
+      for (size_t i = 0; i < n; ++i) order[i] = i;
+      if (n >= 2) std::stable_sort(order.begin(), order.end(), [&](size_t a, size_t b) { return scores[a] < scores[b]; });
+      for (size_t i = 0; i < n && r.rankings[q].size() < options.keep; ++i)
+        r.rankings[q].push_back({first[q][order[i]].ref, n >= 2 ? scores[order[i]] : first[q][order[i]].distance});
+      for (size_t i = n; i < first[q].size() && r.rankings[q].size() < options.keep; ++i)
+        r.rankings[q].push_back(first[q][i]);
+    }
+    r.ms_per_query = MsSince(t0) / static_cast<double>(nq);
+    r.note = fmt::format("re-ranked as revisitd does: exhaustive {}-d shortlist of {}, second stage {} ({} values, int8), "
+                         "weight {}; times include the second stage",
+                         r.descriptor_dim, shortlist, rr.layer, rr.dim, rr.weight);
+    return r;
+  }
+
+ private:
+  void Describe(const std::vector<std::string>& files, int batch, std::vector<float>* out, std::vector<float>* second) {
+    const size_t per = d_->spec().InputFloats();
+    for (size_t i = 0; i < files.size(); i += static_cast<size_t>(batch)) {
+      std::vector<float> inputs;
+      std::vector<const float*> ptrs;
+      const size_t end = std::min(files.size(), i + static_cast<size_t>(batch));
+      inputs.resize(per * (end - i));
+      for (size_t j = i; j < end; ++j) {
+        inference::Preprocess(ReadImage(files[j]), d_->spec(), inputs.data() + (j - i) * per);
+        ptrs.push_back(inputs.data() + (j - i) * per);
+      }
+      cv::Mat rerank;
+      const cv::Mat d = d_->Describe(ptrs, &rerank);
+      out->insert(out->end(), d.ptr<float>(), d.ptr<float>() + d.total());
+      second->insert(second->end(), rerank.ptr<float>(), rerank.ptr<float>() + rerank.total());
+    }
+  }
+
+  std::unique_ptr<inference::Describer> d_;
+};
+
 std::unique_ptr<Method> MakeImageNet(const std::string& label, const std::string& spec, const std::string& args,
                                      const RunOptions& options) {
   const auto colon = args.rfind(':');
@@ -479,7 +558,18 @@ std::unique_ptr<Method> MakeMethod(const std::string& spec_in, const RunOptions&
       throw std::runtime_error("method '" + spec + "': " + e.what());
     }
   };
+  auto reranked = [&](const std::string& path) -> std::unique_ptr<Method> {
+    try {
+      return std::make_unique<ReRankedMethod>(
+          label, spec,
+          std::make_unique<inference::Describer>(inference::ModelFiles{path, ""},
+                                                 inference::DescriberOptions{options.engine, options.threads}));
+    } catch (const std::runtime_error& e) {
+      throw std::runtime_error("method '" + spec + "': " + e.what());
+    }
+  };
   if (kind == "shipped" && args.empty()) return model(inference::DefaultModelPath());
+  if (kind == "reranked") return reranked(args.empty() ? inference::DefaultModelPath() : args);
   if (kind == "model" && !args.empty()) return model(args);
   if (kind == "pixels" && args.empty()) return std::make_unique<PixelsMethod>(label, spec);
   if (kind == "imagenet") return MakeImageNet(label, spec, args, options);
@@ -491,7 +581,7 @@ std::unique_ptr<Method> MakeMethod(const std::string& spec_in, const RunOptions&
     return std::make_unique<DescriptorFilesMethod>(label, spec, args.substr(0, c), args.substr(c + 1));
   }
   throw std::runtime_error("unknown method '" + spec_in +
-                           "': use shipped, model:PATH, pixels, imagenet:PATH:LAYER, results:FILE or "
+                           "': use shipped, model:PATH, reranked[:PATH], pixels, imagenet:PATH:LAYER, results:FILE or "
                            "descriptors:REF:QUERY (optionally LABEL=...)");
 }
 

@@ -4,6 +4,8 @@
 // method in metrics.json and the report:
 //   shipped                  the default Revisit model (models/default.onnx + sidecar)
 //   model:PATH               any Revisit model file with its JSON sidecar
+//   reranked[:PATH]          the shipped (or that) model searched as revisitd searches: its
+//                            shortlist re-ranked by its sidecar's second stage (index/rerank.h)
 //   pixels                   SeqSLAM-style raw pixels: grayscale 64x32, patch-normalised, SAD
 //   imagenet:PATH:LAYER      generic features: LAYER of a Caffe (.caffemodel, deploy.prototxt
 //                            beside it) or ONNX model, flattened and L2-normalised

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Quality gate (run by ctest as eval_quality_gate): scores the shipped model on fixed
+# Quality gate (run by ctest as eval_quality_gate): scores the shipped model (single-stage and
+# re-ranked as revisitd searches by default) on fixed
 # development pairings of ../shared/datasets and fails when a metric drops below the minimum
 # recorded in eval/quality/*.json. Exits 77 (ctest: skipped) when the datasets are absent,
 # so a fresh clone without ../shared still passes.
@@ -21,9 +22,9 @@ cd "$root"
 # Held-out frames of the shipped model's training data (train/data/shipped.json trains on
 # Gardens Point 0-69 and Nordland 0-1999): the pairings are never trained on.
 "$eval_bin" --reference "$data/gardens_point/day_right" --query "$data/gardens_point/night_right" \
-  --range 70:100 --tolerance 2 --method shipped --no-plots --out "$out/gardens_point" \
+  --range 70:100 --tolerance 2 --method shipped --method reranked --no-plots --out "$out/gardens_point" \
   --check eval/quality/gardens_point_day_right_night_right.json
 "$eval_bin" --reference "$data/nordland/summer" --query "$data/nordland/winter" \
-  --range 2000:2500 --tolerance 1 --method shipped --no-plots --out "$out/nordland" \
+  --range 2000:2500 --tolerance 1 --method shipped --method reranked --no-plots --out "$out/nordland" \
   --check eval/quality/nordland_summer_winter.json
 echo "quality gate passed; metrics in $out"
