@@ -104,9 +104,12 @@ int main(int argc, char** argv) {
       ->delimiter(',')
       ->capture_default_str();
   app.add_flag("--startup", startup, "also time revisitd starting on a SQLite map of --places places");
-  bool startup_only = false, keep_db = false;
+  bool startup_only = false, keep_db = false, rerank_data = false;
   app.add_flag("--keep-db", keep_db, "leave the --startup database in place (its path is printed)");
   app.add_flag("--startup-only", startup_only, "only that (no search sweep)");
+  app.add_flag("--rerank-data", rerank_data,
+               "with --startup: every place also carries a second-stage vector of the shipped model's size, as its "
+               "uploads store (revisitd then loads them at start)");
   app.add_option("--startup-trees", startup_trees, "forest size of the --startup server")->capture_default_str();
   app.add_option("--json", json_path, "also write the results here");
   CLI11_PARSE(app, argc, argv);
@@ -174,7 +177,8 @@ int main(int argc, char** argv) {
     const std::string identity = revisit::inference::ModelIdentity(
         files, revisit::inference::ModelSpec::Load(revisit::inference::SidecarPathFor(files.model_path)));
     t0 = Clock::now();
-    revisit::bench::WriteRouteMap(db_path, identity, d, places);
+    const auto spec = revisit::inference::ModelSpec::Load(revisit::inference::SidecarPathFor(files.model_path));
+    revisit::bench::WriteRouteMap(db_path, identity, d, places, rerank_data && spec.rerank ? spec.rerank->dim : 0);
     const double write_s = Seconds(t0);
     int64_t rss_first = 0, rss_second = 0;
     const double first = TimeServerStart(db_path, startup_trees, 256, &rss_first);    // builds and saves the forest
@@ -186,7 +190,8 @@ int main(int argc, char** argv) {
         "descriptors of the benchmark included)\n",
         places, db_bytes >> 20, write_s, first, second, rss_second >> 20);
     out["startup"] = {{"db_bytes", db_bytes}, {"write_s", write_s},      {"first_start_s", first},
-                      {"start_s", second},    {"rss_bytes", rss_second}, {"trees", startup_trees}};
+                      {"start_s", second},    {"rss_bytes", rss_second}, {"trees", startup_trees},
+                      {"rerank_data", rerank_data}};
     if (keep_db)
       fmt::print("database kept: {}\n", db_path);
     else
