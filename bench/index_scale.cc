@@ -178,7 +178,8 @@ int main(int argc, char** argv) {
         files, revisit::inference::ModelSpec::Load(revisit::inference::SidecarPathFor(files.model_path)));
     t0 = Clock::now();
     const auto spec = revisit::inference::ModelSpec::Load(revisit::inference::SidecarPathFor(files.model_path));
-    revisit::bench::WriteRouteMap(db_path, identity, d, places, rerank_data && spec.rerank ? spec.rerank->dim : 0);
+    revisit::bench::WriteRouteMap(db_path, identity, d, places, rerank_data && spec.rerank ? spec.rerank->dim : 0,
+                                  spec.rerank ? spec.rerank->layer : "");
     const double write_s = Seconds(t0);
     int64_t rss_first = 0, rss_second = 0;
     const double first = TimeServerStart(db_path, startup_trees, 256, &rss_first);    // builds and saves the forest

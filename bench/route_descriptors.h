@@ -59,10 +59,11 @@ inline RouteDescriptors MakeRouteDescriptors(size_t n, int nq) {
 // A database file holding map "big" of the first n rows of `d` as traversals of 500 places
 // ("route0", "route1", ...), made for the model whose identity is `model_identity`: written in
 // bulk (one transaction per 50k places) instead of uploaded image by image. rerank_dim > 0: each
-// place also gets a random second-stage vector of that many int8 values (index/rerank.h's
-// encoding), as a model with a second stage stores; its values do not change its cost.
+// place also gets a random second-stage vector of that many int8 values, tagged as the model's
+// second stage `rerank_layer` (index/rerank.h's encoding), as such a model stores; its values do
+// not change its cost.
 inline void WriteRouteMap(const std::string& db_path, const std::string& model_identity, const RouteDescriptors& d,
-                          size_t n, int rerank_dim = 0) {
+                          size_t n, int rerank_dim = 0, const std::string& rerank_layer = "") {
   storage::Status st;
   auto db = storage::Database::Open(db_path, &st);
   if (!db) throw std::runtime_error(st.message);
@@ -79,7 +80,8 @@ inline void WriteRouteMap(const std::string& db_path, const std::string& model_i
     for (auto& r : rerank) {
       for (auto& x : second) x = g(rng);
       NormaliseRow(second.data(), rerank_dim);
-      r = index::Encode(index::Quantize(second.data(), second.size()));
+      r = index::Encode(index::Quantize(second.data(), second.size()),
+                        index::RerankTag(model_identity, rerank_layer, rerank_dim));
     }
     for (size_t k = 0; k < places.size(); ++k) {
       const size_t i = start + k;

@@ -29,7 +29,7 @@
 //                     shipped model's second stage: rerank = 1 is the default re-ranked single
 //                     query, 0 the same query single-stage; their difference is re-ranking's cost
 //   BM_RegistryQuery  the same map's search alone (MapRegistry::Query, no inference or socket),
-//                     single-stage (rerank = 0) and re-ranking its shortlist of 50 (1)
+//                     single-stage (rerank = 0) and re-ranking its shortlist of 100 (1)
 // Run: ./build/bench/revisit-bench --benchmark_repetitions=5 --benchmark_report_aggregates_only=true
 // and compare the medians' rates (see docs/benchmarks.md).
 #include <unistd.h>
@@ -393,7 +393,8 @@ struct BigMapServer {
       // With the shipped model's second stage for every place, as its uploads store.
       const auto spec = revisit::inference::ModelSpec::Load(
           revisit::inference::SidecarPathFor(revisit::inference::DefaultModelPath()));
-      revisit::bench::WriteRouteMap(db_path, identity, Searchable(n), n, spec.rerank ? spec.rerank->dim : 0);
+      revisit::bench::WriteRouteMap(db_path, identity, Searchable(n), n, spec.rerank ? spec.rerank->dim : 0,
+                                    spec.rerank ? spec.rerank->layer : "");
     }
     revisit::server::ServerOptions o;
     o.host = "127.0.0.1";
@@ -465,7 +466,7 @@ void BM_MapQuery(benchmark::State& state) {
 
 // MapRegistry::Query alone on the same map as BM_MapQuery (its database, loaded again by a
 // registry of its own; no inference, no socket): the server time a query's search takes with and
-// without re-ranking its shortlist of 50 by the second stage. The query's second-stage vector is
+// without re-ranking its shortlist (the sidecar's, 100) by the second stage. The query's second-stage vector is
 // a random unit vector of the shipped model's size.
 void BM_RegistryQuery(benchmark::State& state) {
   const size_t n = static_cast<size_t>(state.range(0));
@@ -489,7 +490,8 @@ void BM_RegistryQuery(benchmark::State& state) {
     r.second = std::make_unique<revisit::server::MapRegistry>(
         r.first.get(), identity, SearchData::kDim, revisit::index::IndexOptions{},
         [](revisit::server::LogLevel, const std::string&) {},
-        revisit::server::RerankSettings{spec.rerank->dim, spec.rerank->shortlist, spec.rerank->weight});
+        revisit::server::RerankSettings{spec.rerank->layer, spec.rerank->dim, spec.rerank->shortlist,
+                                        spec.rerank->weight});
     std::string error;
     if (!r.second->LoadAll(&error)) {
       state.SkipWithError(error.c_str());

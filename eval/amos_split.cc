@@ -104,7 +104,9 @@ int main(int argc, char** argv) {
       std::vector<Frame> by_light = frames;
       std::stable_sort(by_light.begin(), by_light.end(), [](const Frame& a, const Frame& b) { return a.mean < b.mean; });
       const size_t nights = std::max<size_t>(1, static_cast<size_t>(std::lround(night_share * frames.size())));
-      const size_t days = std::max<size_t>(1, static_cast<size_t>(std::lround(day_share * frames.size())));
+      // Never the same frame as reference and query.
+      const size_t days = std::min(frames.size() - nights,
+                                   std::max<size_t>(1, static_cast<size_t>(std::lround(day_share * frames.size()))));
       // References spread evenly in time over the bright frames (not the brightest few, which
       // are often one afternoon).
       std::vector<Frame> bright(by_light.end() - static_cast<long>(days), by_light.end());

@@ -43,11 +43,15 @@ def main():
         print("|---" * (len(envs) + 3) + "|")
         for n in names:
             v = [score[n][e] for e in envs if e in score[n]]
+            if not v:
+                continue
             cells = [f"{score[n][e]:.3f}" if e in score[n] else "–" for e in envs]
             print(f"| {n} | " + " | ".join(cells) + f" | {sum(v) / len(v):.3f} | {min(v):.3f} |")
         print()
         names_all = [n for n in everywhere if re.search(a.among, n)]
-        if a.choose:
+        if a.choose and not names_all:
+            print(f"(no method scored everywhere matches --among {a.among!r})\n")
+        elif a.choose:
             print("| left out | chosen on the others | its " + metric + " left out | best possible left out |")
             print("|---|---|---|---|")
             for e in envs:

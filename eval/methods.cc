@@ -610,11 +610,13 @@ MethodResult FusedResult(const std::string& label, const MethodResult& base, con
       first[i] = order[q][i].distance;
       other[i] = second.distances[static_cast<size_t>(order[q][i].ref) * num_queries + q];
     }
-    const auto scores = index::FuseScores(first, other, weight);
+    // As the server: fewer than 2 shortlisted keep their distances and order.
+    const auto scores = n >= 2 ? index::FuseScores(first, other, weight) : first;
     std::vector<size_t> idx(n);
     for (size_t i = 0; i < n; ++i) idx[i] = i;
     std::stable_sort(idx.begin(), idx.end(), [&](size_t a, size_t b) { return scores[a] < scores[b]; });
-    for (size_t i = 0; i < n; ++i) r.rankings[q].push_back({order[q][idx[i]].ref, scores[idx[i]]});
+    for (size_t i = 0; i < n && r.rankings[q].size() < keep; ++i)
+      r.rankings[q].push_back({order[q][idx[i]].ref, scores[idx[i]]});
     for (size_t i = n; i < order[q].size() && r.rankings[q].size() < keep; ++i) r.rankings[q].push_back(order[q][i]);
   }
   return r;

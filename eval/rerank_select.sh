@@ -3,7 +3,7 @@
 # the shipped model's shortlist re-ranked by each candidate tensor of the same forward pass, at
 # each shortlist length and weight, on Gardens Point (all 100 frames, three pairings), Nordland
 # (held-out files 2000-2499) and the AMOS webcams (revisit-amos-split: well-lit references, dark
-# queries; never trained on). Then, for each environment, it picks the setting with the best mean
+# queries; not trained on by the model it was run with, the previous default). Then, for each environment, it picks the setting with the best mean
 # R@1 over the other two and reports that setting on the one left out (eval/loeo_table.py).
 #
 # Usage: eval/rerank_select.sh BUILD_DIR [OUT_DIR]

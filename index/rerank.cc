@@ -21,24 +21,48 @@ QuantizedVector Quantize(const float* v, size_t n) {
   return q;
 }
 
-std::string Encode(const QuantizedVector& q) {
-  std::string out(4 + q.code.size(), '\0');
+namespace {
+void PutU32(uint32_t v, char* out) {
+  for (int b = 0; b < 4; ++b) out[b] = static_cast<char>((v >> (8 * b)) & 0xff);
+}
+uint32_t GetU32(const char* in) {
+  uint32_t v = 0;
+  for (int b = 0; b < 4; ++b) v |= static_cast<uint32_t>(static_cast<uint8_t>(in[b])) << (8 * b);
+  return v;
+}
+}  // namespace
+
+std::string Encode(const QuantizedVector& q, uint32_t tag) {
+  std::string out(kEncodedOverhead + q.code.size(), '\0');
   uint32_t bits;
   std::memcpy(&bits, &q.scale, 4);
-  for (int b = 0; b < 4; ++b) out[static_cast<size_t>(b)] = static_cast<char>((bits >> (8 * b)) & 0xff);
-  std::memcpy(out.data() + 4, q.code.data(), q.code.size());
+  PutU32(tag, out.data());
+  PutU32(bits, out.data() + 4);
+  std::memcpy(out.data() + kEncodedOverhead, q.code.data(), q.code.size());
   return out;
 }
 
-bool Decode(const std::string& bytes, size_t dim, QuantizedVector* out) {
-  if (bytes.size() != 4 + dim) return false;
-  uint32_t bits = 0;
-  for (int b = 0; b < 4; ++b) bits |= static_cast<uint32_t>(static_cast<uint8_t>(bytes[static_cast<size_t>(b)])) << (8 * b);
-  std::memcpy(&out->scale, &bits, 4);
-  if (!std::isfinite(out->scale) || out->scale < 0) return false;
+bool Decode(const std::string& bytes, size_t dim, uint32_t tag, QuantizedVector* out) {
+  if (bytes.size() != kEncodedOverhead + dim || GetU32(bytes.data()) != tag) return false;
+  const uint32_t bits = GetU32(bytes.data() + 4);
+  float scale;
+  std::memcpy(&scale, &bits, 4);
+  // An L2-normalised vector has no component above 1: its scale is at most 1/127.
+  if (!std::isfinite(scale) || scale < 0 || scale > 1.0f / 127 * 1.001f) return false;
+  out->scale = scale;
   out->code.resize(dim);
-  std::memcpy(out->code.data(), bytes.data() + 4, dim);
+  std::memcpy(out->code.data(), bytes.data() + kEncodedOverhead, dim);
   return true;
+}
+
+uint32_t RerankTag(const std::string& model_identity, const std::string& layer, int dim) {
+  // FNV-1a: a label, not a defence (the identity itself is a SHA-256).
+  uint32_t h = 2166136261u;
+  for (char c : model_identity + "\n" + layer + "\n" + std::to_string(dim)) {
+    h ^= static_cast<uint8_t>(c);
+    h *= 16777619u;
+  }
+  return h;
 }
 
 float Distance(const float* query, const QuantizedVector& q) {

@@ -25,10 +25,17 @@ struct QuantizedVector {
 
 // Symmetric int8: scale = max |v| / 127 (0 for an all-zero vector, whose codes are all 0).
 QuantizedVector Quantize(const float* v, size_t n);
-// The stored form: 4 bytes of scale (little-endian float) then n codes. Bytes per place: n + 4.
-std::string Encode(const QuantizedVector& q);
-// False when `bytes` is not 4 + dim long.
-bool Decode(const std::string& bytes, size_t dim, QuantizedVector* out);
+
+// The stored form: a 4-byte tag naming what the vector is (RerankTag: the model and its second
+// stage, so that vectors of another layer of the same size are never compared), 4 bytes of scale
+// (little-endian float), then n codes. Bytes per place: n + 8.
+constexpr size_t kEncodedOverhead = 8;
+std::string Encode(const QuantizedVector& q, uint32_t tag);
+// False when `bytes` is not kEncodedOverhead + dim long, carries another tag, or has a scale that
+// no L2-normalised vector gives (negative, above 1/127 or not finite).
+bool Decode(const std::string& bytes, size_t dim, uint32_t tag, QuantizedVector* out);
+// The tag of a second stage: the model identity, its layer and size.
+uint32_t RerankTag(const std::string& model_identity, const std::string& layer, int dim);
 
 // Euclidean distance between a float query and a quantised vector of the same length.
 float Distance(const float* query, const QuantizedVector& q);

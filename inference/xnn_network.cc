@@ -174,8 +174,9 @@ XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height
         bias = b->data;
       }
       float lo = -kInf, hi = kInf;
-      // A Clip or Relu that alone reads this Conv's output runs inside the Conv.
-      if (k + 1 < split && result != boundary && consumers[result] == 1) {
+      // A Clip or Relu that alone reads this Conv's output runs inside the Conv (unless that
+      // output is itself returned, as the extra tensor).
+      if (k + 1 < split && result != boundary && result != extra_name && consumers[result] == 1) {
         const OnnxNode& next = g.nodes[order[k + 1]];
         if (IsActivation(next.op) && next.inputs[0] == result) {
           std::tie(lo, hi) = ActivationBounds(g, next);

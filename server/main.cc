@@ -85,12 +85,12 @@ int main(int argc, char** argv) {
       ->check(CLI::PositiveNumber);
   app.add_option("--shortlist", o.shortlist,
                  "nearest places (128-d index) a query re-ranks with the model's second stage; 0 = the model's "
-                 "sidecar value (50 for the shipped model)")
+                 "sidecar value (100 for the shipped model)")
       ->capture_default_str()
       ->check(CLI::Range(0, 1000));
   app.add_option("--rerank-weight", o.rerank_weight,
                  "the second stage's share of the fused re-ranking score, 0..1 (1: its distance alone); -1 = the "
-                 "model's sidecar value (0.7 for the shipped model)")
+                 "model's sidecar value (1 for the shipped model)")
       ->capture_default_str()
       ->check(CLI::Range(-1.0, 1.0));
   app.add_flag("--no-rerank", o.no_rerank,

@@ -72,7 +72,8 @@ MapRegistry::MapRegistry(storage::Database* db, std::string model_identity, int 
       dim_(dim),
       index_options_(index_options),
       log_(std::move(log)),
-      rerank_(rerank) {}
+      rerank_(rerank),
+      rerank_tag_(index::RerankTag(model_identity_, rerank.layer, rerank.dim)) {}
 
 bool MapRegistry::LoadAll(std::string* error) {
   for (const auto& row : db_->ListMaps())
@@ -133,7 +134,7 @@ bool MapRegistry::LoadMap(const storage::MapRow& row, std::string* error) {
   for (size_t i = 0; i < rerank.size(); ++i) {
     if (rerank[i].empty()) continue;
     index::QuantizedVector q;
-    if (index::Decode(rerank[i], static_cast<size_t>(rerank_.dim), &q))
+    if (index::Decode(rerank[i], static_cast<size_t>(rerank_.dim), rerank_tag_, &q))
       m->rerank.emplace(places[i].id, std::move(q));
     else
       ++unreadable;
@@ -141,7 +142,8 @@ bool MapRegistry::LoadMap(const storage::MapRow& row, std::string* error) {
   }
   if (unreadable)
     log_(LogLevel::kWarning, "map '" + row.name + "': " + std::to_string(unreadable) +
-                                 " places have rerank data this model cannot read; their queries are single-stage");
+                                 " places have rerank data this model cannot use (another second stage, or corrupt); "
+                                 "queries whose shortlist holds one are single-stage");
   for (auto& p : places) {
     auto& next = m->next_seq[p.traversal];
     next = std::max(next, p.seq + 1);
@@ -278,7 +280,7 @@ bool MapRegistry::Info(const std::string& name, nlohmann::json* out, Error* erro
           {"rerank",
            {{"places", m->rerank.size()},
             {"dim", rerank_.dim},
-            {"bytes_per_place", rerank_.dim > 0 ? rerank_.dim + 4 : 0}}},
+            {"bytes_per_place", rerank_.dim > 0 ? rerank_.dim + static_cast<int>(index::kEncodedOverhead) : 0}}},
           {"redescribe",
            {{"state", m->redescribe_state.empty() ? "never" : m->redescribe_state},
             {"done", m->redescribe_done.load()},
@@ -390,7 +392,7 @@ bool MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, cons
   std::string second_bytes;
   if (rerank_.dim > 0 && rerank && rerank->size() == static_cast<size_t>(rerank_.dim)) {
     second = index::Quantize(rerank->data(), rerank->size());
-    second_bytes = index::Encode(*second);
+    second_bytes = index::Encode(*second, rerank_tag_);
   }
   storage::Status s = db_->AddPlace(&place, descriptor.data(), m->row.dim, m->row.keep_images ? image : nullptr,
                                     second ? &second_bytes : nullptr);
@@ -506,6 +508,10 @@ bool MapRegistry::Query(const std::string& map, const std::vector<float>& descri
   const int wanted = second ? std::max(spec.k, shortlist) : spec.k;
   const auto keep = PlaceFilter(*m, spec);
   std::vector<index::Neighbor> nn = m->index->Search(descriptor.data(), wanted, keep, spec.max_distance);
+  // A place an upload has put in the index but not yet in the tables (it takes the map's lock
+  // after the index's) is not answered.
+  nn.erase(std::remove_if(nn.begin(), nn.end(), [&](const index::Neighbor& n) { return !m->places.count(n.id); }),
+           nn.end());
   std::vector<float> scores;
   if (second) {
     // Re-ranked only when every shortlisted place has its second-stage vector (a map filled
@@ -520,6 +526,11 @@ bool MapRegistry::Query(const std::string& map, const std::vector<float>& descri
       other.push_back(index::Distance(rerank->data(), it->second));
     }
     if (first.size() == nn.size() && nn.size() >= 2) scores = index::FuseScores(first, other, rerank_.weight);
+    for (float x : scores)
+      if (!std::isfinite(x)) {
+        scores.clear();  // single-stage rather than an order by NaN
+        break;
+      }
   }
   // Best first by the score that ranks them; only the k kept become candidates.
   std::vector<size_t> order(nn.size());
@@ -740,7 +751,7 @@ void MapRegistry::RunRedescribe(std::shared_ptr<MapState> m, DescribeFn describe
   };
   std::vector<int64_t> ids;
   std::vector<float> rows;
-  std::vector<index::QuantizedVector> seconds;  // per id; empty codes: none
+  std::vector<std::string> seconds;  // per id, encoded (index/rerank.h); empty: none
   storage::Status s = db_->ForEachImage(m->row.id, [&](int64_t id, const std::string& image) {
     if (stopping_jobs_ || m->deleted) return Status::Error(StatusCode::kCancelled, "stopped");
     std::vector<float> d, second;
@@ -751,8 +762,8 @@ void MapRegistry::RunRedescribe(std::shared_ptr<MapState> m, DescribeFn describe
     ids.push_back(id);
     rows.insert(rows.end(), d.begin(), d.end());
     seconds.push_back(rerank_.dim > 0 && second.size() == static_cast<size_t>(rerank_.dim)
-                          ? index::Quantize(second.data(), second.size())
-                          : index::QuantizedVector{});
+                          ? index::Encode(index::Quantize(second.data(), second.size()), rerank_tag_)
+                          : std::string());
     ++m->redescribe_done;
     return storage::Status::Ok();
   });
@@ -765,21 +776,29 @@ void MapRegistry::RunRedescribe(std::shared_ptr<MapState> m, DescribeFn describe
   std::vector<int64_t> keep_ids;
   std::vector<float> keep_rows;
   std::vector<std::string> keep_seconds;
-  std::unordered_map<int64_t, index::QuantizedVector> second_table;
+  bool complete = true;
   {
     std::shared_lock<std::shared_mutex> ml(m->mu);
     for (size_t i = 0; i < ids.size(); ++i)
       if (m->places.count(ids[i])) {
         keep_ids.push_back(ids[i]);
         keep_rows.insert(keep_rows.end(), rows.begin() + i * dim_, rows.begin() + (i + 1) * dim_);
-        keep_seconds.push_back(seconds[i].code.empty() ? std::string() : index::Encode(seconds[i]));
-        if (!seconds[i].code.empty() && rerank_.serve) second_table.emplace(ids[i], std::move(seconds[i]));
+        keep_seconds.push_back(std::move(seconds[i]));
       }
-    if (keep_ids.size() != m->places.size())
-      return finish("failed: some places have no kept image (nothing was changed)");
+    complete = keep_ids.size() == m->places.size();
   }
+  // finish() takes the map's lock itself: called only after the shared lock above is released.
+  if (!complete) return finish("failed: some places have no kept image (nothing was changed)");
+  std::vector<std::string>().swap(seconds);
   s = db_->ReplaceDescriptors(m->row.id, model_identity_, dim_, keep_ids, keep_rows, &keep_seconds);
   if (!s.ok) return finish("failed: " + s.message + " (nothing was changed)");
+  std::unordered_map<int64_t, index::QuantizedVector> second_table;
+  for (size_t i = 0; i < keep_ids.size() && rerank_.serve; ++i) {
+    index::QuantizedVector q;
+    if (!keep_seconds[i].empty() && index::Decode(keep_seconds[i], static_cast<size_t>(rerank_.dim), rerank_tag_, &q))
+      second_table.emplace(keep_ids[i], std::move(q));
+    std::string().swap(keep_seconds[i]);
+  }
   auto index = std::make_unique<index::PlaceIndex>(dim_, index_options_);
   index->Build(keep_ids, std::move(keep_rows));
   {

@@ -39,6 +39,7 @@ struct Candidate {
 
 // The model's second stage (its sidecar's rerank block); dim 0: none, every query is single-stage.
 struct RerankSettings {
+  std::string layer;     // the model's second-stage tensor (tags the stored vectors)
   int dim = 0;           // floats per second-stage vector
   int shortlist = 50;    // first-stage candidates re-ordered (default; a query may ask for another)
   float weight = 0.7f;   // share of the second stage in the fused score
@@ -231,6 +232,7 @@ class MapRegistry {
   const index::IndexOptions index_options_;
   std::function<void(LogLevel, const std::string&)> log_;
   const RerankSettings rerank_;
+  const uint32_t rerank_tag_;  // index::RerankTag of the running model's second stage
   std::shared_mutex mu_;
   std::map<std::string, std::shared_ptr<MapState>> maps_;
   void RunRedescribe(std::shared_ptr<MapState> m, DescribeFn describe);

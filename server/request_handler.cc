@@ -760,7 +760,8 @@ void RequestHandler::HandleQuery(Frame request, nlohmann::json h, Reply reply) {
     return Fail(request, reply, errc::kBadRequest, why);
   if (spec.k < 1 || spec.k > options_.max_k)
     return Fail(request, reply, errc::kBadRequest, "k must be between 1 and " + std::to_string(options_.max_k));
-  if (h.contains("shortlist") && (spec.shortlist < 1 || spec.shortlist > options_.max_k))
+  const bool shortlist_given = h.contains("shortlist") && !h["shortlist"].is_null();
+  if (shortlist_given && (spec.shortlist < 1 || spec.shortlist > options_.max_k))
     return Fail(request, reply, errc::kBadRequest,
                 "shortlist must be between 1 and " + std::to_string(options_.max_k));
   if (max_distance > 1e30) max_distance = -1;  // farther than any distance: no cut-off

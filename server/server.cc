@@ -91,13 +91,14 @@ void Server::Start() {
   // The model's second stage, with the operator's overrides.
   RerankSettings rerank;
   if (spec.rerank) {
+    rerank.layer = spec.rerank->layer;
     rerank.dim = spec.rerank->dim;
     rerank.shortlist = options_.shortlist > 0 ? options_.shortlist : spec.rerank->shortlist;
     rerank.weight = options_.rerank_weight >= 0 ? options_.rerank_weight : spec.rerank->weight;
     rerank.serve = !options_.no_rerank;
     if (rerank.serve)
       spdlog::info("re-ranking: second stage {} ({} floats, {} bytes per place in memory), shortlist {}, weight {}",
-                   spec.rerank->layer, rerank.dim, rerank.dim + 4, rerank.shortlist, rerank.weight);
+                   spec.rerank->layer, rerank.dim, rerank.dim + index::kEncodedOverhead, rerank.shortlist, rerank.weight);
     else
       spdlog::info("re-ranking: off (--no-rerank); new places still store their second stage ({})",
                    spec.rerank->layer);

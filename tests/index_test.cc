@@ -435,24 +435,36 @@ TEST(Sequence, mean_and_deviation_normalise_and_never_divide_by_zero) {
 }
 
 TEST(Rerank, int8_vectors_round_trip_within_half_a_step) {
-  const std::vector<float> v = RandomRows(1, 300, 7);
+  std::vector<float> v = RandomRows(1, 300, 7);
+  double norm = 0;
+  for (float x : v) norm += double(x) * x;
+  for (auto& x : v) x /= static_cast<float>(std::sqrt(norm));  // stored vectors are L2-normalised
   const QuantizedVector q = Quantize(v.data(), v.size());
   float largest = 0;
   for (float x : v) largest = std::max(largest, std::fabs(x));
   EXPECT_FLOAT_EQ(q.scale, largest / 127);
-  const std::string bytes = Encode(q);
-  ASSERT_EQ(bytes.size(), 304u);
+  const uint32_t tag = RerankTag("model", "onnx_node!t126", 300);
+  const std::string bytes = Encode(q, tag);
+  ASSERT_EQ(bytes.size(), 308u);
   QuantizedVector back;
-  ASSERT_TRUE(Decode(bytes, 300, &back));
+  ASSERT_TRUE(Decode(bytes, 300, tag, &back));
   EXPECT_EQ(back.scale, q.scale);
   for (size_t i = 0; i < v.size(); ++i) EXPECT_LE(std::fabs(back.code[i] * back.scale - v[i]), q.scale / 2 + 1e-6f);
   // The distance to the float vector itself is the quantisation error only.
   EXPECT_LT(Distance(v.data(), back), q.scale * std::sqrt(300.0f) / 2);
-  EXPECT_FALSE(Decode(bytes, 299, &back));
-  EXPECT_FALSE(Decode(bytes.substr(0, 100), 300, &back));
+  EXPECT_FALSE(Decode(bytes, 299, tag, &back));
+  EXPECT_FALSE(Decode(bytes.substr(0, 100), 300, tag, &back));
+  // Another second stage of the same size (another layer or model) is not read as this one.
+  EXPECT_NE(RerankTag("model", "onnx_node!t120", 300), tag);
+  EXPECT_NE(RerankTag("other", "onnx_node!t126", 300), tag);
+  EXPECT_FALSE(Decode(bytes, 300, RerankTag("model", "onnx_node!t120", 300), &back));
   std::string negative = bytes;
-  negative[3] = static_cast<char>(0xff);  // sign bit of the scale
-  EXPECT_FALSE(Decode(negative, 300, &back));
+  negative[7] = static_cast<char>(0xff);  // sign bit of the scale
+  EXPECT_FALSE(Decode(negative, 300, tag, &back));
+  // A scale no L2-normalised vector gives (a corrupt row) would overflow the distances.
+  QuantizedVector huge = q;
+  huge.scale = 1e30f;
+  EXPECT_FALSE(Decode(Encode(huge, tag), 300, tag, &back));
   const std::vector<float> zero(8, 0.0f);
   const QuantizedVector z = Quantize(zero.data(), zero.size());
   EXPECT_EQ(z.scale, 0);

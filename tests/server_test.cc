@@ -644,7 +644,10 @@ TEST_F(ServerTest, client_resends_overloaded_requests_until_they_are_served) {
     ASSERT_TRUE(r.ok) << r.error_code;
     EXPECT_EQ(r.candidates[0].seq, 7);
   }
-  EXPECT_GT(c.Stats()["inference"]["rejected_overloaded"].get<int>(), 0);  // the queue did refuse some
+  // The queue did refuse some: answered overloaded (before decoding, when the queue is full, or
+  // by the pool itself when another request took the slot first; only the latter counts in
+  // inference.rejected_overloaded, so that counter alone depends on timing).
+  EXPECT_GT(c.Stats()["errors"].value("overloaded", 0), 0);
 }
 
 TEST(ServerStart, refuses_a_model_whose_sidecar_disagrees) {
@@ -988,10 +991,12 @@ TEST_F(ServerTest, a_map_that_keeps_images_moves_to_a_new_model_without_re_uploa
   EXPECT_TRUE(info["model"]["compatible"].get<bool>());
   EXPECT_EQ(info["redescribe"]["done"], 12);
   EXPECT_EQ(info["index"]["points"], 12);
+  EXPECT_EQ(info["rerank"]["places"], 12);  // the running model's second stage came with them
   // The descriptors are real again (they were zeroed): the revisited place ranks first.
   auto hits = c.Query("kept", probe, {3});
   ASSERT_EQ(hits.size(), 3u);
   EXPECT_EQ(hits[0].seq, 5);
+  EXPECT_TRUE(hits[0].reranked);
   EXPECT_EQ(c.Upload("kept", {"t", "new.jpg", 12, {}, nlohmann::json::object(), Jpeg(PlaceImage(40))}).seq, 12);
   ExpectCode("model_mismatch", [&] { c.Query("plain", probe); });  // untouched
   // And it stays so after a restart.
@@ -999,6 +1004,7 @@ TEST_F(ServerTest, a_map_that_keeps_images_moves_to_a_new_model_without_re_uploa
   StartServer();
   Client d = Connect();
   EXPECT_TRUE(d.MapInfo("kept")["model"]["compatible"].get<bool>());
+  EXPECT_EQ(d.MapInfo("kept")["rerank"]["places"], 13);  // stored in the switch's transaction
   EXPECT_EQ(d.Query("kept", probe, {1}).at(0).seq, 5);
 }
 
@@ -1062,7 +1068,7 @@ TEST_F(ServerTest, queries_re_rank_their_shortlist_where_the_map_has_second_stag
   auto info = c.MapInfo("m");
   EXPECT_EQ(info["rerank"]["places"], 30);
   EXPECT_EQ(info["rerank"]["dim"], 7680);
-  EXPECT_EQ(info["rerank"]["bytes_per_place"], 7684);
+  EXPECT_EQ(info["rerank"]["bytes_per_place"], 7688);
   for (int i : {3, 17, 29}) {
     const std::string q = Jpeg(Revisit(PlaceImage(i), i));
     auto r = c.Query("m", q, {5});
@@ -1085,13 +1091,26 @@ TEST_F(ServerTest, queries_re_rank_their_shortlist_where_the_map_has_second_stag
     for (const auto& x : r)
       for (const auto& y : s)
         if (x.place_id == y.place_id) EXPECT_FLOAT_EQ(x.distance, y.distance);
-    // A longer shortlist than k: still k candidates, drawn from the shortlist.
+    // A longer shortlist than k: the k best of the re-ranked shortlist, as a k = 20 query
+    // (shortlist 20) orders them.
     revisit::client::QueryOptions wide{2};
     wide.shortlist = 20;
     auto w = c.Query("m", q, wide);
+    revisit::client::QueryOptions all{20};
+    all.shortlist = 20;
+    auto a = c.Query("m", q, all);
     ASSERT_EQ(w.size(), 2u);
+    ASSERT_EQ(a.size(), 20u);
     EXPECT_TRUE(w[0].reranked);
+    for (size_t j = 0; j < 2; ++j) {
+      EXPECT_EQ(w[j].place_id, a[j].place_id);
+      EXPECT_FLOAT_EQ(w[j].score, a[j].score);
+    }
   }
+  // A shortlist of 1 has nothing to re-order: single-stage.
+  revisit::client::QueryOptions one{1};
+  one.shortlist = 1;
+  EXPECT_FALSE(c.Query("m", Jpeg(Revisit(PlaceImage(3), 3)), one).at(0).reranked);
   // The second-stage data survives a restart (it is stored with the places).
   StopServer();
   StartServer();
@@ -1118,7 +1137,36 @@ TEST_F(ServerTest, queries_re_rank_their_shortlist_where_the_map_has_second_stag
   c2 = Connect();
   EXPECT_EQ(c2.MapInfo("m")["rerank"]["places"], 32);
   EXPECT_TRUE(c2.Query("m", Jpeg(Revisit(PlaceImage(17), 17)), {5})[0].reranked);
-  // Bad values are typed errors.
+  // Deleting places drops their vectors.
+  c2.DeletePlaces("m", "u");
+  EXPECT_EQ(c2.MapInfo("m")["rerank"]["places"], 30);
+  // A corrupt row (a scale no normalised vector has) and one of another size are not used:
+  // counted out at start, and a query whose shortlist holds one answers single-stage.
+  StopServer();
+  {
+    sqlite3* db;
+    ASSERT_EQ(sqlite3_open(options_.db_path.c_str(), &db), SQLITE_OK);
+    ASSERT_EQ(sqlite3_exec(db,
+                           "UPDATE rerank_data SET data = substr(data, 1, 4) || X'ffff7f7f' || substr(data, 9) WHERE place_id = "
+                           "(SELECT id FROM places WHERE name = 'place17.jpg' AND map_id = (SELECT id FROM maps "
+                           "WHERE name = 'm')); UPDATE rerank_data SET data = X'0102' WHERE place_id = (SELECT id "
+                           "FROM places WHERE name = 'place3.jpg' AND map_id = (SELECT id FROM maps WHERE name = 'm'))",
+                           nullptr, nullptr, nullptr),
+              SQLITE_OK);
+    sqlite3_close(db);
+  }
+  StartServer();
+  c2 = Connect();
+  EXPECT_EQ(c2.MapInfo("m")["rerank"]["places"], 28);
+  auto bad = c2.Query("m", Jpeg(Revisit(PlaceImage(17), 17)), {5});
+  EXPECT_EQ(bad[0].seq, 17);
+  EXPECT_FALSE(bad[0].reranked);
+  // Bad values are typed errors; a null shortlist is the default.
+  EXPECT_EQ(revisit::client::RawCall(c2, uint8_t(revisit::proto::MessageType::kQuery),
+                                     {{"map", "m"}, {"shortlist", nullptr}}, Jpeg(PlaceImage(1)))
+                .first["candidates"]
+                .size(),
+            10u);
   const uint8_t type = uint8_t(revisit::proto::MessageType::kQuery);
   const std::string img = Jpeg(PlaceImage(1));
   for (const nlohmann::json& bad : {nlohmann::json{{"map", "m"}, {"shortlist", 0}},

@@ -338,7 +338,7 @@ class Client:
               traversals: Iterable[str] = (), max_distance: Optional[float] = None, near=None,
               time_window=None, rerank: bool = True, shortlist: Optional[int] = None) -> List[Dict[str, Any]]:
         """Ranked candidates, best first: dicts with name, traversal, place_id, seq, distance, score,
-        meta (and timestamp when set). `score` ranked them: the fused re-ranking score where the
+        reranked, meta (and timestamp when set). `score` ranked them: the fused re-ranking score where the
         server re-ranked its shortlist (the default, `rerank`), else the distance. `near` and
         `time_window` filter inside the search (see _filters)."""
         result = self.query_many(map_name, [image], k, exclude_traversals, traversals, max_distance, window=1,
@@ -357,7 +357,12 @@ class Client:
         out: List[Any] = [None] * len(images)
 
         def answer(i, error, header, _b):
-            out[i] = error if error is not None else header["candidates"]
+            if error is not None:
+                out[i] = error
+                return
+            for c in header["candidates"]:
+                c["reranked"] = header.get("reranked", False)  # as `revisit query --json` prints it
+            out[i] = header["candidates"]
 
         self._pipeline(len(images), lambda i: (QUERY, h, images[i]), answer, window)
         return out

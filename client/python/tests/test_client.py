@@ -34,8 +34,10 @@ def test_upload_and_query_rank_the_revisited_place_first(server):
             assert cands[0]["seq"] == seq and cands[0]["name"] == f"p{seq}.png" and cands[0]["meta"]["x"] == seq
             assert set(cands[0]) >= {"name", "traversal", "place_id", "seq", "distance", "score", "meta"}
             assert cands[0]["score"] <= cands[1]["score"] <= cands[2]["score"]
+            assert cands[0]["reranked"] is True  # the shipped model has a second stage
             plain = c.query(m, place_image(seq, noise=seq + 1), k=3, rerank=False)
             assert plain[0]["seq"] == seq and all(x["score"] == x["distance"] for x in plain)
+            assert plain[0]["reranked"] is False
             assert plain[0]["distance"] <= plain[1]["distance"] <= plain[2]["distance"]
         # By descriptor: the same answer as by image.
         d = c.describe(place_image(5, noise=6))
