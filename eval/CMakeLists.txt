@@ -3,7 +3,7 @@
 add_library(revisit_eval metrics.cc methods.cc report.cc setup.cc)
 add_library(revisit::eval ALIAS revisit_eval)
 target_include_directories(revisit_eval PUBLIC ${PROJECT_SOURCE_DIR})
-target_link_libraries(revisit_eval PUBLIC revisit::inference revisit::client Eigen3::Eigen fmt::fmt
+target_link_libraries(revisit_eval PUBLIC revisit::inference revisit::dataset revisit::client Eigen3::Eigen fmt::fmt
                       PRIVATE revisit::index OpenSSL::Crypto)
 
 add_executable(revisit-eval main.cc)

@@ -5,7 +5,7 @@
 #include <stdexcept>
 
 #include "common/image_files.h"
-#include "inference/traversal.h"
+#include "dataset/positions.h"
 
 namespace revisit::eval {
 
@@ -24,7 +24,7 @@ std::pair<long, long> ParseRange(const std::string& s) {
 
 std::vector<Position> Positions(const std::string& csv, const std::vector<std::string>& files) {
   std::vector<std::string> problems;
-  auto pts = inference::ReadPositions(csv, files, problems);
+  auto pts = dataset::ReadPositions(csv, files, problems);
   if (!problems.empty()) {
     std::string msg;
     for (const auto& p : problems) msg += "\n  " + p;

@@ -15,7 +15,7 @@
 #include "eval/metrics.h"
 #include "eval/report.h"
 #include "common/image_files.h"
-#include "inference/traversal.h"
+#include "dataset/positions.h"
 #include "server/server.h"
 #include "tests/synthetic_images.h"
 #include "tests/test_server.h"

@@ -12,7 +12,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "common/image_files.h"
-#include "inference/traversal.h"
+#include "dataset/positions.h"
 
 namespace revisit::train {
 
@@ -74,7 +74,7 @@ DataSet ReadDataConfig(const nlohmann::json& config, const std::string& base_dir
         if (!pj.is_array() || pj.size() != tj.size()) {
           problems.push_back(route.name + ": \"positions\" must list one CSV per traversal");
         } else {
-          trav.positions = inference::ReadPositions(Resolve(pj[t].get<std::string>(), root), trav.files, problems);
+          trav.positions = dataset::ReadPositions(Resolve(pj[t].get<std::string>(), root), trav.files, problems);
         }
       }
       route.traversals.push_back(std::move(trav));

@@ -1,4 +1,4 @@
-#include "inference/traversal.h"
+#include "dataset/positions.h"
 
 #include <algorithm>
 #include <cmath>
@@ -10,7 +10,7 @@
 
 #include "common/csv.h"
 
-namespace revisit::inference {
+namespace revisit::dataset {
 
 namespace fs = std::filesystem;
 
@@ -68,4 +68,4 @@ std::vector<cv::Point2d> ReadPositions(const std::string& csv, const std::vector
   return out;
 }
 
-}  // namespace revisit::inference
+}  // namespace revisit::dataset

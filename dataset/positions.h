@@ -1,5 +1,6 @@
 // Traversals on disk: a folder of images in file-name order (common/image_files.h), optionally
-// with a CSV of positions. Shared by the trainer and the evaluator.
+// with a CSV of positions per image. Shared by the trainer and the evaluator; not part of the
+// server (which gets its positions from each upload's meta).
 #pragma once
 
 #include <string>
@@ -7,7 +8,7 @@
 
 #include <opencv2/core.hpp>
 
-namespace revisit::inference {
+namespace revisit::dataset {
 
 // Reads a positions CSV whose header names `name` and either `x,y` (metres) or `lat,lon`
 // (degrees, projected equirectangularly to metres about the first row). Returns one position
@@ -16,4 +17,4 @@ namespace revisit::inference {
 std::vector<cv::Point2d> ReadPositions(const std::string& csv, const std::vector<std::string>& files,
                                        std::vector<std::string>& problems);
 
-}  // namespace revisit::inference
+}  // namespace revisit::dataset
