@@ -428,6 +428,12 @@ class ReRankedMethod : public Method {
   std::unique_ptr<inference::Describer> d_;
 };
 
+// Names a Method class for MakeMethod's network lambda.
+template <class T>
+struct Kind {
+  using type = T;
+};
+
 std::unique_ptr<Method> MakeImageNet(const std::string& label, const std::string& spec, const std::string& args,
                                      const RunOptions& options) {
   const auto colon = args.rfind(':');
@@ -548,9 +554,11 @@ std::unique_ptr<Method> MakeMethod(const std::string& spec_in, const RunOptions&
   }
   const auto colon = spec.find(':');
   const std::string kind = spec.substr(0, colon), args = colon == std::string::npos ? "" : spec.substr(colon + 1);
-  auto model = [&](const std::string& path) -> std::unique_ptr<Method> {
+  // A network method on the model at `path` (Method: NetworkMethod or ReRankedMethod).
+  auto network = [&](const std::string& path, auto tag) -> std::unique_ptr<Method> {
+    using M = typename decltype(tag)::type;
     try {
-      return std::make_unique<NetworkMethod>(
+      return std::make_unique<M>(
           label, spec,
           std::make_unique<inference::Describer>(inference::ModelFiles{path, ""},
                                                  inference::DescriberOptions{options.engine, options.threads}));
@@ -558,16 +566,8 @@ std::unique_ptr<Method> MakeMethod(const std::string& spec_in, const RunOptions&
       throw std::runtime_error("method '" + spec + "': " + e.what());
     }
   };
-  auto reranked = [&](const std::string& path) -> std::unique_ptr<Method> {
-    try {
-      return std::make_unique<ReRankedMethod>(
-          label, spec,
-          std::make_unique<inference::Describer>(inference::ModelFiles{path, ""},
-                                                 inference::DescriberOptions{options.engine, options.threads}));
-    } catch (const std::runtime_error& e) {
-      throw std::runtime_error("method '" + spec + "': " + e.what());
-    }
-  };
+  auto model = [&](const std::string& path) { return network(path, Kind<NetworkMethod>{}); };
+  auto reranked = [&](const std::string& path) { return network(path, Kind<ReRankedMethod>{}); };
   if (kind == "shipped" && args.empty()) return model(inference::DefaultModelPath());
   if (kind == "reranked") return reranked(args.empty() ? inference::DefaultModelPath() : args);
   if (kind == "model" && !args.empty()) return model(args);
