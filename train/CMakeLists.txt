@@ -1,4 +1,5 @@
-add_library(revisit_train architecture.cc net.cc onnx_export.cc dataset.cc augment.cc trainer.cc frozen_trunk.cc onnx_blocks.cc)
+add_library(revisit_train architecture.cc net.cc onnx_export.cc dataset.cc augment.cc trainer.cc frozen_trunk.cc onnx_blocks.cc
+                          modes.cc)
 add_library(revisit::train ALIAS revisit_train)
 target_include_directories(revisit_train PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(revisit_train PUBLIC revisit::inference revisit::dataset ${TORCH_LIBRARIES} onnx_proto ${Protobuf_LIBRARIES})
