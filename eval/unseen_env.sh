@@ -1,13 +1,13 @@
 #!/usr/bin/env bash
 # The unseen-environment check of docs/model.md ("On an environment it was not trained on"): trains a
-# model with the shipped settings on Nordland only (train/data/nordland_only.json), then scores
+# model with the previous default's settings (block 10 tuned; eval/loeo.sh is the protocol that chose the current one) on Nordland only (train/data/nordland_only.json), then scores
 # it with revisit-eval on all 100 Gardens Point frames (a campus walk the model never saw: other
 # camera, city instead of railway, day/night instead of summer/winter) against generic
 # MobileNet v2 block-9 features. One report per pairing under OUT_DIR.
 #
 # Usage: [TRUNK_POOL=1x1] [TUNE_FROM=] eval/unseen_env.sh BUILD_DIR [OUT_DIR] [-- extra revisit-train args]
 # (TRUNK_POOL: the --trunk-pool to train with, default 1x2; TUNE_FROM: the --tune-from tensor,
-# default onnx_node!t120, empty for a frozen trunk: the shipped settings by default)
+# default onnx_node!t120, empty for a frozen trunk: the previous default's settings by default)
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 build="${1:?usage: $0 BUILD_DIR [OUT_DIR] [-- extra revisit-train args]}"
