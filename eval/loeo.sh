@@ -12,7 +12,9 @@
 # "ENV PAIRING metrics.json" lines to OUT/runs.txt for eval/loeo_table.py.
 #
 # Usage: eval/loeo.sh BUILD_DIR LABEL [-- revisit-train args of the setting]
-# Environment: OUT (default runs/loeo), ENVS (default "gardens_point nordland amos"), TRUNK
+# Environment: OUT (default runs/loeo), ENVS (default "gardens_point nordland amos"), CONFIGS (the
+# folder of no_ENV.json data configs, default train/data/loeo; train/data/loeo_without_webcams
+# trains on the remaining route(s) without the webcams, a data-mix check), TRUNK
 # (MobileNet v2 ONNX, default ../shared/models/mobilenet_v2_1.0/mobilenet_v2_1.0.onnx).
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
@@ -32,7 +34,7 @@ for env in ${ENVS:-gardens_point nordland amos}; do
   model="$out/$label/no_$env.onnx"
   if [ ! -f "$model" ]; then
     echo "== $label: training without $env" >&2
-    "$build/train/revisit-train" --data "$root/train/data/loeo/no_$env.json" --trunk-onnx "$trunk" \
+    "$build/train/revisit-train" --data "${CONFIGS:-$root/train/data/loeo}/no_$env.json" --trunk-onnx "$trunk" \
       --seed 1 --threads 1 --run-dir "$out/$label/run_no_$env" --out "$model" "$@" >"$out/$label/train_no_$env.log" 2>&1
   fi
   methods=(--method "$label=model:$model" --method "$label/block10=imagenet:$model:onnx_node!t126")
