@@ -190,8 +190,8 @@ int main(int argc, char** argv) {
         "forest (builds and saves it), {:.1f} s with it; RSS after start {} MiB (this process, "
         "descriptors of the benchmark included)\n",
         places, db_bytes >> 20, write_s, first, second, rss_second >> 20);
-    out["startup"] = {{"db_bytes", db_bytes}, {"write_s", write_s},      {"first_start_s", first},
-                      {"start_s", second},    {"rss_bytes", rss_second}, {"trees", startup_trees},
+    out["startup"] = {{"db_bytes", db_bytes},      {"write_s", write_s},      {"first_start_s", first},
+                      {"start_s", second},         {"rss_bytes", rss_second}, {"trees", startup_trees},
                       {"rerank_data", rerank_data}};
     if (keep_db)
       fmt::print("database kept: {}\n", db_path);

@@ -97,7 +97,7 @@ int main(int argc, char** argv) {
     auto [host, port] = revisit::client::ParseServerAddress(server);
     revisit::client::Client admin(host, port, tls, token);
     bool exists = false;
-    for (const auto& m : admin.ListMaps()) exists = exists || m["name"] == map;
+    for (const auto& m : admin.ListMaps()) exists = exists || m.name == map;
     if (!exists) {
       // A fresh map gets the folder as its reference traversal first.
       admin.CreateMap(map);

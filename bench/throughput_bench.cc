@@ -472,11 +472,11 @@ void BM_RegistryQuery(benchmark::State& state) {
   const size_t n = static_cast<size_t>(state.range(0));
   const bool rerank = state.range(1) != 0;
   BigMapServer& big = BigMap(n);
-  static std::map<size_t, std::pair<std::unique_ptr<revisit::storage::Database>,
-                                    std::unique_ptr<revisit::server::MapRegistry>>>
+  static std::map<size_t,
+                  std::pair<std::unique_ptr<revisit::storage::Database>, std::unique_ptr<revisit::server::MapRegistry>>>
       registries;
-  const auto spec = revisit::inference::ModelSpec::Load(
-      revisit::inference::SidecarPathFor(revisit::inference::DefaultModelPath()));
+  const auto spec =
+      revisit::inference::ModelSpec::Load(revisit::inference::SidecarPathFor(revisit::inference::DefaultModelPath()));
   if (!spec.rerank) {
     state.SkipWithError("the shipped model has no second stage");
     return;

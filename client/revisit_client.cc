@@ -275,8 +275,13 @@ int64_t Client::RedescribeMap(const std::string& map) {
   return Call(uint8_t(MessageType::kRedescribeMap), {{"map", map}}).first.value("total", int64_t(0));
 }
 void Client::DeleteMap(const std::string& map) { Call(uint8_t(MessageType::kDeleteMap), {{"map", map}}); }
-nlohmann::json Client::ListMaps() {
-  return Call(uint8_t(MessageType::kListMaps), nlohmann::json::object()).first["maps"];
+std::vector<MapListing> Client::ListMaps() {
+  std::vector<MapListing> out;
+  for (const auto& m :
+       Call(uint8_t(MessageType::kListMaps), nlohmann::json::object()).first.value("maps", nlohmann::json::array()))
+    out.push_back({m.value("name", ""), m.value("places", int64_t(0)), m.value("traversals", int64_t(0)),
+                   m.value("model_compatible", true)});
+  return out;
 }
 nlohmann::json Client::MapInfo(const std::string& map) {
   return Call(uint8_t(MessageType::kMapInfo), {{"map", map}}).first;

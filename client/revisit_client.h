@@ -52,6 +52,13 @@ struct Candidate {
   int frames_matched = 0;
 };
 
+// One map as list_maps reports it (a token with rights to some maps sees only those).
+struct MapListing {
+  std::string name;
+  int64_t places = 0, traversals = 0;
+  bool model_compatible = true;  // made by the server's model; otherwise it refuses queries and uploads
+};
+
 // A position prior: only places whose upload meta puts them within `radius` metres of (x, y)
 // (meta "x", "y", metres) or, with lat_lon, of (x = lat, y = lon) (meta "lat", "lon", degrees).
 // Places without those fields are left out.
@@ -147,7 +154,7 @@ class Client {
   // background; progress in MapInfo's "redescribe"). Returns the number of images to describe.
   int64_t RedescribeMap(const std::string& map);
   void DeleteMap(const std::string& map);
-  nlohmann::json ListMaps();  // [{name, places, traversals, model_compatible}]
+  std::vector<MapListing> ListMaps();  // in name order
   nlohmann::json MapInfo(const std::string& map);
   nlohmann::json Stats();
 

@@ -38,13 +38,16 @@ struct Frame {
 }  // namespace
 
 int main(int argc, char** argv) {
-  CLI::App app{"revisit-amos-split: reference (well-lit) and query (dark) traversals of the AMOS webcams, one place "
-               "per camera, for revisit-eval --gt-poses OUT/reference.csv OUT/query.csv --radius 0.5"};
+  CLI::App app{
+      "revisit-amos-split: reference (well-lit) and query (dark) traversals of the AMOS webcams, one place "
+      "per camera, for revisit-eval --gt-poses OUT/reference.csv OUT/query.csv --radius 0.5"};
   std::string root, out;
   int per_camera = 3;
   double night_share = 0.25, day_share = 0.5;
   int train_per_camera = 0;
-  app.add_option("root", root, "the amos_webcams folder (one folder per camera)")->required()->check(CLI::ExistingDirectory);
+  app.add_option("root", root, "the amos_webcams folder (one folder per camera)")
+      ->required()
+      ->check(CLI::ExistingDirectory);
   app.add_option("out", out, "output folder (created; its reference/ and query/ are replaced)")->required();
   app.add_option("--references", per_camera, "well-lit frames per camera, spread over its bright frames")
       ->default_val(3)
@@ -92,7 +95,8 @@ int main(int argc, char** argv) {
         if (gray.empty()) throw std::runtime_error("cannot read " + path);
         cv::Scalar mean, deviation;
         cv::meanStdDev(gray, mean, deviation);
-        const bool frozen = !previous.empty() && previous.size == gray.size && cv::norm(previous, gray, cv::NORM_L1) == 0;
+        const bool frozen =
+            !previous.empty() && previous.size == gray.size && cv::norm(previous, gray, cv::NORM_L1) == 0;
         previous = gray;
         if (deviation[0] < 4 || frozen) {
           ++skipped;
@@ -102,7 +106,8 @@ int main(int argc, char** argv) {
       }
       if (frames.size() < 4) throw std::runtime_error(cameras[c].string() + " has fewer than 4 usable frames");
       std::vector<Frame> by_light = frames;
-      std::stable_sort(by_light.begin(), by_light.end(), [](const Frame& a, const Frame& b) { return a.mean < b.mean; });
+      std::stable_sort(by_light.begin(), by_light.end(),
+                       [](const Frame& a, const Frame& b) { return a.mean < b.mean; });
       const size_t nights = std::max<size_t>(1, static_cast<size_t>(std::lround(night_share * frames.size())));
       // Never the same frame as reference and query.
       const size_t days = std::min(frames.size() - nights,
@@ -131,7 +136,8 @@ int main(int argc, char** argv) {
         if (bright.size() < n || dark.size() < n)
           throw std::runtime_error(cameras[c].string() + " has fewer than " + std::to_string(n) +
                                    " bright or dark frames for --train");
-        for (const auto& [set, sub, csv] : {std::tuple{&bright, "day", &day_csv}, std::tuple{&dark, "night", &night_csv}})
+        for (const auto& [set, sub, csv] :
+             {std::tuple{&bright, "day", &day_csv}, std::tuple{&dark, "night", &night_csv}})
           for (size_t i = 0; i < n; ++i) {
             const Frame& f = (*set)[(2 * i + 1) * set->size() / (2 * n)];
             fs::create_symlink(fs::absolute(f.path), fs::path(out) / sub / f.link);
@@ -139,8 +145,8 @@ int main(int argc, char** argv) {
           }
       }
     }
-    std::printf("%zu cameras: %zu references, %zu queries (%zu flat or frozen frames left out)\n", cameras.size(),
-                refs, queries, skipped);
+    std::printf("%zu cameras: %zu references, %zu queries (%zu flat or frozen frames left out)\n", cameras.size(), refs,
+                queries, skipped);
   } catch (const std::exception& e) {
     std::fprintf(stderr, "revisit-amos-split: %s\n", e.what());
     return 1;

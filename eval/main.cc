@@ -34,10 +34,11 @@ int main(int argc, char** argv) {
   app.add_option("--reference", reference, "reference traversal folder")->required()->check(CLI::ExistingDirectory);
   app.add_option("--query", query, "query traversal folder")->required()->check(CLI::ExistingDirectory);
   app.add_option("--out", out, "output folder (created)")->required();
-  app.add_option("--method", method_specs,
-                 "method to score, repeatable, [LABEL=]KIND: shipped | model:PATH | reranked[:PATH] (searched as revisitd does, "
-                 "re-ranked by the sidecar's second stage) | pixels | imagenet:PATH:LAYER | "
-                 "results:FILE.jsonl | descriptors:REF.jsonl:QUERY.jsonl (default: shipped and pixels)");
+  app.add_option(
+      "--method", method_specs,
+      "method to score, repeatable, [LABEL=]KIND: shipped | model:PATH | reranked[:PATH] (searched as revisitd does, "
+      "re-ranked by the sidecar's second stage) | pixels | imagenet:PATH:LAYER | "
+      "results:FILE.jsonl | descriptors:REF.jsonl:QUERY.jsonl (default: shipped and pixels)");
   app.add_option("--tolerance", tolerance, "alignment ground truth: query i matches references i±tolerance")
       ->default_val(2)
       ->check(CLI::NonNegativeNumber);
@@ -119,7 +120,8 @@ int main(int argc, char** argv) {
       char label[128], base[128], second[128];
       int shortlist = 0;
       float weight = 0;
-      if (std::sscanf(spec.c_str(), "%127[^=]=%127[^+]+%127[^:]:%d:%f", label, base, second, &shortlist, &weight) != 5 ||
+      if (std::sscanf(spec.c_str(), "%127[^=]=%127[^+]+%127[^:]:%d:%f", label, base, second, &shortlist, &weight) !=
+              5 ||
           shortlist < 1 || weight < 0 || weight > 1)
         throw std::runtime_error("--rerank '" + spec + "': write LABEL=BASE+SECOND:SHORTLIST:WEIGHT (WEIGHT 0..1)");
       auto find = [&](const std::string& name) -> const eval::MethodResult& {
@@ -132,8 +134,9 @@ int main(int argc, char** argv) {
     }
     for (const auto& r : results) {
       const auto mm = eval::MethodMetrics(r, c.gt);
-      spdlog::info("{}: R@1 {}  R@5 {}  R@20 {}  R@50 {}  AUC-PR {}  ({} ms/image)", r.label, mm["R@1"].dump(), mm["R@5"].dump(),
-                   mm.value("R@20", nlohmann::json()).dump(), mm.value("R@50", nlohmann::json()).dump(), mm["AUC-PR"].dump(), mm["ms_per_image"].dump());
+      spdlog::info("{}: R@1 {}  R@5 {}  R@20 {}  R@50 {}  AUC-PR {}  ({} ms/image)", r.label, mm["R@1"].dump(),
+                   mm["R@5"].dump(), mm.value("R@20", nlohmann::json()).dump(),
+                   mm.value("R@50", nlohmann::json()).dump(), mm["AUC-PR"].dump(), mm["ms_per_image"].dump());
     }
     const nlohmann::json metrics = eval::MetricsJson(results, c);
     const auto written = eval::WriteReport(out, results, c, metrics, report);

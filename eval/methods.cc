@@ -355,8 +355,7 @@ std::string LayerList(const std::string& model_path, const std::string& prototxt
 // (index/rerank.h). Ranked-only: sequences are scored on the single-stage method instead.
 class ReRankedMethod : public Method {
  public:
-  ReRankedMethod(std::string label, std::string spec, std::unique_ptr<inference::Describer> d)
-      : d_(std::move(d)) {
+  ReRankedMethod(std::string label, std::string spec, std::unique_ptr<inference::Describer> d) : d_(std::move(d)) {
     label_ = std::move(label);
     spec_ = std::move(spec);
     if (!d_->spec().rerank) throw std::runtime_error("method '" + spec_ + "': the model's sidecar has no rerank block");
@@ -388,21 +387,24 @@ class ReRankedMethod : public Method {
       std::vector<float> d1(n), d2(n);
       for (size_t i = 0; i < n; ++i) {
         d1[i] = first[q][i].distance;
-        d2[i] = index::Distance(&query_second[q * static_cast<size_t>(rr.dim)], stored[static_cast<size_t>(first[q][i].ref)]);
+        d2[i] = index::Distance(&query_second[q * static_cast<size_t>(rr.dim)],
+                                stored[static_cast<size_t>(first[q][i].ref)]);
       }
       const auto scores = index::FuseScores(d1, d2, rr.weight);
       std::vector<size_t> order(n);
       for (size_t i = 0; i < n; ++i) order[i] = i;
-      if (n >= 2) std::stable_sort(order.begin(), order.end(), [&](size_t a, size_t b) { return scores[a] < scores[b]; });
+      if (n >= 2)
+        std::stable_sort(order.begin(), order.end(), [&](size_t a, size_t b) { return scores[a] < scores[b]; });
       for (size_t i = 0; i < n && r.rankings[q].size() < options.keep; ++i)
         r.rankings[q].push_back({first[q][order[i]].ref, n >= 2 ? scores[order[i]] : first[q][order[i]].distance});
       for (size_t i = n; i < first[q].size() && r.rankings[q].size() < options.keep; ++i)
         r.rankings[q].push_back(first[q][i]);
     }
     r.ms_per_query = MsSince(t0) / static_cast<double>(nq);
-    r.note = fmt::format("re-ranked as revisitd does: exhaustive {}-d shortlist of {}, second stage {} ({} values, int8), "
-                         "weight {}; times include the second stage",
-                         r.descriptor_dim, shortlist, rr.layer, rr.dim, rr.weight);
+    r.note = fmt::format(
+        "re-ranked as revisitd does: exhaustive {}-d shortlist of {}, second stage {} ({} values, int8), "
+        "weight {}; times include the second stage",
+        r.descriptor_dim, shortlist, rr.layer, rr.dim, rr.weight);
     return r;
   }
 

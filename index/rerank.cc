@@ -16,8 +16,7 @@ QuantizedVector Quantize(const float* v, size_t n) {
   if (largest == 0) return q;
   q.scale = largest / 127.0f;
   const float inverse = 1.0f / q.scale;
-  for (size_t i = 0; i < n; ++i)
-    q.code[i] = static_cast<int8_t>(std::clamp(std::lround(v[i] * inverse), -127L, 127L));
+  for (size_t i = 0; i < n; ++i) q.code[i] = static_cast<int8_t>(std::clamp(std::lround(v[i] * inverse), -127L, 127L));
   return q;
 }
 

@@ -106,8 +106,8 @@ void Describer::LoadXnnpack(const std::string& model_path) {
     auto xnn = std::make_unique<XnnNetwork>(OnnxGraph::Read(model_path), spec_.output_layer, spec_.input_height,
                                             spec_.input_width, threads, spec_.rerank ? spec_.rerank->layer : "");
     if (spec_.rerank && xnn->extra_floats() != static_cast<size_t>(spec_.rerank->dim))
-      throw std::runtime_error("XNNPACK computes " + std::to_string(xnn->extra_floats()) + " rerank floats, the sidecar " +
-                               std::to_string(spec_.rerank->dim));
+      throw std::runtime_error("XNNPACK computes " + std::to_string(xnn->extra_floats()) +
+                               " rerank floats, the sidecar " + std::to_string(spec_.rerank->dim));
     if (xnn->output_floats() != static_cast<size_t>(spec_.descriptor_dim))
       throw std::runtime_error("XNNPACK computes " + std::to_string(xnn->output_floats()) + " floats, OpenCV " +
                                std::to_string(spec_.descriptor_dim));
@@ -169,8 +169,10 @@ cv::Mat Describer::Describe(const std::vector<const float*>& inputs, cv::Mat* re
     const bool second = rerank && spec_.rerank;
     if (second) rerank->create(n, spec_.rerank->dim, CV_32F);
     xnn_->Forward(inputs, out.ptr<float>(), second ? rerank->ptr<float>() : nullptr);
-    if (second) NormalizeRows(rerank);
-    else if (rerank) rerank->release();
+    if (second)
+      NormalizeRows(rerank);
+    else if (rerank)
+      rerank->release();
     return Finish(out, n);
   }
 #endif
@@ -190,14 +192,15 @@ cv::Mat Describer::DescribeWithOpenCv(const std::vector<const float*>& inputs, c
   net_.setInput(blob);
   cv::Mat out;
   if (rerank && spec_.rerank) {
-    const std::string output = spec_.output_layer.empty() ? net_.getUnconnectedOutLayersNames().at(0) : spec_.output_layer;
+    const std::string output =
+        spec_.output_layer.empty() ? net_.getUnconnectedOutLayersNames().at(0) : spec_.output_layer;
     std::vector<cv::Mat> outs;
     net_.forward(outs, std::vector<cv::String>{output, spec_.rerank->layer});
     out = outs.at(0);
     if (outs.at(1).total() != static_cast<size_t>(n) * spec_.rerank->dim)
-      throw std::runtime_error("model layer " + spec_.rerank->layer + " has " +
-                               std::to_string(outs.at(1).total() / std::max(n, 1)) +
-                               " floats per image but its sidecar states rerank dim " + std::to_string(spec_.rerank->dim));
+      throw std::runtime_error(
+          "model layer " + spec_.rerank->layer + " has " + std::to_string(outs.at(1).total() / std::max(n, 1)) +
+          " floats per image but its sidecar states rerank dim " + std::to_string(spec_.rerank->dim));
     *rerank = outs.at(1).reshape(1, n).clone();
     NormalizeRows(rerank);
   } else {

@@ -18,10 +18,10 @@ namespace revisit::inference {
 // (not part of the model identity: a map made without it keeps its descriptors and answers
 // single-stage).
 struct RerankSpec {
-  std::string layer;      // the tensor's layer name, as output.layer names one (e.g. "onnx_node!t126")
-  int dim = 0;            // floats it has per image (flattened, then L2-normalised)
-  int shortlist = 50;     // first-stage candidates re-ordered per query
-  float weight = 0.7f;    // share of the second stage's z-score in the fused score, 0..1
+  std::string layer;    // the tensor's layer name, as output.layer names one (e.g. "onnx_node!t126")
+  int dim = 0;          // floats it has per image (flattened, then L2-normalised)
+  int shortlist = 50;   // first-stage candidates re-ordered per query
+  float weight = 0.7f;  // share of the second stage's z-score in the fused score, 0..1
 };
 
 struct ModelSpec {

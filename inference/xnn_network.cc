@@ -113,7 +113,9 @@ XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height
     const bool external = name == boundary || is_extra;
     uint32_t id = 0;
     Check(xnn_define_tensor_value(sub, xnn_datatype_fp32, 4, dims, nullptr,
-                                  is_extra ? kExtraId : external ? kOutputId : XNN_INVALID_VALUE_ID,
+                                  is_extra   ? kExtraId
+                                  : external ? kOutputId
+                                             : XNN_INVALID_VALUE_ID,
                                   external ? XNN_VALUE_FLAG_EXTERNAL_OUTPUT : 0, &id),
           "defining tensor " + name);
     ids[name] = id;

@@ -39,12 +39,12 @@ struct Candidate {
 
 // The model's second stage (its sidecar's rerank block); dim 0: none, every query is single-stage.
 struct RerankSettings {
-  std::string layer;     // the model's second-stage tensor (tags the stored vectors)
-  int dim = 0;           // floats per second-stage vector
-  int shortlist = 50;    // first-stage candidates re-ordered (default; a query may ask for another)
-  float weight = 0.7f;   // share of the second stage in the fused score
-  bool serve = true;     // false: second-stage vectors are stored with new places but not kept in
-                         // memory nor used (revisitd --no-rerank: saves 4 + dim bytes per place)
+  std::string layer;    // the model's second-stage tensor (tags the stored vectors)
+  int dim = 0;          // floats per second-stage vector
+  int shortlist = 50;   // first-stage candidates re-ordered (default; a query may ask for another)
+  float weight = 0.7f;  // share of the second stage in the fused score
+  bool serve = true;    // false: second-stage vectors are stored with new places but not kept in
+                        // memory nor used (revisitd --no-rerank: saves 4 + dim bytes per place)
 };
 
 // A position prior: only places whose meta puts them within `radius` metres of a point, given
@@ -191,7 +191,7 @@ class MapRegistry {
     std::unique_ptr<index::PlaceIndex> index;
     std::shared_mutex mu;  // guards places and traversal seq counters
     std::unordered_map<int64_t, storage::PlaceRow> places;
-    std::unordered_map<int64_t, PlacePosition> positions;  // from each place's meta, read once
+    std::unordered_map<int64_t, PlacePosition> positions;        // from each place's meta, read once
     std::unordered_map<int64_t, index::QuantizedVector> rerank;  // second-stage vectors, where stored
     std::map<std::string, int64_t> next_seq;
     std::map<std::pair<std::string, int64_t>, int64_t> by_seq;  // (traversal, seq) -> first place id

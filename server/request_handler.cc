@@ -442,8 +442,7 @@ void RequestHandler::Dispatch(Frame request, Session* session, Reply& reply) {
         if (!registry_->Redescribe(
                 map,
                 [this](const std::string& image, std::vector<float>* out, std::vector<float>* rerank,
-                       std::string* why) { return DescribeBlocking(image, out, rerank, why);
-                },
+                       std::string* why) { return DescribeBlocking(image, out, rerank, why); },
                 &total, &e))
           return Fail(request, reply, e.code, e.message);
         spdlog::info("map '{}': re-describe started (token {})", map, who);
@@ -762,8 +761,7 @@ void RequestHandler::HandleQuery(Frame request, nlohmann::json h, Reply reply) {
     return Fail(request, reply, errc::kBadRequest, "k must be between 1 and " + std::to_string(options_.max_k));
   const bool shortlist_given = h.contains("shortlist") && !h["shortlist"].is_null();
   if (shortlist_given && (spec.shortlist < 1 || spec.shortlist > options_.max_k))
-    return Fail(request, reply, errc::kBadRequest,
-                "shortlist must be between 1 and " + std::to_string(options_.max_k));
+    return Fail(request, reply, errc::kBadRequest, "shortlist must be between 1 and " + std::to_string(options_.max_k));
   if (max_distance > 1e30) max_distance = -1;  // farther than any distance: no cut-off
   spec.max_distance = static_cast<float>(max_distance);
   proto::Error e;
@@ -804,8 +802,7 @@ void RequestHandler::HandleDescribe(Frame request, Reply reply) {
   const Frame header_only{request.type, request.flags, request.request_id, {}, {}};
   DescribeThen(std::move(request), std::move(reply), [this, header_only](inference::Description d, Reply& reply) {
     const int dim = static_cast<int>(d.descriptor.size());
-    Finish(header_only, reply,
-           proto::MakeResponse(header_only, {{"dim", dim}}, proto::EncodeDescriptor(d.descriptor)));
+    Finish(header_only, reply, proto::MakeResponse(header_only, {{"dim", dim}}, proto::EncodeDescriptor(d.descriptor)));
   });
 }
 
@@ -868,9 +865,8 @@ void RequestHandler::HandleQuerySequence(Frame request, nlohmann::json h, Reply 
                     std::to_string(request.body.size()));
   proto::Error e;
   if (!registry_->CheckUsable(map, &e)) return Fail(request, reply, e.code, e.message);
-  auto search = [this, map, spec, given = std::move(given)](const Frame& req,
-                                                            std::vector<inference::Description> described,
-                                                            Reply& reply) {
+  auto search = [this, map, spec, given = std::move(given)](
+                    const Frame& req, std::vector<inference::Description> described, Reply& reply) {
     std::vector<std::vector<float>> window;
     size_t next_described = 0;
     for (const auto& g : given) window.push_back(g ? *g : std::move(described[next_described++].descriptor));

@@ -83,7 +83,8 @@ class RequestHandler {
   bool DecodeForModel(const char* data, size_t size, const inference::ImageHeader& header, std::vector<float>* input,
                       std::string* why) const;
   // Describes one image and waits for it (for background jobs, never on I/O or work threads).
-  bool DescribeBlocking(const std::string& bytes, std::vector<float>* out, std::vector<float>* rerank, std::string* why);
+  bool DescribeBlocking(const std::string& bytes, std::vector<float>* out, std::vector<float>* rerank,
+                        std::string* why);
   // A byte range [offset, offset + size) of a request's body.
   struct Slice {
     size_t offset = 0, size = 0;

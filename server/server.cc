@@ -98,10 +98,10 @@ void Server::Start() {
     rerank.serve = !options_.no_rerank;
     if (rerank.serve)
       spdlog::info("re-ranking: second stage {} ({} floats, {} bytes per place in memory), shortlist {}, weight {}",
-                   spec.rerank->layer, rerank.dim, rerank.dim + index::kEncodedOverhead, rerank.shortlist, rerank.weight);
+                   spec.rerank->layer, rerank.dim, rerank.dim + index::kEncodedOverhead, rerank.shortlist,
+                   rerank.weight);
     else
-      spdlog::info("re-ranking: off (--no-rerank); new places still store their second stage ({})",
-                   spec.rerank->layer);
+      spdlog::info("re-ranking: off (--no-rerank); new places still store their second stage ({})", spec.rerank->layer);
   } else {
     spdlog::info("re-ranking: off (the model's sidecar has no rerank block)");
   }

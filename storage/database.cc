@@ -382,12 +382,13 @@ Status Database::LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::
     descriptors->reserve(static_cast<size_t>(count.Int(0)) * static_cast<size_t>(dim));
     AdviseHugePages(descriptors->data(), descriptors->capacity() * sizeof(float));
   }
-  Stmt s(db_, rerank ? "SELECT p.id, t.name, p.seq, p.name, p.timestamp, p.meta, d.data, p.image_sha256, r.data "
-                       "FROM places p JOIN traversals t ON t.id = p.traversal_id JOIN descriptors d ON d.place_id = p.id "
-                       "LEFT JOIN rerank_data r ON r.place_id = p.id WHERE p.map_id = ? ORDER BY p.id"
-                     : "SELECT p.id, t.name, p.seq, p.name, p.timestamp, p.meta, d.data, p.image_sha256 FROM places p "
-                       "JOIN traversals t ON t.id = p.traversal_id JOIN descriptors d ON d.place_id = p.id "
-                       "WHERE p.map_id = ? ORDER BY p.id");
+  Stmt s(db_, rerank
+                  ? "SELECT p.id, t.name, p.seq, p.name, p.timestamp, p.meta, d.data, p.image_sha256, r.data "
+                    "FROM places p JOIN traversals t ON t.id = p.traversal_id JOIN descriptors d ON d.place_id = p.id "
+                    "LEFT JOIN rerank_data r ON r.place_id = p.id WHERE p.map_id = ? ORDER BY p.id"
+                  : "SELECT p.id, t.name, p.seq, p.name, p.timestamp, p.meta, d.data, p.image_sha256 FROM places p "
+                    "JOIN traversals t ON t.id = p.traversal_id JOIN descriptors d ON d.place_id = p.id "
+                    "WHERE p.map_id = ? ORDER BY p.id");
   s.Bind(1, map_id);
   int rc;
   while ((rc = s.Step()) == SQLITE_ROW) {

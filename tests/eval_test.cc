@@ -11,11 +11,11 @@
 #include <opencv2/imgcodecs.hpp>
 
 #include "client/revisit_client.h"
+#include "common/image_files.h"
+#include "dataset/positions.h"
 #include "eval/methods.h"
 #include "eval/metrics.h"
 #include "eval/report.h"
-#include "common/image_files.h"
-#include "dataset/positions.h"
 #include "server/server.h"
 #include "tests/synthetic_images.h"
 #include "tests/test_server.h"

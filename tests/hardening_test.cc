@@ -521,7 +521,7 @@ TEST_F(Hardening, tokens_grant_rights_per_map_and_a_reload_revokes_them) {
   EXPECT_EQ(CodeOf([&] { viewer.DeletePlaces("campus", "t"); }), "forbidden");
   auto maps = viewer.ListMaps();
   ASSERT_EQ(maps.size(), 1u);
-  EXPECT_EQ(maps[0]["name"], "campus");
+  EXPECT_EQ(maps[0].name, "campus");
   EXPECT_EQ(ops.ListMaps().size(), 2u);
   // The writer's token is removed and the file reloaded: its open connection loses its rights.
   std::ofstream(auth) << entry("viewer", reader, "read", "[\"campus\"]") << entry("ops", admin, "admin", "[\"*\"]");

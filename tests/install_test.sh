@@ -45,5 +45,5 @@ out="$("$tmp/example/revisit-hello" 127.0.0.1 "$port")"
 echo "$out"
 grep -q '"server":"revisitd"' <<<"$out"
 grep -q '"dim":128' <<<"$out"
-grep -q '^\[\]$' <<<"$out"  # a fresh database has no maps
+grep -q '^0 maps$' <<<"$out"  # a fresh database has no maps
 echo "install test passed"

@@ -1085,12 +1085,16 @@ TEST_F(ServerTest, queries_re_rank_their_shortlist_where_the_map_has_second_stag
     EXPECT_EQ(s[0].seq, i);
     for (size_t j = 0; j < s.size(); ++j) {
       EXPECT_EQ(s[j].score, s[j].distance);
-      if (j) EXPECT_LE(s[j - 1].distance, s[j].distance);
+      if (j) {
+        EXPECT_LE(s[j - 1].distance, s[j].distance);
+      }
     }
     // Re-ranking only re-orders: each candidate keeps its own 128-d distance.
     for (const auto& x : r)
       for (const auto& y : s)
-        if (x.place_id == y.place_id) EXPECT_FLOAT_EQ(x.distance, y.distance);
+        if (x.place_id == y.place_id) {
+          EXPECT_FLOAT_EQ(x.distance, y.distance);
+        }
     // A longer shortlist than k: the k best of the re-ranked shortlist, as a k = 20 query
     // (shortlist 20) orders them.
     revisit::client::QueryOptions wide{2};
@@ -1146,12 +1150,13 @@ TEST_F(ServerTest, queries_re_rank_their_shortlist_where_the_map_has_second_stag
   {
     sqlite3* db;
     ASSERT_EQ(sqlite3_open(options_.db_path.c_str(), &db), SQLITE_OK);
-    ASSERT_EQ(sqlite3_exec(db,
-                           "UPDATE rerank_data SET data = substr(data, 1, 4) || X'ffff7f7f' || substr(data, 9) WHERE place_id = "
-                           "(SELECT id FROM places WHERE name = 'place17.jpg' AND map_id = (SELECT id FROM maps "
-                           "WHERE name = 'm')); UPDATE rerank_data SET data = X'0102' WHERE place_id = (SELECT id "
-                           "FROM places WHERE name = 'place3.jpg' AND map_id = (SELECT id FROM maps WHERE name = 'm'))",
-                           nullptr, nullptr, nullptr),
+    ASSERT_EQ(sqlite3_exec(
+                  db,
+                  "UPDATE rerank_data SET data = substr(data, 1, 4) || X'ffff7f7f' || substr(data, 9) WHERE place_id = "
+                  "(SELECT id FROM places WHERE name = 'place17.jpg' AND map_id = (SELECT id FROM maps "
+                  "WHERE name = 'm')); UPDATE rerank_data SET data = X'0102' WHERE place_id = (SELECT id "
+                  "FROM places WHERE name = 'place3.jpg' AND map_id = (SELECT id FROM maps WHERE name = 'm'))",
+                  nullptr, nullptr, nullptr),
               SQLITE_OK);
     sqlite3_close(db);
   }
@@ -1169,9 +1174,9 @@ TEST_F(ServerTest, queries_re_rank_their_shortlist_where_the_map_has_second_stag
             10u);
   const uint8_t type = uint8_t(revisit::proto::MessageType::kQuery);
   const std::string img = Jpeg(PlaceImage(1));
-  for (const nlohmann::json& bad : {nlohmann::json{{"map", "m"}, {"shortlist", 0}},
-                                    nlohmann::json{{"map", "m"}, {"shortlist", 100000}},
-                                    nlohmann::json{{"map", "m"}, {"rerank", "yes"}}}) {
+  for (const nlohmann::json& bad :
+       {nlohmann::json{{"map", "m"}, {"shortlist", 0}}, nlohmann::json{{"map", "m"}, {"shortlist", 100000}},
+        nlohmann::json{{"map", "m"}, {"rerank", "yes"}}}) {
     try {
       revisit::client::RawCall(c2, type, bad, img);
       ADD_FAILURE() << bad.dump() << " was answered";

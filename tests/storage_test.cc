@@ -210,8 +210,9 @@ TEST_F(StorageTest, interrupted_transaction_leaves_database_consistent) {
   const float d[2] = {1, 2};
   // Make the descriptor insert fail after the place row was written: the whole upload must
   // roll back, leaving no place without a descriptor.
-  ExecSql("CREATE TRIGGER fail_desc BEFORE INSERT ON descriptors "
-          "BEGIN SELECT RAISE(ABORT, 'disk full (simulated)'); END;");
+  ExecSql(
+      "CREATE TRIGGER fail_desc BEFORE INSERT ON descriptors "
+      "BEGIN SELECT RAISE(ABORT, 'disk full (simulated)'); END;");
   PlaceRow bad;
   bad.map_id = m.id, bad.traversal = "t2", bad.name = "lost";
   Status s = db->AddPlace(&bad, d, 2);

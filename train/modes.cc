@@ -102,22 +102,21 @@ void RunTrunkMode(const TrunkModeOptions& t, const TrainOptions& o, const DataSe
                                   (blocks ? " fine-tuned after " + t.tune_from : std::string()) + " up to " +
                                   t.trunk_layer + (pooled ? ", average-pooled " + t.trunk_pool : std::string()) + " (" +
                                   std::to_string(f) + " features), L2-normalised, fc to " + std::to_string(t.dim)},
-      {"training",
-       Training(config, o, minutes,
-                {        {"mode", blocks ? "tuned_trunk" : "frozen_trunk"},
-        {"trunk", fs::path(t.trunk_onnx).filename().string()},
-        {"trunk_layer", t.trunk_layer},
-        {"trunk_pool", {trunk.pool_h, trunk.pool_w}},
-        {"tune_from", blocks ? nlohmann::json(t.tune_from) : nlohmann::json(nullptr)},
-        {"trunk_lr_mult", blocks ? nlohmann::json(o.trunk_lr_mult) : nlohmann::json(nullptr)},
-        {"head_init", t.pca_dims > 0 ? std::string("pca subspace + trained map") : t.head_init},
-        {"pca_dims", t.pca_dims},
-        {"whiten", t.whiten},
-        {"keep_best", t.keep_best},
-        {"augment", t.aug_copies == 0 ? nlohmann::json("none")
-                                    : nlohmann::json({{"copies", t.aug_copies},
-                                                      {"photometric", o.augment.photometric},
-                                                      {"geometric", o.augment.geometric}})}})},
+      {"training", Training(config, o, minutes,
+                            {{"mode", blocks ? "tuned_trunk" : "frozen_trunk"},
+                             {"trunk", fs::path(t.trunk_onnx).filename().string()},
+                             {"trunk_layer", t.trunk_layer},
+                             {"trunk_pool", {trunk.pool_h, trunk.pool_w}},
+                             {"tune_from", blocks ? nlohmann::json(t.tune_from) : nlohmann::json(nullptr)},
+                             {"trunk_lr_mult", blocks ? nlohmann::json(o.trunk_lr_mult) : nlohmann::json(nullptr)},
+                             {"head_init", t.pca_dims > 0 ? std::string("pca subspace + trained map") : t.head_init},
+                             {"pca_dims", t.pca_dims},
+                             {"whiten", t.whiten},
+                             {"keep_best", t.keep_best},
+                             {"augment", t.aug_copies == 0 ? nlohmann::json("none")
+                                                           : nlohmann::json({{"copies", t.aug_copies},
+                                                                             {"photometric", o.augment.photometric},
+                                                                             {"geometric", o.augment.geometric}})}})},
       {"validation", ValidationJson(val)},
       {"validation_head_init", ValidationJson(untrained)}};
   trunk.input.architecture = std::string(blocks ? "tuned_onnx_trunk:" : "frozen_onnx_trunk:") +
@@ -125,8 +124,7 @@ void RunTrunkMode(const TrunkModeOptions& t, const TrainOptions& o, const DataSe
                              (pooled ? ":avgpool" + t.trunk_pool : std::string()) +
                              (blocks ? ":tuned_after:" + t.tune_from : std::string());
   if (fs::path(out).has_parent_path()) fs::create_directories(fs::path(out).parent_path());
-  ExportFrozenTrunkModel(trunk, head, out, extra,
-                         blocks ? blocks->Weights() : std::map<std::string, torch::Tensor>{});
+  ExportFrozenTrunkModel(trunk, head, out, extra, blocks ? blocks->Weights() : std::map<std::string, torch::Tensor>{});
   if (!t.rerank_layer.empty())
     AddRerankToSidecar(out, t.rerank_layer, t.rerank_shortlist, t.rerank_weight,
                        {{"what", t.rerank_layer + " of the exported graph, flattened and L2-normalised"}});
@@ -143,7 +141,8 @@ void RunNetworkMode(const NetworkModeOptions& n, const TrainOptions& o, DataSet&
   if (!n.caffemodel.empty()) {
     if (n.prototxt.empty()) throw std::runtime_error("--init-caffemodel needs --init-prototxt");
     loaded = LoadCaffe(net, n.prototxt, n.caffemodel);
-    if (loaded.empty()) throw std::runtime_error("no layer of " + n.caffemodel + " matches architecture " + n.arch_name);
+    if (loaded.empty())
+      throw std::runtime_error("no layer of " + n.caffemodel + " matches architecture " + n.arch_name);
     std::fprintf(stderr, "initialised %zu layers from %s\n", loaded.size(), n.caffemodel.c_str());
   }
   const auto t0 = std::chrono::steady_clock::now();
@@ -151,16 +150,16 @@ void RunNetworkMode(const NetworkModeOptions& n, const TrainOptions& o, DataSet&
   if (!n.resume) untrained = Validate(net, data);
   auto val = Train(net, data, o, n.resume);
   const double minutes = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() / 60;
-  nlohmann::json extra = {{"trained_by", "revisit-train"},
-                          {"training",
-                           Training(config, o, minutes,
-                                    {{"init", n.caffemodel.empty() ? "random" : fs::path(n.caffemodel).filename().string()},
-                                     {"layers_initialised", loaded},
-                                     {"trunk_lr_mult", o.trunk_lr_mult},
-                                     {"augment",
-                                      {{"photometric", o.augment.photometric}, {"geometric", o.augment.geometric}}}})},
-                          {"validation", ValidationJson(val)},
-                          {"validation_untrained", ValidationJson(untrained)}};
+  nlohmann::json extra = {
+      {"trained_by", "revisit-train"},
+      {"training",
+       Training(config, o, minutes,
+                {{"init", n.caffemodel.empty() ? "random" : fs::path(n.caffemodel).filename().string()},
+                 {"layers_initialised", loaded},
+                 {"trunk_lr_mult", o.trunk_lr_mult},
+                 {"augment", {{"photometric", o.augment.photometric}, {"geometric", o.augment.geometric}}}})},
+      {"validation", ValidationJson(val)},
+      {"validation_untrained", ValidationJson(untrained)}};
   if (fs::path(out).has_parent_path()) fs::create_directories(fs::path(out).parent_path());
   ExportModel(net, out, extra);
   std::fprintf(stderr, "wrote %s and %s\n", out.c_str(), revisit::inference::SidecarPathFor(out).c_str());

@@ -12,19 +12,19 @@ namespace revisit::train {
 
 // An ImageNet ONNX trunk (frozen, or its last nodes fine-tuned) whose features feed a trained head.
 struct TrunkModeOptions {
-  std::string trunk_onnx;                   // the ImageNet model
+  std::string trunk_onnx;                      // the ImageNet model
   std::string trunk_layer = "onnx_node!t120";  // its output layer feeding the head
-  std::string trunk_pool = "1x1";           // HxW average pooling before the head
-  std::string tune_from;                    // fine-tune the nodes after this tensor ("" = frozen)
-  std::string head_init = "pca";            // without pca_dims: "pca" or "random"
-  float whiten = 0.5f;                      // eigenvalue^-whiten scaling of the principal directions
-  int pca_dims = 0;                         // > 0: a dim x pca_dims map on that many principal directions
-  int aug_copies = 0;                       // augmented copies of each image described
-  int dim = 128;                            // descriptor floats
-  bool keep_best = false;                   // export the step with the best validation R@1
-  std::string rerank_layer;                 // the second stage for re-ranked search ("" = none)
-  int rerank_shortlist = 50;                // with rerank_layer: places re-ranked
-  float rerank_weight = 0.7f;               // with rerank_layer: the second stage's share
+  std::string trunk_pool = "1x1";              // HxW average pooling before the head
+  std::string tune_from;                       // fine-tune the nodes after this tensor ("" = frozen)
+  std::string head_init = "pca";               // without pca_dims: "pca" or "random"
+  float whiten = 0.5f;                         // eigenvalue^-whiten scaling of the principal directions
+  int pca_dims = 0;                            // > 0: a dim x pca_dims map on that many principal directions
+  int aug_copies = 0;                          // augmented copies of each image described
+  int dim = 128;                               // descriptor floats
+  bool keep_best = false;                      // export the step with the best validation R@1
+  std::string rerank_layer;                    // the second stage for re-ranked search ("" = none)
+  int rerank_shortlist = 50;                   // with rerank_layer: places re-ranked
+  float rerank_weight = 0.7f;                  // with rerank_layer: the second stage's share
 };
 
 // A whole LibTorch network (the paper's CaffeNet or a SqueezeNet trunk), trained end to end.

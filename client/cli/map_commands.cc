@@ -69,16 +69,21 @@ class MapList : public Command {
   }
   bool Parsed() const override { return sub_->parsed(); }
   int Run(Client* c) override {
-    auto maps = c->ListMaps();
+    const auto maps = c->ListMaps();
     if (json_) {
-      std::printf("%s\n", maps.dump().c_str());
+      nlohmann::ordered_json j = nlohmann::ordered_json::array();
+      for (const auto& m : maps)
+        j.push_back({{"name", m.name},
+                     {"places", m.places},
+                     {"traversals", m.traversals},
+                     {"model_compatible", m.model_compatible}});
+      std::printf("%s\n", j.dump().c_str());
       return 0;
     }
     std::printf("%-24s %10s %11s  %s\n", "map", "places", "traversals", "model");
     for (const auto& m : maps)
-      std::printf("%-24s %10lld %11lld  %s\n", Printable(m["name"].get<std::string>()).c_str(),
-                  m["places"].get<long long>(), m["traversals"].get<long long>(),
-                  m["model_compatible"].get<bool>() ? "ok" : "MISMATCH");
+      std::printf("%-24s %10lld %11lld  %s\n", Printable(m.name).c_str(), static_cast<long long>(m.places),
+                  static_cast<long long>(m.traversals), m.model_compatible ? "ok" : "MISMATCH");
     return 0;
   }
 

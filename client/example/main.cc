@@ -12,7 +12,9 @@ int main(int argc, char** argv) {
   try {
     revisit::client::Client c(argv[1], static_cast<uint16_t>(std::atoi(argv[2])));
     std::printf("%s\n", c.Hello("revisit-hello").dump().c_str());
-    std::printf("%s\n", c.ListMaps().dump().c_str());
+    const auto maps = c.ListMaps();
+    std::printf("%zu maps\n", maps.size());
+    for (const auto& m : maps) std::printf("%s: %lld places\n", m.name.c_str(), static_cast<long long>(m.places));
   } catch (const revisit::client::ClientError& e) {
     std::fprintf(stderr, "revisit-hello: %s: %s\n", e.code().c_str(), e.what());
     return 1;
