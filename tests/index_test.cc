@@ -58,16 +58,20 @@ TEST(PlaceIndex, matches_exact_search_with_unlimited_checks) {
     }
   }
   // The forest itself (approximate, 256 checks over 500 rows) finds the exact top hit for
-  // nearly every query.
+  // nearly every query. FLANN draws its splits from std::rand, whose sequence is not fixed for a
+  // test process (17 of 20 once, 18-20 usually): 400 queries make the rate stable (383-391 in five runs).
   PlaceIndex forest(dim, {4, 256});
   forest.Build(ids, rows.data(), n);
+  const int nq = 400;
+  auto many = RandomRows(nq, dim, 3);
   int agree = 0;
-  for (int q = 0; q < 20; ++q) {
-    auto got = forest.Search(&queries[q * dim], k);
+  for (int q = 0; q < nq; ++q) {
+    auto got = forest.Search(&many[q * dim], k);
     ASSERT_FALSE(got.empty());
-    agree += got[0].id == Exact(rows, ids, &queries[q * dim], dim)[0].second;
+    agree += got[0].id == Exact(rows, ids, &many[q * dim], dim)[0].second;
   }
-  EXPECT_GE(agree, 18);
+  RecordProperty("agree_of_400", agree);
+  EXPECT_GE(agree, nq * 90 / 100);
 }
 
 TEST(PlaceIndex, incremental_adds_are_searchable_and_exact) {
