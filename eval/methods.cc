@@ -390,13 +390,9 @@ class ReRankedMethod : public Method {
         d2[i] = index::Distance(&query_second[q * static_cast<size_t>(rr.dim)],
                                 stored[static_cast<size_t>(first[q][i].ref)]);
       }
-      const auto scores = index::FuseScores(d1, d2, rr.weight);
-      std::vector<size_t> order(n);
-      for (size_t i = 0; i < n; ++i) order[i] = i;
-      if (n >= 2)
-        std::stable_sort(order.begin(), order.end(), [&](size_t a, size_t b) { return scores[a] < scores[b]; });
+      const index::Reranking ranked = index::Rerank(d1, d2, rr.weight);
       for (size_t i = 0; i < n && r.rankings[q].size() < options.keep; ++i)
-        r.rankings[q].push_back({first[q][order[i]].ref, n >= 2 ? scores[order[i]] : first[q][order[i]].distance});
+        r.rankings[q].push_back({first[q][ranked.order[i]].ref, ranked.scores[ranked.order[i]]});
       for (size_t i = n; i < first[q].size() && r.rankings[q].size() < options.keep; ++i)
         r.rankings[q].push_back(first[q][i]);
     }
@@ -612,13 +608,9 @@ MethodResult FusedResult(const std::string& label, const MethodResult& base, con
       first[i] = order[q][i].distance;
       other[i] = second.distances[static_cast<size_t>(order[q][i].ref) * num_queries + q];
     }
-    // As the server: fewer than 2 shortlisted keep their distances and order.
-    const auto scores = n >= 2 ? index::FuseScores(first, other, weight) : first;
-    std::vector<size_t> idx(n);
-    for (size_t i = 0; i < n; ++i) idx[i] = i;
-    std::stable_sort(idx.begin(), idx.end(), [&](size_t a, size_t b) { return scores[a] < scores[b]; });
+    const index::Reranking ranked = index::Rerank(first, other, weight);
     for (size_t i = 0; i < n && r.rankings[q].size() < keep; ++i)
-      r.rankings[q].push_back({order[q][idx[i]].ref, scores[idx[i]]});
+      r.rankings[q].push_back({order[q][ranked.order[i]].ref, ranked.scores[ranked.order[i]]});
     for (size_t i = n; i < order[q].size() && r.rankings[q].size() < keep; ++i) r.rankings[q].push_back(order[q][i]);
   }
   return r;

@@ -97,4 +97,19 @@ std::vector<float> FuseScores(const std::vector<float>& first, const std::vector
   return scores;
 }
 
+Reranking Rerank(const std::vector<float>& first, const std::vector<float>& second, float weight) {
+  Reranking r;
+  r.order.resize(first.size());
+  for (size_t i = 0; i < first.size(); ++i) r.order[i] = i;
+  r.scores = first;
+  if (first.size() < 2 || second.size() != first.size()) return r;
+  std::vector<float> fused = FuseScores(first, second, weight);
+  for (float x : fused)
+    if (!std::isfinite(x)) return r;  // the first-stage order rather than an order by NaN
+  r.scores = std::move(fused);
+  std::stable_sort(r.order.begin(), r.order.end(), [&](size_t a, size_t b) { return r.scores[a] < r.scores[b]; });
+  r.reranked = true;
+  return r;
+}
+
 }  // namespace revisit::index

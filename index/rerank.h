@@ -44,4 +44,16 @@ float Distance(const float* query, const QuantizedVector& q);
 // score per candidate (see above). A list with fewer than 2 candidates scores 0.
 std::vector<float> FuseScores(const std::vector<float>& first, const std::vector<float>& second, float weight);
 
+// One shortlist re-ranked as revisitd re-ranks it (the server and revisit-eval both call this).
+// `first` holds the candidates' first-stage distances in ascending order, `second` their
+// second-stage distances. order: candidate indices, best first; scores[i]: what ranked candidate
+// i. With fewer than 2 candidates, or a fused score that is not finite, nothing is re-ranked:
+// the first-stage order and distances are kept and `reranked` is false.
+struct Reranking {
+  std::vector<size_t> order;
+  std::vector<float> scores;
+  bool reranked = false;
+};
+Reranking Rerank(const std::vector<float>& first, const std::vector<float>& second, float weight);
+
 }  // namespace revisit::index

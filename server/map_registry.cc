@@ -512,39 +512,27 @@ bool MapRegistry::Query(const std::string& map, const std::vector<float>& descri
   // after the index's) is not answered.
   nn.erase(std::remove_if(nn.begin(), nn.end(), [&](const index::Neighbor& n) { return !m->places.count(n.id); }),
            nn.end());
-  std::vector<float> scores;
+  // Re-ranked only when every shortlisted place has its second-stage vector (a map filled
+  // partly before the model had a second stage answers single-stage).
+  std::vector<float> first, other;
+  first.reserve(nn.size());
+  for (const auto& n : nn) first.push_back(n.distance);
   if (second) {
-    // Re-ranked only when every shortlisted place has its second-stage vector (a map filled
-    // partly before the model had a second stage answers single-stage).
-    std::vector<float> first, other;
-    first.reserve(nn.size());
     other.reserve(nn.size());
     for (const auto& n : nn) {
       auto it = m->rerank.find(n.id);
       if (it == m->rerank.end()) break;
-      first.push_back(n.distance);
       other.push_back(index::Distance(rerank->data(), it->second));
     }
-    if (first.size() == nn.size() && nn.size() >= 2) scores = index::FuseScores(first, other, rerank_.weight);
-    for (float x : scores)
-      if (!std::isfinite(x)) {
-        scores.clear();  // single-stage rather than an order by NaN
-        break;
-      }
   }
   // Best first by the score that ranks them; only the k kept become candidates.
-  std::vector<size_t> order(nn.size());
-  for (size_t i = 0; i < order.size(); ++i) order[i] = i;
-  if (!scores.empty())
-    std::stable_sort(order.begin(), order.end(), [&](size_t a, size_t b) { return scores[a] < scores[b]; });
+  const index::Reranking ranked = index::Rerank(first, other, rerank_.weight);
   out->clear();
-  for (size_t i : order) {
+  for (size_t i : ranked.order) {
     if (out->size() == static_cast<size_t>(spec.k)) break;
-    auto it = m->places.find(nn[i].id);
-    if (it != m->places.end())
-      out->push_back({it->second, nn[i].distance, scores.empty() ? nn[i].distance : scores[i]});
+    out->push_back({m->places.at(nn[i].id), nn[i].distance, ranked.scores[i]});
   }
-  if (reranked) *reranked = !scores.empty();
+  if (reranked) *reranked = ranked.reranked;
   return true;
 }
 
