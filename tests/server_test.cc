@@ -520,8 +520,7 @@ TEST_F(ServerTest, stale_index_is_rebuilt_and_foreign_model_maps_refused) {
   sqlite3* db;
   ASSERT_EQ(sqlite3_open(options_.db_path.c_str(), &db), SQLITE_OK);
   ASSERT_EQ(sqlite3_exec(db,
-                         "DELETE FROM places WHERE id = (SELECT MAX(id) FROM places WHERE map_id = (SELECT id FROM "
-                         "maps WHERE name='a'))",
+                         "DELETE FROM places WHERE seq = 7 AND map_id = (SELECT id FROM maps WHERE name='a')",
                          nullptr, nullptr, nullptr),
             SQLITE_OK);
   ASSERT_EQ(
