@@ -1,10 +1,13 @@
 #include "client/revisit_client.h"
 
-#include <chrono>
-#include <random>
-#include <thread>
+#include <poll.h>
 
+#include <algorithm>
+#include <chrono>
 #include <map>
+#include <random>
+#include <set>
+#include <thread>
 
 #include <boost/asio.hpp>
 #include <boost/asio/ssl.hpp>
@@ -19,6 +22,12 @@ namespace revisit::client {
 namespace asio = boost::asio;
 using proto::MessageType;
 
+namespace {
+constexpr const char* kConnectionFailed = "connection_failed";
+constexpr const char* kConnectionLost = "connection_lost";
+constexpr size_t kMaxFrameBytes = 1u << 30;  // the server bounds what it sends
+}  // namespace
+
 struct Client::Impl {
   asio::io_context io;
   asio::ip::tcp::socket socket{io};
@@ -28,11 +37,44 @@ struct Client::Impl {
   auto WithStream(F&& f) {
     return tls ? f(*tls) : f(socket);
   }
-  proto::FrameDecoder decoder{1u << 30};  // the server bounds what it sends
+  proto::FrameDecoder decoder{kMaxFrameBytes};
   uint32_t next_id = 1;
   int overload_retries = 8;  // resends of a request answered "overloaded", with backoff
   std::string token;         // sent in every hello
   std::minstd_rand jitter{std::random_device{}()};
+  std::vector<ServerAddress> servers;  // never empty
+  size_t current = 0;                  // the one connected (or last tried)
+  TlsOptions tls_options;
+
+  // Failing over needs somewhere else to go: with one server, nothing is retried.
+  bool failover() const { return servers.size() > 1; }
+  std::string Where() const { return servers[current].ToString(); }
+  std::string AllServers() const {
+    std::string out;
+    for (const auto& s : servers) out += (out.empty() ? "" : ", ") + s.ToString();
+    return out;
+  }
+
+  // A fresh connection to `s` (the decoder too); throws ClientError("connection_failed").
+  void ConnectTo(const ServerAddress& s);
+  // Connects to the servers in order from `first` (wrapping around, each tried once), saying
+  // hello with the token where there is one. With one server its own error is thrown; with
+  // several, "connection_failed" naming each and why it failed.
+  void ConnectAny(size_t first);
+  // The connection dropped (or its server is shutting down): on to the next server. `drops`
+  // counts the failovers since the last answer; past one per server, "connection_failed".
+  void Failover(int* drops) {
+    if (++*drops > static_cast<int>(servers.size()))
+      throw ClientError(kConnectionFailed, "every server (" + AllServers() +
+                                               ") dropped the connection or was shutting down before answering");
+    ConnectAny(current + 1);
+  }
+  // With failover, a connection its server closed while it was idle (e.g. a stopped server) is
+  // replaced before a request is sent on it, so that nothing is lost with it.
+  void ReplaceIfClosed(int* drops) {
+    if (failover() && PeerClosed()) Failover(drops);
+  }
+  bool PeerClosed();
 
   uint32_t Send(uint8_t type, const nlohmann::json& header, const std::string& body) {
     proto::Frame f;
@@ -43,15 +85,19 @@ struct Client::Impl {
     std::string bytes = proto::EncodeFrame(f);
     boost::system::error_code ec;
     WithStream([&](auto& stream) { return asio::write(stream, asio::buffer(bytes), ec); });
-    if (ec) throw ClientError("connection_lost", "cannot send to server: " + ec.message());
+    // Not written whole: the server cannot have taken the request, so it is always safe to resend.
+    if (ec) throw ClientError(kConnectionLost, "cannot send to server " + Where() + ": " + ec.message());
     return f.request_id;
   }
 
   // Keeps up to `window` requests in flight: send(i) sends item i and returns its request id;
   // answer(i, frame) receives its response. An error frame that answers no pending request
-  // (e.g. a framing error, id 0) ends the pipeline with a throw.
+  // (e.g. a framing error, id 0) ends the pipeline with a throw. With failover, resendable(i)
+  // says whether item i may be sent again after a connection dropped with it unanswered;
+  // otherwise it is answered with a "connection_failed" error frame made here.
   void Pipeline(size_t count, int window, const std::function<uint32_t(size_t)>& send,
-                const std::function<void(size_t, const proto::Frame&)>& answer);
+                const std::function<void(size_t, const proto::Frame&)>& answer,
+                const std::function<bool(size_t)>& resendable);
 
   proto::Frame Receive() {
     for (;;) {
@@ -63,13 +109,100 @@ struct Client::Impl {
       boost::system::error_code ec;
       size_t n = WithStream([&](auto& stream) { return stream.read_some(asio::buffer(buf), ec); });
       if (ec)
-        throw ClientError("connection_lost",
-                          "server closed the connection: " + ec.message() +
+        throw ClientError(kConnectionLost,
+                          "server " + Where() + " closed the connection: " + ec.message() +
                               (tls ? "" : " (a server that serves TLS closes plain connections: connect with TLS)"));
       decoder.Append(buf, n);
     }
   }
+
+  // The token's hello on a new connection; the server's refusal ("unauthorized") is thrown.
+  void SayHello() {
+    const uint32_t id = Send(uint8_t(MessageType::kHello),
+                             {{"client", "revisit-client"}, {"protocol", proto::kVersion}, {"token", token}}, {});
+    for (;;) {
+      proto::Frame f = Receive();
+      if (f.request_id != id && f.request_id != 0) continue;
+      if (f.type != static_cast<uint8_t>(MessageType::kError)) return;
+      auto h = nlohmann::json::parse(f.header, nullptr, false);
+      const std::string code = h.is_object() ? h.value("code", "internal") : "internal";
+      const std::string message = h.is_object() ? h.value("message", "unknown error") : "unknown error";
+      // A server on its way down counts as one that cannot be reached.
+      if (failover() && code == proto::errc::kShuttingDown)
+        throw ClientError(kConnectionFailed, Where() + " is shutting down");
+      throw ClientError(code, message);
+    }
+  }
 };
+
+std::string ServerAddress::ToString() const {
+  const bool v6 = host.find(':') != std::string::npos;
+  return (v6 ? "[" + host + "]" : host) + ":" + std::to_string(port);
+}
+
+void Client::Impl::ConnectTo(const ServerAddress& s) {
+  tls.reset();
+  boost::system::error_code ec;
+  socket.close(ec);
+  decoder = proto::FrameDecoder{kMaxFrameBytes};
+  const std::string where = s.ToString();
+  asio::ip::tcp::resolver resolver(io);
+  auto endpoints = resolver.resolve(s.host, std::to_string(s.port), ec);
+  if (!ec) asio::connect(socket, endpoints, ec);
+  if (ec) throw ClientError(kConnectionFailed, "cannot connect to " + where + ": " + ec.message());
+  socket.set_option(asio::ip::tcp::no_delay(true), ec);
+  if (!tls_options.enabled) return;
+  namespace ssl = asio::ssl;
+  if (!tls_context) {
+    auto ctx = std::make_unique<ssl::context>(ssl::context::tls_client);
+    ctx->set_options(ssl::context::default_workarounds | ssl::context::no_sslv2 | ssl::context::no_sslv3 |
+                     ssl::context::no_tlsv1 | ssl::context::no_tlsv1_1);
+    if (tls_options.ca_file.empty())
+      ctx->set_default_verify_paths(ec);
+    else
+      ctx->load_verify_file(tls_options.ca_file, ec);
+    if (ec)
+      throw ClientError(kConnectionFailed,
+                        "cannot load TLS CA certificates " + tls_options.ca_file + ": " + ec.message());
+    ctx->set_verify_mode(ssl::verify_peer);
+    tls_context = std::move(ctx);
+  }
+  const std::string name = tls_options.server_name.empty() ? s.host : tls_options.server_name;
+  tls = std::make_unique<ssl::stream<asio::ip::tcp::socket&>>(socket, *tls_context);
+  tls->set_verify_callback(ssl::host_name_verification(name), ec);
+  SSL_set_tlsext_host_name(tls->native_handle(), name.c_str());  // SNI
+  tls->handshake(ssl::stream_base::client, ec);
+  if (ec) throw ClientError(kConnectionFailed, "TLS handshake with " + where + " failed: " + ec.message());
+}
+
+void Client::Impl::ConnectAny(size_t first) {
+  std::string why;
+  for (size_t k = 0; k < servers.size(); ++k) {
+    current = (first + k) % servers.size();
+    try {
+      ConnectTo(servers[current]);
+      if (!token.empty()) SayHello();
+      return;
+    } catch (const ClientError& e) {
+      const bool unreachable = e.code() == kConnectionFailed || e.code() == kConnectionLost;
+      if (!failover() || !unreachable) throw;
+      why += std::string(why.empty() ? "" : "; ") + e.what();
+    }
+  }
+  throw ClientError(kConnectionFailed, "no server could be reached (" + AllServers() + "): " + why);
+}
+
+bool Client::Impl::PeerClosed() {
+  if (!socket.is_open()) return true;
+  pollfd p{socket.native_handle(), POLLIN | POLLRDHUP, 0};
+  if (::poll(&p, 1, 0) <= 0) return false;
+  if (p.revents & (POLLERR | POLLHUP | POLLRDHUP | POLLNVAL)) return true;
+  if (p.revents & POLLIN) {  // readable with nothing to read: the end of the stream
+    boost::system::error_code ec;
+    return socket.available(ec) == 0 || ec;
+  }
+  return false;
+}
 
 namespace {
 
@@ -149,94 +282,139 @@ UploadResult UploadResultOf(const nlohmann::json& h) {
   return r;
 }
 
+// Whether a request that may have reached the server may be sent again (to it or a replica):
+// reads, and uploads with a seq (a repeat is recognised as a duplicate).
+bool Resendable(uint8_t type, const nlohmann::json& header) {
+  switch (static_cast<MessageType>(type)) {
+    case MessageType::kHello:
+    case MessageType::kListMaps:
+    case MessageType::kMapInfo:
+    case MessageType::kStats:
+    case MessageType::kQuery:
+    case MessageType::kDescribe:
+    case MessageType::kQuerySequence: return true;
+    case MessageType::kUpload: {
+      auto seq = header.find("seq");
+      return seq != header.end() && seq->is_number_integer() && seq->get<int64_t>() >= 0;
+    }
+    default: return false;
+  }
+}
+
+bool IsShuttingDown(const proto::Frame& f) { return IsError(f) && ErrorOf(f).first == proto::errc::kShuttingDown; }
+
 }  // namespace
 
 void Client::Impl::Pipeline(size_t count, int window, const std::function<uint32_t(size_t)>& send,
-                            const std::function<void(size_t, const proto::Frame&)>& answer) {
+                            const std::function<void(size_t, const proto::Frame&)>& answer,
+                            const std::function<bool(size_t)>& resendable) {
   using Clock = std::chrono::steady_clock;
   std::map<uint32_t, size_t> pending;
   std::map<size_t, int> attempts;                     // item -> resends so far
   std::multimap<Clock::time_point, size_t> retry_at;  // items to resend, by when
+  std::set<size_t> resend;                            // items to send again at once (failover)
   size_t sent = 0;
-  while (sent < count || !pending.empty() || !retry_at.empty()) {
-    while (static_cast<int>(pending.size()) < std::max(1, window)) {
-      if (!retry_at.empty() && retry_at.begin()->first <= Clock::now()) {
-        const size_t i = retry_at.begin()->second;
-        retry_at.erase(retry_at.begin());
-        pending[send(i)] = i;
-      } else if (sent < count) {
-        pending[send(sent)] = sent;
-        ++sent;
-      } else {
-        break;
+  bool draining = false;  // the server answered shutting_down: nothing more is sent to it
+  int drops = 0;          // failovers since the last answer
+  ReplaceIfClosed(&drops);
+  while (sent < count || !pending.empty() || !retry_at.empty() || !resend.empty()) {
+    try {
+      if (draining && pending.empty()) {  // the old server answered all it had: move on
+        draining = false;
+        Failover(&drops);
+      }
+      while (!draining && static_cast<int>(pending.size()) < std::max(1, window)) {
+        size_t i;
+        if (!resend.empty()) {
+          i = *resend.begin();
+          resend.erase(resend.begin());
+        } else if (!retry_at.empty() && retry_at.begin()->first <= Clock::now()) {
+          i = retry_at.begin()->second;
+          retry_at.erase(retry_at.begin());
+        } else if (sent < count) {
+          i = sent++;
+        } else {
+          break;
+        }
+        try {
+          pending[send(i)] = i;
+        } catch (const ClientError& e) {
+          if (e.code() == kConnectionLost) resend.insert(i);  // not sent whole
+          throw;
+        }
+      }
+      if (pending.empty()) {  // only resends are left, none due yet
+        if (!draining && resend.empty()) std::this_thread::sleep_until(retry_at.begin()->first);
+        continue;
+      }
+      proto::Frame f = Receive();
+      auto it = pending.find(f.request_id);
+      if (it == pending.end()) {
+        if (IsError(f)) {
+          auto [code, message] = ErrorOf(f);
+          throw ClientError(code, message);
+        }
+        continue;  // stale answer
+      }
+      const size_t i = it->second;
+      pending.erase(it);
+      // The server is stopping and did nothing with this request: a replica takes it, and the
+      // rest, once this server has answered what it is still working on.
+      if (failover() && IsShuttingDown(f)) {
+        resend.insert(i);
+        draining = true;
+        continue;
+      }
+      drops = 0;
+      // A full server queue refused the request before doing anything: resend it later
+      // (5 ms, 10 ms, ... up to 640 ms apart) instead of reporting a failure.
+      if (IsError(f) && ErrorOf(f).first == "overloaded" && attempts[i] < overload_retries) {
+        const int n = attempts[i]++;
+        // Jitter (50-100% of the step) so that requests refused together do not return together.
+        const double step = 5 << std::min(n, 7);
+        const double ms = step * std::uniform_real_distribution<double>(0.5, 1.0)(jitter);
+        retry_at.emplace(Clock::now() + std::chrono::microseconds(static_cast<int64_t>(ms * 1000)), i);
+        continue;
+      }
+      answer(i, f);
+    } catch (const ClientError& e) {
+      if (!failover() || e.code() != kConnectionLost) throw;
+      // The connection dropped with `pending` unanswered: those safe to repeat go to the next
+      // server, the others are reported as failed (they may or may not have been done).
+      const std::string where = Where();
+      std::set<size_t> lost;
+      for (const auto& [id, i] : pending) lost.insert(i);
+      pending.clear();
+      draining = false;
+      Failover(&drops);
+      for (size_t i : lost) {
+        if (resendable(i)) {
+          resend.insert(i);
+        } else {
+          answer(i, proto::MakeError(0, kConnectionFailed,
+                                     where + " dropped the connection before answering; not resent, as it may "
+                                             "have been done (an upload without a seq)"));
+        }
       }
     }
-    if (pending.empty()) {  // only resends are left, none due yet
-      std::this_thread::sleep_until(retry_at.begin()->first);
-      continue;
-    }
-    proto::Frame f = Receive();
-    auto it = pending.find(f.request_id);
-    if (it == pending.end()) {
-      if (IsError(f)) {
-        auto [code, message] = ErrorOf(f);
-        throw ClientError(code, message);
-      }
-      continue;  // stale answer
-    }
-    const size_t i = it->second;
-    pending.erase(it);
-    // A full server queue refused the request before doing anything: resend it later
-    // (5 ms, 10 ms, ... up to 640 ms apart) instead of reporting a failure.
-    if (IsError(f) && ErrorOf(f).first == "overloaded" && attempts[i] < overload_retries) {
-      const int n = attempts[i]++;
-      // Jitter (50-100% of the step) so that requests refused together do not return together.
-      const double step = 5 << std::min(n, 7);
-      const double ms = step * std::uniform_real_distribution<double>(0.5, 1.0)(jitter);
-      retry_at.emplace(Clock::now() + std::chrono::microseconds(static_cast<int64_t>(ms * 1000)), i);
-      continue;
-    }
-    answer(i, f);
   }
 }
 
 void Client::SetOverloadRetries(int retries) { impl_->overload_retries = std::max(0, retries); }
 
 Client::Client(const std::string& host, uint16_t port, const TlsOptions& tls, const std::string& token)
+    : Client(std::vector<ServerAddress>{{host, port}}, tls, token) {}
+
+Client::Client(std::vector<ServerAddress> servers, const TlsOptions& tls, const std::string& token)
     : impl_(std::make_unique<Impl>()) {
-  Connect(host, port, tls);
+  if (servers.empty()) throw ClientError("bad_request", "no server to connect to");
+  impl_->servers = std::move(servers);
+  impl_->tls_options = tls;
   impl_->token = token;
-  if (!token.empty()) Hello();
+  impl_->ConnectAny(0);
 }
 
-void Client::Connect(const std::string& host, uint16_t port, const TlsOptions& tls) {
-  const std::string where = host + ":" + std::to_string(port);
-  boost::system::error_code ec;
-  asio::ip::tcp::resolver resolver(impl_->io);
-  auto endpoints = resolver.resolve(host, std::to_string(port), ec);
-  if (!ec) asio::connect(impl_->socket, endpoints, ec);
-  if (ec) throw ClientError("connection_failed", "cannot connect to " + where + ": " + ec.message());
-  impl_->socket.set_option(asio::ip::tcp::no_delay(true), ec);
-  if (!tls.enabled) return;
-  namespace ssl = asio::ssl;
-  impl_->tls_context = std::make_unique<ssl::context>(ssl::context::tls_client);
-  auto& ctx = *impl_->tls_context;
-  ctx.set_options(ssl::context::default_workarounds | ssl::context::no_sslv2 | ssl::context::no_sslv3 |
-                  ssl::context::no_tlsv1 | ssl::context::no_tlsv1_1);
-  if (tls.ca_file.empty())
-    ctx.set_default_verify_paths(ec);
-  else
-    ctx.load_verify_file(tls.ca_file, ec);
-  if (ec)
-    throw ClientError("connection_failed", "cannot load TLS CA certificates " + tls.ca_file + ": " + ec.message());
-  ctx.set_verify_mode(ssl::verify_peer);
-  const std::string name = tls.server_name.empty() ? host : tls.server_name;
-  ctx.set_verify_callback(ssl::host_name_verification(name));
-  impl_->tls = std::make_unique<ssl::stream<asio::ip::tcp::socket&>>(impl_->socket, ctx);
-  SSL_set_tlsext_host_name(impl_->tls->native_handle(), name.c_str());  // SNI
-  impl_->tls->handshake(ssl::stream_base::client, ec);
-  if (ec) throw ClientError("connection_failed", "TLS handshake with " + where + " failed: " + ec.message());
-}
+std::string Client::server() const { return impl_->Where(); }
 
 Client::~Client() = default;
 Client::Client(Client&&) noexcept = default;
@@ -249,15 +427,38 @@ std::pair<nlohmann::json, std::string> RawCall(Client& client, uint8_t type, con
 
 std::pair<nlohmann::json, std::string> Client::Call(uint8_t type, const nlohmann::json& header,
                                                     const std::string& body) {
-  const uint32_t id = impl_->Send(type, header, body);
+  Impl& m = *impl_;
+  int drops = 0;
   for (;;) {
-    proto::Frame f = impl_->Receive();
-    if (f.request_id != id && !(IsError(f) && f.request_id == 0)) continue;  // stale answer
-    if (IsError(f)) {
-      auto [code, message] = ErrorOf(f);
-      throw ClientError(code, message);
+    m.ReplaceIfClosed(&drops);
+    bool sent = false;
+    try {
+      const uint32_t id = m.Send(type, header, body);
+      sent = true;
+      proto::Frame f;
+      do f = m.Receive();
+      while (f.request_id != id && !(IsError(f) && f.request_id == 0));  // skips stale answers
+      if (IsError(f)) {
+        auto [code, message] = ErrorOf(f);
+        // The server is stopping and did nothing with the request: a replica takes it.
+        if (m.failover() && f.request_id == id && code == proto::errc::kShuttingDown) {
+          m.Failover(&drops);
+          continue;
+        }
+        throw ClientError(code, message);
+      }
+      return {HeaderOf(f), std::move(f.body)};
+    } catch (const ClientError& e) {
+      if (!m.failover() || e.code() != kConnectionLost) throw;
+      const std::string where = m.Where();
+      m.Failover(&drops);
+      if (sent && !Resendable(type, header))
+        throw ClientError(kConnectionFailed, where + " dropped the connection before answering a " +
+                                                 proto::MessageName(type) +
+                                                 " request; it is not resent, as it may have been done (now "
+                                                 "connected to " +
+                                                 m.Where() + ")");
     }
-    return {HeaderOf(f), std::move(f.body)};
   }
 }
 
@@ -300,13 +501,17 @@ UploadResult Client::Upload(const std::string& map, const PlaceUpload& p) {
 
 void Client::UploadMany(const std::string& map, size_t count, const std::function<PlaceUpload(size_t)>& next,
                         const std::function<void(size_t, const UploadResult&)>& done, int window) {
+  std::map<size_t, PlaceUpload> unanswered;  // kept for resends
   impl_->Pipeline(
       count, window,
       [&](size_t i) {
-        PlaceUpload p = next(i);
+        auto it = unanswered.find(i);
+        if (it == unanswered.end()) it = unanswered.emplace(i, next(i)).first;
+        const PlaceUpload& p = it->second;
         return impl_->Send(uint8_t(MessageType::kUpload), UploadHeader(map, p), p.image);
       },
       [&](size_t i, const proto::Frame& f) {
+        unanswered.erase(i);
         UploadResult r;
         if (IsError(f)) {
           std::tie(r.error_code, r.error_message) = ErrorOf(f);
@@ -314,7 +519,8 @@ void Client::UploadMany(const std::string& map, size_t count, const std::functio
           r = UploadResultOf(HeaderOf(f));
         }
         done(i, r);
-      });
+      },
+      [&](size_t i) { return unanswered.at(i).seq >= 0; });
 }
 
 std::vector<Candidate> Client::Query(const std::string& map, const std::string& image, const QueryOptions& o) {
@@ -343,7 +549,8 @@ std::vector<QueryResult> Client::QueryMany(const std::string& map, size_t count,
           r.ok = true;
           r.candidates = Candidates(HeaderOf(f));
         }
-      });
+      },
+      [](size_t) { return true; });
   return out;
 }
 
@@ -360,6 +567,23 @@ std::pair<std::string, uint16_t> ParseServerAddress(const std::string& address) 
   if (!proto::ParseAddress(address, proto::kDefaultPort, /*allow_port_zero=*/false, &host, &port))
     throw ClientError("bad_request", "bad server address '" + address + "' (want HOST:PORT)");
   return {host, port};
+}
+
+std::vector<ServerAddress> ParseServerList(const std::string& list) {
+  std::vector<ServerAddress> out;
+  size_t from = 0;
+  for (;;) {
+    const size_t comma = std::min(list.find(',', from), list.size());
+    std::string entry = list.substr(from, comma - from);
+    entry.erase(0, entry.find_first_not_of(" \t"));
+    entry.erase(entry.find_last_not_of(" \t") + 1);
+    if (entry.empty())
+      throw ClientError("bad_request", "bad server list '" + list + "': an empty entry (want HOST:PORT,HOST:PORT,...)");
+    auto [host, port] = ParseServerAddress(entry);
+    out.push_back({host, port});
+    if (comma == list.size()) return out;
+    from = comma + 1;
+  }
 }
 
 SequenceResult Client::QuerySequence(const std::string& map, const std::vector<SequenceFrame>& frames,
@@ -392,7 +616,8 @@ SequenceResult Client::QuerySequence(const std::string& map, const std::vector<S
           throw ClientError("protocol_error", "query_sequence answer does not carry one descriptor per frame");
         for (size_t i = 0; i < frames.size(); ++i)
           r.descriptors.emplace_back(all.begin() + i * dim, all.begin() + (i + 1) * dim);
-      });
+      },
+      [](size_t) { return true; });
   return r;
 }
 

@@ -8,6 +8,9 @@
 // Every failure throws ClientError with the server's stable error code (see PROTOCOL.md) or a
 // client-side code ("connection_failed", "connection_lost", "protocol_error"). A Client is
 // not thread-safe: use one per thread (connections are cheap).
+//
+// Several replicas: Client(ParseServerList("a:7878,b:7878")) fails over between them (see
+// the constructor).
 #pragma once
 
 #include <cstdint>
@@ -134,16 +137,43 @@ struct TlsOptions {
   std::string server_name;
 };
 
+// One revisitd to connect to.
+struct ServerAddress {
+  std::string host;
+  uint16_t port = 0;
+  std::string ToString() const;  // "HOST:PORT", an IPv6 host in brackets
+};
+
 class Client {
  public:
   // Connects (TCP, and TLS when tls.enabled). Throws ClientError("connection_failed", ...),
   // also when the TLS handshake or the certificate check fails. With a `token` (for a server
   // started with --auth-file) the connection says hello with it at once, and throws the
-  // server's "unauthorized" when it is refused.
+  // server's "unauthorized" when it is refused. A lost connection is not retried: calls throw
+  // "connection_lost".
   Client(const std::string& host, uint16_t port, const TlsOptions& tls = {}, const std::string& token = {});
+  // Replicas serving the same maps, tried in order: connects to the first that answers. With
+  // one server this is the constructor above. With several, a connection that is refused,
+  // reset or closed (or fails TLS), and a server answering "shutting_down", make the client
+  // connect to the next server (wrapping around, each tried once per failure, the one that
+  // failed last), say hello again with the token, and resend what was not answered:
+  //  - a request answered "shutting_down", or not sent whole, whatever it is (nothing was done);
+  //  - a request in flight when the connection dropped, only when repeating it is safe: hello,
+  //    list_maps, map_info, stats, query, query_sequence, describe, and uploads with seq >= 0
+  //    (the server takes a repeat of the same seq and image as a duplicate). Any other (create,
+  //    delete or redescribe a map, delete places, an upload with seq < 0) may or may not have
+  //    been done: it fails with "connection_failed" (in UploadMany that place alone is reported
+  //    so; the others go on), and the client is already connected to the next server.
+  // When no server can be reached, or the same requests were dropped by as many connections
+  // as there are servers, "connection_failed" is thrown naming every server tried. A server
+  // that refuses the token still throws "unauthorized". `servers` must not be empty.
+  explicit Client(std::vector<ServerAddress> servers, const TlsOptions& tls = {}, const std::string& token = {});
   ~Client();
   Client(Client&&) noexcept;
   Client& operator=(Client&&) noexcept;
+
+  // The server connected now ("HOST:PORT"); after a failover, the one that took over.
+  std::string server() const;
 
   // Sends hello (with the connection's token, if any). Returns the server's answer.
   nlohmann::json Hello(const std::string& client_name = "revisit-client");
@@ -167,9 +197,11 @@ class Client {
   // requests spread out); only then is "overloaded" reported. Default 8; 0 = never.
   void SetOverloadRetries(int retries);
 
-  // Uploads `count` places produced by `next(i)` with up to `window` requests in flight.
-  // `done(i, result)` is called for each as its answer arrives (any order). Per-place failures
-  // are reported there, not thrown; connection failures throw.
+  // Uploads `count` places produced by `next(i)` (called once per place) with up to `window`
+  // requests in flight. `done(i, result)` is called once for each as its answer arrives (any
+  // order). Per-place failures are reported there, not thrown; connection failures throw (with
+  // several servers, after failing over as the constructor says: give places a seq to make
+  // every upload in flight safe to resend).
   void UploadMany(const std::string& map, size_t count, const std::function<PlaceUpload(size_t)>& next,
                   const std::function<void(size_t, const UploadResult&)>& done, int window = 16);
 
@@ -194,7 +226,6 @@ class Client {
   // Sends one request and waits for its answer: {header JSON, body}; throws ClientError on an
   // error frame. (client/raw_call.h lets tests send anything.)
   std::pair<nlohmann::json, std::string> Call(uint8_t type, const nlohmann::json& header, const std::string& body = {});
-  void Connect(const std::string& host, uint16_t port, const TlsOptions& tls);
   struct Impl;
   std::unique_ptr<Impl> impl_;
 };
@@ -226,7 +257,11 @@ class SequenceWindow {
   std::vector<std::vector<float>> past_;  // oldest first
 };
 
-// Parses "HOST:PORT" (or "HOST", default port). Throws ClientError("bad_request") otherwise.
+// Parses "HOST:PORT" (or "HOST", default port; an IPv6 host in brackets: "[::1]:7878"). Throws
+// ClientError("bad_request") otherwise.
 std::pair<std::string, uint16_t> ParseServerAddress(const std::string& address);
+// Parses a comma-separated list of such addresses ("a:7878,b:7878,[::1]:7878"; spaces around
+// the commas are allowed). Throws ClientError("bad_request") for a bad or empty entry.
+std::vector<ServerAddress> ParseServerList(const std::string& list);
 
 }  // namespace revisit::client

@@ -9,6 +9,7 @@ const char* StatusCodeName(StatusCode code) {
     case StatusCode::kExists: return "exists";
     case StatusCode::kSeqTaken: return "seq_taken";
     case StatusCode::kStorageError: return "storage_error";
+    case StatusCode::kUnavailable: return "unavailable";
     case StatusCode::kCorrupt: return "corrupt";
     case StatusCode::kCancelled: return "cancelled";
     case StatusCode::kFailed: return "failed";

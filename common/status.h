@@ -14,12 +14,13 @@ enum class StatusCode {
   kExists,        // a map of that name exists
   kSeqTaken,      // the traversal already has a place at that seq
   kStorageError,  // the database failed; nothing was half-written
+  kUnavailable,   // the database cannot be reached (a PostgreSQL server down); nothing was written
   kCorrupt,       // stored data failed its checks (an index blob stale, foreign or damaged)
   kCancelled,     // stopped before it finished (shutdown, the map deleted)
   kFailed,        // another failure, which the message describes
 };
 
-// "ok", "not_found", "exists", "seq_taken", "storage_error", "corrupt", "cancelled", "failed".
+// "ok", "not_found", "exists", "seq_taken", "storage_error", "unavailable", "corrupt", "cancelled", "failed".
 const char* StatusCodeName(StatusCode code);
 
 struct Status {

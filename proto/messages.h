@@ -54,6 +54,7 @@ inline constexpr const char* kShuttingDown = "shutting_down";
 inline constexpr const char* kUnauthorized = "unauthorized";  // reserved: missing/bad token
 inline constexpr const char* kForbidden = "forbidden";        // reserved: no right on this map
 inline constexpr const char* kStorage = "storage_error";      // database failure; nothing half-written
+inline constexpr const char* kUnavailable = "unavailable";    // the database cannot be reached: retry later
 inline constexpr const char* kInternal = "internal";
 }  // namespace errc
 

@@ -23,7 +23,15 @@ int main(int argc, char** argv) {
   app.set_version_flag("--version", REVISIT_VERSION);
   app.set_config("--config", "", "TOML config file; its keys are these options' long names (command-line flags win)");
   app.add_option("--listen", listen, "HOST:PORT to listen on (port 0 = any free port)")->capture_default_str();
-  app.add_option("--db", o.db_path, "SQLite database file (created with its folder if missing)")->capture_default_str();
+  app.add_option("--db", o.db_path,
+                 "SQLite database file (created with its folder if missing), or a PostgreSQL URI "
+                 "(postgresql://user@host:port/dbname) shared by several revisitd replicas; a password comes from "
+                 "the URI, PGPASSFILE or PGPASSWORD and is never logged")
+      ->capture_default_str();
+  app.add_option("--follow-poll-ms", o.follow_poll_ms,
+                 "PostgreSQL: read the change log at least this often (ms), besides when notified of a change")
+      ->capture_default_str()
+      ->check(CLI::Range(10, 60000));
   app.add_option("--model", o.model_path, "model file (.onnx, or .caffemodel); its JSON sidecar sits beside it")
       ->capture_default_str();
   app.add_option("--io-threads", o.io_threads, "socket I/O threads")->capture_default_str();

@@ -23,6 +23,7 @@ Error FromStatus(const Status& s) {
     case StatusCode::kSeqTaken: return {errc::kPlaceExists, s.message};
     case StatusCode::kCancelled: return {errc::kShuttingDown, s.message};
     case StatusCode::kStorageError: return {errc::kStorage, s.message};
+    case StatusCode::kUnavailable: return {errc::kUnavailable, s.message};
     case StatusCode::kOk:
     case StatusCode::kCorrupt:
     case StatusCode::kFailed: break;
@@ -76,18 +77,30 @@ MapRegistry::MapRegistry(storage::Database* db, std::string model_identity, int 
       rerank_tag_(index::RerankTag(model_identity_, rerank.layer, rerank.dim)) {}
 
 bool MapRegistry::LoadAll(std::string* error) {
+  std::lock_guard<std::mutex> lock(catchup_mu_);
+  // The change log's position first: whatever commits while the maps are read comes after it,
+  // and applying a change twice changes nothing.
+  int64_t change = 0;
+  Status s = db_->LatestChange(&change);
+  if (!s.ok) {
+    *error = s.message;
+    return false;
+  }
   for (const auto& row : db_->ListMaps())
-    if (!LoadMap(row, error)) return false;
+    if (!LoadMap(row, error, change)) return false;
+  applied_change_ = change;
+  applied_change_seen_ = change;
   return true;
 }
 
-bool MapRegistry::LoadMap(const storage::MapRow& row, std::string* error) {
+bool MapRegistry::LoadMap(const storage::MapRow& row, std::string* error, int64_t change) {
   const auto started = std::chrono::steady_clock::now();
   auto since = [](std::chrono::steady_clock::time_point t) {
     return std::to_string(std::chrono::duration<double>(std::chrono::steady_clock::now() - t).count()).substr(0, 5);
   };
   auto m = std::make_shared<MapState>();
   m->row = row;
+  m->last_change = change;
   m->compatible = row.model_identity == model_identity_ && row.dim == dim_;
   m->index = std::make_unique<index::PlaceIndex>(row.dim, index_options_);
   std::vector<storage::PlaceRow> places;
@@ -111,7 +124,7 @@ bool MapRegistry::LoadMap(const storage::MapRow& row, std::string* error) {
     std::string why, seconds;
   };
   std::future<Loaded> loading;
-  if (m->compatible) {
+  if (m->compatible && !places.empty()) {
     loading = std::async(std::launch::async, [&] {
       const auto t = std::chrono::steady_clock::now();
       Loaded r;
@@ -157,6 +170,8 @@ bool MapRegistry::LoadMap(const storage::MapRow& row, std::string* error) {
              "…, this server runs " + model_identity_.substr(0, 12) +
              "…): it stays stored but refuses uploads and queries (model_mismatch) until served by its own model");
     m->index_state = "not loaded: model mismatch";
+  } else if (places.empty()) {
+    m->index_state = "empty";
   } else {
     const Loaded r = loading.get();
     if (r.ok) {
@@ -175,8 +190,14 @@ bool MapRegistry::LoadMap(const storage::MapRow& row, std::string* error) {
       SaveIndex(*m);
     }
   }
-  std::unique_lock<std::shared_mutex> lock(mu_);
-  maps_[row.name] = std::move(m);
+  std::shared_ptr<MapState> replaced;
+  {
+    std::unique_lock<std::shared_mutex> lock(mu_);
+    auto& slot = maps_[row.name];
+    replaced = std::move(slot);
+    slot = std::move(m);
+  }
+  if (replaced) replaced->deleted = true;  // a writer that found it gives up (unknown_map)
   return true;
 }
 
@@ -207,29 +228,19 @@ bool MapRegistry::Create(const std::string& name, Error* error, bool keep_images
     *error = FromStatus(s);
     return false;
   }
-  auto m = std::make_shared<MapState>();
-  m->row = row;
-  m->index = std::make_unique<index::PlaceIndex>(dim_, index_options_);
-  m->index_state = "empty";
-  std::unique_lock<std::shared_mutex> lock(mu_);
-  maps_[name] = std::move(m);
+  CatchUp();  // lists it; a failure here is retried by the next CatchUp (the map is stored)
   return true;
 }
 
 bool MapRegistry::Delete(const std::string& name, Error* error) {
   auto m = Find(name, error, false);
   if (!m) return false;
-  std::lock_guard<std::mutex> w(m->write_mu);  // no upload half-way through (lock order: write_mu, then mu_)
-  if (!StillListed(name, m, error)) return false;
   storage::Status s = db_->DeleteMap(name);
   if (!s.ok) {
     *error = FromStatus(s);
     return false;
   }
-  m->deleted = true;
-  std::unique_lock<std::shared_mutex> lock(mu_);
-  auto it = maps_.find(name);
-  if (it != maps_.end() && it->second == m) maps_.erase(it);
+  CatchUp();  // unlists it
   return true;
 }
 
@@ -377,40 +388,38 @@ bool MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, cons
     *error = {errc::kBadRequest, "invalid traversal name '" + place.traversal + "'"};
     return false;
   }
-  std::lock_guard<std::mutex> w(m->write_mu);
   if (!StillListed(map, m, error)) return false;
   place.map_id = m->row.id;
-  // Under write_mu: no other upload to this map can store the same seq in between.
   if (!CheckRetryIn(*m, map, place, stored, duplicate, error, &descriptor)) return false;
   if (*duplicate) return true;
-  if (place.seq < 0) {
-    std::shared_lock<std::shared_mutex> ml(m->mu);
-    auto it = m->next_seq.find(place.traversal);
-    place.seq = it == m->next_seq.end() ? 0 : it->second;
-  }
   std::optional<index::QuantizedVector> second;
   std::string second_bytes;
   if (rerank_.dim > 0 && rerank && rerank->size() == static_cast<size_t>(rerank_.dim)) {
     second = index::Quantize(rerank->data(), rerank->size());
     second_bytes = index::Encode(*second, rerank_tag_);
   }
+  // seq < 0: the database gives the next seq of the traversal. The database keeps one place
+  // per (traversal, seq): a concurrent upload of the same place (on this server or another
+  // replica) that committed first makes this one a retry, checked against it once applied.
   storage::Status s = db_->AddPlace(&place, descriptor.data(), m->row.dim, m->row.keep_images ? image : nullptr,
                                     second ? &second_bytes : nullptr);
+  if (!s.ok && s.code == StatusCode::kSeqTaken) {
+    CatchUp();
+    if (!CheckRetryIn(*m, map, place, stored, duplicate, error, &descriptor)) return false;
+    if (*duplicate) return true;
+  }
   if (!s.ok) {
-    *error = FromStatus(s);
+    *error =
+        s.code == StatusCode::kNotFound ? Error{errc::kUnknownMap, "map '" + map + "' was deleted"} : FromStatus(s);
     return false;
   }
-  m->index->Add(place.id, descriptor.data());
   {
-    std::unique_lock<std::shared_mutex> ml(m->mu);
-    if (second && rerank_.serve) m->rerank[place.id] = std::move(*second);
-    auto& next = m->next_seq[place.traversal];
-    next = std::max(next, place.seq + 1);
-    m->by_seq.emplace(std::make_pair(place.traversal, place.seq), place.id);
-    m->places[place.id] = place;
-    m->positions[place.id] = PositionOf(place);
+    std::lock_guard<std::mutex> lock(pending_mu_);
+    pending_[place.id] = Pending{place, descriptor, rerank_.serve ? std::move(second) : std::nullopt};
   }
-  m->dirty = true;
+  // Searchable before the client hears of it. The place is committed either way: should the
+  // change log not be readable now, the next CatchUp (the next write, or the follower) applies it.
+  CatchUp();
   *stored = place;
   return true;
 }
@@ -419,7 +428,6 @@ bool MapRegistry::DeletePlaces(const std::string& map, const std::string& traver
                                int64_t* deleted, Error* error) {
   auto m = Find(map, error, false);
   if (!m) return false;
-  std::lock_guard<std::mutex> w(m->write_mu);
   if (!StillListed(map, m, error)) return false;
   std::vector<int64_t> ids;
   storage::Status s = db_->DeletePlaces(m->row.id, traversal, seq, &ids);
@@ -428,29 +436,7 @@ bool MapRegistry::DeletePlaces(const std::string& map, const std::string& traver
         s.code == StatusCode::kNotFound ? Error{errc::kUnknownPlace, "map '" + map + "': " + s.message} : FromStatus(s);
     return false;
   }
-  const std::set<int64_t> gone(ids.begin(), ids.end());
-  m->index->Remove([&](int64_t id) { return gone.count(id) > 0; });
-  {
-    std::unique_lock<std::shared_mutex> ml(m->mu);
-    for (int64_t id : ids) {
-      auto it = m->places.find(id);
-      if (it == m->places.end()) continue;
-      auto bs = m->by_seq.find({it->second.traversal, it->second.seq});
-      if (bs != m->by_seq.end() && bs->second == id) m->by_seq.erase(bs);
-      m->places.erase(it);
-      m->positions.erase(id);
-      m->rerank.erase(id);
-    }
-    // The traversal's next seq follows its last remaining place.
-    int64_t next = -1;
-    for (const auto& [id, p] : m->places)
-      if (p.traversal == traversal) next = std::max(next, p.seq + 1);
-    if (next < 0)
-      m->next_seq.erase(traversal);
-    else
-      m->next_seq[traversal] = next;
-  }
-  m->dirty = true;
+  CatchUp();  // takes them out of the index
   *deleted = static_cast<int64_t>(ids.size());
   log_(LogLevel::kInfo, "map '" + map + "': deleted " + std::to_string(ids.size()) + " place(s) of traversal '" +
                             traversal + "'" + (seq ? " at seq " + std::to_string(*seq) : std::string()));
@@ -639,6 +625,15 @@ bool MapRegistry::SaveIndex(MapState& m) {
   if (generation == m.saved_generation && rows >= m.saved_rows &&
       rows - m.saved_rows <= std::max(kUnsavedTail, m.saved_rows / 10))
     return false;
+  if (db_->shared()) {
+    // Another replica may have saved this map as of the same change: nothing to do.
+    int64_t saved_change = 0;
+    if (db_->IndexBlobChange(m.row.id, &saved_change).ok && saved_change > 0 && saved_change >= m.last_change) {
+      m.saved_generation = generation;
+      m.saved_rows = rows;
+      return false;
+    }
+  }
   std::string blob;
   try {
     blob = m.index->Serialize();
@@ -647,7 +642,11 @@ bool MapRegistry::SaveIndex(MapState& m) {
     log_(LogLevel::kWarning, "map '" + m.row.name + "': cannot serialise index: " + e.what());
     return false;
   }
-  storage::Status s = db_->SaveIndexBlob(m.row.id, blob);
+  storage::Status s = db_->SaveIndexBlob(m.row.id, blob, m.last_change);
+  if (!s.ok && s.code == StatusCode::kExists) {
+    m.dirty = true;  // another replica is saving it now; checked again at the next save
+    return false;
+  }
   if (!s.ok) {
     m.dirty = true;
     log_(LogLevel::kWarning, "map '" + m.row.name + "': cannot save index: " + s.message);
@@ -673,7 +672,10 @@ int MapRegistry::SaveDirtyIndexes() {
   return saved;
 }
 
-MapRegistry::~MapRegistry() { StopJobs(); }
+MapRegistry::~MapRegistry() {
+  StopFollowing();
+  StopJobs();
+}
 
 void MapRegistry::StopJobs() {
   stopping_jobs_ = true;
@@ -805,6 +807,250 @@ void MapRegistry::RunRedescribe(std::shared_ptr<MapState> m, DescribeFn describe
   m->redescribing = false;
   log_(LogLevel::kInfo, "map '" + m->row.name + "': re-described " + std::to_string(keep_ids.size()) +
                             " places; it is served by the running model now");
+  CatchUp();  // the change it logged (the switch above already made here)
+}
+
+// ---- Following the change log ----
+
+int64_t MapRegistry::applied_change() { return applied_change_seen_; }
+
+std::shared_ptr<MapRegistry::MapState> MapRegistry::Listed(const std::string& name, int64_t id) {
+  std::shared_lock<std::shared_mutex> lock(mu_);
+  auto it = maps_.find(name);
+  if (it == maps_.end() || it->second->row.id != id) return nullptr;
+  return it->second;
+}
+
+void MapRegistry::Unlist(const std::shared_ptr<MapState>& m) {
+  std::lock_guard<std::mutex> w(m->write_mu);  // no index save or re-describe switch half-way
+  m->deleted = true;
+  std::unique_lock<std::shared_mutex> lock(mu_);
+  auto it = maps_.find(m->row.name);
+  if (it != maps_.end() && it->second == m) maps_.erase(it);
+}
+
+bool MapRegistry::CatchUp(std::string* error) {
+  std::lock_guard<std::mutex> lock(catchup_mu_);
+  constexpr size_t kPage = 4096;
+  std::vector<storage::Change> changes;
+  for (;;) {
+    Status s = db_->ChangesSince(applied_change_, kPage, &changes);
+    if (!s.ok && s.code == StatusCode::kNotFound) {
+      // The log no longer reaches back to what this server applied (pruned): read everything again.
+      log_(LogLevel::kWarning, "the change log was pruned past this server's position; reloading every map");
+      return ReloadAll(error);
+    }
+    if (!s.ok) {
+      if (error) *error = s.message;
+      return false;
+    }
+    if (changes.empty()) return true;
+    if (!ApplyChanges(changes, error)) return false;
+    if (changes.size() < kPage) return true;
+  }
+}
+
+bool MapRegistry::ReloadAll(std::string* error) {
+  std::vector<std::shared_ptr<MapState>> all;
+  {
+    std::shared_lock<std::shared_mutex> lock(mu_);
+    for (auto& [n, m] : maps_) all.push_back(m);
+  }
+  for (auto& m : all) Unlist(m);
+  int64_t change = 0;
+  Status s = db_->LatestChange(&change);
+  if (!s.ok) {
+    if (error) *error = s.message;
+    return false;
+  }
+  std::string why;
+  for (const auto& row : db_->ListMaps())
+    if (!LoadMap(row, &why, change)) {
+      if (error) *error = why;
+      return false;
+    }
+  applied_change_ = change;
+  applied_change_seen_ = change;
+  return true;
+}
+
+bool MapRegistry::ApplyChanges(const std::vector<storage::Change>& changes, std::string* error) {
+  using storage::ChangeKind;
+  // Consecutive place changes of one map are applied together: one read of the added places,
+  // one index rebuild for the deleted ones.
+  size_t i = 0;
+  while (i < changes.size()) {
+    const storage::Change& c = changes[i];
+    if (c.kind == ChangeKind::kPlaceAdded || c.kind == ChangeKind::kPlaceDeleted) {
+      size_t j = i;
+      std::vector<int64_t> ids;
+      while (j < changes.size() && changes[j].kind == c.kind && changes[j].map_id == c.map_id)
+        ids.push_back(changes[j++].place_id);
+      const int64_t last = changes[j - 1].id;
+      if (auto m = Listed(c.map_name, c.map_id)) {
+        if (c.kind == ChangeKind::kPlaceAdded) {
+          if (!ApplyPlacesAdded(m, ids, last, error)) return false;
+        } else {
+          ApplyPlacesDeleted(m, ids, last);
+        }
+      }
+      applied_change_ = last;
+      applied_change_seen_ = last;
+      i = j;
+      continue;
+    }
+    std::string why;
+    if (c.kind == ChangeKind::kMapDeleted) {
+      if (auto m = Listed(c.map_name, c.map_id)) Unlist(m);
+    } else {  // created or re-described: read it from the database as it is now
+      storage::MapRow row;
+      Status s = db_->GetMap(c.map_name, &row);
+      if (!s.ok && s.code != StatusCode::kNotFound) {
+        if (error) *error = s.message;
+        return false;
+      }
+      auto m = Listed(c.map_name, c.map_id);
+      // Gone again or replaced by a later map of that name: later changes say so.
+      const bool current = s.ok && row.id == c.map_id;
+      const bool switched_here = c.kind == ChangeKind::kMapRedescribed && m && m->compatible &&
+                                 m->row.model_identity == row.model_identity;  // this server's job did it
+      if (current && (c.kind == ChangeKind::kMapCreated ? !m : !switched_here)) {
+        int64_t at = 0;
+        if (!db_->LatestChange(&at).ok) at = c.id;
+        if (!LoadMap(row, &why, std::max(at, c.id))) {
+          if (error) *error = why;
+          return false;
+        }
+      }
+    }
+    applied_change_ = c.id;
+    applied_change_seen_ = c.id;
+    ++i;
+  }
+  return true;
+}
+
+bool MapRegistry::ApplyPlacesAdded(const std::shared_ptr<MapState>& m, const std::vector<int64_t>& ids, int64_t change,
+                                   std::string* error) {
+  // What this server stored itself is in pending_; the rest is read from the database.
+  std::vector<Pending> found;
+  std::vector<int64_t> missing;
+  {
+    std::lock_guard<std::mutex> lock(pending_mu_);
+    for (int64_t id : ids) {
+      auto it = pending_.find(id);
+      if (it == pending_.end()) {
+        missing.push_back(id);
+        continue;
+      }
+      found.push_back(std::move(it->second));
+      pending_.erase(it);
+    }
+  }
+  const bool with_rerank = m->compatible && rerank_.dim > 0 && rerank_.serve;
+  if (!missing.empty()) {
+    std::vector<storage::PlaceRow> places;
+    std::vector<float> rows;
+    std::vector<std::string> seconds;
+    Status s = db_->GetPlaces(m->row.id, missing, &places, &rows, m->row.dim, with_rerank ? &seconds : nullptr);
+    if (!s.ok) {
+      if (error) *error = "map '" + m->row.name + "': " + s.message;
+      std::lock_guard<std::mutex> lock(pending_mu_);  // put back what was taken, for the next try
+      for (auto& p : found) pending_[p.place.id] = std::move(p);
+      return false;
+    }
+    for (size_t i = 0; i < places.size(); ++i) {
+      Pending p{std::move(places[i]),
+                std::vector<float>(rows.begin() + i * m->row.dim, rows.begin() + (i + 1) * m->row.dim), std::nullopt};
+      index::QuantizedVector q;
+      if (i < seconds.size() && !seconds[i].empty() &&
+          index::Decode(seconds[i], static_cast<size_t>(rerank_.dim), rerank_tag_, &q))
+        p.second = std::move(q);
+      found.push_back(std::move(p));
+    }
+  }
+  // In id order (a place deleted since it was added is absent: its delete follows).
+  std::sort(found.begin(), found.end(), [](const Pending& a, const Pending& b) { return a.place.id < b.place.id; });
+  std::lock_guard<std::mutex> w(m->write_mu);
+  if (m->deleted) return true;
+  for (auto& p : found) {
+    {
+      std::shared_lock<std::shared_mutex> ml(m->mu);
+      if (m->places.count(p.place.id)) continue;  // read with the map already
+    }
+    if (m->compatible) m->index->Add(p.place.id, p.descriptor.data());
+    std::unique_lock<std::shared_mutex> ml(m->mu);
+    if (p.second && with_rerank) m->rerank[p.place.id] = std::move(*p.second);
+    auto& next = m->next_seq[p.place.traversal];
+    next = std::max(next, p.place.seq + 1);
+    m->by_seq.emplace(std::make_pair(p.place.traversal, p.place.seq), p.place.id);
+    m->positions[p.place.id] = PositionOf(p.place);
+    const int64_t id = p.place.id;
+    m->places[id] = std::move(p.place);
+  }
+  m->last_change = change;
+  m->dirty = true;
+  return true;
+}
+
+void MapRegistry::ApplyPlacesDeleted(const std::shared_ptr<MapState>& m, const std::vector<int64_t>& ids,
+                                     int64_t change) {
+  std::lock_guard<std::mutex> w(m->write_mu);
+  if (m->deleted) return;
+  const std::set<int64_t> gone(ids.begin(), ids.end());
+  if (m->compatible) m->index->Remove([&](int64_t id) { return gone.count(id) > 0; });
+  std::unique_lock<std::shared_mutex> ml(m->mu);
+  std::set<std::string> traversals;
+  for (int64_t id : ids) {
+    auto it = m->places.find(id);
+    if (it == m->places.end()) continue;
+    traversals.insert(it->second.traversal);
+    auto bs = m->by_seq.find({it->second.traversal, it->second.seq});
+    if (bs != m->by_seq.end() && bs->second == id) m->by_seq.erase(bs);
+    m->places.erase(it);
+    m->positions.erase(id);
+    m->rerank.erase(id);
+  }
+  // A traversal's next seq follows its last remaining place.
+  for (const auto& traversal : traversals) {
+    auto last = m->by_seq.lower_bound({traversal, INT64_MAX});
+    if (last != m->by_seq.begin() && std::prev(last)->first.first == traversal)
+      m->next_seq[traversal] = std::prev(last)->first.second + 1;
+    else
+      m->next_seq.erase(traversal);
+  }
+  m->last_change = change;
+  m->dirty = true;
+}
+
+void MapRegistry::Follow(int poll_ms) {
+  StopFollowing();
+  stop_following_ = false;
+  follower_ = std::thread([this, poll_ms] {
+    std::string error, reported;
+    while (!stop_following_) {
+      db_->WaitForChanges(poll_ms);
+      if (stop_following_) break;
+      if (!CatchUp(&error)) {
+        if (error != reported) log_(LogLevel::kWarning, "cannot follow the database's changes: " + error);
+        reported = error;
+      } else if (!reported.empty()) {
+        log_(LogLevel::kInfo, "following the database's changes again");
+        reported.clear();
+      }
+    }
+  });
+}
+
+void MapRegistry::StopFollowing() {
+  stop_following_ = true;
+  if (follower_.joinable()) follower_.join();
+}
+
+void MapRegistry::PruneChanges(double max_age_s) {
+  int64_t through = 0;
+  Status s = db_->PruneChanges(max_age_s, &through);
+  if (!s.ok) log_(LogLevel::kWarning, "cannot prune the change log: " + s.message);
 }
 
 }  // namespace revisit::server

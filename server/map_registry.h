@@ -1,8 +1,16 @@
 // MapRegistry: the maps a server holds — storage rows, search index and place metadata —
 // and the only code that writes to the database. Thread-safe.
 //
+// Writes go to the database first; the in-memory maps then follow the database's change log
+// (CatchUp), in change order, whoever wrote: this server, or another replica on the same
+// PostgreSQL database. A writer calls CatchUp after its commit and before it answers, so its
+// own change is searchable when the client hears of it; Follow() runs CatchUp whenever the
+// database announces a change (LISTEN/NOTIFY) and at least every poll interval.
+//
 // Lock order (a thread holding one may take only those after it):
-//   1. MapState::write_mu  one writer per map (upload, delete of places or of the map, index save)
+//   0. catchup_mu_         one CatchUp at a time (changes are applied in order); a writer never
+//                          holds a map's write_mu while it calls CatchUp
+//   1. MapState::write_mu  one writer per map (index changes, delete of the map, index save)
 //   2. mu_                 the name -> map table; held only to look up, insert or erase, never
 //                          across SQLite or index work, never while waiting for a map's lock
 //   3. MapState::mu        a map's place tables (shared for queries, unique for short updates)
@@ -167,8 +175,22 @@ class MapRegistry {
   bool QuerySequence(const std::string& map, const std::vector<std::vector<float>>& frames, const SequenceSpec& spec,
                      std::vector<SequenceCandidate>* out, proto::Error* error);
 
-  // Writes the index of every map changed since its last save. Returns maps saved.
+  // Writes the index of every map changed since its last save. Returns maps saved. Another
+  // replica saving the same map meanwhile (or having saved it as of the same change) counts as
+  // saved.
   int SaveDirtyIndexes();
+
+  // Applies every change committed to the database since the last one applied (see the top of
+  // this file). False with *error on a storage failure (nothing is lost: the next call resumes).
+  bool CatchUp(std::string* error = nullptr);
+  // The last change applied.
+  int64_t applied_change();
+  // Follows the database on a thread of its own until StopFollowing: CatchUp when woken by a
+  // change, and at least every poll_ms (used with a shared database).
+  void Follow(int poll_ms);
+  void StopFollowing();
+  // Deletes change-log entries older than max_age_s (a replica further behind reloads every map).
+  void PruneChanges(double max_age_s);
 
   size_t map_count();
 
@@ -203,6 +225,7 @@ class MapRegistry {
     uint64_t saved_generation = 0;
     size_t saved_rows = 0;
     std::atomic<bool> deleted{false};  // set under write_mu when the map is deleted
+    int64_t last_change = 0;           // the last change applied to it (under write_mu)
     std::string index_state;           // "loaded", "rebuilt (<why>)", "empty", "not loaded: model mismatch"
   };
   // Which places a query may return (empty when every place may be): traversal lists, the
@@ -211,7 +234,18 @@ class MapRegistry {
   static std::function<bool(int64_t)> PlaceFilter(const MapState& m, const Spec& spec);
   bool CheckDim(const MapState& m, const std::string& map, size_t size, proto::Error* error);
   std::shared_ptr<MapState> Find(const std::string& name, proto::Error* error, bool need_compatible);
-  bool LoadMap(const storage::MapRow& row, std::string* error);
+  // Reads a map and its places from the database and lists it (replacing a map of that name).
+  // `change`: the change log's position when the read began.
+  bool LoadMap(const storage::MapRow& row, std::string* error, int64_t change = 0);
+  // CatchUp's steps, with catchup_mu_ held.
+  bool ApplyChanges(const std::vector<storage::Change>& changes, std::string* error);
+  bool ApplyPlacesAdded(const std::shared_ptr<MapState>& m, const std::vector<int64_t>& ids, int64_t change,
+                        std::string* error);
+  void ApplyPlacesDeleted(const std::shared_ptr<MapState>& m, const std::vector<int64_t>& ids, int64_t change);
+  void Unlist(const std::shared_ptr<MapState>& m);
+  // The listed map of that name and id (nullptr when none: deleted, or another map since).
+  std::shared_ptr<MapState> Listed(const std::string& name, int64_t id);
+  bool ReloadAll(std::string* error);
   bool SaveIndex(MapState& m);
   // False (unknown_map) when `m` was deleted meanwhile. Called with m->write_mu held.
   bool StillListed(const std::string& map, const std::shared_ptr<MapState>& m, proto::Error* error);
@@ -236,6 +270,19 @@ class MapRegistry {
   std::shared_mutex mu_;
   std::map<std::string, std::shared_ptr<MapState>> maps_;
   void RunRedescribe(std::shared_ptr<MapState> m, DescribeFn describe);
+  // What a writer stored, for CatchUp to apply without reading it back.
+  struct Pending {
+    storage::PlaceRow place;
+    std::vector<float> descriptor;
+    std::optional<index::QuantizedVector> second;
+  };
+  std::mutex pending_mu_;
+  std::unordered_map<int64_t, Pending> pending_;  // by place id
+  std::mutex catchup_mu_;
+  int64_t applied_change_ = 0;  // under catchup_mu_
+  std::atomic<int64_t> applied_change_seen_{0};
+  std::thread follower_;
+  std::atomic<bool> stop_following_{false};
   std::mutex jobs_mu_;
   std::vector<std::thread> jobs_;
   std::atomic<bool> stopping_jobs_{false};

@@ -41,7 +41,9 @@ struct ServerOptions {
   bool no_rerank = false;          // answer single-stage and keep no second-stage vectors in memory
   index::IndexOptions index;       // trees, checks
   int index_save_interval_s = 30;  // changed indexes are persisted this often (and at exit)
-  int shutdown_grace_ms = 10000;   // in-flight requests get this long to finish at shutdown
+  int follow_poll_ms = 500;        // shared database: the change log is read at least this often
+  double change_log_max_age_s = 7 * 86400;  // change-log entries kept (pruned at index saves)
+  int shutdown_grace_ms = 10000;            // in-flight requests get this long to finish at shutdown
   // TLS: with both set, every connection is TLS (PEM certificate chain and private key files).
   std::string tls_cert, tls_key;
   int tls_handshake_timeout_ms = 10000;

@@ -57,12 +57,13 @@ void Server::Start() {
   else
     spdlog::info("inference on OpenCV dnn ({} workers)", pool_->workers());
 
-  if (options_.db_path != ":memory:") {
+  const bool sqlite_file = options_.db_path != ":memory:" && !storage::IsPostgresUri(options_.db_path);
+  if (sqlite_file) {
     fs::path parent = fs::path(options_.db_path).parent_path();
     std::error_code ec;
     if (!parent.empty()) fs::create_directories(parent, ec);
   }
-  if (options_.db_path != ":memory:") {
+  if (sqlite_file) {
     // One process per database: a second revisitd on the same file would hand out the same
     // seqs. The lock is on a file beside it (SQLite's own POSIX locks on the database file do
     // not survive another descriptor of that file being closed), and the kernel drops it when
@@ -115,8 +116,16 @@ void Server::Start() {
       },
       rerank);
   std::string error;
-  if (!registry_->LoadAll(&error)) throw std::runtime_error("cannot load maps from " + options_.db_path + ": " + error);
-  spdlog::info("database {} ({} maps)", options_.db_path, registry_->map_count());
+  if (!registry_->LoadAll(&error))
+    throw std::runtime_error("cannot load maps from " + db_->description() + ": " + error);
+  if (db_->shared()) {
+    // Other replicas write the same database: follow their changes.
+    registry_->Follow(options_.follow_poll_ms);
+    spdlog::info("database {} ({} maps), shared: following its change log (LISTEN/NOTIFY, polled every {} ms)",
+                 db_->description(), registry_->map_count(), options_.follow_poll_ms);
+  } else {
+    spdlog::info("database {} ({} maps)", db_->description(), registry_->map_count());
+  }
   handler_ = std::make_unique<RequestHandler>(options_, registry_.get(), pool_.get(), identity);
   if (!options_.auth_file.empty()) {
     auto table = AuthTable::Load(options_.auth_file);
@@ -163,6 +172,7 @@ void Server::Start() {
         try {
           int n = registry_->SaveDirtyIndexes();
           if (n > 0) spdlog::debug("saved {} index(es)", n);
+          registry_->PruneChanges(options_.change_log_max_age_s);
         } catch (const std::exception& e) {
           spdlog::error("saving indexes failed: {} (retried at the next interval)", e.what());
         }
@@ -289,6 +299,7 @@ void Server::Shutdown() {
   const int left = handler_->Drain(options_.shutdown_grace_ms);
   if (left > 0) spdlog::warn("{} request(s) still in flight after the grace period", left);
   registry_->StopJobs();  // re-describe jobs use the inference pool
+  registry_->StopFollowing();
   pool_->Stop();
   handler_->StopWorkers();
   const int saved = registry_->SaveDirtyIndexes();

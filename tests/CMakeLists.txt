@@ -25,6 +25,12 @@ add_dependencies(server_test revisit)
 target_compile_options(server_test PRIVATE -Wno-missing-field-initializers)
 gtest_discover_tests(server_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
 
+# Client failover between replicas: real servers in-process, stopped mid-run.
+add_executable(failover_test failover_test.cc)
+target_link_libraries(failover_test PRIVATE revisit::server revisit::client GTest::gtest_main)
+target_compile_definitions(failover_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+gtest_discover_tests(failover_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
+
 add_executable(hardening_test hardening_test.cc)
 target_link_libraries(hardening_test PRIVATE revisit::server revisit::client GTest::gtest_main)
 target_compile_definitions(hardening_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")

@@ -134,7 +134,8 @@ client::QueryResult OneQuery(const std::function<std::vector<client::Candidate>(
     r.candidates = query();
     r.ok = true;
   } catch (const ClientError& e) {
-    if (e.code() == "connection_lost") throw;
+    // No server left to answer (connection_failed: failover ran out of replicas).
+    if (e.code() == "connection_lost" || e.code() == "connection_failed") throw;
     r.error_code = e.code();
     r.error_message = e.what();
   }

@@ -24,7 +24,10 @@ int main(int argc, char** argv) {
   std::string server = env && *env ? env : default_server;
   app.set_version_flag("--version", REVISIT_VERSION);
   app.add_option("--server", server,
-                 "revisitd address HOST:PORT (default: $REVISIT_SERVER, else " + default_server + ")")
+                 "revisitd address HOST:PORT, or replicas as a comma-separated list (a:7878,b:7878,[::1]:7878): "
+                 "tried in order, the next one taking over a refused or dropped connection "
+                 "(default: $REVISIT_SERVER, same form, else " +
+                     default_server + ")")
       ->capture_default_str();
   int overload_retries = 8;
   app.add_option("--overload-retries", overload_retries,
@@ -39,7 +42,7 @@ int main(int argc, char** argv) {
                  "(implies --tls; default: the system's trusted CAs)")
       ->check(CLI::ExistingFile);
   app.add_option("--tls-name", tls.server_name,
-                 "name the server's certificate must carry (default: the --server host)");
+                 "name the server's certificate must carry (default: each --server host)");
 
   std::vector<std::unique_ptr<revisit::cli::Command>> commands;
   for (auto* make : {revisit::cli::MakeMapCommands, revisit::cli::MakePlaceCommands, revisit::cli::MakeQueryCommands,
@@ -62,9 +65,9 @@ int main(int argc, char** argv) {
         std::getline(lines, token);
         while (!token.empty() && (token.back() == '\r' || token.back() == ' ')) token.pop_back();
       }
-      auto [host, port] = revisit::client::ParseServerAddress(server);
+      auto servers = revisit::client::ParseServerList(server);
       if (!tls.ca_file.empty() || !tls.server_name.empty()) tls.enabled = true;
-      Client c(host, port, tls, token);
+      Client c(std::move(servers), tls, token);
       c.SetOverloadRetries(overload_retries);
       return command->Run(&c);
     }

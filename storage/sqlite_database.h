@@ -1,0 +1,79 @@
+// SqliteDatabase: the Database in one SQLite file (WAL mode, synchronous=FULL, foreign keys on),
+// for one revisitd process (the server locks the file). The embedded default.
+#pragma once
+
+#include <mutex>
+
+#include "storage/database.h"
+
+struct sqlite3;
+
+namespace revisit::storage {
+
+class Stmt;
+
+class SqliteDatabase : public Database {
+ public:
+  // Opens (creating if needed) the database at `path` (":memory:" for tests). Fails when the
+  // file is not a SQLite database or has a newer schema than this build knows.
+  static std::unique_ptr<SqliteDatabase> Open(const std::string& path, Status* status);
+  ~SqliteDatabase() override;
+  SqliteDatabase(const SqliteDatabase&) = delete;
+  SqliteDatabase& operator=(const SqliteDatabase&) = delete;
+
+  bool shared() const override { return false; }
+  std::string description() const override { return path_; }
+
+  Status CreateMap(const std::string& name, const std::string& model_identity, int dim, MapRow* out,
+                   bool keep_images = false) override;
+  std::vector<MapRow> ListMaps() override;
+  Status GetMap(const std::string& name, MapRow* out) override;
+  Status DeleteMap(const std::string& name) override;
+  Status AddPlace(PlaceRow* place, const float* descriptor, int dim, const std::string* image = nullptr,
+                  const std::string* rerank = nullptr) override;
+  Status AddPlaces(std::vector<PlaceRow>* places, const float* descriptors, int dim,
+                   const std::vector<std::string>* rerank = nullptr) override;
+  Status ImageStats(int64_t map_id, int64_t* count, int64_t* bytes) override;
+  Status ForEachImage(int64_t map_id, const std::function<Status(int64_t, const std::string&)>& fn) override;
+  Status ReplaceDescriptors(int64_t map_id, const std::string& model_identity, int dim, const std::vector<int64_t>& ids,
+                            const std::vector<float>& rows, const std::vector<std::string>* rerank = nullptr) override;
+  Status LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::vector<float>* descriptors, int dim,
+                    std::vector<std::string>* rerank = nullptr) override;
+  Status GetPlaces(int64_t map_id, const std::vector<int64_t>& ids, std::vector<PlaceRow>* places,
+                   std::vector<float>* descriptors, int dim, std::vector<std::string>* rerank = nullptr) override;
+  Status GetPlaceAt(int64_t map_id, const std::string& traversal, int64_t seq, PlaceRow* out) override;
+  Status DeletePlaces(int64_t map_id, const std::string& traversal, std::optional<int64_t> seq,
+                      std::vector<int64_t>* deleted) override;
+  Status GetDescriptor(int64_t place_id, int dim, std::vector<float>* out) override;
+  Status SetImageHash(int64_t place_id, const std::string& image_sha256) override;
+  std::vector<TraversalCount> Traversals(int64_t map_id) override;
+  int64_t MaxSeq(int64_t map_id, const std::string& traversal) override;
+  Status SaveIndexBlob(int64_t map_id, const std::string& blob, int64_t change_id = 0) override;
+  Status LoadIndexBlob(int64_t map_id, IndexBlob* out) override;
+  Status IndexBlobChange(int64_t map_id, int64_t* change_id) override;
+  Status LatestChange(int64_t* id) override;
+  Status ChangesSince(int64_t after, size_t limit, std::vector<Change>* out) override;
+  Status PruneChanges(double max_age_s, int64_t* pruned_through) override;
+  bool WaitForChanges(int timeout_ms) override;
+  void Checkpoint() override;
+  int64_t migrated_duplicates() const override { return migrated_duplicates_; }
+
+ private:
+  SqliteDatabase(sqlite3* db, std::string path) : db_(db), path_(std::move(path)) {}
+  Status Exec(const char* sql);
+  Status InsertPlaceLocked(PlaceRow* place, const float* descriptor, int dim, const std::string* image,
+                           const std::string* rerank);
+  Status LogChangeLocked(ChangeKind kind, int64_t map_id, const std::string& map_name, int64_t place_id = 0);
+  // Rows of `sql` (columns as LoadPlaces reads them) appended to the outputs.
+  Status ReadPlacesLocked(const char* sql, int64_t map_id, const std::function<void(Stmt&)>& bind,
+                          std::vector<PlaceRow>* places, std::vector<float>* descriptors, int dim,
+                          std::vector<std::string>* rerank);
+  Status Migrate();
+
+  std::mutex mu_;
+  sqlite3* db_;
+  const std::string path_;
+  int64_t migrated_duplicates_ = 0;
+};
+
+}  // namespace revisit::storage
