@@ -12,6 +12,8 @@ PACKAGES=(
   libxnnpack-dev libpthreadpool-dev   # XNNPACK: the fast inference engine (about 3x OpenCV dnn)
   libflann-dev liblz4-dev             # FLANN randomized k-d forest (its headers need lz4)
   libsqlite3-dev sqlite3              # SQLite: the embedded map database
+  libpq-dev postgresql-15             # PostgreSQL: the shared map database for replicas (libpq; the
+                                      # server for deploy/pg.sh's private test cluster)
   nlohmann-json3-dev                  # JSON protocol headers, sidecars, CLI output
   libeigen3-dev                       # linear algebra used by the evaluator
   libcli11-dev                        # command-line and config-file parsing

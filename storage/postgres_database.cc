@@ -219,7 +219,12 @@ Status PostgresDatabase::Connect(PGconn** conn) {
 
 Status PostgresDatabase::Run(const char* what, const std::string& sql, const std::vector<PgParam>& params,
                              PgResult* out) {
+  // Outside a transaction a statement can be sent again on a new connection: a connection the
+  // server ended since its last use (a restart, a failover) is replaced without an error.
+  const bool idle = conn_ && PQtransactionStatus(conn_) == PQTRANS_IDLE;
   PgResult r(Execute(conn_, sql, params));
+  if (!Succeeded(r.get()) && idle && PQstatus(conn_) != CONNECTION_OK && Connect(&conn_).ok)
+    r = PgResult(Execute(conn_, sql, params));
   if (!Succeeded(r.get())) {
     Status s = Failure(conn_, r.get(), what);
     const std::string state = SqlState(r.get());
@@ -596,6 +601,9 @@ Status PostgresDatabase::GetPlaces(int64_t map_id, const std::vector<int64_t>& i
   descriptors->clear();
   if (rerank) rerank->clear();
   Status s = Connect(&conn_);
+  if (!s.ok) return s;
+  PgResult ping;  // ReadPlacesLocked's streamed query is not resent: reconnect first if needed
+  s = Run("cannot read places", "SELECT 1", {}, &ping);
   if (!s.ok) return s;
   return ReadPlacesLocked(PlaceQuery(rerank != nullptr, "p.map_id = $1::bigint AND p.id = ANY($2::bigint[])"),
                           {PgParam::Int(map_id), PgParam::Text(IdArray(ids))}, map_id, places, descriptors, dim,

@@ -3,6 +3,7 @@
 #include <sqlite3.h>
 #include <sys/mman.h>
 
+#include <algorithm>
 #include <chrono>
 #include <cstring>
 #include <thread>
@@ -492,7 +493,10 @@ Status SqliteDatabase::GetPlaces(int64_t map_id, const std::vector<int64_t>& ids
   descriptors->clear();
   if (rerank) rerank->clear();
   const std::string sql = PlaceQuery(rerank != nullptr, "p.map_id = ? AND p.id = ?");
-  for (int64_t id : ids) {
+  std::vector<int64_t> sorted(ids);
+  std::sort(sorted.begin(), sorted.end());
+  sorted.erase(std::unique(sorted.begin(), sorted.end()), sorted.end());
+  for (int64_t id : sorted) {
     Status st = ReadPlacesLocked(
         sql.c_str(), map_id, [&](Stmt& s) { s.Bind(1, map_id).Bind(2, id); }, places, descriptors, dim, rerank);
     if (!st.ok) return st;

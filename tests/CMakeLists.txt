@@ -13,6 +13,11 @@ add_executable(storage_test storage_test.cc)
 target_link_libraries(storage_test PRIVATE revisit::storage GTest::gtest_main)
 gtest_discover_tests(storage_test)
 
+# The storage interface on SQLite and on PostgreSQL (REVISIT_TEST_POSTGRES, tests/pg_test_util.h).
+add_executable(storage_backends_test storage_backends_test.cc)
+target_link_libraries(storage_backends_test PRIVATE revisit::storage PostgreSQL::PostgreSQL GTest::gtest_main)
+gtest_discover_tests(storage_backends_test PROPERTIES TIMEOUT 120)
+
 add_executable(index_test index_test.cc)
 target_link_libraries(index_test PRIVATE revisit::index GTest::gtest_main)
 gtest_discover_tests(index_test)

@@ -1,0 +1,77 @@
+#!/usr/bin/env bash
+# A private PostgreSQL 15 cluster for development and tests: initdb in a folder of its own, run
+# by an unprivileged user (PostgreSQL refuses root: as root, the cluster runs as the 'postgres'
+# user the Debian package makes), on a free loopback port, trust authentication for user
+# 'revisit' on 127.0.0.1 and on its own socket folder only. Not for production (README,
+# "Several replicas on PostgreSQL").
+#
+#   deploy/pg.sh run [DIR] -- COMMAND...   starts a cluster, runs COMMAND with REVISIT_TEST_POSTGRES
+#                                          (and PGHOST/PGPORT/PGUSER) set, stops it at exit
+#   deploy/pg.sh start DIR                 starts one in DIR and prints its URI
+#   deploy/pg.sh stop DIR                  stops it (fast shutdown)
+#   deploy/pg.sh uri DIR                   prints the URI of the cluster in DIR
+set -euo pipefail
+
+BIN="${PG_BIN:-/usr/lib/postgresql/15/bin}"
+die() { echo "pg.sh: $*" >&2; exit 1; }
+[ -x "$BIN/initdb" ] || die "no PostgreSQL 15 server in $BIN (deploy/setup.sh installs postgresql-15)"
+
+as_owner() {
+  if [ "$(id -u)" -eq 0 ]; then runuser -u "$PG_USER" -- "$@"; else "$@"; fi
+}
+PG_USER="${PG_USER:-postgres}"
+if [ "$(id -u)" -eq 0 ]; then
+  id "$PG_USER" >/dev/null 2>&1 || die "user '$PG_USER' is missing (the postgresql package makes it; or set PG_USER)"
+fi
+
+free_port() {
+  python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])'
+}
+
+uri_of() { echo "postgresql://revisit@127.0.0.1:$(cat "$1/port")/postgres"; }
+
+start() {
+  local dir="$1"
+  mkdir -p "$dir"
+  dir="$(cd "$dir" && pwd)"
+  [ "$(id -u)" -eq 0 ] && chown "$PG_USER" "$dir"
+  if [ ! -f "$dir/data/PG_VERSION" ]; then
+    as_owner "$BIN/initdb" -D "$dir/data" -U revisit --auth=trust -E UTF8 --locale=C.UTF-8 >"$dir/initdb.log" 2>&1 ||
+      { cat "$dir/initdb.log" >&2; die "initdb failed"; }
+  fi
+  local port
+  port="$(free_port)"
+  echo "$port" >"$dir/port"
+  as_owner "$BIN/pg_ctl" -D "$dir/data" -l "$dir/server.log" -w -t 60 \
+    -o "-p $port -k $dir -c listen_addresses=127.0.0.1 -c max_connections=200" start >/dev/null ||
+    { tail -20 "$dir/server.log" >&2; die "the cluster did not start"; }
+  uri_of "$dir"
+}
+
+stop() {
+  local dir="$1"
+  [ -f "$dir/data/postmaster.pid" ] || return 0
+  as_owner "$BIN/pg_ctl" -D "$dir/data" -m fast -w stop >/dev/null 2>&1 || true
+}
+
+cmd="${1:-}"
+shift || true
+case "$cmd" in
+  start) [ $# -ge 1 ] || die "usage: pg.sh start DIR"; start "$1" ;;
+  stop) [ $# -ge 1 ] || die "usage: pg.sh stop DIR"; stop "$1" ;;
+  uri) [ $# -ge 1 ] || die "usage: pg.sh uri DIR"; uri_of "$1" ;;
+  run)
+    dir=""
+    if [ $# -gt 0 ] && [ "$1" != "--" ]; then dir="$1"; shift; fi
+    [ "${1:-}" = "--" ] && shift
+    [ $# -ge 1 ] || die "usage: pg.sh run [DIR] -- COMMAND..."
+    own=0
+    if [ -z "$dir" ]; then dir="$(mktemp -d /tmp/revisit-pg.XXXXXX)"; own=1; fi
+    chmod 755 "$dir"
+    uri="$(start "$dir")"
+    trap 'stop "$dir"; [ "$own" -eq 1 ] && rm -rf "$dir"' EXIT
+    echo "pg.sh: PostgreSQL 15 at $uri (data in $dir)" >&2
+    REVISIT_TEST_POSTGRES="$uri" PGHOST=127.0.0.1 PGPORT="$(cat "$dir/port")" PGUSER=revisit "$@"
+    ;;
+  *) die "usage: pg.sh run [DIR] -- COMMAND... | start DIR | stop DIR | uri DIR" ;;
+esac

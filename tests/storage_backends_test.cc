@@ -1,0 +1,481 @@
+// The storage interface on both implementations: every test here runs on a SQLite file and on a
+// PostgreSQL database of its own (tests/pg_test_util.h), and must behave the same. Tests of one
+// backend's own traits (SQLite's file format and migrations: storage_test.cc; PostgreSQL's
+// replicas, locks and reconnection) follow the shared ones.
+#include <libpq-fe.h>
+
+#include <chrono>
+#include <filesystem>
+#include <future>
+#include <memory>
+#include <set>
+#include <thread>
+
+#include <gtest/gtest.h>
+
+#include "storage/database.h"
+#include "tests/pg_test_util.h"
+#include "tests/test_util.h"
+
+namespace fs = std::filesystem;
+using namespace revisit::storage;
+
+namespace {
+
+class BackendTest : public ::testing::TestWithParam<std::string> {
+ protected:
+  void SetUp() override {
+    if (GetParam() == "postgresql") {
+      REVISIT_NEED_POSTGRES();
+      pg_ = std::make_unique<revisit::testing::PgScratchDatabase>();
+      where_ = pg_->uri();
+      ASSERT_FALSE(where_.empty());
+    } else {
+      dir_ = revisit::testing::FreshTempDir("revisit_backend");
+      where_ = (dir_ / "maps.db").string();
+    }
+  }
+  void TearDown() override {
+    pg_.reset();
+    if (!dir_.empty()) fs::remove_all(dir_);
+  }
+  std::unique_ptr<Database> Open() {
+    Status s;
+    auto db = Database::Open(where_, &s);
+    EXPECT_TRUE(s.ok) << s.message;
+    return db;
+  }
+  static PlaceRow Place(const MapRow& m, const std::string& traversal, int64_t seq, const std::string& name) {
+    PlaceRow p;
+    p.map_id = m.id;
+    p.traversal = traversal;
+    p.seq = seq;
+    p.name = name;
+    return p;
+  }
+
+  fs::path dir_;
+  std::unique_ptr<revisit::testing::PgScratchDatabase> pg_;
+  std::string where_;
+};
+
+TEST_P(BackendTest, maps_are_created_listed_and_deleted) {
+  auto db = Open();
+  ASSERT_TRUE(db);
+  EXPECT_EQ(db->shared(), GetParam() == "postgresql");
+  MapRow a, b, got;
+  ASSERT_TRUE(db->CreateMap("b", "model-1", 4, &b, true).ok);
+  ASSERT_TRUE(db->CreateMap("a", "model-1", 4, &a).ok);
+  EXPECT_NE(a.id, b.id);
+  Status dup = db->CreateMap("a", "model-1", 4, nullptr);
+  EXPECT_EQ(dup.code, revisit::StatusCode::kExists) << dup.message;
+  const auto maps = db->ListMaps();
+  ASSERT_EQ(maps.size(), 2u);
+  EXPECT_EQ(maps[0].name, "a");  // name order
+  EXPECT_TRUE(maps[1].keep_images);
+  ASSERT_TRUE(db->GetMap("b", &got).ok);
+  EXPECT_EQ(got.id, b.id);
+  EXPECT_EQ(got.model_identity, "model-1");
+  EXPECT_EQ(got.dim, 4);
+  EXPECT_DOUBLE_EQ(got.created_at, b.created_at);
+  EXPECT_EQ(db->GetMap("c", &got).code, revisit::StatusCode::kNotFound);
+  ASSERT_TRUE(db->DeleteMap("a").ok);
+  EXPECT_EQ(db->DeleteMap("a").code, revisit::StatusCode::kNotFound);
+  EXPECT_EQ(db->ListMaps().size(), 1u);
+}
+
+TEST_P(BackendTest, places_round_trip_with_their_descriptors_rerank_data_and_images_across_reopen) {
+  MapRow m;
+  std::vector<int64_t> ids;
+  {
+    auto db = Open();
+    ASSERT_TRUE(db->CreateMap("m", "id", 3, &m, true).ok);
+    for (int i = 0; i < 5; ++i) {
+      PlaceRow p = Place(m, i < 3 ? "day" : "night", i < 3 ? i : i - 3, "p" + std::to_string(i));
+      if (i == 1) p.timestamp = 1700000000.25;
+      p.meta_json = R"({"x": )" + std::to_string(i) + "}";
+      p.image_sha256 = std::string(64, 'a' + i);
+      const float d[3] = {float(i), 0.5f, -1.0f / (i + 1)};
+      const std::string image = "jpeg-bytes-" + std::to_string(i), second = std::string(8, char(i));
+      ASSERT_TRUE(db->AddPlace(&p, d, 3, &image, i % 2 ? &second : nullptr).ok);
+      ids.push_back(p.id);
+    }
+  }
+  auto db = Open();
+  std::vector<PlaceRow> places;
+  std::vector<float> rows;
+  std::vector<std::string> rerank;
+  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 3, &rerank).ok);
+  ASSERT_EQ(places.size(), 5u);
+  for (int i = 0; i < 5; ++i) {
+    EXPECT_EQ(places[i].id, ids[i]);
+    EXPECT_EQ(places[i].name, "p" + std::to_string(i));
+    EXPECT_EQ(places[i].image_sha256, std::string(64, 'a' + i));
+    EXPECT_EQ(rows[i * 3], float(i));
+    EXPECT_EQ(rows[i * 3 + 2], -1.0f / (i + 1));
+    EXPECT_EQ(rerank[i], i % 2 ? std::string(8, char(i)) : std::string());
+  }
+  EXPECT_EQ(places[3].traversal, "night");
+  EXPECT_EQ(places[3].seq, 0);
+  ASSERT_TRUE(places[1].timestamp.has_value());
+  EXPECT_DOUBLE_EQ(*places[1].timestamp, 1700000000.25);
+  EXPECT_FALSE(places[0].timestamp.has_value());
+  EXPECT_EQ(places[4].meta_json, R"({"x": 4})");
+
+  // A subset by id (one of them not there).
+  ASSERT_TRUE(db->GetPlaces(m.id, {ids[4], ids[1], 999999}, &places, &rows, 3, &rerank).ok);
+  ASSERT_EQ(places.size(), 2u);
+  EXPECT_EQ(places[0].id, ids[1]);  // id order
+  EXPECT_EQ(rows[3], 4.0f);
+  EXPECT_EQ(rerank[0], std::string(8, char(1)));
+  PlaceRow at;
+  ASSERT_TRUE(db->GetPlaceAt(m.id, "night", 1, &at).ok);
+  EXPECT_EQ(at.id, ids[4]);
+  EXPECT_EQ(at.image_sha256, std::string(64, 'e'));
+  EXPECT_EQ(db->GetPlaceAt(m.id, "night", 7, &at).code, revisit::StatusCode::kNotFound);
+  std::vector<float> d;
+  ASSERT_TRUE(db->GetDescriptor(ids[2], 3, &d).ok);
+  EXPECT_EQ(d[0], 2.0f);
+  EXPECT_EQ(db->GetDescriptor(999999, 3, &d).code, revisit::StatusCode::kNotFound);
+
+  int64_t count = 0, bytes = 0;
+  ASSERT_TRUE(db->ImageStats(m.id, &count, &bytes).ok);
+  EXPECT_EQ(count, 5);
+  EXPECT_EQ(bytes, 5 * 12);
+  std::vector<int64_t> seen;
+  ASSERT_TRUE(db->ForEachImage(m.id, [&](int64_t id, const std::string& image) {
+                  EXPECT_EQ(image, "jpeg-bytes-" + std::to_string(seen.size()));
+                  seen.push_back(id);
+                  return revisit::Status::Ok();
+                }).ok);
+  EXPECT_EQ(seen, ids);
+  const auto travs = db->Traversals(m.id);
+  ASSERT_EQ(travs.size(), 2u);
+  EXPECT_EQ(travs[0].name, "day");
+  EXPECT_EQ(travs[0].places, 3);
+  EXPECT_EQ(travs[0].last_seq, 2);
+  EXPECT_EQ(db->MaxSeq(m.id, "night"), 1);
+  EXPECT_EQ(db->MaxSeq(m.id, "dusk"), -1);
+}
+
+TEST_P(BackendTest, a_taken_seq_is_refused_and_a_negative_seq_takes_the_next) {
+  auto db = Open();
+  MapRow m;
+  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
+  const float d[2] = {1, 2};
+  PlaceRow a = Place(m, "t", 4, "a"), b = Place(m, "t", 4, "b"), c = Place(m, "t", -1, "c"), e = Place(m, "u", -1, "e");
+  ASSERT_TRUE(db->AddPlace(&a, d, 2).ok);
+  Status taken = db->AddPlace(&b, d, 2);
+  EXPECT_EQ(taken.code, revisit::StatusCode::kSeqTaken) << taken.message;
+  ASSERT_TRUE(db->AddPlace(&c, d, 2).ok);
+  EXPECT_EQ(c.seq, 5);
+  ASSERT_TRUE(db->AddPlace(&e, d, 2).ok);
+  EXPECT_EQ(e.seq, 0);
+  std::vector<PlaceRow> places;
+  std::vector<float> rows;
+  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 2).ok);
+  EXPECT_EQ(places.size(), 3u);  // the refused one left nothing
+}
+
+TEST_P(BackendTest, a_place_for_a_deleted_map_is_not_found) {
+  auto db = Open();
+  MapRow m;
+  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
+  ASSERT_TRUE(db->DeleteMap("m").ok);
+  const float d[2] = {1, 2};
+  PlaceRow p = Place(m, "t", 0, "p");
+  EXPECT_EQ(db->AddPlace(&p, d, 2).code, revisit::StatusCode::kNotFound);
+}
+
+TEST_P(BackendTest, bulk_import_stores_all_places_or_none) {
+  auto db = Open();
+  MapRow m;
+  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
+  std::vector<float> rows = {1, 2, 3, 4, 5, 6};
+  std::vector<PlaceRow> batch = {Place(m, "t", 0, "a"), Place(m, "t", 1, "b"), Place(m, "t", 0, "dup")};
+  EXPECT_EQ(db->AddPlaces(&batch, rows.data(), 2).code, revisit::StatusCode::kSeqTaken);
+  std::vector<PlaceRow> places;
+  std::vector<float> got;
+  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &got, 2).ok);
+  EXPECT_TRUE(places.empty());
+  batch.pop_back();
+  const std::vector<std::string> second = {"x", ""};
+  ASSERT_TRUE(db->AddPlaces(&batch, rows.data(), 2, &second).ok);
+  EXPECT_LT(batch[0].id, batch[1].id);
+  std::vector<std::string> rerank;
+  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &got, 2, &rerank).ok);
+  ASSERT_EQ(places.size(), 2u);
+  EXPECT_EQ(got, std::vector<float>({1, 2, 3, 4}));
+  EXPECT_EQ(rerank, second);
+}
+
+TEST_P(BackendTest, delete_places_by_seq_or_traversal_and_drop_an_emptied_traversal) {
+  auto db = Open();
+  MapRow m;
+  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
+  const float d[2] = {1, 2};
+  std::vector<int64_t> ids;
+  for (int i = 0; i < 3; ++i) {
+    PlaceRow p = Place(m, "t", i, "p");
+    ASSERT_TRUE(db->AddPlace(&p, d, 2).ok);
+    ids.push_back(p.id);
+  }
+  PlaceRow u = Place(m, "u", 0, "u");
+  ASSERT_TRUE(db->AddPlace(&u, d, 2).ok);
+  std::vector<int64_t> deleted;
+  ASSERT_TRUE(db->DeletePlaces(m.id, "t", 1, &deleted).ok);
+  EXPECT_EQ(deleted, std::vector<int64_t>({ids[1]}));
+  EXPECT_EQ(db->DeletePlaces(m.id, "t", 1, &deleted).code, revisit::StatusCode::kNotFound);
+  EXPECT_EQ(db->DeletePlaces(m.id, "nope", std::nullopt, &deleted).code, revisit::StatusCode::kNotFound);
+  ASSERT_TRUE(db->DeletePlaces(m.id, "t", std::nullopt, &deleted).ok);
+  EXPECT_EQ(deleted, std::vector<int64_t>({ids[0], ids[2]}));
+  const auto travs = db->Traversals(m.id);
+  ASSERT_EQ(travs.size(), 1u);
+  EXPECT_EQ(travs[0].name, "u");
+  std::vector<float> out;
+  EXPECT_EQ(db->GetDescriptor(ids[0], 2, &out).code, revisit::StatusCode::kNotFound);  // gone with its place
+}
+
+TEST_P(BackendTest, replacing_descriptors_switches_the_model_and_drops_the_saved_index) {
+  auto db = Open();
+  MapRow m;
+  ASSERT_TRUE(db->CreateMap("m", "old", 2, &m, true).ok);
+  const float d[2] = {1, 2};
+  PlaceRow p = Place(m, "t", 0, "p");
+  const std::string second = "old-second";
+  ASSERT_TRUE(db->AddPlace(&p, d, 2, nullptr, &second).ok);
+  ASSERT_TRUE(db->SaveIndexBlob(m.id, "blob").ok);
+  const std::vector<std::string> fresh = {"new-second"};
+  ASSERT_TRUE(db->ReplaceDescriptors(m.id, "new", 3, {p.id}, {7, 8, 9}, &fresh).ok);
+  MapRow got;
+  ASSERT_TRUE(db->GetMap("m", &got).ok);
+  EXPECT_EQ(got.model_identity, "new");
+  EXPECT_EQ(got.dim, 3);
+  std::vector<PlaceRow> places;
+  std::vector<float> rows;
+  std::vector<std::string> rerank;
+  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 3, &rerank).ok);
+  EXPECT_EQ(rows, std::vector<float>({7, 8, 9}));
+  EXPECT_EQ(rerank, fresh);
+  IndexBlob blob;
+  EXPECT_EQ(db->LoadIndexBlob(m.id, &blob).code, revisit::StatusCode::kNotFound);
+}
+
+TEST_P(BackendTest, index_blob_round_trips_with_the_change_it_describes) {
+  auto db = Open();
+  MapRow m;
+  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
+  IndexBlob blob;
+  EXPECT_EQ(db->LoadIndexBlob(m.id, &blob).code, revisit::StatusCode::kNotFound);
+  int64_t change = -1;
+  ASSERT_TRUE(db->IndexBlobChange(m.id, &change).ok);
+  EXPECT_EQ(change, 0);
+  std::string bytes(1 << 20, '\0');
+  for (size_t i = 0; i < bytes.size(); ++i) bytes[i] = char(i * 7 + 3);
+  ASSERT_TRUE(db->SaveIndexBlob(m.id, bytes, 42).ok);
+  ASSERT_TRUE(db->SaveIndexBlob(m.id, bytes + "x", 43).ok);  // replaces
+  ASSERT_TRUE(db->LoadIndexBlob(m.id, &blob).ok);
+  EXPECT_EQ(blob.data, bytes + "x");
+  ASSERT_TRUE(db->IndexBlobChange(m.id, &change).ok);
+  EXPECT_EQ(change, 43);
+}
+
+TEST_P(BackendTest, every_write_is_in_the_change_log_in_order) {
+  auto db = Open();
+  int64_t start = -1;
+  ASSERT_TRUE(db->LatestChange(&start).ok);
+  EXPECT_EQ(start, 0);
+  MapRow m;
+  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
+  const float d[2] = {1, 2};
+  PlaceRow a = Place(m, "t", 0, "a"), b = Place(m, "t", 1, "b"), dup = Place(m, "t", 1, "dup");
+  ASSERT_TRUE(db->AddPlace(&a, d, 2).ok);
+  ASSERT_TRUE(db->AddPlace(&b, d, 2).ok);
+  ASSERT_FALSE(db->AddPlace(&dup, d, 2).ok);  // refused: logs nothing
+  std::vector<int64_t> deleted;
+  ASSERT_TRUE(db->DeletePlaces(m.id, "t", 0, &deleted).ok);
+  ASSERT_TRUE(db->ReplaceDescriptors(m.id, "id2", 2, {b.id}, {3, 4}).ok);
+  ASSERT_TRUE(db->DeleteMap("m").ok);
+  std::vector<Change> changes;
+  ASSERT_TRUE(db->ChangesSince(0, 100, &changes).ok);
+  ASSERT_EQ(changes.size(), 6u);
+  const std::vector<ChangeKind> kinds = {ChangeKind::kMapCreated,   ChangeKind::kPlaceAdded,
+                                         ChangeKind::kPlaceAdded,   ChangeKind::kPlaceDeleted,
+                                         ChangeKind::kMapRedescribed, ChangeKind::kMapDeleted};
+  for (size_t i = 0; i < changes.size(); ++i) {
+    EXPECT_EQ(changes[i].kind, kinds[i]) << i;
+    EXPECT_EQ(changes[i].map_id, m.id);
+    EXPECT_EQ(changes[i].map_name, "m");
+    if (i > 0) EXPECT_GT(changes[i].id, changes[i - 1].id);
+  }
+  EXPECT_EQ(changes[1].place_id, a.id);
+  EXPECT_EQ(changes[2].place_id, b.id);
+  EXPECT_EQ(changes[3].place_id, a.id);
+  int64_t latest = 0;
+  ASSERT_TRUE(db->LatestChange(&latest).ok);
+  EXPECT_GE(latest, changes.back().id);
+  ASSERT_TRUE(db->ChangesSince(changes[3].id, 1, &changes).ok);  // a page of one
+  ASSERT_EQ(changes.size(), 1u);
+  EXPECT_EQ(changes[0].kind, ChangeKind::kMapRedescribed);
+}
+
+TEST_P(BackendTest, pruning_keeps_the_newest_change_and_refuses_a_reader_left_behind) {
+  auto db = Open();
+  for (const char* name : {"a", "b", "c"}) ASSERT_TRUE(db->CreateMap(name, "id", 2, nullptr).ok);
+  std::vector<Change> all;
+  ASSERT_TRUE(db->ChangesSince(0, 100, &all).ok);
+  ASSERT_EQ(all.size(), 3u);
+  int64_t through = 0;
+  ASSERT_TRUE(db->PruneChanges(-10, &through).ok);  // everything older than 10 s from now
+  EXPECT_EQ(through, all[1].id);
+  std::vector<Change> left;
+  EXPECT_EQ(db->ChangesSince(0, 100, &left).code, revisit::StatusCode::kNotFound);
+  ASSERT_TRUE(db->ChangesSince(through, 100, &left).ok);
+  ASSERT_EQ(left.size(), 1u);
+  EXPECT_EQ(left[0].map_name, "c");
+  int64_t latest = 0;
+  ASSERT_TRUE(db->LatestChange(&latest).ok);
+  EXPECT_EQ(latest, all[2].id);
+  ASSERT_TRUE(db->PruneChanges(3600, &through).ok);  // nothing that old: the watermark stays
+  EXPECT_EQ(through, all[1].id);
+}
+
+INSTANTIATE_TEST_SUITE_P(Backends, BackendTest, ::testing::Values("sqlite", "postgresql"),
+                         [](const ::testing::TestParamInfo<std::string>& info) { return info.param; });
+
+// ---- PostgreSQL's own: several connections (replicas), notification, locks, reconnection ----
+
+class PostgresTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    REVISIT_NEED_POSTGRES();
+    pg_ = std::make_unique<revisit::testing::PgScratchDatabase>();
+    ASSERT_FALSE(pg_->uri().empty());
+  }
+  std::unique_ptr<Database> Open() {
+    Status s;
+    auto db = Database::Open(pg_->uri(), &s);
+    EXPECT_TRUE(s.ok) << s.message;
+    return db;
+  }
+  std::unique_ptr<revisit::testing::PgScratchDatabase> pg_;
+};
+
+TEST_F(PostgresTest, two_replicas_see_each_others_writes_and_are_woken_by_them) {
+  auto a = Open(), b = Open();
+  ASSERT_TRUE(a && b);
+  EXPECT_FALSE(b->WaitForChanges(50));  // listening now; nothing written yet
+  MapRow m;
+  ASSERT_TRUE(a->CreateMap("m", "id", 2, &m).ok);
+  const auto t0 = std::chrono::steady_clock::now();
+  EXPECT_TRUE(b->WaitForChanges(5000));
+  EXPECT_LT(std::chrono::steady_clock::now() - t0, std::chrono::seconds(4));
+  std::vector<Change> changes;
+  ASSERT_TRUE(b->ChangesSince(0, 10, &changes).ok);
+  ASSERT_EQ(changes.size(), 1u);
+  EXPECT_EQ(changes[0].kind, ChangeKind::kMapCreated);
+  // The same place sent to both: one is stored, the other finds its seq taken.
+  const float d[2] = {1, 2};
+  PlaceRow p1, p2;
+  p1.map_id = p2.map_id = m.id;
+  p1.traversal = p2.traversal = "t";
+  p1.seq = p2.seq = 3;
+  p1.name = p2.name = "same";
+  auto f1 = std::async(std::launch::async, [&] { return a->AddPlace(&p1, d, 2); });
+  auto f2 = std::async(std::launch::async, [&] { return b->AddPlace(&p2, d, 2); });
+  const Status s1 = f1.get(), s2 = f2.get();
+  EXPECT_NE(s1.ok, s2.ok) << s1.message << " / " << s2.message;
+  EXPECT_EQ((s1.ok ? s2 : s1).code, revisit::StatusCode::kSeqTaken);
+  std::vector<PlaceRow> places;
+  std::vector<float> rows;
+  ASSERT_TRUE(a->LoadPlaces(m.id, &places, &rows, 2).ok);
+  EXPECT_EQ(places.size(), 1u);
+}
+
+TEST_F(PostgresTest, concurrent_writers_commit_changes_in_id_order) {
+  auto a = Open(), b = Open();
+  MapRow m;
+  ASSERT_TRUE(a->CreateMap("m", "id", 2, &m).ok);
+  auto writer = [&](Database* db, const std::string& traversal) {
+    const float d[2] = {1, 2};
+    for (int i = 0; i < 40; ++i) {
+      PlaceRow p;
+      p.map_id = m.id, p.traversal = traversal, p.seq = -1, p.name = "p";
+      EXPECT_TRUE(db->AddPlace(&p, d, 2).ok);
+    }
+  };
+  std::thread ta(writer, a.get(), "a"), tb(writer, b.get(), "b");
+  ta.join();
+  tb.join();
+  std::vector<Change> changes;
+  ASSERT_TRUE(a->ChangesSince(0, 1000, &changes).ok);
+  ASSERT_EQ(changes.size(), 81u);
+  // Within the map, place ids rise with change ids: a replica applying the log in order adds
+  // each map's places in id order, as its index needs.
+  for (size_t i = 2; i < changes.size(); ++i) EXPECT_GT(changes[i].place_id, changes[i - 1].place_id) << i;
+}
+
+TEST_F(PostgresTest, one_replica_at_a_time_saves_a_map_index) {
+  auto db = Open();
+  MapRow m;
+  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
+  // Another replica in the middle of a save holds the map's save lock.
+  PGconn* other = PQconnectdb(pg_->uri().c_str());
+  ASSERT_EQ(PQstatus(other), CONNECTION_OK);
+  PQclear(PQexec(other, "BEGIN"));
+  PGresult* r = PQexec(other, ("SELECT pg_advisory_xact_lock(" + std::to_string(0x5256) + ", " +
+                               std::to_string(m.id) + ")")
+                                  .c_str());
+  ASSERT_EQ(PQresultStatus(r), PGRES_TUPLES_OK);
+  PQclear(r);
+  EXPECT_EQ(db->SaveIndexBlob(m.id, "blob", 1).code, revisit::StatusCode::kExists);
+  IndexBlob blob;
+  EXPECT_EQ(db->LoadIndexBlob(m.id, &blob).code, revisit::StatusCode::kNotFound);
+  PQclear(PQexec(other, "COMMIT"));
+  PQfinish(other);
+  ASSERT_TRUE(db->SaveIndexBlob(m.id, "blob", 1).ok);
+  ASSERT_TRUE(db->LoadIndexBlob(m.id, &blob).ok);
+  EXPECT_EQ(blob.data, "blob");
+}
+
+TEST_F(PostgresTest, a_connection_the_server_ended_is_replaced_on_next_use) {
+  auto db = Open();
+  MapRow m;
+  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
+  // The server ends every session of this database (as a restart would).
+  ASSERT_EQ(revisit::testing::PgExec(pg_->uri(),
+                                     "SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = "
+                                     "current_database() AND pid <> pg_backend_pid()"),
+            "");
+  // The next operation reconnects and works.
+  MapRow got;
+  const Status s = db->GetMap("m", &got);
+  EXPECT_TRUE(s.ok) << s.message;
+  EXPECT_EQ(got.id, m.id);
+}
+
+TEST(PostgresOpen, an_unreachable_server_gives_unavailable_quickly_and_hides_the_password) {
+  // A loopback port nothing listens on.
+  Status s;
+  const auto t0 = std::chrono::steady_clock::now();
+  auto db = Database::Open("postgresql://revisit:s3cret@127.0.0.1:1/revisit?connect_timeout=2", &s);
+  EXPECT_FALSE(db);
+  EXPECT_EQ(s.code, revisit::StatusCode::kUnavailable) << s.message;
+  EXPECT_EQ(s.message.find("s3cret"), std::string::npos) << s.message;
+  EXPECT_NE(s.message.find("127.0.0.1"), std::string::npos) << s.message;
+  EXPECT_LT(std::chrono::steady_clock::now() - t0, std::chrono::seconds(5));
+}
+
+TEST(PostgresUri, passwords_are_redacted_and_uris_recognised) {
+  EXPECT_EQ(RedactUri("postgresql://u:pw@h:5432/db"), "postgresql://u:***@h:5432/db");
+  EXPECT_EQ(RedactUri("postgresql://u@h/db?password=pw&sslmode=require"),
+            "postgresql://u@h/db?password=***&sslmode=require");
+  EXPECT_EQ(RedactUri("postgresql://h/db"), "postgresql://h/db");
+  EXPECT_EQ(RedactUri("postgres://u:p%40ss@h/db"), "postgres://u:***@h/db");
+  EXPECT_TRUE(IsPostgresUri("postgres://h/db"));
+  EXPECT_TRUE(IsPostgresUri("postgresql://h/db"));
+  EXPECT_FALSE(IsPostgresUri("/var/lib/revisit/maps.db"));
+  EXPECT_FALSE(IsPostgresUri("postgresql.db"));
+}
+
+}  // namespace
