@@ -7,8 +7,9 @@
 #
 #   deploy/pg.sh run [DIR] -- COMMAND...   starts a cluster, runs COMMAND with REVISIT_TEST_POSTGRES
 #                                          (and PGHOST/PGPORT/PGUSER) set, stops it at exit
-#   deploy/pg.sh start DIR                 starts one in DIR and prints its URI
-#   deploy/pg.sh stop DIR                  stops it (fast shutdown)
+#   deploy/pg.sh start DIR                 starts one in DIR (again on the same port) and prints its URI
+#   deploy/pg.sh stop DIR                  stops it (fast shutdown; start starts it again)
+#   deploy/pg.sh finish DIR                stops it for good (removes its socket folder too)
 #   deploy/pg.sh uri DIR                   prints the URI of the cluster in DIR
 set -euo pipefail
 
@@ -40,10 +41,17 @@ start() {
       { cat "$dir/initdb.log" >&2; die "initdb failed"; }
   fi
   local port
-  port="$(free_port)"
+  if [ -f "$dir/port" ]; then port="$(cat "$dir/port")"; else port="$(free_port)"; fi  # a restart keeps its port
   echo "$port" >"$dir/port"
+  # The socket's path must stay under 108 bytes: a short folder of its own in /tmp.
+  local sock
+  if [ -f "$dir/sockdir" ] && [ -d "$(cat "$dir/sockdir")" ]; then sock="$(cat "$dir/sockdir")"; else
+    sock="$(mktemp -d /tmp/rvpg.XXXXXX)"
+    echo "$sock" >"$dir/sockdir"
+  fi
+  [ "$(id -u)" -eq 0 ] && chown "$PG_USER" "$sock"
   as_owner "$BIN/pg_ctl" -D "$dir/data" -l "$dir/server.log" -w -t 60 \
-    -o "-p $port -k $dir -c listen_addresses=127.0.0.1 -c max_connections=200" start >/dev/null ||
+    -o "-p $port -k $sock -c listen_addresses=127.0.0.1 -c max_connections=200" start >/dev/null ||
     { tail -20 "$dir/server.log" >&2; die "the cluster did not start"; }
   uri_of "$dir"
 }
@@ -54,11 +62,18 @@ stop() {
   as_owner "$BIN/pg_ctl" -D "$dir/data" -m fast -w stop >/dev/null 2>&1 || true
 }
 
+# Stops the cluster and removes its socket folder (the data folder stays).
+finish() {
+  stop "$1"
+  if [ -f "$1/sockdir" ]; then rm -rf "$(cat "$1/sockdir")" "$1/sockdir"; fi
+}
+
 cmd="${1:-}"
 shift || true
 case "$cmd" in
   start) [ $# -ge 1 ] || die "usage: pg.sh start DIR"; start "$1" ;;
   stop) [ $# -ge 1 ] || die "usage: pg.sh stop DIR"; stop "$1" ;;
+  finish) [ $# -ge 1 ] || die "usage: pg.sh finish DIR"; finish "$1" ;;
   uri) [ $# -ge 1 ] || die "usage: pg.sh uri DIR"; uri_of "$1" ;;
   run)
     dir=""
@@ -69,7 +84,7 @@ case "$cmd" in
     if [ -z "$dir" ]; then dir="$(mktemp -d /tmp/revisit-pg.XXXXXX)"; own=1; fi
     chmod 755 "$dir"
     uri="$(start "$dir")"
-    trap 'stop "$dir"; [ "$own" -eq 1 ] && rm -rf "$dir"' EXIT
+    trap 'finish "$dir"; if [ "$own" -eq 1 ]; then rm -rf "$dir"; fi' EXIT
     echo "pg.sh: PostgreSQL 15 at $uri (data in $dir)" >&2
     REVISIT_TEST_POSTGRES="$uri" PGHOST=127.0.0.1 PGPORT="$(cat "$dir/port")" PGUSER=revisit "$@"
     ;;

@@ -36,6 +36,12 @@ target_link_libraries(failover_test PRIVATE revisit::server revisit::client GTes
 target_compile_definitions(failover_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 gtest_discover_tests(failover_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
 
+# Replicas on one PostgreSQL database (REVISIT_TEST_POSTGRES): real servers in-process.
+add_executable(replica_test replica_test.cc)
+target_link_libraries(replica_test PRIVATE revisit::server revisit::client PostgreSQL::PostgreSQL GTest::gtest_main)
+target_compile_definitions(replica_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+gtest_discover_tests(replica_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
+
 add_executable(hardening_test hardening_test.cc)
 target_link_libraries(hardening_test PRIVATE revisit::server revisit::client GTest::gtest_main)
 target_compile_definitions(hardening_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
@@ -89,3 +95,10 @@ if(REVISIT_HAVE_XNNPACK)
   target_compile_definitions(inference_test PRIVATE ONNX_NAMESPACE=onnx ONNX_ML=1)
   gtest_discover_tests(inference_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60)
 endif()
+
+# The same with revisitd on PostgreSQL: a replica killed mid-upload loses no acknowledged place.
+# deploy/pg-test-db.sh makes a database of its own on the test cluster and drops it afterwards.
+add_test(NAME crash_kill9_during_uploads_postgresql
+         COMMAND ${PROJECT_SOURCE_DIR}/deploy/pg-test-db.sh REVISIT_CRASH_POSTGRES --
+                 $<TARGET_FILE:revisit-crash-test> $<TARGET_FILE:revisitd> ${PROJECT_SOURCE_DIR}/models/default.onnx 3)
+set_tests_properties(crash_kill9_during_uploads_postgresql PROPERTIES TIMEOUT 300 SKIP_RETURN_CODE 77)

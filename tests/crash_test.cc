@@ -8,7 +8,9 @@
 //      image as its own nearest place;
 //   4. stop it cleanly and run PRAGMA integrity_check on the file.
 // Usage: revisit-crash-test REVISITD MODEL TRIALS [DIR]. Prints one line per trial and a summary;
-// exits 1 on any loss or check failure.
+// exits 1 on any loss or check failure. With REVISIT_CRASH_POSTGRES set to a PostgreSQL URI the
+// server runs on that database instead of a SQLite file (a replica killed mid-upload; step 4's
+// integrity check is then PostgreSQL's own business, and is skipped).
 #include <fcntl.h>
 #include <signal.h>
 #include <spawn.h>
@@ -18,6 +20,7 @@
 #include <atomic>
 #include <chrono>
 #include <cstdio>
+#include <cstdlib>
 #include <cstring>
 #include <filesystem>
 #include <mutex>
@@ -110,7 +113,10 @@ int main(int argc, char** argv) {
       argc > 4 ? fs::path(argv[4]) : fs::temp_directory_path() / ("revisit_crash_" + std::to_string(getpid()));
   fs::remove_all(dir);
   fs::create_directories(dir);
-  const std::string db = (dir / "crash.db").string(), log = (dir / "revisitd.log").string();
+  const char* pg = std::getenv("REVISIT_CRASH_POSTGRES");
+  const bool sqlite = !pg || !*pg;
+  const std::string db = sqlite ? (dir / "crash.db").string() : std::string(pg),
+                    log = (dir / "revisitd.log").string();
   std::mt19937 rng(12345);
   std::set<int64_t> acked_all;
   int64_t next_seq = 0;
@@ -189,7 +195,7 @@ int main(int argc, char** argv) {
       }
     }
     Stop(again, SIGTERM);
-    const std::string integrity = IntegrityCheck(db);
+    const std::string integrity = sqlite ? IntegrityCheck(db) : "ok";
     const bool ok = lost == 0 && index_ok && integrity == "ok";
     failures += ok ? 0 : 1;
     std::printf(

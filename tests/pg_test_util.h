@@ -73,12 +73,12 @@ class PgScratchDatabase {
 };
 
 // In a test body: skips (or fails, when required) without a cluster.
-#define REVISIT_NEED_POSTGRES()                                                                        \
-  do {                                                                                                 \
-    if (::revisit::testing::PostgresClusterUri().empty()) {                                            \
-      if (::revisit::testing::PostgresRequired()) FAIL() << "REVISIT_TEST_POSTGRES is not set";        \
-      GTEST_SKIP() << "no PostgreSQL cluster (run under deploy/pg.sh run -- ...)";                     \
-    }                                                                                                  \
+#define REVISIT_NEED_POSTGRES()                                                                 \
+  do {                                                                                          \
+    if (::revisit::testing::PostgresClusterUri().empty()) {                                     \
+      if (::revisit::testing::PostgresRequired()) FAIL() << "REVISIT_TEST_POSTGRES is not set"; \
+      GTEST_SKIP() << "no PostgreSQL cluster (run under deploy/pg.sh run -- ...)";              \
+    }                                                                                           \
   } while (0)
 
 }  // namespace revisit::testing

@@ -299,8 +299,8 @@ TEST_P(BackendTest, every_write_is_in_the_change_log_in_order) {
   std::vector<Change> changes;
   ASSERT_TRUE(db->ChangesSince(0, 100, &changes).ok);
   ASSERT_EQ(changes.size(), 6u);
-  const std::vector<ChangeKind> kinds = {ChangeKind::kMapCreated,   ChangeKind::kPlaceAdded,
-                                         ChangeKind::kPlaceAdded,   ChangeKind::kPlaceDeleted,
+  const std::vector<ChangeKind> kinds = {ChangeKind::kMapCreated,     ChangeKind::kPlaceAdded,
+                                         ChangeKind::kPlaceAdded,     ChangeKind::kPlaceDeleted,
                                          ChangeKind::kMapRedescribed, ChangeKind::kMapDeleted};
   for (size_t i = 0; i < changes.size(); ++i) {
     EXPECT_EQ(changes[i].kind, kinds[i]) << i;
@@ -423,9 +423,8 @@ TEST_F(PostgresTest, one_replica_at_a_time_saves_a_map_index) {
   PGconn* other = PQconnectdb(pg_->uri().c_str());
   ASSERT_EQ(PQstatus(other), CONNECTION_OK);
   PQclear(PQexec(other, "BEGIN"));
-  PGresult* r = PQexec(other, ("SELECT pg_advisory_xact_lock(" + std::to_string(0x5256) + ", " +
-                               std::to_string(m.id) + ")")
-                                  .c_str());
+  PGresult* r = PQexec(
+      other, ("SELECT pg_advisory_xact_lock(" + std::to_string(0x5256) + ", " + std::to_string(m.id) + ")").c_str());
   ASSERT_EQ(PQresultStatus(r), PGRES_TUPLES_OK);
   PQclear(r);
   EXPECT_EQ(db->SaveIndexBlob(m.id, "blob", 1).code, revisit::StatusCode::kExists);
