@@ -15,3 +15,8 @@ target_link_libraries(revisit-load PRIVATE revisit::client CLI11::CLI11)
 # revisit-index-bench: one map's index at a million places (search, recall, save/load, start-up).
 add_executable(revisit-index-bench index_scale.cc)
 target_link_libraries(revisit-index-bench PRIVATE revisit::server CLI11::CLI11 fmt::fmt)
+
+# revisit-replica-bench: two replicas on one PostgreSQL database (propagation delay, queries/s
+# and uploads/s through one and two replicas, side by side).
+add_executable(revisit-replica-bench replica_bench.cc)
+target_link_libraries(revisit-replica-bench PRIVATE revisit::server revisit::client CLI11::CLI11 ${OpenCV_LIBS})
