@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # A private PostgreSQL 15 cluster for development and tests: initdb in a folder of its own, run
 # by an unprivileged user (PostgreSQL refuses root: as root, the cluster runs as the 'postgres'
-# user the Debian package makes), on a free loopback port, trust authentication for user
-# 'revisit' on 127.0.0.1 and on its own socket folder only. Not for production (README,
-# "Several replicas on PostgreSQL").
+# user the Debian package makes), on a free loopback port, with superuser 'revisit' and trust
+# authentication on 127.0.0.1 and its own socket folder: any local user of this machine can
+# connect as it. For development and tests only, never for production (README, "Several
+# replicas on PostgreSQL").
 #
 #   deploy/pg.sh run [DIR] -- COMMAND...   starts a cluster, runs COMMAND with REVISIT_TEST_POSTGRES
 #                                          (and PGHOST/PGPORT/PGUSER) set, stops it at exit
@@ -83,8 +84,8 @@ case "$cmd" in
     own=0
     if [ -z "$dir" ]; then dir="$(mktemp -d /tmp/revisit-pg.XXXXXX)"; own=1; fi
     chmod 755 "$dir"
-    uri="$(start "$dir")"
     trap 'finish "$dir"; if [ "$own" -eq 1 ]; then rm -rf "$dir"; fi' EXIT
+    uri="$(start "$dir")"
     echo "pg.sh: PostgreSQL 15 at $uri (data in $dir)" >&2
     REVISIT_TEST_POSTGRES="$uri" PGHOST=127.0.0.1 PGPORT="$(cat "$dir/port")" PGUSER=revisit "$@"
     ;;

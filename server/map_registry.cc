@@ -419,7 +419,12 @@ bool MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, cons
   }
   // Searchable before the client hears of it. The place is committed either way: should the
   // change log not be readable now, the next CatchUp (the next write, or the follower) applies it.
-  CatchUp();
+  if (CatchUp()) {
+    // Applied through its change, by this CatchUp or by another one that read it first: an
+    // entry left behind (the other read it from the database) is dropped.
+    std::lock_guard<std::mutex> lock(pending_mu_);
+    pending_.erase(place.id);
+  }
   *stored = place;
   return true;
 }
@@ -761,7 +766,7 @@ void MapRegistry::RunRedescribe(std::shared_ptr<MapState> m, DescribeFn describe
     return finish(s.code == StatusCode::kCancelled ? "stopped: the server is shutting down or the map was deleted"
                                                    : "failed: " + s.message + " (nothing was changed)");
   // The switch, with no writer in between: places deleted meanwhile are left out.
-  std::lock_guard<std::mutex> w(m->write_mu);
+  std::unique_lock<std::mutex> w(m->write_mu);
   if (m->deleted) return finish("stopped: the map was deleted");
   std::vector<int64_t> keep_ids;
   std::vector<float> keep_rows;
@@ -807,7 +812,8 @@ void MapRegistry::RunRedescribe(std::shared_ptr<MapState> m, DescribeFn describe
   m->redescribing = false;
   log_(LogLevel::kInfo, "map '" + m->row.name + "': re-described " + std::to_string(keep_ids.size()) +
                             " places; it is served by the running model now");
-  CatchUp();  // the change it logged (the switch above already made here)
+  w.unlock();  // CatchUp takes catchup_mu_, which comes before write_mu
+  CatchUp();   // the change it logged (the switch above already made here)
 }
 
 // ---- Following the change log ----
@@ -939,7 +945,7 @@ bool MapRegistry::ApplyPlacesAdded(const std::shared_ptr<MapState>& m, const std
     std::lock_guard<std::mutex> lock(pending_mu_);
     for (int64_t id : ids) {
       auto it = pending_.find(id);
-      if (it == pending_.end()) {
+      if (it == pending_.end() || it->second.place.map_id != m->row.id) {
         missing.push_back(id);
         continue;
       }

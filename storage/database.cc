@@ -48,11 +48,13 @@ std::string RedactUri(const std::string& uri) {
     const size_t colon = uri.find(':', begin);
     if (colon != std::string::npos && colon < at) out = uri.substr(0, colon + 1) + "***" + uri.substr(at);
   }
-  // A password given as a query parameter (?password=...).
-  const size_t q = out.find("password=");
-  if (q != std::string::npos && q > 0 && (out[q - 1] == '?' || out[q - 1] == '&')) {
-    const size_t end = out.find('&', q);
-    out = out.substr(0, q + 9) + "***" + (end == std::string::npos ? "" : out.substr(end));
+  // Passwords given as query parameters (?password=..., &sslpassword=...), every one.
+  for (size_t q = out.find('?'); q != std::string::npos; q = out.find('&', q + 1)) {
+    const size_t key = q + 1, eq = out.find('=', key), end = out.find('&', key);
+    if (eq == std::string::npos || (end != std::string::npos && eq > end)) continue;
+    const std::string name = out.substr(key, eq - key);
+    if (name.size() >= 8 && name.compare(name.size() - 8, 8, "password") == 0)
+      out = out.substr(0, eq + 1) + "***" + (end == std::string::npos ? "" : out.substr(end));
   }
   return out;
 }

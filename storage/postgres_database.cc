@@ -179,6 +179,15 @@ std::string IdArray(const std::vector<int64_t>& ids) {
 }  // namespace
 
 std::unique_ptr<PostgresDatabase> PostgresDatabase::Open(const std::string& uri, Status* status) {
+  // A URI libpq cannot parse: its message may quote the URI, password included; say less.
+  char* parse_error = nullptr;
+  PQconninfoOption* parsed = PQconninfoParse(uri.c_str(), &parse_error);
+  PQfreemem(parse_error);
+  if (!parsed) {
+    *status = Status::Error(StatusCode::kStorageError, "invalid PostgreSQL URI " + RedactUri(uri));
+    return nullptr;
+  }
+  PQconninfoFree(parsed);
   std::unique_ptr<PostgresDatabase> d(new PostgresDatabase(uri));
   *status = d->Connect(&d->conn_);
   if (!status->ok) return nullptr;
@@ -200,9 +209,23 @@ Status PostgresDatabase::Connect(PGconn** conn) {
     PQfinish(*conn);
     *conn = nullptr;
   }
-  // The URI's own settings override these defaults (they come after them).
-  const char* keys[] = {"connect_timeout", "application_name", "dbname", nullptr};
-  const char* values[] = {"5", "revisitd", uri_.c_str(), nullptr};
+  // After a failed attempt, operations fail at once for a while instead of each waiting for
+  // its own connect timeout (the work threads would all be waiting).
+  if (std::chrono::steady_clock::now().time_since_epoch().count() < retry_after_)
+    return Status::Error(StatusCode::kUnavailable, "the database " + description() +
+                                                       " is unreachable (the last attempt failed; retrying shortly)");
+  // The URI's own settings override these defaults (they come after them). Keepalives and
+  // tcp_user_timeout end a connection whose server vanished instead of waiting forever.
+  const char* keys[] = {"connect_timeout",
+                        "application_name",
+                        "keepalives",
+                        "keepalives_idle",
+                        "keepalives_interval",
+                        "keepalives_count",
+                        "tcp_user_timeout",
+                        "dbname",
+                        nullptr};
+  const char* values[] = {"5", "revisitd", "1", "10", "5", "3", "15000", uri_.c_str(), nullptr};
   *conn = PQconnectdbParams(keys, values, 1);
   if (!*conn) return Status::Error(StatusCode::kUnavailable, "cannot connect to " + description() + ": out of memory");
   if (PQstatus(*conn) != CONNECTION_OK) {
@@ -210,6 +233,7 @@ Status PostgresDatabase::Connect(PGconn** conn) {
     const std::string why = Trim(PQerrorMessage(*conn));
     PQfinish(*conn);
     *conn = nullptr;
+    retry_after_ = (std::chrono::steady_clock::now() + std::chrono::seconds(1)).time_since_epoch().count();
     return Status::Error(StatusCode::kUnavailable, "cannot connect to " + description() + ": " + why);
   }
   PGresult* r = PQexec(*conn, "SET client_min_messages = warning");
@@ -484,6 +508,15 @@ Status PostgresDatabase::ReplaceDescriptors(int64_t map_id, const std::string& m
                                             const std::vector<std::string>* rerank) {
   std::lock_guard<std::mutex> lock(mu_);
   Status s = BeginWrite();
+  PgResult others;
+  if (s.ok)
+    s = Run("cannot count places",
+            "SELECT COUNT(*)::bigint FROM places WHERE map_id = $1::bigint AND NOT (id = ANY($2::bigint[]))",
+            {PgParam::Int(map_id), PgParam::Text(IdArray(ids))}, &others);
+  // A replica on the old model may have added places since the job listed them.
+  if (s.ok && others.Int(0, 0) > 0)
+    s = Status::Error(StatusCode::kFailed, std::to_string(others.Int(0, 0)) +
+                                               " places were added meanwhile (by a replica on the map's old model)");
   if (s.ok)
     s = Run("cannot drop the rerank data",
             "DELETE FROM rerank_data WHERE place_id IN (SELECT id FROM places WHERE map_id = $1::bigint)",
@@ -785,11 +818,10 @@ Status PostgresDatabase::LatestChange(int64_t* id) {
   std::lock_guard<std::mutex> lock(mu_);
   Status s = Connect(&conn_);
   PgResult r;
-  // The sequence's last value: the highest id ever handed out (a rolled-back one included, which
-  // only means nothing is missed).
-  if (s.ok)
-    s = Run("cannot read the change log",
-            "SELECT CASE WHEN is_called THEN last_value ELSE 0 END::bigint FROM changes_id_seq", {}, &r);
+  // The highest committed id. Writers commit in id order (the write lock), so every change up to
+  // it is visible; a change still in progress gets a higher id and is read later. (The id
+  // sequence's last value would count it already, and skip it.) Pruning keeps the newest row.
+  if (s.ok) s = Run("cannot read the change log", "SELECT COALESCE(MAX(id), 0)::bigint FROM changes", {}, &r);
   if (!s.ok) return s;
   *id = r.Int(0, 0);
   return Status::Ok();

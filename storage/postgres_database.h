@@ -13,6 +13,8 @@
 // retry rule makes a resent upload safe). Thread-safety: as Database, serialised internally.
 #pragma once
 
+#include <atomic>
+#include <chrono>
 #include <mutex>
 
 #include "storage/database.h"
@@ -95,6 +97,8 @@ class PostgresDatabase : public Database {
   std::mutex listen_mu_;
   PGconn* listen_ = nullptr;
   bool listening_ = false;
+  // After a failed connect, no new attempt before this (steady_clock ticks; both connections).
+  std::atomic<std::chrono::steady_clock::rep> retry_after_{0};
 };
 
 }  // namespace revisit::storage

@@ -115,8 +115,7 @@ int main(int argc, char** argv) {
   fs::create_directories(dir);
   const char* pg = std::getenv("REVISIT_CRASH_POSTGRES");
   const bool sqlite = !pg || !*pg;
-  const std::string db = sqlite ? (dir / "crash.db").string() : std::string(pg),
-                    log = (dir / "revisitd.log").string();
+  const std::string db = sqlite ? (dir / "crash.db").string() : std::string(pg), log = (dir / "revisitd.log").string();
   std::mt19937 rng(12345);
   std::set<int64_t> acked_all;
   int64_t next_seq = 0;

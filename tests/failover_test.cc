@@ -34,22 +34,11 @@ using revisit::client::ClientError;
 using revisit::client::PlaceUpload;
 using revisit::client::ServerAddress;
 using revisit::client::UploadResult;
+using revisit::testing::ExpectCode;
 using revisit::testing::Jpeg;
 using revisit::testing::PlaceImage;
 
 namespace {
-
-// Runs `fn`, which must throw ClientError with `code`. Returns the error's message.
-std::string ExpectCode(const std::string& code, const std::function<void()>& fn) {
-  try {
-    fn();
-    ADD_FAILURE() << "expected " << code;
-  } catch (const ClientError& e) {
-    EXPECT_EQ(e.code(), code) << e.what();
-    return e.what();
-  }
-  return "";
-}
 
 // One revisitd replica: its own folder and database, started and stopped when the test says.
 class Replica {

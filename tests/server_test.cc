@@ -31,24 +31,13 @@ using revisit::client::Client;
 using revisit::client::ClientError;
 using revisit::server::Server;
 using revisit::server::ServerOptions;
+using revisit::testing::ExpectCode;
 
 using revisit::testing::Jpeg;
 using revisit::testing::PlaceImage;
 using revisit::testing::Revisit;
 
 namespace {
-
-// Runs `fn`, which must throw ClientError with `code`. Returns the error's message.
-std::string ExpectCode(const std::string& code, const std::function<void()>& fn) {
-  try {
-    fn();
-    ADD_FAILURE() << "expected " << code;
-  } catch (const ClientError& e) {
-    EXPECT_EQ(e.code(), code) << e.what();
-    return e.what();
-  }
-  return "";
-}
 
 // A self-signed certificate for localhost and 127.0.0.1 (valid for an hour) and its key, as
 // PEM files in `dir`.
@@ -519,8 +508,7 @@ TEST_F(ServerTest, stale_index_is_rebuilt_and_foreign_model_maps_refused) {
   // some other model.
   sqlite3* db;
   ASSERT_EQ(sqlite3_open(options_.db_path.c_str(), &db), SQLITE_OK);
-  ASSERT_EQ(sqlite3_exec(db,
-                         "DELETE FROM places WHERE seq = 7 AND map_id = (SELECT id FROM maps WHERE name='a')",
+  ASSERT_EQ(sqlite3_exec(db, "DELETE FROM places WHERE seq = 7 AND map_id = (SELECT id FROM maps WHERE name='a')",
                          nullptr, nullptr, nullptr),
             SQLITE_OK);
   ASSERT_EQ(

@@ -465,11 +465,20 @@ TEST(PostgresOpen, an_unreachable_server_gives_unavailable_quickly_and_hides_the
   EXPECT_LT(std::chrono::steady_clock::now() - t0, std::chrono::seconds(5));
 }
 
+TEST(PostgresOpen, an_unparsable_uri_is_refused_without_quoting_its_password) {
+  Status s;
+  EXPECT_FALSE(Database::Open("postgresql://u:se%cret@h/db?nosuchoption=1", &s));
+  EXPECT_FALSE(s.ok);
+  EXPECT_EQ(s.message.find("se%cret"), std::string::npos) << s.message;
+}
+
 TEST(PostgresUri, passwords_are_redacted_and_uris_recognised) {
   EXPECT_EQ(RedactUri("postgresql://u:pw@h:5432/db"), "postgresql://u:***@h:5432/db");
   EXPECT_EQ(RedactUri("postgresql://u@h/db?password=pw&sslmode=require"),
             "postgresql://u@h/db?password=***&sslmode=require");
   EXPECT_EQ(RedactUri("postgresql://h/db"), "postgresql://h/db");
+  EXPECT_EQ(RedactUri("postgresql://h/db?sslpassword=a&password=b&x=1"),
+            "postgresql://h/db?sslpassword=***&password=***&x=1");
   EXPECT_EQ(RedactUri("postgres://u:p%40ss@h/db"), "postgres://u:***@h/db");
   EXPECT_TRUE(IsPostgresUri("postgres://h/db"));
   EXPECT_TRUE(IsPostgresUri("postgresql://h/db"));

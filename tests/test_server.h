@@ -3,6 +3,7 @@
 #pragma once
 
 #include <filesystem>
+#include <functional>
 #include <memory>
 #include <string>
 #include <thread>
@@ -15,6 +16,18 @@
 #include "tests/test_util.h"
 
 namespace revisit::testing {
+
+// Runs `fn`, which must throw client::ClientError with `code`. Returns the error's message.
+inline std::string ExpectCode(const std::string& code, const std::function<void()>& fn) {
+  try {
+    fn();
+    ADD_FAILURE() << "expected " << code;
+  } catch (const client::ClientError& e) {
+    EXPECT_EQ(e.code(), code) << e.what();
+    return e.what();
+  }
+  return "";
+}
 
 inline server::ServerOptions LoopbackServerOptions(const std::filesystem::path& dir) {
   server::ServerOptions o;
