@@ -20,3 +20,4 @@ target_link_libraries(revisit-index-bench PRIVATE revisit::server CLI11::CLI11 f
 # and uploads/s through one and two replicas, side by side).
 add_executable(revisit-replica-bench replica_bench.cc)
 target_link_libraries(revisit-replica-bench PRIVATE revisit::server revisit::client CLI11::CLI11 ${OpenCV_LIBS})
+target_compile_options(revisit-replica-bench PRIVATE -Wno-missing-field-initializers)  # QueryOptions{k}

@@ -78,18 +78,25 @@ MapRegistry::MapRegistry(storage::Database* db, std::string model_identity, int 
 
 bool MapRegistry::LoadAll(std::string* error) {
   std::lock_guard<std::mutex> lock(catchup_mu_);
+  return LoadAllLocked(error);
+}
+
+bool MapRegistry::LoadAllLocked(std::string* error) {
   // The change log's position first: whatever commits while the maps are read comes after it,
   // and applying a change twice changes nothing.
   int64_t change = 0;
   Status s = db_->LatestChange(&change);
   if (!s.ok) {
-    *error = s.message;
+    if (error) *error = s.message;
     return false;
   }
+  std::string why;
   for (const auto& row : db_->ListMaps())
-    if (!LoadMap(row, error, change)) return false;
+    if (!LoadMap(row, &why, change)) {
+      if (error) *error = why;
+      return false;
+    }
   applied_change_ = change;
-  applied_change_seen_ = change;
   return true;
 }
 
@@ -818,8 +825,6 @@ void MapRegistry::RunRedescribe(std::shared_ptr<MapState> m, DescribeFn describe
 
 // ---- Following the change log ----
 
-int64_t MapRegistry::applied_change() { return applied_change_seen_; }
-
 std::shared_ptr<MapRegistry::MapState> MapRegistry::Listed(const std::string& name, int64_t id) {
   std::shared_lock<std::shared_mutex> lock(mu_);
   auto it = maps_.find(name);
@@ -863,21 +868,7 @@ bool MapRegistry::ReloadAll(std::string* error) {
     for (auto& [n, m] : maps_) all.push_back(m);
   }
   for (auto& m : all) Unlist(m);
-  int64_t change = 0;
-  Status s = db_->LatestChange(&change);
-  if (!s.ok) {
-    if (error) *error = s.message;
-    return false;
-  }
-  std::string why;
-  for (const auto& row : db_->ListMaps())
-    if (!LoadMap(row, &why, change)) {
-      if (error) *error = why;
-      return false;
-    }
-  applied_change_ = change;
-  applied_change_seen_ = change;
-  return true;
+  return LoadAllLocked(error);
 }
 
 bool MapRegistry::ApplyChanges(const std::vector<storage::Change>& changes, std::string* error) {
@@ -901,7 +892,6 @@ bool MapRegistry::ApplyChanges(const std::vector<storage::Change>& changes, std:
         }
       }
       applied_change_ = last;
-      applied_change_seen_ = last;
       i = j;
       continue;
     }
@@ -930,7 +920,6 @@ bool MapRegistry::ApplyChanges(const std::vector<storage::Change>& changes, std:
       }
     }
     applied_change_ = c.id;
-    applied_change_seen_ = c.id;
     ++i;
   }
   return true;

@@ -183,8 +183,6 @@ class MapRegistry {
   // Applies every change committed to the database since the last one applied (see the top of
   // this file). False with *error on a storage failure (nothing is lost: the next call resumes).
   bool CatchUp(std::string* error = nullptr);
-  // The last change applied.
-  int64_t applied_change();
   // Follows the database on a thread of its own until StopFollowing: CatchUp when woken by a
   // change, and at least every poll_ms (used with a shared database).
   void Follow(int poll_ms);
@@ -246,6 +244,8 @@ class MapRegistry {
   // The listed map of that name and id (nullptr when none: deleted, or another map since).
   std::shared_ptr<MapState> Listed(const std::string& name, int64_t id);
   bool ReloadAll(std::string* error);
+  // LoadAll's work, with catchup_mu_ held: the log's position, then every map.
+  bool LoadAllLocked(std::string* error);
   bool SaveIndex(MapState& m);
   // False (unknown_map) when `m` was deleted meanwhile. Called with m->write_mu held.
   bool StillListed(const std::string& map, const std::shared_ptr<MapState>& m, proto::Error* error);
@@ -280,7 +280,6 @@ class MapRegistry {
   std::unordered_map<int64_t, Pending> pending_;  // by place id
   std::mutex catchup_mu_;
   int64_t applied_change_ = 0;  // under catchup_mu_
-  std::atomic<int64_t> applied_change_seen_{0};
   std::thread follower_;
   std::atomic<bool> stop_following_{false};
   std::mutex jobs_mu_;

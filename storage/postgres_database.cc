@@ -133,17 +133,25 @@ class PgResult {
 
 namespace {
 
+// Parameters as libpq takes them (pointers into `params`, which must outlive this).
+struct ParamArrays {
+  explicit ParamArrays(const std::vector<PgParam>& params)
+      : values(params.size()), lengths(params.size()), formats(params.size()) {
+    for (size_t i = 0; i < params.size(); ++i) {
+      values[i] = params[i].null ? nullptr : params[i].data.data();
+      lengths[i] = static_cast<int>(params[i].data.size());
+      formats[i] = params[i].binary ? 1 : 0;
+    }
+  }
+  int count() const { return static_cast<int>(values.size()); }
+  std::vector<const char*> values;
+  std::vector<int> lengths, formats;
+};
+
 // Runs `sql` with `params` and binary results on `conn`.
 PGresult* Execute(PGconn* conn, const std::string& sql, const std::vector<PgParam>& params) {
-  std::vector<const char*> values(params.size());
-  std::vector<int> lengths(params.size()), formats(params.size());
-  for (size_t i = 0; i < params.size(); ++i) {
-    values[i] = params[i].null ? nullptr : params[i].data.data();
-    lengths[i] = static_cast<int>(params[i].data.size());
-    formats[i] = params[i].binary ? 1 : 0;
-  }
-  return PQexecParams(conn, sql.c_str(), static_cast<int>(params.size()), nullptr, values.data(), lengths.data(),
-                      formats.data(), 1);
+  const ParamArrays a(params);
+  return PQexecParams(conn, sql.c_str(), a.count(), nullptr, a.values.data(), a.lengths.data(), a.formats.data(), 1);
 }
 
 bool Succeeded(PGresult* r) {
@@ -555,15 +563,9 @@ Status PostgresDatabase::ReadPlacesLocked(const std::string& sql, const std::vec
                                           std::vector<PlaceRow>* places, std::vector<float>* descriptors, int dim,
                                           std::vector<std::string>* rerank) {
   // Row by row (libpq's single-row mode): a million places are not held twice in memory.
-  std::vector<const char*> values(params.size());
-  std::vector<int> lengths(params.size()), formats(params.size());
-  for (size_t i = 0; i < params.size(); ++i) {
-    values[i] = params[i].null ? nullptr : params[i].data.data();
-    lengths[i] = static_cast<int>(params[i].data.size());
-    formats[i] = params[i].binary ? 1 : 0;
-  }
-  if (!PQsendQueryParams(conn_, sql.c_str(), static_cast<int>(params.size()), nullptr, values.data(), lengths.data(),
-                         formats.data(), 1))
+  const ParamArrays a(params);
+  if (!PQsendQueryParams(conn_, sql.c_str(), a.count(), nullptr, a.values.data(), a.lengths.data(), a.formats.data(),
+                         1))
     return Failure(conn_, nullptr, "cannot read places");
   PQsetSingleRowMode(conn_);
   Status s = Status::Ok();

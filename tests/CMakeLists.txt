@@ -40,6 +40,7 @@ gtest_discover_tests(failover_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCO
 add_executable(replica_test replica_test.cc)
 target_link_libraries(replica_test PRIVATE revisit::server revisit::client PostgreSQL::PostgreSQL GTest::gtest_main)
 target_compile_definitions(replica_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+target_compile_options(replica_test PRIVATE -Wno-missing-field-initializers)  # QueryOptions{k}
 gtest_discover_tests(replica_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
 
 add_executable(hardening_test hardening_test.cc)
