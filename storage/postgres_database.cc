@@ -10,6 +10,8 @@
 #include <cstring>
 #include <thread>
 
+#include "storage/place_query.h"
+
 namespace revisit::storage {
 
 namespace {
@@ -268,10 +270,15 @@ Status PostgresDatabase::Run(const char* what, const std::string& sql, const std
   return Status::Ok();
 }
 
-Status PostgresDatabase::BeginWrite() {
+Status PostgresDatabase::RunAlone(const char* what, const std::string& sql, const std::vector<PgParam>& params,
+                                  PgResult* out) {
   Status s = Connect(&conn_);
   if (!s.ok) return s;
-  s = Run("cannot start transaction", "BEGIN", {});
+  return Run(what, sql, params, out);
+}
+
+Status PostgresDatabase::BeginWrite() {
+  Status s = RunAlone("cannot start transaction", "BEGIN", {});
   if (!s.ok) return s;
   return Run("cannot take the write lock", "SELECT pg_advisory_xact_lock($1::bigint)", {PgParam::Int(kWriteLock)});
 }
@@ -371,17 +378,15 @@ std::vector<MapRow> PostgresDatabase::ListMaps() {
   std::lock_guard<std::mutex> lock(mu_);
   std::vector<MapRow> out;
   PgResult r;
-  if (!Connect(&conn_).ok || !Run("cannot list maps", std::string(kMapColumns) + " ORDER BY name", {}, &r).ok)
-    return out;
+  if (!RunAlone("cannot list maps", std::string(kMapColumns) + " ORDER BY name", {}, &r).ok) return out;
   for (int i = 0; i < r.rows(); ++i) out.push_back(MapAt(r, i));
   return out;
 }
 
 Status PostgresDatabase::GetMap(const std::string& name, MapRow* out) {
   std::lock_guard<std::mutex> lock(mu_);
-  Status s = Connect(&conn_);
   PgResult r;
-  if (s.ok) s = Run("cannot read map", std::string(kMapColumns) + " WHERE name = $1", {PgParam::Text(name)}, &r);
+  Status s = RunAlone("cannot read map", std::string(kMapColumns) + " WHERE name = $1", {PgParam::Text(name)}, &r);
   if (!s.ok) return s;
   if (r.rows() == 0) return Status::Error(StatusCode::kNotFound, "no map named '" + name + "'");
   *out = MapAt(r, 0);
@@ -472,13 +477,12 @@ Status PostgresDatabase::AddPlaces(std::vector<PlaceRow>* places, const float* d
 
 Status PostgresDatabase::ImageStats(int64_t map_id, int64_t* count, int64_t* bytes) {
   std::lock_guard<std::mutex> lock(mu_);
-  Status s = Connect(&conn_);
   PgResult r;
-  if (s.ok)
-    s = Run("cannot count images",
-            "SELECT COUNT(*)::bigint, COALESCE(SUM(LENGTH(i.data)), 0)::bigint FROM images i JOIN places p ON p.id = "
-            "i.place_id WHERE p.map_id = $1::bigint",
-            {PgParam::Int(map_id)}, &r);
+  Status s = RunAlone(
+      "cannot count images",
+      "SELECT COUNT(*)::bigint, COALESCE(SUM(LENGTH(i.data)), 0)::bigint FROM images i JOIN places p ON p.id = "
+      "i.place_id WHERE p.map_id = $1::bigint",
+      {PgParam::Int(map_id)}, &r);
   if (!s.ok) return s;
   *count = r.Int(0, 0);
   *bytes = r.Int(0, 1);
@@ -492,14 +496,12 @@ Status PostgresDatabase::ForEachImage(int64_t map_id, const std::function<Status
     std::string data;
     {
       std::lock_guard<std::mutex> lock(mu_);
-      Status s = Connect(&conn_);
       PgResult r;
-      if (s.ok)
-        s = Run(
-            "cannot read an image",
-            "SELECT i.place_id, i.data FROM images i JOIN places p ON p.id = i.place_id WHERE p.map_id = $1::bigint "
-            "AND i.place_id > $2::bigint ORDER BY i.place_id LIMIT 1",
-            {PgParam::Int(map_id), PgParam::Int(after)}, &r);
+      Status s = RunAlone(
+          "cannot read an image",
+          "SELECT i.place_id, i.data FROM images i JOIN places p ON p.id = i.place_id WHERE p.map_id = $1::bigint "
+          "AND i.place_id > $2::bigint ORDER BY i.place_id LIMIT 1",
+          {PgParam::Int(map_id), PgParam::Int(after)}, &r);
       if (!s.ok) return s;
       if (r.rows() == 0) return Status::Ok();
       id = r.Int(0, 0);
@@ -549,15 +551,6 @@ Status PostgresDatabase::ReplaceDescriptors(int64_t map_id, const std::string& m
   if (!s.ok) Rollback();
   return s;
 }
-
-namespace {
-std::string PlaceQuery(bool rerank, const char* where) {
-  return std::string("SELECT p.id, t.name, p.seq, p.name, p.timestamp, p.meta, d.data, p.image_sha256") +
-         (rerank ? ", r.data" : "") +
-         " FROM places p JOIN traversals t ON t.id = p.traversal_id JOIN descriptors d ON d.place_id = p.id" +
-         (rerank ? " LEFT JOIN rerank_data r ON r.place_id = p.id" : "") + " WHERE " + where + " ORDER BY p.id";
-}
-}  // namespace
 
 Status PostgresDatabase::ReadPlacesLocked(const std::string& sql, const std::vector<PgParam>& params, int64_t map_id,
                                           std::vector<PlaceRow>* places, std::vector<float>* descriptors, int dim,
@@ -610,10 +603,8 @@ Status PostgresDatabase::LoadPlaces(int64_t map_id, std::vector<PlaceRow>* place
   places->clear();
   descriptors->clear();
   if (rerank) rerank->clear();
-  Status s = Connect(&conn_);
-  if (!s.ok) return s;
   // One snapshot for the count and the rows.
-  s = Run("cannot start transaction", "BEGIN ISOLATION LEVEL REPEATABLE READ READ ONLY", {});
+  Status s = RunAlone("cannot start transaction", "BEGIN ISOLATION LEVEL REPEATABLE READ READ ONLY", {});
   PgResult count;
   if (s.ok)
     s = Run("cannot count places", "SELECT COUNT(*)::bigint FROM places WHERE map_id = $1::bigint",
@@ -635,10 +626,8 @@ Status PostgresDatabase::GetPlaces(int64_t map_id, const std::vector<int64_t>& i
   places->clear();
   descriptors->clear();
   if (rerank) rerank->clear();
-  Status s = Connect(&conn_);
-  if (!s.ok) return s;
   PgResult ping;  // ReadPlacesLocked's streamed query is not resent: reconnect first if needed
-  s = Run("cannot read places", "SELECT 1", {}, &ping);
+  Status s = RunAlone("cannot read places", "SELECT 1", {}, &ping);
   if (!s.ok) return s;
   return ReadPlacesLocked(PlaceQuery(rerank != nullptr, "p.map_id = $1::bigint AND p.id = ANY($2::bigint[])"),
                           {PgParam::Int(map_id), PgParam::Text(IdArray(ids))}, map_id, places, descriptors, dim,
@@ -647,13 +636,12 @@ Status PostgresDatabase::GetPlaces(int64_t map_id, const std::vector<int64_t>& i
 
 Status PostgresDatabase::GetPlaceAt(int64_t map_id, const std::string& traversal, int64_t seq, PlaceRow* out) {
   std::lock_guard<std::mutex> lock(mu_);
-  Status s = Connect(&conn_);
   PgResult r;
-  if (s.ok)
-    s = Run("cannot read place",
-            "SELECT p.id, p.name, p.timestamp, p.meta, p.image_sha256 FROM places p JOIN traversals t ON t.id = "
-            "p.traversal_id WHERE t.map_id = $1::bigint AND t.name = $2 AND p.seq = $3::bigint ORDER BY p.id LIMIT 1",
-            {PgParam::Int(map_id), PgParam::Text(traversal), PgParam::Int(seq)}, &r);
+  Status s = RunAlone(
+      "cannot read place",
+      "SELECT p.id, p.name, p.timestamp, p.meta, p.image_sha256 FROM places p JOIN traversals t ON t.id = "
+      "p.traversal_id WHERE t.map_id = $1::bigint AND t.name = $2 AND p.seq = $3::bigint ORDER BY p.id LIMIT 1",
+      {PgParam::Int(map_id), PgParam::Text(traversal), PgParam::Int(seq)}, &r);
   if (!s.ok) return s;
   if (r.rows() == 0)
     return Status::Error(StatusCode::kNotFound,
@@ -713,11 +701,9 @@ Status PostgresDatabase::DeletePlaces(int64_t map_id, const std::string& travers
 
 Status PostgresDatabase::GetDescriptor(int64_t place_id, int dim, std::vector<float>* out) {
   std::lock_guard<std::mutex> lock(mu_);
-  Status s = Connect(&conn_);
   PgResult r;
-  if (s.ok)
-    s = Run("cannot read descriptor", "SELECT data FROM descriptors WHERE place_id = $1::bigint",
-            {PgParam::Int(place_id)}, &r);
+  Status s = RunAlone("cannot read descriptor", "SELECT data FROM descriptors WHERE place_id = $1::bigint",
+                      {PgParam::Int(place_id)}, &r);
   if (!s.ok) return s;
   if (r.rows() == 0) return Status::Error(StatusCode::kNotFound, "no descriptor for place " + std::to_string(place_id));
   size_t bytes = 0;
@@ -733,11 +719,9 @@ Status PostgresDatabase::GetDescriptor(int64_t place_id, int dim, std::vector<fl
 
 Status PostgresDatabase::SetImageHash(int64_t place_id, const std::string& image_sha256) {
   std::lock_guard<std::mutex> lock(mu_);
-  Status s = Connect(&conn_);
-  if (s.ok)
-    s = Run("cannot record image hash",
-            "UPDATE places SET image_sha256 = $1 WHERE id = $2::bigint AND image_sha256 IS NULL",
-            {PgParam::Text(image_sha256), PgParam::Int(place_id)});
+  Status s = RunAlone("cannot record image hash",
+                      "UPDATE places SET image_sha256 = $1 WHERE id = $2::bigint AND image_sha256 IS NULL",
+                      {PgParam::Text(image_sha256), PgParam::Int(place_id)});
   return s;
 }
 
@@ -745,8 +729,8 @@ std::vector<TraversalCount> PostgresDatabase::Traversals(int64_t map_id) {
   std::lock_guard<std::mutex> lock(mu_);
   std::vector<TraversalCount> out;
   PgResult r;
-  if (!Connect(&conn_).ok ||
-      !Run("cannot list traversals",
+  if (!RunAlone(
+           "cannot list traversals",
            "SELECT t.name, COUNT(p.id)::bigint, MIN(p.seq)::bigint, MAX(p.seq)::bigint FROM traversals t LEFT JOIN "
            "places p ON p.traversal_id = t.id WHERE t.map_id = $1::bigint GROUP BY t.id ORDER BY t.id",
            {PgParam::Int(map_id)}, &r)
@@ -760,11 +744,10 @@ std::vector<TraversalCount> PostgresDatabase::Traversals(int64_t map_id) {
 int64_t PostgresDatabase::MaxSeq(int64_t map_id, const std::string& traversal) {
   std::lock_guard<std::mutex> lock(mu_);
   PgResult r;
-  if (!Connect(&conn_).ok ||
-      !Run("cannot read seq",
-           "SELECT MAX(p.seq)::bigint FROM places p JOIN traversals t ON t.id = p.traversal_id WHERE t.map_id = "
-           "$1::bigint AND t.name = $2",
-           {PgParam::Int(map_id), PgParam::Text(traversal)}, &r)
+  if (!RunAlone("cannot read seq",
+                "SELECT MAX(p.seq)::bigint FROM places p JOIN traversals t ON t.id = p.traversal_id WHERE t.map_id = "
+                "$1::bigint AND t.name = $2",
+                {PgParam::Int(map_id), PgParam::Text(traversal)}, &r)
            .ok ||
       r.rows() == 0 || r.IsNull(0, 0))
     return -1;
@@ -773,8 +756,7 @@ int64_t PostgresDatabase::MaxSeq(int64_t map_id, const std::string& traversal) {
 
 Status PostgresDatabase::SaveIndexBlob(int64_t map_id, const std::string& blob, int64_t change_id) {
   std::lock_guard<std::mutex> lock(mu_);
-  Status s = Connect(&conn_);
-  if (s.ok) s = Run("cannot start transaction", "BEGIN", {});
+  Status s = RunAlone("cannot start transaction", "BEGIN", {});
   PgResult got;
   if (s.ok)
     s = Run("cannot take the save lock", "SELECT pg_try_advisory_xact_lock($1::int, $2::int)::int::bigint",
@@ -794,10 +776,9 @@ Status PostgresDatabase::SaveIndexBlob(int64_t map_id, const std::string& blob, 
 
 Status PostgresDatabase::LoadIndexBlob(int64_t map_id, IndexBlob* out) {
   std::lock_guard<std::mutex> lock(mu_);
-  Status s = Connect(&conn_);
   PgResult r;
-  if (s.ok)
-    s = Run("cannot read index", "SELECT data FROM index_blobs WHERE map_id = $1::bigint", {PgParam::Int(map_id)}, &r);
+  Status s = RunAlone("cannot read index", "SELECT data FROM index_blobs WHERE map_id = $1::bigint",
+                      {PgParam::Int(map_id)}, &r);
   if (!s.ok) return s;
   if (r.rows() == 0) return Status::Error(StatusCode::kNotFound, "no saved index");
   out->data = r.Text(0, 0);
@@ -806,11 +787,9 @@ Status PostgresDatabase::LoadIndexBlob(int64_t map_id, IndexBlob* out) {
 
 Status PostgresDatabase::IndexBlobChange(int64_t map_id, int64_t* change_id) {
   std::lock_guard<std::mutex> lock(mu_);
-  Status s = Connect(&conn_);
   PgResult r;
-  if (s.ok)
-    s = Run("cannot read index", "SELECT change_id FROM index_blobs WHERE map_id = $1::bigint", {PgParam::Int(map_id)},
-            &r);
+  Status s = RunAlone("cannot read index", "SELECT change_id FROM index_blobs WHERE map_id = $1::bigint",
+                      {PgParam::Int(map_id)}, &r);
   if (!s.ok) return s;
   *change_id = r.rows() > 0 ? r.Int(0, 0) : 0;
   return Status::Ok();
@@ -818,12 +797,11 @@ Status PostgresDatabase::IndexBlobChange(int64_t map_id, int64_t* change_id) {
 
 Status PostgresDatabase::LatestChange(int64_t* id) {
   std::lock_guard<std::mutex> lock(mu_);
-  Status s = Connect(&conn_);
   PgResult r;
   // The highest committed id. Writers commit in id order (the write lock), so every change up to
   // it is visible; a change still in progress gets a higher id and is read later. (The id
   // sequence's last value would count it already, and skip it.) Pruning keeps the newest row.
-  if (s.ok) s = Run("cannot read the change log", "SELECT COALESCE(MAX(id), 0)::bigint FROM changes", {}, &r);
+  Status s = RunAlone("cannot read the change log", "SELECT COALESCE(MAX(id), 0)::bigint FROM changes", {}, &r);
   if (!s.ok) return s;
   *id = r.Int(0, 0);
   return Status::Ok();
@@ -832,10 +810,9 @@ Status PostgresDatabase::LatestChange(int64_t* id) {
 Status PostgresDatabase::ChangesSince(int64_t after, size_t limit, std::vector<Change>* out) {
   std::lock_guard<std::mutex> lock(mu_);
   out->clear();
-  Status s = Connect(&conn_);
   PgResult pruned;
-  if (s.ok)
-    s = Run("cannot read the change log", "SELECT value FROM meta WHERE key = 'changes_pruned_through'", {}, &pruned);
+  Status s = RunAlone("cannot read the change log", "SELECT value FROM meta WHERE key = 'changes_pruned_through'", {},
+                      &pruned);
   if (s.ok && pruned.rows() > 0 && after < std::stoll(pruned.Text(0, 0)))
     return Status::Error(StatusCode::kNotFound, "the change log was pruned past change " + std::to_string(after));
   PgResult r;

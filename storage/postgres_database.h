@@ -79,6 +79,9 @@ class PostgresDatabase : public Database {
   Status Connect(PGconn** conn);
   // Runs one statement on conn_ (binary results); a failure becomes a Status naming `what`.
   Status Run(const char* what, const std::string& sql, const std::vector<PgParam>& params, PgResult* out = nullptr);
+  // Run for a statement on its own (not in a transaction): connects first where needed.
+  Status RunAlone(const char* what, const std::string& sql, const std::vector<PgParam>& params,
+                  PgResult* out = nullptr);
   // BEGIN and the write lock; Rollback is safe to call after any failure.
   Status BeginWrite();
   Status Commit();

@@ -8,6 +8,8 @@
 #include <cstring>
 #include <thread>
 
+#include "storage/place_query.h"
+
 namespace revisit::storage {
 
 namespace {
@@ -360,14 +362,8 @@ Status SqliteDatabase::AddPlaces(std::vector<PlaceRow>* places, const float* des
 Status SqliteDatabase::InsertPlaceLocked(PlaceRow* place, const float* descriptor, int dim, const std::string* image,
                                          const std::string* rerank) {
   std::string map_name;
-  {
-    Stmt q(db_, "SELECT name FROM maps WHERE id = ?");
-    q.Bind(1, place->map_id);
-    const int rc = q.Step();
-    if (rc == SQLITE_DONE) return Status::Error(StatusCode::kNotFound, "the map was deleted");
-    if (rc != SQLITE_ROW) return q.Error("cannot find map");
-    map_name = q.Text(0);
-  }
+  Status found = MapNameLocked(place->map_id, &map_name);
+  if (!found.ok) return found;
   int64_t traversal_id = 0;
   {
     Stmt ins(db_, "INSERT OR IGNORE INTO traversals(map_id, name) VALUES (?, ?)");
@@ -455,16 +451,6 @@ Status SqliteDatabase::ReadPlacesLocked(const char* sql, int64_t map_id, const s
   if (rc != SQLITE_DONE) return s.Error("cannot read places");
   return Status::Ok();
 }
-
-namespace {
-// The columns ReadPlacesLocked reads, from places p, traversals t, descriptors d (and rerank_data r).
-constexpr const char* kPlaceColumns = "SELECT p.id, t.name, p.seq, p.name, p.timestamp, p.meta, d.data, p.image_sha256";
-std::string PlaceQuery(bool rerank, const char* where) {
-  return std::string(kPlaceColumns) + (rerank ? ", r.data" : "") +
-         " FROM places p JOIN traversals t ON t.id = p.traversal_id JOIN descriptors d ON d.place_id = p.id" +
-         (rerank ? " LEFT JOIN rerank_data r ON r.place_id = p.id" : "") + " WHERE " + where + " ORDER BY p.id";
-}
-}  // namespace
 
 Status SqliteDatabase::LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::vector<float>* descriptors,
                                   int dim, std::vector<std::string>* rerank) {
@@ -557,10 +543,12 @@ Status SqliteDatabase::DeletePlaces(int64_t map_id, const std::string& traversal
     return Status::Error(StatusCode::kNotFound,
                          "traversal '" + traversal + "' has no place at seq " + std::to_string(*seq));
   {
-    Stmt q(db_, "SELECT name FROM maps WHERE id = ?");
-    q.Bind(1, map_id);
-    if (q.Step() != SQLITE_ROW) return q.Error("cannot find map");
-    const std::string map_name = q.Text(0);
+    std::string map_name;
+    Status found = MapNameLocked(map_id, &map_name);
+    if (!found.ok) {
+      deleted->clear();
+      return found;
+    }
     for (int64_t id : *deleted) {
       Status st = LogChangeLocked(ChangeKind::kPlaceDeleted, map_id, map_name, id);
       if (!st.ok) {
@@ -728,14 +716,23 @@ Status SqliteDatabase::ReplaceDescriptors(int64_t map_id, const std::string& mod
     if (del.Step() != SQLITE_DONE) return del.Error("cannot drop the saved index");
   }
   {
-    Stmt q(db_, "SELECT name FROM maps WHERE id = ?");
-    q.Bind(1, map_id);
-    if (q.Step() != SQLITE_ROW) return Status::Error(StatusCode::kNotFound, "the map was deleted");
-    Status st = LogChangeLocked(ChangeKind::kMapRedescribed, map_id, q.Text(0));
+    std::string map_name;
+    Status st = MapNameLocked(map_id, &map_name);
+    if (st.ok) st = LogChangeLocked(ChangeKind::kMapRedescribed, map_id, map_name);
     if (!st.ok) return st;
   }
   if (!tx.Commit())
     return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
+  return Status::Ok();
+}
+
+Status SqliteDatabase::MapNameLocked(int64_t map_id, std::string* name) {
+  Stmt q(db_, "SELECT name FROM maps WHERE id = ?");
+  q.Bind(1, map_id);
+  const int rc = q.Step();
+  if (rc == SQLITE_DONE) return Status::Error(StatusCode::kNotFound, "the map was deleted");
+  if (rc != SQLITE_ROW) return q.Error("cannot find map");
+  *name = q.Text(0);
   return Status::Ok();
 }
 

@@ -64,6 +64,8 @@ class SqliteDatabase : public Database {
   Status InsertPlaceLocked(PlaceRow* place, const float* descriptor, int dim, const std::string* image,
                            const std::string* rerank);
   Status LogChangeLocked(ChangeKind kind, int64_t map_id, const std::string& map_name, int64_t place_id = 0);
+  // The name of the map with that id; kNotFound when it was deleted.
+  Status MapNameLocked(int64_t map_id, std::string* name);
   // Rows of `sql` (columns as LoadPlaces reads them) appended to the outputs.
   Status ReadPlacesLocked(const char* sql, int64_t map_id, const std::function<void(Stmt&)>& bind,
                           std::vector<PlaceRow>* places, std::vector<float>* descriptors, int dim,
