@@ -81,7 +81,7 @@ bool MapRegistry::LoadAll(std::string* error) {
   return LoadAllLocked(error);
 }
 
-bool MapRegistry::LoadAllLocked(std::string* error) {
+bool MapRegistry::LoadAllLocked(std::string* error, std::set<std::string>* names) {
   // The change log's position first: whatever commits while the maps are read comes after it,
   // and applying a change twice changes nothing.
   int64_t change = 0;
@@ -91,11 +91,13 @@ bool MapRegistry::LoadAllLocked(std::string* error) {
     return false;
   }
   std::string why;
-  for (const auto& row : db_->ListMaps())
+  for (const auto& row : db_->ListMaps()) {
     if (!LoadMap(row, &why, change)) {
       if (error) *error = why;
       return false;
     }
+    if (names) names->insert(row.name);
+  }
   applied_change_ = change;
   return true;
 }
@@ -862,13 +864,18 @@ bool MapRegistry::CatchUp(std::string* error) {
 }
 
 bool MapRegistry::ReloadAll(std::string* error) {
-  std::vector<std::shared_ptr<MapState>> all;
+  // Each map read again replaces its listed state (LoadMap); those no longer stored are unlisted
+  // after. Until then, and should reading fail, queries are answered from what is listed.
+  std::set<std::string> stored;
+  if (!LoadAllLocked(error, &stored)) return false;
+  std::vector<std::shared_ptr<MapState>> gone;
   {
     std::shared_lock<std::shared_mutex> lock(mu_);
-    for (auto& [n, m] : maps_) all.push_back(m);
+    for (auto& [name, m] : maps_)
+      if (!stored.count(name)) gone.push_back(m);
   }
-  for (auto& m : all) Unlist(m);
-  return LoadAllLocked(error);
+  for (auto& m : gone) Unlist(m);
+  return true;
 }
 
 bool MapRegistry::ApplyChanges(const std::vector<storage::Change>& changes, std::string* error) {

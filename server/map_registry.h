@@ -24,6 +24,7 @@
 #include <memory>
 #include <mutex>
 #include <optional>
+#include <set>
 #include <shared_mutex>
 #include <string>
 #include <thread>
@@ -244,8 +245,9 @@ class MapRegistry {
   // The listed map of that name and id (nullptr when none: deleted, or another map since).
   std::shared_ptr<MapState> Listed(const std::string& name, int64_t id);
   bool ReloadAll(std::string* error);
-  // LoadAll's work, with catchup_mu_ held: the log's position, then every map.
-  bool LoadAllLocked(std::string* error);
+  // LoadAll's work, with catchup_mu_ held: the log's position, then every map (their names
+  // into *names where given).
+  bool LoadAllLocked(std::string* error, std::set<std::string>* names = nullptr);
   bool SaveIndex(MapState& m);
   // False (unknown_map) when `m` was deleted meanwhile. Called with m->write_mu held.
   bool StillListed(const std::string& map, const std::shared_ptr<MapState>& m, proto::Error* error);

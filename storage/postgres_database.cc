@@ -810,18 +810,18 @@ Status PostgresDatabase::LatestChange(int64_t* id) {
 Status PostgresDatabase::ChangesSince(int64_t after, size_t limit, std::vector<Change>* out) {
   std::lock_guard<std::mutex> lock(mu_);
   out->clear();
-  PgResult pruned;
-  Status s = RunAlone("cannot read the change log", "SELECT value FROM meta WHERE key = 'changes_pruned_through'", {},
-                      &pruned);
-  if (s.ok && pruned.rows() > 0 && after < std::stoll(pruned.Text(0, 0)))
-    return Status::Error(StatusCode::kNotFound, "the change log was pruned past change " + std::to_string(after));
-  PgResult r;
+  PgResult r, pruned;
+  Status s = RunAlone("cannot read the change log",
+                      "SELECT id, kind, map_id, map_name, place_id FROM changes WHERE id > $1::bigint ORDER BY id "
+                      "LIMIT $2::bigint",
+                      {PgParam::Int(after), PgParam::Int(static_cast<int64_t>(limit))}, &r);
+  // Checked after the read: a prune that committed before it (and took changes this reader
+  // has not seen) is seen here.
   if (s.ok)
-    s = Run("cannot read the change log",
-            "SELECT id, kind, map_id, map_name, place_id FROM changes WHERE id > $1::bigint ORDER BY id LIMIT "
-            "$2::bigint",
-            {PgParam::Int(after), PgParam::Int(static_cast<int64_t>(limit))}, &r);
+    s = Run("cannot read the change log", "SELECT value FROM meta WHERE key = 'changes_pruned_through'", {}, &pruned);
   if (!s.ok) return s;
+  if (pruned.rows() > 0 && after < std::stoll(pruned.Text(0, 0)))
+    return Status::Error(StatusCode::kNotFound, "the change log was pruned past change " + std::to_string(after));
   for (int i = 0; i < r.rows(); ++i) {
     Change c;
     c.id = r.Int(i, 0);

@@ -274,3 +274,64 @@ TEST_F(ReplicaTest, postgres_down_refuses_writes_keeps_answering_queries_and_rec
 }
 
 }  // namespace
+
+namespace {
+
+// The registry alone (no sockets, no model) on a database another writer changes.
+class RegistryFollowTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    REVISIT_NEED_POSTGRES();
+    pg_ = std::make_unique<revisit::testing::PgScratchDatabase>();
+    ASSERT_FALSE(pg_->uri().empty());
+    revisit::Status s;
+    db_ = revisit::storage::Database::Open(pg_->uri(), &s);
+    writer_ = revisit::storage::Database::Open(pg_->uri(), &s);
+    ASSERT_TRUE(db_ && writer_) << s.message;
+    registry_ = std::make_unique<revisit::server::MapRegistry>(db_.get(), "model", 4, revisit::index::IndexOptions{},
+                                                               [](revisit::server::LogLevel, const std::string&) {});
+    std::string error;
+    ASSERT_TRUE(registry_->LoadAll(&error)) << error;
+  }
+  std::vector<std::string> Listed() {
+    std::vector<std::string> names;
+    for (const auto& m : registry_->List()) names.push_back(m["name"].get<std::string>());
+    return names;
+  }
+  void AddPlace(const revisit::storage::MapRow& m, int64_t seq) {
+    const float d[4] = {float(seq), 1, 2, 3};
+    revisit::storage::PlaceRow p;
+    p.map_id = m.id, p.traversal = "t", p.seq = seq, p.name = "p" + std::to_string(seq);
+    ASSERT_TRUE(writer_->AddPlace(&p, d, 4).ok);
+  }
+
+  std::unique_ptr<revisit::testing::PgScratchDatabase> pg_;
+  std::unique_ptr<revisit::storage::Database> db_, writer_;
+  std::unique_ptr<revisit::server::MapRegistry> registry_;
+};
+
+TEST_F(RegistryFollowTest, a_pruned_change_log_makes_the_registry_reload_every_map) {
+  revisit::storage::MapRow a, b;
+  ASSERT_TRUE(writer_->CreateMap("a", "model", 4, &a).ok);
+  AddPlace(a, 0);
+  std::string error;
+  ASSERT_TRUE(registry_->CatchUp(&error)) << error;
+  EXPECT_EQ(Listed(), std::vector<std::string>({"a"}));
+  // While the registry is not looking: b made and filled, a deleted, and the log pruned past it.
+  ASSERT_TRUE(writer_->CreateMap("b", "model", 4, &b).ok);
+  AddPlace(b, 0);
+  AddPlace(b, 1);
+  ASSERT_TRUE(writer_->DeleteMap("a").ok);
+  int64_t through = 0;
+  ASSERT_TRUE(writer_->PruneChanges(-10, &through).ok);
+  ASSERT_GT(through, 0);
+  ASSERT_TRUE(registry_->CatchUp(&error)) << error;
+  EXPECT_EQ(Listed(), std::vector<std::string>({"b"}));
+  EXPECT_EQ(registry_->List()[0]["places"].get<int>(), 2);
+  // And it follows on from there.
+  AddPlace(b, 2);
+  ASSERT_TRUE(registry_->CatchUp(&error)) << error;
+  EXPECT_EQ(registry_->List()[0]["places"].get<int>(), 3);
+}
+
+}  // namespace
