@@ -492,9 +492,8 @@ void BM_RegistryQuery(benchmark::State& state) {
         [](revisit::server::LogLevel, const std::string&) {},
         revisit::server::RerankSettings{spec.rerank->layer, spec.rerank->dim, spec.rerank->shortlist,
                                         spec.rerank->weight});
-    std::string error;
-    if (!r.second->LoadAll(&error)) {
-      state.SkipWithError(error.c_str());
+    if (const revisit::Status s = r.second->LoadAll(); !s.ok) {
+      state.SkipWithError(s.message.c_str());
       return;
     }
   }
@@ -511,9 +510,8 @@ void BM_RegistryQuery(benchmark::State& state) {
   size_t q = 0;
   for (auto _ : state) {
     const float* row = &d.queries[(q++ % d.sources.size()) * SearchData::kDim];
-    revisit::proto::Error e;
     bool reranked = false;
-    r.second->Query("big", std::vector<float>(row, row + SearchData::kDim), qs, &out, &e, &second, &reranked);
+    r.second->Query("big", std::vector<float>(row, row + SearchData::kDim), qs, &out, &second, &reranked);
     if (reranked != rerank) {
       state.SkipWithError("not answered as asked (reranked)");
       break;

@@ -1,7 +1,7 @@
 // Status: the outcome of an operation that can fail in normal running (the database, a saved
-// index, the map registry's jobs): a code from one list, and a message for people. Storage returns it instead
-// of throwing (STYLE.md); the server turns codes into protocol error codes in one table
-// (server/map_registry.cc, FromStatus).
+// index, the map registry and its maps): a code from one list, and a message for people. These
+// return it instead of throwing (STYLE.md); the server turns codes into protocol error codes in
+// one table (server/errors.h, ToProtoError).
 #pragma once
 
 #include <string>
@@ -10,9 +10,13 @@ namespace revisit {
 
 enum class StatusCode {
   kOk = 0,
-  kNotFound,      // no such map, place, traversal or saved index
-  kExists,        // a map of that name exists
-  kSeqTaken,      // the traversal already has a place at that seq
+  kInvalidArgument,  // a name, size or setting the operation cannot take
+  kNotFound,         // no such map (in storage also: place, traversal or saved index)
+  kPlaceNotFound,    // no such traversal or seq in a map (the registry's delete of places)
+  kExists,           // a map of that name exists
+  kSeqTaken,         // the traversal already has a place at that seq (from another image, above storage)
+  kWrongModel,       // the map was made by another model than the running one
+  kWrongSize,        // a descriptor whose length is not the map's
   kStorageError,  // the database failed; nothing was half-written
   kUnavailable,   // the database cannot be reached (a PostgreSQL server down); nothing was written
   kCorrupt,       // stored data failed its checks (an index blob stale, foreign or damaged)
@@ -20,7 +24,8 @@ enum class StatusCode {
   kFailed,        // another failure, which the message describes
 };
 
-// "ok", "not_found", "exists", "seq_taken", "storage_error", "unavailable", "corrupt", "cancelled", "failed".
+// "ok", "invalid_argument", "not_found", "place_not_found", "exists", "seq_taken", "wrong_model", "wrong_size",
+// "storage_error", "unavailable", "corrupt", "cancelled", "failed".
 const char* StatusCodeName(StatusCode code);
 
 struct Status {

@@ -20,6 +20,7 @@
 #include "common/version.h"
 #include "inference/image_header.h"
 #include "inference/model_spec.h"
+#include "server/errors.h"
 
 namespace revisit::server {
 
@@ -159,6 +160,10 @@ void RequestHandler::Finish(const Frame& request, Reply& reply, Frame response) 
 
 void RequestHandler::Fail(const Frame& request, Reply& reply, const std::string& code, const std::string& message) {
   Finish(request, reply, proto::MakeError(request.request_id, code, message));
+}
+
+void RequestHandler::Fail(const Frame& request, Reply& reply, const Status& status) {
+  Fail(request, reply, ProtoErrorCode(status.code), status.message);
 }
 
 void RequestHandler::OnWorkPool(Frame request, Reply reply, std::function<void(Frame&, Reply&)> task) {
@@ -437,14 +442,14 @@ void RequestHandler::Dispatch(Frame request, Session* session, Reply& reply) {
       std::string map;
       if (!Required(h, "map", &map, &why)) return Fail(request, reply, errc::kBadRequest, why);
       OnWorkPool(std::move(request), std::move(reply), [this, map, who](Frame& request, Reply& reply) {
-        proto::Error e;
         int64_t total = 0;
-        if (!registry_->Redescribe(
-                map,
-                [this](const std::string& image, std::vector<float>* out, std::vector<float>* rerank,
-                       std::string* why) { return DescribeBlocking(image, out, rerank, why); },
-                &total, &e))
-          return Fail(request, reply, e.code, e.message);
+        const Status s = registry_->Redescribe(
+            map,
+            [this](const std::string& image, std::vector<float>* out, std::vector<float>* rerank, std::string* why) {
+              return DescribeBlocking(image, out, rerank, why);
+            },
+            &total);
+        if (!s.ok) return Fail(request, reply, s);
         spdlog::info("map '{}': re-describe started (token {})", map, who);
         Finish(request, reply, proto::MakeResponse(request, {{"map", map}, {"started", true}, {"total", total}}));
       });
@@ -459,12 +464,11 @@ void RequestHandler::Dispatch(Frame request, Session* session, Reply& reply) {
         return Fail(request, reply, errc::kBadRequest, why);
       OnWorkPool(
           std::move(request), std::move(reply), [this, map, type, who, keep_images](Frame& request, Reply& reply) {
-            proto::Error e;
             nlohmann::json info;
-            bool ok = type == MessageType::kCreateMap   ? registry_->Create(map, &e, keep_images)
-                      : type == MessageType::kDeleteMap ? registry_->Delete(map, &e)
-                                                        : registry_->Info(map, &info, &e);
-            if (!ok) return Fail(request, reply, e.code, e.message);
+            const Status s = type == MessageType::kCreateMap   ? registry_->Create(map, keep_images)
+                             : type == MessageType::kDeleteMap ? registry_->Delete(map)
+                                                               : registry_->Info(map, &info);
+            if (!s.ok) return Fail(request, reply, s);
             if (type != MessageType::kMapInfo)
               spdlog::info("map '{}' {} (token {})", map, type == MessageType::kCreateMap ? "created" : "deleted", who);
             if (type == MessageType::kCreateMap) info = {{"map", map}, {"created", true}};
@@ -485,10 +489,9 @@ void RequestHandler::Dispatch(Frame request, Session* session, Reply& reply) {
       if (has_seq) which = seq;
       OnWorkPool(std::move(request), std::move(reply),
                  [this, map, traversal, which, who](Frame& request, Reply& reply) {
-                   proto::Error e;
                    int64_t deleted = 0;
-                   if (!registry_->DeletePlaces(map, traversal, which, &deleted, &e))
-                     return Fail(request, reply, e.code, e.message);
+                   const Status s = registry_->DeletePlaces(map, traversal, which, &deleted);
+                   if (!s.ok) return Fail(request, reply, s);
                    spdlog::info("map '{}': delete_places of traversal '{}'{} by token {}", map, traversal,
                                 which ? " seq " + std::to_string(*which) : std::string(), who);
                    Finish(request, reply,
@@ -499,13 +502,13 @@ void RequestHandler::Dispatch(Frame request, Session* session, Reply& reply) {
     case MessageType::kListMaps:
       OnWorkPool(std::move(request), std::move(reply),
                  [this, principal = session->principal](Frame& request, Reply& reply) {
-                   nlohmann::json maps = registry_->List();
-                   if (principal) {  // with authentication: the token's maps only
-                     nlohmann::json mine = nlohmann::json::array();
-                     for (auto& m : maps)
-                       if (principal->CanSee(m["name"].get<std::string>())) mine.push_back(std::move(m));
-                     maps = std::move(mine);
-                   }
+                   nlohmann::json maps = nlohmann::json::array();
+                   for (const auto& m : registry_->Summaries())
+                     if (!principal || principal->CanSee(m.name))  // with authentication: the token's maps only
+                       maps.push_back({{"name", m.name},
+                                       {"places", m.places},
+                                       {"traversals", m.traversals},
+                                       {"model_compatible", m.compatible}});
                    Finish(request, reply, proto::MakeResponse(request, {{"maps", maps}}));
                  });
       return;
@@ -712,8 +715,8 @@ void RequestHandler::HandleUpload(Frame request, nlohmann::json h, Reply reply) 
   const bool has_seq = h.contains("seq") && !h["seq"].is_null();
   if (has_seq && (seq < 0 || seq > proto::kMaxSeq))
     return Fail(request, reply, errc::kBadRequest, "field 'seq' must be between 0 and 2^53");
-  proto::Error e;
-  if (!registry_->CheckUsable(map, &e)) return Fail(request, reply, e.code, e.message);
+  Status s = registry_->CheckUsable(map);
+  if (!s.ok) return Fail(request, reply, s);
   storage::PlaceRow place;
   place.traversal = traversal;
   place.seq = seq;
@@ -729,7 +732,8 @@ void RequestHandler::HandleUpload(Frame request, nlohmann::json h, Reply reply) 
   // A retry of a stored place is answered without inference.
   storage::PlaceRow stored;
   bool duplicate = false;
-  if (!registry_->CheckRetry(map, place, &stored, &duplicate, &e)) return Fail(request, reply, e.code, e.message);
+  s = registry_->CheckRetry(map, place, &stored, &duplicate);
+  if (!s.ok) return Fail(request, reply, s);
   if (duplicate) return respond(request, reply, stored, true);
   const Frame req_copy_header{request.type, request.flags, request.request_id, {}, {}};
   // A map that keeps images stores the bytes with the place (one copy, only for such maps).
@@ -737,11 +741,11 @@ void RequestHandler::HandleUpload(Frame request, nlohmann::json h, Reply reply) 
   if (registry_->KeepsImages(map)) image = std::make_shared<const std::string>(request.body);
   DescribeThen(std::move(request), std::move(reply),
                [this, req_copy_header, map, place, respond, image](inference::Description d, Reply& reply) mutable {
-                 proto::Error e;
                  storage::PlaceRow stored;
                  bool duplicate = false;
-                 if (!registry_->AddPlace(map, place, d.descriptor, &stored, &duplicate, &e, image.get(), &d.rerank))
-                   return Fail(req_copy_header, reply, e.code, e.message);
+                 const Status s =
+                     registry_->AddPlace(map, place, d.descriptor, &stored, &duplicate, image.get(), &d.rerank);
+                 if (!s.ok) return Fail(req_copy_header, reply, s);
                  respond(req_copy_header, reply, stored, duplicate);
                });
 }
@@ -764,14 +768,13 @@ void RequestHandler::HandleQuery(Frame request, nlohmann::json h, Reply reply) {
     return Fail(request, reply, errc::kBadRequest, "shortlist must be between 1 and " + std::to_string(options_.max_k));
   if (max_distance > 1e30) max_distance = -1;  // farther than any distance: no cut-off
   spec.max_distance = static_cast<float>(max_distance);
-  proto::Error e;
-  if (!registry_->CheckUsable(map, &e)) return Fail(request, reply, e.code, e.message);
+  const Status usable = registry_->CheckUsable(map);
+  if (!usable.ok) return Fail(request, reply, usable);
   auto search = [this, map, spec](const Frame& req, inference::Description d, Reply& reply) {
-    proto::Error e;
     std::vector<Candidate> found;
     bool reranked = false;
-    if (!registry_->Query(map, d.descriptor, spec, &found, &e, &d.rerank, &reranked))
-      return Fail(req, reply, e.code, e.message);
+    const Status s = registry_->Query(map, d.descriptor, spec, &found, &d.rerank, &reranked);
+    if (!s.ok) return Fail(req, reply, s);
     nlohmann::json cands = nlohmann::json::array();
     for (const auto& c : found) {
       nlohmann::json j = PlaceJson(c.place);
@@ -863,16 +866,16 @@ void RequestHandler::HandleQuerySequence(Frame request, nlohmann::json h, Reply 
     return Fail(request, reply, errc::kBadRequest,
                 "the frames' bytes add up to " + std::to_string(offset) + ", the body has " +
                     std::to_string(request.body.size()));
-  proto::Error e;
-  if (!registry_->CheckUsable(map, &e)) return Fail(request, reply, e.code, e.message);
+  const Status usable = registry_->CheckUsable(map);
+  if (!usable.ok) return Fail(request, reply, usable);
   auto search = [this, map, spec, given = std::move(given)](
                     const Frame& req, std::vector<inference::Description> described, Reply& reply) {
     std::vector<std::vector<float>> window;
     size_t next_described = 0;
     for (const auto& g : given) window.push_back(g ? *g : std::move(described[next_described++].descriptor));
-    proto::Error e;
     std::vector<SequenceCandidate> found;
-    if (!registry_->QuerySequence(map, window, spec, &found, &e)) return Fail(req, reply, e.code, e.message);
+    const Status s = registry_->QuerySequence(map, window, spec, &found);
+    if (!s.ok) return Fail(req, reply, s);
     nlohmann::json cands = nlohmann::json::array();
     for (const auto& c : found) {
       nlohmann::json j = PlaceJson(c.place);

@@ -73,6 +73,7 @@ class RequestHandler {
                  std::string* who);
   void Finish(const proto::Frame& request, Reply& reply, proto::Frame response);
   void Fail(const proto::Frame& request, Reply& reply, const std::string& code, const std::string& message);
+  void Fail(const proto::Frame& request, Reply& reply, const Status& status);
   void HandleUpload(proto::Frame request, nlohmann::json header, Reply reply);
   void HandleQuery(proto::Frame request, nlohmann::json header, Reply reply);
   void HandleDescribe(proto::Frame request, Reply reply);

@@ -115,9 +115,8 @@ void Server::Start() {
           spdlog::info("{}", m);
       },
       rerank);
-  std::string error;
-  if (!registry_->LoadAll(&error))
-    throw std::runtime_error("cannot load maps from " + db_->description() + ": " + error);
+  if (const Status s = registry_->LoadAll(); !s.ok)
+    throw std::runtime_error("cannot load maps from " + db_->description() + ": " + s.message);
   if (db_->shared()) {
     // Other replicas write the same database: follow their changes.
     registry_->Follow(options_.follow_poll_ms);

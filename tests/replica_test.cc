@@ -290,12 +290,12 @@ class RegistryFollowTest : public ::testing::Test {
     ASSERT_TRUE(db_ && writer_) << s.message;
     registry_ = std::make_unique<revisit::server::MapRegistry>(db_.get(), "model", 4, revisit::index::IndexOptions{},
                                                                [](revisit::server::LogLevel, const std::string&) {});
-    std::string error;
-    ASSERT_TRUE(registry_->LoadAll(&error)) << error;
+    const revisit::Status loaded = registry_->LoadAll();
+    ASSERT_TRUE(loaded.ok) << loaded.message;
   }
   std::vector<std::string> Listed() {
     std::vector<std::string> names;
-    for (const auto& m : registry_->List()) names.push_back(m["name"].get<std::string>());
+    for (const auto& m : registry_->Summaries()) names.push_back(m.name);
     return names;
   }
   void AddPlace(const revisit::storage::MapRow& m, int64_t seq) {
@@ -314,8 +314,8 @@ TEST_F(RegistryFollowTest, a_pruned_change_log_makes_the_registry_reload_every_m
   revisit::storage::MapRow a, b;
   ASSERT_TRUE(writer_->CreateMap("a", "model", 4, &a).ok);
   AddPlace(a, 0);
-  std::string error;
-  ASSERT_TRUE(registry_->CatchUp(&error)) << error;
+  revisit::Status s = registry_->CatchUp();
+  ASSERT_TRUE(s.ok) << s.message;
   EXPECT_EQ(Listed(), std::vector<std::string>({"a"}));
   // While the registry is not looking: b made and filled, a deleted, and the log pruned past it.
   ASSERT_TRUE(writer_->CreateMap("b", "model", 4, &b).ok);
@@ -325,13 +325,15 @@ TEST_F(RegistryFollowTest, a_pruned_change_log_makes_the_registry_reload_every_m
   int64_t through = 0;
   ASSERT_TRUE(writer_->PruneChanges(-10, &through).ok);
   ASSERT_GT(through, 0);
-  ASSERT_TRUE(registry_->CatchUp(&error)) << error;
+  s = registry_->CatchUp();
+  ASSERT_TRUE(s.ok) << s.message;
   EXPECT_EQ(Listed(), std::vector<std::string>({"b"}));
-  EXPECT_EQ(registry_->List()[0]["places"].get<int>(), 2);
+  EXPECT_EQ(registry_->Summaries()[0].places, 2u);
   // And it follows on from there.
   AddPlace(b, 2);
-  ASSERT_TRUE(registry_->CatchUp(&error)) << error;
-  EXPECT_EQ(registry_->List()[0]["places"].get<int>(), 3);
+  s = registry_->CatchUp();
+  ASSERT_TRUE(s.ok) << s.message;
+  EXPECT_EQ(registry_->Summaries()[0].places, 3u);
 }
 
 }  // namespace

@@ -306,7 +306,9 @@ TEST_P(BackendTest, every_write_is_in_the_change_log_in_order) {
     EXPECT_EQ(changes[i].kind, kinds[i]) << i;
     EXPECT_EQ(changes[i].map_id, m.id);
     EXPECT_EQ(changes[i].map_name, "m");
-    if (i > 0) EXPECT_GT(changes[i].id, changes[i - 1].id);
+    if (i > 0) {
+      EXPECT_GT(changes[i].id, changes[i - 1].id);
+    }
   }
   EXPECT_EQ(changes[1].place_id, a.id);
   EXPECT_EQ(changes[2].place_id, b.id);
