@@ -1,6 +1,7 @@
 // libFuzzer target for what a client controls before any model or database is touched: the
 // frame decoder (fed in pieces, as a socket delivers them), the JSON header checks and parser,
-// descriptor bodies, names, and the image header reader that gates decoding. Built with clang
+// every typed request parser (proto/requests.h) with the frame's body, descriptor bodies, names,
+// and the image header reader that gates decoding. Built with clang
 // and AddressSanitizer + UndefinedBehaviorSanitizer by fuzz/run.sh.
 #include <cstddef>
 #include <cstdint>
@@ -10,6 +11,7 @@
 #include "inference/image_header.h"
 #include "proto/frame.h"
 #include "proto/messages.h"
+#include "proto/requests.h"
 
 extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   if (size == 0) return 0;
@@ -26,6 +28,25 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
       revisit::proto::Error error;
       auto header = revisit::proto::ParseHeader(r.frame, &error, {4096, 16});
       if (header) {
+        // Every message's parser, whatever the frame's type (each must refuse what it cannot take).
+        namespace p = revisit::proto;
+        const p::RequestLimits limits;
+        p::HelloRequest hello;
+        p::MapRequest map;
+        p::DeletePlacesRequest del;
+        p::UploadRequest upload;
+        p::QueryRequest query;
+        p::QuerySequenceRequest sequence;
+        p::ParseHello(*header, &hello, &error);
+        p::ParseMapRequest(*header, &map, &error);
+        p::ParseDeletePlaces(*header, &del, &error);
+        p::ParseUpload(*header, limits, &upload, &error);
+        p::ParseQuery(*header, r.frame.body, limits, &query, &error);
+        if (p::ParseQuerySequence(*header, r.frame.body, limits, &sequence, &error)) {
+          size_t covered = 0;  // a parsed sequence's frames cover the body exactly
+          for (const auto& f : sequence.frames) covered += f.size;
+          if (covered != r.frame.body.size()) __builtin_trap();
+        }
         // What the handler reads from a header: names and a few typed fields.
         for (const char* key : {"map", "traversal", "name"}) {
           auto it = header->find(key);

@@ -14,7 +14,8 @@ command -v clang++ >/dev/null || { echo "fuzz: clang++ not found (apt-get instal
 mkdir -p "$work/corpus"
 bin="$work/request_fuzzer"
 flags=(-std=c++17 -O1 -g -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=undefined -I"$root")
-sources=("$root/fuzz/request_fuzzer.cc" "$root/proto/frame.cc" "$root/proto/messages.cc" "$root/inference/image_header.cc")
+sources=("$root/fuzz/request_fuzzer.cc" "$root/proto/frame.cc" "$root/proto/messages.cc" "$root/proto/requests.cc"
+  "$root/inference/image_header.cc")
 if [ ! -x "$bin" ] || [ -n "$(find "${sources[@]}" "$root/proto"/*.h "$root/inference/image_header.h" -newer "$bin" 2>/dev/null)" ]; then
   echo "fuzz: building $bin" >&2
   clang++ "${flags[@]}" "${sources[@]}" $(pkg-config --cflags --libs libjpeg libwebp) -o "$bin"

@@ -1,4 +1,4 @@
-add_library(revisit_proto frame.cc messages.cc address.cc)
+add_library(revisit_proto frame.cc messages.cc address.cc requests.cc)
 add_library(revisit::proto ALIAS revisit_proto)
 target_include_directories(revisit_proto PUBLIC $<BUILD_INTERFACE:${PROJECT_SOURCE_DIR}>
                                                 $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}/revisit>)

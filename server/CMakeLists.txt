@@ -1,4 +1,4 @@
-add_library(revisit_server errors.cc map.cc map_registry.cc request_handler.cc connection.cc server.cc auth.cc http_endpoint.cc)
+add_library(revisit_server errors.cc map.cc map_registry.cc request_handler.cc request_metrics.cc connection.cc server.cc auth.cc http_endpoint.cc)
 add_library(revisit::server ALIAS revisit_server)
 target_include_directories(revisit_server PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(revisit_server PUBLIC revisit::proto revisit::storage revisit::index revisit::inference revisit::common

@@ -30,6 +30,7 @@
 #include "common/status.h"
 #include "index/place_index.h"
 #include "index/rerank.h"
+#include "proto/requests.h"
 #include "storage/database.h"
 
 namespace revisit::server {
@@ -50,14 +51,8 @@ struct RerankSettings {
                         // memory nor used (revisitd --no-rerank: saves 4 + dim bytes per place)
 };
 
-// A position prior: only places whose meta puts them within `radius` metres of a point, given
-// as x, y in metres (meta "x", "y") or as lat, lon in degrees (meta "lat", "lon"; great-circle
-// distance). Places without those meta fields are left out.
-struct NearFilter {
-  bool geographic = false;
-  double a = 0, b = 0;  // x and y, or lat and lon
-  double radius = 0;    // metres
-};
+// A position prior on the places a query may return (proto/requests.h).
+using NearFilter = proto::NearFilter;
 
 // Coordinates from a place's meta (x, y in metres; lat, lon in degrees), for NearFilter.
 struct PlacePosition {

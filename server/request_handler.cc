@@ -1,17 +1,11 @@
 #include "server/request_handler.h"
 
-#include <unistd.h>
-
 #include <algorithm>
 #include <cmath>
-#include <fstream>
 #include <future>
-#include <limits>
 #include <optional>
 #include <thread>
-#include <type_traits>
 
-#include <fmt/format.h>
 #include <spdlog/spdlog.h>
 #include <boost/asio/post.hpp>
 #include <opencv2/imgcodecs.hpp>
@@ -30,97 +24,17 @@ namespace errc = proto::errc;
 
 namespace {
 
-// Fastest sequence velocity a query may ask for, in places per frame.
-constexpr double kMaxVelocity = 4;
 // A request with several images (a sequence) may decode this many times --max-image-pixels.
 constexpr int64_t kMaxRequestPixelsFactor = 4;
 
-// Typed field access: returns false and names the field on a missing or mistyped value.
-// Integers must be JSON integers within the type's range (never floats or booleans), booleans
-// JSON booleans, floating-point fields finite numbers.
-template <typename T>
-bool Required(const nlohmann::json& h, const char* key, T* out, std::string* why) {
-  auto it = h.find(key);
-  if (it == h.end()) {
-    *why = std::string("missing field '") + key + "'";
-    return false;
-  }
-  const nlohmann::json& v = *it;
-  auto wrong = [&](const char* what) {
-    *why = std::string("field '") + key + "' must be " + what;
-    return false;
-  };
-  if constexpr (std::is_same_v<T, bool>) {
-    if (!v.is_boolean()) return wrong("true or false");
-  } else if constexpr (std::is_integral_v<T>) {
-    if (!v.is_number_integer()) return wrong("an integer");
-    const bool in_range = v.is_number_unsigned()
-                              ? v.get<uint64_t>() <= static_cast<uint64_t>(std::numeric_limits<T>::max())
-                              : std::is_signed_v<T> &&
-                                    v.get<int64_t>() >= static_cast<int64_t>(std::numeric_limits<T>::min()) &&
-                                    v.get<int64_t>() <= static_cast<int64_t>(std::numeric_limits<T>::max());
-    if (!in_range) return wrong("an integer in range");
-  } else if constexpr (std::is_floating_point_v<T>) {
-    if (!v.is_number() || !std::isfinite(v.get<double>())) return wrong("a finite number");
-  } else if constexpr (std::is_same_v<T, std::vector<double>>) {
-    if (!v.is_array() || !std::all_of(v.begin(), v.end(), [](const nlohmann::json& x) {
-          return x.is_number() && std::isfinite(x.get<double>());
-        }))
-      return wrong("an array of finite numbers");
-  }
-  try {
-    *out = v.get<T>();
-  } catch (const nlohmann::json::exception&) {
-    *why = std::string("field '") + key + "' has the wrong type";
-    return false;
-  }
-  return true;
-}
-
-template <typename T>
-bool Optional(const nlohmann::json& h, const char* key, T* out, std::string* why) {
-  auto it = h.find(key);
-  if (it == h.end() || it->is_null()) return true;
-  return Required(h, key, out, why);
-}
-
-// "near": {"x", "y", "radius"} or {"lat", "lon", "radius"}; "time": {"from", "to"} (either
-// bound may be left out). Shared by query and query_sequence.
+// What query and query_sequence filters become in the registry's specs.
 template <class Spec>
-bool ParseFilters(const nlohmann::json& h, Spec* spec, std::string* why) {
-  if (auto it = h.find("near"); it != h.end() && !it->is_null()) {
-    const nlohmann::json& n = *it;
-    NearFilter f;
-    if (!n.is_object()) {
-      *why = "field 'near' must be {x, y, radius} or {lat, lon, radius}";
-      return false;
-    }
-    f.geographic = n.contains("lat") || n.contains("lon");
-    if (!Required(n, f.geographic ? "lat" : "x", &f.a, why) || !Required(n, f.geographic ? "lon" : "y", &f.b, why) ||
-        !Required(n, "radius", &f.radius, why))
-      return false;
-    if (f.radius < 0 || (f.geographic && (std::abs(f.a) > 90 || std::abs(f.b) > 180))) {
-      *why = "field 'near': radius must be >= 0 metres, lat within ±90 and lon within ±180";
-      return false;
-    }
-    spec->near = f;
-  }
-  if (auto it = h.find("time"); it != h.end() && !it->is_null()) {
-    if (!it->is_object()) {
-      *why = "field 'time' must be {from, to} (Unix seconds; either may be left out)";
-      return false;
-    }
-    double v = 0;
-    if (it->contains("from")) {
-      if (!Required(*it, "from", &v, why)) return false;
-      spec->time_from = v;
-    }
-    if (it->contains("to")) {
-      if (!Required(*it, "to", &v, why)) return false;
-      spec->time_to = v;
-    }
-  }
-  return true;
+void SetFilters(const proto::PlaceFilters& f, Spec* spec) {
+  spec->exclude_traversals = f.exclude_traversals;
+  spec->traversals = f.traversals;
+  spec->near = f.near;
+  spec->time_from = f.time_from;
+  spec->time_to = f.time_to;
 }
 
 }  // namespace
@@ -131,6 +45,7 @@ RequestHandler::RequestHandler(const ServerOptions& options, MapRegistry* regist
       registry_(registry),
       pool_(pool),
       model_identity_(std::move(model_identity)),
+      limits_{options.max_k, options.max_sequence, options.max_meta_bytes},
       work_(static_cast<size_t>(std::max(1, options.work_threads))) {}
 
 RequestHandler::~RequestHandler() { StopWorkers(); }
@@ -147,43 +62,20 @@ void RequestHandler::CountFramingError(const std::string& code) {
   ++errors_[code];
 }
 
-void RequestHandler::Finish(const Frame& request, Reply& reply, Frame response) {
-  if (response.type == static_cast<uint8_t>(MessageType::kError)) {
-    auto h = nlohmann::json::parse(response.header, nullptr, false);
-    std::lock_guard<std::mutex> lock(stats_mu_);
-    ++errors_[h.is_object() ? h.value("code", "?") : "?"];
-  }
-  reply(std::move(response));
-  reply = nullptr;  // answered: a later failure must not answer again
-  --inflight_;
-}
-
-void RequestHandler::Fail(const Frame& request, Reply& reply, const std::string& code, const std::string& message) {
-  Finish(request, reply, proto::MakeError(request.request_id, code, message));
-}
-
-void RequestHandler::Fail(const Frame& request, Reply& reply, const Status& status) {
-  Fail(request, reply, ProtoErrorCode(status.code), status.message);
-}
-
-void RequestHandler::OnWorkPool(Frame request, Reply reply, std::function<void(Frame&, Reply&)> task) {
-  boost::asio::post(work_,
-                    [this, request = std::move(request), reply = std::move(reply), task = std::move(task)]() mutable {
-                      try {
-                        task(request, reply);
-                      } catch (const std::exception& e) {
-                        // Whatever threw (allocation, a library), the request is answered and the pool lives on.
-                        if (reply) Fail(request, reply, errc::kInternal, std::string("internal error: ") + e.what());
-                      }
-                    });
-}
-
 int RequestHandler::Drain(int grace_ms) {
   draining_ = true;
   auto deadline = std::chrono::steady_clock::now() + std::chrono::milliseconds(grace_ms);
   while (inflight_ > 0 && std::chrono::steady_clock::now() < deadline)
     std::this_thread::sleep_for(std::chrono::milliseconds(5));
   return inflight_;
+}
+
+bool RequestHandler::Ready(std::string* why) const {
+  if (draining_) {
+    *why = "shutting down";
+    return false;
+  }
+  return true;
 }
 
 void RequestHandler::SetAuth(std::shared_ptr<const AuthTable> table) {
@@ -196,18 +88,104 @@ bool RequestHandler::auth_enabled() {
   return auth_ != nullptr;
 }
 
-bool RequestHandler::Authorize(const Frame& request, Session* session, const nlohmann::json& h, Reply& reply,
-                               std::string* who) {
+// ---- From a frame to its handler ----
+
+void RequestHandler::Handle(Frame request, Session* session, Reply reply) {
+  ++inflight_;
+  Call call;
+  call.type = request.type;
+  call.id = request.request_id;
+  // The reply also records the request's latency.
+  call.reply = [this, inner = std::move(reply), type = std::string(proto::MessageName(request.type)),
+                t0 = std::chrono::steady_clock::now()](Frame response) {
+    Observe(type, std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
+    inner(std::move(response));
+  };
+  try {
+    Dispatch(std::move(request), session, call);
+  } catch (const std::exception& e) {
+    // Nothing a request does may take an I/O thread down with it.
+    if (call.reply) Fail(call, errc::kInternal, std::string("internal error: ") + e.what());
+  }
+}
+
+void RequestHandler::Dispatch(Frame request, Session* session, Call& call) {
+  {
+    std::lock_guard<std::mutex> lock(stats_mu_);
+    ++requests_[proto::MessageName(request.type)];
+  }
+  if (draining_) return Fail(call, errc::kShuttingDown, "server is shutting down");
+  proto::Error error;
+  auto parsed = proto::ParseHeader(request, &error, {options_.max_header_bytes, options_.max_json_depth});
+  if (!parsed) return Fail(call, error);
+  const nlohmann::json& h = *parsed;
+  if (!Authorize(call, session, h)) return;
+  auto body = [&] { return std::make_shared<const std::string>(std::move(request.body)); };
+  switch (static_cast<MessageType>(request.type)) {
+    case MessageType::kHello: return HandleHello(call, h, session);
+    case MessageType::kCreateMap: return HandleCreateMap(std::move(call), h);
+    case MessageType::kListMaps: return HandleListMaps(std::move(call), session->principal);
+    case MessageType::kMapInfo: return HandleMapInfo(std::move(call), h);
+    case MessageType::kDeleteMap: return HandleDeleteMap(std::move(call), h);
+    case MessageType::kUpload: return HandleUpload(std::move(call), h, body());
+    case MessageType::kQuery: return HandleQuery(std::move(call), h, body());
+    case MessageType::kDescribe: return HandleDescribe(std::move(call), body());
+    case MessageType::kStats: return HandleStats(call);
+    case MessageType::kDeletePlaces: return HandleDeletePlaces(std::move(call), h);
+    case MessageType::kQuerySequence: return HandleQuerySequence(std::move(call), h, body());
+    case MessageType::kRedescribeMap: return HandleRedescribeMap(std::move(call), h);
+    case MessageType::kError: break;
+  }
+  char hex[8];
+  std::snprintf(hex, sizeof hex, "%02x", request.type);
+  Fail(call, errc::kUnknownMessage, std::string("unknown message type 0x") + hex);
+}
+
+void RequestHandler::Answer(Call& call, const nlohmann::json& header, std::string body) {
+  Frame f;
+  f.type = call.type | proto::kResponseBit;
+  f.request_id = call.id;
+  f.header = header.dump();
+  f.body = std::move(body);
+  call.reply(std::move(f));
+  call.reply = nullptr;  // answered: a later failure must not answer again
+  --inflight_;
+}
+
+void RequestHandler::Fail(Call& call, const std::string& code, const std::string& message) {
+  {
+    std::lock_guard<std::mutex> lock(stats_mu_);
+    ++errors_[code];
+  }
+  call.reply(proto::MakeError(call.id, code, message));
+  call.reply = nullptr;
+  --inflight_;
+}
+
+void RequestHandler::Fail(Call& call, const Status& status) { Fail(call, ProtoErrorCode(status.code), status.message); }
+
+void RequestHandler::OnWorkPool(Call call, std::function<void(Call&)> task) {
+  boost::asio::post(work_, [this, call = std::move(call), task = std::move(task)]() mutable {
+    try {
+      task(call);
+    } catch (const std::exception& e) {
+      // Whatever threw (allocation, a library), the request is answered and the pool lives on.
+      if (call.reply) Fail(call, errc::kInternal, std::string("internal error: ") + e.what());
+    }
+  });
+}
+
+bool RequestHandler::Authorize(Call& call, Session* session, const nlohmann::json& h) {
   std::shared_ptr<const AuthTable> table;
   {
     std::lock_guard<std::mutex> lock(auth_mu_);
     table = auth_;
   }
   if (!table) {
-    *who = "(no auth)";
+    call.who = "(no auth)";
     return true;
   }
-  const auto type = static_cast<MessageType>(request.type);
+  const auto type = static_cast<MessageType>(call.type);
   if (type == MessageType::kHello) return true;  // hello authenticates (below)
   // A reloaded table: the session's token is looked up again (it may have been revoked).
   if (session->table != table) {
@@ -215,12 +193,12 @@ bool RequestHandler::Authorize(const Frame& request, Session* session, const nlo
     session->table = table;
   }
   if (!session->principal) {
-    spdlog::warn("unauthorized {} (no valid token on this connection)", proto::MessageName(request.type));
-    Fail(request, reply, errc::kUnauthorized, "this server needs a token: send hello with \"token\" first");
+    spdlog::warn("unauthorized {} (no valid token on this connection)", proto::MessageName(call.type));
+    Fail(call, errc::kUnauthorized, "this server needs a token: send hello with \"token\" first");
     return false;
   }
   const Principal& p = *session->principal;
-  *who = p.name;
+  call.who = p.name;
   Role needed = Role::kRead;
   switch (type) {
     case MessageType::kCreateMap:
@@ -242,323 +220,296 @@ bool RequestHandler::Authorize(const Frame& request, Session* session, const nlo
   const std::string where = map_request && !map.empty()
                                 ? " on map '" + (proto::IsValidName(map) ? map : std::string("(invalid name)")) + "'"
                                 : "";
-  spdlog::warn("forbidden: token '{}' ({}) may not send {}{}", p.name, RoleName(p.role),
-               proto::MessageName(request.type), where);
-  Fail(request, reply, errc::kForbidden,
-       std::string("token '") + p.name + "' (" + RoleName(p.role) + ") may not send " +
-           proto::MessageName(request.type) + where);
+  spdlog::warn("forbidden: token '{}' ({}) may not send {}{}", p.name, RoleName(p.role), proto::MessageName(call.type),
+               where);
+  Fail(call, errc::kForbidden,
+       std::string("token '") + p.name + "' (" + RoleName(p.role) + ") may not send " + proto::MessageName(call.type) +
+           where);
   return false;
 }
 
-namespace {
-constexpr double kLatencyBounds[] = {0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10};
-}  // namespace
+// ---- One function per message ----
 
-void RequestHandler::Observe(const std::string& type, double seconds) {
-  std::lock_guard<std::mutex> lock(stats_mu_);
-  Latency& l = latency_[type];
-  if (l.buckets.empty()) l.buckets.assign(std::size(kLatencyBounds), 0);
-  for (size_t i = 0; i < std::size(kLatencyBounds); ++i)
-    if (seconds <= kLatencyBounds[i]) {
-      ++l.buckets[i];
-      break;
-    }
-  l.sum += seconds;
-  ++l.count;
-}
-
-bool RequestHandler::Ready(std::string* why) const {
-  if (draining_) {
-    *why = "shutting down";
-    return false;
-  }
-  return true;
-}
-
-std::string RequestHandler::PrometheusText() {
-  std::string out;
-  auto family = [&](const char* name, const char* type, const char* help) {
-    out += std::string("# HELP ") + name + " " + help + "\n# TYPE " + name + " " + type + "\n";
-  };
-  auto sample = [&](const std::string& name, const std::string& labels, double v) {
-    out += name + (labels.empty() ? "" : "{" + labels + "}") + " " + fmt::format("{}", v) + "\n";
-  };
-  auto label = [](const char* key, const std::string& value) {
-    std::string v;
-    for (char c : value) {
-      if (c == '\\' || c == '"') v += '\\';
-      if (c == '\n') {
-        v += "\\n";
-        continue;
-      }
-      v += c;
-    }
-    return std::string(key) + "=\"" + v + "\"";
-  };
+void RequestHandler::HandleHello(Call& call, const nlohmann::json& h, Session* session) {
+  proto::HelloRequest req;
+  proto::Error error;
+  if (!proto::ParseHello(h, &req, &error)) return Fail(call, error);
+  if (req.protocol != proto::kVersion)
+    return Fail(call, errc::kUnsupportedProtocol,
+                "protocol " + std::to_string(req.protocol) + " is not supported; this server speaks protocol " +
+                    std::to_string(proto::kVersion));
+  std::shared_ptr<const AuthTable> table;
   {
-    std::lock_guard<std::mutex> lock(stats_mu_);
-    family("revisit_requests_total", "counter", "Requests received, by message type.");
-    for (const auto& [type, n] : requests_) sample("revisit_requests_total", label("type", type), double(n));
-    family("revisit_errors_total", "counter", "Error replies (and framing errors), by error code.");
-    for (const auto& [code, n] : errors_) sample("revisit_errors_total", label("code", code), double(n));
-    family("revisit_request_duration_seconds", "histogram",
-           "Time from a request's arrival to its reply, by message type.");
-    for (const auto& [type, l] : latency_) {
-      uint64_t cumulative = 0;
-      for (size_t i = 0; i < l.buckets.size(); ++i) {
-        cumulative += l.buckets[i];
-        sample("revisit_request_duration_seconds_bucket",
-               label("type", type) + "," + label("le", fmt::format("{}", kLatencyBounds[i])), double(cumulative));
-      }
-      sample("revisit_request_duration_seconds_bucket", label("type", type) + ",le=\"+Inf\"", double(l.count));
-      sample("revisit_request_duration_seconds_sum", label("type", type), l.sum);
-      sample("revisit_request_duration_seconds_count", label("type", type), double(l.count));
+    std::lock_guard<std::mutex> lock(auth_mu_);
+    table = auth_;
+  }
+  nlohmann::json auth_info = "none";
+  if (table) {
+    // Without an auth file a token is accepted and ignored.
+    auto p = req.token.empty() ? nullptr : table->Find(req.token);
+    if (!p) {
+      spdlog::warn("unauthorized hello: {}", req.token.empty() ? "no token" : "unknown token");
+      return Fail(call, errc::kUnauthorized,
+                  req.token.empty() ? "this server needs a token in hello" : "the token is not valid here");
     }
+    session->token = req.token;
+    session->table = table;
+    session->principal = p;
+    auth_info = "token";
   }
-  const auto ps = pool_->stats();
-  family("revisit_inference_images_total", "counter", "Images described by the network.");
-  sample("revisit_inference_images_total", "", double(ps.images));
-  family("revisit_inference_batch_size", "histogram", "Images per forward pass.");
-  uint64_t cumulative = 0;
-  double images_in_batches = 0;
-  for (size_t n = 1; n < ps.batch_sizes.size(); ++n) {
-    cumulative += ps.batch_sizes[n];
-    images_in_batches += double(n) * ps.batch_sizes[n];
-    sample("revisit_inference_batch_size_bucket", "le=\"" + std::to_string(n) + "\"", double(cumulative));
-  }
-  sample("revisit_inference_batch_size_bucket", "le=\"+Inf\"", double(ps.batches));
-  sample("revisit_inference_batch_size_sum", "", images_in_batches);
-  sample("revisit_inference_batch_size_count", "", double(ps.batches));
-  family("revisit_inference_queue_depth", "gauge", "Images waiting for inference.");
-  sample("revisit_inference_queue_depth", "", double(ps.queued));
-  family("revisit_inference_rejected_total", "counter",
-         "Images refused because the inference queue was full (overloaded).");
-  sample("revisit_inference_rejected_total", "", double(ps.rejected));
-  family("revisit_inference_failures_total", "counter", "Images whose forward pass failed.");
-  sample("revisit_inference_failures_total", "", double(ps.failures));
-  family("revisit_connections_open", "gauge", "Open client connections.");
-  sample("revisit_connections_open", "", double(connections_.load()));
-  family("revisit_connections_total", "counter", "Client connections accepted.");
-  sample("revisit_connections_total", "", double(connections_total_.load()));
-  family("revisit_inflight_requests", "gauge", "Requests being handled.");
-  sample("revisit_inflight_requests", "", double(inflight_.load()));
-  family("revisit_buffered_request_bytes", "gauge",
-         "Request bytes held by connections (partial frames and requests in flight).");
-  sample("revisit_buffered_request_bytes", "", double(buffered_bytes_.load()));
-  family("revisit_queued_reply_bytes", "gauge", "Reply bytes queued and not yet written.");
-  sample("revisit_queued_reply_bytes", "", double(queued_reply_bytes_.load()));
-  family("revisit_uptime_seconds", "gauge", "Seconds since the server started.");
-  sample("revisit_uptime_seconds", "",
-         std::chrono::duration<double>(std::chrono::steady_clock::now() - started_).count());
-  const auto maps = registry_->Summaries();
-  family("revisit_maps", "gauge", "Maps held.");
-  sample("revisit_maps", "", double(maps.size()));
-  family("revisit_map_places", "gauge", "Places stored, by map.");
-  for (const auto& m : maps) sample("revisit_map_places", label("map", m.name), double(m.places));
-  family("revisit_map_index_points", "gauge",
-         "Places in the map's search index (equal to its places when the index is current).");
-  for (const auto& m : maps) sample("revisit_map_index_points", label("map", m.name), double(m.index_points));
-  family("revisit_map_index_unsaved", "gauge", "1 when the map's index has changes not yet saved.");
-  for (const auto& m : maps) sample("revisit_map_index_unsaved", label("map", m.name), m.unsaved_changes ? 1 : 0);
-  family("revisit_map_model_compatible", "gauge", "1 when the map was made by the running model.");
-  for (const auto& m : maps) sample("revisit_map_model_compatible", label("map", m.name), m.compatible ? 1 : 0);
-  return out;
+  const auto& spec = pool_->spec();
+  Answer(call, {{"server", "revisitd"},
+                {"server_version", REVISIT_VERSION},
+                {"protocol", proto::kVersion},
+                {"auth", auth_info},
+                {"max_frame_bytes", options_.max_frame_bytes},
+                {"model",
+                 {{"identity", model_identity_},
+                  {"architecture", spec.architecture},
+                  {"dim", spec.descriptor_dim},
+                  {"input_width", spec.input_width},
+                  {"input_height", spec.input_height}}}});
 }
 
-void RequestHandler::Handle(Frame request, Session* session, Reply reply) {
-  ++inflight_;
-  // The reply also records the request's latency.
-  reply = [this, inner = std::move(reply), type = std::string(proto::MessageName(request.type)),
-           t0 = std::chrono::steady_clock::now()](Frame response) {
-    Observe(type, std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
-    inner(std::move(response));
+void RequestHandler::HandleCreateMap(Call call, const nlohmann::json& h) {
+  proto::MapRequest req;
+  proto::Error error;
+  if (!proto::ParseMapRequest(h, &req, &error)) return Fail(call, error);
+  OnWorkPool(std::move(call), [this, req](Call& call) {
+    if (const Status s = registry_->Create(req.map, req.keep_images); !s.ok) return Fail(call, s);
+    spdlog::info("map '{}' created (token {})", req.map, call.who);
+    Answer(call, {{"map", req.map}, {"created", true}});
+  });
+}
+
+void RequestHandler::HandleDeleteMap(Call call, const nlohmann::json& h) {
+  proto::MapRequest req;
+  proto::Error error;
+  if (!proto::ParseMapRequest(h, &req, &error)) return Fail(call, error);
+  OnWorkPool(std::move(call), [this, req](Call& call) {
+    if (const Status s = registry_->Delete(req.map); !s.ok) return Fail(call, s);
+    spdlog::info("map '{}' deleted (token {})", req.map, call.who);
+    Answer(call, {{"map", req.map}, {"deleted", true}});
+  });
+}
+
+void RequestHandler::HandleMapInfo(Call call, const nlohmann::json& h) {
+  proto::MapRequest req;
+  proto::Error error;
+  if (!proto::ParseMapRequest(h, &req, &error)) return Fail(call, error);
+  OnWorkPool(std::move(call), [this, req](Call& call) {
+    nlohmann::json info;
+    if (const Status s = registry_->Info(req.map, &info); !s.ok) return Fail(call, s);
+    Answer(call, info);
+  });
+}
+
+void RequestHandler::HandleRedescribeMap(Call call, const nlohmann::json& h) {
+  proto::MapRequest req;
+  proto::Error error;
+  if (!proto::ParseMapRequest(h, &req, &error)) return Fail(call, error);
+  OnWorkPool(std::move(call), [this, req](Call& call) {
+    int64_t total = 0;
+    const Status s = registry_->Redescribe(
+        req.map,
+        [this](const std::string& image, std::vector<float>* out, std::vector<float>* rerank, std::string* why) {
+          return DescribeBlocking(image, out, rerank, why);
+        },
+        &total);
+    if (!s.ok) return Fail(call, s);
+    spdlog::info("map '{}': re-describe started (token {})", req.map, call.who);
+    Answer(call, {{"map", req.map}, {"started", true}, {"total", total}});
+  });
+}
+
+void RequestHandler::HandleListMaps(Call call, std::shared_ptr<const Principal> principal) {
+  OnWorkPool(std::move(call), [this, principal](Call& call) {
+    nlohmann::json maps = nlohmann::json::array();
+    for (const auto& m : registry_->Summaries())
+      if (!principal || principal->CanSee(m.name))  // with authentication: the token's maps only
+        maps.push_back(
+            {{"name", m.name}, {"places", m.places}, {"traversals", m.traversals}, {"model_compatible", m.compatible}});
+    Answer(call, {{"maps", maps}});
+  });
+}
+
+void RequestHandler::HandleStats(Call& call) { Answer(call, Stats()); }
+
+void RequestHandler::HandleDeletePlaces(Call call, const nlohmann::json& h) {
+  proto::DeletePlacesRequest req;
+  proto::Error error;
+  if (!proto::ParseDeletePlaces(h, &req, &error)) return Fail(call, error);
+  OnWorkPool(std::move(call), [this, req](Call& call) {
+    int64_t deleted = 0;
+    if (const Status s = registry_->DeletePlaces(req.map, req.traversal, req.seq, &deleted); !s.ok)
+      return Fail(call, s);
+    spdlog::info("map '{}': delete_places of traversal '{}'{} by token {}", req.map, req.traversal,
+                 req.seq ? " seq " + std::to_string(*req.seq) : std::string(), call.who);
+    Answer(call, {{"map", req.map}, {"traversal", req.traversal}, {"deleted", deleted}});
+  });
+}
+
+void RequestHandler::HandleUpload(Call call, const nlohmann::json& h, Body body) {
+  // Parse.
+  proto::UploadRequest req;
+  proto::Error error;
+  if (!proto::ParseUpload(h, limits_, &req, &error)) return Fail(call, error);
+  // Check: the map, then whether this is a retry of a stored place (answered without inference).
+  if (const Status s = registry_->CheckUsable(req.map); !s.ok) return Fail(call, s);
+  storage::PlaceRow place;
+  place.traversal = req.traversal;
+  place.seq = req.seq.value_or(-1);
+  place.name = req.name;
+  place.timestamp = req.timestamp;
+  place.meta_json = req.meta_json;
+  place.image_sha256 = Sha256Hex(*body);
+  auto respond = [this](Call& call, const storage::PlaceRow& stored, bool duplicate) {
+    nlohmann::json j = PlaceJson(stored);
+    j["duplicate"] = duplicate;
+    Answer(call, j);
   };
-  const Frame header_only{request.type, request.flags, request.request_id, {}, {}};
-  try {
-    Dispatch(std::move(request), session, reply);
-  } catch (const std::exception& e) {
-    // Nothing a request does may take an I/O thread down with it.
-    if (reply) Fail(header_only, reply, errc::kInternal, std::string("internal error: ") + e.what());
-  }
-}
-
-void RequestHandler::Dispatch(Frame request, Session* session, Reply& reply) {
-  {
-    std::lock_guard<std::mutex> lock(stats_mu_);
-    ++requests_[proto::MessageName(request.type)];
-  }
-  if (draining_) return Fail(request, reply, errc::kShuttingDown, "server is shutting down");
-  proto::Error perr;
-  auto parsed = proto::ParseHeader(request, &perr, {options_.max_header_bytes, options_.max_json_depth});
-  if (!parsed) return Fail(request, reply, perr.code, perr.message);
-  nlohmann::json h = std::move(*parsed);
-  std::string why, who;
-  if (!Authorize(request, session, h, reply, &who)) return;
-  const auto type = static_cast<MessageType>(request.type);
-  switch (type) {
-    case MessageType::kHello: {
-      int version = proto::kVersion;
-      if (!Optional(h, "protocol", &version, &why)) return Fail(request, reply, errc::kBadRequest, why);
-      if (version != proto::kVersion)
-        return Fail(request, reply, errc::kUnsupportedProtocol,
-                    "protocol " + std::to_string(version) + " is not supported; this server speaks protocol " +
-                        std::to_string(proto::kVersion));
-      std::shared_ptr<const AuthTable> table;
-      {
-        std::lock_guard<std::mutex> lock(auth_mu_);
-        table = auth_;
-      }
-      std::string token;
-      if (!Optional(h, "token", &token, &why)) return Fail(request, reply, errc::kBadRequest, why);
-      nlohmann::json auth_info = "none";
-      if (table) {
-        // Without an auth file a token is accepted and ignored.
-        auto p = token.empty() ? nullptr : table->Find(token);
-        if (!p) {
-          spdlog::warn("unauthorized hello: {}", token.empty() ? "no token" : "unknown token");
-          return Fail(request, reply, errc::kUnauthorized,
-                      token.empty() ? "this server needs a token in hello" : "the token is not valid here");
-        }
-        session->token = token;
-        session->table = table;
-        session->principal = p;
-        auth_info = "token";
-      }
-      const auto& spec = pool_->spec();
-      return Finish(request, reply,
-                    proto::MakeResponse(request, {{"server", "revisitd"},
-                                                  {"server_version", REVISIT_VERSION},
-                                                  {"protocol", proto::kVersion},
-                                                  {"auth", auth_info},
-                                                  {"max_frame_bytes", options_.max_frame_bytes},
-                                                  {"model",
-                                                   {{"identity", model_identity_},
-                                                    {"architecture", spec.architecture},
-                                                    {"dim", spec.descriptor_dim},
-                                                    {"input_width", spec.input_width},
-                                                    {"input_height", spec.input_height}}}}));
-    }
-    case MessageType::kRedescribeMap: {
-      std::string map;
-      if (!Required(h, "map", &map, &why)) return Fail(request, reply, errc::kBadRequest, why);
-      OnWorkPool(std::move(request), std::move(reply), [this, map, who](Frame& request, Reply& reply) {
-        int64_t total = 0;
-        const Status s = registry_->Redescribe(
-            map,
-            [this](const std::string& image, std::vector<float>* out, std::vector<float>* rerank, std::string* why) {
-              return DescribeBlocking(image, out, rerank, why);
-            },
-            &total);
-        if (!s.ok) return Fail(request, reply, s);
-        spdlog::info("map '{}': re-describe started (token {})", map, who);
-        Finish(request, reply, proto::MakeResponse(request, {{"map", map}, {"started", true}, {"total", total}}));
+  storage::PlaceRow stored;
+  bool duplicate = false;
+  if (const Status s = registry_->CheckRetry(req.map, place, &stored, &duplicate); !s.ok) return Fail(call, s);
+  if (duplicate) return respond(call, stored, true);
+  // Describe, then store (with the image itself where the map keeps images) and reply.
+  const bool keep_image = registry_->KeepsImages(req.map);
+  DescribeImages(
+      std::move(call), body, {{0, body->size()}},
+      [this, map = req.map, place, respond, body, keep_image](std::vector<inference::Description> d, Call& call) {
+        storage::PlaceRow stored;
+        bool duplicate = false;
+        const Status s = registry_->AddPlace(map, place, d.front().descriptor, &stored, &duplicate,
+                                             keep_image ? body.get() : nullptr, &d.front().rerank);
+        if (!s.ok) return Fail(call, s);
+        respond(call, stored, duplicate);
       });
-      return;
-    }
-    case MessageType::kCreateMap:
-    case MessageType::kDeleteMap:
-    case MessageType::kMapInfo: {
-      std::string map;
-      bool keep_images = false;
-      if (!Required(h, "map", &map, &why) || !Optional(h, "keep_images", &keep_images, &why))
-        return Fail(request, reply, errc::kBadRequest, why);
-      OnWorkPool(
-          std::move(request), std::move(reply), [this, map, type, who, keep_images](Frame& request, Reply& reply) {
-            nlohmann::json info;
-            const Status s = type == MessageType::kCreateMap   ? registry_->Create(map, keep_images)
-                             : type == MessageType::kDeleteMap ? registry_->Delete(map)
-                                                               : registry_->Info(map, &info);
-            if (!s.ok) return Fail(request, reply, s);
-            if (type != MessageType::kMapInfo)
-              spdlog::info("map '{}' {} (token {})", map, type == MessageType::kCreateMap ? "created" : "deleted", who);
-            if (type == MessageType::kCreateMap) info = {{"map", map}, {"created", true}};
-            if (type == MessageType::kDeleteMap) info = {{"map", map}, {"deleted", true}};
-            Finish(request, reply, proto::MakeResponse(request, info));
-          });
-      return;
-    }
-    case MessageType::kDeletePlaces: {
-      std::string map, traversal;
-      int64_t seq = -1;
-      if (!Required(h, "map", &map, &why) || !Required(h, "traversal", &traversal, &why) ||
-          !Optional(h, "seq", &seq, &why))
-        return Fail(request, reply, errc::kBadRequest, why);
-      const bool has_seq = h.contains("seq") && !h["seq"].is_null();
-      if (has_seq && seq < 0) return Fail(request, reply, errc::kBadRequest, "field 'seq' must be >= 0");
-      std::optional<int64_t> which;
-      if (has_seq) which = seq;
-      OnWorkPool(std::move(request), std::move(reply),
-                 [this, map, traversal, which, who](Frame& request, Reply& reply) {
-                   int64_t deleted = 0;
-                   const Status s = registry_->DeletePlaces(map, traversal, which, &deleted);
-                   if (!s.ok) return Fail(request, reply, s);
-                   spdlog::info("map '{}': delete_places of traversal '{}'{} by token {}", map, traversal,
-                                which ? " seq " + std::to_string(*which) : std::string(), who);
-                   Finish(request, reply,
-                          proto::MakeResponse(request, {{"map", map}, {"traversal", traversal}, {"deleted", deleted}}));
-                 });
-      return;
-    }
-    case MessageType::kListMaps:
-      OnWorkPool(std::move(request), std::move(reply),
-                 [this, principal = session->principal](Frame& request, Reply& reply) {
-                   nlohmann::json maps = nlohmann::json::array();
-                   for (const auto& m : registry_->Summaries())
-                     if (!principal || principal->CanSee(m.name))  // with authentication: the token's maps only
-                       maps.push_back({{"name", m.name},
-                                       {"places", m.places},
-                                       {"traversals", m.traversals},
-                                       {"model_compatible", m.compatible}});
-                   Finish(request, reply, proto::MakeResponse(request, {{"maps", maps}}));
-                 });
-      return;
-    case MessageType::kStats: return Finish(request, reply, proto::MakeResponse(request, Stats()));
-    case MessageType::kUpload: return HandleUpload(std::move(request), std::move(h), std::move(reply));
-    case MessageType::kQuery: return HandleQuery(std::move(request), std::move(h), std::move(reply));
-    case MessageType::kDescribe: return HandleDescribe(std::move(request), std::move(reply));
-    case MessageType::kQuerySequence: return HandleQuerySequence(std::move(request), std::move(h), std::move(reply));
-    default:
-      return Fail(
-          request, reply, errc::kUnknownMessage, "unknown message type 0x" + [&] {
-            char b[8];
-            std::snprintf(b, sizeof b, "%02x", request.type);
-            return std::string(b);
-          }());
-  }
 }
 
-void RequestHandler::DescribeImages(Frame request, Reply reply, std::vector<Slice> slices, DescribedThen then) {
+void RequestHandler::HandleQuery(Call call, const nlohmann::json& h, Body body) {
+  // Parse and check.
+  proto::QueryRequest req;
+  proto::Error error;
+  if (!proto::ParseQuery(h, *body, limits_, &req, &error)) return Fail(call, error);
+  QuerySpec spec;
+  spec.k = req.k;
+  SetFilters(req.filters, &spec);
+  spec.max_distance = req.max_distance ? static_cast<float>(*req.max_distance) : -1.0f;
+  spec.rerank = req.rerank;
+  spec.shortlist = req.shortlist.value_or(0);
+  if (const Status s = registry_->CheckUsable(req.map); !s.ok) return Fail(call, s);
+  // Search (once described) and reply.
+  auto search = [this, map = req.map, spec](inference::Description d, Call& call) {
+    std::vector<Candidate> found;
+    bool reranked = false;
+    if (const Status s = registry_->Query(map, d.descriptor, spec, &found, &d.rerank, &reranked); !s.ok)
+      return Fail(call, s);
+    nlohmann::json cands = nlohmann::json::array();
+    for (const auto& c : found) {
+      nlohmann::json j = PlaceJson(c.place);
+      j["distance"] = c.distance;
+      j["score"] = c.score;
+      cands.push_back(std::move(j));
+    }
+    Answer(call, {{"map", map}, {"reranked", reranked}, {"candidates", cands}});
+  };
+  // Describe: the body is the descriptor itself, or an image for the network.
+  if (req.by_descriptor)
+    return OnWorkPool(std::move(call), [d = std::move(req.descriptor), search](Call& call) mutable {
+      search(inference::Description{std::move(d), {}}, call);
+    });
+  DescribeImages(std::move(call), body, {{0, body->size()}},
+                 [search](std::vector<inference::Description> d, Call& call) { search(std::move(d.front()), call); });
+}
+
+void RequestHandler::HandleDescribe(Call call, Body body) {
+  DescribeImages(std::move(call), body, {{0, body->size()}}, [this](std::vector<inference::Description> d, Call& call) {
+    const int dim = static_cast<int>(d.front().descriptor.size());
+    Answer(call, {{"dim", dim}}, proto::EncodeDescriptor(d.front().descriptor));
+  });
+}
+
+void RequestHandler::HandleQuerySequence(Call call, const nlohmann::json& h, Body body) {
+  // Parse and check.
+  proto::QuerySequenceRequest req;
+  proto::Error error;
+  if (!proto::ParseQuerySequence(h, *body, limits_, &req, &error)) return Fail(call, error);
+  SequenceSpec spec;
+  spec.k = req.k;
+  SetFilters(req.filters, &spec);
+  spec.min_velocity = req.min_velocity;
+  spec.max_velocity = req.max_velocity;
+  spec.shortlist = options_.sequence_shortlist;
+  if (const Status s = registry_->CheckUsable(req.map); !s.ok) return Fail(call, s);
+  // The frames sent as images are described; the others came as descriptors.
+  std::vector<Slice> images;
+  for (const auto& f : req.frames)
+    if (f.image) images.push_back({f.offset, f.size});
+  // Search (once described) and reply, with every frame's descriptor for the client's next window.
+  auto search = [this, map = req.map, spec, frames = std::move(req.frames)](
+                    std::vector<inference::Description> described, Call& call) mutable {
+    std::vector<std::vector<float>> window;
+    size_t next_described = 0;
+    for (auto& f : frames)
+      window.push_back(f.image ? std::move(described[next_described++].descriptor) : std::move(f.descriptor));
+    std::vector<SequenceCandidate> found;
+    if (const Status s = registry_->QuerySequence(map, window, spec, &found); !s.ok) return Fail(call, s);
+    nlohmann::json cands = nlohmann::json::array();
+    for (const auto& c : found) {
+      nlohmann::json j = PlaceJson(c.place);
+      j["distance"] = c.distance;
+      j["sequence_score"] = c.score;
+      j["velocity"] = c.velocity;
+      j["frames_matched"] = c.frames_matched;
+      cands.push_back(std::move(j));
+    }
+    std::vector<float> all;
+    for (const auto& d : window) all.insert(all.end(), d.begin(), d.end());
+    const int dim = static_cast<int>(window.front().size());
+    Answer(call,
+           {{"map", map},
+            {"frames", window.size()},
+            {"dim", dim},
+            {"velocity", {spec.min_velocity, spec.max_velocity}},
+            {"candidates", cands}},
+           proto::EncodeDescriptor(all));
+  };
+  if (images.empty()) return OnWorkPool(std::move(call), [search](Call& call) mutable { search({}, call); });
+  DescribeImages(std::move(call), body, std::move(images), std::move(search));
+}
+
+// ---- Images: decoding within limits, then inference ----
+
+void RequestHandler::DescribeImages(Call call, Body body, std::vector<Slice> slices, DescribedThen then) {
   for (const auto& sl : slices)
-    if (sl.size == 0) return Fail(request, reply, errc::kBadImage, "body is empty: send the encoded image bytes");
+    if (sl.size == 0) return Fail(call, errc::kBadImage, "body is empty: send the encoded image bytes");
   OnWorkPool(
-      std::move(request), std::move(reply),
-      [this, slices = std::move(slices), then = std::move(then)](Frame& request, Reply& reply) {
+      std::move(call), [this, body = std::move(body), slices = std::move(slices), then = std::move(then)](Call& call) {
         const bool one = slices.size() == 1;
         // A full queue would refuse these anyway: say so before decoding anything.
         if (pool_->queued() + slices.size() > options_.inference.queue_capacity)
-          return Fail(request, reply, errc::kOverloaded, "inference queue is full; retry later");
+          return Fail(call, errc::kOverloaded, "inference queue is full; retry later");
         std::vector<std::vector<float>> inputs;
         int64_t pixels = 0;  // decoded by this request so far
         for (size_t i = 0; i < slices.size(); ++i) {
           const std::string frame = one ? std::string() : "frame " + std::to_string(i) + ": ";
-          const char* data = request.body.data() + slices[i].offset;
+          const char* data = body->data() + slices[i].offset;
           inference::ImageHeader header;
           std::string why;
           if (!InspectWithinLimits(data, slices[i].size, &header, &why))
-            return Fail(request, reply, errc::kBadImage, frame + why);
+            return Fail(call, errc::kBadImage, frame + why);
           pixels += header.width * header.height;
           if (pixels > kMaxRequestPixelsFactor * options_.max_image_pixels)
-            return Fail(request, reply, errc::kBadImage,
+            return Fail(call, errc::kBadImage,
                         frame + "the request's images add up to more than " + std::to_string(kMaxRequestPixelsFactor) +
                             " x --max-image-pixels; send smaller frames");
           inputs.emplace_back();
           if (!DecodeForModel(data, slices[i].size, header, &inputs.back(), &why))
-            return Fail(request, reply, errc::kBadImage, frame + why);
+            return Fail(call, errc::kBadImage, frame + why);
         }
         // Every image is submitted; the last answer (or refusal) finishes the request.
         struct Gather {
-          Frame header_only;
-          Reply reply;
+          Call call;
           DescribedThen then;
           std::mutex mu;
           std::vector<inference::Description> out;
@@ -566,8 +517,7 @@ void RequestHandler::DescribeImages(Frame request, Reply reply, std::vector<Slic
           std::string code, message;  // the first failure
         };
         auto g = std::make_shared<Gather>();
-        g->header_only = Frame{request.type, request.flags, request.request_id, {}, {}};
-        g->reply = std::move(reply);
+        g->call = std::move(call);
         g->then = std::move(then);
         g->out.resize(inputs.size());
         g->left = inputs.size();
@@ -582,10 +532,10 @@ void RequestHandler::DescribeImages(Frame request, Reply reply, std::vector<Slic
           if (!last) return;
           boost::asio::post(work_, [this, g]() {
             try {
-              if (!g->code.empty()) return Fail(g->header_only, g->reply, g->code, g->message);
-              g->then(std::move(g->out), g->reply);
+              if (!g->code.empty()) return Fail(g->call, g->code, g->message);
+              g->then(std::move(g->out), g->call);
             } catch (const std::exception& e) {
-              if (g->reply) Fail(g->header_only, g->reply, errc::kInternal, std::string("internal error: ") + e.what());
+              if (g->call.reply) Fail(g->call, errc::kInternal, std::string("internal error: ") + e.what());
             }
           });
         };
@@ -679,267 +629,6 @@ bool RequestHandler::DescribeBlocking(const std::string& bytes, std::vector<floa
     *rerank = std::move(d.rerank);
     return true;
   }
-}
-
-void RequestHandler::DescribeThen(Frame request, Reply reply,
-                                  std::function<void(inference::Description, Reply&)> then) {
-  std::vector<Slice> whole{{0, request.body.size()}};
-  DescribeImages(std::move(request), std::move(reply), std::move(whole),
-                 [then = std::move(then)](std::vector<inference::Description> d, Reply& reply) {
-                   then(std::move(d.front()), reply);
-                 });
-}
-
-void RequestHandler::HandleUpload(Frame request, nlohmann::json h, Reply reply) {
-  std::string why, map, traversal, name;
-  int64_t seq = -1;
-  double timestamp = NAN;
-  if (!Required(h, "map", &map, &why) || !Required(h, "traversal", &traversal, &why) ||
-      !Optional(h, "name", &name, &why) || !Optional(h, "seq", &seq, &why) ||
-      !Optional(h, "timestamp", &timestamp, &why))
-    return Fail(request, reply, errc::kBadRequest, why);
-  auto meta_it = h.find("meta");
-  if (meta_it != h.end() && !meta_it->is_null() && !meta_it->is_object())
-    return Fail(request, reply, errc::kBadRequest, "field 'meta' must be a JSON object");
-  const std::string meta_json = meta_it == h.end() || meta_it->is_null() ? "{}" : meta_it->dump();
-  if (meta_json.size() > options_.max_meta_bytes)
-    return Fail(request, reply, errc::kBadRequest,
-                "field 'meta' is " + std::to_string(meta_json.size()) + " bytes as JSON; the limit is " +
-                    std::to_string(options_.max_meta_bytes));
-  if (!proto::IsValidName(traversal))
-    return Fail(request, reply, errc::kBadRequest, "invalid traversal name (1-64 of A-Z a-z 0-9 _ . -)");
-  if (!proto::IsValidPlaceName(name))
-    return Fail(request, reply, errc::kBadRequest,
-                "invalid place name: at most " + std::to_string(proto::kMaxPlaceNameBytes) +
-                    " bytes of UTF-8 without control characters");
-  const bool has_seq = h.contains("seq") && !h["seq"].is_null();
-  if (has_seq && (seq < 0 || seq > proto::kMaxSeq))
-    return Fail(request, reply, errc::kBadRequest, "field 'seq' must be between 0 and 2^53");
-  Status s = registry_->CheckUsable(map);
-  if (!s.ok) return Fail(request, reply, s);
-  storage::PlaceRow place;
-  place.traversal = traversal;
-  place.seq = seq;
-  place.name = name;
-  if (!std::isnan(timestamp)) place.timestamp = timestamp;
-  place.meta_json = meta_json;
-  place.image_sha256 = Sha256Hex(request.body);
-  auto respond = [this](const Frame& req, Reply& reply, const storage::PlaceRow& stored, bool duplicate) {
-    nlohmann::json j = PlaceJson(stored);
-    j["duplicate"] = duplicate;
-    Finish(req, reply, proto::MakeResponse(req, j));
-  };
-  // A retry of a stored place is answered without inference.
-  storage::PlaceRow stored;
-  bool duplicate = false;
-  s = registry_->CheckRetry(map, place, &stored, &duplicate);
-  if (!s.ok) return Fail(request, reply, s);
-  if (duplicate) return respond(request, reply, stored, true);
-  const Frame req_copy_header{request.type, request.flags, request.request_id, {}, {}};
-  // A map that keeps images stores the bytes with the place (one copy, only for such maps).
-  std::shared_ptr<const std::string> image;
-  if (registry_->KeepsImages(map)) image = std::make_shared<const std::string>(request.body);
-  DescribeThen(std::move(request), std::move(reply),
-               [this, req_copy_header, map, place, respond, image](inference::Description d, Reply& reply) mutable {
-                 storage::PlaceRow stored;
-                 bool duplicate = false;
-                 const Status s =
-                     registry_->AddPlace(map, place, d.descriptor, &stored, &duplicate, image.get(), &d.rerank);
-                 if (!s.ok) return Fail(req_copy_header, reply, s);
-                 respond(req_copy_header, reply, stored, duplicate);
-               });
-}
-
-void RequestHandler::HandleQuery(Frame request, nlohmann::json h, Reply reply) {
-  std::string why, map;
-  QuerySpec spec;
-  bool by_descriptor = false;
-  double max_distance = -1;
-  if (!Required(h, "map", &map, &why) || !Optional(h, "k", &spec.k, &why) ||
-      !Optional(h, "exclude_traversals", &spec.exclude_traversals, &why) ||
-      !Optional(h, "traversals", &spec.traversals, &why) || !Optional(h, "max_distance", &max_distance, &why) ||
-      !Optional(h, "descriptor", &by_descriptor, &why) || !Optional(h, "rerank", &spec.rerank, &why) ||
-      !Optional(h, "shortlist", &spec.shortlist, &why) || !ParseFilters(h, &spec, &why))
-    return Fail(request, reply, errc::kBadRequest, why);
-  if (spec.k < 1 || spec.k > options_.max_k)
-    return Fail(request, reply, errc::kBadRequest, "k must be between 1 and " + std::to_string(options_.max_k));
-  const bool shortlist_given = h.contains("shortlist") && !h["shortlist"].is_null();
-  if (shortlist_given && (spec.shortlist < 1 || spec.shortlist > options_.max_k))
-    return Fail(request, reply, errc::kBadRequest, "shortlist must be between 1 and " + std::to_string(options_.max_k));
-  if (max_distance > 1e30) max_distance = -1;  // farther than any distance: no cut-off
-  spec.max_distance = static_cast<float>(max_distance);
-  const Status usable = registry_->CheckUsable(map);
-  if (!usable.ok) return Fail(request, reply, usable);
-  auto search = [this, map, spec](const Frame& req, inference::Description d, Reply& reply) {
-    std::vector<Candidate> found;
-    bool reranked = false;
-    const Status s = registry_->Query(map, d.descriptor, spec, &found, &d.rerank, &reranked);
-    if (!s.ok) return Fail(req, reply, s);
-    nlohmann::json cands = nlohmann::json::array();
-    for (const auto& c : found) {
-      nlohmann::json j = PlaceJson(c.place);
-      j["distance"] = c.distance;
-      j["score"] = c.score;
-      cands.push_back(std::move(j));
-    }
-    Finish(req, reply, proto::MakeResponse(req, {{"map", map}, {"reranked", reranked}, {"candidates", cands}}));
-  };
-  if (by_descriptor) {
-    std::vector<float> d;
-    if (!proto::DecodeDescriptor(request.body, &d))
-      return Fail(request, reply, errc::kBadDescriptor, "descriptor body length is not a multiple of 4 bytes");
-    for (float v : d)
-      if (!std::isfinite(v)) return Fail(request, reply, errc::kBadDescriptor, "descriptor holds a non-finite value");
-    OnWorkPool(std::move(request), std::move(reply), [d = std::move(d), search](Frame& request, Reply& reply) mutable {
-      search(request, inference::Description{std::move(d), {}}, reply);
-    });
-    return;
-  }
-  const Frame header_only{request.type, request.flags, request.request_id, {}, {}};
-  DescribeThen(std::move(request), std::move(reply), [header_only, search](inference::Description d, Reply& reply) {
-    search(header_only, std::move(d), reply);
-  });
-}
-
-void RequestHandler::HandleDescribe(Frame request, Reply reply) {
-  const Frame header_only{request.type, request.flags, request.request_id, {}, {}};
-  DescribeThen(std::move(request), std::move(reply), [this, header_only](inference::Description d, Reply& reply) {
-    const int dim = static_cast<int>(d.descriptor.size());
-    Finish(header_only, reply, proto::MakeResponse(header_only, {{"dim", dim}}, proto::EncodeDescriptor(d.descriptor)));
-  });
-}
-
-void RequestHandler::HandleQuerySequence(Frame request, nlohmann::json h, Reply reply) {
-  std::string why, map;
-  SequenceSpec spec;
-  spec.shortlist = options_.sequence_shortlist;
-  std::vector<double> velocity{spec.min_velocity, spec.max_velocity};
-  nlohmann::json frames;
-  if (!Required(h, "map", &map, &why) || !Optional(h, "k", &spec.k, &why) ||
-      !Optional(h, "exclude_traversals", &spec.exclude_traversals, &why) ||
-      !Optional(h, "traversals", &spec.traversals, &why) || !Optional(h, "velocity", &velocity, &why) ||
-      !Required(h, "frames", &frames, &why) || !ParseFilters(h, &spec, &why))
-    return Fail(request, reply, errc::kBadRequest, why);
-  if (spec.k < 1 || spec.k > options_.max_k)
-    return Fail(request, reply, errc::kBadRequest, "k must be between 1 and " + std::to_string(options_.max_k));
-  if (velocity.size() != 2 || velocity[0] < 0 || velocity[0] > velocity[1] || velocity[1] > kMaxVelocity)
-    return Fail(request, reply, errc::kBadRequest,
-                "field 'velocity' must be [min, max] places per frame with 0 <= min <= max <= " +
-                    std::to_string(static_cast<int>(kMaxVelocity)));
-  spec.min_velocity = velocity[0];
-  spec.max_velocity = velocity[1];
-  if (!frames.is_array() || frames.empty() || static_cast<int>(frames.size()) > options_.max_sequence)
-    return Fail(request, reply, errc::kBadRequest,
-                "field 'frames' must list 1 to " + std::to_string(options_.max_sequence) + " frames, oldest first");
-  // The body holds the frames back to back: encoded images, or descriptors returned earlier.
-  std::vector<Slice> images;
-  std::vector<std::optional<std::vector<float>>> given(frames.size());
-  size_t offset = 0;
-  for (size_t i = 0; i < frames.size(); ++i) {
-    const auto& f = frames[i];
-    const std::string where = "frame " + std::to_string(i) + ": ";
-    std::string type;
-    int64_t bytes = -1;
-    if (!f.is_object() || !Required(f, "type", &type, &why) || !Required(f, "bytes", &bytes, &why))
-      return Fail(request, reply, errc::kBadRequest, where + (f.is_object() ? why : "must be an object {type, bytes}"));
-    if (type != "image" && type != "descriptor")
-      return Fail(request, reply, errc::kBadRequest, where + "type must be \"image\" or \"descriptor\"");
-    if (bytes < 0 || static_cast<uint64_t>(bytes) > request.body.size() - offset)
-      return Fail(request, reply, errc::kBadRequest,
-                  where + "'bytes' runs past the body (" + std::to_string(request.body.size()) + " bytes)");
-    const Slice slice{offset, static_cast<size_t>(bytes)};
-    offset += slice.size;
-    if (type == "image") {
-      images.push_back(slice);
-      continue;
-    }
-    std::vector<float> d;
-    if (!proto::DecodeDescriptor(request.body.substr(slice.offset, slice.size), &d) || d.empty())
-      return Fail(request, reply, errc::kBadDescriptor,
-                  where + "descriptor length is not a positive multiple of 4 bytes");
-    for (float v : d)
-      if (!std::isfinite(v))
-        return Fail(request, reply, errc::kBadDescriptor, where + "descriptor holds a non-finite value");
-    given[i] = std::move(d);
-  }
-  if (offset != request.body.size())
-    return Fail(request, reply, errc::kBadRequest,
-                "the frames' bytes add up to " + std::to_string(offset) + ", the body has " +
-                    std::to_string(request.body.size()));
-  const Status usable = registry_->CheckUsable(map);
-  if (!usable.ok) return Fail(request, reply, usable);
-  auto search = [this, map, spec, given = std::move(given)](
-                    const Frame& req, std::vector<inference::Description> described, Reply& reply) {
-    std::vector<std::vector<float>> window;
-    size_t next_described = 0;
-    for (const auto& g : given) window.push_back(g ? *g : std::move(described[next_described++].descriptor));
-    std::vector<SequenceCandidate> found;
-    const Status s = registry_->QuerySequence(map, window, spec, &found);
-    if (!s.ok) return Fail(req, reply, s);
-    nlohmann::json cands = nlohmann::json::array();
-    for (const auto& c : found) {
-      nlohmann::json j = PlaceJson(c.place);
-      j["distance"] = c.distance;
-      j["sequence_score"] = c.score;
-      j["velocity"] = c.velocity;
-      j["frames_matched"] = c.frames_matched;
-      cands.push_back(std::move(j));
-    }
-    std::vector<float> all;
-    for (const auto& d : window) all.insert(all.end(), d.begin(), d.end());
-    const int dim = static_cast<int>(window.front().size());
-    Finish(req, reply,
-           proto::MakeResponse(req,
-                               {{"map", map},
-                                {"frames", window.size()},
-                                {"dim", dim},
-                                {"velocity", {spec.min_velocity, spec.max_velocity}},
-                                {"candidates", cands}},
-                               proto::EncodeDescriptor(all)));
-  };
-  if (images.empty()) {
-    OnWorkPool(std::move(request), std::move(reply),
-               [search](Frame& request, Reply& reply) { search(request, {}, reply); });
-    return;
-  }
-  const Frame header_only{request.type, request.flags, request.request_id, {}, {}};
-  DescribeImages(std::move(request), std::move(reply), std::move(images),
-                 [header_only, search](std::vector<inference::Description> d, Reply& reply) {
-                   search(header_only, std::move(d), reply);
-                 });
-}
-
-nlohmann::json RequestHandler::Stats() {
-  auto ps = pool_->stats();
-  nlohmann::json j;
-  {
-    std::lock_guard<std::mutex> lock(stats_mu_);
-    j["requests"] = requests_;
-    j["errors"] = errors_;
-  }
-  j["uptime_s"] = std::chrono::duration<double>(std::chrono::steady_clock::now() - started_).count();
-  j["connections"] = {{"open", connections_.load()}, {"total", connections_total_.load()}};
-  j["buffered_request_bytes"] = buffered_bytes_.load();
-  j["queued_reply_bytes"] = queued_reply_bytes_.load();
-  {
-    // Resident memory of the process (Linux /proc), for load tests and operators.
-    std::ifstream statm("/proc/self/statm");
-    long pages_total = 0, pages_resident = 0;
-    if (statm >> pages_total >> pages_resident) j["rss_bytes"] = int64_t(pages_resident) * sysconf(_SC_PAGESIZE);
-  }
-  j["inflight"] = inflight_.load() - 1;  // not counting this stats request
-  j["inference"] = {{"images", ps.images},
-                    {"batches", ps.batches},
-                    {"mean_batch", ps.batches ? double(ps.images) / ps.batches : 0.0},
-                    {"queued", ps.queued},
-                    {"rejected_overloaded", ps.rejected},
-                    {"failures", ps.failures},
-                    {"workers", pool_->workers()},
-                    {"engine", inference::EngineName(pool_->describer().engine())},
-                    {"max_batch", options_.inference.max_batch}};
-  j["maps"] = registry_->map_count();
-  j["model"] = model_identity_;
-  return j;
 }
 
 }  // namespace revisit::server

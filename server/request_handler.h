@@ -1,6 +1,7 @@
 // RequestHandler: turns one request frame into one response frame. Never throws; every
 // failure becomes an error frame with a stable code. Image decoding, storage and index work
 // run on the work pool, inference on the batch pool, so I/O threads never block.
+// docs/development.md follows a query through it, function by function.
 #pragma once
 
 #include <atomic>
@@ -16,6 +17,7 @@
 #include "inference/batch_pool.h"
 #include "inference/image_header.h"
 #include "proto/messages.h"
+#include "proto/requests.h"
 #include "server/auth.h"
 #include "server/map_registry.h"
 #include "server/options.h"
@@ -66,18 +68,54 @@ class RequestHandler {
   void CountFramingError(const std::string& code);
 
  private:
-  void Dispatch(proto::Frame request, Session* session, Reply& reply);
+  // One request being answered: what its reply needs (type and id), who sent it (for logs), and
+  // the reply, called exactly once (null after). Carried along the request's thread hops
+  // instead of its frame.
+  struct Call {
+    uint8_t type = 0;
+    uint32_t id = 0;
+    std::string who;  // the token's name; "(no auth)" without authentication
+    Reply reply;
+  };
+  using Body = std::shared_ptr<const std::string>;  // a request's body, shared by its hops
+
+  void Dispatch(proto::Frame request, Session* session, Call& call);
   // With authentication: false after answering unauthorized/forbidden (logged with the token's
-  // name) when the session may not send this request. *who names the session for logs.
-  bool Authorize(const proto::Frame& request, Session* session, const nlohmann::json& h, Reply& reply,
-                 std::string* who);
-  void Finish(const proto::Frame& request, Reply& reply, proto::Frame response);
-  void Fail(const proto::Frame& request, Reply& reply, const std::string& code, const std::string& message);
-  void Fail(const proto::Frame& request, Reply& reply, const Status& status);
-  void HandleUpload(proto::Frame request, nlohmann::json header, Reply reply);
-  void HandleQuery(proto::Frame request, nlohmann::json header, Reply reply);
-  void HandleDescribe(proto::Frame request, Reply reply);
-  void HandleQuerySequence(proto::Frame request, nlohmann::json header, Reply reply);
+  // name) when the session may not send this request. Sets call.who.
+  bool Authorize(Call& call, Session* session, const nlohmann::json& header);
+  // The reply: a response of the request's type, or an error (counted by its code here).
+  void Answer(Call& call, const nlohmann::json& header, std::string body = {});
+  void Fail(Call& call, const std::string& code, const std::string& message);
+  void Fail(Call& call, const proto::Error& error) { Fail(call, error.code, error.message); }
+  void Fail(Call& call, const Status& status);
+
+  // One function per message: parse (proto/requests.h), check, describe, search, reply.
+  void HandleHello(Call& call, const nlohmann::json& header, Session* session);
+  void HandleCreateMap(Call call, const nlohmann::json& header);
+  void HandleDeleteMap(Call call, const nlohmann::json& header);
+  void HandleMapInfo(Call call, const nlohmann::json& header);
+  void HandleRedescribeMap(Call call, const nlohmann::json& header);
+  void HandleListMaps(Call call, std::shared_ptr<const Principal> principal);
+  void HandleStats(Call& call);
+  void HandleDeletePlaces(Call call, const nlohmann::json& header);
+  void HandleUpload(Call call, const nlohmann::json& header, Body body);
+  void HandleQuery(Call call, const nlohmann::json& header, Body body);
+  void HandleDescribe(Call call, Body body);
+  void HandleQuerySequence(Call call, const nlohmann::json& header, Body body);
+
+  // Runs `task` on the work pool; an exception it throws answers the request with `internal`
+  // (unless it was answered already).
+  void OnWorkPool(Call call, std::function<void(Call&)> task);
+  // A byte range [offset, offset + size) of a request's body.
+  struct Slice {
+    size_t offset = 0, size = 0;
+  };
+  // Decodes and preprocesses the images in `slices` of `body` on the work pool, then describes
+  // them on the batch pool; `then` runs on the work pool with their descriptions, in slice order
+  // (each with its second-stage vector where the model has one). Any image that does not decode
+  // fails the request (bad_image) before inference; a full queue fails it with overloaded.
+  using DescribedThen = std::function<void(std::vector<inference::Description>, Call&)>;
+  void DescribeImages(Call call, Body body, std::vector<Slice> slices, DescribedThen then);
   // An image's header read within --max-image-pixels (false with *why for the client).
   bool InspectWithinLimits(const char* data, size_t size, inference::ImageHeader* header, std::string* why) const;
   // Decodes (at reduced scale where that is enough) and preprocesses into the network's input.
@@ -86,28 +124,14 @@ class RequestHandler {
   // Describes one image and waits for it (for background jobs, never on I/O or work threads).
   bool DescribeBlocking(const std::string& bytes, std::vector<float>* out, std::vector<float>* rerank,
                         std::string* why);
-  // A byte range [offset, offset + size) of a request's body.
-  struct Slice {
-    size_t offset = 0, size = 0;
-  };
-  // Decodes and preprocesses the images in `slices` of the request's body on the work pool,
-  // then describes them on the batch pool; `then` runs on the work pool with their descriptors,
-  // in slice order (each with its second-stage vector where the model has one). Any image that
-  // does not decode fails the request (bad_image) before inference; a full queue fails it with
-  // overloaded.
-  using DescribedThen = std::function<void(std::vector<inference::Description>, Reply&)>;
-  void DescribeImages(proto::Frame request, Reply reply, std::vector<Slice> slices, DescribedThen then);
-  // The whole body as one image; `then` gets its descriptor.
-  void DescribeThen(proto::Frame request, Reply reply, std::function<void(inference::Description, Reply&)> then);
-  // Runs `task` on the work pool; an exception it throws answers the request with `internal`
-  // (unless it was answered already).
-  void OnWorkPool(proto::Frame request, Reply reply, std::function<void(proto::Frame&, Reply&)> task);
+  // The stats reply (request_metrics.cc, with PrometheusText).
   nlohmann::json Stats();
 
   const ServerOptions options_;
   MapRegistry* registry_;
   inference::BatchPool* pool_;
   const std::string model_identity_;
+  const proto::RequestLimits limits_;
   std::mutex auth_mu_;
   std::shared_ptr<const AuthTable> auth_;
   boost::asio::thread_pool work_;

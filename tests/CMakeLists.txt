@@ -22,6 +22,12 @@ add_executable(index_test index_test.cc)
 target_link_libraries(index_test PRIVATE revisit::index GTest::gtest_main)
 gtest_discover_tests(index_test)
 
+# RequestHandler and MapRegistry without sockets (frames in, frames out; the registry alone).
+add_executable(request_handler_test request_handler_test.cc)
+target_link_libraries(request_handler_test PRIVATE revisit::server GTest::gtest_main)
+target_compile_definitions(request_handler_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+gtest_discover_tests(request_handler_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
+
 add_executable(server_test server_test.cc)
 target_link_libraries(server_test PRIVATE revisit::server revisit::client GTest::gtest_main)
 target_compile_definitions(server_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}" REVISIT_CLI="$<TARGET_FILE:revisit>")

@@ -1,0 +1,107 @@
+// Typed requests: each message's JSON header (and, where the body's layout depends on it, the
+// body) read and checked once, into a struct the server's handler for that message works from.
+// A Parse function returns false and fills `error` when a field is missing, mistyped or out of
+// range: bad_request naming the field, or bad_descriptor for a descriptor body that does not
+// decode. Fields and limits are documented in proto/PROTOCOL.md.
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+
+#include "proto/messages.h"
+
+namespace revisit::proto {
+
+// The server's bounds on what a request may ask for (revisitd's options of the same names).
+struct RequestLimits {
+  int max_k = 1000;              // candidates per query, and the largest shortlist
+  int max_sequence = 32;         // frames per query_sequence
+  size_t max_meta_bytes = 4096;  // an upload's meta, as JSON text
+};
+
+// Fastest sequence velocity a query may ask for, in places per frame.
+inline constexpr double kMaxVelocity = 4;
+
+// A position prior: only places whose meta puts them within `radius` metres of a point, given
+// as x, y in metres (meta "x", "y") or as lat, lon in degrees (meta "lat", "lon"; great-circle
+// distance). Places without those meta fields are left out.
+struct NearFilter {
+  bool geographic = false;
+  double a = 0, b = 0;  // x and y, or lat and lon
+  double radius = 0;    // metres
+};
+
+// What query and query_sequence share: which places may be answered.
+struct PlaceFilters {
+  std::vector<std::string> exclude_traversals;  // places of these traversals are skipped
+  std::vector<std::string> traversals;          // only places of these traversals (empty: all)
+  std::optional<NearFilter> near;               // "near": {x, y, radius} or {lat, lon, radius}
+  std::optional<double> time_from, time_to;     // "time": {from, to}, Unix seconds, either optional
+};
+
+struct HelloRequest {
+  int protocol = kVersion;  // the protocol the client speaks
+  std::string token;        // empty: none given
+};
+
+// create_map, delete_map, map_info, redescribe_map: a map's name (checked by the registry).
+struct MapRequest {
+  std::string map;
+  bool keep_images = false;  // create_map only
+};
+
+struct DeletePlacesRequest {
+  std::string map, traversal;
+  std::optional<int64_t> seq;  // none: the whole traversal
+};
+
+struct UploadRequest {
+  std::string map;
+  std::string traversal;            // a valid name (IsValidName)
+  std::string name;                 // a valid place name (IsValidPlaceName); may be empty
+  std::optional<int64_t> seq;       // 0 .. kMaxSeq; none: the next of the traversal
+  std::optional<double> timestamp;  // Unix seconds
+  std::string meta_json = "{}";     // a JSON object, at most max_meta_bytes as text
+};
+
+struct QueryRequest {
+  std::string map;
+  int k = 10;  // 1 .. max_k
+  PlaceFilters filters;
+  std::optional<double> max_distance;  // none (or beyond 1e30): no cut-off
+  bool rerank = true;
+  std::optional<int> shortlist;   // 1 .. max_k; none: the server's
+  bool by_descriptor = false;     // the body is a descriptor, not an image
+  std::vector<float> descriptor;  // by_descriptor: the body, decoded and finite
+};
+
+// One frame of a query_sequence body: an encoded image, or a descriptor returned earlier.
+struct SequenceFrame {
+  bool image = true;
+  size_t offset = 0, size = 0;    // its bytes in the body
+  std::vector<float> descriptor;  // !image: decoded, non-empty and finite
+};
+
+struct QuerySequenceRequest {
+  std::string map;
+  int k = 10;  // 1 .. max_k
+  PlaceFilters filters;
+  double min_velocity = 0.5, max_velocity = 2.0;  // places per frame, 0 <= min <= max <= kMaxVelocity
+  std::vector<SequenceFrame> frames;              // 1 .. max_sequence, oldest first, covering the body
+};
+
+bool ParseHello(const nlohmann::json& header, HelloRequest* out, Error* error);
+bool ParseMapRequest(const nlohmann::json& header, MapRequest* out, Error* error);
+bool ParseDeletePlaces(const nlohmann::json& header, DeletePlacesRequest* out, Error* error);
+bool ParseUpload(const nlohmann::json& header, const RequestLimits& limits, UploadRequest* out, Error* error);
+bool ParseQuery(const nlohmann::json& header, const std::string& body, const RequestLimits& limits, QueryRequest* out,
+                Error* error);
+bool ParseQuerySequence(const nlohmann::json& header, const std::string& body, const RequestLimits& limits,
+                        QuerySequenceRequest* out, Error* error);
+
+}  // namespace revisit::proto

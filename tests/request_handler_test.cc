@@ -1,0 +1,396 @@
+// RequestHandler and MapRegistry without sockets: frames handed to RequestHandler::Handle and
+// answered through its reply callback, and the registry called directly, on a real SQLite file
+// and (for the handler) the shipped model.
+#include <chrono>
+#include <filesystem>
+#include <future>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include <gtest/gtest.h>
+#include <nlohmann/json.hpp>
+
+#include "inference/batch_pool.h"
+#include "inference/describer.h"
+#include "proto/messages.h"
+#include "proto/requests.h"
+#include "server/errors.h"
+#include "server/map_registry.h"
+#include "server/options.h"
+#include "server/request_handler.h"
+#include "storage/database.h"
+#include "tests/synthetic_images.h"
+#include "tests/test_util.h"
+
+namespace {
+
+using revisit::Status;
+using revisit::StatusCode;
+using revisit::proto::Frame;
+using revisit::proto::MessageType;
+namespace server = revisit::server;
+namespace storage = revisit::storage;
+
+// ---- The registry alone: 4-d descriptors, no model ----
+
+class RegistryTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    dir_ = revisit::testing::FreshTempDir("revisit_registry");
+    Status s;
+    db_ = storage::Database::Open((dir_ / "r.db").string(), &s);
+    ASSERT_TRUE(db_) << s.message;
+    revisit::index::IndexOptions exact;
+    exact.checks = -1;
+    registry_ = std::make_unique<server::MapRegistry>(db_.get(), "model-a", 4, exact,
+                                                      [](server::LogLevel, const std::string&) {});
+    ASSERT_TRUE(registry_->LoadAll().ok);
+  }
+  void TearDown() override {
+    registry_.reset();
+    db_.reset();
+    std::filesystem::remove_all(dir_);
+  }
+  Status Add(const std::string& map, const std::string& traversal, int64_t seq, std::vector<float> d,
+             const std::string& sha = "h", bool* duplicate = nullptr, storage::PlaceRow* stored = nullptr) {
+    storage::PlaceRow p, out;
+    p.traversal = traversal, p.seq = seq, p.name = "p", p.image_sha256 = sha + std::to_string(seq);
+    bool dup = false;
+    Status s = registry_->AddPlace(map, p, d, stored ? stored : &out, duplicate ? duplicate : &dup);
+    return s;
+  }
+
+  std::filesystem::path dir_;
+  std::unique_ptr<storage::Database> db_;
+  std::unique_ptr<server::MapRegistry> registry_;
+};
+
+TEST_F(RegistryTest, stores_searches_and_deletes_places_with_status_codes_for_each_failure) {
+  EXPECT_EQ(registry_->Create("bad name").code, StatusCode::kInvalidArgument);
+  ASSERT_TRUE(registry_->Create("m").ok);
+  EXPECT_EQ(registry_->Create("m").code, StatusCode::kExists);
+  for (int i = 0; i < 5; ++i) ASSERT_TRUE(Add("m", "t", i, {float(i), 0, 0, 0}).ok);
+  std::vector<server::Candidate> found;
+  server::QuerySpec spec;
+  spec.k = 2;
+  ASSERT_TRUE(registry_->Query("m", {3.1f, 0, 0, 0}, spec, &found).ok);
+  ASSERT_EQ(found.size(), 2u);
+  EXPECT_EQ(found[0].place.seq, 3);
+  EXPECT_NEAR(found[0].distance, 0.1f, 1e-5);
+  EXPECT_EQ(found[1].place.seq, 4);
+  EXPECT_EQ(registry_->Query("m", {1, 2, 3}, spec, &found).code, StatusCode::kWrongSize);
+  EXPECT_EQ(registry_->Query("nope", {1, 2, 3, 4}, spec, &found).code, StatusCode::kNotFound);
+  int64_t deleted = 0;
+  EXPECT_EQ(registry_->DeletePlaces("m", "t", 9, &deleted).code, StatusCode::kPlaceNotFound);
+  EXPECT_EQ(registry_->DeletePlaces("m", "other", std::nullopt, &deleted).code, StatusCode::kPlaceNotFound);
+  ASSERT_TRUE(registry_->DeletePlaces("m", "t", 3, &deleted).ok);
+  EXPECT_EQ(deleted, 1);
+  ASSERT_TRUE(registry_->Query("m", {3.1f, 0, 0, 0}, spec, &found).ok);
+  EXPECT_NE(found[0].place.seq, 3);
+  ASSERT_EQ(registry_->Summaries().size(), 1u);
+  EXPECT_EQ(registry_->Summaries()[0].places, 4u);
+  ASSERT_TRUE(registry_->Delete("m").ok);
+  EXPECT_EQ(registry_->Delete("m").code, StatusCode::kNotFound);
+  EXPECT_EQ(registry_->map_count(), 0u);
+}
+
+TEST_F(RegistryTest, a_resent_upload_is_a_duplicate_and_another_image_at_its_seq_is_refused) {
+  ASSERT_TRUE(registry_->Create("m").ok);
+  storage::PlaceRow first, again;
+  bool duplicate = true;
+  ASSERT_TRUE(Add("m", "t", 7, {1, 2, 3, 4}, "same", &duplicate, &first).ok);
+  EXPECT_FALSE(duplicate);
+  ASSERT_TRUE(Add("m", "t", 7, {1, 2, 3, 4}, "same", &duplicate, &again).ok);
+  EXPECT_TRUE(duplicate);
+  EXPECT_EQ(again.id, first.id);
+  // Before inference, as the handler asks.
+  storage::PlaceRow probe, stored;
+  probe.traversal = "t", probe.seq = 7, probe.image_sha256 = "same7";
+  ASSERT_TRUE(registry_->CheckRetry("m", probe, &stored, &duplicate).ok);
+  EXPECT_TRUE(duplicate);
+  probe.image_sha256 = "different";
+  const Status taken = registry_->CheckRetry("m", probe, &stored, &duplicate);
+  EXPECT_EQ(taken.code, StatusCode::kSeqTaken);
+  EXPECT_EQ(server::ToProtoError(taken).code, revisit::proto::errc::kPlaceExists);
+  EXPECT_EQ(Add("m", "t", 7, {4, 3, 2, 1}, "other").code, StatusCode::kSeqTaken);
+  EXPECT_EQ(registry_->Summaries()[0].places, 1u);
+}
+
+TEST_F(RegistryTest, a_map_made_by_another_model_is_kept_but_refused_as_wrong_model) {
+  storage::MapRow row;
+  ASSERT_TRUE(db_->CreateMap("old", "model-b", 4, &row).ok);
+  ASSERT_TRUE(registry_->CatchUp().ok);
+  ASSERT_EQ(registry_->map_count(), 1u);
+  EXPECT_FALSE(registry_->Summaries()[0].compatible);
+  const Status s = registry_->CheckUsable("old");
+  EXPECT_EQ(s.code, StatusCode::kWrongModel);
+  EXPECT_EQ(server::ToProtoError(s).code, revisit::proto::errc::kModelMismatch);
+  EXPECT_EQ(Add("old", "t", 0, {1, 2, 3, 4}).code, StatusCode::kWrongModel);
+  nlohmann::json info;
+  ASSERT_TRUE(registry_->Info("old", &info).ok);
+  EXPECT_EQ(info["model"]["identity"], "model-b");
+  EXPECT_FALSE(info["model"]["compatible"].get<bool>());
+  int64_t total = 0;
+  // It keeps no images: nothing to re-describe.
+  EXPECT_EQ(registry_->Redescribe("old", {}, &total).code, StatusCode::kInvalidArgument);
+}
+
+TEST(ErrorTable, every_status_code_has_a_protocol_code) {
+  namespace errc = revisit::proto::errc;
+  const std::pair<StatusCode, const char*> table[] = {
+      {StatusCode::kInvalidArgument, errc::kBadRequest}, {StatusCode::kNotFound, errc::kUnknownMap},
+      {StatusCode::kPlaceNotFound, errc::kUnknownPlace}, {StatusCode::kExists, errc::kMapExists},
+      {StatusCode::kSeqTaken, errc::kPlaceExists},       {StatusCode::kWrongModel, errc::kModelMismatch},
+      {StatusCode::kWrongSize, errc::kBadDescriptor},    {StatusCode::kCancelled, errc::kShuttingDown},
+      {StatusCode::kStorageError, errc::kStorage},       {StatusCode::kUnavailable, errc::kUnavailable},
+      {StatusCode::kCorrupt, errc::kInternal},           {StatusCode::kFailed, errc::kInternal},
+  };
+  for (const auto& [code, expected] : table) {
+    EXPECT_STREQ(server::ProtoErrorCode(code), expected) << revisit::StatusCodeName(code);
+    EXPECT_STRNE(revisit::StatusCodeName(code), "unknown");
+  }
+}
+
+// ---- The handler: frames in, frames out, the shipped model ----
+
+class HandlerTest : public ::testing::Test {
+ protected:
+  static void SetUpTestSuite() {
+    options_ = new server::ServerOptions;
+    options_->model_path = std::string(REVISIT_SOURCE_DIR) + "/models/default.onnx";
+    options_->index.checks = -1;
+    options_->inference.workers = 1;
+    const revisit::inference::ModelFiles files{options_->model_path, ""};
+    pool_ = new revisit::inference::BatchPool(files, options_->inference);
+    identity_ = new std::string(revisit::inference::ModelIdentity(files, pool_->spec()));
+  }
+  static void TearDownTestSuite() {
+    delete pool_;
+    delete identity_;
+    delete options_;
+  }
+  void SetUp() override {
+    dir_ = revisit::testing::FreshTempDir("revisit_handler");
+    Status s;
+    db_ = storage::Database::Open((dir_ / "h.db").string(), &s);
+    ASSERT_TRUE(db_) << s.message;
+    registry_ = std::make_unique<server::MapRegistry>(db_.get(), *identity_, pool_->spec().descriptor_dim,
+                                                      options_->index, [](server::LogLevel, const std::string&) {});
+    ASSERT_TRUE(registry_->LoadAll().ok);
+    handler_ = std::make_unique<server::RequestHandler>(*options_, registry_.get(), pool_, *identity_);
+  }
+  void TearDown() override {
+    handler_.reset();
+    registry_.reset();
+    db_.reset();
+    std::filesystem::remove_all(dir_);
+  }
+  // Hands one frame to the handler and waits for its one reply.
+  Frame Send(MessageType type, const std::string& header, std::string body = {}) {
+    Frame request;
+    request.type = static_cast<uint8_t>(type);
+    request.request_id = ++next_id_;
+    request.header = header;
+    request.body = std::move(body);
+    auto answered = std::make_shared<std::promise<Frame>>();
+    auto replies = std::make_shared<std::atomic<int>>(0);
+    handler_->Handle(std::move(request), &session_, [answered, replies](Frame f) {
+      if (replies->fetch_add(1) == 0) answered->set_value(std::move(f));
+    });
+    auto future = answered->get_future();
+    EXPECT_EQ(future.wait_for(std::chrono::seconds(60)), std::future_status::ready);
+    Frame reply = future.get();
+    EXPECT_EQ(reply.request_id, next_id_);
+    EXPECT_EQ(replies->load(), 1);
+    return reply;
+  }
+  static nlohmann::json Header(const Frame& f) { return nlohmann::json::parse(f.header); }
+  static std::string ErrorCode(const Frame& f) {
+    return f.type == static_cast<uint8_t>(MessageType::kError) ? Header(f).value("code", "?") : "(no error)";
+  }
+  static bool IsResponse(const Frame& f, MessageType type) {
+    return f.type == (static_cast<uint8_t>(type) | revisit::proto::kResponseBit);
+  }
+
+  static server::ServerOptions* options_;
+  static revisit::inference::BatchPool* pool_;
+  static std::string* identity_;
+  std::filesystem::path dir_;
+  std::unique_ptr<storage::Database> db_;
+  std::unique_ptr<server::MapRegistry> registry_;
+  std::unique_ptr<server::RequestHandler> handler_;
+  server::Session session_;
+  uint32_t next_id_ = 0;
+};
+
+server::ServerOptions* HandlerTest::options_ = nullptr;
+revisit::inference::BatchPool* HandlerTest::pool_ = nullptr;
+std::string* HandlerTest::identity_ = nullptr;
+
+TEST_F(HandlerTest, an_uploaded_image_is_the_first_candidate_of_a_query_with_the_same_image) {
+  ASSERT_TRUE(IsResponse(Send(MessageType::kCreateMap, R"({"map":"m"})"), MessageType::kCreateMap));
+  std::vector<std::string> jpegs;
+  for (int i = 0; i < 4; ++i) {
+    jpegs.push_back(revisit::testing::Jpeg(revisit::testing::PlaceImage(i)));
+    const Frame up =
+        Send(MessageType::kUpload, R"({"map":"m","traversal":"day","seq":)" + std::to_string(i) + "}", jpegs.back());
+    ASSERT_TRUE(IsResponse(up, MessageType::kUpload)) << up.header;
+    EXPECT_EQ(Header(up)["seq"], i);
+    EXPECT_FALSE(Header(up)["duplicate"].get<bool>());
+  }
+  // The same bytes again at the same seq: a duplicate, answered from the stored place.
+  const Frame again = Send(MessageType::kUpload, R"({"map":"m","traversal":"day","seq":2})", jpegs[2]);
+  EXPECT_TRUE(Header(again)["duplicate"].get<bool>());
+  const Frame q = Send(MessageType::kQuery, R"({"map":"m","k":3})", jpegs[2]);
+  ASSERT_TRUE(IsResponse(q, MessageType::kQuery)) << q.header;
+  const auto cands = Header(q)["candidates"];
+  ASSERT_EQ(cands.size(), 3u);
+  EXPECT_EQ(cands[0]["seq"], 2);
+  EXPECT_LT(cands[0]["distance"].get<double>(), 1e-3);
+  // Describe returns the descriptor the map holds for that image; a query by it finds the same.
+  const Frame d = Send(MessageType::kDescribe, "", jpegs[1]);
+  ASSERT_TRUE(IsResponse(d, MessageType::kDescribe));
+  EXPECT_EQ(Header(d)["dim"], pool_->spec().descriptor_dim);
+  const Frame by_descriptor = Send(MessageType::kQuery, R"({"map":"m","k":1,"descriptor":true})", d.body);
+  ASSERT_TRUE(IsResponse(by_descriptor, MessageType::kQuery)) << by_descriptor.header;
+  EXPECT_EQ(Header(by_descriptor)["candidates"][0]["seq"], 1);
+  const Frame info = Send(MessageType::kMapInfo, R"({"map":"m"})");
+  EXPECT_EQ(Header(info)["places"], 4);
+}
+
+TEST_F(HandlerTest, each_failure_is_answered_with_its_code_and_counted_where_it_is_made) {
+  ASSERT_TRUE(IsResponse(Send(MessageType::kCreateMap, R"({"map":"m"})"), MessageType::kCreateMap));
+  EXPECT_EQ(ErrorCode(Send(MessageType::kQuery, "{not json", "x")), "bad_request");
+  EXPECT_EQ(ErrorCode(Send(MessageType::kQuery, R"({"map":"m","k":0})", "x")), "bad_request");
+  EXPECT_EQ(ErrorCode(Send(MessageType::kQuery, R"({"map":"nope"})", "x")), "unknown_map");
+  EXPECT_EQ(ErrorCode(Send(MessageType::kQuery, R"({"map":"m"})", "not an image")), "bad_image");
+  EXPECT_EQ(ErrorCode(Send(MessageType::kQuery, R"({"map":"m","descriptor":true})", std::string(12, '\0'))),
+            "bad_descriptor");  // 3 floats where the map holds 128
+  EXPECT_EQ(ErrorCode(Send(MessageType::kQuery, R"({"map":"m","descriptor":true})", "abc")), "bad_descriptor");
+  EXPECT_EQ(ErrorCode(Send(MessageType::kUpload, R"({"map":"m","traversal":"bad name"})", "x")), "bad_request");
+  EXPECT_EQ(ErrorCode(Send(MessageType::kDeletePlaces, R"({"map":"m","traversal":"t"})")), "unknown_place");
+  EXPECT_EQ(ErrorCode(Send(MessageType::kCreateMap, R"({"map":"m"})")), "map_exists");
+  EXPECT_EQ(ErrorCode(Send(MessageType::kHello, R"({"protocol":99})")), "unsupported_protocol");
+  EXPECT_EQ(ErrorCode(Send(static_cast<MessageType>(0x42), "{}")), "unknown_message");
+  const Frame stats = Send(MessageType::kStats, "");
+  ASSERT_TRUE(IsResponse(stats, MessageType::kStats));
+  const auto errors = Header(stats)["errors"];
+  EXPECT_EQ(errors["bad_request"], 3);
+  EXPECT_EQ(errors["unknown_map"], 1);
+  EXPECT_EQ(errors["bad_image"], 1);
+  EXPECT_EQ(errors["bad_descriptor"], 2);
+  EXPECT_EQ(errors["unknown_place"], 1);
+  EXPECT_EQ(errors["map_exists"], 1);
+  EXPECT_EQ(errors["unsupported_protocol"], 1);
+  EXPECT_EQ(errors["unknown_message"], 1);
+  EXPECT_EQ(Header(stats)["requests"]["query"], 6);
+  // Nothing was stored by any of them.
+  EXPECT_EQ(Header(Send(MessageType::kMapInfo, R"({"map":"m"})"))["places"], 0);
+}
+
+TEST_F(HandlerTest, a_sequence_of_images_and_descriptors_is_matched_and_its_descriptors_returned) {
+  ASSERT_TRUE(IsResponse(Send(MessageType::kCreateMap, R"({"map":"m"})"), MessageType::kCreateMap));
+  std::vector<std::string> jpegs;
+  for (int i = 0; i < 6; ++i) {
+    jpegs.push_back(revisit::testing::Jpeg(revisit::testing::PlaceImage(10 + i)));
+    ASSERT_TRUE(
+        IsResponse(Send(MessageType::kUpload, R"({"map":"m","traversal":"a"})", jpegs.back()), MessageType::kUpload));
+  }
+  // Frames 2, 3 and 4: the first as a descriptor, the others as images.
+  const Frame d = Send(MessageType::kDescribe, "", jpegs[2]);
+  ASSERT_TRUE(IsResponse(d, MessageType::kDescribe));
+  const nlohmann::json header = {{"map", "m"},
+                                 {"k", 1},
+                                 {"frames",
+                                  {{{"type", "descriptor"}, {"bytes", d.body.size()}},
+                                   {{"type", "image"}, {"bytes", jpegs[3].size()}},
+                                   {{"type", "image"}, {"bytes", jpegs[4].size()}}}}};
+  const Frame r = Send(MessageType::kQuerySequence, header.dump(), d.body + jpegs[3] + jpegs[4]);
+  ASSERT_TRUE(IsResponse(r, MessageType::kQuerySequence)) << r.header;
+  EXPECT_EQ(Header(r)["candidates"][0]["seq"], 4);
+  EXPECT_EQ(Header(r)["frames"], 3);
+  EXPECT_EQ(r.body.size(), 3 * d.body.size());
+  EXPECT_EQ(r.body.substr(0, d.body.size()), d.body);
+  // The frames must cover the body exactly.
+  EXPECT_EQ(ErrorCode(Send(MessageType::kQuerySequence, header.dump(), d.body + jpegs[3])), "bad_request");
+}
+
+// ---- The typed request parsers ----
+
+TEST(RequestParsers, name_the_field_that_is_wrong) {
+  using namespace revisit::proto;
+  Error e;
+  QueryRequest q;
+  EXPECT_FALSE(ParseQuery(nlohmann::json::object(), "", {}, &q, &e));
+  EXPECT_EQ(e.code, errc::kBadRequest);
+  EXPECT_EQ(e.message, "missing field 'map'");
+  q = {};
+  EXPECT_FALSE(ParseQuery({{"map", "m"}, {"k", 2.5}}, "", {}, &q, &e));
+  EXPECT_EQ(e.message, "field 'k' must be an integer");
+  q = {};
+  EXPECT_FALSE(ParseQuery({{"map", "m"}, {"k", 11}}, "", RequestLimits{10, 32, 4096}, &q, &e));
+  EXPECT_EQ(e.message, "k must be between 1 and 10");
+  q = {};
+  ASSERT_TRUE(ParseQuery({{"map", "m"},
+                          {"k", 5},
+                          {"max_distance", 1e31},
+                          {"shortlist", 20},
+                          {"traversals", {"a"}},
+                          {"near", {{"lat", 50}, {"lon", 4}, {"radius", 10}}},
+                          {"time", {{"to", 7}}}},
+                         "", {}, &q, &e))
+      << e.message;
+  EXPECT_EQ(q.k, 5);
+  EXPECT_FALSE(q.max_distance);  // beyond any distance: no cut-off
+  EXPECT_EQ(q.shortlist, 20);
+  EXPECT_EQ(q.filters.traversals, std::vector<std::string>{"a"});
+  ASSERT_TRUE(q.filters.near);
+  EXPECT_TRUE(q.filters.near->geographic);
+  EXPECT_FALSE(q.filters.time_from);
+  EXPECT_EQ(q.filters.time_to, 7);
+  q = {};
+  EXPECT_FALSE(ParseQuery({{"map", "m"}, {"near", {{"lat", 91}, {"lon", 0}, {"radius", 1}}}}, "", {}, &q, &e));
+
+  UploadRequest u;
+  EXPECT_FALSE(ParseUpload({{"map", "m"}, {"traversal", "t"}, {"seq", -1}}, {}, &u, &e));
+  EXPECT_EQ(e.message, "field 'seq' must be between 0 and 2^53");
+  u = {};
+  EXPECT_FALSE(ParseUpload({{"map", "m"}, {"traversal", "t"}, {"meta", std::string(5000, 'x')}}, {}, &u, &e));
+  EXPECT_EQ(e.message, "field 'meta' must be a JSON object");
+  u = {};
+  EXPECT_FALSE(ParseUpload({{"map", "m"}, {"traversal", "t"}, {"meta", {{"x", std::string(5000, 'x')}}}}, {}, &u, &e));
+  EXPECT_EQ(e.message, "field 'meta' is 5008 bytes as JSON; the limit is 4096");
+  u = {};
+  ASSERT_TRUE(ParseUpload({{"map", "m"}, {"traversal", "t"}, {"timestamp", 3.5}, {"meta", {{"x", 1}}}}, {}, &u, &e));
+  EXPECT_FALSE(u.seq);
+  EXPECT_EQ(u.timestamp, 3.5);
+  EXPECT_EQ(u.meta_json, R"({"x":1})");
+
+  DeletePlacesRequest dp;
+  EXPECT_FALSE(ParseDeletePlaces({{"map", "m"}, {"traversal", "t"}, {"seq", -2}}, &dp, &e));
+  dp = {};
+  ASSERT_TRUE(ParseDeletePlaces({{"map", "m"}, {"traversal", "t"}, {"seq", nullptr}}, &dp, &e));
+  EXPECT_FALSE(dp.seq);
+
+  QuerySequenceRequest s;
+  const std::string descriptor(8, '\0');  // two zero floats
+  ASSERT_TRUE(ParseQuerySequence(
+      {{"map", "m"}, {"frames", {{{"type", "descriptor"}, {"bytes", 8}}, {{"type", "image"}, {"bytes", 3}}}}},
+      descriptor + "jpg", {}, &s, &e))
+      << e.message;
+  ASSERT_EQ(s.frames.size(), 2u);
+  EXPECT_FALSE(s.frames[0].image);
+  EXPECT_EQ(s.frames[0].descriptor.size(), 2u);
+  EXPECT_TRUE(s.frames[1].image);
+  EXPECT_EQ(s.frames[1].offset, 8u);
+  s = {};
+  EXPECT_FALSE(ParseQuerySequence({{"map", "m"}, {"frames", {{{"type", "image"}, {"bytes", 4}}}}}, "abc", {}, &s, &e));
+  EXPECT_EQ(e.message, "frame 0: 'bytes' runs past the body (3 bytes)");
+  s = {};
+  EXPECT_FALSE(ParseQuerySequence({{"map", "m"}, {"velocity", {2, 1}}, {"frames", {{{"type", "image"}, {"bytes", 1}}}}},
+                                  "a", {}, &s, &e));
+  EXPECT_EQ(e.code, errc::kBadRequest);
+}
+
+}  // namespace
