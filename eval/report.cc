@@ -205,90 +205,98 @@ nlohmann::json MetricsJson(const std::vector<MethodResult>& results, const EvalC
   return j;
 }
 
-std::vector<std::string> WriteReport(const std::string& out_dir, const std::vector<MethodResult>& results,
-                                     const EvalContext& c, const nlohmann::json& metrics,
-                                     const ReportOptions& options) {
-  fs::create_directories(out_dir + "/data");
-  WriteFile(out_dir + "/metrics.json", metrics.dump(2) + "\n");
-  std::vector<std::string> written{out_dir + "/metrics.json"};
-  const size_t nr = c.reference.files.size(), nq = c.query.files.size();
+namespace {
 
-  Plotter plot;
-  plot.dir = out_dir;
-  std::vector<std::pair<std::string, std::string>> confusion, topk, strips;  // (label, png)
+// What the plots made: PNG files by method (label, png) and for all methods together.
+struct Figures {
+  std::vector<std::pair<std::string, std::string>> confusion, topk, strips;
   std::string pr_png, inlier5_png, inlier10_png;
-  if (options.plots) {
-    const std::string heat_common =
-        "set xlabel 'query'\nset ylabel 'reference'\nset size ratio -1\nunset key\n"
-        "set palette defined (0 'black', 1 'white')\nset yrange [] reverse\nset autoscale fix\n";
-    for (const auto& r : results) {
-      const std::string slug = Slug(r.label);
-      const size_t br = (nr + options.max_matrix_side - 1) / options.max_matrix_side;
-      const size_t bq = (nq + options.max_matrix_side - 1) / options.max_matrix_side;
-      const std::string scale = fmt::format("using ($1*{}):($2*{}):3 ", bq, br);
-      if (!r.distances.empty()) {
-        auto [lo, hi] = std::minmax_element(r.distances.begin(), r.distances.end());
-        std::vector<float> norm(r.distances.size());
-        const float span = *hi > *lo ? *hi - *lo : 1.0f;
-        for (size_t i = 0; i < norm.size(); ++i) norm[i] = (r.distances[i] - *lo) / span;
-        WriteMatrix(out_dir + "/data/confusion_" + slug + ".dat", norm, nr, nq, options.max_matrix_side, false);
-        if (plot.Run("confusion_" + slug, heat_common + "set title " + GpQuote(r.label + ": normalised distance") +
-                                              "\nset cbrange [0:1]\nplot " +
-                                              GpQuote(out_dir + "/data/confusion_" + slug + ".dat") + " matrix " +
-                                              scale + "with image\n"))
-          confusion.push_back({r.label, out_dir + "/confusion_" + slug + ".png"});
-      }
-      std::vector<float> bin(nr * nq, 0.0f);
-      for (size_t q = 0; q < nq; ++q)
-        for (size_t k = 0; k < std::min<size_t>(10, r.rankings[q].size()); ++k)
-          if (r.rankings[q][k].ref >= 0) bin[static_cast<size_t>(r.rankings[q][k].ref) * nq + q] = 1.0f;
-      WriteMatrix(out_dir + "/data/top10_" + slug + ".dat", bin, nr, nq, options.max_matrix_side, true);
-      if (plot.Run("top10_" + slug, heat_common + "set title " + GpQuote(r.label + ": top-10 candidates") +
-                                        "\nset palette defined (0 'white', 1 'black')\nset cbrange [0:1]\nplot " +
-                                        GpQuote(out_dir + "/data/top10_" + slug + ".dat") + " matrix " + scale +
-                                        "with image\n"))
-        topk.push_back({r.label, out_dir + "/top10_" + slug + ".png"});
-      const std::string ex = WriteExamples(out_dir + "/examples_" + slug + ".png", r, c, options.examples);
-      if (!ex.empty()) {
-        strips.push_back({r.label, ex});
-        written.push_back(ex);
-      }
-    }
-    std::string pr =
-        "set title 'precision-recall (best match, distance threshold)'\nset xlabel 'recall'\n"
-        "set ylabel 'precision'\nset xrange [0:1]\nset yrange [0:1.02]\nset key bottom left\nset grid\nplot ";
-    std::string in5 =
-        "set xlabel 'd (frames from the diagonal)'\nset ylabel 'inlier ratio'\nset xrange [0:20]\n"
-        "set yrange [0:1]\nset key bottom right\nset grid\n";
-    std::string in10 = in5;
-    in5 += "set title 'inlier ratio of the k = 5 best candidates'\nplot ";
-    in10 += "set title 'inlier ratio of the k = 10 best candidates'\nplot ";
-    for (size_t i = 0; i < results.size(); ++i) {
-      const auto& r = results[i];
-      const std::string slug = Slug(r.label), sep = i ? ", " : "";
-      std::ostringstream prd, ind;
-      for (const auto& p : PrecisionRecallCurve(r.rankings, c.gt)) prd << p.recall << " " << p.precision << "\n";
-      WriteFile(out_dir + "/data/pr_" + slug + ".dat", prd.str().empty() ? "0 0\n" : prd.str());
-      const auto m = metrics["methods"][r.label];
-      for (int d = 0; d <= kMaxD; ++d)
-        ind << d << " " << m["inlier_ratio"]["k5"][d].get<double>() << " " << m["inlier_ratio"]["k10"][d].get<double>()
-            << "\n";
-      WriteFile(out_dir + "/data/inlier_" + slug + ".dat", ind.str());
-      const std::string prf = GpQuote(out_dir + "/data/pr_" + slug + ".dat"),
-                        inf = GpQuote(out_dir + "/data/inlier_" + slug + ".dat");
-      pr += sep + prf + " using 1:2 with steps lw 2 title " + GpQuote(r.label);
-      in5 += sep + inf + " using 1:2 with linespoints lw 2 title " + GpQuote(r.label);
-      in10 += sep + inf + " using 1:3 with linespoints lw 2 title " + GpQuote(r.label);
-    }
-    if (!results.empty()) {
-      if (plot.Run("precision_recall", pr + "\n")) pr_png = out_dir + "/precision_recall.png";
-      if (plot.Run("inlier_k5", in5 + "\n")) inlier5_png = out_dir + "/inlier_k5.png";
-      if (plot.Run("inlier_k10", in10 + "\n")) inlier10_png = out_dir + "/inlier_k10.png";
-    }
-    written.insert(written.end(), plot.written.begin(), plot.written.end());
-  }
+  std::string plot_error;            // why some plots are missing (gnuplot failed or is absent)
+  std::vector<std::string> written;  // every file made
+};
 
-  // The report: one HTML file, images inlined, no external resources.
+// Each method's confusion matrix, top-10 matrix and example strip.
+void PlotMethods(const std::string& out_dir, const std::vector<MethodResult>& results, const EvalContext& c,
+                 const ReportOptions& options, Plotter* plot, Figures* f) {
+  const size_t nr = c.reference.files.size(), nq = c.query.files.size();
+  const std::string heat_common =
+      "set xlabel 'query'\nset ylabel 'reference'\nset size ratio -1\nunset key\n"
+      "set palette defined (0 'black', 1 'white')\nset yrange [] reverse\nset autoscale fix\n";
+  for (const auto& r : results) {
+    const std::string slug = Slug(r.label);
+    const size_t br = (nr + options.max_matrix_side - 1) / options.max_matrix_side;
+    const size_t bq = (nq + options.max_matrix_side - 1) / options.max_matrix_side;
+    const std::string scale = fmt::format("using ($1*{}):($2*{}):3 ", bq, br);
+    if (!r.distances.empty()) {
+      auto [lo, hi] = std::minmax_element(r.distances.begin(), r.distances.end());
+      std::vector<float> norm(r.distances.size());
+      const float span = *hi > *lo ? *hi - *lo : 1.0f;
+      for (size_t i = 0; i < norm.size(); ++i) norm[i] = (r.distances[i] - *lo) / span;
+      WriteMatrix(out_dir + "/data/confusion_" + slug + ".dat", norm, nr, nq, options.max_matrix_side, false);
+      if (plot->Run("confusion_" + slug, heat_common + "set title " + GpQuote(r.label + ": normalised distance") +
+                                             "\nset cbrange [0:1]\nplot " +
+                                             GpQuote(out_dir + "/data/confusion_" + slug + ".dat") + " matrix " +
+                                             scale + "with image\n"))
+        f->confusion.push_back({r.label, out_dir + "/confusion_" + slug + ".png"});
+    }
+    std::vector<float> bin(nr * nq, 0.0f);
+    for (size_t q = 0; q < nq; ++q)
+      for (size_t k = 0; k < std::min<size_t>(10, r.rankings[q].size()); ++k)
+        if (r.rankings[q][k].ref >= 0) bin[static_cast<size_t>(r.rankings[q][k].ref) * nq + q] = 1.0f;
+    WriteMatrix(out_dir + "/data/top10_" + slug + ".dat", bin, nr, nq, options.max_matrix_side, true);
+    if (plot->Run("top10_" + slug, heat_common + "set title " + GpQuote(r.label + ": top-10 candidates") +
+                                       "\nset palette defined (0 'white', 1 'black')\nset cbrange [0:1]\nplot " +
+                                       GpQuote(out_dir + "/data/top10_" + slug + ".dat") + " matrix " + scale +
+                                       "with image\n"))
+      f->topk.push_back({r.label, out_dir + "/top10_" + slug + ".png"});
+    const std::string ex = WriteExamples(out_dir + "/examples_" + slug + ".png", r, c, options.examples);
+    if (!ex.empty()) {
+      f->strips.push_back({r.label, ex});
+      f->written.push_back(ex);
+    }
+  }
+}
+
+// The precision-recall and inlier-ratio curves of every method, one plot each.
+void PlotCurves(const std::string& out_dir, const std::vector<MethodResult>& results, const EvalContext& c,
+                const nlohmann::json& metrics, Plotter* plot, Figures* f) {
+  std::string pr =
+      "set title 'precision-recall (best match, distance threshold)'\nset xlabel 'recall'\n"
+      "set ylabel 'precision'\nset xrange [0:1]\nset yrange [0:1.02]\nset key bottom left\nset grid\nplot ";
+  std::string in5 =
+      "set xlabel 'd (frames from the diagonal)'\nset ylabel 'inlier ratio'\nset xrange [0:20]\n"
+      "set yrange [0:1]\nset key bottom right\nset grid\n";
+  std::string in10 = in5;
+  in5 += "set title 'inlier ratio of the k = 5 best candidates'\nplot ";
+  in10 += "set title 'inlier ratio of the k = 10 best candidates'\nplot ";
+  for (size_t i = 0; i < results.size(); ++i) {
+    const auto& r = results[i];
+    const std::string slug = Slug(r.label), sep = i ? ", " : "";
+    std::ostringstream prd, ind;
+    for (const auto& p : PrecisionRecallCurve(r.rankings, c.gt)) prd << p.recall << " " << p.precision << "\n";
+    WriteFile(out_dir + "/data/pr_" + slug + ".dat", prd.str().empty() ? "0 0\n" : prd.str());
+    const auto m = metrics["methods"][r.label];
+    for (int d = 0; d <= kMaxD; ++d)
+      ind << d << " " << m["inlier_ratio"]["k5"][d].get<double>() << " " << m["inlier_ratio"]["k10"][d].get<double>()
+          << "\n";
+    WriteFile(out_dir + "/data/inlier_" + slug + ".dat", ind.str());
+    const std::string prf = GpQuote(out_dir + "/data/pr_" + slug + ".dat"),
+                      inf = GpQuote(out_dir + "/data/inlier_" + slug + ".dat");
+    pr += sep + prf + " using 1:2 with steps lw 2 title " + GpQuote(r.label);
+    in5 += sep + inf + " using 1:2 with linespoints lw 2 title " + GpQuote(r.label);
+    in10 += sep + inf + " using 1:3 with linespoints lw 2 title " + GpQuote(r.label);
+  }
+  if (!results.empty()) {
+    if (plot->Run("precision_recall", pr + "\n")) f->pr_png = out_dir + "/precision_recall.png";
+    if (plot->Run("inlier_k5", in5 + "\n")) f->inlier5_png = out_dir + "/inlier_k5.png";
+    if (plot->Run("inlier_k10", in10 + "\n")) f->inlier10_png = out_dir + "/inlier_k10.png";
+  }
+}
+
+// The report: one HTML file, images inlined, no external resources.
+std::string ReportHtml(const std::vector<MethodResult>& results, const EvalContext& c, const nlohmann::json& metrics,
+                       const Figures& f) {
+  const size_t nr = c.reference.files.size(), nq = c.query.files.size();
   std::ostringstream h;
   auto img = [&](const std::string& png, const std::string& alt) {
     return "<img alt=\"" + HtmlEscape(alt) + "\" src=\"data:image/png;base64," + Base64File(png) + "\">";
@@ -313,7 +321,7 @@ std::vector<std::string> WriteReport(const std::string& out_dir, const std::vect
   if (c.description.contains("range"))
     h << ", frames " << c.description["range"][0].get<long>() << "–" << c.description["range"][1].get<long>() - 1;
   h << ".</p>\n";
-  if (!plot.ok) h << "<p class=\"note\">Plots missing: " << HtmlEscape(plot.error) << "</p>\n";
+  if (!f.plot_error.empty()) h << "<p class=\"note\">Plots missing: " << HtmlEscape(f.plot_error) << "</p>\n";
   h << "<h2>Metrics</h2>\n<table><tr><th>method</th><th>R@1</th><th>R@5</th><th>R@10</th><th>R@20</th><th>AUC-PR</th>"
     << "<th>R@100P</th><th>dim</th><th>ms/image (all threads)</th><th>ms/image (1 thread)</th><th>ms/query "
        "search</th></tr>\n";
@@ -342,27 +350,48 @@ std::vector<std::string> WriteReport(const std::string& out_dir, const std::vect
     h << "</div>\n";
   };
   std::vector<std::pair<std::string, std::string>> curves;
-  if (!pr_png.empty()) curves.push_back({"precision-recall", pr_png});
+  if (!f.pr_png.empty()) curves.push_back({"precision-recall", f.pr_png});
   figures(
       curves, "Precision-recall",
       "Each query's best match is accepted when its distance is below a threshold; the curve sweeps the threshold.");
   curves.clear();
-  if (!inlier5_png.empty()) curves.push_back({"k = 5", inlier5_png});
-  if (!inlier10_png.empty()) curves.push_back({"k = 10", inlier10_png});
+  if (!f.inlier5_png.empty()) curves.push_back({"k = 5", f.inlier5_png});
+  if (!f.inlier10_png.empty()) curves.push_back({"k = 10", f.inlier10_png});
   figures(curves, "Inlier ratio",
           "Of each query's k best candidates, the fraction within d frames of the true place (the diagonal).");
-  figures(confusion, "Confusion matrices",
+  figures(f.confusion, "Confusion matrices",
           "Distance of every reference (rows) to every query (columns), scaled to 0..1 per method; dark = similar. "
           "A good method shows a dark diagonal.");
-  figures(topk, "Top-10 candidates", "Black: the reference is among the query's 10 best candidates.");
-  if (!strips.empty()) {
+  figures(f.topk, "Top-10 candidates", "Black: the reference is among the query's 10 best candidates.");
+  if (!f.strips.empty()) {
     h << "<h2>Example queries</h2>\n<p>Each row: a query, then its three best candidates; green frame = correct "
          "place, red = wrong. Failures first.</p>\n";
-    for (const auto& [label, png] : strips)
+    for (const auto& [label, png] : f.strips)
       h << "<h3>" << HtmlEscape(label) << "</h3>\n" << img(png, "examples " + label) << "\n";
   }
   h << "</body></html>\n";
-  WriteFile(out_dir + "/report.html", h.str());
+  return h.str();
+}
+
+}  // namespace
+
+std::vector<std::string> WriteReport(const std::string& out_dir, const std::vector<MethodResult>& results,
+                                     const EvalContext& c, const nlohmann::json& metrics,
+                                     const ReportOptions& options) {
+  fs::create_directories(out_dir + "/data");
+  WriteFile(out_dir + "/metrics.json", metrics.dump(2) + "\n");
+  std::vector<std::string> written{out_dir + "/metrics.json"};
+  Figures figures;
+  if (options.plots) {
+    Plotter plot;
+    plot.dir = out_dir;
+    PlotMethods(out_dir, results, c, options, &plot, &figures);
+    PlotCurves(out_dir, results, c, metrics, &plot, &figures);
+    written.insert(written.end(), figures.written.begin(), figures.written.end());
+    written.insert(written.end(), plot.written.begin(), plot.written.end());
+    if (!plot.ok) figures.plot_error = plot.error;
+  }
+  WriteFile(out_dir + "/report.html", ReportHtml(results, c, metrics, figures));
   written.push_back(out_dir + "/report.html");
   return written;
 }
