@@ -191,11 +191,11 @@ int main(int argc, char** argv) {
     out["errors"] = results.errors;
     for (const auto& [code, n] : results.errors)
       std::printf("  error %-20s %8llu\n", code.c_str(), static_cast<unsigned long long>(n));
-    if (stats_after.contains("rss_bytes")) {
-      out["server_rss_bytes"] = stats_after["rss_bytes"];
-      out["server_rss_bytes_before"] = stats_before.value("rss_bytes", int64_t(0));
-      std::printf("  server RSS %.1f MB (%.1f MB before)\n", stats_after["rss_bytes"].get<double>() / 1e6,
-                  stats_before.value("rss_bytes", int64_t(0)) / 1e6);
+    if (stats_after.rss_bytes) {
+      out["server_rss_bytes"] = *stats_after.rss_bytes;
+      out["server_rss_bytes_before"] = stats_before.rss_bytes.value_or(0);
+      std::printf("  server RSS %.1f MB (%.1f MB before)\n", *stats_after.rss_bytes / 1e6,
+                  stats_before.rss_bytes.value_or(0) / 1e6);
     }
     if (!json_out.empty()) std::ofstream(json_out) << out.dump(2) << "\n";
   } catch (const std::exception& e) {

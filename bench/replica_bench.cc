@@ -154,7 +154,7 @@ int main(int argc, char** argv) {
     p.image = PlaceJpeg(i);
     ca.Upload("bench", p);
     const auto acked = Clock::now();
-    while (cb.MapInfo("bench")["places"].get<int>() < i + 1) std::this_thread::sleep_for(std::chrono::microseconds(500));
+    while (cb.MapInfo("bench").places < i + 1) std::this_thread::sleep_for(std::chrono::microseconds(500));
     delay_ms.push_back(std::chrono::duration<double, std::milli>(Clock::now() - acked).count());
   }
   std::printf("propagation A -> B over %d uploads: p50 %.1f ms, p99 %.1f ms, max %.1f ms\n", places,
@@ -170,8 +170,8 @@ int main(int argc, char** argv) {
     one.push_back(QueryRate({&ca, &ca2}, images, static_cast<size_t>(queries)));
     two.push_back(QueryRate({&ca, &cb}, images, static_cast<size_t>(queries)));
   }
-  std::printf("queries/s (median of %d, %d queries each): one replica %.0f, two replicas %.0f (ratio %.2f)\n",
-              repeats, queries, Median(one), Median(two), Median(two) / Median(one));
+  std::printf("queries/s (median of %d, %d queries each): one replica %.0f, two replicas %.0f (ratio %.2f)\n", repeats,
+              queries, Median(one), Median(two), Median(two) / Median(one));
 
   // 3. Upload throughput.
   Client cb2("127.0.0.1", b.server->port());
@@ -180,8 +180,8 @@ int main(int argc, char** argv) {
     up_one.push_back(UploadRate({&ca, &ca2}, 10 * r, static_cast<size_t>(uploads)));
     up_two.push_back(UploadRate({&ca, &cb}, 10 * r + 5, static_cast<size_t>(uploads)));
   }
-  std::printf("uploads/s (median of %d, %d uploads each): one replica %.0f, two replicas %.0f (ratio %.2f)\n",
-              repeats, uploads, Median(up_one), Median(up_two), Median(up_two) / Median(up_one));
+  std::printf("uploads/s (median of %d, %d uploads each): one replica %.0f, two replicas %.0f (ratio %.2f)\n", repeats,
+              uploads, Median(up_one), Median(up_two), Median(up_two) / Median(up_one));
   std::printf("cores here: %u\n", std::thread::hardware_concurrency());
   fs::remove_all(dir);
   return 0;

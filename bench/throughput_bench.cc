@@ -389,7 +389,7 @@ struct BigMapServer {
     const std::string db_path = (dir / "bench.db").string();
     {
       revisit::client::Client c("127.0.0.1", Server().server->port());
-      const std::string identity = c.Hello()["model"]["identity"];
+      const std::string identity = c.Hello().model.identity;
       // With the shipped model's second stage for every place, as its uploads store.
       const auto spec = revisit::inference::ModelSpec::Load(
           revisit::inference::SidecarPathFor(revisit::inference::DefaultModelPath()));
@@ -486,7 +486,7 @@ void BM_RegistryQuery(benchmark::State& state) {
     revisit::storage::Status st;
     r.first = revisit::storage::Database::Open((big.dir / "bench.db").string(), &st);
     revisit::client::Client c("127.0.0.1", big.server->port());
-    const std::string identity = c.Hello()["model"]["identity"];
+    const std::string identity = c.Hello().model.identity;
     r.second = std::make_unique<revisit::server::MapRegistry>(
         r.first.get(), identity, SearchData::kDim, revisit::index::IndexOptions{},
         [](revisit::server::LogLevel, const std::string&) {},

@@ -4,6 +4,7 @@
 
 #include <algorithm>
 #include <chrono>
+#include <limits>
 #include <map>
 #include <random>
 #include <set>
@@ -13,6 +14,7 @@
 #include <boost/asio/ssl.hpp>
 
 #include "client/raw_call.h"
+#include "client/replies.h"
 #include "proto/address.h"
 #include "proto/frame.h"
 #include "proto/messages.h"
@@ -303,7 +305,155 @@ bool Resendable(uint8_t type, const nlohmann::json& header) {
 
 bool IsShuttingDown(const proto::Frame& f) { return IsError(f) && ErrorOf(f).first == proto::errc::kShuttingDown; }
 
+// One JSON object of a typed call's reply. A field asked for that is missing (or null) or of
+// another type throws ClientError("protocol_error") with its path ("index.state"); fields not
+// asked for are ignored, so that a newer server may send more.
+class Fields {
+ public:
+  Fields(const nlohmann::json& j, const char* reply, std::string path = {})
+      : j_(j), reply_(reply), path_(std::move(path)) {
+    if (!j_.is_object()) Bad(path_.empty() ? "the reply" : "'" + path_ + "'", "is not an object");
+  }
+  bool Has(const char* key) const {
+    auto it = j_.find(key);
+    return it != j_.end() && !it->is_null();
+  }
+  std::string String(const char* key) const {
+    const auto& v = At(key);
+    if (!v.is_string()) BadField(key, "is not a string");
+    return v.get<std::string>();
+  }
+  bool Bool(const char* key) const {
+    const auto& v = At(key);
+    if (!v.is_boolean()) BadField(key, "is not a boolean");
+    return v.get<bool>();
+  }
+  double Number(const char* key) const {
+    const auto& v = At(key);
+    if (!v.is_number()) BadField(key, "is not a number");
+    return v.get<double>();
+  }
+  int64_t Int(const char* key) const { return IntOf(At(key), Name(key)); }
+  int SmallInt(const char* key) const {
+    const int64_t v = Int(key);
+    if (v < std::numeric_limits<int>::min() || v > std::numeric_limits<int>::max()) BadField(key, "is out of range");
+    return static_cast<int>(v);
+  }
+  Fields Object(const char* key) const { return Fields(At(key), reply_, Name(key)); }
+  // Each element of an array of objects.
+  std::vector<Fields> Objects(const char* key) const {
+    const auto& v = At(key);
+    if (!v.is_array()) BadField(key, "is not an array");
+    std::vector<Fields> out;
+    for (size_t i = 0; i < v.size(); ++i) out.emplace_back(v[i], reply_, Name(key) + "[" + std::to_string(i) + "]");
+    return out;
+  }
+  // An object of counters: name -> integer >= 0.
+  std::map<std::string, uint64_t> Counters(const char* key) const {
+    const auto& v = At(key);
+    if (!v.is_object()) BadField(key, "is not an object");
+    std::map<std::string, uint64_t> out;
+    for (const auto& [name, n] : v.items()) {
+      const std::string where = Name(key) + "." + name;
+      if (!n.is_number_integer() || (!n.is_number_unsigned() && n.get<int64_t>() < 0))
+        Bad("'" + where + "'", "is not an integer >= 0");
+      out[name] = n.get<uint64_t>();
+    }
+    return out;
+  }
+
+ private:
+  const nlohmann::json& At(const char* key) const {
+    auto it = j_.find(key);
+    if (it == j_.end() || it->is_null()) BadField(key, "is missing");
+    return *it;
+  }
+  std::string Name(const char* key) const { return path_.empty() ? key : path_ + "." + key; }
+  int64_t IntOf(const nlohmann::json& v, const std::string& name) const {
+    if (!v.is_number_integer()) Bad("'" + name + "'", "is not an integer");
+    if (v.is_number_unsigned() && v.get<uint64_t>() > uint64_t(std::numeric_limits<int64_t>::max()))
+      Bad("'" + name + "'", "is out of range");
+    return v.get<int64_t>();
+  }
+  [[noreturn]] void BadField(const char* key, const std::string& why) const { Bad("'" + Name(key) + "'", why); }
+  [[noreturn]] void Bad(const std::string& what, const std::string& why) const {
+    throw ClientError("protocol_error",
+                      std::string("malformed ") + reply_ + " reply from the server: " + what + " " + why);
+  }
+
+  const nlohmann::json& j_;
+  const char* reply_;  // the message it answers ("map_info")
+  std::string path_;   // of this object in the reply; empty at the top
+};
+
 }  // namespace
+
+ServerHello ParseHello(const nlohmann::json& reply) {
+  const Fields f(reply, "hello");
+  const Fields m = f.Object("model");
+  return {f.String("server"),
+          f.String("server_version"),
+          f.SmallInt("protocol"),
+          f.String("auth"),
+          f.Int("max_frame_bytes"),
+          {m.String("identity"), m.String("architecture"), m.SmallInt("dim"), m.SmallInt("input_width"),
+           m.SmallInt("input_height")}};
+}
+
+MapDetails ParseMapInfo(const nlohmann::json& reply) {
+  const Fields f(reply, "map_info");
+  MapDetails d;
+  d.name = f.String("name");
+  d.places = f.Int("places");
+  d.created_at = f.Number("created_at");
+  for (const auto& t : f.Objects("traversals"))
+    d.traversals.push_back({t.String("name"), t.Int("places"), t.Int("first_seq"), t.Int("last_seq")});
+  const Fields model = f.Object("model");
+  d.model = {model.String("identity"), model.SmallInt("dim"), model.Bool("compatible")};
+  if (f.Has("images")) {  // absent from a server older than keep_images: none kept
+    const Fields i = f.Object("images");
+    d.images = {i.Bool("kept"), i.Int("count"), i.Int("bytes")};
+  }
+  if (f.Has("redescribe")) {
+    const Fields r = f.Object("redescribe");
+    d.redescribe = RedescribeProgress{r.String("state"), r.Int("done"), r.Int("total")};
+  }
+  if (f.Has("rerank")) {  // absent from a server older than re-ranking: no second stage
+    const Fields r = f.Object("rerank");
+    d.rerank = {r.Int("places"), r.SmallInt("dim"), r.SmallInt("bytes_per_place")};
+  }
+  const Fields i = f.Object("index");
+  d.index = {i.String("type"), i.SmallInt("trees"), i.SmallInt("checks"),
+             i.Int("points"),  i.String("state"),   i.Bool("unsaved_changes")};
+  return d;
+}
+
+ServerStats ParseStats(const nlohmann::json& reply) {
+  const Fields f(reply, "stats");
+  ServerStats s;
+  s.requests = f.Counters("requests");
+  s.errors = f.Counters("errors");
+  s.uptime_s = f.Number("uptime_s");
+  const Fields c = f.Object("connections");
+  s.connections = {c.Int("open"), c.Int("total")};
+  s.inflight = f.Int("inflight");
+  s.buffered_request_bytes = f.Int("buffered_request_bytes");
+  s.queued_reply_bytes = f.Int("queued_reply_bytes");
+  if (f.Has("rss_bytes")) s.rss_bytes = f.Int("rss_bytes");
+  const Fields i = f.Object("inference");
+  s.inference = {i.Int("images"),
+                 i.Int("batches"),
+                 i.Number("mean_batch"),
+                 i.Int("queued"),
+                 i.Int("rejected_overloaded"),
+                 i.Int("failures"),
+                 i.SmallInt("workers"),
+                 i.String("engine"),
+                 i.SmallInt("max_batch")};
+  s.maps = f.Int("maps");
+  s.model_identity = f.String("model");
+  return s;
+}
 
 void Client::Impl::Pipeline(size_t count, int window, const std::function<uint32_t(size_t)>& send,
                             const std::function<void(size_t, const proto::Frame&)>& answer,
@@ -462,10 +612,10 @@ std::pair<nlohmann::json, std::string> Client::Call(uint8_t type, const nlohmann
   }
 }
 
-nlohmann::json Client::Hello(const std::string& client_name) {
+ServerHello Client::Hello(const std::string& client_name) {
   nlohmann::json h = {{"client", client_name}, {"protocol", proto::kVersion}};
   if (!impl_->token.empty()) h["token"] = impl_->token;
-  return Call(uint8_t(MessageType::kHello), h).first;
+  return ParseHello(Call(uint8_t(MessageType::kHello), h).first);
 }
 void Client::CreateMap(const std::string& map, bool keep_images) {
   nlohmann::json h = {{"map", map}};
@@ -484,10 +634,10 @@ std::vector<MapListing> Client::ListMaps() {
                    m.value("model_compatible", true)});
   return out;
 }
-nlohmann::json Client::MapInfo(const std::string& map) {
-  return Call(uint8_t(MessageType::kMapInfo), {{"map", map}}).first;
+MapDetails Client::MapInfo(const std::string& map) {
+  return ParseMapInfo(Call(uint8_t(MessageType::kMapInfo), {{"map", map}}).first);
 }
-nlohmann::json Client::Stats() { return Call(uint8_t(MessageType::kStats), nlohmann::json::object()).first; }
+ServerStats Client::Stats() { return ParseStats(Call(uint8_t(MessageType::kStats), nlohmann::json::object()).first); }
 
 int64_t Client::DeletePlaces(const std::string& map, const std::string& traversal, std::optional<int64_t> seq) {
   nlohmann::json h = {{"map", map}, {"traversal", traversal}};

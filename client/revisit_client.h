@@ -6,8 +6,9 @@
 //   auto candidates = c.Query("campus", query_bytes, {.k = 10});
 //
 // Every failure throws ClientError with the server's stable error code (see PROTOCOL.md) or a
-// client-side code ("connection_failed", "connection_lost", "protocol_error"). A Client is
-// not thread-safe: use one per thread (connections are cheap).
+// client-side code ("connection_failed", "connection_lost", "protocol_error"; the last also for a
+// reply that lacks a field the call needs or has one of another type, while fields a newer server
+// adds are ignored). A Client is not thread-safe: use one per thread (connections are cheap).
 //
 // Several replicas: Client(ParseServerList("a:7878,b:7878")) fails over between them (see
 // the constructor).
@@ -15,6 +16,7 @@
 
 #include <cstdint>
 #include <functional>
+#include <map>
 #include <memory>
 #include <optional>
 #include <stdexcept>
@@ -60,6 +62,114 @@ struct MapListing {
   std::string name;
   int64_t places = 0, traversals = 0;
   bool model_compatible = true;  // made by the server's model; otherwise it refuses queries and uploads
+};
+
+// The model a server runs, as hello reports it.
+struct ModelInfo {
+  std::string identity;                   // hex SHA-256 of the model file and its preprocessing/output fields
+  std::string architecture;               // its sidecar's architecture name
+  int dim = 0;                            // floats per descriptor
+  int input_width = 0, input_height = 0;  // pixels of the image the model reads
+};
+
+// The server's answer to hello.
+struct ServerHello {
+  std::string server;           // "revisitd"
+  std::string server_version;   // its release, e.g. "1.0.0"
+  int protocol = 0;             // wire protocol it speaks (1)
+  std::string auth;             // "none" (no auth file) or "token"
+  int64_t max_frame_bytes = 0;  // largest request frame it takes, bytes (header and body)
+  ModelInfo model;
+};
+
+// One traversal of a map.
+struct TraversalInfo {
+  std::string name;
+  int64_t places = 0;                   // places stored in it
+  int64_t first_seq = 0, last_seq = 0;  // its lowest and highest seq
+};
+
+// The model that made a map's descriptors.
+struct MapModel {
+  std::string identity;     // that model's identity (as ModelInfo::identity)
+  int dim = 0;              // floats per descriptor
+  bool compatible = false;  // the server runs that model; otherwise it refuses queries and uploads
+};
+
+// The images a map keeps (CreateMap's keep_images). A server without them reports none.
+struct KeptImages {
+  bool kept = false;  // the map stores every upload's image
+  int64_t count = 0;  // images stored
+  int64_t bytes = 0;  // their total size, bytes
+};
+
+// A map's re-describe (RedescribeMap).
+struct RedescribeProgress {
+  // "never", "running", "done", "failed: <why> (nothing was changed)" or "stopped: ..."
+  std::string state;
+  int64_t done = 0, total = 0;  // images described so far, of the total
+};
+
+// The second-stage vectors a map holds in memory (re-ranking). A server without them reports none.
+struct RerankInfo {
+  int64_t places = 0;       // places whose vector is in memory (0 with the server's --no-rerank)
+  int dim = 0;              // values per vector; 0 when the model has no second stage
+  int bytes_per_place = 0;  // stored bytes per place (dim + scale and tag), 0 without a second stage
+};
+
+// A map's search index.
+struct IndexInfo {
+  std::string type;    // "flann_kdtree_forest"
+  int trees = 0;       // trees in the forest
+  int checks = 0;      // leaves searched per query; -1 = exact search
+  int64_t points = 0;  // descriptors in the index
+  // "empty", "loaded" (from its saved form), "rebuilt (<why>)" or "not loaded: model mismatch"
+  std::string state;
+  bool unsaved_changes = false;  // changed since it was last saved
+};
+
+// A map as map_info reports it.
+struct MapDetails {
+  std::string name;
+  int64_t places = 0;
+  double created_at = 0;  // Unix seconds
+  std::vector<TraversalInfo> traversals;
+  MapModel model;
+  KeptImages images;
+  std::optional<RedescribeProgress> redescribe;  // absent from a server that cannot re-describe
+  RerankInfo rerank;
+  IndexInfo index;
+};
+
+// The server's inference pool (stats).
+struct InferenceStats {
+  int64_t images = 0;               // images described since start
+  int64_t batches = 0;              // forward passes since start
+  double mean_batch = 0;            // images per forward pass (0 before the first)
+  int64_t queued = 0;               // images waiting now
+  int64_t rejected_overloaded = 0;  // images refused as overloaded (the queue was full)
+  int64_t failures = 0;             // images whose forward pass failed
+  int workers = 0;                  // inference threads
+  std::string engine;               // "xnnpack" or "opencv"
+  int max_batch = 0;                // images per forward pass at most
+};
+
+// The server's counters (stats), each since it started unless it says "now".
+struct ServerStats {
+  std::map<std::string, uint64_t> requests;  // requests received, by message name ("query", ...)
+  std::map<std::string, uint64_t> errors;    // error replies (and framing errors), by error code
+  double uptime_s = 0;                       // seconds since start
+  struct Connections {
+    int64_t open = 0;   // connections now
+    int64_t total = 0;  // connections accepted since start
+  } connections;
+  int64_t inflight = 0;                // requests being worked on now (not counting this one)
+  int64_t buffered_request_bytes = 0;  // bytes of requests received and not yet answered, now
+  int64_t queued_reply_bytes = 0;      // bytes of replies waiting to be sent, now
+  std::optional<int64_t> rss_bytes;    // resident memory of the process, bytes (where /proc tells it)
+  InferenceStats inference;
+  int64_t maps = 0;            // maps it serves
+  std::string model_identity;  // the identity of the model it runs (as ModelInfo::identity)
 };
 
 // A position prior: only places whose upload meta puts them within `radius` metres of (x, y)
@@ -176,17 +286,17 @@ class Client {
   std::string server() const;
 
   // Sends hello (with the connection's token, if any). Returns the server's answer.
-  nlohmann::json Hello(const std::string& client_name = "revisit-client");
+  ServerHello Hello(const std::string& client_name = "revisit-client");
   // keep_images: the server stores each upload's image too, so that RedescribeMap can move the
   // map to another model later (costs the images' bytes; map info shows them).
   void CreateMap(const std::string& map, bool keep_images = false);
   // Starts re-describing a map that keeps images with the server's current model (in the
-  // background; progress in MapInfo's "redescribe"). Returns the number of images to describe.
+  // background; progress in MapInfo's redescribe). Returns the number of images to describe.
   int64_t RedescribeMap(const std::string& map);
   void DeleteMap(const std::string& map);
-  std::vector<MapListing> ListMaps();  // in name order
-  nlohmann::json MapInfo(const std::string& map);
-  nlohmann::json Stats();
+  std::vector<MapListing> ListMaps();          // in name order
+  MapDetails MapInfo(const std::string& map);  // "unknown_map" when there is none
+  ServerStats Stats();                         // the server's counters
 
   UploadResult Upload(const std::string& map, const PlaceUpload& place);  // throws on error
   // Deletes a traversal's places: all of them, or the one(s) at `seq`. Returns how many.

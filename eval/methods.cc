@@ -272,8 +272,7 @@ class ServerMethod : public Method {
             (sequence.frames > 0 ? " sequence " + std::to_string(sequence.frames) : "");
     auto [host, port] = client::ParseServerAddress(address);
     client_ = std::make_unique<client::Client>(host, port);
-    auto info = client_->MapInfo(map);  // throws unknown_map before any work
-    if (info.contains("model")) dim_ = info["model"].value("dim", 0);
+    dim_ = client_->MapInfo(map).model.dim;  // throws unknown_map before any work
   }
   MethodResult Run(const TraversalSet& reference, const TraversalSet& query, const RunOptions& options) override {
     MethodResult r;

@@ -172,9 +172,9 @@ int main(int argc, char** argv) {
     {
       Client c("127.0.0.1", again.port);
       auto info = c.MapInfo("m");
-      places = info["places"].get<int64_t>();
-      points = info["index"]["points"].get<int64_t>();
-      state = info["index"]["state"].get<std::string>();
+      places = info.places;
+      points = info.index.points;
+      state = info.index.state;
       if (places != points) index_ok = false;
       for (int64_t seq : acked_all) {
         try {

@@ -162,7 +162,7 @@ PlaceUpload Place(int i, int64_t seq) {
 
 int64_t PlacesOn(const ServerAddress& s, const std::string& map, const std::string& token = {}) {
   Client c(s.host, s.port, {}, token);
-  return c.MapInfo(map)["places"].get<int64_t>();
+  return c.MapInfo(map).places;
 }
 
 }  // namespace
@@ -213,9 +213,9 @@ TEST(Failover, a_call_after_its_server_stopped_is_answered_by_the_next_with_the_
   Client only_a(a.address().host, a.address().port, {}, token);  // one server: no failover
   EXPECT_EQ(c.server(), a.address().ToString());
   ASSERT_TRUE(c.Upload("m", Place(0, 0)).ok);
-  EXPECT_EQ(c.MapInfo("m")["places"], 1);
+  EXPECT_EQ(c.MapInfo("m").places, 1);
   a.Stop();
-  EXPECT_EQ(c.MapInfo("m")["places"], 0);  // B's map: it had no upload
+  EXPECT_EQ(c.MapInfo("m").places, 0);  // B's map: it had no upload
   EXPECT_EQ(c.server(), b.address().ToString());
   UploadResult r = c.Upload("m", Place(1, 0));
   EXPECT_TRUE(r.ok && !r.duplicate);
@@ -331,7 +331,7 @@ TEST(Failover, a_dropped_request_is_resent_only_when_repeating_it_is_safe) {
   {
     // A read is resent.
     Client c({drop.address(), b.address()});
-    EXPECT_EQ(c.MapInfo("m")["places"], 0);
+    EXPECT_EQ(c.MapInfo("m").places, 0);
     EXPECT_EQ(c.server(), b.address().ToString());
   }
   {

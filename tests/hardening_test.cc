@@ -103,7 +103,7 @@ std::string CodeOfFrame(const revisit::proto::Frame& f) {
 
 class Hardening : public revisit::testing::LoopbackServerTest {
  protected:
-  nlohmann::json Stats() { return Connect().Stats(); }
+  revisit::client::ServerStats Stats() { return Connect().Stats(); }
 };
 
 }  // namespace
@@ -120,7 +120,7 @@ TEST_F(Hardening, deeply_nested_or_huge_json_headers_are_refused_before_parsing)
   for (const auto& r : replies) EXPECT_EQ(CodeOfFrame(r), "bad_request") << r.header;
   EXPECT_NE(replies[0].header.find("limit"), std::string::npos) << replies[0].header;
   EXPECT_NE(replies[1].header.find("deeper"), std::string::npos) << replies[1].header;
-  EXPECT_EQ(Stats()["errors"]["bad_request"], 2);
+  EXPECT_EQ(Stats().errors["bad_request"], 2u);
 }
 
 TEST_F(Hardening, delete_map_while_uploads_are_pipelined_never_deadlocks) {
@@ -177,7 +177,7 @@ TEST_F(Hardening, a_header_that_claims_a_huge_image_is_refused_before_decoding) 
     message = e.what();
   }
   EXPECT_NE(message.find("30000x30000"), std::string::npos) << message;
-  EXPECT_EQ(c.MapInfo("m")["places"], 0);
+  EXPECT_EQ(c.MapInfo("m").places, 0);
   EXPECT_EQ(CodeOf([&] { c.Describe(bomb); }), "bad_image");
   // A PGM whose comment ends in a carriage return (as OpenCV reads it) cannot hide its size.
   const std::string pgm = std::string("P5\n#\r30000 30000\n8 8\n255\n") + std::string(64, 'x');
@@ -215,7 +215,7 @@ TEST_F(Hardening, stalled_frames_and_idle_connections_are_closed) {
     std::this_thread::sleep_for(std::chrono::milliseconds(400));
     EXPECT_NO_THROW(c.Stats());
   }
-  EXPECT_EQ(Stats()["buffered_request_bytes"], 0);
+  EXPECT_EQ(Stats().buffered_request_bytes, 0);
 }
 
 TEST_F(Hardening, stalled_frames_cannot_hold_the_server_budget) {
@@ -246,7 +246,7 @@ TEST_F(Hardening, stalled_frames_cannot_hold_the_server_budget) {
   int64_t held = -1;
   for (int i = 0; i < 100 && held != 0; ++i) {
     std::this_thread::sleep_for(std::chrono::milliseconds(20));
-    held = Stats()["buffered_request_bytes"].get<int64_t>();
+    held = Stats().buffered_request_bytes;
   }
   EXPECT_EQ(held, 0);
   EXPECT_EQ(Connect().Describe(Jpeg(PlaceImage(1))).size(), 128u);
@@ -265,7 +265,7 @@ TEST_F(Hardening, buffered_request_bytes_stay_within_the_server_budget) {
   std::thread watch([&] {
     Client w = Connect();
     while (!done) {
-      peak = std::max<int64_t>(peak, w.Stats()["buffered_request_bytes"].get<int64_t>());
+      peak = std::max<int64_t>(peak, w.Stats().buffered_request_bytes);
       std::this_thread::sleep_for(std::chrono::milliseconds(2));
     }
   });
@@ -287,7 +287,7 @@ TEST_F(Hardening, buffered_request_bytes_stay_within_the_server_budget) {
   // Over by at most one read (64 KiB) per connection, plus the frame a connection had decoded.
   EXPECT_LE(peak, int64_t(8u << 20) + 2 * (65536 + (2 << 20) + 64)) << "peak " << peak;
   EXPECT_GT(peak, 0);
-  EXPECT_EQ(Stats()["buffered_request_bytes"], 0);
+  EXPECT_EQ(Stats().buffered_request_bytes, 0);
 }
 
 TEST_F(Hardening, a_client_that_never_reads_its_replies_holds_bounded_memory) {
@@ -325,14 +325,14 @@ TEST_F(Hardening, a_client_that_never_reads_its_replies_holds_bounded_memory) {
   // The server stopped reading: far from all were taken, and its queued replies are near the
   // bound, plus what the requests in flight when it crossed it produced (64 x 330 kB).
   EXPECT_LT(sent, all.size());
-  const int64_t queued = Stats()["queued_reply_bytes"].get<int64_t>();
+  const int64_t queued = Stats().queued_reply_bytes;
   EXPECT_LE(queued, int64_t(256u << 10) + 64 * 400000) << queued;
 }
 
 TEST_F(Hardening, pipelined_requests_beyond_the_inflight_limit_all_get_replies) {
   options_.max_inflight_per_connection = 16;
   StartServer();
-  const int64_t open_before = Stats()["connections"]["open"].get<int64_t>();
+  const int64_t open_before = Stats().connections.open;
   {
     Raw raw(port_);
     std::string all;
@@ -352,7 +352,7 @@ TEST_F(Hardening, pipelined_requests_beyond_the_inflight_limit_all_get_replies) 
   int64_t open = -1;
   for (int i = 0; i < 100 && open != open_before; ++i) {
     std::this_thread::sleep_for(std::chrono::milliseconds(20));
-    open = Stats()["connections"]["open"].get<int64_t>();
+    open = Stats().connections.open;
   }
   EXPECT_EQ(open, open_before);
 }
@@ -371,7 +371,7 @@ TEST_F(Hardening, a_half_closed_client_still_gets_every_reply) {
   ASSERT_EQ(replies.size(), 5u);
   for (const auto& r : replies) EXPECT_EQ(CodeOfFrame(r), "ok") << r.header;
   EXPECT_TRUE(raw.ClosedWithin(std::chrono::seconds(5)));
-  EXPECT_EQ(Connect().MapInfo("m")["places"], 5);
+  EXPECT_EQ(Connect().MapInfo("m").places, 5);
 }
 
 TEST_F(Hardening, names_meta_and_control_characters_are_bounded) {
@@ -389,7 +389,7 @@ TEST_F(Hardening, names_meta_and_control_characters_are_bounded) {
   EXPECT_EQ(upload("ok.jpg", {{"pad", std::string(5000, 'x')}}), "bad_request");
   EXPECT_EQ(upload(std::string(256, 'a'), {{"pose", {1, 2, 3}}}), "ok");
   EXPECT_EQ(upload("straße 7 ✓.jpg", nlohmann::json::object()), "ok");
-  EXPECT_EQ(c.MapInfo("m")["places"], 2);
+  EXPECT_EQ(c.MapInfo("m").places, 2);
 }
 
 TEST_F(Hardening, integers_must_be_json_integers_in_range) {
@@ -416,7 +416,7 @@ TEST_F(Hardening, integers_must_be_json_integers_in_range) {
               revisit::client::RawCall(c, up, {{"map", "m"}, {"traversal", "t"}, {"seq", 9007199254740992LL}}, img);
             }),
             "ok");
-  EXPECT_EQ(c.MapInfo("m")["places"], 1);
+  EXPECT_EQ(c.MapInfo("m").places, 1);
 }
 
 TEST_F(Hardening, connections_beyond_the_limit_are_refused_with_overloaded) {
@@ -503,7 +503,7 @@ TEST_F(Hardening, tokens_grant_rights_per_map_and_a_reload_revokes_them) {
     EXPECT_EQ(CodeOf([&] { Connect("not-a-token"); }), "unauthorized");
   }
   Client ops = Connect(admin);
-  EXPECT_EQ(ops.Hello()["auth"], "token");
+  EXPECT_EQ(ops.Hello().auth, "token");
   ops.CreateMap("campus");
   ops.CreateMap("lab");
   Client robot = Connect(writer);
@@ -535,7 +535,7 @@ TEST_F(Hardening, tokens_grant_rights_per_map_and_a_reload_revokes_them) {
   std::ofstream(auth) << "[[token]\nname = ";
   server_->ReloadAuth();
   EXPECT_EQ(ops.ListMaps().size(), 2u);
-  EXPECT_EQ(ops.MapInfo("campus")["places"], 1);
+  EXPECT_EQ(ops.MapInfo("campus").places, 1);
 }
 
 TEST_F(Hardening, before_a_valid_hello_frames_are_small_and_time_is_short) {

@@ -43,7 +43,7 @@ done
 [ -n "$port" ] || { echo "revisitd did not start" >&2; cat "$tmp/server.log" >&2; exit 1; }
 out="$("$tmp/example/revisit-hello" 127.0.0.1 "$port")"
 echo "$out"
-grep -q '"server":"revisitd"' <<<"$out"
-grep -q '"dim":128' <<<"$out"
+grep -q '^server revisitd ' <<<"$out"
+grep -q ', dim 128,' <<<"$out"
 grep -q '^0 maps$' <<<"$out"  # a fresh database has no maps
 echo "install test passed"

@@ -88,7 +88,7 @@ std::string FirstLine(const fs::path& file) {
 
 int64_t Places(Client& c, const std::string& map) {
   try {
-    return c.MapInfo(map)["places"].get<int64_t>();
+    return c.MapInfo(map).places;
   } catch (const ClientError&) {
     return -1;  // not (yet, or any more) a map there
   }

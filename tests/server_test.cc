@@ -5,7 +5,9 @@
 #include <filesystem>
 #include <fstream>
 #include <functional>
+#include <optional>
 #include <random>
+#include <set>
 #include <thread>
 
 #include <gtest/gtest.h>
@@ -18,7 +20,9 @@
 #include <opencv2/imgproc.hpp>
 
 #include "client/raw_call.h"
+#include "client/replies.h"
 #include "client/revisit_client.h"
+#include "common/version.h"
 #include "proto/frame.h"
 #include "proto/messages.h"
 #include "server/server.h"
@@ -107,8 +111,8 @@ TEST_F(ServerTest, perturbed_revisits_rank_their_place_first) {
   StartServer();
   Client c = Connect();
   auto hello = c.Hello();
-  EXPECT_EQ(hello["model"]["dim"], 128);
-  EXPECT_EQ(hello["protocol"], 1);
+  EXPECT_EQ(hello.model.dim, 128);
+  EXPECT_EQ(hello.protocol, 1);
   // A client asking for another protocol is told so, and the connection stays usable.
   try {
     revisit::client::RawCall(c, uint8_t(revisit::proto::MessageType::kHello), {{"client", "future"}, {"protocol", 2}});
@@ -119,8 +123,8 @@ TEST_F(ServerTest, perturbed_revisits_rank_their_place_first) {
   c.CreateMap("campus");
   UploadPlaces(c, "campus", "day1", 40);
   auto info = c.MapInfo("campus");
-  EXPECT_EQ(info["places"], 40);
-  EXPECT_EQ(info["traversals"][0]["name"], "day1");
+  EXPECT_EQ(info.places, 40);
+  EXPECT_EQ(info.traversals.at(0).name, "day1");
   for (int i = 0; i < 40; i += 4) {
     auto cands = c.Query("campus", Jpeg(Revisit(PlaceImage(i), i)), {5});
     ASSERT_EQ(cands.size(), 5u);
@@ -208,7 +212,7 @@ TEST_F(ServerTest, typed_errors_keep_the_connection_usable) {
     EXPECT_EQ(got[1].type, uint8_t(revisit::proto::MessageType::kListMaps) | revisit::proto::kResponseBit);
   }
   // After all that, the same connection still works and nothing was stored.
-  EXPECT_EQ(c.MapInfo("m")["places"], 0);
+  EXPECT_EQ(c.MapInfo("m").places, 0);
 }
 
 TEST_F(ServerTest, garbage_from_one_client_while_others_are_served) {
@@ -263,10 +267,10 @@ TEST_F(ServerTest, garbage_from_one_client_while_others_are_served) {
   for (auto& t : clients) t.join();
   EXPECT_EQ(correct, 40);
   Client c = Connect();
-  EXPECT_EQ(c.MapInfo("m")["places"], 10);
+  EXPECT_EQ(c.MapInfo("m").places, 10);
   auto stats = c.Stats();
-  EXPECT_GE(stats["errors"]["bad_magic"].get<int>(), 1);
-  EXPECT_GE(stats["inference"]["images"].get<int>(), 50);
+  EXPECT_GE(stats.errors["bad_magic"], 1u);
+  EXPECT_GE(stats.inference.images, 50);
 }
 
 TEST_F(ServerTest, restart_on_same_database_gives_identical_answers) {
@@ -285,8 +289,8 @@ TEST_F(ServerTest, restart_on_same_database_gives_identical_answers) {
   StartServer();
   Client c = Connect();
   auto info = c.MapInfo("m");
-  EXPECT_EQ(info["places"], 30);
-  EXPECT_EQ(info["index"]["state"], "loaded");
+  EXPECT_EQ(info.places, 30);
+  EXPECT_EQ(info.index.state, "loaded");
   for (size_t i = 0; i < queries.size(); ++i) {
     auto after = c.Query("m", queries[i], {10});
     ASSERT_EQ(after.size(), before[i].size());
@@ -304,7 +308,7 @@ TEST_F(ServerTest, retried_uploads_are_recognised_and_taken_seqs_refused) {
   UploadPlaces(c, "m", "day", 10);
   std::vector<int64_t> ids(10);
   for (const auto& cand : c.Query("m", Jpeg(PlaceImage(0)), {10})) ids[cand.seq] = cand.place_id;
-  const int64_t described = c.Stats()["inference"]["images"];
+  const int64_t described = c.Stats().inference.images;
   // An interrupted upload rerun: seqs 0-9 again with the same bytes, then 10-14 new.
   std::vector<revisit::client::UploadResult> results(15);
   c.UploadMany(
@@ -326,14 +330,14 @@ TEST_F(ServerTest, retried_uploads_are_recognised_and_taken_seqs_refused) {
       EXPECT_EQ(results[i].place_id, ids[i]) << i;
     }
   }
-  EXPECT_EQ(c.MapInfo("m")["places"], 15);
-  EXPECT_EQ(c.Stats()["inference"]["images"], described + 5);  // retries skip inference
+  EXPECT_EQ(c.MapInfo("m").places, 15);
+  EXPECT_EQ(c.Stats().inference.images, described + 5);  // retries skip inference
   // Another image under a taken seq is refused, and nothing changes.
   const std::string why = ExpectCode("place_exists", [&] {
     c.Upload("m", {"day", "other.jpg", 3, {}, nlohmann::json::object(), Jpeg(PlaceImage(77))});
   });
   EXPECT_NE(why.find("seq 3"), std::string::npos) << why;
-  EXPECT_EQ(c.MapInfo("m")["places"], 15);
+  EXPECT_EQ(c.MapInfo("m").places, 15);
   // The same seq in another traversal is another place.
   EXPECT_FALSE(c.Upload("m", {"night", "n3.jpg", 3, {}, nlohmann::json::object(), Jpeg(PlaceImage(3))}).duplicate);
   // Two copies of one new upload in flight at once store one place.
@@ -347,7 +351,7 @@ TEST_F(ServerTest, retried_uploads_are_recognised_and_taken_seqs_refused) {
   ASSERT_TRUE(twins[0].ok && twins[1].ok);
   EXPECT_EQ(twins[0].place_id, twins[1].place_id);
   EXPECT_EQ(int(twins[0].duplicate) + int(twins[1].duplicate), 1);
-  EXPECT_EQ(c.MapInfo("m")["places"], 17);
+  EXPECT_EQ(c.MapInfo("m").places, 17);
   // Without a seq there is nothing to recognise a retry by: a new place each time.
   auto a = c.Upload("m", {"day", "free.jpg", -1, {}, nlohmann::json::object(), Jpeg(PlaceImage(30))});
   auto b = c.Upload("m", {"day", "free.jpg", -1, {}, nlohmann::json::object(), Jpeg(PlaceImage(30))});
@@ -360,7 +364,7 @@ TEST_F(ServerTest, retried_uploads_are_recognised_and_taken_seqs_refused) {
   auto again = d.Upload("m", {"day", "place4.jpg", 4, {}, nlohmann::json::object(), Jpeg(PlaceImage(4))});
   EXPECT_TRUE(again.duplicate);
   EXPECT_EQ(again.place_id, ids[4]);
-  EXPECT_EQ(d.MapInfo("m")["places"], 19);
+  EXPECT_EQ(d.MapInfo("m").places, 19);
 }
 
 TEST_F(ServerTest, places_stored_before_image_hashes_are_recognised_by_their_descriptor) {
@@ -380,18 +384,18 @@ TEST_F(ServerTest, places_stored_before_image_hashes_are_recognised_by_their_des
   }
   StartServer();
   Client c = Connect();
-  const int64_t described = c.Stats()["inference"]["images"];
+  const int64_t described = c.Stats().inference.images;
   auto first = c.Upload("m", {"day", "place2.jpg", 2, {}, nlohmann::json::object(), Jpeg(PlaceImage(2))});
   EXPECT_TRUE(first.duplicate);
-  EXPECT_EQ(c.Stats()["inference"]["images"], described + 1);  // described once to compare
+  EXPECT_EQ(c.Stats().inference.images, described + 1);  // described once to compare
   auto second = c.Upload("m", {"day", "place2.jpg", 2, {}, nlohmann::json::object(), Jpeg(PlaceImage(2))});
   EXPECT_TRUE(second.duplicate);
   EXPECT_EQ(second.place_id, first.place_id);
-  EXPECT_EQ(c.Stats()["inference"]["images"], described + 1);  // its hash is known now
+  EXPECT_EQ(c.Stats().inference.images, described + 1);  // its hash is known now
   ExpectCode("place_exists", [&] {
     c.Upload("m", {"day", "other.jpg", 1, {}, nlohmann::json::object(), Jpeg(PlaceImage(9))});
   });
-  EXPECT_EQ(c.MapInfo("m")["places"], 4);
+  EXPECT_EQ(c.MapInfo("m").places, 4);
 }
 
 TEST_F(ServerTest, deleted_places_are_gone_from_answers_and_stay_gone_after_restart) {
@@ -413,16 +417,16 @@ TEST_F(ServerTest, deleted_places_are_gone_from_answers_and_stay_gone_after_rest
     EXPECT_FALSE(again.duplicate);
     EXPECT_EQ(c.DeletePlaces("m", "night"), 5);
     auto info = c.MapInfo("m");
-    EXPECT_EQ(info["places"], 10);
-    ASSERT_EQ(info["traversals"].size(), 1u);
-    EXPECT_EQ(info["traversals"][0]["name"], "day");
-    EXPECT_EQ(info["traversals"][0]["first_seq"], 0);
-    EXPECT_EQ(info["traversals"][0]["last_seq"], 9);
+    EXPECT_EQ(info.places, 10);
+    ASSERT_EQ(info.traversals.size(), 1u);
+    EXPECT_EQ(info.traversals.at(0).name, "day");
+    EXPECT_EQ(info.traversals.at(0).first_seq, 0);
+    EXPECT_EQ(info.traversals.at(0).last_seq, 9);
     ExpectCode("unknown_place", [&] { c.DeletePlaces("m", "day", 99); });
     ExpectCode("unknown_place", [&] { c.DeletePlaces("m", "night"); });
     ExpectCode("unknown_map", [&] { c.DeletePlaces("nope", "day"); });
     ExpectCode("bad_request", [&] { c.DeletePlaces("m", "day", -2); });
-    EXPECT_EQ(c.MapInfo("m")["places"], 10);
+    EXPECT_EQ(c.MapInfo("m").places, 10);
     before = c.Query("m", probe, {10});
     // A new upload without a seq follows the traversal's last place.
     EXPECT_EQ(c.Upload("m", {"day", "tail.jpg", -1, {}, nlohmann::json::object(), Jpeg(PlaceImage(56))}).seq, 10);
@@ -432,8 +436,8 @@ TEST_F(ServerTest, deleted_places_are_gone_from_answers_and_stay_gone_after_rest
   StartServer();
   Client c = Connect();
   auto info = c.MapInfo("m");
-  EXPECT_EQ(info["places"], 10);
-  EXPECT_EQ(info["index"]["state"], "loaded");
+  EXPECT_EQ(info.places, 10);
+  EXPECT_EQ(info.index.state, "loaded");
   auto after = c.Query("m", probe, {10});
   ASSERT_EQ(after.size(), before.size());
   for (size_t i = 0; i < after.size(); ++i) EXPECT_EQ(after[i].place_id, before[i].place_id);
@@ -460,7 +464,7 @@ TEST_F(ServerTest, tls_connections_verify_the_server_and_carry_every_message) {
   }
   const revisit::client::TlsOptions trusted{true, cert, ""};
   Client c("127.0.0.1", port_, trusted);
-  EXPECT_EQ(c.Hello()["server"], "revisitd");
+  EXPECT_EQ(c.Hello().server, "revisitd");
   c.CreateMap("m");
   UploadPlaces(c, "m", "day", 6);
   auto hits = c.Query("m", Jpeg(Revisit(PlaceImage(4), 4)), {3});
@@ -474,7 +478,7 @@ TEST_F(ServerTest, tls_connections_verify_the_server_and_carry_every_message) {
     Client plain("127.0.0.1", port_);
     plain.ListMaps();
   });
-  EXPECT_EQ(c.MapInfo("m")["places"], 6);
+  EXPECT_EQ(c.MapInfo("m").places, 6);
   Client d("localhost", port_, trusted);  // the name in the certificate
   EXPECT_EQ(d.ListMaps().size(), 1u);
 }
@@ -518,8 +522,8 @@ TEST_F(ServerTest, stale_index_is_rebuilt_and_foreign_model_maps_refused) {
   StartServer();
   Client c = Connect();
   auto info = c.MapInfo("a");
-  EXPECT_EQ(info["places"], 7);
-  EXPECT_NE(info["index"]["state"].get<std::string>().find("rebuilt"), std::string::npos);
+  EXPECT_EQ(info.places, 7);
+  EXPECT_NE(info.index.state.find("rebuilt"), std::string::npos);
   auto r = c.Query("a", Jpeg(Revisit(PlaceImage(2), 2)), {3});
   EXPECT_EQ(r[0].seq, 2);
   try {
@@ -528,7 +532,7 @@ TEST_F(ServerTest, stale_index_is_rebuilt_and_foreign_model_maps_refused) {
   } catch (const ClientError& e) {
     EXPECT_EQ(e.code(), "model_mismatch");
   }
-  EXPECT_FALSE(c.MapInfo("b")["model"]["compatible"].get<bool>());
+  EXPECT_FALSE(c.MapInfo("b").model.compatible);
   c.DeleteMap("b");  // an operator can still clean it up
   EXPECT_EQ(c.ListMaps().size(), 1u);
 }
@@ -572,8 +576,8 @@ TEST_F(ServerTest, places_added_after_the_saved_index_are_found_after_a_restart)
   StartServer();
   Client c = Connect();
   auto info = c.MapInfo("m");
-  EXPECT_EQ(info["places"], 23);
-  EXPECT_EQ(info["index"]["state"], "loaded");
+  EXPECT_EQ(info.places, 23);
+  EXPECT_EQ(info.index.state, "loaded");
   for (int i = 0; i < 3; ++i) {
     auto r = c.Query("m", Jpeg(Revisit(PlaceImage(200 + i), i)), {1});
     ASSERT_EQ(r.size(), 1u);
@@ -623,7 +627,7 @@ TEST_F(ServerTest, client_resends_overloaded_requests_until_they_are_served) {
       },
       [&](size_t, const revisit::client::UploadResult& r) { failures += r.ok ? 0 : 1; }, 20);
   EXPECT_EQ(failures, 0);
-  EXPECT_EQ(c.MapInfo("m")["places"], 20);
+  EXPECT_EQ(c.MapInfo("m").places, 20);
   const std::string img = Jpeg(PlaceImage(7));
   auto results = c.QueryMany(
       "m", 30, [&](size_t) { return img; }, {1}, 30);
@@ -634,7 +638,7 @@ TEST_F(ServerTest, client_resends_overloaded_requests_until_they_are_served) {
   // The queue did refuse some: answered overloaded (before decoding, when the queue is full, or
   // by the pool itself when another request took the slot first; only the latter counts in
   // inference.rejected_overloaded, so that counter alone depends on timing).
-  EXPECT_GT(c.Stats()["errors"].value("overloaded", 0), 0);
+  EXPECT_GT(c.Stats().errors["overloaded"], 0u);
 }
 
 TEST(ServerStart, refuses_a_model_whose_sidecar_disagrees) {
@@ -713,9 +717,9 @@ TEST_F(ServerTest, sequence_query_finds_the_place_an_occluded_newest_frame_canno
   std::vector<revisit::client::SequenceFrame> reuse;
   for (size_t i = 0; i + 1 < stream.size(); ++i) reuse.push_back({{}, r.descriptors[i]});
   reuse.push_back({stream.back(), {}});
-  const auto images_before = c.Stats()["inference"]["images"].get<int64_t>();
+  const auto images_before = c.Stats().inference.images;
   const auto again = c.QuerySequence("m", reuse, {.k = 5});
-  EXPECT_EQ(c.Stats()["inference"]["images"].get<int64_t>(), images_before + 1);
+  EXPECT_EQ(c.Stats().inference.images, images_before + 1);
   ASSERT_EQ(again.candidates.size(), r.candidates.size());
   for (size_t i = 0; i < r.candidates.size(); ++i) {
     EXPECT_EQ(again.candidates[i].place_id, r.candidates[i].place_id);
@@ -731,11 +735,11 @@ TEST_F(ServerTest, sequence_window_describes_each_frame_once_and_follows_speed_g
   UploadPlaces(c, "m", "other", 40, 500);
   // A robot driving at one place per frame, through a rolling window of 5.
   revisit::client::SequenceWindow w(c, "m", 5, {.k = 3, .traversals = {"ref"}});
-  const auto images_before = c.Stats()["inference"]["images"].get<int64_t>();
+  const auto images_before = c.Stats().inference.images;
   const auto frames = Revisits({20, 21, 22, 23, 24, 25, 26});
   std::vector<revisit::client::Candidate> last;
   for (const auto& f : frames) last = w.Push(f);
-  EXPECT_EQ(c.Stats()["inference"]["images"].get<int64_t>(), images_before + 7);
+  EXPECT_EQ(c.Stats().inference.images, images_before + 7);
   EXPECT_EQ(w.size(), 4u);
   ASSERT_FALSE(last.empty());
   EXPECT_EQ(last[0].seq, 26);
@@ -871,6 +875,295 @@ TEST_F(ServerTest, cli_sequence_query_prints_one_result_per_image_in_argument_or
   EXPECT_NE(table.find("velocity"), std::string::npos) << table;
 }
 
+namespace {
+
+// The keys of a JSON object and, recursively, of the objects in it (arrays: their first element),
+// as "a", "a.b", ...; `skip` names objects whose keys are data, not fields ("requests").
+std::set<std::string> KeyPaths(const nlohmann::json& j, const std::set<std::string>& skip = {},
+                               const std::string& prefix = "") {
+  std::set<std::string> out;
+  for (const auto& [key, value] : j.items()) {
+    const std::string path = prefix + key;
+    out.insert(path);
+    if (skip.count(path)) continue;
+    const nlohmann::json* sub = value.is_array() && !value.empty() ? &value[0] : &value;
+    if (sub->is_object())
+      for (const auto& p : KeyPaths(*sub, skip, path + ".")) out.insert(p);
+  }
+  return out;
+}
+
+// Runs the CLI against the test's server; returns its stdout, and its exit status in *status.
+std::string RunCli(uint16_t port, const std::string& args, int* status) {
+  FILE* out =
+      popen((std::string(REVISIT_CLI) + " --server 127.0.0.1:" + std::to_string(port) + " " + args).c_str(), "r");
+  if (!out) {
+    *status = -1;
+    return "";
+  }
+  std::string text;
+  char buf[65536];
+  while (std::fgets(buf, sizeof buf, out)) text += buf;
+  *status = pclose(out);
+  return text;
+}
+
+}  // namespace
+
+TEST_F(ServerTest, hello_map_info_and_stats_carry_every_field_the_server_sends) {
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("m", /*keep_images=*/true);
+  UploadPlaces(c, "m", "day", 6);
+  c.Query("m", Jpeg(Revisit(PlaceImage(2), 2)));
+  using revisit::client::RawCall;
+  using revisit::proto::MessageType;
+  // hello: each field the server sends, as the struct has it.
+  const auto raw_hello = RawCall(c, uint8_t(MessageType::kHello), {{"client", "t"}, {"protocol", 1}}).first;
+  EXPECT_EQ(KeyPaths(raw_hello),
+            (std::set<std::string>{"server", "server_version", "protocol", "auth", "max_frame_bytes", "model",
+                                   "model.identity", "model.architecture", "model.dim", "model.input_width",
+                                   "model.input_height"}));
+  const auto hello = c.Hello();
+  EXPECT_EQ(hello.server, "revisitd");
+  EXPECT_EQ(hello.server_version, REVISIT_VERSION);
+  EXPECT_EQ(hello.protocol, 1);
+  EXPECT_EQ(hello.auth, "none");
+  EXPECT_EQ(hello.max_frame_bytes, static_cast<int64_t>(options_.max_frame_bytes));
+  EXPECT_EQ(hello.model.identity, raw_hello["model"]["identity"]);
+  EXPECT_EQ(hello.model.identity.size(), 64u);  // hex SHA-256
+  EXPECT_EQ(hello.model.architecture, raw_hello["model"]["architecture"]);
+  EXPECT_FALSE(hello.model.architecture.empty());
+  EXPECT_EQ(hello.model.dim, 128);
+  EXPECT_GT(hello.model.input_width, 0);
+  EXPECT_GT(hello.model.input_height, 0);
+  EXPECT_EQ(hello.model.input_width, raw_hello["model"]["input_width"]);
+  EXPECT_EQ(hello.model.input_height, raw_hello["model"]["input_height"]);
+
+  // map_info: the CLI's --json, made from the struct, is the server's reply field for field.
+  const auto raw_info = RawCall(c, uint8_t(MessageType::kMapInfo), {{"map", "m"}}).first;
+  int status = 0;
+  const std::string info_json = RunCli(port_, "map info m --json", &status);
+  EXPECT_EQ(status, 0);
+  EXPECT_EQ(nlohmann::json::parse(info_json), raw_info) << info_json;
+  const auto info = c.MapInfo("m");
+  EXPECT_EQ(info.name, "m");
+  EXPECT_EQ(info.places, 6);
+  EXPECT_GT(info.created_at, 1.6e9);
+  ASSERT_EQ(info.traversals.size(), 1u);
+  EXPECT_EQ(info.traversals[0].places, 6);
+  EXPECT_EQ(info.model.identity, hello.model.identity);
+  EXPECT_EQ(info.model.dim, 128);
+  EXPECT_TRUE(info.images.kept);
+  EXPECT_EQ(info.images.count, 6);
+  ASSERT_TRUE(info.redescribe.has_value());
+  EXPECT_EQ(info.redescribe->state, "never");
+  EXPECT_EQ(info.index.type, "flann_kdtree_forest");
+  EXPECT_EQ(info.index.points, 6);
+  EXPECT_EQ(info.index.checks, -1);  // the tests' exact search
+  EXPECT_GT(info.index.trees, 0);
+  // The readable form shows the same map.
+  const std::string info_text = RunCli(port_, "map info m", &status);
+  EXPECT_EQ(status, 0);
+  EXPECT_NE(info_text.find("map m: 6 places in 1 traversals"), std::string::npos) << info_text;
+  EXPECT_NE(info_text.find("kept: 6"), std::string::npos) << info_text;
+  EXPECT_NE(info_text.find("day "), std::string::npos) << info_text;
+
+  // stats: the CLI's --json has every field of the server's reply (the values move on).
+  const auto raw_stats = RawCall(c, uint8_t(MessageType::kStats), nlohmann::json::object()).first;
+  const std::string stats_json = RunCli(port_, "stats --json", &status);
+  EXPECT_EQ(status, 0);
+  EXPECT_EQ(KeyPaths(nlohmann::json::parse(stats_json), {"requests", "errors"}),
+            KeyPaths(raw_stats, {"requests", "errors"}))
+      << stats_json;
+  const auto stats = c.Stats();
+  EXPECT_EQ(stats.requests.at("upload"), 6u);
+  EXPECT_EQ(stats.requests.at("query"), 1u);
+  EXPECT_GE(stats.requests.at("stats"), 1u);
+  EXPECT_TRUE(stats.errors.empty());
+  EXPECT_GT(stats.uptime_s, 0);
+  EXPECT_GE(stats.connections.open, 1);
+  EXPECT_GE(stats.connections.total, 2);  // this one and the CLI's
+  EXPECT_EQ(stats.inflight, 0);
+  ASSERT_TRUE(stats.rss_bytes.has_value());  // Linux: from /proc
+  EXPECT_GT(*stats.rss_bytes, 1 << 20);
+  EXPECT_EQ(stats.inference.images, 7);
+  EXPECT_GE(stats.inference.batches, 1);
+  EXPECT_GT(stats.inference.mean_batch, 0);
+  EXPECT_GT(stats.inference.workers, 0);
+  EXPECT_GT(stats.inference.max_batch, 0);
+  EXPECT_TRUE(stats.inference.engine == "xnnpack" || stats.inference.engine == "opencv") << stats.inference.engine;
+  EXPECT_EQ(stats.maps, 1);
+  EXPECT_EQ(stats.model_identity, hello.model.identity);
+  const std::string stats_text = RunCli(port_, "stats", &status);
+  EXPECT_EQ(status, 0);
+  EXPECT_NE(stats_text.find("connections"), std::string::npos) << stats_text;
+  EXPECT_NE(stats_text.find("upload"), std::string::npos) << stats_text;
+}
+
+// The typed replies from JSON, without a server: what a newer server may add is ignored; a
+// missing or mistyped field the struct needs is the client's protocol_error, not a crash.
+TEST(ClientReplies, parse_known_fields_ignore_unknown_ones_and_refuse_malformed_ones) {
+  using revisit::client::ParseHello;
+  using revisit::client::ParseMapInfo;
+  using revisit::client::ParseStats;
+  const nlohmann::json hello = {{"server", "revisitd"},
+                                {"server_version", "9.9.9"},
+                                {"protocol", 1},
+                                {"auth", "token"},
+                                {"max_frame_bytes", 67108864},
+                                {"future_field", {1, 2}},
+                                {"model",
+                                 {{"identity", "ab"},
+                                  {"architecture", "resnet"},
+                                  {"dim", 128},
+                                  {"input_width", 224},
+                                  {"input_height", 160},
+                                  {"quantized", true}}}};
+  const auto h = ParseHello(hello);
+  EXPECT_EQ(h.server_version, "9.9.9");
+  EXPECT_EQ(h.auth, "token");
+  EXPECT_EQ(h.max_frame_bytes, 67108864);
+  EXPECT_EQ(h.model.architecture, "resnet");
+  EXPECT_EQ(h.model.input_width, 224);
+  EXPECT_EQ(h.model.input_height, 160);
+
+  nlohmann::json info = {
+      {"name", "m"},
+      {"places", 3},
+      {"created_at", 1765000000.5},
+      {"traversals", {{{"name", "a"}, {"places", 3}, {"first_seq", 4}, {"last_seq", 6}, {"colour", "red"}}}},
+      {"model", {{"identity", "ab"}, {"dim", 128}, {"compatible", false}}},
+      {"images", {{"kept", true}, {"count", 3}, {"bytes", 3000}}},
+      {"redescribe", {{"state", "running"}, {"done", 1}, {"total", 3}}},
+      {"rerank", {{"places", 3}, {"dim", 7680}, {"bytes_per_place", 7688}}},
+      {"index",
+       {{"type", "flann_kdtree_forest"},
+        {"trees", 4},
+        {"checks", 32},
+        {"points", 3},
+        {"state", "loaded"},
+        {"unsaved_changes", true}}},
+      {"shards", 2}};
+  const auto d = ParseMapInfo(info);
+  EXPECT_DOUBLE_EQ(d.created_at, 1765000000.5);
+  ASSERT_EQ(d.traversals.size(), 1u);
+  EXPECT_EQ(d.traversals[0].first_seq, 4);
+  EXPECT_EQ(d.traversals[0].last_seq, 6);
+  EXPECT_FALSE(d.model.compatible);
+  EXPECT_EQ(d.images.bytes, 3000);
+  ASSERT_TRUE(d.redescribe.has_value());
+  EXPECT_EQ(d.redescribe->done, 1);
+  EXPECT_EQ(d.redescribe->total, 3);
+  EXPECT_EQ(d.rerank.bytes_per_place, 7688);
+  EXPECT_EQ(d.index.checks, 32);
+  EXPECT_TRUE(d.index.unsaved_changes);
+  // The parts a server may leave out.
+  for (const char* key : {"images", "redescribe", "rerank"}) {
+    nlohmann::json less = info;
+    less.erase(key);
+    const auto e = ParseMapInfo(less);
+    if (std::string(key) == "images") {
+      EXPECT_FALSE(e.images.kept);
+      EXPECT_EQ(e.images.count, 0);
+    }
+    if (std::string(key) == "redescribe") {
+      EXPECT_FALSE(e.redescribe.has_value());
+    }
+    if (std::string(key) == "rerank") {
+      EXPECT_EQ(e.rerank.dim, 0);
+      EXPECT_EQ(e.rerank.places, 0);
+    }
+  }
+
+  nlohmann::json stats = {{"requests", {{"query", 5}, {"hello", 1}}},
+                          {"errors", nlohmann::json::object()},
+                          {"uptime_s", 1.5},
+                          {"connections", {{"open", 1}, {"total", 3}}},
+                          {"inflight", 0},
+                          {"buffered_request_bytes", 10},
+                          {"queued_reply_bytes", 20},
+                          {"rss_bytes", 1000000},
+                          {"inference",
+                           {{"images", 5},
+                            {"batches", 2},
+                            {"mean_batch", 2.5},
+                            {"queued", 0},
+                            {"rejected_overloaded", 1},
+                            {"failures", 0},
+                            {"workers", 2},
+                            {"engine", "opencv"},
+                            {"max_batch", 16},
+                            {"gpu", false}}},
+                          {"maps", 1},
+                          {"model", "ab"},
+                          {"replication", {{"lag", 0}}}};
+  const auto st = ParseStats(stats);
+  EXPECT_EQ(st.requests.at("query"), 5u);
+  EXPECT_TRUE(st.errors.empty());
+  EXPECT_EQ(st.connections.total, 3);
+  EXPECT_EQ(st.queued_reply_bytes, 20);
+  EXPECT_EQ(st.rss_bytes, std::optional<int64_t>(1000000));
+  EXPECT_DOUBLE_EQ(st.inference.mean_batch, 2.5);
+  EXPECT_EQ(st.inference.rejected_overloaded, 1);
+  EXPECT_EQ(st.inference.engine, "opencv");
+  EXPECT_EQ(st.model_identity, "ab");
+  stats.erase("rss_bytes");
+  EXPECT_FALSE(ParseStats(stats).rss_bytes.has_value());
+
+  // Malformed: each names the field.
+  auto malformed = [](const std::function<void()>& parse, const std::string& field) {
+    const std::string message = ExpectCode("protocol_error", parse);
+    EXPECT_NE(message.find("'" + field + "'"), std::string::npos) << message;
+  };
+  nlohmann::json bad = hello;
+  bad.erase("server_version");
+  malformed([&] { ParseHello(bad); }, "server_version");
+  bad = hello;
+  bad["model"]["dim"] = "128";
+  malformed([&] { ParseHello(bad); }, "model.dim");
+  bad = hello;
+  bad["protocol"] = 1.5;
+  malformed([&] { ParseHello(bad); }, "protocol");
+  bad = hello;
+  bad["max_frame_bytes"] = nullptr;
+  malformed([&] { ParseHello(bad); }, "max_frame_bytes");
+  bad = hello;
+  bad["model"] = "ab";
+  malformed([&] { ParseHello(bad); }, "model");
+  ExpectCode("protocol_error", [] { ParseHello(nlohmann::json::array()); });
+  bad = info;
+  bad["index"].erase("state");
+  malformed([&] { ParseMapInfo(bad); }, "index.state");
+  bad = info;
+  bad["traversals"][0]["last_seq"] = "6";
+  malformed([&] { ParseMapInfo(bad); }, "traversals[0].last_seq");
+  bad = info;
+  bad["traversals"] = nlohmann::json::object();
+  malformed([&] { ParseMapInfo(bad); }, "traversals");
+  bad = info;
+  bad["redescribe"]["done"] = -1.0;
+  malformed([&] { ParseMapInfo(bad); }, "redescribe.done");
+  bad = info;
+  bad["model"]["compatible"] = 1;
+  malformed([&] { ParseMapInfo(bad); }, "model.compatible");
+  bad = info;
+  bad["rerank"]["dim"] = int64_t(1) << 40;  // not an int
+  malformed([&] { ParseMapInfo(bad); }, "rerank.dim");
+  bad = stats;
+  bad["requests"]["query"] = -5;
+  malformed([&] { ParseStats(bad); }, "requests.query");
+  bad = stats;
+  bad["inference"].erase("engine");
+  malformed([&] { ParseStats(bad); }, "inference.engine");
+  bad = stats;
+  bad["uptime_s"] = "1.5";
+  malformed([&] { ParseStats(bad); }, "uptime_s");
+  bad = stats;
+  bad["places"] = nlohmann::json::array();  // unknown: ignored
+  EXPECT_NO_THROW(ParseStats(bad));
+}
+
 TEST_F(ServerTest, position_and_time_filters_apply_inside_the_search) {
   StartServer();
   Client c = Connect();
@@ -945,11 +1238,11 @@ TEST_F(ServerTest, a_map_that_keeps_images_moves_to_a_new_model_without_re_uploa
     UploadPlaces(c, "kept", "t", 12);
     UploadPlaces(c, "plain", "t", 4);
     auto info = c.MapInfo("kept");
-    EXPECT_TRUE(info["images"]["kept"].get<bool>());
-    EXPECT_EQ(info["images"]["count"], 12);
-    EXPECT_GT(info["images"]["bytes"].get<int64_t>(), 12 * 1000);
-    EXPECT_FALSE(c.MapInfo("plain")["images"]["kept"].get<bool>());
-    EXPECT_EQ(c.MapInfo("plain")["images"]["count"], 0);
+    EXPECT_TRUE(info.images.kept);
+    EXPECT_EQ(info.images.count, 12);
+    EXPECT_GT(info.images.bytes, 12 * 1000);
+    EXPECT_FALSE(c.MapInfo("plain").images.kept);
+    EXPECT_EQ(c.MapInfo("plain").images.count, 0);
     ExpectCode("bad_request", [&] { c.RedescribeMap("kept"); });  // already the running model's
   }
   StopServer();
@@ -968,17 +1261,17 @@ TEST_F(ServerTest, a_map_that_keeps_images_moves_to_a_new_model_without_re_uploa
   EXPECT_EQ(c.RedescribeMap("kept"), 12);
   std::string state;
   for (int i = 0; i < 600; ++i) {
-    const auto r = c.MapInfo("kept")["redescribe"];
-    state = r["state"];
+    const auto r = c.MapInfo("kept").redescribe.value();
+    state = r.state;
     if (state != "running") break;
     std::this_thread::sleep_for(std::chrono::milliseconds(50));
   }
   ASSERT_EQ(state, "done");
   auto info = c.MapInfo("kept");
-  EXPECT_TRUE(info["model"]["compatible"].get<bool>());
-  EXPECT_EQ(info["redescribe"]["done"], 12);
-  EXPECT_EQ(info["index"]["points"], 12);
-  EXPECT_EQ(info["rerank"]["places"], 12);  // the running model's second stage came with them
+  EXPECT_TRUE(info.model.compatible);
+  EXPECT_EQ(info.redescribe.value().done, 12);
+  EXPECT_EQ(info.index.points, 12);
+  EXPECT_EQ(info.rerank.places, 12);  // the running model's second stage came with them
   // The descriptors are real again (they were zeroed): the revisited place ranks first.
   auto hits = c.Query("kept", probe, {3});
   ASSERT_EQ(hits.size(), 3u);
@@ -990,8 +1283,8 @@ TEST_F(ServerTest, a_map_that_keeps_images_moves_to_a_new_model_without_re_uploa
   StopServer();
   StartServer();
   Client d = Connect();
-  EXPECT_TRUE(d.MapInfo("kept")["model"]["compatible"].get<bool>());
-  EXPECT_EQ(d.MapInfo("kept")["rerank"]["places"], 13);  // stored in the switch's transaction
+  EXPECT_TRUE(d.MapInfo("kept").model.compatible);
+  EXPECT_EQ(d.MapInfo("kept").rerank.places, 13);  // stored in the switch's transaction
   EXPECT_EQ(d.Query("kept", probe, {1}).at(0).seq, 5);
 }
 
@@ -1038,7 +1331,7 @@ TEST_F(ServerTest, queries_re_rank_their_shortlist_where_the_map_has_second_stag
     ASSERT_EQ(r.size(), 3u);
     EXPECT_FALSE(r[0].reranked);
     EXPECT_EQ(r[0].score, r[0].distance);
-    EXPECT_EQ(c.MapInfo("old")["rerank"]["dim"], 0);
+    EXPECT_EQ(c.MapInfo("old").rerank.dim, 0);
   }
   StopServer();
   options_.model_path = shipped;
@@ -1048,14 +1341,14 @@ TEST_F(ServerTest, queries_re_rank_their_shortlist_where_the_map_has_second_stag
   auto old = c.Query("old", Jpeg(Revisit(PlaceImage(5), 5)), {3});
   EXPECT_EQ(old[0].seq, 5);
   EXPECT_FALSE(old[0].reranked);
-  EXPECT_EQ(c.MapInfo("old")["rerank"]["places"], 0);
+  EXPECT_EQ(c.MapInfo("old").rerank.places, 0);
 
   c.CreateMap("m");
   UploadPlaces(c, "m", "t", 30);
   auto info = c.MapInfo("m");
-  EXPECT_EQ(info["rerank"]["places"], 30);
-  EXPECT_EQ(info["rerank"]["dim"], 7680);
-  EXPECT_EQ(info["rerank"]["bytes_per_place"], 7688);
+  EXPECT_EQ(info.rerank.places, 30);
+  EXPECT_EQ(info.rerank.dim, 7680);
+  EXPECT_EQ(info.rerank.bytes_per_place, 7688);
   for (int i : {3, 17, 29}) {
     const std::string q = Jpeg(Revisit(PlaceImage(i), i));
     auto r = c.Query("m", q, {5});
@@ -1109,7 +1402,7 @@ TEST_F(ServerTest, queries_re_rank_their_shortlist_where_the_map_has_second_stag
   auto again = c2.Query("m", Jpeg(Revisit(PlaceImage(17), 17)), {5});
   EXPECT_TRUE(again[0].reranked);
   EXPECT_EQ(again[0].seq, 17);
-  EXPECT_EQ(c2.MapInfo("m")["rerank"]["places"], 30);
+  EXPECT_EQ(c2.MapInfo("m").rerank.places, 30);
   {
     // --no-rerank: single-stage and nothing in memory, but an upload still stores its vector.
     StopServer();
@@ -1119,18 +1412,18 @@ TEST_F(ServerTest, queries_re_rank_their_shortlist_where_the_map_has_second_stag
     auto plain = c3.Query("m", Jpeg(Revisit(PlaceImage(17), 17)), {5});
     EXPECT_FALSE(plain[0].reranked);
     EXPECT_EQ(plain[0].seq, 17);
-    EXPECT_EQ(c3.MapInfo("m")["rerank"]["places"], 0);
+    EXPECT_EQ(c3.MapInfo("m").rerank.places, 0);
     UploadPlaces(c3, "m", "u", 2, 100);
     StopServer();
     options_.no_rerank = false;
     StartServer();
   }
   c2 = Connect();
-  EXPECT_EQ(c2.MapInfo("m")["rerank"]["places"], 32);
+  EXPECT_EQ(c2.MapInfo("m").rerank.places, 32);
   EXPECT_TRUE(c2.Query("m", Jpeg(Revisit(PlaceImage(17), 17)), {5})[0].reranked);
   // Deleting places drops their vectors.
   c2.DeletePlaces("m", "u");
-  EXPECT_EQ(c2.MapInfo("m")["rerank"]["places"], 30);
+  EXPECT_EQ(c2.MapInfo("m").rerank.places, 30);
   // A corrupt row (a scale no normalised vector has) and one of another size are not used:
   // counted out at start, and a query whose shortlist holds one answers single-stage.
   StopServer();
@@ -1149,7 +1442,7 @@ TEST_F(ServerTest, queries_re_rank_their_shortlist_where_the_map_has_second_stag
   }
   StartServer();
   c2 = Connect();
-  EXPECT_EQ(c2.MapInfo("m")["rerank"]["places"], 28);
+  EXPECT_EQ(c2.MapInfo("m").rerank.places, 28);
   auto bad = c2.Query("m", Jpeg(Revisit(PlaceImage(17), 17)), {5});
   EXPECT_EQ(bad[0].seq, 17);
   EXPECT_FALSE(bad[0].reranked);

@@ -10,15 +10,46 @@ namespace {
 
 class Stats : public Command {
  public:
-  explicit Stats(CLI::App& app) : sub_(app.add_subcommand("stats", "print the server's counters (JSON)")) {}
+  explicit Stats(CLI::App& app)
+      : sub_(app.add_subcommand("stats",
+                                "print the server's counters: requests and errors by name, connections, memory, "
+                                "inference")) {
+    sub_->add_flag("--json", json_, "print JSON (stats' fields, as PROTOCOL.md lists them)");
+  }
   bool Parsed() const override { return sub_->parsed(); }
   int Run(Client* c) override {
-    std::printf("%s\n", c->Stats().dump(2).c_str());
+    const client::ServerStats s = c->Stats();
+    if (json_) {
+      std::printf("%s\n", StatsJson(s).dump(2).c_str());
+      return 0;
+    }
+    const auto& i = s.inference;
+    std::printf("%-12s %.1f s\n", "uptime", s.uptime_s);
+    std::printf("%-12s %lld, model %s\n", "maps", static_cast<long long>(s.maps), Printable(s.model_identity).c_str());
+    std::printf("%-12s %lld open, %lld since start\n", "connections", static_cast<long long>(s.connections.open),
+                static_cast<long long>(s.connections.total));
+    std::printf("%-12s %lld requests in flight, %s of requests buffered, %s of replies queued\n", "now",
+                static_cast<long long>(s.inflight), HumanBytes(s.buffered_request_bytes).c_str(),
+                HumanBytes(s.queued_reply_bytes).c_str());
+    if (s.rss_bytes) std::printf("%-12s %s resident\n", "memory", HumanBytes(*s.rss_bytes).c_str());
+    std::printf(
+        "%-12s %s, %d workers, batches of at most %d: %lld images in %lld batches (mean %.2f), "
+        "%lld queued, %lld refused as overloaded, %lld failed\n",
+        "inference", Printable(i.engine).c_str(), i.workers, i.max_batch, static_cast<long long>(i.images),
+        static_cast<long long>(i.batches), i.mean_batch, static_cast<long long>(i.queued),
+        static_cast<long long>(i.rejected_overloaded), static_cast<long long>(i.failures));
+    for (const auto* counts : {&s.requests, &s.errors}) {
+      std::printf("\n%-24s %12s\n", counts == &s.requests ? "requests" : "errors", "count");
+      if (counts->empty()) std::printf("(none)\n");
+      for (const auto& [name, n] : *counts)
+        std::printf("%-24s %12llu\n", Printable(name).c_str(), static_cast<unsigned long long>(n));
+    }
     return 0;
   }
 
  private:
   CLI::App* sub_;
+  bool json_ = false;
 };
 
 class TokenNew : public Command {

@@ -52,6 +52,13 @@ std::string Printable(const std::string& s);
 void PrintTable(const std::string& query, const std::vector<client::Candidate>& cands);
 nlohmann::ordered_json CandidatesJson(const std::vector<client::Candidate>& cands);
 
+// map_info and stats as the server sends them (every field of the structs), for --json.
+nlohmann::json MapDetailsJson(const client::MapDetails& d);
+nlohmann::json StatsJson(const client::ServerStats& s);
+
+// A byte count for people: "512 B", "1.5 KiB", "12.3 MiB", "1.1 GiB".
+std::string HumanBytes(int64_t bytes);
+
 // A fresh token: 32 bytes from OpenSSL's CSPRNG, as 64 hex digits.
 std::string NewToken();
 

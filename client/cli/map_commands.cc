@@ -1,6 +1,8 @@
 // revisit map create | redescribe | list | info | delete
 #include <chrono>
 #include <cstdio>
+#include <ctime>
+#include <string>
 #include <thread>
 
 #include "client/cli/cli.h"
@@ -45,9 +47,10 @@ class MapRedescribe : public Command {
     if (!wait_) return 0;
     Progress progress(static_cast<size_t>(total), true);
     for (;;) {
-      const auto r = c->MapInfo(name_)["redescribe"];
-      progress.Update(static_cast<size_t>(r["done"].get<int64_t>()));
-      const std::string state = r["state"];
+      const auto r = c->MapInfo(name_).redescribe;
+      if (!r) throw ClientError("protocol_error", "the server's map_info shows no re-describe progress");
+      progress.Update(static_cast<size_t>(r->done));
+      const std::string& state = r->state;
       if (state != "running") {
         std::printf("%s: %s\n", name_.c_str(), Printable(state).c_str());
         return state == "done" ? 0 : 1;
@@ -95,18 +98,57 @@ class MapList : public Command {
 class MapInfo : public Command {
  public:
   explicit MapInfo(CLI::App* map)
-      : sub_(map->add_subcommand("info", "show a map's places, traversals, model and index state (JSON)")) {
+      : sub_(map->add_subcommand("info",
+                                 "show a map's places, traversals, model, kept images, second stage, re-describe "
+                                 "progress and index state")) {
     sub_->add_option("NAME", name_, "map name")->required();
+    sub_->add_flag("--json", json_, "print JSON (map_info's fields, as PROTOCOL.md lists them)");
   }
   bool Parsed() const override { return sub_->parsed(); }
   int Run(Client* c) override {
-    std::printf("%s\n", c->MapInfo(name_).dump(2).c_str());
+    const client::MapDetails d = c->MapInfo(name_);
+    if (json_) {
+      std::printf("%s\n", MapDetailsJson(d).dump(2).c_str());
+      return 0;
+    }
+    char created[64] = "?";
+    const auto t = static_cast<std::time_t>(d.created_at);
+    std::tm tm{};
+    if (gmtime_r(&t, &tm)) std::strftime(created, sizeof created, "%Y-%m-%d %H:%M:%S UTC", &tm);
+    std::printf("map %s: %lld places in %zu traversals, created %s\n", Printable(d.name).c_str(),
+                static_cast<long long>(d.places), d.traversals.size(), created);
+    std::printf("  %-11s %s, %d-d descriptors: %s\n", "model", Printable(d.model.identity).c_str(), d.model.dim,
+                d.model.compatible ? "ok (the server's model)"
+                                   : "MISMATCH (not the server's model: queries and uploads are refused)");
+    std::printf("  %-11s %s, %lld points, %d trees, %s, %s\n", "index", Printable(d.index.state).c_str(),
+                static_cast<long long>(d.index.points), d.index.trees,
+                d.index.checks < 0 ? "exact search" : (std::to_string(d.index.checks) + " checks").c_str(),
+                d.index.unsaved_changes ? "unsaved changes" : "saved");
+    if (d.rerank.dim > 0)
+      std::printf("  %-11s %lld places in memory, %d values (%s each)\n", "rerank",
+                  static_cast<long long>(d.rerank.places), d.rerank.dim, HumanBytes(d.rerank.bytes_per_place).c_str());
+    else
+      std::printf("  %-11s none (the model has no second stage)\n", "rerank");
+    if (d.images.kept)
+      std::printf("  %-11s kept: %lld (%s)\n", "images", static_cast<long long>(d.images.count),
+                  HumanBytes(d.images.bytes).c_str());
+    else
+      std::printf("  %-11s not kept\n", "images");
+    if (d.redescribe)
+      std::printf("  %-11s %s, %lld of %lld images\n", "redescribe", Printable(d.redescribe->state).c_str(),
+                  static_cast<long long>(d.redescribe->done), static_cast<long long>(d.redescribe->total));
+    if (d.traversals.empty()) return 0;
+    std::printf("\n%-24s %10s %10s %10s\n", "traversal", "places", "first_seq", "last_seq");
+    for (const auto& tr : d.traversals)
+      std::printf("%-24s %10lld %10lld %10lld\n", Printable(tr.name).c_str(), static_cast<long long>(tr.places),
+                  static_cast<long long>(tr.first_seq), static_cast<long long>(tr.last_seq));
     return 0;
   }
 
  private:
   CLI::App* sub_;
   std::string name_;
+  bool json_ = false;
 };
 
 class MapDelete : public Command {

@@ -11,7 +11,11 @@ int main(int argc, char** argv) {
   }
   try {
     revisit::client::Client c(argv[1], static_cast<uint16_t>(std::atoi(argv[2])));
-    std::printf("%s\n", c.Hello("revisit-hello").dump().c_str());
+    const auto hello = c.Hello("revisit-hello");
+    std::printf("server %s %s, protocol %d, auth %s\n", hello.server.c_str(), hello.server_version.c_str(),
+                hello.protocol, hello.auth.c_str());
+    std::printf("model %s (%s), dim %d, input %dx%d\n", hello.model.identity.c_str(), hello.model.architecture.c_str(),
+                hello.model.dim, hello.model.input_width, hello.model.input_height);
     const auto maps = c.ListMaps();
     std::printf("%zu maps\n", maps.size());
     for (const auto& m : maps) std::printf("%s: %lld places\n", m.name.c_str(), static_cast<long long>(m.places));
