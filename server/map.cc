@@ -425,6 +425,7 @@ void Map::ApplyAdded(std::vector<NewPlace> found, int64_t change) {
     if (compatible_) index_->Add(p.place.id, p.descriptor.data());
     std::unique_lock<std::shared_mutex> ml(mu_);
     if (p.second && with_rerank) rerank_[p.place.id] = std::move(*p.second);
+    if (compatible_ && index_state_ == "empty") index_state_ = "built from uploads";
     InsertLocked(std::move(p.place));
   }
   last_change_ = change;

@@ -226,7 +226,7 @@ class Map {
   std::unordered_map<int64_t, index::QuantizedVector> rerank_;  // second-stage vectors, where stored
   std::map<std::string, int64_t> next_seq_;
   std::map<std::pair<std::string, int64_t>, int64_t> by_seq_;  // (traversal, seq) -> first place id
-  std::string index_state_;       // "loaded", "rebuilt (<why>)", "empty", "not loaded: model mismatch"
+  std::string index_state_;  // "empty", "built from uploads", "loaded", "rebuilt (<why>)", "not loaded: model mismatch"
   std::string redescribe_state_;  // "" (never), "running", "done", "failed: ...", "stopped: ..."
 
   // Under write_mu_: what the saved index blob describes (the forest generation and the rows it

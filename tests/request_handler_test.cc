@@ -230,6 +230,7 @@ std::string* HandlerTest::identity_ = nullptr;
 
 TEST_F(HandlerTest, an_uploaded_image_is_the_first_candidate_of_a_query_with_the_same_image) {
   ASSERT_TRUE(IsResponse(Send(MessageType::kCreateMap, R"({"map":"m"})"), MessageType::kCreateMap));
+  EXPECT_EQ(Header(Send(MessageType::kMapInfo, R"({"map":"m"})"))["index"]["state"], "empty");
   std::vector<std::string> jpegs;
   for (int i = 0; i < 4; ++i) {
     jpegs.push_back(revisit::testing::Jpeg(revisit::testing::PlaceImage(i)));
@@ -257,6 +258,7 @@ TEST_F(HandlerTest, an_uploaded_image_is_the_first_candidate_of_a_query_with_the
   EXPECT_EQ(Header(by_descriptor)["candidates"][0]["seq"], 1);
   const Frame info = Send(MessageType::kMapInfo, R"({"map":"m"})");
   EXPECT_EQ(Header(info)["places"], 4);
+  EXPECT_EQ(Header(info)["index"]["state"], "built from uploads");  // the map was created empty
 }
 
 TEST_F(HandlerTest, each_failure_is_answered_with_its_code_and_counted_where_it_is_made) {
