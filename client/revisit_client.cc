@@ -275,9 +275,8 @@ nlohmann::json UploadHeader(const std::string& map, const PlaceUpload& p) {
   return h;
 }
 
-UploadResult UploadResultOf(const nlohmann::json& h) {
-  UploadResult r;
-  r.ok = true;
+UploadedPlace UploadedPlaceOf(const nlohmann::json& h) {
+  UploadedPlace r;
   r.place_id = h.value("place_id", int64_t(0));
   r.seq = h.value("seq", int64_t(0));
   r.duplicate = h.value("duplicate", false);
@@ -645,8 +644,8 @@ int64_t Client::DeletePlaces(const std::string& map, const std::string& traversa
   return Call(uint8_t(MessageType::kDeletePlaces), h).first.value("deleted", int64_t(0));
 }
 
-UploadResult Client::Upload(const std::string& map, const PlaceUpload& p) {
-  return UploadResultOf(Call(uint8_t(MessageType::kUpload), UploadHeader(map, p), p.image).first);
+UploadedPlace Client::Upload(const std::string& map, const PlaceUpload& p) {
+  return UploadedPlaceOf(Call(uint8_t(MessageType::kUpload), UploadHeader(map, p), p.image).first);
 }
 
 void Client::UploadMany(const std::string& map, size_t count, const std::function<PlaceUpload(size_t)>& next,
@@ -666,7 +665,8 @@ void Client::UploadMany(const std::string& map, size_t count, const std::functio
         if (IsError(f)) {
           std::tie(r.error_code, r.error_message) = ErrorOf(f);
         } else {
-          r = UploadResultOf(HeaderOf(f));
+          static_cast<UploadedPlace&>(r) = UploadedPlaceOf(HeaderOf(f));
+          r.ok = true;
         }
         done(i, r);
       },

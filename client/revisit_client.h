@@ -222,13 +222,18 @@ struct PlaceUpload {
   std::string image;  // encoded image bytes (JPEG, PNG, ...)
 };
 
-struct UploadResult {
-  bool ok = false;
+// The place an upload stored (Upload throws when there is none).
+struct UploadedPlace {
   int64_t place_id = 0;
   int64_t seq = 0;
   // The traversal already held this seq with the same image bytes (a retry): nothing new was
   // stored and place_id is the place stored before.
   bool duplicate = false;
+};
+
+// One upload of UploadMany: the place it stored, or the error it got.
+struct UploadResult : UploadedPlace {
+  bool ok = false;
   std::string error_code, error_message;  // when !ok
 };
 
@@ -298,7 +303,7 @@ class Client {
   MapDetails MapInfo(const std::string& map);  // "unknown_map" when there is none
   ServerStats Stats();                         // the server's counters
 
-  UploadResult Upload(const std::string& map, const PlaceUpload& place);  // throws on error
+  UploadedPlace Upload(const std::string& map, const PlaceUpload& place);  // throws on error
   // Deletes a traversal's places: all of them, or the one(s) at `seq`. Returns how many.
   int64_t DeletePlaces(const std::string& map, const std::string& traversal, std::optional<int64_t> seq = std::nullopt);
   // UploadMany and QueryMany resend a request that the server refused with "overloaded"

@@ -347,7 +347,7 @@ TEST_F(EvalRun, a_running_server_map_scores_like_the_same_model_locally) {
       p.name = fs::path(ctx_.reference.files[i]).filename().string();
       std::ifstream in(ctx_.reference.files[i], std::ios::binary);
       p.image.assign(std::istreambuf_iterator<char>(in), {});
-      ASSERT_TRUE(c.Upload("synthetic", p).ok);
+      ASSERT_NO_THROW(c.Upload("synthetic", p));
     }
   }
   const std::string address = "127.0.0.1:" + std::to_string(server.port());

@@ -33,6 +33,7 @@ using revisit::client::Client;
 using revisit::client::ClientError;
 using revisit::client::PlaceUpload;
 using revisit::client::ServerAddress;
+using revisit::client::UploadedPlace;
 using revisit::client::UploadResult;
 using revisit::testing::ExpectCode;
 using revisit::testing::Jpeg;
@@ -212,13 +213,13 @@ TEST(Failover, a_call_after_its_server_stopped_is_answered_by_the_next_with_the_
   Client c({a.address(), b.address()}, {}, token);
   Client only_a(a.address().host, a.address().port, {}, token);  // one server: no failover
   EXPECT_EQ(c.server(), a.address().ToString());
-  ASSERT_TRUE(c.Upload("m", Place(0, 0)).ok);
+  ASSERT_NO_THROW(c.Upload("m", Place(0, 0)));
   EXPECT_EQ(c.MapInfo("m").places, 1);
   a.Stop();
   EXPECT_EQ(c.MapInfo("m").places, 0);  // B's map: it had no upload
   EXPECT_EQ(c.server(), b.address().ToString());
-  UploadResult r = c.Upload("m", Place(1, 0));
-  EXPECT_TRUE(r.ok && !r.duplicate);
+  const UploadedPlace r = c.Upload("m", Place(1, 0));
+  EXPECT_FALSE(r.duplicate);
   EXPECT_EQ(PlacesOn(b.address(), "m", token), 1);
   ExpectCode("connection_lost", [&] { only_a.MapInfo("m"); });
 }
@@ -354,8 +355,8 @@ TEST(Failover, a_dropped_request_is_resent_only_when_repeating_it_is_safe) {
     EXPECT_EQ(PlacesOn(b.address(), "m"), 2);
 
     Client d({drop.address(), b.address()});
-    UploadResult seq = d.Upload("m", Place(7, 7));
-    EXPECT_TRUE(seq.ok && seq.seq == 7);
+    const UploadedPlace seq = d.Upload("m", Place(7, 7));
+    EXPECT_EQ(seq.seq, 7);
     EXPECT_EQ(PlacesOn(b.address(), "m"), 3);
   }
   EXPECT_EQ(drop.requests(), 4);  // create_map, map_info and two uploads

@@ -69,10 +69,12 @@ PlaceUpload Upload(int i, int64_t seq) {
 
 // An upload's result, with a refusal (which Upload throws) as a failed result.
 revisit::client::UploadResult TryUpload(Client& c, const std::string& map, const PlaceUpload& p) {
+  revisit::client::UploadResult r;
   try {
-    return c.Upload(map, p);
+    static_cast<revisit::client::UploadedPlace&>(r) = c.Upload(map, p);
+    r.ok = true;
+    return r;
   } catch (const ClientError& e) {
-    revisit::client::UploadResult r;
     r.error_code = e.code();
     r.error_message = e.what();
     return r;
@@ -127,7 +129,7 @@ TEST_F(ReplicaTest, an_upload_through_one_replica_is_answered_by_the_other) {
   ca.CreateMap("campus");
   ASSERT_TRUE(WaitFor([&] { return Places(cb, "campus") == 0; })) << "B never listed the map";
   constexpr int kPlaces = 12;
-  for (int i = 0; i < kPlaces; ++i) ASSERT_TRUE(ca.Upload("campus", Upload(i, i)).ok);
+  for (int i = 0; i < kPlaces; ++i) ASSERT_NO_THROW(ca.Upload("campus", Upload(i, i)));
   const auto delay = WaitFor([&] { return Places(cb, "campus") == kPlaces; });
   ASSERT_TRUE(delay) << "B holds " << Places(cb, "campus") << " places";
   EXPECT_LT(delay->count(), 5000);
@@ -151,14 +153,13 @@ TEST_F(ReplicaTest, deletes_of_places_and_maps_reach_the_other_replica) {
   b_.Start(Options(pg_->uri()));
   Client ca = a_.Connect(), cb = b_.Connect();
   ca.CreateMap("m");
-  for (int i = 0; i < 6; ++i) ASSERT_TRUE(ca.Upload("m", Upload(i, i)).ok);
+  for (int i = 0; i < 6; ++i) ASSERT_NO_THROW(ca.Upload("m", Upload(i, i)));
   ASSERT_TRUE(WaitFor([&] { return Places(cb, "m") == 6; }));
   EXPECT_EQ(cb.DeletePlaces("m", "day", 2), 1);
   ASSERT_TRUE(WaitFor([&] { return Places(ca, "m") == 5; }));
   for (const auto& c : ca.Query("m", Jpeg(PlaceImage(2)), {5})) EXPECT_NE(c.name, "p2");
   // The traversal's next seq follows on both: an upload without a seq through A gets 6.
   const auto next = ca.Upload("m", Upload(9, -1));
-  ASSERT_TRUE(next.ok);
   EXPECT_EQ(next.seq, 6);
   ca.DeleteMap("m");
   ASSERT_TRUE(WaitFor([&] { return Places(cb, "m") == -1; }));
@@ -181,8 +182,8 @@ TEST_F(ReplicaTest, the_same_resend_arriving_at_two_replicas_stores_one_place) {
   ASSERT_TRUE(WaitFor([&] { return Places(cb, "m") == 0; }));
   for (int round = 0; round < 5; ++round) {
     const PlaceUpload p = Upload(round, round);
-    auto fa = std::async(std::launch::async, [&] { return ca.Upload("m", p); });
-    auto fb = std::async(std::launch::async, [&] { return cb.Upload("m", p); });
+    auto fa = std::async(std::launch::async, [&] { return TryUpload(ca, "m", p); });
+    auto fb = std::async(std::launch::async, [&] { return TryUpload(cb, "m", p); });
     const auto ra = fa.get(), rb = fb.get();
     ASSERT_TRUE(ra.ok && rb.ok) << ra.error_message << " / " << rb.error_message;
     EXPECT_EQ(ra.place_id, rb.place_id) << "round " << round;
@@ -198,11 +199,11 @@ TEST_F(ReplicaTest, a_replica_started_later_loads_the_map_and_then_follows_it) {
   a_.Start(Options(pg_->uri()));
   Client ca = a_.Connect();
   ca.CreateMap("m");
-  for (int i = 0; i < 8; ++i) ASSERT_TRUE(ca.Upload("m", Upload(i, i)).ok);
+  for (int i = 0; i < 8; ++i) ASSERT_NO_THROW(ca.Upload("m", Upload(i, i)));
   b_.Start(Options(pg_->uri()));
   Client cb = b_.Connect();
   EXPECT_EQ(Places(cb, "m"), 8);
-  ASSERT_TRUE(ca.Upload("m", Upload(8, 8)).ok);
+  ASSERT_NO_THROW(ca.Upload("m", Upload(8, 8)));
   ASSERT_TRUE(WaitFor([&] { return Places(cb, "m") == 9; }));
   EXPECT_EQ(cb.Query("m", Jpeg(revisit::testing::Revisit(PlaceImage(8), 8)), {1})[0].name, "p8");
 }
@@ -213,7 +214,7 @@ TEST_F(ReplicaTest, gives_the_same_answers_as_sqlite_for_the_same_uploads) {
   Client cp = a_.Connect(), cs = b_.Connect();
   for (Client* c : {&cp, &cs}) {
     c->CreateMap("m");
-    for (int i = 0; i < 10; ++i) ASSERT_TRUE(c->Upload("m", Upload(i, i)).ok);
+    for (int i = 0; i < 10; ++i) ASSERT_NO_THROW(c->Upload("m", Upload(i, i)));
   }
   for (int q = 0; q < 10; q += 3) {
     const std::string query = Jpeg(revisit::testing::Revisit(PlaceImage(q), q + 100));
@@ -245,7 +246,7 @@ TEST_F(ReplicaTest, postgres_down_refuses_writes_keeps_answering_queries_and_rec
   b_.Start(Options(uri));
   Client ca = a_.Connect(), cb = b_.Connect();
   ca.CreateMap("m");
-  for (int i = 0; i < 5; ++i) ASSERT_TRUE(ca.Upload("m", Upload(i, i)).ok);
+  for (int i = 0; i < 5; ++i) ASSERT_NO_THROW(ca.Upload("m", Upload(i, i)));
   ASSERT_TRUE(WaitFor([&] { return Places(cb, "m") == 5; }));
 
   ASSERT_EQ(run("stop"), 0);
@@ -269,7 +270,7 @@ TEST_F(ReplicaTest, postgres_down_refuses_writes_keeps_answering_queries_and_rec
   }));
   EXPECT_FALSE(stored->duplicate);
   ASSERT_TRUE(WaitFor([&] { return Places(cb, "m") == 6; })) << "B holds " << Places(cb, "m");
-  ASSERT_TRUE(cb.Upload("m", Upload(6, 6)).ok);
+  ASSERT_NO_THROW(cb.Upload("m", Upload(6, 6)));
   ASSERT_TRUE(WaitFor([&] { return Places(ca, "m") == 7; }));
 }
 
