@@ -52,6 +52,9 @@ set(REVISIT_SOURCE_DIR "${CMAKE_CURRENT_SOURCE_DIR}")
 
 add_compile_options(-Wall -Wextra -Wno-unused-parameter)
 include(GNUInstallDirs)
+# revisit_headers(): a target includes only the headers of its own folder and of the libraries
+# it links; no target has the repository root as an include directory.
+include(cmake/RevisitHeaders.cmake)
 
 # Module order follows the data flow: proto -> storage -> index -> inference -> server;
 # client sits on proto only; the evaluator on inference and client. common (hashing) sits
@@ -75,6 +78,13 @@ if(REVISIT_BUILD_TRAINER)
     set(REVISIT_BUILD_TRAINER OFF)
   endif()
 endif()
+
+# The test helpers (tests/*.h: synthetic images, temporary folders, in-process servers), header
+# only; the tests, revisit-bench and fuzz/make_corpus use them. Each header's own needs (GTest,
+# the server, the client, libpq) come from what the program using it links.
+add_library(revisit_test_support INTERFACE)
+add_library(revisit::test_support ALIAS revisit_test_support)
+revisit_headers(revisit_test_support tests)
 
 find_package(benchmark QUIET)
 if(benchmark_FOUND)

@@ -1,6 +1,7 @@
 # Benchmarks are separate programs, never timed tests (they are built, not run, by ctest).
 add_executable(revisit-bench throughput_bench.cc)
-target_link_libraries(revisit-bench PRIVATE revisit::server revisit::client benchmark::benchmark)
+target_link_libraries(revisit-bench PRIVATE revisit::server revisit::client revisit::test_support benchmark::benchmark)
+revisit_headers(revisit-bench bench)  # bench/route_descriptors.h
 # BM_PaperForward needs the trainer to write the paper's network; without it, it is left out.
 if(REVISIT_BUILD_TRAINER)
   target_link_libraries(revisit-bench PRIVATE revisit::train)
@@ -15,6 +16,7 @@ target_link_libraries(revisit-load PRIVATE revisit::client CLI11::CLI11)
 # revisit-index-bench: one map's index at a million places (search, recall, save/load, start-up).
 add_executable(revisit-index-bench index_scale.cc)
 target_link_libraries(revisit-index-bench PRIVATE revisit::server CLI11::CLI11 fmt::fmt)
+revisit_headers(revisit-index-bench bench)  # bench/route_descriptors.h
 
 # revisit-replica-bench: two replicas on one PostgreSQL database (propagation delay, queries/s
 # and uploads/s through one and two replicas, side by side).

@@ -1,11 +1,13 @@
 # The client library: small public header (revisit_client.h), links only proto, Boost and OpenSSL (TLS).
 add_library(revisit_client revisit_client.cc)
 add_library(revisit::client ALIAS revisit_client)
-target_include_directories(revisit_client PUBLIC $<BUILD_INTERFACE:${PROJECT_SOURCE_DIR}>
-                                                 $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}/revisit>)
+# raw_call.h (any request, as given) is for the client's own use; tests that need it say so.
+revisit_headers(revisit_client client INTERNAL raw_call.h)
+target_include_directories(revisit_client INTERFACE $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}/revisit>)
 set_target_properties(revisit_client PROPERTIES EXPORT_NAME client)
 target_link_libraries(revisit_client PUBLIC nlohmann_json::nlohmann_json PRIVATE revisit::proto Boost::boost OpenSSL::SSL OpenSSL::Crypto Threads::Threads)
 
 add_executable(revisit cli/main.cc cli/cli.cc cli/map_commands.cc cli/place_commands.cc cli/query_commands.cc
                        cli/admin_commands.cc)
 target_link_libraries(revisit PRIVATE revisit::client revisit::proto revisit::common CLI11::CLI11 OpenSSL::Crypto)
+revisit_headers(revisit client)  # its own client/cli/cli.h

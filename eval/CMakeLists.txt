@@ -2,7 +2,7 @@
 # on the client library (to score a running server end to end).
 add_library(revisit_eval metrics.cc methods.cc report.cc setup.cc)
 add_library(revisit::eval ALIAS revisit_eval)
-target_include_directories(revisit_eval PUBLIC ${PROJECT_SOURCE_DIR})
+revisit_headers(revisit_eval eval)
 target_link_libraries(revisit_eval PUBLIC revisit::inference revisit::dataset revisit::client Eigen3::Eigen fmt::fmt
                       PRIVATE revisit::index OpenSSL::Crypto)
 

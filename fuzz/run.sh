@@ -13,7 +13,14 @@ work="${2:-$root/build/fuzz}"
 command -v clang++ >/dev/null || { echo "fuzz: clang++ not found (apt-get install clang libclang-rt-14-dev)"; exit 77; }
 mkdir -p "$work/corpus"
 bin="$work/request_fuzzer"
-flags=(-std=c++17 -O1 -g -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=undefined -I"$root")
+# Include directories as the CMake build has them (cmake/RevisitHeaders.cmake): one link per folder
+# these programs are made of, never the repository root.
+for folder in proto inference tests; do
+  mkdir -p "$work/include/$folder"
+  ln -sfn "$root/$folder" "$work/include/$folder/$folder"
+done
+flags=(-std=c++17 -O1 -g -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=undefined
+       -I"$work/include/proto" -I"$work/include/inference")
 sources=("$root/fuzz/request_fuzzer.cc" "$root/proto/frame.cc" "$root/proto/messages.cc" "$root/inference/image_header.cc")
 if [ ! -x "$bin" ] || [ -n "$(find "${sources[@]}" "$root/proto"/*.h "$root/inference/image_header.h" -newer "$bin" 2>/dev/null)" ]; then
   echo "fuzz: building $bin" >&2
@@ -21,7 +28,8 @@ if [ ! -x "$bin" ] || [ -n "$(find "${sources[@]}" "$root/proto"/*.h "$root/infe
 fi
 if [ -z "$(ls -A "$work/corpus")" ]; then
   # Seeds: synthetic images and valid frames, made here (nothing is committed but the code).
-  g++ -std=c++17 -O1 -I"$root" "$root/fuzz/make_corpus.cc" "$root/proto/frame.cc" "$root/proto/messages.cc" \
+  g++ -std=c++17 -O1 -I"$work/include/proto" -I"$work/include/tests" \
+    "$root/fuzz/make_corpus.cc" "$root/proto/frame.cc" "$root/proto/messages.cc" \
     $(pkg-config --cflags --libs opencv4) -o "$work/make_corpus"
   "$work/make_corpus" "$work/corpus"
 fi

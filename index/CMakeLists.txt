@@ -1,5 +1,5 @@
 add_library(revisit_index place_index.cc rerank.cc sequence.cc)
 add_library(revisit::index ALIAS revisit_index)
-target_include_directories(revisit_index PUBLIC ${PROJECT_SOURCE_DIR})
+revisit_headers(revisit_index index)
 # FLANN's headers use lz4 but its CMake target does not carry it.
 target_link_libraries(revisit_index PUBLIC revisit::common flann::flann_cpp PkgConfig::LZ4 PRIVATE Eigen3::Eigen)

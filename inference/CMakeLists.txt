@@ -1,6 +1,6 @@
 add_library(revisit_inference model_spec.cc describer.cc batch_pool.cc image_header.cc)
 add_library(revisit::inference ALIAS revisit_inference)
-target_include_directories(revisit_inference PUBLIC ${PROJECT_SOURCE_DIR})
+revisit_headers(revisit_inference inference)
 target_link_libraries(revisit_inference PUBLIC ${OpenCV_LIBS} nlohmann_json::nlohmann_json Threads::Threads
                       PRIVATE revisit::common PkgConfig::JPEG PkgConfig::WEBP)
 # ONNX files read into plain structs (for XNNPACK and for the trainer's fine-tuned blocks).

@@ -1,6 +1,6 @@
 add_library(revisit_server map_registry.cc request_handler.cc connection.cc server.cc auth.cc http_endpoint.cc)
 add_library(revisit::server ALIAS revisit_server)
-target_include_directories(revisit_server PUBLIC ${PROJECT_SOURCE_DIR})
+revisit_headers(revisit_server server)
 target_link_libraries(revisit_server PUBLIC revisit::proto revisit::storage revisit::index revisit::inference revisit::common
                       Boost::boost OpenSSL::SSL OpenSSL::Crypto spdlog::spdlog Threads::Threads
                       PRIVATE tomlplusplus::tomlplusplus)

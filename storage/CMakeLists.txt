@@ -1,4 +1,4 @@
 add_library(revisit_storage database.cc sqlite_database.cc postgres_database.cc)
 add_library(revisit::storage ALIAS revisit_storage)
-target_include_directories(revisit_storage PUBLIC ${PROJECT_SOURCE_DIR})
+revisit_headers(revisit_storage storage INTERNAL place_query.h)
 target_link_libraries(revisit_storage PUBLIC revisit::common SQLite::SQLite3 Threads::Threads PRIVATE PostgreSQL::PostgreSQL)

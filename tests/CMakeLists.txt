@@ -2,7 +2,7 @@ include(GoogleTest)
 
 # One test binary per library, as STYLE.md asks.
 add_executable(common_test common_test.cc)
-target_link_libraries(common_test PRIVATE revisit::common GTest::gtest_main)
+target_link_libraries(common_test PRIVATE revisit::common revisit::test_support GTest::gtest_main)
 gtest_discover_tests(common_test)
 
 add_executable(proto_test proto_test.cc)
@@ -10,12 +10,12 @@ target_link_libraries(proto_test PRIVATE revisit::proto GTest::gtest_main)
 gtest_discover_tests(proto_test)
 
 add_executable(storage_test storage_test.cc)
-target_link_libraries(storage_test PRIVATE revisit::storage GTest::gtest_main)
+target_link_libraries(storage_test PRIVATE revisit::storage revisit::test_support GTest::gtest_main)
 gtest_discover_tests(storage_test)
 
 # The storage interface on SQLite and on PostgreSQL (REVISIT_TEST_POSTGRES, tests/pg_test_util.h).
 add_executable(storage_backends_test storage_backends_test.cc)
-target_link_libraries(storage_backends_test PRIVATE revisit::storage PostgreSQL::PostgreSQL GTest::gtest_main)
+target_link_libraries(storage_backends_test PRIVATE revisit::storage revisit::test_support PostgreSQL::PostgreSQL GTest::gtest_main)
 gtest_discover_tests(storage_backends_test PROPERTIES TIMEOUT 120)
 
 add_executable(index_test index_test.cc)
@@ -23,7 +23,8 @@ target_link_libraries(index_test PRIVATE revisit::index GTest::gtest_main)
 gtest_discover_tests(index_test)
 
 add_executable(server_test server_test.cc)
-target_link_libraries(server_test PRIVATE revisit::server revisit::client GTest::gtest_main)
+target_link_libraries(server_test PRIVATE revisit::server revisit::client revisit::test_support GTest::gtest_main)
+revisit_headers(server_test client)  # client/raw_call.h (internal): requests the typed calls never send
 target_compile_definitions(server_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}" REVISIT_CLI="$<TARGET_FILE:revisit>")
 add_dependencies(server_test revisit)
 # The tests brace-initialise option structs with their leading fields only.
@@ -32,31 +33,32 @@ gtest_discover_tests(server_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVE
 
 # Client failover between replicas: real servers in-process, stopped mid-run.
 add_executable(failover_test failover_test.cc)
-target_link_libraries(failover_test PRIVATE revisit::server revisit::client GTest::gtest_main)
+target_link_libraries(failover_test PRIVATE revisit::server revisit::client revisit::test_support GTest::gtest_main)
 target_compile_definitions(failover_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 gtest_discover_tests(failover_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
 
 # Replicas on one PostgreSQL database (REVISIT_TEST_POSTGRES): real servers in-process.
 add_executable(replica_test replica_test.cc)
-target_link_libraries(replica_test PRIVATE revisit::server revisit::client PostgreSQL::PostgreSQL GTest::gtest_main)
+target_link_libraries(replica_test PRIVATE revisit::server revisit::client revisit::test_support PostgreSQL::PostgreSQL GTest::gtest_main)
 target_compile_definitions(replica_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 target_compile_options(replica_test PRIVATE -Wno-missing-field-initializers)  # QueryOptions{k}
 gtest_discover_tests(replica_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
 
 add_executable(hardening_test hardening_test.cc)
-target_link_libraries(hardening_test PRIVATE revisit::server revisit::client GTest::gtest_main)
+target_link_libraries(hardening_test PRIVATE revisit::server revisit::client revisit::test_support GTest::gtest_main)
+revisit_headers(hardening_test client)  # client/raw_call.h (internal): requests the typed calls never send
 target_compile_definitions(hardening_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 target_compile_options(hardening_test PRIVATE -Wno-missing-field-initializers)
 gtest_discover_tests(hardening_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
 
 if(REVISIT_BUILD_TRAINER)
   add_executable(train_test train_test.cc)
-  target_link_libraries(train_test PRIVATE revisit::train GTest::gtest_main)
+  target_link_libraries(train_test PRIVATE revisit::train revisit::test_support GTest::gtest_main)
   gtest_discover_tests(train_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60)
 endif()
 
 add_executable(eval_test eval_test.cc)
-target_link_libraries(eval_test PRIVATE revisit::eval revisit::server revisit::client GTest::gtest_main)
+target_link_libraries(eval_test PRIVATE revisit::eval revisit::server revisit::client revisit::test_support GTest::gtest_main)
 target_compile_definitions(eval_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 gtest_discover_tests(eval_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
 
@@ -70,7 +72,7 @@ set_tests_properties(eval_quality_gate PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 60
 # PRAGMA integrity_check, the index agrees with the database (tests/crash_test.cc). ctest runs 4
 # trials; `build/tests/revisit-crash-test build/server/revisitd models/default.onnx 20` runs more.
 add_executable(revisit-crash-test crash_test.cc)
-target_link_libraries(revisit-crash-test PRIVATE revisit::client SQLite::SQLite3 ${OpenCV_LIBS})
+target_link_libraries(revisit-crash-test PRIVATE revisit::client revisit::test_support SQLite::SQLite3 ${OpenCV_LIBS})
 add_test(NAME crash_kill9_during_uploads
          COMMAND revisit-crash-test $<TARGET_FILE:revisitd> ${PROJECT_SOURCE_DIR}/models/default.onnx 4)
 set_tests_properties(crash_kill9_during_uploads PROPERTIES TIMEOUT 300)
@@ -92,7 +94,7 @@ set_tests_properties(install_and_link_client PROPERTIES TIMEOUT 300)
 # The XNNPACK engine against OpenCV dnn (needs the fast path, and libonnx to write test graphs).
 if(REVISIT_HAVE_XNNPACK)
   add_executable(inference_test inference_test.cc)
-  target_link_libraries(inference_test PRIVATE revisit::inference onnx_proto ${Protobuf_LIBRARIES} GTest::gtest_main)
+  target_link_libraries(inference_test PRIVATE revisit::inference revisit::test_support onnx_proto ${Protobuf_LIBRARIES} GTest::gtest_main)
   target_compile_definitions(inference_test PRIVATE ONNX_NAMESPACE=onnx ONNX_ML=1)
   gtest_discover_tests(inference_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60)
 endif()

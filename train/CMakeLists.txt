@@ -1,7 +1,7 @@
 add_library(revisit_train architecture.cc net.cc onnx_export.cc dataset.cc augment.cc trainer.cc frozen_trunk.cc onnx_blocks.cc
                           modes.cc)
 add_library(revisit::train ALIAS revisit_train)
-target_include_directories(revisit_train PUBLIC ${PROJECT_SOURCE_DIR})
+revisit_headers(revisit_train train)
 target_link_libraries(revisit_train PUBLIC revisit::inference revisit::dataset ${TORCH_LIBRARIES} onnx_proto ${Protobuf_LIBRARIES})
 target_compile_definitions(revisit_train PUBLIC ONNX_NAMESPACE=onnx ONNX_ML=1)
 
