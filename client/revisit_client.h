@@ -123,7 +123,7 @@ struct IndexInfo {
   int trees = 0;       // trees in the forest
   int checks = 0;      // leaves searched per query; -1 = exact search
   int64_t points = 0;  // descriptors in the index
-  // "empty", "loaded" (from its saved form), "rebuilt (<why>)" or "not loaded: model mismatch"
+  // "empty", "built from uploads", "loaded" (from its saved form), "rebuilt (<why>)" or "not loaded: model mismatch"
   std::string state;
   bool unsaved_changes = false;  // changed since it was last saved
 };

@@ -41,7 +41,10 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
         p::ParseMapRequest(*header, &map, &error);
         p::ParseDeletePlaces(*header, &del, &error);
         p::ParseUpload(*header, limits, &upload, &error);
-        p::ParseQuery(*header, r.frame.body, limits, &query, &error);
+        p::ParseQuery(*header, limits, &query, &error);
+        std::vector<float> descriptor;
+        p::ParseDescriptorBody(r.frame.body, &descriptor, &error);
+        p::ParseCreateMap(*header, &map, &error);
         if (p::ParseQuerySequence(*header, r.frame.body, limits, &sequence, &error)) {
           size_t covered = 0;  // a parsed sequence's frames cover the body exactly
           for (const auto& f : sequence.frames) covered += f.size;

@@ -88,7 +88,13 @@ bool ParseFilters(const nlohmann::json& h, PlaceFilters* f, Error* error) {
   if (auto it = h.find("time"); it != h.end() && !it->is_null()) {
     if (!it->is_object())
       return BadRequest(error, "field 'time' must be {from, to} (Unix seconds; either may be left out)");
-    if (!Optional(*it, "from", &f->time_from, error) || !Optional(*it, "to", &f->time_to, error)) return false;
+    // A bound given must be a number (null is not "no bound": leave the key out).
+    for (auto [key, bound] : {std::pair{"from", &f->time_from}, std::pair{"to", &f->time_to}}) {
+      if (!it->contains(key)) continue;
+      double v = 0;
+      if (!Required(*it, key, &v, error)) return false;
+      *bound = v;
+    }
   }
   return true;
 }
@@ -117,10 +123,21 @@ bool ParseDescriptor(const std::string& bytes, const std::string& where, bool al
 }  // namespace
 
 bool ParseHello(const nlohmann::json& h, HelloRequest* out, Error* error) {
-  return Optional(h, "protocol", &out->protocol, error) && Optional(h, "token", &out->token, error);
+  if (!Optional(h, "protocol", &out->protocol, error)) return false;
+  if (out->protocol != kVersion) {
+    *error = {errc::kUnsupportedProtocol, "protocol " + std::to_string(out->protocol) +
+                                              " is not supported; this server speaks protocol " +
+                                              std::to_string(kVersion)};
+    return false;
+  }
+  return Optional(h, "token", &out->token, error);
 }
 
 bool ParseMapRequest(const nlohmann::json& h, MapRequest* out, Error* error) {
+  return Required(h, "map", &out->map, error);
+}
+
+bool ParseCreateMap(const nlohmann::json& h, MapRequest* out, Error* error) {
   return Required(h, "map", &out->map, error) && Optional(h, "keep_images", &out->keep_images, error);
 }
 
@@ -153,8 +170,7 @@ bool ParseUpload(const nlohmann::json& h, const RequestLimits& limits, UploadReq
   return true;
 }
 
-bool ParseQuery(const nlohmann::json& h, const std::string& body, const RequestLimits& limits, QueryRequest* out,
-                Error* error) {
+bool ParseQuery(const nlohmann::json& h, const RequestLimits& limits, QueryRequest* out, Error* error) {
   if (!Required(h, "map", &out->map, error) || !Optional(h, "k", &out->k, error) ||
       !ParseFilters(h, &out->filters, error) || !Optional(h, "max_distance", &out->max_distance, error) ||
       !Optional(h, "descriptor", &out->by_descriptor, error) || !Optional(h, "rerank", &out->rerank, error) ||
@@ -164,7 +180,11 @@ bool ParseQuery(const nlohmann::json& h, const std::string& body, const RequestL
   if (out->shortlist && (*out->shortlist < 1 || *out->shortlist > limits.max_k))
     return BadRequest(error, "shortlist must be between 1 and " + std::to_string(limits.max_k));
   if (out->max_distance && *out->max_distance > 1e30) out->max_distance.reset();  // farther than any distance
-  return !out->by_descriptor || ParseDescriptor(body, "", true, &out->descriptor, error);
+  return true;
+}
+
+bool ParseDescriptorBody(const std::string& body, std::vector<float>* out, Error* error) {
+  return ParseDescriptor(body, "", true, out, error);
 }
 
 bool ParseQuerySequence(const nlohmann::json& h, const std::string& body, const RequestLimits& limits,

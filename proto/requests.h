@@ -52,7 +52,7 @@ struct HelloRequest {
 // create_map, delete_map, map_info, redescribe_map: a map's name (checked by the registry).
 struct MapRequest {
   std::string map;
-  bool keep_images = false;  // create_map only
+  bool keep_images = false;  // create_map only (ParseCreateMap)
 };
 
 struct DeletePlacesRequest {
@@ -75,9 +75,8 @@ struct QueryRequest {
   PlaceFilters filters;
   std::optional<double> max_distance;  // none (or beyond 1e30): no cut-off
   bool rerank = true;
-  std::optional<int> shortlist;   // 1 .. max_k; none: the server's
-  bool by_descriptor = false;     // the body is a descriptor, not an image
-  std::vector<float> descriptor;  // by_descriptor: the body, decoded and finite
+  std::optional<int> shortlist;  // 1 .. max_k; none: the server's
+  bool by_descriptor = false;    // the body is a descriptor (ParseDescriptorBody), not an image
 };
 
 // One frame of a query_sequence body: an encoded image, or a descriptor returned earlier.
@@ -95,12 +94,17 @@ struct QuerySequenceRequest {
   std::vector<SequenceFrame> frames;              // 1 .. max_sequence, oldest first, covering the body
 };
 
+// unsupported_protocol when the client speaks another protocol than kVersion.
 bool ParseHello(const nlohmann::json& header, HelloRequest* out, Error* error);
 bool ParseMapRequest(const nlohmann::json& header, MapRequest* out, Error* error);
+bool ParseCreateMap(const nlohmann::json& header, MapRequest* out, Error* error);
 bool ParseDeletePlaces(const nlohmann::json& header, DeletePlacesRequest* out, Error* error);
 bool ParseUpload(const nlohmann::json& header, const RequestLimits& limits, UploadRequest* out, Error* error);
-bool ParseQuery(const nlohmann::json& header, const std::string& body, const RequestLimits& limits, QueryRequest* out,
-                Error* error);
+// The body is not read: a query by descriptor decodes it with ParseDescriptorBody (after the
+// server has checked the map, so that an unknown map is reported first).
+bool ParseQuery(const nlohmann::json& header, const RequestLimits& limits, QueryRequest* out, Error* error);
+// A query's descriptor body: float32 values, all finite (bad_descriptor otherwise).
+bool ParseDescriptorBody(const std::string& body, std::vector<float>* out, Error* error);
 bool ParseQuerySequence(const nlohmann::json& header, const std::string& body, const RequestLimits& limits,
                         QuerySequenceRequest* out, Error* error);
 

@@ -510,13 +510,14 @@ bool Map::SaveIndex() {
   return true;
 }
 
-Status Map::BeginRedescribe(int64_t* total) {
+Status Map::BeginRedescribe(int64_t* total, const std::atomic<bool>& stop) {
   if (!keep_images_)
     return Status::Error(StatusCode::kInvalidArgument, "map '" + name_ +
                                                            "' was not created with keep_images, so its images are "
                                                            "gone; re-upload its folders into a new map");
   if (compatible_)
     return Status::Error(StatusCode::kInvalidArgument, "map '" + name_ + "' is already described by the running model");
+  if (stop) return Status::Error(StatusCode::kCancelled, "server is shutting down");
   if (redescribing_.exchange(true))
     return Status::Error(StatusCode::kInvalidArgument,
                          "map '" + name_ + "' is being re-described already (see map_info)");
@@ -538,7 +539,7 @@ Status Map::BeginRedescribe(int64_t* total) {
   return Status::Ok();
 }
 
-void Map::RunRedescribe(const DescribeFn& describe, const std::atomic<bool>& stop) {
+bool Map::RunRedescribe(const DescribeFn& describe, const std::atomic<bool>& stop) {
   const MapContext& ctx = *ctx_;
   auto finish = [&](const std::string& state) {
     {
@@ -546,7 +547,8 @@ void Map::RunRedescribe(const DescribeFn& describe, const std::atomic<bool>& sto
       redescribe_state_ = state;
     }
     redescribing_ = false;
-    ctx.log(state == "done" ? LogLevel::kInfo : LogLevel::kWarning, "map '" + name_ + "': re-describe " + state);
+    ctx.log(LogLevel::kWarning, "map '" + name_ + "': re-describe " + state);
+    return false;
   };
   const int dim = ctx.dim;
   std::vector<int64_t> ids;
@@ -616,6 +618,7 @@ void Map::RunRedescribe(const DescribeFn& describe, const std::atomic<bool>& sto
   redescribing_ = false;
   ctx.log(LogLevel::kInfo, "map '" + name_ + "': re-described " + std::to_string(keep_ids.size()) +
                                " places; it is served by the running model now");
+  return true;
 }
 
 Map::Summary Map::Summarize() const {

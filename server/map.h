@@ -178,8 +178,10 @@ class Map {
   // number of images. Run does the work (on a job's own thread).
   using DescribeFn = std::function<bool(const std::string& image, std::vector<float>* out, std::vector<float>* rerank,
                                         std::string* why)>;
-  Status BeginRedescribe(int64_t* total);
-  void RunRedescribe(const DescribeFn& describe, const std::atomic<bool>& stop);
+  // `stop` already set: kCancelled (after the checks above).
+  Status BeginRedescribe(int64_t* total, const std::atomic<bool>& stop);
+  // True when it switched the map to the running model.
+  bool RunRedescribe(const DescribeFn& describe, const std::atomic<bool>& stop);
 
   struct Summary {
     std::string name;

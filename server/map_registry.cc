@@ -247,13 +247,11 @@ Status MapRegistry::Redescribe(const std::string& map, DescribeFn describe, int6
   std::shared_ptr<Map> m;
   Status s = Find(map, false, &m);
   if (!s.ok) return s;
-  if (stopping_jobs_) return Status::Error(StatusCode::kCancelled, "server is shutting down");
-  s = m->BeginRedescribe(total);
+  s = m->BeginRedescribe(total, stopping_jobs_);
   if (!s.ok) return s;
   std::lock_guard<std::mutex> lock(jobs_mu_);
   jobs_.emplace_back([this, m, describe = std::move(describe)] {
-    m->RunRedescribe(describe, stopping_jobs_);
-    CatchUp();  // the change it logged (the switch already made here)
+    if (m->RunRedescribe(describe, stopping_jobs_)) CatchUp();  // the change it logged (the switch made here)
   });
   return Status::Ok();
 }

@@ -123,17 +123,17 @@ void RequestHandler::Dispatch(Frame request, Session* session, Call& call) {
   auto body = [&] { return std::make_shared<const std::string>(std::move(request.body)); };
   switch (static_cast<MessageType>(request.type)) {
     case MessageType::kHello: return HandleHello(call, h, session);
-    case MessageType::kCreateMap: return HandleCreateMap(std::move(call), h);
-    case MessageType::kListMaps: return HandleListMaps(std::move(call), session->principal);
-    case MessageType::kMapInfo: return HandleMapInfo(std::move(call), h);
-    case MessageType::kDeleteMap: return HandleDeleteMap(std::move(call), h);
-    case MessageType::kUpload: return HandleUpload(std::move(call), h, body());
-    case MessageType::kQuery: return HandleQuery(std::move(call), h, body());
-    case MessageType::kDescribe: return HandleDescribe(std::move(call), body());
+    case MessageType::kCreateMap: return HandleCreateMap(call, h);
+    case MessageType::kListMaps: return HandleListMaps(call, session->principal);
+    case MessageType::kMapInfo: return HandleMapInfo(call, h);
+    case MessageType::kDeleteMap: return HandleDeleteMap(call, h);
+    case MessageType::kUpload: return HandleUpload(call, h, body());
+    case MessageType::kQuery: return HandleQuery(call, h, body());
+    case MessageType::kDescribe: return HandleDescribe(call, body());
     case MessageType::kStats: return HandleStats(call);
-    case MessageType::kDeletePlaces: return HandleDeletePlaces(std::move(call), h);
-    case MessageType::kQuerySequence: return HandleQuerySequence(std::move(call), h, body());
-    case MessageType::kRedescribeMap: return HandleRedescribeMap(std::move(call), h);
+    case MessageType::kDeletePlaces: return HandleDeletePlaces(call, h);
+    case MessageType::kQuerySequence: return HandleQuerySequence(call, h, body());
+    case MessageType::kRedescribeMap: return HandleRedescribeMap(call, h);
     case MessageType::kError: break;
   }
   char hex[8];
@@ -234,10 +234,6 @@ void RequestHandler::HandleHello(Call& call, const nlohmann::json& h, Session* s
   proto::HelloRequest req;
   proto::Error error;
   if (!proto::ParseHello(h, &req, &error)) return Fail(call, error);
-  if (req.protocol != proto::kVersion)
-    return Fail(call, errc::kUnsupportedProtocol,
-                "protocol " + std::to_string(req.protocol) + " is not supported; this server speaks protocol " +
-                    std::to_string(proto::kVersion));
   std::shared_ptr<const AuthTable> table;
   {
     std::lock_guard<std::mutex> lock(auth_mu_);
@@ -271,10 +267,10 @@ void RequestHandler::HandleHello(Call& call, const nlohmann::json& h, Session* s
                   {"input_height", spec.input_height}}}});
 }
 
-void RequestHandler::HandleCreateMap(Call call, const nlohmann::json& h) {
+void RequestHandler::HandleCreateMap(Call& call, const nlohmann::json& h) {
   proto::MapRequest req;
   proto::Error error;
-  if (!proto::ParseMapRequest(h, &req, &error)) return Fail(call, error);
+  if (!proto::ParseCreateMap(h, &req, &error)) return Fail(call, error);
   OnWorkPool(std::move(call), [this, req](Call& call) {
     if (const Status s = registry_->Create(req.map, req.keep_images); !s.ok) return Fail(call, s);
     spdlog::info("map '{}' created (token {})", req.map, call.who);
@@ -282,7 +278,7 @@ void RequestHandler::HandleCreateMap(Call call, const nlohmann::json& h) {
   });
 }
 
-void RequestHandler::HandleDeleteMap(Call call, const nlohmann::json& h) {
+void RequestHandler::HandleDeleteMap(Call& call, const nlohmann::json& h) {
   proto::MapRequest req;
   proto::Error error;
   if (!proto::ParseMapRequest(h, &req, &error)) return Fail(call, error);
@@ -293,7 +289,7 @@ void RequestHandler::HandleDeleteMap(Call call, const nlohmann::json& h) {
   });
 }
 
-void RequestHandler::HandleMapInfo(Call call, const nlohmann::json& h) {
+void RequestHandler::HandleMapInfo(Call& call, const nlohmann::json& h) {
   proto::MapRequest req;
   proto::Error error;
   if (!proto::ParseMapRequest(h, &req, &error)) return Fail(call, error);
@@ -304,7 +300,7 @@ void RequestHandler::HandleMapInfo(Call call, const nlohmann::json& h) {
   });
 }
 
-void RequestHandler::HandleRedescribeMap(Call call, const nlohmann::json& h) {
+void RequestHandler::HandleRedescribeMap(Call& call, const nlohmann::json& h) {
   proto::MapRequest req;
   proto::Error error;
   if (!proto::ParseMapRequest(h, &req, &error)) return Fail(call, error);
@@ -322,7 +318,7 @@ void RequestHandler::HandleRedescribeMap(Call call, const nlohmann::json& h) {
   });
 }
 
-void RequestHandler::HandleListMaps(Call call, std::shared_ptr<const Principal> principal) {
+void RequestHandler::HandleListMaps(Call& call, std::shared_ptr<const Principal> principal) {
   OnWorkPool(std::move(call), [this, principal](Call& call) {
     nlohmann::json maps = nlohmann::json::array();
     for (const auto& m : registry_->Summaries())
@@ -335,7 +331,7 @@ void RequestHandler::HandleListMaps(Call call, std::shared_ptr<const Principal> 
 
 void RequestHandler::HandleStats(Call& call) { Answer(call, Stats()); }
 
-void RequestHandler::HandleDeletePlaces(Call call, const nlohmann::json& h) {
+void RequestHandler::HandleDeletePlaces(Call& call, const nlohmann::json& h) {
   proto::DeletePlacesRequest req;
   proto::Error error;
   if (!proto::ParseDeletePlaces(h, &req, &error)) return Fail(call, error);
@@ -349,7 +345,7 @@ void RequestHandler::HandleDeletePlaces(Call call, const nlohmann::json& h) {
   });
 }
 
-void RequestHandler::HandleUpload(Call call, const nlohmann::json& h, Body body) {
+void RequestHandler::HandleUpload(Call& call, const nlohmann::json& h, Body body) {
   // Parse.
   proto::UploadRequest req;
   proto::Error error;
@@ -373,24 +369,24 @@ void RequestHandler::HandleUpload(Call call, const nlohmann::json& h, Body body)
   if (const Status s = registry_->CheckRetry(req.map, place, &stored, &duplicate); !s.ok) return Fail(call, s);
   if (duplicate) return respond(call, stored, true);
   // Describe, then store (with the image itself where the map keeps images) and reply.
-  const bool keep_image = registry_->KeepsImages(req.map);
-  DescribeImages(
-      std::move(call), body, {{0, body->size()}},
-      [this, map = req.map, place, respond, body, keep_image](std::vector<inference::Description> d, Call& call) {
-        storage::PlaceRow stored;
-        bool duplicate = false;
-        const Status s = registry_->AddPlace(map, place, d.front().descriptor, &stored, &duplicate,
-                                             keep_image ? body.get() : nullptr, &d.front().rerank);
-        if (!s.ok) return Fail(call, s);
-        respond(call, stored, duplicate);
-      });
+  // Only such a map holds on to the bytes until the place is stored.
+  const Body image = registry_->KeepsImages(req.map) ? body : nullptr;
+  DescribeImages(std::move(call), body, {{0, body->size()}},
+                 [this, map = req.map, place, respond, image](std::vector<inference::Description> d, Call& call) {
+                   storage::PlaceRow stored;
+                   bool duplicate = false;
+                   const Status s = registry_->AddPlace(map, place, d.front().descriptor, &stored, &duplicate,
+                                                        image.get(), &d.front().rerank);
+                   if (!s.ok) return Fail(call, s);
+                   respond(call, stored, duplicate);
+                 });
 }
 
-void RequestHandler::HandleQuery(Call call, const nlohmann::json& h, Body body) {
+void RequestHandler::HandleQuery(Call& call, const nlohmann::json& h, Body body) {
   // Parse and check.
   proto::QueryRequest req;
   proto::Error error;
-  if (!proto::ParseQuery(h, *body, limits_, &req, &error)) return Fail(call, error);
+  if (!proto::ParseQuery(h, limits_, &req, &error)) return Fail(call, error);
   QuerySpec spec;
   spec.k = req.k;
   SetFilters(req.filters, &spec);
@@ -414,22 +410,25 @@ void RequestHandler::HandleQuery(Call call, const nlohmann::json& h, Body body) 
     Answer(call, {{"map", map}, {"reranked", reranked}, {"candidates", cands}});
   };
   // Describe: the body is the descriptor itself, or an image for the network.
-  if (req.by_descriptor)
-    return OnWorkPool(std::move(call), [d = std::move(req.descriptor), search](Call& call) mutable {
+  if (req.by_descriptor) {
+    std::vector<float> d;
+    if (!proto::ParseDescriptorBody(*body, &d, &error)) return Fail(call, error);
+    return OnWorkPool(std::move(call), [d = std::move(d), search](Call& call) mutable {
       search(inference::Description{std::move(d), {}}, call);
     });
+  }
   DescribeImages(std::move(call), body, {{0, body->size()}},
                  [search](std::vector<inference::Description> d, Call& call) { search(std::move(d.front()), call); });
 }
 
-void RequestHandler::HandleDescribe(Call call, Body body) {
+void RequestHandler::HandleDescribe(Call& call, Body body) {
   DescribeImages(std::move(call), body, {{0, body->size()}}, [this](std::vector<inference::Description> d, Call& call) {
     const int dim = static_cast<int>(d.front().descriptor.size());
     Answer(call, {{"dim", dim}}, proto::EncodeDescriptor(d.front().descriptor));
   });
 }
 
-void RequestHandler::HandleQuerySequence(Call call, const nlohmann::json& h, Body body) {
+void RequestHandler::HandleQuerySequence(Call& call, const nlohmann::json& h, Body body) {
   // Parse and check.
   proto::QuerySequenceRequest req;
   proto::Error error;

@@ -89,19 +89,21 @@ class RequestHandler {
   void Fail(Call& call, const proto::Error& error) { Fail(call, error.code, error.message); }
   void Fail(Call& call, const Status& status);
 
-  // One function per message: parse (proto/requests.h), check, describe, search, reply.
+  // One function per message: parse (proto/requests.h), check, describe, search, reply. Each
+  // answers `call`, or moves it on to the work pool where it is answered (so that an exception
+  // before the hand-off is still answered by Handle).
   void HandleHello(Call& call, const nlohmann::json& header, Session* session);
-  void HandleCreateMap(Call call, const nlohmann::json& header);
-  void HandleDeleteMap(Call call, const nlohmann::json& header);
-  void HandleMapInfo(Call call, const nlohmann::json& header);
-  void HandleRedescribeMap(Call call, const nlohmann::json& header);
-  void HandleListMaps(Call call, std::shared_ptr<const Principal> principal);
+  void HandleCreateMap(Call& call, const nlohmann::json& header);
+  void HandleDeleteMap(Call& call, const nlohmann::json& header);
+  void HandleMapInfo(Call& call, const nlohmann::json& header);
+  void HandleRedescribeMap(Call& call, const nlohmann::json& header);
+  void HandleListMaps(Call& call, std::shared_ptr<const Principal> principal);
   void HandleStats(Call& call);
-  void HandleDeletePlaces(Call call, const nlohmann::json& header);
-  void HandleUpload(Call call, const nlohmann::json& header, Body body);
-  void HandleQuery(Call call, const nlohmann::json& header, Body body);
-  void HandleDescribe(Call call, Body body);
-  void HandleQuerySequence(Call call, const nlohmann::json& header, Body body);
+  void HandleDeletePlaces(Call& call, const nlohmann::json& header);
+  void HandleUpload(Call& call, const nlohmann::json& header, Body body);
+  void HandleQuery(Call& call, const nlohmann::json& header, Body body);
+  void HandleDescribe(Call& call, Body body);
+  void HandleQuerySequence(Call& call, const nlohmann::json& header, Body body);
 
   // Runs `task` on the work pool; an exception it throws answers the request with `internal`
   // (unless it was answered already).

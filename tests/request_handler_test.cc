@@ -270,6 +270,8 @@ TEST_F(HandlerTest, each_failure_is_answered_with_its_code_and_counted_where_it_
   EXPECT_EQ(ErrorCode(Send(MessageType::kQuery, R"({"map":"m","descriptor":true})", std::string(12, '\0'))),
             "bad_descriptor");  // 3 floats where the map holds 128
   EXPECT_EQ(ErrorCode(Send(MessageType::kQuery, R"({"map":"m","descriptor":true})", "abc")), "bad_descriptor");
+  // The map is checked before the body: an unknown map is reported as such.
+  EXPECT_EQ(ErrorCode(Send(MessageType::kQuery, R"({"map":"nope","descriptor":true})", "abc")), "unknown_map");
   EXPECT_EQ(ErrorCode(Send(MessageType::kUpload, R"({"map":"m","traversal":"bad name"})", "x")), "bad_request");
   EXPECT_EQ(ErrorCode(Send(MessageType::kDeletePlaces, R"({"map":"m","traversal":"t"})")), "unknown_place");
   EXPECT_EQ(ErrorCode(Send(MessageType::kCreateMap, R"({"map":"m"})")), "map_exists");
@@ -279,14 +281,14 @@ TEST_F(HandlerTest, each_failure_is_answered_with_its_code_and_counted_where_it_
   ASSERT_TRUE(IsResponse(stats, MessageType::kStats));
   const auto errors = Header(stats)["errors"];
   EXPECT_EQ(errors["bad_request"], 3);
-  EXPECT_EQ(errors["unknown_map"], 1);
+  EXPECT_EQ(errors["unknown_map"], 2);
   EXPECT_EQ(errors["bad_image"], 1);
   EXPECT_EQ(errors["bad_descriptor"], 2);
   EXPECT_EQ(errors["unknown_place"], 1);
   EXPECT_EQ(errors["map_exists"], 1);
   EXPECT_EQ(errors["unsupported_protocol"], 1);
   EXPECT_EQ(errors["unknown_message"], 1);
-  EXPECT_EQ(Header(stats)["requests"]["query"], 6);
+  EXPECT_EQ(Header(stats)["requests"]["query"], 7);
   // Nothing was stored by any of them.
   EXPECT_EQ(Header(Send(MessageType::kMapInfo, R"({"map":"m"})"))["places"], 0);
 }
@@ -324,14 +326,14 @@ TEST(RequestParsers, name_the_field_that_is_wrong) {
   using namespace revisit::proto;
   Error e;
   QueryRequest q;
-  EXPECT_FALSE(ParseQuery(nlohmann::json::object(), "", {}, &q, &e));
+  EXPECT_FALSE(ParseQuery(nlohmann::json::object(), {}, &q, &e));
   EXPECT_EQ(e.code, errc::kBadRequest);
   EXPECT_EQ(e.message, "missing field 'map'");
   q = {};
-  EXPECT_FALSE(ParseQuery({{"map", "m"}, {"k", 2.5}}, "", {}, &q, &e));
+  EXPECT_FALSE(ParseQuery({{"map", "m"}, {"k", 2.5}}, {}, &q, &e));
   EXPECT_EQ(e.message, "field 'k' must be an integer");
   q = {};
-  EXPECT_FALSE(ParseQuery({{"map", "m"}, {"k", 11}}, "", RequestLimits{10, 32, 4096}, &q, &e));
+  EXPECT_FALSE(ParseQuery({{"map", "m"}, {"k", 11}}, RequestLimits{10, 32, 4096}, &q, &e));
   EXPECT_EQ(e.message, "k must be between 1 and 10");
   q = {};
   ASSERT_TRUE(ParseQuery({{"map", "m"},
@@ -341,7 +343,7 @@ TEST(RequestParsers, name_the_field_that_is_wrong) {
                           {"traversals", {"a"}},
                           {"near", {{"lat", 50}, {"lon", 4}, {"radius", 10}}},
                           {"time", {{"to", 7}}}},
-                         "", {}, &q, &e))
+                         {}, &q, &e))
       << e.message;
   EXPECT_EQ(q.k, 5);
   EXPECT_FALSE(q.max_distance);  // beyond any distance: no cut-off
@@ -352,7 +354,16 @@ TEST(RequestParsers, name_the_field_that_is_wrong) {
   EXPECT_FALSE(q.filters.time_from);
   EXPECT_EQ(q.filters.time_to, 7);
   q = {};
-  EXPECT_FALSE(ParseQuery({{"map", "m"}, {"near", {{"lat", 91}, {"lon", 0}, {"radius", 1}}}}, "", {}, &q, &e));
+  EXPECT_FALSE(ParseQuery({{"map", "m"}, {"near", {{"lat", 91}, {"lon", 0}, {"radius", 1}}}}, {}, &q, &e));
+  q = {};
+  EXPECT_FALSE(ParseQuery({{"map", "m"}, {"time", {{"from", nullptr}}}}, {}, &q, &e));  // a bound given is a number
+  EXPECT_EQ(e.message, "field 'from' must be a finite number");
+  std::vector<float> d;
+  EXPECT_FALSE(ParseDescriptorBody("abcde", &d, &e));
+  EXPECT_EQ(e.code, errc::kBadDescriptor);
+  HelloRequest hello;
+  EXPECT_FALSE(ParseHello({{"protocol", 2}, {"token", 5}}, &hello, &e));  // the protocol is checked first
+  EXPECT_EQ(e.code, errc::kUnsupportedProtocol);
 
   UploadRequest u;
   EXPECT_FALSE(ParseUpload({{"map", "m"}, {"traversal", "t"}, {"seq", -1}}, {}, &u, &e));

@@ -984,7 +984,11 @@ TEST_F(ServerTest, hello_map_info_and_stats_carry_every_field_the_server_sends) 
   EXPECT_GT(stats.uptime_s, 0);
   EXPECT_GE(stats.connections.open, 1);
   EXPECT_GE(stats.connections.total, 2);  // this one and the CLI's
-  EXPECT_EQ(stats.inflight, 0);
+  // Not counting this request. The CLI's request answered just before may still be counted: the
+  // server counts a request out after it has handed the reply to its connection, which the CLI
+  // can read first.
+  EXPECT_GE(stats.inflight, 0);
+  EXPECT_LE(stats.inflight, 1);
   ASSERT_TRUE(stats.rss_bytes.has_value());  // Linux: from /proc
   EXPECT_GT(*stats.rss_bytes, 1 << 20);
   EXPECT_EQ(stats.inference.images, 7);
