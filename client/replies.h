@@ -3,6 +3,8 @@
 // of another type; fields it does not know are ignored.
 #pragma once
 
+#include <vector>
+
 #include <nlohmann/json.hpp>
 
 #include "client/revisit_client.h"
@@ -12,5 +14,7 @@ namespace revisit::client {
 ServerHello ParseHello(const nlohmann::json& reply);
 MapDetails ParseMapInfo(const nlohmann::json& reply);
 ServerStats ParseStats(const nlohmann::json& reply);
+UploadedPlace ParseUploaded(const nlohmann::json& reply);
+std::vector<MapListing> ParseMapList(const nlohmann::json& reply);
 
 }  // namespace revisit::client

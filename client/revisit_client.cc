@@ -275,14 +275,6 @@ nlohmann::json UploadHeader(const std::string& map, const PlaceUpload& p) {
   return h;
 }
 
-UploadedPlace UploadedPlaceOf(const nlohmann::json& h) {
-  UploadedPlace r;
-  r.place_id = h.value("place_id", int64_t(0));
-  r.seq = h.value("seq", int64_t(0));
-  r.duplicate = h.value("duplicate", false);
-  return r;
-}
-
 // Whether a request that may have reached the server may be sent again (to it or a replica):
 // reads, and uploads with a seq (a repeat is recognised as a duplicate).
 bool Resendable(uint8_t type, const nlohmann::json& header) {
@@ -386,6 +378,18 @@ class Fields {
 };
 
 }  // namespace
+
+UploadedPlace ParseUploaded(const nlohmann::json& reply) {
+  const Fields f(reply, "upload");
+  return {f.Int("place_id"), f.Int("seq"), f.Bool("duplicate")};
+}
+
+std::vector<MapListing> ParseMapList(const nlohmann::json& reply) {
+  std::vector<MapListing> out;
+  for (const auto& m : Fields(reply, "list_maps").Objects("maps"))
+    out.push_back({m.String("name"), m.Int("places"), m.Int("traversals"), m.Bool("model_compatible")});
+  return out;
+}
 
 ServerHello ParseHello(const nlohmann::json& reply) {
   const Fields f(reply, "hello");
@@ -626,12 +630,7 @@ int64_t Client::RedescribeMap(const std::string& map) {
 }
 void Client::DeleteMap(const std::string& map) { Call(uint8_t(MessageType::kDeleteMap), {{"map", map}}); }
 std::vector<MapListing> Client::ListMaps() {
-  std::vector<MapListing> out;
-  for (const auto& m :
-       Call(uint8_t(MessageType::kListMaps), nlohmann::json::object()).first.value("maps", nlohmann::json::array()))
-    out.push_back({m.value("name", ""), m.value("places", int64_t(0)), m.value("traversals", int64_t(0)),
-                   m.value("model_compatible", true)});
-  return out;
+  return ParseMapList(Call(uint8_t(MessageType::kListMaps), nlohmann::json::object()).first);
 }
 MapDetails Client::MapInfo(const std::string& map) {
   return ParseMapInfo(Call(uint8_t(MessageType::kMapInfo), {{"map", map}}).first);
@@ -645,7 +644,7 @@ int64_t Client::DeletePlaces(const std::string& map, const std::string& traversa
 }
 
 UploadedPlace Client::Upload(const std::string& map, const PlaceUpload& p) {
-  return UploadedPlaceOf(Call(uint8_t(MessageType::kUpload), UploadHeader(map, p), p.image).first);
+  return ParseUploaded(Call(uint8_t(MessageType::kUpload), UploadHeader(map, p), p.image).first);
 }
 
 void Client::UploadMany(const std::string& map, size_t count, const std::function<PlaceUpload(size_t)>& next,
@@ -665,8 +664,13 @@ void Client::UploadMany(const std::string& map, size_t count, const std::functio
         if (IsError(f)) {
           std::tie(r.error_code, r.error_message) = ErrorOf(f);
         } else {
-          static_cast<UploadedPlace&>(r) = UploadedPlaceOf(HeaderOf(f));
-          r.ok = true;
+          try {
+            static_cast<UploadedPlace&>(r) = ParseUploaded(HeaderOf(f));
+            r.ok = true;
+          } catch (const ClientError& e) {  // a malformed reply: this place's outcome is unknown
+            r.error_code = e.code();
+            r.error_message = e.what();
+          }
         }
         done(i, r);
       },

@@ -1010,7 +1010,9 @@ TEST_F(ServerTest, hello_map_info_and_stats_carry_every_field_the_server_sends) 
 TEST(ClientReplies, parse_known_fields_ignore_unknown_ones_and_refuse_malformed_ones) {
   using revisit::client::ParseHello;
   using revisit::client::ParseMapInfo;
+  using revisit::client::ParseMapList;
   using revisit::client::ParseStats;
+  using revisit::client::ParseUploaded;
   const nlohmann::json hello = {{"server", "revisitd"},
                                 {"server_version", "9.9.9"},
                                 {"protocol", 1},
@@ -1166,6 +1168,21 @@ TEST(ClientReplies, parse_known_fields_ignore_unknown_ones_and_refuse_malformed_
   bad = stats;
   bad["places"] = nlohmann::json::array();  // unknown: ignored
   EXPECT_NO_THROW(ParseStats(bad));
+  // An upload's and list_maps' replies.
+  const nlohmann::json up = {{"place_id", 4}, {"traversal", "t"}, {"seq", 2}, {"duplicate", true}, {"meta", {}}};
+  EXPECT_EQ(ParseUploaded(up).place_id, 4);
+  EXPECT_TRUE(ParseUploaded(up).duplicate);
+  bad = up;
+  bad.erase("seq");
+  malformed([&] { ParseUploaded(bad); }, "seq");
+  const nlohmann::json maps = {
+      {"maps", {{{"name", "a"}, {"places", 3}, {"traversals", 1}, {"model_compatible", false}}}}};
+  ASSERT_EQ(ParseMapList(maps).size(), 1u);
+  EXPECT_FALSE(ParseMapList(maps)[0].model_compatible);
+  bad = maps;
+  bad["maps"][0]["places"] = "3";
+  malformed([&] { ParseMapList(bad); }, "maps[0].places");
+  ExpectCode("protocol_error", [] { ParseMapList(nlohmann::json::object()); });
 }
 
 TEST_F(ServerTest, position_and_time_filters_apply_inside_the_search) {
