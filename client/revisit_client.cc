@@ -1,11 +1,15 @@
 #include "client/revisit_client.h"
 
+#include <netinet/in.h>
+#include <netinet/tcp.h>
 #include <poll.h>
+#include <sys/socket.h>
 
 #include <algorithm>
 #include <chrono>
 #include <limits>
 #include <map>
+#include <optional>
 #include <random>
 #include <set>
 #include <thread>
@@ -28,6 +32,18 @@ namespace {
 constexpr const char* kConnectionFailed = "connection_failed";
 constexpr const char* kConnectionLost = "connection_lost";
 constexpr size_t kMaxFrameBytes = 1u << 30;  // the server bounds what it sends
+// Connecting to one server (TCP, the TLS handshake and the token's hello) must end within this;
+// otherwise that server counts as unreachable and the next one is tried.
+constexpr auto kConnectTimeout = std::chrono::seconds(5);
+// A connection whose peer stops answering (its host lost, a network partition) is found dead by
+// TCP keepalive: probes after 10 s idle, every 5 s, 3 unanswered; data unacknowledged for 30 s
+// ends it too (TCP_USER_TIMEOUT). A read or write then fails as a lost connection.
+constexpr int kKeepIdleS = 10, kKeepIntervalS = 5, kKeepCount = 3, kUserTimeoutMs = 30000;
+
+// The bytes an asynchronous read or write moved (connect and handshake handlers have none).
+inline void TakeBytes(size_t* n, size_t bytes) { *n = bytes; }
+template <class T>
+void TakeBytes(size_t*, const T&) {}
 }  // namespace
 
 struct Client::Impl {
@@ -47,6 +63,36 @@ struct Client::Impl {
   std::vector<ServerAddress> servers;  // never empty
   size_t current = 0;                  // the one connected (or last tried)
   TlsOptions tls_options;
+  // While connecting (ConnectAny), when the current server's attempt must end; reads and writes
+  // then run against it. Unset otherwise: a request waits for its answer as long as the
+  // connection lives (keepalive ends a dead one).
+  std::optional<std::chrono::steady_clock::time_point> deadline;
+
+  // Runs one asynchronous operation on `io` to its end, or to `deadline` (where set): then the socket is
+  // closed, which ends the operation, and timed_out is returned. *bytes: what it moved.
+  template <class Start>
+  boost::system::error_code Await(Start&& start, size_t* bytes = nullptr) {
+    boost::system::error_code result = asio::error::would_block;
+    size_t n = 0;
+    io.restart();
+    start([&](const boost::system::error_code& ec, auto&&... rest) {
+      result = ec;
+      (TakeBytes(&n, rest), ...);
+    });
+    if (deadline)
+      io.run_until(*deadline);
+    else
+      io.run();
+    if (result == asio::error::would_block) {
+      boost::system::error_code ignored;
+      socket.close(ignored);
+      io.restart();
+      io.run();  // the operation's handler, with operation_aborted
+      result = asio::error::timed_out;
+    }
+    if (bytes) *bytes = n;
+    return result;
+  }
 
   // Failing over needs somewhere else to go: with one server, nothing is retried.
   bool failover() const { return servers.size() > 1; }
@@ -86,7 +132,12 @@ struct Client::Impl {
     f.body = body;
     std::string bytes = proto::EncodeFrame(f);
     boost::system::error_code ec;
-    WithStream([&](auto& stream) { return asio::write(stream, asio::buffer(bytes), ec); });
+    if (deadline)
+      ec = Await([&](auto handler) {
+        WithStream([&](auto& stream) { asio::async_write(stream, asio::buffer(bytes), handler); });
+      });
+    else
+      WithStream([&](auto& stream) { return asio::write(stream, asio::buffer(bytes), ec); });
     // Not written whole: the server cannot have taken the request, so it is always safe to resend.
     if (ec) throw ClientError(kConnectionLost, "cannot send to server " + Where() + ": " + ec.message());
     return f.request_id;
@@ -109,7 +160,18 @@ struct Client::Impl {
         throw ClientError("protocol_error", "bad frame from server: " + r.error_message);
       char buf[65536];
       boost::system::error_code ec;
-      size_t n = WithStream([&](auto& stream) { return stream.read_some(asio::buffer(buf), ec); });
+      size_t n = 0;
+      if (deadline)
+        ec = Await(
+            [&](auto handler) {
+              WithStream([&](auto& stream) { stream.async_read_some(asio::buffer(buf), handler); });
+            },
+            &n);
+      else
+        n = WithStream([&](auto& stream) { return stream.read_some(asio::buffer(buf), ec); });
+      if (ec == asio::error::timed_out)
+        throw ClientError(kConnectionFailed, "server " + Where() + " did not answer within " +
+                                                 std::to_string(kConnectTimeout.count()) + " s of connecting");
       if (ec)
         throw ClientError(kConnectionLost,
                           "server " + Where() + " closed the connection: " + ec.message() +
@@ -150,9 +212,15 @@ void Client::Impl::ConnectTo(const ServerAddress& s) {
   const std::string where = s.ToString();
   asio::ip::tcp::resolver resolver(io);
   auto endpoints = resolver.resolve(s.host, std::to_string(s.port), ec);
-  if (!ec) asio::connect(socket, endpoints, ec);
+  if (!ec) ec = Await([&](auto handler) { asio::async_connect(socket, endpoints, handler); });
   if (ec) throw ClientError(kConnectionFailed, "cannot connect to " + where + ": " + ec.message());
   socket.set_option(asio::ip::tcp::no_delay(true), ec);
+  socket.set_option(asio::socket_base::keep_alive(true), ec);
+  const int fd = socket.native_handle();
+  ::setsockopt(fd, IPPROTO_TCP, TCP_KEEPIDLE, &kKeepIdleS, sizeof kKeepIdleS);
+  ::setsockopt(fd, IPPROTO_TCP, TCP_KEEPINTVL, &kKeepIntervalS, sizeof kKeepIntervalS);
+  ::setsockopt(fd, IPPROTO_TCP, TCP_KEEPCNT, &kKeepCount, sizeof kKeepCount);
+  ::setsockopt(fd, IPPROTO_TCP, TCP_USER_TIMEOUT, &kUserTimeoutMs, sizeof kUserTimeoutMs);
   if (!tls_options.enabled) return;
   namespace ssl = asio::ssl;
   if (!tls_context) {
@@ -173,7 +241,7 @@ void Client::Impl::ConnectTo(const ServerAddress& s) {
   tls = std::make_unique<ssl::stream<asio::ip::tcp::socket&>>(socket, *tls_context);
   tls->set_verify_callback(ssl::host_name_verification(name), ec);
   SSL_set_tlsext_host_name(tls->native_handle(), name.c_str());  // SNI
-  tls->handshake(ssl::stream_base::client, ec);
+  ec = Await([&](auto handler) { tls->async_handshake(ssl::stream_base::client, handler); });
   if (ec) throw ClientError(kConnectionFailed, "TLS handshake with " + where + " failed: " + ec.message());
 }
 
@@ -181,11 +249,14 @@ void Client::Impl::ConnectAny(size_t first) {
   std::string why;
   for (size_t k = 0; k < servers.size(); ++k) {
     current = (first + k) % servers.size();
+    deadline = std::chrono::steady_clock::now() + kConnectTimeout;
     try {
       ConnectTo(servers[current]);
       if (!token.empty()) SayHello();
+      deadline.reset();
       return;
     } catch (const ClientError& e) {
+      deadline.reset();
       const bool unreachable = e.code() == kConnectionFailed || e.code() == kConnectionLost;
       if (!failover() || !unreachable) throw;
       why += std::string(why.empty() ? "" : "; ") + e.what();

@@ -264,8 +264,10 @@ class Client {
   // Connects (TCP, and TLS when tls.enabled). Throws ClientError("connection_failed", ...),
   // also when the TLS handshake or the certificate check fails. With a `token` (for a server
   // started with --auth-file) the connection says hello with it at once, and throws the
-  // server's "unauthorized" when it is refused. A lost connection is not retried: calls throw
-  // "connection_lost".
+  // server's "unauthorized" when it is refused. Connecting, the handshake and that hello must
+  // end within 5 s, or the server counts as unreachable ("connection_failed"). A lost connection
+  // is not retried: calls throw "connection_lost". A peer that stops answering (host down,
+  // network cut) is found by TCP keepalive within about 30 s, and counts as lost.
   Client(const std::string& host, uint16_t port, const TlsOptions& tls = {}, const std::string& token = {});
   // Replicas serving the same maps, tried in order: connects to the first that answers. With
   // one server this is the constructor above. With several, a connection that is refused,

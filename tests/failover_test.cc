@@ -1,13 +1,14 @@
 // Client failover between revisitd replicas (issue 16): real servers in-process, each with a
 // database of its own, and two stand-ins that misbehave on purpose (one drops the connection
-// after reading a request, one answers everything with shutting_down). No test waits on a
-// timer: a server is stopped at a point the test chooses, and the client's answers show what
-// it did.
+// after reading a request, one answers everything with shutting_down). Only the two tests of an
+// unreachable server wait on a timer, the client's connect timeout (5 s); in the others a server
+// is stopped at a point the test chooses, and the client's answers show what it did.
 #include <atomic>
 #include <condition_variable>
 #include <filesystem>
 #include <fstream>
 #include <functional>
+#include <future>
 #include <memory>
 #include <mutex>
 #include <string>
@@ -164,6 +165,34 @@ PlaceUpload Place(int i, int64_t seq) {
 int64_t PlacesOn(const ServerAddress& s, const std::string& map, const std::string& token = {}) {
   Client c(s.host, s.port, {}, token);
   return c.MapInfo(map).places;
+}
+
+// A loopback port whose connections never complete, as a host that is down or cut off looks to
+// a client: a listener with no room in its accept queue (one connection, never accepted, fills
+// it), so the kernel drops every further SYN. With full = false the queue has room for one, so
+// the first connection completes at the TCP level but nothing ever answers on it.
+class Blackhole {
+ public:
+  explicit Blackhole(bool full) : acceptor_(io_), filler_(io_) {
+    acceptor_.open(tcp::v4());
+    acceptor_.bind({asio::ip::make_address("127.0.0.1"), 0});
+    acceptor_.listen(0);
+    if (full) filler_.connect(acceptor_.local_endpoint());
+  }
+  ServerAddress address() const { return {"127.0.0.1", acceptor_.local_endpoint().port()}; }
+
+ private:
+  asio::io_context io_;
+  tcp::acceptor acceptor_;
+  tcp::socket filler_;
+};
+
+// Runs `fn` on a thread of its own and waits up to `limit` for it: false when it is still
+// running (a client that hangs), in which case the thread is left to finish on its own.
+template <class F>
+bool FinishesWithin(std::chrono::seconds limit, F fn, std::shared_future<void>* result) {
+  *result = std::async(std::launch::async, std::move(fn)).share();
+  return result->wait_for(limit) == std::future_status::ready;
 }
 
 }  // namespace
@@ -395,4 +424,52 @@ TEST(Failover, requests_answered_shutting_down_go_to_the_next_server) {
     EXPECT_EQ(h.candidates.size(), 1u);
   }
   EXPECT_GE(stopping.requests(), 1 + 4 + 2);  // at least each call's first window
+}
+
+TEST(Failover, a_server_that_never_completes_the_connection_is_passed_over_after_the_connect_timeout) {
+  Replica b("b");
+  b.Start();
+  Blackhole hole(true);
+  // Alone, it is connection_failed once the timeout has passed (not a hang).
+  std::shared_future<void> alone;
+  ASSERT_TRUE(FinishesWithin(
+      std::chrono::seconds(60), [&] { ExpectCode("connection_failed", [&] { Client c({hole.address()}); }); }, &alone))
+      << "the client hung on a server that never completes the connection";
+  alone.get();
+  // First in a list, the client goes on to the next server and works there.
+  std::string server;
+  std::shared_future<void> listed;
+  ASSERT_TRUE(FinishesWithin(
+      std::chrono::seconds(60),
+      [&] {
+        Client c({hole.address(), b.address()});
+        c.CreateMap("m");
+        server = c.server();
+      },
+      &listed));
+  listed.get();
+  EXPECT_EQ(server, b.address().ToString());
+}
+
+TEST(Failover, a_server_that_takes_the_connection_but_never_answers_hello_is_passed_over) {
+  Replica b("b");
+  b.Start();
+  Blackhole silent(false);  // the TCP connection completes; nothing ever reads or answers it
+  std::string server, message;
+  std::shared_future<void> done;
+  ASSERT_TRUE(FinishesWithin(
+      std::chrono::seconds(60),
+      [&] {
+        // With a token the client says hello on connecting (a server without an auth file
+        // accepts and ignores it).
+        message = ExpectCode("connection_failed", [&] { Client c({silent.address()}, {}, "token"); });
+        Client c({silent.address(), b.address()}, {}, "token");
+        server = c.server();
+        EXPECT_EQ(c.ListMaps().size(), 0u);
+      },
+      &done))
+      << "the client hung on a server that never answers";
+  done.get();
+  EXPECT_NE(message.find("did not answer"), std::string::npos) << message;
+  EXPECT_EQ(server, b.address().ToString());
 }
