@@ -94,7 +94,7 @@ endif()
 # `cmake --install build [--prefix P]`: the programs, the shipped model where revisitd looks
 # for it (P/share/revisit/models), and the client library as a CMake package:
 # find_package(Revisit) then link revisit::client (client/example shows it).
-install(TARGETS revisitd revisit revisit-eval RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
+install(TARGETS revisitd revisit revisit-eval revisit-copy-db RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
 if(REVISIT_BUILD_TRAINER)
   install(TARGETS revisit-train RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
 endif()

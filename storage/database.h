@@ -105,11 +105,12 @@ class Database {
   // when the traversal holds that seq.
   virtual Status AddPlace(PlaceRow* place, const float* descriptor, int dim, const std::string* image = nullptr,
                           const std::string* rerank = nullptr) = 0;
-  // Inserts places[i] with descriptors[i * dim ...] (and (*rerank)[i] where given and not
-  // empty) for every i in one transaction (all or none), setting their ids: a bulk import, one
-  // commit for the lot.
+  // Inserts places[i] with descriptors[i * dim ...] (and (*rerank)[i], (*images)[i] where given
+  // and not empty) for every i in one transaction (all or none), setting their ids: a bulk
+  // import, one commit for the lot.
   virtual Status AddPlaces(std::vector<PlaceRow>* places, const float* descriptors, int dim,
-                           const std::vector<std::string>* rerank = nullptr) = 0;
+                           const std::vector<std::string>* rerank = nullptr,
+                           const std::vector<std::string>* images = nullptr) = 0;
   // Kept images of a map (keep_images): their count and total bytes.
   virtual Status ImageStats(int64_t map_id, int64_t* count, int64_t* bytes) = 0;
   // Calls fn(place_id, image bytes) for each kept image of the map, in place-id order; stops

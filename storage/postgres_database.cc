@@ -463,12 +463,13 @@ Status PostgresDatabase::AddPlace(PlaceRow* place, const float* descriptor, int 
 }
 
 Status PostgresDatabase::AddPlaces(std::vector<PlaceRow>* places, const float* descriptors, int dim,
-                                   const std::vector<std::string>* rerank) {
+                                   const std::vector<std::string>* rerank, const std::vector<std::string>* images) {
   std::lock_guard<std::mutex> lock(mu_);
   Status s = BeginWrite();
   for (size_t i = 0; s.ok && i < places->size(); ++i) {
     const std::string* second = rerank && i < rerank->size() && !(*rerank)[i].empty() ? &(*rerank)[i] : nullptr;
-    s = InsertPlaceLocked(&(*places)[i], descriptors + i * static_cast<size_t>(dim), dim, nullptr, second);
+    s = InsertPlaceLocked(&(*places)[i], descriptors + i * static_cast<size_t>(dim), dim,
+                          images && i < images->size() && !(*images)[i].empty() ? &(*images)[i] : nullptr, second);
   }
   if (s.ok) s = Commit();
   if (!s.ok) Rollback();

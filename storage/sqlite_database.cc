@@ -344,14 +344,16 @@ Status SqliteDatabase::AddPlace(PlaceRow* place, const float* descriptor, int di
 }
 
 Status SqliteDatabase::AddPlaces(std::vector<PlaceRow>* places, const float* descriptors, int dim,
-                                 const std::vector<std::string>* rerank) {
+                                 const std::vector<std::string>* rerank, const std::vector<std::string>* images) {
   std::lock_guard<std::mutex> lock(mu_);
   Transaction tx(db_);
   if (!tx.ok())
     return Status::Error(StatusCode::kStorageError, std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
   for (size_t i = 0; i < places->size(); ++i) {
     const std::string* second = rerank && i < rerank->size() && !(*rerank)[i].empty() ? &(*rerank)[i] : nullptr;
-    Status st = InsertPlaceLocked(&(*places)[i], descriptors + i * static_cast<size_t>(dim), dim, nullptr, second);
+    Status st =
+        InsertPlaceLocked(&(*places)[i], descriptors + i * static_cast<size_t>(dim), dim,
+                          images && i < images->size() && !(*images)[i].empty() ? &(*images)[i] : nullptr, second);
     if (!st.ok) return st;  // the transaction rolls back
   }
   if (!tx.Commit())

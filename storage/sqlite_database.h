@@ -32,7 +32,8 @@ class SqliteDatabase : public Database {
   Status AddPlace(PlaceRow* place, const float* descriptor, int dim, const std::string* image = nullptr,
                   const std::string* rerank = nullptr) override;
   Status AddPlaces(std::vector<PlaceRow>* places, const float* descriptors, int dim,
-                   const std::vector<std::string>* rerank = nullptr) override;
+                   const std::vector<std::string>* rerank = nullptr,
+                   const std::vector<std::string>* images = nullptr) override;
   Status ImageStats(int64_t map_id, int64_t* count, int64_t* bytes) override;
   Status ForEachImage(int64_t map_id, const std::function<Status(int64_t, const std::string&)>& fn) override;
   Status ReplaceDescriptors(int64_t map_id, const std::string& model_identity, int dim, const std::vector<int64_t>& ids,

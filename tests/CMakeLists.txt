@@ -46,7 +46,9 @@ gtest_discover_tests(failover_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCO
 # Replicas on one PostgreSQL database (REVISIT_TEST_POSTGRES): real servers in-process.
 add_executable(replica_test replica_test.cc)
 target_link_libraries(replica_test PRIVATE revisit::server revisit::client revisit::test_support PostgreSQL::PostgreSQL GTest::gtest_main)
-target_compile_definitions(replica_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+target_compile_definitions(replica_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
+                                               REVISIT_COPY_DB="$<TARGET_FILE:revisit-copy-db>")
+add_dependencies(replica_test revisit-copy-db)
 target_compile_options(replica_test PRIVATE -Wno-missing-field-initializers)  # QueryOptions{k}
 gtest_discover_tests(replica_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
 

@@ -228,6 +228,50 @@ TEST_F(ReplicaTest, gives_the_same_answers_as_sqlite_for_the_same_uploads) {
   }
 }
 
+// Moving to replicas: a single revisitd's SQLite file copied to PostgreSQL with revisit-copy-db,
+// as an operator runs it, then served from there.
+TEST_F(ReplicaTest, a_single_servers_maps_copied_to_postgresql_give_the_same_answers_there) {
+  const std::string file = (dir_ / "single.db").string();
+  b_.Start(Options(file));
+  std::vector<std::vector<revisit::client::Candidate>> before;
+  std::vector<std::string> queries;
+  {
+    Client cs = b_.Connect();
+    cs.CreateMap("m", true);  // keeps its images
+    for (int i = 0; i < 10; ++i) ASSERT_NO_THROW(cs.Upload("m", Upload(i, i)));
+    cs.CreateMap("empty");
+    for (int q = 0; q < 10; q += 3) {
+      queries.push_back(Jpeg(revisit::testing::Revisit(PlaceImage(q), q + 100)));
+      before.push_back(cs.Query("m", queries.back(), {5}));
+    }
+  }
+  b_.Stop();
+  const std::string copy =
+      std::string(REVISIT_COPY_DB) + " " + file + " '" + pg_->uri() + "' > " + (dir_ / "copy.log").string() + " 2>&1";
+  ASSERT_EQ(std::system(copy.c_str()), 0) << FirstLine(dir_ / "copy.log");
+  a_.Start(Options(pg_->uri()));
+  Client cp = a_.Connect();
+  EXPECT_EQ(cp.ListMaps().size(), 2u);
+  for (size_t q = 0; q < queries.size(); ++q) {
+    const auto after = cp.Query("m", queries[q], {5});
+    ASSERT_EQ(after.size(), before[q].size());
+    for (size_t i = 0; i < after.size(); ++i) {
+      EXPECT_EQ(after[i].name, before[q][i].name) << q << " " << i;
+      EXPECT_EQ(after[i].seq, before[q][i].seq);
+      EXPECT_FLOAT_EQ(after[i].distance, before[q][i].distance);
+      EXPECT_FLOAT_EQ(after[i].score, before[q][i].score);
+    }
+  }
+  const auto info = cp.MapInfo("m");
+  EXPECT_EQ(info.images.count, 10);                     // the kept images came along: the map can be re-described
+  EXPECT_EQ(info.rerank.places, 10);                    // and the second stage
+  EXPECT_TRUE(cp.Upload("m", Upload(3, 3)).duplicate);  // seqs and image hashes too: a resend is a duplicate
+  // Copying again is refused, and changes nothing.
+  EXPECT_NE(std::system(copy.c_str()), 0);
+  EXPECT_NE(FirstLine(dir_ / "copy.log").find("exists"), std::string::npos) << FirstLine(dir_ / "copy.log");
+  EXPECT_EQ(cp.MapInfo("m").places, 10);
+}
+
 // PostgreSQL stopped and started again mid-run, on a cluster of the test's own.
 TEST_F(ReplicaTest, postgres_down_refuses_writes_keeps_answering_queries_and_recovers_by_itself) {
   const fs::path cluster = dir_ / "pg";

@@ -7,12 +7,14 @@
 #include <chrono>
 #include <filesystem>
 #include <future>
+#include <map>
 #include <memory>
 #include <set>
 #include <thread>
 
 #include <gtest/gtest.h>
 
+#include "storage/copy.h"
 #include "storage/database.h"
 #include "tests/pg_test_util.h"
 #include "tests/test_util.h"
@@ -340,6 +342,106 @@ TEST_P(BackendTest, pruning_keeps_the_newest_change_and_refuses_a_reader_left_be
   EXPECT_EQ(latest, all[2].id);
   ASSERT_TRUE(db->PruneChanges(3600, &through).ok);  // nothing that old: the watermark stays
   EXPECT_EQ(through, all[1].id);
+}
+
+TEST_P(BackendTest, maps_are_copied_to_another_database_as_they_are) {
+  auto db = Open();
+  ASSERT_TRUE(db);
+  MapRow kept, plain;
+  ASSERT_TRUE(db->CreateMap("kept", "model-1", 3, &kept, true).ok);
+  ASSERT_TRUE(db->CreateMap("plain", "model-2", 3, &plain).ok);
+  // 20 places over two traversals; every third has no kept image, every fourth no second stage.
+  for (int i = 0; i < 20; ++i) {
+    PlaceRow p = Place(kept, i % 2 ? "night" : "day", 100 + i, "k" + std::to_string(i) + ".jpg");
+    if (i % 5) p.timestamp = 1000.5 + i;
+    p.meta_json = R"({"x":)" + std::to_string(i) + "}";
+    p.image_sha256 = "sha" + std::to_string(i);
+    const float d[3] = {float(i), 0.5f, -float(i)};
+    const std::string image = "image bytes " + std::to_string(i) + std::string(1, '\0') + "end";
+    const std::string second = "second " + std::to_string(i);
+    ASSERT_TRUE(db->AddPlace(&p, d, 3, i % 3 ? &image : nullptr, i % 4 ? &second : nullptr).ok) << i;
+  }
+  for (int i = 0; i < 3; ++i) {
+    PlaceRow p = Place(plain, "t", i, "p" + std::to_string(i));
+    const float d[3] = {1, 2, float(i)};
+    ASSERT_TRUE(db->AddPlace(&p, d, 3).ok);
+  }
+  // A place deleted before the copy is not copied.
+  std::vector<int64_t> gone;
+  ASSERT_TRUE(db->DeletePlaces(kept.id, "day", 104, &gone).ok);
+
+  const fs::path other_dir = revisit::testing::FreshTempDir("revisit_copy");
+  Status st;
+  auto to = Database::Open((other_dir / "copy.db").string(), &st);
+  ASSERT_TRUE(to) << st.message;
+  CopyOptions options;
+  options.batch = 4;                        // several batches, some with and some without images
+  std::map<std::string, int64_t> progress;  // the last count reported, by map
+  options.progress = [&](const std::string& map, int64_t done, int64_t total) {
+    EXPECT_GT(done, progress[map]);
+    EXPECT_LE(done, total);
+    progress[map] = done;
+  };
+  std::vector<std::string> copied;
+  st = CopyMaps(db.get(), to.get(), options, &copied);
+  ASSERT_TRUE(st.ok) << st.message;
+  EXPECT_EQ(copied, (std::vector<std::string>{"kept", "plain"}));
+  EXPECT_EQ(progress["kept"], 19);
+  EXPECT_EQ(progress["plain"], 3);
+
+  for (const std::string name : {"kept", "plain"}) {
+    MapRow a, b;
+    ASSERT_TRUE(db->GetMap(name, &a).ok);
+    ASSERT_TRUE(to->GetMap(name, &b).ok);
+    EXPECT_EQ(b.model_identity, a.model_identity);
+    EXPECT_EQ(b.dim, a.dim);
+    EXPECT_EQ(b.keep_images, a.keep_images);
+    std::vector<PlaceRow> pa, pb;
+    std::vector<float> da, dbs;
+    std::vector<std::string> ra, rb;
+    ASSERT_TRUE(db->LoadPlaces(a.id, &pa, &da, 3, &ra).ok);
+    ASSERT_TRUE(to->LoadPlaces(b.id, &pb, &dbs, 3, &rb).ok);
+    ASSERT_EQ(pa.size(), pb.size()) << name;
+    EXPECT_EQ(da, dbs);
+    EXPECT_EQ(ra, rb);
+    std::map<int64_t, std::string> images_a, images_b;  // by position in the map
+    std::map<int64_t, size_t> index_a, index_b;
+    for (size_t i = 0; i < pa.size(); ++i) {
+      EXPECT_EQ(pb[i].traversal, pa[i].traversal);
+      EXPECT_EQ(pb[i].seq, pa[i].seq);
+      EXPECT_EQ(pb[i].name, pa[i].name);
+      EXPECT_EQ(pb[i].meta_json, pa[i].meta_json);
+      EXPECT_EQ(pb[i].timestamp, pa[i].timestamp);
+      EXPECT_EQ(pb[i].image_sha256, pa[i].image_sha256);
+      index_a[pa[i].id] = i;
+      index_b[pb[i].id] = i;
+    }
+    ASSERT_TRUE(db->ForEachImage(a.id, [&](int64_t id, const std::string& image) {
+                    images_a[static_cast<int64_t>(index_a.at(id))] = image;
+                    return Status::Ok();
+                  }).ok);
+    ASSERT_TRUE(to->ForEachImage(b.id, [&](int64_t id, const std::string& image) {
+                    images_b[static_cast<int64_t>(index_b.at(id))] = image;
+                    return Status::Ok();
+                  }).ok);
+    EXPECT_EQ(images_a, images_b) << name;
+    if (name == "kept") {
+      EXPECT_EQ(pa.size(), 19u);
+      EXPECT_EQ(images_a.size(), 12u);  // 19 places, those with i % 3 != 0 (less the deleted one)
+    }
+  }
+  // Again: every map exists there now, so nothing is copied and nothing changes.
+  st = CopyMaps(db.get(), to.get(), {}, &copied);
+  EXPECT_EQ(st.code, revisit::StatusCode::kExists) << st.message;
+  EXPECT_TRUE(copied.empty());
+  EXPECT_EQ(to->ListMaps().size(), 2u);
+  // A map that is not there, and a database copied onto itself, are refused.
+  CopyOptions missing;
+  missing.maps = {"nope"};
+  EXPECT_EQ(CopyMaps(db.get(), to.get(), missing, &copied).code, revisit::StatusCode::kNotFound);
+  EXPECT_EQ(CopyMaps(db.get(), db.get(), {}, &copied).code, revisit::StatusCode::kInvalidArgument);
+  to.reset();
+  fs::remove_all(other_dir);
 }
 
 INSTANTIATE_TEST_SUITE_P(Backends, BackendTest, ::testing::Values("sqlite", "postgresql"),
