@@ -169,7 +169,8 @@ struct Client::Impl {
             &n);
       else
         n = WithStream([&](auto& stream) { return stream.read_some(asio::buffer(buf), ec); });
-      if (ec == asio::error::timed_out)
+      // Await's own deadline (ETIMEDOUT from keepalive on a connection in use is a lost one).
+      if (deadline && ec == asio::error::timed_out)
         throw ClientError(kConnectionFailed, "server " + Where() + " did not answer within " +
                                                  std::to_string(kConnectTimeout.count()) + " s of connecting");
       if (ec)
@@ -250,13 +251,15 @@ void Client::Impl::ConnectAny(size_t first) {
   for (size_t k = 0; k < servers.size(); ++k) {
     current = (first + k) % servers.size();
     deadline = std::chrono::steady_clock::now() + kConnectTimeout;
+    struct ClearDeadline {
+      std::optional<std::chrono::steady_clock::time_point>* d;
+      ~ClearDeadline() { d->reset(); }
+    } clear{&deadline};  // whatever ConnectTo or SayHello throws
     try {
       ConnectTo(servers[current]);
       if (!token.empty()) SayHello();
-      deadline.reset();
       return;
     } catch (const ClientError& e) {
-      deadline.reset();
       const bool unreachable = e.code() == kConnectionFailed || e.code() == kConnectionLost;
       if (!failover() || !unreachable) throw;
       why += std::string(why.empty() ? "" : "; ") + e.what();

@@ -70,8 +70,11 @@ Status CopyMap(Database* from, const MapRow& row, Database* to, const CopyOption
     while (s.ok && begin < places.size()) s = flush(std::min(places.size(), begin + batch));
   }
   if (!s.ok) {
-    to->DeleteMap(row.name);  // no half-copied map is left behind
-    return Status::Error(s.code, "map '" + row.name + "': " + s.message);
+    const Status removed = to->DeleteMap(row.name);  // no half-copied map is left behind
+    return Status::Error(s.code, "map '" + row.name + "': " + s.message +
+                                     (removed.ok ? std::string(" (the partial copy was removed)")
+                                                 : " (the partial copy could not be removed: " + removed.message +
+                                                       "; delete it before copying again)"));
   }
   return Status::Ok();
 }
@@ -85,8 +88,12 @@ Status CopyMaps(Database* from, Database* to, const CopyOptions& options, std::v
   std::vector<MapRow> rows;
   if (options.maps.empty()) {
     rows = from->ListMaps();
+    if (rows.empty()) return Status::Error(StatusCode::kNotFound, from->description() + " holds no maps to copy");
   } else {
-    for (const auto& name : options.maps) {
+    std::vector<std::string> names = options.maps;
+    std::sort(names.begin(), names.end());
+    names.erase(std::unique(names.begin(), names.end()), names.end());
+    for (const auto& name : names) {
       MapRow row;
       Status s = from->GetMap(name, &row);
       if (!s.ok)

@@ -1,6 +1,7 @@
 // revisit-copy-db: copies maps from one database to another (SQLite file or PostgreSQL URI,
 // either way), e.g. to move a single revisitd's maps to PostgreSQL for replicas (storage/copy.h).
 #include <cstdio>
+#include <filesystem>
 #include <string>
 #include <vector>
 
@@ -25,6 +26,11 @@ int main(int argc, char** argv) {
   CLI11_PARSE(app, argc, argv);
 
   revisit::Status s;
+  // A mistyped source path must not become a new, empty database.
+  if (!revisit::storage::IsPostgresUri(from) && !std::filesystem::exists(from)) {
+    std::fprintf(stderr, "error: no database file %s\n", from.c_str());
+    return 1;
+  }
   auto source = revisit::storage::Database::Open(from, &s);
   if (!source) {
     std::fprintf(stderr, "error: cannot open %s: %s\n", revisit::storage::RedactUri(from).c_str(), s.message.c_str());

@@ -270,6 +270,14 @@ TEST_F(ReplicaTest, a_single_servers_maps_copied_to_postgresql_give_the_same_ans
   EXPECT_NE(std::system(copy.c_str()), 0);
   EXPECT_NE(FirstLine(dir_ / "copy.log").find("exists"), std::string::npos) << FirstLine(dir_ / "copy.log");
   EXPECT_EQ(cp.MapInfo("m").places, 10);
+  // A mistyped source is an error, and no empty database appears under its name.
+  const fs::path typo = dir_ / "singel.db";
+  EXPECT_NE(std::system((std::string(REVISIT_COPY_DB) + " " + typo.string() + " '" + pg_->uri() + "' > " +
+                         (dir_ / "typo.log").string() + " 2>&1")
+                            .c_str()),
+            0);
+  EXPECT_NE(FirstLine(dir_ / "typo.log").find("no database file"), std::string::npos) << FirstLine(dir_ / "typo.log");
+  EXPECT_FALSE(fs::exists(typo));
 }
 
 // PostgreSQL stopped and started again mid-run, on a cluster of the test's own.

@@ -440,6 +440,19 @@ TEST_P(BackendTest, maps_are_copied_to_another_database_as_they_are) {
   missing.maps = {"nope"};
   EXPECT_EQ(CopyMaps(db.get(), to.get(), missing, &copied).code, revisit::StatusCode::kNotFound);
   EXPECT_EQ(CopyMaps(db.get(), db.get(), {}, &copied).code, revisit::StatusCode::kInvalidArgument);
+  // A map named twice is copied once; a source without maps is refused rather than "copied".
+  auto third = Database::Open((other_dir / "third.db").string(), &st);
+  ASSERT_TRUE(third) << st.message;
+  CopyOptions twice;
+  twice.maps = {"plain", "plain"};
+  st = CopyMaps(db.get(), third.get(), twice, &copied);
+  EXPECT_TRUE(st.ok) << st.message;
+  EXPECT_EQ(copied, std::vector<std::string>{"plain"});
+  auto empty = Database::Open((other_dir / "empty.db").string(), &st);
+  ASSERT_TRUE(empty) << st.message;
+  EXPECT_EQ(CopyMaps(empty.get(), third.get(), {}, &copied).code, revisit::StatusCode::kNotFound);
+  empty.reset();
+  third.reset();
   to.reset();
   fs::remove_all(other_dir);
 }
