@@ -24,10 +24,10 @@ const char* MessageName(uint8_t type) {
   return "unknown";
 }
 
-Frame MakeResponse(const Frame& request, const nlohmann::json& header, std::string body) {
+Frame MakeResponse(uint8_t request_type, uint32_t request_id, const nlohmann::json& header, std::string body) {
   Frame f;
-  f.type = request.type | kResponseBit;
-  f.request_id = request.request_id;
+  f.type = request_type | kResponseBit;
+  f.request_id = request_id;
   f.header = header.dump();
   f.body = std::move(body);
   return f;

@@ -64,7 +64,8 @@ struct Error {
   std::string message;
 };
 
-Frame MakeResponse(const Frame& request, const nlohmann::json& header, std::string body = {});
+// The response to request `request_id` of type `request_type`.
+Frame MakeResponse(uint8_t request_type, uint32_t request_id, const nlohmann::json& header, std::string body = {});
 Frame MakeError(uint32_t request_id, const std::string& code, const std::string& message);
 
 // Bounds on a request's JSON header, checked before it is parsed (nothing deep is ever built,

@@ -243,8 +243,7 @@ Status Map::CheckUnhashed(const storage::PlaceRow& place, const storage::PlaceRo
   return Status::Ok();
 }
 
-template <class Spec>
-std::function<bool(int64_t)> Map::PlaceFilter(const Spec& spec) const {
+std::function<bool(int64_t)> Map::PlaceFilter(const PlaceFilters& spec) const {
   const auto& exclude = spec.exclude_traversals;
   const auto& only = spec.traversals;
   if (exclude.empty() && only.empty() && !spec.near && !spec.time_from && !spec.time_to) return {};
@@ -286,7 +285,7 @@ Status Map::Query(const std::vector<float>& descriptor, const QuerySpec& spec, s
                       rerank->size() == static_cast<size_t>(settings.dim) && !rerank_.empty();
   const int shortlist = spec.shortlist > 0 ? spec.shortlist : settings.shortlist;
   const int wanted = second ? std::max(spec.k, shortlist) : spec.k;
-  const auto keep = PlaceFilter(spec);
+  const auto keep = PlaceFilter(spec.filters);
   std::vector<index::Neighbor> nn = index_->Search(descriptor.data(), wanted, keep, spec.max_distance);
   // A place an upload has put in the index but not yet in the tables (it takes the map's lock
   // after the index's) is not answered.
@@ -328,7 +327,7 @@ Status Map::QuerySequence(const std::vector<std::vector<float>>& frames, const S
   const int n = static_cast<int>(frames.size());
   if (n == 0) return Status::Ok();
   std::shared_lock<std::shared_mutex> ml(mu_);
-  const auto keep = PlaceFilter(spec);
+  const auto keep = PlaceFilter(spec.filters);
   const std::vector<double> velocities = index::VelocityGrid(n, spec.min_velocity, spec.max_velocity);
   // Slots between a frame's place and the window's end at the fastest velocity, plus one for
   // a deleted place next to the path.

@@ -59,25 +59,23 @@ struct PlacePosition {
   std::optional<double> x, y, lat, lon;
 };
 
+// Which places a query may answer: traversal lists, a position prior, a time window
+// (proto/requests.h).
+using PlaceFilters = proto::PlaceFilters;
+
 struct QuerySpec {
-  int k = 10;                                   // candidates wanted
-  std::vector<std::string> exclude_traversals;  // places of these traversals are skipped
-  float max_distance = -1;                      // < 0: no cut-off
-  std::vector<std::string> traversals;          // only places of these traversals (empty: all)
-  std::optional<NearFilter> near;               // only places near a point
-  std::optional<double> time_from, time_to;     // only places with a timestamp in [from, to]
-  bool rerank = true;                           // re-rank where the map and the query have second-stage data
-  int shortlist = 0;                            // first-stage candidates re-ranked; 0 = RerankSettings'
+  int k = 10;               // candidates wanted
+  PlaceFilters filters;     // applied inside the index search
+  float max_distance = -1;  // < 0: no cut-off
+  bool rerank = true;       // re-rank where the map and the query have second-stage data
+  int shortlist = 0;        // first-stage candidates re-ranked; 0 = RerankSettings'
 };
 
 struct SequenceSpec {
   int k = 10;                                     // candidates wanted
-  std::vector<std::string> exclude_traversals;    // places of these traversals are skipped
-  std::vector<std::string> traversals;            // only places of these traversals (empty: all)
+  PlaceFilters filters;                           // as in QuerySpec
   double min_velocity = 0.5, max_velocity = 2.0;  // places per frame, 0 <= min <= max
   int shortlist = 50;                             // nearest places per frame whose neighbourhoods are aligned
-  std::optional<NearFilter> near;                 // as in QuerySpec
-  std::optional<double> time_from, time_to;
 };
 
 // A place matched as the end of a sequence: the newest frame's place.
@@ -196,8 +194,7 @@ class Map {
   Map(std::shared_ptr<const MapContext> context, const storage::MapRow& row);
   // Which places a query may return (empty when every place may be): traversal lists, the
   // position prior and the time window, applied inside the index search. Call with mu_ held.
-  template <class Spec>
-  std::function<bool(int64_t)> PlaceFilter(const Spec& spec) const;
+  std::function<bool(int64_t)> PlaceFilter(const PlaceFilters& filters) const;
   // Adds a place to the tables (call with mu_ held, unique).
   void InsertLocked(storage::PlaceRow place);
   // A place stored without an image hash, compared by descriptor (CheckRetry).

@@ -27,16 +27,6 @@ namespace {
 // A request with several images (a sequence) may decode this many times --max-image-pixels.
 constexpr int64_t kMaxRequestPixelsFactor = 4;
 
-// What query and query_sequence filters become in the registry's specs.
-template <class Spec>
-void SetFilters(const proto::PlaceFilters& f, Spec* spec) {
-  spec->exclude_traversals = f.exclude_traversals;
-  spec->traversals = f.traversals;
-  spec->near = f.near;
-  spec->time_from = f.time_from;
-  spec->time_to = f.time_to;
-}
-
 }  // namespace
 
 RequestHandler::RequestHandler(const ServerOptions& options, MapRegistry* registry, inference::BatchPool* pool,
@@ -142,12 +132,7 @@ void RequestHandler::Dispatch(Frame request, Session* session, Call& call) {
 }
 
 void RequestHandler::Answer(Call& call, const nlohmann::json& header, std::string body) {
-  Frame f;
-  f.type = call.type | proto::kResponseBit;
-  f.request_id = call.id;
-  f.header = header.dump();
-  f.body = std::move(body);
-  call.reply(std::move(f));
+  call.reply(proto::MakeResponse(call.type, call.id, header, std::move(body)));
   call.reply = nullptr;  // answered: a later failure must not answer again
   --inflight_;
 }
@@ -389,7 +374,7 @@ void RequestHandler::HandleQuery(Call& call, const nlohmann::json& h, Body body)
   if (!proto::ParseQuery(h, limits_, &req, &error)) return Fail(call, error);
   QuerySpec spec;
   spec.k = req.k;
-  SetFilters(req.filters, &spec);
+  spec.filters = std::move(req.filters);
   spec.max_distance = req.max_distance ? static_cast<float>(*req.max_distance) : -1.0f;
   spec.rerank = req.rerank;
   spec.shortlist = req.shortlist.value_or(0);
@@ -435,7 +420,7 @@ void RequestHandler::HandleQuerySequence(Call& call, const nlohmann::json& h, Bo
   if (!proto::ParseQuerySequence(h, *body, limits_, &req, &error)) return Fail(call, error);
   SequenceSpec spec;
   spec.k = req.k;
-  SetFilters(req.filters, &spec);
+  spec.filters = std::move(req.filters);
   spec.min_velocity = req.min_velocity;
   spec.max_velocity = req.max_velocity;
   spec.shortlist = options_.sequence_shortlist;

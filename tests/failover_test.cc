@@ -52,29 +52,17 @@ class Replica {
     Stop();
     fs::remove_all(dir_);
   }
-  void Start() {
-    server_ = std::make_unique<revisit::server::Server>(options_);
-    server_->Start();
-    port_ = server_->port();
-    waiter_ = std::thread([this] { server_->Wait(false); });
-  }
+  void Start() { server_.Start(options_); }
   // Returns once the server has shut down: its connections are closed, its database flushed.
-  void Stop() {
-    if (!server_) return;
-    server_->Stop();
-    waiter_.join();
-    server_.reset();
-  }
-  ServerAddress address() const { return {"127.0.0.1", port_}; }
+  void Stop() { server_.Stop(); }
+  ServerAddress address() const { return {"127.0.0.1", server_.port()}; }
   revisit::server::ServerOptions& options() { return options_; }
   const fs::path& dir() const { return dir_; }
 
  private:
   fs::path dir_;
   revisit::server::ServerOptions options_;
-  std::unique_ptr<revisit::server::Server> server_;
-  std::thread waiter_;
-  uint16_t port_ = 0;
+  revisit::testing::RunningServer server_;
 };
 
 // A loopback port that refuses connections: a socket bound to it but not listening (held, so

@@ -181,7 +181,7 @@ TEST(Messages, descriptor_body_is_little_endian_float32) {
 
 TEST(Messages, error_and_response_frames) {
   Frame req = Sample(uint8_t(MessageType::kQuery), 5, "{}", "");
-  Frame resp = MakeResponse(req, {{"ok", true}});
+  Frame resp = MakeResponse(req.type, req.request_id, {{"ok", true}});
   EXPECT_EQ(resp.type, uint8_t(MessageType::kQuery) | kResponseBit);
   EXPECT_EQ(resp.request_id, 5u);
   Frame err = MakeError(5, errc::kUnknownMap, "no map named 'x'");

@@ -38,24 +38,9 @@ std::optional<std::chrono::milliseconds> WaitFor(const std::function<bool()>& do
   }
 }
 
-struct Replica {
-  std::unique_ptr<revisit::server::Server> server;
-  std::thread waiter;
-  uint16_t port = 0;
-  void Start(revisit::server::ServerOptions o) {
-    server = std::make_unique<revisit::server::Server>(o);
-    server->Start();
-    port = server->port();
-    waiter = std::thread([this] { server->Wait(false); });
-  }
-  void Stop() {
-    if (!server) return;
-    server->Stop();
-    waiter.join();
-    server.reset();
-  }
-  Client Connect() const { return Client("127.0.0.1", port); }
-  ~Replica() { Stop(); }
+// A replica: a revisitd in-process, and a client of it.
+struct Replica : revisit::testing::RunningServer {
+  Client Connect() const { return Client("127.0.0.1", port()); }
 };
 
 PlaceUpload Upload(int i, int64_t seq) {

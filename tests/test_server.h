@@ -40,6 +40,32 @@ inline server::ServerOptions LoopbackServerOptions(const std::filesystem::path& 
   return o;
 }
 
+// A revisitd running in-process, its Wait on a thread of its own, until Stop (or destruction).
+class RunningServer {
+ public:
+  void Start(const server::ServerOptions& options) {
+    server_ = std::make_unique<server::Server>(options);
+    server_->Start();
+    port_ = server_->port();
+    waiter_ = std::thread([this] { server_->Wait(false); });
+  }
+  // Returns once the server has shut down: its connections are closed, its database flushed.
+  void Stop() {
+    if (!server_) return;
+    server_->Stop();
+    waiter_.join();
+    server_.reset();
+  }
+  ~RunningServer() { Stop(); }
+  uint16_t port() const { return port_; }  // the last one started
+  server::Server* operator->() { return server_.get(); }
+
+ private:
+  std::unique_ptr<server::Server> server_;
+  std::thread waiter_;
+  uint16_t port_ = 0;
+};
+
 // A fixture with a server of its own: options_ as LoopbackServerOptions gives them (a test may
 // change them before StartServer), a fresh folder, and the server stopped at the end.
 class LoopbackServerTest : public ::testing::Test {
@@ -53,23 +79,15 @@ class LoopbackServerTest : public ::testing::Test {
     std::filesystem::remove_all(dir_);
   }
   void StartServer() {
-    server_ = std::make_unique<server::Server>(options_);
-    server_->Start();
-    port_ = server_->port();
-    waiter_ = std::thread([this] { server_->Wait(false); });
+    server_.Start(options_);
+    port_ = server_.port();
   }
-  void StopServer() {
-    if (!server_) return;
-    server_->Stop();
-    waiter_.join();
-    server_.reset();
-  }
+  void StopServer() { server_.Stop(); }
   client::Client Connect(const std::string& token = {}) { return client::Client("127.0.0.1", port_, {}, token); }
 
   std::filesystem::path dir_;
   server::ServerOptions options_;
-  std::unique_ptr<server::Server> server_;
-  std::thread waiter_;
+  RunningServer server_;
   uint16_t port_ = 0;
 };
 
