@@ -16,6 +16,7 @@ const char* StatusCodeName(StatusCode code) {
     case StatusCode::kUnavailable: return "unavailable";
     case StatusCode::kCorrupt: return "corrupt";
     case StatusCode::kCancelled: return "cancelled";
+    case StatusCode::kQuotaExceeded: return "quota_exceeded";
     case StatusCode::kFailed: return "failed";
   }
   return "unknown";

@@ -21,11 +21,12 @@ enum class StatusCode {
   kUnavailable,   // the database cannot be reached (a PostgreSQL server down); nothing was written
   kCorrupt,       // stored data failed its checks (an index blob stale, foreign or damaged)
   kCancelled,     // stopped before it finished (shutdown, the map deleted)
+  kQuotaExceeded,  // a map's kept images would pass their byte quota; nothing was written
   kFailed,        // another failure, which the message describes
 };
 
 // "ok", "invalid_argument", "not_found", "place_not_found", "exists", "seq_taken", "wrong_model", "wrong_size",
-// "storage_error", "unavailable", "corrupt", "cancelled", "failed".
+// "storage_error", "unavailable", "corrupt", "cancelled", "quota_exceeded", "failed".
 const char* StatusCodeName(StatusCode code);
 
 struct Status {

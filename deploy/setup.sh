@@ -8,7 +8,9 @@ PACKAGES=(
   libboost-dev libboost-system-dev    # Boost.Asio: the server's and client's networking
   libssl-dev                          # OpenSSL: TLS; SHA-256 of the model, index and uploaded images
   libopencv-dev                       # OpenCV: image decoding (imgcodecs) and inference (dnn)
-  libjpeg62-turbo-dev libwebp-dev     # image headers read before decoding (size limits)
+  libjpeg62-turbo-dev libwebp-dev     # the bounded image decoder: libjpeg decodes JPEGs itself (scan and
+                                      # memory limits), libwebp reads WebP headers
+  zlib1g-dev                          # zlib: tests that write hostile PNG chunks
   libxnnpack-dev libpthreadpool-dev   # XNNPACK: the fast inference engine (about 3x OpenCV dnn)
   libflann-dev liblz4-dev             # FLANN randomized k-d forest (its headers need lz4)
   libsqlite3-dev sqlite3              # SQLite: the embedded map database

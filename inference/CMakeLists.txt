@@ -1,8 +1,9 @@
-add_library(revisit_inference model_spec.cc describer.cc batch_pool.cc image_header.cc)
+add_library(revisit_inference model_spec.cc describer.cc batch_pool.cc image_header.cc image_decoder.cc)
 add_library(revisit::inference ALIAS revisit_inference)
 revisit_headers(revisit_inference inference)
-target_link_libraries(revisit_inference PUBLIC ${OpenCV_LIBS} nlohmann_json::nlohmann_json Threads::Threads
-                      PRIVATE revisit::common PkgConfig::JPEG PkgConfig::WEBP)
+# common: the decoder returns its Status.
+target_link_libraries(revisit_inference PUBLIC ${OpenCV_LIBS} nlohmann_json::nlohmann_json Threads::Threads revisit::common
+                      PRIVATE PkgConfig::JPEG PkgConfig::WEBP)
 # ONNX files read into plain structs (for XNNPACK and for the trainer's fine-tuned blocks).
 if(ONNX_FOUND AND Protobuf_FOUND)
   target_sources(revisit_inference PRIVATE onnx_graph.cc)

@@ -87,6 +87,9 @@ void BatchPool::WorkerLoop(Describer* describer) {
         queue_.pop_front();
       }
     }
+    // Another worker woken for the same inputs took them while this one waited: nothing ran,
+    // so nothing is counted (the batch-size histogram adds up to `batches`).
+    if (batch.empty()) continue;
     std::vector<const float*> inputs;
     for (auto& item : batch) inputs.push_back(item.input.data());
     cv::Mat out, rerank;

@@ -55,6 +55,7 @@ inline constexpr const char* kUnauthorized = "unauthorized";  // reserved: missi
 inline constexpr const char* kForbidden = "forbidden";        // reserved: no right on this map
 inline constexpr const char* kStorage = "storage_error";      // database failure; nothing half-written
 inline constexpr const char* kUnavailable = "unavailable";    // the database cannot be reached: retry later
+inline constexpr const char* kQuotaExceeded = "quota_exceeded";  // a map's kept images would pass its byte quota
 inline constexpr const char* kInternal = "internal";
 }  // namespace errc
 

@@ -179,6 +179,8 @@ bool ParseQuery(const nlohmann::json& h, const RequestLimits& limits, QueryReque
   if (!CheckK(out->k, limits, error)) return false;
   if (out->shortlist && (*out->shortlist < 1 || *out->shortlist > limits.max_k))
     return BadRequest(error, "shortlist must be between 1 and " + std::to_string(limits.max_k));
+  if (out->max_distance && *out->max_distance < 0)
+    return BadRequest(error, "field 'max_distance' must be 0 or more (a descriptor distance)");
   if (out->max_distance && *out->max_distance > 1e30) out->max_distance.reset();  // farther than any distance
   return true;
 }

@@ -15,6 +15,7 @@ Connection::Connection(asio::ip::tcp::socket socket, RequestHandler* handler, co
       handshake_deadline_(strand_),
       deadline_(strand_),
       retry_read_(strand_),
+      penalty_(strand_),
       options_(options),
       handler_(handler),
       auth_required_(handler->auth_enabled()),
@@ -68,6 +69,7 @@ void Connection::Close() {
     boost::system::error_code ec;
     self->deadline_.cancel();
     self->retry_read_.cancel();
+    self->penalty_.cancel();
     self->handshake_deadline_.cancel();
     auto& tcp = self->tls_ ? self->tls_->next_layer() : self->socket_;
     tcp.shutdown(asio::ip::tcp::socket::shutdown_both, ec);
@@ -83,6 +85,10 @@ void Connection::UpdateHeld() {
 
 void Connection::Read() {
   if (closing_ || reading_ || close_after_write_ || peer_closed_) return;
+  if (Clock::now() < penalty_until_) {  // PenalizeAuthFailure's timer resumes
+    paused_ = true;
+    return;
+  }
   // Paused: a reply or a finished write re-arms the read.
   if (inflight_ >= options_.max_inflight_per_connection || out_bytes_ > options_.max_queued_reply_bytes) {
     paused_ = true;
@@ -133,7 +139,7 @@ void Connection::OnRead(const boost::system::error_code& ec, size_t n) {
 }
 
 void Connection::ProcessBuffered() {
-  while (!closing_ && !close_after_write_ && inflight_ < options_.max_inflight_per_connection &&
+  while (!closing_ && !AuthPenaltyApplies() && !close_after_write_ && inflight_ < options_.max_inflight_per_connection &&
          out_bytes_ <= options_.max_queued_reply_bytes) {
     proto::DecodeResult r = decoder_.Next();
     if (r.status == proto::DecodeStatus::kNeedMore) break;
@@ -166,7 +172,39 @@ void Connection::ProcessBuffered() {
     });
     // hello runs synchronously: once it authenticated, full-size frames are accepted.
     if (!authenticated_before && session_.principal) decoder_.set_max_frame_bytes(options_.max_frame_bytes);
+    // ... and once a failed hello took it away, small frames again.
+    if (authenticated_before && !session_.principal)
+      decoder_.set_max_frame_bytes(std::min(options_.max_frame_bytes, kPreAuthFrameBytes));
   }
+}
+
+bool Connection::AuthPenaltyApplies() {
+  // Checked before every frame: a synchronous reply (hello, unauthorized) runs ProcessBuffered
+  // again from inside Handle, so the failure is seen wherever the loop stands.
+  if (session_.auth_failures > penalized_failures_) {
+    penalized_failures_ = session_.auth_failures;
+    PenalizeAuthFailure();
+  }
+  return Clock::now() < penalty_until_;
+}
+
+void Connection::PenalizeAuthFailure() {
+  // Token guessing is slowed down, then the connection is closed once the reply is written.
+  if (session_.auth_failures >= kMaxAuthFailures) {
+    spdlog::debug("closing a connection: {} failed authentications", session_.auth_failures);
+    close_after_write_ = true;
+    return;
+  }
+  penalty_until_ = Clock::now() + kAuthPenalty * (1 << (session_.auth_failures - 1));
+  penalty_.expires_at(penalty_until_);
+  penalty_.async_wait(asio::bind_executor(strand_, [self = shared_from_this()](const boost::system::error_code& ec) {
+    if (ec || self->closing_) return;
+    self->ProcessBuffered();
+    self->UpdateHeld();
+    self->Read();
+    self->CloseIfDone();
+    self->ArmDeadline();
+  }));
 }
 
 void Connection::Send(std::string bytes, bool close_after) {

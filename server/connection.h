@@ -14,6 +14,7 @@
 // once they are written. The object lives until its last reply is written or dropped.
 #pragma once
 
+#include <array>
 #include <chrono>
 #include <deque>
 #include <memory>
@@ -51,6 +52,11 @@ class Connection : public std::enable_shared_from_this<Connection> {
   void ArmDeadline();
   // Brings this connection's share of the server's buffered-request budget up to date.
   void UpdateHeld();
+  // After a failed hello (or an unauthorized request): frames are not read for kAuthPenalty,
+  // doubled with each failure; at kMaxAuthFailures the connection is closed after the reply.
+  void PenalizeAuthFailure();
+  // Applies a failure not yet penalized; true while frames are held back for one.
+  bool AuthPenaltyApplies();
   // Calls f with the stream frames travel on: the TLS stream, or the plain socket.
   template <class F>
   void WithStream(F&& f) {
@@ -66,6 +72,7 @@ class Connection : public std::enable_shared_from_this<Connection> {
   boost::asio::steady_timer handshake_deadline_;  // TLS only: drops a client slow to handshake
   boost::asio::steady_timer deadline_;            // frame, idle and write timeouts
   boost::asio::steady_timer retry_read_;          // the server's buffer budget was full
+  boost::asio::steady_timer penalty_;             // resumes reading after a failed authentication
   const ServerOptions& options_;
   RequestHandler* handler_;
   const bool auth_required_;  // the server has an auth file (fixed for the server's life)
@@ -81,6 +88,10 @@ class Connection : public std::enable_shared_from_this<Connection> {
   bool retry_pending_ = false;
   bool paused_ = false;  // reading stopped by a limit
   static constexpr size_t kPreAuthFrameBytes = 64u << 10;
+  static constexpr int kMaxAuthFailures = 5;
+  static constexpr std::chrono::milliseconds kAuthPenalty{200};
+  Clock::time_point penalty_until_{};
+  int penalized_failures_ = 0;  // session_.auth_failures already penalized
   int inflight_ = 0;
   Clock::time_point frame_started_{}, last_activity_ = Clock::now(), write_started_{};
   const Clock::time_point connected_at_ = Clock::now();

@@ -15,6 +15,7 @@ const char* ProtoErrorCode(StatusCode code) {
     case StatusCode::kCancelled: return errc::kShuttingDown;
     case StatusCode::kStorageError: return errc::kStorage;
     case StatusCode::kUnavailable: return errc::kUnavailable;
+    case StatusCode::kQuotaExceeded: return errc::kQuotaExceeded;
     case StatusCode::kOk:
     case StatusCode::kCorrupt:
     case StatusCode::kFailed: break;

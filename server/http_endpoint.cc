@@ -1,5 +1,6 @@
 #include "server/http_endpoint.h"
 
+#include <atomic>
 #include <chrono>
 
 #include <spdlog/spdlog.h>
@@ -17,8 +18,12 @@ namespace {
 // One HTTP connection: read a request, answer it, repeat while the client keeps it alive.
 class HttpSession : public std::enable_shared_from_this<HttpSession> {
  public:
-  HttpSession(asio::ip::tcp::socket socket, std::shared_ptr<const HttpEndpoint::Handlers> handlers)
-      : stream_(std::move(socket)), handlers_(std::move(handlers)) {}
+  HttpSession(asio::ip::tcp::socket socket, std::shared_ptr<const HttpEndpoint::Handlers> handlers,
+              std::shared_ptr<std::atomic<int>> open)
+      : stream_(std::move(socket)), handlers_(std::move(handlers)), open_(std::move(open)) {
+    ++*open_;
+  }
+  ~HttpSession() { --*open_; }
   void Read() {
     parser_.emplace();
     parser_->header_limit(8 * 1024);
@@ -77,12 +82,17 @@ class HttpSession : public std::enable_shared_from_this<HttpSession> {
   beast::flat_buffer buffer_;
   std::optional<http::request_parser<http::empty_body>> parser_;
   std::shared_ptr<const HttpEndpoint::Handlers> handlers_;
+  std::shared_ptr<std::atomic<int>> open_;  // the endpoint's count of open sessions
 };
 
 }  // namespace
 
-HttpEndpoint::HttpEndpoint(asio::io_context& io, const std::string& host, uint16_t port, Handlers handlers)
-    : acceptor_(io), retry_(io), handlers_(std::make_shared<const Handlers>(std::move(handlers))) {
+HttpEndpoint::HttpEndpoint(asio::io_context& io, const std::string& host, uint16_t port, Handlers handlers,
+                           int max_connections)
+    : acceptor_(io),
+      retry_(io),
+      handlers_(std::make_shared<const Handlers>(std::move(handlers))),
+      max_connections_(max_connections) {
   boost::system::error_code ec;
   auto address = asio::ip::make_address(host, ec);
   if (ec) throw std::runtime_error("invalid --http address '" + host + "'");
@@ -103,7 +113,18 @@ void HttpEndpoint::Accept() {
                          [this](const boost::system::error_code& ec, asio::ip::tcp::socket s) {
                            if (ec == asio::error::operation_aborted || !acceptor_.is_open()) return;
                            if (!ec) {
-                             std::make_shared<HttpSession>(std::move(s), handlers_)->Read();
+                             if (open_->load() >= max_connections_) {
+                               // Full: closed at once, so idle clients cannot take the process's
+                               // descriptors (the protocol port needs them).
+                               boost::system::error_code ignored;
+                               s.close(ignored);
+                               ++refused_;
+                               if ((refused_ & (refused_ - 1)) == 0)  // 1, 2, 4, 8, ...: a flood logs little
+                                 spdlog::warn("HTTP: {} connections refused so far ({} open, the limit)", refused_,
+                                              max_connections_);
+                             } else {
+                               std::make_shared<HttpSession>(std::move(s), handlers_, open_)->Read();
+                             }
                              return Accept();
                            }
                            // e.g. EMFILE: the connection stays in the backlog; try again shortly.

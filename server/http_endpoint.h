@@ -4,10 +4,12 @@
 //   GET /readyz    200 "ready" once the model and database are loaded and the server is not
 //                  stopping; 503 with the reason otherwise
 // Anything else is 404 (405 for another method). Requests are bounded (8 KiB of headers, no
-// body, 10 s to arrive); connections may be kept alive. It carries no authentication: bind it
-// to loopback or a monitoring network.
+// body, 10 s to arrive); connections may be kept alive, at most `max_connections` at once (more
+// are closed on accept). It carries no authentication and /metrics names every map: it is for
+// the operator, bound to loopback or a monitoring network.
 #pragma once
 
+#include <atomic>
 #include <functional>
 #include <memory>
 #include <optional>
@@ -24,8 +26,10 @@ class HttpEndpoint {
     std::function<bool(std::string* why)> ready;
   };
   // Binds and listens (throws std::runtime_error on failure); serves on `io`'s threads.
-  HttpEndpoint(boost::asio::io_context& io, const std::string& host, uint16_t port, Handlers handlers);
+  HttpEndpoint(boost::asio::io_context& io, const std::string& host, uint16_t port, Handlers handlers,
+               int max_connections = 64);
   uint16_t port() const { return port_; }
+  int open_connections() const { return open_->load(); }
   void Close();
 
  private:
@@ -34,6 +38,9 @@ class HttpEndpoint {
   boost::asio::steady_timer retry_;
   std::shared_ptr<const Handlers> handlers_;
   uint16_t port_ = 0;
+  const int max_connections_;
+  std::shared_ptr<std::atomic<int>> open_ = std::make_shared<std::atomic<int>>(0);
+  uint64_t refused_ = 0;  // touched by the accept handler only
 };
 
 }  // namespace revisit::server

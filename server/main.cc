@@ -67,6 +67,16 @@ int main(int argc, char** argv) {
                  "largest image (width x height, read from its header before decoding) an upload or query may send")
       ->capture_default_str()
       ->check(CLI::PositiveNumber);
+  app.add_option("--max-kept-image-bytes", o.max_kept_image_bytes,
+                 "bytes of images a map that keeps images may hold (an upload past it is refused with "
+                 "quota_exceeded); 0: no limit")
+      ->capture_default_str()
+      ->check(CLI::NonNegativeNumber);
+  app.add_option("--max-jpeg-scans", o.max_jpeg_scans,
+                 "most scans a JPEG may have (a progressive JPEG has about 10; each scan can cost a pass over "
+                 "every pixel, so this bounds a JPEG's decoding time)")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 10000));
   app.add_flag("--reduced-decode,!--full-decode", o.reduced_decode,
                "decode JPEGs at least twice the network input's size at 1/2, 1/4 or 1/8 scale (libjpeg DCT scaling, "
                "never below twice the input size; the default); --full-decode decodes every image in full");
@@ -137,7 +147,11 @@ int main(int argc, char** argv) {
   app.add_option(
       "--http", http,
       "HOST:PORT to serve /metrics (Prometheus), /healthz and /readyz on (off by default; no authentication, "
-      "keep it on loopback or a monitoring network)");
+      "keep it on loopback or a monitoring network: /metrics names every map)");
+  app.add_option("--http-max-connections", o.http_max_connections,
+                 "open HTTP connections at once; more are closed as they arrive")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 4096));
   app.add_option("--log-level", log_level, "trace, debug, info, warn, error")->capture_default_str();
   CLI11_PARSE(app, argc, argv);
   o.inference.engine = revisit::inference::ParseEngine(engine);

@@ -33,6 +33,8 @@ struct ServerOptions {
   int max_json_depth = 32;                // nesting of a request's JSON header
   size_t max_meta_bytes = 4096;           // an upload's meta, as JSON
   int64_t max_image_pixels = 16'000'000;  // width x height read from an image's header before decoding
+  int64_t max_kept_image_bytes = 16ll << 30;  // per map that keeps images (upload: quota_exceeded past it); 0 = none
+  int max_jpeg_scans = 64;         // scans (SOS segments) a JPEG may have; a progressive one has about 10
   bool reduced_decode = true;      // decode large JPEGs at 1/2, 1/4 or 1/8 scale (never below twice the input size)
   int max_sequence = 32;           // most frames one query_sequence may carry
   int sequence_shortlist = 50;     // nearest places per frame that seed a sequence's alignment
@@ -46,7 +48,7 @@ struct ServerOptions {
   int shutdown_grace_ms = 10000;            // in-flight requests get this long to finish at shutdown
   // TLS: with both set, every connection is TLS (PEM certificate chain and private key files).
   std::string tls_cert, tls_key;
-  int tls_handshake_timeout_ms = 10000;
+  int tls_handshake_timeout_ms = 10000;  // a client that has not finished its TLS handshake by then is dropped
   // Tokens and per-map rights (server/auth.h); reloaded on SIGHUP. Without one, revisitd
   // listens only on loopback addresses unless insecure_no_auth is set.
   std::string auth_file;
@@ -55,8 +57,8 @@ struct ServerOptions {
                                  // (and until then, frames are limited to 64 KiB)
   // Monitoring over HTTP (server/http_endpoint.h): /metrics, /healthz, /readyz. Off when empty.
   std::string http_host;
-  uint16_t http_port = 0;  // 0 = any free port (see Server::http_port())   // a client that has not finished its TLS
-                           // handshake by then is dropped
+  uint16_t http_port = 0;          // 0 = any free port (see Server::http_port())
+  int http_max_connections = 64;   // open HTTP connections; more are closed on accept
 };
 
 }  // namespace revisit::server

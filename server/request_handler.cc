@@ -8,11 +8,10 @@
 
 #include <spdlog/spdlog.h>
 #include <boost/asio/post.hpp>
-#include <opencv2/imgcodecs.hpp>
 
 #include "common/sha256.h"
 #include "common/version.h"
-#include "inference/image_header.h"
+#include "inference/image_decoder.h"
 #include "inference/model_spec.h"
 #include "server/errors.h"
 
@@ -120,7 +119,7 @@ void RequestHandler::Dispatch(Frame request, Session* session, Call& call) {
     case MessageType::kUpload: return HandleUpload(call, h, body());
     case MessageType::kQuery: return HandleQuery(call, h, body());
     case MessageType::kDescribe: return HandleDescribe(call, body());
-    case MessageType::kStats: return HandleStats(call);
+    case MessageType::kStats: return HandleStats(call, session->principal.get());
     case MessageType::kDeletePlaces: return HandleDeletePlaces(call, h);
     case MessageType::kQuerySequence: return HandleQuerySequence(call, h, body());
     case MessageType::kRedescribeMap: return HandleRedescribeMap(call, h);
@@ -147,7 +146,17 @@ void RequestHandler::Fail(Call& call, const std::string& code, const std::string
   --inflight_;
 }
 
-void RequestHandler::Fail(Call& call, const Status& status) { Fail(call, ProtoErrorCode(status.code), status.message); }
+void RequestHandler::Fail(Call& call, const Status& status) {
+  // The database's own words (its host, port, user, file) stay in the server's log.
+  if (status.code == StatusCode::kUnavailable || status.code == StatusCode::kStorageError) {
+    spdlog::error("{}: {}", proto::MessageName(call.type), status.message);
+    return Fail(call, ProtoErrorCode(status.code),
+                status.code == StatusCode::kUnavailable
+                    ? "the server's database cannot be reached; retry later (the server's log says why)"
+                    : "the server's database failed; nothing was changed (the server's log says why)");
+  }
+  Fail(call, ProtoErrorCode(status.code), status.message);
+}
 
 void RequestHandler::OnWorkPool(Call call, std::function<void(Call&)> task) {
   boost::asio::post(work_, [this, call = std::move(call), task = std::move(task)]() mutable {
@@ -178,7 +187,8 @@ bool RequestHandler::Authorize(Call& call, Session* session, const nlohmann::jso
     session->table = table;
   }
   if (!session->principal) {
-    spdlog::warn("unauthorized {} (no valid token on this connection)", proto::MessageName(call.type));
+    ++session->auth_failures;
+    WarnAuthFailure(std::string("unauthorized ") + proto::MessageName(call.type) + " (no valid token on this connection)");
     Fail(call, errc::kUnauthorized, "this server needs a token: send hello with \"token\" first");
     return false;
   }
@@ -213,6 +223,27 @@ bool RequestHandler::Authorize(Call& call, Session* session, const nlohmann::jso
   return false;
 }
 
+void RequestHandler::WarnAuthFailure(const std::string& line) {
+  // A flood of failed hellos must not flood the log: at most kAuthWarningsPerWindow lines a
+  // window, then one line that counts the rest.
+  constexpr int kAuthWarningsPerWindow = 20;
+  constexpr auto kWindow = std::chrono::seconds(10);
+  std::lock_guard<std::mutex> lock(auth_log_mu_);
+  const auto now = std::chrono::steady_clock::now();
+  if (now - auth_log_window_ >= kWindow) {
+    if (auth_log_suppressed_ > 0)
+      spdlog::warn("{} more authentication failures in the last {} s were not logged", auth_log_suppressed_,
+                   std::chrono::duration_cast<std::chrono::seconds>(now - auth_log_window_).count());
+    auth_log_window_ = now;
+    auth_log_lines_ = 0;
+    auth_log_suppressed_ = 0;
+  }
+  if (auth_log_lines_++ < kAuthWarningsPerWindow)
+    spdlog::warn("{}", line);
+  else
+    ++auth_log_suppressed_;
+}
+
 // ---- One function per message ----
 
 void RequestHandler::HandleHello(Call& call, const nlohmann::json& h, Session* session) {
@@ -229,7 +260,12 @@ void RequestHandler::HandleHello(Call& call, const nlohmann::json& h, Session* s
     // Without an auth file a token is accepted and ignored.
     auto p = req.token.empty() ? nullptr : table->Find(req.token);
     if (!p) {
-      spdlog::warn("unauthorized hello: {}", req.token.empty() ? "no token" : "unknown token");
+      // A failed hello ends whatever an earlier one granted on this connection.
+      session->token.clear();
+      session->principal = nullptr;
+      session->table = table;
+      ++session->auth_failures;
+      WarnAuthFailure(std::string("unauthorized hello: ") + (req.token.empty() ? "no token" : "unknown token"));
       return Fail(call, errc::kUnauthorized,
                   req.token.empty() ? "this server needs a token in hello" : "the token is not valid here");
     }
@@ -314,7 +350,7 @@ void RequestHandler::HandleListMaps(Call& call, std::shared_ptr<const Principal>
   });
 }
 
-void RequestHandler::HandleStats(Call& call) { Answer(call, Stats()); }
+void RequestHandler::HandleStats(Call& call, const Principal* principal) { Answer(call, Stats(principal)); }
 
 void RequestHandler::HandleDeletePlaces(Call& call, const nlohmann::json& h) {
   proto::DeletePlacesRequest req;
@@ -358,10 +394,20 @@ void RequestHandler::HandleUpload(Call& call, const nlohmann::json& h, Body body
   const Body image = registry_->KeepsImages(req.map) ? body : nullptr;
   DescribeImages(std::move(call), body, {{0, body->size()}},
                  [this, map = req.map, place, respond, image](std::vector<inference::Description> d, Call& call) {
+                   // A kept image is the image's own bytes, not whatever was appended to it.
+                   std::string kept;
+                   if (image) {
+                     inference::DecodedImage extent;
+                     if (Status s = inference::InspectEncodedImage(image->data(), image->size(),
+                                                                   DecodeOptionsForModel().limits, &extent);
+                         !s.ok)
+                       return Fail(call, errc::kBadImage, ForClient(s).message);
+                     kept.assign(image->data(), extent.encoded_size);
+                   }
                    storage::PlaceRow stored;
                    bool duplicate = false;
                    const Status s = registry_->AddPlace(map, place, d.front().descriptor, &stored, &duplicate,
-                                                        image.get(), &d.front().rerank);
+                                                        image ? &kept : nullptr, &d.front().rerank);
                    if (!s.ok) return Fail(call, s);
                    respond(call, stored, duplicate);
                  });
@@ -478,18 +524,18 @@ void RequestHandler::DescribeImages(Call call, Body body, std::vector<Slice> sli
         for (size_t i = 0; i < slices.size(); ++i) {
           const std::string frame = one ? std::string() : "frame " + std::to_string(i) + ": ";
           const char* data = body->data() + slices[i].offset;
-          inference::ImageHeader header;
-          std::string why;
-          if (!InspectWithinLimits(data, slices[i].size, &header, &why))
-            return Fail(call, errc::kBadImage, frame + why);
-          pixels += header.width * header.height;
+          inference::DecodedImage inspected;
+          if (Status s = inference::InspectEncodedImage(data, slices[i].size, DecodeOptionsForModel().limits, &inspected);
+              !s.ok)
+            return Fail(call, errc::kBadImage, frame + ForClient(s).message);
+          pixels += inspected.header.width * inspected.header.height;
           if (pixels > kMaxRequestPixelsFactor * options_.max_image_pixels)
             return Fail(call, errc::kBadImage,
                         frame + "the request's images add up to more than " + std::to_string(kMaxRequestPixelsFactor) +
                             " x --max-image-pixels; send smaller frames");
           inputs.emplace_back();
-          if (!DecodeForModel(data, slices[i].size, header, &inputs.back(), &why))
-            return Fail(call, errc::kBadImage, frame + why);
+          if (Status s = DecodeForModel(data, slices[i].size, &inputs.back()); !s.ok)
+            return Fail(call, errc::kBadImage, frame + s.message);
         }
         // Every image is submitted; the last answer (or refusal) finishes the request.
         struct Gather {
@@ -533,61 +579,42 @@ void RequestHandler::DescribeImages(Call call, Body body, std::vector<Slice> sli
       });
 }
 
-bool RequestHandler::InspectWithinLimits(const char* data, size_t size, inference::ImageHeader* header,
-                                         std::string* why) const {
-  // Format and size from the header first: nothing is allocated for an image too large.
-  if (!inference::InspectImage(data, size, header, why)) {
-    *why = "body is " + *why;
-    return false;
-  }
-  // Each side is checked first, so that the product cannot overflow.
-  if (header->width > options_.max_image_pixels || header->height > options_.max_image_pixels ||
-      header->width * header->height > options_.max_image_pixels) {
-    *why = "image is " + std::to_string(header->width) + "x" + std::to_string(header->height) +
-           " pixels; the limit is " + std::to_string(options_.max_image_pixels) + " (--max-image-pixels)";
-    return false;
-  }
-  return true;
-}
-
-bool RequestHandler::DecodeForModel(const char* data, size_t size, const inference::ImageHeader& header,
-                                    std::vector<float>* input, std::string* why) const {
+inference::DecodeOptions RequestHandler::DecodeOptionsForModel() const {
+  inference::DecodeOptions o;
+  o.limits.max_pixels = options_.max_image_pixels;
+  o.limits.max_jpeg_scans = options_.max_jpeg_scans;
   // A JPEG much larger than the network's input is decoded at 1/2, 1/4 or 1/8 scale by
   // libjpeg itself (DCT scaling), never below twice the input size: far cheaper than a full
   // decode, with the same Recall@1 (docs/benchmarks.md). Below 2x, Recall@1 dropped.
-  const auto& spec = pool_->spec();
-  int flags = cv::IMREAD_COLOR;
-  if (options_.reduced_decode && header.format == "jpeg") {
-    for (auto [f, flag] : {std::pair{8, cv::IMREAD_REDUCED_COLOR_8}, std::pair{4, cv::IMREAD_REDUCED_COLOR_4},
-                           std::pair{2, cv::IMREAD_REDUCED_COLOR_2}})
-      if (header.width / f >= 2 * spec.input_width && header.height / f >= 2 * spec.input_height) {
-        flags = flag;
-        break;
-      }
+  if (options_.reduced_decode) {
+    o.reduce_to_width = pool_->spec().input_width;
+    o.reduce_to_height = pool_->spec().input_height;
   }
-  cv::Mat image;
-  try {
-    image = cv::imdecode(cv::Mat(1, static_cast<int>(size), CV_8U, const_cast<char*>(data)), flags);
-  } catch (const cv::Exception&) {
-  }
-  if (image.empty() || image.cols < 8 || image.rows < 8) {
-    *why = image.empty() ? std::string("body does not decode as an image (") + inference::kAcceptedImageFormats + ")"
-                         : std::string("image is smaller than 8x8 pixels");
-    return false;
-  }
-  input->assign(spec.InputFloats(), 0.0f);
-  inference::Preprocess(image, spec, input->data());
-  return true;
+  return o;
+}
+
+Status RequestHandler::ForClient(Status s) {
+  // The decoder does not know the server's flags: name them where they set the limit.
+  s.message = "body is " + s.message;
+  if (s.message.find("; the limit is ") != std::string::npos) s.message += " (--max-image-pixels)";
+  if (s.message.find(" scans (the decode limit") != std::string::npos) s.message += " (--max-jpeg-scans)";
+  return s;
+}
+
+Status RequestHandler::DecodeForModel(const char* data, size_t size, std::vector<float>* input) const {
+  inference::DecodedImage image;
+  if (Status s = inference::DecodeImage(data, size, DecodeOptionsForModel(), &image); !s.ok) return ForClient(s);
+  input->assign(pool_->spec().InputFloats(), 0.0f);
+  inference::Preprocess(image.bgr, pool_->spec(), input->data());
+  return Status::Ok();
 }
 
 bool RequestHandler::DescribeBlocking(const std::string& bytes, std::vector<float>* out, std::vector<float>* rerank,
                                       std::string* why) {
   // The same checks and decoding as an upload's, so re-described descriptors match new uploads'.
-  inference::ImageHeader header;
   std::vector<float> input;
-  if (!InspectWithinLimits(bytes.data(), bytes.size(), &header, why) ||
-      !DecodeForModel(bytes.data(), bytes.size(), header, &input, why)) {
-    *why = "kept image: " + *why;
+  if (Status s = DecodeForModel(bytes.data(), bytes.size(), &input); !s.ok) {
+    *why = "kept image: " + s.message;
     return false;
   }
   // Background work: wait for room in the queue rather than fail.

@@ -15,7 +15,7 @@
 #include <nlohmann/json.hpp>
 
 #include "inference/batch_pool.h"
-#include "inference/image_header.h"
+#include "inference/image_decoder.h"
 #include "proto/messages.h"
 #include "proto/requests.h"
 #include "server/auth.h"
@@ -29,6 +29,7 @@ struct Session {
   std::string token;                           // as sent in hello; empty before
   std::shared_ptr<const AuthTable> table;      // the table `principal` was found in
   std::shared_ptr<const Principal> principal;  // null: not (or no longer) authenticated
+  int auth_failures = 0;  // hellos refused and requests refused as unauthorized on this connection
 };
 
 class RequestHandler {
@@ -98,7 +99,7 @@ class RequestHandler {
   void HandleMapInfo(Call& call, const nlohmann::json& header);
   void HandleRedescribeMap(Call& call, const nlohmann::json& header);
   void HandleListMaps(Call& call, std::shared_ptr<const Principal> principal);
-  void HandleStats(Call& call);
+  void HandleStats(Call& call, const Principal* principal);
   void HandleDeletePlaces(Call& call, const nlohmann::json& header);
   void HandleUpload(Call& call, const nlohmann::json& header, Body body);
   void HandleQuery(Call& call, const nlohmann::json& header, Body body);
@@ -118,22 +119,31 @@ class RequestHandler {
   // fails the request (bad_image) before inference; a full queue fails it with overloaded.
   using DescribedThen = std::function<void(std::vector<inference::Description>, Call&)>;
   void DescribeImages(Call call, Body body, std::vector<Slice> slices, DescribedThen then);
-  // An image's header read within --max-image-pixels (false with *why for the client).
-  bool InspectWithinLimits(const char* data, size_t size, inference::ImageHeader* header, std::string* why) const;
-  // Decodes (at reduced scale where that is enough) and preprocesses into the network's input.
-  bool DecodeForModel(const char* data, size_t size, const inference::ImageHeader& header, std::vector<float>* input,
-                      std::string* why) const;
+  // The decoder's limits and scale for this server's model and flags.
+  inference::DecodeOptions DecodeOptionsForModel() const;
+  // A decoder refusal as the client reads it: "body is ...", naming the flag that set a limit.
+  static Status ForClient(Status s);
+  // Decodes within the limits (at reduced scale where that is enough) and preprocesses into the
+  // network's input; kInvalidArgument with the client's message otherwise.
+  Status DecodeForModel(const char* data, size_t size, std::vector<float>* input) const;
   // Describes one image and waits for it (for background jobs, never on I/O or work threads).
   bool DescribeBlocking(const std::string& bytes, std::vector<float>* out, std::vector<float>* rerank,
                         std::string* why);
   // The stats reply (request_metrics.cc, with PrometheusText).
-  nlohmann::json Stats();
+  // principal: the caller's token (null without an auth file), whose visible maps are counted.
+  nlohmann::json Stats(const Principal* principal);
 
   const ServerOptions options_;
   MapRegistry* registry_;
   inference::BatchPool* pool_;
   const std::string model_identity_;
   const proto::RequestLimits limits_;
+  // Logs an authentication failure, rate-limited (WarnAuthFailure).
+  void WarnAuthFailure(const std::string& line);
+  std::mutex auth_log_mu_;
+  std::chrono::steady_clock::time_point auth_log_window_{};
+  int auth_log_lines_ = 0;
+  int64_t auth_log_suppressed_ = 0;
   std::mutex auth_mu_;
   std::shared_ptr<const AuthTable> auth_;
   boost::asio::thread_pool work_;

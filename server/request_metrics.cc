@@ -116,7 +116,7 @@ std::string RequestHandler::PrometheusText() {
   return out;
 }
 
-nlohmann::json RequestHandler::Stats() {
+nlohmann::json RequestHandler::Stats(const Principal* principal) {
   auto ps = pool_->stats();
   nlohmann::json j;
   {
@@ -144,7 +144,14 @@ nlohmann::json RequestHandler::Stats() {
                     {"workers", pool_->workers()},
                     {"engine", inference::EngineName(pool_->describer().engine())},
                     {"max_batch", options_.inference.max_batch}};
-  j["maps"] = registry_->map_count();
+  // A token counts the maps it may see, as list_maps shows them; no auth file: every map.
+  if (!principal) {
+    j["maps"] = registry_->map_count();
+  } else {
+    int64_t visible = 0;
+    for (const auto& m : registry_->Summaries()) visible += principal->CanSee(m.name) ? 1 : 0;
+    j["maps"] = visible;
+  }
   j["model"] = model_identity_;
   return j;
 }

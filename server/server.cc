@@ -114,7 +114,7 @@ void Server::Start() {
         else
           spdlog::info("{}", m);
       },
-      rerank);
+      rerank, options_.max_kept_image_bytes);
   if (const Status s = registry_->LoadAll(); !s.ok)
     throw std::runtime_error("cannot load maps from " + db_->description() + ": " + s.message);
   if (db_->shared()) {
@@ -156,7 +156,8 @@ void Server::Start() {
     http_ = std::make_unique<HttpEndpoint>(
         io_, options_.http_host, options_.http_port,
         HttpEndpoint::Handlers{[this] { return handler_->PrometheusText(); },
-                               [this](std::string* why) { return handler_->Ready(why); }});
+                               [this](std::string* why) { return handler_->Ready(why); }},
+        options_.http_max_connections);
     spdlog::info("monitoring on http://{}:{} (/metrics, /healthz, /readyz)", options_.http_host, http_->port());
   }
   guard_ = std::make_unique<asio::executor_work_guard<asio::io_context::executor_type>>(io_.get_executor());
