@@ -1,6 +1,7 @@
 """A blocking connection to revisitd: frames, messages, errors (proto/PROTOCOL.md)."""
 
 import json
+import math
 import random
 import socket
 import ssl
@@ -15,18 +16,26 @@ DEFAULT_PORT = 7878
 _HEADER = struct.Struct(">4sBBHIII")  # magic, version, type, flags, request id, header len, body len
 _ERROR_TYPE = 0x7F
 _RESPONSE_BIT = 0x80
+DEFAULT_TIMEOUT = 60.0  # seconds: the deadline of one call (connect, send, the whole answer)
+# Largest reply frame (20 + header + body bytes) the client reads. Not the server's hello
+# `max_frame_bytes`: that bounds requests, while a reply's header grows with k x meta and with
+# the number of maps and traversals (list_maps, map_info), whatever the server's limit.
+DEFAULT_MAX_REPLY_BYTES = 64 << 20
 
 HELLO, CREATE_MAP, LIST_MAPS, MAP_INFO, DELETE_MAP = 0x01, 0x02, 0x03, 0x04, 0x05
 UPLOAD, QUERY, DESCRIBE, STATS, DELETE_PLACES, QUERY_SEQUENCE = 0x06, 0x07, 0x08, 0x09, 0x0A, 0x0B
 REDESCRIBE_MAP = 0x0C
+_NAMES = {HELLO: "hello", CREATE_MAP: "create_map", LIST_MAPS: "list_maps", MAP_INFO: "map_info",
+          DELETE_MAP: "delete_map", UPLOAD: "upload", QUERY: "query", DESCRIBE: "describe", STATS: "stats",
+          DELETE_PLACES: "delete_places", QUERY_SEQUENCE: "query_sequence", REDESCRIBE_MAP: "redescribe_map"}
 
 # Every stable code the server sends, then the client's own.
 _CODES = [
     "bad_magic", "unsupported_version", "frame_too_large", "bad_request", "unknown_message",
     "unsupported_protocol", "unknown_map", "map_exists", "place_exists", "unknown_place", "bad_image",
     "bad_descriptor", "model_mismatch", "overloaded", "shutting_down", "storage_error", "internal",
-    "unauthorized", "forbidden",
-    "connection_failed", "connection_lost", "protocol_error",
+    "unauthorized", "forbidden", "unavailable", "quota_exceeded",
+    "connection_failed", "connection_lost", "protocol_error", "timeout",
 ]
 
 
@@ -75,6 +84,157 @@ def decode_descriptor(body: bytes, as_array: bool = False):
     return list(struct.unpack("<%df" % (len(body) // 4), body))
 
 
+# ---- replies: JSON headers and their fields ------------------------------------------------
+
+
+def _reject_constant(name: str):
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def _parse_header(raw: bytes) -> Dict[str, Any]:
+    """A frame's JSON header (empty means {}); anything else than a JSON object is protocol_error."""
+    if not raw:
+        return {}
+    try:
+        header = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
+    except RecursionError:
+        _raise("protocol_error", "the server sent a header nested too deeply")
+    except ValueError as e:  # UnicodeDecodeError and json.JSONDecodeError are ValueErrors
+        _raise("protocol_error", f"the server sent a header that is not UTF-8 JSON: {e}")
+    if type(header) is not dict:
+        _raise("protocol_error", f"the server sent a header that is {_json_kind(header)}, not a JSON object")
+    return header
+
+
+def _json_kind(value: Any) -> str:
+    kinds = {dict: "an object", list: "an array", str: "a string", bool: "a boolean", int: "an integer",
+             float: "a number", type(None): "null"}
+    return kinds.get(type(value), type(value).__name__)
+
+
+class _Kind:
+    """A JSON scalar type a reply field must have (json gives exact types: a bool is no int)."""
+
+    def __init__(self, name: str, test: Callable[[Any], bool]):
+        self.name, self.test = name, test
+
+
+_INT64 = (-(1 << 63), 1 << 63)
+_COUNT = _Kind("an integer >= 0", lambda v: type(v) is int and 0 <= v < _INT64[1])
+_INT = _Kind("an integer", lambda v: type(v) is int and _INT64[0] <= v < _INT64[1])
+_NUMBER = _Kind("a finite number", lambda v: type(v) is int or (type(v) is float and math.isfinite(v)))
+_STRING = _Kind("a string", lambda v: type(v) is str)
+_BOOL = _Kind("a boolean", lambda v: type(v) is bool)
+_OBJECT = _Kind("an object", lambda v: type(v) is dict)
+
+
+class _Optional:
+    """A field that may be left out (but not be null or of another type)."""
+
+    def __init__(self, spec):
+        self.spec = spec
+
+
+class _MapOf:
+    """An object whose every value has `spec` (counters by name)."""
+
+    def __init__(self, spec):
+        self.spec = spec
+
+
+def _check(value: Any, spec, path: str, reply: str) -> None:
+    """Raises protocol_error naming `path` where `value` does not match `spec`: a _Kind, a dict
+    of fields (others are allowed), [element spec], or a _MapOf."""
+    if isinstance(spec, _Kind):
+        if not spec.test(value):
+            _bad(reply, path, f"must be {spec.name}, not {_json_kind(value)}")
+    elif isinstance(spec, list):
+        if type(value) is not list:
+            _bad(reply, path, f"must be an array, not {_json_kind(value)}")
+        for i, item in enumerate(value):
+            _check(item, spec[0], f"{path}[{i}]", reply)
+    elif isinstance(spec, _MapOf):
+        _check(value, _OBJECT, path, reply)
+        for key, item in value.items():
+            _check(item, spec.spec, _join(path, key), reply)
+    else:
+        _check(value, _OBJECT, path, reply)
+        for key, field in spec.items():
+            if key not in value:
+                if not isinstance(field, _Optional):
+                    _bad(reply, _join(path, key), "is missing")
+                continue
+            _check(value[key], field.spec if isinstance(field, _Optional) else field, _join(path, key), reply)
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def _bad(reply: str, path: str, why: str):
+    _raise("protocol_error", f"malformed {reply} reply from the server: {path or 'the header'} {why}")
+
+
+_PLACE = {"place_id": _COUNT, "traversal": _STRING, "seq": _COUNT, "name": _STRING, "meta": _OBJECT,
+          "timestamp": _Optional(_NUMBER)}
+_CANDIDATE = {**_PLACE, "distance": _NUMBER, "score": _NUMBER}
+_SEQUENCE_CANDIDATE = {**_PLACE, "distance": _NUMBER, "sequence_score": _NUMBER, "velocity": _NUMBER,
+                       "frames_matched": _COUNT}
+_COUNTS = _MapOf(_COUNT)
+
+# The fields of each reply that this client reads or hands to its caller (PROTOCOL.md, "Messages").
+_REPLIES: Dict[int, Dict[str, Any]] = {
+    HELLO: {"server": _STRING, "server_version": _STRING, "protocol": _INT, "auth": _STRING,
+            "max_frame_bytes": _COUNT,
+            "model": {"identity": _STRING, "architecture": _STRING, "dim": _COUNT, "input_width": _COUNT,
+                      "input_height": _COUNT}},
+    CREATE_MAP: {},
+    DELETE_MAP: {},
+    LIST_MAPS: {"maps": [{"name": _STRING, "places": _COUNT, "traversals": _COUNT, "model_compatible": _BOOL}]},
+    MAP_INFO: {"name": _STRING, "places": _COUNT, "created_at": _NUMBER,
+               "traversals": [{"name": _STRING, "places": _COUNT, "first_seq": _COUNT, "last_seq": _COUNT}],
+               "model": {"identity": _STRING, "dim": _COUNT, "compatible": _BOOL},
+               "images": _Optional({"kept": _BOOL, "count": _COUNT, "bytes": _COUNT}),
+               "redescribe": _Optional({"state": _STRING, "done": _COUNT, "total": _COUNT}),
+               "rerank": _Optional({"places": _COUNT, "dim": _COUNT, "bytes_per_place": _COUNT}),
+               "index": {"type": _STRING, "trees": _COUNT, "checks": _COUNT, "points": _COUNT, "state": _STRING,
+                         "unsaved_changes": _BOOL}},
+    STATS: {"requests": _COUNTS, "errors": _COUNTS, "uptime_s": _NUMBER, "connections": {"open": _COUNT,
+            "total": _COUNT}, "inflight": _COUNT, "buffered_request_bytes": _COUNT, "queued_reply_bytes": _COUNT,
+            "rss_bytes": _Optional(_COUNT),
+            "inference": {"images": _COUNT, "batches": _COUNT, "mean_batch": _NUMBER, "queued": _COUNT,
+                          "rejected_overloaded": _COUNT, "failures": _COUNT, "workers": _COUNT, "engine": _STRING,
+                          "max_batch": _COUNT},
+            "maps": _COUNT, "model": _STRING},
+    UPLOAD: {**_PLACE, "duplicate": _BOOL},
+    QUERY: {"reranked": _Optional(_BOOL), "candidates": [_CANDIDATE]},
+    DESCRIBE: {"dim": _COUNT},
+    DELETE_PLACES: {"deleted": _COUNT},
+    QUERY_SEQUENCE: {"dim": _COUNT, "candidates": [_SEQUENCE_CANDIDATE]},
+    REDESCRIBE_MAP: {"total": _COUNT},
+}
+_ERROR = {"code": _STRING, "message": _Optional(_STRING)}
+
+
+def _check_reply(msg_type: int, header: Dict[str, Any]) -> Dict[str, Any]:
+    _check(header, _REPLIES.get(msg_type, {}), "", _NAMES.get(msg_type, f"type 0x{msg_type:02x}"))
+    return header
+
+
+def _error_from(header: Dict[str, Any]) -> RevisitError:
+    """The RevisitError an error frame carries (protocol_error if it carries none)."""
+    _check(header, _ERROR, "", "error")
+    if not header["code"]:
+        _bad("error", "code", "is empty")
+    return error_class(header["code"])(header.get("message", ""), header["code"])
+
+
+def _check_descriptors(body: bytes, dim: int, count: int, reply: str) -> None:
+    """The body must hold `count` descriptors of the `dim` floats the reply's header announced."""
+    if dim < 1 or len(body) != 4 * dim * count:
+        _bad(reply, "dim", f"is {dim}, but the body holds {len(body)} bytes, not {count} x 4 x dim")
+
+
 def _parse_address(address: str) -> Tuple[str, int]:
     host, sep, port = address.rpartition(":")
     if not sep:
@@ -94,6 +254,66 @@ class UploadResult(dict):
         return "error" not in self
 
 
+class _Deadline:
+    """When one call (or one pipelined request) must be over, and what it was, for the message."""
+
+    def __init__(self, seconds: float, what: str):
+        self.seconds, self.what = seconds, what
+        self.at = time.monotonic() + seconds
+
+    def left(self) -> float:
+        return self.at - time.monotonic()
+
+    def message(self) -> str:
+        return f"{self.what} did not finish within the client's timeout of {self.seconds:g} s"
+
+
+def _tls_context(tls: Union[bool, str, ssl.SSLContext]) -> ssl.SSLContext:
+    if isinstance(tls, ssl.SSLContext):
+        return tls
+    context = ssl.create_default_context(cafile=tls if isinstance(tls, str) else None)
+    context.minimum_version = ssl.TLSVersion.TLSv1_2
+    return context
+
+
+def _connect(host: str, port: int, address: str, deadline: _Deadline) -> socket.socket:
+    """A TCP connection to the first of the host's addresses that accepts one, before the deadline
+    (name resolution is the system resolver's)."""
+    try:
+        addresses = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except OSError as e:
+        _raise("connection_failed", f"cannot connect to {address}: {e}")
+    error: Optional[OSError] = None
+    for family, kind, proto, _name, sockaddr in addresses:
+        left = deadline.left()
+        if left <= 0:
+            break
+        sock = socket.socket(family, kind, proto)
+        try:
+            sock.settimeout(left)
+            sock.connect(sockaddr)
+            return sock
+        except OSError as e:  # socket.timeout included
+            sock.close()
+            error = e
+    if error is None or isinstance(error, socket.timeout):
+        _raise("timeout", deadline.message())
+    _raise("connection_failed", f"cannot connect to {address}: {error}")
+
+
+def _start_tls(sock: socket.socket, context: ssl.SSLContext, server_name: str, address: str,
+               deadline: _Deadline) -> ssl.SSLSocket:
+    try:
+        sock.settimeout(max(deadline.left(), 1e-6))
+        return context.wrap_socket(sock, server_hostname=server_name)
+    except socket.timeout:
+        sock.close()
+        _raise("timeout", deadline.message())
+    except OSError as e:  # ssl.SSLError included
+        sock.close()
+        _raise("connection_failed", f"TLS handshake with {address} failed: {e}")
+
+
 class Client:
     """One connection to revisitd. Not thread-safe: use one per thread.
 
@@ -101,39 +321,40 @@ class Client:
     token:   for a server started with --auth-file: sent in hello at once.
     tls:     None (plain TCP), True (TLS, the system's CAs), a CA file path, or an ssl.SSLContext.
     server_name: the name the server's certificate must carry (default: the host).
+    timeout: seconds (default 60) that one call may take in all: connecting (TCP, TLS, the token's
+    hello), sending the request and receiving its whole answer, whatever the server sends meanwhile;
+    in pipelined calls each request from its sending. Past it: revisit.Timeout, and the connection
+    is closed. The attribute `timeout` may be changed between calls.
+    max_reply_bytes: the largest reply frame read (default 64 MiB); a larger announced one raises
+    revisit.ProtocolError before anything is allocated, and the connection is closed.
     overload_retries: pipelined uploads and queries refused as "overloaded" are resent up to this
     many times, 5 ms .. 640 ms apart (with jitter), before the error is reported.
     """
 
     def __init__(self, address: str = f"127.0.0.1:{DEFAULT_PORT}", token: Optional[str] = None,
                  tls: Union[None, bool, str, ssl.SSLContext] = None, server_name: Optional[str] = None,
-                 timeout: float = 60.0, overload_retries: int = 8):
+                 timeout: float = DEFAULT_TIMEOUT, overload_retries: int = 8,
+                 max_reply_bytes: int = DEFAULT_MAX_REPLY_BYTES):
+        if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not 0 < timeout < math.inf:
+            raise ValueError(f"timeout must be a positive number of seconds, not {timeout!r}")
         host, port = _parse_address(address)
+        self.timeout = float(timeout)
+        self.max_reply_bytes = max_reply_bytes
         self._token = token
         self.overload_retries = overload_retries
         self._next_id = 1
-        self._buffer = b""
-        try:
-            sock = socket.create_connection((host, port), timeout=timeout)
-        except OSError as e:
-            _raise("connection_failed", f"cannot connect to {address}: {e}")
-        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        if tls:
-            if isinstance(tls, ssl.SSLContext):
-                context = tls
-            else:
-                context = ssl.create_default_context(cafile=tls if isinstance(tls, str) else None)
-                context.minimum_version = ssl.TLSVersion.TLSv1_2
-            try:
-                sock = context.wrap_socket(sock, server_hostname=server_name or host)
-            except (ssl.SSLError, OSError) as e:
-                sock.close()
-                _raise("connection_failed", f"TLS handshake with {address} failed: {e}")
-        self._sock = sock
+        self._closed: Optional[str] = None  # why the connection was closed
+        context = _tls_context(tls) if tls else None
+        deadline = _Deadline(self.timeout, f"connecting to {address}")
+        self._sock = _connect(host, port, address, deadline)
+        if context:
+            self._sock = _start_tls(self._sock, context, server_name or host, address, deadline)
+        self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         if token:
-            self.hello()
+            self._hello("revisit-python", deadline)
 
     def close(self):
+        self._closed = self._closed or "closed by the caller"
         self._sock.close()
 
     def __enter__(self):
@@ -144,55 +365,102 @@ class Client:
 
     # ---- frames -------------------------------------------------------------------------
 
-    def _send(self, msg_type: int, header: Dict[str, Any], body: bytes = b"") -> int:
+    def _fail(self, code: str, message: str):
+        """Closes the connection (its stream cannot be trusted any more) and raises `code`."""
+        self._closed = message
+        self._sock.close()
+        _raise(code, message)
+
+    def _time_left(self, deadline: _Deadline) -> float:
+        left = deadline.left()
+        if left <= 0:
+            self._fail("timeout", deadline.message())
+        return left
+
+    def _send(self, msg_type: int, header: Dict[str, Any], body: bytes, deadline: _Deadline) -> int:
+        if self._closed:
+            _raise("connection_lost", f"the connection to the server is closed: {self._closed}")
         request_id = self._next_id
         self._next_id = (self._next_id + 1) & 0xFFFFFFFF or 1
         h = json.dumps(header, separators=(",", ":")).encode()
-        try:
-            self._sock.sendall(_HEADER.pack(MAGIC, VERSION, msg_type, 0, request_id, len(h), len(body)) + h + body)
-        except OSError as e:
-            _raise("connection_lost", f"cannot send to the server: {e}")
+        self._send_all(_HEADER.pack(MAGIC, VERSION, msg_type, 0, request_id, len(h), len(body)) + h, deadline)
+        self._send_all(body, deadline)
         return request_id
 
-    def _read_exactly(self, n: int) -> bytes:
-        while len(self._buffer) < n:
+    def _send_all(self, data: bytes, deadline: _Deadline) -> None:
+        view = memoryview(data)
+        while view:
             try:
-                chunk = self._sock.recv(max(65536, n - len(self._buffer)))
+                self._sock.settimeout(self._time_left(deadline))
+                view = view[self._sock.send(view):]
+            except socket.timeout:
+                self._fail("timeout", deadline.message())
             except OSError as e:
-                _raise("connection_lost", f"server connection failed: {e}")
-            if not chunk:
-                _raise("connection_lost", "server closed the connection")
-            self._buffer += chunk
-        out, self._buffer = self._buffer[:n], self._buffer[n:]
-        return out
+                self._fail("connection_lost", f"cannot send to the server: {e}")
 
-    def _receive(self) -> Tuple[int, int, Dict[str, Any], bytes]:
-        magic, version, msg_type, _flags, request_id, hlen, blen = _HEADER.unpack(self._read_exactly(_HEADER.size))
+    def _read_exactly(self, n: int, deadline: _Deadline) -> bytearray:
+        """n bytes, read straight into one buffer of that size (linear in n)."""
+        buffer = bytearray(n)
+        view, got = memoryview(buffer), 0
+        while got < n:
+            try:
+                self._sock.settimeout(self._time_left(deadline))
+                k = self._sock.recv_into(view[got:])
+            except socket.timeout:
+                self._fail("timeout", deadline.message())
+            except OSError as e:
+                self._fail("connection_lost", f"server connection failed: {e}")
+            if not k:
+                self._fail("connection_lost", "server closed the connection")
+            got += k
+        return buffer
+
+    def _receive(self, deadline: _Deadline) -> Tuple[int, int, bytes, bytes]:
+        """The next frame: (type, request id, raw header, body). Its lengths are checked against
+        max_reply_bytes before anything else is read."""
+        prefix = self._read_exactly(_HEADER.size, deadline)
+        magic, version, msg_type, _flags, request_id, hlen, blen = _HEADER.unpack(prefix)
         if magic != MAGIC or version != VERSION:
-            _raise("protocol_error", "the server sent a frame that is not Revisit protocol 1")
-        raw = self._read_exactly(hlen)
-        body = self._read_exactly(blen)
-        try:
-            header = json.loads(raw) if raw else {}
-        except ValueError:
-            _raise("protocol_error", "the server sent a header that is not JSON")
-        return msg_type, request_id, header, body
+            self._fail("protocol_error", "the server sent a frame that is not Revisit protocol 1")
+        if _HEADER.size + hlen + blen > self.max_reply_bytes:
+            self._fail("protocol_error", f"the server announced a frame of {_HEADER.size + hlen + blen} bytes "
+                       f"({hlen} header, {blen} body bytes), more than the client's limit of "
+                       f"{self.max_reply_bytes} (max_reply_bytes)")
+        raw = self._read_exactly(hlen, deadline)
+        return msg_type, request_id, raw, bytes(self._read_exactly(blen, deadline))
+
+    def _deadline(self, msg_type: int, what: str = "") -> _Deadline:
+        return _Deadline(self.timeout, what or _NAMES.get(msg_type, f"request type 0x{msg_type:02x}"))
+
+    @staticmethod
+    def _check_answer(sent_type: int, msg_type: int, request_id: int) -> None:
+        if msg_type not in (sent_type | _RESPONSE_BIT, _ERROR_TYPE):
+            _raise("protocol_error", f"the server answered request {request_id} "
+                   f"({_NAMES.get(sent_type, sent_type)}) with message type 0x{msg_type:02x}")
 
     def call(self, msg_type: int, header: Dict[str, Any], body: bytes = b"") -> Tuple[Dict[str, Any], bytes]:
-        """Sends one request and waits for its answer: (header, body). Raises RevisitError."""
-        request_id = self._send(msg_type, header, body)
-        while True:
-            t, rid, h, b = self._receive()
-            if t == _ERROR_TYPE and rid in (request_id, 0):
-                _raise(h.get("code", "internal"), h.get("message", "unknown error"))
-            if rid == request_id:
+        """Sends one request and waits for its answer: (header, body). Raises RevisitError; the
+        whole call must end within `timeout` seconds."""
+        return self._call(msg_type, header, body, self._deadline(msg_type))
+
+    def _call(self, msg_type: int, header: Dict[str, Any], body: bytes,
+              deadline: _Deadline) -> Tuple[Dict[str, Any], bytes]:
+        request_id = self._send(msg_type, header, body, deadline)
+        while True:  # answers to other (earlier, abandoned) requests are skipped
+            t, rid, raw, b = self._receive(deadline)
+            if rid == request_id or (rid == 0 and t == _ERROR_TYPE):  # id 0: about the connection
+                h, error = self._answer(msg_type, t, rid, raw)
+                if error:
+                    raise error
                 return h, b
 
     def _pipeline(self, count: int, make: Callable[[int], Tuple[int, Dict[str, Any], bytes]],
                   answer: Callable[[int, Optional[RevisitError], Dict[str, Any], bytes], None], window: int):
-        """Up to `window` requests in flight; answers in any order; overloaded ones resent later."""
-        pending: Dict[int, int] = {}
+        """Up to `window` requests in flight; answers in any order; overloaded ones resent later.
+        Each request must be answered within `timeout` of its first sending."""
+        pending: Dict[int, Tuple[int, int]] = {}  # request id -> (item, message type)
         attempts: Dict[int, int] = {}
+        deadlines: Dict[int, _Deadline] = {}
         retry: List[Tuple[float, int]] = []
         sent = 0
         while sent < count or pending or retry:
@@ -204,34 +472,57 @@ class Client:
                     i, sent = sent, sent + 1
                 else:
                     break
-                pending[self._send(*make(i))] = i
+                msg_type, header, body = make(i)
+                what = _NAMES.get(msg_type, "request") + (f" {i + 1} of {count}" if count > 1 else "")
+                deadline = deadlines.setdefault(i, self._deadline(msg_type, what))
+                pending[self._send(msg_type, header, body, self._first(deadlines, pending, deadline))] = (i, msg_type)
             if not pending:
                 time.sleep(max(0.0, retry[0][0] - time.monotonic()))
                 continue
-            t, rid, h, b = self._receive()
+            t, rid, raw, b = self._receive(self._first(deadlines, pending))
             if rid not in pending:
-                if t == _ERROR_TYPE:
-                    _raise(h.get("code", "internal"), h.get("message", "unknown error"))
+                if rid == 0 and t == _ERROR_TYPE:  # about the connection, not one request
+                    raise self._answer(0, t, rid, raw)[1]
+                continue  # an answer to an earlier, abandoned request
+            i, msg_type = pending.pop(rid)
+            h, error = self._answer(msg_type, t, rid, raw)
+            if error and error.code == "overloaded" and attempts.get(i, 0) < self.overload_retries:
+                n = attempts[i] = attempts.get(i, 0) + 1
+                delay = 0.005 * (1 << min(n - 1, 7)) * random.uniform(0.5, 1.0)
+                retry.append((time.monotonic() + delay, i))
                 continue
-            i = pending.pop(rid)
-            if t == _ERROR_TYPE:
-                code = h.get("code", "internal")
-                if code == "overloaded" and attempts.get(i, 0) < self.overload_retries:
-                    n = attempts[i] = attempts.get(i, 0) + 1
-                    delay = 0.005 * (1 << min(n - 1, 7)) * random.uniform(0.5, 1.0)
-                    retry.append((time.monotonic() + delay, i))
-                    continue
-                answer(i, error_class(code)(h.get("message", ""), code), h, b)
-            else:
-                answer(i, None, h, b)
+            answer(i, error, h, b)
+
+    def _answer(self, sent_type: int, msg_type: int, request_id: int,
+                raw: bytes) -> Tuple[Dict[str, Any], Optional[RevisitError]]:
+        """An answer's header and the error it carries: the server's, or the protocol_error that
+        a malformed answer is (that request's failure alone: the stream is intact)."""
+        try:
+            self._check_answer(sent_type, msg_type, request_id)
+            header = _parse_header(raw)
+            if msg_type == _ERROR_TYPE:
+                return header, _error_from(header)
+            return _check_reply(sent_type, header), None
+        except RevisitError as e:
+            return {}, e
+
+    @staticmethod
+    def _first(deadlines: Dict[int, _Deadline], pending: Dict[int, Tuple[int, int]],
+               also: Optional[_Deadline] = None) -> _Deadline:
+        """The earliest deadline of the requests in flight (and `also`)."""
+        candidates = [deadlines[i] for i, _ in pending.values()] + ([also] if also else [])
+        return min(candidates, key=lambda d: d.at)
 
     # ---- messages -----------------------------------------------------------------------
 
     def hello(self, client_name: str = "revisit-python") -> Dict[str, Any]:
+        return self._hello(client_name, self._deadline(HELLO))
+
+    def _hello(self, client_name: str, deadline: _Deadline) -> Dict[str, Any]:
         header: Dict[str, Any] = {"client": client_name, "protocol": PROTOCOL}
         if self._token:
             header["token"] = self._token
-        return self.call(HELLO, header)[0]
+        return self._call(HELLO, header, b"", deadline)[0]
 
     def create_map(self, name: str, keep_images: bool = False) -> None:
         """keep_images: the server stores each upload's image, so that redescribe_map can move
@@ -376,7 +667,9 @@ class Client:
 
     def describe(self, image: bytes, as_array: bool = False):
         """The image's descriptor (a list of floats, or a numpy array with as_array=True)."""
-        return decode_descriptor(self.call(DESCRIBE, {}, image)[1], as_array)
+        header, body = self.call(DESCRIBE, {}, image)
+        _check_descriptors(body, header["dim"], 1, "describe")
+        return decode_descriptor(body, as_array)
 
     def query_sequence(self, map_name: str, frames: Sequence[Union[bytes, Sequence[float]]], k: int = 10,
                        velocity: Tuple[float, float] = (0.5, 2.0), exclude_traversals: Iterable[str] = (),
@@ -409,9 +702,8 @@ class Client:
         self._pipeline(1, lambda _i: (QUERY_SEQUENCE, h, body), answer, 1)
         header, b = out[0]
         dim = header["dim"]
+        _check_descriptors(b, dim, len(frames), "query_sequence")
         values = decode_descriptor(b)
-        if len(values) != dim * len(frames):
-            _raise("protocol_error", "query_sequence answer does not carry one descriptor per frame")
         return header["candidates"], [values[i * dim:(i + 1) * dim] for i in range(len(frames))]
 
 
@@ -437,4 +729,4 @@ class SequenceWindow:
 
 
 __all__ = ["Client", "SequenceWindow", "UploadResult", "RevisitError", "error_class", "encode_descriptor",
-           "decode_descriptor"] + [_class_name(c) for c in _CODES]
+           "decode_descriptor", "DEFAULT_TIMEOUT", "DEFAULT_MAX_REPLY_BYTES"] + [_class_name(c) for c in _CODES]
