@@ -237,6 +237,7 @@ void Server::Stop() {
 }
 
 uint16_t Server::http_port() const { return http_ ? http_->port() : 0; }
+int Server::http_open_connections() const { return http_ ? http_->open_connections() : 0; }
 
 void Server::ReloadAuth() {
   if (options_.auth_file.empty()) {

@@ -34,6 +34,7 @@ class Server {
   void Start();
   uint16_t port() const { return port_; }
   uint16_t http_port() const;  // 0 without --http
+  int http_open_connections() const;  // open HTTP connections now (0 without --http)
   // Blocks until Stop() or (when enabled) SIGINT/SIGTERM, then shuts down in order.
   void Wait(bool handle_signals);
   // Requests shutdown from any thread.

@@ -604,3 +604,171 @@ TEST(HardeningStart, no_authentication_means_loopback_only) {
   EXPECT_THROW(t.Start(), std::runtime_error);
   fs::remove_all(dir);
 }
+
+// ---- Issue 29: the second attacker's review ----
+
+namespace {
+
+std::string TokenEntry(const std::string& name, const std::string& token, const std::string& role,
+                       const std::string& maps) {
+  return "[[token]]\nname = \"" + name + "\"\nsha256 = \"" + revisit::Sha256Hex(token) + "\"\nrole = \"" + role +
+         "\"\nmaps = " + maps + "\n";
+}
+
+std::string Encoded(const std::string& ext, const cv::Mat& img) {
+  std::vector<uchar> out;
+  cv::imencode(ext, img, out);
+  return std::string(out.begin(), out.end());
+}
+
+}  // namespace
+
+TEST_F(Hardening, a_failed_hello_ends_the_login_an_earlier_hello_gave) {
+  const std::string token = "good-token-0123456789";
+  std::ofstream(dir_ / "auth.toml") << TokenEntry("r", token, "read", "[\"*\"]");
+  options_.auth_file = (dir_ / "auth.toml").string();
+  StartServer();
+  Raw raw(port_);
+  // One at a time: list_maps is answered from the work pool, hello at once.
+  auto call = [&](MessageType type, uint32_t id, const std::string& header) {
+    raw.Send(Frame(type, id, header));
+    auto r = raw.Read(1);
+    return r.size() == 1 ? CodeOfFrame(r[0]) : std::string("closed");
+  };
+  EXPECT_EQ(call(MessageType::kHello, 1, R"({"protocol":1,"token":")" + token + "\"}"), "ok");
+  EXPECT_EQ(call(MessageType::kListMaps, 2, "{}"), "ok");
+  EXPECT_EQ(call(MessageType::kHello, 3, R"({"protocol":1,"token":"wrong-token-0123456789"})"), "unauthorized");
+  EXPECT_EQ(call(MessageType::kListMaps, 4, "{}"), "unauthorized");  // the first hello's rights are gone
+}
+
+TEST_F(Hardening, failed_authentication_slows_down_and_then_closes_the_connection) {
+  std::ofstream(dir_ / "auth.toml") << TokenEntry("r", "good-token-0123456789", "read", "[\"*\"]");
+  options_.auth_file = (dir_ / "auth.toml").string();
+  options_.hello_timeout_ms = 60000;  // not what closes it here
+  StartServer();
+  Raw raw(port_);
+  std::string flood;
+  for (uint32_t i = 1; i <= 50; ++i) flood += Frame(MessageType::kHello, i, R"({"protocol":1,"token":"guess"})");
+  const auto start = Clock::now();
+  raw.Send(flood);
+  auto r = raw.Read(50);  // until the server closes
+  const auto took = Clock::now() - start;
+  ASSERT_EQ(r.size(), 5u) << "answered before the connection was closed";
+  for (const auto& f : r) EXPECT_EQ(CodeOfFrame(f), "unauthorized");
+  // 0.2 + 0.4 + 0.8 + 1.6 s held back between them (a lower bound: load only adds to it).
+  EXPECT_GE(took, std::chrono::milliseconds(3000));
+  // Another client is served meanwhile and after.
+  EXPECT_EQ(Connect("good-token-0123456789").ListMaps().size(), 0u);
+}
+
+TEST_F(Hardening, a_negative_max_distance_is_refused) {
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("m");
+  for (double d : {-1.0, -1e300}) {
+    EXPECT_EQ(CodeOf([&] {
+                revisit::client::RawCall(c, uint8_t(MessageType::kQuery), {{"map", "m"}, {"max_distance", d}},
+                                         Jpeg(PlaceImage(1)));
+              }),
+              "bad_request")
+        << d;
+  }
+}
+
+TEST_F(Hardening, the_http_port_caps_its_connections_and_the_protocol_port_keeps_serving) {
+  options_.http_host = "127.0.0.1";
+  options_.http_port = 0;
+  options_.http_max_connections = 4;
+  StartServer();
+  const uint16_t http = server_->http_port();
+  std::vector<std::unique_ptr<Raw>> idle;
+  for (int i = 0; i < 4; ++i) idle.push_back(std::make_unique<Raw>(http));
+  // Accepted sessions are counted once the server has taken them from the backlog.
+  for (int i = 0; i < 100 && server_->http_open_connections() < 4; ++i)
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));
+  ASSERT_EQ(server_->http_open_connections(), 4);
+  Raw extra(http);
+  EXPECT_TRUE(extra.ClosedWithin(std::chrono::seconds(5)));
+  EXPECT_EQ(Connect().ListMaps().size(), 0u);
+  // One idle connection leaves: a new one is served.
+  idle.pop_back();
+  for (int i = 0; i < 100 && server_->http_open_connections() >= 4; ++i)
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));
+  Raw probe(http);
+  probe.Send("GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n");
+  char buf[256];
+  boost::system::error_code ec;
+  const size_t n = asio::read(probe.s, asio::buffer(buf), ec);
+  EXPECT_NE(std::string(buf, n).find("200 OK"), std::string::npos) << std::string(buf, n);
+}
+
+TEST_F(Hardening, stats_counts_only_the_maps_the_token_may_see) {
+  const std::string viewer = "viewer-token-0123456789", admin = "admin-token-0123456789";
+  std::ofstream(dir_ / "auth.toml") << TokenEntry("viewer", viewer, "read", "[\"campus\"]")
+                                    << TokenEntry("ops", admin, "admin", "[\"*\"]");
+  options_.auth_file = (dir_ / "auth.toml").string();
+  StartServer();
+  Client ops = Connect(admin);
+  ops.CreateMap("campus");
+  ops.CreateMap("secret");
+  EXPECT_EQ(ops.Stats().maps, 2);
+  EXPECT_EQ(Connect(viewer).Stats().maps, 1);
+}
+
+TEST_F(Hardening, a_jpeg_scan_bomb_is_refused_by_its_scan_count_before_decoding) {
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("m");
+  // A real progressive JPEG whose last (refinement) scan is repeated 3000 times.
+  cv::Mat grey;
+  cv::cvtColor(PlaceImage(6), grey, cv::COLOR_BGR2GRAY);
+  cv::resize(grey, grey, {1000, 1000});
+  std::vector<uchar> out;
+  cv::imencode(".jpg", grey, out, {cv::IMWRITE_JPEG_PROGRESSIVE, 1});
+  const std::string jpeg(out.begin(), out.end());
+  const size_t last_sos = jpeg.rfind("\xFF\xDA");
+  ASSERT_NE(last_sos, std::string::npos);
+  const std::string scan = jpeg.substr(last_sos, jpeg.size() - 2 - last_sos);
+  std::string bomb = jpeg.substr(0, jpeg.size() - 2);
+  for (int i = 0; i < 3000; ++i) bomb += scan;
+  bomb += "\xFF\xD9";
+  std::string message;
+  try {
+    c.Upload("m", {"t", "bomb.jpg", 0, {}, nlohmann::json::object(), bomb});
+  } catch (const ClientError& e) {
+    EXPECT_EQ(e.code(), "bad_image");
+    message = e.what();
+  }
+  EXPECT_NE(message.find("--max-jpeg-scans"), std::string::npos) << message;
+  EXPECT_EQ(c.MapInfo("m").places, 0);
+  EXPECT_EQ(c.Describe(jpeg).size(), 128u);  // the honest file
+}
+
+TEST_F(Hardening, kept_images_are_the_image_without_what_follows_and_within_the_quota) {
+  const std::string a = Encoded(".ppm", PlaceImage(1)), b = Encoded(".ppm", PlaceImage(2)),
+                    d = Encoded(".ppm", PlaceImage(3));
+  ASSERT_EQ(a.size(), b.size());
+  options_.max_kept_image_bytes = static_cast<int64_t>(a.size() * 5 / 2);  // two images, not three
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("m", /*keep_images=*/true);
+  c.Upload("m", {"t", "a.ppm", 0, {}, nlohmann::json::object(), a + std::string(1 << 20, 'J')});
+  auto info = c.MapInfo("m");
+  EXPECT_EQ(info.images.count, 1);
+  EXPECT_EQ(info.images.bytes, static_cast<int64_t>(a.size()));  // not the 1 MiB that followed
+  c.Upload("m", {"t", "b.ppm", 1, {}, nlohmann::json::object(), b});
+  std::string message;
+  try {
+    c.Upload("m", {"t", "d.ppm", 2, {}, nlohmann::json::object(), d});
+    ADD_FAILURE() << "stored past the quota";
+  } catch (const ClientError& e) {
+    EXPECT_EQ(e.code(), "quota_exceeded");
+    message = e.what();
+  }
+  EXPECT_NE(message.find("--max-kept-image-bytes"), std::string::npos) << message;
+  EXPECT_EQ(c.MapInfo("m").places, 2);
+  // Deleting a place makes room again.
+  c.DeletePlaces("m", "t", 0);
+  c.Upload("m", {"t", "d.ppm", 2, {}, nlohmann::json::object(), d});
+  EXPECT_EQ(c.MapInfo("m").images.count, 2);
+}

@@ -2,6 +2,7 @@
 // gives, on the shipped model and on a small graph with every layer form the fast path builds;
 // a model it cannot run stays on OpenCV dnn, and asking for XNNPACK then fails by name.
 #include <fstream>
+#include <future>
 #include <random>
 #include <thread>
 
@@ -302,6 +303,33 @@ TEST(Engines, pool_runs_one_xnnpack_worker_per_core_by_default) {
   o.engine = Engine::kOpenCv;
   BatchPool opencv({DefaultModelPath(), ""}, o);
   EXPECT_EQ(opencv.workers(), 1);
+}
+
+TEST(BatchPool, counts_only_forward_passes_that_ran) {
+  // Issue 29: two workers woken for two inputs both waited to fill a batch; one took both and
+  // the other ran (and counted) an empty batch. Pairs of inputs, each pair awaited, make it likely.
+  BatchPoolOptions o;
+  o.workers = 2;
+  o.max_batch = 16;
+  o.max_wait_ms = 20;
+  o.engine = Engine::kXnnpack;
+  BatchPool pool({DefaultModelPath(), ""}, o);
+  std::vector<float> input(pool.spec().InputFloats(), 0.5f);
+  constexpr int kPairs = 20;
+  for (int round = 0; round < kPairs; ++round) {
+    std::promise<void> first, second;
+    ASSERT_TRUE(pool.Submit(input, [&](bool ok, Description, const std::string&) { first.set_value(); }));
+    ASSERT_TRUE(pool.Submit(input, [&](bool ok, Description, const std::string&) { second.set_value(); }));
+    first.get_future().wait();
+    second.get_future().wait();
+  }
+  const BatchPoolStats stats = pool.stats();
+  EXPECT_EQ(stats.images, 2u * kPairs);
+  EXPECT_EQ(stats.batch_sizes[0], 0u) << "empty forward passes counted";
+  uint64_t passes = 0, images = 0;
+  for (size_t n = 0; n < stats.batch_sizes.size(); ++n) passes += stats.batch_sizes[n], images += n * stats.batch_sizes[n];
+  EXPECT_EQ(passes, stats.batches);
+  EXPECT_EQ(images, stats.images);
 }
 
 TEST(OnnxGraph, same_padding_puts_the_odd_pixel_where_onnx_says) {
