@@ -22,6 +22,7 @@
 #include "index/rerank.h"
 #include "index/sequence.h"
 #include "inference/describer.h"
+#include "inference/image_decoder.h"
 #include "inference/model_spec.h"
 
 namespace revisit::eval {
@@ -482,8 +483,9 @@ std::unique_ptr<Method> MakeImageNet(const std::string& label, const std::string
 }  // namespace
 
 cv::Mat ReadImage(const std::string& path) {
-  cv::Mat m = cv::imread(path, cv::IMREAD_COLOR);
-  if (m.empty()) throw std::runtime_error("cannot decode image " + path);
+  std::string why;
+  cv::Mat m = inference::ReadImageFile(path, &why);
+  if (m.empty()) throw std::runtime_error("cannot decode image " + why);
   return m;
 }
 

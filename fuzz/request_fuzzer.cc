@@ -1,13 +1,16 @@
 // libFuzzer target for what a client controls before any model or database is touched: the
 // frame decoder (fed in pieces, as a socket delivers them), the JSON header checks and parser,
 // every typed request parser (proto/requests.h) with the frame's body, descriptor bodies, names,
-// and the image header reader that gates decoding. Built with clang
+// and the image header reader that gates decoding, and the bounded image decoder itself
+// (inference/image_decoder.h, with the server's scan and memory limits and a smaller pixel limit
+// so that each input stays fast). Built with clang
 // and AddressSanitizer + UndefinedBehaviorSanitizer by fuzz/run.sh.
 #include <cstddef>
 #include <cstdint>
 #include <string>
 #include <vector>
 
+#include "inference/image_decoder.h"
 #include "inference/image_header.h"
 #include "proto/frame.h"
 #include "proto/messages.h"
@@ -68,9 +71,15 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
       revisit::proto::EncodeFrame(r.frame);
     }
   }
-  // Any bytes at all as an image body.
+  // Any bytes at all as an image body: inspected, then decoded within the limits.
   revisit::inference::ImageHeader info;
   std::string why;
   revisit::inference::InspectImage(bytes, n, &info, &why);
+  revisit::inference::DecodeOptions options;
+  options.limits.max_pixels = 1 << 20;
+  options.reduce_to_width = 160, options.reduce_to_height = 120;
+  revisit::inference::DecodedImage decoded;
+  const revisit::Status s = revisit::inference::DecodeImage(bytes, n, options, &decoded);
+  if (s.ok && (decoded.bgr.empty() || decoded.bgr.type() != CV_8UC3 || decoded.encoded_size > n)) __builtin_trap();
   return 0;
 }

@@ -15,17 +15,17 @@ mkdir -p "$work/corpus"
 bin="$work/request_fuzzer"
 # Include directories as the CMake build has them (cmake/RevisitHeaders.cmake): one link per folder
 # these programs are made of, never the repository root.
-for folder in proto inference tests; do
+for folder in common proto inference tests; do
   mkdir -p "$work/include/$folder"
   ln -sfn "$root/$folder" "$work/include/$folder/$folder"
 done
 flags=(-std=c++17 -O1 -g -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=undefined
-       -I"$work/include/proto" -I"$work/include/inference")
+       -I"$work/include/common" -I"$work/include/proto" -I"$work/include/inference")
 sources=("$root/fuzz/request_fuzzer.cc" "$root/proto/frame.cc" "$root/proto/messages.cc" "$root/proto/requests.cc"
-  "$root/inference/image_header.cc")
-if [ ! -x "$bin" ] || [ -n "$(find "${sources[@]}" "$root/proto"/*.h "$root/inference/image_header.h" -newer "$bin" 2>/dev/null)" ]; then
+  "$root/inference/image_header.cc" "$root/inference/image_decoder.cc" "$root/common/status.cc")
+if [ ! -x "$bin" ] || [ -n "$(find "${sources[@]}" "$root/proto"/*.h "$root/inference"/image_*.h -newer "$bin" 2>/dev/null)" ]; then
   echo "fuzz: building $bin" >&2
-  clang++ "${flags[@]}" "${sources[@]}" $(pkg-config --cflags --libs libjpeg libwebp) -o "$bin"
+  clang++ "${flags[@]}" "${sources[@]}" $(pkg-config --cflags --libs libjpeg libwebp opencv4) -o "$bin"
 fi
 if [ -z "$(ls -A "$work/corpus")" ]; then
   # Seeds: synthetic images and valid frames, made here (nothing is committed but the code).

@@ -364,4 +364,14 @@ Status DecodeImageFile(const std::string& path, const DecodeOptions& options, De
   return s;
 }
 
+cv::Mat ReadImageFile(const std::string& path, std::string* why) {
+  DecodedImage image;
+  const Status s = DecodeImageFile(path, {}, &image);
+  if (!s.ok) {
+    if (why) *why = s.message;
+    return {};
+  }
+  return image.bgr;
+}
+
 }  // namespace revisit::inference

@@ -23,6 +23,7 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <string>
 
 #include <opencv2/core.hpp>
 
@@ -65,5 +66,8 @@ Status DecodeImage(const char* data, size_t size, const DecodeOptions& options, 
 // evaluator, which read images from disk.
 Status DecodeImageFile(const std::string& path, const DecodeOptions& options, DecodedImage* out,
                        int64_t max_file_bytes = 64ll << 20);
+// DecodeImageFile at full size with the default limits, as cv::imread(path, IMREAD_COLOR) would
+// be used: the BGR image, or an empty one with *why (naming the path) set.
+cv::Mat ReadImageFile(const std::string& path, std::string* why = nullptr);
 
 }  // namespace revisit::inference

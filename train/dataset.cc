@@ -13,6 +13,7 @@
 
 #include "common/image_files.h"
 #include "dataset/positions.h"
+#include "inference/image_decoder.h"
 
 namespace revisit::train {
 
@@ -123,7 +124,7 @@ void LoadImages(DataSet& data, int width, int height) {
       t.images.resize(t.files.size());
       t.blank.resize(t.files.size());
       for (size_t i = 0; i < t.files.size(); ++i) {
-        cv::Mat img = cv::imread(t.files[i], cv::IMREAD_COLOR);
+        cv::Mat img = inference::ReadImageFile(t.files[i]);
         if (img.empty()) {
           unreadable.push_back(t.files[i]);
           continue;

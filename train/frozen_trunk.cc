@@ -13,6 +13,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "inference/describer.h"
+#include "inference/image_decoder.h"
 #include "train/onnx_export.h"
 
 namespace revisit::train {
@@ -127,8 +128,9 @@ FeatureCache ComputeFeatures(const FrozenTrunk& trunk, const DataSet& data, cons
     std::vector<const float*> ptrs;
     for (size_t k = 0; k < n; ++k) {
       const Item& it = items[b + k];
-      cv::Mat img = cv::imread(*it.file, cv::IMREAD_COLOR);
-      if (img.empty()) throw std::runtime_error("cannot read " + *it.file);
+      std::string why;
+      cv::Mat img = inference::ReadImageFile(*it.file, &why);
+      if (img.empty()) throw std::runtime_error("cannot read " + why);
       if (it.copy == 0) {
         inference::Preprocess(img, describer.spec(), inputs.data() + k * per);
       } else {

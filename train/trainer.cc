@@ -7,6 +7,7 @@
 
 #include <opencv2/imgcodecs.hpp>
 
+#include "inference/image_decoder.h"
 #include "inference/model_spec.h"
 
 namespace revisit::train {
@@ -90,8 +91,9 @@ torch::Tensor EmbedFiles(DescriptorNet& net, const std::vector<std::string>& fil
   for (size_t b = 0; b < files.size(); b += 32) {
     std::vector<std::vector<float>> inputs;
     for (size_t i = b; i < std::min(files.size(), b + 32); ++i) {
-      cv::Mat img = cv::imread(files[i], cv::IMREAD_COLOR);
-      if (img.empty()) throw std::runtime_error("cannot read " + files[i]);
+      std::string why;
+      cv::Mat img = inference::ReadImageFile(files[i], &why);
+      if (img.empty()) throw std::runtime_error("cannot read " + why);
       inputs.emplace_back(spec.InputFloats());
       inference::Preprocess(img, spec, inputs.back().data());
     }
