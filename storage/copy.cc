@@ -87,7 +87,8 @@ Status CopyMaps(Database* from, Database* to, const CopyOptions& options, std::v
     return Status::Error(StatusCode::kInvalidArgument, "the source and the destination are the same database");
   std::vector<MapRow> rows;
   if (options.maps.empty()) {
-    rows = from->ListMaps();
+    Status s = from->ListMaps(&rows);
+    if (!s.ok) return s;  // not "holds no maps"
     if (rows.empty()) return Status::Error(StatusCode::kNotFound, from->description() + " holds no maps to copy");
   } else {
     std::vector<std::string> names = options.maps;

@@ -10,7 +10,9 @@
 // the same transaction, schema 6).
 //
 // Thread-safety: all methods may be called from any thread; they are serialised internally.
-// Failures of normal running (locked, disk full, corrupt file) come back as Status values.
+// Failures of normal running (locked, disk full, corrupt file, a server restarting) come back as
+// Status values. A read that fails is never "nothing there": kNotFound means the row is missing,
+// and a failed statement is kStorageError (kUnavailable for a server that cannot be reached).
 #pragma once
 
 #include <cstdint>
@@ -94,7 +96,9 @@ class Database {
 
   virtual Status CreateMap(const std::string& name, const std::string& model_identity, int dim, MapRow* out,
                            bool keep_images = false) = 0;
-  virtual std::vector<MapRow> ListMaps() = 0;
+  // Every map, in name order, into *out (empty on failure).
+  virtual Status ListMaps(std::vector<MapRow>* out) = 0;
+  // kNotFound when no map has that name.
   virtual Status GetMap(const std::string& name, MapRow* out) = 0;
   // Deletes the map with its traversals, places, descriptors and index blob.
   virtual Status DeleteMap(const std::string& name) = 0;
@@ -138,13 +142,15 @@ class Database {
   // empty is deleted too. *deleted receives their ids. Status "not_found" when nothing matched.
   virtual Status DeletePlaces(int64_t map_id, const std::string& traversal, std::optional<int64_t> seq,
                               std::vector<int64_t>* deleted) = 0;
-  // One place's descriptor (dim floats).
+  // One place's descriptor (dim floats); kNotFound, naming the place, when there is no such place
+  // (deleted).
   virtual Status GetDescriptor(int64_t place_id, int dim, std::vector<float>* out) = 0;
   // Records the image hash of a place stored without one (before schema 2).
   virtual Status SetImageHash(int64_t place_id, const std::string& image_sha256) = 0;
-  virtual std::vector<TraversalCount> Traversals(int64_t map_id) = 0;
-  // Highest seq in a traversal, or -1 when it has no places.
-  virtual int64_t MaxSeq(int64_t map_id, const std::string& traversal) = 0;
+  // A map's traversals with their place counts, in creation order, into *out (empty on failure).
+  virtual Status Traversals(int64_t map_id, std::vector<TraversalCount>* out) = 0;
+  // *out: the highest seq in a traversal, or -1 when it has no places (or does not exist).
+  virtual Status MaxSeq(int64_t map_id, const std::string& traversal, int64_t* out) = 0;
 
   // Saves a map's index blob, which describes the map as of change `change_id` (the last change
   // of the map its rows include). PostgreSQL: one replica at a time (an advisory lock); another

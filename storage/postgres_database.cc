@@ -374,19 +374,21 @@ MapRow MapAt(const PgResult& r, int i) {
 }
 }  // namespace
 
-std::vector<MapRow> PostgresDatabase::ListMaps() {
+Status PostgresDatabase::ListMaps(std::vector<MapRow>* out) {
   std::lock_guard<std::mutex> lock(mu_);
-  std::vector<MapRow> out;
+  out->clear();
   PgResult r;
-  if (!RunAlone("cannot list maps", std::string(kMapColumns) + " ORDER BY name", {}, &r).ok) return out;
-  for (int i = 0; i < r.rows(); ++i) out.push_back(MapAt(r, i));
-  return out;
+  Status s = RunAlone("cannot list maps", std::string(kMapColumns) + " ORDER BY name", {}, &r);
+  if (!s.ok) return s;  // not an empty list: a replica would unlist every map
+  for (int i = 0; i < r.rows(); ++i) out->push_back(MapAt(r, i));
+  return Status::Ok();
 }
 
 Status PostgresDatabase::GetMap(const std::string& name, MapRow* out) {
   std::lock_guard<std::mutex> lock(mu_);
   PgResult r;
-  Status s = RunAlone("cannot read map", std::string(kMapColumns) + " WHERE name = $1", {PgParam::Text(name)}, &r);
+  const std::string what = "cannot read map '" + name + "'";
+  Status s = RunAlone(what.c_str(), std::string(kMapColumns) + " WHERE name = $1", {PgParam::Text(name)}, &r);
   if (!s.ok) return s;
   if (r.rows() == 0) return Status::Error(StatusCode::kNotFound, "no map named '" + name + "'");
   *out = MapAt(r, 0);
@@ -703,10 +705,12 @@ Status PostgresDatabase::DeletePlaces(int64_t map_id, const std::string& travers
 Status PostgresDatabase::GetDescriptor(int64_t place_id, int dim, std::vector<float>* out) {
   std::lock_guard<std::mutex> lock(mu_);
   PgResult r;
-  Status s = RunAlone("cannot read descriptor", "SELECT data FROM descriptors WHERE place_id = $1::bigint",
-                      {PgParam::Int(place_id)}, &r);
+  const std::string what = "cannot read the descriptor of place " + std::to_string(place_id);
+  Status s =
+      RunAlone(what.c_str(), "SELECT data FROM descriptors WHERE place_id = $1::bigint", {PgParam::Int(place_id)}, &r);
   if (!s.ok) return s;
-  if (r.rows() == 0) return Status::Error(StatusCode::kNotFound, "no descriptor for place " + std::to_string(place_id));
+  if (r.rows() == 0)
+    return Status::Error(StatusCode::kNotFound, "no place " + std::to_string(place_id) + " (deleted, or never stored)");
   size_t bytes = 0;
   const char* data = r.Data(0, 0, &bytes);
   if (bytes != sizeof(float) * size_t(dim))
@@ -726,33 +730,31 @@ Status PostgresDatabase::SetImageHash(int64_t place_id, const std::string& image
   return s;
 }
 
-std::vector<TraversalCount> PostgresDatabase::Traversals(int64_t map_id) {
+Status PostgresDatabase::Traversals(int64_t map_id, std::vector<TraversalCount>* out) {
   std::lock_guard<std::mutex> lock(mu_);
-  std::vector<TraversalCount> out;
+  out->clear();
   PgResult r;
-  if (!RunAlone(
-           "cannot list traversals",
-           "SELECT t.name, COUNT(p.id)::bigint, MIN(p.seq)::bigint, MAX(p.seq)::bigint FROM traversals t LEFT JOIN "
-           "places p ON p.traversal_id = t.id WHERE t.map_id = $1::bigint GROUP BY t.id ORDER BY t.id",
-           {PgParam::Int(map_id)}, &r)
-           .ok)
-    return out;
+  Status s =
+      RunAlone("cannot list traversals",
+               "SELECT t.name, COUNT(p.id)::bigint, MIN(p.seq)::bigint, MAX(p.seq)::bigint FROM traversals t LEFT JOIN "
+               "places p ON p.traversal_id = t.id WHERE t.map_id = $1::bigint GROUP BY t.id ORDER BY t.id",
+               {PgParam::Int(map_id)}, &r);
+  if (!s.ok) return s;
   for (int i = 0; i < r.rows(); ++i)
-    out.push_back({r.Text(i, 0), r.Int(i, 1), r.IsNull(i, 2) ? -1 : r.Int(i, 2), r.IsNull(i, 3) ? -1 : r.Int(i, 3)});
-  return out;
+    out->push_back({r.Text(i, 0), r.Int(i, 1), r.IsNull(i, 2) ? -1 : r.Int(i, 2), r.IsNull(i, 3) ? -1 : r.Int(i, 3)});
+  return Status::Ok();
 }
 
-int64_t PostgresDatabase::MaxSeq(int64_t map_id, const std::string& traversal) {
+Status PostgresDatabase::MaxSeq(int64_t map_id, const std::string& traversal, int64_t* out) {
   std::lock_guard<std::mutex> lock(mu_);
   PgResult r;
-  if (!RunAlone("cannot read seq",
-                "SELECT MAX(p.seq)::bigint FROM places p JOIN traversals t ON t.id = p.traversal_id WHERE t.map_id = "
-                "$1::bigint AND t.name = $2",
-                {PgParam::Int(map_id), PgParam::Text(traversal)}, &r)
-           .ok ||
-      r.rows() == 0 || r.IsNull(0, 0))
-    return -1;
-  return r.Int(0, 0);
+  Status s = RunAlone("cannot read seq",
+                      "SELECT MAX(p.seq)::bigint FROM places p JOIN traversals t ON t.id = p.traversal_id WHERE "
+                      "t.map_id = $1::bigint AND t.name = $2",
+                      {PgParam::Int(map_id), PgParam::Text(traversal)}, &r);
+  if (!s.ok) return s;
+  *out = r.rows() == 0 || r.IsNull(0, 0) ? -1 : r.Int(0, 0);
+  return Status::Ok();
 }
 
 Status PostgresDatabase::SaveIndexBlob(int64_t map_id, const std::string& blob, int64_t change_id) {

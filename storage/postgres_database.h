@@ -40,7 +40,7 @@ class PostgresDatabase : public Database {
 
   Status CreateMap(const std::string& name, const std::string& model_identity, int dim, MapRow* out,
                    bool keep_images = false) override;
-  std::vector<MapRow> ListMaps() override;
+  Status ListMaps(std::vector<MapRow>* out) override;
   Status GetMap(const std::string& name, MapRow* out) override;
   Status DeleteMap(const std::string& name) override;
   Status AddPlace(PlaceRow* place, const float* descriptor, int dim, const std::string* image = nullptr,
@@ -61,8 +61,8 @@ class PostgresDatabase : public Database {
                       std::vector<int64_t>* deleted) override;
   Status GetDescriptor(int64_t place_id, int dim, std::vector<float>* out) override;
   Status SetImageHash(int64_t place_id, const std::string& image_sha256) override;
-  std::vector<TraversalCount> Traversals(int64_t map_id) override;
-  int64_t MaxSeq(int64_t map_id, const std::string& traversal) override;
+  Status Traversals(int64_t map_id, std::vector<TraversalCount>* out) override;
+  Status MaxSeq(int64_t map_id, const std::string& traversal, int64_t* out) override;
   Status SaveIndexBlob(int64_t map_id, const std::string& blob, int64_t change_id = 0) override;
   Status LoadIndexBlob(int64_t map_id, IndexBlob* out) override;
   Status IndexBlobChange(int64_t map_id, int64_t* change_id) override;

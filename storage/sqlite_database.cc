@@ -194,10 +194,14 @@ Status SqliteDatabase::Migrate() {
     return Status::Error(StatusCode::kStorageError, std::string("cannot start migration: ") + sqlite3_errmsg(db_));
   Status s = Exec(kSchema);
   if (!s.ok) return s;
-  int version = 0;
+  int version = 0;  // no row: a new file
   {
+    // A version that cannot be read is an error, not 0: migrating a newer file from 0 would stamp
+    // it with this build's version.
     Stmt q(db_, "SELECT value FROM meta WHERE key = 'schema_version'");
-    if (q.Step() == SQLITE_ROW) version = std::stoi(q.Text(0));
+    const int rc = q.Step();
+    if (rc == SQLITE_ROW) version = std::stoi(q.Text(0));
+    if (rc != SQLITE_ROW && rc != SQLITE_DONE) return q.Error("cannot read the schema version");
   }
   if (version > kSchemaVersion)
     return Status::Error(StatusCode::kStorageError, "database schema version " + std::to_string(version) +
@@ -208,10 +212,8 @@ Status SqliteDatabase::Migrate() {
     // 1 -> 2: places remember the SHA-256 of their image (an upload retried under the same
     // traversal and seq is recognised); places stored before have none.
     bool has_hash = false;
-    {
-      Stmt cols(db_, "SELECT 1 FROM pragma_table_info('places') WHERE name = 'image_sha256'");
-      has_hash = cols.Step() == SQLITE_ROW;
-    }
+    s = HasColumnLocked("places", "image_sha256", &has_hash);
+    if (!s.ok) return s;
     if (!has_hash) {
       Status add = Exec("ALTER TABLE places ADD COLUMN image_sha256 TEXT");
       if (!add.ok) return add;
@@ -224,7 +226,9 @@ Status SqliteDatabase::Migrate() {
                 "SELECT p.id, p.traversal_id FROM places p WHERE EXISTS (SELECT 1 FROM places q WHERE "
                 "q.traversal_id = p.traversal_id AND q.seq = p.seq AND q.id < p.id) ORDER BY p.id");
       std::vector<std::pair<int64_t, int64_t>> moved;
-      while (dups.Step() == SQLITE_ROW) moved.emplace_back(dups.Int(0), dups.Int(1));
+      int rc;
+      while ((rc = dups.Step()) == SQLITE_ROW) moved.emplace_back(dups.Int(0), dups.Int(1));
+      if (rc != SQLITE_DONE) return dups.Error("cannot look for duplicate seqs");
       for (const auto& [id, traversal] : moved) {
         Stmt up(db_, "UPDATE places SET seq = (SELECT MAX(seq) + 1 FROM places WHERE traversal_id = ?) WHERE id = ?");
         up.Bind(1, traversal).Bind(2, id);
@@ -237,10 +241,8 @@ Status SqliteDatabase::Migrate() {
     // 3 -> 4: a map may keep its uploaded images (table images, made above) to be re-described
     // by another model.
     bool has_keep = false;
-    {
-      Stmt cols(db_, "SELECT 1 FROM pragma_table_info('maps') WHERE name = 'keep_images'");
-      has_keep = cols.Step() == SQLITE_ROW;
-    }
+    s = HasColumnLocked("maps", "keep_images", &has_keep);
+    if (!s.ok) return s;
     if (!has_keep) {
       Status add = Exec("ALTER TABLE maps ADD COLUMN keep_images INTEGER NOT NULL DEFAULT 0");
       if (!add.ok) return add;
@@ -250,10 +252,8 @@ Status SqliteDatabase::Migrate() {
     // 5 -> 6: the change log (table changes, made above; empty for what was stored before) and
     // the change an index blob describes.
     bool has_change = false;
-    {
-      Stmt cols(db_, "SELECT 1 FROM pragma_table_info('index_blobs') WHERE name = 'change_id'");
-      has_change = cols.Step() == SQLITE_ROW;
-    }
+    s = HasColumnLocked("index_blobs", "change_id", &has_change);
+    if (!s.ok) return s;
     if (!has_change) {
       Status add = Exec("ALTER TABLE index_blobs ADD COLUMN change_id INTEGER NOT NULL DEFAULT 0");
       if (!add.ok) return add;
@@ -288,20 +288,27 @@ Status SqliteDatabase::CreateMap(const std::string& name, const std::string& mod
   return Status::Ok();
 }
 
-std::vector<MapRow> SqliteDatabase::ListMaps() {
+Status SqliteDatabase::ListMaps(std::vector<MapRow>* out) {
   std::lock_guard<std::mutex> lock(mu_);
-  std::vector<MapRow> out;
+  out->clear();
   Stmt s(db_, "SELECT id, name, model_identity, dim, created_at, keep_images FROM maps ORDER BY name");
-  while (s.Step() == SQLITE_ROW)
-    out.push_back({s.Int(0), s.Text(1), s.Text(2), int(s.Int(3)), s.Double(4), s.Int(5) != 0});
-  return out;
+  int rc;
+  while ((rc = s.Step()) == SQLITE_ROW)
+    out->push_back({s.Int(0), s.Text(1), s.Text(2), int(s.Int(3)), s.Double(4), s.Int(5) != 0});
+  if (rc != SQLITE_DONE) {
+    out->clear();  // not a shorter list
+    return s.Error("cannot list maps");
+  }
+  return Status::Ok();
 }
 
 Status SqliteDatabase::GetMap(const std::string& name, MapRow* out) {
   std::lock_guard<std::mutex> lock(mu_);
   Stmt s(db_, "SELECT id, name, model_identity, dim, created_at, keep_images FROM maps WHERE name = ?");
   s.Bind(1, name);
-  if (s.Step() != SQLITE_ROW) return Status::Error(StatusCode::kNotFound, "no map named '" + name + "'");
+  const int rc = s.Step();
+  if (rc == SQLITE_DONE) return Status::Error(StatusCode::kNotFound, "no map named '" + name + "'");
+  if (rc != SQLITE_ROW) return s.Error("cannot read map '" + name + "'");
   *out = {s.Int(0), s.Text(1), s.Text(2), int(s.Int(3)), s.Double(4), s.Int(5) != 0};
   return Status::Ok();
 }
@@ -526,7 +533,9 @@ Status SqliteDatabase::DeletePlaces(int64_t map_id, const std::string& traversal
   {
     Stmt q(db_, "SELECT id FROM traversals WHERE map_id = ? AND name = ?");
     q.Bind(1, map_id).Bind(2, traversal);
-    if (q.Step() != SQLITE_ROW) return Status::Error(StatusCode::kNotFound, "no traversal named '" + traversal + "'");
+    const int rc = q.Step();
+    if (rc == SQLITE_DONE) return Status::Error(StatusCode::kNotFound, "no traversal named '" + traversal + "'");
+    if (rc != SQLITE_ROW) return q.Error("cannot find traversal");
     traversal_id = q.Int(0);
   }
   {
@@ -582,8 +591,8 @@ Status SqliteDatabase::GetDescriptor(int64_t place_id, int dim, std::vector<floa
   s.Bind(1, place_id);
   const int rc = s.Step();
   if (rc == SQLITE_DONE)
-    return Status::Error(StatusCode::kNotFound, "no descriptor for place " + std::to_string(place_id));
-  if (rc != SQLITE_ROW) return s.Error("cannot read descriptor");
+    return Status::Error(StatusCode::kNotFound, "no place " + std::to_string(place_id) + " (deleted, or never stored)");
+  if (rc != SQLITE_ROW) return s.Error("cannot read the descriptor of place " + std::to_string(place_id));
   const std::string blob = s.Blob(0);
   if (blob.size() != sizeof(float) * size_t(dim))
     return Status::Error(StatusCode::kStorageError, "descriptor of place " + std::to_string(place_id) + " has " +
@@ -602,27 +611,33 @@ Status SqliteDatabase::SetImageHash(int64_t place_id, const std::string& image_s
   return Status::Ok();
 }
 
-std::vector<TraversalCount> SqliteDatabase::Traversals(int64_t map_id) {
+Status SqliteDatabase::Traversals(int64_t map_id, std::vector<TraversalCount>* out) {
   std::lock_guard<std::mutex> lock(mu_);
-  std::vector<TraversalCount> out;
+  out->clear();
   Stmt s(db_,
          "SELECT t.name, COUNT(p.id), MIN(p.seq), MAX(p.seq) FROM traversals t LEFT JOIN places p ON p.traversal_id = "
          "t.id "
          "WHERE t.map_id = ? GROUP BY t.id ORDER BY t.id");
   s.Bind(1, map_id);
-  while (s.Step() == SQLITE_ROW)
-    out.push_back({s.Text(0), s.Int(1), s.IsNull(2) ? -1 : s.Int(2), s.IsNull(3) ? -1 : s.Int(3)});
-  return out;
+  int rc;
+  while ((rc = s.Step()) == SQLITE_ROW)
+    out->push_back({s.Text(0), s.Int(1), s.IsNull(2) ? -1 : s.Int(2), s.IsNull(3) ? -1 : s.Int(3)});
+  if (rc != SQLITE_DONE) {
+    out->clear();
+    return s.Error("cannot list traversals");
+  }
+  return Status::Ok();
 }
 
-int64_t SqliteDatabase::MaxSeq(int64_t map_id, const std::string& traversal) {
+Status SqliteDatabase::MaxSeq(int64_t map_id, const std::string& traversal, int64_t* out) {
   std::lock_guard<std::mutex> lock(mu_);
   Stmt s(
       db_,
       "SELECT MAX(p.seq) FROM places p JOIN traversals t ON t.id = p.traversal_id WHERE t.map_id = ? AND t.name = ?");
   s.Bind(1, map_id).Bind(2, traversal);
-  if (s.Step() != SQLITE_ROW || s.IsNull(0)) return -1;
-  return s.Int(0);
+  if (s.Step() != SQLITE_ROW) return s.Error("cannot read seq");  // an aggregate always gives a row
+  *out = s.IsNull(0) ? -1 : s.Int(0);
+  return Status::Ok();
 }
 
 Status SqliteDatabase::SaveIndexBlob(int64_t map_id, const std::string& blob, int64_t change_id) {
@@ -738,6 +753,15 @@ Status SqliteDatabase::MapNameLocked(int64_t map_id, std::string* name) {
   return Status::Ok();
 }
 
+Status SqliteDatabase::HasColumnLocked(const char* table, const char* column, bool* has) {
+  Stmt cols(db_, (std::string("SELECT 1 FROM pragma_table_info('") + table + "') WHERE name = ?").c_str());
+  cols.Bind(1, std::string(column));
+  const int rc = cols.Step();
+  if (rc != SQLITE_ROW && rc != SQLITE_DONE) return cols.Error(std::string("cannot read the columns of ") + table);
+  *has = rc == SQLITE_ROW;
+  return Status::Ok();
+}
+
 Status SqliteDatabase::LogChangeLocked(ChangeKind kind, int64_t map_id, const std::string& map_name, int64_t place_id) {
   Stmt ins(db_, "INSERT INTO changes(at, kind, map_id, map_name, place_id) VALUES (?, ?, ?, ?, ?)");
   ins.Bind(1, Now()).Bind(2, std::string(ChangeKindName(kind))).Bind(3, map_id).Bind(4, map_name).Bind(5, place_id);
@@ -768,8 +792,11 @@ Status SqliteDatabase::ChangesSince(int64_t after, size_t limit, std::vector<Cha
   std::lock_guard<std::mutex> lock(mu_);
   out->clear();
   {
+    // Unreadable is an error, not "never pruned": a reader left behind would skip what was pruned.
     Stmt q(db_, "SELECT value FROM meta WHERE key = 'changes_pruned_through'");
-    if (q.Step() == SQLITE_ROW && after < std::stoll(q.Text(0)))
+    const int rc = q.Step();
+    if (rc != SQLITE_ROW && rc != SQLITE_DONE) return q.Error("cannot read the change log");
+    if (rc == SQLITE_ROW && after < std::stoll(q.Text(0)))
       return Status::Error(StatusCode::kNotFound, "the change log was pruned past change " + std::to_string(after));
   }
   Stmt s(db_, "SELECT id, kind, map_id, map_name, place_id FROM changes WHERE id > ? ORDER BY id LIMIT ?");
@@ -796,11 +823,15 @@ Status SqliteDatabase::PruneChanges(double max_age_s, int64_t* pruned_through) {
   const double before = Now() - max_age_s;
   int64_t through = 0;
   {
+    // Either read failing is an error: the mark written below must never go back.
     Stmt q(db_, "SELECT value FROM meta WHERE key = 'changes_pruned_through'");
-    if (q.Step() == SQLITE_ROW) through = std::stoll(q.Text(0));
+    const int rc = q.Step();
+    if (rc == SQLITE_ROW) through = std::stoll(q.Text(0));
+    if (rc != SQLITE_ROW && rc != SQLITE_DONE) return q.Error("cannot read the change log");
     Stmt hi(db_, "SELECT MAX(id) FROM changes WHERE at < ? AND id < (SELECT MAX(id) FROM changes)");
     hi.Bind(1, before);
-    if (hi.Step() == SQLITE_ROW && !hi.IsNull(0)) through = std::max(through, hi.Int(0));
+    if (hi.Step() != SQLITE_ROW) return hi.Error("cannot read the change log");
+    if (!hi.IsNull(0)) through = std::max(through, hi.Int(0));
   }
   {
     Stmt d(db_, "DELETE FROM changes WHERE id <= ?");

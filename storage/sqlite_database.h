@@ -26,7 +26,7 @@ class SqliteDatabase : public Database {
 
   Status CreateMap(const std::string& name, const std::string& model_identity, int dim, MapRow* out,
                    bool keep_images = false) override;
-  std::vector<MapRow> ListMaps() override;
+  Status ListMaps(std::vector<MapRow>* out) override;
   Status GetMap(const std::string& name, MapRow* out) override;
   Status DeleteMap(const std::string& name) override;
   Status AddPlace(PlaceRow* place, const float* descriptor, int dim, const std::string* image = nullptr,
@@ -47,8 +47,8 @@ class SqliteDatabase : public Database {
                       std::vector<int64_t>* deleted) override;
   Status GetDescriptor(int64_t place_id, int dim, std::vector<float>* out) override;
   Status SetImageHash(int64_t place_id, const std::string& image_sha256) override;
-  std::vector<TraversalCount> Traversals(int64_t map_id) override;
-  int64_t MaxSeq(int64_t map_id, const std::string& traversal) override;
+  Status Traversals(int64_t map_id, std::vector<TraversalCount>* out) override;
+  Status MaxSeq(int64_t map_id, const std::string& traversal, int64_t* out) override;
   Status SaveIndexBlob(int64_t map_id, const std::string& blob, int64_t change_id = 0) override;
   Status LoadIndexBlob(int64_t map_id, IndexBlob* out) override;
   Status IndexBlobChange(int64_t map_id, int64_t* change_id) override;
@@ -67,6 +67,8 @@ class SqliteDatabase : public Database {
   Status LogChangeLocked(ChangeKind kind, int64_t map_id, const std::string& map_name, int64_t place_id = 0);
   // The name of the map with that id; kNotFound when it was deleted.
   Status MapNameLocked(int64_t map_id, std::string* name);
+  // Whether `table` has `column` (the migrations' checks); a failed read is an error.
+  Status HasColumnLocked(const char* table, const char* column, bool* has);
   // Rows of `sql` (columns as LoadPlaces reads them) appended to the outputs.
   Status ReadPlacesLocked(const char* sql, int64_t map_id, const std::function<void(Stmt&)>& bind,
                           std::vector<PlaceRow>* places, std::vector<float>* descriptors, int dim,

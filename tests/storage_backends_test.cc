@@ -3,6 +3,7 @@
 // backend's own traits (SQLite's file format and migrations: storage_test.cc; PostgreSQL's
 // replicas, locks and reconnection) follow the shared ones.
 #include <libpq-fe.h>
+#include <sqlite3.h>
 
 #include <chrono>
 #include <filesystem>
@@ -16,11 +17,16 @@
 
 #include "storage/copy.h"
 #include "storage/database.h"
+#include "tests/failing_database.h"
 #include "tests/pg_test_util.h"
+#include "tests/storage_reads.h"
 #include "tests/test_util.h"
 
 namespace fs = std::filesystem;
 using namespace revisit::storage;
+using revisit::testing::MapsOf;
+using revisit::testing::MaxSeqOf;
+using revisit::testing::TraversalsOf;
 
 namespace {
 
@@ -47,6 +53,19 @@ class BackendTest : public ::testing::TestWithParam<std::string> {
     EXPECT_TRUE(s.ok) << s.message;
     return db;
   }
+  // Runs `sql` on the database through a connection of its own, as another program would.
+  void ExecOutside(const std::string& sql) {
+    if (GetParam() == "postgresql") {
+      EXPECT_EQ(revisit::testing::PgExec(where_, sql), "") << sql;
+      return;
+    }
+    sqlite3* c = nullptr;
+    ASSERT_EQ(sqlite3_open(where_.c_str(), &c), SQLITE_OK);
+    char* err = nullptr;
+    EXPECT_EQ(sqlite3_exec(c, sql.c_str(), nullptr, nullptr, &err), SQLITE_OK) << sql << ": " << (err ? err : "");
+    sqlite3_free(err);
+    sqlite3_close(c);
+  }
   static PlaceRow Place(const MapRow& m, const std::string& traversal, int64_t seq, const std::string& name) {
     PlaceRow p;
     p.map_id = m.id;
@@ -71,7 +90,7 @@ TEST_P(BackendTest, maps_are_created_listed_and_deleted) {
   EXPECT_NE(a.id, b.id);
   Status dup = db->CreateMap("a", "model-1", 4, nullptr);
   EXPECT_EQ(dup.code, revisit::StatusCode::kExists) << dup.message;
-  const auto maps = db->ListMaps();
+  const auto maps = MapsOf(*db);
   ASSERT_EQ(maps.size(), 2u);
   EXPECT_EQ(maps[0].name, "a");  // name order
   EXPECT_TRUE(maps[1].keep_images);
@@ -83,7 +102,69 @@ TEST_P(BackendTest, maps_are_created_listed_and_deleted) {
   EXPECT_EQ(db->GetMap("c", &got).code, revisit::StatusCode::kNotFound);
   ASSERT_TRUE(db->DeleteMap("a").ok);
   EXPECT_EQ(db->DeleteMap("a").code, revisit::StatusCode::kNotFound);
-  EXPECT_EQ(db->ListMaps().size(), 1u);
+  EXPECT_EQ(MapsOf(*db).size(), 1u);
+}
+
+TEST_P(BackendTest, a_read_that_fails_is_an_error_and_only_a_missing_row_is_not_found) {
+  auto db = Open();
+  ASSERT_TRUE(db);
+  MapRow m, got;
+  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
+  const float d[2] = {1, 2};
+  PlaceRow p = Place(m, "t", 0, "p");
+  ASSERT_TRUE(db->AddPlace(&p, d, 2).ok);
+  const Status missing = db->GetMap("nope", &got);
+  EXPECT_EQ(missing.code, revisit::StatusCode::kNotFound) << missing.message;
+  EXPECT_NE(missing.message.find("nope"), std::string::npos) << missing.message;
+  // A table moved away by another program: each read fails as a storage error, and none of them
+  // reads as "no such map" or "no such traversal".
+  ExecOutside("ALTER TABLE maps RENAME TO maps_moved");
+  Status s = db->GetMap("m", &got);
+  EXPECT_FALSE(s.ok);
+  EXPECT_NE(s.code, revisit::StatusCode::kNotFound) << s.message;
+  std::vector<MapRow> maps = {got};
+  s = db->ListMaps(&maps);
+  EXPECT_FALSE(s.ok);  // not an empty list
+  EXPECT_NE(s.code, revisit::StatusCode::kNotFound) << s.message;
+  EXPECT_TRUE(maps.empty());
+  ExecOutside("ALTER TABLE maps_moved RENAME TO maps");
+  ExecOutside("ALTER TABLE traversals RENAME TO traversals_moved");
+  std::vector<TraversalCount> traversals(1);
+  s = db->Traversals(m.id, &traversals);
+  EXPECT_FALSE(s.ok);
+  EXPECT_TRUE(traversals.empty());
+  int64_t seq = 7;
+  EXPECT_FALSE(db->MaxSeq(m.id, "t", &seq).ok);  // not -1, "no places"
+  std::vector<int64_t> deleted;
+  s = db->DeletePlaces(m.id, "t", 0, &deleted);
+  EXPECT_FALSE(s.ok);
+  EXPECT_NE(s.code, revisit::StatusCode::kNotFound) << s.message;
+  ExecOutside("ALTER TABLE traversals_moved RENAME TO traversals");
+  // The change log's pruning mark unreadable: an error, not "never pruned".
+  ExecOutside("ALTER TABLE meta RENAME TO meta_moved");
+  std::vector<Change> changes;
+  s = db->ChangesSince(0, 100, &changes);
+  EXPECT_FALSE(s.ok) << changes.size() << " changes";
+  ExecOutside("ALTER TABLE meta_moved RENAME TO meta");
+  // Back in place: every read works again, and the place is still there.
+  ASSERT_TRUE(db->GetMap("m", &got).ok);
+  EXPECT_EQ(got.id, m.id);
+  EXPECT_EQ(MapsOf(*db).size(), 1u);
+  ASSERT_EQ(TraversalsOf(*db, m.id).size(), 1u);
+  EXPECT_EQ(MaxSeqOf(*db, m.id, "t"), 0);
+  ASSERT_TRUE(db->ChangesSince(0, 100, &changes).ok);
+  EXPECT_EQ(changes.size(), 2u);
+  std::vector<float> out;
+  ASSERT_TRUE(db->GetDescriptor(p.id, 2, &out).ok);
+  // A deleted place's descriptor: not found, and the message is about the place, not a map.
+  ASSERT_TRUE(db->DeletePlaces(m.id, "t", 0, &deleted).ok);
+  s = db->GetDescriptor(p.id, 2, &out);
+  EXPECT_EQ(s.code, revisit::StatusCode::kNotFound);
+  EXPECT_NE(s.message.find("place " + std::to_string(p.id)), std::string::npos) << s.message;
+  EXPECT_EQ(s.message.find("map"), std::string::npos) << s.message;
+  EXPECT_EQ(MaxSeqOf(*db, m.id, "t"), -1);  // gone with its last place
+  const Status still_missing = db->GetMap("nope", &got);
+  EXPECT_EQ(still_missing.code, revisit::StatusCode::kNotFound) << still_missing.message;
 }
 
 TEST_P(BackendTest, places_round_trip_with_their_descriptors_rerank_data_and_images_across_reopen) {
@@ -151,13 +232,13 @@ TEST_P(BackendTest, places_round_trip_with_their_descriptors_rerank_data_and_ima
                   return revisit::Status::Ok();
                 }).ok);
   EXPECT_EQ(seen, ids);
-  const auto travs = db->Traversals(m.id);
+  const auto travs = TraversalsOf(*db, m.id);
   ASSERT_EQ(travs.size(), 2u);
   EXPECT_EQ(travs[0].name, "day");
   EXPECT_EQ(travs[0].places, 3);
   EXPECT_EQ(travs[0].last_seq, 2);
-  EXPECT_EQ(db->MaxSeq(m.id, "night"), 1);
-  EXPECT_EQ(db->MaxSeq(m.id, "dusk"), -1);
+  EXPECT_EQ(MaxSeqOf(*db, m.id, "night"), 1);
+  EXPECT_EQ(MaxSeqOf(*db, m.id, "dusk"), -1);
 }
 
 TEST_P(BackendTest, a_taken_seq_is_refused_and_a_negative_seq_takes_the_next) {
@@ -231,7 +312,7 @@ TEST_P(BackendTest, delete_places_by_seq_or_traversal_and_drop_an_emptied_traver
   EXPECT_EQ(db->DeletePlaces(m.id, "nope", std::nullopt, &deleted).code, revisit::StatusCode::kNotFound);
   ASSERT_TRUE(db->DeletePlaces(m.id, "t", std::nullopt, &deleted).ok);
   EXPECT_EQ(deleted, std::vector<int64_t>({ids[0], ids[2]}));
-  const auto travs = db->Traversals(m.id);
+  const auto travs = TraversalsOf(*db, m.id);
   ASSERT_EQ(travs.size(), 1u);
   EXPECT_EQ(travs[0].name, "u");
   std::vector<float> out;
@@ -434,7 +515,7 @@ TEST_P(BackendTest, maps_are_copied_to_another_database_as_they_are) {
   st = CopyMaps(db.get(), to.get(), {}, &copied);
   EXPECT_EQ(st.code, revisit::StatusCode::kExists) << st.message;
   EXPECT_TRUE(copied.empty());
-  EXPECT_EQ(to->ListMaps().size(), 2u);
+  EXPECT_EQ(MapsOf(*to).size(), 2u);
   // A map that is not there, and a database copied onto itself, are refused.
   CopyOptions missing;
   missing.maps = {"nope"};
@@ -459,6 +540,31 @@ TEST_P(BackendTest, maps_are_copied_to_another_database_as_they_are) {
 
 INSTANTIATE_TEST_SUITE_P(Backends, BackendTest, ::testing::Values("sqlite", "postgresql"),
                          [](const ::testing::TestParamInfo<std::string>& info) { return info.param; });
+
+// ---- A source that fails on cue (tests/failing_database.h, on a SQLite file) ----
+
+TEST(CopyMaps, a_source_whose_list_of_maps_cannot_be_read_is_that_failure_not_an_empty_source) {
+  const fs::path dir = revisit::testing::FreshTempDir("revisit_copy_failing");
+  auto from = revisit::testing::FailingDatabase::OnSqliteFile(dir / "from.db");
+  ASSERT_TRUE(from);
+  ASSERT_TRUE(from->CreateMap("m", "id", 2, nullptr).ok);
+  Status st;
+  auto to = Database::Open((dir / "to.db").string(), &st);
+  ASSERT_TRUE(to) << st.message;
+  from->fail_next("ListMaps", Status::Error(revisit::StatusCode::kStorageError, "disk I/O error"));
+  std::vector<std::string> copied;
+  st = CopyMaps(from.get(), to.get(), {}, &copied);
+  EXPECT_EQ(st.code, revisit::StatusCode::kStorageError) << st.message;
+  EXPECT_NE(st.message.find("disk I/O error"), std::string::npos) << st.message;
+  EXPECT_TRUE(copied.empty());
+  EXPECT_TRUE(MapsOf(*to).empty());
+  st = CopyMaps(from.get(), to.get(), {}, &copied);  // and once it reads again
+  ASSERT_TRUE(st.ok) << st.message;
+  EXPECT_EQ(copied, std::vector<std::string>{"m"});
+  to.reset();
+  from.reset();
+  fs::remove_all(dir);
+}
 
 // ---- PostgreSQL's own: several connections (replicas), notification, locks, reconnection ----
 
@@ -597,6 +703,11 @@ TEST(PostgresUri, passwords_are_redacted_and_uris_recognised) {
   EXPECT_EQ(RedactUri("postgresql://h/db?sslpassword=a&password=b&x=1"),
             "postgresql://h/db?sslpassword=***&password=***&x=1");
   EXPECT_EQ(RedactUri("postgres://u:p%40ss@h/db"), "postgres://u:***@h/db");
+  // libpq decodes %XX in a key before reading it: ?pass%77ord= is a password too (issue 29).
+  EXPECT_EQ(RedactUri("postgresql://h/db?pass%77ord=pw&x=1"), "postgresql://h/db?pass%77ord=***&x=1");
+  EXPECT_EQ(RedactUri("postgresql://h/db?%70%61%73%73%77%6f%72%64=pw"), "postgresql://h/db?%70%61%73%73%77%6f%72%64=***");
+  EXPECT_EQ(RedactUri("postgresql://h/db?sslPass%57ord=pw"), "postgresql://h/db?sslPass%57ord=***");
+  EXPECT_EQ(RedactUri("postgresql://h/db?passwords=x"), "postgresql://h/db?passwords=x");
   EXPECT_TRUE(IsPostgresUri("postgres://h/db"));
   EXPECT_TRUE(IsPostgresUri("postgresql://h/db"));
   EXPECT_FALSE(IsPostgresUri("/var/lib/revisit/maps.db"));

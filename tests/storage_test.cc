@@ -9,10 +9,14 @@
 #include <sqlite3.h>
 
 #include "storage/database.h"
+#include "tests/storage_reads.h"
 #include "tests/test_util.h"
 
 namespace fs = std::filesystem;
 using namespace revisit::storage;
+using revisit::testing::MapsOf;
+using revisit::testing::MaxSeqOf;
+using revisit::testing::TraversalsOf;
 
 class StorageTest : public ::testing::Test {
  protected:
@@ -106,10 +110,10 @@ TEST_F(StorageTest, places_and_descriptors_round_trip_across_reopen) {
   EXPECT_EQ(places[1].image_sha256, "");
   EXPECT_EQ(std::vector<float>(rows.begin(), rows.begin() + 128), d1);
   EXPECT_EQ(std::vector<float>(rows.begin() + 128, rows.end()), d2);
-  auto travs = db->Traversals(m.id);
+  auto travs = TraversalsOf(*db, m.id);
   ASSERT_EQ(travs.size(), 2u);
-  EXPECT_EQ(db->MaxSeq(m.id, "night"), 3);
-  EXPECT_EQ(db->MaxSeq(m.id, "nope"), -1);
+  EXPECT_EQ(MaxSeqOf(*db, m.id, "night"), 3);
+  EXPECT_EQ(MaxSeqOf(*db, m.id, "nope"), -1);
 }
 
 TEST_F(StorageTest, bulk_import_stores_all_places_or_none) {
@@ -135,7 +139,7 @@ TEST_F(StorageTest, bulk_import_stores_all_places_or_none) {
   ASSERT_TRUE(db->LoadPlaces(m.id, &places, &stored, 2).ok);
   ASSERT_EQ(places.size(), 3u);
   EXPECT_EQ(stored, rows);
-  EXPECT_EQ(db->MaxSeq(m.id, "t"), 2);
+  EXPECT_EQ(MaxSeqOf(*db, m.id, "t"), 2);
 }
 
 TEST_F(StorageTest, delete_places_by_seq_or_traversal) {
@@ -163,7 +167,7 @@ TEST_F(StorageTest, delete_places_by_seq_or_traversal) {
   EXPECT_EQ(places[0].name, "a0");
   EXPECT_EQ(places[1].name, "a2");
   EXPECT_EQ(rows.size(), 4u);
-  auto travs = db->Traversals(m.id);
+  auto travs = TraversalsOf(*db, m.id);
   ASSERT_EQ(travs.size(), 1u);  // "b" went with its last place
   EXPECT_EQ(travs[0].name, "a");
   EXPECT_EQ(travs[0].places, 2);
@@ -197,7 +201,7 @@ TEST_F(StorageTest, delete_map_removes_everything) {
   ASSERT_TRUE(db->SaveIndexBlob(m.id, "blob").ok);
   ASSERT_TRUE(db->DeleteMap("m").ok);
   EXPECT_EQ(db->DeleteMap("m").code, revisit::StatusCode::kNotFound);
-  EXPECT_TRUE(db->ListMaps().empty());
+  EXPECT_TRUE(MapsOf(*db).empty());
   std::vector<PlaceRow> places;
   std::vector<float> rows;
   ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 2).ok);
@@ -227,7 +231,7 @@ TEST_F(StorageTest, interrupted_transaction_leaves_database_consistent) {
   ASSERT_TRUE(again->LoadPlaces(m.id, &places, &rows, 2).ok);
   ASSERT_EQ(places.size(), 1u);
   EXPECT_EQ(places[0].name, "kept");
-  EXPECT_EQ(again->Traversals(m.id).size(), 1u);  // the half-made traversal rolled back too
+  EXPECT_EQ(TraversalsOf(*again, m.id).size(), 1u);  // the half-made traversal rolled back too
 }
 
 TEST_F(StorageTest, a_statement_that_does_not_prepare_is_reported) {
