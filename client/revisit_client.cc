@@ -7,6 +7,9 @@
 
 #include <algorithm>
 #include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <cstring>
 #include <limits>
 #include <map>
 #include <optional>
@@ -31,7 +34,11 @@ using proto::MessageType;
 namespace {
 constexpr const char* kConnectionFailed = "connection_failed";
 constexpr const char* kConnectionLost = "connection_lost";
-constexpr size_t kMaxFrameBytes = 1u << 30;  // the server bounds what it sends
+constexpr const char* kTimeout = "timeout";
+constexpr const char* kProtocolError = "protocol_error";
+// No reply frame is taken beyond this, whatever a server's hello announces.
+constexpr size_t kMaxReplyFrameBytes = 1u << 30;
+constexpr size_t kMinReplyBytes = 64u << 10;  // ClientOptions::max_reply_bytes at least
 // Connecting to one server (TCP, the TLS handshake and the token's hello) must end within this;
 // otherwise that server counts as unreachable and the next one is tried.
 constexpr auto kConnectTimeout = std::chrono::seconds(5);
@@ -44,9 +51,37 @@ constexpr int kKeepIdleS = 10, kKeepIntervalS = 5, kKeepCount = 3, kUserTimeoutM
 inline void TakeBytes(size_t* n, size_t bytes) { *n = bytes; }
 template <class T>
 void TakeBytes(size_t*, const T&) {}
+
+uint32_t GetU32(const char* p) {
+  auto u = reinterpret_cast<const unsigned char*>(p);
+  return (uint32_t(u[0]) << 24) | (uint32_t(u[1]) << 16) | (uint32_t(u[2]) << 8) | uint32_t(u[3]);
+}
+
+bool IsError(const proto::Frame& f) { return f.type == static_cast<uint8_t>(MessageType::kError); }
+
+// The header of the reply `f` to a request of type `type`: a frame of another type than its
+// answer (or an error frame) is a protocol_error, as is a header ParseReplyHeader refuses.
+nlohmann::json ReplyHeader(const proto::Frame& f, uint8_t type) {
+  if (f.type != (type | proto::kResponseBit))
+    throw ClientError(kProtocolError, std::string("malformed ") + proto::MessageName(type) +
+                                          " reply from the server: message type " + std::to_string(f.type) +
+                                          " answers a " + proto::MessageName(type) + " request");
+  return ParseReplyHeader(f.header, proto::MessageName(type));
+}
+
+// An error frame's code and message; a malformed one is reported as protocol_error (never thrown,
+// so that one bad error frame in a pipeline is that request's failure).
+std::pair<std::string, std::string> ErrorOf(const proto::Frame& f) {
+  try {
+    return ParseErrorReply(ParseReplyHeader(f.header, "error"));
+  } catch (const ClientError& e) {
+    return {e.code(), e.what()};
+  }
+}
 }  // namespace
 
 struct Client::Impl {
+  using Clock = std::chrono::steady_clock;
   asio::io_context io;
   asio::ip::tcp::socket socket{io};
   std::unique_ptr<asio::ssl::context> tls_context;
@@ -55,7 +90,12 @@ struct Client::Impl {
   auto WithStream(F&& f) {
     return tls ? f(*tls) : f(socket);
   }
-  proto::FrameDecoder decoder{kMaxFrameBytes};
+  // Bytes read from the stream and not used yet, from in_pos: at most one read past the first 20
+  // bytes of a frame (its header and body are read straight into the Frame, sized once).
+  std::string in;
+  size_t in_pos = 0;
+  size_t reply_limit = 0;   // largest reply frame taken on this connection, bytes
+  std::string closed_why;   // why the client closed the connection itself (a passed deadline, broken framing)
   uint32_t next_id = 1;
   int overload_retries = 8;  // resends of a request answered "overloaded", with backoff
   std::string token;         // sent in every hello
@@ -63,15 +103,22 @@ struct Client::Impl {
   std::vector<ServerAddress> servers;  // never empty
   size_t current = 0;                  // the one connected (or last tried)
   TlsOptions tls_options;
-  // While connecting (ConnectAny), when the current server's attempt must end; reads and writes
-  // then run against it. Unset otherwise: a request waits for its answer as long as the
-  // connection lives (keepalive ends a dead one).
-  std::optional<std::chrono::steady_clock::time_point> deadline;
+  ClientOptions options;
+  // Reads and writes run against `deadline`: while connecting (ConnectAny), the current
+  // server's attempt's (kConnectTimeout); otherwise the running call's (options.timeout_s).
+  Clock::time_point deadline = Clock::time_point::max();
+  bool connecting = false;
 
-  // Runs one asynchronous operation on `io` to its end, or to `deadline` (where set): then the socket is
-  // closed, which ends the operation, and timed_out is returned. *bytes: what it moved.
+  // A call (or, in a pipeline, the wait for the next reply) has options.timeout_s from now.
+  void Arm() {
+    deadline = Clock::now() + std::chrono::duration_cast<Clock::duration>(
+                                  std::chrono::duration<double>(options.timeout_s));
+  }
+
+  // Runs one asynchronous operation on `io` to its end, or to `deadline`: then the socket is
+  // closed, which ends the operation, *expired is set and timed_out returned. *bytes: what it moved.
   template <class Start>
-  boost::system::error_code Await(Start&& start, size_t* bytes = nullptr) {
+  boost::system::error_code Await(Start&& start, size_t* bytes = nullptr, bool* expired = nullptr) {
     boost::system::error_code result = asio::error::would_block;
     size_t n = 0;
     io.restart();
@@ -79,16 +126,14 @@ struct Client::Impl {
       result = ec;
       (TakeBytes(&n, rest), ...);
     });
-    if (deadline)
-      io.run_until(*deadline);
-    else
-      io.run();
+    io.run_until(deadline);
     if (result == asio::error::would_block) {
       boost::system::error_code ignored;
       socket.close(ignored);
       io.restart();
       io.run();  // the operation's handler, with operation_aborted
       result = asio::error::timed_out;
+      if (expired) *expired = true;
     }
     if (bytes) *bytes = n;
     return result;
@@ -103,11 +148,12 @@ struct Client::Impl {
     return out;
   }
 
-  // A fresh connection to `s` (the decoder too); throws ClientError("connection_failed").
+  // A fresh connection to `s` (the reply limit too); throws ClientError("connection_failed").
   void ConnectTo(const ServerAddress& s);
   // Connects to the servers in order from `first` (wrapping around, each tried once), saying
   // hello with the token where there is one. With one server its own error is thrown; with
-  // several, "connection_failed" naming each and why it failed.
+  // several, "connection_failed" naming each and why it failed. The running call's deadline is
+  // kept for after it.
   void ConnectAny(size_t first);
   // The connection dropped (or its server is shutting down): on to the next server. `drops`
   // counts the failovers since the last answer; past one per server, "connection_failed".
@@ -117,27 +163,65 @@ struct Client::Impl {
                                                ") dropped the connection or was shutting down before answering");
     ConnectAny(current + 1);
   }
-  // With failover, a connection its server closed while it was idle (e.g. a stopped server) is
-  // replaced before a request is sent on it, so that nothing is lost with it.
+  // With failover, a connection its server closed while it was idle (e.g. a stopped server), or
+  // that the client closed (a passed deadline), is replaced before a request is sent on it, so
+  // that nothing is lost with it.
   void ReplaceIfClosed(int* drops) {
     if (failover() && PeerClosed()) Failover(drops);
   }
   bool PeerClosed();
 
+  // Closes the connection for good: nothing more is read from it, so no late or unframed reply
+  // is ever taken for another request's.
+  void Close(const std::string& why) {
+    closed_why = why;
+    tls.reset();
+    boost::system::error_code ignored;
+    socket.close(ignored);
+    in.clear();
+    in_pos = 0;
+  }
+  // The deadline passed during a read or write (Await closed the socket).
+  [[noreturn]] void Expired(const char* doing) {
+    if (connecting)
+      throw ClientError(kConnectionFailed, "server " + Where() + " did not answer within " +
+                                               std::to_string(kConnectTimeout.count()) + " s of connecting");
+    char seconds[32];
+    std::snprintf(seconds, sizeof seconds, "%g", options.timeout_s);
+    Close(std::string("a call passed its deadline of ") + seconds + " s");
+    throw ClientError(kTimeout, "server " + Where() + " did not answer within " + seconds + " s (" + doing +
+                                    "); the connection is closed and the request not resent");
+  }
+  // The stream cannot be followed any further.
+  [[noreturn]] void BrokenFraming(const std::string& why) {
+    Close("the server sent a bad frame (" + why + ")");
+    throw ClientError(kProtocolError, "bad frame from server " + Where() + ": " + why + "; the connection is closed");
+  }
+  // A hello's answer on this connection tells what the server takes: replies may be that large
+  // too (plus options.max_reply_bytes for what a reply adds to a request's size).
+  void LearnLimits(int64_t max_frame_bytes) {
+    const size_t announced =
+        static_cast<size_t>(std::clamp<int64_t>(max_frame_bytes, 0, static_cast<int64_t>(kMaxReplyFrameBytes)));
+    reply_limit = std::min(kMaxReplyFrameBytes, options.max_reply_bytes + announced);
+  }
+
   uint32_t Send(uint8_t type, const nlohmann::json& header, const std::string& body) {
+    if (!socket.is_open())
+      throw ClientError(kConnectionLost, "the connection to server " + Where() + " is closed: " +
+                                             (closed_why.empty() ? "it was lost" : closed_why));
     proto::Frame f;
     f.type = type;
     f.request_id = next_id++;
     f.header = header.dump();
     f.body = body;
     std::string bytes = proto::EncodeFrame(f);
-    boost::system::error_code ec;
-    if (deadline)
-      ec = Await([&](auto handler) {
-        WithStream([&](auto& stream) { asio::async_write(stream, asio::buffer(bytes), handler); });
-      });
-    else
-      WithStream([&](auto& stream) { return asio::write(stream, asio::buffer(bytes), ec); });
+    bool expired = false;
+    const boost::system::error_code ec = Await(
+        [&](auto handler) {
+          WithStream([&](auto& stream) { asio::async_write(stream, asio::buffer(bytes), handler); });
+        },
+        nullptr, &expired);
+    if (expired) Expired("sending a request");
     // Not written whole: the server cannot have taken the request, so it is always safe to resend.
     if (ec) throw ClientError(kConnectionLost, "cannot send to server " + Where() + ": " + ec.message());
     return f.request_id;
@@ -147,38 +231,74 @@ struct Client::Impl {
   // answer(i, frame) receives its response. An error frame that answers no pending request
   // (e.g. a framing error, id 0) ends the pipeline with a throw. With failover, resendable(i)
   // says whether item i may be sent again after a connection dropped with it unanswered;
-  // otherwise it is answered with a "connection_failed" error frame made here.
+  // otherwise it is answered with a "connection_failed" error frame made here. Each reply
+  // awaited has the deadline (options.timeout_s) from the last answer.
   void Pipeline(size_t count, int window, const std::function<uint32_t(size_t)>& send,
                 const std::function<void(size_t, const proto::Frame&)>& answer,
                 const std::function<bool(size_t)>& resendable);
 
+  // Reads at least one byte into [p, p + n), before the deadline.
+  size_t ReadSome(char* p, size_t n) {
+    size_t got = 0;
+    bool expired = false;
+    const boost::system::error_code ec = Await(
+        [&](auto handler) {
+          WithStream([&](auto& stream) { stream.async_read_some(asio::buffer(p, n), handler); });
+        },
+        &got, &expired);
+    if (expired) Expired("waiting for a reply");
+    // (ETIMEDOUT from keepalive on a connection in use is a lost one.)
+    if (ec)
+      throw ClientError(kConnectionLost,
+                        "server " + Where() + " closed the connection: " + ec.message() +
+                            (tls ? "" : " (a server that serves TLS closes plain connections: connect with TLS)"));
+    return got;
+  }
+  // Fills `out` with the next n bytes of the stream: those already read first, then straight from it.
+  void ReadInto(std::string& out, size_t n) {
+    out.resize(n);
+    const size_t take = std::min(n, in.size() - in_pos);
+    std::memcpy(out.data(), in.data() + in_pos, take);
+    in_pos += take;
+    for (size_t filled = take; filled < n;) filled += ReadSome(out.data() + filled, n - filled);
+  }
+
+  // The next frame from the server. Its magic and version are checked byte by byte as they
+  // arrive, and its lengths against reply_limit before any of its header or body is read.
   proto::Frame Receive() {
     for (;;) {
-      proto::DecodeResult r = decoder.Next();
-      if (r.status == proto::DecodeStatus::kFrame) return std::move(r.frame);
-      if (r.status == proto::DecodeStatus::kError)
-        throw ClientError("protocol_error", "bad frame from server: " + r.error_message);
+      const size_t have = in.size() - in_pos;
+      const size_t prefix = std::min(have, proto::kFrameHeaderSize);
+      proto::DecodeResult r =
+          proto::DecodeFrame(in.data() + in_pos, prefix, std::numeric_limits<size_t>::max());  // magic, version
+      if (r.status == proto::DecodeStatus::kError) BrokenFraming(r.error_message);
+      if (have >= proto::kFrameHeaderSize) break;
+      in.erase(0, in_pos);  // fewer than 20 bytes left
+      in_pos = 0;
       char buf[65536];
-      boost::system::error_code ec;
-      size_t n = 0;
-      if (deadline)
-        ec = Await(
-            [&](auto handler) {
-              WithStream([&](auto& stream) { stream.async_read_some(asio::buffer(buf), handler); });
-            },
-            &n);
-      else
-        n = WithStream([&](auto& stream) { return stream.read_some(asio::buffer(buf), ec); });
-      // Await's own deadline (ETIMEDOUT from keepalive on a connection in use is a lost one).
-      if (deadline && ec == asio::error::timed_out)
-        throw ClientError(kConnectionFailed, "server " + Where() + " did not answer within " +
-                                                 std::to_string(kConnectTimeout.count()) + " s of connecting");
-      if (ec)
-        throw ClientError(kConnectionLost,
-                          "server " + Where() + " closed the connection: " + ec.message() +
-                              (tls ? "" : " (a server that serves TLS closes plain connections: connect with TLS)"));
-      decoder.Append(buf, n);
+      const size_t n = ReadSome(buf, sizeof buf);
+      in.append(buf, n);
     }
+    const char* p = in.data() + in_pos;
+    const uint64_t header_bytes = GetU32(p + 12), body_bytes = GetU32(p + 16);
+    const uint64_t total = proto::kFrameHeaderSize + header_bytes + body_bytes;
+    if (total > reply_limit)
+      BrokenFraming("a reply frame of " + std::to_string(total) + " bytes (header " + std::to_string(header_bytes) +
+                    ", body " + std::to_string(body_bytes) + ") is larger than the client takes, " +
+                    std::to_string(reply_limit) +
+                    " bytes (ClientOptions::max_reply_bytes, plus the max_frame_bytes a hello announced)");
+    proto::Frame f;
+    f.type = static_cast<uint8_t>(p[5]);
+    f.flags = static_cast<uint16_t>((static_cast<unsigned char>(p[6]) << 8) | static_cast<unsigned char>(p[7]));
+    f.request_id = GetU32(p + 8);
+    in_pos += proto::kFrameHeaderSize;
+    ReadInto(f.header, header_bytes);
+    ReadInto(f.body, body_bytes);
+    if (in_pos == in.size()) {
+      in.clear();
+      in_pos = 0;
+    }
+    return f;
   }
 
   // The token's hello on a new connection; the server's refusal ("unauthorized") is thrown.
@@ -187,11 +307,15 @@ struct Client::Impl {
                              {{"client", "revisit-client"}, {"protocol", proto::kVersion}, {"token", token}}, {});
     for (;;) {
       proto::Frame f = Receive();
-      if (f.request_id != id && f.request_id != 0) continue;
-      if (f.type != static_cast<uint8_t>(MessageType::kError)) return;
-      auto h = nlohmann::json::parse(f.header, nullptr, false);
-      const std::string code = h.is_object() ? h.value("code", "internal") : "internal";
-      const std::string message = h.is_object() ? h.value("message", "unknown error") : "unknown error";
+      if (f.request_id != id && !(IsError(f) && f.request_id == 0)) continue;  // skips stale answers
+      if (!IsError(f)) {
+        // Only its frame limit matters here (Hello() reads the rest): without one, the limit stays.
+        const nlohmann::json h = ReplyHeader(f, uint8_t(MessageType::kHello));
+        const auto limit = h.find("max_frame_bytes");
+        if (limit != h.end() && limit->is_number_integer()) LearnLimits(limit->get<int64_t>());
+        return;
+      }
+      auto [code, message] = ErrorOf(f);
       // A server on its way down counts as one that cannot be reached.
       if (failover() && code == proto::errc::kShuttingDown)
         throw ClientError(kConnectionFailed, Where() + " is shutting down");
@@ -209,7 +333,10 @@ void Client::Impl::ConnectTo(const ServerAddress& s) {
   tls.reset();
   boost::system::error_code ec;
   socket.close(ec);
-  decoder = proto::FrameDecoder{kMaxFrameBytes};
+  in.clear();
+  in_pos = 0;
+  closed_why.clear();
+  reply_limit = options.max_reply_bytes;  // until a hello tells the server's limit
   const std::string where = s.ToString();
   asio::ip::tcp::resolver resolver(io);
   auto endpoints = resolver.resolve(s.host, std::to_string(s.port), ec);
@@ -248,13 +375,20 @@ void Client::Impl::ConnectTo(const ServerAddress& s) {
 
 void Client::Impl::ConnectAny(size_t first) {
   std::string why;
+  // The running call's deadline again afterwards, whatever ConnectTo or SayHello throws.
+  struct RestoreDeadline {
+    Impl* m;
+    Clock::time_point deadline;
+    bool connecting;
+    ~RestoreDeadline() {
+      m->deadline = deadline;
+      m->connecting = connecting;
+    }
+  } restore{this, deadline, connecting};
   for (size_t k = 0; k < servers.size(); ++k) {
     current = (first + k) % servers.size();
-    deadline = std::chrono::steady_clock::now() + kConnectTimeout;
-    struct ClearDeadline {
-      std::optional<std::chrono::steady_clock::time_point>* d;
-      ~ClearDeadline() { d->reset(); }
-    } clear{&deadline};  // whatever ConnectTo or SayHello throws
+    deadline = Clock::now() + kConnectTimeout;
+    connecting = true;
     try {
       ConnectTo(servers[current]);
       if (!token.empty()) SayHello();
@@ -282,20 +416,6 @@ bool Client::Impl::PeerClosed() {
 
 namespace {
 
-bool IsError(const proto::Frame& f) { return f.type == static_cast<uint8_t>(MessageType::kError); }
-
-nlohmann::json HeaderOf(const proto::Frame& f) {
-  if (f.header.empty()) return nlohmann::json::object();
-  auto j = nlohmann::json::parse(f.header, nullptr, false);
-  if (j.is_discarded()) throw ClientError("protocol_error", "server sent a header that is not JSON");
-  return j;
-}
-
-std::pair<std::string, std::string> ErrorOf(const proto::Frame& f) {
-  auto h = HeaderOf(f);
-  return {h.value("code", "internal"), h.value("message", "unknown error")};
-}
-
 template <class Options>
 void AddFilters(nlohmann::json& h, const Options& o) {
   if (o.near) {
@@ -318,28 +438,6 @@ nlohmann::json QueryHeader(const std::string& map, const QueryOptions& o) {
   if (!o.rerank) h["rerank"] = false;
   if (o.shortlist > 0) h["shortlist"] = o.shortlist;
   return h;
-}
-
-std::vector<Candidate> Candidates(const nlohmann::json& h) {
-  std::vector<Candidate> out;
-  const bool reranked = h.value("reranked", false);
-  for (const auto& c : h.value("candidates", nlohmann::json::array())) {
-    Candidate x;
-    x.place_id = c.value("place_id", int64_t(0));
-    x.name = c.value("name", "");
-    x.traversal = c.value("traversal", "");
-    x.seq = c.value("seq", int64_t(0));
-    x.distance = c.value("distance", 0.0f);
-    x.score = c.value("score", x.distance);
-    x.reranked = reranked;
-    if (c.contains("timestamp")) x.timestamp = c["timestamp"].get<double>();
-    x.meta = c.value("meta", nlohmann::json::object());
-    if (c.contains("sequence_score")) x.sequence_score = c["sequence_score"].get<float>();
-    if (c.contains("velocity")) x.velocity = c["velocity"].get<float>();
-    x.frames_matched = c.value("frames_matched", 0);
-    out.push_back(std::move(x));
-  }
-  return out;
 }
 
 nlohmann::json UploadHeader(const std::string& map, const PlaceUpload& p) {
@@ -398,6 +496,18 @@ class Fields {
     if (!v.is_number()) BadField(key, "is not a number");
     return v.get<double>();
   }
+  // A finite number that a float holds (distances, scores).
+  float Float(const char* key) const {
+    const double v = Number(key);
+    if (!std::isfinite(v) || std::abs(v) > std::numeric_limits<float>::max()) BadField(key, "is out of range");
+    return static_cast<float>(v);
+  }
+  // Any JSON object, as it is (a place's meta).
+  const nlohmann::json& AnyObject(const char* key) const {
+    const auto& v = At(key);
+    if (!v.is_object()) BadField(key, "is not an object");
+    return v;
+  }
   int64_t Int(const char* key) const { return IntOf(At(key), Name(key)); }
   int SmallInt(const char* key) const {
     const int64_t v = Int(key);
@@ -451,7 +561,83 @@ class Fields {
   std::string path_;   // of this object in the reply; empty at the top
 };
 
+// One candidate of a query (or, with `sequence`, a query_sequence) reply: a place and its distances.
+Candidate ParseCandidate(const Fields& c, bool reranked, bool sequence) {
+  Candidate x;
+  x.place_id = c.Int("place_id");
+  x.name = c.String("name");
+  x.traversal = c.String("traversal");
+  x.seq = c.Int("seq");
+  x.distance = c.Float("distance");
+  x.reranked = reranked;
+  if (c.Has("timestamp")) x.timestamp = c.Number("timestamp");
+  x.meta = c.Has("meta") ? c.AnyObject("meta") : nlohmann::json::object();
+  if (sequence) {
+    x.score = x.distance;
+    x.sequence_score = c.Float("sequence_score");
+    x.velocity = c.Float("velocity");
+    x.frames_matched = c.SmallInt("frames_matched");
+  } else {
+    x.score = c.Has("score") ? c.Float("score") : x.distance;  // absent from a server older than re-ranking
+  }
+  return x;
+}
+
 }  // namespace
+
+nlohmann::json ParseReplyHeader(const std::string& text, const char* reply) {
+  const std::string what = std::string("malformed ") + reply + " reply from the server: ";
+  if (text.empty()) return nlohmann::json::object();
+  if (proto::JsonDepth(text, kMaxReplyJsonDepth) > kMaxReplyJsonDepth)
+    throw ClientError(kProtocolError,
+                      what + "its header nests deeper than " + std::to_string(kMaxReplyJsonDepth) + " levels");
+  nlohmann::json j = nlohmann::json::parse(text, nullptr, /*allow_exceptions=*/false);
+  if (j.is_discarded()) throw ClientError(kProtocolError, what + "its header is not JSON");
+  if (!j.is_object()) throw ClientError(kProtocolError, what + "its header is not a JSON object");
+  return j;
+}
+
+std::pair<std::string, std::string> ParseErrorReply(const nlohmann::json& reply) {
+  const Fields f(reply, "error");
+  return {f.String("code"), f.String("message")};
+}
+
+int64_t ParseRedescribeStarted(const nlohmann::json& reply) { return Fields(reply, "redescribe_map").Int("total"); }
+
+int64_t ParseDeletedPlaces(const nlohmann::json& reply) { return Fields(reply, "delete_places").Int("deleted"); }
+
+std::vector<Candidate> ParseQueryReply(const nlohmann::json& reply) {
+  const Fields f(reply, "query");
+  const bool reranked = f.Has("reranked") && f.Bool("reranked");  // absent from a server older than re-ranking
+  std::vector<Candidate> out;
+  for (const auto& c : f.Objects("candidates")) out.push_back(ParseCandidate(c, reranked, false));
+  return out;
+}
+
+std::vector<float> ParseDescribeReply(const nlohmann::json& reply, const std::string& body) {
+  const int dim = Fields(reply, "describe").SmallInt("dim");
+  std::vector<float> d;
+  if (dim <= 0 || !proto::DecodeDescriptor(body, &d) || d.size() != static_cast<size_t>(dim))
+    throw ClientError(kProtocolError, "malformed describe reply from the server: a body of " +
+                                          std::to_string(body.size()) + " bytes is not one descriptor of 'dim' " +
+                                          std::to_string(dim) + " floats");
+  return d;
+}
+
+SequenceResult ParseSequenceReply(const nlohmann::json& reply, const std::string& body, size_t frames) {
+  const Fields f(reply, "query_sequence");
+  SequenceResult r;
+  for (const auto& c : f.Objects("candidates")) r.candidates.push_back(ParseCandidate(c, false, true));
+  const int dim = f.SmallInt("dim");
+  std::vector<float> all;
+  if (dim <= 0 || !proto::DecodeDescriptor(body, &all) || all.size() != frames * static_cast<size_t>(dim))
+    throw ClientError(kProtocolError, "malformed query_sequence reply from the server: a body of " +
+                                          std::to_string(body.size()) + " bytes is not one descriptor of 'dim' " +
+                                          std::to_string(dim) + " floats per frame (" + std::to_string(frames) +
+                                          " frames)");
+  for (size_t i = 0; i < frames; ++i) r.descriptors.emplace_back(all.begin() + i * dim, all.begin() + (i + 1) * dim);
+  return r;
+}
 
 UploadedPlace ParseUploaded(const nlohmann::json& reply) {
   const Fields f(reply, "upload");
@@ -535,7 +721,6 @@ ServerStats ParseStats(const nlohmann::json& reply) {
 void Client::Impl::Pipeline(size_t count, int window, const std::function<uint32_t(size_t)>& send,
                             const std::function<void(size_t, const proto::Frame&)>& answer,
                             const std::function<bool(size_t)>& resendable) {
-  using Clock = std::chrono::steady_clock;
   std::map<uint32_t, size_t> pending;
   std::map<size_t, int> attempts;                     // item -> resends so far
   std::multimap<Clock::time_point, size_t> retry_at;  // items to resend, by when
@@ -543,12 +728,14 @@ void Client::Impl::Pipeline(size_t count, int window, const std::function<uint32
   size_t sent = 0;
   bool draining = false;  // the server answered shutting_down: nothing more is sent to it
   int drops = 0;          // failovers since the last answer
+  Arm();
   ReplaceIfClosed(&drops);
   while (sent < count || !pending.empty() || !retry_at.empty() || !resend.empty()) {
     try {
       if (draining && pending.empty()) {  // the old server answered all it had: move on
         draining = false;
         Failover(&drops);
+        Arm();
       }
       while (!draining && static_cast<int>(pending.size()) < std::max(1, window)) {
         size_t i;
@@ -572,6 +759,7 @@ void Client::Impl::Pipeline(size_t count, int window, const std::function<uint32
       }
       if (pending.empty()) {  // only resends are left, none due yet
         if (!draining && resend.empty()) std::this_thread::sleep_until(retry_at.begin()->first);
+        Arm();  // no reply was awaited meanwhile
         continue;
       }
       proto::Frame f = Receive();
@@ -585,6 +773,7 @@ void Client::Impl::Pipeline(size_t count, int window, const std::function<uint32
       }
       const size_t i = it->second;
       pending.erase(it);
+      Arm();  // the next reply awaited has a deadline of its own
       // The server is stopping and did nothing with this request: a replica takes it, and the
       // rest, once this server has answered what it is still working on.
       if (failover() && IsShuttingDown(f)) {
@@ -614,6 +803,7 @@ void Client::Impl::Pipeline(size_t count, int window, const std::function<uint32
       pending.clear();
       draining = false;
       Failover(&drops);
+      Arm();
       for (size_t i : lost) {
         if (resendable(i)) {
           resend.insert(i);
@@ -629,12 +819,21 @@ void Client::Impl::Pipeline(size_t count, int window, const std::function<uint32
 
 void Client::SetOverloadRetries(int retries) { impl_->overload_retries = std::max(0, retries); }
 
-Client::Client(const std::string& host, uint16_t port, const TlsOptions& tls, const std::string& token)
-    : Client(std::vector<ServerAddress>{{host, port}}, tls, token) {}
+Client::Client(const std::string& host, uint16_t port, const TlsOptions& tls, const std::string& token,
+               const ClientOptions& options)
+    : Client(std::vector<ServerAddress>{{host, port}}, tls, token, options) {}
 
-Client::Client(std::vector<ServerAddress> servers, const TlsOptions& tls, const std::string& token)
+Client::Client(std::vector<ServerAddress> servers, const TlsOptions& tls, const std::string& token,
+               const ClientOptions& options)
     : impl_(std::make_unique<Impl>()) {
   if (servers.empty()) throw ClientError("bad_request", "no server to connect to");
+  if (!(options.timeout_s > 0 && options.timeout_s <= kMaxCallTimeoutS))  // NaN too
+    throw ClientError("bad_request", "a call's deadline (timeout_s) must be more than 0 and at most " +
+                                         std::to_string(static_cast<int>(kMaxCallTimeoutS)) + " s");
+  if (options.max_reply_bytes < kMinReplyBytes || options.max_reply_bytes > kMaxReplyFrameBytes)
+    throw ClientError("bad_request", "max_reply_bytes must be between " + std::to_string(kMinReplyBytes) + " and " +
+                                         std::to_string(kMaxReplyFrameBytes));
+  impl_->options = options;
   impl_->servers = std::move(servers);
   impl_->tls_options = tls;
   impl_->token = token;
@@ -656,6 +855,7 @@ std::pair<nlohmann::json, std::string> Client::Call(uint8_t type, const nlohmann
                                                     const std::string& body) {
   Impl& m = *impl_;
   int drops = 0;
+  m.Arm();  // one deadline for the whole call, resends after a failover included
   for (;;) {
     m.ReplaceIfClosed(&drops);
     bool sent = false;
@@ -674,7 +874,7 @@ std::pair<nlohmann::json, std::string> Client::Call(uint8_t type, const nlohmann
         }
         throw ClientError(code, message);
       }
-      return {HeaderOf(f), std::move(f.body)};
+      return {ReplyHeader(f, type), std::move(f.body)};
     } catch (const ClientError& e) {
       if (!m.failover() || e.code() != kConnectionLost) throw;
       const std::string where = m.Where();
@@ -692,7 +892,9 @@ std::pair<nlohmann::json, std::string> Client::Call(uint8_t type, const nlohmann
 ServerHello Client::Hello(const std::string& client_name) {
   nlohmann::json h = {{"client", client_name}, {"protocol", proto::kVersion}};
   if (!impl_->token.empty()) h["token"] = impl_->token;
-  return ParseHello(Call(uint8_t(MessageType::kHello), h).first);
+  ServerHello hello = ParseHello(Call(uint8_t(MessageType::kHello), h).first);
+  impl_->LearnLimits(hello.max_frame_bytes);
+  return hello;
 }
 void Client::CreateMap(const std::string& map, bool keep_images) {
   nlohmann::json h = {{"map", map}};
@@ -700,7 +902,7 @@ void Client::CreateMap(const std::string& map, bool keep_images) {
   Call(uint8_t(MessageType::kCreateMap), h);
 }
 int64_t Client::RedescribeMap(const std::string& map) {
-  return Call(uint8_t(MessageType::kRedescribeMap), {{"map", map}}).first.value("total", int64_t(0));
+  return ParseRedescribeStarted(Call(uint8_t(MessageType::kRedescribeMap), {{"map", map}}).first);
 }
 void Client::DeleteMap(const std::string& map) { Call(uint8_t(MessageType::kDeleteMap), {{"map", map}}); }
 std::vector<MapListing> Client::ListMaps() {
@@ -714,7 +916,7 @@ ServerStats Client::Stats() { return ParseStats(Call(uint8_t(MessageType::kStats
 int64_t Client::DeletePlaces(const std::string& map, const std::string& traversal, std::optional<int64_t> seq) {
   nlohmann::json h = {{"map", map}, {"traversal", traversal}};
   if (seq) h["seq"] = *seq;
-  return Call(uint8_t(MessageType::kDeletePlaces), h).first.value("deleted", int64_t(0));
+  return ParseDeletedPlaces(Call(uint8_t(MessageType::kDeletePlaces), h).first);
 }
 
 UploadedPlace Client::Upload(const std::string& map, const PlaceUpload& p) {
@@ -739,7 +941,7 @@ void Client::UploadMany(const std::string& map, size_t count, const std::functio
           std::tie(r.error_code, r.error_message) = ErrorOf(f);
         } else {
           try {
-            static_cast<UploadedPlace&>(r) = ParseUploaded(HeaderOf(f));
+            static_cast<UploadedPlace&>(r) = ParseUploaded(ReplyHeader(f, uint8_t(MessageType::kUpload)));
             r.ok = true;
           } catch (const ClientError& e) {  // a malformed reply: this place's outcome is unknown
             r.error_code = e.code();
@@ -752,14 +954,14 @@ void Client::UploadMany(const std::string& map, size_t count, const std::functio
 }
 
 std::vector<Candidate> Client::Query(const std::string& map, const std::string& image, const QueryOptions& o) {
-  return Candidates(Call(uint8_t(MessageType::kQuery), QueryHeader(map, o), image).first);
+  return ParseQueryReply(Call(uint8_t(MessageType::kQuery), QueryHeader(map, o), image).first);
 }
 
 std::vector<Candidate> Client::QueryDescriptor(const std::string& map, const std::vector<float>& d,
                                                const QueryOptions& o) {
   nlohmann::json h = QueryHeader(map, o);
   h["descriptor"] = true;
-  return Candidates(Call(uint8_t(MessageType::kQuery), h, proto::EncodeDescriptor(d)).first);
+  return ParseQueryReply(Call(uint8_t(MessageType::kQuery), h, proto::EncodeDescriptor(d)).first);
 }
 
 std::vector<QueryResult> Client::QueryMany(const std::string& map, size_t count,
@@ -773,9 +975,14 @@ std::vector<QueryResult> Client::QueryMany(const std::string& map, size_t count,
         QueryResult& r = out[i];
         if (IsError(f)) {
           std::tie(r.error_code, r.error_message) = ErrorOf(f);
-        } else {
+          return;
+        }
+        try {
+          r.candidates = ParseQueryReply(ReplyHeader(f, uint8_t(MessageType::kQuery)));
           r.ok = true;
-          r.candidates = Candidates(HeaderOf(f));
+        } catch (const ClientError& e) {  // a malformed reply: this query's failure alone
+          r.error_code = e.code();
+          r.error_message = e.what();
         }
       },
       [](size_t) { return true; });
@@ -784,9 +991,7 @@ std::vector<QueryResult> Client::QueryMany(const std::string& map, size_t count,
 
 std::vector<float> Client::Describe(const std::string& image) {
   auto [h, body] = Call(uint8_t(MessageType::kDescribe), nlohmann::json::object(), image);
-  std::vector<float> d;
-  if (!proto::DecodeDescriptor(body, &d)) throw ClientError("protocol_error", "descriptor body has a bad length");
-  return d;
+  return ParseDescribeReply(h, body);
 }
 
 std::pair<std::string, uint16_t> ParseServerAddress(const std::string& address) {
@@ -835,15 +1040,7 @@ SequenceResult Client::QuerySequence(const std::string& map, const std::vector<S
           auto [code, message] = ErrorOf(f);
           throw ClientError(code, message);
         }
-        const nlohmann::json rh = HeaderOf(f);
-        r.candidates = Candidates(rh);
-        std::vector<float> all;
-        const int dim = rh.value("dim", 0);
-        if (!proto::DecodeDescriptor(f.body, &all) || dim <= 0 ||
-            all.size() != frames.size() * static_cast<size_t>(dim))
-          throw ClientError("protocol_error", "query_sequence answer does not carry one descriptor per frame");
-        for (size_t i = 0; i < frames.size(); ++i)
-          r.descriptors.emplace_back(all.begin() + i * dim, all.begin() + (i + 1) * dim);
+        r = ParseSequenceReply(ReplyHeader(f, uint8_t(MessageType::kQuerySequence)), f.body, frames.size());
       },
       [](size_t) { return true; });
   return r;

@@ -6,9 +6,11 @@
 //   auto candidates = c.Query("campus", query_bytes, {.k = 10});
 //
 // Every failure throws ClientError with the server's stable error code (see PROTOCOL.md) or a
-// client-side code ("connection_failed", "connection_lost", "protocol_error"; the last also for a
-// reply that lacks a field the call needs or has one of another type, while fields a newer server
-// adds are ignored). A Client is not thread-safe: use one per thread (connections are cheap).
+// client-side code: "connection_failed", "connection_lost", "timeout" (a call passed its deadline,
+// ClientOptions::timeout_s) or "protocol_error" (a reply that is not JSON, not an object, nests
+// deeper than 64 levels, lacks a field the call needs or has one of another type, or a frame
+// larger than the client takes; fields a newer server adds are ignored). A Client is not
+// thread-safe: use one per thread (connections are cheap).
 //
 // Several replicas: Client(ParseServerList("a:7878,b:7878")) fails over between them (see
 // the constructor).
@@ -259,6 +261,25 @@ struct ServerAddress {
   std::string ToString() const;  // "HOST:PORT", an IPv6 host in brackets
 };
 
+// The longest deadline a call may have (ClientOptions::timeout_s), seconds.
+inline constexpr double kMaxCallTimeoutS = 60;
+
+// How a Client waits for a server and what it takes from one.
+struct ClientOptions {
+  // Deadline of each call, seconds, more than 0 and at most kMaxCallTimeoutS: sending the
+  // request and receiving its whole reply, whatever else the server sends meanwhile (a resend
+  // after a failover inside the call included). UploadMany and QueryMany: for each reply awaited
+  // (no answer to any request in flight within it). Past it the call throws "timeout" (see Client).
+  double timeout_s = 30;
+  // Largest reply frame taken (its 20-byte frame header, JSON header and body), bytes, at least
+  // 64 KiB: this, plus the server's max_frame_bytes once a hello on the connection announced it
+  // (the token's hello on connecting, or Hello()), at most 1 GiB in all. Larger frames are
+  // refused from their first 20 bytes ("protocol_error"), and the connection is closed. 16 MiB
+  // holds the largest reply at the server's default limits (a query or sequence query's k = 1000
+  // candidates with 4 KiB of meta each: about 5 MiB) and map listings of about 100,000 traversals.
+  size_t max_reply_bytes = 16u << 20;
+};
+
 class Client {
  public:
   // Connects (TCP, and TLS when tls.enabled). Throws ClientError("connection_failed", ...),
@@ -268,7 +289,14 @@ class Client {
   // end within 5 s, or the server counts as unreachable ("connection_failed"). A lost connection
   // is not retried: calls throw "connection_lost". A peer that stops answering (host down,
   // network cut) is found by TCP keepalive within about 30 s, and counts as lost.
-  Client(const std::string& host, uint16_t port, const TlsOptions& tls = {}, const std::string& token = {});
+  // Deadlines: a call not answered within options.timeout_s throws "timeout". The connection is
+  // then closed, so that a late reply can never be taken for a later request's, and the call is
+  // not resent (the server may still do it; its deadline is spent). A reply frame the client does
+  // not take (ClientOptions::max_reply_bytes) or broken framing closes it too ("protocol_error").
+  // Later calls then throw "connection_lost" (make a new Client); with several servers they go
+  // to the next one, as after a dropped connection. Options out of range: "bad_request".
+  Client(const std::string& host, uint16_t port, const TlsOptions& tls = {}, const std::string& token = {},
+         const ClientOptions& options = {});
   // Replicas serving the same maps, tried in order: connects to the first that answers. With
   // one server this is the constructor above. With several, a connection that is refused,
   // reset or closed (or fails TLS), and a server answering "shutting_down", make the client
@@ -284,7 +312,8 @@ class Client {
   // When no server can be reached, or the same requests were dropped by as many connections
   // as there are servers, "connection_failed" is thrown naming every server tried. A server
   // that refuses the token still throws "unauthorized". `servers` must not be empty.
-  explicit Client(std::vector<ServerAddress> servers, const TlsOptions& tls = {}, const std::string& token = {});
+  explicit Client(std::vector<ServerAddress> servers, const TlsOptions& tls = {}, const std::string& token = {},
+                  const ClientOptions& options = {});
   ~Client();
   Client(Client&&) noexcept;
   Client& operator=(Client&&) noexcept;
@@ -292,7 +321,8 @@ class Client {
   // The server connected now ("HOST:PORT"); after a failover, the one that took over.
   std::string server() const;
 
-  // Sends hello (with the connection's token, if any). Returns the server's answer.
+  // Sends hello (with the connection's token, if any). Returns the server's answer; its
+  // max_frame_bytes raises the connection's reply limit (ClientOptions::max_reply_bytes).
   ServerHello Hello(const std::string& client_name = "revisit-client");
   // keep_images: the server stores each upload's image too, so that RedescribeMap can move the
   // map to another model later (costs the images' bytes; map info shows them).
@@ -316,16 +346,21 @@ class Client {
 
   // Uploads `count` places produced by `next(i)` (called once per place) with up to `window`
   // requests in flight. `done(i, result)` is called once for each as its answer arrives (any
-  // order). Per-place failures are reported there, not thrown; connection failures throw (with
+  // order). Per-place failures are reported there, not thrown, a malformed reply too
+  // ("protocol_error": that place's outcome is unknown); connection failures throw (with
   // several servers, after failing over as the constructor says: give places a seq to make
-  // every upload in flight safe to resend).
+  // every upload in flight safe to resend). No answer to any upload in flight within the
+  // deadline (ClientOptions::timeout_s) throws "timeout"; the places whose `done` was not called
+  // may or may not be stored (resend those with a seq).
   void UploadMany(const std::string& map, size_t count, const std::function<PlaceUpload(size_t)>& next,
                   const std::function<void(size_t, const UploadResult&)>& done, int window = 16);
 
   std::vector<Candidate> Query(const std::string& map, const std::string& image, const QueryOptions& options = {});
   std::vector<Candidate> QueryDescriptor(const std::string& map, const std::vector<float>& descriptor,
                                          const QueryOptions& options = {});
-  // Pipelined queries; results in input order, per-query failures inside QueryResult.
+  // Pipelined queries; results in input order. Per-query failures are inside QueryResult: the
+  // server's error, or "protocol_error" for a malformed reply (the other queries are answered).
+  // Connection failures and a passed deadline (for each reply awaited) throw, as in UploadMany.
   std::vector<QueryResult> QueryMany(const std::string& map, size_t count,
                                      const std::function<std::string(size_t)>& image, const QueryOptions& options = {},
                                      int window = 16);

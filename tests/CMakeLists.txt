@@ -43,6 +43,14 @@ target_link_libraries(failover_test PRIVATE revisit::server revisit::client revi
 target_compile_definitions(failover_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 gtest_discover_tests(failover_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
 
+# The client library against a hostile stand-in server on loopback (deadlines, reply limits,
+# malformed replies), and the CLI's --timeout.
+add_executable(client_test client_test.cc)
+target_link_libraries(client_test PRIVATE revisit::client revisit::proto Threads::Threads GTest::gtest_main)
+target_compile_definitions(client_test PRIVATE REVISIT_CLI="$<TARGET_FILE:revisit>")
+add_dependencies(client_test revisit)
+gtest_discover_tests(client_test PROPERTIES TIMEOUT 120)
+
 # Replicas on one PostgreSQL database (REVISIT_TEST_POSTGRES): real servers in-process.
 add_executable(replica_test replica_test.cc)
 target_link_libraries(replica_test PRIVATE revisit::server revisit::client revisit::test_support PostgreSQL::PostgreSQL GTest::gtest_main)

@@ -202,8 +202,9 @@ client::QueryResult OneQuery(const std::function<std::vector<client::Candidate>(
     r.candidates = query();
     r.ok = true;
   } catch (const ClientError& e) {
-    // No server left to answer (connection_failed: failover ran out of replicas).
-    if (e.code() == "connection_lost" || e.code() == "connection_failed") throw;
+    // No server left to answer (connection_failed: failover ran out of replicas), or a passed
+    // deadline (the connection is closed): the command ends, as QueryMany's would.
+    if (e.code() == "connection_lost" || e.code() == "connection_failed" || e.code() == "timeout") throw;
     r.error_code = e.code();
     r.error_message = e.what();
   }

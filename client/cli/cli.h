@@ -62,7 +62,8 @@ std::string HumanBytes(int64_t bytes);
 // A fresh token: 32 bytes from OpenSSL's CSPRNG, as 64 hex digits.
 std::string NewToken();
 
-// One query's answer, or the server's error for it (a lost connection ends the command).
+// One query's answer, or the server's error for it (a lost connection or a passed deadline ends
+// the command).
 client::QueryResult OneQuery(const std::function<std::vector<client::Candidate>()>& query);
 
 // A progress bar on stderr, when it is a terminal.

@@ -35,6 +35,14 @@ int main(int argc, char** argv) {
       ->capture_default_str()
       ->check(CLI::NonNegativeNumber);
 
+  revisit::client::ClientOptions client_options;
+  app.add_option("--timeout", client_options.timeout_s,
+                 "deadline of each request, seconds (at most 60): sending it and receiving its whole answer "
+                 "(uploads and queries of several files: each answer awaited). Past it the request fails with "
+                 "'timeout', is not resent, and the connection is closed")
+      ->capture_default_str()
+      ->check(CLI::Range(0.001, revisit::client::kMaxCallTimeoutS));
+
   revisit::client::TlsOptions tls;
   app.add_flag("--tls", tls.enabled, "connect with TLS (a revisitd started with --tls-cert/--tls-key)");
   app.add_option("--tls-ca", tls.ca_file,
@@ -67,7 +75,7 @@ int main(int argc, char** argv) {
       }
       auto servers = revisit::client::ParseServerList(server);
       if (!tls.ca_file.empty() || !tls.server_name.empty()) tls.enabled = true;
-      Client c(std::move(servers), tls, token);
+      Client c(std::move(servers), tls, token, client_options);
       c.SetOverloadRetries(overload_retries);
       return command->Run(&c);
     }
