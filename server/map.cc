@@ -227,6 +227,7 @@ Status Map::CheckUnhashed(const storage::PlaceRow& place, const storage::PlaceRo
                           const std::vector<float>& descriptor, storage::PlaceRow* stored, bool* duplicate) {
   std::vector<float> old;
   Status s = ctx_->db->GetDescriptor(there.id, dim(), &old);
+  if (s.code == StatusCode::kNotFound) return Status::Ok();  // deleted meanwhile: the seq is free again
   if (!s.ok) return s;
   float diff = 0;
   for (size_t i = 0; i < old.size() && i < descriptor.size(); ++i)
@@ -234,9 +235,13 @@ Status Map::CheckUnhashed(const storage::PlaceRow& place, const storage::PlaceRo
   if (old.size() != descriptor.size() || diff > kSameDescriptor)
     return Status::Error(StatusCode::kSeqTaken,
                          where + " from another image (its descriptor differs); upload this one under another seq");
-  if (ctx_->db->SetImageHash(there.id, place.image_sha256).ok) {  // later retries need no inference
+  const bool hashed = ctx_->db->SetImageHash(there.id, place.image_sha256).ok;  // later retries need no inference
+  {
     std::unique_lock<std::shared_mutex> ml(mu_);
-    places_[there.id].image_sha256 = place.image_sha256;
+    auto it = places_.find(there.id);
+    // Deleted since it was looked up: not a duplicate of anything (and not re-created here).
+    if (it == places_.end()) return Status::Ok();
+    if (hashed) it->second.image_sha256 = place.image_sha256;
   }
   *duplicate = true;
   *stored = there;
@@ -431,7 +436,30 @@ void Map::ApplyAdded(std::vector<NewPlace> found, int64_t change) {
   dirty_ = true;
 }
 
+Status Map::CheckImageQuota(size_t bytes) {
+  const int64_t quota = ctx_->max_kept_image_bytes;
+  if (!keep_images_ || quota <= 0) return Status::Ok();
+  int64_t used = kept_image_bytes_.load();
+  if (used < 0) {
+    int64_t count = 0;
+    if (Status s = ctx_->db->ImageStats(id_, &count, &used); !s.ok) return s;
+    kept_image_bytes_ = used;
+  }
+  if (used + static_cast<int64_t>(bytes) <= quota) return Status::Ok();
+  return Status::Error(StatusCode::kQuotaExceeded,
+                       "map '" + name_ + "' keeps " + std::to_string(used) + " bytes of images; this one (" +
+                           std::to_string(bytes) + " bytes) would pass its quota of " + std::to_string(quota) +
+                           " (--max-kept-image-bytes): delete places first, or upload to another map");
+}
+
+void Map::CountKeptImage(size_t bytes) {
+  int64_t used = kept_image_bytes_.load();
+  while (used >= 0 && !kept_image_bytes_.compare_exchange_weak(used, used + static_cast<int64_t>(bytes))) {
+  }
+}
+
 void Map::ApplyDeleted(const std::vector<int64_t>& ids, int64_t change) {
+  kept_image_bytes_ = -1;  // read again: the deleted places' images are gone
   std::lock_guard<std::mutex> w(write_mu_);
   if (deleted_) return;
   const std::set<int64_t> gone(ids.begin(), ids.end());
@@ -628,10 +656,17 @@ Map::Summary Map::Summarize() const {
 
 Status Map::Info(nlohmann::json* out) const {
   const MapContext& ctx = *ctx_;
+  // A read that fails is the reply (storage_error, unavailable), never zeros.
   int64_t image_count = 0, image_bytes = 0;
-  if (keep_images_) ctx.db->ImageStats(id_, &image_count, &image_bytes);
+  if (keep_images_) {
+    const Status s = ctx.db->ImageStats(id_, &image_count, &image_bytes);
+    if (!s.ok) return Status::Error(s.code, "map '" + name_ + "': " + s.message);
+  }
+  std::vector<storage::TraversalCount> traversals;
+  if (const Status s = ctx.db->Traversals(id_, &traversals); !s.ok)
+    return Status::Error(s.code, "map '" + name_ + "': " + s.message);
   nlohmann::json travs = nlohmann::json::array();
-  for (const auto& t : ctx.db->Traversals(id_))
+  for (const auto& t : traversals)
     travs.push_back({{"name", t.name}, {"places", t.places}, {"first_seq", t.first_seq}, {"last_seq", t.last_seq}});
   std::shared_lock<std::shared_mutex> ml(mu_);
   *out = {{"name", name_},

@@ -101,6 +101,7 @@ struct MapContext {
   RerankSettings rerank;
   uint32_t rerank_tag = 0;  // index::RerankTag of the running model's second stage
   std::function<void(LogLevel, const std::string&)> log;
+  int64_t max_kept_image_bytes = 0;  // per map that keeps images; 0 = no limit
 };
 
 // A place stored and about to be applied to its map: its row, descriptor and second stage.
@@ -122,6 +123,12 @@ class Map {
   int64_t id() const { return id_; }
   const std::string& name() const { return name_; }
   bool keeps_images() const { return keep_images_; }
+  // Ok when `bytes` more of kept images fit the map's quota (MapContext::max_kept_image_bytes),
+  // else kQuotaExceeded; the map's total is read from the database when not known. Concurrent
+  // uploads are checked against the same total, so together they may pass it by their own size.
+  Status CheckImageQuota(size_t bytes);
+  // An image of `bytes` was stored with a new place of this map (by this server).
+  void CountKeptImage(size_t bytes);
   // Made by the running model (uploads and queries are served).
   bool compatible() const { return compatible_; }
   // The model that made its descriptors, and their length (they change when it is re-described).
@@ -212,6 +219,10 @@ class Map {
   const std::string name_;
   const bool keep_images_;
   const double created_at_;
+  // Bytes of the map's kept images as this server knows them: -1 until read, and again after
+  // a delete (read again at the next upload). Places another replica adds are
+  // counted once this is read again.
+  std::atomic<int64_t> kept_image_bytes_{-1};
 
   std::mutex write_mu_;
   mutable std::shared_mutex mu_;

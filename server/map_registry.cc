@@ -7,7 +7,8 @@
 namespace revisit::server {
 
 MapRegistry::MapRegistry(storage::Database* db, std::string model_identity, int dim, index::IndexOptions index_options,
-                         std::function<void(LogLevel, const std::string&)> log, RerankSettings rerank)
+                         std::function<void(LogLevel, const std::string&)> log, RerankSettings rerank,
+                         int64_t max_kept_image_bytes)
     : db_(db), ctx_([&] {
         auto c = std::make_shared<MapContext>();
         c->db = db;
@@ -17,6 +18,7 @@ MapRegistry::MapRegistry(storage::Database* db, std::string model_identity, int 
         c->index_options = index_options;
         c->rerank = std::move(rerank);
         c->log = std::move(log);
+        c->max_kept_image_bytes = max_kept_image_bytes;
         return c;
       }()) {}
 
@@ -38,7 +40,10 @@ Status MapRegistry::LoadAllLocked(std::set<std::string>* names) {
   int64_t change = 0;
   Status s = db_->LatestChange(&change);
   if (!s.ok) return s;
-  for (const auto& row : db_->ListMaps()) {
+  std::vector<storage::MapRow> rows;
+  s = db_->ListMaps(&rows);
+  if (!s.ok) return s;  // not "no maps": ReloadAll would unlist every map
+  for (const auto& row : rows) {
     s = LoadMap(row, change);
     if (!s.ok) return s;
     if (names) names->insert(row.name);
@@ -175,8 +180,12 @@ Status MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, co
   // seq < 0: the database gives the next seq of the traversal. The database keeps one place
   // per (traversal, seq): a concurrent upload of the same place (on this server or another
   // replica) that committed first makes this one a retry, checked against it once applied.
-  s = db_->AddPlace(&place, descriptor.data(), m->dim(), m->keeps_images() ? image : nullptr,
-                    second ? &second_bytes : nullptr);
+  const std::string* kept = m->keeps_images() ? image : nullptr;
+  if (kept) {
+    if (s = m->CheckImageQuota(kept->size()); !s.ok) return s;
+  }
+  s = db_->AddPlace(&place, descriptor.data(), m->dim(), kept, second ? &second_bytes : nullptr);
+  if (s.ok && kept) m->CountKeptImage(kept->size());
   if (!s.ok && s.code == StatusCode::kSeqTaken) {
     CatchUp();
     Status retry = m->CheckRetry(place, stored, duplicate, &descriptor);
@@ -276,6 +285,8 @@ Status MapRegistry::CatchUp() {
   std::lock_guard<std::mutex> lock(catchup_mu_);
   constexpr size_t kPage = 4096;
   std::vector<storage::Change> changes;
+  // A reload that failed is tried again first, whatever the log says now.
+  if (reload_pending_) return ReloadAll();
   for (;;) {
     Status s = db_->ChangesSince(applied_change_, kPage, &changes);
     if (!s.ok && s.code == StatusCode::kNotFound) {
@@ -293,10 +304,17 @@ Status MapRegistry::CatchUp() {
 
 Status MapRegistry::ReloadAll() {
   // Each map read again replaces its listed state (LoadMap); those no longer stored are unlisted
-  // after. Until then, and should reading fail, queries are answered from what is listed.
+  // after, and only once every map was read. Should reading fail (the list of maps or any map),
+  // nothing is unlisted, queries are answered from what is listed, and the next CatchUp (the
+  // follower's next poll, or the next write) reloads again: reload_pending_ stays set until a
+  // reload succeeds.
+  reload_pending_ = true;
   std::set<std::string> stored;
   Status s = LoadAllLocked(&stored);
-  if (!s.ok) return s;
+  if (!s.ok)
+    return Status::Error(s.code,
+                         "cannot reload the maps (those listed are kept; retried at the next catch-up): " + s.message);
+  reload_pending_ = false;
   std::vector<std::shared_ptr<Map>> gone;
   {
     std::shared_lock<std::shared_mutex> lock(mu_);

@@ -48,7 +48,8 @@ class MapRegistry {
   // `log` receives one line per notable event: warnings (index rebuilt, map made by another
   // model, a failed save) and operator actions (places deleted, at info level).
   MapRegistry(storage::Database* db, std::string model_identity, int dim, index::IndexOptions index_options,
-              std::function<void(LogLevel, const std::string&)> log, RerankSettings rerank = {});
+              std::function<void(LogLevel, const std::string&)> log, RerankSettings rerank = {},
+              int64_t max_kept_image_bytes = 0);
   ~MapRegistry();
 
   // Loads every map and its index (rebuilding stale or missing indexes).
@@ -145,7 +146,8 @@ class MapRegistry {
   std::mutex pending_mu_;
   std::unordered_map<int64_t, NewPlace> pending_;  // by place id
   std::mutex catchup_mu_;
-  int64_t applied_change_ = 0;  // under catchup_mu_
+  int64_t applied_change_ = 0;   // under catchup_mu_
+  bool reload_pending_ = false;  // under catchup_mu_: a ReloadAll failed; CatchUp tries it again first
   std::thread follower_;
   std::atomic<bool> stop_following_{false};
   std::mutex jobs_mu_;

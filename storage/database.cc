@@ -1,5 +1,8 @@
 #include "storage/database.h"
 
+#include <cctype>
+#include <string>
+
 #include "storage/postgres_database.h"
 #include "storage/sqlite_database.h"
 
@@ -14,6 +17,20 @@ constexpr struct {
                     {ChangeKind::kPlaceAdded, "place_added"},
                     {ChangeKind::kPlaceDeleted, "place_deleted"},
                     {ChangeKind::kMapRedescribed, "map_redescribed"}};
+std::string PercentDecodedLower(const std::string& in) {
+  std::string out;
+  for (size_t i = 0; i < in.size(); ++i) {
+    char c = in[i];
+    if (c == '%' && i + 2 < in.size() && std::isxdigit(static_cast<unsigned char>(in[i + 1])) &&
+        std::isxdigit(static_cast<unsigned char>(in[i + 2]))) {
+      c = static_cast<char>(std::stoi(in.substr(i + 1, 2), nullptr, 16));
+      i += 2;
+    }
+    out += static_cast<char>(std::tolower(static_cast<unsigned char>(c)));
+  }
+  return out;
+}
+
 }  // namespace
 
 const char* ChangeKindName(ChangeKind kind) {
@@ -52,7 +69,8 @@ std::string RedactUri(const std::string& uri) {
   for (size_t q = out.find('?'); q != std::string::npos; q = out.find('&', q + 1)) {
     const size_t key = q + 1, eq = out.find('=', key), end = out.find('&', key);
     if (eq == std::string::npos || (end != std::string::npos && eq > end)) continue;
-    const std::string name = out.substr(key, eq - key);
+    // libpq decodes %XX in a key before it reads it (?pass%77ord= is a password): so do we.
+    const std::string name = PercentDecodedLower(out.substr(key, eq - key));
     if (name.size() >= 8 && name.compare(name.size() - 8, 8, "password") == 0)
       out = out.substr(0, eq + 1) + "***" + (end == std::string::npos ? "" : out.substr(end));
   }

@@ -18,6 +18,12 @@ add_executable(storage_backends_test storage_backends_test.cc)
 target_link_libraries(storage_backends_test PRIVATE revisit::storage revisit::test_support PostgreSQL::PostgreSQL GTest::gtest_main)
 gtest_discover_tests(storage_backends_test PROPERTIES TIMEOUT 120)
 
+# The bounded image decoder: hostile images made in the test (zlib writes PNG chunks).
+find_package(ZLIB REQUIRED)
+add_executable(image_decoder_test image_decoder_test.cc)
+target_link_libraries(image_decoder_test PRIVATE revisit::inference revisit::test_support ZLIB::ZLIB GTest::gtest_main)
+gtest_discover_tests(image_decoder_test)
+
 add_executable(index_test index_test.cc)
 target_link_libraries(index_test PRIVATE revisit::index GTest::gtest_main)
 gtest_discover_tests(index_test)

@@ -20,6 +20,7 @@
 #include "server/options.h"
 #include "server/request_handler.h"
 #include "storage/database.h"
+#include "tests/failing_database.h"
 #include "tests/synthetic_images.h"
 #include "tests/test_util.h"
 
@@ -34,13 +35,13 @@ namespace storage = revisit::storage;
 
 // ---- The registry alone: 4-d descriptors, no model ----
 
+// On a SQLite file that fails chosen calls on cue (tests/failing_database.h).
 class RegistryTest : public ::testing::Test {
  protected:
   void SetUp() override {
     dir_ = revisit::testing::FreshTempDir("revisit_registry");
-    Status s;
-    db_ = storage::Database::Open((dir_ / "r.db").string(), &s);
-    ASSERT_TRUE(db_) << s.message;
+    db_ = revisit::testing::FailingDatabase::OnSqliteFile(dir_ / "r.db");
+    ASSERT_TRUE(db_);
     revisit::index::IndexOptions exact;
     exact.checks = -1;
     registry_ = std::make_unique<server::MapRegistry>(db_.get(), "model-a", 4, exact,
@@ -61,8 +62,24 @@ class RegistryTest : public ::testing::Test {
     return s;
   }
 
+  // The names of the maps listed, in name order.
+  std::vector<std::string> Listed() {
+    std::vector<std::string> names;
+    for (const auto& m : registry_->Summaries()) names.push_back(m.name);
+    return names;
+  }
+  // The places a query for everything finds on `map` (its status when it fails).
+  Status Found(const std::string& map, size_t* n) {
+    std::vector<server::Candidate> found;
+    server::QuerySpec spec;
+    spec.k = 100;
+    Status s = registry_->Query(map, {0, 0, 0, 0}, spec, &found);
+    *n = found.size();
+    return s;
+  }
+
   std::filesystem::path dir_;
-  std::unique_ptr<storage::Database> db_;
+  std::unique_ptr<revisit::testing::FailingDatabase> db_;
   std::unique_ptr<server::MapRegistry> registry_;
 };
 
@@ -136,6 +153,147 @@ TEST_F(RegistryTest, a_map_made_by_another_model_is_kept_but_refused_as_wrong_mo
   EXPECT_EQ(registry_->Redescribe("old", {}, &total).code, StatusCode::kInvalidArgument);
 }
 
+TEST_F(RegistryTest, a_failed_map_list_during_a_reload_keeps_every_map_listed_and_the_next_reload_catches_up) {
+  ASSERT_TRUE(registry_->Create("a").ok);
+  ASSERT_TRUE(registry_->Create("b").ok);
+  for (int i = 0; i < 3; ++i) ASSERT_TRUE(Add("a", "t", i, {float(i), 0, 0, 0}).ok);
+  for (int i = 0; i < 2; ++i) ASSERT_TRUE(Add("b", "t", i, {float(i), 1, 0, 0}).ok);
+  // While the registry is not looking (another replica): c made, a place added to b, and the
+  // change log pruned past the registry's position, so its next catch-up reloads every map.
+  storage::MapRow b;
+  ASSERT_TRUE(db_->GetMap("b", &b).ok);
+  ASSERT_TRUE(db_->CreateMap("c", "model-a", 4, nullptr).ok);
+  storage::PlaceRow p;
+  p.map_id = b.id, p.traversal = "t", p.seq = 2, p.name = "p", p.image_sha256 = "other";
+  const float d[4] = {2, 1, 0, 0};
+  ASSERT_TRUE(db_->AddPlace(&p, d, 4).ok);
+  int64_t through = 0;
+  ASSERT_TRUE(db_->PruneChanges(-10, &through).ok);
+  ASSERT_GT(through, 0);
+  // The reload's list of maps fails (PostgreSQL restarting): nothing is unlisted, the error is returned.
+  db_->fail_next("ListMaps", Status::Error(StatusCode::kUnavailable, "the database is restarting"));
+  const Status failed = registry_->CatchUp();
+  EXPECT_EQ(failed.code, StatusCode::kUnavailable) << failed.message;
+  EXPECT_EQ(db_->calls("ListMaps"), 2);  // LoadAll's, and the reload's
+  EXPECT_EQ(Listed(), std::vector<std::string>({"a", "b"}));
+  size_t n = 0;
+  ASSERT_TRUE(Found("a", &n).ok);
+  EXPECT_EQ(n, 3u);
+  ASSERT_TRUE(Found("b", &n).ok);
+  EXPECT_EQ(n, 2u);
+  // The database is back: the next catch-up reloads (it was not forgotten) and sees c and b's new place.
+  const Status again = registry_->CatchUp();
+  ASSERT_TRUE(again.ok) << again.message;
+  EXPECT_EQ(db_->calls("ListMaps"), 3);
+  EXPECT_EQ(Listed(), std::vector<std::string>({"a", "b", "c"}));
+  ASSERT_TRUE(Found("b", &n).ok);
+  EXPECT_EQ(n, 3u);
+  ASSERT_TRUE(Found("a", &n).ok);
+  EXPECT_EQ(n, 3u);
+  // And it follows on from there.
+  ASSERT_TRUE(Add("c", "t", 0, {5, 5, 5, 5}).ok);
+  ASSERT_TRUE(Found("c", &n).ok);
+  EXPECT_EQ(n, 1u);
+}
+
+TEST_F(RegistryTest, a_reload_that_failed_is_tried_again_at_the_next_catch_up_whatever_the_log_says) {
+  ASSERT_TRUE(registry_->Create("a").ok);
+  // The log reads as pruned once (as after a prune), and the reload's list of maps fails.
+  db_->fail_next("ChangesSince", Status::Error(StatusCode::kNotFound, "the change log was pruned (test)"));
+  db_->fail_next("ListMaps", Status::Error(StatusCode::kUnavailable, "the database is restarting"));
+  EXPECT_EQ(registry_->CatchUp().code, StatusCode::kUnavailable);
+  EXPECT_EQ(Listed(), std::vector<std::string>({"a"}));
+  const int lists = db_->calls("ListMaps");
+  ASSERT_TRUE(registry_->CatchUp().ok);  // reloads, though the log reads well now
+  EXPECT_EQ(db_->calls("ListMaps"), lists + 1);
+  ASSERT_TRUE(registry_->CatchUp().ok);  // and then follows the log again
+  EXPECT_EQ(db_->calls("ListMaps"), lists + 1);
+  EXPECT_EQ(Listed(), std::vector<std::string>({"a"}));
+}
+
+TEST_F(RegistryTest, a_failed_map_read_during_a_reload_keeps_every_map_listed) {
+  ASSERT_TRUE(registry_->Create("a").ok);
+  ASSERT_TRUE(registry_->Create("b").ok);
+  ASSERT_TRUE(Add("a", "t", 0, {1, 0, 0, 0}).ok);
+  ASSERT_TRUE(Add("b", "t", 0, {0, 1, 0, 0}).ok);
+  ASSERT_TRUE(db_->CreateMap("c", "model-a", 4, nullptr).ok);
+  ASSERT_TRUE(db_->CreateMap("d", "model-a", 4, nullptr).ok);
+  int64_t through = 0;
+  ASSERT_TRUE(db_->PruneChanges(-10, &through).ok);
+  // The list is read, then one map's places fail to load.
+  db_->fail_next("LoadPlaces", Status::Error(StatusCode::kStorageError, "disk I/O error"));
+  EXPECT_EQ(registry_->CatchUp().code, StatusCode::kStorageError);
+  EXPECT_EQ(Listed(), std::vector<std::string>({"a", "b"}));
+  size_t n = 0;
+  ASSERT_TRUE(Found("a", &n).ok);
+  EXPECT_EQ(n, 1u);
+  ASSERT_TRUE(Found("b", &n).ok);
+  EXPECT_EQ(n, 1u);
+  ASSERT_TRUE(registry_->CatchUp().ok);
+  EXPECT_EQ(Listed(), std::vector<std::string>({"a", "b", "c", "d"}));
+}
+
+TEST_F(RegistryTest, a_failed_read_of_a_created_map_is_retried_not_taken_for_a_deleted_map) {
+  ASSERT_TRUE(db_->CreateMap("c", "model-a", 4, nullptr).ok);  // by another replica
+  db_->fail_next("GetMap", Status::Error(StatusCode::kStorageError, "disk I/O error"));
+  EXPECT_EQ(registry_->CatchUp().code, StatusCode::kStorageError);
+  EXPECT_TRUE(Listed().empty());
+  ASSERT_TRUE(registry_->CatchUp().ok);
+  EXPECT_EQ(Listed(), std::vector<std::string>({"c"}));
+}
+
+TEST_F(RegistryTest, map_info_reports_a_failed_read_instead_of_zeros) {
+  ASSERT_TRUE(registry_->Create("m", /*keep_images=*/true).ok);
+  storage::PlaceRow p, stored;
+  p.traversal = "t", p.seq = 0, p.name = "p", p.image_sha256 = "h0";
+  bool duplicate = false;
+  const std::string image = "jpeg bytes";
+  ASSERT_TRUE(registry_->AddPlace("m", p, {1, 2, 3, 4}, &stored, &duplicate, &image).ok);
+  nlohmann::json info;
+  ASSERT_TRUE(registry_->Info("m", &info).ok);
+  EXPECT_EQ(info["images"]["count"], 1);
+  EXPECT_EQ(info["images"]["bytes"], image.size());
+  ASSERT_EQ(info["traversals"].size(), 1u);
+  for (const char* method : {"ImageStats", "Traversals"}) {
+    db_->fail_next(method, Status::Error(StatusCode::kUnavailable, "the database is unreachable"));
+    info = nullptr;
+    const Status s = registry_->Info("m", &info);
+    EXPECT_EQ(s.code, StatusCode::kUnavailable) << method << ": " << s.message << " " << info.dump();
+    EXPECT_EQ(server::ToProtoError(s).code, revisit::proto::errc::kUnavailable) << method;
+  }
+  ASSERT_TRUE(registry_->Info("m", &info).ok);
+  EXPECT_EQ(info["traversals"][0]["places"], 1);
+}
+
+TEST_F(RegistryTest, a_retry_of_a_place_deleted_meanwhile_is_stored_again_not_unknown_map) {
+  ASSERT_TRUE(registry_->Create("m").ok);
+  // A place stored before image hashes (schema 1): a retry is recognised by its descriptor.
+  storage::PlaceRow p, stored;
+  p.traversal = "t", p.seq = 3, p.name = "p";
+  bool duplicate = true;
+  ASSERT_TRUE(registry_->AddPlace("m", p, {1, 2, 3, 4}, &stored, &duplicate).ok);
+  EXPECT_FALSE(duplicate);
+  // Deleted by another replica; this registry has not caught up yet, so it still holds the place.
+  std::vector<int64_t> deleted;
+  ASSERT_TRUE(db_->DeletePlaces(stored.map_id, "t", 3, &deleted).ok);
+  std::vector<float> descriptor;
+  const Status gone = db_->GetDescriptor(stored.id, 4, &descriptor);
+  EXPECT_EQ(gone.code, StatusCode::kNotFound);
+  EXPECT_NE(gone.message.find("place " + std::to_string(stored.id)), std::string::npos) << gone.message;
+  EXPECT_EQ(gone.message.find("map"), std::string::npos) << gone.message;
+  // The retry finds the seq free again: stored anew, not a duplicate of the deleted place, and
+  // not answered as an unknown map.
+  p.image_sha256 = "h3";
+  storage::PlaceRow again;
+  const Status s = registry_->AddPlace("m", p, {1, 2, 3, 4}, &again, &duplicate);
+  ASSERT_TRUE(s.ok) << revisit::StatusCodeName(s.code) << ": " << s.message;
+  EXPECT_FALSE(duplicate);
+  EXPECT_EQ(again.seq, 3);
+  size_t n = 0;
+  ASSERT_TRUE(Found("m", &n).ok);
+  EXPECT_EQ(n, 1u);
+}
+
 TEST(ErrorTable, every_status_code_has_a_protocol_code) {
   namespace errc = revisit::proto::errc;
   const std::pair<StatusCode, const char*> table[] = {
@@ -145,6 +303,7 @@ TEST(ErrorTable, every_status_code_has_a_protocol_code) {
       {StatusCode::kWrongSize, errc::kBadDescriptor},    {StatusCode::kCancelled, errc::kShuttingDown},
       {StatusCode::kStorageError, errc::kStorage},       {StatusCode::kUnavailable, errc::kUnavailable},
       {StatusCode::kCorrupt, errc::kInternal},           {StatusCode::kFailed, errc::kInternal},
+      {StatusCode::kQuotaExceeded, errc::kQuotaExceeded},
   };
   for (const auto& [code, expected] : table) {
     EXPECT_STREQ(server::ProtoErrorCode(code), expected) << revisit::StatusCodeName(code);
