@@ -10,7 +10,8 @@ PACKAGES=(
   libopencv-dev                       # OpenCV: image decoding (imgcodecs) and inference (dnn)
   libjpeg62-turbo-dev libwebp-dev     # the bounded image decoder: libjpeg decodes JPEGs itself (scan and
                                       # memory limits), libwebp reads WebP headers
-  zlib1g-dev                          # zlib: tests that write hostile PNG chunks
+  zlib1g-dev libpng-dev               # zlib: the decoder checks a PNG's image data length; tests write PNG
+                                      # chunks (zlib) and interlaced PNGs (libpng)
   libxnnpack-dev libpthreadpool-dev   # XNNPACK: the fast inference engine (about 3x OpenCV dnn)
   libflann-dev liblz4-dev             # FLANN randomized k-d forest (its headers need lz4)
   libsqlite3-dev sqlite3              # SQLite: the embedded map database

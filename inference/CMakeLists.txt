@@ -1,9 +1,11 @@
 add_library(revisit_inference model_spec.cc describer.cc batch_pool.cc image_header.cc image_decoder.cc)
 add_library(revisit::inference ALIAS revisit_inference)
 revisit_headers(revisit_inference inference)
-# common: the decoder returns its Status.
+# common: the decoder returns its Status. zlib: the decoder inflates a PNG's image data once to
+# check its length before libpng does.
+find_package(ZLIB REQUIRED)
 target_link_libraries(revisit_inference PUBLIC ${OpenCV_LIBS} nlohmann_json::nlohmann_json Threads::Threads revisit::common
-                      PRIVATE PkgConfig::JPEG PkgConfig::WEBP)
+                      PRIVATE PkgConfig::JPEG PkgConfig::WEBP ZLIB::ZLIB)
 # ONNX files read into plain structs (for XNNPACK and for the trainer's fine-tuned blocks).
 if(ONNX_FOUND AND Protobuf_FOUND)
   target_sources(revisit_inference PRIVATE onnx_graph.cc)

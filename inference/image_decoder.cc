@@ -4,12 +4,14 @@
 #include <cstdio>
 #include <cstring>
 #include <fstream>
+#include <memory>
 #include <string>
 #include <vector>
 
 #include <jpeglib.h>
 #include <opencv2/imgcodecs.hpp>
 #include <webp/decode.h>
+#include <zlib.h>
 
 namespace revisit::inference {
 
@@ -66,7 +68,12 @@ Status WalkJpeg(const unsigned char* d, size_t n, const DecodeLimits& limits, Jp
       out->end = i;
       return Status::Ok();
     }
+    if (m == 0x00) continue;  // a stuffed zero outside a scan: garbage, which libjpeg skips too
     if (m == 0xD8) return Refuse("a JPEG with a second start-of-image marker");
+    // Arithmetic coding (SOF9-11, SOF13-15, DAC) can describe near-certain decisions in almost
+    // no bits, so its decoding work is not bounded by the file's size; cameras do not use it.
+    if ((m >= 0xC9 && m <= 0xCB) || (m >= 0xCD && m <= 0xCF) || m == 0xCC)
+      return Refuse("an arithmetic-coded JPEG (not accepted: send a Huffman-coded one, as cameras write)");
     if (m == 0x01 || (m >= 0xD0 && m <= 0xD7)) continue;  // TEM, RSTn: no length
     if (n - i < 2) break;
     const size_t len = Be16(d + i);
@@ -145,7 +152,8 @@ Status DecodeJpeg(const unsigned char* d, size_t n, const DecodeOptions& options
   ctx->progress.progress_monitor = [](j_common_ptr c) {
     auto* dinfo = reinterpret_cast<j_decompress_ptr>(c);
     if (dinfo->input_scan_number > ContextOf(c)->max_scans) {
-      std::snprintf(ContextOf(c)->message, JMSG_LENGTH_MAX, "more than %d scans", ContextOf(c)->max_scans);
+      std::snprintf(ContextOf(c)->message, JMSG_LENGTH_MAX, "more than %d scans (the decode limit)",
+                    ContextOf(c)->max_scans);
       std::longjmp(ContextOf(c)->jump, 1);
     }
   };
@@ -215,18 +223,78 @@ Status DecodeJpeg(const unsigned char* d, size_t n, const DecodeOptions& options
 
 // ---- PNG: the chunk walk ----
 
-// The chunks the decoder needs; every other chunk is ancillary and skipped.
+// The chunks the decoder needs, and eXIf (not compressed: OpenCV applies its orientation); every
+// other chunk is ancillary and skipped.
 bool PngChunkKept(const unsigned char* type) {
-  for (const char* k : {"IHDR", "PLTE", "tRNS", "IDAT", "IEND"})
+  for (const char* k : {"IHDR", "PLTE", "tRNS", "IDAT", "IEND", "eXIf"})
     if (std::memcmp(type, k, 4) == 0) return true;
   return false;
 }
 
-// Finds IEND; with `kept`, copies the signature and the kept chunks there.
+// Bytes the image data of a PNG inflates to, from IHDR (each row is a filter byte and its
+// samples; an interlaced image has seven passes of smaller rows); 0 for an invalid colour type.
+uint64_t PngRawBytes(const unsigned char* d) {
+  const uint64_t w = Be32(d + 16), h = Be32(d + 20), depth = d[24];
+  const int type = d[25];
+  const uint64_t channels = type == 0 || type == 3 ? 1 : type == 2 ? 3 : type == 4 ? 2 : type == 6 ? 4 : 0;
+  const uint64_t bits = channels * depth;
+  auto rows = [&](uint64_t pw, uint64_t ph) { return pw == 0 || ph == 0 ? 0 : ph * (1 + (pw * bits + 7) / 8); };
+  if (d[28] == 0) return rows(w, h);
+  static constexpr uint64_t kAdam7[7][4] = {{0, 0, 8, 8}, {4, 0, 8, 8}, {0, 4, 4, 8}, {2, 0, 4, 4},
+                                            {0, 2, 2, 4}, {1, 0, 2, 2}, {0, 1, 1, 2}};  // x0, y0, dx, dy
+  uint64_t total = 0;
+  for (const auto& p : kAdam7)
+    total += rows(w > p[0] ? (w - p[0] + p[2] - 1) / p[2] : 0, h > p[1] ? (h - p[1] + p[3] - 1) / p[3] : 0);
+  return total;
+}
+
+// Inflates a PNG's IDAT stream (into a scratch buffer, thrown away) to check that it ends within
+// the size its IHDR gives: libpng inflates whatever follows the image's data to the stream's end,
+// so a few MB of compressed zeros after it would otherwise cost seconds of CPU.
+class PngDataCheck {
+ public:
+  explicit PngDataCheck(uint64_t raw_bytes) : limit_(raw_bytes + kSlack) { ok_ = inflateInit(&z_) == Z_OK; }
+  ~PngDataCheck() { inflateEnd(&z_); }
+  Status Feed(const unsigned char* data, size_t size) {
+    if (!ok_) return Refuse("a PNG that cannot be checked (zlib)");
+    if (ended_) return Status::Ok();  // libpng ignores data after the stream's end too
+    z_.next_in = const_cast<Bytef*>(data);
+    z_.avail_in = static_cast<uInt>(size);
+    while (z_.avail_in > 0) {
+      z_.next_out = scratch_;
+      z_.avail_out = sizeof scratch_;
+      const int r = inflate(&z_, Z_NO_FLUSH);
+      if (z_.total_out > limit_)
+        return Refuse("a PNG whose image data inflates to more than its " + std::to_string(limit_ - kSlack) +
+                      " bytes (the decode limit)");
+      if (r == Z_STREAM_END) {
+        ended_ = true;
+        break;
+      }
+      if (r != Z_OK && r != Z_BUF_ERROR) return Refuse("a PNG whose image data does not inflate");
+      if (r == Z_BUF_ERROR && z_.avail_out > 0) break;  // needs the next chunk
+    }
+    return Status::Ok();
+  }
+
+ private:
+  static constexpr uint64_t kSlack = 64 << 10;
+  z_stream z_{};
+  bool ok_ = false, ended_ = false;
+  uint64_t limit_;
+  Bytef scratch_[64 << 10];
+};
+
+// Finds IEND; with `kept`, copies the signature and the kept chunks there, and checks that the
+// image data inflates to no more than the image needs.
 Status WalkPng(const unsigned char* d, size_t n, const DecodeLimits& limits, size_t* end,
                std::vector<unsigned char>* kept) {
   size_t i = 8;
-  if (kept) kept->assign(d, d + 8);
+  std::unique_ptr<PngDataCheck> data_check;
+  if (kept) {
+    kept->assign(d, d + 8);
+    data_check = std::make_unique<PngDataCheck>(PngRawBytes(d));
+  }
   for (int chunks = 1;; ++chunks) {
     if (chunks > limits.max_png_chunks)
       return Refuse("a PNG of more than " + std::to_string(limits.max_png_chunks) + " chunks (the decode limit)");
@@ -237,6 +305,9 @@ Status WalkPng(const unsigned char* d, size_t n, const DecodeLimits& limits, siz
     const unsigned char* type = d + i + 4;
     const size_t next = i + 12 + len;
     if (kept && PngChunkKept(type)) kept->insert(kept->end(), d + i, d + next);
+    if (data_check && std::memcmp(type, "IDAT", 4) == 0) {
+      if (Status s = data_check->Feed(d + i + 8, len); !s.ok) return s;
+    }
     i = next;
     if (std::memcmp(type, "IEND", 4) == 0) break;
   }

@@ -436,25 +436,33 @@ void Map::ApplyAdded(std::vector<NewPlace> found, int64_t change) {
   dirty_ = true;
 }
 
-Status Map::CheckImageQuota(size_t bytes) {
+Status Map::ReserveImageBytes(size_t bytes) {
   const int64_t quota = ctx_->max_kept_image_bytes;
   if (!keep_images_ || quota <= 0) return Status::Ok();
+  const int64_t want = static_cast<int64_t>(bytes);
   int64_t used = kept_image_bytes_.load();
-  if (used < 0) {
-    int64_t count = 0;
-    if (Status s = ctx_->db->ImageStats(id_, &count, &used); !s.ok) return s;
-    kept_image_bytes_ = used;
+  for (;;) {
+    if (used < 0) {
+      int64_t count = 0, stored = 0;
+      if (Status s = ctx_->db->ImageStats(id_, &count, &stored); !s.ok) return s;
+      // Another upload may have read (and reserved) first: only an unknown total is replaced.
+      if (!kept_image_bytes_.compare_exchange_strong(used, stored)) continue;
+      used = stored;
+    }
+    if (used + want > quota)
+      return Status::Error(StatusCode::kQuotaExceeded,
+                           "map '" + name_ + "' keeps " + std::to_string(used) + " bytes of images; this one (" +
+                               std::to_string(bytes) + " bytes) would pass its quota of " + std::to_string(quota) +
+                               " (--max-kept-image-bytes): delete places first, or upload to another map");
+    // Reserved before the write, so that concurrent uploads cannot pass the quota together.
+    if (kept_image_bytes_.compare_exchange_weak(used, used + want)) return Status::Ok();
   }
-  if (used + static_cast<int64_t>(bytes) <= quota) return Status::Ok();
-  return Status::Error(StatusCode::kQuotaExceeded,
-                       "map '" + name_ + "' keeps " + std::to_string(used) + " bytes of images; this one (" +
-                           std::to_string(bytes) + " bytes) would pass its quota of " + std::to_string(quota) +
-                           " (--max-kept-image-bytes): delete places first, or upload to another map");
 }
 
-void Map::CountKeptImage(size_t bytes) {
+void Map::ReleaseImageBytes(size_t bytes) {
+  if (!keep_images_ || ctx_->max_kept_image_bytes <= 0) return;
   int64_t used = kept_image_bytes_.load();
-  while (used >= 0 && !kept_image_bytes_.compare_exchange_weak(used, used + static_cast<int64_t>(bytes))) {
+  while (used >= 0 && !kept_image_bytes_.compare_exchange_weak(used, std::max<int64_t>(0, used - int64_t(bytes)))) {
   }
 }
 
@@ -566,6 +574,18 @@ Status Map::BeginRedescribe(int64_t* total, const std::atomic<bool>& stop) {
   return Status::Ok();
 }
 
+namespace {
+
+// The re-describe state reaches every client that may read the map (map_info): the database's
+// own words (its file, host, user) go to the log, not there.
+std::string ForClients(const Status& s) {
+  if (s.code != StatusCode::kStorageError && s.code != StatusCode::kUnavailable) return s.message;
+  return s.code == StatusCode::kUnavailable ? "the database could not be reached (the server's log says why)"
+                                            : "the database failed (the server's log says why)";
+}
+
+}  // namespace
+
 bool Map::RunRedescribe(const DescribeFn& describe, const std::atomic<bool>& stop) {
   const MapContext& ctx = *ctx_;
   auto finish = [&](const std::string& state) {
@@ -576,6 +596,10 @@ bool Map::RunRedescribe(const DescribeFn& describe, const std::atomic<bool>& sto
     redescribing_ = false;
     ctx.log(LogLevel::kWarning, "map '" + name_ + "': re-describe " + state);
     return false;
+  };
+  auto fail = [&](const Status& s) {
+    if (ForClients(s) != s.message) ctx.log(LogLevel::kWarning, "map '" + name_ + "': re-describe: " + s.message);
+    return finish("failed: " + ForClients(s) + " (nothing was changed)");
   };
   const int dim = ctx.dim;
   std::vector<int64_t> ids;
@@ -597,8 +621,8 @@ bool Map::RunRedescribe(const DescribeFn& describe, const std::atomic<bool>& sto
     return Status::Ok();
   });
   if (!s.ok)
-    return finish(s.code == StatusCode::kCancelled ? "stopped: the server is shutting down or the map was deleted"
-                                                   : "failed: " + s.message + " (nothing was changed)");
+    return s.code == StatusCode::kCancelled ? finish("stopped: the server is shutting down or the map was deleted")
+                                            : fail(s);
   // The switch, with no writer in between: places deleted meanwhile are left out.
   std::unique_lock<std::mutex> w(write_mu_);
   if (deleted_) return finish("stopped: the map was deleted");
@@ -620,7 +644,7 @@ bool Map::RunRedescribe(const DescribeFn& describe, const std::atomic<bool>& sto
   if (!complete) return finish("failed: some places have no kept image (nothing was changed)");
   std::vector<std::string>().swap(seconds);
   s = ctx.db->ReplaceDescriptors(id_, ctx.model_identity, dim, keep_ids, keep_rows, &keep_seconds);
-  if (!s.ok) return finish("failed: " + s.message + " (nothing was changed)");
+  if (!s.ok) return fail(s);
   std::unordered_map<int64_t, index::QuantizedVector> second_table;
   for (size_t i = 0; i < keep_ids.size() && ctx.rerank.serve; ++i) {
     index::QuantizedVector q;

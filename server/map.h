@@ -123,12 +123,11 @@ class Map {
   int64_t id() const { return id_; }
   const std::string& name() const { return name_; }
   bool keeps_images() const { return keep_images_; }
-  // Ok when `bytes` more of kept images fit the map's quota (MapContext::max_kept_image_bytes),
-  // else kQuotaExceeded; the map's total is read from the database when not known. Concurrent
-  // uploads are checked against the same total, so together they may pass it by their own size.
-  Status CheckImageQuota(size_t bytes);
-  // An image of `bytes` was stored with a new place of this map (by this server).
-  void CountKeptImage(size_t bytes);
+  // Reserves `bytes` of kept images within the map's quota (MapContext::max_kept_image_bytes):
+  // Ok, or kQuotaExceeded with nothing reserved. The map's total is read from the database when
+  // not known. An upload whose write then fails gives its reservation back (ReleaseImageBytes).
+  Status ReserveImageBytes(size_t bytes);
+  void ReleaseImageBytes(size_t bytes);
   // Made by the running model (uploads and queries are served).
   bool compatible() const { return compatible_; }
   // The model that made its descriptors, and their length (they change when it is re-described).

@@ -182,10 +182,10 @@ Status MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, co
   // replica) that committed first makes this one a retry, checked against it once applied.
   const std::string* kept = m->keeps_images() ? image : nullptr;
   if (kept) {
-    if (s = m->CheckImageQuota(kept->size()); !s.ok) return s;
+    if (s = m->ReserveImageBytes(kept->size()); !s.ok) return s;
   }
   s = db_->AddPlace(&place, descriptor.data(), m->dim(), kept, second ? &second_bytes : nullptr);
-  if (s.ok && kept) m->CountKeptImage(kept->size());
+  if (!s.ok && kept) m->ReleaseImageBytes(kept->size());
   if (!s.ok && s.code == StatusCode::kSeqTaken) {
     CatchUp();
     Status retry = m->CheckRetry(place, stored, duplicate, &descriptor);

@@ -54,12 +54,13 @@ bool IsPostgresUri(const std::string& where) {
 
 std::string RedactUri(const std::string& uri) {
   // scheme://[user[:password]@]host...: the password is between the first ':' after the scheme
-  // and the last '@' before the path.
+  // and the last '@' before the path. libpq ends the user part at an '@' or a '/', not at a '?'
+  // (which a password may hold); taking the last '@' redacts at least what libpq reads.
   const size_t scheme = uri.find("://");
   if (scheme == std::string::npos) return uri;
   const size_t begin = scheme + 3;
-  const size_t path = uri.find_first_of("/?", begin);
-  const size_t at = uri.rfind('@', path == std::string::npos ? std::string::npos : path);
+  const size_t path = uri.find('/', begin);
+  const size_t at = uri.rfind('@', path);
   std::string out = uri;
   if (at != std::string::npos && at >= begin) {
     const size_t colon = uri.find(':', begin);

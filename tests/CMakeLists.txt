@@ -19,9 +19,11 @@ target_link_libraries(storage_backends_test PRIVATE revisit::storage revisit::te
 gtest_discover_tests(storage_backends_test PROPERTIES TIMEOUT 120)
 
 # The bounded image decoder: hostile images made in the test (zlib writes PNG chunks).
+# libpng writes interlaced PNGs (OpenCV writes none).
 find_package(ZLIB REQUIRED)
+find_package(PNG REQUIRED)
 add_executable(image_decoder_test image_decoder_test.cc)
-target_link_libraries(image_decoder_test PRIVATE revisit::inference revisit::test_support ZLIB::ZLIB GTest::gtest_main)
+target_link_libraries(image_decoder_test PRIVATE revisit::inference revisit::test_support ZLIB::ZLIB PNG::PNG GTest::gtest_main)
 gtest_discover_tests(image_decoder_test)
 
 add_executable(index_test index_test.cc)

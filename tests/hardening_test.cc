@@ -772,3 +772,28 @@ TEST_F(Hardening, kept_images_are_the_image_without_what_follows_and_within_the_
   c.Upload("m", {"t", "d.ppm", 2, {}, nlohmann::json::object(), d});
   EXPECT_EQ(c.MapInfo("m").images.count, 2);
 }
+
+TEST_F(Hardening, concurrent_uploads_cannot_pass_the_kept_image_quota_together) {
+  std::vector<std::string> images;
+  for (int i = 0; i < 12; ++i) images.push_back(Encoded(".ppm", PlaceImage(20 + i)));
+  const int64_t one = static_cast<int64_t>(images[0].size());
+  options_.max_kept_image_bytes = one * 5 + one / 2;  // room for five
+  options_.work_threads = 4;
+  StartServer();
+  Connect().CreateMap("m", /*keep_images=*/true);
+  std::vector<std::thread> robots;
+  for (int r = 0; r < 4; ++r)
+    robots.emplace_back([&, r] {
+      Client c = Connect();
+      std::vector<revisit::client::PlaceUpload> batch;
+      for (int i = 0; i < 3; ++i)
+        batch.push_back({"robot" + std::to_string(r), "i.ppm", i, {}, nlohmann::json::object(), images[r * 3 + i]});
+      // Pipelined: the server has several in flight at once.
+      c.UploadMany(
+          "m", batch.size(), [&](size_t i) { return batch[i]; }, [](size_t, const revisit::client::UploadResult&) {});
+    });
+  for (auto& t : robots) t.join();
+  const auto info = Connect().MapInfo("m");
+  EXPECT_LE(info.images.bytes, options_.max_kept_image_bytes);
+  EXPECT_EQ(info.images.count, 5);
+}

@@ -10,6 +10,7 @@
 #include <gtest/gtest.h>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
+#include <png.h>
 #include <zlib.h>
 
 #include "inference/image_decoder.h"
@@ -258,6 +259,106 @@ TEST(ImageDecoder, a_truncated_jpeg_decodes_what_it_has_or_is_refused) {
   ASSERT_EQ(d.bgr.size(), ref.size());
   const cv::Rect top(0, 0, ref.cols, ref.rows / 4);
   EXPECT_TRUE(SamePixels(d.bgr(top), ref(top)));
+}
+
+TEST(ImageDecoder, an_arithmetic_coded_jpeg_is_refused) {
+  // Its work is not bounded by its size: 1.7 KB of near-certain decisions cost 6 s (issue 29 review).
+  std::string jpeg = Encode(".jpg", PlaceImage(12));
+  const size_t sof = jpeg.find("\xFF\xC0");
+  ASSERT_NE(sof, std::string::npos);
+  jpeg[sof + 1] = static_cast<char>(0xC9);  // SOF9: sequential, arithmetic coding
+  EXPECT_NE(Refusal(jpeg).find("arithmetic-coded"), std::string::npos);
+}
+
+TEST(ImageDecoder, a_stuffed_zero_between_segments_hides_nothing_from_the_walk) {
+  // libjpeg skips FF 00 outside a scan as garbage; read as a marker with a length, it would hide
+  // what follows (here: every segment, so that the image seemed to end at the junk's FF D9).
+  const std::string jpeg = Encode(".jpg", PlaceImage(13));
+  ASSERT_LT(jpeg.size(), 0x7FFFu);
+  const std::string tricked = jpeg.substr(0, 2) + std::string("\xFF\x00\x7F\xFF", 4) + jpeg.substr(2);
+  const std::string padded = tricked + std::string(40000, 'J') + "\xFF\xD9";
+  DecodedImage d;
+  ASSERT_TRUE(InspectEncodedImage(padded.data(), padded.size(), {}, &d).ok);
+  EXPECT_EQ(d.encoded_size, tricked.size());
+  EXPECT_TRUE(SamePixels(MustDecode(padded).bgr, Reference(jpeg)));
+}
+
+std::string PngFromRaw(int width, int height, const std::string& raw) {
+  std::string ihdr(13, '\0');
+  for (int s = 0; s < 4; ++s) ihdr[s] = static_cast<char>((width >> (24 - 8 * s)) & 0xFF);
+  for (int s = 0; s < 4; ++s) ihdr[4 + s] = static_cast<char>((height >> (24 - 8 * s)) & 0xFF);
+  ihdr[8] = 8, ihdr[9] = 2;  // 8-bit RGB, not interlaced
+  uLongf size = compressBound(raw.size());
+  std::string packed(size, '\0');
+  EXPECT_EQ(compress2(reinterpret_cast<Bytef*>(packed.data()), &size, reinterpret_cast<const Bytef*>(raw.data()),
+                      raw.size(), 9),
+            Z_OK);
+  packed.resize(size);
+  return std::string("\x89PNG\r\n\x1a\n", 8) + PngChunk("IHDR", ihdr) + PngChunk("IDAT", packed) + PngChunk("IEND", "");
+}
+
+TEST(ImageDecoder, png_image_data_that_inflates_past_the_image_is_refused) {
+  // libpng inflates whatever follows the rows to the stream's end: 4 GB of zeros in a 4 MB file
+  // cost 13 s (issue 29 review). The rows of a 64 x 64 RGB image, then 64 MB of zeros.
+  std::string rows;
+  for (int y = 0; y < 64; ++y) {
+    rows += '\0';  // filter: none
+    for (int x = 0; x < 64 * 3; ++x) rows += static_cast<char>((x * 7 + y * 3) & 0xFF);
+  }
+  const std::string honest = PngFromRaw(64, 64, rows);
+  EXPECT_TRUE(SamePixels(MustDecode(honest).bgr, Reference(honest)));
+  const std::string bomb = PngFromRaw(64, 64, rows + std::string(64 << 20, '\0'));
+  ASSERT_LT(bomb.size(), 1u << 20);
+  EXPECT_NE(Refusal(bomb).find("inflates to more than"), std::string::npos);
+}
+
+// An Adam7-interlaced PNG written by libpng itself (OpenCV writes none).
+std::string InterlacedPng(const cv::Mat& bgr, int bit_depth) {
+  std::string out;
+  png_structp png = png_create_write_struct(PNG_LIBPNG_VER_STRING, nullptr, nullptr, nullptr);
+  png_infop info = png_create_info_struct(png);
+  png_set_write_fn(
+      png, &out, [](png_structp p, png_bytep data, png_size_t n) {
+        static_cast<std::string*>(png_get_io_ptr(p))->append(reinterpret_cast<const char*>(data), n);
+      },
+      nullptr);
+  png_set_IHDR(png, info, bgr.cols, bgr.rows, bit_depth, PNG_COLOR_TYPE_RGB, PNG_INTERLACE_ADAM7,
+               PNG_COMPRESSION_TYPE_DEFAULT, PNG_FILTER_TYPE_DEFAULT);
+  png_write_info(png, info);
+  png_set_bgr(png);
+  if (bit_depth == 16) png_set_swap(png);
+  cv::Mat pixels;
+  bgr.convertTo(pixels, bit_depth == 16 ? CV_16UC3 : CV_8UC3, bit_depth == 16 ? 257.0 : 1.0);
+  std::vector<png_bytep> rows(pixels.rows);
+  for (int y = 0; y < pixels.rows; ++y) rows[y] = pixels.ptr(y);
+  png_write_image(png, rows.data());
+  png_write_end(png, nullptr);
+  png_destroy_write_struct(&png, &info);
+  return out;
+}
+
+TEST(ImageDecoder, interlaced_pngs_of_any_size_decode) {
+  for (const cv::Size size : {cv::Size(333, 111), cv::Size(9, 8), cv::Size(8, 17)}) {
+    cv::Mat img;
+    cv::resize(PlaceImage(14), img, size);
+    for (int depth : {8, 16}) {
+      const std::string png = InterlacedPng(img, depth);
+      ASSERT_EQ(static_cast<unsigned char>(png[28]), 1) << "not interlaced";
+      const DecodedImage d = MustDecode(png);
+      EXPECT_TRUE(SamePixels(d.bgr, Reference(png))) << size << " depth " << depth;
+    }
+  }
+}
+
+TEST(ImageDecoder, png_exif_orientation_is_applied_as_opencv_applies_it) {
+  cv::Mat wide;
+  cv::resize(PlaceImage(15), wide, {64, 32});
+  const std::string png = Encode(".png", wide);
+  const std::string tiff("MM\0*\0\0\0\x08\0\x01\x01\x12\0\x03\0\0\0\x01\0\x06\0\0\0\0\0\0", 26);
+  const std::string rotated = png.substr(0, 33) + PngChunk("eXIf", tiff) + png.substr(33);
+  const DecodedImage d = MustDecode(rotated);
+  EXPECT_TRUE(SamePixels(d.bgr, Reference(rotated)));
+  EXPECT_EQ(d.bgr.cols, 32);  // rotated a quarter turn, as OpenCV 4.6 reads eXIf
 }
 
 }  // namespace

@@ -708,6 +708,9 @@ TEST(PostgresUri, passwords_are_redacted_and_uris_recognised) {
   EXPECT_EQ(RedactUri("postgresql://h/db?%70%61%73%73%77%6f%72%64=pw"), "postgresql://h/db?%70%61%73%73%77%6f%72%64=***");
   EXPECT_EQ(RedactUri("postgresql://h/db?sslPass%57ord=pw"), "postgresql://h/db?sslPass%57ord=***");
   EXPECT_EQ(RedactUri("postgresql://h/db?passwords=x"), "postgresql://h/db?passwords=x");
+  // A '?' in a password (libpq reads the user part up to '@' or '/').
+  EXPECT_EQ(RedactUri("postgresql://u:se?cret@h/db"), "postgresql://u:***@h/db");
+  EXPECT_EQ(RedactUri("postgresql://u:p@ss@h:5432/db"), "postgresql://u:***@h:5432/db");
   EXPECT_TRUE(IsPostgresUri("postgres://h/db"));
   EXPECT_TRUE(IsPostgresUri("postgresql://h/db"));
   EXPECT_FALSE(IsPostgresUri("/var/lib/revisit/maps.db"));
