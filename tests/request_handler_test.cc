@@ -331,9 +331,8 @@ class HandlerTest : public ::testing::Test {
   }
   void SetUp() override {
     dir_ = revisit::testing::FreshTempDir("revisit_handler");
-    Status s;
-    db_ = storage::Database::Open((dir_ / "h.db").string(), &s);
-    ASSERT_TRUE(db_) << s.message;
+    db_ = revisit::testing::FailingDatabase::OnSqliteFile(dir_ / "h.db");  // fails only when told
+    ASSERT_TRUE(db_);
     registry_ = std::make_unique<server::MapRegistry>(db_.get(), *identity_, pool_->spec().descriptor_dim,
                                                       options_->index, [](server::LogLevel, const std::string&) {});
     ASSERT_TRUE(registry_->LoadAll().ok);
@@ -376,7 +375,7 @@ class HandlerTest : public ::testing::Test {
   static revisit::inference::BatchPool* pool_;
   static std::string* identity_;
   std::filesystem::path dir_;
-  std::unique_ptr<storage::Database> db_;
+  std::unique_ptr<revisit::testing::FailingDatabase> db_;
   std::unique_ptr<server::MapRegistry> registry_;
   std::unique_ptr<server::RequestHandler> handler_;
   server::Session session_;
@@ -450,6 +449,24 @@ TEST_F(HandlerTest, each_failure_is_answered_with_its_code_and_counted_where_it_
   EXPECT_EQ(Header(stats)["requests"]["query"], 7);
   // Nothing was stored by any of them.
   EXPECT_EQ(Header(Send(MessageType::kMapInfo, R"({"map":"m"})"))["places"], 0);
+}
+
+TEST_F(HandlerTest, database_errors_reach_the_client_without_the_databases_own_words) {
+  // Issue 29: `unavailable` carried the database's host, port, user and name to clients.
+  db_->fail_next("CreateMap", Status::Error(StatusCode::kUnavailable,
+                                            "cannot connect to postgresql://revisit@db.internal:5432/maps: timeout"));
+  Frame r = Send(MessageType::kCreateMap, R"({"map":"m"})");
+  EXPECT_EQ(ErrorCode(r), "unavailable");
+  std::string message = Header(r).value("message", "");
+  EXPECT_EQ(message.find("db.internal"), std::string::npos) << message;
+  EXPECT_NE(message.find("retry later"), std::string::npos) << message;
+  db_->fail_next("CreateMap", Status::Error(StatusCode::kStorageError, "disk I/O error in /srv/secret/maps.db"));
+  r = Send(MessageType::kCreateMap, R"({"map":"m"})");
+  EXPECT_EQ(ErrorCode(r), "storage_error");
+  message = Header(r).value("message", "");
+  EXPECT_EQ(message.find("/srv/secret"), std::string::npos) << message;
+  // Nothing was created; the next try, with the database back, is.
+  EXPECT_TRUE(IsResponse(Send(MessageType::kCreateMap, R"({"map":"m"})"), MessageType::kCreateMap));
 }
 
 TEST_F(HandlerTest, a_sequence_of_images_and_descriptors_is_matched_and_its_descriptors_returned) {
