@@ -1,7 +1,11 @@
 // revisitd: the Revisit place-map server.
 #include <unistd.h>
 
+#include <algorithm>
+#include <cstdint>
 #include <cstdio>
+#include <string>
+#include <vector>
 
 #include <spdlog/sinks/stdout_color_sinks.h>
 #include <spdlog/spdlog.h>
@@ -11,6 +15,65 @@
 #include "inference/model_spec.h"
 #include "proto/address.h"
 #include "server/server.h"
+
+namespace {
+
+// Edit distance between a and b (insertions, deletions, substitutions and swaps of two
+// neighbours each cost 1), for "did you mean" suggestions.
+size_t EditDistance(const std::string& a, const std::string& b) {
+  std::vector<std::vector<size_t>> d(a.size() + 1, std::vector<size_t>(b.size() + 1));
+  for (size_t i = 0; i <= a.size(); ++i) d[i][0] = i;
+  for (size_t j = 0; j <= b.size(); ++j) d[0][j] = j;
+  for (size_t i = 1; i <= a.size(); ++i) {
+    for (size_t j = 1; j <= b.size(); ++j) {
+      d[i][j] = std::min({d[i - 1][j] + 1, d[i][j - 1] + 1, d[i - 1][j - 1] + (a[i - 1] == b[j - 1] ? 0 : 1)});
+      if (i > 1 && j > 1 && a[i - 1] == b[j - 2] && a[i - 2] == b[j - 1]) d[i][j] = std::min(d[i][j], d[i - 2][j - 2] + 1);
+    }
+  }
+  return d[a.size()][b.size()];
+}
+
+// CLI11 ignores config keys that name no option (its error mode would say only "INI was not
+// able to parse lisen"), so a typo in the config file silently left that option at its default.
+// Reads the --config file again and refuses every key that is not an option's long name,
+// naming the nearest one. Returns false (after logging to stderr) when some key is unknown.
+bool CheckConfigKeys(CLI::App& app) {
+  CLI::Option* config = app.get_config_ptr();
+  if (config == nullptr || config->count() == 0) return true;
+  const std::string path = config->as<std::string>();
+  std::vector<std::string> names;
+  for (const CLI::Option* opt : app.get_options()) {
+    if (opt == config || !opt->get_configurable()) continue;
+    for (const std::string& name : opt->get_lnames()) names.push_back(name);
+  }
+  std::vector<CLI::ConfigItem> items;
+  try {
+    items = app.get_config_formatter()->from_file(path);
+  } catch (const CLI::Error& e) {
+    std::fprintf(stderr, "revisitd: cannot read config file %s: %s\n", path.c_str(), e.what());
+    return false;
+  }
+  bool ok = true;
+  for (const CLI::ConfigItem& item : items) {
+    if (item.name == "++" || item.name == "--") continue;  // CLI11's section open/close markers
+    const std::string key = item.fullname();
+    if (item.parents.empty() && std::find(names.begin(), names.end(), item.name) != names.end()) continue;
+    std::string best;
+    size_t best_distance = SIZE_MAX;
+    for (const std::string& name : names) {
+      size_t distance = EditDistance(item.name, name);
+      if (distance < best_distance) best_distance = distance, best = name;
+    }
+    std::string hint = "; revisitd --help lists the options (keys are their long names without dashes)";
+    if (best_distance <= std::max<size_t>(2, item.name.size() / 3))
+      hint = "; did you mean '" + best + "'?";
+    std::fprintf(stderr, "revisitd: config file %s: unknown key '%s'%s\n", path.c_str(), key.c_str(), hint.c_str());
+    ok = false;
+  }
+  return ok;
+}
+
+}  // namespace
 
 int main(int argc, char** argv) {
   revisit::server::ServerOptions o;
@@ -77,9 +140,13 @@ int main(int argc, char** argv) {
                  "every pixel, so this bounds a JPEG's decoding time)")
       ->capture_default_str()
       ->check(CLI::Range(1, 10000));
-  app.add_flag("--reduced-decode,!--full-decode", o.reduced_decode,
+  // Two flags rather than CLI11's "--reduced-decode,!--full-decode", which --help shows as
+  // "--reduced-decode,--full-decode{false}".
+  bool full_decode = false;
+  app.add_flag("--reduced-decode", o.reduced_decode,
                "decode JPEGs at least twice the network input's size at 1/2, 1/4 or 1/8 scale (libjpeg DCT scaling, "
-               "never below twice the input size; the default); --full-decode decodes every image in full");
+               "never below twice the input size); the default");
+  app.add_flag("--full-decode", full_decode, "decode every image in full (overrides --reduced-decode)");
   app.add_option("--max-meta-bytes", o.max_meta_bytes, "largest upload 'meta' object, as JSON")->capture_default_str();
   app.add_option("--max-queued-reply-bytes", o.max_queued_reply_bytes,
                  "a connection stops being read while its unsent replies exceed this many bytes")
@@ -154,6 +221,8 @@ int main(int argc, char** argv) {
       ->check(CLI::Range(1, 4096));
   app.add_option("--log-level", log_level, "trace, debug, info, warn, error")->capture_default_str();
   CLI11_PARSE(app, argc, argv);
+  if (full_decode) o.reduced_decode = false;
+  if (!CheckConfigKeys(app)) return 2;
   o.inference.engine = revisit::inference::ParseEngine(engine);
 
   auto logger = spdlog::stderr_color_mt("revisitd");

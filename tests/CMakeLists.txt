@@ -101,6 +101,12 @@ add_test(NAME crash_kill9_during_uploads
          COMMAND revisit-crash-test $<TARGET_FILE:revisitd> ${PROJECT_SOURCE_DIR}/models/default.onnx 4)
 set_tests_properties(crash_kill9_during_uploads PROPERTIES TIMEOUT 300)
 
+# revisitd refuses unknown config keys (naming the nearest option) and starts on deploy/revisitd.toml.
+add_test(NAME revisitd_config_unknown_keys
+         COMMAND ${PROJECT_SOURCE_DIR}/tests/revisitd_config_test.sh $<TARGET_FILE:revisitd>
+                 ${PROJECT_SOURCE_DIR}/models/default.onnx)
+set_tests_properties(revisitd_config_unknown_keys PROPERTIES TIMEOUT 120)
+
 # The Python client (client/python), installed with pip into the build tree and tested with
 # pytest against the real revisitd; skipped (77) without python3-pytest/pip/wheel.
 add_test(NAME python_client COMMAND ${PROJECT_SOURCE_DIR}/client/python/run_tests.sh ${CMAKE_BINARY_DIR})
