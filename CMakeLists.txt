@@ -100,17 +100,40 @@ if(REVISIT_BUILD_TRAINER)
 endif()
 install(FILES models/default.onnx models/default.json DESTINATION ${CMAKE_INSTALL_DATADIR}/revisit/models)
 # The systemd service, its user, and the example configuration it reads (deploy/).
-# The unit names installed paths, so it is written at install time (`--prefix` is known then).
+# The unit names installed paths, so it is written at install time (`--prefix` is known then),
+# and so is the configuration's folder: GNUInstallDirs computes CMAKE_INSTALL_FULL_SYSCONFDIR
+# from the prefix given at configure time, so its special cases are applied again here to the
+# prefix of `cmake --install --prefix P`: /etc/revisit for / and /usr, /etc/opt/PKG for /opt/PKG
+# (FHS), else P/etc/revisit (an absolute CMAKE_INSTALL_SYSCONFDIR is used as given).
+# REVISIT_SYSTEMD_UNIT_DIR puts the unit elsewhere than P/lib/systemd/system, e.g.
+# /etc/systemd/system for a prefix systemd does not search (docs/operations.md, "As a service").
+set(REVISIT_SYSTEMD_UNIT_DIR "" CACHE PATH "folder for revisitd.service (empty: PREFIX/lib/systemd/system)")
 install(CODE "
   set(REVISIT_BIN_DIR \"\${CMAKE_INSTALL_PREFIX}/${CMAKE_INSTALL_BINDIR}\")
-  set(REVISIT_CONFIG_DIR \"\${CMAKE_INSTALL_PREFIX}/${CMAKE_INSTALL_SYSCONFDIR}/revisit\")
   set(REVISIT_DOC_DIR \"\${CMAKE_INSTALL_PREFIX}/${CMAKE_INSTALL_DOCDIR}\")
+  if(IS_ABSOLUTE \"${CMAKE_INSTALL_SYSCONFDIR}\")
+    set(REVISIT_SYSCONF_DIR \"${CMAKE_INSTALL_SYSCONFDIR}\")
+  elseif(\"\${CMAKE_INSTALL_PREFIX}\" MATCHES \"^/(usr/?)?$\")
+    set(REVISIT_SYSCONF_DIR \"/${CMAKE_INSTALL_SYSCONFDIR}\")
+  elseif(\"\${CMAKE_INSTALL_PREFIX}\" MATCHES \"^/opt/([^/]+)/?$\")
+    set(REVISIT_CONFIG_DIR \"/${CMAKE_INSTALL_SYSCONFDIR}/opt/\${CMAKE_MATCH_1}\")  # already the package's own
+  else()
+    set(REVISIT_SYSCONF_DIR \"\${CMAKE_INSTALL_PREFIX}/${CMAKE_INSTALL_SYSCONFDIR}\")
+  endif()
+  if(NOT REVISIT_CONFIG_DIR)
+    set(REVISIT_CONFIG_DIR \"\${REVISIT_SYSCONF_DIR}/revisit\")
+  endif()
+  set(REVISIT_UNIT_DIR \"${REVISIT_SYSTEMD_UNIT_DIR}\")
+  if(NOT REVISIT_UNIT_DIR)
+    set(REVISIT_UNIT_DIR \"\${CMAKE_INSTALL_PREFIX}/lib/systemd/system\")
+  endif()
   configure_file(\"${PROJECT_SOURCE_DIR}/deploy/revisitd.service.in\"
-                 \"\$ENV{DESTDIR}\${CMAKE_INSTALL_PREFIX}/lib/systemd/system/revisitd.service\" @ONLY)
-  message(STATUS \"Installing: \$ENV{DESTDIR}\${CMAKE_INSTALL_PREFIX}/lib/systemd/system/revisitd.service\")
+                 \"\$ENV{DESTDIR}\${REVISIT_UNIT_DIR}/revisitd.service\" @ONLY)
+  message(STATUS \"Installing: \$ENV{DESTDIR}\${REVISIT_UNIT_DIR}/revisitd.service\")
+  file(INSTALL DESTINATION \"\${REVISIT_CONFIG_DIR}\" TYPE FILE RENAME revisitd.toml
+       FILES \"${PROJECT_SOURCE_DIR}/deploy/revisitd.service.toml\")
 ")
 install(FILES deploy/revisit.sysusers DESTINATION lib/sysusers.d RENAME revisit.conf)
-install(FILES deploy/revisitd.service.toml DESTINATION ${CMAKE_INSTALL_SYSCONFDIR}/revisit RENAME revisitd.toml)
 install(FILES README.md DESTINATION ${CMAKE_INSTALL_DOCDIR})
 install(TARGETS revisit_client revisit_proto EXPORT RevisitTargets ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR})
 install(FILES client/revisit_client.h DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}/revisit/client)

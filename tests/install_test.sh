@@ -26,6 +26,26 @@ if command -v systemd-analyze >/dev/null; then
 else
   echo "systemd-analyze not here: unit not verified"
 fi
+# A distribution's layout: DESTDIR with --prefix /usr puts the config in /etc/revisit (not
+# /usr/etc), the unit in /usr/lib/systemd/system, and the unit names those installed paths.
+check_layout() {  # PREFIX CONFIG_DIR
+  local prefix=$1 config=$2 dest="$tmp/dest$(tr / _ <<<"$1")"
+  DESTDIR="$dest" cmake --install "$build" --prefix "$prefix" >"$tmp/install-dest.log"
+  local unit="$dest$prefix/lib/systemd/system/revisitd.service"
+  for f in "$prefix/bin/revisitd" "$config/revisitd.toml" "$prefix/lib/systemd/system/revisitd.service" \
+           "$prefix/lib/sysusers.d/revisit.conf" "$prefix/share/revisit/models/default.onnx"; do
+    [ -e "$dest$f" ] || { echo "--prefix $prefix: not installed: $f" >&2; exit 1; }
+  done
+  [ ! -e "$dest$prefix/etc" ] || { echo "--prefix $prefix: installed $prefix/etc" >&2; exit 1; }
+  grep -q "^ExecStart=$prefix/bin/revisitd --config $config/revisitd.toml " "$unit" ||
+    { echo "--prefix $prefix: unit's ExecStart: $(grep ExecStart "$unit")" >&2; exit 1; }
+  local doc
+  doc="$(sed -n 's|^Documentation=file://||p' "$unit")"
+  [ -e "$dest$doc" ] || { echo "--prefix $prefix: unit's Documentation $doc not installed" >&2; exit 1; }
+  echo "--prefix $prefix: config in $config, unit names it: ok"
+}
+check_layout /usr /etc/revisit
+check_layout /opt/revisit /etc/opt/revisit
 cmake -S "$root/client/example" -B "$tmp/example" -DCMAKE_PREFIX_PATH="$tmp/prefix" >"$tmp/example.log"
 cmake --build "$tmp/example" >>"$tmp/example.log" || { cat "$tmp/example.log" >&2; exit 1; }
 cd "$tmp"  # not the source tree: the model must come from the prefix
