@@ -1,16 +1,72 @@
 // RequestHandler's counters as the stats reply and as Prometheus text (the /metrics page).
+#include <sys/resource.h>
 #include <unistd.h>
 
+#include <filesystem>
 #include <fstream>
+#include <iterator>
+#include <limits>
+#include <sstream>
+#include <string>
+#include <vector>
 
 #include <fmt/format.h>
 
+#include "common/version.h"
 #include "server/request_handler.h"
 
 namespace revisit::server {
 
 namespace {
 constexpr double kLatencyBounds[] = {0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10};
+
+// The process figures of Prometheus' client libraries (process_*), read from /proc; a figure
+// that cannot be read is -1 and left out of the page.
+struct ProcessFigures {
+  double cpu_seconds = -1;       // user + system CPU time
+  double resident_bytes = -1;    // resident set size
+  double virtual_bytes = -1;     // virtual memory size
+  double start_time_s = -1;      // start time, seconds since the Unix epoch
+  double open_fds = -1;          // open file descriptors
+  double max_fds = -1;           // the soft RLIMIT_NOFILE
+};
+
+ProcessFigures ReadProcessFigures() {
+  ProcessFigures f;
+  const double ticks = double(sysconf(_SC_CLK_TCK)), page = double(sysconf(_SC_PAGESIZE));
+  std::ifstream stat_file("/proc/self/stat");
+  std::string stat((std::istreambuf_iterator<char>(stat_file)), std::istreambuf_iterator<char>());
+  // Fields after the command name (which may hold spaces and parentheses), from field 3 (state).
+  const size_t close = stat.rfind(')');
+  if (close != std::string::npos && ticks > 0) {
+    std::istringstream fields(stat.substr(close + 2));
+    std::vector<std::string> v((std::istream_iterator<std::string>(fields)), std::istream_iterator<std::string>());
+    // proc(5): utime 14, stime 15, starttime 22, vsize 23, rss 24; v[0] is field 3.
+    if (v.size() >= 22) {
+      f.cpu_seconds = (std::stod(v[11]) + std::stod(v[12])) / ticks;
+      f.virtual_bytes = std::stod(v[20]);
+      f.resident_bytes = std::stod(v[21]) * page;
+      std::ifstream proc_stat("/proc/stat");
+      std::string key;
+      double boot_time = -1;
+      while (proc_stat >> key) {
+        if (key == "btime") {
+          proc_stat >> boot_time;
+          break;
+        }
+        proc_stat.ignore(std::numeric_limits<std::streamsize>::max(), '\n');
+      }
+      if (boot_time >= 0) f.start_time_s = boot_time + std::stod(v[19]) / ticks;
+    }
+  }
+  std::error_code ec;
+  double fds = 0;
+  for (std::filesystem::directory_iterator it("/proc/self/fd", ec), end; !ec && it != end; it.increment(ec)) ++fds;
+  if (!ec) f.open_fds = fds - 1;  // less the descriptor the listing itself holds open
+  rlimit limit{};
+  if (getrlimit(RLIMIT_NOFILE, &limit) == 0 && limit.rlim_cur != RLIM_INFINITY) f.max_fds = double(limit.rlim_cur);
+  return f;
+}
 }  // namespace
 
 void RequestHandler::Observe(const std::string& type, double seconds) {
@@ -98,6 +154,22 @@ std::string RequestHandler::PrometheusText() {
   sample("revisit_buffered_request_bytes", "", double(buffered_bytes_.load()));
   family("revisit_queued_reply_bytes", "gauge", "Reply bytes queued and not yet written.");
   sample("revisit_queued_reply_bytes", "", double(queued_reply_bytes_.load()));
+  family("revisit_build_info", "gauge", "Always 1; its labels say which revisitd this is.");
+  sample("revisit_build_info", label("version", REVISIT_VERSION), 1);
+  const ProcessFigures proc = ReadProcessFigures();
+  auto process = [&](const char* name, const char* type, const char* help, double v) {
+    if (v < 0) return;
+    family(name, type, help);
+    sample(name, "", v);
+  };
+  process("process_cpu_seconds_total", "counter", "Total user and system CPU time spent in seconds.",
+          proc.cpu_seconds);
+  process("process_resident_memory_bytes", "gauge", "Resident memory size in bytes.", proc.resident_bytes);
+  process("process_virtual_memory_bytes", "gauge", "Virtual memory size in bytes.", proc.virtual_bytes);
+  process("process_start_time_seconds", "gauge", "Start time of the process since unix epoch in seconds.",
+          proc.start_time_s);
+  process("process_open_fds", "gauge", "Number of open file descriptors.", proc.open_fds);
+  process("process_max_fds", "gauge", "Maximum number of open file descriptors.", proc.max_fds);
   family("revisit_uptime_seconds", "gauge", "Seconds since the server started.");
   sample("revisit_uptime_seconds", "",
          std::chrono::duration<double>(std::chrono::steady_clock::now() - started_).count());

@@ -4,13 +4,17 @@
 #include <chrono>
 #include <filesystem>
 #include <future>
+#include <map>
 #include <memory>
+#include <set>
+#include <sstream>
 #include <string>
 #include <vector>
 
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
 
+#include "common/version.h"
 #include "inference/batch_pool.h"
 #include "inference/describer.h"
 #include "proto/messages.h"
@@ -583,3 +587,31 @@ TEST(RequestParsers, name_the_field_that_is_wrong) {
 }
 
 }  // namespace
+
+TEST_F(HandlerTest, the_metrics_page_has_build_info_and_the_usual_process_figures) {
+  const std::string page = handler_->PrometheusText();
+  std::map<std::string, double> value;  // sample (with its labels) -> value
+  std::set<std::string> typed;          // families with a # TYPE line
+  std::istringstream lines(page);
+  for (std::string line; std::getline(lines, line);) {
+    if (line.rfind("# TYPE ", 0) == 0) typed.insert(line.substr(7, line.find(' ', 7) - 7));
+    if (line.empty() || line[0] == '#') continue;
+    const size_t space = line.rfind(' ');
+    value[line.substr(0, space)] = std::stod(line.substr(space + 1));
+  }
+  EXPECT_EQ(value["revisit_build_info{version=\"" REVISIT_VERSION "\"}"], 1) << page;
+  for (const char* name : {"process_resident_memory_bytes", "process_virtual_memory_bytes", "process_cpu_seconds_total",
+                           "process_open_fds", "process_max_fds", "process_start_time_seconds", "revisit_uptime_seconds"}) {
+    ASSERT_TRUE(value.count(name)) << name << " missing from\n" << page;
+    EXPECT_TRUE(typed.count(name)) << name << " has no # TYPE line";
+  }
+  // Figures of this process: it holds the model (megabytes), has run, and started in the last day.
+  EXPECT_GT(value["process_resident_memory_bytes"], 10e6);
+  EXPECT_GE(value["process_virtual_memory_bytes"], value["process_resident_memory_bytes"]);
+  EXPECT_GT(value["process_cpu_seconds_total"], 0);
+  EXPECT_GE(value["process_open_fds"], 3);  // stdin, stdout, stderr at least, and the database
+  EXPECT_GE(value["process_max_fds"], value["process_open_fds"]);
+  const double now = std::chrono::duration<double>(std::chrono::system_clock::now().time_since_epoch()).count();
+  EXPECT_LE(value["process_start_time_seconds"], now + 1);
+  EXPECT_GT(value["process_start_time_seconds"], now - 86400);
+}
