@@ -79,6 +79,9 @@ if(REVISIT_BUILD_TRAINER)
   add_executable(train_test train_test.cc)
   target_link_libraries(train_test PRIVATE revisit::train revisit::test_support GTest::gtest_main)
   gtest_discover_tests(train_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60)
+  # revisit-train's defaults are the shipped model's; --out never overwrites without --force.
+  add_test(NAME TrainCli.defaults_are_the_shipped_models_and_out_is_never_overwritten
+           COMMAND ${PROJECT_SOURCE_DIR}/tests/train_cli_test.sh $<TARGET_FILE:revisit-train> ${PROJECT_SOURCE_DIR})
 endif()
 
 add_executable(eval_test eval_test.cc)
@@ -135,3 +138,12 @@ add_test(NAME crash_kill9_during_uploads_postgresql
          COMMAND ${PROJECT_SOURCE_DIR}/deploy/pg-test-db.sh REVISIT_CRASH_POSTGRES --
                  $<TARGET_FILE:revisit-crash-test> $<TARGET_FILE:revisitd> ${PROJECT_SOURCE_DIR}/models/default.onnx 3)
 set_tests_properties(crash_kill9_during_uploads_postgresql PROPERTIES TIMEOUT 300 SKIP_RETURN_CODE 77)
+
+# The revisit CLI run as a user runs it (the binary, through a shell) against a real revisitd
+# in-process: refusals before sending, typos, tokens, metadata, exit statuses.
+add_executable(cli_test cli_test.cc)
+target_link_libraries(cli_test PRIVATE revisit::server revisit::client revisit::test_support GTest::gtest_main)
+target_compile_definitions(cli_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}" REVISIT_CLI="$<TARGET_FILE:revisit>")
+add_dependencies(cli_test revisit)
+target_compile_options(cli_test PRIVATE -Wno-missing-field-initializers)
+gtest_discover_tests(cli_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)

@@ -55,9 +55,11 @@ class Stats : public Command {
 class TokenNew : public Command {
  public:
   explicit TokenNew(CLI::App* token)
-      : sub_(token->add_subcommand("new",
-                                   "print a fresh random token (256 bits) and the [[token]] entry to add to the "
-                                   "server's auth file (which keeps only its SHA-256); connects to nothing")) {
+      : sub_(token->add_subcommand(
+            "new",
+            "make a fresh random token (256 bits): the token alone on stdout (so that `revisit token new ... > FILE` "
+            "saves a file for --token-file), and on stderr the [[token]] entry to add to the server's auth file "
+            "(which keeps only its SHA-256); connects to nothing")) {
     sub_->add_option("--name", name_, "who holds it (shown in the server's logs)")->required();
     sub_->add_option("--role", role_, "read (query), write (also upload, delete places) or admin (everything)")
         ->capture_default_str()
@@ -69,10 +71,12 @@ class TokenNew : public Command {
   int Run(Client*) override {
     const std::string t = NewToken();
     const nlohmann::json maps = maps_;
-    std::printf(
-        "token: %s\n\n# add to the server's auth file, then reload it (kill -HUP):\n[[token]]\nname = %s\n"
-        "sha256 = \"%s\"\nrole = \"%s\"\nmaps = %s\n",
-        t.c_str(), nlohmann::json(name_).dump().c_str(), Sha256Hex(t).c_str(), role_.c_str(), maps.dump().c_str());
+    std::printf("%s\n", t.c_str());
+    std::fflush(stdout);
+    std::fprintf(stderr,
+                 "# add to the server's auth file, then reload it (kill -HUP):\n[[token]]\nname = %s\n"
+                 "sha256 = \"%s\"\nrole = \"%s\"\nmaps = %s\n",
+                 nlohmann::json(name_).dump().c_str(), Sha256Hex(t).c_str(), role_.c_str(), maps.dump().c_str());
     return 0;
   }
 

@@ -33,8 +33,15 @@ std::map<std::string, nlohmann::json> ReadMeta(const std::string& path) {
   if (!std::getline(in, line)) throw ClientError("file_error", path + " is empty");
   auto cols = SplitCsvLine(line);
   auto name_col = std::find(cols.begin(), cols.end(), "name");
-  if (name_col == cols.end()) throw ClientError("file_error", path + ": header has no 'name' column");
+  if (name_col == cols.end())
+    throw ClientError("file_error", path +
+                                        ": its first line must be a header row naming the columns, one of them "
+                                        "'name' (the image's file name), e.g. name,timestamp,x,y");
   const size_t ni = name_col - cols.begin();
+  auto numeric = [](const std::string& col) {
+    return std::find_if(std::begin(kNumericMetaColumns), std::end(kNumericMetaColumns),
+                        [&](const char* n) { return col == n; }) != std::end(kNumericMetaColumns);
+  };
   int lineno = 1;
   while (std::getline(in, line)) {
     ++lineno;
@@ -46,16 +53,95 @@ std::map<std::string, nlohmann::json> ReadMeta(const std::string& path) {
     nlohmann::json row = nlohmann::json::object();
     for (size_t i = 0; i < cols.size(); ++i) {
       if (i == ni) continue;
+      std::string f = v[i];
+      while (!f.empty() && (f.back() == '\r' || f.back() == ' ' || f.back() == '\t')) f.pop_back();
+      const size_t lead = f.find_first_not_of(" \t");
+      f = lead == std::string::npos ? "" : f.substr(lead);
       char* end = nullptr;
-      double d = std::strtod(v[i].c_str(), &end);
-      if (!v[i].empty() && end && *end == '\0')
+      const double d = f.empty() ? 0 : std::strtod(f.c_str(), &end);
+      const bool is_number = !f.empty() && end && *end == '\0' && std::isfinite(d);
+      if (is_number)
         row[cols[i]] = d;
-      else
+      else if (numeric(cols[i]) && !f.empty())
+        throw ClientError("file_error", path + ":" + std::to_string(lineno) + ": column '" + cols[i] + "' holds '" +
+                                            Printable(v[i]) + "', not a number (" + cols[i] +
+                                            " must be a finite number, or empty for none)");
+      else if (!numeric(cols[i]))
         row[cols[i]] = v[i];
     }
     out[v[ni]] = row;
   }
   return out;
+}
+
+std::string ImageFormatProblem(const std::string& head) {
+  const auto* d = reinterpret_cast<const unsigned char*>(head.data());
+  const size_t n = head.size();
+  if (n == 0) return "the file is empty";
+  if (n >= 3 && d[0] == 0xFF && d[1] == 0xD8 && d[2] == 0xFF) return "";
+  if (n >= 24 && head.compare(0, 8, "\x89PNG\r\n\x1a\n") == 0 && head.compare(12, 4, "IHDR") == 0) return "";
+  if (n >= 26 && d[0] == 'B' && d[1] == 'M') return "";
+  if (n >= 3 && d[0] == 'P' && (d[1] == '5' || d[1] == '6')) return "";
+  if (n >= 12 && head.compare(0, 4, "RIFF") == 0 && head.compare(8, 4, "WEBP") == 0) return "";
+  return "its first bytes are not those of an image revisitd accepts (JPEG, PNG, BMP, binary PPM/PGM or WebP)";
+}
+
+namespace {
+
+size_t EditDistance(const std::string& a, const std::string& b) {
+  std::vector<size_t> row(b.size() + 1);
+  for (size_t j = 0; j <= b.size(); ++j) row[j] = j;
+  for (size_t i = 1; i <= a.size(); ++i) {
+    size_t diag = row[0];
+    row[0] = i;
+    for (size_t j = 1; j <= b.size(); ++j) {
+      const size_t up = row[j];
+      row[j] = std::min({row[j] + 1, row[j - 1] + 1, diag + (a[i - 1] == b[j - 1] ? 0 : 1)});
+      // A swap of two neighbours (qurey, query) counts as one edit.
+      if (i > 1 && j > 1 && a[i - 1] == b[j - 2] && a[i - 2] == b[j - 1]) row[j] = std::min(row[j], diag);
+      diag = up;
+    }
+  }
+  return row[b.size()];
+}
+
+}  // namespace
+
+std::string DidYouMean(const std::string& word, const std::vector<std::string>& candidates) {
+  const std::string* best = nullptr;
+  size_t best_d = 0;
+  for (const auto& c : candidates) {
+    const size_t d = EditDistance(word, c);
+    if (!best || d < best_d) best = &c, best_d = d;
+  }
+  const size_t letters = word.size() - std::min(word.size(), word.find_first_not_of('-'));
+  if (!best || best_d > std::max<size_t>(1, letters / 3)) return "";
+  return "; did you mean '" + *best + "'?";
+}
+
+std::string ReadTokenFile(const std::string& path) {
+  const std::string text = ReadFile(path);
+  std::istringstream lines(text);
+  std::string t;
+  std::getline(lines, t);
+  if (t.rfind("token:", 0) == 0) t = t.substr(6);  // an earlier `revisit token new`'s whole output
+  const char* ws = " \t\r\n";
+  const size_t b = t.find_first_not_of(ws);
+  if (b == std::string::npos) throw ClientError("file_error", "the token file " + path + " holds no token");
+  t = t.substr(b, t.find_last_not_of(ws) - b + 1);
+  return t;
+}
+
+std::string ErrorHint(const std::string& code, bool has_token) {
+  if (code == "unauthorized")
+    return has_token ? "hint: the server refused this token: check it against its auth file (`revisit token new` "
+                       "makes one), and give it with --token TOKEN, --token-file FILE or $REVISIT_TOKEN"
+                     : "hint: this server needs a token: give it with --token TOKEN, --token-file FILE (a file "
+                       "holding the token, as `revisit token new ... > FILE` saves it) or $REVISIT_TOKEN";
+  if (code == "unknown_map") return "hint: `revisit map list` shows the maps; `revisit map create NAME` makes one";
+  if (code == "connection_failed")
+    return "hint: is revisitd running there? give its address with --server HOST:PORT or $REVISIT_SERVER";
+  return "";
 }
 
 std::string Printable(const std::string& s) {

@@ -40,9 +40,30 @@ std::vector<std::unique_ptr<Command>> MakeAdminCommands(CLI::App& app);  // stat
 // A file's bytes; ClientError("file_error") when it cannot be read.
 std::string ReadFile(const std::string& path);
 
-// Metadata CSV: a header with "name" and any other columns; "timestamp" becomes the place's
-// timestamp, every other column goes into meta (numbers as numbers).
+// Metadata CSV: a header row with "name" and any other columns; "timestamp" becomes the place's
+// timestamp, every other column goes into meta (numbers as numbers). The columns the server
+// reads as numbers (kNumericMetaColumns) must hold finite numbers or nothing (then the place
+// has no such key): anything else is ClientError("file_error") naming the line and column.
 std::map<std::string, nlohmann::json> ReadMeta(const std::string& path);
+inline constexpr const char* kNumericMetaColumns[] = {"timestamp", "x",     "y",    "z",   "yaw", "pitch",
+                                                      "roll",      "lat",   "lon",  "alt", "heading"};
+
+// "" when `head` (a file's first bytes, at least 26 of them where the file has them) starts
+// as one of the formats revisitd accepts (JPEG, PNG, BMP, binary PPM/PGM, WebP: the magic
+// numbers of inference/image_header.h); otherwise why not, for people.
+std::string ImageFormatProblem(const std::string& head);
+
+// "; did you mean 'NEAREST'?" for the candidate nearest to `word` by edit distance, when it is
+// close enough to be a typo (at most a third of its letters, at least 1, away); else "".
+std::string DidYouMean(const std::string& word, const std::vector<std::string>& candidates);
+
+// The token in a --token-file: its text with surrounding whitespace trimmed, or, for a file
+// whose first line is "token: TOKEN" (what earlier releases of `revisit token new` printed), that TOKEN.
+std::string ReadTokenFile(const std::string& path);
+
+// What to do about an error the server sent, for people (the flags to give, the command to
+// run); "" when its message says it already. `has_token`: a token was given.
+std::string ErrorHint(const std::string& code, bool has_token);
 
 // Text from the server (or a file name) made safe for a terminal: control characters (C0, DEL
 // and C1, which start escape sequences) are written as \xNN. --json output is exact instead.

@@ -12,14 +12,44 @@ namespace fs = std::filesystem;
 
 namespace {
 
-// A text file of descriptor floats.
+// A descriptor file as `revisit describe` writes it: floats separated by whitespace, or (with
+// --json) a JSON array of numbers. Anything else is a file_error naming the file.
 std::vector<float> ReadDescriptor(const std::string& path) {
-  std::istringstream ss(ReadFile(path));
+  const std::string text = ReadFile(path);
   std::vector<float> d;
-  float v;
-  while (ss >> v) d.push_back(v);
+  const size_t first = text.find_first_not_of(" \t\r\n");
+  if (first != std::string::npos && text[first] == '[') {
+    const auto j = nlohmann::json::parse(text, nullptr, /*allow_exceptions=*/false);
+    if (!j.is_array())
+      throw ClientError("file_error", path + " starts with '[' but is not a JSON array (what `describe --json` "
+                                             "writes)");
+    for (const auto& v : j) {
+      if (!v.is_number()) throw ClientError("file_error", path + ": the JSON array holds " + v.dump() + ", not a number");
+      d.push_back(v.get<float>());
+    }
+  } else {
+    std::istringstream ss(text);
+    float v;
+    while (ss >> v) d.push_back(v);
+    if (!ss.eof()) {
+      ss.clear();
+      std::string word;
+      ss >> word;
+      throw ClientError("file_error", path + ": '" + Printable(word.substr(0, 32)) + "' after " +
+                                          std::to_string(d.size()) +
+                                          " floats is not a number (a descriptor file holds the floats of "
+                                          "`revisit describe IMAGE`, or its --json array)");
+    }
+  }
+  if (d.empty())
+    throw ClientError("file_error", path + " holds no descriptor floats (save one with `revisit describe IMAGE > " +
+                                        path + "`)");
   return d;
 }
+
+// The most frames a sequence query may carry on a server started with the default
+// --max-sequence (hello does not announce it).
+constexpr int kDefaultMaxSequence = 32;
 
 class Query : public Command {
  public:
@@ -86,6 +116,7 @@ class Query : public Command {
       so.near = o.near;
       so.time_from = o.time_from;
       so.time_to = o.time_to;
+      if (sequence_ > kDefaultMaxSequence) CheckSequenceLength(c, so);
       client::SequenceWindow w(*c, map_, sequence_, so);
       for (const auto& f : inputs_)
         results.push_back(
@@ -124,6 +155,25 @@ class Query : public Command {
   }
 
  private:
+  // A window longer than a default server takes: asked once, with a sequence of that many zero
+  // descriptors, before any input is sent (a server started with a larger --max-sequence
+  // answers it; one with the default refuses it).
+  void CheckSequenceLength(Client* c, const client::SequenceOptions& so) {
+    const int dim = c->Hello("revisit").model.dim;
+    std::vector<client::SequenceFrame> frames(sequence_);
+    for (auto& f : frames) f.descriptor.assign(dim > 0 ? dim : 128, 0.0f);
+    try {
+      c->QuerySequence(map_, frames, so);
+    } catch (const ClientError& e) {
+      if (e.code() != "bad_request") throw;
+      throw ClientError("bad_request", "--sequence " + std::to_string(sequence_) +
+                                           " is longer than this server takes (its --max-sequence, " +
+                                           std::to_string(kDefaultMaxSequence) +
+                                           " by default): give --sequence " + std::to_string(kDefaultMaxSequence) +
+                                           " or fewer (the server said: " + e.what() + ")");
+    }
+  }
+
   CLI::App* sub_;
   std::string map_;
   std::vector<std::string> inputs_, exclude_, only_;

@@ -1,0 +1,293 @@
+// The `revisit` CLI run as a user runs it, against a real revisitd in-process: what it does
+// around a mistake (a file the server would refuse, a missing map or token, a typo, a bad
+// metadata file, a sequence longer than the server takes), and its exit statuses.
+#include <sys/wait.h>
+
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <string>
+
+#include <gtest/gtest.h>
+
+#include "client/revisit_client.h"
+#include "tests/synthetic_images.h"
+#include "tests/test_server.h"
+#include "tests/test_util.h"
+
+namespace {
+
+namespace fs = std::filesystem;
+using revisit::client::Client;
+using revisit::testing::Jpeg;
+using revisit::testing::PlaceImage;
+using revisit::testing::Revisit;
+
+struct CliRun {
+  int status = -1;  // the exit status
+  std::string out, err;
+};
+
+std::string Slurp(const fs::path& p) {
+  std::ifstream in(p, std::ios::binary);
+  return std::string(std::istreambuf_iterator<char>(in), {});
+}
+
+size_t Count(const std::string& text, const std::string& word) {
+  size_t n = 0;
+  for (size_t at = text.find(word); at != std::string::npos; at = text.find(word, at + 1)) ++n;
+  return n;
+}
+
+class CliTest : public revisit::testing::LoopbackServerTest {
+ protected:
+  // Runs `revisit --server <this test's server> ARGS` (no --server with server=false).
+  CliRun Cli(const std::string& args, bool server = true) {
+    const fs::path err = dir_ / "stderr.txt";
+    std::string cmd = std::string(REVISIT_CLI);
+    if (server) cmd += " --server 127.0.0.1:" + std::to_string(port_);
+    cmd += " " + args + " 2>" + err.string();
+    CliRun r;
+    FILE* out = popen(cmd.c_str(), "r");
+    if (!out) return r;
+    char buf[65536];
+    size_t n;
+    while ((n = std::fread(buf, 1, sizeof buf, out)) > 0) r.out.append(buf, n);
+    const int s = pclose(out);
+    r.status = WIFEXITED(s) ? WEXITSTATUS(s) : -1;
+    r.err = Slurp(err);
+    return r;
+  }
+  // A folder of `n` distinct JPEGs, img000.jpg ...
+  fs::path ImageFolder(const std::string& name, int n) {
+    const fs::path d = dir_ / name;
+    fs::create_directories(d);
+    for (int i = 0; i < n; ++i) {
+      char file[32];
+      std::snprintf(file, sizeof file, "img%03d.jpg", i);
+      std::ofstream(d / file, std::ios::binary) << Jpeg(PlaceImage(i));
+    }
+    return d;
+  }
+  int64_t Places(const std::string& map, const std::string& token = {}) { return Connect(token).MapInfo(map).places; }
+};
+
+TEST_F(CliTest, upload_refuses_oversized_and_non_image_files_by_name_stores_the_rest_and_exits_3) {
+  options_.max_frame_bytes = 1 << 20;
+  StartServer();
+  Connect().CreateMap("m");
+  const fs::path d = ImageFolder("folder", 4);
+  // img001.jpg: a JPEG too large for one frame; img003.png: text under an image's name.
+  std::ofstream(d / "img001.jpg", std::ios::binary) << Jpeg(PlaceImage(1)) << std::string(2 << 20, 'x');
+  std::ofstream(d / "img003.png", std::ios::binary) << "this is not an image\n";
+  CliRun r = Cli("upload --quiet --map m --traversal t " + d.string());
+  EXPECT_EQ(r.status, 3) << r.err;
+  EXPECT_EQ(Places("m"), 3);  // img000, img002, img003.jpg: the connection was kept
+  EXPECT_NE(r.err.find("img001.jpg: too_large"), std::string::npos) << r.err;
+  EXPECT_NE(r.err.find("--max-frame-bytes is 1.0 MiB"), std::string::npos) << r.err;
+  EXPECT_NE(r.err.find("img003.png: bad_image"), std::string::npos) << r.err;
+  // Each failure listed again at the end.
+  const size_t tail = r.err.find("2 files not stored:");
+  ASSERT_NE(tail, std::string::npos) << r.err;
+  EXPECT_NE(r.err.find("img001.jpg", tail), std::string::npos) << r.err;
+  EXPECT_NE(r.err.find("img003.png", tail), std::string::npos) << r.err;
+  // The stored files keep their seq (their place in the folder), so a rerun finds them.
+  const auto t = Connect().MapInfo("m").traversals.at(0);
+  EXPECT_EQ(t.first_seq, 0);
+  EXPECT_EQ(t.last_seq, 3);
+  r = Cli("upload --quiet --map m --traversal t " + d.string());
+  EXPECT_EQ(r.status, 3) << r.err;  // duplicates count as stored
+  EXPECT_NE(r.err.find("3 already stored"), std::string::npos) << r.err;
+
+  // Nothing stored: exit 1. All stored (a rerun's duplicates too): exit 0.
+  const fs::path bad = dir_ / "bad";
+  fs::create_directories(bad);
+  std::ofstream(bad / "x.jpg", std::ios::binary) << "GIF89a not accepted";
+  r = Cli("upload --quiet --map m --traversal u " + bad.string());
+  EXPECT_EQ(r.status, 1) << r.err;
+  EXPECT_NE(r.err.find("x.jpg: bad_image"), std::string::npos) << r.err;
+  const fs::path good = ImageFolder("good", 2);
+  EXPECT_EQ(Cli("upload --quiet --map m --traversal v " + good.string()).status, 0);
+  EXPECT_EQ(Cli("upload --quiet --map m --traversal v " + good.string()).status, 0);
+}
+
+TEST_F(CliTest, upload_to_a_missing_map_fails_once_before_sending_anything) {
+  StartServer();
+  const fs::path d = ImageFolder("folder", 5);
+  const CliRun r = Cli("upload --quiet --map nope --traversal t " + d.string());
+  EXPECT_EQ(r.status, 1) << r.err;
+  EXPECT_EQ(Count(r.err, "unknown_map"), 1u) << r.err;
+  EXPECT_NE(r.err.find("revisit map create"), std::string::npos) << r.err;
+  EXPECT_EQ(Count(r.err, "img00"), 0u) << r.err;  // no file was tried
+}
+
+TEST_F(CliTest, a_saved_token_new_works_as_token_file_and_a_missing_token_names_the_flags) {
+  // `token new`: the token alone on stdout, the auth-file entry on stderr: both saved as files.
+  const fs::path tok = dir_ / "robot.token", entry = dir_ / "auth.toml";
+  CliRun r = Cli("token new --name robot --role admin --map '*'", false);
+  ASSERT_EQ(r.status, 0);
+  std::ofstream(tok) << r.out;    // revisit token new ... > robot.token
+  std::ofstream(entry) << r.err;  // 2> auth.toml
+  const std::string token = Slurp(tok);
+  ASSERT_EQ(token.size(), 65u) << token;  // 64 hex digits and a newline
+  options_.auth_file = entry.string();
+  StartServer();
+  Connect(token.substr(0, 64)).CreateMap("m");
+  const fs::path d = ImageFolder("folder", 3);
+
+  // No token: one error, naming the flags; nothing sent.
+  r = Cli("upload --quiet --map m --traversal t " + d.string());
+  EXPECT_EQ(r.status, 1) << r.err;
+  EXPECT_EQ(Count(r.err, "unauthorized"), 1u) << r.err;
+  for (const char* flag : {"--token TOKEN", "--token-file FILE", "$REVISIT_TOKEN"})
+    EXPECT_NE(r.err.find(flag), std::string::npos) << flag << "\n" << r.err;
+  // A wrong token: said so, with the same flags.
+  r = Cli("--token 00ff map list");
+  EXPECT_EQ(r.status, 1) << r.err;
+  EXPECT_NE(r.err.find("refused this token"), std::string::npos) << r.err;
+
+  // The saved file as --token-file; a file holding the token amid whitespace; an earlier
+  // release's whole output ("token: ..." first).
+  r = Cli("--token-file " + tok.string() + " upload --quiet --map m --traversal t " + d.string());
+  EXPECT_EQ(r.status, 0) << r.err;
+  EXPECT_EQ(Places("m", token.substr(0, 64)), 3);
+  std::ofstream(dir_ / "spaced.token") << "  \t" << token.substr(0, 64) << " \r\n\n";
+  std::ofstream(dir_ / "old.token") << "token: " << token.substr(0, 64) << "\n\n# add to the server's auth file\n";
+  for (const char* f : {"spaced.token", "old.token"}) {
+    r = Cli("--token-file " + (dir_ / f).string() + " map list");
+    EXPECT_EQ(r.status, 0) << f << ": " << r.err;
+    EXPECT_NE(r.out.find("m"), std::string::npos) << r.out;
+  }
+}
+
+TEST_F(CliTest, typos_are_named_with_the_nearest_valid_word_and_exit_2) {
+  StartServer();
+  const fs::path d = ImageFolder("folder", 1);
+  CliRun r = Cli("qurey --map m x.jpg");
+  EXPECT_EQ(r.status, 2);
+  EXPECT_NE(r.err.find("unknown subcommand 'qurey'; did you mean 'query'?"), std::string::npos) << r.err;
+  r = Cli("upload --map m --travesal x " + d.string());
+  EXPECT_EQ(r.status, 2);
+  EXPECT_NE(r.err.find("unknown option '--travesal'; did you mean '--traversal'?"), std::string::npos) << r.err;
+  r = Cli("map lsit");
+  EXPECT_EQ(r.status, 2);
+  EXPECT_NE(r.err.find("unknown subcommand 'lsit'; did you mean 'list'?"), std::string::npos) << r.err;
+  r = Cli("--sever 127.0.0.1:1 map list", false);
+  EXPECT_EQ(r.status, 2);
+  EXPECT_NE(r.err.find("did you mean '--server'?"), std::string::npos) << r.err;
+  // Nothing near: named alone.
+  r = Cli("frobnicate");
+  EXPECT_EQ(r.status, 2);
+  EXPECT_NE(r.err.find("unknown subcommand 'frobnicate' ("), std::string::npos) << r.err;
+}
+
+TEST_F(CliTest, query_reads_the_descriptor_files_describe_writes) {
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("m");
+  const fs::path d = ImageFolder("folder", 4);
+  ASSERT_EQ(Cli("upload --quiet --map m --traversal t " + d.string()).status, 0);
+  const std::string img = (dir_ / "q.jpg").string();
+  std::ofstream(img, std::ios::binary) << Jpeg(Revisit(PlaceImage(2), 7));
+  for (const std::string json : {"--json", ""}) {
+    const fs::path desc = dir_ / ("d" + json + ".txt");
+    ASSERT_EQ(Cli("describe " + json + " " + img + " > " + desc.string()).status, 0);
+    const CliRun r = Cli("query --map m -k 1 --json --descriptor " + desc.string());
+    EXPECT_EQ(r.status, 0) << json << ": " << r.err;
+    const auto line = nlohmann::json::parse(r.out);
+    EXPECT_EQ(line["candidates"].at(0)["seq"], 2) << r.out;
+  }
+  // Not a descriptor: the file named.
+  std::ofstream(dir_ / "junk.txt") << "0.5 0.25 hello";
+  const CliRun r = Cli("query --map m --descriptor " + (dir_ / "junk.txt").string());
+  EXPECT_EQ(r.status, 1);
+  EXPECT_NE(r.err.find("junk.txt: 'hello' after 2 floats is not a number"), std::string::npos) << r.err;
+  std::ofstream(dir_ / "empty.txt") << "\n";
+  EXPECT_NE(Cli("query --map m --descriptor " + (dir_ / "empty.txt").string()).err.find("holds no descriptor"),
+            std::string::npos);
+}
+
+TEST_F(CliTest, meta_rows_that_match_no_file_are_warned_of_and_a_non_number_is_refused_before_sending) {
+  StartServer();
+  Connect().CreateMap("m");
+  const fs::path d = ImageFolder("folder", 3);
+  const fs::path csv = dir_ / "poses.csv";
+  std::ofstream(csv) << "name,x,y\nframe0.jpg,1,2\nframe1.jpg,3,4\n";
+  CliRun r = Cli("upload --quiet --map m --traversal a --meta " + csv.string() + " " + d.string());
+  EXPECT_EQ(r.status, 0) << r.err;
+  EXPECT_NE(r.err.find("warning: 0 of 3 files have a row in " + csv.string()), std::string::npos) << r.err;
+  std::ofstream(csv) << "name,x,y,note\nimg000.jpg,1,2,ok\nimg002.jpg, 3.5 ,,fine\n";
+  r = Cli("upload --quiet --map m --traversal b --meta " + csv.string() + " " + d.string());
+  EXPECT_EQ(r.status, 0) << r.err;
+  EXPECT_NE(r.err.find("warning: 2 of 3 files have a row"), std::string::npos) << r.err;
+  // Every file has a row: no warning.
+  std::ofstream(csv) << "name,x\nimg000.jpg,1\nimg001.jpg,2\nimg002.jpg,3\n";
+  r = Cli("upload --quiet --map m --traversal c --meta " + csv.string() + " " + d.string());
+  EXPECT_EQ(r.status, 0) << r.err;
+  EXPECT_EQ(r.err.find("warning"), std::string::npos) << r.err;
+  const int64_t before = Places("m");
+  EXPECT_EQ(before, 9);
+
+  std::ofstream(csv) << "name,x,y\nimg000.jpg,1,2\nimg001.jpg,abc,4\n";
+  r = Cli("upload --quiet --map m --traversal d --meta " + csv.string() + " " + d.string());
+  EXPECT_EQ(r.status, 1) << r.err;
+  EXPECT_NE(r.err.find("poses.csv:3: column 'x' holds 'abc', not a number"), std::string::npos) << r.err;
+  EXPECT_EQ(Places("m"), before);  // nothing sent
+  std::ofstream(csv) << "img000.jpg,1,2\n";  // no header row
+  r = Cli("upload --quiet --map m --traversal d --meta " + csv.string() + " " + d.string());
+  EXPECT_EQ(r.status, 1) << r.err;
+  EXPECT_NE(r.err.find("header row"), std::string::npos) << r.err;
+}
+
+TEST_F(CliTest, a_sequence_longer_than_the_server_takes_is_refused_before_sending_in_terms_of_the_flag) {
+  StartServer();
+  Connect().CreateMap("m");
+  const fs::path d = ImageFolder("folder", 3);
+  ASSERT_EQ(Cli("upload --quiet --map m --traversal t " + d.string()).status, 0);
+  const std::string files = (d / "img000.jpg").string() + " " + (d / "img001.jpg").string();
+  CliRun r = Cli("query --map m --sequence 40 " + files);
+  EXPECT_EQ(r.status, 1) << r.err;
+  EXPECT_TRUE(r.out.empty()) << r.out;
+  EXPECT_EQ(Count(r.err, "error"), 1u) << r.err;
+  EXPECT_NE(r.err.find("--sequence 40 is longer than this server takes"), std::string::npos) << r.err;
+  EXPECT_NE(r.err.find("give --sequence 32 or fewer"), std::string::npos) << r.err;
+  EXPECT_EQ(Cli("query --map m --sequence 32 " + files).status, 0);
+  // A server that takes more: the same command runs.
+  StopServer();
+  options_.max_sequence = 64;
+  StartServer();
+  r = Cli("query --map m --json --sequence 40 " + files);
+  EXPECT_EQ(r.status, 0) << r.err;
+  EXPECT_EQ(Count(r.out, "\"query\""), 2u) << r.out;
+}
+
+TEST_F(CliTest, exit_statuses_follow_the_documented_table) {
+  StartServer();
+  // 0: success, --help and --version.
+  EXPECT_EQ(Cli("map list").status, 0);
+  const CliRun help = Cli("--help", false);
+  EXPECT_EQ(help.status, 0);
+  EXPECT_NE(help.out.find("Exit status: 0 success; 1 an error"), std::string::npos) << help.out;
+  EXPECT_NE(help.out.find("2 a usage error"), std::string::npos) << help.out;
+  EXPECT_NE(help.out.find("3 an upload that stored some files"), std::string::npos) << help.out;
+  EXPECT_EQ(Cli("--version", false).status, 0);
+  EXPECT_EQ(Cli("query --help", false).status, 0);
+  // 1: an error the server or a file gives.
+  EXPECT_EQ(Cli("map info nope").status, 1);
+  EXPECT_EQ(Cli("map delete nope").status, 1);
+  const CliRun down = Cli("--server 127.0.0.1:1 map list", false);
+  EXPECT_EQ(down.status, 1);
+  EXPECT_NE(down.err.find("--server HOST:PORT"), std::string::npos) << down.err;
+  // 2: every usage error (CLI11's own codes were 105-114).
+  for (const char* usage : {"", "map", "upload --map m", "query --map m", "query --map m -k x a.jpg",
+                            "upload --map m --traversal t /no/such/folder", "token new --name a --map m --role god",
+                            "qurey", "map list --bogus", "stats extra"})
+    EXPECT_EQ(Cli(usage).status, 2) << usage;
+  // 3: some files stored, some not (upload_refuses_oversized_... checks it in full).
+  Connect().CreateMap("m");
+  const fs::path d = ImageFolder("folder", 2);
+  std::ofstream(d / "z.png") << "not an image";
+  EXPECT_EQ(Cli("upload --quiet --map m --traversal t " + d.string()).status, 3);
+}
+
+}  // namespace
