@@ -111,7 +111,7 @@ TEST_F(CliTest, upload_refuses_oversized_and_non_image_files_by_name_stores_the_
   EXPECT_EQ(Cli("upload --quiet --map m --traversal v " + good.string()).status, 0);
 }
 
-TEST_F(CliTest, upload_to_a_missing_map_fails_once_before_sending_anything) {
+TEST_F(CliTest, upload_or_query_of_a_missing_map_fails_once_before_sending_anything) {
   StartServer();
   const fs::path d = ImageFolder("folder", 5);
   const CliRun r = Cli("upload --quiet --map nope --traversal t " + d.string());
@@ -119,6 +119,10 @@ TEST_F(CliTest, upload_to_a_missing_map_fails_once_before_sending_anything) {
   EXPECT_EQ(Count(r.err, "unknown_map"), 1u) << r.err;
   EXPECT_NE(r.err.find("revisit map create"), std::string::npos) << r.err;
   EXPECT_EQ(Count(r.err, "img00"), 0u) << r.err;  // no file was tried
+  // Queries of several images too.
+  const CliRun q = Cli("query --map nope " + (d / "img000.jpg").string() + " " + (d / "img001.jpg").string());
+  EXPECT_EQ(q.status, 1) << q.err;
+  EXPECT_EQ(Count(q.err, "unknown_map"), 1u) << q.err;
 }
 
 TEST_F(CliTest, a_saved_token_new_works_as_token_file_and_a_missing_token_names_the_flags) {

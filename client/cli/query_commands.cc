@@ -104,6 +104,8 @@ class Query : public Command {
     o.time_to = before_;
     for (const auto& f : inputs_)
       if (!fs::is_regular_file(f)) throw ClientError("file_error", "no such file " + f);
+    // A missing map (or token) is one error, not one per input.
+    if (inputs_.size() > 1) c->MapInfo(map_);
     std::vector<client::QueryResult> results;
     if (sequence_ > 0) {
       if (max_distance_ >= 0) throw ClientError("bad_request", "--max-distance does not apply to --sequence");
