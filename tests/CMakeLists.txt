@@ -79,6 +79,9 @@ if(REVISIT_BUILD_TRAINER)
   add_executable(train_test train_test.cc)
   target_link_libraries(train_test PRIVATE revisit::train revisit::test_support GTest::gtest_main)
   gtest_discover_tests(train_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60)
+  # revisit-train's defaults are the shipped model's; --out never overwrites without --force.
+  add_test(NAME TrainCli.defaults_are_the_shipped_models_and_out_is_never_overwritten
+           COMMAND ${PROJECT_SOURCE_DIR}/tests/train_cli_test.sh $<TARGET_FILE:revisit-train> ${PROJECT_SOURCE_DIR})
 endif()
 
 add_executable(eval_test eval_test.cc)

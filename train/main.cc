@@ -10,6 +10,7 @@
 
 #include <CLI/CLI.hpp>
 
+#include "common/version.h"
 #include "train/modes.h"
 
 namespace fs = std::filesystem;
@@ -33,17 +34,30 @@ int main(int argc, char** argv) {
   CLI::App app{
       "revisit-train: train an appearance-invariant place descriptor with triplets (ratio loss), "
       "then export it as ONNX plus the JSON sidecar revisitd reads."};
-  std::string data_path, out = "models/default.onnx";
+  app.set_version_flag("--version", REVISIT_VERSION);
+  // The defaults reproduce the shipped model (docs/model.md, "How to retrain it"; only --data
+  // and --threads 1 are to be given): frozen-trunk mode on MobileNet v2 (TrunkModeOptions) with
+  // these training settings. TrainOptions' own defaults are the paper's, used with --arch.
+  std::string data_path, out = "revisit-model.onnx";
+  bool force = false, no_keep_best = false;
   int threads = 0;
+  const TrainOptions paper;
   TrainOptions o;
+  o.iterations = 3000;
+  o.batch = 32;
+  o.lr = 1e-4f;
+  o.optimizer = "adam";
+  o.val_every = 250;
   TrunkModeOptions t;
+  t.trunk_onnx = "../shared/models/mobilenet_v2_1.0/mobilenet_v2_1.0.onnx";
   NetworkModeOptions n;
   app.add_option("--data", data_path, "training data config (JSON; see docs/model.md, \"Data configs\")")
       ->required()
       ->check(CLI::ExistingFile);
   app.add_option("--arch", n.arch_name,
-                 "architecture: caffenet4 (the paper's) or squeezenet_fire2..9 (for an ONNX trunk see --trunk-onnx)")
-      ->capture_default_str();
+                 "network mode, a whole network trained end to end instead of a head on --trunk-onnx: caffenet4 "
+                 "(the paper's) or squeezenet_fire2..9; the paper's settings then become the defaults of "
+                 "--iterations (40000), --batch (16), --lr (0.001), --optimizer (sgd) and --val-every (500)");
   app.add_option("--dim", n.dim, "descriptor dimension")->capture_default_str();
   app.add_option("--init-prototxt", n.prototxt, "Caffe deploy.prototxt to initialise from (layers matched by name)");
   app.add_option("--init-caffemodel", n.caffemodel, "Caffe .caffemodel with the pretrained weights");
@@ -74,7 +88,8 @@ int main(int argc, char** argv) {
   app.add_flag("--resume", n.resume, "continue from the checkpoint in --run-dir");
   app.add_option("--trunk-onnx", t.trunk_onnx,
                  "frozen-trunk mode: an ImageNet ONNX model (MobileNet v2 convention: RGB, (x-128)/128) whose "
-                 "--trunk-layer output feeds a trained head; --arch and --init-* are then unused");
+                 "--trunk-layer output feeds a trained head (the default mode; with --arch unused)")
+      ->capture_default_str();
   app.add_option("--trunk-layer", t.trunk_layer, "frozen-trunk mode: the trunk's output layer (OpenCV name)")
       ->capture_default_str();
   app.add_option("--trunk-pool", t.trunk_pool,
@@ -103,18 +118,54 @@ int main(int argc, char** argv) {
                  "frozen-trunk mode: augmented copies of each training image to describe and sample from "
                  "(--aug-photometric/--aug-geometric set their strength)")
       ->capture_default_str();
-  app.add_flag("--keep-best", t.keep_best, "frozen-trunk mode: export the head with the best validation R@1 seen");
+  app.add_flag("--keep-best", t.keep_best,
+               "frozen-trunk mode: export the head with the best validation R@1 seen (the default)");
+  app.add_flag("--no-keep-best", no_keep_best, "frozen-trunk mode: export the head of the last step");
   app.add_option("--rerank-layer", t.rerank_layer,
                  "frozen-trunk mode: give the model a second stage for re-ranked search, this tensor of its graph "
-                 "(e.g. the --trunk-layer, 'onnx_node!t126'; sidecar block rerank)");
+                 "(sidecar block rerank; '' = none)")
+      ->capture_default_str();
   app.add_option("--rerank-shortlist", t.rerank_shortlist, "with --rerank-layer: nearest places revisitd re-ranks")
       ->capture_default_str()
       ->check(CLI::Range(1, 1000));
   app.add_option("--rerank-weight", t.rerank_weight, "with --rerank-layer: the second stage's share of the fused score")
       ->capture_default_str()
       ->check(CLI::Range(0.0, 1.0));
-  app.add_option("--out", out, "ONNX file to write; the sidecar goes beside it with .json")->capture_default_str();
+  app.add_option("--out", out,
+                 "ONNX file to write; the sidecar goes beside it with .json (never models/default.onnx unless "
+                 "named: that is the shipped model)")
+      ->capture_default_str();
+  app.add_flag("--force", force, "overwrite --out (and its sidecar) if it exists");
   CLI11_PARSE(app, argc, argv);
+  if (no_keep_best) t.keep_best = false;
+  const bool network_mode = app.count("--arch") > 0 || app.count("--init-prototxt") > 0;
+  if (network_mode) {
+    if (app.count("--trunk-onnx") > 0) {
+      std::fprintf(stderr, "revisit-train: error: --trunk-onnx (frozen-trunk mode) and --arch/--init-prototxt "
+                           "(network mode) exclude each other\n");
+      return 2;
+    }
+    t.trunk_onnx.clear();
+    if (app.count("--iterations") == 0) o.iterations = paper.iterations;
+    if (app.count("--batch") == 0) o.batch = paper.batch;
+    if (app.count("--lr") == 0) o.lr = paper.lr;
+    if (app.count("--optimizer") == 0) o.optimizer = paper.optimizer;
+    if (app.count("--val-every") == 0) o.val_every = paper.val_every;
+  } else if (!fs::exists(t.trunk_onnx)) {
+    std::fprintf(stderr,
+                 "revisit-train: error: trunk %s not found: give --trunk-onnx FILE (an ImageNet ONNX model), or "
+                 "--arch for network mode\n",
+                 t.trunk_onnx.c_str());
+    return 2;
+  }
+  const fs::path sidecar = fs::path(out).replace_extension(".json");
+  for (const fs::path& existing : {fs::path(out), sidecar}) {
+    if (!force && fs::exists(existing)) {
+      std::fprintf(stderr, "revisit-train: error: %s exists; give another --out, or --force to overwrite it\n",
+                   existing.string().c_str());
+      return 2;
+    }
+  }
 
   try {
     torch::set_num_threads(threads > 0 ? threads : static_cast<int>(std::thread::hardware_concurrency()));

@@ -11,20 +11,23 @@
 namespace revisit::train {
 
 // An ImageNet ONNX trunk (frozen, or its last nodes fine-tuned) whose features feed a trained head.
+// The defaults are the shipped model's (models/default.json, docs/model.md "How to retrain it"):
+// MobileNet v2 block 10, pooled 1x2, a 128 x 256 map on quarter-whitened principal directions,
+// and block 10 as the second stage over a shortlist of 100 at weight 1.
 struct TrunkModeOptions {
   std::string trunk_onnx;                      // the ImageNet model
-  std::string trunk_layer = "onnx_node!t120";  // its output layer feeding the head
-  std::string trunk_pool = "1x1";              // HxW average pooling before the head
+  std::string trunk_layer = "onnx_node!t126";  // its output layer feeding the head
+  std::string trunk_pool = "1x2";              // HxW average pooling before the head
   std::string tune_from;                       // fine-tune the nodes after this tensor ("" = frozen)
   std::string head_init = "pca";               // without pca_dims: "pca" or "random"
-  float whiten = 0.5f;                         // eigenvalue^-whiten scaling of the principal directions
-  int pca_dims = 0;                            // > 0: a dim x pca_dims map on that many principal directions
+  float whiten = 0.25f;                        // eigenvalue^-whiten scaling of the principal directions
+  int pca_dims = 256;                          // > 0: a dim x pca_dims map on that many principal directions
   int aug_copies = 0;                          // augmented copies of each image described
   int dim = 128;                               // descriptor floats
-  bool keep_best = false;                      // export the step with the best validation R@1
-  std::string rerank_layer;                    // the second stage for re-ranked search ("" = none)
-  int rerank_shortlist = 50;                   // with rerank_layer: places re-ranked
-  float rerank_weight = 0.7f;                  // with rerank_layer: the second stage's share
+  bool keep_best = true;                       // export the step with the best validation R@1
+  std::string rerank_layer = "onnx_node!t126";  // the second stage for re-ranked search ("" = none)
+  int rerank_shortlist = 100;                  // with rerank_layer: places re-ranked
+  float rerank_weight = 1.0f;                  // with rerank_layer: the second stage's share
 };
 
 // A whole LibTorch network (the paper's CaffeNet or a SqueezeNet trunk), trained end to end.
