@@ -5,10 +5,12 @@
 #include <filesystem>
 #include <fstream>
 
+#include <fmt/format.h>
 #include <spdlog/spdlog.h>
 #include <CLI/CLI.hpp>
 #include <opencv2/core/utility.hpp>
 
+#include "common/version.h"
 #include "eval/methods.h"
 #include "eval/metrics.h"
 #include "eval/report.h"
@@ -21,6 +23,7 @@ int main(int argc, char** argv) {
   CLI::App app{
       "revisit-eval: score place-recognition methods on a reference and a query traversal (folders of images in "
       "file-name order). Writes metrics.json, PNG plots and report.html (self-contained) into --out."};
+  app.set_version_flag("--version", REVISIT_VERSION);
   std::string reference, query, out, range, server, map, map_traversal, check;
   std::vector<std::string> method_specs, poses, reranks;
   int tolerance = 2;
@@ -73,6 +76,7 @@ int main(int argc, char** argv) {
       "--check", check,
       "thresholds file {\"thresholds\": {METHOD: {METRIC: MIN}}}: exit 4 when a metric is below its minimum");
   CLI11_PARSE(app, argc, argv);
+  while (out.size() > 1 && out.back() == '/') out.pop_back();  // "report/" printed report//metrics.json
   run.engine = revisit::inference::ParseEngine(engine);
   report.plots = !no_plots;
 
@@ -132,11 +136,15 @@ int main(int argc, char** argv) {
       results.push_back(eval::FusedResult(label, find(base), find(second), c.reference.files.size(),
                                           c.query.files.size(), shortlist, weight, run.keep));
     }
+    // Figures as the report's table shows them (3 decimals; ms to 2); metrics.json keeps them in full.
+    auto fig = [](const nlohmann::json& v, int decimals) {
+      return v.is_number() ? fmt::format("{:.{}f}", v.get<double>(), decimals) : std::string("-");
+    };
     for (const auto& r : results) {
       const auto mm = eval::MethodMetrics(r, c.gt);
-      spdlog::info("{}: R@1 {}  R@5 {}  R@20 {}  R@50 {}  AUC-PR {}  ({} ms/image)", r.label, mm["R@1"].dump(),
-                   mm["R@5"].dump(), mm.value("R@20", nlohmann::json()).dump(),
-                   mm.value("R@50", nlohmann::json()).dump(), mm["AUC-PR"].dump(), mm["ms_per_image"].dump());
+      spdlog::info("{}: R@1 {}  R@5 {}  R@20 {}  R@50 {}  AUC-PR {}  ({} ms/image)", r.label, fig(mm["R@1"], 3),
+                   fig(mm["R@5"], 3), fig(mm.value("R@20", nlohmann::json()), 3),
+                   fig(mm.value("R@50", nlohmann::json()), 3), fig(mm["AUC-PR"], 3), fig(mm["ms_per_image"], 2));
     }
     const nlohmann::json metrics = eval::MetricsJson(results, c);
     const auto written = eval::WriteReport(out, results, c, metrics, report);

@@ -104,7 +104,7 @@ struct Plotter {
   // Runs a gnuplot script; records the PNG on success.
   bool Run(const std::string& name, const std::string& script) {
     const std::string gp = dir + "/data/" + name + ".gp";
-    WriteFile(gp, "set terminal pngcairo size 900,640 font 'sans,11' noenhanced\nset output " +
+    WriteFile(gp, "set terminal pngcairo size 800,600 font 'sans,16' noenhanced\nset output " +
                       GpQuote(dir + "/" + name + ".png") + "\n" + script);
     const std::string cmd = "gnuplot " + GpQuote(gp) + " 2>&1";
     FILE* p = popen(cmd.c_str(), "r");
@@ -200,6 +200,7 @@ nlohmann::json MethodMetrics(const MethodResult& r, const GroundTruth& gt) {
 
 nlohmann::json MetricsJson(const std::vector<MethodResult>& results, const EvalContext& context) {
   nlohmann::json j = context.description;
+  if (!j.contains("range")) j["range"] = nullptr;  // every frame (no --range)
   j["methods"] = nlohmann::json::object();
   for (const auto& r : results) j["methods"][r.label] = MethodMetrics(r, context.gt);
   return j;
@@ -262,10 +263,10 @@ void PlotCurves(const std::string& out_dir, const std::vector<MethodResult>& res
                 const nlohmann::json& metrics, Plotter* plot, Figures* f) {
   std::string pr =
       "set title 'precision-recall (best match, distance threshold)'\nset xlabel 'recall'\n"
-      "set ylabel 'precision'\nset xrange [0:1]\nset yrange [0:1.02]\nset key bottom left\nset grid\nplot ";
+      "set ylabel 'precision'\nset xrange [0:1]\nset yrange [0:1.02]\nset key outside below\nset grid\nplot ";
   std::string in5 =
       "set xlabel 'd (frames from the diagonal)'\nset ylabel 'inlier ratio'\nset xrange [0:20]\n"
-      "set yrange [0:1]\nset key bottom right\nset grid\n";
+      "set yrange [0:1]\nset key outside below\nset grid\n";
   std::string in10 = in5;
   in5 += "set title 'inlier ratio of the k = 5 best candidates'\nplot ";
   in10 += "set title 'inlier ratio of the k = 10 best candidates'\nplot ";
@@ -310,7 +311,8 @@ std::string ReportHtml(const std::vector<MethodResult>& results, const EvalConte
     << "body{font-family:system-ui,sans-serif;max-width:1200px;margin:1.5em auto;padding:0 1em;color:#222}\n"
     << "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:.3em .6em;text-align:right}\n"
     << "th:first-child,td:first-child{text-align:left}img{max-width:100%;height:auto}\n"
-    << ".row{display:flex;flex-wrap:wrap;gap:1em}.row figure{flex:1 1 340px;margin:0}\n"
+    << ".row{display:grid;grid-template-columns:repeat(2,minmax(0,1fr));gap:1em}.row figure{margin:0}\n"
+    << "@media (max-width:700px){.row{grid-template-columns:1fr}}\n"
     << "figcaption{font-size:.9em;color:#555}code{background:#f3f3f3;padding:0 .2em}.note{color:#a33}\n"
     << "</style></head><body>\n<h1>Revisit place-recognition evaluation</h1>\n";
   h << "<p>Reference <code>" << HtmlEscape(c.reference.dir) << "</code> (" << nr << " images), query <code>"
@@ -318,7 +320,7 @@ std::string ReportHtml(const std::vector<MethodResult>& results, const EvalConte
     << " images). Ground truth: " << HtmlEscape(c.description.value("ground_truth", std::string("?")));
   if (c.description.contains("tolerance")) h << ", tolerance ±" << c.description["tolerance"].dump() << " frames";
   if (c.description.contains("radius")) h << ", radius " << c.description["radius"].dump() << " m";
-  if (c.description.contains("range"))
+  if (c.description.contains("range") && c.description["range"].is_array())
     h << ", frames " << c.description["range"][0].get<long>() << "–" << c.description["range"][1].get<long>() - 1;
   h << ".</p>\n";
   if (!f.plot_error.empty()) h << "<p class=\"note\">Plots missing: " << HtmlEscape(f.plot_error) << "</p>\n";

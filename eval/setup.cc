@@ -4,6 +4,8 @@
 #include <fstream>
 #include <stdexcept>
 
+#include <fmt/format.h>
+
 #include "common/image_files.h"
 #include "dataset/positions.h"
 
@@ -88,7 +90,8 @@ int CheckThresholds(const nlohmann::json& metrics, const std::string& path) {
     for (const auto& [metric, min] : limits.items()) {
       const auto& v = metrics["methods"][method][metric];
       const bool ok = v.is_number() && v.get<double>() >= min.get<double>();
-      std::fprintf(stderr, "check: %s %s = %s (minimum %.3f) %s\n", method.c_str(), metric.c_str(), v.dump().c_str(),
+      const std::string value = v.is_number() ? fmt::format("{:.3f}", v.get<double>()) : v.dump();
+      std::fprintf(stderr, "check: %s %s = %s (minimum %.3f) %s\n", method.c_str(), metric.c_str(), value.c_str(),
                    min.get<double>(), ok ? "ok" : "FAILED");
       failures += ok ? 0 : 1;
     }

@@ -274,6 +274,8 @@ TEST_F(EvalRun, shipped_model_and_pixels_find_synthetic_revisits_and_report_is_s
   EXPECT_EQ(metrics["methods"]["raw"]["inlier_ratio"]["k5"].size(), 21u);
   EXPECT_EQ(metrics["methods"]["raw"]["inlier_ratio"]["k10"].size(), 21u);
   EXPECT_EQ(metrics["tolerance"], 0);
+  ASSERT_TRUE(metrics.contains("range"));  // docs/evaluation.md lists it: null = every frame (no --range)
+  EXPECT_TRUE(metrics["range"].is_null());
   EXPECT_DOUBLE_EQ(metrics["methods"]["shipped"]["R@1"].get<double>(), RecallAtK(results[0].rankings, ctx_.gt, 1));
   for (const char* png : {"precision_recall.png", "inlier_k5.png", "inlier_k10.png", "confusion_shipped.png",
                           "top10_raw.png", "examples_shipped.png"})
@@ -284,6 +286,11 @@ TEST_F(EvalRun, shipped_model_and_pixels_find_synthetic_revisits_and_report_is_s
   EXPECT_EQ(html.find("src=\"http"), std::string::npos);
   EXPECT_EQ(html.find("href=\"http"), std::string::npos);
   EXPECT_EQ(html.find("Plots missing"), std::string::npos);
+  EXPECT_NE(html.find("grid-template-columns:repeat(2,"), std::string::npos);  // two plots a row
+  // The legend of the curves sits below the plot, not on the data.
+  std::ifstream gp(dir_ / "out" / "data" / "precision_recall.gp");
+  std::string script((std::istreambuf_iterator<char>(gp)), {});
+  EXPECT_NE(script.find("set key outside below"), std::string::npos) << script;
 }
 
 TEST_F(EvalRun, results_file_scores_the_same_as_the_method_that_produced_it) {
