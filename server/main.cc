@@ -98,7 +98,9 @@ int main(int argc, char** argv) {
   app.add_option("--model", o.model_path, "model file (.onnx, or .caffemodel); its JSON sidecar sits beside it")
       ->capture_default_str();
   app.add_option("--io-threads", o.io_threads, "socket I/O threads")->capture_default_str();
-  app.add_option("--work-threads", o.work_threads, "threads for image decoding, storage and index work")
+  app.add_option("--work-threads", o.work_threads,
+                 "threads for storage and index work, and as many again for image decoding (requests that decode "
+                 "nothing never wait behind images)")
       ->capture_default_str();
   app.add_option("--inference-workers", o.inference.workers,
                  "inference threads, each with its own network (0 = one per core on XNNPACK, one on OpenCV dnn)")

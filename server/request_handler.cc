@@ -35,11 +35,15 @@ RequestHandler::RequestHandler(const ServerOptions& options, MapRegistry* regist
       pool_(pool),
       model_identity_(std::move(model_identity)),
       limits_{options.max_k, options.max_sequence, options.max_meta_bytes},
-      work_(static_cast<size_t>(std::max(1, options.work_threads))) {}
+      work_(static_cast<size_t>(std::max(1, options.work_threads))),
+      decode_(static_cast<size_t>(std::max(1, options.work_threads))) {}
 
 RequestHandler::~RequestHandler() { StopWorkers(); }
 
-void RequestHandler::StopWorkers() { work_.join(); }
+void RequestHandler::StopWorkers() {
+  decode_.join();  // first: what it decoded is handed on to the work pool
+  work_.join();
+}
 
 void RequestHandler::CountConnection(int delta) {
   connections_ += delta;
@@ -158,8 +162,10 @@ void RequestHandler::Fail(Call& call, const Status& status) {
   Fail(call, ProtoErrorCode(status.code), status.message);
 }
 
-void RequestHandler::OnWorkPool(Call call, std::function<void(Call&)> task) {
-  boost::asio::post(work_, [this, call = std::move(call), task = std::move(task)]() mutable {
+void RequestHandler::OnWorkPool(Call call, std::function<void(Call&)> task) { OnPool(work_, std::move(call), std::move(task)); }
+
+void RequestHandler::OnPool(boost::asio::thread_pool& pool, Call call, std::function<void(Call&)> task) {
+  boost::asio::post(pool, [this, call = std::move(call), task = std::move(task)]() mutable {
     try {
       task(call);
     } catch (const std::exception& e) {
@@ -513,29 +519,33 @@ void RequestHandler::HandleQuerySequence(Call& call, const nlohmann::json& h, Bo
 void RequestHandler::DescribeImages(Call call, Body body, std::vector<Slice> slices, DescribedThen then) {
   for (const auto& sl : slices)
     if (sl.size == 0) return Fail(call, errc::kBadImage, "body is empty: send the encoded image bytes");
-  OnWorkPool(
+  // Decoding has threads of its own: requests that decode nothing (map_info, list_maps, queries by
+  // descriptor, the storage half of an upload) never wait behind another client's images.
+  OnPool(decode_,
       std::move(call), [this, body = std::move(body), slices = std::move(slices), then = std::move(then)](Call& call) {
         const bool one = slices.size() == 1;
         // A full queue would refuse these anyway: say so before decoding anything.
         if (pool_->queued() + slices.size() > options_.inference.queue_capacity)
           return Fail(call, errc::kOverloaded, "inference queue is full; retry later");
-        std::vector<std::vector<float>> inputs;
-        int64_t pixels = 0;  // decoded by this request so far
+        auto frame = [one](size_t i) { return one ? std::string() : "frame " + std::to_string(i) + ": "; };
+        // Every header (and JPEG marker walk) first, cheap: a request over its limits costs no decoding.
+        int64_t pixels = 0;
         for (size_t i = 0; i < slices.size(); ++i) {
-          const std::string frame = one ? std::string() : "frame " + std::to_string(i) + ": ";
-          const char* data = body->data() + slices[i].offset;
           inference::DecodedImage inspected;
-          if (Status s = inference::InspectEncodedImage(data, slices[i].size, DecodeOptionsForModel().limits, &inspected);
+          if (Status s = inference::InspectEncodedImage(body->data() + slices[i].offset, slices[i].size,
+                                                        DecodeOptionsForModel().limits, &inspected);
               !s.ok)
-            return Fail(call, errc::kBadImage, frame + ForClient(s).message);
+            return Fail(call, errc::kBadImage, frame(i) + ForClient(s).message);
           pixels += inspected.header.width * inspected.header.height;
           if (pixels > kMaxRequestPixelsFactor * options_.max_image_pixels)
             return Fail(call, errc::kBadImage,
-                        frame + "the request's images add up to more than " + std::to_string(kMaxRequestPixelsFactor) +
-                            " x --max-image-pixels; send smaller frames");
-          inputs.emplace_back();
-          if (Status s = DecodeForModel(data, slices[i].size, &inputs.back()); !s.ok)
-            return Fail(call, errc::kBadImage, frame + s.message);
+                        frame(i) + "the request's images add up to more than " +
+                            std::to_string(kMaxRequestPixelsFactor) + " x --max-image-pixels; send smaller frames");
+        }
+        std::vector<std::vector<float>> inputs(slices.size());
+        for (size_t i = 0; i < slices.size(); ++i) {
+          if (Status s = DecodeForModel(body->data() + slices[i].offset, slices[i].size, &inputs[i]); !s.ok)
+            return Fail(call, errc::kBadImage, frame(i) + s.message);
         }
         // Every image is submitted; the last answer (or refusal) finishes the request.
         struct Gather {

@@ -109,6 +109,7 @@ class RequestHandler {
   // Runs `task` on the work pool; an exception it throws answers the request with `internal`
   // (unless it was answered already).
   void OnWorkPool(Call call, std::function<void(Call&)> task);
+  void OnPool(boost::asio::thread_pool& pool, Call call, std::function<void(Call&)> task);
   // A byte range [offset, offset + size) of a request's body.
   struct Slice {
     size_t offset = 0, size = 0;
@@ -147,6 +148,7 @@ class RequestHandler {
   std::mutex auth_mu_;
   std::shared_ptr<const AuthTable> auth_;
   boost::asio::thread_pool work_;
+  boost::asio::thread_pool decode_;  // image decoding and preprocessing (DescribeImages), --work-threads threads
   std::atomic<bool> draining_{false};
   std::atomic<int> inflight_{0};
   const std::chrono::steady_clock::time_point started_ = std::chrono::steady_clock::now();

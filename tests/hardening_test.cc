@@ -797,3 +797,41 @@ TEST_F(Hardening, concurrent_uploads_cannot_pass_the_kept_image_quota_together) 
   EXPECT_LE(info.images.bytes, options_.max_kept_image_bytes);
   EXPECT_EQ(info.images.count, 5);
 }
+
+TEST_F(Hardening, requests_that_decode_nothing_do_not_wait_behind_another_clients_images) {
+  // Issue 29 review: two sequences of large JPEGs held both work threads, and another client's
+  // map_info waited seconds. Decoding now has threads of its own.
+  options_.work_threads = 1;
+  options_.reduced_decode = false;  // full 16-megapixel decodes: the slow, accepted case
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("m");
+  cv::Mat big;
+  cv::resize(PlaceImage(30), big, {4000, 4000});
+  std::vector<uchar> out;
+  cv::imencode(".jpg", big, out, {cv::IMWRITE_JPEG_PROGRESSIVE, 1});
+  const std::string jpeg(out.begin(), out.end());
+  nlohmann::json frames = nlohmann::json::array();
+  std::string body;
+  for (int i = 0; i < 4; ++i) {
+    frames.push_back({{"type", "image"}, {"bytes", jpeg.size()}});
+    body += jpeg;
+  }
+  Raw sequence(port_);
+  const auto sent = Clock::now();
+  sequence.Send(Frame(MessageType::kQuerySequence, 1, nlohmann::json{{"map", "m"}, {"frames", frames}}.dump(), body));
+  // Wait until the server holds it (the stats reply counts requests in flight, less itself).
+  for (int i = 0; i < 500 && c.Stats().inflight < 1; ++i) std::this_thread::sleep_for(std::chrono::milliseconds(2));
+  ASSERT_GE(c.Stats().inflight, 1);
+  const auto asked = Clock::now();
+  EXPECT_EQ(c.MapInfo("m").places, 0);
+  const auto map_info = Clock::now() - asked;
+  auto r = sequence.Read(1);
+  const auto whole = Clock::now() - sent;
+  ASSERT_EQ(r.size(), 1u);
+  EXPECT_EQ(CodeOfFrame(r[0]), "ok");
+  // Before, map_info waited for the four decodes, most of the sequence's time; now it waits for
+  // none of them (a ratio of two times measured in the same run, not a time limit).
+  EXPECT_LT(map_info * 4, whole) << std::chrono::duration<double>(map_info).count() << " s for map_info, "
+                                 << std::chrono::duration<double>(whole).count() << " s for the sequence";
+}
