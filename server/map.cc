@@ -178,9 +178,12 @@ void Map::InsertLocked(storage::PlaceRow p) {
 
 Status Map::CheckUsable() const {
   if (compatible_) return Status::Ok();
+  // A map that keeps its images can be moved to the running model without re-driving it.
+  const std::string remedy = keep_images_ ? "serve it with that model, or move it to this one with `revisit map "
+                                            "redescribe " + name_ + "` (it keeps its images)"
+                                          : "serve it with that model or delete and re-upload it";
   return Status::Error(StatusCode::kWrongModel, "map '" + name_ + "' was made by another model (" +
-                                                    model_identity().substr(0, 12) +
-                                                    "…); serve it with that model or delete and re-upload it");
+                                                    model_identity().substr(0, 12) + "…); " + remedy);
 }
 
 Status Map::CheckDim(size_t size) const {

@@ -1277,7 +1277,11 @@ TEST_F(ServerTest, a_map_that_keeps_images_moves_to_a_new_model_without_re_uploa
   StartServer();
   Client c = Connect();
   const std::string probe = Jpeg(Revisit(PlaceImage(5), 5));
-  ExpectCode("model_mismatch", [&] { c.Query("kept", probe); });
+  // The error says how to fix it: re-describe a map that kept its images, re-upload one that did not.
+  std::string msg = ExpectCode("model_mismatch", [&] { c.Query("kept", probe); });
+  EXPECT_NE(msg.find("revisit map redescribe kept"), std::string::npos) << msg;
+  msg = ExpectCode("model_mismatch", [&] { c.Query("plain", probe); });
+  EXPECT_NE(msg.find("delete and re-upload"), std::string::npos) << msg;
   ExpectCode("bad_request", [&] { c.RedescribeMap("plain"); });  // its images are gone
   EXPECT_EQ(c.RedescribeMap("kept"), 12);
   std::string state;
