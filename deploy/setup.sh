@@ -12,7 +12,7 @@ PACKAGES=(
                                       # memory limits), libwebp reads WebP headers
   zlib1g-dev libpng-dev               # zlib: the decoder checks a PNG's image data length; tests write PNG
                                       # chunks (zlib) and interlaced PNGs (libpng)
-  libxnnpack-dev libpthreadpool-dev   # XNNPACK: the fast inference engine (about 3x OpenCV dnn)
+  libxnnpack-dev libpthreadpool-dev   # XNNPACK: the fast inference engine (about 4.6x OpenCV dnn as revisitd runs it, docs/benchmarks.md)
   libflann-dev liblz4-dev             # FLANN randomized k-d forest (its headers need lz4)
   libsqlite3-dev sqlite3              # SQLite: the embedded map database
   libpq-dev postgresql-15             # PostgreSQL: the shared map database for replicas (libpq; the
@@ -27,7 +27,7 @@ PACKAGES=(
   libonnx-dev libprotobuf-dev protobuf-compiler  # reading ONNX models for XNNPACK; trainer's ONNX export
   gnuplot-nox                         # evaluator plots
   clang libclang-rt-14-dev            # the libFuzzer target with ASan/UBSan (fuzz/run.sh)
-  python3-pytest python3-pip python3-setuptools python3-wheel  # the Python client's install and tests
+  python3-pytest python3-pip python3-venv python3-setuptools python3-wheel  # the Python client's install and tests
 )
 
 SUDO=""

@@ -114,6 +114,9 @@ set_tests_properties(revisitd_config_unknown_keys PROPERTIES TIMEOUT 120)
 # pytest against the real revisitd; skipped (77) without python3-pytest/pip/wheel.
 add_test(NAME python_client COMMAND ${PROJECT_SOURCE_DIR}/client/python/run_tests.sh ${CMAKE_BINARY_DIR})
 set_tests_properties(python_client PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 300)
+# The README's venv recipe for the Python client, run as written, offline (client/python/recipe_test.sh).
+add_test(NAME python_client_readme_recipe COMMAND ${PROJECT_SOURCE_DIR}/client/python/recipe_test.sh)
+set_tests_properties(python_client_readme_recipe PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 300)
 
 # A short libFuzzer run (ASan + UBSan) over the frame decoder, header parsing and image headers;
 # skipped (77) without clang. fuzz/run.sh SECONDS runs it for longer.

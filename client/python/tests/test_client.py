@@ -163,6 +163,7 @@ def test_tokens_are_sent_in_hello_and_rights_are_enforced(tmp_path):
 
 def test_metrics_and_health_over_http(tmp_path):
     import re
+    import time
     import urllib.error
     import urllib.request
 
@@ -195,6 +196,13 @@ def test_metrics_and_health_over_http(tmp_path):
         # The upload and one query: the query on an unknown map is refused before inference.
         assert samples["revisit_inference_images_total"] == 2
         assert samples["revisit_maps"] == 1
+        # Build and process figures, as Prometheus' own clients export them.
+        assert any(re.fullmatch(r'revisit_build_info\{version="\d+\.\d+\.\d+"\}', n) and v == 1
+                   for n, v in samples.items()), text
+        for name in ("process_resident_memory_bytes", "process_virtual_memory_bytes", "process_cpu_seconds_total",
+                     "process_open_fds", "process_max_fds", "process_start_time_seconds"):
+            assert samples[name] > 0, name
+        assert time.time() - 600 < samples["process_start_time_seconds"] <= time.time() + 1
         # Every family is declared before its samples.
         for name in samples:
             family = re.sub(r"(_bucket|_sum|_count)?(\{.*)?$", "", name)
