@@ -23,8 +23,10 @@ namespace errc = proto::errc;
 
 namespace {
 
-// A request with several images (a sequence) may decode this many times --max-image-pixels.
-constexpr int64_t kMaxRequestPixelsFactor = 4;
+// A request with several images (a sequence) may decode this many times --max-image-pixels: 32
+// frames of 1 megapixel, and about 2 s of decoding for the costliest accepted JPEGs (at 4, an
+// attacker's four 16-megapixel 55-scan JPEGs in one sequence cost 4.5 s).
+constexpr int64_t kMaxRequestPixelsFactor = 2;
 
 }  // namespace
 

@@ -813,7 +813,7 @@ TEST_F(Hardening, requests_that_decode_nothing_do_not_wait_behind_another_client
   const std::string jpeg(out.begin(), out.end());
   nlohmann::json frames = nlohmann::json::array();
   std::string body;
-  for (int i = 0; i < 4; ++i) {
+  for (int i = 0; i < 2; ++i) {  // 2 x 16 MP: the request limit (2 x --max-image-pixels)
     frames.push_back({{"type", "image"}, {"bytes", jpeg.size()}});
     body += jpeg;
   }
@@ -830,8 +830,31 @@ TEST_F(Hardening, requests_that_decode_nothing_do_not_wait_behind_another_client
   const auto whole = Clock::now() - sent;
   ASSERT_EQ(r.size(), 1u);
   EXPECT_EQ(CodeOfFrame(r[0]), "ok");
-  // Before, map_info waited for the four decodes, most of the sequence's time; now it waits for
+  // Before, map_info waited for the decodes, most of the sequence's time; now it waits for
   // none of them (a ratio of two times measured in the same run, not a time limit).
   EXPECT_LT(map_info * 4, whole) << std::chrono::duration<double>(map_info).count() << " s for map_info, "
                                  << std::chrono::duration<double>(whole).count() << " s for the sequence";
+}
+
+TEST_F(Hardening, a_sequence_over_the_request_pixel_limit_is_refused_before_any_frame_is_decoded) {
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("m");
+  // Three frames whose headers claim 16 megapixels each (and whose pixels are missing): the third
+  // passes 2 x --max-image-pixels. Were anything decoded first, frame 0 would fail to decode.
+  const std::string frame = "P5\n4000 4000\n255\n" + std::string(64, 'x');
+  nlohmann::json frames = nlohmann::json::array();
+  for (int i = 0; i < 3; ++i) frames.push_back({{"type", "image"}, {"bytes", frame.size()}});
+  std::string message;
+  try {
+    revisit::client::RawCall(c, uint8_t(MessageType::kQuerySequence), {{"map", "m"}, {"frames", frames}},
+                             frame + frame + frame);
+    ADD_FAILURE() << "answered";
+  } catch (const ClientError& e) {
+    EXPECT_EQ(e.code(), "bad_image");
+    message = e.what();
+  }
+  EXPECT_NE(message.find("frame 2: the request's images add up to more than 2 x --max-image-pixels"),
+            std::string::npos)
+      << message;
 }
