@@ -25,7 +25,7 @@ sources=("$root/fuzz/request_fuzzer.cc" "$root/proto/frame.cc" "$root/proto/mess
   "$root/inference/image_header.cc" "$root/inference/image_decoder.cc" "$root/common/status.cc")
 if [ ! -x "$bin" ] || [ -n "$(find "${sources[@]}" "$root/proto"/*.h "$root/inference"/image_*.h -newer "$bin" 2>/dev/null)" ]; then
   echo "fuzz: building $bin" >&2
-  clang++ "${flags[@]}" "${sources[@]}" $(pkg-config --cflags --libs libjpeg libwebp opencv4) -o "$bin"
+  clang++ "${flags[@]}" "${sources[@]}" $(pkg-config --cflags --libs libjpeg libwebp zlib opencv4) -o "$bin"
 fi
 if [ -z "$(ls -A "$work/corpus")" ]; then
   # Seeds: synthetic images and valid frames, made here (nothing is committed but the code).
