@@ -255,12 +255,17 @@ struct Client::Impl {
     return got;
   }
   // Fills `out` with the next n bytes of the stream: those already read first, then straight from it.
+  // `out` grows as the bytes arrive (1 MiB at a time), so that a length a server announced but
+  // does not send costs no memory.
   void ReadInto(std::string& out, size_t n) {
-    out.resize(n);
+    constexpr size_t kStep = 1u << 20;
     const size_t take = std::min(n, in.size() - in_pos);
-    std::memcpy(out.data(), in.data() + in_pos, take);
+    out.assign(in.data() + in_pos, take);
     in_pos += take;
-    for (size_t filled = take; filled < n;) filled += ReadSome(out.data() + filled, n - filled);
+    for (size_t filled = take; filled < n;) {
+      out.resize(std::min(n, filled + kStep));
+      while (filled < out.size()) filled += ReadSome(out.data() + filled, out.size() - filled);
+    }
   }
 
   // The next frame from the server. Its magic and version are checked byte by byte as they

@@ -1,4 +1,4 @@
-add_library(revisit_common sha256.cc image_files.cc csv.cc status.cc)
+add_library(revisit_common sha256.cc image_files.cc csv.cc status.cc edit_distance.cc)
 add_library(revisit::common ALIAS revisit_common)
 revisit_headers(revisit_common common)
 target_link_libraries(revisit_common PRIVATE OpenSSL::Crypto)

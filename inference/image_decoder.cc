@@ -19,6 +19,9 @@ namespace {
 
 Status Refuse(std::string message) { return Status::Error(StatusCode::kInvalidArgument, std::move(message)); }
 
+// " (NAME)" for a limit that has a name (DecodeLimits), else nothing.
+std::string NameOf(const std::string& name) { return name.empty() ? std::string() : " (" + name + ")"; }
+
 uint32_t Be16(const unsigned char* p) { return uint32_t(p[0]) << 8 | p[1]; }
 uint32_t Be32(const unsigned char* p) { return Be16(p) << 16 | Be16(p + 2); }
 uint32_t Le16(const unsigned char* p) { return uint32_t(p[0]) | uint32_t(p[1]) << 8; }
@@ -88,7 +91,7 @@ Status WalkJpeg(const unsigned char* d, size_t n, const DecodeLimits& limits, Jp
     if (m != 0xDA) continue;  // SOS: a scan's entropy-coded data follows
     if (++out->scans > limits.max_jpeg_scans)
       return Refuse("a JPEG of more than " + std::to_string(limits.max_jpeg_scans) +
-                    " scans (the decode limit; a progressive JPEG has about 10)");
+                    " scans (the decode limit; a progressive JPEG has about 10)" + NameOf(limits.max_jpeg_scans_name));
     while (i < n) {
       const void* ff = std::memchr(d + i, 0xFF, n - i);
       if (!ff) {
@@ -121,6 +124,7 @@ struct JpegContext {
   jpeg_progress_mgr progress;
   std::jmp_buf jump;
   int max_scans = 0;
+  bool scan_limit = false;  // the progress monitor stopped it
   int warnings = 0;
   char message[JMSG_LENGTH_MAX] = {0};
   cv::Mat pixels;  // what libjpeg writes: BGR, or CMYK for 4-component images
@@ -152,6 +156,7 @@ Status DecodeJpeg(const unsigned char* d, size_t n, const DecodeOptions& options
   ctx->progress.progress_monitor = [](j_common_ptr c) {
     auto* dinfo = reinterpret_cast<j_decompress_ptr>(c);
     if (dinfo->input_scan_number > ContextOf(c)->max_scans) {
+      ContextOf(c)->scan_limit = true;
       std::snprintf(ContextOf(c)->message, JMSG_LENGTH_MAX, "more than %d scans (the decode limit)",
                     ContextOf(c)->max_scans);
       std::longjmp(ContextOf(c)->jump, 1);
@@ -159,7 +164,8 @@ Status DecodeJpeg(const unsigned char* d, size_t n, const DecodeOptions& options
   };
   if (setjmp(ctx->jump)) {
     jpeg_destroy_decompress(&cinfo);
-    return Refuse(std::string("a JPEG that does not decode (") + ctx->message + ")");
+    return Refuse(std::string("a JPEG that does not decode (") + ctx->message + ")" +
+                  (ctx->scan_limit ? NameOf(options.limits.max_jpeg_scans_name) : std::string()));
   }
   jpeg_create_decompress(&cinfo);
   cinfo.mem->max_memory_to_use = static_cast<long>(options.limits.max_jpeg_memory_bytes);
@@ -358,7 +364,12 @@ size_t PnmEnd(const unsigned char* d, size_t n, const ImageHeader& header) {
 
 }  // namespace
 
-Status InspectEncodedImage(const char* data, size_t size, const DecodeLimits& limits, DecodedImage* out) {
+namespace {
+
+// The header and walk of InspectEncodedImage. With `layout`, a JPEG's; with `png_kept`, a PNG's
+// kept chunks (and its image data checked), for DecodeImage.
+Status Walk(const char* data, size_t size, const DecodeLimits& limits, DecodedImage* out, JpegLayout* layout,
+            std::vector<unsigned char>* png_kept) {
   out->encoded_size = 0;
   std::string why;
   if (!InspectImage(data, size, &out->header, &why)) return Refuse(why);
@@ -366,14 +377,15 @@ Status InspectEncodedImage(const char* data, size_t size, const DecodeLimits& li
   // Each side first, so that the product cannot overflow.
   if (h.width > limits.max_pixels || h.height > limits.max_pixels || h.width * h.height > limits.max_pixels)
     return Refuse("an image of " + std::to_string(h.width) + "x" + std::to_string(h.height) +
-                  " pixels; the limit is " + std::to_string(limits.max_pixels));
+                  " pixels; the limit is " + std::to_string(limits.max_pixels) + NameOf(limits.max_pixels_name));
   const auto* d = reinterpret_cast<const unsigned char*>(data);
   if (h.format == "jpeg") {
-    JpegLayout layout;
-    if (Status s = WalkJpeg(d, size, limits, &layout); !s.ok) return s;
-    out->encoded_size = layout.end;
+    JpegLayout own;
+    if (!layout) layout = &own;
+    if (Status s = WalkJpeg(d, size, limits, layout); !s.ok) return s;
+    out->encoded_size = layout->end;
   } else if (h.format == "png") {
-    if (Status s = WalkPng(d, size, limits, &out->encoded_size, nullptr); !s.ok) return s;
+    if (Status s = WalkPng(d, size, limits, &out->encoded_size, png_kept); !s.ok) return s;
   } else if (h.format == "webp") {
     WebPBitstreamFeatures features;
     if (WebPGetFeatures(d, size, &features) != VP8_STATUS_OK) return Refuse("a WebP whose header cannot be read");
@@ -388,25 +400,26 @@ Status InspectEncodedImage(const char* data, size_t size, const DecodeLimits& li
   return Status::Ok();
 }
 
+}  // namespace
+
+Status InspectEncodedImage(const char* data, size_t size, const DecodeLimits& limits, DecodedImage* out) {
+  return Walk(data, size, limits, out, nullptr, nullptr);
+}
+
 Status DecodeImage(const char* data, size_t size, const DecodeOptions& options, DecodedImage* out) {
-  if (Status s = InspectEncodedImage(data, size, options.limits, out); !s.ok) return s;
-  const auto* d = reinterpret_cast<const unsigned char*>(data);
+  JpegLayout layout;
+  std::vector<unsigned char> png_kept;
+  if (Status s = Walk(data, size, options.limits, out, &layout, &png_kept); !s.ok) return s;
   out->bgr.release();
   if (out->header.format == "jpeg") {
-    JpegLayout layout;
-    if (Status s = WalkJpeg(d, size, options.limits, &layout); !s.ok) return s;
-    if (Status s = DecodeJpeg(d, size, options, layout, &out->bgr); !s.ok) return s;
+    if (Status s = DecodeJpeg(reinterpret_cast<const unsigned char*>(data), size, options, layout, &out->bgr); !s.ok)
+      return s;
   } else {
-    std::vector<unsigned char> kept;
-    size_t end = 0;
-    if (out->header.format == "png") {
-      if (Status s = WalkPng(d, size, options.limits, &end, &kept); !s.ok) return s;
-    }
     try {
-      out->bgr = kept.empty()
-                     ? cv::imdecode(cv::Mat(1, static_cast<int>(out->encoded_size), CV_8U, const_cast<char*>(data)),
-                                    cv::IMREAD_COLOR)
-                     : cv::imdecode(kept, cv::IMREAD_COLOR);
+      out->bgr = out->header.format == "png"
+                     ? cv::imdecode(png_kept, cv::IMREAD_COLOR)
+                     : cv::imdecode(cv::Mat(1, static_cast<int>(out->encoded_size), CV_8U, const_cast<char*>(data)),
+                                    cv::IMREAD_COLOR);
     } catch (const cv::Exception&) {
       out->bgr.release();
     }

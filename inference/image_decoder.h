@@ -37,6 +37,9 @@ struct DecodeLimits {
   int max_jpeg_scans = 64;                       // SOS segments in a JPEG (progressive: ~10)
   int64_t max_jpeg_memory_bytes = 256ll << 20;   // libjpeg's working memory for one image
   int max_png_chunks = 100'000;                  // chunks in a PNG (IDAT included)
+  // Named after the figure in a refusal when set (e.g. the server's flags), so that the message
+  // says what sets the limit.
+  std::string max_pixels_name, max_jpeg_scans_name;
 };
 
 struct DecodeOptions {

@@ -11,27 +11,13 @@
 #include <spdlog/spdlog.h>
 #include <CLI/CLI.hpp>
 
+#include "common/edit_distance.h"
 #include "common/version.h"
 #include "inference/model_spec.h"
 #include "proto/address.h"
 #include "server/server.h"
 
 namespace {
-
-// Edit distance between a and b (insertions, deletions, substitutions and swaps of two
-// neighbours each cost 1), for "did you mean" suggestions.
-size_t EditDistance(const std::string& a, const std::string& b) {
-  std::vector<std::vector<size_t>> d(a.size() + 1, std::vector<size_t>(b.size() + 1));
-  for (size_t i = 0; i <= a.size(); ++i) d[i][0] = i;
-  for (size_t j = 0; j <= b.size(); ++j) d[0][j] = j;
-  for (size_t i = 1; i <= a.size(); ++i) {
-    for (size_t j = 1; j <= b.size(); ++j) {
-      d[i][j] = std::min({d[i - 1][j] + 1, d[i][j - 1] + 1, d[i - 1][j - 1] + (a[i - 1] == b[j - 1] ? 0 : 1)});
-      if (i > 1 && j > 1 && a[i - 1] == b[j - 2] && a[i - 2] == b[j - 1]) d[i][j] = std::min(d[i][j], d[i - 2][j - 2] + 1);
-    }
-  }
-  return d[a.size()][b.size()];
-}
 
 // CLI11 ignores config keys that name no option (its error mode would say only "INI was not
 // able to parse lisen"), so a typo in the config file silently left that option at its default.
@@ -61,7 +47,7 @@ bool CheckConfigKeys(CLI::App& app) {
     std::string best;
     size_t best_distance = SIZE_MAX;
     for (const std::string& name : names) {
-      size_t distance = EditDistance(item.name, name);
+      size_t distance = revisit::EditDistance(item.name, name);
       if (distance < best_distance) best_distance = distance, best = name;
     }
     std::string hint = "; revisitd --help lists the options (keys are their long names without dashes)";

@@ -531,11 +531,12 @@ void RequestHandler::DescribeImages(Call call, Body body, std::vector<Slice> sli
           return Fail(call, errc::kOverloaded, "inference queue is full; retry later");
         auto frame = [one](size_t i) { return one ? std::string() : "frame " + std::to_string(i) + ": "; };
         // Every header (and JPEG marker walk) first, cheap: a request over its limits costs no decoding.
+        const inference::DecodeLimits limits = DecodeOptionsForModel().limits;
         int64_t pixels = 0;
         for (size_t i = 0; i < slices.size(); ++i) {
           inference::DecodedImage inspected;
-          if (Status s = inference::InspectEncodedImage(body->data() + slices[i].offset, slices[i].size,
-                                                        DecodeOptionsForModel().limits, &inspected);
+          if (Status s = inference::InspectEncodedImage(body->data() + slices[i].offset, slices[i].size, limits,
+                                                        &inspected);
               !s.ok)
             return Fail(call, errc::kBadImage, frame(i) + ForClient(s).message);
           pixels += inspected.header.width * inspected.header.height;
@@ -595,6 +596,8 @@ inference::DecodeOptions RequestHandler::DecodeOptionsForModel() const {
   inference::DecodeOptions o;
   o.limits.max_pixels = options_.max_image_pixels;
   o.limits.max_jpeg_scans = options_.max_jpeg_scans;
+  o.limits.max_pixels_name = "--max-image-pixels";
+  o.limits.max_jpeg_scans_name = "--max-jpeg-scans";
   // A JPEG much larger than the network's input is decoded at 1/2, 1/4 or 1/8 scale by
   // libjpeg itself (DCT scaling), never below twice the input size: far cheaper than a full
   // decode, with the same Recall@1 (docs/benchmarks.md). Below 2x, Recall@1 dropped.
@@ -606,10 +609,7 @@ inference::DecodeOptions RequestHandler::DecodeOptionsForModel() const {
 }
 
 Status RequestHandler::ForClient(Status s) {
-  // The decoder does not know the server's flags: name them where they set the limit.
-  s.message = "body is " + s.message;
-  if (s.message.find("; the limit is ") != std::string::npos) s.message += " (--max-image-pixels)";
-  if (s.message.find(" scans (the decode limit") != std::string::npos) s.message += " (--max-jpeg-scans)";
+  s.message = "body is " + s.message;  // the decoder's refusals name the image ("an image of ...")
   return s;
 }
 

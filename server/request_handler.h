@@ -122,7 +122,7 @@ class RequestHandler {
   void DescribeImages(Call call, Body body, std::vector<Slice> slices, DescribedThen then);
   // The decoder's limits and scale for this server's model and flags.
   inference::DecodeOptions DecodeOptionsForModel() const;
-  // A decoder refusal as the client reads it: "body is ...", naming the flag that set a limit.
+  // A decoder refusal as the client reads it: "body is ..." (the limits carry the flags' names).
   static Status ForClient(Status s);
   // Decodes within the limits (at reduced scale where that is enough) and preprocesses into the
   // network's input; kInvalidArgument with the client's message otherwise.

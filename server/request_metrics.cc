@@ -36,6 +36,7 @@ ProcessFigures ReadProcessFigures() {
   const double ticks = double(sysconf(_SC_CLK_TCK)), page = double(sysconf(_SC_PAGESIZE));
   std::ifstream stat_file("/proc/self/stat");
   std::string stat((std::istreambuf_iterator<char>(stat_file)), std::istreambuf_iterator<char>());
+  stat_file.close();  // not counted among the open descriptors below
   // Fields after the command name (which may hold spaces and parentheses), from field 3 (state).
   const size_t close = stat.rfind(')');
   if (close != std::string::npos && ticks > 0) {
@@ -46,16 +47,20 @@ ProcessFigures ReadProcessFigures() {
       f.cpu_seconds = (std::stod(v[11]) + std::stod(v[12])) / ticks;
       f.virtual_bytes = std::stod(v[20]);
       f.resident_bytes = std::stod(v[21]) * page;
-      std::ifstream proc_stat("/proc/stat");
-      std::string key;
-      double boot_time = -1;
-      while (proc_stat >> key) {
-        if (key == "btime") {
-          proc_stat >> boot_time;
-          break;
+      // The boot time does not change: /proc/stat is read at the first scrape only.
+      static const double boot_time = [] {
+        std::ifstream proc_stat("/proc/stat");
+        std::string key;
+        double t = -1;
+        while (proc_stat >> key) {
+          if (key == "btime") {
+            proc_stat >> t;
+            break;
+          }
+          proc_stat.ignore(std::numeric_limits<std::streamsize>::max(), '\n');
         }
-        proc_stat.ignore(std::numeric_limits<std::streamsize>::max(), '\n');
-      }
+        return t;
+      }();
       if (boot_time >= 0) f.start_time_s = boot_time + std::stod(v[19]) / ticks;
     }
   }

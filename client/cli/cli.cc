@@ -13,6 +13,7 @@
 #include <openssl/rand.h>
 
 #include "common/csv.h"
+#include "common/edit_distance.h"
 #include "common/sha256.h"
 
 namespace revisit::cli {
@@ -86,32 +87,11 @@ std::string ImageFormatProblem(const std::string& head) {
   return "its first bytes are not those of an image revisitd accepts (JPEG, PNG, BMP, binary PPM/PGM or WebP)";
 }
 
-namespace {
-
-size_t EditDistance(const std::string& a, const std::string& b) {
-  std::vector<size_t> row(b.size() + 1);
-  for (size_t j = 0; j <= b.size(); ++j) row[j] = j;
-  for (size_t i = 1; i <= a.size(); ++i) {
-    size_t diag = row[0];
-    row[0] = i;
-    for (size_t j = 1; j <= b.size(); ++j) {
-      const size_t up = row[j];
-      row[j] = std::min({row[j] + 1, row[j - 1] + 1, diag + (a[i - 1] == b[j - 1] ? 0 : 1)});
-      // A swap of two neighbours (qurey, query) counts as one edit.
-      if (i > 1 && j > 1 && a[i - 1] == b[j - 2] && a[i - 2] == b[j - 1]) row[j] = std::min(row[j], diag);
-      diag = up;
-    }
-  }
-  return row[b.size()];
-}
-
-}  // namespace
-
 std::string DidYouMean(const std::string& word, const std::vector<std::string>& candidates) {
   const std::string* best = nullptr;
   size_t best_d = 0;
   for (const auto& c : candidates) {
-    const size_t d = EditDistance(word, c);
+    const size_t d = revisit::EditDistance(word, c);
     if (!best || d < best_d) best = &c, best_d = d;
   }
   const size_t letters = word.size() - std::min(word.size(), word.find_first_not_of('-'));

@@ -6,6 +6,7 @@
 
 #include "client/cli/cli.h"
 #include "common/image_files.h"
+#include "proto/frame.h"
 
 namespace revisit::cli {
 
@@ -13,7 +14,7 @@ namespace fs = std::filesystem;
 
 namespace {
 
-constexpr int64_t kFrameOverhead = 20;  // a frame's fixed header (proto/PROTOCOL.md "Frame layout")
+constexpr int64_t kFrameOverhead = static_cast<int64_t>(revisit::proto::kFrameHeaderSize);  // a frame's fixed header
 
 // At least the bytes of an upload's JSON header: its fields, the name and meta as JSON may
 // escape them (six bytes a character at most), and room for the rest.

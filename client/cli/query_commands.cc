@@ -5,6 +5,7 @@
 #include <sstream>
 
 #include "client/cli/cli.h"
+#include "proto/requests.h"
 
 namespace revisit::cli {
 
@@ -49,7 +50,7 @@ std::vector<float> ReadDescriptor(const std::string& path) {
 
 // The most frames a sequence query may carry on a server started with the default
 // --max-sequence (hello does not announce it).
-constexpr int kDefaultMaxSequence = 32;
+constexpr int kDefaultMaxSequence = revisit::proto::RequestLimits{}.max_sequence;  // revisitd's --max-sequence default
 
 class Query : public Command {
  public:

@@ -491,6 +491,7 @@ class Client:
                 delay = 0.005 * (1 << min(n - 1, 7)) * random.uniform(0.5, 1.0)
                 retry.append((time.monotonic() + delay, i))
                 continue
+            deadlines.pop(i, None)  # answered: its deadline is no longer needed
             answer(i, error, h, b)
 
     def _answer(self, sent_type: int, msg_type: int, request_id: int,
