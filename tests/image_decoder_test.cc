@@ -173,11 +173,14 @@ TEST(ImageDecoder, jpeg_working_memory_is_capped) {
 }
 
 TEST(ImageDecoder, png_text_chunks_are_skipped_not_inflated) {
-  // Issue 29: zTXt chunks that each inflate to ~8 MB (libpng's per-chunk default) are read
-  // into memory by libpng; 30 of them would be ~240 MB.
+  // Issue 29: zTXt and iTXt chunks that each inflate to 7.9 MB, just under libpng's per-chunk
+  // default of 8,000,000 bytes (above it libpng stops inflating, "truncated"). The issue measured
+  // them held in memory (+464 MB for 462 KB); through cv::imdecode on this machine's libpng the
+  // peak grew 8 MB, but all 60 are inflated: 2.8 s of CPU for this file (measured once, with a
+  // build running beside it). Skipped here, so the bound below holds either way.
   const cv::Mat img = PlaceImage(8)(cv::Rect(0, 0, 8, 8)).clone();
   const std::string png = Encode(".png", img);
-  const std::string zeros(8'000'000, '\0');
+  const std::string zeros(7'900'000, '\0');
   uLongf packed_size = compressBound(zeros.size());
   std::string packed(packed_size, '\0');
   ASSERT_EQ(compress2(reinterpret_cast<Bytef*>(packed.data()), &packed_size,
@@ -187,7 +190,8 @@ TEST(ImageDecoder, png_text_chunks_are_skipped_not_inflated) {
   std::string bomb = png.substr(0, 33);  // signature + IHDR
   for (int i = 0; i < 30; ++i) {
     bomb += PngChunk("zTXt", std::string("Comment\0\0", 9) + packed);
-    bomb += PngChunk("iTXt", std::string("Comment\0\x01\0\0\0", 13) + packed);
+    // keyword, NUL, compressed, method 0, empty language tag and translated keyword
+    bomb += PngChunk("iTXt", std::string("Comment\0\x01\0\0\0", 12) + packed);
   }
   bomb += png.substr(33);
   ASSERT_LT(bomb.size(), 1u << 20);
