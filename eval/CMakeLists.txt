@@ -3,8 +3,9 @@
 add_library(revisit_eval metrics.cc methods.cc report.cc setup.cc)
 add_library(revisit::eval ALIAS revisit_eval)
 revisit_headers(revisit_eval eval)
-target_link_libraries(revisit_eval PUBLIC revisit::inference revisit::dataset revisit::client Eigen3::Eigen fmt::fmt
-                      PRIVATE revisit::index OpenSSL::Crypto)
+# index: MethodResult carries index/confidence.h's features.
+target_link_libraries(revisit_eval PUBLIC revisit::inference revisit::dataset revisit::client revisit::index Eigen3::Eigen
+                      fmt::fmt PRIVATE OpenSSL::Crypto)
 
 add_executable(revisit-eval main.cc)
 target_link_libraries(revisit-eval PRIVATE revisit::eval CLI11::CLI11 spdlog::spdlog)

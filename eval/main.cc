@@ -33,6 +33,7 @@ int main(int argc, char** argv) {
   bool no_plots = false;
   std::string imagenet_size = "160x120";
   eval::SequenceSettings sequence;
+  std::vector<int> lengths;
   std::vector<double> velocity{sequence.min_velocity, sequence.max_velocity};
   app.add_option("--reference", reference, "reference traversal folder")->required()->check(CLI::ExistingDirectory);
   app.add_option("--query", query, "query traversal folder")->required()->check(CLI::ExistingDirectory);
@@ -52,10 +53,15 @@ int main(int argc, char** argv) {
   app.add_option("--server", server, "also score a running server's map: HOST:PORT (needs --map)");
   app.add_option("--map", map, "the server map holding the reference traversal");
   app.add_option("--map-traversal", map_traversal, "only count that map's places of this traversal");
-  app.add_option("--sequence", sequence.frames,
+  app.add_option("--sequence", lengths,
                  "also score every method on sequences of N query frames (query i with queries i-N+1..i, as "
-                 "`revisit query --sequence N` does), labelled METHOD+seqN")
+                 "`revisit query --sequence N` does), labelled METHOD+seqN (repeatable: several lengths)")
       ->check(CLI::Range(1, 1000));
+  app.add_option("--sequence-shortlist", sequence.shortlist,
+                 "with --sequence: nearest references per frame whose distances normalise a frame scored over "
+                 "both stages (as revisitd's --sequence-shortlist)")
+      ->default_val(50)
+      ->check(CLI::Range(2, 1000));
   app.add_option("--velocity", velocity, "with --sequence: MIN MAX reference frames per query frame")
       ->expected(2)
       ->capture_default_str();
@@ -99,10 +105,17 @@ int main(int argc, char** argv) {
     sequence.max_velocity = velocity[1];
     if (sequence.min_velocity < 0 || sequence.min_velocity > sequence.max_velocity)
       throw std::runtime_error("--velocity must be MIN MAX with 0 <= MIN <= MAX");
-    if (sequence.frames > 0) c.description["sequence"] = {{"frames", sequence.frames}, {"velocity", velocity}};
+    if (lengths.size() == 1) c.description["sequence"] = {{"frames", lengths[0]}, {"velocity", velocity}};
+    if (lengths.size() > 1) c.description["sequence"] = {{"frames", lengths}, {"velocity", velocity}};
+    // Every length as its own settings.
+    std::vector<eval::SequenceSettings> windows;
+    for (int n : lengths) {
+      windows.push_back(sequence);
+      windows.back().frames = n;
+    }
     if (!server.empty()) methods.push_back(eval::MakeServerMethod(server, map, map_traversal));
-    if (!server.empty() && sequence.frames > 0)
-      methods.push_back(eval::MakeServerMethod(server, map, map_traversal, sequence));
+    for (const auto& w : windows)
+      if (!server.empty()) methods.push_back(eval::MakeServerMethod(server, map, map_traversal, w));
     for (size_t i = 0; i < methods.size(); ++i)
       for (size_t j = 0; j < i; ++j)
         if (methods[i]->label() == methods[j]->label())
@@ -114,10 +127,12 @@ int main(int argc, char** argv) {
                    c.query.files.size());
       results.push_back(m->Run(c.reference, c.query, run));
       // Matrix methods are also scored as sequences; the server's sequence queries are a method of their own.
-      if (sequence.frames > 0 && !results.back().distances.empty())
-        results.push_back(
-            eval::SequenceResult(results.back(), c.reference.files.size(), c.query.files.size(), sequence, run.keep));
-      else if (sequence.frames > 0 && m->spec().rfind("server ", 0) != 0)
+      if (!windows.empty() && (!results.back().distances.empty() || results.back().two_stages)) {
+        const eval::MethodResult single = results.back();
+        for (const auto& w : windows)
+          results.push_back(
+              eval::SequenceResult(single, c.reference.files.size(), c.query.files.size(), w, run.keep));
+      } else if (!windows.empty() && m->spec().rfind("server ", 0) != 0)
         spdlog::warn("{}: ranked elsewhere, without a distance matrix: not scored as sequences", m->label());
     }
     for (const auto& spec : reranks) {
@@ -135,6 +150,9 @@ int main(int argc, char** argv) {
       };
       results.push_back(eval::FusedResult(label, find(base), find(second), c.reference.files.size(),
                                           c.query.files.size(), shortlist, weight, run.keep));
+      const eval::MethodResult fused = results.back();
+      for (const auto& w : windows)
+        results.push_back(eval::SequenceResult(fused, c.reference.files.size(), c.query.files.size(), w, run.keep));
     }
     // Figures as the report's table shows them (3 decimals; ms to 2); metrics.json keeps them in full.
     auto fig = [](const nlohmann::json& v, int decimals) {

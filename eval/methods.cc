@@ -19,6 +19,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "client/revisit_client.h"
+#include "index/confidence.h"
 #include "index/rerank.h"
 #include "index/sequence.h"
 #include "inference/describer.h"
@@ -38,6 +39,55 @@ double MsSince(Clock::time_point t0) { return std::chrono::duration<double, std:
 std::string BaseName(const std::string& path) { return fs::path(path).filename().string(); }
 
 int Threads(const RunOptions& o) { return o.threads > 0 ? o.threads : cv::getNumberOfCPUs(); }
+
+// index/confidence.h's features of a ranking of one traversal's references (seq = index).
+index::ConfidenceFeatures FeaturesOf(const std::vector<float>& scores, const std::vector<int>& refs) {
+  return index::ConfidenceOf(scores, std::vector<int64_t>(refs.begin(), refs.end()),
+                             std::vector<bool>(refs.size(), true));
+}
+
+std::vector<float> Dequantised(const index::QuantizedVector& q) {
+  std::vector<float> v(q.code.size());
+  for (size_t i = 0; i < v.size(); ++i) v[i] = static_cast<float>(q.code[i]) * q.scale;
+  return v;
+}
+
+// One query's column of a num_references x num_queries matrix.
+std::vector<float> Column(const std::vector<float>& m, size_t num_references, size_t num_queries, size_t q) {
+  std::vector<float> col(num_references);
+  for (size_t ref = 0; ref < num_references; ++ref) col[ref] = m[ref * num_queries + q];
+  return col;
+}
+
+// A frame's z-scores over every reference as revisitd aligns them (Map::QuerySequence): single
+// stage, z-scored over all; two stages, both z-scored over the frame's `shortlist` nearest by
+// the first (ties: smaller index) and fused.
+std::vector<float> FrameZ(const std::vector<float>& first, const std::vector<float>* second, float weight,
+                          int shortlist) {
+  std::vector<float> z(first.size());
+  if (!second || first.size() < 2) {
+    float mean = 0, deviation = 1;
+    index::MeanDeviation(first, &mean, &deviation);
+    for (size_t i = 0; i < first.size(); ++i) z[i] = (first[i] - mean) / deviation;
+    return z;
+  }
+  std::vector<size_t> order(first.size());
+  for (size_t i = 0; i < order.size(); ++i) order[i] = i;
+  const size_t n = std::min(order.size(), static_cast<size_t>(std::max(shortlist, 1)));
+  std::partial_sort(order.begin(), order.begin() + static_cast<std::ptrdiff_t>(n), order.end(),
+                    [&](size_t a, size_t b) { return first[a] < first[b] || (first[a] == first[b] && a < b); });
+  std::vector<float> d1, d2;
+  for (size_t i = 0; i < n; ++i) {
+    d1.push_back(first[order[i]]);
+    d2.push_back((*second)[order[i]]);
+  }
+  float m1 = 0, s1 = 1, m2 = 0, s2 = 1;
+  index::MeanDeviation(d1, &m1, &s1);
+  index::MeanDeviation(d2, &m2, &s2);
+  for (size_t i = 0; i < first.size(); ++i)
+    z[i] = (1 - weight) * (first[i] - m1) / s1 + weight * ((*second)[i] - m2) / s2;
+  return z;
+}
 
 // Calls `each` with every non-blank line of a JSON-lines file, parsed; an error names the file
 // and line.
@@ -382,6 +432,7 @@ class ReRankedMethod : public Method {
     const size_t shortlist = static_cast<size_t>(std::max(rr.shortlist, 1));
     const auto first = RankFromMatrix(distances, nr, nq, std::max(options.keep, shortlist));
     r.rankings.assign(nq, {});
+    const auto calibration = Calibration(rr.confidence_single, rr.shortlist, rr.weight);
     for (size_t q = 0; q < nq; ++q) {
       const size_t n = std::min(first[q].size(), shortlist);
       std::vector<float> d1(n), d2(n);
@@ -395,16 +446,49 @@ class ReRankedMethod : public Method {
         r.rankings[q].push_back({first[q][ranked.order[i]].ref, ranked.scores[ranked.order[i]]});
       for (size_t i = n; i < first[q].size() && r.rankings[q].size() < options.keep; ++i)
         r.rankings[q].push_back(first[q][i]);
+      if (ranked.reranked) {
+        // As revisitd: from the whole re-ranked shortlist.
+        std::vector<float> scores;
+        std::vector<int> refs;
+        for (size_t i : ranked.order) {
+          scores.push_back(ranked.scores[i]);
+          refs.push_back(first[q][i].ref);
+        }
+        r.confidence_features.push_back(FeaturesOf(scores, refs));
+      } else {
+        r.confidence_features.push_back({NAN, NAN});
+      }
+      if (calibration) r.confidence.push_back(calibration->Probability(r.confidence_features.back()));
     }
     r.ms_per_query = MsSince(t0) / static_cast<double>(nq);
     r.note = fmt::format(
         "re-ranked as revisitd does: exhaustive {}-d shortlist of {}, second stage {} ({} values, int8), "
         "weight {}; times include the second stage",
         r.descriptor_dim, shortlist, rr.layer, rr.dim, rr.weight);
+    // For sequences: both stages over every reference, each query's vector quantised as a frame's.
+    MethodResult::TwoStages two;
+    two.first = distances;
+    two.second.resize(nr * nq);
+    for (size_t q = 0; q < nq; ++q) {
+      const std::vector<float> frame = Dequantised(
+          index::Quantize(&query_second[q * static_cast<size_t>(rr.dim)], static_cast<size_t>(rr.dim)));
+      for (size_t ref = 0; ref < nr; ++ref) two.second[ref * nq + q] = index::Distance(frame.data(), stored[ref]);
+    }
+    two.weight = rr.weight;
+    two.sequence_confidence = Calibration(rr.confidence_sequence, 0, rr.weight);
+    r.two_stages = std::move(two);
     return r;
   }
 
  private:
+  // The sidecar's calibration where it was fitted with these settings (shortlist 0: any).
+  static std::optional<index::ConfidenceModel> Calibration(const std::optional<inference::ConfidenceSpec>& c,
+                                                           int shortlist, float weight) {
+    if (!c || (shortlist > 0 && c->shortlist != shortlist) || std::abs(c->weight - weight) > 1e-6f)
+      return std::nullopt;
+    return index::ConfidenceModel{c->bias, c->w_best, c->w_margin, c->accept};
+  }
+
   void Describe(const std::vector<std::string>& files, int batch, std::vector<float>* out, std::vector<float>* second) {
     const size_t per = d_->spec().InputFloats();
     for (size_t i = 0; i < files.size(); i += static_cast<size_t>(batch)) {
@@ -613,35 +697,50 @@ MethodResult FusedResult(const std::string& label, const MethodResult& base, con
     for (size_t i = 0; i < n && r.rankings[q].size() < keep; ++i)
       r.rankings[q].push_back({order[q][ranked.order[i]].ref, ranked.scores[ranked.order[i]]});
     for (size_t i = n; i < order[q].size() && r.rankings[q].size() < keep; ++i) r.rankings[q].push_back(order[q][i]);
+    std::vector<float> scores;
+    std::vector<int> refs;
+    for (size_t i = 0; ranked.reranked && i < n; ++i) {
+      scores.push_back(ranked.scores[ranked.order[i]]);
+      refs.push_back(order[q][ranked.order[i]].ref);
+    }
+    r.confidence_features.push_back(ranked.reranked ? FeaturesOf(scores, refs) : index::ConfidenceFeatures{NAN, NAN});
   }
+  // Sequences over both stages (the second's query vectors as the method gave them, unquantised).
+  r.two_stages = MethodResult::TwoStages{base.distances, second.distances, weight, std::nullopt};
   return r;
 }
 
 MethodResult SequenceResult(const MethodResult& single, size_t num_references, size_t num_queries,
                             const SequenceSettings& sequence, size_t keep) {
-  if (single.distances.size() != num_references * num_queries)
+  const MethodResult::TwoStages* two = single.two_stages ? &*single.two_stages : nullptr;
+  const std::vector<float>& first = two ? two->first : single.distances;
+  if (first.size() != num_references * num_queries || (two && two->second.size() != first.size()))
     throw std::runtime_error("method '" + single.label + "' has no distance matrix to score sequences on");
   MethodResult r = single;
   r.label = single.label + "+seq" + std::to_string(sequence.frames);
   r.spec = single.spec + " (sequence " + std::to_string(sequence.frames) + ")";
   r.distances.clear();
+  r.two_stages.reset();
+  r.confidence_features.clear();
+  r.confidence.clear();
   r.rankings.assign(num_queries, {});
   const int slots = static_cast<int>(num_references);
   // Each query's z-scored column, computed once.
-  std::vector<float> z(num_queries * num_references);
+  std::vector<float> z;
+  z.reserve(num_queries * num_references);
   for (size_t q = 0; q < num_queries; ++q) {
-    std::vector<float> col(num_references);
-    for (size_t ref = 0; ref < num_references; ++ref) col[ref] = single.distances[ref * num_queries + q];
-    float mean = 0, deviation = 1;
-    index::MeanDeviation(col, &mean, &deviation);
-    for (size_t ref = 0; ref < num_references; ++ref) z[q * num_references + ref] = (col[ref] - mean) / deviation;
+    const std::vector<float> col = Column(first, num_references, num_queries, q);
+    std::vector<float> other;
+    if (two) other = Column(two->second, num_references, num_queries, q);
+    const std::vector<float> zq = FrameZ(col, two ? &other : nullptr, two ? two->weight : 0, sequence.shortlist);
+    z.insert(z.end(), zq.begin(), zq.end());
   }
   auto t0 = Clock::now();
   std::vector<index::SequenceMatch> matches;
   for (size_t q = 0; q < num_queries; ++q) {
-    const size_t first = q + 1 >= static_cast<size_t>(sequence.frames) ? q + 1 - sequence.frames : 0;
-    const int frames = static_cast<int>(q - first + 1);
-    const std::vector<float> window(z.begin() + first * num_references, z.begin() + (q + 1) * num_references);
+    const size_t from = q + 1 >= static_cast<size_t>(sequence.frames) ? q + 1 - sequence.frames : 0;
+    const int frames = static_cast<int>(q - from + 1);
+    const std::vector<float> window(z.begin() + from * num_references, z.begin() + (q + 1) * num_references);
     matches.clear();
     index::ScoreSequenceEnds(window, frames, slots, 0, slots,
                              index::VelocityGrid(frames, sequence.min_velocity, sequence.max_velocity), &matches);
@@ -650,13 +749,28 @@ MethodResult SequenceResult(const MethodResult& single, size_t num_references, s
     });
     for (size_t i = 0; i < matches.size() && i < keep; ++i)
       r.rankings[q].push_back({matches[i].end_slot, matches[i].score});
+    if (two) {
+      // As revisitd: from every end scored.
+      std::vector<float> scores;
+      std::vector<int> refs;
+      for (const auto& m : matches) {
+        scores.push_back(m.score);
+        refs.push_back(m.end_slot);
+      }
+      r.confidence_features.push_back(FeaturesOf(scores, refs));
+      if (two->sequence_confidence)
+        r.confidence.push_back(two->sequence_confidence->Probability(r.confidence_features.back()));
+    }
   }
   const double ms = MsSince(t0) / std::max<size_t>(1, num_queries);
   r.ms_per_query = single.ms_per_query >= 0 ? single.ms_per_query + ms : ms;
   r.note = (single.note.empty() ? "" : single.note + "; ") + "scored as sequences of " +
            std::to_string(sequence.frames) + " frames (velocity " +
-           fmt::format("{}-{}", sequence.min_velocity, sequence.max_velocity) +
-           ") on its distance matrix; distances are sequence scores (mean z-scored distance along the best path)";
+           fmt::format("{}-{}", sequence.min_velocity, sequence.max_velocity) + ") on " +
+           (two ? fmt::format("both stages (z-scored over each frame's {} nearest, weight {})", sequence.shortlist,
+                              two->weight)
+                : std::string("its distance matrix")) +
+           "; distances are sequence scores (mean z-scored distance along the best path)";
   return r;
 }
 

@@ -19,12 +19,14 @@
 
 #include <cstdint>
 #include <memory>
+#include <optional>
 #include <string>
 #include <vector>
 
 #include <opencv2/core.hpp>
 
 #include "eval/metrics.h"
+#include "index/confidence.h"
 #include "inference/describer.h"
 
 namespace revisit::eval {
@@ -53,6 +55,22 @@ struct MethodResult {
   int threads = 0;
   double ms_per_query = -1;  // search: exhaustive distances + ranking (server: round trip)
   std::string note;          // how the numbers were obtained, for the report
+  // Per query, for methods that rank by a fused score (reranked, and their sequences): the
+  // features of index/confidence.h of the query's ranking (empty for other methods) and, when
+  // the model's sidecar has a confidence block for the kind, the calibrated probability that the
+  // best candidate is a true revisit (empty otherwise).
+  std::vector<index::ConfidenceFeatures> confidence_features;
+  std::vector<float> confidence;
+
+  // A re-ranking method's two stages, for scoring sequences over both as revisitd does.
+  struct TwoStages {
+    // num_references x num_queries; `second` with each query's vector quantised as revisitd
+    // quantises a sequence frame's.
+    std::vector<float> first, second;
+    float weight = 1;
+    std::optional<index::ConfidenceModel> sequence_confidence;  // the sidecar's calibration, if any
+  };
+  std::optional<TwoStages> two_stages;
 };
 
 class Method {
@@ -73,6 +91,7 @@ std::unique_ptr<Method> MakeMethod(const std::string& spec, const RunOptions& op
 struct SequenceSettings {
   int frames = 0;                                 // window length; 0 = single images
   double min_velocity = 0.5, max_velocity = 2.0;  // places (reference frames) per query frame
+  int shortlist = 50;                             // per frame, as revisitd's --sequence-shortlist
 };
 
 // A running server's map; candidates map back to reference images by file name (and by
@@ -84,17 +103,20 @@ std::unique_ptr<Method> MakeServerMethod(const std::string& address, const std::
 
 // The same method scored on sequences: query i is the window of queries i-frames+1 .. i (fewer
 // for the first), aligned along the references' file order as the server does
-// (index/sequence.h): each frame's distances z-scored over all references, every reference
-// scored as the window's end by its best path over the velocity range. Candidates' distances
-// are the sequence scores (lower is better). Needs the method's distance matrix; labelled
-// LABEL+seqN.
+// (index/sequence.h), every reference scored as the window's end by its best path over the
+// velocity range. Each frame's distances are z-scored over all references (revisitd: a sample
+// of up to 4096 places), or, for a method with two stages, both distances z-scored over the
+// frame's `shortlist` nearest references by the first and fused with the method's weight, as
+// revisitd scores a frame with its second stage. Candidates' distances are the sequence scores
+// (lower is better). Needs the method's distance matrix (or its two stages); labelled LABEL+seqN.
 MethodResult SequenceResult(const MethodResult& single, size_t num_references, size_t num_queries,
                             const SequenceSettings& sequence, size_t keep);
 
 // `base` re-ranked by `second` (both with distance matrices over the same images), as the server
 // re-ranks (index/rerank.h): each query's `shortlist` nearest references by `base` re-ordered by
 // the fused score with `weight`; the references after the shortlist keep base's order. Candidates'
-// distances are the fused scores inside the shortlist. Labelled `label`.
+// distances are the fused scores inside the shortlist. Labelled `label`. It keeps both matrices
+// as its two stages, so that its sequences (SequenceResult) are scored over both.
 MethodResult FusedResult(const std::string& label, const MethodResult& base, const MethodResult& second,
                          size_t num_references, size_t num_queries, int shortlist, float weight, size_t keep);
 

@@ -19,6 +19,29 @@ T Field(const nlohmann::json& j, const char* key, T fallback) {
     throw std::runtime_error(std::string("model sidecar: field '") + key + "' has the wrong type");
   }
 }
+
+ConfidenceSpec ParseConfidence(const nlohmann::json& c, const std::string& where) {
+  if (!c.is_object() || !c.contains("weights") || !c.at("weights").is_object())
+    throw std::runtime_error("model sidecar: " + where + " must be an object with weights {best, margin}");
+  const nlohmann::json& w = c.at("weights");
+  if (!w.contains("best") || !w.contains("margin") || !c.contains("bias"))
+    throw std::runtime_error("model sidecar: " + where + " needs bias and weights.best, weights.margin");
+  ConfidenceSpec out;
+  out.bias = Field<float>(c, "bias", 0);
+  out.w_best = Field<float>(w, "best", 0);
+  out.w_margin = Field<float>(w, "margin", 0);
+  out.accept = Field<float>(c, "accept", 1);
+  out.shortlist = Field<int>(c, "shortlist", 0);
+  out.weight = Field<float>(c, "weight", 0);
+  if (!std::isfinite(out.bias) || !std::isfinite(out.w_best) || !std::isfinite(out.w_margin))
+    throw std::runtime_error("model sidecar: " + where + ": coefficients must be finite");
+  if (!(out.accept >= 0 && out.accept <= 1))
+    throw std::runtime_error("model sidecar: " + where + ".accept must be a probability 0..1");
+  if (out.shortlist < 1 || !(out.weight >= 0 && out.weight <= 1))
+    throw std::runtime_error("model sidecar: " + where + " must name the shortlist (>= 1) and weight (0..1) it was fitted with");
+  return out;
+}
+
 }  // namespace
 
 ModelSpec ModelSpec::FromJson(const nlohmann::json& j) {
@@ -60,7 +83,15 @@ ModelSpec ModelSpec::FromJson(const nlohmann::json& j) {
       throw std::runtime_error("model sidecar: rerank.shortlist must be 1..1000");
     if (!(rr.weight >= 0 && rr.weight <= 1)) throw std::runtime_error("model sidecar: rerank.weight must be 0..1");
     if (storage != "int8") throw std::runtime_error("model sidecar: rerank.storage must be \"int8\"");
+    if (j.contains("confidence")) {
+      const nlohmann::json& c = j.at("confidence");
+      if (!c.is_object()) throw std::runtime_error("model sidecar: confidence must be an object");
+      if (c.contains("single")) rr.confidence_single = ParseConfidence(c.at("single"), "confidence.single");
+      if (c.contains("sequence")) rr.confidence_sequence = ParseConfidence(c.at("sequence"), "confidence.sequence");
+    }
     s.rerank = rr;
+  } else if (j.contains("confidence")) {
+    throw std::runtime_error("model sidecar: confidence needs a rerank block (it calibrates the fused scores)");
   }
   s.extra = j;
   return s;

@@ -17,11 +17,25 @@ namespace revisit::inference {
 // is kept for each place, and how the shortlist is re-ordered with it. Sidecar block "rerank"
 // (not part of the model identity: a map made without it keeps its descriptors and answers
 // single-stage).
+//
+// Sidecar block "confidence" (needs "rerank"): the calibration of the fused scores
+// (index/confidence.h), {"single": C, "sequence": C}, each C = {"bias": float, "weights":
+// {"best": float, "margin": float}, "accept": probability 0..1, "shortlist": int, "weight":
+// float} plus notes; shortlist and weight are the settings it was fitted with (a server run with
+// others gives no confidence).
+struct ConfidenceSpec {
+  float bias = 0, w_best = 0, w_margin = 0;
+  float accept = 1;    // the probability from which an answer is accepted
+  int shortlist = 0;   // the (sequence) shortlist it was fitted with
+  float weight = 0;    // the fusion weight it was fitted with
+};
+
 struct RerankSpec {
   std::string layer;    // the tensor's layer name, as output.layer names one (e.g. "onnx_node!t126")
   int dim = 0;          // floats it has per image (flattened, then L2-normalised)
   int shortlist = 50;   // first-stage candidates re-ordered per query
   float weight = 0.7f;  // share of the second stage's z-score in the fused score, 0..1
+  std::optional<ConfidenceSpec> confidence_single, confidence_sequence;
 };
 
 struct ModelSpec {

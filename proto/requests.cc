@@ -195,7 +195,7 @@ bool ParseQuerySequence(const nlohmann::json& h, const std::string& body, const 
   nlohmann::json frames;
   if (!Required(h, "map", &out->map, error) || !Optional(h, "k", &out->k, error) ||
       !ParseFilters(h, &out->filters, error) || !Optional(h, "velocity", &velocity, error) ||
-      !Required(h, "frames", &frames, error))
+      !Required(h, "frames", &frames, error) || !Optional(h, "second_stage", &out->second_stage, error))
     return false;
   if (!CheckK(out->k, limits, error)) return false;
   if (velocity.size() != 2 || velocity[0] < 0 || velocity[0] > velocity[1] || velocity[1] > kMaxVelocity)
@@ -219,17 +219,29 @@ bool ParseQuerySequence(const nlohmann::json& h, const std::string& body, const 
       error->message = where + error->message;
       return false;
     }
-    if (type != "image" && type != "descriptor")
-      return BadRequest(error, where + "type must be \"image\" or \"descriptor\"");
+    if (type != "image" && type != "descriptor" && type != "described")
+      return BadRequest(error, where + "type must be \"image\", \"descriptor\" or \"described\"");
     if (bytes < 0 || static_cast<uint64_t>(bytes) > body.size() - offset)
       return BadRequest(error, where + "'bytes' runs past the body (" + std::to_string(body.size()) + " bytes)");
+    // A described frame: its descriptor, then its second stage's `second_stage_bytes`.
+    int64_t second = 0;
+    if (type == "described") {
+      if (!Required(f, "second_stage_bytes", &second, error)) {
+        error->message = where + error->message;
+        return false;
+      }
+      if (second <= 0 || second >= bytes)
+        return BadRequest(error, where + "'second_stage_bytes' must be 1 .. bytes - 1");
+    }
     SequenceFrame frame;
     frame.image = type == "image";
     frame.offset = offset;
     frame.size = static_cast<size_t>(bytes);
     offset += frame.size;
-    if (!frame.image && !ParseDescriptor(body.substr(frame.offset, frame.size), where, false, &frame.descriptor, error))
+    const size_t own = frame.size - static_cast<size_t>(second);
+    if (!frame.image && !ParseDescriptor(body.substr(frame.offset, own), where, false, &frame.descriptor, error))
       return false;
+    if (second > 0) frame.second_stage = body.substr(frame.offset + own, static_cast<size_t>(second));
     out->frames.push_back(std::move(frame));
   }
   if (offset != body.size())

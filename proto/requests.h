@@ -84,6 +84,9 @@ struct SequenceFrame {
   bool image = true;
   size_t offset = 0, size = 0;    // its bytes in the body
   std::vector<float> descriptor;  // !image: decoded, non-empty and finite
+  // A "described" frame's second stage, as a reply returned it (index/rerank.h's stored form);
+  // the server checks it against its model. Empty for other frames.
+  std::string second_stage;
 };
 
 struct QuerySequenceRequest {
@@ -92,6 +95,7 @@ struct QuerySequenceRequest {
   PlaceFilters filters;
   double min_velocity = 0.5, max_velocity = 2.0;  // places per frame, 0 <= min <= max <= kMaxVelocity
   std::vector<SequenceFrame> frames;              // 1 .. max_sequence, oldest first, covering the body
+  bool second_stage = false;  // the reply returns each frame with its second stage ("described")
 };
 
 // unsupported_protocol when the client speaks another protocol than kVersion.

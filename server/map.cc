@@ -251,6 +251,53 @@ Status Map::CheckUnhashed(const storage::PlaceRow& place, const storage::PlaceRo
   return Status::Ok();
 }
 
+namespace {
+
+// How one frame's distances become the z-scores a sequence is aligned on. A frame with its
+// second stage (and a shortlist whose places all have one) is scored as a re-ranked query scores
+// its shortlist: both distances z-scored over the frame's shortlist, fused with the model's
+// weight (index/rerank.h). Any other frame: its 128-d distance z-scored against a sample of the
+// map's places.
+struct FrameScale {
+  bool fused = false;
+  float mean1 = 0, deviation1 = 1, mean2 = 0, deviation2 = 1;
+  std::vector<float> second;  // the frame's second stage, dequantised (fused only)
+
+  float Z(float d1) const { return (d1 - mean1) / deviation1; }
+  float Z(float d1, float d2, float weight) const {
+    return (1 - weight) * (d1 - mean1) / deviation1 + weight * (d2 - mean2) / deviation2;
+  }
+};
+
+std::vector<float> Dequantised(const index::QuantizedVector& q) {
+  std::vector<float> v(q.code.size());
+  for (size_t i = 0; i < v.size(); ++i) v[i] = static_cast<float>(q.code[i]) * q.scale;
+  return v;
+}
+
+// index/confidence.h's features of a ranked list: scores best first, each with its place.
+index::ConfidenceFeatures FeaturesOf(const std::vector<float>& scores, const std::vector<const storage::PlaceRow*>& p) {
+  std::vector<int64_t> seqs;
+  std::vector<bool> same;
+  for (const auto* place : p) {
+    seqs.push_back(place->seq);
+    same.push_back(place->traversal == p.front()->traversal);
+  }
+  return index::ConfidenceOf(scores, seqs, same);
+}
+
+index::ConfidenceFeatures SequenceConfidenceFeatures(const std::vector<SequenceCandidate>& ranked) {
+  std::vector<float> scores;
+  std::vector<const storage::PlaceRow*> places;
+  for (const auto& c : ranked) {
+    scores.push_back(c.score);
+    places.push_back(&c.place);
+  }
+  return FeaturesOf(scores, places);
+}
+
+}  // namespace
+
 std::function<bool(int64_t)> Map::PlaceFilter(const PlaceFilters& spec) const {
   const auto& exclude = spec.exclude_traversals;
   const auto& only = spec.traversals;
@@ -281,7 +328,7 @@ std::function<bool(int64_t)> Map::PlaceFilter(const PlaceFilters& spec) const {
 }
 
 Status Map::Query(const std::vector<float>& descriptor, const QuerySpec& spec, std::vector<Candidate>* out,
-                  const std::vector<float>* rerank, bool* reranked) const {
+                  const std::vector<float>* rerank, bool* reranked, std::optional<Confidence>* confidence) const {
   if (reranked) *reranked = false;
   Status s = CheckUsable();
   if (s.ok) s = CheckDim(descriptor.size());
@@ -320,18 +367,34 @@ Status Map::Query(const std::vector<float>& descriptor, const QuerySpec& spec, s
     out->push_back({places_.at(nn[i].id), nn[i].distance, ranked.scores[i]});
   }
   if (reranked) *reranked = ranked.reranked;
+  // Calibrated on re-ranked answers of the server's shortlist (not a longer one: its z-scores
+  // differ), from the whole re-ranked list.
+  if (confidence) {
+    confidence->reset();
+    if (ranked.reranked && ctx_->rerank.confidence_single && wanted == settings.shortlist) {
+      std::vector<float> scores;
+      std::vector<const storage::PlaceRow*> ps;
+      for (size_t i : ranked.order) {
+        scores.push_back(ranked.scores[i]);
+        ps.push_back(&places_.at(nn[i].id));
+      }
+      const float p = ctx_->rerank.confidence_single->Probability(FeaturesOf(scores, ps));
+      *confidence = Confidence{p, p >= ctx_->rerank.confidence_single->accept};
+    }
+  }
   return Status::Ok();
 }
 
-Status Map::QuerySequence(const std::vector<std::vector<float>>& frames, const SequenceSpec& spec,
-                          std::vector<SequenceCandidate>* out) const {
+Status Map::QuerySequence(const std::vector<SequenceFrame>& frames, const SequenceSpec& spec,
+                          SequenceAnswer* answer) const {
   Status s = CheckUsable();
   if (!s.ok) return s;
   for (const auto& f : frames) {
-    s = CheckDim(f.size());
+    s = CheckDim(f.descriptor.size());
     if (!s.ok) return s;
   }
-  out->clear();
+  *answer = SequenceAnswer{};
+  std::vector<SequenceCandidate>* out = &answer->candidates;
   const int n = static_cast<int>(frames.size());
   if (n == 0) return Status::Ok();
   std::shared_lock<std::shared_mutex> ml(mu_);
@@ -340,20 +403,46 @@ Status Map::QuerySequence(const std::vector<std::vector<float>>& frames, const S
   // Slots between a frame's place and the window's end at the fastest velocity, plus one for
   // a deleted place next to the path.
   const int64_t reach = static_cast<int64_t>(std::ceil(spec.max_velocity * (n - 1))) + 1;
+  const RerankSettings& rr = ctx_->rerank;
+  const bool two_stages = rr.dim > 0 && rr.serve && !rerank_.empty();
+  const float weight = rr.weight;
 
-  // Each frame is normalised against its distances to a sample of the map's places.
-  std::vector<float> mean(n), deviation(n);
-  for (int f = 0; f < n; ++f)
-    index::MeanDeviation(index_->SampleDistances(frames[f].data(), kNormalisationSample), &mean[f], &deviation[f]);
-
-  // Seeds: the frames' nearest places, by traversal. A frame's place at seq s puts the window's
-  // end in [s, s + reach] (velocities are >= 0). The work is bounded: each seed adds up to
-  // reach + 1 ends, each scored at every velocity over every frame, so at most
-  // kMaxSequenceSteps / ((reach + 1) * velocities * frames) seeds are kept, the nearest first.
-  std::vector<std::pair<float, int64_t>> hits;  // (normalised distance, place id)
-  for (int f = 0; f < n; ++f)
-    for (const auto& nb : index_->Search(frames[f].data(), spec.shortlist, keep))
-      hits.push_back({(nb.distance - mean[f]) / deviation[f], nb.id});
+  // Each frame's shortlist: it normalises the frame and seeds the alignment. A frame's place at
+  // seq s puts the window's end in [s, s + reach] (velocities are >= 0). The work is bounded:
+  // each seed adds up to reach + 1 ends, each scored at every velocity over every frame, so at
+  // most kMaxSequenceSteps / ((reach + 1) * velocities * frames) seeds are kept, the nearest first.
+  std::vector<FrameScale> scale(n);
+  std::vector<std::pair<float, int64_t>> hits;  // (z-score, place id)
+  for (int f = 0; f < n; ++f) {
+    FrameScale& sc = scale[f];
+    std::vector<index::Neighbor> nb = index_->Search(frames[f].descriptor.data(), spec.shortlist, keep);
+    nb.erase(std::remove_if(nb.begin(), nb.end(), [&](const index::Neighbor& x) { return !places_.count(x.id); }),
+             nb.end());
+    std::vector<float> d1, d2;
+    sc.fused = two_stages && frames[f].second && frames[f].second->code.size() == static_cast<size_t>(rr.dim) &&
+               nb.size() >= 2;
+    if (sc.fused) {
+      sc.second = Dequantised(*frames[f].second);
+      for (const auto& x : nb) {
+        auto it = rerank_.find(x.id);
+        if (it == rerank_.end()) break;
+        d1.push_back(x.distance);
+        d2.push_back(index::Distance(sc.second.data(), it->second));
+      }
+      sc.fused = d2.size() == nb.size();
+    }
+    if (sc.fused) {
+      index::MeanDeviation(d1, &sc.mean1, &sc.deviation1);
+      index::MeanDeviation(d2, &sc.mean2, &sc.deviation2);
+      for (size_t j = 0; j < nb.size(); ++j) hits.push_back({sc.Z(d1[j], d2[j], weight), nb[j].id});
+      ++answer->fused_frames;
+    } else {
+      sc.second.clear();
+      index::MeanDeviation(index_->SampleDistances(frames[f].descriptor.data(), kNormalisationSample), &sc.mean1,
+                           &sc.deviation1);
+      for (const auto& x : nb) hits.push_back({sc.Z(x.distance), x.id});
+    }
+  }
   const double per_seed = double(reach + 1) * velocities.size() * n;
   const size_t max_seeds = std::max<size_t>(8, static_cast<size_t>(kMaxSequenceSteps / per_seed));
   if (hits.size() > max_seeds) {
@@ -361,10 +450,7 @@ Status Map::QuerySequence(const std::vector<std::vector<float>>& frames, const S
     hits.resize(max_seeds);
   }
   std::map<std::string, std::vector<int64_t>> seeds;
-  for (const auto& [z, id] : hits) {
-    auto it = places_.find(id);
-    if (it != places_.end()) seeds[it->second.traversal].push_back(it->second.seq);
-  }
+  for (const auto& [z, id] : hits) seeds[places_.at(id).traversal].push_back(places_.at(id).seq);
 
   std::vector<index::SequenceMatch> matches;
   std::vector<float> z, raw;
@@ -383,19 +469,26 @@ Status Map::QuerySequence(const std::vector<std::vector<float>>& frames, const S
       const int slots = static_cast<int>(b - lo + 1);
       std::vector<int64_t> ids, id_of_slot(slots, -1);
       std::vector<int> slot_of;
+      std::vector<const index::QuantizedVector*> second_of;
       for (auto it = by_seq_.lower_bound({traversal, lo});
            it != by_seq_.end() && it->first.first == traversal && it->first.second <= b; ++it) {
         ids.push_back(it->second);
         slot_of.push_back(static_cast<int>(it->first.second - lo));
         id_of_slot[slot_of.back()] = it->second;
+        auto r = two_stages ? rerank_.find(it->second) : rerank_.end();
+        second_of.push_back(r == rerank_.end() ? nullptr : &r->second);
       }
       z.assign(static_cast<size_t>(n) * slots, NAN);
       raw.assign(ids.size(), NAN);
       std::vector<float> newest(slots, NAN);
       for (int f = 0; f < n; ++f) {
-        index_->DistancesTo(frames[f].data(), ids, raw.data());
+        const FrameScale& sc = scale[f];
+        index_->DistancesTo(frames[f].descriptor.data(), ids, raw.data());
         for (size_t j = 0; j < ids.size(); ++j) {
-          z[static_cast<size_t>(f) * slots + slot_of[j]] = (raw[j] - mean[f]) / deviation[f];
+          // A place without a second stage (stored before the model had one) counts by its 128-d alone.
+          z[static_cast<size_t>(f) * slots + slot_of[j]] =
+              sc.fused && second_of[j] ? sc.Z(raw[j], index::Distance(sc.second.data(), *second_of[j]), weight)
+                                       : sc.Z(raw[j]);
           if (f == n - 1) newest[slot_of[j]] = raw[j];
         }
       }
@@ -414,6 +507,11 @@ Status Map::QuerySequence(const std::vector<std::vector<float>>& frames, const S
     if (x.distance != y.distance) return x.distance < y.distance;
     return x.place.id < y.place.id;
   });
+  // The confidence is calibrated on windows scored over both stages, from every end scored.
+  if (const auto& model = ctx_->rerank.confidence_sequence; model && answer->fused_frames == n && !out->empty()) {
+    const float p = model->Probability(SequenceConfidenceFeatures(*out));
+    answer->confidence = Confidence{p, p >= model->accept};
+  }
   if (out->size() > static_cast<size_t>(spec.k)) out->resize(static_cast<size_t>(spec.k));
   return Status::Ok();
 }

@@ -28,6 +28,7 @@
 #include <nlohmann/json.hpp>
 
 #include "common/status.h"
+#include "index/confidence.h"
 #include "index/place_index.h"
 #include "index/rerank.h"
 #include "proto/requests.h"
@@ -49,6 +50,9 @@ struct RerankSettings {
   float weight = 0.7f;  // share of the second stage in the fused score
   bool serve = true;    // false: second-stage vectors are stored with new places but not kept in
                         // memory nor used (revisitd --no-rerank: saves 4 + dim bytes per place)
+  // The model's calibration of the fused scores (its sidecar's confidence block): re-ranked single
+  // queries, and sequences scored over both stages. None: answers carry no confidence.
+  std::optional<index::ConfidenceModel> confidence_single, confidence_sequence;
 };
 
 // A position prior on the places a query may return (proto/requests.h).
@@ -85,6 +89,28 @@ struct SequenceCandidate {
   float score = 0;         // mean z-scored distance along the best path (lower is better)
   float velocity = 1;      // places per frame of that path
   int frames_matched = 0;  // frames of the window that found a place on that path
+};
+
+// One frame of a sequence: its descriptor and, where the forward pass or the client gave it, its
+// second-stage vector, quantised as places' are stored (so that a frame scores the same whether
+// it came as an image or was sent back as the reply returned it).
+struct SequenceFrame {
+  std::vector<float> descriptor;
+  std::optional<index::QuantizedVector> second;
+};
+
+// How sure an answer is of its best candidate (index/confidence.h): the calibrated probability
+// that it is a true revisit, and whether that reaches the model's acceptance threshold.
+struct Confidence {
+  float probability = 0;
+  bool accept = false;
+};
+
+// What a sequence search found besides its candidates.
+struct SequenceAnswer {
+  std::vector<SequenceCandidate> candidates;  // best first, at most k
+  int fused_frames = 0;                       // frames scored over both stages (the others by the 128-d alone)
+  std::optional<Confidence> confidence;       // of candidates[0], when calibrated
 };
 
 // A place as it appears in responses: place_id, traversal, seq, name, meta, timestamp.
@@ -152,10 +178,9 @@ class Map {
 
   // The k nearest places, best first (MapRegistry::Query says how re-ranking is chosen).
   Status Query(const std::vector<float>& descriptor, const QuerySpec& spec, std::vector<Candidate>* out,
-               const std::vector<float>* rerank, bool* reranked) const;
+               const std::vector<float>* rerank, bool* reranked, std::optional<Confidence>* confidence = nullptr) const;
   // The sequence search (MapRegistry::QuerySequence).
-  Status QuerySequence(const std::vector<std::vector<float>>& frames, const SequenceSpec& spec,
-                       std::vector<SequenceCandidate>* out) const;
+  Status QuerySequence(const std::vector<SequenceFrame>& frames, const SequenceSpec& spec, SequenceAnswer* out) const;
 
   // Applies places stored since (in id order; ones it has are skipped) and deleted places, as of
   // change-log entry `change` (write lock). Nothing happens to a deleted map.

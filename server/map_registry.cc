@@ -112,17 +112,26 @@ Status MapRegistry::CheckUsable(const std::string& name) {
 }
 
 Status MapRegistry::Query(const std::string& map, const std::vector<float>& descriptor, const QuerySpec& spec,
-                          std::vector<Candidate>* out, const std::vector<float>* rerank, bool* reranked) {
+                          std::vector<Candidate>* out, const std::vector<float>* rerank, bool* reranked,
+                          std::optional<Confidence>* confidence) {
   std::shared_ptr<Map> m;
   Status s = Find(map, true, &m);
-  return s.ok ? m->Query(descriptor, spec, out, rerank, reranked) : s;
+  return s.ok ? m->Query(descriptor, spec, out, rerank, reranked, confidence) : s;
 }
 
-Status MapRegistry::QuerySequence(const std::string& map, const std::vector<std::vector<float>>& frames,
-                                  const SequenceSpec& spec, std::vector<SequenceCandidate>* out) {
+Status MapRegistry::QuerySequence(const std::string& map, const std::vector<SequenceFrame>& frames,
+                                  const SequenceSpec& spec, SequenceAnswer* out) {
   std::shared_ptr<Map> m;
   Status s = Find(map, true, &m);
   return s.ok ? m->QuerySequence(frames, spec, out) : s;
+}
+
+std::string MapRegistry::EncodeSecondStage(const index::QuantizedVector& q) const {
+  return index::Encode(q, ctx_->rerank_tag);
+}
+
+bool MapRegistry::DecodeSecondStage(const std::string& bytes, index::QuantizedVector* out) const {
+  return ctx_->rerank.dim > 0 && index::Decode(bytes, static_cast<size_t>(ctx_->rerank.dim), ctx_->rerank_tag, out);
 }
 
 // ---- Writing ----

@@ -94,14 +94,25 @@ class MapRegistry {
   // max(k, shortlist) nearest are re-ordered by the fused score (index/rerank.h) and *reranked
   // is set; otherwise candidates are ordered by distance. max_distance cuts on the first stage.
   Status Query(const std::string& map, const std::vector<float>& descriptor, const QuerySpec& spec,
-               std::vector<Candidate>* out, const std::vector<float>* rerank = nullptr, bool* reranked = nullptr);
+               std::vector<Candidate>* out, const std::vector<float>* rerank = nullptr, bool* reranked = nullptr,
+               std::optional<Confidence>* confidence = nullptr);
   // Sequence query (SeqSLAM-style): `frames` oldest first. Each frame's `shortlist` nearest
   // places seed the neighbourhoods (per traversal, along seq) where the window can end; every
   // place there is scored as the newest frame's place by the best straight path over the
-  // velocity range through the frames' z-scored distances (index/sequence.h), normalised
-  // against a sample of the map's places. Best score first, at most k.
-  Status QuerySequence(const std::string& map, const std::vector<std::vector<float>>& frames, const SequenceSpec& spec,
-                       std::vector<SequenceCandidate>* out);
+  // velocity range through the frames' z-scored distances (index/sequence.h). A frame with its
+  // second stage is scored over both stages, as a re-ranked query scores its shortlist (both
+  // distances z-scored over the frame's shortlist, fused with the model's weight); any other by
+  // its 128-d distance against a sample of the map's places. Best score first, at most k; the
+  // confidence (`confidence` of a single query: the calibrated probability, index/confidence.h,
+  // that the best candidate is a true revisit) only when every frame was scored over both stages.
+  Status QuerySequence(const std::string& map, const std::vector<SequenceFrame>& frames, const SequenceSpec& spec,
+                       SequenceAnswer* out);
+
+  // A sequence frame's second stage as replies return it (index/rerank.h's stored form, tagged
+  // with the running model's second stage): false when the model has none, or `bytes` is not one
+  // of its vectors.
+  std::string EncodeSecondStage(const index::QuantizedVector& q) const;
+  bool DecodeSecondStage(const std::string& bytes, index::QuantizedVector* out) const;
 
   // Writes the index of every map changed since its last save (Map::SaveIndex). Returns maps saved.
   int SaveDirtyIndexes();

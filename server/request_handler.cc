@@ -421,6 +421,15 @@ void RequestHandler::HandleUpload(Call& call, const nlohmann::json& h, Body body
                  });
 }
 
+namespace {
+// A reply's confidence in its best candidate, where the model is calibrated for the answer.
+void AddConfidence(const std::optional<Confidence>& c, nlohmann::json* reply) {
+  if (!c) return;
+  (*reply)["confidence"] = c->probability;
+  (*reply)["accept"] = c->accept;
+}
+}  // namespace
+
 void RequestHandler::HandleQuery(Call& call, const nlohmann::json& h, Body body) {
   // Parse and check.
   proto::QueryRequest req;
@@ -437,7 +446,8 @@ void RequestHandler::HandleQuery(Call& call, const nlohmann::json& h, Body body)
   auto search = [this, map = req.map, spec](inference::Description d, Call& call) {
     std::vector<Candidate> found;
     bool reranked = false;
-    if (const Status s = registry_->Query(map, d.descriptor, spec, &found, &d.rerank, &reranked); !s.ok)
+    std::optional<Confidence> confidence;
+    if (const Status s = registry_->Query(map, d.descriptor, spec, &found, &d.rerank, &reranked, &confidence); !s.ok)
       return Fail(call, s);
     nlohmann::json cands = nlohmann::json::array();
     for (const auto& c : found) {
@@ -446,7 +456,9 @@ void RequestHandler::HandleQuery(Call& call, const nlohmann::json& h, Body body)
       j["score"] = c.score;
       cands.push_back(std::move(j));
     }
-    Answer(call, {{"map", map}, {"reranked", reranked}, {"candidates", cands}});
+    nlohmann::json reply = {{"map", map}, {"reranked", reranked}, {"candidates", cands}};
+    AddConfidence(confidence, &reply);
+    Answer(call, reply);
   };
   // Describe: the body is the descriptor itself, or an image for the network.
   if (req.by_descriptor) {
@@ -483,17 +495,36 @@ void RequestHandler::HandleQuerySequence(Call& call, const nlohmann::json& h, Bo
   std::vector<Slice> images;
   for (const auto& f : req.frames)
     if (f.image) images.push_back({f.offset, f.size});
-  // Search (once described) and reply, with every frame's descriptor for the client's next window.
-  auto search = [this, map = req.map, spec, frames = std::move(req.frames)](
+  // Search (once described) and reply, with every frame's descriptor (and second stage, when
+  // asked) for the client's next window.
+  auto search = [this, map = req.map, spec, back = req.second_stage, frames = std::move(req.frames)](
                     std::vector<inference::Description> described, Call& call) mutable {
-    std::vector<std::vector<float>> window;
+    std::vector<SequenceFrame> window;
     size_t next_described = 0;
-    for (auto& f : frames)
-      window.push_back(f.image ? std::move(described[next_described++].descriptor) : std::move(f.descriptor));
-    std::vector<SequenceCandidate> found;
+    for (size_t i = 0; i < frames.size(); ++i) {
+      SequenceFrame w;
+      if (frames[i].image) {
+        inference::Description& d = described[next_described++];
+        w.descriptor = std::move(d.descriptor);
+        if (!d.rerank.empty()) w.second = index::Quantize(d.rerank.data(), d.rerank.size());
+      } else {
+        w.descriptor = std::move(frames[i].descriptor);
+        if (!frames[i].second_stage.empty()) {
+          index::QuantizedVector q;
+          if (!registry_->DecodeSecondStage(frames[i].second_stage, &q))
+            return Fail(call, errc::kBadDescriptor,
+                        "frame " + std::to_string(i) +
+                            ": its second stage is not one of the running model's (send the frame back as the "
+                            "reply returned it, or as an image)");
+          w.second = std::move(q);
+        }
+      }
+      window.push_back(std::move(w));
+    }
+    SequenceAnswer found;
     if (const Status s = registry_->QuerySequence(map, window, spec, &found); !s.ok) return Fail(call, s);
     nlohmann::json cands = nlohmann::json::array();
-    for (const auto& c : found) {
+    for (const auto& c : found.candidates) {
       nlohmann::json j = PlaceJson(c.place);
       j["distance"] = c.distance;
       j["sequence_score"] = c.score;
@@ -501,16 +532,31 @@ void RequestHandler::HandleQuerySequence(Call& call, const nlohmann::json& h, Bo
       j["frames_matched"] = c.frames_matched;
       cands.push_back(std::move(j));
     }
-    std::vector<float> all;
-    for (const auto& d : window) all.insert(all.end(), d.begin(), d.end());
-    const int dim = static_cast<int>(window.front().size());
-    Answer(call,
-           {{"map", map},
-            {"frames", window.size()},
-            {"dim", dim},
-            {"velocity", {spec.min_velocity, spec.max_velocity}},
-            {"candidates", cands}},
-           proto::EncodeDescriptor(all));
+    // The body: each frame as the client sends it back next time, listed in "returned".
+    std::string body;
+    nlohmann::json returned = nlohmann::json::array();
+    for (const auto& w : window) {
+      const std::string d = proto::EncodeDescriptor(w.descriptor);
+      body += d;
+      if (back && w.second) {
+        const std::string second = registry_->EncodeSecondStage(*w.second);
+        body += second;
+        returned.push_back(
+            {{"type", "described"}, {"bytes", d.size() + second.size()}, {"second_stage_bytes", second.size()}});
+      } else {
+        returned.push_back({{"type", "descriptor"}, {"bytes", d.size()}});
+      }
+    }
+    const int dim = static_cast<int>(window.front().descriptor.size());
+    nlohmann::json reply = {{"map", map},
+                            {"frames", window.size()},
+                            {"dim", dim},
+                            {"velocity", {spec.min_velocity, spec.max_velocity}},
+                            {"fused_frames", found.fused_frames},
+                            {"candidates", cands},
+                            {"returned", returned}};
+    AddConfidence(found.confidence, &reply);
+    Answer(call, reply, std::move(body));
   };
   if (images.empty()) return OnWorkPool(std::move(call), [search](Call& call) mutable { search({}, call); });
   DescribeImages(std::move(call), body, std::move(images), std::move(search));

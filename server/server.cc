@@ -5,6 +5,7 @@
 #include <unistd.h>
 
 #include <cerrno>
+#include <cmath>
 #include <cstring>
 #include <filesystem>
 
@@ -97,6 +98,21 @@ void Server::Start() {
     rerank.shortlist = options_.shortlist > 0 ? options_.shortlist : spec.rerank->shortlist;
     rerank.weight = options_.rerank_weight >= 0 ? options_.rerank_weight : spec.rerank->weight;
     rerank.serve = !options_.no_rerank;
+    // A calibration holds for the settings it was fitted with.
+    auto calibrated = [&](const std::optional<inference::ConfidenceSpec>& c, int shortlist, const char* what,
+                          const char* flag) -> std::optional<index::ConfidenceModel> {
+      if (!c || !rerank.serve) return std::nullopt;
+      if (c->shortlist != shortlist || std::abs(c->weight - rerank.weight) > 1e-6f) {
+        spdlog::warn("confidence: {} answers carry none: the model's calibration was fitted with shortlist {} and "
+                     "weight {}, this server runs {} {} and weight {}",
+                     what, c->shortlist, c->weight, flag, shortlist, rerank.weight);
+        return std::nullopt;
+      }
+      return index::ConfidenceModel{c->bias, c->w_best, c->w_margin, c->accept};
+    };
+    rerank.confidence_single = calibrated(spec.rerank->confidence_single, rerank.shortlist, "single", "--shortlist");
+    rerank.confidence_sequence =
+        calibrated(spec.rerank->confidence_sequence, options_.sequence_shortlist, "sequence", "--sequence-shortlist");
     if (rerank.serve)
       spdlog::info("re-ranking: second stage {} ({} floats, {} bytes per place in memory), shortlist {}, weight {}",
                    spec.rerank->layer, rerank.dim, rerank.dim + index::kEncodedOverhead, rerank.shortlist,
