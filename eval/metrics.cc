@@ -89,25 +89,21 @@ double RecallAtK(const std::vector<Ranking>& rankings, const GroundTruth& gt, si
   return with_gt == 0 ? std::nan("") : static_cast<double>(hits) / static_cast<double>(with_gt);
 }
 
-std::vector<PrPoint> PrecisionRecallCurve(const std::vector<Ranking>& rankings, const GroundTruth& gt) {
-  CheckSizes(rankings, gt);
-  struct Best {
-    float distance;
-    bool correct;
-  };
-  std::vector<Best> best;
-  size_t with_gt = 0;
-  for (size_t q = 0; q < rankings.size(); ++q) {
-    if (!gt.positives[q].empty()) ++with_gt;
-    if (!rankings[q].empty()) best.push_back({rankings[q][0].distance, IsPositive(gt, q, rankings[q][0].ref)});
-  }
+namespace {
+// A query's best match: the value it is accepted by, and whether it is right.
+struct Best {
+  float key;
+  bool correct;
+};
+
+// The curve of queries accepted in the order of `best` (already sorted), equal keys together.
+std::vector<PrPoint> CurveInOrder(const std::vector<Best>& best, size_t with_gt) {
   std::vector<PrPoint> curve;
   if (with_gt == 0) return curve;
-  std::sort(best.begin(), best.end(), [](const Best& a, const Best& b) { return a.distance < b.distance; });
   size_t tp = 0, accepted = 0;
   for (size_t i = 0; i < best.size();) {
-    const float t = best[i].distance;
-    for (; i < best.size() && best[i].distance == t; ++i) {
+    const float t = best[i].key;
+    for (; i < best.size() && best[i].key == t; ++i) {
       ++accepted;
       tp += best[i].correct ? 1 : 0;
     }
@@ -115,6 +111,35 @@ std::vector<PrPoint> PrecisionRecallCurve(const std::vector<Ranking>& rankings, 
                      static_cast<double>(tp) / static_cast<double>(with_gt)});
   }
   return curve;
+}
+
+size_t QueriesWithGroundTruth(const GroundTruth& gt) {
+  return static_cast<size_t>(
+      std::count_if(gt.positives.begin(), gt.positives.end(), [](const auto& p) { return !p.empty(); }));
+}
+}  // namespace
+
+std::vector<PrPoint> PrecisionRecallCurve(const std::vector<Ranking>& rankings, const GroundTruth& gt) {
+  CheckSizes(rankings, gt);
+  std::vector<Best> best;
+  for (size_t q = 0; q < rankings.size(); ++q)
+    if (!rankings[q].empty()) best.push_back({rankings[q][0].distance, IsPositive(gt, q, rankings[q][0].ref)});
+  std::sort(best.begin(), best.end(), [](const Best& a, const Best& b) { return a.key < b.key; });
+  return CurveInOrder(best, QueriesWithGroundTruth(gt));
+}
+
+std::vector<PrPoint> ConfidencePrCurve(const std::vector<Ranking>& rankings, const std::vector<float>& confidence,
+                                       const GroundTruth& gt) {
+  CheckSizes(rankings, gt);
+  if (confidence.size() != rankings.size())
+    throw std::invalid_argument("metrics: " + std::to_string(confidence.size()) + " confidences for " +
+                                std::to_string(rankings.size()) + " rankings");
+  std::vector<Best> best;
+  for (size_t q = 0; q < rankings.size(); ++q)
+    if (!rankings[q].empty() && !std::isnan(confidence[q]))
+      best.push_back({confidence[q], IsPositive(gt, q, rankings[q][0].ref)});
+  std::sort(best.begin(), best.end(), [](const Best& a, const Best& b) { return a.key > b.key; });
+  return CurveInOrder(best, QueriesWithGroundTruth(gt));
 }
 
 double AucPr(const std::vector<PrPoint>& curve) {
@@ -128,10 +153,12 @@ double AucPr(const std::vector<PrPoint>& curve) {
   return area;
 }
 
-double RecallAt100Precision(const std::vector<PrPoint>& curve) {
+double RecallAt100Precision(const std::vector<PrPoint>& curve) { return RecallAtPrecision(curve, 1.0); }
+
+double RecallAtPrecision(const std::vector<PrPoint>& curve, double precision) {
   double best = 0;
   for (const auto& p : curve)
-    if (p.precision == 1.0) best = std::max(best, p.recall);
+    if (p.precision >= precision) best = std::max(best, p.recall);
   return best;
 }
 

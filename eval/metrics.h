@@ -13,7 +13,12 @@
 //   precision = TP / accepted. One curve point per distinct best distance, in ascending order;
 //   queries tied at one distance enter together.
 // - AUC-PR: trapezoids over recall from (0, first precision) through every curve point.
-// - R@100P: the largest recall among points with precision exactly 1 (0 when none).
+// - R@100P: the largest recall among points with precision exactly 1 (0 when none); R@99P (and
+//   RecallAtPrecision generally) the largest recall among points with precision >= 0.99.
+// - Precision-recall by confidence (a per-query probability that the best match is right, e.g.
+//   index/confidence.h's): the same TP / FP / recall conventions, but a query is accepted when
+//   its confidence >= a threshold, swept in descending order, one point per distinct confidence
+//   (ties enter together). A query with an empty ranking or a NaN confidence is never accepted.
 // - Inlier ratio (the paper's measure): of each query's k best candidates, the fraction lying
 //   within d of the diagonal, i.e. |reference index - diagonal(query)| <= d, over all queries,
 //   for d = 0..max_d. A missing candidate (ranking shorter than k) counts as an outlier.
@@ -67,6 +72,13 @@ struct PrPoint {
 std::vector<PrPoint> PrecisionRecallCurve(const std::vector<Ranking>& rankings, const GroundTruth& gt);
 double AucPr(const std::vector<PrPoint>& curve);  // 0 for an empty curve
 double RecallAt100Precision(const std::vector<PrPoint>& curve);
+// The largest recall among points with precision >= `precision` (0 when none).
+double RecallAtPrecision(const std::vector<PrPoint>& curve, double precision);
+
+// The curve by confidence: `confidence[q]` for every query (one per ranking, else
+// std::invalid_argument); thresholds descending.
+std::vector<PrPoint> ConfidencePrCurve(const std::vector<Ranking>& rankings, const std::vector<float>& confidence,
+                                       const GroundTruth& gt);
 
 // ratio[d] for d = 0..max_d (max_d + 1 values). Queries whose diagonal is -1 are skipped.
 std::vector<double> InlierRatio(const std::vector<Ranking>& rankings, const GroundTruth& gt, size_t k, int max_d);

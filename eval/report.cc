@@ -173,6 +173,54 @@ std::string WriteExamples(const std::string& path, const MethodResult& r, const 
   return path;
 }
 
+// Queries accepted by confidence >= `threshold` (a non-empty ranking only), the right ones among
+// them, and the queries with ground truth.
+struct Acceptance {
+  size_t accepted = 0, correct = 0, with_gt = 0;
+};
+Acceptance AcceptedAt(const MethodResult& r, const GroundTruth& gt, float threshold) {
+  Acceptance a;
+  for (size_t q = 0; q < r.rankings.size(); ++q) {
+    a.with_gt += gt.positives[q].empty() ? 0 : 1;
+    if (r.rankings[q].empty() || !(r.confidence[q] >= threshold)) continue;
+    ++a.accepted;
+    a.correct += IsCorrect(gt, q, r.rankings[q][0].ref) ? 1 : 0;
+  }
+  return a;
+}
+
+// Mean squared error of the probability against "the best candidate is right", over queries
+// with a non-empty ranking (NaN when none).
+double Brier(const MethodResult& r, const GroundTruth& gt) {
+  double sum = 0;
+  size_t n = 0;
+  for (size_t q = 0; q < r.rankings.size(); ++q) {
+    if (r.rankings[q].empty() || std::isnan(r.confidence[q])) continue;
+    const double e = r.confidence[q] - (IsCorrect(gt, q, r.rankings[q][0].ref) ? 1.0 : 0.0);
+    sum += e * e;
+    ++n;
+  }
+  return n == 0 ? std::nan("") : sum / static_cast<double>(n);
+}
+
+// metrics.json's "confidence" block of a method whose queries carry a calibrated probability.
+nlohmann::json ConfidenceMetrics(const MethodResult& r, const GroundTruth& gt) {
+  const auto curve = ConfidencePrCurve(r.rankings, r.confidence, gt);
+  auto on_curve = [&](double v) { return curve.empty() ? nlohmann::json(nullptr) : nlohmann::json(v); };
+  const Acceptance a = AcceptedAt(r, gt, 0.5f);
+  auto ratio = [](size_t num, size_t den) {
+    return den == 0 ? nlohmann::json(nullptr) : nlohmann::json(double(num) / double(den));
+  };
+  return {{"AUC-PR", on_curve(AucPr(curve))},
+          {"R@100P", on_curve(RecallAt100Precision(curve))},
+          {"R@99P", on_curve(RecallAtPrecision(curve, 0.99))},
+          {"Brier", Num(Brier(r, gt))},
+          {"accepted_at_0.5",
+           {{"share", ratio(a.accepted, r.rankings.size())},
+            {"precision", ratio(a.correct, a.accepted)},
+            {"recall", ratio(a.correct, a.with_gt)}}}};
+}
+
 }  // namespace
 
 nlohmann::json MethodMetrics(const MethodResult& r, const GroundTruth& gt) {
@@ -185,6 +233,7 @@ nlohmann::json MethodMetrics(const MethodResult& r, const GroundTruth& gt) {
       {"R@50", Num(RecallAtK(r.rankings, gt, 50))},
       {"AUC-PR", curve.empty() ? nlohmann::json(nullptr) : nlohmann::json(AucPr(curve))},
       {"R@100P", curve.empty() ? nlohmann::json(nullptr) : nlohmann::json(RecallAt100Precision(curve))},
+      {"R@99P", curve.empty() ? nlohmann::json(nullptr) : nlohmann::json(RecallAtPrecision(curve, 0.99))},
       {"descriptor_dim", r.descriptor_dim > 0 ? nlohmann::json(r.descriptor_dim) : nlohmann::json(nullptr)},
       {"ms_per_image", Num(r.ms_per_image)},
       {"ms_per_image_1_thread", Num(r.ms_per_image_1_thread)},
@@ -195,6 +244,7 @@ nlohmann::json MethodMetrics(const MethodResult& r, const GroundTruth& gt) {
       {"spec", r.spec},
       {"note", r.note},
   };
+  if (!r.confidence.empty()) m["confidence"] = ConfidenceMetrics(r, gt);
   return m;
 }
 
@@ -212,6 +262,7 @@ namespace {
 struct Figures {
   std::vector<std::pair<std::string, std::string>> confusion, topk, strips;
   std::string pr_png, inlier5_png, inlier10_png;
+  std::string confidence_pr_png;     // the curve by confidence, of methods that have one
   std::string plot_error;            // why some plots are missing (gnuplot failed or is absent)
   std::vector<std::string> written;  // every file made
 };
@@ -294,6 +345,31 @@ void PlotCurves(const std::string& out_dir, const std::vector<MethodResult>& res
   }
 }
 
+bool HasConfidence(const std::vector<MethodResult>& results) {
+  return std::any_of(results.begin(), results.end(), [](const MethodResult& r) { return !r.confidence.empty(); });
+}
+
+// Precision-recall by confidence threshold of every method that has a confidence, one plot.
+void PlotConfidence(const std::string& out_dir, const std::vector<MethodResult>& results, const EvalContext& c,
+                    Plotter* plot, Figures* f) {
+  if (!HasConfidence(results)) return;
+  std::string gp =
+      "set title 'precision-recall (best match, confidence threshold)'\nset xlabel 'recall'\n"
+      "set ylabel 'precision'\nset xrange [0:1]\nset yrange [0:1.02]\nset key outside below\nset grid\nplot ";
+  std::string sep;
+  for (const auto& r : results) {
+    if (r.confidence.empty()) continue;
+    std::ostringstream d;
+    for (const auto& p : ConfidencePrCurve(r.rankings, r.confidence, c.gt)) d << p.recall << " " << p.precision << "\n";
+    const std::string path = out_dir + "/data/pr_confidence_" + Slug(r.label) + ".dat";
+    WriteFile(path, d.str().empty() ? "0 0\n" : d.str());
+    gp += sep + GpQuote(path) + " using 1:2 with steps lw 2 title " + GpQuote(r.label);
+    sep = ", ";
+  }
+  if (plot->Run("confidence_precision_recall", gp + "\n"))
+    f->confidence_pr_png = out_dir + "/confidence_precision_recall.png";
+}
+
 // The report: one HTML file, images inlined, no external resources.
 std::string ReportHtml(const std::vector<MethodResult>& results, const EvalContext& c, const nlohmann::json& metrics,
                        const Figures& f) {
@@ -324,18 +400,30 @@ std::string ReportHtml(const std::vector<MethodResult>& results, const EvalConte
     h << ", frames " << c.description["range"][0].get<long>() << "–" << c.description["range"][1].get<long>() - 1;
   h << ".</p>\n";
   if (!f.plot_error.empty()) h << "<p class=\"note\">Plots missing: " << HtmlEscape(f.plot_error) << "</p>\n";
-  h << "<h2>Metrics</h2>\n<table><tr><th>method</th><th>R@1</th><th>R@5</th><th>R@10</th><th>R@20</th><th>AUC-PR</th>"
-    << "<th>R@100P</th><th>dim</th><th>ms/image (all threads)</th><th>ms/image (1 thread)</th><th>ms/query "
-       "search</th></tr>\n";
+  // With a confidence, a column group of its figures ends the table (the header takes two rows).
+  const bool conf = HasConfidence(results);
+  const std::string th = conf ? "<th rowspan=\"2\">" : "<th>";
+  h << "<h2>Metrics</h2>\n<table><tr>";
+  for (const char* col : {"method", "R@1", "R@5", "R@10", "R@20", "AUC-PR", "R@100P", "R@99P", "dim",
+                          "ms/image (all threads)", "ms/image (1 thread)", "ms/query search"})
+    h << th << col << "</th>";
+  if (conf) h << "<th colspan=\"3\">confidence</th></tr>\n<tr><th>AUC-PR</th><th>R@99P</th><th>Brier</th>";
+  h << "</tr>\n";
   for (const auto& r : results) {
     const auto& m = metrics["methods"][r.label];
     h << "<tr><td>" << HtmlEscape(r.label) << "</td><td>" << cell(m["R@1"], "{:.3f}") << "</td><td>"
       << cell(m["R@5"], "{:.3f}") << "</td><td>" << cell(m["R@10"], "{:.3f}") << "</td><td>"
       << cell(m["R@20"], "{:.3f}") << "</td><td>" << cell(m["AUC-PR"], "{:.3f}") << "</td><td>"
-      << cell(m["R@100P"], "{:.3f}") << "</td><td>"
+      << cell(m["R@100P"], "{:.3f}") << "</td><td>" << cell(m["R@99P"], "{:.3f}") << "</td><td>"
       << (m["descriptor_dim"].is_null() ? "–" : m["descriptor_dim"].dump()) << "</td><td>"
       << cell(m["ms_per_image"], "{:.2f}") << "</td><td>" << cell(m["ms_per_image_1_thread"], "{:.2f}") << "</td><td>"
-      << cell(m["ms_per_query"], "{:.3f}") << "</td></tr>\n";
+      << cell(m["ms_per_query"], "{:.3f}") << "</td>";
+    if (conf) {
+      const nlohmann::json none, &k = m.contains("confidence") ? m["confidence"] : none;
+      for (const char* key : {"AUC-PR", "R@99P", "Brier"})
+        h << "<td>" << cell(k.is_null() ? none : k[key], "{:.3f}") << "</td>";
+    }
+    h << "</tr>\n";
   }
   h << "</table>\n<ul>\n";
   for (const auto& r : results)
@@ -353,9 +441,13 @@ std::string ReportHtml(const std::vector<MethodResult>& results, const EvalConte
   };
   std::vector<std::pair<std::string, std::string>> curves;
   if (!f.pr_png.empty()) curves.push_back({"precision-recall", f.pr_png});
-  figures(
-      curves, "Precision-recall",
-      "Each query's best match is accepted when its distance is below a threshold; the curve sweeps the threshold.");
+  if (!f.confidence_pr_png.empty()) curves.push_back({"precision-recall by confidence", f.confidence_pr_png});
+  figures(curves, "Precision-recall",
+          std::string("Each query's best match is accepted when its distance is below a threshold; the curve sweeps "
+                      "the threshold.") +
+              (f.confidence_pr_png.empty() ? ""
+                                           : " By confidence: accepted when the calibrated probability that the best "
+                                             "match is right is at least a threshold (methods that have one)."));
   curves.clear();
   if (!f.inlier5_png.empty()) curves.push_back({"k = 5", f.inlier5_png});
   if (!f.inlier10_png.empty()) curves.push_back({"k = 10", f.inlier10_png});
@@ -377,18 +469,44 @@ std::string ReportHtml(const std::vector<MethodResult>& results, const EvalConte
 
 }  // namespace
 
+std::string ConfidenceSamplesJson(const std::vector<MethodResult>& results, const GroundTruth& gt) {
+  auto num = [](float v) { return std::isfinite(v) ? fmt::format("{}", v) : std::string("null"); };
+  std::string out;
+  for (const auto& r : results) {
+    if (r.confidence_features.empty()) continue;
+    if (r.confidence_features.size() != r.rankings.size())
+      throw std::runtime_error(r.label + ": " + std::to_string(r.confidence_features.size()) +
+                               " confidence features for " + std::to_string(r.rankings.size()) + " queries");
+    out += (out.empty() ? "{\n  " : ",\n  ") + nlohmann::json(r.label).dump() + ": [";
+    for (size_t q = 0; q < r.rankings.size(); ++q) {
+      const auto& f = r.confidence_features[q];
+      const bool ranked = !r.rankings[q].empty();
+      out += fmt::format("{}\n    [{}, {}, {}, {}]", q ? "," : "", ranked ? num(f.best) : "null",
+                         ranked ? num(f.margin) : "null", ranked && IsCorrect(gt, q, r.rankings[q][0].ref) ? 1 : 0,
+                         gt.positives[q].empty() ? 0 : 1);
+    }
+    out += "\n  ]";
+  }
+  return out.empty() ? out : out + "\n}\n";
+}
+
 std::vector<std::string> WriteReport(const std::string& out_dir, const std::vector<MethodResult>& results,
                                      const EvalContext& c, const nlohmann::json& metrics,
                                      const ReportOptions& options) {
   fs::create_directories(out_dir + "/data");
   WriteFile(out_dir + "/metrics.json", metrics.dump(2) + "\n");
   std::vector<std::string> written{out_dir + "/metrics.json"};
+  if (const std::string samples = ConfidenceSamplesJson(results, c.gt); !samples.empty()) {
+    WriteFile(out_dir + "/confidence_samples.json", samples);
+    written.push_back(out_dir + "/confidence_samples.json");
+  }
   Figures figures;
   if (options.plots) {
     Plotter plot;
     plot.dir = out_dir;
     PlotMethods(out_dir, results, c, options, &plot, &figures);
     PlotCurves(out_dir, results, c, metrics, &plot, &figures);
+    PlotConfidence(out_dir, results, c, &plot, &figures);
     written.insert(written.end(), figures.written.begin(), figures.written.end());
     written.insert(written.end(), plot.written.begin(), plot.written.end());
     if (!plot.ok) figures.plot_error = plot.error;

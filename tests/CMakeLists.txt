@@ -89,6 +89,14 @@ target_link_libraries(eval_test PRIVATE revisit::eval revisit::server revisit::c
 target_compile_definitions(eval_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 gtest_discover_tests(eval_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
 
+# eval/fit_confidence.py (the confidence model's offline fitter) on synthetic samples; Python 3's
+# standard library only.
+find_package(Python3 COMPONENTS Interpreter)
+if(Python3_Interpreter_FOUND)
+  add_test(NAME fit_confidence COMMAND ${Python3_EXECUTABLE} ${PROJECT_SOURCE_DIR}/tests/test_fit_confidence.py)
+  set_tests_properties(fit_confidence PROPERTIES TIMEOUT 120)
+endif()
+
 # Quality gate: the shipped model on held-out development pairings of ../shared/datasets;
 # skipped (exit 77) where the datasets are absent. Minimums live in eval/quality/*.json.
 add_test(NAME eval_quality_gate

@@ -4,6 +4,7 @@
 #include <cmath>
 #include <filesystem>
 #include <fstream>
+#include <set>
 #include <thread>
 
 #include <gtest/gtest.h>
@@ -137,6 +138,59 @@ TEST(EvalMetrics, a_query_without_ground_truth_is_a_false_positive_when_accepted
   EXPECT_NEAR(AucPr(curve), 0.25, 1e-12);  // (0 + 1/2)/2 * 1
   EXPECT_TRUE(PrecisionRecallCurve({Rank({{0, .1f}})}, Positives({{}}, 1)).empty());
   EXPECT_DOUBLE_EQ(AucPr({}), 0.0);
+}
+
+TEST(EvalMetrics, confidence_curve_accepts_by_descending_confidence_with_ties_together) {
+  // q4 has no true place and the highest confidence: accepted first, a false positive (P 0, R 0).
+  // q3's ranking is empty: never accepted, though its confidence is high; still in the recall
+  // denominator (q0..q3 and q5: 5 queries with ground truth). q0 (right) at .9: P 1/2, R 1/5. q1
+  // (wrong) and q2 (right) tie at .7 and enter together: P 2/4, R 2/5. q5 (right) has a NaN
+  // confidence: never accepted. AUC = 0 + 1/5 * (0 + 1/2)/2 + 1/5 * (1/2 + 1/2)/2 = 3/20.
+  auto gt = Positives({{0}, {1}, {2}, {3}, {}, {5}}, 6);
+  std::vector<Ranking> r = {Rank({{0, .5f}}), Rank({{3, .1f}}), Rank({{2, .9f}}),
+                            Rank({}),         Rank({{0, .2f}}), Rank({{5, .3f}})};
+  // Distances rank differently (q1 first): the curve is ordered by confidence alone.
+  std::vector<float> confidence = {.9f, .7f, .7f, .95f, .99f, std::nanf("")};
+  auto curve = ConfidencePrCurve(r, confidence, gt);
+  ASSERT_EQ(curve.size(), 3u);
+  EXPECT_FLOAT_EQ(static_cast<float>(curve[0].threshold), .99f);
+  EXPECT_DOUBLE_EQ(curve[0].precision, 0.0);
+  EXPECT_DOUBLE_EQ(curve[0].recall, 0.0);
+  EXPECT_FLOAT_EQ(static_cast<float>(curve[1].threshold), .9f);
+  EXPECT_DOUBLE_EQ(curve[1].precision, 0.5);
+  EXPECT_DOUBLE_EQ(curve[1].recall, 1.0 / 5);
+  EXPECT_FLOAT_EQ(static_cast<float>(curve[2].threshold), .7f);
+  EXPECT_DOUBLE_EQ(curve[2].precision, 0.5);
+  EXPECT_DOUBLE_EQ(curve[2].recall, 2.0 / 5);
+  EXPECT_NEAR(AucPr(curve), 3.0 / 20, 1e-12);
+  EXPECT_DOUBLE_EQ(RecallAt100Precision(curve), 0.0);
+  EXPECT_DOUBLE_EQ(RecallAtPrecision(curve, 0.5), 2.0 / 5);
+  EXPECT_DOUBLE_EQ(RecallAtPrecision(curve, 0.51), 0.0);
+  EXPECT_THROW(ConfidencePrCurve(r, {.5f}, gt), std::invalid_argument);
+  // Every ranking empty: nothing is ever accepted, no point.
+  EXPECT_TRUE(ConfidencePrCurve({Rank({}), Rank({})}, {.9f, .1f}, Positives({{0}, {1}}, 2)).empty());
+  EXPECT_TRUE(ConfidencePrCurve({Rank({{0, .1f}})}, {.9f}, Positives({{}}, 1)).empty());  // no ground truth
+}
+
+TEST(EvalMetrics, recall_at_99_precision_counts_precision_of_exactly_99_percent) {
+  // 100 queries accepted one by one (confidences 1.00, 0.99, ...); the 50th is wrong. Precision
+  // is 1 up to recall 49/100, then 49/50, rising back to 99/100 at the last point.
+  const size_t n = 100;
+  std::vector<std::vector<int>> positives;
+  std::vector<Ranking> r;
+  std::vector<float> confidence;
+  for (size_t q = 0; q < n; ++q) {
+    positives.push_back({static_cast<int>(q)});
+    r.push_back(Rank({{q == 49 ? static_cast<int>(n) : static_cast<int>(q), .1f}}));
+    confidence.push_back(1.0f - static_cast<float>(q) / 100);
+  }
+  auto curve = ConfidencePrCurve(r, confidence, Positives(positives, n + 1));
+  ASSERT_EQ(curve.size(), n);
+  EXPECT_DOUBLE_EQ(curve[49].precision, 49.0 / 50);
+  EXPECT_DOUBLE_EQ(RecallAt100Precision(curve), 49.0 / 100);
+  EXPECT_DOUBLE_EQ(RecallAtPrecision(curve, 0.99), 99.0 / 100);  // 99/100 precision counts
+  EXPECT_DOUBLE_EQ(RecallAtPrecision({{.5, 0.989, .7}, {.9, 1.0, .2}}, 0.99), 0.2);
+  EXPECT_DOUBLE_EQ(RecallAtPrecision({}, 0.99), 0.0);
 }
 
 TEST(EvalMetrics, inlier_ratio_counts_candidates_within_d_of_the_diagonal) {
@@ -291,6 +345,100 @@ TEST_F(EvalRun, shipped_model_and_pixels_find_synthetic_revisits_and_report_is_s
   std::ifstream gp(dir_ / "out" / "data" / "precision_recall.gp");
   std::string script((std::istreambuf_iterator<char>(gp)), {});
   EXPECT_NE(script.find("set key outside below"), std::string::npos) << script;
+}
+
+TEST(EvalReport, metrics_json_adds_r99p_everywhere_and_a_confidence_block_only_where_there_is_one) {
+  // q0 right at confidence .8, q1 wrong at .6, q2 (no true place) at .3, q3 an empty ranking.
+  auto gt = Positives({{0}, {1}, {}, {3}}, 4);
+  MethodResult plain;
+  plain.label = "plain";
+  plain.rankings = {Rank({{0, .1f}}), Rank({{0, .2f}}), Rank({{1, .3f}}), Rank({})};
+  MethodResult calibrated = plain;
+  calibrated.label = "calibrated";
+  calibrated.confidence = {.8f, .6f, .3f, .9f};
+  const auto m = MethodMetrics(plain, gt);
+  std::set<std::string> keys;
+  for (const auto& [k, v] : m.items()) keys.insert(k);
+  // What metrics.json had before, plus R@99P, and nothing else.
+  EXPECT_EQ(keys, (std::set<std::string>{"R@1", "R@5", "R@10", "R@20", "R@50", "AUC-PR", "R@100P", "R@99P",
+                                         "descriptor_dim", "ms_per_image", "ms_per_image_1_thread", "threads",
+                                         "ms_per_query", "inlier_ratio", "spec", "note"}));
+  EXPECT_DOUBLE_EQ(m["R@99P"].get<double>(), 1.0 / 3);  // q0 alone at precision 1, then 1/2 and 1/3
+  const auto c = MethodMetrics(calibrated, gt)["confidence"];
+  EXPECT_DOUBLE_EQ(c["R@100P"].get<double>(), 1.0 / 3);
+  EXPECT_DOUBLE_EQ(c["R@99P"].get<double>(), 1.0 / 3);
+  EXPECT_NEAR(c["AUC-PR"].get<double>(), 1.0 / 3, 1e-12);  // (0,1)-(1/3,1), then no more recall
+  // Brier over q0..q2: (.8 - 1)^2 + .6^2 + .3^2 = .04 + .36 + .09 = .49, / 3.
+  EXPECT_NEAR(c["Brier"].get<double>(), 0.49 / 3, 1e-6);
+  // At .5: q0 and q1 accepted (q3's .9 has no answer): 2 of 4 queries, precision 1/2, recall 1/3.
+  EXPECT_DOUBLE_EQ(c["accepted_at_0.5"]["share"].get<double>(), 0.5);
+  EXPECT_DOUBLE_EQ(c["accepted_at_0.5"]["precision"].get<double>(), 0.5);
+  EXPECT_DOUBLE_EQ(c["accepted_at_0.5"]["recall"].get<double>(), 1.0 / 3);
+  calibrated.confidence = {.4f, .3f, .2f, .9f};  // nothing accepted at .5: no precision
+  EXPECT_TRUE(MethodMetrics(calibrated, gt)["confidence"]["accepted_at_0.5"]["precision"].is_null());
+  calibrated.confidence.pop_back();
+  EXPECT_THROW(MethodMetrics(calibrated, gt), std::invalid_argument);
+}
+
+TEST(EvalReport, confidence_samples_have_one_row_per_query_and_null_features_without_an_answer) {
+  auto gt = Positives({{0}, {1}, {}, {3}}, 4);
+  MethodResult r;
+  r.label = "re\"ranked";
+  r.rankings = {Rank({{0, .1f}}), Rank({{0, .2f}}), Rank({{1, .3f}}), Rank({})};
+  MethodResult without = r;
+  without.label = "pixels";
+  EXPECT_EQ(ConfidenceSamplesJson({without}, gt), "");
+  r.confidence_features = {{-5.5f, 1.25f}, {-3.0f, 0.0f}, {-2.0f, 0.5f}, {0, 0}};
+  const auto j = nlohmann::json::parse(ConfidenceSamplesJson({without, r}, gt));
+  ASSERT_EQ(j.size(), 1u);
+  EXPECT_EQ(j["re\"ranked"], nlohmann::json::parse("[[-5.5, 1.25, 1, 1], [-3, 0, 0, 1], [-2, 0.5, 0, 0], "
+                                                   "[null, null, 0, 1]]"));
+  r.confidence_features.pop_back();
+  EXPECT_THROW(ConfidenceSamplesJson({r}, gt), std::runtime_error);
+}
+
+TEST_F(EvalRun, report_has_the_confidence_column_group_plot_and_samples_file) {
+  // A hand-made method on the fixture's images: even queries right (confidence .9), odd wrong (.2).
+  MethodResult r;
+  r.label = "calibrated";
+  r.spec = "hand-made";
+  for (int q = 0; q < kPlaces; ++q) {
+    r.rankings.push_back(Rank({{q % 2 ? (q + 5) % kPlaces : q, .1f * static_cast<float>(q)}}));
+    r.confidence.push_back(q % 2 ? .2f : .9f);
+    r.confidence_features.push_back({-static_cast<float>(q), .5f});
+  }
+  MethodResult plain = r;
+  plain.label = "plain";
+  plain.confidence.clear();
+  plain.confidence_features.clear();
+  std::vector<MethodResult> results = {plain, r};
+  const auto out = dir_ / "out";
+  WriteReport(out.string(), results, ctx_, MetricsJson(results, ctx_), {});
+  EXPECT_FALSE(cv::imread((out / "confidence_precision_recall.png").string()).empty());
+  std::ifstream in(out / "report.html");
+  std::string html((std::istreambuf_iterator<char>(in)), {});
+  EXPECT_NE(html.find("<th colspan=\"3\">confidence</th>"), std::string::npos);
+  EXPECT_NE(html.find("precision-recall by confidence"), std::string::npos);
+  EXPECT_NE(html.find("<th rowspan=\"2\">R@99P</th>"), std::string::npos);
+  auto samples = nlohmann::json::parse(std::ifstream(out / "confidence_samples.json"));
+  ASSERT_EQ(samples.size(), 1u);
+  ASSERT_EQ(samples["calibrated"].size(), static_cast<size_t>(kPlaces));
+  EXPECT_EQ(samples["calibrated"][3], nlohmann::json::parse("[-3, 0.5, 0, 1]"));
+  EXPECT_EQ(samples["calibrated"][4], nlohmann::json::parse("[-4, 0.5, 1, 1]"));
+  // Without a confidence anywhere: no column group, no plot, no samples; --no-plots keeps the samples.
+  WriteReport((dir_ / "plain").string(), {plain}, ctx_, MetricsJson({plain}, ctx_), {});
+  std::ifstream in2(dir_ / "plain" / "report.html");
+  std::string html2((std::istreambuf_iterator<char>(in2)), {});
+  EXPECT_EQ(html2.find("colspan"), std::string::npos);
+  EXPECT_EQ(html2.find("by confidence"), std::string::npos);
+  EXPECT_NE(html2.find("<th>R@99P</th>"), std::string::npos);
+  EXPECT_FALSE(fs::exists(dir_ / "plain" / "confidence_samples.json"));
+  EXPECT_FALSE(fs::exists(dir_ / "plain" / "confidence_precision_recall.png"));
+  ReportOptions no_plots;
+  no_plots.plots = false;
+  WriteReport((dir_ / "np").string(), results, ctx_, MetricsJson(results, ctx_), no_plots);
+  EXPECT_TRUE(fs::exists(dir_ / "np" / "confidence_samples.json"));
+  EXPECT_FALSE(fs::exists(dir_ / "np" / "confidence_precision_recall.png"));
 }
 
 TEST_F(EvalRun, results_file_scores_the_same_as_the_method_that_produced_it) {
