@@ -435,9 +435,9 @@ void BM_MapQuery(benchmark::State& state) {
     const size_t start = (q * 997) % (n - frames);
     for (int f = 0; f < frames; ++f) {
       const float* row = &d.rows[(start + f) * SearchData::kDim];
-      w.push_back({{}, std::vector<float>(row, row + SearchData::kDim)});
+      w.push_back({{}, std::vector<float>(row, row + SearchData::kDim), {}});
     }
-    if (!by_descriptor) w.back() = {Jpegs()[q % Jpegs().size()], {}};
+    if (!by_descriptor) w.back() = {Jpegs()[q % Jpegs().size()], {}, {}};
     return w;
   };
   revisit::client::QueryOptions ten;

@@ -33,11 +33,14 @@ UploadedPlace ParseUploaded(const nlohmann::json& reply);
 std::vector<MapListing> ParseMapList(const nlohmann::json& reply);
 int64_t ParseRedescribeStarted(const nlohmann::json& reply);  // "total"
 int64_t ParseDeletedPlaces(const nlohmann::json& reply);      // "deleted"
-// A query reply's candidates ("candidates", with "reranked").
+// A query reply's candidates ("candidates", with "reranked"); its "confidence" and "accept" (both
+// or neither, confidence 0..1) go onto the first candidate.
 std::vector<Candidate> ParseQueryReply(const nlohmann::json& reply);
 // A describe reply: {"dim"} and a body of dim floats.
 std::vector<float> ParseDescribeReply(const nlohmann::json& reply, const std::string& body);
-// A query_sequence reply to `frames` frames: its candidates, and a body of one descriptor per frame.
+// A query_sequence reply to `frames` frames: its candidates, "fused_frames", the confidence, and a
+// body of every frame as "returned" lists it (a descriptor, or a descriptor and its second stage:
+// "described"); without "returned" (an older server), one descriptor per frame.
 SequenceResult ParseSequenceReply(const nlohmann::json& reply, const std::string& body, size_t frames);
 
 }  // namespace revisit::client

@@ -507,6 +507,12 @@ class Fields {
     if (!std::isfinite(v) || std::abs(v) > std::numeric_limits<float>::max()) BadField(key, "is out of range");
     return static_cast<float>(v);
   }
+  // A probability, 0..1.
+  float Probability(const char* key) const {
+    const double v = Number(key);
+    if (!(v >= 0 && v <= 1)) BadField(key, "is not a probability (0..1)");
+    return static_cast<float>(v);
+  }
   // Any JSON object, as it is (a place's meta).
   const nlohmann::json& AnyObject(const char* key) const {
     const auto& v = At(key);
@@ -528,6 +534,8 @@ class Fields {
     for (size_t i = 0; i < v.size(); ++i) out.emplace_back(v[i], reply_, Name(key) + "[" + std::to_string(i) + "]");
     return out;
   }
+  // A field that is there and well typed but does not fit the rest of the reply.
+  [[noreturn]] void Fail(const char* key, const std::string& why) const { BadField(key, why); }
   // An object of counters: name -> integer >= 0.
   std::map<std::string, uint64_t> Counters(const char* key) const {
     const auto& v = At(key);
@@ -588,6 +596,13 @@ Candidate ParseCandidate(const Fields& c, bool reranked, bool sequence) {
   return x;
 }
 
+// A reply's "confidence" and "accept" (query, query_sequence): both or neither.
+void ParseConfidence(const Fields& f, std::optional<float>* confidence, bool* accept) {
+  if (!f.Has("confidence") && !f.Has("accept")) return;
+  *confidence = f.Probability("confidence");
+  *accept = f.Bool("accept");
+}
+
 }  // namespace
 
 nlohmann::json ParseReplyHeader(const std::string& text, const char* reply) {
@@ -616,6 +631,13 @@ std::vector<Candidate> ParseQueryReply(const nlohmann::json& reply) {
   const bool reranked = f.Has("reranked") && f.Bool("reranked");  // absent from a server older than re-ranking
   std::vector<Candidate> out;
   for (const auto& c : f.Objects("candidates")) out.push_back(ParseCandidate(c, reranked, false));
+  std::optional<float> confidence;
+  bool accept = false;
+  ParseConfidence(f, &confidence, &accept);
+  if (!out.empty()) {  // the answer's confidence in its best candidate
+    out[0].confidence = confidence;
+    out[0].accept = accept;
+  }
   return out;
 }
 
@@ -634,13 +656,61 @@ SequenceResult ParseSequenceReply(const nlohmann::json& reply, const std::string
   SequenceResult r;
   for (const auto& c : f.Objects("candidates")) r.candidates.push_back(ParseCandidate(c, false, true));
   const int dim = f.SmallInt("dim");
-  std::vector<float> all;
-  if (dim <= 0 || !proto::DecodeDescriptor(body, &all) || all.size() != frames * static_cast<size_t>(dim))
+  if (dim <= 0) f.Fail("dim", "is not a positive number of floats");
+  const size_t own = 4 * static_cast<size_t>(dim);  // a descriptor's bytes
+  auto bad_body = [&](const std::string& why) {
     throw ClientError(kProtocolError, "malformed query_sequence reply from the server: a body of " +
-                                          std::to_string(body.size()) + " bytes is not one descriptor of 'dim' " +
-                                          std::to_string(dim) + " floats per frame (" + std::to_string(frames) +
-                                          " frames)");
-  for (size_t i = 0; i < frames; ++i) r.descriptors.emplace_back(all.begin() + i * dim, all.begin() + (i + 1) * dim);
+                                          std::to_string(body.size()) + " bytes " + why);
+  };
+  if (f.Has("returned")) {
+    // Each frame as "returned" lays it out: its descriptor, then (described) its second stage.
+    const std::vector<Fields> returned = f.Objects("returned");
+    if (returned.size() != frames)
+      f.Fail("returned", "lists " + std::to_string(returned.size()) + " frames, not the " + std::to_string(frames) +
+                             " sent");
+    size_t offset = 0;
+    for (const Fields& x : returned) {
+      const std::string type = x.String("type");
+      const int64_t bytes = x.Int("bytes");
+      int64_t second = 0;
+      if (type == "described") {
+        second = x.Int("second_stage_bytes");
+        if (second < 1) x.Fail("second_stage_bytes", "is not 1 or more");
+      } else if (type != "descriptor") {
+        x.Fail("type", "is \"" + type + "\", not \"descriptor\" or \"described\"");
+      }
+      if (bytes < 0 || static_cast<uint64_t>(bytes) != own + static_cast<uint64_t>(second))
+        x.Fail("bytes", "is " + std::to_string(bytes) + ", not 4 x dim (" + std::to_string(own) + ")" +
+                            (second ? " + second_stage_bytes" : ""));
+      if (static_cast<uint64_t>(bytes) > body.size() - offset) bad_body("ends before the frames 'returned' lists");
+      std::vector<float> d;
+      proto::DecodeDescriptor(body.substr(offset, own), &d);
+      r.descriptors.push_back(std::move(d));
+      r.second_stages.push_back(body.substr(offset + own, static_cast<size_t>(second)));
+      offset += static_cast<size_t>(bytes);
+    }
+    if (offset != body.size())
+      bad_body("is longer than the frames 'returned' lists (" + std::to_string(offset) + " bytes)");
+  } else {  // a server older than described frames: one descriptor per frame
+    std::vector<float> all;
+    if (!proto::DecodeDescriptor(body, &all) || all.size() != frames * static_cast<size_t>(dim))
+      bad_body("is not one descriptor of 'dim' " + std::to_string(dim) + " floats per frame (" +
+               std::to_string(frames) + " frames)");
+    for (size_t i = 0; i < frames; ++i) {
+      r.descriptors.emplace_back(all.begin() + i * dim, all.begin() + (i + 1) * dim);
+      r.second_stages.emplace_back();
+    }
+  }
+  if (f.Has("fused_frames")) {  // absent from a server older than it: none
+    r.fused_frames = f.SmallInt("fused_frames");
+    if (r.fused_frames < 0 || static_cast<size_t>(r.fused_frames) > frames)
+      f.Fail("fused_frames", "is not 0 .. " + std::to_string(frames) + " (the frames sent)");
+  }
+  ParseConfidence(f, &r.confidence, &r.accept);
+  if (!r.candidates.empty()) {
+    r.candidates[0].confidence = r.confidence;
+    r.candidates[0].accept = r.accept;
+  }
   return r;
 }
 
@@ -1029,11 +1099,27 @@ SequenceResult Client::QuerySequence(const std::string& map, const std::vector<S
   nlohmann::json list = nlohmann::json::array();
   std::string body;
   for (const auto& f : frames) {
-    const std::string bytes = f.descriptor.empty() ? f.image : proto::EncodeDescriptor(f.descriptor);
-    list.push_back({{"type", f.descriptor.empty() ? "image" : "descriptor"}, {"bytes", bytes.size()}});
-    body += bytes;
+    if (f.descriptor.empty()) {
+      list.push_back({{"type", "image"}, {"bytes", f.image.size()}});
+      body += f.image;
+      continue;
+    }
+    const std::string d = proto::EncodeDescriptor(f.descriptor);
+    if (f.second_stage.empty())
+      list.push_back({{"type", "descriptor"}, {"bytes", d.size()}});
+    else
+      list.push_back({{"type", "described"},
+                      {"bytes", d.size() + f.second_stage.size()},
+                      {"second_stage_bytes", f.second_stage.size()}});
+    body += d;
+    body += f.second_stage;
   }
-  nlohmann::json h = {{"map", map}, {"k", o.k}, {"velocity", {o.min_velocity, o.max_velocity}}, {"frames", list}};
+  // Every frame comes back with its second stage, for the next window.
+  nlohmann::json h = {{"map", map},
+                      {"k", o.k},
+                      {"velocity", {o.min_velocity, o.max_velocity}},
+                      {"frames", list},
+                      {"second_stage", true}};
   if (!o.exclude_traversals.empty()) h["exclude_traversals"] = o.exclude_traversals;
   if (!o.traversals.empty()) h["traversals"] = o.traversals;
   AddFilters(h, o);
@@ -1054,20 +1140,32 @@ SequenceResult Client::QuerySequence(const std::string& map, const std::vector<S
 SequenceWindow::SequenceWindow(Client& client, std::string map, int frames, SequenceOptions options)
     : client_(client), map_(std::move(map)), frames_(std::max(1, frames)), options_(std::move(options)) {}
 
-std::vector<Candidate> SequenceWindow::Push(const std::string& image) { return PushFrame({image, {}}); }
+std::vector<Candidate> SequenceWindow::Push(const std::string& image) {
+  SequenceFrame f;
+  f.image = image;
+  return PushFrame(std::move(f));
+}
 
-std::vector<Candidate> SequenceWindow::PushDescriptor(const std::vector<float>& descriptor) {
-  return PushFrame({{}, descriptor});
+std::vector<Candidate> SequenceWindow::PushDescriptor(const std::vector<float>& descriptor,
+                                                      const std::string& second_stage) {
+  SequenceFrame f;
+  f.descriptor = descriptor;
+  f.second_stage = second_stage;
+  return PushFrame(std::move(f));
 }
 
 std::vector<Candidate> SequenceWindow::PushFrame(SequenceFrame frame) {
-  std::vector<SequenceFrame> window;
-  for (const auto& d : past_) window.push_back({{}, d});
+  std::vector<SequenceFrame> window = past_;
   window.push_back(std::move(frame));
   SequenceResult r = client_.QuerySequence(map_, window, options_);
-  past_.push_back(std::move(r.descriptors.back()));
+  // The new frame joins the window as the server returned it: descriptor and second stage.
+  SequenceFrame kept;
+  kept.descriptor = r.descriptors.back();
+  kept.second_stage = r.second_stages.back();
+  past_.push_back(std::move(kept));
   if (static_cast<int>(past_.size()) > frames_ - 1) past_.erase(past_.begin());
-  return std::move(r.candidates);
+  last_ = std::move(r);
+  return last_.candidates;
 }
 
 }  // namespace revisit::client

@@ -57,6 +57,14 @@ struct Candidate {
   std::optional<float> sequence_score;
   std::optional<float> velocity;
   int frames_matched = 0;
+  // The answer's confidence in its best candidate, so set on candidates[0] only: the calibrated
+  // probability that it is a true revisit, and whether that reaches the model's acceptance
+  // threshold (chosen for 99% precision where it was fitted). The server gives it where the
+  // model's sidecar is calibrated for the answer: a query by image re-ranked with the server's
+  // default shortlist, a sequence whose every frame was scored over both stages. Otherwise
+  // (a query by descriptor, rerank off, a custom shortlist, a model without calibration) none.
+  std::optional<float> confidence;
+  bool accept = false;
 };
 
 // One map as list_maps reports it (a token with rights to some maps sees only those).
@@ -204,15 +212,28 @@ struct SequenceOptions {
 };
 
 // One frame of a sequence query: an encoded image, or a descriptor the server returned for it
-// earlier (then no image is sent and no inference is spent on it).
+// earlier (then no image is sent and no inference is spent on it), with the second stage it
+// returned with it where it did (then the frame is sent as "described" and scored over both
+// stages, as an image frame is; without it, by its 128-d descriptor alone).
 struct SequenceFrame {
   std::string image;
   std::vector<float> descriptor;  // used when not empty
+  std::string second_stage;       // with a descriptor: opaque bytes, as SequenceResult::second_stages has them
 };
 
 struct SequenceResult {
   std::vector<Candidate> candidates;            // for the newest frame, best sequence score first
   std::vector<std::vector<float>> descriptors;  // every frame's descriptor, oldest first
+  // Every frame's second stage, parallel to `descriptors`: the server's stored form, opaque (8 +
+  // 7680 bytes for the shipped model); "" for a frame without one (sent as a plain descriptor, a
+  // model without a second stage, a server older than described frames).
+  std::vector<std::string> second_stages;
+  // The calibrated confidence in candidates[0] and whether it is accepted (as on Candidate, and
+  // copied onto candidates[0]): only when every frame was scored over both stages and the model
+  // is calibrated for sequences.
+  std::optional<float> confidence;
+  bool accept = false;
+  int fused_frames = 0;  // frames scored over both stages (the others by their 128-d distance alone)
 };
 
 struct PlaceUpload {
@@ -368,8 +389,10 @@ class Client {
   std::vector<float> Describe(const std::string& image);
 
   // Sequence query: `frames` oldest first (at most the server's --max-sequence, default 32),
-  // matched along the map's traversals; candidates are places for the newest frame. A request
-  // the server refused as overloaded is resent as QueryMany does.
+  // matched along the map's traversals; candidates are places for the newest frame. The reply
+  // returns every frame's descriptor and second stage, to send back as the next window's earlier
+  // frames. A request the server refused as overloaded is resent as QueryMany does. A frame whose
+  // second stage is not the running model's (altered, or from another model) is bad_descriptor.
   SequenceResult QuerySequence(const std::string& map, const std::vector<SequenceFrame>& frames,
                                const SequenceOptions& options = {});
 
@@ -383,22 +406,31 @@ class Client {
 };
 
 // The rolling window of a robot's frames: each Push queries with the last `frames` frames
-// ending at the new one (fewer until that many were pushed), sending only the new image and
-// the descriptors the server returned for the earlier ones, so that each frame is uploaded and
-// described once.
+// ending at the new one (fewer until that many were pushed), sending only the new image and,
+// for the earlier ones, the descriptors and second stages the server returned (described
+// frames), so that each frame is uploaded and described once and every frame is still scored
+// over both stages (the answer then has a confidence, where the model is calibrated).
 //
 //   revisit::client::SequenceWindow w(client, "campus", 5);
-//   for (;;) { auto candidates = w.Push(camera.NextJpeg()); ... }
+//   for (;;) {
+//     auto candidates = w.Push(camera.NextJpeg());
+//     if (!candidates.empty() && candidates[0].accept) ...  // a loop closure
+//   }
 class SequenceWindow {
  public:
   SequenceWindow(Client& client, std::string map, int frames, SequenceOptions options = {});
   // Queries with the window ending at this image; the frame joins the window only when the
   // query succeeds (a ClientError leaves the window as it was).
   std::vector<Candidate> Push(const std::string& image);
-  // The same with a descriptor (e.g. from Describe) instead of an image.
-  std::vector<Candidate> PushDescriptor(const std::vector<float>& descriptor);
+  // The same with a descriptor (e.g. from Describe) instead of an image, and its second stage
+  // where a reply returned one (without, the frame is scored by its 128-d descriptor alone, and
+  // windows holding it have no confidence).
+  std::vector<Candidate> PushDescriptor(const std::vector<float>& descriptor, const std::string& second_stage = {});
   void Clear() { past_.clear(); }
   size_t size() const { return past_.size(); }  // earlier frames kept (at most frames - 1)
+  // The whole answer to the last push that succeeded (its confidence, fused_frames, the frames'
+  // descriptors and second stages); empty before the first.
+  const SequenceResult& last() const { return last_; }
 
  private:
   std::vector<Candidate> PushFrame(SequenceFrame frame);
@@ -406,7 +438,8 @@ class SequenceWindow {
   const std::string map_;
   const int frames_;
   const SequenceOptions options_;
-  std::vector<std::vector<float>> past_;  // oldest first
+  std::vector<SequenceFrame> past_;  // oldest first: descriptors, with their second stages
+  SequenceResult last_;
 };
 
 // Parses "HOST:PORT" (or "HOST", default port; an IPv6 host in brackets: "[::1]:7878"). Throws

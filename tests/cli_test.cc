@@ -6,7 +6,10 @@
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+#include <iterator>
+#include <sstream>
 #include <string>
+#include <vector>
 
 #include <gtest/gtest.h>
 
@@ -292,6 +295,100 @@ TEST_F(CliTest, exit_statuses_follow_the_documented_table) {
   const fs::path d = ImageFolder("folder", 2);
   std::ofstream(d / "z.png") << "not an image";
   EXPECT_EQ(Cli("upload --quiet --map m --traversal t " + d.string()).status, 3);
+}
+
+
+// With a calibrated model (tests/test_server.h's CalibratedModel): the table heads each answer with
+// its confidence and ACCEPT or REJECT, --json carries "confidence" and "accept"; answers the
+// server gives none (--no-rerank, --descriptor) have neither.
+TEST_F(CliTest, cli_query_shows_the_confidence_and_accept_or_reject) {
+  options_.model_path = revisit::testing::CalibratedModel(dir_ / "calibrated");
+  StartServer();
+  Connect().CreateMap("m");
+  const fs::path d = ImageFolder("folder", 30);
+  ASSERT_EQ(Cli("upload --quiet --map m --traversal t " + d.string()).status, 0);
+  std::string files;
+  for (int p = 10; p <= 14; ++p) {
+    const fs::path f = dir_ / ("frame" + std::to_string(p) + ".jpg");
+    std::ofstream(f, std::ios::binary) << Jpeg(Revisit(PlaceImage(p), p + 1000));
+    files += " " + f.string();
+  }
+  const fs::path grey = dir_ / "grey.jpg";
+  std::ofstream(grey, std::ios::binary) << Jpeg(cv::Mat(240, 320, CV_8UC3, cv::Scalar(128, 128, 128)));
+  const fs::path frame10 = dir_ / "frame10.jpg";
+
+  // --json: one line per image, the confidence and its verdict before the candidates.
+  CliRun r = Cli("query --map m -k 3 --json" + files + " " + grey.string());
+  ASSERT_EQ(r.status, 0) << r.err;
+  std::istringstream lines(r.out);
+  std::string line;
+  std::vector<nlohmann::ordered_json> answers;
+  while (std::getline(lines, line)) answers.push_back(nlohmann::ordered_json::parse(line));
+  ASSERT_EQ(answers.size(), 6u) << r.out;
+  for (size_t i = 0; i < answers.size(); ++i) {
+    const auto& a = answers[i];
+    ASSERT_TRUE(a.contains("confidence")) << a.dump();
+    const float p = a["confidence"].get<float>();
+    EXPECT_GE(p, 0.0f);
+    EXPECT_LE(p, 1.0f);
+    EXPECT_EQ(a["accept"].get<bool>(), p >= revisit::testing::kTestAcceptAt) << a.dump();
+    EXPECT_EQ(std::vector<std::string>({a.begin().key(), std::next(a.begin(), 1).key(), std::next(a.begin(), 2).key(),
+                                        std::next(a.begin(), 3).key()}),
+              (std::vector<std::string>{"query", "confidence", "accept", "candidates"}));
+    if (i < 5) {
+      EXPECT_EQ(a["candidates"][0]["seq"], 10 + static_cast<int>(i));
+      EXPECT_TRUE(a["accept"].get<bool>()) << a.dump();
+    } else {
+      EXPECT_FALSE(a["accept"].get<bool>()) << a.dump();  // a grey frame
+    }
+  }
+  // The table: the verdict beside each query's name.
+  r = Cli("query --map m -k 3 " + frame10.string() + " " + grey.string());
+  ASSERT_EQ(r.status, 0) << r.err;
+  EXPECT_NE(r.out.find("frame10.jpg  confidence 0."), std::string::npos) << r.out;
+  EXPECT_NE(r.out.find(" ACCEPT\n"), std::string::npos) << r.out;
+  EXPECT_NE(r.out.find("grey.jpg  confidence 0."), std::string::npos) << r.out;
+  EXPECT_NE(r.out.find(" REJECT\n"), std::string::npos) << r.out;
+  // No confidence without re-ranking, or by descriptor.
+  r = Cli("query --map m -k 3 --json --no-rerank " + frame10.string());
+  ASSERT_EQ(r.status, 0) << r.err;
+  EXPECT_FALSE(nlohmann::json::parse(r.out).contains("confidence")) << r.out;
+  EXPECT_FALSE(nlohmann::json::parse(r.out).contains("accept")) << r.out;
+  r = Cli("query --map m -k 3 --no-rerank " + frame10.string());
+  EXPECT_EQ(r.out.find("confidence"), std::string::npos) << r.out;
+  EXPECT_EQ(r.out.rfind("frame10.jpg\n", 0), 0u) << r.out;
+  const fs::path desc = dir_ / "d.txt";
+  ASSERT_EQ(Cli("describe " + frame10.string() + " > " + desc.string()).status, 0);
+  r = Cli("query --map m -k 3 --json --descriptor " + desc.string());
+  ASSERT_EQ(r.status, 0) << r.err;
+  EXPECT_FALSE(nlohmann::json::parse(r.out).contains("confidence")) << r.out;
+
+  // Sequences: every window's frames keep their second stage, so each answer has one.
+  r = Cli("query --map m -k 3 --sequence 3 --json" + files);
+  ASSERT_EQ(r.status, 0) << r.err;
+  std::istringstream seq_lines(r.out);
+  int n = 0;
+  while (std::getline(seq_lines, line)) {
+    const auto a = nlohmann::json::parse(line);
+    ASSERT_TRUE(a.contains("confidence")) << line;
+    EXPECT_TRUE(a["accept"].get<bool>()) << line;
+    EXPECT_EQ(a["candidates"][0]["seq"], 10 + n);
+    ++n;
+  }
+  EXPECT_EQ(n, 5);
+  r = Cli("query --map m -k 3 --sequence 3" + files);
+  ASSERT_EQ(r.status, 0) << r.err;
+  EXPECT_EQ(Count(r.out, " ACCEPT\n"), 5u) << r.out;
+  EXPECT_NE(r.out.find("seq_score"), std::string::npos) << r.out;
+  // Descriptor files carry no second stage: such a sequence has no confidence.
+  r = Cli("query --map m -k 3 --sequence 3 --json --descriptor " + desc.string() + " " + desc.string());
+  ASSERT_EQ(r.status, 0) << r.err;
+  EXPECT_EQ(Count(r.out, "\"confidence\""), 0u) << r.out;
+
+  // --help says so.
+  r = Cli("query --help", false);
+  EXPECT_NE(r.out.find("ACCEPT or REJECT"), std::string::npos) << r.out;
+  EXPECT_NE(r.out.find("{query, confidence, accept, candidates}"), std::string::npos) << r.out;
 }
 
 }  // namespace

@@ -21,6 +21,7 @@
 #include <optional>
 #include <string>
 #include <thread>
+#include <tuple>
 #include <vector>
 
 #include <gtest/gtest.h>
@@ -539,7 +540,7 @@ TEST(ClientMalformedReplies, are_protocol_errors_naming_the_field) {
   expect("query", query, "answers a query request");
 
   // Sequence replies: the candidates and the descriptors of the frames.
-  const std::vector<revisit::client::SequenceFrame> frames = {{"image", {}}, {"image", {}}};
+  const std::vector<revisit::client::SequenceFrame> frames = {{"image", {}, {}}, {"image", {}, {}}};
   auto sequence = [&] { c.QuerySequence("m", frames); };
   nlohmann::json cand = Place(3);
   cand["distance"] = 0.5;
@@ -603,6 +604,212 @@ TEST(ClientMalformedReplies, are_protocol_errors_naming_the_field) {
   answer([](Connection& conn, const Frame&) { conn.Write("XVST" + std::string(16, '\0')); });
   expect("query", query, "bad frame from server");
   Bounded("query", [&] { ExpectCode("connection_lost", query); });
+}
+
+// Described frames (a descriptor and its second stage) go out as the server returned them, and the
+// confidence, fused_frames and "returned" of the replies are taken strictly.
+TEST(ClientSequence, sends_described_frames_and_takes_confidence_and_returned_frames_strictly) {
+  using revisit::proto::EncodeDescriptor;
+  std::mutex mu;
+  std::vector<Frame> requests;                  // every request after hello
+  std::function<std::pair<std::string, std::string>(const Frame&)> answer;  // header and body
+  HostileServer server([&](Connection& c) {
+    while (auto f = c.Read()) {
+      if (IsHello(*f)) {
+        c.Reply(*f, HelloReply());
+        continue;
+      }
+      std::lock_guard<std::mutex> lock(mu);
+      requests.push_back(*f);
+      const auto [header, body] = answer(*f);
+      c.Reply(*f, header, body);
+    }
+  });
+  auto reply = [&](nlohmann::json header, std::string body) {
+    std::lock_guard<std::mutex> lock(mu);
+    answer = [header, body](const Frame&) { return std::pair{header.dump(), body}; };
+  };
+  auto last_request = [&] {
+    std::lock_guard<std::mutex> lock(mu);
+    return requests.back();
+  };
+  Client c({server.address()}, {}, "token", Deadline1s());
+  auto descriptor = [](float v) { return std::vector<float>(128, v); };
+  nlohmann::json cand = Place(3);
+  cand["distance"] = 0.5;
+  cand["sequence_score"] = -1.5;
+  cand["velocity"] = 1.0;
+  cand["frames_matched"] = 2;
+  nlohmann::json second = cand;
+  second["place_id"] = 4;
+  // Two frames back: the first described (16 bytes of second stage), the second a plain descriptor.
+  const std::string stage(16, 's');
+  const nlohmann::json seq = {{"map", "m"},
+                              {"frames", 2},
+                              {"dim", 128},
+                              {"fused_frames", 1},
+                              {"confidence", 0.75},
+                              {"accept", false},
+                              {"candidates", {cand, second}},
+                              {"returned",
+                               {{{"type", "described"}, {"bytes", 512 + 16}, {"second_stage_bytes", 16}},
+                                {{"type", "descriptor"}, {"bytes", 512}}}}};
+  const std::string body = EncodeDescriptor(descriptor(1)) + stage + EncodeDescriptor(descriptor(2));
+  reply(seq, body);
+  revisit::client::SequenceFrame image, described;
+  image.image = "img1";
+  described.descriptor = descriptor(0.5f);
+  described.second_stage = std::string(10, 'x');
+  const auto r = Bounded("query_sequence", [&] { return c.QuerySequence("m", {image, described}); });
+  // The request: the second stages asked for, the described frame laid out as one.
+  const Frame sent = last_request();
+  const auto h = nlohmann::json::parse(sent.header);
+  EXPECT_EQ(h["second_stage"], true);
+  EXPECT_EQ(h["frames"], nlohmann::json::parse(R"([{"type": "image", "bytes": 4},
+      {"type": "described", "bytes": 522, "second_stage_bytes": 10}])"));
+  EXPECT_EQ(sent.body, "img1" + EncodeDescriptor(descriptor(0.5f)) + std::string(10, 'x'));
+  // The reply.
+  ASSERT_EQ(r.descriptors.size(), 2u);
+  EXPECT_EQ(r.descriptors[0], descriptor(1));
+  EXPECT_EQ(r.descriptors[1], descriptor(2));
+  EXPECT_EQ(r.second_stages, (std::vector<std::string>{stage, ""}));
+  EXPECT_EQ(r.fused_frames, 1);
+  EXPECT_EQ(r.confidence, std::optional<float>(0.75f));
+  EXPECT_FALSE(r.accept);
+  ASSERT_EQ(r.candidates.size(), 2u);
+  EXPECT_EQ(r.candidates[0].confidence, std::optional<float>(0.75f));  // the answer's, on its best candidate
+  EXPECT_FALSE(r.candidates[1].confidence.has_value());
+  // A reply without them (a server older than confidence and described frames).
+  nlohmann::json old = seq;
+  for (const char* key : {"fused_frames", "confidence", "accept", "returned"}) old.erase(key);
+  reply(old, EncodeDescriptor(descriptor(1)) + EncodeDescriptor(descriptor(2)));
+  const auto o = Bounded("query_sequence", [&] { return c.QuerySequence("m", {image, image}); });
+  EXPECT_EQ(o.second_stages, (std::vector<std::string>{"", ""}));
+  EXPECT_EQ(o.fused_frames, 0);
+  EXPECT_FALSE(o.confidence.has_value());
+  EXPECT_FALSE(o.candidates[0].confidence.has_value());
+
+  // Malformed: each is a protocol_error naming what is wrong.
+  auto expect = [&](const nlohmann::json& header, const std::string& b, const std::string& names) {
+    reply(header, b);
+    const std::string why = Bounded("query_sequence", [&] {
+      return ExpectCode("protocol_error", [&] { c.QuerySequence("m", {image, image}); });
+    });
+    EXPECT_NE(why.find(names), std::string::npos) << header.dump() << ": " << why;
+  };
+  nlohmann::json bad = seq;
+  bad["returned"].push_back({{"type", "descriptor"}, {"bytes", 512}});
+  expect(bad, body, "'returned' lists 3 frames, not the 2 sent");
+  bad = seq;
+  bad["returned"][1]["bytes"] = 511;
+  expect(bad, body, "'returned[1].bytes' is 511");
+  bad = seq;
+  bad["returned"][0]["bytes"] = 512 + 15;
+  expect(bad, body, "'returned[0].bytes'");
+  bad = seq;
+  bad["returned"][1]["type"] = "image";
+  expect(bad, body, "'returned[1].type' is \"image\"");
+  bad = seq;
+  bad["returned"][0]["second_stage_bytes"] = 0;
+  expect(bad, body, "'returned[0].second_stage_bytes' is not 1 or more");
+  bad = seq;
+  bad["returned"][0].erase("second_stage_bytes");
+  expect(bad, body, "'returned[0].second_stage_bytes' is missing");
+  bad = seq;
+  bad["returned"] = {{"type", "descriptor"}};
+  expect(bad, body, "'returned' is not an array");
+  expect(seq, body + "x", "is longer than the frames 'returned' lists");
+  expect(seq, body.substr(0, body.size() - 4), "ends before the frames 'returned' lists");
+  bad = seq;
+  bad["fused_frames"] = 3;
+  expect(bad, body, "'fused_frames' is not 0 .. 2");
+  bad = seq;
+  bad["fused_frames"] = 1.0;
+  expect(bad, body, "'fused_frames' is not an integer");
+  bad = seq;
+  bad["confidence"] = 1.5;
+  expect(bad, body, "'confidence' is not a probability (0..1)");
+  bad = seq;
+  bad["confidence"] = "high";
+  expect(bad, body, "'confidence' is not a number");
+  bad = seq;
+  bad.erase("confidence");
+  expect(bad, body, "'confidence' is missing");
+  bad = seq;
+  bad.erase("accept");
+  expect(bad, body, "'accept' is missing");
+  bad = seq;
+  bad["accept"] = 1;
+  expect(bad, body, "'accept' is not a boolean");
+
+  // A query's confidence: on its first candidate; malformed ones are errors too.
+  nlohmann::json q = QueryReply(7);
+  q["reranked"] = true;
+  q["candidates"].push_back(QueryReply(8)["candidates"][0]);
+  q["confidence"] = 0.96;
+  q["accept"] = true;
+  reply(q, "");
+  const auto hits = Bounded("query", [&] { return c.Query("m", "image"); });
+  ASSERT_EQ(hits.size(), 2u);
+  EXPECT_EQ(hits[0].confidence, std::optional<float>(0.96f));
+  EXPECT_TRUE(hits[0].accept);
+  EXPECT_FALSE(hits[1].confidence.has_value());
+  EXPECT_FALSE(hits[1].accept);
+  for (const auto& [key, value, names] :
+       std::vector<std::tuple<const char*, nlohmann::json, std::string>>{{"confidence", -0.1, "is not a probability"},
+                                                                         {"confidence", nullptr, "'confidence' is missing"},
+                                                                         {"accept", "yes", "'accept' is not a boolean"}}) {
+    nlohmann::json b = q;
+    b[key] = value;
+    reply(b, "");
+    const std::string why =
+        Bounded("query", [&] { return ExpectCode("protocol_error", [&] { c.Query("m", "image"); }); });
+    EXPECT_NE(why.find(names), std::string::npos) << why;
+  }
+
+  // A SequenceWindow sends each earlier frame back as the reply returned it: its descriptor and
+  // second stage. This server returns push k's frame as descriptor k and a second stage of 16 x 'a' + k.
+  int push = 0;
+  {
+    std::lock_guard<std::mutex> lock(mu);
+    answer = [&, cand](const Frame& f) {
+      const size_t n = nlohmann::json::parse(f.header)["frames"].size();
+      nlohmann::json returned = nlohmann::json::array();
+      std::string b;
+      for (size_t i = 0; i < n; ++i) {
+        returned.push_back({{"type", "described"}, {"bytes", 512 + 16}, {"second_stage_bytes", 16}});
+        b += EncodeDescriptor(descriptor(static_cast<float>(push))) + std::string(16, static_cast<char>('a' + push));
+      }
+      ++push;
+      return std::pair{nlohmann::json{{"map", "m"},
+                                      {"frames", n},
+                                      {"dim", 128},
+                                      {"fused_frames", n},
+                                      {"confidence", 0.5},
+                                      {"accept", false},
+                                      {"candidates", {cand}},
+                                      {"returned", returned}}
+                           .dump(),
+                       b};
+    };
+  }
+  revisit::client::SequenceWindow w(c, "m", 3);
+  for (const char* img : {"i0", "i1", "i2", "i3"}) Bounded("push", [&] { return w.Push(img); });
+  EXPECT_EQ(w.size(), 2u);
+  EXPECT_EQ(w.last().fused_frames, 3);
+  EXPECT_EQ(w.last().confidence, std::optional<float>(0.5f));
+  const Frame fourth = last_request();
+  EXPECT_EQ(nlohmann::json::parse(fourth.header)["frames"], nlohmann::json::parse(R"([
+      {"type": "described", "bytes": 528, "second_stage_bytes": 16},
+      {"type": "described", "bytes": 528, "second_stage_bytes": 16}, {"type": "image", "bytes": 2}])"));
+  EXPECT_EQ(fourth.body, EncodeDescriptor(descriptor(1)) + std::string(16, 'b') + EncodeDescriptor(descriptor(2)) +
+                             std::string(16, 'c') + "i3");
+  // A descriptor pushed with its second stage goes as described too; without, as a plain descriptor.
+  Bounded("push", [&] { return w.PushDescriptor(descriptor(9), std::string(16, 'z')); });
+  Bounded("push", [&] { return w.PushDescriptor(descriptor(8)); });
+  const auto frames = nlohmann::json::parse(last_request().header)["frames"];
+  EXPECT_EQ(frames.back(), nlohmann::json::parse(R"({"type": "descriptor", "bytes": 512})"));
+  EXPECT_EQ(frames[1], nlohmann::json::parse(R"({"type": "described", "bytes": 528, "second_stage_bytes": 16})"));
 }
 
 TEST(ClientQueryMany, a_malformed_or_failed_reply_is_that_query_failure_alone) {

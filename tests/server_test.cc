@@ -2,6 +2,7 @@
 // driven by the real client library and by raw sockets.
 #include <unistd.h>
 
+#include <algorithm>
 #include <filesystem>
 #include <fstream>
 #include <functional>
@@ -713,13 +714,17 @@ TEST_F(ServerTest, sequence_query_finds_the_place_an_occluded_newest_frame_canno
     if (n.seq == 16) {
       EXPECT_NEAR(n.distance, r.candidates[0].distance, 1e-4);
     }
-  // Earlier frames sent as the descriptors returned: the same answer, with one image described.
+  // Earlier frames sent back as returned (descriptor and second stage): the same answer, with one
+  // image described.
+  EXPECT_EQ(r.fused_frames, 5);
+  ASSERT_EQ(r.second_stages.size(), 5u);
   std::vector<revisit::client::SequenceFrame> reuse;
-  for (size_t i = 0; i + 1 < stream.size(); ++i) reuse.push_back({{}, r.descriptors[i]});
-  reuse.push_back({stream.back(), {}});
+  for (size_t i = 0; i + 1 < stream.size(); ++i) reuse.push_back({{}, r.descriptors[i], r.second_stages[i]});
+  reuse.push_back({stream.back(), {}, {}});
   const auto images_before = c.Stats().inference.images;
   const auto again = c.QuerySequence("m", reuse, {.k = 5});
   EXPECT_EQ(c.Stats().inference.images, images_before + 1);
+  EXPECT_EQ(again.fused_frames, 5);
   ASSERT_EQ(again.candidates.size(), r.candidates.size());
   for (size_t i = 0; i < r.candidates.size(); ++i) {
     EXPECT_EQ(again.candidates[i].place_id, r.candidates[i].place_id);
@@ -1489,4 +1494,158 @@ TEST_F(ServerTest, queries_re_rank_their_shortlist_where_the_map_has_second_stag
       EXPECT_EQ(e.code(), "bad_request") << bad.dump();
     }
   }
+}
+
+// Confidence (index/confidence.h) through the client, with a copy of the shipped model whose sidecar
+// is calibrated (tests/test_server.h's CalibratedModel).
+TEST_F(ServerTest, client_gets_a_confidence_for_re_ranked_queries_by_image_and_none_otherwise) {
+  options_.model_path = revisit::testing::CalibratedModel(dir_ / "calibrated");
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("m");
+  UploadPlaces(c, "m", "t", 30);
+  using revisit::testing::kTestAcceptAt;
+  int accepted = 0;
+  for (int i : {4, 15, 27}) {
+    const std::string q = Jpeg(Revisit(PlaceImage(i), i));
+    const auto r = c.Query("m", q, {5});
+    ASSERT_EQ(r.size(), 5u);
+    EXPECT_TRUE(r[0].reranked);
+    EXPECT_EQ(r[0].seq, i);
+    ASSERT_TRUE(r[0].confidence.has_value());
+    EXPECT_GE(*r[0].confidence, 0.0f);
+    EXPECT_LE(*r[0].confidence, 1.0f);
+    EXPECT_EQ(r[0].accept, *r[0].confidence >= kTestAcceptAt) << *r[0].confidence;
+    accepted += r[0].accept;
+    for (size_t j = 1; j < r.size(); ++j) {  // the answer's, on its best candidate alone
+      EXPECT_FALSE(r[j].confidence.has_value());
+      EXPECT_FALSE(r[j].accept);
+    }
+    // The reply's top-level fields, as the client took them.
+    const auto raw =
+        revisit::client::RawCall(c, uint8_t(revisit::proto::MessageType::kQuery), {{"map", "m"}, {"k", 5}}, q).first;
+    ASSERT_TRUE(raw.contains("confidence"));
+    EXPECT_FLOAT_EQ(raw["confidence"].get<float>(), *r[0].confidence);
+    EXPECT_EQ(raw["accept"].get<bool>(), r[0].accept);
+    // None by descriptor, single-stage, or with another shortlist than the calibrated one.
+    const auto d = c.QueryDescriptor("m", c.Describe(q), {5});
+    ASSERT_FALSE(d.empty());
+    EXPECT_FALSE(d[0].confidence.has_value());
+    EXPECT_FALSE(d[0].accept);
+    revisit::client::QueryOptions plain{5};
+    plain.rerank = false;
+    EXPECT_FALSE(c.Query("m", q, plain).at(0).confidence.has_value());
+    revisit::client::QueryOptions other{5};
+    other.shortlist = 20;
+    const auto o = c.Query("m", q, other);
+    EXPECT_TRUE(o.at(0).reranked);
+    EXPECT_FALSE(o.at(0).confidence.has_value());
+  }
+  EXPECT_EQ(accepted, 3) << "clear revisits are accepted at this test's calibration";
+  // An occluded frame is far less sure of its best place than a clear revisit.
+  const auto grey = c.Query("m", Occluded(), {5});
+  ASSERT_TRUE(grey.at(0).confidence.has_value());
+  EXPECT_FALSE(grey[0].accept) << *grey[0].confidence;
+  // The shipped model (no calibration yet): no confidence at all.
+  StopServer();
+  options_.model_path = std::string(REVISIT_SOURCE_DIR) + "/models/default.onnx";
+  StartServer();
+  Client s = Connect();
+  const auto r = s.Query("m", Jpeg(Revisit(PlaceImage(4), 4)), {5});
+  EXPECT_TRUE(r.at(0).reranked);
+  EXPECT_FALSE(r[0].confidence.has_value());
+}
+
+TEST_F(ServerTest, client_sequence_window_keeps_second_stages_and_gets_a_confidence_for_every_push) {
+  options_.model_path = revisit::testing::CalibratedModel(dir_ / "calibrated");
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("m");
+  UploadPlaces(c, "m", "ref", 40);
+  revisit::client::SequenceWindow w(c, "m", 5, {.k = 5});
+  const auto images_before = c.Stats().inference.images;
+  const auto frames = Revisits({20, 21, 22, 23, 24});
+  std::vector<revisit::client::Candidate> last;
+  for (size_t i = 0; i < frames.size(); ++i) {
+    last = w.Push(frames[i]);
+    const auto& r = w.last();
+    const size_t n = i + 1;  // frames in this window
+    ASSERT_EQ(r.descriptors.size(), n);
+    ASSERT_EQ(r.second_stages.size(), n);
+    for (const auto& s : r.second_stages) EXPECT_EQ(s.size(), 8u + 7680u);  // the shipped model's stored form
+    // Every frame, the earlier ones sent back as described, is scored over both stages.
+    EXPECT_EQ(r.fused_frames, static_cast<int>(n)) << "push " << n;
+    ASSERT_TRUE(r.confidence.has_value()) << "push " << n;
+    EXPECT_GE(*r.confidence, 0.0f);
+    EXPECT_LE(*r.confidence, 1.0f);
+    EXPECT_EQ(r.accept, *r.confidence >= revisit::testing::kTestAcceptAt);
+    ASSERT_FALSE(last.empty());
+    EXPECT_EQ(last[0].confidence, r.confidence);
+    EXPECT_EQ(last[0].accept, r.accept);
+    for (size_t j = 1; j < last.size(); ++j) EXPECT_FALSE(last[j].confidence.has_value());
+    EXPECT_EQ(last[0].seq, 20 + static_cast<int>(i));
+  }
+  EXPECT_TRUE(w.last().accept) << *w.last().confidence;  // five clear revisits in a row
+  EXPECT_EQ(w.size(), 4u);
+  // One forward pass per frame: the window never sent an earlier frame as an image again.
+  EXPECT_EQ(c.Stats().inference.images, images_before + 5);
+
+  // The same five frames as images: the server quantises their second stages exactly as it
+  // returns them, so the window's described frames score the same.
+  const auto as_images = c.QuerySequence("m", Images(frames), {.k = 5});
+  EXPECT_EQ(as_images.fused_frames, 5);
+  ASSERT_EQ(as_images.candidates.size(), last.size());
+  for (size_t j = 0; j < last.size(); ++j) {
+    EXPECT_EQ(as_images.candidates[j].place_id, last[j].place_id);
+    EXPECT_NEAR(as_images.candidates[j].sequence_score.value(), last[j].sequence_score.value(), 1e-4);
+  }
+  ASSERT_TRUE(as_images.confidence.has_value());
+  EXPECT_NEAR(*as_images.confidence, *w.last().confidence, 1e-4);
+  // Described frames straight from the last answer: the same again, with no forward pass.
+  std::vector<revisit::client::SequenceFrame> described;
+  for (size_t i = 0; i < frames.size(); ++i) {
+    revisit::client::SequenceFrame f;
+    f.descriptor = w.last().descriptors[i];
+    f.second_stage = w.last().second_stages[i];
+    described.push_back(f);
+  }
+  const auto images_now = c.Stats().inference.images;
+  const auto again = c.QuerySequence("m", described, {.k = 5});
+  EXPECT_EQ(c.Stats().inference.images, images_now);
+  EXPECT_EQ(again.fused_frames, 5);
+  ASSERT_EQ(again.candidates.size(), last.size());
+  EXPECT_NEAR(again.candidates[0].sequence_score.value(), last[0].sequence_score.value(), 1e-4);
+  EXPECT_EQ(again.second_stages, w.last().second_stages);  // returned as sent
+  // Plain descriptors (no second stage): scored by the 128-d alone, and no confidence.
+  std::vector<revisit::client::SequenceFrame> plain = described;
+  for (auto& f : plain) f.second_stage.clear();
+  const auto single = c.QuerySequence("m", plain, {.k = 5});
+  EXPECT_EQ(single.fused_frames, 0);
+  EXPECT_FALSE(single.confidence.has_value());
+  EXPECT_FALSE(single.candidates.at(0).confidence.has_value());
+  EXPECT_TRUE(std::all_of(single.second_stages.begin(), single.second_stages.end(),
+                          [](const std::string& s) { return s.empty(); }));
+  EXPECT_EQ(single.candidates[0].seq, 24);
+  // One frame without: fused_frames counts the others, and the window has no confidence.
+  std::vector<revisit::client::SequenceFrame> mixed = described;
+  mixed[2].second_stage.clear();
+  const auto part = c.QuerySequence("m", mixed, {.k = 5});
+  EXPECT_EQ(part.fused_frames, 4);
+  EXPECT_FALSE(part.confidence.has_value());
+
+  // A second stage that is not the running model's: its tag bytes flipped, or cut short.
+  std::vector<revisit::client::SequenceFrame> tampered = described;
+  for (int b = 0; b < 4; ++b) tampered[1].second_stage[b] = static_cast<char>(tampered[1].second_stage[b] ^ 0xFF);
+  const std::string why = ExpectCode("bad_descriptor", [&] { c.QuerySequence("m", tampered, {.k = 5}); });
+  EXPECT_NE(why.find("frame 1"), std::string::npos) << why;
+  tampered = described;
+  tampered[3].second_stage.resize(100);
+  ExpectCode("bad_descriptor", [&] { c.QuerySequence("m", tampered, {.k = 5}); });
+  // A window that pushes a tampered frame is left as it was.
+  ExpectCode("bad_descriptor", [&] { w.PushDescriptor(described[0].descriptor, std::string(7688, '\x01')); });
+  EXPECT_EQ(w.size(), 4u);
+  // A descriptor pushed with the second stage a reply gave it is scored over both stages too.
+  w.PushDescriptor(described[4].descriptor, described[4].second_stage);
+  EXPECT_EQ(w.last().fused_frames, 5);
+  EXPECT_TRUE(w.last().confidence.has_value());
 }

@@ -3,12 +3,14 @@
 #pragma once
 
 #include <filesystem>
+#include <fstream>
 #include <functional>
 #include <memory>
 #include <string>
 #include <thread>
 
 #include <gtest/gtest.h>
+#include <nlohmann/json.hpp>
 
 #include "client/revisit_client.h"
 #include "server/options.h"
@@ -38,6 +40,32 @@ inline server::ServerOptions LoopbackServerOptions(const std::filesystem::path& 
   o.index.checks = -1;
   o.index_save_interval_s = 0;
   return o;
+}
+
+// The acceptance threshold of CalibratedModel's confidence blocks (a float, as the server reads it).
+inline constexpr float kTestAcceptAt = 0.9f;
+
+// A copy of the shipped model in `dir` whose sidecar has a "confidence" block (inference/model_spec.h)
+// for the server's default shortlists (100 single, 50 sequence) and the sidecar's weight 1: the
+// same model identity (the block is not part of it). p = sigmoid(-6 - best + margin), with best the
+// fused z-score of the best candidate (lower is better: about -5 for the synthetic revisits) and
+// margin its gap to the next other place; accepted from kTestAcceptAt. Returns the .onnx path, for ServerOptions::model_path.
+inline std::string CalibratedModel(const std::filesystem::path& dir) {
+  std::filesystem::create_directories(dir);
+  const std::string shipped = std::string(REVISIT_SOURCE_DIR) + "/models/default";
+  std::filesystem::copy_file(shipped + ".onnx", dir / "m.onnx", std::filesystem::copy_options::overwrite_existing);
+  nlohmann::json side = nlohmann::json::parse(std::ifstream(shipped + ".json"));
+  auto block = [](int shortlist) {
+    return nlohmann::json{{"bias", -6.0},
+                          {"weights", {{"best", -1.0}, {"margin", 1.0}}},
+                          {"accept", kTestAcceptAt},
+                          {"shortlist", shortlist},
+                          {"weight", 1.0},
+                          {"note", "a test's calibration, not a fitted one"}};
+  };
+  side["confidence"] = {{"single", block(100)}, {"sequence", block(50)}};
+  std::ofstream(dir / "m.json") << side.dump(2);
+  return (dir / "m.onnx").string();
 }
 
 // A revisitd running in-process, its Wait on a thread of its own, until Stop (or destruction).

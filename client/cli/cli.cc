@@ -141,7 +141,12 @@ std::string Printable(const std::string& s) {
 }
 
 void PrintTable(const std::string& query, const std::vector<client::Candidate>& cands) {
-  std::printf("%s\n", Printable(query).c_str());
+  // The answer's calibrated confidence in its best candidate, where the server gives one.
+  if (!cands.empty() && cands[0].confidence)
+    std::printf("%s  confidence %.3f %s\n", Printable(query).c_str(), *cands[0].confidence,
+                cands[0].accept ? "ACCEPT" : "REJECT");
+  else
+    std::printf("%s\n", Printable(query).c_str());
   // Sequence results carry their score and velocity: two more columns.
   const bool seq = !cands.empty() && cands[0].sequence_score.has_value();
   if (cands.empty())
@@ -188,6 +193,16 @@ nlohmann::ordered_json CandidatesJson(const std::vector<client::Candidate>& cand
     arr.push_back(j);
   }
   return arr;
+}
+
+nlohmann::ordered_json AnswerJson(const std::string& query, const std::vector<client::Candidate>& cands) {
+  nlohmann::ordered_json j = {{"query", query}};
+  if (!cands.empty() && cands[0].confidence) {
+    j["confidence"] = *cands[0].confidence;
+    j["accept"] = cands[0].accept;
+  }
+  j["candidates"] = CandidatesJson(cands);
+  return j;
 }
 
 nlohmann::json MapDetailsJson(const client::MapDetails& d) {

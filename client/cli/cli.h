@@ -69,9 +69,13 @@ std::string ErrorHint(const std::string& code, bool has_token);
 // and C1, which start escape sequences) are written as \xNN. --json output is exact instead.
 std::string Printable(const std::string& s);
 
-// One query's candidates as a table, and as JSON.
+// One query's candidates as a table (headed by the query's name and, where the first candidate
+// has one, "confidence P ACCEPT|REJECT"), and as JSON.
 void PrintTable(const std::string& query, const std::vector<client::Candidate>& cands);
 nlohmann::ordered_json CandidatesJson(const std::vector<client::Candidate>& cands);
+// One query's answer for --json: {"query", "confidence" and "accept" (where the first candidate has
+// them), "candidates"}.
+nlohmann::ordered_json AnswerJson(const std::string& query, const std::vector<client::Candidate>& cands);
 
 // map_info and stats as the server sends them (every field of the structs), for --json.
 nlohmann::json MapDetailsJson(const client::MapDetails& d);

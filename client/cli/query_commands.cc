@@ -55,10 +55,14 @@ constexpr int kDefaultMaxSequence = revisit::proto::RequestLimits{}.max_sequence
 class Query : public Command {
  public:
   explicit Query(CLI::App& app)
-      : sub_(app.add_subcommand("query", "query a map with images; prints ranked candidates per image")) {
+      : sub_(app.add_subcommand("query",
+                                "query a map with images; prints ranked candidates per image and, where the "
+                                "server's model is calibrated, its confidence in the best one (ACCEPT or REJECT)")) {
     sub_->add_option("--map", map_, "map to query")->required();
     sub_->add_option("-k", k_, "candidates per query")->capture_default_str();
-    sub_->add_flag("--json", json_, "one JSON object per line, in argument order");
+    sub_->add_flag("--json", json_,
+                   "one JSON object per line, in argument order: {query, confidence, accept, candidates} (confidence "
+                   "and accept only where the server gives them)");
     sub_->add_option("--exclude", exclude_, "skip places of this traversal (repeatable)");
     sub_->add_option("--traversal", only_, "only places of this traversal (repeatable)");
     sub_->add_option("--near", near_, "only places whose meta x, y lie within RADIUS metres of X Y")
@@ -74,18 +78,23 @@ class Query : public Command {
                      "drop candidates farther than this descriptor distance (not with --sequence)");
     sub_->add_flag("--no-rerank", no_rerank_,
                    "order by the 128-d descriptor distance alone (default: the server re-ranks its shortlist with the "
-                   "model's second stage where the map has it)");
-    sub_->add_option("--shortlist", shortlist_, "nearest places the server re-ranks (default: its --shortlist)")
+                   "model's second stage where the map has it); such answers have no confidence");
+    sub_->add_option("--shortlist", shortlist_,
+                     "nearest places the server re-ranks (default: its --shortlist); another than the one the model's "
+                     "confidence was calibrated with gives no confidence")
         ->check(CLI::Range(1, 1000));
     sub_->add_option("--sequence", sequence_,
                      "treat the inputs as one ordered stream: each result is for the window of the last N inputs "
                      "ending at that one (fewer for the first N-1), matched along the map's traversals (N at most the "
-                     "server's --max-sequence, default 32)")
+                     "server's --max-sequence, default 32); images keep their second stage through the window, so "
+                     "answers have a confidence where the model is calibrated (with --descriptor they have none)")
         ->check(CLI::Range(1, 1000));
     sub_->add_option("--velocity", velocity_, "with --sequence: MIN MAX places of the map per input frame")
         ->expected(2)
         ->capture_default_str();
-    sub_->add_flag("--descriptor", by_descriptor_, "arguments are text files of descriptor floats, not images");
+    sub_->add_flag("--descriptor", by_descriptor_,
+                   "arguments are text files of descriptor floats, not images (single-stage: no re-ranking, no "
+                   "confidence)");
     sub_->add_option("INPUTS", inputs_, "query images (or descriptor files with --descriptor)")->required();
   }
   bool Parsed() const override { return sub_->parsed(); }
@@ -147,9 +156,7 @@ class Query : public Command {
         continue;
       }
       if (json_)
-        std::printf(
-            "%s\n",
-            nlohmann::ordered_json{{"query", base}, {"candidates", CandidatesJson(r.candidates)}}.dump().c_str());
+        std::printf("%s\n", AnswerJson(base, r.candidates).dump().c_str());
       else
         PrintTable(base, r.candidates);
     }

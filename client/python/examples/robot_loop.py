@@ -4,7 +4,9 @@
 
 Frames come from a folder here (in file-name order) to stand in for a camera driver; a ROS node
 would call `locate` from its image callback instead. Sequence queries (the last 5 frames) make
-one dark or blurred frame harmless, and each frame is uploaded and described once.
+one dark or blurred frame harmless, and each frame is uploaded and described once. Where the
+server's model is calibrated, the answer's confidence decides (its `accept`: the model's threshold
+for 99% precision); otherwise a sequence_score below --accept.
 """
 
 import argparse
@@ -29,7 +31,8 @@ def main():
     p.add_argument("--token", default=os.environ.get("REVISIT_TOKEN"))
     p.add_argument("--map", required=True)
     p.add_argument("--window", type=int, default=5, help="frames per sequence query")
-    p.add_argument("--accept", type=float, default=-1.5, help="act only on a sequence_score below this")
+    p.add_argument("--accept", type=float, default=-1.5,
+                   help="without a calibrated confidence: act only on a sequence_score below this")
     p.add_argument("frames")
     a = p.parse_args()
     client = revisit.Client(a.server, token=a.token)
@@ -45,9 +48,11 @@ def main():
             continue
         ms = (time.monotonic() - t0) * 1000
         best = candidates[0] if candidates else None
-        if best and best["sequence_score"] < a.accept:      # 3. act: here, report the place
+        sure = best and (best["accept"] if "confidence" in best else best["sequence_score"] < a.accept)
+        if sure:                                             # 3. act: here, report the place
+            confidence = f", confidence {best['confidence']:.3f}" if "confidence" in best else ""
             print(f"{name}: at {best['traversal']}/{best['seq']} ({best['name']}), "
-                  f"score {best['sequence_score']:.2f}, {best['velocity']:.2f} places/frame, {ms:.0f} ms")
+                  f"score {best['sequence_score']:.2f}{confidence}, {best['velocity']:.2f} places/frame, {ms:.0f} ms")
         else:
             print(f"{name}: not sure where I am ({ms:.0f} ms)")
 

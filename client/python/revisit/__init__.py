@@ -13,6 +13,8 @@ Standard library only. The protocol is documented in proto/PROTOCOL.md.
 from .client import (
     Client,
     SequenceWindow,
+    SequenceResult,
+    DescribedFrame,
     UploadResult,
     RevisitError,
     error_class,

@@ -126,6 +126,7 @@ _NUMBER = _Kind("a finite number", lambda v: type(v) is int or (type(v) is float
 _STRING = _Kind("a string", lambda v: type(v) is str)
 _BOOL = _Kind("a boolean", lambda v: type(v) is bool)
 _OBJECT = _Kind("an object", lambda v: type(v) is dict)
+_PROBABILITY = _Kind("a probability (0..1)", lambda v: type(v) in (int, float) and 0 <= v <= 1)
 
 
 class _Optional:
@@ -181,6 +182,8 @@ _CANDIDATE = {**_PLACE, "distance": _NUMBER, "score": _NUMBER}
 _SEQUENCE_CANDIDATE = {**_PLACE, "distance": _NUMBER, "sequence_score": _NUMBER, "velocity": _NUMBER,
                        "frames_matched": _COUNT}
 _COUNTS = _MapOf(_COUNT)
+# A query's or sequence's calibrated confidence in its best candidate (both or neither).
+_CONFIDENCE = {"confidence": _Optional(_PROBABILITY), "accept": _Optional(_BOOL)}
 
 # The fields of each reply that this client reads or hands to its caller (PROTOCOL.md, "Messages").
 _REPLIES: Dict[int, Dict[str, Any]] = {
@@ -207,18 +210,32 @@ _REPLIES: Dict[int, Dict[str, Any]] = {
                           "max_batch": _COUNT},
             "maps": _COUNT, "model": _STRING},
     UPLOAD: {**_PLACE, "duplicate": _BOOL},
-    QUERY: {"reranked": _Optional(_BOOL), "candidates": [_CANDIDATE]},
+    QUERY: {"reranked": _Optional(_BOOL), "candidates": [_CANDIDATE], **_CONFIDENCE},
     DESCRIBE: {"dim": _COUNT},
     DELETE_PLACES: {"deleted": _COUNT},
-    QUERY_SEQUENCE: {"dim": _COUNT, "candidates": [_SEQUENCE_CANDIDATE]},
+    QUERY_SEQUENCE: {"dim": _COUNT, "candidates": [_SEQUENCE_CANDIDATE], "fused_frames": _Optional(_COUNT),
+                     "returned": _Optional([{"type": _STRING, "bytes": _COUNT,
+                                             "second_stage_bytes": _Optional(_COUNT)}]),
+                     **_CONFIDENCE},
     REDESCRIBE_MAP: {"total": _COUNT},
 }
 _ERROR = {"code": _STRING, "message": _Optional(_STRING)}
 
 
 def _check_reply(msg_type: int, header: Dict[str, Any]) -> Dict[str, Any]:
-    _check(header, _REPLIES.get(msg_type, {}), "", _NAMES.get(msg_type, f"type 0x{msg_type:02x}"))
+    reply = _NAMES.get(msg_type, f"type 0x{msg_type:02x}")
+    _check(header, _REPLIES.get(msg_type, {}), "", reply)
+    if msg_type in (QUERY, QUERY_SEQUENCE) and ("confidence" in header) != ("accept" in header):
+        _bad(reply, "accept" if "confidence" in header else "confidence", "is missing")
     return header
+
+
+def _with_confidence(header: Dict[str, Any], candidates: List[Dict[str, Any]]) -> List[Dict[str, Any]]:
+    """The answer's confidence in its best candidate goes onto candidates[0] (where the reply has one)."""
+    if candidates and "confidence" in header:
+        candidates[0]["confidence"] = float(header["confidence"])
+        candidates[0]["accept"] = header["accept"]
+    return candidates
 
 
 def _error_from(header: Dict[str, Any]) -> RevisitError:
@@ -632,7 +649,12 @@ class Client:
         """Ranked candidates, best first: dicts with name, traversal, place_id, seq, distance, score,
         reranked, meta (and timestamp when set). `score` ranked them: the fused re-ranking score where the
         server re-ranked its shortlist (the default, `rerank`), else the distance. `near` and
-        `time_window` filter inside the search (see _filters)."""
+        `time_window` filter inside the search (see _filters).
+
+        The first candidate also has `confidence` (the calibrated probability that it is a true
+        revisit) and `accept` (whether that reaches the model's acceptance threshold, chosen for 99%
+        precision) where the server gives them: a re-ranked query with its default shortlist, on a
+        model whose sidecar is calibrated; not with rerank=False, another shortlist, or by descriptor."""
         result = self.query_many(map_name, [image], k, exclude_traversals, traversals, max_distance, window=1,
                                  near=near, time_window=time_window, rerank=rerank, shortlist=shortlist)[0]
         if isinstance(result, RevisitError):
@@ -654,7 +676,7 @@ class Client:
                 return
             for c in header["candidates"]:
                 c["reranked"] = header.get("reranked", False)  # as `revisit query --json` prints it
-            out[i] = header["candidates"]
+            out[i] = _with_confidence(header, header["candidates"])
 
         self._pipeline(len(images), lambda i: (QUERY, h, images[i]), answer, window)
         return out
@@ -664,7 +686,8 @@ class Client:
                          max_distance: Optional[float] = None, near=None, time_window=None) -> List[Dict[str, Any]]:
         h = self._query_header(map_name, k, exclude_traversals, traversals, max_distance, near, time_window)
         h["descriptor"] = True
-        return self.call(QUERY, h, encode_descriptor(list(descriptor)))[0]["candidates"]
+        header = self.call(QUERY, h, encode_descriptor(list(descriptor)))[0]
+        return _with_confidence(header, header["candidates"])
 
     def describe(self, image: bytes, as_array: bool = False):
         """The image's descriptor (a list of floats, or a numpy array with as_array=True)."""
@@ -672,22 +695,30 @@ class Client:
         _check_descriptors(body, header["dim"], 1, "describe")
         return decode_descriptor(body, as_array)
 
-    def query_sequence(self, map_name: str, frames: Sequence[Union[bytes, Sequence[float]]], k: int = 10,
-                       velocity: Tuple[float, float] = (0.5, 2.0), exclude_traversals: Iterable[str] = (),
-                       traversals: Iterable[str] = (), near=None,
-                       time_window=None) -> Tuple[List[Dict[str, Any]], List[List[float]]]:
-        """Sequence query: frames oldest first, each encoded image bytes or a descriptor returned
-        earlier. Returns (candidates for the newest frame, with sequence_score, velocity and
-        frames_matched; every frame's descriptor, oldest first)."""
+    def query_sequence(self, map_name: str, frames: Sequence[Union[bytes, "DescribedFrame", Sequence[float]]],
+                       k: int = 10, velocity: Tuple[float, float] = (0.5, 2.0), exclude_traversals: Iterable[str] = (),
+                       traversals: Iterable[str] = (), near=None, time_window=None) -> "SequenceResult":
+        """Sequence query: frames oldest first, each encoded image bytes, a DescribedFrame a reply
+        returned (its descriptor and second stage: scored over both stages, as an image is, with
+        no forward pass), or a plain descriptor (scored by its 128-d distance alone). Returns a
+        SequenceResult, which unpacks as (candidates for the newest frame, with sequence_score,
+        velocity and frames_matched; every frame's descriptor, oldest first) and also has every
+        frame as a DescribedFrame to send back (`frames`), `confidence`, `accept` and `fused_frames`."""
         listed, body = [], b""
         for f in frames:
             if isinstance(f, (bytes, bytearray)):
-                data, kind = bytes(f), "image"
+                data, entry = bytes(f), {"type": "image"}
+            elif isinstance(f, DescribedFrame) and f.second_stage:
+                data = encode_descriptor(f.descriptor) + f.second_stage
+                entry = {"type": "described", "second_stage_bytes": len(f.second_stage)}
             else:
-                data, kind = encode_descriptor(list(f)), "descriptor"
-            listed.append({"type": kind, "bytes": len(data)})
+                data = encode_descriptor(list(f.descriptor if isinstance(f, DescribedFrame) else f))
+                entry = {"type": "descriptor"}
+            listed.append({**entry, "bytes": len(data)})
             body += data
-        h: Dict[str, Any] = {"map": map_name, "k": k, "velocity": list(velocity), "frames": listed}
+        # Every frame comes back with its second stage, for the next window.
+        h: Dict[str, Any] = {"map": map_name, "k": k, "velocity": list(velocity), "frames": listed,
+                             "second_stage": True}
         if exclude_traversals:
             h["exclude_traversals"] = list(exclude_traversals)
         if traversals:
@@ -702,25 +733,125 @@ class Client:
 
         self._pipeline(1, lambda _i: (QUERY_SEQUENCE, h, body), answer, 1)
         header, b = out[0]
-        dim = header["dim"]
-        _check_descriptors(b, dim, len(frames), "query_sequence")
-        values = decode_descriptor(b)
-        return header["candidates"], [values[i * dim:(i + 1) * dim] for i in range(len(frames))]
+        returned = _returned_frames(header, b, len(frames))
+        fused = header.get("fused_frames", 0)  # absent from a server older than it
+        if fused > len(frames):
+            _bad("query_sequence", "fused_frames", f"is {fused}, more than the {len(frames)} frames sent")
+        return SequenceResult(_with_confidence(header, header["candidates"]), returned,
+                              header.get("confidence"), header.get("accept", False), fused)
+
+
+def _returned_frames(header: Dict[str, Any], body: bytes, count: int) -> List["DescribedFrame"]:
+    """The frames a query_sequence reply's body holds, as its `returned` lays them out (a
+    descriptor, or a descriptor and its second stage); without it (an older server), one
+    descriptor of `dim` floats per frame."""
+    dim = header["dim"]
+    if "returned" not in header:
+        _check_descriptors(body, dim, count, "query_sequence")
+        values = decode_descriptor(body)
+        return [DescribedFrame(values[i * dim:(i + 1) * dim]) for i in range(count)]
+    returned = header["returned"]
+    if len(returned) != count:
+        _bad("query_sequence", "returned", f"lists {len(returned)} frames, not the {count} sent")
+    if dim < 1:
+        _bad("query_sequence", "dim", "must be 1 or more")
+    frames, offset = [], 0
+    for i, r in enumerate(returned):
+        where = f"returned[{i}]"
+        second = 0
+        if r["type"] == "described":
+            if "second_stage_bytes" not in r:
+                _bad("query_sequence", f"{where}.second_stage_bytes", "is missing")
+            second = r["second_stage_bytes"]
+            if second < 1:
+                _bad("query_sequence", f"{where}.second_stage_bytes", "must be 1 or more")
+        elif r["type"] != "descriptor":
+            _bad("query_sequence", f"{where}.type", f"is {r['type']!r}, not 'descriptor' or 'described'")
+        if r["bytes"] != 4 * dim + second:
+            _bad("query_sequence", f"{where}.bytes", f"is {r['bytes']}, not 4 x dim ({4 * dim})" +
+                 (" + second_stage_bytes" if second else ""))
+        if offset + r["bytes"] > len(body):
+            _bad("query_sequence", "returned", f"runs past the body of {len(body)} bytes at frame {i}")
+        frames.append(DescribedFrame(decode_descriptor(body[offset:offset + 4 * dim]),
+                                     body[offset + 4 * dim:offset + r["bytes"]]))
+        offset += r["bytes"]
+    if offset != len(body):
+        _bad("query_sequence", "returned", f"adds up to {offset} bytes, the body has {len(body)}")
+    return frames
+
+
+class DescribedFrame:
+    """One frame as a query_sequence reply returned it: `descriptor` (floats) and `second_stage`
+    (the server's stored form, opaque bytes: 8 + 7680 for the shipped model; b"" where the frame had
+    none). Given back to query_sequence (or SequenceWindow.push), it is sent as a "described" frame
+    and scored over both stages without a forward pass; without a second stage, as a plain
+    descriptor. A second stage that is not the running model's is refused (BadDescriptor)."""
+
+    __slots__ = ("descriptor", "second_stage")
+
+    def __init__(self, descriptor: Sequence[float], second_stage: bytes = b""):
+        self.descriptor = list(descriptor)
+        self.second_stage = bytes(second_stage)
+
+    def __eq__(self, other) -> bool:
+        return (isinstance(other, DescribedFrame) and self.descriptor == other.descriptor and
+                self.second_stage == other.second_stage)
+
+    def __repr__(self) -> str:
+        return f"DescribedFrame({len(self.descriptor)} floats, {len(self.second_stage)} bytes of second stage)"
+
+
+class SequenceResult(tuple):
+    """A query_sequence answer. Unpacks as (candidates, descriptors), as it always did, and has:
+    candidates   for the newest frame, best first; candidates[0] carries confidence and accept too
+    descriptors  every frame's descriptor, oldest first
+    frames       every frame as a DescribedFrame (descriptor and second stage), to send back
+    second_stages  every frame's second stage (b"" where none)
+    confidence   the calibrated probability that candidates[0] is a true revisit, or None: given
+                 only when every frame was scored over both stages, on a model calibrated for it
+    accept       whether confidence reaches the model's acceptance threshold (False without one)
+    fused_frames frames scored over both stages (the others by their 128-d distance alone)"""
+
+    def __new__(cls, candidates: List[Dict[str, Any]], frames: List[DescribedFrame], confidence: Optional[float],
+                accept: bool, fused_frames: int):
+        self = super().__new__(cls, (candidates, [f.descriptor for f in frames]))
+        self.frames = frames
+        self.second_stages = [f.second_stage for f in frames]
+        self.confidence = None if confidence is None else float(confidence)
+        self.accept = accept
+        self.fused_frames = fused_frames
+        return self
+
+    @property
+    def candidates(self) -> List[Dict[str, Any]]:
+        return self[0]
+
+    @property
+    def descriptors(self) -> List[List[float]]:
+        return self[1]
 
 
 class SequenceWindow:
     """A robot's rolling window: push(image) queries with the last `frames` frames ending at this
-    one, sending earlier frames as the descriptors the server returned (one forward pass per
-    frame). A failed push leaves the window as it was."""
+    one, sending earlier frames as the server returned them, descriptor and second stage
+    (described frames): one forward pass per frame, and every frame still scored over both stages,
+    so that answers carry a confidence where the model is calibrated (candidates[0]["accept"]).
+    A failed push leaves the window as it was. `last` is the last successful push's
+    SequenceResult (confidence, accept, fused_frames, frames), None before the first."""
 
     def __init__(self, client: Client, map_name: str, frames: int = 5, **options):
         self.client, self.map_name, self.frames, self.options = client, map_name, max(1, frames), options
-        self._past: List[List[float]] = []
+        self._past: List[DescribedFrame] = []
+        self.last: Optional[SequenceResult] = None
 
-    def push(self, frame: Union[bytes, Sequence[float]]) -> List[Dict[str, Any]]:
-        candidates, descriptors = self.client.query_sequence(self.map_name, self._past + [frame], **self.options)
-        self._past = (self._past + [descriptors[-1]])[-(self.frames - 1):] if self.frames > 1 else []
-        return candidates
+    def push(self, frame: Union[bytes, DescribedFrame, Sequence[float]]) -> List[Dict[str, Any]]:
+        """frame: encoded image bytes, a DescribedFrame, or a plain descriptor (without a second
+        stage that frame is scored by its 128-d distance alone, and windows holding it have no
+        confidence)."""
+        result = self.client.query_sequence(self.map_name, self._past + [frame], **self.options)
+        self._past = (self._past + [result.frames[-1]])[-(self.frames - 1):] if self.frames > 1 else []
+        self.last = result
+        return result.candidates
 
     def clear(self) -> None:
         self._past = []
@@ -729,5 +860,5 @@ class SequenceWindow:
         return len(self._past)
 
 
-__all__ = ["Client", "SequenceWindow", "UploadResult", "RevisitError", "error_class", "encode_descriptor",
+__all__ = ["Client", "SequenceWindow", "SequenceResult", "DescribedFrame", "UploadResult", "RevisitError", "error_class", "encode_descriptor",
            "decode_descriptor", "DEFAULT_TIMEOUT", "DEFAULT_MAX_REPLY_BYTES"] + [_class_name(c) for c in _CODES]

@@ -1,10 +1,12 @@
 """A real revisitd for the tests: the binary built in build/ (or $REVISITD), port 0, a fresh
 database, the shipped model; its port read from its log."""
 
+import json
 import os
 import pathlib
 import random
 import re
+import shutil
 import struct
 import subprocess
 import sys
@@ -51,10 +53,32 @@ def place_image(seed, noise=0):
     return png(160, 120, pixel)
 
 
-class Revisitd:
-    """A running revisitd; `address` is HOST:PORT."""
+# The acceptance threshold of calibrated_model's confidence blocks, as the server reads it (float32).
+ACCEPT_AT = struct.unpack("<f", struct.pack("<f", 0.9))[0]
 
-    def __init__(self, work, extra_args=()):
+
+def calibrated_model(folder):
+    """A copy of the shipped model in `folder` whose sidecar has a "confidence" block (as
+    tests/test_server.h's CalibratedModel: p = sigmoid(-6 - best + margin), accepted from 0.9) for
+    the server's default shortlists; the same model identity. Returns the .onnx path."""
+    folder = pathlib.Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(ROOT / "models" / "default.onnx", folder / "m.onnx")
+    side = json.loads((ROOT / "models" / "default.json").read_text())
+
+    def block(shortlist):
+        return {"bias": -6.0, "weights": {"best": -1.0, "margin": 1.0}, "accept": ACCEPT_AT, "shortlist": shortlist,
+                "weight": 1.0, "note": "a test's calibration, not a fitted one"}
+
+    side["confidence"] = {"single": block(100), "sequence": block(50)}
+    (folder / "m.json").write_text(json.dumps(side))
+    return folder / "m.onnx"
+
+
+class Revisitd:
+    """A running revisitd; `address` is HOST:PORT. `model`: its --model (default the shipped one)."""
+
+    def __init__(self, work, extra_args=(), model=None):
         binary = os.environ.get("REVISITD", str(ROOT / "build" / "server" / "revisitd"))
         if not os.path.exists(binary):
             message = f"no revisitd at {binary}: build first (deploy/build.sh)"
@@ -64,7 +88,7 @@ class Revisitd:
         self.log_path = work / "revisitd.log"
         self._log = open(self.log_path, "w")
         self.proc = subprocess.Popen([binary, "--listen", "127.0.0.1:0", "--db", str(work / "revisit.db"), "--model",
-                                      str(ROOT / "models" / "default.onnx"), "--index-save-interval", "0",
+                                      str(model or ROOT / "models" / "default.onnx"), "--index-save-interval", "0",
                                       *extra_args], stdout=self._log, stderr=subprocess.STDOUT)
         port = None
         for _ in range(600):

@@ -7,7 +7,7 @@ import pytest
 import revisit
 import hashlib
 
-from conftest import Revisitd, place_image
+from conftest import ACCEPT_AT, Revisitd, calibrated_model, place_image
 
 _names = itertools.count()
 
@@ -129,6 +129,67 @@ def test_sequence_window_sends_each_frame_once(server):
         assert len(w) == 3
         cands, descriptors = c.query_sequence(m, [place_image(210, noise=1), place_image(211, noise=2)], k=1)
         assert cands[0]["seq"] == 11 and len(descriptors) == 2 and len(descriptors[0]) == 128
+
+
+@pytest.fixture(scope="module")
+def calibrated_server(tmp_path_factory):
+    """A revisitd running a copy of the shipped model whose sidecar is calibrated (conftest.py)."""
+    work = tmp_path_factory.mktemp("calibrated")
+    d = Revisitd(work, model=calibrated_model(work / "model"))
+    yield d.address
+    d.stop()
+
+
+def test_confidence_of_re_ranked_queries_and_sequence_windows(calibrated_server):
+    with revisit.Client(calibrated_server) as c:
+        m = fresh_map(c)
+        c.upload_many(m, [{"traversal": "ref", "image": place_image(300 + i), "seq": i} for i in range(30)])
+        probe = place_image(310, noise=3)
+        cands = c.query(m, probe, k=5)
+        assert cands[0]["seq"] == 10 and cands[0]["reranked"] is True
+        assert 0 <= cands[0]["confidence"] <= 1 and cands[0]["accept"] == (cands[0]["confidence"] >= ACCEPT_AT)
+        assert all("confidence" not in x and "accept" not in x for x in cands[1:])  # the answer's, on its best
+        # None single-stage, with another shortlist than the calibrated one, or by descriptor.
+        assert "confidence" not in c.query(m, probe, k=5, rerank=False)[0]
+        assert "confidence" not in c.query(m, probe, k=5, shortlist=20)[0]
+        assert "confidence" not in c.query_descriptor(m, c.describe(probe), k=5)[0]
+
+        # A window keeps every frame's second stage: each push is scored over both stages.
+        images_before = c.stats()["inference"]["images"]
+        frames = [place_image(300 + i, noise=i + 1) for i in range(12, 17)]
+        w = revisit.SequenceWindow(c, m, frames=5, k=5)
+        for n, frame in enumerate(frames, 1):
+            cands = w.push(frame)
+            assert w.last.fused_frames == n and len(w.last.frames) == n
+            assert all(len(s) == 8 + 7680 for s in w.last.second_stages)
+            assert w.last.confidence is not None and 0 <= w.last.confidence <= 1
+            assert w.last.accept == (w.last.confidence >= ACCEPT_AT)
+            assert cands[0]["confidence"] == w.last.confidence and cands[0]["accept"] == w.last.accept
+            assert cands[0]["seq"] == 11 + n
+        assert c.stats()["inference"]["images"] == images_before + 5  # one forward pass per frame
+        # The same frames as images score the same (the server quantises their second stages as it
+        # returns them); sent back as returned, the same again without a forward pass.
+        as_images = c.query_sequence(m, frames, k=5)
+        assert as_images.fused_frames == 5
+        assert [x["place_id"] for x in as_images.candidates] == [x["place_id"] for x in cands]
+        for a, b in zip(as_images.candidates, cands):
+            assert abs(a["sequence_score"] - b["sequence_score"]) < 1e-4
+        again = c.query_sequence(m, w.last.frames, k=5)
+        assert again.fused_frames == 5 and abs(again.candidates[0]["sequence_score"] - cands[0]["sequence_score"]) < 1e-4
+        assert again.second_stages == w.last.second_stages
+        # Plain descriptors: the 128-d alone, and no confidence.
+        plain = c.query_sequence(m, w.last.descriptors, k=5)
+        assert plain.fused_frames == 0 and plain.confidence is None and "confidence" not in plain.candidates[0]
+        assert plain.second_stages == [b""] * 5
+        # A second stage that is not the running model's: its tag flipped.
+        tampered = list(w.last.frames)
+        s = tampered[1].second_stage
+        tampered[1] = revisit.DescribedFrame(tampered[1].descriptor, bytes(b ^ 0xFF for b in s[:4]) + s[4:])
+        with pytest.raises(revisit.BadDescriptor, match="frame 1"):
+            c.query_sequence(m, tampered)
+        with pytest.raises(revisit.BadDescriptor):
+            w.push(revisit.DescribedFrame(w.last.descriptors[0], b"\x01" * 7688))
+        assert len(w) == 4
 
 
 def test_descriptors_as_numpy_arrays_when_numpy_is_there(server):

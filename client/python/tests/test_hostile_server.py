@@ -233,6 +233,54 @@ MALFORMED = [  # (id, the call, reply header, reply body, reply type or None, wh
      "candidates[0].frames_matched must be an integer >= 0"),
     ("query_sequence body too short", lambda c: c.query_sequence("m", [b"a", b"b"]),
      {"dim": 4, "candidates": [SEQUENCE_CANDIDATE]}, bytes(16), None, "not 2 x 4 x dim"),
+    ("confidence above 1", query, {"candidates": [CANDIDATE], "confidence": 1.5, "accept": True}, b"", None,
+     "confidence must be a probability (0..1), not a number"),
+    ("confidence is a string", query, {"candidates": [CANDIDATE], "confidence": "high", "accept": True}, b"", None,
+     "confidence must be a probability (0..1), not a string"),
+    ("confidence is null", query, {"candidates": [CANDIDATE], "confidence": None, "accept": True}, b"", None,
+     "confidence must be a probability (0..1), not null"),
+    ("accept without confidence", query, {"candidates": [CANDIDATE], "accept": True}, b"", None,
+     "confidence is missing"),
+    ("confidence without accept", query, {"candidates": [CANDIDATE], "confidence": 0.5}, b"", None,
+     "accept is missing"),
+    ("accept is a number", query, {"candidates": [CANDIDATE], "confidence": 0.5, "accept": 1}, b"", None,
+     "accept must be a boolean"),
+    ("sequence confidence is negative", lambda c: c.query_sequence("m", [b"image"]),
+     {"dim": 4, "candidates": [SEQUENCE_CANDIDATE], "confidence": -0.5, "accept": False}, bytes(16), None,
+     "confidence must be a probability"),
+    ("fused_frames above the frames sent", lambda c: c.query_sequence("m", [b"image"]),
+     {"dim": 4, "candidates": [SEQUENCE_CANDIDATE], "fused_frames": 2}, bytes(16), None,
+     "fused_frames is 2, more than the 1 frames sent"),
+    ("fused_frames is a float", lambda c: c.query_sequence("m", [b"image"]),
+     {"dim": 4, "candidates": [SEQUENCE_CANDIDATE], "fused_frames": 1.0}, bytes(16), None,
+     "fused_frames must be an integer >= 0"),
+    ("returned lists another number of frames", lambda c: c.query_sequence("m", [b"a", b"b"]),
+     {"dim": 4, "candidates": [], "returned": [{"type": "descriptor", "bytes": 16}]}, bytes(32), None,
+     "returned lists 1 frames, not the 2 sent"),
+    ("returned is an object", lambda c: c.query_sequence("m", [b"a"]),
+     {"dim": 4, "candidates": [], "returned": {"type": "descriptor", "bytes": 16}}, bytes(16), None,
+     "returned must be an array"),
+    ("returned frame of an unknown type", lambda c: c.query_sequence("m", [b"a"]),
+     {"dim": 4, "candidates": [], "returned": [{"type": "image", "bytes": 16}]}, bytes(16), None,
+     "returned[0].type is 'image'"),
+    ("returned descriptor of another size", lambda c: c.query_sequence("m", [b"a"]),
+     {"dim": 4, "candidates": [], "returned": [{"type": "descriptor", "bytes": 12}]}, bytes(12), None,
+     "returned[0].bytes is 12, not 4 x dim (16)"),
+    ("described frame without second_stage_bytes", lambda c: c.query_sequence("m", [b"a"]),
+     {"dim": 4, "candidates": [], "returned": [{"type": "described", "bytes": 20}]}, bytes(20), None,
+     "returned[0].second_stage_bytes is missing"),
+    ("described frame with second_stage_bytes 0", lambda c: c.query_sequence("m", [b"a"]),
+     {"dim": 4, "candidates": [], "returned": [{"type": "described", "bytes": 16, "second_stage_bytes": 0}]},
+     bytes(16), None, "returned[0].second_stage_bytes must be 1 or more"),
+    ("described frame whose bytes disagree", lambda c: c.query_sequence("m", [b"a"]),
+     {"dim": 4, "candidates": [], "returned": [{"type": "described", "bytes": 20, "second_stage_bytes": 3}]},
+     bytes(20), None, "returned[0].bytes is 20, not 4 x dim (16) + second_stage_bytes"),
+    ("returned frames past the body", lambda c: c.query_sequence("m", [b"a"]),
+     {"dim": 4, "candidates": [], "returned": [{"type": "described", "bytes": 20, "second_stage_bytes": 4}]},
+     bytes(18), None, "returned runs past the body of 18 bytes at frame 0"),
+    ("body longer than the returned frames", lambda c: c.query_sequence("m", [b"a"]),
+     {"dim": 4, "candidates": [], "returned": [{"type": "descriptor", "bytes": 16}]}, bytes(20), None,
+     "returned adds up to 16 bytes, the body has 20"),
 ]
 
 
@@ -284,6 +332,70 @@ def test_well_formed_replies_are_returned_as_sent(serve):
         assert client.hello() == HELLO_REPLY
         candidates = client.query("m", b"image")
     assert candidates == [changed(CANDIDATE, reranked=True), changed(CANDIDATE, timestamp=5, reranked=True)]
+
+
+def test_confidence_goes_onto_the_first_candidate(serve):
+    reply = {"reranked": True, "candidates": [CANDIDATE, changed(CANDIDATE, place_id=8)], "confidence": 0.96,
+             "accept": True}
+    server = serve(answer_each(lambda r: (reply, b"")))
+    with revisit.Client(server.address, timeout=10) as client:
+        first, second = client.query("m", b"image")
+        [batch] = client.query_many("m", [b"image"])
+    assert first == changed(CANDIDATE, reranked=True, confidence=0.96, accept=True)
+    assert "confidence" not in second and "accept" not in second
+    assert batch[0]["confidence"] == 0.96 and batch[0]["accept"] is True
+
+
+def test_sequences_send_frames_back_as_returned_with_their_second_stages(serve):
+    """Push k's frame comes back as descriptor [k] * 4 with a second stage of 8 x chr(a + k); a
+    window sends each earlier frame back exactly so, as a described frame."""
+    requests = []
+
+    def reply(request):
+        requests.append(request)
+        k = len(requests) - 1
+        n = len(request.header["frames"])
+        returned = [{"type": "described", "bytes": 24, "second_stage_bytes": 8}] * n
+        body = (revisit.encode_descriptor([float(k)] * 4) + bytes([97 + k]) * 8) * n
+        return {"dim": 4, "frames": n, "fused_frames": n, "confidence": 0.25, "accept": False,
+                "candidates": [SEQUENCE_CANDIDATE, changed(SEQUENCE_CANDIDATE, place_id=8)],
+                "returned": returned}, body
+
+    server = serve(answer_each(reply))
+    with revisit.Client(server.address, timeout=10) as client:
+        result = client.query_sequence("m", [b"img", revisit.DescribedFrame([0.5] * 4, b"xyz"), [0.25] * 4])
+        sent = requests[-1]
+        assert sent.header["second_stage"] is True
+        assert sent.header["frames"] == [{"type": "image", "bytes": 3},
+                                         {"type": "described", "second_stage_bytes": 3, "bytes": 19},
+                                         {"type": "descriptor", "bytes": 16}]
+        assert sent.body == (b"img" + revisit.encode_descriptor([0.5] * 4) + b"xyz" +
+                             revisit.encode_descriptor([0.25] * 4))
+        candidates, descriptors = result  # unpacks as it always did
+        assert descriptors == [[0.0] * 4] * 3 and result.descriptors == descriptors
+        assert result.second_stages == [b"a" * 8] * 3
+        assert result.frames[0] == revisit.DescribedFrame([0.0] * 4, b"a" * 8)
+        assert result.confidence == 0.25 and result.accept is False and result.fused_frames == 3
+        assert candidates[0]["confidence"] == 0.25 and candidates[0]["accept"] is False
+        assert "confidence" not in candidates[1]
+
+        window = revisit.SequenceWindow(client, "m", frames=3)
+        for image in (b"i0", b"i1", b"i2", b"i3"):
+            window.push(image)
+        assert len(window) == 2 and window.last.fused_frames == 3 and window.last.confidence == 0.25
+        fourth = requests[-1]
+        assert fourth.header["frames"] == [{"type": "described", "second_stage_bytes": 8, "bytes": 24}] * 2 + [
+            {"type": "image", "bytes": 2}]
+        assert fourth.body == (revisit.encode_descriptor([2.0] * 4) + b"c" * 8 +
+                               revisit.encode_descriptor([3.0] * 4) + b"d" * 8 + b"i3")
+        window.push([9.0] * 4)  # a plain descriptor: sent as one
+        assert requests[-1].header["frames"][-1] == {"type": "descriptor", "bytes": 16}
+    # A server older than described frames: descriptors only, no second stages, no confidence.
+    old = serve(answer_each(lambda r: ({"dim": 4, "candidates": [SEQUENCE_CANDIDATE]}, bytes(32))))
+    with revisit.Client(old.address, timeout=10) as client:
+        result = client.query_sequence("m", [b"a", b"b"])
+    assert result.second_stages == [b"", b""] and result.fused_frames == 0
+    assert result.confidence is None and result.accept is False and "confidence" not in result.candidates[0]
 
 
 def test_error_codes_map_to_their_classes(serve):
