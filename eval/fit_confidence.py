@@ -224,6 +224,13 @@ def accept_threshold(model, rows, precision=0.99):
     return shortest_between(lo, points[k][0])
 
 
+def strictest_threshold(model, runs, envs, precision=0.99):
+    """`accept` for the same model on every map: the highest of the fitting environments' own
+    thresholds, so that each of them alone reaches `precision` (pooled, an easy environment's
+    many right answers would buy a hard one's wrong ones)."""
+    return max(accept_threshold(model, pooled(runs, [e]), precision) for e in envs)
+
+
 def figures(model, accept, rows):
     """The left-out figures of one pairing (and label)."""
     scores = scored(model, rows)
@@ -260,7 +267,7 @@ def leave_one_out(runs, labels, l2, precision):
     for e in envs:
         rows = pooled(runs, [o for o in envs if o != e])
         model = fit(rows, l2)
-        folds[e] = (model, accept_threshold(model, rows, precision))
+        folds[e] = (model, strictest_threshold(model, runs, [o for o in envs if o != e], precision))
         print(f"| {e} | {model[0]:.4g} | {model[1]:.4g} | {model[2]:.4g} | {folds[e][1]:.4g} | {len(answered(rows))} |")
     cols = ["queries", "AUC-PR", "R@100P", "R@99P", "Brier", "accepted", "precision", "recall"]
     print("\n| left out | pairing | method | " + " | ".join(cols) + " |")
@@ -283,7 +290,7 @@ def sidecar_block(runs, l2, precision, settings):
     block = {
         "bias": model[0],
         "weights": {"best": model[1], "margin": model[2]},
-        "accept": accept_threshold(model, rows, precision),
+        "accept": strictest_threshold(model, runs, envs, precision),
     }
     block.update(settings)
     block.update({"fitted_on": [p for e in envs for p in runs[e]], "samples": len(answered(rows))})

@@ -56,12 +56,17 @@ int main(int argc, char** argv) {
   app.add_option("--sequence", lengths,
                  "also score every method on sequences of N query frames (query i with queries i-N+1..i, as "
                  "`revisit query --sequence N` does), labelled METHOD+seqN (repeatable: several lengths)")
+      ->multi_option_policy(CLI::MultiOptionPolicy::TakeAll)
       ->check(CLI::Range(1, 1000));
   app.add_option("--sequence-shortlist", sequence.shortlist,
                  "with --sequence: nearest references per frame whose distances normalise a frame scored over "
                  "both stages (as revisitd's --sequence-shortlist)")
       ->default_val(50)
       ->check(CLI::Range(2, 1000));
+  app.add_option("--velocity-prior", sequence.velocity_prior,
+                 "with --sequence: a path's score gains PRIOR * |log2 velocity| (revisitd aligns with this default)")
+      ->capture_default_str()
+      ->check(CLI::Range(0.0, 10.0));
   app.add_option("--velocity", velocity, "with --sequence: MIN MAX reference frames per query frame")
       ->expected(2)
       ->capture_default_str();
@@ -105,8 +110,11 @@ int main(int argc, char** argv) {
     sequence.max_velocity = velocity[1];
     if (sequence.min_velocity < 0 || sequence.min_velocity > sequence.max_velocity)
       throw std::runtime_error("--velocity must be MIN MAX with 0 <= MIN <= MAX");
-    if (lengths.size() == 1) c.description["sequence"] = {{"frames", lengths[0]}, {"velocity", velocity}};
-    if (lengths.size() > 1) c.description["sequence"] = {{"frames", lengths}, {"velocity", velocity}};
+    if (!lengths.empty())
+      c.description["sequence"] = {{"frames", lengths.size() == 1 ? nlohmann::json(lengths[0]) : nlohmann::json(lengths)},
+                                   {"velocity", velocity},
+                                   {"velocity_prior", sequence.velocity_prior},
+                                   {"shortlist", sequence.shortlist}};
     // Every length as its own settings.
     std::vector<eval::SequenceSettings> windows;
     for (int n : lengths) {
@@ -126,6 +134,7 @@ int main(int argc, char** argv) {
       spdlog::info("{}: describing {} reference and {} query images", m->label(), c.reference.files.size(),
                    c.query.files.size());
       results.push_back(m->Run(c.reference, c.query, run));
+
       // Matrix methods are also scored as sequences; the server's sequence queries are a method of their own.
       if (!windows.empty() && (!results.back().distances.empty() || results.back().two_stages)) {
         const eval::MethodResult single = results.back();

@@ -368,10 +368,18 @@ class ServerMethod : public Method {
       }
       for (const auto& c : results[q].candidates)
         if (traversal_.empty() || c.traversal == traversal_)
-          named[q].push_back({c.name, c.sequence_score ? *c.sequence_score : c.distance});
+          named[q].push_back({c.name, c.sequence_score ? *c.sequence_score : c.score});
     }
     r.rankings = RankingsFromNames(named, reference, options.keep);
-    r.note = "queried one at a time through the protocol; ms per query is the round trip (decode, describe, search)";
+    // The server's confidence in each answer's best candidate, where it gave one.
+    bool any = false;
+    for (const auto& q : results) any |= q.ok && !q.candidates.empty() && q.candidates[0].confidence.has_value();
+    for (size_t q = 0; any && q < results.size(); ++q)
+      r.confidence.push_back(results[q].ok && !results[q].candidates.empty() && results[q].candidates[0].confidence
+                                 ? *results[q].candidates[0].confidence
+                                 : NAN);
+    r.note = "queried one at a time through the protocol; ms per query is the round trip (decode, describe, search); "
+             "distances are the candidates' scores (what ranked them: re-ranked, the fused score)";
     if (sequence_.frames > 0)
       r.note += "; sequence queries of " + std::to_string(sequence_.frames) + " frames (velocity " +
                 fmt::format("{}-{}", sequence_.min_velocity, sequence_.max_velocity) +
@@ -743,7 +751,8 @@ MethodResult SequenceResult(const MethodResult& single, size_t num_references, s
     const std::vector<float> window(z.begin() + from * num_references, z.begin() + (q + 1) * num_references);
     matches.clear();
     index::ScoreSequenceEnds(window, frames, slots, 0, slots,
-                             index::VelocityGrid(frames, sequence.min_velocity, sequence.max_velocity), &matches);
+                             index::VelocityGrid(frames, sequence.min_velocity, sequence.max_velocity), &matches,
+                             sequence.velocity_prior);
     std::sort(matches.begin(), matches.end(), [](const auto& a, const auto& b) {
       return a.score < b.score || (a.score == b.score && a.end_slot < b.end_slot);
     });

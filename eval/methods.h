@@ -27,6 +27,7 @@
 
 #include "eval/metrics.h"
 #include "index/confidence.h"
+#include "index/sequence.h"
 #include "inference/describer.h"
 
 namespace revisit::eval {
@@ -92,6 +93,7 @@ struct SequenceSettings {
   int frames = 0;                                 // window length; 0 = single images
   double min_velocity = 0.5, max_velocity = 2.0;  // places (reference frames) per query frame
   int shortlist = 50;                             // per frame, as revisitd's --sequence-shortlist
+  float velocity_prior = index::kVelocityPrior;   // index/sequence.h, as revisitd aligns
 };
 
 // A running server's map; candidates map back to reference images by file name (and by

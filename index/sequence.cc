@@ -21,8 +21,12 @@ std::vector<double> VelocityGrid(int frames, double min_velocity, double max_vel
   return v;
 }
 
+float VelocityPenalty(double velocity, float prior) {
+  return prior * static_cast<float>(std::abs(std::log2(std::max(velocity, 1.0 / 16))));
+}
+
 void ScoreSequenceEnds(const std::vector<float>& z, int frames, int slots, int end_begin, int end_end,
-                       const std::vector<double>& velocities, std::vector<SequenceMatch>* out) {
+                       const std::vector<double>& velocities, std::vector<SequenceMatch>* out, float velocity_prior) {
   auto at = [&](int f, int s) { return z[static_cast<size_t>(f) * slots + s]; };
   const int newest = frames - 1;
   end_begin = std::max(end_begin, 0);
@@ -51,7 +55,7 @@ void ScoreSequenceEnds(const std::vector<float>& z, int frames, int slots, int e
       }
       // A frame without a place counts as a typical place (z = 0): a path that leaves the span
       // is not scored on fewer, noisier frames, which would let short paths win by chance.
-      const float score = static_cast<float>(sum / frames);
+      const float score = static_cast<float>(sum / frames) + (frames > 1 ? VelocityPenalty(v, velocity_prior) : 0.f);
       const bool better =
           !have || score < best.score || (score == best.score && std::abs(v - 1.0) < std::abs(best.velocity - 1.0));
       if (better) {

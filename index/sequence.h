@@ -20,7 +20,8 @@ std::vector<double> VelocityGrid(int frames, double min_velocity, double max_vel
 
 struct SequenceMatch {
   int end_slot = 0;        // slot of the place the newest frame is matched to
-  float score = 0;         // mean normalised distance over the frames along the best path (lower is better)
+  float score = 0;         // mean normalised distance over the frames along the best path, plus the
+                           // velocity prior's term (lower is better)
   float velocity = 1;      // places per frame of that path
   int frames_matched = 0;  // frames that found a place on that path (the others count as 0)
 };
@@ -34,8 +35,18 @@ struct SequenceMatch {
 // end_begin that no path leaves it inside the traversal): a path is always the mean over all
 // frames, so a short one cannot win on fewer, noisier values. Ties between velocities go to the
 // one nearest 1.
+//
+// `velocity_prior` (>= 0) adds prior * |log2 v| to a path's score (v below 1/16 counts as 1/16):
+// a robot mostly drives a route at the speed it was mapped at, and without the prior a wide
+// velocity range lets a path at an unlikely speed thread through chance lows of the frames'
+// z-scores. 0 scores every velocity alike.
 void ScoreSequenceEnds(const std::vector<float>& z, int frames, int slots, int end_begin, int end_end,
-                       const std::vector<double>& velocities, std::vector<SequenceMatch>* out);
+                       const std::vector<double>& velocities, std::vector<SequenceMatch>* out,
+                       float velocity_prior = 0);
+// The prior revisitd and revisit-eval align with (chosen with environments left out: docs/model.md).
+inline constexpr float kVelocityPrior = 0.25f;
+// The prior's term for a path at `velocity` (see above).
+float VelocityPenalty(double velocity, float prior);
 
 // Mean and standard deviation of `d` (deviation 1 when it is below 1e-6 or d has < 2 values):
 // the normalisation of a frame's distances, z = (d - mean) / deviation.

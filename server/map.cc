@@ -493,7 +493,7 @@ Status Map::QuerySequence(const std::vector<SequenceFrame>& frames, const Sequen
         }
       }
       matches.clear();
-      index::ScoreSequenceEnds(z, n, slots, static_cast<int>(a - lo), slots, velocities, &matches);
+      index::ScoreSequenceEnds(z, n, slots, static_cast<int>(a - lo), slots, velocities, &matches, spec.velocity_prior);
       for (const auto& mt : matches) {
         const int64_t id = id_of_slot[mt.end_slot];
         auto it = places_.find(id);

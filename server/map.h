@@ -31,6 +31,7 @@
 #include "index/confidence.h"
 #include "index/place_index.h"
 #include "index/rerank.h"
+#include "index/sequence.h"
 #include "proto/requests.h"
 #include "storage/database.h"
 
@@ -80,6 +81,7 @@ struct SequenceSpec {
   PlaceFilters filters;                           // as in QuerySpec
   double min_velocity = 0.5, max_velocity = 2.0;  // places per frame, 0 <= min <= max
   int shortlist = 50;                             // nearest places per frame whose neighbourhoods are aligned
+  float velocity_prior = index::kVelocityPrior;   // index/sequence.h
 };
 
 // A place matched as the end of a sequence: the newest frame's place.

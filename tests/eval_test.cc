@@ -507,8 +507,9 @@ TEST_F(EvalRun, a_running_server_map_scores_like_the_same_model_locally) {
   }
   const std::string address = "127.0.0.1:" + std::to_string(server.port());
   EXPECT_THROW(MakeServerMethod(address, "no_such_map", ""), revisit::client::ClientError);
+  // The server re-ranks as the evaluator's "reranked" method does: the same best places and scores.
   MethodResult remote = MakeServerMethod(address, "synthetic", "ref")->Run(ctx_.reference, ctx_.query, options_);
-  MethodResult local = RunSpec("shipped");
+  MethodResult local = RunSpec("reranked");
   EXPECT_EQ(remote.label, "server:synthetic");
   EXPECT_EQ(remote.descriptor_dim, 128);
   EXPECT_GT(remote.ms_per_query, 0);
@@ -521,15 +522,16 @@ TEST_F(EvalRun, a_running_server_map_scores_like_the_same_model_locally) {
   // Candidates of another traversal are left out when --map-traversal names one.
   MethodResult other = MakeServerMethod(address, "synthetic", "other")->Run(ctx_.reference, ctx_.query, options_);
   EXPECT_DOUBLE_EQ(RecallAtK(other.rankings, ctx_.gt, 1), 0.0);
-  // Sequences through the server's query_sequence score as the local matrix does: the same ends
-  // and the same sequence scores (on a map this small the server normalises over every place,
-  // as the evaluator does, and every place is in each frame's shortlist).
+  // Sequences through the server's query_sequence score as the evaluator scores the re-ranked
+  // method's: every frame over both stages (the window sends its earlier frames back with their
+  // second stages), z-scored over the frame's shortlist (on a map this small, every place), so
+  // the same ends and the same sequence scores.
   const SequenceSettings seq{4, 0.5, 2.0};
   MethodResult remote_seq =
       MakeServerMethod(address, "synthetic", "ref", seq)->Run(ctx_.reference, ctx_.query, options_);
-  MethodResult local_seq = SequenceResult(local, kPlaces, kPlaces, seq, options_.keep);
+  MethodResult local_seq = SequenceResult(RunSpec("reranked"), kPlaces, kPlaces, seq, options_.keep);
   EXPECT_EQ(remote_seq.label, "server:synthetic+seq4");
-  EXPECT_EQ(local_seq.label, "shipped+seq4");
+  EXPECT_EQ(local_seq.label, "reranked+seq4");
   ASSERT_EQ(remote_seq.rankings.size(), local_seq.rankings.size());
   for (size_t q = 0; q < local_seq.rankings.size(); ++q) {
     ASSERT_FALSE(remote_seq.rankings[q].empty());

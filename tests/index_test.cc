@@ -8,6 +8,7 @@
 
 #include <gtest/gtest.h>
 
+#include "index/confidence.h"
 #include "index/place_index.h"
 #include "index/rerank.h"
 #include "index/sequence.h"
@@ -394,6 +395,56 @@ TEST(Sequence, best_end_and_velocity_of_a_straight_path) {
   ScoreSequenceEnds(z, frames, slots, 0, slots, grid, &out);
   EXPECT_EQ(Best(out).end_slot, 14);
   EXPECT_NEAR(Best(out).score, (-4.0 + 1.0) / 5, 1e-6);
+}
+
+TEST(Sequence, velocity_prior_prefers_the_mapped_speed_unless_the_frames_say_otherwise) {
+  const int frames = 5, slots = 30;
+  const auto grid = VelocityGrid(frames, 0.5, 2);
+  std::vector<SequenceMatch> out;
+  EXPECT_FLOAT_EQ(VelocityPenalty(1.0, 0.25f), 0.0f);
+  EXPECT_FLOAT_EQ(VelocityPenalty(2.0, 0.25f), 0.25f);
+  EXPECT_FLOAT_EQ(VelocityPenalty(0.5, 0.25f), 0.25f);
+  EXPECT_FLOAT_EQ(VelocityPenalty(0.0, 0.25f), 1.0f);  // counted as 1/16
+  // Two ends: at 14 a path at one place per frame with four near frames (mean -0.6); at 24 a path
+  // at two places per frame with all five near (mean -1). Without a prior the fast one wins; a
+  // prior of 0.5 costs it 0.5 and the mapped speed wins.
+  auto z = Table(frames, slots, {10, 11, 12, 13, -1});
+  z[4 * slots + 14] = 1.0f;
+  for (int f = 0; f < frames; ++f) z[static_cast<size_t>(f) * slots + 16 + 2 * f] = -1.0f;
+  ScoreSequenceEnds(z, frames, slots, 0, slots, grid, &out, 0.0f);
+  EXPECT_EQ(Best(out).end_slot, 24);
+  EXPECT_FLOAT_EQ(Best(out).velocity, 2.0f);
+  out.clear();
+  ScoreSequenceEnds(z, frames, slots, 0, slots, grid, &out, 0.5f);
+  EXPECT_EQ(Best(out).end_slot, 14);
+  EXPECT_FLOAT_EQ(Best(out).velocity, 1.0f);
+  EXPECT_NEAR(Best(out).score, (-4.0 + 1.0) / 5, 1e-6);
+  // The prior is part of the score: the fast path now scores -1 + 0.5.
+  for (const auto& m : out)
+    if (m.end_slot == 24) EXPECT_NEAR(m.score, -0.5, 1e-6);
+}
+
+TEST(Confidence, features_take_the_margin_to_the_next_other_place_of_the_same_traversal) {
+  // Best at seq 40; seq 45 (within the gap) and another traversal's place are the same place
+  // for the margin; seq 70 is the next other place.
+  const std::vector<float> scores{-5.0f, -4.5f, -4.2f, -2.0f, -1.0f};
+  const std::vector<int64_t> seqs{40, 45, 41, 70, 10};
+  const std::vector<bool> same{true, true, false, true, true};
+  ConfidenceFeatures f = ConfidenceOf(scores, seqs, same);
+  EXPECT_FLOAT_EQ(f.best, -5.0f);
+  EXPECT_FLOAT_EQ(f.margin, 3.0f);
+  // A list without another place of its traversal takes the margin to its last score; one of
+  // one has none.
+  f = ConfidenceOf({-5.0f, -4.0f, -3.0f}, {40, 41, 42}, {true, true, true});
+  EXPECT_FLOAT_EQ(f.margin, 2.0f);
+  f = ConfidenceOf({-5.0f}, {40}, {true});
+  EXPECT_FLOAT_EQ(f.margin, 0.0f);
+  // The logistic model: a lower best and a wider margin are surer.
+  const ConfidenceModel m{-2.0f, -0.5f, 1.0f, 0.9f};
+  EXPECT_NEAR(m.Probability({-4.0f, 0.0f}), 0.5, 1e-6);
+  EXPECT_GT(m.Probability({-6.0f, 0.0f}), m.Probability({-4.0f, 0.0f}));
+  EXPECT_GT(m.Probability({-4.0f, 2.0f}), m.Probability({-4.0f, 0.0f}));
+  EXPECT_NEAR(m.Probability({-4.0f, 3.0f}), 1 / (1 + std::exp(-3.0)), 1e-6);
 }
 
 TEST(Sequence, gaps_span_ends_and_empty_ends) {
