@@ -296,6 +296,9 @@ class PngDataCheck {
 Status WalkPng(const unsigned char* d, size_t n, const DecodeLimits& limits, size_t* end,
                std::vector<unsigned char>* kept) {
   size_t i = 8;
+  // PngRawBytes reads IHDR's 13 bytes: the first chunk must be a whole one.
+  if (n < 8 + 12 + 13 || Be32(d + 8) != 13 || std::memcmp(d + 12, "IHDR", 4) != 0)
+    return Refuse("a PNG that does not start with a whole IHDR chunk");
   std::unique_ptr<PngDataCheck> data_check;
   if (kept) {
     kept->assign(d, d + 8);

@@ -90,9 +90,7 @@ ModelSpec ModelSpec::FromJson(const nlohmann::json& j) {
       if (c.contains("sequence")) rr.confidence_sequence = ParseConfidence(c.at("sequence"), "confidence.sequence");
     }
     s.rerank = rr;
-  } else if (j.contains("confidence")) {
-    throw std::runtime_error("model sidecar: confidence needs a rerank block (it calibrates the fused scores)");
-  }
+  }  // without a rerank block a confidence block calibrates nothing and is not read
   s.extra = j;
   return s;
 }

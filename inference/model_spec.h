@@ -18,7 +18,7 @@ namespace revisit::inference {
 // (not part of the model identity: a map made without it keeps its descriptors and answers
 // single-stage).
 //
-// Sidecar block "confidence" (needs "rerank"): the calibration of the fused scores
+// Sidecar block "confidence" (read only with "rerank"): the calibration of the fused scores
 // (index/confidence.h), {"single": C, "sequence": C}, each C = {"bias": float, "weights":
 // {"best": float, "margin": float}, "accept": probability 0..1, "shortlist": int, "weight":
 // float} plus notes; shortlist and weight are the settings it was fitted with (a server run with

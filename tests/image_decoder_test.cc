@@ -213,6 +213,12 @@ TEST(ImageDecoder, png_chunk_count_and_structure_are_checked) {
   EXPECT_TRUE(MustDecode(many).bgr.cols > 0);
   EXPECT_NE(Refusal(png.substr(0, png.size() - 12)).find("IEND"), std::string::npos);  // IEND cut off
   EXPECT_NE(Refusal(png.substr(0, 60)).find("ends inside a chunk"), std::string::npos);
+  // Cut inside IHDR (the fuzzer's find: the walk read IHDR's fields past the end), or with another
+  // chunk first.
+  for (size_t cut : {28, 32})
+    EXPECT_NE(Refusal(png.substr(0, cut)).find("IHDR"), std::string::npos) << cut;
+  std::string text_first = png.substr(0, 8) + PngChunk("tEXt", "k\0v") + png.substr(8);
+  Refusal(text_first);  // refused (IHDR must come first)
 }
 
 TEST(ImageDecoder, an_animated_webp_is_refused) {

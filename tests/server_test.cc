@@ -26,6 +26,7 @@
 #include "common/version.h"
 #include "proto/frame.h"
 #include "proto/messages.h"
+#include "inference/model_spec.h"
 #include "server/server.h"
 #include "tests/synthetic_images.h"
 #include "tests/test_server.h"
@@ -1546,14 +1547,26 @@ TEST_F(ServerTest, client_gets_a_confidence_for_re_ranked_queries_by_image_and_n
   const auto grey = c.Query("m", Occluded(), {5});
   ASSERT_TRUE(grey.at(0).confidence.has_value());
   EXPECT_FALSE(grey[0].accept) << *grey[0].confidence;
-  // The shipped model (no calibration yet): no confidence at all.
+  // The shipped model carries its own calibration (models/default.json, "confidence"): a
+  // probability, and an accept that follows its threshold.
   StopServer();
   options_.model_path = std::string(REVISIT_SOURCE_DIR) + "/models/default.onnx";
   StartServer();
   Client s = Connect();
   const auto r = s.Query("m", Jpeg(Revisit(PlaceImage(4), 4)), {5});
   EXPECT_TRUE(r.at(0).reranked);
-  EXPECT_FALSE(r[0].confidence.has_value());
+  ASSERT_TRUE(r[0].confidence.has_value());
+  EXPECT_GE(*r[0].confidence, 0.0f);
+  EXPECT_LE(*r[0].confidence, 1.0f);
+  const auto shipped = revisit::inference::ModelSpec::Load(std::string(REVISIT_SOURCE_DIR) + "/models/default.json");
+  ASSERT_TRUE(shipped.rerank && shipped.rerank->confidence_single);
+  EXPECT_EQ(r[0].accept, *r[0].confidence >= shipped.rerank->confidence_single->accept);
+  // A server run with another shortlist than the calibration's gives none (and says so at start).
+  StopServer();
+  options_.shortlist = 50;
+  StartServer();
+  Client other = Connect();
+  EXPECT_FALSE(other.Query("m", Jpeg(Revisit(PlaceImage(4), 4)), {5}).at(0).confidence.has_value());
 }
 
 TEST_F(ServerTest, client_sequence_window_keeps_second_stages_and_gets_a_confidence_for_every_push) {
