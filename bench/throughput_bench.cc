@@ -27,7 +27,10 @@
 //                     time plus a loopback round trip. by_descriptor = 1: every frame a descriptor,
 //                     no inference, so the alignment's own cost shows. Every place has the
 //                     shipped model's second stage: rerank = 1 is the default re-ranked single
-//                     query, 0 the same query single-stage; their difference is re-ranking's cost
+//                     query, 0 the same query single-stage; their difference is re-ranking's cost.
+//                     For sequences rerank = 1 sends the earlier frames back with second stages
+//                     (every frame scored over both stages, as SequenceWindow does), 0 as plain
+//                     descriptors (the 128-d alone)
 //   BM_RegistryQuery  the same map's search alone (MapRegistry::Query, no inference or socket),
 //                     single-stage (rerank = 0) and re-ranking its shortlist of 100 (1)
 // Run: ./build/bench/revisit-bench --benchmark_repetitions=5 --benchmark_report_aggregates_only=true
@@ -49,6 +52,7 @@
 #include "bench/route_descriptors.h"
 #include "client/revisit_client.h"
 #include "index/place_index.h"
+#include "index/rerank.h"
 #include "inference/batch_pool.h"
 #include "inference/describer.h"
 #include "inference/model_spec.h"
@@ -429,13 +433,35 @@ void BM_MapQuery(benchmark::State& state) {
   BigMapServer& big = BigMap(n);
   const SearchData& d = Searchable(n);
   revisit::client::Client c("127.0.0.1", big.server->port());
+  // Sequences with rerank = 1: the earlier frames carry second stages (random unit vectors, as the
+  // map's places do), as SequenceWindow sends them back, so that every frame is scored over both
+  // stages; rerank = 0: plain descriptors, scored by the 128-d alone.
+  std::vector<std::string> seconds;
+  if (frames > 1 && rerank) {
+    const auto spec = revisit::inference::ModelSpec::Load(
+        revisit::inference::SidecarPathFor(revisit::inference::DefaultModelPath()));
+    if (!spec.rerank) {
+      state.SkipWithError("the shipped model has no second stage");
+      return;
+    }
+    const uint32_t tag = revisit::index::RerankTag(c.Hello().model.identity, spec.rerank->layer, spec.rerank->dim);
+    std::mt19937 rng(11);
+    std::normal_distribution<float> g;
+    std::vector<float> v(static_cast<size_t>(spec.rerank->dim));
+    for (int i = 0; i < 64; ++i) {
+      for (auto& x : v) x = g(rng);
+      revisit::bench::NormaliseRow(v.data(), spec.rerank->dim);
+      seconds.push_back(revisit::index::Encode(revisit::index::Quantize(v.data(), v.size()), tag));
+    }
+  }
   // Earlier frames: consecutive places of one route, as a robot driving along it sees them.
   auto window = [&](size_t q) {
     std::vector<revisit::client::SequenceFrame> w;
     const size_t start = (q * 997) % (n - frames);
     for (int f = 0; f < frames; ++f) {
       const float* row = &d.rows[(start + f) * SearchData::kDim];
-      w.push_back({{}, std::vector<float>(row, row + SearchData::kDim), {}});
+      w.push_back({{}, std::vector<float>(row, row + SearchData::kDim),
+                   seconds.empty() ? std::string() : seconds[(start + f) % seconds.size()]});
     }
     if (!by_descriptor) w.back() = {Jpegs()[q % Jpegs().size()], {}, {}};
     return w;
@@ -458,7 +484,13 @@ void BM_MapQuery(benchmark::State& state) {
       }
       benchmark::DoNotOptimize(found);
     } else {
-      benchmark::DoNotOptimize(c.QuerySequence("big", window(q), seq_ten));
+      const auto r = c.QuerySequence("big", window(q), seq_ten);
+      const int expected = rerank ? frames : (by_descriptor ? 0 : 1);
+      if (r.fused_frames != expected) {
+        state.SkipWithError("the server did not score the frames as asked (fused_frames)");
+        break;
+      }
+      benchmark::DoNotOptimize(r);
     }
   }
   state.SetItemsProcessed(state.iterations());
@@ -490,8 +522,14 @@ void BM_RegistryQuery(benchmark::State& state) {
     r.second = std::make_unique<revisit::server::MapRegistry>(
         r.first.get(), identity, SearchData::kDim, revisit::index::IndexOptions{},
         [](revisit::server::LogLevel, const std::string&) {},
-        revisit::server::RerankSettings{spec.rerank->layer, spec.rerank->dim, spec.rerank->shortlist,
-                                        spec.rerank->weight});
+        [&] {
+          revisit::server::RerankSettings rr;
+          rr.layer = spec.rerank->layer;
+          rr.dim = spec.rerank->dim;
+          rr.shortlist = spec.rerank->shortlist;
+          rr.weight = spec.rerank->weight;
+          return rr;
+        }());
     if (const revisit::Status s = r.second->LoadAll(); !s.ok) {
       state.SkipWithError(s.message.c_str());
       return;
@@ -555,7 +593,8 @@ BENCHMARK(BM_MapQuery)
     ->ArgNames({"places", "frames", "by_descriptor", "rerank"})
     ->ArgsProduct({{10000, 100000}, {1}, {0}, {1, 0}})
     ->ArgsProduct({{10000, 100000}, {1, 5, 10}, {1}, {0}})
-    ->ArgsProduct({{10000, 100000}, {5, 10}, {0}, {0}})
+    ->ArgsProduct({{10000, 100000}, {5, 10}, {1}, {1}})
+    ->ArgsProduct({{10000, 100000}, {5, 10}, {0}, {1, 0}})
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
 

@@ -46,12 +46,6 @@ index::ConfidenceFeatures FeaturesOf(const std::vector<float>& scores, const std
                              std::vector<bool>(refs.size(), true));
 }
 
-std::vector<float> Dequantised(const index::QuantizedVector& q) {
-  std::vector<float> v(q.code.size());
-  for (size_t i = 0; i < v.size(); ++i) v[i] = static_cast<float>(q.code[i]) * q.scale;
-  return v;
-}
-
 // One query's column of a num_references x num_queries matrix.
 std::vector<float> Column(const std::vector<float>& m, size_t num_references, size_t num_queries, size_t q) {
   std::vector<float> col(num_references);
@@ -478,9 +472,9 @@ class ReRankedMethod : public Method {
     two.first = distances;
     two.second.resize(nr * nq);
     for (size_t q = 0; q < nq; ++q) {
-      const std::vector<float> frame = Dequantised(
-          index::Quantize(&query_second[q * static_cast<size_t>(rr.dim)], static_cast<size_t>(rr.dim)));
-      for (size_t ref = 0; ref < nr; ++ref) two.second[ref * nq + q] = index::Distance(frame.data(), stored[ref]);
+      const index::QuantizedVector frame =
+          index::Quantize(&query_second[q * static_cast<size_t>(rr.dim)], static_cast<size_t>(rr.dim));
+      for (size_t ref = 0; ref < nr; ++ref) two.second[ref * nq + q] = index::Distance(frame, stored[ref]);
     }
     two.weight = rr.weight;
     two.sequence_confidence = Calibration(rr.confidence_sequence, 0, rr.weight);

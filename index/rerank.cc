@@ -8,6 +8,21 @@
 
 namespace revisit::index {
 
+namespace {
+// The sum of x[i] * y[i] over int8 codes, in int32 blocks (4096 products stay below 2^27) added
+// in int64: a loop the compiler vectorises as 16-bit multiply-adds.
+int64_t CodeDot(const int8_t* x, const int8_t* y, size_t n) {
+  int64_t total = 0;
+  for (size_t b = 0; b < n; b += 4096) {
+    const size_t e = std::min(n, b + 4096);
+    int32_t s = 0;
+    for (size_t i = b; i < e; ++i) s += static_cast<int16_t>(x[i]) * static_cast<int16_t>(y[i]);
+    total += s;
+  }
+  return total;
+}
+}  // namespace
+
 QuantizedVector Quantize(const float* v, size_t n) {
   QuantizedVector q;
   q.code.resize(n);
@@ -17,6 +32,7 @@ QuantizedVector Quantize(const float* v, size_t n) {
   q.scale = largest / 127.0f;
   const float inverse = 1.0f / q.scale;
   for (size_t i = 0; i < n; ++i) q.code[i] = static_cast<int8_t>(std::clamp(std::lround(v[i] * inverse), -127L, 127L));
+  q.squares = CodeDot(q.code.data(), q.code.data(), n);
   return q;
 }
 
@@ -51,6 +67,7 @@ bool Decode(const std::string& bytes, size_t dim, uint32_t tag, QuantizedVector*
   out->scale = scale;
   out->code.resize(dim);
   std::memcpy(out->code.data(), bytes.data() + kEncodedOverhead, dim);
+  out->squares = CodeDot(out->code.data(), out->code.data(), dim);
   return true;
 }
 
@@ -84,6 +101,14 @@ float Distance(const float* query, const QuantizedVector& q) {
   }
   for (float l : lanes) sum += l;
   return std::sqrt(sum);
+}
+
+float Distance(const QuantizedVector& a, const QuantizedVector& b) {
+  const size_t n = std::min(a.code.size(), b.code.size());
+  const double sa = a.scale, sb = b.scale;
+  const double ab = static_cast<double>(CodeDot(a.code.data(), b.code.data(), n));
+  const double d2 = sa * sa * static_cast<double>(a.squares) + sb * sb * static_cast<double>(b.squares) - 2 * sa * sb * ab;
+  return static_cast<float>(std::sqrt(std::max(0.0, d2)));
 }
 
 std::vector<float> FuseScores(const std::vector<float>& first, const std::vector<float>& second, float weight) {

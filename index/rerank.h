@@ -21,6 +21,7 @@ namespace revisit::index {
 struct QuantizedVector {
   float scale = 0;
   std::vector<int8_t> code;
+  int64_t squares = 0;  // the sum of code[i]^2, set by Quantize and Decode (see Distance below)
 };
 
 // Symmetric int8: scale = max |v| / 127 (0 for an all-zero vector, whose codes are all 0).
@@ -39,6 +40,10 @@ uint32_t RerankTag(const std::string& model_identity, const std::string& layer, 
 
 // Euclidean distance between a float query and a quantised vector of the same length.
 float Distance(const float* query, const QuantizedVector& q);
+// Between two quantised vectors of the same length (as Quantize or Decode made them: it reads
+// their `squares`): from the integer dot product of the codes, about 2x faster than dequantising
+// one of them. Equal to Distance(dequantised a, b) to float rounding.
+float Distance(const QuantizedVector& a, const QuantizedVector& b);
 
 // Scores of a shortlist: first[i] and second[i] are candidate i's two distances. Returns one
 // score per candidate (see above). A list with fewer than 2 candidates scores 0.

@@ -261,19 +261,13 @@ namespace {
 struct FrameScale {
   bool fused = false;
   float mean1 = 0, deviation1 = 1, mean2 = 0, deviation2 = 1;
-  std::vector<float> second;  // the frame's second stage, dequantised (fused only)
+  const index::QuantizedVector* second = nullptr;  // the frame's second stage (fused only)
 
   float Z(float d1) const { return (d1 - mean1) / deviation1; }
   float Z(float d1, float d2, float weight) const {
     return (1 - weight) * (d1 - mean1) / deviation1 + weight * (d2 - mean2) / deviation2;
   }
 };
-
-std::vector<float> Dequantised(const index::QuantizedVector& q) {
-  std::vector<float> v(q.code.size());
-  for (size_t i = 0; i < v.size(); ++i) v[i] = static_cast<float>(q.code[i]) * q.scale;
-  return v;
-}
 
 // index/confidence.h's features of a ranked list: scores best first, each with its place.
 index::ConfidenceFeatures FeaturesOf(const std::vector<float>& scores, const std::vector<const storage::PlaceRow*>& p) {
@@ -407,12 +401,18 @@ Status Map::QuerySequence(const std::vector<SequenceFrame>& frames, const Sequen
   const bool two_stages = rr.dim > 0 && rr.serve && !rerank_.empty();
   const float weight = rr.weight;
 
-  // Each frame's shortlist: it normalises the frame and seeds the alignment. A frame's place at
-  // seq s puts the window's end in [s, s + reach] (velocities are >= 0). The work is bounded:
-  // each seed adds up to reach + 1 ends, each scored at every velocity over every frame, so at
-  // most kMaxSequenceSteps / ((reach + 1) * velocities * frames) seeds are kept, the nearest first.
+  // Each frame's shortlist: it normalises the frame and seeds the alignment (each of its places
+  // puts the window's end where the velocity range says, below). The work is bounded: each seed
+  // adds at most reach + 1 ends, each scored at every velocity over every frame, so at most
+  // kMaxSequenceSteps / ((reach + 1) * velocities * frames) seeds are kept, the nearest first.
   std::vector<FrameScale> scale(n);
-  std::vector<std::pair<float, int64_t>> hits;  // (z-score, place id)
+  struct Hit {
+    float z;
+    int64_t id;
+    int frame;
+    bool operator<(const Hit& o) const { return z < o.z || (z == o.z && id < o.id); }
+  };
+  std::vector<Hit> hits;
   for (int f = 0; f < n; ++f) {
     FrameScale& sc = scale[f];
     std::vector<index::Neighbor> nb = index_->Search(frames[f].descriptor.data(), spec.shortlist, keep);
@@ -422,25 +422,25 @@ Status Map::QuerySequence(const std::vector<SequenceFrame>& frames, const Sequen
     sc.fused = two_stages && frames[f].second && frames[f].second->code.size() == static_cast<size_t>(rr.dim) &&
                nb.size() >= 2;
     if (sc.fused) {
-      sc.second = Dequantised(*frames[f].second);
+      sc.second = &*frames[f].second;
       for (const auto& x : nb) {
         auto it = rerank_.find(x.id);
         if (it == rerank_.end()) break;
         d1.push_back(x.distance);
-        d2.push_back(index::Distance(sc.second.data(), it->second));
+        d2.push_back(index::Distance(*sc.second, it->second));
       }
       sc.fused = d2.size() == nb.size();
     }
     if (sc.fused) {
       index::MeanDeviation(d1, &sc.mean1, &sc.deviation1);
       index::MeanDeviation(d2, &sc.mean2, &sc.deviation2);
-      for (size_t j = 0; j < nb.size(); ++j) hits.push_back({sc.Z(d1[j], d2[j], weight), nb[j].id});
+      for (size_t j = 0; j < nb.size(); ++j) hits.push_back({sc.Z(d1[j], d2[j], weight), nb[j].id, f});
       ++answer->fused_frames;
     } else {
-      sc.second.clear();
+      sc.second = nullptr;
       index::MeanDeviation(index_->SampleDistances(frames[f].descriptor.data(), kNormalisationSample), &sc.mean1,
                            &sc.deviation1);
-      for (const auto& x : nb) hits.push_back({sc.Z(x.distance), x.id});
+      for (const auto& x : nb) hits.push_back({sc.Z(x.distance), x.id, f});
     }
   }
   const double per_seed = double(reach + 1) * velocities.size() * n;
@@ -449,20 +449,27 @@ Status Map::QuerySequence(const std::vector<SequenceFrame>& frames, const Sequen
     std::partial_sort(hits.begin(), hits.begin() + static_cast<std::ptrdiff_t>(max_seeds), hits.end());
     hits.resize(max_seeds);
   }
-  std::map<std::string, std::vector<int64_t>> seeds;
-  for (const auto& [z, id] : hits) seeds[places_.at(id).traversal].push_back(places_.at(id).seq);
+  // Frame f at seq s puts the window's end at s + v (n - 1 - f) for a velocity v of the range,
+  // one place more either way for rounding and for a deleted place's neighbour.
+  std::map<std::string, std::vector<std::pair<int64_t, int64_t>>> seeds;  // end ranges by traversal
+  for (const Hit& h : hits) {
+    const storage::PlaceRow& p = places_.at(h.id);
+    const double behind = n - 1 - h.frame;
+    seeds[p.traversal].push_back({p.seq + static_cast<int64_t>(std::floor(spec.min_velocity * behind)) - 1,
+                                  p.seq + static_cast<int64_t>(std::ceil(spec.max_velocity * behind)) + 1});
+  }
 
   std::vector<index::SequenceMatch> matches;
   std::vector<float> z, raw;
-  for (auto& [traversal, seqs] : seeds) {
-    std::sort(seqs.begin(), seqs.end());
+  for (auto& [traversal, ends] : seeds) {
+    std::sort(ends.begin(), ends.end());
     const int64_t first_seq = by_seq_.lower_bound({traversal, INT64_MIN})->first.second;
     size_t i = 0;
-    while (i < seqs.size()) {
+    while (i < ends.size()) {
       // Merge overlapping end ranges into [a, b].
-      const int64_t a = seqs[i];
-      int64_t b = seqs[i] + reach;
-      while (++i < seqs.size() && seqs[i] <= b + 1) b = std::max(b, seqs[i] + reach);
+      const int64_t a = ends[i].first;
+      int64_t b = ends[i].second;
+      while (++i < ends.size() && ends[i].first <= b + 1) b = std::max(b, ends[i].second);
       // The span reaches back far enough that no path from an end in [a, b] leaves it inside
       // the traversal.
       const int64_t lo = std::max(first_seq, a - reach);
@@ -487,7 +494,7 @@ Status Map::QuerySequence(const std::vector<SequenceFrame>& frames, const Sequen
         for (size_t j = 0; j < ids.size(); ++j) {
           // A place without a second stage (stored before the model had one) counts by its 128-d alone.
           z[static_cast<size_t>(f) * slots + slot_of[j]] =
-              sc.fused && second_of[j] ? sc.Z(raw[j], index::Distance(sc.second.data(), *second_of[j]), weight)
+              sc.fused && second_of[j] ? sc.Z(raw[j], index::Distance(*sc.second, *second_of[j]), weight)
                                        : sc.Z(raw[j]);
           if (f == n - 1) newest[slot_of[j]] = raw[j];
         }

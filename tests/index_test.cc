@@ -526,6 +526,32 @@ TEST(Rerank, int8_vectors_round_trip_within_half_a_step) {
   EXPECT_EQ(Distance(zero.data(), z), 0);
 }
 
+TEST(Rerank, distance_between_two_quantised_vectors_is_the_dequantised_distance) {
+  std::mt19937 rng(3);
+  std::normal_distribution<float> g;
+  // 7680 values (the shipped second stage) and 10,000 (past one int32 block of products).
+  for (size_t n : {size_t(7680), size_t(10000), size_t(5)}) {
+    std::vector<float> a(n), b(n);
+    for (auto& x : a) x = g(rng);
+    for (auto& x : b) x = g(rng);
+    for (auto* v : {&a, &b}) {  // L2-normalised, as second stages are (Decode checks the scale)
+      double norm = 0;
+      for (float x : *v) norm += x * x;
+      for (auto& x : *v) x = static_cast<float>(x / std::sqrt(norm));
+    }
+    const QuantizedVector qa = Quantize(a.data(), n), qb = Quantize(b.data(), n);
+    std::vector<float> da(n);
+    for (size_t i = 0; i < n; ++i) da[i] = qa.code[i] * qa.scale;
+    EXPECT_NEAR(Distance(qa, qb), Distance(da.data(), qb), 1e-4 * Distance(da.data(), qb)) << n;
+    EXPECT_NEAR(Distance(qa, qa), 0.0f, 1e-3) << n;
+    // Decode keeps the sum of squares Distance reads.
+    QuantizedVector back;
+    ASSERT_TRUE(Decode(Encode(qb, 7), n, 7, &back));
+    EXPECT_EQ(back.squares, qb.squares);
+    EXPECT_EQ(Distance(qa, back), Distance(qa, qb));
+  }
+}
+
 TEST(Rerank, fused_scores_weigh_z_scores_not_raw_scales) {
   const std::vector<float> first{0.1f, 0.2f, 0.3f, 0.4f};
   const std::vector<float> second{40, 30, 20, 10};  // opposite order, another scale
