@@ -158,7 +158,7 @@ int main(int argc, char** argv) {
       ->check(CLI::PositiveNumber);
   app.add_option("--shortlist", o.shortlist,
                  "nearest places (128-d index) a query re-ranks with the model's second stage; 0 = the model's "
-                 "sidecar value (100 for the shipped model)")
+                 "sidecar value (100 for the shipped model); another value gives answers without a confidence")
       ->capture_default_str()
       ->check(CLI::Range(0, 1000));
   app.add_option("--rerank-weight", o.rerank_weight,
@@ -170,7 +170,9 @@ int main(int argc, char** argv) {
                "answer every query single-stage and keep no second-stage vectors in memory (saves 7.7 KB per place "
                "with the shipped model; new places still store theirs, for a later start without this flag)");
   app.add_option("--sequence-shortlist", o.sequence_shortlist,
-                 "nearest places per frame (128-d index) whose neighbourhoods a sequence query aligns over")
+                 "nearest places per frame (128-d index) whose neighbourhoods a sequence query aligns over, and over "
+                 "which a frame with its second stage is normalised; the model's sequence confidence holds for the "
+                 "value it was fitted with (50)")
       ->capture_default_str()
       ->check(CLI::PositiveNumber);
   app.add_option("--trees", o.index.trees, "randomized k-d trees per map")->capture_default_str();
