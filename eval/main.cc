@@ -169,9 +169,13 @@ int main(int argc, char** argv) {
     };
     for (const auto& r : results) {
       const auto mm = eval::MethodMetrics(r, c.gt);
-      spdlog::info("{}: R@1 {}  R@5 {}  R@20 {}  R@50 {}  AUC-PR {}  ({} ms/image)", r.label, fig(mm["R@1"], 3),
-                   fig(mm["R@5"], 3), fig(mm.value("R@20", nlohmann::json()), 3),
-                   fig(mm.value("R@50", nlohmann::json()), 3), fig(mm["AUC-PR"], 3), fig(mm["ms_per_image"], 2));
+      const nlohmann::json none;
+      const nlohmann::json& conf = mm.contains("confidence") ? mm["confidence"] : none;
+      spdlog::info("{}: R@1 {}  R@5 {}  R@20 {}  R@50 {}  AUC-PR {}  R@100P {}  R@99P {}{}  ({} ms/image)", r.label,
+                   fig(mm["R@1"], 3), fig(mm["R@5"], 3), fig(mm.value("R@20", none), 3), fig(mm.value("R@50", none), 3),
+                   fig(mm["AUC-PR"], 3), fig(mm.value("R@100P", none), 3), fig(mm.value("R@99P", none), 3),
+                   conf.is_object() ? "  confidence R@99P " + fig(conf.value("R@99P", none), 3) : std::string(),
+                   fig(mm["ms_per_image"], 2));
     }
     const nlohmann::json metrics = eval::MetricsJson(results, c);
     const auto written = eval::WriteReport(out, results, c, metrics, report);
