@@ -67,8 +67,9 @@ int main(int argc, char** argv) {
   o.model_path = revisit::inference::DefaultModelPath();
   CLI::App app{
       "revisitd: the Revisit place-map server. Holds maps of places (images described by a CNN into "
-      "descriptors, indexed in a FLANN k-d forest, stored in SQLite) and answers uploads and queries over "
-      "the Revisit protocol (proto/PROTOCOL.md)."};
+      "descriptors, indexed in a FLANN k-d forest, stored in SQLite or PostgreSQL) and answers uploads and "
+      "queries over the Revisit protocol (proto/PROTOCOL.md): ranked candidates, sequences of frames, and a "
+      "calibrated confidence to accept a revisit by."};
   app.set_version_flag("--version", REVISIT_VERSION);
   app.set_config("--config", "", "TOML config file; its keys are these options' long names (command-line flags win)");
   app.add_option("--listen", listen, "HOST:PORT to listen on (port 0 = any free port)")->capture_default_str();
