@@ -29,7 +29,8 @@ enum class StatusCode {
 // "storage_error", "unavailable", "corrupt", "cancelled", "quota_exceeded", "failed".
 const char* StatusCodeName(StatusCode code);
 
-struct Status {
+// [[nodiscard]]: a call whose Status is dropped is a compiler warning (tests: status_is_nodiscard).
+struct [[nodiscard]] Status {
   bool ok = true;
   StatusCode code = StatusCode::kOk;
   std::string message;

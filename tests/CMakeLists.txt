@@ -158,3 +158,10 @@ target_compile_definitions(cli_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE
 add_dependencies(cli_test revisit)
 target_compile_options(cli_test PRIVATE -Wno-missing-field-initializers)
 gtest_discover_tests(cli_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
+
+# A dropped Status is a compile error where warnings are errors (common/status.h: [[nodiscard]]):
+# the compiler must refuse tests/status_nodiscard_check.cc, naming the ignored return value.
+add_test(NAME status_is_nodiscard
+         COMMAND ${CMAKE_CXX_COMPILER} -std=c++17 -fsyntax-only -Werror=unused-result
+                 -I${PROJECT_BINARY_DIR}/include/common/all ${PROJECT_SOURCE_DIR}/tests/status_nodiscard_check.cc)
+set_tests_properties(status_is_nodiscard PROPERTIES PASS_REGULAR_EXPRESSION "ignoring return(ed)? value")
