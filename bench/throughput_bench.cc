@@ -549,7 +549,12 @@ void BM_RegistryQuery(benchmark::State& state) {
   for (auto _ : state) {
     const float* row = &d.queries[(q++ % d.sources.size()) * SearchData::kDim];
     bool reranked = false;
-    r.second->Query("big", std::vector<float>(row, row + SearchData::kDim), qs, &out, &second, &reranked);
+    const revisit::Status s =
+        r.second->Query("big", std::vector<float>(row, row + SearchData::kDim), qs, &out, &second, &reranked);
+    if (!s.ok) {
+      state.SkipWithError(s.message.c_str());
+      break;
+    }
     if (reranked != rerank) {
       state.SkipWithError("not answered as asked (reranked)");
       break;

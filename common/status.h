@@ -36,6 +36,8 @@ struct [[nodiscard]] Status {
   std::string message;
   static Status Ok() { return {}; }
   static Status Error(StatusCode code, std::string message) { return {false, code, std::move(message)}; }
+  // Says at the call that a failure is deliberately not handled there (e.g. one retried later).
+  void IgnoreError() const {}
 };
 
 }  // namespace revisit

@@ -143,7 +143,7 @@ Status MapRegistry::Create(const std::string& name, bool keep_images) {
   storage::MapRow row;
   Status s = db_->CreateMap(name, ctx_->model_identity, ctx_->dim, &row, keep_images);
   if (!s.ok) return s;
-  CatchUp();  // lists it; a failure here is retried by the next CatchUp (the map is stored)
+  CatchUp().IgnoreError();  // lists it; a failure here is retried by the next CatchUp (the map is stored)
   return Status::Ok();
 }
 
@@ -152,7 +152,7 @@ Status MapRegistry::Delete(const std::string& name) {
   Status s = Find(name, false, &m);
   if (s.ok) s = db_->DeleteMap(name);
   if (!s.ok) return s;
-  CatchUp();  // unlists it
+  CatchUp().IgnoreError();  // unlists it (a failure is retried by the next CatchUp)
   return Status::Ok();
 }
 
@@ -196,7 +196,7 @@ Status MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, co
   s = db_->AddPlace(&place, descriptor.data(), m->dim(), kept, second ? &second_bytes : nullptr);
   if (!s.ok && kept) m->ReleaseImageBytes(kept->size());
   if (!s.ok && s.code == StatusCode::kSeqTaken) {
-    CatchUp();
+    CatchUp().IgnoreError();  // the retry rule below reads what it could apply
     Status retry = m->CheckRetry(place, stored, duplicate, &descriptor);
     if (!retry.ok || *duplicate) return retry;
   }
@@ -230,7 +230,7 @@ Status MapRegistry::DeletePlaces(const std::string& map, const std::string& trav
     return s.code == StatusCode::kNotFound
                ? Status::Error(StatusCode::kPlaceNotFound, "map '" + map + "': " + s.message)
                : s;
-  CatchUp();  // takes them out of the index
+  CatchUp().IgnoreError();  // takes them out of the index (a failure is retried by the next CatchUp)
   *deleted = static_cast<int64_t>(ids.size());
   ctx_->log(LogLevel::kInfo, "map '" + map + "': deleted " + std::to_string(ids.size()) + " place(s) of traversal '" +
                                  traversal + "'" + (seq ? " at seq " + std::to_string(*seq) : std::string()));
@@ -269,7 +269,8 @@ Status MapRegistry::Redescribe(const std::string& map, DescribeFn describe, int6
   if (!s.ok) return s;
   std::lock_guard<std::mutex> lock(jobs_mu_);
   jobs_.emplace_back([this, m, describe = std::move(describe)] {
-    if (m->RunRedescribe(describe, stopping_jobs_)) CatchUp();  // the change it logged (the switch made here)
+    // The change it logged (the switch made here); a failure is retried by the next CatchUp.
+    if (m->RunRedescribe(describe, stopping_jobs_)) CatchUp().IgnoreError();
   });
   return Status::Ok();
 }

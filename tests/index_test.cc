@@ -420,8 +420,11 @@ TEST(Sequence, velocity_prior_prefers_the_mapped_speed_unless_the_frames_say_oth
   EXPECT_FLOAT_EQ(Best(out).velocity, 1.0f);
   EXPECT_NEAR(Best(out).score, (-4.0 + 1.0) / 5, 1e-6);
   // The prior is part of the score: the fast path now scores -1 + 0.5.
-  for (const auto& m : out)
-    if (m.end_slot == 24) EXPECT_NEAR(m.score, -0.5, 1e-6);
+  for (const auto& m : out) {
+    if (m.end_slot == 24) {
+      EXPECT_NEAR(m.score, -0.5, 1e-6);
+    }
+  }
 }
 
 TEST(Confidence, features_take_the_margin_to_the_next_other_place_of_the_same_traversal) {
