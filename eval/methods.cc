@@ -75,11 +75,8 @@ std::vector<float> FrameZ(const std::vector<float>& first, const std::vector<flo
     d1.push_back(first[order[i]]);
     d2.push_back((*second)[order[i]]);
   }
-  float m1 = 0, s1 = 1, m2 = 0, s2 = 1;
-  index::MeanDeviation(d1, &m1, &s1);
-  index::MeanDeviation(d2, &m2, &s2);
-  for (size_t i = 0; i < first.size(); ++i)
-    z[i] = (1 - weight) * (first[i] - m1) / s1 + weight * ((*second)[i] - m2) / s2;
+  const index::FusedScale fused = index::FusedScale::Over(d1, d2, weight);
+  for (size_t i = 0; i < first.size(); ++i) z[i] = fused(first[i], (*second)[i]);
   return z;
 }
 

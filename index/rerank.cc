@@ -111,14 +111,19 @@ float Distance(const QuantizedVector& a, const QuantizedVector& b) {
   return static_cast<float>(std::sqrt(std::max(0.0, d2)));
 }
 
+FusedScale FusedScale::Over(const std::vector<float>& first, const std::vector<float>& second, float weight) {
+  FusedScale f;
+  f.weight = weight;
+  MeanDeviation(first, &f.mean1, &f.deviation1);
+  MeanDeviation(second, &f.mean2, &f.deviation2);
+  return f;
+}
+
 std::vector<float> FuseScores(const std::vector<float>& first, const std::vector<float>& second, float weight) {
   std::vector<float> scores(first.size(), 0.0f);
   if (first.size() < 2 || second.size() != first.size()) return scores;
-  float m1, s1, m2, s2;
-  MeanDeviation(first, &m1, &s1);
-  MeanDeviation(second, &m2, &s2);
-  for (size_t i = 0; i < first.size(); ++i)
-    scores[i] = (1 - weight) * (first[i] - m1) / s1 + weight * (second[i] - m2) / s2;
+  const FusedScale fused = FusedScale::Over(first, second, weight);
+  for (size_t i = 0; i < first.size(); ++i) scores[i] = fused(first[i], second[i]);
   return scores;
 }
 

@@ -45,6 +45,18 @@ float Distance(const float* query, const QuantizedVector& q);
 // one of them. Equal to Distance(dequantised a, b) to float rounding.
 float Distance(const QuantizedVector& a, const QuantizedVector& b);
 
+// The fused score's normalisation, fixed by one list of candidates' two distances (each stage's
+// mean and deviation over it, index/sequence.h's MeanDeviation) and applied to any pair of
+// distances: a re-ranked shortlist scores its own candidates with it, a sequence frame every
+// place its alignment visits.
+struct FusedScale {
+  float mean1 = 0, deviation1 = 1, mean2 = 0, deviation2 = 1, weight = 0;
+  static FusedScale Over(const std::vector<float>& first, const std::vector<float>& second, float weight);
+  float operator()(float first, float second) const {
+    return (1 - weight) * (first - mean1) / deviation1 + weight * (second - mean2) / deviation2;
+  }
+};
+
 // Scores of a shortlist: first[i] and second[i] are candidate i's two distances. Returns one
 // score per candidate (see above). A list with fewer than 2 candidates scores 0.
 std::vector<float> FuseScores(const std::vector<float>& first, const std::vector<float>& second, float weight);

@@ -260,13 +260,11 @@ namespace {
 // map's places.
 struct FrameScale {
   bool fused = false;
-  float mean1 = 0, deviation1 = 1, mean2 = 0, deviation2 = 1;
+  index::FusedScale scale;  // fused: over the shortlist; otherwise only its first stage is used
   const index::QuantizedVector* second = nullptr;  // the frame's second stage (fused only)
 
-  float Z(float d1) const { return (d1 - mean1) / deviation1; }
-  float Z(float d1, float d2, float weight) const {
-    return (1 - weight) * (d1 - mean1) / deviation1 + weight * (d2 - mean2) / deviation2;
-  }
+  float Z(float d1) const { return (d1 - scale.mean1) / scale.deviation1; }
+  float Z(float d1, float d2) const { return scale(d1, d2); }
 };
 
 // index/confidence.h's features of a ranked list: scores best first, each with its place.
@@ -432,14 +430,13 @@ Status Map::QuerySequence(const std::vector<SequenceFrame>& frames, const Sequen
       sc.fused = d2.size() == nb.size();
     }
     if (sc.fused) {
-      index::MeanDeviation(d1, &sc.mean1, &sc.deviation1);
-      index::MeanDeviation(d2, &sc.mean2, &sc.deviation2);
-      for (size_t j = 0; j < nb.size(); ++j) hits.push_back({sc.Z(d1[j], d2[j], weight), nb[j].id, f});
+      sc.scale = index::FusedScale::Over(d1, d2, weight);
+      for (size_t j = 0; j < nb.size(); ++j) hits.push_back({sc.Z(d1[j], d2[j]), nb[j].id, f});
       ++answer->fused_frames;
     } else {
       sc.second = nullptr;
-      index::MeanDeviation(index_->SampleDistances(frames[f].descriptor.data(), kNormalisationSample), &sc.mean1,
-                           &sc.deviation1);
+      index::MeanDeviation(index_->SampleDistances(frames[f].descriptor.data(), kNormalisationSample),
+                           &sc.scale.mean1, &sc.scale.deviation1);
       for (const auto& x : nb) hits.push_back({sc.Z(x.distance), x.id, f});
     }
   }
@@ -494,8 +491,7 @@ Status Map::QuerySequence(const std::vector<SequenceFrame>& frames, const Sequen
         for (size_t j = 0; j < ids.size(); ++j) {
           // A place without a second stage (stored before the model had one) counts by its 128-d alone.
           z[static_cast<size_t>(f) * slots + slot_of[j]] =
-              sc.fused && second_of[j] ? sc.Z(raw[j], index::Distance(*sc.second, *second_of[j]), weight)
-                                       : sc.Z(raw[j]);
+              sc.fused && second_of[j] ? sc.Z(raw[j], index::Distance(*sc.second, *second_of[j])) : sc.Z(raw[j]);
           if (f == n - 1) newest[slot_of[j]] = raw[j];
         }
       }
