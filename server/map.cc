@@ -441,7 +441,10 @@ Status Map::QuerySequence(const std::vector<SequenceFrame>& frames, const Sequen
     }
   }
   const double per_seed = double(reach + 1) * velocities.size() * n;
-  const size_t max_seeds = std::max<size_t>(8, static_cast<size_t>(kMaxSequenceSteps / per_seed));
+  const double values_per_seed = double(2 * reach + 1) * n *
+                                 double(frames.front().descriptor.size() + (answer->fused_frames > 0 ? rr.dim : 0));
+  const size_t max_seeds = std::max<size_t>(
+      8, static_cast<size_t>(std::min(kMaxSequenceSteps / per_seed, kMaxSequenceValues / values_per_seed)));
   if (hits.size() > max_seeds) {
     std::partial_sort(hits.begin(), hits.begin() + static_cast<std::ptrdiff_t>(max_seeds), hits.end());
     hits.resize(max_seeds);

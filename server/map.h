@@ -239,6 +239,10 @@ class Map {
   static constexpr size_t kNormalisationSample = 4096;
   // Most (end, velocity, frame) steps one sequence query may score (about 0.1 s on one core).
   static constexpr double kMaxSequenceSteps = 3e7;
+  // ... and to about this many distance values compared (each seed's neighbourhood, every frame,
+  // the 128-d plus a fused frame's second stage): 32 described frames with the widest velocity
+  // range would otherwise reach an estimated 7e9 (116 seeds of ~250 places x 32 frames x 7808).
+  static constexpr double kMaxSequenceValues = 2e9;
 
   const std::shared_ptr<const MapContext> ctx_;
   const int64_t id_;
