@@ -165,3 +165,9 @@ add_test(NAME status_is_nodiscard
          COMMAND ${CMAKE_CXX_COMPILER} -std=c++17 -fsyntax-only -Werror=unused-result
                  -I${PROJECT_BINARY_DIR}/include/common/all ${PROJECT_SOURCE_DIR}/tests/status_nodiscard_check.cc)
 set_tests_properties(status_is_nodiscard PROPERTIES PASS_REGULAR_EXPRESSION "ignoring return(ed)? value")
+
+# Bags and videos written by the test (librosbag, SQLite + Fast-CDR, OpenCV) and read back.
+add_executable(recording_test recording_test.cc)
+target_link_libraries(recording_test PRIVATE revisit::recording revisit::ros1 revisit::ros2_msgs revisit::test_support
+                                             SQLite::SQLite3 opencv_imgcodecs opencv_imgproc opencv_videoio GTest::gtest_main)
+gtest_discover_tests(recording_test)
