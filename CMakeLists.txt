@@ -63,8 +63,10 @@ include(cmake/RevisitHeaders.cmake)
 
 # Module order follows the data flow: proto -> storage -> index -> inference -> server;
 # client sits on proto only; the evaluator on inference and client. common (hashing) sits
-# under index, inference and server.
+# under index, inference and server; http (the --http monitoring endpoint) under server and
+# bridge (revisit-ros2, a client of revisitd on Fast DDS).
 add_subdirectory(common)
+add_subdirectory(http)
 add_subdirectory(proto)
 add_subdirectory(storage)
 add_subdirectory(index)

@@ -10,11 +10,13 @@
 #include <cmath>
 #include <cstdio>
 #include <cstring>
+#include <fstream>
 #include <limits>
 #include <map>
 #include <optional>
 #include <random>
 #include <set>
+#include <sstream>
 #include <thread>
 
 #include <boost/asio.hpp>
@@ -1075,6 +1077,21 @@ std::pair<std::string, uint16_t> ParseServerAddress(const std::string& address) 
   if (!proto::ParseAddress(address, proto::kDefaultPort, /*allow_port_zero=*/false, &host, &port))
     throw ClientError("bad_request", "bad server address '" + address + "' (want HOST:PORT)");
   return {host, port};
+}
+
+std::string ReadTokenFile(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  std::ostringstream text;
+  text << in.rdbuf();
+  if (!in) throw ClientError("file_error", "cannot read the token file " + path);
+  std::istringstream lines(text.str());
+  std::string t;
+  std::getline(lines, t);
+  if (t.rfind("token:", 0) == 0) t = t.substr(6);  // an earlier `revisit token new`'s whole output
+  const char* ws = " \t\r\n";
+  const size_t b = t.find_first_not_of(ws);
+  if (b == std::string::npos) throw ClientError("file_error", "the token file " + path + " holds no token");
+  return t.substr(b, t.find_last_not_of(ws) - b + 1);
 }
 
 std::vector<ServerAddress> ParseServerList(const std::string& list) {

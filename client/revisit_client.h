@@ -448,5 +448,9 @@ std::pair<std::string, uint16_t> ParseServerAddress(const std::string& address);
 // Parses a comma-separated list of such addresses ("a:7878,b:7878,[::1]:7878"; spaces around
 // the commas are allowed). Throws ClientError("bad_request") for a bad or empty entry.
 std::vector<ServerAddress> ParseServerList(const std::string& list);
+// The token in a token file: the token alone (what `revisit token new > FILE` saves; surrounding
+// whitespace ignored), or a first line "token: TOKEN" as earlier releases printed it. Throws
+// ClientError("file_error") for a file that cannot be read or holds no token.
+std::string ReadTokenFile(const std::string& path);
 
 }  // namespace revisit::client

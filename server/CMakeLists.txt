@@ -1,7 +1,7 @@
-add_library(revisit_server errors.cc map.cc map_registry.cc request_handler.cc request_metrics.cc connection.cc server.cc auth.cc http_endpoint.cc)
+add_library(revisit_server errors.cc map.cc map_registry.cc request_handler.cc request_metrics.cc connection.cc server.cc auth.cc)
 add_library(revisit::server ALIAS revisit_server)
 revisit_headers(revisit_server server)
-target_link_libraries(revisit_server PUBLIC revisit::proto revisit::storage revisit::index revisit::inference revisit::common
+target_link_libraries(revisit_server PUBLIC revisit::proto revisit::storage revisit::index revisit::inference revisit::common revisit::http
                       Boost::boost OpenSSL::SSL OpenSSL::Crypto spdlog::spdlog Threads::Threads
                       PRIVATE tomlplusplus::tomlplusplus)
 

@@ -11,55 +11,11 @@
 #include <spdlog/spdlog.h>
 #include <CLI/CLI.hpp>
 
-#include "common/edit_distance.h"
+#include "common/config_keys.h"
 #include "common/version.h"
 #include "inference/model_spec.h"
 #include "proto/address.h"
 #include "server/server.h"
-
-namespace {
-
-// CLI11 ignores config keys that name no option (its error mode would say only "INI was not
-// able to parse lisen"), so a typo in the config file silently left that option at its default.
-// Reads the --config file again and refuses every key that is not an option's long name,
-// naming the nearest one. Returns false (after logging to stderr) when some key is unknown.
-bool CheckConfigKeys(CLI::App& app) {
-  CLI::Option* config = app.get_config_ptr();
-  if (config == nullptr || config->count() == 0) return true;
-  const std::string path = config->as<std::string>();
-  std::vector<std::string> names;
-  for (const CLI::Option* opt : app.get_options()) {
-    if (opt == config || !opt->get_configurable()) continue;
-    for (const std::string& name : opt->get_lnames()) names.push_back(name);
-  }
-  std::vector<CLI::ConfigItem> items;
-  try {
-    items = app.get_config_formatter()->from_file(path);
-  } catch (const CLI::Error& e) {
-    std::fprintf(stderr, "revisitd: cannot read config file %s: %s\n", path.c_str(), e.what());
-    return false;
-  }
-  bool ok = true;
-  for (const CLI::ConfigItem& item : items) {
-    if (item.name == "++" || item.name == "--") continue;  // CLI11's section open/close markers
-    const std::string key = item.fullname();
-    if (item.parents.empty() && std::find(names.begin(), names.end(), item.name) != names.end()) continue;
-    std::string best;
-    size_t best_distance = SIZE_MAX;
-    for (const std::string& name : names) {
-      size_t distance = revisit::EditDistance(item.name, name);
-      if (distance < best_distance) best_distance = distance, best = name;
-    }
-    std::string hint = "; revisitd --help lists the options (keys are their long names without dashes)";
-    if (best_distance <= std::max<size_t>(2, item.name.size() / 3))
-      hint = "; did you mean '" + best + "'?";
-    std::fprintf(stderr, "revisitd: config file %s: unknown key '%s'%s\n", path.c_str(), key.c_str(), hint.c_str());
-    ok = false;
-  }
-  return ok;
-}
-
-}  // namespace
 
 int main(int argc, char** argv) {
   revisit::server::ServerOptions o;
@@ -213,7 +169,7 @@ int main(int argc, char** argv) {
   app.add_option("--log-level", log_level, "trace, debug, info, warn, error")->capture_default_str();
   CLI11_PARSE(app, argc, argv);
   if (full_decode) o.reduced_decode = false;
-  if (!CheckConfigKeys(app)) return 2;
+  if (!revisit::CheckConfigKeys(app, "revisitd")) return 2;
   o.inference.engine = revisit::inference::ParseEngine(engine);
 
   auto logger = spdlog::stderr_color_mt("revisitd");

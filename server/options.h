@@ -55,7 +55,7 @@ struct ServerOptions {
   bool insecure_no_auth = false;
   int hello_timeout_ms = 10000;  // with auth_file: a connection not authenticated by then is closed
                                  // (and until then, frames are limited to 64 KiB)
-  // Monitoring over HTTP (server/http_endpoint.h): /metrics, /healthz, /readyz. Off when empty.
+  // Monitoring over HTTP (http/http_endpoint.h): /metrics, /healthz, /readyz. Off when empty.
   std::string http_host;
   uint16_t http_port = 0;          // 0 = any free port (see Server::http_port())
   int http_max_connections = 64;   // open HTTP connections; more are closed on accept

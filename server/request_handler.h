@@ -14,6 +14,7 @@
 #include <boost/asio/thread_pool.hpp>
 #include <nlohmann/json.hpp>
 
+#include "http/prometheus_text.h"
 #include "inference/batch_pool.h"
 #include "inference/image_decoder.h"
 #include "proto/messages.h"
@@ -155,12 +156,7 @@ class RequestHandler {
   std::mutex stats_mu_;
   std::map<std::string, uint64_t> requests_, errors_;
   // Request latency by message type (from arrival to reply), Prometheus buckets in seconds.
-  struct Latency {
-    std::vector<uint64_t> buckets;  // cumulative counts are made when printed
-    double sum = 0;
-    uint64_t count = 0;
-  };
-  std::map<std::string, Latency> latency_;
+  std::map<std::string, http::Histogram> latency_;
   void Observe(const std::string& type, double seconds);
   std::atomic<int64_t> connections_{0}, connections_total_{0};
   std::atomic<int64_t> buffered_bytes_{0}, queued_reply_bytes_{0};

@@ -169,10 +169,10 @@ void Server::Start() {
                              ec.message());
   port_ = acceptor_.local_endpoint().port();
   if (!options_.http_host.empty()) {
-    http_ = std::make_unique<HttpEndpoint>(
+    http_ = std::make_unique<http::HttpEndpoint>(
         io_, options_.http_host, options_.http_port,
-        HttpEndpoint::Handlers{[this] { return handler_->PrometheusText(); },
-                               [this](std::string* why) { return handler_->Ready(why); }},
+        http::HttpEndpoint::Handlers{[this] { return handler_->PrometheusText(); },
+                                     [this](std::string* why) { return handler_->Ready(why); }},
         options_.http_max_connections);
     spdlog::info("monitoring on http://{}:{} (/metrics, /healthz, /readyz)", options_.http_host, http_->port());
   }

@@ -14,7 +14,7 @@
 #include <boost/asio/ssl.hpp>
 
 #include "inference/batch_pool.h"
-#include "server/http_endpoint.h"
+#include "http/http_endpoint.h"
 #include "server/map_registry.h"
 #include "server/options.h"
 #include "server/request_handler.h"
@@ -59,7 +59,7 @@ class Server {
   boost::asio::ip::tcp::acceptor acceptor_{io_};
   boost::asio::steady_timer accept_retry_{io_};
   std::unique_ptr<boost::asio::signal_set> hangup_;  // SIGHUP: reload the auth file
-  std::unique_ptr<HttpEndpoint> http_;               // accept failed (e.g. EMFILE): try again later
+  std::unique_ptr<http::HttpEndpoint> http_;               // accept failed (e.g. EMFILE): try again later
   int accept_backoff_ms_ = 0;
   std::thread saver_;
   std::vector<std::thread> threads_;

@@ -1,4 +1,4 @@
-#include "server/http_endpoint.h"
+#include "http/http_endpoint.h"
 
 #include <atomic>
 #include <chrono>
@@ -7,11 +7,11 @@
 #include <boost/beast/core.hpp>
 #include <boost/beast/http.hpp>
 
-namespace revisit::server {
+namespace revisit::http {
 
 namespace asio = boost::asio;
 namespace beast = boost::beast;
-namespace http = beast::http;
+namespace bhttp = beast::http;
 
 namespace {
 
@@ -29,45 +29,45 @@ class HttpSession : public std::enable_shared_from_this<HttpSession> {
     parser_->header_limit(8 * 1024);
     parser_->body_limit(0);
     stream_.expires_after(std::chrono::seconds(10));
-    http::async_read(stream_, buffer_, *parser_, [self = shared_from_this()](beast::error_code ec, size_t) {
+    bhttp::async_read(stream_, buffer_, *parser_, [self = shared_from_this()](beast::error_code ec, size_t) {
       if (ec) return self->Close();
       self->Answer(self->parser_->release());
     });
   }
 
  private:
-  void Answer(const http::request<http::empty_body>& req) {
-    auto res = std::make_shared<http::response<http::string_body>>();
+  void Answer(const bhttp::request<bhttp::empty_body>& req) {
+    auto res = std::make_shared<bhttp::response<bhttp::string_body>>();
     res->version(req.version());
     res->keep_alive(req.keep_alive());
-    res->set(http::field::server, "revisitd");
+    res->set(bhttp::field::server, handlers_->server_name);
     const std::string target(req.target());
     const std::string path = target.substr(0, target.find('?'));
     std::string why;
-    if (req.method() != http::verb::get && req.method() != http::verb::head) {
-      res->result(http::status::method_not_allowed);
+    if (req.method() != bhttp::verb::get && req.method() != bhttp::verb::head) {
+      res->result(bhttp::status::method_not_allowed);
       res->body() = "GET only\n";
     } else if (path == "/metrics") {
-      res->result(http::status::ok);
-      res->set(http::field::content_type, "text/plain; version=0.0.4; charset=utf-8");
+      res->result(bhttp::status::ok);
+      res->set(bhttp::field::content_type, "text/plain; version=0.0.4; charset=utf-8");
       res->body() = handlers_->metrics();
     } else if (path == "/healthz") {
-      res->result(http::status::ok);
+      res->result(bhttp::status::ok);
       res->body() = "ok\n";
     } else if (path == "/readyz") {
       const bool ready = handlers_->ready(&why);
-      res->result(ready ? http::status::ok : http::status::service_unavailable);
+      res->result(ready ? bhttp::status::ok : bhttp::status::service_unavailable);
       res->body() = ready ? "ready\n" : "not ready: " + why + "\n";
     } else {
-      res->result(http::status::not_found);
+      res->result(bhttp::status::not_found);
       res->body() = "not found: /metrics, /healthz and /readyz are served\n";
     }
-    if (res->find(http::field::content_type) == res->end())
-      res->set(http::field::content_type, "text/plain; charset=utf-8");
+    if (res->find(bhttp::field::content_type) == res->end())
+      res->set(bhttp::field::content_type, "text/plain; charset=utf-8");
     res->prepare_payload();
-    if (req.method() == http::verb::head) res->body().clear();
+    if (req.method() == bhttp::verb::head) res->body().clear();
     stream_.expires_after(std::chrono::seconds(10));
-    http::async_write(stream_, *res, [self = shared_from_this(), res](beast::error_code ec, size_t) {
+    bhttp::async_write(stream_, *res, [self = shared_from_this(), res](beast::error_code ec, size_t) {
       if (ec || !res->keep_alive()) return self->Close();
       self->Read();
     });
@@ -80,7 +80,7 @@ class HttpSession : public std::enable_shared_from_this<HttpSession> {
 
   beast::tcp_stream stream_;
   beast::flat_buffer buffer_;
-  std::optional<http::request_parser<http::empty_body>> parser_;
+  std::optional<bhttp::request_parser<bhttp::empty_body>> parser_;
   std::shared_ptr<const HttpEndpoint::Handlers> handlers_;
   std::shared_ptr<std::atomic<int>> open_;  // the endpoint's count of open sessions
 };
@@ -143,4 +143,4 @@ void HttpEndpoint::Close() {
   });
 }
 
-}  // namespace revisit::server
+}  // namespace revisit::http
