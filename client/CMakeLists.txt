@@ -10,5 +10,5 @@ target_link_libraries(revisit_client PUBLIC nlohmann_json::nlohmann_json PRIVATE
 
 add_executable(revisit cli/main.cc cli/cli.cc cli/map_commands.cc cli/place_commands.cc cli/query_commands.cc
                        cli/admin_commands.cc)
-target_link_libraries(revisit PRIVATE revisit::client revisit::proto revisit::common CLI11::CLI11 OpenSSL::Crypto)
+target_link_libraries(revisit PRIVATE revisit::client revisit::proto revisit::common revisit::recording CLI11::CLI11 OpenSSL::Crypto)
 revisit_headers(revisit client)  # its own client/cli/cli.h

@@ -21,6 +21,11 @@ PACKAGES=(
   libeigen3-dev                       # linear algebra used by the evaluator
   libcli11-dev                        # command-line and config-file parsing
   libtomlplusplus-dev                 # the auth file (TOML [[token]] tables)
+  librosbag-dev libsensor-msgs-dev libnav-msgs-dev libgeometry-msgs-dev  # ROS 1 bags (librosbag) and their
+                                      # message types, for `revisit upload --bag` and revisit-eval --reference-bag
+  libfastcdr-dev libfastrtps-dev      # Fast-CDR: ROS 2 bag payloads; Fast DDS (ROS 2's default DDS): revisit-ros2
+  fastddsgen default-jre-headless     # generates the ROS 2 message classes from ros2_msgs/idl (a Java program)
+  libyaml-cpp-dev                     # a ROS 2 bag folder's metadata.yaml
   libspdlog-dev libfmt-dev            # logging and formatting
   libgtest-dev libbenchmark-dev       # tests and benchmarks
   libtorch-dev                        # trainer (LibTorch, CPU)

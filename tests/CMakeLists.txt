@@ -153,7 +153,9 @@ set_tests_properties(crash_kill9_during_uploads_postgresql PROPERTIES TIMEOUT 30
 # The revisit CLI run as a user runs it (the binary, through a shell) against a real revisitd
 # in-process: refusals before sending, typos, tokens, metadata, exit statuses.
 add_executable(cli_test cli_test.cc)
-target_link_libraries(cli_test PRIVATE revisit::server revisit::client revisit::test_support GTest::gtest_main)
+# Bags and videos for `upload --bag/--video` are written by the test (tests/recordings.h).
+target_link_libraries(cli_test PRIVATE revisit::server revisit::client revisit::test_support revisit::ros1 revisit::ros2_msgs
+                               SQLite::SQLite3 opencv_videoio GTest::gtest_main)
 target_compile_definitions(cli_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}" REVISIT_CLI="$<TARGET_FILE:revisit>")
 add_dependencies(cli_test revisit)
 target_compile_options(cli_test PRIVATE -Wno-missing-field-initializers)

@@ -13,7 +13,10 @@
 
 #include <gtest/gtest.h>
 
+#include <nlohmann/json.hpp>
+
 #include "client/revisit_client.h"
+#include "tests/recordings.h"
 #include "tests/synthetic_images.h"
 #include "tests/test_server.h"
 #include "tests/test_util.h"
@@ -392,3 +395,120 @@ TEST_F(CliTest, cli_query_shows_the_confidence_and_accept_or_reject) {
 }
 
 }  // namespace
+
+namespace {
+
+// Eight frames 0.1 s apart, 2 m apart along x, each its own synthetic place.
+std::vector<revisit::testing::RecordedFrame> Drive(int n) {
+  std::vector<revisit::testing::RecordedFrame> frames;
+  for (int i = 0; i < n; ++i) {
+    revisit::testing::RecordedFrame f;
+    f.stamp = 1700000000.0 + 0.1 * i;
+    f.image = PlaceImage(100 + i);
+    f.x = 2.0 * i;
+    f.y = 1.0;
+    f.lat = -27.47 + 1e-4 * i;  // about 11 m a frame
+    f.lon = 153.02;
+    frames.push_back(f);
+  }
+  return frames;
+}
+
+}  // namespace
+
+TEST_F(CliTest, upload_from_a_ros1_bag_stores_its_stamps_and_poses_and_a_rerun_stores_nothing_twice) {
+  StartServer();
+  Connect().CreateMap("m");
+  const auto frames = Drive(8);
+  const std::string bag = (dir_ / "drive.bag").string();
+  revisit::testing::WriteRos1Bag(bag, "/camera/image/compressed", frames, revisit::testing::Carriage::kJpeg);
+  const std::string upload = "upload --quiet --map m --traversal drive --bag " + bag +
+                             " --topic /camera/image/compressed --pose-topic /odom --gps-topic /fix";
+  CliRun r = Cli(upload);
+  ASSERT_EQ(r.status, 0) << r.err;
+  EXPECT_NE(r.err.find("ROS 1 bag"), std::string::npos) << r.err;
+  EXPECT_NE(r.err.find("8 of 8 images have a pose from /odom"), std::string::npos) << r.err;
+  EXPECT_NE(r.err.find("8 of 8 images have a fix from /fix"), std::string::npos) << r.err;
+  const auto info = Connect().MapInfo("m");
+  ASSERT_EQ(info.places, 8);
+  EXPECT_EQ(info.traversals.at(0).first_seq, 0);
+  EXPECT_EQ(info.traversals.at(0).last_seq, 7);
+
+  // Frame 5 again, filtered to 1 m around x = 10: its own place, with the bag's stamp and pose.
+  const fs::path q = dir_ / "q5.jpg";
+  std::ofstream(q, std::ios::binary) << Jpeg(Revisit(frames[5].image, 1));
+  r = Cli("query --json -k 3 --map m --near 10 1 1 " + q.string());
+  ASSERT_EQ(r.status, 0) << r.err;
+  const auto answer = nlohmann::json::parse(r.out);
+  ASSERT_EQ(answer["candidates"].size(), 1u) << r.out;  // the only place within 1 m
+  const auto& best = answer["candidates"][0];
+  EXPECT_EQ(best["seq"], 5);
+  EXPECT_NEAR(best["meta"]["x"].get<double>(), 10.0, 1e-3);
+  EXPECT_NEAR(best["meta"]["lat"].get<double>(), -27.47 + 5e-4, 1e-9);
+  ASSERT_TRUE(best.contains("timestamp")) << best.dump();
+  EXPECT_NEAR(best["timestamp"].get<double>(), frames[5].stamp, 1e-3);
+  // By GNSS: 20 m around frame 5's fix holds frames 4, 5 and 6.
+  r = Cli("query --json -k 10 --map m --near-latlon " + std::to_string(-27.47 + 5e-4) + " 153.02 20 " + q.string());
+  ASSERT_EQ(r.status, 0) << r.err;
+  EXPECT_EQ(nlohmann::json::parse(r.out)["candidates"].size(), 3u) << r.out;
+
+  // A rerun (an interrupted upload resumed) stores nothing twice.
+  r = Cli(upload);
+  EXPECT_EQ(r.status, 0) << r.err;
+  EXPECT_NE(r.err.find("8 already stored"), std::string::npos) << r.err;
+  EXPECT_EQ(Places("m"), 8);
+  // Every second frame into another traversal: seqs 0..3 for frames 0, 2, 4, 6.
+  r = Cli("upload --quiet --map m --traversal half --every-frames 2 --bag " + bag + " --topic /camera/image/compressed");
+  EXPECT_EQ(r.status, 0) << r.err;
+  EXPECT_EQ(Places("m"), 12);
+}
+
+TEST_F(CliTest, upload_from_a_ros2_bag_of_raw_images_and_from_a_video) {
+  StartServer();
+  Connect().CreateMap("m");
+  const auto frames = Drive(6);
+  const fs::path folder = dir_ / "drive2";
+  revisit::testing::WriteRos2Bag(folder.string(), "/camera/image_raw", frames, revisit::testing::Carriage::kRawRgb8);
+  CliRun r = Cli("upload --quiet --map m --traversal raw --bag " + folder.string() + " --topic /camera/image_raw");
+  ASSERT_EQ(r.status, 0) << r.err;
+  EXPECT_NE(r.err.find("ROS 2 bag"), std::string::npos) << r.err;
+  EXPECT_NE(r.err.find("sensor_msgs/msg/Image"), std::string::npos) << r.err;
+  EXPECT_EQ(Places("m"), 6);
+  // The raw frames were stored as the pictures they are: each one's revisit finds it.
+  for (int i : {1, 4}) {
+    const fs::path q = dir_ / ("q" + std::to_string(i) + ".jpg");
+    std::ofstream(q, std::ios::binary) << Jpeg(Revisit(frames[i].image, 2));
+    r = Cli("query --json -k 1 --map m " + q.string());
+    ASSERT_EQ(r.status, 0) << r.err;
+    EXPECT_EQ(nlohmann::json::parse(r.out)["candidates"][0]["seq"], i) << r.out;
+  }
+  const fs::path video = dir_ / "drive.avi";
+  revisit::testing::WriteVideo(video.string(), Drive(10), 10);
+  r = Cli("upload --quiet --map m --traversal video --every-frames 2 --video " + video.string());
+  ASSERT_EQ(r.status, 0) << r.err;
+  EXPECT_NE(r.err.find("10 images, 5 kept"), std::string::npos) << r.err;
+  EXPECT_EQ(Places("m"), 11);
+  // A topic names a bag's, not a video's: a usage error before anything is read.
+  r = Cli("upload --quiet --map m --traversal video --topic /x --video " + video.string());
+  EXPECT_EQ(r.status, 2) << r.err;
+  EXPECT_EQ(Places("m"), 11);
+}
+
+TEST_F(CliTest, a_bag_cut_short_or_a_wrong_topic_is_a_clear_error_and_the_map_keeps_its_places) {
+  StartServer();
+  Connect().CreateMap("m");
+  const std::string bag = (dir_ / "drive.bag").string();
+  revisit::testing::WriteRos1Bag(bag, "/cam", Drive(8), revisit::testing::Carriage::kJpeg);
+  ASSERT_EQ(Cli("upload --quiet --map m --traversal drive --bag " + bag + " --topic /cam").status, 0);
+  CliRun r = Cli("upload --quiet --map m --traversal drive --bag " + bag + " --topic /cma");
+  EXPECT_EQ(r.status, 1) << r.err;
+  EXPECT_NE(r.err.find("has no topic /cma; its topics: /cam (sensor_msgs/CompressedImage)"), std::string::npos)
+      << r.err;
+  const std::string cut = (dir_ / "cut.bag").string();
+  fs::copy_file(bag, cut);
+  fs::resize_file(cut, fs::file_size(cut) * 2 / 3);
+  r = Cli("upload --quiet --map m --traversal drive --bag " + cut + " --topic /cam");
+  EXPECT_EQ(r.status, 1) << r.err;
+  EXPECT_NE(r.err.find("cut.bag"), std::string::npos) << r.err;
+  EXPECT_EQ(Places("m"), 8);
+}
