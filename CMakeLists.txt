@@ -76,6 +76,7 @@ add_subdirectory(ros2_msgs)
 add_subdirectory(recording)
 add_subdirectory(server)
 add_subdirectory(client)
+add_subdirectory(bridge)
 add_subdirectory(eval)
 
 if(REVISIT_BUILD_TRAINER)
@@ -103,7 +104,7 @@ endif()
 # `cmake --install build [--prefix P]`: the programs, the shipped model where revisitd looks
 # for it (P/share/revisit/models), and the client library as a CMake package:
 # find_package(Revisit) then link revisit::client (client/example shows it).
-install(TARGETS revisitd revisit revisit-eval revisit-copy-db RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
+install(TARGETS revisitd revisit revisit-eval revisit-copy-db revisit-ros2 RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
 if(REVISIT_BUILD_TRAINER)
   install(TARGETS revisit-train RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
 endif()

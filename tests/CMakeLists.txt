@@ -173,3 +173,15 @@ add_executable(recording_test recording_test.cc)
 target_link_libraries(recording_test PRIVATE revisit::recording revisit::ros1 revisit::ros2_msgs revisit::test_support
                                              SQLite::SQLite3 opencv_imgcodecs opencv_imgproc opencv_videoio GTest::gtest_main)
 gtest_discover_tests(recording_test)
+
+# revisit-ros2 on a DDS domain of the test's own (from its pid): a Fast DDS camera in the test
+# publishes real-sized frames, the bridge (the executable, and the library in-process) answers
+# against a real revisitd in-process; the ROS 2 type names, QoS and CDR layout.
+add_executable(ros2_bridge_test ros2_bridge_test.cc)
+target_link_libraries(ros2_bridge_test PRIVATE revisit::bridge revisit::ros2_types revisit::server revisit::client
+                      revisit::test_support ${OpenCV_LIBS} GTest::gtest_main)
+target_compile_definitions(ros2_bridge_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
+                                                    REVISIT_ROS2="$<TARGET_FILE:revisit-ros2>")
+add_dependencies(ros2_bridge_test revisit-ros2)
+target_compile_options(ros2_bridge_test PRIVATE -Wno-missing-field-initializers)
+gtest_discover_tests(ros2_bridge_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)

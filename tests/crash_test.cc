@@ -11,9 +11,7 @@
 // exits 1 on any loss or check failure. With REVISIT_CRASH_POSTGRES set to a PostgreSQL URI the
 // server runs on that database instead of a SQLite file (a replica killed mid-upload; step 4's
 // integrity check is then PostgreSQL's own business, and is skipped).
-#include <fcntl.h>
 #include <signal.h>
-#include <spawn.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -31,9 +29,9 @@
 #include <sqlite3.h>
 
 #include "client/revisit_client.h"
+#include "tests/child_process.h"
 #include "tests/synthetic_images.h"
 
-extern char** environ;
 namespace fs = std::filesystem;
 using revisit::client::Client;
 
@@ -50,16 +48,7 @@ Child Start(const std::string& bin, const std::string& model, const std::string&
   std::vector<std::string> args = {bin, "--listen",    "127.0.0.1:0", "--db",
                                    db,  "--model",     model,         "--index-save-interval",
                                    "1", "--log-level", "info"};
-  std::vector<char*> argv;
-  for (auto& a : args) argv.push_back(a.data());
-  argv.push_back(nullptr);
-  posix_spawn_file_actions_t fa;
-  posix_spawn_file_actions_init(&fa);
-  posix_spawn_file_actions_addopen(&fa, 1, log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-  posix_spawn_file_actions_adddup2(&fa, 1, 2);
-  if (posix_spawn(&c.pid, bin.c_str(), &fa, nullptr, argv.data(), environ) != 0)
-    throw std::runtime_error("spawn failed");
-  posix_spawn_file_actions_destroy(&fa);
+  c.pid = revisit::testing::SpawnWithLog(args, log);
   for (int i = 0; i < 600 && c.port == 0; ++i) {
     std::this_thread::sleep_for(std::chrono::milliseconds(50));
     FILE* f = std::fopen(log.c_str(), "r");
