@@ -8,7 +8,7 @@ target_link_libraries(revisit_eval PUBLIC revisit::inference revisit::dataset re
                       fmt::fmt PRIVATE OpenSSL::Crypto)
 
 add_executable(revisit-eval main.cc)
-target_link_libraries(revisit-eval PRIVATE revisit::eval CLI11::CLI11 spdlog::spdlog)
+target_link_libraries(revisit-eval PRIVATE revisit::eval revisit::recording CLI11::CLI11 spdlog::spdlog)
 
 add_executable(revisit-amos-split amos_split.cc)
 target_link_libraries(revisit-amos-split PRIVATE revisit::common CLI11::CLI11 opencv_imgcodecs opencv_core)

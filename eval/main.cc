@@ -4,6 +4,7 @@
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+#include <tuple>
 
 #include <fmt/format.h>
 #include <spdlog/spdlog.h>
@@ -15,6 +16,8 @@
 #include "eval/metrics.h"
 #include "eval/report.h"
 #include "eval/setup.h"
+#include "recording/export.h"
+#include "recording/recording.h"
 
 namespace fs = std::filesystem;
 using namespace revisit;
@@ -22,7 +25,8 @@ using namespace revisit;
 int main(int argc, char** argv) {
   CLI::App app{
       "revisit-eval: score place-recognition methods on a reference and a query traversal (folders of images in "
-      "file-name order). Writes metrics.json, PNG plots and report.html (self-contained) into --out."};
+      "file-name order, or the camera topic of ROS bags). Writes metrics.json, PNG plots and report.html (self-contained) "
+      "into --out."};
   app.set_version_flag("--version", REVISIT_VERSION);
   std::string reference, query, out, range, server, map, map_traversal, check;
   std::vector<std::string> method_specs, poses, reranks;
@@ -35,8 +39,34 @@ int main(int argc, char** argv) {
   eval::SequenceSettings sequence;
   std::vector<int> lengths;
   std::vector<double> velocity{sequence.min_velocity, sequence.max_velocity};
-  app.add_option("--reference", reference, "reference traversal folder")->required()->check(CLI::ExistingDirectory);
-  app.add_option("--query", query, "query traversal folder")->required()->check(CLI::ExistingDirectory);
+  auto* reference_folder =
+      app.add_option("--reference", reference, "reference traversal folder")->check(CLI::ExistingDirectory);
+  auto* query_folder = app.add_option("--query", query, "query traversal folder")->check(CLI::ExistingDirectory);
+  // Recordings instead of folders: their images are exported (as `revisit export` does) into
+  // OUT/frames/reference and OUT/frames/query, with meta.csv beside them, and scored from there.
+  std::string reference_bag, query_bag, query_topic;
+  recording::Options bag_options;
+  app.add_option("--reference-bag", reference_bag,
+                     "reference traversal from a ROS 1 or ROS 2 bag (instead of --reference; needs --topic)")
+          ->check(CLI::ExistingPath)
+          ->excludes(reference_folder);
+  app.add_option("--query-bag", query_bag,
+                                          "query traversal from a bag (instead of --query; the same bag as "
+                                          "--reference-bag is allowed with another --query-topic)")
+                               ->check(CLI::ExistingPath)
+                               ->excludes(query_folder);
+  app.add_option("--topic", bag_options.topic, "with --reference-bag / --query-bag: the camera topic");
+  app.add_option("--query-topic", query_topic, "with --query-bag: its camera topic, when not --topic");
+  app.add_option("--pose-topic", bag_options.pose_topic,
+                 "with the bags: nav_msgs/Odometry or geometry_msgs/PoseStamped; the ground truth is then the "
+                 "positions (as --gt-poses with each export's meta.csv)");
+  app.add_option("--gps-topic", bag_options.gps_topic,
+                 "with the bags: sensor_msgs/NavSatFix; the ground truth is then the fixes (when no --pose-topic)");
+  app.add_option("--every-frames", bag_options.every_frames, "with the bags: keep every N-th image")
+      ->check(CLI::PositiveNumber)
+      ->capture_default_str();
+  app.add_option("--every", bag_options.every_s, "with the bags: keep an image only SECONDS after the last kept")
+      ->check(CLI::NonNegativeNumber);
   app.add_option("--out", out, "output folder (created)")->required();
   app.add_option(
       "--method", method_specs,
@@ -87,6 +117,10 @@ int main(int argc, char** argv) {
       "--check", check,
       "thresholds file {\"thresholds\": {METHOD: {METRIC: MIN}}}: exit 4 when a metric is below its minimum");
   CLI11_PARSE(app, argc, argv);
+  if (reference.empty() == reference_bag.empty() || query.empty() == query_bag.empty()) {
+    std::fprintf(stderr, "revisit-eval: give --reference or --reference-bag, and --query or --query-bag\n");
+    return 2;
+  }
   while (out.size() > 1 && out.back() == '/') out.pop_back();  // "report/" printed report//metrics.json
   run.engine = revisit::inference::ParseEngine(engine);
   report.plots = !no_plots;
@@ -98,6 +132,24 @@ int main(int argc, char** argv) {
     if (server.empty() != map.empty()) throw std::runtime_error("--server and --map go together");
     if (method_specs.empty() && server.empty()) method_specs = {"shipped", "pixels"};
 
+    for (auto [bag, folder, topic, name] :
+         {std::tuple{&reference_bag, &reference, bag_options.topic, "reference"},
+          std::tuple{&query_bag, &query, query_topic.empty() ? bag_options.topic : query_topic, "query"}}) {
+      if (bag->empty()) continue;
+      recording::Options o = bag_options;
+      o.topic = topic;
+      if (o.topic.empty()) throw std::runtime_error("--reference-bag and --query-bag need --topic");
+      std::unique_ptr<recording::Recording> rec;
+      if (Status st = recording::Recording::Open(*bag, false, o, &rec); !st.ok) throw std::runtime_error(st.message);
+      *folder = out + "/frames/" + name;
+      recording::ExportSummary summary;
+      if (Status st = recording::ExportFrames(*rec, *folder, &summary); !st.ok) throw std::runtime_error(st.message);
+      for (const auto& skipped : summary.skipped) spdlog::warn("{}: {}; left out", *bag, skipped);
+      spdlog::info("{}: {} images of {} from {} into {}", name, summary.written, o.topic, *bag, *folder);
+    }
+    if (!reference_bag.empty() && !query_bag.empty() && poses.empty() &&
+        (!bag_options.pose_topic.empty() || !bag_options.gps_topic.empty()))
+      poses = {reference + "/meta.csv", query + "/meta.csv"};
     eval::EvalContext c = eval::MakeContext({reference, query, range, tolerance, poses, radius});
     // Every image is decoded once up front so that a corrupt file stops the run before any
     // method spends time.

@@ -22,7 +22,7 @@ target_include_directories(revisit_ros1 SYSTEM INTERFACE ${REVISIT_PLUGINLIB_INC
                                                          ${REVISIT_AMENT_INDEX_INCLUDE})
 target_link_libraries(revisit_ros1 INTERFACE ${ros1_paths})
 
-add_library(revisit_recording recording.cc ros1_bag.cc ros2_bag.cc video.cc raw_image.cc)
+add_library(revisit_recording recording.cc ros1_bag.cc ros2_bag.cc video.cc raw_image.cc export.cc)
 add_library(revisit::recording ALIAS revisit_recording)
 revisit_headers(revisit_recording recording INTERNAL backends.h)
 target_link_libraries(revisit_recording PUBLIC revisit::common

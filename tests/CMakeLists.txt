@@ -85,8 +85,11 @@ if(REVISIT_BUILD_TRAINER)
 endif()
 
 add_executable(eval_test eval_test.cc)
-target_link_libraries(eval_test PRIVATE revisit::eval revisit::server revisit::client revisit::test_support GTest::gtest_main)
-target_compile_definitions(eval_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+# EvalBags runs the revisit-eval executable on bags the test writes (tests/recordings.h).
+target_link_libraries(eval_test PRIVATE revisit::eval revisit::server revisit::client revisit::test_support revisit::ros1
+                                        revisit::ros2_msgs SQLite::SQLite3 opencv_videoio GTest::gtest_main)
+target_compile_definitions(eval_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}" REVISIT_EVAL="$<TARGET_FILE:revisit-eval>")
+add_dependencies(eval_test revisit-eval)
 gtest_discover_tests(eval_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
 
 # eval/fit_confidence.py (the confidence model's offline fitter) on synthetic samples; Python 3's

@@ -482,6 +482,17 @@ TEST_F(CliTest, upload_from_a_ros2_bag_of_raw_images_and_from_a_video) {
     ASSERT_EQ(r.status, 0) << r.err;
     EXPECT_EQ(nlohmann::json::parse(r.out)["candidates"][0]["seq"], i) << r.out;
   }
+  // export (no server) writes the same images and a meta.csv that upload FOLDER --meta reads.
+  const fs::path exported = dir_ / "exported";
+  r = Cli("export --bag " + folder.string() + " --topic /camera/image_raw --pose-topic /odom " + exported.string(),
+          false);
+  ASSERT_EQ(r.status, 0) << r.err;
+  EXPECT_NE(r.err.find("wrote 6 of 6 images"), std::string::npos) << r.err;
+  r = Cli("upload --quiet --map m --traversal raw --meta " + (exported / "meta.csv").string() + " " + exported.string());
+  // The folder holds the very bytes the bag upload sent, in the same order: all duplicates.
+  EXPECT_EQ(r.status, 0) << r.err;
+  EXPECT_NE(r.err.find("6 already stored"), std::string::npos) << r.err;
+  EXPECT_EQ(Places("m"), 6);
   const fs::path video = dir_ / "drive.avi";
   revisit::testing::WriteVideo(video.string(), Drive(10), 10);
   r = Cli("upload --quiet --map m --traversal video --every-frames 2 --video " + video.string());

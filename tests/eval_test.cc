@@ -1,10 +1,13 @@
 // revisit-eval: every metric against hand-computed values on constructed rankings, the
 // descriptor baselines, and whole runs on synthetic traversals written to a temp folder
 // (the shipped model, the pixel baseline, a results file and a real server over loopback).
+#include <algorithm>
 #include <cmath>
+#include <cstdlib>
 #include <filesystem>
 #include <fstream>
 #include <set>
+#include <sstream>
 #include <thread>
 
 #include <gtest/gtest.h>
@@ -18,6 +21,7 @@
 #include "eval/metrics.h"
 #include "eval/report.h"
 #include "server/server.h"
+#include "tests/recordings.h"
 #include "tests/synthetic_images.h"
 #include "tests/test_server.h"
 #include "tests/test_util.h"
@@ -572,4 +576,53 @@ TEST(EvalSequence, a_matrix_method_scored_as_sequences_recovers_a_confused_query
   MethodResult ranked_only = single;
   ranked_only.distances.clear();
   EXPECT_THROW(SequenceResult(ranked_only, n, n, {4, 0.5, 2.0}, 5), std::runtime_error);
+}
+
+// revisit-eval on a user's own recordings: a ROS 2 bag as the reference, a ROS 1 bag of the same
+// drive seen again as the query, the ground truth from their odometry (no --gt-poses given).
+TEST(EvalBags, reference_and_query_bags_are_scored_by_their_poses) {
+  const fs::path dir = revisit::testing::FreshTempDir("eval_bags");
+  std::vector<revisit::testing::RecordedFrame> reference, query;
+  for (int i = 0; i < 12; ++i) {
+    revisit::testing::RecordedFrame f;
+    f.stamp = 1700000000.0 + 0.1 * i;
+    f.image = revisit::testing::PlaceImage(300 + i);
+    f.x = 5.0 * i;  // 5 m apart: a 2 m radius holds one place
+    f.y = 0;
+    reference.push_back(f);
+    f.stamp += 3600;
+    f.image = revisit::testing::Revisit(f.image, i);
+    f.x += 0.5;  // driven half a metre beside
+    query.push_back(f);
+  }
+  std::reverse(query.begin(), query.end());  // driven the other way: only positions can match them
+  for (size_t i = 0; i < query.size(); ++i) query[i].stamp = 1700003600.0 + 0.1 * i;
+  revisit::testing::WriteRos2Bag((dir / "ref").string(), "/cam", reference, revisit::testing::Carriage::kJpeg);
+  revisit::testing::WriteRos1Bag((dir / "query.bag").string(), "/camera", query, revisit::testing::Carriage::kRawBgr8);
+  const fs::path out = dir / "out";
+  const std::string cmd = std::string(REVISIT_EVAL) + " --reference-bag " + (dir / "ref").string() +
+                          " --query-bag " + (dir / "query.bag").string() +
+                          " --topic /cam --query-topic /camera --pose-topic /odom --radius 2 --method pixels "
+                          "--no-plots --out " + out.string() + " > " + (dir / "log.txt").string() + " 2>&1";
+  ASSERT_EQ(std::system(cmd.c_str()), 0) << std::ifstream(dir / "log.txt").rdbuf();
+  auto metrics = nlohmann::json::parse(std::ifstream(out / "metrics.json"));
+  EXPECT_EQ(revisit::ListImages((out / "frames" / "reference").string()).size(), 12u);
+  EXPECT_EQ(revisit::ListImages((out / "frames" / "query").string()).size(), 12u);
+  EXPECT_GE(metrics["methods"]["pixels"]["R@1"].get<double>(), 0.9) << metrics.dump();
+  // The ground truth came from the poses (a wrong pose would hold every place, or none, within 2 m):
+  // the query's first image is the drive's last place, 55.5 m along.
+  std::ifstream csv(out / "frames" / "query" / "meta.csv");
+  std::string header, first;
+  std::getline(csv, header);
+  std::getline(csv, first);
+  EXPECT_EQ(header, "name,timestamp,x,y,z,yaw");
+  EXPECT_NE(first.find(",55.5,0,0,0"), std::string::npos) << first;
+  // A missing topic stops the run with the bag's topics named.
+  const std::string bad = std::string(REVISIT_EVAL) + " --reference-bag " + (dir / "ref").string() +
+                          " --query-bag " + (dir / "query.bag").string() + " --topic /nope --method pixels --out " +
+                          (dir / "out2").string() + " > " + (dir / "log2.txt").string() + " 2>&1";
+  EXPECT_NE(std::system(bad.c_str()), 0);
+  std::stringstream log;
+  log << std::ifstream(dir / "log2.txt").rdbuf();
+  EXPECT_NE(log.str().find("/cam (sensor_msgs/msg/CompressedImage)"), std::string::npos) << log.str();
 }

@@ -33,7 +33,7 @@ class Command {
 };
 
 std::vector<std::unique_ptr<Command>> MakeMapCommands(CLI::App& app);  // map create / redescribe / list / info / delete
-std::vector<std::unique_ptr<Command>> MakePlaceCommands(CLI::App& app);  // upload, delete
+std::vector<std::unique_ptr<Command>> MakePlaceCommands(CLI::App& app);  // upload, export, delete
 std::vector<std::unique_ptr<Command>> MakeQueryCommands(CLI::App& app);  // query, describe
 std::vector<std::unique_ptr<Command>> MakeAdminCommands(CLI::App& app);  // stats, token new
 

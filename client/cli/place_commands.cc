@@ -1,4 +1,4 @@
-// revisit upload | delete: a traversal's places in and out of a map.
+// revisit upload | export | delete: a traversal's places in and out of a map, and a recording out to a folder.
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
@@ -8,6 +8,7 @@
 #include "common/image_files.h"
 #include "proto/frame.h"
 #include "recording/recording.h"
+#include "recording/export.h"
 #include "recording/raw_image.h"
 
 namespace revisit::cli {
@@ -25,6 +26,57 @@ int64_t HeaderEstimate(const std::string& name, const std::map<std::string, nloh
   const size_t meta_bytes = it == meta.end() ? 2 : it->second.dump().size();
   return static_cast<int64_t>(512 + 6 * name.size() + meta_bytes);
 }
+
+// The options that pick a recording's images, shared by upload and export. `either` is the
+// option (FOLDER for upload, none for export) that stands instead of --bag / --video.
+struct RecordingFlags {
+  std::string bag, video;
+  recording::Options options;
+  CLI::Option* bag_option = nullptr;
+  void Add(CLI::App* sub, CLI::Option* either) {
+    bag_option = sub->add_option("--bag", bag,
+                                 "a ROS 1 .bag, or a ROS 2 bag: its folder (metadata.yaml) or its sqlite3 .db3 file "
+                                 "(MCAP storage is refused, with the command that converts it)")
+                     ->check(CLI::ExistingPath);
+    auto* video_option =
+        sub->add_option("--video", video, "a video file (any format this machine's OpenCV/FFmpeg reads)")
+            ->check(CLI::ExistingFile);
+    if (either) either->excludes(bag_option)->excludes(video_option);
+    bag_option->excludes(video_option);
+    auto* topic = sub->add_option("--topic", options.topic,
+                                  "with --bag: the camera topic (sensor_msgs CompressedImage or Image: " +
+                                      std::string(recording::SupportedRawEncodings()) + ")");
+    bag_option->needs(topic);
+    topic->needs(bag_option);
+    sub->add_option("--pose-topic", options.pose_topic,
+                    "with --bag: nav_msgs/Odometry or geometry_msgs/PoseStamped; each image's meta gets x, y, z, yaw "
+                    "interpolated to its stamp (for --near)")
+        ->needs(bag_option);
+    sub->add_option("--gps-topic", options.gps_topic,
+                    "with --bag: sensor_msgs/NavSatFix; each image's meta gets lat, lon (and alt) interpolated to its "
+                    "stamp (for --near-latlon)")
+        ->needs(bag_option);
+    sub->add_option("--every-frames", options.every_frames, "with --bag or --video: keep every N-th image")
+        ->check(CLI::PositiveNumber)
+        ->capture_default_str();
+    sub->add_option("--every", options.every_s,
+                    "with --bag or --video: keep an image only SECONDS or more (by its stamp) after the last kept")
+        ->check(CLI::NonNegativeNumber);
+  }
+  bool given() const { return !bag.empty() || !video.empty(); }
+  // Opens the recording and says on stderr what it holds; ClientError("file_error") when it cannot.
+  std::unique_ptr<recording::Recording> Open() const {
+    const bool is_video = !video.empty();
+    const std::string path = is_video ? video : bag;
+    std::unique_ptr<recording::Recording> rec;
+    if (Status s = recording::Recording::Open(path, is_video, options, &rec); !s.ok)
+      throw ClientError("file_error", s.message);
+    std::fprintf(stderr, "%s %s: %s%s%s, %lld images, %zu kept\n", rec->Kind().c_str(), Printable(path).c_str(),
+                 is_video ? "" : Printable(options.topic).c_str(), is_video ? "" : " ", rec->MessageType().c_str(),
+                 static_cast<long long>(rec->TotalImages()), rec->size());
+    return rec;
+  }
+};
 
 // What one upload sends: a file of a folder, or a frame of a recording, as the client's upload.
 struct Item {
@@ -45,33 +97,7 @@ class Upload : public Command {
     sub_->add_option("--map", map_, "map to upload into")->required();
     sub_->add_option("--traversal", traversal_, "traversal name (e.g. day1)")->required();
     auto* folder = sub_->add_option("FOLDER", folder_, "folder of images")->check(CLI::ExistingDirectory);
-    auto* bag = sub_->add_option("--bag", bag_,
-                                 "a ROS 1 .bag, or a ROS 2 bag: its folder (metadata.yaml) or its sqlite3 .db3 file "
-                                 "(MCAP storage is refused, with the command that converts it)")
-                    ->check(CLI::ExistingPath);
-    auto* video = sub_->add_option("--video", video_, "a video file (any format this machine's OpenCV/FFmpeg reads)")
-                      ->check(CLI::ExistingFile);
-    folder->excludes(bag)->excludes(video);
-    bag->excludes(video);
-    auto* topic = sub_->add_option("--topic", options_.topic,
-                                   "with --bag: the camera topic (sensor_msgs CompressedImage or Image: " +
-                                       std::string(recording::SupportedRawEncodings()) + ")");
-    bag->needs(topic);
-    topic->needs(bag);
-    sub_->add_option("--pose-topic", options_.pose_topic,
-                     "with --bag: nav_msgs/Odometry or geometry_msgs/PoseStamped; each image's meta gets x, y, z, yaw "
-                     "interpolated to its stamp (for --near)")
-        ->needs(bag);
-    sub_->add_option("--gps-topic", options_.gps_topic,
-                     "with --bag: sensor_msgs/NavSatFix; each image's meta gets lat, lon (and alt) interpolated to its "
-                     "stamp (for --near-latlon)")
-        ->needs(bag);
-    sub_->add_option("--every-frames", options_.every_frames, "with --bag or --video: keep every N-th image")
-        ->check(CLI::PositiveNumber)
-        ->capture_default_str();
-    sub_->add_option("--every", options_.every_s,
-                     "with --bag or --video: keep an image only SECONDS or more (by its stamp) after the last kept")
-        ->check(CLI::NonNegativeNumber);
+    recording_.Add(sub_, folder);
     sub_->add_option("--meta", meta_path_,
                      "with FOLDER: CSV with a 'name' column and optional timestamp, x, y, z, yaw, lat, lon, ...")
         ->check(CLI::ExistingFile)
@@ -84,7 +110,7 @@ class Upload : public Command {
         ->check(CLI::NonNegativeNumber);
     // A usage error (exit 2) while parsing, before any connection.
     sub_->final_callback([this] {
-      if (folder_.empty() && bag_.empty() && video_.empty())
+      if (folder_.empty() && !recording_.given())
         throw CLI::RequiredError("FOLDER, --bag FILE --topic TOPIC or --video FILE");
     });
   }
@@ -227,14 +253,8 @@ class Upload : public Command {
   // A bag or a video: read once for its stamps and positions, then frame by frame, in batches
   // (a frame's problems are known only once it is read, and a refused one must not be sent).
   int RunRecording(Client* c) {
-    const bool video = !video_.empty();
-    const std::string path = video ? video_ : bag_;
-    std::unique_ptr<recording::Recording> rec;
-    if (Status s = recording::Recording::Open(path, video, options_, &rec); !s.ok)
-      throw ClientError("file_error", s.message);
-    std::fprintf(stderr, "%s %s: %s%s%s, %lld images, %zu kept\n", rec->Kind().c_str(), Printable(path).c_str(),
-                 video ? "" : Printable(options_.topic).c_str(), video ? "" : " ", rec->MessageType().c_str(),
-                 static_cast<long long>(rec->TotalImages()), rec->size());
+    const std::unique_ptr<recording::Recording> rec = recording_.Open();
+    const recording::Options& options = recording_.options;
     const int64_t max_frame = Preflight(c);
     Progress progress(rec->size(), !quiet_);
     size_t with_pose = 0, with_fix = 0;
@@ -290,26 +310,60 @@ class Upload : public Command {
       if (batch.size() >= kBatchImages || batch_bytes >= kBatchBytes) flush();
     }
     flush();
-    if (!options_.pose_topic.empty())
+    if (!options.pose_topic.empty())
       std::fprintf(stderr, "%zu of %zu images have a pose from %s\n", with_pose, rec->size(),
-                   Printable(options_.pose_topic).c_str());
-    if (!options_.gps_topic.empty())
+                   Printable(options.pose_topic).c_str());
+    if (!options.gps_topic.empty())
       std::fprintf(stderr, "%zu of %zu images have a fix from %s\n", with_fix, rec->size(),
-                   Printable(options_.gps_topic).c_str());
+                   Printable(options.gps_topic).c_str());
     return Summary(rec->size(), "image");
   }
   static constexpr size_t kBatchImages = 64;        // a recording's frames read ahead of their uploads
   static constexpr size_t kBatchBytes = 32u << 20;  // and their bytes
 
   CLI::App* sub_;
-  std::string map_, traversal_, meta_path_, folder_, bag_, video_;
-  recording::Options options_;
+  std::string map_, traversal_, meta_path_, folder_;
+  RecordingFlags recording_;
   bool quiet_ = false;
   int window_ = 16;
   int64_t first_seq_ = 0;
   std::vector<std::string> failures_;
   size_t done_ = 0, failed_ = 0, already_ = 0;  // answers to the uploads sent: all, errors, duplicates
   size_t skipped_ = 0;                          // a recording's images refused before sending
+};
+
+class Export : public Command {
+ public:
+  explicit Export(CLI::App& app)
+      : sub_(app.add_subcommand(
+            "export",
+            "write a bag's camera images (--bag) or a video's frames (--video) into a folder, as `upload` would "
+            "send them: NAME.jpg or .png per image kept, and meta.csv (name, timestamp, and x, y, z, yaw and lat, "
+            "lon, alt from --pose-topic and --gps-topic). The folder is what `upload FOLDER --meta FOLDER/meta.csv`, "
+            "revisit-eval (--gt-poses) and the Python client read. Needs no server")) {
+    recording_.Add(sub_, nullptr);
+    sub_->add_option("OUT", out_, "folder to write (created)")->required();
+    sub_->final_callback([this] {
+      if (!recording_.given()) throw CLI::RequiredError("--bag FILE --topic TOPIC or --video FILE");
+    });
+  }
+  bool Parsed() const override { return sub_->parsed(); }
+  bool NeedsServer() const override { return false; }
+  int Run(Client*) override {
+    const std::unique_ptr<recording::Recording> rec = recording_.Open();
+    recording::ExportSummary summary;
+    if (Status s = recording::ExportFrames(*rec, out_, &summary); !s.ok) throw ClientError("file_error", s.message);
+    for (const auto& s : summary.skipped) std::fprintf(stderr, "%s; not written\n", Printable(s).c_str());
+    std::fprintf(stderr, "wrote %zu of %zu images to %s, and %s\n", summary.written, rec->size(),
+                 Printable(out_).c_str(), Printable(summary.csv).c_str());
+    if (summary.written == 0) return 1;
+    return summary.skipped.empty() ? 0 : 3;
+  }
+
+ private:
+  CLI::App* sub_;
+  RecordingFlags recording_;
+  std::string out_;
 };
 
 class DeletePlaces : public Command {
@@ -339,6 +393,7 @@ class DeletePlaces : public Command {
 std::vector<std::unique_ptr<Command>> MakePlaceCommands(CLI::App& app) {
   std::vector<std::unique_ptr<Command>> out;
   out.push_back(std::make_unique<Upload>(app));
+  out.push_back(std::make_unique<Export>(app));
   out.push_back(std::make_unique<DeletePlaces>(app));
   return out;
 }
