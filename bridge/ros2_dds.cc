@@ -56,7 +56,9 @@ dds::DataWriterQos AnswerWriterQos() {
 }
 
 std::shared_ptr<dds::DomainParticipant> MakeParticipant(const ParticipantOptions& options) {
-  dds::DomainParticipantQos q = dds::PARTICIPANT_QOS_DEFAULT;
+  dds::DomainParticipantFactory* factory = dds::DomainParticipantFactory::get_instance();
+  // The factory's default: a Fast DDS XML profile (FASTRTPS_DEFAULT_PROFILES_FILE) applies, as to ROS 2 nodes.
+  dds::DomainParticipantQos q = factory->get_default_participant_qos();
   q.name(options.name);
   if (options.localhost_only) {
     // rmw_fastrtps' ROS_LOCALHOST_ONLY: the builtin transports replaced by UDP on loopback and
@@ -67,7 +69,6 @@ std::shared_ptr<dds::DomainParticipant> MakeParticipant(const ParticipantOptions
     q.transport().user_transports.push_back(udp);
     q.transport().user_transports.push_back(std::make_shared<eprosima::fastdds::rtps::SharedMemTransportDescriptor>());
   }
-  dds::DomainParticipantFactory* factory = dds::DomainParticipantFactory::get_instance();
   dds::DomainParticipant* p = factory->create_participant(options.domain, q);
   if (p == nullptr)
     throw std::runtime_error("Fast DDS could not make a participant on domain " + std::to_string(options.domain));

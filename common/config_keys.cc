@@ -19,6 +19,7 @@ bool CheckConfigKeys(CLI::App& app, const std::string& program) {
   for (const CLI::Option* opt : app.get_options()) {
     if (opt == config || !opt->get_configurable()) continue;
     for (const std::string& name : opt->get_lnames()) names.push_back(name);
+    for (const std::string& name : opt->get_snames()) names.push_back(name);  // CLI11 reads "k = 5" as -k
   }
   std::vector<CLI::ConfigItem> items;
   try {

@@ -13,7 +13,8 @@ class App;
 namespace revisit {
 
 // Reads the --config file of `app` again (when one was given) and refuses every key that is not
-// an option's long name, naming the nearest one. Returns false, after writing
+// an option's long name (or the one-letter short name of an option, as CLI11 reads it), naming
+// the nearest one. Returns false, after writing
 // "<program>: config file F: unknown key 'K'; did you mean 'X'?" lines to stderr, when some key
 // is unknown or the file cannot be read.
 bool CheckConfigKeys(CLI::App& app, const std::string& program);

@@ -278,7 +278,7 @@ class BridgeProcess {
     pid_ = revisit::testing::SpawnWithLog(argv, log.string());
   }
   ~BridgeProcess() {
-    if (pid_ > 0) {
+    if (!Reaped()) {
       kill(pid_, SIGKILL);
       waitpid(pid_, nullptr, 0);
     }
@@ -301,20 +301,24 @@ class BridgeProcess {
         seconds);
     return port;
   }
-  bool Running() { return pid_ > 0 && waitpid(pid_, &status_, WNOHANG) == 0; }
-  // SIGTERM, then its exit status (-1 when it did not exit by itself within `seconds`).
-  int Terminate(double seconds) {
-    kill(pid_, SIGTERM);
-    int status = 0;
-    const bool exited = WaitUntil([&] { return waitpid(pid_, &status, WNOHANG) == pid_; }, seconds);
-    if (!exited) return -1;
-    pid_ = 0;
-    return WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
+  bool Running() { return !Reaped(); }
+  // SIGTERM (or `signal`; 0: none, for a program that ends by itself), then its exit status (-1
+  // when it did not exit within `seconds`).
+  int Terminate(double seconds, int signal = SIGTERM) {
+    if (signal != 0 && !Reaped()) kill(pid_, signal);
+    if (!WaitUntil([&] { return Reaped(); }, seconds)) return -1;
+    return WIFEXITED(status_) ? WEXITSTATUS(status_) : 128 + WTERMSIG(status_);
   }
 
  private:
+  // Whether it has exited (its status then in status_).
+  bool Reaped() {
+    if (!reaped_ && waitpid(pid_, &status_, WNOHANG) == pid_) reaped_ = true;
+    return reaped_;
+  }
   std::filesystem::path log_;
   pid_t pid_ = 0;
+  bool reaped_ = false;
   int status_ = 0;
 };
 
@@ -539,6 +543,31 @@ TEST_F(Ros2BridgeTest, frames_between_queries_are_dropped_and_the_newest_is_answ
   EXPECT_GE(n.frames_dropped, 1u);
   EXPECT_EQ(n.frames_queried + n.frames_dropped, n.frames_received);
   bridge.Stop();
+}
+
+TEST(Ros2Config, config_keys_are_checked_and_the_example_config_starts) {
+  const auto dir = revisit::testing::FreshTempDir("revisit_ros2_config");
+  {
+    std::ofstream(dir / "typos.toml") << "topik = \"/camera/image_raw\"\nmap = \"m\"\n";
+    BridgeProcess bridge({"--config", (dir / "typos.toml").string(), "--topic", "/camera/image_raw"}, dir / "typos.log");
+    EXPECT_EQ(bridge.Terminate(30, /*signal=*/0), 2) << bridge.Log();
+    EXPECT_NE(bridge.Log().find("unknown key 'topik'; did you mean 'topic'?"), std::string::npos) << bridge.Log();
+  }
+  // deploy/revisit-ros2.toml, on this test's domain and with no revisitd: it starts, and waits.
+  BridgeProcess bridge({"--config", std::string(REVISIT_SOURCE_DIR) + "/deploy/revisit-ros2.toml", "--domain",
+                        std::to_string(TestDomain()), "--localhost-only", "--http", "127.0.0.1:0", "--server",
+                        "127.0.0.1:1"},
+                       dir / "example.log");
+  const uint16_t http_port = bridge.HttpPort(30);
+  ASSERT_NE(http_port, 0) << bridge.Log();
+  ASSERT_TRUE(WaitUntil([&] { return bridge.Log().find("reading /camera/image_raw/compressed") != std::string::npos; },
+                        30))
+      << bridge.Log();
+  const auto [status, body] = HttpGet(http_port, "/readyz");
+  EXPECT_EQ(status, 503);
+  EXPECT_NE(body.find("not connected to revisitd"), std::string::npos) << body;
+  EXPECT_EQ(bridge.Terminate(30), 0) << bridge.Log();
+  std::filesystem::remove_all(dir);
 }
 
 }  // namespace
