@@ -1,8 +1,10 @@
 // The recording kinds behind Recording::Open (recording.h), one file each. Internal.
 #pragma once
 
+#include <map>
 #include <memory>
 #include <string>
+#include <vector>
 
 #include "recording/recording.h"
 
@@ -11,6 +13,11 @@ namespace revisit::recording {
 std::unique_ptr<Recording> MakeRos1Bag(const std::string& path);  // ros1_bag.cc (librosbag)
 std::unique_ptr<Recording> MakeRos2Bag(const std::string& path);  // ros2_bag.cc (SQLite, Fast-CDR)
 std::unique_ptr<Recording> MakeVideo(const std::string& path);    // video.cc (OpenCV videoio)
+
+// OK when the bag at `path` has topic `name` of one of the `want` types (`types`: topic -> type);
+// kNotFound naming the topics there are, or kInvalidArgument naming its type (`what`: "image").
+Status CheckTopic(const std::string& path, const std::map<std::string, std::string>& types, const std::string& name,
+                  const std::vector<std::string>& want, const char* what);
 
 // What to do with a ROS 2 bag in MCAP storage, which is not read here.
 std::string McapAdvice(const std::string& path);

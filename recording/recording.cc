@@ -67,6 +67,24 @@ std::optional<Pose> InterpolatePose(double stamp, double t0, const Pose& a, doub
   return p;
 }
 
+Status CheckTopic(const std::string& path, const std::map<std::string, std::string>& types, const std::string& name,
+                  const std::vector<std::string>& want, const char* what) {
+  auto it = types.find(name);
+  if (it == types.end()) {
+    std::string list;
+    for (const auto& [n, t] : types) list += (list.empty() ? "" : ", ") + n + " (" + t + ")";
+    return Status::Error(StatusCode::kNotFound,
+                         path + " has no topic " + name + "; its topics: " + (list.empty() ? "none" : list));
+  }
+  if (std::find(want.begin(), want.end(), it->second) == want.end()) {
+    std::string names;
+    for (const auto& w : want) names += (names.empty() ? "" : " or ") + w;
+    return Status::Error(StatusCode::kInvalidArgument,
+                         std::string(what) + " topic " + name + " has type " + it->second + ", not " + names);
+  }
+  return Status::Ok();
+}
+
 Status Recording::Open(const std::string& path, bool video, const Options& options,
                        std::unique_ptr<Recording>* out) {
   if (options.every_frames < 1)

@@ -4,7 +4,6 @@
 #include <cmath>
 #include <initializer_list>
 #include <memory>
-#include <set>
 #include <vector>
 
 #include <geometry_msgs/PoseStamped.h>
@@ -168,21 +167,8 @@ class Ros1Bag : public Recording {
       rosbag::View everything(bag_);
       for (const rosbag::ConnectionInfo* c : everything.getConnections()) types[c->topic] = c->datatype;
     }
-    auto check = [&](const std::string& name, std::set<std::string> want, const char* what) -> Status {
-      auto it = types.find(name);
-      if (it == types.end()) {
-        std::string list;
-        for (const auto& [n, t] : types) list += (list.empty() ? "" : ", ") + n + " (" + t + ")";
-        return Status::Error(StatusCode::kNotFound, path_ + " has no topic " + name + "; its topics: " +
-                                                        (list.empty() ? "none" : list));
-      }
-      if (!want.count(it->second)) {
-        std::string names;
-        for (const auto& w : want) names += (names.empty() ? "" : " or ") + w;
-        return Status::Error(StatusCode::kInvalidArgument, std::string(what) + " topic " + name + " has type " +
-                                                               it->second + ", not " + names);
-      }
-      return Status::Ok();
+    auto check = [&](const std::string& name, const std::vector<std::string>& want, const char* what) {
+      return CheckTopic(path_, types, name, want, what);
     };
     Status s = check(options.topic, {"sensor_msgs/CompressedImage", "sensor_msgs/Image"}, "image");
     if (!s.ok) return s;

@@ -167,21 +167,8 @@ class Ros2Bag : public Recording {
       if (!s.ok) return s;
       for (const auto& [name, t] : topics[f]) types[name] = t.type;
     }
-    auto check = [&](const std::string& name, const std::vector<std::string>& want, const char* what) -> Status {
-      auto it = types.find(name);
-      if (it == types.end()) {
-        std::string list;
-        for (const auto& [n, t] : types) list += (list.empty() ? "" : ", ") + n + " (" + t + ")";
-        return Status::Error(StatusCode::kNotFound, path_ + " has no topic " + name + "; its topics: " +
-                                                        (list.empty() ? "none" : list));
-      }
-      if (std::find(want.begin(), want.end(), it->second) == want.end()) {
-        std::string names;
-        for (const auto& w : want) names += (names.empty() ? "" : " or ") + w;
-        return Status::Error(StatusCode::kInvalidArgument, std::string(what) + " topic " + name + " has type " +
-                                                               it->second + ", not " + names);
-      }
-      return Status::Ok();
+    auto check = [&](const std::string& name, const std::vector<std::string>& want, const char* what) {
+      return CheckTopic(path_, types, name, want, what);
     };
     s = check(options.topic, {kRos2CompressedImage, kRos2Image}, "image");
     if (!s.ok) return s;

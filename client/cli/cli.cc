@@ -99,19 +99,6 @@ std::string DidYouMean(const std::string& word, const std::vector<std::string>& 
   return "; did you mean '" + *best + "'?";
 }
 
-std::string ReadTokenFile(const std::string& path) {
-  const std::string text = ReadFile(path);
-  std::istringstream lines(text);
-  std::string t;
-  std::getline(lines, t);
-  if (t.rfind("token:", 0) == 0) t = t.substr(6);  // an earlier `revisit token new`'s whole output
-  const char* ws = " \t\r\n";
-  const size_t b = t.find_first_not_of(ws);
-  if (b == std::string::npos) throw ClientError("file_error", "the token file " + path + " holds no token");
-  t = t.substr(b, t.find_last_not_of(ws) - b + 1);
-  return t;
-}
-
 std::string ErrorHint(const std::string& code, bool has_token) {
   if (code == "unauthorized")
     return has_token ? "hint: the server refused this token: check it against its auth file (`revisit token new` "

@@ -57,10 +57,6 @@ std::string ImageFormatProblem(const std::string& head);
 // close enough to be a typo (at most a third of its letters, at least 1, away); else "".
 std::string DidYouMean(const std::string& word, const std::vector<std::string>& candidates);
 
-// The token in a --token-file: its text with surrounding whitespace trimmed, or, for a file
-// whose first line is "token: TOKEN" (what earlier releases of `revisit token new` printed), that TOKEN.
-std::string ReadTokenFile(const std::string& path);
-
 // What to do about an error the server sent, for people (the flags to give, the command to
 // run); "" when its message says it already. `has_token`: a token was given.
 std::string ErrorHint(const std::string& code, bool has_token);

@@ -151,7 +151,7 @@ int main(int argc, char** argv) {
     for (auto& command : commands) {
       if (!command->Parsed()) continue;
       if (!command->NeedsServer()) return command->Run(nullptr);
-      if (!token_file.empty()) token = revisit::cli::ReadTokenFile(token_file);
+      if (!token_file.empty()) token = revisit::client::ReadTokenFile(token_file);
       auto servers = revisit::client::ParseServerList(server);
       if (!tls.ca_file.empty() || !tls.server_name.empty()) tls.enabled = true;
       Client c(std::move(servers), tls, token, client_options);
