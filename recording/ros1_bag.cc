@@ -102,7 +102,9 @@ class Ros1Bag : public Recording {
       return Status::Error(StatusCode::kCorrupt, path_ + " has no index (a recording that was cut short): "
                                                          "`rosbag reindex " + path_ + "` rebuilds it");
     } catch (const rosbag::BagException& e) {
-      return Status::Error(StatusCode::kCorrupt, path_ + ": librosbag cannot open it: " + e.what());
+      return Status::Error(StatusCode::kCorrupt, path_ + ": librosbag cannot open it: " + e.what() +
+                                                     " (a recording cut short? `rosbag reindex " + path_ +
+                                                     "` rebuilds a bag's index)");
     }
     try {
       return ScanOpen(options, all, poses, fixes);

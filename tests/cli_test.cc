@@ -521,5 +521,6 @@ TEST_F(CliTest, a_bag_cut_short_or_a_wrong_topic_is_a_clear_error_and_the_map_ke
   r = Cli("upload --quiet --map m --traversal drive --bag " + cut + " --topic /cam");
   EXPECT_EQ(r.status, 1) << r.err;
   EXPECT_NE(r.err.find("cut.bag"), std::string::npos) << r.err;
+  EXPECT_NE(r.err.find("rosbag reindex"), std::string::npos) << r.err;
   EXPECT_EQ(Places("m"), 8);
 }
