@@ -297,6 +297,12 @@ class Ros2Bag : public Recording {
         if (storage != "sqlite3")
           return Status::Error(StatusCode::kInvalidArgument,
                                path_ + " is stored as '" + storage + "'; sqlite3 storage is read");
+        const std::string compression = root["compression_format"] ? root["compression_format"].as<std::string>() : "";
+        if (!compression.empty())
+          return Status::Error(StatusCode::kInvalidArgument,
+                               path_ + " is compressed (" + compression +
+                                   "), which is not read: `ros2 bag convert` with an output bag without "
+                                   "compression_format writes one that is");
         for (const auto& f : root["relative_file_paths"]) {
           fs::path p = fs::path(path_) / f.as<std::string>();
           if (!fs::exists(p, ec) && fs::exists(p.string() + ".db3", ec)) p += ".db3";

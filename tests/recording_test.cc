@@ -291,6 +291,13 @@ TEST(Recording, mcap_storage_is_refused_with_the_conversion) {
   Status s = Recording::Open(dir.string(), false, o, &r);
   EXPECT_EQ(s.code, StatusCode::kInvalidArgument);
   EXPECT_NE(s.message.find("ros2 bag convert"), std::string::npos) << s.message;
+  // A compressed sqlite3 bag (rosbag2's zstd modes) is refused too, not read as damaged messages.
+  const fs::path zstd = dir.parent_path() / "zstd";
+  testing::WriteRos2Bag(zstd.string(), "/cam", Drive(2), Carriage::kJpeg);
+  std::ofstream(zstd / "metadata.yaml", std::ios::app) << "  compression_format: zstd\n  compression_mode: message\n";
+  s = Recording::Open(zstd.string(), false, o, &r);
+  EXPECT_EQ(s.code, StatusCode::kInvalidArgument);
+  EXPECT_NE(s.message.find("compressed (zstd)"), std::string::npos) << s.message;
   std::ofstream(dir / "run_0.mcap", std::ios::binary) << "\x89MCAP0\r\n";
   s = Recording::Open((dir / "run_0.mcap").string(), false, o, &r);
   EXPECT_EQ(s.code, StatusCode::kInvalidArgument);
