@@ -197,7 +197,8 @@ class Ros2Bag : public Recording {
           double stamp = received_ns * 1e-9;
           if (FromCdr(data, size, &header_stamp, &why) && (header_stamp.sec() != 0 || header_stamp.nanosec() != 0))
             stamp = Seconds(header_stamp);
-          all->push_back({static_cast<int64_t>(all->size()), stamp, static_cast<int64_t>(f) << 48 | id});
+          all->push_back({static_cast<int64_t>(all->size()), stamp, static_cast<int64_t>(rows_.size())});
+          rows_.push_back({f, id});
         });
         if (!s.ok) return s;
       }
@@ -240,8 +241,7 @@ class Ros2Bag : public Recording {
   }
 
   Status ReadImage(const Entry& e, std::string* image, std::string* problem) override {
-    const size_t f = static_cast<size_t>(e.handle >> 48);
-    const int64_t id = e.handle & ((int64_t{1} << 48) - 1);
+    const auto [f, id] = rows_.at(static_cast<size_t>(e.handle));
     std::string data;
     bool found = false;
     Status s = dbs_[f]->Message(id, &data, &found);
@@ -331,6 +331,7 @@ class Ros2Bag : public Recording {
 
   const std::string path_;
   std::vector<std::unique_ptr<Db>> dbs_;
+  std::vector<std::pair<size_t, int64_t>> rows_;  // each image message's file and row id (any int64)
   std::string type_;
   bool compressed_ = false;
   int64_t total_ = 0;

@@ -218,13 +218,15 @@ TEST(Recording, damaged_messages_are_named_and_the_others_read) {
   const fs::path dir = testing::FreshTempDir("recording_damaged");
   const fs::path folder = dir / "run";
   testing::WriteRos2Bag(folder.string(), "/cam", Drive(4), Carriage::kJpeg);
-  // Message 2's data length claims 4 GiB; message 3 is cut inside its header.
+  // Message 2's data length claims 4 GiB; message 3 is cut inside its header; message 4 has a
+  // negative row id.
   {
     sqlite3* db = nullptr;
     ASSERT_EQ(sqlite3_open((folder / "run_0.db3").c_str(), &db), SQLITE_OK);
     ASSERT_EQ(sqlite3_exec(db,
                            "UPDATE messages SET data = substr(data, 1, 32) || x'ffffffff' WHERE id = 2;"
-                           "UPDATE messages SET data = substr(data, 1, 6) WHERE id = 3;",
+                           "UPDATE messages SET data = substr(data, 1, 6) WHERE id = 3;"
+                           "UPDATE messages SET id = -9000000000000000000 WHERE id = 4;",  // any row id is read
                            nullptr, nullptr, nullptr),
               SQLITE_OK);
     sqlite3_close(db);
