@@ -55,298 +55,409 @@ struct Nhwc {
   int64_t h = 0, w = 0, c = 0;
 };
 
+// ONNX's depthwise weight [out_c, 1, kh, kw] as XNNPACK's filter [1, kh, kw, out_c].
+std::vector<float> DepthwiseFilter(const std::vector<float>& w, int64_t out_c, int64_t kh, int64_t kw) {
+  std::vector<float> f(w.size());
+  for (int64_t o = 0; o < out_c; ++o)
+    for (int64_t y = 0; y < kh; ++y)
+      for (int64_t x = 0; x < kw; ++x)
+        f[static_cast<size_t>((y * kw + x) * out_c + o)] = w[static_cast<size_t>((o * kh + y) * kw + x)];
+  return f;
+}
+
+// ONNX's weight [out_c, group_in, kh, kw] as XNNPACK's filter [out_c, kh, kw, group_in].
+std::vector<float> DenseFilter(const std::vector<float>& w, int64_t out_c, int64_t group_in, int64_t kh, int64_t kw) {
+  std::vector<float> f(w.size());
+  for (int64_t o = 0; o < out_c; ++o)
+    for (int64_t i = 0; i < group_in; ++i)
+      for (int64_t y = 0; y < kh; ++y)
+        for (int64_t x = 0; x < kw; ++x)
+          f[static_cast<size_t>(((o * kh + y) * kw + x) * group_in + i)] =
+              w[static_cast<size_t>(((o * group_in + i) * kh + y) * kw + x)];
+  return f;
+}
+
+// Deletes the subgraph when the constructor is done with it (the runtime keeps what it needs).
+struct SubgraphDeleter {
+  xnn_subgraph_t s;
+  ~SubgraphDeleter() { xnn_delete_subgraph(s); }
+};
+
 }  // namespace
+
+// Which of the nodes from the input to the output run in XNNPACK and which on the host, and
+// which tensors leave XNNPACK.
+struct XnnNetwork::Plan {
+  std::vector<size_t> order;             // indices into the graph's nodes, in the order they run
+  size_t split = 0;                      // order[0, split) run in XNNPACK, the rest on the host
+  std::string out_name;                  // the network's output tensor
+  std::string boundary;                  // XNNPACK's output: the host part's input (or out_name)
+  std::string extra_name;                // the extra tensor ("" = none)
+  bool extra_in_xnn = false;             // the extra tensor is a second external output of XNNPACK
+  std::map<std::string, int> consumers;  // how many nodes of `order` read each tensor
+};
+
+XnnNetwork::Plan XnnNetwork::MakePlan(const OnnxGraph& g, const std::string& output, const std::string& extra) {
+  Plan p;
+  if (g.input.empty()) throw std::runtime_error(g.path + " has no graph input");
+  p.out_name = output.empty() ? (g.outputs.empty() ? "" : g.outputs[0]) : g.TensorName(output);
+  if (p.out_name.empty()) throw std::runtime_error(g.path + " has no graph output");
+  p.order = g.NodesBetween(g.input, p.out_name);
+
+  // Which tensors each node's outputs feed, within the nodes that compute the output.
+  for (size_t i : p.order)
+    for (const auto& in : g.nodes[i].inputs) ++p.consumers[in];
+
+  // Nodes up to the first one that XNNPACK cannot run (or that takes a 2-d tensor) go to XNNPACK;
+  // the rest must run on the host.
+  while (p.split < p.order.size() && RunsInXnn(g.nodes[p.order[p.split]].op)) ++p.split;
+  if (p.split == 0) throw std::runtime_error(g.nodes[p.order[0]].Label() + " cannot run in XNNPACK");
+  std::set<std::string> xnn_tensors{g.input};
+  for (size_t k = 0; k < p.split; ++k)
+    for (const auto& o : g.nodes[p.order[k]].outputs) xnn_tensors.insert(o);
+  p.boundary = p.out_name;
+  for (size_t k = p.split; k < p.order.size(); ++k) {
+    const OnnxNode& n = g.nodes[p.order[k]];
+    if (!RunsOnHost(n.op))
+      throw std::runtime_error(n.Label() + " is not supported by the XNNPACK path (after " +
+                               g.nodes[p.order[p.split - 1]].Label() + ")");
+    for (const auto& in : n.inputs) {
+      if (!xnn_tensors.count(in)) continue;
+      if (p.boundary != p.out_name && p.boundary != in)
+        throw std::runtime_error("the XNNPACK path needs one tensor between its two parts; " + n.Label() +
+                                 " reads a second one");
+      p.boundary = in;
+    }
+  }
+  if (p.split == p.order.size()) p.boundary = p.out_name;
+  p.extra_name = extra.empty() ? "" : g.TensorName(extra);
+  // An extra tensor inside XNNPACK (other than the boundary) is a second external output.
+  p.extra_in_xnn = !p.extra_name.empty() && p.extra_name != p.boundary && xnn_tensors.count(p.extra_name);
+  return p;
+}
+
+// Defines the XNNPACK part of a plan in a subgraph, node by node, with the NHWC shape of every
+// tensor it computes. The weights it reorders are kept in the network's weights_ (XNNPACK reads
+// them from there), and each Conv's multiply-accumulates are added to its macs_.
+class XnnNetwork::SubgraphBuilder {
+ public:
+  SubgraphBuilder(XnnNetwork& net, const OnnxGraph& g, const Plan& plan, xnn_subgraph_t sub)
+      : net_(net), g_(g), plan_(plan), sub_(sub) {}
+
+  void DefineInput(int height, int width);
+  void DefineNodes();
+  // The NHWC shape of a tensor the subgraph computes (throws std::out_of_range for another).
+  const Nhwc& Shape(const std::string& name) const { return shapes_.at(name); }
+  bool Computes(const std::string& name) const { return shapes_.count(name) > 0; }
+  // e.g. "33 Conv (22 with a fused activation), 6 Add, 1 AveragePool".
+  std::string Summary() const;
+
+ private:
+  const OnnxNode& Node(size_t k) const { return g_.nodes[plan_.order[k]]; }
+  void Define(const std::string& name, const Nhwc& s);
+  uint32_t Constant(std::vector<float> data, std::vector<size_t> dims);
+  const Nhwc& InputOf(const OnnxNode& n, size_t k) const;
+  bool AddConv(size_t k);  // true when it fused the activation after it (node k + 1)
+  bool FuseActivation(size_t k, std::string* result, float* lo, float* hi);
+  void AddClamp(const OnnxNode& n);
+  void AddAdd(const OnnxNode& n);
+  void AddAveragePool(const OnnxNode& n);
+
+  XnnNetwork& net_;
+  const OnnxGraph& g_;
+  const Plan& plan_;
+  xnn_subgraph_t sub_;
+  std::map<std::string, uint32_t> ids_;
+  std::map<std::string, Nhwc> shapes_;
+  int convs_ = 0, fused_ = 0, adds_ = 0, pools_ = 0, clamps_ = 0;
+};
+
+void XnnNetwork::SubgraphBuilder::Define(const std::string& name, const Nhwc& s) {
+  const size_t dims[4] = {1, static_cast<size_t>(s.h), static_cast<size_t>(s.w), static_cast<size_t>(s.c)};
+  const bool is_extra = plan_.extra_in_xnn && name == plan_.extra_name;
+  const bool external = name == plan_.boundary || is_extra;
+  uint32_t id = 0;
+  Check(xnn_define_tensor_value(sub_, xnn_datatype_fp32, 4, dims, nullptr,
+                                is_extra   ? kExtraId
+                                : external ? kOutputId
+                                           : XNN_INVALID_VALUE_ID,
+                                external ? XNN_VALUE_FLAG_EXTERNAL_OUTPUT : 0, &id),
+        "defining tensor " + name);
+  ids_[name] = id;
+  shapes_[name] = s;
+}
+
+uint32_t XnnNetwork::SubgraphBuilder::Constant(std::vector<float> data, std::vector<size_t> dims) {
+  net_.weights_.push_back(std::move(data));
+  uint32_t id = 0;
+  Check(xnn_define_tensor_value(sub_, xnn_datatype_fp32, dims.size(), dims.data(), net_.weights_.back().data(),
+                                XNN_INVALID_VALUE_ID, 0, &id),
+        "defining a weight");
+  return id;
+}
+
+const Nhwc& XnnNetwork::SubgraphBuilder::InputOf(const OnnxNode& n, size_t k) const {
+  if (k >= n.inputs.size() || !shapes_.count(n.inputs[k]))
+    throw std::runtime_error(n.Label() + ": input " + std::to_string(k) + " is not a computed 4-d tensor");
+  return shapes_.at(n.inputs[k]);
+}
+
+void XnnNetwork::SubgraphBuilder::DefineInput(int height, int width) {
+  const size_t dims[4] = {1, static_cast<size_t>(height), static_cast<size_t>(width), 3};
+  uint32_t id = 0;
+  Check(
+      xnn_define_tensor_value(sub_, xnn_datatype_fp32, 4, dims, nullptr, kInputId, XNN_VALUE_FLAG_EXTERNAL_INPUT, &id),
+      "defining the input");
+  ids_[g_.input] = id;
+  shapes_[g_.input] = Nhwc{height, width, 3};
+}
+
+void XnnNetwork::SubgraphBuilder::DefineNodes() {
+  for (size_t k = 0; k < plan_.split; ++k) {
+    const OnnxNode& n = Node(k);
+    if (n.outputs.size() != 1) throw std::runtime_error(n.Label() + " has more than one output");
+    if (n.op == "Conv") {
+      if (AddConv(k)) ++k;  // the activation fused into it
+    } else if (IsActivation(n.op)) {
+      AddClamp(n);
+    } else if (n.op == "Add") {
+      AddAdd(n);
+    } else {
+      AddAveragePool(n);
+    }
+  }
+}
+
+// A Clip or Relu that alone reads the Conv's output runs inside the Conv (unless that output is
+// itself returned, as the extra tensor).
+bool XnnNetwork::SubgraphBuilder::FuseActivation(size_t k, std::string* result, float* lo, float* hi) {
+  const auto readers = plan_.consumers.find(*result);
+  if (k + 1 >= plan_.split || *result == plan_.boundary || *result == plan_.extra_name ||
+      readers == plan_.consumers.end() || readers->second != 1)
+    return false;
+  const OnnxNode& next = Node(k + 1);
+  if (!IsActivation(next.op) || next.inputs[0] != *result) return false;
+  std::tie(*lo, *hi) = ActivationBounds(g_, next);
+  *result = next.outputs[0];
+  ++fused_;
+  return true;
+}
+
+bool XnnNetwork::SubgraphBuilder::AddConv(size_t k) {
+  const OnnxNode& n = Node(k);
+  const Nhwc& in = InputOf(n, 0);
+  const OnnxTensor* w = n.inputs.size() > 1 ? g_.Initializer(n.inputs[1]) : nullptr;
+  if (!w || w->dims.size() != 4) throw std::runtime_error(n.Label() + " has no 4-d float weight initializer");
+  const int64_t out_c = w->dims[0], group_in = w->dims[1], kh = w->dims[2], kw = w->dims[3];
+  const int64_t group = n.Int("group", 1);
+  if (group < 1 || group_in * group != in.c || out_c % group != 0)
+    throw std::runtime_error(n.Label() + ": weight shape does not match " + std::to_string(in.c) + " input channels");
+  const std::vector<int64_t> stride = n.Ints("strides", {1, 1}), dil = n.Ints("dilations", {1, 1});
+  const std::vector<int64_t> pads = ResolvePads(n, in.h, in.w, kh, kw);  // top, left, bottom, right
+  Nhwc out;
+  out.c = out_c;
+  out.h = (in.h + pads[0] + pads[2] - (dil[0] * (kh - 1) + 1)) / stride[0] + 1;
+  out.w = (in.w + pads[1] + pads[3] - (dil[1] * (kw - 1) + 1)) / stride[1] + 1;
+  if (out.h < 1 || out.w < 1) throw std::runtime_error(n.Label() + ": the input is too small for the kernel");
+  std::vector<float> bias(static_cast<size_t>(out_c), 0.0f);
+  if (n.inputs.size() > 2 && !n.inputs[2].empty()) {
+    const OnnxTensor* b = g_.Initializer(n.inputs[2]);
+    if (!b || b->data.size() != bias.size())
+      throw std::runtime_error(n.Label() + " has no bias initializer of its size");
+    bias = b->data;
+  }
+  std::string result = n.outputs[0];
+  float lo = -kInf, hi = kInf;
+  const bool fused = FuseActivation(k, &result, &lo, &hi);
+  Define(result, out);
+  const uint32_t bias_id = Constant(std::move(bias), {static_cast<size_t>(out_c)});
+  const auto u32 = [](int64_t v) { return static_cast<uint32_t>(v); };
+  if (group > 1 && group == in.c && group_in == 1) {
+    const uint32_t f_id = Constant(DepthwiseFilter(w->data, out_c, kh, kw),
+                                   {1, static_cast<size_t>(kh), static_cast<size_t>(kw), static_cast<size_t>(out_c)});
+    Check(xnn_define_depthwise_convolution_2d(sub_, u32(pads[0]), u32(pads[3]), u32(pads[2]), u32(pads[1]), u32(kh),
+                                              u32(kw), u32(stride[0]), u32(stride[1]), u32(dil[0]), u32(dil[1]),
+                                              u32(out_c / in.c), static_cast<size_t>(in.c), lo, hi,
+                                              ids_.at(n.inputs[0]), f_id, bias_id, ids_.at(result), 0),
+          n.Label());
+  } else {
+    const uint32_t f_id = Constant(
+        DenseFilter(w->data, out_c, group_in, kh, kw),
+        {static_cast<size_t>(out_c), static_cast<size_t>(kh), static_cast<size_t>(kw), static_cast<size_t>(group_in)});
+    Check(xnn_define_convolution_2d(sub_, u32(pads[0]), u32(pads[3]), u32(pads[2]), u32(pads[1]), u32(kh), u32(kw),
+                                    u32(stride[0]), u32(stride[1]), u32(dil[0]), u32(dil[1]), u32(group),
+                                    static_cast<size_t>(group_in), static_cast<size_t>(out_c / group), lo, hi,
+                                    ids_.at(n.inputs[0]), f_id, bias_id, ids_.at(result), 0),
+          n.Label());
+  }
+  net_.macs_ += out.h * out.w * out_c * group_in * kh * kw;
+  ++convs_;
+  return fused;
+}
+
+void XnnNetwork::SubgraphBuilder::AddClamp(const OnnxNode& n) {
+  const Nhwc in = InputOf(n, 0);
+  const auto [lo, hi] = ActivationBounds(g_, n);
+  Define(n.outputs[0], in);
+  Check(xnn_define_clamp(sub_, lo, hi, ids_.at(n.inputs[0]), ids_.at(n.outputs[0]), 0), n.Label());
+  ++clamps_;
+}
+
+void XnnNetwork::SubgraphBuilder::AddAdd(const OnnxNode& n) {
+  const Nhwc a = InputOf(n, 0), b = InputOf(n, 1);
+  if (a.h != b.h || a.w != b.w || a.c != b.c) throw std::runtime_error(n.Label() + ": broadcasting is not supported");
+  Define(n.outputs[0], a);
+  Check(xnn_define_add2(sub_, -kInf, kInf, ids_.at(n.inputs[0]), ids_.at(n.inputs[1]), ids_.at(n.outputs[0]), 0),
+        n.Label());
+  ++adds_;
+}
+
+void XnnNetwork::SubgraphBuilder::AddAveragePool(const OnnxNode& n) {
+  const Nhwc in = InputOf(n, 0);
+  const std::vector<int64_t> kernel = n.Ints("kernel_shape", {});
+  const std::vector<int64_t> stride = n.Ints("strides", {1, 1});
+  if (kernel.size() != 2 || stride.size() != 2) throw std::runtime_error(n.Label() + " is not 2-d");
+  const std::vector<int64_t> pads = ResolvePads(n, in.h, in.w, kernel[0], kernel[1]);
+  if (std::any_of(pads.begin(), pads.end(), [](int64_t p) { return p != 0; }) || n.Int("ceil_mode", 0) != 0 ||
+      n.Ints("dilations", {1, 1}) != std::vector<int64_t>{1, 1})
+    throw std::runtime_error(n.Label() + ": padding, dilation and ceil_mode are not supported");
+  Nhwc out{(in.h - kernel[0]) / stride[0] + 1, (in.w - kernel[1]) / stride[1] + 1, in.c};
+  if (out.h < 1 || out.w < 1) throw std::runtime_error(n.Label() + ": the input is smaller than the window");
+  Define(n.outputs[0], out);
+  Check(xnn_define_average_pooling_2d(sub_, 0, 0, 0, 0, static_cast<uint32_t>(kernel[0]),
+                                      static_cast<uint32_t>(kernel[1]), static_cast<uint32_t>(stride[0]),
+                                      static_cast<uint32_t>(stride[1]), -kInf, kInf, ids_.at(n.inputs[0]),
+                                      ids_.at(n.outputs[0]), 0),
+        n.Label());
+  ++pools_;
+}
+
+std::string XnnNetwork::SubgraphBuilder::Summary() const {
+  std::string s = std::to_string(convs_) + " Conv (" + std::to_string(fused_) + " with a fused activation), " +
+                  std::to_string(adds_) + " Add, " + std::to_string(pools_) + " AveragePool";
+  if (clamps_) s += ", " + std::to_string(clamps_) + " Clip/Relu";
+  return s;
+}
 
 XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height, int width, int threads,
                        const std::string& extra)
     : height_(height), width_(width) {
   InitializeOnce();
-  if (g.input.empty()) throw std::runtime_error(g.path + " has no graph input");
-  const std::string out_name = output.empty() ? (g.outputs.empty() ? "" : g.outputs[0]) : g.TensorName(output);
-  if (out_name.empty()) throw std::runtime_error(g.path + " has no graph output");
-  const std::vector<size_t> order = g.NodesBetween(g.input, out_name);
-
-  // Which tensors each node's outputs feed, within the nodes that compute the output.
-  std::map<std::string, int> consumers;
-  for (size_t i : order)
-    for (const auto& in : g.nodes[i].inputs) ++consumers[in];
-
-  // Nodes up to the first one that XNNPACK cannot run (or that takes a 2-d tensor) go to XNNPACK;
-  // the rest must run on the host.
-  size_t split = 0;
-  while (split < order.size() && RunsInXnn(g.nodes[order[split]].op)) ++split;
-  if (split == 0) throw std::runtime_error(g.nodes[order[0]].Label() + " cannot run in XNNPACK");
-  std::set<std::string> xnn_tensors{g.input};
-  for (size_t k = 0; k < split; ++k)
-    for (const auto& o : g.nodes[order[k]].outputs) xnn_tensors.insert(o);
-  std::string boundary = out_name;
-  for (size_t k = split; k < order.size(); ++k) {
-    const OnnxNode& n = g.nodes[order[k]];
-    if (!RunsOnHost(n.op))
-      throw std::runtime_error(n.Label() + " is not supported by the XNNPACK path (after " +
-                               g.nodes[order[split - 1]].Label() + ")");
-    for (const auto& in : n.inputs) {
-      if (!xnn_tensors.count(in)) continue;
-      if (boundary != out_name && boundary != in)
-        throw std::runtime_error("the XNNPACK path needs one tensor between its two parts; " + n.Label() +
-                                 " reads a second one");
-      boundary = in;
-    }
-  }
-  if (split == order.size()) boundary = out_name;
-  const std::string extra_name = extra.empty() ? "" : g.TensorName(extra);
-  // An extra tensor inside XNNPACK (other than the boundary) is a second external output.
-  const bool extra_in_xnn = !extra_name.empty() && extra_name != boundary && xnn_tensors.count(extra_name);
+  const Plan plan = MakePlan(g, output, extra);
 
   xnn_subgraph_t sub = nullptr;
   Check(xnn_create_subgraph(3, 0, &sub), "xnn_create_subgraph");
-  struct SubgraphDeleter {
-    xnn_subgraph_t s;
-    ~SubgraphDeleter() { xnn_delete_subgraph(s); }
-  } sub_guard{sub};
-
-  std::map<std::string, uint32_t> ids;
-  std::map<std::string, Nhwc> shapes;
-  auto define = [&](const std::string& name, const Nhwc& s) {
-    const size_t dims[4] = {1, static_cast<size_t>(s.h), static_cast<size_t>(s.w), static_cast<size_t>(s.c)};
-    const bool is_extra = extra_in_xnn && name == extra_name;
-    const bool external = name == boundary || is_extra;
-    uint32_t id = 0;
-    Check(xnn_define_tensor_value(sub, xnn_datatype_fp32, 4, dims, nullptr,
-                                  is_extra   ? kExtraId
-                                  : external ? kOutputId
-                                             : XNN_INVALID_VALUE_ID,
-                                  external ? XNN_VALUE_FLAG_EXTERNAL_OUTPUT : 0, &id),
-          "defining tensor " + name);
-    ids[name] = id;
-    shapes[name] = s;
-  };
-  auto constant = [&](std::vector<float> data, std::vector<size_t> dims) {
-    weights_.push_back(std::move(data));
-    uint32_t id = 0;
-    Check(xnn_define_tensor_value(sub, xnn_datatype_fp32, dims.size(), dims.data(), weights_.back().data(),
-                                  XNN_INVALID_VALUE_ID, 0, &id),
-          "defining a weight");
-    return id;
-  };
-  auto input_of = [&](const OnnxNode& n, size_t k) -> const Nhwc& {
-    if (k >= n.inputs.size() || !shapes.count(n.inputs[k]))
-      throw std::runtime_error(n.Label() + ": input " + std::to_string(k) + " is not a computed 4-d tensor");
-    return shapes.at(n.inputs[k]);
-  };
-
-  {
-    const size_t dims[4] = {1, static_cast<size_t>(height), static_cast<size_t>(width), 3};
-    uint32_t id = 0;
-    Check(
-        xnn_define_tensor_value(sub, xnn_datatype_fp32, 4, dims, nullptr, kInputId, XNN_VALUE_FLAG_EXTERNAL_INPUT, &id),
-        "defining the input");
-    ids[g.input] = id;
-    shapes[g.input] = Nhwc{height, width, 3};
-  }
-
-  int convs = 0, fused = 0, adds = 0, pools = 0, clamps = 0;
-  std::set<size_t> skip;  // activations fused into the Conv before them
-  for (size_t k = 0; k < split; ++k) {
-    if (skip.count(k)) continue;
-    const OnnxNode& n = g.nodes[order[k]];
-    if (n.outputs.size() != 1) throw std::runtime_error(n.Label() + " has more than one output");
-    std::string result = n.outputs[0];
-    if (n.op == "Conv") {
-      const Nhwc& in = input_of(n, 0);
-      const OnnxTensor* w = n.inputs.size() > 1 ? g.Initializer(n.inputs[1]) : nullptr;
-      if (!w || w->dims.size() != 4) throw std::runtime_error(n.Label() + " has no 4-d float weight initializer");
-      const int64_t out_c = w->dims[0], group_in = w->dims[1], kh = w->dims[2], kw = w->dims[3];
-      const int64_t group = n.Int("group", 1);
-      if (group < 1 || group_in * group != in.c || out_c % group != 0)
-        throw std::runtime_error(n.Label() + ": weight shape does not match " + std::to_string(in.c) +
-                                 " input channels");
-      const std::vector<int64_t> stride = n.Ints("strides", {1, 1}), dil = n.Ints("dilations", {1, 1});
-      const std::vector<int64_t> pads = ResolvePads(n, in.h, in.w, kh, kw);  // top, left, bottom, right
-      Nhwc out;
-      out.c = out_c;
-      out.h = (in.h + pads[0] + pads[2] - (dil[0] * (kh - 1) + 1)) / stride[0] + 1;
-      out.w = (in.w + pads[1] + pads[3] - (dil[1] * (kw - 1) + 1)) / stride[1] + 1;
-      if (out.h < 1 || out.w < 1) throw std::runtime_error(n.Label() + ": the input is too small for the kernel");
-      std::vector<float> bias(static_cast<size_t>(out_c), 0.0f);
-      if (n.inputs.size() > 2 && !n.inputs[2].empty()) {
-        const OnnxTensor* b = g.Initializer(n.inputs[2]);
-        if (!b || b->data.size() != bias.size())
-          throw std::runtime_error(n.Label() + " has no bias initializer of its size");
-        bias = b->data;
-      }
-      float lo = -kInf, hi = kInf;
-      // A Clip or Relu that alone reads this Conv's output runs inside the Conv (unless that
-      // output is itself returned, as the extra tensor).
-      if (k + 1 < split && result != boundary && result != extra_name && consumers[result] == 1) {
-        const OnnxNode& next = g.nodes[order[k + 1]];
-        if (IsActivation(next.op) && next.inputs[0] == result) {
-          std::tie(lo, hi) = ActivationBounds(g, next);
-          result = next.outputs[0];
-          skip.insert(k + 1);
-          ++fused;
-        }
-      }
-      define(result, out);
-      const uint32_t bias_id = constant(std::move(bias), {static_cast<size_t>(out_c)});
-      const auto& W = w->data;
-      if (group > 1 && group == in.c && group_in == 1) {  // depthwise: filter [1, kh, kw, out_c]
-        std::vector<float> f(W.size());
-        for (int64_t o = 0; o < out_c; ++o)
-          for (int64_t y = 0; y < kh; ++y)
-            for (int64_t x = 0; x < kw; ++x)
-              f[static_cast<size_t>((y * kw + x) * out_c + o)] = W[static_cast<size_t>((o * kh + y) * kw + x)];
-        const uint32_t f_id =
-            constant(std::move(f), {1, static_cast<size_t>(kh), static_cast<size_t>(kw), static_cast<size_t>(out_c)});
-        Check(xnn_define_depthwise_convolution_2d(
-                  sub, static_cast<uint32_t>(pads[0]), static_cast<uint32_t>(pads[3]), static_cast<uint32_t>(pads[2]),
-                  static_cast<uint32_t>(pads[1]), static_cast<uint32_t>(kh), static_cast<uint32_t>(kw),
-                  static_cast<uint32_t>(stride[0]), static_cast<uint32_t>(stride[1]), static_cast<uint32_t>(dil[0]),
-                  static_cast<uint32_t>(dil[1]), static_cast<uint32_t>(out_c / in.c), static_cast<size_t>(in.c), lo, hi,
-                  ids.at(n.inputs[0]), f_id, bias_id, ids.at(result), 0),
-              n.Label());
-      } else {  // filter [out_c, kh, kw, group_in]
-        std::vector<float> f(W.size());
-        for (int64_t o = 0; o < out_c; ++o)
-          for (int64_t i = 0; i < group_in; ++i)
-            for (int64_t y = 0; y < kh; ++y)
-              for (int64_t x = 0; x < kw; ++x)
-                f[static_cast<size_t>(((o * kh + y) * kw + x) * group_in + i)] =
-                    W[static_cast<size_t>(((o * group_in + i) * kh + y) * kw + x)];
-        const uint32_t f_id = constant(std::move(f), {static_cast<size_t>(out_c), static_cast<size_t>(kh),
-                                                      static_cast<size_t>(kw), static_cast<size_t>(group_in)});
-        Check(xnn_define_convolution_2d(
-                  sub, static_cast<uint32_t>(pads[0]), static_cast<uint32_t>(pads[3]), static_cast<uint32_t>(pads[2]),
-                  static_cast<uint32_t>(pads[1]), static_cast<uint32_t>(kh), static_cast<uint32_t>(kw),
-                  static_cast<uint32_t>(stride[0]), static_cast<uint32_t>(stride[1]), static_cast<uint32_t>(dil[0]),
-                  static_cast<uint32_t>(dil[1]), static_cast<uint32_t>(group), static_cast<size_t>(group_in),
-                  static_cast<size_t>(out_c / group), lo, hi, ids.at(n.inputs[0]), f_id, bias_id, ids.at(result), 0),
-              n.Label());
-      }
-      macs_ += out.h * out.w * out_c * group_in * kh * kw;
-      ++convs;
-    } else if (IsActivation(n.op)) {
-      const Nhwc in = input_of(n, 0);
-      const auto [lo, hi] = ActivationBounds(g, n);
-      define(result, in);
-      Check(xnn_define_clamp(sub, lo, hi, ids.at(n.inputs[0]), ids.at(result), 0), n.Label());
-      ++clamps;
-    } else if (n.op == "Add") {
-      const Nhwc a = input_of(n, 0), b = input_of(n, 1);
-      if (a.h != b.h || a.w != b.w || a.c != b.c)
-        throw std::runtime_error(n.Label() + ": broadcasting is not supported");
-      define(result, a);
-      Check(xnn_define_add2(sub, -kInf, kInf, ids.at(n.inputs[0]), ids.at(n.inputs[1]), ids.at(result), 0), n.Label());
-      ++adds;
-    } else {  // AveragePool
-      const Nhwc in = input_of(n, 0);
-      const std::vector<int64_t> kernel = n.Ints("kernel_shape", {});
-      const std::vector<int64_t> stride = n.Ints("strides", {1, 1});
-      if (kernel.size() != 2 || stride.size() != 2) throw std::runtime_error(n.Label() + " is not 2-d");
-      const std::vector<int64_t> pads = ResolvePads(n, in.h, in.w, kernel[0], kernel[1]);
-      if (std::any_of(pads.begin(), pads.end(), [](int64_t p) { return p != 0; }) || n.Int("ceil_mode", 0) != 0 ||
-          n.Ints("dilations", {1, 1}) != std::vector<int64_t>{1, 1})
-        throw std::runtime_error(n.Label() + ": padding, dilation and ceil_mode are not supported");
-      Nhwc out{(in.h - kernel[0]) / stride[0] + 1, (in.w - kernel[1]) / stride[1] + 1, in.c};
-      if (out.h < 1 || out.w < 1) throw std::runtime_error(n.Label() + ": the input is smaller than the window");
-      define(result, out);
-      Check(xnn_define_average_pooling_2d(sub, 0, 0, 0, 0, static_cast<uint32_t>(kernel[0]),
-                                          static_cast<uint32_t>(kernel[1]), static_cast<uint32_t>(stride[0]),
-                                          static_cast<uint32_t>(stride[1]), -kInf, kInf, ids.at(n.inputs[0]),
-                                          ids.at(result), 0),
-            n.Label());
-      ++pools;
-    }
-  }
-  if (!shapes.count(boundary)) throw std::runtime_error("the XNNPACK part does not compute '" + boundary + "'");
-  const Nhwc bs = shapes.at(boundary);
+  const SubgraphDeleter sub_guard{sub};
+  SubgraphBuilder xnn(*this, g, plan, sub);
+  xnn.DefineInput(height, width);
+  xnn.DefineNodes();
+  if (!xnn.Computes(plan.boundary))
+    throw std::runtime_error("the XNNPACK part does not compute '" + plan.boundary + "'");
+  const Nhwc bs = xnn.Shape(plan.boundary);
   boundary_h_ = bs.h;
   boundary_w_ = bs.w;
   boundary_c_ = bs.c;
   boundary_floats_ = static_cast<size_t>(bs.h * bs.w * bs.c);
 
-  // The host part, on [n, features] tensors in ONNX order.
-  std::map<std::string, int> slots{{boundary, 0}};
-  host_shapes_.push_back(HostShape{1, static_cast<int64_t>(boundary_floats_)});
-  bool flattened = split == order.size();  // a 4-d output is returned NCHW-flattened
   std::string host_names;
-  for (size_t k = split; k < order.size(); ++k) {
-    const OnnxNode& n = g.nodes[order[k]];
-    auto slot_of = [&](size_t i) {
-      if (i >= n.inputs.size() || !slots.count(n.inputs[i]))
-        throw std::runtime_error(n.Label() + ": input " + std::to_string(i) + " is not computed before it");
-      return slots.at(n.inputs[i]);
-    };
-    HostOp op;
-    op.op = n.op;
-    op.in = slot_of(0);
-    HostShape shape = host_shapes_[static_cast<size_t>(op.in)];
-    if (!flattened && n.op != "Flatten")
-      throw std::runtime_error(n.Label() + " on a 4-d tensor is not supported on the host");
-    if (n.op == "Flatten") {
-      if (n.Int("axis", 1) != 1) throw std::runtime_error(n.Label() + ": only axis 1 is supported");
-      flattened = true;
-    } else if (IsActivation(n.op)) {
-      std::tie(op.lo, op.hi) = ActivationBounds(g, n);
-    } else if (n.op == "ReduceL2") {
-      const std::vector<int64_t> axes = n.Ints("axes", {1});
-      if (axes.size() != 1 || (axes[0] != 1 && axes[0] != -1) || shape.rows_per_image != 1)
-        throw std::runtime_error(n.Label() + ": only a reduction over the features of a 2-d tensor is supported");
-      shape.cols = 1;  // keepdims or not, one value per row
-    } else if (n.op == "Div") {
-      if (const OnnxTensor* c = g.Initializer(n.inputs.size() > 1 ? n.inputs[1] : "")) {
-        if (c->data.size() != 1) throw std::runtime_error(n.Label() + ": only a scalar constant divisor is supported");
-        op.b = *c;
-      } else {
-        op.in2 = slot_of(1);
-        const HostShape& d = host_shapes_[static_cast<size_t>(op.in2)];
-        if (d.cols != 1 && d.cols != shape.cols) throw std::runtime_error(n.Label() + ": unsupported broadcast");
-      }
-    } else if (n.op == "Gemm") {
-      const OnnxTensor* b = g.Initializer(n.inputs.size() > 1 ? n.inputs[1] : "");
-      const OnnxTensor* c = n.inputs.size() > 2 && !n.inputs[2].empty() ? g.Initializer(n.inputs[2]) : nullptr;
-      op.trans_b = n.Int("transB", 0) != 0;
-      op.alpha = n.Float("alpha", 1.0f);
-      op.beta = n.Float("beta", 1.0f);
-      if (n.Int("transA", 0) != 0 || !b || b->dims.size() != 2)
-        throw std::runtime_error(n.Label() + ": needs a constant 2-d B and no transA");
-      const int64_t kdim = op.trans_b ? b->dims[1] : b->dims[0];
-      const int64_t ndim = op.trans_b ? b->dims[0] : b->dims[1];
-      if (kdim != shape.cols)
-        throw std::runtime_error(n.Label() + ": B does not match " + std::to_string(shape.cols) + " inputs");
-      if (n.inputs.size() > 2 && !n.inputs[2].empty() && (!c || c->data.size() != static_cast<size_t>(ndim)))
-        throw std::runtime_error(n.Label() + ": only a constant bias of one value per output is supported");
-      op.b = *b;
-      if (c) op.c = *c;
-      macs_ += kdim * ndim;
-      shape.cols = ndim;
-    }
-    op.out = static_cast<int>(host_shapes_.size());
-    host_shapes_.push_back(shape);
-    slots[n.outputs[0]] = op.out;
-    host_ops_.push_back(op);
-    host_names += " " + n.op;
-  }
-  host_result_ = slots.at(out_name);
-  if (extra_in_xnn) {
-    const Nhwc& es = shapes.at(extra_name);
+  const std::map<std::string, int> slots = BuildHostPart(g, plan, &host_names);
+  host_result_ = slots.at(plan.out_name);
+  if (plan.extra_in_xnn) {
+    const Nhwc& es = xnn.Shape(plan.extra_name);
     extra_c_ = es.c, extra_h_ = es.h, extra_w_ = es.w;
     extra_floats_ = static_cast<size_t>(es.c * es.h * es.w);
-  } else if (!extra_name.empty()) {
-    if (!slots.count(extra_name))
+  } else if (!plan.extra_name.empty()) {
+    if (!slots.count(plan.extra_name))
       throw std::runtime_error("tensor '" + extra + "' is not computed on the way to the output");
-    extra_slot_ = slots.at(extra_name);
+    extra_slot_ = slots.at(plan.extra_name);
     extra_floats_ = static_cast<size_t>(host_shapes_[static_cast<size_t>(extra_slot_)].cols *
                                         host_shapes_[static_cast<size_t>(extra_slot_)].rows_per_image);
   }
   output_floats_ = static_cast<size_t>(host_shapes_[static_cast<size_t>(host_result_)].cols);
   host_values_.resize(host_shapes_.size());
 
-  summary_ = std::to_string(convs) + " Conv (" + std::to_string(fused) + " with a fused activation), " +
-             std::to_string(adds) + " Add, " + std::to_string(pools) + " AveragePool";
-  if (clamps) summary_ += ", " + std::to_string(clamps) + " Clip/Relu";
+  summary_ = xnn.Summary();
   if (!host_names.empty()) summary_ += "; host:" + host_names;
+  StartRuntime(sub, threads, plan.extra_in_xnn);
+}
 
+// The host part, on [n, features] tensors in ONNX order: one slot per tensor, slot 0 the
+// boundary. Returns the slot of each tensor it computes; appends " <op>" per node to *names.
+std::map<std::string, int> XnnNetwork::BuildHostPart(const OnnxGraph& g, const Plan& plan, std::string* names) {
+  std::map<std::string, int> slots{{plan.boundary, 0}};
+  host_shapes_.push_back(HostShape{1, static_cast<int64_t>(boundary_floats_)});
+  bool flattened = plan.split == plan.order.size();  // a 4-d output is returned NCHW-flattened
+  for (size_t k = plan.split; k < plan.order.size(); ++k) {
+    const OnnxNode& n = g.nodes[plan.order[k]];
+    HostOp op;
+    const HostShape shape = DescribeHostOp(g, n, slots, &flattened, &op);
+    op.out = static_cast<int>(host_shapes_.size());
+    host_shapes_.push_back(shape);
+    slots[n.outputs[0]] = op.out;
+    host_ops_.push_back(op);
+    *names += " " + n.op;
+  }
+  return slots;
+}
+
+// Fills *op for node n (its inputs among `slots`) and returns the shape of its output.
+XnnNetwork::HostShape XnnNetwork::DescribeHostOp(const OnnxGraph& g, const OnnxNode& n,
+                                                 const std::map<std::string, int>& slots, bool* flattened, HostOp* op) {
+  auto slot_of = [&](size_t i) {
+    if (i >= n.inputs.size() || !slots.count(n.inputs[i]))
+      throw std::runtime_error(n.Label() + ": input " + std::to_string(i) + " is not computed before it");
+    return slots.at(n.inputs[i]);
+  };
+  op->op = n.op;
+  op->in = slot_of(0);
+  HostShape shape = host_shapes_[static_cast<size_t>(op->in)];
+  if (!*flattened && n.op != "Flatten")
+    throw std::runtime_error(n.Label() + " on a 4-d tensor is not supported on the host");
+  if (n.op == "Flatten") {
+    if (n.Int("axis", 1) != 1) throw std::runtime_error(n.Label() + ": only axis 1 is supported");
+    *flattened = true;
+  } else if (IsActivation(n.op)) {
+    std::tie(op->lo, op->hi) = ActivationBounds(g, n);
+  } else if (n.op == "ReduceL2") {
+    const std::vector<int64_t> axes = n.Ints("axes", {1});
+    if (axes.size() != 1 || (axes[0] != 1 && axes[0] != -1) || shape.rows_per_image != 1)
+      throw std::runtime_error(n.Label() + ": only a reduction over the features of a 2-d tensor is supported");
+    shape.cols = 1;  // keepdims or not, one value per row
+  } else if (n.op == "Div") {
+    if (const OnnxTensor* c = g.Initializer(n.inputs.size() > 1 ? n.inputs[1] : "")) {
+      if (c->data.size() != 1) throw std::runtime_error(n.Label() + ": only a scalar constant divisor is supported");
+      op->b = *c;
+    } else {
+      op->in2 = slot_of(1);
+      const HostShape& d = host_shapes_[static_cast<size_t>(op->in2)];
+      if (d.cols != 1 && d.cols != shape.cols) throw std::runtime_error(n.Label() + ": unsupported broadcast");
+    }
+  } else if (n.op == "Gemm") {
+    const OnnxTensor* b = g.Initializer(n.inputs.size() > 1 ? n.inputs[1] : "");
+    const OnnxTensor* c = n.inputs.size() > 2 && !n.inputs[2].empty() ? g.Initializer(n.inputs[2]) : nullptr;
+    op->trans_b = n.Int("transB", 0) != 0;
+    op->alpha = n.Float("alpha", 1.0f);
+    op->beta = n.Float("beta", 1.0f);
+    if (n.Int("transA", 0) != 0 || !b || b->dims.size() != 2)
+      throw std::runtime_error(n.Label() + ": needs a constant 2-d B and no transA");
+    const int64_t kdim = op->trans_b ? b->dims[1] : b->dims[0];
+    const int64_t ndim = op->trans_b ? b->dims[0] : b->dims[1];
+    if (kdim != shape.cols)
+      throw std::runtime_error(n.Label() + ": B does not match " + std::to_string(shape.cols) + " inputs");
+    if (n.inputs.size() > 2 && !n.inputs[2].empty() && (!c || c->data.size() != static_cast<size_t>(ndim)))
+      throw std::runtime_error(n.Label() + ": only a constant bias of one value per output is supported");
+    op->b = *b;
+    if (c) op->c = *c;
+    macs_ += kdim * ndim;
+    shape.cols = ndim;
+  }
+  return shape;
+}
+
+// Creates the thread pool (threads > 1) and the runtime, and binds the input, boundary and extra
+// buffers to it. The destructor does not run for a constructor that throws, so on failure this
+// releases what it created itself.
+void XnnNetwork::StartRuntime(xnn_subgraph* sub, int threads, bool extra_in_xnn) {
   if (threads > 1) {
     pool_ = pthreadpool_create(static_cast<size_t>(threads));
     if (!pool_) throw std::runtime_error("cannot create a thread pool of " + std::to_string(threads));
@@ -359,14 +470,14 @@ XnnNetwork::XnnNetwork(const OnnxGraph& g, const std::string& output, int height
     Check(s, "creating the runtime");
   }
   runtime_ = runtime;
-  input_.assign(static_cast<size_t>(height) * width * 3 + XNN_EXTRA_BYTES / sizeof(float), 0.0f);
+  input_.assign(static_cast<size_t>(height_) * width_ * 3 + XNN_EXTRA_BYTES / sizeof(float), 0.0f);
   boundary_.assign(boundary_floats_ + XNN_EXTRA_BYTES / sizeof(float), 0.0f);
   extra_.assign(extra_in_xnn ? extra_floats_ + XNN_EXTRA_BYTES / sizeof(float) : 0, 0.0f);
   const xnn_external_value ext[3] = {
       {kInputId, input_.data()}, {kOutputId, boundary_.data()}, {kExtraId, extra_.data()}};
   const xnn_status setup = xnn_setup_runtime(runtime_, extra_in_xnn ? 3 : 2, ext);
   if (setup != xnn_status_success) {
-    xnn_delete_runtime(runtime_);  // the destructor does not run for a constructor that throws
+    xnn_delete_runtime(runtime_);
     runtime_ = nullptr;
     if (pool_) pthreadpool_destroy(pool_);
     pool_ = nullptr;

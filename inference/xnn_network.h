@@ -12,12 +12,14 @@
 
 #include <cstdint>
 #include <list>
+#include <map>
 #include <string>
 #include <vector>
 
 #include "inference/onnx_graph.h"
 
 struct xnn_runtime;
+struct xnn_subgraph;
 struct pthreadpool;
 
 namespace revisit::inference {
@@ -60,6 +62,18 @@ class XnnNetwork {
   struct HostShape {
     int64_t rows_per_image = 1, cols = 0;  // 2-d tensors, [n * rows_per_image, cols]
   };
+
+  // Construction, in the order the constructor runs it: MakePlan splits the graph into an
+  // XNNPACK part and a host part; SubgraphBuilder defines the XNNPACK part operator by operator;
+  // BuildHostPart (DescribeHostOp per node) lays out the host part's slots; StartRuntime creates
+  // the runtime and binds its input and output buffers. All throw std::runtime_error.
+  struct Plan;
+  class SubgraphBuilder;
+  static Plan MakePlan(const OnnxGraph& g, const std::string& output, const std::string& extra);
+  std::map<std::string, int> BuildHostPart(const OnnxGraph& g, const Plan& plan, std::string* names);
+  HostShape DescribeHostOp(const OnnxGraph& g, const OnnxNode& n, const std::map<std::string, int>& slots,
+                           bool* flattened, HostOp* op);
+  void StartRuntime(xnn_subgraph* sub, int threads, bool extra_in_xnn);
 
   void RunHost(int n, float* out);
 
