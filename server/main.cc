@@ -17,18 +17,23 @@
 #include "proto/address.h"
 #include "server/server.h"
 
-int main(int argc, char** argv) {
-  revisit::server::ServerOptions o;
-  std::string listen = "127.0.0.1:" + std::to_string(revisit::proto::kDefaultPort), log_level = "info";
-  o.model_path = revisit::inference::DefaultModelPath();
-  CLI::App app{
-      "revisitd: the Revisit place-map server. Holds maps of places (images described by a CNN into "
-      "descriptors, indexed in a FLANN k-d forest, stored in SQLite or PostgreSQL) and answers uploads and "
-      "queries over the Revisit protocol (proto/PROTOCOL.md): ranked candidates, sequences of frames, and a "
-      "calibrated confidence to accept a revisit by."};
-  app.set_version_flag("--version", REVISIT_VERSION);
-  app.set_config("--config", "", "TOML config file; its keys are these options' long names (command-line flags win)");
-  app.add_option("--listen", listen, "HOST:PORT to listen on (port 0 = any free port)")->capture_default_str();
+namespace {
+
+using revisit::server::ServerOptions;
+
+// What the command line says besides ServerOptions' fields: read into these, then checked and
+// turned into options by main.
+struct CommandLine {
+  std::string listen = "127.0.0.1:" + std::to_string(revisit::proto::kDefaultPort);
+  std::string http;  // "" = no HTTP endpoint
+  std::string engine = "auto";
+  std::string log_level = "info";
+  bool full_decode = false;  // overrides --reduced-decode
+};
+
+// Where to listen, the database, the model and the threads that run it.
+void AddServiceOptions(CLI::App& app, ServerOptions& o, CommandLine& cl) {
+  app.add_option("--listen", cl.listen, "HOST:PORT to listen on (port 0 = any free port)")->capture_default_str();
   app.add_option("--db", o.db_path,
                  "SQLite database file (created with its folder if missing), or a PostgreSQL URI "
                  "(postgresql://user@host:port/dbname) shared by several revisitd replicas; a password comes from "
@@ -55,12 +60,15 @@ int main(int argc, char** argv) {
   app.add_option("--dnn-threads", o.inference.dnn_threads,
                  "threads per forward pass (0 = OpenCV's default on OpenCV dnn, 1 on XNNPACK)")
       ->capture_default_str();
-  std::string engine = "auto";
-  app.add_option("--engine", engine,
+  app.add_option("--engine", cl.engine,
                  "inference engine: auto (XNNPACK where it runs the model and matches OpenCV dnn to 1e-4, else OpenCV "
                  "dnn), xnnpack (or fail), opencv")
       ->capture_default_str()
       ->check(CLI::IsMember({"auto", "xnnpack", "opencv"}));
+}
+
+// Bounds on what one request, one connection and the whole server may take.
+void AddLimitOptions(CLI::App& app, ServerOptions& o, CommandLine& cl) {
   app.add_option("--max-frame-bytes", o.max_frame_bytes, "largest accepted frame; larger ones close the connection")
       ->capture_default_str();
   app.add_option("--max-inflight", o.max_inflight_per_connection,
@@ -87,11 +95,10 @@ int main(int argc, char** argv) {
       ->check(CLI::Range(1, 10000));
   // Two flags rather than CLI11's "--reduced-decode,!--full-decode", which --help shows as
   // "--reduced-decode,--full-decode{false}".
-  bool full_decode = false;
   app.add_flag("--reduced-decode", o.reduced_decode,
                "decode JPEGs at least twice the network input's size at 1/2, 1/4 or 1/8 scale (libjpeg DCT scaling, "
                "never below twice the input size); the default");
-  app.add_flag("--full-decode", full_decode, "decode every image in full (overrides --reduced-decode)");
+  app.add_flag("--full-decode", cl.full_decode, "decode every image in full (overrides --reduced-decode)");
   app.add_option("--max-meta-bytes", o.max_meta_bytes, "largest upload 'meta' object, as JSON")->capture_default_str();
   app.add_option("--max-queued-reply-bytes", o.max_queued_reply_bytes,
                  "a connection stops being read while its unsent replies exceed this many bytes")
@@ -113,23 +120,31 @@ int main(int argc, char** argv) {
   app.add_option("--max-sequence", o.max_sequence, "most frames one sequence query may carry")
       ->capture_default_str()
       ->check(CLI::PositiveNumber);
+}
+
+// The model's second stage (its defaults come from the sidecar beside the model), the index, and
+// saving and shutting down.
+void AddSearchOptions(CLI::App& app, ServerOptions& o) {
   app.add_option("--shortlist", o.shortlist,
-                 "nearest places (128-d index) a query re-ranks with the model's second stage; 0 = the model's "
-                 "sidecar value (100 for the shipped model); another value gives answers without a confidence")
+                 "nearest places (descriptor index) a query re-ranks with the model's second stage; 0 = the "
+                 "sidecar's rerank.shortlist (models/default.json for the shipped model); a value other than the one "
+                 "the sidecar's single-query confidence was fitted with gives answers without a confidence")
       ->capture_default_str()
       ->check(CLI::Range(0, 1000));
   app.add_option("--rerank-weight", o.rerank_weight,
                  "the second stage's share of the fused re-ranking score, 0..1 (1: its distance alone); -1 = the "
-                 "model's sidecar value (1 for the shipped model)")
+                 "sidecar's rerank.weight; a value other than the one its confidence was fitted with gives answers "
+                 "without a confidence")
       ->capture_default_str()
       ->check(CLI::Range(-1.0, 1.0));
   app.add_flag("--no-rerank", o.no_rerank,
-               "answer every query single-stage and keep no second-stage vectors in memory (saves 7.7 KB per place "
-               "with the shipped model; new places still store theirs, for a later start without this flag)");
+               "answer every query single-stage and keep no second-stage vectors in memory (saves the sidecar's "
+               "rerank.dim bytes and 8 more per place, as the start-up log says; new places still store theirs, for "
+               "a later start without this flag)");
   app.add_option("--sequence-shortlist", o.sequence_shortlist,
-                 "nearest places per frame (128-d index) whose neighbourhoods a sequence query aligns over, and over "
-                 "which a frame with its second stage is normalised; the model's sequence confidence holds for the "
-                 "value it was fitted with (50)")
+                 "nearest places per frame (descriptor index) whose neighbourhoods a sequence query aligns over, and "
+                 "over which a frame with its second stage is normalised; the model's sequence confidence holds only "
+                 "for the value it was fitted with (the sidecar's confidence.sequence.shortlist)")
       ->capture_default_str()
       ->check(CLI::PositiveNumber);
   app.add_option("--trees", o.index.trees, "randomized k-d trees per map")->capture_default_str();
@@ -139,6 +154,10 @@ int main(int argc, char** argv) {
       ->capture_default_str();
   app.add_option("--shutdown-grace-ms", o.shutdown_grace_ms, "ms in-flight requests get to finish at shutdown")
       ->capture_default_str();
+}
+
+// TLS, tokens, the monitoring endpoint and logging.
+void AddAccessOptions(CLI::App& app, ServerOptions& o, CommandLine& cl) {
   app.add_option("--tls-cert", o.tls_cert, "PEM certificate chain: serve TLS only (needs --tls-key)")
       ->check(CLI::ExistingFile);
   app.add_option("--tls-key", o.tls_key, "PEM private key of --tls-cert")->check(CLI::ExistingFile);
@@ -157,33 +176,39 @@ int main(int argc, char** argv) {
   app.add_flag(
       "--insecure-no-auth", o.insecure_no_auth,
       "allow listening on a non-loopback address without --auth-file (anyone who connects can change any map)");
-  std::string http;
   app.add_option(
-      "--http", http,
+      "--http", cl.http,
       "HOST:PORT to serve /metrics (Prometheus), /healthz and /readyz on (off by default; no authentication, "
       "keep it on loopback or a monitoring network: /metrics names every map)");
   app.add_option("--http-max-connections", o.http_max_connections,
                  "open HTTP connections at once; more are closed as they arrive")
       ->capture_default_str()
       ->check(CLI::Range(1, 4096));
-  app.add_option("--log-level", log_level, "trace, debug, info, warn, error")->capture_default_str();
-  CLI11_PARSE(app, argc, argv);
-  if (full_decode) o.reduced_decode = false;
-  if (!revisit::CheckConfigKeys(app, "revisitd")) return 2;
-  o.inference.engine = revisit::inference::ParseEngine(engine);
+  app.add_option("--log-level", cl.log_level, "trace, debug, info, warn, error")->capture_default_str();
+}
 
+void StartLogging(const std::string& level) {
   auto logger = spdlog::stderr_color_mt("revisitd");
   spdlog::set_default_logger(logger);
-  spdlog::set_level(spdlog::level::from_str(log_level));
-  if (!revisit::proto::ParseAddress(listen, std::nullopt, /*allow_port_zero=*/true, &o.host, &o.port)) {
-    spdlog::error("--listen must be HOST:PORT, got '{}'", listen);
-    return 2;
+  spdlog::set_level(spdlog::level::from_str(level));
+}
+
+// --listen and --http into o; false (having logged why) when one is not HOST:PORT.
+bool ParseAddresses(const CommandLine& cl, ServerOptions* o) {
+  if (!revisit::proto::ParseAddress(cl.listen, std::nullopt, /*allow_port_zero=*/true, &o->host, &o->port)) {
+    spdlog::error("--listen must be HOST:PORT, got '{}'", cl.listen);
+    return false;
   }
-  if (!http.empty() &&
-      !revisit::proto::ParseAddress(http, std::nullopt, /*allow_port_zero=*/true, &o.http_host, &o.http_port)) {
-    spdlog::error("--http must be HOST:PORT, got '{}'", http);
-    return 2;
+  if (!cl.http.empty() &&
+      !revisit::proto::ParseAddress(cl.http, std::nullopt, /*allow_port_zero=*/true, &o->http_host, &o->http_port)) {
+    spdlog::error("--http must be HOST:PORT, got '{}'", cl.http);
+    return false;
   }
+  return true;
+}
+
+// Runs the server until a signal stops it; 1 when it cannot start.
+int Serve(const ServerOptions& o) {
   try {
     revisit::server::Server server(o);
     server.Start();
@@ -195,4 +220,30 @@ int main(int argc, char** argv) {
     return 1;
   }
   return 0;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  ServerOptions o;
+  o.model_path = revisit::inference::DefaultModelPath();
+  CommandLine cl;
+  CLI::App app{
+      "revisitd: the Revisit place-map server. Holds maps of places (images described by a CNN into "
+      "descriptors, indexed in a FLANN k-d forest, stored in SQLite or PostgreSQL) and answers uploads and "
+      "queries over the Revisit protocol (proto/PROTOCOL.md): ranked candidates, sequences of frames, and a "
+      "calibrated confidence to accept a revisit by."};
+  app.set_version_flag("--version", REVISIT_VERSION);
+  app.set_config("--config", "", "TOML config file; its keys are these options' long names (command-line flags win)");
+  AddServiceOptions(app, o, cl);
+  AddLimitOptions(app, o, cl);
+  AddSearchOptions(app, o);
+  AddAccessOptions(app, o, cl);
+  CLI11_PARSE(app, argc, argv);
+  if (cl.full_decode) o.reduced_decode = false;
+  if (!revisit::CheckConfigKeys(app, "revisitd")) return 2;
+  o.inference.engine = revisit::inference::ParseEngine(cl.engine);
+  StartLogging(cl.log_level);
+  if (!ParseAddresses(cl, &o)) return 2;
+  return Serve(o);
 }
