@@ -23,18 +23,17 @@ struct ServerOptions {
   size_t max_frame_bytes = proto::kDefaultMaxFrameBytes;  // larger frames close the connection
   int max_inflight_per_connection = 64;                   // a connection stops being read beyond this many
   size_t max_queued_reply_bytes = 16u << 20;              // ... and while its unsent replies exceed this
-  size_t max_buffered_bytes =
-      1u << 30;                  // every connection stops reading while the server holds this many request bytes
-  int max_connections = 1024;    // more are refused (overloaded) and closed
+  size_t max_buffered_bytes = 1u << 30;  // request bytes held server-wide before every connection stops reading
+  int max_connections = 1024;            // more are refused (overloaded) and closed
   int idle_timeout_s = 300;      // a connection with nothing in flight (or a reply not taken) is closed after this
   int frame_timeout_ms = 30000;  // a frame started must be complete within this
   int max_k = 1000;              // largest k a query may ask for
-  size_t max_header_bytes = 64u << 10;    // a request's JSON header
-  int max_json_depth = 32;                // nesting of a request's JSON header
-  size_t max_meta_bytes = 4096;           // an upload's meta, as JSON
-  int64_t max_image_pixels = 16'000'000;  // width x height read from an image's header before decoding
+  size_t max_header_bytes = 64u << 10;        // a request's JSON header
+  int max_json_depth = 32;                    // nesting of a request's JSON header
+  size_t max_meta_bytes = 4096;               // an upload's meta, as JSON
+  int64_t max_image_pixels = 16'000'000;      // width x height read from an image's header before decoding
   int64_t max_kept_image_bytes = 16ll << 30;  // per map that keeps images (upload: quota_exceeded past it); 0 = none
-  int max_jpeg_scans = 64;         // scans (SOS segments) a JPEG may have; a progressive one has about 10
+  int max_jpeg_scans = 64;                    // scans (SOS segments) a JPEG may have; a progressive one has about 10
   bool reduced_decode = true;      // decode large JPEGs at 1/2, 1/4 or 1/8 scale (never below twice the input size)
   int max_sequence = 32;           // most frames one query_sequence may carry
   int sequence_shortlist = 50;     // nearest places per frame that seed a sequence's alignment
@@ -53,12 +52,13 @@ struct ServerOptions {
   // listens only on loopback addresses unless insecure_no_auth is set.
   std::string auth_file;
   bool insecure_no_auth = false;
-  int hello_timeout_ms = 10000;  // with auth_file: a connection not authenticated by then is closed
-                                 // (and until then, frames are limited to 64 KiB)
+  // With auth_file: a connection not authenticated by then is closed (and until then, its frames
+  // are limited to Connection::kPreAuthFrameBytes).
+  int hello_timeout_ms = 10000;
   // Monitoring over HTTP (http/http_endpoint.h): /metrics, /healthz, /readyz. Off when empty.
   std::string http_host;
-  uint16_t http_port = 0;          // 0 = any free port (see Server::http_port())
-  int http_max_connections = 64;   // open HTTP connections; more are closed on accept
+  uint16_t http_port = 0;         // 0 = any free port (see Server::http_port())
+  int http_max_connections = 64;  // open HTTP connections; more are closed on accept
 };
 
 }  // namespace revisit::server

@@ -105,9 +105,11 @@ int main(int argc, char** argv) {
 
   revisit::client::ClientOptions client_options;
   app.add_option("--timeout", client_options.timeout_s,
-                 "deadline of each request, seconds (at most 60): sending it and receiving its whole answer "
-                 "(uploads and queries of several files: each answer awaited). Past it the request fails with "
-                 "'timeout', is not resent, and the connection is closed")
+                 "deadline of each request, seconds (at most " +
+                     std::to_string(static_cast<int>(revisit::client::kMaxCallTimeoutS)) +
+                     "): sending it and receiving its whole answer "
+                     "(uploads and queries of several files: each answer awaited). Past it the request fails with "
+                     "'timeout', is not resent, and the connection is closed")
       ->capture_default_str()
       ->check(CLI::Range(0.001, revisit::client::kMaxCallTimeoutS));
 

@@ -77,7 +77,7 @@ class Query : public Command {
     sub_->add_option("--max-distance", max_distance_,
                      "drop candidates farther than this descriptor distance (not with --sequence)");
     sub_->add_flag("--no-rerank", no_rerank_,
-                   "order by the 128-d descriptor distance alone (default: the server re-ranks its shortlist with the "
+                   "order by the descriptor distance alone (default: the server re-ranks its shortlist with the "
                    "model's second stage where the map has it); such answers have no confidence");
     sub_->add_option("--shortlist", shortlist_,
                      "nearest places the server re-ranks (default: its --shortlist); another than the one the model's "
@@ -86,8 +86,10 @@ class Query : public Command {
     sub_->add_option("--sequence", sequence_,
                      "treat the inputs as one ordered stream: each result is for the window of the last N inputs "
                      "ending at that one (fewer for the first N-1), matched along the map's traversals (N at most the "
-                     "server's --max-sequence, default 32); images keep their second stage through the window, so "
-                     "answers have a confidence where the model is calibrated (with --descriptor they have none)")
+                     "server's --max-sequence, default " +
+                         std::to_string(kDefaultMaxSequence) +
+                         "); images keep their second stage through the window, so answers have a confidence where "
+                         "the model is calibrated (with --descriptor they have none)")
         ->check(CLI::Range(1, 1000));
     sub_->add_option("--velocity", velocity_, "with --sequence: MIN MAX places of the map per input frame")
         ->expected(2)
