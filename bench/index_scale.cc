@@ -148,8 +148,8 @@ int main(int argc, char** argv) {
     const double save_s = Seconds(t0);
     revisit::index::PlaceIndex loaded(dim, {t, 256});
     t0 = Clock::now();
-    if (const revisit::Status st = loaded.Load(blob, d.ids, d.rows.data(), places); !st.ok) {
-      std::cerr << "load failed: " << st.message << "\n";
+    if (const revisit::Status st = loaded.Load(blob, d.ids, d.rows.data(), places); !st.ok()) {
+      std::cerr << "load failed: " << st.message() << "\n";
       return 1;
     }
     const double load_s = Seconds(t0);

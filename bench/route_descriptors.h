@@ -66,10 +66,10 @@ inline void WriteRouteMap(const std::string& db_path, const std::string& model_i
                           size_t n, int rerank_dim = 0, const std::string& rerank_layer = "") {
   storage::Status st;
   auto db = storage::Database::Open(db_path, &st);
-  if (!db) throw std::runtime_error(st.message);
+  if (!db) throw std::runtime_error(st.message());
   storage::MapRow map;
   st = db->CreateMap("big", model_identity, RouteDescriptors::kDim, &map);
-  if (!st.ok) throw std::runtime_error(st.message);
+  if (!st.ok()) throw std::runtime_error(st.message());
   constexpr size_t kChunk = 50000;
   std::mt19937 rng(23);
   std::normal_distribution<float> g(0.0f, 1.0f);
@@ -92,7 +92,7 @@ inline void WriteRouteMap(const std::string& db_path, const std::string& model_i
     }
     st = db->AddPlaces(&places, &d.rows[start * RouteDescriptors::kDim], RouteDescriptors::kDim,
                        rerank_dim > 0 ? &rerank : nullptr);
-    if (!st.ok) throw std::runtime_error(st.message);
+    if (!st.ok()) throw std::runtime_error(st.message());
   }
 }
 

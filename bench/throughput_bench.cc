@@ -364,7 +364,7 @@ void BM_IndexLoad(benchmark::State& state) {
   revisit::index::PlaceIndex index(SearchData::kDim, {4, 256});
   for (auto _ : state) {
     const revisit::Status st = index.Load(blob, d.ids, d.rows.data(), n);
-    if (!st.ok) state.SkipWithError(st.message.c_str());
+    if (!st.ok()) state.SkipWithError(st.message().c_str());
   }
 }
 
@@ -530,8 +530,8 @@ void BM_RegistryQuery(benchmark::State& state) {
           rr.weight = spec.rerank->weight;
           return rr;
         }());
-    if (const revisit::Status s = r.second->LoadAll(); !s.ok) {
-      state.SkipWithError(s.message.c_str());
+    if (const revisit::Status s = r.second->LoadAll(); !s.ok()) {
+      state.SkipWithError(s.message().c_str());
       return;
     }
   }
@@ -551,8 +551,8 @@ void BM_RegistryQuery(benchmark::State& state) {
     bool reranked = false;
     const revisit::Status s =
         r.second->Query("big", std::vector<float>(row, row + SearchData::kDim), qs, &out, &second, &reranked);
-    if (!s.ok) {
-      state.SkipWithError(s.message.c_str());
+    if (!s.ok()) {
+      state.SkipWithError(s.message().c_str());
       break;
     }
     if (reranked != rerank) {

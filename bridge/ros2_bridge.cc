@@ -56,15 +56,15 @@ struct Bridge::Frame {
     std::call_once(once_, [this] {
       if (compressed) {
         Status s = recording::CheckCompressedFormat(format);
-        if (s.ok)
+        if (s.ok())
           image_.assign(data.begin(), data.end());
         else
-          problem_ = s.message;
+          problem_ = s.message();
       } else {
         raw.data = data.data();
         raw.size = data.size();
         Status s = recording::EncodeRawImage(raw, recording::ImageCodec::kJpeg, &image_);
-        if (!s.ok) problem_ = s.message, image_.clear();
+        if (!s.ok()) problem_ = s.message(), image_.clear();
       }
     });
     *problem = problem_;

@@ -22,4 +22,8 @@ const char* StatusCodeName(StatusCode code) {
   return "unknown";
 }
 
+std::string Status::ToString() const {
+  return code_ == StatusCode::kOk ? "ok" : std::string(StatusCodeName(code_)) + ": " + message_;
+}
+
 }  // namespace revisit

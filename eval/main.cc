@@ -139,11 +139,11 @@ int main(int argc, char** argv) {
       recording::Options o = bag_options;
       o.topic = topic;
       if (o.topic.empty()) throw std::runtime_error("--reference-bag and --query-bag need --topic");
-      std::unique_ptr<recording::Recording> rec;
-      if (Status st = recording::Recording::Open(*bag, false, o, &rec); !st.ok) throw std::runtime_error(st.message);
+      StatusOr<std::unique_ptr<recording::Recording>> rec = recording::Recording::Open(*bag, false, o);
+      if (!rec.ok()) throw std::runtime_error(rec.status().message());
       *folder = out + "/frames/" + name;
       recording::ExportSummary summary;
-      if (Status st = recording::ExportFrames(*rec, *folder, &summary); !st.ok) throw std::runtime_error(st.message);
+      if (Status st = recording::ExportFrames(**rec, *folder, &summary); !st.ok()) throw std::runtime_error(st.message());
       for (const auto& skipped : summary.skipped) spdlog::warn("{}: {}; left out", *bag, skipped);
       spdlog::info("{}: {} images of {} from {} into {}", name, summary.written, o.topic, *bag, *folder);
     }

@@ -80,6 +80,6 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   options.reduce_to_width = 160, options.reduce_to_height = 120;
   revisit::inference::DecodedImage decoded;
   const revisit::Status s = revisit::inference::DecodeImage(bytes, n, options, &decoded);
-  if (s.ok && (decoded.bgr.empty() || decoded.bgr.type() != CV_8UC3 || decoded.encoded_size > n)) __builtin_trap();
+  if (s.ok() && (decoded.bgr.empty() || decoded.bgr.type() != CV_8UC3 || decoded.encoded_size > n)) __builtin_trap();
   return 0;
 }

@@ -315,7 +315,7 @@ Status WalkPng(const unsigned char* d, size_t n, const DecodeLimits& limits, siz
     const size_t next = i + 12 + len;
     if (kept && PngChunkKept(type)) kept->insert(kept->end(), d + i, d + next);
     if (data_check && std::memcmp(type, "IDAT", 4) == 0) {
-      if (Status s = data_check->Feed(d + i + 8, len); !s.ok) return s;
+      if (Status s = data_check->Feed(d + i + 8, len); !s.ok()) return s;
     }
     i = next;
     if (std::memcmp(type, "IEND", 4) == 0) break;
@@ -385,10 +385,10 @@ Status Walk(const char* data, size_t size, const DecodeLimits& limits, DecodedIm
   if (h.format == "jpeg") {
     JpegLayout own;
     if (!layout) layout = &own;
-    if (Status s = WalkJpeg(d, size, limits, layout); !s.ok) return s;
+    if (Status s = WalkJpeg(d, size, limits, layout); !s.ok()) return s;
     out->encoded_size = layout->end;
   } else if (h.format == "png") {
-    if (Status s = WalkPng(d, size, limits, &out->encoded_size, png_kept); !s.ok) return s;
+    if (Status s = WalkPng(d, size, limits, &out->encoded_size, png_kept); !s.ok()) return s;
   } else if (h.format == "webp") {
     WebPBitstreamFeatures features;
     if (WebPGetFeatures(d, size, &features) != VP8_STATUS_OK) return Refuse("a WebP whose header cannot be read");
@@ -412,10 +412,10 @@ Status InspectEncodedImage(const char* data, size_t size, const DecodeLimits& li
 Status DecodeImage(const char* data, size_t size, const DecodeOptions& options, DecodedImage* out) {
   JpegLayout layout;
   std::vector<unsigned char> png_kept;
-  if (Status s = Walk(data, size, options.limits, out, &layout, &png_kept); !s.ok) return s;
+  if (Status s = Walk(data, size, options.limits, out, &layout, &png_kept); !s.ok()) return s;
   out->bgr.release();
   if (out->header.format == "jpeg") {
-    if (Status s = DecodeJpeg(reinterpret_cast<const unsigned char*>(data), size, options, layout, &out->bgr); !s.ok)
+    if (Status s = DecodeJpeg(reinterpret_cast<const unsigned char*>(data), size, options, layout, &out->bgr); !s.ok())
       return s;
   } else {
     try {
@@ -447,15 +447,15 @@ Status DecodeImageFile(const std::string& path, const DecodeOptions& options, De
   in.seekg(0);
   if (!in.read(bytes.data(), size)) return Status::Error(StatusCode::kFailed, path + ": cannot be read");
   Status s = DecodeImage(bytes.data(), bytes.size(), options, out);
-  if (!s.ok) s.message = path + ": " + s.message;
+  if (!s.ok()) s = Status::Error(s.code(), path + ": " + s.message());
   return s;
 }
 
 cv::Mat ReadImageFile(const std::string& path, std::string* why) {
   DecodedImage image;
   const Status s = DecodeImageFile(path, {}, &image);
-  if (!s.ok) {
-    if (why) *why = s.message;
+  if (!s.ok()) {
+    if (why) *why = s.message();
     return {};
   }
   return image.bgr;

@@ -48,7 +48,7 @@ Status ExportFrames(Recording& recording, const std::string& folder, ExportSumma
   for (size_t k = 0; k < recording.size(); ++k) {
     Frame f;
     Status s = recording.Read(k, &f);
-    if (!s.ok) return s;
+    if (!s.ok()) return s;
     if (!f.problem.empty()) {
       summary->skipped.push_back(f.name + ": " + f.problem);
       continue;

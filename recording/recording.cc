@@ -85,8 +85,7 @@ Status CheckTopic(const std::string& path, const std::map<std::string, std::stri
   return Status::Ok();
 }
 
-Status Recording::Open(const std::string& path, bool video, const Options& options,
-                       std::unique_ptr<Recording>* out) {
+StatusOr<std::unique_ptr<Recording>> Recording::Open(const std::string& path, bool video, const Options& options) {
   if (options.every_frames < 1)
     return Status::Error(StatusCode::kInvalidArgument, "every_frames must be at least 1");
   if (!(options.every_s >= 0) || !std::isfinite(options.every_s))
@@ -120,15 +119,14 @@ Status Recording::Open(const std::string& path, bool video, const Options& optio
     }
   }
   Status s = r->Init(options);
-  if (!s.ok) return s;
-  *out = std::move(r);
-  return Status::Ok();
+  if (!s.ok()) return s;
+  return r;
 }
 
 Status Recording::Init(const Options& options) {
   std::vector<Entry> all;
   Status s = Scan(options, &all, &poses_, &fixes_);
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   SortByStamp(&poses_);
   SortByStamp(&fixes_);
   bool any = false;
@@ -147,7 +145,7 @@ Status Recording::Read(size_t k, Frame* out) {
   if (k >= kept_.size()) return Status::Error(StatusCode::kInvalidArgument, "no kept image " + std::to_string(k));
   if (static_cast<int64_t>(k) < next_) {
     Status s = Rewind();
-    if (!s.ok) return s;
+    if (!s.ok()) return s;
   }
   next_ = static_cast<int64_t>(k) + 1;
   const Entry& e = kept_[k];
@@ -156,7 +154,7 @@ Status Recording::Read(size_t k, Frame* out) {
   out->stamp = e.stamp;
   out->name = FrameName(e.index, e.stamp);
   Status s = ReadImage(e, &out->image, &out->problem);
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   if (auto p = Bracket(poses_, e.stamp))
     out->pose = InterpolatePose(e.stamp, p->first->stamp, p->first->pose, p->second->stamp, p->second->pose);
   if (auto f = Bracket(fixes_, e.stamp)) {

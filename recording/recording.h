@@ -54,8 +54,7 @@ class Recording {
   // poses and fixes. kNotFound for a missing file or topic (naming the topics there are),
   // kInvalidArgument for a topic of another type or an unreadable storage (MCAP), kCorrupt for
   // a damaged or truncated file.
-  static Status Open(const std::string& path, bool video, const Options& options,
-                     std::unique_ptr<Recording>* out);
+  static StatusOr<std::unique_ptr<Recording>> Open(const std::string& path, bool video, const Options& options);
 
   // What Open read: the kind ("ROS 1 bag", "ROS 2 bag", "video"), the topic's message type,
   // its image count before subsampling, and how many images are kept.

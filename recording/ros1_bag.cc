@@ -128,7 +128,7 @@ class Ros1Bag : public Recording {
         sensor_msgs::CompressedImage msg;
         if (!Decode(*at_, kCompressedImage, &msg, problem)) return Status::Ok();
         Status f = CheckCompressedFormat(msg.format);
-        if (!f.ok) *problem = f.message;
+        if (!f.ok()) *problem = f.message();
         else image->assign(msg.data.begin(), msg.data.end());
         return Status::Ok();
       }
@@ -143,7 +143,7 @@ class Ros1Bag : public Recording {
       raw.data = msg.data.data();
       raw.size = msg.data.size();
       Status r = EncodeRawImage(raw, ImageCodec::kPng, image);
-      if (!r.ok) *problem = r.message;
+      if (!r.ok()) *problem = r.message();
       return Status::Ok();
     } catch (const rosbag::BagException& ex) {
       return Status::Error(StatusCode::kCorrupt, path_ + " is damaged: " + ex.what());
@@ -173,14 +173,14 @@ class Ros1Bag : public Recording {
       return CheckTopic(path_, types, name, want, what);
     };
     Status s = check(options.topic, {"sensor_msgs/CompressedImage", "sensor_msgs/Image"}, "image");
-    if (!s.ok) return s;
+    if (!s.ok()) return s;
     topic_ = options.topic;
     type_ = types[topic_];
     compressed_ = type_ == "sensor_msgs/CompressedImage";
     if (!options.pose_topic.empty() &&
-        !(s = check(options.pose_topic, {"nav_msgs/Odometry", "geometry_msgs/PoseStamped"}, "pose")).ok)
+        !(s = check(options.pose_topic, {"nav_msgs/Odometry", "geometry_msgs/PoseStamped"}, "pose")).ok())
       return s;
-    if (!options.gps_topic.empty() && !(s = check(options.gps_topic, {"sensor_msgs/NavSatFix"}, "GNSS")).ok) return s;
+    if (!options.gps_topic.empty() && !(s = check(options.gps_topic, {"sensor_msgs/NavSatFix"}, "GNSS")).ok()) return s;
 
     // Images: each message's header stamp (its receive time where that is 0). Only the header
     // is wanted, but a message is read whole.

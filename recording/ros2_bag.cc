@@ -156,27 +156,27 @@ class Ros2Bag : public Recording {
               std::vector<FixSample>* fixes) override {
     std::vector<std::string> files;
     Status s = Files(&files);
-    if (!s.ok) return s;
+    if (!s.ok()) return s;
     // The topics of every file (a split bag lists each in each file).
     std::vector<std::map<std::string, Topic>> topics(files.size());
     std::map<std::string, std::string> types;
     for (size_t f = 0; f < files.size(); ++f) {
       dbs_.push_back(std::make_unique<Db>());
       s = dbs_.back()->Open(files[f]);
-      if (s.ok) s = dbs_.back()->Topics(&topics[f]);
-      if (!s.ok) return s;
+      if (s.ok()) s = dbs_.back()->Topics(&topics[f]);
+      if (!s.ok()) return s;
       for (const auto& [name, t] : topics[f]) types[name] = t.type;
     }
     auto check = [&](const std::string& name, const std::vector<std::string>& want, const char* what) {
       return CheckTopic(path_, types, name, want, what);
     };
     s = check(options.topic, {kRos2CompressedImage, kRos2Image}, "image");
-    if (!s.ok) return s;
+    if (!s.ok()) return s;
     type_ = types[options.topic];
     compressed_ = type_ == kRos2CompressedImage;
-    if (!options.pose_topic.empty() && !(s = check(options.pose_topic, {kRos2Odometry, kRos2PoseStamped}, "pose")).ok)
+    if (!options.pose_topic.empty() && !(s = check(options.pose_topic, {kRos2Odometry, kRos2PoseStamped}, "pose")).ok())
       return s;
-    if (!options.gps_topic.empty() && !(s = check(options.gps_topic, {kRos2NavSatFix}, "GNSS")).ok) return s;
+    if (!options.gps_topic.empty() && !(s = check(options.gps_topic, {kRos2NavSatFix}, "GNSS")).ok()) return s;
     for (size_t f = 0; f < files.size(); ++f) {
       auto topic = [&](const std::string& name) -> const Topic* {
         auto it = topics[f].find(name);
@@ -200,7 +200,7 @@ class Ros2Bag : public Recording {
           all->push_back({static_cast<int64_t>(all->size()), stamp, static_cast<int64_t>(rows_.size())});
           rows_.push_back({f, id});
         });
-        if (!s.ok) return s;
+        if (!s.ok()) return s;
       }
       if (const Topic* t = options.pose_topic.empty() ? nullptr : topic(options.pose_topic)) {
         const bool odometry = t->type == kRos2Odometry;
@@ -219,7 +219,7 @@ class Ros2Bag : public Recording {
                                YawOf(q.x(), q.y(), q.z(), q.w())}});
           }
         });
-        if (!s.ok) return s;
+        if (!s.ok()) return s;
       }
       if (const Topic* t = options.gps_topic.empty() ? nullptr : topic(options.gps_topic)) {
         s = dbs_[f]->Messages(t->id, 0, [&](int64_t, int64_t, const void* data, size_t size, int64_t) {
@@ -232,7 +232,7 @@ class Ros2Bag : public Recording {
           if (std::isfinite(fix.altitude())) v.alt = fix.altitude();
           fixes->push_back({Seconds(fix.header().stamp()), v});
         });
-        if (!s.ok) return s;
+        if (!s.ok()) return s;
       }
     }
     total_ = static_cast<int64_t>(all->size());
@@ -245,7 +245,7 @@ class Ros2Bag : public Recording {
     std::string data;
     bool found = false;
     Status s = dbs_[f]->Message(id, &data, &found);
-    if (!s.ok) return s;
+    if (!s.ok()) return s;
     if (!found) return Status::Error(StatusCode::kCorrupt, path_ + ": message " + std::to_string(id) + " is gone");
     if (data.size() > kMaxMessageBytes) {
       *problem = "a message of " + std::to_string(data.size()) + " bytes, more than an image is taken";
@@ -255,8 +255,8 @@ class Ros2Bag : public Recording {
       sensor_msgs::msg::CompressedImage msg;
       if (!FromCdr(data.data(), data.size(), &msg, problem)) return Status::Ok();
       Status f = CheckCompressedFormat(msg.format());
-      if (!f.ok) {
-        *problem = f.message;
+      if (!f.ok()) {
+        *problem = f.message();
         return Status::Ok();
       }
       image->assign(msg.data().begin(), msg.data().end());
@@ -273,7 +273,7 @@ class Ros2Bag : public Recording {
     raw.data = msg.data().data();
     raw.size = msg.data().size();
     Status r = EncodeRawImage(raw, ImageCodec::kPng, image);
-    if (!r.ok) *problem = r.message;
+    if (!r.ok()) *problem = r.message();
     return Status::Ok();
   }
 

@@ -22,7 +22,7 @@ class Video : public Recording {
   Status Scan(const Options& options, std::vector<Entry>* all, std::vector<PoseSample>*,
               std::vector<FixSample>*) override {
     Status s = Rewind();
-    if (!s.ok) return s;
+    if (!s.ok()) return s;
     const int fourcc = static_cast<int>(capture_.get(cv::CAP_PROP_FOURCC));
     for (int i = 0; i < 4; ++i) {
       const char c = static_cast<char>((fourcc >> (8 * i)) & 0xff);

@@ -23,6 +23,5 @@ const char* ProtoErrorCode(StatusCode code) {
   return errc::kInternal;
 }
 
-proto::Error ToProtoError(const Status& status) { return {ProtoErrorCode(status.code), status.message}; }
 
 }  // namespace revisit::server

@@ -12,6 +12,5 @@ namespace revisit::server {
 // kWrongSize -> bad_descriptor, kCancelled -> shutting_down, kStorageError -> storage_error,
 // kUnavailable -> unavailable; kCorrupt, kFailed (and kOk, which is no error) -> internal.
 const char* ProtoErrorCode(StatusCode code);
-proto::Error ToProtoError(const Status& status);
 
 }  // namespace revisit::server

@@ -84,7 +84,7 @@ Status Map::Load(std::shared_ptr<const MapContext> context, const storage::MapRo
   std::vector<float> rows;
   std::vector<std::string> rerank;  // each place's second-stage data (with a model that has a second stage)
   Status s = ctx.db->LoadPlaces(row.id, &places, &rows, row.dim, m->serves_rerank() ? &rerank : nullptr);
-  if (!s.ok) return Status::Error(s.code, "map '" + row.name + "': " + s.message);
+  if (!s.ok()) return Status::Error(s.code(), "map '" + row.name + "': " + s.message());
   const std::string read_s = SecondsSince(started);
   std::vector<int64_t> ids;
   ids.reserve(places.size());
@@ -103,12 +103,12 @@ Status Map::Load(std::shared_ptr<const MapContext> context, const storage::MapRo
       Loaded r;
       storage::IndexBlob blob;
       Status bs = ctx.db->LoadIndexBlob(row.id, &blob);
-      if (!bs.ok)
-        r.why = bs.code == StatusCode::kNotFound ? "no saved index" : bs.message;
+      if (!bs.ok())
+        r.why = bs.code() == StatusCode::kNotFound ? "no saved index" : bs.message();
       else {
         const Status st = m->index_->Load(blob.data, ids, &rows, &r.saved_rows);
-        r.ok = st.ok;
-        r.why = st.message;
+        r.ok = st.ok();
+        r.why = st.message();
       }
       r.seconds = SecondsSince(t);
       return r;
@@ -230,15 +230,15 @@ Status Map::CheckUnhashed(const storage::PlaceRow& place, const storage::PlaceRo
                           const std::vector<float>& descriptor, storage::PlaceRow* stored, bool* duplicate) {
   std::vector<float> old;
   Status s = ctx_->db->GetDescriptor(there.id, dim(), &old);
-  if (s.code == StatusCode::kNotFound) return Status::Ok();  // deleted meanwhile: the seq is free again
-  if (!s.ok) return s;
+  if (s.code() == StatusCode::kNotFound) return Status::Ok();  // deleted meanwhile: the seq is free again
+  if (!s.ok()) return s;
   float diff = 0;
   for (size_t i = 0; i < old.size() && i < descriptor.size(); ++i)
     diff = std::max(diff, std::abs(old[i] - descriptor[i]));
   if (old.size() != descriptor.size() || diff > kSameDescriptor)
     return Status::Error(StatusCode::kSeqTaken,
                          where + " from another image (its descriptor differs); upload this one under another seq");
-  const bool hashed = ctx_->db->SetImageHash(there.id, place.image_sha256).ok;  // later retries need no inference
+  const bool hashed = ctx_->db->SetImageHash(there.id, place.image_sha256).ok();  // later retries need no inference
   {
     std::unique_lock<std::shared_mutex> ml(mu_);
     auto it = places_.find(there.id);
@@ -323,8 +323,8 @@ Status Map::Query(const std::vector<float>& descriptor, const QuerySpec& spec, s
                   const std::vector<float>* rerank, bool* reranked, std::optional<Confidence>* confidence) const {
   if (reranked) *reranked = false;
   Status s = CheckUsable();
-  if (s.ok) s = CheckDim(descriptor.size());
-  if (!s.ok) return s;
+  if (s.ok()) s = CheckDim(descriptor.size());
+  if (!s.ok()) return s;
   const RerankSettings& settings = ctx_->rerank;
   // The map's shared lock is held for the whole search: the filter reads its place table.
   std::shared_lock<std::shared_mutex> ml(mu_);
@@ -380,10 +380,10 @@ Status Map::Query(const std::vector<float>& descriptor, const QuerySpec& spec, s
 Status Map::QuerySequence(const std::vector<SequenceFrame>& frames, const SequenceSpec& spec,
                           SequenceAnswer* answer) const {
   Status s = CheckUsable();
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   for (const auto& f : frames) {
     s = CheckDim(f.descriptor.size());
-    if (!s.ok) return s;
+    if (!s.ok()) return s;
   }
   *answer = SequenceAnswer{};
   std::vector<SequenceCandidate>* out = &answer->candidates;
@@ -551,7 +551,7 @@ Status Map::ReserveImageBytes(size_t bytes) {
   for (;;) {
     if (used < 0) {
       int64_t count = 0, stored = 0;
-      if (Status s = ctx_->db->ImageStats(id_, &count, &stored); !s.ok) return s;
+      if (Status s = ctx_->db->ImageStats(id_, &count, &stored); !s.ok()) return s;
       // Another upload may have read (and reserved) first: only an unknown total is replaced.
       if (!kept_image_bytes_.compare_exchange_strong(used, stored)) continue;
       used = stored;
@@ -623,7 +623,7 @@ bool Map::SaveIndex() {
   if (db->shared()) {
     // Another replica may have saved this map as of the same change: nothing to do.
     int64_t saved_change = 0;
-    if (db->IndexBlobChange(id_, &saved_change).ok && saved_change > 0 && saved_change >= last_change_) {
+    if (db->IndexBlobChange(id_, &saved_change).ok() && saved_change > 0 && saved_change >= last_change_) {
       saved_generation_ = generation;
       saved_rows_ = rows;
       return false;
@@ -638,13 +638,13 @@ bool Map::SaveIndex() {
     return false;
   }
   Status s = db->SaveIndexBlob(id_, blob, last_change_);
-  if (!s.ok && s.code == StatusCode::kExists) {
+  if (!s.ok() && s.code() == StatusCode::kExists) {
     dirty_ = true;  // another replica is saving it now; checked again at the next save
     return false;
   }
-  if (!s.ok) {
+  if (!s.ok()) {
     dirty_ = true;
-    ctx_->log(LogLevel::kWarning, "map '" + name_ + "': cannot save index: " + s.message);
+    ctx_->log(LogLevel::kWarning, "map '" + name_ + "': cannot save index: " + s.message());
     return false;
   }
   saved_generation_ = generation;
@@ -665,7 +665,7 @@ Status Map::BeginRedescribe(int64_t* total, const std::atomic<bool>& stop) {
                          "map '" + name_ + "' is being re-described already (see map_info)");
   int64_t count = 0, bytes = 0;
   Status s = ctx_->db->ImageStats(id_, &count, &bytes);
-  if (!s.ok) {
+  if (!s.ok()) {
     redescribing_ = false;
     return s;
   }
@@ -686,8 +686,8 @@ namespace {
 // The re-describe state reaches every client that may read the map (map_info): the database's
 // own words (its file, host, user) go to the log, not there.
 std::string ForClients(const Status& s) {
-  if (s.code != StatusCode::kStorageError && s.code != StatusCode::kUnavailable) return s.message;
-  return s.code == StatusCode::kUnavailable ? "the database could not be reached (the server's log says why)"
+  if (s.code() != StatusCode::kStorageError && s.code() != StatusCode::kUnavailable) return s.message();
+  return s.code() == StatusCode::kUnavailable ? "the database could not be reached (the server's log says why)"
                                             : "the database failed (the server's log says why)";
 }
 
@@ -705,7 +705,7 @@ bool Map::RunRedescribe(const DescribeFn& describe, const std::atomic<bool>& sto
     return false;
   };
   auto fail = [&](const Status& s) {
-    if (ForClients(s) != s.message) ctx.log(LogLevel::kWarning, "map '" + name_ + "': re-describe: " + s.message);
+    if (ForClients(s) != s.message()) ctx.log(LogLevel::kWarning, "map '" + name_ + "': re-describe: " + s.message());
     return finish("failed: " + ForClients(s) + " (nothing was changed)");
   };
   const int dim = ctx.dim;
@@ -727,8 +727,8 @@ bool Map::RunRedescribe(const DescribeFn& describe, const std::atomic<bool>& sto
     ++redescribe_done_;
     return Status::Ok();
   });
-  if (!s.ok)
-    return s.code == StatusCode::kCancelled ? finish("stopped: the server is shutting down or the map was deleted")
+  if (!s.ok())
+    return s.code() == StatusCode::kCancelled ? finish("stopped: the server is shutting down or the map was deleted")
                                             : fail(s);
   // The switch, with no writer in between: places deleted meanwhile are left out.
   std::unique_lock<std::mutex> w(write_mu_);
@@ -751,7 +751,7 @@ bool Map::RunRedescribe(const DescribeFn& describe, const std::atomic<bool>& sto
   if (!complete) return finish("failed: some places have no kept image (nothing was changed)");
   std::vector<std::string>().swap(seconds);
   s = ctx.db->ReplaceDescriptors(id_, ctx.model_identity, dim, keep_ids, keep_rows, &keep_seconds);
-  if (!s.ok) return fail(s);
+  if (!s.ok()) return fail(s);
   std::unordered_map<int64_t, index::QuantizedVector> second_table;
   for (size_t i = 0; i < keep_ids.size() && ctx.rerank.serve; ++i) {
     index::QuantizedVector q;
@@ -791,11 +791,11 @@ Status Map::Info(nlohmann::json* out) const {
   int64_t image_count = 0, image_bytes = 0;
   if (keep_images_) {
     const Status s = ctx.db->ImageStats(id_, &image_count, &image_bytes);
-    if (!s.ok) return Status::Error(s.code, "map '" + name_ + "': " + s.message);
+    if (!s.ok()) return Status::Error(s.code(), "map '" + name_ + "': " + s.message());
   }
   std::vector<storage::TraversalCount> traversals;
-  if (const Status s = ctx.db->Traversals(id_, &traversals); !s.ok)
-    return Status::Error(s.code, "map '" + name_ + "': " + s.message);
+  if (const Status s = ctx.db->Traversals(id_, &traversals); !s.ok())
+    return Status::Error(s.code(), "map '" + name_ + "': " + s.message());
   nlohmann::json travs = nlohmann::json::array();
   for (const auto& t : traversals)
     travs.push_back({{"name", t.name}, {"places", t.places}, {"first_seq", t.first_seq}, {"last_seq", t.last_seq}});

@@ -39,13 +39,13 @@ Status MapRegistry::LoadAllLocked(std::set<std::string>* names) {
   // and applying a change twice changes nothing.
   int64_t change = 0;
   Status s = db_->LatestChange(&change);
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   std::vector<storage::MapRow> rows;
   s = db_->ListMaps(&rows);
-  if (!s.ok) return s;  // not "no maps": ReloadAll would unlist every map
+  if (!s.ok()) return s;  // not "no maps": ReloadAll would unlist every map
   for (const auto& row : rows) {
     s = LoadMap(row, change);
-    if (!s.ok) return s;
+    if (!s.ok()) return s;
     if (names) names->insert(row.name);
   }
   applied_change_ = change;
@@ -55,7 +55,7 @@ Status MapRegistry::LoadAllLocked(std::set<std::string>* names) {
 Status MapRegistry::LoadMap(const storage::MapRow& row, int64_t change) {
   std::shared_ptr<Map> m;
   Status s = Map::Load(ctx_, row, change, &m);
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   std::shared_ptr<Map> replaced;
   {
     std::unique_lock<std::shared_mutex> lock(mu_);
@@ -98,12 +98,12 @@ size_t MapRegistry::map_count() {
 Status MapRegistry::Info(const std::string& name, nlohmann::json* out) {
   std::shared_ptr<Map> m;
   Status s = Find(name, false, &m);
-  return s.ok ? m->Info(out) : s;
+  return s.ok() ? m->Info(out) : s;
 }
 
 bool MapRegistry::KeepsImages(const std::string& map) {
   std::shared_ptr<Map> m;
-  return Find(map, false, &m).ok && m->keeps_images();
+  return Find(map, false, &m).ok() && m->keeps_images();
 }
 
 Status MapRegistry::CheckUsable(const std::string& name) {
@@ -116,14 +116,14 @@ Status MapRegistry::Query(const std::string& map, const std::vector<float>& desc
                           std::optional<Confidence>* confidence) {
   std::shared_ptr<Map> m;
   Status s = Find(map, true, &m);
-  return s.ok ? m->Query(descriptor, spec, out, rerank, reranked, confidence) : s;
+  return s.ok() ? m->Query(descriptor, spec, out, rerank, reranked, confidence) : s;
 }
 
 Status MapRegistry::QuerySequence(const std::string& map, const std::vector<SequenceFrame>& frames,
                                   const SequenceSpec& spec, SequenceAnswer* out) {
   std::shared_ptr<Map> m;
   Status s = Find(map, true, &m);
-  return s.ok ? m->QuerySequence(frames, spec, out) : s;
+  return s.ok() ? m->QuerySequence(frames, spec, out) : s;
 }
 
 std::string MapRegistry::EncodeSecondStage(const index::QuantizedVector& q) const {
@@ -142,7 +142,7 @@ Status MapRegistry::Create(const std::string& name, bool keep_images) {
                          "invalid map name '" + name + "' (1-64 characters of A-Z a-z 0-9 _ . -)");
   storage::MapRow row;
   Status s = db_->CreateMap(name, ctx_->model_identity, ctx_->dim, &row, keep_images);
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   CatchUp().IgnoreError();  // lists it; a failure here is retried by the next CatchUp (the map is stored)
   return Status::Ok();
 }
@@ -150,8 +150,8 @@ Status MapRegistry::Create(const std::string& name, bool keep_images) {
 Status MapRegistry::Delete(const std::string& name) {
   std::shared_ptr<Map> m;
   Status s = Find(name, false, &m);
-  if (s.ok) s = db_->DeleteMap(name);
-  if (!s.ok) return s;
+  if (s.ok()) s = db_->DeleteMap(name);
+  if (!s.ok()) return s;
   CatchUp().IgnoreError();  // unlists it (a failure is retried by the next CatchUp)
   return Status::Ok();
 }
@@ -161,7 +161,7 @@ Status MapRegistry::CheckRetry(const std::string& map, const storage::PlaceRow& 
   *duplicate = false;
   std::shared_ptr<Map> m;
   Status s = Find(map, true, &m);
-  return s.ok ? m->CheckRetry(place, stored, duplicate) : s;
+  return s.ok() ? m->CheckRetry(place, stored, duplicate) : s;
 }
 
 Status MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, const std::vector<float>& descriptor,
@@ -170,15 +170,15 @@ Status MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, co
   *duplicate = false;
   std::shared_ptr<Map> m;
   Status s = Find(map, true, &m);
-  if (s.ok) s = m->CheckDim(descriptor.size());
-  if (s.ok && !proto::IsValidName(place.traversal))
+  if (s.ok()) s = m->CheckDim(descriptor.size());
+  if (s.ok() && !proto::IsValidName(place.traversal))
     s = Status::Error(StatusCode::kInvalidArgument, "invalid traversal name '" + place.traversal + "'");
-  if (s.ok) s = m->CheckListed();
-  if (s.ok) {
+  if (s.ok()) s = m->CheckListed();
+  if (s.ok()) {
     place.map_id = m->id();
     s = m->CheckRetry(place, stored, duplicate, &descriptor);
   }
-  if (!s.ok || *duplicate) return s;
+  if (!s.ok() || *duplicate) return s;
   const RerankSettings& settings = ctx_->rerank;
   std::optional<index::QuantizedVector> second;
   std::string second_bytes;
@@ -191,24 +191,24 @@ Status MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, co
   // replica) that committed first makes this one a retry, checked against it once applied.
   const std::string* kept = m->keeps_images() ? image : nullptr;
   if (kept) {
-    if (s = m->ReserveImageBytes(kept->size()); !s.ok) return s;
+    if (s = m->ReserveImageBytes(kept->size()); !s.ok()) return s;
   }
   s = db_->AddPlace(&place, descriptor.data(), m->dim(), kept, second ? &second_bytes : nullptr);
-  if (!s.ok && kept) m->ReleaseImageBytes(kept->size());
-  if (!s.ok && s.code == StatusCode::kSeqTaken) {
+  if (!s.ok() && kept) m->ReleaseImageBytes(kept->size());
+  if (!s.ok() && s.code() == StatusCode::kSeqTaken) {
     CatchUp().IgnoreError();  // the retry rule below reads what it could apply
     Status retry = m->CheckRetry(place, stored, duplicate, &descriptor);
-    if (!retry.ok || *duplicate) return retry;
+    if (!retry.ok() || *duplicate) return retry;
   }
-  if (!s.ok)
-    return s.code == StatusCode::kNotFound ? Status::Error(StatusCode::kNotFound, "map '" + map + "' was deleted") : s;
+  if (!s.ok())
+    return s.code() == StatusCode::kNotFound ? Status::Error(StatusCode::kNotFound, "map '" + map + "' was deleted") : s;
   {
     std::lock_guard<std::mutex> lock(pending_mu_);
     pending_[place.id] = NewPlace{place, descriptor, settings.serve ? std::move(second) : std::nullopt};
   }
   // Searchable before the client hears of it. The place is committed either way: should the
   // change log not be readable now, the next CatchUp (the next write, or the follower) applies it.
-  if (CatchUp().ok) {
+  if (CatchUp().ok()) {
     // Applied through its change, by this CatchUp or by another one that read it first: an
     // entry left behind (the other read it from the database) is dropped.
     std::lock_guard<std::mutex> lock(pending_mu_);
@@ -222,13 +222,13 @@ Status MapRegistry::DeletePlaces(const std::string& map, const std::string& trav
                                  int64_t* deleted) {
   std::shared_ptr<Map> m;
   Status s = Find(map, false, &m);
-  if (s.ok) s = m->CheckListed();
-  if (!s.ok) return s;
+  if (s.ok()) s = m->CheckListed();
+  if (!s.ok()) return s;
   std::vector<int64_t> ids;
   s = db_->DeletePlaces(m->id(), traversal, seq, &ids);
-  if (!s.ok)
-    return s.code == StatusCode::kNotFound
-               ? Status::Error(StatusCode::kPlaceNotFound, "map '" + map + "': " + s.message)
+  if (!s.ok())
+    return s.code() == StatusCode::kNotFound
+               ? Status::Error(StatusCode::kPlaceNotFound, "map '" + map + "': " + s.message())
                : s;
   CatchUp().IgnoreError();  // takes them out of the index (a failure is retried by the next CatchUp)
   *deleted = static_cast<int64_t>(ids.size());
@@ -264,9 +264,9 @@ void MapRegistry::StopJobs() {
 Status MapRegistry::Redescribe(const std::string& map, DescribeFn describe, int64_t* total) {
   std::shared_ptr<Map> m;
   Status s = Find(map, false, &m);
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   s = m->BeginRedescribe(total, stopping_jobs_);
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   std::lock_guard<std::mutex> lock(jobs_mu_);
   jobs_.emplace_back([this, m, describe = std::move(describe)] {
     // The change it logged (the switch made here); a failure is retried by the next CatchUp.
@@ -299,15 +299,15 @@ Status MapRegistry::CatchUp() {
   if (reload_pending_) return ReloadAll();
   for (;;) {
     Status s = db_->ChangesSince(applied_change_, kPage, &changes);
-    if (!s.ok && s.code == StatusCode::kNotFound) {
+    if (!s.ok() && s.code() == StatusCode::kNotFound) {
       // The log no longer reaches back to what this server applied (pruned): read everything again.
       ctx_->log(LogLevel::kWarning, "the change log was pruned past this server's position; reloading every map");
       return ReloadAll();
     }
-    if (!s.ok) return s;
+    if (!s.ok()) return s;
     if (changes.empty()) return Status::Ok();
     s = ApplyChanges(changes);
-    if (!s.ok) return s;
+    if (!s.ok()) return s;
     if (changes.size() < kPage) return Status::Ok();
   }
 }
@@ -321,9 +321,9 @@ Status MapRegistry::ReloadAll() {
   reload_pending_ = true;
   std::set<std::string> stored;
   Status s = LoadAllLocked(&stored);
-  if (!s.ok)
-    return Status::Error(s.code,
-                         "cannot reload the maps (those listed are kept; retried at the next catch-up): " + s.message);
+  if (!s.ok())
+    return Status::Error(s.code(),
+                         "cannot reload the maps (those listed are kept; retried at the next catch-up): " + s.message());
   reload_pending_ = false;
   std::vector<std::shared_ptr<Map>> gone;
   {
@@ -351,7 +351,7 @@ Status MapRegistry::ApplyChanges(const std::vector<storage::Change>& changes) {
       if (auto m = Listed(c.map_name, c.map_id)) {
         if (c.kind == ChangeKind::kPlaceAdded) {
           Status s = ApplyPlacesAdded(m, ids, last);
-          if (!s.ok) return s;
+          if (!s.ok()) return s;
         } else {
           m->ApplyDeleted(ids, last);
         }
@@ -365,17 +365,17 @@ Status MapRegistry::ApplyChanges(const std::vector<storage::Change>& changes) {
     } else {  // created or re-described: read it from the database as it is now
       storage::MapRow row;
       Status s = db_->GetMap(c.map_name, &row);
-      if (!s.ok && s.code != StatusCode::kNotFound) return s;
+      if (!s.ok() && s.code() != StatusCode::kNotFound) return s;
       auto m = Listed(c.map_name, c.map_id);
       // Gone again or replaced by a later map of that name: later changes say so.
-      const bool current = s.ok && row.id == c.map_id;
+      const bool current = s.ok() && row.id == c.map_id;
       const bool switched_here = c.kind == ChangeKind::kMapRedescribed && m && m->compatible() &&
                                  m->model_identity() == row.model_identity;  // this server's job did it
       if (current && (c.kind == ChangeKind::kMapCreated ? !m : !switched_here)) {
         int64_t at = 0;
-        if (!db_->LatestChange(&at).ok) at = c.id;
+        if (!db_->LatestChange(&at).ok()) at = c.id;
         s = LoadMap(row, std::max(at, c.id));
-        if (!s.ok) return s;
+        if (!s.ok()) return s;
       }
     }
     applied_change_ = c.id;
@@ -407,10 +407,10 @@ Status MapRegistry::ApplyPlacesAdded(const std::shared_ptr<Map>& m, const std::v
     std::vector<float> rows;
     std::vector<std::string> seconds;
     Status s = db_->GetPlaces(m->id(), missing, &places, &rows, dim, m->serves_rerank() ? &seconds : nullptr);
-    if (!s.ok) {
+    if (!s.ok()) {
       std::lock_guard<std::mutex> lock(pending_mu_);  // put back what was taken, for the next try
       for (auto& p : found) pending_[p.place.id] = std::move(p);
-      return Status::Error(s.code, "map '" + m->name() + "': " + s.message);
+      return Status::Error(s.code(), "map '" + m->name() + "': " + s.message());
     }
     for (size_t i = 0; i < places.size(); ++i) {
       NewPlace p{std::move(places[i]), std::vector<float>(rows.begin() + i * dim, rows.begin() + (i + 1) * dim),
@@ -435,9 +435,9 @@ void MapRegistry::Follow(int poll_ms) {
       db_->WaitForChanges(poll_ms);
       if (stop_following_) break;
       const Status s = CatchUp();
-      if (!s.ok) {
-        if (s.message != reported) ctx_->log(LogLevel::kWarning, "cannot follow the database's changes: " + s.message);
-        reported = s.message;
+      if (!s.ok()) {
+        if (s.message() != reported) ctx_->log(LogLevel::kWarning, "cannot follow the database's changes: " + s.message());
+        reported = s.message();
       } else if (!reported.empty()) {
         ctx_->log(LogLevel::kInfo, "following the database's changes again");
         reported.clear();
@@ -454,7 +454,7 @@ void MapRegistry::StopFollowing() {
 void MapRegistry::PruneChanges(double max_age_s) {
   int64_t through = 0;
   Status s = db_->PruneChanges(max_age_s, &through);
-  if (!s.ok) ctx_->log(LogLevel::kWarning, "cannot prune the change log: " + s.message);
+  if (!s.ok()) ctx_->log(LogLevel::kWarning, "cannot prune the change log: " + s.message());
 }
 
 }  // namespace revisit::server

@@ -154,14 +154,14 @@ void RequestHandler::Fail(Call& call, const std::string& code, const std::string
 
 void RequestHandler::Fail(Call& call, const Status& status) {
   // The database's own words (its host, port, user, file) stay in the server's log.
-  if (status.code == StatusCode::kUnavailable || status.code == StatusCode::kStorageError) {
-    spdlog::error("{}: {}", proto::MessageName(call.type), status.message);
-    return Fail(call, ProtoErrorCode(status.code),
-                status.code == StatusCode::kUnavailable
+  if (status.code() == StatusCode::kUnavailable || status.code() == StatusCode::kStorageError) {
+    spdlog::error("{}: {}", proto::MessageName(call.type), status.message());
+    return Fail(call, ProtoErrorCode(status.code()),
+                status.code() == StatusCode::kUnavailable
                     ? "the server's database cannot be reached; retry later (the server's log says why)"
                     : "the server's database failed; nothing was changed (the server's log says why)");
   }
-  Fail(call, ProtoErrorCode(status.code), status.message);
+  Fail(call, ProtoErrorCode(status.code()), status.message());
 }
 
 void RequestHandler::OnWorkPool(Call call, std::function<void(Call&)> task) { OnPool(work_, std::move(call), std::move(task)); }
@@ -301,7 +301,7 @@ void RequestHandler::HandleCreateMap(Call& call, const nlohmann::json& h) {
   proto::Error error;
   if (!proto::ParseCreateMap(h, &req, &error)) return Fail(call, error);
   OnWorkPool(std::move(call), [this, req](Call& call) {
-    if (const Status s = registry_->Create(req.map, req.keep_images); !s.ok) return Fail(call, s);
+    if (const Status s = registry_->Create(req.map, req.keep_images); !s.ok()) return Fail(call, s);
     spdlog::info("map '{}' created (token {})", req.map, call.who);
     Answer(call, {{"map", req.map}, {"created", true}});
   });
@@ -312,7 +312,7 @@ void RequestHandler::HandleDeleteMap(Call& call, const nlohmann::json& h) {
   proto::Error error;
   if (!proto::ParseMapRequest(h, &req, &error)) return Fail(call, error);
   OnWorkPool(std::move(call), [this, req](Call& call) {
-    if (const Status s = registry_->Delete(req.map); !s.ok) return Fail(call, s);
+    if (const Status s = registry_->Delete(req.map); !s.ok()) return Fail(call, s);
     spdlog::info("map '{}' deleted (token {})", req.map, call.who);
     Answer(call, {{"map", req.map}, {"deleted", true}});
   });
@@ -324,7 +324,7 @@ void RequestHandler::HandleMapInfo(Call& call, const nlohmann::json& h) {
   if (!proto::ParseMapRequest(h, &req, &error)) return Fail(call, error);
   OnWorkPool(std::move(call), [this, req](Call& call) {
     nlohmann::json info;
-    if (const Status s = registry_->Info(req.map, &info); !s.ok) return Fail(call, s);
+    if (const Status s = registry_->Info(req.map, &info); !s.ok()) return Fail(call, s);
     Answer(call, info);
   });
 }
@@ -341,7 +341,7 @@ void RequestHandler::HandleRedescribeMap(Call& call, const nlohmann::json& h) {
           return DescribeBlocking(image, out, rerank, why);
         },
         &total);
-    if (!s.ok) return Fail(call, s);
+    if (!s.ok()) return Fail(call, s);
     spdlog::info("map '{}': re-describe started (token {})", req.map, call.who);
     Answer(call, {{"map", req.map}, {"started", true}, {"total", total}});
   });
@@ -366,7 +366,7 @@ void RequestHandler::HandleDeletePlaces(Call& call, const nlohmann::json& h) {
   if (!proto::ParseDeletePlaces(h, &req, &error)) return Fail(call, error);
   OnWorkPool(std::move(call), [this, req](Call& call) {
     int64_t deleted = 0;
-    if (const Status s = registry_->DeletePlaces(req.map, req.traversal, req.seq, &deleted); !s.ok)
+    if (const Status s = registry_->DeletePlaces(req.map, req.traversal, req.seq, &deleted); !s.ok())
       return Fail(call, s);
     spdlog::info("map '{}': delete_places of traversal '{}'{} by token {}", req.map, req.traversal,
                  req.seq ? " seq " + std::to_string(*req.seq) : std::string(), call.who);
@@ -380,7 +380,7 @@ void RequestHandler::HandleUpload(Call& call, const nlohmann::json& h, Body body
   proto::Error error;
   if (!proto::ParseUpload(h, limits_, &req, &error)) return Fail(call, error);
   // Check: the map, then whether this is a retry of a stored place (answered without inference).
-  if (const Status s = registry_->CheckUsable(req.map); !s.ok) return Fail(call, s);
+  if (const Status s = registry_->CheckUsable(req.map); !s.ok()) return Fail(call, s);
   storage::PlaceRow place;
   place.traversal = req.traversal;
   place.seq = req.seq.value_or(-1);
@@ -395,7 +395,7 @@ void RequestHandler::HandleUpload(Call& call, const nlohmann::json& h, Body body
   };
   storage::PlaceRow stored;
   bool duplicate = false;
-  if (const Status s = registry_->CheckRetry(req.map, place, &stored, &duplicate); !s.ok) return Fail(call, s);
+  if (const Status s = registry_->CheckRetry(req.map, place, &stored, &duplicate); !s.ok()) return Fail(call, s);
   if (duplicate) return respond(call, stored, true);
   // Describe, then store (with the image itself where the map keeps images) and reply.
   // Only such a map holds on to the bytes until the place is stored.
@@ -408,15 +408,15 @@ void RequestHandler::HandleUpload(Call& call, const nlohmann::json& h, Body body
                      inference::DecodedImage extent;
                      if (Status s = inference::InspectEncodedImage(image->data(), image->size(),
                                                                    DecodeOptionsForModel().limits, &extent);
-                         !s.ok)
-                       return Fail(call, errc::kBadImage, ForClient(s).message);
+                         !s.ok())
+                       return Fail(call, errc::kBadImage, ForClient(s).message());
                      kept.assign(image->data(), extent.encoded_size);
                    }
                    storage::PlaceRow stored;
                    bool duplicate = false;
                    const Status s = registry_->AddPlace(map, place, d.front().descriptor, &stored, &duplicate,
                                                         image ? &kept : nullptr, &d.front().rerank);
-                   if (!s.ok) return Fail(call, s);
+                   if (!s.ok()) return Fail(call, s);
                    respond(call, stored, duplicate);
                  });
 }
@@ -441,13 +441,13 @@ void RequestHandler::HandleQuery(Call& call, const nlohmann::json& h, Body body)
   spec.max_distance = req.max_distance ? static_cast<float>(*req.max_distance) : -1.0f;
   spec.rerank = req.rerank;
   spec.shortlist = req.shortlist.value_or(0);
-  if (const Status s = registry_->CheckUsable(req.map); !s.ok) return Fail(call, s);
+  if (const Status s = registry_->CheckUsable(req.map); !s.ok()) return Fail(call, s);
   // Search (once described) and reply.
   auto search = [this, map = req.map, spec](inference::Description d, Call& call) {
     std::vector<Candidate> found;
     bool reranked = false;
     std::optional<Confidence> confidence;
-    if (const Status s = registry_->Query(map, d.descriptor, spec, &found, &d.rerank, &reranked, &confidence); !s.ok)
+    if (const Status s = registry_->Query(map, d.descriptor, spec, &found, &d.rerank, &reranked, &confidence); !s.ok())
       return Fail(call, s);
     nlohmann::json cands = nlohmann::json::array();
     for (const auto& c : found) {
@@ -490,7 +490,7 @@ void RequestHandler::HandleQuerySequence(Call& call, const nlohmann::json& h, Bo
   spec.min_velocity = req.min_velocity;
   spec.max_velocity = req.max_velocity;
   spec.shortlist = options_.sequence_shortlist;
-  if (const Status s = registry_->CheckUsable(req.map); !s.ok) return Fail(call, s);
+  if (const Status s = registry_->CheckUsable(req.map); !s.ok()) return Fail(call, s);
   // The frames sent as images are described; the others came as descriptors.
   std::vector<Slice> images;
   for (const auto& f : req.frames)
@@ -522,7 +522,7 @@ void RequestHandler::HandleQuerySequence(Call& call, const nlohmann::json& h, Bo
       window.push_back(std::move(w));
     }
     SequenceAnswer found;
-    if (const Status s = registry_->QuerySequence(map, window, spec, &found); !s.ok) return Fail(call, s);
+    if (const Status s = registry_->QuerySequence(map, window, spec, &found); !s.ok()) return Fail(call, s);
     nlohmann::json cands = nlohmann::json::array();
     for (const auto& c : found.candidates) {
       nlohmann::json j = PlaceJson(c.place);
@@ -583,8 +583,8 @@ void RequestHandler::DescribeImages(Call call, Body body, std::vector<Slice> sli
           inference::DecodedImage inspected;
           if (Status s = inference::InspectEncodedImage(body->data() + slices[i].offset, slices[i].size, limits,
                                                         &inspected);
-              !s.ok)
-            return Fail(call, errc::kBadImage, frame(i) + ForClient(s).message);
+              !s.ok())
+            return Fail(call, errc::kBadImage, frame(i) + ForClient(s).message());
           pixels += inspected.header.width * inspected.header.height;
           if (pixels > kMaxRequestPixelsFactor * options_.max_image_pixels)
             return Fail(call, errc::kBadImage,
@@ -593,8 +593,8 @@ void RequestHandler::DescribeImages(Call call, Body body, std::vector<Slice> sli
         }
         std::vector<std::vector<float>> inputs(slices.size());
         for (size_t i = 0; i < slices.size(); ++i) {
-          if (Status s = DecodeForModel(body->data() + slices[i].offset, slices[i].size, &inputs[i]); !s.ok)
-            return Fail(call, errc::kBadImage, frame(i) + s.message);
+          if (Status s = DecodeForModel(body->data() + slices[i].offset, slices[i].size, &inputs[i]); !s.ok())
+            return Fail(call, errc::kBadImage, frame(i) + s.message());
         }
         // Every image is submitted; the last answer (or refusal) finishes the request.
         struct Gather {
@@ -655,13 +655,13 @@ inference::DecodeOptions RequestHandler::DecodeOptionsForModel() const {
 }
 
 Status RequestHandler::ForClient(Status s) {
-  s.message = "body is " + s.message;  // the decoder's refusals name the image ("an image of ...")
+  s = Status::Error(s.code(), "body is " + s.message());  // the decoder's refusals name the image ("an image of ...")
   return s;
 }
 
 Status RequestHandler::DecodeForModel(const char* data, size_t size, std::vector<float>* input) const {
   inference::DecodedImage image;
-  if (Status s = inference::DecodeImage(data, size, DecodeOptionsForModel(), &image); !s.ok) return ForClient(s);
+  if (Status s = inference::DecodeImage(data, size, DecodeOptionsForModel(), &image); !s.ok()) return ForClient(s);
   input->assign(pool_->spec().InputFloats(), 0.0f);
   inference::Preprocess(image.bgr, pool_->spec(), input->data());
   return Status::Ok();
@@ -671,8 +671,8 @@ bool RequestHandler::DescribeBlocking(const std::string& bytes, std::vector<floa
                                       std::string* why) {
   // The same checks and decoding as an upload's, so re-described descriptors match new uploads'.
   std::vector<float> input;
-  if (Status s = DecodeForModel(bytes.data(), bytes.size(), &input); !s.ok) {
-    *why = "kept image: " + s.message;
+  if (Status s = DecodeForModel(bytes.data(), bytes.size(), &input); !s.ok()) {
+    *why = "kept image: " + s.message();
     return false;
   }
   // Background work: wait for room in the queue rather than fail.

@@ -84,7 +84,7 @@ void Server::Start() {
   }
   storage::Status st;
   db_ = storage::Database::Open(options_.db_path, &st);
-  if (!db_) throw std::runtime_error(st.message);
+  if (!db_) throw std::runtime_error(st.message());
   if (db_->migrated_duplicates() > 0)
     spdlog::warn(
         "schema 3: {} place(s) shared a seq with an earlier place of their traversal; they were moved to "
@@ -131,8 +131,8 @@ void Server::Start() {
           spdlog::info("{}", m);
       },
       rerank, options_.max_kept_image_bytes);
-  if (const Status s = registry_->LoadAll(); !s.ok)
-    throw std::runtime_error("cannot load maps from " + db_->description() + ": " + s.message);
+  if (const Status s = registry_->LoadAll(); !s.ok())
+    throw std::runtime_error("cannot load maps from " + db_->description() + ": " + s.message());
   if (db_->shared()) {
     // Other replicas write the same database: follow their changes.
     registry_->Follow(options_.follow_poll_ms);

@@ -12,10 +12,10 @@ Status CopyMap(Database* from, const MapRow& row, Database* to, const CopyOption
   std::vector<PlaceRow> places;
   std::vector<float> rows;
   Status s = from->LoadPlaces(row.id, &places, &rows, row.dim);
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   MapRow made;
   s = to->CreateMap(row.name, row.model_identity, row.dim, &made, row.keep_images);
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   const int64_t total = static_cast<int64_t>(places.size());
   const size_t batch = std::max<size_t>(1, options.batch);
   // Writes places [begin, end) with their second stage (read again here, a batch at a time) and
@@ -28,7 +28,7 @@ Status CopyMap(Database* from, const MapRow& row, Database* to, const CopyOption
     std::vector<float> unused;
     std::vector<std::string> second;
     Status st = from->GetPlaces(row.id, ids, &again, &unused, row.dim, &second);
-    if (!st.ok) return st;
+    if (!st.ok()) return st;
     if (again.size() != ids.size())
       return Status::Error(StatusCode::kFailed, "places of map '" + row.name + "' were deleted while it was copied");
     std::vector<PlaceRow> out(places.begin() + static_cast<std::ptrdiff_t>(begin),
@@ -36,11 +36,11 @@ Status CopyMap(Database* from, const MapRow& row, Database* to, const CopyOption
     for (auto& p : out) p.map_id = made.id;
     st = to->AddPlaces(&out, rows.data() + begin * static_cast<size_t>(row.dim), row.dim, &second,
                        images.empty() ? nullptr : &images);
-    if (st.ok && options.progress) options.progress(row.name, static_cast<int64_t>(end), total);
+    if (st.ok() && options.progress) options.progress(row.name, static_cast<int64_t>(end), total);
     return st;
   };
   if (!row.keep_images) {
-    for (size_t begin = 0; s.ok && begin < places.size(); begin += batch)
+    for (size_t begin = 0; s.ok() && begin < places.size(); begin += batch)
       s = write(begin, std::min(places.size(), begin + batch), {});
   } else {
     // Kept images come in place-id order, as the places do: each batch takes the images of its
@@ -62,18 +62,18 @@ Status CopyMap(Database* from, const MapRow& row, Database* to, const CopyOption
       // Batches whose places all come before this image are complete.
       while (begin < places.size() && places[std::min(places.size(), begin + batch) - 1].id < id) {
         Status st = flush(std::min(places.size(), begin + batch));
-        if (!st.ok) return st;
+        if (!st.ok()) return st;
       }
       pending[id] = image;
       return Status::Ok();
     });
-    while (s.ok && begin < places.size()) s = flush(std::min(places.size(), begin + batch));
+    while (s.ok() && begin < places.size()) s = flush(std::min(places.size(), begin + batch));
   }
-  if (!s.ok) {
+  if (!s.ok()) {
     const Status removed = to->DeleteMap(row.name);  // no half-copied map is left behind
-    return Status::Error(s.code, "map '" + row.name + "': " + s.message +
-                                     (removed.ok ? std::string(" (the partial copy was removed)")
-                                                 : " (the partial copy could not be removed: " + removed.message +
+    return Status::Error(s.code(), "map '" + row.name + "': " + s.message() +
+                                     (removed.ok() ? std::string(" (the partial copy was removed)")
+                                                 : " (the partial copy could not be removed: " + removed.message() +
                                                        "; delete it before copying again)"));
   }
   return Status::Ok();
@@ -88,7 +88,7 @@ Status CopyMaps(Database* from, Database* to, const CopyOptions& options, std::v
   std::vector<MapRow> rows;
   if (options.maps.empty()) {
     Status s = from->ListMaps(&rows);
-    if (!s.ok) return s;  // not "holds no maps"
+    if (!s.ok()) return s;  // not "holds no maps"
     if (rows.empty()) return Status::Error(StatusCode::kNotFound, from->description() + " holds no maps to copy");
   } else {
     std::vector<std::string> names = options.maps;
@@ -97,8 +97,8 @@ Status CopyMaps(Database* from, Database* to, const CopyOptions& options, std::v
     for (const auto& name : names) {
       MapRow row;
       Status s = from->GetMap(name, &row);
-      if (!s.ok)
-        return s.code == StatusCode::kNotFound
+      if (!s.ok())
+        return s.code() == StatusCode::kNotFound
                    ? Status::Error(StatusCode::kNotFound, "no map named '" + name + "' in " + from->description())
                    : s;
       rows.push_back(row);
@@ -107,14 +107,14 @@ Status CopyMaps(Database* from, Database* to, const CopyOptions& options, std::v
   for (const auto& row : rows) {
     MapRow there;
     Status s = to->GetMap(row.name, &there);
-    if (s.ok)
+    if (s.ok())
       return Status::Error(StatusCode::kExists,
                            "map '" + row.name + "' exists in " + to->description() + " already: nothing was copied");
-    if (s.code != StatusCode::kNotFound) return s;
+    if (s.code() != StatusCode::kNotFound) return s;
   }
   for (const auto& row : rows) {
     Status s = CopyMap(from, row, to, options);
-    if (!s.ok) return s;
+    if (!s.ok()) return s;
     copied->push_back(row.name);
   }
   return Status::Ok();

@@ -33,12 +33,12 @@ int main(int argc, char** argv) {
   }
   auto source = revisit::storage::Database::Open(from, &s);
   if (!source) {
-    std::fprintf(stderr, "error: cannot open %s: %s\n", revisit::storage::RedactUri(from).c_str(), s.message.c_str());
+    std::fprintf(stderr, "error: cannot open %s: %s\n", revisit::storage::RedactUri(from).c_str(), s.message().c_str());
     return 1;
   }
   auto destination = revisit::storage::Database::Open(to, &s);
   if (!destination) {
-    std::fprintf(stderr, "error: cannot open %s: %s\n", revisit::storage::RedactUri(to).c_str(), s.message.c_str());
+    std::fprintf(stderr, "error: cannot open %s: %s\n", revisit::storage::RedactUri(to).c_str(), s.message().c_str());
     return 1;
   }
   bool mid_line = false;  // a progress line not yet ended
@@ -51,8 +51,8 @@ int main(int argc, char** argv) {
   std::vector<std::string> copied;
   s = revisit::storage::CopyMaps(source.get(), destination.get(), options, &copied);
   for (const auto& name : copied) std::printf("copied map %s\n", name.c_str());
-  if (!s.ok) {
-    std::fprintf(stderr, "%serror: %s: %s\n", mid_line ? "\n" : "", revisit::StatusCodeName(s.code), s.message.c_str());
+  if (!s.ok()) {
+    std::fprintf(stderr, "%serror: %s: %s\n", mid_line ? "\n" : "", revisit::StatusCodeName(s.code()), s.message().c_str());
     return 1;
   }
   std::printf("%zu map(s) copied from %s to %s\n", copied.size(), source->description().c_str(),

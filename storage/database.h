@@ -135,8 +135,6 @@ class Database {
   // the places another one added.
   virtual Status GetPlaces(int64_t map_id, const std::vector<int64_t>& ids, std::vector<PlaceRow>* places,
                            std::vector<float>* descriptors, int dim, std::vector<std::string>* rerank = nullptr) = 0;
-  // The place of a traversal at `seq` (the first, in an older file with several); kNotFound.
-  virtual Status GetPlaceAt(int64_t map_id, const std::string& traversal, int64_t seq, PlaceRow* out) = 0;
   // Deletes the places of one traversal: all of them, or those at `seq` (an older file may hold
   // more than one place per seq), with their descriptors, in one transaction. A traversal left
   // empty is deleted too. *deleted receives their ids. Status "not_found" when nothing matched.
@@ -149,8 +147,6 @@ class Database {
   virtual Status SetImageHash(int64_t place_id, const std::string& image_sha256) = 0;
   // A map's traversals with their place counts, in creation order, into *out (empty on failure).
   virtual Status Traversals(int64_t map_id, std::vector<TraversalCount>* out) = 0;
-  // *out: the highest seq in a traversal, or -1 when it has no places (or does not exist).
-  virtual Status MaxSeq(int64_t map_id, const std::string& traversal, int64_t* out) = 0;
 
   // Saves a map's index blob, which describes the map as of change `change_id` (the last change
   // of the map its rows include). PostgreSQL: one replica at a time (an advisory lock); another

@@ -200,9 +200,9 @@ std::unique_ptr<PostgresDatabase> PostgresDatabase::Open(const std::string& uri,
   PQconninfoFree(parsed);
   std::unique_ptr<PostgresDatabase> d(new PostgresDatabase(uri));
   *status = d->Connect(&d->conn_);
-  if (!status->ok) return nullptr;
+  if (!status->ok()) return nullptr;
   *status = d->Migrate();
-  if (!status->ok) return nullptr;
+  if (!status->ok()) return nullptr;
   return d;
 }
 
@@ -257,13 +257,13 @@ Status PostgresDatabase::Run(const char* what, const std::string& sql, const std
   // server ended since its last use (a restart, a failover) is replaced without an error.
   const bool idle = conn_ && PQtransactionStatus(conn_) == PQTRANS_IDLE;
   PgResult r(Execute(conn_, sql, params));
-  if (!Succeeded(r.get()) && idle && PQstatus(conn_) != CONNECTION_OK && Connect(&conn_).ok)
+  if (!Succeeded(r.get()) && idle && PQstatus(conn_) != CONNECTION_OK && Connect(&conn_).ok())
     r = PgResult(Execute(conn_, sql, params));
   if (!Succeeded(r.get())) {
     Status s = Failure(conn_, r.get(), what);
     const std::string state = SqlState(r.get());
-    if (state == kUniqueViolation) s.code = StatusCode::kExists;
-    if (state == kForeignKeyViolation) s.code = StatusCode::kNotFound;
+    if (state == kUniqueViolation) s = Status::Error(StatusCode::kExists, s.message());
+    if (state == kForeignKeyViolation) s = Status::Error(StatusCode::kNotFound, s.message());
     return s;
   }
   if (out) *out = std::move(r);
@@ -273,19 +273,19 @@ Status PostgresDatabase::Run(const char* what, const std::string& sql, const std
 Status PostgresDatabase::RunAlone(const char* what, const std::string& sql, const std::vector<PgParam>& params,
                                   PgResult* out) {
   Status s = Connect(&conn_);
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   return Run(what, sql, params, out);
 }
 
 Status PostgresDatabase::BeginWrite() {
   Status s = RunAlone("cannot start transaction", "BEGIN", {});
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   return Run("cannot take the write lock", "SELECT pg_advisory_xact_lock($1::bigint)", {PgParam::Int(kWriteLock)});
 }
 
 Status PostgresDatabase::Commit() {
   Status s = Run("cannot notify", "NOTIFY revisit_changes", {});
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   PgResult r(Execute(conn_, "COMMIT", {}));
   // A COMMIT of a failed transaction answers ROLLBACK as its command tag.
   if (!Succeeded(r.get()) || std::strcmp(PQcmdStatus(r.get()), "COMMIT") != 0)
@@ -301,16 +301,16 @@ void PostgresDatabase::Rollback() {
 Status PostgresDatabase::Migrate() {
   std::lock_guard<std::mutex> lock(mu_);
   Status s = Run("cannot start migration", "BEGIN", {});
-  if (s.ok)
+  if (s.ok())
     s = Run("cannot lock for migration", "SELECT pg_advisory_xact_lock($1::bigint)", {PgParam::Int(kMigrateLock)});
-  if (s.ok) {
+  if (s.ok()) {
     // kSchema holds several statements: the simple query protocol (no parameters).
     PgResult r(PQexec(conn_, kSchema));
     if (!Succeeded(r.get())) s = Failure(conn_, r.get(), "cannot create the schema");
   }
   PgResult v;
-  if (s.ok) s = Run("cannot read the schema version", "SELECT value FROM meta WHERE key = 'schema_version'", {}, &v);
-  if (s.ok && v.rows() > 0) {
+  if (s.ok()) s = Run("cannot read the schema version", "SELECT value FROM meta WHERE key = 'schema_version'", {}, &v);
+  if (s.ok() && v.rows() > 0) {
     const int version = std::stoi(v.Text(0, 0));
     if (version > kSchemaVersion)
       s = Status::Error(StatusCode::kStorageError, "database schema version " + std::to_string(version) +
@@ -318,18 +318,18 @@ Status PostgresDatabase::Migrate() {
                                                        std::to_string(kSchemaVersion) + ")");
   }
   // Schema 6 is this backend's first: later steps go here, in order, as in SqliteDatabase.
-  if (s.ok)
+  if (s.ok())
     s = Run("cannot record the schema version",
             "INSERT INTO meta(key, value) VALUES ('schema_version', $1) ON CONFLICT (key) DO UPDATE SET value = "
             "EXCLUDED.value",
             {PgParam::Text(std::to_string(kSchemaVersion))});
-  if (s.ok) {
+  if (s.ok()) {
     PgResult r(Execute(conn_, "COMMIT", {}));
     if (!Succeeded(r.get())) s = Failure(conn_, r.get(), "migration commit failed");
   }
-  if (!s.ok) {
+  if (!s.ok()) {
     Rollback();
-    s.message = description() + ": " + s.message;
+    s = Status::Error(s.code(), description() + ": " + s.message());
   }
   return s;
 }
@@ -349,17 +349,17 @@ Status PostgresDatabase::CreateMap(const std::string& name, const std::string& m
   Status s = BeginWrite();
   const double now = Now();
   PgResult r;
-  if (s.ok)
+  if (s.ok())
     s = Run("cannot create map",
             "INSERT INTO maps(name, model_identity, dim, created_at, keep_images) VALUES ($1, $2, $3::int, "
             "$4::float8, $5::boolean) RETURNING id",
             {PgParam::Text(name), PgParam::Text(model_identity), PgParam::Int(dim), PgParam::Double(now),
              PgParam::Text(keep_images ? "true" : "false")},
             &r);
-  if (!s.ok && s.code == StatusCode::kExists) s.message = "map '" + name + "' already exists";
-  if (s.ok) s = LogChangeLocked(ChangeKind::kMapCreated, r.Int(0, 0), name);
-  if (s.ok) s = Commit();
-  if (!s.ok) {
+  if (!s.ok() && s.code() == StatusCode::kExists) s = Status::Error(s.code(), "map '" + name + "' already exists");
+  if (s.ok()) s = LogChangeLocked(ChangeKind::kMapCreated, r.Int(0, 0), name);
+  if (s.ok()) s = Commit();
+  if (!s.ok()) {
     Rollback();
     return s;
   }
@@ -379,7 +379,7 @@ Status PostgresDatabase::ListMaps(std::vector<MapRow>* out) {
   out->clear();
   PgResult r;
   Status s = RunAlone("cannot list maps", std::string(kMapColumns) + " ORDER BY name", {}, &r);
-  if (!s.ok) return s;  // not an empty list: a replica would unlist every map
+  if (!s.ok()) return s;  // not an empty list: a replica would unlist every map
   for (int i = 0; i < r.rows(); ++i) out->push_back(MapAt(r, i));
   return Status::Ok();
 }
@@ -389,7 +389,7 @@ Status PostgresDatabase::GetMap(const std::string& name, MapRow* out) {
   PgResult r;
   const std::string what = "cannot read map '" + name + "'";
   Status s = RunAlone(what.c_str(), std::string(kMapColumns) + " WHERE name = $1", {PgParam::Text(name)}, &r);
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   if (r.rows() == 0) return Status::Error(StatusCode::kNotFound, "no map named '" + name + "'");
   *out = MapAt(r, 0);
   return Status::Ok();
@@ -399,11 +399,11 @@ Status PostgresDatabase::DeleteMap(const std::string& name) {
   std::lock_guard<std::mutex> lock(mu_);
   Status s = BeginWrite();
   PgResult r;
-  if (s.ok) s = Run("cannot delete map", "DELETE FROM maps WHERE name = $1 RETURNING id", {PgParam::Text(name)}, &r);
-  if (s.ok && r.rows() == 0) s = Status::Error(StatusCode::kNotFound, "no map named '" + name + "'");
-  if (s.ok) s = LogChangeLocked(ChangeKind::kMapDeleted, r.Int(0, 0), name);
-  if (s.ok) s = Commit();
-  if (!s.ok) Rollback();
+  if (s.ok()) s = Run("cannot delete map", "DELETE FROM maps WHERE name = $1 RETURNING id", {PgParam::Text(name)}, &r);
+  if (s.ok() && r.rows() == 0) s = Status::Error(StatusCode::kNotFound, "no map named '" + name + "'");
+  if (s.ok()) s = LogChangeLocked(ChangeKind::kMapDeleted, r.Int(0, 0), name);
+  if (s.ok()) s = Commit();
+  if (!s.ok()) Rollback();
   return s;
 }
 
@@ -411,21 +411,21 @@ Status PostgresDatabase::InsertPlaceLocked(PlaceRow* place, const float* descrip
                                            const std::string* rerank) {
   PgResult m;
   Status s = Run("cannot find map", "SELECT name FROM maps WHERE id = $1::bigint", {PgParam::Int(place->map_id)}, &m);
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   if (m.rows() == 0) return Status::Error(StatusCode::kNotFound, "the map was deleted");
   PgResult t;
   s = Run("cannot create traversal",
           "INSERT INTO traversals(map_id, name) VALUES ($1::bigint, $2) ON CONFLICT (map_id, name) DO UPDATE SET "
           "name = EXCLUDED.name RETURNING id",
           {PgParam::Int(place->map_id), PgParam::Text(place->traversal)}, &t);
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   const int64_t traversal_id = t.Int(0, 0);
   if (place->seq < 0) {
     PgResult q;
     s = Run("cannot find the next seq",
             "SELECT COALESCE(MAX(seq) + 1, 0)::bigint FROM places WHERE traversal_id = $1::bigint",
             {PgParam::Int(traversal_id)}, &q);
-    if (!s.ok) return s;
+    if (!s.ok()) return s;
     place->seq = q.Int(0, 0);
   }
   PgResult id;
@@ -437,20 +437,20 @@ Status PostgresDatabase::InsertPlaceLocked(PlaceRow* place, const float* descrip
        place->timestamp ? PgParam::Double(*place->timestamp) : PgParam::Null(), PgParam::Text(place->meta_json),
        place->image_sha256.empty() ? PgParam::Null() : PgParam::Text(place->image_sha256)},
       &id);
-  if (!s.ok && s.code == StatusCode::kExists)
+  if (!s.ok() && s.code() == StatusCode::kExists)
     return Status::Error(StatusCode::kSeqTaken,
                          "traversal '" + place->traversal + "' already has seq " + std::to_string(place->seq));
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   place->id = id.Int(0, 0);
   s = Run("cannot insert descriptor", "INSERT INTO descriptors(place_id, data) VALUES ($1::bigint, $2::bytea)",
           {PgParam::Int(place->id), PgParam::Bytes(descriptor, sizeof(float) * size_t(dim))});
-  if (s.ok && image)
+  if (s.ok() && image)
     s = Run("cannot insert image", "INSERT INTO images(place_id, data) VALUES ($1::bigint, $2::bytea)",
             {PgParam::Int(place->id), PgParam::Bytes(image->data(), image->size())});
-  if (s.ok && rerank)
+  if (s.ok() && rerank)
     s = Run("cannot insert rerank data", "INSERT INTO rerank_data(place_id, data) VALUES ($1::bigint, $2::bytea)",
             {PgParam::Int(place->id), PgParam::Bytes(rerank->data(), rerank->size())});
-  if (s.ok) s = LogChangeLocked(ChangeKind::kPlaceAdded, place->map_id, m.Text(0, 0), place->id);
+  if (s.ok()) s = LogChangeLocked(ChangeKind::kPlaceAdded, place->map_id, m.Text(0, 0), place->id);
   return s;
 }
 
@@ -458,9 +458,9 @@ Status PostgresDatabase::AddPlace(PlaceRow* place, const float* descriptor, int 
                                   const std::string* rerank) {
   std::lock_guard<std::mutex> lock(mu_);
   Status s = BeginWrite();
-  if (s.ok) s = InsertPlaceLocked(place, descriptor, dim, image, rerank);
-  if (s.ok) s = Commit();
-  if (!s.ok) Rollback();
+  if (s.ok()) s = InsertPlaceLocked(place, descriptor, dim, image, rerank);
+  if (s.ok()) s = Commit();
+  if (!s.ok()) Rollback();
   return s;
 }
 
@@ -468,13 +468,13 @@ Status PostgresDatabase::AddPlaces(std::vector<PlaceRow>* places, const float* d
                                    const std::vector<std::string>* rerank, const std::vector<std::string>* images) {
   std::lock_guard<std::mutex> lock(mu_);
   Status s = BeginWrite();
-  for (size_t i = 0; s.ok && i < places->size(); ++i) {
+  for (size_t i = 0; s.ok() && i < places->size(); ++i) {
     const std::string* second = rerank && i < rerank->size() && !(*rerank)[i].empty() ? &(*rerank)[i] : nullptr;
     s = InsertPlaceLocked(&(*places)[i], descriptors + i * static_cast<size_t>(dim), dim,
                           images && i < images->size() && !(*images)[i].empty() ? &(*images)[i] : nullptr, second);
   }
-  if (s.ok) s = Commit();
-  if (!s.ok) Rollback();
+  if (s.ok()) s = Commit();
+  if (!s.ok()) Rollback();
   return s;
 }
 
@@ -486,7 +486,7 @@ Status PostgresDatabase::ImageStats(int64_t map_id, int64_t* count, int64_t* byt
       "SELECT COUNT(*)::bigint, COALESCE(SUM(LENGTH(i.data)), 0)::bigint FROM images i JOIN places p ON p.id = "
       "i.place_id WHERE p.map_id = $1::bigint",
       {PgParam::Int(map_id)}, &r);
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   *count = r.Int(0, 0);
   *bytes = r.Int(0, 1);
   return Status::Ok();
@@ -505,13 +505,13 @@ Status PostgresDatabase::ForEachImage(int64_t map_id, const std::function<Status
           "SELECT i.place_id, i.data FROM images i JOIN places p ON p.id = i.place_id WHERE p.map_id = $1::bigint "
           "AND i.place_id > $2::bigint ORDER BY i.place_id LIMIT 1",
           {PgParam::Int(map_id), PgParam::Int(after)}, &r);
-      if (!s.ok) return s;
+      if (!s.ok()) return s;
       if (r.rows() == 0) return Status::Ok();
       id = r.Int(0, 0);
       data = r.Text(0, 1);
     }
     Status st = fn(id, data);
-    if (!st.ok) return st;
+    if (!st.ok()) return st;
     after = id;
   }
 }
@@ -522,36 +522,36 @@ Status PostgresDatabase::ReplaceDescriptors(int64_t map_id, const std::string& m
   std::lock_guard<std::mutex> lock(mu_);
   Status s = BeginWrite();
   PgResult others;
-  if (s.ok)
+  if (s.ok())
     s = Run("cannot count places",
             "SELECT COUNT(*)::bigint FROM places WHERE map_id = $1::bigint AND NOT (id = ANY($2::bigint[]))",
             {PgParam::Int(map_id), PgParam::Text(IdArray(ids))}, &others);
   // A replica on the old model may have added places since the job listed them.
-  if (s.ok && others.Int(0, 0) > 0)
+  if (s.ok() && others.Int(0, 0) > 0)
     s = Status::Error(StatusCode::kFailed, std::to_string(others.Int(0, 0)) +
                                                " places were added meanwhile (by a replica on the map's old model)");
-  if (s.ok)
+  if (s.ok())
     s = Run("cannot drop the rerank data",
             "DELETE FROM rerank_data WHERE place_id IN (SELECT id FROM places WHERE map_id = $1::bigint)",
             {PgParam::Int(map_id)});
-  for (size_t i = 0; s.ok && i < ids.size(); ++i) {
+  for (size_t i = 0; s.ok() && i < ids.size(); ++i) {
     s = Run("cannot replace a descriptor", "UPDATE descriptors SET data = $1::bytea WHERE place_id = $2::bigint",
             {PgParam::Bytes(rows.data() + i * size_t(dim), sizeof(float) * size_t(dim)), PgParam::Int(ids[i])});
-    if (s.ok && rerank && i < rerank->size() && !(*rerank)[i].empty())
+    if (s.ok() && rerank && i < rerank->size() && !(*rerank)[i].empty())
       s = Run("cannot store rerank data", "INSERT INTO rerank_data(place_id, data) VALUES ($1::bigint, $2::bytea)",
               {PgParam::Int(ids[i]), PgParam::Bytes((*rerank)[i].data(), (*rerank)[i].size())});
   }
   PgResult m;
-  if (s.ok)
+  if (s.ok())
     s = Run("cannot record the map's model",
             "UPDATE maps SET model_identity = $1, dim = $2::int WHERE id = $3::bigint RETURNING name",
             {PgParam::Text(model_identity), PgParam::Int(dim), PgParam::Int(map_id)}, &m);
-  if (s.ok && m.rows() == 0) s = Status::Error(StatusCode::kNotFound, "the map was deleted");
-  if (s.ok)
+  if (s.ok() && m.rows() == 0) s = Status::Error(StatusCode::kNotFound, "the map was deleted");
+  if (s.ok())
     s = Run("cannot drop the saved index", "DELETE FROM index_blobs WHERE map_id = $1::bigint", {PgParam::Int(map_id)});
-  if (s.ok) s = LogChangeLocked(ChangeKind::kMapRedescribed, map_id, m.Text(0, 0));
-  if (s.ok) s = Commit();
-  if (!s.ok) Rollback();
+  if (s.ok()) s = LogChangeLocked(ChangeKind::kMapRedescribed, map_id, m.Text(0, 0));
+  if (s.ok()) s = Commit();
+  if (!s.ok()) Rollback();
   return s;
 }
 
@@ -569,10 +569,10 @@ Status PostgresDatabase::ReadPlacesLocked(const std::string& sql, const std::vec
     PgResult r(PQgetResult(conn_));
     if (!r.get()) break;
     if (!Succeeded(r.get())) {
-      if (s.ok) s = Failure(conn_, r.get(), "cannot read places");
+      if (s.ok()) s = Failure(conn_, r.get(), "cannot read places");
       continue;
     }
-    for (int i = 0; s.ok && i < r.rows(); ++i) {
+    for (int i = 0; s.ok() && i < r.rows(); ++i) {
       PlaceRow p;
       p.id = r.Int(i, 0);
       p.map_id = map_id;
@@ -609,17 +609,17 @@ Status PostgresDatabase::LoadPlaces(int64_t map_id, std::vector<PlaceRow>* place
   // One snapshot for the count and the rows.
   Status s = RunAlone("cannot start transaction", "BEGIN ISOLATION LEVEL REPEATABLE READ READ ONLY", {});
   PgResult count;
-  if (s.ok)
+  if (s.ok())
     s = Run("cannot count places", "SELECT COUNT(*)::bigint FROM places WHERE map_id = $1::bigint",
             {PgParam::Int(map_id)}, &count);
-  if (s.ok) {
+  if (s.ok()) {
     places->reserve(static_cast<size_t>(count.Int(0, 0)));
     descriptors->reserve(static_cast<size_t>(count.Int(0, 0)) * static_cast<size_t>(dim));
     s = ReadPlacesLocked(PlaceQuery(rerank != nullptr, "p.map_id = $1::bigint"), {PgParam::Int(map_id)}, map_id, places,
                          descriptors, dim, rerank);
   }
-  if (s.ok) s = Run("cannot end transaction", "COMMIT", {});
-  if (!s.ok) Rollback();
+  if (s.ok()) s = Run("cannot end transaction", "COMMIT", {});
+  if (!s.ok()) Rollback();
   return s;
 }
 
@@ -631,34 +631,10 @@ Status PostgresDatabase::GetPlaces(int64_t map_id, const std::vector<int64_t>& i
   if (rerank) rerank->clear();
   PgResult ping;  // ReadPlacesLocked's streamed query is not resent: reconnect first if needed
   Status s = RunAlone("cannot read places", "SELECT 1", {}, &ping);
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   return ReadPlacesLocked(PlaceQuery(rerank != nullptr, "p.map_id = $1::bigint AND p.id = ANY($2::bigint[])"),
                           {PgParam::Int(map_id), PgParam::Text(IdArray(ids))}, map_id, places, descriptors, dim,
                           rerank);
-}
-
-Status PostgresDatabase::GetPlaceAt(int64_t map_id, const std::string& traversal, int64_t seq, PlaceRow* out) {
-  std::lock_guard<std::mutex> lock(mu_);
-  PgResult r;
-  Status s = RunAlone(
-      "cannot read place",
-      "SELECT p.id, p.name, p.timestamp, p.meta, p.image_sha256 FROM places p JOIN traversals t ON t.id = "
-      "p.traversal_id WHERE t.map_id = $1::bigint AND t.name = $2 AND p.seq = $3::bigint ORDER BY p.id LIMIT 1",
-      {PgParam::Int(map_id), PgParam::Text(traversal), PgParam::Int(seq)}, &r);
-  if (!s.ok) return s;
-  if (r.rows() == 0)
-    return Status::Error(StatusCode::kNotFound,
-                         "traversal '" + traversal + "' has no place at seq " + std::to_string(seq));
-  *out = PlaceRow{};
-  out->id = r.Int(0, 0);
-  out->map_id = map_id;
-  out->traversal = traversal;
-  out->seq = seq;
-  out->name = r.Text(0, 1);
-  if (!r.IsNull(0, 2)) out->timestamp = r.Double(0, 2);
-  out->meta_json = r.Text(0, 3);
-  if (!r.IsNull(0, 4)) out->image_sha256 = r.Text(0, 4);
-  return Status::Ok();
 }
 
 Status PostgresDatabase::DeletePlaces(int64_t map_id, const std::string& traversal, std::optional<int64_t> seq,
@@ -667,34 +643,34 @@ Status PostgresDatabase::DeletePlaces(int64_t map_id, const std::string& travers
   deleted->clear();
   Status s = BeginWrite();
   PgResult t;
-  if (s.ok)
+  if (s.ok())
     s = Run("cannot find traversal",
             "SELECT t.id, m.name FROM traversals t JOIN maps m ON m.id = t.map_id WHERE t.map_id = $1::bigint AND "
             "t.name = $2",
             {PgParam::Int(map_id), PgParam::Text(traversal)}, &t);
-  if (s.ok && t.rows() == 0) s = Status::Error(StatusCode::kNotFound, "no traversal named '" + traversal + "'");
+  if (s.ok() && t.rows() == 0) s = Status::Error(StatusCode::kNotFound, "no traversal named '" + traversal + "'");
   PgResult d;
-  if (s.ok)
+  if (s.ok())
     s = seq ? Run("cannot delete places",
                   "DELETE FROM places WHERE traversal_id = $1::bigint AND seq = $2::bigint RETURNING id",
                   {PgParam::Int(t.Int(0, 0)), PgParam::Int(*seq)}, &d)
             : Run("cannot delete places", "DELETE FROM places WHERE traversal_id = $1::bigint RETURNING id",
                   {PgParam::Int(t.Int(0, 0))}, &d);
-  if (s.ok && d.rows() == 0 && seq)
+  if (s.ok() && d.rows() == 0 && seq)
     s = Status::Error(StatusCode::kNotFound,
                       "traversal '" + traversal + "' has no place at seq " + std::to_string(*seq));
   std::vector<int64_t> ids;
-  for (int i = 0; s.ok && i < d.rows(); ++i) ids.push_back(d.Int(i, 0));
+  for (int i = 0; s.ok() && i < d.rows(); ++i) ids.push_back(d.Int(i, 0));
   std::sort(ids.begin(), ids.end());
-  for (size_t i = 0; s.ok && i < ids.size(); ++i)
+  for (size_t i = 0; s.ok() && i < ids.size(); ++i)
     s = LogChangeLocked(ChangeKind::kPlaceDeleted, map_id, t.Text(0, 1), ids[i]);
-  if (s.ok)
+  if (s.ok())
     s = Run("cannot delete traversal",
             "DELETE FROM traversals WHERE id = $1::bigint AND NOT EXISTS (SELECT 1 FROM places WHERE traversal_id = "
             "$1::bigint)",
             {PgParam::Int(t.Int(0, 0))});
-  if (s.ok) s = Commit();
-  if (!s.ok) {
+  if (s.ok()) s = Commit();
+  if (!s.ok()) {
     Rollback();
     return s;
   }
@@ -708,7 +684,7 @@ Status PostgresDatabase::GetDescriptor(int64_t place_id, int dim, std::vector<fl
   const std::string what = "cannot read the descriptor of place " + std::to_string(place_id);
   Status s =
       RunAlone(what.c_str(), "SELECT data FROM descriptors WHERE place_id = $1::bigint", {PgParam::Int(place_id)}, &r);
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   if (r.rows() == 0)
     return Status::Error(StatusCode::kNotFound, "no place " + std::to_string(place_id) + " (deleted, or never stored)");
   size_t bytes = 0;
@@ -739,21 +715,9 @@ Status PostgresDatabase::Traversals(int64_t map_id, std::vector<TraversalCount>*
                "SELECT t.name, COUNT(p.id)::bigint, MIN(p.seq)::bigint, MAX(p.seq)::bigint FROM traversals t LEFT JOIN "
                "places p ON p.traversal_id = t.id WHERE t.map_id = $1::bigint GROUP BY t.id ORDER BY t.id",
                {PgParam::Int(map_id)}, &r);
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   for (int i = 0; i < r.rows(); ++i)
     out->push_back({r.Text(i, 0), r.Int(i, 1), r.IsNull(i, 2) ? -1 : r.Int(i, 2), r.IsNull(i, 3) ? -1 : r.Int(i, 3)});
-  return Status::Ok();
-}
-
-Status PostgresDatabase::MaxSeq(int64_t map_id, const std::string& traversal, int64_t* out) {
-  std::lock_guard<std::mutex> lock(mu_);
-  PgResult r;
-  Status s = RunAlone("cannot read seq",
-                      "SELECT MAX(p.seq)::bigint FROM places p JOIN traversals t ON t.id = p.traversal_id WHERE "
-                      "t.map_id = $1::bigint AND t.name = $2",
-                      {PgParam::Int(map_id), PgParam::Text(traversal)}, &r);
-  if (!s.ok) return s;
-  *out = r.rows() == 0 || r.IsNull(0, 0) ? -1 : r.Int(0, 0);
   return Status::Ok();
 }
 
@@ -761,19 +725,19 @@ Status PostgresDatabase::SaveIndexBlob(int64_t map_id, const std::string& blob, 
   std::lock_guard<std::mutex> lock(mu_);
   Status s = RunAlone("cannot start transaction", "BEGIN", {});
   PgResult got;
-  if (s.ok)
+  if (s.ok())
     s = Run("cannot take the save lock", "SELECT pg_try_advisory_xact_lock($1::int, $2::int)::int::bigint",
             {PgParam::Int(kSaveLockClass), PgParam::Int(map_id & 0x7fffffff)}, &got);
-  if (s.ok && got.Int(0, 0) == 0) s = Status::Error(StatusCode::kExists, "another replica is saving this map's index");
-  if (s.ok)
+  if (s.ok() && got.Int(0, 0) == 0) s = Status::Error(StatusCode::kExists, "another replica is saving this map's index");
+  if (s.ok())
     s = Run("cannot save index",
             "INSERT INTO index_blobs(map_id, data, saved_at, change_id) VALUES ($1::bigint, $2::bytea, $3::float8, "
             "$4::bigint) ON CONFLICT (map_id) DO UPDATE SET data = EXCLUDED.data, saved_at = EXCLUDED.saved_at, "
             "change_id = EXCLUDED.change_id",
             {PgParam::Int(map_id), PgParam::Bytes(blob.data(), blob.size()), PgParam::Double(Now()),
              PgParam::Int(change_id)});
-  if (s.ok) s = Run("commit failed", "COMMIT", {});
-  if (!s.ok) Rollback();
+  if (s.ok()) s = Run("commit failed", "COMMIT", {});
+  if (!s.ok()) Rollback();
   return s;
 }
 
@@ -782,7 +746,7 @@ Status PostgresDatabase::LoadIndexBlob(int64_t map_id, IndexBlob* out) {
   PgResult r;
   Status s = RunAlone("cannot read index", "SELECT data FROM index_blobs WHERE map_id = $1::bigint",
                       {PgParam::Int(map_id)}, &r);
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   if (r.rows() == 0) return Status::Error(StatusCode::kNotFound, "no saved index");
   out->data = r.Text(0, 0);
   return Status::Ok();
@@ -793,7 +757,7 @@ Status PostgresDatabase::IndexBlobChange(int64_t map_id, int64_t* change_id) {
   PgResult r;
   Status s = RunAlone("cannot read index", "SELECT change_id FROM index_blobs WHERE map_id = $1::bigint",
                       {PgParam::Int(map_id)}, &r);
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   *change_id = r.rows() > 0 ? r.Int(0, 0) : 0;
   return Status::Ok();
 }
@@ -805,7 +769,7 @@ Status PostgresDatabase::LatestChange(int64_t* id) {
   // it is visible; a change still in progress gets a higher id and is read later. (The id
   // sequence's last value would count it already, and skip it.) Pruning keeps the newest row.
   Status s = RunAlone("cannot read the change log", "SELECT COALESCE(MAX(id), 0)::bigint FROM changes", {}, &r);
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   *id = r.Int(0, 0);
   return Status::Ok();
 }
@@ -820,9 +784,9 @@ Status PostgresDatabase::ChangesSince(int64_t after, size_t limit, std::vector<C
                       {PgParam::Int(after), PgParam::Int(static_cast<int64_t>(limit))}, &r);
   // Checked after the read: a prune that committed before it (and took changes this reader
   // has not seen) is seen here.
-  if (s.ok)
+  if (s.ok())
     s = Run("cannot read the change log", "SELECT value FROM meta WHERE key = 'changes_pruned_through'", {}, &pruned);
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   if (pruned.rows() > 0 && after < std::stoll(pruned.Text(0, 0)))
     return Status::Error(StatusCode::kNotFound, "the change log was pruned past change " + std::to_string(after));
   for (int i = 0; i < r.rows(); ++i) {
@@ -841,25 +805,25 @@ Status PostgresDatabase::PruneChanges(double max_age_s, int64_t* pruned_through)
   std::lock_guard<std::mutex> lock(mu_);
   Status s = BeginWrite();
   PgResult before, hi;
-  if (s.ok)
+  if (s.ok())
     s = Run("cannot read the change log", "SELECT value FROM meta WHERE key = 'changes_pruned_through'", {}, &before);
-  if (s.ok)
+  if (s.ok())
     s = Run("cannot read the change log",
             "SELECT MAX(id)::bigint FROM changes WHERE at < $1::float8 AND id < (SELECT MAX(id) FROM changes)",
             {PgParam::Double(Now() - max_age_s)}, &hi);
   int64_t through = 0;
-  if (s.ok) {
+  if (s.ok()) {
     if (before.rows() > 0) through = std::stoll(before.Text(0, 0));
     if (hi.rows() > 0 && !hi.IsNull(0, 0)) through = std::max(through, hi.Int(0, 0));
     s = Run("cannot prune the change log", "DELETE FROM changes WHERE id <= $1::bigint", {PgParam::Int(through)});
   }
-  if (s.ok)
+  if (s.ok())
     s = Run("cannot record the pruned changes",
             "INSERT INTO meta(key, value) VALUES ('changes_pruned_through', $1) ON CONFLICT (key) DO UPDATE SET value "
             "= EXCLUDED.value",
             {PgParam::Text(std::to_string(through))});
-  if (s.ok) s = Commit();
-  if (!s.ok) {
+  if (s.ok()) s = Commit();
+  if (!s.ok()) {
     Rollback();
     return s;
   }
@@ -871,7 +835,7 @@ bool PostgresDatabase::WaitForChanges(int timeout_ms) {
   std::lock_guard<std::mutex> lock(listen_mu_);
   if (!listen_ || PQstatus(listen_) != CONNECTION_OK) listening_ = false;
   if (!listening_) {
-    if (Connect(&listen_).ok) {
+    if (Connect(&listen_).ok()) {
       PgResult r(PQexec(listen_, "LISTEN revisit_changes"));
       listening_ = PQresultStatus(r.get()) == PGRES_COMMAND_OK;
     }

@@ -165,13 +165,13 @@ std::unique_ptr<SqliteDatabase> SqliteDatabase::Open(const std::string& path, St
   std::unique_ptr<SqliteDatabase> d(new SqliteDatabase(db, path));
   for (const char* pragma : {"PRAGMA journal_mode=WAL", "PRAGMA synchronous=FULL", "PRAGMA foreign_keys=ON"}) {
     Status s = d->Exec(pragma);
-    if (!s.ok) {
-      *status = Status::Error(StatusCode::kStorageError, "database " + path + " is unusable: " + s.message);
+    if (!s.ok()) {
+      *status = Status::Error(StatusCode::kStorageError, "database " + path + " is unusable: " + s.message());
       return nullptr;
     }
   }
   *status = d->Migrate();
-  if (!status->ok) return nullptr;
+  if (!status->ok()) return nullptr;
   return d;
 }
 
@@ -193,7 +193,7 @@ Status SqliteDatabase::Migrate() {
   if (!tx.ok())
     return Status::Error(StatusCode::kStorageError, std::string("cannot start migration: ") + sqlite3_errmsg(db_));
   Status s = Exec(kSchema);
-  if (!s.ok) return s;
+  if (!s.ok()) return s;
   int version = 0;  // no row: a new file
   {
     // A version that cannot be read is an error, not 0: migrating a newer file from 0 would stamp
@@ -213,10 +213,10 @@ Status SqliteDatabase::Migrate() {
     // traversal and seq is recognised); places stored before have none.
     bool has_hash = false;
     s = HasColumnLocked("places", "image_sha256", &has_hash);
-    if (!s.ok) return s;
+    if (!s.ok()) return s;
     if (!has_hash) {
       Status add = Exec("ALTER TABLE places ADD COLUMN image_sha256 TEXT");
-      if (!add.ok) return add;
+      if (!add.ok()) return add;
     }
     // 2 -> 3: one place per (traversal, seq), enforced by a unique index. Two servers on one
     // file (possible before the server locked it) could store two places under one seq: the
@@ -237,15 +237,15 @@ Status SqliteDatabase::Migrate() {
       migrated_duplicates_ = static_cast<int64_t>(moved.size());
     }
     Status unique = Exec("CREATE UNIQUE INDEX IF NOT EXISTS places_one_per_seq ON places(traversal_id, seq)");
-    if (!unique.ok) return unique;
+    if (!unique.ok()) return unique;
     // 3 -> 4: a map may keep its uploaded images (table images, made above) to be re-described
     // by another model.
     bool has_keep = false;
     s = HasColumnLocked("maps", "keep_images", &has_keep);
-    if (!s.ok) return s;
+    if (!s.ok()) return s;
     if (!has_keep) {
       Status add = Exec("ALTER TABLE maps ADD COLUMN keep_images INTEGER NOT NULL DEFAULT 0");
-      if (!add.ok) return add;
+      if (!add.ok()) return add;
     }
     // 4 -> 5: places may carry second-stage (re-ranking) data, table rerank_data (made above);
     // places stored before have none, and their maps answer single-stage.
@@ -253,10 +253,10 @@ Status SqliteDatabase::Migrate() {
     // the change an index blob describes.
     bool has_change = false;
     s = HasColumnLocked("index_blobs", "change_id", &has_change);
-    if (!s.ok) return s;
+    if (!s.ok()) return s;
     if (!has_change) {
       Status add = Exec("ALTER TABLE index_blobs ADD COLUMN change_id INTEGER NOT NULL DEFAULT 0");
-      if (!add.ok) return add;
+      if (!add.ok()) return add;
     }
     Stmt up(db_, "INSERT OR REPLACE INTO meta(key, value) VALUES ('schema_version', ?)");
     up.Bind(1, std::to_string(kSchemaVersion));
@@ -281,7 +281,7 @@ Status SqliteDatabase::CreateMap(const std::string& name, const std::string& mod
   if (rc != SQLITE_DONE) return s.Error("cannot create map");
   const int64_t id = sqlite3_last_insert_rowid(db_);
   Status st = LogChangeLocked(ChangeKind::kMapCreated, id, name);
-  if (!st.ok) return st;
+  if (!st.ok()) return st;
   if (!tx.Commit())
     return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
   if (out) *out = MapRow{id, name, model_identity, dim, now, keep_images};
@@ -331,7 +331,7 @@ Status SqliteDatabase::DeleteMap(const std::string& name) {
   s.Bind(1, id);
   if (s.Step() != SQLITE_DONE) return s.Error("cannot delete map");
   Status st = LogChangeLocked(ChangeKind::kMapDeleted, id, name);
-  if (!st.ok) return st;
+  if (!st.ok()) return st;
   if (!tx.Commit())
     return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
   return Status::Ok();
@@ -344,7 +344,7 @@ Status SqliteDatabase::AddPlace(PlaceRow* place, const float* descriptor, int di
   if (!tx.ok())
     return Status::Error(StatusCode::kStorageError, std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
   Status st = InsertPlaceLocked(place, descriptor, dim, image, rerank);
-  if (!st.ok) return st;
+  if (!st.ok()) return st;
   if (!tx.Commit())
     return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
   return Status::Ok();
@@ -361,7 +361,7 @@ Status SqliteDatabase::AddPlaces(std::vector<PlaceRow>* places, const float* des
     Status st =
         InsertPlaceLocked(&(*places)[i], descriptors + i * static_cast<size_t>(dim), dim,
                           images && i < images->size() && !(*images)[i].empty() ? &(*images)[i] : nullptr, second);
-    if (!st.ok) return st;  // the transaction rolls back
+    if (!st.ok()) return st;  // the transaction rolls back
   }
   if (!tx.Commit())
     return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
@@ -372,7 +372,7 @@ Status SqliteDatabase::InsertPlaceLocked(PlaceRow* place, const float* descripto
                                          const std::string* rerank) {
   std::string map_name;
   Status found = MapNameLocked(place->map_id, &map_name);
-  if (!found.ok) return found;
+  if (!found.ok()) return found;
   int64_t traversal_id = 0;
   {
     Stmt ins(db_, "INSERT OR IGNORE INTO traversals(map_id, name) VALUES (?, ?)");
@@ -494,31 +494,8 @@ Status SqliteDatabase::GetPlaces(int64_t map_id, const std::vector<int64_t>& ids
   for (int64_t id : sorted) {
     Status st = ReadPlacesLocked(
         sql.c_str(), map_id, [&](Stmt& s) { s.Bind(1, map_id).Bind(2, id); }, places, descriptors, dim, rerank);
-    if (!st.ok) return st;
+    if (!st.ok()) return st;
   }
-  return Status::Ok();
-}
-
-Status SqliteDatabase::GetPlaceAt(int64_t map_id, const std::string& traversal, int64_t seq, PlaceRow* out) {
-  std::lock_guard<std::mutex> lock(mu_);
-  Stmt s(db_,
-         "SELECT p.id, p.name, p.timestamp, p.meta, p.image_sha256 FROM places p JOIN traversals t ON t.id = "
-         "p.traversal_id WHERE t.map_id = ? AND t.name = ? AND p.seq = ? ORDER BY p.id LIMIT 1");
-  s.Bind(1, map_id).Bind(2, traversal).Bind(3, seq);
-  const int rc = s.Step();
-  if (rc == SQLITE_DONE)
-    return Status::Error(StatusCode::kNotFound,
-                         "traversal '" + traversal + "' has no place at seq " + std::to_string(seq));
-  if (rc != SQLITE_ROW) return s.Error("cannot read place");
-  *out = PlaceRow{};
-  out->id = s.Int(0);
-  out->map_id = map_id;
-  out->traversal = traversal;
-  out->seq = seq;
-  out->name = s.Text(1);
-  if (!s.IsNull(2)) out->timestamp = s.Double(2);
-  out->meta_json = s.Text(3);
-  if (!s.IsNull(4)) out->image_sha256 = s.Text(4);
   return Status::Ok();
 }
 
@@ -556,13 +533,13 @@ Status SqliteDatabase::DeletePlaces(int64_t map_id, const std::string& traversal
   {
     std::string map_name;
     Status found = MapNameLocked(map_id, &map_name);
-    if (!found.ok) {
+    if (!found.ok()) {
       deleted->clear();
       return found;
     }
     for (int64_t id : *deleted) {
       Status st = LogChangeLocked(ChangeKind::kPlaceDeleted, map_id, map_name, id);
-      if (!st.ok) {
+      if (!st.ok()) {
         deleted->clear();
         return st;
       }
@@ -629,17 +606,6 @@ Status SqliteDatabase::Traversals(int64_t map_id, std::vector<TraversalCount>* o
   return Status::Ok();
 }
 
-Status SqliteDatabase::MaxSeq(int64_t map_id, const std::string& traversal, int64_t* out) {
-  std::lock_guard<std::mutex> lock(mu_);
-  Stmt s(
-      db_,
-      "SELECT MAX(p.seq) FROM places p JOIN traversals t ON t.id = p.traversal_id WHERE t.map_id = ? AND t.name = ?");
-  s.Bind(1, map_id).Bind(2, traversal);
-  if (s.Step() != SQLITE_ROW) return s.Error("cannot read seq");  // an aggregate always gives a row
-  *out = s.IsNull(0) ? -1 : s.Int(0);
-  return Status::Ok();
-}
-
 Status SqliteDatabase::SaveIndexBlob(int64_t map_id, const std::string& blob, int64_t change_id) {
   std::lock_guard<std::mutex> lock(mu_);
   Stmt s(db_, "INSERT OR REPLACE INTO index_blobs(map_id, data, saved_at, change_id) VALUES (?, ?, ?, ?)");
@@ -695,7 +661,7 @@ Status SqliteDatabase::ForEachImage(int64_t map_id, const std::function<Status(i
       data = s.Blob(1);
     }
     Status st = fn(id, data);
-    if (!st.ok) return st;
+    if (!st.ok()) return st;
     after = id;
   }
 }
@@ -735,8 +701,8 @@ Status SqliteDatabase::ReplaceDescriptors(int64_t map_id, const std::string& mod
   {
     std::string map_name;
     Status st = MapNameLocked(map_id, &map_name);
-    if (st.ok) st = LogChangeLocked(ChangeKind::kMapRedescribed, map_id, map_name);
-    if (!st.ok) return st;
+    if (st.ok()) st = LogChangeLocked(ChangeKind::kMapRedescribed, map_id, map_name);
+    if (!st.ok()) return st;
   }
   if (!tx.Commit())
     return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));

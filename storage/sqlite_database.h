@@ -42,13 +42,11 @@ class SqliteDatabase : public Database {
                     std::vector<std::string>* rerank = nullptr) override;
   Status GetPlaces(int64_t map_id, const std::vector<int64_t>& ids, std::vector<PlaceRow>* places,
                    std::vector<float>* descriptors, int dim, std::vector<std::string>* rerank = nullptr) override;
-  Status GetPlaceAt(int64_t map_id, const std::string& traversal, int64_t seq, PlaceRow* out) override;
   Status DeletePlaces(int64_t map_id, const std::string& traversal, std::optional<int64_t> seq,
                       std::vector<int64_t>* deleted) override;
   Status GetDescriptor(int64_t place_id, int dim, std::vector<float>* out) override;
   Status SetImageHash(int64_t place_id, const std::string& image_sha256) override;
   Status Traversals(int64_t map_id, std::vector<TraversalCount>* out) override;
-  Status MaxSeq(int64_t map_id, const std::string& traversal, int64_t* out) override;
   Status SaveIndexBlob(int64_t map_id, const std::string& blob, int64_t change_id = 0) override;
   Status LoadIndexBlob(int64_t map_id, IndexBlob* out) override;
   Status IndexBlobChange(int64_t map_id, int64_t* change_id) override;

@@ -1,11 +1,13 @@
 // The small shared helpers: CSV lines, image folders, hashing.
 #include <fstream>
+#include <memory>
 
 #include <gtest/gtest.h>
 
 #include "common/csv.h"
 #include "common/image_files.h"
 #include "common/sha256.h"
+#include "common/status.h"
 #include "tests/test_util.h"
 
 namespace revisit {
@@ -42,3 +44,32 @@ TEST(Sha256, known_digest) {
 
 }  // namespace
 }  // namespace revisit
+
+TEST(Status, ok_is_derived_from_the_code_and_to_string_names_both) {
+  const revisit::Status ok;
+  EXPECT_TRUE(ok.ok());
+  EXPECT_EQ(ok.code(), revisit::StatusCode::kOk);
+  EXPECT_EQ(ok.ToString(), "ok");
+  const revisit::Status e = revisit::Status::Error(revisit::StatusCode::kCorrupt, "blob checksum");
+  EXPECT_FALSE(e.ok());
+  EXPECT_EQ(e.code(), revisit::StatusCode::kCorrupt);
+  EXPECT_EQ(e.message(), "blob checksum");
+  EXPECT_EQ(e.ToString(), "corrupt: blob checksum");
+}
+
+TEST(StatusOr, holds_a_value_or_the_error_and_never_both) {
+  revisit::StatusOr<std::unique_ptr<int>> v = std::make_unique<int>(7);
+  ASSERT_TRUE(v.ok());
+  EXPECT_TRUE(v.status().ok());
+  EXPECT_EQ(**v, 7);
+  std::unique_ptr<int> taken = std::move(v).value();  // move-only values move out
+  EXPECT_EQ(*taken, 7);
+  revisit::StatusOr<int> e = revisit::Status::Error(revisit::StatusCode::kNotFound, "no map");
+  EXPECT_FALSE(e.ok());
+  EXPECT_EQ(e.status().code(), revisit::StatusCode::kNotFound);
+  EXPECT_THROW(e.value(), std::logic_error);
+  // An OK Status without a value is a caller's bug: it reads as a failure, not as a value.
+  revisit::StatusOr<int> bug = revisit::Status::Ok();
+  EXPECT_FALSE(bug.ok());
+  EXPECT_EQ(bug.status().code(), revisit::StatusCode::kFailed);
+}

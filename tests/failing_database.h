@@ -31,7 +31,7 @@ class FailingDatabase : public storage::Database {
   static std::unique_ptr<FailingDatabase> OnSqliteFile(const std::filesystem::path& path) {
     Status s;
     auto db = storage::Database::Open(path.string(), &s);
-    EXPECT_TRUE(db) << s.message;
+    EXPECT_TRUE(db) << s.message();
     return db ? std::make_unique<FailingDatabase>(std::move(db)) : nullptr;
   }
 
@@ -121,10 +121,6 @@ class FailingDatabase : public storage::Database {
     }
     return inner_->GetPlaces(map_id, ids, places, descriptors, dim, rerank);
   }
-  Status GetPlaceAt(int64_t map_id, const std::string& traversal, int64_t seq, storage::PlaceRow* out) override {
-    if (auto f = Failure("GetPlaceAt")) return *f;
-    return inner_->GetPlaceAt(map_id, traversal, seq, out);
-  }
   Status DeletePlaces(int64_t map_id, const std::string& traversal, std::optional<int64_t> seq,
                       std::vector<int64_t>* deleted) override {
     if (auto f = Failure("DeletePlaces")) {
@@ -147,10 +143,6 @@ class FailingDatabase : public storage::Database {
       return *f;
     }
     return inner_->Traversals(map_id, out);
-  }
-  Status MaxSeq(int64_t map_id, const std::string& traversal, int64_t* out) override {
-    if (auto f = Failure("MaxSeq")) return *f;
-    return inner_->MaxSeq(map_id, traversal, out);
   }
   Status SaveIndexBlob(int64_t map_id, const std::string& blob, int64_t change_id = 0) override {
     if (auto f = Failure("SaveIndexBlob")) return *f;

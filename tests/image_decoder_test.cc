@@ -43,16 +43,16 @@ bool SamePixels(const cv::Mat& a, const cv::Mat& b) {
 DecodedImage MustDecode(const std::string& bytes, const DecodeOptions& options = {}) {
   DecodedImage out;
   const revisit::Status s = DecodeImage(bytes.data(), bytes.size(), options, &out);
-  EXPECT_TRUE(s.ok) << s.message;
+  EXPECT_TRUE(s.ok()) << s.message();
   return out;
 }
 
 std::string Refusal(const std::string& bytes, const DecodeOptions& options = {}) {
   DecodedImage out;
   const revisit::Status s = DecodeImage(bytes.data(), bytes.size(), options, &out);
-  EXPECT_FALSE(s.ok) << "decoded";
-  EXPECT_EQ(s.code, StatusCode::kInvalidArgument);
-  return s.message;
+  EXPECT_FALSE(s.ok()) << "decoded";
+  EXPECT_EQ(s.code(), StatusCode::kInvalidArgument);
+  return s.message();
 }
 
 // The segments of a JPEG up to EOI: (marker, start offset, end offset) with scans' entropy data
@@ -242,7 +242,7 @@ TEST(ImageDecoder, the_encoded_size_leaves_out_what_follows_the_image) {
                                    Encode(".pgm", grey), Encode(".webp", img)}) {
     DecodedImage d;
     const std::string padded = bytes + junk;
-    ASSERT_TRUE(InspectEncodedImage(padded.data(), padded.size(), {}, &d).ok) << bytes.substr(0, 2);
+    ASSERT_TRUE(InspectEncodedImage(padded.data(), padded.size(), {}, &d).ok()) << bytes.substr(0, 2);
     EXPECT_EQ(d.encoded_size, bytes.size()) << d.header.format;
     EXPECT_TRUE(SamePixels(MustDecode(padded).bgr, Reference(bytes))) << d.header.format;
   }
@@ -288,7 +288,7 @@ TEST(ImageDecoder, a_stuffed_zero_between_segments_hides_nothing_from_the_walk) 
   const std::string tricked = jpeg.substr(0, 2) + std::string("\xFF\x00\x7F\xFF", 4) + jpeg.substr(2);
   const std::string padded = tricked + std::string(40000, 'J') + "\xFF\xD9";
   DecodedImage d;
-  ASSERT_TRUE(InspectEncodedImage(padded.data(), padded.size(), {}, &d).ok);
+  ASSERT_TRUE(InspectEncodedImage(padded.data(), padded.size(), {}, &d).ok());
   EXPECT_EQ(d.encoded_size, tricked.size());
   EXPECT_TRUE(SamePixels(MustDecode(padded).bgr, Reference(jpeg)));
 }

@@ -144,7 +144,7 @@ TEST(PlaceIndex, removed_rows_are_gone_and_the_rest_still_found) {
   // a saved blob of it loads against the kept (ids, rows).
   PlaceIndex reloaded(dim, {4, 256});
   const revisit::Status loaded = reloaded.Load(index.Serialize(), kept_ids, kept_rows.data(), kept_ids.size());
-  EXPECT_TRUE(loaded.ok) << loaded.message;
+  EXPECT_TRUE(loaded.ok()) << loaded.message();
   index.Remove([](int64_t) { return true; });
   EXPECT_EQ(index.size(), 0u);
   EXPECT_TRUE(index.Search(&rows[0], 3).empty());
@@ -190,7 +190,7 @@ TEST(PlaceIndex, saved_blob_loads_and_gives_identical_answers) {
   PlaceIndex b(dim, {4, 64});
   {
     const revisit::Status st = b.Load(blob, ids, rows.data(), n);
-    ASSERT_TRUE(st.ok) << st.message;
+    ASSERT_TRUE(st.ok()) << st.message();
   }
   auto q = RandomRows(10, dim, 8);
   for (int i = 0; i < 10; ++i) {
@@ -201,9 +201,9 @@ TEST(PlaceIndex, saved_blob_loads_and_gives_identical_answers) {
 }
 
 void ExpectRefused(const revisit::Status& st, const std::string& why) {
-  EXPECT_FALSE(st.ok);
-  EXPECT_EQ(st.code, revisit::StatusCode::kCorrupt);
-  EXPECT_NE(st.message.find(why), std::string::npos) << st.message;
+  EXPECT_FALSE(st.ok());
+  EXPECT_EQ(st.code(), revisit::StatusCode::kCorrupt);
+  EXPECT_NE(st.message().find(why), std::string::npos) << st.message();
 }
 
 TEST(PlaceIndex, blob_saved_before_later_places_loads_with_them_added) {
@@ -219,7 +219,7 @@ TEST(PlaceIndex, blob_saved_before_later_places_loads_with_them_added) {
   PlaceIndex b(dim, {4, -1});
   {
     const revisit::Status st = b.Load(blob, ids, rows.data(), n);
-    ASSERT_TRUE(st.ok) << st.message;
+    ASSERT_TRUE(st.ok()) << st.message();
   }
   EXPECT_EQ(b.size(), static_cast<size_t>(n));
   for (int i : {0, 199, 200, 250, 299}) EXPECT_EQ(b.Search(&rows[i * dim], 1).at(0).id, ids[i]) << i;
@@ -227,7 +227,7 @@ TEST(PlaceIndex, blob_saved_before_later_places_loads_with_them_added) {
   PlaceIndex c(dim, {4, 64});
   {
     const revisit::Status st = c.Load(blob, ids, rows.data(), n);
-    ASSERT_TRUE(st.ok) << st.message;
+    ASSERT_TRUE(st.ok()) << st.message();
   }
   int found = 0;
   for (int i = 200; i < 300; ++i) found += c.Search(&rows[i * dim], 1).at(0).id == ids[i];
@@ -244,7 +244,7 @@ TEST(PlaceIndex, blob_of_a_forest_the_map_has_outgrown_twice_is_stale) {
   const std::string blob = a.Serialize();  // 45 rows, forest built over 30
   PlaceIndex b(dim, {2, -1});
   // Up to twice the forest's 30 rows the blob loads with the rest added...
-  EXPECT_TRUE(b.Load(blob, std::vector<int64_t>(ids.begin(), ids.begin() + 60), rows.data(), 60).ok);
+  EXPECT_TRUE(b.Load(blob, std::vector<int64_t>(ids.begin(), ids.begin() + 60), rows.data(), 60).ok());
   // ...beyond that the forest would have been rebuilt: the blob is refused, whatever it holds.
   ExpectRefused(b.Load(blob, std::vector<int64_t>(ids.begin(), ids.begin() + 61), rows.data(), 61), "doubled");
   // A version-1 blob (no build size: its row count stands for it) still loads.
@@ -252,7 +252,7 @@ TEST(PlaceIndex, blob_of_a_forest_the_map_has_outgrown_twice_is_stale) {
   v1[4] = 1, v1[5] = v1[6] = v1[7] = 0;
   v1.erase(20, 8);
   const revisit::Status st = b.Load(v1, std::vector<int64_t>(ids.begin(), ids.begin() + 90), rows.data(), 90);
-  EXPECT_TRUE(st.ok) << st.message;
+  EXPECT_TRUE(st.ok()) << st.message();
   EXPECT_EQ(b.Search(&rows[80 * dim], 1).at(0).id, ids[80]);
 }
 
@@ -305,7 +305,7 @@ TEST(PlaceIndex, stale_or_corrupt_blob_is_refused) {
   EXPECT_EQ(b.size(), 0u);
   {
     const revisit::Status st = b.Load(blob, ids, rows.data(), n);
-    EXPECT_TRUE(st.ok) << st.message;
+    EXPECT_TRUE(st.ok()) << st.message();
   }
 }
 

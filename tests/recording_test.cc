@@ -43,11 +43,19 @@ cv::Mat Decode(const std::string& bytes) {
                       cv::IMREAD_COLOR);
 }
 
+// Recording::Open, its recording kept in `*r` where there is one: most tests look at the Status.
+Status OpenInto(const std::string& path, bool video, const Options& o, std::unique_ptr<Recording>* r) {
+  StatusOr<std::unique_ptr<Recording>> opened = Recording::Open(path, video, o);
+  if (!opened.ok()) return opened.status();
+  *r = std::move(opened).value();
+  return Status::Ok();
+}
+
 std::vector<Frame> ReadAll(Recording& r) {
   std::vector<Frame> out(r.size());
   for (size_t k = 0; k < r.size(); ++k) {
     Status s = r.Read(k, &out[k]);
-    EXPECT_TRUE(s.ok) << s.message;
+    EXPECT_TRUE(s.ok()) << s.message();
   }
   return out;
 }
@@ -81,8 +89,8 @@ TEST_P(BagTest, reads_every_image_in_order_with_its_stamp_and_position) {
   o.pose_topic = "/odom";
   o.gps_topic = "/fix";
   std::unique_ptr<Recording> r;
-  Status s = Recording::Open(Write(frames), false, o, &r);
-  ASSERT_TRUE(s.ok) << s.message;
+  Status s = OpenInto(Write(frames), false, o, &r);
+  ASSERT_TRUE(s.ok()) << s.message();
   EXPECT_EQ(r->Kind(), GetParam().ros2 ? "ROS 2 bag" : "ROS 1 bag");
   ASSERT_EQ(r->TotalImages(), 8);
   ASSERT_EQ(r->size(), 8u);
@@ -117,7 +125,7 @@ TEST_P(BagTest, reads_every_image_in_order_with_its_stamp_and_position) {
   }
   // A second read (a rerun) gives the same bytes: an upload retried is recognised.
   Frame again;
-  ASSERT_TRUE(r->Read(3, &again).ok);
+  ASSERT_TRUE(r->Read(3, &again).ok());
   EXPECT_EQ(again.image, read[3].image);
 }
 
@@ -128,7 +136,7 @@ TEST_P(BagTest, keeps_every_n_th_image_or_one_per_interval) {
   o.topic = "/camera/image";
   o.every_frames = 3;
   std::unique_ptr<Recording> r;
-  ASSERT_TRUE(Recording::Open(path, false, o, &r).ok);
+  ASSERT_TRUE(OpenInto(path, false, o, &r).ok());
   ASSERT_EQ(r->size(), 3u);  // 0, 3, 6
   auto read = ReadAll(*r);
   EXPECT_EQ(read[1].index, 3);
@@ -137,7 +145,7 @@ TEST_P(BagTest, keeps_every_n_th_image_or_one_per_interval) {
 
   o.every_frames = 1;
   o.every_s = 0.25;  // stamps 0, 0.1, ... 0.7: kept 0, 0.3, 0.6
-  ASSERT_TRUE(Recording::Open(path, false, o, &r).ok);
+  ASSERT_TRUE(OpenInto(path, false, o, &r).ok());
   ASSERT_EQ(r->size(), 3u);
   read = ReadAll(*r);
   EXPECT_EQ(read[1].index, 3);
@@ -149,19 +157,19 @@ TEST_P(BagTest, names_the_topics_there_are_and_refuses_wrong_types) {
   Options o;
   o.topic = "/camera/imag";
   std::unique_ptr<Recording> r;
-  Status s = Recording::Open(path, false, o, &r);
-  EXPECT_EQ(s.code, StatusCode::kNotFound);
-  EXPECT_NE(s.message.find("/camera/image ("), std::string::npos) << s.message;
-  EXPECT_NE(s.message.find("/odom"), std::string::npos) << s.message;
+  Status s = OpenInto(path, false, o, &r);
+  EXPECT_EQ(s.code(), StatusCode::kNotFound);
+  EXPECT_NE(s.message().find("/camera/image ("), std::string::npos) << s.message();
+  EXPECT_NE(s.message().find("/odom"), std::string::npos) << s.message();
   o.topic = "/odom";  // not an image topic
-  s = Recording::Open(path, false, o, &r);
-  EXPECT_EQ(s.code, StatusCode::kInvalidArgument);
-  EXPECT_NE(s.message.find("Odometry"), std::string::npos) << s.message;
+  s = OpenInto(path, false, o, &r);
+  EXPECT_EQ(s.code(), StatusCode::kInvalidArgument);
+  EXPECT_NE(s.message().find("Odometry"), std::string::npos) << s.message();
   o.topic = "/camera/image";
   o.pose_topic = "/fix";  // a NavSatFix is no pose
-  s = Recording::Open(path, false, o, &r);
-  EXPECT_EQ(s.code, StatusCode::kInvalidArgument);
-  EXPECT_NE(s.message.find("NavSatFix"), std::string::npos) << s.message;
+  s = OpenInto(path, false, o, &r);
+  EXPECT_EQ(s.code(), StatusCode::kInvalidArgument);
+  EXPECT_NE(s.message().find("NavSatFix"), std::string::npos) << s.message();
 }
 
 INSTANTIATE_TEST_SUITE_P(Bags, BagTest,
@@ -178,8 +186,8 @@ TEST(Recording, a_ros2_bag_is_read_from_its_db3_file_too) {
   Options o;
   o.topic = "/cam";
   std::unique_ptr<Recording> r;
-  Status s = Recording::Open((dir / "run" / "run_0.db3").string(), false, o, &r);
-  ASSERT_TRUE(s.ok) << s.message;
+  Status s = OpenInto((dir / "run" / "run_0.db3").string(), false, o, &r);
+  ASSERT_TRUE(s.ok()) << s.message();
   EXPECT_EQ(r->size(), 4u);
 }
 
@@ -191,14 +199,14 @@ TEST(Recording, a_ros1_bag_cut_short_gives_a_clear_error) {
   Options o;
   o.topic = "/cam";
   std::unique_ptr<Recording> r;
-  Status s = Recording::Open(path, false, o, &r);
-  EXPECT_EQ(s.code, StatusCode::kCorrupt);
-  EXPECT_FALSE(s.message.empty());
+  Status s = OpenInto(path, false, o, &r);
+  EXPECT_EQ(s.code(), StatusCode::kCorrupt);
+  EXPECT_FALSE(s.message().empty());
   // Not a bag at all.
   std::ofstream(dir / "junk.bag") << "this is not a bag";
-  s = Recording::Open((dir / "junk.bag").string(), false, o, &r);
-  EXPECT_EQ(s.code, StatusCode::kInvalidArgument);
-  EXPECT_NE(s.message.find("neither"), std::string::npos) << s.message;
+  s = OpenInto((dir / "junk.bag").string(), false, o, &r);
+  EXPECT_EQ(s.code(), StatusCode::kInvalidArgument);
+  EXPECT_NE(s.message().find("neither"), std::string::npos) << s.message();
 }
 
 TEST(Recording, a_truncated_ros2_bag_gives_a_clear_error) {
@@ -209,9 +217,9 @@ TEST(Recording, a_truncated_ros2_bag_gives_a_clear_error) {
   Options o;
   o.topic = "/cam";
   std::unique_ptr<Recording> r;
-  Status s = Recording::Open((dir / "run").string(), false, o, &r);
-  EXPECT_FALSE(s.ok);
-  EXPECT_EQ(s.code, StatusCode::kCorrupt) << s.message;
+  Status s = OpenInto((dir / "run").string(), false, o, &r);
+  EXPECT_FALSE(s.ok());
+  EXPECT_EQ(s.code(), StatusCode::kCorrupt) << s.message();
 }
 
 TEST(Recording, damaged_messages_are_named_and_the_others_read) {
@@ -234,8 +242,8 @@ TEST(Recording, damaged_messages_are_named_and_the_others_read) {
   Options o;
   o.topic = "/cam";
   std::unique_ptr<Recording> r;
-  Status s = Recording::Open(folder.string(), false, o, &r);
-  ASSERT_TRUE(s.ok) << s.message;
+  Status s = OpenInto(folder.string(), false, o, &r);
+  ASSERT_TRUE(s.ok()) << s.message();
   const auto read = ReadAll(*r);
   ASSERT_EQ(read.size(), 4u);
   EXPECT_TRUE(read[0].problem.empty());
@@ -274,10 +282,10 @@ TEST(Recording, a_damaged_ros1_length_is_caught_before_it_is_allocated) {
   Options o;
   o.topic = "/cam";
   std::unique_ptr<Recording> r;
-  Status s = Recording::Open(path, false, o, &r);
-  ASSERT_TRUE(s.ok) << s.message;
+  Status s = OpenInto(path, false, o, &r);
+  ASSERT_TRUE(s.ok()) << s.message();
   Frame f;
-  ASSERT_TRUE(r->Read(0, &f).ok);
+  ASSERT_TRUE(r->Read(0, &f).ok());
   EXPECT_NE(f.problem.find("damaged"), std::string::npos) << f.problem;
 }
 
@@ -290,20 +298,20 @@ TEST(Recording, mcap_storage_is_refused_with_the_conversion) {
   Options o;
   o.topic = "/cam";
   std::unique_ptr<Recording> r;
-  Status s = Recording::Open(dir.string(), false, o, &r);
-  EXPECT_EQ(s.code, StatusCode::kInvalidArgument);
-  EXPECT_NE(s.message.find("ros2 bag convert"), std::string::npos) << s.message;
+  Status s = OpenInto(dir.string(), false, o, &r);
+  EXPECT_EQ(s.code(), StatusCode::kInvalidArgument);
+  EXPECT_NE(s.message().find("ros2 bag convert"), std::string::npos) << s.message();
   // A compressed sqlite3 bag (rosbag2's zstd modes) is refused too, not read as damaged messages.
   const fs::path zstd = dir.parent_path() / "zstd";
   testing::WriteRos2Bag(zstd.string(), "/cam", Drive(2), Carriage::kJpeg);
   std::ofstream(zstd / "metadata.yaml", std::ios::app) << "  compression_format: zstd\n  compression_mode: message\n";
-  s = Recording::Open(zstd.string(), false, o, &r);
-  EXPECT_EQ(s.code, StatusCode::kInvalidArgument);
-  EXPECT_NE(s.message.find("compressed (zstd)"), std::string::npos) << s.message;
+  s = OpenInto(zstd.string(), false, o, &r);
+  EXPECT_EQ(s.code(), StatusCode::kInvalidArgument);
+  EXPECT_NE(s.message().find("compressed (zstd)"), std::string::npos) << s.message();
   std::ofstream(dir / "run_0.mcap", std::ios::binary) << "\x89MCAP0\r\n";
-  s = Recording::Open((dir / "run_0.mcap").string(), false, o, &r);
-  EXPECT_EQ(s.code, StatusCode::kInvalidArgument);
-  EXPECT_NE(s.message.find("MCAP"), std::string::npos) << s.message;
+  s = OpenInto((dir / "run_0.mcap").string(), false, o, &r);
+  EXPECT_EQ(s.code(), StatusCode::kInvalidArgument);
+  EXPECT_NE(s.message().find("MCAP"), std::string::npos) << s.message();
 }
 
 TEST(Recording, a_video_is_read_frame_by_frame_with_its_position_as_stamp) {
@@ -314,8 +322,8 @@ TEST(Recording, a_video_is_read_frame_by_frame_with_its_position_as_stamp) {
   Options o;
   o.every_frames = 2;
   std::unique_ptr<Recording> r;
-  Status s = Recording::Open(path, true, o, &r);
-  ASSERT_TRUE(s.ok) << s.message;
+  Status s = OpenInto(path, true, o, &r);
+  ASSERT_TRUE(s.ok()) << s.message();
   EXPECT_EQ(r->Kind(), "video");
   EXPECT_EQ(r->TotalImages(), 10);
   ASSERT_EQ(r->size(), 5u);
@@ -330,9 +338,9 @@ TEST(Recording, a_video_is_read_frame_by_frame_with_its_position_as_stamp) {
     EXPECT_GT(cv::norm(img, frames[(2 * k + 1) % 10].image, cv::NORM_L1) / img.total() / 3, 20.0);
   }
   o.pose_topic = "/odom";
-  EXPECT_EQ(Recording::Open(path, true, o, &r).code, StatusCode::kInvalidArgument);
+  EXPECT_EQ(OpenInto(path, true, o, &r).code(), StatusCode::kInvalidArgument);
   std::ofstream(dir / "junk.avi") << "not a video";
-  EXPECT_FALSE(Recording::Open((dir / "junk.avi").string(), true, Options{}, &r).ok);
+  EXPECT_FALSE(OpenInto((dir / "junk.avi").string(), true, Options{}, &r).ok());
 }
 
 TEST(RawImage, encodings_give_the_same_picture) {
@@ -348,7 +356,7 @@ TEST(RawImage, encodings_give_the_same_picture) {
     raw.size = px.total() * px.elemSize();
     std::string out;
     Status s = EncodeRawImage(raw, ImageCodec::kPng, &out);
-    EXPECT_TRUE(s.ok) << encoding << ": " << s.message;
+    EXPECT_TRUE(s.ok()) << encoding << ": " << s.message();
     return cv::imdecode(cv::Mat(1, static_cast<int>(out.size()), CV_8U, out.data()), cv::IMREAD_UNCHANGED);
   };
   cv::Mat rgb, bgra, grey;
@@ -391,25 +399,25 @@ TEST(RawImage, bad_messages_are_refused_by_name) {
   std::string out;
   raw.encoding = "yuv422";
   Status s = EncodeRawImage(raw, ImageCodec::kPng, &out);
-  EXPECT_EQ(s.code, StatusCode::kInvalidArgument);
-  EXPECT_NE(s.message.find("yuv422"), std::string::npos);
+  EXPECT_EQ(s.code(), StatusCode::kInvalidArgument);
+  EXPECT_NE(s.message().find("yuv422"), std::string::npos);
   raw.encoding = "rgb8";
   raw.step = 200;  // shorter than a row
-  EXPECT_NE(EncodeRawImage(raw, ImageCodec::kPng, &out).message.find("step"), std::string::npos);
+  EXPECT_NE(EncodeRawImage(raw, ImageCodec::kPng, &out).message().find("step"), std::string::npos);
   raw.step = 300;
   raw.height = 11;  // more rows than bytes
-  EXPECT_NE(EncodeRawImage(raw, ImageCodec::kPng, &out).message.find("fewer"), std::string::npos);
+  EXPECT_NE(EncodeRawImage(raw, ImageCodec::kPng, &out).message().find("fewer"), std::string::npos);
   raw.height = 100000;
   raw.width = 100000;
-  EXPECT_EQ(EncodeRawImage(raw, ImageCodec::kPng, &out).code, StatusCode::kInvalidArgument);
+  EXPECT_EQ(EncodeRawImage(raw, ImageCodec::kPng, &out).code(), StatusCode::kInvalidArgument);
   raw.height = 10;
   raw.width = 100;
-  EXPECT_TRUE(EncodeRawImage(raw, ImageCodec::kJpeg, &out).ok);
+  EXPECT_TRUE(EncodeRawImage(raw, ImageCodec::kJpeg, &out).ok());
   EXPECT_EQ(static_cast<uint8_t>(out[0]), 0xff);  // a JPEG
-  EXPECT_EQ(CheckCompressedFormat("16UC1; compressedDepth png").code, StatusCode::kInvalidArgument);
-  EXPECT_EQ(CheckCompressedFormat("theora").code, StatusCode::kInvalidArgument);
-  EXPECT_TRUE(CheckCompressedFormat("rgb8; jpeg compressed bgr8").ok);
-  EXPECT_TRUE(CheckCompressedFormat("png").ok);
+  EXPECT_EQ(CheckCompressedFormat("16UC1; compressedDepth png").code(), StatusCode::kInvalidArgument);
+  EXPECT_EQ(CheckCompressedFormat("theora").code(), StatusCode::kInvalidArgument);
+  EXPECT_TRUE(CheckCompressedFormat("rgb8; jpeg compressed bgr8").ok());
+  EXPECT_TRUE(CheckCompressedFormat("png").ok());
 }
 
 TEST(Recording, poses_interpolate_the_short_way_round) {

@@ -325,11 +325,11 @@ class RegistryFollowTest : public ::testing::Test {
     revisit::Status s;
     db_ = revisit::storage::Database::Open(pg_->uri(), &s);
     writer_ = revisit::storage::Database::Open(pg_->uri(), &s);
-    ASSERT_TRUE(db_ && writer_) << s.message;
+    ASSERT_TRUE(db_ && writer_) << s.message();
     registry_ = std::make_unique<revisit::server::MapRegistry>(db_.get(), "model", 4, revisit::index::IndexOptions{},
                                                                [](revisit::server::LogLevel, const std::string&) {});
     const revisit::Status loaded = registry_->LoadAll();
-    ASSERT_TRUE(loaded.ok) << loaded.message;
+    ASSERT_TRUE(loaded.ok()) << loaded.message();
   }
   std::vector<std::string> Listed() {
     std::vector<std::string> names;
@@ -340,7 +340,7 @@ class RegistryFollowTest : public ::testing::Test {
     const float d[4] = {float(seq), 1, 2, 3};
     revisit::storage::PlaceRow p;
     p.map_id = m.id, p.traversal = "t", p.seq = seq, p.name = "p" + std::to_string(seq);
-    ASSERT_TRUE(writer_->AddPlace(&p, d, 4).ok);
+    ASSERT_TRUE(writer_->AddPlace(&p, d, 4).ok());
   }
 
   std::unique_ptr<revisit::testing::PgScratchDatabase> pg_;
@@ -350,27 +350,27 @@ class RegistryFollowTest : public ::testing::Test {
 
 TEST_F(RegistryFollowTest, a_pruned_change_log_makes_the_registry_reload_every_map) {
   revisit::storage::MapRow a, b;
-  ASSERT_TRUE(writer_->CreateMap("a", "model", 4, &a).ok);
+  ASSERT_TRUE(writer_->CreateMap("a", "model", 4, &a).ok());
   AddPlace(a, 0);
   revisit::Status s = registry_->CatchUp();
-  ASSERT_TRUE(s.ok) << s.message;
+  ASSERT_TRUE(s.ok()) << s.message();
   EXPECT_EQ(Listed(), std::vector<std::string>({"a"}));
   // While the registry is not looking: b made and filled, a deleted, and the log pruned past it.
-  ASSERT_TRUE(writer_->CreateMap("b", "model", 4, &b).ok);
+  ASSERT_TRUE(writer_->CreateMap("b", "model", 4, &b).ok());
   AddPlace(b, 0);
   AddPlace(b, 1);
-  ASSERT_TRUE(writer_->DeleteMap("a").ok);
+  ASSERT_TRUE(writer_->DeleteMap("a").ok());
   int64_t through = 0;
-  ASSERT_TRUE(writer_->PruneChanges(-10, &through).ok);
+  ASSERT_TRUE(writer_->PruneChanges(-10, &through).ok());
   ASSERT_GT(through, 0);
   s = registry_->CatchUp();
-  ASSERT_TRUE(s.ok) << s.message;
+  ASSERT_TRUE(s.ok()) << s.message();
   EXPECT_EQ(Listed(), std::vector<std::string>({"b"}));
   EXPECT_EQ(registry_->Summaries()[0].places, 2u);
   // And it follows on from there.
   AddPlace(b, 2);
   s = registry_->CatchUp();
-  ASSERT_TRUE(s.ok) << s.message;
+  ASSERT_TRUE(s.ok()) << s.message();
   EXPECT_EQ(registry_->Summaries()[0].places, 3u);
 }
 

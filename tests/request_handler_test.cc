@@ -50,7 +50,7 @@ class RegistryTest : public ::testing::Test {
     exact.checks = -1;
     registry_ = std::make_unique<server::MapRegistry>(db_.get(), "model-a", 4, exact,
                                                       [](server::LogLevel, const std::string&) {});
-    ASSERT_TRUE(registry_->LoadAll().ok);
+    ASSERT_TRUE(registry_->LoadAll().ok());
   }
   void TearDown() override {
     registry_.reset();
@@ -88,173 +88,173 @@ class RegistryTest : public ::testing::Test {
 };
 
 TEST_F(RegistryTest, stores_searches_and_deletes_places_with_status_codes_for_each_failure) {
-  EXPECT_EQ(registry_->Create("bad name").code, StatusCode::kInvalidArgument);
-  ASSERT_TRUE(registry_->Create("m").ok);
-  EXPECT_EQ(registry_->Create("m").code, StatusCode::kExists);
-  for (int i = 0; i < 5; ++i) ASSERT_TRUE(Add("m", "t", i, {float(i), 0, 0, 0}).ok);
+  EXPECT_EQ(registry_->Create("bad name").code(), StatusCode::kInvalidArgument);
+  ASSERT_TRUE(registry_->Create("m").ok());
+  EXPECT_EQ(registry_->Create("m").code(), StatusCode::kExists);
+  for (int i = 0; i < 5; ++i) ASSERT_TRUE(Add("m", "t", i, {float(i), 0, 0, 0}).ok());
   std::vector<server::Candidate> found;
   server::QuerySpec spec;
   spec.k = 2;
-  ASSERT_TRUE(registry_->Query("m", {3.1f, 0, 0, 0}, spec, &found).ok);
+  ASSERT_TRUE(registry_->Query("m", {3.1f, 0, 0, 0}, spec, &found).ok());
   ASSERT_EQ(found.size(), 2u);
   EXPECT_EQ(found[0].place.seq, 3);
   EXPECT_NEAR(found[0].distance, 0.1f, 1e-5);
   EXPECT_EQ(found[1].place.seq, 4);
-  EXPECT_EQ(registry_->Query("m", {1, 2, 3}, spec, &found).code, StatusCode::kWrongSize);
-  EXPECT_EQ(registry_->Query("nope", {1, 2, 3, 4}, spec, &found).code, StatusCode::kNotFound);
+  EXPECT_EQ(registry_->Query("m", {1, 2, 3}, spec, &found).code(), StatusCode::kWrongSize);
+  EXPECT_EQ(registry_->Query("nope", {1, 2, 3, 4}, spec, &found).code(), StatusCode::kNotFound);
   int64_t deleted = 0;
-  EXPECT_EQ(registry_->DeletePlaces("m", "t", 9, &deleted).code, StatusCode::kPlaceNotFound);
-  EXPECT_EQ(registry_->DeletePlaces("m", "other", std::nullopt, &deleted).code, StatusCode::kPlaceNotFound);
-  ASSERT_TRUE(registry_->DeletePlaces("m", "t", 3, &deleted).ok);
+  EXPECT_EQ(registry_->DeletePlaces("m", "t", 9, &deleted).code(), StatusCode::kPlaceNotFound);
+  EXPECT_EQ(registry_->DeletePlaces("m", "other", std::nullopt, &deleted).code(), StatusCode::kPlaceNotFound);
+  ASSERT_TRUE(registry_->DeletePlaces("m", "t", 3, &deleted).ok());
   EXPECT_EQ(deleted, 1);
-  ASSERT_TRUE(registry_->Query("m", {3.1f, 0, 0, 0}, spec, &found).ok);
+  ASSERT_TRUE(registry_->Query("m", {3.1f, 0, 0, 0}, spec, &found).ok());
   EXPECT_NE(found[0].place.seq, 3);
   ASSERT_EQ(registry_->Summaries().size(), 1u);
   EXPECT_EQ(registry_->Summaries()[0].places, 4u);
-  ASSERT_TRUE(registry_->Delete("m").ok);
-  EXPECT_EQ(registry_->Delete("m").code, StatusCode::kNotFound);
+  ASSERT_TRUE(registry_->Delete("m").ok());
+  EXPECT_EQ(registry_->Delete("m").code(), StatusCode::kNotFound);
   EXPECT_EQ(registry_->map_count(), 0u);
 }
 
 TEST_F(RegistryTest, a_resent_upload_is_a_duplicate_and_another_image_at_its_seq_is_refused) {
-  ASSERT_TRUE(registry_->Create("m").ok);
+  ASSERT_TRUE(registry_->Create("m").ok());
   storage::PlaceRow first, again;
   bool duplicate = true;
-  ASSERT_TRUE(Add("m", "t", 7, {1, 2, 3, 4}, "same", &duplicate, &first).ok);
+  ASSERT_TRUE(Add("m", "t", 7, {1, 2, 3, 4}, "same", &duplicate, &first).ok());
   EXPECT_FALSE(duplicate);
-  ASSERT_TRUE(Add("m", "t", 7, {1, 2, 3, 4}, "same", &duplicate, &again).ok);
+  ASSERT_TRUE(Add("m", "t", 7, {1, 2, 3, 4}, "same", &duplicate, &again).ok());
   EXPECT_TRUE(duplicate);
   EXPECT_EQ(again.id, first.id);
   // Before inference, as the handler asks.
   storage::PlaceRow probe, stored;
   probe.traversal = "t", probe.seq = 7, probe.image_sha256 = "same7";
-  ASSERT_TRUE(registry_->CheckRetry("m", probe, &stored, &duplicate).ok);
+  ASSERT_TRUE(registry_->CheckRetry("m", probe, &stored, &duplicate).ok());
   EXPECT_TRUE(duplicate);
   probe.image_sha256 = "different";
   const Status taken = registry_->CheckRetry("m", probe, &stored, &duplicate);
-  EXPECT_EQ(taken.code, StatusCode::kSeqTaken);
-  EXPECT_EQ(server::ToProtoError(taken).code, revisit::proto::errc::kPlaceExists);
-  EXPECT_EQ(Add("m", "t", 7, {4, 3, 2, 1}, "other").code, StatusCode::kSeqTaken);
+  EXPECT_EQ(taken.code(), StatusCode::kSeqTaken);
+  EXPECT_EQ(server::ProtoErrorCode(taken.code()), revisit::proto::errc::kPlaceExists);
+  EXPECT_EQ(Add("m", "t", 7, {4, 3, 2, 1}, "other").code(), StatusCode::kSeqTaken);
   EXPECT_EQ(registry_->Summaries()[0].places, 1u);
 }
 
 TEST_F(RegistryTest, a_map_made_by_another_model_is_kept_but_refused_as_wrong_model) {
   storage::MapRow row;
-  ASSERT_TRUE(db_->CreateMap("old", "model-b", 4, &row).ok);
-  ASSERT_TRUE(registry_->CatchUp().ok);
+  ASSERT_TRUE(db_->CreateMap("old", "model-b", 4, &row).ok());
+  ASSERT_TRUE(registry_->CatchUp().ok());
   ASSERT_EQ(registry_->map_count(), 1u);
   EXPECT_FALSE(registry_->Summaries()[0].compatible);
   const Status s = registry_->CheckUsable("old");
-  EXPECT_EQ(s.code, StatusCode::kWrongModel);
-  EXPECT_EQ(server::ToProtoError(s).code, revisit::proto::errc::kModelMismatch);
-  EXPECT_EQ(Add("old", "t", 0, {1, 2, 3, 4}).code, StatusCode::kWrongModel);
+  EXPECT_EQ(s.code(), StatusCode::kWrongModel);
+  EXPECT_EQ(server::ProtoErrorCode(s.code()), revisit::proto::errc::kModelMismatch);
+  EXPECT_EQ(Add("old", "t", 0, {1, 2, 3, 4}).code(), StatusCode::kWrongModel);
   nlohmann::json info;
-  ASSERT_TRUE(registry_->Info("old", &info).ok);
+  ASSERT_TRUE(registry_->Info("old", &info).ok());
   EXPECT_EQ(info["model"]["identity"], "model-b");
   EXPECT_FALSE(info["model"]["compatible"].get<bool>());
   int64_t total = 0;
   // It keeps no images: nothing to re-describe.
-  EXPECT_EQ(registry_->Redescribe("old", {}, &total).code, StatusCode::kInvalidArgument);
+  EXPECT_EQ(registry_->Redescribe("old", {}, &total).code(), StatusCode::kInvalidArgument);
 }
 
 TEST_F(RegistryTest, a_failed_map_list_during_a_reload_keeps_every_map_listed_and_the_next_reload_catches_up) {
-  ASSERT_TRUE(registry_->Create("a").ok);
-  ASSERT_TRUE(registry_->Create("b").ok);
-  for (int i = 0; i < 3; ++i) ASSERT_TRUE(Add("a", "t", i, {float(i), 0, 0, 0}).ok);
-  for (int i = 0; i < 2; ++i) ASSERT_TRUE(Add("b", "t", i, {float(i), 1, 0, 0}).ok);
+  ASSERT_TRUE(registry_->Create("a").ok());
+  ASSERT_TRUE(registry_->Create("b").ok());
+  for (int i = 0; i < 3; ++i) ASSERT_TRUE(Add("a", "t", i, {float(i), 0, 0, 0}).ok());
+  for (int i = 0; i < 2; ++i) ASSERT_TRUE(Add("b", "t", i, {float(i), 1, 0, 0}).ok());
   // While the registry is not looking (another replica): c made, a place added to b, and the
   // change log pruned past the registry's position, so its next catch-up reloads every map.
   storage::MapRow b;
-  ASSERT_TRUE(db_->GetMap("b", &b).ok);
-  ASSERT_TRUE(db_->CreateMap("c", "model-a", 4, nullptr).ok);
+  ASSERT_TRUE(db_->GetMap("b", &b).ok());
+  ASSERT_TRUE(db_->CreateMap("c", "model-a", 4, nullptr).ok());
   storage::PlaceRow p;
   p.map_id = b.id, p.traversal = "t", p.seq = 2, p.name = "p", p.image_sha256 = "other";
   const float d[4] = {2, 1, 0, 0};
-  ASSERT_TRUE(db_->AddPlace(&p, d, 4).ok);
+  ASSERT_TRUE(db_->AddPlace(&p, d, 4).ok());
   int64_t through = 0;
-  ASSERT_TRUE(db_->PruneChanges(-10, &through).ok);
+  ASSERT_TRUE(db_->PruneChanges(-10, &through).ok());
   ASSERT_GT(through, 0);
   // The reload's list of maps fails (PostgreSQL restarting): nothing is unlisted, the error is returned.
   db_->fail_next("ListMaps", Status::Error(StatusCode::kUnavailable, "the database is restarting"));
   const Status failed = registry_->CatchUp();
-  EXPECT_EQ(failed.code, StatusCode::kUnavailable) << failed.message;
+  EXPECT_EQ(failed.code(), StatusCode::kUnavailable) << failed.message();
   EXPECT_EQ(db_->calls("ListMaps"), 2);  // LoadAll's, and the reload's
   EXPECT_EQ(Listed(), std::vector<std::string>({"a", "b"}));
   size_t n = 0;
-  ASSERT_TRUE(Found("a", &n).ok);
+  ASSERT_TRUE(Found("a", &n).ok());
   EXPECT_EQ(n, 3u);
-  ASSERT_TRUE(Found("b", &n).ok);
+  ASSERT_TRUE(Found("b", &n).ok());
   EXPECT_EQ(n, 2u);
   // The database is back: the next catch-up reloads (it was not forgotten) and sees c and b's new place.
   const Status again = registry_->CatchUp();
-  ASSERT_TRUE(again.ok) << again.message;
+  ASSERT_TRUE(again.ok()) << again.message();
   EXPECT_EQ(db_->calls("ListMaps"), 3);
   EXPECT_EQ(Listed(), std::vector<std::string>({"a", "b", "c"}));
-  ASSERT_TRUE(Found("b", &n).ok);
+  ASSERT_TRUE(Found("b", &n).ok());
   EXPECT_EQ(n, 3u);
-  ASSERT_TRUE(Found("a", &n).ok);
+  ASSERT_TRUE(Found("a", &n).ok());
   EXPECT_EQ(n, 3u);
   // And it follows on from there.
-  ASSERT_TRUE(Add("c", "t", 0, {5, 5, 5, 5}).ok);
-  ASSERT_TRUE(Found("c", &n).ok);
+  ASSERT_TRUE(Add("c", "t", 0, {5, 5, 5, 5}).ok());
+  ASSERT_TRUE(Found("c", &n).ok());
   EXPECT_EQ(n, 1u);
 }
 
 TEST_F(RegistryTest, a_reload_that_failed_is_tried_again_at_the_next_catch_up_whatever_the_log_says) {
-  ASSERT_TRUE(registry_->Create("a").ok);
+  ASSERT_TRUE(registry_->Create("a").ok());
   // The log reads as pruned once (as after a prune), and the reload's list of maps fails.
   db_->fail_next("ChangesSince", Status::Error(StatusCode::kNotFound, "the change log was pruned (test)"));
   db_->fail_next("ListMaps", Status::Error(StatusCode::kUnavailable, "the database is restarting"));
-  EXPECT_EQ(registry_->CatchUp().code, StatusCode::kUnavailable);
+  EXPECT_EQ(registry_->CatchUp().code(), StatusCode::kUnavailable);
   EXPECT_EQ(Listed(), std::vector<std::string>({"a"}));
   const int lists = db_->calls("ListMaps");
-  ASSERT_TRUE(registry_->CatchUp().ok);  // reloads, though the log reads well now
+  ASSERT_TRUE(registry_->CatchUp().ok());  // reloads, though the log reads well now
   EXPECT_EQ(db_->calls("ListMaps"), lists + 1);
-  ASSERT_TRUE(registry_->CatchUp().ok);  // and then follows the log again
+  ASSERT_TRUE(registry_->CatchUp().ok());  // and then follows the log again
   EXPECT_EQ(db_->calls("ListMaps"), lists + 1);
   EXPECT_EQ(Listed(), std::vector<std::string>({"a"}));
 }
 
 TEST_F(RegistryTest, a_failed_map_read_during_a_reload_keeps_every_map_listed) {
-  ASSERT_TRUE(registry_->Create("a").ok);
-  ASSERT_TRUE(registry_->Create("b").ok);
-  ASSERT_TRUE(Add("a", "t", 0, {1, 0, 0, 0}).ok);
-  ASSERT_TRUE(Add("b", "t", 0, {0, 1, 0, 0}).ok);
-  ASSERT_TRUE(db_->CreateMap("c", "model-a", 4, nullptr).ok);
-  ASSERT_TRUE(db_->CreateMap("d", "model-a", 4, nullptr).ok);
+  ASSERT_TRUE(registry_->Create("a").ok());
+  ASSERT_TRUE(registry_->Create("b").ok());
+  ASSERT_TRUE(Add("a", "t", 0, {1, 0, 0, 0}).ok());
+  ASSERT_TRUE(Add("b", "t", 0, {0, 1, 0, 0}).ok());
+  ASSERT_TRUE(db_->CreateMap("c", "model-a", 4, nullptr).ok());
+  ASSERT_TRUE(db_->CreateMap("d", "model-a", 4, nullptr).ok());
   int64_t through = 0;
-  ASSERT_TRUE(db_->PruneChanges(-10, &through).ok);
+  ASSERT_TRUE(db_->PruneChanges(-10, &through).ok());
   // The list is read, then one map's places fail to load.
   db_->fail_next("LoadPlaces", Status::Error(StatusCode::kStorageError, "disk I/O error"));
-  EXPECT_EQ(registry_->CatchUp().code, StatusCode::kStorageError);
+  EXPECT_EQ(registry_->CatchUp().code(), StatusCode::kStorageError);
   EXPECT_EQ(Listed(), std::vector<std::string>({"a", "b"}));
   size_t n = 0;
-  ASSERT_TRUE(Found("a", &n).ok);
+  ASSERT_TRUE(Found("a", &n).ok());
   EXPECT_EQ(n, 1u);
-  ASSERT_TRUE(Found("b", &n).ok);
+  ASSERT_TRUE(Found("b", &n).ok());
   EXPECT_EQ(n, 1u);
-  ASSERT_TRUE(registry_->CatchUp().ok);
+  ASSERT_TRUE(registry_->CatchUp().ok());
   EXPECT_EQ(Listed(), std::vector<std::string>({"a", "b", "c", "d"}));
 }
 
 TEST_F(RegistryTest, a_failed_read_of_a_created_map_is_retried_not_taken_for_a_deleted_map) {
-  ASSERT_TRUE(db_->CreateMap("c", "model-a", 4, nullptr).ok);  // by another replica
+  ASSERT_TRUE(db_->CreateMap("c", "model-a", 4, nullptr).ok());  // by another replica
   db_->fail_next("GetMap", Status::Error(StatusCode::kStorageError, "disk I/O error"));
-  EXPECT_EQ(registry_->CatchUp().code, StatusCode::kStorageError);
+  EXPECT_EQ(registry_->CatchUp().code(), StatusCode::kStorageError);
   EXPECT_TRUE(Listed().empty());
-  ASSERT_TRUE(registry_->CatchUp().ok);
+  ASSERT_TRUE(registry_->CatchUp().ok());
   EXPECT_EQ(Listed(), std::vector<std::string>({"c"}));
 }
 
 TEST_F(RegistryTest, map_info_reports_a_failed_read_instead_of_zeros) {
-  ASSERT_TRUE(registry_->Create("m", /*keep_images=*/true).ok);
+  ASSERT_TRUE(registry_->Create("m", /*keep_images=*/true).ok());
   storage::PlaceRow p, stored;
   p.traversal = "t", p.seq = 0, p.name = "p", p.image_sha256 = "h0";
   bool duplicate = false;
   const std::string image = "jpeg bytes";
-  ASSERT_TRUE(registry_->AddPlace("m", p, {1, 2, 3, 4}, &stored, &duplicate, &image).ok);
+  ASSERT_TRUE(registry_->AddPlace("m", p, {1, 2, 3, 4}, &stored, &duplicate, &image).ok());
   nlohmann::json info;
-  ASSERT_TRUE(registry_->Info("m", &info).ok);
+  ASSERT_TRUE(registry_->Info("m", &info).ok());
   EXPECT_EQ(info["images"]["count"], 1);
   EXPECT_EQ(info["images"]["bytes"], image.size());
   ASSERT_EQ(info["traversals"].size(), 1u);
@@ -262,39 +262,39 @@ TEST_F(RegistryTest, map_info_reports_a_failed_read_instead_of_zeros) {
     db_->fail_next(method, Status::Error(StatusCode::kUnavailable, "the database is unreachable"));
     info = nullptr;
     const Status s = registry_->Info("m", &info);
-    EXPECT_EQ(s.code, StatusCode::kUnavailable) << method << ": " << s.message << " " << info.dump();
-    EXPECT_EQ(server::ToProtoError(s).code, revisit::proto::errc::kUnavailable) << method;
+    EXPECT_EQ(s.code(), StatusCode::kUnavailable) << method << ": " << s.message() << " " << info.dump();
+    EXPECT_EQ(server::ProtoErrorCode(s.code()), revisit::proto::errc::kUnavailable) << method;
   }
-  ASSERT_TRUE(registry_->Info("m", &info).ok);
+  ASSERT_TRUE(registry_->Info("m", &info).ok());
   EXPECT_EQ(info["traversals"][0]["places"], 1);
 }
 
 TEST_F(RegistryTest, a_retry_of_a_place_deleted_meanwhile_is_stored_again_not_unknown_map) {
-  ASSERT_TRUE(registry_->Create("m").ok);
+  ASSERT_TRUE(registry_->Create("m").ok());
   // A place stored before image hashes (schema 1): a retry is recognised by its descriptor.
   storage::PlaceRow p, stored;
   p.traversal = "t", p.seq = 3, p.name = "p";
   bool duplicate = true;
-  ASSERT_TRUE(registry_->AddPlace("m", p, {1, 2, 3, 4}, &stored, &duplicate).ok);
+  ASSERT_TRUE(registry_->AddPlace("m", p, {1, 2, 3, 4}, &stored, &duplicate).ok());
   EXPECT_FALSE(duplicate);
   // Deleted by another replica; this registry has not caught up yet, so it still holds the place.
   std::vector<int64_t> deleted;
-  ASSERT_TRUE(db_->DeletePlaces(stored.map_id, "t", 3, &deleted).ok);
+  ASSERT_TRUE(db_->DeletePlaces(stored.map_id, "t", 3, &deleted).ok());
   std::vector<float> descriptor;
   const Status gone = db_->GetDescriptor(stored.id, 4, &descriptor);
-  EXPECT_EQ(gone.code, StatusCode::kNotFound);
-  EXPECT_NE(gone.message.find("place " + std::to_string(stored.id)), std::string::npos) << gone.message;
-  EXPECT_EQ(gone.message.find("map"), std::string::npos) << gone.message;
+  EXPECT_EQ(gone.code(), StatusCode::kNotFound);
+  EXPECT_NE(gone.message().find("place " + std::to_string(stored.id)), std::string::npos) << gone.message();
+  EXPECT_EQ(gone.message().find("map"), std::string::npos) << gone.message();
   // The retry finds the seq free again: stored anew, not a duplicate of the deleted place, and
   // not answered as an unknown map.
   p.image_sha256 = "h3";
   storage::PlaceRow again;
   const Status s = registry_->AddPlace("m", p, {1, 2, 3, 4}, &again, &duplicate);
-  ASSERT_TRUE(s.ok) << revisit::StatusCodeName(s.code) << ": " << s.message;
+  ASSERT_TRUE(s.ok()) << revisit::StatusCodeName(s.code()) << ": " << s.message();
   EXPECT_FALSE(duplicate);
   EXPECT_EQ(again.seq, 3);
   size_t n = 0;
-  ASSERT_TRUE(Found("m", &n).ok);
+  ASSERT_TRUE(Found("m", &n).ok());
   EXPECT_EQ(n, 1u);
 }
 
@@ -339,7 +339,7 @@ class HandlerTest : public ::testing::Test {
     ASSERT_TRUE(db_);
     registry_ = std::make_unique<server::MapRegistry>(db_.get(), *identity_, pool_->spec().descriptor_dim,
                                                       options_->index, [](server::LogLevel, const std::string&) {});
-    ASSERT_TRUE(registry_->LoadAll().ok);
+    ASSERT_TRUE(registry_->LoadAll().ok());
     handler_ = std::make_unique<server::RequestHandler>(*options_, registry_.get(), pool_, *identity_);
   }
   void TearDown() override {

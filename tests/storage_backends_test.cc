@@ -50,7 +50,7 @@ class BackendTest : public ::testing::TestWithParam<std::string> {
   std::unique_ptr<Database> Open() {
     Status s;
     auto db = Database::Open(where_, &s);
-    EXPECT_TRUE(s.ok) << s.message;
+    EXPECT_TRUE(s.ok()) << s.message();
     return db;
   }
   // Runs `sql` on the database through a connection of its own, as another program would.
@@ -85,23 +85,23 @@ TEST_P(BackendTest, maps_are_created_listed_and_deleted) {
   ASSERT_TRUE(db);
   EXPECT_EQ(db->shared(), GetParam() == "postgresql");
   MapRow a, b, got;
-  ASSERT_TRUE(db->CreateMap("b", "model-1", 4, &b, true).ok);
-  ASSERT_TRUE(db->CreateMap("a", "model-1", 4, &a).ok);
+  ASSERT_TRUE(db->CreateMap("b", "model-1", 4, &b, true).ok());
+  ASSERT_TRUE(db->CreateMap("a", "model-1", 4, &a).ok());
   EXPECT_NE(a.id, b.id);
   Status dup = db->CreateMap("a", "model-1", 4, nullptr);
-  EXPECT_EQ(dup.code, revisit::StatusCode::kExists) << dup.message;
+  EXPECT_EQ(dup.code(), revisit::StatusCode::kExists) << dup.message();
   const auto maps = MapsOf(*db);
   ASSERT_EQ(maps.size(), 2u);
   EXPECT_EQ(maps[0].name, "a");  // name order
   EXPECT_TRUE(maps[1].keep_images);
-  ASSERT_TRUE(db->GetMap("b", &got).ok);
+  ASSERT_TRUE(db->GetMap("b", &got).ok());
   EXPECT_EQ(got.id, b.id);
   EXPECT_EQ(got.model_identity, "model-1");
   EXPECT_EQ(got.dim, 4);
   EXPECT_DOUBLE_EQ(got.created_at, b.created_at);
-  EXPECT_EQ(db->GetMap("c", &got).code, revisit::StatusCode::kNotFound);
-  ASSERT_TRUE(db->DeleteMap("a").ok);
-  EXPECT_EQ(db->DeleteMap("a").code, revisit::StatusCode::kNotFound);
+  EXPECT_EQ(db->GetMap("c", &got).code(), revisit::StatusCode::kNotFound);
+  ASSERT_TRUE(db->DeleteMap("a").ok());
+  EXPECT_EQ(db->DeleteMap("a").code(), revisit::StatusCode::kNotFound);
   EXPECT_EQ(MapsOf(*db).size(), 1u);
 }
 
@@ -109,62 +109,60 @@ TEST_P(BackendTest, a_read_that_fails_is_an_error_and_only_a_missing_row_is_not_
   auto db = Open();
   ASSERT_TRUE(db);
   MapRow m, got;
-  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
+  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok());
   const float d[2] = {1, 2};
   PlaceRow p = Place(m, "t", 0, "p");
-  ASSERT_TRUE(db->AddPlace(&p, d, 2).ok);
+  ASSERT_TRUE(db->AddPlace(&p, d, 2).ok());
   const Status missing = db->GetMap("nope", &got);
-  EXPECT_EQ(missing.code, revisit::StatusCode::kNotFound) << missing.message;
-  EXPECT_NE(missing.message.find("nope"), std::string::npos) << missing.message;
+  EXPECT_EQ(missing.code(), revisit::StatusCode::kNotFound) << missing.message();
+  EXPECT_NE(missing.message().find("nope"), std::string::npos) << missing.message();
   // A table moved away by another program: each read fails as a storage error, and none of them
   // reads as "no such map" or "no such traversal".
   ExecOutside("ALTER TABLE maps RENAME TO maps_moved");
   Status s = db->GetMap("m", &got);
-  EXPECT_FALSE(s.ok);
-  EXPECT_NE(s.code, revisit::StatusCode::kNotFound) << s.message;
+  EXPECT_FALSE(s.ok());
+  EXPECT_NE(s.code(), revisit::StatusCode::kNotFound) << s.message();
   std::vector<MapRow> maps = {got};
   s = db->ListMaps(&maps);
-  EXPECT_FALSE(s.ok);  // not an empty list
-  EXPECT_NE(s.code, revisit::StatusCode::kNotFound) << s.message;
+  EXPECT_FALSE(s.ok());  // not an empty list
+  EXPECT_NE(s.code(), revisit::StatusCode::kNotFound) << s.message();
   EXPECT_TRUE(maps.empty());
   ExecOutside("ALTER TABLE maps_moved RENAME TO maps");
   ExecOutside("ALTER TABLE traversals RENAME TO traversals_moved");
   std::vector<TraversalCount> traversals(1);
   s = db->Traversals(m.id, &traversals);
-  EXPECT_FALSE(s.ok);
+  EXPECT_FALSE(s.ok());
   EXPECT_TRUE(traversals.empty());
-  int64_t seq = 7;
-  EXPECT_FALSE(db->MaxSeq(m.id, "t", &seq).ok);  // not -1, "no places"
   std::vector<int64_t> deleted;
   s = db->DeletePlaces(m.id, "t", 0, &deleted);
-  EXPECT_FALSE(s.ok);
-  EXPECT_NE(s.code, revisit::StatusCode::kNotFound) << s.message;
+  EXPECT_FALSE(s.ok());
+  EXPECT_NE(s.code(), revisit::StatusCode::kNotFound) << s.message();
   ExecOutside("ALTER TABLE traversals_moved RENAME TO traversals");
   // The change log's pruning mark unreadable: an error, not "never pruned".
   ExecOutside("ALTER TABLE meta RENAME TO meta_moved");
   std::vector<Change> changes;
   s = db->ChangesSince(0, 100, &changes);
-  EXPECT_FALSE(s.ok) << changes.size() << " changes";
+  EXPECT_FALSE(s.ok()) << changes.size() << " changes";
   ExecOutside("ALTER TABLE meta_moved RENAME TO meta");
   // Back in place: every read works again, and the place is still there.
-  ASSERT_TRUE(db->GetMap("m", &got).ok);
+  ASSERT_TRUE(db->GetMap("m", &got).ok());
   EXPECT_EQ(got.id, m.id);
   EXPECT_EQ(MapsOf(*db).size(), 1u);
   ASSERT_EQ(TraversalsOf(*db, m.id).size(), 1u);
   EXPECT_EQ(MaxSeqOf(*db, m.id, "t"), 0);
-  ASSERT_TRUE(db->ChangesSince(0, 100, &changes).ok);
+  ASSERT_TRUE(db->ChangesSince(0, 100, &changes).ok());
   EXPECT_EQ(changes.size(), 2u);
   std::vector<float> out;
-  ASSERT_TRUE(db->GetDescriptor(p.id, 2, &out).ok);
+  ASSERT_TRUE(db->GetDescriptor(p.id, 2, &out).ok());
   // A deleted place's descriptor: not found, and the message is about the place, not a map.
-  ASSERT_TRUE(db->DeletePlaces(m.id, "t", 0, &deleted).ok);
+  ASSERT_TRUE(db->DeletePlaces(m.id, "t", 0, &deleted).ok());
   s = db->GetDescriptor(p.id, 2, &out);
-  EXPECT_EQ(s.code, revisit::StatusCode::kNotFound);
-  EXPECT_NE(s.message.find("place " + std::to_string(p.id)), std::string::npos) << s.message;
-  EXPECT_EQ(s.message.find("map"), std::string::npos) << s.message;
+  EXPECT_EQ(s.code(), revisit::StatusCode::kNotFound);
+  EXPECT_NE(s.message().find("place " + std::to_string(p.id)), std::string::npos) << s.message();
+  EXPECT_EQ(s.message().find("map"), std::string::npos) << s.message();
   EXPECT_EQ(MaxSeqOf(*db, m.id, "t"), -1);  // gone with its last place
   const Status still_missing = db->GetMap("nope", &got);
-  EXPECT_EQ(still_missing.code, revisit::StatusCode::kNotFound) << still_missing.message;
+  EXPECT_EQ(still_missing.code(), revisit::StatusCode::kNotFound) << still_missing.message();
 }
 
 TEST_P(BackendTest, places_round_trip_with_their_descriptors_rerank_data_and_images_across_reopen) {
@@ -172,7 +170,7 @@ TEST_P(BackendTest, places_round_trip_with_their_descriptors_rerank_data_and_ima
   std::vector<int64_t> ids;
   {
     auto db = Open();
-    ASSERT_TRUE(db->CreateMap("m", "id", 3, &m, true).ok);
+    ASSERT_TRUE(db->CreateMap("m", "id", 3, &m, true).ok());
     for (int i = 0; i < 5; ++i) {
       PlaceRow p = Place(m, i < 3 ? "day" : "night", i < 3 ? i : i - 3, "p" + std::to_string(i));
       if (i == 1) p.timestamp = 1700000000.25;
@@ -180,7 +178,7 @@ TEST_P(BackendTest, places_round_trip_with_their_descriptors_rerank_data_and_ima
       p.image_sha256 = std::string(64, 'a' + i);
       const float d[3] = {float(i), 0.5f, -1.0f / (i + 1)};
       const std::string image = "jpeg-bytes-" + std::to_string(i), second = std::string(8, char(i));
-      ASSERT_TRUE(db->AddPlace(&p, d, 3, &image, i % 2 ? &second : nullptr).ok);
+      ASSERT_TRUE(db->AddPlace(&p, d, 3, &image, i % 2 ? &second : nullptr).ok());
       ids.push_back(p.id);
     }
   }
@@ -188,7 +186,7 @@ TEST_P(BackendTest, places_round_trip_with_their_descriptors_rerank_data_and_ima
   std::vector<PlaceRow> places;
   std::vector<float> rows;
   std::vector<std::string> rerank;
-  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 3, &rerank).ok);
+  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 3, &rerank).ok());
   ASSERT_EQ(places.size(), 5u);
   for (int i = 0; i < 5; ++i) {
     EXPECT_EQ(places[i].id, ids[i]);
@@ -206,23 +204,18 @@ TEST_P(BackendTest, places_round_trip_with_their_descriptors_rerank_data_and_ima
   EXPECT_EQ(places[4].meta_json, R"({"x": 4})");
 
   // A subset by id (one of them not there).
-  ASSERT_TRUE(db->GetPlaces(m.id, {ids[4], ids[1], 999999}, &places, &rows, 3, &rerank).ok);
+  ASSERT_TRUE(db->GetPlaces(m.id, {ids[4], ids[1], 999999}, &places, &rows, 3, &rerank).ok());
   ASSERT_EQ(places.size(), 2u);
   EXPECT_EQ(places[0].id, ids[1]);  // id order
   EXPECT_EQ(rows[3], 4.0f);
   EXPECT_EQ(rerank[0], std::string(8, char(1)));
-  PlaceRow at;
-  ASSERT_TRUE(db->GetPlaceAt(m.id, "night", 1, &at).ok);
-  EXPECT_EQ(at.id, ids[4]);
-  EXPECT_EQ(at.image_sha256, std::string(64, 'e'));
-  EXPECT_EQ(db->GetPlaceAt(m.id, "night", 7, &at).code, revisit::StatusCode::kNotFound);
   std::vector<float> d;
-  ASSERT_TRUE(db->GetDescriptor(ids[2], 3, &d).ok);
+  ASSERT_TRUE(db->GetDescriptor(ids[2], 3, &d).ok());
   EXPECT_EQ(d[0], 2.0f);
-  EXPECT_EQ(db->GetDescriptor(999999, 3, &d).code, revisit::StatusCode::kNotFound);
+  EXPECT_EQ(db->GetDescriptor(999999, 3, &d).code(), revisit::StatusCode::kNotFound);
 
   int64_t count = 0, bytes = 0;
-  ASSERT_TRUE(db->ImageStats(m.id, &count, &bytes).ok);
+  ASSERT_TRUE(db->ImageStats(m.id, &count, &bytes).ok());
   EXPECT_EQ(count, 5);
   EXPECT_EQ(bytes, 5 * 12);
   std::vector<int64_t> seen;
@@ -230,7 +223,7 @@ TEST_P(BackendTest, places_round_trip_with_their_descriptors_rerank_data_and_ima
                   EXPECT_EQ(image, "jpeg-bytes-" + std::to_string(seen.size()));
                   seen.push_back(id);
                   return revisit::Status::Ok();
-                }).ok);
+                }).ok());
   EXPECT_EQ(seen, ids);
   const auto travs = TraversalsOf(*db, m.id);
   ASSERT_EQ(travs.size(), 2u);
@@ -244,49 +237,49 @@ TEST_P(BackendTest, places_round_trip_with_their_descriptors_rerank_data_and_ima
 TEST_P(BackendTest, a_taken_seq_is_refused_and_a_negative_seq_takes_the_next) {
   auto db = Open();
   MapRow m;
-  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
+  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok());
   const float d[2] = {1, 2};
   PlaceRow a = Place(m, "t", 4, "a"), b = Place(m, "t", 4, "b"), c = Place(m, "t", -1, "c"), e = Place(m, "u", -1, "e");
-  ASSERT_TRUE(db->AddPlace(&a, d, 2).ok);
+  ASSERT_TRUE(db->AddPlace(&a, d, 2).ok());
   Status taken = db->AddPlace(&b, d, 2);
-  EXPECT_EQ(taken.code, revisit::StatusCode::kSeqTaken) << taken.message;
-  ASSERT_TRUE(db->AddPlace(&c, d, 2).ok);
+  EXPECT_EQ(taken.code(), revisit::StatusCode::kSeqTaken) << taken.message();
+  ASSERT_TRUE(db->AddPlace(&c, d, 2).ok());
   EXPECT_EQ(c.seq, 5);
-  ASSERT_TRUE(db->AddPlace(&e, d, 2).ok);
+  ASSERT_TRUE(db->AddPlace(&e, d, 2).ok());
   EXPECT_EQ(e.seq, 0);
   std::vector<PlaceRow> places;
   std::vector<float> rows;
-  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 2).ok);
+  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 2).ok());
   EXPECT_EQ(places.size(), 3u);  // the refused one left nothing
 }
 
 TEST_P(BackendTest, a_place_for_a_deleted_map_is_not_found) {
   auto db = Open();
   MapRow m;
-  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
-  ASSERT_TRUE(db->DeleteMap("m").ok);
+  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok());
+  ASSERT_TRUE(db->DeleteMap("m").ok());
   const float d[2] = {1, 2};
   PlaceRow p = Place(m, "t", 0, "p");
-  EXPECT_EQ(db->AddPlace(&p, d, 2).code, revisit::StatusCode::kNotFound);
+  EXPECT_EQ(db->AddPlace(&p, d, 2).code(), revisit::StatusCode::kNotFound);
 }
 
 TEST_P(BackendTest, bulk_import_stores_all_places_or_none) {
   auto db = Open();
   MapRow m;
-  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
+  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok());
   std::vector<float> rows = {1, 2, 3, 4, 5, 6};
   std::vector<PlaceRow> batch = {Place(m, "t", 0, "a"), Place(m, "t", 1, "b"), Place(m, "t", 0, "dup")};
-  EXPECT_EQ(db->AddPlaces(&batch, rows.data(), 2).code, revisit::StatusCode::kSeqTaken);
+  EXPECT_EQ(db->AddPlaces(&batch, rows.data(), 2).code(), revisit::StatusCode::kSeqTaken);
   std::vector<PlaceRow> places;
   std::vector<float> got;
-  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &got, 2).ok);
+  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &got, 2).ok());
   EXPECT_TRUE(places.empty());
   batch.pop_back();
   const std::vector<std::string> second = {"x", ""};
-  ASSERT_TRUE(db->AddPlaces(&batch, rows.data(), 2, &second).ok);
+  ASSERT_TRUE(db->AddPlaces(&batch, rows.data(), 2, &second).ok());
   EXPECT_LT(batch[0].id, batch[1].id);
   std::vector<std::string> rerank;
-  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &got, 2, &rerank).ok);
+  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &got, 2, &rerank).ok());
   ASSERT_EQ(places.size(), 2u);
   EXPECT_EQ(got, std::vector<float>({1, 2, 3, 4}));
   EXPECT_EQ(rerank, second);
@@ -295,92 +288,92 @@ TEST_P(BackendTest, bulk_import_stores_all_places_or_none) {
 TEST_P(BackendTest, delete_places_by_seq_or_traversal_and_drop_an_emptied_traversal) {
   auto db = Open();
   MapRow m;
-  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
+  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok());
   const float d[2] = {1, 2};
   std::vector<int64_t> ids;
   for (int i = 0; i < 3; ++i) {
     PlaceRow p = Place(m, "t", i, "p");
-    ASSERT_TRUE(db->AddPlace(&p, d, 2).ok);
+    ASSERT_TRUE(db->AddPlace(&p, d, 2).ok());
     ids.push_back(p.id);
   }
   PlaceRow u = Place(m, "u", 0, "u");
-  ASSERT_TRUE(db->AddPlace(&u, d, 2).ok);
+  ASSERT_TRUE(db->AddPlace(&u, d, 2).ok());
   std::vector<int64_t> deleted;
-  ASSERT_TRUE(db->DeletePlaces(m.id, "t", 1, &deleted).ok);
+  ASSERT_TRUE(db->DeletePlaces(m.id, "t", 1, &deleted).ok());
   EXPECT_EQ(deleted, std::vector<int64_t>({ids[1]}));
-  EXPECT_EQ(db->DeletePlaces(m.id, "t", 1, &deleted).code, revisit::StatusCode::kNotFound);
-  EXPECT_EQ(db->DeletePlaces(m.id, "nope", std::nullopt, &deleted).code, revisit::StatusCode::kNotFound);
-  ASSERT_TRUE(db->DeletePlaces(m.id, "t", std::nullopt, &deleted).ok);
+  EXPECT_EQ(db->DeletePlaces(m.id, "t", 1, &deleted).code(), revisit::StatusCode::kNotFound);
+  EXPECT_EQ(db->DeletePlaces(m.id, "nope", std::nullopt, &deleted).code(), revisit::StatusCode::kNotFound);
+  ASSERT_TRUE(db->DeletePlaces(m.id, "t", std::nullopt, &deleted).ok());
   EXPECT_EQ(deleted, std::vector<int64_t>({ids[0], ids[2]}));
   const auto travs = TraversalsOf(*db, m.id);
   ASSERT_EQ(travs.size(), 1u);
   EXPECT_EQ(travs[0].name, "u");
   std::vector<float> out;
-  EXPECT_EQ(db->GetDescriptor(ids[0], 2, &out).code, revisit::StatusCode::kNotFound);  // gone with its place
+  EXPECT_EQ(db->GetDescriptor(ids[0], 2, &out).code(), revisit::StatusCode::kNotFound);  // gone with its place
 }
 
 TEST_P(BackendTest, replacing_descriptors_switches_the_model_and_drops_the_saved_index) {
   auto db = Open();
   MapRow m;
-  ASSERT_TRUE(db->CreateMap("m", "old", 2, &m, true).ok);
+  ASSERT_TRUE(db->CreateMap("m", "old", 2, &m, true).ok());
   const float d[2] = {1, 2};
   PlaceRow p = Place(m, "t", 0, "p");
   const std::string second = "old-second";
-  ASSERT_TRUE(db->AddPlace(&p, d, 2, nullptr, &second).ok);
-  ASSERT_TRUE(db->SaveIndexBlob(m.id, "blob").ok);
+  ASSERT_TRUE(db->AddPlace(&p, d, 2, nullptr, &second).ok());
+  ASSERT_TRUE(db->SaveIndexBlob(m.id, "blob").ok());
   const std::vector<std::string> fresh = {"new-second"};
-  ASSERT_TRUE(db->ReplaceDescriptors(m.id, "new", 3, {p.id}, {7, 8, 9}, &fresh).ok);
+  ASSERT_TRUE(db->ReplaceDescriptors(m.id, "new", 3, {p.id}, {7, 8, 9}, &fresh).ok());
   MapRow got;
-  ASSERT_TRUE(db->GetMap("m", &got).ok);
+  ASSERT_TRUE(db->GetMap("m", &got).ok());
   EXPECT_EQ(got.model_identity, "new");
   EXPECT_EQ(got.dim, 3);
   std::vector<PlaceRow> places;
   std::vector<float> rows;
   std::vector<std::string> rerank;
-  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 3, &rerank).ok);
+  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 3, &rerank).ok());
   EXPECT_EQ(rows, std::vector<float>({7, 8, 9}));
   EXPECT_EQ(rerank, fresh);
   IndexBlob blob;
-  EXPECT_EQ(db->LoadIndexBlob(m.id, &blob).code, revisit::StatusCode::kNotFound);
+  EXPECT_EQ(db->LoadIndexBlob(m.id, &blob).code(), revisit::StatusCode::kNotFound);
 }
 
 TEST_P(BackendTest, index_blob_round_trips_with_the_change_it_describes) {
   auto db = Open();
   MapRow m;
-  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
+  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok());
   IndexBlob blob;
-  EXPECT_EQ(db->LoadIndexBlob(m.id, &blob).code, revisit::StatusCode::kNotFound);
+  EXPECT_EQ(db->LoadIndexBlob(m.id, &blob).code(), revisit::StatusCode::kNotFound);
   int64_t change = -1;
-  ASSERT_TRUE(db->IndexBlobChange(m.id, &change).ok);
+  ASSERT_TRUE(db->IndexBlobChange(m.id, &change).ok());
   EXPECT_EQ(change, 0);
   std::string bytes(1 << 20, '\0');
   for (size_t i = 0; i < bytes.size(); ++i) bytes[i] = char(i * 7 + 3);
-  ASSERT_TRUE(db->SaveIndexBlob(m.id, bytes, 42).ok);
-  ASSERT_TRUE(db->SaveIndexBlob(m.id, bytes + "x", 43).ok);  // replaces
-  ASSERT_TRUE(db->LoadIndexBlob(m.id, &blob).ok);
+  ASSERT_TRUE(db->SaveIndexBlob(m.id, bytes, 42).ok());
+  ASSERT_TRUE(db->SaveIndexBlob(m.id, bytes + "x", 43).ok());  // replaces
+  ASSERT_TRUE(db->LoadIndexBlob(m.id, &blob).ok());
   EXPECT_EQ(blob.data, bytes + "x");
-  ASSERT_TRUE(db->IndexBlobChange(m.id, &change).ok);
+  ASSERT_TRUE(db->IndexBlobChange(m.id, &change).ok());
   EXPECT_EQ(change, 43);
 }
 
 TEST_P(BackendTest, every_write_is_in_the_change_log_in_order) {
   auto db = Open();
   int64_t start = -1;
-  ASSERT_TRUE(db->LatestChange(&start).ok);
+  ASSERT_TRUE(db->LatestChange(&start).ok());
   EXPECT_EQ(start, 0);
   MapRow m;
-  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
+  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok());
   const float d[2] = {1, 2};
   PlaceRow a = Place(m, "t", 0, "a"), b = Place(m, "t", 1, "b"), dup = Place(m, "t", 1, "dup");
-  ASSERT_TRUE(db->AddPlace(&a, d, 2).ok);
-  ASSERT_TRUE(db->AddPlace(&b, d, 2).ok);
-  ASSERT_FALSE(db->AddPlace(&dup, d, 2).ok);  // refused: logs nothing
+  ASSERT_TRUE(db->AddPlace(&a, d, 2).ok());
+  ASSERT_TRUE(db->AddPlace(&b, d, 2).ok());
+  ASSERT_FALSE(db->AddPlace(&dup, d, 2).ok());  // refused: logs nothing
   std::vector<int64_t> deleted;
-  ASSERT_TRUE(db->DeletePlaces(m.id, "t", 0, &deleted).ok);
-  ASSERT_TRUE(db->ReplaceDescriptors(m.id, "id2", 2, {b.id}, {3, 4}).ok);
-  ASSERT_TRUE(db->DeleteMap("m").ok);
+  ASSERT_TRUE(db->DeletePlaces(m.id, "t", 0, &deleted).ok());
+  ASSERT_TRUE(db->ReplaceDescriptors(m.id, "id2", 2, {b.id}, {3, 4}).ok());
+  ASSERT_TRUE(db->DeleteMap("m").ok());
   std::vector<Change> changes;
-  ASSERT_TRUE(db->ChangesSince(0, 100, &changes).ok);
+  ASSERT_TRUE(db->ChangesSince(0, 100, &changes).ok());
   ASSERT_EQ(changes.size(), 6u);
   const std::vector<ChangeKind> kinds = {ChangeKind::kMapCreated,     ChangeKind::kPlaceAdded,
                                          ChangeKind::kPlaceAdded,     ChangeKind::kPlaceDeleted,
@@ -397,31 +390,31 @@ TEST_P(BackendTest, every_write_is_in_the_change_log_in_order) {
   EXPECT_EQ(changes[2].place_id, b.id);
   EXPECT_EQ(changes[3].place_id, a.id);
   int64_t latest = 0;
-  ASSERT_TRUE(db->LatestChange(&latest).ok);
+  ASSERT_TRUE(db->LatestChange(&latest).ok());
   EXPECT_GE(latest, changes.back().id);
-  ASSERT_TRUE(db->ChangesSince(changes[3].id, 1, &changes).ok);  // a page of one
+  ASSERT_TRUE(db->ChangesSince(changes[3].id, 1, &changes).ok());  // a page of one
   ASSERT_EQ(changes.size(), 1u);
   EXPECT_EQ(changes[0].kind, ChangeKind::kMapRedescribed);
 }
 
 TEST_P(BackendTest, pruning_keeps_the_newest_change_and_refuses_a_reader_left_behind) {
   auto db = Open();
-  for (const char* name : {"a", "b", "c"}) ASSERT_TRUE(db->CreateMap(name, "id", 2, nullptr).ok);
+  for (const char* name : {"a", "b", "c"}) ASSERT_TRUE(db->CreateMap(name, "id", 2, nullptr).ok());
   std::vector<Change> all;
-  ASSERT_TRUE(db->ChangesSince(0, 100, &all).ok);
+  ASSERT_TRUE(db->ChangesSince(0, 100, &all).ok());
   ASSERT_EQ(all.size(), 3u);
   int64_t through = 0;
-  ASSERT_TRUE(db->PruneChanges(-10, &through).ok);  // everything older than 10 s from now
+  ASSERT_TRUE(db->PruneChanges(-10, &through).ok());  // everything older than 10 s from now
   EXPECT_EQ(through, all[1].id);
   std::vector<Change> left;
-  EXPECT_EQ(db->ChangesSince(0, 100, &left).code, revisit::StatusCode::kNotFound);
-  ASSERT_TRUE(db->ChangesSince(through, 100, &left).ok);
+  EXPECT_EQ(db->ChangesSince(0, 100, &left).code(), revisit::StatusCode::kNotFound);
+  ASSERT_TRUE(db->ChangesSince(through, 100, &left).ok());
   ASSERT_EQ(left.size(), 1u);
   EXPECT_EQ(left[0].map_name, "c");
   int64_t latest = 0;
-  ASSERT_TRUE(db->LatestChange(&latest).ok);
+  ASSERT_TRUE(db->LatestChange(&latest).ok());
   EXPECT_EQ(latest, all[2].id);
-  ASSERT_TRUE(db->PruneChanges(3600, &through).ok);  // nothing that old: the watermark stays
+  ASSERT_TRUE(db->PruneChanges(3600, &through).ok());  // nothing that old: the watermark stays
   EXPECT_EQ(through, all[1].id);
 }
 
@@ -429,8 +422,8 @@ TEST_P(BackendTest, maps_are_copied_to_another_database_as_they_are) {
   auto db = Open();
   ASSERT_TRUE(db);
   MapRow kept, plain;
-  ASSERT_TRUE(db->CreateMap("kept", "model-1", 3, &kept, true).ok);
-  ASSERT_TRUE(db->CreateMap("plain", "model-2", 3, &plain).ok);
+  ASSERT_TRUE(db->CreateMap("kept", "model-1", 3, &kept, true).ok());
+  ASSERT_TRUE(db->CreateMap("plain", "model-2", 3, &plain).ok());
   // 20 places over two traversals; every third has no kept image, every fourth no second stage.
   for (int i = 0; i < 20; ++i) {
     PlaceRow p = Place(kept, i % 2 ? "night" : "day", 100 + i, "k" + std::to_string(i) + ".jpg");
@@ -440,21 +433,21 @@ TEST_P(BackendTest, maps_are_copied_to_another_database_as_they_are) {
     const float d[3] = {float(i), 0.5f, -float(i)};
     const std::string image = "image bytes " + std::to_string(i) + std::string(1, '\0') + "end";
     const std::string second = "second " + std::to_string(i);
-    ASSERT_TRUE(db->AddPlace(&p, d, 3, i % 3 ? &image : nullptr, i % 4 ? &second : nullptr).ok) << i;
+    ASSERT_TRUE(db->AddPlace(&p, d, 3, i % 3 ? &image : nullptr, i % 4 ? &second : nullptr).ok()) << i;
   }
   for (int i = 0; i < 3; ++i) {
     PlaceRow p = Place(plain, "t", i, "p" + std::to_string(i));
     const float d[3] = {1, 2, float(i)};
-    ASSERT_TRUE(db->AddPlace(&p, d, 3).ok);
+    ASSERT_TRUE(db->AddPlace(&p, d, 3).ok());
   }
   // A place deleted before the copy is not copied.
   std::vector<int64_t> gone;
-  ASSERT_TRUE(db->DeletePlaces(kept.id, "day", 104, &gone).ok);
+  ASSERT_TRUE(db->DeletePlaces(kept.id, "day", 104, &gone).ok());
 
   const fs::path other_dir = revisit::testing::FreshTempDir("revisit_copy");
   Status st;
   auto to = Database::Open((other_dir / "copy.db").string(), &st);
-  ASSERT_TRUE(to) << st.message;
+  ASSERT_TRUE(to) << st.message();
   CopyOptions options;
   options.batch = 4;                        // several batches, some with and some without images
   std::map<std::string, int64_t> progress;  // the last count reported, by map
@@ -465,23 +458,23 @@ TEST_P(BackendTest, maps_are_copied_to_another_database_as_they_are) {
   };
   std::vector<std::string> copied;
   st = CopyMaps(db.get(), to.get(), options, &copied);
-  ASSERT_TRUE(st.ok) << st.message;
+  ASSERT_TRUE(st.ok()) << st.message();
   EXPECT_EQ(copied, (std::vector<std::string>{"kept", "plain"}));
   EXPECT_EQ(progress["kept"], 19);
   EXPECT_EQ(progress["plain"], 3);
 
   for (const std::string name : {"kept", "plain"}) {
     MapRow a, b;
-    ASSERT_TRUE(db->GetMap(name, &a).ok);
-    ASSERT_TRUE(to->GetMap(name, &b).ok);
+    ASSERT_TRUE(db->GetMap(name, &a).ok());
+    ASSERT_TRUE(to->GetMap(name, &b).ok());
     EXPECT_EQ(b.model_identity, a.model_identity);
     EXPECT_EQ(b.dim, a.dim);
     EXPECT_EQ(b.keep_images, a.keep_images);
     std::vector<PlaceRow> pa, pb;
     std::vector<float> da, dbs;
     std::vector<std::string> ra, rb;
-    ASSERT_TRUE(db->LoadPlaces(a.id, &pa, &da, 3, &ra).ok);
-    ASSERT_TRUE(to->LoadPlaces(b.id, &pb, &dbs, 3, &rb).ok);
+    ASSERT_TRUE(db->LoadPlaces(a.id, &pa, &da, 3, &ra).ok());
+    ASSERT_TRUE(to->LoadPlaces(b.id, &pb, &dbs, 3, &rb).ok());
     ASSERT_EQ(pa.size(), pb.size()) << name;
     EXPECT_EQ(da, dbs);
     EXPECT_EQ(ra, rb);
@@ -500,11 +493,11 @@ TEST_P(BackendTest, maps_are_copied_to_another_database_as_they_are) {
     ASSERT_TRUE(db->ForEachImage(a.id, [&](int64_t id, const std::string& image) {
                     images_a[static_cast<int64_t>(index_a.at(id))] = image;
                     return Status::Ok();
-                  }).ok);
+                  }).ok());
     ASSERT_TRUE(to->ForEachImage(b.id, [&](int64_t id, const std::string& image) {
                     images_b[static_cast<int64_t>(index_b.at(id))] = image;
                     return Status::Ok();
-                  }).ok);
+                  }).ok());
     EXPECT_EQ(images_a, images_b) << name;
     if (name == "kept") {
       EXPECT_EQ(pa.size(), 19u);
@@ -513,25 +506,25 @@ TEST_P(BackendTest, maps_are_copied_to_another_database_as_they_are) {
   }
   // Again: every map exists there now, so nothing is copied and nothing changes.
   st = CopyMaps(db.get(), to.get(), {}, &copied);
-  EXPECT_EQ(st.code, revisit::StatusCode::kExists) << st.message;
+  EXPECT_EQ(st.code(), revisit::StatusCode::kExists) << st.message();
   EXPECT_TRUE(copied.empty());
   EXPECT_EQ(MapsOf(*to).size(), 2u);
   // A map that is not there, and a database copied onto itself, are refused.
   CopyOptions missing;
   missing.maps = {"nope"};
-  EXPECT_EQ(CopyMaps(db.get(), to.get(), missing, &copied).code, revisit::StatusCode::kNotFound);
-  EXPECT_EQ(CopyMaps(db.get(), db.get(), {}, &copied).code, revisit::StatusCode::kInvalidArgument);
+  EXPECT_EQ(CopyMaps(db.get(), to.get(), missing, &copied).code(), revisit::StatusCode::kNotFound);
+  EXPECT_EQ(CopyMaps(db.get(), db.get(), {}, &copied).code(), revisit::StatusCode::kInvalidArgument);
   // A map named twice is copied once; a source without maps is refused rather than "copied".
   auto third = Database::Open((other_dir / "third.db").string(), &st);
-  ASSERT_TRUE(third) << st.message;
+  ASSERT_TRUE(third) << st.message();
   CopyOptions twice;
   twice.maps = {"plain", "plain"};
   st = CopyMaps(db.get(), third.get(), twice, &copied);
-  EXPECT_TRUE(st.ok) << st.message;
+  EXPECT_TRUE(st.ok()) << st.message();
   EXPECT_EQ(copied, std::vector<std::string>{"plain"});
   auto empty = Database::Open((other_dir / "empty.db").string(), &st);
-  ASSERT_TRUE(empty) << st.message;
-  EXPECT_EQ(CopyMaps(empty.get(), third.get(), {}, &copied).code, revisit::StatusCode::kNotFound);
+  ASSERT_TRUE(empty) << st.message();
+  EXPECT_EQ(CopyMaps(empty.get(), third.get(), {}, &copied).code(), revisit::StatusCode::kNotFound);
   empty.reset();
   third.reset();
   to.reset();
@@ -547,19 +540,19 @@ TEST(CopyMaps, a_source_whose_list_of_maps_cannot_be_read_is_that_failure_not_an
   const fs::path dir = revisit::testing::FreshTempDir("revisit_copy_failing");
   auto from = revisit::testing::FailingDatabase::OnSqliteFile(dir / "from.db");
   ASSERT_TRUE(from);
-  ASSERT_TRUE(from->CreateMap("m", "id", 2, nullptr).ok);
+  ASSERT_TRUE(from->CreateMap("m", "id", 2, nullptr).ok());
   Status st;
   auto to = Database::Open((dir / "to.db").string(), &st);
-  ASSERT_TRUE(to) << st.message;
+  ASSERT_TRUE(to) << st.message();
   from->fail_next("ListMaps", Status::Error(revisit::StatusCode::kStorageError, "disk I/O error"));
   std::vector<std::string> copied;
   st = CopyMaps(from.get(), to.get(), {}, &copied);
-  EXPECT_EQ(st.code, revisit::StatusCode::kStorageError) << st.message;
-  EXPECT_NE(st.message.find("disk I/O error"), std::string::npos) << st.message;
+  EXPECT_EQ(st.code(), revisit::StatusCode::kStorageError) << st.message();
+  EXPECT_NE(st.message().find("disk I/O error"), std::string::npos) << st.message();
   EXPECT_TRUE(copied.empty());
   EXPECT_TRUE(MapsOf(*to).empty());
   st = CopyMaps(from.get(), to.get(), {}, &copied);  // and once it reads again
-  ASSERT_TRUE(st.ok) << st.message;
+  ASSERT_TRUE(st.ok()) << st.message();
   EXPECT_EQ(copied, std::vector<std::string>{"m"});
   to.reset();
   from.reset();
@@ -578,7 +571,7 @@ class PostgresTest : public ::testing::Test {
   std::unique_ptr<Database> Open() {
     Status s;
     auto db = Database::Open(pg_->uri(), &s);
-    EXPECT_TRUE(s.ok) << s.message;
+    EXPECT_TRUE(s.ok()) << s.message();
     return db;
   }
   std::unique_ptr<revisit::testing::PgScratchDatabase> pg_;
@@ -589,12 +582,12 @@ TEST_F(PostgresTest, two_replicas_see_each_others_writes_and_are_woken_by_them) 
   ASSERT_TRUE(a && b);
   EXPECT_FALSE(b->WaitForChanges(50));  // listening now; nothing written yet
   MapRow m;
-  ASSERT_TRUE(a->CreateMap("m", "id", 2, &m).ok);
+  ASSERT_TRUE(a->CreateMap("m", "id", 2, &m).ok());
   const auto t0 = std::chrono::steady_clock::now();
   EXPECT_TRUE(b->WaitForChanges(5000));
   EXPECT_LT(std::chrono::steady_clock::now() - t0, std::chrono::seconds(4));
   std::vector<Change> changes;
-  ASSERT_TRUE(b->ChangesSince(0, 10, &changes).ok);
+  ASSERT_TRUE(b->ChangesSince(0, 10, &changes).ok());
   ASSERT_EQ(changes.size(), 1u);
   EXPECT_EQ(changes[0].kind, ChangeKind::kMapCreated);
   // The same place sent to both: one is stored, the other finds its seq taken.
@@ -607,31 +600,31 @@ TEST_F(PostgresTest, two_replicas_see_each_others_writes_and_are_woken_by_them) 
   auto f1 = std::async(std::launch::async, [&] { return a->AddPlace(&p1, d, 2); });
   auto f2 = std::async(std::launch::async, [&] { return b->AddPlace(&p2, d, 2); });
   const Status s1 = f1.get(), s2 = f2.get();
-  EXPECT_NE(s1.ok, s2.ok) << s1.message << " / " << s2.message;
-  EXPECT_EQ((s1.ok ? s2 : s1).code, revisit::StatusCode::kSeqTaken);
+  EXPECT_NE(s1.ok(), s2.ok()) << s1.message() << " / " << s2.message();
+  EXPECT_EQ((s1.ok() ? s2 : s1).code(), revisit::StatusCode::kSeqTaken);
   std::vector<PlaceRow> places;
   std::vector<float> rows;
-  ASSERT_TRUE(a->LoadPlaces(m.id, &places, &rows, 2).ok);
+  ASSERT_TRUE(a->LoadPlaces(m.id, &places, &rows, 2).ok());
   EXPECT_EQ(places.size(), 1u);
 }
 
 TEST_F(PostgresTest, concurrent_writers_commit_changes_in_id_order) {
   auto a = Open(), b = Open();
   MapRow m;
-  ASSERT_TRUE(a->CreateMap("m", "id", 2, &m).ok);
+  ASSERT_TRUE(a->CreateMap("m", "id", 2, &m).ok());
   auto writer = [&](Database* db, const std::string& traversal) {
     const float d[2] = {1, 2};
     for (int i = 0; i < 40; ++i) {
       PlaceRow p;
       p.map_id = m.id, p.traversal = traversal, p.seq = -1, p.name = "p";
-      EXPECT_TRUE(db->AddPlace(&p, d, 2).ok);
+      EXPECT_TRUE(db->AddPlace(&p, d, 2).ok());
     }
   };
   std::thread ta(writer, a.get(), "a"), tb(writer, b.get(), "b");
   ta.join();
   tb.join();
   std::vector<Change> changes;
-  ASSERT_TRUE(a->ChangesSince(0, 1000, &changes).ok);
+  ASSERT_TRUE(a->ChangesSince(0, 1000, &changes).ok());
   ASSERT_EQ(changes.size(), 81u);
   // Within the map, place ids rise with change ids: a replica applying the log in order adds
   // each map's places in id order, as its index needs.
@@ -641,7 +634,7 @@ TEST_F(PostgresTest, concurrent_writers_commit_changes_in_id_order) {
 TEST_F(PostgresTest, one_replica_at_a_time_saves_a_map_index) {
   auto db = Open();
   MapRow m;
-  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
+  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok());
   // Another replica in the middle of a save holds the map's save lock.
   PGconn* other = PQconnectdb(pg_->uri().c_str());
   ASSERT_EQ(PQstatus(other), CONNECTION_OK);
@@ -650,20 +643,20 @@ TEST_F(PostgresTest, one_replica_at_a_time_saves_a_map_index) {
       other, ("SELECT pg_advisory_xact_lock(" + std::to_string(0x5256) + ", " + std::to_string(m.id) + ")").c_str());
   ASSERT_EQ(PQresultStatus(r), PGRES_TUPLES_OK);
   PQclear(r);
-  EXPECT_EQ(db->SaveIndexBlob(m.id, "blob", 1).code, revisit::StatusCode::kExists);
+  EXPECT_EQ(db->SaveIndexBlob(m.id, "blob", 1).code(), revisit::StatusCode::kExists);
   IndexBlob blob;
-  EXPECT_EQ(db->LoadIndexBlob(m.id, &blob).code, revisit::StatusCode::kNotFound);
+  EXPECT_EQ(db->LoadIndexBlob(m.id, &blob).code(), revisit::StatusCode::kNotFound);
   PQclear(PQexec(other, "COMMIT"));
   PQfinish(other);
-  ASSERT_TRUE(db->SaveIndexBlob(m.id, "blob", 1).ok);
-  ASSERT_TRUE(db->LoadIndexBlob(m.id, &blob).ok);
+  ASSERT_TRUE(db->SaveIndexBlob(m.id, "blob", 1).ok());
+  ASSERT_TRUE(db->LoadIndexBlob(m.id, &blob).ok());
   EXPECT_EQ(blob.data, "blob");
 }
 
 TEST_F(PostgresTest, a_connection_the_server_ended_is_replaced_on_next_use) {
   auto db = Open();
   MapRow m;
-  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
+  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok());
   // The server ends every session of this database (as a restart would).
   ASSERT_EQ(revisit::testing::PgExec(pg_->uri(),
                                      "SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = "
@@ -672,7 +665,7 @@ TEST_F(PostgresTest, a_connection_the_server_ended_is_replaced_on_next_use) {
   // The next operation reconnects and works.
   MapRow got;
   const Status s = db->GetMap("m", &got);
-  EXPECT_TRUE(s.ok) << s.message;
+  EXPECT_TRUE(s.ok()) << s.message();
   EXPECT_EQ(got.id, m.id);
 }
 
@@ -682,17 +675,17 @@ TEST(PostgresOpen, an_unreachable_server_gives_unavailable_quickly_and_hides_the
   const auto t0 = std::chrono::steady_clock::now();
   auto db = Database::Open("postgresql://revisit:s3cret@127.0.0.1:1/revisit?connect_timeout=2", &s);
   EXPECT_FALSE(db);
-  EXPECT_EQ(s.code, revisit::StatusCode::kUnavailable) << s.message;
-  EXPECT_EQ(s.message.find("s3cret"), std::string::npos) << s.message;
-  EXPECT_NE(s.message.find("127.0.0.1"), std::string::npos) << s.message;
+  EXPECT_EQ(s.code(), revisit::StatusCode::kUnavailable) << s.message();
+  EXPECT_EQ(s.message().find("s3cret"), std::string::npos) << s.message();
+  EXPECT_NE(s.message().find("127.0.0.1"), std::string::npos) << s.message();
   EXPECT_LT(std::chrono::steady_clock::now() - t0, std::chrono::seconds(5));
 }
 
 TEST(PostgresOpen, an_unparsable_uri_is_refused_without_quoting_its_password) {
   Status s;
   EXPECT_FALSE(Database::Open("postgresql://u:se%cret@h/db?nosuchoption=1", &s));
-  EXPECT_FALSE(s.ok);
-  EXPECT_EQ(s.message.find("se%cret"), std::string::npos) << s.message;
+  EXPECT_FALSE(s.ok());
+  EXPECT_EQ(s.message().find("se%cret"), std::string::npos) << s.message();
 }
 
 TEST(PostgresUri, passwords_are_redacted_and_uris_recognised) {

@@ -28,17 +28,17 @@ class StorageTest : public ::testing::Test {
   std::unique_ptr<Database> Open() {
     Status s;
     auto db = Database::Open(path_, &s);
-    EXPECT_TRUE(s.ok) << s.message;
+    EXPECT_TRUE(s.ok()) << s.message();
     return db;
   }
   // A map "m" of 2-float descriptors holding one place named `place_name`.
   MapRow MapWithOnePlace(Database& db, const std::string& place_name) {
     MapRow m;
-    EXPECT_TRUE(db.CreateMap("m", "id", 2, &m).ok);
+    EXPECT_TRUE(db.CreateMap("m", "id", 2, &m).ok());
     const float d[2] = {1, 2};
     PlaceRow p;
     p.map_id = m.id, p.traversal = "t", p.name = place_name;
-    EXPECT_TRUE(db.AddPlace(&p, d, 2).ok);
+    EXPECT_TRUE(db.AddPlace(&p, d, 2).ok());
     return m;
   }
   // Runs `sql` on the file through a second connection, as another process would.
@@ -78,26 +78,26 @@ TEST_F(StorageTest, places_and_descriptors_round_trip_across_reopen) {
   {
     auto db = Open();
     MapRow m;
-    ASSERT_TRUE(db->CreateMap("campus", "model-abc", 128, &m).ok);
+    ASSERT_TRUE(db->CreateMap("campus", "model-abc", 128, &m).ok());
     map_id = m.id;
-    EXPECT_EQ(db->CreateMap("campus", "model-abc", 128, nullptr).code, revisit::StatusCode::kExists);
+    EXPECT_EQ(db->CreateMap("campus", "model-abc", 128, nullptr).code(), revisit::StatusCode::kExists);
     PlaceRow p;
     p.map_id = m.id, p.traversal = "day1", p.seq = 0, p.name = "a.jpg", p.timestamp = 12.5, p.meta_json = R"({"x":1})";
     p.image_sha256 = "ab12";
-    ASSERT_TRUE(db->AddPlace(&p, d1.data(), 128).ok);
+    ASSERT_TRUE(db->AddPlace(&p, d1.data(), 128).ok());
     PlaceRow q;
     q.map_id = m.id, q.traversal = "night", q.seq = 3, q.name = "b.jpg";
-    ASSERT_TRUE(db->AddPlace(&q, d2.data(), 128).ok);
+    ASSERT_TRUE(db->AddPlace(&q, d2.data(), 128).ok());
     EXPECT_GT(q.id, p.id);
   }
   auto db = Open();
   MapRow m;
-  ASSERT_TRUE(db->GetMap("campus", &m).ok);
+  ASSERT_TRUE(db->GetMap("campus", &m).ok());
   EXPECT_EQ(m.id, map_id);
   EXPECT_EQ(m.model_identity, "model-abc");
   std::vector<PlaceRow> places;
   std::vector<float> rows;
-  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 128).ok);
+  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 128).ok());
   ASSERT_EQ(places.size(), 2u);
   EXPECT_EQ(places[0].name, "a.jpg");
   EXPECT_EQ(places[0].traversal, "day1");
@@ -119,12 +119,12 @@ TEST_F(StorageTest, places_and_descriptors_round_trip_across_reopen) {
 TEST_F(StorageTest, bulk_import_stores_all_places_or_none) {
   auto db = Open();
   MapRow m;
-  ASSERT_TRUE(db->CreateMap("bulk", "id", 2, &m).ok);
+  ASSERT_TRUE(db->CreateMap("bulk", "id", 2, &m).ok());
   std::vector<PlaceRow> batch(3);
   std::vector<float> rows = {0, 1, 2, 3, 4, 5};
   for (size_t i = 0; i < batch.size(); ++i)
     batch[i].map_id = m.id, batch[i].traversal = "t", batch[i].seq = static_cast<int64_t>(i), batch[i].name = "p";
-  ASSERT_TRUE(db->AddPlaces(&batch, rows.data(), 2).ok);
+  ASSERT_TRUE(db->AddPlaces(&batch, rows.data(), 2).ok());
   EXPECT_LT(batch[0].id, batch[1].id);
   EXPECT_LT(batch[1].id, batch[2].id);
   // A second batch whose last place takes a seq already stored: nothing of it is kept.
@@ -132,11 +132,11 @@ TEST_F(StorageTest, bulk_import_stores_all_places_or_none) {
   bad[0].map_id = m.id, bad[0].traversal = "t", bad[0].seq = 10, bad[0].name = "new";
   bad[1].map_id = m.id, bad[1].traversal = "t", bad[1].seq = 1, bad[1].name = "clash";
   const Status s = db->AddPlaces(&bad, rows.data(), 2);
-  EXPECT_FALSE(s.ok);
-  EXPECT_EQ(s.code, revisit::StatusCode::kSeqTaken);
+  EXPECT_FALSE(s.ok());
+  EXPECT_EQ(s.code(), revisit::StatusCode::kSeqTaken);
   std::vector<PlaceRow> places;
   std::vector<float> stored;
-  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &stored, 2).ok);
+  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &stored, 2).ok());
   ASSERT_EQ(places.size(), 3u);
   EXPECT_EQ(stored, rows);
   EXPECT_EQ(MaxSeqOf(*db, m.id, "t"), 2);
@@ -145,24 +145,24 @@ TEST_F(StorageTest, bulk_import_stores_all_places_or_none) {
 TEST_F(StorageTest, delete_places_by_seq_or_traversal) {
   auto db = Open();
   MapRow m;
-  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
+  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok());
   const float d[2] = {1, 2};
   for (const char* t : {"a", "b"})
     for (int64_t seq = 0; seq < 3; ++seq) {
       PlaceRow p;
       p.map_id = m.id, p.traversal = t, p.seq = seq, p.name = std::string(t) + std::to_string(seq);
-      ASSERT_TRUE(db->AddPlace(&p, d, 2).ok);
+      ASSERT_TRUE(db->AddPlace(&p, d, 2).ok());
     }
   std::vector<int64_t> gone;
-  ASSERT_TRUE(db->DeletePlaces(m.id, "a", 1, &gone).ok);
+  ASSERT_TRUE(db->DeletePlaces(m.id, "a", 1, &gone).ok());
   ASSERT_EQ(gone.size(), 1u);
-  EXPECT_EQ(db->DeletePlaces(m.id, "a", 1, &gone).code, revisit::StatusCode::kNotFound);
-  EXPECT_EQ(db->DeletePlaces(m.id, "nope", std::nullopt, &gone).code, revisit::StatusCode::kNotFound);
-  ASSERT_TRUE(db->DeletePlaces(m.id, "b", std::nullopt, &gone).ok);
+  EXPECT_EQ(db->DeletePlaces(m.id, "a", 1, &gone).code(), revisit::StatusCode::kNotFound);
+  EXPECT_EQ(db->DeletePlaces(m.id, "nope", std::nullopt, &gone).code(), revisit::StatusCode::kNotFound);
+  ASSERT_TRUE(db->DeletePlaces(m.id, "b", std::nullopt, &gone).ok());
   EXPECT_EQ(gone.size(), 3u);
   std::vector<PlaceRow> places;
   std::vector<float> rows;
-  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 2).ok);
+  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 2).ok());
   ASSERT_EQ(places.size(), 2u);
   EXPECT_EQ(places[0].name, "a0");
   EXPECT_EQ(places[1].name, "a2");
@@ -186,25 +186,25 @@ TEST_F(StorageTest, delete_places_by_seq_or_traversal) {
 TEST_F(StorageTest, index_blob_save_and_load) {
   auto db = Open();
   MapRow m;
-  ASSERT_TRUE(db->CreateMap("m", "id", 4, &m).ok);
+  ASSERT_TRUE(db->CreateMap("m", "id", 4, &m).ok());
   IndexBlob blob;
-  EXPECT_EQ(db->LoadIndexBlob(m.id, &blob).code, revisit::StatusCode::kNotFound);
+  EXPECT_EQ(db->LoadIndexBlob(m.id, &blob).code(), revisit::StatusCode::kNotFound);
   std::string data("RVKD\0\x01binary", 12);
-  ASSERT_TRUE(db->SaveIndexBlob(m.id, data).ok);
-  ASSERT_TRUE(db->LoadIndexBlob(m.id, &blob).ok);
+  ASSERT_TRUE(db->SaveIndexBlob(m.id, data).ok());
+  ASSERT_TRUE(db->LoadIndexBlob(m.id, &blob).ok());
   EXPECT_EQ(blob.data, data);
 }
 
 TEST_F(StorageTest, delete_map_removes_everything) {
   auto db = Open();
   MapRow m = MapWithOnePlace(*db, "x");
-  ASSERT_TRUE(db->SaveIndexBlob(m.id, "blob").ok);
-  ASSERT_TRUE(db->DeleteMap("m").ok);
-  EXPECT_EQ(db->DeleteMap("m").code, revisit::StatusCode::kNotFound);
+  ASSERT_TRUE(db->SaveIndexBlob(m.id, "blob").ok());
+  ASSERT_TRUE(db->DeleteMap("m").ok());
+  EXPECT_EQ(db->DeleteMap("m").code(), revisit::StatusCode::kNotFound);
   EXPECT_TRUE(MapsOf(*db).empty());
   std::vector<PlaceRow> places;
   std::vector<float> rows;
-  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 2).ok);
+  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 2).ok());
   EXPECT_TRUE(places.empty());
 }
 
@@ -220,15 +220,15 @@ TEST_F(StorageTest, interrupted_transaction_leaves_database_consistent) {
   PlaceRow bad;
   bad.map_id = m.id, bad.traversal = "t2", bad.name = "lost";
   Status s = db->AddPlace(&bad, d, 2);
-  EXPECT_FALSE(s.ok);
-  EXPECT_EQ(s.code, revisit::StatusCode::kStorageError);
-  EXPECT_NE(s.message.find("disk full"), std::string::npos);
+  EXPECT_FALSE(s.ok());
+  EXPECT_EQ(s.code(), revisit::StatusCode::kStorageError);
+  EXPECT_NE(s.message().find("disk full"), std::string::npos);
   ExecSql("DROP TRIGGER fail_desc");
   db.reset();
   auto again = Open();
   std::vector<PlaceRow> places;
   std::vector<float> rows;
-  ASSERT_TRUE(again->LoadPlaces(m.id, &places, &rows, 2).ok);
+  ASSERT_TRUE(again->LoadPlaces(m.id, &places, &rows, 2).ok());
   ASSERT_EQ(places.size(), 1u);
   EXPECT_EQ(places[0].name, "kept");
   EXPECT_EQ(TraversalsOf(*again, m.id).size(), 1u);  // the half-made traversal rolled back too
@@ -241,9 +241,9 @@ TEST_F(StorageTest, a_statement_that_does_not_prepare_is_reported) {
   std::vector<PlaceRow> places;
   std::vector<float> rows;
   const Status s = db->LoadPlaces(m.id, &places, &rows, 2);
-  EXPECT_FALSE(s.ok);
-  EXPECT_EQ(s.code, revisit::StatusCode::kStorageError);
-  EXPECT_NE(s.message.find("no such table"), std::string::npos) << s.message;
+  EXPECT_FALSE(s.ok());
+  EXPECT_EQ(s.code(), revisit::StatusCode::kStorageError);
+  EXPECT_NE(s.message().find("no such table"), std::string::npos) << s.message();
 }
 
 TEST_F(StorageTest, refuses_a_file_that_is_not_sqlite) {
@@ -254,7 +254,7 @@ TEST_F(StorageTest, refuses_a_file_that_is_not_sqlite) {
   Status s;
   auto db = Database::Open(path_, &s);
   EXPECT_FALSE(db);
-  EXPECT_EQ(s.code, revisit::StatusCode::kStorageError);
+  EXPECT_EQ(s.code(), revisit::StatusCode::kStorageError);
 }
 
 TEST_F(StorageTest, refuses_a_newer_schema) {
@@ -262,7 +262,7 @@ TEST_F(StorageTest, refuses_a_newer_schema) {
   ExecSql("UPDATE meta SET value='99' WHERE key='schema_version'");
   Status s;
   EXPECT_FALSE(Database::Open(path_, &s));
-  EXPECT_NE(s.message.find("newer"), std::string::npos);
+  EXPECT_NE(s.message().find("newer"), std::string::npos);
 }
 
 TEST_F(StorageTest, migrates_a_version_1_file_and_keeps_its_places) {
@@ -295,16 +295,16 @@ TEST_F(StorageTest, migrates_a_version_1_file_and_keeps_its_places) {
     auto db = Open();
     ASSERT_TRUE(db);
     MapRow m;
-    ASSERT_TRUE(db->GetMap("old", &m).ok);
+    ASSERT_TRUE(db->GetMap("old", &m).ok());
     PlaceRow p;
     p.map_id = m.id, p.traversal = "t", p.seq = 1, p.name = "new.jpg", p.image_sha256 = "cd34";
     const float d[2] = {3, 4};
-    ASSERT_TRUE(db->AddPlace(&p, d, 2).ok);
+    ASSERT_TRUE(db->AddPlace(&p, d, 2).ok());
   }
   auto db = Open();
   std::vector<PlaceRow> places;
   std::vector<float> rows;
-  ASSERT_TRUE(db->LoadPlaces(1, &places, &rows, 2).ok);
+  ASSERT_TRUE(db->LoadPlaces(1, &places, &rows, 2).ok());
   ASSERT_EQ(places.size(), 2u);
   EXPECT_EQ(places[0].name, "old.jpg");
   EXPECT_EQ(places[0].image_sha256, "");
@@ -330,7 +330,7 @@ TEST_F(StorageTest, schema_3_keeps_one_place_per_seq_and_moves_older_duplicates_
     const float d[2] = {5, 6};
     PlaceRow p;
     p.map_id = m.id, p.traversal = "t", p.seq = 1, p.name = "b.jpg";
-    ASSERT_TRUE(db->AddPlace(&p, d, 2).ok);
+    ASSERT_TRUE(db->AddPlace(&p, d, 2).ok());
   }
   ExecSql("DROP INDEX places_one_per_seq");
   ExecSql("UPDATE meta SET value='2' WHERE key='schema_version'");
@@ -343,7 +343,7 @@ TEST_F(StorageTest, schema_3_keeps_one_place_per_seq_and_moves_older_duplicates_
   EXPECT_EQ(db->migrated_duplicates(), 2);
   std::vector<PlaceRow> places;
   std::vector<float> rows;
-  ASSERT_TRUE(db->LoadPlaces(1, &places, &rows, 2).ok);
+  ASSERT_TRUE(db->LoadPlaces(1, &places, &rows, 2).ok());
   ASSERT_EQ(places.size(), 4u);  // nothing lost
   std::set<int64_t> seqs;
   for (const auto& p : places) seqs.insert(p.seq);
@@ -355,36 +355,36 @@ TEST_F(StorageTest, schema_3_keeps_one_place_per_seq_and_moves_older_duplicates_
   again.map_id = 1, again.traversal = "t", again.seq = 1, again.name = "c.jpg";
   const float d[2] = {0, 0};
   Status s = db->AddPlace(&again, d, 2);
-  EXPECT_FALSE(s.ok);
-  EXPECT_EQ(s.code, revisit::StatusCode::kSeqTaken);
+  EXPECT_FALSE(s.ok());
+  EXPECT_EQ(s.code(), revisit::StatusCode::kSeqTaken);
 }
 
 TEST_F(StorageTest, rerank_data_is_stored_with_its_place_and_deleted_with_it) {
   MapRow m;
   {
     auto db = Open();
-    ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok);
+    ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok());
     const float d[2] = {1, 2};
     const std::string second("\x01\x02\x03\x04\x05\x06", 6);
     for (int i = 0; i < 3; ++i) {
       PlaceRow p;
       p.map_id = m.id, p.traversal = i < 2 ? "a" : "b", p.seq = i, p.name = "p" + std::to_string(i);
       // Place 1 has no second stage (as one stored by a model without one).
-      ASSERT_TRUE(db->AddPlace(&p, d, 2, nullptr, i == 1 ? nullptr : &second).ok);
+      ASSERT_TRUE(db->AddPlace(&p, d, 2, nullptr, i == 1 ? nullptr : &second).ok());
     }
   }
   auto db = Open();  // across a reopen
   std::vector<PlaceRow> places;
   std::vector<float> rows;
   std::vector<std::string> rerank;
-  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 2, &rerank).ok);
+  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 2, &rerank).ok());
   ASSERT_EQ(rerank.size(), 3u);
   EXPECT_EQ(rerank[0], std::string("\x01\x02\x03\x04\x05\x06", 6));
   EXPECT_TRUE(rerank[1].empty());
   EXPECT_EQ(rerank[2], rerank[0]);
   std::vector<int64_t> deleted;
-  ASSERT_TRUE(db->DeletePlaces(m.id, "a", std::nullopt, &deleted).ok);
-  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 2, &rerank).ok);
+  ASSERT_TRUE(db->DeletePlaces(m.id, "a", std::nullopt, &deleted).ok());
+  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 2, &rerank).ok());
   ASSERT_EQ(rerank.size(), 1u);
   EXPECT_EQ(places[0].name, "p2");
   db.reset();

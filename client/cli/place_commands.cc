@@ -68,9 +68,9 @@ struct RecordingFlags {
   std::unique_ptr<recording::Recording> Open() const {
     const bool is_video = !video.empty();
     const std::string path = is_video ? video : bag;
-    std::unique_ptr<recording::Recording> rec;
-    if (Status s = recording::Recording::Open(path, is_video, options, &rec); !s.ok)
-      throw ClientError("file_error", s.message);
+    StatusOr<std::unique_ptr<recording::Recording>> opened = recording::Recording::Open(path, is_video, options);
+    if (!opened.ok()) throw ClientError("file_error", opened.status().message());
+    std::unique_ptr<recording::Recording> rec = std::move(opened).value();
     std::fprintf(stderr, "%s %s: %s%s%s, %lld images, %zu kept\n", rec->Kind().c_str(), Printable(path).c_str(),
                  is_video ? "" : Printable(options.topic).c_str(), is_video ? "" : " ", rec->MessageType().c_str(),
                  static_cast<long long>(rec->TotalImages()), rec->size());
@@ -267,11 +267,11 @@ class Upload : public Command {
     };
     for (size_t k = 0; k < rec->size(); ++k) {
       recording::Frame f;
-      if (Status s = rec->Read(k, &f); !s.ok) {
+      if (Status s = rec->Read(k, &f); !s.ok()) {
         flush();
         std::fprintf(stderr, "\n");
         Summary(rec->size(), "image");
-        throw ClientError("file_error", s.message + " (the images before it were sent; a rerun with the same "
+        throw ClientError("file_error", s.message() + " (the images before it were sent; a rerun with the same "
                                                     "options stores only what is missing)");
       }
       Item it;
@@ -352,7 +352,7 @@ class Export : public Command {
   int Run(Client*) override {
     const std::unique_ptr<recording::Recording> rec = recording_.Open();
     recording::ExportSummary summary;
-    if (Status s = recording::ExportFrames(*rec, out_, &summary); !s.ok) throw ClientError("file_error", s.message);
+    if (Status s = recording::ExportFrames(*rec, out_, &summary); !s.ok()) throw ClientError("file_error", s.message());
     for (const auto& s : summary.skipped) std::fprintf(stderr, "%s; not written\n", Printable(s).c_str());
     std::fprintf(stderr, "wrote %zu of %zu images to %s, and %s\n", summary.written, rec->size(),
                  Printable(out_).c_str(), Printable(summary.csv).c_str());
