@@ -22,12 +22,10 @@
 namespace fs = std::filesystem;
 using namespace revisit;
 
-int main(int argc, char** argv) {
-  CLI::App app{
-      "revisit-eval: score place-recognition methods on a reference and a query traversal (folders of images in "
-      "file-name order, or the camera topic of ROS bags). Writes metrics.json, PNG plots and report.html (self-contained) "
-      "into --out."};
-  app.set_version_flag("--version", REVISIT_VERSION);
+namespace {
+
+// Every option's value, as parsed.
+struct CommandLine {
   std::string reference, query, out, range, server, map, map_traversal, check;
   std::vector<std::string> method_specs, poses, reranks;
   int tolerance = 2;
@@ -36,16 +34,27 @@ int main(int argc, char** argv) {
   eval::ReportOptions report;
   bool no_plots = false;
   std::string imagenet_size = "160x120";
+  std::string engine = "auto";
   eval::SequenceSettings sequence;
   std::vector<int> lengths;
   std::vector<double> velocity{sequence.min_velocity, sequence.max_velocity};
-  auto* reference_folder =
-      app.add_option("--reference", reference, "reference traversal folder")->check(CLI::ExistingDirectory);
-  auto* query_folder = app.add_option("--query", query, "query traversal folder")->check(CLI::ExistingDirectory);
   // Recordings instead of folders: their images are exported (as `revisit export` does) into
   // OUT/frames/reference and OUT/frames/query, with meta.csv beside them, and scored from there.
   std::string reference_bag, query_bag, query_topic;
   recording::Options bag_options;
+};
+
+// The traversals: folders, or bags.
+void AddInputOptions(CLI::App& app, CommandLine& cl) {
+  std::string& reference = cl.reference;
+  std::string& query = cl.query;
+  std::string& reference_bag = cl.reference_bag;
+  std::string& query_bag = cl.query_bag;
+  std::string& query_topic = cl.query_topic;
+  recording::Options& bag_options = cl.bag_options;
+  auto* reference_folder =
+      app.add_option("--reference", reference, "reference traversal folder")->check(CLI::ExistingDirectory);
+  auto* query_folder = app.add_option("--query", query, "query traversal folder")->check(CLI::ExistingDirectory);
   app.add_option("--reference-bag", reference_bag,
                      "reference traversal from a ROS 1 or ROS 2 bag (instead of --reference; needs --topic)")
           ->check(CLI::ExistingPath)
@@ -67,6 +76,22 @@ int main(int argc, char** argv) {
       ->capture_default_str();
   app.add_option("--every", bag_options.every_s, "with the bags: keep an image only SECONDS after the last kept")
       ->check(CLI::NonNegativeNumber);
+}
+
+// The output, the methods, the ground truth and how the methods run.
+void AddRunOptions(CLI::App& app, CommandLine& cl) {
+  std::string &out = cl.out, &range = cl.range, &server = cl.server, &map = cl.map,
+              &map_traversal = cl.map_traversal, &check = cl.check, &imagenet_size = cl.imagenet_size,
+              &engine = cl.engine;
+  std::vector<std::string>&method_specs = cl.method_specs, &poses = cl.poses, &reranks = cl.reranks;
+  int& tolerance = cl.tolerance;
+  double& radius = cl.radius;
+  eval::RunOptions& run = cl.run;
+  eval::ReportOptions& report = cl.report;
+  bool& no_plots = cl.no_plots;
+  eval::SequenceSettings& sequence = cl.sequence;
+  std::vector<int>& lengths = cl.lengths;
+  std::vector<double>& velocity = cl.velocity;
   app.add_option("--out", out, "output folder (created)")->required();
   app.add_option(
       "--method", method_specs,
@@ -105,7 +130,6 @@ int main(int argc, char** argv) {
                  "by (1-WEIGHT) z(BASE distance) + WEIGHT z(SECOND distance), as revisitd re-ranks (repeatable)");
   app.add_option("--threads", run.threads, "OpenCV threads for 'all threads' timings (0 = every core)")->default_val(0);
   app.add_option("--batch", run.batch, "images per forward pass")->default_val(16)->check(CLI::PositiveNumber);
-  std::string engine = "auto";
   app.add_option("--engine", engine,
                  "inference engine for model and imagenet: methods (auto, xnnpack, opencv; as revisitd)")
       ->capture_default_str()
@@ -116,15 +140,89 @@ int main(int argc, char** argv) {
   app.add_option(
       "--check", check,
       "thresholds file {\"thresholds\": {METHOD: {METRIC: MIN}}}: exit 4 when a metric is below its minimum");
-  CLI11_PARSE(app, argc, argv);
-  if (reference.empty() == reference_bag.empty() || query.empty() == query_bag.empty()) {
-    std::fprintf(stderr, "revisit-eval: give --reference or --reference-bag, and --query or --query-bag\n");
-    return 2;
-  }
-  while (out.size() > 1 && out.back() == '/') out.pop_back();  // "report/" printed report//metrics.json
-  run.engine = revisit::inference::ParseEngine(engine);
-  report.plots = !no_plots;
+}
 
+// Each bag given is exported into OUT/frames/{reference,query} and read from there; with a pose
+// or GNSS topic, the exports' meta.csv are the position ground truth (unless --gt-poses).
+void ExportBags(CommandLine& cl) {
+  for (auto [bag, folder, topic, name] :
+       {std::tuple{&cl.reference_bag, &cl.reference, cl.bag_options.topic, "reference"},
+        std::tuple{&cl.query_bag, &cl.query, cl.query_topic.empty() ? cl.bag_options.topic : cl.query_topic,
+                   "query"}}) {
+    if (bag->empty()) continue;
+    recording::Options o = cl.bag_options;
+    o.topic = topic;
+    if (o.topic.empty()) throw std::runtime_error("--reference-bag and --query-bag need --topic");
+    StatusOr<std::unique_ptr<recording::Recording>> rec = recording::Recording::Open(*bag, false, o);
+    if (!rec.ok()) throw std::runtime_error(rec.status().message());
+    *folder = cl.out + "/frames/" + name;
+    recording::ExportSummary summary;
+    if (Status st = recording::ExportFrames(**rec, *folder, &summary); !st.ok()) throw std::runtime_error(st.message());
+    for (const auto& skipped : summary.skipped) spdlog::warn("{}: {}; left out", *bag, skipped);
+    spdlog::info("{}: {} images of {} from {} into {}", name, summary.written, o.topic, *bag, *folder);
+  }
+  if (!cl.reference_bag.empty() && !cl.query_bag.empty() && cl.poses.empty() &&
+      (!cl.bag_options.pose_topic.empty() || !cl.bag_options.gps_topic.empty()))
+    cl.poses = {cl.reference + "/meta.csv", cl.query + "/meta.csv"};
+}
+
+// Each --rerank LABEL=BASE+SECOND:SHORTLIST:WEIGHT as a method of its own (and as sequences).
+void AddReranks(const std::vector<std::string>& reranks, const eval::EvalContext& c,
+                const std::vector<eval::SequenceSettings>& windows, const eval::RunOptions& run,
+                std::vector<eval::MethodResult>* out) {
+  std::vector<eval::MethodResult>& results = *out;
+  for (const auto& spec : reranks) {
+    char label[128], base[128], second[128];
+    int shortlist = 0;
+    float weight = 0;
+    if (std::sscanf(spec.c_str(), "%127[^=]=%127[^+]+%127[^:]:%d:%f", label, base, second, &shortlist, &weight) !=
+            5 ||
+        shortlist < 1 || weight < 0 || weight > 1)
+      throw std::runtime_error("--rerank '" + spec + "': write LABEL=BASE+SECOND:SHORTLIST:WEIGHT (WEIGHT 0..1)");
+    auto find = [&](const std::string& name) -> const eval::MethodResult& {
+      for (const auto& r : results)
+        if (r.label == name) return r;
+      throw std::runtime_error("--rerank '" + spec + "': no method labelled '" + name + "'");
+    };
+    results.push_back(eval::FusedResult(label, find(base), find(second), c.reference.files.size(),
+                                        c.query.files.size(), shortlist, weight, run.keep));
+    const eval::MethodResult fused = results.back();
+    for (const auto& w : windows)
+      results.push_back(eval::SequenceResult(fused, c.reference.files.size(), c.query.files.size(), w, run.keep));
+  }
+}
+
+// One line of figures per method on the log.
+void LogFigures(const std::vector<eval::MethodResult>& results, const eval::EvalContext& c) {
+  // Figures as the report's table shows them (3 decimals; ms to 2); metrics.json keeps them in full.
+  auto fig = [](const nlohmann::json& v, int decimals) {
+    return v.is_number() ? fmt::format("{:.{}f}", v.get<double>(), decimals) : std::string("-");
+  };
+  for (const auto& r : results) {
+    const auto mm = eval::MethodMetrics(r, c.gt);
+    const nlohmann::json none;
+    const nlohmann::json& conf = mm.contains("confidence") ? mm["confidence"] : none;
+    spdlog::info("{}: R@1 {}  R@5 {}  R@20 {}  R@50 {}  AUC-PR {}  R@100P {}  R@99P {}{}  ({} ms/image)", r.label,
+                 fig(mm["R@1"], 3), fig(mm["R@5"], 3), fig(mm.value("R@20", none), 3), fig(mm.value("R@50", none), 3),
+                 fig(mm["AUC-PR"], 3), fig(mm.value("R@100P", none), 3), fig(mm.value("R@99P", none), 3),
+                 conf.is_object() ? "  confidence R@99P " + fig(conf.value("R@99P", none), 3) : std::string(),
+                 fig(mm["ms_per_image"], 2));
+  }
+}
+
+// Scores every method, writes the report; the exit status (4: below a --check threshold).
+int Run(CommandLine& cl) {
+  std::string &reference = cl.reference, &query = cl.query, &out = cl.out, &range = cl.range,
+              &server = cl.server, &map = cl.map, &map_traversal = cl.map_traversal, &check = cl.check,
+              &imagenet_size = cl.imagenet_size;
+  std::vector<std::string>&method_specs = cl.method_specs, &poses = cl.poses, &reranks = cl.reranks;
+  int& tolerance = cl.tolerance;
+  double& radius = cl.radius;
+  eval::RunOptions& run = cl.run;
+  eval::ReportOptions& report = cl.report;
+  eval::SequenceSettings& sequence = cl.sequence;
+  std::vector<int>& lengths = cl.lengths;
+  std::vector<double>& velocity = cl.velocity;
   try {
     if (std::sscanf(imagenet_size.c_str(), "%dx%d", &run.imagenet_width, &run.imagenet_height) != 2 ||
         run.imagenet_width <= 0 || run.imagenet_height <= 0)
@@ -132,24 +230,7 @@ int main(int argc, char** argv) {
     if (server.empty() != map.empty()) throw std::runtime_error("--server and --map go together");
     if (method_specs.empty() && server.empty()) method_specs = {"shipped", "pixels"};
 
-    for (auto [bag, folder, topic, name] :
-         {std::tuple{&reference_bag, &reference, bag_options.topic, "reference"},
-          std::tuple{&query_bag, &query, query_topic.empty() ? bag_options.topic : query_topic, "query"}}) {
-      if (bag->empty()) continue;
-      recording::Options o = bag_options;
-      o.topic = topic;
-      if (o.topic.empty()) throw std::runtime_error("--reference-bag and --query-bag need --topic");
-      StatusOr<std::unique_ptr<recording::Recording>> rec = recording::Recording::Open(*bag, false, o);
-      if (!rec.ok()) throw std::runtime_error(rec.status().message());
-      *folder = out + "/frames/" + name;
-      recording::ExportSummary summary;
-      if (Status st = recording::ExportFrames(**rec, *folder, &summary); !st.ok()) throw std::runtime_error(st.message());
-      for (const auto& skipped : summary.skipped) spdlog::warn("{}: {}; left out", *bag, skipped);
-      spdlog::info("{}: {} images of {} from {} into {}", name, summary.written, o.topic, *bag, *folder);
-    }
-    if (!reference_bag.empty() && !query_bag.empty() && poses.empty() &&
-        (!bag_options.pose_topic.empty() || !bag_options.gps_topic.empty()))
-      poses = {reference + "/meta.csv", query + "/meta.csv"};
+    ExportBags(cl);
     eval::EvalContext c = eval::MakeContext({reference, query, range, tolerance, poses, radius});
     // Every image is decoded once up front so that a corrupt file stops the run before any
     // method spends time.
@@ -196,39 +277,8 @@ int main(int argc, char** argv) {
       } else if (!windows.empty() && m->spec().rfind("server ", 0) != 0)
         spdlog::warn("{}: ranked elsewhere, without a distance matrix: not scored as sequences", m->label());
     }
-    for (const auto& spec : reranks) {
-      char label[128], base[128], second[128];
-      int shortlist = 0;
-      float weight = 0;
-      if (std::sscanf(spec.c_str(), "%127[^=]=%127[^+]+%127[^:]:%d:%f", label, base, second, &shortlist, &weight) !=
-              5 ||
-          shortlist < 1 || weight < 0 || weight > 1)
-        throw std::runtime_error("--rerank '" + spec + "': write LABEL=BASE+SECOND:SHORTLIST:WEIGHT (WEIGHT 0..1)");
-      auto find = [&](const std::string& name) -> const eval::MethodResult& {
-        for (const auto& r : results)
-          if (r.label == name) return r;
-        throw std::runtime_error("--rerank '" + spec + "': no method labelled '" + name + "'");
-      };
-      results.push_back(eval::FusedResult(label, find(base), find(second), c.reference.files.size(),
-                                          c.query.files.size(), shortlist, weight, run.keep));
-      const eval::MethodResult fused = results.back();
-      for (const auto& w : windows)
-        results.push_back(eval::SequenceResult(fused, c.reference.files.size(), c.query.files.size(), w, run.keep));
-    }
-    // Figures as the report's table shows them (3 decimals; ms to 2); metrics.json keeps them in full.
-    auto fig = [](const nlohmann::json& v, int decimals) {
-      return v.is_number() ? fmt::format("{:.{}f}", v.get<double>(), decimals) : std::string("-");
-    };
-    for (const auto& r : results) {
-      const auto mm = eval::MethodMetrics(r, c.gt);
-      const nlohmann::json none;
-      const nlohmann::json& conf = mm.contains("confidence") ? mm["confidence"] : none;
-      spdlog::info("{}: R@1 {}  R@5 {}  R@20 {}  R@50 {}  AUC-PR {}  R@100P {}  R@99P {}{}  ({} ms/image)", r.label,
-                   fig(mm["R@1"], 3), fig(mm["R@5"], 3), fig(mm.value("R@20", none), 3), fig(mm.value("R@50", none), 3),
-                   fig(mm["AUC-PR"], 3), fig(mm.value("R@100P", none), 3), fig(mm.value("R@99P", none), 3),
-                   conf.is_object() ? "  confidence R@99P " + fig(conf.value("R@99P", none), 3) : std::string(),
-                   fig(mm["ms_per_image"], 2));
-    }
+    AddReranks(reranks, c, windows, run, &results);
+    LogFigures(results, c);
     const nlohmann::json metrics = eval::MetricsJson(results, c);
     const auto written = eval::WriteReport(out, results, c, metrics, report);
     for (const auto& w : written)
@@ -242,4 +292,26 @@ int main(int argc, char** argv) {
     return 1;
   }
   return 0;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  CLI::App app{
+      "revisit-eval: score place-recognition methods on a reference and a query traversal (folders of images in "
+      "file-name order, or the camera topic of ROS bags). Writes metrics.json, PNG plots and report.html (self-contained) "
+      "into --out."};
+  app.set_version_flag("--version", REVISIT_VERSION);
+  CommandLine cl;
+  AddInputOptions(app, cl);
+  AddRunOptions(app, cl);
+  CLI11_PARSE(app, argc, argv);
+  if (cl.reference.empty() == cl.reference_bag.empty() || cl.query.empty() == cl.query_bag.empty()) {
+    std::fprintf(stderr, "revisit-eval: give --reference or --reference-bag, and --query or --query-bag\n");
+    return 2;
+  }
+  while (cl.out.size() > 1 && cl.out.back() == '/') cl.out.pop_back();  // "report/" printed report//metrics.json
+  cl.run.engine = revisit::inference::ParseEngine(cl.engine);
+  cl.report.plots = !cl.no_plots;
+  return Run(cl);
 }
