@@ -104,6 +104,15 @@ std::string CodeOfFrame(const revisit::proto::Frame& f) {
 class Hardening : public revisit::testing::LoopbackServerTest {
  protected:
   revisit::client::ServerStats Stats() { return Connect().Stats(); }
+  // A new connection is accepted and answered.
+  bool Served() {
+    try {
+      Stats();
+      return true;
+    } catch (const std::exception&) {
+      return false;
+    }
+  }
 };
 
 }  // namespace
@@ -321,11 +330,19 @@ TEST_F(Hardening, a_client_that_never_reads_its_replies_holds_bounded_memory) {
     sent += raw.s.write_some(asio::buffer(all.data() + sent, all.size() - sent), ec);
     if (ec == asio::error::would_block) std::this_thread::sleep_for(std::chrono::milliseconds(5));
   }
-  std::this_thread::sleep_for(std::chrono::milliseconds(500));
+  // Until the server has answered what it took: its queued reply bytes stop changing.
+  int64_t queued = -1;
+  EXPECT_TRUE(revisit::testing::WaitUntil(
+      [&] {
+        const int64_t now = Stats().queued_reply_bytes;
+        const bool settled = now > 0 && now == queued;
+        queued = now;
+        return settled;
+      },
+      std::chrono::seconds(10), std::chrono::milliseconds(100)));
   // The server stopped reading: far from all were taken, and its queued replies are near the
   // bound, plus what the requests in flight when it crossed it produced (64 x 330 kB).
   EXPECT_LT(sent, all.size());
-  const int64_t queued = Stats().queued_reply_bytes;
   EXPECT_LE(queued, int64_t(256u << 10) + 64 * 400000) << queued;
 }
 
@@ -424,15 +441,17 @@ TEST_F(Hardening, connections_beyond_the_limit_are_refused_with_overloaded) {
   StartServer();
   std::vector<std::unique_ptr<Raw>> held;
   for (int i = 0; i < 3; ++i) held.push_back(std::make_unique<Raw>(port_));
-  std::this_thread::sleep_for(std::chrono::milliseconds(100));
+  // No wait needed: the kernel queues connections in order and the server accepts them in that
+  // order, so the fourth is counted after the three.
   Raw extra(port_);
   auto r = extra.Read(1);
   ASSERT_EQ(r.size(), 1u);
   EXPECT_EQ(CodeOfFrame(r[0]), "overloaded");
   EXPECT_TRUE(extra.ClosedWithin(std::chrono::seconds(5)));
   held.clear();
-  std::this_thread::sleep_for(std::chrono::milliseconds(200));
-  EXPECT_NO_THROW(Stats());
+  // Once the server has seen them close, a new connection is served.
+  EXPECT_TRUE(revisit::testing::WaitUntil([&] { return Served(); }, std::chrono::seconds(5),
+                                          std::chrono::milliseconds(50)));
 }
 
 TEST_F(Hardening, running_out_of_file_descriptors_backs_off_instead_of_spinning) {
@@ -462,9 +481,9 @@ TEST_F(Hardening, running_out_of_file_descriptors_backs_off_instead_of_spinning)
   clients.clear();
   ASSERT_EQ(setrlimit(RLIMIT_NOFILE, &old), 0);
   EXPECT_LT(used, 0.5) << "CPU seconds in one second of EMFILE";
-  // Once descriptors are free again the server accepts as before.
-  std::this_thread::sleep_for(std::chrono::milliseconds(1200));
-  EXPECT_NO_THROW(Stats());
+  // Once descriptors are free again the server accepts as before (after its backoff, at most 1 s).
+  EXPECT_TRUE(revisit::testing::WaitUntil([&] { return Served(); }, std::chrono::seconds(5),
+                                          std::chrono::milliseconds(50)));
 }
 
 TEST_F(Hardening, a_second_server_on_the_same_database_refuses_to_start) {
