@@ -148,7 +148,9 @@ TEST_F(ServerTest, exclusion_cutoff_and_query_by_descriptor) {
   UploadPlaces(c, "m", "live", 12);  // same images again, as a robot's own current run
   const std::string q = Jpeg(Revisit(PlaceImage(3), 3));
   auto all = c.Query("m", q, {4});
+  ASSERT_EQ(all.size(), 4u);
   auto only_ref = c.Query("m", q, {4, {"live"}});
+  ASSERT_EQ(only_ref.size(), 4u);
   for (const auto& x : only_ref) EXPECT_EQ(x.traversal, "ref");
   EXPECT_EQ(only_ref[0].seq, 3);
   auto close = c.Query("m", q, {10, {}, all[0].distance + 1e-4f});
