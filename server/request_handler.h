@@ -10,6 +10,7 @@
 #include <map>
 #include <memory>
 #include <mutex>
+#include <utility>
 
 #include <boost/asio/thread_pool.hpp>
 #include <nlohmann/json.hpp>
@@ -78,6 +79,20 @@ class RequestHandler {
     uint32_t id = 0;
     std::string who;  // the token's name; "(no auth)" without authentication
     Reply reply;
+    Call() = default;
+    Call(const Call&) = default;
+    Call& operator=(const Call&) = default;
+    // A Call moved to another thread leaves no reply behind, so that the catch in Handle does
+    // not answer it a second time (a moved-from std::function is only "valid but unspecified").
+    Call(Call&& other) noexcept
+        : type(other.type), id(other.id), who(std::move(other.who)), reply(std::exchange(other.reply, nullptr)) {}
+    Call& operator=(Call&& other) noexcept {
+      type = other.type;
+      id = other.id;
+      who = std::move(other.who);
+      reply = std::exchange(other.reply, nullptr);
+      return *this;
+    }
   };
   using Body = std::shared_ptr<const std::string>;  // a request's body, shared by its hops
 
