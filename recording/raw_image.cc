@@ -69,29 +69,37 @@ Status EncodeRawImage(const RawImage& image, ImageCodec codec, std::string* out)
     return Status::Error(StatusCode::kInvalidArgument,
                          "raw image holds " + std::to_string(image.size) + " bytes, fewer than its " +
                              std::to_string(image.height) + " rows of " + std::to_string(image.step));
-  // A view of the message's bytes; nothing is written through it.
-  const cv::Mat pixels(static_cast<int>(image.height), static_cast<int>(image.width), info->type,
-                       const_cast<uint8_t*>(image.data), image.step);
-  cv::Mat picture;
-  if (info->type == CV_16UC1) {
-    cv::Mat native = pixels.clone();
-    const bool host_big = [] {
-      const uint16_t one = 1;
-      return *reinterpret_cast<const uint8_t*>(&one) == 0;
-    }();
-    if (image.big_endian != host_big)
-      native.forEach<uint16_t>([](uint16_t& v, const int*) { v = static_cast<uint16_t>((v << 8) | (v >> 8)); });
-    native.convertTo(picture, CV_8U, 1.0 / 256);
-  } else if (info->conversion >= 0) {
-    cv::cvtColor(pixels, picture, info->conversion);
-  } else {
-    picture = pixels;
-  }
+  if (image.step % CV_ELEM_SIZE(info->type) != 0)
+    return Status::Error(StatusCode::kInvalidArgument, "raw image step " + std::to_string(image.step) +
+                                                           " is not a whole number of " + image.encoding + " pixels");
   std::vector<uint8_t> buf;
-  const bool ok = codec == ImageCodec::kPng
-                      ? cv::imencode(".png", picture, buf, {cv::IMWRITE_PNG_COMPRESSION, 1})
-                      : cv::imencode(".jpg", picture, buf, {cv::IMWRITE_JPEG_QUALITY, 95});
-  if (!ok) return Status::Error(StatusCode::kFailed, "OpenCV could not encode the raw image");
+  // OpenCV refuses what it cannot convert (a Bayer mosaic too small to demosaic) by throwing.
+  try {
+    // A view of the message's bytes; nothing is written through it.
+    const cv::Mat pixels(static_cast<int>(image.height), static_cast<int>(image.width), info->type,
+                         const_cast<uint8_t*>(image.data), image.step);
+    cv::Mat picture;
+    if (info->type == CV_16UC1) {
+      cv::Mat native = pixels.clone();
+      const bool host_big = [] {
+        const uint16_t one = 1;
+        return *reinterpret_cast<const uint8_t*>(&one) == 0;
+      }();
+      if (image.big_endian != host_big)
+        native.forEach<uint16_t>([](uint16_t& v, const int*) { v = static_cast<uint16_t>((v << 8) | (v >> 8)); });
+      native.convertTo(picture, CV_8U, 1.0 / 256);
+    } else if (info->conversion >= 0) {
+      cv::cvtColor(pixels, picture, info->conversion);
+    } else {
+      picture = pixels;
+    }
+    const bool ok = codec == ImageCodec::kPng
+                        ? cv::imencode(".png", picture, buf, {cv::IMWRITE_PNG_COMPRESSION, 1})
+                        : cv::imencode(".jpg", picture, buf, {cv::IMWRITE_JPEG_QUALITY, 95});
+    if (!ok) return Status::Error(StatusCode::kFailed, "OpenCV could not encode the raw image");
+  } catch (const cv::Exception& e) {
+    return Status::Error(StatusCode::kInvalidArgument, "raw " + image.encoding + " image OpenCV cannot convert: " + e.what());
+  }
   out->assign(buf.begin(), buf.end());
   return Status::Ok();
 }

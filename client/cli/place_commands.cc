@@ -21,10 +21,12 @@ constexpr int64_t kFrameOverhead = static_cast<int64_t>(revisit::proto::kFrameHe
 
 // At least the bytes of an upload's JSON header: its fields, the name and meta as JSON may
 // escape them (six bytes a character at most), and room for the rest.
+int64_t HeaderEstimate(const std::string& name, const nlohmann::json& meta) {
+  return static_cast<int64_t>(512 + 6 * name.size() + meta.dump().size());
+}
 int64_t HeaderEstimate(const std::string& name, const std::map<std::string, nlohmann::json>& meta) {
   auto it = meta.find(name);
-  const size_t meta_bytes = it == meta.end() ? 2 : it->second.dump().size();
-  return static_cast<int64_t>(512 + 6 * name.size() + meta_bytes);
+  return HeaderEstimate(name, it == meta.end() ? nlohmann::json::object() : it->second);
 }
 
 // The options that pick a recording's images, shared by upload and export. `either` is the
@@ -295,7 +297,7 @@ class Upload : public Command {
         if (f.fix->alt) p.meta["alt"] = *f.fix->alt;
       }
       std::string why = f.problem.empty() ? Refusal(f.image.substr(0, 32), static_cast<int64_t>(f.image.size()),
-                                                    static_cast<int64_t>(512 + 6 * f.name.size() + p.meta.dump().size()),
+                                                    HeaderEstimate(f.name, p.meta),
                                                     max_frame)
                                           : "bad_image: " + f.problem + "; not sent";
       if (!why.empty()) {
