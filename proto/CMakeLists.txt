@@ -1,4 +1,4 @@
-add_library(revisit_proto frame.cc messages.cc address.cc requests.cc)
+add_library(revisit_proto frame.cc messages.cc address.cc requests.cc reply_json.cc)
 add_library(revisit::proto ALIAS revisit_proto)
 revisit_headers(revisit_proto proto)
 target_include_directories(revisit_proto INTERFACE $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}/revisit>)

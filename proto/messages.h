@@ -4,7 +4,9 @@
 
 #include <cstdint>
 #include <optional>
+#include <stdexcept>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include <nlohmann/json.hpp>
@@ -57,12 +59,44 @@ inline constexpr const char* kStorage = "storage_error";      // database failur
 inline constexpr const char* kUnavailable = "unavailable";    // the database cannot be reached: retry later
 inline constexpr const char* kQuotaExceeded = "quota_exceeded";  // a map's kept images would pass its byte quota
 inline constexpr const char* kInternal = "internal";
+// Never sent: what a client reports for a reply it cannot read (proto/reply_json.h's FromJson).
+inline constexpr const char* kProtocolError = "protocol_error";
 }  // namespace errc
 
 // A request-level failure, carried as an error frame.
 struct Error {
   std::string code;
   std::string message;
+};
+
+// A value, or the Error that says why there is none: what proto's parsers return (as
+// common/status.h's StatusOr, with the protocol's error codes). [[nodiscard]]: a parse whose
+// outcome is dropped is a compiler warning.
+//   Parsed<QueryReply> r = FromJson<QueryReply>(header);
+//   if (!r.ok()) return Fail(r.error());
+template <typename T>
+class [[nodiscard]] Parsed {
+ public:
+  Parsed(T value) : value_(std::move(value)) {}      // NOLINT: implicit, as a return value
+  Parsed(Error error) : error_(std::move(error)) {}  // NOLINT: implicit, as a return value
+  bool ok() const { return value_.has_value(); }
+  const Error& error() const { return error_; }  // empty when there is a value
+  // The value; std::logic_error when there is none (check ok() first).
+  T& value() & { return Checked(), *value_; }
+  const T& value() const& { return Checked(), *value_; }
+  T&& value() && { return Checked(), std::move(*value_); }
+  T& operator*() & { return value(); }
+  const T& operator*() const& { return value(); }
+  T&& operator*() && { return std::move(*this).value(); }
+  T* operator->() { return &value(); }
+  const T* operator->() const { return &value(); }
+
+ private:
+  void Checked() const {
+    if (!value_) throw std::logic_error("Parsed has no value: " + error_.code + ": " + error_.message);
+  }
+  Error error_;
+  std::optional<T> value_;
 };
 
 // The response to request `request_id` of type `request_type`.

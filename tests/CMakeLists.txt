@@ -188,3 +188,8 @@ target_compile_definitions(ros2_bridge_test PRIVATE REVISIT_SOURCE_DIR="${PROJEC
 add_dependencies(ros2_bridge_test revisit-ros2)
 target_compile_options(ros2_bridge_test PRIVATE -Wno-missing-field-initializers)
 gtest_discover_tests(ros2_bridge_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
+
+add_executable(reply_json_test reply_json_test.cc)
+target_link_libraries(reply_json_test PRIVATE revisit::proto GTest::gtest_main)
+target_compile_definitions(reply_json_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+gtest_discover_tests(reply_json_test)
