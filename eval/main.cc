@@ -46,99 +46,83 @@ struct CommandLine {
 
 // The traversals: folders, or bags.
 void AddInputOptions(CLI::App& app, CommandLine& cl) {
-  std::string& reference = cl.reference;
-  std::string& query = cl.query;
-  std::string& reference_bag = cl.reference_bag;
-  std::string& query_bag = cl.query_bag;
-  std::string& query_topic = cl.query_topic;
-  recording::Options& bag_options = cl.bag_options;
   auto* reference_folder =
-      app.add_option("--reference", reference, "reference traversal folder")->check(CLI::ExistingDirectory);
-  auto* query_folder = app.add_option("--query", query, "query traversal folder")->check(CLI::ExistingDirectory);
-  app.add_option("--reference-bag", reference_bag,
-                     "reference traversal from a ROS 1 or ROS 2 bag (instead of --reference; needs --topic)")
-          ->check(CLI::ExistingPath)
-          ->excludes(reference_folder);
-  app.add_option("--query-bag", query_bag,
-                                          "query traversal from a bag (instead of --query; the same bag as "
-                                          "--reference-bag is allowed with another --query-topic)")
-                               ->check(CLI::ExistingPath)
-                               ->excludes(query_folder);
-  app.add_option("--topic", bag_options.topic, "with --reference-bag / --query-bag: the camera topic");
-  app.add_option("--query-topic", query_topic, "with --query-bag: its camera topic, when not --topic");
-  app.add_option("--pose-topic", bag_options.pose_topic,
+      app.add_option("--reference", cl.reference, "reference traversal folder")->check(CLI::ExistingDirectory);
+  auto* query_folder = app.add_option("--query", cl.query, "query traversal folder")->check(CLI::ExistingDirectory);
+  app.add_option("--reference-bag", cl.reference_bag,
+                 "reference traversal from a ROS 1 or ROS 2 bag (instead of --reference; needs --topic)")
+      ->check(CLI::ExistingPath)
+      ->excludes(reference_folder);
+  app.add_option("--query-bag", cl.query_bag,
+                 "query traversal from a bag (instead of --query; the same bag as "
+                 "--reference-bag is allowed with another --query-topic)")
+      ->check(CLI::ExistingPath)
+      ->excludes(query_folder);
+  app.add_option("--topic", cl.bag_options.topic, "with --reference-bag / --query-bag: the camera topic");
+  app.add_option("--query-topic", cl.query_topic, "with --query-bag: its camera topic, when not --topic");
+  app.add_option("--pose-topic", cl.bag_options.pose_topic,
                  "with the bags: nav_msgs/Odometry or geometry_msgs/PoseStamped; the ground truth is then the "
                  "positions (as --gt-poses with each export's meta.csv)");
-  app.add_option("--gps-topic", bag_options.gps_topic,
+  app.add_option("--gps-topic", cl.bag_options.gps_topic,
                  "with the bags: sensor_msgs/NavSatFix; the ground truth is then the fixes (when no --pose-topic)");
-  app.add_option("--every-frames", bag_options.every_frames, "with the bags: keep every N-th image")
+  app.add_option("--every-frames", cl.bag_options.every_frames, "with the bags: keep every N-th image")
       ->check(CLI::PositiveNumber)
       ->capture_default_str();
-  app.add_option("--every", bag_options.every_s, "with the bags: keep an image only SECONDS after the last kept")
+  app.add_option("--every", cl.bag_options.every_s, "with the bags: keep an image only SECONDS after the last kept")
       ->check(CLI::NonNegativeNumber);
 }
 
 // The output, the methods, the ground truth and how the methods run.
 void AddRunOptions(CLI::App& app, CommandLine& cl) {
-  std::string &out = cl.out, &range = cl.range, &server = cl.server, &map = cl.map,
-              &map_traversal = cl.map_traversal, &check = cl.check, &imagenet_size = cl.imagenet_size,
-              &engine = cl.engine;
-  std::vector<std::string>&method_specs = cl.method_specs, &poses = cl.poses, &reranks = cl.reranks;
-  int& tolerance = cl.tolerance;
-  double& radius = cl.radius;
-  eval::RunOptions& run = cl.run;
-  eval::ReportOptions& report = cl.report;
-  bool& no_plots = cl.no_plots;
-  eval::SequenceSettings& sequence = cl.sequence;
-  std::vector<int>& lengths = cl.lengths;
-  std::vector<double>& velocity = cl.velocity;
-  app.add_option("--out", out, "output folder (created)")->required();
+  app.add_option("--out", cl.out, "output folder (created)")->required();
   app.add_option(
-      "--method", method_specs,
+      "--method", cl.method_specs,
       "method to score, repeatable, [LABEL=]KIND: shipped | model:PATH | reranked[:PATH] (searched as revisitd does, "
       "re-ranked by the sidecar's second stage) | pixels | imagenet:PATH:LAYER | "
       "results:FILE.jsonl | descriptors:REF.jsonl:QUERY.jsonl (default: shipped and pixels)");
-  app.add_option("--tolerance", tolerance, "alignment ground truth: query i matches references i±tolerance")
+  app.add_option("--tolerance", cl.tolerance, "alignment ground truth: query i matches references i±tolerance")
       ->default_val(2)
       ->check(CLI::NonNegativeNumber);
-  app.add_option("--gt-poses", poses, "position ground truth instead: REF.csv QUERY.csv (name,x,y or name,lat,lon)")
+  app.add_option("--gt-poses", cl.poses, "position ground truth instead: REF.csv QUERY.csv (name,x,y or name,lat,lon)")
       ->expected(2);
-  app.add_option("--radius", radius, "with --gt-poses: same place within this many metres")->default_val(25);
-  app.add_option("--range", range, "use only frames BEGIN:END (file-name order) of both traversals, e.g. 70:100");
-  app.add_option("--server", server, "also score a running server's map: HOST:PORT (needs --map)");
-  app.add_option("--map", map, "the server map holding the reference traversal");
-  app.add_option("--map-traversal", map_traversal, "only count that map's places of this traversal");
-  app.add_option("--sequence", lengths,
+  app.add_option("--radius", cl.radius, "with --gt-poses: same place within this many metres")->default_val(25);
+  app.add_option("--range", cl.range, "use only frames BEGIN:END (file-name order) of both traversals, e.g. 70:100");
+  app.add_option("--server", cl.server, "also score a running server's map: HOST:PORT (needs --map)");
+  app.add_option("--map", cl.map, "the server map holding the reference traversal");
+  app.add_option("--map-traversal", cl.map_traversal, "only count that map's places of this traversal");
+  app.add_option("--sequence", cl.lengths,
                  "also score every method on sequences of N query frames (query i with queries i-N+1..i, as "
                  "`revisit query --sequence N` does), labelled METHOD+seqN (repeatable: several lengths)")
       ->multi_option_policy(CLI::MultiOptionPolicy::TakeAll)
       ->check(CLI::Range(1, 1000));
-  app.add_option("--sequence-shortlist", sequence.shortlist,
+  app.add_option("--sequence-shortlist", cl.sequence.shortlist,
                  "with --sequence: nearest references per frame whose distances normalise a frame scored over "
                  "both stages (as revisitd's --sequence-shortlist)")
       ->default_val(50)
       ->check(CLI::Range(2, 1000));
-  app.add_option("--velocity-prior", sequence.velocity_prior,
+  app.add_option("--velocity-prior", cl.sequence.velocity_prior,
                  "with --sequence: a path's score gains PRIOR * |log2 velocity| (revisitd aligns with this default)")
       ->capture_default_str()
       ->check(CLI::Range(0.0, 10.0));
-  app.add_option("--velocity", velocity, "with --sequence: MIN MAX reference frames per query frame")
+  app.add_option("--velocity", cl.velocity, "with --sequence: MIN MAX reference frames per query frame")
       ->expected(2)
       ->capture_default_str();
-  app.add_option("--rerank", reranks,
+  app.add_option("--rerank", cl.reranks,
                  "also score LABEL=BASE+SECOND:SHORTLIST:WEIGHT: method BASE's SHORTLIST nearest references re-ordered "
                  "by (1-WEIGHT) z(BASE distance) + WEIGHT z(SECOND distance), as revisitd re-ranks (repeatable)");
-  app.add_option("--threads", run.threads, "OpenCV threads for 'all threads' timings (0 = every core)")->default_val(0);
-  app.add_option("--batch", run.batch, "images per forward pass")->default_val(16)->check(CLI::PositiveNumber);
-  app.add_option("--engine", engine,
+  app.add_option("--threads", cl.run.threads, "OpenCV threads for 'all threads' timings (0 = every core)")
+      ->default_val(0);
+  app.add_option("--batch", cl.run.batch, "images per forward pass")->default_val(16)->check(CLI::PositiveNumber);
+  app.add_option("--engine", cl.engine,
                  "inference engine for model and imagenet: methods (auto, xnnpack, opencv; as revisitd)")
       ->capture_default_str()
       ->check(CLI::IsMember({"auto", "xnnpack", "opencv"}));
-  app.add_option("--imagenet-size", imagenet_size, "input WIDTHxHEIGHT for imagenet: methods")->default_val("160x120");
-  app.add_option("--examples", report.examples, "example queries per method in the report")->default_val(6);
-  app.add_flag("--no-plots", no_plots, "write metrics.json only");
+  app.add_option("--imagenet-size", cl.imagenet_size, "input WIDTHxHEIGHT for imagenet: methods")
+      ->default_val("160x120");
+  app.add_option("--examples", cl.report.examples, "example queries per method in the report")->default_val(6);
+  app.add_flag("--no-plots", cl.no_plots, "write metrics.json only");
   app.add_option(
-      "--check", check,
+      "--check", cl.check,
       "thresholds file {\"thresholds\": {METHOD: {METRIC: MIN}}}: exit 4 when a metric is below its minimum");
 }
 
@@ -175,8 +159,7 @@ void AddReranks(const std::vector<std::string>& reranks, const eval::EvalContext
     char label[128], base[128], second[128];
     int shortlist = 0;
     float weight = 0;
-    if (std::sscanf(spec.c_str(), "%127[^=]=%127[^+]+%127[^:]:%d:%f", label, base, second, &shortlist, &weight) !=
-            5 ||
+    if (std::sscanf(spec.c_str(), "%127[^=]=%127[^+]+%127[^:]:%d:%f", label, base, second, &shortlist, &weight) != 5 ||
         shortlist < 1 || weight < 0 || weight > 1)
       throw std::runtime_error("--rerank '" + spec + "': write LABEL=BASE+SECOND:SHORTLIST:WEIGHT (WEIGHT 0..1)");
     auto find = [&](const std::string& name) -> const eval::MethodResult& {
@@ -184,8 +167,8 @@ void AddReranks(const std::vector<std::string>& reranks, const eval::EvalContext
         if (r.label == name) return r;
       throw std::runtime_error("--rerank '" + spec + "': no method labelled '" + name + "'");
     };
-    results.push_back(eval::FusedResult(label, find(base), find(second), c.reference.files.size(),
-                                        c.query.files.size(), shortlist, weight, run.keep));
+    results.push_back(eval::FusedResult(label, find(base), find(second), c.reference.files.size(), c.query.files.size(),
+                                        shortlist, weight, run.keep));
     const eval::MethodResult fused = results.back();
     for (const auto& w : windows)
       results.push_back(eval::SequenceResult(fused, c.reference.files.size(), c.query.files.size(), w, run.keep));
@@ -212,51 +195,41 @@ void LogFigures(const std::vector<eval::MethodResult>& results, const eval::Eval
 
 // Scores every method, writes the report; the exit status (4: below a --check threshold).
 int Run(CommandLine& cl) {
-  std::string &reference = cl.reference, &query = cl.query, &out = cl.out, &range = cl.range,
-              &server = cl.server, &map = cl.map, &map_traversal = cl.map_traversal, &check = cl.check,
-              &imagenet_size = cl.imagenet_size;
-  std::vector<std::string>&method_specs = cl.method_specs, &poses = cl.poses, &reranks = cl.reranks;
-  int& tolerance = cl.tolerance;
-  double& radius = cl.radius;
-  eval::RunOptions& run = cl.run;
-  eval::ReportOptions& report = cl.report;
-  eval::SequenceSettings& sequence = cl.sequence;
-  std::vector<int>& lengths = cl.lengths;
-  std::vector<double>& velocity = cl.velocity;
   try {
-    if (std::sscanf(imagenet_size.c_str(), "%dx%d", &run.imagenet_width, &run.imagenet_height) != 2 ||
-        run.imagenet_width <= 0 || run.imagenet_height <= 0)
+    if (std::sscanf(cl.imagenet_size.c_str(), "%dx%d", &cl.run.imagenet_width, &cl.run.imagenet_height) != 2 ||
+        cl.run.imagenet_width <= 0 || cl.run.imagenet_height <= 0)
       throw std::runtime_error("--imagenet-size must be WIDTHxHEIGHT, e.g. 160x120");
-    if (server.empty() != map.empty()) throw std::runtime_error("--server and --map go together");
-    if (method_specs.empty() && server.empty()) method_specs = {"shipped", "pixels"};
+    if (cl.server.empty() != cl.map.empty()) throw std::runtime_error("--server and --map go together");
+    if (cl.method_specs.empty() && cl.server.empty()) cl.method_specs = {"shipped", "pixels"};
 
     ExportBags(cl);
-    eval::EvalContext c = eval::MakeContext({reference, query, range, tolerance, poses, radius});
+    eval::EvalContext c = eval::MakeContext({cl.reference, cl.query, cl.range, cl.tolerance, cl.poses, cl.radius});
     // Every image is decoded once up front so that a corrupt file stops the run before any
     // method spends time.
     for (const auto* t : {&c.reference, &c.query})
       for (const auto& f : t->files) eval::ReadImage(f);
 
     std::vector<std::unique_ptr<eval::Method>> methods;
-    for (const auto& s : method_specs) methods.push_back(eval::MakeMethod(s, run));
-    sequence.min_velocity = velocity[0];
-    sequence.max_velocity = velocity[1];
-    if (sequence.min_velocity < 0 || sequence.min_velocity > sequence.max_velocity)
+    for (const auto& s : cl.method_specs) methods.push_back(eval::MakeMethod(s, cl.run));
+    cl.sequence.min_velocity = cl.velocity[0];
+    cl.sequence.max_velocity = cl.velocity[1];
+    if (cl.sequence.min_velocity < 0 || cl.sequence.min_velocity > cl.sequence.max_velocity)
       throw std::runtime_error("--velocity must be MIN MAX with 0 <= MIN <= MAX");
-    if (!lengths.empty())
-      c.description["sequence"] = {{"frames", lengths.size() == 1 ? nlohmann::json(lengths[0]) : nlohmann::json(lengths)},
-                                   {"velocity", velocity},
-                                   {"velocity_prior", sequence.velocity_prior},
-                                   {"shortlist", sequence.shortlist}};
+    if (!cl.lengths.empty())
+      c.description["sequence"] = {
+          {"frames", cl.lengths.size() == 1 ? nlohmann::json(cl.lengths[0]) : nlohmann::json(cl.lengths)},
+          {"velocity", cl.velocity},
+          {"velocity_prior", cl.sequence.velocity_prior},
+          {"shortlist", cl.sequence.shortlist}};
     // Every length as its own settings.
     std::vector<eval::SequenceSettings> windows;
-    for (int n : lengths) {
-      windows.push_back(sequence);
+    for (int n : cl.lengths) {
+      windows.push_back(cl.sequence);
       windows.back().frames = n;
     }
-    if (!server.empty()) methods.push_back(eval::MakeServerMethod(server, map, map_traversal));
+    if (!cl.server.empty()) methods.push_back(eval::MakeServerMethod(cl.server, cl.map, cl.map_traversal));
     for (const auto& w : windows)
-      if (!server.empty()) methods.push_back(eval::MakeServerMethod(server, map, map_traversal, w));
+      if (!cl.server.empty()) methods.push_back(eval::MakeServerMethod(cl.server, cl.map, cl.map_traversal, w));
     for (size_t i = 0; i < methods.size(); ++i)
       for (size_t j = 0; j < i; ++j)
         if (methods[i]->label() == methods[j]->label())
@@ -266,25 +239,25 @@ int Run(CommandLine& cl) {
     for (auto& m : methods) {
       spdlog::info("{}: describing {} reference and {} query images", m->label(), c.reference.files.size(),
                    c.query.files.size());
-      results.push_back(m->Run(c.reference, c.query, run));
+      results.push_back(m->Run(c.reference, c.query, cl.run));
 
       // Matrix methods are also scored as sequences; the server's sequence queries are a method of their own.
       if (!windows.empty() && (!results.back().distances.empty() || results.back().two_stages)) {
         const eval::MethodResult single = results.back();
         for (const auto& w : windows)
           results.push_back(
-              eval::SequenceResult(single, c.reference.files.size(), c.query.files.size(), w, run.keep));
+              eval::SequenceResult(single, c.reference.files.size(), c.query.files.size(), w, cl.run.keep));
       } else if (!windows.empty() && m->spec().rfind("server ", 0) != 0)
         spdlog::warn("{}: ranked elsewhere, without a distance matrix: not scored as sequences", m->label());
     }
-    AddReranks(reranks, c, windows, run, &results);
+    AddReranks(cl.reranks, c, windows, cl.run, &results);
     LogFigures(results, c);
     const nlohmann::json metrics = eval::MetricsJson(results, c);
-    const auto written = eval::WriteReport(out, results, c, metrics, report);
+    const auto written = eval::WriteReport(cl.out, results, c, metrics, cl.report);
     for (const auto& w : written)
       if (fs::path(w).extension() != ".png") std::printf("%s\n", w.c_str());
-    if (!check.empty()) {
-      const int failures = eval::CheckThresholds(metrics, check);
+    if (!cl.check.empty()) {
+      const int failures = eval::CheckThresholds(metrics, cl.check);
       if (failures) return 4;
     }
   } catch (const std::exception& e) {
@@ -299,8 +272,8 @@ int Run(CommandLine& cl) {
 int main(int argc, char** argv) {
   CLI::App app{
       "revisit-eval: score place-recognition methods on a reference and a query traversal (folders of images in "
-      "file-name order, or the camera topic of ROS bags). Writes metrics.json, PNG plots and report.html (self-contained) "
-      "into --out."};
+      "file-name order, or the camera topic of ROS bags). Writes metrics.json, PNG plots and report.html "
+      "(self-contained) into --out."};
   app.set_version_flag("--version", REVISIT_VERSION);
   CommandLine cl;
   AddInputOptions(app, cl);
