@@ -7,12 +7,14 @@
 #include <string>
 #include <vector>
 
+#include <fmt/format.h>
 #include <spdlog/sinks/stdout_color_sinks.h>
 #include <spdlog/spdlog.h>
 #include <CLI/CLI.hpp>
 
 #include "common/config_keys.h"
 #include "common/version.h"
+#include "inference/describer.h"
 #include "inference/model_spec.h"
 #include "proto/address.h"
 #include "server/server.h"
@@ -61,8 +63,9 @@ void AddServiceOptions(CLI::App& app, ServerOptions& o, CommandLine& cl) {
                  "threads per forward pass (0 = OpenCV's default on OpenCV dnn, 1 on XNNPACK)")
       ->capture_default_str();
   app.add_option("--engine", cl.engine,
-                 "inference engine: auto (XNNPACK where it runs the model and matches OpenCV dnn to 1e-4, else OpenCV "
-                 "dnn), xnnpack (or fail), opencv")
+                 fmt::format("inference engine: auto (XNNPACK where it runs the model and matches OpenCV dnn to {:g}, "
+                             "else OpenCV dnn), xnnpack (or fail), opencv",
+                             revisit::inference::kEngineTolerance))
       ->capture_default_str()
       ->check(CLI::IsMember({"auto", "xnnpack", "opencv"}));
 }
@@ -169,8 +172,9 @@ void AddAccessOptions(CLI::App& app, ServerOptions& o, CommandLine& cl) {
                  "token; reloaded on SIGHUP (see README, Security)")
       ->check(CLI::ExistingFile);
   app.add_option("--hello-timeout-ms", o.hello_timeout_ms,
-                 "with --auth-file: close a connection that has not said hello with a valid token by then "
-                 "(until then its frames are limited to 64 KiB)")
+                 fmt::format("with --auth-file: close a connection that has not said hello with a valid token by "
+                             "then (until then its frames are limited to {} KiB)",
+                             revisit::server::kPreAuthFrameBytes >> 10))
       ->capture_default_str()
       ->check(CLI::PositiveNumber);
   app.add_flag(

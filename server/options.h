@@ -9,8 +9,13 @@
 #include "inference/batch_pool.h"
 #include "proto/frame.h"
 #include "proto/messages.h"
+#include "proto/requests.h"
 
 namespace revisit::server {
+
+// With an auth file: the largest frame a connection may send before a valid hello (bytes), or
+// max_frame_bytes when that is smaller.
+inline constexpr size_t kPreAuthFrameBytes = 64u << 10;
 
 struct ServerOptions {
   std::string host = "127.0.0.1";                         // address to listen on ("0.0.0.0" for all)
@@ -27,22 +32,22 @@ struct ServerOptions {
   int max_connections = 1024;            // more are refused (overloaded) and closed
   int idle_timeout_s = 300;      // a connection with nothing in flight (or a reply not taken) is closed after this
   int frame_timeout_ms = 30000;  // a frame started must be complete within this
-  int max_k = 1000;              // largest k a query may ask for
-  size_t max_header_bytes = 64u << 10;        // a request's JSON header
-  int max_json_depth = 32;                    // nesting of a request's JSON header
-  size_t max_meta_bytes = 4096;               // an upload's meta, as JSON
+  int max_k = proto::RequestLimits{}.max_k;                       // largest k a query may ask for
+  size_t max_header_bytes = proto::HeaderLimits{}.max_bytes;      // a request's JSON header
+  int max_json_depth = proto::HeaderLimits{}.max_depth;           // nesting of a request's JSON header
+  size_t max_meta_bytes = proto::RequestLimits{}.max_meta_bytes;  // an upload's meta, as JSON
   int64_t max_image_pixels = 16'000'000;      // width x height read from an image's header before decoding
   int64_t max_kept_image_bytes = 16ll << 30;  // per map that keeps images (upload: quota_exceeded past it); 0 = none
   int max_jpeg_scans = 64;                    // scans (SOS segments) a JPEG may have; a progressive one has about 10
-  bool reduced_decode = true;      // decode large JPEGs at 1/2, 1/4 or 1/8 scale (never below twice the input size)
-  int max_sequence = 32;           // most frames one query_sequence may carry
-  int sequence_shortlist = 50;     // nearest places per frame that seed a sequence's alignment
-  int shortlist = 0;               // first-stage candidates a query re-ranks; 0 = the model's sidecar value
-  float rerank_weight = -1;        // second stage's share of the fused score, 0..1; < 0 = the sidecar's
-  bool no_rerank = false;          // answer single-stage and keep no second-stage vectors in memory
-  index::IndexOptions index;       // trees, checks
-  int index_save_interval_s = 30;  // changed indexes are persisted this often (and at exit)
-  int follow_poll_ms = 500;        // shared database: the change log is read at least this often
+  bool reduced_decode = true;  // decode large JPEGs at 1/2, 1/4 or 1/8 scale (never below twice the input size)
+  int max_sequence = proto::RequestLimits{}.max_sequence;  // most frames one query_sequence may carry
+  int sequence_shortlist = 50;                             // nearest places per frame that seed a sequence's alignment
+  int shortlist = 0;                        // first-stage candidates a query re-ranks; 0 = the model's sidecar value
+  float rerank_weight = -1;                 // second stage's share of the fused score, 0..1; < 0 = the sidecar's
+  bool no_rerank = false;                   // answer single-stage and keep no second-stage vectors in memory
+  index::IndexOptions index;                // trees, checks
+  int index_save_interval_s = 30;           // changed indexes are persisted this often (and at exit)
+  int follow_poll_ms = 500;                 // shared database: the change log is read at least this often
   double change_log_max_age_s = 7 * 86400;  // change-log entries kept (pruned at index saves)
   int shutdown_grace_ms = 10000;            // in-flight requests get this long to finish at shutdown
   // TLS: with both set, every connection is TLS (PEM certificate chain and private key files).
@@ -53,7 +58,7 @@ struct ServerOptions {
   std::string auth_file;
   bool insecure_no_auth = false;
   // With auth_file: a connection not authenticated by then is closed (and until then, its frames
-  // are limited to Connection::kPreAuthFrameBytes).
+  // are limited to kPreAuthFrameBytes).
   int hello_timeout_ms = 10000;
   // Monitoring over HTTP (http/http_endpoint.h): /metrics, /healthz, /readyz. Off when empty.
   std::string http_host;
