@@ -182,15 +182,15 @@ Status Map::CheckUsable() const {
   const std::string remedy = keep_images_ ? "serve it with that model, or move it to this one with `revisit map "
                                             "redescribe " + name_ + "` (it keeps its images)"
                                           : "serve it with that model or delete and re-upload it";
-  return Status::Error(StatusCode::kWrongModel, "map '" + name_ + "' was made by another model (" +
-                                                    model_identity().substr(0, 12) + "…); " + remedy);
+  return Status::Error(StatusCode::kFailedPrecondition, "map '" + name_ + "' was made by another model (" +
+                                                            model_identity().substr(0, 12) + "…); " + remedy);
 }
 
 Status Map::CheckDim(size_t size) const {
   const int dim = this->dim();
   if (static_cast<int>(size) == dim) return Status::Ok();
-  return Status::Error(StatusCode::kWrongSize, "descriptor has " + std::to_string(size) + " floats, map '" + name_ +
-                                                   "' holds " + std::to_string(dim));
+  return Status::Error(StatusCode::kInvalidArgument, "descriptor has " + std::to_string(size) + " floats, map '" +
+                                                         name_ + "' holds " + std::to_string(dim));
 }
 
 Status Map::CheckListed() const {
@@ -223,7 +223,7 @@ Status Map::CheckRetry(const storage::PlaceRow& place, storage::PlaceRow* stored
     *stored = there;
     return Status::Ok();
   }
-  return Status::Error(StatusCode::kSeqTaken, where + " from another image; upload this one under another seq");
+  return Status::Error(StatusCode::kAlreadyExists, where + " from another image; upload this one under another seq");
 }
 
 Status Map::CheckUnhashed(const storage::PlaceRow& place, const storage::PlaceRow& there, const std::string& where,
@@ -236,7 +236,7 @@ Status Map::CheckUnhashed(const storage::PlaceRow& place, const storage::PlaceRo
   for (size_t i = 0; i < old.size() && i < descriptor.size(); ++i)
     diff = std::max(diff, std::abs(old[i] - descriptor[i]));
   if (old.size() != descriptor.size() || diff > kSameDescriptor)
-    return Status::Error(StatusCode::kSeqTaken,
+    return Status::Error(StatusCode::kAlreadyExists,
                          where + " from another image (its descriptor differs); upload this one under another seq");
   const bool hashed = ctx_->db->SetImageHash(there.id, place.image_sha256).ok();  // later retries need no inference
   {
@@ -557,7 +557,7 @@ Status Map::ReserveImageBytes(size_t bytes) {
       used = stored;
     }
     if (used + want > quota)
-      return Status::Error(StatusCode::kQuotaExceeded,
+      return Status::Error(StatusCode::kResourceExhausted,
                            "map '" + name_ + "' keeps " + std::to_string(used) + " bytes of images; this one (" +
                                std::to_string(bytes) + " bytes) would pass its quota of " + std::to_string(quota) +
                                " (--max-kept-image-bytes): delete places first, or upload to another map");
@@ -638,7 +638,7 @@ bool Map::SaveIndex() {
     return false;
   }
   Status s = db->SaveIndexBlob(id_, blob, last_change_);
-  if (!s.ok() && s.code() == StatusCode::kExists) {
+  if (!s.ok() && s.code() == StatusCode::kAlreadyExists) {
     dirty_ = true;  // another replica is saving it now; checked again at the next save
     return false;
   }

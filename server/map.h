@@ -152,7 +152,7 @@ class Map {
   const std::string& name() const { return name_; }
   bool keeps_images() const { return keep_images_; }
   // Reserves `bytes` of kept images within the map's quota (MapContext::max_kept_image_bytes):
-  // Ok, or kQuotaExceeded with nothing reserved. The map's total is read from the database when
+  // Ok, or kResourceExhausted with nothing reserved. The map's total is read from the database when
   // not known. An upload whose write then fails gives its reservation back (ReleaseImageBytes).
   Status ReserveImageBytes(size_t bytes);
   void ReleaseImageBytes(size_t bytes);
@@ -164,14 +164,14 @@ class Map {
   // Its places carry second-stage vectors in memory (a compatible map, a model with a second
   // stage, re-ranking served).
   bool serves_rerank() const;
-  // Ok, or kWrongModel naming the model that made it.
+  // Ok, or kFailedPrecondition naming the model that made it.
   Status CheckUsable() const;
-  // Ok when a descriptor of `size` floats fits the map, else kWrongSize.
+  // Ok when a descriptor of `size` floats fits the map, else kInvalidArgument.
   Status CheckDim(size_t size) const;
 
   // The retry rule for an upload with a seq (>= 0): the same traversal, seq and image bytes
   // (place.image_sha256) again is a retry. Ok with *duplicate and *stored set when the place is
-  // already stored; kSeqTaken when that seq holds another image. A place stored without a hash
+  // already stored; kAlreadyExists when that seq holds another image. A place stored without a hash
   // (schema 1) is compared by `descriptor` (the retry's, once described): within kSameDescriptor
   // on every component it is the same image, and its hash is recorded. Without `descriptor`
   // such a place passes.

@@ -195,7 +195,7 @@ Status MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, co
   }
   s = db_->AddPlace(&place, descriptor.data(), m->dim(), kept, second ? &second_bytes : nullptr);
   if (!s.ok() && kept) m->ReleaseImageBytes(kept->size());
-  if (!s.ok() && s.code() == StatusCode::kSeqTaken) {
+  if (!s.ok() && s.code() == StatusCode::kAlreadyExists) {
     CatchUp().IgnoreError();  // the retry rule below reads what it could apply
     Status retry = m->CheckRetry(place, stored, duplicate, &descriptor);
     if (!retry.ok() || *duplicate) return retry;
@@ -219,17 +219,21 @@ Status MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, co
 }
 
 Status MapRegistry::DeletePlaces(const std::string& map, const std::string& traversal, std::optional<int64_t> seq,
-                                 int64_t* deleted) {
+                                 int64_t* deleted, std::optional<std::string>* unmatched) {
+  *deleted = 0;
+  unmatched->reset();
   std::shared_ptr<Map> m;
   Status s = Find(map, false, &m);
   if (s.ok()) s = m->CheckListed();
   if (!s.ok()) return s;
   std::vector<int64_t> ids;
   s = db_->DeletePlaces(m->id(), traversal, seq, &ids);
-  if (!s.ok())
-    return s.code() == StatusCode::kNotFound
-               ? Status::Error(StatusCode::kPlaceNotFound, "map '" + map + "': " + s.message())
-               : s;
+  if (!s.ok() && s.code() == StatusCode::kNotFound) {
+    // The database's "no traversal named 't'" or "traversal 't' has no place at seq 9".
+    *unmatched = "map '" + map + "': " + s.message();
+    return Status::Ok();
+  }
+  if (!s.ok()) return s;
   CatchUp().IgnoreError();  // takes them out of the index (a failure is retried by the next CatchUp)
   *deleted = static_cast<int64_t>(ids.size());
   ctx_->log(LogLevel::kInfo, "map '" + map + "': deleted " + std::to_string(ids.size()) + " place(s) of traversal '" +

@@ -56,7 +56,7 @@ class MapRegistry {
   Status LoadAll();
 
   // keep_images: the map stores every upload's image with its place, so that Redescribe can
-  // move it to another model later. kInvalidArgument for an invalid name, kExists when taken.
+  // move it to another model later. kInvalidArgument for an invalid name, kAlreadyExists when taken.
   Status Create(const std::string& name, bool keep_images = false);
   Status Delete(const std::string& name);  // kNotFound when there is no such map
   // map_info's reply for a map (Map::Info).
@@ -64,7 +64,7 @@ class MapRegistry {
   // Whether the map stores its uploads' images (false for an unknown map).
   bool KeepsImages(const std::string& map);
   // Checks that a map exists and is usable with this model (before any inference is spent):
-  // kNotFound, kWrongModel.
+  // kNotFound, kFailedPrecondition (made by another model).
   Status CheckUsable(const std::string& name);
   // Map::CheckRetry on the named map, before inference.
   Status CheckRetry(const std::string& map, const storage::PlaceRow& place, storage::PlaceRow* stored, bool* duplicate);
@@ -86,9 +86,14 @@ class MapRegistry {
   // Stops running jobs (they give up; nothing is switched) and waits for them. Called at shutdown.
   void StopJobs();
   // Deletes a traversal's places (all, or those at `seq`) from the database and the index.
-  // *deleted: how many. kPlaceNotFound when the traversal or seq does not exist.
+  // *deleted: how many. kNotFound only for the map (none of that name, or deleted meanwhile).
+  // When the map holds no such traversal or seq, nothing is deleted and the call is Ok with
+  // *unmatched saying which ("map 'm': no traversal named 't'"); what that means to a client is
+  // the caller's to say (delete_places: unknown_place). So the map's not-found and the places'
+  // are told apart by which step found nothing, not by a code, however a delete of the map races
+  // this one.
   Status DeletePlaces(const std::string& map, const std::string& traversal, std::optional<int64_t> seq,
-                      int64_t* deleted);
+                      int64_t* deleted, std::optional<std::string>* unmatched);
   // The k nearest places, best first. With spec.rerank, a model with a second stage, the query's
   // second-stage vector `rerank` and a map whose shortlisted places all have theirs, the
   // max(k, shortlist) nearest are re-ordered by the fused score (index/rerank.h) and *reranked
@@ -132,7 +137,7 @@ class MapRegistry {
   std::vector<Map::Summary> Summaries();
 
  private:
-  // The listed map of that name: kNotFound when there is none; kWrongModel (with
+  // The listed map of that name: kNotFound when there is none; kFailedPrecondition (with
   // need_compatible) when another model made it.
   Status Find(const std::string& name, bool need_compatible, std::shared_ptr<Map>* out);
   // Reads a map and lists it (replacing a map of that name). `change`: the change log's position

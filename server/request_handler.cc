@@ -156,12 +156,12 @@ void RequestHandler::Fail(Call& call, const Status& status) {
   // The database's own words (its host, port, user, file) stay in the server's log.
   if (status.code() == StatusCode::kUnavailable || status.code() == StatusCode::kStorageError) {
     spdlog::error("{}: {}", proto::MessageName(call.type), status.message());
-    return Fail(call, ProtoErrorCode(status.code()),
+    return Fail(call, ProtoErrorCode(status.code(), call.type),
                 status.code() == StatusCode::kUnavailable
                     ? "the server's database cannot be reached; retry later (the server's log says why)"
                     : "the server's database failed; nothing was changed (the server's log says why)");
   }
-  Fail(call, ProtoErrorCode(status.code()), status.message());
+  Fail(call, ProtoErrorCode(status.code(), call.type), status.message());
 }
 
 void RequestHandler::OnWorkPool(Call call, std::function<void(Call&)> task) { OnPool(work_, std::move(call), std::move(task)); }
@@ -366,8 +366,10 @@ void RequestHandler::HandleDeletePlaces(Call& call, const nlohmann::json& h) {
   if (!proto::ParseDeletePlaces(h, &req, &error)) return Fail(call, error);
   OnWorkPool(std::move(call), [this, req](Call& call) {
     int64_t deleted = 0;
-    if (const Status s = registry_->DeletePlaces(req.map, req.traversal, req.seq, &deleted); !s.ok())
+    std::optional<std::string> unmatched;  // no such traversal or seq in the map
+    if (const Status s = registry_->DeletePlaces(req.map, req.traversal, req.seq, &deleted, &unmatched); !s.ok())
       return Fail(call, s);
+    if (unmatched) return Fail(call, errc::kUnknownPlace, *unmatched);
     spdlog::info("map '{}': delete_places of traversal '{}'{} by token {}", req.map, req.traversal,
                  req.seq ? " seq " + std::to_string(*req.seq) : std::string(), call.who);
     Answer(call, {{"map", req.map}, {"traversal", req.traversal}, {"deleted", deleted}});

@@ -108,7 +108,7 @@ Status CopyMaps(Database* from, Database* to, const CopyOptions& options, std::v
     MapRow there;
     Status s = to->GetMap(row.name, &there);
     if (s.ok())
-      return Status::Error(StatusCode::kExists,
+      return Status::Error(StatusCode::kAlreadyExists,
                            "map '" + row.name + "' exists in " + to->description() + " already: nothing was copied");
     if (s.code() != StatusCode::kNotFound) return s;
   }

@@ -25,7 +25,7 @@ struct CopyOptions {
 // are not copied: the server builds a map's index on start and saves it.
 //
 // Nothing is copied unless every map named exists in `from` (kNotFound) and none exists in `to`
-// (kExists). A map whose copy fails part-way is deleted from `to` again, and the failure is
+// (kAlreadyExists). A map whose copy fails part-way is deleted from `to` again, and the failure is
 // returned; maps copied before it stay. A source without maps is kNotFound. The source is only
 // read (an older SQLite file is migrated first, as revisitd would), so the two must not be the same
 // database; stop the revisitd that writes the source first, or its later uploads are not copied.

@@ -26,8 +26,8 @@
 
 namespace revisit::storage {
 
-// The project's one Status (common/status.h); storage returns kNotFound, kExists, kSeqTaken and
-// kStorageError.
+// The project's one Status (common/status.h); storage returns kNotFound, kAlreadyExists (a map's
+// name, a traversal's seq, an index save in progress), kStorageError and kUnavailable.
 using revisit::Status;
 using revisit::StatusCode;
 
@@ -105,7 +105,7 @@ class Database {
 
   // Inserts a place and its descriptor (dim floats) atomically, with its kept image and its rerank
   // data where given; creates the traversal on first use. place->seq < 0: the next seq of the
-  // traversal (one past its highest), set on return. kNotFound when the map is gone, kSeqTaken
+  // traversal (one past its highest), set on return. kNotFound when the map is gone, kAlreadyExists
   // when the traversal holds that seq.
   virtual Status AddPlace(PlaceRow* place, const float* descriptor, int dim, const std::string* image = nullptr,
                           const std::string* rerank = nullptr) = 0;
@@ -137,7 +137,7 @@ class Database {
                            std::vector<float>* descriptors, int dim, std::vector<std::string>* rerank = nullptr) = 0;
   // Deletes the places of one traversal: all of them, or those at `seq` (an older file may hold
   // more than one place per seq), with their descriptors, in one transaction. A traversal left
-  // empty is deleted too. *deleted receives their ids. Status "not_found" when nothing matched.
+  // empty is deleted too. *deleted receives their ids. kNotFound when nothing matched.
   virtual Status DeletePlaces(int64_t map_id, const std::string& traversal, std::optional<int64_t> seq,
                               std::vector<int64_t>* deleted) = 0;
   // One place's descriptor (dim floats); kNotFound, naming the place, when there is no such place
@@ -150,7 +150,7 @@ class Database {
 
   // Saves a map's index blob, which describes the map as of change `change_id` (the last change
   // of the map its rows include). PostgreSQL: one replica at a time (an advisory lock); another
-  // replica saving the same map meanwhile gives kExists and nothing is written.
+  // replica saving the same map meanwhile gives kAlreadyExists and nothing is written.
   virtual Status SaveIndexBlob(int64_t map_id, const std::string& blob, int64_t change_id = 0) = 0;
   // not_found when the map has no saved index.
   virtual Status LoadIndexBlob(int64_t map_id, IndexBlob* out) = 0;

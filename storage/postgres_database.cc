@@ -262,7 +262,7 @@ Status PostgresDatabase::Run(const char* what, const std::string& sql, const std
   if (!Succeeded(r.get())) {
     Status s = Failure(conn_, r.get(), what);
     const std::string state = SqlState(r.get());
-    if (state == kUniqueViolation) s = Status::Error(StatusCode::kExists, s.message());
+    if (state == kUniqueViolation) s = Status::Error(StatusCode::kAlreadyExists, s.message());
     if (state == kForeignKeyViolation) s = Status::Error(StatusCode::kNotFound, s.message());
     return s;
   }
@@ -356,7 +356,8 @@ Status PostgresDatabase::CreateMap(const std::string& name, const std::string& m
             {PgParam::Text(name), PgParam::Text(model_identity), PgParam::Int(dim), PgParam::Double(now),
              PgParam::Text(keep_images ? "true" : "false")},
             &r);
-  if (!s.ok() && s.code() == StatusCode::kExists) s = Status::Error(s.code(), "map '" + name + "' already exists");
+  if (!s.ok() && s.code() == StatusCode::kAlreadyExists)
+    s = Status::Error(s.code(), "map '" + name + "' already exists");
   if (s.ok()) s = LogChangeLocked(ChangeKind::kMapCreated, r.Int(0, 0), name);
   if (s.ok()) s = Commit();
   if (!s.ok()) {
@@ -437,8 +438,8 @@ Status PostgresDatabase::InsertPlaceLocked(PlaceRow* place, const float* descrip
        place->timestamp ? PgParam::Double(*place->timestamp) : PgParam::Null(), PgParam::Text(place->meta_json),
        place->image_sha256.empty() ? PgParam::Null() : PgParam::Text(place->image_sha256)},
       &id);
-  if (!s.ok() && s.code() == StatusCode::kExists)
-    return Status::Error(StatusCode::kSeqTaken,
+  if (!s.ok() && s.code() == StatusCode::kAlreadyExists)
+    return Status::Error(StatusCode::kAlreadyExists,
                          "traversal '" + place->traversal + "' already has seq " + std::to_string(place->seq));
   if (!s.ok()) return s;
   place->id = id.Int(0, 0);
@@ -728,7 +729,8 @@ Status PostgresDatabase::SaveIndexBlob(int64_t map_id, const std::string& blob, 
   if (s.ok())
     s = Run("cannot take the save lock", "SELECT pg_try_advisory_xact_lock($1::int, $2::int)::int::bigint",
             {PgParam::Int(kSaveLockClass), PgParam::Int(map_id & 0x7fffffff)}, &got);
-  if (s.ok() && got.Int(0, 0) == 0) s = Status::Error(StatusCode::kExists, "another replica is saving this map's index");
+  if (s.ok() && got.Int(0, 0) == 0)
+    s = Status::Error(StatusCode::kAlreadyExists, "another replica is saving this map's index");
   if (s.ok())
     s = Run("cannot save index",
             "INSERT INTO index_blobs(map_id, data, saved_at, change_id) VALUES ($1::bigint, $2::bytea, $3::float8, "

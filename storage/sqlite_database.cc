@@ -277,7 +277,7 @@ Status SqliteDatabase::CreateMap(const std::string& name, const std::string& mod
   const double now = Now();
   s.Bind(1, name).Bind(2, model_identity).Bind(3, int64_t(dim)).Bind(4, now).Bind(5, int64_t(keep_images ? 1 : 0));
   int rc = s.Step();
-  if (rc == SQLITE_CONSTRAINT) return Status::Error(StatusCode::kExists, "map '" + name + "' already exists");
+  if (rc == SQLITE_CONSTRAINT) return Status::Error(StatusCode::kAlreadyExists, "map '" + name + "' already exists");
   if (rc != SQLITE_DONE) return s.Error("cannot create map");
   const int64_t id = sqlite3_last_insert_rowid(db_);
   Status st = LogChangeLocked(ChangeKind::kMapCreated, id, name);
@@ -405,7 +405,7 @@ Status SqliteDatabase::InsertPlaceLocked(PlaceRow* place, const float* descripto
       ins.Bind(7, place->image_sha256);
     const int rc = ins.Step();
     if (rc == SQLITE_CONSTRAINT)
-      return Status::Error(StatusCode::kSeqTaken,
+      return Status::Error(StatusCode::kAlreadyExists,
                            "traversal '" + place->traversal + "' already has seq " + std::to_string(place->seq));
     if (rc != SQLITE_DONE) return ins.Error("cannot insert place");
     place->id = sqlite3_last_insert_rowid(db_);

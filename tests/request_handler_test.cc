@@ -6,6 +6,7 @@
 #include <future>
 #include <map>
 #include <memory>
+#include <optional>
 #include <set>
 #include <sstream>
 #include <string>
@@ -90,7 +91,7 @@ class RegistryTest : public ::testing::Test {
 TEST_F(RegistryTest, stores_searches_and_deletes_places_with_status_codes_for_each_failure) {
   EXPECT_EQ(registry_->Create("bad name").code(), StatusCode::kInvalidArgument);
   ASSERT_TRUE(registry_->Create("m").ok());
-  EXPECT_EQ(registry_->Create("m").code(), StatusCode::kExists);
+  EXPECT_EQ(registry_->Create("m").code(), StatusCode::kAlreadyExists);
   for (int i = 0; i < 5; ++i) ASSERT_TRUE(Add("m", "t", i, {float(i), 0, 0, 0}).ok());
   std::vector<server::Candidate> found;
   server::QuerySpec spec;
@@ -100,13 +101,22 @@ TEST_F(RegistryTest, stores_searches_and_deletes_places_with_status_codes_for_ea
   EXPECT_EQ(found[0].place.seq, 3);
   EXPECT_NEAR(found[0].distance, 0.1f, 1e-5);
   EXPECT_EQ(found[1].place.seq, 4);
-  EXPECT_EQ(registry_->Query("m", {1, 2, 3}, spec, &found).code(), StatusCode::kWrongSize);
+  EXPECT_EQ(registry_->Query("m", {1, 2, 3}, spec, &found).code(), StatusCode::kInvalidArgument);
   EXPECT_EQ(registry_->Query("nope", {1, 2, 3, 4}, spec, &found).code(), StatusCode::kNotFound);
-  int64_t deleted = 0;
-  EXPECT_EQ(registry_->DeletePlaces("m", "t", 9, &deleted).code(), StatusCode::kPlaceNotFound);
-  EXPECT_EQ(registry_->DeletePlaces("m", "other", std::nullopt, &deleted).code(), StatusCode::kPlaceNotFound);
-  ASSERT_TRUE(registry_->DeletePlaces("m", "t", 3, &deleted).ok());
+  // No such traversal or seq: Ok, nothing deleted, and which one in *unmatched (the handler's
+  // unknown_place); only the map's absence is kNotFound (unknown_map).
+  int64_t deleted = -1;
+  std::optional<std::string> unmatched;
+  ASSERT_TRUE(registry_->DeletePlaces("m", "t", 9, &deleted, &unmatched).ok());
+  EXPECT_EQ(deleted, 0);
+  EXPECT_EQ(unmatched, "map 'm': traversal 't' has no place at seq 9");
+  ASSERT_TRUE(registry_->DeletePlaces("m", "other", std::nullopt, &deleted, &unmatched).ok());
+  EXPECT_EQ(unmatched, "map 'm': no traversal named 'other'");
+  EXPECT_EQ(registry_->DeletePlaces("nope", "t", std::nullopt, &deleted, &unmatched).code(), StatusCode::kNotFound);
+  EXPECT_FALSE(unmatched);
+  ASSERT_TRUE(registry_->DeletePlaces("m", "t", 3, &deleted, &unmatched).ok());
   EXPECT_EQ(deleted, 1);
+  EXPECT_FALSE(unmatched);
   ASSERT_TRUE(registry_->Query("m", {3.1f, 0, 0, 0}, spec, &found).ok());
   EXPECT_NE(found[0].place.seq, 3);
   ASSERT_EQ(registry_->Summaries().size(), 1u);
@@ -132,9 +142,10 @@ TEST_F(RegistryTest, a_resent_upload_is_a_duplicate_and_another_image_at_its_seq
   EXPECT_TRUE(duplicate);
   probe.image_sha256 = "different";
   const Status taken = registry_->CheckRetry("m", probe, &stored, &duplicate);
-  EXPECT_EQ(taken.code(), StatusCode::kSeqTaken);
-  EXPECT_EQ(server::ProtoErrorCode(taken.code()), revisit::proto::errc::kPlaceExists);
-  EXPECT_EQ(Add("m", "t", 7, {4, 3, 2, 1}, "other").code(), StatusCode::kSeqTaken);
+  EXPECT_EQ(taken.code(), StatusCode::kAlreadyExists);
+  EXPECT_EQ(server::ProtoErrorCode(taken.code(), static_cast<uint8_t>(MessageType::kUpload)),
+            revisit::proto::errc::kPlaceExists);
+  EXPECT_EQ(Add("m", "t", 7, {4, 3, 2, 1}, "other").code(), StatusCode::kAlreadyExists);
   EXPECT_EQ(registry_->Summaries()[0].places, 1u);
 }
 
@@ -145,9 +156,10 @@ TEST_F(RegistryTest, a_map_made_by_another_model_is_kept_but_refused_as_wrong_mo
   ASSERT_EQ(registry_->map_count(), 1u);
   EXPECT_FALSE(registry_->Summaries()[0].compatible);
   const Status s = registry_->CheckUsable("old");
-  EXPECT_EQ(s.code(), StatusCode::kWrongModel);
-  EXPECT_EQ(server::ProtoErrorCode(s.code()), revisit::proto::errc::kModelMismatch);
-  EXPECT_EQ(Add("old", "t", 0, {1, 2, 3, 4}).code(), StatusCode::kWrongModel);
+  EXPECT_EQ(s.code(), StatusCode::kFailedPrecondition);
+  EXPECT_EQ(server::ProtoErrorCode(s.code(), static_cast<uint8_t>(MessageType::kQuery)),
+            revisit::proto::errc::kModelMismatch);
+  EXPECT_EQ(Add("old", "t", 0, {1, 2, 3, 4}).code(), StatusCode::kFailedPrecondition);
   nlohmann::json info;
   ASSERT_TRUE(registry_->Info("old", &info).ok());
   EXPECT_EQ(info["model"]["identity"], "model-b");
@@ -263,7 +275,9 @@ TEST_F(RegistryTest, map_info_reports_a_failed_read_instead_of_zeros) {
     info = nullptr;
     const Status s = registry_->Info("m", &info);
     EXPECT_EQ(s.code(), StatusCode::kUnavailable) << method << ": " << s.message() << " " << info.dump();
-    EXPECT_EQ(server::ProtoErrorCode(s.code()), revisit::proto::errc::kUnavailable) << method;
+    EXPECT_EQ(server::ProtoErrorCode(s.code(), static_cast<uint8_t>(MessageType::kMapInfo)),
+              revisit::proto::errc::kUnavailable)
+        << method;
   }
   ASSERT_TRUE(registry_->Info("m", &info).ok());
   EXPECT_EQ(info["traversals"][0]["places"], 1);
@@ -298,20 +312,38 @@ TEST_F(RegistryTest, a_retry_of_a_place_deleted_meanwhile_is_stored_again_not_un
   EXPECT_EQ(n, 1u);
 }
 
-TEST(ErrorTable, every_status_code_has_a_protocol_code) {
+TEST(ErrorTable, every_status_code_has_a_protocol_code_for_every_request_that_can_fail_with_one) {
   namespace errc = revisit::proto::errc;
-  const std::pair<StatusCode, const char*> table[] = {
-      {StatusCode::kInvalidArgument, errc::kBadRequest}, {StatusCode::kNotFound, errc::kUnknownMap},
-      {StatusCode::kPlaceNotFound, errc::kUnknownPlace}, {StatusCode::kExists, errc::kMapExists},
-      {StatusCode::kSeqTaken, errc::kPlaceExists},       {StatusCode::kWrongModel, errc::kModelMismatch},
-      {StatusCode::kWrongSize, errc::kBadDescriptor},    {StatusCode::kCancelled, errc::kShuttingDown},
-      {StatusCode::kStorageError, errc::kStorage},       {StatusCode::kUnavailable, errc::kUnavailable},
-      {StatusCode::kCorrupt, errc::kInternal},           {StatusCode::kFailed, errc::kInternal},
-      {StatusCode::kQuotaExceeded, errc::kQuotaExceeded},
+  using M = MessageType;
+  // What every request that calls the registry answers for each code: the same for all of them
+  // but where the request gives a generic code its own meaning (server/errors.h).
+  const std::pair<StatusCode, const char*> common[] = {
+      {StatusCode::kOk, errc::kInternal},  // no error: a caller's bug
+      {StatusCode::kInvalidArgument, errc::kBadRequest},
+      {StatusCode::kNotFound, errc::kUnknownMap},
+      {StatusCode::kAlreadyExists, errc::kMapExists},
+      {StatusCode::kFailedPrecondition, errc::kModelMismatch},
+      {StatusCode::kStorageError, errc::kStorage},
+      {StatusCode::kUnavailable, errc::kUnavailable},
+      {StatusCode::kCorrupt, errc::kInternal},
+      {StatusCode::kCancelled, errc::kShuttingDown},
+      {StatusCode::kResourceExhausted, errc::kQuotaExceeded},
+      {StatusCode::kFailed, errc::kInternal},
   };
-  for (const auto& [code, expected] : table) {
-    EXPECT_STREQ(server::ProtoErrorCode(code), expected) << revisit::StatusCodeName(code);
-    EXPECT_STRNE(revisit::StatusCodeName(code), "unknown");
+  const std::map<std::pair<M, StatusCode>, const char*> own = {
+      {{M::kUpload, StatusCode::kAlreadyExists}, errc::kPlaceExists},     // the traversal holds that seq
+      {{M::kQuery, StatusCode::kInvalidArgument}, errc::kBadDescriptor},  // not the map's length
+      {{M::kQuerySequence, StatusCode::kInvalidArgument}, errc::kBadDescriptor},
+  };
+  for (M type : {M::kCreateMap, M::kDeleteMap, M::kMapInfo, M::kRedescribeMap, M::kDeletePlaces, M::kUpload, M::kQuery,
+                 M::kQuerySequence}) {
+    for (const auto& [code, usual] : common) {
+      auto it = own.find({type, code});
+      const char* expected = it == own.end() ? usual : it->second;
+      EXPECT_STREQ(server::ProtoErrorCode(code, static_cast<uint8_t>(type)), expected)
+          << revisit::proto::MessageName(static_cast<uint8_t>(type)) << " " << revisit::StatusCodeName(code);
+      EXPECT_STRNE(revisit::StatusCodeName(code), "unknown");
+    }
   }
 }
 

@@ -89,7 +89,7 @@ TEST_P(BackendTest, maps_are_created_listed_and_deleted) {
   ASSERT_TRUE(db->CreateMap("a", "model-1", 4, &a).ok());
   EXPECT_NE(a.id, b.id);
   Status dup = db->CreateMap("a", "model-1", 4, nullptr);
-  EXPECT_EQ(dup.code(), revisit::StatusCode::kExists) << dup.message();
+  EXPECT_EQ(dup.code(), revisit::StatusCode::kAlreadyExists) << dup.message();
   const auto maps = MapsOf(*db);
   ASSERT_EQ(maps.size(), 2u);
   EXPECT_EQ(maps[0].name, "a");  // name order
@@ -242,7 +242,7 @@ TEST_P(BackendTest, a_taken_seq_is_refused_and_a_negative_seq_takes_the_next) {
   PlaceRow a = Place(m, "t", 4, "a"), b = Place(m, "t", 4, "b"), c = Place(m, "t", -1, "c"), e = Place(m, "u", -1, "e");
   ASSERT_TRUE(db->AddPlace(&a, d, 2).ok());
   Status taken = db->AddPlace(&b, d, 2);
-  EXPECT_EQ(taken.code(), revisit::StatusCode::kSeqTaken) << taken.message();
+  EXPECT_EQ(taken.code(), revisit::StatusCode::kAlreadyExists) << taken.message();
   ASSERT_TRUE(db->AddPlace(&c, d, 2).ok());
   EXPECT_EQ(c.seq, 5);
   ASSERT_TRUE(db->AddPlace(&e, d, 2).ok());
@@ -269,7 +269,7 @@ TEST_P(BackendTest, bulk_import_stores_all_places_or_none) {
   ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok());
   std::vector<float> rows = {1, 2, 3, 4, 5, 6};
   std::vector<PlaceRow> batch = {Place(m, "t", 0, "a"), Place(m, "t", 1, "b"), Place(m, "t", 0, "dup")};
-  EXPECT_EQ(db->AddPlaces(&batch, rows.data(), 2).code(), revisit::StatusCode::kSeqTaken);
+  EXPECT_EQ(db->AddPlaces(&batch, rows.data(), 2).code(), revisit::StatusCode::kAlreadyExists);
   std::vector<PlaceRow> places;
   std::vector<float> got;
   ASSERT_TRUE(db->LoadPlaces(m.id, &places, &got, 2).ok());
@@ -506,7 +506,7 @@ TEST_P(BackendTest, maps_are_copied_to_another_database_as_they_are) {
   }
   // Again: every map exists there now, so nothing is copied and nothing changes.
   st = CopyMaps(db.get(), to.get(), {}, &copied);
-  EXPECT_EQ(st.code(), revisit::StatusCode::kExists) << st.message();
+  EXPECT_EQ(st.code(), revisit::StatusCode::kAlreadyExists) << st.message();
   EXPECT_TRUE(copied.empty());
   EXPECT_EQ(MapsOf(*to).size(), 2u);
   // A map that is not there, and a database copied onto itself, are refused.
@@ -601,7 +601,7 @@ TEST_F(PostgresTest, two_replicas_see_each_others_writes_and_are_woken_by_them) 
   auto f2 = std::async(std::launch::async, [&] { return b->AddPlace(&p2, d, 2); });
   const Status s1 = f1.get(), s2 = f2.get();
   EXPECT_NE(s1.ok(), s2.ok()) << s1.message() << " / " << s2.message();
-  EXPECT_EQ((s1.ok() ? s2 : s1).code(), revisit::StatusCode::kSeqTaken);
+  EXPECT_EQ((s1.ok() ? s2 : s1).code(), revisit::StatusCode::kAlreadyExists);
   std::vector<PlaceRow> places;
   std::vector<float> rows;
   ASSERT_TRUE(a->LoadPlaces(m.id, &places, &rows, 2).ok());
@@ -643,7 +643,7 @@ TEST_F(PostgresTest, one_replica_at_a_time_saves_a_map_index) {
       other, ("SELECT pg_advisory_xact_lock(" + std::to_string(0x5256) + ", " + std::to_string(m.id) + ")").c_str());
   ASSERT_EQ(PQresultStatus(r), PGRES_TUPLES_OK);
   PQclear(r);
-  EXPECT_EQ(db->SaveIndexBlob(m.id, "blob", 1).code(), revisit::StatusCode::kExists);
+  EXPECT_EQ(db->SaveIndexBlob(m.id, "blob", 1).code(), revisit::StatusCode::kAlreadyExists);
   IndexBlob blob;
   EXPECT_EQ(db->LoadIndexBlob(m.id, &blob).code(), revisit::StatusCode::kNotFound);
   PQclear(PQexec(other, "COMMIT"));

@@ -80,7 +80,7 @@ TEST_F(StorageTest, places_and_descriptors_round_trip_across_reopen) {
     MapRow m;
     ASSERT_TRUE(db->CreateMap("campus", "model-abc", 128, &m).ok());
     map_id = m.id;
-    EXPECT_EQ(db->CreateMap("campus", "model-abc", 128, nullptr).code(), revisit::StatusCode::kExists);
+    EXPECT_EQ(db->CreateMap("campus", "model-abc", 128, nullptr).code(), revisit::StatusCode::kAlreadyExists);
     PlaceRow p;
     p.map_id = m.id, p.traversal = "day1", p.seq = 0, p.name = "a.jpg", p.timestamp = 12.5, p.meta_json = R"({"x":1})";
     p.image_sha256 = "ab12";
@@ -133,7 +133,7 @@ TEST_F(StorageTest, bulk_import_stores_all_places_or_none) {
   bad[1].map_id = m.id, bad[1].traversal = "t", bad[1].seq = 1, bad[1].name = "clash";
   const Status s = db->AddPlaces(&bad, rows.data(), 2);
   EXPECT_FALSE(s.ok());
-  EXPECT_EQ(s.code(), revisit::StatusCode::kSeqTaken);
+  EXPECT_EQ(s.code(), revisit::StatusCode::kAlreadyExists);
   std::vector<PlaceRow> places;
   std::vector<float> stored;
   ASSERT_TRUE(db->LoadPlaces(m.id, &places, &stored, 2).ok());
@@ -356,7 +356,7 @@ TEST_F(StorageTest, schema_3_keeps_one_place_per_seq_and_moves_older_duplicates_
   const float d[2] = {0, 0};
   Status s = db->AddPlace(&again, d, 2);
   EXPECT_FALSE(s.ok());
-  EXPECT_EQ(s.code(), revisit::StatusCode::kSeqTaken);
+  EXPECT_EQ(s.code(), revisit::StatusCode::kAlreadyExists);
 }
 
 TEST_F(StorageTest, rerank_data_is_stored_with_its_place_and_deleted_with_it) {
