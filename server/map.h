@@ -5,6 +5,10 @@
 // rows and index blob. MapRegistry (map_registry.h) owns the maps by name, writes places and
 // follows the change log.
 //
+// One class, three files by concern: map.cc (load, the checks and retry rules, applying changes,
+// the image quota, index save, summaries and info), map_query.cc (the place filter, Query,
+// QuerySequence), map_redescribe.cc (the re-describe job).
+//
 // Locks, after the registry's (map_registry.h lists the whole order):
 //   write_mu_  one writer at a time: index changes, the map's delete, an index save, a
 //              re-describe switch. Keeps the index's order equal to place id order. Taken by
