@@ -1,6 +1,7 @@
 #include "server/map_registry.h"
 
 #include <algorithm>
+#include <iterator>
 
 #include "proto/messages.h"
 
@@ -256,26 +257,49 @@ int MapRegistry::SaveDirtyIndexes() {
 
 void MapRegistry::StopJobs() {
   stopping_jobs_ = true;
-  std::vector<std::thread> jobs;
+  std::vector<std::unique_ptr<Job>> jobs;
   {
     std::lock_guard<std::mutex> lock(jobs_mu_);
     jobs.swap(jobs_);
   }
-  for (auto& t : jobs)
-    if (t.joinable()) t.join();
+  for (auto& job : jobs) job->thread.join();
+}
+
+void MapRegistry::JoinFinishedJobs() {
+  std::vector<std::unique_ptr<Job>> finished;
+  {
+    std::lock_guard<std::mutex> lock(jobs_mu_);
+    auto done = std::stable_partition(jobs_.begin(), jobs_.end(), [](const auto& job) { return !job->done; });
+    std::move(done, jobs_.end(), std::back_inserter(finished));
+    jobs_.erase(done, jobs_.end());
+  }
+  for (auto& job : finished) job->thread.join();
+}
+
+size_t MapRegistry::job_threads(size_t* running) {
+  std::lock_guard<std::mutex> lock(jobs_mu_);
+  if (running)
+    *running =
+        static_cast<size_t>(std::count_if(jobs_.begin(), jobs_.end(), [](const auto& job) { return !job->done; }));
+  return jobs_.size();
 }
 
 Status MapRegistry::Redescribe(const std::string& map, DescribeFn describe, int64_t* total) {
+  JoinFinishedJobs();
   std::shared_ptr<Map> m;
   Status s = Find(map, false, &m);
   if (!s.ok()) return s;
   s = m->BeginRedescribe(total, stopping_jobs_);
   if (!s.ok()) return s;
+  auto job = std::make_unique<Job>();
+  Job* self = job.get();
   std::lock_guard<std::mutex> lock(jobs_mu_);
-  jobs_.emplace_back([this, m, describe = std::move(describe)] {
+  job->thread = std::thread([this, self, m, describe = std::move(describe)] {
     // The change it logged (the switch made here); a failure is retried by the next CatchUp.
     if (m->RunRedescribe(describe, stopping_jobs_)) CatchUp().IgnoreError();
+    self->done = true;
   });
+  jobs_.push_back(std::move(job));
   return Status::Ok();
 }
 

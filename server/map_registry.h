@@ -79,12 +79,17 @@ class MapRegistry {
                   const std::vector<float>* rerank = nullptr);
 
   // Starts moving a map that keeps images to the running model, in the background (Map::
-  // BeginRedescribe and RunRedescribe). Until the switch nothing changes (a map made by another
-  // model refuses queries and uploads as before). *total: the images to describe.
+  // BeginRedescribe and RunRedescribe, on a thread of the job's own). Until the switch nothing
+  // changes (a map made by another model refuses queries and uploads as before). *total: the
+  // images to describe. The threads of jobs that have finished are joined first, so the server
+  // holds a thread per running job and none for the jobs before them.
   using DescribeFn = Map::DescribeFn;
   Status Redescribe(const std::string& map, DescribeFn describe, int64_t* total);
   // Stops running jobs (they give up; nothing is switched) and waits for them. Called at shutdown.
   void StopJobs();
+  // The re-describe threads held: running jobs, and finished ones not joined yet (the next
+  // Redescribe or StopJobs joins them). *running: how many of them are still running.
+  size_t job_threads(size_t* running = nullptr);
   // Deletes a traversal's places (all, or those at `seq`) from the database and the index.
   // *deleted: how many. kNotFound only for the map (none of that name, or deleted meanwhile).
   // When the map holds no such traversal or seq, nothing is deleted and the call is Ok with
@@ -166,8 +171,15 @@ class MapRegistry {
   bool reload_pending_ = false;  // under catchup_mu_: a ReloadAll failed; CatchUp tries it again first
   std::thread follower_;
   std::atomic<bool> stop_following_{false};
+  // A re-describe job's thread; `done` is its last step, so that joining it then is prompt.
+  struct Job {
+    std::thread thread;
+    std::atomic<bool> done{false};
+  };
+  // Joins the threads of the jobs that are done (outside jobs_mu_).
+  void JoinFinishedJobs();
   std::mutex jobs_mu_;
-  std::vector<std::thread> jobs_;
+  std::vector<std::unique_ptr<Job>> jobs_;
   std::atomic<bool> stopping_jobs_{false};
 };
 

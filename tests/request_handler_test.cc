@@ -1,6 +1,7 @@
 // RequestHandler and MapRegistry without sockets: frames handed to RequestHandler::Handle and
 // answered through its reply callback, and the registry called directly, on a real SQLite file
 // and (for the handler) the shipped model.
+#include <atomic>
 #include <chrono>
 #include <filesystem>
 #include <future>
@@ -10,6 +11,7 @@
 #include <set>
 #include <sstream>
 #include <string>
+#include <thread>
 #include <vector>
 
 #include <gtest/gtest.h>
@@ -167,6 +169,79 @@ TEST_F(RegistryTest, a_map_made_by_another_model_is_kept_but_refused_as_wrong_mo
   int64_t total = 0;
   // It keeps no images: nothing to re-describe.
   EXPECT_EQ(registry_->Redescribe("old", {}, &total).code(), StatusCode::kInvalidArgument);
+}
+
+// A map made by "another model" (model-b) that keeps its images, `images` places of traversal
+// "t", stored as another replica would and listed here: one Redescribe can move.
+void AddMapToRedescribe(revisit::testing::FailingDatabase* db, server::MapRegistry* registry, const std::string& name,
+                        int images) {
+  storage::MapRow row;
+  ASSERT_TRUE(db->CreateMap(name, "model-b", 4, &row, /*keep_images=*/true).ok());
+  for (int i = 0; i < images; ++i) {
+    storage::PlaceRow p;
+    p.map_id = row.id, p.traversal = "t", p.seq = i, p.name = "p", p.image_sha256 = "h" + std::to_string(i);
+    const std::vector<float> d = {0, 0, 0, float(i)};
+    const std::string image = "image " + std::to_string(i);
+    ASSERT_TRUE(db->AddPlace(&p, d.data(), 4, &image).ok());
+  }
+  ASSERT_TRUE(registry->CatchUp().ok());
+}
+
+bool DescribeAsModelA(const std::string& image, std::vector<float>* out, std::vector<float>*, std::string*) {
+  *out = {float(image.size()), 0, 0, 0};
+  return true;
+}
+
+TEST_F(RegistryTest, re_describes_started_in_turn_keep_no_thread_of_a_finished_job) {
+  for (int i = 0; i < 4; ++i) {
+    const std::string name = "old" + std::to_string(i);
+    AddMapToRedescribe(db_.get(), registry_.get(), name, 2);
+    int64_t total = 0;
+    ASSERT_TRUE(registry_->Redescribe(name, DescribeAsModelA, &total).ok());
+    EXPECT_EQ(total, 2);
+    // The jobs before it have finished (waited for below): their threads were joined before
+    // this one started, so only its own is held.
+    EXPECT_EQ(registry_->job_threads(), 1u) << name;
+    size_t running = 1;
+    ASSERT_TRUE(revisit::testing::WaitUntil(
+        [&] {
+          registry_->job_threads(&running);
+          return running == 0;
+        },
+        std::chrono::seconds(10)));
+    EXPECT_TRUE(registry_->CheckUsable(name).ok()) << name;  // switched to the running model
+  }
+  registry_->StopJobs();
+  EXPECT_EQ(registry_->job_threads(), 0u);
+}
+
+TEST_F(RegistryTest, stopping_the_jobs_stops_a_running_re_describe_and_joins_its_thread) {
+  AddMapToRedescribe(db_.get(), registry_.get(), "old", 3);
+  std::promise<void> entered, release;
+  std::future<void> in_first = entered.get_future();
+  std::shared_future<void> released = release.get_future().share();
+  std::atomic<int> described{0};
+  auto describe = [&](const std::string& image, std::vector<float>* out, std::vector<float>* second, std::string* why) {
+    if (described++ == 0) {  // the first image waits until the test lets it go
+      entered.set_value();
+      released.wait();
+    }
+    return DescribeAsModelA(image, out, second, why);
+  };
+  int64_t total = 0;
+  ASSERT_TRUE(registry_->Redescribe("old", describe, &total).ok());
+  in_first.wait();
+  std::thread stopper([&] { registry_->StopJobs(); });
+  // StopJobs has said stop once the map's second re-describe is refused as cancelled rather than
+  // as running already; the job, still on its first image, sees it before its second.
+  ASSERT_TRUE(revisit::testing::WaitUntil(
+      [&] { return registry_->Redescribe("old", describe, &total).code() == StatusCode::kCancelled; },
+      std::chrono::seconds(10)));
+  release.set_value();
+  stopper.join();
+  EXPECT_EQ(registry_->job_threads(), 0u);
+  EXPECT_EQ(described, 1);
+  EXPECT_EQ(registry_->CheckUsable("old").code(), StatusCode::kFailedPrecondition);  // nothing was switched
 }
 
 TEST_F(RegistryTest, a_failed_map_list_during_a_reload_keeps_every_map_listed_and_the_next_reload_catches_up) {
