@@ -296,3 +296,80 @@ TEST(ReplyJson, protocol_md_documents_every_field) {
     }
   }
 }
+
+// ---- Recorded replies ----
+// tests/data/replies/: the JSON headers a real revisitd sent, one per file (tests/record_replies.py
+// recorded them; index.json says which message each answers). Each reads with the reply type of its
+// message, and ToJson writes it again exactly as the server sent it.
+
+namespace {
+
+std::string ReadText(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  std::stringstream text;
+  text << in.rdbuf();
+  return text.str();
+}
+
+// FromJson<the message's reply type>, then ToJson; "error" is an error frame's header.
+Parsed<json> ReadAndWriteAgain(const std::string& message, const json& header) {
+  if (message == "error") return MakeKind("error", ErrorReply{}).again(header);
+  for (const Kind& k : Kinds())
+    if (k.message == message) return k.again(header);
+  return Error{errc::kProtocolError, "no reply type for the message '" + message + "'"};
+}
+
+}  // namespace
+
+TEST(ReplyJson, the_recorded_replies_of_a_real_server_round_trip) {
+  const std::string dir = REVISIT_SOURCE_DIR "/tests/data/replies/";
+  const json index = json::parse(ReadText(dir + "index.json"));
+  ASSERT_TRUE(index.is_array());
+  std::set<std::string> messages;
+  for (const json& entry : index) {
+    const std::string file = entry.at("file"), message = entry.at("message");
+    SCOPED_TRACE(file);
+    std::string text = ReadText(dir + file);
+    ASSERT_FALSE(text.empty());
+    while (!text.empty() && text.back() == '\n') text.pop_back();  // the recorder's newline
+    const json recorded = json::parse(text);
+    const Parsed<json> again = ReadAndWriteAgain(message, recorded);
+    ASSERT_TRUE(again.ok()) << message << ": " << Why(again);
+    EXPECT_EQ(*again, recorded) << message;
+    EXPECT_EQ(again->dump(), text) << message << ": the same values, written otherwise";
+    const int64_t body = entry.at("body_bytes");
+    if (message == "describe") {
+      EXPECT_EQ(body, 4 * recorded.at("dim").get<int64_t>());
+    }
+    if (message == "query_sequence") {
+      int64_t laid_out = 0;
+      for (const json& f : recorded.at("returned")) laid_out += f.at("bytes").get<int64_t>();
+      EXPECT_EQ(body, laid_out) << "the body is the frames as 'returned' lays them out";
+    }
+    messages.insert(message);
+  }
+  // Every message has at least one recorded reply, and an error frame too.
+  for (const Kind& k : Kinds()) EXPECT_TRUE(messages.count(k.message)) << "no recorded " << k.message << " reply";
+  EXPECT_TRUE(messages.count("error")) << "no recorded error frame";
+}
+
+TEST(ReplyJson, a_damaged_recorded_reply_is_named_as_the_python_client_names_it) {
+  // tests/data/replies/damaged.json: a JSON Patch on a recorded reply and the error it must give,
+  // word for word; client/python/tests/test_recorded_replies.py checks the Python reader against
+  // the same list.
+  const std::string dir = REVISIT_SOURCE_DIR "/tests/data/replies/";
+  std::map<std::string, std::string> message_of;
+  for (const json& entry : json::parse(ReadText(dir + "index.json"))) message_of[entry.at("file")] = entry.at("message");
+  const json cases = json::parse(ReadText(dir + "damaged.json"));
+  ASSERT_GT(cases.size(), 0u);
+  for (const json& c : cases) {
+    const std::string file = c.at("file");
+    SCOPED_TRACE(file + " " + c.at("patch").dump());
+    ASSERT_TRUE(message_of.count(file));
+    const json damaged = json::parse(ReadText(dir + file)).patch(c.at("patch"));
+    const Parsed<json> r = ReadAndWriteAgain(message_of[file], damaged);
+    ASSERT_FALSE(r.ok()) << "accepted " << damaged.dump();
+    EXPECT_EQ(r.error().code, errc::kProtocolError);
+    EXPECT_EQ(r.error().message, c.at("error").get<std::string>());
+  }
+}

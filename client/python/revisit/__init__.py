@@ -10,6 +10,7 @@
 Standard library only. The protocol is documented in proto/PROTOCOL.md.
 """
 
+from . import replies  # the typed replies: revisit.replies.QueryReply.from_json(header), ...
 from .client import (
     Client,
     SequenceWindow,

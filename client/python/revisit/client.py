@@ -9,6 +9,8 @@ import struct
 import time
 from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Tuple, Union
 
+from . import replies
+
 MAGIC = b"RVST"
 VERSION = 1
 PROTOCOL = 1
@@ -112,138 +114,38 @@ def _json_kind(value: Any) -> str:
     return kinds.get(type(value), type(value).__name__)
 
 
-class _Kind:
-    """A JSON scalar type a reply field must have (json gives exact types: a bool is no int)."""
-
-    def __init__(self, name: str, test: Callable[[Any], bool]):
-        self.name, self.test = name, test
-
-
-_INT64 = (-(1 << 63), 1 << 63)
-_COUNT = _Kind("an integer >= 0", lambda v: type(v) is int and 0 <= v < _INT64[1])
-_INT = _Kind("an integer", lambda v: type(v) is int and _INT64[0] <= v < _INT64[1])
-_NUMBER = _Kind("a finite number", lambda v: type(v) is int or (type(v) is float and math.isfinite(v)))
-_STRING = _Kind("a string", lambda v: type(v) is str)
-_BOOL = _Kind("a boolean", lambda v: type(v) is bool)
-_OBJECT = _Kind("an object", lambda v: type(v) is dict)
-_PROBABILITY = _Kind("a probability (0..1)", lambda v: type(v) in (int, float) and 0 <= v <= 1)
-
-
-class _Optional:
-    """A field that may be left out (but not be null or of another type)."""
-
-    def __init__(self, spec):
-        self.spec = spec
-
-
-class _MapOf:
-    """An object whose every value has `spec` (counters by name)."""
-
-    def __init__(self, spec):
-        self.spec = spec
-
-
-def _check(value: Any, spec, path: str, reply: str) -> None:
-    """Raises protocol_error naming `path` where `value` does not match `spec`: a _Kind, a dict
-    of fields (others are allowed), [element spec], or a _MapOf."""
-    if isinstance(spec, _Kind):
-        if not spec.test(value):
-            _bad(reply, path, f"must be {spec.name}, not {_json_kind(value)}")
-    elif isinstance(spec, list):
-        if type(value) is not list:
-            _bad(reply, path, f"must be an array, not {_json_kind(value)}")
-        for i, item in enumerate(value):
-            _check(item, spec[0], f"{path}[{i}]", reply)
-    elif isinstance(spec, _MapOf):
-        _check(value, _OBJECT, path, reply)
-        for key, item in value.items():
-            _check(item, spec.spec, _join(path, key), reply)
-    else:
-        _check(value, _OBJECT, path, reply)
-        for key, field in spec.items():
-            if key not in value:
-                if not isinstance(field, _Optional):
-                    _bad(reply, _join(path, key), "is missing")
-                continue
-            _check(value[key], field.spec if isinstance(field, _Optional) else field, _join(path, key), reply)
-
-
-def _join(path: str, key: str) -> str:
-    return f"{path}.{key}" if path else key
-
-
 def _bad(reply: str, path: str, why: str):
-    _raise("protocol_error", f"malformed {reply} reply from the server: {path or 'the header'} {why}")
+    """A reply that does not fit the request or its body, in the words of replies.py's readers."""
+    _raise("protocol_error", f"malformed {reply} reply from the server: '{path}' {why}")
 
 
-_PLACE = {"place_id": _COUNT, "traversal": _STRING, "seq": _COUNT, "name": _STRING, "meta": _OBJECT,
-          "timestamp": _Optional(_NUMBER)}
-_CANDIDATE = {**_PLACE, "distance": _NUMBER, "score": _NUMBER}
-_SEQUENCE_CANDIDATE = {**_PLACE, "distance": _NUMBER, "sequence_score": _NUMBER, "velocity": _NUMBER,
-                       "frames_matched": _COUNT}
-_COUNTS = _MapOf(_COUNT)
-# A query's or sequence's calibrated confidence in its best candidate (both or neither).
-_CONFIDENCE = {"confidence": _Optional(_PROBABILITY), "accept": _Optional(_BOOL)}
-
-# The fields of each reply that this client reads or hands to its caller (PROTOCOL.md, "Messages").
-_REPLIES: Dict[int, Dict[str, Any]] = {
-    HELLO: {"server": _STRING, "server_version": _STRING, "protocol": _INT, "auth": _STRING,
-            "max_frame_bytes": _COUNT,
-            "model": {"identity": _STRING, "architecture": _STRING, "dim": _COUNT, "input_width": _COUNT,
-                      "input_height": _COUNT}},
-    CREATE_MAP: {},
-    DELETE_MAP: {},
-    LIST_MAPS: {"maps": [{"name": _STRING, "places": _COUNT, "traversals": _COUNT, "model_compatible": _BOOL}]},
-    MAP_INFO: {"name": _STRING, "places": _COUNT, "created_at": _NUMBER,
-               "traversals": [{"name": _STRING, "places": _COUNT, "first_seq": _COUNT, "last_seq": _COUNT}],
-               "model": {"identity": _STRING, "dim": _COUNT, "compatible": _BOOL},
-               "images": _Optional({"kept": _BOOL, "count": _COUNT, "bytes": _COUNT}),
-               "redescribe": _Optional({"state": _STRING, "done": _COUNT, "total": _COUNT}),
-               "rerank": _Optional({"places": _COUNT, "dim": _COUNT, "bytes_per_place": _COUNT}),
-               "index": {"type": _STRING, "trees": _COUNT, "checks": _COUNT, "points": _COUNT, "state": _STRING,
-                         "unsaved_changes": _BOOL}},
-    STATS: {"requests": _COUNTS, "errors": _COUNTS, "uptime_s": _NUMBER, "connections": {"open": _COUNT,
-            "total": _COUNT}, "inflight": _COUNT, "buffered_request_bytes": _COUNT, "queued_reply_bytes": _COUNT,
-            "rss_bytes": _Optional(_COUNT),
-            "inference": {"images": _COUNT, "batches": _COUNT, "mean_batch": _NUMBER, "queued": _COUNT,
-                          "rejected_overloaded": _COUNT, "failures": _COUNT, "workers": _COUNT, "engine": _STRING,
-                          "max_batch": _COUNT},
-            "maps": _COUNT, "model": _STRING},
-    UPLOAD: {**_PLACE, "duplicate": _BOOL},
-    QUERY: {"reranked": _Optional(_BOOL), "candidates": [_CANDIDATE], **_CONFIDENCE},
-    DESCRIBE: {"dim": _COUNT},
-    DELETE_PLACES: {"deleted": _COUNT},
-    QUERY_SEQUENCE: {"dim": _COUNT, "candidates": [_SEQUENCE_CANDIDATE], "fused_frames": _Optional(_COUNT),
-                     "returned": _Optional([{"type": _STRING, "bytes": _COUNT,
-                                             "second_stage_bytes": _Optional(_COUNT)}]),
-                     **_CONFIDENCE},
-    REDESCRIBE_MAP: {"total": _COUNT},
-}
-_ERROR = {"code": _STRING, "message": _Optional(_STRING)}
+def _typed(sent_type: int, header: Dict[str, Any]):
+    """The header read as the typed reply of its message (revisit.replies: strict, naming the
+    field); a message this client does not know is passed through as it came."""
+    cls = replies.REPLIES.get(_NAMES.get(sent_type, ""))
+    return cls.from_json(header) if cls else header
 
 
-def _check_reply(msg_type: int, header: Dict[str, Any]) -> Dict[str, Any]:
-    reply = _NAMES.get(msg_type, f"type 0x{msg_type:02x}")
-    _check(header, _REPLIES.get(msg_type, {}), "", reply)
-    if msg_type in (QUERY, QUERY_SEQUENCE) and ("confidence" in header) != ("accept" in header):
-        _bad(reply, "accept" if "confidence" in header else "confidence", "is missing")
-    return header
+def _candidates(reply: "replies.QueryReply", with_reranked: bool = True) -> List[Dict[str, Any]]:
+    """A query's candidates as dicts (the protocol's fields); the answer's confidence in its best
+    candidate goes onto candidates[0] (where the reply has one)."""
+    out = [dict(c.to_json(), reranked=reply.reranked) if with_reranked else c.to_json() for c in reply.candidates]
+    return _with_confidence(reply.confidence, out)
 
 
-def _with_confidence(header: Dict[str, Any], candidates: List[Dict[str, Any]]) -> List[Dict[str, Any]]:
-    """The answer's confidence in its best candidate goes onto candidates[0] (where the reply has one)."""
-    if candidates and "confidence" in header:
-        candidates[0]["confidence"] = float(header["confidence"])
-        candidates[0]["accept"] = header["accept"]
+def _with_confidence(confidence: Optional["replies.Confidence"], candidates: List[Dict[str, Any]]):
+    if candidates and confidence is not None:
+        candidates[0]["confidence"] = confidence.probability
+        candidates[0]["accept"] = confidence.accept
     return candidates
 
 
 def _error_from(header: Dict[str, Any]) -> RevisitError:
     """The RevisitError an error frame carries (protocol_error if it carries none)."""
-    _check(header, _ERROR, "", "error")
-    if not header["code"]:
+    error = replies.ErrorReply.from_json(header)
+    if not error.code:
         _bad("error", "code", "is empty")
-    return error_class(header["code"])(header.get("message", ""), header["code"])
+    return error_class(error.code)(error.message, error.code)
 
 
 def _check_descriptors(body: bytes, dim: int, count: int, reply: str) -> None:
@@ -456,20 +358,26 @@ class Client:
                    f"({_NAMES.get(sent_type, sent_type)}) with message type 0x{msg_type:02x}")
 
     def call(self, msg_type: int, header: Dict[str, Any], body: bytes = b"") -> Tuple[Dict[str, Any], bytes]:
-        """Sends one request and waits for its answer: (header, body). Raises RevisitError; the
-        whole call must end within `timeout` seconds."""
-        return self._call(msg_type, header, body, self._deadline(msg_type))
+        """Sends one request and waits for its answer: (header, body), the header as the server
+        sent it once it has read as its message's reply (revisit.replies). Raises RevisitError;
+        the whole call must end within `timeout` seconds."""
+        return self._call(msg_type, header, body, self._deadline(msg_type))[::2]
+
+    def _typed_call(self, msg_type: int, header: Dict[str, Any], body: bytes = b"") -> Tuple[Any, bytes]:
+        """As call, with the answer as its typed reply (revisit.replies): (reply, body)."""
+        return self._call(msg_type, header, body, self._deadline(msg_type))[1:]
 
     def _call(self, msg_type: int, header: Dict[str, Any], body: bytes,
-              deadline: _Deadline) -> Tuple[Dict[str, Any], bytes]:
+              deadline: _Deadline) -> Tuple[Dict[str, Any], Any, bytes]:
+        """(header, typed reply, body)."""
         request_id = self._send(msg_type, header, body, deadline)
         while True:  # answers to other (earlier, abandoned) requests are skipped
             t, rid, raw, b = self._receive(deadline)
             if rid == request_id or (rid == 0 and t == _ERROR_TYPE):  # id 0: about the connection
-                h, error = self._answer(msg_type, t, rid, raw)
+                h, typed, error = self._answer(msg_type, t, rid, raw)
                 if error:
                     raise error
-                return h, b
+                return h, typed, b
 
     def _pipeline(self, count: int, make: Callable[[int], Tuple[int, Dict[str, Any], bytes]],
                   answer: Callable[[int, Optional[RevisitError], Dict[str, Any], bytes], None], window: int):
@@ -499,10 +407,10 @@ class Client:
             t, rid, raw, b = self._receive(self._first(deadlines, pending))
             if rid not in pending:
                 if rid == 0 and t == _ERROR_TYPE:  # about the connection, not one request
-                    raise self._answer(0, t, rid, raw)[1]
+                    raise self._answer(0, t, rid, raw)[2]
                 continue  # an answer to an earlier, abandoned request
             i, msg_type = pending.pop(rid)
-            h, error = self._answer(msg_type, t, rid, raw)
+            _, h, error = self._answer(msg_type, t, rid, raw)
             if error and error.code == "overloaded" and attempts.get(i, 0) < self.overload_retries:
                 n = attempts[i] = attempts.get(i, 0) + 1
                 delay = 0.005 * (1 << min(n - 1, 7)) * random.uniform(0.5, 1.0)
@@ -512,17 +420,17 @@ class Client:
             answer(i, error, h, b)
 
     def _answer(self, sent_type: int, msg_type: int, request_id: int,
-                raw: bytes) -> Tuple[Dict[str, Any], Optional[RevisitError]]:
-        """An answer's header and the error it carries: the server's, or the protocol_error that
-        a malformed answer is (that request's failure alone: the stream is intact)."""
+                raw: bytes) -> Tuple[Dict[str, Any], Any, Optional[RevisitError]]:
+        """An answer's header, its typed reply, and the error it carries: the server's, or the
+        protocol_error that a malformed answer is (that request's failure alone: the stream is intact)."""
         try:
             self._check_answer(sent_type, msg_type, request_id)
             header = _parse_header(raw)
             if msg_type == _ERROR_TYPE:
-                return header, _error_from(header)
-            return _check_reply(sent_type, header), None
+                return header, None, _error_from(header)
+            return header, _typed(sent_type, header), None
         except RevisitError as e:
-            return {}, e
+            return {}, None, e
 
     @staticmethod
     def _first(deadlines: Dict[int, _Deadline], pending: Dict[int, Tuple[int, int]],
@@ -533,6 +441,9 @@ class Client:
 
     # ---- messages -----------------------------------------------------------------------
 
+    # Each returns the protocol's fields as replies.py reads them (its to_json): fields an older
+    # server did not send have their defaults, fields this client does not know are left out.
+
     def hello(self, client_name: str = "revisit-python") -> Dict[str, Any]:
         return self._hello(client_name, self._deadline(HELLO))
 
@@ -540,7 +451,7 @@ class Client:
         header: Dict[str, Any] = {"client": client_name, "protocol": PROTOCOL}
         if self._token:
             header["token"] = self._token
-        return self._call(HELLO, header, b"", deadline)[0]
+        return self._call(HELLO, header, b"", deadline)[1].to_json()
 
     def create_map(self, name: str, keep_images: bool = False) -> None:
         """keep_images: the server stores each upload's image, so that redescribe_map can move
@@ -548,24 +459,24 @@ class Client:
         h: Dict[str, Any] = {"map": name}
         if keep_images:
             h["keep_images"] = True
-        self.call(CREATE_MAP, h)
+        self._typed_call(CREATE_MAP, h)
 
     def redescribe_map(self, name: str) -> int:
         """Starts re-describing a map's kept images with the server's current model (progress in
         map_info(name)["redescribe"]). Returns the number of images to describe."""
-        return self.call(REDESCRIBE_MAP, {"map": name})[0]["total"]
+        return self._typed_call(REDESCRIBE_MAP, {"map": name})[0].total
 
     def delete_map(self, name: str) -> None:
-        self.call(DELETE_MAP, {"map": name})
+        self._typed_call(DELETE_MAP, {"map": name})
 
     def list_maps(self) -> List[Dict[str, Any]]:
-        return self.call(LIST_MAPS, {})[0]["maps"]
+        return self._typed_call(LIST_MAPS, {})[0].to_json()["maps"]
 
     def map_info(self, name: str) -> Dict[str, Any]:
-        return self.call(MAP_INFO, {"map": name})[0]
+        return self._typed_call(MAP_INFO, {"map": name})[0].to_json()
 
     def stats(self) -> Dict[str, Any]:
-        return self.call(STATS, {})[0]
+        return self._typed_call(STATS, {})[0].to_json()
 
     @staticmethod
     def _upload_header(map_name: str, traversal: str, name: str, seq: Optional[int], timestamp: Optional[float],
@@ -581,8 +492,8 @@ class Client:
                timestamp: Optional[float] = None, meta: Optional[Dict[str, Any]] = None) -> UploadResult:
         """Stores one image as a place (acknowledged after its commit). With a seq the upload is
         retry-safe: the same image again is answered with duplicate=True."""
-        return UploadResult(self.call(UPLOAD, self._upload_header(map_name, traversal, name, seq, timestamp, meta),
-                                      image)[0])
+        header = self._upload_header(map_name, traversal, name, seq, timestamp, meta)
+        return UploadResult(self._typed_call(UPLOAD, header, image)[0].to_json())
 
     def upload_many(self, map_name: str, places: Sequence[Dict[str, Any]], window: int = 16,
                     progress: Optional[Callable[[int, int, UploadResult], None]] = None) -> List[UploadResult]:
@@ -598,7 +509,7 @@ class Client:
                                                 p.get("timestamp"), p.get("meta")), p["image"])
 
         def answer(i, error, h, _b):
-            r = UploadResult(h) if error is None else UploadResult(error=error)
+            r = UploadResult(h.to_json()) if error is None else UploadResult(error=error)
             results[i] = r
             done[0] += 1
             if progress:
@@ -611,7 +522,7 @@ class Client:
         h: Dict[str, Any] = {"map": map_name, "traversal": traversal}
         if seq is not None:
             h["seq"] = seq
-        return self.call(DELETE_PLACES, h)[0]["deleted"]
+        return self._typed_call(DELETE_PLACES, h)[0].deleted
 
     @staticmethod
     def _filters(h: Dict[str, Any], near, time_window) -> Dict[str, Any]:
@@ -670,13 +581,9 @@ class Client:
                                shortlist)
         out: List[Any] = [None] * len(images)
 
-        def answer(i, error, header, _b):
-            if error is not None:
-                out[i] = error
-                return
-            for c in header["candidates"]:
-                c["reranked"] = header.get("reranked", False)  # as `revisit query --json` prints it
-            out[i] = _with_confidence(header, header["candidates"])
+        def answer(i, error, reply, _b):
+            # Each candidate carries the reply's `reranked`, as `revisit query --json` prints it.
+            out[i] = error if error is not None else _candidates(reply)
 
         self._pipeline(len(images), lambda i: (QUERY, h, images[i]), answer, window)
         return out
@@ -686,13 +593,12 @@ class Client:
                          max_distance: Optional[float] = None, near=None, time_window=None) -> List[Dict[str, Any]]:
         h = self._query_header(map_name, k, exclude_traversals, traversals, max_distance, near, time_window)
         h["descriptor"] = True
-        header = self.call(QUERY, h, encode_descriptor(list(descriptor)))[0]
-        return _with_confidence(header, header["candidates"])
+        return _candidates(self._typed_call(QUERY, h, encode_descriptor(list(descriptor)))[0], with_reranked=False)
 
     def describe(self, image: bytes, as_array: bool = False):
         """The image's descriptor (a list of floats, or a numpy array with as_array=True)."""
-        header, body = self.call(DESCRIBE, {}, image)
-        _check_descriptors(body, header["dim"], 1, "describe")
+        reply, body = self._typed_call(DESCRIBE, {}, image)
+        _check_descriptors(body, reply.dim, 1, "describe")
         return decode_descriptor(body, as_array)
 
     def query_sequence(self, map_name: str, frames: Sequence[Union[bytes, "DescribedFrame", Sequence[float]]],
@@ -726,55 +632,37 @@ class Client:
         self._filters(h, near, time_window)
         out: List[Any] = [None]
 
-        def answer(_i, error, header, b):
+        def answer(_i, error, reply, b):
             if error is not None:
                 raise error
-            out[0] = (header, b)
+            out[0] = (reply, b)
 
         self._pipeline(1, lambda _i: (QUERY_SEQUENCE, h, body), answer, 1)
-        header, b = out[0]
-        returned = _returned_frames(header, b, len(frames))
-        fused = header.get("fused_frames", 0)  # absent from a server older than it
-        if fused > len(frames):
-            _bad("query_sequence", "fused_frames", f"is {fused}, more than the {len(frames)} frames sent")
-        return SequenceResult(_with_confidence(header, header["candidates"]), returned,
-                              header.get("confidence"), header.get("accept", False), fused)
+        reply, b = out[0]
+        if reply.frames != len(frames):
+            _bad("query_sequence", "frames", f"is {reply.frames}, not the {len(frames)} sent")
+        confidence = reply.confidence
+        return SequenceResult(_with_confidence(confidence, [c.to_json() for c in reply.candidates]),
+                              _returned_frames(reply, b), None if confidence is None else confidence.probability,
+                              confidence is not None and confidence.accept, reply.fused_frames)
 
 
-def _returned_frames(header: Dict[str, Any], body: bytes, count: int) -> List["DescribedFrame"]:
+def _returned_frames(reply: "replies.QuerySequenceReply", body: bytes) -> List["DescribedFrame"]:
     """The frames a query_sequence reply's body holds, as its `returned` lays them out (a
-    descriptor, or a descriptor and its second stage); without it (an older server), one
-    descriptor of `dim` floats per frame."""
-    dim = header["dim"]
-    if "returned" not in header:
+    descriptor, or a descriptor and its second stage: the reader checked each entry against dim);
+    without it (an older server), one descriptor of `dim` floats per frame."""
+    dim, count = reply.dim, reply.frames
+    if not reply.returned:
         _check_descriptors(body, dim, count, "query_sequence")
         values = decode_descriptor(body)
         return [DescribedFrame(values[i * dim:(i + 1) * dim]) for i in range(count)]
-    returned = header["returned"]
-    if len(returned) != count:
-        _bad("query_sequence", "returned", f"lists {len(returned)} frames, not the {count} sent")
-    if dim < 1:
-        _bad("query_sequence", "dim", "must be 1 or more")
     frames, offset = [], 0
-    for i, r in enumerate(returned):
-        where = f"returned[{i}]"
-        second = 0
-        if r["type"] == "described":
-            if "second_stage_bytes" not in r:
-                _bad("query_sequence", f"{where}.second_stage_bytes", "is missing")
-            second = r["second_stage_bytes"]
-            if second < 1:
-                _bad("query_sequence", f"{where}.second_stage_bytes", "must be 1 or more")
-        elif r["type"] != "descriptor":
-            _bad("query_sequence", f"{where}.type", f"is {r['type']!r}, not 'descriptor' or 'described'")
-        if r["bytes"] != 4 * dim + second:
-            _bad("query_sequence", f"{where}.bytes", f"is {r['bytes']}, not 4 x dim ({4 * dim})" +
-                 (" + second_stage_bytes" if second else ""))
-        if offset + r["bytes"] > len(body):
+    for i, r in enumerate(reply.returned):
+        if offset + r.bytes > len(body):
             _bad("query_sequence", "returned", f"runs past the body of {len(body)} bytes at frame {i}")
         frames.append(DescribedFrame(decode_descriptor(body[offset:offset + 4 * dim]),
-                                     body[offset + 4 * dim:offset + r["bytes"]]))
-        offset += r["bytes"]
+                                     body[offset + 4 * dim:offset + r.bytes]))
+        offset += r.bytes
     if offset != len(body):
         _bad("query_sequence", "returned", f"adds up to {offset} bytes, the body has {len(body)}")
     return frames

@@ -178,7 +178,17 @@ def query(c):
     return c.query("m", b"image")
 
 
-MALFORMED = [  # (id, the call, reply header, reply body, reply type or None, what the message names)
+def sequence(*frames):
+    return lambda c: c.query_sequence("m", list(frames) or [b"image"])
+
+
+QUERY_REPLY = {"map": "m", "reranked": True, "candidates": [CANDIDATE]}
+SEQUENCE = {"map": "m", "frames": 1, "dim": 4, "velocity": [0.5, 2.0], "candidates": [SEQUENCE_CANDIDATE]}
+
+
+# (id, the call, reply header, reply body, reply type or None, what the message names: the field's
+# path in proto/reply_json.cc's words, as the C++ client names it)
+MALFORMED = [
     ("not json", query, b"{not json", b"", None, "not UTF-8 JSON"),
     ("deep nesting", query, b"[" * 100000 + b"]" * 100000, b"", None, "nested too deeply"),
     ("deep nesting in a field", query, b'{"candidates": ' + b"[" * 50000 + b"]" * 50000 + b"}", b"", None,
@@ -187,100 +197,121 @@ MALFORMED = [  # (id, the call, reply header, reply body, reply type or None, wh
     ("header is a string", query, b'"candidates"', b"", None, "a string, not a JSON object"),
     ("not utf-8", query, b'{"map": "\xff\xfe"}', b"", None, "not UTF-8 JSON"),
     ("NaN", query, b'{"candidates": [], "reranked": NaN}', b"", None, "NaN"),
-    ("place_id is a string", query, {"reranked": True, "candidates": [changed(CANDIDATE, place_id="seven")]},
-     b"", None, "candidates[0].place_id must be an integer >= 0, not a string"),
-    ("candidates is a number", query, {"candidates": 5}, b"", None, "candidates must be an array, not an integer"),
-    ("candidates missing", query, {"reranked": True}, b"", None, "candidates is missing"),
-    ("distance missing", query, {"candidates": [CANDIDATE, without(CANDIDATE, "distance")]}, b"", None,
-     "candidates[1].distance is missing"),
-    ("seq is a bool", query, {"candidates": [changed(CANDIDATE, seq=True)]}, b"", None,
-     "candidates[0].seq must be an integer >= 0, not a boolean"),
-    ("meta is an array", query, {"candidates": [changed(CANDIDATE, meta=[])]}, b"", None,
-     "candidates[0].meta must be an object"),
-    ("distance overflows", query, json.dumps({"candidates": [changed(CANDIDATE, distance=0.25)]})
-     .replace("0.25", "1e999").encode(), b"", None, "candidates[0].distance must be a finite number"),
-    ("timestamp is a string", query, {"candidates": [CANDIDATE, changed(CANDIDATE, timestamp="noon")]}, b"", None,
-     "candidates[1].timestamp must be a finite number"),
-    ("reranked is a string", query, {"reranked": "yes", "candidates": []}, b"", None, "reranked must be a boolean"),
-    ("error without a code", query, {"message": "boom"}, b"", ERROR, "code is missing"),
-    ("error code is a number", query, {"code": 5, "message": "boom"}, b"", ERROR, "code must be a string"),
-    ("error code is empty", query, {"code": ""}, b"", ERROR, "code is empty"),
-    ("error message is a number", query, {"code": "internal", "message": 3}, b"", ERROR, "message must be a string"),
+    ("map missing", query, without(QUERY_REPLY, "map"), b"", None, "query reply from the server: 'map' is missing"),
+    ("place_id is a string", query, changed(QUERY_REPLY, candidates=[changed(CANDIDATE, place_id="seven")]),
+     b"", None, "'candidates[0].place_id' is not an integer"),
+    ("candidates is a number", query, changed(QUERY_REPLY, candidates=5), b"", None, "'candidates' is not an array"),
+    ("candidates missing", query, without(QUERY_REPLY, "candidates"), b"", None, "'candidates' is missing"),
+    ("a candidate is a number", query, changed(QUERY_REPLY, candidates=[CANDIDATE, 3]), b"", None,
+     "'candidates[1]' is not an object"),
+    ("distance missing", query, changed(QUERY_REPLY, candidates=[CANDIDATE, without(CANDIDATE, "distance")]), b"",
+     None, "'candidates[1].distance' is missing"),
+    ("seq is a bool", query, changed(QUERY_REPLY, candidates=[changed(CANDIDATE, seq=True)]), b"", None,
+     "'candidates[0].seq' is not an integer"),
+    ("seq is past int64", query, changed(QUERY_REPLY, candidates=[changed(CANDIDATE, seq=1 << 63)]), b"", None,
+     "'candidates[0].seq' is out of range"),
+    ("meta is an array", query, changed(QUERY_REPLY, candidates=[changed(CANDIDATE, meta=[])]), b"", None,
+     "'candidates[0].meta' is not an object"),
+    ("distance overflows", query, json.dumps(changed(QUERY_REPLY, candidates=[changed(CANDIDATE, distance=0.25)]))
+     .replace("0.25", "1e999").encode(), b"", None, "'candidates[0].distance' is out of range"),
+    ("distance past a float", query, changed(QUERY_REPLY, candidates=[changed(CANDIDATE, distance=1e300)]), b"",
+     None, "'candidates[0].distance' is out of range"),
+    ("timestamp is a string", query, changed(QUERY_REPLY, candidates=[CANDIDATE, changed(CANDIDATE, timestamp="noon")]),
+     b"", None, "'candidates[1].timestamp' is not a number"),
+    ("reranked is a string", query, changed(QUERY_REPLY, reranked="yes"), b"", None, "'reranked' is not a boolean"),
+    ("error without a code", query, {"message": "boom"}, b"", ERROR, "error reply from the server: 'code' is missing"),
+    ("error code is a number", query, {"code": 5, "message": "boom"}, b"", ERROR, "'code' is not a string"),
+    ("error code is empty", query, {"code": "", "message": "boom"}, b"", ERROR, "'code' is empty"),
+    ("error without a message", query, {"code": "internal"}, b"", ERROR, "'message' is missing"),
+    ("error message is a number", query, {"code": "internal", "message": 3}, b"", ERROR, "'message' is not a string"),
     ("answer of another type", query, {"dim": 128}, bytes(512), DESCRIBE | RESPONSE, "message type 0x88"),
+    ("create_map without map", lambda c: c.create_map("m"), {"created": True}, b"", None, "'map' is missing"),
     ("upload without duplicate", lambda c: c.upload("m", "day", b"image", seq=3), PLACE, b"", None,
-     "duplicate is missing"),
+     "'duplicate' is missing"),
     ("list_maps name is a number", lambda c: c.list_maps(),
      {"maps": [{"name": 1, "places": 1, "traversals": 1, "model_compatible": True}]}, b"", None,
-     "maps[0].name must be a string"),
+     "'maps[0].name' is not a string"),
     ("map_info last_seq is null", lambda c: c.map_info("m"),
      changed(MAP_INFO, traversals=[{"name": "day", "places": 1, "first_seq": 0, "last_seq": None}]), b"", None,
-     "traversals[0].last_seq must be an integer >= 0, not null"),
+     "'traversals[0].last_seq' is missing"),
     ("map_info index.state missing", lambda c: c.map_info("m"),
-     changed(MAP_INFO, index=without(MAP_INFO["index"], "state")), b"", None, "index.state is missing"),
+     changed(MAP_INFO, index=without(MAP_INFO["index"], "state")), b"", None, "'index.state' is missing"),
+    ("map_info redescribe.done missing", lambda c: c.map_info("m"),
+     changed(MAP_INFO, redescribe={"state": "running", "total": 3}), b"", None, "'redescribe.done' is missing"),
+    ("map_info index.trees past int32", lambda c: c.map_info("m"),
+     changed(MAP_INFO, index=changed(MAP_INFO["index"], trees=1 << 40)), b"", None, "'index.trees' is out of range"),
     ("stats counter is a string", lambda c: c.stats(), changed(STATS, requests={"query": "x"}), b"", None,
-     "requests.query must be an integer >= 0"),
+     "'requests.query' is not an integer >= 0"),
+    ("stats counter is negative", lambda c: c.stats(), changed(STATS, errors={"internal": -1}), b"", None,
+     "'errors.internal' is not an integer >= 0"),
+    ("stats uptime is a string", lambda c: c.stats(), changed(STATS, uptime_s="1"), b"", None,
+     "'uptime_s' is not a number"),
     ("hello model.dim is a string", lambda c: c.hello(),
-     changed(HELLO_REPLY, model=changed(HELLO_REPLY["model"], dim="128")), b"", None, "model.dim"),
-    ("deleted is negative", lambda c: c.delete_places("m", "day"), {"deleted": -1}, b"", None,
-     "deleted must be an integer >= 0"),
-    ("total is a float", lambda c: c.redescribe_map("m"), {"total": 2.0}, b"", None,
-     "total must be an integer >= 0, not a number"),
+     changed(HELLO_REPLY, model=changed(HELLO_REPLY["model"], dim="128")), b"", None, "'model.dim' is not an integer"),
+    ("hello protocol is a float", lambda c: c.hello(), changed(HELLO_REPLY, protocol=1e12), b"", None,
+     "'protocol' is not an integer"),
+    ("deleted is a string", lambda c: c.delete_places("m", "day"), {"map": "m", "traversal": "day", "deleted": "4"},
+     b"", None, "'deleted' is not an integer"),
+    ("total is a float", lambda c: c.redescribe_map("m"), {"map": "m", "started": True, "total": 2.0}, b"", None,
+     "'total' is not an integer"),
     ("describe body of another length", lambda c: c.describe(b"image"), {"dim": 128}, bytes(10), None,
-     "dim is 128, but the body holds 10 bytes"),
-    ("describe dim missing", lambda c: c.describe(b"image"), {}, bytes(512), None, "dim is missing"),
-    ("frames_matched is a float", lambda c: c.query_sequence("m", [b"image"]),
-     {"dim": 4, "candidates": [changed(SEQUENCE_CANDIDATE, frames_matched=1.5)]}, bytes(16), None,
-     "candidates[0].frames_matched must be an integer >= 0"),
-    ("query_sequence body too short", lambda c: c.query_sequence("m", [b"a", b"b"]),
-     {"dim": 4, "candidates": [SEQUENCE_CANDIDATE]}, bytes(16), None, "not 2 x 4 x dim"),
-    ("confidence above 1", query, {"candidates": [CANDIDATE], "confidence": 1.5, "accept": True}, b"", None,
-     "confidence must be a probability (0..1), not a number"),
-    ("confidence is a string", query, {"candidates": [CANDIDATE], "confidence": "high", "accept": True}, b"", None,
-     "confidence must be a probability (0..1), not a string"),
-    ("confidence is null", query, {"candidates": [CANDIDATE], "confidence": None, "accept": True}, b"", None,
-     "confidence must be a probability (0..1), not null"),
-    ("accept without confidence", query, {"candidates": [CANDIDATE], "accept": True}, b"", None,
-     "confidence is missing"),
-    ("confidence without accept", query, {"candidates": [CANDIDATE], "confidence": 0.5}, b"", None,
-     "accept is missing"),
-    ("accept is a number", query, {"candidates": [CANDIDATE], "confidence": 0.5, "accept": 1}, b"", None,
-     "accept must be a boolean"),
-    ("sequence confidence is negative", lambda c: c.query_sequence("m", [b"image"]),
-     {"dim": 4, "candidates": [SEQUENCE_CANDIDATE], "confidence": -0.5, "accept": False}, bytes(16), None,
-     "confidence must be a probability"),
-    ("fused_frames above the frames sent", lambda c: c.query_sequence("m", [b"image"]),
-     {"dim": 4, "candidates": [SEQUENCE_CANDIDATE], "fused_frames": 2}, bytes(16), None,
-     "fused_frames is 2, more than the 1 frames sent"),
-    ("fused_frames is a float", lambda c: c.query_sequence("m", [b"image"]),
-     {"dim": 4, "candidates": [SEQUENCE_CANDIDATE], "fused_frames": 1.0}, bytes(16), None,
-     "fused_frames must be an integer >= 0"),
-    ("returned lists another number of frames", lambda c: c.query_sequence("m", [b"a", b"b"]),
-     {"dim": 4, "candidates": [], "returned": [{"type": "descriptor", "bytes": 16}]}, bytes(32), None,
-     "returned lists 1 frames, not the 2 sent"),
-    ("returned is an object", lambda c: c.query_sequence("m", [b"a"]),
-     {"dim": 4, "candidates": [], "returned": {"type": "descriptor", "bytes": 16}}, bytes(16), None,
-     "returned must be an array"),
-    ("returned frame of an unknown type", lambda c: c.query_sequence("m", [b"a"]),
-     {"dim": 4, "candidates": [], "returned": [{"type": "image", "bytes": 16}]}, bytes(16), None,
-     "returned[0].type is 'image'"),
-    ("returned descriptor of another size", lambda c: c.query_sequence("m", [b"a"]),
-     {"dim": 4, "candidates": [], "returned": [{"type": "descriptor", "bytes": 12}]}, bytes(12), None,
-     "returned[0].bytes is 12, not 4 x dim (16)"),
-    ("described frame without second_stage_bytes", lambda c: c.query_sequence("m", [b"a"]),
-     {"dim": 4, "candidates": [], "returned": [{"type": "described", "bytes": 20}]}, bytes(20), None,
-     "returned[0].second_stage_bytes is missing"),
-    ("described frame with second_stage_bytes 0", lambda c: c.query_sequence("m", [b"a"]),
-     {"dim": 4, "candidates": [], "returned": [{"type": "described", "bytes": 16, "second_stage_bytes": 0}]},
-     bytes(16), None, "returned[0].second_stage_bytes must be 1 or more"),
-    ("described frame whose bytes disagree", lambda c: c.query_sequence("m", [b"a"]),
-     {"dim": 4, "candidates": [], "returned": [{"type": "described", "bytes": 20, "second_stage_bytes": 3}]},
-     bytes(20), None, "returned[0].bytes is 20, not 4 x dim (16) + second_stage_bytes"),
-    ("returned frames past the body", lambda c: c.query_sequence("m", [b"a"]),
-     {"dim": 4, "candidates": [], "returned": [{"type": "described", "bytes": 20, "second_stage_bytes": 4}]},
-     bytes(18), None, "returned runs past the body of 18 bytes at frame 0"),
-    ("body longer than the returned frames", lambda c: c.query_sequence("m", [b"a"]),
-     {"dim": 4, "candidates": [], "returned": [{"type": "descriptor", "bytes": 16}]}, bytes(20), None,
-     "returned adds up to 16 bytes, the body has 20"),
+     "'dim' is 128, but the body holds 10 bytes"),
+    ("describe dim missing", lambda c: c.describe(b"image"), {}, bytes(512), None, "'dim' is missing"),
+    ("describe dim 0", lambda c: c.describe(b"image"), {"dim": 0}, b"", None,
+     "'dim' is not a positive number of floats"),
+    ("frames_matched is a float", sequence(), changed(SEQUENCE, candidates=[changed(SEQUENCE_CANDIDATE,
+     frames_matched=1.5)]), bytes(16), None, "'candidates[0].frames_matched' is not an integer"),
+    ("velocity missing", sequence(), without(SEQUENCE, "velocity"), bytes(16), None, "'velocity' is missing"),
+    ("velocity of one number", sequence(), changed(SEQUENCE, velocity=[1.0]), bytes(16), None,
+     "'velocity' does not hold 2 numbers"),
+    ("sequence frames 0", sequence(), changed(SEQUENCE, frames=0), bytes(16), None, "'frames' is not 1 or more"),
+    ("sequence frames not the frames sent", sequence(b"a", b"b"), SEQUENCE, bytes(32), None,
+     "'frames' is 1, not the 2 sent"),
+    ("query_sequence body too short", sequence(b"a", b"b"), changed(SEQUENCE, frames=2), bytes(16), None,
+     "not 2 x 4 x dim"),
+    ("confidence above 1", query, changed(QUERY_REPLY, confidence=1.5, accept=True), b"", None,
+     "'confidence' is not a probability (0..1)"),
+    ("confidence is a string", query, changed(QUERY_REPLY, confidence="high", accept=True), b"", None,
+     "'confidence' is not a number"),
+    ("confidence is null", query, changed(QUERY_REPLY, confidence=None, accept=True), b"", None,
+     "'confidence' is missing"),
+    ("accept without confidence", query, changed(QUERY_REPLY, accept=True), b"", None, "'confidence' is missing"),
+    ("confidence without accept", query, changed(QUERY_REPLY, confidence=0.5), b"", None, "'accept' is missing"),
+    ("accept is a number", query, changed(QUERY_REPLY, confidence=0.5, accept=1), b"", None,
+     "'accept' is not a boolean"),
+    ("sequence confidence is negative", sequence(), changed(SEQUENCE, confidence=-0.5, accept=False), bytes(16),
+     None, "'confidence' is not a probability (0..1)"),
+    ("fused_frames above the frames sent", sequence(), changed(SEQUENCE, fused_frames=2), bytes(16), None,
+     "'fused_frames' is not 0 .. 1 (the frames sent)"),
+    ("fused_frames is a float", sequence(), changed(SEQUENCE, fused_frames=1.0), bytes(16), None,
+     "'fused_frames' is not an integer"),
+    ("returned lists another number of frames", sequence(b"a", b"b"),
+     changed(SEQUENCE, frames=2, candidates=[], returned=[{"type": "descriptor", "bytes": 16}]), bytes(32), None,
+     "'returned' lists 1 frames, not the 2 of 'frames'"),
+    ("returned is an object", sequence(b"a"),
+     changed(SEQUENCE, candidates=[], returned={"type": "descriptor", "bytes": 16}), bytes(16), None,
+     "'returned' is not an array"),
+    ("returned frame of an unknown type", sequence(b"a"),
+     changed(SEQUENCE, candidates=[], returned=[{"type": "image", "bytes": 16}]), bytes(16), None,
+     "'returned[0].type' is \"image\", not \"descriptor\" or \"described\""),
+    ("returned descriptor of another size", sequence(b"a"),
+     changed(SEQUENCE, candidates=[], returned=[{"type": "descriptor", "bytes": 12}]), bytes(12), None,
+     "'returned[0].bytes' is 12, not 4 x dim (16)"),
+    ("described frame without second_stage_bytes", sequence(b"a"),
+     changed(SEQUENCE, candidates=[], returned=[{"type": "described", "bytes": 20}]), bytes(20), None,
+     "'returned[0].second_stage_bytes' is missing"),
+    ("described frame with second_stage_bytes 0", sequence(b"a"),
+     changed(SEQUENCE, candidates=[], returned=[{"type": "described", "bytes": 16, "second_stage_bytes": 0}]),
+     bytes(16), None, "'returned[0].second_stage_bytes' is not 1 or more"),
+    ("described frame whose bytes disagree", sequence(b"a"),
+     changed(SEQUENCE, candidates=[], returned=[{"type": "described", "bytes": 20, "second_stage_bytes": 3}]),
+     bytes(20), None, "'returned[0].bytes' is 20, not 4 x dim (16) + second_stage_bytes"),
+    ("returned frames past the body", sequence(b"a"),
+     changed(SEQUENCE, candidates=[], returned=[{"type": "described", "bytes": 20, "second_stage_bytes": 4}]),
+     bytes(18), None, "'returned' runs past the body of 18 bytes at frame 0"),
+    ("body longer than the returned frames", sequence(b"a"),
+     changed(SEQUENCE, candidates=[], returned=[{"type": "descriptor", "bytes": 16}]), bytes(20), None,
+     "'returned' adds up to 16 bytes, the body has 20"),
 ]
 
 
@@ -296,12 +327,13 @@ def test_a_malformed_reply_raises_protocol_error_naming_the_field(serve, do, hea
 
 
 def test_after_a_malformed_reply_the_connection_is_still_usable(serve):
-    replies = iter([b"{not json", json.dumps({"deleted": "one"}).encode(), json.dumps({"deleted": 1}).encode()])
+    deleted = {"map": "m", "traversal": "t", "deleted": 1}
+    replies = iter([b"{not json", json.dumps(changed(deleted, deleted="one")).encode(), json.dumps(deleted).encode()])
     server = serve(answer_each(lambda r: (next(replies), b"")))
     with revisit.Client(server.address, timeout=10) as client:
         with pytest.raises(revisit.ProtocolError, match="not UTF-8 JSON"):
             client.delete_places("m", "t")
-        with pytest.raises(revisit.ProtocolError, match="deleted must be an integer"):
+        with pytest.raises(revisit.ProtocolError, match="'deleted' is not an integer"):
             client.delete_places("m", "t")
         assert client.delete_places("m", "t") == 1
 
@@ -311,21 +343,21 @@ def test_in_a_batch_a_malformed_answer_fails_that_item_alone(serve):
         bad = request.body == b"bad"
         if request.type == UPLOAD:
             return changed(PLACE, duplicate="no" if bad else False), b""
-        return {"candidates": [changed(CANDIDATE, score=None) if bad else CANDIDATE]}, b""
+        return changed(QUERY_REPLY, reranked=False, candidates=[changed(CANDIDATE, score="x") if bad else CANDIDATE]), b""
 
     server = serve(answer_each(reply))
     with revisit.Client(server.address, timeout=10) as client:
         good, bad, again = client.query_many("m", [b"good", b"bad", b"good"])
         uploads = client.upload_many("m", [{"traversal": "t", "image": image} for image in (b"bad", b"good")])
     assert good == again == [changed(CANDIDATE, reranked=False)]
-    assert isinstance(bad, revisit.ProtocolError) and "candidates[0].score must be a finite number" in str(bad)
-    assert isinstance(uploads[0]["error"], revisit.ProtocolError) and "duplicate must be a boolean" in str(
+    assert isinstance(bad, revisit.ProtocolError) and "'candidates[0].score' is not a number" in str(bad)
+    assert isinstance(uploads[0]["error"], revisit.ProtocolError) and "'duplicate' is not a boolean" in str(
         uploads[0]["error"])
     assert uploads[1].ok and uploads[1]["duplicate"] is False
 
 
 def test_well_formed_replies_are_returned_as_sent(serve):
-    replies = {QUERY: {"reranked": True, "candidates": [CANDIDATE, changed(CANDIDATE, timestamp=5)]},
+    replies = {QUERY: changed(QUERY_REPLY, candidates=[CANDIDATE, changed(CANDIDATE, timestamp=5)]),
                HELLO: HELLO_REPLY}
     server = serve(answer_each(lambda r: (replies[r.type], b"")))
     with revisit.Client(server.address, timeout=10) as client:
@@ -335,8 +367,7 @@ def test_well_formed_replies_are_returned_as_sent(serve):
 
 
 def test_confidence_goes_onto_the_first_candidate(serve):
-    reply = {"reranked": True, "candidates": [CANDIDATE, changed(CANDIDATE, place_id=8)], "confidence": 0.96,
-             "accept": True}
+    reply = changed(QUERY_REPLY, candidates=[CANDIDATE, changed(CANDIDATE, place_id=8)], confidence=0.96, accept=True)
     server = serve(answer_each(lambda r: (reply, b"")))
     with revisit.Client(server.address, timeout=10) as client:
         first, second = client.query("m", b"image")
@@ -357,9 +388,9 @@ def test_sequences_send_frames_back_as_returned_with_their_second_stages(serve):
         n = len(request.header["frames"])
         returned = [{"type": "described", "bytes": 24, "second_stage_bytes": 8}] * n
         body = (revisit.encode_descriptor([float(k)] * 4) + bytes([97 + k]) * 8) * n
-        return {"dim": 4, "frames": n, "fused_frames": n, "confidence": 0.25, "accept": False,
-                "candidates": [SEQUENCE_CANDIDATE, changed(SEQUENCE_CANDIDATE, place_id=8)],
-                "returned": returned}, body
+        return changed(SEQUENCE, frames=n, fused_frames=n, confidence=0.25, accept=False,
+                       candidates=[SEQUENCE_CANDIDATE, changed(SEQUENCE_CANDIDATE, place_id=8)],
+                       returned=returned), body
 
     server = serve(answer_each(reply))
     with revisit.Client(server.address, timeout=10) as client:
@@ -391,7 +422,7 @@ def test_sequences_send_frames_back_as_returned_with_their_second_stages(serve):
         window.push([9.0] * 4)  # a plain descriptor: sent as one
         assert requests[-1].header["frames"][-1] == {"type": "descriptor", "bytes": 16}
     # A server older than described frames: descriptors only, no second stages, no confidence.
-    old = serve(answer_each(lambda r: ({"dim": 4, "candidates": [SEQUENCE_CANDIDATE]}, bytes(32))))
+    old = serve(answer_each(lambda r: (changed(SEQUENCE, frames=2), bytes(32))))
     with revisit.Client(old.address, timeout=10) as client:
         result = client.query_sequence("m", [b"a", b"b"])
     assert result.second_stages == [b"", b""] and result.fused_frames == 0
@@ -430,7 +461,7 @@ def answers_other_ids(peer):
     request = peer.read_request()
     other = request.id + 1
     while peer.pause(0.05):
-        peer.send_frame(request.type | RESPONSE, other, {"reranked": False, "candidates": []})
+        peer.send_frame(request.type | RESPONSE, other, changed(QUERY_REPLY, candidates=[]))
         peer.send_frame(ERROR, other + 1, {"code": "internal", "message": "not yours"})
         other += 2
 
@@ -439,9 +470,9 @@ def answers_all_but_the_last(peer):
     """Answers the first two of a pipelined query_many, never the third; then trickles stale frames."""
     requests = [peer.read_request() for _ in range(3)]
     for r in requests[:2]:
-        peer.reply(r, {"candidates": []})
+        peer.reply(r, changed(QUERY_REPLY, candidates=[]))
     while peer.pause(0.05):
-        peer.reply(requests[0], {"candidates": []})
+        peer.reply(requests[0], changed(QUERY_REPLY, candidates=[]))
 
 
 DEADLINE_CASES = [
@@ -485,3 +516,30 @@ def test_the_timeout_is_checked_and_defaults_to_60_s(serve):
     for bad in (0, -1, None, True, float("inf"), float("nan"), "5"):
         with pytest.raises(ValueError):
             revisit.Client(address, timeout=bad)
+
+
+def test_fields_a_newer_server_adds_are_left_out_and_an_older_servers_take_their_defaults(serve):
+    """As proto/reply_json.cc's FromJson: what the client returns is the protocol's field list."""
+    newer = changed(QUERY_REPLY, added_later={"anything": 1},
+                    candidates=[changed(CANDIDATE, added_later=2)])
+    older_info = without(without(MAP_INFO, "images"), "rerank")
+    older_query = {"map": "m", "candidates": [without(without(CANDIDATE, "score"), "meta")]}
+    replies = iter([newer, older_info, older_query])
+    server = serve(answer_each(lambda r: (next(replies), b"")))
+    with revisit.Client(server.address, timeout=10) as client:
+        assert client.query("m", b"image") == [changed(CANDIDATE, reranked=True)]
+        info = client.map_info("m")
+        older = client.query("m", b"image")
+    assert info["images"] == {"kept": False, "count": 0, "bytes": 0}
+    assert info["rerank"] == {"places": 0, "dim": 0, "bytes_per_place": 0} and "redescribe" not in info
+    assert older == [changed(CANDIDATE, score=CANDIDATE["distance"], meta={}, reranked=False)]
+
+
+def test_negative_integers_read_where_the_cpp_reader_reads_them(serve):
+    """index.checks is -1 for exact search (this client used to refuse it); seq is any int64."""
+    exact = changed(MAP_INFO, index=changed(MAP_INFO["index"], checks=-1))
+    replies = iter([exact, changed(QUERY_REPLY, candidates=[changed(CANDIDATE, seq=-3)])])
+    server = serve(answer_each(lambda r: (next(replies), b"")))
+    with revisit.Client(server.address, timeout=10) as client:
+        assert client.map_info("m")["index"]["checks"] == -1
+        assert client.query("m", b"image")[0]["seq"] == -3
