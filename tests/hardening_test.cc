@@ -2,9 +2,16 @@
 // attack that once crashed, hung or exhausted the server, named after what it guards. A real
 // server (port 0, temporary database, the shipped model), raw sockets where the client library
 // would refuse to misbehave.
+#include <arpa/inet.h>
+#include <fcntl.h>
+#include <netinet/in.h>
 #include <sys/resource.h>
 #include <sys/socket.h>
+#include <unistd.h>
 
+#include <algorithm>
+#include <atomic>
+#include <cerrno>
 #include <chrono>
 #include <filesystem>
 #include <fstream>
@@ -12,6 +19,8 @@
 #include <thread>
 
 #include <gtest/gtest.h>
+#include <spdlog/sinks/base_sink.h>
+#include <spdlog/spdlog.h>
 #include <boost/asio.hpp>
 
 #include "client/raw_call.h"
@@ -100,6 +109,24 @@ std::string CodeOfFrame(const revisit::proto::Frame& f) {
   if (f.type != static_cast<uint8_t>(MessageType::kError)) return "ok";
   return nlohmann::json::parse(f.header).value("code", "?");
 }
+
+// Counts the log lines, from any thread, that start with `prefix`. Added to a logger's sinks only
+// while no other thread logs (spdlog does not lock the list of sinks).
+class LogLineCounter : public spdlog::sinks::base_sink<std::mutex> {
+ public:
+  explicit LogLineCounter(std::string prefix) : prefix_(std::move(prefix)) {}
+  int count() const { return count_.load(); }
+
+ protected:
+  void sink_it_(const spdlog::details::log_msg& msg) override {
+    if (std::string_view(msg.payload.data(), msg.payload.size()).substr(0, prefix_.size()) == prefix_) ++count_;
+  }
+  void flush_() override {}
+
+ private:
+  const std::string prefix_;
+  std::atomic<int> count_{0};
+};
 
 class Hardening : public revisit::testing::LoopbackServerTest {
  protected:
@@ -295,7 +322,9 @@ TEST_F(Hardening, buffered_request_bytes_stay_within_the_server_budget) {
   EXPECT_EQ(answered, 48);
   // Over by at most one read (64 KiB) per connection, plus the frame a connection had decoded.
   EXPECT_LE(peak, int64_t(8u << 20) + 2 * (65536 + (2 << 20) + 64)) << "peak " << peak;
-  EXPECT_GT(peak, 0);
+  // The budget was reached (the server held requests until it stopped reading), so the bound
+  // above was tested, not merely met.
+  EXPECT_GE(peak, int64_t(options_.max_buffered_bytes / 2)) << "peak " << peak;
   EXPECT_EQ(Stats().buffered_request_bytes, 0);
 }
 
@@ -450,40 +479,55 @@ TEST_F(Hardening, connections_beyond_the_limit_are_refused_with_overloaded) {
   EXPECT_TRUE(extra.ClosedWithin(std::chrono::seconds(5)));
   held.clear();
   // Once the server has seen them close, a new connection is served.
-  EXPECT_TRUE(revisit::testing::WaitUntil([&] { return Served(); }, std::chrono::seconds(5),
-                                          std::chrono::milliseconds(50)));
+  EXPECT_TRUE(
+      revisit::testing::WaitUntil([&] { return Served(); }, std::chrono::seconds(5), std::chrono::milliseconds(50)));
 }
 
 TEST_F(Hardening, running_out_of_file_descriptors_backs_off_instead_of_spinning) {
+  // The server logs one line per failed accept; counting them counts its attempts, which a loaded
+  // machine can only make fewer (its retry timers fire late, never early).
+  auto failures = std::make_shared<LogLineCounter>("accept failed");
+  spdlog::default_logger()->sinks().push_back(failures);  // before any thread of the server logs
   StartServer();
   rlimit old{};
   ASSERT_EQ(getrlimit(RLIMIT_NOFILE, &old), 0);
   size_t open_fds = 0;
   for (const auto& e : fs::directory_iterator("/proc/self/fd")) (void)e, ++open_fds;
   rlimit tight = old;
-  tight.rlim_cur = open_fds + 12;
+  tight.rlim_cur = open_fds + 16;
   ASSERT_EQ(setrlimit(RLIMIT_NOFILE, &tight), 0);
-  std::vector<std::unique_ptr<Raw>> clients;
-  for (int i = 0; i < 20; ++i) {
-    try {
-      clients.push_back(std::make_unique<Raw>(port_));
-    } catch (const std::exception&) {  // the test's own sockets run out too
-    }
-  }
-  rusage before{}, after{};
-  getrusage(RUSAGE_SELF, &before);
+  // Every descriptor below the limit taken, then one given back for a client socket: the
+  // connection waits in the backlog and the server has no descriptor to accept it with.
+  std::vector<int> held;
+  for (int fd; (fd = open("/dev/null", O_RDONLY)) >= 0;) held.push_back(fd);
+  const int open_error = errno;
+  if (!held.empty()) close(held.back()), held.pop_back();
+  const int before = failures->count();
+  const auto start = Clock::now();
+  const int client = socket(AF_INET, SOCK_STREAM, 0);
+  sockaddr_in addr{};
+  addr.sin_family = AF_INET;
+  addr.sin_port = htons(port_);
+  addr.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+  const bool connected = client >= 0 && connect(client, reinterpret_cast<sockaddr*>(&addr), sizeof addr) == 0;
   std::this_thread::sleep_for(std::chrono::seconds(1));
-  getrusage(RUSAGE_SELF, &after);
-  auto cpu = [](const rusage& u) {
-    return u.ru_utime.tv_sec + u.ru_stime.tv_sec + (u.ru_utime.tv_usec + u.ru_stime.tv_usec) / 1e6;
-  };
-  const double used = cpu(after) - cpu(before);
-  clients.clear();
+  const int attempts = failures->count() - before;
+  const double elapsed_s = std::chrono::duration<double>(Clock::now() - start).count();
+  if (client >= 0) close(client);
+  for (int fd : held) close(fd);
   ASSERT_EQ(setrlimit(RLIMIT_NOFILE, &old), 0);
-  EXPECT_LT(used, 0.5) << "CPU seconds in one second of EMFILE";
+  ASSERT_EQ(open_error, EMFILE);
+  ASSERT_TRUE(connected);
+  // Retries 10 ms after the first failure, doubling to 1 s: at most 8 attempts in the first 1.27 s
+  // and one a second after that (2 more allowed). Accepting again at once would be thousands.
+  EXPECT_GE(attempts, 1) << "the server never ran out of descriptors";
+  EXPECT_LE(attempts, 10 + static_cast<int>(elapsed_s)) << "accept attempts in " << elapsed_s << " s of EMFILE";
   // Once descriptors are free again the server accepts as before (after its backoff, at most 1 s).
-  EXPECT_TRUE(revisit::testing::WaitUntil([&] { return Served(); }, std::chrono::seconds(5),
-                                          std::chrono::milliseconds(50)));
+  EXPECT_TRUE(
+      revisit::testing::WaitUntil([&] { return Served(); }, std::chrono::seconds(5), std::chrono::milliseconds(50)));
+  StopServer();  // no thread of the server logs now
+  auto& sinks = spdlog::default_logger()->sinks();
+  sinks.erase(std::remove(sinks.begin(), sinks.end(), failures), sinks.end());
 }
 
 TEST_F(Hardening, a_second_server_on_the_same_database_refuses_to_start) {
@@ -564,14 +608,17 @@ TEST_F(Hardening, before_a_valid_hello_frames_are_small_and_time_is_short) {
   options_.auth_file = (dir_ / "auth.toml").string();
   options_.hello_timeout_ms = 400;
   StartServer();
-  const std::string img = Jpeg(PlaceImage(2)) + std::string(100000, '\0');  // trailing bytes: over 64 KiB
-  // Unauthenticated: a 100 kB frame is too large, and the connection is closed.
-  {
+  // Trailing bytes: over kPreAuthFrameBytes.
+  const std::string img = Jpeg(PlaceImage(2)) + std::string(revisit::server::kPreAuthFrameBytes, '\0');
+  // Unauthenticated: a frame of kPreAuthFrameBytes is read (and refused for want of a token); one
+  // byte more is too large, and the connection is closed.
+  const size_t largest_body = revisit::server::kPreAuthFrameBytes - revisit::proto::kFrameHeaderSize;
+  for (size_t body : {largest_body, largest_body + 1}) {
     Raw raw(port_);
-    raw.Send(Frame(MessageType::kDescribe, 1, "", std::string(100000, 'x')));
+    raw.Send(Frame(MessageType::kDescribe, 1, "", std::string(body, 'x')));
     auto r = raw.Read(1);
-    ASSERT_EQ(r.size(), 1u);
-    EXPECT_EQ(CodeOfFrame(r[0]), "frame_too_large");
+    ASSERT_EQ(r.size(), 1u) << body;
+    EXPECT_EQ(CodeOfFrame(r[0]), body == largest_body ? "unauthorized" : "frame_too_large") << body;
   }
   // Saying nothing, or only failing hellos, ends the connection after --hello-timeout-ms.
   Raw silent(port_);
