@@ -228,12 +228,18 @@ class Map {
   Status Info(nlohmann::json* out) const;
 
  private:
+  friend class SequenceSearch;  // QuerySequence's steps (map_query.cc)
   Map(std::shared_ptr<const MapContext> context, const storage::MapRow& row);
   // Which places a query may return (empty when every place may be): traversal lists, the
   // position prior and the time window, applied inside the index search. Call with mu_ held.
   std::function<bool(int64_t)> PlaceFilter(const PlaceFilters& filters) const;
   // Adds a place to the tables (call with mu_ held, unique).
   void InsertLocked(storage::PlaceRow place);
+  // RunRedescribe's first step: every kept image described by `describe`, in the database's
+  // order, into *ids, *rows (dim floats each) and *seconds (each encoded, or empty: none).
+  // kCancelled once `stop` is set or the map deleted; kFailed when an image does not describe.
+  Status DescribeKeptImages(const DescribeFn& describe, const std::atomic<bool>& stop, std::vector<int64_t>* ids,
+                            std::vector<float>* rows, std::vector<std::string>* seconds);
   // A place stored without an image hash, compared by descriptor (CheckRetry).
   Status CheckUnhashed(const storage::PlaceRow& place, const storage::PlaceRow& there, const std::string& where,
                        const std::vector<float>& descriptor, storage::PlaceRow* stored, bool* duplicate);

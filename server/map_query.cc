@@ -147,6 +147,189 @@ Status Map::Query(const std::vector<float>& descriptor, const QuerySpec& spec, s
   return Status::Ok();
 }
 
+// QuerySequence's steps, in the order Run takes them, over one map whose shared lock the caller
+// holds throughout (they read its tables and index): each frame's shortlist and scale, the seeds
+// kept within the work bound, the window ends they put on each traversal, each span of ends
+// aligned over every frame, then the candidates ranked.
+class SequenceSearch {
+ public:
+  SequenceSearch(const Map& map, const std::vector<SequenceFrame>& frames, const SequenceSpec& spec)
+      : map_(map),
+        frames_(frames),
+        spec_(spec),
+        n_(static_cast<int>(frames.size())),
+        keep_(map.PlaceFilter(spec.filters)),
+        velocities_(index::VelocityGrid(n_, spec.min_velocity, spec.max_velocity)),
+        // Slots between a frame's place and the window's end at the fastest velocity, plus one for
+        // a deleted place next to the path.
+        reach_(static_cast<int64_t>(std::ceil(spec.max_velocity * (n_ - 1))) + 1),
+        two_stages_(map.ctx_->rerank.dim > 0 && map.ctx_->rerank.serve && !map.rerank_.empty()),
+        scale_(n_) {}
+
+  void Run(SequenceAnswer* answer) {
+    for (int f = 0; f < n_; ++f) Shortlist(f, answer);
+    KeepNearestSeeds(answer->fused_frames);
+    for (auto& [traversal, ends] : EndRanges()) {
+      std::sort(ends.begin(), ends.end());
+      const int64_t first_seq = map_.by_seq_.lower_bound({traversal, INT64_MIN})->first.second;
+      size_t i = 0;
+      while (i < ends.size()) {
+        // Merge overlapping end ranges into [a, b].
+        const int64_t a = ends[i].first;
+        int64_t b = ends[i].second;
+        while (++i < ends.size() && ends[i].first <= b + 1) b = std::max(b, ends[i].second);
+        AlignSpan(traversal, first_seq, a, b, &answer->candidates);
+      }
+    }
+    Rank(answer);
+  }
+
+ private:
+  struct Hit {
+    float z;
+    int64_t id;
+    int frame;
+    bool operator<(const Hit& o) const { return z < o.z || (z == o.z && id < o.id); }
+  };
+
+  // Frame f's shortlist: it normalises the frame and seeds the alignment (each of its places
+  // puts the window's end where the velocity range says, EndRanges).
+  void Shortlist(int f, SequenceAnswer* answer) {
+    const RerankSettings& rr = map_.ctx_->rerank;
+    const float weight = rr.weight;
+    FrameScale& sc = scale_[f];
+    std::vector<index::Neighbor> nb = map_.index_->Search(frames_[f].descriptor.data(), spec_.shortlist, keep_);
+    nb.erase(std::remove_if(nb.begin(), nb.end(), [&](const index::Neighbor& x) { return !map_.places_.count(x.id); }),
+             nb.end());
+    std::vector<float> d1, d2;
+    sc.fused = two_stages_ && frames_[f].second && frames_[f].second->code.size() == static_cast<size_t>(rr.dim) &&
+               nb.size() >= 2;
+    if (sc.fused) {
+      sc.second = &*frames_[f].second;
+      for (const auto& x : nb) {
+        auto it = map_.rerank_.find(x.id);
+        if (it == map_.rerank_.end()) break;
+        d1.push_back(x.distance);
+        d2.push_back(index::Distance(*sc.second, it->second));
+      }
+      sc.fused = d2.size() == nb.size();
+    }
+    if (sc.fused) {
+      sc.scale = index::FusedScale::Over(d1, d2, weight);
+      for (size_t j = 0; j < nb.size(); ++j) hits_.push_back({sc.Z(d1[j], d2[j]), nb[j].id, f});
+      ++answer->fused_frames;
+    } else {
+      sc.second = nullptr;
+      index::MeanDeviation(map_.index_->SampleDistances(frames_[f].descriptor.data(), Map::kNormalisationSample),
+                           &sc.scale.mean1, &sc.scale.deviation1);
+      for (const auto& x : nb) hits_.push_back({sc.Z(x.distance), x.id, f});
+    }
+  }
+
+  // The work is bounded: each seed adds at most reach + 1 ends, each scored at every velocity over
+  // every frame, so at most kMaxSequenceSteps / ((reach + 1) * velocities * frames) seeds are kept
+  // (and as many as kMaxSequenceValues allows), the nearest first.
+  void KeepNearestSeeds(int fused_frames) {
+    const int n = n_;
+    const double per_seed = double(reach_ + 1) * velocities_.size() * n;
+    const double values_per_seed =
+        double(2 * reach_ + 1) * n *
+        double(frames_.front().descriptor.size() + (fused_frames > 0 ? map_.ctx_->rerank.dim : 0));
+    const size_t max_seeds = std::max<size_t>(
+        8, static_cast<size_t>(std::min(Map::kMaxSequenceSteps / per_seed, Map::kMaxSequenceValues / values_per_seed)));
+    if (hits_.size() > max_seeds) {
+      std::partial_sort(hits_.begin(), hits_.begin() + static_cast<std::ptrdiff_t>(max_seeds), hits_.end());
+      hits_.resize(max_seeds);
+    }
+  }
+
+  // Frame f at seq s puts the window's end at s + v (n - 1 - f) for a velocity v of the range,
+  // one place more either way for rounding and for a deleted place's neighbour.
+  std::map<std::string, std::vector<std::pair<int64_t, int64_t>>> EndRanges() const {
+    std::map<std::string, std::vector<std::pair<int64_t, int64_t>>> seeds;  // end ranges by traversal
+    for (const Hit& h : hits_) {
+      const storage::PlaceRow& p = map_.places_.at(h.id);
+      const double behind = n_ - 1 - h.frame;
+      seeds[p.traversal].push_back({p.seq + static_cast<int64_t>(std::floor(spec_.min_velocity * behind)) - 1,
+                                    p.seq + static_cast<int64_t>(std::ceil(spec_.max_velocity * behind)) + 1});
+    }
+    return seeds;
+  }
+
+  // Scores every place of `traversal` whose seq is in [a, b] as the window's end, over every frame.
+  void AlignSpan(const std::string& traversal, int64_t first_seq, int64_t a, int64_t b,
+                 std::vector<SequenceCandidate>* out) {
+    const int n = n_;
+    // The span reaches back far enough that no path from an end in [a, b] leaves it inside
+    // the traversal.
+    const int64_t lo = std::max(first_seq, a - reach_);
+    const int slots = static_cast<int>(b - lo + 1);
+    std::vector<int64_t> ids, id_of_slot(slots, -1);
+    std::vector<int> slot_of;
+    std::vector<const index::QuantizedVector*> second_of;
+    for (auto it = map_.by_seq_.lower_bound({traversal, lo});
+         it != map_.by_seq_.end() && it->first.first == traversal && it->first.second <= b; ++it) {
+      ids.push_back(it->second);
+      slot_of.push_back(static_cast<int>(it->first.second - lo));
+      id_of_slot[slot_of.back()] = it->second;
+      auto r = two_stages_ ? map_.rerank_.find(it->second) : map_.rerank_.end();
+      second_of.push_back(r == map_.rerank_.end() ? nullptr : &r->second);
+    }
+    z_.assign(static_cast<size_t>(n) * slots, NAN);
+    raw_.assign(ids.size(), NAN);
+    std::vector<float> newest(slots, NAN);
+    for (int f = 0; f < n; ++f) {
+      const FrameScale& sc = scale_[f];
+      map_.index_->DistancesTo(frames_[f].descriptor.data(), ids, raw_.data());
+      for (size_t j = 0; j < ids.size(); ++j) {
+        // A place without a second stage (stored before the model had one) counts by its 128-d alone.
+        z_[static_cast<size_t>(f) * slots + slot_of[j]] =
+            sc.fused && second_of[j] ? sc.Z(raw_[j], index::Distance(*sc.second, *second_of[j])) : sc.Z(raw_[j]);
+        if (f == n - 1) newest[slot_of[j]] = raw_[j];
+      }
+    }
+    matches_.clear();
+    index::ScoreSequenceEnds(z_, n, slots, static_cast<int>(a - lo), slots, velocities_, &matches_,
+                             spec_.velocity_prior);
+    for (const auto& mt : matches_) {
+      const int64_t id = id_of_slot[mt.end_slot];
+      auto it = map_.places_.find(id);
+      if (it == map_.places_.end() || (keep_ && !keep_(id))) continue;
+      out->push_back({it->second, newest[mt.end_slot], mt.score, mt.velocity, mt.frames_matched});
+    }
+  }
+
+  // Best score first, at most k, with the confidence where calibrated.
+  void Rank(SequenceAnswer* answer) const {
+    std::vector<SequenceCandidate>* out = &answer->candidates;
+    std::sort(out->begin(), out->end(), [](const SequenceCandidate& x, const SequenceCandidate& y) {
+      if (x.score != y.score) return x.score < y.score;
+      if (x.distance != y.distance) return x.distance < y.distance;
+      return x.place.id < y.place.id;
+    });
+    // The confidence is calibrated on windows scored over both stages, from every end scored.
+    if (const auto& model = map_.ctx_->rerank.confidence_sequence;
+        model && answer->fused_frames == n_ && !out->empty()) {
+      const float p = model->Probability(SequenceConfidenceFeatures(*out));
+      answer->confidence = Confidence{p, p >= model->accept};
+    }
+    if (out->size() > static_cast<size_t>(spec_.k)) out->resize(static_cast<size_t>(spec_.k));
+  }
+
+  const Map& map_;
+  const std::vector<SequenceFrame>& frames_;
+  const SequenceSpec& spec_;
+  const int n_;
+  const std::function<bool(int64_t)> keep_;
+  const std::vector<double> velocities_;
+  const int64_t reach_;
+  const bool two_stages_;
+  std::vector<FrameScale> scale_;
+  std::vector<Hit> hits_;
+  std::vector<index::SequenceMatch> matches_;  // AlignSpan's buffers, reused span to span
+  std::vector<float> z_, raw_;
+};
+
 Status Map::QuerySequence(const std::vector<SequenceFrame>& frames, const SequenceSpec& spec,
                           SequenceAnswer* answer) const {
   Status s = CheckUsable();
@@ -156,139 +339,9 @@ Status Map::QuerySequence(const std::vector<SequenceFrame>& frames, const Sequen
     if (!s.ok()) return s;
   }
   *answer = SequenceAnswer{};
-  std::vector<SequenceCandidate>* out = &answer->candidates;
-  const int n = static_cast<int>(frames.size());
-  if (n == 0) return Status::Ok();
+  if (frames.empty()) return Status::Ok();
   std::shared_lock<std::shared_mutex> ml(mu_);
-  const auto keep = PlaceFilter(spec.filters);
-  const std::vector<double> velocities = index::VelocityGrid(n, spec.min_velocity, spec.max_velocity);
-  // Slots between a frame's place and the window's end at the fastest velocity, plus one for
-  // a deleted place next to the path.
-  const int64_t reach = static_cast<int64_t>(std::ceil(spec.max_velocity * (n - 1))) + 1;
-  const RerankSettings& rr = ctx_->rerank;
-  const bool two_stages = rr.dim > 0 && rr.serve && !rerank_.empty();
-  const float weight = rr.weight;
-
-  // Each frame's shortlist: it normalises the frame and seeds the alignment (each of its places
-  // puts the window's end where the velocity range says, below). The work is bounded: each seed
-  // adds at most reach + 1 ends, each scored at every velocity over every frame, so at most
-  // kMaxSequenceSteps / ((reach + 1) * velocities * frames) seeds are kept, the nearest first.
-  std::vector<FrameScale> scale(n);
-  struct Hit {
-    float z;
-    int64_t id;
-    int frame;
-    bool operator<(const Hit& o) const { return z < o.z || (z == o.z && id < o.id); }
-  };
-  std::vector<Hit> hits;
-  for (int f = 0; f < n; ++f) {
-    FrameScale& sc = scale[f];
-    std::vector<index::Neighbor> nb = index_->Search(frames[f].descriptor.data(), spec.shortlist, keep);
-    nb.erase(std::remove_if(nb.begin(), nb.end(), [&](const index::Neighbor& x) { return !places_.count(x.id); }),
-             nb.end());
-    std::vector<float> d1, d2;
-    sc.fused = two_stages && frames[f].second && frames[f].second->code.size() == static_cast<size_t>(rr.dim) &&
-               nb.size() >= 2;
-    if (sc.fused) {
-      sc.second = &*frames[f].second;
-      for (const auto& x : nb) {
-        auto it = rerank_.find(x.id);
-        if (it == rerank_.end()) break;
-        d1.push_back(x.distance);
-        d2.push_back(index::Distance(*sc.second, it->second));
-      }
-      sc.fused = d2.size() == nb.size();
-    }
-    if (sc.fused) {
-      sc.scale = index::FusedScale::Over(d1, d2, weight);
-      for (size_t j = 0; j < nb.size(); ++j) hits.push_back({sc.Z(d1[j], d2[j]), nb[j].id, f});
-      ++answer->fused_frames;
-    } else {
-      sc.second = nullptr;
-      index::MeanDeviation(index_->SampleDistances(frames[f].descriptor.data(), kNormalisationSample),
-                           &sc.scale.mean1, &sc.scale.deviation1);
-      for (const auto& x : nb) hits.push_back({sc.Z(x.distance), x.id, f});
-    }
-  }
-  const double per_seed = double(reach + 1) * velocities.size() * n;
-  const double values_per_seed = double(2 * reach + 1) * n *
-                                 double(frames.front().descriptor.size() + (answer->fused_frames > 0 ? rr.dim : 0));
-  const size_t max_seeds = std::max<size_t>(
-      8, static_cast<size_t>(std::min(kMaxSequenceSteps / per_seed, kMaxSequenceValues / values_per_seed)));
-  if (hits.size() > max_seeds) {
-    std::partial_sort(hits.begin(), hits.begin() + static_cast<std::ptrdiff_t>(max_seeds), hits.end());
-    hits.resize(max_seeds);
-  }
-  // Frame f at seq s puts the window's end at s + v (n - 1 - f) for a velocity v of the range,
-  // one place more either way for rounding and for a deleted place's neighbour.
-  std::map<std::string, std::vector<std::pair<int64_t, int64_t>>> seeds;  // end ranges by traversal
-  for (const Hit& h : hits) {
-    const storage::PlaceRow& p = places_.at(h.id);
-    const double behind = n - 1 - h.frame;
-    seeds[p.traversal].push_back({p.seq + static_cast<int64_t>(std::floor(spec.min_velocity * behind)) - 1,
-                                  p.seq + static_cast<int64_t>(std::ceil(spec.max_velocity * behind)) + 1});
-  }
-
-  std::vector<index::SequenceMatch> matches;
-  std::vector<float> z, raw;
-  for (auto& [traversal, ends] : seeds) {
-    std::sort(ends.begin(), ends.end());
-    const int64_t first_seq = by_seq_.lower_bound({traversal, INT64_MIN})->first.second;
-    size_t i = 0;
-    while (i < ends.size()) {
-      // Merge overlapping end ranges into [a, b].
-      const int64_t a = ends[i].first;
-      int64_t b = ends[i].second;
-      while (++i < ends.size() && ends[i].first <= b + 1) b = std::max(b, ends[i].second);
-      // The span reaches back far enough that no path from an end in [a, b] leaves it inside
-      // the traversal.
-      const int64_t lo = std::max(first_seq, a - reach);
-      const int slots = static_cast<int>(b - lo + 1);
-      std::vector<int64_t> ids, id_of_slot(slots, -1);
-      std::vector<int> slot_of;
-      std::vector<const index::QuantizedVector*> second_of;
-      for (auto it = by_seq_.lower_bound({traversal, lo});
-           it != by_seq_.end() && it->first.first == traversal && it->first.second <= b; ++it) {
-        ids.push_back(it->second);
-        slot_of.push_back(static_cast<int>(it->first.second - lo));
-        id_of_slot[slot_of.back()] = it->second;
-        auto r = two_stages ? rerank_.find(it->second) : rerank_.end();
-        second_of.push_back(r == rerank_.end() ? nullptr : &r->second);
-      }
-      z.assign(static_cast<size_t>(n) * slots, NAN);
-      raw.assign(ids.size(), NAN);
-      std::vector<float> newest(slots, NAN);
-      for (int f = 0; f < n; ++f) {
-        const FrameScale& sc = scale[f];
-        index_->DistancesTo(frames[f].descriptor.data(), ids, raw.data());
-        for (size_t j = 0; j < ids.size(); ++j) {
-          // A place without a second stage (stored before the model had one) counts by its 128-d alone.
-          z[static_cast<size_t>(f) * slots + slot_of[j]] =
-              sc.fused && second_of[j] ? sc.Z(raw[j], index::Distance(*sc.second, *second_of[j])) : sc.Z(raw[j]);
-          if (f == n - 1) newest[slot_of[j]] = raw[j];
-        }
-      }
-      matches.clear();
-      index::ScoreSequenceEnds(z, n, slots, static_cast<int>(a - lo), slots, velocities, &matches, spec.velocity_prior);
-      for (const auto& mt : matches) {
-        const int64_t id = id_of_slot[mt.end_slot];
-        auto it = places_.find(id);
-        if (it == places_.end() || (keep && !keep(id))) continue;
-        out->push_back({it->second, newest[mt.end_slot], mt.score, mt.velocity, mt.frames_matched});
-      }
-    }
-  }
-  std::sort(out->begin(), out->end(), [](const SequenceCandidate& x, const SequenceCandidate& y) {
-    if (x.score != y.score) return x.score < y.score;
-    if (x.distance != y.distance) return x.distance < y.distance;
-    return x.place.id < y.place.id;
-  });
-  // The confidence is calibrated on windows scored over both stages, from every end scored.
-  if (const auto& model = ctx_->rerank.confidence_sequence; model && answer->fused_frames == n && !out->empty()) {
-    const float p = model->Probability(SequenceConfidenceFeatures(*out));
-    answer->confidence = Confidence{p, p >= model->accept};
-  }
-  if (out->size() > static_cast<size_t>(spec.k)) out->resize(static_cast<size_t>(spec.k));
+  SequenceSearch(*this, frames, spec).Run(answer);
   return Status::Ok();
 }
 

@@ -50,6 +50,27 @@ std::string ForClients(const Status& s) {
 
 }  // namespace
 
+Status Map::DescribeKeptImages(const DescribeFn& describe, const std::atomic<bool>& stop, std::vector<int64_t>* ids,
+                               std::vector<float>* rows, std::vector<std::string>* seconds) {
+  const MapContext& ctx = *ctx_;
+  const int dim = ctx.dim;
+  return ctx.db->ForEachImage(id_, [&](int64_t id, const std::string& image) {
+    if (stop || deleted_) return Status::Error(StatusCode::kCancelled, "stopped");
+    std::vector<float> d, second;
+    std::string why;
+    if (!describe(image, &d, &second, &why))
+      return Status::Error(StatusCode::kFailed, "place " + std::to_string(id) + ": " + why);
+    if (static_cast<int>(d.size()) != dim) return Status::Error(StatusCode::kFailed, "descriptor of the wrong size");
+    ids->push_back(id);
+    rows->insert(rows->end(), d.begin(), d.end());
+    seconds->push_back(ctx.rerank.dim > 0 && second.size() == static_cast<size_t>(ctx.rerank.dim)
+                           ? index::Encode(index::Quantize(second.data(), second.size()), ctx.rerank_tag)
+                           : std::string());
+    ++redescribe_done_;
+    return Status::Ok();
+  });
+}
+
 bool Map::RunRedescribe(const DescribeFn& describe, const std::atomic<bool>& stop) {
   const MapContext& ctx = *ctx_;
   auto finish = [&](const std::string& state) {
@@ -69,21 +90,7 @@ bool Map::RunRedescribe(const DescribeFn& describe, const std::atomic<bool>& sto
   std::vector<int64_t> ids;
   std::vector<float> rows;
   std::vector<std::string> seconds;  // per id, encoded (index/rerank.h); empty: none
-  Status s = ctx.db->ForEachImage(id_, [&](int64_t id, const std::string& image) {
-    if (stop || deleted_) return Status::Error(StatusCode::kCancelled, "stopped");
-    std::vector<float> d, second;
-    std::string why;
-    if (!describe(image, &d, &second, &why))
-      return Status::Error(StatusCode::kFailed, "place " + std::to_string(id) + ": " + why);
-    if (static_cast<int>(d.size()) != dim) return Status::Error(StatusCode::kFailed, "descriptor of the wrong size");
-    ids.push_back(id);
-    rows.insert(rows.end(), d.begin(), d.end());
-    seconds.push_back(ctx.rerank.dim > 0 && second.size() == static_cast<size_t>(ctx.rerank.dim)
-                          ? index::Encode(index::Quantize(second.data(), second.size()), ctx.rerank_tag)
-                          : std::string());
-    ++redescribe_done_;
-    return Status::Ok();
-  });
+  Status s = DescribeKeptImages(describe, stop, &ids, &rows, &seconds);
   if (!s.ok())
     return s.code() == StatusCode::kCancelled ? finish("stopped: the server is shutting down or the map was deleted")
                                             : fail(s);
