@@ -106,7 +106,7 @@ void EnsureMap(revisit::client::Client& admin, const std::string& map, const Fra
       map, frames.bytes.size(),
       [&](size_t i) {
         return revisit::client::PlaceUpload{
-            "ref",          frames.files[i].filename().string(), static_cast<int64_t>(i), {}, nlohmann::json::object(),
+            "ref",          frames.files[i].filename().string(), static_cast<int64_t>(i), {}, "{}",
             frames.bytes[i]};
       },
       [](size_t, const revisit::client::UploadResult&) {});
@@ -155,7 +155,7 @@ void RunRobot(Run& run, int r) {
     const auto t0 = Clock::now();
     try {
       if (upload) {
-        c->Upload(o.map, {"load-" + std::to_string(r), "load.jpg", seq++, {}, nlohmann::json::object(), img});
+        c->Upload(o.map, {"load-" + std::to_string(r), "load.jpg", seq++, {}, "{}", img});
       } else if (o.sequence > 0) {
         window.Push(img);
       } else {

@@ -113,8 +113,8 @@ struct BenchServer {
     c.UploadMany(
         "bench", 200,
         [&](size_t i) {
-          return revisit::client::PlaceUpload{"ref", "p" + std::to_string(i) + ".jpg", -1,
-                                              {},    nlohmann::json::object(),         Jpegs()[i % Jpegs().size()]};
+          return revisit::client::PlaceUpload{"ref", "p" + std::to_string(i) + ".jpg", std::nullopt,
+                                              {},    "{}",         Jpegs()[i % Jpegs().size()]};
         },
         [](size_t, const revisit::client::UploadResult&) {});
   }
@@ -293,7 +293,7 @@ void BM_ServerUpload(benchmark::State& state) {
     c.UploadMany(
         "bench", 64,
         [](size_t i) {
-          return revisit::client::PlaceUpload{"up", "u.jpg", -1, {}, nlohmann::json::object(), Jpegs()[i]};
+          return revisit::client::PlaceUpload{"up", "u.jpg", std::nullopt, {}, "{}", Jpegs()[i]};
         },
         [&](size_t, const revisit::client::UploadResult& r) { failed += r.ok ? 0 : 1; }, kBatch);
   }

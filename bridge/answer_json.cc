@@ -7,8 +7,9 @@ nlohmann::json AnswerJson(const FrameStamp& stamp, const std::string& map, int f
   nlohmann::json candidates = nlohmann::json::array();
   for (const client::Candidate& c : result.candidates) {
     nlohmann::json j = {{"traversal", c.traversal}, {"seq", c.seq},           {"name", c.name},
-                        {"distance", c.distance},   {"place_id", c.place_id}, {"meta", c.meta}};
-    if (j["meta"].is_null()) j["meta"] = nlohmann::json::object();
+                        {"distance", c.distance},   {"place_id", c.place_id},
+                        {"meta", nlohmann::json::parse(c.meta, nullptr, /*allow_exceptions=*/false)}};
+    if (!j["meta"].is_object()) j["meta"] = nlohmann::json::object();
     if (c.timestamp) j["timestamp"] = *c.timestamp;
     if (c.sequence_score) j["sequence_score"] = *c.sequence_score;
     if (c.velocity) j["velocity"] = *c.velocity;

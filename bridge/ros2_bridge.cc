@@ -275,7 +275,7 @@ void Bridge::Publish(const std::string& json) {
 
 void Bridge::QueryLoop() {
   client::SequenceOptions sequence = options_.sequence;
-  if (!options_.upload_traversal.empty()) sequence.exclude_traversals.push_back(options_.upload_traversal);
+  if (!options_.upload_traversal.empty()) sequence.filter.exclude_traversals.push_back(options_.upload_traversal);
   std::optional<client::Client> c;
   std::optional<client::SequenceWindow> window;  // on *c: reset before c
   Clock::time_point next = Clock::now();
@@ -375,7 +375,7 @@ void Bridge::UploadLoop() {
       std::snprintf(name, sizeof name, "%06lld_%.6f", static_cast<long long>(frame->index), frame->stamp.seconds());
       place.name = name;
       place.timestamp = frame->stamp.seconds();
-      if (!frame->stamp.frame_id.empty()) place.meta["frame_id"] = frame->stamp.frame_id;
+      if (!frame->stamp.frame_id.empty()) place.meta = nlohmann::json{{"frame_id", frame->stamp.frame_id}}.dump();
       place.image = image;
       c->Upload(options_.map, place);
       {

@@ -1,6 +1,7 @@
-// Not part of the installed client API: the typed calls' reply parsers, for tests. Each throws
-// ClientError("protocol_error") naming the field when the reply lacks a field it needs or has one
-// of another type; fields it does not know are ignored.
+// Not part of the installed client API: reading the server's replies. The fields themselves are
+// read by proto/reply_json.h's FromJson (the same wire model the server writes with); this turns
+// its errors into ClientError("protocol_error") naming the reply and the field, and its replies
+// into the client's types.
 #pragma once
 
 #include <cstdint>
@@ -11,6 +12,8 @@
 #include <nlohmann/json.hpp>
 
 #include "client/revisit_client.h"
+#include "proto/frame.h"
+#include "proto/reply_json.h"
 
 namespace revisit::client {
 
@@ -23,24 +26,33 @@ inline constexpr int kMaxReplyJsonDepth = 64;
 // built, copied or printed) or not an object is a protocol_error.
 nlohmann::json ParseReplyHeader(const std::string& text, const char* reply);
 
-// An error frame's header: {code, message}, both strings.
-std::pair<std::string, std::string> ParseErrorReply(const nlohmann::json& reply);
+// The header of the reply `f` to a request of type `type`: a frame of another type than its
+// answer (or an error frame) is a protocol_error, as is a header ParseReplyHeader refuses.
+nlohmann::json ReplyHeader(const proto::Frame& f, uint8_t type);
 
-ServerHello ParseHello(const nlohmann::json& reply);
-MapDetails ParseMapInfo(const nlohmann::json& reply);
-ServerStats ParseStats(const nlohmann::json& reply);
-UploadedPlace ParseUploaded(const nlohmann::json& reply);
-std::vector<MapListing> ParseMapList(const nlohmann::json& reply);
-int64_t ParseRedescribeStarted(const nlohmann::json& reply);  // "total"
-int64_t ParseDeletedPlaces(const nlohmann::json& reply);      // "deleted"
-// A query reply's candidates ("candidates", with "reranked"); its "confidence" and "accept" (both
-// or neither, confidence 0..1) go onto the first candidate.
-std::vector<Candidate> ParseQueryReply(const nlohmann::json& reply);
-// A describe reply: {"dim"} and a body of dim floats.
-std::vector<float> ParseDescribeReply(const nlohmann::json& reply, const std::string& body);
-// A query_sequence reply to `frames` frames: its candidates, "fused_frames", the confidence, and a
-// body of every frame as "returned" lists it (a descriptor, or a descriptor and its second stage:
-// "described"); without "returned" (an older server), one descriptor per frame.
-SequenceResult ParseSequenceReply(const nlohmann::json& reply, const std::string& body, size_t frames);
+// An error frame's code and message; a malformed one is reported as protocol_error (never thrown,
+// so that one bad error frame in a pipeline is that request's failure).
+std::pair<std::string, std::string> ErrorOf(const proto::Frame& f);
+
+// The reply to a request of type `type` read as `Reply` (proto::FromJson): throws
+// ClientError("protocol_error", "malformed <type> reply from the server: '<field>' ...").
+template <typename Reply>
+Reply ReadReply(const nlohmann::json& header, uint8_t type) {
+  proto::Parsed<Reply> r = proto::FromJson<Reply>(header);
+  if (!r.ok())
+    throw ClientError(r.error().code,
+                      std::string("malformed ") + proto::MessageName(type) + " reply from the server: " + r.error().message);
+  return std::move(r).value();
+}
+
+// A query reply's candidates; its confidence goes onto the first.
+std::vector<Candidate> CandidatesOf(const proto::QueryReply& reply);
+UploadedPlace UploadedOf(const proto::UploadReply& reply);
+// A describe reply's body: one descriptor of `dim` floats.
+std::vector<float> DescriptorOf(const proto::DescribeReply& reply, const std::string& body);
+// A query_sequence reply to `frames` frames, with its body of every frame as "returned" lists
+// it (a descriptor, or a descriptor and its second stage: "described"); without "returned" (an
+// older server), one descriptor per frame.
+SequenceResult SequenceResultOf(const proto::QuerySequenceReply& reply, const std::string& body, size_t frames);
 
 }  // namespace revisit::client

@@ -25,7 +25,7 @@
 #include <string>
 #include <vector>
 
-#include <nlohmann/json.hpp>
+#include "proto/replies.h"
 
 namespace revisit::client {
 
@@ -38,6 +38,21 @@ class ClientError : public std::runtime_error {
   std::string code_;
 };
 
+// The server's replies, as proto/replies.h types them (one wire model for server and clients).
+using ServerHello = proto::HelloReply;  // hello: the server, its limits and its model
+using proto::ModelInfo;
+using proto::MapListing;  // list_maps
+using MapDetails = proto::MapInfoReply;  // map_info
+using proto::TraversalInfo;
+using proto::MapModel;
+using proto::KeptImages;
+using proto::RedescribeProgress;
+using proto::RerankInfo;
+using proto::IndexInfo;
+using ServerStats = proto::StatsReply;  // stats
+using proto::InferenceStats;
+
+// One candidate of a query or sequence query: a stored place and how it matched.
 struct Candidate {
   int64_t place_id = 0;
   std::string name;  // the uploaded image's file name
@@ -50,7 +65,7 @@ struct Candidate {
   float score = 0;
   bool reranked = false;  // the server re-ranked this query's shortlist (QueryOptions::rerank)
   std::optional<double> timestamp;
-  nlohmann::json meta;  // pose / GPS / anything given at upload
+  std::string meta = "{}";  // pose / GPS / anything given at upload: a JSON object, as compact JSON text
   // Sequence queries only: the mean z-scored distance along the best path ending here (lower is
   // better; what ranked the candidate), that path's velocity in places per frame, and how many
   // of the window's frames found a place on it.
@@ -67,148 +82,35 @@ struct Candidate {
   bool accept = false;
 };
 
-// One map as list_maps reports it (a token with rights to some maps sees only those).
-struct MapListing {
-  std::string name;
-  int64_t places = 0, traversals = 0;
-  bool model_compatible = true;  // made by the server's model; otherwise it refuses queries and uploads
-};
-
-// The model a server runs, as hello reports it.
-struct ModelInfo {
-  std::string identity;                   // hex SHA-256 of the model file and its preprocessing/output fields
-  std::string architecture;               // its sidecar's architecture name
-  int dim = 0;                            // floats per descriptor
-  int input_width = 0, input_height = 0;  // pixels of the image the model reads
-};
-
-// The server's answer to hello.
-struct ServerHello {
-  std::string server;           // "revisitd"
-  std::string server_version;   // its release, e.g. "1.0.0"
-  int protocol = 0;             // wire protocol it speaks (1)
-  std::string auth;             // "none" (no auth file) or "token"
-  int64_t max_frame_bytes = 0;  // largest request frame it takes, bytes (header and body)
-  ModelInfo model;
-};
-
-// One traversal of a map.
-struct TraversalInfo {
-  std::string name;
-  int64_t places = 0;                   // places stored in it
-  int64_t first_seq = 0, last_seq = 0;  // its lowest and highest seq
-};
-
-// The model that made a map's descriptors.
-struct MapModel {
-  std::string identity;     // that model's identity (as ModelInfo::identity)
-  int dim = 0;              // floats per descriptor
-  bool compatible = false;  // the server runs that model; otherwise it refuses queries and uploads
-};
-
-// The images a map keeps (CreateMap's keep_images). A server without them reports none.
-struct KeptImages {
-  bool kept = false;  // the map stores every upload's image
-  int64_t count = 0;  // images stored
-  int64_t bytes = 0;  // their total size, bytes
-};
-
-// A map's re-describe (RedescribeMap).
-struct RedescribeProgress {
-  // "never", "running", "done", "failed: <why> (nothing was changed)" or "stopped: ..."
-  std::string state;
-  int64_t done = 0, total = 0;  // images described so far, of the total
-};
-
-// The second-stage vectors a map holds in memory (re-ranking). A server without them reports none.
-struct RerankInfo {
-  int64_t places = 0;       // places whose vector is in memory (0 with the server's --no-rerank)
-  int dim = 0;              // values per vector; 0 when the model has no second stage
-  int bytes_per_place = 0;  // stored bytes per place (dim + scale and tag), 0 without a second stage
-};
-
-// A map's search index.
-struct IndexInfo {
-  std::string type;    // "flann_kdtree_forest"
-  int trees = 0;       // trees in the forest
-  int checks = 0;      // leaves searched per query; -1 = exact search
-  int64_t points = 0;  // descriptors in the index
-  // "empty", "built from uploads", "loaded" (from its saved form), "rebuilt (<why>)" or "not loaded: model mismatch"
-  std::string state;
-  bool unsaved_changes = false;  // changed since it was last saved
-};
-
-// A map as map_info reports it.
-struct MapDetails {
-  std::string name;
-  int64_t places = 0;
-  double created_at = 0;  // Unix seconds
-  std::vector<TraversalInfo> traversals;
-  MapModel model;
-  KeptImages images;
-  std::optional<RedescribeProgress> redescribe;  // absent from a server that cannot re-describe
-  RerankInfo rerank;
-  IndexInfo index;
-};
-
-// The server's inference pool (stats).
-struct InferenceStats {
-  int64_t images = 0;               // images described since start
-  int64_t batches = 0;              // forward passes since start
-  double mean_batch = 0;            // images per forward pass (0 before the first)
-  int64_t queued = 0;               // images waiting now
-  int64_t rejected_overloaded = 0;  // images refused as overloaded (the queue was full)
-  int64_t failures = 0;             // images whose forward pass failed
-  int workers = 0;                  // inference threads
-  std::string engine;               // "xnnpack" or "opencv"
-  int max_batch = 0;                // images per forward pass at most
-};
-
-// The server's counters (stats), each since it started unless it says "now".
-struct ServerStats {
-  std::map<std::string, uint64_t> requests;  // requests received, by message name ("query", ...)
-  std::map<std::string, uint64_t> errors;    // error replies (and framing errors), by error code
-  double uptime_s = 0;                       // seconds since start
-  struct Connections {
-    int64_t open = 0;   // connections now
-    int64_t total = 0;  // connections accepted since start
-  } connections;
-  int64_t inflight = 0;                // requests being worked on now (not counting this one)
-  int64_t buffered_request_bytes = 0;  // bytes of requests received and not yet answered, now
-  int64_t queued_reply_bytes = 0;      // bytes of replies waiting to be sent, now
-  std::optional<int64_t> rss_bytes;    // resident memory of the process, bytes (where /proc tells it)
-  InferenceStats inference;
-  int64_t maps = 0;            // maps it serves
-  std::string model_identity;  // the identity of the model it runs (as ModelInfo::identity)
-};
-
-// A position prior: only places whose upload meta puts them within `radius` metres of (x, y)
-// (meta "x", "y", metres) or, with lat_lon, of (x = lat, y = lon) (meta "lat", "lon", degrees).
-// Places without those fields are left out.
-struct NearFilter {
-  double x = 0, y = 0;
-  double radius = 0;
-  bool lat_lon = false;
+// Which places a query or sequence query may answer (every field optional), applied inside the
+// server's index search, so that k places that pass come back when the map has them.
+struct PlaceFilter {
+  std::vector<std::string> exclude_traversals;  // skip places of these traversals
+  std::vector<std::string> traversals;          // only places of these traversals (empty = all)
+  // Only places whose upload meta puts them within `radius` metres of a point: meta "x", "y"
+  // (metres), or with lat_lon, meta "lat", "lon" (degrees, great-circle distance; then x = lat
+  // and y = lon). Places without those fields are left out.
+  struct Near {
+    double x = 0, y = 0;
+    double radius = 0;
+    bool lat_lon = false;
+  };
+  std::optional<Near> near;
+  std::optional<double> time_from, time_to;  // only places with a timestamp in [from, to] (Unix seconds)
 };
 
 struct QueryOptions {
-  int k = 10;                                   // candidates wanted (at most)
-  std::vector<std::string> exclude_traversals;  // skip places of these traversals
-  float max_distance = -1;                      // drop candidates farther than this; < 0 = no cut-off
-  std::vector<std::string> traversals;          // only places of these traversals (empty = all)
-  std::optional<NearFilter> near;               // only places near a point (applied inside the search)
-  std::optional<double> time_from, time_to;     // only places with a timestamp in [from, to] (Unix seconds)
+  int k = 10;  // candidates wanted (at most)
+  PlaceFilter filter;
+  std::optional<float> max_distance;  // drop candidates farther than this (>= 0); none: no cut-off
   bool rerank = true;  // re-rank the shortlist with the model's second stage where the map has it
-  int shortlist = 0;   // nearest places re-ranked; 0 = the server's default (--shortlist)
+  std::optional<int> shortlist;  // nearest places re-ranked; none: the server's default (--shortlist)
 };
 
 struct SequenceOptions {
-  int k = 10;                                     // candidates wanted (at most)
-  std::vector<std::string> exclude_traversals;    // skip places of these traversals
-  std::vector<std::string> traversals;            // only places of these traversals (empty = all)
+  int k = 10;  // candidates wanted (at most)
+  PlaceFilter filter;
   double min_velocity = 0.5, max_velocity = 2.0;  // places of the map per frame, 0 <= min <= max <= 4
-  std::optional<NearFilter> near;                 // as in QueryOptions
-  std::optional<double> time_from, time_to;
 };
 
 // One frame of a sequence query: an encoded image, or a descriptor the server returned for it
@@ -239,10 +141,10 @@ struct SequenceResult {
 struct PlaceUpload {
   std::string traversal;
   std::string name;
-  int64_t seq = -1;  // < 0: the server assigns the next seq of the traversal; >= 0 makes a retry safe
+  std::optional<int64_t> seq;  // none: the server assigns the next seq of the traversal; a seq makes a retry safe
   std::optional<double> timestamp;
-  nlohmann::json meta = nlohmann::json::object();
-  std::string image;  // encoded image bytes (JPEG, PNG, ...)
+  std::string meta = "{}";  // a JSON object, as JSON text (empty: none); "bad_request" from the server when it is not one
+  std::string image;        // encoded image bytes (JPEG, PNG, ...)
 };
 
 // The place an upload stored (Upload throws when there is none).
@@ -301,6 +203,8 @@ struct ClientOptions {
   size_t max_reply_bytes = 16u << 20;
 };
 
+struct Connection;  // the client library's own (client/client_impl.h)
+
 class Client {
  public:
   // Connects (TCP, and TLS when tls.enabled). Throws ClientError("connection_failed", ...),
@@ -325,9 +229,9 @@ class Client {
   // failed last), say hello again with the token, and resend what was not answered:
   //  - a request answered "shutting_down", or not sent whole, whatever it is (nothing was done);
   //  - a request in flight when the connection dropped, only when repeating it is safe: hello,
-  //    list_maps, map_info, stats, query, query_sequence, describe, and uploads with seq >= 0
+  //    list_maps, map_info, stats, query, query_sequence, describe, and uploads with a seq
   //    (the server takes a repeat of the same seq and image as a duplicate). Any other (create,
-  //    delete or redescribe a map, delete places, an upload with seq < 0) may or may not have
+  //    delete or redescribe a map, delete places, an upload without a seq) may or may not have
   //    been done: it fails with "connection_failed" (in UploadMany that place alone is reported
   //    so; the others go on), and the client is already connected to the next server.
   // When no server can be reached, or the same requests were dropped by as many connections
@@ -397,12 +301,8 @@ class Client {
                                const SequenceOptions& options = {});
 
  private:
-  friend std::pair<nlohmann::json, std::string> RawCall(Client&, uint8_t, const nlohmann::json&, const std::string&);
-  // Sends one request and waits for its answer: {header JSON, body}; throws ClientError on an
-  // error frame. (client/raw_call.h lets tests send anything.)
-  std::pair<nlohmann::json, std::string> Call(uint8_t type, const nlohmann::json& header, const std::string& body = {});
-  struct Impl;
-  std::unique_ptr<Impl> impl_;
+  friend struct ClientAccess;  // the client's own code (client/client_impl.h), not the API
+  std::unique_ptr<Connection> impl_;
 };
 
 // The rolling window of a robot's frames: each Push queries with the last `frames` frames

@@ -32,12 +32,8 @@ std::string SecondsSince(std::chrono::steady_clock::time_point t) {
 
 }  // namespace
 
-nlohmann::json PlaceJson(const storage::PlaceRow& p) {
-  nlohmann::json meta = nlohmann::json::parse(p.meta_json, nullptr, false);
-  if (meta.is_discarded()) meta = nlohmann::json::object();
-  nlohmann::json j = {{"place_id", p.id}, {"traversal", p.traversal}, {"seq", p.seq}, {"name", p.name}, {"meta", meta}};
-  if (p.timestamp) j["timestamp"] = *p.timestamp;
-  return j;
+proto::Place PlaceOf(const storage::PlaceRow& p) {
+  return {p.id, p.traversal, p.seq, p.name, p.meta_json, p.timestamp};
 }
 
 Map::Map(std::shared_ptr<const MapContext> context, const storage::MapRow& row)
@@ -376,7 +372,7 @@ Map::Summary Map::Summarize() const {
   return {name_, places_.size(), next_seq_.size(), index_->size(), compatible_.load(), dirty_.load()};
 }
 
-Status Map::Info(nlohmann::json* out) const {
+Status Map::Info(proto::MapInfoReply* out) const {
   const MapContext& ctx = *ctx_;
   // A read that fails is the reply (storage_error, unavailable), never zeros.
   int64_t image_count = 0, image_bytes = 0;
@@ -387,31 +383,21 @@ Status Map::Info(nlohmann::json* out) const {
   std::vector<storage::TraversalCount> traversals;
   if (const Status s = ctx.db->Traversals(id_, &traversals); !s.ok())
     return Status::Error(s.code(), "map '" + name_ + "': " + s.message());
-  nlohmann::json travs = nlohmann::json::array();
-  for (const auto& t : traversals)
-    travs.push_back({{"name", t.name}, {"places", t.places}, {"first_seq", t.first_seq}, {"last_seq", t.last_seq}});
+  proto::MapInfoReply& r = *out;
+  r = {};
+  for (const auto& t : traversals) r.traversals.push_back({t.name, t.places, t.first_seq, t.last_seq});
   std::shared_lock<std::shared_mutex> ml(mu_);
-  *out = {{"name", name_},
-          {"places", places_.size()},
-          {"traversals", travs},
-          {"created_at", created_at_},
-          {"model", {{"identity", model_identity_}, {"dim", dim_}, {"compatible", compatible_.load()}}},
-          {"images", {{"kept", keep_images_}, {"count", image_count}, {"bytes", image_bytes}}},
-          {"rerank",
-           {{"places", rerank_.size()},
-            {"dim", ctx.rerank.dim},
-            {"bytes_per_place", ctx.rerank.dim > 0 ? ctx.rerank.dim + static_cast<int>(index::kEncodedOverhead) : 0}}},
-          {"redescribe",
-           {{"state", redescribe_state_.empty() ? "never" : redescribe_state_},
-            {"done", redescribe_done_.load()},
-            {"total", redescribe_total_.load()}}},
-          {"index",
-           {{"type", "flann_kdtree_forest"},
-            {"trees", ctx.index_options.trees},
-            {"checks", ctx.index_options.checks},
-            {"points", index_->size()},
-            {"state", index_state_},
-            {"unsaved_changes", dirty_.load()}}}};
+  r.name = name_;
+  r.places = static_cast<int64_t>(places_.size());
+  r.created_at = created_at_;
+  r.model = {model_identity_, dim_, compatible_.load()};
+  r.images = {keep_images_, image_count, image_bytes};
+  r.rerank = {static_cast<int64_t>(rerank_.size()), ctx.rerank.dim,
+              ctx.rerank.dim > 0 ? ctx.rerank.dim + static_cast<int>(index::kEncodedOverhead) : 0};
+  r.redescribe = proto::RedescribeProgress{redescribe_state_.empty() ? "never" : redescribe_state_,
+                                           redescribe_done_.load(), redescribe_total_.load()};
+  r.index = {"flann_kdtree_forest",     ctx.index_options.trees, ctx.index_options.checks,
+             static_cast<int64_t>(index_->size()), index_state_, dirty_.load()};
   return Status::Ok();
 }
 

@@ -36,6 +36,7 @@
 #include "index/place_index.h"
 #include "index/rerank.h"
 #include "index/sequence.h"
+#include "proto/replies.h"
 #include "proto/requests.h"
 #include "storage/database.h"
 
@@ -119,8 +120,8 @@ struct SequenceAnswer {
   std::optional<Confidence> confidence;       // of candidates[0], when calibrated
 };
 
-// A place as it appears in responses: place_id, traversal, seq, name, meta, timestamp.
-nlohmann::json PlaceJson(const storage::PlaceRow& place);
+// A stored place as replies show it.
+proto::Place PlaceOf(const storage::PlaceRow& place);
 
 enum class LogLevel { kInfo, kWarning };
 
@@ -225,7 +226,7 @@ class Map {
   };
   Summary Summarize() const;
   // map_info's reply (PROTOCOL.md): counts, traversals, model, images, rerank, redescribe, index.
-  Status Info(nlohmann::json* out) const;
+  Status Info(proto::MapInfoReply* out) const;
 
  private:
   friend class SequenceSearch;  // QuerySequence's steps (map_query.cc)

@@ -96,7 +96,7 @@ size_t MapRegistry::map_count() {
   return maps_.size();
 }
 
-Status MapRegistry::Info(const std::string& name, nlohmann::json* out) {
+Status MapRegistry::Info(const std::string& name, proto::MapInfoReply* out) {
   std::shared_ptr<Map> m;
   Status s = Find(name, false, &m);
   return s.ok() ? m->Info(out) : s;

@@ -60,7 +60,7 @@ class MapRegistry {
   Status Create(const std::string& name, bool keep_images = false);
   Status Delete(const std::string& name);  // kNotFound when there is no such map
   // map_info's reply for a map (Map::Info).
-  Status Info(const std::string& name, nlohmann::json* out);
+  Status Info(const std::string& name, proto::MapInfoReply* out);
   // Whether the map stores its uploads' images (false for an unknown map).
   bool KeepsImages(const std::string& map);
   // Checks that a map exists and is usable with this model (before any inference is spent):

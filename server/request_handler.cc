@@ -13,6 +13,7 @@
 #include "common/version.h"
 #include "inference/image_decoder.h"
 #include "inference/model_spec.h"
+#include "proto/reply_json.h"
 #include "server/errors.h"
 
 namespace revisit::server {
@@ -263,7 +264,7 @@ void RequestHandler::HandleHello(Call& call, const nlohmann::json& h, Session* s
     std::lock_guard<std::mutex> lock(auth_mu_);
     table = auth_;
   }
-  nlohmann::json auth_info = "none";
+  std::string auth_info = "none";
   if (table) {
     // Without an auth file a token is accepted and ignored.
     auto p = req.token.empty() ? nullptr : table->Find(req.token);
@@ -283,17 +284,13 @@ void RequestHandler::HandleHello(Call& call, const nlohmann::json& h, Session* s
     auth_info = "token";
   }
   const auto& spec = pool_->spec();
-  Answer(call, {{"server", "revisitd"},
-                {"server_version", REVISIT_VERSION},
-                {"protocol", proto::kVersion},
-                {"auth", auth_info},
-                {"max_frame_bytes", options_.max_frame_bytes},
-                {"model",
-                 {{"identity", model_identity_},
-                  {"architecture", spec.architecture},
-                  {"dim", spec.descriptor_dim},
-                  {"input_width", spec.input_width},
-                  {"input_height", spec.input_height}}}});
+  Answer(call, proto::ToJson(proto::HelloReply{
+                   "revisitd",
+                   REVISIT_VERSION,
+                   proto::kVersion,
+                   auth_info,
+                   static_cast<int64_t>(options_.max_frame_bytes),
+                   {model_identity_, spec.architecture, spec.descriptor_dim, spec.input_width, spec.input_height}}));
 }
 
 void RequestHandler::HandleCreateMap(Call& call, const nlohmann::json& h) {
@@ -303,7 +300,7 @@ void RequestHandler::HandleCreateMap(Call& call, const nlohmann::json& h) {
   OnWorkPool(std::move(call), [this, req](Call& call) {
     if (const Status s = registry_->Create(req.map, req.keep_images); !s.ok()) return Fail(call, s);
     spdlog::info("map '{}' created (token {})", req.map, call.who);
-    Answer(call, {{"map", req.map}, {"created", true}});
+    Answer(call, proto::ToJson(proto::CreateMapReply{req.map}));
   });
 }
 
@@ -314,7 +311,7 @@ void RequestHandler::HandleDeleteMap(Call& call, const nlohmann::json& h) {
   OnWorkPool(std::move(call), [this, req](Call& call) {
     if (const Status s = registry_->Delete(req.map); !s.ok()) return Fail(call, s);
     spdlog::info("map '{}' deleted (token {})", req.map, call.who);
-    Answer(call, {{"map", req.map}, {"deleted", true}});
+    Answer(call, proto::ToJson(proto::DeleteMapReply{req.map}));
   });
 }
 
@@ -323,9 +320,9 @@ void RequestHandler::HandleMapInfo(Call& call, const nlohmann::json& h) {
   proto::Error error;
   if (!proto::ParseMapRequest(h, &req, &error)) return Fail(call, error);
   OnWorkPool(std::move(call), [this, req](Call& call) {
-    nlohmann::json info;
+    proto::MapInfoReply info;
     if (const Status s = registry_->Info(req.map, &info); !s.ok()) return Fail(call, s);
-    Answer(call, info);
+    Answer(call, proto::ToJson(info));
   });
 }
 
@@ -343,22 +340,21 @@ void RequestHandler::HandleRedescribeMap(Call& call, const nlohmann::json& h) {
         &total);
     if (!s.ok()) return Fail(call, s);
     spdlog::info("map '{}': re-describe started (token {})", req.map, call.who);
-    Answer(call, {{"map", req.map}, {"started", true}, {"total", total}});
+    Answer(call, proto::ToJson(proto::RedescribeMapReply{req.map, total}));
   });
 }
 
 void RequestHandler::HandleListMaps(Call& call, std::shared_ptr<const Principal> principal) {
   OnWorkPool(std::move(call), [this, principal](Call& call) {
-    nlohmann::json maps = nlohmann::json::array();
+    proto::ListMapsReply reply;
     for (const auto& m : registry_->Summaries())
       if (!principal || principal->CanSee(m.name))  // with authentication: the token's maps only
-        maps.push_back(
-            {{"name", m.name}, {"places", m.places}, {"traversals", m.traversals}, {"model_compatible", m.compatible}});
-    Answer(call, {{"maps", maps}});
+        reply.maps.push_back({m.name, static_cast<int64_t>(m.places), static_cast<int64_t>(m.traversals), m.compatible});
+    Answer(call, proto::ToJson(reply));
   });
 }
 
-void RequestHandler::HandleStats(Call& call, const Principal* principal) { Answer(call, Stats(principal)); }
+void RequestHandler::HandleStats(Call& call, const Principal* principal) { Answer(call, proto::ToJson(Stats(principal))); }
 
 void RequestHandler::HandleDeletePlaces(Call& call, const nlohmann::json& h) {
   proto::DeletePlacesRequest req;
@@ -372,7 +368,7 @@ void RequestHandler::HandleDeletePlaces(Call& call, const nlohmann::json& h) {
     if (unmatched) return Fail(call, errc::kUnknownPlace, *unmatched);
     spdlog::info("map '{}': delete_places of traversal '{}'{} by token {}", req.map, req.traversal,
                  req.seq ? " seq " + std::to_string(*req.seq) : std::string(), call.who);
-    Answer(call, {{"map", req.map}, {"traversal", req.traversal}, {"deleted", deleted}});
+    Answer(call, proto::ToJson(proto::DeletePlacesReply{req.map, req.traversal, deleted}));
   });
 }
 
@@ -391,9 +387,7 @@ void RequestHandler::HandleUpload(Call& call, const nlohmann::json& h, Body body
   place.meta_json = req.meta_json;
   place.image_sha256 = Sha256Hex(*body);
   auto respond = [this](Call& call, const storage::PlaceRow& stored, bool duplicate) {
-    nlohmann::json j = PlaceJson(stored);
-    j["duplicate"] = duplicate;
-    Answer(call, j);
+    Answer(call, proto::ToJson(proto::UploadReply{PlaceOf(stored), duplicate}));
   };
   storage::PlaceRow stored;
   bool duplicate = false;
@@ -425,10 +419,9 @@ void RequestHandler::HandleUpload(Call& call, const nlohmann::json& h, Body body
 
 namespace {
 // A reply's confidence in its best candidate, where the model is calibrated for the answer.
-void AddConfidence(const std::optional<Confidence>& c, nlohmann::json* reply) {
-  if (!c) return;
-  (*reply)["confidence"] = c->probability;
-  (*reply)["accept"] = c->accept;
+std::optional<proto::Confidence> ConfidenceOf(const std::optional<Confidence>& c) {
+  if (!c) return std::nullopt;
+  return proto::Confidence{c->probability, c->accept};
 }
 }  // namespace
 
@@ -451,16 +444,9 @@ void RequestHandler::HandleQuery(Call& call, const nlohmann::json& h, Body body)
     std::optional<Confidence> confidence;
     if (const Status s = registry_->Query(map, d.descriptor, spec, &found, &d.rerank, &reranked, &confidence); !s.ok())
       return Fail(call, s);
-    nlohmann::json cands = nlohmann::json::array();
-    for (const auto& c : found) {
-      nlohmann::json j = PlaceJson(c.place);
-      j["distance"] = c.distance;
-      j["score"] = c.score;
-      cands.push_back(std::move(j));
-    }
-    nlohmann::json reply = {{"map", map}, {"reranked", reranked}, {"candidates", cands}};
-    AddConfidence(confidence, &reply);
-    Answer(call, reply);
+    proto::QueryReply reply{map, reranked, {}, ConfidenceOf(confidence)};
+    for (const auto& c : found) reply.candidates.push_back({PlaceOf(c.place), c.distance, c.score});
+    Answer(call, proto::ToJson(reply));
   };
   // Describe: the body is the descriptor itself, or an image for the network.
   if (req.by_descriptor) {
@@ -477,7 +463,7 @@ void RequestHandler::HandleQuery(Call& call, const nlohmann::json& h, Body body)
 void RequestHandler::HandleDescribe(Call& call, Body body) {
   DescribeImages(std::move(call), body, {{0, body->size()}}, [this](std::vector<inference::Description> d, Call& call) {
     const int dim = static_cast<int>(d.front().descriptor.size());
-    Answer(call, {{"dim", dim}}, proto::EncodeDescriptor(d.front().descriptor));
+    Answer(call, proto::ToJson(proto::DescribeReply{dim}), proto::EncodeDescriptor(d.front().descriptor));
   });
 }
 
@@ -525,40 +511,27 @@ void RequestHandler::HandleQuerySequence(Call& call, const nlohmann::json& h, Bo
     }
     SequenceAnswer found;
     if (const Status s = registry_->QuerySequence(map, window, spec, &found); !s.ok()) return Fail(call, s);
-    nlohmann::json cands = nlohmann::json::array();
-    for (const auto& c : found.candidates) {
-      nlohmann::json j = PlaceJson(c.place);
-      j["distance"] = c.distance;
-      j["sequence_score"] = c.score;
-      j["velocity"] = c.velocity;
-      j["frames_matched"] = c.frames_matched;
-      cands.push_back(std::move(j));
-    }
+    proto::QuerySequenceReply reply;
+    reply.map = map;
+    reply.frames = static_cast<int64_t>(window.size());
+    reply.dim = static_cast<int>(window.front().descriptor.size());
+    reply.min_velocity = spec.min_velocity;
+    reply.max_velocity = spec.max_velocity;
+    reply.fused_frames = found.fused_frames;
+    for (const auto& c : found.candidates)
+      reply.candidates.push_back({PlaceOf(c.place), c.distance, c.score, c.velocity, c.frames_matched});
+    reply.confidence = ConfidenceOf(found.confidence);
     // The body: each frame as the client sends it back next time, listed in "returned".
     std::string body;
-    nlohmann::json returned = nlohmann::json::array();
     for (const auto& w : window) {
       const std::string d = proto::EncodeDescriptor(w.descriptor);
       body += d;
-      if (back && w.second) {
-        const std::string second = registry_->EncodeSecondStage(*w.second);
-        body += second;
-        returned.push_back(
-            {{"type", "described"}, {"bytes", d.size() + second.size()}, {"second_stage_bytes", second.size()}});
-      } else {
-        returned.push_back({{"type", "descriptor"}, {"bytes", d.size()}});
-      }
+      std::string second;
+      if (back && w.second) second = registry_->EncodeSecondStage(*w.second);
+      body += second;
+      reply.returned.push_back({static_cast<int64_t>(d.size() + second.size()), static_cast<int64_t>(second.size())});
     }
-    const int dim = static_cast<int>(window.front().descriptor.size());
-    nlohmann::json reply = {{"map", map},
-                            {"frames", window.size()},
-                            {"dim", dim},
-                            {"velocity", {spec.min_velocity, spec.max_velocity}},
-                            {"fused_frames", found.fused_frames},
-                            {"candidates", cands},
-                            {"returned", returned}};
-    AddConfidence(found.confidence, &reply);
-    Answer(call, reply, std::move(body));
+    Answer(call, proto::ToJson(reply), std::move(body));
   };
   if (images.empty()) return OnWorkPool(std::move(call), [search](Call& call) mutable { search({}, call); });
   DescribeImages(std::move(call), body, std::move(images), std::move(search));

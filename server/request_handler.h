@@ -16,6 +16,7 @@
 #include <nlohmann/json.hpp>
 
 #include "http/prometheus_text.h"
+#include "proto/replies.h"
 #include "inference/batch_pool.h"
 #include "inference/image_decoder.h"
 #include "proto/messages.h"
@@ -148,7 +149,7 @@ class RequestHandler {
                         std::string* why);
   // The stats reply (request_metrics.cc, with PrometheusText).
   // principal: the caller's token (null without an auth file), whose visible maps are counted.
-  nlohmann::json Stats(const Principal* principal);
+  proto::StatsReply Stats(const Principal* principal);
 
   const ServerOptions options_;
   MapRegistry* registry_;

@@ -84,44 +84,44 @@ std::string RequestHandler::PrometheusText() {
   return page.Take();
 }
 
-nlohmann::json RequestHandler::Stats(const Principal* principal) {
+proto::StatsReply RequestHandler::Stats(const Principal* principal) {
   auto ps = pool_->stats();
-  nlohmann::json j;
+  proto::StatsReply r;
   {
     std::lock_guard<std::mutex> lock(stats_mu_);
-    j["requests"] = requests_;
-    j["errors"] = errors_;
+    r.requests = {requests_.begin(), requests_.end()};
+    r.errors = {errors_.begin(), errors_.end()};
   }
-  j["uptime_s"] = std::chrono::duration<double>(std::chrono::steady_clock::now() - started_).count();
-  j["connections"] = {{"open", connections_.load()}, {"total", connections_total_.load()}};
-  j["buffered_request_bytes"] = buffered_bytes_.load();
-  j["queued_reply_bytes"] = queued_reply_bytes_.load();
+  r.uptime_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - started_).count();
+  r.connections = {connections_.load(), connections_total_.load()};
+  r.buffered_request_bytes = buffered_bytes_.load();
+  r.queued_reply_bytes = queued_reply_bytes_.load();
   {
     // Resident memory of the process (Linux /proc), for load tests and operators.
     std::ifstream statm("/proc/self/statm");
     long pages_total = 0, pages_resident = 0;
-    if (statm >> pages_total >> pages_resident) j["rss_bytes"] = int64_t(pages_resident) * sysconf(_SC_PAGESIZE);
+    if (statm >> pages_total >> pages_resident) r.rss_bytes = int64_t(pages_resident) * sysconf(_SC_PAGESIZE);
   }
-  j["inflight"] = inflight_.load() - 1;  // not counting this stats request
-  j["inference"] = {{"images", ps.images},
-                    {"batches", ps.batches},
-                    {"mean_batch", ps.batches ? double(ps.images) / ps.batches : 0.0},
-                    {"queued", ps.queued},
-                    {"rejected_overloaded", ps.rejected},
-                    {"failures", ps.failures},
-                    {"workers", pool_->workers()},
-                    {"engine", inference::EngineName(pool_->describer().engine())},
-                    {"max_batch", options_.inference.max_batch}};
+  r.inflight = inflight_.load() - 1;  // not counting this stats request
+  r.inference = {static_cast<int64_t>(ps.images),
+                 static_cast<int64_t>(ps.batches),
+                 ps.batches ? double(ps.images) / ps.batches : 0.0,
+                 static_cast<int64_t>(ps.queued),
+                 static_cast<int64_t>(ps.rejected),
+                 static_cast<int64_t>(ps.failures),
+                 pool_->workers(),
+                 inference::EngineName(pool_->describer().engine()),
+                 options_.inference.max_batch};
   // A token counts the maps it may see, as list_maps shows them; no auth file: every map.
   if (!principal) {
-    j["maps"] = registry_->map_count();
+    r.maps = static_cast<int64_t>(registry_->map_count());
   } else {
     int64_t visible = 0;
     for (const auto& m : registry_->Summaries()) visible += principal->CanSee(m.name) ? 1 : 0;
-    j["maps"] = visible;
+    r.maps = visible;
   }
-  j["model"] = model_identity_;
-  return j;
+  r.model_identity = model_identity_;
+  return r;
 }
 
 }  // namespace revisit::server

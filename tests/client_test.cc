@@ -547,7 +547,8 @@ TEST(ClientMalformedReplies, are_protocol_errors_naming_the_field) {
   cand["sequence_score"] = -1.5;
   cand["velocity"] = 1.0;
   cand["frames_matched"] = 2;
-  const nlohmann::json seq = {{"map", "m"}, {"frames", 2}, {"dim", 128}, {"candidates", {cand}}};
+  const nlohmann::json seq = {
+      {"map", "m"}, {"frames", 2}, {"dim", 128}, {"velocity", {0.5, 2.0}}, {"candidates", {cand}}};
   const std::string two(2 * 128 * 4, '\0');
   nlohmann::json s = seq;
   s["candidates"][0].erase("sequence_score");
@@ -647,6 +648,7 @@ TEST(ClientSequence, sends_described_frames_and_takes_confidence_and_returned_fr
   const nlohmann::json seq = {{"map", "m"},
                               {"frames", 2},
                               {"dim", 128},
+                              {"velocity", {0.5, 2.0}},
                               {"fused_frames", 1},
                               {"confidence", 0.75},
                               {"accept", false},
@@ -699,7 +701,7 @@ TEST(ClientSequence, sends_described_frames_and_takes_confidence_and_returned_fr
   };
   nlohmann::json bad = seq;
   bad["returned"].push_back({{"type", "descriptor"}, {"bytes", 512}});
-  expect(bad, body, "'returned' lists 3 frames, not the 2 sent");
+  expect(bad, body, "'returned' lists 3 frames, not the 2 of 'frames'");
   bad = seq;
   bad["returned"][1]["bytes"] = 511;
   expect(bad, body, "'returned[1].bytes' is 511");
@@ -784,6 +786,7 @@ TEST(ClientSequence, sends_described_frames_and_takes_confidence_and_returned_fr
       return std::pair{nlohmann::json{{"map", "m"},
                                       {"frames", n},
                                       {"dim", 128},
+                                      {"velocity", {0.5, 2.0}},
                                       {"fused_frames", n},
                                       {"confidence", 0.5},
                                       {"accept", false},

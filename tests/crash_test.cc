@@ -133,7 +133,7 @@ int main(int argc, char** argv) {
                                                 "p.jpg",
                                                 first + static_cast<int64_t>(i),
                                                 {},
-                                                nlohmann::json::object(),
+                                                "{}",
                                                 Image(first + static_cast<int64_t>(i))};
           },
           [&](size_t i, const revisit::client::UploadResult& r) {
@@ -167,7 +167,7 @@ int main(int argc, char** argv) {
       if (places != points) index_ok = false;
       for (int64_t seq : acked_all) {
         try {
-          auto r = c.Upload("m", {"t", "p.jpg", seq, {}, nlohmann::json::object(), Image(seq)});
+          auto r = c.Upload("m", {"t", "p.jpg", seq, {}, "{}", Image(seq)});
           if (!r.duplicate) ++lost;  // it was not there: stored only now
         } catch (const std::exception&) {
           ++lost;

@@ -141,7 +141,7 @@ class FakeServer {
   std::thread thread_;
 };
 
-PlaceUpload Place(int i, int64_t seq) {
+PlaceUpload Place(int i, std::optional<int64_t> seq) {
   PlaceUpload p;
   p.traversal = "day1";
   p.name = "img" + std::to_string(i) + ".jpg";
@@ -359,7 +359,7 @@ TEST(Failover, a_dropped_request_is_resent_only_when_repeating_it_is_safe) {
     std::vector<UploadResult> results(3);
     std::vector<int> answers(3, 0);
     c.UploadMany(
-        "m", 3, [&](size_t i) { return Place(static_cast<int>(i), -1); },
+        "m", 3, [&](size_t i) { return Place(static_cast<int>(i), std::nullopt); },
         [&](size_t i, const UploadResult& r) {
           ++answers[i];
           results[i] = r;
@@ -391,7 +391,7 @@ TEST(Failover, requests_answered_shutting_down_go_to_the_next_server) {
   std::vector<int> answers(6, 0);
   std::vector<UploadResult> results(6);
   d.UploadMany(
-      "m", 6, [&](size_t i) { return Place(static_cast<int>(i), -1); },
+      "m", 6, [&](size_t i) { return Place(static_cast<int>(i), std::nullopt); },
       [&](size_t i, const UploadResult& r) {
         ++answers[i];
         results[i] = r;

@@ -174,7 +174,7 @@ TEST_F(Hardening, delete_map_while_uploads_are_pipelined_never_deadlocks) {
                                                 "p.jpg",
                                                 static_cast<int64_t>(i),
                                                 {},
-                                                nlohmann::json::object(),
+                                                "{}",
                                                 Jpeg(PlaceImage(static_cast<int>(i % 7)))};
           },
           [&](size_t, const revisit::client::UploadResult& r) { (r.ok ? ok : gone) += 1; }, 32);
@@ -206,7 +206,7 @@ TEST_F(Hardening, a_header_that_claims_a_huge_image_is_refused_before_decoding) 
   ASSERT_LT(bomb.size(), 1024u);
   std::string message;
   try {
-    c.Upload("m", {"t", "bomb.jpg", 0, {}, nlohmann::json::object(), bomb});
+    c.Upload("m", {"t", "bomb.jpg", 0, {}, "{}", bomb});
     ADD_FAILURE() << "stored";
   } catch (const ClientError& e) {
     EXPECT_EQ(e.code(), "bad_image");
@@ -340,7 +340,7 @@ TEST_F(Hardening, a_client_that_never_reads_its_replies_holds_bounded_memory) {
                                             "p.jpg",
                                             static_cast<int64_t>(i),
                                             {},
-                                            {{"pad", std::string(3000, 'x')}},
+                                            nlohmann::json{{"pad", std::string(3000, 'x')}}.dump(),
                                             Jpeg(PlaceImage(static_cast<int>(i)))};
       },
       [](size_t, const revisit::client::UploadResult& r) { ASSERT_TRUE(r.ok); }, 16);
@@ -426,7 +426,7 @@ TEST_F(Hardening, names_meta_and_control_characters_are_bounded) {
   c.CreateMap("m");
   const std::string img = Jpeg(PlaceImage(2));
   auto upload = [&](const std::string& name, nlohmann::json meta) {
-    return CodeOf([&] { c.Upload("m", {"t", name, -1, {}, meta, img}); });
+    return CodeOf([&] { c.Upload("m", {"t", name, std::nullopt, {}, meta.dump(), img}); });
   };
   EXPECT_EQ(upload(std::string(300, 'a'), nlohmann::json::object()), "bad_request");
   EXPECT_EQ(upload(std::string("evil\x1b[2Jname"), nlohmann::json::object()), "bad_request");
@@ -570,15 +570,15 @@ TEST_F(Hardening, tokens_grant_rights_per_map_and_a_reload_revokes_them) {
   ops.CreateMap("campus");
   ops.CreateMap("lab");
   Client robot = Connect(writer);
-  EXPECT_EQ(robot.Upload("campus", {"t", "a.jpg", 0, {}, nlohmann::json::object(), img}).seq, 0);
-  EXPECT_EQ(CodeOf([&] { robot.Upload("lab", {"t", "a.jpg", 0, {}, nlohmann::json::object(), img}); }), "forbidden");
+  EXPECT_EQ(robot.Upload("campus", {"t", "a.jpg", 0, {}, "{}", img}).seq, 0);
+  EXPECT_EQ(CodeOf([&] { robot.Upload("lab", {"t", "a.jpg", 0, {}, "{}", img}); }), "forbidden");
   EXPECT_EQ(CodeOf([&] { robot.DeleteMap("campus"); }), "forbidden");
   EXPECT_EQ(CodeOf([&] { robot.CreateMap("mine"); }), "forbidden");
   Client viewer = Connect(reader);
   EXPECT_EQ(viewer.Query("campus", img, {1}).size(), 1u);
   EXPECT_EQ(CodeOf([&] { viewer.Query("lab", img, {1}); }), "forbidden");
   EXPECT_EQ(CodeOf([&] {
-              viewer.Upload("campus", {"t", "b.jpg", 1, {}, nlohmann::json::object(), img});
+              viewer.Upload("campus", {"t", "b.jpg", 1, {}, "{}", img});
             }),
             "forbidden");
   EXPECT_EQ(CodeOf([&] { viewer.DeletePlaces("campus", "t"); }), "forbidden");
@@ -590,7 +590,7 @@ TEST_F(Hardening, tokens_grant_rights_per_map_and_a_reload_revokes_them) {
   std::ofstream(auth) << entry("viewer", reader, "read", "[\"campus\"]") << entry("ops", admin, "admin", "[\"*\"]");
   server_->ReloadAuth();
   EXPECT_EQ(CodeOf([&] {
-              robot.Upload("campus", {"t", "c.jpg", 2, {}, nlohmann::json::object(), img});
+              robot.Upload("campus", {"t", "c.jpg", 2, {}, "{}", img});
             }),
             "unauthorized");
   EXPECT_EQ(viewer.Query("campus", img, {1}).size(), 1u);
@@ -636,7 +636,7 @@ TEST_F(Hardening, number_fields_refuse_booleans_and_absurd_values) {
   StartServer();
   Client c = Connect();
   c.CreateMap("m");
-  c.Upload("m", {"t", "a.jpg", 0, {}, nlohmann::json::object(), Jpeg(PlaceImage(1))});
+  c.Upload("m", {"t", "a.jpg", 0, {}, "{}", Jpeg(PlaceImage(1))});
   const auto qs = uint8_t(MessageType::kQuerySequence);
   const auto d = revisit::proto::EncodeDescriptor(c.Describe(Jpeg(PlaceImage(1))));
   const nlohmann::json frames = nlohmann::json::array({{{"type", "descriptor"}, {"bytes", d.size()}}});
@@ -800,7 +800,7 @@ TEST_F(Hardening, a_jpeg_scan_bomb_is_refused_by_its_scan_count_before_decoding)
   bomb += "\xFF\xD9";
   std::string message;
   try {
-    c.Upload("m", {"t", "bomb.jpg", 0, {}, nlohmann::json::object(), bomb});
+    c.Upload("m", {"t", "bomb.jpg", 0, {}, "{}", bomb});
   } catch (const ClientError& e) {
     EXPECT_EQ(e.code(), "bad_image");
     message = e.what();
@@ -818,14 +818,14 @@ TEST_F(Hardening, kept_images_are_the_image_without_what_follows_and_within_the_
   StartServer();
   Client c = Connect();
   c.CreateMap("m", /*keep_images=*/true);
-  c.Upload("m", {"t", "a.ppm", 0, {}, nlohmann::json::object(), a + std::string(1 << 20, 'J')});
+  c.Upload("m", {"t", "a.ppm", 0, {}, "{}", a + std::string(1 << 20, 'J')});
   auto info = c.MapInfo("m");
   EXPECT_EQ(info.images.count, 1);
   EXPECT_EQ(info.images.bytes, static_cast<int64_t>(a.size()));  // not the 1 MiB that followed
-  c.Upload("m", {"t", "b.ppm", 1, {}, nlohmann::json::object(), b});
+  c.Upload("m", {"t", "b.ppm", 1, {}, "{}", b});
   std::string message;
   try {
-    c.Upload("m", {"t", "d.ppm", 2, {}, nlohmann::json::object(), d});
+    c.Upload("m", {"t", "d.ppm", 2, {}, "{}", d});
     ADD_FAILURE() << "stored past the quota";
   } catch (const ClientError& e) {
     EXPECT_EQ(e.code(), "quota_exceeded");
@@ -835,7 +835,7 @@ TEST_F(Hardening, kept_images_are_the_image_without_what_follows_and_within_the_
   EXPECT_EQ(c.MapInfo("m").places, 2);
   // Deleting a place makes room again.
   c.DeletePlaces("m", "t", 0);
-  c.Upload("m", {"t", "d.ppm", 2, {}, nlohmann::json::object(), d});
+  c.Upload("m", {"t", "d.ppm", 2, {}, "{}", d});
   EXPECT_EQ(c.MapInfo("m").images.count, 2);
 }
 
@@ -853,7 +853,7 @@ TEST_F(Hardening, concurrent_uploads_cannot_pass_the_kept_image_quota_together) 
       Client c = Connect();
       std::vector<revisit::client::PlaceUpload> batch;
       for (int i = 0; i < 3; ++i)
-        batch.push_back({"robot" + std::to_string(r), "i.ppm", i, {}, nlohmann::json::object(), images[r * 3 + i]});
+        batch.push_back({"robot" + std::to_string(r), "i.ppm", i, {}, "{}", images[r * 3 + i]});
       // Pipelined: the server has several in flight at once.
       c.UploadMany(
           "m", batch.size(), [&](size_t i) { return batch[i]; }, [](size_t, const revisit::client::UploadResult&) {});

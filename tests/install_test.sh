@@ -46,6 +46,11 @@ check_layout() {  # PREFIX CONFIG_DIR
 }
 check_layout /usr /etc/revisit
 check_layout /opt/revisit /etc/opt/revisit
+# The installed client is JSON-free: no nlohmann in its headers or its package's dependencies.
+if grep -rl nlohmann "$tmp/prefix/include/revisit" "$tmp/prefix/lib/cmake/Revisit"; then
+  echo "the installed client headers or package name nlohmann (above)" >&2
+  exit 1
+fi
 cmake -S "$root/client/example" -B "$tmp/example" -DCMAKE_PREFIX_PATH="$tmp/prefix" >"$tmp/example.log"
 cmake --build "$tmp/example" >>"$tmp/example.log" || { cat "$tmp/example.log" >&2; exit 1; }
 cd "$tmp"  # not the source tree: the model must come from the prefix

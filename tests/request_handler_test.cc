@@ -162,10 +162,10 @@ TEST_F(RegistryTest, a_map_made_by_another_model_is_kept_but_refused_as_wrong_mo
   EXPECT_EQ(server::ProtoErrorCode(s.code(), static_cast<uint8_t>(MessageType::kQuery)),
             revisit::proto::errc::kModelMismatch);
   EXPECT_EQ(Add("old", "t", 0, {1, 2, 3, 4}).code(), StatusCode::kFailedPrecondition);
-  nlohmann::json info;
+  revisit::proto::MapInfoReply info;
   ASSERT_TRUE(registry_->Info("old", &info).ok());
-  EXPECT_EQ(info["model"]["identity"], "model-b");
-  EXPECT_FALSE(info["model"]["compatible"].get<bool>());
+  EXPECT_EQ(info.model.identity, "model-b");
+  EXPECT_FALSE(info.model.compatible);
   int64_t total = 0;
   // It keeps no images: nothing to re-describe.
   EXPECT_EQ(registry_->Redescribe("old", {}, &total).code(), StatusCode::kInvalidArgument);
@@ -340,22 +340,21 @@ TEST_F(RegistryTest, map_info_reports_a_failed_read_instead_of_zeros) {
   bool duplicate = false;
   const std::string image = "jpeg bytes";
   ASSERT_TRUE(registry_->AddPlace("m", p, {1, 2, 3, 4}, &stored, &duplicate, &image).ok());
-  nlohmann::json info;
+  revisit::proto::MapInfoReply info;
   ASSERT_TRUE(registry_->Info("m", &info).ok());
-  EXPECT_EQ(info["images"]["count"], 1);
-  EXPECT_EQ(info["images"]["bytes"], image.size());
-  ASSERT_EQ(info["traversals"].size(), 1u);
+  EXPECT_EQ(info.images.count, 1);
+  EXPECT_EQ(info.images.bytes, static_cast<int64_t>(image.size()));
+  ASSERT_EQ(info.traversals.size(), 1u);
   for (const char* method : {"ImageStats", "Traversals"}) {
     db_->fail_next(method, Status::Error(StatusCode::kUnavailable, "the database is unreachable"));
-    info = nullptr;
     const Status s = registry_->Info("m", &info);
-    EXPECT_EQ(s.code(), StatusCode::kUnavailable) << method << ": " << s.message() << " " << info.dump();
+    EXPECT_EQ(s.code(), StatusCode::kUnavailable) << method << ": " << s.message();
     EXPECT_EQ(server::ProtoErrorCode(s.code(), static_cast<uint8_t>(MessageType::kMapInfo)),
               revisit::proto::errc::kUnavailable)
         << method;
   }
   ASSERT_TRUE(registry_->Info("m", &info).ok());
-  EXPECT_EQ(info["traversals"][0]["places"], 1);
+  EXPECT_EQ(info.traversals[0].places, 1);
 }
 
 TEST_F(RegistryTest, a_retry_of_a_place_deleted_meanwhile_is_stored_again_not_unknown_map) {

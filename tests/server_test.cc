@@ -21,7 +21,6 @@
 #include <opencv2/imgproc.hpp>
 
 #include "client/raw_call.h"
-#include "client/replies.h"
 #include "client/revisit_client.h"
 #include "common/version.h"
 #include "proto/frame.h"
@@ -38,6 +37,7 @@ using revisit::client::ClientError;
 using revisit::server::Server;
 using revisit::server::ServerOptions;
 using revisit::testing::ExpectCode;
+using revisit::testing::Meta;
 
 using revisit::testing::Jpeg;
 using revisit::testing::PlaceImage;
@@ -98,7 +98,7 @@ class ServerTest : public revisit::testing::LoopbackServerTest {
           p.traversal = t;
           p.name = "place" + std::to_string(i) + ".jpg";
           p.seq = static_cast<int64_t>(i);
-          p.meta = {{"x", double(i)}, {"y", 0.5}};
+          p.meta = nlohmann::json{{"x", double(i)}, {"y", 0.5}}.dump();
           p.image = Jpeg(PlaceImage(seed0 + static_cast<int>(i)));
           return p;
         },
@@ -133,7 +133,7 @@ TEST_F(ServerTest, perturbed_revisits_rank_their_place_first) {
     EXPECT_EQ(cands[0].seq, i) << "query for place " << i;
     EXPECT_EQ(cands[0].name, "place" + std::to_string(i) + ".jpg");
     EXPECT_EQ(cands[0].traversal, "day1");
-    EXPECT_DOUBLE_EQ(cands[0].meta["x"].get<double>(), i);
+    EXPECT_DOUBLE_EQ(Meta(cands[0])["x"].get<double>(), i);
     // The shipped model re-ranks: candidates are sorted by the score that ranked them.
     EXPECT_TRUE(cands[0].reranked);
     for (size_t j = 1; j < cands.size(); ++j) EXPECT_LE(cands[j - 1].score, cands[j].score);
@@ -149,7 +149,7 @@ TEST_F(ServerTest, exclusion_cutoff_and_query_by_descriptor) {
   const std::string q = Jpeg(Revisit(PlaceImage(3), 3));
   auto all = c.Query("m", q, {4});
   ASSERT_EQ(all.size(), 4u);
-  auto only_ref = c.Query("m", q, {4, {"live"}});
+  auto only_ref = c.Query("m", q, {4, {{"live"}}});
   ASSERT_EQ(only_ref.size(), 4u);
   for (const auto& x : only_ref) EXPECT_EQ(x.traversal, "ref");
   EXPECT_EQ(only_ref[0].seq, 3);
@@ -181,7 +181,7 @@ TEST_F(ServerTest, typed_errors_keep_the_connection_usable) {
   ExpectCode("bad_request", [&] { c.CreateMap("bad name!"); });
   ExpectCode("bad_image", [&] { c.Query("m", "definitely not an image"); });
   std::string truncated = Jpeg(PlaceImage(2)).substr(0, 200);
-  ExpectCode("bad_image", [&] { c.Upload("m", {"t", "x.jpg", -1, {}, nlohmann::json::object(), truncated}); });
+  ExpectCode("bad_image", [&] { c.Upload("m", {"t", "x.jpg", std::nullopt, {}, "{}", truncated}); });
   ExpectCode("bad_request", [&] {
     revisit::client::RawCall(c, uint8_t(revisit::proto::MessageType::kQuery), {{"k", 3}}, "x");
   });
@@ -322,7 +322,7 @@ TEST_F(ServerTest, retried_uploads_are_recognised_and_taken_seqs_refused) {
                                             "place" + std::to_string(i) + ".jpg",
                                             static_cast<int64_t>(i),
                                             {},
-                                            nlohmann::json::object(),
+                                            "{}",
                                             Jpeg(PlaceImage(static_cast<int>(i)))};
       },
       [&](size_t i, const revisit::client::UploadResult& r) { results[i] = r; });
@@ -338,18 +338,18 @@ TEST_F(ServerTest, retried_uploads_are_recognised_and_taken_seqs_refused) {
   EXPECT_EQ(c.Stats().inference.images, described + 5);  // retries skip inference
   // Another image under a taken seq is refused, and nothing changes.
   const std::string why = ExpectCode("place_exists", [&] {
-    c.Upload("m", {"day", "other.jpg", 3, {}, nlohmann::json::object(), Jpeg(PlaceImage(77))});
+    c.Upload("m", {"day", "other.jpg", 3, {}, "{}", Jpeg(PlaceImage(77))});
   });
   EXPECT_NE(why.find("seq 3"), std::string::npos) << why;
   EXPECT_EQ(c.MapInfo("m").places, 15);
   // The same seq in another traversal is another place.
-  EXPECT_FALSE(c.Upload("m", {"night", "n3.jpg", 3, {}, nlohmann::json::object(), Jpeg(PlaceImage(3))}).duplicate);
+  EXPECT_FALSE(c.Upload("m", {"night", "n3.jpg", 3, {}, "{}", Jpeg(PlaceImage(3))}).duplicate);
   // Two copies of one new upload in flight at once store one place.
   std::vector<revisit::client::UploadResult> twins(2);
   c.UploadMany(
       "m", 2,
       [&](size_t) {
-        return revisit::client::PlaceUpload{"day", "p20.jpg", 20, {}, nlohmann::json::object(), Jpeg(PlaceImage(20))};
+        return revisit::client::PlaceUpload{"day", "p20.jpg", 20, {}, "{}", Jpeg(PlaceImage(20))};
       },
       [&](size_t i, const revisit::client::UploadResult& r) { twins[i] = r; });
   ASSERT_TRUE(twins[0].ok && twins[1].ok);
@@ -357,15 +357,15 @@ TEST_F(ServerTest, retried_uploads_are_recognised_and_taken_seqs_refused) {
   EXPECT_EQ(int(twins[0].duplicate) + int(twins[1].duplicate), 1);
   EXPECT_EQ(c.MapInfo("m").places, 17);
   // Without a seq there is nothing to recognise a retry by: a new place each time.
-  auto a = c.Upload("m", {"day", "free.jpg", -1, {}, nlohmann::json::object(), Jpeg(PlaceImage(30))});
-  auto b = c.Upload("m", {"day", "free.jpg", -1, {}, nlohmann::json::object(), Jpeg(PlaceImage(30))});
+  auto a = c.Upload("m", {"day", "free.jpg", std::nullopt, {}, "{}", Jpeg(PlaceImage(30))});
+  auto b = c.Upload("m", {"day", "free.jpg", std::nullopt, {}, "{}", Jpeg(PlaceImage(30))});
   EXPECT_FALSE(a.duplicate || b.duplicate);
   EXPECT_EQ(b.seq, a.seq + 1);
   // The hashes are stored: after a restart a retry is still recognised.
   StopServer();
   StartServer();
   Client d = Connect();
-  auto again = d.Upload("m", {"day", "place4.jpg", 4, {}, nlohmann::json::object(), Jpeg(PlaceImage(4))});
+  auto again = d.Upload("m", {"day", "place4.jpg", 4, {}, "{}", Jpeg(PlaceImage(4))});
   EXPECT_TRUE(again.duplicate);
   EXPECT_EQ(again.place_id, ids[4]);
   EXPECT_EQ(d.MapInfo("m").places, 19);
@@ -389,15 +389,15 @@ TEST_F(ServerTest, places_stored_before_image_hashes_are_recognised_by_their_des
   StartServer();
   Client c = Connect();
   const int64_t described = c.Stats().inference.images;
-  auto first = c.Upload("m", {"day", "place2.jpg", 2, {}, nlohmann::json::object(), Jpeg(PlaceImage(2))});
+  auto first = c.Upload("m", {"day", "place2.jpg", 2, {}, "{}", Jpeg(PlaceImage(2))});
   EXPECT_TRUE(first.duplicate);
   EXPECT_EQ(c.Stats().inference.images, described + 1);  // described once to compare
-  auto second = c.Upload("m", {"day", "place2.jpg", 2, {}, nlohmann::json::object(), Jpeg(PlaceImage(2))});
+  auto second = c.Upload("m", {"day", "place2.jpg", 2, {}, "{}", Jpeg(PlaceImage(2))});
   EXPECT_TRUE(second.duplicate);
   EXPECT_EQ(second.place_id, first.place_id);
   EXPECT_EQ(c.Stats().inference.images, described + 1);  // its hash is known now
   ExpectCode("place_exists", [&] {
-    c.Upload("m", {"day", "other.jpg", 1, {}, nlohmann::json::object(), Jpeg(PlaceImage(9))});
+    c.Upload("m", {"day", "other.jpg", 1, {}, "{}", Jpeg(PlaceImage(9))});
   });
   EXPECT_EQ(c.MapInfo("m").places, 4);
 }
@@ -417,7 +417,7 @@ TEST_F(ServerTest, deleted_places_are_gone_from_answers_and_stay_gone_after_rest
     EXPECT_EQ(c.DeletePlaces("m", "day", 3), 1);
     for (const auto& cand : c.Query("m", probe, {20})) EXPECT_FALSE(cand.traversal == "day" && cand.seq == 3);
     // The seq is free again: another image may take it.
-    auto again = c.Upload("m", {"day", "new3.jpg", 3, {}, nlohmann::json::object(), Jpeg(PlaceImage(55))});
+    auto again = c.Upload("m", {"day", "new3.jpg", 3, {}, "{}", Jpeg(PlaceImage(55))});
     EXPECT_FALSE(again.duplicate);
     EXPECT_EQ(c.DeletePlaces("m", "night"), 5);
     auto info = c.MapInfo("m");
@@ -433,7 +433,7 @@ TEST_F(ServerTest, deleted_places_are_gone_from_answers_and_stay_gone_after_rest
     EXPECT_EQ(c.MapInfo("m").places, 10);
     before = c.Query("m", probe, {10});
     // A new upload without a seq follows the traversal's last place.
-    EXPECT_EQ(c.Upload("m", {"day", "tail.jpg", -1, {}, nlohmann::json::object(), Jpeg(PlaceImage(56))}).seq, 10);
+    EXPECT_EQ(c.Upload("m", {"day", "tail.jpg", std::nullopt, {}, "{}", Jpeg(PlaceImage(56))}).seq, 10);
     EXPECT_EQ(c.DeletePlaces("m", "day", 10), 1);
   }
   StopServer();
@@ -597,7 +597,7 @@ TEST_F(ServerTest, full_queue_answers_overloaded_and_keeps_serving) {
   Client c = StartWithOneSlotQueue();
   // One at a time: with a queue of one, pipelined uploads could themselves be refused.
   for (int i = 0; i < 2; ++i)
-    c.Upload("m", {"t", "place" + std::to_string(i) + ".jpg", i, {}, nlohmann::json::object(), Jpeg(PlaceImage(i))});
+    c.Upload("m", {"t", "place" + std::to_string(i) + ".jpg", i, {}, "{}", Jpeg(PlaceImage(i))});
   const std::string img = Jpeg(PlaceImage(1));
   c.SetOverloadRetries(0);  // see every refusal
   auto results = c.QueryMany(
@@ -627,7 +627,7 @@ TEST_F(ServerTest, client_resends_overloaded_requests_until_they_are_served) {
       [&](size_t i) {
         return revisit::client::PlaceUpload{
             "t", "p" + std::to_string(i) + ".jpg", static_cast<int64_t>(i),
-            {},  nlohmann::json::object(),         Jpeg(PlaceImage(static_cast<int>(i)))};
+            {},  "{}",         Jpeg(PlaceImage(static_cast<int>(i)))};
       },
       [&](size_t, const revisit::client::UploadResult& r) { failures += r.ok ? 0 : 1; }, 20);
   EXPECT_EQ(failures, 0);
@@ -701,7 +701,7 @@ TEST_F(ServerTest, sequence_query_finds_the_place_an_occluded_newest_frame_canno
   EXPECT_FLOAT_EQ(r.candidates[0].velocity.value(), 1.0f);
   EXPECT_EQ(r.candidates[0].frames_matched, 5);
   EXPECT_EQ(r.candidates[0].name, "place16.jpg");
-  EXPECT_DOUBLE_EQ(r.candidates[0].meta["x"].get<double>(), 16);
+  EXPECT_DOUBLE_EQ(Meta(r.candidates[0])["x"].get<double>(), 16);
   for (size_t i = 1; i < r.candidates.size(); ++i)
     EXPECT_LE(r.candidates[i - 1].sequence_score.value(), r.candidates[i].sequence_score.value());
   // Every frame's descriptor comes back, the same as describe gives, and `distance` is the
@@ -742,7 +742,7 @@ TEST_F(ServerTest, sequence_window_describes_each_frame_once_and_follows_speed_g
   UploadPlaces(c, "m", "ref", 40);
   UploadPlaces(c, "m", "other", 40, 500);
   // A robot driving at one place per frame, through a rolling window of 5.
-  revisit::client::SequenceWindow w(c, "m", 5, {.k = 3, .traversals = {"ref"}});
+  revisit::client::SequenceWindow w(c, "m", 5, {.k = 3, .filter = {.traversals = {"ref"}}});
   const auto images_before = c.Stats().inference.images;
   const auto frames = Revisits({20, 21, 22, 23, 24, 25, 26});
   std::vector<revisit::client::Candidate> last;
@@ -758,19 +758,19 @@ TEST_F(ServerTest, sequence_window_describes_each_frame_once_and_follows_speed_g
   EXPECT_EQ(w.size(), 4u);
 
   // Twice as fast: every other place.
-  auto fast = c.QuerySequence("m", Images(Revisits({10, 12, 14, 16, 18})), {.k = 1, .exclude_traversals = {"other"}});
+  auto fast = c.QuerySequence("m", Images(Revisits({10, 12, 14, 16, 18})), {.k = 1, .filter = {.exclude_traversals = {"other"}}});
   ASSERT_EQ(fast.candidates.size(), 1u);
   EXPECT_EQ(fast.candidates[0].seq, 18);
   EXPECT_FLOAT_EQ(fast.candidates[0].velocity.value(), 2.0f);
   // ... unless the velocity range forbids it.
   auto slow = c.QuerySequence("m", Images(Revisits({10, 12, 14, 16, 18})),
-                              {.k = 1, .traversals = {"ref"}, .min_velocity = 0.5, .max_velocity = 1.0});
+                              {.k = 1, .filter = {.traversals = {"ref"}}, .min_velocity = 0.5, .max_velocity = 1.0});
   ASSERT_EQ(slow.candidates.size(), 1u);
   EXPECT_LE(slow.candidates[0].velocity.value(), 1.0f);
 
   // A deleted place on the path: the frame that saw it takes a neighbour.
   ASSERT_EQ(c.DeletePlaces("m", "ref", 32), 1);
-  auto gap = c.QuerySequence("m", Images(Revisits({30, 31, 32, 33, 34})), {.k = 1, .traversals = {"ref"}});
+  auto gap = c.QuerySequence("m", Images(Revisits({30, 31, 32, 33, 34})), {.k = 1, .filter = {.traversals = {"ref"}}});
   ASSERT_EQ(gap.candidates.size(), 1u);
   EXPECT_EQ(gap.candidates[0].seq, 34);
   EXPECT_EQ(gap.candidates[0].frames_matched, 5);
@@ -779,7 +779,7 @@ TEST_F(ServerTest, sequence_window_describes_each_frame_once_and_follows_speed_g
   // first place are left out of the path.
   auto start = c.QuerySequence(
       "m", Images({Jpeg(PlaceImage(900)), Jpeg(PlaceImage(901)), Revisits({0})[0], Revisits({1})[0], Revisits({2})[0]}),
-      {.k = 1, .traversals = {"ref"}});
+      {.k = 1, .filter = {.traversals = {"ref"}}});
   ASSERT_EQ(start.candidates.size(), 1u);
   EXPECT_EQ(start.candidates[0].seq, 2);
   EXPECT_EQ(start.candidates[0].frames_matched, 3);
@@ -1015,184 +1015,6 @@ TEST_F(ServerTest, hello_map_info_and_stats_carry_every_field_the_server_sends) 
 
 // The typed replies from JSON, without a server: what a newer server may add is ignored; a
 // missing or mistyped field the struct needs is the client's protocol_error, not a crash.
-TEST(ClientReplies, parse_known_fields_ignore_unknown_ones_and_refuse_malformed_ones) {
-  using revisit::client::ParseHello;
-  using revisit::client::ParseMapInfo;
-  using revisit::client::ParseMapList;
-  using revisit::client::ParseStats;
-  using revisit::client::ParseUploaded;
-  const nlohmann::json hello = {{"server", "revisitd"},
-                                {"server_version", "9.9.9"},
-                                {"protocol", 1},
-                                {"auth", "token"},
-                                {"max_frame_bytes", 67108864},
-                                {"future_field", {1, 2}},
-                                {"model",
-                                 {{"identity", "ab"},
-                                  {"architecture", "resnet"},
-                                  {"dim", 128},
-                                  {"input_width", 224},
-                                  {"input_height", 160},
-                                  {"quantized", true}}}};
-  const auto h = ParseHello(hello);
-  EXPECT_EQ(h.server_version, "9.9.9");
-  EXPECT_EQ(h.auth, "token");
-  EXPECT_EQ(h.max_frame_bytes, 67108864);
-  EXPECT_EQ(h.model.architecture, "resnet");
-  EXPECT_EQ(h.model.input_width, 224);
-  EXPECT_EQ(h.model.input_height, 160);
-
-  nlohmann::json info = {
-      {"name", "m"},
-      {"places", 3},
-      {"created_at", 1765000000.5},
-      {"traversals", {{{"name", "a"}, {"places", 3}, {"first_seq", 4}, {"last_seq", 6}, {"colour", "red"}}}},
-      {"model", {{"identity", "ab"}, {"dim", 128}, {"compatible", false}}},
-      {"images", {{"kept", true}, {"count", 3}, {"bytes", 3000}}},
-      {"redescribe", {{"state", "running"}, {"done", 1}, {"total", 3}}},
-      {"rerank", {{"places", 3}, {"dim", 7680}, {"bytes_per_place", 7688}}},
-      {"index",
-       {{"type", "flann_kdtree_forest"},
-        {"trees", 4},
-        {"checks", 32},
-        {"points", 3},
-        {"state", "loaded"},
-        {"unsaved_changes", true}}},
-      {"shards", 2}};
-  const auto d = ParseMapInfo(info);
-  EXPECT_DOUBLE_EQ(d.created_at, 1765000000.5);
-  ASSERT_EQ(d.traversals.size(), 1u);
-  EXPECT_EQ(d.traversals[0].first_seq, 4);
-  EXPECT_EQ(d.traversals[0].last_seq, 6);
-  EXPECT_FALSE(d.model.compatible);
-  EXPECT_EQ(d.images.bytes, 3000);
-  ASSERT_TRUE(d.redescribe.has_value());
-  EXPECT_EQ(d.redescribe->done, 1);
-  EXPECT_EQ(d.redescribe->total, 3);
-  EXPECT_EQ(d.rerank.bytes_per_place, 7688);
-  EXPECT_EQ(d.index.checks, 32);
-  EXPECT_TRUE(d.index.unsaved_changes);
-  // The parts a server may leave out.
-  for (const char* key : {"images", "redescribe", "rerank"}) {
-    nlohmann::json less = info;
-    less.erase(key);
-    const auto e = ParseMapInfo(less);
-    if (std::string(key) == "images") {
-      EXPECT_FALSE(e.images.kept);
-      EXPECT_EQ(e.images.count, 0);
-    }
-    if (std::string(key) == "redescribe") {
-      EXPECT_FALSE(e.redescribe.has_value());
-    }
-    if (std::string(key) == "rerank") {
-      EXPECT_EQ(e.rerank.dim, 0);
-      EXPECT_EQ(e.rerank.places, 0);
-    }
-  }
-
-  nlohmann::json stats = {{"requests", {{"query", 5}, {"hello", 1}}},
-                          {"errors", nlohmann::json::object()},
-                          {"uptime_s", 1.5},
-                          {"connections", {{"open", 1}, {"total", 3}}},
-                          {"inflight", 0},
-                          {"buffered_request_bytes", 10},
-                          {"queued_reply_bytes", 20},
-                          {"rss_bytes", 1000000},
-                          {"inference",
-                           {{"images", 5},
-                            {"batches", 2},
-                            {"mean_batch", 2.5},
-                            {"queued", 0},
-                            {"rejected_overloaded", 1},
-                            {"failures", 0},
-                            {"workers", 2},
-                            {"engine", "opencv"},
-                            {"max_batch", 16},
-                            {"gpu", false}}},
-                          {"maps", 1},
-                          {"model", "ab"},
-                          {"replication", {{"lag", 0}}}};
-  const auto st = ParseStats(stats);
-  EXPECT_EQ(st.requests.at("query"), 5u);
-  EXPECT_TRUE(st.errors.empty());
-  EXPECT_EQ(st.connections.total, 3);
-  EXPECT_EQ(st.queued_reply_bytes, 20);
-  EXPECT_EQ(st.rss_bytes, std::optional<int64_t>(1000000));
-  EXPECT_DOUBLE_EQ(st.inference.mean_batch, 2.5);
-  EXPECT_EQ(st.inference.rejected_overloaded, 1);
-  EXPECT_EQ(st.inference.engine, "opencv");
-  EXPECT_EQ(st.model_identity, "ab");
-  stats.erase("rss_bytes");
-  EXPECT_FALSE(ParseStats(stats).rss_bytes.has_value());
-
-  // Malformed: each names the field.
-  auto malformed = [](const std::function<void()>& parse, const std::string& field) {
-    const std::string message = ExpectCode("protocol_error", parse);
-    EXPECT_NE(message.find("'" + field + "'"), std::string::npos) << message;
-  };
-  nlohmann::json bad = hello;
-  bad.erase("server_version");
-  malformed([&] { ParseHello(bad); }, "server_version");
-  bad = hello;
-  bad["model"]["dim"] = "128";
-  malformed([&] { ParseHello(bad); }, "model.dim");
-  bad = hello;
-  bad["protocol"] = 1.5;
-  malformed([&] { ParseHello(bad); }, "protocol");
-  bad = hello;
-  bad["max_frame_bytes"] = nullptr;
-  malformed([&] { ParseHello(bad); }, "max_frame_bytes");
-  bad = hello;
-  bad["model"] = "ab";
-  malformed([&] { ParseHello(bad); }, "model");
-  ExpectCode("protocol_error", [] { ParseHello(nlohmann::json::array()); });
-  bad = info;
-  bad["index"].erase("state");
-  malformed([&] { ParseMapInfo(bad); }, "index.state");
-  bad = info;
-  bad["traversals"][0]["last_seq"] = "6";
-  malformed([&] { ParseMapInfo(bad); }, "traversals[0].last_seq");
-  bad = info;
-  bad["traversals"] = nlohmann::json::object();
-  malformed([&] { ParseMapInfo(bad); }, "traversals");
-  bad = info;
-  bad["redescribe"]["done"] = -1.0;
-  malformed([&] { ParseMapInfo(bad); }, "redescribe.done");
-  bad = info;
-  bad["model"]["compatible"] = 1;
-  malformed([&] { ParseMapInfo(bad); }, "model.compatible");
-  bad = info;
-  bad["rerank"]["dim"] = int64_t(1) << 40;  // not an int
-  malformed([&] { ParseMapInfo(bad); }, "rerank.dim");
-  bad = stats;
-  bad["requests"]["query"] = -5;
-  malformed([&] { ParseStats(bad); }, "requests.query");
-  bad = stats;
-  bad["inference"].erase("engine");
-  malformed([&] { ParseStats(bad); }, "inference.engine");
-  bad = stats;
-  bad["uptime_s"] = "1.5";
-  malformed([&] { ParseStats(bad); }, "uptime_s");
-  bad = stats;
-  bad["places"] = nlohmann::json::array();  // unknown: ignored
-  EXPECT_NO_THROW(ParseStats(bad));
-  // An upload's and list_maps' replies.
-  const nlohmann::json up = {{"place_id", 4}, {"traversal", "t"}, {"seq", 2}, {"duplicate", true}, {"meta", {}}};
-  EXPECT_EQ(ParseUploaded(up).place_id, 4);
-  EXPECT_TRUE(ParseUploaded(up).duplicate);
-  bad = up;
-  bad.erase("seq");
-  malformed([&] { ParseUploaded(bad); }, "seq");
-  const nlohmann::json maps = {
-      {"maps", {{{"name", "a"}, {"places", 3}, {"traversals", 1}, {"model_compatible", false}}}}};
-  ASSERT_EQ(ParseMapList(maps).size(), 1u);
-  EXPECT_FALSE(ParseMapList(maps)[0].model_compatible);
-  bad = maps;
-  bad["maps"][0]["places"] = "3";
-  malformed([&] { ParseMapList(bad); }, "maps[0].places");
-  ExpectCode("protocol_error", [] { ParseMapList(nlohmann::json::object()); });
-}
-
 TEST_F(ServerTest, position_and_time_filters_apply_inside_the_search) {
   StartServer();
   Client c = Connect();
@@ -1204,31 +1026,31 @@ TEST_F(ServerTest, position_and_time_filters_apply_inside_the_search) {
                    "g" + std::to_string(i) + ".jpg",
                    i,
                    1000.0 + 60 * i,
-                   {{"lat", 59.91 + 0.001 * i}, {"lon", 10.75}},
+                   nlohmann::json{{"lat", 59.91 + 0.001 * i}, {"lon", 10.75}}.dump(),
                    Jpeg(PlaceImage(300 + i))});
   const std::string probe = Jpeg(Revisit(PlaceImage(3), 3));
   // Near x = 15: the place the image shows (3) is outside, so the answer is its neighbours there.
   revisit::client::QueryOptions near;
   near.k = 10;
-  near.near = revisit::client::NearFilter{15, 0.5, 2.5, false};
+  near.filter.near = revisit::client::PlaceFilter::Near{15, 0.5, 2.5, false};
   const auto hits = c.Query("m", probe, near);
   ASSERT_EQ(hits.size(), 5u);  // places 13..17, whatever their distance
   for (const auto& h : hits) {
     EXPECT_EQ(h.traversal, "ref");
-    EXPECT_NEAR(h.meta["x"].get<double>(), 15, 2.5);
+    EXPECT_NEAR(Meta(h)["x"].get<double>(), 15, 2.5);
   }
   // By latitude and longitude: 0.001 degrees of latitude is 111 m.
   revisit::client::QueryOptions geo;
   geo.k = 10;
-  geo.near = revisit::client::NearFilter{59.912, 10.75, 150, true};
+  geo.filter.near = revisit::client::PlaceFilter::Near{59.912, 10.75, 150, true};
   const auto around = c.Query("m", probe, geo);
   ASSERT_EQ(around.size(), 3u);  // g1, g2, g3
-  for (const auto& h : around) EXPECT_NEAR(h.meta["lat"].get<double>(), 59.912, 0.0011);
+  for (const auto& h : around) EXPECT_NEAR(Meta(h)["lat"].get<double>(), 59.912, 0.0011);
   // A time window keeps only places captured in it (places without a timestamp are left out).
   revisit::client::QueryOptions window;
   window.k = 10;
-  window.time_from = 1060;
-  window.time_to = 1180;
+  window.filter.time_from = 1060;
+  window.filter.time_to = 1180;
   const auto recent = c.Query("m", probe, window);
   ASSERT_EQ(recent.size(), 3u);
   for (const auto& h : recent) {
@@ -1239,11 +1061,11 @@ TEST_F(ServerTest, position_and_time_filters_apply_inside_the_search) {
   // The same filters in a sequence query.
   revisit::client::SequenceOptions so;
   so.k = 3;
-  so.near = revisit::client::NearFilter{15, 0.5, 2.5, false};
+  so.filter.near = revisit::client::PlaceFilter::Near{15, 0.5, 2.5, false};
   const auto seq =
       c.QuerySequence("m", {{Jpeg(Revisit(PlaceImage(14), 1)), {}}, {Jpeg(Revisit(PlaceImage(15), 2)), {}}}, so);
   ASSERT_FALSE(seq.candidates.empty());
-  for (const auto& h : seq.candidates) EXPECT_NEAR(h.meta["x"].get<double>(), 15, 2.5);
+  for (const auto& h : seq.candidates) EXPECT_NEAR(Meta(h)["x"].get<double>(), 15, 2.5);
   EXPECT_EQ(seq.candidates[0].seq, 15);
   // Malformed filters are refused.
   const auto q = uint8_t(revisit::proto::MessageType::kQuery);
@@ -1310,7 +1132,7 @@ TEST_F(ServerTest, a_map_that_keeps_images_moves_to_a_new_model_without_re_uploa
   ASSERT_EQ(hits.size(), 3u);
   EXPECT_EQ(hits[0].seq, 5);
   EXPECT_TRUE(hits[0].reranked);
-  EXPECT_EQ(c.Upload("kept", {"t", "new.jpg", 12, {}, nlohmann::json::object(), Jpeg(PlaceImage(40))}).seq, 12);
+  EXPECT_EQ(c.Upload("kept", {"t", "new.jpg", 12, {}, "{}", Jpeg(PlaceImage(40))}).seq, 12);
   ExpectCode("model_mismatch", [&] { c.Query("plain", probe); });  // untouched
   // And it stays so after a restart.
   StopServer();

@@ -9,8 +9,17 @@
 #include <thread>
 
 #include <gtest/gtest.h>
+#include <nlohmann/json.hpp>
 
 namespace revisit::testing {
+
+// A candidate's (or any) meta, JSON text as the client gives it, as JSON; {} for text that is not
+// a JSON object.
+template <typename WithMeta>
+nlohmann::json Meta(const WithMeta& x) {
+  nlohmann::json j = nlohmann::json::parse(x.meta, nullptr, /*allow_exceptions=*/false);
+  return j.is_object() ? j : nlohmann::json::object();
+}
 
 // An empty folder of its own for the running test (process id + test name), created afresh.
 inline std::filesystem::path FreshTempDir(const std::string& prefix) {

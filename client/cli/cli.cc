@@ -166,7 +166,9 @@ nlohmann::ordered_json CandidatesJson(const std::vector<client::Candidate>& cand
   nlohmann::ordered_json arr = nlohmann::ordered_json::array();
   for (const auto& c : cands) {
     nlohmann::ordered_json j = {{"name", c.name}, {"traversal", c.traversal}, {"place_id", c.place_id},
-                                {"seq", c.seq},   {"distance", c.distance},   {"meta", c.meta}};
+                                {"seq", c.seq},   {"distance", c.distance},
+                                {"meta", nlohmann::ordered_json::parse(c.meta, nullptr, /*allow_exceptions=*/false)}};
+    if (!j["meta"].is_object()) j["meta"] = nlohmann::ordered_json::object();
     if (c.timestamp) j["timestamp"] = *c.timestamp;
     if (!c.sequence_score) {
       j["score"] = c.score;

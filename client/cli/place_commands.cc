@@ -240,11 +240,12 @@ class Upload : public Command {
           p.image = ReadFile(files[i].string());
           auto m = meta.find(p.name);
           if (m != meta.end()) {
-            p.meta = m->second;
-            if (p.meta.contains("timestamp") && p.meta["timestamp"].is_number()) {
-              p.timestamp = p.meta["timestamp"].get<double>();
-              p.meta.erase("timestamp");
+            nlohmann::json row = m->second;
+            if (row.contains("timestamp") && row["timestamp"].is_number()) {
+              p.timestamp = row["timestamp"].get<double>();
+              row.erase("timestamp");
             }
+            p.meta = row.dump();
           }
           return it;
         },
@@ -283,21 +284,23 @@ class Upload : public Command {
       p.name = f.name;
       p.seq = first_seq_ + static_cast<int64_t>(k);  // the k-th kept image, sent or not
       p.timestamp = f.stamp;
+      nlohmann::json meta = nlohmann::json::object();
       if (f.pose) {
         ++with_pose;
-        p.meta["x"] = f.pose->x;
-        p.meta["y"] = f.pose->y;
-        p.meta["z"] = f.pose->z;
-        p.meta["yaw"] = f.pose->yaw;
+        meta["x"] = f.pose->x;
+        meta["y"] = f.pose->y;
+        meta["z"] = f.pose->z;
+        meta["yaw"] = f.pose->yaw;
       }
       if (f.fix) {
         ++with_fix;
-        p.meta["lat"] = f.fix->lat;
-        p.meta["lon"] = f.fix->lon;
-        if (f.fix->alt) p.meta["alt"] = *f.fix->alt;
+        meta["lat"] = f.fix->lat;
+        meta["lon"] = f.fix->lon;
+        if (f.fix->alt) meta["alt"] = *f.fix->alt;
       }
+      p.meta = meta.dump();
       std::string why = f.problem.empty() ? Refusal(f.image.substr(0, 32), static_cast<int64_t>(f.image.size()),
-                                                    HeaderEstimate(f.name, p.meta),
+                                                    HeaderEstimate(f.name, meta),
                                                     max_frame)
                                           : "bad_image: " + f.problem + "; not sent";
       if (!why.empty()) {

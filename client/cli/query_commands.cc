@@ -103,17 +103,19 @@ class Query : public Command {
   int Run(Client* c) override {
     client::QueryOptions o;
     o.k = k_;
-    o.exclude_traversals = exclude_;
-    o.traversals = only_;
-    o.max_distance = static_cast<float>(max_distance_);
+    client::PlaceFilter& filter = o.filter;
+    filter.exclude_traversals = exclude_;
+    filter.traversals = only_;
+    if (max_distance_ >= 0) o.max_distance = static_cast<float>(max_distance_);
     o.rerank = !no_rerank_;
-    o.shortlist = shortlist_;
+    if (shortlist_ > 0) o.shortlist = shortlist_;
     if (!near_.empty() && !near_latlon_.empty())
       throw ClientError("bad_request", "give --near or --near-latlon, not both");
-    if (!near_.empty()) o.near = client::NearFilter{near_[0], near_[1], near_[2], false};
-    if (!near_latlon_.empty()) o.near = client::NearFilter{near_latlon_[0], near_latlon_[1], near_latlon_[2], true};
-    o.time_from = after_;
-    o.time_to = before_;
+    if (!near_.empty()) filter.near = client::PlaceFilter::Near{near_[0], near_[1], near_[2], false};
+    if (!near_latlon_.empty())
+      filter.near = client::PlaceFilter::Near{near_latlon_[0], near_latlon_[1], near_latlon_[2], true};
+    filter.time_from = after_;
+    filter.time_to = before_;
     for (const auto& f : inputs_)
       if (!fs::is_regular_file(f)) throw ClientError("file_error", "no such file " + f);
     // A missing map (or token) is one error, not one per input.
@@ -123,13 +125,9 @@ class Query : public Command {
       if (max_distance_ >= 0) throw ClientError("bad_request", "--max-distance does not apply to --sequence");
       client::SequenceOptions so;
       so.k = k_;
-      so.exclude_traversals = exclude_;
-      so.traversals = only_;
+      so.filter = o.filter;
       so.min_velocity = velocity_[0];
       so.max_velocity = velocity_[1];
-      so.near = o.near;
-      so.time_from = o.time_from;
-      so.time_to = o.time_to;
       if (sequence_ > kDefaultMaxSequence) CheckSequenceLength(c, so);
       client::SequenceWindow w(*c, map_, sequence_, so);
       for (const auto& f : inputs_)
