@@ -43,7 +43,7 @@ struct Replica : revisit::testing::RunningServer {
   Client Connect() const { return Client("127.0.0.1", port()); }
 };
 
-PlaceUpload Upload(int i, int64_t seq) {
+PlaceUpload Upload(int i, std::optional<int64_t> seq) {
   PlaceUpload p;
   p.traversal = "day";
   p.seq = seq;
@@ -144,7 +144,7 @@ TEST_F(ReplicaTest, deletes_of_places_and_maps_reach_the_other_replica) {
   ASSERT_TRUE(WaitFor([&] { return Places(ca, "m") == 5; }));
   for (const auto& c : ca.Query("m", Jpeg(PlaceImage(2)), {5})) EXPECT_NE(c.name, "p2");
   // The traversal's next seq follows on both: an upload without a seq through A gets 6.
-  const auto next = ca.Upload("m", Upload(9, -1));
+  const auto next = ca.Upload("m", Upload(9, std::nullopt));
   EXPECT_EQ(next.seq, 6);
   ca.DeleteMap("m");
   ASSERT_TRUE(WaitFor([&] { return Places(cb, "m") == -1; }));
