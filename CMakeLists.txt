@@ -147,7 +147,7 @@ install(FILES deploy/revisit.sysusers DESTINATION lib/sysusers.d RENAME revisit.
 install(FILES README.md DESTINATION ${CMAKE_INSTALL_DOCDIR})
 install(TARGETS revisit_client revisit_proto EXPORT RevisitTargets ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR})
 install(FILES client/revisit_client.h DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}/revisit/client)
-install(FILES proto/replies.h DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}/revisit/proto)
+install(FILES proto/replies.h proto/filters.h DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}/revisit/proto)
 install(EXPORT RevisitTargets NAMESPACE revisit:: DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/Revisit)
 include(CMakePackageConfigHelpers)
 configure_package_config_file(deploy/RevisitConfig.cmake.in ${CMAKE_BINARY_DIR}/RevisitConfig.cmake

@@ -25,6 +25,7 @@
 #include <string>
 #include <vector>
 
+#include "proto/filters.h"
 #include "proto/replies.h"
 
 namespace revisit::client {
@@ -82,22 +83,12 @@ struct Candidate {
   bool accept = false;
 };
 
-// Which places a query or sequence query may answer (every field optional), applied inside the
-// server's index search, so that k places that pass come back when the map has them.
-struct PlaceFilter {
-  std::vector<std::string> exclude_traversals;  // skip places of these traversals
-  std::vector<std::string> traversals;          // only places of these traversals (empty = all)
-  // Only places whose upload meta puts them within `radius` metres of a point: meta "x", "y"
-  // (metres), or with lat_lon, meta "lat", "lon" (degrees, great-circle distance; then x = lat
-  // and y = lon). Places without those fields are left out.
-  struct Near {
-    double x = 0, y = 0;
-    double radius = 0;
-    bool lat_lon = false;
-  };
-  std::optional<Near> near;
-  std::optional<double> time_from, time_to;  // only places with a timestamp in [from, to] (Unix seconds)
-};
+// Which places a query or sequence query may answer (every field optional: exclude_traversals,
+// traversals, near, time_from/time_to), applied inside the server's index search, so that k places
+// that pass come back when the map has them. NearFilter: within `radius` metres of (x, y) (meta
+// "x", "y") or, with lat_lon, of (x = lat, y = lon) (meta "lat", "lon", great-circle distance).
+using proto::NearFilter;
+using PlaceFilter = proto::PlaceFilters;
 
 struct QueryOptions {
   int k = 10;  // candidates wanted (at most)

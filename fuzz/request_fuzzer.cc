@@ -28,29 +28,21 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
     for (;;) {
       revisit::proto::DecodeResult r = decoder.Next();
       if (r.status != revisit::proto::DecodeStatus::kFrame) break;
-      revisit::proto::Error error;
-      auto header = revisit::proto::ParseHeader(r.frame, &error, {4096, 16});
-      if (header) {
+      auto header = revisit::proto::ParseHeader(r.frame, {4096, 16});
+      if (header.ok()) {
         // Every message's parser, whatever the frame's type (each must refuse what it cannot take).
         namespace p = revisit::proto;
         const p::RequestLimits limits;
-        p::HelloRequest hello;
-        p::MapRequest map;
-        p::DeletePlacesRequest del;
-        p::UploadRequest upload;
-        p::QueryRequest query;
-        p::QuerySequenceRequest sequence;
-        p::ParseHello(*header, &hello, &error);
-        p::ParseMapRequest(*header, &map, &error);
-        p::ParseDeletePlaces(*header, &del, &error);
-        p::ParseUpload(*header, limits, &upload, &error);
-        p::ParseQuery(*header, limits, &query, &error);
-        std::vector<float> descriptor;
-        p::ParseDescriptorBody(r.frame.body, &descriptor, &error);
-        p::ParseCreateMap(*header, &map, &error);
-        if (p::ParseQuerySequence(*header, r.frame.body, limits, &sequence, &error)) {
+        p::ParseHello(*header).ok();
+        p::ParseMapRequest(*header).ok();
+        p::ParseDeletePlaces(*header).ok();
+        p::ParseUpload(*header, limits).ok();
+        p::ParseQuery(*header, limits).ok();
+        p::ParseDescriptorBody(r.frame.body).ok();
+        p::ParseCreateMap(*header).ok();
+        if (auto sequence = p::ParseQuerySequence(*header, r.frame.body, limits); sequence.ok()) {
           size_t covered = 0;  // a parsed sequence's frames cover the body exactly
-          for (const auto& f : sequence.frames) covered += f.size;
+          for (const auto& f : sequence->frames) covered += f.size;
           if (covered != r.frame.body.size()) __builtin_trap();
         }
         // What the handler reads from a header: names and a few typed fields.

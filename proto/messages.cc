@@ -66,26 +66,17 @@ int JsonDepth(const std::string& text, int stop_above) {
   return deepest;
 }
 
-std::optional<nlohmann::json> ParseHeader(const Frame& frame, Error* error, const HeaderLimits& limits) {
+Parsed<nlohmann::json> ParseHeader(const Frame& frame, const HeaderLimits& limits) {
   if (frame.header.empty()) return nlohmann::json::object();
-  if (frame.header.size() > limits.max_bytes) {
-    *error = {errc::kBadRequest, "header is " + std::to_string(frame.header.size()) + " bytes; the limit is " +
-                                     std::to_string(limits.max_bytes)};
-    return std::nullopt;
-  }
-  if (JsonDepth(frame.header, limits.max_depth) > limits.max_depth) {
-    *error = {errc::kBadRequest, "header nests deeper than " + std::to_string(limits.max_depth) + " levels"};
-    return std::nullopt;
-  }
+  auto bad = [](std::string message) { return Error{errc::kBadRequest, std::move(message)}; };
+  if (frame.header.size() > limits.max_bytes)
+    return bad("header is " + std::to_string(frame.header.size()) + " bytes; the limit is " +
+               std::to_string(limits.max_bytes));
+  if (JsonDepth(frame.header, limits.max_depth) > limits.max_depth)
+    return bad("header nests deeper than " + std::to_string(limits.max_depth) + " levels");
   nlohmann::json j = nlohmann::json::parse(frame.header, nullptr, /*allow_exceptions=*/false);
-  if (j.is_discarded()) {
-    *error = {errc::kBadRequest, "header is not valid JSON"};
-    return std::nullopt;
-  }
-  if (!j.is_object()) {
-    *error = {errc::kBadRequest, "header must be a JSON object"};
-    return std::nullopt;
-  }
+  if (j.is_discarded()) return bad("header is not valid JSON");
+  if (!j.is_object()) return bad("header must be a JSON object");
   return j;
 }
 

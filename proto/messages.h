@@ -110,10 +110,9 @@ struct HeaderLimits {
   int max_depth = 32;            // nesting of objects and arrays
 };
 
-// Parses a frame's JSON header; an empty header is {}. Returns nullopt and fills `error`
-// (bad_request) when it is longer or nests deeper than `limits`, is not JSON, or is not an
-// object.
-std::optional<nlohmann::json> ParseHeader(const Frame& frame, Error* error, const HeaderLimits& limits = {});
+// Parses a frame's JSON header; an empty header is {}. bad_request when it is longer or nests
+// deeper than `limits`, is not JSON, or is not an object.
+Parsed<nlohmann::json> ParseHeader(const Frame& frame, const HeaderLimits& limits = {});
 
 // Nesting depth of the arrays and objects in JSON text (strings skipped), scanning no further
 // than `stop_above`: returns a value > stop_above as soon as it is exceeded.

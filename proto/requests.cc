@@ -77,11 +77,11 @@ bool ParseFilters(const nlohmann::json& h, PlaceFilters* f, Error* error) {
     const nlohmann::json& n = *it;
     if (!n.is_object()) return BadRequest(error, "field 'near' must be {x, y, radius} or {lat, lon, radius}");
     NearFilter near;
-    near.geographic = n.contains("lat") || n.contains("lon");
-    if (!Required(n, near.geographic ? "lat" : "x", &near.a, error) ||
-        !Required(n, near.geographic ? "lon" : "y", &near.b, error) || !Required(n, "radius", &near.radius, error))
+    near.lat_lon = n.contains("lat") || n.contains("lon");
+    if (!Required(n, near.lat_lon ? "lat" : "x", &near.x, error) ||
+        !Required(n, near.lat_lon ? "lon" : "y", &near.y, error) || !Required(n, "radius", &near.radius, error))
       return false;
-    if (near.radius < 0 || (near.geographic && (std::abs(near.a) > 90 || std::abs(near.b) > 180)))
+    if (near.radius < 0 || (near.lat_lon && (std::abs(near.x) > 90 || std::abs(near.y) > 180)))
       return BadRequest(error, "field 'near': radius must be >= 0 metres, lat within ±90 and lon within ±180");
     f->near = near;
   }
@@ -120,9 +120,7 @@ bool ParseDescriptor(const std::string& bytes, const std::string& where, bool al
   return true;
 }
 
-}  // namespace
-
-bool ParseHello(const nlohmann::json& h, HelloRequest* out, Error* error) {
+bool ReadHello(const nlohmann::json& h, HelloRequest* out, Error* error) {
   if (!Optional(h, "protocol", &out->protocol, error)) return false;
   if (out->protocol != kVersion) {
     *error = {errc::kUnsupportedProtocol, "protocol " + std::to_string(out->protocol) +
@@ -133,15 +131,15 @@ bool ParseHello(const nlohmann::json& h, HelloRequest* out, Error* error) {
   return Optional(h, "token", &out->token, error);
 }
 
-bool ParseMapRequest(const nlohmann::json& h, MapRequest* out, Error* error) {
+bool ReadMapRequest(const nlohmann::json& h, MapRequest* out, Error* error) {
   return Required(h, "map", &out->map, error);
 }
 
-bool ParseCreateMap(const nlohmann::json& h, MapRequest* out, Error* error) {
+bool ReadCreateMap(const nlohmann::json& h, MapRequest* out, Error* error) {
   return Required(h, "map", &out->map, error) && Optional(h, "keep_images", &out->keep_images, error);
 }
 
-bool ParseDeletePlaces(const nlohmann::json& h, DeletePlacesRequest* out, Error* error) {
+bool ReadDeletePlaces(const nlohmann::json& h, DeletePlacesRequest* out, Error* error) {
   if (!Required(h, "map", &out->map, error) || !Required(h, "traversal", &out->traversal, error) ||
       !Optional(h, "seq", &out->seq, error))
     return false;
@@ -149,7 +147,7 @@ bool ParseDeletePlaces(const nlohmann::json& h, DeletePlacesRequest* out, Error*
   return true;
 }
 
-bool ParseUpload(const nlohmann::json& h, const RequestLimits& limits, UploadRequest* out, Error* error) {
+bool ReadUpload(const nlohmann::json& h, const RequestLimits& limits, UploadRequest* out, Error* error) {
   if (!Required(h, "map", &out->map, error) || !Required(h, "traversal", &out->traversal, error) ||
       !Optional(h, "name", &out->name, error) || !Optional(h, "seq", &out->seq, error) ||
       !Optional(h, "timestamp", &out->timestamp, error))
@@ -170,7 +168,7 @@ bool ParseUpload(const nlohmann::json& h, const RequestLimits& limits, UploadReq
   return true;
 }
 
-bool ParseQuery(const nlohmann::json& h, const RequestLimits& limits, QueryRequest* out, Error* error) {
+bool ReadQuery(const nlohmann::json& h, const RequestLimits& limits, QueryRequest* out, Error* error) {
   if (!Required(h, "map", &out->map, error) || !Optional(h, "k", &out->k, error) ||
       !ParseFilters(h, &out->filters, error) || !Optional(h, "max_distance", &out->max_distance, error) ||
       !Optional(h, "descriptor", &out->by_descriptor, error) || !Optional(h, "rerank", &out->rerank, error) ||
@@ -185,11 +183,11 @@ bool ParseQuery(const nlohmann::json& h, const RequestLimits& limits, QueryReque
   return true;
 }
 
-bool ParseDescriptorBody(const std::string& body, std::vector<float>* out, Error* error) {
+bool ReadDescriptorBody(const std::string& body, std::vector<float>* out, Error* error) {
   return ParseDescriptor(body, "", true, out, error);
 }
 
-bool ParseQuerySequence(const nlohmann::json& h, const std::string& body, const RequestLimits& limits,
+bool ReadQuerySequence(const nlohmann::json& h, const std::string& body, const RequestLimits& limits,
                         QuerySequenceRequest* out, Error* error) {
   std::vector<double> velocity{out->min_velocity, out->max_velocity};
   nlohmann::json frames;
@@ -248,6 +246,44 @@ bool ParseQuerySequence(const nlohmann::json& h, const std::string& body, const 
     return BadRequest(error, "the frames' bytes add up to " + std::to_string(offset) + ", the body has " +
                                  std::to_string(body.size()));
   return true;
+}
+
+}  // namespace
+
+// Each parser reads into a request of its own, or says why it cannot.
+template <typename Request, typename Read>
+Parsed<Request> ParseInto(Read read) {
+  Request out;
+  Error error;
+  if (!read(&out, &error)) return error;
+  return out;
+}
+
+Parsed<HelloRequest> ParseHello(const nlohmann::json& h) {
+  return ParseInto<HelloRequest>([&](HelloRequest* out, Error* e) { return ReadHello(h, out, e); });
+}
+Parsed<MapRequest> ParseMapRequest(const nlohmann::json& h) {
+  return ParseInto<MapRequest>([&](MapRequest* out, Error* e) { return ReadMapRequest(h, out, e); });
+}
+Parsed<MapRequest> ParseCreateMap(const nlohmann::json& h) {
+  return ParseInto<MapRequest>([&](MapRequest* out, Error* e) { return ReadCreateMap(h, out, e); });
+}
+Parsed<DeletePlacesRequest> ParseDeletePlaces(const nlohmann::json& h) {
+  return ParseInto<DeletePlacesRequest>([&](DeletePlacesRequest* out, Error* e) { return ReadDeletePlaces(h, out, e); });
+}
+Parsed<UploadRequest> ParseUpload(const nlohmann::json& h, const RequestLimits& limits) {
+  return ParseInto<UploadRequest>([&](UploadRequest* out, Error* e) { return ReadUpload(h, limits, out, e); });
+}
+Parsed<QueryRequest> ParseQuery(const nlohmann::json& h, const RequestLimits& limits) {
+  return ParseInto<QueryRequest>([&](QueryRequest* out, Error* e) { return ReadQuery(h, limits, out, e); });
+}
+Parsed<std::vector<float>> ParseDescriptorBody(const std::string& body) {
+  return ParseInto<std::vector<float>>([&](std::vector<float>* out, Error* e) { return ReadDescriptorBody(body, out, e); });
+}
+Parsed<QuerySequenceRequest> ParseQuerySequence(const nlohmann::json& h, const std::string& body,
+                                                const RequestLimits& limits) {
+  return ParseInto<QuerySequenceRequest>(
+      [&](QuerySequenceRequest* out, Error* e) { return ReadQuerySequence(h, body, limits, out, e); });
 }
 
 }  // namespace revisit::proto

@@ -1,8 +1,8 @@
 // Typed requests: each message's JSON header (and, where the body's layout depends on it, the
 // body) read and checked once, into a struct the server's handler for that message works from.
-// A Parse function returns false and fills `error` when a field is missing, mistyped or out of
-// range: bad_request naming the field, or bad_descriptor for a descriptor body that does not
-// decode. Fields and limits are documented in proto/PROTOCOL.md.
+// A Parse function returns the request, or the Error (proto::Parsed) when a field is missing,
+// mistyped or out of range: bad_request naming the field, or bad_descriptor for a descriptor body
+// that does not decode. Fields and limits are documented in proto/PROTOCOL.md.
 #pragma once
 
 #include <cstddef>
@@ -13,6 +13,7 @@
 
 #include <nlohmann/json.hpp>
 
+#include "proto/filters.h"
 #include "proto/messages.h"
 
 namespace revisit::proto {
@@ -26,23 +27,6 @@ struct RequestLimits {
 
 // Fastest sequence velocity a query may ask for, in places per frame.
 inline constexpr double kMaxVelocity = 4;
-
-// A position prior: only places whose meta puts them within `radius` metres of a point, given
-// as x, y in metres (meta "x", "y") or as lat, lon in degrees (meta "lat", "lon"; great-circle
-// distance). Places without those meta fields are left out.
-struct NearFilter {
-  bool geographic = false;
-  double a = 0, b = 0;  // x and y, or lat and lon
-  double radius = 0;    // metres
-};
-
-// What query and query_sequence share: which places may be answered.
-struct PlaceFilters {
-  std::vector<std::string> exclude_traversals;  // places of these traversals are skipped
-  std::vector<std::string> traversals;          // only places of these traversals (empty: all)
-  std::optional<NearFilter> near;               // "near": {x, y, radius} or {lat, lon, radius}
-  std::optional<double> time_from, time_to;     // "time": {from, to}, Unix seconds, either optional
-};
 
 struct HelloRequest {
   int protocol = kVersion;  // the protocol the client speaks
@@ -98,18 +82,19 @@ struct QuerySequenceRequest {
   bool second_stage = false;  // the reply returns each frame with its second stage ("described")
 };
 
-// unsupported_protocol when the client speaks another protocol than kVersion.
-bool ParseHello(const nlohmann::json& header, HelloRequest* out, Error* error);
-bool ParseMapRequest(const nlohmann::json& header, MapRequest* out, Error* error);
-bool ParseCreateMap(const nlohmann::json& header, MapRequest* out, Error* error);
-bool ParseDeletePlaces(const nlohmann::json& header, DeletePlacesRequest* out, Error* error);
-bool ParseUpload(const nlohmann::json& header, const RequestLimits& limits, UploadRequest* out, Error* error);
+// Each returns the request, or the Error that refuses it. ParseHello: unsupported_protocol when
+// the client speaks another protocol than kVersion.
+Parsed<HelloRequest> ParseHello(const nlohmann::json& header);
+Parsed<MapRequest> ParseMapRequest(const nlohmann::json& header);
+Parsed<MapRequest> ParseCreateMap(const nlohmann::json& header);
+Parsed<DeletePlacesRequest> ParseDeletePlaces(const nlohmann::json& header);
+Parsed<UploadRequest> ParseUpload(const nlohmann::json& header, const RequestLimits& limits);
 // The body is not read: a query by descriptor decodes it with ParseDescriptorBody (after the
 // server has checked the map, so that an unknown map is reported first).
-bool ParseQuery(const nlohmann::json& header, const RequestLimits& limits, QueryRequest* out, Error* error);
+Parsed<QueryRequest> ParseQuery(const nlohmann::json& header, const RequestLimits& limits);
 // A query's descriptor body: float32 values, all finite (bad_descriptor otherwise).
-bool ParseDescriptorBody(const std::string& body, std::vector<float>* out, Error* error);
-bool ParseQuerySequence(const nlohmann::json& header, const std::string& body, const RequestLimits& limits,
-                        QuerySequenceRequest* out, Error* error);
+Parsed<std::vector<float>> ParseDescriptorBody(const std::string& body);
+Parsed<QuerySequenceRequest> ParseQuerySequence(const nlohmann::json& header, const std::string& body,
+                                                const RequestLimits& limits);
 
 }  // namespace revisit::proto

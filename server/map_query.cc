@@ -79,10 +79,10 @@ std::function<bool(int64_t)> Map::PlaceFilter(const PlaceFilters& spec) const {
       auto pos = positions_.find(id);
       if (pos == positions_.end()) return false;
       const auto& q = pos->second;
-      if (near->geographic) {
-        if (!q.lat || !q.lon || Haversine(near->a, near->b, *q.lat, *q.lon) > near->radius) return false;
+      if (near->lat_lon) {
+        if (!q.lat || !q.lon || Haversine(near->x, near->y, *q.lat, *q.lon) > near->radius) return false;
       } else {
-        if (!q.x || !q.y || std::hypot(*q.x - near->a, *q.y - near->b) > near->radius) return false;
+        if (!q.x || !q.y || std::hypot(*q.x - near->x, *q.y - near->y) > near->radius) return false;
       }
     }
     return true;

@@ -111,9 +111,9 @@ void RequestHandler::Dispatch(Frame request, Session* session, Call& call) {
     ++requests_[proto::MessageName(request.type)];
   }
   if (draining_) return Fail(call, errc::kShuttingDown, "server is shutting down");
-  proto::Error error;
-  auto parsed = proto::ParseHeader(request, &error, {options_.max_header_bytes, options_.max_json_depth});
-  if (!parsed) return Fail(call, error);
+  const proto::Parsed<nlohmann::json> parsed =
+      proto::ParseHeader(request, {options_.max_header_bytes, options_.max_json_depth});
+  if (!parsed.ok()) return Fail(call, parsed.error());
   const nlohmann::json& h = *parsed;
   if (!Authorize(call, session, h)) return;
   auto body = [&] { return std::make_shared<const std::string>(std::move(request.body)); };
@@ -256,9 +256,9 @@ void RequestHandler::WarnAuthFailure(const std::string& line) {
 // ---- One function per message ----
 
 void RequestHandler::HandleHello(Call& call, const nlohmann::json& h, Session* session) {
-  proto::HelloRequest req;
-  proto::Error error;
-  if (!proto::ParseHello(h, &req, &error)) return Fail(call, error);
+  proto::Parsed<proto::HelloRequest> parsed = proto::ParseHello(h);
+  if (!parsed.ok()) return Fail(call, parsed.error());
+  proto::HelloRequest req = std::move(parsed).value();
   std::shared_ptr<const AuthTable> table;
   {
     std::lock_guard<std::mutex> lock(auth_mu_);
@@ -294,9 +294,9 @@ void RequestHandler::HandleHello(Call& call, const nlohmann::json& h, Session* s
 }
 
 void RequestHandler::HandleCreateMap(Call& call, const nlohmann::json& h) {
-  proto::MapRequest req;
-  proto::Error error;
-  if (!proto::ParseCreateMap(h, &req, &error)) return Fail(call, error);
+  proto::Parsed<proto::MapRequest> parsed = proto::ParseCreateMap(h);
+  if (!parsed.ok()) return Fail(call, parsed.error());
+  proto::MapRequest req = std::move(parsed).value();
   OnWorkPool(std::move(call), [this, req](Call& call) {
     if (const Status s = registry_->Create(req.map, req.keep_images); !s.ok()) return Fail(call, s);
     spdlog::info("map '{}' created (token {})", req.map, call.who);
@@ -305,9 +305,9 @@ void RequestHandler::HandleCreateMap(Call& call, const nlohmann::json& h) {
 }
 
 void RequestHandler::HandleDeleteMap(Call& call, const nlohmann::json& h) {
-  proto::MapRequest req;
-  proto::Error error;
-  if (!proto::ParseMapRequest(h, &req, &error)) return Fail(call, error);
+  proto::Parsed<proto::MapRequest> parsed = proto::ParseMapRequest(h);
+  if (!parsed.ok()) return Fail(call, parsed.error());
+  proto::MapRequest req = std::move(parsed).value();
   OnWorkPool(std::move(call), [this, req](Call& call) {
     if (const Status s = registry_->Delete(req.map); !s.ok()) return Fail(call, s);
     spdlog::info("map '{}' deleted (token {})", req.map, call.who);
@@ -316,9 +316,9 @@ void RequestHandler::HandleDeleteMap(Call& call, const nlohmann::json& h) {
 }
 
 void RequestHandler::HandleMapInfo(Call& call, const nlohmann::json& h) {
-  proto::MapRequest req;
-  proto::Error error;
-  if (!proto::ParseMapRequest(h, &req, &error)) return Fail(call, error);
+  proto::Parsed<proto::MapRequest> parsed = proto::ParseMapRequest(h);
+  if (!parsed.ok()) return Fail(call, parsed.error());
+  proto::MapRequest req = std::move(parsed).value();
   OnWorkPool(std::move(call), [this, req](Call& call) {
     proto::MapInfoReply info;
     if (const Status s = registry_->Info(req.map, &info); !s.ok()) return Fail(call, s);
@@ -327,9 +327,9 @@ void RequestHandler::HandleMapInfo(Call& call, const nlohmann::json& h) {
 }
 
 void RequestHandler::HandleRedescribeMap(Call& call, const nlohmann::json& h) {
-  proto::MapRequest req;
-  proto::Error error;
-  if (!proto::ParseMapRequest(h, &req, &error)) return Fail(call, error);
+  proto::Parsed<proto::MapRequest> parsed = proto::ParseMapRequest(h);
+  if (!parsed.ok()) return Fail(call, parsed.error());
+  proto::MapRequest req = std::move(parsed).value();
   OnWorkPool(std::move(call), [this, req](Call& call) {
     int64_t total = 0;
     const Status s = registry_->Redescribe(
@@ -357,9 +357,9 @@ void RequestHandler::HandleListMaps(Call& call, std::shared_ptr<const Principal>
 void RequestHandler::HandleStats(Call& call, const Principal* principal) { Answer(call, proto::ToJson(Stats(principal))); }
 
 void RequestHandler::HandleDeletePlaces(Call& call, const nlohmann::json& h) {
-  proto::DeletePlacesRequest req;
-  proto::Error error;
-  if (!proto::ParseDeletePlaces(h, &req, &error)) return Fail(call, error);
+  proto::Parsed<proto::DeletePlacesRequest> parsed = proto::ParseDeletePlaces(h);
+  if (!parsed.ok()) return Fail(call, parsed.error());
+  proto::DeletePlacesRequest req = std::move(parsed).value();
   OnWorkPool(std::move(call), [this, req](Call& call) {
     int64_t deleted = 0;
     std::optional<std::string> unmatched;  // no such traversal or seq in the map
@@ -374,9 +374,9 @@ void RequestHandler::HandleDeletePlaces(Call& call, const nlohmann::json& h) {
 
 void RequestHandler::HandleUpload(Call& call, const nlohmann::json& h, Body body) {
   // Parse.
-  proto::UploadRequest req;
-  proto::Error error;
-  if (!proto::ParseUpload(h, limits_, &req, &error)) return Fail(call, error);
+  proto::Parsed<proto::UploadRequest> parsed = proto::ParseUpload(h, limits_);
+  if (!parsed.ok()) return Fail(call, parsed.error());
+  proto::UploadRequest req = std::move(parsed).value();
   // Check: the map, then whether this is a retry of a stored place (answered without inference).
   if (const Status s = registry_->CheckUsable(req.map); !s.ok()) return Fail(call, s);
   storage::PlaceRow place;
@@ -427,9 +427,9 @@ std::optional<proto::Confidence> ConfidenceOf(const std::optional<Confidence>& c
 
 void RequestHandler::HandleQuery(Call& call, const nlohmann::json& h, Body body) {
   // Parse and check.
-  proto::QueryRequest req;
-  proto::Error error;
-  if (!proto::ParseQuery(h, limits_, &req, &error)) return Fail(call, error);
+  proto::Parsed<proto::QueryRequest> parsed = proto::ParseQuery(h, limits_);
+  if (!parsed.ok()) return Fail(call, parsed.error());
+  proto::QueryRequest req = std::move(parsed).value();
   QuerySpec spec;
   spec.k = req.k;
   spec.filters = std::move(req.filters);
@@ -450,9 +450,9 @@ void RequestHandler::HandleQuery(Call& call, const nlohmann::json& h, Body body)
   };
   // Describe: the body is the descriptor itself, or an image for the network.
   if (req.by_descriptor) {
-    std::vector<float> d;
-    if (!proto::ParseDescriptorBody(*body, &d, &error)) return Fail(call, error);
-    return OnWorkPool(std::move(call), [d = std::move(d), search](Call& call) mutable {
+    proto::Parsed<std::vector<float>> d = proto::ParseDescriptorBody(*body);
+    if (!d.ok()) return Fail(call, d.error());
+    return OnWorkPool(std::move(call), [d = std::move(d).value(), search](Call& call) mutable {
       search(inference::Description{std::move(d), {}}, call);
     });
   }
@@ -469,9 +469,9 @@ void RequestHandler::HandleDescribe(Call& call, Body body) {
 
 void RequestHandler::HandleQuerySequence(Call& call, const nlohmann::json& h, Body body) {
   // Parse and check.
-  proto::QuerySequenceRequest req;
-  proto::Error error;
-  if (!proto::ParseQuerySequence(h, *body, limits_, &req, &error)) return Fail(call, error);
+  proto::Parsed<proto::QuerySequenceRequest> parsed = proto::ParseQuerySequence(h, *body, limits_);
+  if (!parsed.ok()) return Fail(call, parsed.error());
+  proto::QuerySequenceRequest req = std::move(parsed).value();
   SequenceSpec spec;
   spec.k = req.k;
   spec.filters = std::move(req.filters);

@@ -155,16 +155,17 @@ TEST(FrameDecoder, random_garbage_never_crashes) {
 }
 
 TEST(Messages, header_must_be_a_json_object) {
-  Error e;
   Frame f = Sample(7, 1, "{not json", "");
-  EXPECT_FALSE(ParseHeader(f, &e).has_value());
-  EXPECT_EQ(e.code, "bad_request");
+  ASSERT_FALSE(ParseHeader(f).ok());
+  EXPECT_EQ(ParseHeader(f).error().code, "bad_request");
   f.header = "[1,2]";
-  EXPECT_FALSE(ParseHeader(f, &e).has_value());
+  EXPECT_FALSE(ParseHeader(f).ok());
   f.header = "";
-  ASSERT_TRUE(ParseHeader(f, &e).has_value());
+  ASSERT_TRUE(ParseHeader(f).ok());
+  EXPECT_EQ(*ParseHeader(f), nlohmann::json::object());
   f.header = R"({"map":"a"})";
-  EXPECT_EQ((*ParseHeader(f, &e))["map"], "a");
+  EXPECT_EQ((*ParseHeader(f))["map"], "a");
+  EXPECT_THROW(ParseHeader(Sample(7, 1, "[", "")).value(), std::logic_error);  // no value to take
 }
 
 TEST(Messages, descriptor_body_is_little_endian_float32) {

@@ -610,86 +610,79 @@ TEST_F(HandlerTest, a_sequence_of_images_and_descriptors_is_matched_and_its_desc
 
 TEST(RequestParsers, name_the_field_that_is_wrong) {
   using namespace revisit::proto;
-  Error e;
-  QueryRequest q;
-  EXPECT_FALSE(ParseQuery(nlohmann::json::object(), {}, &q, &e));
+  // The error of a parse that must fail.
+  auto refused = [](const auto& parsed) {
+    EXPECT_FALSE(parsed.ok());
+    return parsed.ok() ? Error{} : parsed.error();
+  };
+  Error e = refused(ParseQuery(nlohmann::json::object(), {}));
   EXPECT_EQ(e.code, errc::kBadRequest);
   EXPECT_EQ(e.message, "missing field 'map'");
-  q = {};
-  EXPECT_FALSE(ParseQuery({{"map", "m"}, {"k", 2.5}}, {}, &q, &e));
-  EXPECT_EQ(e.message, "field 'k' must be an integer");
-  q = {};
-  EXPECT_FALSE(ParseQuery({{"map", "m"}, {"k", 11}}, RequestLimits{10, 32, 4096}, &q, &e));
-  EXPECT_EQ(e.message, "k must be between 1 and 10");
-  q = {};
-  ASSERT_TRUE(ParseQuery({{"map", "m"},
-                          {"k", 5},
-                          {"max_distance", 1e31},
-                          {"shortlist", 20},
-                          {"traversals", {"a"}},
-                          {"near", {{"lat", 50}, {"lon", 4}, {"radius", 10}}},
-                          {"time", {{"to", 7}}}},
-                         {}, &q, &e))
-      << e.message;
+  EXPECT_EQ(refused(ParseQuery({{"map", "m"}, {"k", 2.5}}, {})).message, "field 'k' must be an integer");
+  EXPECT_EQ(refused(ParseQuery({{"map", "m"}, {"k", 11}}, RequestLimits{10, 32, 4096})).message,
+            "k must be between 1 and 10");
+  const Parsed<QueryRequest> parsed = ParseQuery({{"map", "m"},
+                                                  {"k", 5},
+                                                  {"max_distance", 1e31},
+                                                  {"shortlist", 20},
+                                                  {"traversals", {"a"}},
+                                                  {"near", {{"lat", 50}, {"lon", 4}, {"radius", 10}}},
+                                                  {"time", {{"to", 7}}}},
+                                                 {});
+  ASSERT_TRUE(parsed.ok()) << parsed.error().message;
+  const QueryRequest& q = *parsed;
   EXPECT_EQ(q.k, 5);
   EXPECT_FALSE(q.max_distance);  // beyond any distance: no cut-off
   EXPECT_EQ(q.shortlist, 20);
   EXPECT_EQ(q.filters.traversals, std::vector<std::string>{"a"});
   ASSERT_TRUE(q.filters.near);
-  EXPECT_TRUE(q.filters.near->geographic);
+  EXPECT_TRUE(q.filters.near->lat_lon);
+  EXPECT_EQ(q.filters.near->x, 50);
+  EXPECT_EQ(q.filters.near->y, 4);
   EXPECT_FALSE(q.filters.time_from);
   EXPECT_EQ(q.filters.time_to, 7);
-  q = {};
-  EXPECT_FALSE(ParseQuery({{"map", "m"}, {"near", {{"lat", 91}, {"lon", 0}, {"radius", 1}}}}, {}, &q, &e));
-  q = {};
-  EXPECT_FALSE(ParseQuery({{"map", "m"}, {"time", {{"from", nullptr}}}}, {}, &q, &e));  // a bound given is a number
-  EXPECT_EQ(e.message, "field 'from' must be a finite number");
-  std::vector<float> d;
-  EXPECT_FALSE(ParseDescriptorBody("abcde", &d, &e));
-  EXPECT_EQ(e.code, errc::kBadDescriptor);
-  HelloRequest hello;
-  EXPECT_FALSE(ParseHello({{"protocol", 2}, {"token", 5}}, &hello, &e));  // the protocol is checked first
-  EXPECT_EQ(e.code, errc::kUnsupportedProtocol);
+  refused(ParseQuery({{"map", "m"}, {"near", {{"lat", 91}, {"lon", 0}, {"radius", 1}}}}, {}));
+  EXPECT_EQ(refused(ParseQuery({{"map", "m"}, {"time", {{"from", nullptr}}}}, {})).message,  // a bound given is a number
+            "field 'from' must be a finite number");
+  EXPECT_EQ(refused(ParseDescriptorBody("abcde")).code, errc::kBadDescriptor);
+  EXPECT_EQ(refused(ParseHello({{"protocol", 2}, {"token", 5}})).code,  // the protocol is checked first
+            errc::kUnsupportedProtocol);
 
-  UploadRequest u;
-  EXPECT_FALSE(ParseUpload({{"map", "m"}, {"traversal", "t"}, {"seq", -1}}, {}, &u, &e));
-  EXPECT_EQ(e.message, "field 'seq' must be between 0 and 2^53");
-  u = {};
-  EXPECT_FALSE(ParseUpload({{"map", "m"}, {"traversal", "t"}, {"meta", std::string(5000, 'x')}}, {}, &u, &e));
-  EXPECT_EQ(e.message, "field 'meta' must be a JSON object");
-  u = {};
-  EXPECT_FALSE(ParseUpload({{"map", "m"}, {"traversal", "t"}, {"meta", {{"x", std::string(5000, 'x')}}}}, {}, &u, &e));
-  EXPECT_EQ(e.message, "field 'meta' is 5008 bytes as JSON; the limit is 4096");
-  u = {};
-  ASSERT_TRUE(ParseUpload({{"map", "m"}, {"traversal", "t"}, {"timestamp", 3.5}, {"meta", {{"x", 1}}}}, {}, &u, &e));
-  EXPECT_FALSE(u.seq);
-  EXPECT_EQ(u.timestamp, 3.5);
-  EXPECT_EQ(u.meta_json, R"({"x":1})");
+  EXPECT_EQ(refused(ParseUpload({{"map", "m"}, {"traversal", "t"}, {"seq", -1}}, {})).message,
+            "field 'seq' must be between 0 and 2^53");
+  EXPECT_EQ(refused(ParseUpload({{"map", "m"}, {"traversal", "t"}, {"meta", std::string(5000, 'x')}}, {})).message,
+            "field 'meta' must be a JSON object");
+  EXPECT_EQ(
+      refused(ParseUpload({{"map", "m"}, {"traversal", "t"}, {"meta", {{"x", std::string(5000, 'x')}}}}, {})).message,
+      "field 'meta' is 5008 bytes as JSON; the limit is 4096");
+  const Parsed<UploadRequest> u =
+      ParseUpload({{"map", "m"}, {"traversal", "t"}, {"timestamp", 3.5}, {"meta", {{"x", 1}}}}, {});
+  ASSERT_TRUE(u.ok()) << u.error().message;
+  EXPECT_FALSE(u->seq);
+  EXPECT_EQ(u->timestamp, 3.5);
+  EXPECT_EQ(u->meta_json, R"({"x":1})");
 
-  DeletePlacesRequest dp;
-  EXPECT_FALSE(ParseDeletePlaces({{"map", "m"}, {"traversal", "t"}, {"seq", -2}}, &dp, &e));
-  dp = {};
-  ASSERT_TRUE(ParseDeletePlaces({{"map", "m"}, {"traversal", "t"}, {"seq", nullptr}}, &dp, &e));
-  EXPECT_FALSE(dp.seq);
+  refused(ParseDeletePlaces({{"map", "m"}, {"traversal", "t"}, {"seq", -2}}));
+  const Parsed<DeletePlacesRequest> dp = ParseDeletePlaces({{"map", "m"}, {"traversal", "t"}, {"seq", nullptr}});
+  ASSERT_TRUE(dp.ok()) << dp.error().message;
+  EXPECT_FALSE(dp->seq);
 
-  QuerySequenceRequest s;
   const std::string descriptor(8, '\0');  // two zero floats
-  ASSERT_TRUE(ParseQuerySequence(
+  const Parsed<QuerySequenceRequest> s = ParseQuerySequence(
       {{"map", "m"}, {"frames", {{{"type", "descriptor"}, {"bytes", 8}}, {{"type", "image"}, {"bytes", 3}}}}},
-      descriptor + "jpg", {}, &s, &e))
-      << e.message;
-  ASSERT_EQ(s.frames.size(), 2u);
-  EXPECT_FALSE(s.frames[0].image);
-  EXPECT_EQ(s.frames[0].descriptor.size(), 2u);
-  EXPECT_TRUE(s.frames[1].image);
-  EXPECT_EQ(s.frames[1].offset, 8u);
-  s = {};
-  EXPECT_FALSE(ParseQuerySequence({{"map", "m"}, {"frames", {{{"type", "image"}, {"bytes", 4}}}}}, "abc", {}, &s, &e));
-  EXPECT_EQ(e.message, "frame 0: 'bytes' runs past the body (3 bytes)");
-  s = {};
-  EXPECT_FALSE(ParseQuerySequence({{"map", "m"}, {"velocity", {2, 1}}, {"frames", {{{"type", "image"}, {"bytes", 1}}}}},
-                                  "a", {}, &s, &e));
-  EXPECT_EQ(e.code, errc::kBadRequest);
+      descriptor + "jpg", {});
+  ASSERT_TRUE(s.ok()) << s.error().message;
+  ASSERT_EQ(s->frames.size(), 2u);
+  EXPECT_FALSE(s->frames[0].image);
+  EXPECT_EQ(s->frames[0].descriptor.size(), 2u);
+  EXPECT_TRUE(s->frames[1].image);
+  EXPECT_EQ(s->frames[1].offset, 8u);
+  EXPECT_EQ(refused(ParseQuerySequence({{"map", "m"}, {"frames", {{{"type", "image"}, {"bytes", 4}}}}}, "abc", {})).message,
+            "frame 0: 'bytes' runs past the body (3 bytes)");
+  EXPECT_EQ(refused(ParseQuerySequence(
+                        {{"map", "m"}, {"velocity", {2, 1}}, {"frames", {{{"type", "image"}, {"bytes", 1}}}}}, "a", {}))
+                .code,
+            errc::kBadRequest);
 }
 
 }  // namespace

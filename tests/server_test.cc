@@ -1032,7 +1032,7 @@ TEST_F(ServerTest, position_and_time_filters_apply_inside_the_search) {
   // Near x = 15: the place the image shows (3) is outside, so the answer is its neighbours there.
   revisit::client::QueryOptions near;
   near.k = 10;
-  near.filter.near = revisit::client::PlaceFilter::Near{15, 0.5, 2.5, false};
+  near.filter.near = revisit::client::NearFilter{15, 0.5, 2.5, false};
   const auto hits = c.Query("m", probe, near);
   ASSERT_EQ(hits.size(), 5u);  // places 13..17, whatever their distance
   for (const auto& h : hits) {
@@ -1042,7 +1042,7 @@ TEST_F(ServerTest, position_and_time_filters_apply_inside_the_search) {
   // By latitude and longitude: 0.001 degrees of latitude is 111 m.
   revisit::client::QueryOptions geo;
   geo.k = 10;
-  geo.filter.near = revisit::client::PlaceFilter::Near{59.912, 10.75, 150, true};
+  geo.filter.near = revisit::client::NearFilter{59.912, 10.75, 150, true};
   const auto around = c.Query("m", probe, geo);
   ASSERT_EQ(around.size(), 3u);  // g1, g2, g3
   for (const auto& h : around) EXPECT_NEAR(Meta(h)["lat"].get<double>(), 59.912, 0.0011);
@@ -1061,7 +1061,7 @@ TEST_F(ServerTest, position_and_time_filters_apply_inside_the_search) {
   // The same filters in a sequence query.
   revisit::client::SequenceOptions so;
   so.k = 3;
-  so.filter.near = revisit::client::PlaceFilter::Near{15, 0.5, 2.5, false};
+  so.filter.near = revisit::client::NearFilter{15, 0.5, 2.5, false};
   const auto seq =
       c.QuerySequence("m", {{Jpeg(Revisit(PlaceImage(14), 1)), {}}, {Jpeg(Revisit(PlaceImage(15), 2)), {}}}, so);
   ASSERT_FALSE(seq.candidates.empty());

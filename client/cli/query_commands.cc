@@ -111,9 +111,9 @@ class Query : public Command {
     if (shortlist_ > 0) o.shortlist = shortlist_;
     if (!near_.empty() && !near_latlon_.empty())
       throw ClientError("bad_request", "give --near or --near-latlon, not both");
-    if (!near_.empty()) filter.near = client::PlaceFilter::Near{near_[0], near_[1], near_[2], false};
+    if (!near_.empty()) filter.near = client::NearFilter{near_[0], near_[1], near_[2], false};
     if (!near_latlon_.empty())
-      filter.near = client::PlaceFilter::Near{near_latlon_[0], near_latlon_[1], near_latlon_[2], true};
+      filter.near = client::NearFilter{near_latlon_[0], near_latlon_[1], near_latlon_[2], true};
     filter.time_from = after_;
     filter.time_to = before_;
     for (const auto& f : inputs_)
