@@ -65,11 +65,12 @@ Status Map::Load(std::shared_ptr<const MapContext> context, const storage::MapRo
   std::shared_ptr<Map> m(new Map(std::move(context), row));
   const MapContext& ctx = *m->ctx_;
   m->last_change_ = change;
-  std::vector<storage::PlaceRow> places;
-  std::vector<float> rows;
-  std::vector<std::string> rerank;  // each place's second-stage data (with a model that has a second stage)
-  Status s = ctx.db->LoadPlaces(row.id, &places, &rows, row.dim, m->serves_rerank() ? &rerank : nullptr);
-  if (!s.ok()) return Status::Error(s.code(), "map '" + row.name + "': " + s.message());
+  StatusOr<storage::PlaceRows> loaded = ctx.db->LoadPlaces(row.id, row.dim, m->serves_rerank());
+  if (!loaded.ok())
+    return Status::Error(loaded.status().code(), "map '" + row.name + "': " + loaded.status().message());
+  std::vector<storage::PlaceRow>& places = loaded->places;
+  std::vector<float>& rows = loaded->descriptors;
+  std::vector<std::string>& rerank = loaded->rerank;  // each place's second-stage data (with a model that has one)
   const std::string read_s = SecondsSince(started);
   std::vector<int64_t> ids;
   ids.reserve(places.size());
@@ -86,12 +87,11 @@ Status Map::Load(std::shared_ptr<const MapContext> context, const storage::MapRo
     loading = std::async(std::launch::async, [&] {
       const auto t = std::chrono::steady_clock::now();
       Loaded r;
-      storage::IndexBlob blob;
-      Status bs = ctx.db->LoadIndexBlob(row.id, &blob);
-      if (!bs.ok())
-        r.why = bs.code() == StatusCode::kNotFound ? "no saved index" : bs.message();
+      const StatusOr<storage::IndexBlob> blob = ctx.db->LoadIndexBlob(row.id);
+      if (!blob.ok())
+        r.why = blob.status().code() == StatusCode::kNotFound ? "no saved index" : blob.status().message();
       else {
-        const Status st = m->index_->Load(blob.data, ids, &rows, &r.saved_rows);
+        const Status st = m->index_->Load(blob->data, ids, &rows, &r.saved_rows);
         r.ok = st.ok();
         r.why = st.message();
       }
@@ -213,10 +213,10 @@ Status Map::CheckRetry(const storage::PlaceRow& place, storage::PlaceRow* stored
 
 Status Map::CheckUnhashed(const storage::PlaceRow& place, const storage::PlaceRow& there, const std::string& where,
                           const std::vector<float>& descriptor, storage::PlaceRow* stored, bool* duplicate) {
-  std::vector<float> old;
-  Status s = ctx_->db->GetDescriptor(there.id, dim(), &old);
-  if (s.code() == StatusCode::kNotFound) return Status::Ok();  // deleted meanwhile: the seq is free again
-  if (!s.ok()) return s;
+  const StatusOr<std::vector<float>> got = ctx_->db->GetDescriptor(there.id, dim());
+  if (got.status().code() == StatusCode::kNotFound) return Status::Ok();  // deleted meanwhile: the seq is free again
+  if (!got.ok()) return got.status();
+  const std::vector<float>& old = *got;
   float diff = 0;
   for (size_t i = 0; i < old.size() && i < descriptor.size(); ++i)
     diff = std::max(diff, std::abs(old[i] - descriptor[i]));
@@ -264,8 +264,9 @@ Status Map::ReserveImageBytes(size_t bytes) {
   int64_t used = kept_image_bytes_.load();
   for (;;) {
     if (used < 0) {
-      int64_t count = 0, stored = 0;
-      if (Status s = ctx_->db->ImageStats(id_, &count, &stored); !s.ok()) return s;
+      const StatusOr<storage::ImageTotals> images = ctx_->db->ImageStats(id_);
+      if (!images.ok()) return images.status();
+      const int64_t stored = images->bytes;
       // Another upload may have read (and reserved) first: only an unknown total is replaced.
       if (!kept_image_bytes_.compare_exchange_strong(used, stored)) continue;
       used = stored;
@@ -336,8 +337,8 @@ bool Map::SaveIndex() {
   storage::Database* db = ctx_->db;
   if (db->shared()) {
     // Another replica may have saved this map as of the same change: nothing to do.
-    int64_t saved_change = 0;
-    if (db->IndexBlobChange(id_, &saved_change).ok() && saved_change > 0 && saved_change >= last_change_) {
+    const StatusOr<int64_t> saved_change = db->IndexBlobChange(id_);
+    if (saved_change.ok() && *saved_change > 0 && *saved_change >= last_change_) {
       saved_generation_ = generation;
       saved_rows_ = rows;
       return false;
@@ -375,23 +376,24 @@ Map::Summary Map::Summarize() const {
 Status Map::Info(proto::MapInfoReply* out) const {
   const MapContext& ctx = *ctx_;
   // A read that fails is the reply (storage_error, unavailable), never zeros.
-  int64_t image_count = 0, image_bytes = 0;
+  storage::ImageTotals images;
   if (keep_images_) {
-    const Status s = ctx.db->ImageStats(id_, &image_count, &image_bytes);
-    if (!s.ok()) return Status::Error(s.code(), "map '" + name_ + "': " + s.message());
+    StatusOr<storage::ImageTotals> got = ctx.db->ImageStats(id_);
+    if (!got.ok()) return Status::Error(got.status().code(), "map '" + name_ + "': " + got.status().message());
+    images = *got;
   }
-  std::vector<storage::TraversalCount> traversals;
-  if (const Status s = ctx.db->Traversals(id_, &traversals); !s.ok())
-    return Status::Error(s.code(), "map '" + name_ + "': " + s.message());
+  const StatusOr<std::vector<storage::TraversalCount>> traversals = ctx.db->Traversals(id_);
+  if (!traversals.ok())
+    return Status::Error(traversals.status().code(), "map '" + name_ + "': " + traversals.status().message());
   proto::MapInfoReply& r = *out;
   r = {};
-  for (const auto& t : traversals) r.traversals.push_back({t.name, t.places, t.first_seq, t.last_seq});
+  for (const auto& t : *traversals) r.traversals.push_back({t.name, t.places, t.first_seq, t.last_seq});
   std::shared_lock<std::shared_mutex> ml(mu_);
   r.name = name_;
   r.places = static_cast<int64_t>(places_.size());
   r.created_at = created_at_;
   r.model = {model_identity_, dim_, compatible_.load()};
-  r.images = {keep_images_, image_count, image_bytes};
+  r.images = {keep_images_, images.count, images.bytes};
   r.rerank = {static_cast<int64_t>(rerank_.size()), ctx.rerank.dim,
               ctx.rerank.dim > 0 ? ctx.rerank.dim + static_cast<int>(index::kEncodedOverhead) : 0};
   r.redescribe = proto::RedescribeProgress{redescribe_state_.empty() ? "never" : redescribe_state_,

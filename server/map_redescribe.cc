@@ -20,12 +20,12 @@ Status Map::BeginRedescribe(int64_t* total, const std::atomic<bool>& stop) {
   if (redescribing_.exchange(true))
     return Status::Error(StatusCode::kInvalidArgument,
                          "map '" + name_ + "' is being re-described already (see map_info)");
-  int64_t count = 0, bytes = 0;
-  Status s = ctx_->db->ImageStats(id_, &count, &bytes);
-  if (!s.ok()) {
+  const StatusOr<storage::ImageTotals> images = ctx_->db->ImageStats(id_);
+  if (!images.ok()) {
     redescribing_ = false;
-    return s;
+    return images.status();
   }
+  const int64_t count = images->count;
   *total = count;
   redescribe_total_ = count;
   redescribe_done_ = 0;

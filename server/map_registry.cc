@@ -38,14 +38,13 @@ Status MapRegistry::LoadAll() {
 Status MapRegistry::LoadAllLocked(std::set<std::string>* names) {
   // The change log's position first: whatever commits while the maps are read comes after it,
   // and applying a change twice changes nothing.
-  int64_t change = 0;
-  Status s = db_->LatestChange(&change);
-  if (!s.ok()) return s;
-  std::vector<storage::MapRow> rows;
-  s = db_->ListMaps(&rows);
-  if (!s.ok()) return s;  // not "no maps": ReloadAll would unlist every map
-  for (const auto& row : rows) {
-    s = LoadMap(row, change);
+  const StatusOr<int64_t> latest = db_->LatestChange();
+  if (!latest.ok()) return latest.status();
+  const int64_t change = *latest;
+  const StatusOr<std::vector<storage::MapRow>> rows = db_->ListMaps();
+  if (!rows.ok()) return rows.status();  // not "no maps": ReloadAll would unlist every map
+  for (const auto& row : *rows) {
+    const Status s = LoadMap(row, change);
     if (!s.ok()) return s;
     if (names) names->insert(row.name);
   }
@@ -322,21 +321,20 @@ void MapRegistry::Unlist(const std::shared_ptr<Map>& m) {
 Status MapRegistry::CatchUp() {
   std::lock_guard<std::mutex> lock(catchup_mu_);
   constexpr size_t kPage = 4096;
-  std::vector<storage::Change> changes;
   // A reload that failed is tried again first, whatever the log says now.
   if (reload_pending_) return ReloadAll();
   for (;;) {
-    Status s = db_->ChangesSince(applied_change_, kPage, &changes);
-    if (!s.ok() && s.code() == StatusCode::kNotFound) {
+    const StatusOr<std::vector<storage::Change>> changes = db_->ChangesSince(applied_change_, kPage);
+    if (changes.status().code() == StatusCode::kNotFound) {
       // The log no longer reaches back to what this server applied (pruned): read everything again.
       ctx_->log(LogLevel::kWarning, "the change log was pruned past this server's position; reloading every map");
       return ReloadAll();
     }
+    if (!changes.ok()) return changes.status();
+    if (changes->empty()) return Status::Ok();
+    const Status s = ApplyChanges(*changes);
     if (!s.ok()) return s;
-    if (changes.empty()) return Status::Ok();
-    s = ApplyChanges(changes);
-    if (!s.ok()) return s;
-    if (changes.size() < kPage) return Status::Ok();
+    if (changes->size() < kPage) return Status::Ok();
   }
 }
 
@@ -391,18 +389,18 @@ Status MapRegistry::ApplyChanges(const std::vector<storage::Change>& changes) {
     if (c.kind == ChangeKind::kMapDeleted) {
       if (auto m = Listed(c.map_name, c.map_id)) Unlist(m);
     } else {  // created or re-described: read it from the database as it is now
-      storage::MapRow row;
-      Status s = db_->GetMap(c.map_name, &row);
-      if (!s.ok() && s.code() != StatusCode::kNotFound) return s;
+      const StatusOr<storage::MapRow> got = db_->GetMap(c.map_name);
+      if (!got.ok() && got.status().code() != StatusCode::kNotFound) return got.status();
+      const storage::MapRow row = got.ok() ? *got : storage::MapRow{};
       auto m = Listed(c.map_name, c.map_id);
       // Gone again or replaced by a later map of that name: later changes say so.
-      const bool current = s.ok() && row.id == c.map_id;
+      const bool current = got.ok() && row.id == c.map_id;
       const bool switched_here = c.kind == ChangeKind::kMapRedescribed && m && m->compatible() &&
                                  m->model_identity() == row.model_identity;  // this server's job did it
       if (current && (c.kind == ChangeKind::kMapCreated ? !m : !switched_here)) {
-        int64_t at = 0;
-        if (!db_->LatestChange(&at).ok()) at = c.id;
-        s = LoadMap(row, std::max(at, c.id));
+        const StatusOr<int64_t> latest = db_->LatestChange();
+        const int64_t at = latest.ok() ? *latest : c.id;
+        const Status s = LoadMap(row, std::max(at, c.id));
         if (!s.ok()) return s;
       }
     }
@@ -431,15 +429,15 @@ Status MapRegistry::ApplyPlacesAdded(const std::shared_ptr<Map>& m, const std::v
   if (!missing.empty()) {
     const int dim = m->dim();
     const RerankSettings& settings = ctx_->rerank;
-    std::vector<storage::PlaceRow> places;
-    std::vector<float> rows;
-    std::vector<std::string> seconds;
-    Status s = db_->GetPlaces(m->id(), missing, &places, &rows, dim, m->serves_rerank() ? &seconds : nullptr);
-    if (!s.ok()) {
+    StatusOr<storage::PlaceRows> read = db_->GetPlaces(m->id(), missing, dim, m->serves_rerank());
+    if (!read.ok()) {
       std::lock_guard<std::mutex> lock(pending_mu_);  // put back what was taken, for the next try
       for (auto& p : found) pending_[p.place.id] = std::move(p);
-      return Status::Error(s.code(), "map '" + m->name() + "': " + s.message());
+      return Status::Error(read.status().code(), "map '" + m->name() + "': " + read.status().message());
     }
+    std::vector<storage::PlaceRow>& places = read->places;
+    const std::vector<float>& rows = read->descriptors;
+    const std::vector<std::string>& seconds = read->rerank;
     for (size_t i = 0; i < places.size(); ++i) {
       NewPlace p{std::move(places[i]), std::vector<float>(rows.begin() + i * dim, rows.begin() + (i + 1) * dim),
                  std::nullopt};

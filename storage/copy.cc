@@ -9,12 +9,12 @@ namespace {
 
 // One map's places, in place-id order, written in batches of `batch`.
 Status CopyMap(Database* from, const MapRow& row, Database* to, const CopyOptions& options) {
-  std::vector<PlaceRow> places;
-  std::vector<float> rows;
-  Status s = from->LoadPlaces(row.id, &places, &rows, row.dim);
-  if (!s.ok()) return s;
+  StatusOr<PlaceRows> loaded = from->LoadPlaces(row.id, row.dim);
+  if (!loaded.ok()) return loaded.status();
+  const std::vector<PlaceRow>& places = loaded->places;
+  const std::vector<float>& rows = loaded->descriptors;
   MapRow made;
-  s = to->CreateMap(row.name, row.model_identity, row.dim, &made, row.keep_images);
+  Status s = to->CreateMap(row.name, row.model_identity, row.dim, &made, row.keep_images);
   if (!s.ok()) return s;
   const int64_t total = static_cast<int64_t>(places.size());
   const size_t batch = std::max<size_t>(1, options.batch);
@@ -24,18 +24,15 @@ Status CopyMap(Database* from, const MapRow& row, Database* to, const CopyOption
     if (begin == end) return Status::Ok();
     std::vector<int64_t> ids;
     for (size_t i = begin; i < end; ++i) ids.push_back(places[i].id);
-    std::vector<PlaceRow> again;
-    std::vector<float> unused;
-    std::vector<std::string> second;
-    Status st = from->GetPlaces(row.id, ids, &again, &unused, row.dim, &second);
-    if (!st.ok()) return st;
-    if (again.size() != ids.size())
+    StatusOr<PlaceRows> again = from->GetPlaces(row.id, ids, row.dim, /*with_rerank=*/true);
+    if (!again.ok()) return again.status();
+    if (again->places.size() != ids.size())
       return Status::Error(StatusCode::kFailed, "places of map '" + row.name + "' were deleted while it was copied");
     std::vector<PlaceRow> out(places.begin() + static_cast<std::ptrdiff_t>(begin),
                               places.begin() + static_cast<std::ptrdiff_t>(end));
     for (auto& p : out) p.map_id = made.id;
-    st = to->AddPlaces(&out, rows.data() + begin * static_cast<size_t>(row.dim), row.dim, &second,
-                       images.empty() ? nullptr : &images);
+    Status st = to->AddPlaces(&out, rows.data() + begin * static_cast<size_t>(row.dim), row.dim, &again->rerank,
+                              images.empty() ? nullptr : &images);
     if (st.ok() && options.progress) options.progress(row.name, static_cast<int64_t>(end), total);
     return st;
   };
@@ -87,30 +84,29 @@ Status CopyMaps(Database* from, Database* to, const CopyOptions& options, std::v
     return Status::Error(StatusCode::kInvalidArgument, "the source and the destination are the same database");
   std::vector<MapRow> rows;
   if (options.maps.empty()) {
-    Status s = from->ListMaps(&rows);
-    if (!s.ok()) return s;  // not "holds no maps"
+    StatusOr<std::vector<MapRow>> all = from->ListMaps();
+    if (!all.ok()) return all.status();  // not "holds no maps"
+    rows = std::move(*all);
     if (rows.empty()) return Status::Error(StatusCode::kNotFound, from->description() + " holds no maps to copy");
   } else {
     std::vector<std::string> names = options.maps;
     std::sort(names.begin(), names.end());
     names.erase(std::unique(names.begin(), names.end()), names.end());
     for (const auto& name : names) {
-      MapRow row;
-      Status s = from->GetMap(name, &row);
-      if (!s.ok())
-        return s.code() == StatusCode::kNotFound
+      StatusOr<MapRow> row = from->GetMap(name);
+      if (!row.ok())
+        return row.status().code() == StatusCode::kNotFound
                    ? Status::Error(StatusCode::kNotFound, "no map named '" + name + "' in " + from->description())
-                   : s;
-      rows.push_back(row);
+                   : row.status();
+      rows.push_back(std::move(*row));
     }
   }
   for (const auto& row : rows) {
-    MapRow there;
-    Status s = to->GetMap(row.name, &there);
-    if (s.ok())
+    const StatusOr<MapRow> there = to->GetMap(row.name);
+    if (there.ok())
       return Status::Error(StatusCode::kAlreadyExists,
                            "map '" + row.name + "' exists in " + to->description() + " already: nothing was copied");
-    if (s.code() != StatusCode::kNotFound) return s;
+    if (there.status().code() != StatusCode::kNotFound) return there.status();
   }
   for (const auto& row : rows) {
     Status s = CopyMap(from, row, to, options);

@@ -11,7 +11,8 @@
 //
 // Thread-safety: all methods may be called from any thread; they are serialised internally.
 // Failures of normal running (locked, disk full, corrupt file, a server restarting) come back as
-// Status values. A read that fails is never "nothing there": kNotFound means the row is missing,
+// Status values. Reads return StatusOr<T>: what was read, or the Status that says why there is
+// nothing. A read that fails is never "nothing there": kNotFound means the row is missing,
 // and a failed statement is kStorageError (kUnavailable for a server that cannot be reached).
 #pragma once
 
@@ -30,6 +31,7 @@ namespace revisit::storage {
 // name, a traversal's seq, an index save in progress), kStorageError and kUnavailable.
 using revisit::Status;
 using revisit::StatusCode;
+using revisit::StatusOr;
 
 struct MapRow {
   int64_t id = 0;
@@ -59,6 +61,20 @@ struct TraversalCount {
 
 struct IndexBlob {
   std::string data;
+};
+
+// Places as LoadPlaces and GetPlaces read them: places[i]'s descriptor is
+// descriptors[i * dim, (i + 1) * dim), its rerank data rerank[i] (rerank is empty unless asked for).
+struct PlaceRows {
+  std::vector<PlaceRow> places;
+  std::vector<float> descriptors;
+  std::vector<std::string> rerank;
+};
+
+// A map's kept images (Database::ImageStats).
+struct ImageTotals {
+  int64_t count = 0;
+  int64_t bytes = 0;  // their total size
 };
 
 // A place-map change, in the change log every write appends to in the same transaction. Replicas
@@ -96,10 +112,10 @@ class Database {
 
   virtual Status CreateMap(const std::string& name, const std::string& model_identity, int dim, MapRow* out,
                            bool keep_images = false) = 0;
-  // Every map, in name order, into *out (empty on failure).
-  virtual Status ListMaps(std::vector<MapRow>* out) = 0;
+  // Every map, in name order.
+  virtual StatusOr<std::vector<MapRow>> ListMaps() = 0;
   // kNotFound when no map has that name.
-  virtual Status GetMap(const std::string& name, MapRow* out) = 0;
+  virtual StatusOr<MapRow> GetMap(const std::string& name) = 0;
   // Deletes the map with its traversals, places, descriptors and index blob.
   virtual Status DeleteMap(const std::string& name) = 0;
 
@@ -116,7 +132,7 @@ class Database {
                            const std::vector<std::string>* rerank = nullptr,
                            const std::vector<std::string>* images = nullptr) = 0;
   // Kept images of a map (keep_images): their count and total bytes.
-  virtual Status ImageStats(int64_t map_id, int64_t* count, int64_t* bytes) = 0;
+  virtual StatusOr<ImageTotals> ImageStats(int64_t map_id) = 0;
   // Calls fn(place_id, image bytes) for each kept image of the map, in place-id order; stops
   // (and returns fn's status) at the first failure.
   virtual Status ForEachImage(int64_t map_id, const std::function<Status(int64_t, const std::string&)>& fn) = 0;
@@ -127,14 +143,13 @@ class Database {
   virtual Status ReplaceDescriptors(int64_t map_id, const std::string& model_identity, int dim,
                                     const std::vector<int64_t>& ids, const std::vector<float>& rows,
                                     const std::vector<std::string>* rerank = nullptr) = 0;
-  // Places of a map in insertion order (place id ascending) and their descriptors, row by row;
-  // with `rerank`, each place's rerank data too (empty for a place without).
-  virtual Status LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::vector<float>* descriptors, int dim,
-                            std::vector<std::string>* rerank = nullptr) = 0;
+  // Places of a map in insertion order (place id ascending) and their descriptors (dim floats
+  // each), row by row; with_rerank: each place's rerank data too (empty for a place without).
+  virtual StatusOr<PlaceRows> LoadPlaces(int64_t map_id, int dim, bool with_rerank = false) = 0;
   // The same for the places of `ids` that still exist (id ascending): what a replica reads of
   // the places another one added.
-  virtual Status GetPlaces(int64_t map_id, const std::vector<int64_t>& ids, std::vector<PlaceRow>* places,
-                           std::vector<float>* descriptors, int dim, std::vector<std::string>* rerank = nullptr) = 0;
+  virtual StatusOr<PlaceRows> GetPlaces(int64_t map_id, const std::vector<int64_t>& ids, int dim,
+                                        bool with_rerank = false) = 0;
   // Deletes the places of one traversal: all of them, or those at `seq` (an older file may hold
   // more than one place per seq), with their descriptors, in one transaction. A traversal left
   // empty is deleted too. *deleted receives their ids. kNotFound when nothing matched.
@@ -142,25 +157,26 @@ class Database {
                               std::vector<int64_t>* deleted) = 0;
   // One place's descriptor (dim floats); kNotFound, naming the place, when there is no such place
   // (deleted).
-  virtual Status GetDescriptor(int64_t place_id, int dim, std::vector<float>* out) = 0;
+  virtual StatusOr<std::vector<float>> GetDescriptor(int64_t place_id, int dim) = 0;
   // Records the image hash of a place stored without one (before schema 2).
   virtual Status SetImageHash(int64_t place_id, const std::string& image_sha256) = 0;
-  // A map's traversals with their place counts, in creation order, into *out (empty on failure).
-  virtual Status Traversals(int64_t map_id, std::vector<TraversalCount>* out) = 0;
+  // A map's traversals with their place counts, in creation order.
+  virtual StatusOr<std::vector<TraversalCount>> Traversals(int64_t map_id) = 0;
 
   // Saves a map's index blob, which describes the map as of change `change_id` (the last change
   // of the map its rows include). PostgreSQL: one replica at a time (an advisory lock); another
   // replica saving the same map meanwhile gives kAlreadyExists and nothing is written.
   virtual Status SaveIndexBlob(int64_t map_id, const std::string& blob, int64_t change_id = 0) = 0;
   // not_found when the map has no saved index.
-  virtual Status LoadIndexBlob(int64_t map_id, IndexBlob* out) = 0;
+  virtual StatusOr<IndexBlob> LoadIndexBlob(int64_t map_id) = 0;
   // The change id the map's saved blob describes (0 without one, or for a blob saved before schema 6).
-  virtual Status IndexBlobChange(int64_t map_id, int64_t* change_id) = 0;
+  virtual StatusOr<int64_t> IndexBlobChange(int64_t map_id) = 0;
 
   // The change log. LatestChange: the highest committed change id (0 for none).
-  virtual Status LatestChange(int64_t* id) = 0;
-  // Up to `limit` changes with id > after, in id order.
-  virtual Status ChangesSince(int64_t after, size_t limit, std::vector<Change>* out) = 0;
+  virtual StatusOr<int64_t> LatestChange() = 0;
+  // Up to `limit` changes with id > after, in id order; kNotFound when the log was pruned past
+  // `after`.
+  virtual StatusOr<std::vector<Change>> ChangesSince(int64_t after, size_t limit) = 0;
   // Deletes changes older than `max_age_s` seconds, keeping the newest; a replica that has not
   // read past *pruned_through (the highest id deleted so far, 0 for none) must reload everything.
   virtual Status PruneChanges(double max_age_s, int64_t* pruned_through) = 0;

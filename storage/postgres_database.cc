@@ -375,25 +375,24 @@ MapRow MapAt(const PgResult& r, int i) {
 }
 }  // namespace
 
-Status PostgresDatabase::ListMaps(std::vector<MapRow>* out) {
+StatusOr<std::vector<MapRow>> PostgresDatabase::ListMaps() {
   std::lock_guard<std::mutex> lock(mu_);
-  out->clear();
   PgResult r;
   Status s = RunAlone("cannot list maps", std::string(kMapColumns) + " ORDER BY name", {}, &r);
   if (!s.ok()) return s;  // not an empty list: a replica would unlist every map
-  for (int i = 0; i < r.rows(); ++i) out->push_back(MapAt(r, i));
-  return Status::Ok();
+  std::vector<MapRow> out;
+  for (int i = 0; i < r.rows(); ++i) out.push_back(MapAt(r, i));
+  return out;
 }
 
-Status PostgresDatabase::GetMap(const std::string& name, MapRow* out) {
+StatusOr<MapRow> PostgresDatabase::GetMap(const std::string& name) {
   std::lock_guard<std::mutex> lock(mu_);
   PgResult r;
   const std::string what = "cannot read map '" + name + "'";
   Status s = RunAlone(what.c_str(), std::string(kMapColumns) + " WHERE name = $1", {PgParam::Text(name)}, &r);
   if (!s.ok()) return s;
   if (r.rows() == 0) return Status::Error(StatusCode::kNotFound, "no map named '" + name + "'");
-  *out = MapAt(r, 0);
-  return Status::Ok();
+  return MapAt(r, 0);
 }
 
 Status PostgresDatabase::DeleteMap(const std::string& name) {
@@ -479,7 +478,7 @@ Status PostgresDatabase::AddPlaces(std::vector<PlaceRow>* places, const float* d
   return s;
 }
 
-Status PostgresDatabase::ImageStats(int64_t map_id, int64_t* count, int64_t* bytes) {
+StatusOr<ImageTotals> PostgresDatabase::ImageStats(int64_t map_id) {
   std::lock_guard<std::mutex> lock(mu_);
   PgResult r;
   Status s = RunAlone(
@@ -488,9 +487,7 @@ Status PostgresDatabase::ImageStats(int64_t map_id, int64_t* count, int64_t* byt
       "i.place_id WHERE p.map_id = $1::bigint",
       {PgParam::Int(map_id)}, &r);
   if (!s.ok()) return s;
-  *count = r.Int(0, 0);
-  *bytes = r.Int(0, 1);
-  return Status::Ok();
+  return ImageTotals{r.Int(0, 0), r.Int(0, 1)};
 }
 
 Status PostgresDatabase::ForEachImage(int64_t map_id, const std::function<Status(int64_t, const std::string&)>& fn) {
@@ -601,12 +598,12 @@ Status PostgresDatabase::ReadPlacesLocked(const std::string& sql, const std::vec
   return s;
 }
 
-Status PostgresDatabase::LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::vector<float>* descriptors,
-                                    int dim, std::vector<std::string>* rerank) {
+StatusOr<PlaceRows> PostgresDatabase::LoadPlaces(int64_t map_id, int dim, bool with_rerank) {
   std::lock_guard<std::mutex> lock(mu_);
-  places->clear();
-  descriptors->clear();
-  if (rerank) rerank->clear();
+  PlaceRows out;
+  std::vector<PlaceRow>* places = &out.places;
+  std::vector<float>* descriptors = &out.descriptors;
+  std::vector<std::string>* rerank = with_rerank ? &out.rerank : nullptr;
   // One snapshot for the count and the rows.
   Status s = RunAlone("cannot start transaction", "BEGIN ISOLATION LEVEL REPEATABLE READ READ ONLY", {});
   PgResult count;
@@ -620,22 +617,25 @@ Status PostgresDatabase::LoadPlaces(int64_t map_id, std::vector<PlaceRow>* place
                          descriptors, dim, rerank);
   }
   if (s.ok()) s = Run("cannot end transaction", "COMMIT", {});
-  if (!s.ok()) Rollback();
-  return s;
+  if (!s.ok()) {
+    Rollback();
+    return s;
+  }
+  return out;
 }
 
-Status PostgresDatabase::GetPlaces(int64_t map_id, const std::vector<int64_t>& ids, std::vector<PlaceRow>* places,
-                                   std::vector<float>* descriptors, int dim, std::vector<std::string>* rerank) {
+StatusOr<PlaceRows> PostgresDatabase::GetPlaces(int64_t map_id, const std::vector<int64_t>& ids, int dim,
+                                                bool with_rerank) {
   std::lock_guard<std::mutex> lock(mu_);
-  places->clear();
-  descriptors->clear();
-  if (rerank) rerank->clear();
+  PlaceRows out;
   PgResult ping;  // ReadPlacesLocked's streamed query is not resent: reconnect first if needed
   Status s = RunAlone("cannot read places", "SELECT 1", {}, &ping);
   if (!s.ok()) return s;
-  return ReadPlacesLocked(PlaceQuery(rerank != nullptr, "p.map_id = $1::bigint AND p.id = ANY($2::bigint[])"),
-                          {PgParam::Int(map_id), PgParam::Text(IdArray(ids))}, map_id, places, descriptors, dim,
-                          rerank);
+  s = ReadPlacesLocked(PlaceQuery(with_rerank, "p.map_id = $1::bigint AND p.id = ANY($2::bigint[])"),
+                       {PgParam::Int(map_id), PgParam::Text(IdArray(ids))}, map_id, &out.places, &out.descriptors, dim,
+                       with_rerank ? &out.rerank : nullptr);
+  if (!s.ok()) return s;
+  return out;
 }
 
 Status PostgresDatabase::DeletePlaces(int64_t map_id, const std::string& traversal, std::optional<int64_t> seq,
@@ -679,7 +679,7 @@ Status PostgresDatabase::DeletePlaces(int64_t map_id, const std::string& travers
   return Status::Ok();
 }
 
-Status PostgresDatabase::GetDescriptor(int64_t place_id, int dim, std::vector<float>* out) {
+StatusOr<std::vector<float>> PostgresDatabase::GetDescriptor(int64_t place_id, int dim) {
   std::lock_guard<std::mutex> lock(mu_);
   PgResult r;
   const std::string what = "cannot read the descriptor of place " + std::to_string(place_id);
@@ -694,9 +694,9 @@ Status PostgresDatabase::GetDescriptor(int64_t place_id, int dim, std::vector<fl
     return Status::Error(StatusCode::kStorageError, "descriptor of place " + std::to_string(place_id) + " has " +
                                                         std::to_string(bytes) + " bytes, expected " +
                                                         std::to_string(4 * dim));
-  out->resize(static_cast<size_t>(dim));
-  std::memcpy(out->data(), data, bytes);
-  return Status::Ok();
+  std::vector<float> out(static_cast<size_t>(dim));
+  std::memcpy(out.data(), data, bytes);
+  return out;
 }
 
 Status PostgresDatabase::SetImageHash(int64_t place_id, const std::string& image_sha256) {
@@ -707,9 +707,8 @@ Status PostgresDatabase::SetImageHash(int64_t place_id, const std::string& image
   return s;
 }
 
-Status PostgresDatabase::Traversals(int64_t map_id, std::vector<TraversalCount>* out) {
+StatusOr<std::vector<TraversalCount>> PostgresDatabase::Traversals(int64_t map_id) {
   std::lock_guard<std::mutex> lock(mu_);
-  out->clear();
   PgResult r;
   Status s =
       RunAlone("cannot list traversals",
@@ -717,9 +716,10 @@ Status PostgresDatabase::Traversals(int64_t map_id, std::vector<TraversalCount>*
                "places p ON p.traversal_id = t.id WHERE t.map_id = $1::bigint GROUP BY t.id ORDER BY t.id",
                {PgParam::Int(map_id)}, &r);
   if (!s.ok()) return s;
+  std::vector<TraversalCount> out;
   for (int i = 0; i < r.rows(); ++i)
-    out->push_back({r.Text(i, 0), r.Int(i, 1), r.IsNull(i, 2) ? -1 : r.Int(i, 2), r.IsNull(i, 3) ? -1 : r.Int(i, 3)});
-  return Status::Ok();
+    out.push_back({r.Text(i, 0), r.Int(i, 1), r.IsNull(i, 2) ? -1 : r.Int(i, 2), r.IsNull(i, 3) ? -1 : r.Int(i, 3)});
+  return out;
 }
 
 Status PostgresDatabase::SaveIndexBlob(int64_t map_id, const std::string& blob, int64_t change_id) {
@@ -743,28 +743,26 @@ Status PostgresDatabase::SaveIndexBlob(int64_t map_id, const std::string& blob, 
   return s;
 }
 
-Status PostgresDatabase::LoadIndexBlob(int64_t map_id, IndexBlob* out) {
+StatusOr<IndexBlob> PostgresDatabase::LoadIndexBlob(int64_t map_id) {
   std::lock_guard<std::mutex> lock(mu_);
   PgResult r;
   Status s = RunAlone("cannot read index", "SELECT data FROM index_blobs WHERE map_id = $1::bigint",
                       {PgParam::Int(map_id)}, &r);
   if (!s.ok()) return s;
   if (r.rows() == 0) return Status::Error(StatusCode::kNotFound, "no saved index");
-  out->data = r.Text(0, 0);
-  return Status::Ok();
+  return IndexBlob{r.Text(0, 0)};
 }
 
-Status PostgresDatabase::IndexBlobChange(int64_t map_id, int64_t* change_id) {
+StatusOr<int64_t> PostgresDatabase::IndexBlobChange(int64_t map_id) {
   std::lock_guard<std::mutex> lock(mu_);
   PgResult r;
   Status s = RunAlone("cannot read index", "SELECT change_id FROM index_blobs WHERE map_id = $1::bigint",
                       {PgParam::Int(map_id)}, &r);
   if (!s.ok()) return s;
-  *change_id = r.rows() > 0 ? r.Int(0, 0) : 0;
-  return Status::Ok();
+  return r.rows() > 0 ? r.Int(0, 0) : int64_t{0};
 }
 
-Status PostgresDatabase::LatestChange(int64_t* id) {
+StatusOr<int64_t> PostgresDatabase::LatestChange() {
   std::lock_guard<std::mutex> lock(mu_);
   PgResult r;
   // The highest committed id. Writers commit in id order (the write lock), so every change up to
@@ -772,13 +770,11 @@ Status PostgresDatabase::LatestChange(int64_t* id) {
   // sequence's last value would count it already, and skip it.) Pruning keeps the newest row.
   Status s = RunAlone("cannot read the change log", "SELECT COALESCE(MAX(id), 0)::bigint FROM changes", {}, &r);
   if (!s.ok()) return s;
-  *id = r.Int(0, 0);
-  return Status::Ok();
+  return r.Int(0, 0);
 }
 
-Status PostgresDatabase::ChangesSince(int64_t after, size_t limit, std::vector<Change>* out) {
+StatusOr<std::vector<Change>> PostgresDatabase::ChangesSince(int64_t after, size_t limit) {
   std::lock_guard<std::mutex> lock(mu_);
-  out->clear();
   PgResult r, pruned;
   Status s = RunAlone("cannot read the change log",
                       "SELECT id, kind, map_id, map_name, place_id FROM changes WHERE id > $1::bigint ORDER BY id "
@@ -791,6 +787,7 @@ Status PostgresDatabase::ChangesSince(int64_t after, size_t limit, std::vector<C
   if (!s.ok()) return s;
   if (pruned.rows() > 0 && after < std::stoll(pruned.Text(0, 0)))
     return Status::Error(StatusCode::kNotFound, "the change log was pruned past change " + std::to_string(after));
+  std::vector<Change> out;
   for (int i = 0; i < r.rows(); ++i) {
     Change c;
     c.id = r.Int(i, 0);
@@ -798,9 +795,9 @@ Status PostgresDatabase::ChangesSince(int64_t after, size_t limit, std::vector<C
     c.map_id = r.Int(i, 2);
     c.map_name = r.Text(i, 3);
     c.place_id = r.Int(i, 4);
-    out->push_back(std::move(c));
+    out.push_back(std::move(c));
   }
-  return Status::Ok();
+  return out;
 }
 
 Status PostgresDatabase::PruneChanges(double max_age_s, int64_t* pruned_through) {

@@ -40,32 +40,31 @@ class PostgresDatabase : public Database {
 
   Status CreateMap(const std::string& name, const std::string& model_identity, int dim, MapRow* out,
                    bool keep_images = false) override;
-  Status ListMaps(std::vector<MapRow>* out) override;
-  Status GetMap(const std::string& name, MapRow* out) override;
+  StatusOr<std::vector<MapRow>> ListMaps() override;
+  StatusOr<MapRow> GetMap(const std::string& name) override;
   Status DeleteMap(const std::string& name) override;
   Status AddPlace(PlaceRow* place, const float* descriptor, int dim, const std::string* image = nullptr,
                   const std::string* rerank = nullptr) override;
   Status AddPlaces(std::vector<PlaceRow>* places, const float* descriptors, int dim,
                    const std::vector<std::string>* rerank = nullptr,
                    const std::vector<std::string>* images = nullptr) override;
-  Status ImageStats(int64_t map_id, int64_t* count, int64_t* bytes) override;
+  StatusOr<ImageTotals> ImageStats(int64_t map_id) override;
   Status ForEachImage(int64_t map_id, const std::function<Status(int64_t, const std::string&)>& fn) override;
   Status ReplaceDescriptors(int64_t map_id, const std::string& model_identity, int dim, const std::vector<int64_t>& ids,
                             const std::vector<float>& rows, const std::vector<std::string>* rerank = nullptr) override;
-  Status LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::vector<float>* descriptors, int dim,
-                    std::vector<std::string>* rerank = nullptr) override;
-  Status GetPlaces(int64_t map_id, const std::vector<int64_t>& ids, std::vector<PlaceRow>* places,
-                   std::vector<float>* descriptors, int dim, std::vector<std::string>* rerank = nullptr) override;
+  StatusOr<PlaceRows> LoadPlaces(int64_t map_id, int dim, bool with_rerank = false) override;
+  StatusOr<PlaceRows> GetPlaces(int64_t map_id, const std::vector<int64_t>& ids, int dim,
+                                bool with_rerank = false) override;
   Status DeletePlaces(int64_t map_id, const std::string& traversal, std::optional<int64_t> seq,
                       std::vector<int64_t>* deleted) override;
-  Status GetDescriptor(int64_t place_id, int dim, std::vector<float>* out) override;
+  StatusOr<std::vector<float>> GetDescriptor(int64_t place_id, int dim) override;
   Status SetImageHash(int64_t place_id, const std::string& image_sha256) override;
-  Status Traversals(int64_t map_id, std::vector<TraversalCount>* out) override;
+  StatusOr<std::vector<TraversalCount>> Traversals(int64_t map_id) override;
   Status SaveIndexBlob(int64_t map_id, const std::string& blob, int64_t change_id = 0) override;
-  Status LoadIndexBlob(int64_t map_id, IndexBlob* out) override;
-  Status IndexBlobChange(int64_t map_id, int64_t* change_id) override;
-  Status LatestChange(int64_t* id) override;
-  Status ChangesSince(int64_t after, size_t limit, std::vector<Change>* out) override;
+  StatusOr<IndexBlob> LoadIndexBlob(int64_t map_id) override;
+  StatusOr<int64_t> IndexBlobChange(int64_t map_id) override;
+  StatusOr<int64_t> LatestChange() override;
+  StatusOr<std::vector<Change>> ChangesSince(int64_t after, size_t limit) override;
   Status PruneChanges(double max_age_s, int64_t* pruned_through) override;
   bool WaitForChanges(int timeout_ms) override;
 

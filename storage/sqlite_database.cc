@@ -288,29 +288,25 @@ Status SqliteDatabase::CreateMap(const std::string& name, const std::string& mod
   return Status::Ok();
 }
 
-Status SqliteDatabase::ListMaps(std::vector<MapRow>* out) {
+StatusOr<std::vector<MapRow>> SqliteDatabase::ListMaps() {
   std::lock_guard<std::mutex> lock(mu_);
-  out->clear();
+  std::vector<MapRow> out;
   Stmt s(db_, "SELECT id, name, model_identity, dim, created_at, keep_images FROM maps ORDER BY name");
   int rc;
   while ((rc = s.Step()) == SQLITE_ROW)
-    out->push_back({s.Int(0), s.Text(1), s.Text(2), int(s.Int(3)), s.Double(4), s.Int(5) != 0});
-  if (rc != SQLITE_DONE) {
-    out->clear();  // not a shorter list
-    return s.Error("cannot list maps");
-  }
-  return Status::Ok();
+    out.push_back({s.Int(0), s.Text(1), s.Text(2), int(s.Int(3)), s.Double(4), s.Int(5) != 0});
+  if (rc != SQLITE_DONE) return s.Error("cannot list maps");  // not a shorter list
+  return out;
 }
 
-Status SqliteDatabase::GetMap(const std::string& name, MapRow* out) {
+StatusOr<MapRow> SqliteDatabase::GetMap(const std::string& name) {
   std::lock_guard<std::mutex> lock(mu_);
   Stmt s(db_, "SELECT id, name, model_identity, dim, created_at, keep_images FROM maps WHERE name = ?");
   s.Bind(1, name);
   const int rc = s.Step();
   if (rc == SQLITE_DONE) return Status::Error(StatusCode::kNotFound, "no map named '" + name + "'");
   if (rc != SQLITE_ROW) return s.Error("cannot read map '" + name + "'");
-  *out = {s.Int(0), s.Text(1), s.Text(2), int(s.Int(3)), s.Double(4), s.Int(5) != 0};
-  return Status::Ok();
+  return MapRow{s.Int(0), s.Text(1), s.Text(2), int(s.Int(3)), s.Double(4), s.Int(5) != 0};
 }
 
 Status SqliteDatabase::DeleteMap(const std::string& name) {
@@ -461,12 +457,12 @@ Status SqliteDatabase::ReadPlacesLocked(const char* sql, int64_t map_id, const s
   return Status::Ok();
 }
 
-Status SqliteDatabase::LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places, std::vector<float>* descriptors,
-                                  int dim, std::vector<std::string>* rerank) {
+StatusOr<PlaceRows> SqliteDatabase::LoadPlaces(int64_t map_id, int dim, bool with_rerank) {
   std::lock_guard<std::mutex> lock(mu_);
-  places->clear();
-  descriptors->clear();
-  if (rerank) rerank->clear();
+  PlaceRows out;
+  std::vector<PlaceRow>* places = &out.places;
+  std::vector<float>* descriptors = &out.descriptors;
+  std::vector<std::string>* rerank = with_rerank ? &out.rerank : nullptr;
   {
     // Sized once: a million places are 512 MB of descriptors, too many to grow by copies.
     Stmt count(db_, "SELECT COUNT(*) FROM places WHERE map_id = ?");
@@ -477,26 +473,28 @@ Status SqliteDatabase::LoadPlaces(int64_t map_id, std::vector<PlaceRow>* places,
     AdviseHugePages(descriptors->data(), descriptors->capacity() * sizeof(float));
   }
   const std::string sql = PlaceQuery(rerank != nullptr, "p.map_id = ?");
-  return ReadPlacesLocked(
+  const Status st = ReadPlacesLocked(
       sql.c_str(), map_id, [&](Stmt& s) { s.Bind(1, map_id); }, places, descriptors, dim, rerank);
+  if (!st.ok()) return st;
+  return out;
 }
 
-Status SqliteDatabase::GetPlaces(int64_t map_id, const std::vector<int64_t>& ids, std::vector<PlaceRow>* places,
-                                 std::vector<float>* descriptors, int dim, std::vector<std::string>* rerank) {
+StatusOr<PlaceRows> SqliteDatabase::GetPlaces(int64_t map_id, const std::vector<int64_t>& ids, int dim,
+                                              bool with_rerank) {
   std::lock_guard<std::mutex> lock(mu_);
-  places->clear();
-  descriptors->clear();
-  if (rerank) rerank->clear();
+  PlaceRows out;
+  std::vector<std::string>* rerank = with_rerank ? &out.rerank : nullptr;
   const std::string sql = PlaceQuery(rerank != nullptr, "p.map_id = ? AND p.id = ?");
   std::vector<int64_t> sorted(ids);
   std::sort(sorted.begin(), sorted.end());
   sorted.erase(std::unique(sorted.begin(), sorted.end()), sorted.end());
   for (int64_t id : sorted) {
     Status st = ReadPlacesLocked(
-        sql.c_str(), map_id, [&](Stmt& s) { s.Bind(1, map_id).Bind(2, id); }, places, descriptors, dim, rerank);
+        sql.c_str(), map_id, [&](Stmt& s) { s.Bind(1, map_id).Bind(2, id); }, &out.places, &out.descriptors, dim,
+        rerank);
     if (!st.ok()) return st;
   }
-  return Status::Ok();
+  return out;
 }
 
 Status SqliteDatabase::DeletePlaces(int64_t map_id, const std::string& traversal, std::optional<int64_t> seq,
@@ -562,7 +560,7 @@ Status SqliteDatabase::DeletePlaces(int64_t map_id, const std::string& traversal
   return Status::Ok();
 }
 
-Status SqliteDatabase::GetDescriptor(int64_t place_id, int dim, std::vector<float>* out) {
+StatusOr<std::vector<float>> SqliteDatabase::GetDescriptor(int64_t place_id, int dim) {
   std::lock_guard<std::mutex> lock(mu_);
   Stmt s(db_, "SELECT data FROM descriptors WHERE place_id = ?");
   s.Bind(1, place_id);
@@ -576,8 +574,7 @@ Status SqliteDatabase::GetDescriptor(int64_t place_id, int dim, std::vector<floa
                                                         std::to_string(blob.size()) + " bytes, expected " +
                                                         std::to_string(4 * dim));
   const float* f = reinterpret_cast<const float*>(blob.data());
-  out->assign(f, f + dim);
-  return Status::Ok();
+  return std::vector<float>(f, f + dim);
 }
 
 Status SqliteDatabase::SetImageHash(int64_t place_id, const std::string& image_sha256) {
@@ -588,9 +585,9 @@ Status SqliteDatabase::SetImageHash(int64_t place_id, const std::string& image_s
   return Status::Ok();
 }
 
-Status SqliteDatabase::Traversals(int64_t map_id, std::vector<TraversalCount>* out) {
+StatusOr<std::vector<TraversalCount>> SqliteDatabase::Traversals(int64_t map_id) {
   std::lock_guard<std::mutex> lock(mu_);
-  out->clear();
+  std::vector<TraversalCount> out;
   Stmt s(db_,
          "SELECT t.name, COUNT(p.id), MIN(p.seq), MAX(p.seq) FROM traversals t LEFT JOIN places p ON p.traversal_id = "
          "t.id "
@@ -598,12 +595,9 @@ Status SqliteDatabase::Traversals(int64_t map_id, std::vector<TraversalCount>* o
   s.Bind(1, map_id);
   int rc;
   while ((rc = s.Step()) == SQLITE_ROW)
-    out->push_back({s.Text(0), s.Int(1), s.IsNull(2) ? -1 : s.Int(2), s.IsNull(3) ? -1 : s.Int(3)});
-  if (rc != SQLITE_DONE) {
-    out->clear();
-    return s.Error("cannot list traversals");
-  }
-  return Status::Ok();
+    out.push_back({s.Text(0), s.Int(1), s.IsNull(2) ? -1 : s.Int(2), s.IsNull(3) ? -1 : s.Int(3)});
+  if (rc != SQLITE_DONE) return s.Error("cannot list traversals");
+  return out;
 }
 
 Status SqliteDatabase::SaveIndexBlob(int64_t map_id, const std::string& blob, int64_t change_id) {
@@ -614,15 +608,14 @@ Status SqliteDatabase::SaveIndexBlob(int64_t map_id, const std::string& blob, in
   return Status::Ok();
 }
 
-Status SqliteDatabase::LoadIndexBlob(int64_t map_id, IndexBlob* out) {
+StatusOr<IndexBlob> SqliteDatabase::LoadIndexBlob(int64_t map_id) {
   std::lock_guard<std::mutex> lock(mu_);
   Stmt s(db_, "SELECT data FROM index_blobs WHERE map_id = ?");
   s.Bind(1, map_id);
   int rc = s.Step();
   if (rc == SQLITE_DONE) return Status::Error(StatusCode::kNotFound, "no saved index");
   if (rc != SQLITE_ROW) return s.Error("cannot read index");
-  out->data = s.Blob(0);
-  return Status::Ok();
+  return IndexBlob{s.Blob(0)};
 }
 
 void SqliteDatabase::Checkpoint() {
@@ -630,16 +623,14 @@ void SqliteDatabase::Checkpoint() {
   sqlite3_wal_checkpoint_v2(db_, nullptr, SQLITE_CHECKPOINT_TRUNCATE, nullptr, nullptr);
 }
 
-Status SqliteDatabase::ImageStats(int64_t map_id, int64_t* count, int64_t* bytes) {
+StatusOr<ImageTotals> SqliteDatabase::ImageStats(int64_t map_id) {
   std::lock_guard<std::mutex> lock(mu_);
   Stmt s(db_,
          "SELECT COUNT(*), COALESCE(SUM(LENGTH(i.data)), 0) FROM images i JOIN places p ON p.id = i.place_id "
          "WHERE p.map_id = ?");
   s.Bind(1, map_id);
   if (s.Step() != SQLITE_ROW) return s.Error("cannot count images");
-  *count = s.Int(0);
-  *bytes = s.Int(1);
-  return Status::Ok();
+  return ImageTotals{s.Int(0), s.Int(1)};
 }
 
 Status SqliteDatabase::ForEachImage(int64_t map_id, const std::function<Status(int64_t, const std::string&)>& fn) {
@@ -735,28 +726,26 @@ Status SqliteDatabase::LogChangeLocked(ChangeKind kind, int64_t map_id, const st
   return Status::Ok();
 }
 
-Status SqliteDatabase::IndexBlobChange(int64_t map_id, int64_t* change_id) {
+StatusOr<int64_t> SqliteDatabase::IndexBlobChange(int64_t map_id) {
   std::lock_guard<std::mutex> lock(mu_);
   Stmt s(db_, "SELECT change_id FROM index_blobs WHERE map_id = ?");
   s.Bind(1, map_id);
   const int rc = s.Step();
-  *change_id = rc == SQLITE_ROW ? s.Int(0) : 0;
   if (rc != SQLITE_ROW && rc != SQLITE_DONE) return s.Error("cannot read index");
-  return Status::Ok();
+  return rc == SQLITE_ROW ? s.Int(0) : int64_t{0};
 }
 
-Status SqliteDatabase::LatestChange(int64_t* id) {
+StatusOr<int64_t> SqliteDatabase::LatestChange() {
   std::lock_guard<std::mutex> lock(mu_);
   // AUTOINCREMENT's counter: the highest id ever used, also after the newest rows were pruned.
   Stmt s(db_, "SELECT COALESCE((SELECT seq FROM sqlite_sequence WHERE name = 'changes'), 0)");
   if (s.Step() != SQLITE_ROW) return s.Error("cannot read the change log");
-  *id = s.Int(0);
-  return Status::Ok();
+  return s.Int(0);
 }
 
-Status SqliteDatabase::ChangesSince(int64_t after, size_t limit, std::vector<Change>* out) {
+StatusOr<std::vector<Change>> SqliteDatabase::ChangesSince(int64_t after, size_t limit) {
   std::lock_guard<std::mutex> lock(mu_);
-  out->clear();
+  std::vector<Change> out;
   {
     // Unreadable is an error, not "never pruned": a reader left behind would skip what was pruned.
     Stmt q(db_, "SELECT value FROM meta WHERE key = 'changes_pruned_through'");
@@ -775,10 +764,10 @@ Status SqliteDatabase::ChangesSince(int64_t after, size_t limit, std::vector<Cha
     c.map_id = s.Int(2);
     c.map_name = s.Text(3);
     c.place_id = s.Int(4);
-    out->push_back(std::move(c));
+    out.push_back(std::move(c));
   }
   if (rc != SQLITE_DONE) return s.Error("cannot read the change log");
-  return Status::Ok();
+  return out;
 }
 
 Status SqliteDatabase::PruneChanges(double max_age_s, int64_t* pruned_through) {

@@ -6,7 +6,8 @@
 //   auto db = FailingDatabase::OnSqliteFile(dir / "r.db");
 //   db->fail_next("ListMaps", Status::Error(StatusCode::kUnavailable, "restarting"));
 //
-// A failed call does nothing in the real database and leaves its outputs empty. Thread-safe, as
+// A failed call does nothing in the real database and leaves its outputs empty (a read returns
+// the Status, without a value). Thread-safe, as
 // Database is.
 #pragma once
 
@@ -62,16 +63,13 @@ class FailingDatabase : public storage::Database {
     if (auto f = Failure("CreateMap")) return *f;
     return inner_->CreateMap(name, model_identity, dim, out, keep_images);
   }
-  Status ListMaps(std::vector<storage::MapRow>* out) override {
-    if (auto f = Failure("ListMaps")) {
-      out->clear();
-      return *f;
-    }
-    return inner_->ListMaps(out);
+  StatusOr<std::vector<storage::MapRow>> ListMaps() override {
+    if (auto f = Failure("ListMaps")) return *f;
+    return inner_->ListMaps();
   }
-  Status GetMap(const std::string& name, storage::MapRow* out) override {
+  StatusOr<storage::MapRow> GetMap(const std::string& name) override {
     if (auto f = Failure("GetMap")) return *f;
-    return inner_->GetMap(name, out);
+    return inner_->GetMap(name);
   }
   Status DeleteMap(const std::string& name) override {
     if (auto f = Failure("DeleteMap")) return *f;
@@ -88,9 +86,9 @@ class FailingDatabase : public storage::Database {
     if (auto f = Failure("AddPlaces")) return *f;
     return inner_->AddPlaces(places, descriptors, dim, rerank, images);
   }
-  Status ImageStats(int64_t map_id, int64_t* count, int64_t* bytes) override {
+  StatusOr<storage::ImageTotals> ImageStats(int64_t map_id) override {
     if (auto f = Failure("ImageStats")) return *f;
-    return inner_->ImageStats(map_id, count, bytes);
+    return inner_->ImageStats(map_id);
   }
   Status ForEachImage(int64_t map_id, const std::function<Status(int64_t, const std::string&)>& fn) override {
     if (auto f = Failure("ForEachImage")) return *f;
@@ -101,25 +99,14 @@ class FailingDatabase : public storage::Database {
     if (auto f = Failure("ReplaceDescriptors")) return *f;
     return inner_->ReplaceDescriptors(map_id, model_identity, dim, ids, rows, rerank);
   }
-  Status LoadPlaces(int64_t map_id, std::vector<storage::PlaceRow>* places, std::vector<float>* descriptors, int dim,
-                    std::vector<std::string>* rerank = nullptr) override {
-    if (auto f = Failure("LoadPlaces")) {
-      places->clear();
-      descriptors->clear();
-      if (rerank) rerank->clear();
-      return *f;
-    }
-    return inner_->LoadPlaces(map_id, places, descriptors, dim, rerank);
+  StatusOr<storage::PlaceRows> LoadPlaces(int64_t map_id, int dim, bool with_rerank = false) override {
+    if (auto f = Failure("LoadPlaces")) return *f;
+    return inner_->LoadPlaces(map_id, dim, with_rerank);
   }
-  Status GetPlaces(int64_t map_id, const std::vector<int64_t>& ids, std::vector<storage::PlaceRow>* places,
-                   std::vector<float>* descriptors, int dim, std::vector<std::string>* rerank = nullptr) override {
-    if (auto f = Failure("GetPlaces")) {
-      places->clear();
-      descriptors->clear();
-      if (rerank) rerank->clear();
-      return *f;
-    }
-    return inner_->GetPlaces(map_id, ids, places, descriptors, dim, rerank);
+  StatusOr<storage::PlaceRows> GetPlaces(int64_t map_id, const std::vector<int64_t>& ids, int dim,
+                                         bool with_rerank = false) override {
+    if (auto f = Failure("GetPlaces")) return *f;
+    return inner_->GetPlaces(map_id, ids, dim, with_rerank);
   }
   Status DeletePlaces(int64_t map_id, const std::string& traversal, std::optional<int64_t> seq,
                       std::vector<int64_t>* deleted) override {
@@ -129,43 +116,37 @@ class FailingDatabase : public storage::Database {
     }
     return inner_->DeletePlaces(map_id, traversal, seq, deleted);
   }
-  Status GetDescriptor(int64_t place_id, int dim, std::vector<float>* out) override {
+  StatusOr<std::vector<float>> GetDescriptor(int64_t place_id, int dim) override {
     if (auto f = Failure("GetDescriptor")) return *f;
-    return inner_->GetDescriptor(place_id, dim, out);
+    return inner_->GetDescriptor(place_id, dim);
   }
   Status SetImageHash(int64_t place_id, const std::string& image_sha256) override {
     if (auto f = Failure("SetImageHash")) return *f;
     return inner_->SetImageHash(place_id, image_sha256);
   }
-  Status Traversals(int64_t map_id, std::vector<storage::TraversalCount>* out) override {
-    if (auto f = Failure("Traversals")) {
-      out->clear();
-      return *f;
-    }
-    return inner_->Traversals(map_id, out);
+  StatusOr<std::vector<storage::TraversalCount>> Traversals(int64_t map_id) override {
+    if (auto f = Failure("Traversals")) return *f;
+    return inner_->Traversals(map_id);
   }
   Status SaveIndexBlob(int64_t map_id, const std::string& blob, int64_t change_id = 0) override {
     if (auto f = Failure("SaveIndexBlob")) return *f;
     return inner_->SaveIndexBlob(map_id, blob, change_id);
   }
-  Status LoadIndexBlob(int64_t map_id, storage::IndexBlob* out) override {
+  StatusOr<storage::IndexBlob> LoadIndexBlob(int64_t map_id) override {
     if (auto f = Failure("LoadIndexBlob")) return *f;
-    return inner_->LoadIndexBlob(map_id, out);
+    return inner_->LoadIndexBlob(map_id);
   }
-  Status IndexBlobChange(int64_t map_id, int64_t* change_id) override {
+  StatusOr<int64_t> IndexBlobChange(int64_t map_id) override {
     if (auto f = Failure("IndexBlobChange")) return *f;
-    return inner_->IndexBlobChange(map_id, change_id);
+    return inner_->IndexBlobChange(map_id);
   }
-  Status LatestChange(int64_t* id) override {
+  StatusOr<int64_t> LatestChange() override {
     if (auto f = Failure("LatestChange")) return *f;
-    return inner_->LatestChange(id);
+    return inner_->LatestChange();
   }
-  Status ChangesSince(int64_t after, size_t limit, std::vector<storage::Change>* out) override {
-    if (auto f = Failure("ChangesSince")) {
-      out->clear();
-      return *f;
-    }
-    return inner_->ChangesSince(after, limit, out);
+  StatusOr<std::vector<storage::Change>> ChangesSince(int64_t after, size_t limit) override {
+    if (auto f = Failure("ChangesSince")) return *f;
+    return inner_->ChangesSince(after, limit);
   }
   Status PruneChanges(double max_age_s, int64_t* pruned_through) override {
     if (auto f = Failure("PruneChanges")) return *f;

@@ -251,8 +251,9 @@ TEST_F(RegistryTest, a_failed_map_list_during_a_reload_keeps_every_map_listed_an
   for (int i = 0; i < 2; ++i) ASSERT_TRUE(Add("b", "t", i, {float(i), 1, 0, 0}).ok());
   // While the registry is not looking (another replica): c made, a place added to b, and the
   // change log pruned past the registry's position, so its next catch-up reloads every map.
-  storage::MapRow b;
-  ASSERT_TRUE(db_->GetMap("b", &b).ok());
+  const auto got_b = db_->GetMap("b");
+  ASSERT_TRUE(got_b.ok());
+  const storage::MapRow b = *got_b;
   ASSERT_TRUE(db_->CreateMap("c", "model-a", 4, nullptr).ok());
   storage::PlaceRow p;
   p.map_id = b.id, p.traversal = "t", p.seq = 2, p.name = "p", p.image_sha256 = "other";
@@ -368,8 +369,7 @@ TEST_F(RegistryTest, a_retry_of_a_place_deleted_meanwhile_is_stored_again_not_un
   // Deleted by another replica; this registry has not caught up yet, so it still holds the place.
   std::vector<int64_t> deleted;
   ASSERT_TRUE(db_->DeletePlaces(stored.map_id, "t", 3, &deleted).ok());
-  std::vector<float> descriptor;
-  const Status gone = db_->GetDescriptor(stored.id, 4, &descriptor);
+  const Status gone = db_->GetDescriptor(stored.id, 4).status();
   EXPECT_EQ(gone.code(), StatusCode::kNotFound);
   EXPECT_NE(gone.message().find("place " + std::to_string(stored.id)), std::string::npos) << gone.message();
   EXPECT_EQ(gone.message().find("map"), std::string::npos) << gone.message();

@@ -27,6 +27,7 @@ using namespace revisit::storage;
 using revisit::testing::MapsOf;
 using revisit::testing::MaxSeqOf;
 using revisit::testing::TraversalsOf;
+using revisit::testing::ValueOf;
 
 namespace {
 
@@ -94,12 +95,12 @@ TEST_P(BackendTest, maps_are_created_listed_and_deleted) {
   ASSERT_EQ(maps.size(), 2u);
   EXPECT_EQ(maps[0].name, "a");  // name order
   EXPECT_TRUE(maps[1].keep_images);
-  ASSERT_TRUE(db->GetMap("b", &got).ok());
+  got = ValueOf(db->GetMap("b"));
   EXPECT_EQ(got.id, b.id);
   EXPECT_EQ(got.model_identity, "model-1");
   EXPECT_EQ(got.dim, 4);
   EXPECT_DOUBLE_EQ(got.created_at, b.created_at);
-  EXPECT_EQ(db->GetMap("c", &got).code(), revisit::StatusCode::kNotFound);
+  EXPECT_EQ(db->GetMap("c").status().code(), revisit::StatusCode::kNotFound);
   ASSERT_TRUE(db->DeleteMap("a").ok());
   EXPECT_EQ(db->DeleteMap("a").code(), revisit::StatusCode::kNotFound);
   EXPECT_EQ(MapsOf(*db).size(), 1u);
@@ -108,31 +109,26 @@ TEST_P(BackendTest, maps_are_created_listed_and_deleted) {
 TEST_P(BackendTest, a_read_that_fails_is_an_error_and_only_a_missing_row_is_not_found) {
   auto db = Open();
   ASSERT_TRUE(db);
-  MapRow m, got;
+  MapRow m;
   ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok());
   const float d[2] = {1, 2};
   PlaceRow p = Place(m, "t", 0, "p");
   ASSERT_TRUE(db->AddPlace(&p, d, 2).ok());
-  const Status missing = db->GetMap("nope", &got);
+  const Status missing = db->GetMap("nope").status();
   EXPECT_EQ(missing.code(), revisit::StatusCode::kNotFound) << missing.message();
   EXPECT_NE(missing.message().find("nope"), std::string::npos) << missing.message();
   // A table moved away by another program: each read fails as a storage error, and none of them
   // reads as "no such map" or "no such traversal".
   ExecOutside("ALTER TABLE maps RENAME TO maps_moved");
-  Status s = db->GetMap("m", &got);
+  Status s = db->GetMap("m").status();
   EXPECT_FALSE(s.ok());
   EXPECT_NE(s.code(), revisit::StatusCode::kNotFound) << s.message();
-  std::vector<MapRow> maps = {got};
-  s = db->ListMaps(&maps);
-  EXPECT_FALSE(s.ok());  // not an empty list
-  EXPECT_NE(s.code(), revisit::StatusCode::kNotFound) << s.message();
-  EXPECT_TRUE(maps.empty());
+  const auto maps = db->ListMaps();
+  EXPECT_FALSE(maps.ok());  // not an empty list
+  EXPECT_NE(maps.status().code(), revisit::StatusCode::kNotFound) << maps.status().message();
   ExecOutside("ALTER TABLE maps_moved RENAME TO maps");
   ExecOutside("ALTER TABLE traversals RENAME TO traversals_moved");
-  std::vector<TraversalCount> traversals(1);
-  s = db->Traversals(m.id, &traversals);
-  EXPECT_FALSE(s.ok());
-  EXPECT_TRUE(traversals.empty());
+  EXPECT_FALSE(db->Traversals(m.id).ok());  // not an empty list
   std::vector<int64_t> deleted;
   s = db->DeletePlaces(m.id, "t", 0, &deleted);
   EXPECT_FALSE(s.ok());
@@ -140,28 +136,24 @@ TEST_P(BackendTest, a_read_that_fails_is_an_error_and_only_a_missing_row_is_not_
   ExecOutside("ALTER TABLE traversals_moved RENAME TO traversals");
   // The change log's pruning mark unreadable: an error, not "never pruned".
   ExecOutside("ALTER TABLE meta RENAME TO meta_moved");
-  std::vector<Change> changes;
-  s = db->ChangesSince(0, 100, &changes);
-  EXPECT_FALSE(s.ok()) << changes.size() << " changes";
+  const auto unread = db->ChangesSince(0, 100);
+  EXPECT_FALSE(unread.ok()) << (unread.ok() ? unread->size() : 0) << " changes";
   ExecOutside("ALTER TABLE meta_moved RENAME TO meta");
   // Back in place: every read works again, and the place is still there.
-  ASSERT_TRUE(db->GetMap("m", &got).ok());
-  EXPECT_EQ(got.id, m.id);
+  EXPECT_EQ(ValueOf(db->GetMap("m")).id, m.id);
   EXPECT_EQ(MapsOf(*db).size(), 1u);
   ASSERT_EQ(TraversalsOf(*db, m.id).size(), 1u);
   EXPECT_EQ(MaxSeqOf(*db, m.id, "t"), 0);
-  ASSERT_TRUE(db->ChangesSince(0, 100, &changes).ok());
-  EXPECT_EQ(changes.size(), 2u);
-  std::vector<float> out;
-  ASSERT_TRUE(db->GetDescriptor(p.id, 2, &out).ok());
+  EXPECT_EQ(ValueOf(db->ChangesSince(0, 100)).size(), 2u);
+  ASSERT_TRUE(db->GetDescriptor(p.id, 2).ok());
   // A deleted place's descriptor: not found, and the message is about the place, not a map.
   ASSERT_TRUE(db->DeletePlaces(m.id, "t", 0, &deleted).ok());
-  s = db->GetDescriptor(p.id, 2, &out);
+  s = db->GetDescriptor(p.id, 2).status();
   EXPECT_EQ(s.code(), revisit::StatusCode::kNotFound);
   EXPECT_NE(s.message().find("place " + std::to_string(p.id)), std::string::npos) << s.message();
   EXPECT_EQ(s.message().find("map"), std::string::npos) << s.message();
   EXPECT_EQ(MaxSeqOf(*db, m.id, "t"), -1);  // gone with its last place
-  const Status still_missing = db->GetMap("nope", &got);
+  const Status still_missing = db->GetMap("nope").status();
   EXPECT_EQ(still_missing.code(), revisit::StatusCode::kNotFound) << still_missing.message();
 }
 
@@ -183,10 +175,10 @@ TEST_P(BackendTest, places_round_trip_with_their_descriptors_rerank_data_and_ima
     }
   }
   auto db = Open();
-  std::vector<PlaceRow> places;
-  std::vector<float> rows;
-  std::vector<std::string> rerank;
-  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 3, &rerank).ok());
+  PlaceRows loaded = ValueOf(db->LoadPlaces(m.id, 3, /*with_rerank=*/true));
+  std::vector<PlaceRow>& places = loaded.places;
+  std::vector<float>& rows = loaded.descriptors;
+  std::vector<std::string>& rerank = loaded.rerank;
   ASSERT_EQ(places.size(), 5u);
   for (int i = 0; i < 5; ++i) {
     EXPECT_EQ(places[i].id, ids[i]);
@@ -204,20 +196,21 @@ TEST_P(BackendTest, places_round_trip_with_their_descriptors_rerank_data_and_ima
   EXPECT_EQ(places[4].meta_json, R"({"x": 4})");
 
   // A subset by id (one of them not there).
-  ASSERT_TRUE(db->GetPlaces(m.id, {ids[4], ids[1], 999999}, &places, &rows, 3, &rerank).ok());
+  loaded = ValueOf(db->GetPlaces(m.id, {ids[4], ids[1], 999999}, 3, /*with_rerank=*/true));
   ASSERT_EQ(places.size(), 2u);
   EXPECT_EQ(places[0].id, ids[1]);  // id order
   EXPECT_EQ(rows[3], 4.0f);
   EXPECT_EQ(rerank[0], std::string(8, char(1)));
-  std::vector<float> d;
-  ASSERT_TRUE(db->GetDescriptor(ids[2], 3, &d).ok());
-  EXPECT_EQ(d[0], 2.0f);
-  EXPECT_EQ(db->GetDescriptor(999999, 3, &d).code(), revisit::StatusCode::kNotFound);
+  const auto d = db->GetDescriptor(ids[2], 3);
+  ASSERT_TRUE(d.ok());
+  ASSERT_EQ(d->size(), 3u);
+  EXPECT_EQ((*d)[0], 2.0f);
+  EXPECT_EQ(db->GetDescriptor(999999, 3).status().code(), revisit::StatusCode::kNotFound);
 
-  int64_t count = 0, bytes = 0;
-  ASSERT_TRUE(db->ImageStats(m.id, &count, &bytes).ok());
-  EXPECT_EQ(count, 5);
-  EXPECT_EQ(bytes, 5 * 12);
+  const auto images = db->ImageStats(m.id);
+  ASSERT_TRUE(images.ok());
+  EXPECT_EQ(images->count, 5);
+  EXPECT_EQ(images->bytes, 5 * 12);
   std::vector<int64_t> seen;
   ASSERT_TRUE(db->ForEachImage(m.id, [&](int64_t id, const std::string& image) {
                   EXPECT_EQ(image, "jpeg-bytes-" + std::to_string(seen.size()));
@@ -247,10 +240,7 @@ TEST_P(BackendTest, a_taken_seq_is_refused_and_a_negative_seq_takes_the_next) {
   EXPECT_EQ(c.seq, 5);
   ASSERT_TRUE(db->AddPlace(&e, d, 2).ok());
   EXPECT_EQ(e.seq, 0);
-  std::vector<PlaceRow> places;
-  std::vector<float> rows;
-  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 2).ok());
-  EXPECT_EQ(places.size(), 3u);  // the refused one left nothing
+  EXPECT_EQ(ValueOf(db->LoadPlaces(m.id, 2)).places.size(), 3u);  // the refused one left nothing
 }
 
 TEST_P(BackendTest, a_place_for_a_deleted_map_is_not_found) {
@@ -270,19 +260,15 @@ TEST_P(BackendTest, bulk_import_stores_all_places_or_none) {
   std::vector<float> rows = {1, 2, 3, 4, 5, 6};
   std::vector<PlaceRow> batch = {Place(m, "t", 0, "a"), Place(m, "t", 1, "b"), Place(m, "t", 0, "dup")};
   EXPECT_EQ(db->AddPlaces(&batch, rows.data(), 2).code(), revisit::StatusCode::kAlreadyExists);
-  std::vector<PlaceRow> places;
-  std::vector<float> got;
-  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &got, 2).ok());
-  EXPECT_TRUE(places.empty());
+  EXPECT_TRUE(ValueOf(db->LoadPlaces(m.id, 2)).places.empty());
   batch.pop_back();
   const std::vector<std::string> second = {"x", ""};
   ASSERT_TRUE(db->AddPlaces(&batch, rows.data(), 2, &second).ok());
   EXPECT_LT(batch[0].id, batch[1].id);
-  std::vector<std::string> rerank;
-  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &got, 2, &rerank).ok());
-  ASSERT_EQ(places.size(), 2u);
-  EXPECT_EQ(got, std::vector<float>({1, 2, 3, 4}));
-  EXPECT_EQ(rerank, second);
+  const PlaceRows loaded = ValueOf(db->LoadPlaces(m.id, 2, /*with_rerank=*/true));
+  ASSERT_EQ(loaded.places.size(), 2u);
+  EXPECT_EQ(loaded.descriptors, std::vector<float>({1, 2, 3, 4}));
+  EXPECT_EQ(loaded.rerank, second);
 }
 
 TEST_P(BackendTest, delete_places_by_seq_or_traversal_and_drop_an_emptied_traversal) {
@@ -308,8 +294,7 @@ TEST_P(BackendTest, delete_places_by_seq_or_traversal_and_drop_an_emptied_traver
   const auto travs = TraversalsOf(*db, m.id);
   ASSERT_EQ(travs.size(), 1u);
   EXPECT_EQ(travs[0].name, "u");
-  std::vector<float> out;
-  EXPECT_EQ(db->GetDescriptor(ids[0], 2, &out).code(), revisit::StatusCode::kNotFound);  // gone with its place
+  EXPECT_EQ(db->GetDescriptor(ids[0], 2).status().code(), revisit::StatusCode::kNotFound);  // gone with its place
 }
 
 TEST_P(BackendTest, replacing_descriptors_switches_the_model_and_drops_the_saved_index) {
@@ -323,44 +308,36 @@ TEST_P(BackendTest, replacing_descriptors_switches_the_model_and_drops_the_saved
   ASSERT_TRUE(db->SaveIndexBlob(m.id, "blob").ok());
   const std::vector<std::string> fresh = {"new-second"};
   ASSERT_TRUE(db->ReplaceDescriptors(m.id, "new", 3, {p.id}, {7, 8, 9}, &fresh).ok());
-  MapRow got;
-  ASSERT_TRUE(db->GetMap("m", &got).ok());
+  const MapRow got = ValueOf(db->GetMap("m"));
   EXPECT_EQ(got.model_identity, "new");
   EXPECT_EQ(got.dim, 3);
-  std::vector<PlaceRow> places;
-  std::vector<float> rows;
-  std::vector<std::string> rerank;
-  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 3, &rerank).ok());
-  EXPECT_EQ(rows, std::vector<float>({7, 8, 9}));
-  EXPECT_EQ(rerank, fresh);
-  IndexBlob blob;
-  EXPECT_EQ(db->LoadIndexBlob(m.id, &blob).code(), revisit::StatusCode::kNotFound);
+  const PlaceRows loaded = ValueOf(db->LoadPlaces(m.id, 3, /*with_rerank=*/true));
+  EXPECT_EQ(loaded.descriptors, std::vector<float>({7, 8, 9}));
+  EXPECT_EQ(loaded.rerank, fresh);
+  EXPECT_EQ(db->LoadIndexBlob(m.id).status().code(), revisit::StatusCode::kNotFound);
 }
 
 TEST_P(BackendTest, index_blob_round_trips_with_the_change_it_describes) {
   auto db = Open();
   MapRow m;
   ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok());
-  IndexBlob blob;
-  EXPECT_EQ(db->LoadIndexBlob(m.id, &blob).code(), revisit::StatusCode::kNotFound);
-  int64_t change = -1;
-  ASSERT_TRUE(db->IndexBlobChange(m.id, &change).ok());
-  EXPECT_EQ(change, 0);
+  EXPECT_EQ(db->LoadIndexBlob(m.id).status().code(), revisit::StatusCode::kNotFound);
+  EXPECT_EQ(ValueOf(db->IndexBlobChange(m.id)), 0);
   std::string bytes(1 << 20, '\0');
   for (size_t i = 0; i < bytes.size(); ++i) bytes[i] = char(i * 7 + 3);
   ASSERT_TRUE(db->SaveIndexBlob(m.id, bytes, 42).ok());
   ASSERT_TRUE(db->SaveIndexBlob(m.id, bytes + "x", 43).ok());  // replaces
-  ASSERT_TRUE(db->LoadIndexBlob(m.id, &blob).ok());
-  EXPECT_EQ(blob.data, bytes + "x");
-  ASSERT_TRUE(db->IndexBlobChange(m.id, &change).ok());
-  EXPECT_EQ(change, 43);
+  const auto blob = db->LoadIndexBlob(m.id);
+  ASSERT_TRUE(blob.ok());
+  EXPECT_EQ(blob->data, bytes + "x");
+  EXPECT_EQ(ValueOf(db->IndexBlobChange(m.id)), 43);
 }
 
 TEST_P(BackendTest, every_write_is_in_the_change_log_in_order) {
   auto db = Open();
-  int64_t start = -1;
-  ASSERT_TRUE(db->LatestChange(&start).ok());
-  EXPECT_EQ(start, 0);
+  const auto start = db->LatestChange();
+  ASSERT_TRUE(start.ok());
+  EXPECT_EQ(*start, 0);
   MapRow m;
   ASSERT_TRUE(db->CreateMap("m", "id", 2, &m).ok());
   const float d[2] = {1, 2};
@@ -372,8 +349,7 @@ TEST_P(BackendTest, every_write_is_in_the_change_log_in_order) {
   ASSERT_TRUE(db->DeletePlaces(m.id, "t", 0, &deleted).ok());
   ASSERT_TRUE(db->ReplaceDescriptors(m.id, "id2", 2, {b.id}, {3, 4}).ok());
   ASSERT_TRUE(db->DeleteMap("m").ok());
-  std::vector<Change> changes;
-  ASSERT_TRUE(db->ChangesSince(0, 100, &changes).ok());
+  std::vector<Change> changes = ValueOf(db->ChangesSince(0, 100));
   ASSERT_EQ(changes.size(), 6u);
   const std::vector<ChangeKind> kinds = {ChangeKind::kMapCreated,     ChangeKind::kPlaceAdded,
                                          ChangeKind::kPlaceAdded,     ChangeKind::kPlaceDeleted,
@@ -389,10 +365,10 @@ TEST_P(BackendTest, every_write_is_in_the_change_log_in_order) {
   EXPECT_EQ(changes[1].place_id, a.id);
   EXPECT_EQ(changes[2].place_id, b.id);
   EXPECT_EQ(changes[3].place_id, a.id);
-  int64_t latest = 0;
-  ASSERT_TRUE(db->LatestChange(&latest).ok());
-  EXPECT_GE(latest, changes.back().id);
-  ASSERT_TRUE(db->ChangesSince(changes[3].id, 1, &changes).ok());  // a page of one
+  EXPECT_GE(ValueOf(db->LatestChange()), changes.back().id);
+  const auto page = db->ChangesSince(changes[3].id, 1);  // a page of one
+  ASSERT_TRUE(page.ok());
+  changes = *page;
   ASSERT_EQ(changes.size(), 1u);
   EXPECT_EQ(changes[0].kind, ChangeKind::kMapRedescribed);
 }
@@ -400,20 +376,17 @@ TEST_P(BackendTest, every_write_is_in_the_change_log_in_order) {
 TEST_P(BackendTest, pruning_keeps_the_newest_change_and_refuses_a_reader_left_behind) {
   auto db = Open();
   for (const char* name : {"a", "b", "c"}) ASSERT_TRUE(db->CreateMap(name, "id", 2, nullptr).ok());
-  std::vector<Change> all;
-  ASSERT_TRUE(db->ChangesSince(0, 100, &all).ok());
+  const std::vector<Change> all = ValueOf(db->ChangesSince(0, 100));
   ASSERT_EQ(all.size(), 3u);
   int64_t through = 0;
   ASSERT_TRUE(db->PruneChanges(-10, &through).ok());  // everything older than 10 s from now
   EXPECT_EQ(through, all[1].id);
-  std::vector<Change> left;
-  EXPECT_EQ(db->ChangesSince(0, 100, &left).code(), revisit::StatusCode::kNotFound);
-  ASSERT_TRUE(db->ChangesSince(through, 100, &left).ok());
-  ASSERT_EQ(left.size(), 1u);
-  EXPECT_EQ(left[0].map_name, "c");
-  int64_t latest = 0;
-  ASSERT_TRUE(db->LatestChange(&latest).ok());
-  EXPECT_EQ(latest, all[2].id);
+  EXPECT_EQ(db->ChangesSince(0, 100).status().code(), revisit::StatusCode::kNotFound);
+  const auto left = db->ChangesSince(through, 100);
+  ASSERT_TRUE(left.ok());
+  ASSERT_EQ(left->size(), 1u);
+  EXPECT_EQ((*left)[0].map_name, "c");
+  EXPECT_EQ(ValueOf(db->LatestChange()), all[2].id);
   ASSERT_TRUE(db->PruneChanges(3600, &through).ok());  // nothing that old: the watermark stays
   EXPECT_EQ(through, all[1].id);
 }
@@ -464,20 +437,20 @@ TEST_P(BackendTest, maps_are_copied_to_another_database_as_they_are) {
   EXPECT_EQ(progress["plain"], 3);
 
   for (const std::string name : {"kept", "plain"}) {
-    MapRow a, b;
-    ASSERT_TRUE(db->GetMap(name, &a).ok());
-    ASSERT_TRUE(to->GetMap(name, &b).ok());
+    const auto got_a = db->GetMap(name), got_b = to->GetMap(name);
+    ASSERT_TRUE(got_a.ok() && got_b.ok());
+    const MapRow &a = *got_a, &b = *got_b;
     EXPECT_EQ(b.model_identity, a.model_identity);
     EXPECT_EQ(b.dim, a.dim);
     EXPECT_EQ(b.keep_images, a.keep_images);
-    std::vector<PlaceRow> pa, pb;
-    std::vector<float> da, dbs;
-    std::vector<std::string> ra, rb;
-    ASSERT_TRUE(db->LoadPlaces(a.id, &pa, &da, 3, &ra).ok());
-    ASSERT_TRUE(to->LoadPlaces(b.id, &pb, &dbs, 3, &rb).ok());
+    const auto read_a = db->LoadPlaces(a.id, 3, /*with_rerank=*/true);
+    const auto read_b = to->LoadPlaces(b.id, 3, /*with_rerank=*/true);
+    ASSERT_TRUE(read_a.ok() && read_b.ok());
+    const std::vector<PlaceRow>& pa = read_a->places;
+    const std::vector<PlaceRow>& pb = read_b->places;
     ASSERT_EQ(pa.size(), pb.size()) << name;
-    EXPECT_EQ(da, dbs);
-    EXPECT_EQ(ra, rb);
+    EXPECT_EQ(read_a->descriptors, read_b->descriptors);
+    EXPECT_EQ(read_a->rerank, read_b->rerank);
     std::map<int64_t, std::string> images_a, images_b;  // by position in the map
     std::map<int64_t, size_t> index_a, index_b;
     for (size_t i = 0; i < pa.size(); ++i) {
@@ -586,8 +559,7 @@ TEST_F(PostgresTest, two_replicas_see_each_others_writes_and_are_woken_by_them) 
   const auto t0 = std::chrono::steady_clock::now();
   EXPECT_TRUE(b->WaitForChanges(5000));
   EXPECT_LT(std::chrono::steady_clock::now() - t0, std::chrono::seconds(4));
-  std::vector<Change> changes;
-  ASSERT_TRUE(b->ChangesSince(0, 10, &changes).ok());
+  const std::vector<Change> changes = ValueOf(b->ChangesSince(0, 10));
   ASSERT_EQ(changes.size(), 1u);
   EXPECT_EQ(changes[0].kind, ChangeKind::kMapCreated);
   // The same place sent to both: one is stored, the other finds its seq taken.
@@ -602,10 +574,7 @@ TEST_F(PostgresTest, two_replicas_see_each_others_writes_and_are_woken_by_them) 
   const Status s1 = f1.get(), s2 = f2.get();
   EXPECT_NE(s1.ok(), s2.ok()) << s1.message() << " / " << s2.message();
   EXPECT_EQ((s1.ok() ? s2 : s1).code(), revisit::StatusCode::kAlreadyExists);
-  std::vector<PlaceRow> places;
-  std::vector<float> rows;
-  ASSERT_TRUE(a->LoadPlaces(m.id, &places, &rows, 2).ok());
-  EXPECT_EQ(places.size(), 1u);
+  EXPECT_EQ(ValueOf(a->LoadPlaces(m.id, 2)).places.size(), 1u);
 }
 
 TEST_F(PostgresTest, concurrent_writers_commit_changes_in_id_order) {
@@ -623,8 +592,7 @@ TEST_F(PostgresTest, concurrent_writers_commit_changes_in_id_order) {
   std::thread ta(writer, a.get(), "a"), tb(writer, b.get(), "b");
   ta.join();
   tb.join();
-  std::vector<Change> changes;
-  ASSERT_TRUE(a->ChangesSince(0, 1000, &changes).ok());
+  const std::vector<Change> changes = ValueOf(a->ChangesSince(0, 1000));
   ASSERT_EQ(changes.size(), 81u);
   // Within the map, place ids rise with change ids: a replica applying the log in order adds
   // each map's places in id order, as its index needs.
@@ -644,13 +612,11 @@ TEST_F(PostgresTest, one_replica_at_a_time_saves_a_map_index) {
   ASSERT_EQ(PQresultStatus(r), PGRES_TUPLES_OK);
   PQclear(r);
   EXPECT_EQ(db->SaveIndexBlob(m.id, "blob", 1).code(), revisit::StatusCode::kAlreadyExists);
-  IndexBlob blob;
-  EXPECT_EQ(db->LoadIndexBlob(m.id, &blob).code(), revisit::StatusCode::kNotFound);
+  EXPECT_EQ(db->LoadIndexBlob(m.id).status().code(), revisit::StatusCode::kNotFound);
   PQclear(PQexec(other, "COMMIT"));
   PQfinish(other);
   ASSERT_TRUE(db->SaveIndexBlob(m.id, "blob", 1).ok());
-  ASSERT_TRUE(db->LoadIndexBlob(m.id, &blob).ok());
-  EXPECT_EQ(blob.data, "blob");
+  EXPECT_EQ(ValueOf(db->LoadIndexBlob(m.id)).data, "blob");
 }
 
 TEST_F(PostgresTest, a_connection_the_server_ended_is_replaced_on_next_use) {
@@ -663,10 +629,9 @@ TEST_F(PostgresTest, a_connection_the_server_ended_is_replaced_on_next_use) {
                                      "current_database() AND pid <> pg_backend_pid()"),
             "");
   // The next operation reconnects and works.
-  MapRow got;
-  const Status s = db->GetMap("m", &got);
-  EXPECT_TRUE(s.ok()) << s.message();
-  EXPECT_EQ(got.id, m.id);
+  const auto got = db->GetMap("m");
+  ASSERT_TRUE(got.ok()) << got.status().message();
+  EXPECT_EQ(got->id, m.id);
 }
 
 TEST(PostgresOpen, an_unreachable_server_gives_unavailable_quickly_and_hides_the_password) {

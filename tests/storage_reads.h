@@ -1,9 +1,10 @@
-// The storage reads that fill a list or a number, as values for the tests' checks: each read is
-// expected to succeed (a failure is reported at the caller's line) and gives an empty list, or -2,
-// when it does not.
+// The storage reads that give a list or a number, as values for the tests' checks: each read is
+// expected to succeed (a failure is a test failure) and gives an empty list (T{}), or -1 for
+// MaxSeqOf, when it does not.
 #pragma once
 
 #include <string>
+#include <utility>
 #include <vector>
 
 #include <gtest/gtest.h>
@@ -12,18 +13,17 @@
 
 namespace revisit::testing {
 
-inline std::vector<storage::MapRow> MapsOf(storage::Database& db) {
-  std::vector<storage::MapRow> out;
-  const Status s = db.ListMaps(&out);
-  EXPECT_TRUE(s.ok()) << s.message();
-  return out;
+// A read's value; a test failure, and T{}, when the read failed.
+template <typename T>
+T ValueOf(StatusOr<T> read) {
+  EXPECT_TRUE(read.ok()) << read.status().ToString();
+  return read.ok() ? std::move(*read) : T{};
 }
 
+inline std::vector<storage::MapRow> MapsOf(storage::Database& db) { return ValueOf(db.ListMaps()); }
+
 inline std::vector<storage::TraversalCount> TraversalsOf(storage::Database& db, int64_t map_id) {
-  std::vector<storage::TraversalCount> out;
-  const Status s = db.Traversals(map_id, &out);
-  EXPECT_TRUE(s.ok()) << s.message();
-  return out;
+  return ValueOf(db.Traversals(map_id));
 }
 
 // The highest seq of a traversal (from Traversals), -1 when it has no places or is not there.

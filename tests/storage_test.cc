@@ -17,6 +17,7 @@ using namespace revisit::storage;
 using revisit::testing::MapsOf;
 using revisit::testing::MaxSeqOf;
 using revisit::testing::TraversalsOf;
+using revisit::testing::ValueOf;
 
 class StorageTest : public ::testing::Test {
  protected:
@@ -91,13 +92,14 @@ TEST_F(StorageTest, places_and_descriptors_round_trip_across_reopen) {
     EXPECT_GT(q.id, p.id);
   }
   auto db = Open();
-  MapRow m;
-  ASSERT_TRUE(db->GetMap("campus", &m).ok());
+  const auto got = db->GetMap("campus");
+  ASSERT_TRUE(got.ok()) << got.status().message();
+  const MapRow m = *got;
   EXPECT_EQ(m.id, map_id);
   EXPECT_EQ(m.model_identity, "model-abc");
-  std::vector<PlaceRow> places;
-  std::vector<float> rows;
-  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 128).ok());
+  const PlaceRows loaded = ValueOf(db->LoadPlaces(m.id, 128));
+  const std::vector<PlaceRow>& places = loaded.places;
+  const std::vector<float>& rows = loaded.descriptors;
   ASSERT_EQ(places.size(), 2u);
   EXPECT_EQ(places[0].name, "a.jpg");
   EXPECT_EQ(places[0].traversal, "day1");
@@ -134,9 +136,9 @@ TEST_F(StorageTest, bulk_import_stores_all_places_or_none) {
   const Status s = db->AddPlaces(&bad, rows.data(), 2);
   EXPECT_FALSE(s.ok());
   EXPECT_EQ(s.code(), revisit::StatusCode::kAlreadyExists);
-  std::vector<PlaceRow> places;
-  std::vector<float> stored;
-  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &stored, 2).ok());
+  const PlaceRows loaded = ValueOf(db->LoadPlaces(m.id, 2));
+  const std::vector<PlaceRow>& places = loaded.places;
+  const std::vector<float>& stored = loaded.descriptors;
   ASSERT_EQ(places.size(), 3u);
   EXPECT_EQ(stored, rows);
   EXPECT_EQ(MaxSeqOf(*db, m.id, "t"), 2);
@@ -160,9 +162,9 @@ TEST_F(StorageTest, delete_places_by_seq_or_traversal) {
   EXPECT_EQ(db->DeletePlaces(m.id, "nope", std::nullopt, &gone).code(), revisit::StatusCode::kNotFound);
   ASSERT_TRUE(db->DeletePlaces(m.id, "b", std::nullopt, &gone).ok());
   EXPECT_EQ(gone.size(), 3u);
-  std::vector<PlaceRow> places;
-  std::vector<float> rows;
-  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 2).ok());
+  const PlaceRows loaded = ValueOf(db->LoadPlaces(m.id, 2));
+  const std::vector<PlaceRow>& places = loaded.places;
+  const std::vector<float>& rows = loaded.descriptors;
   ASSERT_EQ(places.size(), 2u);
   EXPECT_EQ(places[0].name, "a0");
   EXPECT_EQ(places[1].name, "a2");
@@ -187,12 +189,12 @@ TEST_F(StorageTest, index_blob_save_and_load) {
   auto db = Open();
   MapRow m;
   ASSERT_TRUE(db->CreateMap("m", "id", 4, &m).ok());
-  IndexBlob blob;
-  EXPECT_EQ(db->LoadIndexBlob(m.id, &blob).code(), revisit::StatusCode::kNotFound);
+  EXPECT_EQ(db->LoadIndexBlob(m.id).status().code(), revisit::StatusCode::kNotFound);
   std::string data("RVKD\0\x01binary", 12);
   ASSERT_TRUE(db->SaveIndexBlob(m.id, data).ok());
-  ASSERT_TRUE(db->LoadIndexBlob(m.id, &blob).ok());
-  EXPECT_EQ(blob.data, data);
+  const auto blob = db->LoadIndexBlob(m.id);
+  ASSERT_TRUE(blob.ok());
+  EXPECT_EQ(blob->data, data);
 }
 
 TEST_F(StorageTest, delete_map_removes_everything) {
@@ -202,9 +204,8 @@ TEST_F(StorageTest, delete_map_removes_everything) {
   ASSERT_TRUE(db->DeleteMap("m").ok());
   EXPECT_EQ(db->DeleteMap("m").code(), revisit::StatusCode::kNotFound);
   EXPECT_TRUE(MapsOf(*db).empty());
-  std::vector<PlaceRow> places;
-  std::vector<float> rows;
-  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 2).ok());
+  const PlaceRows loaded = ValueOf(db->LoadPlaces(m.id, 2));
+  const std::vector<PlaceRow>& places = loaded.places;
   EXPECT_TRUE(places.empty());
 }
 
@@ -226,9 +227,8 @@ TEST_F(StorageTest, interrupted_transaction_leaves_database_consistent) {
   ExecSql("DROP TRIGGER fail_desc");
   db.reset();
   auto again = Open();
-  std::vector<PlaceRow> places;
-  std::vector<float> rows;
-  ASSERT_TRUE(again->LoadPlaces(m.id, &places, &rows, 2).ok());
+  const PlaceRows loaded = ValueOf(again->LoadPlaces(m.id, 2));
+  const std::vector<PlaceRow>& places = loaded.places;
   ASSERT_EQ(places.size(), 1u);
   EXPECT_EQ(places[0].name, "kept");
   EXPECT_EQ(TraversalsOf(*again, m.id).size(), 1u);  // the half-made traversal rolled back too
@@ -238,9 +238,7 @@ TEST_F(StorageTest, a_statement_that_does_not_prepare_is_reported) {
   auto db = Open();
   MapRow m = MapWithOnePlace(*db, "kept");
   ExecSql("ALTER TABLE descriptors RENAME TO descriptors_elsewhere");  // another program's doing
-  std::vector<PlaceRow> places;
-  std::vector<float> rows;
-  const Status s = db->LoadPlaces(m.id, &places, &rows, 2);
+  const Status s = db->LoadPlaces(m.id, 2).status();
   EXPECT_FALSE(s.ok());
   EXPECT_EQ(s.code(), revisit::StatusCode::kStorageError);
   EXPECT_NE(s.message().find("no such table"), std::string::npos) << s.message();
@@ -294,17 +292,18 @@ TEST_F(StorageTest, migrates_a_version_1_file_and_keeps_its_places) {
   {
     auto db = Open();
     ASSERT_TRUE(db);
-    MapRow m;
-    ASSERT_TRUE(db->GetMap("old", &m).ok());
+    const auto got = db->GetMap("old");
+    ASSERT_TRUE(got.ok()) << got.status().message();
+    const MapRow m = *got;
     PlaceRow p;
     p.map_id = m.id, p.traversal = "t", p.seq = 1, p.name = "new.jpg", p.image_sha256 = "cd34";
     const float d[2] = {3, 4};
     ASSERT_TRUE(db->AddPlace(&p, d, 2).ok());
   }
   auto db = Open();
-  std::vector<PlaceRow> places;
-  std::vector<float> rows;
-  ASSERT_TRUE(db->LoadPlaces(1, &places, &rows, 2).ok());
+  const PlaceRows loaded = ValueOf(db->LoadPlaces(1, 2));
+  const std::vector<PlaceRow>& places = loaded.places;
+  const std::vector<float>& rows = loaded.descriptors;
   ASSERT_EQ(places.size(), 2u);
   EXPECT_EQ(places[0].name, "old.jpg");
   EXPECT_EQ(places[0].image_sha256, "");
@@ -341,9 +340,8 @@ TEST_F(StorageTest, schema_3_keeps_one_place_per_seq_and_moves_older_duplicates_
   auto db = Open();
   ASSERT_TRUE(db);
   EXPECT_EQ(db->migrated_duplicates(), 2);
-  std::vector<PlaceRow> places;
-  std::vector<float> rows;
-  ASSERT_TRUE(db->LoadPlaces(1, &places, &rows, 2).ok());
+  const PlaceRows loaded = ValueOf(db->LoadPlaces(1, 2));
+  const std::vector<PlaceRow>& places = loaded.places;
   ASSERT_EQ(places.size(), 4u);  // nothing lost
   std::set<int64_t> seqs;
   for (const auto& p : places) seqs.insert(p.seq);
@@ -374,19 +372,17 @@ TEST_F(StorageTest, rerank_data_is_stored_with_its_place_and_deleted_with_it) {
     }
   }
   auto db = Open();  // across a reopen
-  std::vector<PlaceRow> places;
-  std::vector<float> rows;
-  std::vector<std::string> rerank;
-  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 2, &rerank).ok());
+  PlaceRows loaded = ValueOf(db->LoadPlaces(m.id, 2, /*with_rerank=*/true));
+  const std::vector<std::string>& rerank = loaded.rerank;
   ASSERT_EQ(rerank.size(), 3u);
   EXPECT_EQ(rerank[0], std::string("\x01\x02\x03\x04\x05\x06", 6));
   EXPECT_TRUE(rerank[1].empty());
   EXPECT_EQ(rerank[2], rerank[0]);
   std::vector<int64_t> deleted;
   ASSERT_TRUE(db->DeletePlaces(m.id, "a", std::nullopt, &deleted).ok());
-  ASSERT_TRUE(db->LoadPlaces(m.id, &places, &rows, 2, &rerank).ok());
+  loaded = ValueOf(db->LoadPlaces(m.id, 2, /*with_rerank=*/true));
   ASSERT_EQ(rerank.size(), 1u);
-  EXPECT_EQ(places[0].name, "p2");
+  EXPECT_EQ(loaded.places[0].name, "p2");
   db.reset();
   // The deleted places' rows are gone from the table itself, not only from the join.
   sqlite3* raw;
