@@ -87,7 +87,6 @@ class Connection : public std::enable_shared_from_this<Connection> {
   bool peer_closed_ = false;  // the client half-closed (or the read side failed)
   bool retry_pending_ = false;
   bool paused_ = false;  // reading stopped by a limit
-  static constexpr size_t kPreAuthFrameBytes = 64u << 10;
   static constexpr int kMaxAuthFailures = 5;
   static constexpr std::chrono::milliseconds kAuthPenalty{200};
   Clock::time_point penalty_until_{};

@@ -372,13 +372,19 @@ void RequestHandler::HandleDeletePlaces(Call& call, const nlohmann::json& h) {
   });
 }
 
+// upload, in order: parse and check the map (on the strand: cheap); hash the image and look for a
+// retry of a stored place (on a worker: a hash of up to --max-frame-bytes and a database read);
+// describe; store (with the image itself where the map keeps images); reply.
 void RequestHandler::HandleUpload(Call& call, const nlohmann::json& h, Body body) {
-  // Parse.
   proto::Parsed<proto::UploadRequest> parsed = proto::ParseUpload(h, limits_);
   if (!parsed.ok()) return Fail(call, parsed.error());
-  proto::UploadRequest req = std::move(parsed).value();
-  // Check: the map, then whether this is a retry of a stored place (answered without inference).
-  if (const Status s = registry_->CheckUsable(req.map); !s.ok()) return Fail(call, s);
+  if (const Status s = registry_->CheckUsable(parsed->map); !s.ok()) return Fail(call, s);
+  OnWorkPool(std::move(call), [this, req = std::move(parsed).value(), body](Call& call) {
+    UploadUnlessRetry(call, req, body);
+  });
+}
+
+void RequestHandler::UploadUnlessRetry(Call& call, const proto::UploadRequest& req, Body body) {
   storage::PlaceRow place;
   place.traversal = req.traversal;
   place.seq = req.seq.value_or(-1);
@@ -386,35 +392,42 @@ void RequestHandler::HandleUpload(Call& call, const nlohmann::json& h, Body body
   place.timestamp = req.timestamp;
   place.meta_json = req.meta_json;
   place.image_sha256 = Sha256Hex(*body);
-  auto respond = [this](Call& call, const storage::PlaceRow& stored, bool duplicate) {
-    Answer(call, proto::ToJson(proto::UploadReply{PlaceOf(stored), duplicate}));
-  };
+  // A retry of a stored place is answered without inference.
   storage::PlaceRow stored;
   bool duplicate = false;
   if (const Status s = registry_->CheckRetry(req.map, place, &stored, &duplicate); !s.ok()) return Fail(call, s);
-  if (duplicate) return respond(call, stored, true);
-  // Describe, then store (with the image itself where the map keeps images) and reply.
-  // Only such a map holds on to the bytes until the place is stored.
+  if (duplicate) return AnswerUpload(call, stored, true);
+  // Only a map that keeps images holds on to the bytes until the place is stored.
   const Body image = registry_->KeepsImages(req.map) ? body : nullptr;
   DescribeImages(std::move(call), body, {{0, body->size()}},
-                 [this, map = req.map, place, respond, image](std::vector<inference::Description> d, Call& call) {
-                   // A kept image is the image's own bytes, not whatever was appended to it.
-                   std::string kept;
-                   if (image) {
-                     inference::DecodedImage extent;
-                     if (Status s = inference::InspectEncodedImage(image->data(), image->size(),
-                                                                   DecodeOptionsForModel().limits, &extent);
-                         !s.ok())
-                       return Fail(call, errc::kBadImage, ForClient(s).message());
-                     kept.assign(image->data(), extent.encoded_size);
-                   }
-                   storage::PlaceRow stored;
-                   bool duplicate = false;
-                   const Status s = registry_->AddPlace(map, place, d.front().descriptor, &stored, &duplicate,
-                                                        image ? &kept : nullptr, &d.front().rerank);
-                   if (!s.ok()) return Fail(call, s);
-                   respond(call, stored, duplicate);
+                 [this, map = req.map, place = std::move(place), image](std::vector<inference::Description> d,
+                                                                         Call& call) {
+                   StoreUpload(call, map, place, image, d.front());
                  });
+}
+
+void RequestHandler::StoreUpload(Call& call, const std::string& map, const storage::PlaceRow& place, const Body& image,
+                                 const inference::Description& described) {
+  // A kept image is the image's own bytes, not whatever was appended to it.
+  std::string kept;
+  if (image) {
+    inference::DecodedImage extent;
+    if (Status s =
+            inference::InspectEncodedImage(image->data(), image->size(), DecodeOptionsForModel().limits, &extent);
+        !s.ok())
+      return Fail(call, errc::kBadImage, ForClient(s).message());
+    kept.assign(image->data(), extent.encoded_size);
+  }
+  storage::PlaceRow stored;
+  bool duplicate = false;
+  const Status s = registry_->AddPlace(map, place, described.descriptor, &stored, &duplicate, image ? &kept : nullptr,
+                                       &described.rerank);
+  if (!s.ok()) return Fail(call, s);
+  AnswerUpload(call, stored, duplicate);
+}
+
+void RequestHandler::AnswerUpload(Call& call, const storage::PlaceRow& stored, bool duplicate) {
+  Answer(call, proto::ToJson(proto::UploadReply{PlaceOf(stored), duplicate}));
 }
 
 namespace {
@@ -425,39 +438,42 @@ std::optional<proto::Confidence> ConfidenceOf(const std::optional<Confidence>& c
 }
 }  // namespace
 
+// query, in order: parse and check the map (on the strand); describe the image (or take the
+// descriptor the body holds); search; reply.
 void RequestHandler::HandleQuery(Call& call, const nlohmann::json& h, Body body) {
-  // Parse and check.
   proto::Parsed<proto::QueryRequest> parsed = proto::ParseQuery(h, limits_);
   if (!parsed.ok()) return Fail(call, parsed.error());
   proto::QueryRequest req = std::move(parsed).value();
+  if (const Status s = registry_->CheckUsable(req.map); !s.ok()) return Fail(call, s);
   QuerySpec spec;
   spec.k = req.k;
   spec.filters = std::move(req.filters);
   spec.max_distance = req.max_distance ? static_cast<float>(*req.max_distance) : -1.0f;
   spec.rerank = req.rerank;
   spec.shortlist = req.shortlist.value_or(0);
-  if (const Status s = registry_->CheckUsable(req.map); !s.ok()) return Fail(call, s);
-  // Search (once described) and reply.
-  auto search = [this, map = req.map, spec](inference::Description d, Call& call) {
-    std::vector<Candidate> found;
-    bool reranked = false;
-    std::optional<Confidence> confidence;
-    if (const Status s = registry_->Query(map, d.descriptor, spec, &found, &d.rerank, &reranked, &confidence); !s.ok())
-      return Fail(call, s);
-    proto::QueryReply reply{map, reranked, {}, ConfidenceOf(confidence)};
-    for (const auto& c : found) reply.candidates.push_back({PlaceOf(c.place), c.distance, c.score});
-    Answer(call, proto::ToJson(reply));
-  };
-  // Describe: the body is the descriptor itself, or an image for the network.
   if (req.by_descriptor) {
     proto::Parsed<std::vector<float>> d = proto::ParseDescriptorBody(*body);
     if (!d.ok()) return Fail(call, d.error());
-    return OnWorkPool(std::move(call), [d = std::move(d).value(), search](Call& call) mutable {
-      search(inference::Description{std::move(d), {}}, call);
+    return OnWorkPool(std::move(call), [this, map = req.map, spec, d = std::move(d).value()](Call& call) mutable {
+      SearchAndAnswer(call, map, spec, inference::Description{std::move(d), {}});
     });
   }
   DescribeImages(std::move(call), body, {{0, body->size()}},
-                 [search](std::vector<inference::Description> d, Call& call) { search(std::move(d.front()), call); });
+                 [this, map = req.map, spec](std::vector<inference::Description> d, Call& call) {
+                   SearchAndAnswer(call, map, spec, std::move(d.front()));
+                 });
+}
+
+void RequestHandler::SearchAndAnswer(Call& call, const std::string& map, const QuerySpec& spec,
+                                     inference::Description d) {
+  std::vector<Candidate> found;
+  bool reranked = false;
+  std::optional<Confidence> confidence;
+  if (const Status s = registry_->Query(map, d.descriptor, spec, &found, &d.rerank, &reranked, &confidence); !s.ok())
+    return Fail(call, s);
+  proto::QueryReply reply{map, reranked, {}, ConfidenceOf(confidence)};
+  for (const auto& c : found) reply.candidates.push_back({PlaceOf(c.place), c.distance, c.score});
+  Answer(call, proto::ToJson(reply));
 }
 
 void RequestHandler::HandleDescribe(Call& call, Body body) {
@@ -467,74 +483,80 @@ void RequestHandler::HandleDescribe(Call& call, Body body) {
   });
 }
 
+// query_sequence, in order: parse and check the map (on the strand); describe the frames sent as
+// images; build the window (the other frames came as descriptors, with their second stages);
+// search; reply with every frame's descriptor (and second stage, when asked) for the client's
+// next window.
 void RequestHandler::HandleQuerySequence(Call& call, const nlohmann::json& h, Body body) {
-  // Parse and check.
   proto::Parsed<proto::QuerySequenceRequest> parsed = proto::ParseQuerySequence(h, *body, limits_);
   if (!parsed.ok()) return Fail(call, parsed.error());
-  proto::QuerySequenceRequest req = std::move(parsed).value();
+  auto req = std::make_shared<proto::QuerySequenceRequest>(std::move(parsed).value());
+  if (const Status s = registry_->CheckUsable(req->map); !s.ok()) return Fail(call, s);
+  std::vector<Slice> images;
+  for (const auto& f : req->frames)
+    if (f.image) images.push_back({f.offset, f.size});
+  if (images.empty())
+    return OnWorkPool(std::move(call), [this, req](Call& call) { SequenceSearchAndAnswer(call, *req, {}); });
+  DescribeImages(std::move(call), body, std::move(images),
+                 [this, req](std::vector<inference::Description> described, Call& call) {
+                   SequenceSearchAndAnswer(call, *req, std::move(described));
+                 });
+}
+
+void RequestHandler::SequenceSearchAndAnswer(Call& call, proto::QuerySequenceRequest& req,
+                                             std::vector<inference::Description> described) {
+  std::vector<SequenceFrame> window;
+  size_t next_described = 0;
+  for (size_t i = 0; i < req.frames.size(); ++i) {
+    proto::SequenceFrame& frame = req.frames[i];
+    SequenceFrame w;
+    if (frame.image) {
+      inference::Description& d = described[next_described++];
+      w.descriptor = std::move(d.descriptor);
+      if (!d.rerank.empty()) w.second = index::Quantize(d.rerank.data(), d.rerank.size());
+    } else {
+      w.descriptor = std::move(frame.descriptor);
+      if (!frame.second_stage.empty()) {
+        index::QuantizedVector q;
+        if (!registry_->DecodeSecondStage(frame.second_stage, &q))
+          return Fail(call, errc::kBadDescriptor,
+                      "frame " + std::to_string(i) +
+                          ": its second stage is not one of the running model's (send the frame back as the "
+                          "reply returned it, or as an image)");
+        w.second = std::move(q);
+      }
+    }
+    window.push_back(std::move(w));
+  }
   SequenceSpec spec;
   spec.k = req.k;
-  spec.filters = std::move(req.filters);
+  spec.filters = req.filters;
   spec.min_velocity = req.min_velocity;
   spec.max_velocity = req.max_velocity;
   spec.shortlist = options_.sequence_shortlist;
-  if (const Status s = registry_->CheckUsable(req.map); !s.ok()) return Fail(call, s);
-  // The frames sent as images are described; the others came as descriptors.
-  std::vector<Slice> images;
-  for (const auto& f : req.frames)
-    if (f.image) images.push_back({f.offset, f.size});
-  // Search (once described) and reply, with every frame's descriptor (and second stage, when
-  // asked) for the client's next window.
-  auto search = [this, map = req.map, spec, back = req.second_stage, frames = std::move(req.frames)](
-                    std::vector<inference::Description> described, Call& call) mutable {
-    std::vector<SequenceFrame> window;
-    size_t next_described = 0;
-    for (size_t i = 0; i < frames.size(); ++i) {
-      SequenceFrame w;
-      if (frames[i].image) {
-        inference::Description& d = described[next_described++];
-        w.descriptor = std::move(d.descriptor);
-        if (!d.rerank.empty()) w.second = index::Quantize(d.rerank.data(), d.rerank.size());
-      } else {
-        w.descriptor = std::move(frames[i].descriptor);
-        if (!frames[i].second_stage.empty()) {
-          index::QuantizedVector q;
-          if (!registry_->DecodeSecondStage(frames[i].second_stage, &q))
-            return Fail(call, errc::kBadDescriptor,
-                        "frame " + std::to_string(i) +
-                            ": its second stage is not one of the running model's (send the frame back as the "
-                            "reply returned it, or as an image)");
-          w.second = std::move(q);
-        }
-      }
-      window.push_back(std::move(w));
-    }
-    SequenceAnswer found;
-    if (const Status s = registry_->QuerySequence(map, window, spec, &found); !s.ok()) return Fail(call, s);
-    proto::QuerySequenceReply reply;
-    reply.map = map;
-    reply.frames = static_cast<int64_t>(window.size());
-    reply.dim = static_cast<int>(window.front().descriptor.size());
-    reply.min_velocity = spec.min_velocity;
-    reply.max_velocity = spec.max_velocity;
-    reply.fused_frames = found.fused_frames;
-    for (const auto& c : found.candidates)
-      reply.candidates.push_back({PlaceOf(c.place), c.distance, c.score, c.velocity, c.frames_matched});
-    reply.confidence = ConfidenceOf(found.confidence);
-    // The body: each frame as the client sends it back next time, listed in "returned".
-    std::string body;
-    for (const auto& w : window) {
-      const std::string d = proto::EncodeDescriptor(w.descriptor);
-      body += d;
-      std::string second;
-      if (back && w.second) second = registry_->EncodeSecondStage(*w.second);
-      body += second;
-      reply.returned.push_back({static_cast<int64_t>(d.size() + second.size()), static_cast<int64_t>(second.size())});
-    }
-    Answer(call, proto::ToJson(reply), std::move(body));
-  };
-  if (images.empty()) return OnWorkPool(std::move(call), [search](Call& call) mutable { search({}, call); });
-  DescribeImages(std::move(call), body, std::move(images), std::move(search));
+  SequenceAnswer found;
+  if (const Status s = registry_->QuerySequence(req.map, window, spec, &found); !s.ok()) return Fail(call, s);
+  proto::QuerySequenceReply reply;
+  reply.map = req.map;
+  reply.frames = static_cast<int64_t>(window.size());
+  reply.dim = static_cast<int>(window.front().descriptor.size());
+  reply.min_velocity = spec.min_velocity;
+  reply.max_velocity = spec.max_velocity;
+  reply.fused_frames = found.fused_frames;
+  for (const auto& c : found.candidates)
+    reply.candidates.push_back({PlaceOf(c.place), c.distance, c.score, c.velocity, c.frames_matched});
+  reply.confidence = ConfidenceOf(found.confidence);
+  // The body: each frame as the client sends it back next time, listed in "returned".
+  std::string body;
+  for (const auto& w : window) {
+    const std::string d = proto::EncodeDescriptor(w.descriptor);
+    body += d;
+    std::string second;
+    if (req.second_stage && w.second) second = registry_->EncodeSecondStage(*w.second);
+    body += second;
+    reply.returned.push_back({static_cast<int64_t>(d.size() + second.size()), static_cast<int64_t>(second.size())});
+  }
+  Answer(call, proto::ToJson(reply), std::move(body));
 }
 
 // ---- Images: decoding within limits, then inference ----
@@ -594,13 +616,10 @@ void RequestHandler::DescribeImages(Call call, Body body, std::vector<Slice> sli
             last = --g->left == 0;
           }
           if (!last) return;
-          boost::asio::post(work_, [this, g]() {
-            try {
-              if (!g->code.empty()) return Fail(g->call, g->code, g->message);
-              g->then(std::move(g->out), g->call);
-            } catch (const std::exception& e) {
-              if (g->call.reply) Fail(g->call, errc::kInternal, std::string("internal error: ") + e.what());
-            }
+          // On to the worker pool, whose one catch answers whatever `then` throws.
+          OnWorkPool(std::move(g->call), [this, g](Call& call) {
+            if (!g->code.empty()) return Fail(call, g->code, g->message);
+            g->then(std::move(g->out), call);
           });
         };
         for (size_t i = 0; i < inputs.size(); ++i) {

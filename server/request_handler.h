@@ -119,9 +119,17 @@ class RequestHandler {
   void HandleStats(Call& call, const Principal* principal);
   void HandleDeletePlaces(Call& call, const nlohmann::json& header);
   void HandleUpload(Call& call, const nlohmann::json& header, Body body);
+  // Upload's steps after HandleUpload, in order.
+  void UploadUnlessRetry(Call& call, const proto::UploadRequest& req, Body body);
+  void StoreUpload(Call& call, const std::string& map, const storage::PlaceRow& place, const Body& image,
+                   const inference::Description& described);
+  void AnswerUpload(Call& call, const storage::PlaceRow& stored, bool duplicate);
   void HandleQuery(Call& call, const nlohmann::json& header, Body body);
+  void SearchAndAnswer(Call& call, const std::string& map, const QuerySpec& spec, inference::Description d);
   void HandleDescribe(Call& call, Body body);
   void HandleQuerySequence(Call& call, const nlohmann::json& header, Body body);
+  void SequenceSearchAndAnswer(Call& call, proto::QuerySequenceRequest& req,
+                               std::vector<inference::Description> described);
 
   // Runs `task` on the work pool; an exception it throws answers the request with `internal`
   // (unless it was answered already).

@@ -32,21 +32,44 @@ void Server::Start() {
   if (options_.model_path.empty()) throw std::runtime_error("no model given (--model)");
   if (options_.tls_cert.empty() != options_.tls_key.empty())
     throw std::runtime_error("TLS needs both a certificate (--tls-cert) and its private key (--tls-key)");
-  if (!options_.tls_cert.empty()) {
-    namespace ssl = asio::ssl;
-    tls_ = std::make_unique<ssl::context>(ssl::context::tls_server);
-    tls_->set_options(ssl::context::default_workarounds | ssl::context::no_sslv2 | ssl::context::no_sslv3 |
-                      ssl::context::no_tlsv1 | ssl::context::no_tlsv1_1);
-    boost::system::error_code ec;
-    tls_->use_certificate_chain_file(options_.tls_cert, ec);
-    if (ec) throw std::runtime_error("cannot use TLS certificate " + options_.tls_cert + ": " + ec.message());
-    tls_->use_private_key_file(options_.tls_key, ssl::context::pem, ec);
-    if (ec) throw std::runtime_error("cannot use TLS private key " + options_.tls_key + ": " + ec.message());
+  LoadTls();
+  const std::string identity = StartInference();
+  OpenDatabase();
+  LoadMaps(identity, RerankFor(pool_->spec()));
+  handler_ = std::make_unique<RequestHandler>(options_, registry_.get(), pool_.get(), identity);
+  if (!options_.auth_file.empty()) {
+    auto table = AuthTable::Load(options_.auth_file);
+    spdlog::info("authentication: {} token(s) from {}", table->size(), options_.auth_file);
+    handler_->SetAuth(std::move(table));
   }
+  Listen();
+  StartHttp();
+  guard_ = std::make_unique<asio::executor_work_guard<asio::io_context::executor_type>>(io_.get_executor());
+  Accept();
+  StartSaver();
+  for (int i = 0; i < std::max(1, options_.io_threads); ++i) threads_.emplace_back([this] { io_.run(); });
+}
+
+// The certificate and key, when the options name them.
+void Server::LoadTls() {
+  if (options_.tls_cert.empty()) return;
+  namespace ssl = asio::ssl;
+  tls_ = std::make_unique<ssl::context>(ssl::context::tls_server);
+  tls_->set_options(ssl::context::default_workarounds | ssl::context::no_sslv2 | ssl::context::no_sslv3 |
+                    ssl::context::no_tlsv1 | ssl::context::no_tlsv1_1);
+  boost::system::error_code ec;
+  tls_->use_certificate_chain_file(options_.tls_cert, ec);
+  if (ec) throw std::runtime_error("cannot use TLS certificate " + options_.tls_cert + ": " + ec.message());
+  tls_->use_private_key_file(options_.tls_key, ssl::context::pem, ec);
+  if (ec) throw std::runtime_error("cannot use TLS private key " + options_.tls_key + ": " + ec.message());
+}
+
+// The model and its inference pool; returns the model's identity.
+std::string Server::StartInference() {
   inference::ModelFiles files{options_.model_path, ""};
   pool_ = std::make_unique<inference::BatchPool>(files, options_.inference);
   const auto& spec = pool_->spec();
-  const std::string identity = inference::ModelIdentity(files, spec);
+  std::string identity = inference::ModelIdentity(files, spec);
   spdlog::info("model {} ({}, {}x{} -> {}-d, identity {}…)", options_.model_path, spec.architecture, spec.input_width,
                spec.input_height, spec.descriptor_dim, identity.substr(0, 12));
   const inference::Describer& net = pool_->describer();
@@ -57,7 +80,11 @@ void Server::Start() {
     spdlog::info("inference on OpenCV dnn ({} workers): XNNPACK not used: {}", pool_->workers(), net.fallback_reason());
   else
     spdlog::info("inference on OpenCV dnn ({} workers)", pool_->workers());
+  return identity;
+}
 
+// The database (created, and locked against a second revisitd on the same SQLite file).
+void Server::OpenDatabase() {
   const bool sqlite_file = options_.db_path != ":memory:" && !storage::IsPostgresUri(options_.db_path);
   if (sqlite_file) {
     fs::path parent = fs::path(options_.db_path).parent_path();
@@ -90,7 +117,10 @@ void Server::Start() {
         "schema 3: {} place(s) shared a seq with an earlier place of their traversal; they were moved to "
         "the end of it (see map info)",
         db_->migrated_duplicates());
-  // The model's second stage, with the operator's overrides.
+}
+
+// The model's second stage, with the operator's overrides.
+RerankSettings Server::RerankFor(const inference::ModelSpec& spec) const {
   RerankSettings rerank;
   if (spec.rerank) {
     rerank.layer = spec.rerank->layer;
@@ -103,9 +133,10 @@ void Server::Start() {
                           const char* flag) -> std::optional<index::ConfidenceModel> {
       if (!c || !rerank.serve) return std::nullopt;
       if (c->shortlist != shortlist || std::abs(c->weight - rerank.weight) > 1e-6f) {
-        spdlog::warn("confidence: {} answers carry none: the model's calibration was fitted with shortlist {} and "
-                     "weight {}, this server runs {} {} and weight {}",
-                     what, c->shortlist, c->weight, flag, shortlist, rerank.weight);
+        spdlog::warn(
+            "confidence: {} answers carry none: the model's calibration was fitted with shortlist {} and "
+            "weight {}, this server runs {} {} and weight {}",
+            what, c->shortlist, c->weight, flag, shortlist, rerank.weight);
         return std::nullopt;
       }
       return index::ConfidenceModel{c->bias, c->w_best, c->w_margin, c->accept};
@@ -122,6 +153,12 @@ void Server::Start() {
   } else {
     spdlog::info("re-ranking: off (the model's sidecar has no rerank block)");
   }
+  return rerank;
+}
+
+// Every map of the database, followed when other replicas write it too.
+void Server::LoadMaps(const std::string& identity, const RerankSettings& rerank) {
+  const auto& spec = pool_->spec();
   registry_ = std::make_unique<MapRegistry>(
       db_.get(), identity, spec.descriptor_dim, options_.index,
       [](LogLevel level, const std::string& m) {
@@ -141,13 +178,10 @@ void Server::Start() {
   } else {
     spdlog::info("database {} ({} maps)", db_->description(), registry_->map_count());
   }
-  handler_ = std::make_unique<RequestHandler>(options_, registry_.get(), pool_.get(), identity);
-  if (!options_.auth_file.empty()) {
-    auto table = AuthTable::Load(options_.auth_file);
-    spdlog::info("authentication: {} token(s) from {}", table->size(), options_.auth_file);
-    handler_->SetAuth(std::move(table));
-  }
+}
 
+// The protocol's listening socket (refused on a non-loopback address without authentication).
+void Server::Listen() {
   boost::system::error_code ec;
   auto address = asio::ip::make_address(options_.host, ec);
   if (ec) throw std::runtime_error("invalid listen address '" + options_.host + "'");
@@ -168,35 +202,37 @@ void Server::Start() {
     throw std::runtime_error("cannot listen on " + options_.host + ":" + std::to_string(options_.port) + ": " +
                              ec.message());
   port_ = acceptor_.local_endpoint().port();
-  if (!options_.http_host.empty()) {
-    http_ = std::make_unique<http::HttpEndpoint>(
-        io_, options_.http_host, options_.http_port,
-        http::HttpEndpoint::Handlers{[this] { return handler_->PrometheusText(); },
-                                     [this](std::string* why) { return handler_->Ready(why); }},
-        options_.http_max_connections);
-    spdlog::info("monitoring on http://{}:{} (/metrics, /healthz, /readyz)", options_.http_host, http_->port());
-  }
-  guard_ = std::make_unique<asio::executor_work_guard<asio::io_context::executor_type>>(io_.get_executor());
-  Accept();
-  if (options_.index_save_interval_s > 0) {
-    // Persists changed indexes periodically, off the I/O threads (serialising takes a while).
-    saver_ = std::thread([this] {
-      std::unique_lock<std::mutex> lock(stop_mu_);
-      while (!stop_cv_.wait_for(lock, std::chrono::seconds(options_.index_save_interval_s),
-                                [this] { return stop_requested_; })) {
-        lock.unlock();
-        try {
-          int n = registry_->SaveDirtyIndexes();
-          if (n > 0) spdlog::debug("saved {} index(es)", n);
-          registry_->PruneChanges(options_.change_log_max_age_s);
-        } catch (const std::exception& e) {
-          spdlog::error("saving indexes failed: {} (retried at the next interval)", e.what());
-        }
-        lock.lock();
+}
+
+// The --http endpoint (/metrics, /healthz, /readyz), when asked for.
+void Server::StartHttp() {
+  if (options_.http_host.empty()) return;
+  http_ = std::make_unique<http::HttpEndpoint>(
+      io_, options_.http_host, options_.http_port,
+      http::HttpEndpoint::Handlers{[this] { return handler_->PrometheusText(); },
+                                   [this](std::string* why) { return handler_->Ready(why); }},
+      options_.http_max_connections);
+  spdlog::info("monitoring on http://{}:{} (/metrics, /healthz, /readyz)", options_.http_host, http_->port());
+}
+
+// Persists changed indexes periodically, off the I/O threads (serialising takes a while).
+void Server::StartSaver() {
+  if (options_.index_save_interval_s <= 0) return;
+  saver_ = std::thread([this] {
+    std::unique_lock<std::mutex> lock(stop_mu_);
+    while (!stop_cv_.wait_for(lock, std::chrono::seconds(options_.index_save_interval_s),
+                              [this] { return stop_requested_; })) {
+      lock.unlock();
+      try {
+        int n = registry_->SaveDirtyIndexes();
+        if (n > 0) spdlog::debug("saved {} index(es)", n);
+        registry_->PruneChanges(options_.change_log_max_age_s);
+      } catch (const std::exception& e) {
+        spdlog::error("saving indexes failed: {} (retried at the next interval)", e.what());
       }
-    });
-  }
-  for (int i = 0; i < std::max(1, options_.io_threads); ++i) threads_.emplace_back([this] { io_.run(); });
+      lock.lock();
+    }
+  });
 }
 
 void Server::Accept() {

@@ -44,6 +44,15 @@ class Server {
   void ReloadAuth();
 
  private:
+  // Start's steps, in order.
+  void LoadTls();
+  std::string StartInference();
+  void OpenDatabase();
+  RerankSettings RerankFor(const inference::ModelSpec& spec) const;
+  void LoadMaps(const std::string& identity, const RerankSettings& rerank);
+  void Listen();
+  void StartHttp();
+  void StartSaver();
   void Accept();
   void Shutdown();
   void WaitForHangup();
@@ -59,8 +68,8 @@ class Server {
   boost::asio::ip::tcp::acceptor acceptor_{io_};
   boost::asio::steady_timer accept_retry_{io_};
   std::unique_ptr<boost::asio::signal_set> hangup_;  // SIGHUP: reload the auth file
-  std::unique_ptr<http::HttpEndpoint> http_;               // accept failed (e.g. EMFILE): try again later
-  int accept_backoff_ms_ = 0;
+  std::unique_ptr<http::HttpEndpoint> http_;  // --http, when given
+  int accept_backoff_ms_ = 0;                  // accept failed (e.g. EMFILE): try again later
   std::thread saver_;
   std::vector<std::thread> threads_;
   std::mutex conn_mu_;
