@@ -8,12 +8,11 @@
 
 namespace revisit::client {
 
-std::pair<std::string, uint16_t> ParseServerAddress(const std::string& address) {
-  std::string host;
-  uint16_t port = 0;
-  if (!proto::ParseAddress(address, proto::kDefaultPort, /*allow_port_zero=*/false, &host, &port))
+ServerAddress ParseServerAddress(const std::string& address) {
+  ServerAddress out;
+  if (!proto::ParseAddress(address, proto::kDefaultPort, /*allow_port_zero=*/false, &out.host, &out.port))
     throw ClientError("bad_request", "bad server address '" + address + "' (want HOST:PORT)");
-  return {host, port};
+  return out;
 }
 
 std::string ReadTokenFile(const std::string& path) {
@@ -41,8 +40,7 @@ std::vector<ServerAddress> ParseServerList(const std::string& list) {
     entry.erase(entry.find_last_not_of(" \t") + 1);
     if (entry.empty())
       throw ClientError("bad_request", "bad server list '" + list + "': an empty entry (want HOST:PORT,HOST:PORT,...)");
-    auto [host, port] = ParseServerAddress(entry);
-    out.push_back({host, port});
+    out.push_back(ParseServerAddress(entry));
     if (comma == list.size()) return out;
     from = comma + 1;
   }

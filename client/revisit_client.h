@@ -335,7 +335,7 @@ class SequenceWindow {
 
 // Parses "HOST:PORT" (or "HOST", default port; an IPv6 host in brackets: "[::1]:7878"). Throws
 // ClientError("bad_request") otherwise.
-std::pair<std::string, uint16_t> ParseServerAddress(const std::string& address);
+ServerAddress ParseServerAddress(const std::string& address);
 // Parses a comma-separated list of such addresses ("a:7878,b:7878,[::1]:7878"; spaces around
 // the commas are allowed). Throws ClientError("bad_request") for a bad or empty entry.
 std::vector<ServerAddress> ParseServerList(const std::string& list);

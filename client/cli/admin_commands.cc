@@ -3,6 +3,7 @@
 
 #include "client/cli/cli.h"
 #include "common/sha256.h"
+#include "proto/reply_json.h"
 
 namespace revisit::cli {
 
@@ -20,7 +21,7 @@ class Stats : public Command {
   int Run(Client* c) override {
     const client::ServerStats s = c->Stats();
     if (json_) {
-      std::printf("%s\n", StatsJson(s).dump(2).c_str());
+      std::printf("%s\n", proto::ToJson(s).dump(2).c_str());
       return 0;
     }
     const auto& i = s.inference;

@@ -194,56 +194,6 @@ nlohmann::ordered_json AnswerJson(const std::string& query, const std::vector<cl
   return j;
 }
 
-nlohmann::json MapDetailsJson(const client::MapDetails& d) {
-  nlohmann::json traversals = nlohmann::json::array();
-  for (const auto& t : d.traversals)
-    traversals.push_back(
-        {{"name", t.name}, {"places", t.places}, {"first_seq", t.first_seq}, {"last_seq", t.last_seq}});
-  nlohmann::json j = {
-      {"name", d.name},
-      {"places", d.places},
-      {"created_at", d.created_at},
-      {"traversals", traversals},
-      {"model", {{"identity", d.model.identity}, {"dim", d.model.dim}, {"compatible", d.model.compatible}}},
-      {"images", {{"kept", d.images.kept}, {"count", d.images.count}, {"bytes", d.images.bytes}}},
-      {"rerank", {{"places", d.rerank.places}, {"dim", d.rerank.dim}, {"bytes_per_place", d.rerank.bytes_per_place}}},
-      {"index",
-       {{"type", d.index.type},
-        {"trees", d.index.trees},
-        {"checks", d.index.checks},
-        {"points", d.index.points},
-        {"state", d.index.state},
-        {"unsaved_changes", d.index.unsaved_changes}}}};
-  if (d.redescribe)
-    j["redescribe"] = {{"state", d.redescribe->state}, {"done", d.redescribe->done}, {"total", d.redescribe->total}};
-  return j;
-}
-
-nlohmann::json StatsJson(const client::ServerStats& s) {
-  const auto& i = s.inference;
-  nlohmann::json j = {{"requests", s.requests},
-                      {"errors", s.errors},
-                      {"uptime_s", s.uptime_s},
-                      {"connections", {{"open", s.connections.open}, {"total", s.connections.total}}},
-                      {"inflight", s.inflight},
-                      {"buffered_request_bytes", s.buffered_request_bytes},
-                      {"queued_reply_bytes", s.queued_reply_bytes},
-                      {"inference",
-                       {{"images", i.images},
-                        {"batches", i.batches},
-                        {"mean_batch", i.mean_batch},
-                        {"queued", i.queued},
-                        {"rejected_overloaded", i.rejected_overloaded},
-                        {"failures", i.failures},
-                        {"workers", i.workers},
-                        {"engine", i.engine},
-                        {"max_batch", i.max_batch}}},
-                      {"maps", s.maps},
-                      {"model", s.model_identity}};
-  if (s.rss_bytes) j["rss_bytes"] = *s.rss_bytes;
-  return j;
-}
-
 std::string HumanBytes(int64_t bytes) {
   const char* units[] = {"B", "KiB", "MiB", "GiB", "TiB"};
   double v = static_cast<double>(bytes);

@@ -73,9 +73,7 @@ nlohmann::ordered_json CandidatesJson(const std::vector<client::Candidate>& cand
 // them), "candidates"}.
 nlohmann::ordered_json AnswerJson(const std::string& query, const std::vector<client::Candidate>& cands);
 
-// map_info and stats as the server sends them (every field of the structs), for --json.
-nlohmann::json MapDetailsJson(const client::MapDetails& d);
-nlohmann::json StatsJson(const client::ServerStats& s);
+// map_info and stats for --json: as the server sends them (proto::ToJson of the reply).
 
 // A byte count for people: "512 B", "1.5 KiB", "12.3 MiB", "1.1 GiB".
 std::string HumanBytes(int64_t bytes);

@@ -6,6 +6,7 @@
 #include <thread>
 
 #include "client/cli/cli.h"
+#include "proto/reply_json.h"
 
 namespace revisit::cli {
 
@@ -108,7 +109,7 @@ class MapInfo : public Command {
   int Run(Client* c) override {
     const client::MapDetails d = c->MapInfo(name_);
     if (json_) {
-      std::printf("%s\n", MapDetailsJson(d).dump(2).c_str());
+      std::printf("%s\n", proto::ToJson(d).dump(2).c_str());
       return 0;
     }
     char created[64] = "?";
