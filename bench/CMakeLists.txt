@@ -23,3 +23,8 @@ revisit_headers(revisit-index-bench bench)  # bench/route_descriptors.h
 add_executable(revisit-replica-bench replica_bench.cc)
 target_link_libraries(revisit-replica-bench PRIVATE revisit::server revisit::client CLI11::CLI11 ${OpenCV_LIBS})
 target_compile_options(revisit-replica-bench PRIVATE -Wno-missing-field-initializers)  # QueryOptions{k}
+
+# revisit-shortlist-bench: real queries against a map padded with distractors (issue 28): is the
+# true place in the 128-d shortlist? Reads image folders at run time only.
+add_executable(revisit-shortlist-bench shortlist_bench.cc)
+target_link_libraries(revisit-shortlist-bench PRIVATE revisit::server CLI11::CLI11 fmt::fmt)
