@@ -39,11 +39,11 @@ nlohmann::json QueryHeader(const std::string& map, const QueryOptions& o) {
 }
 
 nlohmann::json UploadHeader(const std::string& map, const PlaceUpload& p) {
-  // Meta that is not JSON is sent as the text it is: the server's bad_request names it, for
-  // that upload alone (in UploadMany too). Empty text is no meta.
+  // Meta that is not JSON is sent as a string: the server's bad_request names the field, for that
+  // upload alone (in UploadMany too). Empty text is no meta.
   nlohmann::json meta = p.meta.empty() ? nlohmann::json::object()
                                        : nlohmann::json::parse(p.meta, nullptr, /*allow_exceptions=*/false);
-  if (meta.is_discarded()) meta = p.meta;
+  if (meta.is_discarded()) meta = "(meta that is not JSON text)";  // not the text itself: it may not be UTF-8
   nlohmann::json h = {{"map", map}, {"traversal", p.traversal}, {"name", p.name}, {"meta", meta}};
   if (p.seq) h["seq"] = *p.seq;
   if (p.timestamp) h["timestamp"] = *p.timestamp;

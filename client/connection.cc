@@ -140,7 +140,11 @@ uint32_t Connection::Send(uint8_t type, const nlohmann::json& header, const std:
   proto::Frame f;
   f.type = type;
   f.request_id = next_id++;
-  f.header = header.dump();
+  try {
+    f.header = header.dump();
+  } catch (const nlohmann::json::type_error& e) {  // a string that is not UTF-8 (a name, a traversal)
+    throw ClientError("bad_request", std::string("the request holds text that is not UTF-8: ") + e.what());
+  }
   f.body = body;
   std::string bytes = proto::EncodeFrame(f);
   bool expired = false;

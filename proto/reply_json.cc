@@ -290,7 +290,9 @@ QuerySequenceReply Read(const Reader& r, QuerySequenceReply*) {
       } else if (type != "descriptor") {
         x.Fail("type", "is \"" + type + "\", not \"descriptor\" or \"described\"");
       }
-      if (f.bytes != own + f.second_stage_bytes)
+      // Compared without forming a sum that could overflow (a hostile server's values).
+      if (f.bytes < own || f.second_stage_bytes > std::numeric_limits<int64_t>::max() - own ||
+          f.bytes != own + f.second_stage_bytes)
         x.Fail("bytes", "is " + std::to_string(f.bytes) + ", not 4 x dim (" + std::to_string(own) + ")" +
                             (f.second_stage_bytes ? " + second_stage_bytes" : ""));
       q.returned.push_back(f);

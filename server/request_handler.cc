@@ -44,7 +44,15 @@ RequestHandler::RequestHandler(const ServerOptions& options, MapRegistry* regist
 RequestHandler::~RequestHandler() { StopWorkers(); }
 
 void RequestHandler::StopWorkers() {
-  decode_.join();  // first: what it decoded is handed on to the work pool
+  {
+    // From here on OnPool answers shutting_down instead of posting: work flows both ways between
+    // the pools (an upload is hashed on the work pool, then decoded), so whichever is joined
+    // first, the other could post into it once it has stopped, and that request would never be
+    // answered.
+    std::unique_lock<std::shared_mutex> lock(pools_mu_);
+    pools_stopped_ = true;
+  }
+  decode_.join();
   work_.join();
 }
 
@@ -168,6 +176,11 @@ void RequestHandler::Fail(Call& call, const Status& status) {
 void RequestHandler::OnWorkPool(Call call, std::function<void(Call&)> task) { OnPool(work_, std::move(call), std::move(task)); }
 
 void RequestHandler::OnPool(boost::asio::thread_pool& pool, Call call, std::function<void(Call&)> task) {
+  std::shared_lock<std::shared_mutex> lock(pools_mu_);
+  if (pools_stopped_) {
+    lock.unlock();
+    return Fail(call, errc::kShuttingDown, "server is shutting down");
+  }
   boost::asio::post(pool, [this, call = std::move(call), task = std::move(task)]() mutable {
     try {
       task(call);

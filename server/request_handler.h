@@ -10,6 +10,7 @@
 #include <map>
 #include <memory>
 #include <mutex>
+#include <shared_mutex>
 #include <utility>
 
 #include <boost/asio/thread_pool.hpp>
@@ -174,6 +175,8 @@ class RequestHandler {
   std::shared_ptr<const AuthTable> auth_;
   boost::asio::thread_pool work_;
   boost::asio::thread_pool decode_;  // image decoding and preprocessing (DescribeImages), --work-threads threads
+  std::shared_mutex pools_mu_;        // held shared while posting to work_ or decode_
+  bool pools_stopped_ = false;        // StopWorkers began: nothing more is posted
   std::atomic<bool> draining_{false};
   std::atomic<int> inflight_{0};
   const std::chrono::steady_clock::time_point started_ = std::chrono::steady_clock::now();

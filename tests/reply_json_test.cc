@@ -3,6 +3,7 @@
 // their defaults, and PROTOCOL.md documents every field ToJson writes.
 #include <fstream>
 #include <functional>
+#include <limits>
 #include <set>
 #include <sstream>
 #include <string>
@@ -180,6 +181,16 @@ TEST(ReplyJson, a_missing_or_mistyped_field_is_named) {
       {Kinds()[11],
        {[](json& j) { j["returned"][0]["second_stage_bytes"] = 0; }, "'returned[0].second_stage_bytes' is not 1 or more"}},
       {Kinds()[11], {[](json& j) { j["velocity"] = json::array({1}); }, "'velocity' does not hold 2 numbers"}},
+      // A sum that would overflow int64 (a hostile server's values) is refused, not wrapped.
+      {Kinds()[11],
+       {[](json& j) {
+          j["returned"][0]["second_stage_bytes"] = std::numeric_limits<int64_t>::max();
+          j["returned"][0]["bytes"] = std::numeric_limits<int64_t>::min() + 3;
+        },
+        "'returned[0].bytes' is -9223372036854775805"}},
+      {Kinds()[11],
+       {[](json& j) { j["returned"][0]["second_stage_bytes"] = std::numeric_limits<int64_t>::max(); },
+        "'returned[0].bytes' is 8200"}},
       {Kinds()[11], {[](json& j) { j["candidates"][0].erase("frames_matched"); }, "'candidates[0].frames_matched' is missing"}},
   };
   for (const auto& [kind, c] : cases) {

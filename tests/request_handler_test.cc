@@ -561,6 +561,19 @@ TEST_F(HandlerTest, each_failure_is_answered_with_its_code_and_counted_where_it_
   EXPECT_EQ(Header(Send(MessageType::kMapInfo, R"({"map":"m"})"))["places"], 0);
 }
 
+TEST_F(HandlerTest, work_that_reaches_a_stopped_pool_is_answered_shutting_down) {
+  ASSERT_TRUE(IsResponse(Send(MessageType::kCreateMap, R"({"map":"m"})"), MessageType::kCreateMap));
+  handler_->StopWorkers();
+  // Each of these goes on to a pool (storage work; an upload's hash, then decoding): after the
+  // pools stopped it is answered, not dropped (Send fails when no answer comes).
+  EXPECT_EQ(ErrorCode(Send(MessageType::kMapInfo, R"({"map":"m"})")), "shutting_down");
+  EXPECT_EQ(ErrorCode(Send(MessageType::kUpload, R"({"map":"m","traversal":"t","seq":0})",
+                           revisit::testing::Jpeg(revisit::testing::PlaceImage(1)))),
+            "shutting_down");
+  EXPECT_EQ(ErrorCode(Send(MessageType::kDescribe, "{}", revisit::testing::Jpeg(revisit::testing::PlaceImage(2)))),
+            "shutting_down");
+}
+
 TEST_F(HandlerTest, database_errors_reach_the_client_without_the_databases_own_words) {
   // Issue 29: `unavailable` carried the database's host, port, user and name to clients.
   db_->fail_next("CreateMap", Status::Error(StatusCode::kUnavailable,

@@ -182,6 +182,13 @@ TEST_F(ServerTest, typed_errors_keep_the_connection_usable) {
   ExpectCode("bad_image", [&] { c.Query("m", "definitely not an image"); });
   std::string truncated = Jpeg(PlaceImage(2)).substr(0, 200);
   ExpectCode("bad_image", [&] { c.Upload("m", {"t", "x.jpg", std::nullopt, {}, "{}", truncated}); });
+  // Meta text that is not a JSON object, or not even UTF-8, and a name that is not UTF-8: each is
+  // that upload's bad_request (a ClientError), and nothing is stored.
+  const std::string image = Jpeg(PlaceImage(1));
+  for (const std::string meta : {"not json", "[1, 2]", "caf\xe9"})
+    ExpectCode("bad_request", [&] { c.Upload("m", {"t", "x.jpg", std::nullopt, {}, meta, image}); });
+  ExpectCode("bad_request", [&] { c.Upload("m", {"t", "caf\xe9.jpg", std::nullopt, {}, "{}", image}); });
+  EXPECT_EQ(c.MapInfo("m").places, 0);
   ExpectCode("bad_request", [&] {
     revisit::client::RawCall(c, uint8_t(revisit::proto::MessageType::kQuery), {{"k", 3}}, "x");
   });
