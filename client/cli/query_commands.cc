@@ -169,9 +169,16 @@ class Query : public Command {
   // descriptors, before any input is sent (a server started with a larger --max-sequence
   // answers it; one with the default refuses it).
   void CheckSequenceLength(Client* c, const client::SequenceOptions& so) {
-    const int dim = c->Hello("revisit").model.dim;
+    const client::ServerHello hello = c->Hello("revisit");
+    const int dim = hello.model.dim;
+    // The window is built from what the server announced: bounded by its frame limit first.
+    if (dim <= 0 || 4 * static_cast<int64_t>(dim) * sequence_ > hello.max_frame_bytes)
+      throw ClientError("protocol_error", "the server's hello announces descriptors of " + std::to_string(dim) +
+                                              " floats, which a window of " + std::to_string(sequence_) +
+                                              " frames cannot carry within its max_frame_bytes (" +
+                                              std::to_string(hello.max_frame_bytes) + ")");
     std::vector<client::SequenceFrame> frames(sequence_);
-    for (auto& f : frames) f.descriptor.assign(dim > 0 ? dim : 128, 0.0f);
+    for (auto& f : frames) f.descriptor.assign(dim, 0.0f);
     try {
       c->QuerySequence(map_, frames, so);
     } catch (const ClientError& e) {
