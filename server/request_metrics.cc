@@ -89,8 +89,8 @@ proto::StatsReply RequestHandler::Stats(const Principal* principal) {
   proto::StatsReply r;
   {
     std::lock_guard<std::mutex> lock(stats_mu_);
-    r.requests = {requests_.begin(), requests_.end()};
-    r.errors = {errors_.begin(), errors_.end()};
+    r.requests = requests_;
+    r.errors = errors_;
   }
   r.uptime_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - started_).count();
   r.connections = {connections_.load(), connections_total_.load()};

@@ -38,7 +38,7 @@ gtest_discover_tests(request_handler_test WORKING_DIRECTORY ${PROJECT_SOURCE_DIR
 
 add_executable(server_test server_test.cc)
 target_link_libraries(server_test PRIVATE revisit::server revisit::client revisit::test_support GTest::gtest_main)
-revisit_headers(server_test client)  # client/raw_call.h (internal): requests the typed calls never send; client/replies.h: its parsers on malformed replies
+revisit_headers(server_test client)  # client/raw_call.h (internal): requests the typed calls never send
 target_compile_definitions(server_test PRIVATE REVISIT_SOURCE_DIR="${PROJECT_SOURCE_DIR}" REVISIT_CLI="$<TARGET_FILE:revisit>")
 add_dependencies(server_test revisit)
 # The tests brace-initialise option structs with their leading fields only.
