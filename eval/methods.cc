@@ -423,8 +423,27 @@ class ReRankedMethod : public Method {
     Describe(query.files, options.batch, &queries, &query_second);
     r.ms_per_image = MsSince(t0) / static_cast<double>(reference.files.size() + query.files.size());
     std::vector<index::QuantizedVector> stored;
+    const bool pq = rr.projection && rr.projection->Quantised();
+    // With a product-quantised second stage (index/rerank_projection.h) the references' vectors are
+    // their codes' centroids, compared in float with the query's own (asymmetric distance); a
+    // sequence frame is int8 as revisitd quantises one. Otherwise both are int8, as revisitd stores.
+    std::vector<float> decoded;
+    if (pq) {
+      decoded.resize(ref_second.size());
+      std::vector<uint8_t> codes(rr.projection->CodeBytes(rr.layer_dim));
+      for (size_t i = 0; i < reference.files.size(); ++i) {
+        rr.projection->Encode(&ref_second[i * static_cast<size_t>(rr.dim)], rr.layer_dim, codes.data());
+        rr.projection->Decode(codes.data(), rr.layer_dim, &decoded[i * static_cast<size_t>(rr.dim)]);
+      }
+    }
     for (size_t i = 0; i < reference.files.size(); ++i)
       stored.push_back(index::Quantize(&ref_second[i * static_cast<size_t>(rr.dim)], static_cast<size_t>(rr.dim)));
+    auto l2 = [&](const float* a, size_t ref) {
+      const float* b = &decoded[ref * static_cast<size_t>(rr.dim)];
+      float s = 0;
+      for (int j = 0; j < rr.dim; ++j) s += (a[j] - b[j]) * (a[j] - b[j]);
+      return std::sqrt(s);
+    };
     t0 = Clock::now();
     const size_t nr = reference.files.size(), nq = query.files.size();
     const std::vector<float> distances = EuclideanMatrix(refs, queries, r.descriptor_dim);
@@ -437,8 +456,9 @@ class ReRankedMethod : public Method {
       std::vector<float> d1(n), d2(n);
       for (size_t i = 0; i < n; ++i) {
         d1[i] = first[q][i].distance;
-        d2[i] = index::Distance(&query_second[q * static_cast<size_t>(rr.dim)],
-                                stored[static_cast<size_t>(first[q][i].ref)]);
+        d2[i] = pq ? l2(&query_second[q * static_cast<size_t>(rr.dim)], static_cast<size_t>(first[q][i].ref))
+                   : index::Distance(&query_second[q * static_cast<size_t>(rr.dim)],
+                                     stored[static_cast<size_t>(first[q][i].ref)]);
       }
       const index::Reranking ranked = index::Rerank(d1, d2, rr.weight);
       for (size_t i = 0; i < n && r.rankings[q].size() < options.keep; ++i)
@@ -471,7 +491,10 @@ class ReRankedMethod : public Method {
     for (size_t q = 0; q < nq; ++q) {
       const index::QuantizedVector frame =
           index::Quantize(&query_second[q * static_cast<size_t>(rr.dim)], static_cast<size_t>(rr.dim));
-      for (size_t ref = 0; ref < nr; ++ref) two.second[ref * nq + q] = index::Distance(frame, stored[ref]);
+      std::vector<float> f(static_cast<size_t>(rr.dim));
+      for (int j = 0; j < rr.dim; ++j) f[j] = frame.code[j] * frame.scale;
+      for (size_t ref = 0; ref < nr; ++ref)
+        two.second[ref * nq + q] = pq ? l2(f.data(), ref) : index::Distance(frame, stored[ref]);
     }
     two.weight = rr.weight;
     two.sequence_confidence = Calibration(rr.confidence_sequence, 0, rr.weight);

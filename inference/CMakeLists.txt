@@ -4,7 +4,7 @@ revisit_headers(revisit_inference inference)
 # common: the decoder returns its Status. zlib: the decoder inflates a PNG's image data once to
 # check its length before libpng does.
 find_package(ZLIB REQUIRED)
-target_link_libraries(revisit_inference PUBLIC ${OpenCV_LIBS} nlohmann_json::nlohmann_json Threads::Threads revisit::common
+target_link_libraries(revisit_inference PUBLIC ${OpenCV_LIBS} nlohmann_json::nlohmann_json Threads::Threads revisit::common revisit::index
                       PRIVATE PkgConfig::JPEG PkgConfig::WEBP ZLIB::ZLIB)
 # ONNX files read into plain structs (for XNNPACK and for the trainer's fine-tuned blocks).
 if(ONNX_FOUND AND Protobuf_FOUND)

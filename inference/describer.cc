@@ -89,7 +89,7 @@ void Describer::Load(const std::string& model_path, const std::string& prototxt_
       spec_.descriptor_dim = static_cast<int>(out.total());
     }
     cv::Mat rerank;
-    DescribeWithOpenCv({zero.data()}, &rerank);
+    ForwardOpenCv({zero.data()}, &rerank);
   } catch (const cv::Exception& e) {
     throw std::runtime_error("model " + model_path + " does not accept the " + std::to_string(spec_.input_width) + "x" +
                              std::to_string(spec_.input_height) + " input " + described_by + " states: " + e.what());
@@ -105,9 +105,9 @@ void Describer::LoadXnnpack(const std::string& model_path) {
     const int threads = options_.threads > 0 ? options_.threads : cv::getNumThreads();
     auto xnn = std::make_unique<XnnNetwork>(OnnxGraph::Read(model_path), spec_.output_layer, spec_.input_height,
                                             spec_.input_width, threads, spec_.rerank ? spec_.rerank->layer : "");
-    if (spec_.rerank && xnn->extra_floats() != static_cast<size_t>(spec_.rerank->dim))
+    if (spec_.rerank && xnn->extra_floats() != static_cast<size_t>(spec_.rerank->layer_dim))
       throw std::runtime_error("XNNPACK computes " + std::to_string(xnn->extra_floats()) +
-                               " rerank floats, the sidecar " + std::to_string(spec_.rerank->dim));
+                               " rerank floats, the sidecar " + std::to_string(spec_.rerank->layer_dim));
     if (xnn->output_floats() != static_cast<size_t>(spec_.descriptor_dim))
       throw std::runtime_error("XNNPACK computes " + std::to_string(xnn->output_floats()) + " floats, OpenCV " +
                                std::to_string(spec_.descriptor_dim));
@@ -128,9 +128,9 @@ void Describer::LoadXnnpack(const std::string& model_path) {
     }
     const std::vector<const float*> ptrs{probes[0].data(), probes[1].data(), probes[2].data()};
     cv::Mat want_rerank;
-    const cv::Mat want = DescribeWithOpenCv(ptrs, &want_rerank);
+    const cv::Mat want = ForwardOpenCv(ptrs, &want_rerank);
     cv::Mat got(3, spec_.descriptor_dim, CV_32F);
-    cv::Mat got_rerank(3, spec_.rerank ? spec_.rerank->dim : 1, CV_32F);
+    cv::Mat got_rerank(3, spec_.rerank ? spec_.rerank->layer_dim : 1, CV_32F);
     xnn->Forward(ptrs, got.ptr<float>(), spec_.rerank ? got_rerank.ptr<float>() : nullptr);
     got = Finish(got, 3);
     double scale = 1.0;
@@ -167,12 +167,14 @@ cv::Mat Describer::Describe(const std::vector<const float*>& inputs, cv::Mat* re
     const int n = static_cast<int>(inputs.size());
     cv::Mat out(n, spec_.descriptor_dim, CV_32F);
     const bool second = rerank && spec_.rerank;
-    if (second) rerank->create(n, spec_.rerank->dim, CV_32F);
+    if (second) rerank->create(n, spec_.rerank->layer_dim, CV_32F);
     xnn_->Forward(inputs, out.ptr<float>(), second ? rerank->ptr<float>() : nullptr);
-    if (second)
+    if (second) {
       NormalizeRows(rerank);
-    else if (rerank)
+      Project(rerank);
+    } else if (rerank) {
       rerank->release();
+    }
     return Finish(out, n);
   }
 #endif
@@ -183,7 +185,21 @@ void Describer::NormalizeRows(cv::Mat* rows) {
   for (int i = 0; i < rows->rows; ++i) L2Normalize(rows->ptr<float>(i), rows->cols);
 }
 
+void Describer::Project(cv::Mat* rows) const {
+  if (!spec_.rerank || !spec_.rerank->projection || rows->empty()) return;
+  const index::ChannelProjection& p = *spec_.rerank->projection;
+  cv::Mat out(rows->rows, spec_.rerank->dim, CV_32F);
+  for (int i = 0; i < rows->rows; ++i) p.Apply(rows->ptr<float>(i), spec_.rerank->layer_dim, out.ptr<float>(i));
+  *rows = out;
+}
+
 cv::Mat Describer::DescribeWithOpenCv(const std::vector<const float*>& inputs, cv::Mat* rerank) {
+  cv::Mat out = ForwardOpenCv(inputs, rerank);
+  if (rerank) Project(rerank);
+  return out;
+}
+
+cv::Mat Describer::ForwardOpenCv(const std::vector<const float*>& inputs, cv::Mat* rerank) {
   const int n = static_cast<int>(inputs.size());
   const int sizes[4] = {n, 3, spec_.input_height, spec_.input_width};
   cv::Mat blob(4, sizes, CV_32F);
@@ -197,10 +213,12 @@ cv::Mat Describer::DescribeWithOpenCv(const std::vector<const float*>& inputs, c
     std::vector<cv::Mat> outs;
     net_.forward(outs, std::vector<cv::String>{output, spec_.rerank->layer});
     out = outs.at(0);
-    if (outs.at(1).total() != static_cast<size_t>(n) * spec_.rerank->dim)
-      throw std::runtime_error(
-          "model layer " + spec_.rerank->layer + " has " + std::to_string(outs.at(1).total() / std::max(n, 1)) +
-          " floats per image but its sidecar states rerank dim " + std::to_string(spec_.rerank->dim));
+    if (outs.at(1).total() != static_cast<size_t>(n) * spec_.rerank->layer_dim)
+      throw std::runtime_error("model layer " + spec_.rerank->layer + " has " +
+                               std::to_string(outs.at(1).total() / std::max(n, 1)) +
+                               " floats per image but its sidecar states " +
+                               (spec_.rerank->projection ? "rerank.projection.layer_dim " : "rerank dim ") +
+                               std::to_string(spec_.rerank->layer_dim));
     *rerank = outs.at(1).reshape(1, n).clone();
     NormalizeRows(rerank);
   } else {

@@ -67,7 +67,8 @@ class Describer {
   // inputs: n pointers to InputFloats() floats each (CHW). Returns n x dim CV_32F, L2-normalised
   // when the sidecar says so. With `rerank` (and a model whose sidecar has a rerank block), the
   // second-stage tensor of the same forward pass too: n x rerank.dim CV_32F, each row flattened
-  // and L2-normalised. Without a rerank block *rerank is left empty.
+  // and L2-normalised, then projected when the sidecar's rerank block has a projection
+  // (index/rerank_projection.h). Without a rerank block *rerank is left empty.
   cv::Mat Describe(const std::vector<const float*>& inputs, cv::Mat* rerank = nullptr);
 
   // The same on OpenCV dnn whatever the engine (the load-time check and the benchmarks).
@@ -78,6 +79,10 @@ class Describer {
   void LoadXnnpack(const std::string& model_path);
   cv::Mat Finish(cv::Mat out, int n);
   static void NormalizeRows(cv::Mat* rows);
+  // OpenCV dnn's forward pass; *layer: the second-stage layer's rows, L2-normalised, unprojected.
+  cv::Mat ForwardOpenCv(const std::vector<const float*>& inputs, cv::Mat* layer);
+  // The sidecar's projection of L2-normalised layer rows (rerank.layer_dim floats) into rerank.dim.
+  void Project(cv::Mat* rows) const;
 
   ModelSpec spec_;
   DescriberOptions options_;

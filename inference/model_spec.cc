@@ -20,6 +20,32 @@ T Field(const nlohmann::json& j, const char* key, T fallback) {
   }
 }
 
+// rerank.projection: checked whole, so that a sidecar that parses is one the describer can apply.
+index::ChannelProjection ParseProjection(const nlohmann::json& p, int dim, int* layer_dim) {
+  if (!p.is_object()) throw std::runtime_error("model sidecar: rerank.projection must be an object");
+  if (Field<std::string>(p, "kind", "") != "channel_pca")
+    throw std::runtime_error("model sidecar: rerank.projection.kind must be \"channel_pca\"");
+  index::ChannelProjection out;
+  out.channels = Field<int>(p, "channels", 0);
+  out.keep = Field<int>(p, "keep", 0);
+  *layer_dim = Field<int>(p, "layer_dim", 0);
+  if (!p.contains("matrix") || !p.at("matrix").is_array())
+    throw std::runtime_error("model sidecar: rerank.projection.matrix must be an array of floats");
+  out.matrix = Field<std::vector<float>>(p, "matrix", {});
+  out.subspaces = Field<int>(p, "subspaces", 0);
+  out.codebooks = Field<std::vector<float>>(p, "codebooks", {});
+  if (!out.Valid())
+    throw std::runtime_error(
+        "model sidecar: rerank.projection needs 1 <= keep <= channels, keep x channels finite floats in matrix and, "
+        "with subspaces (which must divide keep), 256 x keep finite floats in codebooks");
+  if (*layer_dim <= 0 || *layer_dim > (1 << 20) || out.OutputDim(*layer_dim) == 0)
+    throw std::runtime_error("model sidecar: rerank.projection.layer_dim must be a multiple of channels, at most 1048576");
+  if (out.OutputDim(*layer_dim) != dim)
+    throw std::runtime_error("model sidecar: rerank.dim must be what rerank.projection gives, keep x layer_dim / channels = " +
+                             std::to_string(out.OutputDim(*layer_dim)));
+  return out;
+}
+
 ConfidenceSpec ParseConfidence(const nlohmann::json& c, const std::string& where) {
   if (!c.is_object() || !c.contains("weights") || !c.at("weights").is_object())
     throw std::runtime_error("model sidecar: " + where + " must be an object with weights {best, margin}");
@@ -83,6 +109,8 @@ ModelSpec ModelSpec::FromJson(const nlohmann::json& j) {
       throw std::runtime_error("model sidecar: rerank.shortlist must be 1..1000");
     if (!(rr.weight >= 0 && rr.weight <= 1)) throw std::runtime_error("model sidecar: rerank.weight must be 0..1");
     if (storage != "int8") throw std::runtime_error("model sidecar: rerank.storage must be \"int8\"");
+    rr.layer_dim = rr.dim;
+    if (r.contains("projection")) rr.projection = ParseProjection(r.at("projection"), rr.dim, &rr.layer_dim);
     if (j.contains("confidence")) {
       const nlohmann::json& c = j.at("confidence");
       if (!c.is_object()) throw std::runtime_error("model sidecar: confidence must be an object");
@@ -93,6 +121,17 @@ ModelSpec ModelSpec::FromJson(const nlohmann::json& j) {
   }  // without a rerank block a confidence block calibrates nothing and is not read
   s.extra = j;
   return s;
+}
+
+std::string RerankSpec::TagLayer() const {
+  return projection ? layer + "|channel_pca:" + projection->Fingerprint() : layer;
+}
+
+RerankSpec RerankSpec::Uncompressed() const {
+  RerankSpec r = *this;
+  r.projection.reset();
+  r.dim = layer_dim;
+  return r;
 }
 
 ModelSpec ModelSpec::Load(const std::string& sidecar_path) {
@@ -124,6 +163,21 @@ nlohmann::json ModelSpec::ToJson() const {
               {"shortlist", rerank->shortlist},
               {"weight", rerank->weight},
               {"storage", "int8"}});
+    if (rerank->projection) {
+      nlohmann::json p = r.value("projection", nlohmann::json::object());
+      p.update({{"kind", "channel_pca"},
+                {"layer_dim", rerank->layer_dim},
+                {"channels", rerank->projection->channels},
+                {"keep", rerank->projection->keep},
+                {"matrix", rerank->projection->matrix}});
+      if (rerank->projection->Quantised()) {
+        p["subspaces"] = rerank->projection->subspaces;
+        p["codebooks"] = rerank->projection->codebooks;
+      }
+      r["projection"] = p;
+    } else {
+      r.erase("projection");
+    }
     j["rerank"] = r;
   } else {
     j.erase("rerank");

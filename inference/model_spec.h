@@ -11,6 +11,8 @@
 #include <nlohmann/json.hpp>
 #include <opencv2/core.hpp>
 
+#include "index/rerank_projection.h"
+
 namespace revisit::inference {
 
 // The second stage of re-ranked search (index/rerank.h): which tensor of the same forward pass
@@ -30,12 +32,26 @@ struct ConfidenceSpec {
   float weight = 0;    // the fusion weight it was fitted with
 };
 
+//
+// Sidecar field rerank.projection (optional): the compact second stage (index/rerank_projection.h),
+// {"kind": "channel_pca", "layer_dim": floats of the layer, "channels": C, "keep": K, "matrix":
+// [K x C floats, row-major]} plus notes; rerank.dim is then what it gives, K * layer_dim / C.
 struct RerankSpec {
   std::string layer;    // the tensor's layer name, as output.layer names one (e.g. "onnx_node!t126")
-  int dim = 0;          // floats it has per image (flattened, then L2-normalised)
+  int dim = 0;          // floats per image of the second stage as stored and compared
+  int layer_dim = 0;    // floats the layer has per image (flattened, then L2-normalised); = dim
+                        // without a projection
+  std::optional<index::ChannelProjection> projection;  // layer -> dim floats, when compressed
   int shortlist = 50;   // first-stage candidates re-ordered per query
   float weight = 0.7f;  // share of the second stage's z-score in the fused score, 0..1
   std::optional<ConfidenceSpec> confidence_single, confidence_sequence;
+
+  // What tags the stored vectors (index::RerankTag's layer): the layer's name, and with a
+  // projection its fingerprint too, so that vectors of another projection are never compared.
+  std::string TagLayer() const;
+  // The second stage as it was without the projection (dim = layer_dim): what a map of this
+  // model made before the projection holds.
+  RerankSpec Uncompressed() const;
 };
 
 struct ModelSpec {

@@ -122,8 +122,12 @@ void Server::OpenDatabase() {
 // The model's second stage, with the operator's overrides.
 RerankSettings Server::RerankFor(const inference::ModelSpec& spec) const {
   RerankSettings rerank;
+  if (spec.rerank && spec.rerank->projection && spec.rerank->projection->Quantised())
+    throw std::runtime_error(
+        "model sidecar: rerank.projection has codebooks (a product-quantised second stage): revisitd stores "
+        "second stages as int8 values only; revisit-eval scores such a model, revisitd does not serve it yet");
   if (spec.rerank) {
-    rerank.layer = spec.rerank->layer;
+    rerank.layer = spec.rerank->TagLayer();
     rerank.dim = spec.rerank->dim;
     rerank.shortlist = options_.shortlist > 0 ? options_.shortlist : spec.rerank->shortlist;
     rerank.weight = options_.rerank_weight >= 0 ? options_.rerank_weight : spec.rerank->weight;
@@ -145,8 +149,13 @@ RerankSettings Server::RerankFor(const inference::ModelSpec& spec) const {
     rerank.confidence_sequence =
         calibrated(spec.rerank->confidence_sequence, options_.sequence_shortlist, "sequence", "--sequence-shortlist");
     if (rerank.serve)
-      spdlog::info("re-ranking: second stage {} ({} floats, {} bytes per place in memory), shortlist {}, weight {}",
-                   spec.rerank->layer, rerank.dim, rerank.dim + index::kEncodedOverhead, rerank.shortlist,
+      spdlog::info("re-ranking: second stage {}{} ({} floats, {} bytes per place in memory), shortlist {}, weight {}",
+                   spec.rerank->layer,
+                   spec.rerank->projection ? " projected onto " + std::to_string(spec.rerank->projection->keep) +
+                                                 " of its " + std::to_string(spec.rerank->projection->channels) +
+                                                 " channels"
+                                           : std::string(),
+                   rerank.dim, rerank.dim + index::kEncodedOverhead, rerank.shortlist,
                    rerank.weight);
     else
       spdlog::info("re-ranking: off (--no-rerank); new places still store their second stage ({})", spec.rerank->layer);

@@ -26,7 +26,7 @@ add_executable(image_decoder_test image_decoder_test.cc)
 target_link_libraries(image_decoder_test PRIVATE revisit::inference revisit::test_support ZLIB::ZLIB PNG::PNG GTest::gtest_main)
 gtest_discover_tests(image_decoder_test)
 
-add_executable(index_test index_test.cc)
+add_executable(index_test index_test.cc rerank_projection_test.cc)
 target_link_libraries(index_test PRIVATE revisit::index GTest::gtest_main)
 gtest_discover_tests(index_test)
 

@@ -90,6 +90,74 @@ TEST(Engines, second_stage_comes_from_the_same_pass_on_both_engines) {
   EXPECT_TRUE(none.empty());
 }
 
+// A sidecar's rerank.projection (index/rerank_projection.h): the describer gives the projected
+// layer, keep x positions floats, on both engines; the tag names the projection.
+TEST(Engines, projected_second_stage_is_the_projection_of_the_layer) {
+  Describer plain({DefaultModelPath(), ""}, {Engine::kOpenCv, 0});
+  ASSERT_TRUE(plain.spec().rerank.has_value());
+  const int layer_dim = plain.spec().rerank->dim, channels = 96, keep = 3;
+  index::ChannelProjection projection;
+  projection.channels = channels;
+  projection.keep = keep;
+  projection.matrix.assign(static_cast<size_t>(keep) * channels, 0.0f);
+  projection.matrix[0 * channels + 0] = 1;                  // channel 0
+  projection.matrix[1 * channels + 5] = 1;                  // channel 5
+  for (int c = 0; c < channels; ++c) projection.matrix[2 * channels + c] = 1.0f / std::sqrt(96.0f);
+  nlohmann::json j = plain.spec().ToJson();
+  j["rerank"]["dim"] = keep * layer_dim / channels;
+  j["rerank"]["projection"] = {{"kind", "channel_pca"}, {"layer_dim", layer_dim}, {"channels", channels},
+                               {"keep", keep}, {"matrix", projection.matrix}};
+  const ModelSpec spec = ModelSpec::FromJson(j);
+  ASSERT_TRUE(spec.rerank->projection.has_value());
+  EXPECT_EQ(spec.rerank->layer_dim, layer_dim);
+  EXPECT_NE(spec.rerank->TagLayer(), plain.spec().rerank->TagLayer());
+  EXPECT_EQ(spec.rerank->Uncompressed().dim, layer_dim);
+  EXPECT_EQ(spec.rerank->Uncompressed().TagLayer(), plain.spec().rerank->TagLayer());
+  EXPECT_EQ(ModelSpec::FromJson(spec.ToJson()).rerank->projection->matrix, projection.matrix);  // round trip
+
+  const auto inputs = Inputs(plain.spec(), 3);
+  cv::Mat layer;
+  plain.Describe(Pointers(inputs), &layer);
+  for (Engine engine : {Engine::kOpenCv, Engine::kXnnpack}) {
+    Describer projected(DefaultModelPath(), spec, {engine, 1});
+    cv::Mat got;
+    const cv::Mat d = projected.Describe(Pointers(inputs), &got);
+    ASSERT_EQ(got.rows, 3);
+    ASSERT_EQ(got.cols, keep * layer_dim / channels);
+    for (int i = 0; i < 3; ++i) {
+      std::vector<float> want(static_cast<size_t>(got.cols));
+      projection.Apply(layer.ptr<float>(i), layer_dim, want.data());
+      EXPECT_LE(cv::norm(cv::Mat(want).t(), got.row(i), cv::NORM_INF), 1e-5) << "engine " << int(engine);
+    }
+    EXPECT_LE(cv::norm(d, plain.Describe(Pointers(inputs)), cv::NORM_INF), 1e-5);  // the descriptor is untouched
+  }
+}
+
+TEST(ModelSpec, refuses_a_projection_that_does_not_fit_its_layer) {
+  nlohmann::json j = Describer({DefaultModelPath(), ""}, {Engine::kOpenCv, 0}).spec().ToJson();
+  const nlohmann::json good = {{"kind", "channel_pca"}, {"layer_dim", 7680}, {"channels", 96}, {"keep", 1},
+                               {"matrix", std::vector<float>(96, 0.1f)}};
+  j["rerank"]["dim"] = 80;
+  j["rerank"]["projection"] = good;
+  EXPECT_NO_THROW(ModelSpec::FromJson(j));
+  auto refused = [&](const char* key, const nlohmann::json& value, int dim, const std::string& says) {
+    nlohmann::json bad = j;
+    bad["rerank"]["dim"] = dim;
+    bad["rerank"]["projection"][key] = value;
+    try {
+      ModelSpec::FromJson(bad);
+      ADD_FAILURE() << key << " was accepted";
+    } catch (const std::runtime_error& e) {
+      EXPECT_NE(std::string(e.what()).find(says), std::string::npos) << e.what();
+    }
+  };
+  refused("kind", "pq", 80, "projection.kind");
+  refused("matrix", std::vector<float>(95, 0.1f), 80, "keep x channels");
+  refused("layer_dim", 7681, 80, "layer_dim");
+  refused("keep", 1, 81, "rerank.dim must be what rerank.projection gives");
+  refused("subspaces", 1, 80, "keep x channels");  // codebooks missing
+}
+
 TEST(Engines, intermediate_layer_is_flattened_in_onnx_order) {
   // The generic features the evaluator compares against: block 9's output, 64 x 8 x 10.
   ModelSpec spec = ModelSpec::Load(SidecarPathFor(DefaultModelPath()));

@@ -1,5 +1,5 @@
 add_library(revisit_train architecture.cc net.cc onnx_export.cc dataset.cc augment.cc trainer.cc frozen_trunk.cc onnx_blocks.cc
-                          modes.cc)
+                          modes.cc rerank_compress.cc)
 add_library(revisit::train ALIAS revisit_train)
 revisit_headers(revisit_train train)
 target_link_libraries(revisit_train PUBLIC revisit::inference revisit::dataset ${TORCH_LIBRARIES} onnx_proto ${Protobuf_LIBRARIES})

@@ -38,6 +38,7 @@ namespace {
 // used with --arch (ApplyMode).
 struct CommandLine {
   std::string data_path, out = "revisit-model.onnx";
+  std::string compress_model;  // --compress-rerank: fit the second stage's projection only
   bool force = false, no_keep_best = false;
   int threads = 0;
   TrainOptions o = ShippedTraining();
@@ -156,6 +157,19 @@ void AddTrunkOptions(CLI::App& app, CommandLine& cl) {
                  "with --rerank-layer: the second stage's share of the fused score")
       ->capture_default_str()
       ->check(CLI::Range(0.0, 1.0));
+  app.add_option("--rerank-keep", cl.t.rerank_keep,
+                 "compress the second stage: keep this many principal channels at each position of the rerank "
+                 "layer, fitted on the training images (sidecar field rerank.projection; 0 = the whole layer)")
+      ->capture_default_str()
+      ->check(CLI::Range(0, 4096));
+  app.add_option("--rerank-subspaces", cl.t.rerank_subspaces,
+                 "with --rerank-keep: product-quantise the kept channels in this many groups of 256 centroids "
+                 "(one byte per group and position; must divide --rerank-keep; 0 = int8 values)")
+      ->capture_default_str()
+      ->check(CLI::Range(0, 4096));
+  app.add_option("--compress-rerank", cl.compress_model,
+                 "train nothing: copy this model to --out with its second stage compressed to --rerank-keep "
+                 "channels, fitted on --data's training images (the way to compress a model already trained)");
 }
 
 void AddOutputOptions(CLI::App& app, CommandLine& cl) {
@@ -185,7 +199,7 @@ int ApplyMode(const CLI::App& app, CommandLine& cl) {
     if (app.count("--lr") == 0) cl.o.lr = paper.lr;
     if (app.count("--optimizer") == 0) cl.o.optimizer = paper.optimizer;
     if (app.count("--val-every") == 0) cl.o.val_every = paper.val_every;
-  } else if (!fs::exists(cl.t.trunk_onnx)) {
+  } else if (cl.compress_model.empty() && !fs::exists(cl.t.trunk_onnx)) {
     std::fprintf(stderr,
                  "revisit-train: error: trunk %s not found: give --trunk-onnx FILE (an ImageNet ONNX model), or "
                  "--arch for network mode\n",
@@ -231,7 +245,9 @@ int Run(CommandLine& cl) {
       for (auto& tr : r.traversals) n_images += tr.files.size();
     std::fprintf(stderr, "data: %zu routes, %zu images; loading...\n", data.routes.size(), n_images);
     t.dim = cl.n.dim;  // --dim serves both modes
-    if (!t.trunk_onnx.empty())
+    if (!cl.compress_model.empty())
+      RunCompressRerank(cl.compress_model, t.rerank_keep, t.rerank_subspaces, cl.threads, data, cl.out);
+    else if (!t.trunk_onnx.empty())
       RunTrunkMode(t, o, data, config, cl.out);
     else
       RunNetworkMode(cl.n, o, data, config, cl.out);

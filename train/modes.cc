@@ -9,6 +9,7 @@
 #include "train/frozen_trunk.h"
 #include "train/net.h"
 #include "train/onnx_export.h"
+#include "train/rerank_compress.h"
 
 namespace revisit::train {
 
@@ -128,7 +129,31 @@ void RunTrunkMode(const TrunkModeOptions& t, const TrainOptions& o, const DataSe
   if (!t.rerank_layer.empty())
     AddRerankToSidecar(out, t.rerank_layer, t.rerank_shortlist, t.rerank_weight,
                        {{"what", t.rerank_layer + " of the exported graph, flattened and L2-normalised"}});
+  if (!t.rerank_layer.empty() && t.rerank_keep > 0)
+  {
+    RerankCompressOptions c;
+    c.keep = t.rerank_keep;
+    c.subspaces = t.rerank_subspaces;
+    AddRerankProjectionToSidecar(out, data, c);
+  }
   std::fprintf(stderr, "wrote %s and %s\n", out.c_str(), revisit::inference::SidecarPathFor(out).c_str());
+}
+
+void RunCompressRerank(const std::string& model, int keep, int subspaces, int threads, const DataSet& data,
+                       const std::string& out) {
+  if (keep < 1) throw std::runtime_error("--compress-rerank needs --rerank-keep K (channels kept per position)");
+  if (fs::path(out).has_parent_path()) fs::create_directories(fs::path(out).parent_path());
+  if (fs::weakly_canonical(model) != fs::weakly_canonical(out))
+    fs::copy_file(model, out, fs::copy_options::overwrite_existing);
+  const std::string sidecar = inference::SidecarPathFor(out);
+  if (fs::weakly_canonical(inference::SidecarPathFor(model)) != fs::weakly_canonical(sidecar))
+    fs::copy_file(inference::SidecarPathFor(model), sidecar, fs::copy_options::overwrite_existing);
+  RerankCompressOptions o;
+  o.keep = keep;
+  o.subspaces = subspaces;
+  o.threads = threads;
+  AddRerankProjectionToSidecar(out, data, o);
+  std::fprintf(stderr, "wrote %s and %s\n", out.c_str(), sidecar.c_str());
 }
 
 void RunNetworkMode(const NetworkModeOptions& n, const TrainOptions& o, DataSet& data, const nlohmann::json& config,

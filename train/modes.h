@@ -28,6 +28,9 @@ struct TrunkModeOptions {
   std::string rerank_layer = "onnx_node!t126";  // the second stage for re-ranked search ("" = none)
   int rerank_shortlist = 100;                  // with rerank_layer: places re-ranked
   float rerank_weight = 1.0f;                  // with rerank_layer: the second stage's share
+  int rerank_keep = 0;                         // > 0: compress the second stage to this many
+                                               // principal channels per position (train/rerank_compress.h)
+  int rerank_subspaces = 0;                    // > 0: product-quantise them in this many groups
 };
 
 // A whole LibTorch network (the paper's CaffeNet or a SqueezeNet trunk), trained end to end.
@@ -48,6 +51,11 @@ void RunTrunkMode(const TrunkModeOptions& t, const TrainOptions& o, const DataSe
                   const std::string& out);
 void RunNetworkMode(const NetworkModeOptions& n, const TrainOptions& o, DataSet& data, const nlohmann::json& config,
                     const std::string& out);
+
+// Trains nothing: copies `model` (and its sidecar) to `out` and compresses its second stage to
+// `keep` channels fitted on the training images of `data` (AddRerankProjectionToSidecar).
+void RunCompressRerank(const std::string& model, int keep, int subspaces, int threads, const DataSet& data,
+                       const std::string& out);
 
 // "HxW" with H, W >= 1 (the --trunk-pool syntax).
 bool ParsePool(const std::string& v, int* h, int* w);
