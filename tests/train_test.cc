@@ -11,11 +11,13 @@
 #include <opencv2/dnn.hpp>
 
 #include "inference/describer.h"
+#include "tests/synthetic_images.h"
 #include "tests/test_util.h"
 #include "train/frozen_trunk.h"
 #include "train/net.h"
 #include "train/onnx_blocks.h"
 #include "train/onnx_export.h"
+#include "train/rerank_compress.h"
 #include "train/trainer.h"
 
 namespace fs = std::filesystem;
@@ -413,4 +415,102 @@ TEST(OnnxBlocks, export_writes_the_tuned_weights_back_into_the_trunk) {
   EXPECT_THROW(ExportTruncatedWithHead(path, "block", head.weight, head.bias, out, 1, 2,
                                        {{"out_conv/W", torch::zeros({4, 8, 1, 1})}}),
                std::runtime_error);
+}
+
+namespace {
+// A copy of the shipped model and its sidecar in `dir`, and a route of `n` synthetic images.
+std::string ShippedCopy(const fs::path& dir) {
+  const std::string model = (dir / "model.onnx").string();
+  fs::copy_file(revisit::inference::DefaultModelPath(), model);
+  fs::copy_file(revisit::inference::SidecarPathFor(revisit::inference::DefaultModelPath()),
+                revisit::inference::SidecarPathFor(model));
+  return model;
+}
+DataSet SyntheticRoute(const fs::path& dir, int n, int train_end) {
+  DataSet data;
+  RouteData route;
+  route.name = "synthetic";
+  route.train_begin = 0;
+  route.train_end = train_end;
+  TraversalData t;
+  t.name = "a";
+  t.dir = dir.string();
+  for (int i = 0; i < n; ++i) {
+    t.files.push_back((dir / ("img" + std::to_string(100 + i) + ".png")).string());
+    cv::imwrite(t.files.back(), revisit::testing::PlaceImage(i));
+  }
+  route.traversals.push_back(t);
+  data.routes.push_back(route);
+  return data;
+}
+}  // namespace
+
+// revisit-train --compress-rerank's fit: the sidecar gets a projection of block 10's 96 channels
+// fitted on the training range alone, and the model then describes with it.
+TEST(RerankCompress, writes_a_projection_the_describer_applies) {
+  const fs::path dir = revisit::testing::FreshTempDir("revisit_rerank_compress");
+  const std::string model = ShippedCopy(dir);
+  const DataSet data = SyntheticRoute(dir, 12, 8);
+  RerankCompressOptions o;
+  o.keep = 4;
+  o.threads = 1;
+  AddRerankProjectionToSidecar(model, data, o);
+  const auto spec = revisit::inference::ModelSpec::Load(revisit::inference::SidecarPathFor(model));
+  ASSERT_TRUE(spec.rerank && spec.rerank->projection);
+  EXPECT_EQ(spec.rerank->layer_dim, 7680);
+  EXPECT_EQ(spec.rerank->dim, 4 * 80);
+  EXPECT_EQ(spec.rerank->projection->channels, 96);
+  EXPECT_FALSE(spec.rerank->projection->Quantised());
+  EXPECT_EQ(spec.extra["rerank"]["projection"]["fitted_on"]["images"], 8);  // the training range only
+  const double retained = spec.extra["rerank"]["projection"]["retained_variance"];
+  EXPECT_GT(retained, 0);
+  EXPECT_LE(retained, 1);
+  revisit::inference::Describer d(model, spec);
+  std::vector<float> in(spec.InputFloats());
+  revisit::inference::Preprocess(revisit::testing::PlaceImage(3), spec, in.data());
+  cv::Mat second;
+  d.Describe({in.data()}, &second);
+  EXPECT_EQ(second.cols, 320);
+  // A second fit on the same data writes the same matrix (a fit starts from the layer itself).
+  const std::vector<float> first = spec.rerank->projection->matrix;
+  AddRerankProjectionToSidecar(model, data, o);
+  EXPECT_EQ(revisit::inference::ModelSpec::Load(revisit::inference::SidecarPathFor(model)).rerank->projection->matrix,
+            first);
+  // keep outside the layer's channels is refused by name.
+  o.keep = 97;
+  try {
+    AddRerankProjectionToSidecar(model, data, o);
+    ADD_FAILURE() << "keep 97 was accepted";
+  } catch (const std::runtime_error& e) {
+    EXPECT_NE(std::string(e.what()).find("--rerank-keep must be 1..96"), std::string::npos) << e.what();
+  }
+}
+
+TEST(RerankCompress, product_quantisation_writes_codebooks_that_encode_the_training_vectors) {
+  const fs::path dir = revisit::testing::FreshTempDir("revisit_rerank_pq");
+  const std::string model = ShippedCopy(dir);
+  const DataSet data = SyntheticRoute(dir, 8, 8);  // 8 images x 80 positions: 640 vectors
+  RerankCompressOptions o;
+  o.keep = 8;
+  o.subspaces = 4;
+  o.threads = 1;
+  AddRerankProjectionToSidecar(model, data, o);
+  const auto spec = revisit::inference::ModelSpec::Load(revisit::inference::SidecarPathFor(model));
+  ASSERT_TRUE(spec.rerank && spec.rerank->projection && spec.rerank->projection->Quantised());
+  const revisit::index::ChannelProjection& p = *spec.rerank->projection;
+  EXPECT_EQ(p.CodeBytes(7680), 80u * 4);
+  // A training image's codes decode closer to its projected values than zeros are.
+  revisit::inference::Describer d(model, spec);
+  std::vector<float> in(spec.InputFloats());
+  revisit::inference::Preprocess(cv::imread(data.routes[0].traversals[0].files[2]), spec, in.data());
+  cv::Mat second;
+  d.Describe({in.data()}, &second);
+  std::vector<uint8_t> codes(p.CodeBytes(7680));
+  std::vector<float> back(static_cast<size_t>(second.cols));
+  p.Encode(second.ptr<float>(0), 7680, codes.data());
+  p.Decode(codes.data(), 7680, back.data());
+  const double error = cv::norm(second, cv::Mat(back).t()), energy = cv::norm(second);
+  EXPECT_LT(error, 0.5 * energy);
+  o.subspaces = 3;  // does not divide keep
+  EXPECT_THROW(AddRerankProjectionToSidecar(model, data, o), std::runtime_error);
 }

@@ -149,7 +149,7 @@ void AddRerankProjectionToSidecar(const std::string& onnx_path, const DataSet& d
                      {"keep", o.keep},
                      {"positions", layer_dim / channels},
                      {"retained_variance", retained},
-                     {"fitted_on", {{"routes", routes}, {"images", images}, {"data", data.description.value("comment", "")}}},
+                     {"fitted_on", {{"routes", routes}, {"images", images}, {"data", data.description.is_object() ? data.description.value("comment", "") : std::string()}}},
                      {"fitted_by", "revisit-train --rerank-keep " + std::to_string(o.keep)},
                      {"matrix", projection.matrix}};
   if (projection.Quantised()) {
