@@ -7,6 +7,7 @@
 #include <sys/resource.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <chrono>
 #include <filesystem>
 #include <fstream>
@@ -87,6 +88,7 @@ double TimeServerStart(const std::string& db_path, int trees, int checks, int64_
 int main(int argc, char** argv) {
   size_t places = 1000000;
   int queries = 300;
+  int repeats = 1;
   std::vector<int> trees{4, 8};
   std::vector<int> checks{32, 64, 128, 256, 512};
   bool startup = false;
@@ -100,9 +102,15 @@ int main(int argc, char** argv) {
       ->capture_default_str()
       ->check(CLI::PositiveNumber);
   app.add_option("--trees", trees, "forest sizes to build (comma-separated)")->delimiter(',')->capture_default_str();
-  app.add_option("--checks", checks, "leaves checked per query, each measured (comma-separated)")
+  app.add_option("--checks", checks,
+                 "leaves checked per query, each measured (comma-separated; 0 = the default, growing with the map: "
+                 "revisit::index::AutoChecks)")
       ->delimiter(',')
       ->capture_default_str();
+  app.add_option("--repeats", repeats,
+                 "times each checks setting is timed; queries/s is the median (recall is the same each time)")
+      ->capture_default_str()
+      ->check(CLI::PositiveNumber);
   app.add_flag("--startup", startup, "also time revisitd starting on a SQLite map of --places places");
   bool startup_only = false, keep_db = false, rerank_data = false;
   app.add_flag("--keep-db", keep_db, "leave the --startup database in place (its path is printed)");
@@ -146,7 +154,7 @@ int main(int argc, char** argv) {
     t0 = Clock::now();
     const std::string blob = index.Serialize();
     const double save_s = Seconds(t0);
-    revisit::index::PlaceIndex loaded(dim, {t, 256});
+    revisit::index::PlaceIndex loaded(dim, {t, revisit::index::kAutoChecks});  // --checks 0: the default rule
     t0 = Clock::now();
     if (const revisit::Status st = loaded.Load(blob, d.ids, d.rows.data(), places); !st.ok()) {
       std::cerr << "load failed: " << st.message() << "\n";
@@ -157,12 +165,30 @@ int main(int argc, char** argv) {
                blob.size() >> 20, load_s);
     nlohmann::json row = {{"trees", t},       {"build_s", build_s},        {"index_bytes", index_bytes},
                           {"save_s", save_s}, {"blob_bytes", blob.size()}, {"load_s", load_s}};
-    for (int c : checks) {
-      double s = 0;
-      const auto got = SearchAll(loaded, d, c, &s);
-      const double recall = RecallAt10(exact, got);
-      fmt::print("{:>5} {:>7} {:>10} recall@10 {:.3f}  {:>8.0f} queries/s per core\n", t, c, "", recall, queries / s);
-      row["checks"].push_back({{"checks", c}, {"recall_at_10", recall}, {"queries_per_s", queries / s}});
+    // Each repeat times every setting once, in turn, so that a slow spell of this shared machine
+    // falls on all of them rather than on one.
+    std::vector<std::vector<double>> qps(checks.size());
+    std::vector<double> recalls(checks.size());
+    for (int r = 0; r < repeats; ++r)
+      for (size_t i = 0; i < checks.size(); ++i) {
+        double s = 0;
+        const auto got = SearchAll(loaded, d, checks[i], &s);
+        if (r == 0) recalls[i] = RecallAt10(exact, got);
+        qps[i].push_back(queries / s);
+      }
+    for (size_t i = 0; i < checks.size(); ++i) {
+      std::vector<double>& v = qps[i];
+      std::sort(v.begin(), v.end());
+      const double median = v.size() % 2 ? v[v.size() / 2] : (v[v.size() / 2 - 1] + v[v.size() / 2]) / 2;
+      const int used = checks[i] == 0 ? loaded.checks() : checks[i];
+      fmt::print("{:>5} {:>7} {:>10} recall@10 {:.3f}  {:>8.0f} queries/s per core (median of {}; {:.0f}-{:.0f})\n", t,
+                 checks[i] == 0 ? fmt::format("a{}", used) : std::to_string(used), "", recalls[i], median, repeats,
+                 v.front(), v.back());
+      row["checks"].push_back({{"checks", checks[i]},
+                               {"checks_used", used},
+                               {"recall_at_10", recalls[i]},
+                               {"queries_per_s", median},
+                               {"queries_per_s_runs", v}});
     }
     out["forests"].push_back(row);
   }

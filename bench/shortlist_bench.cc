@@ -283,7 +283,9 @@ int main(int argc, char** argv) {
       ->delimiter(',')
       ->capture_default_str();
   app.add_option("--trees", trees, "forest size (default: the server's)")->capture_default_str();
-  app.add_option("--checks", checks, "leaves checked per query, each measured (comma-separated; default: the server's)")
+  app.add_option("--checks", checks,
+                 "leaves checked per query, each measured (comma-separated; default: the server's; 0 = the default "
+                 "rule, growing with the map, shown as a<checks used>)")
       ->delimiter(',')
       ->capture_default_str();
   app.add_option("--seed", seed, "seed of the shuffle and of the synthetic distractors")->capture_default_str();
@@ -449,7 +451,7 @@ int main(int argc, char** argv) {
   std::iota(ids.begin(), ids.end(), 0);
   for (size_t s = 0; s < sizes.size(); ++s) {
     const size_t n = sizes[s];
-    revisit::index::PlaceIndex index(kDim, {trees, checks.front()});
+    revisit::index::PlaceIndex index(kDim, {trees, revisit::index::kAutoChecks});  // checks 0: the default rule
     t0 = Clock::now();
     index.Build(std::vector<int64_t>(ids.begin(), ids.begin() + static_cast<std::ptrdiff_t>(n)), rows.data(), n);
     const double build_s = Seconds(t0);
@@ -476,7 +478,8 @@ int main(int argc, char** argv) {
         forest_rank[q] = r;
       }
       const double qps = double(p.nq) / Seconds(t0);
-      nlohmann::json f = {{"checks", c}, {"queries_per_s", qps}};
+      const int used = c == 0 ? index.checks() : c;
+      nlohmann::json f = {{"checks", c}, {"checks_used", used}, {"queries_per_s", qps}};
       for (bool held_only : {false, true}) {
         if (held_only && p.held_end <= p.held_begin) continue;
         const char* which = held_only ? "held_out" : "all";
@@ -486,9 +489,9 @@ int main(int argc, char** argv) {
             "{:>9} {:>7} {:>8} | {:>6.3f} {:>6.3f} {:>6.3f} {:>6.3f} | {:>6} | {:>6.3f} {:>6.3f} {:>6.3f} {:>6.3f} | "
             "{:>8.1f} {:>9.0f}{}\n",
             n, row["real_distractors"].get<size_t>(), row["synthetic_distractors"].get<size_t>(),
-            ex["r@1"].get<double>(), ex["r@10"].get<double>(), ex["r@50"].get<double>(), ex["r@100"].get<double>(), c,
-            fo["r@1"].get<double>(), fo["r@10"].get<double>(), fo["r@50"].get<double>(), fo["r@100"].get<double>(),
-            build_s, qps, held_only ? "  (held-out queries)" : "");
+            ex["r@1"].get<double>(), ex["r@10"].get<double>(), ex["r@50"].get<double>(), ex["r@100"].get<double>(),
+            c == 0 ? fmt::format("a{}", used) : std::to_string(c), fo["r@1"].get<double>(), fo["r@10"].get<double>(),
+            fo["r@50"].get<double>(), fo["r@100"].get<double>(), build_s, qps, held_only ? "  (held-out queries)" : "");
         f[which] = fo;
       }
       row["forest"].push_back(f);

@@ -95,6 +95,16 @@ size_t PlaceIndex::size() const {
   return ids_.size();
 }
 
+int AutoChecks(size_t rows) {
+  const double c = std::round(kAutoChecksScale * std::cbrt(static_cast<double>(rows)));
+  return static_cast<int>(std::clamp(c, double(kAutoChecksMin), double(kAutoChecksMax)));
+}
+
+int PlaceIndex::checks() const {
+  if (options_.checks != kAutoChecks) return options_.checks;
+  return AutoChecks(size());
+}
+
 void PlaceIndex::ResetLocked() {
   index_.reset();
   chunks_.clear();
@@ -211,7 +221,9 @@ std::vector<Neighbor> PlaceIndex::Search(const float* query, int k, const std::f
   const size_t total = ids_.size();
   // Ask for more than k when a filter may drop some; widen until enough survive or all seen.
   size_t want = std::min(total, static_cast<size_t>(k) * (keep ? 4 : 1));
-  const int checks = checks_override != 0 ? checks_override : options_.checks;
+  const int checks = checks_override != 0             ? checks_override
+                     : options_.checks != kAutoChecks ? options_.checks
+                                                      : AutoChecks(total);
   if (checks < 0) {
     // Exact search is a linear scan of the rows: FLANN's forest with unlimited checks walks every
     // leaf of every tree through its heaps, about 14x slower than this at 100k places

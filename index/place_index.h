@@ -33,10 +33,24 @@ class Index;
 
 namespace revisit::index {
 
+// IndexOptions::checks value meaning "grow with the map": AutoChecks(the index's rows), in leaves
+// visited per query.
+inline constexpr int kAutoChecks = 0;
+
 struct IndexOptions {
-  int trees = 4;     // randomized k-d trees in the forest
-  int checks = 256;  // leaves visited per query; -1 = unlimited (exact)
+  int trees = 4;             // randomized k-d trees in the forest
+  int checks = kAutoChecks;  // leaves visited per query; kAutoChecks = AutoChecks(rows); -1 = unlimited (exact)
 };
+
+// The leaves a query visits under kAutoChecks in a forest of `rows` rows:
+// clamp(round(kAutoChecksScale * cbrt(rows)), kAutoChecksMin, kAutoChecksMax), i.e. 256 up to
+// about 134k rows, 335 at 300k, 500 at a million. Fitted for 4 trees at 100k-1M places so that
+// recall@10 stays at 0.95 or more with a margin (measured 0.965 or more from 300k to 3M:
+// docs/benchmarks.md, "Checks that grow with the map"); more trees find more at the same checks.
+inline constexpr int kAutoChecksMin = 256;
+inline constexpr int kAutoChecksMax = 4096;
+inline constexpr double kAutoChecksScale = 5.0;  // leaves per cube root of the rows
+int AutoChecks(size_t rows);
 
 struct Neighbor {
   int64_t id;      // place id
@@ -52,6 +66,9 @@ class PlaceIndex {
 
   int dim() const { return dim_; }
   size_t size() const;
+  // Leaves a search without checks_override visits now: the option's value, or AutoChecks(size())
+  // when it is kAutoChecks; -1 = exact search.
+  int checks() const;
 
   // Replaces the contents with n rows (n * dim floats) and their ids.
   void Build(const std::vector<int64_t>& ids, const float* rows, size_t n);
@@ -66,8 +83,8 @@ class PlaceIndex {
   size_t Remove(const std::function<bool(int64_t)>& drop);
 
   // The k nearest rows for which `keep(id)` is true (all when keep is empty), nearest first,
-  // at most `max_distance` away (negative = no limit). checks_override: 0 uses the option's
-  // value, > 0 that many leaves, < 0 an exact linear scan.
+  // at most `max_distance` away (negative = no limit). checks_override: 0 uses checks(), > 0
+  // that many leaves, < 0 an exact linear scan.
   std::vector<Neighbor> Search(const float* query, int k, const std::function<bool(int64_t)>& keep = {},
                                float max_distance = -1, int checks_override = 0) const;
 

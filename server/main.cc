@@ -151,7 +151,10 @@ void AddSearchOptions(CLI::App& app, ServerOptions& o) {
       ->capture_default_str()
       ->check(CLI::PositiveNumber);
   app.add_option("--trees", o.index.trees, "randomized k-d trees per map")->capture_default_str();
-  app.add_option("--checks", o.index.checks, "leaves checked per query (-1 = exact search)")->capture_default_str();
+  app.add_option("--checks", o.index.checks,
+                 "leaves checked per query; 0 = grow with the map (256 up to about 134k places, then 5 per cube root "
+                 "of the places: 335 at 300k, 500 at 1M); -1 = exact search")
+      ->capture_default_str();
   app.add_option("--index-save-interval", o.index_save_interval_s,
                  "seconds between saves of changed indexes (0 = only at exit)")
       ->capture_default_str();

@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <atomic>
 #include <cmath>
+#include <iostream>
 #include <random>
 #include <thread>
 
@@ -73,6 +74,93 @@ TEST(PlaceIndex, matches_exact_search_with_unlimited_checks) {
   }
   RecordProperty("agree_of_400", agree);
   EXPECT_GE(agree, nq * 90 / 100);
+}
+
+TEST(PlaceIndex, automatic_checks_are_the_fixed_floor_for_small_maps_and_grow_with_the_map) {
+  EXPECT_EQ(IndexOptions{}.checks, kAutoChecks);  // the server's default
+  for (size_t n : {size_t(0), size_t(1), size_t(1000), size_t(50000), size_t(100000), size_t(130000)})
+    EXPECT_EQ(AutoChecks(n), kAutoChecksMin) << n;
+  // The values docs/benchmarks.md measured ("Checks that grow with the map").
+  EXPECT_EQ(AutoChecks(300000), 335);
+  EXPECT_EQ(AutoChecks(1000000), 500);
+  EXPECT_EQ(AutoChecks(3000000), 721);
+  int last = 0;
+  for (size_t n = 1000; n < size_t(1) << 40; n = n * 5 / 4) {
+    const int c = AutoChecks(n);
+    EXPECT_GE(c, last) << n;
+    EXPECT_GE(c, kAutoChecksMin);
+    EXPECT_LE(c, kAutoChecksMax);
+    last = c;
+  }
+  EXPECT_EQ(last, kAutoChecksMax);
+  EXPECT_GT(AutoChecks(1000000), AutoChecks(300000));
+  EXPECT_GT(AutoChecks(300000), AutoChecks(150000));
+
+  // checks(): the rule at the index's size under kAutoChecks, the option's value otherwise.
+  const int dim = 8;
+  const auto rows = RandomRows(100, dim, 9);
+  PlaceIndex automatic(dim, {4, kAutoChecks}), fixed(dim, {4, 64}), exact(dim, {4, -1});
+  EXPECT_EQ(automatic.checks(), kAutoChecksMin);  // empty
+  for (PlaceIndex* index : {&automatic, &fixed, &exact}) index->Build(Ids(100), rows.data(), 100);
+  EXPECT_EQ(automatic.checks(), kAutoChecksMin);
+  EXPECT_EQ(fixed.checks(), 64);
+  EXPECT_EQ(exact.checks(), -1);
+}
+
+TEST(PlaceIndex, automatic_checks_find_at_least_what_the_fixed_default_finds) {
+  // Route-like unit-norm descriptors as revisit-index-bench's (random walks of 500 places;
+  // queries are stored places plus noise), 40k places, recall@10 against the exact 10 nearest.
+  const int dim = 128, k = 10, nq = 200;
+  const size_t n = 40000;
+  std::mt19937 rng(23);
+  std::normal_distribution<float> g;
+  auto normalise = [&](float* v) {
+    double s = 0;
+    for (int j = 0; j < dim; ++j) s += double(v[j]) * v[j];
+    for (int j = 0; j < dim; ++j) v[j] = float(v[j] / std::sqrt(s));
+  };
+  std::vector<float> rows(n * dim), walk(dim), queries(size_t(nq) * dim);
+  for (size_t i = 0; i < n; ++i) {
+    for (int j = 0; j < dim; ++j) walk[j] = i % 500 == 0 ? g(rng) : walk[j] + 0.15f * g(rng);
+    std::copy(walk.begin(), walk.end(), rows.begin() + std::ptrdiff_t(i * dim));
+    normalise(&rows[i * dim]);
+  }
+  for (int q = 0; q < nq; ++q) {
+    const size_t src = std::uniform_int_distribution<size_t>(0, n - 1)(rng);
+    for (int j = 0; j < dim; ++j) queries[size_t(q) * dim + j] = rows[src * dim + j] + 0.03f * g(rng);
+    normalise(&queries[size_t(q) * dim]);
+  }
+  const std::vector<int64_t> ids = Ids(n);
+  PlaceIndex scan(dim, {4, -1});
+  scan.Build(ids, rows.data(), n);
+  PlaceIndex forest(dim, IndexOptions{});  // the default: kAutoChecks
+  forest.Build(ids, rows.data(), n);
+  ASSERT_EQ(forest.checks(), AutoChecks(n));
+  std::vector<std::vector<int64_t>> want(nq);  // the exact 10 nearest
+  for (int q = 0; q < nq; ++q)
+    for (const Neighbor& m : scan.Search(&queries[size_t(q) * dim], k)) want[q].push_back(m.id);
+  // Recall@10 of the forest searched with checks_override (0 = its own setting).
+  auto recall = [&](int checks_override) {
+    double sum = 0;
+    for (int q = 0; q < nq; ++q) {
+      int hit = 0;
+      for (const Neighbor& m : forest.Search(&queries[size_t(q) * dim], k, {}, -1, checks_override))
+        hit += std::count(want[q].begin(), want[q].end(), m.id) > 0;
+      sum += double(hit) / k;
+    }
+    return sum / nq;
+  };
+  // The fixed default (256 checks) on the same forest, so that FLANN's random splits do not
+  // enter the comparison.
+  const double automatic = recall(0), fixed = recall(256);
+  RecordProperty("recall_at_10_auto_x1000", int(automatic * 1000));
+  RecordProperty("recall_at_10_fixed_x1000", int(fixed * 1000));
+  EXPECT_GE(automatic, fixed);
+  EXPECT_GE(automatic, 0.95);  // 0.98-0.99 at 100k in revisit-index-bench
+  // A query's own checks still win: fewer leaves find fewer, -1 is exact.
+  EXPECT_LT(recall(16), automatic);
+  EXPECT_EQ(recall(-1), 1.0);
+  std::cout << "recall@10 at " << n << " places: default " << automatic << ", fixed 256 " << fixed << "\n";
 }
 
 TEST(PlaceIndex, incremental_adds_are_searchable_and_exact) {
