@@ -139,8 +139,8 @@ void RunTrunkMode(const TrunkModeOptions& t, const TrainOptions& o, const DataSe
   std::fprintf(stderr, "wrote %s and %s\n", out.c_str(), revisit::inference::SidecarPathFor(out).c_str());
 }
 
-void RunCompressRerank(const std::string& model, int keep, int subspaces, int threads, const DataSet& data,
-                       const std::string& out) {
+void RunCompressRerank(const std::string& model, int keep, int subspaces, bool all_images, int threads,
+                       const DataSet& data, const std::string& out) {
   if (keep < 1) throw std::runtime_error("--compress-rerank needs --rerank-keep K (channels kept per position)");
   if (fs::path(out).has_parent_path()) fs::create_directories(fs::path(out).parent_path());
   if (fs::weakly_canonical(model) != fs::weakly_canonical(out))
@@ -151,6 +151,7 @@ void RunCompressRerank(const std::string& model, int keep, int subspaces, int th
   RerankCompressOptions o;
   o.keep = keep;
   o.subspaces = subspaces;
+  o.all_images = all_images;
   o.threads = threads;
   AddRerankProjectionToSidecar(out, data, o);
   std::fprintf(stderr, "wrote %s and %s\n", out.c_str(), sidecar.c_str());

@@ -54,8 +54,8 @@ void RunNetworkMode(const NetworkModeOptions& n, const TrainOptions& o, DataSet&
 
 // Trains nothing: copies `model` (and its sidecar) to `out` and compresses its second stage to
 // `keep` channels fitted on the training images of `data` (AddRerankProjectionToSidecar).
-void RunCompressRerank(const std::string& model, int keep, int subspaces, int threads, const DataSet& data,
-                       const std::string& out);
+void RunCompressRerank(const std::string& model, int keep, int subspaces, bool all_images, int threads,
+                       const DataSet& data, const std::string& out);
 
 // "HxW" with H, W >= 1 (the --trunk-pool syntax).
 bool ParsePool(const std::string& v, int* h, int* w);

@@ -119,8 +119,10 @@ void AddRerankProjectionToSidecar(const std::string& onnx_path, const DataSet& d
   for (const RouteData& route : data.routes) {
     size_t route_images = 0;
     for (const TraversalData& traversal : route.traversals) {
-      const int end = std::min<int>(route.train_end, static_cast<int>(traversal.files.size()));
-      for (int i = std::max(route.train_begin, 0); i < end; ++i) {
+      const int total = static_cast<int>(traversal.files.size());
+      const int begin = o.all_images ? 0 : std::max(route.train_begin, 0);
+      const int end = o.all_images ? total : std::min(route.train_end, total);
+      for (int i = begin; i < end; ++i) {
         const cv::Mat image = cv::imread(traversal.files[static_cast<size_t>(i)], cv::IMREAD_COLOR);
         if (image.empty()) throw std::runtime_error("cannot read image " + traversal.files[static_cast<size_t>(i)]);
         inputs.emplace_back(spec.InputFloats());
@@ -130,7 +132,7 @@ void AddRerankProjectionToSidecar(const std::string& onnx_path, const DataSet& d
       }
     }
     flush();
-    routes.push_back({{"name", route.name}, {"images", route_images}, {"train", {route.train_begin, route.train_end}}});
+    routes.push_back({{"name", route.name}, {"images", route_images}, {"frames", o.all_images ? nlohmann::json("all") : nlohmann::json({route.train_begin, route.train_end})}});
     images += route_images;
   }
   double retained = 0;

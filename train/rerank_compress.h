@@ -16,11 +16,13 @@ struct RerankCompressOptions {
   int subspaces = 0;   // > 0: product-quantise the kept channels in this many groups of
                        // keep / subspaces, 256 centroids each (one byte per group and position)
   int kmeans_vectors = 200000;  // training vectors per group for k-means (a seeded sample)
+  bool all_images = false;      // fit on every image of the data set's traversals, not only the
+                                // training ranges (the routes are then not held out from it)
   int batch = 16;   // images per forward pass
   int threads = 0;  // describer threads; 0 = every core
 };
 
-// Describes every image in the training ranges of `data` with the model at `onnx_path` (its
+// Describes every image in the training ranges of `data` (o.all_images: every image) with the model at `onnx_path` (its
 // sidecar's rerank block names the layer; a projection already there is ignored: the layer itself
 // is fitted), fits the projection onto its `keep` principal channels and rewrites the sidecar with
 // it: rerank.dim becomes keep x layer_dim / channels, and rerank.projection records the matrix with
