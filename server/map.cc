@@ -398,8 +398,10 @@ Status Map::Info(proto::MapInfoReply* out) const {
               ctx.rerank.dim > 0 ? ctx.rerank.dim + static_cast<int>(index::kEncodedOverhead) : 0};
   r.redescribe = proto::RedescribeProgress{redescribe_state_.empty() ? "never" : redescribe_state_,
                                            redescribe_done_.load(), redescribe_total_.load()};
-  r.index = {"flann_kdtree_forest",     ctx.index_options.trees, ctx.index_options.checks,
-             static_cast<int64_t>(index_->size()), index_state_, dirty_.load()};
+  // The checks a query visits now (the rule at this size under --checks 0), not the setting.
+  r.index = {"flann_kdtree_forest", ctx.index_options.trees,
+             index_->checks(),      static_cast<int64_t>(index_->size()),
+             index_state_,          dirty_.load()};
   return Status::Ok();
 }
 

@@ -25,6 +25,7 @@
 #include "common/version.h"
 #include "proto/frame.h"
 #include "proto/messages.h"
+#include "index/place_index.h"
 #include "inference/model_spec.h"
 #include "server/server.h"
 #include "tests/synthetic_images.h"
@@ -1018,6 +1019,37 @@ TEST_F(ServerTest, hello_map_info_and_stats_carry_every_field_the_server_sends) 
   EXPECT_EQ(status, 0);
   EXPECT_NE(stats_text.find("connections"), std::string::npos) << stats_text;
   EXPECT_NE(stats_text.find("upload"), std::string::npos) << stats_text;
+}
+
+// map_info's index.checks is what a query of the map visits now: the rule at the map's size under
+// the default --checks 0 (never the 0 itself), else the fixed --checks; the CLI shows the same.
+TEST_F(ServerTest, map_info_reports_the_checks_a_query_visits) {
+  options_.index.checks = revisit::index::kAutoChecks;  // revisitd's default (the fixture's is exact)
+  StartServer();
+  {
+    Client c = Connect();
+    c.CreateMap("m");
+    EXPECT_EQ(c.MapInfo("m").index.checks, revisit::index::kAutoChecksMin);  // empty: the rule's floor
+    UploadPlaces(c, "m", "day", 4);
+    const auto info = c.MapInfo("m");
+    EXPECT_EQ(info.index.points, 4);
+    EXPECT_EQ(info.index.checks, 256);  // a small map: 256 up to about 134k places
+    EXPECT_EQ(info.index.checks, revisit::index::AutoChecks(4));
+    int status = 0;
+    const std::string text = RunCli(port_, "map info m", &status);
+    EXPECT_EQ(status, 0);
+    EXPECT_NE(text.find("4 points, "), std::string::npos) << text;
+    EXPECT_NE(text.find(", 256 checks, "), std::string::npos) << text;
+  }
+  StopServer();
+  options_.index.checks = 512;  // a fixed --checks is reported as it is
+  StartServer();
+  Client c = Connect();
+  EXPECT_EQ(c.MapInfo("m").index.checks, 512);
+  int status = 0;
+  const std::string text = RunCli(port_, "map info m", &status);
+  EXPECT_EQ(status, 0);
+  EXPECT_NE(text.find(", 512 checks, "), std::string::npos) << text;
 }
 
 // The typed replies from JSON, without a server: what a newer server may add is ignored; a
