@@ -141,9 +141,9 @@ void AddSearchOptions(CLI::App& app, ServerOptions& o) {
       ->capture_default_str()
       ->check(CLI::Range(-1.0, 1.0));
   app.add_flag("--no-rerank", o.no_rerank,
-               "answer every query single-stage and keep no second-stage vectors in memory (saves the sidecar's "
-               "rerank.dim bytes and 8 more per place, as the start-up log says; new places still store theirs, for "
-               "a later start without this flag)");
+               "answer every query single-stage and keep no second-stage vectors in memory (saves the bytes per "
+               "place the start-up log gives: the sidecar's rerank.dim and 8 more, or its codes and 8 with codebooks; "
+               "new places still store theirs, for a later start without this flag)");
   app.add_option("--sequence-shortlist", o.sequence_shortlist,
                  "nearest places per frame (descriptor index) whose neighbourhoods a sequence query aligns over, and "
                  "over which a frame with its second stage is normalised; the model's sequence confidence holds only "

@@ -99,6 +99,10 @@ Status Map::Load(std::shared_ptr<const MapContext> context, const storage::MapRo
       return r;
     });
   }
+  // Second stages stored as the layer's own vectors, projected here (index::SecondStageCodec) and
+  // written back below, so that the next start reads them as they are.
+  std::vector<int64_t> converted_ids;
+  std::vector<std::string> converted;
   // Not listed yet: nobody else sees the map, the lock is taken for form's sake.
   {
     std::unique_lock<std::shared_mutex> ml(m->mu_);
@@ -108,11 +112,24 @@ Status Map::Load(std::shared_ptr<const MapContext> context, const storage::MapRo
     for (size_t i = 0; i < rerank.size(); ++i) {
       if (rerank[i].empty()) continue;
       index::QuantizedVector q;
-      if (index::Decode(rerank[i], static_cast<size_t>(ctx.rerank.dim), ctx.rerank_tag, &q))
+      if (ctx.codec.Decode(rerank[i], &q)) {
         m->rerank_.emplace(places[i].id, std::move(q));
-      else
+      } else if (ctx.codec.Convert(rerank[i], &q)) {  // the layer's vector, stored before the projection
+        converted_ids.push_back(places[i].id);
+        converted.push_back(ctx.codec.Encode(q));
+        m->rerank_.emplace(places[i].id, std::move(q));
+      } else {
         ++unreadable;
+      }
       std::string().swap(rerank[i]);
+    }
+    if (!converted.empty()) {
+      const Status w = ctx.db->ReplaceRerank(row.id, converted_ids, converted);
+      ctx.log(w.ok() ? LogLevel::kInfo : LogLevel::kWarning,
+              "map '" + row.name + "': " + std::to_string(converted.size()) +
+                  " places' second stages were the layer's own vectors: projected to the model's compact second "
+                  "stage (" + std::to_string(ctx.codec.stored_bytes()) + " bytes per place)" +
+                  (w.ok() ? " and stored" : ", in memory only (storing them failed: " + w.message() + ")"));
     }
     if (unreadable)
       ctx.log(LogLevel::kWarning,
@@ -395,7 +412,7 @@ Status Map::Info(proto::MapInfoReply* out) const {
   r.model = {model_identity_, dim_, compatible_.load()};
   r.images = {keep_images_, images.count, images.bytes};
   r.rerank = {static_cast<int64_t>(rerank_.size()), ctx.rerank.dim,
-              ctx.rerank.dim > 0 ? ctx.rerank.dim + static_cast<int>(index::kEncodedOverhead) : 0};
+              ctx.rerank.dim > 0 ? static_cast<int>(ctx.codec.stored_bytes()) : 0};
   r.redescribe = proto::RedescribeProgress{redescribe_state_.empty() ? "never" : redescribe_state_,
                                            redescribe_done_.load(), redescribe_total_.load()};
   // The checks a query visits now (the rule at this size under --checks 0), not the setting.

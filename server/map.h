@@ -35,6 +35,7 @@
 #include "index/confidence.h"
 #include "index/place_index.h"
 #include "index/rerank.h"
+#include "index/second_stage.h"
 #include "index/sequence.h"
 #include "proto/replies.h"
 #include "proto/requests.h"
@@ -59,6 +60,12 @@ struct RerankSettings {
   // The model's calibration of the fused scores (its sidecar's confidence block): re-ranked single
   // queries, and sequences scored over both stages. None: answers carry no confidence.
   std::optional<index::ConfidenceModel> confidence_single, confidence_sequence;
+  // A compact second stage (the sidecar's rerank.projection): the projection, the layer it
+  // projects (name and floats) whose stored vectors a map made before it holds. With codes,
+  // places keep codes (index/second_stage.h).
+  std::shared_ptr<const index::ChannelProjection> projection;
+  std::string layer_name;
+  int layer_dim = 0;
 };
 
 // A position prior on the places a query may return (proto/requests.h).
@@ -132,7 +139,8 @@ struct MapContext {
   int dim = 0;                 // its descriptor length
   index::IndexOptions index_options;
   RerankSettings rerank;
-  uint32_t rerank_tag = 0;  // index::RerankTag of the running model's second stage
+  uint32_t rerank_tag = 0;  // index::RerankTag of the running model's second stage (a frame's int8 form)
+  index::SecondStageCodec codec;  // how places keep it
   std::function<void(LogLevel, const std::string&)> log;
   int64_t max_kept_image_bytes = 0;  // per map that keeps images; 0 = no limit
 };

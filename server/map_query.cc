@@ -118,7 +118,7 @@ Status Map::Query(const std::vector<float>& descriptor, const QuerySpec& spec, s
     for (const auto& n : nn) {
       auto it = rerank_.find(n.id);
       if (it == rerank_.end()) break;
-      other.push_back(index::Distance(rerank->data(), it->second));
+      other.push_back(ctx_->codec.Distance(rerank->data(), it->second));
     }
   }
   // Best first by the score that ranks them; only the k kept become candidates.
@@ -210,7 +210,7 @@ class SequenceSearch {
         auto it = map_.rerank_.find(x.id);
         if (it == map_.rerank_.end()) break;
         d1.push_back(x.distance);
-        d2.push_back(index::Distance(*sc.second, it->second));
+        d2.push_back(map_.ctx_->codec.Distance(*sc.second, it->second));
       }
       sc.fused = d2.size() == nb.size();
     }
@@ -284,7 +284,7 @@ class SequenceSearch {
       for (size_t j = 0; j < ids.size(); ++j) {
         // A place without a second stage (stored before the model had one) counts by its 128-d alone.
         z_[static_cast<size_t>(f) * slots + slot_of[j]] =
-            sc.fused && second_of[j] ? sc.Z(raw_[j], index::Distance(*sc.second, *second_of[j])) : sc.Z(raw_[j]);
+            sc.fused && second_of[j] ? sc.Z(raw_[j], map_.ctx_->codec.Distance(*sc.second, *second_of[j])) : sc.Z(raw_[j]);
         if (f == n - 1) newest[slot_of[j]] = raw_[j];
       }
     }

@@ -64,7 +64,7 @@ Status Map::DescribeKeptImages(const DescribeFn& describe, const std::atomic<boo
     ids->push_back(id);
     rows->insert(rows->end(), d.begin(), d.end());
     seconds->push_back(ctx.rerank.dim > 0 && second.size() == static_cast<size_t>(ctx.rerank.dim)
-                           ? index::Encode(index::Quantize(second.data(), second.size()), ctx.rerank_tag)
+                           ? ctx.codec.Encode(ctx.codec.Place(second.data()))
                            : std::string());
     ++redescribe_done_;
     return Status::Ok();
@@ -119,8 +119,7 @@ bool Map::RunRedescribe(const DescribeFn& describe, const std::atomic<bool>& sto
   std::unordered_map<int64_t, index::QuantizedVector> second_table;
   for (size_t i = 0; i < keep_ids.size() && ctx.rerank.serve; ++i) {
     index::QuantizedVector q;
-    if (!keep_seconds[i].empty() &&
-        index::Decode(keep_seconds[i], static_cast<size_t>(ctx.rerank.dim), ctx.rerank_tag, &q))
+    if (!keep_seconds[i].empty() && ctx.codec.Decode(keep_seconds[i], &q))
       second_table.emplace(keep_ids[i], std::move(q));
     std::string().swap(keep_seconds[i]);
   }

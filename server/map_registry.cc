@@ -14,6 +14,9 @@ MapRegistry::MapRegistry(storage::Database* db, std::string model_identity, int 
         auto c = std::make_shared<MapContext>();
         c->db = db;
         c->rerank_tag = index::RerankTag(model_identity, rerank.layer, rerank.dim);
+        c->codec = index::SecondStageCodec(
+            rerank.dim, c->rerank_tag, rerank.projection, rerank.layer_dim,
+            rerank.projection ? index::RerankTag(model_identity, rerank.layer_name, rerank.layer_dim) : 0);
         c->model_identity = std::move(model_identity);
         c->dim = dim;
         c->index_options = index_options;
@@ -183,8 +186,8 @@ Status MapRegistry::AddPlace(const std::string& map, storage::PlaceRow place, co
   std::optional<index::QuantizedVector> second;
   std::string second_bytes;
   if (settings.dim > 0 && rerank && rerank->size() == static_cast<size_t>(settings.dim)) {
-    second = index::Quantize(rerank->data(), rerank->size());
-    second_bytes = index::Encode(*second, ctx_->rerank_tag);
+    second = ctx_->codec.Place(rerank->data());
+    second_bytes = ctx_->codec.Encode(*second);
   }
   // seq < 0: the database gives the next seq of the traversal. The database keeps one place
   // per (traversal, seq): a concurrent upload of the same place (on this server or another
@@ -443,7 +446,7 @@ Status MapRegistry::ApplyPlacesAdded(const std::shared_ptr<Map>& m, const std::v
                  std::nullopt};
       index::QuantizedVector q;
       if (i < seconds.size() && !seconds[i].empty() &&
-          index::Decode(seconds[i], static_cast<size_t>(settings.dim), ctx_->rerank_tag, &q))
+          (ctx_->codec.Decode(seconds[i], &q) || ctx_->codec.Convert(seconds[i], &q)))
         p.second = std::move(q);
       found.push_back(std::move(p));
     }

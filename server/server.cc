@@ -119,16 +119,29 @@ void Server::OpenDatabase() {
         db_->migrated_duplicates());
 }
 
+namespace {
+// " projected onto K of its C channels[, product-quantised in M groups]" for a compact second stage.
+std::string ProjectionText(const inference::RerankSpec& r) {
+  if (!r.projection) return "";
+  std::string text = " projected onto " + std::to_string(r.projection->keep) + " of its " +
+                     std::to_string(r.projection->channels) + " channels";
+  if (r.projection->Quantised())
+    text += ", product-quantised in " + std::to_string(r.projection->subspaces) + " groups";
+  return text;
+}
+}  // namespace
+
 // The model's second stage, with the operator's overrides.
 RerankSettings Server::RerankFor(const inference::ModelSpec& spec) const {
   RerankSettings rerank;
-  if (spec.rerank && spec.rerank->projection && spec.rerank->projection->Quantised())
-    throw std::runtime_error(
-        "model sidecar: rerank.projection has codebooks (a product-quantised second stage): revisitd stores "
-        "second stages as int8 values only; revisit-eval scores such a model, revisitd does not serve it yet");
   if (spec.rerank) {
     rerank.layer = spec.rerank->TagLayer();
     rerank.dim = spec.rerank->dim;
+    if (spec.rerank->projection) {
+      rerank.projection = std::make_shared<const index::ChannelProjection>(*spec.rerank->projection);
+      rerank.layer_name = spec.rerank->layer;
+      rerank.layer_dim = spec.rerank->layer_dim;
+    }
     rerank.shortlist = options_.shortlist > 0 ? options_.shortlist : spec.rerank->shortlist;
     rerank.weight = options_.rerank_weight >= 0 ? options_.rerank_weight : spec.rerank->weight;
     rerank.serve = !options_.no_rerank;
@@ -149,14 +162,10 @@ RerankSettings Server::RerankFor(const inference::ModelSpec& spec) const {
     rerank.confidence_sequence =
         calibrated(spec.rerank->confidence_sequence, options_.sequence_shortlist, "sequence", "--sequence-shortlist");
     if (rerank.serve)
-      spdlog::info("re-ranking: second stage {}{} ({} floats, {} bytes per place in memory), shortlist {}, weight {}",
-                   spec.rerank->layer,
-                   spec.rerank->projection ? " projected onto " + std::to_string(spec.rerank->projection->keep) +
-                                                 " of its " + std::to_string(spec.rerank->projection->channels) +
-                                                 " channels"
-                                           : std::string(),
-                   rerank.dim, rerank.dim + index::kEncodedOverhead, rerank.shortlist,
-                   rerank.weight);
+      spdlog::info("re-ranking: second stage {}{} ({} floats, {} bytes per place stored), shortlist {}, weight {}",
+                   spec.rerank->layer, ProjectionText(*spec.rerank), rerank.dim,
+                   index::SecondStageCodec(rerank.dim, 0, rerank.projection, rerank.layer_dim).stored_bytes(),
+                   rerank.shortlist, rerank.weight);
     else
       spdlog::info("re-ranking: off (--no-rerank); new places still store their second stage ({})", spec.rerank->layer);
   } else {

@@ -553,6 +553,20 @@ Status PostgresDatabase::ReplaceDescriptors(int64_t map_id, const std::string& m
   return s;
 }
 
+Status PostgresDatabase::ReplaceRerank(int64_t map_id, const std::vector<int64_t>& ids,
+                                       const std::vector<std::string>& rerank) {
+  std::lock_guard<std::mutex> lock(mu_);
+  Status s = BeginWrite();
+  for (size_t i = 0; s.ok() && i < ids.size() && i < rerank.size(); ++i)
+    s = Run("cannot replace rerank data",
+            "UPDATE rerank_data SET data = $1::bytea WHERE place_id = $2::bigint AND place_id IN "
+            "(SELECT id FROM places WHERE map_id = $3::bigint)",
+            {PgParam::Bytes(rerank[i].data(), rerank[i].size()), PgParam::Int(ids[i]), PgParam::Int(map_id)});
+  if (s.ok()) s = Commit();
+  if (!s.ok()) Rollback();
+  return s;
+}
+
 Status PostgresDatabase::ReadPlacesLocked(const std::string& sql, const std::vector<PgParam>& params, int64_t map_id,
                                           std::vector<PlaceRow>* places, std::vector<float>* descriptors, int dim,
                                           std::vector<std::string>* rerank) {

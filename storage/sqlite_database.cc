@@ -700,6 +700,23 @@ Status SqliteDatabase::ReplaceDescriptors(int64_t map_id, const std::string& mod
   return Status::Ok();
 }
 
+Status SqliteDatabase::ReplaceRerank(int64_t map_id, const std::vector<int64_t>& ids,
+                                     const std::vector<std::string>& rerank) {
+  std::lock_guard<std::mutex> lock(mu_);
+  Transaction tx(db_);
+  if (!tx.ok())
+    return Status::Error(StatusCode::kStorageError, std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
+  for (size_t i = 0; i < ids.size() && i < rerank.size(); ++i) {
+    Stmt up(db_,
+            "UPDATE rerank_data SET data = ? WHERE place_id = ? AND place_id IN (SELECT id FROM places WHERE map_id = ?)");
+    up.BindBlob(1, rerank[i].data(), rerank[i].size()).Bind(2, ids[i]).Bind(3, map_id);
+    if (up.Step() != SQLITE_DONE) return up.Error("cannot replace rerank data");
+  }
+  if (!tx.Commit())
+    return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
+  return Status::Ok();
+}
+
 Status SqliteDatabase::MapNameLocked(int64_t map_id, std::string* name) {
   Stmt q(db_, "SELECT name FROM maps WHERE id = ?");
   q.Bind(1, map_id);

@@ -1,11 +1,13 @@
 // The compact second stage's projection (index/rerank_projection.h): its layout, its fit and its
 // product-quantisation codes.
 #include <cmath>
+#include <memory>
 #include <random>
 
 #include <gtest/gtest.h>
 
 #include "index/rerank_projection.h"
+#include "index/second_stage.h"
 
 namespace revisit::index {
 namespace {
@@ -136,6 +138,78 @@ TEST(ChannelProjection, fingerprint_changes_with_any_value) {
   q.subspaces = 1;
   q.codebooks.assign(ChannelProjection::kCentroids, 0.0f);
   EXPECT_NE(q.Fingerprint(), f);
+}
+
+}  // namespace
+}  // namespace revisit::index
+
+namespace revisit::index {
+namespace {
+
+// A projection of 4 channels x 2 positions, kept whole and coded in 2 groups, whose centroids are
+// a grid, so that every code is checkable by hand.
+std::shared_ptr<ChannelProjection> GridCodes() {
+  auto p = std::make_shared<ChannelProjection>();
+  p->channels = 4;
+  p->keep = 4;
+  p->matrix = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
+  p->subspaces = 2;
+  for (int m = 0; m < 2; ++m)
+    for (int c = 0; c < ChannelProjection::kCentroids; ++c) {
+      p->codebooks.push_back(-0.6f + 0.08f * static_cast<float>(c % 16));
+      p->codebooks.push_back(-0.6f + 0.08f * static_cast<float>(c / 16));
+    }
+  return p;
+}
+
+TEST(SecondStageCodec, int8_without_codes_is_index_rerank_unchanged) {
+  const float v[8] = {0.1f, -0.2f, 0.3f, 0.4f, -0.5f, 0.1f, 0.2f, 0.3f};
+  SecondStageCodec codec(8, 77);
+  EXPECT_FALSE(codec.has_codes());
+  EXPECT_EQ(codec.stored_bytes(), 16u);
+  const QuantizedVector q = codec.Place(v);
+  EXPECT_EQ(codec.Encode(q), Encode(Quantize(v, 8), 77));
+  QuantizedVector back;
+  ASSERT_TRUE(codec.Decode(codec.Encode(q), &back));
+  EXPECT_FLOAT_EQ(codec.Distance(v, back), Distance(v, q));
+  EXPECT_FALSE(codec.Convert(codec.Encode(q), &back));  // no projection: nothing to convert from
+  EXPECT_FALSE(SecondStageCodec().Decode(codec.Encode(q), &back));
+}
+
+TEST(SecondStageCodec, codes_give_the_distance_to_their_centroids_and_are_tagged_apart) {
+  const auto grid = GridCodes();
+  const int layer_dim = 8;  // 4 channels x 2 positions
+  SecondStageCodec codec(8, 77, grid, layer_dim, 55);
+  ASSERT_TRUE(codec.has_codes());
+  EXPECT_EQ(codec.stored_bytes(), 8u + 4u);  // 2 positions x 2 groups
+  const float v[8] = {0.1f, -0.2f, 0.3f, 0.4f, -0.5f, 0.1f, 0.2f, 0.3f};
+  const QuantizedVector place = codec.Place(v);
+  std::vector<float> centres(8);
+  grid->Decode(reinterpret_cast<const uint8_t*>(place.code.data()), layer_dim, centres.data());
+  for (int i = 0; i < 8; ++i) EXPECT_NEAR(centres[i], v[i], 0.04f + 1e-6f) << i;  // the grid's half step
+  const float q[8] = {0.3f, 0.1f, -0.2f, 0.0f, 0.5f, -0.4f, 0.2f, 0.1f};
+  double want = 0;
+  for (int i = 0; i < 8; ++i) want += (q[i] - centres[i]) * (q[i] - centres[i]);
+  EXPECT_NEAR(codec.Distance(q, place), std::sqrt(want), 1e-5);
+  // A frame (int8) against the place: its own values against the centroids.
+  const QuantizedVector frame = Quantize(q, 8);
+  double want_frame = 0;
+  for (int i = 0; i < 8; ++i) {
+    const double f = frame.code[i] * frame.scale;
+    want_frame += (f - centres[i]) * (f - centres[i]);
+  }
+  EXPECT_NEAR(codec.Distance(frame, place), std::sqrt(want_frame), 1e-5);
+  // Stored and read back; int8 vectors of the same projection (a frame's form) are not codes.
+  QuantizedVector back;
+  ASSERT_TRUE(codec.Decode(codec.Encode(place), &back));
+  EXPECT_EQ(back.code, place.code);
+  EXPECT_FALSE(codec.Decode(Encode(Quantize(q, 4), 77), &back));  // the int8 tag, the codes' size
+  EXPECT_FALSE(codec.Decode(Encode(place, 77), &back));
+  // The layer's own vector (tag 55, 8 int8 values) converts to the codes of its projection.
+  QuantizedVector converted;
+  ASSERT_TRUE(codec.Convert(Encode(Quantize(v, 8), 55), &converted));
+  EXPECT_EQ(converted.code, place.code);
+  EXPECT_FALSE(codec.Convert(Encode(Quantize(v, 8), 56), &converted));  // another layer's
 }
 
 }  // namespace

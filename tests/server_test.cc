@@ -18,6 +18,7 @@
 #include <sqlite3.h>
 #include <boost/asio.hpp>
 #include <opencv2/imgcodecs.hpp>
+#include <opencv2/core.hpp>
 #include <opencv2/imgproc.hpp>
 
 #include "client/raw_call.h"
@@ -26,6 +27,7 @@
 #include "proto/frame.h"
 #include "proto/messages.h"
 #include "index/place_index.h"
+#include "inference/describer.h"
 #include "inference/model_spec.h"
 #include "server/server.h"
 #include "tests/synthetic_images.h"
@@ -1203,6 +1205,118 @@ TEST_F(ServerTest, large_jpegs_are_decoded_at_reduced_scale_with_nearly_the_same
   EXPECT_GT(d, 0) << "the reduced decode did not run";
   EXPECT_LT(std::sqrt(d), 0.1 * std::sqrt(between))
       << "reduced " << std::sqrt(d) << " vs another place " << std::sqrt(between);
+}
+
+// A copy of the shipped model in `dir` whose second stage is compact (index/rerank_projection.h):
+// block 10's 96 channels rotated onto their principal directions and product-quantised in 12
+// groups of 8, fitted here (as revisit-train --compress-rerank fits one) on 30 synthetic images.
+std::string CompactModel(const fs::path& dir) {
+  fs::create_directories(dir);
+  const std::string shipped = std::string(REVISIT_SOURCE_DIR) + "/models/default";
+  fs::copy_file(shipped + ".onnx", dir / "m.onnx", fs::copy_options::overwrite_existing);
+  revisit::inference::Describer d({shipped + ".onnx", ""});
+  const int layer_dim = d.spec().rerank->dim, channels = 96, positions = layer_dim / channels, groups = 12;
+  std::vector<cv::Mat> layers;
+  revisit::index::ChannelCovariance cov(channels);
+  for (int i = 0; i < 30; ++i) {
+    std::vector<float> in(d.spec().InputFloats());
+    revisit::inference::Preprocess(PlaceImage(200 + i), d.spec(), in.data());
+    cv::Mat layer;
+    d.Describe({in.data()}, &layer);
+    cov.Add(layer.ptr<float>(0), layer_dim);
+    layers.push_back(layer);
+  }
+  revisit::index::ChannelProjection p = cov.Fit(channels);
+  p.subspaces = groups;
+  const int width = channels / groups;
+  for (int m = 0; m < groups; ++m) {
+    cv::Mat samples(static_cast<int>(layers.size()) * positions, width, CV_32F);
+    std::vector<float> projected(static_cast<size_t>(layer_dim));
+    for (size_t i = 0; i < layers.size(); ++i) {
+      p.Apply(layers[i].ptr<float>(0), layer_dim, projected.data());
+      for (int pos = 0; pos < positions; ++pos)
+        for (int j = 0; j < width; ++j)
+          samples.at<float>(static_cast<int>(i) * positions + pos, j) = projected[(m + j * groups) * positions + pos];
+    }
+    cv::Mat labels, centres;
+    cv::theRNG().state = 99 + m;
+    cv::kmeans(samples, 256, labels, cv::TermCriteria(cv::TermCriteria::COUNT, 10, 0), 1, cv::KMEANS_PP_CENTERS,
+               centres);
+    p.codebooks.insert(p.codebooks.end(), centres.ptr<float>(), centres.ptr<float>() + centres.total());
+  }
+  nlohmann::json side = nlohmann::json::parse(std::ifstream(shipped + ".json"));
+  side["rerank"]["dim"] = layer_dim;
+  side["rerank"]["projection"] = {{"kind", "channel_pca"}, {"layer_dim", layer_dim}, {"channels", channels},
+                                  {"keep", channels}, {"matrix", p.matrix}, {"subspaces", groups},
+                                  {"codebooks", p.codebooks}};
+  side.erase("confidence");  // fitted on the uncompressed second stage
+  std::ofstream(dir / "m.json") << side.dump();
+  return (dir / "m.onnx").string();
+}
+
+// The rerank data of every place of a database, by place id.
+std::map<int64_t, size_t> StoredRerankSizes(const fs::path& db) {
+  std::map<int64_t, size_t> out;
+  sqlite3* h = nullptr;
+  EXPECT_EQ(sqlite3_open_v2(db.string().c_str(), &h, SQLITE_OPEN_READONLY, nullptr), SQLITE_OK);
+  sqlite3_stmt* st = nullptr;
+  EXPECT_EQ(sqlite3_prepare_v2(h, "SELECT place_id, length(data) FROM rerank_data", -1, &st, nullptr), SQLITE_OK);
+  while (sqlite3_step(st) == SQLITE_ROW) out[sqlite3_column_int64(st, 0)] = size_t(sqlite3_column_int64(st, 1));
+  sqlite3_finalize(st);
+  sqlite3_close(h);
+  return out;
+}
+
+TEST_F(ServerTest, compact_second_stage_keeps_codes_and_converts_a_map_stored_before_it) {
+  // A map made with the shipped (uncompressed) second stage...
+  StartServer();
+  {
+    Client c = Connect();
+    c.CreateMap("before");
+    UploadPlaces(c, "before", "t", 20);
+    EXPECT_EQ(c.MapInfo("before").rerank.bytes_per_place, 7688);
+  }
+  StopServer();
+  for (const auto& [id, bytes] : StoredRerankSizes(options_.db_path)) EXPECT_EQ(bytes, 7688u) << id;
+  // ...served by the same model with a compact one: its vectors are projected at start and stored.
+  options_.model_path = CompactModel(dir_ / "compact");
+  for (int start = 0; start < 2; ++start) {  // the second start reads them as stored
+    StartServer();
+    Client c = Connect();
+    const auto info = c.MapInfo("before");
+    EXPECT_EQ(info.rerank.places, 20);
+    EXPECT_EQ(info.rerank.dim, 7680);
+    EXPECT_EQ(info.rerank.bytes_per_place, 968);  // 80 positions x 12 codes, tag and scale
+    for (int i : {4, 13}) {
+      auto r = c.Query("before", Jpeg(Revisit(PlaceImage(i), i)), {3});
+      ASSERT_EQ(r.size(), 3u);
+      EXPECT_TRUE(r[0].reranked);
+      EXPECT_EQ(r[0].seq, i);
+    }
+    StopServer();
+    const auto sizes = StoredRerankSizes(options_.db_path);
+    EXPECT_EQ(sizes.size(), 20u);
+    for (const auto& [id, bytes] : sizes) EXPECT_EQ(bytes, 968u) << id;
+  }
+  // New places keep codes, and a re-ranked query and a sequence over both stages find them.
+  StartServer();
+  Client c = Connect();
+  c.CreateMap("after");
+  UploadPlaces(c, "after", "t", 20);
+  EXPECT_EQ(c.MapInfo("after").rerank.places, 20);
+  auto r = c.Query("after", Jpeg(Revisit(PlaceImage(9), 9)), {3});
+  ASSERT_EQ(r.size(), 3u);
+  EXPECT_TRUE(r[0].reranked);
+  EXPECT_EQ(r[0].seq, 9);
+  const auto seq = c.QuerySequence("after", Images(Revisits({6, 7, 8, 9})), {.k = 3});
+  ASSERT_FALSE(seq.candidates.empty());
+  EXPECT_EQ(seq.candidates[0].seq, 9);
+  EXPECT_EQ(seq.fused_frames, 4);
+  // Frames travel as int8 values, whatever the places keep (PROTOCOL.md): 7,688 bytes each.
+  ASSERT_EQ(seq.second_stages.size(), 4u);
+  EXPECT_EQ(seq.second_stages[0].size(), 7688u);
+  StopServer();
+  for (const auto& [id, bytes] : StoredRerankSizes(options_.db_path)) EXPECT_EQ(bytes, 968u) << id;
 }
 
 TEST_F(ServerTest, queries_re_rank_their_shortlist_where_the_map_has_second_stage_data) {

@@ -1,0 +1,82 @@
+#include "index/second_stage.h"
+
+#include <cmath>
+#include <vector>
+
+namespace revisit::index {
+
+SecondStageCodec::SecondStageCodec(int dim, uint32_t tag, std::shared_ptr<const ChannelProjection> projection,
+                                   int layer_dim, uint32_t layer_tag)
+    : dim_(dim), tag_(tag), place_tag_(tag), layer_tag_(layer_tag), layer_dim_(layer_dim),
+      projection_(std::move(projection)) {
+  // Codes are tagged apart from int8 vectors of the same projection (a frame's form), so that the
+  // one is never read as the other.
+  if (has_codes()) place_tag_ = tag ^ 0x50510001u;
+}
+
+size_t SecondStageCodec::stored_bytes() const {
+  return kEncodedOverhead + (has_codes() ? projection_->CodeBytes(layer_dim_) : static_cast<size_t>(dim_));
+}
+
+QuantizedVector SecondStageCodec::Place(const float* v) const {
+  if (!has_codes()) return Quantize(v, static_cast<size_t>(dim_));
+  QuantizedVector q;  // scale 0 and squares 0: codes carry no scale
+  q.code.resize(projection_->CodeBytes(layer_dim_));
+  projection_->Encode(v, layer_dim_, reinterpret_cast<uint8_t*>(q.code.data()));
+  return q;
+}
+
+std::string SecondStageCodec::Encode(const QuantizedVector& place) const { return index::Encode(place, place_tag_); }
+
+bool SecondStageCodec::Decode(const std::string& bytes, QuantizedVector* place) const {
+  if (dim_ <= 0) return false;
+  if (!index::Decode(bytes, payload_bytes(), place_tag_, place)) return false;
+  return !has_codes() || place->scale == 0;
+}
+
+bool SecondStageCodec::Convert(const std::string& layer_bytes, QuantizedVector* place) const {
+  if (!projection_ || layer_dim_ <= 0) return false;
+  QuantizedVector layer;
+  if (!index::Decode(layer_bytes, static_cast<size_t>(layer_dim_), layer_tag_, &layer)) return false;
+  std::vector<float> values(static_cast<size_t>(layer_dim_)), projected(static_cast<size_t>(dim_));
+  for (int i = 0; i < layer_dim_; ++i) values[i] = static_cast<float>(layer.code[i]) * layer.scale;
+  projection_->Apply(values.data(), layer_dim_, projected.data());
+  *place = Place(projected.data());
+  return true;
+}
+
+namespace {
+// Sum over positions and groups of the squared distance of value(i) to the place's centroids.
+template <class Value>
+float CodeDistance(const ChannelProjection& p, int layer_dim, const QuantizedVector& place, Value value) {
+  const int positions = layer_dim / p.channels, m_count = p.subspaces, width = p.keep / p.subspaces;
+  const auto* codes = reinterpret_cast<const uint8_t*>(place.code.data());
+  float sum = 0;
+  for (int pos = 0; pos < positions; ++pos)
+    for (int m = 0; m < m_count; ++m) {
+      const float* centre =
+          p.codebooks.data() +
+          (static_cast<size_t>(m) * ChannelProjection::kCentroids + codes[static_cast<size_t>(pos) * m_count + m]) * width;
+      for (int j = 0; j < width; ++j) {
+        const float d = value(static_cast<size_t>(m + j * m_count) * positions + pos) - centre[j];
+        sum += d * d;
+      }
+    }
+  return std::sqrt(sum);
+}
+}  // namespace
+
+float SecondStageCodec::Distance(const float* query, const QuantizedVector& place) const {
+  if (!has_codes()) return index::Distance(query, place);
+  return CodeDistance(*projection_, layer_dim_, place, [query](size_t i) { return query[i]; });
+}
+
+float SecondStageCodec::Distance(const QuantizedVector& frame, const QuantizedVector& place) const {
+  if (!has_codes()) return index::Distance(frame, place);
+  const int8_t* code = frame.code.data();
+  const float scale = frame.scale;
+  return CodeDistance(*projection_, layer_dim_, place,
+                      [code, scale](size_t i) { return static_cast<float>(code[i]) * scale; });
+}
+
+}  // namespace revisit::index

@@ -1,0 +1,61 @@
+// How a map keeps each place's second-stage vector (index/rerank.h), whatever the model's second
+// stage is: int8 values with one scale (the layer itself, or a projection without codes), or, with
+// a product-quantised projection (index/rerank_projection.h), one code byte per group and
+// position: 960 bytes for block 10 of the shipped trunk at 12 groups, against 7,680.
+//
+// A place's vector is compared with a query's float vector (re-ranking), or with a sequence
+// frame's int8 vector (sequences, whose frames travel in replies as index::Encode's int8 form):
+// with codes, the place's side is its centroids, so that only the place is approximated
+// (asymmetric distance). A map stored before its model's second stage was projected holds the
+// layer's int8 vectors: Convert projects one into the place form without the image.
+//
+// Immutable after construction, so any number of threads may use one.
+#pragma once
+
+#include <cstdint>
+#include <memory>
+#include <string>
+
+#include "index/rerank.h"
+#include "index/rerank_projection.h"
+
+namespace revisit::index {
+
+class SecondStageCodec {
+ public:
+  SecondStageCodec() = default;  // no second stage: dim() 0, Decode refuses everything
+  // dim: floats of the (projected) second stage; tag: index::RerankTag of it. projection: the
+  // sidecar's, if any (with codes, places keep codes); layer_dim and layer_tag: the layer's own
+  // size and tag, whose stored vectors Convert accepts (only with a projection).
+  SecondStageCodec(int dim, uint32_t tag, std::shared_ptr<const ChannelProjection> projection = nullptr,
+                   int layer_dim = 0, uint32_t layer_tag = 0);
+
+  int dim() const { return dim_; }
+  bool has_codes() const { return projection_ && projection_->Quantised(); }
+  // Bytes of a place's stored form (Encode): 8 + dim int8 values, or 8 + the codes.
+  size_t stored_bytes() const;
+  // Bytes a place's vector takes in memory beyond its container (the values or codes).
+  size_t payload_bytes() const { return stored_bytes() - kEncodedOverhead; }
+
+  // A place's form of a dim-float vector.
+  QuantizedVector Place(const float* v) const;
+  std::string Encode(const QuantizedVector& place) const;
+  // False for bytes of another tag or size (another second stage, or damaged).
+  bool Decode(const std::string& bytes, QuantizedVector* place) const;
+  // The layer's stored int8 vector (layer_tag, layer_dim) projected into the place form; false
+  // when there is no projection or the bytes are not such a vector.
+  bool Convert(const std::string& layer_bytes, QuantizedVector* place) const;
+
+  // Euclidean distance of a float query (dim floats) to a place.
+  float Distance(const float* query, const QuantizedVector& place) const;
+  // Of a sequence frame (index::Quantize of dim floats) to a place.
+  float Distance(const QuantizedVector& frame, const QuantizedVector& place) const;
+
+ private:
+  int dim_ = 0;
+  uint32_t tag_ = 0, place_tag_ = 0, layer_tag_ = 0;
+  int layer_dim_ = 0;
+  std::shared_ptr<const ChannelProjection> projection_;
+};
+
+}  // namespace revisit::index
