@@ -81,13 +81,13 @@ uint32_t RerankTag(const std::string& model_identity, const std::string& layer, 
   return h;
 }
 
-float Distance(const float* query, const QuantizedVector& q) {
+float Distance(const float* query, const QuantizedView& q) {
   // Independent lanes, so that the compiler vectorises the loop without reordering one sum (a
   // single float accumulator must be added to in order): about 4x faster at 7680 values.
   constexpr size_t kLanes = 16;
   float lanes[kLanes] = {};
-  const size_t n = q.code.size(), whole = n - n % kLanes;
-  const int8_t* code = q.code.data();
+  const size_t n = q.size, whole = n - n % kLanes;
+  const int8_t* code = q.code;
   const float scale = q.scale;
   for (size_t i = 0; i < whole; i += kLanes)
     for (size_t j = 0; j < kLanes; ++j) {
@@ -103,10 +103,10 @@ float Distance(const float* query, const QuantizedVector& q) {
   return std::sqrt(sum);
 }
 
-float Distance(const QuantizedVector& a, const QuantizedVector& b) {
-  const size_t n = std::min(a.code.size(), b.code.size());
+float Distance(const QuantizedView& a, const QuantizedView& b) {
+  const size_t n = std::min(a.size, b.size);
   const double sa = a.scale, sb = b.scale;
-  const double ab = static_cast<double>(CodeDot(a.code.data(), b.code.data(), n));
+  const double ab = static_cast<double>(CodeDot(a.code, b.code, n));
   const double d2 = sa * sa * static_cast<double>(a.squares) + sb * sb * static_cast<double>(b.squares) - 2 * sa * sb * ab;
   return static_cast<float>(std::sqrt(std::max(0.0, d2)));
 }

@@ -24,6 +24,16 @@ struct QuantizedVector {
   int64_t squares = 0;  // the sum of code[i]^2, set by Quantize and Decode (see Distance below)
 };
 
+// A quantised vector held elsewhere (index/second_stage_table.h's arena): what Distance reads.
+struct QuantizedView {
+  const int8_t* code = nullptr;
+  size_t size = 0;
+  float scale = 0;
+  int64_t squares = 0;
+  explicit operator bool() const { return code != nullptr; }
+};
+inline QuantizedView View(const QuantizedVector& q) { return {q.code.data(), q.code.size(), q.scale, q.squares}; }
+
 // Symmetric int8: scale = max |v| / 127 (0 for an all-zero vector, whose codes are all 0).
 QuantizedVector Quantize(const float* v, size_t n);
 
@@ -39,11 +49,13 @@ bool Decode(const std::string& bytes, size_t dim, uint32_t tag, QuantizedVector*
 uint32_t RerankTag(const std::string& model_identity, const std::string& layer, int dim);
 
 // Euclidean distance between a float query and a quantised vector of the same length.
-float Distance(const float* query, const QuantizedVector& q);
+float Distance(const float* query, const QuantizedView& q);
+inline float Distance(const float* query, const QuantizedVector& q) { return Distance(query, View(q)); }
 // Between two quantised vectors of the same length (as Quantize or Decode made them: it reads
 // their `squares`): from the integer dot product of the codes, about 2x faster than dequantising
 // one of them. Equal to Distance(dequantised a, b) to float rounding.
-float Distance(const QuantizedVector& a, const QuantizedVector& b);
+float Distance(const QuantizedView& a, const QuantizedView& b);
+inline float Distance(const QuantizedVector& a, const QuantizedVector& b) { return Distance(View(a), View(b)); }
 
 // The fused score's normalisation, fixed by one list of candidates' two distances (each stage's
 // mean and deviation over it, index/sequence.h's MeanDeviation) and applied to any pair of

@@ -48,9 +48,9 @@ bool SecondStageCodec::Convert(const std::string& layer_bytes, QuantizedVector* 
 namespace {
 // Sum over positions and groups of the squared distance of value(i) to the place's centroids.
 template <class Value>
-float CodeDistance(const ChannelProjection& p, int layer_dim, const QuantizedVector& place, Value value) {
+float CodeDistance(const ChannelProjection& p, int layer_dim, const QuantizedView& place, Value value) {
   const int positions = layer_dim / p.channels, m_count = p.subspaces, width = p.keep / p.subspaces;
-  const auto* codes = reinterpret_cast<const uint8_t*>(place.code.data());
+  const auto* codes = reinterpret_cast<const uint8_t*>(place.code);
   float sum = 0;
   for (int pos = 0; pos < positions; ++pos)
     for (int m = 0; m < m_count; ++m) {
@@ -66,14 +66,14 @@ float CodeDistance(const ChannelProjection& p, int layer_dim, const QuantizedVec
 }
 }  // namespace
 
-float SecondStageCodec::Distance(const float* query, const QuantizedVector& place) const {
+float SecondStageCodec::Distance(const float* query, const QuantizedView& place) const {
   if (!has_codes()) return index::Distance(query, place);
   return CodeDistance(*projection_, layer_dim_, place, [query](size_t i) { return query[i]; });
 }
 
-float SecondStageCodec::Distance(const QuantizedVector& frame, const QuantizedVector& place) const {
+float SecondStageCodec::Distance(const QuantizedView& frame, const QuantizedView& place) const {
   if (!has_codes()) return index::Distance(frame, place);
-  const int8_t* code = frame.code.data();
+  const int8_t* code = frame.code;
   const float scale = frame.scale;
   return CodeDistance(*projection_, layer_dim_, place,
                       [code, scale](size_t i) { return static_cast<float>(code[i]) * scale; });

@@ -47,9 +47,13 @@ class SecondStageCodec {
   bool Convert(const std::string& layer_bytes, QuantizedVector* place) const;
 
   // Euclidean distance of a float query (dim floats) to a place.
-  float Distance(const float* query, const QuantizedVector& place) const;
+  float Distance(const float* query, const QuantizedView& place) const;
   // Of a sequence frame (index::Quantize of dim floats) to a place.
-  float Distance(const QuantizedVector& frame, const QuantizedVector& place) const;
+  float Distance(const QuantizedView& frame, const QuantizedView& place) const;
+  float Distance(const float* query, const QuantizedVector& place) const { return Distance(query, View(place)); }
+  float Distance(const QuantizedVector& frame, const QuantizedVector& place) const {
+    return Distance(View(frame), View(place));
+  }
 
  private:
   int dim_ = 0;

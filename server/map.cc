@@ -45,7 +45,8 @@ Map::Map(std::shared_ptr<const MapContext> context, const storage::MapRow& row)
       model_identity_(row.model_identity),
       dim_(row.dim),
       compatible_(row.model_identity == ctx_->model_identity && row.dim == ctx_->dim),
-      index_(std::make_unique<index::PlaceIndex>(row.dim, ctx_->index_options)) {}
+      index_(std::make_unique<index::PlaceIndex>(row.dim, ctx_->index_options)),
+      rerank_(ctx_->codec.dim() > 0 ? ctx_->codec.payload_bytes() : 0) {}
 
 std::string Map::model_identity() const {
   std::shared_lock<std::shared_mutex> lock(mu_);
@@ -113,11 +114,11 @@ Status Map::Load(std::shared_ptr<const MapContext> context, const storage::MapRo
       if (rerank[i].empty()) continue;
       index::QuantizedVector q;
       if (ctx.codec.Decode(rerank[i], &q)) {
-        m->rerank_.emplace(places[i].id, std::move(q));
+        m->rerank_.Put(places[i].id, q);
       } else if (ctx.codec.Convert(rerank[i], &q)) {  // the layer's vector, stored before the projection
         converted_ids.push_back(places[i].id);
         converted.push_back(ctx.codec.Encode(q));
-        m->rerank_.emplace(places[i].id, std::move(q));
+        m->rerank_.Put(places[i].id, q);
       } else {
         ++unreadable;
       }
@@ -266,7 +267,7 @@ void Map::ApplyAdded(std::vector<NewPlace> found, int64_t change) {
     }
     if (compatible_) index_->Add(p.place.id, p.descriptor.data());
     std::unique_lock<std::shared_mutex> ml(mu_);
-    if (p.second && with_rerank) rerank_[p.place.id] = std::move(*p.second);
+    if (p.second && with_rerank) rerank_.Put(p.place.id, *p.second);
     if (compatible_ && index_state_ == "empty") index_state_ = "built from uploads";
     InsertLocked(std::move(p.place));
   }
@@ -321,7 +322,7 @@ void Map::ApplyDeleted(const std::vector<int64_t>& ids, int64_t change) {
     if (bs != by_seq_.end() && bs->second == id) by_seq_.erase(bs);
     places_.erase(it);
     positions_.erase(id);
-    rerank_.erase(id);
+    rerank_.Erase(id);
   }
   // A traversal's next seq follows its last remaining place.
   for (const auto& traversal : traversals) {

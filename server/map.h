@@ -36,6 +36,7 @@
 #include "index/place_index.h"
 #include "index/rerank.h"
 #include "index/second_stage.h"
+#include "index/second_stage_table.h"
 #include "index/sequence.h"
 #include "proto/replies.h"
 #include "proto/requests.h"
@@ -282,7 +283,7 @@ class Map {
   std::unique_ptr<index::PlaceIndex> index_;
   std::unordered_map<int64_t, storage::PlaceRow> places_;
   std::unordered_map<int64_t, PlacePosition> positions_;        // from each place's meta, read once
-  std::unordered_map<int64_t, index::QuantizedVector> rerank_;  // second-stage vectors, where stored
+  index::SecondStageTable rerank_;  // second-stage vectors, where stored (ctx_->codec's payload wide)
   std::map<std::string, int64_t> next_seq_;
   std::map<std::pair<std::string, int64_t>, int64_t> by_seq_;  // (traversal, seq) -> first place id
   std::string index_state_;  // "empty", "built from uploads", "loaded", "rebuilt (<why>)", "not loaded: model mismatch"

@@ -116,9 +116,9 @@ Status Map::Query(const std::vector<float>& descriptor, const QuerySpec& spec, s
   if (second) {
     other.reserve(nn.size());
     for (const auto& n : nn) {
-      auto it = rerank_.find(n.id);
-      if (it == rerank_.end()) break;
-      other.push_back(ctx_->codec.Distance(rerank->data(), it->second));
+      const index::QuantizedView place = rerank_.Find(n.id);
+      if (!place) break;
+      other.push_back(ctx_->codec.Distance(rerank->data(), place));
     }
   }
   // Best first by the score that ranks them; only the k kept become candidates.
@@ -207,10 +207,10 @@ class SequenceSearch {
     if (sc.fused) {
       sc.second = &*frames_[f].second;
       for (const auto& x : nb) {
-        auto it = map_.rerank_.find(x.id);
-        if (it == map_.rerank_.end()) break;
+        const index::QuantizedView place = map_.rerank_.Find(x.id);
+        if (!place) break;
         d1.push_back(x.distance);
-        d2.push_back(map_.ctx_->codec.Distance(*sc.second, it->second));
+        d2.push_back(map_.ctx_->codec.Distance(index::View(*sc.second), place));
       }
       sc.fused = d2.size() == nb.size();
     }
@@ -266,14 +266,13 @@ class SequenceSearch {
     const int slots = static_cast<int>(b - lo + 1);
     std::vector<int64_t> ids, id_of_slot(slots, -1);
     std::vector<int> slot_of;
-    std::vector<const index::QuantizedVector*> second_of;
+    std::vector<index::QuantizedView> second_of;  // empty views: no second stage
     for (auto it = map_.by_seq_.lower_bound({traversal, lo});
          it != map_.by_seq_.end() && it->first.first == traversal && it->first.second <= b; ++it) {
       ids.push_back(it->second);
       slot_of.push_back(static_cast<int>(it->first.second - lo));
       id_of_slot[slot_of.back()] = it->second;
-      auto r = two_stages_ ? map_.rerank_.find(it->second) : map_.rerank_.end();
-      second_of.push_back(r == map_.rerank_.end() ? nullptr : &r->second);
+      second_of.push_back(two_stages_ ? map_.rerank_.Find(it->second) : index::QuantizedView{});
     }
     z_.assign(static_cast<size_t>(n) * slots, NAN);
     raw_.assign(ids.size(), NAN);
@@ -284,7 +283,8 @@ class SequenceSearch {
       for (size_t j = 0; j < ids.size(); ++j) {
         // A place without a second stage (stored before the model had one) counts by its 128-d alone.
         z_[static_cast<size_t>(f) * slots + slot_of[j]] =
-            sc.fused && second_of[j] ? sc.Z(raw_[j], map_.ctx_->codec.Distance(*sc.second, *second_of[j])) : sc.Z(raw_[j]);
+            sc.fused && second_of[j] ? sc.Z(raw_[j], map_.ctx_->codec.Distance(index::View(*sc.second), second_of[j]))
+                                  : sc.Z(raw_[j]);
         if (f == n - 1) newest[slot_of[j]] = raw_[j];
       }
     }

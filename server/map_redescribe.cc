@@ -116,11 +116,11 @@ bool Map::RunRedescribe(const DescribeFn& describe, const std::atomic<bool>& sto
   std::vector<std::string>().swap(seconds);
   s = ctx.db->ReplaceDescriptors(id_, ctx.model_identity, dim, keep_ids, keep_rows, &keep_seconds);
   if (!s.ok()) return fail(s);
-  std::unordered_map<int64_t, index::QuantizedVector> second_table;
+  index::SecondStageTable second_table(ctx.codec.dim() > 0 ? ctx.codec.payload_bytes() : 0);
   for (size_t i = 0; i < keep_ids.size() && ctx.rerank.serve; ++i) {
     index::QuantizedVector q;
     if (!keep_seconds[i].empty() && ctx.codec.Decode(keep_seconds[i], &q))
-      second_table.emplace(keep_ids[i], std::move(q));
+      second_table.Put(keep_ids[i], q);
     std::string().swap(keep_seconds[i]);
   }
   auto index = std::make_unique<index::PlaceIndex>(dim, ctx.index_options);

@@ -8,6 +8,7 @@
 
 #include "index/rerank_projection.h"
 #include "index/second_stage.h"
+#include "index/second_stage_table.h"
 
 namespace revisit::index {
 namespace {
@@ -210,6 +211,50 @@ TEST(SecondStageCodec, codes_give_the_distance_to_their_centroids_and_are_tagged
   ASSERT_TRUE(codec.Convert(Encode(Quantize(v, 8), 55), &converted));
   EXPECT_EQ(converted.code, place.code);
   EXPECT_FALSE(codec.Convert(Encode(Quantize(v, 8), 56), &converted));  // another layer's
+}
+
+}  // namespace
+}  // namespace revisit::index
+
+namespace revisit::index {
+namespace {
+
+TEST(SecondStageTable, keeps_replaces_and_reuses_slots_across_blocks) {
+  SecondStageTable table(5);
+  auto vec = [](int8_t base, float scale) {
+    QuantizedVector q;
+    q.scale = scale;
+    for (int i = 0; i < 5; ++i) q.code.push_back(static_cast<int8_t>(base + i));
+    for (int8_t c : q.code) q.squares += c * c;
+    return q;
+  };
+  EXPECT_FALSE(table.Put(1, QuantizedVector{0.1f, std::vector<int8_t>(4), 0}));  // another width
+  EXPECT_TRUE(table.empty());
+  for (int64_t id = 0; id < 9000; ++id) ASSERT_TRUE(table.Put(id, vec(static_cast<int8_t>(id % 100), id * 1e-6f)));
+  EXPECT_EQ(table.size(), 9000u);  // three blocks of 4096 slots
+  for (int64_t id : {0, 4095, 4096, 8999}) {
+    const QuantizedView v = table.Find(id);
+    ASSERT_TRUE(v) << id;
+    EXPECT_EQ(v.size, 5u);
+    EXPECT_EQ(v.code[0], static_cast<int8_t>(id % 100));
+    EXPECT_EQ(v.code[4], static_cast<int8_t>(id % 100 + 4));
+    EXPECT_FLOAT_EQ(v.scale, id * 1e-6f);
+    EXPECT_EQ(v.squares, vec(static_cast<int8_t>(id % 100), 0).squares);
+  }
+  EXPECT_FALSE(table.Find(9000));
+  // Replacing keeps one entry; erasing frees the slot, which the next new id reuses.
+  ASSERT_TRUE(table.Put(7, vec(50, 0.5f)));
+  EXPECT_EQ(table.size(), 9000u);
+  EXPECT_EQ(table.Find(7).code[0], 50);
+  const int8_t* slot = table.Find(4096).code;
+  table.Erase(4096);
+  table.Erase(123456);  // not there: nothing happens
+  EXPECT_FALSE(table.Find(4096));
+  EXPECT_EQ(table.size(), 8999u);
+  ASSERT_TRUE(table.Put(20000, vec(-3, 0.25f)));
+  EXPECT_EQ(table.Find(20000).code, slot);
+  EXPECT_EQ(table.Find(20000).code[0], -3);
+  EXPECT_EQ(table.Find(4095).code[0], static_cast<int8_t>(4095 % 100));  // neighbours untouched
 }
 
 }  // namespace
