@@ -285,7 +285,7 @@ int main(int argc, char** argv) {
   app.add_option("--trees", trees, "forest size (default: the server's)")->capture_default_str();
   app.add_option("--checks", checks,
                  "leaves checked per query, each measured (comma-separated; default: the server's; 0 = the default "
-                 "rule, growing with the map, shown as a<checks used>)")
+                 "rule, growing with the map and with k = 100, shown as a<checks used>)")
       ->delimiter(',')
       ->capture_default_str();
   app.add_option("--seed", seed, "seed of the shuffle and of the synthetic distractors")->capture_default_str();
@@ -478,7 +478,7 @@ int main(int argc, char** argv) {
         forest_rank[q] = r;
       }
       const double qps = double(p.nq) / Seconds(t0);
-      const int used = c == 0 ? index.checks() : c;
+      const int used = c == 0 ? index.checks(100) : c;  // the rule for a search of 100
       nlohmann::json f = {{"checks", c}, {"checks_used", used}, {"queries_per_s", qps}};
       for (bool held_only : {false, true}) {
         if (held_only && p.held_end <= p.held_begin) continue;

@@ -100,9 +100,16 @@ int AutoChecks(size_t rows) {
   return static_cast<int>(std::clamp(c, double(kAutoChecksMin), double(kAutoChecksMax)));
 }
 
-int PlaceIndex::checks() const {
+int AutoChecks(size_t rows, int k) {
+  const int base = AutoChecks(rows);
+  if (k <= kAutoChecksK) return base;
+  const double c = std::round(base * std::pow(double(k) / kAutoChecksK, kAutoChecksKExponent));
+  return std::max(base, static_cast<int>(std::min(c, double(kAutoChecksMax))));
+}
+
+int PlaceIndex::checks(int k) const {
   if (options_.checks != kAutoChecks) return options_.checks;
-  return AutoChecks(size());
+  return AutoChecks(size(), k);
 }
 
 void PlaceIndex::ResetLocked() {
@@ -223,7 +230,7 @@ std::vector<Neighbor> PlaceIndex::Search(const float* query, int k, const std::f
   size_t want = std::min(total, static_cast<size_t>(k) * (keep ? 4 : 1));
   const int checks = checks_override != 0             ? checks_override
                      : options_.checks != kAutoChecks ? options_.checks
-                                                      : AutoChecks(total);
+                                                      : AutoChecks(total, k);
   if (checks < 0) {
     // Exact search is a linear scan of the rows: FLANN's forest with unlimited checks walks every
     // leaf of every tree through its heaps, about 14x slower than this at 100k places

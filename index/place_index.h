@@ -33,13 +33,13 @@ class Index;
 
 namespace revisit::index {
 
-// IndexOptions::checks value meaning "grow with the map": AutoChecks(the index's rows), in leaves
-// visited per query.
+// IndexOptions::checks value meaning "grow with the map" (and with k): AutoChecks(the index's
+// rows, k), in leaves visited per query.
 inline constexpr int kAutoChecks = 0;
 
 struct IndexOptions {
   int trees = 4;             // randomized k-d trees in the forest
-  int checks = kAutoChecks;  // leaves visited per query; kAutoChecks = AutoChecks(rows); -1 = unlimited (exact)
+  int checks = kAutoChecks;  // leaves visited per query; kAutoChecks = AutoChecks(rows, k); -1 = unlimited (exact)
 };
 
 // The leaves a query visits under kAutoChecks in a forest of `rows` rows:
@@ -51,6 +51,14 @@ inline constexpr int kAutoChecksMin = 256;
 inline constexpr int kAutoChecksMax = 4096;
 inline constexpr double kAutoChecksScale = 5.0;  // leaves per cube root of the rows
 int AutoChecks(size_t rows);
+
+// The same for a search of the k nearest: AutoChecks(rows) for k up to kAutoChecksK, and for
+// more that times (k / kAutoChecksK)^kAutoChecksKExponent, at most kAutoChecksMax (never less
+// than AutoChecks(rows)). A re-ranked query's shortlist of 100 at 300k-1M places: see
+// docs/benchmarks.md, "Checks that grow with the map".
+inline constexpr int kAutoChecksK = 10;
+inline constexpr double kAutoChecksKExponent = 0.7;  // 5.0x at k = 100, 3.1x at 50, 1.6x at 20
+int AutoChecks(size_t rows, int k);
 
 struct Neighbor {
   int64_t id;      // place id
@@ -66,9 +74,9 @@ class PlaceIndex {
 
   int dim() const { return dim_; }
   size_t size() const;
-  // Leaves a search without checks_override visits now: the option's value, or AutoChecks(size())
-  // when it is kAutoChecks; -1 = exact search.
-  int checks() const;
+  // Leaves a search of the k nearest without checks_override visits now: the option's value, or
+  // AutoChecks(size(), k) when it is kAutoChecks; -1 = exact search.
+  int checks(int k = kAutoChecksK) const;
 
   // Replaces the contents with n rows (n * dim floats) and their ids.
   void Build(const std::vector<int64_t>& ids, const float* rows, size_t n);
@@ -83,7 +91,7 @@ class PlaceIndex {
   size_t Remove(const std::function<bool(int64_t)>& drop);
 
   // The k nearest rows for which `keep(id)` is true (all when keep is empty), nearest first,
-  // at most `max_distance` away (negative = no limit). checks_override: 0 uses checks(), > 0
+  // at most `max_distance` away (negative = no limit). checks_override: 0 uses checks(k), > 0
   // that many leaves, < 0 an exact linear scan.
   std::vector<Neighbor> Search(const float* query, int k, const std::function<bool(int64_t)>& keep = {},
                                float max_distance = -1, int checks_override = 0) const;

@@ -107,6 +107,67 @@ TEST(PlaceIndex, automatic_checks_are_the_fixed_floor_for_small_maps_and_grow_wi
   EXPECT_EQ(exact.checks(), -1);
 }
 
+TEST(PlaceIndex, automatic_checks_grow_with_k_above_ten_and_fixed_checks_do_not) {
+  for (size_t n : {size_t(0), size_t(1000), size_t(100000), size_t(300000), size_t(1000000), size_t(3000000)}) {
+    for (int k = 1; k <= kAutoChecksK; ++k) EXPECT_EQ(AutoChecks(n, k), AutoChecks(n)) << n << " " << k;
+    int last = AutoChecks(n);
+    for (int k = kAutoChecksK + 1; k <= 2000; ++k) {
+      const int c = AutoChecks(n, k);
+      EXPECT_GE(c, last) << n << " " << k;
+      EXPECT_LE(c, kAutoChecksMax) << n << " " << k;
+      last = c;
+    }
+    EXPECT_GT(AutoChecks(n, 20), AutoChecks(n)) << n;
+    EXPECT_GT(AutoChecks(n, 100), AutoChecks(n, 50)) << n;
+    EXPECT_EQ(AutoChecks(n, 2000), kAutoChecksMax) << n;  // the cap
+  }
+  // The values docs/benchmarks.md measured ("Checks that grow with the map", k = 100).
+  EXPECT_EQ(AutoChecks(100000, 100), 1283);
+  EXPECT_EQ(AutoChecks(300000, 100), 1679);
+  EXPECT_EQ(AutoChecks(1000000, 100), 2506);
+  EXPECT_EQ(AutoChecks(1000000, 50), 1543);                     // a sequence query's default shortlist
+  EXPECT_EQ(AutoChecks(size_t(1) << 40, 100), kAutoChecksMax);  // the map's own rule at its cap
+
+  // checks(k): the rule for k under kAutoChecks; a fixed or exact setting whatever k is.
+  const int dim = 32;
+  const size_t n = 20000;
+  const auto rows = RandomRows(n, dim, 31);
+  PlaceIndex automatic(dim, {4, kAutoChecks}), fixed(dim, {4, 256}), exact(dim, {4, -1});
+  for (PlaceIndex* index : {&automatic, &fixed, &exact}) index->Build(Ids(n), rows.data(), n);
+  EXPECT_EQ(automatic.checks(), kAutoChecksMin);
+  EXPECT_EQ(automatic.checks(10), kAutoChecksMin);
+  EXPECT_EQ(automatic.checks(100), AutoChecks(n, 100));
+  EXPECT_EQ(fixed.checks(100), 256);
+  EXPECT_EQ(exact.checks(100), -1);
+
+  // Search uses them: a search of 100 under kAutoChecks is the one with AutoChecks(n, 100) as its
+  // override, and finds more of the exact 100 than 256 checks on the same forest; on the fixed
+  // index it is the one at 256; a query's own override still wins.
+  const int k = 100, nq = 40;
+  const auto queries = RandomRows(nq, dim, 32);
+  auto ids = [](const std::vector<Neighbor>& v) {
+    std::vector<int64_t> out;
+    for (const Neighbor& m : v) out.push_back(m.id);
+    return out;
+  };
+  int hits_auto = 0, hits_256 = 0;
+  for (int q = 0; q < nq; ++q) {
+    const float* query = &queries[size_t(q) * dim];
+    const auto got = ids(automatic.Search(query, k));
+    EXPECT_EQ(got, ids(automatic.Search(query, k, {}, -1, AutoChecks(n, k)))) << q;
+    const auto at_256 = ids(automatic.Search(query, k, {}, -1, 256));
+    EXPECT_EQ(ids(fixed.Search(query, k)), ids(fixed.Search(query, k, {}, -1, 256))) << q;
+    const auto want = ids(exact.Search(query, k));
+    for (int64_t id : want) {
+      hits_auto += std::count(got.begin(), got.end(), id) > 0;
+      hits_256 += std::count(at_256.begin(), at_256.end(), id) > 0;
+    }
+  }
+  RecordProperty("recall_at_100_auto_x1000", hits_auto * 1000 / (nq * k));
+  RecordProperty("recall_at_100_256_x1000", hits_256 * 1000 / (nq * k));
+  EXPECT_GT(hits_auto, hits_256);
+}
+
 TEST(PlaceIndex, automatic_checks_find_at_least_what_the_fixed_default_finds) {
   // Route-like unit-norm descriptors as revisit-index-bench's (random walks of 500 places;
   // queries are stored places plus noise), 40k places, recall@10 against the exact 10 nearest.
