@@ -462,6 +462,8 @@ TEST(RerankCompress, writes_a_projection_the_describer_applies) {
   EXPECT_EQ(spec.rerank->projection->channels, 96);
   EXPECT_FALSE(spec.rerank->projection->Quantised());
   EXPECT_EQ(spec.extra["rerank"]["projection"]["fitted_on"]["images"], 8);  // the training range only
+  EXPECT_FALSE(spec.extra.contains("confidence"));  // calibrated on the uncompressed second stage
+  EXPECT_FALSE(spec.rerank->confidence_single.has_value());
   const double retained = spec.extra["rerank"]["projection"]["retained_variance"];
   EXPECT_GT(retained, 0);
   EXPECT_LE(retained, 1);

@@ -158,6 +158,12 @@ void AddRerankProjectionToSidecar(const std::string& onnx_path, const DataSet& d
     r["projection"]["subspaces"] = projection.subspaces;
     r["projection"]["codebooks"] = projection.codebooks;
   }
+  // A calibration of the fused scores holds for the second stage it was fitted on, not this one.
+  if (j.contains("confidence")) {
+    j.erase("confidence");
+    std::fprintf(stderr, "rerank projection: the sidecar's confidence block was fitted on the uncompressed second "
+                 "stage and is dropped (refit it: eval/fit_confidence.py, docs/model.md)\n");
+  }
   inference::ModelSpec::FromJson(j);  // what revisitd will read must parse
   std::ofstream out(sidecar, std::ios::trunc);
   if (!out) throw std::runtime_error("cannot write sidecar " + sidecar);

@@ -26,7 +26,8 @@ struct RerankCompressOptions {
 // sidecar's rerank block names the layer; a projection already there is ignored: the layer itself
 // is fitted), fits the projection onto its `keep` principal channels and rewrites the sidecar with
 // it: rerank.dim becomes keep x layer_dim / channels, and rerank.projection records the matrix with
-// its provenance (data routes, images, retained variance). The layer's channel count is read off
+// its provenance (data routes, images, retained variance). A confidence block is dropped: it was
+// calibrated on the second stage as it was. The layer's channel count is read off
 // its output shape in OpenCV dnn. Throws std::runtime_error on any problem (no rerank block, a
 // layer that is not C x H x W, keep outside 1..C, an unreadable image).
 void AddRerankProjectionToSidecar(const std::string& onnx_path, const DataSet& data, const RerankCompressOptions& o);
