@@ -21,6 +21,7 @@
 #include "client/revisit_client.h"
 #include "index/confidence.h"
 #include "index/rerank.h"
+#include "index/second_stage.h"
 #include "index/sequence.h"
 #include "inference/describer.h"
 #include "inference/image_decoder.h"
@@ -400,7 +401,7 @@ std::string LayerList(const std::string& model_path, const std::string& prototxt
 
 // A model with a second stage, searched as revisitd searches: exhaustive descriptor distances
 // give each query's shortlist (the sidecar's, or RerankOptions), which is re-ordered by the fused
-// score with the references' second-stage vectors quantised to int8 as the server stores them
+// score with the references' second-stage vectors kept as the server keeps them (int8, or codes)
 // (index/rerank.h). Ranked-only: sequences are scored on the single-stage method instead.
 class ReRankedMethod : public Method {
  public:
@@ -422,28 +423,15 @@ class ReRankedMethod : public Method {
     Describe(reference.files, options.batch, &refs, &ref_second);
     Describe(query.files, options.batch, &queries, &query_second);
     r.ms_per_image = MsSince(t0) / static_cast<double>(reference.files.size() + query.files.size());
+    // The references' second stages kept as revisitd keeps places' (index/second_stage.h): int8
+    // values, or a product-quantised projection's codes, compared with the query's floats (and a
+    // sequence frame's int8 values) as the server compares them.
+    const index::SecondStageCodec codec(
+        rr.dim, 0, rr.projection ? std::make_shared<const index::ChannelProjection>(*rr.projection) : nullptr,
+        rr.layer_dim);
     std::vector<index::QuantizedVector> stored;
-    const bool pq = rr.projection && rr.projection->Quantised();
-    // With a product-quantised second stage (index/rerank_projection.h) the references' vectors are
-    // their codes' centroids, compared in float with the query's own (asymmetric distance); a
-    // sequence frame is int8 as revisitd quantises one. Otherwise both are int8, as revisitd stores.
-    std::vector<float> decoded;
-    if (pq) {
-      decoded.resize(ref_second.size());
-      std::vector<uint8_t> codes(rr.projection->CodeBytes(rr.layer_dim));
-      for (size_t i = 0; i < reference.files.size(); ++i) {
-        rr.projection->Encode(&ref_second[i * static_cast<size_t>(rr.dim)], rr.layer_dim, codes.data());
-        rr.projection->Decode(codes.data(), rr.layer_dim, &decoded[i * static_cast<size_t>(rr.dim)]);
-      }
-    }
     for (size_t i = 0; i < reference.files.size(); ++i)
-      stored.push_back(index::Quantize(&ref_second[i * static_cast<size_t>(rr.dim)], static_cast<size_t>(rr.dim)));
-    auto l2 = [&](const float* a, size_t ref) {
-      const float* b = &decoded[ref * static_cast<size_t>(rr.dim)];
-      float s = 0;
-      for (int j = 0; j < rr.dim; ++j) s += (a[j] - b[j]) * (a[j] - b[j]);
-      return std::sqrt(s);
-    };
+      stored.push_back(codec.Place(&ref_second[i * static_cast<size_t>(rr.dim)]));
     t0 = Clock::now();
     const size_t nr = reference.files.size(), nq = query.files.size();
     const std::vector<float> distances = EuclideanMatrix(refs, queries, r.descriptor_dim);
@@ -456,9 +444,8 @@ class ReRankedMethod : public Method {
       std::vector<float> d1(n), d2(n);
       for (size_t i = 0; i < n; ++i) {
         d1[i] = first[q][i].distance;
-        d2[i] = pq ? l2(&query_second[q * static_cast<size_t>(rr.dim)], static_cast<size_t>(first[q][i].ref))
-                   : index::Distance(&query_second[q * static_cast<size_t>(rr.dim)],
-                                     stored[static_cast<size_t>(first[q][i].ref)]);
+        d2[i] = codec.Distance(&query_second[q * static_cast<size_t>(rr.dim)],
+                               stored[static_cast<size_t>(first[q][i].ref)]);
       }
       const index::Reranking ranked = index::Rerank(d1, d2, rr.weight);
       for (size_t i = 0; i < n && r.rankings[q].size() < options.keep; ++i)
@@ -491,10 +478,7 @@ class ReRankedMethod : public Method {
     for (size_t q = 0; q < nq; ++q) {
       const index::QuantizedVector frame =
           index::Quantize(&query_second[q * static_cast<size_t>(rr.dim)], static_cast<size_t>(rr.dim));
-      std::vector<float> f(static_cast<size_t>(rr.dim));
-      for (int j = 0; j < rr.dim; ++j) f[j] = frame.code[j] * frame.scale;
-      for (size_t ref = 0; ref < nr; ++ref)
-        two.second[ref * nq + q] = pq ? l2(f.data(), ref) : index::Distance(frame, stored[ref]);
+      for (size_t ref = 0; ref < nr; ++ref) two.second[ref * nq + q] = codec.Distance(frame, stored[ref]);
     }
     two.weight = rr.weight;
     two.sequence_confidence = Calibration(rr.confidence_sequence, 0, rr.weight);
