@@ -317,6 +317,28 @@ TEST_P(BackendTest, replacing_descriptors_switches_the_model_and_drops_the_saved
   EXPECT_EQ(db->LoadIndexBlob(m.id).status().code(), revisit::StatusCode::kNotFound);
 }
 
+TEST_P(BackendTest, replacing_rerank_data_changes_only_that_of_the_map_places_that_have_some) {
+  auto db = Open();
+  MapRow m, other;
+  ASSERT_TRUE(db->CreateMap("m", "id", 2, &m, true).ok());
+  ASSERT_TRUE(db->CreateMap("other", "id", 2, &other, true).ok());
+  const float d[2] = {1, 2};
+  PlaceRow a = Place(m, "t", 0, "a"), b = Place(m, "t", 1, "b"), c = Place(other, "t", 0, "c");
+  const std::string sa = "a-layer", sc = "c-layer";
+  ASSERT_TRUE(db->AddPlace(&a, d, 2, nullptr, &sa).ok());
+  ASSERT_TRUE(db->AddPlace(&b, d, 2).ok());  // no rerank data
+  ASSERT_TRUE(db->AddPlace(&c, d, 2, nullptr, &sc).ok());
+  ASSERT_TRUE(db->SaveIndexBlob(m.id, "blob").ok());
+  const int64_t changes = ValueOf(db->LatestChange());
+  // b has none and c is another map's: both stay as they are.
+  ASSERT_TRUE(db->ReplaceRerank(m.id, {a.id, b.id, c.id}, {"a-codes", "b-codes", "c-codes"}).ok());
+  EXPECT_EQ(ValueOf(db->LoadPlaces(m.id, 2, true)).rerank, std::vector<std::string>({"a-codes", ""}));
+  EXPECT_EQ(ValueOf(db->LoadPlaces(other.id, 2, true)).rerank, std::vector<std::string>({"c-layer"}));
+  EXPECT_EQ(ValueOf(db->LoadIndexBlob(m.id)).data, "blob");  // the saved index is kept
+  EXPECT_EQ(ValueOf(db->LatestChange()), changes);                // and no change is logged
+  EXPECT_EQ(ValueOf(db->LoadPlaces(m.id, 2, false)).descriptors, std::vector<float>({1, 2, 1, 2}));
+}
+
 TEST_P(BackendTest, index_blob_round_trips_with_the_change_it_describes) {
   auto db = Open();
   MapRow m;
