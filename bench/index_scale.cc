@@ -3,7 +3,10 @@
 // `checks` setting measures queries per second on one core and recall@10 against the exact
 // neighbours (the index's own linear scan); it also times saving and loading the forest, and
 // (--startup) a revisitd starting on a SQLite map of that size, first without a saved forest
-// and then with one. Prints a table, and writes JSON with --json.
+// and then with one. Prints a table, and writes JSON with --json. With --rerank-data every place
+// of that map also carries a second stage in the stored form of --model's sidecar (int8 values, or
+// a product-quantised projection's codes); --write-only writes the map and starts nothing, for
+// timing a fresh revisitd on it (bench/revisitd_start.sh).
 #include <sys/resource.h>
 #include <unistd.h>
 
@@ -63,12 +66,12 @@ std::vector<std::vector<int64_t>> SearchAll(const revisit::index::PlaceIndex& in
 }
 
 // Seconds from constructing a revisitd on `db_path` to Start() returning (maps loaded).
-double TimeServerStart(const std::string& db_path, int trees, int checks, int64_t* rss) {
+double TimeServerStart(const std::string& db_path, const std::string& model_path, int trees, int checks, int64_t* rss) {
   revisit::server::ServerOptions o;
   o.host = "127.0.0.1";
   o.port = 0;
   o.db_path = db_path;
-  o.model_path = revisit::inference::DefaultModelPath();
+  o.model_path = model_path;
   o.index_save_interval_s = 0;
   o.index.trees = trees;
   o.index.checks = checks;
@@ -112,12 +115,21 @@ int main(int argc, char** argv) {
       ->capture_default_str()
       ->check(CLI::PositiveNumber);
   app.add_flag("--startup", startup, "also time revisitd starting on a SQLite map of --places places");
-  bool startup_only = false, keep_db = false, rerank_data = false;
+  bool startup_only = false, keep_db = false, rerank_data = false, write_only = false;
+  std::string model_path = revisit::inference::DefaultModelPath(), db_dir;
   app.add_flag("--keep-db", keep_db, "leave the --startup database in place (its path is printed)");
   app.add_flag("--startup-only", startup_only, "only that (no search sweep)");
   app.add_flag("--rerank-data", rerank_data,
-               "with --startup: every place also carries a second-stage vector of the shipped model's size, as its "
-               "uploads store (revisitd then loads them at start)");
+               "with --startup: every place also carries a second stage in --model's stored form, as its uploads "
+               "store (revisitd then loads them at start): int8 values of a random unit vector, or with a "
+               "product-quantised projection random codes (8 + positions x groups bytes)");
+  app.add_option("--model", model_path,
+                 "with --startup: the model (its sidecar beside it) the map is made for and the server runs")
+      ->capture_default_str();
+  app.add_option("--db-dir", db_dir, "with --startup: where the database goes (default /dev/shm, else the temp dir)");
+  app.add_flag("--write-only", write_only,
+               "with --startup: write the database, keep it and start no server (time a fresh revisitd on it with "
+               "bench/revisitd_start.sh)");
   app.add_option("--startup-trees", startup_trees, "forest size of the --startup server")->capture_default_str();
   app.add_option("--json", json_path, "also write the results here");
   CLI11_PARSE(app, argc, argv);
@@ -131,6 +143,7 @@ int main(int argc, char** argv) {
 
   nlohmann::json out = {
       {"places", places}, {"queries", queries}, {"dim", dim}, {"cores", std::thread::hardware_concurrency()}};
+  if (write_only) startup = startup_only = keep_db = true;
   if (startup_only) startup = true, trees.clear();
   std::vector<std::vector<int64_t>> exact;
   if (!trees.empty()) {
@@ -194,31 +207,52 @@ int main(int argc, char** argv) {
   }
 
   if (startup) {
-    const fs::path base = fs::exists("/dev/shm") ? fs::path("/dev/shm") : fs::temp_directory_path();
+    const fs::path base = !db_dir.empty()          ? fs::path(db_dir)
+                          : fs::exists("/dev/shm") ? fs::path("/dev/shm")
+                                                   : fs::temp_directory_path();
     const fs::path dir = base / ("revisit_index_bench_" + std::to_string(::getpid()));
     fs::remove_all(dir);
     fs::create_directories(dir);
     const std::string db_path = (dir / "big.db").string();
-    const revisit::inference::ModelFiles files{revisit::inference::DefaultModelPath(), ""};
-    const std::string identity = revisit::inference::ModelIdentity(
-        files, revisit::inference::ModelSpec::Load(revisit::inference::SidecarPathFor(files.model_path)));
-    t0 = Clock::now();
+    const revisit::inference::ModelFiles files{model_path, ""};
     const auto spec = revisit::inference::ModelSpec::Load(revisit::inference::SidecarPathFor(files.model_path));
-    revisit::bench::WriteRouteMap(db_path, identity, d, places, rerank_data && spec.rerank ? spec.rerank->dim : 0,
-                                  spec.rerank ? spec.rerank->layer : "");
+    const std::string identity = revisit::inference::ModelIdentity(files, spec);
+    std::string second_stage = "none";
+    t0 = Clock::now();
+    if (rerank_data && spec.rerank) {
+      // As server/map_registry.cc builds its MapContext::codec (with codes, the place tag is derived
+      // inside the codec).
+      const auto& r = *spec.rerank;
+      const revisit::index::SecondStageCodec codec(
+          r.dim, revisit::index::RerankTag(identity, r.TagLayer(), r.dim),
+          r.projection ? std::make_shared<const revisit::index::ChannelProjection>(*r.projection) : nullptr,
+          r.projection ? r.layer_dim : 0, r.projection ? revisit::index::RerankTag(identity, r.layer, r.layer_dim) : 0);
+      second_stage = fmt::format("{} bytes per place ({})", codec.stored_bytes(),
+                                 codec.has_codes() ? "random product-quantisation codes" : "int8 values");
+      revisit::bench::WriteRouteMap(db_path, identity, d, places, codec);
+    } else {
+      revisit::bench::WriteRouteMap(db_path, identity, d, places);
+    }
     const double write_s = Seconds(t0);
+    fmt::print("\nmap of {} places for {} written in {:.1f} s: {} MiB SQLite file; second stage: {}\n", places,
+               model_path, write_s, fs::file_size(db_path) >> 20, second_stage);
+    if (write_only) {
+      fmt::print("database kept: {}\n", db_path);
+      return 0;
+    }
     int64_t rss_first = 0, rss_second = 0;
-    const double first = TimeServerStart(db_path, startup_trees, 256, &rss_first);    // builds and saves the forest
-    const double second = TimeServerStart(db_path, startup_trees, 256, &rss_second);  // loads it
+    const double first =
+        TimeServerStart(db_path, model_path, startup_trees, 256, &rss_first);  // builds and saves the forest
+    const double second = TimeServerStart(db_path, model_path, startup_trees, 256, &rss_second);  // loads it
     const auto db_bytes = fs::file_size(db_path);
     fmt::print(
         "\nrevisitd on {} places ({} MiB SQLite file, written in {:.1f} s): start {:.1f} s without a saved "
         "forest (builds and saves it), {:.1f} s with it; RSS after start {} MiB (this process, "
         "descriptors of the benchmark included)\n",
         places, db_bytes >> 20, write_s, first, second, rss_second >> 20);
-    out["startup"] = {{"db_bytes", db_bytes},      {"write_s", write_s},      {"first_start_s", first},
-                      {"start_s", second},         {"rss_bytes", rss_second}, {"trees", startup_trees},
-                      {"rerank_data", rerank_data}};
+    out["startup"] = {{"db_bytes", db_bytes},       {"write_s", write_s},      {"first_start_s", first},
+                      {"start_s", second},          {"rss_bytes", rss_second}, {"trees", startup_trees},
+                      {"rerank_data", rerank_data}, {"model", model_path},     {"second_stage", second_stage}};
     if (keep_db)
       fmt::print("database kept: {}\n", db_path);
     else
