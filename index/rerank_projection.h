@@ -11,7 +11,8 @@
 //
 // Pure functions, no I/O. The trainer fits it (revisit-train --rerank-keep), the model's sidecar
 // carries it (inference/model_spec.h), the describer applies it to every image, and the server
-// applies it to a map's stored vectors of the uncompressed layer (index::Dequantize first).
+// applies it to a map's stored int8 vectors of the uncompressed layer (index::SecondStageCodec's
+// Convert, with revisitd --convert-rerank).
 #pragma once
 
 #include <cstddef>

@@ -1,6 +1,7 @@
 #include "index/second_stage.h"
 
 #include <cmath>
+#include <stdexcept>
 #include <vector>
 
 namespace revisit::index {
@@ -11,7 +12,16 @@ SecondStageCodec::SecondStageCodec(int dim, uint32_t tag, std::shared_ptr<const 
       projection_(std::move(projection)) {
   // Codes are tagged apart from int8 vectors of the same projection (a frame's form), so that the
   // one is never read as the other.
+  if (projection_ && (!projection_->Valid() || projection_->OutputDim(layer_dim_) != dim_))
+    throw std::invalid_argument("SecondStageCodec: a projection of " + std::to_string(layer_dim_) +
+                                " floats does not give " + std::to_string(dim_));
   if (has_codes()) place_tag_ = tag ^ 0x50510001u;
+}
+
+std::string SecondStageCodec::layer_prefix() const {
+  std::string p(4, '\0');
+  for (int b = 0; b < 4; ++b) p[b] = static_cast<char>((layer_tag_ >> (8 * b)) & 0xff);
+  return p;
 }
 
 size_t SecondStageCodec::stored_bytes() const {

@@ -26,12 +26,14 @@ class SecondStageCodec {
   SecondStageCodec() = default;  // no second stage: dim() 0, Decode refuses everything
   // dim: floats of the (projected) second stage; tag: index::RerankTag of it. projection: the
   // sidecar's, if any (with codes, places keep codes); layer_dim and layer_tag: the layer's own
-  // size and tag, whose stored vectors Convert accepts (only with a projection).
+  // size and tag, whose stored vectors Convert accepts (only with a projection). Throws
+  // std::invalid_argument when dim is not what the projection gives for layer_dim.
   SecondStageCodec(int dim, uint32_t tag, std::shared_ptr<const ChannelProjection> projection = nullptr,
                    int layer_dim = 0, uint32_t layer_tag = 0);
 
   int dim() const { return dim_; }
   bool has_codes() const { return projection_ && projection_->Quantised(); }
+  bool has_projection() const { return projection_ != nullptr; }
   // Bytes of a place's stored form (Encode): 8 + dim int8 values, or 8 + the codes.
   size_t stored_bytes() const;
   // Bytes a place's vector takes in memory beyond its container (the values or codes).
@@ -45,6 +47,10 @@ class SecondStageCodec {
   // The layer's stored int8 vector (layer_tag, layer_dim) projected into the place form; false
   // when there is no projection or the bytes are not such a vector.
   bool Convert(const std::string& layer_bytes, QuantizedVector* place) const;
+
+  // What a stored vector of the layer itself looks like: its first bytes (the tag) and its size.
+  std::string layer_prefix() const;
+  size_t layer_bytes() const { return kEncodedOverhead + static_cast<size_t>(layer_dim_); }
 
   // Euclidean distance of a float query (dim floats) to a place.
   float Distance(const float* query, const QuantizedView& place) const;

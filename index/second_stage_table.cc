@@ -15,7 +15,7 @@ bool SecondStageTable::Put(int64_t id, const QuantizedVector& q) {
     free_.pop_back();
   } else {
     slot = static_cast<uint32_t>(scale_.size());
-    if (slot % kSlotsPerBlock == 0) blocks_.emplace_back(new int8_t[kSlotsPerBlock * width_]);
+    if (slot % slots_per_block() == 0) blocks_.emplace_back(new int8_t[slots_per_block() * width_]);
     scale_.push_back(0);
     squares_.push_back(0);
   }

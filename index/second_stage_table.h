@@ -8,6 +8,7 @@
 // stays valid until that place is erased or replaced.
 #pragma once
 
+#include <algorithm>
 #include <cstddef>
 #include <cstdint>
 #include <memory>
@@ -34,9 +35,12 @@ class SecondStageTable {
   QuantizedView Find(int64_t id) const;
 
  private:
-  static constexpr size_t kSlotsPerBlock = 4096;
+  // Blocks of about 1 MiB (at least one slot), so that a small map of a wide second stage does
+  // not reserve a large block.
+  static constexpr size_t kBlockBytes = size_t(1) << 20;
+  size_t slots_per_block() const { return std::max<size_t>(1, kBlockBytes / std::max<size_t>(width_, 1)); }
   int8_t* Slot(uint32_t slot) const {
-    return blocks_[slot / kSlotsPerBlock].get() + (slot % kSlotsPerBlock) * width_;
+    return blocks_[slot / slots_per_block()].get() + (slot % slots_per_block()) * width_;
   }
 
   size_t width_;

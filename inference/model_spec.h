@@ -35,7 +35,9 @@ struct ConfidenceSpec {
 //
 // Sidecar field rerank.projection (optional): the compact second stage (index/rerank_projection.h),
 // {"kind": "channel_pca", "layer_dim": floats of the layer, "channels": C, "keep": K, "matrix":
-// [K x C floats, row-major]} plus notes; rerank.dim is then what it gives, K * layer_dim / C.
+// [K x C floats, row-major]} and optionally {"subspaces": M, "codebooks": [M x 256 x K/M floats]}
+// (product quantisation, index/rerank_projection.h), plus notes; rerank.dim is then what it
+// gives, K * layer_dim / C.
 struct RerankSpec {
   std::string layer;    // the tensor's layer name, as output.layer names one (e.g. "onnx_node!t126")
   int dim = 0;          // floats per image of the second stage as stored and compared

@@ -144,6 +144,12 @@ void AddSearchOptions(CLI::App& app, ServerOptions& o) {
                "answer every query single-stage and keep no second-stage vectors in memory (saves the bytes per "
                "place the start-up log gives: the sidecar's rerank.dim and 8 more, or its codes and 8 with codebooks; "
                "new places still store theirs, for a later start without this flag)");
+  app.add_flag("--convert-rerank", o.convert_rerank,
+               "with a model whose sidecar compresses its second stage (rerank.projection): convert the places a "
+               "map stored before it (the layer's own vectors) to the compact form at start, and store them so "
+               "(one way: a later start with the uncompressed sidecar cannot use them, and neither can replicas "
+               "still on it; under 1 ms per place, once). Without it such places are answered single-stage and a "
+               "warning says how many");
   app.add_option("--sequence-shortlist", o.sequence_shortlist,
                  "nearest places per frame (descriptor index) whose neighbourhoods a sequence query aligns over, and "
                  "over which a frame with its second stage is normalised; the model's sequence confidence holds only "

@@ -100,10 +100,27 @@ Status Map::Load(std::shared_ptr<const MapContext> context, const storage::MapRo
       return r;
     });
   }
-  // Second stages stored as the layer's own vectors, projected here (index::SecondStageCodec) and
-  // written back below, so that the next start reads them as they are.
+  // Second stages stored as the layer's own vectors (a map stored before the model's second stage
+  // was compressed): with --convert-rerank projected and coded here (index::SecondStageCodec) and
+  // stored in batches, only where the row is still the layer's vector; otherwise counted.
+  constexpr size_t kConvertBatch = 4096;
   std::vector<int64_t> converted_ids;
   std::vector<std::string> converted;
+  size_t converted_total = 0, unconverted = 0;
+  bool stored_ok = true;
+  std::string store_error;
+  const auto convert_started = std::chrono::steady_clock::now();
+  auto store_converted = [&] {
+    if (converted.empty()) return;
+    converted_total += converted.size();
+    if (stored_ok) {
+      const Status w = ctx.db->ReplaceRerank(row.id, converted_ids, converted, ctx.codec.layer_prefix(),
+                                             ctx.codec.layer_bytes());
+      if (!w.ok()) stored_ok = false, store_error = w.message();
+    }
+    converted_ids.clear();
+    converted.clear();
+  };
   // Not listed yet: nobody else sees the map, the lock is taken for form's sake.
   {
     std::unique_lock<std::shared_mutex> ml(m->mu_);
@@ -115,23 +132,36 @@ Status Map::Load(std::shared_ptr<const MapContext> context, const storage::MapRo
       index::QuantizedVector q;
       if (ctx.codec.Decode(rerank[i], &q)) {
         m->rerank_.Put(places[i].id, q);
-      } else if (ctx.codec.Convert(rerank[i], &q)) {  // the layer's vector, stored before the projection
-        converted_ids.push_back(places[i].id);
-        converted.push_back(ctx.codec.Encode(q));
-        m->rerank_.Put(places[i].id, q);
+      } else if (rerank[i].size() == ctx.codec.layer_bytes() && rerank[i].compare(0, 4, ctx.codec.layer_prefix()) == 0 &&
+                 ctx.codec.has_projection()) {  // the layer's own vector, stored before the projection
+        if (!ctx.rerank.convert || !ctx.codec.Convert(rerank[i], &q)) {
+          ++unconverted;
+        } else {
+          converted_ids.push_back(places[i].id);
+          converted.push_back(ctx.codec.Encode(q));
+          m->rerank_.Put(places[i].id, q);
+          if (converted.size() == kConvertBatch) store_converted();
+        }
       } else {
         ++unreadable;
       }
       std::string().swap(rerank[i]);
     }
-    if (!converted.empty()) {
-      const Status w = ctx.db->ReplaceRerank(row.id, converted_ids, converted);
-      ctx.log(w.ok() ? LogLevel::kInfo : LogLevel::kWarning,
-              "map '" + row.name + "': " + std::to_string(converted.size()) +
-                  " places' second stages were the layer's own vectors: projected to the model's compact second "
-                  "stage (" + std::to_string(ctx.codec.stored_bytes()) + " bytes per place)" +
-                  (w.ok() ? " and stored" : ", in memory only (storing them failed: " + w.message() + ")"));
-    }
+    store_converted();
+    if (converted_total > 0)
+      ctx.log(stored_ok ? LogLevel::kInfo : LogLevel::kWarning,
+              "map '" + row.name + "': " + std::to_string(converted_total) +
+                  " places' second stages were the layer's own vectors: converted to the model's compact second "
+                  "stage (" + std::to_string(ctx.codec.stored_bytes()) + " bytes per place) in " +
+                  SecondsSince(convert_started) + " s" +
+                  (stored_ok ? " and stored (--convert-rerank)"
+                             : ", in memory only (storing them failed: " + store_error + ")"));
+    if (unconverted > 0)
+      ctx.log(LogLevel::kWarning,
+              "map '" + row.name + "': " + std::to_string(unconverted) +
+                  " places hold the layer's own second stage, stored before the model's was compressed: queries "
+                  "whose shortlist holds one are single-stage; start with --convert-rerank to convert and store them "
+                  "(one way)");
     if (unreadable)
       ctx.log(LogLevel::kWarning,
               "map '" + row.name + "': " + std::to_string(unreadable) +

@@ -56,6 +56,7 @@ struct RerankSettings {
   int dim = 0;          // floats per second-stage vector
   int shortlist = 50;   // first-stage candidates re-ordered (default; a query may ask for another)
   float weight = 0.7f;  // share of the second stage in the fused score
+  bool convert = false;  // store the layer's vectors a map holds as the compact form (--convert-rerank)
   bool serve = true;    // false: second-stage vectors are stored with new places but not kept in
                         // memory nor used (revisitd --no-rerank: saves 4 + dim bytes per place)
   // The model's calibration of the fused scores (its sidecar's confidence block): re-ranked single

@@ -431,7 +431,6 @@ Status MapRegistry::ApplyPlacesAdded(const std::shared_ptr<Map>& m, const std::v
   }
   if (!missing.empty()) {
     const int dim = m->dim();
-    const RerankSettings& settings = ctx_->rerank;
     StatusOr<storage::PlaceRows> read = db_->GetPlaces(m->id(), missing, dim, m->serves_rerank());
     if (!read.ok()) {
       std::lock_guard<std::mutex> lock(pending_mu_);  // put back what was taken, for the next try
@@ -446,7 +445,7 @@ Status MapRegistry::ApplyPlacesAdded(const std::shared_ptr<Map>& m, const std::v
                  std::nullopt};
       index::QuantizedVector q;
       if (i < seconds.size() && !seconds[i].empty() &&
-          (ctx_->codec.Decode(seconds[i], &q) || ctx_->codec.Convert(seconds[i], &q)))
+          (ctx_->codec.Decode(seconds[i], &q) || (ctx_->rerank.convert && ctx_->codec.Convert(seconds[i], &q))))
         p.second = std::move(q);
       found.push_back(std::move(p));
     }

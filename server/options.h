@@ -45,6 +45,8 @@ struct ServerOptions {
   int shortlist = 0;                        // first-stage candidates a query re-ranks; 0 = the model's sidecar value
   float rerank_weight = -1;                 // second stage's share of the fused score, 0..1; < 0 = the sidecar's
   bool no_rerank = false;                   // answer single-stage and keep no second-stage vectors in memory
+  bool convert_rerank = false;              // store maps' layer vectors as the model's compact second stage
+                                            // at start (one way; index/second_stage.h)
   index::IndexOptions index;                // trees, checks (default: index::kAutoChecks, growing with the map)
   int index_save_interval_s = 30;           // changed indexes are persisted this often (and at exit)
   int follow_poll_ms = 500;                 // shared database: the change log is read at least this often

@@ -145,6 +145,7 @@ RerankSettings Server::RerankFor(const inference::ModelSpec& spec) const {
     rerank.shortlist = options_.shortlist > 0 ? options_.shortlist : spec.rerank->shortlist;
     rerank.weight = options_.rerank_weight >= 0 ? options_.rerank_weight : spec.rerank->weight;
     rerank.serve = !options_.no_rerank;
+    rerank.convert = options_.convert_rerank;
     // A calibration holds for the settings it was fitted with.
     auto calibrated = [&](const std::optional<inference::ConfidenceSpec>& c, int shortlist, const char* what,
                           const char* flag) -> std::optional<index::ConfidenceModel> {

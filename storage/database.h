@@ -143,11 +143,15 @@ class Database {
   virtual Status ReplaceDescriptors(int64_t map_id, const std::string& model_identity, int dim,
                                     const std::vector<int64_t>& ids, const std::vector<float>& rows,
                                     const std::vector<std::string>* rerank = nullptr) = 0;
-  // In one transaction: the stored rerank data of the places `ids` (of map `map_id`) becomes
-  // rerank[i] for ids[i]; a place without rerank data, or no longer there, is left as it is.
-  // Nothing else changes (the descriptors, the saved index, the change log): what a server does
-  // when it converts a map's second stages to its model's compact form (index/second_stage.h).
-  virtual Status ReplaceRerank(int64_t map_id, const std::vector<int64_t>& ids, const std::vector<std::string>& rerank) = 0;
+  // The stored rerank data of the places `ids` (of map `map_id`) becomes rerank[i] for ids[i],
+  // where it is still of the form it was read in: `from_size` bytes starting with `from_prefix`
+  // (a place without rerank data, no longer there, or whose data another writer replaced
+  // meanwhile is left as it is). In transactions of some hundreds of places, each taking no lock
+  // beyond its rows; nothing else changes (the descriptors, the saved index, the change log): what
+  // a server does when it converts a map's second stages to its model's compact form
+  // (index/second_stage.h).
+  virtual Status ReplaceRerank(int64_t map_id, const std::vector<int64_t>& ids, const std::vector<std::string>& rerank,
+                               const std::string& from_prefix, size_t from_size) = 0;
   // Places of a map in insertion order (place id ascending) and their descriptors (dim floats
   // each), row by row; with_rerank: each place's rerank data too (empty for a place without).
   virtual StatusOr<PlaceRows> LoadPlaces(int64_t map_id, int dim, bool with_rerank = false) = 0;

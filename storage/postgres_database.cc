@@ -554,17 +554,34 @@ Status PostgresDatabase::ReplaceDescriptors(int64_t map_id, const std::string& m
 }
 
 Status PostgresDatabase::ReplaceRerank(int64_t map_id, const std::vector<int64_t>& ids,
-                                       const std::vector<std::string>& rerank) {
-  std::lock_guard<std::mutex> lock(mu_);
-  Status s = BeginWrite();
-  for (size_t i = 0; s.ok() && i < ids.size() && i < rerank.size(); ++i)
-    s = Run("cannot replace rerank data",
-            "UPDATE rerank_data SET data = $1::bytea WHERE place_id = $2::bigint AND place_id IN "
-            "(SELECT id FROM places WHERE map_id = $3::bigint)",
-            {PgParam::Bytes(rerank[i].data(), rerank[i].size()), PgParam::Int(ids[i]), PgParam::Int(map_id)});
-  if (s.ok()) s = Commit();
-  if (!s.ok()) Rollback();
-  return s;
+                                       const std::vector<std::string>& rerank, const std::string& from_prefix,
+                                       size_t from_size) {
+  // Some hundreds of places per statement and transaction, without the write lock: no change is
+  // logged, and each row is replaced only if it is still what was read.
+  constexpr size_t kPerStatement = 256;
+  const size_t n = std::min(ids.size(), rerank.size());
+  for (size_t begin = 0; begin < n; begin += kPerStatement) {
+    const size_t end = std::min(n, begin + kPerStatement);
+    std::vector<PgParam> params{PgParam::Int(map_id), PgParam::Int(static_cast<int64_t>(from_size)),
+                                PgParam::Bytes(from_prefix.data(), from_prefix.size())};
+    std::string values;
+    for (size_t i = begin; i < end; ++i) {
+      values += (i == begin ? "" : ", ");
+      values += "($" + std::to_string(params.size() + 1) + "::bigint, $" + std::to_string(params.size() + 2) + "::bytea)";
+      params.push_back(PgParam::Int(ids[i]));
+      params.push_back(PgParam::Bytes(rerank[i].data(), rerank[i].size()));
+    }
+    std::lock_guard<std::mutex> lock(mu_);
+    const Status s = RunAlone(
+        "cannot replace rerank data",
+        "UPDATE rerank_data AS r SET data = v.d FROM (VALUES " + values +
+            ") AS v(id, d) WHERE r.place_id = v.id AND length(r.data) = $2::int "
+            "AND substring(r.data from 1 for length($3::bytea)) = $3::bytea "
+            "AND r.place_id IN (SELECT id FROM places WHERE map_id = $1::bigint)",
+        params);
+    if (!s.ok()) return s;
+  }
+  return Status::Ok();
 }
 
 Status PostgresDatabase::ReadPlacesLocked(const std::string& sql, const std::vector<PgParam>& params, int64_t map_id,

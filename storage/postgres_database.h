@@ -50,7 +50,8 @@ class PostgresDatabase : public Database {
                    const std::vector<std::string>* images = nullptr) override;
   StatusOr<ImageTotals> ImageStats(int64_t map_id) override;
   Status ForEachImage(int64_t map_id, const std::function<Status(int64_t, const std::string&)>& fn) override;
-  Status ReplaceRerank(int64_t map_id, const std::vector<int64_t>& ids, const std::vector<std::string>& rerank) override;
+  Status ReplaceRerank(int64_t map_id, const std::vector<int64_t>& ids, const std::vector<std::string>& rerank,
+                       const std::string& from_prefix, size_t from_size) override;
   Status ReplaceDescriptors(int64_t map_id, const std::string& model_identity, int dim, const std::vector<int64_t>& ids,
                             const std::vector<float>& rows, const std::vector<std::string>* rerank = nullptr) override;
   StatusOr<PlaceRows> LoadPlaces(int64_t map_id, int dim, bool with_rerank = false) override;

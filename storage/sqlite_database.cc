@@ -701,19 +701,29 @@ Status SqliteDatabase::ReplaceDescriptors(int64_t map_id, const std::string& mod
 }
 
 Status SqliteDatabase::ReplaceRerank(int64_t map_id, const std::vector<int64_t>& ids,
-                                     const std::vector<std::string>& rerank) {
-  std::lock_guard<std::mutex> lock(mu_);
-  Transaction tx(db_);
-  if (!tx.ok())
-    return Status::Error(StatusCode::kStorageError, std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
-  for (size_t i = 0; i < ids.size() && i < rerank.size(); ++i) {
-    Stmt up(db_,
-            "UPDATE rerank_data SET data = ? WHERE place_id = ? AND place_id IN (SELECT id FROM places WHERE map_id = ?)");
-    up.BindBlob(1, rerank[i].data(), rerank[i].size()).Bind(2, ids[i]).Bind(3, map_id);
-    if (up.Step() != SQLITE_DONE) return up.Error("cannot replace rerank data");
+                                     const std::vector<std::string>& rerank, const std::string& from_prefix,
+                                     size_t from_size) {
+  constexpr size_t kPerTransaction = 512;
+  for (size_t begin = 0; begin < ids.size() && begin < rerank.size(); begin += kPerTransaction) {
+    std::lock_guard<std::mutex> lock(mu_);
+    Transaction tx(db_);
+    if (!tx.ok())
+      return Status::Error(StatusCode::kStorageError, std::string("cannot start transaction: ") + sqlite3_errmsg(db_));
+    for (size_t i = begin; i < begin + kPerTransaction && i < ids.size() && i < rerank.size(); ++i) {
+      Stmt up(db_,
+              "UPDATE rerank_data SET data = ? WHERE place_id = ? AND length(data) = ? AND substr(data, 1, ?) = ? "
+              "AND place_id IN (SELECT id FROM places WHERE map_id = ?)");
+      up.BindBlob(1, rerank[i].data(), rerank[i].size())
+          .Bind(2, ids[i])
+          .Bind(3, static_cast<int64_t>(from_size))
+          .Bind(4, static_cast<int64_t>(from_prefix.size()))
+          .BindBlob(5, from_prefix.data(), from_prefix.size())
+          .Bind(6, map_id);
+      if (up.Step() != SQLITE_DONE) return up.Error("cannot replace rerank data");
+    }
+    if (!tx.Commit())
+      return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
   }
-  if (!tx.Commit())
-    return Status::Error(StatusCode::kStorageError, std::string("commit failed: ") + sqlite3_errmsg(db_));
   return Status::Ok();
 }
 

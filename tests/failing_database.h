@@ -94,9 +94,10 @@ class FailingDatabase : public storage::Database {
     if (auto f = Failure("ForEachImage")) return *f;
     return inner_->ForEachImage(map_id, fn);
   }
-  Status ReplaceRerank(int64_t map_id, const std::vector<int64_t>& ids, const std::vector<std::string>& rerank) override {
+  Status ReplaceRerank(int64_t map_id, const std::vector<int64_t>& ids, const std::vector<std::string>& rerank,
+                       const std::string& from_prefix, size_t from_size) override {
     if (auto f = Failure("ReplaceRerank")) return *f;
-    return inner_->ReplaceRerank(map_id, ids, rerank);
+    return inner_->ReplaceRerank(map_id, ids, rerank, from_prefix, from_size);
   }
   Status ReplaceDescriptors(int64_t map_id, const std::string& model_identity, int dim, const std::vector<int64_t>& ids,
                             const std::vector<float>& rows, const std::vector<std::string>* rerank = nullptr) override {

@@ -220,24 +220,25 @@ namespace revisit::index {
 namespace {
 
 TEST(SecondStageTable, keeps_replaces_and_reuses_slots_across_blocks) {
-  SecondStageTable table(5);
+  SecondStageTable table(500);  // 2,097 slots per 1 MiB block: 9,000 places span five
   auto vec = [](int8_t base, float scale) {
     QuantizedVector q;
     q.scale = scale;
-    for (int i = 0; i < 5; ++i) q.code.push_back(static_cast<int8_t>(base + i));
+    for (int i = 0; i < 500; ++i) q.code.push_back(static_cast<int8_t>(base + i % 5));
     for (int8_t c : q.code) q.squares += c * c;
     return q;
   };
-  EXPECT_FALSE(table.Put(1, QuantizedVector{0.1f, std::vector<int8_t>(4), 0}));  // another width
+  EXPECT_FALSE(table.Put(1, QuantizedVector{0.1f, std::vector<int8_t>(499), 0}));  // another width
   EXPECT_TRUE(table.empty());
   for (int64_t id = 0; id < 9000; ++id) ASSERT_TRUE(table.Put(id, vec(static_cast<int8_t>(id % 100), id * 1e-6f)));
-  EXPECT_EQ(table.size(), 9000u);  // three blocks of 4096 slots
-  for (int64_t id : {0, 4095, 4096, 8999}) {
+  EXPECT_EQ(table.size(), 9000u);
+  for (int64_t id : {0, 2096, 2097, 4096, 8999}) {
     const QuantizedView v = table.Find(id);
     ASSERT_TRUE(v) << id;
-    EXPECT_EQ(v.size, 5u);
+    EXPECT_EQ(v.size, 500u);
     EXPECT_EQ(v.code[0], static_cast<int8_t>(id % 100));
     EXPECT_EQ(v.code[4], static_cast<int8_t>(id % 100 + 4));
+    EXPECT_EQ(v.code[499], static_cast<int8_t>(id % 100 + 4));
     EXPECT_FLOAT_EQ(v.scale, id * 1e-6f);
     EXPECT_EQ(v.squares, vec(static_cast<int8_t>(id % 100), 0).squares);
   }

@@ -1278,8 +1278,22 @@ TEST_F(ServerTest, compact_second_stage_keeps_codes_and_converts_a_map_stored_be
   }
   StopServer();
   for (const auto& [id, bytes] : StoredRerankSizes(options_.db_path)) EXPECT_EQ(bytes, 7688u) << id;
-  // ...served by the same model with a compact one: its vectors are projected at start and stored.
+  // ...served by the same model with a compact one: without --convert-rerank its places are
+  // single-stage and stay stored as they were (a later start with the shipped sidecar can use them)...
   options_.model_path = CompactModel(dir_ / "compact");
+  StartServer();
+  {
+    Client c = Connect();
+    EXPECT_EQ(c.MapInfo("before").rerank.places, 0);
+    auto r = c.Query("before", Jpeg(Revisit(PlaceImage(4), 4)), {3});
+    ASSERT_EQ(r.size(), 3u);
+    EXPECT_FALSE(r[0].reranked);
+    EXPECT_EQ(r[0].seq, 4);
+  }
+  StopServer();
+  for (const auto& [id, bytes] : StoredRerankSizes(options_.db_path)) EXPECT_EQ(bytes, 7688u) << id;
+  // ...and with it, they are converted at start and stored so.
+  options_.convert_rerank = true;
   for (int start = 0; start < 2; ++start) {  // the second start reads them as stored
     StartServer();
     Client c = Connect();

@@ -329,14 +329,22 @@ TEST_P(BackendTest, replacing_rerank_data_changes_only_that_of_the_map_places_th
   ASSERT_TRUE(db->AddPlace(&b, d, 2).ok());  // no rerank data
   ASSERT_TRUE(db->AddPlace(&c, d, 2, nullptr, &sc).ok());
   ASSERT_TRUE(db->SaveIndexBlob(m.id, "blob").ok());
+  // Only rows still of the form read (7 bytes starting "a-"): a row another writer changed stays.
+  PlaceRow e = Place(m, "t", 2, "e");
+  const std::string se = "e-other";
+  ASSERT_TRUE(db->AddPlace(&e, d, 2, nullptr, &se).ok());
   const int64_t changes = ValueOf(db->LatestChange());
   // b has none and c is another map's: both stay as they are.
-  ASSERT_TRUE(db->ReplaceRerank(m.id, {a.id, b.id, c.id}, {"a-codes", "b-codes", "c-codes"}).ok());
-  EXPECT_EQ(ValueOf(db->LoadPlaces(m.id, 2, true)).rerank, std::vector<std::string>({"a-codes", ""}));
+  ASSERT_TRUE(
+      db->ReplaceRerank(m.id, {a.id, b.id, c.id, e.id}, {"a-codes", "b-codes", "c-codes", "e-codes"}, "a-", 7).ok());
+  EXPECT_EQ(ValueOf(db->LoadPlaces(m.id, 2, true)).rerank, std::vector<std::string>({"a-codes", "", "e-other"}));
+  ASSERT_TRUE(db->ReplaceRerank(m.id, {a.id}, {"again"}, "a-", 7).ok());  // now "a-codes": 7 bytes, "a-"
+  ASSERT_TRUE(db->ReplaceRerank(m.id, {a.id}, {"never"}, "a-", 8).ok());  // the size differs
+  EXPECT_EQ(ValueOf(db->LoadPlaces(m.id, 2, true)).rerank[0], "again");
   EXPECT_EQ(ValueOf(db->LoadPlaces(other.id, 2, true)).rerank, std::vector<std::string>({"c-layer"}));
   EXPECT_EQ(ValueOf(db->LoadIndexBlob(m.id)).data, "blob");  // the saved index is kept
   EXPECT_EQ(ValueOf(db->LatestChange()), changes);                // and no change is logged
-  EXPECT_EQ(ValueOf(db->LoadPlaces(m.id, 2, false)).descriptors, std::vector<float>({1, 2, 1, 2}));
+  EXPECT_EQ(ValueOf(db->LoadPlaces(m.id, 2, false)).descriptors, std::vector<float>({1, 2, 1, 2, 1, 2}));
 }
 
 TEST_P(BackendTest, index_blob_round_trips_with_the_change_it_describes) {

@@ -39,7 +39,6 @@ namespace {
 struct CommandLine {
   std::string data_path, out = "revisit-model.onnx";
   std::string compress_model;  // --compress-rerank: fit the second stage's projection only
-  bool rerank_fit_all = false;  // --rerank-fit-all: on every image of the data config
   bool force = false, no_keep_best = false;
   int threads = 0;
   TrainOptions o = ShippedTraining();
@@ -171,8 +170,8 @@ void AddTrunkOptions(CLI::App& app, CommandLine& cl) {
   app.add_option("--compress-rerank", cl.compress_model,
                  "train nothing: copy this model to --out with its second stage compressed to --rerank-keep "
                  "channels, fitted on --data's training images (the way to compress a model already trained)");
-  app.add_flag("--rerank-fit-all", cl.rerank_fit_all,
-               "with --compress-rerank: fit on every image of --data's traversals, validation ranges included");
+  app.add_flag("--rerank-fit-all", cl.t.rerank_fit_all,
+               "with --rerank-keep: fit on every image of --data's traversals, validation ranges included");
 }
 
 void AddOutputOptions(CLI::App& app, CommandLine& cl) {
@@ -249,7 +248,7 @@ int Run(CommandLine& cl) {
     std::fprintf(stderr, "data: %zu routes, %zu images; loading...\n", data.routes.size(), n_images);
     t.dim = cl.n.dim;  // --dim serves both modes
     if (!cl.compress_model.empty())
-      RunCompressRerank(cl.compress_model, t.rerank_keep, t.rerank_subspaces, cl.rerank_fit_all, cl.threads, data,
+      RunCompressRerank(cl.compress_model, t.rerank_keep, t.rerank_subspaces, t.rerank_fit_all, cl.threads, data,
                         cl.out);
     else if (!t.trunk_onnx.empty())
       RunTrunkMode(t, o, data, config, cl.out);

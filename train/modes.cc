@@ -134,6 +134,7 @@ void RunTrunkMode(const TrunkModeOptions& t, const TrainOptions& o, const DataSe
     RerankCompressOptions c;
     c.keep = t.rerank_keep;
     c.subspaces = t.rerank_subspaces;
+    c.all_images = t.rerank_fit_all;
     AddRerankProjectionToSidecar(out, data, c);
   }
   std::fprintf(stderr, "wrote %s and %s\n", out.c_str(), revisit::inference::SidecarPathFor(out).c_str());

@@ -31,6 +31,7 @@ struct TrunkModeOptions {
   int rerank_keep = 0;                         // > 0: compress the second stage to this many
                                                // principal channels per position (train/rerank_compress.h)
   int rerank_subspaces = 0;                    // > 0: product-quantise them in this many groups
+  bool rerank_fit_all = false;                 // fit them on every image, validation ranges too
 };
 
 // A whole LibTorch network (the paper's CaffeNet or a SqueezeNet trunk), trained end to end.

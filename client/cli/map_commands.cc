@@ -126,8 +126,10 @@ class MapInfo : public Command {
                 d.index.checks < 0 ? "exact search" : (std::to_string(d.index.checks) + " checks").c_str(),
                 d.index.unsaved_changes ? "unsaved changes" : "saved");
     if (d.rerank.dim > 0)
-      std::printf("  %-11s %lld places in memory, %d values (%s each)\n", "rerank",
-                  static_cast<long long>(d.rerank.places), d.rerank.dim, HumanBytes(d.rerank.bytes_per_place).c_str());
+      std::printf("  %-11s %lld places in memory, %d values%s (%s each)\n", "rerank",
+                  static_cast<long long>(d.rerank.places), d.rerank.dim,
+                  d.rerank.bytes_per_place != d.rerank.dim + 8 ? " as codes" : "",
+                  HumanBytes(d.rerank.bytes_per_place).c_str());
     else
       std::printf("  %-11s none (the model has no second stage)\n", "rerank");
     if (d.images.kept)
