@@ -50,6 +50,15 @@ void RunTrunkMode(const TrunkModeOptions& t, const TrainOptions& o, const DataSe
     shape = TrunkOutputShape(trunk);
     CheckPooling(shape, trunk);
   }
+  // So is the second stage's compression, which is fitted only after training.
+  if (!t.rerank_layer.empty() && t.rerank_keep > 0) {
+    const std::vector<int64_t> rerank_shape = TrunkOutputShape(trunk, t.rerank_layer);
+    if (t.rerank_keep > rerank_shape.at(0))
+      throw std::runtime_error("--rerank-keep must be 1.." + std::to_string(rerank_shape.at(0)) + " (the channels of " +
+                               t.rerank_layer + ")");
+    if (t.rerank_subspaces > 0 && t.rerank_keep % t.rerank_subspaces != 0)
+      throw std::runtime_error("--rerank-subspaces must divide --rerank-keep");
+  }
   std::unique_ptr<OnnxBlocks> blocks;
   TunedStretch tuned;
   if (!t.tune_from.empty()) {
