@@ -442,10 +442,10 @@ class ReRankedMethod : public Method {
     for (size_t q = 0; q < nq; ++q) {
       const size_t n = std::min(first[q].size(), shortlist);
       std::vector<float> d1(n), d2(n);
+      const index::SecondStageCodec::Probe probe = codec.ProbeOf(&query_second[q * static_cast<size_t>(rr.dim)]);
       for (size_t i = 0; i < n; ++i) {
         d1[i] = first[q][i].distance;
-        d2[i] = codec.Distance(&query_second[q * static_cast<size_t>(rr.dim)],
-                               stored[static_cast<size_t>(first[q][i].ref)]);
+        d2[i] = codec.Distance(probe, index::View(stored[static_cast<size_t>(first[q][i].ref)]));
       }
       const index::Reranking ranked = index::Rerank(d1, d2, rr.weight);
       for (size_t i = 0; i < n && r.rankings[q].size() < options.keep; ++i)
@@ -478,7 +478,8 @@ class ReRankedMethod : public Method {
     for (size_t q = 0; q < nq; ++q) {
       const index::QuantizedVector frame =
           index::Quantize(&query_second[q * static_cast<size_t>(rr.dim)], static_cast<size_t>(rr.dim));
-      for (size_t ref = 0; ref < nr; ++ref) two.second[ref * nq + q] = codec.Distance(frame, stored[ref]);
+      const index::SecondStageCodec::Probe probe = codec.ProbeOf(index::View(frame));
+      for (size_t ref = 0; ref < nr; ++ref) two.second[ref * nq + q] = codec.Distance(probe, index::View(stored[ref]));
     }
     two.weight = rr.weight;
     two.sequence_confidence = Calibration(rr.confidence_sequence, 0, rr.weight);

@@ -76,6 +76,66 @@ float CodeDistance(const ChannelProjection& p, int layer_dim, const QuantizedVie
 }
 }  // namespace
 
+namespace {
+// values(i) of a dim-float vector in the codes' order: position-major, then group, then the
+// group's values (what the codebooks' rows hold).
+template <class Value>
+std::vector<float> InCodeOrder(const ChannelProjection& p, int layer_dim, Value value) {
+  const int positions = layer_dim / p.channels, m_count = p.subspaces, width = p.keep / p.subspaces;
+  std::vector<float> out(static_cast<size_t>(positions) * m_count * width);
+  size_t k = 0;
+  for (int pos = 0; pos < positions; ++pos)
+    for (int m = 0; m < m_count; ++m)
+      for (int j = 0; j < width; ++j) out[k++] = value(static_cast<size_t>(m + j * m_count) * positions + pos);
+  return out;
+}
+}  // namespace
+
+SecondStageCodec::Probe SecondStageCodec::ProbeOf(const float* query) const {
+  Probe p;
+  if (has_codes())
+    p.ordered = InCodeOrder(*projection_, layer_dim_, [query](size_t i) { return query[i]; });
+  else
+    p.query = query;
+  return p;
+}
+
+SecondStageCodec::Probe SecondStageCodec::ProbeOf(const QuantizedView& frame) const {
+  Probe p;
+  if (has_codes()) {
+    const int8_t* code = frame.code;
+    const float scale = frame.scale;
+    p.ordered = InCodeOrder(*projection_, layer_dim_,
+                            [code, scale](size_t i) { return static_cast<float>(code[i]) * scale; });
+  } else {
+    p.frame = frame;
+  }
+  return p;
+}
+
+float SecondStageCodec::Distance(const Probe& probe, const QuantizedView& place) const {
+  if (!has_codes()) return probe.query ? index::Distance(probe.query, place) : index::Distance(probe.frame, place);
+  const ChannelProjection& p = *projection_;
+  const int width = p.keep / p.subspaces, m_count = p.subspaces;
+  const size_t groups = probe.ordered.size() / static_cast<size_t>(width);
+  const auto* codes = reinterpret_cast<const uint8_t*>(place.code);
+  const float* q = probe.ordered.data();
+  float sum = 0;
+  for (size_t g = 0; g < groups; ++g) {
+    const int m = static_cast<int>(g % static_cast<size_t>(m_count));
+    const float* centre =
+        p.codebooks.data() + (static_cast<size_t>(m) * ChannelProjection::kCentroids + codes[g]) * width;
+    const float* x = q + g * width;
+    float s = 0;
+    for (int j = 0; j < width; ++j) {
+      const float d = x[j] - centre[j];
+      s += d * d;
+    }
+    sum += s;
+  }
+  return std::sqrt(sum);
+}
+
 float SecondStageCodec::Distance(const float* query, const QuantizedView& place) const {
   if (!has_codes()) return index::Distance(query, place);
   return CodeDistance(*projection_, layer_dim_, place, [query](size_t i) { return query[i]; });

@@ -15,6 +15,7 @@
 #include <cstdint>
 #include <memory>
 #include <string>
+#include <vector>
 
 #include "index/rerank.h"
 #include "index/rerank_projection.h"
@@ -51,6 +52,20 @@ class SecondStageCodec {
   // What a stored vector of the layer itself looks like: its first bytes (the tag) and its size.
   std::string layer_prefix() const;
   size_t layer_bytes() const { return kEncodedOverhead + static_cast<size_t>(layer_dim_); }
+
+  // A query (dim floats) or a sequence frame (int8) laid out once for the comparisons with many
+  // places: with codes, its values in the codes' order, so that each place is read against them
+  // contiguously (2x faster for a query, 2.7x for a frame, than reading them strided per place:
+  // 100 places of block 10 at 12 groups, 367 -> 184 us and 496 -> 185 us); without, the query
+  // or the frame itself (the frame keeps int8's integer dot product). Must not outlive them.
+  struct Probe {
+    const float* query = nullptr;
+    QuantizedView frame;
+    std::vector<float> ordered;
+  };
+  Probe ProbeOf(const float* query) const;
+  Probe ProbeOf(const QuantizedView& frame) const;
+  float Distance(const Probe& probe, const QuantizedView& place) const;
 
   // Euclidean distance of a float query (dim floats) to a place.
   float Distance(const float* query, const QuantizedView& place) const;

@@ -32,6 +32,7 @@ struct FrameScale {
   bool fused = false;
   index::FusedScale scale;  // fused: over the shortlist; otherwise only its first stage is used
   const index::QuantizedVector* second = nullptr;  // the frame's second stage (fused only)
+  index::SecondStageCodec::Probe probe;             // it, laid out for the places' (fused only)
 
   float Z(float d1) const { return (d1 - scale.mean1) / scale.deviation1; }
   float Z(float d1, float d2) const { return scale(d1, d2); }
@@ -115,10 +116,11 @@ Status Map::Query(const std::vector<float>& descriptor, const QuerySpec& spec, s
   for (const auto& n : nn) first.push_back(n.distance);
   if (second) {
     other.reserve(nn.size());
+    const index::SecondStageCodec::Probe probe = ctx_->codec.ProbeOf(rerank->data());
     for (const auto& n : nn) {
       const index::QuantizedView place = rerank_.Find(n.id);
       if (!place) break;
-      other.push_back(ctx_->codec.Distance(rerank->data(), place));
+      other.push_back(ctx_->codec.Distance(probe, place));
     }
   }
   // Best first by the score that ranks them; only the k kept become candidates.
@@ -206,11 +208,12 @@ class SequenceSearch {
                nb.size() >= 2;
     if (sc.fused) {
       sc.second = &*frames_[f].second;
+      sc.probe = map_.ctx_->codec.ProbeOf(index::View(*sc.second));
       for (const auto& x : nb) {
         const index::QuantizedView place = map_.rerank_.Find(x.id);
         if (!place) break;
         d1.push_back(x.distance);
-        d2.push_back(map_.ctx_->codec.Distance(index::View(*sc.second), place));
+        d2.push_back(map_.ctx_->codec.Distance(sc.probe, place));
       }
       sc.fused = d2.size() == nb.size();
     }
@@ -283,7 +286,7 @@ class SequenceSearch {
       for (size_t j = 0; j < ids.size(); ++j) {
         // A place without a second stage (stored before the model had one) counts by its 128-d alone.
         z_[static_cast<size_t>(f) * slots + slot_of[j]] =
-            sc.fused && second_of[j] ? sc.Z(raw_[j], map_.ctx_->codec.Distance(index::View(*sc.second), second_of[j]))
+            sc.fused && second_of[j] ? sc.Z(raw_[j], map_.ctx_->codec.Distance(sc.probe, second_of[j]))
                                   : sc.Z(raw_[j]);
         if (f == n - 1) newest[slot_of[j]] = raw_[j];
       }

@@ -211,6 +211,13 @@ TEST(SecondStageCodec, codes_give_the_distance_to_their_centroids_and_are_tagged
   ASSERT_TRUE(codec.Convert(Encode(Quantize(v, 8), 55), &converted));
   EXPECT_EQ(converted.code, place.code);
   EXPECT_FALSE(codec.Convert(Encode(Quantize(v, 8), 56), &converted));  // another layer's
+  // A probe laid out once gives the same distances.
+  EXPECT_NEAR(codec.Distance(codec.ProbeOf(q), View(place)), codec.Distance(q, place), 1e-6);
+  EXPECT_NEAR(codec.Distance(codec.ProbeOf(View(frame)), View(place)), codec.Distance(frame, place), 1e-6);
+  SecondStageCodec plain(8, 77);
+  const QuantizedVector p8 = plain.Place(v);
+  EXPECT_FLOAT_EQ(plain.Distance(plain.ProbeOf(q), View(p8)), Distance(q, p8));
+  EXPECT_FLOAT_EQ(plain.Distance(plain.ProbeOf(View(frame)), View(p8)), Distance(frame, p8));
 }
 
 }  // namespace
