@@ -15,7 +15,10 @@ SecondStageCodec::SecondStageCodec(int dim, uint32_t tag, std::shared_ptr<const 
   if (projection_ && (!projection_->Valid() || projection_->OutputDim(layer_dim_) != dim_))
     throw std::invalid_argument("SecondStageCodec: a projection of " + std::to_string(layer_dim_) +
                                 " floats does not give " + std::to_string(dim_));
-  if (has_codes()) place_tag_ = tag ^ 0x50510001u;
+  if (has_codes()) {
+    place_tag_ = tag ^ 0x50510001u;
+    codes_header_ = index::Encode(QuantizedVector{}, place_tag_);  // the tag, then a zero scale
+  }
 }
 
 std::string SecondStageCodec::layer_prefix() const {
@@ -40,8 +43,14 @@ std::string SecondStageCodec::Encode(const QuantizedVector& place) const { retur
 
 bool SecondStageCodec::Decode(const std::string& bytes, QuantizedVector* place) const {
   if (dim_ <= 0) return false;
-  if (!index::Decode(bytes, payload_bytes(), place_tag_, place)) return false;
-  return !has_codes() || place->scale == 0;
+  if (!has_codes()) return index::Decode(bytes, payload_bytes(), place_tag_, place);
+  // Codes: the tag and a zero scale, then the codes, copied as they are (no sum of squares: codes
+  // have none, and a million places' would cost a start about a second).
+  if (bytes.size() != stored_bytes() || bytes.compare(0, kEncodedOverhead, codes_header_) != 0) return false;
+  place->scale = 0;
+  place->squares = 0;
+  place->code.assign(bytes.begin() + static_cast<std::ptrdiff_t>(kEncodedOverhead), bytes.end());
+  return true;
 }
 
 bool SecondStageCodec::Convert(const std::string& layer_bytes, QuantizedVector* place) const {

@@ -81,6 +81,7 @@ class SecondStageCodec {
   uint32_t tag_ = 0, place_tag_ = 0, layer_tag_ = 0;
   int layer_dim_ = 0;
   std::shared_ptr<const ChannelProjection> projection_;
+  std::string codes_header_;  // with codes: the first kEncodedOverhead bytes of every place's
 };
 
 }  // namespace revisit::index

@@ -127,9 +127,9 @@ Status Map::Load(std::shared_ptr<const MapContext> context, const storage::MapRo
     m->places_.reserve(places.size());
     m->positions_.reserve(places.size());
     size_t unreadable = 0;  // rerank data of another size (a model whose second stage changed)
+    index::QuantizedVector q;  // one, reused: its buffer is not allocated again per place
     for (size_t i = 0; i < rerank.size(); ++i) {
       if (rerank[i].empty()) continue;
-      index::QuantizedVector q;
       if (ctx.codec.Decode(rerank[i], &q)) {
         m->rerank_.Put(places[i].id, q);
       } else if (rerank[i].size() == ctx.codec.layer_bytes() && rerank[i].compare(0, 4, ctx.codec.layer_prefix()) == 0 &&
