@@ -468,9 +468,10 @@ class ReRankedMethod : public Method {
     }
     r.ms_per_query = MsSince(t0) / static_cast<double>(nq);
     r.note = fmt::format(
-        "re-ranked as revisitd does: exhaustive {}-d shortlist of {}, second stage {} ({} values, int8), "
+        "re-ranked as revisitd does: exhaustive {}-d shortlist of {}, second stage {} ({} values, {}), "
         "weight {}; times include the second stage",
-        r.descriptor_dim, shortlist, rr.layer, rr.dim, rr.weight);
+        r.descriptor_dim, shortlist, rr.layer, rr.dim,
+        codec.has_codes() ? fmt::format("{} codes", codec.payload_bytes()) : std::string("int8"), rr.weight);
     // For sequences: both stages over every reference, each query's vector quantised as a frame's.
     MethodResult::TwoStages two;
     two.first = distances;

@@ -8,23 +8,22 @@ namespace revisit::index {
 
 SecondStageCodec::SecondStageCodec(int dim, uint32_t tag, std::shared_ptr<const ChannelProjection> projection,
                                    int layer_dim, uint32_t layer_tag)
-    : dim_(dim), tag_(tag), place_tag_(tag), layer_tag_(layer_tag), layer_dim_(layer_dim),
+    : dim_(dim), place_tag_(tag), layer_tag_(layer_tag), layer_dim_(layer_dim),
       projection_(std::move(projection)) {
   // Codes are tagged apart from int8 vectors of the same projection (a frame's form), so that the
   // one is never read as the other.
   if (projection_ && (!projection_->Valid() || projection_->OutputDim(layer_dim_) != dim_))
     throw std::invalid_argument("SecondStageCodec: a projection of " + std::to_string(layer_dim_) +
                                 " floats does not give " + std::to_string(dim_));
+  layer_prefix_ = index::Encode(QuantizedVector{}, layer_tag_).substr(0, 4);
   if (has_codes()) {
     place_tag_ = tag ^ 0x50510001u;
     codes_header_ = index::Encode(QuantizedVector{}, place_tag_);  // the tag, then a zero scale
   }
 }
 
-std::string SecondStageCodec::layer_prefix() const {
-  std::string p(4, '\0');
-  for (int b = 0; b < 4; ++b) p[b] = static_cast<char>((layer_tag_ >> (8 * b)) & 0xff);
-  return p;
+bool SecondStageCodec::IsLayerVector(const std::string& bytes) const {
+  return projection_ && bytes.size() == layer_bytes() && bytes.compare(0, layer_prefix_.size(), layer_prefix_) == 0;
 }
 
 size_t SecondStageCodec::stored_bytes() const {
@@ -63,27 +62,6 @@ bool SecondStageCodec::Convert(const std::string& layer_bytes, QuantizedVector* 
   *place = Place(projected.data());
   return true;
 }
-
-namespace {
-// Sum over positions and groups of the squared distance of value(i) to the place's centroids.
-template <class Value>
-float CodeDistance(const ChannelProjection& p, int layer_dim, const QuantizedView& place, Value value) {
-  const int positions = layer_dim / p.channels, m_count = p.subspaces, width = p.keep / p.subspaces;
-  const auto* codes = reinterpret_cast<const uint8_t*>(place.code);
-  float sum = 0;
-  for (int pos = 0; pos < positions; ++pos)
-    for (int m = 0; m < m_count; ++m) {
-      const float* centre =
-          p.codebooks.data() +
-          (static_cast<size_t>(m) * ChannelProjection::kCentroids + codes[static_cast<size_t>(pos) * m_count + m]) * width;
-      for (int j = 0; j < width; ++j) {
-        const float d = value(static_cast<size_t>(m + j * m_count) * positions + pos) - centre[j];
-        sum += d * d;
-      }
-    }
-  return std::sqrt(sum);
-}
-}  // namespace
 
 namespace {
 // values(i) of a dim-float vector in the codes' order: position-major, then group, then the
@@ -146,16 +124,11 @@ float SecondStageCodec::Distance(const Probe& probe, const QuantizedView& place)
 }
 
 float SecondStageCodec::Distance(const float* query, const QuantizedView& place) const {
-  if (!has_codes()) return index::Distance(query, place);
-  return CodeDistance(*projection_, layer_dim_, place, [query](size_t i) { return query[i]; });
+  return Distance(ProbeOf(query), place);
 }
 
 float SecondStageCodec::Distance(const QuantizedView& frame, const QuantizedView& place) const {
-  if (!has_codes()) return index::Distance(frame, place);
-  const int8_t* code = frame.code;
-  const float scale = frame.scale;
-  return CodeDistance(*projection_, layer_dim_, place,
-                      [code, scale](size_t i) { return static_cast<float>(code[i]) * scale; });
+  return Distance(ProbeOf(frame), place);
 }
 
 }  // namespace revisit::index

@@ -34,7 +34,6 @@ class SecondStageCodec {
 
   int dim() const { return dim_; }
   bool has_codes() const { return projection_ && projection_->Quantised(); }
-  bool has_projection() const { return projection_ != nullptr; }
   // Bytes of a place's stored form (Encode): 8 + dim int8 values, or 8 + the codes.
   size_t stored_bytes() const;
   // Bytes a place's vector takes in memory beyond its container (the values or codes).
@@ -49,9 +48,11 @@ class SecondStageCodec {
   // when there is no projection or the bytes are not such a vector.
   bool Convert(const std::string& layer_bytes, QuantizedVector* place) const;
 
-  // What a stored vector of the layer itself looks like: its first bytes (the tag) and its size.
-  std::string layer_prefix() const;
+  // What a stored vector of the layer itself looks like: its first bytes (the tag) and its size;
+  // IsLayerVector: bytes of that form (only with a projection), what Convert takes.
+  const std::string& layer_prefix() const { return layer_prefix_; }
   size_t layer_bytes() const { return kEncodedOverhead + static_cast<size_t>(layer_dim_); }
+  bool IsLayerVector(const std::string& bytes) const;
 
   // A query (dim floats) or a sequence frame (int8) laid out once for the comparisons with many
   // places: with codes, its values in the codes' order, so that each place is read against them
@@ -67,7 +68,8 @@ class SecondStageCodec {
   Probe ProbeOf(const QuantizedView& frame) const;
   float Distance(const Probe& probe, const QuantizedView& place) const;
 
-  // Euclidean distance of a float query (dim floats) to a place.
+  // Euclidean distance of a float query (dim floats) to a place (through a probe of one: make
+  // the probe once where one query meets many places).
   float Distance(const float* query, const QuantizedView& place) const;
   // Of a sequence frame (index::Quantize of dim floats) to a place.
   float Distance(const QuantizedView& frame, const QuantizedView& place) const;
@@ -78,10 +80,11 @@ class SecondStageCodec {
 
  private:
   int dim_ = 0;
-  uint32_t tag_ = 0, place_tag_ = 0, layer_tag_ = 0;
+  uint32_t place_tag_ = 0, layer_tag_ = 0;
   int layer_dim_ = 0;
   std::shared_ptr<const ChannelProjection> projection_;
   std::string codes_header_;  // with codes: the first kEncodedOverhead bytes of every place's
+  std::string layer_prefix_;  // the layer's tag, as a stored vector of it begins
 };
 
 }  // namespace revisit::index

@@ -1,8 +1,8 @@
 // The second-stage vectors of a map's places, by place id, in an arena: blocks of fixed-width
 // slots (the codec's payload_bytes each) that never move, a scale and a sum of squares per slot,
 // and a slot per id. A place costs its payload plus about 52 bytes (the id's hash node and slot,
-// scale and squares): 1,012 bytes for a compact second stage of 960 codes, where a hash map of
-// QuantizedVector held about 1,050 (its node, and the vector's own heap block).
+// scale and squares; estimated): at a million places of 960 codes revisitd measured 1,036 bytes of
+// RSS per place, against 1,084 with a hash map of QuantizedVector (docs/benchmarks.md).
 //
 // Not thread-safe: the map's lock guards it (readers share, writers exclude). A view Find gives
 // stays valid until that place is erased or replaced.

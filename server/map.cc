@@ -132,8 +132,7 @@ Status Map::Load(std::shared_ptr<const MapContext> context, const storage::MapRo
       if (rerank[i].empty()) continue;
       if (ctx.codec.Decode(rerank[i], &q)) {
         m->rerank_.Put(places[i].id, q);
-      } else if (rerank[i].size() == ctx.codec.layer_bytes() && rerank[i].compare(0, 4, ctx.codec.layer_prefix()) == 0 &&
-                 ctx.codec.has_projection()) {  // the layer's own vector, stored before the projection
+      } else if (ctx.codec.IsLayerVector(rerank[i])) {  // the layer's own vector, stored before the projection
         if (!ctx.rerank.convert || !ctx.codec.Convert(rerank[i], &q)) {
           ++unconverted;
         } else {
@@ -152,8 +151,8 @@ Status Map::Load(std::shared_ptr<const MapContext> context, const storage::MapRo
       ctx.log(stored_ok ? LogLevel::kInfo : LogLevel::kWarning,
               "map '" + row.name + "': " + std::to_string(converted_total) +
                   " places' second stages were the layer's own vectors: converted to the model's compact second "
-                  "stage (" + std::to_string(ctx.codec.stored_bytes()) + " bytes per place) in " +
-                  SecondsSince(convert_started) + " s" +
+                  "stage (" + std::to_string(ctx.codec.stored_bytes()) + " bytes per place; all second stages read in " +
+                  SecondsSince(convert_started) + " s)" +
                   (stored_ok ? " and stored (--convert-rerank)"
                              : ", in memory only (storing them failed: " + store_error + ")"));
     if (unconverted > 0)

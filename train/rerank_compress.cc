@@ -30,16 +30,15 @@ int LayerChannels(const std::string& onnx_path, const inference::ModelSpec& spec
 
 // k-means (OpenCV, k-means++ seeds, a fixed seed) of each group of the projected values over a
 // seeded sample of positions of the training images.
-void FitCodebooks(const std::vector<cv::Mat>& layers, int layer_dim, const RerankCompressOptions& o,
+void FitCodebooks(const cv::Mat& layers, int layer_dim, const RerankCompressOptions& o,
                   index::ChannelProjection* projection) {
   if (projection->keep % o.subspaces != 0)
     throw std::runtime_error("--rerank-subspaces must divide --rerank-keep (" + std::to_string(projection->keep) + ")");
   const int positions = layer_dim / projection->channels, width = projection->keep / o.subspaces;
   const int out_dim = projection->OutputDim(layer_dim);
   std::vector<std::pair<int, int>> picks;  // (row, position)
-  for (size_t b = 0, row = 0; b < layers.size(); ++b)
-    for (int i = 0; i < layers[b].rows; ++i, ++row)
-      for (int p = 0; p < positions; ++p) picks.emplace_back(static_cast<int>(row), p);
+  for (int row = 0; row < layers.rows; ++row)
+    for (int p = 0; p < positions; ++p) picks.emplace_back(row, p);
   cv::RNG rng(20261224);
   for (size_t i = picks.size(); i > 1; --i) std::swap(picks[i - 1], picks[static_cast<size_t>(rng.uniform(0, int(i)))]);
   if (picks.size() > static_cast<size_t>(o.kmeans_vectors)) picks.resize(static_cast<size_t>(o.kmeans_vectors));
@@ -47,17 +46,14 @@ void FitCodebooks(const std::vector<cv::Mat>& layers, int layer_dim, const Reran
   if (picks.size() < static_cast<size_t>(index::ChannelProjection::kCentroids))
     throw std::runtime_error("too few training vectors for " + std::to_string(index::ChannelProjection::kCentroids) +
                              " centroids");
-  std::vector<cv::Mat> samples(static_cast<size_t>(o.subspaces), cv::Mat(static_cast<int>(picks.size()), width, CV_32F));
-  for (auto& s : samples) s = cv::Mat(static_cast<int>(picks.size()), width, CV_32F);
+  std::vector<cv::Mat> samples;
+  for (int m = 0; m < o.subspaces; ++m) samples.emplace_back(static_cast<int>(picks.size()), width, CV_32F);
   std::vector<float> projected(static_cast<size_t>(out_dim));
   int last_row = -1;
   for (size_t k = 0; k < picks.size(); ++k) {
     const auto [row, p] = picks[k];
     if (row != last_row) {
-      int r = row;
-      size_t b = 0;
-      while (r >= layers[b].rows) r -= layers[b++].rows;
-      projection->Apply(layers[b].ptr<float>(r), layer_dim, projected.data());
+      projection->Apply(layers.ptr<float>(row), layer_dim, projected.data());
       last_row = row;
     }
     for (int m = 0; m < o.subspaces; ++m)
@@ -137,7 +133,12 @@ void AddRerankProjectionToSidecar(const std::string& onnx_path, const DataSet& d
   }
   double retained = 0;
   index::ChannelProjection projection = covariance.Fit(o.keep, &retained);
-  if (o.subspaces > 0) FitCodebooks(layers, layer_dim, o, &projection);
+  if (o.subspaces > 0) {
+    cv::Mat all;
+    cv::vconcat(layers, all);
+    std::vector<cv::Mat>().swap(layers);
+    FitCodebooks(all, layer_dim, o, &projection);
+  }
   std::fprintf(stderr, "rerank projection: %d of %d channels at %d positions (%d floats), %.4f of the variance, "
                "fitted on %zu images\n", o.keep, channels, layer_dim / channels, projection.OutputDim(layer_dim),
                retained, images);
