@@ -6,12 +6,15 @@
 #   - map `region` (the same 100, Nordland summer and winter, the AMOS webcams): 32 and 64 robots.
 # Each row's JSON is written to OUT.
 #
-#   bench/many_robots.sh [-b BUILD] DATASETS OUT      (DATASETS: ../shared/datasets)
+#   bench/many_robots.sh [-b BUILD] [-s REVISITD_FLAG]... DATASETS OUT      (DATASETS: ../shared/datasets)
+# -s adds a flag to revisitd's command line (e.g. -s --max-batch=16, to compare a setting).
 set -euo pipefail
 build=build
-while getopts "b:" opt; do
+server_flags=()
+while getopts "b:s:" opt; do
   case $opt in
     b) build=$OPTARG ;;
+    s) server_flags+=("$OPTARG") ;;
     *) exit 2 ;;
   esac
 done
@@ -21,7 +24,7 @@ out=${2:?OUT}
 addr=127.0.0.1:7980
 mkdir -p "$out"
 rm -f "$out"/db.sqlite*
-"$build/server/revisitd" --db "$out/db.sqlite" --listen "$addr" >"$out/server.log" 2>&1 &
+"$build/server/revisitd" --db "$out/db.sqlite" --listen "$addr" ${server_flags[@]+"${server_flags[@]}"} >"$out/server.log" 2>&1 &
 server=$!
 trap 'kill $server 2>/dev/null || true' EXIT
 for _ in $(seq 50); do

@@ -7,8 +7,7 @@
 namespace revisit::inference {
 
 BatchPool::BatchPool(const ModelFiles& files, const BatchPoolOptions& options)
-    : options_(options), batch_sizes_(static_cast<size_t>(std::max(1, options.max_batch)) + 1) {
-  if (options_.max_batch < 1) options_.max_batch = 1;
+    : options_(options) {
   if (options_.dnn_threads > 0) cv::setNumThreads(options_.dnn_threads);
   // XNNPACK's threads split one image's layers, which scales poorly on small inputs (one
   // thread gave 806 images/s, two 928, docs/benchmarks.md): by default each worker runs one.
@@ -20,11 +19,15 @@ BatchPool::BatchPool(const ModelFiles& files, const BatchPoolOptions& options)
   }
   while (static_cast<int>(describers_.size()) < options_.workers)
     describers_.push_back(std::make_unique<Describer>(files, d));
+  if (options_.max_batch < 1)
+    options_.max_batch = describers_.front()->engine() == Engine::kXnnpack ? kXnnpackBatch : kOpenCvBatch;
+  batch_sizes_ = std::vector<std::atomic<uint64_t>>(static_cast<size_t>(options_.max_batch) + 1);
   spec_ = describers_.front()->spec();
   for (auto& d : describers_) threads_.emplace_back([this, p = d.get()] { WorkerLoop(p); });
 }
 
 int BatchPool::workers() const { return options_.workers; }
+int BatchPool::max_batch() const { return options_.max_batch; }
 
 BatchPool::~BatchPool() { Stop(); }
 

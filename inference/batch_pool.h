@@ -1,8 +1,8 @@
 // BatchPool: inference workers that batch preprocessed inputs from all connections.
 //
 // Submit() puts one input on a bounded queue and returns at once. Each worker waits for a
-// first input, then up to max_wait_ms for more (or until max_batch are queued), runs one
-// forward pass and calls every completion callback on the worker thread. A full queue is
+// first input, then (when max_batch > 1) up to max_wait_ms for more or until max_batch are
+// queued, runs one forward pass and calls every completion callback on the worker thread. A full queue is
 // reported to the caller (Submit returns false) so that it can answer "overloaded" instead of
 // growing memory without bound.
 #pragma once
@@ -20,11 +20,20 @@
 
 namespace revisit::inference {
 
+// The engines' batch sizes when BatchPoolOptions::max_batch is 0. XNNPACK runs a batch's images
+// one after another (XnnNetwork::Forward), so a batch gains it nothing and only holds every
+// image's answer until the last one is done: its workers take one image at a time, with no wait
+// (docs/benchmarks.md, "One image at a time": server queries 8-22% and uploads 14-39% faster
+// than with batches of 16). OpenCV dnn computes a batch in one pass over its own threads.
+constexpr int kXnnpackBatch = 1;
+constexpr int kOpenCvBatch = 16;
+
 struct BatchPoolOptions {
   int workers = 0;                // inference threads, each with its own network copy; 0 = one
                                   // per core on XNNPACK (at most 8), one on OpenCV dnn (whose
                                   // own threads use the cores)
-  int max_batch = 16;             // images per forward pass
+  int max_batch = 0;              // images per forward pass; 0 = the engine's (kXnnpackBatch or
+                                  // kOpenCvBatch)
   int max_wait_ms = 2;            // how long a worker waits to fill a batch after the first input
   size_t queue_capacity = 256;    // queued inputs before Submit refuses
   int dnn_threads = 0;            // threads per forward pass: cv::setNumThreads for OpenCV, the
@@ -61,7 +70,8 @@ class BatchPool {
   const ModelSpec& spec() const { return spec_; }
   // The first worker's network: which engine it runs on, why not XNNPACK, its cost.
   const Describer& describer() const { return *describers_.front(); }
-  int workers() const;  // inference threads (options.workers, or what 0 chose)
+  int workers() const;    // inference threads (options.workers, or what 0 chose)
+  int max_batch() const;  // images per forward pass at most (options.max_batch, or what 0 chose)
 
   // input must hold spec().InputFloats() floats. Returns false (and does not call `done`) when
   // the queue is full or the pool is stopped.

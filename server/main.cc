@@ -55,8 +55,14 @@ void AddServiceOptions(CLI::App& app, ServerOptions& o, CommandLine& cl) {
   app.add_option("--inference-workers", o.inference.workers,
                  "inference threads, each with its own network (0 = one per core on XNNPACK, one on OpenCV dnn)")
       ->capture_default_str();
-  app.add_option("--max-batch", o.inference.max_batch, "images per forward pass")->capture_default_str();
-  app.add_option("--max-wait-ms", o.inference.max_wait_ms, "ms a worker waits to fill a batch")->capture_default_str();
+  app.add_option("--max-batch", o.inference.max_batch,
+                 fmt::format("images per forward pass (0 = {} on XNNPACK, which runs a batch's images one after another, "
+                             "{} on OpenCV dnn)",
+                             revisit::inference::kXnnpackBatch, revisit::inference::kOpenCvBatch))
+      ->capture_default_str();
+  app.add_option("--max-wait-ms", o.inference.max_wait_ms,
+                 "ms a worker waits to fill a batch (with --max-batch above 1)")
+      ->capture_default_str();
   app.add_option("--queue-capacity", o.inference.queue_capacity, "queued images before requests get 'overloaded'")
       ->capture_default_str();
   app.add_option("--dnn-threads", o.inference.dnn_threads,

@@ -111,7 +111,7 @@ proto::StatsReply RequestHandler::Stats(const Principal* principal) {
                  static_cast<int64_t>(ps.failures),
                  pool_->workers(),
                  inference::EngineName(pool_->describer().engine()),
-                 options_.inference.max_batch};
+                 pool_->max_batch()};
   // A token counts the maps it may see, as list_maps shows them; no auth file: every map.
   if (!principal) {
     r.maps = static_cast<int64_t>(registry_->map_count());

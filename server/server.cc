@@ -74,12 +74,13 @@ std::string Server::StartInference() {
                spec.input_height, spec.descriptor_dim, identity.substr(0, 12));
   const inference::Describer& net = pool_->describer();
   if (net.engine() == inference::Engine::kXnnpack)
-    spdlog::info("inference on XNNPACK: {} workers, {:.0f} MFLOP per image, within {:.1e} of OpenCV dnn",
-                 pool_->workers(), 2e-6 * static_cast<double>(net.macs_per_image()), net.engine_difference());
+    spdlog::info("inference on XNNPACK: {} workers, batches of {}, {:.0f} MFLOP per image, within {:.1e} of OpenCV dnn",
+                 pool_->workers(), pool_->max_batch(), 2e-6 * static_cast<double>(net.macs_per_image()), net.engine_difference());
   else if (!net.fallback_reason().empty())
-    spdlog::info("inference on OpenCV dnn ({} workers): XNNPACK not used: {}", pool_->workers(), net.fallback_reason());
+    spdlog::info("inference on OpenCV dnn ({} workers, batches of {}): XNNPACK not used: {}", pool_->workers(),
+                 pool_->max_batch(), net.fallback_reason());
   else
-    spdlog::info("inference on OpenCV dnn ({} workers)", pool_->workers());
+    spdlog::info("inference on OpenCV dnn ({} workers, batches of {})", pool_->workers(), pool_->max_batch());
   return identity;
 }
 

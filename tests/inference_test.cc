@@ -498,6 +498,41 @@ TEST(Engines, pool_runs_one_xnnpack_worker_per_core_by_default) {
   EXPECT_EQ(opencv.workers(), 1);
 }
 
+TEST(BatchPool, batch_size_is_the_engines_unless_given) {
+  // XNNPACK runs a batch's images one after another, so its workers take one image at a time
+  // even with many queued (each answer is then not held for the rest of a batch); OpenCV dnn
+  // batches. An explicit max_batch is kept on either.
+  BatchPoolOptions o;
+  o.workers = 1;
+  o.engine = Engine::kXnnpack;
+  BatchPool xnn({DefaultModelPath(), ""}, o);
+  EXPECT_EQ(xnn.max_batch(), kXnnpackBatch);
+  EXPECT_EQ(kXnnpackBatch, 1);
+  std::vector<float> input(xnn.spec().InputFloats(), 0.5f);
+  constexpr int kImages = 12;
+  std::atomic<int> done{0};
+  std::promise<void> all;
+  for (int i = 0; i < kImages; ++i)
+    ASSERT_TRUE(xnn.Submit(input, [&](bool ok, Description, const std::string&) {
+      EXPECT_TRUE(ok);
+      if (++done == kImages) all.set_value();
+    }));
+  all.get_future().wait();
+  const BatchPoolStats stats = xnn.stats();
+  ASSERT_EQ(stats.batch_sizes.size(), 2u);
+  EXPECT_EQ(stats.batch_sizes[1], static_cast<uint64_t>(kImages));
+  EXPECT_EQ(stats.batches, static_cast<uint64_t>(kImages));
+
+  o.engine = Engine::kOpenCv;
+  BatchPool opencv({DefaultModelPath(), ""}, o);
+  EXPECT_EQ(opencv.max_batch(), kOpenCvBatch);
+  o.engine = Engine::kXnnpack;
+  o.max_batch = 5;
+  BatchPool given({DefaultModelPath(), ""}, o);
+  EXPECT_EQ(given.max_batch(), 5);
+  EXPECT_EQ(given.stats().batch_sizes.size(), 6u);
+}
+
 TEST(BatchPool, counts_only_forward_passes_that_ran) {
   // Issue 29: two workers woken for two inputs both waited to fill a batch; one took both and
   // the other ran (and counted) an empty batch. Pairs of inputs, each pair awaited, make it likely.
