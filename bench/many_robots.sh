@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Issue 28 item 5's table (docs/benchmarks.md, "Many robots at once"): revisitd at its defaults on
+# Issue 28 item 5's table (docs/benchmarks.md, "Many robots at once"): revisitd at its defaults (or
+# with the -s flags) on
 # a fresh SQLite database in OUT, and revisit-load on the same machine, 80% queries and 20%
 # uploads of Gardens Point day_left's 960x540 JPEGs at 5 Hz per robot, 20 s per row:
 #   - map `campus` (day_left's 100 places): 16, 32 and 64 robots at random phases, then 64 in phase;
@@ -27,10 +28,17 @@ rm -f "$out"/db.sqlite*
 "$build/server/revisitd" --db "$out/db.sqlite" --listen "$addr" ${server_flags[@]+"${server_flags[@]}"} >"$out/server.log" 2>&1 &
 server=$!
 trap 'kill $server 2>/dev/null || true' EXIT
+up=
 for _ in $(seq 50); do
-  "$build/client/revisit" --server "$addr" map list >/dev/null 2>&1 && break
+  "$build/client/revisit" --server "$addr" map list >/dev/null 2>&1 && { up=1; break; }
+  kill -0 "$server" 2>/dev/null || break
   sleep 0.2
 done
+if [ -z "$up" ]; then
+  echo "revisitd did not start:" >&2
+  cat "$out/server.log" >&2
+  exit 1
+fi
 load() {  # LABEL MAP ROBOTS [FLAGS...]
   local label=$1 map=$2 robots=$3
   shift 3

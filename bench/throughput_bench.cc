@@ -9,8 +9,10 @@
 //                     cost): the yardstick the shipped model's cost is held to (built only
 //                     with the trainer, REVISIT_BUILD_TRAINER)
 //   BM_PeakFma        one core's measured fp32 FMA peak (GFLOP/s), for the fraction of peak
-//   BM_PoolForward    the same through the inference pool with revisitd's defaults (xnnpack = 1:
-//                     one XNNPACK worker per core; 0: one OpenCV worker): the server's ceiling
+//   BM_PoolForward    preprocessed inputs through the inference pool with revisitd's defaults
+//                     (xnnpack = 1: one XNNPACK worker per core, one image at a time; 0: one
+//                     OpenCV worker, batches of 16): the server's ceiling (counters: workers,
+//                     batch, the pool's batch size, refused, which must be 0)
 //   BM_DecodeForward  the same, plus JPEG decoding and preprocessing (what the server must do)
 //   BM_ServerQuery    JPEG queries to revisitd over loopback, pipelined 16 deep (queries/s), with
 //                     the default reduced JPEG decoding (1) and with --full-decode (0)
@@ -41,6 +43,7 @@
 // (BatchPoolOptions::max_batch; default 0, the engine's), to compare batch sizes in one sitting.
 #include <unistd.h>
 
+#include <algorithm>
 #include <condition_variable>
 #include <cstdio>
 #include <cstdlib>
@@ -235,6 +238,8 @@ void BM_PoolForward(benchmark::State& state) {
   inf::BatchPoolOptions o;
   o.engine = state.range(0) != 0 ? inf::Engine::kAuto : inf::Engine::kOpenCv;
   o.max_batch = BenchMaxBatch();
+  constexpr int kPerIteration = 8 * kBatch;
+  o.queue_capacity = std::max<size_t>(o.queue_capacity, kPerIteration);  // an iteration's inputs fit
   inf::BatchPool pool({inf::DefaultModelPath(), ""}, o);
   const size_t per = pool.spec().InputFloats();
   std::vector<std::vector<float>> inputs(kBatch, std::vector<float>(per));
@@ -243,7 +248,6 @@ void BM_PoolForward(benchmark::State& state) {
         cv::Mat(1, static_cast<int>(Jpegs()[i].size()), CV_8U, const_cast<char*>(Jpegs()[i].data())), cv::IMREAD_COLOR);
     inf::Preprocess(img, pool.spec(), inputs[i].data());
   }
-  constexpr int kPerIteration = 8 * kBatch;
   std::mutex mu;
   std::condition_variable cv;
   int refused = 0;
@@ -256,7 +260,7 @@ void BM_PoolForward(benchmark::State& state) {
     state.ResumeTiming();
     int left = kPerIteration;
     for (int i = 0; i < kPerIteration; ++i) {
-      // The queue (256) holds an iteration's inputs: Submit does not refuse them.
+      // The queue holds an iteration's inputs, so Submit refuses none unless the pool is broken.
       if (!pool.Submit(std::move(copies[static_cast<size_t>(i)]), [&](bool, inf::Description, const std::string&) {
             std::lock_guard<std::mutex> lock(mu);
             if (--left == 0) cv.notify_one();
@@ -269,10 +273,11 @@ void BM_PoolForward(benchmark::State& state) {
     std::unique_lock<std::mutex> lock(mu);
     cv.wait(lock, [&] { return left == 0; });
   }
+  if (refused > 0) state.SkipWithError("the inference pool refused inputs");
   state.SetItemsProcessed(state.iterations() * kPerIteration);
   state.counters["workers"] = pool.workers();
   state.counters["batch"] = pool.max_batch();
-  state.counters["refused"] = refused;  // must be 0
+  state.counters["refused"] = refused;
 }
 
 // Preprocessing a decoded frame into the network's input: Preprocess (INTER_AREA's weights

@@ -1,5 +1,6 @@
 #include "inference/batch_pool.h"
 
+#include <algorithm>
 #include <chrono>
 
 #include <opencv2/core/utility.hpp>
@@ -21,6 +22,9 @@ BatchPool::BatchPool(const ModelFiles& files, const BatchPoolOptions& options)
     describers_.push_back(std::make_unique<Describer>(files, d));
   if (options_.max_batch < 1)
     options_.max_batch = describers_.front()->engine() == Engine::kXnnpack ? kXnnpackBatch : kOpenCvBatch;
+  // A batch is taken from the queue, so it is never larger than the queue.
+  options_.max_batch = static_cast<int>(std::min<size_t>(static_cast<size_t>(options_.max_batch),
+                                                          std::max<size_t>(1, options_.queue_capacity)));
   batch_sizes_ = std::vector<std::atomic<uint64_t>>(static_cast<size_t>(options_.max_batch) + 1);
   spec_ = describers_.front()->spec();
   for (auto& d : describers_) threads_.emplace_back([this, p = d.get()] { WorkerLoop(p); });

@@ -32,8 +32,8 @@ struct BatchPoolOptions {
   int workers = 0;                // inference threads, each with its own network copy; 0 = one
                                   // per core on XNNPACK (at most 8), one on OpenCV dnn (whose
                                   // own threads use the cores)
-  int max_batch = 0;              // images per forward pass; 0 = the engine's (kXnnpackBatch or
-                                  // kOpenCvBatch)
+  int max_batch = 0;              // images per forward pass; 0 (or less) = the engine's
+                                  // (kXnnpackBatch or kOpenCvBatch); at most queue_capacity
   int max_wait_ms = 2;            // how long a worker waits to fill a batch after the first input
   size_t queue_capacity = 256;    // queued inputs before Submit refuses
   int dnn_threads = 0;            // threads per forward pass: cv::setNumThreads for OpenCV, the

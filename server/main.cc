@@ -59,10 +59,12 @@ void AddServiceOptions(CLI::App& app, ServerOptions& o, CommandLine& cl) {
                  fmt::format("images per forward pass (0 = {} on XNNPACK, which runs a batch's images one after another, "
                              "{} on OpenCV dnn)",
                              revisit::inference::kXnnpackBatch, revisit::inference::kOpenCvBatch))
-      ->capture_default_str();
+      ->capture_default_str()
+      ->check(CLI::Range(0, 1024));
   app.add_option("--max-wait-ms", o.inference.max_wait_ms,
                  "ms a worker waits to fill a batch (with --max-batch above 1)")
-      ->capture_default_str();
+      ->capture_default_str()
+      ->check(CLI::Range(0, 10000));
   app.add_option("--queue-capacity", o.inference.queue_capacity, "queued images before requests get 'overloaded'")
       ->capture_default_str();
   app.add_option("--dnn-threads", o.inference.dnn_threads,

@@ -498,39 +498,70 @@ TEST(Engines, pool_runs_one_xnnpack_worker_per_core_by_default) {
   EXPECT_EQ(opencv.workers(), 1);
 }
 
-TEST(BatchPool, batch_size_is_the_engines_unless_given) {
-  // XNNPACK runs a batch's images one after another, so its workers take one image at a time
-  // even with many queued (each answer is then not held for the rest of a batch); OpenCV dnn
-  // batches. An explicit max_batch is kept on either.
+TEST(BatchPool, xnnpack_workers_take_one_image_at_a_time_without_waiting) {
+  // XNNPACK runs a batch's images one after another, so by default its workers take one image
+  // at a time even with many queued, and never wait to fill a batch: with a minute's wait
+  // configured, a lone image is still answered at once (the test would take a minute and fail).
   BatchPoolOptions o;
   o.workers = 1;
   o.engine = Engine::kXnnpack;
-  BatchPool xnn({DefaultModelPath(), ""}, o);
-  EXPECT_EQ(xnn.max_batch(), kXnnpackBatch);
-  EXPECT_EQ(kXnnpackBatch, 1);
-  std::vector<float> input(xnn.spec().InputFloats(), 0.5f);
+  o.max_wait_ms = 60000;
+  BatchPool pool({DefaultModelPath(), ""}, o);
+  EXPECT_EQ(pool.max_batch(), kXnnpackBatch);
+  std::vector<float> input(pool.spec().InputFloats(), 0.5f);
+  std::promise<bool> lone;
+  ASSERT_TRUE(pool.Submit(input, [&](bool ok, Description, const std::string&) { lone.set_value(ok); }));
+  auto answer = lone.get_future();
+  ASSERT_EQ(answer.wait_for(std::chrono::seconds(30)), std::future_status::ready) << "the worker waited for a batch";
+  EXPECT_TRUE(answer.get());
+
   constexpr int kImages = 12;
   std::atomic<int> done{0};
   std::promise<void> all;
   for (int i = 0; i < kImages; ++i)
-    ASSERT_TRUE(xnn.Submit(input, [&](bool ok, Description, const std::string&) {
+    ASSERT_TRUE(pool.Submit(input, [&](bool ok, Description, const std::string&) {
       EXPECT_TRUE(ok);
       if (++done == kImages) all.set_value();
     }));
-  all.get_future().wait();
-  const BatchPoolStats stats = xnn.stats();
+  ASSERT_EQ(all.get_future().wait_for(std::chrono::seconds(30)), std::future_status::ready);
+  const BatchPoolStats stats = pool.stats();
   ASSERT_EQ(stats.batch_sizes.size(), 2u);
-  EXPECT_EQ(stats.batch_sizes[1], static_cast<uint64_t>(kImages));
-  EXPECT_EQ(stats.batches, static_cast<uint64_t>(kImages));
+  EXPECT_EQ(stats.batch_sizes[1], static_cast<uint64_t>(kImages + 1));
+  EXPECT_EQ(stats.batches, static_cast<uint64_t>(kImages + 1));
+}
 
+TEST(BatchPool, opencv_batches_and_an_explicit_size_is_kept) {
+  // OpenCV dnn computes a batch in one pass: by default its worker waits to fill 16, so 16
+  // inputs queued within the (long) wait run as one forward pass.
+  BatchPoolOptions o;
+  o.workers = 1;
   o.engine = Engine::kOpenCv;
+  o.max_wait_ms = 60000;
   BatchPool opencv({DefaultModelPath(), ""}, o);
   EXPECT_EQ(opencv.max_batch(), kOpenCvBatch);
+  std::vector<float> input(opencv.spec().InputFloats(), 0.5f);
+  std::atomic<int> done{0};
+  std::promise<void> all;
+  for (int i = 0; i < kOpenCvBatch; ++i)
+    ASSERT_TRUE(opencv.Submit(input, [&](bool ok, Description, const std::string&) {
+      EXPECT_TRUE(ok);
+      if (++done == kOpenCvBatch) all.set_value();
+    }));
+  ASSERT_EQ(all.get_future().wait_for(std::chrono::seconds(30)), std::future_status::ready);
+  const BatchPoolStats stats = opencv.stats();
+  EXPECT_EQ(stats.batches, 1u);
+  EXPECT_EQ(stats.batch_sizes.at(kOpenCvBatch), 1u);
+
+  // An explicit size is kept on either engine, up to the queue's capacity.
   o.engine = Engine::kXnnpack;
   o.max_batch = 5;
   BatchPool given({DefaultModelPath(), ""}, o);
   EXPECT_EQ(given.max_batch(), 5);
   EXPECT_EQ(given.stats().batch_sizes.size(), 6u);
+  o.max_batch = 1000;
+  o.queue_capacity = 32;
+  BatchPool capped({DefaultModelPath(), ""}, o);
+  EXPECT_EQ(capped.max_batch(), 32);
 }
 
 TEST(BatchPool, counts_only_forward_passes_that_ran) {
