@@ -498,6 +498,25 @@ TEST(Engines, pool_runs_one_xnnpack_worker_per_core_by_default) {
   EXPECT_EQ(opencv.workers(), 1);
 }
 
+TEST(Engines, xnnpack_describes_an_image_the_same_in_any_batch) {
+  // The pool's batch size (one image at a time on XNNPACK) must not change a map's
+  // descriptors: an image's descriptor and second stage are bit for bit the same alone as in
+  // a batch of several.
+  Describer d({DefaultModelPath(), ""}, {Engine::kXnnpack, 1});
+  ASSERT_TRUE(d.spec().rerank.has_value());
+  const auto inputs = Inputs(d.spec(), 5);
+  cv::Mat batch_rerank;
+  const cv::Mat batch = d.Describe(Pointers(inputs), &batch_rerank);
+  ASSERT_EQ(batch.rows, 5);
+  for (int i = 0; i < 5; ++i) {
+    cv::Mat one_rerank;
+    const cv::Mat one = d.Describe({Pointers(inputs)[static_cast<size_t>(i)]}, &one_rerank);
+    EXPECT_EQ(cv::norm(one, batch.row(i), cv::NORM_INF), 0.0) << "image " << i;
+    EXPECT_EQ(cv::norm(one_rerank, batch_rerank.row(i), cv::NORM_INF), 0.0) << "image " << i;
+  }
+  EXPECT_GT(cv::norm(batch.row(0), batch.row(1)), 0.01);  // distinct inputs
+}
+
 TEST(BatchPool, xnnpack_workers_take_one_image_at_a_time_without_waiting) {
   // XNNPACK runs a batch's images one after another, so by default its workers take one image
   // at a time even with many queued, and never wait to fill a batch: with a minute's wait
