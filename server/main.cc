@@ -49,8 +49,9 @@ void AddServiceOptions(CLI::App& app, ServerOptions& o, CommandLine& cl) {
       ->capture_default_str();
   app.add_option("--io-threads", o.io_threads, "socket I/O threads")->capture_default_str();
   app.add_option("--work-threads", o.work_threads,
-                 "threads for storage and index work, and as many again for image decoding (requests that decode "
-                 "nothing never wait behind images)")
+                 "threads for storage and index work, as many again for image decoding (requests that decode "
+                 "nothing never wait behind images), and as many for uploads' commits (queries never wait behind "
+                 "uploads queued for a commit)")
       ->capture_default_str();
   app.add_option("--inference-workers", o.inference.workers,
                  "inference threads, each with its own network (0 = one per core on XNNPACK, one on OpenCV dnn)")

@@ -39,7 +39,8 @@ RequestHandler::RequestHandler(const ServerOptions& options, MapRegistry* regist
       model_identity_(std::move(model_identity)),
       limits_{options.max_k, options.max_sequence, options.max_meta_bytes},
       work_(static_cast<size_t>(std::max(1, options.work_threads))),
-      decode_(static_cast<size_t>(std::max(1, options.work_threads))) {}
+      decode_(static_cast<size_t>(std::max(1, options.work_threads))),
+      store_(static_cast<size_t>(std::max(1, options.work_threads))) {}
 
 RequestHandler::~RequestHandler() { StopWorkers(); }
 
@@ -54,6 +55,7 @@ void RequestHandler::StopWorkers() {
   }
   decode_.join();
   work_.join();
+  store_.join();
 }
 
 void RequestHandler::CountConnection(int delta) {
@@ -416,7 +418,8 @@ void RequestHandler::UploadUnlessRetry(Call& call, const proto::UploadRequest& r
                  [this, map = req.map, place = std::move(place), image](std::vector<inference::Description> d,
                                                                          Call& call) {
                    StoreUpload(call, map, place, image, d.front());
-                 });
+                 },
+                 &store_);
 }
 
 void RequestHandler::StoreUpload(Call& call, const std::string& map, const storage::PlaceRow& place, const Body& image,
@@ -574,13 +577,15 @@ void RequestHandler::SequenceSearchAndAnswer(Call& call, proto::QuerySequenceReq
 
 // ---- Images: decoding within limits, then inference ----
 
-void RequestHandler::DescribeImages(Call call, Body body, std::vector<Slice> slices, DescribedThen then) {
+void RequestHandler::DescribeImages(Call call, Body body, std::vector<Slice> slices, DescribedThen then,
+                                    boost::asio::thread_pool* then_pool) {
   for (const auto& sl : slices)
     if (sl.size == 0) return Fail(call, errc::kBadImage, "body is empty: send the encoded image bytes");
   // Decoding has threads of its own: requests that decode nothing (map_info, list_maps, queries by
   // descriptor, the storage half of an upload) never wait behind another client's images.
   OnPool(decode_,
-      std::move(call), [this, body = std::move(body), slices = std::move(slices), then = std::move(then)](Call& call) {
+      std::move(call),
+      [this, body = std::move(body), slices = std::move(slices), then = std::move(then), then_pool](Call& call) {
         const bool one = slices.size() == 1;
         // A full queue would refuse these anyway: say so before decoding anything.
         if (pool_->queued() + slices.size() > options_.inference.queue_capacity)
@@ -620,7 +625,8 @@ void RequestHandler::DescribeImages(Call call, Body body, std::vector<Slice> sli
         g->then = std::move(then);
         g->out.resize(inputs.size());
         g->left = inputs.size();
-        auto done = [this, g](size_t i, const char* code, const std::string& message, inference::Description d) {
+        auto done = [this, g, then_pool](size_t i, const char* code, const std::string& message,
+                                         inference::Description d) {
           bool last = false;
           {
             std::lock_guard<std::mutex> lock(g->mu);
@@ -629,8 +635,8 @@ void RequestHandler::DescribeImages(Call call, Body body, std::vector<Slice> sli
             last = --g->left == 0;
           }
           if (!last) return;
-          // On to the worker pool, whose one catch answers whatever `then` throws.
-          OnWorkPool(std::move(g->call), [this, g](Call& call) {
+          // On to the worker pool (or `then_pool`), whose one catch answers whatever `then` throws.
+          OnPool(then_pool ? *then_pool : work_, std::move(g->call), [this, g](Call& call) {
             if (!g->code.empty()) return Fail(call, g->code, g->message);
             g->then(std::move(g->out), call);
           });

@@ -145,7 +145,9 @@ class RequestHandler {
   // (each with its second-stage vector where the model has one). Any image that does not decode
   // fails the request (bad_image) before inference; a full queue fails it with overloaded.
   using DescribedThen = std::function<void(std::vector<inference::Description>, Call&)>;
-  void DescribeImages(Call call, Body body, std::vector<Slice> slices, DescribedThen then);
+  // `then` runs on `then_pool` (null: the work pool).
+  void DescribeImages(Call call, Body body, std::vector<Slice> slices, DescribedThen then,
+                      boost::asio::thread_pool* then_pool = nullptr);
   // The decoder's limits and scale for this server's model and flags.
   inference::DecodeOptions DecodeOptionsForModel() const;
   // A decoder refusal as the client reads it: "body is ..." (the limits carry the flags' names).
@@ -175,6 +177,10 @@ class RequestHandler {
   std::shared_ptr<const AuthTable> auth_;
   boost::asio::thread_pool work_;
   boost::asio::thread_pool decode_;  // image decoding and preprocessing (DescribeImages), --work-threads threads
+  // Uploads' commits (StoreUpload), --work-threads threads: an upload waits there for the commit
+  // ahead of it (MapRegistry's group commit), so the uploads queued behind a commit never hold
+  // the threads that queries search on and that hash the next uploads.
+  boost::asio::thread_pool store_;
   std::shared_mutex pools_mu_;        // held shared while posting to work_ or decode_
   bool pools_stopped_ = false;        // StopWorkers began: nothing more is posted
   std::atomic<bool> draining_{false};

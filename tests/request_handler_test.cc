@@ -585,6 +585,20 @@ class HandlerTest : public ::testing::Test {
     EXPECT_EQ(replies->load(), 1);
     return reply;
   }
+  // Hands one frame to the handler; its reply arrives through the future.
+  std::future<Frame> SendAsync(MessageType type, const std::string& header, std::string body = {}) {
+    Frame request;
+    request.type = static_cast<uint8_t>(type);
+    request.request_id = ++next_id_;
+    request.header = header;
+    request.body = std::move(body);
+    auto answered = std::make_shared<std::promise<Frame>>();
+    auto replies = std::make_shared<std::atomic<int>>(0);
+    handler_->Handle(std::move(request), &session_, [answered, replies](Frame f) {
+      if (replies->fetch_add(1) == 0) answered->set_value(std::move(f));
+    });
+    return answered->get_future();
+  }
   static nlohmann::json Header(const Frame& f) { return nlohmann::json::parse(f.header); }
   static std::string ErrorCode(const Frame& f) {
     return f.type == static_cast<uint8_t>(MessageType::kError) ? Header(f).value("code", "?") : "(no error)";
@@ -639,6 +653,46 @@ TEST_F(HandlerTest, an_uploaded_image_is_the_first_candidate_of_a_query_with_the
   const Frame info = Send(MessageType::kMapInfo, R"({"map":"m"})");
   EXPECT_EQ(Header(info)["places"], 4);
   EXPECT_EQ(Header(info)["index"]["state"], "built from uploads");  // the map was created empty
+}
+
+TEST_F(HandlerTest, queries_are_answered_while_uploads_wait_for_a_slow_commit) {
+  // Uploads wait for the commit ahead of them on threads of their own: with --work-threads 2,
+  // one upload in a slow commit and two queued behind it used to hold both work threads (and
+  // the third the work queue), so that a query waited for the commit to end.
+  ASSERT_EQ(options_->work_threads, 2);
+  ASSERT_TRUE(IsResponse(Send(MessageType::kCreateMap, R"({"map":"m"})"), MessageType::kCreateMap));
+  const std::string first = revisit::testing::Jpeg(revisit::testing::PlaceImage(0));
+  ASSERT_TRUE(IsResponse(Send(MessageType::kUpload, R"({"map":"m","traversal":"t","seq":0})", first),
+                         MessageType::kUpload));
+  const Frame described = Send(MessageType::kDescribe, "", first);
+  ASSERT_TRUE(IsResponse(described, MessageType::kDescribe));
+
+  db_->delay_next("AddPlace", 4000);
+  const int writes = db_->calls("AddPlace");
+  const uint64_t images = pool_->stats().images;
+  auto slow = SendAsync(MessageType::kUpload, R"({"map":"m","traversal":"t","seq":1})",
+                        revisit::testing::Jpeg(revisit::testing::PlaceImage(1)));
+  while (db_->calls("AddPlace") == writes) std::this_thread::sleep_for(std::chrono::milliseconds(1));
+  std::vector<std::future<Frame>> behind;
+  for (int i = 2; i < 4; ++i)
+    behind.push_back(SendAsync(MessageType::kUpload, R"({"map":"m","traversal":"t","seq":)" + std::to_string(i) + "}",
+                               revisit::testing::Jpeg(revisit::testing::PlaceImage(i))));
+  while (pool_->stats().images < images + 3) std::this_thread::sleep_for(std::chrono::milliseconds(1));
+
+  auto query = SendAsync(MessageType::kQuery, R"({"map":"m","k":1,"descriptor":true})", described.body);
+  ASSERT_EQ(query.wait_for(std::chrono::seconds(60)), std::future_status::ready);
+  EXPECT_EQ(slow.wait_for(std::chrono::seconds(0)), std::future_status::timeout)
+      << "the query was answered only once the slow commit had ended";
+  const Frame q = query.get();
+  ASSERT_TRUE(IsResponse(q, MessageType::kQuery)) << q.header;
+  EXPECT_EQ(Header(q)["candidates"][0]["seq"], 0);
+  // The uploads are all stored, each with its own answer.
+  for (auto* f : {&slow, &behind[0], &behind[1]}) {
+    ASSERT_EQ(f->wait_for(std::chrono::seconds(60)), std::future_status::ready);
+    const Frame up = f->get();
+    EXPECT_TRUE(IsResponse(up, MessageType::kUpload)) << up.header;
+  }
+  EXPECT_EQ(Header(Send(MessageType::kMapInfo, R"({"map":"m"})"))["places"], 4);
 }
 
 TEST_F(HandlerTest, each_failure_is_answered_with_its_code_and_counted_where_it_is_made) {
