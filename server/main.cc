@@ -49,9 +49,9 @@ void AddServiceOptions(CLI::App& app, ServerOptions& o, CommandLine& cl) {
       ->capture_default_str();
   app.add_option("--io-threads", o.io_threads, "socket I/O threads")->capture_default_str();
   app.add_option("--work-threads", o.work_threads,
-                 "threads for storage and index work, as many again for image decoding (requests that decode "
-                 "nothing never wait behind images), and as many for uploads' commits (queries never wait behind "
-                 "uploads queued for a commit)")
+                 "threads for searches and in-memory work, as many again for image decoding (requests that decode "
+                 "nothing never wait behind images), and as many for requests that call the database, uploads' "
+                 "commits among them (queries never wait behind a slow commit)")
       ->capture_default_str();
   app.add_option("--inference-workers", o.inference.workers,
                  "inference threads, each with its own network (0 = one per core on XNNPACK, one on OpenCV dnn)")

@@ -23,7 +23,8 @@ struct ServerOptions {
   std::string db_path = "data/revisit.db";                // SQLite file, created with its folder if missing
   std::string model_path;                                 // ONNX (or .caffemodel) with a JSON sidecar beside it
   int io_threads = 2;                                     // threads running socket I/O
-  int work_threads = 2;                                   // threads for storage/index work; as many again decode images
+  int work_threads = 2;                                   // threads for searches and in-memory work; as many
+                                                          // again decode images, and as many call the database
   inference::BatchPoolOptions inference;                  // workers, max_batch, max_wait_ms, queue capacity
   size_t max_frame_bytes = proto::kDefaultMaxFrameBytes;  // larger frames close the connection
   int max_inflight_per_connection = 64;                   // a connection stops being read beyond this many

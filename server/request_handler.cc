@@ -176,6 +176,9 @@ void RequestHandler::Fail(Call& call, const Status& status) {
 }
 
 void RequestHandler::OnWorkPool(Call call, std::function<void(Call&)> task) { OnPool(work_, std::move(call), std::move(task)); }
+void RequestHandler::OnStorePool(Call call, std::function<void(Call&)> task) {
+  OnPool(store_, std::move(call), std::move(task));
+}
 
 void RequestHandler::OnPool(boost::asio::thread_pool& pool, Call call, std::function<void(Call&)> task) {
   std::shared_lock<std::shared_mutex> lock(pools_mu_);
@@ -312,7 +315,7 @@ void RequestHandler::HandleCreateMap(Call& call, const nlohmann::json& h) {
   proto::Parsed<proto::MapRequest> parsed = proto::ParseCreateMap(h);
   if (!parsed.ok()) return Fail(call, parsed.error());
   proto::MapRequest req = std::move(parsed).value();
-  OnWorkPool(std::move(call), [this, req](Call& call) {
+  OnStorePool(std::move(call), [this, req](Call& call) {
     if (const Status s = registry_->Create(req.map, req.keep_images); !s.ok()) return Fail(call, s);
     spdlog::info("map '{}' created (token {})", req.map, call.who);
     Answer(call, proto::ToJson(proto::CreateMapReply{req.map}));
@@ -323,7 +326,7 @@ void RequestHandler::HandleDeleteMap(Call& call, const nlohmann::json& h) {
   proto::Parsed<proto::MapRequest> parsed = proto::ParseMapRequest(h);
   if (!parsed.ok()) return Fail(call, parsed.error());
   proto::MapRequest req = std::move(parsed).value();
-  OnWorkPool(std::move(call), [this, req](Call& call) {
+  OnStorePool(std::move(call), [this, req](Call& call) {
     if (const Status s = registry_->Delete(req.map); !s.ok()) return Fail(call, s);
     spdlog::info("map '{}' deleted (token {})", req.map, call.who);
     Answer(call, proto::ToJson(proto::DeleteMapReply{req.map}));
@@ -334,7 +337,7 @@ void RequestHandler::HandleMapInfo(Call& call, const nlohmann::json& h) {
   proto::Parsed<proto::MapRequest> parsed = proto::ParseMapRequest(h);
   if (!parsed.ok()) return Fail(call, parsed.error());
   proto::MapRequest req = std::move(parsed).value();
-  OnWorkPool(std::move(call), [this, req](Call& call) {
+  OnStorePool(std::move(call), [this, req](Call& call) {
     proto::MapInfoReply info;
     if (const Status s = registry_->Info(req.map, &info); !s.ok()) return Fail(call, s);
     Answer(call, proto::ToJson(info));
@@ -345,7 +348,7 @@ void RequestHandler::HandleRedescribeMap(Call& call, const nlohmann::json& h) {
   proto::Parsed<proto::MapRequest> parsed = proto::ParseMapRequest(h);
   if (!parsed.ok()) return Fail(call, parsed.error());
   proto::MapRequest req = std::move(parsed).value();
-  OnWorkPool(std::move(call), [this, req](Call& call) {
+  OnStorePool(std::move(call), [this, req](Call& call) {
     int64_t total = 0;
     const Status s = registry_->Redescribe(
         req.map,
@@ -375,7 +378,7 @@ void RequestHandler::HandleDeletePlaces(Call& call, const nlohmann::json& h) {
   proto::Parsed<proto::DeletePlacesRequest> parsed = proto::ParseDeletePlaces(h);
   if (!parsed.ok()) return Fail(call, parsed.error());
   proto::DeletePlacesRequest req = std::move(parsed).value();
-  OnWorkPool(std::move(call), [this, req](Call& call) {
+  OnStorePool(std::move(call), [this, req](Call& call) {
     int64_t deleted = 0;
     std::optional<std::string> unmatched;  // no such traversal or seq in the map
     if (const Status s = registry_->DeletePlaces(req.map, req.traversal, req.seq, &deleted, &unmatched); !s.ok())
@@ -388,8 +391,9 @@ void RequestHandler::HandleDeletePlaces(Call& call, const nlohmann::json& h) {
 }
 
 // upload, in order: parse and check the map (on the strand: cheap); hash the image and look for a
-// retry of a stored place (on a worker: a hash of up to --max-frame-bytes and a database read);
-// describe; store (with the image itself where the map keeps images); reply.
+// retry of a stored place (on the work pool: a hash of up to --max-frame-bytes, and the map's
+// places in memory); describe; store (on the store pool, with the image itself where the map
+// keeps images); reply.
 void RequestHandler::HandleUpload(Call& call, const nlohmann::json& h, Body body) {
   proto::Parsed<proto::UploadRequest> parsed = proto::ParseUpload(h, limits_);
   if (!parsed.ok()) return Fail(call, parsed.error());
@@ -582,7 +586,7 @@ void RequestHandler::DescribeImages(Call call, Body body, std::vector<Slice> sli
   for (const auto& sl : slices)
     if (sl.size == 0) return Fail(call, errc::kBadImage, "body is empty: send the encoded image bytes");
   // Decoding has threads of its own: requests that decode nothing (map_info, list_maps, queries by
-  // descriptor, the storage half of an upload) never wait behind another client's images.
+  // descriptor) never wait behind another client's images.
   OnPool(decode_,
       std::move(call),
       [this, body = std::move(body), slices = std::move(slices), then = std::move(then), then_pool](Call& call) {

@@ -1,6 +1,8 @@
 // RequestHandler: turns one request frame into one response frame. Never throws; every
-// failure becomes an error frame with a stable code. Image decoding, storage and index work
-// run on the work pool, inference on the batch pool, so I/O threads never block.
+// failure becomes an error frame with a stable code. Searches and other in-memory work run on
+// the work pool, image decoding on the decode pool, requests that read or write the database
+// (uploads' commits among them) on the store pool, inference on the batch pool, so I/O threads
+// never block and a slow database never holds the threads queries search on.
 // docs/development.md follows a query through it, function by function.
 #pragma once
 
@@ -135,17 +137,18 @@ class RequestHandler {
   // Runs `task` on the work pool; an exception it throws answers the request with `internal`
   // (unless it was answered already).
   void OnWorkPool(Call call, std::function<void(Call&)> task);
+  void OnStorePool(Call call, std::function<void(Call&)> task);  // store_: work that calls the database
   void OnPool(boost::asio::thread_pool& pool, Call call, std::function<void(Call&)> task);
   // A byte range [offset, offset + size) of a request's body.
   struct Slice {
     size_t offset = 0, size = 0;
   };
-  // Decodes and preprocesses the images in `slices` of `body` on the work pool, then describes
-  // them on the batch pool; `then` runs on the work pool with their descriptions, in slice order
-  // (each with its second-stage vector where the model has one). Any image that does not decode
-  // fails the request (bad_image) before inference; a full queue fails it with overloaded.
+  // Decodes and preprocesses the images in `slices` of `body` on the decode pool, then describes
+  // them on the batch pool; `then` runs on `then_pool` (null: the work pool) with their
+  // descriptions, in slice order (each with its second-stage vector where the model has one).
+  // Any image that does not decode fails the request (bad_image) before inference; a full queue
+  // fails it with overloaded.
   using DescribedThen = std::function<void(std::vector<inference::Description>, Call&)>;
-  // `then` runs on `then_pool` (null: the work pool).
   void DescribeImages(Call call, Body body, std::vector<Slice> slices, DescribedThen then,
                       boost::asio::thread_pool* then_pool = nullptr);
   // The decoder's limits and scale for this server's model and flags.
@@ -175,13 +178,15 @@ class RequestHandler {
   int64_t auth_log_suppressed_ = 0;
   std::mutex auth_mu_;
   std::shared_ptr<const AuthTable> auth_;
-  boost::asio::thread_pool work_;
+  boost::asio::thread_pool work_;    // searches, hashing, in-memory requests; --work-threads threads
   boost::asio::thread_pool decode_;  // image decoding and preprocessing (DescribeImages), --work-threads threads
-  // Uploads' commits (StoreUpload), --work-threads threads: an upload waits there for the commit
-  // ahead of it (MapRegistry's group commit), so the uploads queued behind a commit never hold
-  // the threads that queries search on and that hash the next uploads.
+  // Requests that call the database, --work-threads threads: uploads' commits (StoreUpload,
+  // waiting there for the commit ahead of them, MapRegistry's group commit), map_info,
+  // create_map, delete_map, delete_places, redescribe_map. Every database call waits for the
+  // database's one lock, which a commit holds while it writes: on threads of their own, a slow
+  // commit and whatever waits behind it never hold the threads that queries search on.
   boost::asio::thread_pool store_;
-  std::shared_mutex pools_mu_;        // held shared while posting to work_ or decode_
+  std::shared_mutex pools_mu_;        // held shared while posting to any of the three pools
   bool pools_stopped_ = false;        // StopWorkers began: nothing more is posted
   std::atomic<bool> draining_{false};
   std::atomic<int> inflight_{0};

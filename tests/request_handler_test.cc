@@ -655,10 +655,21 @@ TEST_F(HandlerTest, an_uploaded_image_is_the_first_candidate_of_a_query_with_the
   EXPECT_EQ(Header(info)["index"]["state"], "built from uploads");  // the map was created empty
 }
 
+// Waits up to 60 s for `done`; false if it never held.
+template <typename F>
+bool WaitFor(F done) {
+  const auto deadline = std::chrono::steady_clock::now() + std::chrono::seconds(60);
+  while (!done()) {
+    if (std::chrono::steady_clock::now() > deadline) return false;
+    std::this_thread::sleep_for(std::chrono::milliseconds(1));
+  }
+  return true;
+}
+
 TEST_F(HandlerTest, queries_are_answered_while_uploads_wait_for_a_slow_commit) {
   // Uploads wait for the commit ahead of them on threads of their own: with --work-threads 2,
-  // one upload in a slow commit and two queued behind it used to hold both work threads (and
-  // the third the work queue), so that a query waited for the commit to end.
+  // one upload in a slow commit and one queued behind it used to hold both work threads (and
+  // the next the work queue), so that a query waited for the commit to end.
   ASSERT_EQ(options_->work_threads, 2);
   ASSERT_TRUE(IsResponse(Send(MessageType::kCreateMap, R"({"map":"m"})"), MessageType::kCreateMap));
   const std::string first = revisit::testing::Jpeg(revisit::testing::PlaceImage(0));
@@ -667,17 +678,19 @@ TEST_F(HandlerTest, queries_are_answered_while_uploads_wait_for_a_slow_commit) {
   const Frame described = Send(MessageType::kDescribe, "", first);
   ASSERT_TRUE(IsResponse(described, MessageType::kDescribe));
 
-  db_->delay_next("AddPlace", 4000);
+  db_->delay_next("AddPlace", 6000);
   const int writes = db_->calls("AddPlace");
   const uint64_t images = pool_->stats().images;
   auto slow = SendAsync(MessageType::kUpload, R"({"map":"m","traversal":"t","seq":1})",
                         revisit::testing::Jpeg(revisit::testing::PlaceImage(1)));
-  while (db_->calls("AddPlace") == writes) std::this_thread::sleep_for(std::chrono::milliseconds(1));
+  ASSERT_TRUE(WaitFor([&] { return db_->calls("AddPlace") > writes; }));
   std::vector<std::future<Frame>> behind;
   for (int i = 2; i < 4; ++i)
     behind.push_back(SendAsync(MessageType::kUpload, R"({"map":"m","traversal":"t","seq":)" + std::to_string(i) + "}",
                                revisit::testing::Jpeg(revisit::testing::PlaceImage(i))));
-  while (pool_->stats().images < images + 3) std::this_thread::sleep_for(std::chrono::milliseconds(1));
+  ASSERT_TRUE(WaitFor([&] { return pool_->stats().images >= images + 3; }));
+  ASSERT_EQ(slow.wait_for(std::chrono::seconds(0)), std::future_status::timeout)
+      << "this machine is too slow for the test: the commit ended before the query was sent";
 
   auto query = SendAsync(MessageType::kQuery, R"({"map":"m","k":1,"descriptor":true})", described.body);
   ASSERT_EQ(query.wait_for(std::chrono::seconds(60)), std::future_status::ready);
@@ -686,13 +699,49 @@ TEST_F(HandlerTest, queries_are_answered_while_uploads_wait_for_a_slow_commit) {
   const Frame q = query.get();
   ASSERT_TRUE(IsResponse(q, MessageType::kQuery)) << q.header;
   EXPECT_EQ(Header(q)["candidates"][0]["seq"], 0);
-  // The uploads are all stored, each with its own answer.
+  // The uploads are all stored, each with its own answer. (Whether the two behind the slow one
+  // are one group depends on timing: a group holds the uploads already waiting in Commit, at most
+  // one per store-pool thread.)
   for (auto* f : {&slow, &behind[0], &behind[1]}) {
     ASSERT_EQ(f->wait_for(std::chrono::seconds(60)), std::future_status::ready);
     const Frame up = f->get();
     EXPECT_TRUE(IsResponse(up, MessageType::kUpload)) << up.header;
   }
   EXPECT_EQ(Header(Send(MessageType::kMapInfo, R"({"map":"m"})"))["places"], 4);
+}
+
+TEST_F(HandlerTest, queries_are_answered_while_requests_that_call_the_database_wait_for_it) {
+  // map_info and create_map call the database, whose one lock a commit holds while it writes:
+  // two of them stuck behind a slow database used to hold both work threads, and a query
+  // waited with them. They run on the store pool now.
+  ASSERT_EQ(options_->work_threads, 2);
+  ASSERT_TRUE(IsResponse(Send(MessageType::kCreateMap, R"({"map":"m"})"), MessageType::kCreateMap));
+  const std::string first = revisit::testing::Jpeg(revisit::testing::PlaceImage(0));
+  ASSERT_TRUE(IsResponse(Send(MessageType::kUpload, R"({"map":"m","traversal":"t","seq":0})", first),
+                         MessageType::kUpload));
+  const Frame described = Send(MessageType::kDescribe, "", first);
+  ASSERT_TRUE(IsResponse(described, MessageType::kDescribe));
+
+  db_->delay_next("Traversals", 6000);
+  db_->delay_next("CreateMap", 6000);
+  const int reads = db_->calls("Traversals"), creates = db_->calls("CreateMap");
+  auto info = SendAsync(MessageType::kMapInfo, R"({"map":"m"})");
+  auto create = SendAsync(MessageType::kCreateMap, R"({"map":"n"})");
+  ASSERT_TRUE(WaitFor([&] { return db_->calls("Traversals") > reads && db_->calls("CreateMap") > creates; }));
+
+  auto query = SendAsync(MessageType::kQuery, R"({"map":"m","k":1,"descriptor":true})", described.body);
+  ASSERT_EQ(query.wait_for(std::chrono::seconds(60)), std::future_status::ready);
+  EXPECT_EQ(info.wait_for(std::chrono::seconds(0)), std::future_status::timeout)
+      << "the query was answered only once the database calls had ended";
+  const Frame q = query.get();
+  ASSERT_TRUE(IsResponse(q, MessageType::kQuery)) << q.header;
+  EXPECT_EQ(Header(q)["candidates"][0]["seq"], 0);
+  ASSERT_EQ(info.wait_for(std::chrono::seconds(60)), std::future_status::ready);
+  const Frame i = info.get();
+  ASSERT_TRUE(IsResponse(i, MessageType::kMapInfo)) << i.header;
+  EXPECT_EQ(Header(i)["places"], 1);
+  ASSERT_EQ(create.wait_for(std::chrono::seconds(60)), std::future_status::ready);
+  EXPECT_TRUE(IsResponse(create.get(), MessageType::kCreateMap));
 }
 
 TEST_F(HandlerTest, each_failure_is_answered_with_its_code_and_counted_where_it_is_made) {
