@@ -517,6 +517,24 @@ TEST(Engines, xnnpack_describes_an_image_the_same_in_any_batch) {
   EXPECT_GT(cv::norm(batch.row(0), batch.row(1)), 0.01);  // distinct inputs
 }
 
+// Submits `n` copies of `input` to `pool` and waits (up to 30 s) until all are described;
+// false when one is refused, fails or does not come back.
+bool DescribeAll(BatchPool& pool, const std::vector<float>& input, int n) {
+  struct State {
+    std::atomic<int> done{0}, failed{0};
+    std::promise<void> all;
+  };
+  auto state = std::make_shared<State>();  // outlives this call for callbacks still to come
+  for (int i = 0; i < n; ++i)
+    if (!pool.Submit(input, [state, n](bool ok, Description, const std::string&) {
+          if (!ok) ++state->failed;
+          if (++state->done == n) state->all.set_value();
+        }))
+      return false;
+  return state->all.get_future().wait_for(std::chrono::seconds(30)) == std::future_status::ready &&
+         state->failed == 0;
+}
+
 TEST(BatchPool, xnnpack_workers_take_one_image_at_a_time_without_waiting) {
   // XNNPACK runs a batch's images one after another, so by default its workers take one image
   // at a time even with many queued, and never wait to fill a batch: with a minute's wait
@@ -535,14 +553,7 @@ TEST(BatchPool, xnnpack_workers_take_one_image_at_a_time_without_waiting) {
   EXPECT_TRUE(answer.get());
 
   constexpr int kImages = 12;
-  std::atomic<int> done{0};
-  std::promise<void> all;
-  for (int i = 0; i < kImages; ++i)
-    ASSERT_TRUE(pool.Submit(input, [&](bool ok, Description, const std::string&) {
-      EXPECT_TRUE(ok);
-      if (++done == kImages) all.set_value();
-    }));
-  ASSERT_EQ(all.get_future().wait_for(std::chrono::seconds(30)), std::future_status::ready);
+  ASSERT_TRUE(DescribeAll(pool, input, kImages));
   const BatchPoolStats stats = pool.stats();
   ASSERT_EQ(stats.batch_sizes.size(), 2u);
   EXPECT_EQ(stats.batch_sizes[1], static_cast<uint64_t>(kImages + 1));
@@ -559,14 +570,7 @@ TEST(BatchPool, opencv_batches_and_an_explicit_size_is_kept) {
   BatchPool opencv({DefaultModelPath(), ""}, o);
   EXPECT_EQ(opencv.max_batch(), kOpenCvBatch);
   std::vector<float> input(opencv.spec().InputFloats(), 0.5f);
-  std::atomic<int> done{0};
-  std::promise<void> all;
-  for (int i = 0; i < kOpenCvBatch; ++i)
-    ASSERT_TRUE(opencv.Submit(input, [&](bool ok, Description, const std::string&) {
-      EXPECT_TRUE(ok);
-      if (++done == kOpenCvBatch) all.set_value();
-    }));
-  ASSERT_EQ(all.get_future().wait_for(std::chrono::seconds(30)), std::future_status::ready);
+  ASSERT_TRUE(DescribeAll(opencv, input, kOpenCvBatch));
   const BatchPoolStats stats = opencv.stats();
   EXPECT_EQ(stats.batches, 1u);
   EXPECT_EQ(stats.batch_sizes.at(kOpenCvBatch), 1u);

@@ -566,8 +566,10 @@ class HandlerTest : public ::testing::Test {
     db_.reset();
     std::filesystem::remove_all(dir_);
   }
-  // Hands one frame to the handler and waits for its one reply.
-  Frame Send(MessageType type, const std::string& header, std::string body = {}) {
+  // Hands one frame to the handler; its reply arrives through the future. *replies_out (if
+  // given) counts the replies it got.
+  std::future<Frame> SendAsync(MessageType type, const std::string& header, std::string body = {},
+                               std::shared_ptr<std::atomic<int>>* replies_out = nullptr) {
     Frame request;
     request.type = static_cast<uint8_t>(type);
     request.request_id = ++next_id_;
@@ -575,29 +577,41 @@ class HandlerTest : public ::testing::Test {
     request.body = std::move(body);
     auto answered = std::make_shared<std::promise<Frame>>();
     auto replies = std::make_shared<std::atomic<int>>(0);
+    if (replies_out) *replies_out = replies;
     handler_->Handle(std::move(request), &session_, [answered, replies](Frame f) {
       if (replies->fetch_add(1) == 0) answered->set_value(std::move(f));
     });
-    auto future = answered->get_future();
+    return answered->get_future();
+  }
+  // Hands one frame to the handler and waits for its one reply.
+  Frame Send(MessageType type, const std::string& header, std::string body = {}) {
+    std::shared_ptr<std::atomic<int>> replies;
+    auto future = SendAsync(type, header, std::move(body), &replies);
     EXPECT_EQ(future.wait_for(std::chrono::seconds(60)), std::future_status::ready);
     Frame reply = future.get();
     EXPECT_EQ(reply.request_id, next_id_);
     EXPECT_EQ(replies->load(), 1);
     return reply;
   }
-  // Hands one frame to the handler; its reply arrives through the future.
-  std::future<Frame> SendAsync(MessageType type, const std::string& header, std::string body = {}) {
-    Frame request;
-    request.type = static_cast<uint8_t>(type);
-    request.request_id = ++next_id_;
-    request.header = header;
-    request.body = std::move(body);
-    auto answered = std::make_shared<std::promise<Frame>>();
-    auto replies = std::make_shared<std::atomic<int>>(0);
-    handler_->Handle(std::move(request), &session_, [answered, replies](Frame f) {
-      if (replies->fetch_add(1) == 0) answered->set_value(std::move(f));
-    });
-    return answered->get_future();
+  // Map "m" with one place (traversal "t", seq 0); returns that image's descriptor body.
+  std::string MapWithOnePlace() {
+    EXPECT_TRUE(IsResponse(Send(MessageType::kCreateMap, R"({"map":"m"})"), MessageType::kCreateMap));
+    const std::string jpeg = revisit::testing::Jpeg(revisit::testing::PlaceImage(0));
+    EXPECT_TRUE(IsResponse(Send(MessageType::kUpload, R"({"map":"m","traversal":"t","seq":0})", jpeg),
+                           MessageType::kUpload));
+    const Frame described = Send(MessageType::kDescribe, "", jpeg);
+    EXPECT_TRUE(IsResponse(described, MessageType::kDescribe));
+    return described.body;
+  }
+  // A query by `descriptor` on "m" is answered, finding seq 0, while `pending` still waits.
+  void ExpectQueryAnsweredWhileWaiting(const std::string& descriptor, std::future<Frame>& pending, const char* what) {
+    auto query = SendAsync(MessageType::kQuery, R"({"map":"m","k":1,"descriptor":true})", descriptor);
+    ASSERT_EQ(query.wait_for(std::chrono::seconds(60)), std::future_status::ready);
+    EXPECT_EQ(pending.wait_for(std::chrono::seconds(0)), std::future_status::timeout)
+        << "the query was answered only once " << what << " had ended";
+    const Frame q = query.get();
+    ASSERT_TRUE(IsResponse(q, MessageType::kQuery)) << q.header;
+    EXPECT_EQ(Header(q)["candidates"][0]["seq"], 0);
   }
   static nlohmann::json Header(const Frame& f) { return nlohmann::json::parse(f.header); }
   static std::string ErrorCode(const Frame& f) {
@@ -671,12 +685,7 @@ TEST_F(HandlerTest, queries_are_answered_while_uploads_wait_for_a_slow_commit) {
   // one upload in a slow commit and one queued behind it used to hold both work threads (and
   // the next the work queue), so that a query waited for the commit to end.
   ASSERT_EQ(options_->work_threads, 2);
-  ASSERT_TRUE(IsResponse(Send(MessageType::kCreateMap, R"({"map":"m"})"), MessageType::kCreateMap));
-  const std::string first = revisit::testing::Jpeg(revisit::testing::PlaceImage(0));
-  ASSERT_TRUE(IsResponse(Send(MessageType::kUpload, R"({"map":"m","traversal":"t","seq":0})", first),
-                         MessageType::kUpload));
-  const Frame described = Send(MessageType::kDescribe, "", first);
-  ASSERT_TRUE(IsResponse(described, MessageType::kDescribe));
+  const std::string descriptor = MapWithOnePlace();
 
   db_->delay_next("AddPlace", 6000);
   const int writes = db_->calls("AddPlace");
@@ -692,13 +701,7 @@ TEST_F(HandlerTest, queries_are_answered_while_uploads_wait_for_a_slow_commit) {
   ASSERT_EQ(slow.wait_for(std::chrono::seconds(0)), std::future_status::timeout)
       << "this machine is too slow for the test: the commit ended before the query was sent";
 
-  auto query = SendAsync(MessageType::kQuery, R"({"map":"m","k":1,"descriptor":true})", described.body);
-  ASSERT_EQ(query.wait_for(std::chrono::seconds(60)), std::future_status::ready);
-  EXPECT_EQ(slow.wait_for(std::chrono::seconds(0)), std::future_status::timeout)
-      << "the query was answered only once the slow commit had ended";
-  const Frame q = query.get();
-  ASSERT_TRUE(IsResponse(q, MessageType::kQuery)) << q.header;
-  EXPECT_EQ(Header(q)["candidates"][0]["seq"], 0);
+  ExpectQueryAnsweredWhileWaiting(descriptor, slow, "the slow commit");
   // The uploads are all stored, each with its own answer. (Whether the two behind the slow one
   // are one group depends on timing: a group holds the uploads already waiting in Commit, at most
   // one per store-pool thread.)
@@ -715,12 +718,7 @@ TEST_F(HandlerTest, queries_are_answered_while_requests_that_call_the_database_w
   // two of them stuck behind a slow database used to hold both work threads, and a query
   // waited with them. They run on the store pool now.
   ASSERT_EQ(options_->work_threads, 2);
-  ASSERT_TRUE(IsResponse(Send(MessageType::kCreateMap, R"({"map":"m"})"), MessageType::kCreateMap));
-  const std::string first = revisit::testing::Jpeg(revisit::testing::PlaceImage(0));
-  ASSERT_TRUE(IsResponse(Send(MessageType::kUpload, R"({"map":"m","traversal":"t","seq":0})", first),
-                         MessageType::kUpload));
-  const Frame described = Send(MessageType::kDescribe, "", first);
-  ASSERT_TRUE(IsResponse(described, MessageType::kDescribe));
+  const std::string descriptor = MapWithOnePlace();
 
   db_->delay_next("Traversals", 6000);
   db_->delay_next("CreateMap", 6000);
@@ -729,13 +727,7 @@ TEST_F(HandlerTest, queries_are_answered_while_requests_that_call_the_database_w
   auto create = SendAsync(MessageType::kCreateMap, R"({"map":"n"})");
   ASSERT_TRUE(WaitFor([&] { return db_->calls("Traversals") > reads && db_->calls("CreateMap") > creates; }));
 
-  auto query = SendAsync(MessageType::kQuery, R"({"map":"m","k":1,"descriptor":true})", described.body);
-  ASSERT_EQ(query.wait_for(std::chrono::seconds(60)), std::future_status::ready);
-  EXPECT_EQ(info.wait_for(std::chrono::seconds(0)), std::future_status::timeout)
-      << "the query was answered only once the database calls had ended";
-  const Frame q = query.get();
-  ASSERT_TRUE(IsResponse(q, MessageType::kQuery)) << q.header;
-  EXPECT_EQ(Header(q)["candidates"][0]["seq"], 0);
+  ExpectQueryAnsweredWhileWaiting(descriptor, info, "the database calls");
   ASSERT_EQ(info.wait_for(std::chrono::seconds(60)), std::future_status::ready);
   const Frame i = info.get();
   ASSERT_TRUE(IsResponse(i, MessageType::kMapInfo)) << i.header;
