@@ -61,8 +61,8 @@
 #include <opencv2/imgcodecs.hpp>
 
 #include "bench/route_descriptors.h"
-#include "common/image_files.h"
 #include "client/revisit_client.h"
+#include "common/image_files.h"
 #include "index/place_index.h"
 #include "index/rerank.h"
 #include "inference/batch_pool.h"
@@ -205,8 +205,9 @@ void RawForward(benchmark::State& state, const std::string& model_path) {
   const bool xnnpack = state.range(1) != 0;
   std::vector<cv::Mat> images;
   for (int i = 0; i < kBatch; ++i)
-    images.push_back(cv::imdecode(
-        cv::Mat(1, static_cast<int>(Jpegs()[i].size()), CV_8U, const_cast<char*>(Jpegs()[i].data())), cv::IMREAD_COLOR));
+    images.push_back(
+        cv::imdecode(cv::Mat(1, static_cast<int>(Jpegs()[i].size()), CV_8U, const_cast<char*>(Jpegs()[i].data())),
+                     cv::IMREAD_COLOR));
   inf::DescriberOptions options{xnnpack ? inf::Engine::kXnnpack : inf::Engine::kOpenCv,
                                 static_cast<int>(state.range(0))};
   if (state.range(1) == 2) options.int8_calibration = images;  // calibrated on the inputs it is timed on

@@ -29,6 +29,8 @@
 
 namespace revisit::eval {
 
+namespace fs = std::filesystem;
+
 namespace {
 
 inference::DescriberOptions DescriberOptionsOf(const RunOptions& options) {
@@ -36,12 +38,6 @@ inference::DescriberOptions DescriberOptionsOf(const RunOptions& options) {
   d.int8_calibration = options.int8_calibration;
   return d;
 }
-
-}  // namespace
-
-namespace fs = std::filesystem;
-
-namespace {
 
 using Clock = std::chrono::steady_clock;
 
@@ -573,8 +569,7 @@ std::unique_ptr<Method> MakeImageNet(const std::string& label, const std::string
   ms.prototxt = prototxt;
   try {
     return std::make_unique<NetworkMethod>(
-        label, spec,
-        std::make_unique<inference::Describer>(path, ms, DescriberOptionsOf(options)));
+        label, spec, std::make_unique<inference::Describer>(path, ms, DescriberOptionsOf(options)));
   } catch (const std::runtime_error& e) {
     std::string msg = std::string("method '") + spec + "': " + e.what();
     if (msg.find("has no layer") != std::string::npos) msg += "; its layers: " + LayerList(path, prototxt);
@@ -661,8 +656,7 @@ std::unique_ptr<Method> MakeMethod(const std::string& spec_in, const RunOptions&
     try {
       return std::make_unique<M>(
           label, spec,
-          std::make_unique<inference::Describer>(inference::ModelFiles{path, ""},
-                                                 DescriberOptionsOf(options)));
+          std::make_unique<inference::Describer>(inference::ModelFiles{path, ""}, DescriberOptionsOf(options)));
     } catch (const std::runtime_error& e) {
       throw std::runtime_error("method '" + spec + "': " + e.what());
     }

@@ -7,8 +7,7 @@
 
 namespace revisit::inference {
 
-BatchPool::BatchPool(const ModelFiles& files, const BatchPoolOptions& options)
-    : options_(options) {
+BatchPool::BatchPool(const ModelFiles& files, const BatchPoolOptions& options) : options_(options) {
   if (options_.dnn_threads > 0) cv::setNumThreads(options_.dnn_threads);
   // XNNPACK's threads split one image's layers, which scales poorly on small inputs (one
   // thread gave 806 images/s, two 928, docs/benchmarks.md): by default each worker runs one.
@@ -23,8 +22,8 @@ BatchPool::BatchPool(const ModelFiles& files, const BatchPoolOptions& options)
   if (options_.max_batch < 1)
     options_.max_batch = describers_.front()->engine() == Engine::kXnnpack ? kXnnpackBatch : kOpenCvBatch;
   // A batch is taken from the queue, so it is never larger than the queue.
-  options_.max_batch = static_cast<int>(std::min<size_t>(static_cast<size_t>(options_.max_batch),
-                                                          std::max<size_t>(1, options_.queue_capacity)));
+  options_.max_batch = static_cast<int>(
+      std::min<size_t>(static_cast<size_t>(options_.max_batch), std::max<size_t>(1, options_.queue_capacity)));
   batch_sizes_ = std::vector<std::atomic<uint64_t>>(static_cast<size_t>(options_.max_batch) + 1);
   spec_ = describers_.front()->spec();
   for (auto& d : describers_) threads_.emplace_back([this, p = d.get()] { WorkerLoop(p); });

@@ -105,8 +105,8 @@ void Describer::LoadXnnpack(const std::string& model_path) {
     const int threads = options_.threads > 0 ? options_.threads : cv::getNumThreads();
     const OnnxGraph graph = OnnxGraph::Read(model_path);
     const std::string extra = spec_.rerank ? spec_.rerank->layer : "";
-    auto xnn = std::make_unique<XnnNetwork>(graph, spec_.output_layer, spec_.input_height, spec_.input_width, threads,
-                                            extra);
+    auto xnn =
+        std::make_unique<XnnNetwork>(graph, spec_.output_layer, spec_.input_height, spec_.input_width, threads, extra);
     if (spec_.rerank && xnn->extra_floats() != static_cast<size_t>(spec_.rerank->layer_dim))
       throw std::runtime_error("XNNPACK computes " + std::to_string(xnn->extra_floats()) +
                                " rerank floats, the sidecar " + std::to_string(spec_.rerank->layer_dim));
@@ -156,8 +156,8 @@ void Describer::LoadXnnpack(const std::string& model_path) {
         Preprocess(options_.int8_calibration[k], spec_, cal[k].data());
         cal_ptrs.push_back(cal[k].data());
       }
-      const XnnNetwork::TensorRanges ranges = XnnNetwork::Calibrate(graph, spec_.output_layer, spec_.input_height,
-                                                                    spec_.input_width, cal_ptrs, extra);
+      const XnnNetwork::TensorRanges ranges =
+          XnnNetwork::Calibrate(graph, spec_.output_layer, spec_.input_height, spec_.input_width, cal_ptrs, extra);
       xnn = std::make_unique<XnnNetwork>(graph, spec_.output_layer, spec_.input_height, spec_.input_width, threads,
                                          extra, &ranges);
       engine_difference_ = difference(*xnn);  // measured, not held to kEngineTolerance

@@ -8,9 +8,9 @@
 #include <set>
 #include <stdexcept>
 
-#include <Eigen/Core>
 #include <pthreadpool.h>
 #include <xnnpack.h>
+#include <Eigen/Core>
 
 namespace revisit::inference {
 
@@ -162,8 +162,8 @@ class XnnNetwork::SubgraphBuilder {
  public:
   // int8: null for a float subgraph. record: every tensor becomes an external output
   // (Calibrate's network), its buffer in net.recorded_.
-  SubgraphBuilder(XnnNetwork& net, const OnnxGraph& g, const Plan& plan, xnn_subgraph_t sub,
-                  const TensorRanges* int8, bool record)
+  SubgraphBuilder(XnnNetwork& net, const OnnxGraph& g, const Plan& plan, xnn_subgraph_t sub, const TensorRanges* int8,
+                  bool record)
       : net_(net), g_(g), plan_(plan), sub_(sub), int8_(int8), record_(record) {}
   // External value ids the subgraph needs: input, output, extra, and with `record` one per tensor.
   static uint32_t ExternalIds(const Plan& plan, bool record) {
@@ -227,7 +227,7 @@ void XnnNetwork::SubgraphBuilder::Define(const std::string& name, const Nhwc& s)
   const size_t dims[4] = {1, static_cast<size_t>(s.h), static_cast<size_t>(s.w), static_cast<size_t>(s.c)};
   const bool is_extra = plan_.extra_in_xnn && name == plan_.extra_name;
   const bool external = External(name) || record_;
-  const uint32_t external_id = is_extra                  ? kExtraId
+  const uint32_t external_id = is_extra                 ? kExtraId
                                : name == plan_.boundary ? kOutputId
                                : record_                ? next_external_++
                                                         : XNN_INVALID_VALUE_ID;
@@ -334,8 +334,8 @@ std::pair<uint32_t, uint32_t> XnnNetwork::SubgraphBuilder::ConvConstants(const O
   net_.channel_scales_.push_back(std::move(bias_scale));
   net_.int32_biases_.push_back(std::move(qb));
   const size_t bias_dims[1] = {out_c};
-  Check(xnn_define_channelwise_quantized_tensor_value(sub_, xnn_datatype_qcint32, net_.channel_scales_.back().data(),
-                                                      1, 0, bias_dims, net_.int32_biases_.back().data(),
+  Check(xnn_define_channelwise_quantized_tensor_value(sub_, xnn_datatype_qcint32, net_.channel_scales_.back().data(), 1,
+                                                      0, bias_dims, net_.int32_biases_.back().data(),
                                                       XNN_INVALID_VALUE_ID, 0, &b),
         n.Label() + ": int32 bias");
   return {f, b};
@@ -529,7 +529,8 @@ XnnNetwork::TensorRanges XnnNetwork::Calibrate(const OnnxGraph& g, const std::st
     widen(g.input, net.input_.data(), plane * 3);
     widen(net.boundary_name_, net.boundary_.data(), net.boundary_floats_);
     if (!net.extra_.empty()) widen(net.extra_name_, net.extra_.data(), net.extra_floats_);
-    for (const Recorded& r : net.recorded_) widen(r.name, r.values.data(), r.values.size() - XNN_EXTRA_BYTES / sizeof(float));
+    for (const Recorded& r : net.recorded_)
+      widen(r.name, r.values.data(), r.values.size() - XNN_EXTRA_BYTES / sizeof(float));
   }
   return ranges;
 }

@@ -123,7 +123,7 @@ class XnnNetwork {
   std::list<std::vector<int8_t>> int8_weights_;
   std::list<std::vector<int32_t>> int32_biases_;
   std::list<std::vector<float>> channel_scales_;
-  std::vector<Recorded> recorded_;  // Calibrate's network only
+  std::vector<Recorded> recorded_;         // Calibrate's network only
   std::vector<float> input_, boundary_;    // NHWC input, XNNPACK output of one image
   std::vector<HostOp> host_ops_;
   std::vector<HostShape> host_shapes_;  // per slot; slot 0 is XNNPACK's output, NCHW-flattened

@@ -56,10 +56,11 @@ void AddServiceOptions(CLI::App& app, ServerOptions& o, CommandLine& cl) {
   app.add_option("--inference-workers", o.inference.workers,
                  "inference threads, each with its own network (0 = one per core on XNNPACK, one on OpenCV dnn)")
       ->capture_default_str();
-  app.add_option("--max-batch", o.inference.max_batch,
-                 fmt::format("images per forward pass (0 = {} on XNNPACK, which runs a batch's images one after another, "
-                             "{} on OpenCV dnn)",
-                             revisit::inference::kXnnpackBatch, revisit::inference::kOpenCvBatch))
+  app.add_option(
+         "--max-batch", o.inference.max_batch,
+         fmt::format("images per forward pass (0 = {} on XNNPACK, which runs a batch's images one after another, "
+                     "{} on OpenCV dnn)",
+                     revisit::inference::kXnnpackBatch, revisit::inference::kOpenCvBatch))
       ->capture_default_str()
       ->check(CLI::Range(0, 1024));
   app.add_option("--max-wait-ms", o.inference.max_wait_ms,

@@ -253,7 +253,8 @@ Status MapRegistry::Commit(PendingCommit* c) {
   } catch (const std::exception& e) {
     // A member already written keeps its ok (the next CatchUp applies it); the others say why.
     for (PendingCommit* g : group)
-      if (!g->status.ok()) g->status = Status::Error(StatusCode::kFailed, std::string("writing the upload: ") + e.what());
+      if (!g->status.ok())
+        g->status = Status::Error(StatusCode::kFailed, std::string("writing the upload: ") + e.what());
   }
   lock.lock();
   for (PendingCommit* g : group) {

@@ -418,12 +418,12 @@ void RequestHandler::UploadUnlessRetry(Call& call, const proto::UploadRequest& r
   if (duplicate) return AnswerUpload(call, stored, true);
   // Only a map that keeps images holds on to the bytes until the place is stored.
   const Body image = registry_->KeepsImages(req.map) ? body : nullptr;
-  DescribeImages(std::move(call), body, {{0, body->size()}},
-                 [this, map = req.map, place = std::move(place), image](std::vector<inference::Description> d,
-                                                                         Call& call) {
-                   StoreUpload(call, map, place, image, d.front());
-                 },
-                 &store_);
+  DescribeImages(
+      std::move(call), body, {{0, body->size()}},
+      [this, map = req.map, place = std::move(place), image](std::vector<inference::Description> d, Call& call) {
+        StoreUpload(call, map, place, image, d.front());
+      },
+      &store_);
 }
 
 void RequestHandler::StoreUpload(Call& call, const std::string& map, const storage::PlaceRow& place, const Body& image,
@@ -587,8 +587,8 @@ void RequestHandler::DescribeImages(Call call, Body body, std::vector<Slice> sli
     if (sl.size == 0) return Fail(call, errc::kBadImage, "body is empty: send the encoded image bytes");
   // Decoding has threads of its own: requests that decode nothing (map_info, list_maps, queries by
   // descriptor) never wait behind another client's images.
-  OnPool(decode_,
-      std::move(call),
+  OnPool(
+      decode_, std::move(call),
       [this, body = std::move(body), slices = std::move(slices), then = std::move(then), then_pool](Call& call) {
         const bool one = slices.size() == 1;
         // A full queue would refuse these anyway: say so before decoding anything.

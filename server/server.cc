@@ -75,7 +75,8 @@ std::string Server::StartInference() {
   const inference::Describer& net = pool_->describer();
   if (net.engine() == inference::Engine::kXnnpack)
     spdlog::info("inference on XNNPACK: {} workers, batches of {}, {:.0f} MFLOP per image, within {:.1e} of OpenCV dnn",
-                 pool_->workers(), pool_->max_batch(), 2e-6 * static_cast<double>(net.macs_per_image()), net.engine_difference());
+                 pool_->workers(), pool_->max_batch(), 2e-6 * static_cast<double>(net.macs_per_image()),
+                 net.engine_difference());
   else if (!net.fallback_reason().empty())
     spdlog::info("inference on OpenCV dnn ({} workers, batches of {}): XNNPACK not used: {}", pool_->workers(),
                  pool_->max_batch(), net.fallback_reason());

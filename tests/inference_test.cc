@@ -531,8 +531,7 @@ bool DescribeAll(BatchPool& pool, const std::vector<float>& input, int n) {
           if (++state->done == n) state->all.set_value();
         }))
       return false;
-  return state->all.get_future().wait_for(std::chrono::seconds(30)) == std::future_status::ready &&
-         state->failed == 0;
+  return state->all.get_future().wait_for(std::chrono::seconds(30)) == std::future_status::ready && state->failed == 0;
 }
 
 TEST(BatchPool, xnnpack_workers_take_one_image_at_a_time_without_waiting) {

@@ -69,22 +69,38 @@ class RegistryTest : public ::testing::Test {
     return s;
   }
 
-  // Upload seq 0 to map "m" with a slow commit (300 ms), and seqs 1..n while it commits, so that
-  // those n queue behind it and are written as one group. Returns seq 0's answer; *group gets
-  // the others'.
-  Status UploadsBehindASlowOne(int n, std::vector<Status>* group) {
-    db_->delay_next("AddPlace", 300);
+  // One upload of a burst: its seq and image hash, and the answer it got.
+  struct Upload {
+    int64_t seq;
+    std::string sha;
+    Status status;
+  };
+  // Uploads `uploads` to map "m": the first with a slow commit (400 ms, a disk taking its time),
+  // the others while it commits, so that they queue behind it and are written as one group.
+  void Burst(std::vector<Upload>* uploads) {
     const int before = db_->calls("AddPlace");
-    Status first;
-    std::thread lead([&] { first = Add("m", "t", 0, {0, 1, 0, 0}, "h"); });
+    db_->delay_next("AddPlace", 400);
+    Upload& first = uploads->front();
+    std::thread lead([&] { first.status = Add("m", "t", first.seq, {float(first.seq), 1, 0, 0}, first.sha); });
+    // The first is in its commit (its AddPlace was called, and waits) before the others come.
     while (db_->calls("AddPlace") == before) std::this_thread::sleep_for(std::chrono::milliseconds(1));
-    group->assign(static_cast<size_t>(n), Status::Ok());
     std::vector<std::thread> rest;
-    for (int i = 0; i < n; ++i)
-      rest.emplace_back([&, i] { (*group)[static_cast<size_t>(i)] = Add("m", "t", 1 + i, {float(1 + i), 2, 0, 0}, "h"); });
+    for (size_t i = 1; i < uploads->size(); ++i)
+      rest.emplace_back([&, i] {
+        Upload& u = (*uploads)[i];
+        u.status = Add("m", "t", u.seq, {float(u.seq), float(i), 0, 0}, u.sha);
+      });
     lead.join();
     for (auto& t : rest) t.join();
-    return first;
+  }
+  // Burst of seqs 0..n: returns seq 0's answer; *group gets the n others'.
+  Status UploadsBehindASlowOne(int n, std::vector<Status>* group) {
+    std::vector<Upload> uploads;
+    for (int64_t seq = 0; seq <= n; ++seq) uploads.push_back({seq, "h", Status::Ok()});
+    Burst(&uploads);
+    group->clear();
+    for (size_t i = 1; i < uploads.size(); ++i) group->push_back(uploads[i].status);
+    return uploads.front().status;
   }
 
   // The names of the maps listed, in name order.
@@ -173,30 +189,9 @@ TEST_F(RegistryTest, uploads_queued_behind_a_slow_commit_are_written_together_ea
   ASSERT_TRUE(registry_->Create("m").ok());
   // The first upload's commit is slow (a disk taking its time); the uploads that arrive meanwhile
   // queue behind it, and the next commit writes all of them in one transaction (AddPlaces).
-  struct Upload {
-    int64_t seq;
-    std::string sha;
-    Status status;
-  };
-  auto burst = [&](std::vector<Upload>* uploads) {
-    const int before = db_->calls("AddPlace");
-    db_->delay_next("AddPlace", 400);
-    Upload& first = uploads->front();
-    std::thread lead([&] { first.status = Add("m", "t", first.seq, {float(first.seq), 1, 0, 0}, first.sha); });
-    // The first is in its commit (its AddPlace was called, and waits) before the others come.
-    while (db_->calls("AddPlace") == before) std::this_thread::sleep_for(std::chrono::milliseconds(1));
-    std::vector<std::thread> rest;
-    for (size_t i = 1; i < uploads->size(); ++i)
-      rest.emplace_back([&, i] {
-        Upload& u = (*uploads)[i];
-        u.status = Add("m", "t", u.seq, {float(u.seq), float(i), 0, 0}, u.sha);
-      });
-    lead.join();
-    for (auto& t : rest) t.join();
-  };
   std::vector<Upload> one;
   for (int64_t seq = 0; seq < 7; ++seq) one.push_back({seq, "h", Status::Ok()});
-  burst(&one);
+  Burst(&one);
   for (const Upload& u : one) EXPECT_TRUE(u.status.ok()) << u.seq << ": " << u.status.message();
   EXPECT_EQ(db_->calls("AddPlaces"), 1);  // the six behind the first, together
   EXPECT_EQ(db_->calls("AddPlace"), 1);
@@ -210,7 +205,7 @@ TEST_F(RegistryTest, uploads_queued_behind_a_slow_commit_are_written_together_ea
                           {12, "h", Status::Ok()},
                           {12, "other", Status::Ok()},
                           {13, "h", Status::Ok()}};
-  burst(&two);
+  Burst(&two);
   EXPECT_EQ(db_->calls("AddPlaces"), 2);
   int refused = 0;
   for (const Upload& u : two) {
@@ -597,8 +592,8 @@ class HandlerTest : public ::testing::Test {
   std::string MapWithOnePlace() {
     EXPECT_TRUE(IsResponse(Send(MessageType::kCreateMap, R"({"map":"m"})"), MessageType::kCreateMap));
     const std::string jpeg = revisit::testing::Jpeg(revisit::testing::PlaceImage(0));
-    EXPECT_TRUE(IsResponse(Send(MessageType::kUpload, R"({"map":"m","traversal":"t","seq":0})", jpeg),
-                           MessageType::kUpload));
+    EXPECT_TRUE(
+        IsResponse(Send(MessageType::kUpload, R"({"map":"m","traversal":"t","seq":0})", jpeg), MessageType::kUpload));
     const Frame described = Send(MessageType::kDescribe, "", jpeg);
     EXPECT_TRUE(IsResponse(described, MessageType::kDescribe));
     return described.body;
